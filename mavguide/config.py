@@ -1,0 +1,394 @@
+"""Configuration: TOML files in ``configs/`` loaded into frozen, typed dataclasses.
+
+Every tunable of the paper is a key.  :func:`load` reads a file; :func:`from_dict` builds
+from a mapping (tests).  Unknown keys, wrong types and out-of-range values raise
+:class:`ConfigError` naming the file, the dotted key and the allowed range.
+
+Ranges live in each field's ``metadata`` (``gt``, ``ge``, ``lt``, ``le``; applied to every
+element of a tuple) so the check and the documentation are one thing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from mavguide.errors import ConfigError
+from mavguide.model import ModelParams
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "ControllerConfig",
+    "Gust",
+    "HorizonConfig",
+    "NoiseSpec",
+    "ObstacleConfig",
+    "ReferenceConfig",
+    "RunConfig",
+    "ScenarioConfig",
+    "ServiceConfig",
+    "SimConfig",
+    "TruthConfig",
+    "from_dict",
+    "load",
+]
+
+
+def _r(default: Any = dataclasses.MISSING, doc: str = "", **bounds: float) -> Any:
+    """A dataclass field with range metadata (gt/ge/lt/le) and a one-line doc."""
+    md = {"doc": doc, **bounds}
+    if default is dataclasses.MISSING:
+        return field(metadata=md)
+    if isinstance(default, list | dict):
+        raise TypeError("use tuples for defaults")
+    return field(default=default, metadata=md)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerConfig:
+    """The NMPC (8) and the backstepping law (17)–(18); section 5.1 values by default."""
+
+    dt_s: float = _r(0.1, "sampling period δ (s)", gt=0.0, le=1.0)
+    horizon: int = _r(7, "prediction steps N at start", ge=1, le=200)
+    u_max: float = _r(1.0, "input box ‖u‖∞ ≤ u_max (m/s, rad/s)", gt=0.0, le=20.0)
+    q_diag: tuple[float, float, float, float, float, float, float, float] = _r(
+        (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0), "state weights Q", ge=0.0, le=1e7
+    )
+    r_diag: tuple[float, float, float, float] = _r((1.0, 1.0, 1.0, 1.0), "input weights R", gt=0.0, le=1e7)
+    alpha1: float = _r(0.45, "backstepping gain α₁", gt=0.0, le=100.0)
+    alpha2: float = _r(1.0, "backstepping gain α₂", gt=0.0, le=100.0)
+    stability_constraint: bool = _r(True, "contraction constraint (7e) on û₀")
+    slack_weight: float = _r(1e5, "weight on the constraint's slack (soft (7e))", gt=0.0, le=1e12)
+    solver: Literal["rti", "sqp", "ipopt"] = _r(
+        "rti", "rti: one Gauss–Newton SQP step (hpipm) per tick; sqp: iterate; ipopt: reference"
+    )
+    max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)
+    integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")
+    time_limit_s: float | None = _r(None, "wall-time cap of one solve (s); default 0.8·δ", gt=0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class HorizonConfig:
+    """Algorithm 1: N − ΔN if t_p > budget, N + ΔN if t_p < ω·budget, clamped."""
+
+    adaptive: bool = _r(True, "adapt N to the measured solve time")
+    n_min: int = _r(2, "smallest N", ge=1, le=200)
+    n_max: int = _r(50, "largest N", ge=1, le=200)
+    delta_n: int = _r(1, "ΔN", ge=1, le=50)
+    omega: float = _r(0.5, "ω ∈ (0, 1)", gt=0.0, lt=1.0)
+    budget_s: float | None = _r(None, "δ of Algorithm 1 (s); default controller.dt_s", gt=0.0)
+
+
+PathKind = Literal["circle", "ellipse", "sinusoid", "line", "figure8", "helix", "spline"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReferenceConfig:
+    """Path S(θ) (ENU, m) and timing law θ = speed·t.  Keys that a path does not use are ignored.
+
+    - circle/ellipse: x = cx + rx·cos(θ+φ), y = cy + ry·sin(θ+φ), z = cz + z_cos·cos(θ+φ)
+      (the paper's 3-D circle: center (0, 0, 3), radius (0.5, 0.5), z_cos = −2, speed = π/20);
+    - sinusoid: x = sx + θ, y = sy + amplitude·sin(wavenumber·θ), z = sz;
+    - line: p = start + θ·direction;
+    - figure8: x = cx + rx·sin θ, y = cy + ry·sin θ·cos θ, z = cz;
+    - helix: x = cx + rx·cos θ, y = cy + ry·sin θ, z = cz + climb·θ;
+    - spline: natural cubic spline through ``waypoints_m``, θ = arc length along the chords (m).
+    """
+
+    path: PathKind = _r("circle", "path family")
+    speed: float = _r(math.pi / 20.0, "timing law v_t: dθ/dt (θ units per s)", gt=0.0, le=100.0)
+    center_m: tuple[float, float, float] = _r((0.0, 0.0, 3.0), "circle/ellipse/figure8/helix centre")
+    radius_m: tuple[float, float] = _r((0.5, 0.5), "semi-axes (x, y)", gt=0.0)
+    z_cos_m: float = _r(0.0, "circle/ellipse vertical cosine term")
+    phase_rad: float = _r(0.0, "circle/ellipse phase φ")
+    start_m: tuple[float, float, float] = _r((0.0, 0.0, 1.0), "line/sinusoid start")
+    direction: tuple[float, float, float] = _r((1.0, 0.0, 0.0), "line: displacement per unit θ")
+    amplitude_m: float = _r(1.0, "sinusoid amplitude")
+    wavenumber: float = _r(1.0, "sinusoid wavenumber (1/θ)", gt=0.0)
+    climb_m: float = _r(0.1, "helix climb per radian")
+    waypoints_m: tuple[tuple[float, float, float], ...] = _r((), "spline waypoints (≥ 2)")
+    origin: Literal["absolute", "engage"] = _r(
+        "absolute", "daemon: path as given, or translated to start where the vehicle engages"
+    )
+    duration_s: float = _r(40.0, "length of the run / flight (s)", gt=0.0, le=1e5)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ObstacleConfig:
+    """Obstacle penalty (6): λ / (1 + exp(−k·d)), d = r_s² − dist²."""
+
+    shape: Literal["sphere", "cylinder"] = _r("sphere", "sphere (3-D distance) or vertical cylinder")
+    center_m: tuple[float, float, float] = _r(doc="centre (ENU, m); a cylinder ignores z")
+    safe_radius_m: float = _r(0.25, "safety distance r_s (m)", gt=0.0, le=100.0)
+    weight: float = _r(2000.0, "λ", ge=0.0, le=1e9)
+    sharpness: float = _r(5.0, "k", gt=0.0, le=1e4)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Gust:
+    """One wind gust of eq. (30): peak/2 · (1 − cos(2π (t − start)/duration)), inertial ENU axis."""
+
+    axis: Literal["x", "y", "z"] = _r("y", "ENU axis")
+    start_s: float = _r(doc="t₁ (s)", ge=0.0)
+    duration_s: float = _r(3.0, "t_p (s)", gt=0.0)
+    peak_m_s: float = _r(0.2, "V_max (m/s)", ge=-50.0, le=50.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NoiseSpec:
+    """Measurement noise standard deviations (0 = none)."""
+
+    pos_m: float = _r(0.0, "position σ (m)", ge=0.0)
+    vel_m_s: float = _r(0.0, "velocity σ (m/s)", ge=0.0)
+    yaw_rad: float = _r(0.0, "yaw σ (rad)", ge=0.0)
+    yaw_rate_rad_s: float = _r(0.0, "yaw-rate σ (rad/s)", ge=0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TruthConfig:
+    """The simulated vehicle's *true* model and disturbances (scenarios and mavguide-sim)."""
+
+    gain_factor: float = _r(1.3, "true K = factor·model K (1.3: the paper's 30 % error)", gt=0.0, le=10.0)
+    tau_s: tuple[float, float, float, float] | None = _r(None, "true τ (s); default: model's", gt=0.0)
+    initial_state: tuple[float, float, float, float, float, float, float, float] = _r(
+        (0.0,) * 8, "x₀ = [x, y, z, ψ, u, v, w, r] (ENU/FLU)"
+    )
+    gusts: tuple[Gust, ...] = _r((), "wind gusts (30)")
+    noise: NoiseSpec = _r(NoiseSpec(), "measurement noise")
+    seed: int = _r(0, "random seed", ge=0)
+    substeps: int = _r(4, "RK4 sub-steps per δ", ge=4, le=1000)
+
+    def params(self, model: ModelParams) -> ModelParams:
+        """The true K, τ given the controller's model."""
+        true = model.scaled_gain(self.gain_factor)
+        return ModelParams(gain=true.gain, tau_s=self.tau_s or model.tau_s)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RunConfig:
+    """One controller run of a scenario; ``None`` keeps the file's value."""
+
+    label: str = _r(doc="name in the summary and plots")
+    controller: Literal["nmpc", "lbsc"] = _r("nmpc", "NMPC (8) or the backstepping law h(x) alone")
+    horizon: int | None = _r(None, "fixed N for this run (disables adaptation)", ge=1, le=200)
+    stability_constraint: bool | None = _r(None, "override controller.stability_constraint")
+    obstacle_penalty: bool = _r(True, "include the obstacle penalty (6)")
+    speed: float | None = _r(None, "override reference.speed", gt=0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ScenarioConfig:
+    """A section-5 scenario: the runs to compare, in-process."""
+
+    name: str = _r("custom", "scenario name")
+    runs: tuple[RunConfig, ...] = _r((), "controller runs")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ServiceConfig:
+    """The daemon's failsafes and link behaviour."""
+
+    state_timeout_s: float = _r(0.3, "state older than this is never used (s)", gt=0.0, le=10.0)
+    hold_s: float = _r(2.0, "send zero velocity this long without fresh state, then stop (s)", ge=0.0)
+    setpoint_frame: Literal["body_ned", "local_ned"] = _r("body_ned", "MAV_FRAME 8 or 1")
+    on_finish: Literal["hold", "land"] = _r("hold", "at the end of the trajectory")
+    telemetry_rate_hz: float = _r(50.0, "requested LOCAL_POSITION_NED / ATTITUDE rate", ge=30.0, le=500.0)
+    takeoff_alt_m: float = _r(1.0, "ArduCopter NAV_TAKEOFF altitude with --engage auto (m)", gt=0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimConfig:
+    """mavguide-sim: the autopilot it imitates and its rates."""
+
+    autopilot: Literal["px4", "ardupilot"] = _r("px4", "autopilot flavour")
+    physics_rate_hz: float = _r(100.0, "integration rate (Hz)", ge=50.0, le=2000.0)
+    local_position_rate_hz: float = _r(30.0, "LOCAL_POSITION_NED rate (Hz)", gt=0.0, le=500.0)
+    attitude_rate_hz: float = _r(50.0, "ATTITUDE rate (Hz)", gt=0.0, le=500.0)
+    offboard_loss_s: float = _r(1.0, "PX4 COM_OF_LOSS_T (s)", gt=0.0)
+    guided_timeout_s: float = _r(3.0, "ArduCopter GUID_TIMEOUT (s)", gt=0.0)
+    start_on_ground: bool = _r(True, "start landed at the initial position's x, y")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Config:
+    """A whole configuration file."""
+
+    model: ModelParams = _r(ModelParams(), "controller's model K, τ (identify per vehicle)")
+    controller: ControllerConfig = _r(ControllerConfig(), "NMPC and backstepping")
+    horizon: HorizonConfig = _r(HorizonConfig(), "Algorithm 1")
+    reference: ReferenceConfig = _r(ReferenceConfig(), "path and timing law")
+    obstacles: tuple[ObstacleConfig, ...] = _r((), "obstacles ([[obstacles]] tables)")
+    truth: TruthConfig = _r(TruthConfig(), "simulated vehicle")
+    scenario: ScenarioConfig = _r(ScenarioConfig(), "scenario runs")
+    service: ServiceConfig = _r(ServiceConfig(), "daemon")
+    sim: SimConfig = _r(SimConfig(), "simulator")
+    source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
+
+
+# --------------------------------------------------------------------------- builder
+
+
+def _fail(file: str, key: str, msg: str) -> typing.NoReturn:
+    raise ConfigError(f"{file}: key '{key}': {msg}")
+
+
+def _range_text(md: Mapping[str, Any]) -> str:
+    parts = []
+    for k, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+        if k in md:
+            parts.append(f"{sym} {md[k]:g}")
+    return " and ".join(parts)
+
+
+def _check_range(value: float, md: Mapping[str, Any], file: str, key: str) -> None:
+    ok = math.isfinite(value)
+    ok = ok and ("gt" not in md or value > md["gt"]) and ("ge" not in md or value >= md["ge"])
+    ok = ok and ("lt" not in md or value < md["lt"]) and ("le" not in md or value <= md["le"])
+    if not ok:
+        allowed = _range_text(md) or "a finite number"
+        _fail(file, key, f"value {value!r} out of range; allowed: {allowed}")
+
+
+def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _convert(inner[0], value, md, file, key)
+    if origin is Literal:
+        if value not in args:
+            _fail(file, key, f"value {value!r} not allowed; allowed: {', '.join(map(repr, args))}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            _fail(file, key, f"expected a table, got {type(value).__name__}")
+        return _build(tp, value, file, key)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            _fail(file, key, f"expected an array, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, md, file, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            _fail(file, key, f"expected an array of {len(args)} numbers, got {len(value)}")
+        return tuple(_convert(a, v, md, file, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            _fail(file, key, f"expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            _fail(file, key, f"expected an integer, got {value!r}")
+        _check_range(value, md, file, key)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            _fail(file, key, f"expected a number, got {value!r}")
+        _check_range(float(value), md, file, key)
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            _fail(file, key, f"expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp!r} at {key}")  # programming error
+
+
+def _build(cls: type, data: Mapping[str, Any], file: str, prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name not in fields:
+            _fail(file, key, f"unknown key; allowed keys here: {', '.join(sorted(fields))}")
+        kwargs[name] = _convert(hints[name], value, fields[name].metadata, file, key)
+    missing = [
+        n for n, f in fields.items()
+        if n not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        _fail(file, f"{prefix}.{missing[0]}" if prefix else missing[0], "required key is missing")
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        _fail(file, prefix or "<top>", str(exc))
+
+
+def _check_cross(cfg: Config, file: str) -> None:
+    h = cfg.horizon
+    if h.n_min > h.n_max:
+        _fail(file, "horizon.n_min", f"{h.n_min} must be <= horizon.n_max = {h.n_max}")
+    if not h.n_min <= cfg.controller.horizon <= h.n_max:
+        _fail(file, "controller.horizon",
+              f"{cfg.controller.horizon} out of range; allowed: {h.n_min} ..= {h.n_max} (horizon.n_min/n_max)")
+    ref = cfg.reference
+    if ref.path == "spline" and len(ref.waypoints_m) < 2:
+        _fail(file, "reference.waypoints_m", "a spline needs at least 2 waypoints")
+    for i, o in enumerate(cfg.obstacles):
+        if o.sharpness * o.safe_radius_m**2 > 700.0:
+            _fail(file, f"obstacles[{i}].sharpness",
+                  f"k·r_s² = {o.sharpness * o.safe_radius_m**2:g} overflows exp(); allowed: <= 700")
+
+
+def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Config:
+    """Build and validate a :class:`Config` from a TOML-like mapping."""
+    cfg = _build(Config, data, source, "")
+    cfg = dataclasses.replace(cfg, source=source)
+    _check_cross(cfg, source)
+    # the reference must be flyable (Assumption 3.1); checked here so a bad file fails at load
+    from mavguide.reference import ReferenceError, build_reference
+
+    try:
+        build_reference(cfg.reference).validate(cfg.reference.duration_s + 10.0 * cfg.controller.dt_s)
+    except ReferenceError as exc:
+        _fail(source, f"reference.{exc.key}", str(exc))
+    return cfg
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML configuration file."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return from_dict(data, source=str(p))
+
+
+def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """(key, type, default, doc + range) rows for every key: the README's config reference."""
+    rows: list[tuple[str, str, str, str]] = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("internal"):
+            continue
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            rows.extend(describe(tp, key))
+            continue
+        args = typing.get_args(tp)
+        if typing.get_origin(tp) is tuple and args and dataclasses.is_dataclass(args[0]):
+            rows.extend(describe(args[0], f"{key}[]"))
+            continue
+        default = "required" if f.default is dataclasses.MISSING else repr(f.default)
+        rng = _range_text(f.metadata)
+        doc = f.metadata.get("doc", "") + (f" ({rng})" if rng else "")
+        tname = getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+        rows.append((key, tname, default, doc))
+    return rows

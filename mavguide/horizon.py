@@ -1,0 +1,52 @@
+"""Algorithm 1's horizon adaptation as a small pure policy.
+
+Given the measured wall-clock time t_p of the last solve (step 4): N − ΔN if t_p > δ,
+N + ΔN if t_p < ω·δ, else N; clamped to [N_min, N_max].  It never reads a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from mavguide.config import HorizonConfig
+
+__all__ = ["HorizonPolicy"]
+
+
+@dataclass(frozen=True, slots=True)
+class HorizonPolicy:
+    """Algorithm 1, step 4.  ``budget_s`` is the δ against which t_p is compared (s).
+
+    >>> p = HorizonPolicy(n_min=2, n_max=10, delta_n=2, omega=0.5, budget_s=0.1)
+    >>> p.next_n(7, 0.2), p.next_n(7, 0.01), p.next_n(7, 0.07), p.next_n(9, 0.01), p.next_n(3, 0.5)
+    (5, 9, 7, 10, 2)
+    """
+
+    n_min: int
+    n_max: int
+    delta_n: int
+    omega: float
+    budget_s: float
+    adaptive: bool = True
+
+    @classmethod
+    def from_config(cls, cfg: HorizonConfig, dt_s: float) -> HorizonPolicy:
+        """Policy of a config section; δ defaults to the controller's sampling period."""
+        return cls(
+            n_min=cfg.n_min, n_max=cfg.n_max, delta_n=cfg.delta_n, omega=cfg.omega,
+            budget_s=cfg.budget_s or dt_s, adaptive=cfg.adaptive,
+        )
+
+    def next_n(self, n: int, t_p_s: float) -> int:
+        """Next horizon after a solve at horizon ``n`` that took ``t_p_s`` seconds (wall clock).
+
+        A non-finite t_p (a solve that never returned) counts as too slow.
+        """
+        if not self.adaptive:
+            return min(max(n, self.n_min), self.n_max)
+        if not math.isfinite(t_p_s) or t_p_s > self.budget_s:
+            n = n - self.delta_n
+        elif t_p_s < self.omega * self.budget_s:
+            n = n + self.delta_n
+        return min(max(n, self.n_min), self.n_max)

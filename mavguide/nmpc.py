@@ -1,0 +1,341 @@
+"""The regularised NMPC (8) of section 3.3, built with CasADi.
+
+Problem (multiple shooting, decision vector w = [x̂₀, v₀, x̂₁, v₁, …, x̂_{N−1}, v_{N−1}, x̂_N],
+v_i = [û_i (4), s_i]):
+
+    min  Σ_{i=0}^{N} (‖x̃_i‖²_Q + J_oa(x̂_i))·δ + Σ_{i=0}^{N−1} ‖û_i‖²_R·δ + W·s₀
+    s.t. x̂_{i+1} = F_δ(x̂_i, û_i)               (8b; forward Euler by default, RK4 selectable)
+         x̂₀ = x(t_k)                            (8c; a decision variable pinned by its bounds)
+         ‖û_i‖∞ ≤ u_max                          (7d)
+         z₂ᵀ[μ − R(ψ)(S v_b + F û₀)] − s₀ ≤ 0    (7e)/(19), soft: s₀ ≥ 0 weighted by W
+         s_i = 0 for i ≥ 1
+
+x̃ = x̂ − x_r with the yaw error wrapped to (−π, π]; x_r(t_k + iδ) and η̈_r(t_k) come from the
+reference augmentation embedded symbolically, so the only parameters are t_k, the path offset
+and the obstacle centres.  The constraint (7e) is linear in û₀ for the pinned x̂₀ and is
+satisfied with equality by h(x), so with ‖h(x)‖∞ ≤ u_max the problem is feasible with s₀ = 0;
+the slack only absorbs the case where the box makes (7e) unreachable (reported as ``slack``).
+
+Solvers (``controller.solver``):
+- ``rti`` (default): one SQP iteration per tick (real-time iteration) of CasADi ``sqpmethod``
+  with a Gauss–Newton Hessian (``hess_lag``) and the structure-exploiting QP solver ``hpipm``,
+  warm-started from the shifted previous plan.  The cost is written as a sum of squared
+  residuals; the obstacle term enters as the residual √(δ(ρ + ε)), so its Gauss–Newton
+  Hessian ∇ρ∇ρᵀ/(4(ρ+ε)) is positive semi-definite but drops ρ's negative curvature
+  (the −2k·I part of ∇²d), which makes the step conservative near an obstacle.
+- ``sqp``: the same, iterated to convergence (``max_iter``).
+- ``ipopt``: exact-Hessian interior point, the reference, with ``max_wall_time``.
+
+One built solver is cached per N.  Pure: no clock is read here; solve time comes from CasADi's
+own statistics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavguide import backstepping as bs
+from mavguide.config import ControllerConfig, ObstacleConfig
+from mavguide.model import NU, NX, ModelParams, casadi_step, step_np
+from mavguide.obstacles import penalty
+from mavguide.reference import Reference
+
+__all__ = ["Nmpc", "Plan"]
+
+NV = NU + 1  # input + slack per stage
+STAGE = NX + NV
+EPS_OBS = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """Result of one NMPC solve.
+
+    ``u`` (N, 4) inputs, ``x`` (N+1, 8) predicted states (ENU/FLU), ``t_s`` the reference
+    time of ``x[0]``.  ``status`` is the solver's return status; ``success`` means a usable,
+    finite first input inside the box.  ``contraction`` is z₂ᵀ[μ − R(S v_b + F û₀)] (≤ 0:
+    (7e) holds); ``slack`` its soft-constraint slack s₀.  ``solve_s`` is CasADi's wall time.
+    """
+
+    status: str
+    success: bool
+    u: NDArray[np.float64]
+    x: NDArray[np.float64]
+    t_s: float
+    horizon: int
+    iterations: int
+    solve_s: float
+    slack: float
+    contraction: float
+    cost: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def u0(self) -> NDArray[np.float64]:
+        """The first input û₀* (4,)."""
+        return self.u[0]
+
+
+@dataclass(slots=True)
+class _Built:
+    n: int
+    solver: ca.Function
+    lbx: NDArray[np.float64]
+    ubx: NDArray[np.float64]
+    lbg: ca.DM
+    ubg: ca.DM
+
+
+class Nmpc:
+    """NMPC (8) for one model, controller configuration, reference and obstacle set.
+
+    Parameters
+    ----------
+    model
+        The controller's (nominal) model K, τ.
+    ctrl
+        Weights, bounds, gains, solver choice.
+    reference
+        The augmented reference x_r(t).
+    obstacles
+        Obstacles of the penalty (6); empty for none.
+    stability_constraint
+        Override ``ctrl.stability_constraint`` (the paper's "NMPC without stability constraint").
+    """
+
+    def __init__(
+        self,
+        model: ModelParams,
+        ctrl: ControllerConfig,
+        reference: Reference,
+        obstacles: Sequence[ObstacleConfig] = (),
+        *,
+        stability_constraint: bool | None = None,
+    ) -> None:
+        self.model = model
+        self.ctrl = ctrl
+        self.reference = reference
+        self.obstacles = tuple(ob for ob in obstacles if ob.weight > 0.0)
+        self.stability = ctrl.stability_constraint if stability_constraint is None else stability_constraint
+        self._step = casadi_step(model, ctrl.dt_s, ctrl.integrator)
+        self._cache: dict[int, _Built] = {}
+        self._default_centers = np.array([ob.center_m for ob in self.obstacles], dtype=float).reshape(-1)
+
+    # ------------------------------------------------------------------ building
+
+    @property
+    def n_params(self) -> int:
+        """Length of the parameter vector [t_k, offset (3), obstacle centres (3 each)]."""
+        return 4 + 3 * len(self.obstacles)
+
+    def _residuals(self, w: Any, p: Any, n: int) -> tuple[Any, Any, Any]:
+        """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
+        dt = self.ctrl.dt_s
+        t0, off = p[0], p[1:4]
+        centers = [p[4 + 3 * j: 7 + 3 * j] for j in range(len(self.obstacles))]
+        sq_q = np.sqrt(dt * np.asarray(self.ctrl.q_diag, float))
+        sq_r = np.sqrt(dt * np.asarray(self.ctrl.r_diag, float))
+        res: list[Any] = []
+        g: list[Any] = []
+        for i in range(n + 1):
+            xi = w[STAGE * i: STAGE * i + NX]
+            xr, _ = self.reference.expr(t0 + i * dt, off)
+            err = xi - xr
+            err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
+            res.append(sq_q * err)
+            if self.obstacles:
+                for j, ob in enumerate(self.obstacles):
+                    rho = penalty(xi[0:3], [ob], [centers[j]], ca)
+                    res.append(ca.sqrt(dt * (rho + EPS_OBS)))
+            if i < n:
+                ui = w[STAGE * i + NX: STAGE * i + NX + NU]
+                res.append(sq_r * ui)
+                x_next = w[STAGE * (i + 1): STAGE * (i + 1) + NX]
+                g.append(self._step(xi, ui) - x_next)
+                if i == 0 and self.stability:
+                    xr0, acc0 = self.reference.expr(t0, off)
+                    c = bs.contraction(xi, ui, xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2, ca)
+                    g.append(c - w[STAGE * i + NX + NU])
+        lin = self.ctrl.slack_weight * w[NX + NU] if self.stability else 0.0
+        return ca.vertcat(*res), lin, ca.vertcat(*g)
+
+    def _build(self, n: int) -> _Built:
+        nw = STAGE * n + NX
+        w = ca.SX.sym("w", nw)
+        p = ca.SX.sym("p", self.n_params)
+        r, lin, g = self._residuals(w, p, n)
+        f = ca.dot(r, r) + lin
+        nlp = {"x": w, "p": p, "f": f, "g": g}
+        solver_kind = self.ctrl.solver
+        if solver_kind == "ipopt":
+            cap = self.ctrl.time_limit_s or 0.8 * self.ctrl.dt_s
+            opts: dict[str, Any] = {
+                "print_time": False,
+                "error_on_fail": False,
+                "ipopt": {
+                    "print_level": 0, "max_iter": self.ctrl.max_iter, "max_wall_time": cap,
+                    "sb": "yes", "warm_start_init_point": "yes", "tol": 1e-6,
+                },
+            }
+            solver = ca.nlpsol(f"nmpc_ipopt_{n}", "ipopt", nlp, opts)
+        else:
+            lam_f = ca.SX.sym("lam_f")
+            lam_g = ca.SX.sym("lam_g", g.shape[0])
+            jr = ca.jacobian(r, w)
+            hess = lam_f * 2.0 * ca.mtimes(jr.T, jr) + 1e-8 * ca.SX.eye(nw)
+            hess_fn = ca.Function("gn_hess", [w, p, lam_f, lam_g], [hess])
+            ng = [0] * (n + 1)
+            if self.stability:
+                ng[0] = 1
+            opts = {
+                "hess_lag": hess_fn,
+                "qpsol": "hpipm",
+                "qpsol_options": {
+                    "N": n, "nx": [NX] * (n + 1), "nu": [NV] * n + [0], "ng": ng,
+                    "error_on_fail": False, "print_time": False,
+                    "hpipm": {"iter_max": 100, "mode": "balance", "warm_start": 0},
+                },
+                "max_iter": 1 if solver_kind == "rti" else self.ctrl.max_iter,
+                "max_iter_ls": 0,
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "print_time": False,
+                "error_on_fail": False,
+                "tol_pr": 1e-6,
+                "tol_du": 1e-4,
+            }
+            solver = ca.nlpsol(f"nmpc_{solver_kind}_{n}", "sqpmethod", nlp, opts)
+        lbx = np.full(nw, -np.inf)
+        ubx = np.full(nw, np.inf)
+        um = self.ctrl.u_max
+        for i in range(n):
+            k = STAGE * i + NX
+            lbx[k: k + NU] = -um
+            ubx[k: k + NU] = um
+            lbx[k + NU] = 0.0
+            ubx[k + NU] = np.inf if (i == 0 and self.stability) else 0.0
+        ng_total = g.shape[0]
+        lbg = np.zeros(ng_total)
+        ubg = np.zeros(ng_total)
+        if self.stability:
+            lbg[NX] = -np.inf  # the contraction row sits right after the first stage's dynamics
+        return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg))
+
+    def built(self, n: int) -> _Built:
+        """The cached solver for horizon ``n`` (built on first use)."""
+        b = self._cache.get(n)
+        if b is None:
+            b = self._build(n)
+            self._cache[n] = b
+        return b
+
+    # ------------------------------------------------------------------ solving
+
+    def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int, offset: ArrayLike,
+                      previous: Plan | None) -> NDArray[np.float64]:
+        """w₀: the previous plan shifted by one step (resized to ``n``), or a rollout of h(x)."""
+        w = np.zeros(STAGE * n + NX)
+        if previous is not None and previous.success and previous.horizon >= 1:
+            shift = max(1, round((t_s - previous.t_s) / self.ctrl.dt_s))
+            u_prev, x_prev = previous.u, previous.x
+            for i in range(n):
+                j = min(i + shift, previous.horizon - 1)
+                w[STAGE * i + NX: STAGE * i + NX + NU] = u_prev[j]
+            # the measured yaw is wrapped: move the guess by 2πk so it continues from it,
+            # or the first dynamics defect would carry a spurious 2π jump
+            k_turns = round((x0[3] - x_prev[min(shift, previous.horizon), 3]) / (2.0 * math.pi))
+            for i in range(n + 1):
+                j = min(i + shift, previous.horizon)
+                w[STAGE * i: STAGE * i + NX] = x_prev[j]
+                w[STAGE * i + 3] += 2.0 * math.pi * k_turns
+        else:
+            x = x0.copy()
+            off = np.asarray(offset, float)
+            for i in range(n):
+                xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s, off)
+                u = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
+                                self.ctrl.u_max)
+                w[STAGE * i: STAGE * i + NX] = x
+                w[STAGE * i + NX: STAGE * i + NX + NU] = u
+                x = step_np(x, u, self.model, self.ctrl.dt_s, self.ctrl.integrator)
+            w[STAGE * n: STAGE * n + NX] = x
+        w[0:NX] = x0
+        return w
+
+    def solve(
+        self,
+        x0: ArrayLike,
+        t_s: float,
+        *,
+        horizon: int | None = None,
+        previous: Plan | None = None,
+        offset_m: ArrayLike = (0.0, 0.0, 0.0),
+        obstacle_centers_m: ArrayLike | None = None,
+    ) -> Plan:
+        """Solve (8) from the measured state ``x0`` (8,) at reference time ``t_s`` (s).
+
+        Never raises for numerical trouble: a failed or non-finite solve comes back with
+        ``success = False`` and the caller falls back to h(x).
+        """
+        n = int(horizon or self.ctrl.horizon)
+        xm = np.asarray(x0, dtype=float).reshape(NX)
+        b = self.built(n)
+        off = np.asarray(offset_m, dtype=float).reshape(3)
+        centers = (self._default_centers if obstacle_centers_m is None
+                   else np.asarray(obstacle_centers_m, float).reshape(-1))
+        p = np.concatenate([[t_s], off, centers])
+        w0 = self.initial_guess(xm, t_s, n, off, previous)
+        lbx, ubx = b.lbx.copy(), b.ubx.copy()
+        lbx[0:NX] = xm
+        ubx[0:NX] = xm
+        try:
+            sol = b.solver(x0=ca.DM(w0), p=ca.DM(p), lbx=ca.DM(lbx), ubx=ca.DM(ubx), lbg=b.lbg, ubg=b.ubg)
+            stats = b.solver.stats()
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a Function)
+            return self._failed(xm, t_s, n, f"error: {exc}".splitlines()[0])
+        wopt = np.asarray(sol["x"]).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        iters = int(stats.get("iter_count", 0))
+        solve_s = float(stats.get("t_wall_total", math.nan))
+        u = np.stack([wopt[STAGE * i + NX: STAGE * i + NX + NU] for i in range(n)])
+        x = np.stack([wopt[STAGE * i: STAGE * i + NX] for i in range(n + 1)])
+        slack = float(wopt[NX + NU]) if self.stability else 0.0
+        finite = bool(np.all(np.isfinite(wopt)))
+        xr0, acc0 = self.reference.at(t_s, off)
+        contraction = (bs.contraction(xm, u[0], xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2)
+                       if finite else math.nan)
+        in_box = finite and bool(np.all(np.abs(u[0]) <= self.ctrl.u_max * (1.0 + 1e-6) + 1e-9))
+        ok_status = self._status_ok(status, stats)
+        if not finite:
+            status = "nonfinite"
+        elif not in_box:
+            status = "outside_box"
+        cost = float(sol["f"]) if finite else math.nan
+        return Plan(
+            status=status, success=finite and in_box and ok_status, u=u, x=x, t_s=t_s, horizon=n,
+            iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction, cost=cost,
+        )
+
+    def _status_ok(self, status: str, stats: dict[str, Any]) -> bool:
+        if self.ctrl.solver == "ipopt":
+            return bool(stats.get("success")) or status in (
+                "Solve_Succeeded", "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
+        if self.ctrl.solver == "rti":
+            # one iteration by design: "Maximum_Iterations_Exceeded" is the normal RTI outcome
+            return status in ("Solve_Succeeded", "Maximum_Iterations_Exceeded")
+        return bool(stats.get("success")) or status == "Maximum_Iterations_Exceeded"
+
+    def _failed(self, x0: NDArray[np.float64], t_s: float, n: int, status: str) -> Plan:
+        return Plan(
+            status=status, success=False, u=np.full((n, NU), np.nan), x=np.tile(x0, (n + 1, 1)),
+            t_s=t_s, horizon=n, iterations=0, solve_s=math.nan, slack=math.nan,
+            contraction=math.nan, cost=math.nan,
+        )

@@ -1,0 +1,238 @@
+"""Reference augmentation (4): a path S(θ) with timing law θ = v_t·t -> the full 8-state reference.
+
+x_r = [x_r, y_r, z_r, ψ_r, u_r, v_r = 0, w_r, r_r] with ψ_r = atan2(ẏ_r, ẋ_r),
+u_r = √(ẋ_r² + ẏ_r²), w_r = ż_r, r_r = (ẋ_r ÿ_r − ẍ_r ẏ_r)/(ẋ_r² + ẏ_r²), and
+η̈_r = [ẍ_r, ÿ_r, z̈_r, ṙ_r] for the backstepping law (18).  Every derivative is CasADi
+automatic differentiation of the path expression in t — no finite differences.
+
+ENU frame, metres, seconds, radians.  ψ_r from atan2 is in (−π, π]; :meth:`Reference.sample`
+returns it unwrapped along time (yaw *errors* are wrapped where they are used).
+Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavguide.config import ReferenceConfig
+
+__all__ = ["Reference", "ReferenceError", "build_reference", "path_expr"]
+
+MIN_HORIZONTAL_SPEED_M_S = 1e-3  # below this ψ_r = atan2(ẏ, ẋ) is undefined (Assumption 3.1)
+MAX_ABS_VALUE = 1e6
+
+
+class ReferenceError(ValueError):
+    """The path violates Assumption 3.1; ``key`` names the responsible config key."""
+
+    def __init__(self, key: str, msg: str) -> None:
+        super().__init__(msg)
+        self.key = key
+
+
+def _natural_spline(knots: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Second derivatives M_i of the natural cubic spline through (knots, values) (n,)."""
+    n = len(knots)
+    m = np.zeros(n)
+    if n < 3:
+        return m
+    h = np.diff(knots)
+    a = np.zeros((n - 2, n - 2))
+    rhs = np.zeros(n - 2)
+    for i in range(1, n - 1):
+        j = i - 1
+        a[j, j] = 2.0 * (h[i - 1] + h[i])
+        if j > 0:
+            a[j, j - 1] = h[i - 1]
+        if j < n - 3:
+            a[j, j + 1] = h[i]
+        rhs[j] = 6.0 * ((values[i + 1] - values[i]) / h[i] - (values[i] - values[i - 1]) / h[i - 1])
+    m[1:-1] = np.linalg.solve(a, rhs)
+    return m
+
+
+def _spline_expr(theta: Any, waypoints: Sequence[Sequence[float]]) -> Any:
+    """Natural cubic spline through ``waypoints`` (ENU, m), θ = cumulative chord length (m).
+
+    Outside [0, total length] it continues along the end tangents (C², since a natural spline
+    has zero curvature at its ends).
+    """
+    pts = np.asarray(waypoints, dtype=float)
+    chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    if np.any(chords <= 1e-9):
+        raise ReferenceError("waypoints_m", "consecutive spline waypoints must differ")
+    s = np.concatenate([[0.0], np.cumsum(chords)])
+    out = []
+    for k in range(3):
+        y = pts[:, k]
+        m = _natural_spline(s, y)
+        pieces = []
+        for i in range(len(s) - 1):
+            h = s[i + 1] - s[i]
+            a = theta - s[i]
+            b = s[i + 1] - theta
+            pieces.append(
+                m[i] * b**3 / (6 * h) + m[i + 1] * a**3 / (6 * h)
+                + (y[i] / h - m[i] * h / 6) * b + (y[i + 1] / h - m[i + 1] * h / 6) * a
+            )
+        h0, hn = s[1] - s[0], s[-1] - s[-2]
+        slope0 = (y[1] - y[0]) / h0 - h0 * (2 * m[0] + m[1]) / 6
+        slope_n = (y[-1] - y[-2]) / hn + hn * (m[-2] + 2 * m[-1]) / 6
+        expr = y[-1] + slope_n * (theta - s[-1])  # after the end
+        for i in range(len(s) - 2, -1, -1):
+            expr = ca.if_else(theta < s[i + 1], pieces[i], expr)
+        expr = ca.if_else(theta < s[0], y[0] + slope0 * (theta - s[0]), expr)
+        out.append(expr)
+    return ca.vertcat(*out)
+
+
+def path_expr(cfg: ReferenceConfig, theta: Any) -> Any:
+    """S(θ) of the configured family as a CasADi (3,) expression, ENU metres."""
+    cx, cy, cz = cfg.center_m
+    rx, ry = cfg.radius_m
+    sx, sy, sz = cfg.start_m
+    if cfg.path in ("circle", "ellipse"):
+        a = theta + cfg.phase_rad
+        return ca.vertcat(cx + rx * ca.cos(a), cy + ry * ca.sin(a), cz + cfg.z_cos_m * ca.cos(a))
+    if cfg.path == "sinusoid":
+        return ca.vertcat(sx + theta, sy + cfg.amplitude_m * ca.sin(cfg.wavenumber * theta), sz)
+    if cfg.path == "line":
+        d = cfg.direction
+        return ca.vertcat(sx + d[0] * theta, sy + d[1] * theta, sz + d[2] * theta)
+    if cfg.path == "figure8":
+        return ca.vertcat(cx + rx * ca.sin(theta), cy + ry * ca.sin(theta) * ca.cos(theta), cz)
+    if cfg.path == "helix":
+        return ca.vertcat(cx + rx * ca.cos(theta), cy + ry * ca.sin(theta), cz + cfg.climb_m * theta)
+    if cfg.path == "spline":
+        return _spline_expr(theta, cfg.waypoints_m)
+    raise ReferenceError("path", f"unknown path {cfg.path!r}")
+
+
+def _d(expr: Any, t: Any) -> Any:
+    return ca.jacobian(expr, t)
+
+
+def augment(pos: Any, t: Any) -> tuple[Any, Any]:
+    """Reference augmentation (4) of a position expression ``pos(t)`` (3,) by AD in ``t``.
+
+    Returns (x_r (8,), η̈_r (4,)) as CasADi expressions.
+    """
+    vel = _d(pos, t)
+    acc = _d(vel, t)
+    xd, yd, zd = vel[0], vel[1], vel[2]
+    xdd, ydd = acc[0], acc[1]
+    sp2 = xd**2 + yd**2
+    psi = ca.atan2(yd, xd)
+    u_r = ca.sqrt(sp2)
+    r_r = (xd * ydd - xdd * yd) / sp2
+    r_r_dot = _d(r_r, t)
+    x_ref = ca.vertcat(pos[0], pos[1], pos[2], psi, u_r, 0.0, zd, r_r)
+    eta_ddot = ca.vertcat(acc[0], acc[1], acc[2], r_r_dot)
+    return x_ref, eta_ddot
+
+
+class Reference:
+    """The augmented reference x_r(t) of a configured path.
+
+    ``offset_m`` translates the path (ENU, m): the daemon's ``origin = "engage"``.
+    The symbolic form :meth:`expr` is what the NMPC embeds (t as a parameter); the numeric
+    form :meth:`at` / :meth:`sample` is for the backstepping law, logs and tests.
+    """
+
+    def __init__(self, cfg: ReferenceConfig) -> None:
+        self.cfg = cfg
+        t = ca.SX.sym("t")
+        off = ca.SX.sym("off", 3)
+        x_ref, eta_ddot = augment(path_expr(cfg, cfg.speed * t) + off, t)
+        self._fn = ca.Function("xref", [t, off], [x_ref, eta_ddot], ["t", "offset"], ["xr", "acc"])
+        self._pos_fn = ca.Function("pos", [t], [path_expr(cfg, cfg.speed * t)])
+        self._many: dict[int, ca.Function] = {}
+
+    @property
+    def function(self) -> ca.Function:
+        """CasADi Function ``(t, offset[3]) -> (xr[8], acc[4])``."""
+        return self._fn
+
+    def expr(self, t: Any, offset: Any) -> tuple[Any, Any]:
+        """Symbolic (x_r, η̈_r) at symbolic time ``t`` (s) with translation ``offset`` (3,)."""
+        xr, acc = self._fn(t, offset)
+        return xr, acc
+
+    def at(self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Numeric (x_r (8,), η̈_r (4,)) at ``t_s``; ψ_r in (−π, π]."""
+        xr, acc = self._fn(t_s, ca.DM(np.asarray(offset_m, dtype=float)))
+        return np.asarray(xr).ravel(), np.asarray(acc).ravel()
+
+    def sample(
+        self, ts_s: ArrayLike, offset_m: ArrayLike = (0.0, 0.0, 0.0)
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """x_r (n, 8) with ψ_r unwrapped along ``ts_s``, and η̈_r (n, 4)."""
+        ts = np.asarray(ts_s, dtype=float).ravel()
+        n = len(ts)
+        fn = self._many.get(n)
+        if fn is None:
+            fn = self._fn.map(n)
+            self._many[n] = fn
+        xr, acc = fn(ca.DM(ts).T, ca.repmat(ca.DM(np.asarray(offset_m, float)), 1, n))
+        x = np.asarray(xr).T.copy()
+        x[:, 3] = np.unwrap(x[:, 3])
+        return x, np.asarray(acc).T.copy()
+
+    def position(self, t_s: float) -> NDArray[np.float64]:
+        """S(v_t·t) without offset (3,), ENU m."""
+        return np.asarray(self._pos_fn(t_s)).ravel()
+
+    def validate(self, duration_s: float, step_s: float = 0.02) -> None:
+        """Check Assumption 3.1 on [0, duration_s]: finite, bounded, horizontal speed > 0.
+
+        Raises :class:`ReferenceError` naming the config key to change.
+        """
+        key = {
+            "circle": "radius_m", "ellipse": "radius_m", "figure8": "radius_m", "helix": "radius_m",
+            "line": "direction", "sinusoid": "speed", "spline": "waypoints_m",
+        }[self.cfg.path]
+        n = int(min(max(duration_s / step_s, 10), 20000)) + 1
+        ts = np.linspace(0.0, duration_s, n)
+        x, acc = self.sample(ts)
+        t0 = ca.SX.sym("t")
+        vel = ca.Function("v", [t0], [_d(path_expr(self.cfg, self.cfg.speed * t0), t0)]).map(n)
+        v = np.asarray(vel(ca.DM(ts).T))
+        hs = np.hypot(v[0], v[1])
+        worst = int(np.argmin(hs))
+        if not np.all(np.isfinite(hs)) or hs[worst] < MIN_HORIZONTAL_SPEED_M_S:
+            raise ReferenceError(
+                key,
+                f"{self.cfg.path} path has horizontal speed {hs[worst]:.3g} m/s at t = {ts[worst]:.2f} s: "
+                f"ψ_r = atan2(ẏ_r, ẋ_r) is undefined there (Assumption 3.1); allowed: speed >= "
+                f"{MIN_HORIZONTAL_SPEED_M_S:g} m/s everywhere on [0, {duration_s:g}] s",
+            )
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(acc))):
+            raise ReferenceError(key, "path or its derivatives are not finite (Assumption 3.1)")
+        big = max(float(np.max(np.abs(x[:, [0, 1, 2, 4, 6, 7]]))), float(np.max(np.abs(acc))))
+        if big > MAX_ABS_VALUE:
+            raise ReferenceError(
+                key, f"path or its derivatives reach {big:.3g}: unbounded (Assumption 3.1); "
+                f"allowed: below {MAX_ABS_VALUE:g}"
+            )
+
+
+def build_reference(cfg: ReferenceConfig) -> Reference:
+    """The augmented reference of ``cfg`` (raises :class:`ReferenceError` on a bad path)."""
+    return Reference(cfg)
+
+
+def derivative_bounds(ref: Reference, duration_s: float) -> tuple[float, float]:
+    """(η̄₁, η̄₂) = (max ‖η̇_r‖∞, max ‖η̈_r‖∞) over [0, duration_s], sampled every 20 ms.
+
+    η̇_r = R(ψ_r) v_br; these are the bounds of Lemma 4.2 / Theorem 4.3.
+    """
+    ts = np.linspace(0.0, duration_s, int(max(duration_s / 0.02, 10)) + 1)
+    x, acc = ref.sample(ts)
+    c, s = np.cos(x[:, 3]), np.sin(x[:, 3])
+    eta_dot = np.stack([c * x[:, 4], s * x[:, 4], x[:, 6], x[:, 7]], axis=1)
+    return float(np.max(np.abs(eta_dot))), float(np.max(np.abs(acc)))
