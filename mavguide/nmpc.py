@@ -304,7 +304,8 @@ class Nmpc:
         wopt = np.asarray(sol["x"]).ravel()
         status = str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", 0))
-        solve_s = float(stats.get("t_wall_total", math.nan))
+        solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(
+            sum(v for k, v in stats.items() if k.startswith("t_wall_")))
         u = np.stack([wopt[STAGE * i + NX: STAGE * i + NX + NU] for i in range(n)])
         x = np.stack([wopt[STAGE * i: STAGE * i + NX] for i in range(n + 1)])
         slack = float(wopt[NX + NU]) if self.stability else 0.0

@@ -1,0 +1,157 @@
+"""One control step: measured state + reference time -> command, plan and diagnostics.
+
+This is the one function the daemon calls each tick (and the scenarios in-process).  The NMPC
+(8) is tried first; a failed solve, a non-finite result or an input outside the box falls
+back to the backstepping law h(x) (17) saturated to u_max — always finite and in the box.
+``controller = "lbsc"`` uses h(x) alone (the paper's baseline).  ENU/FLU frame.  Pure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavguide import backstepping as bs
+from mavguide.config import Config
+from mavguide.model import NU, NX
+from mavguide.nmpc import Nmpc, Plan
+from mavguide.obstacles import clearance
+from mavguide.reference import Reference, build_reference
+
+__all__ = ["Diagnostics", "Guidance", "StepResult"]
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostics:
+    """What one step did.
+
+    ``t_p_s`` is the solver's own wall time (NaN for h(x)); the caller's wall-clock
+    measurement of the whole step is what feeds Algorithm 1.  ``lyapunov`` is V (14) at the
+    state, ``lyapunov_rate`` V̇ (19) under the command actually returned, ``contraction``
+    the left side of (7e) for it (≤ 0: (7e) holds).  ``clearance_m`` is min(distance − r_s)
+    over the configured obstacles (None when there are none).
+    """
+
+    t_s: float
+    status: str
+    fallback: bool
+    horizon: int
+    iterations: int
+    t_p_s: float
+    slack: float
+    lyapunov: float
+    lyapunov_rate: float
+    contraction: float
+    clearance_m: float | None
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """Command u = [u_x, u_y, u_z, u_ψ] (m/s, rad/s; FLU, z up, CCW), the plan, diagnostics."""
+
+    command: NDArray[np.float64]
+    plan: Plan | None
+    diag: Diagnostics
+
+
+class Guidance:
+    """The guidance law of a configuration.
+
+    Parameters
+    ----------
+    cfg
+        The whole configuration (model, controller, reference, obstacles).
+    controller
+        ``"nmpc"`` (NMPC with h(x) fallback) or ``"lbsc"`` (h(x) alone).
+    stability_constraint, obstacle_penalty
+        Per-run switches of the paper's comparisons.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        controller: Literal["nmpc", "lbsc"] = "nmpc",
+        stability_constraint: bool | None = None,
+        obstacle_penalty: bool = True,
+        reference: Reference | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.controller = controller
+        self.reference = reference or build_reference(cfg.reference)
+        c = cfg.controller
+        self._alpha = (c.alpha1, c.alpha2)
+        self.u_max = c.u_max
+        self.nmpc: Nmpc | None = None
+        if controller == "nmpc":
+            self.nmpc = Nmpc(
+                cfg.model, c, self.reference, cfg.obstacles if obstacle_penalty else (),
+                stability_constraint=stability_constraint,
+            )
+
+    def fallback(self, x: ArrayLike, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), *,
+                 status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult:
+        """h(x) saturated to u_max: the always-feasible command (also the LBSC controller)."""
+        xm = np.asarray(x, float).reshape(NX)
+        if not np.all(np.isfinite(xm)):
+            return self._invalid(t_s)
+        xr, acc = self.reference.at(t_s, offset_m)
+        u = bs.saturate(bs.h(xm, xr, acc, self.cfg.model, *self._alpha), self.u_max)
+        if not np.all(np.isfinite(u)):
+            return self._invalid(t_s)
+        return StepResult(u, None, self._diag(xm, u, xr, acc, t_s, status, self.controller == "nmpc",
+                                              horizon, 0, math.nan, 0.0, reason))
+
+    def step(
+        self,
+        x: ArrayLike,
+        t_s: float,
+        previous: Plan | None = None,
+        *,
+        horizon: int | None = None,
+        offset_m: ArrayLike = (0.0, 0.0, 0.0),
+    ) -> StepResult:
+        """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s since engage)."""
+        xm = np.asarray(x, float).reshape(NX)
+        if not np.all(np.isfinite(xm)) or not math.isfinite(t_s):
+            return self._invalid(t_s)
+        if self.nmpc is None:
+            return self.fallback(xm, t_s, offset_m)
+        n = horizon or self.cfg.controller.horizon
+        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, offset_m=offset_m)
+        if not plan.success:
+            return self.fallback(xm, t_s, offset_m, status=plan.status,
+                                 reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n)
+        u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
+        xr, acc = self.reference.at(t_s, offset_m)
+        return StepResult(u, plan, self._diag(xm, u, xr, acc, t_s, plan.status, False, n,
+                                              plan.iterations, plan.solve_s, plan.slack, ""))
+
+    def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
+              acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
+              iterations: int, t_p: float, slack: float, reason: str) -> Diagnostics:
+        a1, a2 = self._alpha
+        model = self.cfg.model
+        return Diagnostics(
+            t_s=t_s, status=status, fallback=fallback, horizon=horizon, iterations=iterations,
+            t_p_s=t_p, slack=slack,
+            lyapunov=bs.lyapunov(x, xr, acc, a1, a2),
+            lyapunov_rate=bs.lyapunov_rate(x, u, xr, acc, model, a1, a2),
+            contraction=bs.contraction(x, u, xr, acc, model, a1, a2),
+            clearance_m=clearance(x[0:3], self.cfg.obstacles),
+            reason=reason,
+        )
+
+    def _invalid(self, t_s: float) -> StepResult:
+        """A non-finite state or time: command zero velocity, never a computed one."""
+        nan = math.nan
+        return StepResult(np.zeros(NU), None, Diagnostics(
+            t_s=t_s, status="invalid_state", fallback=True, horizon=0, iterations=0, t_p_s=nan,
+            slack=nan, lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None,
+            reason="non-finite state or time: zero command",
+        ))

@@ -1,0 +1,100 @@
+"""Sans-I/O MAVLink 2 codec over pymavlink's generated ``common`` dialect.
+
+``feed(datagram)`` -> decoded messages (bad frames dropped and counted);
+``encode(msg)`` -> bytes to hand to a transport (advances the sequence number).
+No sockets, no clocks: the asyncio layers (``mavguide.service``, ``sim.server``) move bytes.
+
+One UDP datagram carries whole frames; a trailing partial frame is dropped and the parser
+reset, so a truncated datagram can never corrupt the next one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+__all__ = ["MavlinkCodec", "CodecStats", "all_finite", "mavlink2"]
+
+MAVLinkMessage = mavlink2.MAVLink_message
+
+
+class _Sink:
+    """File-like object pymavlink writes packed frames into."""
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.chunks.append(bytes(data))
+
+
+@dataclass(slots=True)
+class CodecStats:
+    """Counters: datagrams fed, messages decoded, frames or bytes dropped as bad."""
+
+    datagrams: int = 0
+    messages: int = 0
+    bad: int = 0
+
+
+class MavlinkCodec:
+    """MAVLink 2 encoder/decoder for one local identity (``system_id``, ``component_id``)."""
+
+    def __init__(self, system_id: int, component_id: int) -> None:
+        self._sink = _Sink()
+        self.mav = mavlink2.MAVLink(self._sink, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.stats = CodecStats()
+
+    @property
+    def system_id(self) -> int:
+        """Our system id (MAVLink header)."""
+        return int(self.mav.srcSystem)
+
+    @system_id.setter
+    def system_id(self, value: int) -> None:
+        self.mav.srcSystem = int(value)
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        self.mav.have_prefix_error = False
+
+    def feed(self, data: bytes) -> list[MAVLinkMessage]:
+        """Decode one datagram; returns the good messages, counts the rest in ``stats.bad``."""
+        self.stats.datagrams += 1
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - a hostile datagram must never crash the caller
+            msgs = []
+            self.stats.bad += 1
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.stats.bad += 1
+            else:
+                good.append(m)
+        if self.mav.buf_len() > 0:  # a truncated trailing frame
+            self.stats.bad += 1
+        self._reset_parser()
+        self.stats.messages += len(good)
+        return good
+
+    def encode(self, msg: MAVLinkMessage) -> bytes:
+        """Pack ``msg`` with our ids and the next sequence number."""
+        self.mav.send(msg)
+        out = b"".join(self._sink.chunks)
+        self._sink.chunks.clear()
+        return out
+
+
+def all_finite(msg: MAVLinkMessage, fields: Iterable[str]) -> bool:
+    """True when every named float field of ``msg`` is finite (NaN/inf rejected)."""
+    try:
+        return all(math.isfinite(float(getattr(msg, f))) for f in fields)
+    except (TypeError, ValueError, AttributeError):
+        return False
