@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["MavlinkCodec", "CodecStats", "all_finite", "mavlink2"]
+__all__ = ["CodecStats", "MavlinkCodec", "all_finite", "mavlink2"]
 
 MAVLinkMessage = mavlink2.MAVLink_message
 
@@ -69,7 +69,7 @@ class MavlinkCodec:
         self.stats.datagrams += 1
         try:
             msgs = self.mav.parse_buffer(data) or []
-        except Exception:  # noqa: BLE001 - a hostile datagram must never crash the caller
+        except Exception:
             msgs = []
             self.stats.bad += 1
         good = []
