@@ -265,7 +265,7 @@ def test_wrap_angle_congruent_and_bounded(a: float) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="BUG: frames.py:55 wrap_angle(nextafter(π, 4)) returns −π, outside (−π, π]: "
+    reason="BUG: frames.py:50 wrap_angle(nextafter(π, 4)) returns −π, outside (−π, π]: "
     "np.mod(π − a, 2π) rounds a tiny negative argument up to exactly 2π",
 )
 def test_wrap_angle_half_open_just_above_pi() -> None:
