@@ -66,6 +66,10 @@ class ControllerConfig:
         (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0), "state weights Q", ge=0.0, le=1e7
     )
     r_diag: tuple[float, float, float, float] = _r((1.0, 1.0, 1.0, 1.0), "input weights R", gt=0.0, le=1e7)
+    r_rate_diag: tuple[float, float, float, float] = _r(
+        (0.0, 0.0, 0.0, 0.0), "weights R_Δ on û₀ − (last command) (not in the paper; 0 = off)",
+        ge=0.0, le=1e7,
+    )
     alpha1: float = _r(0.45, "backstepping gain α₁", gt=0.0, le=100.0)
     alpha2: float = _r(1.0, "backstepping gain α₂", gt=0.0, le=100.0)
     stability_constraint: bool = _r(True, "contraction constraint (7e) on û₀")
@@ -185,6 +189,9 @@ class RunConfig:
     stability_constraint: bool | None = _r(None, "override controller.stability_constraint")
     obstacle_penalty: bool = _r(True, "include the obstacle penalty (6)")
     speed: float | None = _r(None, "override reference.speed", gt=0.0)
+    r_rate_diag: tuple[float, float, float, float] | None = _r(
+        None, "override controller.r_rate_diag", ge=0.0, le=1e7
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -205,6 +212,16 @@ class ServiceConfig:
     on_finish: Literal["hold", "land"] = _r("hold", "at the end of the trajectory")
     telemetry_rate_hz: float = _r(50.0, "requested LOCAL_POSITION_NED / ATTITUDE rate", ge=30.0, le=500.0)
     takeoff_alt_m: float = _r(1.0, "ArduCopter NAV_TAKEOFF altitude with --engage auto (m)", gt=0.0)
+    solve_wait_s: float | None = _r(
+        None, "wall time a tick waits for the worker's solve before flying h(x) (s); default 0.7·δ", gt=0.0
+    )
+    fault_solve: Literal["none", "fail", "nonfinite", "delay"] = _r(
+        "none", "TEST/FAULT INJECTION ONLY: make the worker's NMPC solve fail, return NaN, or sleep"
+    )
+    fault_delay_s: float = _r(0.0, "TEST/FAULT INJECTION ONLY: extra wall time of each solve (s)", ge=0.0, le=10.0)
+    fault_window_s: tuple[float, float] = _r(
+        (0.0, 1e9), "TEST/FAULT INJECTION ONLY: reference-time window [start, end) of the fault (s)", ge=0.0
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -1,0 +1,695 @@
+"""The companion computer's MAVLink protocol and failsafes, sans I/O.
+
+:class:`Companion` is a pure state machine: the asyncio layer (:mod:`mavguide.service`) hands it
+every decoded message with :meth:`Companion.handle` and asks it once per control tick what to do
+with :meth:`Companion.tick`; both take the monotonic time ``now_s`` as an argument and neither
+reads a clock or a socket, so every rule below is unit-tested without sleeping.
+
+Rules (``../shared/MAVLINK.md``):
+
+- Vehicle selection: the first HEARTBEAT from component 1 of a system id ≠ 0 whose autopilot is
+  not MAV_AUTOPILOT_INVALID (or the one ``system_id`` given); its autopilot field chooses PX4 or
+  ArduPilot behaviour (MAV_AUTOPILOT_ARDUPILOTMEGA = 3 -> ArduPilot, anything else PX4-like).
+- Telemetry (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT, COMMAND_ACK) is accepted only from the
+  vehicle's system id and component 1. Non-finite fields and ``time_boot_ms`` going backwards
+  are ignored and counted in :attr:`Companion.stats`; nothing is ever computed from them.
+- Modes: PX4 keeps its main mode in byte 2 of HEARTBEAT.custom_mode and the sub mode in byte 3
+  (``union px4_custom_mode`` in PX4's ``src/modules/commander/px4_custom_mode.h``), OFFBOARD
+  is main mode 6; ArduCopter's custom_mode is its mode number (``ArduCopter/mode.h``,
+  ``enum class Number``), GUIDED is 4.
+- Failsafes: state older than ``state_timeout_s`` is never used: zero velocity, and after
+  ``hold_s`` more without fresh state, silence (the autopilot's own failsafe takes over); the
+  mode leaving OFFBOARD/GUIDED, or a disarm, while commanding (pilot takeover) stops commanding
+  at the next tick for good (no re-request, no fighting); the end of the trajectory holds (zero
+  velocity) or lands.
+
+Phases: ``waiting`` (no vehicle) -> ``standby`` (streaming hold setpoints on PX4) -> [``starting``
+(``--engage auto``: arm / GUIDED / takeoff / OFFBOARD)] -> ``guiding`` <-> ``stale`` ->
+``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``stopped``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mavguide.config import ServiceConfig
+from mavguide.frames import VelocitySetpoint, command_to_body_ned, command_to_local_ned, state_from_mavlink
+from mavguide.mavlink_io import all_finite, mavlink2
+
+__all__ = [
+    "ARDUCOPTER_GUIDED",
+    "ARDUCOPTER_LAND",
+    "PX4_MAIN_AUTO",
+    "PX4_MAIN_OFFBOARD",
+    "PX4_SUB_AUTO_LAND",
+    "TYPE_MASK_VELOCITY_YAW_RATE",
+    "Action",
+    "Autopilot",
+    "CommandRequest",
+    "Companion",
+    "CompanionStats",
+    "Phase",
+    "TickPlan",
+    "Vehicle",
+    "command_long_message",
+    "decode_mode",
+    "heartbeat_message",
+    "hold_setpoint",
+    "is_guided_mode",
+    "message_interval_request",
+    "set_mode_request",
+    "setpoint_from_command",
+    "setpoint_message",
+]
+
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: ignore position, acceleration, force and yaw;
+#: use velocity and yaw rate (X 1 + Y 2 + Z 4 + AX 64 + AY 128 + AZ 256 + FORCE 512 + YAW 1024;
+#: MAVSDK's offboard velocity mask).
+TYPE_MASK_VELOCITY_YAW_RATE = 1479
+
+COMPANION_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+AUTOPILOT_COMPONENT_ID = 1
+
+# PX4 custom_mode: union px4_custom_mode { uint16 reserved; uint8 main_mode; uint8 sub_mode; }
+PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+                  7: "STABILIZED", 8: "RATTITUDE"}
+PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+                      7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND"}
+PX4_MAIN_AUTO = 4
+PX4_MAIN_OFFBOARD = 6
+PX4_SUB_AUTO_LAND = 6
+# ArduCopter/mode.h, enum class Number
+ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
+                    6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP",
+                    15: "AUTOTUNE", 16: "POSHOLD", 17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB",
+                    20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG",
+                    25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL"}
+ARDUCOPTER_GUIDED = 4
+ARDUCOPTER_LAND = 9
+
+#: |yaw_rate| sent is kept below π rad/s (MAVLINK.md).
+MAX_YAW_RATE_RAD_S = math.pi - 1e-3
+#: COMMAND_ACK results that mean "the vehicle took it".
+_ACK_OK = (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS)
+
+_LPN_FIELDS = ("x", "y", "z", "vx", "vy", "vz")
+_ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
+
+
+class Autopilot(enum.Enum):
+    """Which autopilot's conventions the daemon follows (from HEARTBEAT.autopilot)."""
+
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+
+
+class Phase(enum.StrEnum):
+    """Where the companion is in its life cycle (see the module docstring)."""
+
+    WAITING = "waiting"
+    STANDBY = "standby"
+    STARTING = "starting"
+    GUIDING = "guiding"
+    STALE = "stale"
+    FINISHED = "finished"
+    LANDING = "landing"
+    TAKEOVER = "takeover"
+    LOST = "lost"
+    STOPPED = "stopped"
+
+
+class Action(enum.StrEnum):
+    """What the service sends this tick: nothing, a zero-velocity setpoint, or a guidance command."""
+
+    NONE = "none"
+    HOLD = "hold"
+    GUIDE = "guide"
+
+
+def decode_mode(autopilot: Autopilot, custom_mode: int) -> str:
+    """Human-readable flight mode of HEARTBEAT.custom_mode.
+
+    >>> decode_mode(Autopilot.PX4, 6 << 16), decode_mode(Autopilot.PX4, (4 << 16) | (6 << 24))
+    ('OFFBOARD', 'AUTO.LAND')
+    >>> decode_mode(Autopilot.ARDUPILOT, 4), decode_mode(Autopilot.ARDUPILOT, 99)
+    ('GUIDED', 'MODE_99')
+    """
+    cm = int(custom_mode)
+    if autopilot is Autopilot.ARDUPILOT:
+        return ARDUCOPTER_MODES.get(cm, f"MODE_{cm}")
+    main, sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+    name = PX4_MAIN_MODES.get(main, f"MAIN_{main}")
+    if main == PX4_MAIN_AUTO:
+        name += "." + PX4_AUTO_SUB_MODES.get(sub, f"SUB_{sub}")
+    return name
+
+
+def is_guided_mode(autopilot: Autopilot, custom_mode: int) -> bool:
+    """True when the vehicle follows external setpoints: PX4 OFFBOARD or ArduCopter GUIDED.
+
+    >>> is_guided_mode(Autopilot.PX4, 393216), is_guided_mode(Autopilot.ARDUPILOT, 4)
+    (True, True)
+    >>> is_guided_mode(Autopilot.PX4, 3 << 16), is_guided_mode(Autopilot.ARDUPILOT, 5)
+    (False, False)
+    """
+    cm = int(custom_mode)
+    if autopilot is Autopilot.ARDUPILOT:
+        return cm == ARDUCOPTER_GUIDED
+    return ((cm >> 16) & 0xFF) == PX4_MAIN_OFFBOARD
+
+
+def is_land_mode(autopilot: Autopilot, custom_mode: int) -> bool:
+    """True for PX4 AUTO.LAND or ArduCopter LAND."""
+    cm = int(custom_mode)
+    if autopilot is Autopilot.ARDUPILOT:
+        return cm == ARDUCOPTER_LAND
+    return ((cm >> 16) & 0xFF) == PX4_MAIN_AUTO and ((cm >> 24) & 0xFF) == PX4_SUB_AUTO_LAND
+
+
+@dataclass(frozen=True, slots=True)
+class CommandRequest:
+    """A COMMAND_LONG to send to the vehicle: MAV_CMD id, its 7 params, a label for logs."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    label: str
+    confirmation: int = 0
+
+
+def set_mode_request(autopilot: Autopilot, mode: Literal["guided", "land"]) -> CommandRequest:
+    """MAV_CMD_DO_SET_MODE (176) for OFFBOARD/GUIDED or LAND in the autopilot's form.
+
+    PX4: param1 = 1 (custom mode enabled), param2 = main mode (6 OFFBOARD, 4 AUTO),
+    param3 = sub mode (6 AUTO.LAND); ArduCopter: param1 = 1, param2 = mode number (4, 9).
+    """
+    if autopilot is Autopilot.ARDUPILOT:
+        num = ARDUCOPTER_GUIDED if mode == "guided" else ARDUCOPTER_LAND
+        return CommandRequest(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, float(num), 0.0, 0.0, 0.0, 0.0, 0.0),
+                              f"set mode {ARDUCOPTER_MODES[num]}")
+    if mode == "guided":
+        return CommandRequest(mavlink2.MAV_CMD_DO_SET_MODE,
+                              (1.0, float(PX4_MAIN_OFFBOARD), 0.0, 0.0, 0.0, 0.0, 0.0), "set mode OFFBOARD")
+    return CommandRequest(mavlink2.MAV_CMD_DO_SET_MODE,
+                          (1.0, float(PX4_MAIN_AUTO), float(PX4_SUB_AUTO_LAND), 0.0, 0.0, 0.0, 0.0),
+                          "set mode AUTO.LAND")
+
+
+def arm_request(arm: bool = True) -> CommandRequest:
+    """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 = 1 arm / 0 disarm."""
+    return CommandRequest(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                          (1.0 if arm else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "arm" if arm else "disarm")
+
+
+def takeoff_request(altitude_m: float) -> CommandRequest:
+    """MAV_CMD_NAV_TAKEOFF (22), param7 = altitude above home (m); ArduCopter GUIDED."""
+    return CommandRequest(mavlink2.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(altitude_m)),
+                          f"takeoff to {altitude_m:g} m")
+
+
+def message_interval_request(message_id: int, rate_hz: float) -> CommandRequest:
+    """MAV_CMD_SET_MESSAGE_INTERVAL (511): param1 = message id, param2 = interval (µs)."""
+    return CommandRequest(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                          (float(message_id), 1e6 / rate_hz, 0.0, 0.0, 0.0, 0.0, 0.0),
+                          f"message {message_id} at {rate_hz:g} Hz")
+
+
+@dataclass(slots=True)
+class Vehicle:
+    """What the companion knows of the selected vehicle (from its HEARTBEAT)."""
+
+    system_id: int
+    autopilot: Autopilot
+    autopilot_id: int
+    vehicle_type: int
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    last_heartbeat_s: float = -math.inf
+
+    @property
+    def armed(self) -> bool:
+        """base_mode has MAV_MODE_FLAG_SAFETY_ARMED (128)."""
+        return bool(self.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        """Decoded flight mode name."""
+        return decode_mode(self.autopilot, self.custom_mode)
+
+    @property
+    def guided(self) -> bool:
+        """In OFFBOARD (PX4) / GUIDED (ArduCopter)."""
+        return is_guided_mode(self.autopilot, self.custom_mode)
+
+
+@dataclass(slots=True)
+class CompanionStats:
+    """Counters of accepted and ignored input (all ignored input is counted, never used)."""
+
+    heartbeats: int = 0
+    local_position: int = 0
+    attitude: int = 0
+    acks: int = 0
+    foreign: int = 0          # wrong system id or component
+    nonfinite: int = 0        # NaN/inf in a used field
+    time_backwards: int = 0   # time_boot_ms older than the last accepted sample
+    other: int = 0            # messages of types the companion does not use
+    yaw_rate_clipped: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters as a plain dict (summary.json)."""
+        return {k: int(getattr(self, k)) for k in self.__slots__}  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True, slots=True)
+class TickPlan:
+    """What one control tick does.
+
+    ``x`` is the measured state (8,) ENU/FLU (only for ``Action.GUIDE``), ``t_ref_s`` the
+    reference time (s since engage), ``offset_m`` the path translation (ENU, m),
+    ``commands`` COMMAND_LONGs due now, ``events`` (level, text) to log once each.
+    """
+
+    action: Action
+    phase: Phase
+    x: NDArray[np.float64] | None = None
+    t_ref_s: float = math.nan
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    commands: tuple[CommandRequest, ...] = ()
+    events: tuple[tuple[str, str], ...] = ()
+
+
+@dataclass(slots=True)
+class _Sample:
+    rx_s: float = -math.inf
+    boot_ms: int = -1
+    values: tuple[float, ...] = ()
+
+
+@dataclass(slots=True)
+class _Slot:
+    """Retry bookkeeping of one wanted command."""
+
+    req: CommandRequest
+    next_s: float
+    tries: int = 0
+    result: int | None = None
+
+
+@dataclass(slots=True)
+class _Retry:
+    """Retry policy: resend every ``retry_s`` until done; ``accepted_grace_s`` after an ACK."""
+
+    retry_s: float = 1.0
+    accepted_grace_s: float = 3.0
+    slots: dict[str, _Slot] = field(default_factory=dict)
+
+
+class Companion:
+    """The companion's protocol and failsafe state machine (pure; time is an argument).
+
+    Parameters
+    ----------
+    service
+        The ``[service]`` section: timeouts, frame, on_finish, telemetry rate, takeoff altitude.
+    duration_s
+        Length of the trajectory (s of reference time); afterwards hold or land.
+    origin
+        ``"absolute"``: path as configured; ``"engage"``: translated by the vehicle's ENU
+        position at engage (the path's coordinates are then relative to that point).
+    engage
+        ``"pilot"``: start guiding when the pilot selects OFFBOARD/GUIDED (armed);
+        ``"auto"``: arm, take off (ArduCopter) and request the mode ourselves.
+    system_id
+        Only this vehicle; ``None``: the first autopilot heartbeat decides.
+    prestream_s
+        PX4 auto engage: hold setpoints stream this long before the mode request (s).
+    """
+
+    def __init__(
+        self,
+        service: ServiceConfig,
+        *,
+        duration_s: float,
+        origin: Literal["absolute", "engage"] = "absolute",
+        engage: Literal["pilot", "auto"] = "pilot",
+        system_id: int | None = None,
+        prestream_s: float = 1.0,
+    ) -> None:
+        self.cfg = service
+        self.duration_s = float(duration_s)
+        self.origin = origin
+        self.engage = engage
+        self.wanted_system_id = system_id
+        self.prestream_s = prestream_s
+        self.vehicle: Vehicle | None = None
+        self.stats = CompanionStats()
+        self.phase = Phase.WAITING
+        self.engaged_at_s: float | None = None
+        self.offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.reason = ""
+        self._lpn = _Sample()
+        self._att = _Sample()
+        self._events: list[tuple[str, str]] = []
+        self._retry = _Retry()
+        self._stream_since_s: float | None = None
+        self._ground_z_m: float | None = None
+        self._mode_owned = False  # in OFFBOARD/GUIDED on our behalf: leaving it is a takeover
+        self._armed_seen = False  # armed while owned: a disarm is a takeover
+        self._intervals_done: set[int] = set()
+        self._stale_logged = False
+
+    # ------------------------------------------------------------------ input
+
+    def handle(self, msg: Any, now_s: float) -> None:
+        """Take one decoded message received at monotonic time ``now_s`` (s)."""
+        mtype = msg.get_type()
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg, src_sys, src_comp, now_s)
+            return
+        if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK"):
+            self.stats.other += 1
+            return
+        v = self.vehicle
+        if v is None or src_sys != v.system_id or src_comp != AUTOPILOT_COMPONENT_ID:
+            self.stats.foreign += 1
+            return
+        if mtype == "LOCAL_POSITION_NED":
+            self._on_sample(self._lpn, msg, _LPN_FIELDS, now_s)
+        elif mtype == "ATTITUDE":
+            self._on_sample(self._att, msg, _ATT_FIELDS, now_s)
+        else:
+            self._on_ack(msg, now_s)
+
+    def _on_heartbeat(self, msg: Any, src_sys: int, src_comp: int, now_s: float) -> None:
+        v = self.vehicle
+        if v is None:
+            if not self._is_vehicle_heartbeat(msg, src_sys, src_comp):
+                self.stats.foreign += 1
+                return
+            ardu = msg.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+            ap = Autopilot.ARDUPILOT if ardu else Autopilot.PX4
+            v = Vehicle(system_id=src_sys, autopilot=ap, autopilot_id=int(msg.autopilot),
+                        vehicle_type=int(msg.type))
+            self.vehicle = v
+            self.phase = Phase.STANDBY
+            self._event("info", f"vehicle: system {src_sys}, autopilot {msg.autopilot} ({ap.value}), "
+                                f"type {msg.type}")
+        elif src_sys != v.system_id or src_comp != AUTOPILOT_COMPONENT_ID:
+            self.stats.foreign += 1
+            return
+        self.stats.heartbeats += 1
+        old_mode, old_armed = v.mode, v.armed
+        v.base_mode, v.custom_mode = int(msg.base_mode), int(msg.custom_mode)
+        v.system_status, v.last_heartbeat_s = int(msg.system_status), now_s
+        if v.mode != old_mode or v.armed != old_armed:
+            self._event("info", f"vehicle mode {v.mode}, {'armed' if v.armed else 'disarmed'}")
+
+    def _is_vehicle_heartbeat(self, msg: Any, src_sys: int, src_comp: int) -> bool:
+        if src_sys == 0 or src_comp != AUTOPILOT_COMPONENT_ID:
+            return False
+        if self.wanted_system_id is not None and src_sys != self.wanted_system_id:
+            return False
+        if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+            return False
+        return int(msg.type) not in (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+
+    def _on_sample(self, sample: _Sample, msg: Any, fields: Sequence[str], now_s: float) -> None:
+        if not all_finite(msg, fields):
+            self.stats.nonfinite += 1
+            return
+        boot_ms = int(msg.time_boot_ms)
+        if boot_ms < sample.boot_ms:
+            self.stats.time_backwards += 1
+            return
+        sample.rx_s, sample.boot_ms = now_s, boot_ms
+        sample.values = tuple(float(getattr(msg, f)) for f in fields)
+        if sample is self._lpn:
+            self.stats.local_position += 1
+        else:
+            self.stats.attitude += 1
+
+    def _on_ack(self, msg: Any, now_s: float) -> None:
+        self.stats.acks += 1
+        for key, slot in self._retry.slots.items():
+            if slot.req.command != msg.command or slot.tries == 0:
+                continue
+            result = int(msg.result)
+            if result != slot.result:
+                ok = result in _ACK_OK
+                self._event("info" if ok else "warning",
+                            f"{slot.req.label}: {'accepted' if ok else f'refused (MAV_RESULT {result})'}")
+            slot.result = result
+            if result in _ACK_OK:
+                slot.next_s = max(slot.next_s, now_s + self._retry.accepted_grace_s)
+            if key.startswith("interval:") and result in _ACK_OK:
+                self._intervals_done.add(int(slot.req.params[0]))
+
+    # ------------------------------------------------------------------ state
+
+    def state_age_s(self, now_s: float) -> float:
+        """Age of the older of the last accepted LOCAL_POSITION_NED and ATTITUDE (s)."""
+        return now_s - min(self._lpn.rx_s, self._att.rx_s)
+
+    def state_fresh(self, now_s: float) -> bool:
+        """Both telemetry streams younger than ``state_timeout_s``."""
+        return self.state_age_s(now_s) <= self.cfg.state_timeout_s
+
+    def state(self) -> NDArray[np.float64]:
+        """Paper state x (8,) ENU/FLU from the latest accepted samples (check freshness first)."""
+        x, y, z, vx, vy, vz = self._lpn.values
+        _roll, _pitch, yaw, yawspeed = self._att.values
+        return state_from_mavlink((x, y, z), (vx, vy, vz), yaw, yawspeed)
+
+    def reference_time_s(self, now_s: float) -> float:
+        """Reference time t (s since engage; NaN before)."""
+        return math.nan if self.engaged_at_s is None else now_s - self.engaged_at_s
+
+    # ------------------------------------------------------------------ tick
+
+    def tick(self, now_s: float) -> TickPlan:
+        """Decide this tick: action, state and reference time for guidance, commands, events."""
+        commands: list[CommandRequest] = []
+        action = self._decide(now_s, commands)
+        x = None
+        t_ref = math.nan
+        if action is Action.GUIDE:
+            x = self.state()
+            t_ref = self.reference_time_s(now_s)
+        events = tuple(self._events)
+        self._events.clear()
+        return TickPlan(action, self.phase, x, t_ref, self.offset_m, tuple(commands), events)
+
+    def _decide(self, now_s: float, commands: list[CommandRequest]) -> Action:
+        v = self.vehicle
+        if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST):
+            return Action.NONE
+        fresh = self.state_fresh(now_s)
+        self._request_telemetry(now_s, commands)
+        # pilot takeover: the mode left OFFBOARD/GUIDED or the vehicle disarmed while we own it
+        if self._mode_owned and not (self.phase is Phase.LANDING and self._landed_mode(v)):
+            self._armed_seen = self._armed_seen or v.armed
+            if not v.guided or (self._armed_seen and not v.armed):
+                why = f"mode {v.mode}" if not v.guided else "disarmed"
+                return self._terminal(Phase.TAKEOVER,
+                                      f"pilot takeover ({why}): stopped commanding; restart to fly again")
+        if self.phase is Phase.LANDING:
+            if self._landed_mode(v):
+                return Action.NONE
+            self._want("land", set_mode_request(v.autopilot, "land"), now_s, commands)
+            return Action.HOLD
+        if self.phase in (Phase.GUIDING, Phase.STALE, Phase.FINISHED):
+            return self._commanding(now_s, fresh)
+        # standby / starting: no guidance yet
+        if not fresh:
+            self._stream_since_s = None
+            if self._silent_after_stale(now_s):
+                return Action.NONE
+            return self._standby_stream_action(v)
+        if self._stream_since_s is None:
+            self._stream_since_s = now_s
+        if self.engage == "pilot":
+            if v.guided and v.armed:
+                return self._start_guiding(now_s, "pilot selected " + v.mode)
+            return self._standby_stream_action(v)
+        return self._auto_sequence(v, now_s, commands)
+
+    def _commanding(self, now_s: float, fresh: bool) -> Action:
+        if not fresh:
+            if self._silent_after_stale(now_s):
+                return self._terminal(
+                    Phase.LOST, f"no fresh state for {self.cfg.hold_s:g} s after the "
+                                f"{self.cfg.state_timeout_s:g} s timeout: stopped sending setpoints "
+                                "(the autopilot's failsafe takes over)")
+            if self.phase is not Phase.FINISHED:
+                if self.phase is not Phase.STALE:
+                    self._event("warning", f"state older than {self.cfg.state_timeout_s:g} s "
+                                           f"(age {self.state_age_s(now_s):.2f} s): zero velocity")
+                self.phase = Phase.STALE
+            return Action.HOLD
+        if self.phase is Phase.STALE:
+            self.phase = Phase.GUIDING
+            self._event("warning", "fresh state again: guidance resumes")
+        if self.phase is Phase.FINISHED:
+            return Action.HOLD
+        if self.reference_time_s(now_s) >= self.duration_s:
+            if self.cfg.on_finish == "land":
+                self.phase = Phase.LANDING
+                self._event("info", f"end of trajectory ({self.duration_s:g} s): landing")
+                return Action.HOLD
+            self.phase = Phase.FINISHED
+            self._event("info", f"end of trajectory ({self.duration_s:g} s): holding (zero velocity)")
+            return Action.HOLD
+        return Action.GUIDE
+
+    def _silent_after_stale(self, now_s: float) -> bool:
+        stale_since = min(self._lpn.rx_s, self._att.rx_s) + self.cfg.state_timeout_s
+        return now_s - stale_since >= self.cfg.hold_s
+
+    def _standby_stream_action(self, v: Vehicle) -> Action:
+        # PX4 needs the setpoint stream before OFFBOARD can be selected; ArduCopter does not, and
+        # a velocity target would cut short a GUIDED takeoff started by a ground station.
+        return Action.HOLD if v.autopilot is Autopilot.PX4 else Action.NONE
+
+    def _auto_sequence(self, v: Vehicle, now_s: float, commands: list[CommandRequest]) -> Action:
+        if self.phase is Phase.STANDBY:
+            self.phase = Phase.STARTING
+            self._event("info", "engage auto: starting (arm, mode" +
+                        (", takeoff" if v.autopilot is Autopilot.ARDUPILOT else "") + ")")
+        x = self.state()
+        if v.autopilot is Autopilot.PX4:
+            assert self._stream_since_s is not None
+            if now_s - self._stream_since_s < self.prestream_s:
+                return Action.HOLD
+            if not v.armed:
+                self._want("arm", arm_request(True), now_s, commands)
+                return Action.HOLD
+            if not v.guided:
+                self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, commands)
+                return Action.HOLD
+            return self._start_guiding(now_s, "OFFBOARD engaged")
+        # ArduCopter: GUIDED, arm, NAV_TAKEOFF, climb; no velocity targets meanwhile
+        if not v.guided and not self._mode_owned:
+            self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, commands)
+            return Action.NONE
+        self._mode_owned = True
+        if self._ground_z_m is None:
+            self._ground_z_m = float(x[2])
+        if not v.armed:
+            self._want("arm", arm_request(True), now_s, commands)
+            return Action.NONE
+        climb_m = float(x[2]) - self._ground_z_m
+        if climb_m < 0.9 * self.cfg.takeoff_alt_m:
+            self._want("takeoff", takeoff_request(self.cfg.takeoff_alt_m), now_s, commands, grace_s=10.0)
+            return Action.NONE
+        return self._start_guiding(now_s, f"GUIDED at {climb_m:.2f} m after takeoff")
+
+    def _start_guiding(self, now_s: float, why: str) -> Action:
+        self.phase = Phase.GUIDING
+        self._mode_owned = True
+        self._armed_seen = True
+        self.engaged_at_s = now_s
+        if self.origin == "engage":
+            x = self.state()
+            self.offset_m = (float(x[0]), float(x[1]), float(x[2]))
+        self._event("info", f"guidance engaged ({why}); reference t = 0, path offset "
+                            f"({self.offset_m[0]:.2f}, {self.offset_m[1]:.2f}, {self.offset_m[2]:.2f}) m ENU")
+        return Action.GUIDE
+
+    def _terminal(self, phase: Phase, reason: str) -> Action:
+        self.phase = phase
+        self.reason = reason
+        self._mode_owned = False
+        self._event("warning", reason)
+        return Action.NONE
+
+    def _landed_mode(self, v: Vehicle) -> bool:
+        return is_land_mode(v.autopilot, v.custom_mode)
+
+    def _request_telemetry(self, now_s: float, commands: list[CommandRequest]) -> None:
+        for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+            if mid in self._intervals_done:
+                continue
+            key = f"interval:{mid}"
+            slot = self._retry.slots.get(key)
+            if slot is not None and slot.tries >= 5:
+                continue  # the vehicle does not answer: use whatever rate it streams at
+            self._want(key, message_interval_request(mid, self.cfg.telemetry_rate_hz), now_s, commands)
+
+    def _want(self, key: str, req: CommandRequest, now_s: float, commands: list[CommandRequest],
+              grace_s: float | None = None) -> None:
+        slot = self._retry.slots.get(key)
+        if slot is None:
+            slot = self._retry.slots[key] = _Slot(req, now_s)
+        if now_s >= slot.next_s:
+            slot.tries += 1
+            slot.next_s = now_s + (grace_s if grace_s is not None and slot.result in _ACK_OK
+                                   else self._retry.retry_s)
+            commands.append(dataclasses.replace(req, confirmation=min(slot.tries - 1, 255)))
+
+    # ------------------------------------------------------------------ shutdown
+
+    def stop(self, reason: str = "shutdown") -> bool:
+        """Enter ``stopped``; returns True when a final zero-velocity setpoint should be sent."""
+        was_commanding = self.vehicle is not None and self.phase in (
+            Phase.STANDBY, Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING)
+        if self.phase is Phase.STANDBY and self.vehicle is not None:
+            was_commanding = self.vehicle.autopilot is Autopilot.PX4
+        self.phase = Phase.STOPPED
+        self.reason = reason
+        return was_commanding
+
+    def _event(self, level: str, text: str) -> None:
+        self._events.append((level, text))
+
+
+# ---------------------------------------------------------------------- message builders (pure)
+
+
+def hold_setpoint(frame: Literal["body_ned", "local_ned"]) -> VelocitySetpoint:
+    """Zero velocity and zero yaw rate in the configured frame."""
+    return command_to_body_ned(np.zeros(4)) if frame == "body_ned" else command_to_local_ned(np.zeros(4), 0.0)
+
+
+def setpoint_from_command(u: NDArray[np.float64], frame: Literal["body_ned", "local_ned"],
+                          yaw_enu_rad: float) -> VelocitySetpoint:
+    """Paper command u (FLU, z up, CCW) -> setpoint in the configured MAVLink frame.
+
+    ``yaw_enu_rad`` is the service's ψ estimate (used by LOCAL_NED only).
+    """
+    if frame == "body_ned":
+        return command_to_body_ned(u)
+    return command_to_local_ned(u, yaw_enu_rad)
+
+
+def setpoint_message(sp: VelocitySetpoint, *, target_system: int, time_boot_ms: int) -> Any:
+    """SET_POSITION_TARGET_LOCAL_NED velocity + yaw rate (type_mask 1479); |yaw_rate| < π."""
+    yaw_rate = max(-MAX_YAW_RATE_RAD_S, min(MAX_YAW_RATE_RAD_S, sp.yaw_rate))
+    return mavlink2.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, sp.frame,
+        TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, sp.vx, sp.vy, sp.vz, 0.0, 0.0, 0.0, 0.0, yaw_rate,
+    )
+
+
+def heartbeat_message() -> Any:
+    """The companion's HEARTBEAT: ONBOARD_CONTROLLER (18), autopilot INVALID (8), ACTIVE."""
+    return mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+        mavlink2.MAV_STATE_ACTIVE, 3,
+    )
+
+
+def command_long_message(req: CommandRequest, *, target_system: int) -> Any:
+    """COMMAND_LONG of a request, to the vehicle's autopilot component (1)."""
+    return mavlink2.MAVLink_command_long_message(
+        target_system, AUTOPILOT_COMPONENT_ID, req.command, req.confirmation, *req.params,
+    )

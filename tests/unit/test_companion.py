@@ -1,0 +1,414 @@
+"""The companion protocol and failsafe state machine, without sockets or clocks.
+
+Messages are real MAVLink 2 frames: encoded by a codec with the sender's ids and decoded by
+the companion's codec, so source ids, NaN fields and timestamps are what a vehicle would send.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavguide.companion import (
+    TYPE_MASK_VELOCITY_YAW_RATE,
+    Action,
+    Autopilot,
+    Companion,
+    Phase,
+    command_long_message,
+    decode_mode,
+    heartbeat_message,
+    hold_setpoint,
+    is_guided_mode,
+    setpoint_message,
+)
+from mavguide.config import ServiceConfig
+from mavguide.frames import state_from_mavlink
+from mavguide.mavlink_io import MavlinkCodec, mavlink2
+
+PX4_OFFBOARD = 6 << 16
+PX4_POSCTL = 3 << 16
+PX4_LAND = (4 << 16) | (6 << 24)
+ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+DISARMED = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+class Vehicle:
+    """A scripted sender: real frames from (system_id, component_id) into the companion's codec."""
+
+    def __init__(self, comp: Companion, sysid: int = 1, compid: int = 1,
+                 autopilot: int = mavlink2.MAV_AUTOPILOT_PX4) -> None:
+        self.comp = comp
+        self.tx = MavlinkCodec(sysid, compid)
+        self.rx = MavlinkCodec(191, 191)
+        self.autopilot = autopilot
+        self.boot_ms = 1000
+
+    def send(self, msg: object, now: float) -> None:
+        for m in self.rx.feed(self.tx.encode(msg)):
+            self.comp.handle(m, now)
+
+    def heartbeat(self, now: float, custom_mode: int = PX4_POSCTL, base_mode: int = DISARMED,
+                  mav_type: int = mavlink2.MAV_TYPE_QUADROTOR) -> None:
+        self.send(mavlink2.MAVLink_heartbeat_message(mav_type, self.autopilot, base_mode, custom_mode,
+                                                     mavlink2.MAV_STATE_STANDBY, 3), now)
+
+    def telemetry(self, now: float, pos: tuple[float, float, float] = (1.0, 2.0, -3.0),
+                  vel: tuple[float, float, float] = (0.1, 0.2, -0.3), yaw: float = 0.5,
+                  yawspeed: float = 0.05, boot_ms: int | None = None) -> None:
+        self.boot_ms = self.boot_ms + 20 if boot_ms is None else boot_ms
+        self.send(mavlink2.MAVLink_local_position_ned_message(self.boot_ms, *pos, *vel), now)
+        self.send(mavlink2.MAVLink_attitude_message(self.boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed), now)
+
+    def ack(self, command: int, now: float, result: int = mavlink2.MAV_RESULT_ACCEPTED) -> None:
+        self.send(mavlink2.MAVLink_command_ack_message(command, result, 0, 0, 191, 191), now)
+
+
+def make(engage: str = "pilot", *, duration_s: float = 10.0, origin: str = "absolute",
+         system_id: int | None = None, **service: object) -> Companion:
+    return Companion(ServiceConfig(**service), duration_s=duration_s, origin=origin,  # type: ignore[arg-type]
+                     engage=engage, system_id=system_id)  # type: ignore[arg-type]
+
+
+def guiding(comp: Companion, veh: Vehicle, now: float = 0.0) -> float:
+    """Bring a pilot-engage companion into GUIDING at ``now``; returns the time."""
+    veh.heartbeat(now, PX4_OFFBOARD, ARMED)
+    veh.telemetry(now)
+    plan = comp.tick(now)
+    assert plan.action is Action.GUIDE
+    assert comp.phase is Phase.GUIDING
+    return now
+
+
+# ---------------------------------------------------------------------- modes
+
+
+def test_px4_custom_mode_bytes() -> None:
+    assert decode_mode(Autopilot.PX4, 393216) == "OFFBOARD"
+    assert is_guided_mode(Autopilot.PX4, 393216)
+    assert not is_guided_mode(Autopilot.PX4, PX4_POSCTL)
+    assert decode_mode(Autopilot.PX4, PX4_LAND) == "AUTO.LAND"
+    # the sub-mode byte must not make OFFBOARD look like something else, nor vice versa
+    assert is_guided_mode(Autopilot.PX4, PX4_OFFBOARD | (3 << 24))
+    assert not is_guided_mode(Autopilot.PX4, 6)
+
+
+def test_arducopter_mode_numbers() -> None:
+    assert decode_mode(Autopilot.ARDUPILOT, 4) == "GUIDED"
+    assert decode_mode(Autopilot.ARDUPILOT, 9) == "LAND"
+    assert decode_mode(Autopilot.ARDUPILOT, 5) == "LOITER"
+    assert is_guided_mode(Autopilot.ARDUPILOT, 4)
+    assert not is_guided_mode(Autopilot.ARDUPILOT, PX4_OFFBOARD)
+
+
+# ---------------------------------------------------------------------- vehicle selection
+
+
+def test_first_autopilot_heartbeat_selects_vehicle_and_flavour() -> None:
+    comp = make()
+    Vehicle(comp, sysid=7, compid=191).heartbeat(0.0)           # a companion, not a vehicle
+    Vehicle(comp, sysid=8, compid=1, autopilot=mavlink2.MAV_AUTOPILOT_INVALID).heartbeat(0.0)
+    Vehicle(comp, sysid=9, compid=1).heartbeat(0.0, mav_type=mavlink2.MAV_TYPE_GCS)
+    assert comp.vehicle is None
+    assert comp.phase is Phase.WAITING
+    Vehicle(comp, sysid=42, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA).heartbeat(0.1)
+    Vehicle(comp, sysid=43).heartbeat(0.2)
+    assert comp.vehicle is not None
+    assert comp.vehicle.system_id == 42
+    assert comp.vehicle.autopilot is Autopilot.ARDUPILOT
+    assert comp.phase is Phase.STANDBY
+
+
+def test_system_id_option_picks_the_vehicle() -> None:
+    comp = make(system_id=5)
+    Vehicle(comp, sysid=4).heartbeat(0.0)
+    assert comp.vehicle is None
+    Vehicle(comp, sysid=5).heartbeat(0.0)
+    assert comp.vehicle is not None
+    assert comp.vehicle.system_id == 5
+    assert comp.vehicle.autopilot is Autopilot.PX4
+
+
+def test_telemetry_only_from_vehicle_component_1() -> None:
+    comp = make()
+    veh = Vehicle(comp, sysid=1)
+    veh.heartbeat(0.0)
+    Vehicle(comp, sysid=2).telemetry(0.0)              # another system
+    Vehicle(comp, sysid=1, compid=100).telemetry(0.0)  # a camera on the vehicle
+    assert not comp.state_fresh(0.0)
+    assert comp.stats.foreign == 4
+    veh.telemetry(0.0, pos=(1.0, 2.0, -3.0), vel=(0.1, 0.2, -0.3), yaw=0.5, yawspeed=0.05)
+    assert comp.state_fresh(0.0)
+    np.testing.assert_allclose(comp.state(), state_from_mavlink((1, 2, -3), (0.1, 0.2, -0.3), 0.5, 0.05),
+                               rtol=1e-6, atol=1e-6)
+
+
+def test_foreign_heartbeat_does_not_change_mode() -> None:
+    comp = make()
+    veh = Vehicle(comp)
+    guiding(comp, veh)
+    Vehicle(comp, sysid=3).heartbeat(0.05, PX4_POSCTL, ARMED)
+    assert comp.tick(0.1).action is Action.GUIDE
+
+
+# ---------------------------------------------------------------------- bad input
+
+
+def test_nan_fields_ignored_and_counted() -> None:
+    comp = make()
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    veh.telemetry(0.1, pos=(math.nan, 0.0, -1.0))
+    veh.telemetry(0.1, yaw=math.inf)
+    assert comp.stats.nonfinite == 2
+    plan = comp.tick(0.1)
+    assert plan.x is not None
+    assert np.all(np.isfinite(plan.x))
+    np.testing.assert_allclose(plan.x[0:3], [2.0, 1.0, 3.0], atol=1e-6)  # the t = 0 sample
+
+
+def test_time_going_backwards_ignored_and_counted() -> None:
+    comp = make()
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0, PX4_OFFBOARD, ARMED)
+    veh.telemetry(0.0, pos=(1.0, 1.0, -1.0), boot_ms=5000)
+    veh.telemetry(0.05, pos=(9.0, 9.0, -9.0), boot_ms=4000)
+    assert comp.stats.time_backwards == 2
+    np.testing.assert_allclose(comp.state()[0:3], [1.0, 1.0, 1.0], atol=1e-6)
+    # the rejected sample does not refresh the state either
+    assert not comp.state_fresh(0.0 + comp.cfg.state_timeout_s + 0.01)
+
+
+def test_malformed_bytes_never_reach_the_companion() -> None:
+    comp = make()
+    rx = MavlinkCodec(191, 191)
+    frame = MavlinkCodec(1, 1).encode(heartbeat_message())
+    for junk in (b"", b"\xfd\x09", frame[:-3], bytes(reversed(frame)), b"\x00" * 300):
+        for m in rx.feed(junk):
+            comp.handle(m, 0.0)
+    assert comp.vehicle is None
+    assert rx.stats.bad >= 3
+
+
+# ---------------------------------------------------------------------- engage
+
+
+def test_pilot_engage_streams_hold_then_guides_on_offboard() -> None:
+    comp = make(origin="engage")
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0, PX4_POSCTL, ARMED)
+    veh.telemetry(0.0)
+    plan = comp.tick(0.0)
+    assert plan.action is Action.HOLD  # PX4 needs the stream before OFFBOARD
+    assert {c.command for c in plan.commands} == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert not any(c.command == mavlink2.MAV_CMD_DO_SET_MODE for c in plan.commands)
+    veh.heartbeat(1.0, PX4_OFFBOARD, ARMED)
+    veh.telemetry(1.0)
+    plan = comp.tick(1.0)
+    assert plan.action is Action.GUIDE
+    assert plan.t_ref_s == 0.0
+    assert plan.offset_m == pytest.approx((2.0, 1.0, 3.0), abs=1e-6)  # ENU of NED (1, 2, -3)
+    veh.telemetry(1.25)
+    assert comp.tick(1.25).t_ref_s == pytest.approx(0.25)
+    assert any("engaged" in text for _, text in plan.events)
+
+
+def test_message_interval_requested_at_configured_rate_until_acked() -> None:
+    comp = make(telemetry_rate_hz=50.0)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0)
+    cmds = comp.tick(0.0).commands
+    ids = sorted(int(c.params[0]) for c in cmds)
+    assert ids == [mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+    assert all(c.params[1] == pytest.approx(20000.0) for c in cmds)
+    assert comp.tick(0.5).commands == ()          # retry period not over
+    assert len(comp.tick(1.0).commands) == 2      # resent, no ACK yet
+    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.1)
+    assert comp.tick(5.0).commands == ()
+
+
+def test_auto_engage_px4_prestreams_arms_then_offboard() -> None:
+    comp = make("auto")
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0, PX4_POSCTL, DISARMED)
+    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0.0)
+    t = 0.0
+    sent: list[tuple[float, int]] = []
+    while t < 1.0:
+        veh.telemetry(t)
+        plan = comp.tick(t)
+        assert plan.action is Action.HOLD
+        sent += [(t, c.command) for c in plan.commands if c.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+        t = round(t + 0.1, 6)
+    assert sent == []  # streaming only, for prestream_s
+    veh.telemetry(t)
+    plan = comp.tick(t)
+    assert [c.command for c in plan.commands if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
+    veh.heartbeat(t, PX4_POSCTL, ARMED)
+    plan = comp.tick(t + 0.1)
+    mode_cmd = [c for c in plan.commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE]
+    assert mode_cmd
+    assert mode_cmd[0].params[:3] == (1.0, 6.0, 0.0)
+    assert plan.action is Action.HOLD
+    veh.heartbeat(t + 0.2, PX4_OFFBOARD, ARMED)
+    veh.telemetry(t + 0.2)
+    assert comp.tick(t + 0.2).action is Action.GUIDE
+
+
+def test_auto_engage_arducopter_guided_arm_takeoff_then_guides() -> None:
+    comp = make("auto", takeoff_alt_m=1.0)
+    veh = Vehicle(comp, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    veh.heartbeat(0.0, 0, DISARMED)  # STABILIZE
+    veh.telemetry(0.0, pos=(0.0, 0.0, 0.0))
+    plan = comp.tick(0.0)
+    assert plan.action is Action.NONE  # no velocity targets before/while taking off
+    mode = [c for c in plan.commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE]
+    assert mode[0].params[:2] == (1.0, 4.0)
+    veh.heartbeat(0.1, 4, DISARMED)
+    veh.telemetry(0.1, pos=(0.0, 0.0, 0.0))
+    plan = comp.tick(0.1)
+    assert any(c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM for c in plan.commands)
+    assert comp.phase is Phase.STARTING  # not a takeover although not armed yet
+    veh.heartbeat(0.2, 4, ARMED)
+    veh.telemetry(0.2, pos=(0.0, 0.0, 0.0))
+    plan = comp.tick(0.2)
+    takeoff = [c for c in plan.commands if c.command == mavlink2.MAV_CMD_NAV_TAKEOFF]
+    assert takeoff[0].params[6] == 1.0
+    assert plan.action is Action.NONE
+    veh.telemetry(0.3, pos=(0.0, 0.0, -0.5))
+    assert comp.tick(0.3).action is Action.NONE  # still climbing
+    veh.telemetry(0.4, pos=(0.0, 0.0, -0.95))
+    plan = comp.tick(0.4)
+    assert plan.action is Action.GUIDE
+    assert plan.t_ref_s == 0.0
+
+
+# ---------------------------------------------------------------------- failsafes
+
+
+def test_stale_state_zero_velocity_then_silence_after_hold() -> None:
+    comp = make(state_timeout_s=0.3, hold_s=1.0)
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    assert comp.tick(0.3).action is Action.GUIDE       # exactly at the timeout: still fresh
+    plan = comp.tick(0.31)
+    assert plan.action is Action.HOLD
+    assert plan.x is None                                # stale state is never handed out
+    assert comp.phase is Phase.STALE
+    assert any("zero velocity" in text for _, text in plan.events)
+    assert comp.tick(1.29).action is Action.HOLD
+    assert comp.tick(1.29).events == ()                  # logged once
+    plan = comp.tick(1.31)
+    assert plan.action is Action.NONE
+    assert comp.phase is Phase.LOST
+    assert any("stopped sending" in text for _, text in plan.events)
+    veh.telemetry(1.4)                                   # state back: no re-engagement
+    assert comp.tick(1.4).action is Action.NONE
+
+
+def test_stale_then_fresh_resumes_guiding() -> None:
+    comp = make(state_timeout_s=0.3, hold_s=2.0)
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    assert comp.tick(0.5).action is Action.HOLD
+    veh.telemetry(0.6)
+    plan = comp.tick(0.6)
+    assert plan.action is Action.GUIDE
+    assert plan.t_ref_s == pytest.approx(0.6)
+
+
+def test_hold_zero_means_silence_right_after_timeout() -> None:
+    comp = make(state_timeout_s=0.3, hold_s=0.0)
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    assert comp.tick(0.31).action is Action.NONE
+
+
+@pytest.mark.parametrize(("custom_mode", "base_mode"), [(PX4_POSCTL, ARMED), (PX4_OFFBOARD, DISARMED)])
+def test_pilot_takeover_stops_at_next_tick_for_good(custom_mode: int, base_mode: int) -> None:
+    comp = make()
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    veh.heartbeat(0.05, custom_mode, base_mode)
+    veh.telemetry(0.05)
+    plan = comp.tick(0.1)
+    assert plan.action is Action.NONE
+    assert plan.commands == ()  # no mode re-request: never fight the pilot
+    assert comp.phase is Phase.TAKEOVER
+    assert any("takeover" in text for _, text in plan.events)
+    veh.heartbeat(0.5, PX4_OFFBOARD, ARMED)
+    veh.telemetry(0.5)
+    assert comp.tick(0.6).action is Action.NONE
+
+
+def test_end_of_trajectory_holds() -> None:
+    comp = make(duration_s=2.0)
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    veh.telemetry(1.9)
+    assert comp.tick(1.9).action is Action.GUIDE
+    veh.telemetry(2.0)
+    plan = comp.tick(2.0)
+    assert plan.action is Action.HOLD
+    assert comp.phase is Phase.FINISHED
+    assert plan.commands == ()
+    veh.telemetry(5.0)
+    assert comp.tick(5.0).action is Action.HOLD
+
+
+def test_end_of_trajectory_lands_and_then_stops_commanding() -> None:
+    comp = make(duration_s=1.0, on_finish="land")
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    veh.telemetry(1.0)
+    plan = comp.tick(1.0)
+    assert comp.phase is Phase.LANDING
+    veh.telemetry(1.1)
+    plan = comp.tick(1.1)
+    land = [c for c in plan.commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE]
+    assert land[0].params[:3] == (1.0, 4.0, 6.0)  # PX4 AUTO.LAND
+    assert plan.action is Action.HOLD
+    veh.heartbeat(1.2, PX4_LAND, ARMED)
+    veh.telemetry(1.2)
+    plan = comp.tick(1.2)
+    assert plan.action is Action.NONE
+    assert comp.phase is Phase.LANDING  # an expected mode change, not a takeover
+
+
+def test_stop_asks_for_a_final_zero_setpoint_only_when_commanding() -> None:
+    comp = make()
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    assert comp.stop()
+    assert comp.tick(0.1).action is Action.NONE
+    idle = make()
+    assert not idle.stop()
+
+
+# ---------------------------------------------------------------------- messages
+
+
+def test_setpoint_message_mask_frame_and_yaw_rate_clip() -> None:
+    sp = hold_setpoint("body_ned")
+    msg = setpoint_message(sp._replace(yaw_rate=10.0), target_system=3, time_boot_ms=1234)
+    assert msg.type_mask == TYPE_MASK_VELOCITY_YAW_RATE == 1479
+    assert msg.coordinate_frame == mavlink2.MAV_FRAME_BODY_NED
+    assert msg.target_system == 3
+    assert msg.target_component == 1
+    assert abs(msg.yaw_rate) < math.pi
+    assert hold_setpoint("local_ned").frame == mavlink2.MAV_FRAME_LOCAL_NED
+    hb = heartbeat_message()
+    assert (hb.type, hb.autopilot) == (18, 8)
+
+
+def test_command_long_carries_retry_confirmation() -> None:
+    comp = make("auto")
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0)
+    first = comp.tick(0.0).commands[0]
+    again = comp.tick(1.0).commands[0]
+    assert (first.confirmation, again.confirmation) == (0, 1)
+    msg = command_long_message(again, target_system=1)
+    assert (msg.target_system, msg.target_component, msg.confirmation) == (1, 1, 1)
