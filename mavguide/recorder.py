@@ -1,0 +1,247 @@
+"""Flight logs of the daemon: ``flight.tlog``, ``guidance.csv``, ``summary.json``, ``flight.png``.
+
+- ``flight.tlog``: the standard telemetry log, both directions: per frame an 8-byte big-endian
+  timestamp (µs since the Unix epoch) followed by the raw MAVLink frame, the format
+  ``pymavlink.mavutil.mavlink_connection("x.tlog")`` reads (its ``mavlogfile``).
+- ``guidance.csv``: one row per control tick: time, state x, reference x_r (ENU/FLU), command u
+  (FLU, z up, CCW), horizon N, the tick's solve wait and the solver's t_p, status, fallback,
+  slack, V (14), clearance, phase and action.
+- ``summary.json``: ``{"runs": [{"label": ..., <the scenario summary keys>}], ...}`` computed
+  over the guided ticks with :func:`summarize` (same definitions as ``sim.scenarios``).
+- ``flight.png``: path vs reference, altitude, position error and horizon, commands.
+
+File I/O only; no clock is read (times are arguments).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mavguide.frames import wrap_angle
+
+__all__ = ["SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "summarize"]
+
+log = logging.getLogger(__name__)
+
+SUMMARY_KEYS = (
+    "rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "min_obstacle_clearance_m",
+    "fallback_steps", "slack_max", "solve_ms_p50", "solve_ms_p99", "horizon_min", "horizon_max", "steps",
+)
+STATE_NAMES = ("x", "y", "z", "psi", "u", "v", "w", "r")
+CSV_HEADER = (
+    ["t_wall_s", "t_ref_s", "phase", "action"]
+    + [f"{n}" for n in STATE_NAMES] + [f"{n}_ref" for n in STATE_NAMES]
+    + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_wait_ms", "t_p_ms", "status", "fallback",
+       "slack", "lyapunov", "clearance_m", "reason"]
+)
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord:
+    """One control tick as logged.
+
+    ``t_wall_s`` monotonic seconds since the daemon started; ``t_ref_s`` reference time (NaN
+    when not guiding); ``x``/``x_ref`` (8,) ENU/FLU (NaN when unknown); ``u`` (4,) the command
+    sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
+    the tick waited for the worker; ``t_p_ms`` the solver's wall time t_p of the solve whose
+    command was sent (NaN for h(x)).
+    """
+
+    t_wall_s: float
+    t_ref_s: float
+    phase: str
+    action: str
+    x: NDArray[np.float64]
+    x_ref: NDArray[np.float64]
+    u: NDArray[np.float64]
+    horizon: int = 0
+    solve_wait_ms: float = math.nan
+    t_p_ms: float = math.nan
+    status: str = ""
+    fallback: bool = False
+    slack: float = math.nan
+    lyapunov: float = math.nan
+    clearance_m: float | None = None
+    reason: str = ""
+
+    def row(self) -> list[Any]:
+        """The CSV row."""
+        def f(v: float) -> str:
+            return f"{v:.6g}"
+
+        return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", self.phase, self.action]
+                + [f(v) for v in self.x] + [f(v) for v in self.x_ref] + [f(v) for v in self.u]
+                + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
+                   f(self.slack), f(self.lyapunov),
+                   "" if self.clearance_m is None else f(self.clearance_m), self.reason])
+
+
+class TlogWriter:
+    """Append-only .tlog: ``struct('>Q', t_us) + frame`` per MAVLink frame, both directions."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._fh: IO[bytes] | None = self.path.open("wb")
+        self.frames = 0
+
+    def write(self, frame: bytes, t_unix_s: float) -> None:
+        """Record one frame (or a datagram of whole frames) at Unix time ``t_unix_s`` (s)."""
+        if self._fh is None or not frame:
+            return
+        self._fh.write(struct.pack(">Q", int(t_unix_s * 1e6)) + frame)
+        self.frames += 1
+
+    def close(self) -> None:
+        """Flush and close."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def summarize(records: Sequence[TickRecord], label: str = "daemon") -> dict[str, Any]:
+    """Scenario-style summary of the guided ticks (``action == "guide"``).
+
+    Position/yaw RMSE over the second half of the guided time (as ``sim.scenarios.summarize``),
+    final error at the last guided tick, solve_ms percentiles over the ticks' solve waits,
+    fallback_steps = guided ticks that flew h(x). ``steps`` = 0 and NaN/None metrics when the
+    daemon never guided.
+    """
+    g = [r for r in records if r.action == "guide"]
+    out: dict[str, Any] = {"label": label, "steps": len(g)}
+    if not g:
+        out.update({k: None for k in SUMMARY_KEYS if k != "steps"})
+        out["fallback_steps"] = 0
+        return out
+    t = np.array([r.t_ref_s for r in g])
+    x = np.array([r.x for r in g])
+    xr = np.array([r.x_ref for r in g])
+    u = np.array([r.u for r in g])
+    pos_err = np.linalg.norm(x[:, 0:3] - xr[:, 0:3], axis=1)
+    yaw_err = np.abs(np.asarray(wrap_angle(x[:, 3] - xr[:, 3])))
+    half = t >= 0.5 * t[-1]
+    wait = np.array([r.solve_wait_ms for r in g])
+    wait = wait[np.isfinite(wait)]
+    slack = np.array([r.slack for r in g])
+    slack = slack[np.isfinite(slack)]
+    clr = np.array([r.clearance_m for r in g if r.clearance_m is not None], dtype=float)
+    hz = np.array([r.horizon for r in g])
+    out.update({
+        "rmse_pos_m": float(np.sqrt(np.mean(pos_err[half] ** 2))),
+        "rmse_yaw_rad": float(np.sqrt(np.mean(yaw_err[half] ** 2))),
+        "final_pos_err_m": float(pos_err[-1]),
+        "max_abs_u": float(np.max(np.abs(u))),
+        "min_obstacle_clearance_m": float(np.min(clr)) if clr.size else None,
+        "fallback_steps": int(sum(r.fallback for r in g)),
+        "slack_max": float(np.max(slack)) if slack.size else 0.0,
+        "solve_ms_p50": float(np.percentile(wait, 50)) if wait.size else None,
+        "solve_ms_p99": float(np.percentile(wait, 99)) if wait.size else None,
+        "horizon_min": int(np.min(hz)),
+        "horizon_max": int(np.max(hz)),
+        "max_pos_err_second_half_m": float(np.max(pos_err[half])),
+        "guided_s": float(t[-1] - t[0]),
+    })
+    return out
+
+
+class FlightRecorder:
+    """All four outputs in ``out_dir`` (created).  Call :meth:`close` once at exit."""
+
+    def __init__(self, out_dir: str | Path, *, label: str = "daemon") -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.label = label
+        self.tlog = TlogWriter(self.out_dir / "flight.tlog")
+        self._csv_fh = (self.out_dir / "guidance.csv").open("w", newline="")
+        self._csv = csv.writer(self._csv_fh)
+        self._csv.writerow(CSV_HEADER)
+        self.records: list[TickRecord] = []
+        self._closed = False
+
+    def frame(self, data: bytes, t_unix_s: float) -> None:
+        """Record MAVLink bytes sent or received at Unix time ``t_unix_s``."""
+        self.tlog.write(data, t_unix_s)
+
+    def tick(self, rec: TickRecord) -> None:
+        """Record one control tick."""
+        self.records.append(rec)
+        self._csv.writerow(rec.row())
+
+    def close(self, extra: dict[str, Any] | None = None, *, plot: bool = True) -> dict[str, Any]:
+        """Write summary.json (and flight.png), close the files; returns the summary."""
+        if self._closed:
+            return {}
+        self._closed = True
+        self.tlog.close()
+        self._csv_fh.close()
+        run = summarize(self.records, self.label)
+        summary: dict[str, Any] = {"runs": [run], **(extra or {})}
+        text = json.dumps(summary, indent=2, default=_json_default)
+        (self.out_dir / "summary.json").write_text(text + "\n")
+        if plot:
+            try:
+                plot_flight(self.records, self.out_dir / "flight.png")
+            except Exception:  # a figure must never turn a clean exit into a crash
+                log.exception("could not write flight.png")
+        return summary
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
+    """PNG of the flight: xy path vs reference, z(t), position error and N, commands."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 8), dpi=90)
+    FigureCanvasAgg(fig)
+    axs = fig.subplots(2, 2)
+    t = np.array([r.t_wall_s for r in records]) if records else np.zeros(0)
+    x = np.array([r.x for r in records]).reshape(-1, 8)
+    xr = np.array([r.x_ref for r in records]).reshape(-1, 8)
+    u = np.array([r.u for r in records]).reshape(-1, 4)
+    guided = np.array([r.action == "guide" for r in records], dtype=bool)
+    ax = axs[0, 0]
+    ax.plot(x[:, 0], x[:, 1], label="vehicle")
+    ax.plot(xr[guided, 0], xr[guided, 1], "--", label="reference")
+    ax.set(xlabel="x east [m]", ylabel="y north [m]", title="path (ENU)")
+    ax.axis("equal")
+    ax.legend(loc="best")
+    ax = axs[0, 1]
+    ax.plot(t, x[:, 2], label="z")
+    ax.plot(t[guided], xr[guided, 2], "--", label="z_ref")
+    ax.set(xlabel="t [s]", ylabel="z up [m]", title="altitude")
+    ax.legend(loc="best")
+    ax = axs[1, 0]
+    err = np.linalg.norm(x[:, 0:3] - xr[:, 0:3], axis=1)
+    ax.plot(t[guided], err[guided], label="‖p − p_r‖ [m]")
+    ax.set(xlabel="t [s]", ylabel="position error [m]", title="error and horizon N")
+    ax2 = ax.twinx()
+    ax2.step(t, [r.horizon for r in records], "g", where="post", lw=0.8, label="N")
+    ax2.set_ylabel("N")
+    fb = np.array([r.fallback for r in records], dtype=bool) & guided
+    if fb.any():
+        ax.plot(t[fb], err[fb], "rx", ms=3, label="h(x) fallback")
+    ax.legend(loc="upper left")
+    ax = axs[1, 1]
+    for i, name in enumerate(("u_x", "u_y", "u_z", "u_ψ")):
+        ax.plot(t, u[:, i], label=name)
+    ax.set(xlabel="t [s]", ylabel="m/s, rad/s", title="commands (FLU)")
+    ax.legend(loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    return path

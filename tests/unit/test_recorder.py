@@ -1,0 +1,87 @@
+"""Recorder: .tlog readable by pymavlink with both directions, CSV rows, summary keys, PNG."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from mavguide.companion import heartbeat_message, hold_setpoint, setpoint_message
+from mavguide.mavlink_io import MavlinkCodec, mavlink2
+from mavguide.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, summarize
+
+
+def _rec(t: float, err: float, *, action: str = "guide", fallback: bool = False, horizon: int = 7,
+         wait_ms: float = 5.0) -> TickRecord:
+    xr = np.array([t, 0.0, 1.0, 0.0, 0.5, 0.0, 0.0, 0.0])
+    x = xr + np.array([err, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0])
+    return TickRecord(t_wall_s=t + 3.0, t_ref_s=t, phase="guiding", action=action, x=x, x_ref=xr,
+                      u=np.array([0.5, -0.2, 0.0, 0.1]), horizon=horizon, solve_wait_ms=wait_ms,
+                      t_p_ms=wait_ms - 0.5, status="ok", fallback=fallback, slack=0.0, lyapunov=1.0)
+
+
+def test_tlog_opens_with_mavutil_and_holds_both_directions(tmp_path: Path) -> None:
+    rec = FlightRecorder(tmp_path)
+    vehicle = MavlinkCodec(1, 1)
+    companion = MavlinkCodec(1, 191)
+    t0 = 1_700_000_000.0
+    for i in range(5):
+        rec.frame(vehicle.encode(mavlink2.MAVLink_local_position_ned_message(
+            i * 33, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)), t0 + 0.1 * i)
+        rec.frame(companion.encode(setpoint_message(hold_setpoint("body_ned"), target_system=1,
+                                                    time_boot_ms=i * 100)), t0 + 0.1 * i + 0.01)
+    rec.frame(companion.encode(heartbeat_message()), t0 + 1.0)
+    rec.close(plot=False)
+    mlog = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    seen: list[tuple[str, int, float]] = []
+    while (m := mlog.recv_match()) is not None:
+        seen.append((m.get_type(), m.get_srcComponent(), m._timestamp))
+    types = [s[0] for s in seen]
+    assert types.count("LOCAL_POSITION_NED") == 5
+    assert types.count("SET_POSITION_TARGET_LOCAL_NED") == 5
+    assert types.count("HEARTBEAT") == 1
+    assert {s[1] for s in seen} == {1, 191}
+    assert seen[0][2] == pytest.approx(t0, abs=1e-3)
+    assert seen[-1][2] == pytest.approx(t0 + 1.0, abs=1e-3)
+
+
+def test_summary_keys_and_values(tmp_path: Path) -> None:
+    rec = FlightRecorder(tmp_path, label="px4-circle")
+    rec.tick(_rec(-1.0, 9.0, action="hold"))  # not guided: excluded
+    for i in range(10):
+        rec.tick(_rec(0.1 * i, 1.0 if i < 5 else 0.2, fallback=(i == 3), horizon=5 + i,
+                      wait_ms=float(i + 1)))
+    summary = rec.close({"link": {"bad": 0}})
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    run = on_disk["runs"][0]
+    assert run["label"] == "px4-circle"
+    assert set(SUMMARY_KEYS) <= set(run)
+    assert run["steps"] == 10
+    assert run["fallback_steps"] == 1
+    assert run["rmse_pos_m"] == pytest.approx(0.2)      # second half only
+    assert run["final_pos_err_m"] == pytest.approx(0.2)
+    assert run["rmse_yaw_rad"] == pytest.approx(0.1)
+    assert run["max_abs_u"] == pytest.approx(0.5)
+    assert run["horizon_min"] == 5
+    assert run["horizon_max"] == 14
+    assert run["solve_ms_p50"] == pytest.approx(5.5)
+    assert run["min_obstacle_clearance_m"] is None
+    assert on_disk["link"] == {"bad": 0}
+    rows = list(csv.reader((tmp_path / "guidance.csv").open()))
+    assert rows[0] == CSV_HEADER
+    assert len(rows) == 12
+    png = (tmp_path / "flight.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_summary_without_guidance_is_empty_not_a_crash() -> None:
+    s = summarize([_rec(0.0, 1.0, action="hold")])
+    assert s["steps"] == 0
+    assert s["rmse_pos_m"] is None
+    assert not any(isinstance(v, float) and math.isnan(v) for v in s.values())
