@@ -235,6 +235,21 @@ class SimConfig:
     offboard_loss_s: float = _r(1.0, "PX4 COM_OF_LOSS_T (s)", gt=0.0)
     guided_timeout_s: float = _r(3.0, "ArduCopter GUID_TIMEOUT (s)", gt=0.0)
     start_on_ground: bool = _r(True, "start landed at the initial position's x, y")
+    home_lat_deg: float = _r(47.397742, "latitude of the local origin (deg); PX4 SITL's default", ge=-90.0, le=90.0)
+    home_lon_deg: float = _r(8.545594, "longitude of the local origin (deg)", ge=-180.0, le=180.0)
+    home_alt_m: float = _r(488.0, "altitude AMSL of the local origin and of home (m)", ge=-500.0, le=9000.0)
+    takeoff_alt_m: float = _r(2.5, "PX4 MIS_TAKEOFF_ALT: NAV_TAKEOFF altitude if param7 is NaN (m)", gt=0.0, le=100.0)
+    takeoff_speed_m_s: float = _r(1.0, "climb rate commanded during a takeoff (m/s)", gt=0.0, le=10.0)
+    land_speed_m_s: float = _r(0.7, "descent rate in LAND and RTL's last leg (m/s); PX4 MPC_LAND_SPEED", gt=0.0, le=5.0)
+    hold_gain: float = _r(1.0, "P gain of the position hold and position targets (1/s)", gt=0.0, le=10.0)
+    max_speed_m_s: float = _r(5.0, "speed limit of the autopilot's own position loops (m/s)", gt=0.0, le=20.0)
+    auto_disarm_s: float = _r(
+        10.0, "disarm when armed this long on the ground (s); 0 = never (COM_DISARM_PRFLT, DISARM_DELAY)",
+        ge=0.0, le=600.0,
+    )
+    pilot_mode_events: tuple[tuple[float, str], ...] = _r(
+        (), "scripted pilot mode switches [[t_s, \"MODE\"], ...], t from simulator start"
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -128,8 +128,7 @@ class Guidance:
             return self.fallback(xm, t_s, offset_m, status=plan.status,
                                  reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n)
         u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
-        xr, acc = self.reference.at(t_s, offset_m)
-        return StepResult(u, plan, self._diag(xm, u, xr, acc, t_s, plan.status, False, n,
+        return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
                                               plan.iterations, plan.solve_s, plan.slack, ""))
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],

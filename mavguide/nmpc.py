@@ -3,7 +3,7 @@
 Problem (multiple shooting, decision vector w = [x̂₀, v₀, x̂₁, v₁, …, x̂_{N−1}, v_{N−1}, x̂_N],
 v_i = [û_i (4), s_i]):
 
-    min  Σ_{i=0}^{N} (‖x̃_i‖²_Q + J_oa(x̂_i))·δ + Σ_{i=0}^{N−1} ‖û_i‖²_R·δ + W·s₀
+    min  Σ_{i=0}^{N} (‖x̃_i‖²_Q + J_oa(x̂_i))·δ + Σ_{i=0}^{N−1} ‖û_i‖²_R·δ + ‖û₀ − û₋₁‖²_{R_Δ}·δ + W·s₀
     s.t. x̂_{i+1} = F_δ(x̂_i, û_i)               (8b; forward Euler by default, RK4 selectable)
          x̂₀ = x(t_k)                            (8c; a decision variable pinned by its bounds)
          ‖û_i‖∞ ≤ u_max                          (7d)
@@ -15,6 +15,8 @@ reference augmentation embedded symbolically, so the only parameters are t_k, th
 and the obstacle centres.  The constraint (7e) is linear in û₀ for the pinned x̂₀ and is
 satisfied with equality by h(x), so with ‖h(x)‖∞ ≤ u_max the problem is feasible with s₀ = 0;
 the slack only absorbs the case where the box makes (7e) unreachable (reported as ``slack``).
+The input-rate weight R_Δ (``r_rate_diag``, û₋₁ = the last command) is not in the paper and is
+zero by default; it damps the chattering that (7e) causes next to an obstacle (see README).
 
 Solvers (``controller.solver``):
 - ``rti`` (default): one SQP iteration per tick (real-time iteration) of CasADi ``sqpmethod``
@@ -75,7 +77,8 @@ class Plan:
     slack: float
     contraction: float
     cost: float
-    extra: dict[str, Any] = field(default_factory=dict)
+    xr0: NDArray[np.float64] = field(default_factory=lambda: np.full(NX, np.nan))
+    acc0: NDArray[np.float64] = field(default_factory=lambda: np.full(NU, np.nan))
 
     @property
     def u0(self) -> NDArray[np.float64]:
@@ -91,6 +94,7 @@ class _Built:
     ubx: NDArray[np.float64]
     lbg: ca.DM
     ubg: ca.DM
+    fast: ca.Function | None  # rti: one call (x₀, p, w₀) -> [w*, f, x_r(t_k), η̈_r(t_k)]
 
 
 class Nmpc:
@@ -132,16 +136,19 @@ class Nmpc:
 
     @property
     def n_params(self) -> int:
-        """Length of the parameter vector [t_k, offset (3), obstacle centres (3 each)]."""
-        return 4 + 3 * len(self.obstacles)
+        """Length of the parameter vector [t_k, offset (3), û₋₁ (4), obstacle centres (3 each)]."""
+        return 8 + 3 * len(self.obstacles)
 
     def _residuals(self, w: Any, p: Any, n: int) -> tuple[Any, Any, Any]:
         """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
         dt = self.ctrl.dt_s
         t0, off = p[0], p[1:4]
-        centers = [p[4 + 3 * j: 7 + 3 * j] for j in range(len(self.obstacles))]
+        u_last = p[4:8]
+        centers = [p[8 + 3 * j: 11 + 3 * j] for j in range(len(self.obstacles))]
         sq_q = np.sqrt(dt * np.asarray(self.ctrl.q_diag, float))
         sq_r = np.sqrt(dt * np.asarray(self.ctrl.r_diag, float))
+        sq_rate = np.sqrt(dt * np.asarray(self.ctrl.r_rate_diag, float))
+        use_rate = bool(np.any(sq_rate > 0.0))
         res: list[Any] = []
         g: list[Any] = []
         for i in range(n + 1):
@@ -157,6 +164,9 @@ class Nmpc:
             if i < n:
                 ui = w[STAGE * i + NX: STAGE * i + NX + NU]
                 res.append(sq_r * ui)
+                if use_rate and i == 0:
+                    # only û₀ − û₋₁: coupling consecutive stages would break hpipm's stage structure
+                    res.append(sq_rate * (ui - u_last))
                 x_next = w[STAGE * (i + 1): STAGE * (i + 1) + NX]
                 g.append(self._step(xi, ui) - x_next)
                 if i == 0 and self.stability:
@@ -200,7 +210,7 @@ class Nmpc:
                 "qpsol_options": {
                     "N": n, "nx": [NX] * (n + 1), "nu": [NV] * n + [0], "ng": ng,
                     "error_on_fail": False, "print_time": False,
-                    "hpipm": {"iter_max": 100, "mode": "balance", "warm_start": 0},
+                    "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 0},
                 },
                 "max_iter": 1 if solver_kind == "rti" else self.ctrl.max_iter,
                 "max_iter_ls": 0,
@@ -227,7 +237,17 @@ class Nmpc:
         ubg = np.zeros(ng_total)
         if self.stability:
             lbg[NX] = -np.inf  # the contraction row sits right after the first stage's dynamics
-        return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg))
+        fast = None
+        if solver_kind == "rti":
+            # One Function around the solver: a single numpy<->DM conversion each way per tick
+            # (each costs tens of µs through the Python binding) and no stats() call.
+            inp = ca.MX.sym("in", NX + self.n_params + nw)
+            x0_in, p_in, w0_in = inp[0:NX], inp[NX: NX + self.n_params], inp[NX + self.n_params:]
+            sol = solver(x0=w0_in, p=p_in, lbx=ca.vertcat(x0_in, ca.DM(lbx[NX:])),
+                         ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg))
+            xr0, acc0 = self.reference.expr(p_in[0], p_in[1:4])
+            fast = ca.Function(f"nmpc_rti_step_{n}", [inp], [ca.vertcat(sol["x"], sol["f"], xr0, acc0)])
+        return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), fast)
 
     def built(self, n: int) -> _Built:
         """The cached solver for horizon ``n`` (built on first use)."""
@@ -279,6 +299,7 @@ class Nmpc:
         previous: Plan | None = None,
         offset_m: ArrayLike = (0.0, 0.0, 0.0),
         obstacle_centers_m: ArrayLike | None = None,
+        u_prev: ArrayLike | None = None,
     ) -> Plan:
         """Solve (8) from the measured state ``x0`` (8,) at reference time ``t_s`` (s).
 
@@ -291,38 +312,51 @@ class Nmpc:
         off = np.asarray(offset_m, dtype=float).reshape(3)
         centers = (self._default_centers if obstacle_centers_m is None
                    else np.asarray(obstacle_centers_m, float).reshape(-1))
-        p = np.concatenate([[t_s], off, centers])
+        if u_prev is None:
+            u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
+        p = np.concatenate([[t_s], off, np.asarray(u_prev, float).reshape(NU), centers])
         w0 = self.initial_guess(xm, t_s, n, off, previous)
-        lbx, ubx = b.lbx.copy(), b.ubx.copy()
-        lbx[0:NX] = xm
-        ubx[0:NX] = xm
+        nw = w0.size
         try:
-            sol = b.solver(x0=ca.DM(w0), p=ca.DM(p), lbx=ca.DM(lbx), ubx=ca.DM(ubx), lbg=b.lbg, ubg=b.ubg)
-            stats = b.solver.stats()
+            if b.fast is not None:
+                out = np.asarray(b.fast(np.concatenate([xm, p, w0]))).ravel()
+                wopt, cost = out[0:nw], float(out[nw])
+                xr0, acc0 = out[nw + 1: nw + 1 + NX], out[nw + 1 + NX:]
+                status, iters, solve_s, ok_status = "rti", 1, math.nan, True
+            else:
+                lbx, ubx = b.lbx.copy(), b.ubx.copy()
+                lbx[0:NX] = xm
+                ubx[0:NX] = xm
+                sol = b.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=b.lbg, ubg=b.ubg)
+                stats = b.solver.stats()
+                wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
+                xr0, acc0 = self.reference.at(t_s, off)
+                status = str(stats.get("return_status", "unknown"))
+                iters = int(stats.get("iter_count", 0))
+                solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(
+                    sum(v for k, v in stats.items() if k.startswith("t_wall_")))
+                ok_status = self._status_ok(status, stats)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a Function)
             return self._failed(xm, t_s, n, f"error: {exc}".splitlines()[0])
-        wopt = np.asarray(sol["x"]).ravel()
-        status = str(stats.get("return_status", "unknown"))
-        iters = int(stats.get("iter_count", 0))
-        solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(
-            sum(v for k, v in stats.items() if k.startswith("t_wall_")))
-        u = np.stack([wopt[STAGE * i + NX: STAGE * i + NX + NU] for i in range(n)])
-        x = np.stack([wopt[STAGE * i: STAGE * i + NX] for i in range(n + 1)])
+        u = wopt[:STAGE * n].reshape(n, STAGE)[:, NX:NX + NU].copy()
+        x = np.vstack([wopt[:STAGE * n].reshape(n, STAGE)[:, 0:NX], wopt[STAGE * n:]])
         slack = float(wopt[NX + NU]) if self.stability else 0.0
         finite = bool(np.all(np.isfinite(wopt)))
-        xr0, acc0 = self.reference.at(t_s, off)
         contraction = (bs.contraction(xm, u[0], xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2)
                        if finite else math.nan)
         in_box = finite and bool(np.all(np.abs(u[0]) <= self.ctrl.u_max * (1.0 + 1e-6) + 1e-9))
-        ok_status = self._status_ok(status, stats)
         if not finite:
             status = "nonfinite"
         elif not in_box:
             status = "outside_box"
-        cost = float(sol["f"]) if finite else math.nan
+        elif self.stability and contraction > slack + 1e-6 * (1.0 + abs(contraction)):
+            # (7e) is linear in û₀ for the pinned x̂₀, so any solved QP step satisfies it up to
+            # the slack; a violation means the QP did not solve
+            status, ok_status = "qp_failed", False
         return Plan(
             status=status, success=finite and in_box and ok_status, u=u, x=x, t_s=t_s, horizon=n,
-            iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction, cost=cost,
+            iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
+            cost=cost if finite else math.nan, xr0=xr0, acc0=acc0,
         )
 
     def _status_ok(self, status: str, stats: dict[str, Any]) -> bool:
