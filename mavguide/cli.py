@@ -71,9 +71,16 @@ def _cmd_check(argv: Sequence[str]) -> int:
 
 
 def _cmd_bench(argv: Sequence[str]) -> int:
-    from benchmarks_entry import main as bench_main  # type: ignore[import-not-found]
+    """Run ``benchmarks/solve_time.py`` of the checkout (not installed as a package)."""
+    import importlib.util
 
-    return int(bench_main(list(argv)))
+    path = REPO_CONFIGS.parent / "benchmarks" / "solve_time.py"
+    spec = importlib.util.spec_from_file_location("mavguide_bench", path)
+    if spec is None or spec.loader is None or not path.exists():
+        raise MavguideError(f"benchmark not found at {path} (run from a source checkout)")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return int(mod.main(list(argv)))
 
 
 def _cmd_demo(argv: Sequence[str]) -> int:
