@@ -1,0 +1,202 @@
+"""The simulator's asyncio UDP layer: moves datagrams and schedules :class:`sim.autopilot.Simulation`.
+
+Only I/O lives here.  ``datagram_received`` feeds the codec and hands decoded messages to the
+pure simulation; one task sleeps until the simulation's next deadline (physics step or
+telemetry stream) against the loop's monotonic clock and sends what falls due.
+
+Peers: the ``--udp`` target (if any) is permanent; every address that sends a valid MAVLink
+frame becomes a peer for :data:`PEER_TIMEOUT_S` after its last frame.  Streams go to every
+peer, replies (COMMAND_ACK, requested messages) only to the sender.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import ipaddress
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+from mavguide.mavlink_io import MavlinkCodec
+from sim.autopilot import Outgoing, Simulation, TruthRow
+
+__all__ = ["PEER_TIMEOUT_S", "SimServer", "TruthLog", "parse_hostport"]
+
+log = logging.getLogger(__name__)
+
+PEER_TIMEOUT_S = 10.0
+Addr = tuple[str, int]
+
+
+def parse_hostport(text: str) -> Addr:
+    """``"HOST:PORT"`` -> (host, port); raises ``ValueError`` naming the problem."""
+    host, sep, port_s = text.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"expected HOST:PORT, got {text!r}")
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"port in {text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"port {port} out of range 0..65535")
+    return host.strip("[]"), port
+
+
+class TruthLog:
+    """CSV writer of :class:`TruthRow` (t, ENU state, command applied, wind, mode, armed)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self._fh: IO[str] = Path(path).open("w", newline="")
+        self._w = csv.writer(self._fh)
+        self._w.writerow(TruthRow.HEADER)
+        self.rows = 0
+
+    def __call__(self, row: TruthRow) -> None:
+        self._w.writerow(row.values())
+        self.rows += 1
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        self._fh.close()
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, on_datagram: Callable[[bytes, Addr], None]) -> None:
+        self._on_datagram = on_datagram
+
+    def datagram_received(self, data: bytes, addr: Addr) -> None:  # type: ignore[override]
+        self._on_datagram(data, (addr[0], addr[1]))
+
+    def error_received(self, exc: Exception) -> None:
+        log.debug("socket error (ignored): %s", exc)  # e.g. ICMP port unreachable
+
+
+class SimServer:
+    """Run a :class:`Simulation` as a MAVLink vehicle on one UDP socket.
+
+    Parameters
+    ----------
+    sim
+        The pure simulation (its clock must be the running loop's ``loop.time()``).
+    codec
+        MAVLink 2 codec with the vehicle's ids (system id, component 1).
+    bind
+        Local (host, port) to bind; port 0 picks a free one.
+    target
+        (host, port) to stream to from the start (``--udp``); None waits for a peer (``--listen``).
+    """
+
+    def __init__(self, sim: Simulation, codec: MavlinkCodec, *, bind: Addr, target: Addr | None) -> None:
+        self.sim = sim
+        self.codec = codec
+        self.bind = bind
+        self.target = target
+        self.peers: dict[Addr, float] = {}
+        self.transport: asyncio.DatagramTransport | None = None
+        self.sent = 0
+        self.started = asyncio.Event()
+
+    @property
+    def local_address(self) -> Addr:
+        """The bound (host, port), once :meth:`run` has started."""
+        if self.transport is None:
+            raise RuntimeError("server not started")
+        host, port = self.transport.get_extra_info("sockname")[:2]
+        return host, port
+
+    @staticmethod
+    def default_bind(target: Addr) -> Addr:
+        """Bind address for ``--udp``: loopback when the target is loopback, else any."""
+        try:
+            loop = ipaddress.ip_address(target[0]).is_loopback
+        except ValueError:
+            loop = target[0] == "localhost"
+        return ("127.0.0.1" if loop else "0.0.0.0", 0)
+
+    def _on_datagram(self, data: bytes, addr: Addr) -> None:
+        msgs = self.codec.feed(data)
+        if not msgs:
+            return
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        self.peers[addr] = now
+        for m in msgs:
+            self._send(self.sim.receive(m, now), addr)
+
+    def _send(self, out: list[Outgoing], reply_to: Addr | None) -> None:
+        if self.transport is None or not out:
+            return
+        for o in out:
+            data = self.codec.encode(o.msg)
+            if o.to == "reply":
+                if reply_to is not None:
+                    self.transport.sendto(data, reply_to)
+                    self.sent += 1
+                continue
+            for addr in self._destinations():
+                self.transport.sendto(data, addr)
+                self.sent += 1
+
+    def _destinations(self) -> list[Addr]:
+        dest = list(self.peers)
+        if self.target is not None and self.target not in self.peers:
+            dest.append(self.target)
+        return dest
+
+    def _expire_peers(self, now: float) -> None:
+        for addr, t in list(self.peers.items()):
+            if now - t > PEER_TIMEOUT_S:
+                del self.peers[addr]
+                log.info("peer %s:%d silent for %.0f s; no longer streaming to it", *addr, PEER_TIMEOUT_S)
+
+    async def run(self) -> None:
+        """Serve until cancelled: the socket, the fixed-step physics and the telemetry."""
+        loop = asyncio.get_running_loop()
+        self.transport, _ = await loop.create_datagram_endpoint(
+            lambda: _Protocol(self._on_datagram), local_addr=self.bind
+        )
+        self.started.set()
+        try:
+            while True:
+                now = loop.time()
+                self._send(self.sim.advance(now), None)
+                self._expire_peers(now)
+                # deadline-based sleep: no drift, whatever the work took
+                await asyncio.sleep(max(0.0, self.sim.next_deadline() - loop.time()))
+        finally:
+            self.transport.close()
+            st = self.codec.stats
+            log.info(
+                "stopped: %d datagrams in, %d messages, %d bad dropped; %d sent; %.1f s simulated",
+                st.datagrams, st.messages, st.bad, self.sent, self.sim.sim_time_s,
+            )
+
+
+async def serve(
+    sim_factory: Callable[[float], Simulation],
+    codec: MavlinkCodec,
+    *,
+    bind: Addr,
+    target: Addr | None,
+    on_started: Callable[[SimServer], None] | None = None,
+) -> None:
+    """Build the simulation on the running loop's clock and serve it until cancelled."""
+    loop = asyncio.get_running_loop()
+    server = SimServer(sim_factory(loop.time()), codec, bind=bind, target=target)
+    task = asyncio.create_task(server.run())
+    started = asyncio.create_task(server.started.wait())
+    await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        started.cancel()
+        await task  # raises the bind error
+    if on_started is not None:
+        on_started(server)
+    try:
+        await task
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
