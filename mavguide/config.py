@@ -73,6 +73,9 @@ class ControllerConfig:
     alpha1: float = _r(0.45, "backstepping gain α₁", gt=0.0, le=100.0)
     alpha2: float = _r(1.0, "backstepping gain α₂", gt=0.0, le=100.0)
     stability_constraint: bool = _r(True, "contraction constraint (7e) on û₀")
+    contraction_rate: float = _r(
+        1.0, "β of V̇(x, û₀) ≤ β·V̇(x, h(x)); 1 = the paper's (7e), < 1 keeps V̇ < 0 with room", gt=0.0, le=1.0
+    )
     slack_weight: float = _r(1e5, "weight on the constraint's slack (soft (7e))", gt=0.0, le=1e12)
     solver: Literal["rti", "sqp", "ipopt"] = _r(
         "rti", "rti: one Gauss–Newton SQP step (hpipm) per tick; sqp: iterate; ipopt: reference"

@@ -15,8 +15,11 @@ reference augmentation embedded symbolically, so the only parameters are t_k, th
 and the obstacle centres.  The constraint (7e) is linear in û₀ for the pinned x̂₀ and is
 satisfied with equality by h(x), so with ‖h(x)‖∞ ≤ u_max the problem is feasible with s₀ = 0;
 the slack only absorbs the case where the box makes (7e) unreachable (reported as ``slack``).
-The input-rate weight R_Δ (``r_rate_diag``, û₋₁ = the last command) is not in the paper and is
-zero by default; it damps the chattering that (7e) causes next to an obstacle (see README).
+Two knobs are not in the paper and are off by default: the weight R_Δ (``r_rate_diag``) on
+û₀ − û₋₁ (û₋₁ = the last command; only the first stage, so hpipm's stage structure stays), and
+β = ``contraction_rate`` < 1, which relaxes (7e) to V̇(x, û₀) ≤ β·V̇(x, h(x)) — still V̇ < 0.
+Next to an obstacle (7e) binds at every tick and makes û₀ chatter; neither knob removes that
+(they move it to another axis or reduce it), switching (7e) off does (README, gap scenario).
 
 Solvers (``controller.solver``):
 - ``rti`` (default): one SQP iteration per tick (real-time iteration) of CasADi ``sqpmethod``
@@ -171,8 +174,15 @@ class Nmpc:
                 g.append(self._step(xi, ui) - x_next)
                 if i == 0 and self.stability:
                     xr0, acc0 = self.reference.expr(t0, off)
-                    c = bs.contraction(xi, ui, xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2, ca)
-                    g.append(c - w[STAGE * i + NX + NU])
+                    a1, a2 = self.ctrl.alpha1, self.ctrl.alpha2
+                    c = bs.contraction(xi, ui, xr0, acc0, self.model, a1, a2, ca)
+                    # V̇(x, û₀) ≤ β·V̇(x, h(x)): with V̇(x, h) = −α₁‖z₁‖² − α₂‖z₂‖² (16) this is
+                    # c ≤ (1 − β)(α₁‖z₁‖² + α₂‖z₂‖²); β = 1 is the paper's (7e)
+                    margin = 0.0
+                    if self.ctrl.contraction_rate < 1.0:
+                        z1, z2, _ = bs.errors(xi, xr0, acc0, a1, a2, ca)
+                        margin = (1.0 - self.ctrl.contraction_rate) * (a1 * ca.dot(z1, z1) + a2 * ca.dot(z2, z2))
+                    g.append(c - margin - w[STAGE * i + NX + NU])
         lin = self.ctrl.slack_weight * w[NX + NU] if self.stability else 0.0
         return ca.vertcat(*res), lin, ca.vertcat(*g)
 
@@ -349,7 +359,7 @@ class Nmpc:
             status = "nonfinite"
         elif not in_box:
             status = "outside_box"
-        elif self.stability and contraction > slack + 1e-6 * (1.0 + abs(contraction)):
+        elif self.stability and contraction > slack + self._margin(xm, xr0, acc0) + 1e-6 * (1.0 + abs(contraction)):
             # (7e) is linear in û₀ for the pinned x̂₀, so any solved QP step satisfies it up to
             # the slack; a violation means the QP did not solve
             status, ok_status = "qp_failed", False
@@ -358,6 +368,15 @@ class Nmpc:
             iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
             cost=cost if finite else math.nan, xr0=xr0, acc0=acc0,
         )
+
+    def _margin(self, x0: NDArray[np.float64], xr0: NDArray[np.float64], acc0: NDArray[np.float64]) -> float:
+        """(1 − β)(α₁‖z₁‖² + α₂‖z₂‖²): how far above 0 the contraction may be (β = contraction_rate)."""
+        beta = self.ctrl.contraction_rate
+        if beta >= 1.0:
+            return 0.0
+        a1, a2 = self.ctrl.alpha1, self.ctrl.alpha2
+        z1, z2, _ = bs.errors(x0, xr0, acc0, a1, a2)
+        return float((1.0 - beta) * (a1 * z1 @ z1 + a2 * z2 @ z2))
 
     def _status_ok(self, status: str, stats: dict[str, Any]) -> bool:
         if self.ctrl.solver == "ipopt":

@@ -1,0 +1,148 @@
+"""The section-5 scenarios, in-process: each summary shows what the paper claims, or the test
+documents where this implementation diverges from it.
+
+The runs are the shipped configs (``configs/*.toml``), full length (each takes a few seconds).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mavguide import config
+from mavguide.config import RunConfig
+from sim.scenarios import SUMMARY_KEYS, run_config, run_loaded, run_scenario, summarize
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+def _runs(summary: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {r["label"]: r for r in summary["runs"]}
+
+
+@pytest.fixture(scope="module")
+def circle(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("circle")
+    return run_scenario(CONFIGS / "circle.toml", out), out
+
+
+def test_circle_writes_summary_trace_and_figures(circle: tuple[dict[str, Any], Path]) -> None:
+    summary, out = circle
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    for run in on_disk["runs"]:
+        assert set(SUMMARY_KEYS) <= set(run), set(SUMMARY_KEYS) - set(run)
+        assert run["steps"] == 401
+    rows = (out / "trace.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 401
+    for name in ("trajectory.png", "states.png", "inputs.png", "errors.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_circle_nmpc_tracks_better_than_lbsc_and_uses_the_box(circle: tuple[dict[str, Any], Path]) -> None:
+    """Section 5.2: both converge; NMPC outperforms LBSC and uses the allowed input (Figs 2–4)."""
+    runs = _runs(circle[0])
+    nmpc, lbsc = runs["NMPC (N = 7)"], runs["LBSC"]
+    assert nmpc["final_pos_err_m"] < 0.02 and lbsc["final_pos_err_m"] < 0.1
+    assert nmpc["rmse_pos_m"] < 0.2 * lbsc["rmse_pos_m"]
+    assert nmpc["max_abs_u"] <= 1.0 + 1e-9 and lbsc["max_abs_u"] <= 1.0 + 1e-9
+    assert nmpc["fallback_steps"] == 0
+    assert nmpc["slack_max"] < 1e-6
+
+
+def test_circle_lbsc_does_not_use_the_full_translational_box() -> None:
+    """Fig. 4: 'the LBSC cannot fully take advantage of the allowed control input'."""
+    cfg = config.load(CONFIGS / "circle.toml")
+    nmpc = run_config(cfg, RunConfig(label="nmpc"), duration_s=5.0)
+    lbsc = run_config(cfg, RunConfig(label="lbsc", controller="lbsc"), duration_s=5.0)
+    assert np.max(np.abs(nmpc.command[:, 0:3])) == pytest.approx(1.0)
+    assert np.max(np.abs(lbsc.command[:, 0:3])) < 0.8
+
+
+@pytest.fixture(scope="module")
+def sinusoid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    cfg = config.load(CONFIGS / "sinusoid-wind.toml")
+    return run_loaded(cfg, tmp_path_factory.mktemp("sin"), plots=False)
+
+
+def test_sinusoid_nmpc_rejects_gusts_better_than_lbsc_and_short_horizons(sinusoid: dict[str, Any]) -> None:
+    """Fig. 5: NMPC (N = 7) converges under gusts + 30 % gain error; LBSC and N = 2 show more error."""
+    runs = _runs(sinusoid)
+    n7, n2, lbsc = runs["NMPC (N = 7)"], runs["NMPC (N = 2)"], runs["LBSC"]
+    assert n7["rmse_pos_m"] < n2["rmse_pos_m"] < lbsc["rmse_pos_m"]
+    assert n7["rmse_pos_m"] < 0.6 * lbsc["rmse_pos_m"]
+    assert n7["final_pos_err_m"] < 0.02
+
+
+def test_sinusoid_stability_constraint_rescues_a_short_horizon(sinusoid: dict[str, Any]) -> None:
+    """Fig. 5's claim, reproduced at N = 1 (not N = 2): without (7e) the loop diverges.
+
+    Divergence from the paper, documented: with the terminal state cost of (8a) (its sum
+    runs to i = N) our N = 2 is stable with or without (7e) — the constraint never binds
+    there — so the two N = 2 runs coincide.  At N = 1 the unconstrained NMPC diverges and
+    (7e) keeps the error bounded, which is the paper's qualitative point.
+    """
+    runs = _runs(sinusoid)
+    with_c, without = runs["NMPC (N = 1)"], runs["NMPC (N = 1), no stability constraint"]
+    assert without["rmse_pos_m"] > 1.0
+    assert with_c["rmse_pos_m"] < 0.3
+    n2c, n2 = runs["NMPC (N = 2)"], runs["NMPC (N = 2), no stability constraint"]
+    assert n2["rmse_pos_m"] == pytest.approx(n2c["rmse_pos_m"], rel=1e-3)
+
+
+@pytest.fixture(scope="module")
+def obstacle(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    cfg = config.load(CONFIGS / "obstacle.toml")
+    return run_loaded(cfg, tmp_path_factory.mktemp("obs"), plots=False)
+
+
+def test_obstacle_penalty_keeps_the_vehicle_out_of_r_s(obstacle: dict[str, Any]) -> None:
+    """Section 5.3 / Fig. 7: at v_t = 0.6 the vehicle enters r_s without the penalty, not with it."""
+    runs = _runs(obstacle)
+    assert runs["v_t = 0.6, no penalty"]["min_obstacle_clearance_m"] < 0.0
+    assert runs["v_t = 0.6, penalty"]["min_obstacle_clearance_m"] > 0.0
+    assert runs["v_t = 0.3, penalty"]["min_obstacle_clearance_m"] > 0.0
+    assert runs["v_t = 0.3, no penalty"]["min_obstacle_clearance_m"] > 0.0
+    for r in obstacle["runs"]:
+        assert r["final_pos_err_m"] < 0.05, r["label"]
+        assert r["fallback_steps"] == 0
+
+
+@pytest.fixture(scope="module")
+def gap(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    cfg = config.load(CONFIGS / "gap.toml")
+    return run_loaded(cfg, tmp_path_factory.mktemp("gap"), plots=False)
+
+
+def test_gap_nmpc_avoids_the_post_and_returns_to_the_line(gap: dict[str, Any]) -> None:
+    """Section 5.4 in simulation: the offset line runs inside a post's r_s; NMPC keeps out of it."""
+    runs = _runs(gap)
+    for label in ("NMPC, penalty", "NMPC, penalty, no (7e)"):
+        assert runs[label]["min_obstacle_clearance_m"] > 0.0, label
+        assert runs[label]["final_pos_err_m"] < 0.05, label
+    assert runs["NMPC, no penalty"]["min_obstacle_clearance_m"] < 0.0
+    assert runs["LBSC"]["min_obstacle_clearance_m"] < 0.0
+
+
+def test_gap_contraction_constraint_makes_the_first_input_chatter(gap: dict[str, Any]) -> None:
+    """Finding, not in the paper: while the penalty pushes the vehicle off the line, (7e) binds
+    at every tick and û₀ alternates; without (7e) the same avoidance is smooth."""
+    runs = _runs(gap)
+    paper, free = runs["NMPC, penalty"], runs["NMPC, penalty, no (7e)"]
+    assert paper["u_total_variation"] > 20.0 * free["u_total_variation"]
+    assert paper["max_abs_u"] == pytest.approx(1.0)
+
+
+def test_summary_rmse_is_over_the_second_half() -> None:
+    cfg = config.load(CONFIGS / "obstacle.toml")
+    tr = run_config(cfg, RunConfig(label="x"), duration_s=4.0)
+    tr.state[: len(tr.t_s) // 2, 0] += 100.0  # a huge error in the first half only
+    s = summarize(tr)
+    assert s["rmse_pos_m"] < 1.0
+    tr.state[-1, 0] += 3.0
+    assert summarize(tr)["rmse_pos_m"] > s["rmse_pos_m"]
