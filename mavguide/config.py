@@ -405,6 +405,20 @@ def load(path: str | Path) -> Config:
     return from_dict(data, source=str(p))
 
 
+def _type_name(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return f"{_type_name(inner[0])} or unset"
+    if origin is Literal:
+        return " | ".join(f'"{a}"' for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"array of {_type_name(args[0])}"
+        return f"{_type_name(args[0])}[{len(args)}]" if len(set(args)) == 1 else "array"
+    return getattr(tp, "__name__", str(tp))
+
+
 def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, str]]:
     """(key, type, default, doc + range) rows for every key: the README's config reference."""
     rows: list[tuple[str, str, str, str]] = []
@@ -424,6 +438,17 @@ def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, 
         default = "required" if f.default is dataclasses.MISSING else repr(f.default)
         rng = _range_text(f.metadata)
         doc = f.metadata.get("doc", "") + (f" ({rng})" if rng else "")
-        tname = getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
-        rows.append((key, tname, default, doc))
+        rows.append((key, _type_name(tp), default, doc))
     return rows
+
+
+def markdown_reference() -> str:
+    """The README's configuration table (``python -m mavguide.config``)."""
+    lines = ["| key | type | default | meaning (allowed range) |", "|---|---|---|---|"]
+    for key, tname, default, doc in describe():
+        lines.append(f"| `{key}` | {tname} | `{default}` | {doc} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(markdown_reference())
