@@ -1,0 +1,381 @@
+"""The NMPC (8): contraction constraint (7e) on û₀, input box (7d), dynamics (8b), solver agreement.
+
+Solvers: the default ``rti`` does ONE Gauss–Newton SQP iteration per call, so its plan only
+satisfies the *linearised* dynamics; the exact-dynamics check (8b) therefore uses
+``solver = "sqp"`` (iterated to convergence, tol_pr = 1e-6), and a separate test shows that
+RTI's defects vanish after warm-started ticks in closed loop.  (7e) and the box are checked for
+RTI directly: both are linear in û₀ for the pinned x̂₀, so a single QP step satisfies them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mavguide import backstepping as bs
+from mavguide.config import Config, ObstacleConfig, from_dict
+from mavguide.model import dynamics
+from mavguide.nmpc import Nmpc, Plan
+from mavguide.obstacles import penalty
+from mavguide.reference import Reference, build_reference
+
+SETTINGS = settings(max_examples=50, deadline=None)
+CFG: Config = from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
+                                       "z_cos_m": -2.0}})  # section 5.1/5.2: paper weights and circle
+REF: Reference = build_reference(CFG.reference)
+C = CFG.controller
+A1, A2 = C.alpha1, C.alpha2
+
+
+def _nmpc(
+    obstacles: tuple[ObstacleConfig, ...] = (), *, stability: bool | None = None, **ctrl: object
+) -> Nmpc:
+    return Nmpc(CFG.model, dataclasses.replace(C, **ctrl), REF, obstacles, stability_constraint=stability)
+
+
+RTI = _nmpc()
+RTI_OFF = _nmpc(stability=False)
+SQP = _nmpc(solver="sqp", max_iter=100)
+SQP_OFF = _nmpc(solver="sqp", max_iter=100, stability=False)
+IPOPT = _nmpc(solver="ipopt", max_iter=500, time_limit_s=10.0)
+IPOPT_OFF = _nmpc(solver="ipopt", max_iter=500, time_limit_s=10.0, stability=False)
+
+pos_err = st.floats(min_value=-1.5, max_value=1.5)
+vel_err = st.floats(min_value=-1.0, max_value=1.0)
+perturbations = st.tuples(
+    st.tuples(pos_err, pos_err, pos_err), st.floats(min_value=-3.0, max_value=3.0),
+    st.tuples(vel_err, vel_err, vel_err, vel_err),
+).map(lambda t: np.array([*t[0], t[1], *t[2]]))
+times = st.floats(min_value=0.0, max_value=40.0)
+
+
+def _start(t: float, dx: np.ndarray) -> np.ndarray:
+    xr, _ = REF.at(t)
+    return xr + dx
+
+
+def _euler_defect(plan: Plan) -> float:
+    """max_i ‖x̂_{i+1} − x̂_i − δ f(x̂_i, û_i)‖∞ of the plan, with the numpy twin of (3)."""
+    x, u = plan.x, plan.u
+    return max(
+        float(np.max(np.abs(x[i + 1] - x[i] - C.dt_s * dynamics(x[i], u[i], CFG.model, np))))
+        for i in range(plan.horizon)
+    )
+
+
+def _check_contraction(plan: Plan, x0: np.ndarray, t: float) -> None:
+    """(7e): V̇(x₀, û₀) ≤ V̇(x₀, h(x₀)), softened by the reported slack s₀ ≥ 0."""
+    xr, acc = REF.at(t)
+    hx = bs.h(x0, xr, acc, CFG.model, A1, A2)
+    rate_u = bs.lyapunov_rate(x0, plan.u0, xr, acc, CFG.model, A1, A2)
+    rate_h = bs.lyapunov_rate(x0, hx, xr, acc, CFG.model, A1, A2)
+    tol = 1e-7 * (1.0 + abs(rate_h))
+    assert plan.slack >= 0.0
+    assert rate_u - rate_h <= plan.slack + tol
+    assert plan.contraction == pytest.approx(rate_u - rate_h, abs=tol)
+    if np.max(np.abs(hx)) <= C.u_max:
+        # h(x₀) itself is feasible with s₀ = 0, and the slack costs 1e5 per unit: none is used
+        assert plan.slack <= 1e-9
+        assert rate_u <= rate_h + tol
+
+
+# ----------------------------------------------------------------------------- (7e) and (7d)
+
+
+@SETTINGS
+@given(times, perturbations)
+def test_rti_first_input_satisfies_contraction(t: float, dx: np.ndarray) -> None:
+    x0 = _start(t, dx)
+    plan = RTI.solve(x0, t, horizon=7)
+    assert plan.success, plan.status
+    _check_contraction(plan, x0, t)
+
+
+@SETTINGS
+@given(times, perturbations)
+def test_sqp_first_input_satisfies_contraction(t: float, dx: np.ndarray) -> None:
+    x0 = _start(t, dx)
+    plan = SQP.solve(x0, t, horizon=5)
+    assert plan.success, plan.status
+    _check_contraction(plan, x0, t)
+
+
+def test_contraction_with_unreachable_h_reports_slack() -> None:
+    """Far from the reference ‖h(x₀)‖∞ ≫ u_max; wherever the box makes (7e) unreachable the
+    solver must report a positive slack that covers the violation (and it is found here)."""
+    slacks = []
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        t = float(rng.uniform(0.0, 40.0))
+        x0 = _start(t, np.concatenate([rng.uniform(-6, 6, 3), [rng.uniform(-3, 3)], rng.uniform(-3, 3, 4)]))
+        xr, acc = REF.at(t)
+        # the most (7e) can be improved inside the box: û₀ = −u_max·sign(∂c/∂u) (c is affine in u)
+        grad = np.array([bs.contraction(x0, e, xr, acc, CFG.model, A1, A2) for e in np.eye(4)])
+        grad -= bs.contraction(x0, np.zeros(4), xr, acc, CFG.model, A1, A2)
+        best = bs.contraction(x0, -C.u_max * np.sign(grad), xr, acc, CFG.model, A1, A2)
+        plan = RTI.solve(x0, t)
+        assert plan.success, plan.status
+        _check_contraction(plan, x0, t)
+        if best > 1e-6:  # infeasible with s₀ = 0
+            assert plan.slack >= best - 1e-6 * (1 + best)
+            slacks.append(plan.slack)
+    assert slacks, "no start with an unreachable (7e) was generated; the test would be vacuous"
+
+
+def test_constraint_matters() -> None:
+    """Without (7e) the NMPC's first input sometimes increases V faster than h(x) would; with it,
+    never.  (Shows the constrained tests above are not vacuous.)"""
+    rng = np.random.default_rng(0)
+    violations = 0
+    for _ in range(120):
+        t = float(rng.uniform(0.0, 40.0))
+        dx = np.concatenate([rng.uniform(-1.5, 1.5, 3), [rng.uniform(-3, 3)], rng.uniform(-1, 1, 4)])
+        x0 = _start(t, dx)
+        off = RTI_OFF.solve(x0, t, horizon=2)
+        assert off.success, off.status
+        assert off.slack == 0.0
+        if off.contraction > 1e-6:
+            violations += 1
+            on = RTI.solve(x0, t, horizon=2)
+            _check_contraction(on, x0, t)
+    assert violations > 0
+
+
+@SETTINGS
+@given(times, perturbations)
+def test_all_inputs_in_box(t: float, dx: np.ndarray) -> None:
+    x0 = _start(t, dx * 3.0)  # large errors: the box is active
+    for nm in (RTI, RTI_OFF):
+        plan = nm.solve(x0, t, horizon=7)
+        assert plan.success, plan.status
+        assert plan.u.shape == (7, 4)
+        assert np.all(np.isfinite(plan.u))
+        assert np.max(np.abs(plan.u)) <= C.u_max * (1.0 + 1e-9) + 1e-9
+
+
+# ----------------------------------------------------------------------------- (8b), (8c)
+
+
+@SETTINGS
+@given(times, perturbations)
+def test_sqp_plan_obeys_euler_dynamics(t: float, dx: np.ndarray) -> None:
+    """Iterated SQP (not RTI, which takes one step): x̂_{i+1} = x̂_i + δ f(x̂_i, û_i) to tol_pr = 1e-6,
+    and x̂₀ = x(t_k) exactly (8c)."""
+    x0 = _start(t, dx)
+    plan = SQP.solve(x0, t, horizon=7)
+    assert plan.status == "Solve_Succeeded"
+    assert plan.x.shape == (8, 8)
+    np.testing.assert_allclose(plan.x[0], x0, rtol=0, atol=1e-12)  # pinned by bounds, up to QP round-off
+    assert _euler_defect(plan) <= 1e-6
+
+
+def test_rti_plan_pins_initial_state() -> None:
+    x0 = _start(3.0, np.array([0.3, -0.2, 0.1, 1.0, 0.2, 0.0, 0.0, 0.0]))
+    plan = RTI.solve(x0, 3.0)
+    np.testing.assert_allclose(plan.x[0], x0, rtol=0, atol=1e-12)  # pinned by bounds, up to QP round-off
+    assert plan.t_s == 3.0
+    assert plan.horizon == C.horizon
+    np.testing.assert_allclose(plan.xr0, REF.at(3.0)[0], atol=1e-12)
+    np.testing.assert_allclose(plan.acc0, REF.at(3.0)[1], atol=1e-12)
+
+
+def test_rti_warm_started_ticks_converge_to_dynamics() -> None:
+    """Default RTI in closed loop with the nominal Euler model as the plant, from rest at the origin
+    (section 5.2's start): each tick is one SQP step from the shifted previous plan, whose dynamics
+    defect is second order in the step; once the loop settles the plan obeys (8b) to QP accuracy."""
+    x, prev, t = np.zeros(8), None, 0.0
+    first = None
+    for _ in range(40):
+        plan = RTI.solve(x, t, previous=prev)
+        assert plan.success, plan.status
+        first = _euler_defect(plan) if first is None else first
+        x = x + C.dt_s * dynamics(x, plan.u0, CFG.model, np)
+        prev, t = plan, t + C.dt_s
+    assert first > 1e-4  # from a cold start one RTI step does not satisfy (8b): why sqp is used above
+    assert _euler_defect(plan) <= 1e-6
+
+
+def test_rk4_integrator_option() -> None:
+    from mavguide.model import step_np
+
+    nm = _nmpc(solver="sqp", max_iter=100, integrator="rk4")
+    x0 = _start(2.0, np.array([0.4, 0.2, -0.3, 0.5, 0.0, 0.1, 0.0, 0.0]))
+    plan = nm.solve(x0, 2.0, horizon=6)
+    assert plan.status == "Solve_Succeeded"
+    x, u = plan.x, plan.u
+    defect = max(float(np.max(np.abs(x[i + 1] - step_np(x[i], u[i], CFG.model, C.dt_s, "rk4"))))
+                 for i in range(6))
+    assert defect <= 1e-6
+
+
+# ----------------------------------------------------------------------------- variants
+
+
+@SETTINGS
+@given(times, perturbations)
+def test_without_constraint_runs(t: float, dx: np.ndarray) -> None:
+    x0 = _start(t, dx)
+    plan = RTI_OFF.solve(x0, t, horizon=7)
+    assert plan.success, plan.status
+    assert plan.slack == 0.0
+    assert np.all(np.isfinite(plan.u))
+    assert math.isfinite(plan.contraction)
+
+
+# states near the circle (box and (7e) inactive): the optimum is regular, every solver must find it
+WELL_POSED = [
+    (t, _start(t, np.random.default_rng(k).uniform(-0.1, 0.1, 8)))
+    for k, t in enumerate((4.0, 17.0, 29.0))
+]
+
+
+@pytest.mark.parametrize(("t", "x0"), WELL_POSED)
+def test_ipopt_and_sqp_agree_without_constraint(t: float, x0: np.ndarray) -> None:
+    """Same NLP, two solvers: first inputs agree within what sqp's dual tolerance (1e-4, Hessian
+    2Rδ = 0.2 on û) allows."""
+    a, b = SQP_OFF.solve(x0, t), IPOPT_OFF.solve(x0, t)
+    assert a.status == "Solve_Succeeded"
+    assert b.status == "Solve_Succeeded"
+    np.testing.assert_allclose(a.u0, b.u0, atol=1e-4)
+    assert a.cost == pytest.approx(b.cost, rel=1e-6)
+
+
+@pytest.mark.parametrize(("t", "x0"), WELL_POSED)
+def test_ipopt_and_sqp_agree_with_constraint(t: float, x0: np.ndarray) -> None:
+    a, b = SQP.solve(x0, t), IPOPT.solve(x0, t)
+    assert a.status == "Solve_Succeeded"
+    assert b.status == "Solve_Succeeded"
+    assert a.contraction < -1e-3  # (7e) inactive: the same optimum as without it
+    assert b.contraction < -1e-3
+    np.testing.assert_allclose(a.u0, b.u0, atol=1e-4)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: nmpc.py _build, ipopt options: ipopt's default bound_relax_factor (1e-8) lets the slack "
+    "end at s₀ ≈ −1e-8, and slack_weight·s₀ = 1e5·s₀ lowers the objective by ≈ 1e-3, so Plan.cost of "
+    "ipopt is 1e-3 below sqp's at the same optimum (Plan.slack = max(s₀, 0) hides the negative slack). "
+    "Fix: ipopt 'bound_relax_factor': 0 (or 'honor_original_bounds' plus reporting the cost without "
+    "the slack term)",
+)
+@pytest.mark.parametrize(("t", "x0"), WELL_POSED)
+def test_ipopt_and_sqp_report_same_cost_with_constraint(t: float, x0: np.ndarray) -> None:
+    a, b = SQP.solve(x0, t), IPOPT.solve(x0, t)
+    assert a.status == "Solve_Succeeded"
+    assert b.status == "Solve_Succeeded"
+    assert a.cost == pytest.approx(b.cost, rel=1e-6)
+
+
+def _states_rng1() -> list[tuple[float, np.ndarray]]:
+    rng = np.random.default_rng(1)
+    out = []
+    for _ in range(3):
+        t = float(rng.uniform(0.0, 40.0))
+        out.append((t, _start(t, rng.uniform(-0.1, 0.1, 8))))
+    return out
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: nmpc.py _build, ipopt options: the linear slack term (slack_weight = 1e5) dominates the "
+    "objective gradient, so ipopt's default gradient-based NLP scaling multiplies the objective by "
+    "~1e-3 and ipopt stops with û₀ up to 2.2e-3 from the optimum (higher true tracking cost than sqp's, "
+    "(7e) inactive, one input at its bound). Fix: ipopt 'nlp_scaling_method': 'none' (measured: "
+    "agreement 1.6e-5 on these states)",
+)
+def test_ipopt_accurate_with_constraint_near_box() -> None:
+    worst = 0.0
+    for t, x0 in _states_rng1():
+        a, b = SQP.solve(x0, t), IPOPT.solve(x0, t)
+        assert a.status == "Solve_Succeeded"
+        assert b.status == "Solve_Succeeded"
+        assert a.contraction < -1e-3
+        worst = max(worst, float(np.max(np.abs(a.u0 - b.u0))))
+    assert worst <= 1e-4
+
+
+def test_constraint_inactive_gives_unconstrained_optimum() -> None:
+    """Where (7e) is slack at the optimum, adding it changes nothing (sqp, converged)."""
+    for t, x0 in WELL_POSED:
+        a, b = SQP.solve(x0, t), SQP_OFF.solve(x0, t)
+        assert a.contraction < 0.0
+        np.testing.assert_allclose(a.u0, b.u0, atol=1e-4)
+
+
+def test_horizon_change_with_previous_plan() -> None:
+    x0 = _start(1.0, np.array([0.5, 0.0, -0.5, 0.3, 0.0, 0.0, 0.0, 0.0]))
+    p3 = RTI.solve(x0, 1.0, horizon=3)
+    p9 = RTI.solve(x0, 1.1, horizon=9, previous=p3)
+    p2 = RTI.solve(x0, 1.2, horizon=2, previous=p9)
+    for p, n in ((p3, 3), (p9, 9), (p2, 2)):
+        assert p.success, p.status
+        assert p.u.shape == (n, 4)
+        assert p.x.shape == (n + 1, 8)
+        assert p.horizon == n
+
+
+def test_yaw_multiple_turns_is_same_problem() -> None:
+    """The yaw error is wrapped in the cost and in (7e): ψ and ψ + 2πk give the same û₀."""
+    x0 = _start(6.0, np.array([0.2, 0.1, -0.3, 2.5, 0.0, 0.2, 0.0, 0.1]))
+    xk = x0.copy()
+    xk[3] += 4.0 * math.pi
+    a, b = SQP.solve(x0, 6.0), SQP.solve(xk, 6.0)
+    np.testing.assert_allclose(a.u0, b.u0, atol=1e-7)
+
+
+def test_offset_translates_problem() -> None:
+    """The path offset translates the reference: (x₀ + o, offset o) is the problem (x₀, 0)."""
+    off = np.array([3.0, -2.0, 1.5])
+    x0 = _start(8.0, np.array([0.3, -0.4, 0.2, 0.5, 0.1, 0.0, 0.0, 0.0]))
+    xo = x0.copy()
+    xo[:3] += off
+    a = SQP.solve(x0, 8.0)
+    b = SQP.solve(xo, 8.0, offset_m=off)
+    np.testing.assert_allclose(a.u0, b.u0, atol=1e-7)
+    np.testing.assert_allclose(b.x[:, :3] - off, a.x[:, :3], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- obstacles
+
+
+OBSTACLE = ObstacleConfig(shape="sphere", center_m=(0.45, 0.25, 1.2), safe_radius_m=0.25, weight=2000.0,
+                          sharpness=5.0)
+
+
+def _plan_penalty(plan: Plan) -> float:
+    return float(sum(penalty(xi[:3], [OBSTACLE]) for xi in plan.x))
+
+
+def test_penalty_lowers_predicted_obstacle_cost() -> None:
+    """Optimality: with J = T + P minimised by w₁ and T alone by w₀, T(w₁) + P(w₁) ≤ T(w₀) + P(w₀) and
+    T(w₀) ≤ T(w₁), hence P(w₁) ≤ P(w₀): the penalised plan predicts no more obstacle cost."""
+    with_obs = _nmpc((OBSTACLE,), solver="sqp", max_iter=200, stability=False)
+    x0 = np.array([0.2, 0.0, 1.2, math.pi / 2, 0.0, 0.0, 0.0, 0.0])  # heading for the circle past the sphere
+    p1 = with_obs.solve(x0, 0.0, horizon=10)
+    p0 = SQP_OFF.solve(x0, 0.0, horizon=10)
+    assert p1.status == "Solve_Succeeded"
+    assert p0.status == "Solve_Succeeded"
+    assert _plan_penalty(p0) > 1.0  # the unpenalised plan goes near the obstacle
+    assert _plan_penalty(p1) <= _plan_penalty(p0)
+
+
+def test_obstacle_centres_as_parameters() -> None:
+    """Moving the obstacle by parameter equals building with the moved obstacle (no rebuild)."""
+    moved = dataclasses.replace(OBSTACLE, center_m=(0.0, 0.5, 2.0))
+    a = _nmpc((OBSTACLE,), solver="sqp", max_iter=200)
+    b = _nmpc((moved,), solver="sqp", max_iter=200)
+    x0 = _start(2.0, np.array([0.2, 0.1, -0.5, 0.3, 0.0, 0.0, 0.0, 0.0]))
+    pa = a.solve(x0, 2.0, obstacle_centers_m=np.array(moved.center_m))
+    pb = b.solve(x0, 2.0)
+    np.testing.assert_allclose(pa.u0, pb.u0, atol=1e-9)
+
+
+def test_zero_weight_obstacle_is_dropped() -> None:
+    nm = _nmpc((dataclasses.replace(OBSTACLE, weight=0.0),))
+    assert nm.obstacles == ()
+    assert nm.n_params == RTI.n_params
