@@ -325,12 +325,12 @@ def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) ->
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            _fail(file, key, f"expected an integer, got {value!r}")
+            _fail(file, key, f"expected an integer, got {value!r}; allowed: {_range_text(md) or 'any integer'}")
         _check_range(value, md, file, key)
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            _fail(file, key, f"expected a number, got {value!r}")
+            _fail(file, key, f"expected a number, got {value!r}; allowed: {_range_text(md) or 'a finite number'}")
         _check_range(float(value), md, file, key)
         return float(value)
     if tp is str:

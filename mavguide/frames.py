@@ -48,6 +48,8 @@ def wrap_angle(angle_rad: ArrayLike) -> NDArray[np.float64] | float:
     """
     a = np.asarray(angle_rad, dtype=float)
     w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    # np.mod can round a tiny negative argument up to exactly 2π, giving −π: fold it to +π
+    w = np.where(w <= -np.pi, w + 2.0 * np.pi, w)
     return float(w) if w.ndim == 0 else w
 
 

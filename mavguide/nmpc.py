@@ -202,6 +202,9 @@ class Nmpc:
                 "ipopt": {
                     "print_level": 0, "max_iter": self.ctrl.max_iter, "max_wall_time": cap,
                     "sb": "yes", "warm_start_init_point": "yes", "tol": 1e-6,
+                    # the heavily weighted linear slack term would make ipopt's gradient-based
+                    # scaling shrink the objective and stop early; s₀ must not go negative
+                    "nlp_scaling_method": "none", "bound_relax_factor": 0.0,
                 },
             }
             solver = ca.nlpsol(f"nmpc_ipopt_{n}", "ipopt", nlp, opts)
