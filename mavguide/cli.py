@@ -6,10 +6,12 @@ The only module that configures logging handlers.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from mavguide.errors import MavguideError
 
@@ -83,12 +85,148 @@ def _cmd_bench(argv: Sequence[str]) -> int:
     return int(mod.main(list(argv)))
 
 
-def _cmd_demo(argv: Sequence[str]) -> int:
-    raise MavguideError("mavguide demo is not implemented yet (daemon issue)")
+def _hostport(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port) for argparse."""
+    host, sep, port_s = text.rpartition(":")
+    if not sep or not host or not port_s.isdigit() or not 0 <= int(port_s) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host.strip("[]"), int(port_s)
+
+
+def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=prog,
+        description="Offboard NMPC guidance over MAVLink: reads LOCAL_POSITION_NED and ATTITUDE, streams "
+                    "SET_POSITION_TARGET_LOCAL_NED velocity + yaw-rate setpoints. Subcommands: "
+                    + ", ".join(SUBCOMMANDS) + " (mavguide SUBCOMMAND -h).",
+    )
+    ap.add_argument("--udp", type=_hostport, default=("0.0.0.0", 14540), metavar="HOST:PORT",
+                    help="local UDP address to listen on; replies go to the address the vehicle talks from "
+                         "(default 0.0.0.0:14540, PX4 SITL's offboard port)")
+    ap.add_argument("--udp-out", type=_hostport, default=None, metavar="HOST:PORT",
+                    help="send to this fixed address instead (ArduPilot / MAVProxy --out)")
+    ap.add_argument("--config", default="default",
+                    help="config TOML file or name (default configs/default.toml)")
+    ap.add_argument("--system-id", type=int, default=None,
+                    help="the vehicle's system id (default: the first autopilot heartbeat decides)")
+    ap.add_argument("--engage", choices=("pilot", "auto"), default="pilot",
+                    help="pilot: guide once the pilot selects OFFBOARD/GUIDED; auto: arm, take off "
+                         "(ArduCopter) and request the mode ourselves (simulator, tests)")
+    ap.add_argument("--log-dir", type=Path, default=None,
+                    help="write flight.tlog, guidance.csv, summary.json and flight.png here")
+    ap.add_argument("--exit-after-finish", type=float, default=None, metavar="S",
+                    help="exit 0 this many seconds after the end of the trajectory (default: keep holding)")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="-vv: debug detail (per tick)")
+    return ap
+
+
+def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
+    from mavguide.service import ServiceOptions
+
+    if a.system_id is not None and not 1 <= a.system_id <= 255:
+        raise MavguideError(f"--system-id {a.system_id} out of range 1..255")
+    return ServiceOptions(listen=a.udp, udp_out=a.udp_out, engage=a.engage, system_id=a.system_id,
+                          log_dir=a.log_dir, exit_after_finish_s=a.exit_after_finish, label=label)
 
 
 def _cmd_daemon(argv: Sequence[str]) -> int:
-    raise MavguideError("the daemon is not implemented yet (daemon issue); try 'mavguide scenario circle'")
+    a = _daemon_parser().parse_args(argv)
+    _setup_logging(a.verbose)
+    from mavguide.config import load
+    from mavguide.service import run
+
+    cfg = load(find_config(a.config))
+    run(cfg, _service_options(a))
+    return 0
+
+
+def _cmd_demo(argv: Sequence[str]) -> int:
+    ap = argparse.ArgumentParser(
+        prog="mavguide demo",
+        description="Start mavguide-sim on loopback, fly a scenario with the daemon (--engage auto), "
+                    "write the logs, plot and summary.")
+    ap.add_argument("--scenario", default="circle", help="scenario name or config file (default circle)")
+    ap.add_argument("--out", type=Path, default=None, help="output directory (default out/demo-NAME)")
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="simulated autopilot")
+    ap.add_argument("--duration", type=float, default=None, help="override reference.duration_s (s)")
+    ap.add_argument("-v", "--verbose", action="count", default=0)
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if a.verbose == 0 else logging.INFO - 10 * (a.verbose - 1),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import asyncio
+    import dataclasses
+    import os
+    import signal
+    import socket
+    import subprocess
+
+    from mavguide.config import load
+    from mavguide.service import ServiceOptions, TickStatus, serve
+
+    path = find_config(a.scenario)
+    cfg = load(path)
+    if a.duration is not None:
+        if not a.duration > 0:
+            raise MavguideError("--duration must be > 0")
+        cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, duration_s=a.duration))
+    out = a.out or Path("out") / f"demo-{path.stem}"
+    out.mkdir(parents=True, exist_ok=True)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    opts = ServiceOptions(listen=("127.0.0.1", port), engage="auto", log_dir=out, exit_after_finish_s=1.0,
+                          label=f"demo {path.stem} ({a.autopilot})")
+    last = [0.0]
+
+    def progress(st: TickStatus) -> None:
+        if st.t_wall_s - last[0] < 0.2:
+            return
+        last[0] = st.t_wall_s
+        ref = f"t_ref {st.t_ref_s:6.1f} s" if st.t_ref_s == st.t_ref_s else "t_ref    -  "
+        err = f"err {st.pos_err_m:6.3f} m" if st.pos_err_m == st.pos_err_m else "err     -  "
+        ms = f"solve {st.solve_ms:5.1f} ms" if st.solve_ms == st.solve_ms else "solve    -    "
+        sys.stdout.write(f"\r{st.t_wall_s:6.1f} s  {st.phase:<9} {ref}  N {st.horizon:3d}  {ms}  {err}"
+                         f"{'  h(x)' if st.fallback else '      '}")
+        sys.stdout.flush()
+
+    sim_cmd = [sys.executable, "-m", "sim", "--udp", f"127.0.0.1:{port}", "--config", str(path),
+               "--autopilot", a.autopilot, "--log", str(out / "truth.csv")]
+
+    async def fly() -> dict[str, Any]:
+        stop = asyncio.Event()
+        task = asyncio.create_task(serve(cfg, opts, progress=progress, stop_event=stop))
+        await asyncio.sleep(0.3)  # the daemon listens before the vehicle starts talking
+        with (out / "sim.log").open("w") as sim_log:
+            sim = await asyncio.create_subprocess_exec(
+                *sim_cmd, stdout=subprocess.DEVNULL, stderr=sim_log,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            try:
+                while not task.done():
+                    if sim.returncode is not None:
+                        log.error("mavguide-sim exited (code %s); see %s", sim.returncode, out / "sim.log")
+                        stop.set()
+                    await asyncio.wait({task}, timeout=0.5)
+                return task.result()
+            finally:
+                if sim.returncode is None:
+                    sim.send_signal(signal.SIGINT)
+                    try:
+                        await asyncio.wait_for(sim.wait(), timeout=3.0)
+                    except TimeoutError:
+                        sim.kill()
+                        await sim.wait()
+
+    extra = asyncio.run(fly())
+    sys.stdout.write("\n")
+    summary = json.loads((out / "summary.json").read_text())
+    run = summary["runs"][0]
+    print(f"demo {path.stem} on simulated {a.autopilot}: final phase {extra.get('final_phase')}, "
+          f"{run['steps']} guided ticks")
+    for key in ("rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "fallback_steps",
+                "solve_ms_p50", "solve_ms_p99", "horizon_min", "horizon_max"):
+        print(f"  {key:<16} {run.get(key)}")
+    print(f"wrote {out}/flight.tlog, guidance.csv, summary.json, flight.png, truth.csv")
+    return 0 if run["steps"] > 0 else 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -456,6 +456,11 @@ class Companion:
 
     # ------------------------------------------------------------------ state
 
+    @property
+    def has_state(self) -> bool:
+        """Both LOCAL_POSITION_NED and ATTITUDE have been accepted at least once."""
+        return bool(self._lpn.values) and bool(self._att.values)
+
     def state_age_s(self, now_s: float) -> float:
         """Age of the older of the last accepted LOCAL_POSITION_NED and ATTITUDE (s)."""
         return now_s - min(self._lpn.rx_s, self._att.rx_s)

@@ -20,17 +20,21 @@ import json
 import logging
 import math
 import struct
+import subprocess
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mavguide.frames import wrap_angle
 
-__all__ = ["SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "summarize"]
+__all__ = [
+    "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "summarize",
+]
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +42,7 @@ SUMMARY_KEYS = (
     "rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "min_obstacle_clearance_m",
     "fallback_steps", "slack_max", "solve_ms_p50", "solve_ms_p99", "horizon_min", "horizon_max", "steps",
 )
+MAX_PLOT_POINTS = 600
 STATE_NAMES = ("x", "y", "z", "psi", "u", "v", "w", "r")
 CSV_HEADER = (
     ["t_wall_s", "t_ref_s", "phase", "action"]
@@ -177,8 +182,14 @@ class FlightRecorder:
         self.records.append(rec)
         self._csv.writerow(rec.row())
 
-    def close(self, extra: dict[str, Any] | None = None, *, plot: bool = True) -> dict[str, Any]:
-        """Write summary.json (and flight.png), close the files; returns the summary."""
+    def close(self, extra: dict[str, Any] | None = None, *,
+              plot: Literal["inline", "detached", "none"] = "inline") -> dict[str, Any]:
+        """Write summary.json, close the files, then the PNG; returns the summary.
+
+        ``plot = "detached"`` renders flight.png from guidance.csv in a separate process
+        (``python -m mavguide.recorder DIR``) so a signalled daemon exits at once; the file
+        appears about a second later.
+        """
         if self._closed:
             return {}
         self._closed = True
@@ -188,12 +199,43 @@ class FlightRecorder:
         summary: dict[str, Any] = {"runs": [run], **(extra or {})}
         text = json.dumps(summary, indent=2, default=_json_default)
         (self.out_dir / "summary.json").write_text(text + "\n")
-        if plot:
+        if plot == "inline":
             try:
                 plot_flight(self.records, self.out_dir / "flight.png")
             except Exception:  # a figure must never turn a clean exit into a crash
                 log.exception("could not write flight.png")
+        elif plot == "detached":
+            try:
+                subprocess.Popen(
+                    [sys.executable, "-m", "mavguide.recorder", str(self.out_dir)],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                    start_new_session=True,
+                )
+            except OSError as exc:
+                log.warning("could not start the flight.png renderer: %s", exc)
         return summary
+
+
+def read_csv(path: str | Path) -> list[TickRecord]:
+    """Records back from a guidance.csv (for plotting after the fact)."""
+    out: list[TickRecord] = []
+    with Path(path).open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            def num(k: str, row: dict[str, str] = row) -> float:
+                v = row.get(k, "")
+                return float(v) if v not in ("", None) else math.nan
+
+            clr = row.get("clearance_m", "")
+            out.append(TickRecord(
+                t_wall_s=num("t_wall_s"), t_ref_s=num("t_ref_s"), phase=row["phase"], action=row["action"],
+                x=np.array([num(n) for n in STATE_NAMES]),
+                x_ref=np.array([num(f"{n}_ref") for n in STATE_NAMES]),
+                u=np.array([num(k) for k in ("u_x", "u_y", "u_z", "u_psi")]), horizon=int(row["horizon"]),
+                solve_wait_ms=num("solve_wait_ms"), t_p_ms=num("t_p_ms"), status=row["status"],
+                fallback=row["fallback"] == "1", slack=num("slack"), lyapunov=num("lyapunov"),
+                clearance_m=float(clr) if clr else None, reason=row["reason"],
+            ))
+    return out
 
 
 def _json_default(o: Any) -> Any:
@@ -207,9 +249,12 @@ def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(11, 8), dpi=90)
+    fig = Figure(figsize=(10, 7), dpi=72)  # no layout engine: it triples the render time
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.07, top=0.95, wspace=0.3, hspace=0.3)
     FigureCanvasAgg(fig)
     axs = fig.subplots(2, 2)
+    step = max(1, len(records) // MAX_PLOT_POINTS)  # decimate: the figure must render in well < 1 s
+    records = records[::step]
     t = np.array([r.t_wall_s for r in records]) if records else np.zeros(0)
     x = np.array([r.x for r in records]).reshape(-1, 8)
     xr = np.array([r.x_ref for r in records]).reshape(-1, 8)
@@ -220,12 +265,12 @@ def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
     ax.plot(xr[guided, 0], xr[guided, 1], "--", label="reference")
     ax.set(xlabel="x east [m]", ylabel="y north [m]", title="path (ENU)")
     ax.axis("equal")
-    ax.legend(loc="best")
+    ax.legend(loc="upper right", fontsize="small")
     ax = axs[0, 1]
     ax.plot(t, x[:, 2], label="z")
     ax.plot(t[guided], xr[guided, 2], "--", label="z_ref")
     ax.set(xlabel="t [s]", ylabel="z up [m]", title="altitude")
-    ax.legend(loc="best")
+    ax.legend(loc="upper right", fontsize="small")
     ax = axs[1, 0]
     err = np.linalg.norm(x[:, 0:3] - xr[:, 0:3], axis=1)
     ax.plot(t[guided], err[guided], label="‖p − p_r‖ [m]")
@@ -236,12 +281,26 @@ def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
     fb = np.array([r.fallback for r in records], dtype=bool) & guided
     if fb.any():
         ax.plot(t[fb], err[fb], "rx", ms=3, label="h(x) fallback")
-    ax.legend(loc="upper left")
+    ax.legend(loc="upper left", fontsize="small")
     ax = axs[1, 1]
     for i, name in enumerate(("u_x", "u_y", "u_z", "u_ψ")):
         ax.plot(t, u[:, i], label=name)
     ax.set(xlabel="t [s]", ylabel="m/s, rad/s", title="commands (FLU)")
-    ax.legend(loc="best")
-    fig.tight_layout()
+    ax.legend(loc="upper right", fontsize="small")
     fig.savefig(path)
     return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mavguide.recorder DIR``: render DIR/flight.png from DIR/guidance.csv."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        sys.stderr.write("usage: python -m mavguide.recorder LOG_DIR\n")
+        return 2
+    d = Path(args[0])
+    plot_flight(read_csv(d / "guidance.csv"), d / "flight.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,7 +13,8 @@ from pymavlink import mavutil
 
 from mavguide.companion import heartbeat_message, hold_setpoint, setpoint_message
 from mavguide.mavlink_io import MavlinkCodec, mavlink2
-from mavguide.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, summarize
+from mavguide.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, read_csv, summarize
+from mavguide.recorder import main as recorder_main
 
 
 def _rec(t: float, err: float, *, action: str = "guide", fallback: bool = False, horizon: int = 7,
@@ -36,7 +37,7 @@ def test_tlog_opens_with_mavutil_and_holds_both_directions(tmp_path: Path) -> No
         rec.frame(companion.encode(setpoint_message(hold_setpoint("body_ned"), target_system=1,
                                                     time_boot_ms=i * 100)), t0 + 0.1 * i + 0.01)
     rec.frame(companion.encode(heartbeat_message()), t0 + 1.0)
-    rec.close(plot=False)
+    rec.close(plot="none")
     mlog = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
     seen: list[tuple[str, int, float]] = []
     while (m := mlog.recv_match()) is not None:
@@ -78,6 +79,19 @@ def test_summary_keys_and_values(tmp_path: Path) -> None:
     assert len(rows) == 12
     png = (tmp_path / "flight.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_csv_reads_back_for_the_detached_plot(tmp_path: Path) -> None:
+    rec = FlightRecorder(tmp_path)
+    for i in range(4):
+        rec.tick(_rec(0.1 * i, 0.3, fallback=(i == 2)))
+    rec.close(plot="none")
+    back = read_csv(tmp_path / "guidance.csv")
+    assert [r.fallback for r in back] == [False, False, True, False]
+    np.testing.assert_allclose(back[3].x, rec.records[3].x, rtol=1e-5)
+    assert summarize(back)["rmse_pos_m"] == pytest.approx(summarize(rec.records)["rmse_pos_m"], rel=1e-5)
+    assert recorder_main([str(tmp_path)]) == 0
+    assert (tmp_path / "flight.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_summary_without_guidance_is_empty_not_a_crash() -> None:
