@@ -1,0 +1,1 @@
+"""Benchmarks of mavguide (solve time, loop latency); run as scripts, never as tests."""

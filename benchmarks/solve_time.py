@@ -1,0 +1,573 @@
+"""Solve-time benchmark of the guidance step on the circle scenario (issue 2, "Benchmark").
+
+A closed loop of ``--steps`` control steps (default 600, δ = 0.1 s: 60 s of flight) on
+``configs/circle.toml``: :class:`mavguide.guidance.Guidance` as the controller and
+:class:`sim.vehicle.TruthVehicle` (the scenario's true parameters, RK4 sub-steps) as the plant,
+the loop of :func:`sim.scenarios.run_config` with a fixed horizon N.  The time of the FULL
+guidance step ``g.step(x, t, plan, horizon=N)`` is taken with :func:`time.perf_counter`
+(Python overhead, warm start, diagnostics included) after a short warm-up that is excluded.
+
+Solvers (``--solvers``):
+
+- ``rti``    the default: one Gauss–Newton SQP iteration per tick with hpipm;
+- ``sqp``    the same SQP iterated (``controller.max_iter``);
+- ``ipopt``  the exact-Hessian interior-point reference;
+- ``do-mpc`` do-mpc on the same problem (same cost with wrapped yaw error, same input box,
+  same forward-Euler model, x_r(t) as time-varying parameters, N steps, δ) but without the
+  first-stage contraction constraint (7e), which do-mpc cannot express directly; it is
+  reported as "do-mpc (no (7e))" and compared like-for-like with ``rti-no7e`` (our rti with
+  ``stability_constraint=False``), which is added automatically when do-mpc runs.
+
+Printed per (solver, N): p50 / p95 / p99 / max step time (ms), the position RMSE over the
+second half (m, to show the tracking is the same), fallback/failed steps, mean iterations,
+and the ratios p50/p50(rti), p99/p99(rti); then the target line for rti at N = 20 and the
+machine facts.  ``--json FILE`` writes every number.  Run from the repository root::
+
+    python benchmarks/solve_time.py            # full run (~80 s on 2 cores)
+    python benchmarks/solve_time.py --quick    # smoke run: 100 steps, N = 7 and 20
+
+``main(argv)`` is the entry point for ``mavguide bench``.  This is a benchmark, not a test:
+nothing here asserts a timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import gc
+import json
+import math
+import os
+import platform
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # `python benchmarks/solve_time.py` without an installed package
+    sys.path.insert(0, str(ROOT))
+
+import casadi as ca  # noqa: E402
+
+from mavguide import config as cfgmod  # noqa: E402
+from mavguide.config import Config  # noqa: E402
+from mavguide.guidance import Guidance  # noqa: E402
+from mavguide.model import NU, NX, dynamics  # noqa: E402
+from mavguide.reference import Reference, build_reference  # noqa: E402
+from sim.vehicle import TruthVehicle  # noqa: E402
+
+__all__ = ["RunResult", "main", "run_benchmark"]
+
+CIRCLE = ROOT / "configs" / "circle.toml"
+SOLVERS = ("rti", "sqp", "ipopt", "do-mpc", "rti-no7e")
+LABELS = {
+    "rti": "rti",
+    "sqp": "sqp",
+    "ipopt": "ipopt",
+    "do-mpc": "do-mpc (no (7e))",
+    "rti-no7e": "rti (no (7e))",
+}
+WARMUP_STEPS = 10
+TARGET_N = 20
+TARGET_P50_MS = 1.0
+TARGET_P99_MS = 3.0
+TARGET_CORES = 2
+NO_7E_NOTE = (
+    "do-mpc cannot express the first-stage contraction constraint (7e) directly: its nonlinear "
+    "constraints (set_nl_cons) hold at every stage, (7e) only on û₀ (a 0/1 stage mask as a "
+    "time-varying parameter and a per-stage slack would be needed). do-mpc therefore solves (8) "
+    "without (7e), reported as \"do-mpc (no (7e))\"; the like-for-like ratio is against "
+    "\"rti (no (7e))\" (our rti with stability_constraint=False)."
+)
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+class Controller(Protocol):
+    """One controller of the benchmark loop."""
+
+    label: str
+    build_s: float
+
+    def reset(self, x0: NDArray[np.float64]) -> None:
+        """Forget the previous plan / warm start before a run from state ``x0`` (8,)."""
+
+    def step(self, x: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], bool, int, float]:
+        """(command u (4,), failed/fell back, iterations, wall time of the step in s)."""
+
+
+class GuidanceController:
+    """mavguide's guidance step ``Guidance.step`` with a fixed horizon (the thing measured)."""
+
+    def __init__(self, cfg: Config, solver: str, horizon: int, *, stability_constraint: bool | None,
+                 label: str) -> None:
+        c = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver))
+        self.label = label
+        self.horizon = horizon
+        t0 = time.perf_counter()
+        self.guidance = Guidance(c, stability_constraint=stability_constraint)
+        assert self.guidance.nmpc is not None
+        self.guidance.nmpc.built(horizon)  # build (and cache) the solver outside the timing
+        self.build_s = time.perf_counter() - t0
+        self._plan: Any = None
+
+    def reset(self, x0: NDArray[np.float64]) -> None:
+        """Start without a previous plan (the first step rolls out h(x) as its guess)."""
+        self._plan = None
+
+    def step(self, x: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], bool, int, float]:
+        """One timed ``g.step(x, t, plan, horizon=N)``."""
+        t0 = time.perf_counter()
+        res = self.guidance.step(x, t_s, self._plan, horizon=self.horizon)
+        elapsed = time.perf_counter() - t0
+        self._plan = res.plan
+        return res.command, res.diag.fallback, res.diag.iterations, elapsed
+
+
+def import_do_mpc() -> Any | None:
+    """``do_mpc`` if it imports (its optional-feature warnings silenced), else None."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            import do_mpc
+        except Exception:  # any import failure means "not available" for a benchmark
+            return None
+    return do_mpc
+
+
+class DoMpcController:
+    """do-mpc on the problem (8) without (7e): same cost, box, Euler model, reference, N, δ.
+
+    Cost Σ_{k=0}^{N−1} (‖x_k − x_r,k‖²_Q + ‖u_k‖²_R)·δ + ‖x_N − x_r,N‖²_Q·δ (yaw error wrapped with
+    atan2(sin, cos)); x_r(t_k + kδ) from :meth:`Reference.at` as time-varying parameters; the
+    discrete model x⁺ = x + δ f(x, u) with :func:`mavguide.model.dynamics`.  IPOPT with the
+    options of our ``ipopt`` path (tol 1e-6, ``controller.max_iter``, wall-time cap 0.8·δ).
+    """
+
+    def __init__(self, cfg: Config, horizon: int, reference: Reference, do_mpc: Any) -> None:
+        t0 = time.perf_counter()
+        c = cfg.controller
+        dt = c.dt_s
+        self.label = LABELS["do-mpc"]
+        self.horizon = horizon
+        self.reference = reference
+        self._t_now = 0.0
+        model = do_mpc.model.Model("discrete", "SX")
+        x = model.set_variable(var_type="_x", var_name="x", shape=(NX, 1))
+        u = model.set_variable(var_type="_u", var_name="u", shape=(NU, 1))
+        model.set_variable(var_type="_tvp", var_name="xr", shape=(NX, 1))
+        model.set_rhs("x", x + dt * dynamics(x, u, cfg.model, ca))
+        model.setup()
+
+        mpc = do_mpc.controller.MPC(model)
+        mpc.settings.n_horizon = horizon
+        mpc.settings.t_step = dt
+        mpc.settings.store_full_solution = False
+        mpc.settings.nlpsol_opts = {
+            "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0,
+            "ipopt.tol": 1e-6, "ipopt.max_iter": c.max_iter,
+            "ipopt.max_wall_time": c.time_limit_s or 0.8 * dt,
+        }
+        xs, xrs, us = model.x["x"], model.tvp["xr"], model.u["u"]
+        err = xs - xrs
+        err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
+        q = ca.DM(np.asarray(c.q_diag, float))
+        r = ca.DM(np.asarray(c.r_diag, float))
+        state_cost = dt * ca.sum1(q * err**2)
+        mpc.set_objective(lterm=state_cost + dt * ca.sum1(r * us**2), mterm=state_cost)
+        mpc.set_rterm(u=0.0)  # no input-rate weight (our r_rate_diag is 0 on the circle)
+        mpc.bounds["lower", "_u", "u"] = -c.u_max * np.ones(NU)
+        mpc.bounds["upper", "_u", "u"] = c.u_max * np.ones(NU)
+        tvp = mpc.get_tvp_template()
+
+        def tvp_fun(_t_do_mpc: Any) -> Any:
+            # the reference time is the loop's t (do-mpc's own clock would agree: t0 + k·t_step)
+            for k in range(horizon + 1):
+                tvp["_tvp", k, "xr"] = reference.at(self._t_now + k * dt)[0]
+            return tvp
+
+        mpc.set_tvp_fun(tvp_fun)
+        with warnings.catch_warnings():
+            # do-mpc's own bound check calls numpy on casadi values (a casadi FutureWarning)
+            warnings.simplefilter("ignore", FutureWarning)
+            mpc.setup()
+        self.mpc = mpc
+        self.build_s = time.perf_counter() - t0
+
+    def reset(self, x0: NDArray[np.float64]) -> None:
+        """Clear do-mpc's history and warm start: guess x = x0, u = 0 over the horizon."""
+        self.mpc.reset_history()
+        self.mpc.x0 = x0.reshape(NX, 1)
+        self.mpc.u0 = np.zeros((NU, 1))
+        self.mpc.set_initial_guess()
+
+    def step(self, x: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], bool, int, float]:
+        """One timed ``mpc.make_step(x)``."""
+        self._t_now = t_s
+        t0 = time.perf_counter()
+        u = self.mpc.make_step(x.reshape(NX, 1))
+        elapsed = time.perf_counter() - t0
+        stats = self.mpc.solver_stats
+        status = str(stats.get("return_status", ""))
+        ok = bool(stats.get("success")) or status in (
+            "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
+        u = np.asarray(u, float).reshape(NU)
+        if not np.all(np.isfinite(u)):
+            u, ok = np.zeros(NU), False
+        return u, not ok, int(stats.get("iter_count", 0)), elapsed
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass(slots=True)
+class RunResult:
+    """Timing and tracking of one (solver, N) closed-loop run."""
+
+    key: str
+    label: str
+    horizon: int
+    steps: int
+    warmup_steps: int
+    build_s: float
+    step_ms: NDArray[np.float64]
+    rmse_pos_m: float
+    failed_steps: int
+    mean_iterations: float
+    notes: list[str] = field(default_factory=list)
+
+    def percentiles(self) -> dict[str, float]:
+        """p50, p95, p99, max and mean of the step time (ms)."""
+        p50, p95, p99 = np.percentile(self.step_ms, [50, 95, 99])
+        return {"p50_ms": float(p50), "p95_ms": float(p95), "p99_ms": float(p99),
+                "max_ms": float(np.max(self.step_ms)), "mean_ms": float(np.mean(self.step_ms))}
+
+
+def _vehicle(cfg: Config) -> TruthVehicle:
+    tr = cfg.truth
+    return TruthVehicle(tr.params(cfg.model), tr.initial_state, substeps=tr.substeps)
+
+
+def closed_loop(ctrl: Controller, cfg: Config, reference: Reference, steps: int,
+                warmup_steps: int = WARMUP_STEPS) -> tuple[NDArray[np.float64], float, int, float]:
+    """Run ``warmup_steps`` (discarded), then ``steps`` timed steps from the scenario's start.
+
+    Returns (step times in ms, position RMSE over the second half in m, failed steps,
+    mean iterations).
+    """
+    dt = cfg.controller.dt_s
+    veh = _vehicle(cfg)
+    ctrl.reset(veh.measure())
+    for k in range(warmup_steps):
+        u, _, _, _ = ctrl.step(veh.measure(), k * dt)
+        veh.step(u, dt)
+
+    veh = _vehicle(cfg)
+    ctrl.reset(veh.measure())
+    ms = np.empty(steps)
+    pos = np.empty((steps, 3))
+    failed = 0
+    iters = 0
+    gc.collect()
+    for k in range(steps):
+        t = k * dt
+        x = veh.measure()
+        u, fail, it, elapsed = ctrl.step(x, t)
+        ms[k] = elapsed * 1e3
+        pos[k] = veh.state[0:3]
+        failed += int(fail)
+        iters += it
+        veh.step(u, dt)
+    ts = np.arange(steps) * dt
+    ref, _ = reference.sample(ts)
+    half = ts >= 0.5 * ts[-1]
+    err = np.linalg.norm(pos - ref[:, 0:3], axis=1)
+    rmse = float(np.sqrt(np.mean(err[half] ** 2)))
+    return ms, rmse, failed, iters / steps
+
+
+def make_controller(key: str, cfg: Config, horizon: int, reference: Reference, do_mpc: Any) -> Controller:
+    """The controller of a solver key (see :data:`SOLVERS`)."""
+    if key == "do-mpc":
+        return DoMpcController(cfg, horizon, reference, do_mpc)
+    if key == "rti-no7e":
+        return GuidanceController(cfg, "rti", horizon, stability_constraint=False, label=LABELS[key])
+    return GuidanceController(cfg, key, horizon, stability_constraint=None, label=LABELS[key])
+
+
+def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], steps: int, *,
+                  slow_steps: int, run_cap_s: float, log: Any = print) -> tuple[list[RunResult], list[str]]:
+    """Every (solver, N) run; returns the results and the notes printed along the way."""
+    notes: list[str] = []
+    do_mpc = None
+    if "do-mpc" in solvers:
+        do_mpc = import_do_mpc()
+        if do_mpc is None:
+            notes.append("do-mpc does not import: its rows are skipped (pip install 'mavguide[bench]').")
+            log("note: " + notes[-1])
+            solvers = [s for s in solvers if s != "do-mpc"]
+        else:
+            notes.append(NO_7E_NOTE)
+    reference = build_reference(cfg.reference)
+    results: list[RunResult] = []
+    for key in solvers:
+        for n in horizons:
+            ctrl = make_controller(key, cfg, n, reference, do_mpc)
+            n_steps = steps if key in ("rti", "sqp", "rti-no7e") else min(steps, slow_steps)
+            run_notes = []
+            if n_steps < steps:
+                run_notes.append(f"{ctrl.label} N = {n}: {n_steps} steps instead of {steps} (--slow-steps)")
+            # a rough guard on the total time: estimate from a few untimed steps
+            probe = _probe_ms(ctrl, cfg)
+            if probe * 1e-3 * n_steps > run_cap_s:
+                capped = max(100, int(run_cap_s / (probe * 1e-3)))
+                if capped < n_steps:
+                    run_notes.append(f"{ctrl.label} N = {n}: {capped} steps instead of {n_steps} "
+                                     f"(~{probe:.1f} ms/step, --run-cap-s {run_cap_s:g})")
+                    n_steps = capped
+            for m in run_notes:
+                log("note: " + m)
+            notes.extend(run_notes)
+            ms, rmse, failed, iters = closed_loop(ctrl, cfg, reference, n_steps)
+            res = RunResult(key=key, label=ctrl.label, horizon=n, steps=n_steps, warmup_steps=WARMUP_STEPS,
+                            build_s=ctrl.build_s, step_ms=ms, rmse_pos_m=rmse, failed_steps=failed,
+                            mean_iterations=iters, notes=run_notes)
+            pc = res.percentiles()
+            log(f"  done {res.label:<17} N = {n:>2}: p50 {pc['p50_ms']:.3f} ms, p99 {pc['p99_ms']:.3f} ms "
+                f"({n_steps} steps, build {ctrl.build_s:.2f} s)")
+            results.append(res)
+            del ctrl
+    return results, notes
+
+
+def _probe_ms(ctrl: Controller, cfg: Config, k: int = 3) -> float:
+    """Median wall time (ms) of ``k`` untimed steps from the start (also a first warm-up)."""
+    veh = _vehicle(cfg)
+    ctrl.reset(veh.measure())
+    dt = cfg.controller.dt_s
+    times = []
+    for i in range(k):
+        u, _, _, el = ctrl.step(veh.measure(), i * dt)
+        times.append(el * 1e3)
+        veh.step(u, dt)
+    return float(np.median(times))
+
+
+# --------------------------------------------------------------------------- report
+
+
+def machine_facts() -> dict[str, Any]:
+    """CPU model, cores, versions, load average."""
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 0
+    do_mpc = import_do_mpc()
+    return {
+        "cpu_model": cpu,
+        "cores_logical": os.cpu_count(),
+        "cores_usable": usable,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "casadi": ca.__version__,
+        "numpy": np.__version__,
+        "do_mpc": getattr(do_mpc, "__version__", None) if do_mpc else None,
+        "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
+
+
+def _ratio(a: float, b: float | None) -> float | None:
+    return a / b if b else None
+
+
+def _fmt_ratio(r: float | None) -> str:
+    return f"{r:>8.2f}" if r is not None and math.isfinite(r) else f"{'-':>8}"
+
+
+def summarize(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequence[str],
+              settings: dict[str, Any]) -> dict[str, Any]:
+    """All numbers as a JSON-ready dict (runs, ratios, like-for-like, target, machine)."""
+    pcs = {(r.key, r.horizon): r.percentiles() for r in results}
+    runs = []
+    for r in results:
+        pc = pcs[(r.key, r.horizon)]
+        base = pcs.get(("rti", r.horizon))
+        entry: dict[str, Any] = {
+            "solver": r.key, "label": r.label, "horizon": r.horizon, "steps": r.steps,
+            "warmup_steps": r.warmup_steps, "build_s": r.build_s, **pc,
+            "rmse_pos_m": r.rmse_pos_m, "failed_steps": r.failed_steps, "mean_iterations": r.mean_iterations,
+            "p50_over_rti": _ratio(pc["p50_ms"], base["p50_ms"] if base else None),
+            "p99_over_rti": _ratio(pc["p99_ms"], base["p99_ms"] if base else None),
+            "notes": r.notes,
+        }
+        runs.append(entry)
+    like = []
+    for r in results:
+        if r.key != "do-mpc":
+            continue
+        base = pcs.get(("rti-no7e", r.horizon))
+        if base is None:
+            continue
+        pc = pcs[(r.key, r.horizon)]
+        like.append({"horizon": r.horizon, "p50_over_rti_no7e": pc["p50_ms"] / base["p50_ms"],
+                     "p99_over_rti_no7e": pc["p99_ms"] / base["p99_ms"]})
+    tgt = pcs.get(("rti", TARGET_N))
+    target: dict[str, Any] = {"horizon": TARGET_N, "p50_max_ms": TARGET_P50_MS, "p99_max_ms": TARGET_P99_MS,
+                              "cores": TARGET_CORES, "measured": tgt is not None}
+    if tgt is not None:
+        p50_ok = bool(tgt["p50_ms"] <= TARGET_P50_MS)
+        p99_ok = bool(tgt["p99_ms"] <= TARGET_P99_MS)
+        target.update(p50_ms=tgt["p50_ms"], p99_ms=tgt["p99_ms"], met=p50_ok and p99_ok,
+                      p50_met=p50_ok, p99_met=p99_ok)
+    return {"benchmark": "solve_time", "scenario": str(CIRCLE.relative_to(ROOT)), "settings": settings,
+            "machine": facts, "runs": runs, "like_for_like_no_7e": like, "target": target,
+            "notes": list(notes)}
+
+
+def format_report(summary: dict[str, Any]) -> str:
+    """The printed table, like-for-like ratios, target line and machine facts."""
+    s = summary["settings"]
+    lw = max([17] + [len(r["label"]) for r in summary["runs"]])
+    head = (f"{'solver':<{lw}} {'N':>3} {'steps':>5} {'p50_ms':>8} {'p95_ms':>8} {'p99_ms':>8} {'max_ms':>8} "
+            f"{'rmse_pos_m':>10} {'fail':>4} {'iters':>5} {'p50/rti':>8} {'p99/rti':>8}")
+    lines = [
+        f"solve-time benchmark: circle scenario ({summary['scenario']}), closed loop, δ = {s['dt_s']:g} s, "
+        f"{s['steps']} steps per run after {s['warmup_steps']} warm-up steps (excluded);",
+        "time = full guidance step g.step(x, t, plan, horizon=N) with time.perf_counter "
+        "(do-mpc: mpc.make_step(x)); rmse_pos_m over the second half; fail = fallback to h(x) "
+        "(do-mpc: unsuccessful solve)",
+        "",
+        head,
+        "-" * len(head),
+    ]
+    for r in summary["runs"]:
+        lines.append(
+            f"{r['label']:<{lw}} {r['horizon']:>3} {r['steps']:>5} {r['p50_ms']:>8.3f} {r['p95_ms']:>8.3f} "
+            f"{r['p99_ms']:>8.3f} {r['max_ms']:>8.3f} {r['rmse_pos_m']:>10.4f} {r['failed_steps']:>4} "
+            f"{r['mean_iterations']:>5.1f} {_fmt_ratio(r['p50_over_rti'])} {_fmt_ratio(r['p99_over_rti'])}")
+    if summary["like_for_like_no_7e"]:
+        lines += ["", "like-for-like (both without (7e)): do-mpc (no (7e)) / rti (no (7e))"]
+        for e in summary["like_for_like_no_7e"]:
+            lines.append(f"  N = {e['horizon']:>2}: p50 ratio {e['p50_over_rti_no7e']:.2f}, "
+                         f"p99 ratio {e['p99_over_rti_no7e']:.2f}")
+    t = summary["target"]
+    m = summary["machine"]
+    head_t = (f"target for rti at N = {t['horizon']}: p50 ≤ {t['p50_max_ms']:g} ms, "
+              f"p99 ≤ {t['p99_max_ms']:g} ms on {t['cores']} cores: ")
+    if t["measured"]:
+        verdict = "met" if t["met"] else "NOT met"
+        over50 = "" if t["p50_met"] else f" > {t['p50_max_ms']:g} ms"
+        over99 = "" if t["p99_met"] else f" > {t['p99_max_ms']:g} ms"
+        lines += ["", head_t + f"{verdict} (measured p50 = {t['p50_ms']:.3f} ms{over50}, "
+                  f"p99 = {t['p99_ms']:.3f} ms{over99}, on {m['cores_usable']} usable cores)"]
+    else:
+        lines += ["", head_t + "not measured (run rti with N = 20)"]
+    if summary["notes"]:
+        lines += ["", "notes:"] + [f"  - {n}" for n in summary["notes"]]
+    lines += [
+        "",
+        f"machine: {m['cpu_model']}, {m['cores_logical']} logical cores ({m['cores_usable']} usable), "
+        f"load average (1 min) at start {m['loadavg_1min']:.2f}" if m["loadavg_1min"] is not None else
+        f"machine: {m['cpu_model']}, {m['cores_logical']} logical cores ({m['cores_usable']} usable)",
+        f"versions: python {m['python']}, casadi {m['casadi']}, numpy {m['numpy']}, do-mpc {m['do_mpc']}; "
+        f"{m['platform']}",
+        f"wall time of the whole benchmark: {s['wall_s']:.1f} s",
+    ]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+    if not out or any(v < 1 for v in out):
+        raise argparse.ArgumentTypeError(f"horizons must be integers ≥ 1, got {text!r}")
+    return out
+
+
+def _solver_list(text: str) -> list[str]:
+    out = [v.strip() for v in text.split(",") if v.strip()]
+    bad = [v for v in out if v not in SOLVERS]
+    if bad or not out:
+        raise argparse.ArgumentTypeError(f"unknown solver(s) {bad}; choose from {', '.join(SOLVERS)}")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (also used by ``mavguide bench``)."""
+    p = argparse.ArgumentParser(prog="solve_time", description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=600, help="timed closed-loop steps per run (default 600)")
+    p.add_argument("--horizons", type=_int_list, default=[7, 20, 50],
+                   help="comma-separated N (default 7,20,50)")
+    p.add_argument("--solvers", type=_solver_list, default=["rti", "sqp", "ipopt", "do-mpc"],
+                   help="comma-separated from rti,sqp,ipopt,do-mpc,rti-no7e (default rti,sqp,ipopt,do-mpc; "
+                        "rti-no7e is added when do-mpc runs)")
+    p.add_argument("--slow-steps", type=int, default=None,
+                   help="steps for ipopt and do-mpc (default: --steps)")
+    p.add_argument("--run-cap-s", type=float, default=60.0,
+                   help="shorten a run (printed note, ≥ 100 steps) whose estimated time exceeds this (s)")
+    p.add_argument("--config", type=Path, default=CIRCLE,
+                   help="scenario config (default configs/circle.toml)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write all numbers to FILE")
+    p.add_argument("--quick", action="store_true", help="smoke run: 100 steps, N = 7 and 20 only")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; print the report; return the exit status (0, or 2 on bad arguments)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help or an argparse error: a status, not an exception
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.quick:
+        args.steps = min(args.steps, 100)
+        args.horizons = [n for n in args.horizons if n in (7, 20)] or [7, 20]
+    if args.steps < 2:
+        print("--steps must be ≥ 2", file=sys.stderr)
+        return 2
+    solvers = list(dict.fromkeys(args.solvers))
+    if "do-mpc" in solvers and "rti-no7e" not in solvers:
+        solvers.append("rti-no7e")
+    cfg = cfgmod.load(args.config)
+    slow_steps = args.slow_steps or args.steps
+    facts = machine_facts()
+    print(f"solve_time: solvers {','.join(solvers)}, N = {','.join(map(str, args.horizons))}, "
+          f"{args.steps} steps (ipopt/do-mpc {min(slow_steps, args.steps)}), config {args.config}")
+    t0 = time.perf_counter()
+    results, notes = run_benchmark(cfg, solvers, args.horizons, args.steps, slow_steps=slow_steps,
+                                   run_cap_s=args.run_cap_s)
+    settings = {"steps": args.steps, "slow_steps": min(slow_steps, args.steps), "horizons": args.horizons,
+                "solvers": solvers, "warmup_steps": WARMUP_STEPS, "dt_s": cfg.controller.dt_s,
+                "quick": bool(args.quick), "config": str(args.config), "wall_s": time.perf_counter() - t0}
+    summary = summarize(results, facts, notes, settings)
+    print()
+    print(format_report(summary))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
