@@ -668,6 +668,9 @@ class Autopilot:
         elif beh == "track":
             vel, yaw_rate = self._track(now, x)
         u = np.array([*body_velocity_from_inertial(vel, psi), yaw_rate])
+        if self.on_ground(x) and self.flavour == "ardupilot" and beh == "track" and not self._guided_takeoff:
+            # ArduCopter GUIDED on the ground: make_safe_ground_handling() until NAV_TAKEOFF
+            return np.zeros(4)
         if self.on_ground(x) and u[2] <= 0.0:
             return np.zeros(4)  # sitting on the ground: nothing moves until it climbs
         return u
