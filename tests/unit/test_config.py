@@ -107,13 +107,8 @@ def test_wrong_type(data: dict[str, Any], key: str, expected: str) -> None:
     assert expected in msg
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: config.py _convert (the `tp is float`/`tp is int` branches) reports a wrong type as "
-    "'expected a number, got ...' without the allowed range; issue 2 asks every bad-config message "
-    "to name the range (here '> 0 and <= 1')",
-)
 def test_wrong_type_also_names_range() -> None:
+    """Regression (fixed in 084a8d6): a wrong type also states the allowed range (issue 2)."""
     msg = _error({"controller": {"dt_s": "fast"}})
     assert "> 0 and <= 1" in msg
 

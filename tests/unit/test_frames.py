@@ -67,7 +67,7 @@ def test_enu_yaw_to_ned_north() -> None:
 def test_yaw_maps_are_inverse(yaw_ned: float) -> None:
     back = yaw_enu_to_ned(yaw_ned_to_enu(yaw_ned))
     assert _same_angle(back, yaw_ned)
-    assert -math.pi <= back <= math.pi
+    assert -math.pi < back <= math.pi
 
 
 # ----------------------------------------------------------------------------- inertial vectors
@@ -259,16 +259,12 @@ def test_wrap_angle_values(a: float, expected: float) -> None:
 def test_wrap_angle_congruent_and_bounded(a: float) -> None:
     w = wrap_angle(a)
     assert isinstance(w, float)
-    assert -math.pi <= w <= math.pi
+    assert -math.pi < w <= math.pi
     assert _same_angle(w, a, tol=1e-9)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: frames.py:50 wrap_angle(nextafter(π, 4)) returns −π, outside (−π, π]: "
-    "np.mod(π − a, 2π) rounds a tiny negative argument up to exactly 2π",
-)
 def test_wrap_angle_half_open_just_above_pi() -> None:
+    """Regression (fixed in 084a8d6): np.mod(π − a, 2π) rounded up to 2π and gave −π."""
     a = float(np.nextafter(math.pi, 4.0))
     w = wrap_angle(a)
     assert -math.pi < w <= math.pi
