@@ -11,8 +11,8 @@ import numpy as np
 
 from mavguide import config as cfgmod
 from mavguide.backstepping import feasibility_bound
-from mavguide.model import NX
-from mavguide.nmpc import NV, STAGE
+from mavguide.model import NU, NX
+from mavguide.nmpc import Layout
 from mavguide.reference import build_reference, derivative_bounds
 
 __all__ = ["check_report"]
@@ -25,12 +25,12 @@ def check_report(path: str | Path) -> str:
     lines = [f"{path}: valid"]
     ref = build_reference(cfg.reference)
     n = c.horizon
-    n_var = STAGE * n + NX
+    n_var = Layout(n, 1 if c.stability_constraint else 0).nw
     n_con = NX * n + (1 if c.stability_constraint else 0)
     lines.append(
         f"NMPC: solver {c.solver}, {c.integrator} discretisation, δ = {c.dt_s:g} s, N = {n} "
         f"(adaptive {h.n_min}..{h.n_max} by {h.delta_n}, ω = {h.omega:g}) -> {n_var} variables "
-        f"({NX} states + {NV - 1} inputs + 1 slack per stage), {n_con} constraints "
+        f"({NX} states + {NU} inputs per stage, + 1 slack on the first), {n_con} constraints "
         f"({'with' if c.stability_constraint else 'without'} the contraction constraint (7e)), "
         f"{len(cfg.obstacles)} obstacle(s)"
     )

@@ -82,7 +82,7 @@ class ControllerConfig:
     )
     max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)
     integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")
-    time_limit_s: float | None = _r(None, "wall-time cap of one solve (s); default 0.8·δ", gt=0.0)
+    time_limit_s: float | None = _r(None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

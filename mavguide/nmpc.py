@@ -54,9 +54,60 @@ from mavguide.reference import Reference
 
 __all__ = ["Nmpc", "Plan"]
 
-NV = NU + 1  # input + slack per stage
-STAGE = NX + NV
 EPS_OBS = 1e-9
+SLACK_MAX = 1e4  # finite bounds keep hpipm's interior point well scaled (it maps ±inf to ±1e8)
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """Where x̂_i, û_i and the slack s₀ sit in the decision vector w.
+
+    w = [x̂₀ (8), û₀ (4), s₀ (``n_slack`` = 0 or 1), x̂₁, û₁, …, x̂_{N−1}, û_{N−1}, x̂_N]:
+    the slack exists only at stage 0, so hpipm sees 4 inputs per later stage.
+    """
+
+    n: int
+    n_slack: int
+
+    @property
+    def nw(self) -> int:
+        """Length of w."""
+        return self.n * (NX + NU) + NX + self.n_slack
+
+    def x_at(self, i: int) -> int:
+        """Index of x̂_i."""
+        return 0 if i == 0 else NX + NU + self.n_slack + (i - 1) * (NX + NU)
+
+    def u_at(self, i: int) -> int:
+        """Index of û_i."""
+        return self.x_at(i) + NX
+
+    @property
+    def slack_at(self) -> int:
+        """Index of s₀ (only when ``n_slack`` = 1)."""
+        return NX + NU
+
+    def unpack(self, w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """(X (N+1, 8), U (N, 4), s₀) from w."""
+        n, k0 = self.n, NX + NU + self.n_slack
+        x = np.empty((n + 1, NX))
+        u = np.empty((n, NU))
+        x[0], u[0] = w[0:NX], w[NX:NX + NU]
+        body = w[k0: k0 + (n - 1) * (NX + NU)].reshape(n - 1, NX + NU)
+        x[1:n], u[1:n] = body[:, :NX], body[:, NX:]
+        x[n] = w[self.nw - NX:]
+        return x, u, float(w[self.slack_at]) if self.n_slack else 0.0
+
+    def pack(self, x: NDArray[np.float64], u: NDArray[np.float64], slack: float = 0.0) -> NDArray[np.float64]:
+        """w from X (N+1, 8), U (N, 4) and s₀."""
+        n, k0 = self.n, NX + NU + self.n_slack
+        w = np.empty(self.nw)
+        w[0:NX], w[NX:NX + NU] = x[0], u[0]
+        if self.n_slack:
+            w[self.slack_at] = slack
+        w[k0: k0 + (n - 1) * (NX + NU)] = np.hstack([x[1:n], u[1:n]]).ravel()
+        w[self.nw - NX:] = x[n]
+        return w
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,6 +148,7 @@ class _Built:
     ubx: NDArray[np.float64]
     lbg: ca.DM
     ubg: ca.DM
+    layout: Layout
     fast: ca.Function | None  # rti: one call (x₀, p, w₀) -> [w*, f, x_r(t_k), η̈_r(t_k)]
 
 
@@ -142,7 +194,7 @@ class Nmpc:
         """Length of the parameter vector [t_k, offset (3), û₋₁ (4), obstacle centres (3 each)]."""
         return 8 + 3 * len(self.obstacles)
 
-    def _residuals(self, w: Any, p: Any, n: int) -> tuple[Any, Any, Any]:
+    def _residuals(self, w: Any, p: Any, lay: Layout) -> tuple[Any, Any, Any]:
         """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
         dt = self.ctrl.dt_s
         t0, off = p[0], p[1:4]
@@ -152,10 +204,11 @@ class Nmpc:
         sq_r = np.sqrt(dt * np.asarray(self.ctrl.r_diag, float))
         sq_rate = np.sqrt(dt * np.asarray(self.ctrl.r_rate_diag, float))
         use_rate = bool(np.any(sq_rate > 0.0))
+        n = lay.n
         res: list[Any] = []
         g: list[Any] = []
         for i in range(n + 1):
-            xi = w[STAGE * i: STAGE * i + NX]
+            xi = w[lay.x_at(i): lay.x_at(i) + NX]
             xr, _ = self.reference.expr(t0 + i * dt, off)
             err = xi - xr
             err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
@@ -165,12 +218,12 @@ class Nmpc:
                     rho = penalty(xi[0:3], [ob], [centers[j]], ca)
                     res.append(ca.sqrt(dt * (rho + EPS_OBS)))
             if i < n:
-                ui = w[STAGE * i + NX: STAGE * i + NX + NU]
+                ui = w[lay.u_at(i): lay.u_at(i) + NU]
                 res.append(sq_r * ui)
                 if use_rate and i == 0:
                     # only û₀ − û₋₁: coupling consecutive stages would break hpipm's stage structure
                     res.append(sq_rate * (ui - u_last))
-                x_next = w[STAGE * (i + 1): STAGE * (i + 1) + NX]
+                x_next = w[lay.x_at(i + 1): lay.x_at(i + 1) + NX]
                 g.append(self._step(xi, ui) - x_next)
                 if i == 0 and self.stability:
                     xr0, acc0 = self.reference.expr(t0, off)
@@ -181,16 +234,18 @@ class Nmpc:
                     margin = 0.0
                     if self.ctrl.contraction_rate < 1.0:
                         z1, z2, _ = bs.errors(xi, xr0, acc0, a1, a2, ca)
-                        margin = (1.0 - self.ctrl.contraction_rate) * (a1 * ca.dot(z1, z1) + a2 * ca.dot(z2, z2))
-                    g.append(c - margin - w[STAGE * i + NX + NU])
-        lin = self.ctrl.slack_weight * w[NX + NU] if self.stability else 0.0
+                        margin = (1.0 - self.ctrl.contraction_rate) * (
+                            a1 * ca.dot(z1, z1) + a2 * ca.dot(z2, z2))
+                    g.append(c - margin - w[lay.slack_at])
+        lin = self.ctrl.slack_weight * w[lay.slack_at] if self.stability else 0.0
         return ca.vertcat(*res), lin, ca.vertcat(*g)
 
     def _build(self, n: int) -> _Built:
-        nw = STAGE * n + NX
+        lay = Layout(n, 1 if self.stability else 0)
+        nw = lay.nw
         w = ca.SX.sym("w", nw)
         p = ca.SX.sym("p", self.n_params)
-        r, lin, g = self._residuals(w, p, n)
+        r, lin, g = self._residuals(w, p, lay)
         f = ca.dot(r, r) + lin
         nlp = {"x": w, "p": p, "f": f, "g": g}
         solver_kind = self.ctrl.solver
@@ -201,7 +256,7 @@ class Nmpc:
                 "error_on_fail": False,
                 "ipopt": {
                     "print_level": 0, "max_iter": self.ctrl.max_iter, "max_wall_time": cap,
-                    "sb": "yes", "warm_start_init_point": "yes", "tol": 1e-6,
+                    "sb": "yes", "warm_start_init_point": "yes", "tol": 1e-8,
                     # the heavily weighted linear slack term would make ipopt's gradient-based
                     # scaling shrink the objective and stop early; s₀ must not go negative
                     "nlp_scaling_method": "none", "bound_relax_factor": 0.0,
@@ -221,7 +276,8 @@ class Nmpc:
                 "hess_lag": hess_fn,
                 "qpsol": "hpipm",
                 "qpsol_options": {
-                    "N": n, "nx": [NX] * (n + 1), "nu": [NV] * n + [0], "ng": ng,
+                    "N": n, "nx": [NX] * (n + 1), "nu": [NU + lay.n_slack] + [NU] * (n - 1) + [0],
+                    "ng": ng,
                     "error_on_fail": False, "print_time": False,
                     "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 0},
                 },
@@ -240,16 +296,17 @@ class Nmpc:
         ubx = np.full(nw, np.inf)
         um = self.ctrl.u_max
         for i in range(n):
-            k = STAGE * i + NX
+            k = lay.u_at(i)
             lbx[k: k + NU] = -um
             ubx[k: k + NU] = um
-            lbx[k + NU] = 0.0
-            ubx[k + NU] = np.inf if (i == 0 and self.stability) else 0.0
+        if self.stability:
+            lbx[lay.slack_at] = 0.0
+            ubx[lay.slack_at] = SLACK_MAX
         ng_total = g.shape[0]
         lbg = np.zeros(ng_total)
         ubg = np.zeros(ng_total)
         if self.stability:
-            lbg[NX] = -np.inf  # the contraction row sits right after the first stage's dynamics
+            lbg[NX] = -SLACK_MAX  # the contraction row sits right after the first stage's dynamics
         fast = None
         if solver_kind == "rti":
             # One Function around the solver: a single numpy<->DM conversion each way per tick
@@ -260,7 +317,7 @@ class Nmpc:
                          ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg))
             xr0, acc0 = self.reference.expr(p_in[0], p_in[1:4])
             fast = ca.Function(f"nmpc_rti_step_{n}", [inp], [ca.vertcat(sol["x"], sol["f"], xr0, acc0)])
-        return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), fast)
+        return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
     def built(self, n: int) -> _Built:
         """The cached solver for horizon ``n`` (built on first use)."""
@@ -275,33 +332,28 @@ class Nmpc:
     def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int, offset: ArrayLike,
                       previous: Plan | None) -> NDArray[np.float64]:
         """w₀: the previous plan shifted by one step (resized to ``n``), or a rollout of h(x)."""
-        w = np.zeros(STAGE * n + NX)
+        lay = self.built(n).layout
         if previous is not None and previous.success and previous.horizon >= 1:
             shift = max(1, round((t_s - previous.t_s) / self.ctrl.dt_s))
-            u_prev, x_prev = previous.u, previous.x
-            for i in range(n):
-                j = min(i + shift, previous.horizon - 1)
-                w[STAGE * i + NX: STAGE * i + NX + NU] = u_prev[j]
+            us = previous.u[np.minimum(np.arange(n) + shift, previous.horizon - 1)]
+            xs = previous.x[np.minimum(np.arange(n + 1) + shift, previous.horizon)]
             # the measured yaw is wrapped: move the guess by 2πk so it continues from it,
             # or the first dynamics defect would carry a spurious 2π jump
-            k_turns = round((x0[3] - x_prev[min(shift, previous.horizon), 3]) / (2.0 * math.pi))
-            for i in range(n + 1):
-                j = min(i + shift, previous.horizon)
-                w[STAGE * i: STAGE * i + NX] = x_prev[j]
-                w[STAGE * i + 3] += 2.0 * math.pi * k_turns
+            xs[:, 3] += 2.0 * math.pi * round((x0[3] - xs[0, 3]) / (2.0 * math.pi))
         else:
+            xs = np.empty((n + 1, NX))
+            us = np.empty((n, NU))
             x = x0.copy()
             off = np.asarray(offset, float)
             for i in range(n):
                 xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s, off)
-                u = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
-                                self.ctrl.u_max)
-                w[STAGE * i: STAGE * i + NX] = x
-                w[STAGE * i + NX: STAGE * i + NX + NU] = u
-                x = step_np(x, u, self.model, self.ctrl.dt_s, self.ctrl.integrator)
-            w[STAGE * n: STAGE * n + NX] = x
-        w[0:NX] = x0
-        return w
+                us[i] = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
+                                    self.ctrl.u_max)
+                xs[i] = x
+                x = step_np(x, us[i], self.model, self.ctrl.dt_s, self.ctrl.integrator)
+            xs[n] = x
+        xs[0] = x0
+        return lay.pack(xs, us)
 
     def solve(
         self,
@@ -351,9 +403,7 @@ class Nmpc:
                 ok_status = self._status_ok(status, stats)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a Function)
             return self._failed(xm, t_s, n, f"error: {exc}".splitlines()[0])
-        u = wopt[:STAGE * n].reshape(n, STAGE)[:, NX:NX + NU].copy()
-        x = np.vstack([wopt[:STAGE * n].reshape(n, STAGE)[:, 0:NX], wopt[STAGE * n:]])
-        slack = float(wopt[NX + NU]) if self.stability else 0.0
+        x, u, slack = b.layout.unpack(wopt)
         finite = bool(np.all(np.isfinite(wopt)))
         contraction = (bs.contraction(xm, u[0], xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2)
                        if finite else math.nan)
@@ -362,10 +412,12 @@ class Nmpc:
             status = "nonfinite"
         elif not in_box:
             status = "outside_box"
-        elif self.stability and contraction > slack + self._margin(xm, xr0, acc0) + 1e-6 * (1.0 + abs(contraction)):
+        elif self.stability and (contraction > slack + self._margin(xm, xr0, acc0)
+                                 + 1e-6 * (1.0 + abs(contraction))):
             # (7e) is linear in û₀ for the pinned x̂₀, so any solved QP step satisfies it up to
             # the slack; a violation means the QP did not solve
-            status, ok_status = "qp_failed", False
+            status = "qp_failed" if b.fast is not None else f"{status}, (7e) violated"
+            ok_status = False
         return Plan(
             status=status, success=finite and in_box and ok_status, u=u, x=x, t_s=t_s, horizon=n,
             iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
@@ -382,6 +434,9 @@ class Nmpc:
         return float((1.0 - beta) * (a1 * z1 @ z1 + a2 * z2 @ z2))
 
     def _status_ok(self, status: str, stats: dict[str, Any]) -> bool:
+        """Whether the solver's outcome is usable.  An iteration cap counts as usable (a
+        sub-optimal plan is acceptable, Remark 3.3); the box, finiteness and (7e) are checked
+        separately in :meth:`solve`."""
         if self.ctrl.solver == "ipopt":
             return bool(stats.get("success")) or status in (
                 "Solve_Succeeded", "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")

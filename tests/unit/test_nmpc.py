@@ -277,14 +277,8 @@ def _states_rng1() -> list[tuple[float, np.ndarray]]:
     return out
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG (minor): nmpc.py _build, ipopt 'tol': 1e-6: the interior point stops with the barrier "
-    "parameter still ~1e-6, so an input at a weakly active bound ends up to 5e-4 inside it (t = 8.14 s "
-    "below; the sqp solution is within 4e-7 of an ipopt solve at tol 1e-8, and has the lower cost). "
-    "Fix for a *reference* solver: 'tol': 1e-8 (measured here) or a smaller 'mu_target'",
-)
 def test_ipopt_accurate_with_constraint_near_box() -> None:
+    """Regression: ipopt (the reference, tol 1e-8) agrees with converged sqp on û₀ near the box."""
     worst = 0.0
     for t, x0 in _states_rng1():
         a, b = SQP.solve(x0, t), IPOPT.solve(x0, t)
