@@ -208,6 +208,8 @@ class _Service:
         self.metrics = _Metrics()
         self.link_warn = _RateLimited()
         self.fallback_warn = _RateLimited()
+        self.fallback_run = 0  # consecutive guided ticks flown by h(x)
+        self.fallback_since = math.nan
         self.t0 = time.monotonic()
         self.finished_at: float | None = None
         self.exit_reason = ""
@@ -357,6 +359,13 @@ class _Service:
         if res.diag.fallback:
             self.fallback_warn.warn(now, "NMPC fallback to h(x) at t = %.2f s: %s", t_ref,
                                     res.diag.reason or reason)
+            if self.fallback_run == 0:
+                self.fallback_since = t_ref
+            self.fallback_run += 1
+        elif self.fallback_run:
+            log.warning("NMPC solves again at t = %.2f s after %d h(x) fallback tick(s) since t = %.2f s",
+                        t_ref, self.fallback_run, self.fallback_since)
+            self.fallback_run = 0
         self.send_setpoint(res.command, float(x[3]))
         self.metrics.guided_setpoint_s.append(asyncio.get_running_loop().time())
         self.record(plan, now, res.command, res, waited, t_p)

@@ -1,0 +1,190 @@
+"""Failsafes of the daemon against the real simulator over loopback UDP.
+
+Telemetry blackout (zero velocity within 2δ of the state timeout, silence after hold_s, no
+setpoint from stale state), bad input (malformed datagrams, wrong ids, NaN, time going
+backwards: ignored and counted), pilot takeover (commanding stops within one tick, no fight),
+a failing and a slow solver (h(x) flies and the log says so; Algorithm 1 shrinks N and grows it
+back against the wall clock), SIGINT/SIGTERM (zero-velocity setpoint, exit 0 within 1 s).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+from daemon_helpers import DT_S, Flight, flight, is_zero
+
+from mavguide.mavlink_io import MavlinkCodec, mavlink2
+
+TIMEOUT_S = 0.3
+HOLD_S = 1.0
+PX4_POSCTL = 3 << 16
+
+
+def _guided_rows(fl: Flight) -> list[dict[str, str]]:
+    return [r for r in fl.daemon.csv_rows() if r["action"] == "guide"]
+
+
+def _wait_ref_time(fl: Flight, engaged_at: float, t_ref_s: float) -> None:
+    time.sleep(max(0.0, engaged_at + t_ref_s - time.monotonic()))
+
+
+def _inject_bad_input(fl: Flight) -> None:
+    """Malformed datagrams and well-formed messages the daemon must not use."""
+    lpn = mavlink2.MAVLink_local_position_ned_message
+    far = (100.0, 100.0, -50.0, 0.0, 0.0, 0.0)
+    good = MavlinkCodec(1, 1)  # the vehicle's ids
+    frame = good.encode(lpn(10**9, *far))
+    for junk in (b"\xfd\x10garbage", frame[:-4], bytes(reversed(frame)), b"\x00" * 64, b"\xfe"):
+        fl.relay.inject(junk)  # malformed: dropped by the codec
+    fl.relay.inject(good.encode(lpn(10**9, math.nan, 0.0, -1.0, 0.0, 0.0, 0.0)))  # NaN
+    fl.relay.inject(good.encode(mavlink2.MAVLink_attitude_message(10**9, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0)))
+    fl.relay.inject(good.encode(lpn(1, *far)))  # time going backwards
+    fl.relay.inject(MavlinkCodec(2, 1).encode(lpn(10**9, *far)))  # another system
+    fl.relay.inject(MavlinkCodec(1, 50).encode(lpn(10**9, *far)))  # another component
+
+
+def test_blackout_zero_velocity_then_silence_and_bad_input_ignored(tmp_path: Path) -> None:
+    over = {"service": {"state_timeout_s": TIMEOUT_S, "hold_s": HOLD_S}, "reference": {"duration_s": 30.0}}
+    with flight(tmp_path, over) as fl:
+        t_eng = fl.engaged()
+        _wait_ref_time(fl, t_eng, 2.5)
+        _inject_bad_input(fl)
+        time.sleep(1.0)
+        t_black = time.monotonic()
+        fl.relay.blackout(t_black, 3.0)
+        time.sleep(3.5)  # the blackout ends; telemetry flows again, the daemon stays silent
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    err = fl.daemon.stderr()
+    up = [s for s in fl.relay.seen if s.up and s.t < t_black]
+    t_last = max(s.t for s in up)  # last telemetry the daemon got
+    stale_at = t_last + TIMEOUT_S
+    sps = fl.setpoints()
+    after = [s for s in sps if s.t > t_last]
+    # no setpoint computed from stale state: non-zero ones only from ticks with fresh state
+    # (a tick <= stale_at, sent at most the solve cap 0.7δ later)
+    assert all(s.t <= stale_at + 0.7 * DT_S + 0.02 for s in after if not is_zero(s.msg))
+    zeros = [s for s in after if is_zero(s.msg)]
+    assert zeros, "no zero-velocity setpoint after the state went stale"
+    assert zeros[0].t - stale_at <= 2 * DT_S
+    # zero velocity for hold_s, then silence, also after the telemetry came back
+    assert all(is_zero(s.msg) for s in sps if s.t >= zeros[0].t)
+    assert abs((sps[-1].t - stale_at) - HOLD_S) <= 2 * DT_S, sps[-1].t - stale_at
+    assert sps[-1].t < t_black + 3.0 - 1.0  # silent well before the blackout ended
+    assert err.count("zero velocity") == 1
+    assert err.count("stopped sending setpoints") == 1
+    # bad input: ignored, counted, never used
+    summary = fl.daemon.summary()
+    c = summary["companion"]
+    assert c["nonfinite"] >= 2
+    assert c["time_backwards"] >= 1
+    assert c["foreign"] >= 2
+    assert summary["codec"]["bad"] >= 3
+    assert summary["final_phase"] == "stopped"
+    assert "stopped sending" in summary["failsafe_reason"] or summary["exit_reason"] == "signal"
+    xs = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in _guided_rows(fl)])
+    assert np.all(np.isfinite(xs))
+    assert np.max(np.abs(xs)) < 10.0  # the injected 100 m positions were never used
+    v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
+    assert np.all(np.isfinite(v))
+
+
+def test_pilot_mode_change_stops_commanding_within_one_tick(tmp_path: Path) -> None:
+    over = {"sim": {"pilot_mode_events": [[8.0, "POSCTL"]]}, "reference": {"duration_s": 30.0}}
+    with flight(tmp_path, over) as fl:
+        fl.engaged()
+        hb = fl.relay.wait_for(lambda s: s.up and s.msg.get_type() == "HEARTBEAT"
+                               and s.msg.get_srcComponent() == 1 and s.msg.custom_mode == PX4_POSCTL,
+                               15.0, "the pilot's POSCTL")
+        time.sleep(2.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    sps = fl.setpoints()
+    assert any(s.t < hb.t and not is_zero(s.msg) for s in sps), "was not guiding before the takeover"
+    late = [s for s in sps if s.t > hb.t]
+    assert len(late) <= 1
+    assert all(s.t <= hb.t + DT_S + 0.02 for s in late)
+    cmds = [s for s in fl.relay.messages("COMMAND_LONG", up=False) if s.t > hb.t]
+    assert cmds == [], "the daemon fought the pilot"
+    last_mode = fl.relay.messages("HEARTBEAT", up=True, src_comp=1)[-1].msg.custom_mode
+    assert last_mode == PX4_POSCTL
+    assert "pilot takeover (mode POSCTL)" in fl.daemon.stderr()
+
+
+def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
+    over = {"service": {"fault_solve": "fail", "fault_window_s": [3.0, 5.0]},
+            "reference": {"duration_s": 30.0}}
+    with flight(tmp_path, over) as fl:
+        t_eng = fl.engaged()
+        _wait_ref_time(fl, t_eng, 6.5)
+        rc = fl.daemon.stop(signal.SIGINT)
+        assert rc == 0
+        exit_s = fl.daemon.exited_at - fl.daemon.signalled_at
+        t_sig = fl.daemon.signalled_at
+        time.sleep(0.2)
+    assert exit_s <= 1.0, f"exit took {exit_s:.2f} s"
+    rows = _guided_rows(fl)
+    inside = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]
+    outside = [r for r in rows if not 2.95 <= float(r["t_ref_s"]) <= 5.05]
+    assert len(inside) >= 15
+    assert all(r["fallback"] == "1" and r["status"] == "injected_failure" for r in inside)
+    assert sum(r["fallback"] == "1" for r in outside) <= 2
+    assert len(outside) >= 40
+    u = np.array([[float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")] for r in inside])
+    assert np.all(np.isfinite(u))
+    assert np.max(np.abs(u)) <= 1.0 + 1e-9
+    assert np.max(np.abs(u)) > 0.05  # h(x) is really flying, not a zero hold
+    err = fl.daemon.stderr()
+    assert "NMPC fallback to h(x)" in err
+    assert "fault injection" in err
+    assert "NMPC solves again at t = 5." in err
+    # the stream never paused while h(x) flew
+    sps = fl.setpoints()
+    ts = np.array([s.t for s in sps if t_eng + 3.0 <= s.t <= t_eng + 5.0])
+    assert np.diff(ts).max() <= 2 * DT_S
+    # SIGINT: a zero-velocity setpoint, then nothing
+    final = [s for s in sps if s.t >= t_sig]
+    assert len(final) >= 1
+    assert is_zero(final[-1].msg)
+    assert fl.daemon.summary()["exit_reason"] == "signal"
+    png = fl.daemon.log_dir / "flight.png"  # rendered by a detached child after a signal
+    deadline = time.monotonic() + 15.0
+    while not png.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert png.exists()
+
+
+def test_slow_solver_shrinks_horizon_and_it_grows_back(tmp_path: Path) -> None:
+    over = {
+        "service": {"fault_solve": "delay", "fault_delay_s": 0.15, "fault_window_s": [3.0, 5.0]},
+        "horizon": {"n_min": 3, "n_max": 15, "delta_n": 2},
+        "reference": {"duration_s": 30.0},
+    }
+    with flight(tmp_path, over) as fl:
+        t_eng = fl.engaged()
+        _wait_ref_time(fl, t_eng, 8.0)
+        assert fl.daemon.stop(signal.SIGTERM) == 0
+    rows = _guided_rows(fl)
+
+    def horizons(a: float, b: float) -> list[int]:
+        return [int(r["horizon"]) for r in rows if a <= float(r["t_ref_s"]) < b]
+
+    assert max(horizons(2.0, 3.0)) == 15          # grown to n_max before the slow solves
+    assert min(horizons(3.0, 5.5)) == 3           # t_p > δ: N − ΔN down to n_min
+    assert horizons(7.0, 8.0)
+    assert min(horizons(7.0, 8.0)) == 15          # fast again: grown back
+    slow = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]
+    assert sum(r["fallback"] == "1" for r in slow) >= len(slow) // 2  # late solves: h(x) flew
+    err = fl.daemon.stderr()
+    assert "overran" in err
+    assert "NMPC solves again" in err
+    sps = fl.setpoints()
+    ts = np.array([s.t for s in sps if t_eng + 3.0 <= s.t <= t_eng + 5.0])
+    assert np.diff(ts).max() <= 2 * DT_S
+    periods = np.diff([h.t for h in fl.relay.messages("HEARTBEAT", up=False)])
+    assert periods.min() >= 0.9
+    assert periods.max() <= 1.1
+    link = fl.daemon.summary()["link"]
+    assert link["late_solves"] >= 5

@@ -1,0 +1,126 @@
+"""The daemon flies the real simulator over loopback UDP: PX4 and ArduCopter flavours.
+
+Behaviour checked (issue 4): convergence close to the in-process scenario, every setpoint with
+type_mask 1479 and the configured frame, no stream pause longer than 2δ while guiding,
+1 Hz ± 10 % heartbeats while the horizon sits at its largest value, the .tlog readable by
+pymavlink with both directions, summary.json with the scenario keys.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from daemon_helpers import DT_S, flight, is_zero, merged
+from pymavlink import mavutil
+
+from mavguide.companion import Autopilot, is_guided_mode
+from mavguide.config import RunConfig, from_dict
+from mavguide.recorder import SUMMARY_KEYS
+from sim.scenarios import run_config, summarize
+
+MASK = 1479
+
+
+def _guided_window(fl, autopilot: Autopilot) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """(first vehicle heartbeat in OFFBOARD/GUIDED as relayed, last non-zero setpoint)."""
+    hbs = [s for s in fl.relay.messages("HEARTBEAT", up=True, src_comp=1)
+           if is_guided_mode(autopilot, s.msg.custom_mode)]
+    sps = [s for s in fl.setpoints() if not is_zero(s.msg)]
+    assert hbs, "the vehicle never reported OFFBOARD/GUIDED"
+    assert sps, "no guidance setpoint was sent"
+    return hbs[0].t, sps[-1].t
+
+
+def _close_to(run: dict, inproc: dict) -> None:  # type: ignore[type-arg]
+    """Tracking after convergence (second half) close to the in-process closed loop of the same
+    config: the link adds up to one δ of latency and the 30 % gain error is the same."""
+    for key in ("rmse_pos_m", "max_pos_err_second_half_m", "final_pos_err_m"):
+        assert run[key] <= 1.5 * inproc[key] + 0.01, (key, run[key], inproc[key])
+
+
+@pytest.mark.parametrize("frame", ["body_ned", "local_ned"])
+def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
+    over = {"service": {"setpoint_frame": frame}, "horizon": {"n_max": 30}}
+    with flight(tmp_path, over, autopilot="px4", daemon_args=("--exit-after-finish", "0.5")) as fl:
+        fl.engaged()
+        rc = fl.daemon.proc.wait(timeout=25)
+    assert rc == 0, fl.daemon.stderr()
+    # --- every setpoint: mask 1479, configured frame, finite, inside the box
+    sps = fl.setpoints()
+    want_frame = 8 if frame == "body_ned" else 1
+    assert len(sps) > 80
+    assert {s.msg.type_mask for s in sps} == {MASK}
+    assert {s.msg.coordinate_frame for s in sps} == {want_frame}
+    assert {(s.msg.target_system, s.msg.target_component) for s in sps} == {(1, 1)}
+    v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
+    assert np.all(np.isfinite(v))
+    assert np.max(np.abs(v[:, [2, 3]])) <= 1.0 + 1e-6
+    # --- the stream never pauses longer than 2δ while guiding
+    t0, t1 = _guided_window(fl, Autopilot.PX4)
+    ts = np.array([s.t for s in sps if t0 <= s.t <= t1])
+    gaps = np.diff(ts)
+    assert gaps.max() <= 2 * DT_S, f"setpoint gap {gaps.max():.3f} s"
+    # --- heartbeats 1 Hz ± 10 %, as the vehicle received them, with the vehicle's system id
+    hbs = fl.relay.messages("HEARTBEAT", up=False)
+    assert {(h.msg.get_srcSystem(), h.msg.get_srcComponent(), h.msg.type, h.msg.autopilot)
+            for h in hbs} == {(1, 191, 18, 8)}
+    periods = np.diff([h.t for h in hbs])
+    assert len(periods) >= 8
+    assert periods.min() >= 0.9, periods
+    assert periods.max() <= 1.1, periods
+    # --- the logs
+    summary = fl.daemon.summary()
+    run = summary["runs"][0]
+    assert set(SUMMARY_KEYS) <= set(run)
+    assert run["label"] == "daemon"
+    rows = fl.daemon.csv_rows()
+    guided = [r for r in rows if r["action"] == "guide"]
+    horizons = [int(r["horizon"]) for r in guided]
+    assert max(horizons) == 30  # Algorithm 1 grew N to n_max: the heartbeats above held at N_max
+    assert sum(h == 30 for h in horizons) > 20
+    # --- convergence close to the in-process scenario of the same config
+    cfg = from_dict(merged(fl.config, {"reference": {"origin": "absolute"}}))
+    inproc = summarize(run_config(cfg, RunConfig(label="in-process")))
+    assert run["steps"] >= 95
+    _close_to(run, inproc)
+    # --- the .tlog: both directions, readable by pymavlink
+    mlog = mavutil.mavlink_connection(str(fl.daemon.log_dir / "flight.tlog"))
+    comps: dict[int, set[str]] = {}
+    while (m := mlog.recv_match()) is not None:
+        comps.setdefault(m.get_srcComponent(), set()).add(m.get_type())
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK"} <= comps[1]
+    assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"} <= comps[191]
+    assert (fl.daemon.log_dir / "flight.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_arducopter_guided_takeoff_then_guidance(tmp_path: Path) -> None:
+    over = {"service": {"takeoff_alt_m": 1.0}}
+    with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "0.5")) as fl:
+        fl.engaged(timeout_s=15.0)
+        rc = fl.daemon.proc.wait(timeout=25)
+    assert rc == 0, fl.daemon.stderr()
+    cmds = [s.msg for s in fl.relay.messages("COMMAND_LONG", up=False)]
+    assert {176, 400, 22} <= {c.command for c in cmds}  # GUIDED, arm, NAV_TAKEOFF
+    takeoff = next(c for c in cmds if c.command == 22)
+    assert takeoff.param7 == 1.0
+    acks = {(s.msg.command, s.msg.result) for s in fl.relay.messages("COMMAND_ACK", up=True)}
+    assert {(176, 0), (400, 0), (22, 0)} <= acks
+    # no velocity target before the takeoff completed: the first setpoint comes after the climb
+    first_sp = fl.setpoints()[0].t
+    lpn = [s for s in fl.relay.messages("LOCAL_POSITION_NED", up=True) if s.t < first_sp]
+    assert -lpn[-1].msg.z >= 0.85
+    sps = fl.setpoints()
+    assert {s.msg.type_mask for s in sps} == {MASK}
+    assert {s.msg.coordinate_frame for s in sps} == {8}
+    t0, t1 = _guided_window(fl, Autopilot.ARDUPILOT)
+    gaps = np.diff([s.t for s in sps if t0 <= s.t <= t1])
+    assert gaps.max() <= 2 * DT_S
+    run = fl.daemon.summary()["runs"][0]
+    assert run["steps"] >= 95
+    cfg = from_dict(merged(fl.config, {"reference": {"origin": "absolute"}}))
+    _close_to(run, summarize(run_config(cfg, RunConfig(label="in-process"))))
+    # the path was translated to the engage point, after the takeoff (origin = "engage")
+    rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide"]
+    assert float(rows[0]["z_ref"]) == pytest.approx(float(rows[0]["z"]) + 1.5, abs=0.05)
