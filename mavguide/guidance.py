@@ -9,6 +9,7 @@ back to the backstepping law h(x) (17) saturated to u_max — always finite and 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -29,8 +30,8 @@ __all__ = ["Diagnostics", "Guidance", "StepResult"]
 class Diagnostics:
     """What one step did.
 
-    ``t_p_s`` is the solver's own wall time (NaN for h(x)); the caller's wall-clock
-    measurement of the whole step is what feeds Algorithm 1.  ``lyapunov`` is V (14) at the
+    ``t_p_s`` is the wall time of the NMPC solve measured with the injected ``clock``
+    (else the solver's own statistic, NaN for the rti fast path; NaN for h(x)).  ``lyapunov`` is V (14) at the
     state, ``lyapunov_rate`` V̇ (19) under the command actually returned, ``contraction``
     the left side of (7e) for it (≤ 0: (7e) holds).  ``clearance_m`` is min(distance − r_s)
     over the configured obstacles (None when there are none).
@@ -70,6 +71,9 @@ class Guidance:
         ``"nmpc"`` (NMPC with h(x) fallback) or ``"lbsc"`` (h(x) alone).
     stability_constraint, obstacle_penalty
         Per-run switches of the paper's comparisons.
+    clock
+        Optional monotonic clock (s), e.g. ``time.perf_counter``, to time the solve; the
+        guidance itself never reads a clock.
     """
 
     def __init__(
@@ -80,8 +84,10 @@ class Guidance:
         stability_constraint: bool | None = None,
         obstacle_penalty: bool = True,
         reference: Reference | None = None,
+        clock: Callable[[], float] | None = None,
     ) -> None:
         self.cfg = cfg
+        self._clock = clock
         self.controller = controller
         self.reference = reference or build_reference(cfg.reference)
         c = cfg.controller
@@ -123,13 +129,15 @@ class Guidance:
         if self.nmpc is None:
             return self.fallback(xm, t_s, offset_m)
         n = horizon or self.cfg.controller.horizon
+        t0 = self._clock() if self._clock else 0.0
         plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, offset_m=offset_m)
+        t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, offset_m, status=plan.status,
                                  reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n)
         u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
-                                              plan.iterations, plan.solve_s, plan.slack, ""))
+                                              plan.iterations, t_p, plan.slack, ""))
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,

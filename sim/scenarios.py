@@ -82,7 +82,7 @@ def run_variant(cfg: Config, run: RunConfig) -> tuple[Config, Guidance]:
                                  n_max=max(hz.n_max, run.horizon))
     c = dataclasses.replace(cfg, reference=ref, controller=ctrl, horizon=hz)
     g = Guidance(c, controller=run.controller, stability_constraint=run.stability_constraint,
-                 obstacle_penalty=run.obstacle_penalty)
+                 obstacle_penalty=run.obstacle_penalty, clock=time.perf_counter)
     return c, g
 
 
