@@ -1,0 +1,54 @@
+"""Link set-ups of the daemon: ``--engage pilot`` (the default) and ``--udp-out HOST:PORT``."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+from conftest import start_sim
+from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
+
+from mavguide.mavlink_io import mavlink2
+
+
+def test_pilot_engage_streams_hold_until_the_pilot_selects_offboard(tmp_path: Path) -> None:
+    with flight(tmp_path, {"reference": {"duration_s": 30.0}}, engage="pilot") as fl:
+        fl.relay.wait_for(lambda s: not s.up and s.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED",
+                          10.0, "the hold stream")
+        time.sleep(1.5)
+        assert "guidance engaged" not in fl.daemon.stderr()
+        pilot = fl.sim.client  # a ground station on the simulator's own port
+        assert pilot.arm().result == mavlink2.MAV_RESULT_ACCEPTED
+        t_mode = time.monotonic()
+        # OFFBOARD is accepted only because the daemon's hold stream is already there (PX4 rule)
+        assert pilot.set_mode_px4(6).result == mavlink2.MAV_RESULT_ACCEPTED
+        fl.engaged(timeout_s=5.0)
+        time.sleep(3.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    sps = fl.setpoints()
+    before = [s for s in sps if s.t < t_mode]
+    assert len(before) >= 15
+    assert all(is_zero(s.msg) for s in before)
+    assert any(not is_zero(s.msg) for s in sps if s.t > t_mode)
+    # in pilot mode the daemon never arms or switches modes itself
+    cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
+    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+
+
+def test_udp_out_sends_to_a_fixed_address(tmp_path: Path) -> None:
+    cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 5.0}})
+    # --listen: the simulator streams only to whoever talks to it, so the daemon must speak first
+    sim = start_sim(tmp_path / "sim", autopilot="px4", config=cfg, listen=True)
+    try:
+        daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto",
+                              extra_args=("--udp-out", f"{sim.address[0]}:{sim.address[1]}",
+                                          "--exit-after-finish", "0.3"))
+        rc = daemon.proc.wait(timeout=25)
+    finally:
+        sim.stop()
+    assert rc == 0, daemon.stderr()
+    summary = daemon.summary()
+    assert summary["vehicle"]["autopilot"] == "px4"
+    assert summary["runs"][0]["steps"] >= 45
+    assert summary["companion"]["local_position"] > 100
