@@ -36,7 +36,8 @@ def find_config(name_or_path: str) -> Path:
 
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING - 10 * verbose if verbose else logging.INFO
-    logging.basicConfig(level=max(level, logging.DEBUG), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    fmt = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+    logging.basicConfig(level=max(level, logging.DEBUG), format=fmt)
 
 
 def _cmd_scenario(argv: Sequence[str]) -> int:
@@ -63,7 +64,7 @@ def _cmd_scenario(argv: Sequence[str]) -> int:
 
 def _cmd_check(argv: Sequence[str]) -> int:
     ap = argparse.ArgumentParser(prog="mavguide check",
-                                 description="Validate a config; print problem size and the Theorem 4.3 bound.")
+                                 description="Validate a config; print problem size and Theorem 4.3 bound.")
     ap.add_argument("--config", required=True)
     a = ap.parse_args(argv)
     from mavguide.checks import check_report

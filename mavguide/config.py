@@ -82,7 +82,9 @@ class ControllerConfig:
     )
     max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)
     integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")
-    time_limit_s: float | None = _r(None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0)
+    time_limit_s: float | None = _r(
+        None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -174,7 +176,7 @@ class TruthConfig:
     gusts: tuple[Gust, ...] = _r((), "wind gusts (30)")
     noise: NoiseSpec = _r(NoiseSpec(), "measurement noise")
     seed: int = _r(0, "random seed", ge=0)
-    substeps: int = _r(4, "RK4 sub-steps per δ", ge=4, le=1000)
+    substeps: int = _r(4, "RK4 sub-steps per δ (scenarios) or per physics step (mavguide-sim)", ge=4, le=1000)
 
     def params(self, model: ModelParams) -> ModelParams:
         """The true K, τ given the controller's model."""
@@ -221,7 +223,9 @@ class ServiceConfig:
     fault_solve: Literal["none", "fail", "nonfinite", "delay"] = _r(
         "none", "TEST/FAULT INJECTION ONLY: make the worker's NMPC solve fail, return NaN, or sleep"
     )
-    fault_delay_s: float = _r(0.0, "TEST/FAULT INJECTION ONLY: extra wall time of each solve (s)", ge=0.0, le=10.0)
+    fault_delay_s: float = _r(
+        0.0, "TEST/FAULT INJECTION ONLY: extra wall time of each solve (s)", ge=0.0, le=10.0
+    )
     fault_window_s: tuple[float, float] = _r(
         (0.0, 1e9), "TEST/FAULT INJECTION ONLY: reference-time window [start, end) of the fault (s)", ge=0.0
     )
@@ -318,19 +322,23 @@ def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) ->
             return tuple(_convert(args[0], v, md, file, f"{key}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             _fail(file, key, f"expected an array of {len(args)} numbers, got {len(value)}")
-        return tuple(_convert(a, v, md, file, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+        return tuple(
+            _convert(a, v, md, file, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
     if tp is bool:
         if not isinstance(value, bool):
             _fail(file, key, f"expected true or false, got {value!r}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            _fail(file, key, f"expected an integer, got {value!r}; allowed: {_range_text(md) or 'any integer'}")
+            allowed = _range_text(md) or "any integer"
+            _fail(file, key, f"expected an integer, got {value!r}; allowed: {allowed}")
         _check_range(value, md, file, key)
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            _fail(file, key, f"expected a number, got {value!r}; allowed: {_range_text(md) or 'a finite number'}")
+            allowed = _range_text(md) or "a finite number"
+            _fail(file, key, f"expected a number, got {value!r}; allowed: {allowed}")
         _check_range(float(value), md, file, key)
         return float(value)
     if tp is str:
@@ -367,7 +375,8 @@ def _check_cross(cfg: Config, file: str) -> None:
         _fail(file, "horizon.n_min", f"{h.n_min} must be <= horizon.n_max = {h.n_max}")
     if not h.n_min <= cfg.controller.horizon <= h.n_max:
         _fail(file, "controller.horizon",
-              f"{cfg.controller.horizon} out of range; allowed: {h.n_min} ..= {h.n_max} (horizon.n_min/n_max)")
+              f"{cfg.controller.horizon} out of range; allowed: {h.n_min} ..= {h.n_max} "
+              "(horizon.n_min/n_max)")
     ref = cfg.reference
     if ref.path == "spline" and len(ref.waypoints_m) < 2:
         _fail(file, "reference.waypoints_m", "a spline needs at least 2 waypoints")

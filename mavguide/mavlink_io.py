@@ -67,11 +67,18 @@ class MavlinkCodec:
     def feed(self, data: bytes) -> list[MAVLinkMessage]:
         """Decode one datagram; returns the good messages, counts the rest in ``stats.bad``."""
         self.stats.datagrams += 1
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:
-            msgs = []
-            self.stats.bad += 1
+        msgs = []
+        chunk = data
+        while True:  # parse_buffer, frame by frame, keeping what was decoded before a failure
+            try:
+                m = self.mav.parse_char(chunk)
+            except Exception:  # a hostile datagram must never crash the caller
+                self.stats.bad += 1
+                break
+            chunk = b""
+            if m is None:
+                break
+            msgs.append(m)
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":

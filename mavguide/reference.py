@@ -163,7 +163,9 @@ class Reference:
         xr, acc = self._fn(t, offset)
         return xr, acc
 
-    def at(self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def at(
+        self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0)
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Numeric (x_r (8,), η̈_r (4,)) at ``t_s``; ψ_r in (−π, π]."""
         xr, acc = self._fn(t_s, ca.DM(np.asarray(offset_m, dtype=float)))
         return np.asarray(xr).ravel(), np.asarray(acc).ravel()

@@ -222,7 +222,8 @@ def run_loaded(cfg: Config, out_dir: str | Path, *, duration_s: float | None = N
 def format_table(summary: dict[str, Any]) -> str:
     """A short fixed-width table of the runs of a summary."""
     lw = max([22] + [len(r["label"]) for r in summary["runs"]])
-    cols = [("label", f"{{:<{lw}}}", lw), ("rmse_pos_m", "{:>10.4f}", 10), ("final_pos_err_m", "{:>10.4f}", 10),
+    cols = [("label", f"{{:<{lw}}}", lw), ("rmse_pos_m", "{:>10.4f}", 10),
+            ("final_pos_err_m", "{:>10.4f}", 10),
             ("max_abs_u", "{:>7.3f}", 7), ("min_obstacle_clearance_m", "{:>9}", 9),
             ("fallback_steps", "{:>6d}", 6), ("slack_max", "{:>9.2e}", 9),
             ("solve_ms_p50", "{:>7.2f}", 7), ("solve_ms_p99", "{:>7.2f}", 7)]

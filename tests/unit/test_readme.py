@@ -13,7 +13,8 @@ README = (ROOT / "README.md").read_text()
 def test_readme_starts_with_the_two_commands_and_ci_runs_the_second() -> None:
     block = README.split("```sh\n", 1)[1].split("```", 1)[0].strip().splitlines()
     assert len(block) == 2
-    assert "pip install" in block[0] and "mavguide" in block[0].split("&&")[-1]
+    assert "pip install" in block[0]
+    assert "mavguide" in block[0].split("&&")[-1]
     assert "pytest" in block[1]
     ci = (ROOT / ".ci" / "run").read_text()
     assert block[1] in ci

@@ -41,16 +41,19 @@ def test_circle_writes_summary_trace_and_figures(circle: tuple[dict[str, Any], P
     assert len(rows) == 1 + 2 * 401
     for name in ("trajectory.png", "states.png", "inputs.png", "errors.png"):
         data = (out / name).read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+        assert data[:8] == b"\x89PNG\r\n\x1a\n"
+        assert len(data) > 10_000
 
 
 def test_circle_nmpc_tracks_better_than_lbsc_and_uses_the_box(circle: tuple[dict[str, Any], Path]) -> None:
     """Section 5.2: both converge; NMPC outperforms LBSC and uses the allowed input (Figs 2–4)."""
     runs = _runs(circle[0])
     nmpc, lbsc = runs["NMPC (N = 7)"], runs["LBSC"]
-    assert nmpc["final_pos_err_m"] < 0.02 and lbsc["final_pos_err_m"] < 0.1
+    assert nmpc["final_pos_err_m"] < 0.02
+    assert lbsc["final_pos_err_m"] < 0.1
     assert nmpc["rmse_pos_m"] < 0.2 * lbsc["rmse_pos_m"]
-    assert nmpc["max_abs_u"] <= 1.0 + 1e-9 and lbsc["max_abs_u"] <= 1.0 + 1e-9
+    assert nmpc["max_abs_u"] <= 1.0 + 1e-9
+    assert lbsc["max_abs_u"] <= 1.0 + 1e-9
     assert nmpc["fallback_steps"] == 0
     assert nmpc["slack_max"] < 1e-6
 
