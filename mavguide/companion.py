@@ -644,14 +644,17 @@ class Companion:
     # ------------------------------------------------------------------ shutdown
 
     def stop(self, reason: str = "shutdown") -> bool:
-        """Enter ``stopped``; returns True when a final zero-velocity setpoint should be sent."""
-        was_commanding = self.vehicle is not None and self.phase in (
-            Phase.STANDBY, Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING)
-        if self.phase is Phase.STANDBY and self.vehicle is not None:
-            was_commanding = self.vehicle.autopilot is Autopilot.PX4
+        """Enter ``stopped``; returns True when a final zero-velocity setpoint should be sent.
+
+        Only while we own OFFBOARD/GUIDED (the vehicle flies our setpoints): never after a
+        takeover or once the landing mode took over, never in another mode.
+        """
+        v = self.vehicle
+        send = (v is not None and v.guided and self.phase in (
+            Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING))
         self.phase = Phase.STOPPED
         self.reason = reason
-        return was_commanding
+        return send
 
     def _event(self, level: str, text: str) -> None:
         self._events.append((level, text))

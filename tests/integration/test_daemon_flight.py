@@ -70,6 +70,11 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
     assert len(periods) >= 8
     assert periods.min() >= 0.9, periods
     assert periods.max() <= 1.1, periods
+    # --- telemetry requested at 50 Hz (>= 30 Hz) with SET_MESSAGE_INTERVAL, and acknowledged
+    req = {(c.msg.param1, c.msg.param2) for c in fl.relay.messages("COMMAND_LONG", up=False)
+           if c.msg.command == 511}
+    assert req == {(32.0, 20000.0), (30.0, 20000.0)}
+    assert (511, 0) in {(a.msg.command, a.msg.result) for a in fl.relay.messages("COMMAND_ACK", up=True)}
     # --- the logs
     summary = fl.daemon.summary()
     run = summary["runs"][0]
@@ -95,12 +100,21 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
     assert (fl.daemon.log_dir / "flight.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_arducopter_guided_takeoff_then_guidance(tmp_path: Path) -> None:
-    over = {"service": {"takeoff_alt_m": 1.0}}
-    with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "0.5")) as fl:
+def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
+    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"}}
+    with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "2.0")) as fl:
         fl.engaged(timeout_s=15.0)
         rc = fl.daemon.proc.wait(timeout=25)
     assert rc == 0, fl.daemon.stderr()
+    # end of trajectory with on_finish = "land": DO_SET_MODE LAND (9), accepted, then no setpoints
+    land = [c for c in fl.relay.messages("COMMAND_LONG", up=False)
+            if c.msg.command == 176 and c.msg.param2 == 9.0]
+    assert land
+    assert (176, 0) in {(a.msg.command, a.msg.result) for a in fl.relay.messages("COMMAND_ACK", up=True)
+                        if a.t >= land[0].t}
+    landing = [h for h in fl.relay.messages("HEARTBEAT", up=True, src_comp=1) if h.msg.custom_mode == 9]
+    assert landing
+    assert all(s.t <= landing[0].t + DT_S + 0.02 for s in fl.setpoints())
     cmds = [s.msg for s in fl.relay.messages("COMMAND_LONG", up=False)]
     assert {176, 400, 22} <= {c.command for c in cmds}  # GUIDED, arm, NAV_TAKEOFF
     takeoff = next(c for c in cmds if c.command == 22)

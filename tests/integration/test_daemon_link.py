@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
-from conftest import start_sim
+from conftest import REPO, start_sim
 from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
 
 from mavguide.mavlink_io import mavlink2
@@ -52,3 +56,19 @@ def test_udp_out_sends_to_a_fixed_address(tmp_path: Path) -> None:
     assert summary["vehicle"]["autopilot"] == "px4"
     assert summary["runs"][0]["steps"] >= 45
     assert summary["companion"]["local_position"] > 100
+
+
+def test_demo_flies_the_scenario_and_writes_everything(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mavguide.cli", "demo", "--scenario", "circle", "--duration", "4",
+         "--out", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "guiding" in proc.stdout   # the one-line progress display
+    assert "rmse_pos_m" in proc.stdout
+    for name in ("flight.tlog", "guidance.csv", "summary.json", "flight.png", "truth.csv"):
+        assert (out / name).stat().st_size > 0, name
+    run = json.loads((out / "summary.json").read_text())["runs"][0]
+    assert run["steps"] >= 35

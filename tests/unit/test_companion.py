@@ -375,6 +375,7 @@ def test_end_of_trajectory_lands_and_then_stops_commanding() -> None:
     plan = comp.tick(1.2)
     assert plan.action is Action.NONE
     assert comp.phase is Phase.LANDING  # an expected mode change, not a takeover
+    assert not comp.stop()  # and no final setpoint once LAND flies the vehicle
 
 
 def test_stop_asks_for_a_final_zero_setpoint_only_when_commanding() -> None:
@@ -385,6 +386,12 @@ def test_stop_asks_for_a_final_zero_setpoint_only_when_commanding() -> None:
     assert comp.tick(0.1).action is Action.NONE
     idle = make()
     assert not idle.stop()
+    standby = make()
+    veh = Vehicle(standby)
+    veh.heartbeat(0.0, PX4_POSCTL, ARMED)
+    veh.telemetry(0.0)
+    assert standby.tick(0.0).action is Action.HOLD
+    assert not standby.stop()  # a hold stream in POSCTL flies nothing: no final setpoint
 
 
 # ---------------------------------------------------------------------- messages
