@@ -9,6 +9,7 @@ back against the wall clock), SIGINT/SIGTERM (zero-velocity setpoint, exit 0 wit
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import time
@@ -74,6 +75,8 @@ def test_blackout_zero_velocity_then_silence_and_bad_input_ignored(tmp_path: Pat
     assert all(is_zero(s.msg) for s in sps if s.t >= zeros[0].t)
     assert abs((sps[-1].t - stale_at) - HOLD_S) <= 2 * DT_S, sps[-1].t - stale_at
     assert sps[-1].t < t_black + 3.0 - 1.0  # silent well before the blackout ended
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "zero_after_stale_s": zeros[0].t - stale_at, "silence_after_stale_s": sps[-1].t - stale_at}))
     assert err.count("zero velocity") == 1
     assert err.count("stopped sending setpoints") == 1
     # bad input: ignored, counted, never used
@@ -104,6 +107,7 @@ def test_pilot_mode_change_stops_commanding_within_one_tick(tmp_path: Path) -> N
     sps = fl.setpoints()
     assert any(s.t < hb.t and not is_zero(s.msg) for s in sps), "was not guiding before the takeover"
     late = [s for s in sps if s.t > hb.t]
+    (tmp_path / "measured.json").write_text(json.dumps({"after_takeover_s": [s.t - hb.t for s in late]}))
     assert len(late) <= 1
     assert all(s.t <= hb.t + DT_S + 0.02 for s in late)
     cmds = [s for s in fl.relay.messages("COMMAND_LONG", up=False) if s.t > hb.t]
@@ -124,6 +128,7 @@ def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
         exit_s = fl.daemon.exited_at - fl.daemon.signalled_at
         t_sig = fl.daemon.signalled_at
         time.sleep(0.2)
+    (tmp_path / "measured.json").write_text(json.dumps({"sigint_exit_s": exit_s}))
     assert exit_s <= 1.0, f"exit took {exit_s:.2f} s"
     rows = _guided_rows(fl)
     inside = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]

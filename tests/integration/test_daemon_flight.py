@@ -8,6 +8,7 @@ pymavlink with both directions, summary.json with the scenario keys.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +62,7 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
     t0, t1 = _guided_window(fl, Autopilot.PX4)
     ts = np.array([s.t for s in sps if t0 <= s.t <= t1])
     gaps = np.diff(ts)
+    (tmp_path / "measured.json").write_text(json.dumps({"max_gap_s": float(gaps.max())}))
     assert gaps.max() <= 2 * DT_S, f"setpoint gap {gaps.max():.3f} s"
     # --- heartbeats 1 Hz ± 10 %, as the vehicle received them, with the vehicle's system id
     hbs = fl.relay.messages("HEARTBEAT", up=False)
