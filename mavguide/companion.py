@@ -439,6 +439,9 @@ class Companion:
             self.stats.attitude += 1
 
     def _on_ack(self, msg: Any, now_s: float) -> None:
+        if int(getattr(msg, "target_component", 0)) not in (0, COMPANION_COMPONENT_ID):
+            self.stats.other += 1  # the answer to someone else's command (e.g. the pilot's GCS)
+            return
         self.stats.acks += 1
         for key, slot in self._retry.slots.items():
             if slot.req.command != msg.command or slot.tries == 0:

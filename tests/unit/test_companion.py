@@ -62,8 +62,9 @@ class Vehicle:
         self.send(mavlink2.MAVLink_local_position_ned_message(self.boot_ms, *pos, *vel), now)
         self.send(mavlink2.MAVLink_attitude_message(self.boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed), now)
 
-    def ack(self, command: int, now: float, result: int = mavlink2.MAV_RESULT_ACCEPTED) -> None:
-        self.send(mavlink2.MAVLink_command_ack_message(command, result, 0, 0, 191, 191), now)
+    def ack(self, command: int, now: float, result: int = mavlink2.MAV_RESULT_ACCEPTED,
+            target_component: int = 191) -> None:
+        self.send(mavlink2.MAVLink_command_ack_message(command, result, 0, 0, 1, target_component), now)
 
 
 def make(engage: str = "pilot", *, duration_s: float = 10.0, origin: str = "absolute",
@@ -225,7 +226,9 @@ def test_message_interval_requested_at_configured_rate_until_acked() -> None:
     assert all(c.params[1] == pytest.approx(20000.0) for c in cmds)
     assert comp.tick(0.5).commands == ()          # retry period not over
     assert len(comp.tick(1.0).commands) == 2      # resent, no ACK yet
-    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.1)
+    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.05, target_component=190)  # a GCS's answer
+    assert len(comp.tick(2.0).commands) == 2
+    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 2.1)
     assert comp.tick(5.0).commands == ()
 
 
