@@ -72,3 +72,32 @@ def test_demo_flies_the_scenario_and_writes_everything(tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0, name
     run = json.loads((out / "summary.json").read_text())["runs"][0]
     assert run["steps"] >= 35
+
+
+def test_system_id_picks_the_vehicle_when_several_talk(tmp_path: Path) -> None:
+    cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 30.0}})
+    daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto", extra_args=("--system-id", "2"))
+    sims = []
+    try:
+        for sysid in (1, 2):  # both stream to the daemon's port
+            sims.append(start_sim(tmp_path / f"sim{sysid}", autopilot="px4", config=cfg, system_id=sysid,
+                                  udp=("127.0.0.1", daemon.port)))
+        deadline = time.monotonic() + 12.0
+        while "guidance engaged" not in daemon.stderr() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.5)
+        modes = {s.system_id: s.client.latest("HEARTBEAT") for s in sims}
+        assert daemon.stop(signal.SIGINT) == 0
+    finally:
+        daemon.stop()
+        for s in sims:
+            s.stop()
+    assert "vehicle: system 2" in daemon.stderr()
+    assert "guidance engaged" in daemon.stderr()
+    armed = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert modes[2].custom_mode == 6 << 16
+    assert modes[2].base_mode & armed
+    assert not modes[1].base_mode & armed  # the other vehicle was left alone
+    summary = daemon.summary()
+    assert summary["vehicle"]["system_id"] == 2
+    assert summary["companion"]["foreign"] > 50  # system 1's telemetry, ignored
