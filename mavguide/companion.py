@@ -644,6 +644,14 @@ class Companion:
                                    else self._retry.retry_s)
             commands.append(dataclasses.replace(req, confirmation=min(slot.tries - 1, 255)))
 
+    def may_command(self) -> bool:
+        """Whether a command computed this tick may still be sent (checked after the solve):
+        False once a heartbeat received meanwhile shows the pilot took over."""
+        v = self.vehicle
+        if v is None or self.phase not in (Phase.GUIDING, Phase.STALE):
+            return False
+        return v.guided and v.armed
+
     # ------------------------------------------------------------------ shutdown
 
     def stop(self, reason: str = "shutdown") -> bool:

@@ -366,6 +366,10 @@ class _Service:
             log.warning("NMPC solves again at t = %.2f s after %d h(x) fallback tick(s) since t = %.2f s",
                         t_ref, self.fallback_run, self.fallback_since)
             self.fallback_run = 0
+        if not self.companion.may_command():  # the pilot took over while we were solving
+            log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
+            self.record(plan, now, np.full(4, np.nan), res, waited, t_p)
+            return
         self.send_setpoint(res.command, float(x[3]))
         self.metrics.guided_setpoint_s.append(asyncio.get_running_loop().time())
         self.record(plan, now, res.command, res, waited, t_p)

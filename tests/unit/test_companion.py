@@ -334,7 +334,9 @@ def test_pilot_takeover_stops_at_next_tick_for_good(custom_mode: int, base_mode:
     comp = make()
     veh = Vehicle(comp)
     guiding(comp, veh, 0.0)
-    veh.heartbeat(0.05, custom_mode, base_mode)
+    assert comp.may_command()
+    veh.heartbeat(0.05, custom_mode, base_mode)  # arrives while the 0.0 tick is still solving
+    assert not comp.may_command()                # so its command is not sent either
     veh.telemetry(0.05)
     plan = comp.tick(0.1)
     assert plan.action is Action.NONE
