@@ -82,6 +82,7 @@ def _cmd_bench(argv: Sequence[str]) -> int:
     if spec is None or spec.loader is None or not path.exists():
         raise MavguideError(f"benchmark not found at {path} (run from a source checkout)")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses in the module look themselves up there
     spec.loader.exec_module(mod)
     return int(mod.main(list(argv)))
 

@@ -1,0 +1,55 @@
+"""The command line of the guidance core: scenario, check, bench (behaviour, never speed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mavguide.cli import find_config, main
+from mavguide.errors import MavguideError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_scenario_by_name_writes_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["scenario", "obstacle", "--out", str(tmp_path), "--duration", "2", "--no-plots"])
+    assert rc == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["scenario"] == "obstacle"
+    assert len(summary["runs"]) == 4
+    assert all(r["steps"] == 21 for r in summary["runs"])
+    out = capsys.readouterr().out
+    assert "v_t = 0.6, penalty" in out
+
+
+def test_check_reports_the_bound(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["check", "--config", "circle"]) == 0
+    out = capsys.readouterr().out
+    assert "valid" in out
+    assert "Theorem 4.3 bound (23)" in out
+    assert "does NOT hold" in out  # the circle's start is far outside the conservative bound
+
+
+def test_bad_config_is_a_clear_error_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\ndt_s = -0.1\n")
+    assert main(["check", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err
+    assert "controller.dt_s" in err
+    assert "> 0" in err
+
+
+def test_unknown_scenario_lists_the_known_ones() -> None:
+    with pytest.raises(MavguideError, match=r"known: .*circle"):
+        find_config("no-such-scenario")
+
+
+def test_bench_runs_through_the_cli(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["bench", "--steps", "20", "--horizons", "7", "--solvers", "rti"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "p50_ms" in out
+    assert "rti" in out
