@@ -35,9 +35,9 @@ def find_config(name_or_path: str) -> Path:
 
 
 def _setup_logging(verbose: int) -> None:
-    level = logging.WARNING - 10 * verbose if verbose else logging.INFO
+    """INFO by default (engage, failsafes, overruns); -v: DEBUG (per-tick detail)."""
     fmt = "%(asctime)s %(levelname)s %(name)s: %(message)s"
-    logging.basicConfig(level=max(level, logging.DEBUG), format=fmt)
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format=fmt)
 
 
 def _cmd_scenario(argv: Sequence[str]) -> int:
@@ -118,7 +118,7 @@ def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
                     help="write flight.tlog, guidance.csv, summary.json and flight.png here")
     ap.add_argument("--exit-after-finish", type=float, default=None, metavar="S",
                     help="exit 0 this many seconds after the end of the trajectory (default: keep holding)")
-    ap.add_argument("-v", "--verbose", action="count", default=0, help="-vv: debug detail (per tick)")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="debug detail (per tick)")
     return ap
 
 
