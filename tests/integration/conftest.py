@@ -241,6 +241,22 @@ class MavClient:
         return got
 
 
+def stop_process(proc: subprocess.Popen[Any], sig: int, timeout_s: float) -> bool:
+    """Send ``sig`` to a running ``proc`` and wait, killing it after ``timeout_s``.
+
+    Returns True when the process was still running (and so was signalled).
+    """
+    if proc.poll() is not None:
+        return False
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    return True
+
+
 @dataclass
 class SimHandle:
     """A running simulator subprocess and a probe client talking to it."""
@@ -261,13 +277,7 @@ class SimHandle:
         if not self._stopped:
             self._stopped = True
             self.client.close()
-            if self.proc.poll() is None:
-                self.proc.send_signal(sig)
-                try:
-                    self.proc.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait()
+            stop_process(self.proc, sig, timeout_s)
         return int(self.proc.returncode)
 
     def stderr(self) -> str:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from conftest import REPO, SimHandle, free_udp_port, start_sim, write_toml
+from conftest import REPO, SimHandle, free_udp_port, start_sim, stop_process, write_toml
 
 from mavguide.mavlink_io import MavlinkCodec
 
@@ -165,14 +165,9 @@ class Daemon:
 
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 5.0) -> int:
         """Signal, wait (kill after ``timeout_s``); records when it was signalled and exited."""
-        if self.proc.poll() is None:
-            self.signalled_at = time.monotonic()
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        signalled_at = time.monotonic()
+        if stop_process(self.proc, sig, timeout_s):
+            self.signalled_at = signalled_at
             self.exited_at = time.monotonic()
         return int(self.proc.returncode)
 
