@@ -314,7 +314,7 @@ def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) ->
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             _fail(file, key, f"expected a table, got {type(value).__name__}")
-        return _build(tp, value, file, key)
+        return _build(typing.cast(type, tp), value, file, key)
     if origin is tuple:
         if not isinstance(value, list | tuple):
             _fail(file, key, f"expected an array, got {type(value).__name__}")
@@ -438,11 +438,11 @@ def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, 
         key = f"{prefix}.{f.name}" if prefix else f.name
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
-            rows.extend(describe(tp, key))
+            rows.extend(describe(typing.cast(type, tp), key))
             continue
         args = typing.get_args(tp)
         if typing.get_origin(tp) is tuple and args and dataclasses.is_dataclass(args[0]):
-            rows.extend(describe(args[0], f"{key}[]"))
+            rows.extend(describe(typing.cast(type, args[0]), f"{key}[]"))
             continue
         default = "required" if f.default is dataclasses.MISSING else repr(f.default)
         rng = _range_text(f.metadata)

@@ -15,10 +15,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.dialects.v20.common import MAVLink_message as MAVLinkMessage
 
 __all__ = ["CodecStats", "MavlinkCodec", "all_finite", "mavlink2"]
-
-MAVLinkMessage = mavlink2.MAVLink_message
 
 
 class _Sink:

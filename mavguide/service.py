@@ -506,7 +506,7 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
     log.info("listening on udp %s:%d%s; engage %s; δ = %.0f ms, solve cap %.0f ms",
              *opts.listen, f", sending to {opts.udp_out[0]}:{opts.udp_out[1]}" if opts.udp_out else "",
              opts.engage, svc.dt_s * 1e3, svc.wait_s * 1e3)
-    installed: list[int] = []
+    installed: list[signal.Signals] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(sig, stop.set)
@@ -527,10 +527,11 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
             tg.create_task(svc.control(), name="control")
             tg.create_task(watch_stop(), name="stop")
     except* _Shutdown as eg:
-        reason = eg.exceptions[0].reason  # type: ignore[attr-defined]
+        first = eg.exceptions[0]
+        reason = first.reason if isinstance(first, _Shutdown) else str(first)
     finally:
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+        for installed_sig in installed:
+            loop.remove_signal_handler(installed_sig)
         svc.stop(reason)
         transport.close()
     return svc.summary_extra()
