@@ -108,6 +108,21 @@ def lyapunov_rate(x: Any, u: Any, xr: Any, acc: Any, params: ModelParams, alpha1
     return -alpha1 * ca.dot(z1, z1) - alpha2 * ca.dot(z2, z2) + c
 
 
+def lyapunov_summary(x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
+                     acc: NDArray[np.float64], params: ModelParams, alpha1: float,
+                     alpha2: float) -> tuple[float, float, float]:
+    """(V (14), V̇ (19), contraction of (7e)) for one numeric state and input, from one
+    evaluation of the errors (what :func:`lyapunov`, :func:`lyapunov_rate` and
+    :func:`contraction` give separately)."""
+    z1, z2, mu = errors(x, xr, acc, alpha1, alpha2, np)
+    c, s = math.cos(x[3]), math.sin(x[3])
+    vdot = params.s_diag * x[4:8] + params.f_diag * u
+    rv = np.array([c * vdot[0] - s * vdot[1], s * vdot[0] + c * vdot[1], vdot[2], vdot[3]])
+    con = float(z2 @ (mu - rv))
+    n1, n2 = float(z1 @ z1), float(z2 @ z2)
+    return 0.5 * (n1 + n2), -alpha1 * n1 - alpha2 * n2 + con, con
+
+
 @dataclass(frozen=True, slots=True)
 class FeasibilityReport:
     """Theorem 4.3 for one start: the bound (28) on ‖h(x)‖∞ against u_max.

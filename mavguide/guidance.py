@@ -142,14 +142,10 @@ class Guidance:
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
               iterations: int, t_p: float, slack: float, reason: str) -> Diagnostics:
-        a1, a2 = self._alpha
-        model = self.cfg.model
+        v, vdot, con = bs.lyapunov_summary(x, u, xr, acc, self.cfg.model, *self._alpha)
         return Diagnostics(
             t_s=t_s, status=status, fallback=fallback, horizon=horizon, iterations=iterations,
-            t_p_s=t_p, slack=slack,
-            lyapunov=bs.lyapunov(x, xr, acc, a1, a2),
-            lyapunov_rate=bs.lyapunov_rate(x, u, xr, acc, model, a1, a2),
-            contraction=bs.contraction(x, u, xr, acc, model, a1, a2),
+            t_p_s=t_p, slack=slack, lyapunov=v, lyapunov_rate=vdot, contraction=con,
             clearance_m=clearance(x[0:3], self.cfg.obstacles),
             reason=reason,
         )

@@ -279,7 +279,7 @@ class Nmpc:
                     "N": n, "nx": [NX] * (n + 1), "nu": [NU + lay.n_slack] + [NU] * (n - 1) + [0],
                     "ng": ng,
                     "error_on_fail": False, "print_time": False,
-                    "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 0},
+                    "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 0, "pred_corr": 0},
                 },
                 "max_iter": 1 if solver_kind == "rti" else self.ctrl.max_iter,
                 "max_iter_ls": 0,

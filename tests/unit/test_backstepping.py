@@ -277,3 +277,19 @@ def test_feasibility_bound_is_tight_enough_to_pass_near_rest() -> None:
 
 def test_saturate_box() -> None:
     np.testing.assert_array_equal(bs.saturate(np.array([2.0, -3.0, 0.5, -1.0]), 1.0), [1.0, -1.0, 0.5, -1.0])
+
+
+def test_lyapunov_summary_equals_the_separate_functions() -> None:
+    """The one-pass diagnostics equal V (14), V̇ (19) and the (7e) contraction computed apart."""
+    from mavguide.backstepping import contraction, lyapunov, lyapunov_rate, lyapunov_summary
+    from mavguide.model import ModelParams
+
+    rng = np.random.default_rng(7)
+    params = ModelParams()
+    for _ in range(20):
+        x, xr = rng.normal(size=8), rng.normal(size=8)
+        acc, u = rng.normal(size=4), rng.normal(size=4)
+        v, vdot, con = lyapunov_summary(x, u, xr, acc, params, 0.45, 1.0)
+        assert v == pytest.approx(lyapunov(x, xr, acc, 0.45, 1.0), rel=1e-12, abs=1e-12)
+        assert vdot == pytest.approx(lyapunov_rate(x, u, xr, acc, params, 0.45, 1.0), rel=1e-12, abs=1e-12)
+        assert con == pytest.approx(contraction(x, u, xr, acc, params, 0.45, 1.0), rel=1e-12, abs=1e-12)
