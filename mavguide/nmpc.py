@@ -418,11 +418,27 @@ class Nmpc:
             # the slack; a violation means the QP did not solve
             status = "qp_failed" if b.fast is not None else f"{status}, (7e) violated"
             ok_status = False
+        elif b.fast is not None and self.first_stage_defect(x, u) > self._defect_tol:
+            # with x̂₀ pinned, the Euler step is linear in û₀, so a solved QP meets the first
+            # stage's dynamics to round-off (measured ≤ 1e-12 in every scenario); a larger
+            # defect means the QP did not solve (the rti path has no solver status to read)
+            status, ok_status = "qp_failed", False
         return Plan(
             status=status, success=finite and in_box and ok_status, u=u, x=x, t_s=t_s, horizon=n,
             iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
             cost=cost if finite else math.nan, xr0=xr0, acc0=acc0,
         )
+
+    @property
+    def _defect_tol(self) -> float:
+        # RK4 is not linear in û₀ (ψ moves inside the step): allow its linearisation error
+        return 1e-6 if self.ctrl.integrator == "euler" else 1e-3
+
+    def first_stage_defect(self, x: NDArray[np.float64], u: NDArray[np.float64]) -> float:
+        """max |x̂₁ − F_δ(x̂₀, û₀)| of a plan (yaw difference wrapped): the (8b) residual of stage 0."""
+        d = x[1] - step_np(x[0], u[0], self.model, self.ctrl.dt_s, self.ctrl.integrator)
+        d[3] = math.remainder(float(d[3]), 2.0 * math.pi)
+        return float(np.max(np.abs(d)))
 
     def _margin(self, x0: NDArray[np.float64], xr0: NDArray[np.float64], acc0: NDArray[np.float64]) -> float:
         """(1 − β)(α₁‖z₁‖² + α₂‖z₂‖²): how far above 0 the contraction may be (β = contraction_rate)."""

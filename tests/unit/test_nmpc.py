@@ -369,3 +369,22 @@ def test_zero_weight_obstacle_is_dropped() -> None:
     nm = _nmpc((dataclasses.replace(OBSTACLE, weight=0.0),))
     assert nm.obstacles == ()
     assert nm.n_params == RTI.n_params
+
+
+def test_rti_plan_meets_first_stage_dynamics_and_a_broken_one_is_detected() -> None:
+    """The rti path has no solver status: a solved QP meets (8b) at stage 0 to round-off (the
+    Euler step is linear in û₀ for the pinned x̂₀); a plan that does not is what solve() rejects."""
+    from mavguide.config import from_dict
+    from mavguide.reference import build_reference as _build
+
+    cfg = from_dict({"reference": {"path": "circle", "z_cos_m": -2.0, "center_m": [0.0, 0.0, 3.0]}})
+    mpc = Nmpc(cfg.model, cfg.controller, _build(cfg.reference))
+    plan = mpc.solve(np.zeros(8), 0.0, horizon=7)
+    assert plan.success
+    assert mpc.first_stage_defect(plan.x, plan.u) < 1e-9
+    broken = plan.x.copy()
+    broken[1, 0] += 0.01
+    assert mpc.first_stage_defect(broken, plan.u) == pytest.approx(0.01, rel=1e-6)
+    broken = plan.x.copy()
+    broken[1, 3] += 2.0 * np.pi  # a whole turn in yaw is no defect
+    assert mpc.first_stage_defect(broken, plan.u) < 1e-9
