@@ -73,7 +73,7 @@ def plot_scenario(cfg: Config, traces: Sequence[RunTrace], out: Path) -> list[Pa
 
     fig, axs = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
     for i, ax in enumerate(axs.T.ravel()):
-        ax.plot(ref[:, 0] * 0 + traces[0].t_s, traces[0].ref[:, i], "g--", label="reference")
+        ax.plot(traces[0].t_s, traces[0].ref[:, i], "g--", label="reference")
         for tr in traces:
             ax.plot(tr.t_s, tr.state[:, i], label=tr.label, lw=1)
         ax.set_ylabel(STATE_NAMES[i])
