@@ -36,6 +36,14 @@ def _obstacle_circles(ax: plt.Axes, cfg: Config) -> None:
         ax.plot([cx], [cy], "kx")
 
 
+def _save(fig: plt.Figure, path: Path, dpi: int) -> Path:
+    """Lay out, write and close a figure; returns its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def plot_scenario(cfg: Config, traces: Sequence[RunTrace], out: Path) -> list[Path]:
     """Write the four figures for ``traces`` into ``out``; returns their paths."""
     paths = []
@@ -66,10 +74,7 @@ def plot_scenario(cfg: Config, traces: Sequence[RunTrace], out: Path) -> list[Pa
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"{name}: trajectories")
-    fig.tight_layout()
-    paths.append(out / "trajectory.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, out / "trajectory.png", dpi=110))
 
     fig, axs = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
     for i, ax in enumerate(axs.T.ravel()):
@@ -82,10 +87,7 @@ def plot_scenario(cfg: Config, traces: Sequence[RunTrace], out: Path) -> list[Pa
     for ax in axs[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle(f"{name}: states (ENU/FLU)")
-    fig.tight_layout()
-    paths.append(out / "states.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out / "states.png", dpi=100))
 
     fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
     um = cfg.controller.u_max
@@ -99,10 +101,7 @@ def plot_scenario(cfg: Config, traces: Sequence[RunTrace], out: Path) -> list[Pa
     axs[0].legend(fontsize=7)
     axs[-1].set_xlabel("t [s]")
     fig.suptitle(f"{name}: commands (box ±u_max dotted)")
-    fig.tight_layout()
-    paths.append(out / "inputs.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out / "inputs.png", dpi=100))
 
     has_obs = bool(cfg.obstacles)
     has_wind = any(float(np.max(np.abs(tr.wind))) > 0 for tr in traces)
@@ -129,8 +128,5 @@ def plot_scenario(cfg: Config, traces: Sequence[RunTrace], out: Path) -> list[Pa
     axs[0].legend(fontsize=7)
     axs[-1].set_xlabel("t [s]")
     fig.suptitle(f"{name}: errors")
-    fig.tight_layout()
-    paths.append(out / "errors.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out / "errors.png", dpi=100))
     return paths

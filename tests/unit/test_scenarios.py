@@ -20,6 +20,11 @@ from sim.scenarios import SUMMARY_KEYS, run_config, run_loaded, run_scenario, su
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
+def _run_shipped(name: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Run every run of ``configs/NAME.toml`` in-process (no figures); returns the summary."""
+    return run_loaded(config.load(CONFIGS / f"{name}.toml"), tmp_path_factory.mktemp(name), plots=False)
+
+
 def _runs(summary: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {r["label"]: r for r in summary["runs"]}
 
@@ -69,8 +74,7 @@ def test_circle_lbsc_does_not_use_the_full_translational_box() -> None:
 
 @pytest.fixture(scope="module")
 def sinusoid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    cfg = config.load(CONFIGS / "sinusoid-wind.toml")
-    return run_loaded(cfg, tmp_path_factory.mktemp("sin"), plots=False)
+    return _run_shipped("sinusoid-wind", tmp_path_factory)
 
 
 def test_sinusoid_nmpc_rejects_gusts_better_than_lbsc_and_short_horizons(sinusoid: dict[str, Any]) -> None:
@@ -100,8 +104,7 @@ def test_sinusoid_stability_constraint_rescues_a_short_horizon(sinusoid: dict[st
 
 @pytest.fixture(scope="module")
 def obstacle(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    cfg = config.load(CONFIGS / "obstacle.toml")
-    return run_loaded(cfg, tmp_path_factory.mktemp("obs"), plots=False)
+    return _run_shipped("obstacle", tmp_path_factory)
 
 
 def test_obstacle_penalty_keeps_the_vehicle_out_of_r_s(obstacle: dict[str, Any]) -> None:
@@ -118,8 +121,7 @@ def test_obstacle_penalty_keeps_the_vehicle_out_of_r_s(obstacle: dict[str, Any])
 
 @pytest.fixture(scope="module")
 def gap(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    cfg = config.load(CONFIGS / "gap.toml")
-    return run_loaded(cfg, tmp_path_factory.mktemp("gap"), plots=False)
+    return _run_shipped("gap", tmp_path_factory)
 
 
 def test_gap_nmpc_avoids_the_post_and_returns_to_the_line(gap: dict[str, Any]) -> None:
