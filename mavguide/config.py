@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from mavguide.control.model import ModelParams
 from mavguide.errors import ConfigError
-from mavguide.model import ModelParams
 
 __all__ = [
     "Config",
@@ -392,7 +392,7 @@ def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Config:
     cfg = dataclasses.replace(cfg, source=source)
     _check_cross(cfg, source)
     # the reference must be flyable (Assumption 3.1); checked here so a bad file fails at load
-    from mavguide.reference import ReferenceError, build_reference
+    from mavguide.control.reference import ReferenceError, build_reference
 
     try:
         build_reference(cfg.reference).validate(cfg.reference.duration_s + 10.0 * cfg.controller.dt_s)
@@ -409,6 +409,8 @@ def load(path: str | Path) -> Config:
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{p}: file not found") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read as a config file: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     return from_dict(data, source=str(p))

@@ -26,9 +26,9 @@ from collections.abc import Sequence
 
 from mavguide.config import Config, load
 from mavguide.errors import MavguideError
-from mavguide.mavlink_io import MavlinkCodec
-from sim.autopilot import Simulation
-from sim.server import SimServer, TruthLog, parse_hostport, serve
+from mavguide.link.codec import MavlinkCodec
+from mavguide_sim.autopilot import Simulation
+from mavguide_sim.server import SimServer, TruthLog, parse_hostport, serve
 
 log = logging.getLogger("sim")
 

@@ -4,11 +4,11 @@
 the chosen autopilot's encoding, COMMAND_LONG / COMMAND_INT handling with a COMMAND_ACK for
 every command, SET_POSITION_TARGET_LOCAL_NED handling as the real stack does, setpoint-loss
 timeouts, and the telemetry schedule (SET_MESSAGE_INTERVAL).  :class:`Simulation` couples it
-with the truth model (:class:`sim.vehicle.TruthVehicle`) on a fixed-step clock.  Neither reads
-a clock or a socket: every call takes ``now`` (monotonic seconds); ``sim.server`` moves bytes.
+with the truth model (:class:`mavguide_sim.vehicle.TruthVehicle`) on a fixed-step clock.  Neither reads
+a clock or a socket: every call takes ``now`` (monotonic seconds); ``mavguide_sim.server`` moves bytes.
 
 Frames: the internal state is the paper's x = [x, y, z, ψ, u, v, w, r] (ENU / FLU heading
-frame); the wire is NED / FRD, converted with :mod:`mavguide.frames` only.
+frame); the wire is NED / FRD, converted with :mod:`mavguide.link.frames` only.
 
 Behaviour sources (``../shared/MAVLINK.md`` and the upstream code cited at each rule):
 
@@ -42,7 +42,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import Config, SimConfig
-from mavguide.frames import (
+from mavguide.link.codec import all_finite, mavlink2
+from mavguide.link.frames import (
     VelocitySetpoint,
     body_velocity_from_inertial,
     enu_to_ned,
@@ -53,8 +54,7 @@ from mavguide.frames import (
     wrap_angle,
     yaw_ned_to_enu,
 )
-from mavguide.mavlink_io import all_finite, mavlink2
-from sim.vehicle import TruthVehicle
+from mavguide_sim.vehicle import TruthVehicle
 
 __all__ = [
     "ARDUCOPTER_MODES",

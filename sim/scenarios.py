@@ -1,8 +1,8 @@
 """The paper's section-5 scenarios, closed loop in-process (no sockets, as fast as the machine allows).
 
 Each scenario is a TOML file in ``configs/`` whose ``[[scenario.runs]]`` list the controllers
-to compare.  A run couples :class:`mavguide.guidance.Guidance` (the controller's nominal model)
-with :class:`sim.vehicle.TruthVehicle` (true parameters, RK4 sub-steps, gusts, noise) at the
+to compare.  A run couples :class:`mavguide.control.guidance.Guidance` (the controller's nominal model)
+with :class:`mavguide_sim.vehicle.TruthVehicle` (true parameters, RK4 sub-steps, gusts, noise) at the
 sampling period δ, and records one trace row per step.
 
 Outputs in ``out_dir``: ``summary.json`` (per run, under ``"runs"``: rmse_pos_m over the second
@@ -33,12 +33,12 @@ from numpy.typing import NDArray
 
 from mavguide import config as cfgmod
 from mavguide.config import Config, RunConfig
-from mavguide.frames import wrap_angle
-from mavguide.guidance import Guidance
-from mavguide.horizon import HorizonPolicy
-from mavguide.nmpc import Plan
-from mavguide.obstacles import clearance
-from sim.vehicle import TruthVehicle
+from mavguide.control.guidance import Guidance
+from mavguide.control.horizon import HorizonPolicy
+from mavguide.control.nmpc import Plan
+from mavguide.control.obstacles import clearance
+from mavguide.link.frames import wrap_angle
+from mavguide_sim.vehicle import TruthVehicle
 
 log = logging.getLogger(__name__)
 
@@ -213,7 +213,7 @@ def run_loaded(cfg: Config, out_dir: str | Path, *, duration_s: float | None = N
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     write_trace(traces, out / "trace.csv")
     if plots:
-        from sim.plots import plot_scenario
+        from mavguide_sim.plots import plot_scenario
 
         plot_scenario(cfg, traces, out)
     return summary

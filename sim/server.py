@@ -1,4 +1,4 @@
-"""The simulator's asyncio UDP layer: moves datagrams and schedules :class:`sim.autopilot.Simulation`.
+"""The simulator's asyncio UDP layer: moves datagrams, schedules :class:`mavguide_sim.autopilot.Simulation`.
 
 Only I/O lives here.  ``datagram_received`` feeds the codec and hands decoded messages to the
 pure simulation; one task sleeps until the simulation's next deadline (physics step or
@@ -20,8 +20,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
-from mavguide.mavlink_io import MavlinkCodec
-from sim.autopilot import Outgoing, Simulation, TruthRow
+from mavguide.link.codec import MavlinkCodec
+from mavguide_sim.autopilot import Outgoing, Simulation, TruthRow
 
 __all__ = ["PEER_TIMEOUT_S", "SimServer", "TruthLog", "parse_hostport"]
 

@@ -7,7 +7,7 @@ Differences from the controller's model, all deliberate and seeded:
 - optional Gaussian measurement noise on what :meth:`TruthVehicle.measure` returns;
 - optional ground plane z ≥ 0 (ENU, z up): on it the vehicle is *landed* and cannot sink.
 
-Pure: time is an argument, never read from a clock.  ENU/FLU frame as in ``mavguide.model``.
+Pure: time is an argument, never read from a clock.  ENU/FLU frame as in ``mavguide.control.model``.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import Gust, NoiseSpec
-from mavguide.model import NX, ModelParams, dynamics
+from mavguide.control.model import NX, ModelParams, dynamics
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 

@@ -36,7 +36,7 @@ from typing import Any
 
 import pytest
 
-from mavguide.mavlink_io import MavlinkCodec, mavlink2
+from mavguide.link.codec import MavlinkCodec, mavlink2
 
 __all__ = ["MavClient", "SimHandle", "free_udp_port", "hover_config", "start_sim", "write_toml"]
 
@@ -322,7 +322,7 @@ def start_sim(
     """
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(list(workdir.glob("sim*.stderr")))
-    args = [sys.executable, "-m", "sim", "--autopilot", autopilot, "--system-id", str(system_id)]
+    args = [sys.executable, "-m", "mavguide_sim", "--autopilot", autopilot, "--system-id", str(system_id)]
     if verbose:
         args.append("-v")
     target: Addr | None = None

@@ -30,7 +30,7 @@ from typing import Any
 
 from conftest import REPO, SimHandle, free_udp_port, start_sim, stop_process, write_toml
 
-from mavguide.mavlink_io import MavlinkCodec
+from mavguide.link.codec import MavlinkCodec
 
 Addr = tuple[str, int]
 Msg = Any
@@ -183,13 +183,13 @@ class Daemon:
 
 def start_daemon(workdir: Path, config: Mapping[str, Any], *, engage: str = "auto",
                  extra_args: tuple[str, ...] = ()) -> Daemon:
-    """Start ``python -m mavguide.cli`` listening on a free loopback port; wait until it listens."""
+    """Start ``python -m mavguide.app.cli`` listening on a free loopback port; wait until it listens."""
     workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = write_toml(workdir / "daemon.toml", config)
     port = free_udp_port()
     log_dir = workdir / "logs"
     stderr_path = workdir / "daemon.stderr"
-    args = [sys.executable, "-m", "mavguide.cli", "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
+    args = [sys.executable, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
             "--engage", engage, "--log-dir", str(log_dir), *extra_args]
     with stderr_path.open("w") as err:
         proc = subprocess.Popen(args, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,

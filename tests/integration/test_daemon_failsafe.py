@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from daemon_helpers import DT_S, Flight, flight, is_zero
 
-from mavguide.mavlink_io import MavlinkCodec, mavlink2
+from mavguide.link.codec import MavlinkCodec, mavlink2
 
 TIMEOUT_S = 0.3
 HOLD_S = 1.0

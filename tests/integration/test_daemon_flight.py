@@ -16,10 +16,10 @@ import pytest
 from daemon_helpers import DT_S, flight, is_zero, merged
 from pymavlink import mavutil
 
-from mavguide.companion import Autopilot, is_guided_mode
+from mavguide.app.recorder import SUMMARY_KEYS
 from mavguide.config import RunConfig, from_dict
-from mavguide.recorder import SUMMARY_KEYS
-from sim.scenarios import run_config, summarize
+from mavguide.link.companion import Autopilot, is_guided_mode
+from mavguide_sim.scenarios import run_config, summarize
 
 MASK = 1479
 

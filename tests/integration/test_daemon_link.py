@@ -13,7 +13,7 @@ from pathlib import Path
 from conftest import REPO, start_sim
 from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
 
-from mavguide.mavlink_io import mavlink2
+from mavguide.link.codec import mavlink2
 
 
 def test_pilot_engage_streams_hold_until_the_pilot_selects_offboard(tmp_path: Path) -> None:
@@ -61,7 +61,7 @@ def test_udp_out_sends_to_a_fixed_address(tmp_path: Path) -> None:
 def test_demo_flies_the_scenario_and_writes_everything(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     proc = subprocess.run(
-        [sys.executable, "-m", "mavguide.cli", "demo", "--scenario", "circle", "--duration", "4",
+        [sys.executable, "-m", "mavguide", "demo", "--scenario", "circle", "--duration", "4",
          "--out", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )

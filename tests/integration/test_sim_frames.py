@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from mavguide.mavlink_io import mavlink2 as m
+from mavguide.link.codec import mavlink2 as m
 
 
 def truth_rows(path) -> list[dict[str, float]]:

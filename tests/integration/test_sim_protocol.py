@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from mavguide.mavlink_io import mavlink2 as m
+from mavguide.link.codec import mavlink2 as m
 
 PX4_HOLD = 4 << 16 | 3 << 24
 PX4_OFFBOARD = 6 << 16

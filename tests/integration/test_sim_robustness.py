@@ -13,10 +13,10 @@ import time
 
 import pytest
 
-from mavguide.mavlink_io import MavlinkCodec
-from mavguide.mavlink_io import mavlink2 as m
+from mavguide.link.codec import MavlinkCodec
+from mavguide.link.codec import mavlink2 as m
 
-REPO_ARGS = [sys.executable, "-m", "sim"]
+REPO_ARGS = [sys.executable, "-m", "mavguide_sim"]
 
 
 def garbage_datagrams(rng: random.Random) -> list[bytes]:

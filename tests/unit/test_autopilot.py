@@ -1,4 +1,4 @@
-"""sim.autopilot without sockets or clocks: modes, ACK results, setpoint frames and masks,
+"""mavguide_sim.autopilot without sockets or clocks: modes, ACK results, setpoint frames and masks,
 timeouts, telemetry schedule, and determinism of the fixed-step simulation."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from mavguide.config import Config, Gust, NoiseSpec, SimConfig
-from mavguide.mavlink_io import MavlinkCodec
-from mavguide.mavlink_io import mavlink2 as m
-from sim.autopilot import ARDUCOPTER_MODES, PX4_MODES, Autopilot, Simulation, parse_setpoint
+from mavguide.link.codec import MavlinkCodec
+from mavguide.link.codec import mavlink2 as m
+from mavguide_sim.autopilot import ARDUCOPTER_MODES, PX4_MODES, Autopilot, Simulation, parse_setpoint
 
 GCS = MavlinkCodec(255, 190)
 RX = MavlinkCodec(0, 0)

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from mavguide import backstepping as bs
 from mavguide.config import ReferenceConfig
-from mavguide.model import ModelParams, dynamics, rotation, step_np
-from mavguide.reference import Reference, build_reference
+from mavguide.control import backstepping as bs
+from mavguide.control.model import ModelParams, dynamics, rotation, step_np
+from mavguide.control.reference import Reference, build_reference
 
 SETTINGS = settings(max_examples=50, deadline=None)
 A1, A2 = 0.45, 1.0  # section 5.1
@@ -281,8 +281,8 @@ def test_saturate_box() -> None:
 
 def test_lyapunov_summary_equals_the_separate_functions() -> None:
     """The one-pass diagnostics equal V (14), V̇ (19) and the (7e) contraction computed apart."""
-    from mavguide.backstepping import contraction, lyapunov, lyapunov_rate, lyapunov_summary
-    from mavguide.model import ModelParams
+    from mavguide.control.backstepping import contraction, lyapunov, lyapunov_rate, lyapunov_summary
+    from mavguide.control.model import ModelParams
 
     rng = np.random.default_rng(7)
     params = ModelParams()

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from mavguide.cli import find_config, main
-from mavguide.errors import MavguideError
+from mavguide.app.cli import find_config, main
+from mavguide.config import load
+from mavguide.errors import ConfigError, MavguideError
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -53,3 +54,24 @@ def test_bench_runs_through_the_cli(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert "p50_ms" in out
     assert "rti" in out
+
+
+def test_config_name_is_not_confused_with_a_directory_of_that_name(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """A folder ``circle`` (e.g. an earlier ``--out circle``) must not shadow the shipped config."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "circle").mkdir()
+    assert find_config("circle").name == "circle.toml"
+    assert find_config("circle").is_file()
+
+
+def test_directory_given_as_config_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read as a config file"):
+        load(tmp_path)
+
+
+def test_mistyped_subcommand_is_an_error_not_daemon_flags(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["scenaro", "circle"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown subcommand 'scenaro'" in err
+    assert "did you mean 'scenario'" in err

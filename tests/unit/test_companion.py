@@ -11,7 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from mavguide.companion import (
+from mavguide.config import ServiceConfig
+from mavguide.link.codec import MavlinkCodec, mavlink2
+from mavguide.link.companion import (
     TYPE_MASK_VELOCITY_YAW_RATE,
     Action,
     Autopilot,
@@ -24,9 +26,7 @@ from mavguide.companion import (
     is_guided_mode,
     setpoint_message,
 )
-from mavguide.config import ServiceConfig
-from mavguide.frames import state_from_mavlink
-from mavguide.mavlink_io import MavlinkCodec, mavlink2
+from mavguide.link.frames import state_from_mavlink
 
 PX4_OFFBOARD = 6 << 16
 PX4_POSCTL = 3 << 16

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavguide import frames
-from mavguide.frames import (
+from mavguide.link import frames
+from mavguide.link.frames import (
     MAV_FRAME_BODY_NED,
     MAV_FRAME_LOCAL_NED,
     VelocitySetpoint,
@@ -114,7 +114,7 @@ def test_body_inertial_round_trip(v: tuple[float, float, float], psi: float) -> 
 @SETTINGS
 @given(vec3, angle)
 def test_inertial_from_body_is_paper_rotation(v: tuple[float, float, float], psi: float) -> None:
-    from mavguide.model import rotation
+    from mavguide.control.model import rotation
 
     expected = rotation(psi, np) @ np.array([v[0], v[1], v[2], 0.0])
     np.testing.assert_allclose(inertial_velocity_from_body(v, psi), expected[:3], atol=1e-12)

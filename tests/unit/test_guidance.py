@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavguide import backstepping as bs
 from mavguide.config import Config, from_dict
-from mavguide.guidance import Guidance
-from mavguide.model import dynamics
+from mavguide.control import backstepping as bs
+from mavguide.control.guidance import Guidance
+from mavguide.control.model import dynamics
 
 SETTINGS = settings(max_examples=50, deadline=None)
 BASE = {"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5], "z_cos_m": -2.0}}

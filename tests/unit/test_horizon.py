@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavguide.config import HorizonConfig
-from mavguide.horizon import HorizonPolicy
+from mavguide.control.horizon import HorizonPolicy
 
 SETTINGS = settings(max_examples=50, deadline=None)
 DELTA = 0.1

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavguide.model import (
+from mavguide.control.model import (
     ModelParams,
     casadi_dynamics,
     casadi_step,

@@ -17,12 +17,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavguide import backstepping as bs
 from mavguide.config import Config, ObstacleConfig, from_dict
-from mavguide.model import dynamics
-from mavguide.nmpc import Nmpc, Plan
-from mavguide.obstacles import penalty
-from mavguide.reference import Reference, build_reference
+from mavguide.control import backstepping as bs
+from mavguide.control.model import dynamics
+from mavguide.control.nmpc import Nmpc, Plan
+from mavguide.control.obstacles import penalty
+from mavguide.control.reference import Reference, build_reference
 
 SETTINGS = settings(max_examples=50, deadline=None)
 CFG: Config = from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
@@ -203,7 +203,7 @@ def test_rti_warm_started_ticks_converge_to_dynamics() -> None:
 
 
 def test_rk4_integrator_option() -> None:
-    from mavguide.model import step_np
+    from mavguide.control.model import step_np
 
     nm = _nmpc(solver="sqp", max_iter=100, integrator="rk4")
     x0 = _start(2.0, np.array([0.4, 0.2, -0.3, 0.5, 0.0, 0.1, 0.0, 0.0]))
@@ -375,7 +375,7 @@ def test_rti_plan_meets_first_stage_dynamics_and_a_broken_one_is_detected() -> N
     """The rti path has no solver status: a solved QP meets (8b) at stage 0 to round-off (the
     Euler step is linear in û₀ for the pinned x̂₀); a plan that does not is what solve() rejects."""
     from mavguide.config import from_dict
-    from mavguide.reference import build_reference as _build
+    from mavguide.control.reference import build_reference as _build
 
     cfg = from_dict({"reference": {"path": "circle", "z_cos_m": -2.0, "center_m": [0.0, 0.0, 3.0]}})
     mpc = Nmpc(cfg.model, cfg.controller, _build(cfg.reference))

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavguide.config import ObstacleConfig
-from mavguide.obstacles import clearance, distance_sq, penalty
+from mavguide.control.obstacles import clearance, distance_sq, penalty
 
 SETTINGS = settings(max_examples=50, deadline=None)
 coord = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from mavguide.companion import heartbeat_message, hold_setpoint, setpoint_message
-from mavguide.mavlink_io import MavlinkCodec, mavlink2
-from mavguide.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, read_csv, summarize
-from mavguide.recorder import main as recorder_main
+from mavguide.app.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, read_csv, summarize
+from mavguide.app.recorder import main as recorder_main
+from mavguide.link.codec import MavlinkCodec, mavlink2
+from mavguide.link.companion import heartbeat_message, hold_setpoint, setpoint_message
 
 
 def _rec(t: float, err: float, *, action: str = "guide", fallback: bool = False, horizon: int = 7,

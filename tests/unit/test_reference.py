@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mavguide.config import ReferenceConfig
-from mavguide.reference import (
+from mavguide.control.reference import (
     MIN_HORIZONTAL_SPEED_M_S,
     Reference,
     ReferenceError,

@@ -15,7 +15,7 @@ import pytest
 
 from mavguide import config
 from mavguide.config import RunConfig
-from sim.scenarios import SUMMARY_KEYS, run_config, run_loaded, run_scenario, summarize
+from mavguide_sim.scenarios import SUMMARY_KEYS, run_config, run_loaded, run_scenario, summarize
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 

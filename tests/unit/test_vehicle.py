@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavguide.config import Gust, NoiseSpec, TruthConfig
-from mavguide.model import ModelParams, step_np
-from sim.vehicle import TruthVehicle, gust_velocity, noise_sigma
+from mavguide.control.model import ModelParams, step_np
+from mavguide_sim.vehicle import TruthVehicle, gust_velocity, noise_sigma
 
 SETTINGS = settings(max_examples=50, deadline=None)
 MODEL = ModelParams(gain=(1.0, 0.9, 1.227, 1.1), tau_s=(0.5, 0.4, 0.337, 0.2))

@@ -1,6 +1,6 @@
 """The companion computer's MAVLink protocol and failsafes, sans I/O.
 
-:class:`Companion` is a pure state machine: the asyncio layer (:mod:`mavguide.service`) hands it
+:class:`Companion` is a pure state machine: the asyncio layer (:mod:`mavguide.app.service`) hands it
 every decoded message with :meth:`Companion.handle` and asks it once per control tick what to do
 with :meth:`Companion.tick`; both take the monotonic time ``now_s`` as an argument and neither
 reads a clock or a socket, so every rule below is unit-tested without sleeping.
@@ -41,8 +41,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mavguide.config import ServiceConfig
-from mavguide.frames import VelocitySetpoint, command_to_body_ned, command_to_local_ned, state_from_mavlink
-from mavguide.mavlink_io import all_finite, mavlink2
+from mavguide.link.codec import all_finite, mavlink2
+from mavguide.link.frames import (
+    VelocitySetpoint,
+    command_to_body_ned,
+    command_to_local_ned,
+    state_from_mavlink,
+)
 
 __all__ = [
     "ARDUCOPTER_GUIDED",

@@ -16,12 +16,12 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide import backstepping as bs
 from mavguide.config import Config
-from mavguide.model import NU, NX
-from mavguide.nmpc import Nmpc, Plan
-from mavguide.obstacles import clearance
-from mavguide.reference import Reference, build_reference
+from mavguide.control import backstepping as bs
+from mavguide.control.model import NU, NX
+from mavguide.control.nmpc import Nmpc, Plan
+from mavguide.control.obstacles import clearance
+from mavguide.control.reference import Reference, build_reference
 
 __all__ = ["Diagnostics", "Guidance", "StepResult"]
 

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from mavguide import config as cfgmod
-from mavguide.backstepping import feasibility_bound
-from mavguide.model import NU, NX
-from mavguide.nmpc import Layout
-from mavguide.reference import build_reference, derivative_bounds
+from mavguide.control.backstepping import feasibility_bound
+from mavguide.control.model import NU, NX
+from mavguide.control.nmpc import Layout
+from mavguide.control.reference import build_reference, derivative_bounds
 
 __all__ = ["check_report"]
 

@@ -30,7 +30,7 @@ from typing import IO, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from mavguide.frames import wrap_angle
+from mavguide.link.frames import wrap_angle
 
 __all__ = [
     "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "summarize",
@@ -187,7 +187,7 @@ class FlightRecorder:
         """Write summary.json, close the files, then the PNG; returns the summary.
 
         ``plot = "detached"`` renders flight.png from guidance.csv in a separate process
-        (``python -m mavguide.recorder DIR``) so a signalled daemon exits at once; the file
+        (``python -m mavguide.app.recorder DIR``) so a signalled daemon exits at once; the file
         appears about a second later.
         """
         if self._closed:
@@ -207,7 +207,7 @@ class FlightRecorder:
         elif plot == "detached":
             try:
                 subprocess.Popen(
-                    [sys.executable, "-m", "mavguide.recorder", str(self.out_dir)],
+                    [sys.executable, "-m", "mavguide.app.recorder", str(self.out_dir)],
                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                     start_new_session=True,
                 )
@@ -292,10 +292,10 @@ def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m mavguide.recorder DIR``: render DIR/flight.png from DIR/guidance.csv."""
+    """``python -m mavguide.app.recorder DIR``: render DIR/flight.png from DIR/guidance.csv."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
-        sys.stderr.write("usage: python -m mavguide.recorder LOG_DIR\n")
+        sys.stderr.write("usage: python -m mavguide.app.recorder LOG_DIR\n")
         return 2
     d = Path(args[0])
     plot_flight(read_csv(d / "guidance.csv"), d / "flight.png")

@@ -46,11 +46,11 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide import backstepping as bs
 from mavguide.config import ControllerConfig, ObstacleConfig
-from mavguide.model import NU, NX, ModelParams, casadi_step, step_np
-from mavguide.obstacles import penalty
-from mavguide.reference import Reference
+from mavguide.control import backstepping as bs
+from mavguide.control.model import NU, NX, ModelParams, casadi_step, step_np
+from mavguide.control.obstacles import penalty
+from mavguide.control.reference import Reference
 
 __all__ = ["Nmpc", "Plan"]
 

@@ -1,9 +1,9 @@
 """The daemon: the only asyncio module of the package.
 
 It moves bytes and schedules calls; every decision is made by the pure parts:
-:class:`mavguide.mavlink_io.MavlinkCodec` (bytes <-> messages), :class:`mavguide.companion.Companion`
-(vehicle, modes, failsafes), :class:`mavguide.guidance.Guidance` (the command) and
-:class:`mavguide.horizon.HorizonPolicy` (Algorithm 1).
+:class:`mavguide.link.codec.MavlinkCodec` (bytes <-> messages), :class:`mavguide.link.companion.Companion`
+(vehicle, modes, failsafes), :class:`mavguide.control.guidance.Guidance` (the command) and
+:class:`mavguide.control.horizon.HorizonPolicy` (Algorithm 1).
 
 Tasks, in one :class:`asyncio.TaskGroup` (one failing cancels the rest):
 
@@ -39,7 +39,14 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from mavguide.companion import (
+from mavguide.app.recorder import FlightRecorder, TickRecord
+from mavguide.config import Config
+from mavguide.control.guidance import Guidance, StepResult
+from mavguide.control.horizon import HorizonPolicy
+from mavguide.control.nmpc import Plan
+from mavguide.errors import LinkError
+from mavguide.link.codec import MavlinkCodec
+from mavguide.link.companion import (
     COMPANION_COMPONENT_ID,
     Action,
     Companion,
@@ -51,13 +58,6 @@ from mavguide.companion import (
     setpoint_from_command,
     setpoint_message,
 )
-from mavguide.config import Config
-from mavguide.errors import LinkError
-from mavguide.guidance import Guidance, StepResult
-from mavguide.horizon import HorizonPolicy
-from mavguide.mavlink_io import MavlinkCodec
-from mavguide.nmpc import Plan
-from mavguide.recorder import FlightRecorder, TickRecord
 
 __all__ = ["ServiceOptions", "TickStatus", "run", "serve"]
 

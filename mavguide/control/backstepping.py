@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.model import ModelParams
+from mavguide.control.model import ModelParams
 
 __all__ = [
     "FeasibilityReport",

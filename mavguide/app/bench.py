@@ -1,9 +1,9 @@
 """Solve-time benchmark of the guidance step on the circle scenario (issue 2, "Benchmark").
 
 A closed loop of ``--steps`` control steps (default 600, δ = 0.1 s: 60 s of flight) on
-``configs/circle.toml``: :class:`mavguide.guidance.Guidance` as the controller and
-:class:`sim.vehicle.TruthVehicle` (the scenario's true parameters, RK4 sub-steps) as the plant,
-the loop of :func:`sim.scenarios.run_config` with a fixed horizon N.  The time of the FULL
+``configs/circle.toml``: :class:`mavguide.control.guidance.Guidance` as the controller and
+:class:`mavguide_sim.vehicle.TruthVehicle` (the scenario's true parameters, RK4 sub-steps) as the plant,
+the loop of :func:`mavguide_sim.scenarios.run_config` with a fixed horizon N.  The time of the FULL
 guidance step ``g.step(x, t, plan, horizon=N)`` is taken with :func:`time.perf_counter`
 (Python overhead, warm start, diagnostics included) after a short warm-up that is excluded.
 
@@ -21,10 +21,10 @@ Solvers (``--solvers``):
 Printed per (solver, N): p50 / p95 / p99 / max step time (ms), the position RMSE over the
 second half (m, to show the tracking is the same), fallback/failed steps, mean iterations,
 and the ratios p50/p50(rti), p99/p99(rti); then the target line for rti at N = 20 and the
-machine facts.  ``--json FILE`` writes every number.  Run from the repository root::
+machine facts.  ``--json FILE`` writes every number::
 
-    python benchmarks/solve_time.py            # full run (~80 s on 2 cores)
-    python benchmarks/solve_time.py --quick    # smoke run: 100 steps, N = 7 and 20
+    mavguide bench            # full run (~80 s on 2 cores)
+    mavguide bench --quick    # smoke run: 100 steps, N = 7 and 20
 
 ``main(argv)`` is the entry point for ``mavguide bench``.  This is a benchmark, not a test:
 nothing here asserts a timing.
@@ -47,25 +47,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `python benchmarks/solve_time.py` without an installed package
-    sys.path.insert(0, str(ROOT))
-
-import casadi as ca  # noqa: E402
-
-from mavguide import config as cfgmod  # noqa: E402
-from mavguide.config import Config  # noqa: E402
-from mavguide.guidance import Guidance  # noqa: E402
-from mavguide.model import NU, NX, dynamics  # noqa: E402
-from mavguide.reference import Reference, build_reference  # noqa: E402
-from sim.vehicle import TruthVehicle  # noqa: E402
+import mavguide.configs
+from mavguide import config as cfgmod
+from mavguide.config import Config
+from mavguide.control.guidance import Guidance
+from mavguide.control.model import NU, NX, dynamics
+from mavguide.control.reference import Reference, build_reference
+from mavguide_sim.vehicle import TruthVehicle
 
 __all__ = ["RunResult", "main", "run_benchmark"]
 
-CIRCLE = ROOT / "configs" / "circle.toml"
+CIRCLE = Path(mavguide.configs.__file__).resolve().parent / "circle.toml"
 SOLVERS = ("rti", "sqp", "ipopt", "do-mpc", "rti-no7e")
 LABELS = {
     "rti": "rti",
@@ -109,7 +105,7 @@ class GuidanceController:
 
     def __init__(self, cfg: Config, solver: str, horizon: int, *, stability_constraint: bool | None,
                  label: str) -> None:
-        c = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver))
+        c = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver))  # type: ignore[arg-type]
         self.label = label
         self.horizon = horizon
         t0 = time.perf_counter()
@@ -148,7 +144,7 @@ class DoMpcController:
 
     Cost Σ_{k=0}^{N−1} (‖x_k − x_r,k‖²_Q + ‖u_k‖²_R)·δ + ‖x_N − x_r,N‖²_Q·δ (yaw error wrapped with
     atan2(sin, cos)); x_r(t_k + kδ) from :meth:`Reference.at` as time-varying parameters; the
-    discrete model x⁺ = x + δ f(x, u) with :func:`mavguide.model.dynamics`.  IPOPT with the
+    discrete model x⁺ = x + δ f(x, u) with :func:`mavguide.control.model.dynamics`.  IPOPT with the
     options of our ``ipopt`` path (tol 1e-6, ``controller.max_iter``, wall-time cap 0.8·δ).
     """
 
@@ -385,7 +381,7 @@ def machine_facts() -> dict[str, Any]:
         "cores_usable": usable,
         "python": platform.python_version(),
         "platform": platform.platform(),
-        "casadi": ca.__version__,
+        "casadi": getattr(ca, "__version__", None),
         "numpy": np.__version__,
         "do_mpc": getattr(do_mpc, "__version__", None) if do_mpc else None,
         "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
@@ -435,7 +431,7 @@ def summarize(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequen
         p99_ok = bool(tgt["p99_ms"] <= TARGET_P99_MS)
         target.update(p50_ms=tgt["p50_ms"], p99_ms=tgt["p99_ms"], met=p50_ok and p99_ok,
                       p50_met=p50_ok, p99_met=p99_ok)
-    return {"benchmark": "solve_time", "scenario": str(CIRCLE.relative_to(ROOT)), "settings": settings,
+    return {"benchmark": "solve_time", "scenario": CIRCLE.name, "settings": settings,
             "machine": facts, "runs": runs, "like_for_like_no_7e": like, "target": target,
             "notes": list(notes)}
 
@@ -515,7 +511,7 @@ def _solver_list(text: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by ``mavguide bench``)."""
-    p = argparse.ArgumentParser(prog="solve_time", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="mavguide bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=600, help="timed closed-loop steps per run (default 600)")
     p.add_argument("--horizons", type=_int_list, default=[7, 20, 50],
                    help="comma-separated N (default 7,20,50)")

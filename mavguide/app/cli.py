@@ -17,20 +17,28 @@ from mavguide.errors import MavguideError
 
 log = logging.getLogger("mavguide")
 
+#: subcommand -> handler name; the daemon itself is ``mavguide [--udp ...]`` without one
 SUBCOMMANDS = ("scenario", "check", "bench", "demo")
-REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def shipped_configs() -> Path:
+    """The folder of the shipped configs (the data package ``mavguide.configs``, any install)."""
+    import mavguide.configs
+
+    return Path(mavguide.configs.__file__).resolve().parent
 
 
 def find_config(name_or_path: str) -> Path:
-    """A scenario name (``circle``) -> ``configs/circle.toml``; a path is returned as is."""
+    """A name (``circle``) -> ``./configs/circle.toml`` if present, else the shipped one; a path
+    (``.toml`` suffix or an existing file) is returned as is."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.is_file():
         return p
-    for base in (Path.cwd() / "configs", REPO_CONFIGS):
+    for base in (Path.cwd() / "configs", shipped_configs()):
         cand = base / f"{name_or_path}.toml"
         if cand.exists():
             return cand
-    known = sorted(q.stem for q in REPO_CONFIGS.glob("*.toml")) if REPO_CONFIGS.exists() else []
+    known = sorted(q.stem for q in shipped_configs().glob("*.toml"))
     raise MavguideError(f"no scenario or config named {name_or_path!r}; known: {', '.join(known)}")
 
 
@@ -52,7 +60,7 @@ def _cmd_scenario(argv: Sequence[str]) -> int:
     _setup_logging(a.verbose)
     if not a.name and not a.config:
         ap.error("give a scenario name or --config FILE")
-    from sim.scenarios import format_table, run_scenario
+    from mavguide_sim.scenarios import format_table, run_scenario
 
     path = find_config(a.config or a.name)
     out = Path(a.out) if a.out else Path("out") / path.stem
@@ -67,24 +75,17 @@ def _cmd_check(argv: Sequence[str]) -> int:
                                  description="Validate a config; print problem size and Theorem 4.3 bound.")
     ap.add_argument("--config", required=True)
     a = ap.parse_args(argv)
-    from mavguide.checks import check_report
+    from mavguide.app.check import check_report
 
     print(check_report(find_config(a.config)))
     return 0
 
 
 def _cmd_bench(argv: Sequence[str]) -> int:
-    """Run ``benchmarks/solve_time.py`` of the checkout (not installed as a package)."""
-    import importlib.util
+    """The solve-time benchmark (:mod:`mavguide.app.bench`)."""
+    from mavguide.app import bench
 
-    path = REPO_CONFIGS.parent / "benchmarks" / "solve_time.py"
-    spec = importlib.util.spec_from_file_location("mavguide_bench", path)
-    if spec is None or spec.loader is None or not path.exists():
-        raise MavguideError(f"benchmark not found at {path} (run from a source checkout)")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses in the module look themselves up there
-    spec.loader.exec_module(mod)
-    return int(mod.main(list(argv)))
+    return int(bench.main(list(argv)))
 
 
 def _hostport(text: str) -> tuple[str, int]:
@@ -123,7 +124,7 @@ def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
 
 
 def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
-    from mavguide.service import ServiceOptions
+    from mavguide.app.service import ServiceOptions
 
     if a.system_id is not None and not 1 <= a.system_id <= 255:
         raise MavguideError(f"--system-id {a.system_id} out of range 1..255")
@@ -134,8 +135,8 @@ def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
 def _cmd_daemon(argv: Sequence[str]) -> int:
     a = _daemon_parser().parse_args(argv)
     _setup_logging(a.verbose)
+    from mavguide.app.service import run
     from mavguide.config import load
-    from mavguide.service import run
 
     cfg = load(find_config(a.config))
     run(cfg, _service_options(a))
@@ -162,8 +163,8 @@ def _cmd_demo(argv: Sequence[str]) -> int:
     import socket
     import subprocess
 
+    from mavguide.app.service import ServiceOptions, TickStatus, serve
     from mavguide.config import load
-    from mavguide.service import ServiceOptions, TickStatus, serve
 
     path = find_config(a.scenario)
     cfg = load(path)
@@ -191,7 +192,7 @@ def _cmd_demo(argv: Sequence[str]) -> int:
                          f"{'  h(x)' if st.fallback else '      '}")
         sys.stdout.flush()
 
-    sim_cmd = [sys.executable, "-m", "sim", "--udp", f"127.0.0.1:{port}", "--config", str(path),
+    sim_cmd = [sys.executable, "-m", "mavguide_sim", "--udp", f"127.0.0.1:{port}", "--config", str(path),
                "--autopilot", a.autopilot, "--log", str(out / "truth.csv")]
 
     async def fly() -> dict[str, Any]:
@@ -235,9 +236,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mavguide`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
     cmd = {"scenario": _cmd_scenario, "check": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo}
+    assert set(cmd) == set(SUBCOMMANDS)
     try:
         if args and args[0] in cmd:
             return cmd[args[0]](args[1:])
+        if args and not args[0].startswith("-"):
+            # the daemon takes options only: a bare word is a mistyped subcommand, never daemon flags
+            import difflib
+
+            close = difflib.get_close_matches(args[0], SUBCOMMANDS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise MavguideError(f"unknown subcommand {args[0]!r}{hint}; known: {', '.join(SUBCOMMANDS)}; "
+                                "the daemon itself is `mavguide --udp HOST:PORT ...`")
         return _cmd_daemon(args)
     except MavguideError as exc:
         print(f"mavguide: {exc}", file=sys.stderr)

@@ -2,7 +2,7 @@
 
 ``feed(datagram)`` -> decoded messages (bad frames dropped and counted);
 ``encode(msg)`` -> bytes to hand to a transport (advances the sequence number).
-No sockets, no clocks: the asyncio layers (``mavguide.service``, ``sim.server``) move bytes.
+No sockets, no clocks: the asyncio layers (``mavguide.app.service``, ``sim.server``) move bytes.
 
 One UDP datagram carries whole frames; a trailing partial frame is dropped and the parser
 reset, so a truncated datagram can never corrupt the next one.

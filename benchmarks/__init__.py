@@ -1,1 +1,0 @@
-"""Benchmarks of mavguide (solve time, loop latency); run as scripts, never as tests."""

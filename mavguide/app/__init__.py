@@ -1,0 +1,2 @@
+"""The only I/O of the package: the asyncio service, the recorder, the command line, the demo
+and the benchmark."""
