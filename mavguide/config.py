@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from mavguide.control.model import ModelParams
+import numpy as np
+from numpy.typing import NDArray
+
 from mavguide.errors import ConfigError
 
 __all__ = [
@@ -29,6 +31,7 @@ __all__ = [
     "ControllerConfig",
     "Gust",
     "HorizonConfig",
+    "ModelParams",
     "NoiseSpec",
     "ObstacleConfig",
     "ReferenceConfig",
@@ -53,6 +56,37 @@ def _r(default: Any = dataclasses.MISSING, doc: str = "", **bounds: float) -> An
 
 
 # --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ModelParams:
+    """First-order velocity response per axis: gain K (–) and time constant τ (s).
+
+    Order: forward x, sideways y, vertical z, yaw ψ.  The defaults are placeholders
+    (the vertical pair is a public Parrot Bebop 2 identification); identify them per vehicle.
+    """
+
+    gain: tuple[float, float, float, float] = field(
+        default=(1.0, 1.0, 1.227, 1.0), metadata={"doc": "K_x, K_y, K_z, K_ψ (–)", "gt": 0.0, "le": 100.0}
+    )
+    tau_s: tuple[float, float, float, float] = field(
+        default=(0.5, 0.5, 0.337, 0.2), metadata={"doc": "τ_x, τ_y, τ_z, τ_ψ (s)", "gt": 0.0, "le": 100.0}
+    )
+
+    @property
+    def s_diag(self) -> NDArray[np.float64]:
+        """Diagonal of S (1/s): −1/τ."""
+        return -1.0 / np.asarray(self.tau_s, dtype=float)
+
+    @property
+    def f_diag(self) -> NDArray[np.float64]:
+        """Diagonal of F (1/s): K/τ."""
+        return np.asarray(self.gain, dtype=float) / np.asarray(self.tau_s, dtype=float)
+
+    def scaled_gain(self, factor: float) -> ModelParams:
+        """The same model with every gain multiplied by ``factor`` (e.g. 1.3: 30 % gain error)."""
+        g = tuple(float(k) * factor for k in self.gain)
+        return ModelParams(gain=g, tau_s=self.tau_s)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -387,17 +421,15 @@ def _check_cross(cfg: Config, file: str) -> None:
 
 
 def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Config:
-    """Build and validate a :class:`Config` from a TOML-like mapping."""
+    """Build and validate a :class:`Config` from a TOML-like mapping (types, ranges, cross-key rules).
+
+    Whether the reference path is flyable (Assumption 3.1) needs the path's derivatives, which
+    live in :mod:`mavguide.control.reference`; that check is
+    :func:`mavguide.control.reference.validate_config`, run by ``Guidance`` and ``mavguide check``
+    (so this module imports nothing of the control package but the model's parameter record)."""
     cfg = _build(Config, data, source, "")
     cfg = dataclasses.replace(cfg, source=source)
     _check_cross(cfg, source)
-    # the reference must be flyable (Assumption 3.1); checked here so a bad file fails at load
-    from mavguide.control.reference import ReferenceError, build_reference
-
-    try:
-        build_reference(cfg.reference).validate(cfg.reference.duration_s + 10.0 * cfg.controller.dt_s)
-    except ReferenceError as exc:
-        _fail(source, f"reference.{exc.key}", str(exc))
     return cfg
 
 

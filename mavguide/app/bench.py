@@ -145,7 +145,7 @@ class DoMpcController:
     Cost Σ_{k=0}^{N−1} (‖x_k − x_r,k‖²_Q + ‖u_k‖²_R)·δ + ‖x_N − x_r,N‖²_Q·δ (yaw error wrapped with
     atan2(sin, cos)); x_r(t_k + kδ) from :meth:`Reference.at` as time-varying parameters; the
     discrete model x⁺ = x + δ f(x, u) with :func:`mavguide.control.model.dynamics`.  IPOPT with the
-    options of our ``ipopt`` path (tol 1e-6, ``controller.max_iter``, wall-time cap 0.8·δ).
+    options of our ``ipopt`` path (tol 1e-8, ``controller.max_iter``, wall-time cap 0.8·δ).
     """
 
     def __init__(self, cfg: Config, horizon: int, reference: Reference, do_mpc: Any) -> None:
@@ -169,7 +169,7 @@ class DoMpcController:
         mpc.settings.store_full_solution = False
         mpc.settings.nlpsol_opts = {
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0,
-            "ipopt.tol": 1e-6, "ipopt.max_iter": c.max_iter,
+            "ipopt.tol": 1e-8, "ipopt.max_iter": c.max_iter,  # = our ipopt path's tol
             "ipopt.max_wall_time": c.time_limit_s or 0.8 * dt,
         }
         xs, xrs, us = model.x["x"], model.tvp["xr"], model.u["u"]

@@ -13,7 +13,7 @@ from mavguide import config as cfgmod
 from mavguide.control.backstepping import feasibility_bound
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Layout
-from mavguide.control.reference import build_reference, derivative_bounds
+from mavguide.control.reference import derivative_bounds, validate_config
 
 __all__ = ["check_report"]
 
@@ -22,8 +22,8 @@ def check_report(path: str | Path) -> str:
     """Human-readable report; raises ``ConfigError`` when the file is invalid."""
     cfg = cfgmod.load(path)
     c, h = cfg.controller, cfg.horizon
+    ref = validate_config(cfg)
     lines = [f"{path}: valid"]
-    ref = build_reference(cfg.reference)
     n = c.horizon
     n_var = Layout(n, 1 if c.stability_constraint else 0).nw
     n_con = NX * n + (1 if c.stability_constraint else 0)

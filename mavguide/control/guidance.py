@@ -21,7 +21,7 @@ from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import clearance
-from mavguide.control.reference import Reference, build_reference
+from mavguide.control.reference import Reference, validate_config
 
 __all__ = ["Diagnostics", "Guidance", "StepResult"]
 
@@ -89,7 +89,7 @@ class Guidance:
         self.cfg = cfg
         self._clock = clock
         self.controller = controller
-        self.reference = reference or build_reference(cfg.reference)
+        self.reference = reference or validate_config(cfg)  # ConfigError naming file/key
         c = cfg.controller
         self._alpha = (c.alpha1, c.alpha2)
         self.u_max = c.u_max

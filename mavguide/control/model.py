@@ -11,46 +11,18 @@ Pure: no I/O.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from mavguide.config import ModelParams  # the parameter record lives with the schema
+
+__all__ = ["NU", "NX", "ModelParams", "casadi_dynamics", "casadi_step", "dynamics", "rotation", "step_np"]
+
 NX = 8
 NU = 4
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class ModelParams:
-    """First-order velocity response per axis: gain K (–) and time constant τ (s).
-
-    Order: forward x, sideways y, vertical z, yaw ψ.  The defaults are placeholders
-    (the vertical pair is a public Parrot Bebop 2 identification); identify them per vehicle.
-    """
-
-    gain: tuple[float, float, float, float] = field(
-        default=(1.0, 1.0, 1.227, 1.0), metadata={"doc": "K_x, K_y, K_z, K_ψ (–)", "gt": 0.0, "le": 100.0}
-    )
-    tau_s: tuple[float, float, float, float] = field(
-        default=(0.5, 0.5, 0.337, 0.2), metadata={"doc": "τ_x, τ_y, τ_z, τ_ψ (s)", "gt": 0.0, "le": 100.0}
-    )
-
-    @property
-    def s_diag(self) -> NDArray[np.float64]:
-        """Diagonal of S (1/s): −1/τ."""
-        return -1.0 / np.asarray(self.tau_s, dtype=float)
-
-    @property
-    def f_diag(self) -> NDArray[np.float64]:
-        """Diagonal of F (1/s): K/τ."""
-        return np.asarray(self.gain, dtype=float) / np.asarray(self.tau_s, dtype=float)
-
-    def scaled_gain(self, factor: float) -> ModelParams:
-        """The same model with every gain multiplied by ``factor`` (e.g. 1.3: 30 % gain error)."""
-        g = tuple(float(k) * factor for k in self.gain)
-        return ModelParams(gain=g, tau_s=self.tau_s)  # type: ignore[arg-type]
 
 
 def rotation(psi: Any, lib: Any = ca) -> Any:

@@ -8,7 +8,7 @@ v_i = [û_i (4), s_i]):
          x̂₀ = x(t_k)                            (8c; a decision variable pinned by its bounds)
          ‖û_i‖∞ ≤ u_max                          (7d)
          z₂ᵀ[μ − R(ψ)(S v_b + F û₀)] − s₀ ≤ 0    (7e)/(19), soft: s₀ ≥ 0 weighted by W
-         s_i = 0 for i ≥ 1
+                                                  (the only slack: later stages have none)
 
 x̃ = x̂ − x_r with the yaw error wrapped to (−π, π]; x_r(t_k + iδ) and η̈_r(t_k) come from the
 reference augmentation embedded symbolically, so the only parameters are t_k, the path offset
@@ -117,7 +117,9 @@ class Plan:
     ``u`` (N, 4) inputs, ``x`` (N+1, 8) predicted states (ENU/FLU), ``t_s`` the reference
     time of ``x[0]``.  ``status`` is the solver's return status; ``success`` means a usable,
     finite first input inside the box.  ``contraction`` is z₂ᵀ[μ − R(S v_b + F û₀)] (≤ 0:
-    (7e) holds); ``slack`` its soft-constraint slack s₀.  ``solve_s`` is CasADi's wall time.
+    (7e) holds); ``slack`` its soft-constraint slack s₀.  ``solve_s`` is CasADi's own wall time
+    (``stats()``) for ``sqp`` / ``ipopt``; NaN on the ``rti`` fast path, which skips ``stats()``
+    (``Guidance`` times every solve with its injected clock instead).
     """
 
     status: str
@@ -450,15 +452,13 @@ class Nmpc:
         return float((1.0 - beta) * (a1 * z1 @ z1 + a2 * z2 @ z2))
 
     def _status_ok(self, status: str, stats: dict[str, Any]) -> bool:
-        """Whether the solver's outcome is usable.  An iteration cap counts as usable (a
-        sub-optimal plan is acceptable, Remark 3.3); the box, finiteness and (7e) are checked
-        separately in :meth:`solve`."""
+        """Whether the ``sqp`` / ``ipopt`` outcome is usable (``rti`` never gets here: its fast
+        path has no stats).  An iteration cap counts as usable (a sub-optimal plan is
+        acceptable, Remark 3.3); the box, finiteness and (7e) are checked separately in
+        :meth:`solve`."""
         if self.ctrl.solver == "ipopt":
             return bool(stats.get("success")) or status in (
                 "Solve_Succeeded", "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
-        if self.ctrl.solver == "rti":
-            # one iteration by design: "Maximum_Iterations_Exceeded" is the normal RTI outcome
-            return status in ("Solve_Succeeded", "Maximum_Iterations_Exceeded")
         return bool(stats.get("success")) or status == "Maximum_Iterations_Exceeded"
 
     def _failed(self, x0: NDArray[np.float64], t_s: float, n: int, status: str) -> Plan:

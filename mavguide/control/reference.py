@@ -19,20 +19,13 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import ReferenceConfig
+from mavguide.config import Config, ReferenceConfig
+from mavguide.errors import ConfigError, PathError
 
-__all__ = ["Reference", "ReferenceError", "build_reference", "path_expr"]
+__all__ = ["PathError", "Reference", "build_reference", "path_expr", "validate_config"]
 
 MIN_HORIZONTAL_SPEED_M_S = 1e-3  # below this ψ_r = atan2(ẏ, ẋ) is undefined (Assumption 3.1)
 MAX_ABS_VALUE = 1e6
-
-
-class ReferenceError(ValueError):
-    """The path violates Assumption 3.1; ``key`` names the responsible config key."""
-
-    def __init__(self, key: str, msg: str) -> None:
-        super().__init__(msg)
-        self.key = key
 
 
 def _natural_spline(knots: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -65,7 +58,7 @@ def _spline_expr(theta: Any, waypoints: Sequence[Sequence[float]]) -> Any:
     pts = np.asarray(waypoints, dtype=float)
     chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     if np.any(chords <= 1e-9):
-        raise ReferenceError("waypoints_m", "consecutive spline waypoints must differ")
+        raise PathError("waypoints_m", "consecutive spline waypoints must differ")
     s = np.concatenate([[0.0], np.cumsum(chords)])
     out = []
     for k in range(3):
@@ -110,7 +103,7 @@ def path_expr(cfg: ReferenceConfig, theta: Any) -> Any:
         return ca.vertcat(cx + rx * ca.cos(theta), cy + ry * ca.sin(theta), cz + cfg.climb_m * theta)
     if cfg.path == "spline":
         return _spline_expr(theta, cfg.waypoints_m)
-    raise ReferenceError("path", f"unknown path {cfg.path!r}")
+    raise PathError("path", f"unknown path {cfg.path!r}")
 
 
 def _d(expr: Any, t: Any) -> Any:
@@ -192,7 +185,7 @@ class Reference:
     def validate(self, duration_s: float, step_s: float = 0.02) -> None:
         """Check Assumption 3.1 on [0, duration_s]: finite, bounded, horizontal speed > 0.
 
-        Raises :class:`ReferenceError` naming the config key to change.
+        Raises :class:`PathError` naming the config key to change.
         """
         key = {
             "circle": "radius_m", "ellipse": "radius_m", "figure8": "radius_m", "helix": "radius_m",
@@ -207,24 +200,24 @@ class Reference:
         hs = np.hypot(v[0], v[1])
         worst = int(np.argmin(hs))
         if not np.all(np.isfinite(hs)) or hs[worst] < MIN_HORIZONTAL_SPEED_M_S:
-            raise ReferenceError(
+            raise PathError(
                 key,
                 f"{self.cfg.path} path has horizontal speed {hs[worst]:.3g} m/s at t = {ts[worst]:.2f} s: "
                 f"ψ_r = atan2(ẏ_r, ẋ_r) is undefined there (Assumption 3.1); allowed: speed >= "
                 f"{MIN_HORIZONTAL_SPEED_M_S:g} m/s everywhere on [0, {duration_s:g}] s",
             )
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(acc))):
-            raise ReferenceError(key, "path or its derivatives are not finite (Assumption 3.1)")
+            raise PathError(key, "path or its derivatives are not finite (Assumption 3.1)")
         big = max(float(np.max(np.abs(x[:, [0, 1, 2, 4, 6, 7]]))), float(np.max(np.abs(acc))))
         if big > MAX_ABS_VALUE:
-            raise ReferenceError(
+            raise PathError(
                 key, f"path or its derivatives reach {big:.3g}: unbounded (Assumption 3.1); "
                 f"allowed: below {MAX_ABS_VALUE:g}"
             )
 
 
 def build_reference(cfg: ReferenceConfig) -> Reference:
-    """The augmented reference of ``cfg`` (raises :class:`ReferenceError` on a bad path)."""
+    """The augmented reference of ``cfg`` (raises :class:`PathError` on a bad path)."""
     return Reference(cfg)
 
 
@@ -238,3 +231,18 @@ def derivative_bounds(ref: Reference, duration_s: float) -> tuple[float, float]:
     c, s = np.cos(x[:, 3]), np.sin(x[:, 3])
     eta_dot = np.stack([c * x[:, 4], s * x[:, 4], x[:, 6], x[:, 7]], axis=1)
     return float(np.max(np.abs(eta_dot))), float(np.max(np.abs(acc)))
+
+
+def validate_config(cfg: Config) -> Reference:
+    """The reference of ``cfg``, checked against Assumption 3.1 over the run plus ten steps.
+
+    The loader (:mod:`mavguide.config`) checks types and ranges only, so it stays a leaf of the
+    package; whoever is about to fly a configuration (``Guidance``, ``mavguide check``) calls this.
+    Raises :class:`ConfigError` naming ``cfg.source`` and the ``reference.*`` key to change.
+    """
+    try:
+        ref = build_reference(cfg.reference)
+        ref.validate(cfg.reference.duration_s + 10.0 * cfg.controller.dt_s)
+    except PathError as exc:
+        raise ConfigError(f"{cfg.source}: key 'reference.{exc.key}': {exc}") from None
+    return ref

@@ -18,6 +18,7 @@ from mavguide.config import (
     from_dict,
     load,
 )
+from mavguide.control.reference import validate_config
 from mavguide.errors import MavguideError
 
 SRC = "configs/bad.toml"
@@ -27,6 +28,16 @@ REPO = Path(__file__).resolve().parents[2]
 def _error(data: dict[str, Any]) -> str:
     with pytest.raises(ConfigError) as exc:
         from_dict(data, source=SRC)
+    msg = str(exc.value)
+    assert SRC in msg
+    return msg
+
+
+def _flight_error(data: dict[str, Any]) -> str:
+    """Assumption 3.1 is checked where a configuration is about to fly (``validate_config``)."""
+    cfg = from_dict(data, source=SRC)
+    with pytest.raises(ConfigError) as exc:
+        validate_config(cfg)
     msg = str(exc.value)
     assert SRC in msg
     return msg
@@ -160,7 +171,7 @@ def test_start_horizon_outside_bounds() -> None:
 
 def test_singular_path_vertical_line() -> None:
     """A vertical line has zero horizontal speed: ψ_r undefined (Assumption 3.1)."""
-    msg = _error({"reference": {"path": "line", "direction": [0.0, 0.0, 1.0]}})
+    msg = _flight_error({"reference": {"path": "line", "direction": [0.0, 0.0, 1.0]}})
     assert "'reference.direction'" in msg
     assert "Assumption 3.1" in msg
     assert "allowed: speed >= 0.001 m/s" in msg
@@ -172,7 +183,7 @@ def test_spline_needs_two_waypoints() -> None:
 
 
 def test_spline_repeated_waypoint() -> None:
-    msg = _error({"reference": {"path": "spline", "waypoints_m": [[0, 0, 1], [0, 0, 1], [1, 0, 1]]}})
+    msg = _flight_error({"reference": {"path": "spline", "waypoints_m": [[0, 0, 1], [0, 0, 1], [1, 0, 1]]}})
     assert "'reference.waypoints_m'" in msg
 
 
@@ -238,3 +249,13 @@ def test_describe_documents_every_key_with_range() -> None:
     assert rows["obstacles[].center_m"][1] == "required"
     n_controller = len([f for f in ControllerConfig.__dataclass_fields__ if not f.startswith("_")])
     assert len([k for k in rows if k.startswith("controller.")]) == n_controller
+
+
+def test_config_is_a_leaf_module() -> None:
+    """The schema imports nothing of the package but its errors (no config <-> reference cycle)."""
+    import subprocess
+    import sys
+
+    code = "import sys, mavguide.config; print(sorted(m for m in sys.modules if m.startswith('mavguide')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['mavguide', 'mavguide.config', 'mavguide.errors']"

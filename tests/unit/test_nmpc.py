@@ -351,7 +351,12 @@ def test_penalty_lowers_predicted_obstacle_cost() -> None:
     assert p1.status == "Solve_Succeeded"
     assert p0.status == "Solve_Succeeded"
     assert _plan_penalty(p0) > 1.0  # the unpenalised plan goes near the obstacle
-    assert _plan_penalty(p1) <= _plan_penalty(p0)
+    # optimality gives only P(w₁) ≤ P(w₀); the penalty must actually move the plan away:
+    # a much lower predicted cost (measured 5.1e3 vs 1.0e4) and a larger closest approach
+    assert _plan_penalty(p1) < 0.75 * _plan_penalty(p0)
+    centre = np.asarray(OBSTACLE.center_m)
+    closest = [float(np.min(np.linalg.norm(p.x[:, :3] - centre, axis=1))) for p in (p1, p0)]
+    assert closest[0] > closest[1]
 
 
 def test_obstacle_centres_as_parameters() -> None:

@@ -15,11 +15,12 @@ import pytest
 from mavguide.config import ReferenceConfig
 from mavguide.control.reference import (
     MIN_HORIZONTAL_SPEED_M_S,
+    PathError,
     Reference,
-    ReferenceError,
     build_reference,
     derivative_bounds,
 )
+from mavguide.errors import MavguideError
 
 SPLINE_WAYPOINTS = ((0.0, 0.0, 1.0), (2.0, 1.0, 1.5), (4.0, 0.0, 2.0), (6.0, -1.5, 1.5), (7.0, 0.5, 1.0))
 
@@ -253,7 +254,7 @@ def test_validate_accepts_every_family(family: tuple[str, ReferenceConfig, Refer
 
 def test_validate_rejects_vertical_line() -> None:
     cfg = ReferenceConfig(path="line", direction=(0.0, 0.0, 1.0), speed=0.5)
-    with pytest.raises(ReferenceError, match="horizontal speed") as exc:
+    with pytest.raises(PathError, match="horizontal speed") as exc:
         build_reference(cfg).validate(10.0)
     assert exc.value.key == "direction"
     assert f"{MIN_HORIZONTAL_SPEED_M_S:g}" in str(exc.value)
@@ -261,28 +262,28 @@ def test_validate_rejects_vertical_line() -> None:
 
 def test_validate_rejects_nearly_vertical_line() -> None:
     cfg = ReferenceConfig(path="line", direction=(1e-4, 0.0, 1.0), speed=1.0)
-    with pytest.raises(ReferenceError) as exc:
+    with pytest.raises(PathError) as exc:
         build_reference(cfg).validate(10.0)
     assert exc.value.key == "direction"
 
 
 def test_validate_rejects_vanishing_helix() -> None:
     cfg = ReferenceConfig(path="helix", radius_m=(1e-5, 1e-5), climb_m=0.3, speed=0.5)
-    with pytest.raises(ReferenceError) as exc:
+    with pytest.raises(PathError) as exc:
         build_reference(cfg).validate(10.0)
     assert exc.value.key == "radius_m"
 
 
 def test_validate_rejects_unbounded_path() -> None:
     cfg = ReferenceConfig(path="line", direction=(1e5, 0.0, 0.0), speed=50.0)
-    with pytest.raises(ReferenceError, match="unbounded") as exc:
+    with pytest.raises(PathError, match="unbounded") as exc:
         build_reference(cfg).validate(10.0)
     assert exc.value.key == "direction"
 
 
 def test_spline_rejects_repeated_waypoint() -> None:
     cfg = ReferenceConfig(path="spline", waypoints_m=((0, 0, 1), (0, 0, 1), (1, 0, 1)))
-    with pytest.raises(ReferenceError) as exc:
+    with pytest.raises(PathError) as exc:
         build_reference(cfg)
     assert exc.value.key == "waypoints_m"
 
@@ -297,5 +298,6 @@ def test_derivative_bounds_paper_circle() -> None:
     assert e2 == pytest.approx(2 * v * v, rel=1e-6)
 
 
-def test_reference_error_is_value_error() -> None:
-    assert issubclass(ReferenceError, ValueError)
+def test_path_error_is_a_mavguide_error() -> None:
+    assert issubclass(PathError, MavguideError)
+    assert issubclass(PathError, ValueError)
