@@ -27,8 +27,8 @@ from collections.abc import Sequence
 from mavguide.config import Config, load
 from mavguide.errors import MavguideError
 from mavguide.link.codec import MavlinkCodec
-from mavguide_sim.autopilot import Simulation
 from mavguide_sim.server import SimServer, TruthLog, parse_hostport, serve
+from mavguide_sim.simulation import Simulation
 
 log = logging.getLogger("sim")
 

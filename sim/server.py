@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import IO
 
 from mavguide.link.codec import MavlinkCodec
-from mavguide_sim.autopilot import Outgoing, Simulation, TruthRow
+from mavguide_sim.simulation import Simulation, TruthRow
+from mavguide_sim.telemetry import Outgoing
 
 __all__ = ["PEER_TIMEOUT_S", "SimServer", "TruthLog", "parse_hostport"]
 

@@ -16,7 +16,8 @@ Rules (``../shared/MAVLINK.md``):
 - Modes: PX4 keeps its main mode in byte 2 of HEARTBEAT.custom_mode and the sub mode in byte 3
   (``union px4_custom_mode`` in PX4's ``src/modules/commander/px4_custom_mode.h``), OFFBOARD
   is main mode 6; ArduCopter's custom_mode is its mode number (``ArduCopter/mode.h``,
-  ``enum class Number``), GUIDED is 4.
+  ``enum class Number``), GUIDED is 4.  The table is :mod:`mavguide.link.modes`, shared with
+  the simulator.
 - Failsafes: state older than ``state_timeout_s`` is never used: zero velocity, and after
   ``hold_s`` more without fresh state, silence (the autopilot's own failsafe takes over); the
   mode leaving OFFBOARD/GUIDED, or a disarm, while commanding (pilot takeover) stops commanding
@@ -41,12 +42,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mavguide.config import ServiceConfig
+from mavguide.link import modes
 from mavguide.link.codec import all_finite, mavlink2
 from mavguide.link.frames import (
     VelocitySetpoint,
     command_to_body_ned,
     command_to_local_ned,
     state_from_mavlink,
+)
+from mavguide.link.modes import (
+    ARDUCOPTER_GUIDED,
+    ARDUCOPTER_LAND,
+    ARDUCOPTER_MODE_NUMBERS,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LAND,
 )
 
 __all__ = [
@@ -82,23 +92,6 @@ TYPE_MASK_VELOCITY_YAW_RATE = 1479
 
 COMPANION_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPONENT_ID = 1
-
-# PX4 custom_mode: union px4_custom_mode { uint16 reserved; uint8 main_mode; uint8 sub_mode; }
-PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-                  7: "STABILIZED", 8: "RATTITUDE"}
-PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                      7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND"}
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_SUB_AUTO_LAND = 6
-# ArduCopter/mode.h, enum class Number
-ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
-                    6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP",
-                    15: "AUTOTUNE", 16: "POSHOLD", 17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB",
-                    20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG",
-                    25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL"}
-ARDUCOPTER_GUIDED = 4
-ARDUCOPTER_LAND = 9
 
 #: |yaw_rate| sent is kept below π rad/s (MAVLINK.md).
 MAX_YAW_RATE_RAD_S = math.pi - 1e-3
@@ -139,22 +132,19 @@ class Action(enum.StrEnum):
     GUIDE = "guide"
 
 
+def _flavour(autopilot: Autopilot) -> modes.Flavour:
+    return "ardupilot" if autopilot is Autopilot.ARDUPILOT else "px4"
+
+
 def decode_mode(autopilot: Autopilot, custom_mode: int) -> str:
-    """Human-readable flight mode of HEARTBEAT.custom_mode.
+    """Human-readable flight mode of HEARTBEAT.custom_mode (:func:`mavguide.link.modes.mode_name`).
 
     >>> decode_mode(Autopilot.PX4, 6 << 16), decode_mode(Autopilot.PX4, (4 << 16) | (6 << 24))
     ('OFFBOARD', 'AUTO.LAND')
     >>> decode_mode(Autopilot.ARDUPILOT, 4), decode_mode(Autopilot.ARDUPILOT, 99)
     ('GUIDED', 'MODE_99')
     """
-    cm = int(custom_mode)
-    if autopilot is Autopilot.ARDUPILOT:
-        return ARDUCOPTER_MODES.get(cm, f"MODE_{cm}")
-    main, sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
-    name = PX4_MAIN_MODES.get(main, f"MAIN_{main}")
-    if main == PX4_MAIN_AUTO:
-        name += "." + PX4_AUTO_SUB_MODES.get(sub, f"SUB_{sub}")
-    return name
+    return modes.mode_name(_flavour(autopilot), custom_mode)
 
 
 def is_guided_mode(autopilot: Autopilot, custom_mode: int) -> bool:
@@ -165,18 +155,12 @@ def is_guided_mode(autopilot: Autopilot, custom_mode: int) -> bool:
     >>> is_guided_mode(Autopilot.PX4, 3 << 16), is_guided_mode(Autopilot.ARDUPILOT, 5)
     (False, False)
     """
-    cm = int(custom_mode)
-    if autopilot is Autopilot.ARDUPILOT:
-        return cm == ARDUCOPTER_GUIDED
-    return ((cm >> 16) & 0xFF) == PX4_MAIN_OFFBOARD
+    return modes.is_guided_mode(_flavour(autopilot), custom_mode)
 
 
 def is_land_mode(autopilot: Autopilot, custom_mode: int) -> bool:
     """True for PX4 AUTO.LAND or ArduCopter LAND."""
-    cm = int(custom_mode)
-    if autopilot is Autopilot.ARDUPILOT:
-        return cm == ARDUCOPTER_LAND
-    return ((cm >> 16) & 0xFF) == PX4_MAIN_AUTO and ((cm >> 24) & 0xFF) == PX4_SUB_AUTO_LAND
+    return modes.is_land_mode(_flavour(autopilot), custom_mode)
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,7 +182,7 @@ def set_mode_request(autopilot: Autopilot, mode: Literal["guided", "land"]) -> C
     if autopilot is Autopilot.ARDUPILOT:
         num = ARDUCOPTER_GUIDED if mode == "guided" else ARDUCOPTER_LAND
         return CommandRequest(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, float(num), 0.0, 0.0, 0.0, 0.0, 0.0),
-                              f"set mode {ARDUCOPTER_MODES[num]}")
+                              f"set mode {ARDUCOPTER_MODE_NUMBERS[num]}")
     if mode == "guided":
         return CommandRequest(mavlink2.MAV_CMD_DO_SET_MODE,
                               (1.0, float(PX4_MAIN_OFFBOARD), 0.0, 0.0, 0.0, 0.0, 0.0), "set mode OFFBOARD")

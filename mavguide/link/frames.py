@@ -17,6 +17,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from mavguide.control.model import rotation
+
 __all__ = [
     "VelocitySetpoint",
     "body_velocity_from_inertial",
@@ -89,15 +91,15 @@ def body_velocity_from_inertial(vel_enu_m_s: ArrayLike, yaw_enu_rad: float) -> N
     u = cosψ·ẋ + sinψ·ẏ, v = −sinψ·ẋ + cosψ·ẏ, w = ż (roll and pitch neglected, as in (1)).
     """
     v = np.asarray(vel_enu_m_s, dtype=float)
-    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
-    return np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])
+    rot = rotation(yaw_enu_rad, np)  # Rᵀ(ψ) v, written element by element (no FMA: exact)
+    return np.array([rot[0, 0] * v[0] + rot[1, 0] * v[1], rot[0, 1] * v[0] + rot[1, 1] * v[1], v[2]])
 
 
 def inertial_velocity_from_body(vel_flu_m_s: ArrayLike, yaw_enu_rad: float) -> NDArray[np.float64]:
     """Heading-frame FLU velocity (u, v, w) -> inertial ENU velocity, m/s (R(ψ) of (1))."""
     b = np.asarray(vel_flu_m_s, dtype=float)
-    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
-    return np.array([c * b[0] - s * b[1], s * b[0] + c * b[1], b[2]])
+    rot = rotation(yaw_enu_rad, np)
+    return np.array([rot[0, 0] * b[0] + rot[0, 1] * b[1], rot[1, 0] * b[0] + rot[1, 1] * b[1], b[2]])
 
 
 def state_from_mavlink(
@@ -164,11 +166,11 @@ def command_to_local_ned(cmd: ArrayLike, yaw_enu_rad: float) -> VelocitySetpoint
     v_N = u_x·sinψ + u_y·cosψ, v_E = u_x·cosψ − u_y·sinψ, v_D = −u_z, yaw_rate = −u_ψ.
     """
     u = np.asarray(cmd, dtype=float)
-    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+    rot = rotation(yaw_enu_rad, np)  # ENU = R(ψ) u, then N = ENU y, E = ENU x
     return VelocitySetpoint(
         MAV_FRAME_LOCAL_NED,
-        float(u[0] * s + u[1] * c),
-        float(u[0] * c - u[1] * s),
+        float(rot[1, 0] * u[0] + rot[1, 1] * u[1]),
+        float(rot[0, 0] * u[0] + rot[0, 1] * u[1]),
         -float(u[2]),
         -float(u[3]),
     )

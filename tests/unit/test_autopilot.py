@@ -12,7 +12,11 @@ import pytest
 from mavguide.config import Config, Gust, NoiseSpec, SimConfig
 from mavguide.link.codec import MavlinkCodec
 from mavguide.link.codec import mavlink2 as m
-from mavguide_sim.autopilot import ARDUCOPTER_MODES, PX4_MODES, Autopilot, Simulation, parse_setpoint
+from mavguide.link.modes import ARDUCOPTER_MODES, PX4_MODES
+from mavguide_sim.autopilot import Autopilot
+from mavguide_sim.setpoints import parse_setpoint
+from mavguide_sim.simulation import Simulation
+from mavguide_sim.telemetry import build
 
 GCS = MavlinkCodec(255, 190)
 RX = MavlinkCodec(0, 0)
@@ -247,13 +251,13 @@ def test_telemetry_frames():
     # facing east (ψ_ENU = 0), moving east at 1 m/s, turning CCW (ENU) at 0.2 rad/s, at 3 m
     x = np.array([1.0, 2.0, 3.0, 0.0, 1.0, 0.0, 0.0, 0.2])
     ap = Autopilot(SimConfig(), system_id=1, state0=x, now=0.0)
-    lpn = ap._make(m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1.0, x)
+    lpn = build(m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ap, 1.0, x)
     assert (lpn.x, lpn.y, lpn.z) == pytest.approx((2.0, 1.0, -3.0))
     assert (lpn.vx, lpn.vy, lpn.vz) == pytest.approx((0.0, 1.0, 0.0))
-    att = ap._make(m.MAVLINK_MSG_ID_ATTITUDE, 1.0, x)
+    att = build(m.MAVLINK_MSG_ID_ATTITUDE, ap, 1.0, x)
     assert att.yaw == pytest.approx(math.pi / 2)  # east, NED
     assert att.yawspeed == pytest.approx(-0.2)  # CCW from above = negative FRD yaw rate
-    gpi = ap._make(m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1.0, x)
+    gpi = build(m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, ap, 1.0, x)
     assert gpi.hdg == 9000
     assert gpi.vy == 100
     assert gpi.relative_alt == 3000

@@ -1,0 +1,138 @@
+"""The whole simulated vehicle, pure: truth model + autopilot on a fixed-step clock.
+
+:class:`Simulation` couples :class:`mavguide_sim.autopilot.Autopilot` with the truth model
+(:class:`mavguide_sim.vehicle.TruthVehicle`).  It reads no clock and no socket: every call takes
+``now`` (monotonic seconds); :mod:`mavguide_sim.server` moves bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mavguide.config import Config
+from mavguide_sim.autopilot import Autopilot
+from mavguide_sim.telemetry import Outgoing
+from mavguide_sim.vehicle import TruthVehicle
+
+__all__ = ["Simulation", "TruthRow"]
+
+log = logging.getLogger(__name__)
+
+Msg = Any  # a pymavlink MAVLink_message
+
+
+@dataclass(slots=True)
+class TruthRow:
+    """One row of the truth log: time (s since start), state x (8,), applied u (4,), wind (3,)."""
+
+    t_s: float
+    state: NDArray[np.float64]
+    command: NDArray[np.float64]
+    wind_enu_m_s: NDArray[np.float64]
+    mode: str
+    armed: bool
+
+    HEADER: ClassVar[tuple[str, ...]] = (
+        "t_s", "x_m", "y_m", "z_m", "psi_rad", "u_m_s", "v_m_s", "w_m_s", "r_rad_s",
+        "ux_m_s", "uy_m_s", "uz_m_s", "upsi_rad_s", "wind_x_m_s", "wind_y_m_s", "wind_z_m_s",
+        "mode", "armed",
+    )
+
+    def values(self) -> list[str | float | int]:
+        """The CSV cells, in :attr:`HEADER` order (ENU/FLU, SI units)."""
+        return [
+            round(self.t_s, 6), *map(float, self.state), *map(float, self.command),
+            *map(float, self.wind_enu_m_s), self.mode, int(self.armed),
+        ]
+
+
+class Simulation:
+    """The whole simulated vehicle, pure: truth model + autopilot on a fixed-step clock.
+
+    Parameters
+    ----------
+    cfg
+        The configuration (``[sim]``, ``[truth]``, ``[model]`` are read).
+    system_id
+        MAVLink system id of the vehicle.
+    now
+        Monotonic start time (s).
+    on_row
+        Called with every :class:`TruthRow` (one per physics step) if given.
+
+    Notes
+    -----
+    :meth:`advance` integrates in steps of exactly ``1 / physics_rate_hz`` until the simulation
+    clock reaches ``now``, so the truth trajectory depends only on *which step* each message
+    arrived before, never on wall-clock jitter of the steps themselves.
+    """
+
+    MAX_CATCH_UP_S = 0.5
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        system_id: int = 1,
+        now: float = 0.0,
+        on_row: Callable[[TruthRow], None] | None = None,
+    ) -> None:
+        sim, truth = cfg.sim, cfg.truth
+        x0 = np.asarray(truth.initial_state, dtype=float).copy()
+        if sim.start_on_ground:
+            x0[2] = 0.0
+            x0[4:8] = 0.0
+        self.dt_s = 1.0 / sim.physics_rate_hz
+        self.vehicle = TruthVehicle(
+            truth.params(cfg.model), x0, gusts=truth.gusts, noise=truth.noise, seed=truth.seed,
+            substeps=truth.substeps, ground=True,
+        )
+        self.autopilot = Autopilot(sim, system_id=system_id, state0=x0, now=now)
+        self.t0 = float(now)
+        self.steps = 0
+        self.on_row = on_row
+        self.u = np.zeros(4)
+        self.skipped_s = 0.0
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated seconds since start (steps · dt)."""
+        return self.steps * self.dt_s
+
+    def next_deadline(self) -> float:
+        """Next time (monotonic s) :meth:`advance` has work: a physics step or a stream."""
+        return min(self.t0 + (self.steps + 1) * self.dt_s, self.autopilot.next_due())
+
+    def receive(self, msg: Msg, now: float) -> list[Outgoing]:
+        """Hand one decoded message to the autopilot; returns what to send."""
+        return self.autopilot.handle(msg, now)
+
+    def advance(self, now: float) -> list[Outgoing]:
+        """Integrate up to ``now`` in fixed steps, then emit the telemetry that is due."""
+        out: list[Outgoing] = []
+        ap = self.autopilot
+        behind = now - (self.t0 + self.steps * self.dt_s)
+        if behind > self.MAX_CATCH_UP_S:  # stalled (debugger, suspend): do not fast-forward
+            skip = int((behind - self.dt_s) / self.dt_s)
+            self.t0 += skip * self.dt_s
+            self.skipped_s += skip * self.dt_s
+            log.warning("simulation fell %.2f s behind real time; skipped ahead", behind)
+        while self.t0 + (self.steps + 1) * self.dt_s <= now:
+            t_step = self.t0 + (self.steps + 1) * self.dt_s
+            x = self.vehicle.state
+            out += ap.update(t_step, x)
+            self.u = ap.command(t_step, x)
+            self.vehicle.step(self.u, self.dt_s)
+            self.steps += 1
+            if self.on_row is not None:
+                self.on_row(TruthRow(self.sim_time_s, self.vehicle.state, self.u.copy(),
+                                     self.vehicle.wind(), ap.mode, ap.armed))
+        if ap.next_due() <= now:
+            out += ap.telemetry(now, self.vehicle.measure(), self.vehicle.state)
+        return out

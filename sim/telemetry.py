@@ -1,0 +1,218 @@
+"""Telemetry the simulated autopilot sends: one builder per message id, and the stream schedule.
+
+:data:`BUILDERS` maps a MAVLink message id to a function ``(vehicle, now, x) -> message`` that
+reads the autopilot's public state (:class:`VehicleView`) and a state x (8,) ENU/FLU; the
+same table answers MAV_CMD_REQUEST_MESSAGE and feeds the periodic streams
+(:func:`default_streams`, changed by SET_MESSAGE_INTERVAL).  Pure: ``now`` is an argument.
+
+MAVSDK ``telemetry_impl.cpp`` ``process_sys_status``: health = SYS_STATUS present & health
+bits (gyro, accel, mag, GPS -> local/global position), armable = PREARM_CHECK health bit;
+home OK once HOME_POSITION arrives (it re-requests it every 2 s until then).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavguide.config import SimConfig
+from mavguide.link.codec import mavlink2
+from mavguide.link.frames import enu_to_ned, state_to_mavlink
+from mavguide.link.modes import Flavour
+
+__all__ = ["BUILDERS", "ID", "Outgoing", "Stream", "VehicleView", "build", "default_streams", "geodetic"]
+
+Msg = Any  # a pymavlink MAVLink_message
+
+
+@dataclass(frozen=True, slots=True)
+class Outgoing:
+    """A message to send: ``to="reply"`` goes to the sender of what caused it, ``"all"`` to
+    every peer."""
+
+    msg: Msg
+    to: Literal["reply", "all"] = "all"
+
+
+@dataclass(slots=True)
+class Stream:
+    """One periodic message: its default and current interval (s; <= 0 disabled), next due time."""
+
+    default_interval_s: float
+    interval_s: float  # <= 0: disabled
+    next_s: float = 0.0
+
+
+ID = {
+    "HEARTBEAT": mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+    "GPS_RAW_INT": mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT,
+    "ATTITUDE": mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+    "LOCAL_POSITION_NED": mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "GLOBAL_POSITION_INT": mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+    "EXTENDED_SYS_STATE": mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "AUTOPILOT_VERSION": mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+}
+
+SENSORS = (
+    mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink2.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink2.MAV_SYS_STATUS_AHRS
+    | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+
+EARTH_RADIUS_M = 6_378_137.0
+
+
+class VehicleView(Protocol):
+    """What the builders read of the autopilot (:class:`mavguide_sim.autopilot.Autopilot`)."""
+
+    cfg: SimConfig
+    flavour: Flavour
+    system_id: int
+    armed: bool
+    home_enu_m: NDArray[np.float64]
+
+    @property
+    def custom_mode(self) -> int: ...
+
+    def time_boot_ms(self, now: float) -> int: ...
+
+    def on_ground(self, state: ArrayLike | None = None) -> bool: ...
+
+    def landed_state(self) -> int: ...
+
+
+Builder = Callable[[VehicleView, float, NDArray[np.float64]], Msg]
+
+
+def default_streams(cfg: SimConfig, now: float) -> dict[int, Stream]:
+    """The streams a freshly booted vehicle sends, first due at ``now``."""
+    rates = (
+        (ID["HEARTBEAT"], 1.0), (ID["SYS_STATUS"], 2.0), (ID["EXTENDED_SYS_STATE"], 2.0),
+        (ID["GPS_RAW_INT"], 1.0), (ID["HOME_POSITION"], 0.5), (ID["GLOBAL_POSITION_INT"], 10.0),
+        (ID["LOCAL_POSITION_NED"], cfg.local_position_rate_hz), (ID["ATTITUDE"], cfg.attitude_rate_hz),
+    )
+    return {mid: Stream(1.0 / hz, 1.0 / hz, float(now)) for mid, hz in rates}
+
+
+def geodetic(cfg: SimConfig, pos_enu_m: NDArray[np.float64]) -> tuple[int, int, int]:
+    """ENU position -> (lat degE7, lon degE7, alt mm AMSL), flat earth about the origin."""
+    lat0 = math.radians(cfg.home_lat_deg)
+    lat = cfg.home_lat_deg + math.degrees(pos_enu_m[1] / EARTH_RADIUS_M)
+    lon = cfg.home_lon_deg + math.degrees(pos_enu_m[0] / (EARTH_RADIUS_M * math.cos(lat0)))
+    alt = cfg.home_alt_m + float(pos_enu_m[2])
+    return round(lat * 1e7), round(lon * 1e7), round(alt * 1e3)
+
+
+def heartbeat(v: VehicleView, now: float = 0.0, x: NDArray[np.float64] | None = None) -> Msg:
+    """HEARTBEAT of component 1: QUADROTOR, our autopilot, mode, armed flag, status."""
+    base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if v.armed:
+        base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    return mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_QUADROTOR,
+        mavlink2.MAV_AUTOPILOT_PX4 if v.flavour == "px4" else mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base,
+        v.custom_mode,
+        mavlink2.MAV_STATE_ACTIVE if v.armed else mavlink2.MAV_STATE_STANDBY,
+        3,
+    )
+
+
+def _sys_status(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    # PREARM_CHECK: enabled always, healthy when armable or armed (MAVSDK "is_armable")
+    health = SENSORS | (PREARM if (v.armed or v.on_ground()) else 0)
+    return mavlink2.MAVLink_sys_status_message(
+        SENSORS | PREARM, SENSORS | PREARM, health, 250, 16200, 500, 90, 0, 0, 0, 0, 0, 0
+    )
+
+
+def _extended_sys_state(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    return mavlink2.MAVLink_extended_sys_state_message(mavlink2.MAV_VTOL_STATE_UNDEFINED, v.landed_state())
+
+
+def _autopilot_version(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    caps = (
+        mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+        | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    )
+    # flight_sw_version: major<<24 | minor<<16 | patch<<8 | FIRMWARE_VERSION_TYPE_OFFICIAL
+    major, minor, patch = (1, 15, 0) if v.flavour == "px4" else (4, 5, 7)
+    ver = major << 24 | minor << 16 | patch << 8 | 255
+    return mavlink2.MAVLink_autopilot_version_message(
+        caps, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x4D41564755494445 + v.system_id
+    )
+
+
+def _home_position(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    lat, lon, alt = geodetic(v.cfg, v.home_enu_m)
+    h_ned = enu_to_ned(v.home_enu_m)
+    return mavlink2.MAVLink_home_position_message(
+        lat, lon, alt, float(h_ned[0]), float(h_ned[1]), float(h_ned[2]),
+        [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now * 1e6) & 0xFFFFFFFFFFFFFFFF,
+    )
+
+
+def _local_position_ned(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    kin = state_to_mavlink(x)
+    p, vel = kin.pos_ned_m, kin.vel_ned_m_s
+    return mavlink2.MAVLink_local_position_ned_message(v.time_boot_ms(now), *map(float, p), *map(float, vel))
+
+
+def _attitude(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    kin = state_to_mavlink(x)
+    # roll and pitch are neglected by the model (1); yawspeed is the FRD body rate
+    return mavlink2.MAVLink_attitude_message(
+        v.time_boot_ms(now), 0.0, 0.0, kin.yaw_ned_rad, 0.0, 0.0, kin.yawspeed_frd_rad_s
+    )
+
+
+def _global_position_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    kin = state_to_mavlink(x)
+    lat, lon, alt = geodetic(v.cfg, x[0:3])
+    hdg = round(math.degrees(kin.yaw_ned_rad) * 100.0) % 36000
+    return mavlink2.MAVLink_global_position_int_message(
+        v.time_boot_ms(now), lat, lon, alt, round(float(x[2] - v.home_enu_m[2]) * 1e3),
+        *(round(float(c) * 100.0) for c in kin.vel_ned_m_s), hdg,
+    )
+
+
+def _gps_raw_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    v_ned = state_to_mavlink(x).vel_ned_m_s
+    lat, lon, alt = geodetic(v.cfg, x[0:3])
+    speed = float(np.hypot(v_ned[0], v_ned[1]))
+    cog = round(math.degrees(math.atan2(v_ned[1], v_ned[0])) * 100.0) % 36000
+    return mavlink2.MAVLink_gps_raw_int_message(
+        int(now * 1e6), mavlink2.GPS_FIX_TYPE_3D_FIX, lat, lon, alt, 70, 110, round(speed * 100.0), cog, 14,
+    )
+
+
+#: message id -> builder; the messages this simulator can produce
+BUILDERS: dict[int, Builder] = {
+    ID["HEARTBEAT"]: heartbeat,
+    ID["SYS_STATUS"]: _sys_status,
+    ID["EXTENDED_SYS_STATE"]: _extended_sys_state,
+    ID["AUTOPILOT_VERSION"]: _autopilot_version,
+    ID["HOME_POSITION"]: _home_position,
+    ID["LOCAL_POSITION_NED"]: _local_position_ned,
+    ID["ATTITUDE"]: _attitude,
+    ID["GLOBAL_POSITION_INT"]: _global_position_int,
+    ID["GPS_RAW_INT"]: _gps_raw_int,
+}
+
+
+def build(mid: int, v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg | None:
+    """Message ``mid`` for vehicle ``v`` at ``now`` from state x (8,); None if not produced."""
+    builder = BUILDERS.get(mid)
+    return None if builder is None else builder(v, now, x)
