@@ -3,7 +3,7 @@
 A closed loop of ``--steps`` control steps (default 600, δ = 0.1 s: 60 s of flight) on
 ``configs/circle.toml``: :class:`mavguide.control.guidance.Guidance` as the controller and
 :class:`mavguide_sim.vehicle.TruthVehicle` (the scenario's true parameters, RK4 sub-steps) as the plant,
-the loop of :func:`mavguide_sim.scenarios.run_config` with a fixed horizon N.  The time of the FULL
+the one closed loop :func:`mavguide_sim.runner.fly` with a fixed horizon N.  The time of the FULL
 guidance step ``g.step(x, t, plan, horizon=N)`` is taken with :func:`time.perf_counter`
 (Python overhead, warm start, diagnostics included) after a short warm-up that is excluded.
 
@@ -57,6 +57,8 @@ from mavguide.config import Config
 from mavguide.control.guidance import Guidance
 from mavguide.control.model import NU, NX, dynamics
 from mavguide.control.reference import Reference, build_reference
+from mavguide_sim.runner import LoopController, Tick, fly, make_plant
+from mavguide_sim.runner import summarize as summarize_run
 from mavguide_sim.vehicle import TruthVehicle
 
 __all__ = ["RunResult", "main", "run_benchmark"]
@@ -87,17 +89,12 @@ NO_7E_NOTE = (
 # --------------------------------------------------------------------------- controllers
 
 
-class Controller(Protocol):
-    """One controller of the benchmark loop."""
+class Controller(LoopController, Protocol):
+    """One controller of the benchmark loop: a :class:`mavguide_sim.runner.LoopController` whose
+    ``Tick.solve_s`` is the timed wall time of its step, with a label and its build time."""
 
     label: str
     build_s: float
-
-    def reset(self, x0: NDArray[np.float64]) -> None:
-        """Forget the previous plan / warm start before a run from state ``x0`` (8,)."""
-
-    def step(self, x: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], bool, int, float]:
-        """(command u (4,), failed/fell back, iterations, wall time of the step in s)."""
 
 
 class GuidanceController:
@@ -119,13 +116,15 @@ class GuidanceController:
         """Start without a previous plan (the first step rolls out h(x) as its guess)."""
         self._plan = None
 
-    def step(self, x: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], bool, int, float]:
+    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
         """One timed ``g.step(x, t, plan, horizon=N)``."""
         t0 = time.perf_counter()
         res = self.guidance.step(x, t_s, self._plan, horizon=self.horizon)
         elapsed = time.perf_counter() - t0
         self._plan = res.plan
-        return res.command, res.diag.fallback, res.diag.iterations, elapsed
+        d = res.diag
+        return Tick(command=res.command, horizon=self.horizon, fallback=d.fallback, slack=d.slack,
+                    status=d.status, iterations=d.iterations, solve_s=elapsed)
 
 
 def import_do_mpc() -> Any | None:
@@ -205,7 +204,7 @@ class DoMpcController:
         self.mpc.u0 = np.zeros((NU, 1))
         self.mpc.set_initial_guess()
 
-    def step(self, x: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], bool, int, float]:
+    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
         """One timed ``mpc.make_step(x)``."""
         self._t_now = t_s
         t0 = time.perf_counter()
@@ -218,7 +217,8 @@ class DoMpcController:
         u = np.asarray(u, float).reshape(NU)
         if not np.all(np.isfinite(u)):
             u, ok = np.zeros(NU), False
-        return u, not ok, int(stats.get("iter_count", 0)), elapsed
+        return Tick(command=u, horizon=self.horizon, fallback=not ok, status=status,
+                    iterations=int(stats.get("iter_count", 0)), solve_s=elapsed)
 
 
 # --------------------------------------------------------------------------- the loop
@@ -248,46 +248,24 @@ class RunResult:
 
 
 def _vehicle(cfg: Config) -> TruthVehicle:
-    tr = cfg.truth
-    return TruthVehicle(tr.params(cfg.model), tr.initial_state, substeps=tr.substeps)
+    """The circle's true vehicle without gusts or noise (the benchmark times the controller)."""
+    return make_plant(cfg, disturbances=False)
 
 
 def closed_loop(ctrl: Controller, cfg: Config, reference: Reference, steps: int,
                 warmup_steps: int = WARMUP_STEPS) -> tuple[NDArray[np.float64], float, int, float]:
-    """Run ``warmup_steps`` (discarded), then ``steps`` timed steps from the scenario's start.
+    """Run ``warmup_steps`` (discarded), then ``steps`` timed steps from the scenario's start,
+    both through the one closed loop :func:`mavguide_sim.runner.fly`.
 
     Returns (step times in ms, position RMSE over the second half in m, failed steps,
     mean iterations).
     """
     dt = cfg.controller.dt_s
-    veh = _vehicle(cfg)
-    ctrl.reset(veh.measure())
-    for k in range(warmup_steps):
-        u, _, _, _ = ctrl.step(veh.measure(), k * dt)
-        veh.step(u, dt)
-
-    veh = _vehicle(cfg)
-    ctrl.reset(veh.measure())
-    ms = np.empty(steps)
-    pos = np.empty((steps, 3))
-    failed = 0
-    iters = 0
+    fly(ctrl, _vehicle(cfg), dt_s=dt, samples=warmup_steps, reference=reference)
     gc.collect()
-    for k in range(steps):
-        t = k * dt
-        x = veh.measure()
-        u, fail, it, elapsed = ctrl.step(x, t)
-        ms[k] = elapsed * 1e3
-        pos[k] = veh.state[0:3]
-        failed += int(fail)
-        iters += it
-        veh.step(u, dt)
-    ts = np.arange(steps) * dt
-    ref, _ = reference.sample(ts)
-    half = ts >= 0.5 * ts[-1]
-    err = np.linalg.norm(pos - ref[:, 0:3], axis=1)
-    rmse = float(np.sqrt(np.mean(err[half] ** 2)))
-    return ms, rmse, failed, iters / steps
+    tr = fly(ctrl, _vehicle(cfg), dt_s=dt, samples=steps, reference=reference, label=ctrl.label)
+    s = summarize_run(tr)
+    return tr.solve_ms, float(s["rmse_pos_m"]), int(np.sum(tr.fallback)), float(np.mean(tr.iterations))
 
 
 def make_controller(key: str, cfg: Config, horizon: int, reference: Reference, do_mpc: Any) -> Controller:
@@ -346,15 +324,9 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
 
 def _probe_ms(ctrl: Controller, cfg: Config, k: int = 3) -> float:
     """Median wall time (ms) of ``k`` untimed steps from the start (also a first warm-up)."""
-    veh = _vehicle(cfg)
-    ctrl.reset(veh.measure())
-    dt = cfg.controller.dt_s
-    times = []
-    for i in range(k):
-        u, _, _, el = ctrl.step(veh.measure(), i * dt)
-        times.append(el * 1e3)
-        veh.step(u, dt)
-    return float(np.median(times))
+    ref = build_reference(cfg.reference)
+    tr = fly(ctrl, _vehicle(cfg), dt_s=cfg.controller.dt_s, samples=k, reference=ref)
+    return float(np.median(tr.solve_ms))
 
 
 # --------------------------------------------------------------------------- report
@@ -396,7 +368,7 @@ def _fmt_ratio(r: float | None) -> str:
     return f"{r:>8.2f}" if r is not None and math.isfinite(r) else f"{'-':>8}"
 
 
-def summarize(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequence[str],
+def report(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequence[str],
               settings: dict[str, Any]) -> dict[str, Any]:
     """All numbers as a JSON-ready dict (runs, ratios, like-for-like, target, machine)."""
     pcs = {(r.key, r.horizon): r.percentiles() for r in results}
@@ -555,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = {"steps": args.steps, "slow_steps": min(slow_steps, args.steps), "horizons": args.horizons,
                 "solvers": solvers, "warmup_steps": WARMUP_STEPS, "dt_s": cfg.controller.dt_s,
                 "quick": bool(args.quick), "config": str(args.config), "wall_s": time.perf_counter() - t0}
-    summary = summarize(results, facts, notes, settings)
+    summary = report(results, facts, notes, settings)
     print()
     print(format_report(summary))
     if args.json is not None:

@@ -7,7 +7,8 @@
   (FLU, z up, CCW), horizon N, the tick's solve wait and the solver's t_p, status, fallback,
   slack, V (14), clearance, phase and action.
 - ``summary.json``: ``{"runs": [{"label": ..., <the scenario summary keys>}], ...}`` computed
-  over the guided ticks with :func:`summarize` (same definitions as ``sim.scenarios``).
+  over the guided ticks with :func:`summarize` (:func:`mavguide.control.metrics.summarize`, the
+  definitions of the scenarios).
 - ``flight.png``: path vs reference, altitude, position error and horizon, commands.
 
 File I/O only; no clock is read (times are arguments).
@@ -30,7 +31,8 @@ from typing import IO, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from mavguide.link.frames import wrap_angle
+from mavguide.control.metrics import SUMMARY_KEYS
+from mavguide.control.metrics import summarize as summarize_arrays
 
 __all__ = [
     "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "summarize",
@@ -38,10 +40,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SUMMARY_KEYS = (
-    "rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "min_obstacle_clearance_m",
-    "fallback_steps", "slack_max", "solve_ms_p50", "solve_ms_p99", "horizon_min", "horizon_max", "steps",
-)
 MAX_PLOT_POINTS = 600
 STATE_NAMES = ("x", "y", "z", "psi", "u", "v", "w", "r")
 CSV_HEADER = (
@@ -117,45 +115,20 @@ class TlogWriter:
 def summarize(records: Sequence[TickRecord], label: str = "daemon") -> dict[str, Any]:
     """Scenario-style summary of the guided ticks (``action == "guide"``).
 
-    Position/yaw RMSE over the second half of the guided time (as ``sim.scenarios.summarize``),
-    final error at the last guided tick, solve_ms percentiles over the ticks' solve waits,
-    fallback_steps = guided ticks that flew h(x). ``steps`` = 0 and NaN/None metrics when the
+    :func:`mavguide.control.metrics.summarize` (the definitions of the scenarios) over the guided
+    ticks with t = the reference time: RMSE over the second half of the guided time, final error
+    at the last guided tick, solve_ms percentiles over the ticks' solve waits, fallback_steps =
+    guided ticks that flew h(x); plus ``guided_s``.  ``steps`` = 0 and None metrics when the
     daemon never guided.
     """
     g = [r for r in records if r.action == "guide"]
-    out: dict[str, Any] = {"label": label, "steps": len(g)}
-    if not g:
-        out.update({k: None for k in SUMMARY_KEYS if k != "steps"})
-        out["fallback_steps"] = 0
-        return out
-    t = np.array([r.t_ref_s for r in g])
-    x = np.array([r.x for r in g])
-    xr = np.array([r.x_ref for r in g])
-    u = np.array([r.u for r in g])
-    pos_err = np.linalg.norm(x[:, 0:3] - xr[:, 0:3], axis=1)
-    yaw_err = np.abs(np.asarray(wrap_angle(x[:, 3] - xr[:, 3])))
-    half = t >= 0.5 * t[-1]
-    wait = np.array([r.solve_wait_ms for r in g])
-    wait = wait[np.isfinite(wait)]
-    slack = np.array([r.slack for r in g])
-    slack = slack[np.isfinite(slack)]
-    clr = np.array([r.clearance_m for r in g if r.clearance_m is not None], dtype=float)
-    hz = np.array([r.horizon for r in g])
-    out.update({
-        "rmse_pos_m": float(np.sqrt(np.mean(pos_err[half] ** 2))),
-        "rmse_yaw_rad": float(np.sqrt(np.mean(yaw_err[half] ** 2))),
-        "final_pos_err_m": float(pos_err[-1]),
-        "max_abs_u": float(np.max(np.abs(u))),
-        "min_obstacle_clearance_m": float(np.min(clr)) if clr.size else None,
-        "fallback_steps": int(sum(r.fallback for r in g)),
-        "slack_max": float(np.max(slack)) if slack.size else 0.0,
-        "solve_ms_p50": float(np.percentile(wait, 50)) if wait.size else None,
-        "solve_ms_p99": float(np.percentile(wait, 99)) if wait.size else None,
-        "horizon_min": int(np.min(hz)),
-        "horizon_max": int(np.max(hz)),
-        "max_pos_err_second_half_m": float(np.max(pos_err[half])),
-        "guided_s": float(t[-1] - t[0]),
-    })
+    out = summarize_arrays(
+        [r.t_ref_s for r in g], [r.x for r in g], [r.x_ref for r in g], [r.u for r in g],
+        fallback=[r.fallback for r in g], slack=[r.slack for r in g],
+        clearance_m=[math.nan if r.clearance_m is None else r.clearance_m for r in g],
+        solve_ms=[r.solve_wait_ms for r in g], horizon=[r.horizon for r in g], label=label)
+    if g:
+        out["guided_s"] = float(g[-1].t_ref_s - g[0].t_ref_s)
     return out
 
 

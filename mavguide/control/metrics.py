@@ -1,0 +1,97 @@
+"""The one summary of a closed-loop run: the ``summary.json`` numbers of scenarios, flights and sweeps.
+
+:func:`summarize` takes the arrays of a run (one row per control step or guided tick) and
+returns the keys of :data:`SUMMARY_KEYS` plus a few extras.  The in-process runner
+(:mod:`mavguide_sim.runner`), the daemon's flight recorder and the sweep all call it, so a
+number means the same thing everywhere.  ENU/FLU frame.  Pure (numpy only).
+
+Definitions (``half`` = the samples with t ≥ t_last/2, t the run's time, 0 at its start):
+
+- ``rmse_pos_m`` / ``rmse_yaw_rad``: RMS of ‖p − p_r‖ (m) / |wrap(ψ − ψ_r)| (rad) over ``half``;
+- ``final_pos_err_m``: ‖p − p_r‖ at the last sample (m);
+- ``max_abs_u``: max |u_i| over all samples and axes (m/s, rad/s);
+- ``min_obstacle_clearance_m``: min(distance − r_s) over the finite clearances (None without obstacles);
+- ``fallback_steps``: samples that flew h(x) instead of the NMPC's plan;
+- ``slack_max``: the largest finite slack of (7e) (0 when none);
+- ``solve_ms_p50`` / ``solve_ms_p99``: percentiles of the finite solve times (ms; None when none);
+- ``horizon_min`` / ``horizon_max``: N over the samples (0 for h(x) alone);
+- ``steps``: number of samples;
+- extras: ``max_pos_err_second_half_m``, ``u_total_variation`` (Σ|u_k+1 − u_k| over axes),
+  ``entered_safety_region`` (some clearance < 0).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from mavguide.link.frames import wrap_angle
+
+__all__ = ["SUMMARY_KEYS", "summarize"]
+
+SUMMARY_KEYS = (
+    "rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "min_obstacle_clearance_m",
+    "fallback_steps", "slack_max", "solve_ms_p50", "solve_ms_p99", "horizon_min", "horizon_max", "steps",
+)
+EXTRA_KEYS = ("max_pos_err_second_half_m", "u_total_variation", "entered_safety_region")
+
+
+def summarize(
+    t_s: ArrayLike,
+    state: ArrayLike,
+    ref: ArrayLike,
+    command: ArrayLike,
+    *,
+    fallback: ArrayLike,
+    slack: ArrayLike,
+    clearance_m: ArrayLike,
+    solve_ms: ArrayLike,
+    horizon: ArrayLike,
+    label: str,
+) -> dict[str, Any]:
+    """The summary of one run.
+
+    ``t_s`` (n,) time of each sample (s); ``state``/``ref`` (n, 8) state and reference (ENU/FLU,
+    ψ_r unwrapped is fine); ``command`` (n, 4) the applied command; ``fallback`` (n,) bool;
+    ``slack``, ``clearance_m``, ``solve_ms`` (n,) with NaN for "none"; ``horizon`` (n,) N.
+    With n = 0 every metric is None (``steps`` 0, ``fallback_steps`` 0).
+    """
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    out: dict[str, Any] = {"label": label}
+    if t.size == 0:
+        out.update({k: None for k in (*SUMMARY_KEYS, *EXTRA_KEYS)})
+        out.update({"steps": 0, "fallback_steps": 0})
+        return out
+    x = np.asarray(state, dtype=float).reshape(t.size, -1)
+    xr = np.asarray(ref, dtype=float).reshape(t.size, -1)
+    u = np.asarray(command, dtype=float).reshape(t.size, -1)
+    pos_err = np.linalg.norm(x[:, 0:3] - xr[:, 0:3], axis=1)
+    yaw_err = np.abs(np.asarray(wrap_angle(x[:, 3] - xr[:, 3])))
+    half = t >= 0.5 * t[-1]
+    sl = np.asarray(slack, dtype=float).reshape(-1)
+    sl = sl[np.isfinite(sl)]
+    clr = np.asarray(clearance_m, dtype=float).reshape(-1)
+    clr = clr[np.isfinite(clr)]
+    ms = np.asarray(solve_ms, dtype=float).reshape(-1)
+    ms = ms[np.isfinite(ms)]
+    hz = np.asarray(horizon).reshape(-1)
+    out.update({
+        "rmse_pos_m": float(np.sqrt(np.mean(pos_err[half] ** 2))),
+        "rmse_yaw_rad": float(np.sqrt(np.mean(yaw_err[half] ** 2))),
+        "final_pos_err_m": float(pos_err[-1]),
+        "max_abs_u": float(np.max(np.abs(u))),
+        "min_obstacle_clearance_m": float(np.min(clr)) if clr.size else None,
+        "fallback_steps": int(np.sum(np.asarray(fallback, dtype=bool))),
+        "slack_max": float(np.max(sl)) if sl.size else 0.0,
+        "solve_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
+        "solve_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
+        "horizon_min": int(np.min(hz)),
+        "horizon_max": int(np.max(hz)),
+        "steps": int(t.size),
+        "max_pos_err_second_half_m": float(np.max(pos_err[half])),
+        "u_total_variation": float(np.sum(np.abs(np.diff(u, axis=0)))),
+        "entered_safety_region": bool(clr.size and np.min(clr) < 0.0),
+    })
+    return out

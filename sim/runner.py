@@ -1,0 +1,265 @@
+"""The one in-process closed loop: a plant, a controller, a fixed sampling period, a trace.
+
+Scenarios (``mavguide scenario``), the solve-time benchmark (``mavguide bench``), the sweep
+(``mavguide sweep``) and the tests fly through :func:`fly`; :func:`summarize` turns its
+:class:`RunTrace` into the ``summary.json`` entry (:func:`mavguide.control.metrics.summarize`,
+the same definitions as the daemon's flight summary).
+
+Contracts (ENU/FLU frame, SI units):
+
+- a :class:`Plant` has a true ``state`` (8,), ``measure()`` (what the controller sees, noise
+  included), ``step(u, dt_s)`` and ``wind()`` (m/s, ENU) — :class:`mavguide_sim.vehicle.TruthVehicle`;
+- a :class:`LoopController` has ``reset(x0)`` and ``step(x, t_s) -> Tick``; :class:`GuidanceLoop`
+  is mavguide's guidance law (NMPC or h(x)) with Algorithm 1 and the previous plan as warm start.
+
+At sample k (t = k·δ): measure, step the controller, record the true state, then advance the
+plant by δ under the command (not after the last sample).  Nothing here reads a clock: the
+controller's solve time comes from the injected ``clock`` of :class:`GuidanceLoop`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Hashable, MutableMapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mavguide.config import Config, ObstacleConfig, RunConfig
+from mavguide.control.guidance import Guidance
+from mavguide.control.horizon import HorizonPolicy
+from mavguide.control.metrics import SUMMARY_KEYS
+from mavguide.control.metrics import summarize as summarize_arrays
+from mavguide.control.nmpc import Plan
+from mavguide.control.obstacles import clearance
+from mavguide.control.reference import Reference
+from mavguide_sim.vehicle import TruthVehicle
+
+__all__ = [
+    "SUMMARY_KEYS", "GuidanceLoop", "LoopController", "Plant", "RunTrace", "Tick", "fly", "make_plant",
+    "run_config", "run_variant", "summarize",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """What a controller did at one sample.
+
+    ``command`` (4,) FLU (m/s, rad/s); ``horizon`` N used (0 for h(x) alone); ``fallback`` it flew
+    h(x) (or failed); ``slack`` of (7e) (NaN: none); ``solve_s`` wall time of the step (s, NaN
+    when not timed); ``iterations`` of the solver.
+    """
+
+    command: NDArray[np.float64]
+    horizon: int = 0
+    fallback: bool = False
+    slack: float = math.nan
+    lyapunov: float = math.nan
+    lyapunov_rate: float = math.nan
+    status: str = ""
+    iterations: int = 0
+    solve_s: float = math.nan
+
+
+class LoopController(Protocol):
+    """A controller of the closed loop."""
+
+    def reset(self, x0: NDArray[np.float64]) -> None:
+        """Forget the previous plan / warm start before a run from state ``x0`` (8,)."""
+
+    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
+        """The command for measured state ``x`` (8,) at reference time ``t_s`` (s)."""
+        ...
+
+
+class Plant(Protocol):
+    """The vehicle of the closed loop."""
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """True state (8,)."""
+        ...
+
+    def measure(self) -> NDArray[np.float64]:
+        """The measured state (8,), noise included."""
+        ...
+
+    def step(self, u: Any, dt_s: float) -> None:
+        """Advance by ``dt_s`` (s) under command ``u`` (4,)."""
+
+    def wind(self, t_s: float | None = None) -> NDArray[np.float64]:
+        """Wind velocity (3,) (m/s, ENU) now."""
+        ...
+
+
+class GuidanceLoop:
+    """:class:`Guidance` as a :class:`LoopController`: previous plan as warm start, Algorithm 1.
+
+    The step is timed with ``clock`` (s; e.g. ``time.perf_counter``; None: not timed and N
+    stays fixed); the time feeds Algorithm 1 when the configuration leaves the horizon adaptive.
+    """
+
+    def __init__(self, guidance: Guidance, *, clock: Callable[[], float] | None = None) -> None:
+        self.guidance = guidance
+        c = guidance.cfg
+        self._clock = clock
+        self._policy = HorizonPolicy.from_config(c.horizon, c.controller.dt_s)
+        self._n0 = c.controller.horizon
+        self._n = self._n0
+        self._plan: Plan | None = None
+
+    def reset(self, x0: NDArray[np.float64]) -> None:
+        """Start without a previous plan at the configured N."""
+        self._plan = None
+        self._n = self._n0
+
+    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
+        """One ``Guidance.step`` with the previous plan; then Algorithm 1 with the step's time."""
+        g = self.guidance
+        n = self._n
+        t0 = self._clock() if self._clock else 0.0
+        res = g.step(x, t_s, self._plan, horizon=n)
+        t_p = self._clock() - t0 if self._clock else math.nan
+        self._plan = res.plan
+        d = res.diag
+        if g.nmpc is not None and math.isfinite(t_p):
+            self._n = self._policy.next_n(n, t_p)
+        return Tick(command=res.command, horizon=n if g.nmpc is not None else 0, fallback=d.fallback,
+                    slack=d.slack, lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
+                    iterations=d.iterations, solve_s=t_p)
+
+
+@dataclass(slots=True)
+class RunTrace:
+    """Arrays of one closed-loop run, one row per control step k (t = k·δ)."""
+
+    label: str
+    t_s: NDArray[np.float64]
+    state: NDArray[np.float64]       # (n, 8) true state, ENU/FLU
+    ref: NDArray[np.float64]         # (n, 8) reference, ψ_r unwrapped
+    command: NDArray[np.float64]     # (n, 4) applied command
+    horizon: NDArray[np.int64]
+    solve_ms: NDArray[np.float64]    # wall time of the controller step
+    fallback: NDArray[np.bool_]
+    slack: NDArray[np.float64]
+    lyapunov: NDArray[np.float64]
+    lyapunov_rate: NDArray[np.float64]
+    clearance_m: NDArray[np.float64]  # NaN without obstacles
+    wind: NDArray[np.float64]         # (n, 3)
+    status: list[str]
+    iterations: NDArray[np.int64]
+
+
+def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, reference: Reference,
+        obstacles: Sequence[ObstacleConfig] = (), label: str = "run") -> RunTrace:
+    """Fly ``samples`` control steps at period ``dt_s`` (s) from the plant's current state.
+
+    The controller is reset first.  ``reference`` gives the trace's x_r(t) (the controller's
+    own reference for a fair error); ``obstacles`` the clearance column.
+    """
+    controller.reset(plant.measure())
+    rows: dict[str, list[Any]] = {k: [] for k in (
+        "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it")}
+    for k in range(samples):
+        t = k * dt_s
+        x = plant.measure()
+        tick = controller.step(x, t)
+        clr = clearance(plant.state[0:3], obstacles)
+        rows["t"].append(t)
+        rows["x"].append(plant.state)
+        rows["u"].append(tick.command)
+        rows["n"].append(tick.horizon)
+        rows["ms"].append(tick.solve_s * 1e3)
+        rows["fb"].append(tick.fallback)
+        rows["slack"].append(tick.slack if math.isfinite(tick.slack) else 0.0)
+        rows["v"].append(tick.lyapunov)
+        rows["vdot"].append(tick.lyapunov_rate)
+        rows["clr"].append(math.nan if clr is None else clr)
+        rows["wind"].append(plant.wind())
+        rows["status"].append(tick.status)
+        rows["it"].append(tick.iterations)
+        if k < samples - 1:
+            plant.step(tick.command, dt_s)
+    ts = np.asarray(rows["t"], dtype=float)
+    ref, _ = reference.sample(ts)
+    return RunTrace(
+        label=label, t_s=ts, state=np.asarray(rows["x"]).reshape(-1, 8), ref=ref,
+        command=np.asarray(rows["u"]).reshape(-1, 4),
+        horizon=np.asarray(rows["n"], dtype=np.int64), solve_ms=np.asarray(rows["ms"], dtype=float),
+        fallback=np.asarray(rows["fb"], dtype=bool), slack=np.asarray(rows["slack"], dtype=float),
+        lyapunov=np.asarray(rows["v"], dtype=float), lyapunov_rate=np.asarray(rows["vdot"], dtype=float),
+        clearance_m=np.asarray(rows["clr"], dtype=float), wind=np.asarray(rows["wind"]).reshape(-1, 3),
+        status=rows["status"], iterations=np.asarray(rows["it"], dtype=np.int64),
+    )
+
+
+def make_plant(cfg: Config, *, disturbances: bool = True) -> TruthVehicle:
+    """The scenario's true vehicle (``[truth]``); without gusts and noise if not ``disturbances``."""
+    tr = cfg.truth
+    if not disturbances:
+        return TruthVehicle(tr.params(cfg.model), tr.initial_state, substeps=tr.substeps)
+    return TruthVehicle(tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, noise=tr.noise,
+                        seed=tr.seed, substeps=tr.substeps)
+
+
+def _run_overrides(cfg: Config, run: RunConfig) -> Config:
+    """The configuration of one ``[[scenario.runs]]`` entry (its overrides applied)."""
+    ref = cfg.reference if run.speed is None else dataclasses.replace(cfg.reference, speed=run.speed)
+    ctrl = cfg.controller if run.horizon is None else dataclasses.replace(cfg.controller, horizon=run.horizon)
+    if run.r_rate_diag is not None:
+        ctrl = dataclasses.replace(ctrl, r_rate_diag=run.r_rate_diag)
+    hz = cfg.horizon
+    if run.horizon is not None:
+        hz = dataclasses.replace(hz, adaptive=False, n_min=min(hz.n_min, run.horizon),
+                                 n_max=max(hz.n_max, run.horizon))
+    return dataclasses.replace(cfg, reference=ref, controller=ctrl, horizon=hz)
+
+
+def run_variant(cfg: Config, run: RunConfig, *, cache: MutableMapping[Hashable, Guidance] | None = None
+                ) -> tuple[Config, Guidance]:
+    """The configuration of one run (overrides applied) and its guidance law.
+
+    With ``cache`` a guidance law (and its built CasADi solvers) is reused for every run whose
+    controller side (model, controller, horizon, reference, obstacles, the run's switches) is
+    equal; only the true vehicle may differ between such runs.
+    """
+    c = _run_overrides(cfg, run)
+    key = (c.model, c.controller, c.horizon, c.reference, c.obstacles, run.controller,
+           run.stability_constraint, run.obstacle_penalty)
+    g = cache.get(key) if cache is not None else None
+    if g is None:
+        g = Guidance(c, controller=run.controller, stability_constraint=run.stability_constraint,
+                     obstacle_penalty=run.obstacle_penalty)
+        if cache is not None:
+            cache[key] = g
+    return c, g
+
+
+def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
+               clock: Callable[[], float] | None = None,
+               cache: MutableMapping[Hashable, Guidance] | None = None) -> RunTrace:
+    """Fly one run of a scenario in-process (δ·k for k = 0 … duration/δ) and return its trace.
+
+    ``clock`` (s) times each guidance step (solve_ms and Algorithm 1); ``cache`` see :func:`run_variant`.
+    """
+    c, g = run_variant(cfg, run, cache=cache)
+    dt = c.controller.dt_s
+    steps = round((duration_s or c.reference.duration_s) / dt)
+    return fly(GuidanceLoop(g, clock=clock), make_plant(c), dt_s=dt, samples=steps + 1,
+               reference=g.reference, obstacles=c.obstacles, label=run.label)
+
+
+def summarize(tr: RunTrace) -> dict[str, Any]:
+    """The summary.json entry of one run (:data:`SUMMARY_KEYS` plus extras and ``controller``).
+
+    ``fallback_steps`` counts NMPC steps that flew h(x); a pure LBSC run reports 0.
+    """
+    nmpc = bool(np.any(tr.horizon > 0))
+    out = summarize_arrays(
+        tr.t_s, tr.state, tr.ref, tr.command, fallback=tr.fallback if nmpc else np.zeros(len(tr.t_s), bool),
+        slack=tr.slack, clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon, label=tr.label)
+    out["controller"] = "nmpc" if nmpc else "lbsc"
+    return out
