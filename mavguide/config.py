@@ -39,6 +39,7 @@ __all__ = [
     "ScenarioConfig",
     "ServiceConfig",
     "SimConfig",
+    "StabilityMode",
     "TruthConfig",
     "from_dict",
     "load",
@@ -89,6 +90,9 @@ class ModelParams:
         return ModelParams(gain=g, tau_s=self.tau_s)  # type: ignore[arg-type]
 
 
+StabilityMode = Literal["discrete", "paper", "off"]
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ControllerConfig:
     """The NMPC (8) and the backstepping law (17)–(18); section 5.1 values by default."""
@@ -106,11 +110,27 @@ class ControllerConfig:
     )
     alpha1: float = _r(0.45, "backstepping gain α₁", gt=0.0, le=100.0)
     alpha2: float = _r(1.0, "backstepping gain α₂", gt=0.0, le=100.0)
-    stability_constraint: bool = _r(True, "contraction constraint (7e) on û₀")
-    contraction_rate: float = _r(
-        1.0, "β of V̇(x, û₀) ≤ β·V̇(x, h(x)); 1 = the paper's (7e), < 1 keeps V̇ < 0 with room", gt=0.0, le=1.0
+    stability: StabilityMode = _r(
+        "discrete",
+        "contraction constraint on û₀: discrete = V(x̂₁) ≤ bound certificate (below), paper = (7e) on V̇ "
+        "at the sampling instant (chatters, README), off = none",
     )
-    slack_weight: float = _r(1e5, "weight on the constraint's slack (soft (7e))", gt=0.0, le=1e12)
+    certificate_beta: float = _r(
+        0.5, "discrete: β, the fraction of sat h(x)'s one-step decrease of V the plan must achieve",
+        ge=0.0, le=1.0,
+    )
+    certificate_kappa: float = _r(
+        0.2, "discrete: κ, allowed increase of the bound per unit of Σρ_j/λ_j at x (near obstacles only)",
+        ge=0.0, le=1e3,
+    )
+    certificate_v_min: float = _r(
+        1e-3, "discrete: V_min, the bound never goes below it (½‖z‖², m² units)", ge=0.0, le=1e3
+    )
+    contraction_rate: float = _r(
+        1.0, "paper: β of V̇(x, û₀) ≤ β·V̇(x, h(x)); 1 = the paper's (7e), < 1 keeps V̇ < 0 with room",
+        gt=0.0, le=1.0,
+    )
+    slack_weight: float = _r(1e5, "paper: weight on the constraint's slack (soft (7e))", gt=0.0, le=1e12)
     solver: Literal["rti", "sqp", "ipopt"] = _r(
         "rti", "rti: one Gauss–Newton SQP step (hpipm) per tick; sqp: iterate; ipopt: reference"
     )
@@ -225,7 +245,7 @@ class RunConfig:
     label: str = _r(doc="name in the summary and plots")
     controller: Literal["nmpc", "lbsc"] = _r("nmpc", "NMPC (8) or the backstepping law h(x) alone")
     horizon: int | None = _r(None, "fixed N for this run (disables adaptation)", ge=1, le=200)
-    stability_constraint: bool | None = _r(None, "override controller.stability_constraint")
+    stability: StabilityMode | None = _r(None, "override controller.stability")
     obstacle_penalty: bool = _r(True, "include the obstacle penalty (6)")
     speed: float | None = _r(None, "override reference.speed", gt=0.0)
     r_rate_diag: tuple[float, float, float, float] | None = _r(

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from mavguide.config import Config, ObstacleConfig, RunConfig
 from mavguide.control.guidance import Guidance
 from mavguide.control.horizon import HorizonPolicy
-from mavguide.control.metrics import SUMMARY_KEYS
+from mavguide.control.metrics import SUMMARY_KEYS, certificate_summary
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.control.nmpc import Plan
 from mavguide.control.obstacles import clearance
@@ -62,6 +62,9 @@ class Tick:
     status: str = ""
     iterations: int = 0
     solve_s: float = math.nan
+    cert_bound: float = math.nan   # the discrete certificate's bound on V(x̂₁)
+    cert_v1: float = math.nan      # the model's V(x̂₁) under the command
+    cert_scale: float = math.nan   # projection factor toward sat h (NaN: none)
 
 
 class LoopController(Protocol):
@@ -129,7 +132,8 @@ class GuidanceLoop:
             self._n = self._policy.next_n(n, t_p)
         return Tick(command=res.command, horizon=n if g.nmpc is not None else 0, fallback=d.fallback,
                     slack=d.slack, lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
-                    iterations=d.iterations, solve_s=t_p)
+                    iterations=d.iterations, solve_s=t_p, cert_bound=d.certificate_bound,
+                    cert_v1=d.certificate_v1, cert_scale=d.certificate_scale)
 
 
 @dataclass(slots=True)
@@ -151,6 +155,9 @@ class RunTrace:
     wind: NDArray[np.float64]         # (n, 3)
     status: list[str]
     iterations: NDArray[np.int64]
+    cert_bound: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    cert_v1: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    cert_scale: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
 def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, reference: Reference,
@@ -162,7 +169,7 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
     """
     controller.reset(plant.measure())
     rows: dict[str, list[Any]] = {k: [] for k in (
-        "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it")}
+        "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it", "cb", "cv", "cs")}
     for k in range(samples):
         t = k * dt_s
         x = plant.measure()
@@ -181,6 +188,9 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         rows["wind"].append(plant.wind())
         rows["status"].append(tick.status)
         rows["it"].append(tick.iterations)
+        rows["cb"].append(tick.cert_bound)
+        rows["cv"].append(tick.cert_v1)
+        rows["cs"].append(tick.cert_scale)
         if k < samples - 1:
             plant.step(tick.command, dt_s)
     ts = np.asarray(rows["t"], dtype=float)
@@ -193,6 +203,8 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         lyapunov=np.asarray(rows["v"], dtype=float), lyapunov_rate=np.asarray(rows["vdot"], dtype=float),
         clearance_m=np.asarray(rows["clr"], dtype=float), wind=np.asarray(rows["wind"]).reshape(-1, 3),
         status=rows["status"], iterations=np.asarray(rows["it"], dtype=np.int64),
+        cert_bound=np.asarray(rows["cb"], dtype=float), cert_v1=np.asarray(rows["cv"], dtype=float),
+        cert_scale=np.asarray(rows["cs"], dtype=float),
     )
 
 
@@ -228,10 +240,10 @@ def run_variant(cfg: Config, run: RunConfig, *, cache: MutableMapping[Hashable, 
     """
     c = _run_overrides(cfg, run)
     key = (c.model, c.controller, c.horizon, c.reference, c.obstacles, run.controller,
-           run.stability_constraint, run.obstacle_penalty)
+           run.stability, run.obstacle_penalty)
     g = cache.get(key) if cache is not None else None
     if g is None:
-        g = Guidance(c, controller=run.controller, stability_constraint=run.stability_constraint,
+        g = Guidance(c, controller=run.controller, stability=run.stability,
                      obstacle_penalty=run.obstacle_penalty)
         if cache is not None:
             cache[key] = g
@@ -262,4 +274,5 @@ def summarize(tr: RunTrace) -> dict[str, Any]:
         tr.t_s, tr.state, tr.ref, tr.command, fallback=tr.fallback if nmpc else np.zeros(len(tr.t_s), bool),
         slack=tr.slack, clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon, label=tr.label)
     out["controller"] = "nmpc" if nmpc else "lbsc"
+    out.update(certificate_summary(tr.t_s, tr.lyapunov, tr.cert_bound, tr.cert_v1, tr.cert_scale))
     return out

@@ -53,7 +53,8 @@ def write_trace(traces: Sequence[RunTrace], path: Path) -> None:
     names = ["x", "y", "z", "psi", "u", "v", "w", "r"]
     header = (["label", "t_s"] + [f"{n}" for n in names] + [f"{n}_ref" for n in names]
               + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_ms", "fallback", "slack",
-                 "lyapunov", "lyapunov_rate", "clearance_m", "wind_x", "wind_y", "wind_z", "status"])
+                 "lyapunov", "lyapunov_rate", "clearance_m", "wind_x", "wind_y", "wind_z", "status",
+                 "cert_bound", "cert_v1", "cert_scale"])
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
@@ -66,6 +67,8 @@ def write_trace(traces: Sequence[RunTrace], path: Path) -> None:
                     + [int(tr.horizon[i]), f"{tr.solve_ms[i]:.4f}", int(tr.fallback[i]), f"{tr.slack[i]:.4g}",
                        f"{tr.lyapunov[i]:.6g}", f"{tr.lyapunov_rate[i]:.6g}", f"{tr.clearance_m[i]:.4g}"]
                     + [f"{v:.4g}" for v in tr.wind[i]] + [tr.status[i]]
+                    + ([f"{tr.cert_bound[i]:.6g}", f"{tr.cert_v1[i]:.6g}", f"{tr.cert_scale[i]:.4g}"]
+                       if tr.cert_bound.size == tr.t_s.size else ["", "", ""])
                 )
 
 

@@ -16,7 +16,7 @@ Solvers (``--solvers``):
   same forward-Euler model, x_r(t) as time-varying parameters, N steps, δ) but without the
   first-stage contraction constraint (7e), which do-mpc cannot express directly; it is
   reported as "do-mpc (no (7e))" and compared like-for-like with ``rti-no7e`` (our rti with
-  ``stability_constraint=False``), which is added automatically when do-mpc runs.
+  ``stability="off"``), which is added automatically when do-mpc runs.
 
 Printed per (solver, N): p50 / p95 / p99 / max step time (ms), the position RMSE over the
 second half (m, to show the tracking is the same), fallback/failed steps, mean iterations,
@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 
 import mavguide.configs
 from mavguide import config as cfgmod
-from mavguide.config import Config
+from mavguide.config import Config, StabilityMode
 from mavguide.control.guidance import Guidance
 from mavguide.control.model import NU, NX, dynamics
 from mavguide.control.reference import Reference, build_reference
@@ -82,7 +82,7 @@ NO_7E_NOTE = (
     "constraints (set_nl_cons) hold at every stage, (7e) only on û₀ (a 0/1 stage mask as a "
     "time-varying parameter and a per-stage slack would be needed). do-mpc therefore solves (8) "
     "without (7e), reported as \"do-mpc (no (7e))\"; the like-for-like ratio is against "
-    "\"rti (no (7e))\" (our rti with stability_constraint=False)."
+    "\"rti (no (7e))\" (our rti with stability=\"off\")."
 )
 
 
@@ -100,13 +100,13 @@ class Controller(LoopController, Protocol):
 class GuidanceController:
     """mavguide's guidance step ``Guidance.step`` with a fixed horizon (the thing measured)."""
 
-    def __init__(self, cfg: Config, solver: str, horizon: int, *, stability_constraint: bool | None,
+    def __init__(self, cfg: Config, solver: str, horizon: int, *, stability: StabilityMode | None,
                  label: str) -> None:
         c = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver))  # type: ignore[arg-type]
         self.label = label
         self.horizon = horizon
         t0 = time.perf_counter()
-        self.guidance = Guidance(c, stability_constraint=stability_constraint)
+        self.guidance = Guidance(c, stability=stability)
         assert self.guidance.nmpc is not None
         self.guidance.nmpc.built(horizon)  # build (and cache) the solver outside the timing
         self.build_s = time.perf_counter() - t0
@@ -273,8 +273,8 @@ def make_controller(key: str, cfg: Config, horizon: int, reference: Reference, d
     if key == "do-mpc":
         return DoMpcController(cfg, horizon, reference, do_mpc)
     if key == "rti-no7e":
-        return GuidanceController(cfg, "rti", horizon, stability_constraint=False, label=LABELS[key])
-    return GuidanceController(cfg, key, horizon, stability_constraint=None, label=LABELS[key])
+        return GuidanceController(cfg, "rti", horizon, stability="off", label=LABELS[key])
+    return GuidanceController(cfg, key, horizon, stability=None, label=LABELS[key])
 
 
 def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], steps: int, *,

@@ -25,13 +25,15 @@ def check_report(path: str | Path) -> str:
     ref = validate_config(cfg)
     lines = [f"{path}: valid"]
     n = c.horizon
-    n_var = Layout(n, 1 if c.stability_constraint else 0).nw
-    n_con = NX * n + (1 if c.stability_constraint else 0)
+    n_var = Layout(n, 1 if c.stability == "paper" else 0).nw
+    n_con = NX * n + (0 if c.stability == "off" else 1)
+    what = {"discrete": "the discrete contraction certificate V(x̂₁) ≤ bound",
+            "paper": "the paper's contraction constraint (7e), with 1 slack on the first stage",
+            "off": "no contraction constraint"}[c.stability]
     lines.append(
         f"NMPC: solver {c.solver}, {c.integrator} discretisation, δ = {c.dt_s:g} s, N = {n} "
         f"(adaptive {h.n_min}..{h.n_max} by {h.delta_n}, ω = {h.omega:g}) -> {n_var} variables "
-        f"({NX} states + {NU} inputs per stage, + 1 slack on the first), {n_con} constraints "
-        f"({'with' if c.stability_constraint else 'without'} the contraction constraint (7e)), "
+        f"({NX} states + {NU} inputs per stage), {n_con} constraints ({what}), "
         f"{len(cfg.obstacles)} obstacle(s)"
     )
     lines.append(

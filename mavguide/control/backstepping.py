@@ -18,10 +18,14 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.control.model import ModelParams
+from mavguide.config import ControllerConfig
+from mavguide.control.model import ModelParams, step_np
 
 __all__ = [
+    "Certificate",
     "FeasibilityReport",
+    "certificate_bound",
+    "certify",
     "contraction",
     "errors",
     "feasibility_bound",
@@ -121,6 +125,113 @@ def lyapunov_summary(x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray
     con = float(z2 @ (mu - rv))
     n1, n2 = float(z1 @ z1), float(z2 @ z2)
     return 0.5 * (n1 + n2), -alpha1 * n1 - alpha2 * n2 + con, con
+
+
+def certificate_bound(x0: Any, xr0: Any, acc0: Any, xr1: Any, acc1: Any, params: ModelParams, alpha1: float,
+                      alpha2: float, step: Any, u_max: float, beta: float, kappa: float, sigma: Any,
+                      v_min: float, lib: Any = np) -> tuple[Any, Any, Any]:
+    """(bound, V₀, V₁ʰ) of the discrete contraction certificate.
+
+    V₀ = V(x₀) against x_r(t_k) (``xr0``, ``acc0``); V₁ʰ = V(F_δ(x₀, sat h(x₀))) against
+    x_r(t_k + δ) (``xr1``, ``acc1``): where one step of the saturated backstepping law takes V.
+    The certificate on the first input is V(F_δ(x₀, û₀)) ≤ bound with
+
+        bound = max(V₁ʰ + (1 − β)·max(V₀ − V₁ʰ, 0) + κ·σ, V_min):
+
+    the plan must achieve at least the fraction β of the decrease sat(h) achieves; σ = Σρ_j/λ_j
+    ∈ [0, #obstacles] at x₀ (the obstacle penalty normalised) relaxes it near obstacles only;
+    V_min lets anything through once V is that small.  sat(h) always meets it (bound ≥ V₁ʰ), so
+    no slack is needed.  ``step`` is F_δ(x, u) for ``lib`` (numpy callable or CasADi Function).
+    """
+    uh = h(x0, xr0, acc0, params, alpha1, alpha2, lib)
+    if lib is np:
+        uh = np.clip(uh, -u_max, u_max)
+        v0 = lyapunov(x0, xr0, acc0, alpha1, alpha2, np)
+        v1h = lyapunov(step(x0, uh), xr1, acc1, alpha1, alpha2, np)
+        bound = max(v1h + (1.0 - beta) * max(v0 - v1h, 0.0) + kappa * float(sigma), v_min)
+        return bound, v0, v1h
+    uh = ca.fmin(ca.fmax(uh, -u_max), u_max)
+    v0 = lyapunov(x0, xr0, acc0, alpha1, alpha2, ca)
+    v1h = lyapunov(step(x0, uh), xr1, acc1, alpha1, alpha2, ca)
+    bound = ca.fmax(v1h + (1.0 - beta) * ca.fmax(v0 - v1h, 0.0) + kappa * sigma, v_min)
+    return bound, v0, v1h
+
+
+@dataclass(frozen=True, slots=True)
+class Certificate:
+    """The discrete contraction certificate of one tick (see :func:`certificate_bound`).
+
+    ``bound`` on V(x̂₁); ``v1`` = V(F_δ(x₀, u)) predicted by the model for the command u actually
+    returned; ``holds`` = v1 ≤ bound (up to round-off); ``v0`` = V(x₀); ``v1_h`` = V after one step
+    of sat h(x); ``scale`` s ∈ [0, 1] of u = sat h + s·(û₀ − sat h) (1: the plan's û₀ unchanged).
+    """
+
+    bound: float
+    v1: float
+    v0: float
+    v1_h: float
+    scale: float
+
+    @property
+    def holds(self) -> bool:
+        """V(x̂₁) ≤ bound up to round-off."""
+        return self.v1 <= self.bound + 1e-9 * (1.0 + abs(self.bound))
+
+
+def certify(x0: NDArray[np.float64], u: NDArray[np.float64], xr0: NDArray[np.float64],
+            acc0: NDArray[np.float64], xr1: NDArray[np.float64], acc1: NDArray[np.float64],
+            params: ModelParams, ctrl: ControllerConfig,
+            sigma: float, *, project: bool = True) -> tuple[NDArray[np.float64], Certificate]:
+    """The discrete certificate (:func:`certificate_bound`) for command ``u`` at ``x0`` and, with
+    ``project``, the command moved back toward sat h(x₀) to the largest admissible point.
+
+    ``sigma`` = Σρ_j/λ_j at x₀.  u(s) = sat h + s·(u − sat h), s ∈ [0, 1]: V(F_δ(x₀, u(s))) is a
+    convex quadratic q(s) for Euler (the position and yaw of x̂₁ do not depend on u), and
+    q(0) = V₁ʰ ≤ bound; the largest s with q(s) ≤ bound is closed form from q(0), q(½), q(1).  A
+    final check (and bisection, for RK4 where q is only nearly quadratic) makes the returned
+    command admissible.  It stays in the box (a convex combination of two commands in it).
+    """
+    c = ctrl
+    a1, a2 = c.alpha1, c.alpha2
+
+    def step(x: NDArray[np.float64], uu: NDArray[np.float64]) -> NDArray[np.float64]:
+        return step_np(x, uu, params, c.dt_s, c.integrator)
+
+    bound, v0, v1h = certificate_bound(x0, xr0, acc0, xr1, acc1, params, a1, a2, step, c.u_max,
+                                       c.certificate_beta, c.certificate_kappa, sigma,
+                                       c.certificate_v_min, np)
+    uh = saturate(h(x0, xr0, acc0, params, a1, a2), c.u_max)
+
+    def q(sc: float) -> float:
+        return float(lyapunov(step(x0, uh + sc * (u - uh)), xr1, acc1, a1, a2))
+
+    q1 = q(1.0)
+    scale = 1.0
+    tol = 1e-12 * (1.0 + abs(bound))
+    if project and q1 > bound + tol:
+        q0, qh = q(0.0), q(0.5)
+        a = 2.0 * (q1 - 2.0 * qh + q0)  # q(s) ≈ a s² + b s + q0
+        b = q1 - q0 - a
+        rhs = max(bound - q0, 0.0)
+        if a > 1e-15:
+            scale = (-b + math.sqrt(max(b * b + 4.0 * a * rhs, 0.0))) / (2.0 * a)
+        elif b > 1e-15:
+            scale = rhs / b
+        else:
+            scale = 0.0
+        scale = min(max(scale, 0.0), 1.0)
+        if q(scale) > bound + tol:  # not exactly quadratic (RK4) or round-off: bisect
+            lo, hi = 0.0, scale
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if q(mid) <= bound + tol:
+                    lo = mid
+                else:
+                    hi = mid
+            scale = lo
+        q1 = q(scale)  # before u is rebound: q closes over it
+        u = uh + scale * (u - uh)
+    return u, Certificate(bound=float(bound), v1=q1, v0=float(v0), v1_h=float(v1h), scale=scale)
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,11 +16,11 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import Config
+from mavguide.config import Config, StabilityMode
 from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
-from mavguide.control.obstacles import clearance
+from mavguide.control.obstacles import clearance, penalty
 from mavguide.control.reference import Reference, validate_config
 
 __all__ = ["Diagnostics", "Guidance", "StepResult"]
@@ -35,6 +35,13 @@ class Diagnostics:
     state, ``lyapunov_rate`` V̇ (19) under the command actually returned, ``contraction``
     the left side of (7e) for it (≤ 0: (7e) holds).  ``clearance_m`` is min(distance − r_s)
     over the configured obstacles (None when there are none).
+
+    The discrete contraction certificate is evaluated every tick for the command actually
+    returned, whatever the stability mode: ``certificate_bound`` on V(x̂₁) (see
+    :func:`mavguide.control.backstepping.certificate_bound`), ``certificate_v1`` the model's
+    V(F_δ(x, u)), ``certificate_holds`` v1 ≤ bound, ``certificate_scale`` the factor s of the
+    projection toward sat h(x) (1 = the plan's û₀ unchanged; NaN when nothing was projected because
+    the mode is not ``"discrete"`` or h(x) flew).
     """
 
     t_s: float
@@ -49,6 +56,10 @@ class Diagnostics:
     contraction: float
     clearance_m: float | None
     reason: str = ""
+    certificate_bound: float = math.nan
+    certificate_v1: float = math.nan
+    certificate_holds: bool = False
+    certificate_scale: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,8 +80,9 @@ class Guidance:
         The whole configuration (model, controller, reference, obstacles).
     controller
         ``"nmpc"`` (NMPC with h(x) fallback) or ``"lbsc"`` (h(x) alone).
-    stability_constraint, obstacle_penalty
-        Per-run switches of the paper's comparisons.
+    stability, obstacle_penalty
+        Per-run switches of the paper's comparisons (``stability`` overrides
+        ``controller.stability``: "discrete", "paper" or "off").
     clock
         Optional monotonic clock (s), e.g. ``time.perf_counter``, to time the solve; the
         guidance itself never reads a clock.
@@ -81,7 +93,7 @@ class Guidance:
         cfg: Config,
         *,
         controller: Literal["nmpc", "lbsc"] = "nmpc",
-        stability_constraint: bool | None = None,
+        stability: StabilityMode | None = None,
         obstacle_penalty: bool = True,
         reference: Reference | None = None,
         clock: Callable[[], float] | None = None,
@@ -97,8 +109,11 @@ class Guidance:
         if controller == "nmpc":
             self.nmpc = Nmpc(
                 cfg.model, c, self.reference, cfg.obstacles if obstacle_penalty else (),
-                stability_constraint=stability_constraint,
+                stability=stability,
             )
+        # σ of the certificate: the obstacles this law sees (the NMPC's; LBSC: the configured ones)
+        self._cert_obstacles = (self.nmpc.obstacles if self.nmpc is not None
+                                else tuple(ob for ob in cfg.obstacles if ob.weight > 0.0))
 
     def fallback(self, x: ArrayLike, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), *,
                  status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult:
@@ -111,7 +126,7 @@ class Guidance:
         if not np.all(np.isfinite(u)):
             return self._invalid(t_s)
         return StepResult(u, None, self._diag(xm, u, xr, acc, t_s, status, self.controller == "nmpc",
-                                              horizon, 0, math.nan, 0.0, reason))
+                                              horizon, 0, math.nan, 0.0, reason, offset_m=offset_m))
 
     def step(
         self,
@@ -137,17 +152,31 @@ class Guidance:
                                  reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n)
         u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
-                                              plan.iterations, t_p, plan.slack, ""))
+                                              plan.iterations, t_p, plan.slack, "", plan=plan))
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
-              iterations: int, t_p: float, slack: float, reason: str) -> Diagnostics:
+              iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None,
+              offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> Diagnostics:
         v, vdot, con = bs.lyapunov_summary(x, u, xr, acc, self.cfg.model, *self._alpha)
+        cert = plan.certificate if plan is not None else None
+        if cert is None:
+            if plan is not None:
+                xr1, acc1 = plan.xr1, plan.acc1
+            else:
+                xr1, acc1 = self.reference.at(t_s + self.cfg.controller.dt_s, offset_m)
+            sigma = sum(float(penalty(x[0:3], [ob])) / ob.weight for ob in self._cert_obstacles)
+            _, cert = bs.certify(x, u, xr, acc, xr1, acc1, self.cfg.model, self.cfg.controller, sigma,
+                                 project=False)
+            scale = math.nan
+        else:
+            scale = cert.scale
         return Diagnostics(
             t_s=t_s, status=status, fallback=fallback, horizon=horizon, iterations=iterations,
             t_p_s=t_p, slack=slack, lyapunov=v, lyapunov_rate=vdot, contraction=con,
             clearance_m=clearance(x[0:3], self.cfg.obstacles),
-            reason=reason,
+            reason=reason, certificate_bound=cert.bound, certificate_v1=cert.v1,
+            certificate_holds=cert.holds, certificate_scale=scale,
         )
 
     def _invalid(self, t_s: float) -> StepResult:

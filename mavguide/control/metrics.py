@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike
 
 from mavguide.link.frames import wrap_angle
 
-__all__ = ["SUMMARY_KEYS", "summarize"]
+__all__ = ["SUMMARY_KEYS", "certificate_summary", "summarize"]
 
 SUMMARY_KEYS = (
     "rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "min_obstacle_clearance_m",
@@ -95,3 +95,39 @@ def summarize(
         "entered_safety_region": bool(clr.size and np.min(clr) < 0.0),
     })
     return out
+
+
+def certificate_summary(t_s: ArrayLike, lyapunov: ArrayLike, bound: ArrayLike, v1: ArrayLike,
+                        scale: ArrayLike) -> dict[str, Any]:
+    """The discrete contraction certificate over a run (one row per tick; see
+    :func:`mavguide.control.backstepping.certificate_bound`).
+
+    - ``certificate_model_violations``: ticks whose command's model-predicted V(x̂₁) (``v1``)
+      exceeds the ``bound`` (0 in stability mode "discrete" by construction);
+    - ``certificate_projected_steps``: ticks where the plan's û₀ was moved toward sat h(x)
+      (``scale`` < 1);
+    - ``certificate_measured_excess_max``: max over k of V(x_{k+1}) − bound_k with the V measured at
+      the next tick (``lyapunov``): the true plant differs from the model (gain error, gusts,
+      noise), so this says how far the real V went above what the model certified (None: no rows);
+    - ``v_increase_sum``: Σ max(V_{k+1} − V_k, 0).
+
+    Empty when the arrays are missing (a controller that reports no certificate).
+    """
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    b = np.asarray(bound, dtype=float).reshape(-1)
+    if b.size != t.size or t.size < 2:
+        return {}
+    vv = np.asarray(lyapunov, dtype=float).reshape(-1)
+    v1a = np.asarray(v1, dtype=float).reshape(-1)
+    sc = np.asarray(scale, dtype=float).reshape(-1)
+    ok = np.isfinite(b) & np.isfinite(v1a)
+    tol = 1e-9 * (1.0 + np.abs(b))
+    excess = vv[1:] - b[:-1]
+    excess = excess[np.isfinite(excess)]
+    dv = np.diff(vv)
+    return {
+        "certificate_model_violations": int(np.sum(ok & (v1a > b + tol))),
+        "certificate_projected_steps": int(np.sum(np.isfinite(sc) & (sc < 1.0))),
+        "certificate_measured_excess_max": float(np.max(excess)) if excess.size else None,
+        "v_increase_sum": float(np.sum(np.clip(dv[np.isfinite(dv)], 0.0, None))),
+    }

@@ -46,7 +46,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import ControllerConfig, ObstacleConfig
+from mavguide.config import ControllerConfig, ObstacleConfig, StabilityMode
 from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX, ModelParams, casadi_step, step_np
 from mavguide.control.obstacles import penalty
@@ -119,7 +119,9 @@ class Plan:
     finite first input inside the box.  ``contraction`` is z₂ᵀ[μ − R(S v_b + F û₀)] (≤ 0:
     (7e) holds); ``slack`` its soft-constraint slack s₀.  ``solve_s`` is CasADi's own wall time
     (``stats()``) for ``sqp`` / ``ipopt``; NaN on the ``rti`` fast path, which skips ``stats()``
-    (``Guidance`` times every solve with its injected clock instead).
+    (``Guidance`` times every solve with its injected clock instead).  ``xr1``/``acc1`` are
+    x_r, η̈_r at t_s + δ; ``certificate`` the discrete certificate of ``u[0]`` (stability
+    ``"discrete"`` only; ``u[0]`` is then already the projected, admissible input).
     """
 
     status: str
@@ -135,6 +137,9 @@ class Plan:
     cost: float
     xr0: NDArray[np.float64] = field(default_factory=lambda: np.full(NX, np.nan))
     acc0: NDArray[np.float64] = field(default_factory=lambda: np.full(NU, np.nan))
+    xr1: NDArray[np.float64] = field(default_factory=lambda: np.full(NX, np.nan))
+    acc1: NDArray[np.float64] = field(default_factory=lambda: np.full(NU, np.nan))
+    certificate: bs.Certificate | None = None
 
     @property
     def u0(self) -> NDArray[np.float64]:
@@ -167,8 +172,10 @@ class Nmpc:
         The augmented reference x_r(t).
     obstacles
         Obstacles of the penalty (6); empty for none.
-    stability_constraint
-        Override ``ctrl.stability_constraint`` (the paper's "NMPC without stability constraint").
+    stability
+        Override ``ctrl.stability``: ``"discrete"`` (the certificate V(x̂₁) ≤ bound on û₀),
+        ``"paper"`` ((7e) on V̇ at the sampling instant) or ``"off"`` (the paper's "NMPC without
+        stability constraint").
     """
 
     def __init__(
@@ -178,13 +185,15 @@ class Nmpc:
         reference: Reference,
         obstacles: Sequence[ObstacleConfig] = (),
         *,
-        stability_constraint: bool | None = None,
+        stability: StabilityMode | None = None,
     ) -> None:
         self.model = model
         self.ctrl = ctrl
         self.reference = reference
         self.obstacles = tuple(ob for ob in obstacles if ob.weight > 0.0)
-        self.stability = ctrl.stability_constraint if stability_constraint is None else stability_constraint
+        self.mode: StabilityMode = ctrl.stability if stability is None else stability
+        self.stability = self.mode == "paper"  # the (7e) row and its slack
+        self._alpha = (ctrl.alpha1, ctrl.alpha2)
         self._step = casadi_step(model, ctrl.dt_s, ctrl.integrator)
         self._cache: dict[int, _Built] = {}
         self._default_centers = np.array([ob.center_m for ob in self.obstacles], dtype=float).reshape(-1)
@@ -239,8 +248,38 @@ class Nmpc:
                         margin = (1.0 - self.ctrl.contraction_rate) * (
                             a1 * ca.dot(z1, z1) + a2 * ca.dot(z2, z2))
                     g.append(c - margin - w[lay.slack_at])
+                elif i == 0 and self.mode == "discrete":
+                    # V(F_δ(x̂₀, û₀)) − bound(x̂₀) ≤ 0: a stage-0 row in (x̂₀, û₀) (x̂₀ pinned), convex
+                    # quadratic in û₀ for Euler; the GN QP sees its tangent, solve() projects
+                    g.append(self._certificate_row(xi, ui, t0, off, centers))
         lin = self.ctrl.slack_weight * w[lay.slack_at] if self.stability else 0.0
         return ca.vertcat(*res), lin, ca.vertcat(*g)
+
+    def _sigma(self, p0: Any, centers: Sequence[Any], lib: Any) -> Any:
+        """σ = Σ ρ_j/λ_j at position ``p0``: the obstacle penalty normalised to [0, #obstacles]."""
+        total: Any = 0.0
+        for j, ob in enumerate(self.obstacles):
+            total = total + penalty(p0, [ob], [centers[j]], lib) / ob.weight
+        return total
+
+    def _certificate_row(self, x0: Any, u0: Any, t0: Any, off: Any, centers: Sequence[Any]) -> Any:
+        c = self.ctrl
+        xr0, acc0 = self.reference.expr(t0, off)
+        xr1, acc1 = self.reference.expr(t0 + c.dt_s, off)
+        bound, _, _ = bs.certificate_bound(
+            x0, xr0, acc0, xr1, acc1, self.model, c.alpha1, c.alpha2, self._step, c.u_max,
+            c.certificate_beta, c.certificate_kappa, self._sigma(x0[0:3], centers, ca),
+            c.certificate_v_min, ca)
+        return bs.lyapunov(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca) - bound
+
+    def certify(self, x0: NDArray[np.float64], u: NDArray[np.float64], xr0: NDArray[np.float64],
+                acc0: NDArray[np.float64], xr1: NDArray[np.float64], acc1: NDArray[np.float64],
+                centers: NDArray[np.float64] | None = None, *,
+                project: bool = True) -> tuple[NDArray[np.float64], bs.Certificate]:
+        """:func:`backstepping.certify`, σ from this NMPC's obstacles (``centers``; default: configured)."""
+        cen = (self._default_centers if centers is None else np.asarray(centers, float)).reshape(-1, 3)
+        sigma = float(self._sigma(x0[0:3], list(cen), np))
+        return bs.certify(x0, u, xr0, acc0, xr1, acc1, self.model, self.ctrl, sigma, project=project)
 
     def _build(self, n: int) -> _Built:
         lay = Layout(n, 1 if self.stability else 0)
@@ -272,7 +311,7 @@ class Nmpc:
             hess = lam_f * 2.0 * ca.mtimes(jr.T, jr) + 1e-8 * ca.SX.eye(nw)
             hess_fn = ca.Function("gn_hess", [w, p, lam_f, lam_g], [hess])
             ng = [0] * (n + 1)
-            if self.stability:
+            if self.mode != "off":
                 ng[0] = 1
             opts = {
                 "hess_lag": hess_fn,
@@ -307,7 +346,7 @@ class Nmpc:
         ng_total = g.shape[0]
         lbg = np.zeros(ng_total)
         ubg = np.zeros(ng_total)
-        if self.stability:
+        if self.mode != "off":
             lbg[NX] = -SLACK_MAX  # the contraction row sits right after the first stage's dynamics
         fast = None
         if solver_kind == "rti":
@@ -318,7 +357,9 @@ class Nmpc:
             sol = solver(x0=w0_in, p=p_in, lbx=ca.vertcat(x0_in, ca.DM(lbx[NX:])),
                          ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg))
             xr0, acc0 = self.reference.expr(p_in[0], p_in[1:4])
-            fast = ca.Function(f"nmpc_rti_step_{n}", [inp], [ca.vertcat(sol["x"], sol["f"], xr0, acc0)])
+            xr1, acc1 = self.reference.expr(p_in[0] + self.ctrl.dt_s, p_in[1:4])
+            fast = ca.Function(f"nmpc_rti_step_{n}", [inp],
+                               [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1)])
         return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
     def built(self, n: int) -> _Built:
@@ -388,7 +429,9 @@ class Nmpc:
             if b.fast is not None:
                 out = np.asarray(b.fast(np.concatenate([xm, p, w0]))).ravel()
                 wopt, cost = out[0:nw], float(out[nw])
-                xr0, acc0 = out[nw + 1: nw + 1 + NX], out[nw + 1 + NX:]
+                k = nw + 1
+                xr0, acc0 = out[k: k + NX], out[k + NX: k + NX + NU]
+                xr1, acc1 = out[k + NX + NU: k + 2 * NX + NU], out[k + 2 * NX + NU:]
                 status, iters, solve_s, ok_status = "rti", 1, math.nan, True
             else:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
@@ -398,6 +441,7 @@ class Nmpc:
                 stats = b.solver.stats()
                 wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
                 xr0, acc0 = self.reference.at(t_s, off)
+                xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s, off)
                 status = str(stats.get("return_status", "unknown"))
                 iters = int(stats.get("iter_count", 0))
                 solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(
@@ -425,10 +469,20 @@ class Nmpc:
             # stage's dynamics to round-off (measured ≤ 1e-12 in every scenario); a larger
             # defect means the QP did not solve (the rti path has no solver status to read)
             status, ok_status = "qp_failed", False
+        success = finite and in_box and ok_status
+        cert = None
+        if success and self.mode == "discrete":
+            u0, cert = self.certify(xm, u[0], xr0, acc0, xr1, acc1, centers)
+            if cert.scale < 1.0:
+                # the flown û₀ is the projected one; keep the plan consistent for the warm start
+                u, x = u.copy(), x.copy()
+                u[0] = u0
+                x[1] = step_np(xm, u0, self.model, self.ctrl.dt_s, self.ctrl.integrator)
+                contraction = bs.contraction(xm, u0, xr0, acc0, self.model, *self._alpha)
         return Plan(
-            status=status, success=finite and in_box and ok_status, u=u, x=x, t_s=t_s, horizon=n,
+            status=status, success=success, u=u, x=x, t_s=t_s, horizon=n,
             iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
-            cost=cost if finite else math.nan, xr0=xr0, acc0=acc0,
+            cost=cost if finite else math.nan, xr0=xr0, acc0=acc0, xr1=xr1, acc1=acc1, certificate=cert,
         )
 
     @property

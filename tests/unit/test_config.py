@@ -57,7 +57,7 @@ def test_defaults_are_the_paper_section_5_1() -> None:
     assert c.q_diag == (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0)
     assert c.r_diag == (1.0, 1.0, 1.0, 1.0)
     assert (c.alpha1, c.alpha2) == (0.45, 1.0)
-    assert c.stability_constraint
+    assert c.stability == "discrete"
     assert cfg.source == "<dict>"
     assert isinstance(cfg, Config)
 
@@ -103,7 +103,7 @@ def test_unknown_key_in_array_of_tables() -> None:
         ({"controller": {"dt_s": "fast"}}, "controller.dt_s", "expected a number"),
         ({"controller": {"horizon": 7.5}}, "controller.horizon", "expected an integer"),
         ({"controller": {"horizon": True}}, "controller.horizon", "expected an integer"),
-        ({"controller": {"stability_constraint": 1}}, "controller.stability_constraint", "true or false"),
+        ({"controller": {"stability": True}}, "controller.stability", "'discrete'"),
         ({"controller": {"u_max": True}}, "controller.u_max", "expected a number"),
         ({"model": {"tau_s": [0.5, 0.5, 0.3]}}, "model.tau_s", "array of 4"),
         ({"model": {"tau_s": 0.5}}, "model.tau_s", "expected an array"),

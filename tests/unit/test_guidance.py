@@ -108,8 +108,13 @@ def test_nmpc_step_reports_its_plan(x: np.ndarray, t: float) -> None:
         np.testing.assert_allclose(r.command, np.clip(r.plan.u0, -U_MAX, U_MAX))
         assert r.diag.slack == r.plan.slack
         assert r.diag.horizon == CFG.controller.horizon
-        # (7e) for the command actually sent, softened by the slack
-        assert r.diag.contraction <= r.diag.slack + 1e-7 * (1.0 + abs(r.diag.lyapunov_rate))
+    # the default discrete certificate for the command actually sent (NMPC or h(x)), recomputed
+    # here from the model: V(x + δ f(x, u)) against x_r(t + δ)
+    xr1, acc1 = NMPC.reference.at(t + CFG.controller.dt_s)
+    v1 = bs.lyapunov(x + CFG.controller.dt_s * dynamics(x, r.command, CFG.model, np), xr1, acc1, A1, A2)
+    assert r.diag.certificate_v1 == pytest.approx(v1, rel=1e-9, abs=1e-12)
+    assert r.diag.certificate_holds
+    assert v1 <= r.diag.certificate_bound * (1.0 + 1e-9) + 1e-12
     assert r.diag.lyapunov == pytest.approx(bs.lyapunov(x, xr, acc, A1, A2))
     assert r.diag.lyapunov_rate == pytest.approx(bs.lyapunov_rate(x, r.command, xr, acc, CFG.model, A1, A2))
     assert r.diag.clearance_m is None
@@ -131,17 +136,65 @@ def test_clearance_reported() -> None:
 
 
 def test_closed_loop_nmpc_keeps_lyapunov_below_h_rate() -> None:
-    """Section 5.2's start (rest at the origin) on the nominal model: every NMPC step is used (no
-    fallback), each command satisfies (7e) up to its slack, and the position error shrinks."""
+    """Section 5.2's start (rest at the origin) on the nominal model (the plant is the NMPC's Euler
+    model): every NMPC step is used (no fallback), the V measured at the next tick never exceeds
+    the bound certified at this one, and the position error shrinks."""
     x, prev, t = np.zeros(8), None, 0.0
     errs = []
+    bound = math.inf
     for _ in range(150):
         r = NMPC.step(x, t, prev)
         assert not r.diag.fallback, r.diag.reason
-        assert r.diag.contraction <= r.diag.slack + 1e-7
+        assert r.diag.lyapunov <= bound * (1.0 + 1e-9) + 1e-12  # V_{k+1} ≤ bound_k, measured
+        bound = r.diag.certificate_bound
         xr, _ = NMPC.reference.at(t)
         errs.append(float(np.linalg.norm(x[:3] - xr[:3])))
         x = x + CFG.controller.dt_s * dynamics(x, r.command, CFG.model, np)
         prev, t = r.plan, t + CFG.controller.dt_s
     assert errs[0] == pytest.approx(math.hypot(0.5, 1.0))
     assert errs[-1] < 0.05 * errs[0]
+
+
+def test_certificate_bound_by_hand() -> None:
+    """bound = max(V₁ʰ + (1 − β)·max(V₀ − V₁ʰ, 0) + κσ, V_min), each term recomputed here: V₀ at x,
+    V₁ʰ after one Euler step of sat h(x), σ = ρ/λ of the one obstacle at x."""
+    x = np.array([0.6, 0.1, 1.3, 0.2, 0.1, 0.0, 0.0, 0.0])
+    t, dt = 1.0, CFG.controller.dt_s
+    r = WITH_OBSTACLE.step(x, t)
+    c = WITH_OBSTACLE.cfg.controller
+    xr, acc = WITH_OBSTACLE.reference.at(t)
+    xr1, acc1 = WITH_OBSTACLE.reference.at(t + dt)
+    v0 = bs.lyapunov(x, xr, acc, A1, A2)
+    v1h = bs.lyapunov(x + dt * dynamics(x, _h_sat(x, t), CFG.model, np), xr1, acc1, A1, A2)
+    ob = WITH_OBSTACLE.cfg.obstacles[0]
+    d2 = float(np.sum((x[:3] - np.asarray(ob.center_m)) ** 2))
+    sigma = 1.0 / (1.0 + math.exp(-ob.sharpness * (ob.safe_radius_m**2 - d2)))
+    assert sigma > 0.01  # near enough for κσ to matter
+    expect = max(v1h + (1.0 - c.certificate_beta) * max(v0 - v1h, 0.0) + c.certificate_kappa * sigma,
+                 c.certificate_v_min)
+    assert r.diag.certificate_bound == pytest.approx(expect, rel=1e-9)
+    assert r.diag.certificate_holds
+
+
+def test_paper_mode_reports_a_violated_certificate_where_discrete_projects() -> None:
+    """The gap scenario's chattering state: (7e) ("paper") picks a û₀ whose one-step V exceeds the
+    discrete bound (reported, not hidden); "discrete" flies an admissible command there."""
+    cfg = from_dict({
+        "reference": {"path": "line", "start_m": [0.0, 0.6, 1.0], "speed": 0.1, "duration_s": 40.0},
+        "obstacles": [{"shape": "cylinder", "center_m": [2.0, 1.0, 0.0], "safe_radius_m": 0.5},
+                      {"shape": "cylinder", "center_m": [2.0, -1.0, 0.0], "safe_radius_m": 0.5}],
+        "controller": {"stability": "paper"},
+    })
+    paper = Guidance(cfg)
+    discrete = Guidance(cfg, stability="discrete")
+    x, prev, t = np.array([0.0, 0.6, 1.0, 0, 0, 0, 0, 0]), None, 0.0
+    true = cfg.model.scaled_gain(1.3)  # the scenario's 30 % gain error
+    violated = 0
+    for _ in range(250):  # 25 s: the approach to the gap, where (7e) binds
+        r = paper.step(x, t, prev)
+        violated += not r.diag.certificate_holds
+        d = discrete.step(x, t)
+        assert d.diag.certificate_holds
+        x = x + cfg.controller.dt_s * dynamics(x, r.command, true, np)
+        prev, t = r.plan, t + cfg.controller.dt_s
+    assert violated > 5

@@ -17,9 +17,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavguide.config import Config, ObstacleConfig, from_dict
+from mavguide.config import Config, ObstacleConfig, StabilityMode, from_dict
 from mavguide.control import backstepping as bs
-from mavguide.control.model import dynamics
+from mavguide.control.model import dynamics, step_np
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import penalty
 from mavguide.control.reference import Reference, build_reference
@@ -33,17 +33,17 @@ A1, A2 = C.alpha1, C.alpha2
 
 
 def _nmpc(
-    obstacles: tuple[ObstacleConfig, ...] = (), *, stability: bool | None = None, **ctrl: object
+    obstacles: tuple[ObstacleConfig, ...] = (), *, stability: StabilityMode = "paper", **ctrl: object
 ) -> Nmpc:
-    return Nmpc(CFG.model, dataclasses.replace(C, **ctrl), REF, obstacles, stability_constraint=stability)
+    return Nmpc(CFG.model, dataclasses.replace(C, **ctrl), REF, obstacles, stability=stability)
 
 
 RTI = _nmpc()
-RTI_OFF = _nmpc(stability=False)
+RTI_OFF = _nmpc(stability="off")
 SQP = _nmpc(solver="sqp", max_iter=100)
-SQP_OFF = _nmpc(solver="sqp", max_iter=100, stability=False)
+SQP_OFF = _nmpc(solver="sqp", max_iter=100, stability="off")
 IPOPT = _nmpc(solver="ipopt", max_iter=500, time_limit_s=10.0)
-IPOPT_OFF = _nmpc(solver="ipopt", max_iter=500, time_limit_s=10.0, stability=False)
+IPOPT_OFF = _nmpc(solver="ipopt", max_iter=500, time_limit_s=10.0, stability="off")
 
 pos_err = st.floats(min_value=-1.5, max_value=1.5)
 vel_err = st.floats(min_value=-1.0, max_value=1.0)
@@ -344,7 +344,7 @@ def _plan_penalty(plan: Plan) -> float:
 def test_penalty_lowers_predicted_obstacle_cost() -> None:
     """Optimality: with J = T + P minimised by w₁ and T alone by w₀, T(w₁) + P(w₁) ≤ T(w₀) + P(w₀) and
     T(w₀) ≤ T(w₁), hence P(w₁) ≤ P(w₀): the penalised plan predicts no more obstacle cost."""
-    with_obs = _nmpc((OBSTACLE,), solver="sqp", max_iter=200, stability=False)
+    with_obs = _nmpc((OBSTACLE,), solver="sqp", max_iter=200, stability="off")
     x0 = np.array([0.2, 0.0, 1.2, math.pi / 2, 0.0, 0.0, 0.0, 0.0])  # heading for the circle past the sphere
     p1 = with_obs.solve(x0, 0.0, horizon=10)
     p0 = SQP_OFF.solve(x0, 0.0, horizon=10)
@@ -393,3 +393,30 @@ def test_rti_plan_meets_first_stage_dynamics_and_a_broken_one_is_detected() -> N
     broken = plan.x.copy()
     broken[1, 3] += 2.0 * np.pi  # a whole turn in yaw is no defect
     assert mpc.first_stage_defect(broken, plan.u) < 1e-9
+
+
+RTI_DISCRETE = _nmpc(stability="discrete")
+RK4_DISCRETE = _nmpc(stability="discrete", integrator="rk4")
+
+
+@SETTINGS
+@given(times, perturbations)
+def test_discrete_certificate_holds_for_the_returned_first_input(t: float, dx: np.ndarray) -> None:
+    """Default mode: the returned û₀ meets V(F_δ(x₀, û₀)) ≤ bound (recomputed here), stays in the box,
+    and is the QP's û₀ moved toward sat h(x₀) (scale s ∈ [0, 1]); Euler and RK4."""
+    x0 = _start(t, dx)
+    xr1, acc1 = REF.at(t + C.dt_s)
+    for nm, method in ((RTI_DISCRETE, "euler"), (RK4_DISCRETE, "rk4")):
+        plan = nm.solve(x0, t)
+        assert plan.success, plan.status
+        cert = plan.certificate
+        assert cert is not None
+        assert 0.0 <= cert.scale <= 1.0
+        v1 = bs.lyapunov(step_np(x0, plan.u0, CFG.model, C.dt_s, method), xr1, acc1, A1, A2)
+        assert v1 == pytest.approx(cert.v1, rel=1e-9, abs=1e-12)
+        assert v1 <= cert.bound * (1.0 + 1e-9) + 1e-12
+        assert np.max(np.abs(plan.u0)) <= C.u_max + 1e-9
+        if method == "euler" or cert.scale < 1.0:
+            # the plan stays consistent for the warm start: x̂₁ is the step under the flown û₀
+            # (RK4's unprojected x̂₁ carries the QP's linearisation error)
+            np.testing.assert_allclose(plan.x[1], step_np(x0, plan.u0, CFG.model, C.dt_s, method), atol=1e-9)

@@ -136,11 +136,32 @@ def test_gap_nmpc_avoids_the_post_and_returns_to_the_line(gap: dict[str, Any]) -
 
 def test_gap_contraction_constraint_makes_the_first_input_chatter(gap: dict[str, Any]) -> None:
     """Finding, not in the paper: while the penalty pushes the vehicle off the line, (7e) binds
-    at every tick and û₀ alternates; without (7e) the same avoidance is smooth."""
+    at every tick and û₀ alternates; without (7e) the same avoidance is smooth, and so it is
+    with the default discrete certificate, which the (7e) commands violate."""
     runs = _runs(gap)
-    paper, free = runs["NMPC, penalty"], runs["NMPC, penalty, no (7e)"]
+    paper, free = runs["NMPC, penalty, paper (7e)"], runs["NMPC, penalty, no (7e)"]
+    default = runs["NMPC, penalty"]
     assert paper["u_total_variation"] > 20.0 * free["u_total_variation"]
     assert paper["max_abs_u"] == pytest.approx(1.0)
+    assert paper["certificate_model_violations"] > 10
+    assert default["u_total_variation"] < 0.1 * paper["u_total_variation"]
+    assert default["certificate_model_violations"] == 0
+
+
+def test_default_certificate_smooth_and_certified_in_every_scenario(
+        circle: tuple[dict[str, Any], Path], sinusoid: dict[str, Any], obstacle: dict[str, Any],
+        gap: dict[str, Any]) -> None:
+    """Default stability mode: no run's command violates its certificate; every run at N ≥ 2 has
+    input total variation ≤ 10 (issue 11; N = 1 is this project's degenerate horizon, README)."""
+    for summary in (circle[0], sinusoid, obstacle, gap):
+        for r in summary["runs"]:
+            if r["controller"] != "nmpc" or "no (7e)" in r["label"] or "no stability" in r["label"]:
+                continue
+            if "paper" in r["label"]:
+                continue
+            assert r["certificate_model_violations"] == 0, r["label"]
+            if "N = 1" not in r["label"]:
+                assert r["u_total_variation"] <= 10.0, r["label"]
 
 
 def test_summary_rmse_is_over_the_second_half() -> None:
