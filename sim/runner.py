@@ -169,7 +169,8 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
     """
     controller.reset(plant.measure())
     rows: dict[str, list[Any]] = {k: [] for k in (
-        "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it", "cb", "cv", "cs")}
+        "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it",
+        "cb", "cv", "cs")}
     for k in range(samples):
         t = k * dt_s
         x = plant.measure()
