@@ -29,6 +29,7 @@ __all__ = [
     "Config",
     "ConfigError",
     "ControllerConfig",
+    "FaultInjectionConfig",
     "Gust",
     "HorizonConfig",
     "ModelParams",
@@ -262,6 +263,25 @@ class ScenarioConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class FaultInjectionConfig:
+    """TEST/FAULT INJECTION ONLY: faults the daemon's worker injects into its own solves.
+
+    For the integration tests of the h(x) fallback and of Algorithm 1; a flight config leaves
+    the whole ``[service.test_faults]`` table out.
+    """
+
+    solve: Literal["none", "fail", "nonfinite", "delay"] = _r(
+        "none", "TEST ONLY: make the worker's NMPC solve fail, return NaN, or sleep"
+    )
+    delay_s: float = _r(
+        0.0, "TEST ONLY: extra wall time of each solve with solve = 'delay' (s)", ge=0.0, le=10.0
+    )
+    window_s: tuple[float, float] = _r(
+        (0.0, 1e9), "TEST ONLY: reference-time window [start, end) of the fault (s)", ge=0.0
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class ServiceConfig:
     """The daemon's failsafes and link behaviour."""
 
@@ -274,14 +294,8 @@ class ServiceConfig:
     solve_wait_s: float | None = _r(
         None, "wall time a tick waits for the worker's solve before flying h(x) (s); default 0.7·δ", gt=0.0
     )
-    fault_solve: Literal["none", "fail", "nonfinite", "delay"] = _r(
-        "none", "TEST/FAULT INJECTION ONLY: make the worker's NMPC solve fail, return NaN, or sleep"
-    )
-    fault_delay_s: float = _r(
-        0.0, "TEST/FAULT INJECTION ONLY: extra wall time of each solve (s)", ge=0.0, le=10.0
-    )
-    fault_window_s: tuple[float, float] = _r(
-        (0.0, 1e9), "TEST/FAULT INJECTION ONLY: reference-time window [start, end) of the fault (s)", ge=0.0
+    test_faults: FaultInjectionConfig = _r(
+        FaultInjectionConfig(), "TEST/FAULT INJECTION ONLY ([service.test_faults]); never set in flight"
     )
 
 

@@ -24,15 +24,14 @@ import struct
 import subprocess
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mavguide.control.metrics import SUMMARY_KEYS
 from mavguide.control.metrics import summarize as summarize_arrays
+from mavguide.link.loop import TickRecord  # one tick as logged (defined by the loop)
 
 __all__ = [
     "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "summarize",
@@ -48,46 +47,6 @@ CSV_HEADER = (
     + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_wait_ms", "t_p_ms", "status", "fallback",
        "slack", "lyapunov", "clearance_m", "reason"]
 )
-
-
-@dataclass(frozen=True, slots=True)
-class TickRecord:
-    """One control tick as logged.
-
-    ``t_wall_s`` monotonic seconds since the daemon started; ``t_ref_s`` reference time (NaN
-    when not guiding); ``x``/``x_ref`` (8,) ENU/FLU (NaN when unknown); ``u`` (4,) the command
-    sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
-    the tick waited for the worker; ``t_p_ms`` the solver's wall time t_p of the solve whose
-    command was sent (NaN for h(x)).
-    """
-
-    t_wall_s: float
-    t_ref_s: float
-    phase: str
-    action: str
-    x: NDArray[np.float64]
-    x_ref: NDArray[np.float64]
-    u: NDArray[np.float64]
-    horizon: int = 0
-    solve_wait_ms: float = math.nan
-    t_p_ms: float = math.nan
-    status: str = ""
-    fallback: bool = False
-    slack: float = math.nan
-    lyapunov: float = math.nan
-    clearance_m: float | None = None
-    reason: str = ""
-
-    def row(self) -> list[Any]:
-        """The CSV row."""
-        def f(v: float) -> str:
-            return f"{v:.6g}"
-
-        return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", self.phase, self.action]
-                + [f(v) for v in self.x] + [f(v) for v in self.x_ref] + [f(v) for v in self.u]
-                + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
-                   f(self.slack), f(self.lyapunov),
-                   "" if self.clearance_m is None else f(self.clearance_m), self.reason])
 
 
 class TlogWriter:

@@ -1,23 +1,23 @@
-"""The daemon: the only asyncio module of the package.
-
-It moves bytes and schedules calls; every decision is made by the pure parts:
-:class:`mavguide.link.codec.MavlinkCodec` (bytes <-> messages), :class:`mavguide.link.companion.Companion`
-(vehicle, modes, failsafes), :class:`mavguide.control.guidance.Guidance` (the command) and
-:class:`mavguide.control.horizon.HorizonPolicy` (Algorithm 1).
+"""The daemon's asyncio shell: it moves bytes, owns the worker thread and the timers, and
+reads one injected clock.  Every decision is made by the pure :class:`mavguide.link.loop.GuidanceLoop`
+(which owns the codec, the :class:`~mavguide.link.companion.Companion` and Algorithm 1).
 
 Tasks, in one :class:`asyncio.TaskGroup` (one failing cancels the rest):
 
-- the UDP endpoint's ``datagram_received`` feeds the codec and the companion (no maths, no awaits);
-- ``heartbeat``: HEARTBEAT at 1 Hz on deadlines of the monotonic clock;
+- the UDP endpoint's ``datagram_received`` hands each datagram to the loop (no maths, no awaits);
+- ``heartbeat``: calls :meth:`GuidanceLoop.heartbeat` at 1 Hz on deadlines of the clock;
 - ``control``: a tick every δ on deadlines (``next += δ``; late ticks are skipped, never
-  bunched); a guided tick submits the NMPC solve to the one dedicated worker thread and waits at
-  most ``solve_wait_s`` (< δ) for it; a late, failed, raising or non-finite solve sends h(x)
-  saturated to u_max in the same tick; the wall time t_p of every finished solve (measured in
-  the worker around the whole solve) feeds Algorithm 1 for the next horizon;
-- ``stop``: SIGINT/SIGTERM end the group; ``finally`` sends one zero-velocity setpoint.
+  bunched): :meth:`GuidanceLoop.tick`, then, when it returns a solve job, the job on the one
+  dedicated worker thread and a wait of at most ``wait_s`` (< δ) for it, then
+  :meth:`GuidanceLoop.finish_tick`; the worker measures the wall time t_p of every job with the
+  same clock and reports it (late ones too) with :meth:`GuidanceLoop.solve_finished`;
+- ``stop``: SIGINT/SIGTERM end the group; ``finally`` sends what :meth:`GuidanceLoop.stop`
+  returns (a zero-velocity setpoint while we were commanding).
 
-CasADi releases the GIL while it solves, so the event loop (heartbeat, reads) never waits for
-the solver.
+The clock (``clock``, default :func:`time.monotonic`, the clock of asyncio's default loop) is
+the only time source; ``flight.tlog``'s Unix timestamps are that clock plus the epoch offset
+taken once at start.  CasADi releases the GIL while it solves, so the event loop (heartbeat,
+reads) never waits for the solver.
 """
 
 from __future__ import annotations
@@ -25,46 +25,29 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import dataclasses
+import functools
 import logging
-import math
 import signal
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-from numpy.typing import NDArray
-
-from mavguide.app.recorder import FlightRecorder, TickRecord
+from mavguide.app.recorder import FlightRecorder
 from mavguide.config import Config
 from mavguide.control.guidance import Guidance, StepResult
-from mavguide.control.horizon import HorizonPolicy
-from mavguide.control.nmpc import Plan
 from mavguide.errors import LinkError
-from mavguide.link.codec import MavlinkCodec
-from mavguide.link.companion import (
-    COMPANION_COMPONENT_ID,
-    Action,
-    Companion,
-    Phase,
-    TickPlan,
-    command_long_message,
-    heartbeat_message,
-    hold_setpoint,
-    setpoint_from_command,
-    setpoint_message,
-)
+from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, TickStatus, Transmit, run_job
 
 __all__ = ["ServiceOptions", "TickStatus", "run", "serve"]
 
 log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 1.0
-Address = tuple[str, int]
+
+Clock = Callable[[], float]
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,20 +68,6 @@ class ServiceOptions:
     label: str = "daemon"
 
 
-@dataclass(frozen=True, slots=True)
-class TickStatus:
-    """What a tick did, for the progress display: times (s), N, solve wait (ms), error (m)."""
-
-    t_wall_s: float
-    t_ref_s: float
-    phase: str
-    action: str
-    horizon: int
-    solve_ms: float
-    pos_err_m: float
-    fallback: bool
-
-
 class _Shutdown(Exception):
     """Ends the task group: a signal or the end of the flight."""
 
@@ -107,63 +76,7 @@ class _Shutdown(Exception):
         self.reason = reason
 
 
-class _RateLimited:
-    """A WARNING at most every ``period_s``; the suppressed count goes into the next one."""
-
-    def __init__(self, period_s: float = 2.0) -> None:
-        self.period_s = period_s
-        self._last = -math.inf
-        self._suppressed = 0
-
-    def warn(self, now_s: float, msg: str, *args: Any) -> None:
-        if now_s - self._last >= self.period_s:
-            more = f" (+{self._suppressed} more since last report)" if self._suppressed else ""
-            log.warning(msg + more, *args)
-            self._last = now_s
-            self._suppressed = 0
-        else:
-            self._suppressed += 1
-            log.debug(msg, *args)
-
-
-@dataclass(slots=True)
-class _Solve:
-    """A finished worker job: result (None when it raised), wall time t_p (s), error text."""
-
-    result: StepResult | None
-    t_p_s: float
-    horizon: int
-    error: str = ""
-
-
-@dataclass(slots=True)
-class _Metrics:
-    """Link-level measurements for summary.json."""
-
-    heartbeat_sent_s: list[float] = field(default_factory=list)
-    setpoints: int = 0
-    commands: int = 0
-    guided_setpoint_s: list[float] = field(default_factory=list)
-    late_solves: int = 0
-    failed_solves: int = 0
-    busy_ticks: int = 0
-    skipped_ticks: int = 0
-
-    def as_dict(self) -> dict[str, Any]:
-        hb = np.diff(self.heartbeat_sent_s) if len(self.heartbeat_sent_s) > 1 else np.zeros(0)
-        gaps = np.diff(self.guided_setpoint_s) if len(self.guided_setpoint_s) > 1 else np.zeros(0)
-        return {
-            "heartbeats": len(self.heartbeat_sent_s),
-            "heartbeat_period_s_min": float(hb.min()) if hb.size else None,
-            "heartbeat_period_s_max": float(hb.max()) if hb.size else None,
-            "setpoints": self.setpoints,
-            "commands": self.commands,
-            "guided_setpoint_gap_s_max": float(gaps.max()) if gaps.size else None,
-            "late_solves": self.late_solves,
-            "failed_solves": self.failed_solves,
-            "busy_ticks": self.busy_ticks,
-            "skipped_ticks": self.skipped_ticks,
-        }
+_JobDone = tuple[StepResult | None, float, str]
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -175,226 +88,115 @@ class _Protocol(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:
         # e.g. ICMP port unreachable while the vehicle is not up yet: not fatal
-        self.svc.link_warn.warn(time.monotonic(), "UDP error: %s", exc)
+        self.svc.loop.link_error(str(exc), self.svc.clock())
 
 
 class _Service:
-    """State shared by the tasks of one daemon run."""
+    """The I/O of one daemon run: socket, worker thread, timers, recorder, one clock."""
 
-    def __init__(self, cfg: Config, opts: ServiceOptions,
-                 progress: Callable[[TickStatus], None] | None) -> None:
+    def __init__(self, cfg: Config, opts: ServiceOptions, progress: Callable[[TickStatus], None] | None,
+                 clock: Clock, controller: Controller | None) -> None:
         self.cfg = cfg
         self.opts = opts
         self.progress = progress
+        self.clock = clock
         self.dt_s = cfg.controller.dt_s
-        svc = cfg.service
-        self.wait_s = min(svc.solve_wait_s or 0.7 * self.dt_s, 0.95 * self.dt_s)
-        self.codec = MavlinkCodec(opts.system_id or 1, COMPANION_COMPONENT_ID)
-        self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
-                                   engage=opts.engage, system_id=opts.system_id)
-        # the worker owns this Guidance (and its CasADi solvers); the loop thread uses its own
-        # h(x)-only instance so no CasADi object is ever shared between the two threads
-        self.guidance = Guidance(cfg)
-        self.lbsc = Guidance(cfg, controller="lbsc")
-        self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
-        self.horizon = cfg.controller.horizon
-        self.previous: Plan | None = None
+        self.loop = GuidanceLoop(cfg, now_s=clock(), engage=opts.engage, system_id=opts.system_id,
+                                 udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s)
+        # the worker owns this controller (and its CasADi solvers); the loop thread uses the
+        # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
+        self.controller: Controller = controller or Guidance(cfg)
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1,
                                                               thread_name_prefix="mavguide-solver")
-        self.pending: asyncio.Future[_Solve] | None = None
         self.transport: asyncio.DatagramTransport | None = None
-        self.peer: Address | None = opts.udp_out
         self.recorder = FlightRecorder(opts.log_dir, label=opts.label) if opts.log_dir else None
-        self.metrics = _Metrics()
-        self.link_warn = _RateLimited()
-        self.fallback_warn = _RateLimited()
-        self.fallback_run = 0  # consecutive guided ticks flown by h(x)
-        self.fallback_since = math.nan
-        self.t0 = time.monotonic()
-        self.finished_at: float | None = None
-        self.exit_reason = ""
-        self.loop: asyncio.AbstractEventLoop | None = None
-        self.loop_t0 = 0.0
+        self.epoch_s = time.time() - clock()  # read once: Unix time of the tlog = clock + epoch
         self.stopping = threading.Event()
 
-    # ------------------------------------------------------------------ I/O edges
-
-    def now(self) -> float:
-        assert self.loop is not None
-        return self.loop.time()
+    # ------------------------------------------------------------------ bytes
 
     def on_datagram(self, data: bytes, addr: Address) -> None:
-        """Feed the codec and the companion; learn the vehicle's address. No maths here."""
+        now = self.clock()
         if self.recorder is not None:
-            self.recorder.frame(data, time.time())
-        now = self.now()
-        comp = self.companion
-        had_vehicle = comp.vehicle is not None
-        for msg in self.codec.feed(data):
-            comp.handle(msg, now)
-            v = comp.vehicle
-            if v is not None and msg.get_srcSystem() == v.system_id and msg.get_srcComponent() == 1:
-                if self.opts.udp_out is None:
-                    self.peer = (addr[0], addr[1])
-        if not had_vehicle and comp.vehicle is not None:
-            self.codec.system_id = comp.vehicle.system_id  # our HEARTBEAT carries the vehicle's id
+            self.recorder.frame(data, self.epoch_s + now)
+        self.loop.datagram_received(data, (addr[0], addr[1]), now)
 
-    def send(self, msg: Any) -> bool:
-        if self.transport is None or self.peer is None:
-            return False
-        data = self.codec.encode(msg)
-        try:
-            self.transport.sendto(data, self.peer)
-        except OSError as exc:
-            self.link_warn.warn(self.now(), "UDP send to %s failed: %s", self.peer, exc)
-            return False
-        if self.recorder is not None:
-            self.recorder.frame(data, time.time())
-        return True
-
-    def boot_ms(self) -> int:
-        return int((time.monotonic() - self.t0) * 1000.0)
-
-    def send_setpoint(self, u: NDArray[np.float64] | None, yaw_enu_rad: float = 0.0) -> bool:
-        v = self.companion.vehicle
-        if v is None:
-            return False
-        frame = self.cfg.service.setpoint_frame
-        sp = hold_setpoint(frame) if u is None else setpoint_from_command(u, frame, yaw_enu_rad)
-        ok = self.send(setpoint_message(sp, target_system=v.system_id, time_boot_ms=self.boot_ms()))
-        self.metrics.setpoints += ok
-        return ok
+    def send(self, transmits: Iterable[Transmit]) -> None:
+        for data, addr in transmits:
+            if self.transport is None:
+                return
+            try:
+                self.transport.sendto(data, addr)
+            except OSError as exc:
+                self.loop.link_error(f"send to {addr[0]}:{addr[1]} failed: {exc}", self.clock())
+                continue
+            if self.recorder is not None:
+                self.recorder.frame(data, self.epoch_s + self.clock())
 
     # ------------------------------------------------------------------ tasks
 
     async def heartbeat(self) -> None:
-        """HEARTBEAT at 1 Hz on monotonic deadlines (never waits for the solver)."""
-        loop = asyncio.get_running_loop()
-        next_t = loop.time()
+        """HEARTBEAT at 1 Hz on deadlines of the clock (never waits for the solver)."""
+        next_t = self.clock()
         while True:
-            if self.companion.vehicle is not None or self.opts.udp_out is not None:
-                if self.send(heartbeat_message()):
-                    self.metrics.heartbeat_sent_s.append(loop.time())
+            self.send(self.loop.heartbeat(self.clock()))
             next_t += HEARTBEAT_PERIOD_S
-            await asyncio.sleep(max(0.0, next_t - loop.time()))
+            await asyncio.sleep(max(0.0, next_t - self.clock()))
 
     async def control(self) -> None:
-        """The control loop: one tick every δ on deadlines of the monotonic clock."""
-        loop = asyncio.get_running_loop()
-        next_t = loop.time()
+        """The control loop: one tick every δ on deadlines of the clock."""
+        next_t = self.clock()
         while True:
             next_t += self.dt_s
-            delay = next_t - loop.time()
+            delay = next_t - self.clock()
             if delay < -self.dt_s:  # more than a whole period late: skip, do not bunch ticks
                 missed = int(-delay / self.dt_s)
-                self.metrics.skipped_ticks += missed
                 next_t += missed * self.dt_s
-                self.link_warn.warn(loop.time(), "control loop %d tick(s) late", missed)
-                delay = next_t - loop.time()
+                self.loop.ticks_skipped(missed, self.clock())
+                delay = next_t - self.clock()
             await asyncio.sleep(max(0.0, delay))
-            await self.tick(loop.time())
-            if self.finished_at is None and self.companion.phase in (Phase.FINISHED, Phase.LANDING):
-                self.finished_at = loop.time()
-            if (self.opts.exit_after_finish_s is not None and self.finished_at is not None
-                    and loop.time() - self.finished_at >= self.opts.exit_after_finish_s):
-                raise _Shutdown("flight finished")
+            end = await self.tick(self.clock())
+            if end is not None:
+                raise _Shutdown(end)
 
-    async def tick(self, now: float) -> None:
-        plan = self.companion.tick(now)
-        for level, text in plan.events:
-            getattr(log, level)(text)
-        v = self.companion.vehicle
-        for req in plan.commands:
-            if v is not None and self.send(command_long_message(req, target_system=v.system_id)):
-                self.metrics.commands += 1
-                log.debug("sent %s (confirmation %d)", req.label, req.confirmation)
-        if plan.action is Action.GUIDE:
-            await self.guide(plan, now)
-        elif plan.action is Action.HOLD:
-            self.send_setpoint(None)
-            self.record(plan, now, np.zeros(4))
-        elif v is not None:
-            self.record(plan, now, np.full(4, np.nan))
+    async def tick(self, now: float) -> str | None:
+        """One tick: start, run the solve job (if any) for at most its wait, finish."""
+        start = self.loop.tick(now)
+        self.send(start.transmits)
+        job = start.job
+        if job is not None:
+            fut = asyncio.get_running_loop().run_in_executor(self.executor, self.work, job)
+            fut.add_done_callback(functools.partial(self.report, job.job_id))
+            remaining = now + start.wait_s - self.clock()
+            if remaining > 0:
+                await asyncio.wait({fut}, timeout=remaining)
+            if fut.done():
+                self.report(job.job_id, fut)  # idempotent: the callback may not have run yet
+        end = self.loop.finish_tick(self.clock())
+        self.send(end.transmits)
+        if end.record is not None and self.recorder is not None:
+            self.recorder.tick(end.record)
+        if end.status is not None and self.progress is not None:
+            self.progress(end.status)
+        return end.exit_reason
 
-    async def guide(self, plan: TickPlan, now: float) -> None:
-        assert plan.x is not None
-        x, t_ref, off = plan.x, plan.t_ref_s, plan.offset_m
-        res: StepResult | None = None
-        t_p = math.nan
-        waited = math.nan
-        reason = ""
-        if self.pending is not None and not self.pending.done():
-            self.metrics.busy_ticks += 1
-            reason = "solver still busy with an overrun solve"
-        else:
-            fut = asyncio.get_running_loop().run_in_executor(
-                self.executor, self.solve_job, x, t_ref, off, self.horizon, self.previous)
-            fut.add_done_callback(self.on_solved)
-            self.pending = fut
-            t_sub = time.perf_counter()
-            try:
-                done = await asyncio.wait_for(asyncio.shield(fut), timeout=self.wait_s)
-            except TimeoutError:
-                self.metrics.late_solves += 1
-                reason = f"solve overran its {self.wait_s * 1e3:.0f} ms cap"
-            else:
-                t_p = done.t_p_s
-                if done.result is None:
-                    self.metrics.failed_solves += 1
-                    reason = f"solver raised: {done.error}"
-                else:
-                    res = done.result
-            waited = (time.perf_counter() - t_sub) * 1e3
-        if res is not None:
-            u = res.command
-            if not (np.all(np.isfinite(u)) and np.max(np.abs(u)) <= self.cfg.controller.u_max * (1 + 1e-9)):
-                self.metrics.failed_solves += 1
-                reason, res = "non-finite or out-of-box command from the solver", None
-            elif res.diag.fallback:
-                self.metrics.failed_solves += 1
-                reason = res.diag.reason or f"NMPC {res.diag.status}"
-        if res is None:
-            fb = self.lbsc.fallback(x, t_ref, off, status="fallback", reason=reason, horizon=self.horizon)
-            res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
-        if res.diag.fallback:
-            self.fallback_warn.warn(now, "NMPC fallback to h(x) at t = %.2f s: %s", t_ref,
-                                    res.diag.reason or reason)
-            if self.fallback_run == 0:
-                self.fallback_since = t_ref
-            self.fallback_run += 1
-        elif self.fallback_run:
-            log.warning("NMPC solves again at t = %.2f s after %d h(x) fallback tick(s) since t = %.2f s",
-                        t_ref, self.fallback_run, self.fallback_since)
-            self.fallback_run = 0
-        if not self.companion.may_command():  # the pilot took over while we were solving
-            log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
-            self.record(plan, now, np.full(4, np.nan), res, waited, t_p)
-            return
-        self.send_setpoint(res.command, float(x[3]))
-        self.metrics.guided_setpoint_s.append(asyncio.get_running_loop().time())
-        self.record(plan, now, res.command, res, waited, t_p)
-
-    def solve_job(self, x: NDArray[np.float64], t_ref: float, off: tuple[float, float, float], n: int,
-                  previous: Plan | None) -> _Solve:
-        """Runs on the worker thread: one guidance step, timed (wall clock), faults injected."""
-        t0 = time.perf_counter()
-        svc = self.cfg.service
+    def work(self, job: SolveJob) -> _JobDone:
+        """Worker thread: one job, timed with the clock (the ``delay`` fault sleeps here)."""
+        t0 = self.clock()
         try:
-            fault = svc.fault_solve if svc.fault_window_s[0] <= t_ref < svc.fault_window_s[1] else "none"
-            if fault == "delay":
-                time.sleep(svc.fault_delay_s)  # releases the GIL, like a long CasADi solve
-            if fault == "fail":
-                res = self.guidance.fallback(x, t_ref, off, status="injected_failure", horizon=n,
-                                             reason="fault injection: service.fault_solve = 'fail'")
-                res = dataclasses.replace(res, diag=dataclasses.replace(res.diag, fallback=True))
-            else:
-                res = self.guidance.step(x, t_ref, previous, horizon=n, offset_m=off)
-                if fault == "nonfinite":
-                    res = dataclasses.replace(res, command=np.full(4, np.nan))
+            if job.fault == "delay":
+                time.sleep(job.delay_s)  # releases the GIL, like a long CasADi solve
+            res = run_job(job, self.controller)
         except Exception as exc:  # a solver bug must not stop the daemon: h(x) flies
             log.debug("solve raised", exc_info=True)
-            return _Solve(None, time.perf_counter() - t0, n, f"{type(exc).__name__}: {exc}")
-        return _Solve(res, time.perf_counter() - t0, n)
+            return None, self.clock() - t0, f"{type(exc).__name__}: {exc}"
+        return res, self.clock() - t0, ""
+
+    def report(self, job_id: int, fut: asyncio.Future[_JobDone]) -> None:
+        if fut.cancelled() or fut.exception() is not None:
+            return
+        res, t_p, err = fut.result()
+        self.loop.solve_finished(job_id, res, t_p, err, self.clock())
 
     def prebuild(self) -> int:
         """Worker thread, at start: build the solver of every horizon Algorithm 1 can pick.
@@ -402,7 +204,7 @@ class _Service:
         Building one takes longer than a solve; doing it on first use would count as a slow
         solve in t_p and fly h(x).  Interrupted by shutdown.  Returns the number built.
         """
-        nmpc = self.guidance.nmpc
+        nmpc = getattr(self.controller, "nmpc", None)
         if nmpc is None:
             return 0
         h = self.cfg.horizon
@@ -415,97 +217,56 @@ class _Service:
             built += 1
         return built
 
-    def on_solved(self, fut: asyncio.Future[_Solve]) -> None:
-        """Every finished solve, on time or late: Algorithm 1 and the warm start."""
+    def prebuilt(self, fut: asyncio.Future[int]) -> None:
         if fut.cancelled():
             return
-        done = fut.result()
-        new_n = self.policy.next_n(done.horizon, done.t_p_s)
-        if new_n != self.horizon:
-            log.debug("horizon %d -> %d (t_p = %.1f ms)", self.horizon, new_n, done.t_p_s * 1e3)
-        self.horizon = new_n
-        if done.result is not None and done.result.plan is not None and done.result.plan.success:
-            self.previous = done.result.plan
-
-    def record(self, plan: TickPlan, now: float, u: NDArray[np.float64], res: StepResult | None = None,
-               waited_ms: float = math.nan, t_p_s: float = math.nan) -> None:
-        comp = self.companion
-        x = plan.x if plan.x is not None else (comp.state() if comp.has_state else np.full(8, np.nan))
-        t_ref = comp.reference_time_s(now)
-        xr = self.lbsc.reference.at(t_ref, plan.offset_m)[0] if math.isfinite(t_ref) else np.full(8, np.nan)
-        if self.recorder is not None:
-            d = res.diag if res is not None else None
-            self.recorder.tick(TickRecord(
-                t_wall_s=now - self.loop_t0,
-                t_ref_s=t_ref, phase=str(plan.phase), action=str(plan.action), x=np.asarray(x, float),
-                x_ref=xr, u=np.asarray(u, float), horizon=d.horizon if d else 0, solve_wait_ms=waited_ms,
-                t_p_ms=t_p_s * 1e3 if d and not d.fallback else math.nan, status=d.status if d else "",
-                fallback=bool(d.fallback) if d else False, slack=d.slack if d else math.nan,
-                lyapunov=d.lyapunov if d else math.nan, clearance_m=d.clearance_m if d else None,
-                reason=d.reason if d else comp.reason,
-            ))
-        if self.progress is not None:
-            err = float(np.linalg.norm(x[0:3] - xr[0:3])) if res is not None else math.nan
-            self.progress(TickStatus(
-                t_wall_s=now - self.loop_t0, t_ref_s=t_ref, phase=str(plan.phase),
-                action=str(plan.action), horizon=res.diag.horizon if res else 0, solve_ms=waited_ms,
-                pos_err_m=err, fallback=bool(res.diag.fallback) if res else False))
+        if fut.exception() is not None:  # solves will build on first use (and may fly h(x) then)
+            log.warning("building the solvers failed: %s", fut.exception())
+        else:
+            log.debug("prebuilt %s solvers", fut.result())
+        self.loop.worker_ready(self.clock())
 
     # ------------------------------------------------------------------ shutdown
 
     def stop(self, reason: str) -> None:
         """Final zero-velocity setpoint (when we were commanding), logs, worker shutdown."""
-        self.exit_reason = reason
-        if self.companion.stop(reason) and self.send_setpoint(None):
-            log.info("%s: sent a zero-velocity setpoint", reason)
+        self.send(self.loop.stop(reason, self.clock()))
         self.stopping.set()
         self.executor.shutdown(wait=False, cancel_futures=True)
         if self.recorder is not None:
             # a signalled daemon must exit within 1 s: the PNG is rendered by a child process
-            summary = self.recorder.close(self.summary_extra(),
+            summary = self.recorder.close(self.loop.summary_extra(),
                                           plot="detached" if reason == "signal" else "inline")
             run = summary.get("runs", [{}])[0]
             log.info("wrote %s (steps %s, rmse_pos %s m)", self.recorder.out_dir, run.get("steps"),
                      run.get("rmse_pos_m"))
 
-    def summary_extra(self) -> dict[str, Any]:
-        v = self.companion.vehicle
-        st = self.codec.stats
-        return {
-            "config": self.cfg.source,
-            "exit_reason": self.exit_reason,
-            "final_phase": str(self.companion.phase),
-            "failsafe_reason": self.companion.reason,
-            "vehicle": None if v is None else {"system_id": v.system_id, "autopilot": v.autopilot.value,
-                                               "mode": v.mode, "armed": v.armed},
-            "codec": {"datagrams": st.datagrams, "messages": st.messages, "bad": st.bad},
-            "companion": self.companion.stats.as_dict(),
-            "link": self.metrics.as_dict(),
-        }
-
 
 async def serve(cfg: Config, opts: ServiceOptions, *,
                 progress: Callable[[TickStatus], None] | None = None,
-                stop_event: asyncio.Event | None = None) -> dict[str, Any]:
+                stop_event: asyncio.Event | None = None,
+                clock: Clock = time.monotonic,
+                controller: Controller | None = None) -> dict[str, Any]:
     """Run the daemon until SIGINT/SIGTERM, ``stop_event`` or the end of the flight.
 
+    ``clock``: the one monotonic time source (s) of the loop, the timers and t_p;
+    ``controller``: the worker's controller (the :class:`Guidance` contract; default
+    ``Guidance(cfg)``), e.g. an identification excitation or an estimator in front of the NMPC.
     Returns the summary extras (link and failsafe counters).  Raises :class:`LinkError`
     when the UDP socket cannot be bound.
     """
     loop = asyncio.get_running_loop()
-    svc = _Service(cfg, opts, progress)
-    svc.loop = loop
-    svc.loop_t0 = loop.time()
+    svc = _Service(cfg, opts, progress, clock, controller)
     stop = stop_event or asyncio.Event()
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(svc), local_addr=opts.listen)
     except OSError as exc:
         svc.executor.shutdown(wait=False)
         raise LinkError(f"cannot bind UDP {opts.listen[0]}:{opts.listen[1]}: {exc}") from exc
-    svc.transport = transport  # type: ignore[assignment]
+    svc.transport = transport
     log.info("listening on udp %s:%d%s; engage %s; δ = %.0f ms, solve cap %.0f ms",
              *opts.listen, f", sending to {opts.udp_out[0]}:{opts.udp_out[1]}" if opts.udp_out else "",
-             opts.engage, svc.dt_s * 1e3, svc.wait_s * 1e3)
+             opts.engage, svc.dt_s * 1e3, svc.loop.wait_s * 1e3)
     installed: list[signal.Signals] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -517,10 +278,8 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
         raise _Shutdown("signal")
 
     reason = "stopped"
-    prebuilt = loop.run_in_executor(svc.executor, svc.prebuild)
-    prebuilt.add_done_callback(lambda f: log.debug("prebuilt %s solvers", f.result()) if not f.cancelled()
-                               and f.exception() is None else None)
-    svc.pending = prebuilt  # type: ignore[assignment]  # guided ticks fly h(x) until it is done
+    # guided ticks fly h(x) until the worker has built its solvers
+    loop.run_in_executor(svc.executor, svc.prebuild).add_done_callback(svc.prebuilt)
     try:
         async with asyncio.TaskGroup() as tg:
             tg.create_task(svc.heartbeat(), name="heartbeat")
@@ -534,7 +293,7 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
             loop.remove_signal_handler(installed_sig)
         svc.stop(reason)
         transport.close()
-    return svc.summary_extra()
+    return svc.loop.summary_extra()
 
 
 def run(cfg: Config, opts: ServiceOptions, *,

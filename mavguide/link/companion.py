@@ -251,7 +251,7 @@ class CompanionStats:
     nonfinite: int = 0        # NaN/inf in a used field
     time_backwards: int = 0   # time_boot_ms older than the last accepted sample
     other: int = 0            # messages of types the companion does not use
-    yaw_rate_clipped: int = 0
+    yaw_rate_clipped: int = 0  # setpoints whose |yaw rate| was clipped below π rad/s (counted by the loop)
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict (summary.json)."""
@@ -646,6 +646,9 @@ class Companion:
     def stop(self, reason: str = "shutdown") -> bool:
         """Enter ``stopped``; returns True when a final zero-velocity setpoint should be sent.
 
+        :attr:`reason` keeps an earlier failsafe cause (lost, takeover); ``reason`` is used only
+        when there was none.
+
         Only while we own OFFBOARD/GUIDED (the vehicle flies our setpoints): never after a
         takeover or once the landing mode took over, never in another mode.
         """
@@ -653,7 +656,8 @@ class Companion:
         send = (v is not None and v.guided and self.phase in (
             Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING))
         self.phase = Phase.STOPPED
-        self.reason = reason
+        if not self.reason:  # keep the first cause (e.g. "no fresh state ...", a takeover)
+            self.reason = reason
         return send
 
     def _event(self, level: str, text: str) -> None:

@@ -1,0 +1,581 @@
+"""The daemon's guidance loop, sans I/O: every decision of a control tick, time passed in.
+
+:class:`GuidanceLoop` is to :mod:`mavguide.app.service` what aioquic's ``QuicConnection`` is to its
+``asyncio/protocol.py``: the asyncio shell hands it events with the time they happened (``now_s``,
+monotonic seconds of the one injected clock) and sends what it returns; the loop never reads a
+clock, a socket or a thread.  It owns the codec (bytes <-> messages), the
+:class:`~mavguide.link.companion.Companion` (vehicle, modes, failsafes), the vehicle's address,
+Algorithm 1 (:class:`~mavguide.control.horizon.HorizonPolicy`), the warm start, the output check,
+the h(x) fallback, fault-injection selection and the link metrics.
+
+Events (the shell calls them on the event-loop thread):
+
+- :meth:`GuidanceLoop.datagram_received` ``(data, addr, now_s)``: one UDP datagram;
+- :meth:`GuidanceLoop.heartbeat` ``(now_s)``: the 1 Hz timer; returns the HEARTBEAT to send;
+- :meth:`GuidanceLoop.tick` ``(now_s)``: a control tick starts; returns the datagrams to send now
+  and, on a guided tick with an idle worker, the :class:`SolveJob` to hand to the worker and how
+  long to wait for it (``wait_s``);
+- :meth:`GuidanceLoop.solve_finished` ``(job_id, result, t_p_s, error, now_s)``: the worker
+  finished a job (on time or late): Algorithm 1 and the warm start;
+- :meth:`GuidanceLoop.finish_tick` ``(now_s)``: the tick's wait is over (the result came or the
+  cap passed): which command flies, the setpoint to send, the log record, whether to exit;
+- :meth:`GuidanceLoop.worker_ready`, :meth:`GuidanceLoop.ticks_skipped`,
+  :meth:`GuidanceLoop.link_error`, :meth:`GuidanceLoop.stop`.
+
+Rules of a guided tick (unchanged from the earlier in-shell version):
+
+- never two solves at once: while the worker is busy (building solvers at start, or a solve
+  that overran its cap) a guided tick flies h(x) and counts a busy tick;
+- a result that did not arrive within ``wait_s``, raised, is non-finite or outside the box
+  ‖u‖∞ ≤ u_max, or is the NMPC's own fallback, flies h(x) saturated (:meth:`Guidance.fallback`
+  of the injected ``fallback_controller``) in the same tick; fallback episodes are logged
+  once at the start (rate limited) and once at the end;
+- every finished solve's wall time t_p (late ones included) picks the next N (Algorithm 1);
+  a successful plan becomes the next warm start;
+- a command computed while a heartbeat showing a pilot takeover arrived is not sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavguide.config import Config
+from mavguide.control.guidance import Guidance, StepResult
+from mavguide.control.horizon import HorizonPolicy
+from mavguide.control.nmpc import Plan
+from mavguide.control.reference import Reference
+from mavguide.link.codec import MavlinkCodec
+from mavguide.link.companion import (
+    COMPANION_COMPONENT_ID,
+    MAX_YAW_RATE_RAD_S,
+    Action,
+    Companion,
+    Phase,
+    TickPlan,
+    command_long_message,
+    heartbeat_message,
+    hold_setpoint,
+    setpoint_from_command,
+    setpoint_message,
+)
+
+__all__ = [
+    "Address",
+    "Controller",
+    "GuidanceLoop",
+    "LoopMetrics",
+    "RateLimited",
+    "SolveJob",
+    "TickEnd",
+    "TickRecord",
+    "TickStart",
+    "TickStatus",
+    "Transmit",
+    "run_job",
+]
+
+log = logging.getLogger(__name__)
+
+Address = tuple[str, int]
+#: A datagram to send: (bytes, destination address).
+Transmit = tuple[bytes, Address]
+
+
+class Controller(Protocol):
+    """What the loop needs of a controller (the contract of :class:`Guidance`)."""
+
+    reference: Reference
+
+    def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *, horizon: int | None = None,
+             offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> StepResult: ...
+
+    def fallback(self, x: ArrayLike, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), *,
+                 status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult: ...
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord:
+    """One control tick as logged (a row of ``guidance.csv``).
+
+    ``t_wall_s`` monotonic seconds since the daemon started; ``t_ref_s`` reference time (NaN
+    when not guiding); ``x``/``x_ref`` (8,) ENU/FLU (NaN when unknown); ``u`` (4,) the command
+    sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
+    the tick waited for the worker; ``t_p_ms`` the solver's wall time t_p of the solve whose
+    command was sent (NaN for h(x)).
+    """
+
+    t_wall_s: float
+    t_ref_s: float
+    phase: str
+    action: str
+    x: NDArray[np.float64]
+    x_ref: NDArray[np.float64]
+    u: NDArray[np.float64]
+    horizon: int = 0
+    solve_wait_ms: float = math.nan
+    t_p_ms: float = math.nan
+    status: str = ""
+    fallback: bool = False
+    slack: float = math.nan
+    lyapunov: float = math.nan
+    clearance_m: float | None = None
+    reason: str = ""
+
+    def row(self) -> list[Any]:
+        """The CSV row."""
+        def f(v: float) -> str:
+            return f"{v:.6g}"
+
+        return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", self.phase, self.action]
+                + [f(v) for v in self.x] + [f(v) for v in self.x_ref] + [f(v) for v in self.u]
+                + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
+                   f(self.slack), f(self.lyapunov),
+                   "" if self.clearance_m is None else f(self.clearance_m), self.reason])
+
+
+@dataclass(frozen=True, slots=True)
+class TickStatus:
+    """What a tick did, for the progress display: times (s), N, solve wait (ms), error (m)."""
+
+    t_wall_s: float
+    t_ref_s: float
+    phase: str
+    action: str
+    horizon: int
+    solve_ms: float
+    pos_err_m: float
+    fallback: bool
+
+
+class RateLimited:
+    """A WARNING at most every ``period_s`` (of the ``now_s`` passed in); the suppressed count
+    goes into the next one."""
+
+    def __init__(self, period_s: float = 2.0) -> None:
+        self.period_s = period_s
+        self._last = -math.inf
+        self._suppressed = 0
+
+    def warn(self, now_s: float, msg: str, *args: Any) -> None:
+        if now_s - self._last >= self.period_s:
+            more = f" (+{self._suppressed} more since last report)" if self._suppressed else ""
+            log.warning(msg + more, *args)
+            self._last = now_s
+            self._suppressed = 0
+        else:
+            self._suppressed += 1
+            log.debug(msg, *args)
+
+
+@dataclass(frozen=True, slots=True)
+class SolveJob:
+    """One guidance step for the worker: state x (8,) ENU/FLU, reference time (s), path offset
+    (ENU, m), horizon N, warm start, and the fault to inject (``[service.test_faults]``)."""
+
+    job_id: int
+    x: NDArray[np.float64]
+    t_ref_s: float
+    offset_m: tuple[float, float, float]
+    horizon: int
+    previous: Plan | None
+    fault: Literal["none", "fail", "nonfinite", "delay"] = "none"
+    delay_s: float = 0.0
+
+
+def run_job(job: SolveJob, controller: Controller) -> StepResult:
+    """The worker's computation of a job (without the ``delay`` fault's sleep, which the shell
+    does): ``controller.step``, or the injected failure / non-finite command."""
+    if job.fault == "fail":
+        res = controller.fallback(job.x, job.t_ref_s, job.offset_m, status="injected_failure",
+                                  horizon=job.horizon,
+                                  reason="fault injection: service.test_faults.solve = 'fail'")
+        return dataclasses.replace(res, diag=dataclasses.replace(res.diag, fallback=True))
+    res = controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, offset_m=job.offset_m)
+    if job.fault == "nonfinite":
+        res = dataclasses.replace(res, command=np.full(4, np.nan))
+    return res
+
+
+@dataclass(frozen=True, slots=True)
+class TickStart:
+    """What to do when a tick starts: send ``transmits``; hand ``job`` (if any) to the worker
+    and wait at most ``wait_s`` (s) for it before calling :meth:`GuidanceLoop.finish_tick`."""
+
+    transmits: tuple[Transmit, ...]
+    job: SolveJob | None
+    wait_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class TickEnd:
+    """What a tick ends with: datagrams to send, the log record, the progress line, and
+    ``exit_reason`` when the daemon should exit now (``--exit-after-finish``)."""
+
+    transmits: tuple[Transmit, ...]
+    record: TickRecord | None
+    status: TickStatus | None
+    exit_reason: str | None = None
+
+
+@dataclass(slots=True)
+class LoopMetrics:
+    """Link-level measurements for summary.json (times in the loop's clock, s)."""
+
+    heartbeat_sent_s: list[float] = field(default_factory=list)
+    setpoints: int = 0
+    commands: int = 0
+    guided_setpoint_s: list[float] = field(default_factory=list)
+    late_solves: int = 0
+    failed_solves: int = 0
+    busy_ticks: int = 0
+    skipped_ticks: int = 0
+    link_errors: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        hb = np.diff(self.heartbeat_sent_s) if len(self.heartbeat_sent_s) > 1 else np.zeros(0)
+        gaps = np.diff(self.guided_setpoint_s) if len(self.guided_setpoint_s) > 1 else np.zeros(0)
+        return {
+            "heartbeats": len(self.heartbeat_sent_s),
+            "heartbeat_period_s_min": float(hb.min()) if hb.size else None,
+            "heartbeat_period_s_max": float(hb.max()) if hb.size else None,
+            "setpoints": self.setpoints,
+            "commands": self.commands,
+            "guided_setpoint_gap_s_max": float(gaps.max()) if gaps.size else None,
+            "late_solves": self.late_solves,
+            "failed_solves": self.failed_solves,
+            "busy_ticks": self.busy_ticks,
+            "skipped_ticks": self.skipped_ticks,
+            "link_errors": self.link_errors,
+        }
+
+
+@dataclass(slots=True)
+class _Done:
+    result: StepResult | None
+    t_p_s: float
+    error: str
+
+
+@dataclass(slots=True)
+class _Tick:
+    """The tick between :meth:`GuidanceLoop.tick` and :meth:`GuidanceLoop.finish_tick`."""
+
+    now_s: float
+    plan: TickPlan
+    job: SolveJob | None = None
+    busy_reason: str = ""
+
+
+class GuidanceLoop:
+    """Every decision of the daemon (pure: events in with ``now_s``, datagrams and records out).
+
+    Parameters
+    ----------
+    cfg
+        The whole configuration.
+    now_s
+        The loop clock at start (s); ``time_boot_ms`` of our setpoints and ``t_wall_s`` of the
+        records count from here.
+    engage, system_id
+        As :class:`~mavguide.link.companion.Companion`.
+    udp_out
+        Send to this fixed address; ``None``: to the vehicle's address.
+    exit_after_finish_s
+        :meth:`finish_tick` asks to exit this long after the trajectory ended (``None``: never).
+    fallback_controller
+        The h(x) law flown when a solve is missing or bad (the loop thread's own instance, so no
+        CasADi object is shared with the worker); default ``Guidance(cfg, controller="lbsc")``.
+        The worker's controller (``Guidance.step``) is the shell's: the loop only describes the
+        job (:class:`SolveJob`, :func:`run_job`).
+    """
+
+    def __init__(self, cfg: Config, *, now_s: float, engage: Literal["pilot", "auto"] = "pilot",
+                 system_id: int | None = None, udp_out: Address | None = None,
+                 exit_after_finish_s: float | None = None,
+                 fallback_controller: Controller | None = None) -> None:
+        self.cfg = cfg
+        self.dt_s = cfg.controller.dt_s
+        svc = cfg.service
+        self.wait_s = min(svc.solve_wait_s or 0.7 * self.dt_s, 0.95 * self.dt_s)
+        self.codec = MavlinkCodec(system_id or 1, COMPANION_COMPONENT_ID)
+        self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
+                                   engage=engage, system_id=system_id)
+        self.lbsc: Controller = fallback_controller or Guidance(cfg, controller="lbsc")
+        self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
+        self.horizon = cfg.controller.horizon
+        self.previous: Plan | None = None
+        self.udp_out = udp_out
+        self.peer: Address | None = udp_out
+        self.exit_after_finish_s = exit_after_finish_s
+        self.metrics = LoopMetrics()
+        self.link_warn = RateLimited()
+        self.fallback_warn = RateLimited()
+        self.fallback_run = 0  # consecutive guided ticks flown by h(x)
+        self.fallback_since = math.nan
+        self.t0_s = now_s
+        self.finished_at_s: float | None = None
+        self.exit_reason = ""
+        self._job_ids = itertools.count(1)
+        self._in_flight: int | None = None  # the job the worker is computing
+        self._prebuilding = True  # the worker builds the solvers first (worker_ready ends it)
+        self._done: dict[int, _Done] = {}
+        self._tick: _Tick | None = None
+
+    # ------------------------------------------------------------------ input events
+
+    def datagram_received(self, data: bytes, addr: Address, now_s: float) -> None:
+        """Feed one datagram to the codec and the companion; learn the vehicle's address."""
+        comp = self.companion
+        had_vehicle = comp.vehicle is not None
+        for msg in self.codec.feed(data):
+            comp.handle(msg, now_s)
+            v = comp.vehicle
+            if (v is not None and self.udp_out is None and msg.get_srcSystem() == v.system_id
+                    and msg.get_srcComponent() == 1):
+                self.peer = (addr[0], addr[1])
+        if not had_vehicle and comp.vehicle is not None:
+            self.codec.system_id = comp.vehicle.system_id  # our HEARTBEAT carries the vehicle's id
+
+    def link_error(self, text: str, now_s: float) -> None:
+        """A socket error (e.g. ICMP port unreachable while the vehicle is not up yet): logged,
+        rate limited, counted; never fatal."""
+        self.metrics.link_errors += 1
+        self.link_warn.warn(now_s, "UDP error: %s", text)
+
+    def ticks_skipped(self, n: int, now_s: float) -> None:
+        """The shell's timer ran more than a period late and dropped ``n`` ticks (never bunched)."""
+        self.metrics.skipped_ticks += n
+        self.link_warn.warn(now_s, "control loop %d tick(s) late", n)
+
+    def worker_ready(self, now_s: float) -> None:
+        """The worker finished building the solvers; guided ticks may submit solves."""
+        self._prebuilding = False
+
+    def heartbeat(self, now_s: float) -> list[Transmit]:
+        """The 1 Hz timer: our HEARTBEAT once someone is there to hear it."""
+        if self.companion.vehicle is None and self.udp_out is None:
+            return []
+        out = self._send(heartbeat_message())
+        if out:
+            self.metrics.heartbeat_sent_s.append(now_s)
+        return out
+
+    # ------------------------------------------------------------------ the tick
+
+    @property
+    def worker_busy(self) -> bool:
+        """The worker is building solvers or still computing a job (late or not)."""
+        return self._prebuilding or self._in_flight is not None
+
+    def tick(self, now_s: float) -> TickStart:
+        """Start a control tick at ``now_s``: companion decision, commands, the solve to run."""
+        if self._tick is not None:  # the shell skipped finish_tick: close the old tick first
+            self.finish_tick(now_s)
+        plan = self.companion.tick(now_s)
+        for level, text in plan.events:
+            getattr(log, level)(text)
+        out: list[Transmit] = []
+        v = self.companion.vehicle
+        for req in plan.commands:
+            if v is not None:
+                sent = self._send(command_long_message(req, target_system=v.system_id))
+                if sent:
+                    self.metrics.commands += 1
+                    log.debug("sent %s (confirmation %d)", req.label, req.confirmation)
+                out += sent
+        tk = _Tick(now_s, plan)
+        self._tick = tk
+        if plan.action is not Action.GUIDE:
+            return TickStart(tuple(out), None, 0.0)
+        assert plan.x is not None
+        if self.worker_busy:
+            self.metrics.busy_ticks += 1
+            tk.busy_reason = ("solver still being built" if self._prebuilding
+                              else "solver still busy with an overrun solve")
+            return TickStart(tuple(out), None, 0.0)
+        faults = self.cfg.service.test_faults
+        in_window = faults.window_s[0] <= plan.t_ref_s < faults.window_s[1]
+        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, plan.offset_m, self.horizon, self.previous,
+                       fault=faults.solve if in_window else "none",
+                       delay_s=faults.delay_s if in_window else 0.0)
+        self._in_flight = job.job_id
+        tk.job = job
+        return TickStart(tuple(out), job, self.wait_s)
+
+    def solve_finished(self, job_id: int, result: StepResult | None, t_p_s: float, error: str,
+                       now_s: float) -> None:
+        """The worker finished job ``job_id`` (``result`` None when it raised, with ``error``);
+        ``t_p_s`` its wall time (s).  Algorithm 1 and the warm start; idempotent per job."""
+        if job_id in self._done or job_id != self._in_flight:
+            return
+        self._in_flight = None
+        tk = self._tick
+        if tk is not None and tk.job is not None and tk.job.job_id == job_id:
+            self._done[job_id] = _Done(result, t_p_s, error)  # in time for this tick
+        new_n = self.policy.next_n(self.horizon, t_p_s)
+        if new_n != self.horizon:
+            log.debug("horizon %d -> %d (t_p = %.1f ms)", self.horizon, new_n, t_p_s * 1e3)
+        self.horizon = new_n
+        if result is not None and result.plan is not None and result.plan.success:
+            self.previous = result.plan
+
+    def finish_tick(self, now_s: float) -> TickEnd:
+        """End the tick at ``now_s`` (its result arrived or the wait cap passed)."""
+        tk = self._tick
+        if tk is None:
+            return TickEnd((), None, None)
+        self._tick = None
+        plan = tk.plan
+        out: list[Transmit] = []
+        rec: TickRecord | None = None
+        status: TickStatus | None = None
+        if plan.action is Action.GUIDE:
+            out, rec, status = self._finish_guided(tk, now_s)
+        elif plan.action is Action.HOLD:
+            out = self._send_setpoint(None, now_s)
+            rec, status = self._record(plan, tk.now_s, np.zeros(4))
+        elif self.companion.vehicle is not None:
+            rec, status = self._record(plan, tk.now_s, np.full(4, np.nan))
+        if self.finished_at_s is None and self.companion.phase in (Phase.FINISHED, Phase.LANDING):
+            self.finished_at_s = now_s
+        exit_reason = None
+        if (self.exit_after_finish_s is not None and self.finished_at_s is not None
+                and now_s - self.finished_at_s >= self.exit_after_finish_s):
+            exit_reason = "flight finished"
+        return TickEnd(tuple(out), rec, status, exit_reason)
+
+    def _finish_guided(self, tk: _Tick, now_s: float
+                       ) -> tuple[list[Transmit], TickRecord | None, TickStatus | None]:
+        plan = tk.plan
+        assert plan.x is not None
+        x, t_ref, off = plan.x, plan.t_ref_s, plan.offset_m
+        res: StepResult | None = None
+        t_p = math.nan
+        waited_ms = math.nan
+        reason = tk.busy_reason
+        if tk.job is not None:
+            waited_ms = (now_s - tk.now_s) * 1e3
+            done = self._done.pop(tk.job.job_id, None)
+            if done is None:
+                self.metrics.late_solves += 1
+                reason = f"solve overran its {self.wait_s * 1e3:.0f} ms cap"
+            else:
+                t_p = done.t_p_s
+                if done.result is None:
+                    self.metrics.failed_solves += 1
+                    reason = f"solver raised: {done.error}"
+                else:
+                    res = done.result
+        if res is not None:
+            u = res.command
+            if not (np.all(np.isfinite(u)) and np.max(np.abs(u)) <= self.cfg.controller.u_max * (1 + 1e-9)):
+                self.metrics.failed_solves += 1
+                reason, res = "non-finite or out-of-box command from the solver", None
+            elif res.diag.fallback:
+                self.metrics.failed_solves += 1
+                reason = res.diag.reason or f"NMPC {res.diag.status}"
+        if res is None:
+            fb = self.lbsc.fallback(x, t_ref, off, status="fallback", reason=reason, horizon=self.horizon)
+            res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
+        if res.diag.fallback:
+            self.fallback_warn.warn(now_s, "NMPC fallback to h(x) at t = %.2f s: %s", t_ref,
+                                    res.diag.reason or reason)
+            if self.fallback_run == 0:
+                self.fallback_since = t_ref
+            self.fallback_run += 1
+        elif self.fallback_run:
+            log.warning("NMPC solves again at t = %.2f s after %d h(x) fallback tick(s) since t = %.2f s",
+                        t_ref, self.fallback_run, self.fallback_since)
+            self.fallback_run = 0
+        if not self.companion.may_command():  # the pilot took over while we were solving
+            log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
+            rec, status = self._record(plan, tk.now_s, np.full(4, np.nan), res, waited_ms, t_p)
+            return [], rec, status
+        out = self._send_setpoint(res.command, now_s, float(x[3]))
+        if out:
+            self.metrics.guided_setpoint_s.append(now_s)
+        rec, status = self._record(plan, tk.now_s, res.command, res, waited_ms, t_p)
+        return out, rec, status
+
+    # ------------------------------------------------------------------ output
+
+    def _send(self, msg: Any) -> list[Transmit]:
+        if self.peer is None:
+            return []
+        return [(self.codec.encode(msg), self.peer)]
+
+    def _boot_ms(self, now_s: float) -> int:
+        return int((now_s - self.t0_s) * 1000.0)
+
+    def _send_setpoint(self, u: NDArray[np.float64] | None, now_s: float,
+                       yaw_enu_rad: float = 0.0) -> list[Transmit]:
+        v = self.companion.vehicle
+        if v is None:
+            return []
+        frame = self.cfg.service.setpoint_frame
+        sp = hold_setpoint(frame) if u is None else setpoint_from_command(u, frame, yaw_enu_rad)
+        if abs(sp.yaw_rate) > MAX_YAW_RATE_RAD_S:
+            self.companion.stats.yaw_rate_clipped += 1
+        out = self._send(setpoint_message(sp, target_system=v.system_id, time_boot_ms=self._boot_ms(now_s)))
+        self.metrics.setpoints += len(out)
+        return out
+
+    def _record(self, plan: TickPlan, now_s: float, u: NDArray[np.float64], res: StepResult | None = None,
+                waited_ms: float = math.nan, t_p_s: float = math.nan) -> tuple[TickRecord, TickStatus]:
+        comp = self.companion
+        x = plan.x if plan.x is not None else (comp.state() if comp.has_state else np.full(8, np.nan))
+        t_ref = comp.reference_time_s(now_s)
+        xr = self.lbsc.reference.at(t_ref, plan.offset_m)[0] if math.isfinite(t_ref) else np.full(8, np.nan)
+        d = res.diag if res is not None else None
+        rec = TickRecord(
+            t_wall_s=now_s - self.t0_s,
+            t_ref_s=t_ref, phase=str(plan.phase), action=str(plan.action), x=np.asarray(x, float),
+            x_ref=xr, u=np.asarray(u, float), horizon=d.horizon if d else 0, solve_wait_ms=waited_ms,
+            t_p_ms=t_p_s * 1e3 if d and not d.fallback else math.nan, status=d.status if d else "",
+            fallback=bool(d.fallback) if d else False, slack=d.slack if d else math.nan,
+            lyapunov=d.lyapunov if d else math.nan, clearance_m=d.clearance_m if d else None,
+            reason=d.reason if d else comp.reason,
+        )
+        err = float(np.linalg.norm(x[0:3] - xr[0:3])) if res is not None else math.nan
+        status = TickStatus(
+            t_wall_s=now_s - self.t0_s, t_ref_s=t_ref, phase=str(plan.phase), action=str(plan.action),
+            horizon=d.horizon if d else 0, solve_ms=waited_ms, pos_err_m=err,
+            fallback=bool(d.fallback) if d else False)
+        return rec, status
+
+    # ------------------------------------------------------------------ shutdown
+
+    def stop(self, reason: str, now_s: float) -> list[Transmit]:
+        """Enter ``stopped``: the final zero-velocity setpoint when we were commanding."""
+        self.exit_reason = reason
+        self._tick = None
+        if self.companion.stop(reason):
+            out = self._send_setpoint(None, now_s)
+            if out:
+                log.info("%s: sent a zero-velocity setpoint", reason)
+            return out
+        return []
+
+    def summary_extra(self) -> dict[str, Any]:
+        """Link, codec and failsafe counters for summary.json."""
+        v = self.companion.vehicle
+        st = self.codec.stats
+        return {
+            "config": self.cfg.source,
+            "exit_reason": self.exit_reason,
+            "final_phase": str(self.companion.phase),
+            "failsafe_reason": self.companion.reason,
+            "vehicle": None if v is None else {"system_id": v.system_id, "autopilot": v.autopilot.value,
+                                               "mode": v.mode, "armed": v.armed},
+            "codec": {"datagrams": st.datagrams, "messages": st.messages, "bad": st.bad},
+            "companion": self.companion.stats.as_dict(),
+            "link": self.metrics.as_dict(),
+        }

@@ -1,0 +1,335 @@
+"""The daemon's decisions (mavguide.link.loop.GuidanceLoop) on a virtual clock.
+
+No sockets, no threads, no sleeps: the test is the asyncio shell.  It feeds real MAVLink 2
+frames built with the codec (the vehicle's ids, the vehicle's address) into
+``datagram_received`` with the virtual time, calls ``tick`` / ``finish_tick`` on the control
+period, plays the worker by running the job with a real :class:`Guidance` (or by *not*
+reporting it, which is a late solve) and decodes every datagram the loop hands back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mavguide.config import Config, from_dict
+from mavguide.control.guidance import Guidance, StepResult
+from mavguide.link.codec import MavlinkCodec, mavlink2
+from mavguide.link.loop import GuidanceLoop, SolveJob, TickEnd, Transmit, run_job
+
+DT = 0.1
+VEH_ADDR = ("127.0.0.1", 14580)
+PX4_OFFBOARD = 6 << 16
+PX4_POSCTL = 3 << 16
+ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+DISARMED = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+BASE: dict[str, Any] = {
+    "controller": {"dt_s": DT, "horizon": 7, "u_max": 1.0},
+    "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 2, "omega": 0.5},
+    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                  "speed": 0.3, "origin": "engage", "duration_s": 10.0},
+    "service": {"state_timeout_s": 0.3, "hold_s": 1.0},
+}
+
+
+def config(**over: dict[str, Any]) -> Config:
+    data = {k: dict(v) for k, v in BASE.items()}
+    for k, v in over.items():
+        data.setdefault(k, {}).update(v)
+    return from_dict(data)
+
+
+class Bench:
+    """A vehicle (real frames) + the loop + a virtual clock + a worker run by hand."""
+
+    def __init__(self, cfg: Config | None = None, *, engage: str = "pilot", **kw: Any) -> None:
+        self.cfg = cfg or config()
+        self.t = 100.0
+        self.loop = GuidanceLoop(self.cfg, now_s=self.t, engage=engage, **kw)  # type: ignore[arg-type]
+        self.worker = Guidance(self.cfg)
+        self.tx = MavlinkCodec(1, 1)   # the vehicle's ids
+        self.rx = MavlinkCodec(1, 1)   # decodes what the loop sends
+        self.sent: list[tuple[float, Any, tuple[str, int]]] = []
+        self.boot_ms = 5000
+        self.mode, self.base = PX4_POSCTL, DISARMED
+        self.pos_ned = (0.5, -0.2, -1.0)
+
+    # --- the vehicle
+    def send(self, msg: Any, addr: tuple[str, int] = VEH_ADDR, codec: MavlinkCodec | None = None) -> None:
+        self.loop.datagram_received((codec or self.tx).encode(msg), addr, self.t)
+
+    def heartbeat(self) -> None:
+        self.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                                     self.base, self.mode, mavlink2.MAV_STATE_ACTIVE, 3))
+
+    def telemetry(self) -> None:
+        self.boot_ms += 20
+        self.send(mavlink2.MAVLink_local_position_ned_message(self.boot_ms, *self.pos_ned, 0.0, 0.0, 0.0))
+        self.send(mavlink2.MAVLink_attitude_message(self.boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0))
+
+    # --- the shell
+    def take(self, transmits: tuple[Transmit, ...] | list[Transmit]) -> list[Any]:
+        msgs = []
+        for data, addr in transmits:
+            for m in self.rx.feed(data):
+                self.sent.append((self.t, m, addr))
+                msgs.append(m)
+        return msgs
+
+    def tick(self, *, solve: bool = True, t_p_s: float = 0.01, result: StepResult | None = None,
+             before_finish: Any = None) -> tuple[list[Any], TickEnd, SolveJob | None]:
+        """One control tick at the current virtual time; the worker answers within the wait
+        (``solve``) or not at all (a late solve, reported later by the test)."""
+        start = self.loop.tick(self.t)
+        msgs = self.take(start.transmits)
+        job = start.job
+        if job is not None and solve:
+            res = result if result is not None else run_job(job, self.worker)
+            self.loop.solve_finished(job.job_id, res, t_p_s, "", self.t + t_p_s)
+        if before_finish is not None:
+            before_finish()
+        end = self.loop.finish_tick(self.t + (start.wait_s if job is not None else 0.0))
+        msgs += self.take(end.transmits)
+        return msgs, end, job
+
+    def step(self, *, telemetry: bool = True, **kw: Any) -> tuple[list[Any], TickEnd, SolveJob | None]:
+        """Telemetry (50 Hz worth: one sample per tick is enough here), a tick, δ forward."""
+        if telemetry:
+            self.telemetry()
+        out = self.tick(**kw)
+        self.t += DT
+        return out
+
+    def engage(self) -> None:
+        self.loop.worker_ready(self.t)
+        self.heartbeat()
+        self.step()                       # standby: hold stream
+        self.mode, self.base = PX4_OFFBOARD, ARMED
+        self.heartbeat()                  # the pilot selects OFFBOARD
+
+
+def setpoints(msgs: list[Any]) -> list[Any]:
+    return [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+
+def is_zero(sp: Any) -> bool:
+    return sp.vx == 0.0 and sp.vy == 0.0 and sp.vz == 0.0 and sp.yaw_rate == 0.0
+
+
+def test_blackout_zero_velocity_within_a_tick_then_silence_for_good() -> None:
+    b = Bench()
+    b.engage()
+    for _ in range(20):
+        msgs, end, job = b.step()
+        assert job is not None
+        assert end.record is not None
+        assert end.record.action == "guide"
+        assert len(setpoints(msgs)) == 1
+        assert not is_zero(setpoints(msgs)[0])
+    t_last = b.t - DT  # the last telemetry arrived at the last tick's time
+    seen: list[tuple[float, Any]] = []
+    for _ in range(30):  # 3 s without telemetry
+        msgs, _end, job = b.step(telemetry=False)
+        seen += [(b.t - DT, sp) for sp in setpoints(msgs)]
+        if b.t - DT - t_last <= 0.3 + 1e-9:
+            assert job is not None  # still fresh: guided
+    zeros = [t for t, sp in seen if is_zero(sp)]
+    guided_after = [t for t, sp in seen if not is_zero(sp)]
+    # no command from state older than state_timeout_s; zero velocity from the first stale tick
+    assert all(t - t_last <= 0.3 + 1e-9 for t in guided_after)
+    assert zeros[0] - t_last == pytest.approx(0.4)  # the first tick with age > 0.3 s
+    assert all(is_zero(sp) for t, sp in seen if t >= zeros[0])
+    # zero velocity until hold_s after the timeout, then silence
+    assert zeros[-1] - (t_last + 0.3) < 1.0
+    assert zeros[-1] - (t_last + 0.3) >= 1.0 - DT - 1e-9
+    assert str(b.loop.companion.phase) == "lost"
+    # telemetry comes back: still silent (no silent re-engage)
+    for _ in range(10):
+        msgs, _end, job = b.step()
+        assert setpoints(msgs) == []
+        assert job is None
+    b.take(b.loop.stop("signal", b.t))
+    summary = b.loop.summary_extra()
+    assert "stopped sending setpoints" in summary["failsafe_reason"]  # the first cause, not "signal"
+    assert summary["exit_reason"] == "signal"
+
+
+def test_late_solve_flies_hx_in_the_same_tick_and_its_t_p_shrinks_n() -> None:
+    b = Bench()
+    b.engage()
+    b.step()
+    n0 = b.loop.horizon
+    msgs, end, job = b.step(solve=False)  # the worker does not answer within the cap
+    assert job is not None
+    sp = setpoints(msgs)
+    assert len(sp) == 1  # a command in the same tick ...
+    assert end.record is not None
+    assert end.record.fallback
+    assert end.record.status == "fallback"
+    hx = b.loop.lbsc.fallback(job.x, job.t_ref_s, job.offset_m).command
+    np.testing.assert_allclose(end.record.u, hx)  # ... and it is h(x) saturated
+    assert b.loop.metrics.late_solves == 1
+    # the overrunning solve still owns the worker: the next tick flies h(x), submits nothing
+    msgs, end, job2 = b.step()
+    assert job2 is None
+    assert b.loop.metrics.busy_ticks == 1
+    assert len(setpoints(msgs)) == 1
+    assert end.record is not None
+    assert end.record.fallback
+    # the late result arrives: its t_p > δ picks N − ΔN; it is not flown (too old)
+    b.loop.solve_finished(job.job_id, run_job(job, b.worker), 0.25, "", b.t)
+    assert b.loop.horizon == n0 - 2
+    _msgs, end, job3 = b.step()
+    assert job3 is not None
+    assert job3.horizon == n0 - 2
+    assert end.record is not None
+    assert not end.record.fallback
+
+
+def test_fast_solves_grow_n_to_n_max_and_warm_start_the_next() -> None:
+    b = Bench()
+    b.engage()
+    jobs = []
+    for _ in range(12):
+        _msgs, _end, job = b.step(t_p_s=0.001)
+        assert job is not None
+        jobs.append(job)
+    assert [j.horizon for j in jobs[:8]] == [7, 9, 11, 13, 15, 17, 19, 20]
+    assert jobs[0].previous is None
+    assert all(j.previous is not None for j in jobs[1:])  # the last good plan warm-starts
+
+
+@pytest.mark.parametrize("bad", ["nan", "box", "raised"])
+def test_bad_solver_output_is_never_flown(bad: str) -> None:
+    b = Bench()
+    b.engage()
+    b.step()
+    start = b.loop.tick(b.t)
+    b.take(start.transmits)
+    job = start.job
+    assert job is not None
+    good = run_job(job, b.worker)
+    if bad == "raised":
+        b.loop.solve_finished(job.job_id, None, 0.01, "RuntimeError: boom", b.t)
+    else:
+        u = np.full(4, math.nan) if bad == "nan" else np.array([0.0, 0.0, 1.5, 0.0])
+        b.loop.solve_finished(job.job_id, dataclasses.replace(good, command=u), 0.01, "", b.t)
+    end = b.loop.finish_tick(b.t + 0.01)
+    sp = setpoints(b.take(end.transmits))
+    assert len(sp) == 1
+    v = np.array([sp[0].vx, sp[0].vy, sp[0].vz, sp[0].yaw_rate])
+    assert np.all(np.isfinite(v))
+    assert np.max(np.abs(v)) <= 1.0 + 1e-9
+    assert end.record is not None
+    assert end.record.fallback
+    np.testing.assert_allclose(end.record.u, b.loop.lbsc.fallback(job.x, job.t_ref_s, job.offset_m).command)
+    assert b.loop.metrics.failed_solves == 1
+
+
+def test_pilot_takeover_during_the_solve_sends_nothing_then_stops_for_good() -> None:
+    b = Bench()
+    b.engage()
+    b.step()
+
+    def pilot() -> None:
+        b.mode = PX4_POSCTL
+        b.heartbeat()
+
+    msgs, end, job = b.step(before_finish=pilot)
+    assert job is not None
+    assert setpoints(msgs) == []
+    assert end.record is not None
+    assert np.all(np.isnan(end.record.u))
+    for _ in range(10):
+        msgs, _end, job = b.step()
+        assert msgs == []
+        assert job is None
+    assert "pilot takeover (mode POSCTL)" in b.loop.companion.reason
+    assert b.loop.stop("signal", b.t) == []  # not ours any more: no final setpoint
+    assert "pilot takeover" in b.loop.summary_extra()["failsafe_reason"]
+
+
+def test_no_solve_while_the_worker_builds_its_solvers() -> None:
+    b = Bench()
+    b.heartbeat()
+    b.step()
+    b.mode, b.base = PX4_OFFBOARD, ARMED
+    b.heartbeat()
+    msgs, end, job = b.step()
+    assert job is None
+    assert b.loop.metrics.busy_ticks == 1
+    assert end.record is not None
+    assert end.record.fallback
+    assert "being built" in end.record.reason
+    assert len(setpoints(msgs)) == 1
+    b.loop.worker_ready(b.t)
+    _msgs, _end, job = b.step()
+    assert job is not None
+
+
+def test_fault_injection_is_selected_by_reference_time_window() -> None:
+    cfg = config(service={"test_faults": {"solve": "delay", "delay_s": 0.2, "window_s": [0.5, 1.0]}})
+    b = Bench(cfg)
+    b.engage()
+    faults = []
+    for _ in range(15):
+        _msgs, _end, job = b.step()
+        assert job is not None
+        faults.append((job.t_ref_s, job.fault, job.delay_s))
+    assert all((f, d) == ("delay", 0.2) for t, f, d in faults if 0.5 <= t < 1.0)
+    assert all((f, d) == ("none", 0.0) for t, f, d in faults if not 0.5 <= t < 1.0)
+    assert sum(f == "delay" for _t, f, _d in faults) == 5
+    fail = SolveJob(1, np.zeros(8), 0.0, (0.0, 0.0, 0.0), 7, None, fault="fail")
+    res = run_job(fail, b.worker)
+    assert res.diag.fallback
+    assert res.diag.status == "injected_failure"
+
+
+def test_heartbeat_only_to_a_known_peer_with_the_vehicles_id() -> None:
+    b = Bench()
+    assert b.loop.heartbeat(b.t) == []  # nobody to talk to yet
+    b.heartbeat()
+    msgs = b.take(b.loop.heartbeat(b.t))
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+    assert (msgs[0].get_srcSystem(), msgs[0].get_srcComponent(), msgs[0].type) == (1, 191, 18)
+    assert b.sent[-1][2] == VEH_ADDR
+    fixed = ("127.0.0.1", 14555)
+    b2 = Bench(udp_out=fixed)
+    out = b2.loop.heartbeat(b2.t)
+    assert [addr for _d, addr in out] == [fixed]
+
+
+def test_exit_after_finish_and_yaw_rate_clip_counted() -> None:
+    cfg = config(reference={"duration_s": 0.5}, controller={"u_max": 5.0})
+    b = Bench(cfg, exit_after_finish_s=0.25)
+    b.engage()
+    _msgs, _end, job = b.step()
+    assert job is not None
+    big = dataclasses.replace(run_job(job, b.worker), command=np.array([0.0, 0.0, 0.0, 4.0]))
+    msgs, _end, _job = b.step(result=big)
+    sp = setpoints(msgs)
+    assert abs(sp[0].yaw_rate) < math.pi
+    assert b.loop.companion.stats.yaw_rate_clipped == 1
+    exits = []
+    for _ in range(12):
+        _msgs, end, _job = b.step()
+        exits.append((b.t - DT - 100.0, end.exit_reason))
+    finished = [t for t, _r in exits if str(b.loop.companion.phase) == "finished"]
+    assert finished
+    first_exit = next(t for t, r in exits if r == "flight finished")
+    assert b.loop.finished_at_s is not None
+    since = first_exit - (b.loop.finished_at_s - 100.0)
+    assert 0.25 <= since < 0.25 + DT  # the first tick at least 0.25 s after the end
+
+
+def test_skipped_ticks_and_link_errors_are_counted() -> None:
+    b = Bench()
+    b.loop.ticks_skipped(3, b.t)
+    b.loop.link_error("[Errno 111] Connection refused", b.t)
+    link = b.loop.summary_extra()["link"]
+    assert (link["skipped_ticks"], link["link_errors"]) == (3, 1)
