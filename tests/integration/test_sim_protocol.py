@@ -161,15 +161,13 @@ def test_px4_setpoint_loss_leaves_offboard_and_holds(sim_factory, hover):
     time.sleep(max(0.0, t_last + 0.6 - time.monotonic()))
     assert heartbeat_now(c).custom_mode == PX4_OFFBOARD
     assert c.latest("LOCAL_POSITION_NED", 0.1).vy > 0.8
-    # ... then leaves OFFBOARD for Hold and stops
-    time.sleep(max(0.0, t_last + 1.3 - time.monotonic()))
+    # ... then says so (STATUSTEXT), leaves OFFBOARD for Hold and stops
+    c.wait_for("STATUSTEXT", lambda m: "no offboard signal" in m.text, timeout_s=2.0)
     assert heartbeat_now(c).custom_mode == PX4_HOLD
-    texts = [x[1].text for x in c.collect(0.1, ["STATUSTEXT"])]
     c.collect(2.5)
     settled = c.latest("LOCAL_POSITION_NED")
     assert speed_ned(settled) < 0.15
     assert settled.z == pytest.approx(-2.0, abs=0.2)
-    del texts
 
 
 def test_px4_ignores_unsupported_frames(sim_factory, hover):
