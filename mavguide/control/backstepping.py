@@ -236,10 +236,12 @@ def certify(x0: NDArray[np.float64], u: NDArray[np.float64], xr0: NDArray[np.flo
 
 @dataclass(frozen=True, slots=True)
 class FeasibilityReport:
-    """Theorem 4.3 for one start: the bound (28) on ‖h(x)‖∞ against u_max.
+    """Theorem 4.3 for one start, corrected: the bound (28) on ‖h(x)‖∞ against u_max.
 
-    ``bound`` is the left side of (23); ``satisfied`` is (23).  ``h0_inf`` is the actual
-    ‖h(x₀)‖∞ at the start, to show how conservative the bound is.
+    ``bound`` is the left side of (23) with the corrected l and m (see
+    :func:`feasibility_bound`); ``satisfied`` is (23).  ``h0_inf`` is the actual ‖h(x₀)‖∞ at the
+    start, to show how conservative the bound is.  ``paper_bound`` is (23) with the paper's own l
+    and m, which is not a valid bound (it is reported so the difference is visible).
     """
 
     bound: float
@@ -250,19 +252,24 @@ class FeasibilityReport:
     eta2_bar: float
     z1_norm: float
     z2_norm: float
+    r0: float
     l: float  # noqa: E741 - the paper's name
     m: float
+    paper_bound: float
 
     def text(self) -> str:
         """One paragraph for ``mavguide check``."""
         verdict = "holds" if self.satisfied else "does NOT hold"
         return (
-            f"Theorem 4.3 bound (23): sqrt(2)·f̄·(s̄·l + η̄₂ + 2·sqrt(2)·l² + m) = {self.bound:.4g} "
+            f"Theorem 4.3 bound (23), corrected: sqrt(2)·f̄·(s̄·l + η̄₂ + 2·sqrt(2)·l² + m) = {self.bound:.4g} "
             f"vs u_max = {self.u_max:g}: {verdict}. "
             f"(η̄₁ = {self.eta1_bar:.3g}, η̄₂ = {self.eta2_bar:.3g}, ‖z₁(t₀)‖ = {self.z1_norm:.3g}, "
-            f"‖z₂(t₀)‖ = {self.z2_norm:.3g}, l = {self.l:.3g}, m = {self.m:.3g}; actual ‖h(x₀)‖∞ = "
-            f"{self.h0_inf:.3g}.) The bound is sufficient, not necessary, and very conservative: "
-            f"a failed check does not mean the flight fails, only that feasibility is not guaranteed."
+            f"‖z₂(t₀)‖ = {self.z2_norm:.3g}, r₀ = sqrt(‖z₁(t₀)‖² + ‖z₂(t₀)‖²) = {self.r0:.3g}, "
+            f"l = η̄₁ + (1 + α₁)·r₀ = {self.l:.3g}, m = (α₁ + α₂ + |1 − α₁²|)·r₀ = {self.m:.3g}; "
+            f"actual ‖h(x₀)‖∞ = {self.h0_inf:.3g}; the paper's l, m would give {self.paper_bound:.4g}, "
+            f"which is not a valid bound: V̇ ≤ 0 bounds ‖z₁‖ and ‖z₂‖ by r₀ only, not by their own "
+            f"initial values.) The bound is sufficient, not necessary, and very conservative: a failed "
+            f"check does not mean the flight fails, only that feasibility is not guaranteed."
         )
 
 
@@ -277,24 +284,36 @@ def feasibility_bound(
     eta1_bar: float,
     eta2_bar: float,
 ) -> FeasibilityReport:
-    """Evaluate Theorem 4.3 (23) for the start ``x0`` against reference ``xr0`` at t₀.
+    """Evaluate Theorem 4.3 (23), corrected, for the start ``x0`` against reference ``xr0`` at t₀.
+
+    Correction of Lemma 4.2: V̇ ≤ 0 gives ‖z₁(t)‖² + ‖z₂(t)‖² ≤ r₀² = ‖z₁(t₀)‖² + ‖z₂(t₀)‖² and so
+    ‖z₁(t)‖, ‖z₂(t)‖ ≤ r₀ — not ‖z₁(t)‖ ≤ ‖z₁(t₀)‖ (from z₁(t₀) = 0, z₂(t₀) ≠ 0 the position error
+    grows).  With (22), ‖η̇‖∞ ≤ η̄₁ + ‖z₂‖ + α₁‖z₁‖ ≤ l = η̄₁ + (1 + α₁)·r₀ and ‖v_b‖∞ ≤ √2·l (20);
+    in (26), (α₁ + α₂)‖z₂‖ + |1 − α₁²|‖z₁‖ ≤ m = (α₁ + α₂ + |1 − α₁²|)·r₀ (the paper's m also drops
+    the α₁‖z₁₀‖ of its own lemma).  The rest of the proof, (24)–(28), is unchanged.
 
     f̄ = ‖F⁻¹‖∞ = max τ/K, s̄ = ‖S‖∞ = max 1/τ (the paper writes max{a_s, …}, which are
-    negative; the induced norm uses magnitudes).  |1 − α₁²| is used in m so the bound stays
-    an upper bound when α₁ > 1.
+    negative; the induced norm uses magnitudes).
     """
     x = np.asarray(x0, float)
     z1, z2, _ = errors(x, np.asarray(xr0, float), np.asarray(acc0, float), alpha1, alpha2, np)
     n1, n2 = float(np.linalg.norm(z1)), float(np.linalg.norm(z2))
+    r0 = math.hypot(n1, n2)
     f_bar = float(np.max(1.0 / params.f_diag))
     s_bar = float(np.max(np.abs(params.s_diag)))
-    l_ = eta1_bar + n2 + alpha1 * n1
-    m_ = (alpha1 + alpha2) * n2 + abs(1.0 - alpha1**2) * n1
-    bound = math.sqrt(2.0) * f_bar * (s_bar * l_ + eta2_bar + 2.0 * math.sqrt(2.0) * l_**2 + m_)
+
+    def bound_of(l_: float, m_: float) -> float:
+        return math.sqrt(2.0) * f_bar * (s_bar * l_ + eta2_bar + 2.0 * math.sqrt(2.0) * l_**2 + m_)
+
+    l_ = eta1_bar + (1.0 + alpha1) * r0
+    m_ = (alpha1 + alpha2 + abs(1.0 - alpha1**2)) * r0
+    bound = bound_of(l_, m_)
+    paper = bound_of(eta1_bar + n2 + alpha1 * n1, (alpha1 + alpha2) * n2 + (1.0 - alpha1**2) * n1)
     h0 = h(x, np.asarray(xr0, float), np.asarray(acc0, float), params, alpha1, alpha2, np)
     return FeasibilityReport(
         bound=bound, u_max=u_max, satisfied=bound <= u_max, h0_inf=float(np.max(np.abs(h0))),
-        eta1_bar=eta1_bar, eta2_bar=eta2_bar, z1_norm=n1, z2_norm=n2, l=l_, m=m_,
+        eta1_bar=eta1_bar, eta2_bar=eta2_bar, z1_norm=n1, z2_norm=n2, r0=r0, l=l_, m=m_,
+        paper_bound=paper,
     )
 
 

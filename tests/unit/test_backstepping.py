@@ -8,6 +8,7 @@ in the tests only), so V̇ from the module cannot agree by construction.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -225,17 +226,21 @@ def test_closed_loop_h_decays_exponentially() -> None:
 
 def test_feasibility_bound_hand_value() -> None:
     """K = 1, τ = 0.5 (f̄ = τ/K = 0.5, s̄ = 1/τ = 2), α = (0.5, 1), reference x_r moving east at 1 m/s,
-    vehicle at rest on it: z₁ = 0, z₂ = (1, 0, 0, 0), η̄₁ = 1, η̄₂ = 0 ->
-    l = 1 + 1 + 0 = 2, m = 1.5, bound = √2·0.5·(2·2 + 0 + 2√2·4 + 1.5) = 8 + 2.75√2 ≈ 11.889;
+    vehicle at rest on it: z₁ = 0, z₂ = (1, 0, 0, 0), η̄₁ = 1, η̄₂ = 0 -> r₀ = 1,
+    l = η̄₁ + (1 + α₁)r₀ = 2.5, m = (α₁ + α₂ + |1 − α₁²|)r₀ = 0.5 + 1 + 0.75 = 2.25,
+    bound = √2·0.5·(2·2.5 + 0 + 2√2·6.25 + 2.25) = 7.25/√2 + 12.5 ≈ 17.6265;
+    the paper's l = 1 + 1 + 0 = 2, m = 1.5 would give √2·0.5·(4 + 2√2·4 + 1.5) = 8 + 2.75√2 ≈ 11.889;
     h(x₀) = F⁻¹Rᵀμ with μ = 1.5·z₂ -> (0.75, 0, 0, 0)."""
     params = ModelParams(gain=(1.0, 1.0, 1.0, 1.0), tau_s=(0.5, 0.5, 0.5, 0.5))
     xr = np.array([0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0])
     x0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     rep = bs.feasibility_bound(x0, xr, np.zeros(4), params, 0.5, 1.0, 1.0, 1.0, 0.0)
-    assert rep.l == pytest.approx(2.0)
-    assert rep.m == pytest.approx(1.5)
-    assert rep.bound == pytest.approx(8.0 + 2.75 * math.sqrt(2.0), rel=1e-12)
-    assert rep.bound == pytest.approx(11.8890873, rel=1e-8)
+    assert rep.r0 == pytest.approx(1.0)
+    assert rep.l == pytest.approx(2.5)
+    assert rep.m == pytest.approx(2.25)
+    assert rep.bound == pytest.approx(7.25 / math.sqrt(2.0) + 12.5, rel=1e-12)
+    assert rep.bound == pytest.approx(17.6265242, rel=1e-8)
+    assert rep.paper_bound == pytest.approx(8.0 + 2.75 * math.sqrt(2.0), rel=1e-12)
     assert rep.h0_inf == pytest.approx(0.75)
     assert rep.z1_norm == 0.0
     assert rep.z2_norm == pytest.approx(1.0)
@@ -261,6 +266,33 @@ def test_feasibility_bound_is_upper_bound(
     assert rep.h0_inf == pytest.approx(h_inf, rel=1e-12)
     assert h_inf <= rep.bound * (1.0 + 1e-12)
     assert rep.satisfied == (rep.bound <= 1.0)
+
+
+def test_corrected_lemma_along_an_lbsc_flight() -> None:
+    """Lemma 4.2 as the paper states it is false, the corrected one holds: start on a moving
+    reference at rest (z₁(t₀) = 0, z₂(t₀) ≠ 0) and fly unsaturated h(x) on the exact model (RK4,
+    1 ms).  ‖z₁(t)‖ grows above ‖z₁(t₀)‖ = 0 (the paper's claim), yet ‖z₁‖, ‖z₂‖ ≤ r₀ and
+    ‖h(x(t))‖∞ ≤ the corrected bound at every step; the paper's bound is exceeded."""
+    params = ModelParams(gain=(1.0, 1.0, 1.0, 1.0), tau_s=(0.5, 0.5, 0.5, 0.5))
+    a1, a2 = 0.5, 1.0
+    ref = build_reference(ReferenceConfig(path="line", start_m=(0.0, 0.0, 1.0), speed=1.0))
+    xr, acc = ref.at(0.0)
+    x = xr.copy()
+    x[4:] = 0.0  # at rest on the reference
+    rep = bs.feasibility_bound(x, xr, acc, params, a1, a2, 1.0, 1.0, 0.0)  # η̄₁ = 1, η̄₂ = 0 on a line
+    assert rep.z1_norm == 0.0
+    dt, z1_max, h_max = 1e-3, 0.0, 0.0
+    for k in range(4000):
+        xr, acc = ref.at(k * dt)
+        z1, z2, _ = bs.errors(x, xr, acc, a1, a2)
+        assert math.hypot(float(np.linalg.norm(z1)), float(np.linalg.norm(z2))) <= rep.r0 * (1 + 1e-6)
+        u = bs.h(x, xr, acc, params, a1, a2)
+        z1_max = max(z1_max, float(np.linalg.norm(z1)))
+        h_max = max(h_max, float(np.max(np.abs(u))))
+        x = step_np(x, u, params, dt, "rk4")
+    assert z1_max > 0.3  # the paper's ‖z₁(t)‖ ≤ ‖z₁(t₀)‖ = 0 fails by far
+    assert h_max <= rep.bound
+    assert rep.paper_bound < rep.bound
 
 
 def test_feasibility_bound_is_tight_enough_to_pass_near_rest() -> None:
@@ -293,3 +325,17 @@ def test_lyapunov_summary_equals_the_separate_functions() -> None:
         assert v == pytest.approx(lyapunov(x, xr, acc, 0.45, 1.0), rel=1e-12, abs=1e-12)
         assert vdot == pytest.approx(lyapunov_rate(x, u, xr, acc, params, 0.45, 1.0), rel=1e-12, abs=1e-12)
         assert con == pytest.approx(contraction(x, u, xr, acc, params, 0.45, 1.0), rel=1e-12, abs=1e-12)
+
+
+def test_check_reports_the_corrected_bound_for_the_gap_start() -> None:
+    """``mavguide check`` on the shipped gap config, by hand: at rest on the line (v_t = 0.1 m/s),
+    z₁ = 0, z₂ = (0.1, 0, 0, 0) -> r₀ = 0.1; η̄₁ = 0.1, η̄₂ = 0; α = (0.45, 1);
+    l = 0.1 + 1.45·0.1 = 0.245, m = (1.45 + 0.7975)·0.1 = 0.22475; f̄ = max τ/K = 0.5, s̄ = 1/0.2 = 5:
+    √2·0.5·(5·0.245 + 2√2·0.245² + 0.22475) = 1.14518 > u_max = 1 (the paper's l, m: 0.8896, "holds")."""
+    from mavguide.app.check import check_report
+    from mavguide.configs import __file__ as configs_init
+
+    hand = math.sqrt(2.0) * 0.5 * (5 * 0.245 + 2 * math.sqrt(2.0) * 0.245**2 + 0.22475)
+    assert hand == pytest.approx(1.14518, abs=1e-5)
+    out = check_report(Path(configs_init).parent / "gap.toml")
+    assert f"= {hand:.4g} vs u_max = 1: does NOT hold" in out
