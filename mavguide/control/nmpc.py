@@ -21,6 +21,11 @@ Two knobs are not in the paper and are off by default: the weight R_Δ (``r_rate
 Next to an obstacle (7e) binds at every tick and makes û₀ chatter; neither knob removes that
 (they move it to another axis or reduce it), switching (7e) off does (README, gap scenario).
 
+Failure detection (whole plan): finiteness and the input box at every stage; ``sqp``/``ipopt``
+CasADi's return status; ``rti`` the QP's own linearised constraints at its solution (every
+stage's dynamics and the contraction row, evaluated in the same CasADi call), since its
+one-call wrapper has no status to read.
+
 Solvers (``controller.solver``):
 - ``rti`` (default): one SQP iteration per tick (real-time iteration) of CasADi ``sqpmethod``
   with a Gauss–Newton Hessian (``hess_lag``) and the structure-exploiting QP solver ``hpipm``,
@@ -55,6 +60,7 @@ from mavguide.control.reference import Reference
 __all__ = ["Nmpc", "Plan"]
 
 EPS_OBS = 1e-9
+QP_RESIDUAL_TOL = 1e-6  # relative to 1 + max|w|; solved QPs measured ≤ 1.4e-11 in every shipped scenario
 SLACK_MAX = 1e4  # finite bounds keep hpipm's interior point well scaled (it maps ±inf to ±1e8)
 
 
@@ -358,8 +364,15 @@ class Nmpc:
                          ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg))
             xr0, acc0 = self.reference.expr(p_in[0], p_in[1:4])
             xr1, acc1 = self.reference.expr(p_in[0] + self.ctrl.dt_s, p_in[1:4])
+            # The QP's own constraints at its solution: g(w₀) + ∂g/∂w(w₀)·(w* − w₀), the
+            # linearisation the QP solved around the guess w₀ (CasADi gives no QP status through
+            # this wrapper): a solved QP meets its equalities to the QP tolerance at every stage,
+            # a failed one does not
+            dws = ca.SX.sym("dw", nw)
+            glin = ca.Function("glin", [w, p, dws], [g + ca.jtimes(g, w, dws)])
+            lin = glin(w0_in, p_in, sol["x"] - w0_in)
             fast = ca.Function(f"nmpc_rti_step_{n}", [inp],
-                               [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1)])
+                               [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1, lin)])
         return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
     def built(self, n: int) -> _Built:
@@ -425,13 +438,15 @@ class Nmpc:
         p = np.concatenate([[t_s], off, np.asarray(u_prev, float).reshape(NU), centers])
         w0 = self.initial_guess(xm, t_s, n, off, previous)
         nw = w0.size
+        qp_residual = 0.0
         try:
             if b.fast is not None:
                 out = np.asarray(b.fast(np.concatenate([xm, p, w0]))).ravel()
                 wopt, cost = out[0:nw], float(out[nw])
                 k = nw + 1
                 xr0, acc0 = out[k: k + NX], out[k + NX: k + NX + NU]
-                xr1, acc1 = out[k + NX + NU: k + 2 * NX + NU], out[k + 2 * NX + NU:]
+                xr1, acc1 = out[k + NX + NU: k + 2 * NX + NU], out[k + 2 * NX + NU: k + 2 * NX + 2 * NU]
+                qp_residual = self._qp_residual(out[k + 2 * NX + 2 * NU:], b)
                 status, iters, solve_s, ok_status = "rti", 1, math.nan, True
             else:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
@@ -453,11 +468,16 @@ class Nmpc:
         finite = bool(np.all(np.isfinite(wopt)))
         contraction = (bs.contraction(xm, u[0], xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2)
                        if finite else math.nan)
-        in_box = finite and bool(np.all(np.abs(u[0]) <= self.ctrl.u_max * (1.0 + 1e-6) + 1e-9))
+        # the whole plan, every stage: a failed QP leaves garbage anywhere, and the plan is the
+        # next tick's warm start
+        in_box = finite and bool(np.all(np.abs(u) <= self.ctrl.u_max * (1.0 + 1e-6) + 1e-9))
         if not finite:
             status = "nonfinite"
         elif not in_box:
             status = "outside_box"
+        elif b.fast is not None and not qp_residual <= QP_RESIDUAL_TOL * (1.0 + float(np.max(np.abs(wopt)))):
+            # the QP's own (linearised) dynamics and contraction row at its solution, all stages
+            status, ok_status = "qp_failed", False
         elif self.stability and (contraction > slack + self._margin(xm, xr0, acc0)
                                  + 1e-6 * (1.0 + abs(contraction))):
             # (7e) is linear in û₀ for the pinned x̂₀, so any solved QP step satisfies it up to
@@ -495,6 +515,18 @@ class Nmpc:
         d = x[1] - step_np(x[0], u[0], self.model, self.ctrl.dt_s, self.ctrl.integrator)
         d[3] = math.remainder(float(d[3]), 2.0 * math.pi)
         return float(np.max(np.abs(d)))
+
+    def _qp_residual(self, lin: NDArray[np.float64], b: _Built) -> float:
+        """Largest violation of the QP's linearised constraints at its solution (``lin`` = g(w₀) +
+        ∂g/∂w(w₀)·(w* − w₀), one entry per row of g): |row| for the dynamics rows, the excess over
+        the bounds for the contraction row (row ``NX`` when there is one).  NaN propagates."""
+        if lin.size == 0:
+            return 0.0
+        viol = np.abs(lin)
+        if self.mode != "off":
+            lo, hi = float(b.lbg[NX]), float(b.ubg[NX])
+            viol[NX] = max(lin[NX] - hi, lo - lin[NX], 0.0)
+        return float(np.max(viol))
 
     def _margin(self, x0: NDArray[np.float64], xr0: NDArray[np.float64], acc0: NDArray[np.float64]) -> float:
         """(1 − β)(α₁‖z₁‖² + α₂‖z₂‖²): how far above 0 the contraction may be (β = contraction_rate)."""

@@ -6,6 +6,7 @@ ipopt capped at a wall time (1e-7 s) far below one iteration.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -198,3 +199,29 @@ def test_paper_mode_reports_a_violated_certificate_where_discrete_projects() -> 
         x = x + cfg.controller.dt_s * dynamics(x, r.command, true, np)
         prev, t = r.plan, t + cfg.controller.dt_s
     assert violated > 5
+
+
+def test_a_real_qp_failure_flies_h_and_is_not_the_next_warm_start() -> None:
+    """The default rti path with inconsistent data reaching hpipm: a warm start whose later
+    stages hold 1e12 (finite, so nothing upstream rejects it).  The QP does not solve; the whole-plan
+    check (every stage's linearised dynamics and box) catches it, h(x) saturated flies, and no plan
+    is handed back as the next warm start.  With NaN in the warm start CasADi raises: also h(x)."""
+    x = np.zeros(8)
+    good = NMPC.step(x, 0.0)
+    assert good.plan is not None
+    assert not good.diag.fallback
+    for val in (1e12, math.nan):
+        u, xs = good.plan.u.copy(), good.plan.x.copy()
+        u[3, :] = val
+        xs[4, 3] = val
+        bad = dataclasses.replace(good.plan, u=u, x=xs)
+        r = NMPC.step(x, 0.1, bad)
+        assert r.diag.fallback, r.diag.status
+        if val == 1e12:
+            assert r.diag.status == "qp_failed"
+        else:
+            assert r.diag.status.startswith("error")
+        assert r.plan is None
+        np.testing.assert_allclose(r.command, _h_sat(x, 0.1), atol=0)
+    nxt = NMPC.step(x, 0.2, None)  # cold start after the failure: solves again
+    assert not nxt.diag.fallback
