@@ -294,6 +294,13 @@ class ServiceConfig:
     solve_wait_s: float | None = _r(
         None, "wall time a tick waits for the worker's solve before flying h(x) (s); default 0.7·δ", gt=0.0
     )
+    repin_silence_s: float = _r(
+        2.0, "the vehicle's address changes only after the old one was silent this long (s)", gt=0.0, le=600.0
+    )
+    repin_heartbeats: int = _r(
+        2, "... and this many vehicle HEARTBEATs (distinct sequence numbers) came from the new one",
+        ge=1, le=20,
+    )
     test_faults: FaultInjectionConfig = _r(
         FaultInjectionConfig(), "TEST/FAULT INJECTION ONLY ([service.test_faults]); never set in flight"
     )

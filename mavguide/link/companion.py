@@ -12,7 +12,8 @@ Rules (``../shared/MAVLINK.md``):
   ArduPilot behaviour (MAV_AUTOPILOT_ARDUPILOTMEGA = 3 -> ArduPilot, anything else PX4-like).
 - Telemetry (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT, COMMAND_ACK) is accepted only from the
   vehicle's system id and component 1. Non-finite fields and ``time_boot_ms`` going backwards
-  are ignored and counted in :attr:`Companion.stats`; nothing is ever computed from them.
+  or repeating (a duplicate or replayed frame never refreshes freshness) are ignored and counted
+  in :attr:`Companion.stats`; nothing is ever computed from them.
 - Modes: PX4 keeps its main mode in byte 2 of HEARTBEAT.custom_mode and the sub mode in byte 3
   (``union px4_custom_mode`` in PX4's ``src/modules/commander/px4_custom_mode.h``), OFFBOARD
   is main mode 6; ArduCopter's custom_mode is its mode number (``ArduCopter/mode.h``,
@@ -250,6 +251,7 @@ class CompanionStats:
     foreign: int = 0          # wrong system id or component
     nonfinite: int = 0        # NaN/inf in a used field
     time_backwards: int = 0   # time_boot_ms older than the last accepted sample
+    duplicate: int = 0        # time_boot_ms equal to the last accepted sample (duplicate / replay)
     other: int = 0            # messages of types the companion does not use
     yaw_rate_clipped: int = 0  # setpoints whose |yaw rate| was clipped below π rad/s (counted by the loop)
 
@@ -419,6 +421,9 @@ class Companion:
         boot_ms = int(msg.time_boot_ms)
         if boot_ms < sample.boot_ms:
             self.stats.time_backwards += 1
+            return
+        if boot_ms == sample.boot_ms:  # a duplicate or a replay: never refreshes freshness
+            self.stats.duplicate += 1
             return
         sample.rx_s, sample.boot_ms = now_s, boot_ms
         sample.values = tuple(float(getattr(msg, f)) for f in fields)

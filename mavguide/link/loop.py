@@ -10,7 +10,8 @@ the h(x) fallback, fault-injection selection and the link metrics.
 
 Events (the shell calls them on the event-loop thread):
 
-- :meth:`GuidanceLoop.datagram_received` ``(data, addr, now_s)``: one UDP datagram;
+- :meth:`GuidanceLoop.datagram_received` ``(data, addr, now_s)``: one UDP datagram (the
+  vehicle's address is fixed by its first heartbeat; see :meth:`GuidanceLoop._from_vehicle`);
 - :meth:`GuidanceLoop.heartbeat` ``(now_s)``: the 1 Hz timer; returns the HEARTBEAT to send;
 - :meth:`GuidanceLoop.tick` ``(now_s)``: a control tick starts; returns the datagrams to send now
   and, on a guided tick with an idle worker, the :class:`SolveJob` to hand to the worker and how
@@ -238,6 +239,8 @@ class LoopMetrics:
     busy_ticks: int = 0
     skipped_ticks: int = 0
     link_errors: int = 0
+    other_address: int = 0  # messages with the vehicle's system id from another address (dropped)
+    repins: int = 0         # vehicle address changes (router restart)
 
     def as_dict(self) -> dict[str, Any]:
         hb = np.diff(self.heartbeat_sent_s) if len(self.heartbeat_sent_s) > 1 else np.zeros(0)
@@ -254,6 +257,8 @@ class LoopMetrics:
             "busy_ticks": self.busy_ticks,
             "skipped_ticks": self.skipped_ticks,
             "link_errors": self.link_errors,
+            "other_address": self.other_address,
+            "repins": self.repins,
         }
 
 
@@ -314,6 +319,9 @@ class GuidanceLoop:
         self.previous: Plan | None = None
         self.udp_out = udp_out
         self.peer: Address | None = udp_out
+        self.vehicle_addr: Address | None = None  # where the vehicle's messages must come from
+        self._vehicle_rx_s = -math.inf
+        self._candidates: dict[Address, set[int]] = {}  # new addresses: heartbeat sequence numbers
         self.exit_after_finish_s = exit_after_finish_s
         self.metrics = LoopMetrics()
         self.link_warn = RateLimited()
@@ -332,17 +340,58 @@ class GuidanceLoop:
     # ------------------------------------------------------------------ input events
 
     def datagram_received(self, data: bytes, addr: Address, now_s: float) -> None:
-        """Feed one datagram to the codec and the companion; learn the vehicle's address."""
+        """Feed one datagram to the codec and the companion (address rules: :meth:`_from_vehicle`)."""
         comp = self.companion
-        had_vehicle = comp.vehicle is not None
         for msg in self.codec.feed(data):
-            comp.handle(msg, now_s)
             v = comp.vehicle
-            if (v is not None and self.udp_out is None and msg.get_srcSystem() == v.system_id
-                    and msg.get_srcComponent() == 1):
-                self.peer = (addr[0], addr[1])
-        if not had_vehicle and comp.vehicle is not None:
-            self.codec.system_id = comp.vehicle.system_id  # our HEARTBEAT carries the vehicle's id
+            claims_vehicle = v is not None and msg.get_srcSystem() == v.system_id
+            if claims_vehicle and not self._from_vehicle(msg, addr, now_s):
+                self.metrics.other_address += 1
+                continue
+            comp.handle(msg, now_s)
+            if v is None and comp.vehicle is not None:  # this heartbeat selected the vehicle: pin it
+                self.vehicle_addr = addr
+                self._vehicle_rx_s = now_s
+                if self.udp_out is None:
+                    self.peer = addr
+                self.codec.system_id = comp.vehicle.system_id  # our HEARTBEAT carries the vehicle's id
+                log.info("vehicle address %s:%d (fixed; it changes only after %g s of silence and %d "
+                         "heartbeats from the new one)", addr[0], addr[1], self.cfg.service.repin_silence_s,
+                         self.cfg.service.repin_heartbeats)
+
+    def _from_vehicle(self, msg: Any, addr: Address, now_s: float) -> bool:
+        """Whether a message claiming the vehicle's system id is the vehicle's.
+
+        The vehicle's address is fixed by the heartbeat that selected it.  A message with its id
+        from another address is dropped (spoofing, a loop in a router), unless the address
+        really changed (a router or MAVProxy restarted, a new source port): the old address has
+        been silent for ``service.repin_silence_s`` and ``service.repin_heartbeats`` vehicle
+        HEARTBEATs with distinct sequence numbers came from the new one meanwhile.  Then the
+        daemon re-pins (logged, counted in ``link.repins``) and answers there; the companion's
+        failsafes ran as usual during the silence (stale -> zero velocity -> silence).
+        """
+        if addr == self.vehicle_addr:
+            self._vehicle_rx_s = now_s
+            self._candidates.clear()
+            return True
+        if msg.get_type() != "HEARTBEAT" or msg.get_srcComponent() != 1:
+            return False
+        seqs = self._candidates.setdefault(addr, set())
+        seqs.add(int(msg.get_seq()))  # a replayed frame repeats its sequence number
+        svc = self.cfg.service
+        silent_s = now_s - self._vehicle_rx_s
+        if len(seqs) < svc.repin_heartbeats or silent_s < svc.repin_silence_s:
+            return False
+        old = self.vehicle_addr
+        self.vehicle_addr = addr
+        self._vehicle_rx_s = now_s
+        self._candidates.clear()
+        if self.udp_out is None:
+            self.peer = addr
+        self.metrics.repins += 1
+        log.warning("vehicle address changed from %s to %s:%d after %.1f s of silence (router restart?)",
+                    f"{old[0]}:{old[1]}" if old else "?", addr[0], addr[1], silent_s)
+        return True
 
     def link_error(self, text: str, now_s: float) -> None:
         """A socket error (e.g. ICMP port unreachable while the vehicle is not up yet): logged,

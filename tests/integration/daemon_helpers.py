@@ -75,6 +75,8 @@ class Relay:
         self.vside.bind(("127.0.0.1", 0))
         self.cside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.cside.bind(("127.0.0.1", 0))
+        self.other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a third party's socket
+        self.other.bind(("127.0.0.1", 0))
         self.port = int(self.vside.getsockname()[1])
         self.sim_addr: Addr | None = None
         self.seen: list[Seen] = []
@@ -95,9 +97,29 @@ class Relay:
         """Send raw bytes to the daemon from the vehicle's side (the address it answers)."""
         self.cside.sendto(data, self.daemon)
 
+    def inject_elsewhere(self, data: bytes) -> None:
+        """Send raw bytes to the daemon from a third address (not the vehicle's)."""
+        self.other.sendto(data, self.daemon)
+
+    def restart(self) -> tuple[Addr, Addr]:
+        """Like a router restart: the vehicle's traffic reaches the daemon from a new port from
+        now on (the old one is closed); returns (old, new) companion-side addresses."""
+        new = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        new.bind(("127.0.0.1", 0))
+        with self._lock:
+            old, self.cside = self.cside, new
+        old_addr = old.getsockname()
+        old.close()
+        return (old_addr[0], old_addr[1]), (new.getsockname()[0], new.getsockname()[1])
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            r, _, _ = select.select([self.vside, self.cside], [], [], 0.05)
+            with self._lock:
+                socks = [self.vside, self.cside]
+            try:
+                r, _, _ = select.select(socks, [], [], 0.05)
+            except (OSError, ValueError):  # a socket closed by restart() meanwhile
+                continue
             for sock in r:
                 try:
                     data, addr = sock.recvfrom(65536)
@@ -147,6 +169,7 @@ class Relay:
         self._thread.join(1.0)
         self.vside.close()
         self.cside.close()
+        self.other.close()
 
 
 @dataclass(slots=True)

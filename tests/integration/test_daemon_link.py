@@ -13,7 +13,7 @@ from pathlib import Path
 from conftest import REPO, start_sim
 from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
 
-from mavguide.link.codec import mavlink2
+from mavguide.link.codec import MavlinkCodec, mavlink2
 
 
 def test_pilot_engage_streams_hold_until_the_pilot_selects_offboard(tmp_path: Path) -> None:
@@ -101,3 +101,47 @@ def test_system_id_picks_the_vehicle_when_several_talk(tmp_path: Path) -> None:
     summary = daemon.summary()
     assert summary["vehicle"]["system_id"] == 2
     assert summary["companion"]["foreign"] > 50  # system 1's telemetry, ignored
+
+
+def test_spoofed_vehicle_ids_are_dropped_and_a_router_restart_recovers(tmp_path: Path) -> None:
+    """Issue 8 item 9 against the real simulator (ArduCopter: no setpoint-loss mode change, so the
+    flight can go on after the outage).  A third party sends the vehicle's ids from its own
+    address (a far position, a LAND heartbeat): dropped, counted, never used, no takeover.  Then
+    the relay restarts like a router (the vehicle's traffic now comes from a new port): the daemon
+    holds on stale state, re-pins after the old port's silence and fresh heartbeats from the new
+    one, and guidance resumes there."""
+    over = {"reference": {"duration_s": 40.0},
+            "service": {"hold_s": 6.0, "repin_silence_s": 1.0, "repin_heartbeats": 2}}
+    with flight(tmp_path, over, autopilot="ardupilot") as fl:
+        fl.engaged(timeout_s=15.0)
+        time.sleep(2.0)
+        spoof = MavlinkCodec(1, 1)
+        for k in range(30):
+            fl.relay.inject_elsewhere(spoof.encode(mavlink2.MAVLink_local_position_ned_message(
+                10**8 + k, 80.0, 80.0, -30.0, 0.0, 0.0, 0.0)))
+            fl.relay.inject_elsewhere(spoof.encode(mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 9,
+                mavlink2.MAV_STATE_ACTIVE, 3)))
+            time.sleep(0.01)
+        time.sleep(1.0)
+        _old, new = fl.relay.restart()
+        t_restart = time.monotonic()
+        deadline = t_restart + 10.0
+        while "vehicle address changed" not in fl.daemon.stderr() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    err = fl.daemon.stderr()
+    assert "pilot takeover" not in err  # the spoofed LAND heartbeat was not the vehicle's
+    assert f"to {new[0]}:{new[1]}" in err
+    summary = fl.daemon.summary()
+    assert summary["link"]["other_address"] >= 60
+    assert summary["link"]["repins"] == 1
+    rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide"]
+    assert max(abs(float(r["x"])) for r in rows) < 10.0  # the spoofed 80 m were never used
+    sps = fl.setpoints()  # as the simulator received them through the relay
+    resumed = [s for s in sps if s.t > t_restart and not is_zero(s.msg)]
+    assert resumed, "guidance did not resume after the re-pin"
+    assert "zero velocity" in err  # the new port's telemetry was not trusted before the re-pin
+    assert "fresh state again: guidance resumes" in err
+    (tmp_path / "measured.json").write_text(json.dumps({"resumed_after_restart_s": resumed[0].t - t_restart}))

@@ -333,3 +333,95 @@ def test_skipped_ticks_and_link_errors_are_counted() -> None:
     b.loop.link_error("[Errno 111] Connection refused", b.t)
     link = b.loop.summary_extra()["link"]
     assert (link["skipped_ticks"], link["link_errors"]) == (3, 1)
+
+
+# ---------------------------------------------------------------------- issue 8a: whose messages
+
+
+SPOOF_ADDR = ("127.0.0.1", 40000)
+
+
+def test_vehicle_ids_from_another_address_are_dropped_and_counted() -> None:
+    b = Bench()
+    b.engage()
+    for _ in range(3):
+        b.step()
+    x_before = b.loop.companion.state()
+    spoof = MavlinkCodec(1, 1)  # the vehicle's ids, another sender
+    for k in range(20):
+        b.send(mavlink2.MAVLink_local_position_ned_message(b.boot_ms + 100 + k, 50.0, 50.0, -20.0, 0, 0, 0),
+               SPOOF_ADDR, spoof)
+        b.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                                  ARMED, PX4_POSCTL, mavlink2.MAV_STATE_ACTIVE, 3),
+               SPOOF_ADDR, spoof)
+    np.testing.assert_array_equal(b.loop.companion.state(), x_before)  # never used
+    assert b.loop.metrics.other_address == 40
+    msgs, _end, job = b.step()
+    assert job is not None  # the spoofed POSCTL heartbeat was no takeover
+    assert [addr for _t, m, addr in b.sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][-1] == VEH_ADDR
+    assert len(setpoints(msgs)) == 1
+    assert b.loop.metrics.repins == 0  # the vehicle kept talking: no re-pin
+
+
+def test_replayed_telemetry_never_keeps_the_state_fresh() -> None:
+    b = Bench()
+    b.engage()
+    b.step()
+    frames = [b.tx.encode(mavlink2.MAVLink_local_position_ned_message(b.boot_ms, *b.pos_ned, 0, 0, 0)),
+              b.tx.encode(mavlink2.MAVLink_attitude_message(b.boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0))]
+    actions = []
+    for _ in range(8):  # the same two frames, replayed from the vehicle's own address every tick
+        for f in frames:
+            b.loop.datagram_received(f, VEH_ADDR, b.t)
+        _msgs, end, _job = b.step(telemetry=False)
+        assert end.record is not None
+        actions.append(end.record.action)
+    assert actions[:3] == ["guide"] * 3  # age 0.1, 0.2, 0.3 s: still fresh
+    assert actions[3:] == ["hold"] * 5   # replays did not refresh it
+    assert b.loop.companion.stats.duplicate == 16
+
+
+def test_router_restart_repins_after_silence_and_fresh_heartbeats() -> None:
+    cfg = config(service={"hold_s": 5.0, "repin_silence_s": 1.0, "repin_heartbeats": 2})
+    b = Bench(cfg)
+    b.engage()
+    for _ in range(5):
+        b.step()
+    new_addr = ("127.0.0.1", 14999)
+    t_restart = b.t
+    hb_next = b.t + 0.5
+    seen_actions = []
+    while b.t < t_restart + 3.0:  # the vehicle now speaks from a new port (heartbeats at 1 Hz)
+        if b.t >= hb_next:
+            b.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                                      b.base, b.mode, mavlink2.MAV_STATE_ACTIVE, 3), new_addr)
+            hb_next += 1.0
+        b.boot_ms += 20
+        b.send(mavlink2.MAVLink_local_position_ned_message(b.boot_ms, *b.pos_ned, 0.0, 0.0, 0.0), new_addr)
+        b.send(mavlink2.MAVLink_attitude_message(b.boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0), new_addr)
+        msgs, end, _job = b.step(telemetry=False)
+        assert end.record is not None
+        seen_actions.append((round(b.t - DT - t_restart, 2), end.record.action,
+                             {addr for _t, m, addr in b.sent[-len(msgs):]} if msgs else set()))
+    assert b.loop.metrics.repins == 1
+    assert b.loop.vehicle_addr == new_addr
+    # before the re-pin: no fresh state (the new port's telemetry is not yet trusted): hold
+    assert all(a == "hold" for t, a, _addr in seen_actions if 0.35 <= t < 1.0)
+    # the second heartbeat (t = 1.5 s) after >= 1 s of silence re-pins; guidance resumes there
+    guided_after = [(t, addrs) for t, a, addrs in seen_actions if a == "guide" and t > 1.0]
+    assert guided_after
+    assert guided_after[0][0] == pytest.approx(1.5, abs=0.11)
+    assert all(addrs == {new_addr} for _t, addrs in guided_after)
+
+
+def test_no_repin_while_the_old_address_still_talks() -> None:
+    b = Bench()
+    b.engage()
+    spoof = MavlinkCodec(1, 1)
+    for _ in range(40):  # 4 s of a spoofer's fresh heartbeats while the vehicle keeps talking
+        b.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                                  ARMED, PX4_OFFBOARD, mavlink2.MAV_STATE_ACTIVE, 3),
+               SPOOF_ADDR, spoof)
+        b.step()
+    assert b.loop.metrics.repins == 0
+    assert b.loop.vehicle_addr == VEH_ADDR
