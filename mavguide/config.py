@@ -32,6 +32,7 @@ __all__ = [
     "FaultInjectionConfig",
     "Gust",
     "HorizonConfig",
+    "IdentifyConfig",
     "ModelParams",
     "NoiseSpec",
     "ObstacleConfig",
@@ -335,6 +336,34 @@ class SimConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class IdentifyConfig:
+    """``mavguide identify``: the identification flight's excitation and the fit's search ranges.
+
+    Per axis (order x, y, z, yaw; heading-frame FLU, z up, yaw CCW): a doublet of steps
+    +A, −A, 0 of ``step_s`` each, then a linear chirp A·sin(2π(f0·t + (f1 − f0)·t²/(2T))) of
+    T = ``chirp_s``, then ``settle_s`` of position hold back to the engage point.  The axes not
+    being excited hold the engage point with a P gain ``hold_gain``.  Leaving the box
+    |p − p_engage|∞ > ``box_m`` aborts the excitation: zero velocity (hold) and the flight ends.
+    """
+
+    axes: tuple[Literal["x", "y", "z", "yaw"], ...] = _r(("x", "y", "z", "yaw"), "axes to excite, in order")
+    amplitude: tuple[float, float, float, float] = _r(
+        (0.5, 0.5, 0.4, 0.6), "excitation amplitude A per axis (m/s, m/s, m/s, rad/s)", gt=0.0, le=5.0
+    )
+    step_s: float = _r(2.0, "duration of each level of the doublet (s)", gt=0.0, le=30.0)
+    chirp_s: float = _r(12.0, "chirp duration T (s); 0 = steps only", ge=0.0, le=120.0)
+    chirp_f0_hz: float = _r(0.2, "chirp start frequency f0 (Hz)", gt=0.0, le=10.0)
+    chirp_f1_hz: float = _r(1.5, "chirp end frequency f1 (Hz)", gt=0.0, le=10.0)
+    settle_s: float = _r(3.0, "position hold after each axis (s)", ge=0.0, le=60.0)
+    box_m: float = _r(3.0, "half-width of the box around the engage point (m)", gt=0.0, le=100.0)
+    hold_gain: float = _r(0.6, "P gain holding the engage point on the other axes (1/s)", ge=0.0, le=5.0)
+    max_delay_s: float = _r(0.4, "largest input delay the fit searches (s)", gt=0.0, le=2.0)
+    min_excitation: float = _r(
+        0.05, "smallest command standard deviation the fit accepts (m/s, rad/s)", gt=0.0, le=10.0
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Config:
     """A whole configuration file."""
 
@@ -347,6 +376,7 @@ class Config:
     scenario: ScenarioConfig = _r(ScenarioConfig(), "scenario runs")
     service: ServiceConfig = _r(ServiceConfig(), "daemon")
     sim: SimConfig = _r(SimConfig(), "simulator")
+    identify: IdentifyConfig = _r(IdentifyConfig(), "mavguide identify")
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
 

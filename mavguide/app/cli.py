@@ -18,7 +18,7 @@ from mavguide.errors import MavguideError
 log = logging.getLogger("mavguide")
 
 #: subcommand -> handler name; the daemon itself is ``mavguide [--udp ...]`` without one
-SUBCOMMANDS = ("scenario", "check", "bench", "demo")
+SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify")
 
 
 def shipped_configs() -> Path:
@@ -232,10 +232,72 @@ def _cmd_demo(argv: Sequence[str]) -> int:
     return 0 if run["steps"] > 0 else 1
 
 
+def _cmd_identify(argv: Sequence[str]) -> int:
+    """``mavguide identify``: the offline form (logs) or the identification flight (``--udp``)."""
+    ap = argparse.ArgumentParser(
+        prog="mavguide identify",
+        description="Identify the per-axis first-order model (K, τ) and input delay. Offline: from "
+                    "flight logs (.tlog, guidance.csv, PX4 .ulg, or a daemon log directory). Flight: "
+                    "--udp HOST:PORT --config FILE flies steps and a chirp per axis inside identify.box_m "
+                    "of the engage point with every daemon failsafe in force, then fits its own log.")
+    ap.add_argument("logs", nargs="*", help="log files or daemon log directories (offline form)")
+    ap.add_argument("--out", type=Path, required=True, help="output directory (report, model.toml, PNGs)")
+    ap.add_argument("--axes", default="x,y,z,yaw", help="axes to identify (default x,y,z,yaw)")
+    ap.add_argument("--window", default=None, metavar="START:END",
+                    help="use only this time window, seconds from the start of each log")
+    ap.add_argument("--write-config", type=Path, default=None, metavar="FILE",
+                    help="merge the identified [model] gain and tau_s into this config file")
+    ap.add_argument("--system-id", type=int, default=None, help="the vehicle, when a log holds several")
+    ap.add_argument("--udp", type=_hostport, default=None, metavar="HOST:PORT",
+                    help="identification flight: local UDP address to listen on (as the daemon)")
+    ap.add_argument("--udp-out", type=_hostport, default=None, metavar="HOST:PORT",
+                    help="identification flight: send to this fixed address instead")
+    ap.add_argument("--config", default=None, help="identification flight: the daemon's config file or name")
+    ap.add_argument("--engage", choices=("pilot", "auto"), default="pilot",
+                    help="identification flight: as the daemon's --engage")
+    ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    ap.add_argument("-v", "--verbose", action="count", default=0)
+    a = ap.parse_args(argv)
+    _setup_logging(a.verbose)
+    from mavguide.app import identify as ident
+
+    axes = ident.parse_axes(a.axes)
+    window = ident.parse_window(a.window) if a.window else None
+    if a.system_id is not None and not 1 <= a.system_id <= 255:
+        raise MavguideError(f"--system-id {a.system_id} out of range 1..255")
+    if a.udp is not None:
+        if a.logs:
+            ap.error("give either LOG files or --udp, not both")
+        if a.config is None:
+            ap.error("the identification flight needs --config FILE")
+        from mavguide.config import load
+
+        cfg = load(find_config(a.config))
+        report = ident.run_flight(cfg, a.out, listen=a.udp, udp_out=a.udp_out, engage=a.engage,
+                                  system_id=a.system_id, axes=axes, write_config=a.write_config,
+                                  plots=not a.no_plots)
+    else:
+        if not a.logs:
+            ap.error("give LOG files (offline form) or --udp HOST:PORT --config FILE (flight form)")
+        cfg = None
+        if a.config is not None:
+            from mavguide.config import load
+
+            cfg = load(find_config(a.config))
+        report = ident.run_offline(a.logs, a.out, axes=axes, window_s=window, write_config=a.write_config,
+                                   system_id=a.system_id, cfg=cfg, plots=not a.no_plots)
+    print(ident.report_text(report), end="")
+    print((a.out / "model.toml").read_text(), end="")
+    print(f"wrote {a.out}/model.toml, identify.json, identify.txt"
+          + ("" if a.no_plots else " and identify_AXIS.png"))
+    return 0 if not report.errors else 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mavguide`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
-    cmd = {"scenario": _cmd_scenario, "check": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo}
+    cmd = {"scenario": _cmd_scenario, "check": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo,
+           "identify": _cmd_identify}
     assert set(cmd) == set(SUBCOMMANDS)
     try:
         if args and args[0] in cmd:

@@ -22,6 +22,7 @@ from mavguide.control.model import rotation
 __all__ = [
     "VelocitySetpoint",
     "body_velocity_from_inertial",
+    "body_velocity_from_ned",
     "command_to_body_ned",
     "command_to_local_ned",
     "enu_to_ned",
@@ -93,6 +94,18 @@ def body_velocity_from_inertial(vel_enu_m_s: ArrayLike, yaw_enu_rad: float) -> N
     v = np.asarray(vel_enu_m_s, dtype=float)
     rot = rotation(yaw_enu_rad, np)  # Rᵀ(ψ) v, written element by element (no FMA: exact)
     return np.array([rot[0, 0] * v[0] + rot[1, 0] * v[1], rot[0, 1] * v[0] + rot[1, 1] * v[1], v[2]])
+
+
+def body_velocity_from_ned(vel_ned_m_s: ArrayLike, yaw_ned_rad: ArrayLike) -> NDArray[np.float64]:
+    """Logged NED velocities (n, 3) and MAVLink yaws (n,) -> heading-frame FLU (u, v, w) (n, 3), m/s.
+
+    The vectorised form of ``body_velocity_from_inertial(ned_to_enu(v), yaw_ned_to_enu(yaw))``
+    for log analysis: u = cos(yaw)·v_N + sin(yaw)·v_E, v = sin(yaw)·v_N − cos(yaw)·v_E, w = −v_D.
+    """
+    v = np.atleast_2d(np.asarray(vel_ned_m_s, dtype=float))
+    yaw = np.asarray(yaw_ned_rad, dtype=float).reshape(-1)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.column_stack([c * v[:, 0] + s * v[:, 1], s * v[:, 0] - c * v[:, 1], -v[:, 2]])
 
 
 def inertial_velocity_from_body(vel_flu_m_s: ArrayLike, yaw_enu_rad: float) -> NDArray[np.float64]:
