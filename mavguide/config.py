@@ -341,9 +341,11 @@ class IdentifyConfig:
 
     Per axis (order x, y, z, yaw; heading-frame FLU, z up, yaw CCW): a doublet of steps
     +A, −A, 0 of ``step_s`` each, then a linear chirp A·sin(2π(f0·t + (f1 − f0)·t²/(2T))) of
-    T = ``chirp_s``, then ``settle_s`` of position hold back to the engage point.  The axes not
-    being excited hold the engage point with a P gain ``hold_gain``.  Leaving the box
-    |p − p_engage|∞ > ``box_m`` aborts the excitation: zero velocity (hold) and the flight ends.
+    T = ``chirp_s``, then ``settle_s`` of position hold back to the box centre.  The centre is the
+    engage point, raised to ``altitude_m`` if engaged lower (e.g. on the ground); the excitation
+    starts once the vehicle is within ``start_tolerance_m`` of it.  The axes not being excited
+    hold the centre with a P gain ``hold_gain``.  Leaving the box |p − centre|∞ > ``box_m``
+    aborts the excitation: zero velocity (hold) and the flight ends.
     """
 
     axes: tuple[Literal["x", "y", "z", "yaw"], ...] = _r(("x", "y", "z", "yaw"), "axes to excite, in order")
@@ -355,7 +357,14 @@ class IdentifyConfig:
     chirp_f0_hz: float = _r(0.2, "chirp start frequency f0 (Hz)", gt=0.0, le=10.0)
     chirp_f1_hz: float = _r(1.5, "chirp end frequency f1 (Hz)", gt=0.0, le=10.0)
     settle_s: float = _r(3.0, "position hold after each axis (s)", ge=0.0, le=60.0)
-    box_m: float = _r(3.0, "half-width of the box around the engage point (m)", gt=0.0, le=100.0)
+    altitude_m: float = _r(
+        2.5, "lowest box centre: engaged below this local ENU z, climb to it first (m)", ge=0.0, le=1000.0
+    )
+    start_tolerance_m: float = _r(
+        0.2, "excitation starts once within this distance of the box centre (m)", gt=0.0, le=10.0
+    )
+    climb_timeout_s: float = _r(30.0, "abort if the box centre is not reached within this time (s)", gt=0.0)
+    box_m: float = _r(3.0, "half-width of the box around its centre (m)", gt=0.0, le=100.0)
     hold_gain: float = _r(0.6, "P gain holding the engage point on the other axes (1/s)", ge=0.0, le=5.0)
     max_delay_s: float = _r(0.4, "largest input delay the fit searches (s)", gt=0.0, le=2.0)
     min_excitation: float = _r(

@@ -54,8 +54,8 @@ from mavguide.control.sysid import (
     SysidError,
     fit_axis,
 )
-from mavguide.link.companion import Autopilot, is_guided_mode
 from mavguide.link.frames import VelocitySetpoint, body_velocity_from_ned, setpoint_to_command, yaw_ned_to_enu
+from mavguide.link.modes import Flavour, is_guided_mode
 
 __all__ = [
     "LogData",
@@ -263,13 +263,13 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
     return LogData(
         source=str(p), kind="tlog", start_s=t_first, cmd_t_s=_arr(cmd_t), cmd=_arr(cmd, 4),
         vel_t_s=pa[:, 0], vel=vel_body, rate_t_s=att_t, rate=-aa[:, 2],
-        vehicle=f"system {vid} ({_autopilot(ap).value})",
+        vehicle=f"system {vid} ({_autopilot(ap)})",
     )
 
 
-def _autopilot(mav_autopilot: int) -> Autopilot:
+def _autopilot(mav_autopilot: int) -> Flavour:
     """HEARTBEAT.autopilot -> the mode convention (MAV_AUTOPILOT_ARDUPILOTMEGA = 3, else PX4's)."""
-    return Autopilot.ARDUPILOT if mav_autopilot == 3 else Autopilot.PX4
+    return "ardupilot" if mav_autopilot == 3 else "px4"
 
 
 # --------------------------------------------------------------------------- guidance.csv
@@ -644,3 +644,99 @@ def _config_or_default(path: Path | None) -> Config:
 
         return load(path)
     return Config()
+
+
+# --------------------------------------------------------------------------- identification flight
+
+
+def flight_config(cfg: Config) -> Config:
+    """The daemon's config for the identification flight; raises :class:`ConfigError` if unsafe.
+
+    The excitation is translated to the engage point (``reference.origin = "engage"``), lasts
+    the schedule plus 2 s of hold, and holds at the end.  Refused: an amplitude above
+    ``controller.u_max`` (it would be clipped) or a nominal excursion (with the config's model
+    gain) above 0.8·``identify.box_m``.
+    """
+    from mavguide.control.excitation import Excitation, nominal_excursion, schedule_length_s
+
+    c = cfg.identify
+    src = cfg.source
+    for name in c.axes:
+        i = AXES.index(name)
+        if c.amplitude[i] > cfg.controller.u_max:
+            raise ConfigError(f"{src}: key 'identify.amplitude[{i}]': {c.amplitude[i]:g} above "
+                              f"controller.u_max = {cfg.controller.u_max:g}; allowed: <= u_max")
+        if i < 3:
+            reach = nominal_excursion(c, cfg.model.gain[i], i)
+            if reach > 0.8 * c.box_m:
+                raise ConfigError(
+                    f"{src}: key 'identify.box_m': the {name} excitation moves about {reach:.2f} m "
+                    f"(amplitude·K·step_s or amplitude·K/(π·chirp_f0_hz)), more than 0.8·box_m = "
+                    f"{0.8 * c.box_m:.2f} m; lower identify.amplitude / step_s, raise chirp_f0_hz or box_m")
+    # the daemon's own end of flight only as a backstop: the excitation reports done itself
+    total = c.climb_timeout_s + schedule_length_s(c) + Excitation.FINAL_HOLD_S + 5.0
+    ref = dataclasses.replace(cfg.reference, origin="engage", duration_s=total)
+    svc = dataclasses.replace(cfg.service, on_finish="hold")
+    return dataclasses.replace(cfg, reference=ref, service=svc)
+
+
+def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tuple[str, int] | None = None,
+               engage: str = "pilot", system_id: int | None = None, axes: Sequence[str] = AXES,
+               write_config: Path | None = None, plots: bool = True,
+               stop_event: Any = None) -> Report:
+    """Fly the identification flight through the daemon, then fit its own ``flight.tlog``.
+
+    Ends after the schedule, on a box exit (zero velocity, then the daemon stops), when the
+    pilot takes over or the vehicle is lost, or on SIGINT/SIGTERM (or ``stop_event``).
+    Raises :class:`SysidError` after writing the report when the flight was aborted.
+    """
+    import asyncio
+
+    from mavguide.app.service import ServiceOptions, serve
+    from mavguide.control.excitation import Excitation
+    from mavguide.link.loop import TickStatus
+
+    fcfg = flight_config(cfg)
+    exc = Excitation(fcfg)
+    out.mkdir(parents=True, exist_ok=True)
+    opts = ServiceOptions(listen=listen, udp_out=udp_out, engage=engage,  # type: ignore[arg-type]
+                          system_id=system_id, log_dir=out, exit_after_finish_s=1.0, label="identify")
+    ended = {"why": ""}
+
+    async def fly() -> dict[str, Any]:
+        stop = stop_event or asyncio.Event()
+
+        def progress(st: TickStatus) -> None:
+            if exc.aborted and not ended["why"]:
+                ended["why"] = exc.aborted
+                log.warning("%s", exc.aborted)
+                stop.set()
+            elif exc.done and not ended["why"]:
+                ended["why"] = "excitation complete"
+                log.info("identification flight complete; stopping the daemon")
+                stop.set()
+            elif st.phase in ("takeover", "lost", "stopped") and not ended["why"]:
+                ended["why"] = f"flight ended in phase {st.phase}"
+                stop.set()
+
+        return await serve(fcfg, opts, progress=progress, stop_event=stop, controller=exc,
+                           fallback_controller=exc)
+
+    log.info("identification flight: axes %s, %.0f s of excitation inside ±%g m of the engage point",
+             ",".join(fcfg.identify.axes), exc.duration_s, fcfg.identify.box_m)
+    extra = asyncio.run(fly())
+    tlog = out / "flight.tlog"
+    flight = {"exit_reason": extra.get("exit_reason"), "final_phase": extra.get("final_phase"),
+              "failsafe_reason": extra.get("failsafe_reason"), "aborted": exc.aborted or ended["why"]}
+    try:
+        report = run_offline([tlog], out, axes=axes, write_config=None if exc.aborted else write_config,
+                             system_id=system_id, cfg=cfg, plots=plots)
+    finally:
+        js = out / "identify.json"
+        data = json.loads(js.read_text()) if js.exists() else {}
+        data["flight"] = flight
+        js.write_text(json.dumps(data, indent=2, allow_nan=True))
+    if exc.aborted:
+        raise SysidError(f"identification flight aborted: {exc.aborted}; "
+                         f"report of the data before it in {out}")
+    return report

@@ -95,14 +95,16 @@ class _Service:
     """The I/O of one daemon run: socket, worker thread, timers, recorder, one clock."""
 
     def __init__(self, cfg: Config, opts: ServiceOptions, progress: Callable[[TickStatus], None] | None,
-                 clock: Clock, controller: Controller | None) -> None:
+                 clock: Clock, controller: Controller | None,
+                 fallback_controller: Controller | None = None) -> None:
         self.cfg = cfg
         self.opts = opts
         self.progress = progress
         self.clock = clock
         self.dt_s = cfg.controller.dt_s
         self.loop = GuidanceLoop(cfg, now_s=clock(), engage=opts.engage, system_id=opts.system_id,
-                                 udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s)
+                                 udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s,
+                                 fallback_controller=fallback_controller)
         # the worker owns this controller (and its CasADi solvers); the loop thread uses the
         # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
         self.controller: Controller = controller or Guidance(cfg)
@@ -246,17 +248,21 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
                 progress: Callable[[TickStatus], None] | None = None,
                 stop_event: asyncio.Event | None = None,
                 clock: Clock = time.monotonic,
-                controller: Controller | None = None) -> dict[str, Any]:
+                controller: Controller | None = None,
+                fallback_controller: Controller | None = None) -> dict[str, Any]:
     """Run the daemon until SIGINT/SIGTERM, ``stop_event`` or the end of the flight.
 
     ``clock``: the one monotonic time source (s) of the loop, the timers and t_p;
     ``controller``: the worker's controller (the :class:`Guidance` contract; default
-    ``Guidance(cfg)``), e.g. an identification excitation or an estimator in front of the NMPC.
+    ``Guidance(cfg)``), e.g. an identification excitation or an estimator in front of the NMPC;
+    ``fallback_controller``: the law the loop thread flies when a solve is missing or bad
+    (default h(x) of ``cfg``); a controller whose own fallback is not h(x) of the configured
+    path (the identification excitation) passes itself here.
     Returns the summary extras (link and failsafe counters).  Raises :class:`LinkError`
     when the UDP socket cannot be bound.
     """
     loop = asyncio.get_running_loop()
-    svc = _Service(cfg, opts, progress, clock, controller)
+    svc = _Service(cfg, opts, progress, clock, controller, fallback_controller)
     stop = stop_event or asyncio.Event()
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(svc), local_addr=opts.listen)
