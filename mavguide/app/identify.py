@@ -688,7 +688,8 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
 
     Ends after the schedule, on a box exit (zero velocity, then the daemon stops), when the
     pilot takes over or the vehicle is lost, or on SIGINT/SIGTERM (or ``stop_event``).
-    Raises :class:`SysidError` after writing the report when the flight was aborted.
+    Raises :class:`SysidError` after writing the report (and without touching ``write_config``)
+    when the excitation did not complete.
     """
     import asyncio
 
@@ -729,14 +730,14 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
     flight = {"exit_reason": extra.get("exit_reason"), "final_phase": extra.get("final_phase"),
               "failsafe_reason": extra.get("failsafe_reason"), "aborted": exc.aborted or ended["why"]}
     try:
-        report = run_offline([tlog], out, axes=axes, write_config=None if exc.aborted else write_config,
+        report = run_offline([tlog], out, axes=axes, write_config=write_config if exc.done else None,
                              system_id=system_id, cfg=cfg, plots=plots)
     finally:
         js = out / "identify.json"
         data = json.loads(js.read_text()) if js.exists() else {}
         data["flight"] = flight
         js.write_text(json.dumps(data, indent=2, allow_nan=True))
-    if exc.aborted:
-        raise SysidError(f"identification flight aborted: {exc.aborted}; "
-                         f"report of the data before it in {out}")
+    if not exc.done:
+        why = exc.aborted or ended["why"] or f"daemon exit ({extra.get('exit_reason')})"
+        raise SysidError(f"identification flight incomplete: {why}; the report of the data flown is in {out}")
     return report
