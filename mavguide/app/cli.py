@@ -1,4 +1,4 @@
-"""Command line: ``mavguide`` (the daemon), ``mavguide scenario|check|bench|demo``.
+"""Command line: ``mavguide`` (the daemon), ``mavguide scenario|check|bench|demo|identify|sweep|tune``.
 
 The only module that configures logging handlers.
 """
@@ -18,7 +18,7 @@ from mavguide.errors import MavguideError
 log = logging.getLogger("mavguide")
 
 #: subcommand -> handler name; the daemon itself is ``mavguide [--udp ...]`` without one
-SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify")
+SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify", "sweep", "tune")
 
 
 def shipped_configs() -> Path:
@@ -86,6 +86,20 @@ def _cmd_bench(argv: Sequence[str]) -> int:
     from mavguide.app import bench
 
     return int(bench.main(list(argv)))
+
+
+def _cmd_sweep(argv: Sequence[str]) -> int:
+    """Many in-process scenario runs over drawn variations (:mod:`mavguide.app.sweep`)."""
+    from mavguide.app import sweep
+
+    return sweep.main(argv)
+
+
+def _cmd_tune(argv: Sequence[str]) -> int:
+    """Choose weights by minimising a sweep objective with Optuna (:mod:`mavguide.app.tune`)."""
+    from mavguide.app import tune
+
+    return tune.main(argv)
 
 
 def _hostport(text: str) -> tuple[str, int]:
@@ -297,7 +311,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mavguide`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
     cmd = {"scenario": _cmd_scenario, "check": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo,
-           "identify": _cmd_identify}
+           "identify": _cmd_identify, "sweep": _cmd_sweep, "tune": _cmd_tune}
     assert set(cmd) == set(SUBCOMMANDS)
     try:
         if args and args[0] in cmd:
