@@ -201,6 +201,22 @@ class Distribution:
         vals = [float(v) for v in x]
         return vals if self.size else vals[0]
 
+    def central(self) -> Any:
+        """A representative value for checking the file: the middle of the range (geometric for
+        log-uniform), the mean; for ``choice`` see :meth:`value` of each index."""
+        n = self.size or 1
+        p = {k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in self.params.items() if k != "values"}
+        if self.dist == "uniform":
+            x = 0.5 * (p["low"] + p["high"])
+        elif self.dist == "normal":
+            x = p["mean"]
+        else:
+            x = np.sqrt(p["low"] * p["high"])
+        if self.scale is not None:
+            x = x * np.asarray(self.scale)
+        vals = [float(v) for v in x]
+        return vals if self.size else vals[0]
+
     def value(self, drawn: Any) -> Any:
         """The config value of a drawn sample (``choice``: the chosen entry)."""
         return self.params["values"][drawn] if self.dist == "choice" else drawn
@@ -446,18 +462,21 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
 
 def _validate(spec: SweepSpec) -> list[str]:
-    """Apply every grid value and a sample of every distribution to every base with the config's own
-    checks (a ConfigError names the key); a variant that does not build is a warning (its rows
-    report it), not an error of the file."""
+    """Apply every grid value, every choice and the central value of every other distribution to
+    every base with the config's own checks (a ConfigError names the key).  A draw outside a key's
+    range (a normal's tail) is reported in its row; a variant that does not build is a warning (its
+    rows report it), not an error of the file."""
     warnings = []
-    rng = np.random.default_rng([spec.seed, 2**31])
+    rand = {d.key: d.value(0) if d.dist == "choice" else d.central() for d in spec.random}
     for base in spec.bases:
         probes: list[dict[str, Any]] = [{k: vals[0] for k, vals in spec.grid}]
         for k, vals in spec.grid:
             probes += [{k: v} for v in vals[1:]]
-        rand = {d.key: d.value(d.sample(rng)) for d in spec.random}
+        for d in spec.random:
+            if d.dist == "choice":
+                probes += [{d.key: d.value(i)} for i in range(1, len(d.params["values"]))]
         for probe in probes:
-            data = _apply(base, {**probe, **rand}, {}, spec.duration_s, spec.path, "sweep.grid/sweep.random")
+            data = _apply(base, {**rand, **probe}, {}, spec.duration_s, spec.path, "sweep.grid/sweep.random")
             cfgmod.from_dict(data, source=f"{spec.path} ({base.name}, sweep.grid/sweep.random)")
         for v in spec.variants:
             try:

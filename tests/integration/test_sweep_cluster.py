@@ -1,0 +1,164 @@
+"""mavguide sweep end to end: the CLI on a local process pool and on a real Dask cluster (a scheduler
+and two worker processes on loopback, started here), and an interrupted sweep resumed."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mavguide.app.sweep import TIMING_KEYS, read_rows
+
+SMALL = """
+[sweep]
+name = "small"
+bases = ["circle", "obstacle"]
+draws = 2
+seed = 7
+duration_s = 3.0
+[sweep.random]
+"truth.gain_factor" = { dist = "uniform", low = 0.6, high = 1.4 }
+"truth.tau_s" = { dist = "uniform", low = 0.6, high = 1.4, scale = "model.tau_s" }
+"truth.noise.pos_m" = { dist = "log-uniform", low = 0.001, high = 0.02 }
+"truth.gusts" = { dist = "choice", values = [
+  [], [{ axis = "y", start_s = 1.0, duration_s = 1.0, peak_m_s = 0.3 }]] }
+[[sweep.variants]]
+name = "NMPC"
+[[sweep.variants]]
+name = "LBSC"
+run = { controller = "lbsc" }
+"""
+
+
+def _mavguide(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "mavguide", *args], capture_output=True, text=True,
+                          timeout=timeout, check=False)
+
+
+def _comparable(rows: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
+    return {(r["case"], r["variant"]): {k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows}
+
+
+def _stop(p: subprocess.Popen[bytes]) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@pytest.fixture(scope="module")
+def dask_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """``dask scheduler`` and two ``dask worker`` processes (one thread each) on 127.0.0.1."""
+    pytest.importorskip("distributed")
+    from distributed import Client
+
+    d = tmp_path_factory.mktemp("dask")
+    sched_file = d / "scheduler.json"
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+         "--scheduler-file", str(sched_file)],
+        stdout=subprocess.DEVNULL, stderr=(d / "scheduler.log").open("wb"))]
+    try:
+        deadline = time.monotonic() + 60.0
+        while not sched_file.exists() or not sched_file.read_text().strip():
+            assert procs[0].poll() is None, (d / "scheduler.log").read_text()
+            assert time.monotonic() < deadline, "the Dask scheduler did not start"
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        for i in range(2):
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "dask", "worker", address, "--nworkers", "1", "--nthreads", "1",
+                 "--no-dashboard", "--name", f"w{i}", "--local-directory", str(d / f"w{i}")],
+                stdout=subprocess.DEVNULL, stderr=(d / f"worker{i}.log").open("wb")))
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+        yield address
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+
+
+def test_local_pool_and_dask_cluster_give_identical_rows(tmp_path: Path, dask_cluster: str) -> None:
+    sweep = tmp_path / "small.toml"
+    sweep.write_text(SMALL)
+    local = _mavguide("sweep", str(sweep), "--out", str(tmp_path / "local"), "--workers", "2", "--no-plots")
+    assert local.returncode == 0, local.stderr
+    assert "2 local worker(s)" in local.stderr
+    remote = _mavguide("sweep", str(sweep), "--out", str(tmp_path / "dask"), "--scheduler", dask_cluster,
+                       "--no-plots")
+    assert remote.returncode == 0, remote.stderr
+    assert "Dask at" in remote.stderr
+    a, b = read_rows(tmp_path / "local"), read_rows(tmp_path / "dask")
+    assert len(a) == len(b) == 2 * 2 * 2
+    assert _comparable(a) == _comparable(b)
+    assert all(r["status"] == "ok" for r in a)
+    assert len({r["worker"] for r in b}) == 2  # both Dask worker processes flew runs
+    assert len({r["worker"] for r in a}) == 2  # and both local pool processes
+    # the other outputs: one CSV line and one Parquet row per run, the aggregate per variant
+    import pyarrow.parquet as pq
+
+    assert len((tmp_path / "dask" / "rows.csv").read_text().splitlines()) == 1 + 8
+    assert pq.read_table(tmp_path / "dask" / "rows.parquet").num_rows == 8
+    agg = json.loads((tmp_path / "dask" / "summary.json").read_text())["aggregate"]
+    assert [r["variant"] for r in agg] == ["NMPC", "LBSC"]
+    assert "| NMPC | 4 |" in remote.stdout
+
+
+def test_interrupted_sweep_keeps_its_rows_and_resumes(tmp_path: Path) -> None:
+    sweep = tmp_path / "long.toml"
+    sweep.write_text("""
+[sweep]
+base = "circle"
+draws = 40
+seed = 3
+duration_s = 8.0
+[sweep.random]
+"truth.gain_factor" = { dist = "uniform", low = 0.7, high = 1.3 }
+""")
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "mavguide", "sweep", str(sweep), "--out", str(out),
+                          "--workers", "1", "--no-plots"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(read_rows(out)) < 3:
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        p.send_signal(signal.SIGINT)
+        _, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    assert "interrupted" in stderr
+    kept = read_rows(out)
+    assert 3 <= len(kept) < 40
+    assert (out / "rows.csv").exists()  # the outputs of what finished are written
+    again = _mavguide("sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-plots")
+    assert again.returncode == 2
+    assert "--resume" in again.stderr
+    resumed = _mavguide("sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-plots", "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    rows = read_rows(out)
+    assert len(rows) == 40  # each run exactly once
+    assert {r["case"] for r in rows} == {f"circle-d{i:04d}" for i in range(40)}
+    assert rows[: len(kept)] == kept  # what finished before Ctrl-C was not redone
+    # the resumed sweep equals an uninterrupted one (two of its draws, in this process)
+    from mavguide.app import sweep as sw
+
+    spec = sw.load_sweep(sweep)
+    fresh = list(sw.InlineExecutor().run([t for t in sw.tasks_of(spec) if t.draw in (0, 39)]))
+    assert _comparable(fresh) == {k: v for k, v in _comparable(rows).items() if k[0] in ("circle-d0000",
+                                                                                          "circle-d0039")}
