@@ -48,7 +48,8 @@ Outputs in ``--out DIR``: ``rows.jsonl`` (appended as runs finish: what ``--resu
 ``rows.csv`` and ``rows.parquet`` (one row per draw and variant: varied values, seed, every
 summary key, status and failure reason), ``aggregate.csv`` / ``aggregate.md`` (per variant:
 median, p5, p95, worst of the main metrics; success / collision / divergence / error rates),
-``distributions.png``, ``influence.png`` and ``draws/ID.toml`` for every failed draw and the
+``distributions.png``, ``influence.png`` (the metric against the varied key with the largest
+|Spearman ρ| within each base and variant) and ``draws/ID.toml`` for every failed draw and the
 worst draw of each variant — ``mavguide scenario --config DIR/draws/ID.toml`` reproduces it.
 """
 
@@ -718,8 +719,9 @@ class DaskExecutor:
                                 "pip install 'mavguide[cluster]'") from None
         try:
             self._client = Client(address, timeout=f"{timeout_s}s")
-        except OSError as exc:
-            raise MavguideError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
+            raise MavguideError(f"cannot reach the Dask scheduler at {address!r}: {exc} "
+                                "(expected tcp://HOST:PORT of a running `dask scheduler`)") from None
         self.address = address
 
     @property
@@ -921,22 +923,32 @@ def format_aggregate(table: Sequence[Mapping[str, Any]]) -> str:
 
 def influential_key(rows: Sequence[Mapping[str, Any]], keys: Sequence[str], metric: str = "rmse_pos_m"
                     ) -> tuple[str | None, float]:
-    """The varied column with the largest |Spearman ρ| against ``metric`` over the runs that flew."""
+    """The varied column with the largest |Spearman ρ| against ``metric`` over the runs that flew.
+
+    ρ is computed within each (base, variant) group — the scenario itself would otherwise dominate
+    — and averaged with the groups' sizes as weights.
+    """
     flew = [r for r in rows if r.get("status") == "ok" and isinstance(r.get(metric), int | float)]
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for r in flew:
+        groups.setdefault((r["base"], r["variant"]), []).append(r)
     best: tuple[str | None, float] = (None, 0.0)
     for k in keys:
-        pairs = [(r[k], r[metric]) for r in flew
-                 if isinstance(r.get(k), int | float) and not isinstance(r.get(k), bool)
-                 and math.isfinite(r[k]) and math.isfinite(r[metric])]
-        if len(pairs) < 3:
-            continue
-        x, y = np.array(pairs, float).T
-        if np.ptp(x) == 0 or np.ptp(y) == 0:
-            continue
-        rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
-        rho = float(np.corrcoef(rx, ry)[0, 1])
-        if abs(rho) > abs(best[1]):
-            best = (k, rho)
+        num, den = 0.0, 0
+        for g in groups.values():
+            pairs = [(r[k], r[metric]) for r in g
+                     if isinstance(r.get(k), int | float) and not isinstance(r.get(k), bool)
+                     and math.isfinite(r[k]) and math.isfinite(r[metric])]
+            if len(pairs) < 3:
+                continue
+            x, y = np.array(pairs, float).T
+            if np.ptp(x) == 0 or np.ptp(y) == 0:
+                continue
+            rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+            num += len(pairs) * float(np.corrcoef(rx, ry)[0, 1])
+            den += len(pairs)
+        if den and abs(num / den) > abs(best[1]):
+            best = (k, num / den)
     return best
 
 
@@ -1061,6 +1073,7 @@ def _plots(out: Path, rows: Sequence[Mapping[str, Any]], variants: Sequence[str]
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     metrics = [("rmse_pos_m", "position RMSE, 2nd half (m)"), ("max_pos_err_second_half_m", "max error (m)"),
                ("u_total_variation", "total variation of u"),
@@ -1090,10 +1103,15 @@ def _plots(out: Path, rows: Sequence[Mapping[str, Any]], variants: Sequence[str]
         if pts:
             x, y = np.array(pts, float).T
             ax.scatter(x, y, s=10, alpha=0.6, label=v)
+    xs = _finite(r.get(key) for r in rows)
+    if xs.size and np.min(xs) > 0 and np.max(xs) > 20 * np.min(xs):
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel(key)
     ax.set_ylabel("position RMSE, 2nd half (m)")
     ax.set_yscale("log")
-    ax.set_title(f"most influential varied key: {key} (Spearman ρ = {rho:+.2f})", fontsize=10)
+    ax.set_title(f"most influential varied key: {key}\n(Spearman ρ = {rho:+.2f} within base and variant)",
+                 fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
