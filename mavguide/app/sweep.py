@@ -72,6 +72,7 @@ import threading
 import time
 import tomllib
 import typing
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -588,13 +589,34 @@ def tasks_of(spec: SweepSpec, variants: Sequence[Variant] | None = None) -> list
 
 
 _LOCAL = threading.local()
+#: guidance laws kept per worker thread (a sweep that varies controller keys builds one per draw)
+CACHE_SIZE = 16
 
 
-def _cache() -> dict[Any, Any]:
+class _LruCache(OrderedDict[Any, Any]):
+    """A mapping that keeps the ``CACHE_SIZE`` most recently used entries."""
+
+    def __getitem__(self, key: Any) -> Any:
+        value = super().__getitem__(key)
+        self.move_to_end(key)
+        return value
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        """The value (now most recent) or ``default``."""
+        return self[key] if key in self else default
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > CACHE_SIZE:
+            self.popitem(last=False)
+
+
+def _cache() -> _LruCache:
     """This worker thread's guidance laws (built CasADi solvers), reused across runs."""
     c = getattr(_LOCAL, "cache", None)
     if c is None:
-        c = _LOCAL.cache = {}
+        c = _LOCAL.cache = _LruCache()
     return c
 
 
@@ -698,6 +720,9 @@ class LocalExecutor:
         try:
             for f in cf.as_completed(futs):
                 yield f.result()
+        except cf.process.BrokenProcessPool as exc:
+            raise MavguideError(f"a worker process died ({exc}); the finished runs are kept: "
+                                "rerun with --resume") from None
         except BaseException:
             for f in futs:
                 f.cancel()
@@ -1148,8 +1173,15 @@ def sweep(spec: SweepSpec, out: Path, executor: Executor, *, resume: bool = Fals
     have = {(r["case"], r["variant"]) for r in done}
     todo = [t for t in tasks if (t.case, t.variant) not in have]
     prog = Progress(len(tasks), len(tasks) - len(todo), stream=progress_stream)
-    new, interrupted = execute(todo, executor, out / "rows.jsonl", progress=prog)
-    rows = [r for r in done if (r["case"], r["variant"]) in {(t.case, t.variant) for t in tasks}] + new
+    keys = {(t.case, t.variant) for t in tasks}
+    try:
+        _, interrupted = execute(todo, executor, out / "rows.jsonl", progress=prog)
+    except MavguideError:
+        write_outputs(out, spec, [r for r in read_rows(out) if (r["case"], r["variant"]) in keys], tasks,
+                      plots=False)
+        raise
+    rows = list({(r["case"], r["variant"]): r for r in reversed(read_rows(out))
+                 if (r["case"], r["variant"]) in keys}.values())  # one row per run (the first kept)
     return write_outputs(out, spec, rows, tasks, plots=plots), interrupted
 
 

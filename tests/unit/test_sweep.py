@@ -206,3 +206,14 @@ def test_bad_tune_table(tmp_path: Path) -> None:
     p = _write(tmp_path, HEAD + '[tune]\n[tune.params]\n"controller.alpha1" = { low = 0.5, high = 200 }\n')
     with pytest.raises(ConfigError, match=r"controller\.alpha1.*out of range"):
         tu.load_tune(sw.load_sweep(p))
+
+
+def test_worker_cache_keeps_the_most_recently_used_guidance_laws() -> None:
+    c = sw._LruCache()
+    for i in range(sw.CACHE_SIZE):
+        c[i] = i
+    assert c.get(0) == 0  # 0 is now the most recent
+    c["new"] = 1
+    assert 0 in c
+    assert 1 not in c  # the least recently used went
+    assert len(c) == sw.CACHE_SIZE
