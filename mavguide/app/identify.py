@@ -686,7 +686,7 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
                stop_event: Any = None) -> Report:
     """Fly the identification flight through the daemon, then fit its own ``flight.tlog``.
 
-    Ends after the schedule, on a box exit (zero velocity, then the daemon stops), when the
+    Ends after the schedule, on a box exit (zero velocity for 2 s, then the daemon stops), when the
     pilot takes over or the vehicle is lost, or on SIGINT/SIGTERM (or ``stop_event``).
     Raises :class:`SysidError` after writing the report (and without touching ``write_config``)
     when the excitation did not complete.
@@ -703,15 +703,19 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
     opts = ServiceOptions(listen=listen, udp_out=udp_out, engage=engage,  # type: ignore[arg-type]
                           system_id=system_id, log_dir=out, exit_after_finish_s=1.0, label="identify")
     ended = {"why": ""}
+    abort_t = [math.nan]
 
     async def fly() -> dict[str, Any]:
         stop = stop_event or asyncio.Event()
 
         def progress(st: TickStatus) -> None:
             if exc.aborted and not ended["why"]:
-                ended["why"] = exc.aborted
-                log.warning("%s", exc.aborted)
-                stop.set()
+                if math.isnan(abort_t[0]):
+                    abort_t[0] = st.t_wall_s
+                    log.warning("%s", exc.aborted)
+                if st.t_wall_s - abort_t[0] >= Excitation.FINAL_HOLD_S:  # zero velocity this long, then stop
+                    ended["why"] = exc.aborted
+                    stop.set()
             elif exc.done and not ended["why"]:
                 ended["why"] = "excitation complete"
                 log.info("identification flight complete; stopping the daemon")
@@ -729,9 +733,13 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
     tlog = out / "flight.tlog"
     flight = {"exit_reason": extra.get("exit_reason"), "final_phase": extra.get("final_phase"),
               "failsafe_reason": extra.get("failsafe_reason"), "aborted": exc.aborted or ended["why"]}
+    report: Report | None = None
+    fit_error: SysidError | None = None
     try:
         report = run_offline([tlog], out, axes=axes, write_config=write_config if exc.done else None,
                              system_id=system_id, cfg=cfg, plots=plots)
+    except SysidError as e:
+        fit_error = e
     finally:
         js = out / "identify.json"
         data = json.loads(js.read_text()) if js.exists() else {}
@@ -739,5 +747,9 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
         js.write_text(json.dumps(data, indent=2, allow_nan=True))
     if not exc.done:
         why = exc.aborted or ended["why"] or f"daemon exit ({extra.get('exit_reason')})"
-        raise SysidError(f"identification flight incomplete: {why}; the report of the data flown is in {out}")
+        fit = f"; fit of the data flown: {fit_error}" if fit_error else f"; report of the data flown in {out}"
+        raise SysidError(f"identification flight incomplete: {why}{fit}")
+    if fit_error is not None:
+        raise fit_error
+    assert report is not None
     return report
