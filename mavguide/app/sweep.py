@@ -1048,7 +1048,7 @@ def write_outputs(out: Path, spec: SweepSpec, rows: Sequence[dict[str, Any]], ta
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table_pa = pa.Table.from_pylist([{k: r.get(k) for k in cols} for r in rows])
+        table_pa = pa.Table.from_pylist(_typed_columns(rows, cols))
         pq.write_table(table_pa, out / "rows.parquet")
     except ImportError:
         notes.append("rows.parquet not written: pyarrow is not installed (pip install 'mavguide[cluster]')")
@@ -1085,6 +1085,27 @@ def write_outputs(out: Path, spec: SweepSpec, rows: Sequence[dict[str, Any]], ta
                "notes": notes, "warnings": list(spec.warnings)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     return summary
+
+
+def _typed_columns(rows: Sequence[Mapping[str, Any]], cols: Sequence[str]) -> list[dict[str, Any]]:
+    """Rows with one type per column for Parquet: ints mixed with floats become floats, anything
+    mixed with strings becomes a string (None stays null)."""
+    kinds: dict[str, set[type]] = {c: set() for c in cols}
+    for r in rows:
+        for c in cols:
+            v = r.get(c)
+            if v is not None:
+                kinds[c].add(type(v))
+    out = []
+    for r in rows:
+        rec: dict[str, Any] = {}
+        for c in cols:
+            v, k = r.get(c), kinds[c]
+            if v is not None and len(k) > 1:
+                v = float(v) if k <= {int, float, bool} and k != {bool, int} else str(v)
+            rec[c] = v
+        out.append(rec)
+    return out
 
 
 def _is_varied(col: str, spec: SweepSpec) -> bool:

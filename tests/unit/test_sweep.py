@@ -217,3 +217,14 @@ def test_worker_cache_keeps_the_most_recently_used_guidance_laws() -> None:
     assert 0 in c
     assert 1 not in c  # the least recently used went
     assert len(c) == sw.CACHE_SIZE
+
+
+def test_parquet_columns_get_one_type(tmp_path: Path) -> None:
+    """A grid of 3 and 7.5 (ints and floats) or a column of numbers and strings still writes Parquet."""
+    import pyarrow as pa
+
+    rows = [{"g": 3, "s": "a", "m": None}, {"g": 7.5, "s": 2, "m": 1.0}]
+    t = pa.Table.from_pylist(sw._typed_columns(rows, ["g", "s", "m"]))
+    assert t.column("g").to_pylist() == [3.0, 7.5]
+    assert t.column("s").to_pylist() == ["a", "2"]
+    assert t.column("m").to_pylist() == [None, 1.0]
