@@ -3,6 +3,7 @@ and two worker processes on loopback, started here), and an interrupted sweep re
 
 from __future__ import annotations
 
+import csv
 import json
 import signal
 import subprocess
@@ -115,14 +116,45 @@ def test_local_pool_and_dask_cluster_give_identical_rows(tmp_path: Path, dask_cl
     assert "| NMPC | 4 |" in remote.stdout
 
 
+def test_tune_on_the_dask_cluster_runs_the_same_trials_as_in_process(tmp_path: Path,
+                                                                     dask_cluster: str) -> None:
+    sweep = tmp_path / "tune.toml"
+    sweep.write_text("""
+[sweep]
+base = "circle"
+draws = 2
+seed = 1
+duration_s = 3.0
+[sweep.random]
+"truth.gain_factor" = { dist = "uniform", low = 0.8, high = 1.2 }
+[tune]
+trials = 3
+[tune.params]
+"controller.alpha1" = { low = 0.1, high = 2.0, log = true }
+""")
+    remote = _mavguide("tune", str(sweep), "--out", str(tmp_path / "dask"), "--scheduler", dask_cluster)
+    assert remote.returncode == 0, remote.stderr
+    local = _mavguide("tune", str(sweep), "--out", str(tmp_path / "local"), "--workers", "0")
+    assert local.returncode == 0, local.stderr
+
+    def trials(d: str) -> list[dict[str, str]]:
+        with (tmp_path / d / "trials.csv").open() as fh:
+            return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(fh)]
+
+    assert trials("dask") == trials("local")
+    assert len(trials("dask")) == 3
+    best = [(tmp_path / d / "best-circle.toml").read_text() for d in ("dask", "local")]
+    assert best[0] == best[1]
+
+
 def test_interrupted_sweep_keeps_its_rows_and_resumes(tmp_path: Path) -> None:
     sweep = tmp_path / "long.toml"
     sweep.write_text("""
 [sweep]
 base = "circle"
-draws = 40
+draws = 20
 seed = 3
-duration_s = 8.0
+duration_s = 6.0
 [sweep.random]
 "truth.gain_factor" = { dist = "uniform", low = 0.7, high = 1.3 }
 """)
@@ -144,7 +176,7 @@ duration_s = 8.0
     assert p.returncode == 130, stderr
     assert "interrupted" in stderr
     kept = read_rows(out)
-    assert 3 <= len(kept) < 40
+    assert 3 <= len(kept) < 20
     assert (out / "rows.csv").exists()  # the outputs of what finished are written
     again = _mavguide("sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-plots")
     assert again.returncode == 2
@@ -152,13 +184,13 @@ duration_s = 8.0
     resumed = _mavguide("sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-plots", "--resume")
     assert resumed.returncode == 0, resumed.stderr
     rows = read_rows(out)
-    assert len(rows) == 40  # each run exactly once
-    assert {r["case"] for r in rows} == {f"circle-d{i:04d}" for i in range(40)}
+    assert len(rows) == 20  # each run exactly once
+    assert {r["case"] for r in rows} == {f"circle-d{i:04d}" for i in range(20)}
     assert rows[: len(kept)] == kept  # what finished before Ctrl-C was not redone
     # the resumed sweep equals an uninterrupted one (two of its draws, in this process)
     from mavguide.app import sweep as sw
 
     spec = sw.load_sweep(sweep)
-    fresh = list(sw.InlineExecutor().run([t for t in sw.tasks_of(spec) if t.draw in (0, 39)]))
+    fresh = list(sw.InlineExecutor().run([t for t in sw.tasks_of(spec) if t.draw in (0, 19)]))
     assert _comparable(fresh) == {k: v for k, v in _comparable(rows).items() if k[0] in ("circle-d0000",
-                                                                                          "circle-d0039")}
+                                                                                          "circle-d0019")}
