@@ -29,6 +29,7 @@ __all__ = [
     "Config",
     "ConfigError",
     "ControllerConfig",
+    "EstimatorConfig",
     "FaultInjectionConfig",
     "Gust",
     "HorizonConfig",
@@ -140,6 +141,41 @@ class ControllerConfig:
     integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")
     time_limit_s: float | None = _r(
         None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EstimatorConfig:
+    """State estimation and delay compensation in front of the NMPC (:mod:`mavguide.control.estimation`).
+
+    Off by default (the section-5 scenarios measure the true state at the tick); the daemon's
+    ``configs/default.toml`` turns both on for a real vehicle.
+    """
+
+    filter: bool = _r(False, "Kalman filter on the model (3) fed with the telemetry and the commands sent")
+    predict: bool = _r(
+        False, "fly the state predicted to the instant the command takes effect (telemetry age + solve "
+        "+ link latency + actuation delay) under the commands in flight",
+    )
+    measurement_sigma: tuple[float, float, float, float, float, float, float, float] = _r(
+        (0.01, 0.01, 0.01, 0.01, 0.02, 0.02, 0.02, 0.02),
+        "filter: σ of the measured [x, y, z, ψ, u, v, w, r] (m, rad, m/s, rad/s)", gt=0.0, le=100.0,
+    )
+    process_sigma: tuple[float, float, float, float, float, float, float, float] = _r(
+        (0.02, 0.02, 0.02, 0.02, 0.2, 0.2, 0.2, 0.2),
+        "filter: process noise σ per √s of each state (model error: gain, wind)", gt=0.0, le=1e3,
+    )
+    reset_innovation: float = _r(
+        12.0, "filter: restart at the measurement when the innovation exceeds this many σ (an "
+        "estimator reset on the vehicle)", gt=1.0, le=1e6,
+    )
+    actuation_delay_s: float = _r(
+        0.0, "predict: the vehicle's delay from setpoint received to response (s; mavguide identify "
+        "estimates it)", ge=0.0, le=1.0,
+    )
+    link_latency_s: float | None = _r(
+        None, "predict: one-way uplink latency (s); default: half the TIMESYNC round trip the daemon "
+        "measures (0 in-process)", ge=0.0, le=1.0,
     )
 
 
@@ -379,6 +415,7 @@ class Config:
     model: ModelParams = _r(ModelParams(), "controller's model K, τ (identify per vehicle)")
     controller: ControllerConfig = _r(ControllerConfig(), "NMPC and backstepping")
     horizon: HorizonConfig = _r(HorizonConfig(), "Algorithm 1")
+    estimator: EstimatorConfig = _r(EstimatorConfig(), "state estimation and delay compensation")
     reference: ReferenceConfig = _r(ReferenceConfig(), "path and timing law")
     obstacles: tuple[ObstacleConfig, ...] = _r((), "obstacles ([[obstacles]] tables)")
     truth: TruthConfig = _r(TruthConfig(), "simulated vehicle")

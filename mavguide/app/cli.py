@@ -18,7 +18,7 @@ from mavguide.errors import MavguideError
 log = logging.getLogger("mavguide")
 
 #: subcommand -> handler name; the daemon itself is ``mavguide [--udp ...]`` without one
-SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify", "sweep", "tune")
+SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify", "sweep", "tune", "evaluate")
 
 
 def shipped_configs() -> Path:
@@ -79,6 +79,13 @@ def _cmd_check(argv: Sequence[str]) -> int:
 
     print(check_report(find_config(a.config)))
     return 0
+
+
+def _cmd_evaluate(argv: Sequence[str]) -> int:
+    """Flight-quality evaluations over a simulated link (:mod:`mavguide.app.evaluate`)."""
+    from mavguide.app import evaluate
+
+    return int(evaluate.main(list(argv)))
 
 
 def _cmd_bench(argv: Sequence[str]) -> int:
@@ -311,7 +318,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mavguide`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
     cmd = {"scenario": _cmd_scenario, "check": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo,
-           "identify": _cmd_identify, "sweep": _cmd_sweep, "tune": _cmd_tune}
+           "identify": _cmd_identify, "sweep": _cmd_sweep, "tune": _cmd_tune, "evaluate": _cmd_evaluate}
     assert set(cmd) == set(SUBCOMMANDS)
     try:
         if args and args[0] in cmd:

@@ -458,6 +458,12 @@ class Companion:
         """Both LOCAL_POSITION_NED and ATTITUDE have been accepted at least once."""
         return bool(self._lpn.values) and bool(self._att.values)
 
+    @property
+    def state_rx_s(self) -> float:
+        """Receive time (s, loop clock) of the newer of the last accepted LOCAL_POSITION_NED and
+        ATTITUDE: a new value means a new state sample (−inf before any)."""
+        return max(self._lpn.rx_s, self._att.rx_s)
+
     def state_age_s(self, now_s: float) -> float:
         """Age of the older of the last accepted LOCAL_POSITION_NED and ATTITUDE (s)."""
         return now_s - min(self._lpn.rx_s, self._att.rx_s)

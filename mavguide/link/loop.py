@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import Config
+from mavguide.control.estimation import DelayCompensator
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
@@ -277,6 +278,7 @@ class _Tick:
     plan: TickPlan
     job: SolveJob | None = None
     busy_reason: str = ""
+    measured: TickPlan | None = None  # the companion's plan before delay compensation (recorded)
 
 
 class GuidanceLoop:
@@ -336,6 +338,11 @@ class GuidanceLoop:
         self._prebuilding = True  # the worker builds the solvers first (worker_ready ends it)
         self._done: dict[int, _Done] = {}
         self._tick: _Tick | None = None
+        # [estimator]: Kalman filter / delay compensation in front of the controller (control lane)
+        est = cfg.estimator
+        self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
+        self._sample_rx_s = -math.inf
+        self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
 
     # ------------------------------------------------------------------ input events
 
@@ -349,6 +356,7 @@ class GuidanceLoop:
                 self.metrics.other_address += 1
                 continue
             comp.handle(msg, now_s)
+            self._observe_state()
             if v is None and comp.vehicle is not None:  # this heartbeat selected the vehicle: pin it
                 self.vehicle_addr = addr
                 self._vehicle_rx_s = now_s
@@ -358,6 +366,37 @@ class GuidanceLoop:
                 log.info("vehicle address %s:%d (fixed; it changes only after %g s of silence and %d "
                          "heartbeats from the new one)", addr[0], addr[1], self.cfg.service.repin_silence_s,
                          self.cfg.service.repin_heartbeats)
+
+    # ------------------------------------------------------------------ estimator / delay compensation
+
+    def _link_latency_s(self) -> float:
+        """One-way latency (s): ``estimator.link_latency_s``; without it 0 (TIMESYNC is not measured yet)."""
+        assert self.compensator is not None
+        return self.compensator.link_latency(None)
+
+    def _observe_state(self) -> None:
+        """Feed a newly accepted state sample to the compensator, timed at its receive time minus
+        the link latency (the vehicle's timestamps need the TIMESYNC clock offset)."""
+        comp = self.companion
+        if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
+            return
+        self._sample_rx_s = comp.state_rx_s
+        self.compensator.observe(comp.state(), comp.state_rx_s - self._link_latency_s())
+
+    def _compensated(self, plan: TickPlan, now_s: float) -> TickPlan:
+        """The tick's plan with the filtered state predicted to when its command acts, and the
+        reference time moved by the same lead; unchanged without a compensator or a finite estimate."""
+        if self.compensator is None or plan.x is None:
+            return plan
+        x, lead = self.compensator.state_for_tick(now_s, solve_s=self._solve_s,
+                                                  link_latency_s=self._link_latency_s())
+        if not (np.all(np.isfinite(x)) and math.isfinite(lead)):
+            return plan
+        return dataclasses.replace(plan, x=x, t_ref_s=plan.t_ref_s + lead)
+
+    def _sent(self, u: NDArray[np.float64], now_s: float) -> None:
+        if self.compensator is not None:
+            self.compensator.command_sent(u, now_s, self._link_latency_s())
 
     def _from_vehicle(self, msg: Any, addr: Address, now_s: float) -> bool:
         """Whether a message claiming the vehicle's system id is the vehicle's.
@@ -440,7 +479,10 @@ class GuidanceLoop:
                     self.metrics.commands += 1
                     log.debug("sent %s (confirmation %d)", req.label, req.confirmation)
                 out += sent
-        tk = _Tick(now_s, plan)
+        measured = plan
+        if plan.action is Action.GUIDE:
+            plan = self._compensated(plan, now_s)
+        tk = _Tick(now_s, plan, measured=measured)
         self._tick = tk
         if plan.action is not Action.GUIDE:
             return TickStart(tuple(out), None, 0.0)
@@ -466,6 +508,8 @@ class GuidanceLoop:
         if job_id in self._done or job_id != self._in_flight:
             return
         self._in_flight = None
+        if math.isfinite(t_p_s):
+            self._solve_s = 0.8 * self._solve_s + 0.2 * min(t_p_s, self.wait_s)
         tk = self._tick
         if tk is not None and tk.job is not None and tk.job.job_id == job_id:
             self._done[job_id] = _Done(result, t_p_s, error)  # in time for this tick
@@ -490,6 +534,8 @@ class GuidanceLoop:
             out, rec, status = self._finish_guided(tk, now_s)
         elif plan.action is Action.HOLD:
             out = self._send_setpoint(None, now_s)
+            if out:
+                self._sent(np.zeros(4), now_s)
             rec, status = self._record(plan, tk.now_s, np.zeros(4))
         elif self.companion.vehicle is not None:
             rec, status = self._record(plan, tk.now_s, np.full(4, np.nan))
@@ -546,12 +592,13 @@ class GuidanceLoop:
             self.fallback_run = 0
         if not self.companion.may_command():  # the pilot took over while we were solving
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
-            rec, status = self._record(plan, tk.now_s, np.full(4, np.nan), res, waited_ms, t_p)
+            rec, status = self._record(tk.measured or plan, tk.now_s, np.full(4, np.nan), res, waited_ms, t_p)
             return [], rec, status
         out = self._send_setpoint(res.command, now_s, float(x[3]))
         if out:
             self.metrics.guided_setpoint_s.append(now_s)
-        rec, status = self._record(plan, tk.now_s, res.command, res, waited_ms, t_p)
+            self._sent(res.command, now_s)
+        rec, status = self._record(tk.measured or plan, tk.now_s, res.command, res, waited_ms, t_p)
         return out, rec, status
 
     # ------------------------------------------------------------------ output

@@ -1,0 +1,331 @@
+"""``mavguide evaluate``: flight-quality evaluations in-process, over a simulated link.
+
+Two commands (seeded, so every number repeats exactly):
+
+- ``mavguide evaluate noise-delay``: figure-8 and circle with truth noise (σ_pos 1 cm, σ_vel
+  2 cm/s by default) and a round-trip link delay (60 ms), LBSC vs NMPC with the paper's weights vs
+  the daemon default (``configs/default.toml``'s controller and estimator), with delay
+  compensation on and off side by side.
+- ``mavguide evaluate random``: ≥ 200 seeded runs with K, τ each ±40 %, gusts, noise and 0–3
+  obstacles beside a safe reference; entries into r_s, convergence, TV and RMSE against LBSC.
+
+The link (:class:`LinkedLoop`) is what the daemon lives with, in-process: telemetry samples at
+``telemetry_hz`` reach the controller ``rtt/2`` after they were taken (with their vehicle
+timestamps), a command leaves ``solve_s`` after the tick and acts on the vehicle ``rtt/2`` plus
+the vehicle's own actuation delay later.  Physics: :class:`mavguide_sim.vehicle.TruthVehicle`.
+This is an evaluation harness (numbers for the README and the closing note), not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+import mavguide.configs
+from mavguide import config as cfgmod
+from mavguide.config import Config, Gust, ModelParams, NoiseSpec, ObstacleConfig
+from mavguide.control.estimation import DelayCompensator
+from mavguide.control.guidance import Guidance
+from mavguide.control.metrics import summarize
+from mavguide.control.nmpc import Plan
+from mavguide.control.obstacles import clearance
+from mavguide.control.reference import build_reference, validate_config
+from mavguide_sim.vehicle import TruthVehicle
+
+__all__ = ["LinkSpec", "fly_linked", "main", "noise_delay_table", "random_table"]
+
+PHYS_STEP_S = 0.005
+CONVERGED_M = 0.15  # "converged": final position error below this (m)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """The simulated link and vehicle timing (s, Hz)."""
+
+    rtt_s: float = 0.06
+    telemetry_hz: float = 50.0
+    solve_s: float = 0.005          # wall time from the tick to the command leaving
+    actuation_delay_s: float = 0.0  # the vehicle's own delay from setpoint received to response
+
+
+def fly_linked(cfg: Config, *, controller: str = "nmpc", link: LinkSpec = LinkSpec(), seed: int = 0,
+               duration_s: float | None = None, true_params: ModelParams | None = None) -> dict[str, Any]:
+    """Fly ``cfg`` (its ``[truth]`` vehicle, ``[estimator]`` front end) over the link; the summary.
+
+    ``controller`` "nmpc" or "lbsc".  Telemetry noise is ``cfg.truth.noise`` (seeded by ``seed``);
+    the controller sees samples ``rtt/2`` old and knows their vehicle timestamps (a TIMESYNC-aligned
+    clock), its commands act ``rtt/2 + actuation_delay`` after they leave.  ``true_params``
+    overrides the vehicle's K, τ (default ``cfg.truth.params(cfg.model)``).
+    """
+    c = cfg.controller
+    dt = c.dt_s
+    duration = duration_s or cfg.reference.duration_s
+    tr = cfg.truth
+    veh = TruthVehicle(true_params or tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, substeps=1,
+                       seed=seed)
+    rng = np.random.default_rng(seed)
+    sigma = np.array([tr.noise.pos_m] * 3 + [tr.noise.yaw_rad] + [tr.noise.vel_m_s] * 3
+                     + [tr.noise.yaw_rate_rad_s])
+    g = Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
+    comp = DelayCompensator(cfg.model, cfg.estimator)
+    one_way = 0.5 * link.rtt_s
+    t_tel = 1.0 / link.telemetry_hz
+    tel_q: deque[tuple[float, float, NDArray[np.float64]]] = deque()  # (arrival, taken, z)
+    cmd_q: deque[tuple[float, NDArray[np.float64]]] = deque()        # (acts at, u)
+    u_now = np.zeros(4)
+    # the vehicle sat at its initial state before t = 0: the samples of the last δ are in flight
+    next_tel = -dt
+    while next_tel < -1e-12:
+        z = veh.state + rng.normal(0.0, 1.0, 8) * sigma
+        tel_q.append((next_tel + one_way, next_tel, z))
+        next_tel += t_tel
+    next_tel = 0.0
+    prev: Plan | None = None
+    rows: dict[str, list[Any]] = {k: [] for k in ("t", "x", "u", "fb", "clr", "n", "slack")}
+    steps = round(duration / dt)
+    t = 0.0
+    for k in range(steps + 1):
+        t_tick = k * dt
+        # physics and telemetry up to the tick
+        while t < t_tick - 1e-12:
+            h = min(PHYS_STEP_S, t_tick - t)
+            while next_tel <= t + 1e-12:
+                z = veh.state + rng.normal(0.0, 1.0, 8) * sigma
+                tel_q.append((next_tel + one_way, next_tel, z))
+                next_tel += t_tel
+            while cmd_q and cmd_q[0][0] <= t + 1e-12:
+                u_now = cmd_q.popleft()[1]
+            veh.step(u_now, h)
+            t += h
+        while next_tel <= t + 1e-12:  # a sample due exactly at the tick
+            z = veh.state + rng.normal(0.0, 1.0, 8) * sigma
+            tel_q.append((next_tel + one_way, next_tel, z))
+            next_tel += t_tel
+        while tel_q and tel_q[0][0] <= t_tick + 1e-12:
+            _, taken, z = tel_q.popleft()
+            comp.observe(z, taken)
+        x, lead = comp.state_for_tick(t_tick, solve_s=link.solve_s, link_latency_s=comp.link_latency(one_way))
+        if not np.all(np.isfinite(x)):
+            u = np.zeros(4)
+            fb, n, slack = True, 0, math.nan
+        else:
+            res = g.step(x, t_tick + lead, prev)
+            prev = res.plan
+            u = res.command
+            fb, n, slack = res.diag.fallback, res.diag.horizon, res.diag.slack
+        t_send = t_tick + link.solve_s
+        cmd_q.append((t_send + one_way + link.actuation_delay_s, u.copy()))
+        comp.command_sent(u, t_send, comp.link_latency(one_way))
+        clr = clearance(veh.state[0:3], cfg.obstacles)
+        rows["t"].append(t_tick)
+        rows["x"].append(veh.state)
+        rows["u"].append(u.copy())
+        rows["fb"].append(fb)
+        rows["clr"].append(math.nan if clr is None else clr)
+        rows["n"].append(n)
+        rows["slack"].append(slack)
+    ts = np.asarray(rows["t"])
+    ref, _ = g.reference.sample(ts)
+    out = summarize(ts, np.asarray(rows["x"]), ref, np.asarray(rows["u"]), fallback=np.asarray(rows["fb"]),
+                    slack=np.asarray(rows["slack"], float), clearance_m=np.asarray(rows["clr"], float),
+                    solve_ms=np.full(ts.size, math.nan), horizon=np.asarray(rows["n"]), label=controller)
+    return out
+
+
+# --------------------------------------------------------------------------- noise and delay
+
+def _shipped(name: str) -> Config:
+    from importlib.resources import files
+
+    return cfgmod.load(str(files(mavguide.configs) / f"{name}.toml"))
+
+
+def _paths() -> dict[str, dict[str, Any]]:
+    """The two paths of the noise/delay comparison (absolute, starting on the path at rest)."""
+    return {
+        "figure8": {"path": "figure8", "center_m": (0.0, 0.0, 1.5), "radius_m": (1.5, 1.5), "speed": 0.2,
+                    "duration_s": 45.0, "origin": "absolute"},
+        "circle": {"path": "circle", "center_m": (0.0, 0.0, 1.5), "radius_m": (1.0, 1.0), "speed": 0.2,
+                   "duration_s": 45.0, "origin": "absolute"},
+    }
+
+
+def _with(cfg: Config, **sections: Any) -> Config:
+    return dataclasses.replace(cfg, **sections)
+
+
+def noise_delay_table(*, rtt_s: float = 0.06, pos_sigma_m: float = 0.01, vel_sigma_m_s: float = 0.02,
+                      seed: int = 0) -> list[dict[str, Any]]:
+    """Rows (path, variant, TV, RMSE, TV/LBSC, RMSE/LBSC) of the noise/delay comparison."""
+    daemon = _shipped("default")
+    paper = cfgmod.Config()
+    rows: list[dict[str, Any]] = []
+    noise = NoiseSpec(pos_m=pos_sigma_m, vel_m_s=vel_sigma_m_s)
+    for name, ref_kw in _paths().items():
+        ref = dataclasses.replace(cfgmod.ReferenceConfig(), **ref_kw)
+        ref_cfg = _with(paper, reference=ref)
+        xr0, _ = validate_config(ref_cfg).at(0.0)
+        x0 = tuple(float(v) for v in np.concatenate([xr0[0:4], np.zeros(4)]))
+        truth = dataclasses.replace(paper.truth, noise=noise, initial_state=x0)  # type: ignore[arg-type]
+        base = _with(paper, reference=ref, truth=truth)
+        tuned = _with(base, model=daemon.model, controller=daemon.controller, horizon=daemon.horizon,
+                      estimator=daemon.estimator)
+        est = daemon.estimator
+        variants: list[tuple[str, Config, str]] = [
+            ("LBSC", base, "lbsc"),
+            ("NMPC, paper weights", base, "nmpc"),
+            ("daemon default, no compensation", _with(tuned, estimator=dataclasses.replace(
+                est, filter=False, predict=False)), "nmpc"),
+            ("daemon default, filter only",
+             _with(tuned, estimator=dataclasses.replace(est, predict=False)), "nmpc"),
+            ("daemon default (filter + prediction)", tuned, "nmpc"),
+        ]
+        link = LinkSpec(rtt_s=rtt_s)
+        lbsc: dict[str, Any] | None = None
+        for label, cfg, kind in variants:
+            s = fly_linked(cfg, controller=kind, link=link, seed=seed)
+            if lbsc is None:
+                lbsc = s
+            rows.append({
+                "path": name, "variant": label, "tv": s["u_total_variation"], "rmse_m": s["rmse_pos_m"],
+                "tv_vs_lbsc": s["u_total_variation"] / lbsc["u_total_variation"],
+                "rmse_vs_lbsc": s["rmse_pos_m"] / lbsc["rmse_pos_m"], "fallback_steps": s["fallback_steps"],
+            })
+    return rows
+
+
+# --------------------------------------------------------------------------- randomised
+
+def _random_case(rng: np.random.Generator, base: Config) -> tuple[Config, ModelParams]:
+    """One randomised case: (configuration, the vehicle's true K, τ each ±40 % of the model's), a
+    gust, noise, 0–3 obstacles beside the path (r_s = 0.3 m, centre 0.45–0.8 m to the side, so the
+    reference itself stays out of r_s), passed between t = 5 and 20 s of the 30 s run."""
+    kind = ("circle", "figure8", "line", "sinusoid")[int(rng.integers(4))]
+    speed = float(rng.uniform(0.15, 0.35))  # m/s along the path
+    if kind == "circle":
+        ref = cfgmod.ReferenceConfig(path="circle", center_m=(0.0, 0.0, 1.5), radius_m=(1.2, 1.2),
+                                     speed=speed / 1.2, duration_s=30.0)
+    elif kind == "figure8":
+        ref = cfgmod.ReferenceConfig(path="figure8", center_m=(0.0, 0.0, 1.5), radius_m=(1.5, 1.5),
+                                     speed=speed / 1.5, duration_s=30.0)
+    elif kind == "line":
+        ref = cfgmod.ReferenceConfig(path="line", start_m=(0.0, 0.0, 1.5), direction=(1.0, 0.0, 0.0),
+                                     speed=speed, duration_s=30.0)
+    else:
+        ref = cfgmod.ReferenceConfig(path="sinusoid", start_m=(0.0, 0.0, 1.5), amplitude_m=0.5,
+                                     wavenumber=1.0, speed=speed, duration_s=30.0)
+    r = build_reference(ref)
+    obstacles: list[ObstacleConfig] = []
+    for _ in range(int(rng.integers(0, 4))):
+        p, _ = r.at(float(rng.uniform(5.0, 20.0)))  # passed 10 s before the end: time to converge
+        side = float(rng.choice([-1.0, 1.0])) * float(rng.uniform(0.45, 0.8))
+        centre = (float(p[0] - side * math.sin(p[3])), float(p[1] + side * math.cos(p[3])), float(p[2]))
+        obstacles.append(ObstacleConfig(shape="sphere", center_m=centre, safe_radius_m=0.3))
+    gain = np.asarray(base.model.gain) * rng.uniform(0.6, 1.4, 4)
+    tau = np.asarray(base.model.tau_s) * rng.uniform(0.6, 1.4, 4)
+    true = ModelParams(gain=tuple(float(v) for v in gain), tau_s=tuple(float(v) for v in tau))  # type: ignore[arg-type]
+    xr0, _ = r.at(0.0)
+    x0 = np.concatenate([xr0[0:3] + rng.normal(0.0, 0.1, 3), [xr0[3]], np.zeros(4)])
+    axis = ("x", "y", "z")[int(rng.integers(3))]
+    gust = Gust(axis=axis, start_s=float(rng.uniform(3.0, 20.0)),  # type: ignore[arg-type]
+                duration_s=float(rng.uniform(1.0, 4.0)), peak_m_s=float(rng.uniform(-0.3, 0.3)))
+    truth = cfgmod.TruthConfig(initial_state=tuple(float(v) for v in x0),  # type: ignore[arg-type]
+                               gusts=(gust,), noise=NoiseSpec(pos_m=0.01, vel_m_s=0.02))
+    return dataclasses.replace(base, reference=ref, obstacles=tuple(obstacles), truth=truth), true
+
+
+def random_table(*, runs: int = 200, seed: int = 0, rtt_s: float = 0.06) -> dict[str, Any]:
+    """The randomised evaluation: per-run rows and the aggregate, daemon default vs LBSC."""
+    daemon = _shipped("default")
+    base = dataclasses.replace(daemon, reference=dataclasses.replace(daemon.reference, origin="absolute"))
+    rng = np.random.default_rng(seed)
+    per: list[dict[str, Any]] = []
+    for i in range(runs):
+        cfg, true = _random_case(rng, base)
+        row: dict[str, Any] = {"run": i, "path": cfg.reference.path, "obstacles": len(cfg.obstacles)}
+        for kind in ("nmpc", "lbsc"):
+            s = fly_linked(cfg, controller=kind, link=LinkSpec(rtt_s=rtt_s), seed=seed + i, true_params=true)
+            s["converged"] = bool(s["final_pos_err_m"] is not None and s["final_pos_err_m"] < CONVERGED_M)
+            row[kind] = s
+        per.append(row)
+    return {"runs": per, "aggregate": _aggregate(per)}
+
+
+def _aggregate(per: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"runs": len(per)}
+    for kind in ("nmpc", "lbsc"):
+        tv = np.array([r[kind]["u_total_variation"] for r in per])
+        rmse = np.array([r[kind]["rmse_pos_m"] for r in per])
+        entries = sum(bool(r[kind]["entered_safety_region"]) for r in per)
+        conv = sum(bool(r[kind]["converged"]) for r in per)
+        free = np.array([r[kind]["rmse_pos_m"] for r in per if r["obstacles"] == 0])
+        out[kind] = {
+            "entries_into_r_s": int(entries), "converged": int(conv),
+            "rmse_p50_no_obstacle": float(np.percentile(free, 50)) if free.size else None,
+            "tv_p50": float(np.percentile(tv, 50)), "tv_p90": float(np.percentile(tv, 90)),
+            "tv_max": float(np.max(tv)),
+            "rmse_p50": float(np.percentile(rmse, 50)), "rmse_p90": float(np.percentile(rmse, 90)),
+            "rmse_max": float(np.max(rmse)),
+            "fallback_steps": int(sum(r[kind]["fallback_steps"] for r in per)),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- CLI
+
+def _print_noise_delay(rows: Sequence[dict[str, Any]]) -> None:
+    print(f"{'path':8s} {'variant':40s} {'TV':>8s} {'RMSE m':>8s} {'TV/LBSC':>8s} {'RMSE/LBSC':>9s} "
+          f"{'fb':>4s}")
+    for r in rows:
+        print(f"{r['path']:8s} {r['variant']:40s} {r['tv']:8.2f} {r['rmse_m']:8.4f} {r['tv_vs_lbsc']:8.2f} "
+              f"{r['rmse_vs_lbsc']:9.2f} {r['fallback_steps']:4d}")
+
+
+def _print_random(res: dict[str, Any]) -> None:
+    a = res["aggregate"]
+    print(f"randomised evaluation: {a['runs']} runs (K, τ ±40 %, a gust, noise 1 cm / 2 cm/s, 0–3 obstacles "
+          "beside the path, 60 ms round trip)")
+    print(f"{'controller':10s} {'r_s entries':>11s} {'converged':>9s} {'TV p50':>7s} {'TV p90':>7s} "
+          f"{'TV max':>7s} {'RMSE p50':>8s} {'RMSE p90':>8s} {'RMSE max':>8s} {'fallbk':>6s} "
+          f"{'RMSE p50 w/o obstacles':>22s}")
+    for kind in ("nmpc", "lbsc"):
+        s = a[kind]
+        print(f"{kind:10s} {s['entries_into_r_s']:11d} {s['converged']:9d} {s['tv_p50']:7.2f} "
+              f"{s['tv_p90']:7.2f} {s['tv_max']:7.2f} {s['rmse_p50']:8.4f} {s['rmse_p90']:8.4f} "
+              f"{s['rmse_max']:8.4f} {s['fallback_steps']:6d} {s['rmse_p50_no_obstacle'] or math.nan:22.4f}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``mavguide evaluate {noise-delay,random}``."""
+    ap = argparse.ArgumentParser(prog="mavguide evaluate", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    nd = sub.add_parser("noise-delay", help="figure-8 and circle with noise and link delay")
+    nd.add_argument("--rtt", type=float, default=0.06, help="round-trip link delay (s)")
+    nd.add_argument("--seed", type=int, default=0)
+    nd.add_argument("--json", help="also write the rows to this file")
+    rd = sub.add_parser("random", help="seeded randomised runs (K, τ ±40 %%, gusts, noise, obstacles)")
+    rd.add_argument("--runs", type=int, default=200)
+    rd.add_argument("--seed", type=int, default=0)
+    rd.add_argument("--rtt", type=float, default=0.06, help="round-trip link delay (s)")
+    rd.add_argument("--json", help="also write the per-run rows and the aggregate to this file")
+    a = ap.parse_args(argv)
+    if a.what == "noise-delay":
+        rows = noise_delay_table(rtt_s=a.rtt, seed=a.seed)
+        _print_noise_delay(rows)
+        out: Any = rows
+    else:
+        out = random_table(runs=a.runs, seed=a.seed, rtt_s=a.rtt)
+        _print_random(out)
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+    return 0

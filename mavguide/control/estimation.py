@@ -1,0 +1,285 @@
+"""State estimation and delay compensation in front of the guidance law, on the model (3). Pure.
+
+Two pieces, both fed with the telemetry samples and the commands actually sent, both taking
+every time as an argument (seconds on one monotonic time base the caller chooses; the daemon
+uses the vehicle's own timestamps mapped onto its clock):
+
+- :class:`StateEstimator`: an extended Kalman filter on the model (3) — the kinematics rotate the
+  body velocities by ψ, so the transition is linearised at the estimate.  Prediction integrates
+  (3) under the commands in effect (the model's K, τ), process noise covers what the model does not
+  know (gain error, wind); the update uses the full measured state (position and velocity from
+  LOCAL_POSITION_NED, yaw and yaw rate from ATTITUDE) with the yaw innovation wrapped.
+- :func:`predict`: the state at the instant the next command takes effect, by integrating (3)
+  from the estimate's time under the commands still in flight (:class:`CommandHistory`).  That
+  instant is the measurement time + telemetry age + solve time + link latency + actuation delay;
+  :func:`effect_time` writes it out.
+
+ENU/FLU frame, SI units, state x = [x, y, z, ψ, u, v, w, r], command u = [u_x, u_y, u_z, u_ψ].
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavguide.config import EstimatorConfig, ModelParams
+from mavguide.control.model import NU, NX, dynamics
+
+__all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "effect_time", "predict"]
+
+MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
+
+
+class CommandHistory:
+    """Commands sent, each with the instant it takes effect on the vehicle (s).
+
+    ``add(t_effect_s, u)`` in non-decreasing time; :meth:`at` gives the command in effect at a
+    time (the latest whose effect time is ≤ it; ``initial`` before the first).  Keeps ``maxlen``
+    entries (older ones are no longer in flight).
+    """
+
+    def __init__(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0), maxlen: int = 64) -> None:
+        self._initial = np.asarray(initial, float).reshape(NU).copy()
+        self._items: deque[tuple[float, NDArray[np.float64]]] = deque(maxlen=maxlen)
+
+    def add(self, t_effect_s: float, u: ArrayLike) -> None:
+        """Record that command ``u`` (4,) acts from ``t_effect_s`` on; non-finite entries are ignored."""
+        uu = np.asarray(u, float).reshape(NU)
+        if not (math.isfinite(t_effect_s) and np.all(np.isfinite(uu))):
+            return
+        while self._items and self._items[-1][0] > t_effect_s:  # out of order: the newer wins
+            self._items.pop()
+        self._items.append((float(t_effect_s), uu.copy()))
+
+    def clear(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0)) -> None:
+        """Forget every command (e.g. after an engage or a stale-state hold)."""
+        self._initial = np.asarray(initial, float).reshape(NU).copy()
+        self._items.clear()
+
+    def at(self, t_s: float) -> NDArray[np.float64]:
+        """The command in effect at ``t_s``."""
+        u = self._initial
+        for te, uu in self._items:
+            if te <= t_s:
+                u = uu
+            else:
+                break
+        return u
+
+    def switches(self, t0_s: float, t1_s: float) -> list[float]:
+        """Effect times strictly inside (t0_s, t1_s), ascending."""
+        return [te for te, _ in self._items if t0_s < te < t1_s]
+
+
+def _rk4(x: NDArray[np.float64], u: NDArray[np.float64], params: ModelParams,
+         h: float) -> NDArray[np.float64]:
+    k1 = dynamics(x, u, params, np)
+    k2 = dynamics(x + 0.5 * h * k1, u, params, np)
+    k3 = dynamics(x + 0.5 * h * k2, u, params, np)
+    k4 = dynamics(x + h * k3, u, params, np)
+    return np.asarray(x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), dtype=float)
+
+
+def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
+            params: ModelParams) -> NDArray[np.float64]:
+    """x(t1) from x(t0) under the model (3) and the commands in effect over [t0, t1] (RK4,
+    sub-steps ≤ 10 ms, split at every command switch).  ``t1 ≤ t0`` returns x unchanged."""
+    xx = np.asarray(x, float).reshape(NX).copy()
+    if not t1_s > t0_s:
+        return xx
+    edges = [t0_s, *commands.switches(t0_s, t1_s), t1_s]
+    for a, b in itertools.pairwise(edges):
+        u = commands.at(a)
+        n = max(1, math.ceil((b - a) / MAX_STEP_S - 1e-9))
+        h = (b - a) / n
+        for _ in range(n):
+            xx = _rk4(xx, u, params, h)
+    return xx
+
+
+def effect_time(t_meas_s: float, *, solve_s: float, link_latency_s: float, actuation_delay_s: float,
+                now_s: float | None = None) -> float:
+    """When a command computed from a sample taken at ``t_meas_s`` takes effect (s).
+
+    = now (the tick; default ``t_meas_s``, i.e. no telemetry age) + the solve time + the uplink
+    latency (half the TIMESYNC round trip) + the vehicle's actuation delay.  The telemetry age is
+    ``now_s − t_meas_s``; the prediction spans effect_time − t_meas_s in all.
+    """
+    now = t_meas_s if now_s is None else now_s
+    return now + max(solve_s, 0.0) + max(link_latency_s, 0.0) + max(actuation_delay_s, 0.0)
+
+
+def _jacobian(x: NDArray[np.float64], params: ModelParams) -> NDArray[np.float64]:
+    """∂f/∂x of (3) at x (8×8)."""
+    psi, u, v = x[3], x[4], x[5]
+    c, s = math.cos(psi), math.sin(psi)
+    a = np.zeros((NX, NX))
+    a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
+    a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
+    a[2, 6] = 1.0
+    a[3, 7] = 1.0
+    a[4:8, 4:8] = np.diag(params.s_diag)
+    return a
+
+
+@dataclass(slots=True)
+class _Estimate:
+    x: NDArray[np.float64]
+    p: NDArray[np.float64]
+    t_s: float
+
+
+class StateEstimator:
+    """Extended Kalman filter on the model (3) with the commands sent as its input.
+
+    ``update(z, t_s, commands)`` predicts the estimate from its time to ``t_s`` under the commands
+    in effect, then corrects it with the measured state ``z`` (8,); it returns the filtered state.
+    A sample older than the estimate is ignored (out of order); a non-finite one is ignored; a jump
+    of the innovation beyond ``cfg.reset_innovation`` standard deviations re-initialises the
+    filter at the measurement (an estimator reset on the vehicle, a reboot) so it never trails a
+    teleported state.
+    """
+
+    def __init__(self, params: ModelParams, cfg: EstimatorConfig) -> None:
+        self.params = params
+        self.cfg = cfg
+        self._r = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
+        self._q = np.square(np.asarray(cfg.process_sigma, float))  # spectral densities (per s)
+        self._est: _Estimate | None = None
+        self.resets = 0
+
+    @property
+    def initialised(self) -> bool:
+        """Whether a first sample has been taken."""
+        return self._est is not None
+
+    @property
+    def t_s(self) -> float:
+        """Time of the estimate (s; NaN before the first sample)."""
+        return math.nan if self._est is None else self._est.t_s
+
+    @property
+    def x(self) -> NDArray[np.float64]:
+        """The current estimate (8,) (NaN before the first sample)."""
+        return np.full(NX, np.nan) if self._est is None else self._est.x.copy()
+
+    @property
+    def covariance(self) -> NDArray[np.float64]:
+        """The estimate's covariance (8×8)."""
+        return np.full((NX, NX), np.nan) if self._est is None else self._est.p.copy()
+
+    def reset(self, z: ArrayLike, t_s: float) -> None:
+        """Start (again) at the measurement ``z`` with the measurement covariance."""
+        self._est = _Estimate(np.asarray(z, float).reshape(NX).copy(), self._r.copy(), float(t_s))
+
+    def _propagate(self, t_s: float, commands: CommandHistory) -> None:
+        est = self._est
+        assert est is not None
+        dt = t_s - est.t_s
+        if dt <= 0.0:
+            return
+        a = _jacobian(est.x, self.params)
+        phi = np.eye(NX) + dt * a + 0.5 * dt * dt * (a @ a)
+        est.x = predict(est.x, est.t_s, t_s, commands, self.params)
+        est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
+        est.t_s = t_s
+
+    def update(self, z: ArrayLike, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
+        """Filtered state at ``t_s`` after the measurement ``z`` (8,) taken at ``t_s``."""
+        zz = np.asarray(z, float).reshape(NX)
+        if not (np.all(np.isfinite(zz)) and math.isfinite(t_s)):
+            return self.x
+        if self._est is None:
+            self.reset(zz, t_s)
+            return self.x
+        if t_s < self._est.t_s:
+            return self.x
+        self._propagate(t_s, commands)
+        est = self._est
+        innov = zz - est.x
+        innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
+        s = est.p + self._r
+        d2 = float(innov @ np.linalg.solve(s, innov))
+        if d2 > self.cfg.reset_innovation**2 * NX:
+            self.resets += 1
+            self.reset(zz, t_s)
+            return self.x
+        k = est.p @ np.linalg.inv(s)
+        est.x = est.x + k @ innov
+        est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
+        ikh = np.eye(NX) - k
+        est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T  # Joseph form: stays symmetric PSD
+        return self.x
+
+    def estimate_at(self, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
+        """The estimate predicted to ``t_s`` (≥ its time) without changing the filter."""
+        if self._est is None:
+            return np.full(NX, np.nan)
+        return predict(self._est.x, self._est.t_s, t_s, commands, self.params)
+
+
+class DelayCompensator:
+    """What the guidance law sees at a tick: the filtered state, predicted to when the command acts.
+
+    Feed every telemetry sample with :meth:`observe` (its measurement time on the caller's time
+    base: the vehicle's timestamp mapped onto the local clock) and every command sent with
+    :meth:`command_sent`; at a tick :meth:`state_for_tick` returns (x, lead_s): the state to hand to
+    ``Guidance.step`` and how far ahead of ``now`` it is (add ``lead_s`` to the reference time, so
+    state and reference refer to the same instant).  With ``cfg.filter`` off the latest raw sample
+    is used; with ``cfg.predict`` off nothing is extrapolated (lead 0, the sample as it is).
+    """
+
+    def __init__(self, params: ModelParams, cfg: EstimatorConfig) -> None:
+        self.params = params
+        self.cfg = cfg
+        self.filter = StateEstimator(params, cfg)
+        self.commands = CommandHistory()
+        self._raw: tuple[NDArray[np.float64], float] | None = None
+
+    def reset(self) -> None:
+        """Forget the estimate and the commands (a new engage, fresh state after a stale hold)."""
+        self.filter = StateEstimator(self.params, self.cfg)
+        self.commands.clear()
+        self._raw = None
+
+    def observe(self, z: ArrayLike, t_meas_s: float) -> None:
+        """One telemetry sample ``z`` (8,) taken at ``t_meas_s`` (s)."""
+        zz = np.asarray(z, float).reshape(NX)
+        if not (np.all(np.isfinite(zz)) and math.isfinite(t_meas_s)):
+            return
+        if self._raw is None or t_meas_s >= self._raw[1]:
+            self._raw = (zz.copy(), float(t_meas_s))
+        if self.cfg.filter:
+            self.filter.update(zz, t_meas_s, self.commands)
+
+    def command_sent(self, u: ArrayLike, t_sent_s: float, link_latency_s: float = 0.0) -> None:
+        """Command ``u`` (4,) left at ``t_sent_s``; it acts after the uplink latency and the
+        actuation delay."""
+        self.commands.add(t_sent_s + max(link_latency_s, 0.0) + self.cfg.actuation_delay_s, u)
+
+    def link_latency(self, measured_s: float | None) -> float:
+        """The one-way uplink latency to use (s): the configured one, else ``measured_s``, else 0."""
+        if self.cfg.link_latency_s is not None:
+            return self.cfg.link_latency_s
+        return measured_s if measured_s is not None and math.isfinite(measured_s) else 0.0
+
+    def state_for_tick(self, now_s: float, *, solve_s: float = 0.0,
+                       link_latency_s: float = 0.0) -> tuple[NDArray[np.float64], float]:
+        """(x (8,), lead_s): the state for the guidance law and its time minus ``now_s`` (s).
+        NaN state before the first sample."""
+        if self._raw is None:
+            return np.full(NX, np.nan), 0.0
+        if self.cfg.filter and self.filter.initialised:
+            x, t_x = self.filter.x, self.filter.t_s
+        else:
+            x, t_x = self._raw[0].copy(), self._raw[1]
+        if not self.cfg.predict:
+            return x, 0.0
+        t_eff = effect_time(t_x, solve_s=solve_s, link_latency_s=link_latency_s,
+                            actuation_delay_s=self.cfg.actuation_delay_s, now_s=max(now_s, t_x))
+        return predict(x, t_x, t_eff, self.commands, self.params), t_eff - now_s

@@ -1,0 +1,192 @@
+"""State estimation and delay compensation (mavguide.control.estimation), against the model (3).
+
+The "truth" here is the model itself integrated finely (numpy RK4 of :func:`dynamics`, 1 ms), with
+seeded Gaussian noise on what is measured, so every expectation is computable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from mavguide.config import EstimatorConfig, ModelParams
+from mavguide.control.estimation import CommandHistory, DelayCompensator, StateEstimator, effect_time, predict
+from mavguide.control.model import step_np
+
+MODEL = ModelParams()
+CFG = EstimatorConfig(filter=True, predict=True)
+
+
+def _truth(x0: np.ndarray, t0: float, t1: float, hist: CommandHistory, h: float = 1e-3) -> np.ndarray:
+    """Fine RK4 under the command in effect at the start of each 1 ms step (switch times on the grid)."""
+    x, t = x0.copy(), t0
+    n = round((t1 - t0) / h)
+    for _ in range(n):
+        x = step_np(x, hist.at(t + 1e-12), MODEL, h, "rk4")
+        t += h
+    return x
+
+
+def test_command_history_in_effect_and_switches() -> None:
+    hist = CommandHistory()
+    np.testing.assert_array_equal(hist.at(5.0), np.zeros(4))
+    hist.add(1.0, [1, 0, 0, 0])
+    hist.add(2.0, [0, 1, 0, 0])
+    hist.add(math.nan, [9, 9, 9, 9])  # ignored
+    np.testing.assert_array_equal(hist.at(0.999), np.zeros(4))
+    np.testing.assert_array_equal(hist.at(1.0), [1, 0, 0, 0])
+    np.testing.assert_array_equal(hist.at(2.5), [0, 1, 0, 0])
+    assert hist.switches(0.5, 2.0) == [1.0]
+    hist.add(1.5, [0, 0, 1, 0])  # out of order: replaces the later one
+    np.testing.assert_array_equal(hist.at(3.0), [0, 0, 1, 0])
+
+
+def test_predict_matches_the_model_through_command_switches() -> None:
+    """x(t1) from x(t0) under two commands switching inside the interval equals the fine truth."""
+    hist = CommandHistory()
+    hist.add(0.0, [0.5, -0.2, 0.3, 0.4])
+    hist.add(0.037, [1.0, 0.0, -0.5, -0.3])
+    x0 = np.array([1.0, 2.0, 1.5, 0.3, 0.2, -0.1, 0.0, 0.1])
+    got = predict(x0, 0.0, 0.083, hist, MODEL)
+    np.testing.assert_allclose(got, _truth(x0, 0.0, 0.083, hist), atol=1e-9)
+    np.testing.assert_array_equal(predict(x0, 1.0, 1.0, hist, MODEL), x0)
+    np.testing.assert_array_equal(predict(x0, 1.0, 0.5, hist, MODEL), x0)
+
+
+def test_effect_time_adds_age_solve_latency_and_actuation() -> None:
+    assert effect_time(10.0, solve_s=0.005, link_latency_s=0.03, actuation_delay_s=0.02, now_s=10.02) == (
+        pytest.approx(10.02 + 0.005 + 0.03 + 0.02))
+    assert effect_time(3.0, solve_s=-1.0, link_latency_s=-1.0, actuation_delay_s=0.0) == 3.0
+
+
+def test_delay_compensation_recovers_the_state_when_the_command_acts() -> None:
+    """A 30 ms old sample, 5 ms solve, 30 ms uplink, 20 ms actuation: the compensator's state is the
+    true state at the effect time (same model, no noise), to the integrator's accuracy; without
+    prediction it is the old sample, which is centimetres off."""
+    cfg = dataclasses.replace(CFG, filter=False, actuation_delay_s=0.02)
+    comp = DelayCompensator(MODEL, cfg)
+    x0 = np.array([0.0, 0.0, 1.0, 0.5, 0.6, 0.1, 0.2, 0.3])
+    comp.command_sent([1.0, 0.2, -0.3, 0.5], t_sent_s=-0.05, link_latency_s=0.03)   # acts at 0.0
+    comp.command_sent([0.0, 0.5, 0.4, -0.5], t_sent_s=0.005, link_latency_s=0.03)   # acts at 0.055
+    comp.observe(x0, 0.0)
+    x, lead = comp.state_for_tick(0.03, solve_s=0.005, link_latency_s=0.03)
+    assert lead == pytest.approx(0.005 + 0.03 + 0.02)
+    t_eff = 0.03 + lead
+    truth = _truth(x0, 0.0, t_eff, comp.commands)
+    np.testing.assert_allclose(x, truth, atol=1e-6)
+    assert float(np.max(np.abs(x0[:3] - truth[:3]))) > 0.03  # what no compensation would fly from
+    raw = DelayCompensator(MODEL, dataclasses.replace(cfg, predict=False))
+    raw.observe(x0, 0.0)
+    xr, lead_r = raw.state_for_tick(0.03)
+    np.testing.assert_array_equal(xr, x0)
+    assert lead_r == 0.0
+
+
+def _noisy_flight(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, CommandHistory]:
+    """A 6 s flight of the model at 50 Hz telemetry under a changing command, with noise."""
+    rng = np.random.default_rng(seed)
+    hist = CommandHistory()
+    for k in range(60):
+        hist.add(0.1 * k, [math.sin(0.5 * k), math.cos(0.3 * k), 0.2 * math.sin(0.2 * k), 0.3])
+    sigma = np.array([0.01] * 4 + [0.02] * 4)
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    ts, truth, meas = [], [], []
+    for k in range(300):
+        t = 0.02 * k
+        ts.append(t)
+        truth.append(x.copy())
+        meas.append(x + rng.normal(0.0, 1.0, 8) * sigma)
+        x = _truth(x, t, t + 0.02, hist)
+    return np.asarray(ts), np.asarray(truth), np.asarray(meas), hist
+
+
+@pytest.mark.parametrize(("process_vel", "ratio"), [(0.2, 0.85), (0.05, 0.5)])
+def test_kalman_filter_reduces_velocity_noise(process_vel: float, ratio: float) -> None:
+    """The filter's velocity error is below the raw telemetry's (σ 2 cm/s) after it settles: by
+    ≥ 15 % with the default process noise (0.2 /√s, sized for a 30 % gain error), by half when the
+    model is trusted more (0.05 /√s; here the model is exact)."""
+    ts, truth, meas, hist = _noisy_flight(1)
+    kf = StateEstimator(MODEL, dataclasses.replace(CFG, process_sigma=(0.02,) * 4 + (process_vel,) * 4))
+    est = np.array([kf.update(z, t, hist) for t, z in zip(ts, meas, strict=True)])
+    late = ts > 1.0
+    raw_err = np.sqrt(np.mean((meas[late, 4:8] - truth[late, 4:8]) ** 2))
+    kf_err = np.sqrt(np.mean((est[late, 4:8] - truth[late, 4:8]) ** 2))
+    assert raw_err == pytest.approx(0.02, rel=0.15)
+    assert kf_err < ratio * raw_err
+    pos_raw = np.sqrt(np.mean((meas[late, 0:3] - truth[late, 0:3]) ** 2))
+    pos_kf = np.sqrt(np.mean((est[late, 0:3] - truth[late, 0:3]) ** 2))
+    assert pos_kf < pos_raw
+    assert kf.resets == 0
+    p = kf.covariance
+    np.testing.assert_allclose(p, p.T, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(p) > 0.0)
+
+
+def test_kalman_filter_ignores_bad_samples_and_restarts_on_a_jump() -> None:
+    """NaN and out-of-order samples are ignored; a position jump (an estimator reset on the
+    vehicle) restarts the filter at the measurement instead of trailing it."""
+    kf = StateEstimator(MODEL, CFG)
+    hist = CommandHistory()
+    x = np.array([1.0, 2.0, 1.0, 0.2, 0.0, 0.0, 0.0, 0.0])
+    kf.update(x, 0.0, hist)
+    kf.update(x, 0.02, hist)
+    before = kf.x
+    np.testing.assert_array_equal(kf.update(np.full(8, np.nan), 0.04, hist), before)
+    np.testing.assert_array_equal(kf.update(x + 5.0, 0.01, hist), before)  # older than the estimate
+    assert kf.t_s == pytest.approx(0.02)
+    jumped = x.copy()
+    jumped[0] += 3.0
+    out = kf.update(jumped, 0.04, hist)
+    assert kf.resets == 1
+    np.testing.assert_array_equal(out, jumped)
+
+
+def test_yaw_innovation_is_wrapped() -> None:
+    """A yaw measured as −π + ε after an estimate at π − ε is a 2ε change, not a 2π jump."""
+    kf = StateEstimator(MODEL, CFG)
+    hist = CommandHistory()
+    x = np.zeros(8)
+    x[3] = math.pi - 0.01
+    kf.update(x, 0.0, hist)
+    z = x.copy()
+    z[3] = -math.pi + 0.01
+    out = kf.update(z, 0.02, hist)
+    assert kf.resets == 0
+    assert abs(math.remainder(out[3] - math.pi, 2 * math.pi)) < 0.011
+
+
+def test_daemon_loop_flies_the_compensated_state_and_records_the_measured_one() -> None:
+    """The sans-I/O loop with ``[estimator]`` predict on (30 ms configured link latency, 20 ms
+    actuation delay): each solve job gets the state predicted to when its command acts and the
+    reference time moved by the same lead (latency + actuation + the running solve time), while
+    the record keeps the measured state; without the section the job is the measured state."""
+    from test_loop import Bench, config, setpoints
+
+    cfg = config(estimator={"filter": False, "predict": True, "link_latency_s": 0.03,
+                            "actuation_delay_s": 0.02})
+    b = Bench(cfg)
+    b.engage()
+    leads, moved = [], []
+    for _ in range(10):
+        msgs, end, job = b.step(t_p_s=0.01)
+        assert job is not None
+        assert end.record is not None
+        assert len(setpoints(msgs)) == 1
+        measured = b.loop.companion.state()
+        np.testing.assert_allclose(end.record.x, measured)  # the record: what was measured
+        leads.append(job.t_ref_s - end.record.t_ref_s)
+        moved.append(float(np.max(np.abs(job.x - measured))))
+    # lead = solve (running mean of 10 ms, from 0) + 30 ms + 20 ms, ahead of the tick
+    assert all(0.05 - 1e-9 <= ld <= 0.06 + 1e-9 for ld in leads)
+    assert leads[-1] > leads[0]
+    assert max(moved[1:]) > 1e-3  # the commands in flight move the predicted state
+    plain = Bench(config())
+    plain.engage()
+    _msgs, end, job = plain.step()
+    assert job is not None
+    assert end.record is not None
+    np.testing.assert_allclose(job.x, plain.loop.companion.state())
+    assert job.t_ref_s == end.record.t_ref_s
