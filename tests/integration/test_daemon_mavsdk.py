@@ -73,7 +73,8 @@ def test_daemon_with_mavsdk_autopilot_server(tmp_path: Path) -> None:
         pos = [0.0, 0.0, -1.0]
         yaw = 0.0
         dt = 0.02
-        t_end = time.monotonic() + 11.0
+        t_boot = time.monotonic()
+        t_end = t_boot + 11.0
         while time.monotonic() < t_end:
             with lock:
                 sp = dict(last_sp)
@@ -87,7 +88,12 @@ def test_daemon_with_mavsdk_autopilot_server(tmp_path: Path) -> None:
             pos = [pos[0] + vn * dt, pos[1] + ve * dt, pos[2] + vd * dt]
             yaw = math.remainder(yaw + r * dt, 2 * math.pi)
             tel.publish_position_velocity_ned(PositionVelocityNed(PositionNed(*pos), VelocityNed(vn, ve, vd)))
-            tel.publish_attitude(EulerAngle(0.0, 0.0, math.degrees(yaw), 0), AngularVelocityBody(0.0, 0.0, r))
+            # a real autopilot stamps ATTITUDE with its boot time (PX4 streams/ATTITUDE.hpp,
+            # ArduPilot GCS_Common.cpp send_attitude); with timestamp_us = 0 every sample would look
+            # like a replay of the first, and the daemon rightly never engages
+            boot_us = int((time.monotonic() - t_boot) * 1e6)
+            tel.publish_attitude(EulerAngle(0.0, 0.0, math.degrees(yaw), boot_us),
+                                 AngularVelocityBody(0.0, 0.0, r))
             time.sleep(dt)
         t_sig = time.monotonic()
         assert daemon.stop(signal.SIGINT) == 0
