@@ -134,8 +134,9 @@ class ControllerConfig:
         gt=0.0, le=1.0,
     )
     slack_weight: float = _r(1e5, "paper: weight on the constraint's slack (soft (7e))", gt=0.0, le=1e12)
-    solver: Literal["rti", "sqp", "ipopt"] = _r(
-        "rti", "rti: one Gauss–Newton SQP step (hpipm) per tick; sqp: iterate; ipopt: reference"
+    solver: Literal["rti", "fastrti", "sqp", "ipopt"] = _r(
+        "rti", "rti: one Gauss–Newton SQP step (hpipm) per tick; fastrti: the same step as compiled C "
+        "(Riccati + active set; rti without a C compiler); sqp: iterate; ipopt: reference"
     )
     max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)
     integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")

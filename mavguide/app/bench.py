@@ -64,9 +64,11 @@ from mavguide_sim.vehicle import TruthVehicle
 __all__ = ["RunResult", "main", "run_benchmark"]
 
 CIRCLE = Path(mavguide.configs.__file__).resolve().parent / "circle.toml"
-SOLVERS = ("rti", "sqp", "ipopt", "do-mpc", "rti-no7e")
+SOLVERS = ("rti", "fastrti", "sqp", "ipopt", "do-mpc", "rti-no7e", "fastrti-no7e")
 LABELS = {
     "rti": "rti",
+    "fastrti": "fastrti",
+    "fastrti-no7e": "fastrti (no (7e))",
     "sqp": "sqp",
     "ipopt": "ipopt",
     "do-mpc": "do-mpc (no (7e))",
@@ -272,8 +274,8 @@ def make_controller(key: str, cfg: Config, horizon: int, reference: Reference, d
     """The controller of a solver key (see :data:`SOLVERS`)."""
     if key == "do-mpc":
         return DoMpcController(cfg, horizon, reference, do_mpc)
-    if key == "rti-no7e":
-        return GuidanceController(cfg, "rti", horizon, stability="off", label=LABELS[key])
+    if key in ("rti-no7e", "fastrti-no7e"):
+        return GuidanceController(cfg, key.removesuffix("-no7e"), horizon, stability="off", label=LABELS[key])
     return GuidanceController(cfg, key, horizon, stability=None, label=LABELS[key])
 
 
@@ -295,7 +297,7 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
     for key in solvers:
         for n in horizons:
             ctrl = make_controller(key, cfg, n, reference, do_mpc)
-            n_steps = steps if key in ("rti", "sqp", "rti-no7e") else min(steps, slow_steps)
+            n_steps = steps if key in ("rti", "fastrti", "sqp", "rti-no7e", "fastrti-no7e") else min(steps, slow_steps)
             run_notes = []
             if n_steps < steps:
                 run_notes.append(f"{ctrl.label} N = {n}: {n_steps} steps instead of {steps} (--slow-steps)")

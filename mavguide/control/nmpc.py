@@ -162,7 +162,7 @@ class _Built:
     lbg: ca.DM
     ubg: ca.DM
     layout: Layout
-    fast: ca.Function | None  # rti: one call (x₀, p, w₀) -> [w*, f, x_r(t_k), η̈_r(t_k)]
+    fast: Any  # rti: a Function; fastrti: a FastRtiStep (same call, plus .qp)  # rti: one call (x₀, p, w₀) -> [w*, f, x_r(t_k), η̈_r(t_k)]
 
 
 class Nmpc:
@@ -328,7 +328,7 @@ class Nmpc:
                     "error_on_fail": False, "print_time": False,
                     "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 0, "pred_corr": 0},
                 },
-                "max_iter": 1 if solver_kind == "rti" else self.ctrl.max_iter,
+                "max_iter": 1 if solver_kind in ("rti", "fastrti") else self.ctrl.max_iter,
                 "max_iter_ls": 0,
                 "print_header": False,
                 "print_iteration": False,
@@ -355,7 +355,7 @@ class Nmpc:
         if self.mode != "off":
             lbg[NX] = -SLACK_MAX  # the contraction row sits right after the first stage's dynamics
         fast = None
-        if solver_kind == "rti":
+        if solver_kind in ("rti", "fastrti"):
             # One Function around the solver: a single numpy<->DM conversion each way per tick
             # (each costs tens of µs through the Python binding) and no stats() call.
             inp = ca.MX.sym("in", NX + self.n_params + nw)
@@ -373,6 +373,11 @@ class Nmpc:
             lin = glin(w0_in, p_in, sol["x"] - w0_in)
             fast = ca.Function(f"nmpc_rti_step_{n}", [inp],
                                [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1, lin)])
+        if solver_kind == "fastrti":  # the compiled path (mavguide.control.fastrti); rti without a compiler
+            from mavguide.control import fastrti
+
+            fast = fastrti.build(self, n, lay, lambda q: ca.vertcat(
+                *self.reference.expr(q[0], q[1:4]), *self.reference.expr(q[0] + self.ctrl.dt_s, q[1:4]))) or fast
         return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
     def built(self, n: int) -> _Built:
@@ -448,6 +453,11 @@ class Nmpc:
                 xr1, acc1 = out[k + NX + NU: k + 2 * NX + NU], out[k + 2 * NX + NU: k + 2 * NX + 2 * NU]
                 qp_residual = self._qp_residual(out[k + 2 * NX + 2 * NU:], b)
                 status, iters, solve_s, ok_status = "rti", 1, math.nan, True
+                qp = getattr(b.fast, "qp", None)  # fastrti: the QP's own status (no lin residual)
+                if qp is not None:
+                    if not qp[2]:
+                        return self._failed(xm, t_s, n, qp[0])
+                    status, iters = qp[0], qp[1]
             else:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
                 lbx[0:NX] = xm

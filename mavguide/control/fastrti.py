@@ -1,0 +1,306 @@
+"""``controller.solver = "fastrti"``: the RTI step of (8) as compiled C, Riccati + active set.
+
+The same real-time iteration as ``rti`` (one Gauss–Newton SQP step from the shifted previous
+plan, x̂₀ pinned, multiple shooting with the defects of the guess, the input box, the one
+stage-0 row of the stability mode and its slack) — the same QP, solved to its unique optimum —
+but without CasADi's ``sqpmethod`` and its sparse QP interface:
+
+- The NLP is taken from :meth:`Nmpc._residuals` itself, built for N = 2; its residuals and
+  constraints are split by stage (stage 0 with the row and the slack, a generic stage
+  1 ≤ i < N at time t = t_k + iδ, the terminal stage).  That the split is exact (no residual or
+  constraint couples two stages other than the dynamics' −x̂_{i+1}) is checked when building;
+  a problem that does not split is not handled here (``build`` returns None, ``rti`` flies).
+- Each stage's Gauss–Newton blocks (H = 2JᵀJ, ∇f, A, B, defect, row) are CasADi-generated C;
+  the QP is solved by the C in :mod:`mavguide.control.fastrti_qp` (Riccati recursion inside a
+  primal–dual active-set loop, warm-started with the previous tick's working set).  Because the
+  horizon is a run-time argument, one library serves every N (horizon adaptation compiles
+  nothing new).
+- The C is compiled once per problem with the system C compiler (``$CC``, else ``gcc``, else
+  ``cc``) into a cache folder (``$MAVGUIDE_CACHE_DIR``, else ``$XDG_CACHE_HOME/mavguide``,
+  else ``~/.cache/mavguide``), keyed by a hash of the source; without a compiler (or if the
+  build fails) ``build`` returns None and the NMPC uses ``rti`` (same problem, interpreted).
+- One ctypes call per tick on buffers allocated once; the QP's status is read from its return
+  code: anything but "solved" makes the step fly h(x) (``Plan.status`` names the reason).
+
+Pure in the sense of the control package: no clock, no sockets; the only side effect is the
+compile cache on first use.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from mavguide.control.fastrti_qp import SOURCE
+from mavguide.control.model import NU, NX
+
+if TYPE_CHECKING:
+    from mavguide.control.nmpc import Layout, Nmpc
+
+__all__ = ["STATUS", "FastRtiStep", "build", "compiler", "generate_source"]
+
+STAGE_LEN = 228  # the stage block of the C (see fastrti_qp.SOURCE)
+MAX_ITER = 100   # active-set iterations (each one Riccati pass) before the QP counts as failed
+EPS_HESS = 1e-8  # sqpmethod's regularisation in the rti path (hess = 2JᵀJ + 1e-8·I)
+STATUS = {0: "fastrti", 1: "qp_max_iter", 2: "qp_not_positive_definite", 3: "qp_nonfinite",
+          4: "linearisation_failed"}
+
+_LOCK = threading.Lock()
+_LIBS: dict[str, ctypes.CDLL] = {}
+
+
+def compiler() -> str | None:
+    """The C compiler to use: ``$CC``, else ``gcc``, else ``cc`` on PATH; None if there is none."""
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc)
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries are kept (created on demand)."""
+    env = os.environ.get("MAVGUIDE_CACHE_DIR")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "mavguide"
+
+
+def _blocks(expr: Any, w: Any, edges: list[int]) -> list[set[int]]:
+    """For each entry of ``expr``: the set of blocks of ``w`` (split at ``edges``) it depends on."""
+    sp = ca.jacobian(expr, w).sparsity()
+    rows, cols = sp.get_triplet()
+    out: list[set[int]] = [set() for _ in range(expr.shape[0])]
+    for r, c in zip(rows, cols, strict=True):
+        out[r].add(int(np.searchsorted(edges, c, side="right")) - 1)
+    return out
+
+
+def _is_const(expr: Any, value: NDArray[np.float64]) -> bool:
+    sx = ca.SX(expr)
+    if not sx.is_constant():
+        return False
+    return bool(np.array_equal(np.asarray(ca.evalf(sx), float), value))
+
+
+def _dense(name: str, inputs: list[Any], out: Any) -> ca.Function:
+    """A Function with one dense output (the C reads every entry, structural zeros included)."""
+    return ca.Function(name, inputs, [ca.densify(out)])
+
+
+def _gn(res: Any, v: Any) -> tuple[Any, Any]:
+    """Gauss–Newton Hessian 2JᵀJ and gradient 2Jᵀr of ‖res‖² in ``v``."""
+    j = ca.jacobian(res, v)
+    return 2.0 * ca.mtimes(j.T, j), 2.0 * ca.mtimes(j.T, res)
+
+
+def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict[str, Any]] | None:
+    """The complete C of the problem of ``nmpc`` (generated stage functions + the QP), and facts
+    about it; None if the NLP does not split by stage (see the module docstring)."""
+    from mavguide.control.nmpc import Layout  # noqa: PLC0415 - nmpc imports this module lazily
+
+    ctrl = nmpc.ctrl
+    dt = ctrl.dt_s
+    mode = getattr(nmpc, "mode", "paper" if nmpc.stability else "off")
+    ns = 1 if nmpc.stability else 0
+    lay = Layout(2, ns)
+    w = ca.SX.sym("w", lay.nw)
+    p = ca.SX.sym("p", nmpc.n_params)
+    r, lin, g = nmpc._residuals(w, p, lay)
+    lin = ca.SX(lin)
+    n_row = g.shape[0] - 2 * NX
+    if n_row not in (0, 1) or (n_row == 1) != (mode != "off") or (ns == 1 and n_row == 0):
+        return None
+    x1, x2 = lay.x_at(1), lay.x_at(2)
+    edges = [0, x1, x2]
+    groups: list[list[int]] = [[], [], []]
+    for k, bl in enumerate(_blocks(r, w, edges)):
+        if len(bl) > 1:
+            return None  # a residual couples two stages
+        groups[min(bl) if bl else 0].append(k)
+    lin_blocks = _blocks(ca.vertcat(lin), w, edges)[0]
+    if lin_blocks - {0}:
+        return None
+    dyn0, dyn1 = g[0:NX], g[NX + n_row: 2 * NX + n_row]
+    eye = -np.eye(NX)
+    if not (_is_const(ca.jacobian(dyn0, w[x1: x1 + NX]), eye)
+            and _is_const(ca.jacobian(dyn1, w[x2: x2 + NX]), eye)):
+        return None
+    if _blocks(dyn0, w, edges) and any(b - {0, 1} for b in _blocks(dyn0, w, edges)):
+        return None
+    if any(b - {1, 2} for b in _blocks(dyn1, w, edges)):
+        return None
+    row = g[NX] if n_row else ca.SX(0.0)
+    if n_row:
+        if _blocks(ca.vertcat(row), w, edges)[0] - {0}:
+            return None
+        if ns and not _is_const(ca.jacobian(row, w[lay.slack_at]), np.array([[-1.0]])):
+            return None
+    r0, r1, r2 = (ca.vertcat(*[r[k] for k in grp]) if grp else ca.SX.zeros(0, 1) for grp in groups)
+    big = [ca.Function(f"g{k}", [w, p], [e]) for k, e in
+           enumerate([r0, r1, r2, dyn0, dyn1, row, lin])]
+    fr0, fr1, fr2, fd0, fd1, frow, flin = big
+
+    def stage_block(res: Any, dyn: Any, x: Any, u: Any) -> Any:
+        v = ca.vertcat(x, u)
+        h, gr = _gn(res, v)
+        a, b = ca.jacobian(dyn, x), ca.jacobian(dyn, u)
+        return ca.vertcat(ca.vec(h[0:NX, 0:NX]), ca.vec(h[0:NX, NX:]), ca.vec(h[NX:, NX:]),
+                          gr[0:NX], gr[NX:], ca.vec(a), ca.vec(b), dyn)
+
+    # stage 0: z0 = [x̂₀, û₀, s₀, x̂₁]
+    z0 = ca.SX.sym("z0", x1 + NX)
+    w_0 = ca.vertcat(z0, ca.SX.zeros(lay.nw - x1 - NX))
+    xs0, us0 = z0[0:NX], z0[NX: NX + NU]
+    rs0, ds0, rows0, lins0 = fr0(w_0, p), fd0(w_0, p), frow(w_0, p), flin(w_0, p)
+    if n_row:
+        row_out = ca.vertcat(ca.jacobian(rows0, us0).T, rows0,
+                             ca.gradient(lins0, z0[lay.slack_at]) if ns else 0.0)
+    else:
+        row_out = ca.SX.zeros(6)
+    s0 = _dense("fr_s0", [z0, p], ca.vertcat(stage_block(rs0, ds0, xs0, us0), row_out))
+    c0 = _dense("fr_c0", [z0[0:x1], p], ca.dot(rs0, rs0) + lins0)  # r0, lin depend on block 0 only
+    # a generic stage i at t: the NLP's stage 1 with t_k = t − δ
+    zs = ca.SX.sym("zs", 2 * NX + NU)
+    t = ca.SX.sym("t")
+    p1 = ca.vertcat(t - dt, p[1:])
+    w_1 = ca.vertcat(ca.SX.zeros(x1), zs, ca.SX.zeros(lay.nw - x1 - zs.shape[0]))
+    rs1, ds1 = fr1(w_1, p1), fd1(w_1, p1)
+    sg = _dense("fr_sg", [zs, t, p], stage_block(rs1, ds1, zs[0:NX], zs[NX: NX + NU]))
+    cg = _dense("fr_cg", [zs[0: NX + NU], t, p], ca.dot(rs1, rs1))
+    # the terminal stage at t: the NLP's stage 2 with t_k = t − 2δ
+    zt = ca.SX.sym("zt", NX)
+    w_2 = ca.vertcat(ca.SX.zeros(x2), zt)
+    rs2 = fr2(w_2, ca.vertcat(t - 2.0 * dt, p[1:]))
+    h2, g2 = _gn(rs2, zt)
+    tm = _dense("fr_tm", [zt, t, p], ca.vertcat(ca.vec(h2), g2))
+    ct = _dense("fr_ct", [zt, t, p], ca.dot(rs2, rs2))
+    ex_expr = ca.vertcat(extras(p))
+    ex = _dense("fr_ex", [p], ex_expr)
+    funcs = [s0, sg, tm, c0, cg, ct, ex]
+    assert s0.size1_out(0) == STAGE_LEN + 6 and sg.size1_out(0) == STAGE_LEN and tm.size1_out(0) == 72
+    cg_gen = ca.CodeGenerator("fr_gen", {"casadi_int": "int", "with_header": False})
+    for f in funcs:
+        cg_gen.add(f)
+    defines = {
+        "FR_NP": nmpc.n_params, "FR_NS": ns, "FR_HAS_ROW": n_row, "FR_SLACK_AT": lay.slack_at,
+        "FR_UMAX": repr(float(ctrl.u_max)), "FR_DT": repr(float(dt)), "FR_EPS": repr(EPS_HESS),
+        "FR_SLACKW": repr(float(ctrl.slack_weight)), "FR_MAXIT": MAX_ITER,
+        "FR_NOUT": 1 + ex_expr.shape[0],
+        "FR_CAS_ARG": max(f.sz_arg() for f in funcs), "FR_CAS_RES": max(f.sz_res() for f in funcs),
+        "FR_CAS_IW": max(1, *(f.sz_iw() for f in funcs)), "FR_CAS_W": max(1, *(f.sz_w() for f in funcs)),
+    }
+    head = "".join(f"#define {k} {v}\n" for k, v in defines.items())
+    return cg_gen.dump() + "\n" + head + SOURCE, defines
+
+
+def _compile(src: str) -> ctypes.CDLL | None:
+    """Load the library of ``src`` from the cache, compiling it first if needed; None on failure."""
+    cc = compiler()
+    if cc is None:
+        return None
+    flags = ["-O2", "-fPIC", "-shared"]
+    key = hashlib.sha256((src + "\0" + " ".join(flags)).encode()).hexdigest()[:24]
+    with _LOCK:
+        lib = _LIBS.get(key)
+        if lib is not None:
+            return lib
+        folder = cache_dir() / "fastrti"
+        so = folder / f"fr_{key}.so"
+        try:
+            if not so.exists():
+                folder.mkdir(parents=True, exist_ok=True)
+                with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                    c_file = Path(tmp) / "fr.c"
+                    c_file.write_text(src)
+                    out = Path(tmp) / "fr.so"
+                    proc = subprocess.run([cc, *flags, "-o", str(out), str(c_file), "-lm"],
+                                          capture_output=True, text=True, timeout=600, check=False)
+                    if proc.returncode != 0:
+                        return None
+                    os.replace(out, so)  # atomic: another process may compile the same key
+            lib = ctypes.CDLL(str(so))
+        except (OSError, subprocess.SubprocessError):
+            return None
+        _LIBS[key] = lib
+        return lib
+
+
+class FastRtiStep:
+    """The compiled RTI step for one horizon ``n``: ``step(inp) -> out`` like the ``rti`` fast
+    Function (inp = [x̂₀, p, w₀], out = [w*, f(w*), extras]), with the QP's outcome in ``qp``
+    = (status, iterations, ok).  Keeps the active-set warm start between calls."""
+
+    def __init__(self, lib: ctypes.CDLL, n: int, n_params: int, dt_s: float) -> None:
+        self.n = n
+        self._n_params = n_params
+        self._dt = dt_s
+        fn = lib.fr_solve
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
+                       ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        for name in ("fr_ndwork", "fr_nws", "fr_nin", "fr_nout"):
+            getattr(lib, name).argtypes = [ctypes.c_int]
+        self._fn = fn
+        self._in = np.zeros(lib.fr_nin(n))
+        self._out = np.zeros(lib.fr_nout(n))
+        self._dwork = np.zeros(lib.fr_ndwork(n))
+        self._iwork = np.zeros(max(1, lib.fr_niwork()), dtype=np.int32)
+        self._ws = np.zeros(lib.fr_nws(n), dtype=np.int32)
+        self._info = np.zeros(2, dtype=np.int32)
+        self._ptr = [a.ctypes.data for a in (self._in, self._out, self._ws, self._dwork, self._iwork,
+                                             self._info)]
+        self._t_last: float | None = None
+        self.qp: tuple[str, int, bool] = ("fastrti", 0, False)
+
+    @property
+    def working_set(self) -> NDArray[np.int32]:
+        """The current active set: (n, 4) in {−1, 0, 1} (at −u_max, free, at u_max) and the row's
+        state (0 inactive, 1 active, 2 saturated with slack) — a copy."""
+        return self._ws.copy()
+
+    def __call__(self, inp: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Solve the tick; returns a fresh array (the buffers are reused by the next call)."""
+        self._in[:] = inp
+        t = float(inp[NX])
+        if self._t_last is None or not self.qp[2]:
+            shift = -1
+        else:
+            shift = round((t - self._t_last) / self._dt)
+        pin, pout, pws, pd, piw, pinfo = self._ptr
+        status = self._fn(self.n, pin, pout, pws, shift, pd, piw, pinfo)
+        ok = status == 0
+        self.qp = (STATUS.get(status, f"qp_status_{status}"), int(self._info[1]), ok)
+        self._t_last = t
+        return self._out.copy()
+
+
+def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> FastRtiStep | None:
+    """The compiled step of ``nmpc`` for horizon ``n`` (layout ``lay``), or None when this path
+    cannot serve the problem (no C compiler, a build error, an NLP that does not split by stage)."""
+    gen = getattr(nmpc, "_fastrti_src", None)
+    if gen is None:
+        gen = generate_source(nmpc, extras) or ("", {})
+        nmpc._fastrti_src = gen  # type: ignore[attr-defined]
+    src, facts = gen
+    if not src:
+        return None
+    lib = _compile(src)
+    if lib is None:
+        return None
+    step = FastRtiStep(lib, n, nmpc.n_params, nmpc.ctrl.dt_s)
+    if step._out.size != lay.nw + facts["FR_NOUT"]:
+        return None
+    return step

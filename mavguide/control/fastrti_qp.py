@@ -1,0 +1,518 @@
+"""C source of the ``fastrti`` QP: a Riccati recursion inside a primal–dual active-set loop.
+
+The RTI QP of the guidance step (x̂₀ pinned, so Δx₀ = 0), in the stage-wise form
+
+    min  Σ_{i<N} ½Δx_iᵀH^xx_iΔx_i + Δx_iᵀH^xu_iΔu_i + ½Δu_iᵀH^uu_iΔu_i + g^x_iᵀΔx_i + g^u_iᵀΔu_i
+         + ½Δx_NᵀH^xx_NΔx_N + g^x_NᵀΔx_N + W·s
+    s.t. Δx_{i+1} = A_iΔx_i + B_iΔu_i + d_i              (linearised (8b); d_i the defect)
+         −u_max − ū_i ≤ Δu_i ≤ u_max − ū_i                 (7d), ū the linearisation point
+         aᵀΔu₀ − s ≤ b,  s ≥ 0                             the one stage-0 row (HAS_SLACK: soft, L1)
+         (without HAS_SLACK the row is hard and s = 0)
+
+is solved by a primal–dual active-set method (Hintermüller, Ito, Kunisch, SIAM J. Optim. 13(3),
+2003, "The primal-dual active set strategy as a semismooth Newton method"): the working set
+fixes some inputs at a bound (and the row at equality, or at its L1 saturation μ = W); each
+iteration solves the equality-constrained QP exactly with one backward Riccati recursion
+(O(N·n_x³), the stage-0 problem with the row as a 4+1 KKT system) and a forward rollout, then
+moves every bound whose multiplier has the wrong sign out of the set and every violated bound
+into it.  Converged when the set does not change (then the point is the unique KKT point of the
+strictly convex QP).  The working set of the previous tick, shifted by one stage, is the warm
+start.  No allocation: every buffer is passed in.
+
+Status codes (``info[0]``): 0 solved, 1 iteration cap reached, 2 a reduced Hessian not positive
+definite, 3 non-finite data or result, 4 the linearisation failed.  Anything but 0 means the
+caller flies h(x).
+
+The horizon N is a run-time argument, so one compiled library serves every N.  The file is
+completed with ``#define``s (problem sizes, u_max, δ, W) and the CasADi-generated stage functions
+``fr_s0`` / ``fr_sg`` / ``fr_tm`` (linearisation), ``fr_c0`` / ``fr_cg`` / ``fr_ct`` (cost) and
+``fr_ex`` (extras), then compiled.
+"""
+
+from __future__ import annotations
+
+__all__ = ["SOURCE"]
+
+SOURCE = r"""
+#include <math.h>
+#include <string.h>
+
+#define NXS 8
+#define NUS 4
+/* stage block of the linearisation output L (column-major matrices) */
+#define O_HXX 0
+#define O_HXU 64
+#define O_HUU 96
+#define O_GX 112
+#define O_GU 120
+#define O_A 124
+#define O_B 188
+#define O_D 220
+#define SL 228
+#define O_TERM (n * SL)
+#define O_ROW (O_TERM + 72)
+#define NL (O_ROW + 6)
+
+static int x_at(int i) { /* layout of w: nmpc.Layout */
+    return i == 0 ? 0 : NXS + NUS + FR_NS + (i - 1) * (NXS + NUS); }
+static int u_at(int i) { return x_at(i) + NXS; }
+
+/* Cholesky of a 4x4 SPD matrix (column-major, in place, lower); 0 on success */
+static int chol4(double *m) {
+    for (int j = 0; j < NUS; ++j) {
+        double s = m[j + j * NUS];
+        for (int k = 0; k < j; ++k) s -= m[j + k * NUS] * m[j + k * NUS];
+        if (!(s > 1e-300)) return 1;
+        s = sqrt(s);
+        m[j + j * NUS] = s;
+        for (int i = j + 1; i < NUS; ++i) {
+            double t = m[i + j * NUS];
+            for (int k = 0; k < j; ++k) t -= m[i + k * NUS] * m[j + k * NUS];
+            m[i + j * NUS] = t / s;
+        }
+    }
+    return 0;
+}
+
+static void cholsolve4(const double *l, double *v) {
+    for (int i = 0; i < NUS; ++i) {
+        double t = v[i];
+        for (int k = 0; k < i; ++k) t -= l[i + k * NUS] * v[k];
+        v[i] = t / l[i + i * NUS];
+    }
+    for (int i = NUS - 1; i >= 0; --i) {
+        double t = v[i];
+        for (int k = i + 1; k < NUS; ++k) t -= l[k + i * NUS] * v[k];
+        v[i] = t / l[i + i * NUS];
+    }
+}
+
+/* workspace (doubles) */
+#define NW_ (n * (NXS + NUS) + NXS + FR_NS)
+#define W_P 0                                   /* P_i, (N+1) x 64 */
+#define W_PV (W_P + (n + 1) * 64)               /* p_i, (N+1) x 8 */
+#define W_K (W_PV + (n + 1) * 8)                /* K_i, N x 32 (4x8) */
+#define W_KV (W_K + n * 32)                     /* k_i, N x 4 */
+#define W_HUU (W_KV + n * 4)                    /* reduced-stage H_uu, N x 16 */
+#define W_HUX (W_HUU + n * 16)                  /* H_ux, N x 32 (4x8) */
+#define W_HU (W_HUX + n * 32)                   /* h_u, N x 4 */
+#define W_C (W_HU + n * 4)                      /* fixed values, N x 4 */
+#define W_DX (W_C + n * 4)                      /* Δx, (N+1) x 8 */
+#define W_DU (W_DX + (n + 1) * 8)               /* Δu, N x 4 */
+#define W_UB (W_DU + n * 4)                     /* ū clipped to the box, N x 4 */
+#define W_L (W_UB + n * 4)                      /* the linearisation, NL */
+#define W_W (W_L + NL)                          /* w* */
+#define W_CAS (W_W + NW_)                       /* CasADi work */
+
+int fr_ndwork(int n) { return W_CAS + FR_CAS_W; }
+int fr_niwork(void) { return FR_CAS_IW; }
+int fr_nws(int n) { return n * NUS + 1; }
+int fr_nin(int n) { return NXS + FR_NP + NW_; }
+int fr_nout(int n) { return NW_ + FR_NOUT; }
+
+/* The stage-0 QP in δ = Δu₀ for the cost-to-go of the current working set of stages ≥ 1:
+     min ½δᵀHδ + gᵀδ (+ W·max(0, aᵀδ − b) with the slack)  s.t.  lo ≤ δ ≤ hi,  aᵀδ ≤ b (hard).
+   A candidate is a face: each input free or at a bound, the row inactive (0), at equality (1) or
+   saturated (2, slack only).  The warm face (ws0, *rs) is accepted if it satisfies the KKT
+   conditions; otherwise every face is enumerated (3⁴·3) and the feasible candidate of least
+   cost is the optimum (the optimum is the minimiser over the affine hull of its own face, and
+   every feasible candidate costs at least as much).  Returns 0, or 2 if no face is feasible. */
+static double qp0_cost(const double *H, const double *g, const double *a, double b, const double *x) {
+    double c = 0.0, ax = 0.0;
+    for (int r = 0; r < NUS; ++r) {
+        double hx = 0.0;
+        for (int k = 0; k < NUS; ++k) hx += H[r + k * NUS] * x[k];
+        c += x[r] * (0.5 * hx + g[r]);
+        ax += a[r] * x[r];
+    }
+#if FR_NS
+    if (ax > b) c += FR_SLACKW * (ax - b);
+#else
+    (void)b;
+#endif
+    return c;
+}
+
+/* candidate of face (fix, rs): 0 feasible (x, mu set), 1 infeasible/degenerate */
+static int qp0_face(const double *H, const double *g, const double *a, double b, const double *lo,
+                    const double *hi, const int *fix, int rs, double *x, double *mu, int check_kkt) {
+    const double tol = 1e-9;
+    double Lc[16], y[4], z[4], af[4], bp = b;
+    for (int j = 0; j < NUS; ++j) x[j] = fix[j] > 0 ? hi[j] : (fix[j] < 0 ? lo[j] : 0.0);
+    for (int c = 0; c < NUS; ++c)
+        for (int r = 0; r < NUS; ++r)
+            Lc[r + c * NUS] = (fix[r] || fix[c]) ? (r == c ? 1.0 : 0.0) : H[r + c * NUS];
+    if (chol4(Lc)) return 1;
+    for (int r = 0; r < NUS; ++r) {
+        double t = g[r] + (rs == 2 ? FR_SLACKW * a[r] : 0.0);
+        for (int k = 0; k < NUS; ++k) t += H[r + k * NUS] * x[k];
+        y[r] = fix[r] ? 0.0 : -t;
+        af[r] = fix[r] ? 0.0 : a[r];
+        if (fix[r]) bp -= a[r] * x[r];
+    }
+    cholsolve4(Lc, y);
+    *mu = rs == 2 ? FR_SLACKW : 0.0;
+    if (rs == 1) {
+        memcpy(z, af, sizeof z);
+        cholsolve4(Lc, z);
+        double az = 0.0, ay = 0.0;
+        for (int r = 0; r < NUS; ++r) { az += af[r] * z[r]; ay += af[r] * y[r]; }
+        if (az > 1e-12) {
+            *mu = (ay - bp) / az;
+            for (int r = 0; r < NUS; ++r) y[r] -= *mu * z[r];
+        } else if (fabs(ay - bp) > tol) {
+            return 1;
+        }
+    }
+    for (int r = 0; r < NUS; ++r)
+        if (!fix[r]) {
+            x[r] = y[r];
+            if (x[r] > hi[r] + tol || x[r] < lo[r] - tol) return 1;
+        }
+    double ax = 0.0;
+    for (int r = 0; r < NUS; ++r) ax += a[r] * x[r];
+    if (rs == 0 && ax > b + tol) return 1;
+    if (rs == 2 && ax < b - tol) return 1;
+    if (check_kkt) {
+        if (rs == 1 && (*mu < -tol
+#if FR_NS
+                        || *mu > FR_SLACKW + tol
+#endif
+                        )) return 1;
+        for (int j = 0; j < NUS; ++j)
+            if (fix[j]) {
+                double gr = g[j] + *mu * a[j];
+                for (int k = 0; k < NUS; ++k) gr += H[j + k * NUS] * x[k];
+                if ((fix[j] > 0 && gr > tol) || (fix[j] < 0 && gr < -tol)) return 1;
+            }
+    }
+    return 0;
+}
+
+static int qp0(const double *H, const double *g, const double *a, double b, const double *lo,
+               const double *hi, int *fix, int *rs, double *x, double *mu) {
+    if (!qp0_face(H, g, a, b, lo, hi, fix, *rs, x, mu, 1)) return 0;
+    double best = INFINITY, xc[4], muc;
+    int bestcode = -1;
+    int nrs = FR_HAS_ROW ? (FR_NS ? 3 : 2) : 1;
+    for (int code = 0; code < 81; ++code) {
+        int f[4], c = code;
+        for (int j = 0; j < NUS; ++j) { f[j] = c % 3 - 1; c /= 3; }
+        for (int r = 0; r < nrs; ++r) {
+            if (qp0_face(H, g, a, b, lo, hi, f, r, xc, &muc, 0)) continue;
+            double v = qp0_cost(H, g, a, b, xc);
+            if (v < best) {
+                best = v;
+                bestcode = code * 3 + r;
+                memcpy(x, xc, sizeof xc);
+                *mu = muc;
+            }
+        }
+    }
+    if (bestcode < 0) return 2;
+    *rs = bestcode % 3;
+    int c = bestcode / 3;
+    for (int j = 0; j < NUS; ++j) { fix[j] = c % 3 - 1; c /= 3; }
+    return 0;
+}
+
+/* One Riccati pass + rollout for the working set ws; returns 0 or a status. */
+static int riccati(int n, const double *L, const double *ubar, int *ws, double *d, double *mu_out,
+                   double *s_out) {
+    double *P = d + W_P, *PV = d + W_PV;
+    const double eps = FR_EPS;
+    memcpy(P + n * 64, L + O_TERM, 64 * sizeof(double));
+    for (int r = 0; r < NXS; ++r) P[n * 64 + r + r * NXS] += eps;
+    memcpy(PV + n * 8, L + O_TERM + 64, 8 * sizeof(double));
+    double PA[64], PB[32], t[8], Huu[16], Hux[32], Hxx[64], hu[4], hx[8], Lc[16], g[4];
+    for (int i = n - 1; i >= 0; --i) {
+        const double *Li = L + i * SL, *A = Li + O_A, *B = Li + O_B, *dd = Li + O_D;
+        const double *Pn = P + (i + 1) * 64, *pn = PV + (i + 1) * 8;
+        /* PA = Pn A, PB = Pn B */
+        for (int c = 0; c < NXS; ++c)
+            for (int r = 0; r < NXS; ++r) {
+                double s = 0.0;
+                for (int k = 0; k < NXS; ++k) s += Pn[r + k * NXS] * A[k + c * NXS];
+                PA[r + c * NXS] = s;
+            }
+        for (int c = 0; c < NUS; ++c)
+            for (int r = 0; r < NXS; ++r) {
+                double s = 0.0;
+                for (int k = 0; k < NXS; ++k) s += Pn[r + k * NXS] * B[k + c * NXS];
+                PB[r + c * NXS] = s;
+            }
+        for (int r = 0; r < NXS; ++r) {
+            double s = pn[r];
+            for (int k = 0; k < NXS; ++k) s += Pn[r + k * NXS] * dd[k];
+            t[r] = s;
+        }
+        /* Huu = HUU + Bᵀ P B, Hux = HXUᵀ + Bᵀ P A, hu = GU + Bᵀ t */
+        for (int c = 0; c < NUS; ++c)
+            for (int r = 0; r < NUS; ++r) {
+                double s = Li[O_HUU + r + c * NUS];
+                for (int k = 0; k < NXS; ++k) s += B[k + r * NXS] * PB[k + c * NXS];
+                Huu[r + c * NUS] = s;
+            }
+        for (int r = 0; r < NUS; ++r) Huu[r + r * NUS] += eps;
+        for (int c = 0; c < NXS; ++c)
+            for (int r = 0; r < NUS; ++r) {
+                double s = Li[O_HXU + c + r * NXS];
+                for (int k = 0; k < NXS; ++k) s += B[k + r * NXS] * PA[k + c * NXS];
+                Hux[r + c * NUS] = s;
+            }
+        for (int r = 0; r < NUS; ++r) {
+            double s = Li[O_GU + r];
+            for (int k = 0; k < NXS; ++k) s += B[k + r * NXS] * t[k];
+            hu[r] = s;
+        }
+        memcpy(d + W_HUU + i * 16, Huu, sizeof Huu);
+        memcpy(d + W_HUX + i * 32, Hux, sizeof Hux);
+        memcpy(d + W_HU + i * 4, hu, sizeof hu);
+        /* fixed inputs: c_j = bound − ū_j */
+        double *cv = d + W_C + i * 4;
+        int fixed[4];
+        for (int j = 0; j < NUS; ++j) {
+            int s = ws[i * NUS + j];
+            fixed[j] = s != 0;
+            cv[j] = s > 0 ? FR_UMAX - ubar[i * NUS + j] : (s < 0 ? -FR_UMAX - ubar[i * NUS + j] : 0.0);
+        }
+        /* reduced Hessian (fixed rows/cols -> identity) and gradient */
+        for (int c = 0; c < NUS; ++c)
+            for (int r = 0; r < NUS; ++r)
+                Lc[r + c * NUS] = (fixed[r] || fixed[c]) ? (r == c ? 1.0 : 0.0) : Huu[r + c * NUS];
+        for (int r = 0; r < NUS; ++r) {
+            double s = hu[r];
+            for (int c = 0; c < NUS; ++c) s += Huu[r + c * NUS] * cv[c];
+            g[r] = fixed[r] ? 0.0 : s;
+        }
+        if (chol4(Lc)) return 2;
+        double *K = d + W_K + i * 32, *kv = d + W_KV + i * 4;
+        for (int c = 0; c < NXS; ++c) {
+            double col[4];
+            for (int r = 0; r < NUS; ++r) col[r] = fixed[r] ? 0.0 : -Hux[r + c * NUS];
+            cholsolve4(Lc, col);
+            for (int r = 0; r < NUS; ++r) K[r + c * NUS] = col[r];
+        }
+        for (int r = 0; r < NUS; ++r) kv[r] = -g[r];
+        cholsolve4(Lc, kv);
+        if (i == 0) {
+            /* stage 0 exactly: the small QP with the box and the row (Δx₀ = 0) */
+            double lo[4], hi[4], a[4] = {0.0, 0.0, 0.0, 0.0}, b = 0.0, x[4], mu = 0.0;
+            for (int j = 0; j < NUS; ++j) {
+                lo[j] = -FR_UMAX - ubar[j];
+                hi[j] = FR_UMAX - ubar[j];
+            }
+#if FR_HAS_ROW
+            memcpy(a, L + O_ROW, sizeof a);
+            b = -L[O_ROW + 4];
+#endif
+            if (qp0(Huu, hu, a, b, lo, hi, ws, ws + n * NUS, x, &mu)) return 2;
+            for (int j = 0; j < NUS; ++j) { kv[j] = x[j]; cv[j] = 0.0; }
+            *mu_out = mu;
+            *s_out = 0.0;
+            if (ws[n * NUS] == 2) {
+                double ax = 0.0;
+                for (int j = 0; j < NUS; ++j) ax += a[j] * x[j];
+                *s_out = ax - b;
+            }
+        } else {
+            /* P_i = Hxx + Huxᵀ K, p_i = GX + Aᵀ t + Huxᵀ (k + c) */
+            double *Pi = P + i * 64, *pi = PV + i * 8;
+            for (int c = 0; c < NXS; ++c)
+                for (int r = 0; r < NXS; ++r) {
+                    double s = Li[O_HXX + r + c * NXS];
+                    for (int k = 0; k < NXS; ++k) s += A[k + r * NXS] * PA[k + c * NXS];
+                    Hxx[r + c * NXS] = s;
+                }
+            for (int r = 0; r < NXS; ++r) Hxx[r + r * NXS] += eps;
+            for (int r = 0; r < NXS; ++r) {
+                double s = Li[O_GX + r];
+                for (int k = 0; k < NXS; ++k) s += A[k + r * NXS] * t[k];
+                hx[r] = s;
+            }
+            for (int c = 0; c < NXS; ++c)
+                for (int r = 0; r < NXS; ++r) {
+                    double s = Hxx[r + c * NXS];
+                    for (int k = 0; k < NUS; ++k) s += Hux[k + r * NUS] * K[k + c * NUS];
+                    Pi[r + c * NXS] = s;
+                }
+            for (int c = 0; c < NXS; ++c)
+                for (int r = 0; r < c; ++r) {
+                    double s = 0.5 * (Pi[r + c * NXS] + Pi[c + r * NXS]);
+                    Pi[r + c * NXS] = s;
+                    Pi[c + r * NXS] = s;
+                }
+            for (int r = 0; r < NXS; ++r) {
+                double s = hx[r];
+                for (int k = 0; k < NUS; ++k) s += Hux[k + r * NUS] * (kv[k] + cv[k]);
+                pi[r] = s;
+            }
+        }
+    }
+    /* forward rollout */
+    double *dx = d + W_DX, *du = d + W_DU;
+    memset(dx, 0, NXS * sizeof(double));
+    for (int i = 0; i < n; ++i) {
+        const double *Li = L + i * SL, *A = Li + O_A, *B = Li + O_B, *dd = Li + O_D;
+        const double *K = d + W_K + i * 32, *kv = d + W_KV + i * 4, *cv = d + W_C + i * 4;
+        double *x = dx + i * 8, *u = du + i * 4, *xn = dx + (i + 1) * 8;
+        for (int r = 0; r < NUS; ++r) {
+            double s = kv[r] + cv[r];
+            if (i > 0)
+                for (int k = 0; k < NXS; ++k) s += K[r + k * NUS] * x[k];
+            u[r] = s;
+        }
+        for (int r = 0; r < NXS; ++r) {
+            double s = dd[r];
+            for (int k = 0; k < NXS; ++k) s += A[r + k * NXS] * x[k];
+            for (int k = 0; k < NUS; ++k) s += B[r + k * NXS] * u[k];
+            xn[r] = s;
+        }
+    }
+    return 0;
+}
+
+/* CasADi-generated stage functions (see fastrti.py):
+   fr_s0([x0 u0 s0 x1], p)      -> stage-0 block (SL) ++ [a (4), row value, ∂f/∂s]
+   fr_sg([x_i u_i x_i+1], t, p) -> stage block (SL) of a stage 1 ≤ i < N at t = t_k + iδ
+   fr_tm(x_N, t, p)             -> [H_xx (64), g_x (8)] of the terminal stage
+   fr_c0([x0 u0 s0], p), fr_cg([x u], t, p), fr_ct(x, t, p) -> that stage's share of f
+   fr_ex(p)                     -> the extras (reference at t_k, t_k + δ, ...) */
+int fr_s0(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_sg(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_tm(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_c0(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_cg(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_ct(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_ex(const double **arg, double **res, int *iw, double *w, int mem);
+
+static int linearise(int n, const double *w0, const double *p, double *L, int *iw, double *cw) {
+    const double *arg[FR_CAS_ARG];
+    double *res[FR_CAS_RES];
+    double t;
+    arg[0] = w0; arg[1] = p; res[0] = L;
+    double tmp[SL + 6];
+    res[0] = tmp;
+    if (fr_s0(arg, res, iw, cw, 0)) return 1;
+    memcpy(L, tmp, SL * sizeof(double));
+    memcpy(L + O_ROW, tmp + SL, 6 * sizeof(double));
+    for (int i = 1; i < n; ++i) {
+        t = p[0] + i * FR_DT;
+        arg[0] = w0 + x_at(i); arg[1] = &t; arg[2] = p; res[0] = L + i * SL;
+        if (fr_sg(arg, res, iw, cw, 0)) return 1;
+    }
+    t = p[0] + n * FR_DT;
+    arg[0] = w0 + x_at(n); arg[1] = &t; arg[2] = p; res[0] = L + O_TERM;
+    return fr_tm(arg, res, iw, cw, 0);
+}
+
+static int finish(int n, const double *w, const double *p, double *out, int *iw, double *cw) {
+    const double *arg[FR_CAS_ARG];
+    double *res[FR_CAS_RES];
+    double t, c, f = 0.0;
+    arg[0] = w; arg[1] = p; res[0] = &c;
+    if (fr_c0(arg, res, iw, cw, 0)) return 1;
+    f += c;
+    for (int i = 1; i < n; ++i) {
+        t = p[0] + i * FR_DT;
+        arg[0] = w + x_at(i); arg[1] = &t; arg[2] = p;
+        if (fr_cg(arg, res, iw, cw, 0)) return 1;
+        f += c;
+    }
+    t = p[0] + n * FR_DT;
+    arg[0] = w + x_at(n); arg[1] = &t; arg[2] = p;
+    if (fr_ct(arg, res, iw, cw, 0)) return 1;
+    f += c;
+    out[0] = f;
+    arg[0] = p; res[0] = out + 1;
+    return fr_ex(arg, res, iw, cw, 0);
+}
+
+/* in = [x0 (8), p (NP), w0 (NW)]; out = [w* (NW), f(w*), extras (FR_NOUT − 1)].
+   ws: working set (N·4 box states in {−1, 0, 1}, row state in {0, 1, 2}), kept between calls;
+   shift: stages to shift ws by (≥ N or < 0: reset).  info = [status, iterations]. */
+int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int *iw, int *info) {
+    const double *x0 = in, *p = in + NXS;
+    double *w0 = in + NXS + FR_NP;
+    double *L = d + W_L, *ws_w = d + W_W, *ubar = d + W_UB;
+    info[0] = 0;
+    info[1] = 0;
+    memcpy(w0, x0, NXS * sizeof(double)); /* (8c): x̂₀ pinned */
+    for (int k = 0; k < NXS + FR_NP + NW_; ++k)
+        if (!isfinite(in[k])) { info[0] = 3; return 3; }
+    if (shift < 0 || shift >= n) {
+        for (int k = 0; k < n * NUS + 1; ++k) ws[k] = 0;
+    } else if (shift > 0) {
+        memmove(ws, ws + shift * NUS, (n - shift) * NUS * sizeof(int));
+        for (int i = n - shift; i < n; ++i)
+            for (int j = 0; j < NUS; ++j) ws[i * NUS + j] = ws[(n - shift - 1) * NUS + j];
+    }
+    if (linearise(n, w0, p, L, iw, d + W_CAS)) { info[0] = 4; return 4; }
+    for (int k = 0; k < NL; ++k)
+        if (!isfinite(L[k])) { info[0] = 3; return 3; }
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < NUS; ++j) {
+            double v = w0[u_at(i) + j];
+            /* the guess is in the box up to round-off: the QP's bounds stay consistent */
+            ubar[i * NUS + j] = v > FR_UMAX ? FR_UMAX : (v < -FR_UMAX ? -FR_UMAX : v);
+        }
+    /* a free input outside the box by less than this, or a multiplier of the wrong sign by
+       less than this, does not change the working set (round-off of the Riccati solve) */
+    const double tol_p = 1e-9, tol_d = 1e-9;
+    double mu = 0.0, s = 0.0;
+    int it = 0, status = 1;
+    while (it < FR_MAXIT) {
+        ++it;
+        int st = riccati(n, L, ubar, ws, d, &mu, &s);
+        if (st) { status = st; break; }
+        int changed = 0;
+        const double *dx = d + W_DX, *du = d + W_DU;
+        for (int i = 1; i < n; ++i) { /* stage 0 is solved exactly inside riccati() */
+            const double *Huu = d + W_HUU + i * 16, *Hux = d + W_HUX + i * 32, *hu = d + W_HU + i * 4;
+            for (int j = 0; j < NUS; ++j) {
+                int *sj = ws + i * NUS + j;
+                double u = ubar[i * NUS + j] + du[i * 4 + j];
+                if (*sj == 0) {
+                    if (u > FR_UMAX + tol_p) { *sj = 1; changed = 1; }
+                    else if (u < -FR_UMAX - tol_p) { *sj = -1; changed = 1; }
+                } else {
+                    double gr = hu[j];
+                    for (int k = 0; k < NUS; ++k) gr += Huu[j + k * NUS] * du[i * 4 + k];
+                    for (int k = 0; k < NXS; ++k) gr += Hux[j + k * NUS] * dx[i * 8 + k];
+                    if ((*sj > 0 && gr > tol_d) || (*sj < 0 && gr < -tol_d)) { *sj = 0; changed = 1; }
+                }
+            }
+        }
+        if (!changed) { status = 0; break; }
+    }
+    info[1] = it;
+#if FR_HAS_ROW
+    if (!status) {
+        /* the set settled; the row must hold (it cannot when every input it involves is fixed) */
+        double lhs = 0.0, b = -L[O_ROW + 4];
+        const double *du0 = d + W_DU;
+        for (int j = 0; j < NUS; ++j) lhs += L[O_ROW + j] * du0[j];
+        if (lhs - s > b + 1e-7 * (1.0 + fabs(b))) status = 1;
+    }
+#endif
+    if (status) { info[0] = status; return status; }
+    /* w* = w0 + Δw, fixed inputs exactly on their bound */
+    memcpy(ws_w, w0, NW_ * sizeof(double));
+    const double *dx = d + W_DX, *du = d + W_DU;
+    for (int i = 1; i <= n; ++i)
+        for (int r = 0; r < NXS; ++r) ws_w[x_at(i) + r] += dx[i * 8 + r];
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < NUS; ++j) {
+            int sj = ws[i * NUS + j];
+            ws_w[u_at(i) + j] = sj > 0 ? FR_UMAX : (sj < 0 ? -FR_UMAX : ubar[i * NUS + j] + du[i * 4 + j]);
+        }
+#if FR_NS
+    ws_w[FR_SLACK_AT] = s > 0.0 ? s : 0.0;
+#endif
+    memcpy(out, ws_w, NW_ * sizeof(double));
+    if (finish(n, ws_w, p, out + NW_, iw, d + W_CAS)) { info[0] = 4; return 4; }
+    for (int k = 0; k < NW_ + FR_NOUT; ++k)
+        if (!isfinite(out[k])) { info[0] = 3; return 3; }
+    return 0;
+}
+"""
