@@ -139,6 +139,10 @@ class ControllerConfig:
         "(Riccati + active set; rti without a C compiler); sqp: iterate; ipopt: reference"
     )
     max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)
+    fastrti_max_iter: int = _r(
+        100, "solver = fastrti: active-set iterations (one Riccati pass each) before the QP counts as failed "
+        "and h(x) flies", ge=1, le=10000,
+    )
     integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")
     time_limit_s: float | None = _r(
         None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0

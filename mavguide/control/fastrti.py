@@ -52,7 +52,6 @@ if TYPE_CHECKING:
 __all__ = ["STATUS", "FastRtiStep", "build", "compiler", "generate_source"]
 
 STAGE_LEN = 228  # the stage block of the C (see fastrti_qp.SOURCE)
-MAX_ITER = 100   # active-set iterations (each one Riccati pass) before the QP counts as failed
 EPS_HESS = 1e-8  # sqpmethod's regularisation in the rti path (hess = 2JᵀJ + 1e-8·I)
 STATUS = {0: "fastrti", 1: "qp_max_iter", 2: "qp_not_positive_definite", 3: "qp_nonfinite",
           4: "linearisation_failed"}
@@ -197,7 +196,7 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     defines = {
         "FR_NP": nmpc.n_params, "FR_NS": ns, "FR_HAS_ROW": n_row, "FR_SLACK_AT": lay.slack_at,
         "FR_UMAX": repr(float(ctrl.u_max)), "FR_DT": repr(float(dt)), "FR_EPS": repr(EPS_HESS),
-        "FR_SLACKW": repr(float(ctrl.slack_weight)), "FR_MAXIT": MAX_ITER,
+        "FR_SLACKW": repr(float(ctrl.slack_weight)), "FR_MAXIT": ctrl.fastrti_max_iter,
         "FR_NOUT": 1 + ex_expr.shape[0],
         "FR_CAS_ARG": max(f.sz_arg() for f in funcs), "FR_CAS_RES": max(f.sz_res() for f in funcs),
         "FR_CAS_IW": max(1, *(f.sz_iw() for f in funcs)), "FR_CAS_W": max(1, *(f.sz_w() for f in funcs)),
@@ -213,12 +212,12 @@ def _compile(src: str) -> ctypes.CDLL | None:
         return None
     flags = ["-O2", "-fPIC", "-shared"]
     key = hashlib.sha256((src + "\0" + " ".join(flags)).encode()).hexdigest()[:24]
+    folder = cache_dir() / "fastrti"
+    so = folder / f"fr_{key}.so"
     with _LOCK:
-        lib = _LIBS.get(key)
+        lib = _LIBS.get(str(so))
         if lib is not None:
             return lib
-        folder = cache_dir() / "fastrti"
-        so = folder / f"fr_{key}.so"
         try:
             if not so.exists():
                 folder.mkdir(parents=True, exist_ok=True)
@@ -234,7 +233,7 @@ def _compile(src: str) -> ctypes.CDLL | None:
             lib = ctypes.CDLL(str(so))
         except (OSError, subprocess.SubprocessError):
             return None
-        _LIBS[key] = lib
+        _LIBS[str(so)] = lib
         return lib
 
 
@@ -245,6 +244,7 @@ class FastRtiStep:
 
     def __init__(self, lib: ctypes.CDLL, n: int, n_params: int, dt_s: float) -> None:
         self.n = n
+        self.lib = lib
         self._n_params = n_params
         self._dt = dt_s
         fn = lib.fr_solve

@@ -156,13 +156,13 @@ class Plan:
 @dataclass(slots=True)
 class _Built:
     n: int
-    solver: ca.Function
+    solver: ca.Function | None  # None on the fastrti path
     lbx: NDArray[np.float64]
     ubx: NDArray[np.float64]
     lbg: ca.DM
     ubg: ca.DM
     layout: Layout
-    fast: Any  # rti: a Function; fastrti: a FastRtiStep (same call, plus .qp)  # rti: one call (x₀, p, w₀) -> [w*, f, x_r(t_k), η̈_r(t_k)]
+    fast: Any  # one call (x₀, p, w₀) -> [w*, f, extras]: rti a Function, fastrti a FastRtiStep (+ .qp)
 
 
 class Nmpc:
@@ -289,6 +289,13 @@ class Nmpc:
 
     def _build(self, n: int) -> _Built:
         lay = Layout(n, 1 if self.stability else 0)
+        if self.ctrl.solver == "fastrti":  # compiled (mavguide.control.fastrti); rti without a C compiler
+            from mavguide.control import fastrti
+
+            step = fastrti.build(self, n, lay, lambda q: ca.vertcat(
+                *self.reference.expr(q[0], q[1:4]), *self.reference.expr(q[0] + self.ctrl.dt_s, q[1:4])))
+            if step is not None:  # solve() reads only ``fast`` and ``layout`` then
+                return _Built(n, None, np.zeros(0), np.zeros(0), ca.DM(), ca.DM(), lay, step)
         nw = lay.nw
         w = ca.SX.sym("w", nw)
         p = ca.SX.sym("p", self.n_params)
@@ -373,11 +380,6 @@ class Nmpc:
             lin = glin(w0_in, p_in, sol["x"] - w0_in)
             fast = ca.Function(f"nmpc_rti_step_{n}", [inp],
                                [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1, lin)])
-        if solver_kind == "fastrti":  # the compiled path (mavguide.control.fastrti); rti without a compiler
-            from mavguide.control import fastrti
-
-            fast = fastrti.build(self, n, lay, lambda q: ca.vertcat(
-                *self.reference.expr(q[0], q[1:4]), *self.reference.expr(q[0] + self.ctrl.dt_s, q[1:4]))) or fast
         return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
     def built(self, n: int) -> _Built:
@@ -462,6 +464,7 @@ class Nmpc:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
                 lbx[0:NX] = xm
                 ubx[0:NX] = xm
+                assert b.solver is not None
                 sol = b.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=b.lbg, ubg=b.ubg)
                 stats = b.solver.stats()
                 wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])

@@ -1,0 +1,201 @@
+"""``solver = "fastrti"``: the compiled RTI step solves the same QP as ``rti`` (hpipm), flies the
+same closed loop, reports a failed QP by its status (the step then flies h(x)), and falls back to
+``rti`` without a C compiler.
+
+The reference solution is the existing ``rti`` path (CasADi sqpmethod + hpipm, an interior-point
+method, accurate to ~1e-7 here): both take ONE Gauss–Newton step of the same NLP from the same
+guess, and the QP is strictly convex, so its optimum is unique.  The tolerance 1e-5 on the inputs
+is hpipm's accuracy with margin, not a fit to the new path's numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from mavguide.config import Config, ObstacleConfig, StabilityMode, from_dict
+from mavguide.control import backstepping as bs
+from mavguide.control import fastrti
+from mavguide.control.guidance import Guidance
+from mavguide.control.nmpc import Nmpc, Plan
+from mavguide.control.reference import Reference, build_reference
+from mavguide_sim.runner import GuidanceLoop, fly, make_plant
+
+pytestmark = pytest.mark.skipif(fastrti.compiler() is None, reason="no C compiler: fastrti is rti here")
+
+CFG: Config = from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
+                                       "z_cos_m": -2.0}})
+REF: Reference = build_reference(CFG.reference)
+C = CFG.controller
+OBSTACLE = ObstacleConfig(shape="sphere", center_m=(0.45, 0.25, 1.2), safe_radius_m=0.25, weight=2000.0,
+                          sharpness=60.0)
+MODES: tuple[StabilityMode, ...] = ("discrete", "paper", "off")
+U_TOL = 1e-5
+
+
+def _pair(mode: StabilityMode, obstacles: tuple[ObstacleConfig, ...] = (), **ctrl: object) -> tuple[Nmpc, Nmpc]:
+    c = dataclasses.replace(C, **ctrl)
+    ref = Nmpc(CFG.model, dataclasses.replace(c, solver="rti"), REF, obstacles, stability=mode)
+    new = Nmpc(CFG.model, dataclasses.replace(c, solver="fastrti"), REF, obstacles, stability=mode)
+    return ref, new
+
+
+def _states(k: int, seed: int, scale: float) -> list[tuple[float, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(k):
+        t = float(rng.uniform(0.0, 40.0))
+        xr, _ = REF.at(t)
+        out.append((t, xr + rng.normal(0.0, scale, 8)))
+    return out
+
+
+def _ticks(nm: Nmpc, starts: list[tuple[float, np.ndarray]], n: int, ticks: int = 4) -> list[Plan]:
+    """From each start a few warm-started ticks along the plan (the warm start and the shifted
+    active set are exercised, not only cold solves)."""
+    plans = []
+    for t, x in starts:
+        prev = None
+        for k in range(ticks):
+            p = nm.solve(x, t + k * C.dt_s, horizon=n, previous=prev)
+            plans.append(p)
+            prev = p
+            x = p.x[1] if p.success else x
+    return plans
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_same_qp_solution_as_rti(mode: StabilityMode) -> None:
+    """Near the path and far from it (the box active over several stages, the row active)."""
+    ref, new = _pair(mode)
+    assert isinstance(new.built(12).fast, fastrti.FastRtiStep)
+    for scale in (0.05, 0.8):
+        starts = _states(6, 1, scale)
+        a, b = _ticks(ref, starts, 12), _ticks(new, starts, 12)
+        for pa, pb in zip(a, b, strict=True):
+            assert pa.success and pb.success, (pa.status, pb.status)
+            assert pb.status == "fastrti"
+            np.testing.assert_allclose(pb.u, pa.u, rtol=0, atol=U_TOL)
+            np.testing.assert_allclose(pb.x, pa.x, rtol=0, atol=U_TOL)
+            assert pb.cost == pytest.approx(pa.cost, rel=1e-6, abs=1e-9)
+        if scale > 0.5:  # the far starts really exercise the active set
+            assert max(p.iterations for p in b) > 1
+            assert any(np.any(np.abs(p.u) >= C.u_max - 1e-12) for p in b)
+
+
+def test_same_qp_solution_with_obstacle_rate_weight_and_rk4() -> None:
+    for kw in ({}, {"r_rate_diag": (5.0, 5.0, 5.0, 1.0)}, {"integrator": "rk4"}):
+        ref, new = _pair("paper", (OBSTACLE,), **kw)
+        starts = [(t, x) for t, x in _states(4, 2, 0.3)] + [(0.0, np.array([0.4, 0.2, 1.15, 0, 0, 0, 0, 0.0]))]
+        for pa, pb in zip(_ticks(ref, starts, 9, 3), _ticks(new, starts, 9, 3), strict=True):
+            assert pa.success and pb.success and pb.status == "fastrti", (kw, pa.status, pb.status)
+            np.testing.assert_allclose(pb.u, pa.u, rtol=0, atol=U_TOL, err_msg=str(kw))
+
+
+def test_paper_slack_when_h_is_unreachable() -> None:
+    """Far off the path h(x) leaves the box and (7e) cannot be met: the L1 slack takes the
+    violation, the same slack and inputs as rti's."""
+    ref, new = _pair("paper")
+    rng = np.random.default_rng(3)
+    found = 0
+    for _ in range(40):
+        t = float(rng.uniform(0.0, 40.0))
+        xr, _ = REF.at(t)
+        x = xr + np.concatenate([rng.uniform(-6, 6, 3), [rng.uniform(-3, 3)], rng.uniform(-3, 3, 4)])
+        pa, pb = ref.solve(x, t), new.solve(x, t)
+        assert pa.success and pb.success and pb.status == "fastrti"
+        np.testing.assert_allclose(pb.u0, pa.u0, rtol=0, atol=U_TOL)
+        assert pb.slack == pytest.approx(pa.slack, rel=1e-5, abs=1e-7)
+        found += pa.slack > 1e-3
+    assert found, "no start with an active slack: the test would be vacuous"
+
+
+@pytest.mark.parametrize("mode", ["discrete", "paper"])
+def test_closed_loop_same_as_rti(mode: StabilityMode) -> None:
+    """120 ticks of the circle from rest (saturated start): the same commands as rti."""
+    traces = []
+    for solver in ("rti", "fastrti"):
+        c = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver=solver, horizon=20))
+        g = Guidance(c, stability=mode)
+        traces.append(fly(GuidanceLoop(g), make_plant(c, disturbances=False), dt_s=C.dt_s, samples=120,
+                          reference=g.reference))
+    a, b = traces
+    assert not np.any(a.fallback) and not np.any(b.fallback)
+    assert set(b.status) == {"fastrti"}
+    np.testing.assert_allclose(b.command, a.command, rtol=0, atol=U_TOL)
+
+
+def test_failed_qp_is_reported_by_status_and_h_flies() -> None:
+    """A real failure of the real solver: with an active-set cap of one iteration the QP of a
+    start far off the path (the box switching at later stages) does not converge; the QP says so
+    (``qp_max_iter``), and the guidance step flies h(x) saturated."""
+    cfg = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver="fastrti", fastrti_max_iter=1))
+    g = Guidance(cfg)
+    x = np.array([1.5, -1.0, 0.5, 2.0, 0.8, -0.5, 0.3, 0.5])
+    r = g.step(x, 3.0, horizon=20)
+    assert r.diag.fallback and r.plan is None
+    assert r.diag.status == "qp_max_iter"
+    xr, acc = g.reference.at(3.0)
+    np.testing.assert_array_equal(r.command, bs.saturate(bs.h(x, xr, acc, CFG.model, C.alpha1, C.alpha2),
+                                                         C.u_max))
+    # the same tick with the default cap converges (so the failure above is the cap's)
+    ok = Guidance(dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, fastrti_max_iter=100)))
+    assert ok.step(x, 3.0, horizon=20).diag.status == "fastrti"
+
+
+def test_non_finite_data_reaching_the_qp_is_a_status() -> None:
+    """NaN obstacle centres (parameters of the linearisation) reach the compiled QP: it refuses
+    them (``qp_nonfinite``) instead of returning a plan."""
+    _, new = _pair("discrete", (OBSTACLE,))
+    t = 2.0
+    xr, _ = REF.at(t)
+    p = new.solve(xr, t, obstacle_centers_m=[np.nan, 0.0, 1.0])
+    assert not p.success and p.status == "qp_nonfinite"
+    assert np.all(np.isnan(p.u))
+    assert new.solve(xr, t).status == "fastrti"  # and the next good tick solves (cold start)
+
+
+def test_working_set_warm_start() -> None:
+    """Re-solving the same tick starts from the converged active set: one Riccati pass."""
+    _, new = _pair("discrete")
+    t = 1.0
+    xr, _ = REF.at(t)
+    x = xr + np.array([1.0, -1.0, 0.5, 1.0, 0.0, 0.0, 0.0, 0.0])
+    first = new.solve(x, t, horizon=15)
+    step = new.built(15).fast
+    assert first.iterations > 1
+    assert np.any(step.working_set[:-1] != 0)
+    again = new.solve(x, t, horizon=15)
+    assert again.iterations == 1
+    np.testing.assert_allclose(again.u, first.u, rtol=0, atol=1e-12)
+
+
+def test_one_library_for_every_horizon(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The horizon is a run-time argument: one compiled library (one file in the cache) serves
+    every N, and each N gives rti's solution."""
+    monkeypatch.setenv("MAVGUIDE_CACHE_DIR", str(tmp_path))
+    _, new = _pair("off")
+    steps = [new.built(n).fast for n in (1, 2, 7, 33)]
+    assert all(isinstance(s, fastrti.FastRtiStep) for s in steps)
+    assert len({id(s.lib) for s in steps}) == 1
+    assert len(list((tmp_path / "fastrti").glob("*.so"))) == 1
+    t = 4.0
+    xr, _ = REF.at(t)
+    ref = Nmpc(CFG.model, C, REF, (), stability="off")
+    for n in (1, 2, 33):
+        np.testing.assert_allclose(new.solve(xr + 0.1, t, horizon=n).u, ref.solve(xr + 0.1, t, horizon=n).u,
+                                   rtol=0, atol=U_TOL)
+
+
+def test_without_a_compiler_rti_flies(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    monkeypatch.setenv("MAVGUIDE_CACHE_DIR", str(tmp_path))
+    assert fastrti.compiler() is None
+    nm = Nmpc(CFG.model, dataclasses.replace(C, solver="fastrti"), REF, ())
+    assert isinstance(nm.built(7).fast, ca.Function)
+    xr, _ = REF.at(1.0)
+    assert nm.solve(xr, 1.0, horizon=7).status == "rti"
