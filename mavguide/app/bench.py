@@ -74,6 +74,7 @@ LABELS = {
     "do-mpc": "do-mpc (no (7e))",
     "rti-no7e": "rti (no (7e))",
 }
+SLOW = ("ipopt", "do-mpc")  # run --slow-steps steps
 WARMUP_STEPS = 10
 TARGET_N = 20
 TARGET_P50_MS = 1.0
@@ -297,7 +298,7 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
     for key in solvers:
         for n in horizons:
             ctrl = make_controller(key, cfg, n, reference, do_mpc)
-            n_steps = steps if key in ("rti", "fastrti", "sqp", "rti-no7e", "fastrti-no7e") else min(steps, slow_steps)
+            n_steps = steps if key not in SLOW else min(steps, slow_steps)
             run_notes = []
             if n_steps < steps:
                 run_notes.append(f"{ctrl.label} N = {n}: {n_steps} steps instead of {steps} (--slow-steps)")

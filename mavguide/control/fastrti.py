@@ -108,7 +108,7 @@ def _gn(res: Any, v: Any) -> tuple[Any, Any]:
 def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict[str, Any]] | None:
     """The complete C of the problem of ``nmpc`` (generated stage functions + the QP), and facts
     about it; None if the NLP does not split by stage (see the module docstring)."""
-    from mavguide.control.nmpc import Layout  # noqa: PLC0415 - nmpc imports this module lazily
+    from mavguide.control.nmpc import Layout
 
     ctrl = nmpc.ctrl
     dt = ctrl.dt_s
@@ -189,7 +189,9 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     ex_expr = ca.vertcat(extras(p))
     ex = _dense("fr_ex", [p], ex_expr)
     funcs = [s0, sg, tm, c0, cg, ct, ex]
-    assert s0.size1_out(0) == STAGE_LEN + 6 and sg.size1_out(0) == STAGE_LEN and tm.size1_out(0) == 72
+    assert s0.size1_out(0) == STAGE_LEN + 6
+    assert sg.size1_out(0) == STAGE_LEN
+    assert tm.size1_out(0) == 72
     cg_gen = ca.CodeGenerator("fr_gen", {"casadi_int": "int", "with_header": False})
     for f in funcs:
         cg_gen.add(f)

@@ -109,7 +109,7 @@ def test_unknown_key_in_array_of_tables() -> None:
         ({"model": {"tau_s": 0.5}}, "model.tau_s", "expected an array"),
         ({"controller": "fast"}, "controller", "expected a table"),
         ({"reference": {"path": "square"}}, "reference.path", "'circle'"),
-        ({"controller": {"solver": "osqp"}}, "controller.solver", "'rti', 'sqp', 'ipopt'"),
+        ({"controller": {"solver": "osqp"}}, "controller.solver", "'rti', 'fastrti', 'sqp', 'ipopt'"),
     ],
 )
 def test_wrong_type(data: dict[str, Any], key: str, expected: str) -> None:

@@ -37,7 +37,8 @@ MODES: tuple[StabilityMode, ...] = ("discrete", "paper", "off")
 U_TOL = 1e-5
 
 
-def _pair(mode: StabilityMode, obstacles: tuple[ObstacleConfig, ...] = (), **ctrl: object) -> tuple[Nmpc, Nmpc]:
+def _pair(mode: StabilityMode, obstacles: tuple[ObstacleConfig, ...] = (),
+          **ctrl: object) -> tuple[Nmpc, Nmpc]:
     c = dataclasses.replace(C, **ctrl)
     ref = Nmpc(CFG.model, dataclasses.replace(c, solver="rti"), REF, obstacles, stability=mode)
     new = Nmpc(CFG.model, dataclasses.replace(c, solver="fastrti"), REF, obstacles, stability=mode)
@@ -77,8 +78,9 @@ def test_same_qp_solution_as_rti(mode: StabilityMode) -> None:
         starts = _states(6, 1, scale)
         a, b = _ticks(ref, starts, 12), _ticks(new, starts, 12)
         for pa, pb in zip(a, b, strict=True):
-            assert pa.success and pb.success, (pa.status, pb.status)
+            assert pa.success, pa.status
             assert pb.status == "fastrti"
+            assert pb.success
             np.testing.assert_allclose(pb.u, pa.u, rtol=0, atol=U_TOL)
             np.testing.assert_allclose(pb.x, pa.x, rtol=0, atol=U_TOL)
             assert pb.cost == pytest.approx(pa.cost, rel=1e-6, abs=1e-9)
@@ -90,9 +92,10 @@ def test_same_qp_solution_as_rti(mode: StabilityMode) -> None:
 def test_same_qp_solution_with_obstacle_rate_weight_and_rk4() -> None:
     for kw in ({}, {"r_rate_diag": (5.0, 5.0, 5.0, 1.0)}, {"integrator": "rk4"}):
         ref, new = _pair("paper", (OBSTACLE,), **kw)
-        starts = [(t, x) for t, x in _states(4, 2, 0.3)] + [(0.0, np.array([0.4, 0.2, 1.15, 0, 0, 0, 0, 0.0]))]
+        starts = [*_states(4, 2, 0.3), (0.0, np.array([0.4, 0.2, 1.15, 0, 0, 0, 0, 0.0]))]
         for pa, pb in zip(_ticks(ref, starts, 9, 3), _ticks(new, starts, 9, 3), strict=True):
-            assert pa.success and pb.success and pb.status == "fastrti", (kw, pa.status, pb.status)
+            assert pa.success, (kw, pa.status)
+            assert pb.status == "fastrti", (kw, pb.status)
             np.testing.assert_allclose(pb.u, pa.u, rtol=0, atol=U_TOL, err_msg=str(kw))
 
 
@@ -107,7 +110,9 @@ def test_paper_slack_when_h_is_unreachable() -> None:
         xr, _ = REF.at(t)
         x = xr + np.concatenate([rng.uniform(-6, 6, 3), [rng.uniform(-3, 3)], rng.uniform(-3, 3, 4)])
         pa, pb = ref.solve(x, t), new.solve(x, t)
-        assert pa.success and pb.success and pb.status == "fastrti"
+        assert pa.success
+        assert pb.success
+        assert pb.status == "fastrti"
         np.testing.assert_allclose(pb.u0, pa.u0, rtol=0, atol=U_TOL)
         assert pb.slack == pytest.approx(pa.slack, rel=1e-5, abs=1e-7)
         found += pa.slack > 1e-3
@@ -124,7 +129,8 @@ def test_closed_loop_same_as_rti(mode: StabilityMode) -> None:
         traces.append(fly(GuidanceLoop(g), make_plant(c, disturbances=False), dt_s=C.dt_s, samples=120,
                           reference=g.reference))
     a, b = traces
-    assert not np.any(a.fallback) and not np.any(b.fallback)
+    assert not np.any(a.fallback)
+    assert not np.any(b.fallback)
     assert set(b.status) == {"fastrti"}
     np.testing.assert_allclose(b.command, a.command, rtol=0, atol=U_TOL)
 
@@ -137,13 +143,15 @@ def test_failed_qp_is_reported_by_status_and_h_flies() -> None:
     g = Guidance(cfg)
     x = np.array([1.5, -1.0, 0.5, 2.0, 0.8, -0.5, 0.3, 0.5])
     r = g.step(x, 3.0, horizon=20)
-    assert r.diag.fallback and r.plan is None
+    assert r.diag.fallback
+    assert r.plan is None
     assert r.diag.status == "qp_max_iter"
     xr, acc = g.reference.at(3.0)
     np.testing.assert_array_equal(r.command, bs.saturate(bs.h(x, xr, acc, CFG.model, C.alpha1, C.alpha2),
                                                          C.u_max))
     # the same tick with the default cap converges (so the failure above is the cap's)
-    ok = Guidance(dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, fastrti_max_iter=100)))
+    cap = dataclasses.replace(cfg.controller, fastrti_max_iter=100)
+    ok = Guidance(dataclasses.replace(cfg, controller=cap))
     assert ok.step(x, 3.0, horizon=20).diag.status == "fastrti"
 
 
@@ -154,7 +162,8 @@ def test_non_finite_data_reaching_the_qp_is_a_status() -> None:
     t = 2.0
     xr, _ = REF.at(t)
     p = new.solve(xr, t, obstacle_centers_m=[np.nan, 0.0, 1.0])
-    assert not p.success and p.status == "qp_nonfinite"
+    assert not p.success
+    assert p.status == "qp_nonfinite"
     assert np.all(np.isnan(p.u))
     assert new.solve(xr, t).status == "fastrti"  # and the next good tick solves (cold start)
 
