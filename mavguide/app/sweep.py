@@ -1067,7 +1067,8 @@ def write_outputs(out: Path, spec: SweepSpec, rows: Sequence[dict[str, Any]], ta
             t = by_id.get((r["case"], r["variant"]))
             if t is not None:
                 why = r.get("reason") or r.get("status", "failed")
-                repro.append(write_draw(out, t, f"failed ({r['status']}): {why}"))
+                status = "" if r.get("status") == "ok" else f" ({r.get('status')})"
+                repro.append(write_draw(out, t, f"failed{status}: {why}"))
     for v in variants:
         flew = [r for r in rows if r["variant"] == v and r.get("status") == "ok"
                 and isinstance(r.get("rmse_pos_m"), float) and math.isfinite(r["rmse_pos_m"])]
