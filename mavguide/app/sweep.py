@@ -362,8 +362,11 @@ def _fingerprint(data: Mapping[str, Any], bases: Sequence[Base]) -> str:
     return h.hexdigest()[:16]
 
 
-def load_sweep(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep file; errors name the file, the key and the allowed values."""
+def load_sweep(path: str | Path, *, draws: int | None = None) -> SweepSpec:
+    """Read and validate a sweep file; errors name the file, the key and the allowed values.
+
+    ``draws`` overrides ``sweep.draws`` (draw i stays the same draw: a smaller count is a prefix).
+    """
     p = Path(path)
     file = str(p)
     try:
@@ -412,6 +415,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
             _fail(file, f"sweep.{key}", f"expected a number, got {v!r}; allowed: > 0")
         return float(v)
 
+    if draws is not None:
+        sw = {**sw, "draws": draws}
+        data = {**data, "sweep": sw}
     draws = integer("draws", 1, 1, 1_000_000)
     seed = integer("seed", 0, 0, 2**32 - 1)
     duration = positive("duration_s", None)
@@ -1219,10 +1225,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT (extra [cluster])")
     ap.add_argument("--resume", action="store_true", help="skip the runs already in --out")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    ap.add_argument("--draws", type=int, default=None, help="override sweep.draws (e.g. a quick look)")
     a = ap.parse_args(argv)
     if a.workers is not None and a.workers < 0:
         ap.error("--workers must be >= 0")
-    spec = load_sweep(find_sweep(a.file))
+    spec = load_sweep(find_sweep(a.file), draws=a.draws)
     for w in spec.warnings:
         print(f"warning: {w}", file=sys.stderr)
     out = Path(a.out)

@@ -265,10 +265,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="local worker processes (default: usable cores; 0: in this process)")
     ap.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT (extra [cluster])")
     ap.add_argument("--seed", type=int, default=0, help="the sampler's seed")
+    ap.add_argument("--draws", type=int, default=None, help="override sweep.draws (runs per trial)")
     a = ap.parse_args(argv)
     if a.trials is not None and a.trials < 1:
         ap.error("--trials must be >= 1")
-    spec = sw.load_sweep(sw.find_sweep(a.file))
+    spec = sw.load_sweep(sw.find_sweep(a.file), draws=a.draws)
     ts = load_tune(spec)
     executor = sw.make_executor(a.workers, a.scheduler)
     try:

@@ -228,3 +228,13 @@ def test_parquet_columns_get_one_type(tmp_path: Path) -> None:
     assert t.column("g").to_pylist() == [3.0, 7.5]
     assert t.column("s").to_pylist() == ["a", "2"]
     assert t.column("m").to_pylist() == [None, 1.0]
+
+
+def test_fewer_draws_are_a_prefix_of_more() -> None:
+    """--draws N: draw i is the same draw whatever the count (seeded with (seed, i))."""
+    path = sw.find_sweep("section5")
+    few, many = sw.tasks_of(sw.load_sweep(path, draws=2)), sw.tasks_of(sw.load_sweep(path, draws=3))
+    assert len(few) == 2 * 4 * 2
+    assert len(many) == 3 * 4 * 2
+    assert [(t.case, t.variant, t.varied, t.seed) for t in few] == [
+        (t.case, t.variant, t.varied, t.seed) for t in many if t.draw < 2]
