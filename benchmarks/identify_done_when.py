@@ -1,15 +1,18 @@
 """Issue 9's done-when check, end to end on loopback (real daemon, real mavguide-sim subprocesses).
 
 1. The identification flight (``mavguide identify --udp``) against a simulator whose hidden truth
-   is K = [1.25, 0.8, 1.4, 0.9], τ = [0.65, 0.4, 0.3, 0.25] s, telemetry noise on (and the
-   simulator's link delay, when its ``[sim]`` has one: ``--sim-key KEY=VALUE``);
+   is K = [1.25, 0.8, 1.4, 0.9], τ = [0.65, 0.4, 0.3, 0.25] s, telemetry noise on, and extra
+   simulator keys (``--set truth.actuation_delay_s=0.04``: the truth model's pure delay);
 2. the offline form on the flight's own ``flight.tlog``;
 3. the circle flown by the daemon with the placeholder model and with the identified one, each
-   against a fresh simulator with the same truth; RMSE over the second half (summary.json).
+   against a fresh simulator with the same truth; position RMSE over the second half, both of the
+   logged (noisy) state (summary.json) and of the simulator's true state (truth.csv, aligned to
+   the daemon's clock by least squares on the logged positions).
 
 Usage::
 
-    python benchmarks/identify_done_when.py --out out/identify-check [--sim-key link_delay_s=0.04]
+    python benchmarks/identify_done_when.py --out out/identify-check [--set truth.actuation_delay_s=0.04]
+        [--noise 0.02 0.03]
 
 Writes ``OUT/result.json`` and prints a table.  Takes about 4 minutes of wall time.
 """
@@ -46,14 +49,19 @@ def toml_value(v: Any) -> str:
     return repr(v)
 
 
-def sim_config(path: Path, sim_keys: dict[str, Any], seed: int) -> Path:
+def sim_config(path: Path, keys: dict[str, Any], seed: int, noise: tuple[float, float]) -> Path:
+    """The simulator's config: the hidden truth, noise (position σ m, velocity σ m/s), extra keys."""
+    truth = {k.split(".", 1)[1]: v for k, v in keys.items() if k.startswith("truth.")}
+    sim = {k.split(".", 1)[1]: v for k, v in keys.items() if k.startswith("sim.")}
     lines = ["[model]  # the simulator derives its truth from [model] × truth.gain_factor",
              f"gain = {toml_value(TRUTH_K)}", f"tau_s = {toml_value(TRUTH_TAU)}",
-             "[truth]", "gain_factor = 1.0", f"tau_s = {toml_value(TRUTH_TAU)}", f"seed = {seed}",
-             "[truth.noise]", "pos_m = 0.02", "vel_m_s = 0.03", "yaw_rad = 0.005", "yaw_rate_rad_s = 0.02"]
-    if sim_keys:
+             "[truth]", "gain_factor = 1.0", f"tau_s = {toml_value(TRUTH_TAU)}", f"seed = {seed}"]
+    lines += [f"{k} = {toml_value(v)}" for k, v in truth.items()]
+    lines += ["[truth.noise]", f"pos_m = {noise[0]}", f"vel_m_s = {noise[1]}", f"yaw_rad = {noise[0] / 4}",
+              f"yaw_rate_rad_s = {noise[1]}"]
+    if sim:
         lines.append("[sim]")
-        lines += [f"{k} = {toml_value(v)}" for k, v in sim_keys.items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in sim.items()]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -66,6 +74,37 @@ def daemon_config(path: Path, gain: tuple[float, ...], tau: tuple[float, ...]) -
         "speed = 0.5\nduration_s = 40.0\n"
     )
     return path
+
+
+def true_rmse(log_dir: Path) -> float:
+    """RMSE (m) of the simulator's true position vs the reference over the second half of the guided
+    ticks; truth.csv's clock is aligned to guidance.csv's by least squares on the logged positions."""
+    import numpy as np
+
+    g = np.genfromtxt(log_dir / "guidance.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    tr = np.genfromtxt(log_dir / "truth.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    tw = np.asarray(g["t_wall_s"], float)
+    meas = np.column_stack([np.asarray(g[k], float) for k in ("x", "y", "z")])
+    ok = np.all(np.isfinite(meas), axis=1)
+    tt = np.asarray(tr["t_s"], float)
+    pos = np.column_stack([np.asarray(tr[k], float) for k in ("x_m", "y_m", "z_m")])
+
+    def at(t: Any) -> Any:
+        return np.column_stack([np.interp(t, tt, pos[:, i]) for i in range(3)])
+
+    def cost(c: float) -> float:
+        return float(np.sum((at(tw[ok] + c) - meas[ok]) ** 2))
+
+    grid = np.arange(tt[0] - tw[ok][0] - 5.0, tt[-1] - tw[ok][0], 0.05)
+    c0 = float(grid[int(np.argmin([cost(c) for c in grid]))])
+    fine = np.arange(c0 - 0.06, c0 + 0.06, 0.001)
+    c = float(fine[int(np.argmin([cost(v) for v in fine]))])
+    guided = np.asarray(g["action"]) == "guide"
+    t_ref = np.asarray(g["t_ref_s"], float)
+    sel = guided & (t_ref >= 0.5 * np.nanmax(np.where(guided, t_ref, np.nan)))
+    ref = np.column_stack([np.asarray(g[k], float) for k in ("x_ref", "y_ref", "z_ref")])
+    err = np.linalg.norm(at(tw[sel] + c) - ref[sel], axis=1)
+    return float(np.sqrt(np.mean(err**2)))
 
 
 def run_pair(cmd: list[str], sim_cfg: Path, out: Path, port: int, timeout_s: float) -> int:
@@ -91,17 +130,20 @@ def run_pair(cmd: list[str], sim_cfg: Path, out: Path, port: int, timeout_s: flo
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out/identify-check"))
-    ap.add_argument("--sim-key", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra [sim] key of the simulator (TOML value), e.g. link_delay_s=0.04")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="extra [truth] or [sim] key of the simulator, e.g. truth.actuation_delay_s=0.04")
+    ap.add_argument("--noise", type=float, nargs=2, default=(0.02, 0.03), metavar=("POS_M", "VEL_M_S"),
+                    help="telemetry noise σ of position (m) and velocity (m/s); yaw σ = POS/4, "
+                         "yaw rate σ = VEL")
     ap.add_argument("--seed", type=int, default=3)
     a = ap.parse_args(argv)
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
     keys: dict[str, Any] = {}
-    for kv in a.sim_key:
+    for kv in a.set:
         k, _, v = kv.partition("=")
         keys[k.strip()] = json.loads(v) if v.strip()[:1] in "[{\"tf0123456789-." else v
-    sim_cfg = sim_config(out / "sim.toml", keys, a.seed)
+    sim_cfg = sim_config(out / "sim.toml", keys, a.seed, tuple(a.noise))
     py = sys.executable
     placeholder = ((1.0, 1.0, 1.227, 1.0), (0.5, 0.5, 0.337, 0.2))
     ident_cfg = daemon_config(out / "vehicle.toml", *placeholder)
@@ -120,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     ident_model = (tuple(flight["axes"][a]["gain"] for a in AXES),
                    tuple(flight["axes"][a]["tau_s"] for a in AXES))
     rmse: dict[str, float] = {}
+    rmse_true: dict[str, float] = {}
     for label, model in (("placeholder", placeholder), ("identified", ident_model)):
         cfg = daemon_config(out / f"circle-{label}.toml", *model)
         port = free_port()
@@ -127,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         run_pair([py, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg), "--engage",
                   "auto", "--log-dir", str(d), "--exit-after-finish", "1"], sim_cfg, d, port, 120.0)
         rmse[label] = json.loads((d / "summary.json").read_text())["runs"][0]["rmse_pos_m"]
+        rmse_true[label] = true_rmse(d)
 
     rows = []
     ok = True
@@ -140,17 +184,22 @@ def main(argv: list[str] | None = None) -> int:
             rows.append({"axis": ax, "source": src, "K": f["gain"], "K_err": ek, "tau_s": f["tau_s"],
                          "tau_err": et, "delay_s": f["delay_s"], "r2": f["r2"], "pass": good})
     ratio = rmse["placeholder"] / rmse["identified"]
-    ok &= ratio >= 2.0
-    result = {"truth": {"K": TRUTH_K, "tau_s": TRUTH_TAU, "sim_keys": keys}, "identify_rc": rc, "rows": rows,
-              "circle_rmse_pos_m": rmse, "rmse_ratio_placeholder_over_identified": ratio, "pass": ok,
+    ratio_true = rmse_true["placeholder"] / rmse_true["identified"]
+    ok &= ratio_true >= 2.0
+    result = {"truth": {"K": TRUTH_K, "tau_s": TRUTH_TAU, "keys": keys}, "identify_rc": rc, "rows": rows,
+              "circle_rmse_pos_m_logged": rmse, "rmse_ratio_logged": ratio,
+              "circle_rmse_pos_m_true": rmse_true, "rmse_ratio_true": ratio_true, "noise": list(a.noise),
+              "pass": ok,
               "flight": flight.get("flight")}
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(f"{'axis':<5}{'src':<9}{'K':>8}{'err':>8}{'τ':>8}{'err':>8}{'delay':>8}{'R²':>7}")
     for r in rows:
         print(f"{r['axis']:<5}{r['source']:<9}{r['K']:8.4f}{r['K_err']:8.1%}{r['tau_s']:8.4f}{r['tau_err']:8.1%}"
               f"{r['delay_s']:8.3f}{r['r2']:7.3f}{'' if r['pass'] else '  FAIL'}")
-    print(f"circle RMSE: placeholder {rmse['placeholder']:.4f} m, identified {rmse['identified']:.4f} m, "
-          f"ratio {ratio:.2f} (need >= 2)")
+    print(f"circle RMSE of the logged state: placeholder {rmse['placeholder']:.4f} m, identified "
+          f"{rmse['identified']:.4f} m, ratio {ratio:.2f}")
+    print(f"circle RMSE of the true state:   placeholder {rmse_true['placeholder']:.4f} m, identified "
+          f"{rmse_true['identified']:.4f} m, ratio {ratio_true:.2f} (need >= 2)")
     print("PASS" if ok else "FAIL", f"-> {out / 'result.json'}")
     return 0 if ok else 1
 

@@ -274,6 +274,9 @@ class TruthConfig:
     noise: NoiseSpec = _r(NoiseSpec(), "measurement noise")
     seed: int = _r(0, "random seed", ge=0)
     substeps: int = _r(4, "RK4 sub-steps per δ (scenarios) or per physics step (mavguide-sim)", ge=4, le=1000)
+    actuation_delay_s: float = _r(
+        0.0, "pure delay between a command and its effect on the truth model (s); 0 = none", ge=0.0, le=1.0
+    )
 
     def params(self, model: ModelParams) -> ModelParams:
         """The true K, τ given the controller's model."""

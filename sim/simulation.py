@@ -91,7 +91,7 @@ class Simulation:
         self.dt_s = 1.0 / sim.physics_rate_hz
         self.vehicle = TruthVehicle(
             truth.params(cfg.model), x0, gusts=truth.gusts, noise=truth.noise, seed=truth.seed,
-            substeps=truth.substeps, ground=True,
+            substeps=truth.substeps, ground=True, actuation_delay_s=truth.actuation_delay_s,
         )
         self.autopilot = Autopilot(sim, system_id=system_id, state0=x0, now=now)
         self.t0 = float(now)

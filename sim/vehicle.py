@@ -5,7 +5,10 @@ Differences from the controller's model, all deliberate and seeded:
 - RK4 integration with ``substeps`` (≥ 4) sub-steps per call, command held constant;
 - the paper's wind gust (30) on any inertial axis, added to η̇ as a wind velocity (m/s);
 - optional Gaussian measurement noise on what :meth:`TruthVehicle.measure` returns;
-- optional ground plane z ≥ 0 (ENU, z up): on it the vehicle is *landed* and cannot sink.
+- optional ground plane z ≥ 0 (ENU, z up): on it the vehicle is *landed* and cannot sink;
+- optional pure actuation delay (``actuation_delay_s``): a command acts that long after it was
+  given (the smallest stand-in for the link and autopilot latency of a real vehicle; until the
+  simulator has a link-latency model, ``mavguide identify``'s done-when check uses it).
 
 Pure: time is an argument, never read from a clock.  ENU/FLU frame as in ``mavguide.control.model``.
 """
@@ -68,9 +71,15 @@ class TruthVehicle:
         substeps: int = 4,
         ground: bool = False,
         t0_s: float = 0.0,
+        actuation_delay_s: float = 0.0,
     ) -> None:
         if substeps < 1:
             raise ValueError("substeps must be >= 1")
+        if not actuation_delay_s >= 0.0:
+            raise ValueError("actuation_delay_s must be >= 0")
+        self.actuation_delay_s = float(actuation_delay_s)
+        self._pending: list[tuple[float, NDArray[np.float64]]] = []  # (time given, command)
+        self._applied = np.zeros(4)
         x = np.asarray(x0, dtype=float).reshape(NX).copy()
         if not np.all(np.isfinite(x)):
             raise ValueError("initial state must be finite")
@@ -118,6 +127,13 @@ class TruthVehicle:
             raise ValueError("command must be finite")
         if dt_s <= 0.0:
             return
+        if self.actuation_delay_s > 0.0:
+            # the command given now acts from t + delay; until then the older one still acts
+            self._pending.append((self._t, uu.copy()))
+            due = self._t - self.actuation_delay_s + 1e-9
+            while self._pending and self._pending[0][0] <= due:
+                self._applied = self._pending.pop(0)[1]
+            uu = self._applied
         h = dt_s / self.substeps
         x, t = self._x, self._t
         for _ in range(self.substeps):

@@ -203,3 +203,25 @@ def test_chirp_sweeps_the_configured_band() -> None:
     assert 0.5 / float(t[-1] - zc[-1]) == pytest.approx(1.0, rel=0.1)
     assert 0.5 / float(zc[0] - t[0]) < 0.3  # the first half-cycle is slow (≈ f0)
     assert np.max(np.abs(s)) == pytest.approx(0.5, rel=1e-3)
+
+
+def test_truth_actuation_delay_is_identified() -> None:
+    """The simulator's truth model with a 40 ms actuation delay (sim/vehicle.py), stepped at 100 Hz
+    with the command held between 10 Hz updates, telemetry at 50 Hz: the fit finds the delay."""
+    from mavguide.config import ModelParams
+    from mavguide_sim.vehicle import TruthVehicle
+
+    truth = ModelParams(gain=(0.8, 1.0, 1.0, 1.0), tau_s=(0.4, 0.5, 0.5, 0.5))
+    v = TruthVehicle(truth, np.zeros(8), actuation_delay_s=0.04)
+    tc, c = _excitation_commands()
+    tm, ym = [], []
+    for k in range(2400):
+        t = k * 0.01
+        if k % 2 == 0:
+            tm.append(t)
+            ym.append(v.state[4])
+        v.step([c[min(int(t / 0.1 + 1e-9), c.size - 1)], 0, 0, 0], 0.01)
+    f = fit_axis(AxisData.build("x", tc, c, tm, ym))
+    assert f.delay_s == pytest.approx(0.04, abs=0.005)
+    assert f.gain == pytest.approx(0.8, rel=0.01)
+    assert f.tau_s == pytest.approx(0.4, rel=0.02)
