@@ -47,7 +47,8 @@ worker builds each CasADi solver once and reuses it for every run with the same 
 Outputs in ``--out DIR``: ``rows.jsonl`` (appended as runs finish: what ``--resume`` reads),
 ``rows.csv`` and ``rows.parquet`` (one row per draw and variant: varied values, seed, every
 summary key, status and failure reason), ``aggregate.csv`` / ``aggregate.md`` (per variant:
-median, p5, p95, worst of the main metrics; success / collision / divergence / error rates),
+median, p5, p95, worst of the main metrics; success / collision / divergence / error rates; with
+several bases also per base and variant, ``aggregate_by_base.csv``),
 ``distributions.png``, ``influence.png`` (the metric against the varied key with the largest
 |Spearman ρ| within each base and variant) and ``draws/ID.toml`` for every failed draw and the
 worst draw of each variant — ``mavguide scenario --config DIR/draws/ID.toml`` reproduces it.
@@ -1065,6 +1066,16 @@ def write_outputs(out: Path, spec: SweepSpec, rows: Sequence[dict[str, Any]], ta
         w.writeheader()
         w.writerows(table)
     text = format_aggregate(table)
+    by_base = []
+    if len(spec.bases) > 1:
+        for base in spec.bases:
+            for rec in aggregate([r for r in rows if r["base"] == base.name], variants):
+                by_base.append({**rec, "variant": f"{base.name} / {rec['variant']}"})
+        with (out / "aggregate_by_base.csv").open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(by_base[0]))
+            w.writeheader()
+            w.writerows(by_base)
+        text += "\n\nper base:\n\n" + format_aggregate(by_base)
     (out / "aggregate.md").write_text(f"# sweep {spec.name}: {len(rows)} runs\n\n{text}\n")
     by_id = {(t.case, t.variant): t for t in tasks}
     repro = []
