@@ -17,6 +17,7 @@ File I/O only; no clock is read (times are arguments).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -29,6 +30,7 @@ from typing import IO, Any, Literal
 
 import numpy as np
 
+from mavguide.config import ObstacleConfig
 from mavguide.control.metrics import SUMMARY_KEYS
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.link.loop import TickRecord  # one tick as logged (defined by the loop)
@@ -45,7 +47,7 @@ CSV_HEADER = (
     ["t_wall_s", "t_ref_s", "phase", "action"]
     + [f"{n}" for n in STATE_NAMES] + [f"{n}_ref" for n in STATE_NAMES]
     + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_wait_ms", "t_p_ms", "status", "fallback",
-       "slack", "lyapunov", "clearance_m", "reason"]
+       "slack", "lyapunov", "clearance_m", "reason", "cert_bound", "cert_scale"]
 )
 
 
@@ -94,10 +96,12 @@ def summarize(records: Sequence[TickRecord], label: str = "daemon") -> dict[str,
 class FlightRecorder:
     """All four outputs in ``out_dir`` (created).  Call :meth:`close` once at exit."""
 
-    def __init__(self, out_dir: str | Path, *, label: str = "daemon") -> None:
+    def __init__(self, out_dir: str | Path, *, label: str = "daemon",
+                 obstacles: Sequence[ObstacleConfig] = ()) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.label = label
+        self.obstacles = tuple(obstacles)
         self.tlog = TlogWriter(self.out_dir / "flight.tlog")
         self._csv_fh = (self.out_dir / "guidance.csv").open("w", newline="")
         self._csv = csv.writer(self._csv_fh)
@@ -129,11 +133,13 @@ class FlightRecorder:
         self._csv_fh.close()
         run = summarize(self.records, self.label)
         summary: dict[str, Any] = {"runs": [run], **(extra or {})}
+        if self.obstacles:  # for flight.png, also when it is rendered later from the files
+            summary["obstacles"] = [dataclasses.asdict(o) for o in self.obstacles]
         text = json.dumps(summary, indent=2, default=_json_default)
         (self.out_dir / "summary.json").write_text(text + "\n")
         if plot == "inline":
             try:
-                plot_flight(self.records, self.out_dir / "flight.png")
+                plot_flight(self.records, self.out_dir / "flight.png", self.obstacles)
             except Exception:  # a figure must never turn a clean exit into a crash
                 log.exception("could not write flight.png")
         elif plot == "detached":
@@ -166,6 +172,7 @@ def read_csv(path: str | Path) -> list[TickRecord]:
                 solve_wait_ms=num("solve_wait_ms"), t_p_ms=num("t_p_ms"), status=row["status"],
                 fallback=row["fallback"] == "1", slack=num("slack"), lyapunov=num("lyapunov"),
                 clearance_m=float(clr) if clr else None, reason=row["reason"],
+                cert_bound=num("cert_bound"), cert_scale=num("cert_scale"),
             ))
     return out
 
@@ -176,17 +183,21 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
-    """PNG of the flight: xy path vs reference, z(t), position error and N, commands."""
+def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[ObstacleConfig] = ()) -> Path:
+    """PNG of the flight: xy path vs reference with the obstacles and their r_s, z(t), position
+    error and N, commands with the ticks where the contraction certificate limited the plan's
+    first input, and V against the bound certified one tick earlier."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
 
-    fig = Figure(figsize=(10, 7), dpi=72)  # no layout engine: it triples the render time
-    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.07, top=0.95, wspace=0.3, hspace=0.3)
+    fig = Figure(figsize=(10, 10), dpi=72)  # no layout engine: it triples the render time
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.05, top=0.96, wspace=0.3, hspace=0.35)
     FigureCanvasAgg(fig)
-    axs = fig.subplots(2, 2)
+    axs = fig.subplots(3, 2)
+    all_records = list(records)
     step = max(1, len(records) // MAX_PLOT_POINTS)  # decimate: the figure must render in well < 1 s
-    records = records[::step]
+    records = all_records[::step]
     t = np.array([r.t_wall_s for r in records]) if records else np.zeros(0)
     x = np.array([r.x for r in records]).reshape(-1, 8)
     xr = np.array([r.x_ref for r in records]).reshape(-1, 8)
@@ -195,6 +206,11 @@ def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
     ax = axs[0, 0]
     ax.plot(x[:, 0], x[:, 1], label="vehicle")
     ax.plot(xr[guided, 0], xr[guided, 1], "--", label="reference")
+    for j, ob in enumerate(obstacles):
+        c = ob.center_m
+        ax.add_patch(Circle((c[0], c[1]), ob.safe_radius_m, color="tab:red", alpha=0.25,
+                            label="r_s (safety region)" if j == 0 else None))
+        ax.plot(c[0], c[1], "x", color="tab:red", ms=5)
     ax.set(xlabel="x east [m]", ylabel="y north [m]", title="path (ENU)")
     ax.axis("equal")
     ax.legend(loc="upper right", fontsize="small")
@@ -217,8 +233,32 @@ def plot_flight(records: Sequence[TickRecord], path: Path) -> Path:
     ax = axs[1, 1]
     for i, name in enumerate(("u_x", "u_y", "u_z", "u_ψ")):
         ax.plot(t, u[:, i], label=name)
-    ax.set(xlabel="t [s]", ylabel="m/s, rad/s", title="commands (FLU)")
+    # every tick where the certificate moved the plan's û₀ toward sat h(x) (not decimated away)
+    t_all = np.array([r.t_wall_s for r in all_records]) if all_records else np.zeros(0)
+    scale = np.array([r.cert_scale for r in all_records], dtype=float) if all_records else np.zeros(0)
+    limited = np.isfinite(scale) & (scale < 1.0)
+    if limited.any():
+        ax.plot(t_all[limited], np.full(int(limited.sum()), -1.05 * max(1e-9, float(np.nanmax(np.abs(u))))),
+                "|", color="k", ms=6, label=f"certificate limited û₀ ({int(limited.sum())} ticks)")
+    ax.set(xlabel="t [s]", ylabel="m/s, rad/s", title="commands (FLU) and the certificate")
     ax.legend(loc="upper right", fontsize="small")
+    ax = axs[2, 0]
+    v = np.array([r.lyapunov for r in all_records], dtype=float) if all_records else np.zeros(0)
+    bound = np.array([r.cert_bound for r in all_records], dtype=float) if all_records else np.zeros(0)
+    ax.semilogy(t_all, v, label="V measured")
+    if bound.size > 1 and np.isfinite(bound).any():
+        ax.semilogy(t_all[1:], bound[:-1], "--", lw=0.8, label="bound certified one tick earlier")
+    ax.set(xlabel="t [s]", ylabel="V = ½‖z₁‖² + ½‖z₂‖²", title="Lyapunov function and certificate")
+    ax.legend(loc="upper right", fontsize="small")
+    ax = axs[2, 1]
+    clr = np.array([math.nan if r.clearance_m is None else r.clearance_m for r in records], dtype=float)
+    if np.isfinite(clr).any():
+        ax.plot(t, clr, label="min(distance − r_s)")
+        ax.axhline(0.0, color="tab:red", lw=0.8)
+        ax.legend(loc="upper right", fontsize="small")
+    else:
+        ax.text(0.5, 0.5, "no obstacles", ha="center", va="center", transform=ax.transAxes)
+    ax.set(xlabel="t [s]", ylabel="clearance [m]", title="obstacle clearance")
     fig.savefig(path)
     return path
 
@@ -230,8 +270,19 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("usage: python -m mavguide.app.recorder LOG_DIR\n")
         return 2
     d = Path(args[0])
-    plot_flight(read_csv(d / "guidance.csv"), d / "flight.png")
+    plot_flight(read_csv(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"))
     return 0
+
+
+def read_obstacles(path: str | Path) -> tuple[ObstacleConfig, ...]:
+    """The obstacles a ``summary.json`` lists (none when the file or the key is missing or bad)."""
+    try:
+        data = json.loads(Path(path).read_text())
+        return tuple(ObstacleConfig(shape=o["shape"], center_m=tuple(o["center_m"]),
+                                    safe_radius_m=float(o["safe_radius_m"]), weight=float(o["weight"]),
+                                    sharpness=float(o["sharpness"])) for o in data.get("obstacles", ()))
+    except (OSError, ValueError, KeyError, TypeError):
+        return ()
 
 
 if __name__ == "__main__":

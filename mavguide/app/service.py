@@ -111,7 +111,8 @@ class _Service:
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1,
                                                               thread_name_prefix="mavguide-solver")
         self.transport: asyncio.DatagramTransport | None = None
-        self.recorder = FlightRecorder(opts.log_dir, label=opts.label) if opts.log_dir else None
+        self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles)
+                         if opts.log_dir else None)
         self.epoch_s = time.time() - clock()  # read once: Unix time of the tlog = clock + epoch
         self.stopping = threading.Event()
 

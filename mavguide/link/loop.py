@@ -130,6 +130,8 @@ class TickRecord:
     lyapunov: float = math.nan
     clearance_m: float | None = None
     reason: str = ""
+    cert_bound: float = math.nan   # the discrete certificate's bound on V at the next tick
+    cert_scale: float = math.nan   # its projection of the plan's û₀ toward sat h (1: unchanged)
 
     def row(self) -> list[Any]:
         """The CSV row."""
@@ -140,7 +142,8 @@ class TickRecord:
                 + [f(v) for v in self.x] + [f(v) for v in self.x_ref] + [f(v) for v in self.u]
                 + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
                    f(self.slack), f(self.lyapunov),
-                   "" if self.clearance_m is None else f(self.clearance_m), self.reason])
+                   "" if self.clearance_m is None else f(self.clearance_m), self.reason,
+                   f(self.cert_bound), f(self.cert_scale)])
 
 
 @dataclass(frozen=True, slots=True)
@@ -639,6 +642,8 @@ class GuidanceLoop:
             fallback=bool(d.fallback) if d else False, slack=d.slack if d else math.nan,
             lyapunov=d.lyapunov if d else math.nan, clearance_m=d.clearance_m if d else None,
             reason=d.reason if d else comp.reason,
+            cert_bound=d.certificate_bound if d else math.nan,
+            cert_scale=d.certificate_scale if d else math.nan,
         )
         err = float(np.linalg.norm(x[0:3] - xr[0:3])) if res is not None else math.nan
         status = TickStatus(

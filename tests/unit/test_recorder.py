@@ -99,3 +99,29 @@ def test_summary_without_guidance_is_empty_not_a_crash() -> None:
     assert s["steps"] == 0
     assert s["rmse_pos_m"] is None
     assert not any(isinstance(v, float) and math.isnan(v) for v in s.values())
+
+
+def test_flight_png_with_obstacles_and_certificate_renders_from_the_files(tmp_path: Path) -> None:
+    """The obstacles reach summary.json (so the detached renderer draws their r_s too), the
+    certificate columns survive the CSV, and flight.png renders both ways."""
+    from mavguide.app.recorder import read_obstacles
+    from mavguide.config import ObstacleConfig
+
+    obs = (ObstacleConfig(shape="cylinder", center_m=(2.0, 1.0, 0.0), safe_radius_m=0.5),
+           ObstacleConfig(center_m=(1.0, -1.0, 1.0), safe_radius_m=0.3, weight=100.0, sharpness=3.0))
+    rec = FlightRecorder(tmp_path, obstacles=obs)
+    for i in range(50):
+        r = _rec(0.1 * i, 0.05)
+        rec.tick(TickRecord(**{**{f: getattr(r, f) for f in r.__dataclass_fields__},
+                               "cert_bound": 1.0 + i, "cert_scale": 0.5 if i % 7 == 0 else 1.0,
+                               "clearance_m": 0.4}))
+    rec.close(plot="inline")
+    assert (tmp_path / "flight.png").stat().st_size > 10_000
+    assert read_obstacles(tmp_path / "summary.json") == obs
+    back = read_csv(tmp_path / "guidance.csv")
+    assert [r.cert_bound for r in back] == [1.0 + i for i in range(50)]
+    assert sum(r.cert_scale < 1.0 for r in back) == 8
+    (tmp_path / "flight.png").unlink()
+    assert recorder_main([str(tmp_path)]) == 0
+    assert (tmp_path / "flight.png").exists()
+    assert read_obstacles(tmp_path / "missing.json") == ()
