@@ -339,6 +339,14 @@ class ServiceConfig:
     solve_wait_s: float | None = _r(
         None, "wall time a tick waits for the worker's solve before flying h(x) (s); default 0.7·δ", gt=0.0
     )
+    rate_watch_fraction: float = _r(
+        0.5, "re-send SET_MESSAGE_INTERVAL when a stream's rate over 1 s drops below this fraction "
+             "of telemetry_rate_hz", gt=0.0, le=1.0,
+    )
+    reboot_backjump_s: float = _r(
+        1.0, "time_boot_ms going back more than this (3 samples in a row, a new heartbeat) is a reboot (s)",
+        gt=0.0, le=3600.0,
+    )
     repin_silence_s: float = _r(
         2.0, "the vehicle's address changes only after the old one was silent this long (s)", gt=0.0, le=600.0
     )

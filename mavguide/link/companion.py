@@ -25,13 +25,21 @@ Rules (``../shared/MAVLINK.md``):
   at the next tick for good (no re-request, no fighting); the end of the trajectory holds (zero
   velocity) or lands.
 
+- Reboots: ``time_boot_ms`` jumping back by more than ``reboot_backjump_s`` on 3 samples in a
+  row that increase among themselves, with a HEARTBEAT since the first of them, is a reboot (a
+  single replayed or reordered frame is not): commanding stops for good (``reboot``), the
+  telemetry intervals are requested again.
+- Telemetry rates: a stream whose accepted rate over 1 s falls below ``rate_watch_fraction`` of
+  ``telemetry_rate_hz`` after its interval was acknowledged gets SET_MESSAGE_INTERVAL again.
+
 Phases: ``waiting`` (no vehicle) -> ``standby`` (streaming hold setpoints on PX4) -> [``starting``
 (``--engage auto``: arm / GUIDED / takeoff / OFFBOARD)] -> ``guiding`` <-> ``stale`` ->
-``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``stopped``.
+``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``reboot`` | ``stopped``.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import math
@@ -98,6 +106,11 @@ AUTOPILOT_COMPONENT_ID = 1
 MAX_YAW_RATE_RAD_S = math.pi - 1e-3
 #: COMMAND_ACK results that mean "the vehicle took it".
 _ACK_OK = (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS)
+#: Window of the telemetry-rate watch (s).
+RATE_WINDOW_S = 1.0
+#: Consecutive, increasing samples with time_boot_ms jumped back that (with a heartbeat since
+#: the first of them) mean a reboot, not a replayed or reordered frame.
+REBOOT_SAMPLES = 3
 
 _LPN_FIELDS = ("x", "y", "z", "vx", "vy", "vz")
 _ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
@@ -122,6 +135,7 @@ class Phase(enum.StrEnum):
     LANDING = "landing"
     TAKEOVER = "takeover"
     LOST = "lost"
+    REBOOT = "reboot"
     STOPPED = "stopped"
 
 
@@ -252,6 +266,8 @@ class CompanionStats:
     nonfinite: int = 0        # NaN/inf in a used field
     time_backwards: int = 0   # time_boot_ms older than the last accepted sample
     duplicate: int = 0        # time_boot_ms equal to the last accepted sample (duplicate / replay)
+    reboots: int = 0          # vehicle reboots detected (time_boot_ms restarted)
+    rate_reasserts: int = 0   # SET_MESSAGE_INTERVAL sent again because a stream's rate dropped
     other: int = 0            # messages of types the companion does not use
     yaw_rate_clipped: int = 0  # setpoints whose |yaw rate| was clipped below π rad/s (counted by the loop)
 
@@ -280,9 +296,17 @@ class TickPlan:
 
 @dataclass(slots=True)
 class _Sample:
+    """The last accepted sample of one telemetry stream, its arrival times (rate watch) and the
+    run of samples whose time_boot_ms jumped back (reboot detection)."""
+
+    name: str = ""
+    message_id: int = 0
     rx_s: float = -math.inf
     boot_ms: int = -1
     values: tuple[float, ...] = ()
+    rx_times: collections.deque[float] = field(default_factory=collections.deque)
+    jump_boot_ms: list[int] = field(default_factory=list)
+    jump_heartbeats: int = 0  # stats.heartbeats when the run of back-jumped samples began
 
 
 @dataclass(slots=True)
@@ -347,8 +371,10 @@ class Companion:
         self.engaged_at_s: float | None = None
         self.offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.reason = ""
-        self._lpn = _Sample()
-        self._att = _Sample()
+        self._lpn = _Sample("LOCAL_POSITION_NED", mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+        self._att = _Sample("ATTITUDE", mavlink2.MAVLINK_MSG_ID_ATTITUDE)
+        self._interval_acked_s: dict[int, float] = {}  # message id -> when its interval was acknowledged
+        self._rate_asserted_s: dict[int, float] = {}
         self._events: list[tuple[str, str]] = []
         self._retry = _Retry()
         self._stream_since_s: float | None = None
@@ -421,16 +447,81 @@ class Companion:
         boot_ms = int(msg.time_boot_ms)
         if boot_ms < sample.boot_ms:
             self.stats.time_backwards += 1
+            self._reboot_evidence(sample, boot_ms, now_s)
             return
+        sample.jump_boot_ms.clear()
         if boot_ms == sample.boot_ms:  # a duplicate or a replay: never refreshes freshness
             self.stats.duplicate += 1
             return
         sample.rx_s, sample.boot_ms = now_s, boot_ms
         sample.values = tuple(float(getattr(msg, f)) for f in fields)
+        sample.rx_times.append(now_s)
+        while sample.rx_times and sample.rx_times[0] < now_s - RATE_WINDOW_S:
+            sample.rx_times.popleft()
         if sample is self._lpn:
             self.stats.local_position += 1
         else:
             self.stats.attitude += 1
+
+    def _reboot_evidence(self, sample: _Sample, boot_ms: int, now_s: float) -> None:
+        """A sample older than the last accepted one: a reboot when ``REBOOT_SAMPLES`` such
+        samples in a row jumped back more than ``service.reboot_backjump_s``, increase among
+        themselves (a new time base), and a HEARTBEAT arrived since the first of them."""
+        if sample.boot_ms - boot_ms < self.cfg.reboot_backjump_s * 1000.0:
+            sample.jump_boot_ms.clear()  # a reordered or replayed frame, not a restart of the clock
+            return
+        run = sample.jump_boot_ms
+        if run and boot_ms <= run[-1]:
+            run.clear()
+        if not run:
+            sample.jump_heartbeats = self.stats.heartbeats
+        run.append(boot_ms)
+        if len(run) >= REBOOT_SAMPLES and self.stats.heartbeats > sample.jump_heartbeats:
+            self._on_reboot(sample, boot_ms, now_s)
+
+    def _on_reboot(self, sample: _Sample, boot_ms: int, now_s: float) -> None:
+        old_ms = sample.boot_ms
+        self.stats.reboots += 1
+        # a new time base: forget both streams (the next samples are accepted afresh) and the
+        # acknowledged intervals (a reboot resets the stream rates: request them again)
+        self._lpn = _Sample(self._lpn.name, self._lpn.message_id)
+        self._att = _Sample(self._att.name, self._att.message_id)
+        self._intervals_done.clear()
+        self._interval_acked_s.clear()
+        for key in [k for k in self._retry.slots if k.startswith("interval:")]:
+            del self._retry.slots[key]
+        what = (f"vehicle rebooted ({sample.name} time_boot_ms {old_ms} -> {boot_ms} with a new "
+                "heartbeat): telemetry intervals requested again")
+        if self.phase in (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING):
+            self._terminal(Phase.REBOOT, what + "; stopped commanding; restart the daemon to fly again")
+        else:
+            self._event("warning", what)
+
+    def _watch_rates(self, now_s: float) -> None:
+        """Re-assert SET_MESSAGE_INTERVAL for an acknowledged stream whose accepted rate over the
+        last ``RATE_WINDOW_S`` fell below ``service.rate_watch_fraction`` of the requested rate
+        (ArduPilot re-applies its SR* stream rates when a ground station sends
+        REQUEST_DATA_STREAM; a reboot resets them).  At most once per 2 windows per stream."""
+        want = self.cfg.telemetry_rate_hz * self.cfg.rate_watch_fraction
+        for sample in (self._lpn, self._att):
+            mid = sample.message_id
+            acked = self._interval_acked_s.get(mid)
+            if acked is None or now_s - acked < RATE_WINDOW_S:
+                continue
+            if now_s - self._rate_asserted_s.get(mid, -math.inf) < 2 * RATE_WINDOW_S:
+                continue
+            while sample.rx_times and sample.rx_times[0] < now_s - RATE_WINDOW_S:
+                sample.rx_times.popleft()
+            rate = len(sample.rx_times) / RATE_WINDOW_S
+            if rate >= want:
+                continue
+            self.stats.rate_reasserts += 1
+            self._rate_asserted_s[mid] = now_s
+            self._intervals_done.discard(mid)
+            self._interval_acked_s.pop(mid, None)
+            self._retry.slots.pop(f"interval:{mid}", None)
+            self._event("warning", f"{sample.name} at {rate:.0f} Hz (< {want:g} Hz): "
+                                   f"SET_MESSAGE_INTERVAL {self.cfg.telemetry_rate_hz:g} Hz again")
 
     def _on_ack(self, msg: Any, now_s: float) -> None:
         if int(getattr(msg, "target_component", 0)) not in (0, COMPANION_COMPONENT_ID):
@@ -449,7 +540,10 @@ class Companion:
             if result in _ACK_OK:
                 slot.next_s = max(slot.next_s, now_s + self._retry.accepted_grace_s)
             if key.startswith("interval:") and result in _ACK_OK:
-                self._intervals_done.add(int(slot.req.params[0]))
+                mid = int(slot.req.params[0])
+                if mid not in self._intervals_done:
+                    self._interval_acked_s[mid] = now_s
+                self._intervals_done.add(mid)
 
     # ------------------------------------------------------------------ state
 
@@ -501,8 +595,11 @@ class Companion:
         v = self.vehicle
         if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST):
             return Action.NONE
-        fresh = self.state_fresh(now_s)
+        self._watch_rates(now_s)
         self._request_telemetry(now_s, commands)
+        if self.phase is Phase.REBOOT:  # never again on our own; the link stays up
+            return Action.NONE
+        fresh = self.state_fresh(now_s)
         # pilot takeover: the mode left OFFBOARD/GUIDED or the vehicle disarmed while we own it
         if self._mode_owned and not (self.phase is Phase.LANDING and self._landed_mode(v)):
             self._armed_seen = self._armed_seen or v.armed

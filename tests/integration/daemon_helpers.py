@@ -97,6 +97,11 @@ class Relay:
         """Send raw bytes to the daemon from the vehicle's side (the address it answers)."""
         self.cside.sendto(data, self.daemon)
 
+    def inject_to_vehicle(self, data: bytes) -> None:
+        """Send raw bytes to the simulator on the daemon's channel (like a GCS behind a router)."""
+        if self.sim_addr is not None:
+            self.vside.sendto(data, self.sim_addr)
+
     def inject_elsewhere(self, data: bytes) -> None:
         """Send raw bytes to the daemon from a third address (not the vehicle's)."""
         self.other.sendto(data, self.daemon)

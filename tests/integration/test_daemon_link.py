@@ -145,3 +145,36 @@ def test_spoofed_vehicle_ids_are_dropped_and_a_router_restart_recovers(tmp_path:
     assert "zero velocity" in err  # the new port's telemetry was not trusted before the re-pin
     assert "fresh state again: guidance resumes" in err
     (tmp_path / "measured.json").write_text(json.dumps({"resumed_after_restart_s": resumed[0].t - t_restart}))
+
+
+def test_telemetry_rate_drop_is_reasserted(tmp_path: Path) -> None:
+    """A ground station on the daemon's channel slows LOCAL_POSITION_NED and ATTITUDE to 4 Hz
+    (what ArduPilot's REQUEST_DATA_STREAM does to the SR* rates): the daemon sees the rate drop
+    and sends SET_MESSAGE_INTERVAL again; the rates come back."""
+    with flight(tmp_path, {"reference": {"duration_s": 30.0}}) as fl:
+        fl.engaged()
+        time.sleep(2.0)
+        gcs = MavlinkCodec(255, 190)
+        t_slow = time.monotonic()
+        for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+            fl.relay.inject_to_vehicle(gcs.encode(mavlink2.MAVLink_command_long_message(
+                1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), 250000.0, 0, 0, 0, 0, 0)))
+        time.sleep(5.0)
+        t_end = time.monotonic()
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    again = [c for c in fl.relay.messages("COMMAND_LONG", up=False)
+             if c.t > t_slow and c.msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+             and c.msg.get_srcComponent() == 191]
+    assert {c.msg.param1 for c in again} == {30.0, 32.0}
+    assert {c.msg.param2 for c in again} == {20000.0}
+    lpn = [s.t for s in fl.relay.messages("LOCAL_POSITION_NED", up=True)]
+    slow = [t for t in lpn if t_slow + 0.3 < t < again[0].t]
+    recovered = [t for t in lpn if t_end - 1.0 <= t < t_end]
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "reassert_after_s": again[0].t - t_slow,
+        "lpn_hz_slow": len(slow) / max(again[0].t - t_slow - 0.3, 1e-9),
+        "lpn_hz_after": len(recovered)}))
+    assert len(recovered) > 25  # back near the requested 50 Hz (4 Hz if nobody re-asserted)
+    summary = fl.daemon.summary()
+    assert summary["companion"]["rate_reasserts"] >= 1
+    assert "SET_MESSAGE_INTERVAL 50 Hz again" in fl.daemon.stderr()

@@ -229,7 +229,34 @@ def test_message_interval_requested_at_configured_rate_until_acked() -> None:
     veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.05, target_component=190)  # a GCS's answer
     assert len(comp.tick(2.0).commands) == 2
     veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 2.1)
+    for k in range(145):  # the vehicle streams at the requested 50 Hz
+        veh.telemetry(2.1 + 0.02 * k)
     assert comp.tick(5.0).commands == ()
+    assert comp.stats.rate_reasserts == 0
+
+
+def test_telemetry_rate_drop_reasserts_the_interval() -> None:
+    """ArduPilot re-applies its SR* rates when a GCS sends REQUEST_DATA_STREAM: 50 Hz -> 4 Hz."""
+    comp = make(telemetry_rate_hz=50.0, rate_watch_fraction=0.5)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0)
+    comp.tick(0.0)
+    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0.01)
+    sent: list[tuple[float, int]] = []
+    for k in range(300):  # 6 s: 2 s at 50 Hz, then 4 Hz; the vehicle acks again at 4 s
+        t = 0.02 + 0.02 * k
+        if t < 2.0 or k % 12 == 0:
+            veh.telemetry(t)
+        if k == 200:
+            veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, t)
+        if k % 5 == 0:
+            sent += [(t, int(c.params[0])) for c in comp.tick(t).commands]
+    again = [(t, mid) for t, mid in sent if t > 0.5]
+    assert again, "the rate drop was never answered"
+    assert 2.5 <= again[0][0] <= 3.1  # once the 1 s window holds only the low rate
+    assert {mid for _t, mid in again} == {30, 32}
+    assert comp.stats.rate_reasserts == 4  # both streams, then both again after the new ACK
+    assert any(t >= 5.0 for t, _mid in again)
 
 
 def test_auto_engage_px4_prestreams_arms_then_offboard() -> None:

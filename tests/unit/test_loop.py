@@ -425,3 +425,86 @@ def test_no_repin_while_the_old_address_still_talks() -> None:
         b.step()
     assert b.loop.metrics.repins == 0
     assert b.loop.vehicle_addr == VEH_ADDR
+
+
+# ---------------------------------------------------------------------- issue 8b: reboots
+
+
+def _commands(msgs: list[Any]) -> list[Any]:
+    return [m for m in msgs if m.get_type() == "COMMAND_LONG"]
+
+
+def test_reboot_stops_commanding_rerequests_intervals_and_never_reengages() -> None:
+    b = Bench(config(service={"rate_watch_fraction": 0.1}))  # 10 Hz here is no rate drop
+    b.engage()
+    b.send(mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 0, 1, 191))
+    for _ in range(10):
+        b.step()
+    b.boot_ms = 200  # the autopilot rebooted: its clock restarts (modes kept here to isolate the rule)
+    steps = []
+    for k in range(20):
+        if k == 1:
+            b.heartbeat()
+        msgs, end, job = b.step()
+        assert end.record is not None
+        steps.append((k, end.record.phase, msgs, job))
+    assert steps[0][3] is not None  # one old-looking sample is no reboot: the state is still fresh
+    assert b.loop.companion.stats.reboots == 1
+    assert str(b.loop.companion.phase) == "reboot"
+    assert "vehicle rebooted" in b.loop.companion.reason
+    # detected at the 3rd back-jumped sample (a heartbeat came since the 1st); no setpoint after
+    k_reboot = next(k for k, phase, _m, _j in steps if phase == "reboot")
+    assert k_reboot == 2
+    assert all(setpoints(m) == [] and j is None for k, _p, m, j in steps if k >= k_reboot)
+    out = [m for k, _p, ms, _j in steps if k >= k_reboot for m in ms]
+    assert {int(c.param1) for c in _commands(out)} == {30, 32}  # SET_MESSAGE_INTERVAL again
+    assert b.loop.companion.stats.rate_reasserts == 0  # ... because of the reboot
+    for _ in range(20):  # fresh state on the new time base, still OFFBOARD: no silent re-engage
+        msgs, _end, job = b.step()
+        assert job is None
+        assert setpoints(msgs) == []
+    b.take(b.loop.stop("signal", b.t))
+    assert "vehicle rebooted" in b.loop.summary_extra()["failsafe_reason"]
+
+
+def test_replayed_old_frames_are_not_a_reboot() -> None:
+    b = Bench()
+    b.engage()
+    for _ in range(5):
+        b.step()
+    old = [b.tx.encode(mavlink2.MAVLink_local_position_ned_message(10 + 20 * k, 9.0, 9.0, -9.0, 0, 0, 0))
+           for k in range(5)]
+    for f in old:  # increasing, far older, but no heartbeat since the first: not a new time base
+        b.loop.datagram_received(f, VEH_ADDR, b.t)
+    b.step()
+    b.loop.datagram_received(old[0], VEH_ADDR, b.t)  # one old frame after a heartbeat: still not
+    b.heartbeat()
+    b.loop.datagram_received(old[1], VEH_ADDR, b.t)
+    _msgs, _end, job = b.step()
+    assert job is not None
+    assert b.loop.companion.stats.reboots == 0
+    assert b.loop.companion.stats.time_backwards == 7
+
+
+def test_reboot_in_standby_only_rerequests_and_the_pilot_can_engage_later() -> None:
+    b = Bench(config(service={"rate_watch_fraction": 0.1}))
+    b.loop.worker_ready(b.t)
+    b.heartbeat()
+    b.step()  # the interval requests go out ...
+    b.send(mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 0, 1, 191))
+    for _ in range(4):  # ... and are acknowledged
+        b.step()
+    b.boot_ms = 100
+    out: list[Any] = []
+    for k in range(5):
+        if k == 1:
+            b.heartbeat()
+        out += b.step()[0]
+    assert b.loop.companion.stats.reboots == 1
+    assert str(b.loop.companion.phase) == "standby"
+    assert {int(c.param1) for c in _commands(out)} == {30, 32}
+    assert b.loop.companion.stats.rate_reasserts == 0
+    b.mode, b.base = PX4_OFFBOARD, ARMED
+    b.heartbeat()
+    _msgs, _end, job = b.step()
+    assert job is not None  # an explicit engage by the pilot after the reboot
