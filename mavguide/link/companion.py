@@ -34,7 +34,7 @@ Rules (``../shared/MAVLINK.md``):
 
 Phases: ``waiting`` (no vehicle) -> ``standby`` (streaming hold setpoints on PX4) -> [``starting``
 (``--engage auto``: arm / GUIDED / takeoff / OFFBOARD)] -> ``guiding`` <-> ``stale`` ->
-``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``reboot`` | ``stopped``.
+``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``reboot`` | ``refused`` | ``stopped``.
 """
 
 from __future__ import annotations
@@ -136,6 +136,7 @@ class Phase(enum.StrEnum):
     TAKEOVER = "takeover"
     LOST = "lost"
     REBOOT = "reboot"
+    REFUSED = "refused"
     STOPPED = "stopped"
 
 
@@ -347,6 +348,10 @@ class Companion:
         Only this vehicle; ``None``: the first autopilot heartbeat decides.
     prestream_s
         PX4 auto engage: hold setpoints stream this long before the mode request (s).
+    start_m, max_start_distance_m
+        ``origin = "absolute"``: the path's start S(0) (ENU, m) and the largest distance from it
+        at which guidance may engage (m); farther, the companion refuses (phase ``refused``)
+        instead of flying at u_max toward coordinates of an estimator origin it cannot trust.
     """
 
     def __init__(
@@ -358,8 +363,12 @@ class Companion:
         engage: Literal["pilot", "auto"] = "pilot",
         system_id: int | None = None,
         prestream_s: float = 1.0,
+        start_m: tuple[float, float, float] | None = None,
+        max_start_distance_m: float = math.inf,
     ) -> None:
         self.cfg = service
+        self.start_m = start_m
+        self.max_start_distance_m = float(max_start_distance_m)
         self.duration_s = float(duration_s)
         self.origin = origin
         self.engage = engage
@@ -593,7 +602,8 @@ class Companion:
 
     def _decide(self, now_s: float, commands: list[CommandRequest]) -> Action:
         v = self.vehicle
-        if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST):
+        if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST,
+                                       Phase.REFUSED):
             return Action.NONE
         self._watch_rates(now_s)
         self._request_telemetry(now_s, commands)
@@ -667,6 +677,8 @@ class Companion:
 
     def _auto_sequence(self, v: Vehicle, now_s: float, commands: list[CommandRequest]) -> Action:
         if self.phase is Phase.STANDBY:
+            if v.autopilot is Autopilot.PX4 and (refusal := self._start_refusal()):  # before arming
+                return self._terminal(Phase.REFUSED, refusal)
             self.phase = Phase.STARTING
             self._event("info", "engage auto: starting (arm, mode" +
                         (", takeoff" if v.autopilot is Autopilot.ARDUPILOT else "") + ")")
@@ -698,7 +710,23 @@ class Companion:
             return Action.NONE
         return self._start_guiding(now_s, f"GUIDED at {climb_m:.2f} m after takeoff")
 
+    def _start_refusal(self) -> str:
+        """Why guidance may not engage from here ("" when it may): ``origin = "absolute"`` and
+        the vehicle farther from S(0) than ``max_start_distance_m``."""
+        if self.origin != "absolute" or self.start_m is None:
+            return ""
+        x = self.state()
+        d = math.dist((float(x[0]), float(x[1]), float(x[2])), self.start_m)
+        if d <= self.max_start_distance_m:
+            return ""
+        return (f"refused to engage: the vehicle is {d:.2f} m from the path's start S(0) = "
+                f"({self.start_m[0]:.2f}, {self.start_m[1]:.2f}, {self.start_m[2]:.2f}) m ENU "
+                f"(reference.origin = 'absolute', reference.max_start_distance_m = "
+                f"{self.max_start_distance_m:g} m); use origin = 'engage' or fly closer")
+
     def _start_guiding(self, now_s: float, why: str) -> Action:
+        if refusal := self._start_refusal():
+            return self._terminal(Phase.REFUSED, refusal)
         self.phase = Phase.GUIDING
         self._mode_owned = True
         self._armed_seen = True

@@ -316,9 +316,12 @@ class GuidanceLoop:
         svc = cfg.service
         self.wait_s = min(svc.solve_wait_s or 0.7 * self.dt_s, 0.95 * self.dt_s)
         self.codec = MavlinkCodec(system_id or 1, COMPANION_COMPONENT_ID)
-        self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
-                                   engage=engage, system_id=system_id)
         self.lbsc: Controller = fallback_controller or Guidance(cfg, controller="lbsc")
+        s0 = self.lbsc.reference.at(0.0, (0.0, 0.0, 0.0))[0]
+        self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
+                                   engage=engage, system_id=system_id,
+                                   start_m=(float(s0[0]), float(s0[1]), float(s0[2])),
+                                   max_start_distance_m=cfg.reference.max_start_distance_m)
         self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
         self.horizon = cfg.controller.horizon
         self.previous: Plan | None = None

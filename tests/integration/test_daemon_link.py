@@ -178,3 +178,25 @@ def test_telemetry_rate_drop_is_reasserted(tmp_path: Path) -> None:
     summary = fl.daemon.summary()
     assert summary["companion"]["rate_reasserts"] >= 1
     assert "SET_MESSAGE_INTERVAL 50 Hz again" in fl.daemon.stderr()
+
+
+def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
+    """origin = "absolute" with S(0) 20 m away: the daemon refuses to engage (before arming, on
+    PX4), names the distance, and never commands the vehicle."""
+    over = {"reference": {"origin": "absolute", "center_m": [19.0, 0.0, 1.5], "max_start_distance_m": 2.0}}
+    with flight(tmp_path, over) as fl:
+        deadline = time.monotonic() + 10.0
+        while "refused to engage" not in fl.daemon.stderr() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.5)
+        hb = fl.sim.client.latest("HEARTBEAT")
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    err = fl.daemon.stderr()
+    assert "refused to engage: the vehicle is 20.06 m from the path's start" in err
+    assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
+    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}  # no arm, no mode request
+    assert not [s for s in fl.setpoints() if not is_zero(s.msg)]
+    summary = fl.daemon.summary()
+    assert summary["final_phase"] == "stopped"
+    assert "refused to engage" in summary["failsafe_reason"]

@@ -508,3 +508,46 @@ def test_reboot_in_standby_only_rerequests_and_the_pilot_can_engage_later() -> N
     b.heartbeat()
     _msgs, _end, job = b.step()
     assert job is not None  # an explicit engage by the pilot after the reboot
+
+
+# ---------------------------------------------------------------------- issue 8c: absolute origin
+
+
+def test_absolute_origin_far_from_the_start_is_refused_naming_the_distance() -> None:
+    # S(0) of the circle: centre (-1, 0, 1.5) + radius 1 along x = (0, 0, 1.5) ENU
+    b = Bench(config(reference={"origin": "absolute", "max_start_distance_m": 2.0}))
+    b.pos_ned = (3.0, 4.0, -1.5)  # ENU (4, 3, 1.5): 5 m from S(0)
+    b.engage()
+    msgs, _end, job = b.step()
+    assert job is None
+    assert not [sp for sp in setpoints(msgs) if not is_zero(sp)]
+    assert str(b.loop.companion.phase) == "refused"
+    reason = b.loop.companion.reason
+    assert "5.00 m from the path's start" in reason
+    assert "max_start_distance_m = 2 m" in reason
+    for _ in range(5):
+        msgs, _end, job = b.step()
+        assert msgs == []
+        assert job is None
+
+
+def test_absolute_origin_near_the_start_flies_the_path_as_given() -> None:
+    b = Bench(config(reference={"origin": "absolute", "max_start_distance_m": 2.0}))
+    b.pos_ned = (0.5, 0.5, -1.0)  # ENU (0.5, 0.5, 1.0): 0.87 m from S(0)
+    b.engage()
+    _msgs, _end, job = b.step()
+    assert job is not None
+    assert job.offset_m == (0.0, 0.0, 0.0)
+
+
+def test_px4_auto_engage_refuses_before_arming() -> None:
+    b = Bench(config(reference={"origin": "absolute", "max_start_distance_m": 1.0}), engage="auto")
+    b.pos_ned = (0.0, 0.0, 0.0)  # on the ground: 1.5 m below S(0)
+    b.loop.worker_ready(b.t)
+    b.heartbeat()
+    out = []
+    for _ in range(20):
+        out += b.step()[0]
+    assert {int(c.command) for c in _commands(out)} <= {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert str(b.loop.companion.phase) == "refused"
+    assert "1.50 m from the path's start" in b.loop.companion.reason
