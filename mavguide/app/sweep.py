@@ -43,6 +43,8 @@ Each run is one in-process scenario run (:func:`mavguide_sim.runner.run_config`,
 ``mavguide scenario``).  Execution: a local process pool (``--workers N``, default all usable
 cores) or a Dask distributed cluster (``--scheduler tcp://HOST:PORT``, extra ``[cluster]``); a
 worker builds each CasADi solver once and reuses it for every run with the same controller side.
+Dask workers need the same mavguide installed; ``dask worker ADDRESS --nworkers N --nthreads 1``
+(the Python around each solve holds the GIL: processes scale, threads would not).
 
 Outputs in ``--out DIR``: ``rows.jsonl`` (appended as runs finish: what ``--resume`` reads),
 ``rows.csv`` and ``rows.parquet`` (one row per draw and variant: varied values, seed, every
