@@ -7,6 +7,7 @@ The sweep file's ``[tune]`` table says what to tune and how a trial is scored::
     metric = "rmse_pos_m"             # any numeric summary key of the rows
     statistic = "p95"                 # median | mean | p95 | worst (max) over the trial's runs
     trials = 30
+    bases = ["circle", "obstacle"]    # optional: the sweep's bases the trials fly (default: all)
     max_collision_rate = 0.0          # constraints (rates over the trial's runs)
     max_divergence_rate = 0.0
     max_error_rate = 0.0
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -74,6 +76,7 @@ class TuneSpec:
     trials: int
     params: tuple[Param, ...]
     limits: Mapping[str, float]
+    bases: tuple[str, ...] = ()   # the sweep's bases the trials fly (empty: all)
 
 
 def load_tune(spec: sw.SweepSpec) -> TuneSpec:
@@ -82,7 +85,14 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
     t = spec.tune
     if not t:
         sw._fail(f, "tune", "the sweep file has no [tune] table")
-    sw._check_keys(t, ("variant", "metric", "statistic", "trials", "params", *CONSTRAINTS), f, "tune")
+    sw._check_keys(t, ("variant", "metric", "statistic", "trials", "bases", "params", *CONSTRAINTS), f,
+                   "tune")
+    all_bases = [b.name for b in spec.bases]
+    bases = t.get("bases", all_bases)
+    if (not isinstance(bases, list) or not bases or len(set(bases)) != len(bases)
+            or any(b not in all_bases for b in bases)):
+        sw._fail(f, "tune.bases", f"expected distinct names of sweep bases, got {bases!r}; "
+                                  f"allowed: {', '.join(map(repr, all_bases))}")
     names = [v.name for v in spec.variants]
     vname = t.get("variant", names[0])
     if vname not in names:
@@ -146,7 +156,7 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
                 except ConfigError as exc:
                     raise ConfigError(str(exc)) from None
     return TuneSpec(variant=variant, metric=metric, statistic=stat, trials=trials, params=tuple(params),
-                    limits=limits)
+                    limits=limits, bases=tuple(bases))
 
 
 def _statistic(a: np.ndarray, stat: str) -> float:
@@ -190,6 +200,8 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
     except ImportError:
         raise MavguideError("mavguide tune needs Optuna: pip install 'mavguide[tune]'") from None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if ts.bases:
+        spec = dataclasses.replace(spec, bases=tuple(b for b in spec.bases if b.name in ts.bases))
     out.mkdir(parents=True, exist_ok=True)
     rows_path = out / "rows.jsonl"
     rows_path.write_text("")

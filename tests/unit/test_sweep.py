@@ -238,3 +238,11 @@ def test_fewer_draws_are_a_prefix_of_more() -> None:
     assert len(many) == 3 * 4 * 2
     assert [(t.case, t.variant, t.varied, t.seed) for t in few] == [
         (t.case, t.variant, t.varied, t.seed) for t in many if t.draw < 2]
+
+
+def test_tune_bases_must_be_sweep_bases(tmp_path: Path) -> None:
+    p = _write(tmp_path, HEAD + '[tune]\nbases = ["gap"]\n[tune.params]\n'
+               '"controller.alpha1" = { low = 1, high = 2 }\n')
+    with pytest.raises(ConfigError, match=r"tune\.bases.*'circle'"):
+        tu.load_tune(sw.load_sweep(p))
+    assert tu.load_tune(sw.load_sweep(sw.find_sweep("section5"))).bases == ("circle", "sinusoid-wind")
