@@ -1,11 +1,13 @@
 """``mavguide evaluate``: flight-quality evaluations in-process, over a simulated link.
 
-Two commands (seeded, so every number repeats exactly):
+Three commands (seeded, so every number repeats exactly):
 
 - ``mavguide evaluate noise-delay``: figure-8 and circle with truth noise (σ_pos 1 cm, σ_vel
   2 cm/s by default) and a round-trip link delay (60 ms), LBSC vs NMPC with the paper's weights vs
   the daemon default (``configs/default.toml``'s controller and estimator), with delay
   compensation on and off side by side.
+- ``mavguide evaluate stability [--baseline DIR]``: every NMPC run of the section-5 scenarios
+  under each contraction mode (discrete, paper, off): TV, RMSE, clearance, certificate counts.
 - ``mavguide evaluate random``: ≥ 200 seeded runs with K, τ each ±40 %, gusts, noise and 0–3
   obstacles beside a safe reference; entries into r_s, convergence, TV and RMSE against LBSC.
 
@@ -280,6 +282,62 @@ def _aggregate(per: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+# --------------------------------------------------------------------------- stability modes
+
+SECTION5 = ("circle", "sinusoid-wind", "obstacle", "gap")
+
+
+def stability_table(baseline_dir: str | None = None) -> list[dict[str, Any]]:
+    """Every NMPC run of every section-5 scenario under each stability mode (discrete, paper,
+    off): TV, RMSE, clearance, certificate counts; with ``baseline_dir`` (``DIR/NAME/summary.json``
+    from before this change, where every run flew its file's setting, (7e) by default) the
+    baseline's numbers of the same label next to them."""
+    from mavguide_sim import runner
+
+    rows: list[dict[str, Any]] = []
+    for name in SECTION5:
+        cfg = _shipped(name)
+        base: dict[str, dict[str, Any]] = {}
+        if baseline_dir is not None:
+            try:
+                with open(f"{baseline_dir}/{name}/summary.json") as fh:
+                    base = {r["label"]: r for r in json.load(fh)["runs"]}
+            except (OSError, ValueError, KeyError):
+                base = {}
+        for run in cfg.scenario.runs:
+            if run.controller != "nmpc" or run.stability is not None:
+                continue  # the runs that fix their own mode are the modes below
+            for mode in ("discrete", "paper", "off"):
+                s = runner.summarize(runner.run_config(cfg, dataclasses.replace(run, stability=mode)))
+                b = base.get(run.label, {})
+                rows.append({
+                    "scenario": name, "run": run.label, "mode": mode, "tv": s["u_total_variation"],
+                    "rmse_m": s["rmse_pos_m"], "clearance_m": s["min_obstacle_clearance_m"],
+                    "fallback_steps": s["fallback_steps"],
+                    "cert_violations": s.get("certificate_model_violations"),
+                    "cert_projected": s.get("certificate_projected_steps"),
+                    "v_increase_sum": s.get("v_increase_sum"),
+                    "baseline_tv": b.get("u_total_variation"), "baseline_rmse_m": b.get("rmse_pos_m"),
+                    "baseline_clearance_m": b.get("min_obstacle_clearance_m"),
+                })
+    return rows
+
+
+def _print_stability(rows: Sequence[dict[str, Any]]) -> None:
+    def f(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    print(f"{'scenario':14s} {'run':22s} {'mode':9s} {'TV':>7s} {'RMSE m':>7s} {'clr m':>7s} {'fb':>3s} "
+          f"{'viol':>4s} {'proj':>4s} {'ΣdV+':>6s} | {'base TV':>7s} {'base RMSE':>9s} {'base clr':>8s}")
+    for r in rows:
+        print(f"{r['scenario']:14s} {r['run'][:22]:22s} {r['mode']:9s} {r['tv']:7.2f} {r['rmse_m']:7.4f} "
+              f"{f(r['clearance_m'], '7.3f'):>7s} {r['fallback_steps']:3d} "
+              f"{f(r['cert_violations'], 'd'):>4s} {f(r['cert_projected'], 'd'):>4s} "
+              f"{f(r['v_increase_sum'], '6.3f'):>6s} | "
+              f"{f(r['baseline_tv'], '7.2f'):>7s} {f(r['baseline_rmse_m'], '9.4f'):>9s} "
+              f"{f(r['baseline_clearance_m'], '8.3f'):>8s}")
+
+
 # --------------------------------------------------------------------------- CLI
 
 def _print_noise_delay(rows: Sequence[dict[str, Any]]) -> None:
@@ -317,11 +375,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     rd.add_argument("--seed", type=int, default=0)
     rd.add_argument("--rtt", type=float, default=0.06, help="round-trip link delay (s)")
     rd.add_argument("--json", help="also write the per-run rows and the aggregate to this file")
+    st = sub.add_parser("stability", help="section-5 scenarios under each stability mode")
+    st.add_argument("--baseline", help="directory of NAME/summary.json from before, to compare with")
+    st.add_argument("--json", help="also write the rows to this file")
     a = ap.parse_args(argv)
-    if a.what == "noise-delay":
+    if a.what == "stability":
+        rows = stability_table(a.baseline)
+        _print_stability(rows)
+        out: Any = rows
+    elif a.what == "noise-delay":
         rows = noise_delay_table(rtt_s=a.rtt, seed=a.seed)
         _print_noise_delay(rows)
-        out: Any = rows
+        out = rows
     else:
         out = random_table(runs=a.runs, seed=a.seed, rtt_s=a.rtt)
         _print_random(out)
