@@ -269,6 +269,9 @@ class TruthConfig:
     """The simulated vehicle's *true* model and disturbances (scenarios and mavguide-sim)."""
 
     gain_factor: float = _r(1.3, "true K = factor·model K (1.3: the paper's 30 % error)", gt=0.0, le=10.0)
+    gain: tuple[float, float, float, float] | None = _r(
+        None, "true K per axis (x, y, z, ψ); overrides gain_factor", gt=0.0, le=100.0
+    )
     tau_s: tuple[float, float, float, float] | None = _r(None, "true τ (s); default: model's", gt=0.0)
     initial_state: tuple[float, float, float, float, float, float, float, float] = _r(
         (0.0,) * 8, "x₀ = [x, y, z, ψ, u, v, w, r] (ENU/FLU)"
@@ -283,8 +286,8 @@ class TruthConfig:
 
     def params(self, model: ModelParams) -> ModelParams:
         """The true K, τ given the controller's model."""
-        true = model.scaled_gain(self.gain_factor)
-        return ModelParams(gain=true.gain, tau_s=self.tau_s or model.tau_s)
+        gain = self.gain or model.scaled_gain(self.gain_factor).gain
+        return ModelParams(gain=gain, tau_s=self.tau_s or model.tau_s)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -387,6 +390,44 @@ class SimConfig:
     )
     pilot_mode_events: tuple[tuple[float, str], ...] = _r(
         (), "scripted pilot mode switches [[t_s, \"MODE\"], ...], t from simulator start"
+    )
+    # --- realism (issue 8); each models the real stack named in the doc (see sim/ for sources)
+    origin_offset_m: tuple[float, float] = _r(
+        (4.0, -3.0), "start point in the estimator's local frame, (north, east) m: the EKF origin is "
+        "the first GPS fix / boot point, not the takeoff point", ge=-1e4, le=1e4,
+    )
+    ground_z_m: float = _r(
+        0.6, "LOCAL_POSITION_NED z (m, down) of the ground under the start point: not 0 (baro origin)",
+        ge=-1000.0, le=1000.0,
+    )
+    uplink_delay_s: float = _r(0.002, "link delay, companion -> vehicle (s)", ge=0.0, le=5.0)
+    uplink_jitter_s: float = _r(0.001, "extra uniform delay in [0, jitter], -> vehicle (s)", ge=0.0, le=5.0)
+    uplink_loss: float = _r(0.0, "probability a datagram to the vehicle is lost", ge=0.0, le=1.0)
+    downlink_delay_s: float = _r(0.002, "link delay, vehicle -> companion (s)", ge=0.0, le=5.0)
+    downlink_jitter_s: float = _r(0.001, "extra uniform delay in [0, jitter], vehicle -> (s)", ge=0.0, le=5.0)
+    downlink_loss: float = _r(0.0, "probability a datagram from the vehicle is lost", ge=0.0, le=1.0)
+    seed: int = _r(0, "seed of the simulator's own randomness: link jitter and loss, estimator error", ge=0)
+    estimator_events: tuple[tuple[float, str, float, float, float], ...] = _r(
+        (), "scripted estimator jumps [[t_s, \"reset\" | \"glitch\", north_m, east_m, down_m], ...]: a reset "
+        "is flagged (reset_counter), a glitch is not and lasts glitch_duration_s"
+    )
+    glitch_duration_s: float = _r(2.0, "how long a glitch shifts the estimate (s)", gt=0.0, le=600.0)
+    ekf_noise_pos_m: float = _r(
+        0.01, "σ of the estimator's correlated (first-order Gauss-Markov) position error (m)", ge=0.0, le=10.0
+    )
+    ekf_noise_tau_s: float = _r(1.0, "correlation time of that error (s)", gt=0.0, le=1000.0)
+    reboot_at_s: float | None = _r(
+        None, "reboot the autopilot at this time from start (s): silent, then time_boot_ms, modes, "
+        "stream rates, heartbeat sequence and the EKF origin start over", ge=0.0,
+    )
+    reboot_duration_s: float = _r(3.0, "how long a reboot keeps the vehicle silent (s)", gt=0.0, le=120.0)
+    signing_key_file: str | None = _r(
+        None, "MAVLink 2 signing key file (64 hex characters, or a passphrase: key = SHA-256): sign "
+        "everything sent, refuse and count unsigned or wrongly signed input"
+    )
+    gps: bool = _r(True, "global position; false = indoor flight (PX4 refuses Hold and arming in it)")
+    offboard_loss_action: Literal["position", "hold", "land"] = _r(
+        "position", "PX4 COM_OBL_RC_ACT: mode after offboard loss (0 Position, 5 Hold, 4 Land)"
     )
 
 

@@ -22,11 +22,14 @@ import dataclasses
 import logging
 import signal
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from mavguide.config import Config, load
 from mavguide.errors import MavguideError
 from mavguide.link.codec import MavlinkCodec
+from mavguide.link.signing import enable_signing, key_from_text
 from mavguide_sim.server import SimServer, TruthLog, parse_hostport, serve
 from mavguide_sim.simulation import Simulation
 
@@ -49,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--system-id", type=int, default=1, metavar="N", help="MAVLink system id (default 1)")
     p.add_argument("--seed", type=int, metavar="N", help="noise seed (default: [truth] seed)")
     p.add_argument("--log", metavar="FILE", help="write the truth trajectory as CSV")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key file (default: [sim] signing_key_file); refuse unsigned input")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
     return p
 
@@ -57,6 +62,8 @@ def _config(args: argparse.Namespace) -> Config:
     cfg = load(args.config) if args.config else Config()
     if args.autopilot:
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, autopilot=args.autopilot))
+    if args.signing_key:
+        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, signing_key_file=args.signing_key))
     if args.seed is not None:
         if args.seed < 0:
             raise MavguideError("--seed must be >= 0")
@@ -64,7 +71,18 @@ def _config(args: argparse.Namespace) -> Config:
     return cfg
 
 
-async def _main(args: argparse.Namespace, cfg: Config) -> None:
+def _signing_key(cfg: Config) -> bytes | None:
+    """The signing key of ``[sim] signing_key_file``; MavguideError naming the file if unusable."""
+    path = cfg.sim.signing_key_file
+    if not path:
+        return None
+    try:
+        return key_from_text(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise MavguideError(f"signing key file {path}: {exc}") from None
+
+
+async def _main(args: argparse.Namespace, cfg: Config, key: bytes | None) -> None:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
@@ -77,6 +95,8 @@ async def _main(args: argparse.Namespace, cfg: Config) -> None:
         bind = SimServer.default_bind(target)
     truth_log = TruthLog(args.log) if args.log else None
     codec = MavlinkCodec(args.system_id, 1)
+    if key is not None:
+        enable_signing(codec.mav, key, unix_time_s=time.time())
 
     def factory(now: float) -> Simulation:
         return Simulation(cfg, system_id=args.system_id, now=now, on_row=truth_log)
@@ -107,6 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         cfg = _config(args)
+        key = _signing_key(cfg)
         if args.listen:
             parse_hostport(args.listen)
         else:
@@ -115,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     try:
-        asyncio.run(_main(args, cfg))
+        asyncio.run(_main(args, cfg, key))
     except asyncio.CancelledError:
         pass  # SIGINT / SIGTERM
     except KeyboardInterrupt:

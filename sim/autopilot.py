@@ -76,6 +76,20 @@ _CMD_LAND = mavlink2.MAV_CMD_NAV_LAND  # 21
 _CMD_RTL = mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH  # 20
 _FORCE_MAGIC = 21196  # ARM_DISARM param2: force (both stacks)
 
+#: PX4 modes that need a global position (ModeUtil/mode_requirements.cpp: mode_req_global_position)
+_PX4_NEEDS_GLOBAL = frozenset({"AUTO.LOITER", "AUTO.RTL", "AUTO.TAKEOFF", "AUTO.MISSION"})
+#: COM_OBL_RC_ACT: 0 Position, 5 Hold, 4 Land (failsafe.cpp fromOffboardLossActParam)
+_PX4_OFFBOARD_LOSS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
+#: ArduCopter stream groups (SRn_*): REQUEST_DATA_STREAM id -> message ids we simulate
+#: (ArduCopter/GCS_MAVLink_Copter.cpp STREAM_EXTENDED_STATUS_msgs, STREAM_POSITION_msgs,
+#: STREAM_EXTRA1_msgs, STREAM_EXTRA3_msgs)
+ARDU_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
+    mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: (ID["SYS_STATUS"], ID["GPS_RAW_INT"]),
+    mavlink2.MAV_DATA_STREAM_POSITION: (ID["GLOBAL_POSITION_INT"], ID["LOCAL_POSITION_NED"]),
+    mavlink2.MAV_DATA_STREAM_EXTRA1: (ID["ATTITUDE"],),
+    mavlink2.MAV_DATA_STREAM_EXTRA3: (ID["EKF_STATUS_REPORT"],),
+}
+
 _FALL_SPEED_M_S = 3.0  # a disarmed vehicle in the air comes down (crudely)
 _YAW_GAIN = 2.0  # 1/s, yaw-angle targets
 _ON_GROUND_M = 1e-6
@@ -94,6 +108,10 @@ class Autopilot:
         Initial state x (8,), ENU/FLU; decides landed/airborne start and home.
     now
         Monotonic time (s) of boot; ``time_boot_ms`` counts from here.
+    ground_z_enu_m
+        z (ENU, up) of the ground in this (the estimator's local) frame; home sits on it.
+    powered_up_in_air
+        True after a reboot: the vehicle boots disarmed wherever it is (motors stopped).
 
     Notes
     -----
@@ -102,7 +120,16 @@ class Autopilot:
     ArduCopter in STABILIZE.
     """
 
-    def __init__(self, cfg: SimConfig, *, system_id: int, state0: ArrayLike, now: float) -> None:
+    def __init__(
+        self,
+        cfg: SimConfig,
+        *,
+        system_id: int,
+        state0: ArrayLike,
+        now: float,
+        ground_z_enu_m: float = 0.0,
+        powered_up_in_air: bool = False,
+    ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError("system_id must be in 1..255")
         self.cfg = cfg
@@ -112,9 +139,14 @@ class Autopilot:
         self._modes = mode_table(self.flavour)
         self._behaviour = behaviour_table(self.flavour)
         x0 = np.asarray(state0, dtype=float)
-        self.home_enu_m = np.array([x0[0], x0[1], 0.0])
-        airborne = x0[2] > _ON_GROUND_M
+        #: z (ENU) of the ground in the local frame; the simulation keeps it current
+        self.ground_z_enu_m = float(ground_z_enu_m)
+        self.home_enu_m = np.array([x0[0], x0[1], self.ground_z_enu_m])
+        airborne = x0[2] > self.ground_z_enu_m + _ON_GROUND_M and not powered_up_in_air
         self.armed = bool(airborne)
+        #: estimator health and PX4 reset counter as telemetry shows them (the simulation sets them)
+        self.ekf_healthy = True
+        self.reset_counter = 0
         self.mode = ("AUTO.LOITER" if self.flavour == "px4" else ("LOITER" if airborne else "STABILIZE"))
         self._hold_pos: NDArray[np.float64] = x0[0:3].copy()
         self._hold_yaw_s = 0.0
@@ -123,7 +155,7 @@ class Autopilot:
         self._target_s = -math.inf  # when the current target was set (ArduCopter GUID_TIMEOUT)
         self._guided_takeoff = False  # ArduCopter GUIDED takeoff sub-mode
         self._takeoff_alt_m = cfg.takeoff_alt_m
-        self._ground_since: float | None = None if airborne else float(now)
+        self._ground_since: float | None = None if airborne or powered_up_in_air else float(now)
         self._events = sorted(cfg.pilot_mode_events)
         for _, name in self._events:
             if name.upper() not in self._modes:
@@ -131,7 +163,8 @@ class Autopilot:
         self._pending: list[Outgoing] = []
         self._x = x0.copy()
         self.streams: dict[int, Stream] = default_streams(cfg, now)
-        self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0}
+        self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0,
+                                         "data_stream_requests": 0}
 
     # ------------------------------------------------------------------ identity / encoding
 
@@ -145,9 +178,26 @@ class Autopilot:
         return int(max(0.0, now - self.t_boot) * 1000.0) & 0xFFFFFFFF
 
     def on_ground(self, state: ArrayLike | None = None) -> bool:
-        """True when the vehicle rests on the ground plane (z ≤ 0, ENU)."""
+        """True when the vehicle rests on the ground (z ≤ :attr:`ground_z_enu_m`, ENU)."""
         x = self._x if state is None else np.asarray(state, dtype=float)
-        return bool(x[2] <= _ON_GROUND_M)
+        return bool(x[2] <= self.ground_z_enu_m + _ON_GROUND_M)
+
+    def height_m(self, state: ArrayLike | None = None) -> float:
+        """Height above home (m): z − home z, ENU."""
+        x = self._x if state is None else np.asarray(state, dtype=float)
+        return float(x[2] - self.home_enu_m[2])
+
+    def on_estimator_reset(self, delta_enu_m: ArrayLike) -> None:
+        """A flagged estimator reset moved the local frame by Δ (3,) ENU: shift every
+        local-frame setpoint by it, so the vehicle does not move (PX4
+        ``MulticopterPositionControl`` on ``xy_reset_counter`` / ``z_reset_counter``;
+        ArduPilot ``AC_PosControl::handle_ekf_xy_reset`` / ``handle_ekf_z_reset``)."""
+        d = np.asarray(delta_enu_m, dtype=float).reshape(3)
+        self._hold_pos = self._hold_pos + d
+        self.home_enu_m = self.home_enu_m + d
+        tg = self.target
+        if tg is not None and tg.pos_enu_m is not None:
+            self.target = Target(tg.pos_enu_m + d, tg.vel_enu_m_s, tg.yaw_enu_rad, tg.yaw_rate_enu_rad_s)
 
     # ------------------------------------------------------------------ inputs
 
@@ -174,10 +224,46 @@ class Autopilot:
             else:
                 self.counters["ignored"] += 1
             return []
-        if mtype == "TIMESYNC" and int(msg.tc1) == 0:
-            # answer a timesync request: tc1 = our time (ns), ts1 echoed
-            return [Outgoing(mavlink2.MAVLink_timesync_message(int(now * 1e9), int(msg.ts1)), "reply")]
+        if mtype == "TIMESYNC":
+            return self._timesync(msg, now)
+        if mtype == "REQUEST_DATA_STREAM":
+            if self.flavour == "ardupilot" and self._for_us(msg):
+                self._request_data_stream(msg, now)
+            return []
         return []
+
+    def _timesync(self, msg: Msg, now: float) -> list[Outgoing]:
+        """Answer a TIMESYNC request (tc1 == 0) on the link it came from: tc1 = our time since
+        boot in ns (µs resolution), ts1 echoed.  PX4 ``mavlink_timesync.cpp``
+        ``MavlinkTimesync::handle_message`` (``hrt_absolute_time() * 1000``) and ArduPilot
+        ``GCS_Common.cpp`` ``GCS_MAVLINK::handle_timesync`` (``AP_HAL::micros64() * 1000``);
+        both ignore messages whose tc1 is already filled in (responses)."""
+        if int(msg.tc1) != 0:
+            return []
+        boot_us = int(max(0.0, now - self.t_boot) * 1e6)
+        return [Outgoing(mavlink2.MAVLink_timesync_message(boot_us * 1000, int(msg.ts1)), "reply")]
+
+    def _request_data_stream(self, msg: Msg, now: float) -> None:
+        """ArduPilot ``GCS_Common.cpp`` ``GCS_MAVLINK::handle_request_data_stream``: start_stop 0
+        -> rate 0, 1 -> req_message_rate (Hz), else ignored; MAV_DATA_STREAM_ALL or one group;
+        then ``initialise_message_intervals_for_stream`` re-applies that rate to every message
+        of the group, overriding any SET_MESSAGE_INTERVAL (the SR* group members are in
+        ``ArduCopter/GCS_MAVLink_Copter.cpp`` ``STREAM_*_msgs``)."""
+        start_stop = int(msg.start_stop)
+        if start_stop not in (0, 1):
+            return
+        hz = float(msg.req_message_rate) if start_stop == 1 else 0.0
+        sid = int(msg.req_stream_id)
+        groups = ARDU_STREAM_GROUPS.values() if sid == mavlink2.MAV_DATA_STREAM_ALL else [
+            ARDU_STREAM_GROUPS.get(sid, ())
+        ]
+        for group in groups:
+            for mid in group:
+                st = self.streams.get(mid)
+                if st is not None:
+                    st.interval_s = 1.0 / hz if hz > 0 else 0.0
+                    st.next_s = now
+        self.counters["data_stream_requests"] += 1
 
     def _for_us(self, msg: Msg) -> bool:
         return int(msg.target_system) in (0, self.system_id) and int(msg.target_component) in (0, 1)
@@ -282,6 +368,10 @@ class Autopilot:
                 return _FAILED
             if self.flavour == "px4" and self._behaviour[self.mode] in ("land", "rtl") and not force:
                 return _TEMP_REJECTED
+            if self.flavour == "px4" and not self.cfg.gps and self.mode in _PX4_NEEDS_GLOBAL and not force:
+                # HealthAndArmingChecks: the selected mode's requirements must be met to arm
+                self._statustext("Arming denied: mode needs global position", mavlink2.MAV_SEVERITY_CRITICAL)
+                return _DENIED
             self.armed = True
             self._ground_since = now if self.on_ground() else None
             log.info("armed (%s)", self.mode)
@@ -317,6 +407,8 @@ class Autopilot:
             return False
         if self.flavour == "px4" and name == "OFFBOARD":
             return self.offboard_signal(now)  # offboardCheck.cpp: needs a recent setpoint
+        if self.flavour == "px4" and not self.cfg.gps and name in _PX4_NEEDS_GLOBAL:
+            return False  # ModeUtil/mode_requirements.cpp: mode_req_global_position
         if beh == "takeoff":
             return self.on_ground()
         return True
@@ -345,7 +437,8 @@ class Autopilot:
                 self.target = None
                 self._target_s = -math.inf
         if self._behaviour[name] == "rtl":
-            self._hold_pos = np.array([self.home_enu_m[0], self.home_enu_m[1], max(self._x[2], 0.0)])
+            h = self.home_enu_m
+            self._hold_pos = np.array([h[0], h[1], max(self._x[2], h[2])])
         if old != name:
             log.info("mode %s -> %s", old, name)
 
@@ -354,7 +447,8 @@ class Autopilot:
             return self._refused()
         if self.flavour == "px4":
             # PX4: param7 is AMSL; NaN -> MIS_TAKEOFF_ALT above home
-            rel = alt_param - self.cfg.home_alt_m if math.isfinite(alt_param) else self.cfg.takeoff_alt_m
+            home_amsl_m = self.cfg.home_alt_m + float(self.home_enu_m[2])
+            rel = alt_param - home_amsl_m if math.isfinite(alt_param) else self.cfg.takeoff_alt_m
             self._takeoff_alt_m = max(rel, 0.5)
             if not self.armed:
                 return _TEMP_REJECTED
@@ -408,8 +502,10 @@ class Autopilot:
             log.info("pilot switched to %s at t=%.2f s: %s", name, t, "ok" if res == _ACCEPTED else "refused")
         beh = self._behaviour[self.mode]
         if self.flavour == "px4" and self.mode == "OFFBOARD" and not self.offboard_signal(now):
-            self._statustext("Failsafe: no offboard signal, Hold", mavlink2.MAV_SEVERITY_WARNING)
-            self._enter("AUTO.LOITER", now)  # COM_OBL_RC_ACT -> hold position
+            # failsafe/failsafe.cpp Failsafe::checkModeFallback -> fromOffboardLossActParam(COM_OBL_RC_ACT)
+            fallback = _PX4_OFFBOARD_LOSS[self.cfg.offboard_loss_action]
+            self._statustext(f"Failsafe: no offboard signal, {fallback}", mavlink2.MAV_SEVERITY_WARNING)
+            self._enter(fallback, now)
         if self.armed and self.on_ground(x):
             if self._ground_since is None:
                 self._ground_since = now
@@ -420,11 +516,11 @@ class Autopilot:
                 self._disarm("auto-disarm on the ground")
         else:
             self._ground_since = None
-        if beh == "takeoff" and x[2] >= self._takeoff_alt_m - 0.05:
+        if beh == "takeoff" and self.height_m(x) >= self._takeoff_alt_m - 0.05:
             self._enter("AUTO.LOITER", now)
-        if self._guided_takeoff and x[2] >= self._takeoff_alt_m - 0.05:
+        if self._guided_takeoff and self.height_m(x) >= self._takeoff_alt_m - 0.05:
             self._guided_takeoff = False
-            self._hold_pos = np.array([x[0], x[1], self._takeoff_alt_m])
+            self._hold_pos = np.array([x[0], x[1], self.home_enu_m[2] + self._takeoff_alt_m])
             log.info("GUIDED takeoff complete at %.2f m", x[2])
         if beh == "rtl" and float(np.linalg.norm(x[0:2] - self._hold_pos[0:2])) < 0.3:
             self._enter("AUTO.LAND" if self.flavour == "px4" else "LAND", now)

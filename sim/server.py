@@ -4,6 +4,11 @@ Only I/O lives here.  ``datagram_received`` feeds the codec and hands decoded me
 pure simulation; one task sleeps until the simulation's next deadline (physics step or
 telemetry stream) against the loop's monotonic clock and sends what falls due.
 
+The link (``[sim]`` ``uplink_*`` / ``downlink_*``, :mod:`mavguide_sim.link`) delays, jitters and
+drops datagrams in each direction: a datagram received is handed to the simulation at its
+delivery time, one sent is written to the socket at its delivery time (``loop.call_at``).
+A reboot of the simulated autopilot restarts the heartbeat sequence number.
+
 Peers: the ``--udp`` target (if any) is permanent; every address that sends a valid MAVLink
 frame becomes a peer for :data:`PEER_TIMEOUT_S` after its last frame.  Streams go to every
 peer, replies (COMMAND_ACK, requested messages) only to the sender.
@@ -21,6 +26,7 @@ from pathlib import Path
 from typing import IO
 
 from mavguide.link.codec import MavlinkCodec
+from mavguide_sim.link import LinkModel, links_from_config
 from mavguide_sim.simulation import Simulation, TruthRow
 from mavguide_sim.telemetry import Outgoing
 
@@ -90,9 +96,19 @@ class SimServer:
         (host, port) to stream to from the start (``--udp``); None waits for a peer (``--listen``).
     """
 
-    def __init__(self, sim: Simulation, codec: MavlinkCodec, *, bind: Addr, target: Addr | None) -> None:
+    def __init__(
+        self,
+        sim: Simulation,
+        codec: MavlinkCodec,
+        *,
+        bind: Addr,
+        target: Addr | None,
+        links: tuple[LinkModel, LinkModel] | None = None,
+    ) -> None:
         self.sim = sim
         self.codec = codec
+        self.uplink, self.downlink = links if links is not None else links_from_config(sim.cfg)
+        self._boot_seen = sim.boot_count
         self.bind = bind
         self.target = target
         self.peers: dict[Addr, float] = {}
@@ -118,11 +134,21 @@ class SimServer:
         return ("127.0.0.1" if loop else "0.0.0.0", 0)
 
     def _on_datagram(self, data: bytes, addr: Addr) -> None:
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        if self.uplink.immediate:
+            self._deliver(data, addr)
+            return
+        t = self.uplink.schedule(now)
+        if t is not None:
+            loop.call_at(t, self._deliver, data, addr)
+
+    def _deliver(self, data: bytes, addr: Addr) -> None:
+        """A datagram comes out of the uplink: decode it and hand it to the simulation."""
         msgs = self.codec.feed(data)
         if not msgs:
             return
-        loop = asyncio.get_running_loop()
-        now = loop.time()
+        now = asyncio.get_running_loop().time()
         self.peers[addr] = now
         for m in msgs:
             self._send(self.sim.receive(m, now), addr)
@@ -130,16 +156,36 @@ class SimServer:
     def _send(self, out: list[Outgoing], reply_to: Addr | None) -> None:
         if self.transport is None or not out:
             return
+        self._check_boot()
         for o in out:
             data = self.codec.encode(o.msg)
             if o.to == "reply":
                 if reply_to is not None:
-                    self.transport.sendto(data, reply_to)
-                    self.sent += 1
+                    self._transmit(data, reply_to)
                 continue
             for addr in self._destinations():
-                self.transport.sendto(data, addr)
-                self.sent += 1
+                self._transmit(data, addr)
+
+    def _transmit(self, data: bytes, addr: Addr) -> None:
+        """Put one datagram on the downlink (now, later, or never)."""
+        if self.downlink.immediate:
+            self._sendto(data, addr)
+            return
+        loop = asyncio.get_running_loop()
+        t = self.downlink.schedule(loop.time())
+        if t is not None:
+            loop.call_at(t, self._sendto, data, addr)
+
+    def _sendto(self, data: bytes, addr: Addr) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(data, addr)
+            self.sent += 1
+
+    def _check_boot(self) -> None:
+        """After a reboot the new autopilot's MAVLink sequence starts again at 0."""
+        if self.sim.boot_count != self._boot_seen:
+            self._boot_seen = self.sim.boot_count
+            self.codec.mav.seq = 0
 
     def _destinations(self) -> list[Addr]:
         dest = list(self.peers)
@@ -170,10 +216,19 @@ class SimServer:
         finally:
             self.transport.close()
             st = self.codec.stats
+            sig = self.codec.mav.signing
             log.info(
-                "stopped: %d datagrams in, %d messages, %d bad dropped; %d sent; %.1f s simulated",
+                "stopped: %d datagrams in, %d messages, %d bad dropped; %d sent; %.1f s simulated; "
+                "link lost %d of %d in, %d of %d out",
                 st.datagrams, st.messages, st.bad, self.sent, self.sim.sim_time_s,
+                self.uplink.lost, self.uplink.sent, self.downlink.lost, self.downlink.sent,
             )
+            if sig.secret_key is not None:
+                log.warning(
+                    "signing: %d refused (%d with a wrong signature, %d unsigned), %d good signatures",
+                    sig.reject_count, sig.badsig_count, sig.reject_count - sig.badsig_count,
+                    sig.goodsig_count,
+                )
 
 
 async def serve(

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from mavguide.config import Config
 from mavguide_sim.autopilot import Autopilot
+from mavguide_sim.estimator import Estimator
 from mavguide_sim.telemetry import Outgoing
 from mavguide_sim.vehicle import TruthVehicle
 
@@ -88,35 +89,104 @@ class Simulation:
         if sim.start_on_ground:
             x0[2] = 0.0
             x0[4:8] = 0.0
+        self.cfg = sim
+        self.system_id = system_id
         self.dt_s = 1.0 / sim.physics_rate_hz
         self.vehicle = TruthVehicle(
             truth.params(cfg.model), x0, gusts=truth.gusts, noise=truth.noise, seed=truth.seed,
             substeps=truth.substeps, ground=True, actuation_delay_s=truth.actuation_delay_s,
         )
-        self.autopilot = Autopilot(sim, system_id=system_id, state0=x0, now=now)
+        self._estimator_seed = sim.seed + 7919  # [sim] seed: the truth's noise stream is untouched
+        self.estimator = Estimator(sim, x0[0:3], seed=self._estimator_seed)
+        self.autopilot = Autopilot(sim, system_id=system_id, state0=self.estimator.local(x0), now=now,
+                                   ground_z_enu_m=self.estimator.ground_z_enu_m)
         self.t0 = float(now)
         self.steps = 0
         self.on_row = on_row
         self.u = np.zeros(4)
         self.skipped_s = 0.0
+        #: boots so far (1 = the first); the server restarts the heartbeat sequence on a change
+        self.boot_count = 1
+        self._reboot_at_s = sim.reboot_at_s
+        self._silent_until: float | None = None  # monotonic s, while rebooting
 
     @property
     def sim_time_s(self) -> float:
         """Simulated seconds since start (steps · dt)."""
         return self.steps * self.dt_s
 
+    @property
+    def rebooting(self) -> bool:
+        """True while the autopilot reboots (no telemetry, every message dropped)."""
+        return self._silent_until is not None
+
     def next_deadline(self) -> float:
         """Next time (monotonic s) :meth:`advance` has work: a physics step or a stream."""
-        return min(self.t0 + (self.steps + 1) * self.dt_s, self.autopilot.next_due())
+        step = self.t0 + (self.steps + 1) * self.dt_s
+        return step if self.rebooting else min(step, self.autopilot.next_due())
 
     def receive(self, msg: Msg, now: float) -> list[Outgoing]:
         """Hand one decoded message to the autopilot; returns what to send."""
+        if self.rebooting:
+            return []
         return self.autopilot.handle(msg, now)
+
+    def _reboot(self, t_step: float) -> None:
+        """Start a reboot: motors stop (a vehicle in the air falls), everything goes silent."""
+        self._reboot_at_s = None
+        assert self.cfg.reboot_duration_s > 0
+        self._silent_until = t_step + self.cfg.reboot_duration_s
+        self.autopilot.armed = False
+        log.warning("autopilot rebooting for %.1f s", self.cfg.reboot_duration_s)
+
+    def _boot(self, t_step: float) -> None:
+        """Finish a reboot: a fresh autopilot (modes, streams, time_boot_ms from 0) and a fresh
+        EKF whose origin is where the vehicle is now (the boot point)."""
+        self._silent_until = None
+        x = self.vehicle.state
+        self.estimator = Estimator(self.cfg, x[0:3], seed=self._estimator_seed + self.boot_count)
+        self.estimator.events = []  # scripted events belong to the first boot
+        ap = Autopilot(self.cfg, system_id=self.system_id, state0=self.estimator.local(x), now=t_step,
+                       ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True)
+        ap._events = []  # the scripted pilot acted on the first boot only
+        self.autopilot = ap
+        self.boot_count += 1
+        log.warning("autopilot booted (boot %d)", self.boot_count)
+
+    def _step(self, t_step: float) -> list[Outgoing]:
+        """One physics step at ``t_step``: estimator, autopilot, truth."""
+        out: list[Outgoing] = []
+        t_rel = self.sim_time_s + self.dt_s
+        if self._reboot_at_s is not None and t_rel >= self._reboot_at_s:
+            self._reboot(t_step)
+        if self._silent_until is not None and t_step >= self._silent_until:
+            self._boot(t_step)
+        est, ap = self.estimator, self.autopilot
+        if not self.rebooting:
+            for kind, delta in est.update(t_rel):
+                log.info("estimator %s by %s m (ENU)", kind, np.round(delta, 3).tolist())
+                if kind == "reset":
+                    ap.on_estimator_reset(delta)
+            ap.ground_z_enu_m = est.ground_z_enu_m
+            ap.ekf_healthy = est.healthy
+            ap.reset_counter = est.reset_counter
+        x = est.local(self.vehicle.state)
+        if self.rebooting:
+            ap._x = x
+            self.u = ap.command(t_step, x)  # disarmed: on the ground nothing, in the air a fall
+        else:
+            out += ap.update(t_step, x)
+            self.u = ap.command(t_step, x)
+        self.vehicle.step(self.u, self.dt_s)
+        self.steps += 1
+        if self.on_row is not None:
+            self.on_row(TruthRow(self.sim_time_s, self.vehicle.state, self.u.copy(),
+                                 self.vehicle.wind(), ap.mode, ap.armed))
+        return out
 
     def advance(self, now: float) -> list[Outgoing]:
         """Integrate up to ``now`` in fixed steps, then emit the telemetry that is due."""
         out: list[Outgoing] = []
-        ap = self.autopilot
         behind = now - (self.t0 + self.steps * self.dt_s)
         if behind > self.MAX_CATCH_UP_S:  # stalled (debugger, suspend): do not fast-forward
             skip = int((behind - self.dt_s) / self.dt_s)
@@ -124,15 +194,9 @@ class Simulation:
             self.skipped_s += skip * self.dt_s
             log.warning("simulation fell %.2f s behind real time; skipped ahead", behind)
         while self.t0 + (self.steps + 1) * self.dt_s <= now:
-            t_step = self.t0 + (self.steps + 1) * self.dt_s
-            x = self.vehicle.state
-            out += ap.update(t_step, x)
-            self.u = ap.command(t_step, x)
-            self.vehicle.step(self.u, self.dt_s)
-            self.steps += 1
-            if self.on_row is not None:
-                self.on_row(TruthRow(self.sim_time_s, self.vehicle.state, self.u.copy(),
-                                     self.vehicle.wind(), ap.mode, ap.armed))
-        if ap.next_due() <= now:
-            out += ap.telemetry(now, self.vehicle.measure(), self.vehicle.state)
+            out += self._step(self.t0 + (self.steps + 1) * self.dt_s)
+        ap = self.autopilot
+        if not self.rebooting and ap.next_due() <= now:
+            est = self.estimator
+            out += ap.telemetry(now, est.local(self.vehicle.measure()), est.local(self.vehicle.state))
         return out

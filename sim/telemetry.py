@@ -19,6 +19,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from pymavlink.dialects.v20 import ardupilotmega as apm
 
 from mavguide.config import SimConfig
 from mavguide.link.codec import mavlink2
@@ -58,6 +59,9 @@ ID = {
     "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
     "EXTENDED_SYS_STATE": mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
     "AUTOPILOT_VERSION": mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    "ODOMETRY": mavlink2.MAVLINK_MSG_ID_ODOMETRY,
+    "ESTIMATOR_STATUS": mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+    "EKF_STATUS_REPORT": apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
 }
 
 SENSORS = (
@@ -82,6 +86,8 @@ class VehicleView(Protocol):
     system_id: int
     armed: bool
     home_enu_m: NDArray[np.float64]
+    ekf_healthy: bool
+    reset_counter: int
 
     @property
     def custom_mode(self) -> int: ...
@@ -97,13 +103,23 @@ Builder = Callable[[VehicleView, float, NDArray[np.float64]], Msg]
 
 
 def default_streams(cfg: SimConfig, now: float) -> dict[int, Stream]:
-    """The streams a freshly booted vehicle sends, first due at ``now``."""
-    rates = (
+    """The streams a freshly booted vehicle sends, first due at ``now`` (rate 0: off until
+    SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM turns it on)."""
+    rates = [
         (ID["HEARTBEAT"], 1.0), (ID["SYS_STATUS"], 2.0), (ID["EXTENDED_SYS_STATE"], 2.0),
         (ID["GPS_RAW_INT"], 1.0), (ID["HOME_POSITION"], 0.5), (ID["GLOBAL_POSITION_INT"], 10.0),
         (ID["LOCAL_POSITION_NED"], cfg.local_position_rate_hz), (ID["ATTITUDE"], cfg.attitude_rate_hz),
-    )
-    return {mid: Stream(1.0 / hz, 1.0 / hz, float(now)) for mid, hz in rates}
+    ]
+    if cfg.autopilot == "px4":
+        # ESTIMATOR_STATUS on (1 Hz); ODOMETRY (with reset_counter) only on request
+        rates += [(ID["ESTIMATOR_STATUS"], 1.0), (ID["ODOMETRY"], 0.0)]
+    else:
+        rates += [(ID["EKF_STATUS_REPORT"], 2.0)]  # SRn_EXTRA3
+    out = {}
+    for mid, hz in rates:
+        iv = 1.0 / hz if hz > 0 else 0.0
+        out[mid] = Stream(iv if iv > 0 else 1.0 / 30.0, iv, float(now))
+    return out
 
 
 def geodetic(cfg: SimConfig, pos_enu_m: NDArray[np.float64]) -> tuple[int, int, int]:
@@ -133,6 +149,8 @@ def heartbeat(v: VehicleView, now: float = 0.0, x: NDArray[np.float64] | None = 
 def _sys_status(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     # PREARM_CHECK: enabled always, healthy when armable or armed (MAVSDK "is_armable")
     health = SENSORS | (PREARM if (v.armed or v.on_ground()) else 0)
+    if not v.cfg.gps:
+        health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
     return mavlink2.MAVLink_sys_status_message(
         SENSORS | PREARM, SENSORS | PREARM, health, 250, 16200, 500, 90, 0, 0, 0, 0, 0, 0
     )
@@ -178,7 +196,9 @@ def _attitude(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     )
 
 
-def _global_position_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+def _global_position_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg | None:
+    if not v.cfg.gps:
+        return None  # no global position estimate: PX4 / ArduPilot do not send it
     kin = state_to_mavlink(x)
     lat, lon, alt = geodetic(v.cfg, x[0:3])
     hdg = round(math.degrees(kin.yaw_ned_rad) * 100.0) % 36000
@@ -193,8 +213,64 @@ def _gps_raw_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     lat, lon, alt = geodetic(v.cfg, x[0:3])
     speed = float(np.hypot(v_ned[0], v_ned[1]))
     cog = round(math.degrees(math.atan2(v_ned[1], v_ned[0])) * 100.0) % 36000
+    if not v.cfg.gps:
+        return mavlink2.MAVLink_gps_raw_int_message(
+            int(now * 1e6), mavlink2.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 65535, 65535, 0,
+        )
     return mavlink2.MAVLink_gps_raw_int_message(
         int(now * 1e6), mavlink2.GPS_FIX_TYPE_3D_FIX, lat, lon, alt, 70, 110, round(speed * 100.0), cog, 14,
+    )
+
+
+_EST_OK = (
+    mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ | mavlink2.ESTIMATOR_VELOCITY_VERT
+    | mavlink2.ESTIMATOR_POS_HORIZ_REL | mavlink2.ESTIMATOR_POS_VERT_ABS
+    | mavlink2.ESTIMATOR_PRED_POS_HORIZ_REL
+)
+_EST_ABS = mavlink2.ESTIMATOR_POS_HORIZ_ABS | mavlink2.ESTIMATOR_PRED_POS_HORIZ_ABS
+
+
+def _estimator_flags(v: VehicleView) -> int:
+    """ESTIMATOR_STATUS / EKF_STATUS_REPORT flags (the two enums share the bit values)."""
+    flags = _EST_OK | (_EST_ABS if v.cfg.gps else 0)
+    if not v.ekf_healthy:  # a glitch: position innovations rejected, GPS flagged
+        flags &= ~(mavlink2.ESTIMATOR_POS_HORIZ_REL | mavlink2.ESTIMATOR_POS_HORIZ_ABS)
+        flags |= mavlink2.ESTIMATOR_GPS_GLITCH
+    return flags
+
+
+def _estimator_status(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    # PX4 streams/ESTIMATOR_STATUS.hpp: test ratios > 1 mean a rejected measurement
+    ratio, acc_m = (0.2, 0.5) if v.ekf_healthy else (3.0, 5.0)
+    return mavlink2.MAVLink_estimator_status_message(
+        int(now * 1e6), _estimator_flags(v), 0.1, ratio, 0.1, 0.1, 0.0, 0.0, acc_m, 0.8,
+    )
+
+
+def _ekf_status_report(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    # ArduPilot AP_NavEKF3_Outputs.cpp send_status_report: variances are test ratios (> 1 bad)
+    # (an ardupilotmega-dialect message: a common-dialect reader drops it as unknown)
+    var = 0.1 if v.ekf_healthy else 1.5
+    flags = _estimator_flags(v)
+    if not v.ekf_healthy:
+        flags = (flags & ~mavlink2.ESTIMATOR_GPS_GLITCH) | apm.EKF_GPS_GLITCHING
+    return apm.MAVLink_ekf_status_report_message(flags, 0.1, var, 0.1, 0.05, 0.0, 0.0)
+
+
+def _odometry(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    """PX4 ``streams/ODOMETRY.hpp``: pose in MAV_FRAME_LOCAL_NED, velocity in the body frame
+    (child MAV_FRAME_BODY_FRD), ``reset_counter`` = the local position's reset count."""
+    kin = state_to_mavlink(x)
+    half = 0.5 * kin.yaw_ned_rad
+    q = [math.cos(half), 0.0, 0.0, math.sin(half)]  # roll = pitch = 0
+    c, s = math.cos(kin.yaw_ned_rad), math.sin(kin.yaw_ned_rad)
+    vn, ve, vd = (float(a) for a in kin.vel_ned_m_s)
+    v_frd = (c * vn + s * ve, -s * vn + c * ve, vd)
+    nan21 = [float("nan")] * 21
+    return mavlink2.MAVLink_odometry_message(
+        int(now * 1e6), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,
+        *map(float, kin.pos_ned_m), q, *v_frd, 0.0, 0.0, kin.yawspeed_frd_rad_s, nan21, nan21,
+        v.reset_counter & 0xFF, mavlink2.MAV_ESTIMATOR_TYPE_NAIVE, 100 if v.ekf_healthy else 0,
     )
 
 
@@ -209,6 +285,9 @@ BUILDERS: dict[int, Builder] = {
     ID["ATTITUDE"]: _attitude,
     ID["GLOBAL_POSITION_INT"]: _global_position_int,
     ID["GPS_RAW_INT"]: _gps_raw_int,
+    ID["ESTIMATOR_STATUS"]: _estimator_status,
+    ID["EKF_STATUS_REPORT"]: _ekf_status_report,
+    ID["ODOMETRY"]: _odometry,
 }
 
 

@@ -37,6 +37,7 @@ from typing import Any
 import pytest
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
+from mavguide.link.signing import enable_signing
 
 __all__ = ["MavClient", "SimHandle", "free_udp_port", "hover_config", "start_sim", "write_toml"]
 
@@ -303,6 +304,7 @@ def start_sim(
     log: bool = False,
     extra_args: Iterable[str] = (),
     verbose: bool = True,
+    signing_key: bytes | None = None,
 ) -> SimHandle:
     """Start ``python -m sim`` and wait for its first heartbeat on a probe client.
 
@@ -319,6 +321,8 @@ def start_sim(
         simulator's own address still answers, which is what the probe client uses).
     listen
         Use ``--listen 127.0.0.1:<free port>`` instead of ``--udp``.
+    signing_key
+        The probe client signs with this key (for a simulator started with a signing key).
     """
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(list(workdir.glob("sim*.stderr")))
@@ -354,6 +358,8 @@ def start_sim(
     address = (m.group(1), int(m.group(2)))
     client = MavClient(address)
     client.target_system = system_id
+    if signing_key is not None:
+        enable_signing(client.codec.mav, signing_key, unix_time_s=time.time())
     handle = SimHandle(
         proc, address, autopilot, system_id, client, target, log_path, stderr_path, line.strip()
     )

@@ -45,7 +45,8 @@ BASE_CONFIG: dict[str, Any] = {
     "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
                   "speed": 0.3, "origin": "engage", "duration_s": 10.0},
     "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
-    "sim": {"auto_disarm_s": 0.0},
+    # no EKF error: the tests compare the flight with the in-process closed loop, which has none
+    "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
 }
 
 

@@ -104,7 +104,9 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
 
 
 def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
-    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"}}
+    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"},
+            # origin = takeoff point until the daemon handles it (the climb check reads LOCAL_POSITION_NED z)
+            "sim": {"origin_offset_m": [0.0, 0.0], "ground_z_m": 0.0}}
     with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "2.0")) as fl:
         fl.engaged(timeout_s=15.0)
         rc = fl.daemon.proc.wait(timeout=25)

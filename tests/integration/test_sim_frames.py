@@ -32,7 +32,7 @@ def test_body_forward_facing_east_moves_east(sim_factory, hover, autopilot):
     after = c.latest("LOCAL_POSITION_NED", 0.1)
     assert after.y - before.y > 1.5  # +E
     assert abs(after.x - before.x) < 0.1
-    assert after.z == pytest.approx(-2.0, abs=0.05)
+    assert after.z == pytest.approx(before.z, abs=0.05)
     sim.stop()
     rows = truth_rows(sim.log_path)
     assert rows[-1]["x_m"] - rows[0]["x_m"] > 1.5  # ENU x = east

@@ -69,7 +69,9 @@ def test_mavsdk_px4_discovery_telemetry_arm_offboard(sim_factory):
             att = await tel.attitude_euler()
             assert att.yaw_deg == pytest.approx(90.0, abs=0.5)  # ψ_ENU = 0: facing east
             pv = await tel.position_velocity_ned()
-            assert (pv.position.north_m, pv.position.east_m, pv.position.down_m) == pytest.approx((0, 0, 0))
+            # the EKF origin is not the start point: sim.origin_offset_m, sim.ground_z_m (defaults)
+            pos = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+            assert pos == pytest.approx((4.0, -3.0, 0.6), abs=0.1)
 
             await act.arm()
             await until(tel.armed, bool, 2.0)

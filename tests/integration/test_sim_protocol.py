@@ -71,10 +71,14 @@ def test_telemetry_streams_at_their_rates(px4_sim):
                 m.MAV_SYS_STATUS_SENSOR_3D_MAG, m.MAV_SYS_STATUS_SENSOR_GPS, m.MAV_SYS_STATUS_PREARM_CHECK):
         assert sys_status.onboard_control_sensors_present & bit
         assert sys_status.onboard_control_sensors_health & bit
+    # the start point is not the estimator's origin: (north, east) = sim.origin_offset_m = (4, -3),
+    # on the ground at z = sim.ground_z_m = 0.6 (defaults); the EKF's correlated error is ~1 cm
     home = by_type["HOME_POSITION"][-1][1]
-    assert home.latitude == pytest.approx(47.397742e7, abs=2)
+    assert home.latitude == pytest.approx((47.397742 + math.degrees(4.0 / 6_378_137.0)) * 1e7, abs=2)
+    assert (home.x, home.y, home.z) == pytest.approx((4.0, -3.0, 0.6), abs=0.1)
+    assert home.altitude == pytest.approx((488.0 - 0.6) * 1e3, abs=100)
     lpn = by_type["LOCAL_POSITION_NED"][-1][1]
-    assert (lpn.x, lpn.y, lpn.z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+    assert (lpn.x, lpn.y, lpn.z) == pytest.approx((4.0, -3.0, 0.6), abs=0.1)
     # time_boot_ms advances with real time
     t0, first = by_type["ATTITUDE"][0]
     t1, last = by_type["ATTITUDE"][-1]
@@ -148,9 +152,10 @@ def test_px4_offboard_needs_a_setpoint_stream(px4_sim):
     assert hb.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED
 
 
-def test_px4_setpoint_loss_leaves_offboard_and_holds(sim_factory, hover):
+def test_px4_setpoint_loss_leaves_offboard_for_position_mode(sim_factory, hover):
     sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, auto_disarm_s=0.0))
     c = sim.client
+    z0 = c.latest("LOCAL_POSITION_NED").z  # the local frame's z of 2 m above ground (not -2)
     c.stream_setpoints(0.3, 0.0, 1.0, 0.0, 0.0, frame=FRAME_LOCAL_NED)  # 1 m/s east
     assert c.set_mode_px4(6).result == ACCEPTED
     c.stream_setpoints(1.5, 0.0, 1.0, 0.0, 0.0, frame=FRAME_LOCAL_NED)
@@ -161,13 +166,13 @@ def test_px4_setpoint_loss_leaves_offboard_and_holds(sim_factory, hover):
     time.sleep(max(0.0, t_last + 0.6 - time.monotonic()))
     assert heartbeat_now(c).custom_mode == PX4_OFFBOARD
     assert c.latest("LOCAL_POSITION_NED", 0.1).vy > 0.8
-    # ... then says so (STATUSTEXT), leaves OFFBOARD for Hold and stops
+    # ... then says so (STATUSTEXT), leaves OFFBOARD for Position mode (COM_OBL_RC_ACT = 0) and stops
     c.wait_for("STATUSTEXT", lambda m: "no offboard signal" in m.text, timeout_s=2.0)
-    assert heartbeat_now(c).custom_mode == PX4_HOLD
+    assert heartbeat_now(c).custom_mode == PX4_POSCTL
     c.collect(2.5)
     settled = c.latest("LOCAL_POSITION_NED")
     assert speed_ned(settled) < 0.15
-    assert settled.z == pytest.approx(-2.0, abs=0.2)
+    assert settled.z == pytest.approx(z0, abs=0.2)
 
 
 def test_px4_ignores_unsupported_frames(sim_factory, hover):
@@ -182,7 +187,7 @@ def test_px4_ignores_unsupported_frames(sim_factory, hover):
     c.stream_setpoints(0.5, -1.0, 0.0, 0.0, 0.0, frame=7)
     assert c.latest("LOCAL_POSITION_NED", 0.1).vx > 0.8
     c.stream_setpoints(1.2 - (time.monotonic() - t0), -1.0, 0.0, 0.0, 0.0, mask=1479 | 8)  # vx ignored only
-    assert heartbeat_now(c).custom_mode == PX4_HOLD
+    assert heartbeat_now(c).custom_mode == PX4_POSCTL  # offboard lost (COM_OBL_RC_ACT 0)
 
 
 def test_ardupilot_guided_takeoff_velocity_and_guid_timeout(ardupilot_sim):
@@ -191,11 +196,12 @@ def test_ardupilot_guided_takeoff_velocity_and_guid_timeout(ardupilot_sim):
     assert c.set_mode_ardupilot(4).result == ACCEPTED  # GUIDED
     assert c.command_long(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5).result == FAILED  # disarmed
     assert c.arm().result == ACCEPTED
+    ground_z = c.latest("LOCAL_POSITION_NED").z  # sim.ground_z_m (0.6 by default), not 0
     c.stream_setpoints(0.3, 0.0, 0.0, -1.0)  # climb target on the ground: ArduCopter waits for takeoff
-    assert c.latest("LOCAL_POSITION_NED").z == pytest.approx(0.0, abs=1e-3)
+    assert c.latest("LOCAL_POSITION_NED").z == pytest.approx(ground_z, abs=0.05)  # EKF error only
     assert c.command_long(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5).result == ACCEPTED
     c.wait_for("EXTENDED_SYS_STATE", lambda e: e.landed_state == m.MAV_LANDED_STATE_TAKEOFF, 1.0)
-    c.wait_for("LOCAL_POSITION_NED", lambda p: p.z < -1.4, 5.0)
+    c.wait_for("LOCAL_POSITION_NED", lambda p: p.z < ground_z - 1.4, 5.0)
     c.wait_for("EXTENDED_SYS_STATE", lambda e: e.landed_state == m.MAV_LANDED_STATE_IN_AIR, 1.0)
     c.stream_setpoints(1.0, 1.0, 0.0, 0.0, 0.0, frame=FRAME_LOCAL_NED)  # 1 m/s north
     t_last = time.monotonic()

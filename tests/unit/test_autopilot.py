@@ -109,11 +109,11 @@ def test_px4_offboard_needs_recent_setpoint():
     ap.handle(sp(1.0), 1.0)
     assert ack_result(ap, set_offboard, 1.5) == m.MAV_RESULT_ACCEPTED
     assert ap.mode == "OFFBOARD"
-    # COM_OF_LOSS_T after the last setpoint: Hold
+    # COM_OF_LOSS_T after the last setpoint: COM_OBL_RC_ACT 0 = Position mode
     ap.update(1.9, np.zeros(8))
     assert ap.mode == "OFFBOARD"
     ap.update(2.01, np.zeros(8))
-    assert ap.mode == "AUTO.LOITER"
+    assert ap.mode == "POSCTL"
     # a stale stream does not count
     assert ack_result(ap, set_offboard, 2.2) == m.MAV_RESULT_TEMPORARILY_REJECTED
     # an unsupported setpoint (frame 7 on PX4) is not an offboard signal either
