@@ -892,14 +892,15 @@ def _json_default(o: Any) -> Any:
 
 
 def _columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Every key of the rows in first-seen order, with an ok row's order first and timings last."""
     cols: list[str] = []
     seen: set[str] = set()
-    for r in rows:
+    for r in sorted(rows, key=lambda r: r.get("status") != "ok"):
         for k in r:
             if k not in seen:
                 seen.add(k)
                 cols.append(k)
-    return cols
+    return [c for c in cols if c not in TIMING_KEYS] + [c for c in cols if c in TIMING_KEYS]
 
 
 def _finite(vals: Iterable[Any]) -> np.ndarray:
