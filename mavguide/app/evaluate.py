@@ -210,7 +210,8 @@ def noise_delay_table(*, rtt_s: float = 0.06, pos_sigma_m: float = 0.01, vel_sig
 def _random_case(rng: np.random.Generator, base: Config) -> tuple[Config, ModelParams]:
     """One randomised case: (configuration, the vehicle's true K, τ each ±40 % of the model's), a
     gust, noise, 0–3 obstacles beside the path (r_s = 0.3 m, centre 0.45–0.8 m to the side, so the
-    reference itself stays out of r_s), passed between t = 5 and 20 s of the 30 s run."""
+    reference itself stays out of r_s), passed between t = 5 and 20 s of the 30 s run and at least
+    1.2 m from the reference's last 5 s (closed paths come back; convergence is judged there)."""
     kind = ("circle", "figure8", "line", "sinusoid")[int(rng.integers(4))]
     speed = float(rng.uniform(0.15, 0.35))  # m/s along the path
     if kind == "circle":
@@ -227,10 +228,16 @@ def _random_case(rng: np.random.Generator, base: Config) -> tuple[Config, ModelP
                                      wavenumber=1.0, speed=speed, duration_s=30.0)
     r = build_reference(ref)
     obstacles: list[ObstacleConfig] = []
-    for _ in range(int(rng.integers(0, 4))):
-        p, _ = r.at(float(rng.uniform(5.0, 20.0)))  # passed 10 s before the end: time to converge
+    tail, _ = r.sample(np.linspace(25.0, 30.0, 26))  # where the run ends: kept free (closed paths return)
+    n_ob = int(rng.integers(0, 4))
+    for _ in range(200):  # tries; a path without room keeps fewer obstacles
+        if len(obstacles) >= n_ob:
+            break
+        p, _ = r.at(float(rng.uniform(5.0, 20.0)))
         side = float(rng.choice([-1.0, 1.0])) * float(rng.uniform(0.45, 0.8))
         centre = (float(p[0] - side * math.sin(p[3])), float(p[1] + side * math.cos(p[3])), float(p[2]))
+        if float(np.min(np.linalg.norm(tail[:, 0:3] - np.asarray(centre), axis=1))) < 1.2:
+            continue  # too close to the final stretch: the penalty would hold the vehicle off it
         obstacles.append(ObstacleConfig(shape="sphere", center_m=centre, safe_radius_m=0.3))
     gain = np.asarray(base.model.gain) * rng.uniform(0.6, 1.4, 4)
     tau = np.asarray(base.model.tau_s) * rng.uniform(0.6, 1.4, 4)
