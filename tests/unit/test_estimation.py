@@ -190,3 +190,21 @@ def test_daemon_loop_flies_the_compensated_state_and_records_the_measured_one() 
     assert end.record is not None
     np.testing.assert_allclose(job.x, plain.loop.companion.state())
     assert job.t_ref_s == end.record.t_ref_s
+
+
+def test_delay_compensation_helps_over_a_slow_link_in_process() -> None:
+    """`mavguide evaluate`'s linked loop, 200 ms round trip, exact model, no noise: predicting the
+    state to when the command acts tracks far better than flying the 100 ms old sample, which makes
+    the paper-weight NMPC oscillate (measured RMSE 0.063 vs 0.0018 m, TV 115 vs 1.6)."""
+    from mavguide.app.evaluate import LinkSpec, fly_linked
+    from mavguide.config import from_dict
+
+    base = {"reference": {"path": "circle", "center_m": [0.0, 0.0, 1.5], "radius_m": [1.0, 1.0], "speed": 0.3,
+                          "duration_s": 12.0},
+            "truth": {"gain_factor": 1.0, "initial_state": [1.0, 0.0, 1.5, 1.5707963, 0, 0, 0, 0]}}
+    link = LinkSpec(rtt_s=0.2)
+    off = fly_linked(from_dict(base), link=link)
+    on = fly_linked(from_dict({**base, "estimator": {"predict": True}}), link=link)
+    assert on["rmse_pos_m"] < 0.2 * off["rmse_pos_m"]
+    assert on["u_total_variation"] < 0.2 * off["u_total_variation"]
+    assert on["fallback_steps"] == 0
