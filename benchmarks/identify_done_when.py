@@ -4,7 +4,9 @@
    is K = [1.25, 0.8, 1.4, 0.9], τ = [0.65, 0.4, 0.3, 0.25] s, telemetry noise on, and extra
    simulator keys (``--set truth.actuation_delay_s=0.04``: the truth model's pure delay);
 2. the offline form on the flight's own ``flight.tlog``;
-3. the circle flown by the daemon with the placeholder model and with the identified one, each
+3. the circle of the shipped ``configs/default.toml`` (or ``--circle``) flown by the daemon with
+   that file's placeholder model and with the file the identification wrote (identified
+   ``[model]`` and ``estimator.actuation_delay_s``), each
    against a fresh simulator with the same truth; position RMSE over the second half, both of the
    logged (noisy) state (summary.json) and of the simulator's true state (truth.csv, aligned to
    the daemon's clock by least squares on the logged positions).
@@ -66,19 +68,24 @@ def sim_config(path: Path, keys: dict[str, Any], seed: int, noise: tuple[float, 
     return path
 
 
-def daemon_config(path: Path, gain: tuple[float, ...], tau: tuple[float, ...]) -> Path:
-    path.write_text(
-        "[model]\n"
-        f"gain = {toml_value(gain)}\ntau_s = {toml_value(tau)}\n"
-        "[reference]\npath = \"circle\"\ncenter_m = [0.0, 0.0, 3.0]\nradius_m = [1.5, 1.5]\n"
-        "speed = 0.5\nduration_s = 40.0\n"
-    )
+def daemon_config(path: Path, base_text: str, circle: tuple[float, float, float] | None) -> Path:
+    """A daemon config: ``base_text`` (the shipped configs/default.toml, or it after the
+    identification's --write-config), optionally with its circle replaced (radius m, speed rad/s,
+    z_cos m)."""
+    from mavguide.app.identify import merge_keys
+
+    text = base_text
+    if circle is not None:
+        r, speed, zc = circle
+        text = merge_keys(text, {"reference": {"radius_m": [r, r], "speed": speed, "z_cos_m": zc}})
+    path.write_text(text)
     return path
 
 
 def true_rmse(log_dir: Path) -> float:
     """RMSE (m) of the simulator's true position vs the reference over the second half of the guided
-    ticks; truth.csv's clock is aligned to guidance.csv's by least squares on the logged positions."""
+    ticks; truth.csv's clock is aligned to guidance.csv's by least squares on the logged positions
+    (per block of 50 ticks: a simulator stall shifts its clock)."""
     import numpy as np
 
     g = np.genfromtxt(log_dir / "guidance.csv", delimiter=",", names=True, dtype=None, encoding=None)
@@ -97,13 +104,20 @@ def true_rmse(log_dir: Path) -> float:
 
     grid = np.arange(tt[0] - tw[ok][0] - 5.0, tt[-1] - tw[ok][0], 0.05)
     c0 = float(grid[int(np.argmin([cost(c) for c in grid]))])
-    fine = np.arange(c0 - 0.06, c0 + 0.06, 0.001)
-    c = float(fine[int(np.argmin([cost(v) for v in fine]))])
     guided = np.asarray(g["action"]) == "guide"
     t_ref = np.asarray(g["t_ref_s"], float)
-    sel = guided & (t_ref >= 0.5 * np.nanmax(np.where(guided, t_ref, np.nan)))
+    sel = guided & ok & (t_ref >= 0.5 * np.nanmax(np.where(guided, t_ref, np.nan)))
     ref = np.column_stack([np.asarray(g[k], float) for k in ("x_ref", "y_ref", "z_ref")])
-    err = np.linalg.norm(at(tw[sel] + c) - ref[sel], axis=1)
+    # the simulator's t_s is steps·dt: a stall it skipped ahead from shifts its clock, so the clock
+    # offset is fitted per block of 50 ticks (±1 s around the global one, 2 ms steps)
+    idx = np.flatnonzero(sel)
+    err = np.empty(idx.size)
+    fine = np.arange(c0 - 1.0, c0 + 1.0, 0.002)
+    for b in range(0, idx.size, 50):
+        blk = idx[b:b + 50]
+        costs = [float(np.sum((at(tw[blk] + c) - meas[blk]) ** 2)) for c in fine]
+        c = float(fine[int(np.argmin(costs))])
+        err[b:b + 50] = np.linalg.norm(at(tw[blk] + c) - ref[blk], axis=1)
     return float(np.sqrt(np.mean(err**2)))
 
 
@@ -136,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="telemetry noise σ of position (m) and velocity (m/s); yaw σ = POS/4, "
                          "yaw rate σ = VEL")
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--circle", type=float, nargs=3, default=None,
+                    metavar=("R_M", "SPEED", "ZCOS_M"),
+                    help="replace the default config's circle: radius (m), speed (rad/s), z cosine (m)")
     a = ap.parse_args(argv)
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
@@ -145,8 +162,11 @@ def main(argv: list[str] | None = None) -> int:
         keys[k.strip()] = json.loads(v) if v.strip()[:1] in "[{\"tf0123456789-." else v
     sim_cfg = sim_config(out / "sim.toml", keys, a.seed, tuple(a.noise))
     py = sys.executable
-    placeholder = ((1.0, 1.0, 1.227, 1.0), (0.5, 0.5, 0.337, 0.2))
-    ident_cfg = daemon_config(out / "vehicle.toml", *placeholder)
+    from mavguide.app.cli import shipped_configs
+
+    default_text = (shipped_configs() / "default.toml").read_text()  # the placeholder model
+    circle = tuple(a.circle) if a.circle else None
+    ident_cfg = daemon_config(out / "vehicle.toml", default_text, circle)
 
     # 1. the identification flight (merges the identified model into vehicle.toml)
     port = free_port()
@@ -159,18 +179,19 @@ def main(argv: list[str] | None = None) -> int:
                     str(out / "offline"), "--no-plots"], check=False, capture_output=True)
     offline = json.loads((out / "offline" / "identify.json").read_text())
     # 3. the circle with each model
-    ident_model = (tuple(flight["axes"][a]["gain"] for a in AXES),
-                   tuple(flight["axes"][a]["tau_s"] for a in AXES))
+    identified_text = ident_cfg.read_text()  # --write-config merged [model] and estimator.actuation_delay_s
     rmse: dict[str, float] = {}
     rmse_true: dict[str, float] = {}
-    for label, model in (("placeholder", placeholder), ("identified", ident_model)):
-        cfg = daemon_config(out / f"circle-{label}.toml", *model)
+    stalls: dict[str, int] = {}
+    for label, text in (("placeholder", default_text), ("identified", identified_text)):
+        cfg = daemon_config(out / f"circle-{label}.toml", text, circle)
         port = free_port()
         d = out / f"circle-{label}"
         run_pair([py, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg), "--engage",
                   "auto", "--log-dir", str(d), "--exit-after-finish", "1"], sim_cfg, d, port, 120.0)
         rmse[label] = json.loads((d / "summary.json").read_text())["runs"][0]["rmse_pos_m"]
         rmse_true[label] = true_rmse(d)
+        stalls[label] = (d / "sim.log").read_text().count("behind real time")
 
     rows = []
     ok = True
@@ -189,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"truth": {"K": TRUTH_K, "tau_s": TRUTH_TAU, "keys": keys}, "identify_rc": rc, "rows": rows,
               "circle_rmse_pos_m_logged": rmse, "rmse_ratio_logged": ratio,
               "circle_rmse_pos_m_true": rmse_true, "rmse_ratio_true": ratio_true, "noise": list(a.noise),
-              "pass": ok,
+              "circle": a.circle, "pass": ok,
+              "simulator_stalls": stalls,
               "flight": flight.get("flight")}
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(f"{'axis':<5}{'src':<9}{'K':>8}{'err':>8}{'τ':>8}{'err':>8}{'delay':>8}{'R²':>7}")
@@ -200,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{rmse['identified']:.4f} m, ratio {ratio:.2f}")
     print(f"circle RMSE of the true state:   placeholder {rmse_true['placeholder']:.4f} m, identified "
           f"{rmse_true['identified']:.4f} m, ratio {ratio_true:.2f} (need >= 2)")
+    if any(stalls.values()):
+        print(f"WARNING: the simulator stalled and skipped ahead {stalls} (machine load): rerun")
     print("PASS" if ok else "FAIL", f"-> {out / 'result.json'}")
     return 0 if ok else 1
 

@@ -60,7 +60,9 @@ from mavguide.link.modes import Flavour, is_guided_mode
 __all__ = [
     "LogData",
     "Report",
+    "actuation_delay",
     "identify",
+    "merge_keys",
     "merge_model",
     "model_snippet",
     "read_guidance_csv",
@@ -460,8 +462,9 @@ def fit_options(cfg: Config) -> FitOptions:
     return FitOptions(max_delay_s=i.max_delay_s, min_excitation=i.min_excitation)
 
 
-def model_snippet(report: Report, base: ModelParams) -> str:
-    """A ``[model]`` TOML section: identified K, τ; ``base`` values for the axes not identified."""
+def model_snippet(report: Report, base: ModelParams, link_latency_s: float | None = None) -> str:
+    """``[model]`` (identified K, τ; ``base`` for the axes not identified) and ``[estimator]``
+    actuation_delay_s (:func:`actuation_delay`) as TOML."""
     gain, tau = list(base.gain), list(base.tau_s)
     for a, f in report.fits.items():
         i = AXES.index(a)
@@ -471,48 +474,76 @@ def model_snippet(report: Report, base: ModelParams) -> str:
     if kept:
         lines.append(f"# not identified (kept): {', '.join(kept)}")
     if report.fits:
-        lines.append("# input delay (s): " + ", ".join(f"{a} {f.delay_s:.3f}" for a, f in report.fits.items())
-                     + " (no [model] key; for the delay compensation)")
+        lines.append("# input delay (s) seen by the logger: "
+                     + ", ".join(f"{a} {f.delay_s:.3f}" for a, f in report.fits.items()))
     lines += ["[model]", "gain = [" + ", ".join(f"{g:.4g}" for g in gain) + "]",
               "tau_s = [" + ", ".join(f"{t:.4g}" for t in tau) + "]"]
+    d = actuation_delay(report, link_latency_s)
+    if d is not None:
+        lines += ["[estimator]  # median delay less 2 × estimator.link_latency_s (uplink + downlink)",
+                  f"actuation_delay_s = {d:.3f}"]
     return "\n".join(lines) + "\n"
 
 
 _SECTION = re.compile(r"^\s*\[([^\[\]]+)\]\s*(#.*)?$")
 
 
-def merge_model(text: str, gain: Sequence[float], tau_s: Sequence[float], source: str = "<config>") -> str:
-    """``text`` (a TOML config) with its ``[model]`` gain and tau_s replaced (or the section added).
+def _toml_number(v: float | Sequence[float]) -> str:
+    if isinstance(v, int | float):
+        return f"{float(v):.4g}"
+    return "[" + ", ".join(f"{float(x):.4g}" for x in v) + "]"
 
-    Comments and every other line are kept; the result is validated as a whole config.
+
+def merge_keys(text: str, updates: dict[str, dict[str, float | Sequence[float]]],
+               source: str = "<config>") -> str:
+    """``text`` (a TOML config) with ``updates[section][key]`` set (numbers or arrays of numbers).
+
+    Existing lines are replaced in place (their trailing comment kept), missing keys are added
+    at the top of their section, missing sections at the end.  Comments and every other line
+    are kept; the result is validated as a whole config (raises :class:`ConfigError`).
     """
-    g = "gain = [" + ", ".join(f"{v:.4g}" for v in gain) + "]"
-    t = "tau_s = [" + ", ".join(f"{v:.4g}" for v in tau_s) + "]"
     lines = text.splitlines()
-    start = next((i for i, ln in enumerate(lines)
-                  if (m := _SECTION.match(ln)) and m.group(1).strip() == "model"), None)
-    if start is None:
-        out = [*lines, "", "[model]  # identified by mavguide identify", g, t]
-    else:
+    for section, keys in updates.items():
+        start = next((i for i, ln in enumerate(lines)
+                      if (m := _SECTION.match(ln)) and m.group(1).strip() == section), None)
+        new = {k: f"{k} = {_toml_number(v)}" for k, v in keys.items()}
+        if start is None:
+            lines = [*lines, "", f"[{section}]  # identified by mavguide identify", *new.values()]
+            continue
         end = next((i for i in range(start + 1, len(lines)) if _SECTION.match(lines[i])
                     or lines[i].lstrip().startswith("[[")), len(lines))
         body = lines[start + 1:end]
-        done = {"gain": False, "tau_s": False}
+        done = set()
         for i, ln in enumerate(body):
             key = ln.split("=", 1)[0].strip() if "=" in ln and not ln.lstrip().startswith("#") else ""
-            if key in done:
-                comment = ln[ln.index("#"):] if "#" in ln.split("]", 1)[-1] else ""
-                body[i] = (g if key == "gain" else t) + (f"  {comment}" if comment else "")
-                done[key] = True
-        ins = [g] if not done["gain"] else []
-        ins += [t] if not done["tau_s"] else []
-        out = [*lines[:start + 1], *ins, *body, *lines[end:]]
-    merged = "\n".join(out) + "\n"
+            if key in new:
+                value_part = ln.split("=", 1)[1]
+                tail = value_part.split("]", 1)[-1] if "[" in value_part else value_part
+                comment = tail[tail.index("#"):] if "#" in tail else ""
+                body[i] = new[key] + (f"  {comment}" if comment else "")
+                done.add(key)
+        ins = [line for k, line in new.items() if k not in done]
+        lines = [*lines[:start + 1], *ins, *body, *lines[end:]]
+    merged = "\n".join(lines) + "\n"
     try:
         from_dict(tomllib.loads(merged), source=source)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: merging [model] produced invalid TOML: {exc}") from None
+        raise ConfigError(f"{source}: merging the identified keys produced invalid TOML: {exc}") from None
     return merged
+
+
+def merge_model(text: str, gain: Sequence[float], tau_s: Sequence[float], source: str = "<config>") -> str:
+    """``text`` with its ``[model]`` gain and tau_s set (or the section added): :func:`merge_keys`."""
+    return merge_keys(text, {"model": {"gain": gain, "tau_s": tau_s}}, source)
+
+
+def actuation_delay(report: Report, link_latency_s: float | None) -> float | None:
+    """``estimator.actuation_delay_s`` from the identified delays: their median, less the uplink and
+    downlink latency (2·``link_latency_s``, 0 when unset) the logger's clock also saw; None if no fit."""
+    if not report.fits:
+        return None
+    d = float(np.median([f.delay_s for f in report.fits.values()]))
+    return max(d - 2.0 * (link_latency_s or 0.0), 0.0)
 
 
 def report_text(report: Report) -> str:
@@ -559,11 +590,12 @@ def plot_axis(fit: AxisFit, path: Path) -> Path:
     return path
 
 
-def write_outputs(report: Report, out: Path, base: ModelParams, *, plots: bool = True) -> list[Path]:
+def write_outputs(report: Report, out: Path, base: ModelParams, *, plots: bool = True,
+                  link_latency_s: float | None = None) -> list[Path]:
     """``model.toml``, ``identify.json``, ``identify.txt`` and one PNG per identified axis."""
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "model.toml", out / "identify.json", out / "identify.txt"]
-    files[0].write_text(model_snippet(report, base))
+    files[0].write_text(model_snippet(report, base, link_latency_s))
     files[1].write_text(json.dumps(report.as_dict(), indent=2, allow_nan=True))
     files[2].write_text(report_text(report))
     if plots:
@@ -621,7 +653,8 @@ def run_offline(paths: Sequence[str | Path], out: Path, *, axes: Sequence[str] =
         cfg = _config_or_default(write_config)
     report = identify(logs, axes, window_s=window_s, opts=fit_options(cfg))
     base = cfg.model
-    write_outputs(report, out, base, plots=plots)
+    lat = cfg.estimator.link_latency_s
+    write_outputs(report, out, base, plots=plots, link_latency_s=lat)
     if not report.fits:
         raise SysidError("no axis identified:\n" + "\n".join(f"  {a}: {e}" for a, e in report.errors.items()))
     if write_config is not None:
@@ -633,8 +666,12 @@ def run_offline(paths: Sequence[str | Path], out: Path, *, axes: Sequence[str] =
         if bad:
             raise SysidError(f"not writing {write_config}: non-positive gain on {', '.join(bad)}")
         text = write_config.read_text() if write_config.exists() else ""
-        write_config.write_text(merge_model(text, gain, tau, source=str(write_config)))
-        log.info("merged [model] into %s", write_config)
+        updates: dict[str, dict[str, float | Sequence[float]]] = {"model": {"gain": gain, "tau_s": tau}}
+        d = actuation_delay(report, lat)
+        if d is not None:
+            updates["estimator"] = {"actuation_delay_s": d}
+        write_config.write_text(merge_keys(text, updates, source=str(write_config)))
+        log.info("merged [model] gain, tau_s and estimator.actuation_delay_s into %s", write_config)
     return report
 
 

@@ -20,12 +20,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavguide.app import cli
 from mavguide.app.identify import (
+    merge_keys,
     merge_model,
     read_log,
     read_logs,
     run_offline,
 )
-from mavguide.config import ModelParams, load
+from mavguide.config import ConfigError, ModelParams, load
 from mavguide.control.sysid import MixedVehiclesError, NoCommandsError, SysidError
 
 TRUE_K = (1.2, 0.9, 1.1)  # forward, right (= left), down (= up)
@@ -301,9 +302,24 @@ def test_cli_write_config_merges_the_model(tlog: Path, tmp_path: Path) -> None:
     assert c.model.gain[3] == 1.0
     assert c.model.tau_s[3] == 0.5
     assert c.controller.u_max == 1.5
+    # the delay goes to the estimator's prediction (the section was added; link latency unset: 0)
+    assert 0.0 <= c.estimator.actuation_delay_s < 0.03
     text = cfg.read_text()
     assert text.startswith("# my vehicle")
     assert "# placeholder" in text
+
+
+def test_merge_keys_replaces_in_place_and_keeps_comments() -> None:
+    text = ("[model]  # mine\ngain = [1, 1, 1, 1]  # old\n[estimator]\nfilter = true\n"
+            "actuation_delay_s = 0.0   # set by identify\n[[obstacles]]\ncenter_m = [1.0, 2.0, 3.0]\n")
+    merged = merge_keys(text, {"model": {"gain": [2, 2, 2, 2]}, "estimator": {"actuation_delay_s": 0.045}})
+    assert "gain = [2, 2, 2, 2]  # old" in merged
+    assert "actuation_delay_s = 0.045  # set by identify" in merged
+    assert merged.count("[estimator]") == 1
+    assert "filter = true" in merged
+    assert "center_m = [1.0, 2.0, 3.0]" in merged
+    with pytest.raises(ConfigError, match="out of range"):
+        merge_keys(text, {"estimator": {"actuation_delay_s": 5.0}})  # validated as a whole config
 
 
 def test_merge_model_adds_a_missing_section() -> None:
