@@ -3,10 +3,11 @@
 :class:`Autopilot` is pure over decoded MAVLink messages: modes and arming in the chosen
 autopilot's encoding (:mod:`mavguide.link.modes`), COMMAND_LONG / COMMAND_INT handling with a
 COMMAND_ACK for every command, SET_POSITION_TARGET_LOCAL_NED (parsed by
-:mod:`mavguide_sim.setpoints`), setpoint-loss timeouts, its own position loops (what each mode
-flies, :mod:`mavguide_sim.modes`) and the telemetry schedule (built by
-:mod:`mavguide_sim.telemetry`).  It reads no clock and no socket: every call takes ``now``
-(monotonic seconds).  :class:`mavguide_sim.simulation.Simulation` couples it with the truth model.
+:mod:`mavguide_sim.setpoints`), setpoint-loss timeouts, what each mode flies
+(:mod:`mavguide_sim.modes`, :mod:`mavguide_sim.position_loops`) and the telemetry schedule
+(:mod:`mavguide_sim.streams`, built by :mod:`mavguide_sim.telemetry`).  It reads no clock and
+no socket: every call takes ``now`` (monotonic seconds).
+:class:`mavguide_sim.simulation.Simulation` couples it with the truth model.
 
 Frames: the internal state is the paper's x = [x, y, z, ψ, u, v, w, r] (ENU / FLU heading
 frame); the wire is NED / FRD, converted with :mod:`mavguide.link.frames` only.
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -37,12 +39,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import SimConfig
 from mavguide.link.codec import mavlink2
-from mavguide.link.frames import body_velocity_from_inertial, wrap_angle
+from mavguide.link.frames import body_velocity_from_inertial
 from mavguide.link.modes import ARDUCOPTER_MODES, PX4_MODES, Flavour, decode_set_mode, mode_table
 from mavguide_sim import telemetry
 from mavguide_sim.modes import ARDU_ARMABLE, behaviour_table, mode_names
-from mavguide_sim.setpoints import MAX_YAW_RATE_RAD_S, Target, clip_norm, parse_setpoint
-from mavguide_sim.telemetry import ID, Outgoing, Stream, build, default_streams
+from mavguide_sim.position_loops import to_point, track
+from mavguide_sim.setpoints import Target, parse_setpoint
+from mavguide_sim.streams import StreamSchedule
+from mavguide_sim.telemetry import ID, Outgoing, Stream, build
 
 __all__ = [
     "ARDUCOPTER_MODES",
@@ -80,18 +84,7 @@ _FORCE_MAGIC = 21196  # ARM_DISARM param2: force (both stacks)
 _PX4_NEEDS_GLOBAL = frozenset({"AUTO.LOITER", "AUTO.RTL", "AUTO.TAKEOFF", "AUTO.MISSION"})
 #: COM_OBL_RC_ACT: 0 Position, 5 Hold, 4 Land (failsafe.cpp fromOffboardLossActParam)
 _PX4_OFFBOARD_LOSS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
-#: ArduCopter stream groups (SRn_*): REQUEST_DATA_STREAM id -> message ids we simulate
-#: (ArduCopter/GCS_MAVLink_Copter.cpp STREAM_EXTENDED_STATUS_msgs, STREAM_POSITION_msgs,
-#: STREAM_EXTRA1_msgs, STREAM_EXTRA3_msgs)
-ARDU_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
-    mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: (ID["SYS_STATUS"], ID["GPS_RAW_INT"]),
-    mavlink2.MAV_DATA_STREAM_POSITION: (ID["GLOBAL_POSITION_INT"], ID["LOCAL_POSITION_NED"]),
-    mavlink2.MAV_DATA_STREAM_EXTRA1: (ID["ATTITUDE"],),
-    mavlink2.MAV_DATA_STREAM_EXTRA3: (ID["EKF_STATUS_REPORT"],),
-}
-
 _FALL_SPEED_M_S = 3.0  # a disarmed vehicle in the air comes down (crudely)
-_YAW_GAIN = 2.0  # 1/s, yaw-angle targets
 _ON_GROUND_M = 1e-6
 
 
@@ -162,7 +155,7 @@ class Autopilot:
                 raise ValueError(f"sim.pilot_mode_events: unknown {self.flavour} mode {name!r}")
         self._pending: list[Outgoing] = []
         self._x = x0.copy()
-        self.streams: dict[int, Stream] = default_streams(cfg, now)
+        self.schedule = StreamSchedule(cfg, now)
         self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0,
                                          "data_stream_requests": 0}
 
@@ -244,26 +237,10 @@ class Autopilot:
         return [Outgoing(mavlink2.MAVLink_timesync_message(boot_us * 1000, int(msg.ts1)), "reply")]
 
     def _request_data_stream(self, msg: Msg, now: float) -> None:
-        """ArduPilot ``GCS_Common.cpp`` ``GCS_MAVLINK::handle_request_data_stream``: start_stop 0
-        -> rate 0, 1 -> req_message_rate (Hz), else ignored; MAV_DATA_STREAM_ALL or one group;
-        then ``initialise_message_intervals_for_stream`` re-applies that rate to every message
-        of the group, overriding any SET_MESSAGE_INTERVAL (the SR* group members are in
-        ``ArduCopter/GCS_MAVLink_Copter.cpp`` ``STREAM_*_msgs``)."""
-        start_stop = int(msg.start_stop)
-        if start_stop not in (0, 1):
-            return
-        hz = float(msg.req_message_rate) if start_stop == 1 else 0.0
-        sid = int(msg.req_stream_id)
-        groups = ARDU_STREAM_GROUPS.values() if sid == mavlink2.MAV_DATA_STREAM_ALL else [
-            ARDU_STREAM_GROUPS.get(sid, ())
-        ]
-        for group in groups:
-            for mid in group:
-                st = self.streams.get(mid)
-                if st is not None:
-                    st.interval_s = 1.0 / hz if hz > 0 else 0.0
-                    st.next_s = now
-        self.counters["data_stream_requests"] += 1
+        """ArduPilot REQUEST_DATA_STREAM: re-applies a group rate (:mod:`mavguide_sim.streams`)."""
+        if self.schedule.request_data_stream(int(msg.req_stream_id), int(msg.req_message_rate),
+                                             int(msg.start_stop), now):
+            self.counters["data_stream_requests"] += 1
 
     def _for_us(self, msg: Msg) -> bool:
         return int(msg.target_system) in (0, self.system_id) and int(msg.target_component) in (0, 1)
@@ -313,43 +290,46 @@ class Autopilot:
             p += [float(msg.param5), float(msg.param6), float(msg.param7)]
         else:
             p += [float(msg.x), float(msg.y), float(msg.z)]
-        extra: list[Outgoing] = []
-        result = _UNSUPPORTED
-        if cmd == _CMD_ARM:
-            result = self._arm_command(p[0], p[1], now)
-        elif cmd == _CMD_SET_MODE:
-            result = self._set_mode_command(p[0], p[1], p[2], now)
-        elif cmd == _CMD_SET_INTERVAL:
-            result = self._set_interval(p[0], p[1], now)
-        elif cmd == _CMD_GET_INTERVAL:
-            stream = self.streams.get(int(p[0]))
-            if stream is None:
-                result = _UNSUPPORTED
-            else:
-                us = int(stream.interval_s * 1e6) if stream.interval_s > 0 else -1
-                extra.append(Outgoing(mavlink2.MAVLink_message_interval_message(int(p[0]), us), "reply"))
-                result = _ACCEPTED
-        elif cmd in (_CMD_REQUEST_MESSAGE, _CMD_REQUEST_CAPABILITIES, _CMD_GET_HOME):
-            implied = {
-                _CMD_REQUEST_CAPABILITIES: ID["AUTOPILOT_VERSION"], _CMD_GET_HOME: ID["HOME_POSITION"]
-            }
-            mid = implied.get(cmd, int(p[0]) if math.isfinite(p[0]) else -1)
-            m = build(mid, self, now, self._x)
-            if m is None:
-                result = _UNSUPPORTED if cmd == _CMD_REQUEST_MESSAGE else _FAILED
-            else:
-                extra.append(Outgoing(m, "reply"))
-                result = _ACCEPTED
-        elif cmd == _CMD_TAKEOFF:
-            result = self._takeoff_command(p[6], now)
-        elif cmd == _CMD_LAND:
-            result = self._switch("AUTO.LAND" if self.flavour == "px4" else "LAND", now, reject=True)
-        elif cmd == _CMD_RTL:
-            result = self._switch("AUTO.RTL" if self.flavour == "px4" else "RTL", now, reject=True)
+        handler = _COMMANDS.get(cmd)
+        result, extra = (_UNSUPPORTED, []) if handler is None else handler(self, cmd, p, now)
         if result == _UNSUPPORTED:
             log.debug("unsupported command %d from %d/%d", cmd, msg.get_srcSystem(), msg.get_srcComponent())
         # the ACK goes first, the requested message after it (both stacks reply in this order)
         return [self._ack(msg, cmd, result), *extra, *self._drain()]
+
+    # each command handler: (cmd, params[7], now) -> (MAV_RESULT, messages to send after the ACK)
+
+    def _cmd_arm(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        return self._arm_command(p[0], p[1], now), []
+
+    def _cmd_set_mode(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        return self._set_mode_command(p[0], p[1], p[2], now), []
+
+    def _cmd_set_interval(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        return self.schedule.set_interval(p[0], p[1], now), []
+
+    def _cmd_get_interval(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        us = self.schedule.interval_us(int(p[0])) if math.isfinite(p[0]) else None
+        if us is None:
+            return _UNSUPPORTED, []
+        return _ACCEPTED, [Outgoing(mavlink2.MAVLink_message_interval_message(int(p[0]), us), "reply")]
+
+    def _cmd_request_message(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        implied = {_CMD_REQUEST_CAPABILITIES: ID["AUTOPILOT_VERSION"], _CMD_GET_HOME: ID["HOME_POSITION"]}
+        mid = implied.get(cmd, int(p[0]) if math.isfinite(p[0]) else -1)
+        m = build(mid, self, now, self._x)
+        if m is None:
+            return (_UNSUPPORTED if cmd == _CMD_REQUEST_MESSAGE else _FAILED), []
+        return _ACCEPTED, [Outgoing(m, "reply")]
+
+    def _cmd_takeoff(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        return self._takeoff_command(p[6], now), []
+
+    def _cmd_land(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        return self._switch("AUTO.LAND" if self.flavour == "px4" else "LAND", now, reject=True), []
+
+    def _cmd_rtl(self, cmd: int, p: list[float], now: float) -> tuple[int, list[Outgoing]]:
+        return self._switch("AUTO.RTL" if self.flavour == "px4" else "RTL", now, reject=True), []
 
     def _refused(self) -> int:
         return _TEMP_REJECTED if self.flavour == "px4" else _FAILED
@@ -463,24 +443,6 @@ class Autopilot:
         self._hold_pos = self._x[0:3].copy()
         return _ACCEPTED
 
-    def _set_interval(self, p1: float, p2: float, now: float) -> int:
-        if not (math.isfinite(p1) and math.isfinite(p2)):
-            return _DENIED
-        stream = self.streams.get(int(p1))
-        if stream is None:
-            return _UNSUPPORTED
-        us = int(p2)
-        if us == -1:
-            stream.interval_s = 0.0
-        elif us == 0:
-            stream.interval_s = stream.default_interval_s
-        elif us > 0:
-            stream.interval_s = max(us * 1e-6, 0.002)  # at most 500 Hz
-        else:
-            return _DENIED
-        stream.next_s = now
-        return _ACCEPTED
-
     def _statustext(self, text: str, severity: int) -> None:
         msg = mavlink2.MAVLink_statustext_message(severity, text.encode()[:50])
         self._pending.append(Outgoing(msg, "all"))
@@ -538,17 +500,18 @@ class Autopilot:
         vel = np.zeros(3)
         yaw_rate = 0.0
         if beh == "hold":
-            vel = self._to_point(self._hold_pos, x)
+            vel = to_point(self.cfg, self._hold_pos, x)
         elif beh == "takeoff" or self._guided_takeoff:
-            vel = self._to_point(np.array([*self._hold_pos[0:2], x[2]]), x)
+            vel = to_point(self.cfg, np.array([*self._hold_pos[0:2], x[2]]), x)
             vel[2] = self.cfg.takeoff_speed_m_s
         elif beh == "land":
-            vel = self._to_point(np.array([*self._hold_pos[0:2], x[2]]), x)
+            vel = to_point(self.cfg, np.array([*self._hold_pos[0:2], x[2]]), x)
             vel[2] = -self.cfg.land_speed_m_s
         elif beh == "rtl":
-            vel = self._to_point(self._hold_pos, x)
+            vel = to_point(self.cfg, self._hold_pos, x)
         elif beh == "track":
-            vel, yaw_rate = self._track(now, x)
+            age_s = now - self._target_s
+            vel, yaw_rate = track(self.cfg, self.flavour, self.target, age_s, self._hold_pos, x)
         u = np.array([*body_velocity_from_inertial(vel, psi), yaw_rate])
         if self.on_ground(x) and self.flavour == "ardupilot" and beh == "track" and not self._guided_takeoff:
             # ArduCopter GUIDED on the ground: make_safe_ground_handling() until NAV_TAKEOFF
@@ -557,51 +520,23 @@ class Autopilot:
             return np.zeros(4)  # sitting on the ground: nothing moves until it climbs
         return u
 
-    def _to_point(self, p: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return clip_norm(self.cfg.hold_gain * (p - x[0:3]), self.cfg.max_speed_m_s)
-
-    def _track(self, now: float, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
-        tg = self.target
-        if tg is None:  # PX4 without a setpoint cannot be in OFFBOARD; ArduCopter: stopped
-            return self._to_point(self._hold_pos, x), 0.0
-        psi = float(x[3])
-        if (
-            self.flavour == "ardupilot" and tg.pos_enu_m is None
-            and now - self._target_s > self.cfg.guided_timeout_s
-        ):
-            return np.zeros(3), 0.0  # GUID_TIMEOUT: velocity and yaw-rate targets -> 0
-        vel = np.zeros(3) if tg.vel_enu_m_s is None else tg.vel_enu_m_s.copy()
-        if tg.pos_enu_m is not None:
-            vel = vel + self._to_point(tg.pos_enu_m, x)
-        if tg.yaw_rate_enu_rad_s is not None:
-            r = tg.yaw_rate_enu_rad_s
-        elif tg.yaw_enu_rad is not None:
-            r = _YAW_GAIN * float(wrap_angle(tg.yaw_enu_rad - psi))
-        elif self.flavour == "ardupilot" and float(np.linalg.norm(vel[0:2])) > 0.3:
-            # ArduCopter with both yaw bits set faces the direction of travel
-            r = _YAW_GAIN * float(wrap_angle(math.atan2(vel[1], vel[0]) - psi))
-        else:
-            r = 0.0
-        return vel, float(np.clip(r, -MAX_YAW_RATE_RAD_S, MAX_YAW_RATE_RAD_S))
-
     # ------------------------------------------------------------------ telemetry
+
+    @property
+    def streams(self) -> dict[int, Stream]:
+        """Message id -> its periodic schedule (see :class:`mavguide_sim.streams.StreamSchedule`)."""
+        return self.schedule.streams
 
     def next_due(self) -> float:
         """Earliest time (monotonic s) a telemetry stream is due; inf if all are disabled."""
-        due = [s.next_s for s in self.streams.values() if s.interval_s > 0]
-        return min(due) if due else math.inf
+        return self.schedule.next_due()
 
     def telemetry(self, now: float, measured: ArrayLike, true_state: ArrayLike) -> list[Outgoing]:
         """Streams due at ``now``: one message each, built from the measured state (8,)."""
         out: list[Outgoing] = []
         meas = np.asarray(measured, dtype=float)
         self._x = np.asarray(true_state, dtype=float).copy()
-        for mid, st in self.streams.items():
-            if st.interval_s <= 0 or st.next_s > now:
-                continue
-            st.next_s += st.interval_s
-            if st.next_s <= now:  # fell behind (e.g. process stalled): resynchronise
-                st.next_s = now + st.interval_s
+        for mid in self.schedule.due(now):
             m = build(mid, self, now, meas)
             if m is not None:
                 out.append(Outgoing(m, "all"))
@@ -621,3 +556,19 @@ class Autopilot:
         if self.armed and beh == "land":
             return mavlink2.MAV_LANDED_STATE_LANDING
         return mavlink2.MAV_LANDED_STATE_IN_AIR
+
+
+_Handler = Callable[[Autopilot, int, list[float], float], tuple[int, list[Outgoing]]]
+#: MAV_CMD -> handler; anything else is answered MAV_RESULT_UNSUPPORTED
+_COMMANDS: dict[int, _Handler] = {
+    _CMD_ARM: Autopilot._cmd_arm,
+    _CMD_SET_MODE: Autopilot._cmd_set_mode,
+    _CMD_SET_INTERVAL: Autopilot._cmd_set_interval,
+    _CMD_GET_INTERVAL: Autopilot._cmd_get_interval,
+    _CMD_REQUEST_MESSAGE: Autopilot._cmd_request_message,
+    _CMD_REQUEST_CAPABILITIES: Autopilot._cmd_request_message,
+    _CMD_GET_HOME: Autopilot._cmd_request_message,
+    _CMD_TAKEOFF: Autopilot._cmd_takeoff,
+    _CMD_LAND: Autopilot._cmd_land,
+    _CMD_RTL: Autopilot._cmd_rtl,
+}

@@ -1,0 +1,97 @@
+"""The simulated autopilot's telemetry schedule: which message is due when, and the requests
+that change it (pure; ``now`` is an argument).
+
+- SET_MESSAGE_INTERVAL (MAV_CMD 511): interval in µs, −1 off, 0 the default; at most 500 Hz
+  here.  GET_MESSAGE_INTERVAL (510) answers with MESSAGE_INTERVAL.
+- ArduPilot REQUEST_DATA_STREAM: ``GCS_Common.cpp`` ``GCS_MAVLINK::handle_request_data_stream``:
+  start_stop 0 -> rate 0, 1 -> req_message_rate (Hz), anything else ignored;
+  MAV_DATA_STREAM_ALL or one group; then ``initialise_message_intervals_for_stream`` re-applies
+  that rate to every message of the group, *overriding* any SET_MESSAGE_INTERVAL.  The groups
+  (SRn_* parameters) are ``ArduCopter/GCS_MAVLink_Copter.cpp`` ``STREAM_*_msgs``.
+"""
+
+from __future__ import annotations
+
+import math
+
+from mavguide.config import SimConfig
+from mavguide.link.codec import mavlink2
+from mavguide_sim.telemetry import ID, Stream, default_streams
+
+__all__ = ["ARDU_STREAM_GROUPS", "StreamSchedule"]
+
+#: ArduCopter stream groups: REQUEST_DATA_STREAM id -> the message ids we simulate in it
+ARDU_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
+    mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: (ID["SYS_STATUS"], ID["GPS_RAW_INT"]),
+    mavlink2.MAV_DATA_STREAM_POSITION: (ID["GLOBAL_POSITION_INT"], ID["LOCAL_POSITION_NED"]),
+    mavlink2.MAV_DATA_STREAM_EXTRA1: (ID["ATTITUDE"],),
+    mavlink2.MAV_DATA_STREAM_EXTRA3: (ID["EKF_STATUS_REPORT"],),
+}
+
+_MIN_INTERVAL_S = 0.002  # 500 Hz
+
+
+class StreamSchedule:
+    """Periodic messages of one vehicle: their intervals and next due times (monotonic s)."""
+
+    def __init__(self, cfg: SimConfig, now: float) -> None:
+        self.streams: dict[int, Stream] = default_streams(cfg, now)
+
+    def next_due(self) -> float:
+        """Earliest time a stream is due; inf if all are disabled."""
+        due = [s.next_s for s in self.streams.values() if s.interval_s > 0]
+        return min(due) if due else math.inf
+
+    def due(self, now: float) -> list[int]:
+        """Message ids due at ``now`` (one each), their next times advanced."""
+        out = []
+        for mid, st in self.streams.items():
+            if st.interval_s <= 0 or st.next_s > now:
+                continue
+            st.next_s += st.interval_s
+            if st.next_s <= now:  # fell behind (e.g. process stalled): resynchronise
+                st.next_s = now + st.interval_s
+            out.append(mid)
+        return out
+
+    def set_interval(self, p1: float, p2: float, now: float) -> int:
+        """SET_MESSAGE_INTERVAL (param1 message id, param2 µs) -> MAV_RESULT."""
+        if not (math.isfinite(p1) and math.isfinite(p2)):
+            return mavlink2.MAV_RESULT_DENIED
+        stream = self.streams.get(int(p1))
+        if stream is None:
+            return mavlink2.MAV_RESULT_UNSUPPORTED
+        us = int(p2)
+        if us == -1:
+            stream.interval_s = 0.0
+        elif us == 0:
+            stream.interval_s = stream.default_interval_s
+        elif us > 0:
+            stream.interval_s = max(us * 1e-6, _MIN_INTERVAL_S)
+        else:
+            return mavlink2.MAV_RESULT_DENIED
+        stream.next_s = now
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def interval_us(self, mid: int) -> int | None:
+        """GET_MESSAGE_INTERVAL: µs, −1 if off, None if we never send ``mid``."""
+        stream = self.streams.get(mid)
+        if stream is None:
+            return None
+        return int(stream.interval_s * 1e6) if stream.interval_s > 0 else -1
+
+    def request_data_stream(self, stream_id: int, rate_hz: int, start_stop: int, now: float) -> bool:
+        """ArduPilot REQUEST_DATA_STREAM; False if ignored (start_stop not 0 or 1)."""
+        if start_stop not in (0, 1):
+            return False
+        hz = float(rate_hz) if start_stop == 1 else 0.0
+        groups = ARDU_STREAM_GROUPS.values() if stream_id == mavlink2.MAV_DATA_STREAM_ALL else [
+            ARDU_STREAM_GROUPS.get(stream_id, ())
+        ]
+        for group in groups:
+            for mid in group:
+                st = self.streams.get(mid)
+                if st is not None:
+                    st.interval_s = 1.0 / hz if hz > 0 else 0.0
+                    st.next_s = now
+        return True
