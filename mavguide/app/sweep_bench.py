@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from mavguide.app import sweep as sw
+from mavguide.app import sweep_exec as se
 
 __all__ = ["main"]
 
@@ -128,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("  done dask", file=sys.stderr)
     ref = results["local x1"]
     same = all(r["rows"] == ref["rows"] for r in results.values())
-    print(f"sweep scaling: {a.draws} draws of circle (40 s, NMPC N = 7), {sw.usable_cores()} usable cores, "
+    print(f"sweep scaling: {a.draws} draws of circle (40 s, NMPC N = 7), {se.usable_cores()} usable cores, "
           f"load average {load0:.2f} at start, {os.getloadavg()[0]:.2f} at end")
     print(f"{'configuration':<16} {'wall s':>8} {'draws/s':>8} {'speed-up':>9} {'run p50 s':>10} "
           f"{'run p95 s':>10} {'overhead/draw ms':>17}")
@@ -139,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"identical rows (timings excepted) in every configuration: {same}")
     if a.json:
         Path(a.json).write_text(json.dumps({
-            "draws": a.draws, "cores_usable": sw.usable_cores(), "loadavg_start": load0,
+            "draws": a.draws, "cores_usable": se.usable_cores(), "loadavg_start": load0,
             "loadavg_end": os.getloadavg()[0], "identical_rows": same,
             "results": {k: {kk: vv for kk, vv in r.items() if kk != "rows"} for k, r in results.items()},
         }, indent=2) + "\n")

@@ -47,6 +47,9 @@ import numpy as np
 
 from mavguide import config as cfgmod
 from mavguide.app import sweep as sw
+from mavguide.app import sweep_exec as se
+from mavguide.app import sweep_report as sr
+from mavguide.app import sweep_spec as ss
 from mavguide.errors import ConfigError, MavguideError
 
 __all__ = ["TuneSpec", "load_tune", "main", "tune"]
@@ -84,64 +87,64 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
     f = spec.path
     t = spec.tune
     if not t:
-        sw._fail(f, "tune", "the sweep file has no [tune] table")
-    sw._check_keys(t, ("variant", "metric", "statistic", "trials", "bases", "params", *CONSTRAINTS), f,
+        ss.fail(f, "tune", "the sweep file has no [tune] table")
+    ss.check_keys(t, ("variant", "metric", "statistic", "trials", "bases", "params", *CONSTRAINTS), f,
                    "tune")
     all_bases = [b.name for b in spec.bases]
     bases = t.get("bases", all_bases)
     if (not isinstance(bases, list) or not bases or len(set(bases)) != len(bases)
             or any(b not in all_bases for b in bases)):
-        sw._fail(f, "tune.bases", f"expected distinct names of sweep bases, got {bases!r}; "
+        ss.fail(f, "tune.bases", f"expected distinct names of sweep bases, got {bases!r}; "
                                   f"allowed: {', '.join(map(repr, all_bases))}")
     names = [v.name for v in spec.variants]
     vname = t.get("variant", names[0])
     if vname not in names:
-        sw._fail(f, "tune.variant", f"value {vname!r} not allowed; allowed: {', '.join(map(repr, names))}")
+        ss.fail(f, "tune.variant", f"value {vname!r} not allowed; allowed: {', '.join(map(repr, names))}")
     metric = t.get("metric", "rmse_pos_m")
     allowed_metrics = ("rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_pos_err_second_half_m",
                        "u_total_variation", "max_abs_u", "fallback_steps", "slack_max")
     if metric not in allowed_metrics:
-        sw._fail(f, "tune.metric",
+        ss.fail(f, "tune.metric",
                  f"value {metric!r} not allowed; allowed: {', '.join(map(repr, allowed_metrics))}")
     stat = t.get("statistic", "p95")
     if stat not in STATISTICS:
-        sw._fail(f, "tune.statistic",
+        ss.fail(f, "tune.statistic",
                  f"value {stat!r} not allowed; allowed: {', '.join(map(repr, STATISTICS))}")
     trials = t.get("trials", 20)
     if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 100_000:
-        sw._fail(f, "tune.trials", f"expected an integer, got {trials!r}; allowed: >= 1 and <= 100000")
+        ss.fail(f, "tune.trials", f"expected an integer, got {trials!r}; allowed: >= 1 and <= 100000")
     limits = {"max_collision_rate": 0.0, "max_divergence_rate": 0.0, "max_error_rate": 0.0}
     for k in CONSTRAINTS:
         if k in t:
             v = t[k]
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-                sw._fail(f, f"tune.{k}", f"expected a number, got {v!r}; allowed: >= 0")
+                ss.fail(f, f"tune.{k}", f"expected a number, got {v!r}; allowed: >= 0")
             limits[k] = float(v)
-    ptab = sw._table(t.get("params"), f, "tune.params")
+    ptab = ss.expect_table(t.get("params"), f, "tune.params")
     if not ptab:
-        sw._fail(f, "tune.params", "give at least one key to tune")
+        ss.fail(f, "tune.params", "give at least one key to tune")
     params = []
     for key, p in ptab.items():
         where = f"tune.params.{key}"
-        pt = sw._table(p, f, where)
-        sw._check_keys(pt, ("low", "high", "log", "int"), f, where)
+        pt = ss.expect_table(p, f, where)
+        ss.check_keys(pt, ("low", "high", "log", "int"), f, where)
         for b in ("low", "high"):
             if b not in pt:
-                sw._fail(f, f"{where}.{b}", "required key is missing")
+                ss.fail(f, f"{where}.{b}", "required key is missing")
             if isinstance(pt[b], bool) or not isinstance(pt[b], int | float) or not math.isfinite(pt[b]):
-                sw._fail(f, f"{where}.{b}", f"expected a number, got {pt[b]!r}")
+                ss.fail(f, f"{where}.{b}", f"expected a number, got {pt[b]!r}")
         lo, hi = float(pt["low"]), float(pt["high"])
         if lo >= hi:
-            sw._fail(f, f"{where}.low", f"low {lo:g} must be < high {hi:g}")
+            ss.fail(f, f"{where}.low", f"low {lo:g} must be < high {hi:g}")
         log, integer = pt.get("log", False), pt.get("int", False)
         if not isinstance(log, bool) or not isinstance(integer, bool):
-            sw._fail(f, where, "log and int are true or false")
+            ss.fail(f, where, "log and int are true or false")
         if log and lo <= 0:
-            sw._fail(f, f"{where}.low", f"value {lo:g} out of range; allowed with log = true: > 0")
+            ss.fail(f, f"{where}.low", f"value {lo:g} out of range; allowed with log = true: > 0")
         try:
-            sw._parse_key(key)
+            ss.parse_key(key)
         except ValueError as exc:
-            sw._fail(f, where, str(exc))
+            ss.fail(f, where, str(exc))
         params.append(Param(key, lo, hi, log, integer))
     variant = next(v for v in spec.variants if v.name == vname)
     # every key must be a config key that takes the range's ends (the config's own messages)
@@ -150,7 +153,8 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
             value: Any = int(end) if prm.integer else end
             for base in spec.bases:
                 try:
-                    data = sw._apply(base, {}, {**variant.overrides, prm.key: value}, spec.duration_s, f,
+                    data = ss.apply_values(base, {}, {**variant.overrides, prm.key: value},
+                                           spec.duration_s, f,
                                      f"tune.params.{prm.key}")
                     cfgmod.from_dict(data, source=f"{f} ({base.name}, tune.params.{prm.key} = {value!r})")
                 except ConfigError as exc:
@@ -172,8 +176,8 @@ def _statistic(a: np.ndarray, stat: str) -> float:
 def score(rows: Sequence[Mapping[str, Any]], ts: TuneSpec) -> dict[str, Any]:
     """Objective, rates and constraint margins (≤ 0: satisfied) of one trial's rows."""
     n = len(rows)
-    vals = sw._finite(r.get(ts.metric) for r in rows if r.get("status") == "ok")
-    tv = sw._finite(r.get("u_total_variation") for r in rows if r.get("status") == "ok")
+    vals = sr.finite_values(r.get(ts.metric) for r in rows if r.get("status") == "ok")
+    tv = sr.finite_values(r.get("u_total_variation") for r in rows if r.get("status") == "ok")
     rates = {
         "collision_rate": sum(bool(r.get("collision")) for r in rows) / n,
         "divergence_rate": sum(bool(r.get("diverged")) for r in rows) / n,
@@ -252,7 +256,7 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
     if best is not None:
         values = {p.key: best[p.key] for p in ts.params}
         for base in spec.bases:
-            data = sw._apply(base, {}, {**ts.variant.overrides, **values}, None, spec.path, "tune")
+            data = ss.apply_values(base, {}, {**ts.variant.overrides, **values}, None, spec.path, "tune")
             data["scenario"] = {"name": f"{base.name}-tuned",
                                 "runs": [{"label": f"{ts.variant.name} (tuned)", **ts.variant.run}]}
             cfgmod.from_dict(data, source=f"best-{base.name}.toml")  # it must load
@@ -262,7 +266,7 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
                                             f"(trial {best['trial']}), from {spec.path}\n# tuned: "
                                             + json.dumps(values)))
             result["configs"].append(str(path))
-    (out / "best.json").write_text(json.dumps(result, indent=2, default=sw._json_default) + "\n")
+    (out / "best.json").write_text(json.dumps(result, indent=2, default=se.json_default) + "\n")
     return result
 
 

@@ -14,6 +14,8 @@ import pytest
 
 from mavguide import config
 from mavguide.app import sweep as sw
+from mavguide.app import sweep_exec as se
+from mavguide.app import sweep_report as sr
 from mavguide.app import tune as tu
 from mavguide.config import ConfigError
 from mavguide_sim.scenarios import run_scenario
@@ -209,14 +211,14 @@ def test_bad_tune_table(tmp_path: Path) -> None:
 
 
 def test_worker_cache_keeps_the_most_recently_used_guidance_laws() -> None:
-    c = sw._LruCache()
-    for i in range(sw.CACHE_SIZE):
+    c = se._LruCache()
+    for i in range(se.CACHE_SIZE):
         c[i] = i
     assert c.get(0) == 0  # 0 is now the most recent
     c["new"] = 1
     assert 0 in c
     assert 1 not in c  # the least recently used went
-    assert len(c) == sw.CACHE_SIZE
+    assert len(c) == se.CACHE_SIZE
 
 
 def test_parquet_columns_get_one_type(tmp_path: Path) -> None:
@@ -224,7 +226,7 @@ def test_parquet_columns_get_one_type(tmp_path: Path) -> None:
     import pyarrow as pa
 
     rows = [{"g": 3, "s": "a", "m": None}, {"g": 7.5, "s": 2, "m": 1.0}]
-    t = pa.Table.from_pylist(sw._typed_columns(rows, ["g", "s", "m"]))
+    t = pa.Table.from_pylist(sr._typed_columns(rows, ["g", "s", "m"]))
     assert t.column("g").to_pylist() == [3.0, 7.5]
     assert t.column("s").to_pylist() == ["a", "2"]
     assert t.column("m").to_pylist() == [None, 1.0]
