@@ -43,11 +43,12 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from mavguide.control import backstepping as bs
 from mavguide.control.fastrti_qp import SOURCE
 from mavguide.control.model import NU, NX
 
 if TYPE_CHECKING:
-    from mavguide.control.nmpc import Layout, Nmpc
+    from mavguide.control.nmpc import Layout, Nmpc, Plan
 
 __all__ = ["STATUS", "FastRtiStep", "build", "compiler", "generate_source"]
 
@@ -188,7 +189,23 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     ct = _dense("fr_ct", [zt, t, p], ca.dot(rs2, rs2))
     ex_expr = ca.vertcat(extras(p))
     ex = _dense("fr_ex", [p], ex_expr)
-    funcs = [s0, sg, tm, c0, cg, ct, ex]
+    # the tick's certificate and (7e) value for û₀ (backstepping's formulas, σ from the centres in p)
+    a1, a2 = ctrl.alpha1, ctrl.alpha2
+    xc, uc = ca.SX.sym("xc", NX), ca.SX.sym("uc", NU)
+    xr0, acc0 = nmpc.reference.expr(p[0], p[1:4])
+    xr1, acc1 = nmpc.reference.expr(p[0] + dt, p[1:4])
+    n_obs = len(nmpc.obstacles)
+    centers = [p[8 + 3 * j: 11 + 3 * j] for j in range(n_obs)]
+    sigma = nmpc._sigma(xc[0:3], centers, ca) if n_obs else 0.0
+    bound, v0, v1h = bs.certificate_bound(xc, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step, ctrl.u_max,
+                                          ctrl.certificate_beta, ctrl.certificate_kappa, sigma,
+                                          ctrl.certificate_v_min, ca)
+    uh = ca.fmin(ca.fmax(bs.h(xc, xr0, acc0, nmpc.model, a1, a2, ca), -ctrl.u_max), ctrl.u_max)
+    cb = _dense("fr_cb", [xc, p], ca.vertcat(bound, v0, v1h, uh))
+    fq = _dense("fr_q", [xc, uc, p], bs.lyapunov(nmpc._step(xc, uc), xr1, acc1, a1, a2, ca))
+    fcon = _dense("fr_con", [xc, uc, p], bs.contraction(xc, uc, xr0, acc0, nmpc.model, a1, a2, ca))
+    ff1 = _dense("fr_f1", [xc, uc, p], nmpc._step(xc, uc))
+    funcs = [s0, sg, tm, c0, cg, ct, ex, cb, fq, fcon, ff1]
     assert s0.size1_out(0) == STAGE_LEN + 6
     assert sg.size1_out(0) == STAGE_LEN
     assert tm.size1_out(0) == 72
@@ -199,7 +216,7 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
         "FR_NP": nmpc.n_params, "FR_NS": ns, "FR_HAS_ROW": n_row, "FR_SLACK_AT": lay.slack_at,
         "FR_UMAX": repr(float(ctrl.u_max)), "FR_DT": repr(float(dt)), "FR_EPS": repr(EPS_HESS),
         "FR_SLACKW": repr(float(ctrl.slack_weight)), "FR_MAXIT": ctrl.fastrti_max_iter,
-        "FR_NOUT": 1 + ex_expr.shape[0],
+        "FR_NOUT": 1 + ex_expr.shape[0], "FR_PROJECT": int(mode == "discrete"),
         "FR_CAS_ARG": max(f.sz_arg() for f in funcs), "FR_CAS_RES": max(f.sz_res() for f in funcs),
         "FR_CAS_IW": max(1, *(f.sz_iw() for f in funcs)), "FR_CAS_W": max(1, *(f.sz_w() for f in funcs)),
     }
@@ -244,8 +261,12 @@ class FastRtiStep:
     Function (inp = [x̂₀, p, w₀], out = [w*, f(w*), extras]), with the QP's outcome in ``qp``
     = (status, iterations, ok).  Keeps the active-set warm start between calls."""
 
-    def __init__(self, lib: ctypes.CDLL, n: int, n_params: int, dt_s: float) -> None:
+    def __init__(self, lib: ctypes.CDLL, n: int, n_params: int, dt_s: float, lay: Layout,
+                 n_extras: int, certified: bool) -> None:
         self.n = n
+        self.layout = lay
+        self._n_extras = n_extras
+        self._certified = certified
         self.lib = lib
         self._n_params = n_params
         self._dt = dt_s
@@ -289,6 +310,33 @@ class FastRtiStep:
         return self._out.copy()
 
 
+    def solve_plan(self, x0: NDArray[np.float64], p: NDArray[np.float64], w0: NDArray[np.float64],
+                   t_s: float) -> Plan:
+        """The whole tick of :meth:`Nmpc.solve` for this path: the QP step, the certificate (and,
+        in the ``"discrete"`` mode, û₀ projected toward sat h(x) with x̂₁ following) and the (7e)
+        value, all in the one C call; the outcome comes from the QP's status.  ``p`` is the
+        parameter vector of :meth:`Nmpc.solve` and ``w0`` its initial guess."""
+        from mavguide.control.nmpc import Plan  # noqa: PLC0415 - nmpc imports this module lazily
+
+        n, lay = self.n, self.layout
+        out = self(np.concatenate((x0, p, w0)))
+        status, iters, ok = self.qp
+        if not ok:
+            return Plan(status=status, success=False, u=np.full((n, NU), np.nan), x=np.tile(x0, (n + 1, 1)),
+                        t_s=t_s, horizon=n, iterations=iters, solve_s=float("nan"), slack=float("nan"),
+                        contraction=float("nan"), cost=float("nan"))
+        nw = lay.nw
+        x, u, slack = lay.unpack(out[0:nw])
+        k = nw + 1
+        e = out[k: k + self._n_extras]
+        con, bound, v1, v0, v1h, scale = out[k + self._n_extras: k + self._n_extras + 6]
+        cert = bs.Certificate(bound=float(bound), v1=float(v1), v0=float(v0), v1_h=float(v1h), scale=float(scale))
+        return Plan(status=status, success=True, u=u, x=x, t_s=t_s, horizon=n, iterations=iters,
+                    solve_s=float("nan"), slack=max(slack, 0.0), contraction=float(con), cost=float(out[nw]),
+                    xr0=e[0:NX], acc0=e[NX: NX + NU], xr1=e[NX + NU: 2 * NX + NU], acc1=e[2 * NX + NU:],
+                    certificate=cert)
+
+
 def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> FastRtiStep | None:
     """The compiled step of ``nmpc`` for horizon ``n`` (layout ``lay``), or None when this path
     cannot serve the problem (no C compiler, a build error, an NLP that does not split by stage)."""
@@ -302,7 +350,8 @@ def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> Fast
     lib = _compile(src)
     if lib is None:
         return None
-    step = FastRtiStep(lib, n, nmpc.n_params, nmpc.ctrl.dt_s)
-    if step._out.size != lay.nw + facts["FR_NOUT"]:
+    step = FastRtiStep(lib, n, nmpc.n_params, nmpc.ctrl.dt_s, lay, facts["FR_NOUT"] - 1,
+                       bool(facts["FR_PROJECT"]))
+    if step._out.size != lay.nw + facts["FR_NOUT"] + 6 or facts["FR_NOUT"] - 1 != 2 * (NX + NU):
         return None
     return step

@@ -108,7 +108,7 @@ int fr_ndwork(int n) { return W_CAS + FR_CAS_W; }
 int fr_niwork(void) { return FR_CAS_IW; }
 int fr_nws(int n) { return n * NUS + 1; }
 int fr_nin(int n) { return NXS + FR_NP + NW_; }
-int fr_nout(int n) { return NW_ + FR_NOUT; }
+int fr_nout(int n) { return NW_ + FR_NOUT + 6; }
 
 /* The stage-0 QP in δ = Δu₀ for the cost-to-go of the current working set of stages ≥ 1:
      min ½δᵀHδ + gᵀδ (+ W·max(0, aᵀδ − b) with the slack)  s.t.  lo ≤ δ ≤ hi,  aᵀδ ≤ b (hard).
@@ -428,7 +428,78 @@ static int finish(int n, const double *w, const double *p, double *out, int *iw,
     return fr_ex(arg, res, iw, cw, 0);
 }
 
-/* in = [x0 (8), p (NP), w0 (NW)]; out = [w* (NW), f(w*), extras (FR_NOUT − 1)].
+/* The tick's certificate and contraction for the first input (generated from the same formulas as
+   mavguide.control.backstepping):
+   fr_cb(x0, p)    -> [bound, V0, V1h, sat h(x0) (4)]
+   fr_q(x0, u, p)  -> V(F_δ(x0, u)) against x_r(t_k + δ)
+   fr_con(x0, u, p) -> the (7e) left side z2ᵀ[μ − R(S v_b + F u)]
+   fr_f1(x0, u, p) -> F_δ(x0, u) */
+int fr_cb(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_q(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_con(const double **arg, double **res, int *iw, double *w, int mem);
+int fr_f1(const double **arg, double **res, int *iw, double *w, int mem);
+
+static double q_at(const double *x0, const double *uh, const double *u, double sc, const double *p,
+                   int *iw, double *cw) {
+    const double *arg[FR_CAS_ARG];
+    double *res[FR_CAS_RES];
+    double us[4], v = NAN;
+    for (int j = 0; j < NUS; ++j) us[j] = uh[j] + sc * (u[j] - uh[j]);
+    arg[0] = x0; arg[1] = us; arg[2] = p; res[0] = &v;
+    if (fr_q(arg, res, iw, cw, 0)) return NAN;
+    return v;
+}
+
+/* post = [contraction, bound, v1, v0, v1h, scale] for the first input of w; with FR_PROJECT the
+   input is moved toward sat h to the largest admissible point and x̂₁ follows (the algorithm of
+   backstepping.certify: closed form from q(0), q(½), q(1), then a check and bisection); without,
+   scale is NaN and v1 is V after the plan's own input. */
+static int certify(int n, const double *x0, const double *p, double *w, double *post, int *iw, double *cw) {
+    const double *arg[FR_CAS_ARG];
+    double *res[FR_CAS_RES];
+    double cb[7], *u = w + u_at(0), *uh = cb + 3;
+    arg[0] = x0; arg[1] = p; res[0] = cb;
+    if (fr_cb(arg, res, iw, cw, 0)) return 1;
+    double bound = cb[0], q1 = q_at(x0, uh, u, 1.0, p, iw, cw), scale = 1.0;
+    double tol = 1e-12 * (1.0 + fabs(bound));
+#if FR_PROJECT
+    if (q1 > bound + tol) {
+        double q0 = q_at(x0, uh, u, 0.0, p, iw, cw), qh = q_at(x0, uh, u, 0.5, p, iw, cw);
+        double a = 2.0 * (q1 - 2.0 * qh + q0), b = q1 - q0 - a, rhs = bound - q0 > 0.0 ? bound - q0 : 0.0;
+        if (a > 1e-15) {
+            double disc = b * b + 4.0 * a * rhs;
+            scale = (-b + sqrt(disc > 0.0 ? disc : 0.0)) / (2.0 * a);
+        } else if (b > 1e-15) {
+            scale = rhs / b;
+        } else {
+            scale = 0.0;
+        }
+        scale = scale < 0.0 ? 0.0 : (scale > 1.0 ? 1.0 : scale);
+        if (q_at(x0, uh, u, scale, p, iw, cw) > bound + tol) {
+            double lo = 0.0, hi = scale;
+            for (int k = 0; k < 40; ++k) {
+                double mid = 0.5 * (lo + hi);
+                if (q_at(x0, uh, u, mid, p, iw, cw) <= bound + tol) lo = mid; else hi = mid;
+            }
+            scale = lo;
+        }
+        q1 = q_at(x0, uh, u, scale, p, iw, cw);
+        for (int j = 0; j < NUS; ++j) u[j] = uh[j] + scale * (u[j] - uh[j]);
+        arg[0] = x0; arg[1] = u; arg[2] = p; res[0] = w + x_at(1);
+        if (fr_f1(arg, res, iw, cw, 0)) return 1;
+    }
+#else
+    scale = NAN;
+#endif
+    double con = NAN;
+    arg[0] = x0; arg[1] = u; arg[2] = p; res[0] = &con;
+    if (fr_con(arg, res, iw, cw, 0)) return 1;
+    post[0] = con; post[1] = bound; post[2] = q1; post[3] = cb[1]; post[4] = cb[2]; post[5] = scale;
+    (void)n;
+    return 0;
+}
+
+/* in = [x0 (8), p (NP), w0 (NW)]; out = [w* (NW), f(w*), extras (FR_NOUT − 1), post (6)].
    ws: working set (N·4 box states in {−1, 0, 1}, row state in {0, 1, 2}), kept between calls;
    shift: stages to shift ws by (≥ N or < 0: reset).  info = [status, iterations]. */
 int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int *iw, int *info) {
@@ -511,7 +582,9 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
 #endif
     memcpy(out, ws_w, NW_ * sizeof(double));
     if (finish(n, ws_w, p, out + NW_, iw, d + W_CAS)) { info[0] = 4; return 4; }
-    for (int k = 0; k < NW_ + FR_NOUT; ++k)
+    if (certify(n, x0, p, ws_w, out + NW_ + FR_NOUT, iw, d + W_CAS)) { info[0] = 4; return 4; }
+    memcpy(out, ws_w, NW_ * sizeof(double));
+    for (int k = 0; k < NW_ + FR_NOUT + 5; ++k) /* scale may be NaN (no projection) */
         if (!isfinite(out[k])) { info[0] = 3; return 3; }
     return 0;
 }

@@ -127,7 +127,8 @@ class Plan:
     (``stats()``) for ``sqp`` / ``ipopt``; NaN on the ``rti`` fast path, which skips ``stats()``
     (``Guidance`` times every solve with its injected clock instead).  ``xr1``/``acc1`` are
     x_r, η̈_r at t_s + δ; ``certificate`` the discrete certificate of ``u[0]`` (stability
-    ``"discrete"`` only; ``u[0]`` is then already the projected, admissible input).
+    ``"discrete"``; ``u[0]`` is then already the projected, admissible input; the ``fastrti`` path
+    computes it in every mode, with ``scale`` NaN when nothing was projected).
     """
 
     status: str
@@ -444,6 +445,9 @@ class Nmpc:
             u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
         p = np.concatenate([[t_s], off, np.asarray(u_prev, float).reshape(NU), centers])
         w0 = self.initial_guess(xm, t_s, n, off, previous)
+        if hasattr(b.fast, "solve_plan"):  # fastrti: the whole tick in C, failure by the QP's status
+            plan: Plan = b.fast.solve_plan(xm, p, w0, t_s)
+            return plan
         nw = w0.size
         qp_residual = 0.0
         try:
@@ -455,11 +459,6 @@ class Nmpc:
                 xr1, acc1 = out[k + NX + NU: k + 2 * NX + NU], out[k + 2 * NX + NU: k + 2 * NX + 2 * NU]
                 qp_residual = self._qp_residual(out[k + 2 * NX + 2 * NU:], b)
                 status, iters, solve_s, ok_status = "rti", 1, math.nan, True
-                qp = getattr(b.fast, "qp", None)  # fastrti: the QP's own status (no lin residual)
-                if qp is not None:
-                    if not qp[2]:
-                        return self._failed(xm, t_s, n, qp[0])
-                    status, iters = qp[0], qp[1]
             else:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
                 lbx[0:NX] = xm

@@ -208,3 +208,26 @@ def test_without_a_compiler_rti_flies(monkeypatch: pytest.MonkeyPatch, tmp_path:
     assert isinstance(nm.built(7).fast, ca.Function)
     xr, _ = REF.at(1.0)
     assert nm.solve(xr, 1.0, horizon=7).status == "rti"
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_diagnostics_and_certificate_same_as_rti(mode: StabilityMode) -> None:
+    """The certificate (and, in "discrete", the projection of û₀ toward sat h) is computed inside
+    the compiled call: the step's diagnostics are the ones rti's Python path gives."""
+    cfgs = [dataclasses.replace(CFG, controller=dataclasses.replace(C, solver=s)) for s in ("rti", "fastrti")]
+    ga, gb = (Guidance(c, stability=mode) for c in cfgs)
+    projected = 0
+    for t, x in _states(12, 5, 0.4):
+        ra, rb = ga.step(x, t, horizon=10), gb.step(x, t, horizon=10)
+        assert not ra.diag.fallback
+        assert rb.diag.status == "fastrti"
+        np.testing.assert_allclose(rb.command, ra.command, rtol=0, atol=U_TOL)
+        da, db = ra.diag, rb.diag
+        for f in ("lyapunov", "lyapunov_rate", "contraction", "certificate_bound", "certificate_v1",
+                  "certificate_scale"):
+            va, vb = getattr(da, f), getattr(db, f)
+            assert (np.isnan(va) and np.isnan(vb)) or vb == pytest.approx(va, rel=1e-5, abs=1e-7), f
+        assert db.certificate_holds == da.certificate_holds
+        projected += bool(da.certificate_scale < 1.0)
+    if mode == "discrete":
+        assert projected, "no start where the certificate projects: the test would not cover it"
