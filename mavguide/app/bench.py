@@ -39,7 +39,9 @@ import json
 import math
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -64,10 +66,14 @@ from mavguide_sim.vehicle import TruthVehicle
 __all__ = ["RunResult", "main", "run_benchmark"]
 
 CIRCLE = Path(mavguide.configs.__file__).resolve().parent / "circle.toml"
-SOLVERS = ("rti", "fastrti", "sqp", "ipopt", "do-mpc", "rti-no7e", "fastrti-no7e")
+SOLVERS = ("rti", "fastrti", "rti-paper", "fastrti-paper", "sqp", "ipopt", "do-mpc", "rti-no7e",
+           "fastrti-no7e")
+DEFAULT_SOLVERS = ("rti", "fastrti", "rti-paper", "fastrti-paper", "sqp", "ipopt", "do-mpc")
 LABELS = {
     "rti": "rti",
     "fastrti": "fastrti",
+    "rti-paper": "rti (paper (7e))",
+    "fastrti-paper": "fastrti (paper (7e))",
     "fastrti-no7e": "fastrti (no (7e))",
     "sqp": "sqp",
     "ipopt": "ipopt",
@@ -75,6 +81,9 @@ LABELS = {
     "rti-no7e": "rti (no (7e))",
 }
 SLOW = ("ipopt", "do-mpc")  # run --slow-steps steps
+BIG_N = 50  # above this N only the rti/fastrti keys run (sqp, ipopt, do-mpc take seconds per step)
+TARGET_BIG_N = 100
+TARGET_BIG_P99_MS = 3.0
 WARMUP_STEPS = 10
 TARGET_N = 20
 TARGET_P50_MS = 1.0
@@ -242,6 +251,7 @@ class RunResult:
     failed_steps: int
     mean_iterations: float
     notes: list[str] = field(default_factory=list)
+    repeat: int = 0
 
     def percentiles(self) -> dict[str, float]:
         """p50, p95, p99, max and mean of the step time (ms)."""
@@ -277,12 +287,21 @@ def make_controller(key: str, cfg: Config, horizon: int, reference: Reference, d
         return DoMpcController(cfg, horizon, reference, do_mpc)
     if key in ("rti-no7e", "fastrti-no7e"):
         return GuidanceController(cfg, key.removesuffix("-no7e"), horizon, stability="off", label=LABELS[key])
+    if key in ("rti-paper", "fastrti-paper"):
+        return GuidanceController(cfg, key.removesuffix("-paper"), horizon, stability="paper",
+                                  label=LABELS[key])
     return GuidanceController(cfg, key, horizon, stability=None, label=LABELS[key])
 
 
 def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], steps: int, *,
-                  slow_steps: int, run_cap_s: float, log: Any = print) -> tuple[list[RunResult], list[str]]:
-    """Every (solver, N) run; returns the results and the notes printed along the way."""
+                  slow_steps: int, run_cap_s: float, repeats: int = 1, acados: AcadosAnchor | None = None,
+                  log: Any = print) -> tuple[list[RunResult], list[dict[str, Any]], list[str]]:
+    """Every (solver, N) run, ``repeats`` times, interleaved: each repeat runs every N, at each N
+    every solver and then (when given) the acados anchor, so slow drifts of the machine's load hit
+    all of them alike.  Every controller is built once, before any timing.
+
+    Returns our runs (one per solver, N and repeat), the anchor's rows and the notes.
+    """
     notes: list[str] = []
     do_mpc = None
     if "do-mpc" in solvers:
@@ -294,9 +313,16 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
         else:
             notes.append(NO_7E_NOTE)
     reference = build_reference(cfg.reference)
-    results: list[RunResult] = []
-    for key in solvers:
-        for n in horizons:
+    plan: list[tuple[int, str, Controller, int, list[str]]] = []
+    big = any(n > BIG_N for n in horizons)
+    skipped = sorted({k for k in solvers if k in (*SLOW, "sqp")} if big else set())
+    if skipped:
+        notes.append(f"N > {BIG_N}: only the rti/fastrti rows ({', '.join(skipped)} skipped there)")
+        log("note: " + notes[-1])
+    for n in horizons:
+        for key in solvers:
+            if n > BIG_N and key in skipped:
+                continue
             ctrl = make_controller(key, cfg, n, reference, do_mpc)
             n_steps = steps if key not in SLOW else min(steps, slow_steps)
             run_notes = []
@@ -313,16 +339,98 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
             for m in run_notes:
                 log("note: " + m)
             notes.extend(run_notes)
-            ms, rmse, failed, iters = closed_loop(ctrl, cfg, reference, n_steps)
-            res = RunResult(key=key, label=ctrl.label, horizon=n, steps=n_steps, warmup_steps=WARMUP_STEPS,
-                            build_s=ctrl.build_s, step_ms=ms, rmse_pos_m=rmse, failed_steps=failed,
-                            mean_iterations=iters, notes=run_notes)
-            pc = res.percentiles()
-            log(f"  done {res.label:<17} N = {n:>2}: p50 {pc['p50_ms']:.3f} ms, p99 {pc['p99_ms']:.3f} ms "
-                f"({n_steps} steps, build {ctrl.build_s:.2f} s)")
-            results.append(res)
-            del ctrl
-    return results, notes
+            plan.append((n, key, ctrl, n_steps, run_notes))
+    results: list[RunResult] = []
+    anchor_rows: list[dict[str, Any]] = []
+    for rep in range(repeats):
+        for n in horizons:
+            for n_, key, ctrl, n_steps, run_notes in plan:
+                if n_ != n:
+                    continue
+                ms, rmse, failed, iters = closed_loop(ctrl, cfg, reference, n_steps)
+                res = RunResult(key=key, label=ctrl.label, horizon=n, steps=n_steps,
+                                warmup_steps=WARMUP_STEPS, build_s=ctrl.build_s, step_ms=ms,
+                                rmse_pos_m=rmse, failed_steps=failed,
+                                mean_iterations=iters, notes=run_notes, repeat=rep)
+                pc = res.percentiles()
+                log(f"  done {res.label:<20} N = {n:>3}: p50 {pc['p50_ms']:.3f} ms, "
+                    f"p99 {pc['p99_ms']:.3f} ms "
+                    f"({n_steps} steps, repeat {rep + 1}/{repeats})")
+                results.append(res)
+            if acados is not None and n <= BIG_N:
+                rows, err = acados.run(n, steps)
+                if err:
+                    notes.append(f"acados anchor at N = {n}: {err}")
+                    log("note: " + notes[-1])
+                for row in rows:
+                    row["repeat"] = rep
+                    log(f"  done {row['label']:<20} N = {n:>3}: p50 {row['p50_ms']:.3f} ms, "
+                        f"p99 {row['p99_ms']:.3f} ms (repeat {rep + 1}/{repeats})")
+                anchor_rows.extend(rows)
+    return results, anchor_rows, notes
+
+
+class AcadosAnchor:
+    """The acados anchor of ``../shared/bench/acados`` (its README): acados SQP_RTI + HPIPM on the
+    same circle problem in its own scratch venv, run as a subprocess per N so its runs interleave
+    with ours.  Only run when it has been set up (its scratch venv exists) or when asked."""
+
+    QPS = "pcond,fcond"
+    VARIANTS = "7e,7e0"
+
+    def __init__(self, script: Path) -> None:
+        self.script = script
+
+    @staticmethod
+    def scratch() -> Path:
+        """The anchor's scratch folder (``$ANCHOR_SCRATCH``, else <temp dir>/acados-anchor)."""
+        env = os.environ.get("ANCHOR_SCRATCH")
+        return Path(env) if env else Path(tempfile.gettempdir()) / "acados-anchor"
+
+    @classmethod
+    def ready(cls) -> bool:
+        """Whether run.sh has set the scratch venv up."""
+        return (cls.scratch() / "venv" / ".anchor-ready").exists()
+
+    @staticmethod
+    def find(explicit: Path | None) -> Path | None:
+        """run.sh: ``explicit``, ``$MAVGUIDE_ACADOS_ANCHOR``, or ``shared/bench/acados/run.sh`` next to
+        (or one above) the project's folder."""
+        env = os.environ.get("MAVGUIDE_ACADOS_ANCHOR")
+        root = Path(__file__).resolve().parents[2]
+        for cand in (explicit, Path(env) if env else None, root.parent / "shared/bench/acados/run.sh",
+                     root.parent.parent / "shared/bench/acados/run.sh"):
+            if cand is not None and cand.is_file():
+                return cand
+        return None
+
+    def run(self, n: int, steps: int) -> tuple[list[dict[str, Any]], str]:
+        """The anchor's rows at horizon ``n`` (one per QP and variant), or ([], why not)."""
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "acados.json"
+            cmd = ["bash", str(self.script), "--horizons", str(n), "--steps", str(steps), "--qp", self.QPS,
+                   "--variants", self.VARIANTS, "--json", str(out)]
+            try:
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, check=False)
+            except (OSError, subprocess.SubprocessError) as exc:
+                return [], f"could not run {self.script}: {exc}"
+            if proc.returncode != 0 or not out.exists():
+                tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+                return [], f"{self.script} failed (exit {proc.returncode}): {tail[0]}"
+            data = json.loads(out.read_text())
+        rows = []
+        for r in data.get("rows", []):
+            if "error" in r:
+                continue
+            st = r["step_ms"]
+            rows.append({"solver": f"acados-{r['qp']}-{r['variant']}",
+                         "label": f"acados {r['qp']} ({r['variant']})", "horizon": int(r["N"]),
+                         "steps": steps, "p50_ms": float(st["p50"]), "p95_ms": float(st["p95"]),
+                         "p99_ms": float(st["p99"]), "max_ms": float(st["max"]),
+                         "rmse_pos_m": float(r["rmse_pos_m"]), "failed_steps": int(r["failed"]),
+                         "mean_iterations": float(r["mean_qp_iter"]), "build_s": float(r["build_s"]),
+                         "load_1min": data.get("facts", {}).get("loadavg_1min")})
+        return rows, ""
 
 
 def _probe_ms(ctrl: Controller, cfg: Config, k: int = 3) -> float:
@@ -371,34 +479,80 @@ def _fmt_ratio(r: float | None) -> str:
     return f"{r:>8.2f}" if r is not None and math.isfinite(r) else f"{'-':>8}"
 
 
+def _median_runs(results: Sequence[RunResult]) -> list[dict[str, Any]]:
+    """One entry per (solver, N): every percentile the median over the repeats (the order of
+    first appearance is kept)."""
+    groups: dict[tuple[str, int], list[RunResult]] = {}
+    for r in results:
+        groups.setdefault((r.key, r.horizon), []).append(r)
+    out = []
+    for (key, n), rs in groups.items():
+        pcs = [r.percentiles() for r in rs]
+        med = {k: float(np.median([pc[k] for pc in pcs])) for k in pcs[0]}
+        first = rs[0]
+        out.append({"solver": key, "label": first.label, "horizon": n, "steps": first.steps,
+                    "warmup_steps": first.warmup_steps, "build_s": first.build_s, "repeats": len(rs), **med,
+                    "rmse_pos_m": first.rmse_pos_m, "failed_steps": max(r.failed_steps for r in rs),
+                    "mean_iterations": float(np.mean([r.mean_iterations for r in rs])), "notes": first.notes,
+                    "per_repeat": [{"p50_ms": pc["p50_ms"], "p99_ms": pc["p99_ms"]} for pc in pcs]})
+    return out
+
+
+def _median_anchor(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    groups: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["solver"], r["horizon"]), []).append(r)
+    out = []
+    for rs in groups.values():
+        e = dict(rs[0])
+        for k in ("p50_ms", "p95_ms", "p99_ms", "max_ms"):
+            e[k] = float(np.median([r[k] for r in rs]))
+        e["repeats"] = len(rs)
+        e["failed_steps"] = max(r["failed_steps"] for r in rs)
+        e["per_repeat"] = [{"p50_ms": r["p50_ms"], "p99_ms": r["p99_ms"]} for r in rs]
+        e.pop("repeat", None)
+        out.append(e)
+    return out
+
+
 def report(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequence[str],
-              settings: dict[str, Any]) -> dict[str, Any]:
-    """All numbers as a JSON-ready dict (runs, ratios, like-for-like, target, machine)."""
-    pcs = {(r.key, r.horizon): r.percentiles() for r in results}
-    runs = []
-    for r in results:
-        pc = pcs[(r.key, r.horizon)]
-        base = pcs.get(("rti", r.horizon))
-        entry: dict[str, Any] = {
-            "solver": r.key, "label": r.label, "horizon": r.horizon, "steps": r.steps,
-            "warmup_steps": r.warmup_steps, "build_s": r.build_s, **pc,
-            "rmse_pos_m": r.rmse_pos_m, "failed_steps": r.failed_steps, "mean_iterations": r.mean_iterations,
-            "p50_over_rti": _ratio(pc["p50_ms"], base["p50_ms"] if base else None),
-            "p99_over_rti": _ratio(pc["p99_ms"], base["p99_ms"] if base else None),
-            "notes": r.notes,
-        }
-        runs.append(entry)
+           settings: dict[str, Any], anchor_rows: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
+    """All numbers as a JSON-ready dict (runs as medians over the repeats, ratios to rti and to the
+    acados anchor, RMSE against ipopt, like-for-like, targets, machine)."""
+    runs = _median_runs(results)
+    anchor = _median_anchor(anchor_rows)
+    by = {(r["solver"], r["horizon"]): r for r in runs}
+    for r in runs:
+        base = by.get(("rti", r["horizon"]))
+        ip = by.get(("ipopt", r["horizon"]))
+        r["p50_over_rti"] = _ratio(r["p50_ms"], base["p50_ms"] if base else None)
+        r["p99_over_rti"] = _ratio(r["p99_ms"], base["p99_ms"] if base else None)
+        r["rmse_over_ipopt"] = _ratio(r["rmse_pos_m"], ip["rmse_pos_m"] if ip else None)
     like = []
-    for r in results:
-        if r.key != "do-mpc":
+    for r in runs:
+        if r["solver"] != "do-mpc":
             continue
-        base = pcs.get(("rti-no7e", r.horizon))
-        if base is None:
-            continue
-        pc = pcs[(r.key, r.horizon)]
-        like.append({"horizon": r.horizon, "p50_over_rti_no7e": pc["p50_ms"] / base["p50_ms"],
-                     "p99_over_rti_no7e": pc["p99_ms"] / base["p99_ms"]})
-    tgt = pcs.get(("rti", TARGET_N))
+        b = by.get(("rti-no7e", r["horizon"]))
+        if b is not None:
+            like.append({"horizon": r["horizon"], "p50_over_rti_no7e": r["p50_ms"] / b["p50_ms"],
+                         "p99_over_rti_no7e": r["p99_ms"] / b["p99_ms"]})
+    versus = []
+    for n in sorted({a["horizon"] for a in anchor}):
+        rows = [a for a in anchor if a["horizon"] == n]
+        best50 = min(rows, key=lambda a: a["p50_ms"])
+        best99 = min(rows, key=lambda a: a["p99_ms"])
+        for key in ("fastrti-paper", "fastrti", "rti-paper", "rti"):
+            ours = by.get((key, n))
+            if ours is None:
+                continue
+            ok = bool(ours["p50_ms"] <= best50["p50_ms"] and ours["p99_ms"] <= best99["p99_ms"])
+            versus.append({"horizon": n, "solver": key, "label": ours["label"], "p50_ms": ours["p50_ms"],
+                           "p99_ms": ours["p99_ms"], "acados_best_p50_ms": best50["p50_ms"],
+                           "acados_best_p50": best50["label"], "acados_best_p99_ms": best99["p99_ms"],
+                           "acados_best_p99": best99["label"],
+                           "p50_over_acados": ours["p50_ms"] / best50["p50_ms"],
+                           "p99_over_acados": ours["p99_ms"] / best99["p99_ms"], "at_or_below": ok})
+    tgt = by.get(("rti", TARGET_N))
     target: dict[str, Any] = {"horizon": TARGET_N, "p50_max_ms": TARGET_P50_MS, "p99_max_ms": TARGET_P99_MS,
                               "cores": TARGET_CORES, "measured": tgt is not None}
     if tgt is not None:
@@ -406,32 +560,53 @@ def report(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequence[
         p99_ok = bool(tgt["p99_ms"] <= TARGET_P99_MS)
         target.update(p50_ms=tgt["p50_ms"], p99_ms=tgt["p99_ms"], met=p50_ok and p99_ok,
                       p50_met=p50_ok, p99_met=p99_ok)
+    big = {k: by[(k, TARGET_BIG_N)]["p99_ms"] for k in ("fastrti", "fastrti-paper")
+           if (k, TARGET_BIG_N) in by}
+    target_big = {"horizon": TARGET_BIG_N, "p99_max_ms": TARGET_BIG_P99_MS, "p99_ms": big,
+                  "met": {k: bool(v <= TARGET_BIG_P99_MS) for k, v in big.items()}}
     return {"benchmark": "solve_time", "scenario": CIRCLE.name, "settings": settings,
-            "machine": facts, "runs": runs, "like_for_like_no_7e": like, "target": target,
-            "notes": list(notes)}
+            "machine": facts, "runs": runs, "acados": anchor, "versus_acados": versus,
+            "like_for_like_no_7e": like, "target": target, "target_big_n": target_big, "notes": list(notes)}
 
 
 def format_report(summary: dict[str, Any]) -> str:
-    """The printed table, like-for-like ratios, target line and machine facts."""
+    """The printed table, ratios to rti and to acados, like-for-like ratios, targets, machine."""
     s = summary["settings"]
-    lw = max([17] + [len(r["label"]) for r in summary["runs"]])
+    rows = summary["runs"] + summary.get("acados", [])
+    lw = max([17] + [len(r["label"]) for r in rows])
     head = (f"{'solver':<{lw}} {'N':>3} {'steps':>5} {'p50_ms':>8} {'p95_ms':>8} {'p99_ms':>8} {'max_ms':>8} "
-            f"{'rmse_pos_m':>10} {'fail':>4} {'iters':>5} {'p50/rti':>8} {'p99/rti':>8}")
+            f"{'rmse_pos_m':>10} {'rmse/ip':>7} {'fail':>4} {'iters':>5} {'p50/rti':>8} {'p99/rti':>8}")
     lines = [
         f"solve-time benchmark: circle scenario ({summary['scenario']}), closed loop, δ = {s['dt_s']:g} s, "
-        f"{s['steps']} steps per run after {s['warmup_steps']} warm-up steps (excluded);",
+        f"{s['steps']} steps per run after {s['warmup_steps']} warm-up steps (excluded); "
+        f"{s.get('repeats', 1)} interleaved repeat(s), every percentile the median over them;",
         "time = full guidance step g.step(x, t, plan, horizon=N) with time.perf_counter "
-        "(do-mpc: mpc.make_step(x)); rmse_pos_m over the second half; fail = fallback to h(x) "
-        "(do-mpc: unsuccessful solve)",
+        "(do-mpc: mpc.make_step(x); acados: the anchor's whole step); rmse_pos_m over the second half, "
+        "rmse/ip = over ipopt's at that N; fail = fallback to h(x) (do-mpc: unsuccessful solve)",
+        "rti/fastrti use the config's stability mode (controller.stability); '(paper (7e))' the paper's "
+        "(7e), which is what the acados anchor solves (7e: its row at every stage, 7e0: stage 0 only)",
         "",
         head,
         "-" * len(head),
     ]
-    for r in summary["runs"]:
+    for r in sorted(rows, key=lambda r: (r["horizon"], 0 if r in summary["runs"] else 1)):
         lines.append(
             f"{r['label']:<{lw}} {r['horizon']:>3} {r['steps']:>5} {r['p50_ms']:>8.3f} {r['p95_ms']:>8.3f} "
-            f"{r['p99_ms']:>8.3f} {r['max_ms']:>8.3f} {r['rmse_pos_m']:>10.4f} {r['failed_steps']:>4} "
-            f"{r['mean_iterations']:>5.1f} {_fmt_ratio(r['p50_over_rti'])} {_fmt_ratio(r['p99_over_rti'])}")
+            f"{r['p99_ms']:>8.3f} {r['max_ms']:>8.3f} {r['rmse_pos_m']:>10.4f} "
+            f"{_fmt_ratio(r.get('rmse_over_ipopt'))[1:]} {r['failed_steps']:>4} "
+            f"{r['mean_iterations']:>5.1f} {_fmt_ratio(r.get('p50_over_rti'))} "
+            f"{_fmt_ratio(r.get('p99_over_rti'))}")
+    if summary.get("versus_acados"):
+        lines += ["", "against acados (its best configuration per percentile at that N; "
+                  "ratio = ours / acados):"]
+        for v in summary["versus_acados"]:
+            verdict = "at or below" if v["at_or_below"] else "ABOVE"
+            lines.append(
+                f"  N = {v['horizon']:>2} {v['label']:<22} p50 {v['p50_ms']:.3f} / "
+                f"{v['acados_best_p50_ms']:.3f} ms "
+                f"= {v['p50_over_acados']:.2f}x ({v['acados_best_p50']}), p99 {v['p99_ms']:.3f} / "
+                f"{v['acados_best_p99_ms']:.3f} ms = {v['p99_over_acados']:.2f}x ({v['acados_best_p99']}): "
+                f"{verdict}")
     if summary["like_for_like_no_7e"]:
         lines += ["", "like-for-like (both without (7e)): do-mpc (no (7e)) / rti (no (7e))"]
         for e in summary["like_for_like_no_7e"]:
@@ -449,13 +624,20 @@ def format_report(summary: dict[str, Any]) -> str:
                   f"p99 = {t['p99_ms']:.3f} ms{over99}, on {m['cores_usable']} usable cores)"]
     else:
         lines += ["", head_t + "not measured (run rti with N = 20)"]
+    tb = summary.get("target_big_n", {})
+    for k, v in tb.get("p99_ms", {}).items():
+        lines.append(f"target for {k} at N = {tb['horizon']}: p99 ≤ {tb['p99_max_ms']:g} ms: "
+                     f"{'met' if tb['met'][k] else 'NOT met'} (measured p99 = {v:.3f} ms)")
     if summary["notes"]:
         lines += ["", "notes:"] + [f"  - {n}" for n in summary["notes"]]
+    load_end = m.get("loadavg_1min_end")
     lines += [
         "",
         f"machine: {m['cpu_model']}, {m['cores_logical']} logical cores ({m['cores_usable']} usable), "
-        f"load average (1 min) at start {m['loadavg_1min']:.2f}" if m["loadavg_1min"] is not None else
+        f"load average (1 min) at start {m['loadavg_1min']:.2f}"
+        + (f", at end {load_end:.2f}" if load_end is not None else "") if m["loadavg_1min"] is not None else
         f"machine: {m['cpu_model']}, {m['cores_logical']} logical cores ({m['cores_usable']} usable)",
+        "timings on a loaded machine spread by ±30–50 % and more in p99: compare ratios within one run",
         f"versions: python {m['python']}, casadi {m['casadi']}, numpy {m['numpy']}, do-mpc {m['do_mpc']}; "
         f"{m['platform']}",
         f"wall time of the whole benchmark: {s['wall_s']:.1f} s",
@@ -488,11 +670,19 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by ``mavguide bench``)."""
     p = argparse.ArgumentParser(prog="mavguide bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=600, help="timed closed-loop steps per run (default 600)")
-    p.add_argument("--horizons", type=_int_list, default=[7, 20, 50],
-                   help="comma-separated N (default 7,20,50)")
-    p.add_argument("--solvers", type=_solver_list, default=["rti", "sqp", "ipopt", "do-mpc"],
-                   help="comma-separated from rti,sqp,ipopt,do-mpc,rti-no7e (default rti,sqp,ipopt,do-mpc; "
-                        "rti-no7e is added when do-mpc runs)")
+    p.add_argument("--horizons", type=_int_list, default=[7, 20, 50, 100],
+                   help=f"comma-separated N (default 7,20,50,100; above {BIG_N} only rti/fastrti rows)")
+    p.add_argument("--solvers", type=_solver_list, default=list(DEFAULT_SOLVERS),
+                   help=f"comma-separated from {','.join(SOLVERS)} (default {','.join(DEFAULT_SOLVERS)}; "
+                        "rti-no7e is added when do-mpc runs; -paper: the paper's (7e), -no7e: none)")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="interleaved repeats (every N: every solver, then acados); medians (default 1)")
+    p.add_argument("--acados", choices=["auto", "on", "off"], default="auto",
+                   help="the acados anchor (../shared/bench/acados, see its README): auto = when it has been "
+                        "set up (its scratch venv exists), on = always (run.sh sets it up), off")
+    p.add_argument("--acados-script", type=Path, default=None,
+                   help="the anchor's run.sh (default $MAVGUIDE_ACADOS_ANCHOR or shared/bench/acados/run.sh "
+                        "next to the project)")
     p.add_argument("--slow-steps", type=int, default=None,
                    help="steps for ipopt and do-mpc (default: --steps)")
     p.add_argument("--run-cap-s", type=float, default=60.0,
@@ -524,13 +714,31 @@ def main(argv: list[str] | None = None) -> int:
     facts = machine_facts()
     print(f"solve_time: solvers {','.join(solvers)}, N = {','.join(map(str, args.horizons))}, "
           f"{args.steps} steps (ipopt/do-mpc {min(slow_steps, args.steps)}), config {args.config}")
+    anchor = None
+    pre_notes = []
+    if args.acados != "off" and args.config.resolve() == CIRCLE.resolve():
+        script = AcadosAnchor.find(args.acados_script)
+        if script is None:
+            pre_notes.append("acados anchor: run.sh not found (--acados-script or $MAVGUIDE_ACADOS_ANCHOR)")
+        elif args.acados == "on" or AcadosAnchor.ready():
+            anchor = AcadosAnchor(script)
+        else:
+            pre_notes.append(f"acados anchor not set up (run `bash {script}` once, or --acados on): its rows "
+                             "are skipped")
+    elif args.acados != "off":
+        pre_notes.append("acados anchor: only for the circle scenario (it writes out configs/circle.toml)")
+    for m in pre_notes:
+        print("note: " + m)
     t0 = time.perf_counter()
-    results, notes = run_benchmark(cfg, solvers, args.horizons, args.steps, slow_steps=slow_steps,
-                                   run_cap_s=args.run_cap_s)
+    results, anchor_rows, notes = run_benchmark(
+        cfg, solvers, args.horizons, args.steps, slow_steps=slow_steps, run_cap_s=args.run_cap_s,
+        repeats=max(1, args.repeats), acados=anchor)
+    facts["loadavg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     settings = {"steps": args.steps, "slow_steps": min(slow_steps, args.steps), "horizons": args.horizons,
                 "solvers": solvers, "warmup_steps": WARMUP_STEPS, "dt_s": cfg.controller.dt_s,
+                "repeats": max(1, args.repeats), "acados": anchor is not None,
                 "quick": bool(args.quick), "config": str(args.config), "wall_s": time.perf_counter() - t0}
-    summary = report(results, facts, notes, settings)
+    summary = report(results, facts, [*pre_notes, *notes], settings, anchor_rows)
     print()
     print(format_report(summary))
     if args.json is not None:

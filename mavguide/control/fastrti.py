@@ -197,8 +197,8 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     n_obs = len(nmpc.obstacles)
     centers = [p[8 + 3 * j: 11 + 3 * j] for j in range(n_obs)]
     sigma = nmpc._sigma(xc[0:3], centers, ca) if n_obs else 0.0
-    bound, v0, v1h = bs.certificate_bound(xc, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step, ctrl.u_max,
-                                          ctrl.certificate_beta, ctrl.certificate_kappa, sigma,
+    bound, v0, v1h = bs.certificate_bound(xc, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step,
+                                          ctrl.u_max, ctrl.certificate_beta, ctrl.certificate_kappa, sigma,
                                           ctrl.certificate_v_min, ca)
     uh = ca.fmin(ca.fmax(bs.h(xc, xr0, acc0, nmpc.model, a1, a2, ca), -ctrl.u_max), ctrl.u_max)
     cb = _dense("fr_cb", [xc, p], ca.vertcat(bound, v0, v1h, uh))
@@ -316,7 +316,7 @@ class FastRtiStep:
         in the ``"discrete"`` mode, û₀ projected toward sat h(x) with x̂₁ following) and the (7e)
         value, all in the one C call; the outcome comes from the QP's status.  ``p`` is the
         parameter vector of :meth:`Nmpc.solve` and ``w0`` its initial guess."""
-        from mavguide.control.nmpc import Plan  # noqa: PLC0415 - nmpc imports this module lazily
+        from mavguide.control.nmpc import Plan
 
         n, lay = self.n, self.layout
         out = self(np.concatenate((x0, p, w0)))
@@ -330,7 +330,8 @@ class FastRtiStep:
         k = nw + 1
         e = out[k: k + self._n_extras]
         con, bound, v1, v0, v1h, scale = out[k + self._n_extras: k + self._n_extras + 6]
-        cert = bs.Certificate(bound=float(bound), v1=float(v1), v0=float(v0), v1_h=float(v1h), scale=float(scale))
+        cert = bs.Certificate(bound=float(bound), v1=float(v1), v0=float(v0), v1_h=float(v1h),
+                              scale=float(scale))
         return Plan(status=status, success=True, u=u, x=x, t_s=t_s, horizon=n, iterations=iters,
                     solve_s=float("nan"), slack=max(slack, 0.0), contraction=float(con), cost=float(out[nw]),
                     xr0=e[0:NX], acc0=e[NX: NX + NU], xr1=e[NX + NU: 2 * NX + NU], acc1=e[2 * NX + NU:],
