@@ -135,7 +135,7 @@ class ControllerConfig:
     )
     slack_weight: float = _r(1e5, "paper: weight on the constraint's slack (soft (7e))", gt=0.0, le=1e12)
     solver: Literal["rti", "fastrti", "sqp", "ipopt"] = _r(
-        "rti", "rti: one Gauss–Newton SQP step (hpipm) per tick; fastrti: the same step as compiled C "
+        "fastrti", "rti: one Gauss–Newton SQP step (hpipm) per tick; fastrti: the same step as compiled C "
         "(Riccati + active set; rti without a C compiler); sqp: iterate; ipopt: reference"
     )
     max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)

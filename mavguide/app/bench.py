@@ -33,12 +33,15 @@ nothing here asserts a timing.
 from __future__ import annotations
 
 import argparse
+import collections
+import csv
 import dataclasses
 import gc
 import json
 import math
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -645,6 +648,91 @@ def format_report(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------- Algorithm 1 in the daemon
+
+
+DAEMON_DT_S = 0.05
+DAEMON_N_MAX = 50
+
+
+def daemon_config_text(solver: str, dt_s: float = DAEMON_DT_S, n_max: int = DAEMON_N_MAX) -> str:
+    """configs/circle.toml with δ = ``dt_s``, Algorithm 1 on (N from 7 up to ``n_max``) and ``solver``."""
+    text = CIRCLE.read_text()
+    subs = [(r"(?m)^dt_s = .*$", f"dt_s = {dt_s!r}"), (r"(?m)^solver = .*$", f'solver = "{solver}"'),
+            (r"(?m)^adaptive = .*$", f"adaptive = true\nn_min = 2\nn_max = {n_max}")]
+    for pat, rep in subs:
+        text, k = re.subn(pat, rep, text, count=1)
+        if k != 1:
+            raise RuntimeError(f"{CIRCLE}: no line matching {pat!r} to set")
+    return text
+
+
+def run_daemon_horizon(solver: str, duration_s: float, log: Any = print) -> dict[str, Any]:
+    """Fly ``mavguide demo`` (the daemon against the bundled simulator over loopback UDP) with the
+    config of :func:`daemon_config_text` and read what Algorithm 1 did from its guidance.csv: the
+    largest N, when N first reached n_max, the share of guided ticks at n_max after that, the
+    fallbacks, and t_p percentiles (ms)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_path = Path(tmp) / f"circle-{solver}-dt{DAEMON_DT_S:g}.toml"
+        cfg_path.write_text(daemon_config_text(solver))
+        c = cfgmod.load(cfg_path)
+        if not (c.controller.dt_s == DAEMON_DT_S and c.horizon.adaptive and c.horizon.n_max == DAEMON_N_MAX):
+            raise RuntimeError(f"{cfg_path}: the δ / Algorithm 1 settings did not take")
+        out = Path(tmp) / "out"
+        cmd = [sys.executable, "-m", "mavguide", "demo", "--scenario", str(cfg_path), "--duration",
+               f"{duration_s:g}", "--out", str(out)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 600, check=False)
+        wall = time.perf_counter() - t0
+        csvs = sorted(out.rglob("guidance.csv"))
+        if proc.returncode != 0 or not csvs:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+            return {"solver": solver, "error": f"demo exit {proc.returncode}: {' | '.join(tail)}"}
+        with csvs[0].open() as fh:
+            rows = [r for r in csv.DictReader(fh) if r.get("action") == "guide"]
+    if not rows:
+        return {"solver": solver, "error": "no guided ticks in guidance.csv"}
+    t = np.array([float(r["t_ref_s"]) for r in rows])
+    n = np.array([int(r["horizon"]) for r in rows])
+    fb = np.array([r["fallback"].strip().lower() in ("1", "true", "yes") for r in rows])
+    tp = np.array([float(r["t_p_ms"]) for r in rows if r["t_p_ms"] not in ("", "nan")])
+    why = collections.Counter(f"{r['status']}: {r['reason']}"[:90]
+                              for r, f in zip(rows, fb, strict=True) if f)
+    at_max = np.nonzero(n >= DAEMON_N_MAX)[0]
+    first = int(at_max[0]) if at_max.size else None
+    res: dict[str, Any] = {
+        "solver": solver, "dt_s": DAEMON_DT_S, "n_max": DAEMON_N_MAX, "guided_ticks": len(rows),
+        "max_horizon": int(n.max()), "fallbacks": int(fb.sum()),
+        "reached_n_max_at_t_ref_s": float(t[first]) if first is not None else None,
+        "share_at_n_max_after": float(np.mean(n[first:] >= DAEMON_N_MAX)) if first is not None else 0.0,
+        "t_p_p50_ms": float(np.percentile(tp, 50)) if tp.size else math.nan,
+        "t_p_p99_ms": float(np.percentile(tp, 99)) if tp.size else math.nan,
+        "wall_s": wall, "fallback_reasons": dict(why.most_common(3)),
+    }
+    log(f"  daemon {solver}: N max {res['max_horizon']}, fallbacks {res['fallbacks']} of {len(rows)} ticks")
+    return res
+
+
+def format_daemon(rows: Sequence[dict[str, Any]]) -> str:
+    """One line per solver of the Algorithm 1 run in the daemon."""
+    lines = [f"Algorithm 1 in the daemon (mavguide demo against the simulator over loopback UDP, circle, "
+             f"δ = {DAEMON_DT_S:g} s, N from 7, n_max = {DAEMON_N_MAX}):"]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"  {r['solver']}: {r['error']}")
+            continue
+        if r["reached_n_max_at_t_ref_s"] is not None:
+            reach = (f"reached n_max = {r['n_max']} at t = {r['reached_n_max_at_t_ref_s']:.2f} s, then "
+                     f"{100 * r['share_at_n_max_after']:.1f} % of the ticks at it")
+        else:
+            reach = f"did NOT reach n_max (max N {r['max_horizon']})"
+        lines.append(f"  {r['solver']:<8} {reach}; fallbacks {r['fallbacks']} of {r['guided_ticks']} "
+                     f"guided ticks; t_p p50 {r['t_p_p50_ms']:.2f} ms, p99 {r['t_p_p99_ms']:.2f} ms")
+        for why, k in r.get("fallback_reasons", {}).items():
+            lines.append(f"           {k} x {why}")
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -691,6 +779,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario config (default configs/circle.toml)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write all numbers to FILE")
     p.add_argument("--quick", action="store_true", help="smoke run: 100 steps, N = 7 and 20 only")
+    p.add_argument("--daemon", type=float, default=0.0, metavar="SECONDS",
+                   help=f"also fly Algorithm 1 in the daemon (mavguide demo, δ = {DAEMON_DT_S:g} s, "
+                        f"n_max = {DAEMON_N_MAX}) for SECONDS with rti and fastrti; 0 = off (default)")
     return p
 
 
@@ -733,14 +824,22 @@ def main(argv: list[str] | None = None) -> int:
     results, anchor_rows, notes = run_benchmark(
         cfg, solvers, args.horizons, args.steps, slow_steps=slow_steps, run_cap_s=args.run_cap_s,
         repeats=max(1, args.repeats), acados=anchor)
+    daemon_rows = []
+    if args.daemon > 0:
+        for solver in ("rti", "fastrti"):
+            daemon_rows.append(run_daemon_horizon(solver, args.daemon))
     facts["loadavg_1min_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     settings = {"steps": args.steps, "slow_steps": min(slow_steps, args.steps), "horizons": args.horizons,
                 "solvers": solvers, "warmup_steps": WARMUP_STEPS, "dt_s": cfg.controller.dt_s,
                 "repeats": max(1, args.repeats), "acados": anchor is not None,
                 "quick": bool(args.quick), "config": str(args.config), "wall_s": time.perf_counter() - t0}
     summary = report(results, facts, [*pre_notes, *notes], settings, anchor_rows)
+    summary["daemon_algorithm1"] = daemon_rows
     print()
     print(format_report(summary))
+    if daemon_rows:
+        print()
+        print(format_daemon(daemon_rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2) + "\n")

@@ -205,9 +205,11 @@ def test_a_real_qp_failure_flies_h_and_is_not_the_next_warm_start() -> None:
     """The default rti path with inconsistent data reaching hpipm: a warm start whose later
     stages hold 1e12 (finite, so nothing upstream rejects it).  The QP does not solve; the whole-plan
     check (every stage's linearised dynamics and box) catches it, h(x) saturated flies, and no plan
-    is handed back as the next warm start.  With NaN in the warm start CasADi raises: also h(x)."""
+    is handed back as the next warm start.  With NaN in the warm start CasADi raises: also h(x).
+    (The rti path pinned: the default fastrti has its own QP-failure tests in test_fastrti.py.)"""
+    rti = Guidance(dataclasses.replace(CFG, controller=dataclasses.replace(CFG.controller, solver="rti")))
     x = np.zeros(8)
-    good = NMPC.step(x, 0.0)
+    good = rti.step(x, 0.0)
     assert good.plan is not None
     assert not good.diag.fallback
     for val in (1e12, math.nan):
@@ -215,7 +217,7 @@ def test_a_real_qp_failure_flies_h_and_is_not_the_next_warm_start() -> None:
         u[3, :] = val
         xs[4, 3] = val
         bad = dataclasses.replace(good.plan, u=u, x=xs)
-        r = NMPC.step(x, 0.1, bad)
+        r = rti.step(x, 0.1, bad)
         assert r.diag.fallback, r.diag.status
         if val == 1e12:
             assert r.diag.status == "qp_failed"
@@ -223,5 +225,5 @@ def test_a_real_qp_failure_flies_h_and_is_not_the_next_warm_start() -> None:
             assert r.diag.status.startswith("error")
         assert r.plan is None
         np.testing.assert_allclose(r.command, _h_sat(x, 0.1), atol=0)
-    nxt = NMPC.step(x, 0.2, None)  # cold start after the failure: solves again
+    nxt = rti.step(x, 0.2, None)  # cold start after the failure: solves again
     assert not nxt.diag.fallback
