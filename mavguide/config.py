@@ -345,6 +345,10 @@ class ServiceConfig:
     solve_wait_s: float | None = _r(
         None, "wall time a tick waits for the worker's solve before flying h(x) (s); default 0.7·δ", gt=0.0
     )
+    position_jump_m: float = _r(
+        0.5, "a LOCAL_POSITION_NED this far from the previous sample's prediction is a jump: "
+             "re-anchored with a reset flag, else held as a glitch (m)", gt=0.0, le=100.0,
+    )
     rate_watch_fraction: float = _r(
         0.5, "re-send SET_MESSAGE_INTERVAL when a stream's rate over 1 s drops below this fraction "
              "of telemetry_rate_hz", gt=0.0, le=1.0,

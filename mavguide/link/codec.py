@@ -1,4 +1,5 @@
-"""Sans-I/O MAVLink 2 codec over pymavlink's generated ``common`` dialect.
+"""Sans-I/O MAVLink 2 codec over pymavlink's generated ``ardupilotmega`` dialect (``common``
+plus ArduPilot's messages).
 
 ``feed(datagram)`` -> decoded messages (bad frames dropped and counted);
 ``encode(msg)`` -> bytes to hand to a transport (advances the sequence number).
@@ -14,8 +15,9 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink2
-from pymavlink.dialects.v20.common import MAVLink_message as MAVLinkMessage
+# ardupilotmega: the common dialect plus ArduPilot's messages (EKF_STATUS_REPORT, ...)
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.dialects.v20.ardupilotmega import MAVLink_message as MAVLinkMessage
 
 __all__ = ["CodecStats", "MavlinkCodec", "all_finite", "mavlink2"]
 

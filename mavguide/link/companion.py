@@ -25,6 +25,12 @@ Rules (``../shared/MAVLINK.md``):
   at the next tick for good (no re-request, no fighting); the end of the trajectory holds (zero
   velocity) or lands.
 
+- Estimator: a LOCAL_POSITION_NED farther than ``position_jump_m`` from the previous sample's
+  prediction is a jump.  With a reset flag (PX4 ODOMETRY ``reset_counter`` changing within
+  ``RESET_MATCH_S``) the jump is taken out of every later position (re-anchoring the path and
+  the obstacles); without one it is a glitch: not used (zero velocity) until the estimate comes
+  back.  ESTIMATOR_STATUS / EKF_STATUS_REPORT flags lacking attitude, velocity or relative
+  position (or in constant-position mode, GPS glitching) also make the estimate unusable.
 - Reboots: ``time_boot_ms`` jumping back by more than ``reboot_backjump_s`` on 3 samples in a
   row that increase among themselves, with a HEARTBEAT since the first of them, is a reboot (a
   single replayed or reordered frame is not): commanding stops for good (``reboot``), the
@@ -113,6 +119,21 @@ RATE_WINDOW_S = 1.0
 REBOOT_SAMPLES = 3
 
 _LPN_FIELDS = ("x", "y", "z", "vx", "vy", "vz")
+#: Estimator health and reset messages: PX4 ODOMETRY (reset_counter) and ESTIMATOR_STATUS,
+#: ArduPilot EKF_STATUS_REPORT.
+_ESTIMATOR_MESSAGES = ("ODOMETRY", "ESTIMATOR_STATUS", "EKF_STATUS_REPORT")
+#: Flags an estimate needs for velocity guidance: attitude, horizontal and vertical velocity,
+#: relative horizontal position (the same bits in ESTIMATOR_STATUS_FLAGS and EKF_STATUS_FLAGS).
+_ESTIMATE_NEEDED = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ
+                    | mavlink2.ESTIMATOR_VELOCITY_VERT | mavlink2.ESTIMATOR_POS_HORIZ_REL)
+#: Flags that make an estimate unusable: constant-position mode; PX4 GPS glitch (1024, which is
+#: EKF_UNINITIALIZED in ArduPilot's enum: unusable too); ArduPilot GPS glitching.
+_ESTIMATE_BAD = {"ESTIMATOR_STATUS": mavlink2.ESTIMATOR_CONST_POS_MODE | mavlink2.ESTIMATOR_GPS_GLITCH,
+                 "EKF_STATUS_REPORT": mavlink2.EKF_CONST_POS_MODE | mavlink2.EKF_UNINITIALIZED
+                 | mavlink2.EKF_GPS_GLITCHING}
+#: A reset flag (ODOMETRY.reset_counter changing) and a position jump belong together when they
+#: arrive within this time of each other (s).
+RESET_MATCH_S = 0.5
 _ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
 
 
@@ -268,6 +289,9 @@ class CompanionStats:
     time_backwards: int = 0   # time_boot_ms older than the last accepted sample
     duplicate: int = 0        # time_boot_ms equal to the last accepted sample (duplicate / replay)
     reboots: int = 0          # vehicle reboots detected (time_boot_ms restarted)
+    estimator_resets: int = 0  # flagged resets: path re-anchored
+    glitches: int = 0         # position jumps without a reset flag: held
+    bad_estimate: int = 0     # estimator status messages flagging a bad estimate
     rate_reasserts: int = 0   # SET_MESSAGE_INTERVAL sent again because a stream's rate dropped
     other: int = 0            # messages of types the companion does not use
     yaw_rate_clipped: int = 0  # setpoints whose |yaw rate| was clipped below π rad/s (counted by the loop)
@@ -382,6 +406,15 @@ class Companion:
         self.reason = ""
         self._lpn = _Sample("LOCAL_POSITION_NED", mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
         self._att = _Sample("ATTITUDE", mavlink2.MAVLINK_MSG_ID_ATTITUDE)
+        self._reset_shift_ned: tuple[float, ...] = (0.0, 0.0, 0.0)  # sum of flagged reset jumps (m)
+        self._odom_resets: int | None = None
+        self._reset_flag_s = -math.inf
+        self._lpn_prev: tuple[float, ...] = ()
+        self._lpn_prev_ms = -1
+        # unresolved glitch: (sample before, its time_boot_ms, jump NED (m), when)
+        self._glitch: tuple[tuple[float, ...], int, tuple[float, ...], float] | None = None
+        self._estimate_flagged = False
+        self._untrusted_since_s = math.inf
         self._interval_acked_s: dict[int, float] = {}  # message id -> when its interval was acknowledged
         self._rate_asserted_s: dict[int, float] = {}
         self._events: list[tuple[str, str]] = []
@@ -402,15 +435,18 @@ class Companion:
         if mtype == "HEARTBEAT":
             self._on_heartbeat(msg, src_sys, src_comp, now_s)
             return
-        if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK"):
+        if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK", *_ESTIMATOR_MESSAGES):
             self.stats.other += 1
             return
         v = self.vehicle
         if v is None or src_sys != v.system_id or src_comp != AUTOPILOT_COMPONENT_ID:
             self.stats.foreign += 1
             return
-        if mtype == "LOCAL_POSITION_NED":
-            self._on_sample(self._lpn, msg, _LPN_FIELDS, now_s)
+        if mtype in _ESTIMATOR_MESSAGES:
+            self._on_estimator(msg, mtype, now_s)
+        elif mtype == "LOCAL_POSITION_NED":
+            if self._on_sample(self._lpn, msg, _LPN_FIELDS, now_s):
+                self._check_jump(now_s)
         elif mtype == "ATTITUDE":
             self._on_sample(self._att, msg, _ATT_FIELDS, now_s)
         else:
@@ -449,19 +485,20 @@ class Companion:
             return False
         return int(msg.type) not in (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
-    def _on_sample(self, sample: _Sample, msg: Any, fields: Sequence[str], now_s: float) -> None:
+    def _on_sample(self, sample: _Sample, msg: Any, fields: Sequence[str], now_s: float) -> bool:
+        """Accept a telemetry sample; False when it was ignored (and counted)."""
         if not all_finite(msg, fields):
             self.stats.nonfinite += 1
-            return
+            return False
         boot_ms = int(msg.time_boot_ms)
         if boot_ms < sample.boot_ms:
             self.stats.time_backwards += 1
             self._reboot_evidence(sample, boot_ms, now_s)
-            return
+            return False
         sample.jump_boot_ms.clear()
         if boot_ms == sample.boot_ms:  # a duplicate or a replay: never refreshes freshness
             self.stats.duplicate += 1
-            return
+            return False
         sample.rx_s, sample.boot_ms = now_s, boot_ms
         sample.values = tuple(float(getattr(msg, f)) for f in fields)
         sample.rx_times.append(now_s)
@@ -471,6 +508,7 @@ class Companion:
             self.stats.local_position += 1
         else:
             self.stats.attitude += 1
+        return True
 
     def _reboot_evidence(self, sample: _Sample, boot_ms: int, now_s: float) -> None:
         """A sample older than the last accepted one: a reboot when ``REBOOT_SAMPLES`` such
@@ -497,6 +535,8 @@ class Companion:
         self._att = _Sample(self._att.name, self._att.message_id)
         self._intervals_done.clear()
         self._interval_acked_s.clear()
+        self._lpn_prev, self._lpn_prev_ms, self._glitch = (), -1, None  # a new estimate
+        self._settle_trust()
         for key in [k for k in self._retry.slots if k.startswith("interval:")]:
             del self._retry.slots[key]
         what = (f"vehicle rebooted ({sample.name} time_boot_ms {old_ms} -> {boot_ms} with a new "
@@ -579,7 +619,81 @@ class Companion:
         """Paper state x (8,) ENU/FLU from the latest accepted samples (check freshness first)."""
         x, y, z, vx, vy, vz = self._lpn.values
         _roll, _pitch, yaw, yawspeed = self._att.values
-        return state_from_mavlink((x, y, z), (vx, vy, vz), yaw, yawspeed)
+        cx, cy, cz = self._reset_shift_ned
+        return state_from_mavlink((x - cx, y - cy, z - cz), (vx, vy, vz), yaw, yawspeed)
+
+    @property
+    def trusted(self) -> bool:
+        """The estimate may be used: no unresolved position glitch, no bad-estimate flag."""
+        return self._glitch is None and not self._estimate_flagged
+
+    def _on_estimator(self, msg: Any, mtype: str, now_s: float) -> None:
+        if mtype == "ODOMETRY":
+            counter = int(getattr(msg, "reset_counter", 0))
+            if self._odom_resets is not None and counter != self._odom_resets:
+                self._reset_flag_s = now_s
+                if self._glitch is not None and now_s - self._glitch[3] <= RESET_MATCH_S:
+                    jump = self._glitch[2]
+                    self._glitch = None
+                    self._re_anchor(jump, "the jump came first")
+            self._odom_resets = counter
+            return
+        flags = int(msg.flags)
+        bad = (flags & _ESTIMATE_NEEDED) != _ESTIMATE_NEEDED or bool(flags & _ESTIMATE_BAD[mtype])
+        if bad and not self._estimate_flagged:
+            self.stats.bad_estimate += 1
+            self._untrusted_since_s = min(self._untrusted_since_s, now_s)
+            self._event("warning", f"{mtype} flags 0x{flags:x}: estimate not usable for guidance: "
+                                   "zero velocity")
+        elif not bad and self._estimate_flagged:
+            self._event("warning", f"{mtype} flags 0x{flags:x}: estimate usable again")
+        self._estimate_flagged = bad
+        self._settle_trust()
+
+    def _check_jump(self, now_s: float) -> None:
+        """A new LOCAL_POSITION_NED: compare it with the previous sample's prediction."""
+        cur = self._lpn.values
+        prev, prev_ms = self._lpn_prev, self._lpn_prev_ms
+        self._lpn_prev, self._lpn_prev_ms = cur, self._lpn.boot_ms
+        if not prev:
+            return
+        if self._glitch is not None:  # back near where the estimate was before the glitch?
+            ref, ref_ms = self._glitch[0], self._glitch[1]
+            dt = (self._lpn.boot_ms - ref_ms) / 1000.0
+            pred = [ref[i] + ref[3 + i] * dt for i in range(3)]
+            if math.dist(cur[0:3], pred) <= self.cfg.position_jump_m:
+                self._glitch = None
+                self._event("warning", "position estimate back after the glitch: trusted again")
+                self._settle_trust()
+            return
+        dt = (self._lpn.boot_ms - prev_ms) / 1000.0
+        pred = [prev[i] + prev[3 + i] * dt for i in range(3)]
+        jump = tuple(cur[i] - pred[i] for i in range(3))
+        if math.hypot(*jump) <= self.cfg.position_jump_m:
+            return
+        if now_s - self._reset_flag_s <= RESET_MATCH_S:
+            self._re_anchor(jump, "flagged by ODOMETRY.reset_counter")
+            return
+        self.stats.glitches += 1
+        self._glitch = (prev, prev_ms, jump, now_s)
+        self._untrusted_since_s = min(self._untrusted_since_s, now_s)
+        self._event("warning", f"position estimate jumped {math.hypot(*jump):.2f} m without a reset flag "
+                               "(glitch): not used, zero velocity")
+
+    def _re_anchor(self, jump_ned: tuple[float, ...], how: str) -> None:
+        """A flagged estimator reset moved the estimate by ``jump_ned`` (m, NED): measure from
+        now on in the frame before the reset, so the path and the obstacles (given in that
+        frame) stay where they were relative to the vehicle, which did not move."""
+        self.stats.estimator_resets += 1
+        self._reset_shift_ned = tuple(self._reset_shift_ned[i] + jump_ned[i] for i in range(3))
+        n, e, d = jump_ned
+        self._event("warning", f"estimator reset ({how}): position jumped {math.hypot(*jump_ned):.2f} m "
+                               f"(N {n:+.2f}, E {e:+.2f}, D {d:+.2f}); path and obstacles re-anchored")
+        self._settle_trust()
+
+    def _settle_trust(self) -> None:
+        if self.trusted:
+            self._untrusted_since_s = math.inf
 
     def reference_time_s(self, now_s: float) -> float:
         """Reference time t (s since engage; NaN before)."""
@@ -609,7 +723,7 @@ class Companion:
         self._request_telemetry(now_s, commands)
         if self.phase is Phase.REBOOT:  # never again on our own; the link stays up
             return Action.NONE
-        fresh = self.state_fresh(now_s)
+        fresh = self.state_fresh(now_s) and self.trusted
         # pilot takeover: the mode left OFFBOARD/GUIDED or the vehicle disarmed while we own it
         if self._mode_owned and not (self.phase is Phase.LANDING and self._landed_mode(v)):
             self._armed_seen = self._armed_seen or v.armed
@@ -643,10 +757,12 @@ class Companion:
             if self._silent_after_stale(now_s):
                 return self._terminal(
                     Phase.LOST, f"no fresh state for {self.cfg.hold_s:g} s after the "
-                                f"{self.cfg.state_timeout_s:g} s timeout: stopped sending setpoints "
-                                "(the autopilot's failsafe takes over)")
+                                f"{self.cfg.state_timeout_s:g} s timeout (or an untrusted estimate): "
+                                "stopped sending setpoints (the autopilot's failsafe takes over)")
             if self.phase is not Phase.FINISHED:
-                if self.phase is not Phase.STALE:
+                if self.phase is not Phase.STALE and self.state_fresh(now_s):
+                    self._event("warning", "estimate not trusted: zero velocity")
+                elif self.phase is not Phase.STALE:
                     self._event("warning", f"state older than {self.cfg.state_timeout_s:g} s "
                                            f"(age {self.state_age_s(now_s):.2f} s): zero velocity")
                 self.phase = Phase.STALE
@@ -668,6 +784,10 @@ class Companion:
 
     def _silent_after_stale(self, now_s: float) -> bool:
         stale_since = min(self._lpn.rx_s, self._att.rx_s) + self.cfg.state_timeout_s
+        if not self.state_fresh(now_s):
+            stale_since = min(stale_since, self._untrusted_since_s)
+        else:
+            stale_since = self._untrusted_since_s
         return now_s - stale_since >= self.cfg.hold_s
 
     def _standby_stream_action(self, v: Vehicle) -> Action:

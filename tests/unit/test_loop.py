@@ -551,3 +551,101 @@ def test_px4_auto_engage_refuses_before_arming() -> None:
     assert {int(c.command) for c in _commands(out)} <= {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
     assert str(b.loop.companion.phase) == "refused"
     assert "1.50 m from the path's start" in b.loop.companion.reason
+
+
+# ---------------------------------------------------------------------- issue 8d: estimator resets
+
+
+def _odometry(counter: int) -> Any:
+    nan9 = [math.nan] * 21
+    return mavlink2.MAVLink_odometry_message(0, 1, 12, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                             0.0, 0.0, 0.0, nan9, nan9, counter, 0, 100)
+
+
+GOOD_FLAGS = 1 | 2 | 4 | 8 | 16 | 32
+
+
+@pytest.mark.parametrize("flag_first", [True, False])
+def test_flagged_estimator_reset_reanchors_the_path_and_the_vehicle_does_not_move(flag_first: bool) -> None:
+    b = Bench()
+    b.engage()
+    b.send(_odometry(0))
+    for _ in range(5):
+        b.step()
+    _m, _e, job = b.step()
+    assert job is not None
+    x_before = job.x.copy()
+    b.pos_ned = (b.pos_ned[0] + 3.0, b.pos_ned[1] - 1.0, b.pos_ned[2] + 0.5)  # the estimate jumps
+    if flag_first:
+        b.send(_odometry(1))
+        actions = []
+    else:
+        _m, end, job = b.step()  # the jump arrives before ODOMETRY: held as a glitch for now
+        assert job is None
+        assert end.record is not None
+        actions = [end.record.action]
+        b.send(_odometry(1))
+    for _ in range(5):
+        _m, end, job = b.step()
+        assert end.record is not None
+        actions.append(end.record.action)
+    assert actions[-5:] == ["guide"] * 5
+    assert job is not None
+    np.testing.assert_allclose(job.x, x_before, atol=1e-9)  # measured in the frame before the reset
+    assert b.loop.companion.stats.estimator_resets == 1
+    assert b.loop.companion.stats.glitches == (0 if flag_first else 1)
+
+
+def test_glitch_without_flag_holds_until_the_estimate_comes_back() -> None:
+    b = Bench()
+    b.engage()
+    for _ in range(5):
+        b.step()
+    good = b.pos_ned
+    b.pos_ned = (good[0] + 4.0, good[1], good[2])  # no ODOMETRY reset: a glitch
+    held = []
+    for _ in range(5):
+        msgs, end, job = b.step()
+        assert job is None
+        held += setpoints(msgs)
+    assert held
+    assert all(is_zero(sp) for sp in held)
+    assert b.loop.companion.stats.glitches == 1
+    b.pos_ned = good  # the estimate comes back
+    _m, _e, job = b.step()
+    _m, _e, job = b.step()
+    assert job is not None
+    assert b.loop.companion.stats.estimator_resets == 0
+
+
+def test_glitch_that_stays_goes_silent_after_hold_s() -> None:
+    b = Bench()
+    b.engage()
+    b.step()
+    b.pos_ned = (b.pos_ned[0], b.pos_ned[1] + 5.0, b.pos_ned[2])
+    for _ in range(15):
+        b.step()
+    assert str(b.loop.companion.phase) == "lost"
+
+
+@pytest.mark.parametrize("mtype", ["ESTIMATOR_STATUS", "EKF_STATUS_REPORT"])
+def test_bad_estimate_flags_hold_and_good_flags_resume(mtype: str) -> None:
+    def status(flags: int) -> Any:
+        if mtype == "ESTIMATOR_STATUS":
+            return mavlink2.MAVLink_estimator_status_message(0, flags, 0, 0, 0, 0, 0, 0, 0, 0)
+        return mavlink2.MAVLink_ekf_status_report_message(flags, 0, 0, 0, 0, 0)
+
+    b = Bench()
+    b.engage()
+    b.send(status(GOOD_FLAGS))
+    _m, _e, job = b.step()
+    assert job is not None
+    b.send(status(GOOD_FLAGS & ~8))  # no relative horizontal position
+    for _ in range(3):
+        msgs, _e, job = b.step()
+        assert job is None
+        assert all(is_zero(sp) for sp in setpoints(msgs))
+    b.send(status(GOOD_FLAGS))
+    _m, _e, job = b.step()
+    assert job is not None
+    assert b.loop.companion.stats.bad_estimate == 1
