@@ -26,11 +26,12 @@ Rules (``../shared/MAVLINK.md``):
   velocity) or lands.
 
 - Estimator: a LOCAL_POSITION_NED farther than ``position_jump_m`` from the previous sample's
-  prediction is a jump.  With a reset flag (PX4 ODOMETRY ``reset_counter`` changing within
-  ``RESET_MATCH_S``) the jump is taken out of every later position (re-anchoring the path and
-  the obstacles); without one it is a glitch: not used (zero velocity) until the estimate comes
-  back.  ESTIMATOR_STATUS / EKF_STATUS_REPORT flags lacking attitude, velocity or relative
-  position (or in constant-position mode, GPS glitching) also make the estimate unusable.
+  prediction (samples at most ``state_timeout_s`` apart) is a jump.  With a reset flag (PX4
+  ODOMETRY ``reset_counter`` changing within ``RESET_MATCH_S``) the jump is taken out of every
+  later position (re-anchoring the path and the obstacles); without one it is a glitch: not
+  used (zero velocity) until the estimate comes back.  ESTIMATOR_STATUS / EKF_STATUS_REPORT
+  flags lacking attitude, velocity or relative position (or in constant-position mode, GPS
+  glitching) also make the estimate unusable.
 - Reboots: ``time_boot_ms`` jumping back by more than ``reboot_backjump_s`` on 3 samples in a
   row that increase among themselves, with a HEARTBEAT since the first of them, is a reboot (a
   single replayed or reordered frame is not): commanding stops for good (``reboot``), the
@@ -667,6 +668,8 @@ class Companion:
                 self._settle_trust()
             return
         dt = (self._lpn.boot_ms - prev_ms) / 1000.0
+        if dt > self.cfg.state_timeout_s:  # after a gap the vehicle's motion is not predictable
+            return
         pred = [prev[i] + prev[3 + i] * dt for i in range(3)]
         jump = tuple(cur[i] - pred[i] for i in range(3))
         if math.hypot(*jump) <= self.cfg.position_jump_m:

@@ -605,7 +605,7 @@ def test_glitch_without_flag_holds_until_the_estimate_comes_back() -> None:
     b.pos_ned = (good[0] + 4.0, good[1], good[2])  # no ODOMETRY reset: a glitch
     held = []
     for _ in range(5):
-        msgs, end, job = b.step()
+        msgs, _end, job = b.step()
         assert job is None
         held += setpoints(msgs)
     assert held
