@@ -429,7 +429,10 @@ class SimConfig:
         None, "MAVLink 2 signing key file (64 hex characters, or a passphrase: key = SHA-256): sign "
         "everything sent, refuse and count unsigned or wrongly signed input"
     )
-    gps: bool = _r(True, "global position; false = indoor flight (PX4 refuses Hold and arming in it)")
+    gps: bool = _r(
+        True, "global position; false = indoor flight: PX4 refuses Hold and arming in it, ArduPilot sends no "
+        "LOCAL_POSITION_NED and refuses GUIDED/LOITER until SET_GPS_GLOBAL_ORIGIN"
+    )
     offboard_loss_action: Literal["position", "hold", "land"] = _r(
         "position", "PX4 COM_OBL_RC_ACT: mode after offboard loss (0 Position, 5 Hold, 4 Land)"
     )

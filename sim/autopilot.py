@@ -82,6 +82,8 @@ _FORCE_MAGIC = 21196  # ARM_DISARM param2: force (both stacks)
 
 #: PX4 modes that need a global position (ModeUtil/mode_requirements.cpp: mode_req_global_position)
 _PX4_NEEDS_GLOBAL = frozenset({"AUTO.LOITER", "AUTO.RTL", "AUTO.TAKEOFF", "AUTO.MISSION"})
+#: ArduCopter modes with requires_GPS() (a position estimate): refused without an EKF origin
+_ARDU_NEEDS_POSITION = frozenset({"GUIDED", "LOITER", "POSHOLD", "BRAKE", "RTL"})
 #: COM_OBL_RC_ACT: 0 Position, 5 Hold, 4 Land (failsafe.cpp fromOffboardLossActParam)
 _PX4_OFFBOARD_LOSS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
 _FALL_SPEED_M_S = 3.0  # a disarmed vehicle in the air comes down (crudely)
@@ -140,6 +142,8 @@ class Autopilot:
         #: estimator health and PX4 reset counter as telemetry shows them (the simulation sets them)
         self.ekf_healthy = True
         self.reset_counter = 0
+        #: the EKF has an origin: from GPS, or (ArduPilot without GPS) from SET_GPS_GLOBAL_ORIGIN
+        self.ekf_origin_set = cfg.gps or self.flavour == "px4"
         self.mode = ("AUTO.LOITER" if self.flavour == "px4" else ("LOITER" if airborne else "STABILIZE"))
         self._hold_pos: NDArray[np.float64] = x0[0:3].copy()
         self._hold_yaw_s = 0.0
@@ -223,6 +227,14 @@ class Autopilot:
             if self.flavour == "ardupilot" and self._for_us(msg):
                 self._request_data_stream(msg, now)
             return []
+        if mtype == "SET_GPS_GLOBAL_ORIGIN":
+            # ArduPilot GCS_Common.cpp handle_set_gps_global_origin -> AP_AHRS::set_origin: the
+            # way to give the EKF an origin indoors (mocap / flow); a GPS origin is not replaced
+            if self.flavour == "ardupilot" and int(msg.target_system) in (0, self.system_id):
+                if not self.ekf_origin_set:
+                    self.ekf_origin_set = True
+                    self._statustext("EKF3 origin set", mavlink2.MAV_SEVERITY_INFO)
+            return self._drain()
         return []
 
     def _timesync(self, msg: Msg, now: float) -> list[Outgoing]:
@@ -346,6 +358,10 @@ class Autopilot:
             if self.flavour == "ardupilot" and self.mode not in ARDU_ARMABLE and not force:
                 self._statustext("Arm: Mode not armable", mavlink2.MAV_SEVERITY_CRITICAL)
                 return _FAILED
+            if (self.flavour == "ardupilot" and not self.ekf_origin_set
+                    and self.mode in _ARDU_NEEDS_POSITION and not force):
+                self._statustext("PreArm: Need Position Estimate", mavlink2.MAV_SEVERITY_CRITICAL)
+                return _FAILED
             if self.flavour == "px4" and self._behaviour[self.mode] in ("land", "rtl") and not force:
                 return _TEMP_REJECTED
             if self.flavour == "px4" and not self.cfg.gps and self.mode in _PX4_NEEDS_GLOBAL and not force:
@@ -389,6 +405,8 @@ class Autopilot:
             return self.offboard_signal(now)  # offboardCheck.cpp: needs a recent setpoint
         if self.flavour == "px4" and not self.cfg.gps and name in _PX4_NEEDS_GLOBAL:
             return False  # ModeUtil/mode_requirements.cpp: mode_req_global_position
+        if self.flavour == "ardupilot" and not self.ekf_origin_set and name in _ARDU_NEEDS_POSITION:
+            return False  # ArduCopter/mode.cpp Copter::set_mode: requires_GPS() && !position_ok()
         if beh == "takeoff":
             return self.on_ground()
         return True

@@ -88,6 +88,7 @@ class VehicleView(Protocol):
     home_enu_m: NDArray[np.float64]
     ekf_healthy: bool
     reset_counter: int
+    ekf_origin_set: bool
 
     @property
     def custom_mode(self) -> int: ...
@@ -182,7 +183,10 @@ def _home_position(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     )
 
 
-def _local_position_ned(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+def _local_position_ned(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg | None:
+    if not v.ekf_origin_set:
+        # ArduPilot GCS_Common.cpp send_local_position: nothing without get_relative_position_NED_origin
+        return None
     kin = state_to_mavlink(x)
     p, vel = kin.pos_ned_m, kin.vel_ned_m_s
     return mavlink2.MAVLink_local_position_ned_message(v.time_boot_ms(now), *map(float, p), *map(float, vel))

@@ -189,6 +189,10 @@ def _cmd_demo(argv: Sequence[str]) -> int:
 
     path = find_config(a.scenario)
     cfg = load(path)
+    if cfg.reference.origin == "absolute":
+        # a vehicle's local frame is not the scenario's (its EKF origin is elsewhere; mavguide-sim
+        # models that): fly the scenario's path from where the vehicle engages
+        cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, origin="engage"))
     if a.duration is not None:
         if not a.duration > 0:
             raise MavguideError("--duration must be > 0")

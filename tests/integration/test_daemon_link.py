@@ -183,7 +183,10 @@ def test_telemetry_rate_drop_is_reasserted(tmp_path: Path) -> None:
 def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
     """origin = "absolute" with S(0) 20 m away: the daemon refuses to engage (before arming, on
     PX4), names the distance, and never commands the vehicle."""
-    over = {"reference": {"origin": "absolute", "center_m": [19.0, 0.0, 1.5], "max_start_distance_m": 2.0}}
+    over = {"reference": {"origin": "absolute", "center_m": [19.0, 0.0, 1.5], "max_start_distance_m": 2.0},
+            # the estimator's origin is not the start point (the simulator's defaults, pinned here):
+            # the vehicle sits at ENU (-3, 4, -0.6), S(0) = (20, 0, 1.5): 23.44 m
+            "sim": {"origin_offset_m": [4.0, -3.0], "ground_z_m": 0.6}}
     with flight(tmp_path, over) as fl:
         deadline = time.monotonic() + 10.0
         while "refused to engage" not in fl.daemon.stderr() and time.monotonic() < deadline:
@@ -192,7 +195,7 @@ def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
         hb = fl.sim.client.latest("HEARTBEAT")
         assert fl.daemon.stop(signal.SIGINT) == 0
     err = fl.daemon.stderr()
-    assert "refused to engage: the vehicle is 20.06 m from the path's start" in err
+    assert "refused to engage: the vehicle is 23.44 m from the path's start" in err
     assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
     assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}  # no arm, no mode request

@@ -161,3 +161,13 @@ def test_hidden_truth_vehicle_flies_its_own_gains(sim_factory, hover):
     lpn = c.latest("LOCAL_POSITION_NED", 0.1)
     # facing east (ψ = 0): north is body y (K_y = 0.8), east is body x (K_x = 1.25)
     assert (lpn.vx, lpn.vy) == pytest.approx((0.8, 1.25), abs=0.03)
+
+
+def test_ardupilot_indoors_sends_local_position_only_after_set_gps_global_origin(sim_factory):
+    sim = sim_factory(autopilot="ardupilot", config={"sim": {"gps": False}})
+    c = sim.client
+    assert c.collect(0.6, ["LOCAL_POSITION_NED"]) == []
+    assert c.set_mode_ardupilot(4).result == m.MAV_RESULT_FAILED  # GUIDED: no position estimate
+    c.send(m.MAVLink_set_gps_global_origin_message(1, 473977420, 85455940, 488000))
+    c.wait_for("LOCAL_POSITION_NED", timeout_s=1.0)
+    assert c.set_mode_ardupilot(4).result == ACCEPTED

@@ -341,3 +341,20 @@ def test_truth_gain_per_axis_overrides_the_factor():
     assert p.gain == (1.25, 0.8, 1.4, 0.9)
     assert p.tau_s == (0.65, 0.4, 0.3, 0.25)
     assert TruthConfig().params(model).gain == model.scaled_gain(1.3).gain
+
+
+def test_ardupilot_without_gps_has_no_local_position_until_an_origin_is_set():
+    sim = make("ardupilot", gps=False)
+    ap = sim.autopilot
+    out = run(sim, 101.0)
+    assert msgs(out, "LOCAL_POSITION_NED") == []
+    assert msgs(out, "ATTITUDE")
+    assert result(ap.handle(cmd(176, 1, 4), 101.0), 176) == m.MAV_RESULT_FAILED  # GUIDED needs position
+    assert result(ap.handle(cmd(400, 1), 101.0), 400) == m.MAV_RESULT_ACCEPTED  # STABILIZE: fine
+    assert result(ap.handle(cmd(400, 0), 101.0), 400) == m.MAV_RESULT_ACCEPTED
+    origin = wire(m.MAVLink_set_gps_global_origin_message(1, 473977420, 85455940, 488000))
+    texts = msgs(ap.handle(origin, 101.0), "STATUSTEXT")
+    assert any("origin set" in t.text for t in texts)
+    out = run(sim, 101.5)
+    assert msgs(out, "LOCAL_POSITION_NED")
+    assert result(ap.handle(cmd(176, 1, 4), 101.5), 176) == m.MAV_RESULT_ACCEPTED
