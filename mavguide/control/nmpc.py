@@ -7,19 +7,26 @@ v_i = [û_i (4), s_i]):
     s.t. x̂_{i+1} = F_δ(x̂_i, û_i)               (8b; forward Euler by default, RK4 selectable)
          x̂₀ = x(t_k)                            (8c; a decision variable pinned by its bounds)
          ‖û_i‖∞ ≤ u_max                          (7d)
-         z₂ᵀ[μ − R(ψ)(S v_b + F û₀)] − s₀ ≤ 0    (7e)/(19), soft: s₀ ≥ 0 weighted by W
+         one contraction row on (x̂₀, û₀), ``controller.stability``:
+           "discrete" (default): V(F_δ(x̂₀, û₀)) ≤ bound(x̂₀)   the certificate of
+                                 :func:`backstepping.certificate_bound`; no slack (sat h meets it)
+           "paper": z₂ᵀ[μ − R(ψ)(S v_b + F û₀)] − s₀ ≤ 0   (7e)/(19), soft: s₀ ≥ 0 weighted by W
                                                   (the only slack: later stages have none)
+           "off": none
 
 x̃ = x̂ − x_r with the yaw error wrapped to (−π, π]; x_r(t_k + iδ) and η̈_r(t_k) come from the
 reference augmentation embedded symbolically, so the only parameters are t_k, the path offset
-and the obstacle centres.  The constraint (7e) is linear in û₀ for the pinned x̂₀ and is
+and the obstacle centres.  The discrete row is a convex quadratic in û₀ for Euler (η̂₁, ψ̂₁ do
+not depend on û₀); the Gauss–Newton QP sees its tangent, so :meth:`Nmpc.solve` moves the QP's û₀
+back toward sat h(x₀) to the largest admissible point (:func:`backstepping.certify`).
+The constraint (7e) is linear in û₀ for the pinned x̂₀ and is
 satisfied with equality by h(x), so with ‖h(x)‖∞ ≤ u_max the problem is feasible with s₀ = 0;
 the slack only absorbs the case where the box makes (7e) unreachable (reported as ``slack``).
 Two knobs are not in the paper and are off by default: the weight R_Δ (``r_rate_diag``) on
 û₀ − û₋₁ (û₋₁ = the last command; only the first stage, so hpipm's stage structure stays), and
 β = ``contraction_rate`` < 1, which relaxes (7e) to V̇(x, û₀) ≤ β·V̇(x, h(x)) — still V̇ < 0.
 Next to an obstacle (7e) binds at every tick and makes û₀ chatter; neither knob removes that
-(they move it to another axis or reduce it), switching (7e) off does (README, gap scenario).
+(they move it to another axis or reduce it); the discrete certificate does (README, gap scenario).
 
 Failure detection (whole plan): finiteness and the input box at every stage; ``sqp``/``ipopt``
 CasADi's return status; ``rti`` the QP's own linearised constraints at its solution (every
