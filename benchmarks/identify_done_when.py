@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import socket
 import subprocess
 import sys
@@ -33,6 +34,7 @@ from typing import Any
 TRUTH_K = (1.25, 0.8, 1.4, 0.9)
 TRUTH_TAU = (0.65, 0.4, 0.3, 0.25)
 AXES = ("x", "y", "z", "yaw")
+SYSTEM_ID = 42
 
 
 def free_port() -> int:
@@ -82,10 +84,11 @@ def daemon_config(path: Path, base_text: str, circle: tuple[float, float, float]
     return path
 
 
-def true_rmse(log_dir: Path) -> float:
-    """RMSE (m) of the simulator's true position vs the reference over the second half of the guided
+def true_rmse(log_dir: Path) -> tuple[float, float]:
+    """(RMSE (m) of the simulator's true position vs the reference over the second half of the guided
     ticks; truth.csv's clock is aligned to guidance.csv's by least squares on the logged positions
-    (per block of 50 ticks: a simulator stall shifts its clock)."""
+    (per block of 50 ticks: a simulator stall shifts its clock); RMS (m) of logged − true position
+    (≈ the noise; far more: the log is not of this simulator))."""
     import numpy as np
 
     g = np.genfromtxt(log_dir / "guidance.csv", delimiter=",", names=True, dtype=None, encoding=None)
@@ -100,7 +103,8 @@ def true_rmse(log_dir: Path) -> float:
         return np.column_stack([np.interp(t, tt, pos[:, i]) for i in range(3)])
 
     def cost(c: float) -> float:
-        return float(np.sum((at(tw[ok] + c) - meas[ok]) ** 2))
+        d = at(tw[ok] + c) - meas[ok]
+        return float(np.sum((d - np.median(d, axis=0)) ** 2))  # the estimator's origin is not the truth's
 
     grid = np.arange(tt[0] - tw[ok][0] - 5.0, tt[-1] - tw[ok][0], 0.05)
     c0 = float(grid[int(np.argmin([cost(c) for c in grid]))])
@@ -113,12 +117,15 @@ def true_rmse(log_dir: Path) -> float:
     idx = np.flatnonzero(sel)
     err = np.empty(idx.size)
     fine = np.arange(c0 - 1.0, c0 + 1.0, 0.002)
+    # truth (simulator frame) -> the estimator's local frame of the log: a constant origin offset
+    origin = np.median(meas[ok] - at(tw[ok] + c0), axis=0)
     for b in range(0, idx.size, 50):
         blk = idx[b:b + 50]
-        costs = [float(np.sum((at(tw[blk] + c) - meas[blk]) ** 2)) for c in fine]
+        costs = [float(np.sum((at(tw[blk] + c) + origin - meas[blk]) ** 2)) for c in fine]
         c = float(fine[int(np.argmin(costs))])
-        err[b:b + 50] = np.linalg.norm(at(tw[blk] + c) - ref[blk], axis=1)
-    return float(np.sqrt(np.mean(err**2)))
+        err[b:b + 50] = np.linalg.norm(at(tw[blk] + c) + origin - ref[blk], axis=1)
+    mism = float(np.sqrt(np.mean(np.sum((at(tw[ok] + c0) + origin - meas[ok]) ** 2, axis=1))))
+    return float(np.sqrt(np.mean(err**2))), mism
 
 
 def run_pair(cmd: list[str], sim_cfg: Path, out: Path, port: int, timeout_s: float) -> int:
@@ -127,8 +134,10 @@ def run_pair(cmd: list[str], sim_cfg: Path, out: Path, port: int, timeout_s: flo
     with (out / "cmd.log").open("w") as log, (out / "sim.log").open("w") as slog:
         daemon = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         time.sleep(0.5)
+        # a distinctive system id: on a shared machine another simulator may stream to a reused port
         sim = subprocess.Popen([sys.executable, "-m", "mavguide_sim", "--udp", f"127.0.0.1:{port}",
-                                "--config", str(sim_cfg), "--log", str(out / "truth.csv")],
+                                "--system-id", str(SYSTEM_ID), "--config", str(sim_cfg),
+                                "--log", str(out / "truth.csv")],
                                stdout=slog, stderr=subprocess.STDOUT)
         try:
             rc = daemon.wait(timeout=timeout_s)
@@ -171,26 +180,30 @@ def main(argv: list[str] | None = None) -> int:
     # 1. the identification flight (merges the identified model into vehicle.toml)
     port = free_port()
     rc = run_pair([py, "-m", "mavguide", "identify", "--udp", f"127.0.0.1:{port}", "--config", str(ident_cfg),
-                   "--out", str(out / "flight"), "--engage", "auto", "--write-config", str(ident_cfg)],
+                   "--out", str(out / "flight"), "--engage", "auto", "--write-config", str(ident_cfg),
+                   "--system-id", str(SYSTEM_ID)],
                   sim_cfg, out / "flight", port, 300.0)
     flight = json.loads((out / "flight" / "identify.json").read_text())
     # 2. the offline form on the flight's tlog
     subprocess.run([py, "-m", "mavguide", "identify", str(out / "flight" / "flight.tlog"), "--out",
-                    str(out / "offline"), "--no-plots"], check=False, capture_output=True)
+                    str(out / "offline"), "--no-plots", "--system-id", str(SYSTEM_ID)], check=False,
+                   capture_output=True)
     offline = json.loads((out / "offline" / "identify.json").read_text())
     # 3. the circle with each model
     identified_text = ident_cfg.read_text()  # --write-config merged [model] and estimator.actuation_delay_s
     rmse: dict[str, float] = {}
     rmse_true: dict[str, float] = {}
     stalls: dict[str, int] = {}
+    mismatch: dict[str, float] = {}
     for label, text in (("placeholder", default_text), ("identified", identified_text)):
         cfg = daemon_config(out / f"circle-{label}.toml", text, circle)
         port = free_port()
         d = out / f"circle-{label}"
         run_pair([py, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg), "--engage",
-                  "auto", "--log-dir", str(d), "--exit-after-finish", "1"], sim_cfg, d, port, 120.0)
+                  "auto", "--log-dir", str(d), "--exit-after-finish", "1", "--system-id", str(SYSTEM_ID)],
+                 sim_cfg, d, port, 120.0)
         rmse[label] = json.loads((d / "summary.json").read_text())["runs"][0]["rmse_pos_m"]
-        rmse_true[label] = true_rmse(d)
+        rmse_true[label], mismatch[label] = true_rmse(d)
         stalls[label] = (d / "sim.log").read_text().count("behind real time")
 
     rows = []
@@ -211,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
               "circle_rmse_pos_m_logged": rmse, "rmse_ratio_logged": ratio,
               "circle_rmse_pos_m_true": rmse_true, "rmse_ratio_true": ratio_true, "noise": list(a.noise),
               "circle": a.circle, "pass": ok,
-              "simulator_stalls": stalls,
+              "simulator_stalls": stalls, "logged_minus_true_rms_m": mismatch,
               "flight": flight.get("flight")}
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(f"{'axis':<5}{'src':<9}{'K':>8}{'err':>8}{'τ':>8}{'err':>8}{'delay':>8}{'R²':>7}")
@@ -222,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{rmse['identified']:.4f} m, ratio {ratio:.2f}")
     print(f"circle RMSE of the true state:   placeholder {rmse_true['placeholder']:.4f} m, identified "
           f"{rmse_true['identified']:.4f} m, ratio {ratio_true:.2f} (need >= 2)")
+    if any(v > 3.0 * a.noise[0] * math.sqrt(3.0) + 0.02 for v in mismatch.values()):
+        ok = False
+        print(f"INVALID: the logged positions do not match the simulator's truth {mismatch}")
     if any(stalls.values()):
         print(f"WARNING: the simulator stalled and skipped ahead {stalls} (machine load): rerun")
     print("PASS" if ok else "FAIL", f"-> {out / 'result.json'}")
