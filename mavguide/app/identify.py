@@ -163,7 +163,7 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
     types = ["HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED",
              "EXTENDED_SYS_STATE"]
     try:
-        conn = mavutil.mavlink_connection(str(p), dialect="common", notimestamps=False)
+        conn = mavutil.mavlink_connection(str(p), dialect="ardupilotmega", notimestamps=False)
     except Exception as exc:  # pymavlink raises assorted errors for unreadable files
         raise SysidError(f"{p}: cannot open as a MAVLink log: {exc}") from None
     pos: dict[int, list[list[float]]] = {}
