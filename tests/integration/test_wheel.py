@@ -55,6 +55,7 @@ def test_wheel_contents_have_unique_top_level_names(wheel_venv: Path) -> None:
     assert tops == {"mavguide", "mavguide_sim"}
     assert "mavguide/configs/circle.toml" in names
     assert "mavguide/configs/default.toml" in names
+    assert "mavguide/configs/sweeps/section5.toml" in names
 
 
 def test_installed_wheel_runs_scenario_check_and_sim_outside_checkout(wheel_venv: Path,
@@ -75,6 +76,11 @@ def test_installed_wheel_runs_scenario_check_and_sim_outside_checkout(wheel_venv
     assert "Theorem 4.3" in r.stdout
     r = _run(wheel_venv, "mavguide-sim", "--help", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    # the shipped sweep is found by name after a normal install (one draw, in this process)
+    r = _run(wheel_venv, "mavguide", "sweep", "section5", "--draws", "1", "--workers", "0", "--no-plots",
+             "--out", str(tmp_path / "sweep"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert len((tmp_path / "sweep" / "rows.jsonl").read_text().splitlines()) == 4 * 2
     r = _run(wheel_venv, "mavguide", "scenario", "no-such-thing", cwd=tmp_path)
     assert r.returncode == 2
     assert "circle" in r.stderr  # the shipped names are listed
