@@ -381,10 +381,13 @@ class GuidanceLoop:
         return self.compensator.link_latency(None)
 
     def _observe_state(self) -> None:
-        """Feed a newly accepted state sample to the compensator, timed at its receive time minus
-        the link latency (the vehicle's timestamps need the TIMESYNC clock offset)."""
+        """Feed a newly accepted, trusted state sample to the compensator, timed at its receive time
+        minus the link latency (the vehicle's timestamps need the TIMESYNC clock offset)."""
         comp = self.companion
         if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
+            return
+        if not comp.trusted:  # a glitch or a bad-estimate flag: the companion holds; never filter it in
+            self._sample_rx_s = comp.state_rx_s
             return
         self._sample_rx_s = comp.state_rx_s
         self.compensator.observe(comp.state(), comp.state_rx_s - self._link_latency_s())

@@ -208,3 +208,23 @@ def test_delay_compensation_helps_over_a_slow_link_in_process() -> None:
     assert on["rmse_pos_m"] < 0.2 * off["rmse_pos_m"]
     assert on["u_total_variation"] < 0.2 * off["u_total_variation"]
     assert on["fallback_steps"] == 0
+
+
+def test_daemon_loop_never_filters_in_an_untrusted_sample() -> None:
+    """A position glitch (a 3 m jump without a reset flag): the companion stops trusting the
+    estimate and holds; the filter keeps its estimate instead of taking the glitch in."""
+    from test_loop import Bench, config
+
+    b = Bench(config(estimator={"filter": True, "predict": True}))
+    b.engage()
+    for _ in range(5):
+        b.step()
+    comp = b.loop.compensator
+    assert comp is not None
+    before = comp.filter.x
+    assert np.allclose(before, b.loop.companion.state(), atol=0.05)
+    n, e, d = b.pos_ned
+    b.pos_ned = (n + 3.0, e, d)
+    b.telemetry()
+    assert not b.loop.companion.trusted
+    np.testing.assert_array_equal(comp.filter.x, before)
