@@ -104,8 +104,8 @@ def _prepare_out(out: Path, spec: SweepSpec, resume: bool) -> list[dict[str, Any
     if resume and meta.exists():
         old = json.loads(meta.read_text()).get("fingerprint")
         if old != spec.fingerprint:
-            raise MavguideError(f"{out} holds another sweep (or the file or a base changed since): "
-                                "use a new --out")
+            raise MavguideError(f"{out} holds another sweep (or the file or a base changed since; only "
+                                "sweep.draws / --draws may change): use a new --out")
     out.mkdir(parents=True, exist_ok=True)
     meta.write_text(json.dumps({"fingerprint": spec.fingerprint, "file": spec.path,
                                 "name": spec.name}) + "\n")

@@ -291,7 +291,10 @@ def _distribution(key: str, spec: Any, file: str, bases: Sequence[Base]) -> Dist
 
 
 def _fingerprint(data: Mapping[str, Any], bases: Sequence[Base]) -> str:
-    h = hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode())
+    """A hash of the sweep file and its bases without ``sweep.draws`` and ``[tune]``: draw i is the
+    same draw whatever the count, so a resumed sweep may grow or shrink."""
+    sweep_t = {k: v for k, v in data.get("sweep", {}).items() if k != "draws"}
+    h = hashlib.sha256(json.dumps(sweep_t, sort_keys=True, default=str).encode())
     for b in bases:
         h.update(json.dumps(b.data, sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]

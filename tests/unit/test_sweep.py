@@ -18,6 +18,7 @@ from mavguide.app import sweep_exec as se
 from mavguide.app import sweep_report as sr
 from mavguide.app import tune as tu
 from mavguide.config import ConfigError
+from mavguide.errors import MavguideError
 from mavguide_sim.scenarios import run_scenario
 
 HEAD = '[sweep]\nbase = "circle"\ndraws = 2\nduration_s = 1.0\n'
@@ -248,3 +249,37 @@ def test_tune_bases_must_be_sweep_bases(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"tune\.bases.*'circle'"):
         tu.load_tune(sw.load_sweep(p))
     assert tu.load_tune(sw.load_sweep(sw.find_sweep("section5"))).bases == ("circle", "sinusoid-wind")
+
+
+def test_a_resumed_sweep_may_grow_its_draws_but_not_change_its_file(tmp_path: Path) -> None:
+    p = _write(tmp_path, HEAD + '[sweep.random]\n'
+               '"truth.gain_factor" = { dist = "uniform", low = 0.8, high = 1.2 }\n')
+    out = tmp_path / "out"
+    sw.sweep(sw.load_sweep(p), out, sw.InlineExecutor(), plots=False)
+    first = sw.read_rows(out)
+    assert len(first) == 2
+    summary, _ = sw.sweep(sw.load_sweep(p, draws=3), out, sw.InlineExecutor(), resume=True, plots=False)
+    rows = sw.read_rows(out)
+    assert len(rows) == 3  # only draw 2 ran
+    assert rows[:2] == first
+    assert summary["runs"] == 3
+    p.write_text(p.read_text().replace("high = 1.2", "high = 1.3"))
+    with pytest.raises(MavguideError, match="another sweep"):
+        sw.sweep(sw.load_sweep(p, draws=3), out, sw.InlineExecutor(), resume=True, plots=False)
+    with pytest.raises(MavguideError, match="--resume"):
+        sw.sweep(sw.load_sweep(p), out, sw.InlineExecutor(), plots=False)
+
+
+def test_progress_line_rate_and_eta_on_a_virtual_clock() -> None:
+    import io
+
+    now = [0.0]
+    stream = io.StringIO()
+    prog = se.Progress(10, 2, stream=stream, clock=lambda: now[0])
+    now[0] = 4.0
+    prog.update(2)  # 2 runs in 4 s: 0.5 runs/s, 6 left: 12 s
+    line = prog.line()
+    assert "4/10" in line
+    assert "0.50 runs/s" in line
+    assert "ETA 0m12s" in line
+    assert "4/10" in stream.getvalue()  # not a terminal: one line per 10 %
