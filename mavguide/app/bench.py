@@ -659,7 +659,10 @@ def daemon_config_text(solver: str, dt_s: float = DAEMON_DT_S, n_max: int = DAEM
     """configs/circle.toml with δ = ``dt_s``, Algorithm 1 on (N from 7 up to ``n_max``) and ``solver``."""
     text = CIRCLE.read_text()
     subs = [(r"(?m)^dt_s = .*$", f"dt_s = {dt_s!r}"), (r"(?m)^solver = .*$", f'solver = "{solver}"'),
-            (r"(?m)^adaptive = .*$", f"adaptive = true\nn_min = 2\nn_max = {n_max}")]
+            (r"(?m)^adaptive = .*$", f"adaptive = true\nn_min = 2\nn_max = {n_max}"),
+            # the simulator's estimator origin is not the path's (as on a real vehicle): fly the path
+            # from where the vehicle is at engage, as the daemon's default config does
+            (r"(?m)^path = .*$", 'origin = "engage"\n\\g<0>')]
     for pat, rep in subs:
         text, k = re.subn(pat, rep, text, count=1)
         if k != 1:
@@ -676,7 +679,8 @@ def run_daemon_horizon(solver: str, duration_s: float, log: Any = print) -> dict
         cfg_path = Path(tmp) / f"circle-{solver}-dt{DAEMON_DT_S:g}.toml"
         cfg_path.write_text(daemon_config_text(solver))
         c = cfgmod.load(cfg_path)
-        if not (c.controller.dt_s == DAEMON_DT_S and c.horizon.adaptive and c.horizon.n_max == DAEMON_N_MAX):
+        if not (c.controller.dt_s == DAEMON_DT_S and c.horizon.adaptive and c.horizon.n_max == DAEMON_N_MAX
+                and c.reference.origin == "engage"):
             raise RuntimeError(f"{cfg_path}: the δ / Algorithm 1 settings did not take")
         out = Path(tmp) / "out"
         cmd = [sys.executable, "-m", "mavguide", "demo", "--scenario", str(cfg_path), "--duration",

@@ -286,6 +286,7 @@ class FastRtiStep:
         self._ptr = [a.ctypes.data for a in (self._in, self._out, self._ws, self._dwork, self._iwork,
                                              self._info)]
         self._t_last: float | None = None
+        self._lock = threading.Lock()
         self.qp: tuple[str, int, bool] = ("fastrti", 0, False)
 
     @property
@@ -294,20 +295,26 @@ class FastRtiStep:
         state (0 inactive, 1 active, 2 saturated with slack) — a copy."""
         return self._ws.copy()
 
-    def __call__(self, inp: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Solve the tick; returns a fresh array (the buffers are reused by the next call)."""
-        self._in[:] = inp
-        t = float(inp[NX])
+    def _solve(self) -> None:
+        """The C call on the input buffer (filled by the caller); sets ``qp``.  The caller holds
+        ``_lock``: ctypes releases the GIL during the call, and the buffers are this object's."""
+        t = float(self._in[NX])
         if self._t_last is None or not self.qp[2]:
             shift = -1
         else:
             shift = round((t - self._t_last) / self._dt)
         pin, pout, pws, pd, piw, pinfo = self._ptr
         status = self._fn(self.n, pin, pout, pws, shift, pd, piw, pinfo)
-        ok = status == 0
-        self.qp = (STATUS.get(status, f"qp_status_{status}"), int(self._info[1]), ok)
+        self.qp = (STATUS.get(status, f"qp_status_{status}"), int(self._info[1]), status == 0)
         self._t_last = t
-        return self._out.copy()
+
+    def __call__(self, inp: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Solve the tick from inp = [x̂₀, p, w₀]; returns a fresh array (the buffers are reused
+        by the next call)."""
+        with self._lock:
+            self._in[:] = inp
+            self._solve()
+            return self._out.copy()
 
 
     def solve_plan(self, x0: NDArray[np.float64], p: NDArray[np.float64], w0: NDArray[np.float64],
@@ -319,8 +326,12 @@ class FastRtiStep:
         from mavguide.control.nmpc import Plan
 
         n, lay = self.n, self.layout
-        out = self(np.concatenate((x0, p, w0)))
-        status, iters, ok = self.qp
+        with self._lock:
+            k0, k1 = NX, NX + p.size
+            self._in[0:k0], self._in[k0:k1], self._in[k1:] = x0, p, w0
+            self._solve()
+            out = self._out.copy()
+            status, iters, ok = self.qp
         if not ok:
             return Plan(status=status, success=False, u=np.full((n, NU), np.nan), x=np.tile(x0, (n + 1, 1)),
                         t_s=t_s, horizon=n, iterations=iters, solve_s=float("nan"), slack=float("nan"),
