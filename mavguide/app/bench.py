@@ -530,7 +530,9 @@ def report(results: Sequence[RunResult], facts: dict[str, Any], notes: Sequence[
         ip = by.get(("ipopt", r["horizon"]))
         r["p50_over_rti"] = _ratio(r["p50_ms"], base["p50_ms"] if base else None)
         r["p99_over_rti"] = _ratio(r["p99_ms"], base["p99_ms"] if base else None)
-        r["rmse_over_ipopt"] = _ratio(r["rmse_pos_m"], ip["rmse_pos_m"] if ip else None)
+        # the RMSE is over the second half of the run: comparable only for runs of equal length
+        same = ip is not None and ip["steps"] == r["steps"]
+        r["rmse_over_ipopt"] = _ratio(r["rmse_pos_m"], ip["rmse_pos_m"] if same and ip else None)
     like = []
     for r in runs:
         if r["solver"] != "do-mpc":
@@ -585,7 +587,8 @@ def format_report(summary: dict[str, Any]) -> str:
         f"{s.get('repeats', 1)} interleaved repeat(s), every percentile the median over them;",
         "time = full guidance step g.step(x, t, plan, horizon=N) with time.perf_counter "
         "(do-mpc: mpc.make_step(x); acados: the anchor's whole step); rmse_pos_m over the second half, "
-        "rmse/ip = over ipopt's at that N; fail = fallback to h(x) (do-mpc: unsuccessful solve)",
+        "rmse/ip = over ipopt's at that N (runs of equal length only); "
+        "fail = fallback to h(x) (do-mpc: unsuccessful solve)",
         "rti/fastrti use the config's stability mode (controller.stability); '(paper (7e))' the paper's "
         "(7e), which is what the acados anchor solves (7e: its row at every stage, 7e0: stage 0 only)",
         "",
