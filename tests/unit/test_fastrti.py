@@ -231,3 +231,37 @@ def test_diagnostics_and_certificate_same_as_rti(mode: StabilityMode) -> None:
         projected += bool(da.certificate_scale < 1.0)
     if mode == "discrete":
         assert projected, "no start where the certificate projects: the test would not cover it"
+
+
+def test_bench_runs_fastrti_rows_with_repeats(tmp_path: Path) -> None:
+    """`mavguide bench` with the new rows and interleaved repeats writes one median row per
+    (solver, N), each from two repeats, with the same tracking as rti."""
+    import json
+
+    from mavguide.app.bench import main
+
+    out = tmp_path / "b.json"
+    rc = main(["--steps", "30", "--horizons", "7", "--solvers", "rti,fastrti,fastrti-paper",
+               "--repeats", "2", "--acados", "off", "--json", str(out)])
+    assert rc == 0
+    runs = {r["solver"]: r for r in json.loads(out.read_text())["runs"]}
+    assert set(runs) == {"rti", "fastrti", "fastrti-paper"}
+    assert all(r["repeats"] == 2 and len(r["per_repeat"]) == 2 for r in runs.values())
+    assert runs["fastrti"]["failed_steps"] == 0
+    assert runs["fastrti"]["rmse_pos_m"] == pytest.approx(runs["rti"]["rmse_pos_m"], rel=1e-4)
+
+
+def test_daemon_benchmark_config(tmp_path: Path) -> None:
+    """The config `mavguide bench --daemon` flies: the circle at δ = 0.05 s with Algorithm 1 up to 50."""
+    from mavguide.app.bench import daemon_config_text
+    from mavguide.config import load
+
+    path = tmp_path / "daemon.toml"
+    path.write_text(daemon_config_text("fastrti"))
+    c = load(path)
+    assert c.controller.dt_s == 0.05
+    assert c.controller.solver == "fastrti"
+    assert c.horizon.adaptive
+    assert c.horizon.n_max == 50
+    assert c.reference.origin == "engage"
+    assert c.reference.path == "circle"
