@@ -228,6 +228,10 @@ class ReferenceConfig:
         "absolute", "daemon: path as given, or translated to start where the vehicle engages"
     )
     duration_s: float = _r(40.0, "length of the run / flight (s)", gt=0.0, le=1e5)
+    engage_point_m: tuple[float, float, float] = _r(
+        (0.0, 0.0, 0.0), "daemon, origin = engage: where the vehicle is at engage in the path's (and "
+        "obstacles') coordinates (ENU, m)", ge=-1e4, le=1e4,
+    )
     max_start_distance_m: float = _r(
         2.0, "daemon, origin = absolute: refuse to engage farther than this from S(0) (m)", gt=0.0, le=1e4
     )

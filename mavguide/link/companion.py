@@ -135,6 +135,8 @@ _ESTIMATE_BAD = {"ESTIMATOR_STATUS": mavlink2.ESTIMATOR_CONST_POS_MODE | mavlink
 #: A reset flag (ODOMETRY.reset_counter changing) and a position jump belong together when they
 #: arrive within this time of each other (s).
 RESET_MATCH_S = 0.5
+#: PX4: ODOMETRY requested at this rate (Hz) for its reset_counter (230-byte frames).
+ODOMETRY_RATE_HZ = 10.0
 _ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
 
 
@@ -364,8 +366,9 @@ class Companion:
     duration_s
         Length of the trajectory (s of reference time); afterwards hold or land.
     origin
-        ``"absolute"``: path as configured; ``"engage"``: translated by the vehicle's ENU
-        position at engage (the path's coordinates are then relative to that point).
+        ``"absolute"``: the path and obstacles in the estimator's local frame; ``"engage"``:
+        in a frame whose point ``engage_point_m`` is where the vehicle engages (positions are
+        translated into that frame, so path and obstacles move together).
     engage
         ``"pilot"``: start guiding when the pilot selects OFFBOARD/GUIDED (armed);
         ``"auto"``: arm, take off (ArduCopter) and request the mode ourselves.
@@ -390,6 +393,7 @@ class Companion:
         prestream_s: float = 1.0,
         start_m: tuple[float, float, float] | None = None,
         max_start_distance_m: float = math.inf,
+        engage_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
         self.cfg = service
         self.start_m = start_m
@@ -403,7 +407,12 @@ class Companion:
         self.stats = CompanionStats()
         self.phase = Phase.WAITING
         self.engaged_at_s: float | None = None
-        self.offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # always 0: see path_origin_m
+        #: where the path frame's origin is in the estimator's local frame (ENU, m): positions
+        #: handed out (:meth:`state`) are in the path frame, so the path and the obstacles of the
+        #: config (both in that frame) need no translation
+        self.path_origin_m: NDArray[np.float64] = np.zeros(3)
+        self.engage_point_m = engage_point_m
         self.reason = ""
         self._lpn = _Sample("LOCAL_POSITION_NED", mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
         self._att = _Sample("ATTITUDE", mavlink2.MAVLINK_MSG_ID_ATTITUDE)
@@ -621,7 +630,9 @@ class Companion:
         x, y, z, vx, vy, vz = self._lpn.values
         _roll, _pitch, yaw, yawspeed = self._att.values
         cx, cy, cz = self._reset_shift_ned
-        return state_from_mavlink((x - cx, y - cy, z - cz), (vx, vy, vz), yaw, yawspeed)
+        st = state_from_mavlink((x - cx, y - cy, z - cz), (vx, vy, vz), yaw, yawspeed)
+        st[0:3] -= self.path_origin_m
+        return st
 
     @property
     def trusted(self) -> bool:
@@ -854,11 +865,12 @@ class Companion:
         self._mode_owned = True
         self._armed_seen = True
         self.engaged_at_s = now_s
-        if self.origin == "engage":
+        if self.origin == "engage":  # the path frame: the engage point is at engage_point_m
             x = self.state()
-            self.offset_m = (float(x[0]), float(x[1]), float(x[2]))
-        self._event("info", f"guidance engaged ({why}); reference t = 0, path offset "
-                            f"({self.offset_m[0]:.2f}, {self.offset_m[1]:.2f}, {self.offset_m[2]:.2f}) m ENU")
+            self.path_origin_m = self.path_origin_m + x[0:3] - np.asarray(self.engage_point_m, float)
+        o = self.path_origin_m
+        self._event("info", f"guidance engaged ({why}); reference t = 0, path frame origin "
+                            f"({o[0]:.2f}, {o[1]:.2f}, {o[2]:.2f}) m ENU in the estimator's frame")
         return Action.GUIDE
 
     def _terminal(self, phase: Phase, reason: str) -> Action:
@@ -872,14 +884,19 @@ class Companion:
         return is_land_mode(v.autopilot, v.custom_mode)
 
     def _request_telemetry(self, now_s: float, commands: list[CommandRequest]) -> None:
-        for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+        wanted = [(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.telemetry_rate_hz),
+                  (mavlink2.MAVLINK_MSG_ID_ATTITUDE, self.cfg.telemetry_rate_hz)]
+        if self.vehicle is not None and self.vehicle.autopilot is Autopilot.PX4:
+            # ODOMETRY for its reset_counter (estimator resets), at a rate a serial link can carry
+            wanted.append((mavlink2.MAVLINK_MSG_ID_ODOMETRY, ODOMETRY_RATE_HZ))
+        for mid, rate_hz in wanted:
             if mid in self._intervals_done:
                 continue
             key = f"interval:{mid}"
             slot = self._retry.slots.get(key)
             if slot is not None and slot.tries >= 5:
                 continue  # the vehicle does not answer: use whatever rate it streams at
-            self._want(key, message_interval_request(mid, self.cfg.telemetry_rate_hz), now_s, commands)
+            self._want(key, message_interval_request(mid, rate_hz), now_s, commands)
 
     def _want(self, key: str, req: CommandRequest, now_s: float, commands: list[CommandRequest],
               grace_s: float | None = None) -> None:

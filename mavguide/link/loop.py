@@ -321,7 +321,8 @@ class GuidanceLoop:
         self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
                                    engage=engage, system_id=system_id,
                                    start_m=(float(s0[0]), float(s0[1]), float(s0[2])),
-                                   max_start_distance_m=cfg.reference.max_start_distance_m)
+                                   max_start_distance_m=cfg.reference.max_start_distance_m,
+                                   engage_point_m=cfg.reference.engage_point_m)
         self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
         self.horizon = cfg.controller.horizon
         self.previous: Plan | None = None

@@ -258,14 +258,17 @@ class Flight:
 
 @contextlib.contextmanager
 def flight(workdir: Path, config: Mapping[str, Any] | None = None, *, autopilot: str = "px4",
-           engage: str = "auto", daemon_args: tuple[str, ...] = ()) -> Iterator[Flight]:
-    """Start daemon, relay and simulator (in that order); stop all three afterwards."""
+           engage: str = "auto", daemon_args: tuple[str, ...] = (),
+           sim_log: bool = False) -> Iterator[Flight]:
+    """Start daemon, relay and simulator (in that order); stop all three afterwards.
+    ``sim_log``: the simulator writes its truth CSV (``fl.sim.log_path``)."""
     cfg = merged(BASE_CONFIG, config or {})
     daemon = start_daemon(workdir / "daemon", cfg, engage=engage, extra_args=daemon_args)
     relay = Relay(("127.0.0.1", daemon.port))
     sim: SimHandle | None = None
     try:
-        sim = start_sim(workdir / "sim", autopilot=autopilot, config=cfg, udp=("127.0.0.1", relay.port))
+        sim = start_sim(workdir / "sim", autopilot=autopilot, config=cfg, udp=("127.0.0.1", relay.port),
+                        log=sim_log)
         yield Flight(daemon, relay, sim, cfg)
     finally:
         daemon.stop()

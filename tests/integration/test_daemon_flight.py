@@ -73,7 +73,7 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
     # --- telemetry requested at 50 Hz (>= 30 Hz) with SET_MESSAGE_INTERVAL, and acknowledged
     req = {(c.msg.param1, c.msg.param2) for c in fl.relay.messages("COMMAND_LONG", up=False)
            if c.msg.command == 511}
-    assert req == {(32.0, 20000.0), (30.0, 20000.0)}
+    assert req == {(32.0, 20000.0), (30.0, 20000.0), (331.0, 100000.0)}  # ODOMETRY: reset_counter
     assert (511, 0) in {(a.msg.command, a.msg.result) for a in fl.relay.messages("COMMAND_ACK", up=True)}
     # --- the logs
     summary = fl.daemon.summary()

@@ -210,7 +210,12 @@ def test_pilot_engage_streams_hold_then_guides_on_offboard() -> None:
     plan = comp.tick(1.0)
     assert plan.action is Action.GUIDE
     assert plan.t_ref_s == 0.0
-    assert plan.offset_m == pytest.approx((2.0, 1.0, 3.0), abs=1e-6)  # ENU of NED (1, 2, -3)
+    # the path frame's origin is the engage point, ENU of NED (1, 2, -3); positions are handed out
+    # in that frame (the path and the obstacles of the config need no translation)
+    assert plan.offset_m == (0.0, 0.0, 0.0)
+    assert comp.path_origin_m == pytest.approx((2.0, 1.0, 3.0), abs=1e-6)
+    assert plan.x is not None
+    assert plan.x[0:3] == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
     veh.telemetry(1.25)
     assert comp.tick(1.25).t_ref_s == pytest.approx(0.25)
     assert any("engaged" in text for _, text in plan.events)
@@ -221,13 +226,15 @@ def test_message_interval_requested_at_configured_rate_until_acked() -> None:
     veh = Vehicle(comp)
     veh.heartbeat(0.0)
     cmds = comp.tick(0.0).commands
-    ids = sorted(int(c.params[0]) for c in cmds)
-    assert ids == [mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
-    assert all(c.params[1] == pytest.approx(20000.0) for c in cmds)
+    rates = sorted((int(c.params[0]), c.params[1]) for c in cmds)
+    # PX4: ODOMETRY too, for its reset_counter, at 10 Hz
+    assert rates == [(mavlink2.MAVLINK_MSG_ID_ATTITUDE, pytest.approx(20000.0)),
+                     (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, pytest.approx(20000.0)),
+                     (mavlink2.MAVLINK_MSG_ID_ODOMETRY, pytest.approx(100000.0))]
     assert comp.tick(0.5).commands == ()          # retry period not over
-    assert len(comp.tick(1.0).commands) == 2      # resent, no ACK yet
+    assert len(comp.tick(1.0).commands) == 3      # resent, no ACK yet
     veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.05, target_component=190)  # a GCS's answer
-    assert len(comp.tick(2.0).commands) == 2
+    assert len(comp.tick(2.0).commands) == 3
     veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 2.1)
     for k in range(145):  # the vehicle streams at the requested 50 Hz
         veh.telemetry(2.1 + 0.02 * k)

@@ -457,7 +457,7 @@ def test_reboot_stops_commanding_rerequests_intervals_and_never_reengages() -> N
     assert k_reboot == 2
     assert all(setpoints(m) == [] and j is None for k, _p, m, j in steps if k >= k_reboot)
     out = [m for k, _p, ms, _j in steps if k >= k_reboot for m in ms]
-    assert {int(c.param1) for c in _commands(out)} == {30, 32}  # SET_MESSAGE_INTERVAL again
+    assert {int(c.param1) for c in _commands(out)} == {30, 32, 331}  # SET_MESSAGE_INTERVAL again
     assert b.loop.companion.stats.rate_reasserts == 0  # ... because of the reboot
     for _ in range(20):  # fresh state on the new time base, still OFFBOARD: no silent re-engage
         msgs, _end, job = b.step()
@@ -502,7 +502,7 @@ def test_reboot_in_standby_only_rerequests_and_the_pilot_can_engage_later() -> N
         out += b.step()[0]
     assert b.loop.companion.stats.reboots == 1
     assert str(b.loop.companion.phase) == "standby"
-    assert {int(c.param1) for c in _commands(out)} == {30, 32}
+    assert {int(c.param1) for c in _commands(out)} == {30, 32, 331}
     assert b.loop.companion.stats.rate_reasserts == 0
     b.mode, b.base = PX4_OFFBOARD, ARMED
     b.heartbeat()

@@ -1,0 +1,77 @@
+"""The daemon against the simulator's realism (issue 8): estimator resets and glitches, reboots.
+
+Each test scripts the behaviour in the simulator ([sim] keys, modelled on PX4/ArduPilot) and
+checks the daemon's answer over loopback UDP; the vehicle's true motion comes from the
+simulator's truth log.  What is measured goes to measured.json.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from daemon_helpers import Flight, flight, is_zero
+
+
+def _truth(fl: Flight) -> dict[str, np.ndarray]:
+    assert fl.sim.log_path is not None
+    with fl.sim.log_path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in ("t_s", "x_m", "y_m", "z_m")}
+
+
+def _speed(tr: dict[str, np.ndarray], t0: float, t1: float) -> float:
+    """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, from positions."""
+    m = (tr["t_s"] >= t0) & (tr["t_s"] <= t1)
+    t, x, y = tr["t_s"][m], tr["x_m"][m], tr["y_m"][m]
+    k = 10  # 0.1 s at the 100 Hz physics rate
+    v = np.hypot(x[k:] - x[:-k], y[k:] - y[:-k]) / (t[k:] - t[:-k])
+    return float(v.max())
+
+
+def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path) -> None:
+    """PX4: a flagged reset of (3, −2) m at 9 s and an unflagged glitch of 2 m at 15 s (1.5 s).
+    Without the re-anchoring the reset would fly the vehicle 3.6 m at u_max; without the glitch
+    hold it would fly 2 m toward the wrong estimate and back."""
+    over: dict[str, Any] = {
+        "reference": {"duration_s": 40.0},
+        "sim": {"estimator_events": [[9.0, "reset", 3.0, -2.0, 0.0], [15.0, "glitch", 2.0, 0.0, 0.0]],
+                "glitch_duration_s": 1.5},
+    }
+    with flight(tmp_path, over, sim_log=True) as fl:
+        t_start = time.monotonic()
+        fl.engaged()
+        time.sleep(max(0.0, t_start + 19.0 - time.monotonic()))
+        assert fl.daemon.stop(signal.SIGINT) == 0
+        fl.sim.stop()
+    err = fl.daemon.stderr()
+    summary = fl.daemon.summary()
+    c = summary["companion"]
+    assert c["estimator_resets"] == 1
+    assert "estimator reset" in err
+    assert "path and obstacles re-anchored" in err
+    assert c["glitches"] >= 1
+    assert "position estimate back after the glitch" in err
+    tr = _truth(fl)
+    v_before = _speed(tr, 5.0, 8.9)
+    v_reset = _speed(tr, 9.0, 12.0)
+    v_glitch = _speed(tr, 15.0, 16.4)
+    rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide" and float(r["t_ref_s"]) > 5.0]
+    err_m = [math.dist((float(r["x"]), float(r["y"]), float(r["z"])),
+                       (float(r["x_ref"]), float(r["y_ref"]), float(r["z_ref"]))) for r in rows]
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "true_speed_m_s_before": v_before, "true_speed_m_s_after_reset": v_reset,
+        "true_speed_m_s_during_glitch": v_glitch, "tracking_error_m_max_after_5s": max(err_m)}))
+    # the vehicle kept flying the path at its speed (0.3 m/s): not toward the reset's offset
+    assert v_reset < 0.6, v_reset
+    assert v_glitch < 0.45, v_glitch
+    assert max(err_m) < 0.5  # converged before the reset (1.5 m climb), and stayed on the path
+    # guidance went on after both
+    sps = fl.setpoints()
+    assert any(not is_zero(s.msg) for s in sps[-20:])
