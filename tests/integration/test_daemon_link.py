@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -195,7 +196,9 @@ def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
         hb = fl.sim.client.latest("HEARTBEAT")
         assert fl.daemon.stop(signal.SIGINT) == 0
     err = fl.daemon.stderr()
-    assert "refused to engage: the vehicle is 23.44 m from the path's start" in err
+    lpn = fl.relay.messages("LOCAL_POSITION_NED", up=True)[-1].msg  # on the ground, not moving
+    d = math.dist((lpn.y, lpn.x, -lpn.z), (20.0, 0.0, 1.5))  # ENU of the estimate vs S(0)
+    assert f"refused to engage: the vehicle is {d:.2f} m from the path's start" in err
     assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
     assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}  # no arm, no mode request
