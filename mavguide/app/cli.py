@@ -189,21 +189,18 @@ def _cmd_demo(argv: Sequence[str]) -> int:
 
     path = find_config(a.scenario)
     cfg = load(path)
-    if cfg.reference.origin == "absolute":
-        # a vehicle's local frame is not the scenario's (its EKF origin is elsewhere; mavguide-sim
-        # models that): fly the scenario's path from where the vehicle engages
-        cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, origin="engage"))
     if a.duration is not None:
         if not a.duration > 0:
             raise MavguideError("--duration must be > 0")
         cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, duration_s=a.duration))
-    # the scenario's path and obstacles are given relative to its start x0, and the simulated
-    # estimator's origin is not the start point (as on a real vehicle): fly them in the frame in
-    # which the engage point is x0 (ArduCopter engages after its NAV_TAKEOFF climb)
-    x0 = cfg.truth.initial_state
-    climb = cfg.service.takeoff_alt_m if a.autopilot == "ardupilot" else 0.0
-    cfg = dataclasses.replace(cfg, reference=dataclasses.replace(
-        cfg.reference, origin="engage", engage_point_m=(x0[0], x0[1], x0[2] + climb)))
+    if cfg.reference.origin == "absolute":
+        # a scenario's path and obstacles are given in the frame of its start x0, and a vehicle's
+        # local frame is not that (its EKF origin is elsewhere; mavguide-sim models that): fly
+        # them in the frame in which the engage point is x0 (ArduCopter engages after its climb)
+        x0 = cfg.truth.initial_state
+        climb = cfg.service.takeoff_alt_m if a.autopilot == "ardupilot" else 0.0
+        cfg = dataclasses.replace(cfg, reference=dataclasses.replace(
+            cfg.reference, origin="engage", engage_point_m=(x0[0], x0[1], x0[2] + climb)))
     out = a.out or Path("out") / f"demo-{path.stem}"
     out.mkdir(parents=True, exist_ok=True)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
