@@ -294,11 +294,12 @@ def test_cli_write_config_merges_the_model(tlog: Path, tmp_path: Path) -> None:
     cfg.write_text("# my vehicle\n[model]\ngain = [1.0, 1.0, 1.0, 1.0]  # placeholder\n"
                    "tau_s = [0.5, 0.5, 0.5, 0.5]\n\n[controller]\nu_max = 1.5\n")
     rc = cli.main(["identify", str(tlog), "--out", str(tmp_path / "o"), "--write-config", str(cfg),
-                   "--no-plots"])
+                   "--no-plots", "--axes", "y,yaw"])
     assert rc == 1  # yaw was not identified: the exit code says so
     c = load(cfg)
-    assert c.model.gain[0] == pytest.approx(TRUE_K[0], rel=0.03)
+    assert c.model.gain[1] == pytest.approx(TRUE_K[1], rel=0.03)
     assert c.model.tau_s[1] == pytest.approx(TRUE_TAU[1], rel=0.06)
+    assert c.model.gain[0] == 1.0  # not asked for: kept
     assert c.model.gain[3] == 1.0
     assert c.model.tau_s[3] == 0.5
     assert c.controller.u_max == 1.5
