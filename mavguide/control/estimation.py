@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from mavguide.config import EstimatorConfig, ModelParams
 from mavguide.control.model import NU, NX, dynamics
 
-__all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "effect_time", "predict"]
+__all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "effect_time", "predict"]
 
 MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
 
@@ -112,6 +112,46 @@ def effect_time(t_meas_s: float, *, solve_s: float, link_latency_s: float, actua
     """
     now = t_meas_s if now_s is None else now_s
     return now + max(solve_s, 0.0) + max(link_latency_s, 0.0) + max(actuation_delay_s, 0.0)
+
+
+class VehicleClock:
+    """The vehicle's sample timestamps (``time_boot_ms``) on the local clock, from arrivals alone.
+
+    offset = min over samples of (arrival − vehicle time): the sample that arrived fastest
+    fixes it (the minimum filter of NTP), so queueing and jitter do not make a sample look
+    fresher than it is; what stays unknown is the link's minimum one-way delay, which the caller
+    subtracts (the TIMESYNC half round trip, or ``estimator.link_latency_s``).  The minimum ages
+    by ``drift`` (s per s of vehicle time, 200 ppm: crystal clocks differ by tens of ppm) so a
+    vehicle clock running slow does not make samples look ever older.  A vehicle time going back
+    by more than ``reboot_s`` (a reboot restarts ``time_boot_ms``) starts over.  Times in s.
+    """
+
+    def __init__(self, reboot_s: float = 1.0, drift: float = 2e-4) -> None:
+        self.reboot_s = reboot_s
+        self.drift = drift
+        self._offset = math.inf
+        self._last = -math.inf
+
+    @property
+    def offset_s(self) -> float:
+        """min(arrival − vehicle time) so far (s; inf before a sample)."""
+        return self._offset
+
+    def observe(self, vehicle_s: float, arrival_s: float) -> None:
+        """One sample: its vehicle time and its arrival on the local clock."""
+        if not (math.isfinite(vehicle_s) and math.isfinite(arrival_s)):
+            return
+        if vehicle_s < self._last - self.reboot_s:
+            self._offset = math.inf
+        elif math.isfinite(self._offset) and vehicle_s > self._last:
+            self._offset += self.drift * (vehicle_s - self._last)
+        self._last = max(self._last, vehicle_s) if math.isfinite(self._offset) else vehicle_s
+        self._offset = min(self._offset, arrival_s - vehicle_s)
+
+    def local(self, vehicle_s: float) -> float:
+        """When a sample with vehicle time ``vehicle_s`` would have arrived over the fastest path
+        seen (local clock, s; NaN before a sample)."""
+        return vehicle_s + self._offset if math.isfinite(self._offset) else math.nan
 
 
 def _jacobian(x: NDArray[np.float64], params: ModelParams) -> NDArray[np.float64]:

@@ -612,6 +612,16 @@ class Companion:
         return bool(self._lpn.values) and bool(self._att.values)
 
     @property
+    def position_boot_ms(self) -> int:
+        """``time_boot_ms`` of the last accepted LOCAL_POSITION_NED (−1 before any)."""
+        return self._lpn.boot_ms
+
+    @property
+    def position_rx_s(self) -> float:
+        """Receive time (s, loop clock) of the last accepted LOCAL_POSITION_NED."""
+        return self._lpn.rx_s
+
+    @property
     def state_rx_s(self) -> float:
         """Receive time (s, loop clock) of the newer of the last accepted LOCAL_POSITION_NED and
         ATTITUDE: a new value means a new state sample (−inf before any)."""

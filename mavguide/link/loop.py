@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import Config
-from mavguide.control.estimation import DelayCompensator
+from mavguide.control.estimation import DelayCompensator, VehicleClock
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
@@ -349,6 +349,7 @@ class GuidanceLoop:
         est = cfg.estimator
         self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
         self._sample_rx_s = -math.inf
+        self._vehicle_clock = VehicleClock()
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
 
     # ------------------------------------------------------------------ input events
@@ -382,8 +383,9 @@ class GuidanceLoop:
         return self.compensator.link_latency(None)
 
     def _observe_state(self) -> None:
-        """Feed a newly accepted, trusted state sample to the compensator, timed at its receive time
-        minus the link latency (the vehicle's timestamps need the TIMESYNC clock offset)."""
+        """Feed a newly accepted, trusted state sample to the compensator, timed by its vehicle
+        timestamp mapped onto the loop clock (:class:`VehicleClock`: fastest arrival seen) minus
+        the one-way link latency."""
         comp = self.companion
         if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
             return
@@ -391,7 +393,13 @@ class GuidanceLoop:
             self._sample_rx_s = comp.state_rx_s
             return
         self._sample_rx_s = comp.state_rx_s
-        self.compensator.observe(comp.state(), comp.state_rx_s - self._link_latency_s())
+        # the sample's time: the position's vehicle timestamp on our clock (fastest arrival seen),
+        # minus the one-way latency; the arrival time when the mapping is not there yet
+        boot_s = comp.position_boot_ms / 1000.0
+        self._vehicle_clock.observe(boot_s, comp.position_rx_s)
+        t_local = self._vehicle_clock.local(boot_s)
+        t_meas = (t_local if math.isfinite(t_local) else comp.position_rx_s) - self._link_latency_s()
+        self.compensator.observe(comp.state(), t_meas)
 
     def _compensated(self, plan: TickPlan, now_s: float) -> TickPlan:
         """The tick's plan with the filtered state predicted to when its command acts, and the

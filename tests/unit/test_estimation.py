@@ -13,7 +13,14 @@ import numpy as np
 import pytest
 
 from mavguide.config import EstimatorConfig, ModelParams
-from mavguide.control.estimation import CommandHistory, DelayCompensator, StateEstimator, effect_time, predict
+from mavguide.control.estimation import (
+    CommandHistory,
+    DelayCompensator,
+    StateEstimator,
+    VehicleClock,
+    effect_time,
+    predict,
+)
 from mavguide.control.model import step_np
 
 MODEL = ModelParams()
@@ -228,3 +235,23 @@ def test_daemon_loop_never_filters_in_an_untrusted_sample() -> None:
     b.telemetry()
     assert not b.loop.companion.trusted
     np.testing.assert_array_equal(comp.filter.x, before)
+
+
+def test_vehicle_clock_maps_timestamps_by_the_fastest_arrival() -> None:
+    """Samples every 20 ms of vehicle time arrive 30 ms + jitter (0–40 ms) later on a clock offset
+    by 1000 s: the mapping is the fastest arrival (offset + 30 ms), a late sample is dated by its
+    timestamp (not by when it arrived), and a reboot (vehicle time restarting) starts over."""
+    rng = np.random.default_rng(3)
+    vc = VehicleClock()
+    assert math.isnan(vc.local(1.0))
+    for k in range(500):
+        v = 10.0 + 0.02 * k
+        vc.observe(v, v + 1000.0 + 0.03 + float(rng.uniform(0.0, 0.04)))
+    assert vc.offset_s == pytest.approx(1000.03, abs=2e-3)
+    assert vc.local(20.0) == pytest.approx(1020.03, abs=2e-3)
+    vc.observe(20.02, 1020.02 + 1000.0)  # a sample stuck in a queue for 1000 s: ignored by the min
+    assert vc.local(20.0) == pytest.approx(1020.03, abs=2e-3)
+    vc.observe(0.5, 1200.0)  # time_boot_ms restarted
+    assert vc.offset_s == pytest.approx(1199.5)
+    vc.observe(math.nan, 5.0)
+    assert vc.offset_s == pytest.approx(1199.5)
