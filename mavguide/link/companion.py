@@ -553,6 +553,11 @@ class Companion:
                 "heartbeat): telemetry intervals requested again")
         if self.phase in (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING):
             self._terminal(Phase.REBOOT, what + "; stopped commanding; restart the daemon to fly again")
+        elif self.phase in (Phase.LOST, Phase.TAKEOVER):
+            # the silence or the mode change was the reboot: say so, keep the link's intervals up
+            self.phase = Phase.REBOOT
+            self.reason = f"{what} (seen first as: {self.reason})"
+            self._event("warning", self.reason)
         else:
             self._event("warning", what)
 

@@ -8,6 +8,7 @@ simulator's truth log.  What is measured goes to measured.json.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import signal
@@ -75,3 +76,35 @@ def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path) -> None:
     # guidance went on after both
     sps = fl.setpoints()
     assert any(not is_zero(s.msg) for s in sps[-20:])
+
+
+def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path) -> None:
+    """PX4 reboots at 10 s (silent 2 s, then time_boot_ms, modes and rates start over): the
+    daemon holds on the silence, recognises the reboot, never commands again, and asks for its
+    telemetry rates again (the reboot reset them to the defaults)."""
+    over: dict[str, Any] = {"reference": {"duration_s": 40.0}, "service": {"hold_s": 6.0},
+                            "sim": {"reboot_at_s": 10.0, "reboot_duration_s": 2.0}}
+    with flight(tmp_path, over) as fl:
+        t_start = time.monotonic()
+        fl.engaged()
+        time.sleep(max(0.0, t_start + 17.0 - time.monotonic()))
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    err = fl.daemon.stderr()
+    assert "vehicle rebooted" in err
+    summary = fl.daemon.summary()
+    assert summary["companion"]["reboots"] == 1
+    assert summary["final_phase"] == "stopped"
+    assert "vehicle rebooted" in summary["failsafe_reason"]
+    # the first telemetry on the new time base
+    lpn = fl.relay.messages("LOCAL_POSITION_NED", up=True)
+    t_back = next(b.t for a, b in itertools.pairwise(lpn) if b.msg.time_boot_ms < a.msg.time_boot_ms)
+    sps = fl.setpoints()
+    after = [s for s in sps if s.t > t_back + 0.5]
+    assert not [s for s in after if not is_zero(s.msg)], "commanded after the reboot"
+    again = [c for c in fl.relay.messages("COMMAND_LONG", up=False)
+             if c.t > t_back and c.msg.command == 511]
+    assert {c.msg.param1 for c in again} >= {30.0, 32.0}
+    cmds_after = {c.msg.command for c in fl.relay.messages("COMMAND_LONG", up=False) if c.t > t_back}
+    assert cmds_after <= {511}  # no arm, no mode request: no silent re-engage
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "intervals_again_after_s": again[0].t - t_back, "setpoints_after_reboot": len(after)}))
