@@ -764,12 +764,14 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
         return await serve(fcfg, opts, progress=progress, stop_event=stop, controller=exc,
                            fallback_controller=exc)
 
-    log.info("identification flight: axes %s, %.0f s of excitation inside ±%g m of the engage point",
+    log.info("identification flight: axes %s, %.0f s of excitation inside ±%g m of the box centre",
              ",".join(fcfg.identify.axes), exc.duration_s, fcfg.identify.box_m)
     extra = asyncio.run(fly())
     tlog = out / "flight.tlog"
-    flight = {"exit_reason": extra.get("exit_reason"), "final_phase": extra.get("final_phase"),
-              "failsafe_reason": extra.get("failsafe_reason"), "aborted": exc.aborted or ended["why"]}
+    why = exc.aborted or ended["why"] or f"daemon exit ({extra.get('exit_reason')})"
+    flight = {"complete": exc.done, "ended": why, "aborted": "" if exc.done else why,
+              "exit_reason": extra.get("exit_reason"), "final_phase": extra.get("final_phase"),
+              "failsafe_reason": extra.get("failsafe_reason")}
     report: Report | None = None
     fit_error: SysidError | None = None
     try:
@@ -783,7 +785,6 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
         data["flight"] = flight
         js.write_text(json.dumps(data, indent=2, allow_nan=True))
     if not exc.done:
-        why = exc.aborted or ended["why"] or f"daemon exit ({extra.get('exit_reason')})"
         fit = f"; fit of the data flown: {fit_error}" if fit_error else f"; report of the data flown in {out}"
         raise SysidError(f"identification flight incomplete: {why}{fit}")
     if fit_error is not None:

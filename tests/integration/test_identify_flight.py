@@ -73,7 +73,8 @@ def test_flight_identifies_the_truth_and_reads_back(sim_factory: Callable[..., S
     assert y["gain"] == pytest.approx(TRUTH_K[1], rel=0.05)
     assert y["tau_s"] == pytest.approx(TRUTH_TAU[1], rel=0.10)
     assert 0.0 <= y["delay_s"] < 0.04  # no link delay configured: the 10 ms physics step at most
-    assert rep["flight"]["aborted"] == "excitation complete"
+    assert rep["flight"]["complete"] is True
+    assert rep["flight"]["aborted"] == ""
     from mavguide.config import load
 
     assert load(vehicle).model.gain[1] == pytest.approx(y["gain"], rel=1e-3)  # merged
@@ -138,6 +139,7 @@ def test_sigint_stops_the_flight_cleanly(sim_factory: Callable[..., SimHandle], 
     assert "incomplete" in text
     rep = json.loads((out / "identify.json").read_text())
     assert rep["flight"]["exit_reason"] == "signal"
+    assert rep["flight"]["aborted"] == "daemon exit (signal)"
     (tmp_path / "measured.json").write_text(json.dumps({"sigint_to_exit_s": elapsed}))
     # the last setpoint of the flight is the daemon's zero-velocity stop
     last = _setpoints(out / "flight.tlog")[-1][1]
