@@ -81,6 +81,8 @@ _IGNORE_VEL = 0b111 << 3
 _IGNORE_YAW_RATE = 1 << 11
 _LANDED_ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
 _PX4_NAV_STATE_OFFBOARD = 14  # vehicle_status.nav_state (PX4 msg/VehicleStatus.msg)
+#: companion phases that end the identification flight (the daemon no longer excites the vehicle)
+_FLIGHT_OVER = frozenset({"takeover", "lost", "reboot", "refused", "landing", "stopped"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -757,7 +759,7 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
                 ended["why"] = "excitation complete"
                 log.info("identification flight complete; stopping the daemon")
                 stop.set()
-            elif st.phase in ("takeover", "lost", "stopped") and not ended["why"]:
+            elif st.phase in _FLIGHT_OVER and not ended["why"]:
                 ended["why"] = f"flight ended in phase {st.phase}"
                 stop.set()
 
