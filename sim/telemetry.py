@@ -267,9 +267,7 @@ def _odometry(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     kin = state_to_mavlink(x)
     half = 0.5 * kin.yaw_ned_rad
     q = [math.cos(half), 0.0, 0.0, math.sin(half)]  # roll = pitch = 0
-    c, s = math.cos(kin.yaw_ned_rad), math.sin(kin.yaw_ned_rad)
-    vn, ve, vd = (float(a) for a in kin.vel_ned_m_s)
-    v_frd = (c * vn + s * ve, -s * vn + c * ve, vd)
+    v_frd = (float(x[4]), -float(x[5]), -float(x[6]))  # the state's heading-frame FLU velocity, as FRD
     nan21 = [float("nan")] * 21
     return mavlink2.MAVLink_odometry_message(
         int(now * 1e6), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,

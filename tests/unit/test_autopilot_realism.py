@@ -358,3 +358,16 @@ def test_ardupilot_without_gps_has_no_local_position_until_an_origin_is_set():
     out = run(sim, 101.5)
     assert msgs(out, "LOCAL_POSITION_NED")
     assert result(ap.handle(cmd(176, 1, 4), 101.5), 176) == m.MAV_RESULT_ACCEPTED
+
+
+def test_odometry_pose_local_ned_velocity_body_frd():
+    # facing north-east-ish (ψ_ENU = 0.7), forward 1, left 0.5, up 0.2 m/s
+    x = np.array([1.0, 2.0, 3.0, 0.7, 1.0, 0.5, 0.2, 0.1])
+    ap = Autopilot(SimConfig(), system_id=1, state0=x, now=0.0)
+    o = build(ID["ODOMETRY"], ap, 1.0, x)
+    assert (o.frame_id, o.child_frame_id) == (m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD)
+    assert (o.x, o.y, o.z) == pytest.approx((2.0, 1.0, -3.0))
+    assert (o.vx, o.vy, o.vz) == pytest.approx((1.0, -0.5, -0.2))
+    yaw_ned = math.pi / 2 - 0.7
+    assert o.q == pytest.approx([math.cos(yaw_ned / 2), 0.0, 0.0, math.sin(yaw_ned / 2)])
+    assert o.yawspeed == pytest.approx(-0.1)
