@@ -140,8 +140,12 @@ class ControllerConfig:
     )
     max_iter: int = _r(20, "iteration cap for solver = sqp / ipopt", ge=1, le=1000)
     fastrti_max_iter: int = _r(
-        100, "solver = fastrti: active-set iterations (one Riccati pass each) before the QP counts as failed "
+        200, "solver = fastrti: active-set iterations (one Riccati pass each) before the QP counts as failed "
         "and h(x) flies", ge=1, le=10000,
+    )
+    fastrti_retry_rti: bool = _r(
+        True, "solver = fastrti: a tick whose active set does not settle within fastrti_max_iter is "
+        "solved by rti instead (built on first need); false: h(x) flies",
     )
     integrator: Literal["euler", "rk4"] = _r("euler", "discretisation of (3) in the NMPC (8b)")
     time_limit_s: float | None = _r(

@@ -16,7 +16,10 @@ iteration solves the equality-constrained QP exactly with one backward Riccati r
 (O(N·n_x³), the stage-0 problem with the row as a 4+1 KKT system) and a forward rollout, then
 moves every bound whose multiplier has the wrong sign out of the set and every violated bound
 into it.  Converged when the set does not change (then the point is the unique KKT point of the
-strictly convex QP).  The working set of the previous tick, shifted by one stage, is the warm
+strictly convex QP).  When the number of such changes has not dropped for 10 iterations, only the
+last of them is made (Murty's least-index rule as in Júdice & Pires' block principal pivoting,
+Comput. Oper. Res. 21(5), 1994), which breaks the cycles block pivoting can fall into when the box
+is active at many stages; what still does not settle within the cap is reported (status 1).  The working set of the previous tick, shifted by one stage, is the warm
 start.  No allocation: every buffer is passed in.
 
 Status codes (``info[0]``): 0 solved, 1 iteration cap reached, 2 a reduced Hessian not positive
@@ -36,6 +39,9 @@ __all__ = ["SOURCE"]
 SOURCE = r"""
 #include <math.h>
 #include <string.h>
+#ifdef FR_DEBUG
+#include <stdio.h>
+#endif
 
 #define NXS 8
 #define NUS 4
@@ -499,6 +505,25 @@ static int certify(int n, const double *x0, const double *p, double *w, double *
     return 0;
 }
 
+#define PIV_MAX 10
+
+/* the state input (i, j) should have after this iteration's solve: −1/0/1 (at −u_max, free, at u_max) */
+static int proposed(int n, const double *d, const double *ubar, const int *ws, int i, int j,
+                    double tol_p, double tol_d) {
+    const double *dx = d + W_DX, *du = d + W_DU;
+    const double *Huu = d + W_HUU + i * 16, *Hux = d + W_HUX + i * 32, *hu = d + W_HU + i * 4;
+    int sj = ws[i * NUS + j];
+    if (sj == 0) {
+        double u = ubar[i * NUS + j] + du[i * 4 + j];
+        return u > FR_UMAX + tol_p ? 1 : (u < -FR_UMAX - tol_p ? -1 : 0);
+    }
+    double gr = hu[j];
+    for (int k = 0; k < NUS; ++k) gr += Huu[j + k * NUS] * du[i * 4 + k];
+    for (int k = 0; k < NXS; ++k) gr += Hux[j + k * NUS] * dx[i * 8 + k];
+    if ((sj > 0 && gr > tol_d) || (sj < 0 && gr < -tol_d)) return 0;
+    return sj;
+}
+
 /* in = [x0 (8), p (NP), w0 (NW)]; out = [w* (NW), f(w*), extras (FR_NOUT − 1), post (6)].
    ws: working set (N·4 box states in {−1, 0, 1}, row state in {0, 1, 2}), kept between calls;
    shift: stages to shift ws by (≥ N or < 0: reset).  info = [status, iterations]. */
@@ -531,29 +556,36 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
        less than this, does not change the working set (round-off of the Riccati solve) */
     const double tol_p = 1e-9, tol_d = 1e-9;
     double mu = 0.0, s = 0.0;
-    int it = 0, status = 1;
+    int it = 0, status = 1, best_inf = n * NUS + 1, piv = PIV_MAX;
     while (it < FR_MAXIT) {
         ++it;
         int st = riccati(n, L, ubar, ws, d, &mu, &s);
         if (st) { status = st; break; }
-        int changed = 0;
-        const double *dx = d + W_DX, *du = d + W_DU;
-        for (int i = 1; i < n; ++i) { /* stage 0 is solved exactly inside riccati() */
-            const double *Huu = d + W_HUU + i * 16, *Hux = d + W_HUX + i * 32, *hu = d + W_HU + i * 4;
-            for (int j = 0; j < NUS; ++j) {
-                int *sj = ws + i * NUS + j;
-                double u = ubar[i * NUS + j] + du[i * 4 + j];
-                if (*sj == 0) {
-                    if (u > FR_UMAX + tol_p) { *sj = 1; changed = 1; }
-                    else if (u < -FR_UMAX - tol_p) { *sj = -1; changed = 1; }
-                } else {
-                    double gr = hu[j];
-                    for (int k = 0; k < NUS; ++k) gr += Huu[j + k * NUS] * du[i * 4 + k];
-                    for (int k = 0; k < NXS; ++k) gr += Hux[j + k * NUS] * dx[i * 8 + k];
-                    if ((*sj > 0 && gr > tol_d) || (*sj < 0 && gr < -tol_d)) { *sj = 0; changed = 1; }
-                }
+        /* the infeasible indices of the working set: a free input outside the box, a fixed one
+           whose multiplier has the wrong sign; block pivoting changes all of them, and when their
+           number has not dropped for PIV_MAX iterations only the last one (Murty's least-index
+           rule, Júdice & Pires 1994), which cannot cycle */
+        int n_inf = 0, last = -1;
+        for (int pass = 0; pass < 2; ++pass) {
+            int single = pass == 1 && n_inf >= best_inf && piv == 0;
+            if (pass == 1) {
+                if (n_inf == 0) break;
+                if (n_inf < best_inf) { best_inf = n_inf; piv = PIV_MAX; }
+                else if (piv > 0) --piv;
+            }
+            for (int idx = NUS; idx < n * NUS; ++idx) { /* stage 0 is solved exactly inside riccati() */
+                int i = idx / NUS, j = idx % NUS;
+                int st = proposed(n, d, ubar, ws, i, j, tol_p, tol_d);
+                if (st == ws[idx]) continue;
+                if (pass == 0) { ++n_inf; last = idx; }
+                else if (!single || idx == last) ws[idx] = st;
             }
         }
+        int changed = n_inf > 0;
+#ifdef FR_DEBUG
+        fprintf(stderr, "it %d n_inf %d last %d row %d mu %g ws0 %d %d %d %d\n", it, n_inf, last,
+                ws[n * NUS], mu, ws[0], ws[1], ws[2], ws[3]);
+#endif
         if (!changed) { status = 0; break; }
     }
     info[1] = it;

@@ -295,9 +295,10 @@ class Nmpc:
         sigma = float(self._sigma(x0[0:3], list(cen), np))
         return bs.certify(x0, u, xr0, acc0, xr1, acc1, self.model, self.ctrl, sigma, project=project)
 
-    def _build(self, n: int) -> _Built:
+    def _build(self, n: int, kind: str | None = None) -> _Built:
         lay = Layout(n, 1 if self.stability else 0)
-        if self.ctrl.solver == "fastrti":  # compiled (mavguide.control.fastrti); rti without a C compiler
+        solver_kind = kind or self.ctrl.solver
+        if solver_kind == "fastrti":  # compiled (mavguide.control.fastrti); rti without a C compiler
             from mavguide.control import fastrti
 
             step = fastrti.build(self, n, lay, lambda q: ca.vertcat(
@@ -310,7 +311,6 @@ class Nmpc:
         r, lin, g = self._residuals(w, p, lay)
         f = ca.dot(r, r) + lin
         nlp = {"x": w, "p": p, "f": f, "g": g}
-        solver_kind = self.ctrl.solver
         if solver_kind == "ipopt":
             cap = self.ctrl.time_limit_s or 0.8 * self.ctrl.dt_s
             opts: dict[str, Any] = {
@@ -454,7 +454,11 @@ class Nmpc:
         w0 = self.initial_guess(xm, t_s, n, off, previous)
         if hasattr(b.fast, "solve_plan"):  # fastrti: the whole tick in C, failure by the QP's status
             plan: Plan = b.fast.solve_plan(xm, p, w0, t_s)
-            return plan
+            if plan.success or plan.status != "qp_max_iter" or not self.ctrl.fastrti_retry_rti:
+                return plan
+            # the active set did not settle (rare, far from the path with the box active at many
+            # stages): this tick by rti (hpipm), built on first need
+            b = self._cache.get(-n) or self._cache.setdefault(-n, self._build(n, "rti"))
         nw = w0.size
         qp_residual = 0.0
         try:

@@ -139,7 +139,8 @@ def test_failed_qp_is_reported_by_status_and_h_flies() -> None:
     """A real failure of the real solver: with an active-set cap of one iteration the QP of a
     start far off the path (the box switching at later stages) does not converge; the QP says so
     (``qp_max_iter``), and the guidance step flies h(x) saturated."""
-    cfg = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver="fastrti", fastrti_max_iter=1))
+    cfg = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver="fastrti", fastrti_max_iter=1,
+                                                                  fastrti_retry_rti=False))
     g = Guidance(cfg)
     x = np.array([1.5, -1.0, 0.5, 2.0, 0.8, -0.5, 0.3, 0.5])
     r = g.step(x, 3.0, horizon=20)
@@ -153,6 +154,21 @@ def test_failed_qp_is_reported_by_status_and_h_flies() -> None:
     cap = dataclasses.replace(cfg.controller, fastrti_max_iter=100)
     ok = Guidance(dataclasses.replace(cfg, controller=cap))
     assert ok.step(x, 3.0, horizon=20).diag.status == "fastrti"
+
+
+def test_unsettled_active_set_is_solved_by_rti_when_allowed() -> None:
+    """The same unsettled QP with ``fastrti_retry_rti`` (the default): that tick is solved by rti
+    (status ``rti``), not flown by h(x); the next ticks are fastrti's again."""
+    cfg = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver="fastrti", fastrti_max_iter=1))
+    g = Guidance(cfg)
+    x = np.array([1.5, -1.0, 0.5, 2.0, 0.8, -0.5, 0.3, 0.5])
+    r = g.step(x, 3.0, horizon=20)
+    assert not r.diag.fallback
+    assert r.diag.status == "rti"
+    ref = Guidance(dataclasses.replace(CFG, controller=dataclasses.replace(C, solver="rti")))
+    np.testing.assert_allclose(r.command, ref.step(x, 3.0, horizon=20).command, rtol=0, atol=1e-12)
+    xr, _ = g.reference.at(3.1)
+    assert g.step(xr, 3.1, horizon=20).diag.status == "fastrti"  # near the path one pass settles
 
 
 def test_non_finite_data_reaching_the_qp_is_a_status() -> None:
