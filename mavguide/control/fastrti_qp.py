@@ -17,10 +17,11 @@ iteration solves the equality-constrained QP exactly with one backward Riccati r
 moves every bound whose multiplier has the wrong sign out of the set and every violated bound
 into it.  Converged when the set does not change (then the point is the unique KKT point of the
 strictly convex QP).  When the number of such changes has not dropped for 10 iterations, only the
-last of them is made (Murty's least-index rule as in Júdice & Pires' block principal pivoting,
-Comput. Oper. Res. 21(5), 1994), which breaks the cycles block pivoting can fall into when the box
-is active at many stages; what still does not settle within the cap is reported (status 1).  The working set of the previous tick, shifted by one stage, is the warm
-start.  No allocation: every buffer is passed in.
+last of them is made (Murty's least-index rule, as in Júdice & Pires' block principal pivoting
+for strictly monotone LCPs, 1994), which breaks the cycles block pivoting can fall into when the
+box is active at many stages; what still does not settle within the cap is reported (status 1).
+The working set of the previous tick, shifted by one stage, is the warm start.  No allocation:
+every buffer is passed in.
 
 Status codes (``info[0]``): 0 solved, 1 iteration cap reached, 2 a reduced Hessian not positive
 definite, 3 non-finite data or result, 4 the linearisation failed.  Anything but 0 means the
