@@ -453,7 +453,7 @@ class IdentifyConfig:
     Per axis (order x, y, z, yaw; heading-frame FLU, z up, yaw CCW): a doublet of steps
     +A, −A, 0 of ``step_s`` each, then a linear chirp A·sin(2π(f0·t + (f1 − f0)·t²/(2T))) of
     T = ``chirp_s``, then ``settle_s`` of position hold back to the box centre.  The centre is the
-    engage point, raised to ``altitude_m`` if engaged lower (e.g. on the ground); the excitation
+    engage point raised by ``climb_m`` (an engage on the ground climbs first); the excitation
     starts once the vehicle is within ``start_tolerance_m`` of it.  The axes not being excited
     hold the centre with a P gain ``hold_gain``.  Leaving the box |p − centre|∞ > ``box_m``
     aborts the excitation: zero velocity (hold) and the flight ends.
@@ -468,8 +468,9 @@ class IdentifyConfig:
     chirp_f0_hz: float = _r(0.2, "chirp start frequency f0 (Hz)", gt=0.0, le=10.0)
     chirp_f1_hz: float = _r(1.5, "chirp end frequency f1 (Hz)", gt=0.0, le=10.0)
     settle_s: float = _r(3.0, "position hold after each axis (s)", ge=0.0, le=60.0)
-    altitude_m: float = _r(
-        2.5, "lowest box centre: engaged below this local ENU z, climb to it first (m)", ge=0.0, le=1000.0
+    climb_m: float = _r(
+        2.0, "box centre this far above the engage point: climb there first (m); 0 when engaging in the air",
+        ge=0.0, le=100.0,
     )
     start_tolerance_m: float = _r(
         0.2, "excitation starts once within this distance of the box centre (m)", gt=0.0, le=10.0

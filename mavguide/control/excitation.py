@@ -9,7 +9,7 @@ takeover, Ctrl-C) in force.  Schedule, per axis of ``[identify] axes`` in order 
 - ``settle_s`` of position hold back to the engage point;
 
 then position hold until the flight ends.  Before the schedule the vehicle moves to the box
-centre (the engage point raised to ``altitude_m``) and the schedule starts once it is within
+centre (the engage point raised by ``climb_m``) and the schedule starts once it is within
 ``start_tolerance_m``.  The axes not being excited hold the centre with the P gain
 ``hold_gain`` (ENU error rotated into the heading frame); the yaw rate is zero unless yaw is
 excited.  Leaving the box |p − centre|∞ > ``box_m`` latches an abort: zero velocity (hold) from
@@ -163,10 +163,15 @@ class Excitation:
         return schedule_length_s(self.ident)
 
     def centre(self, offset_m: ArrayLike) -> NDArray[np.float64]:
-        """The box centre (ENU, m): the engage point, at least ``altitude_m`` high; latched."""
+        """The box centre (ENU, m, the daemon's path frame): the engage point raised by ``climb_m``.
+
+        The engage point is ``offset_m + reference.engage_point_m``: the daemon hands positions in
+        the path frame, in which the vehicle engaged at ``reference.engage_point_m`` (``offset_m``
+        is the translation of the path, 0 in that frame).  Latched at the first call.
+        """
         if self._centre is None:
-            c = np.asarray(offset_m, float).reshape(3).copy()
-            c[2] = max(c[2], self.ident.altitude_m)
+            c = np.asarray(offset_m, float).reshape(3) + np.asarray(self.cfg.reference.engage_point_m, float)
+            c[2] += self.ident.climb_m
             self._centre = c
         return self._centre
 

@@ -40,7 +40,7 @@ def _truth(**truth: Any) -> dict[str, Any]:
 
 def _daemon_cfg(path: Path, **identify: Any) -> Path:
     return write_toml(path, {"identify": {"axes": ["y"], "step_s": 1.2, "chirp_s": 4.0, "chirp_f0_hz": 0.3,
-                                          "settle_s": 0.5, "altitude_m": 0.0, **identify}})
+                                          "settle_s": 0.5, "climb_m": 0.0, **identify}})
 
 
 def _identify(port: int, cfg: Path, out: Path, *extra: str) -> subprocess.Popen[str]:

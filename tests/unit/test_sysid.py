@@ -141,7 +141,7 @@ def _cfg(**ident: object) -> object:
 
 
 def test_excitation_climbs_then_runs_the_schedule() -> None:
-    cfg = _cfg(altitude_m=2.5)
+    cfg = _cfg(climb_m=2.5)
     ex = Excitation(cfg)  # type: ignore[arg-type]
     x = np.zeros(8)  # on the ground at the engage point
     u = ex.step(x, 0.0, offset_m=(0.0, 0.0, 0.0)).command
@@ -165,7 +165,7 @@ def test_excitation_climbs_then_runs_the_schedule() -> None:
 
 
 def test_excitation_box_exit_latches_a_hold() -> None:
-    ex = Excitation(_cfg())  # type: ignore[arg-type]
+    ex = Excitation(_cfg(climb_m=0.0))  # type: ignore[arg-type]
     x = np.zeros(8)
     x[2] = 3.0
     off = (0.0, 0.0, 3.0)
@@ -182,6 +182,15 @@ def test_excitation_box_exit_latches_a_hold() -> None:
     np.testing.assert_array_equal(res.command, np.zeros(4))
     assert ex.aborted
     assert res.diag.fallback
+
+
+def test_excitation_centre_is_the_engage_point_of_the_path_frame() -> None:
+    """The daemon hands positions in the path frame where the vehicle engaged at
+    reference.engage_point_m (offset 0): the box is centred there, raised by climb_m."""
+    cfg = from_dict({"reference": {"origin": "engage", "engage_point_m": [1.0, -2.0, 0.5]},
+                     "identify": {"climb_m": 1.5}})
+    ex = Excitation(cfg)
+    np.testing.assert_allclose(ex.centre((0.0, 0.0, 0.0)), [1.0, -2.0, 2.0])
 
 
 def test_excitation_never_commands_from_a_nonfinite_state() -> None:
