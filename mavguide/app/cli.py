@@ -140,8 +140,22 @@ def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
                     help="write flight.tlog, guidance.csv, summary.json and flight.png here")
     ap.add_argument("--exit-after-finish", type=float, default=None, metavar="S",
                     help="exit 0 this many seconds after the end of the trajectory (default: keep holding)")
+    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="MAVLink 2 signing key file (64 hex characters, or a passphrase as MAVProxy's "
+                         "'signing setup'): sign everything sent, refuse unsigned vehicle traffic")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="debug detail (per tick)")
     return ap
+
+
+def _signing_key(path: Path | None) -> bytes | None:
+    if path is None:
+        return None
+    from mavguide.link.signing import key_from_text
+
+    try:
+        return key_from_text(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise MavguideError(f"--signing-key {path}: {exc}") from None
 
 
 def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
@@ -150,7 +164,8 @@ def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
     if a.system_id is not None and not 1 <= a.system_id <= 255:
         raise MavguideError(f"--system-id {a.system_id} out of range 1..255")
     return ServiceOptions(listen=a.udp, udp_out=a.udp_out, engage=a.engage, system_id=a.system_id,
-                          log_dir=a.log_dir, exit_after_finish_s=a.exit_after_finish, label=label)
+                          log_dir=a.log_dir, exit_after_finish_s=a.exit_after_finish, label=label,
+                          signing_key=_signing_key(a.signing_key))
 
 
 def _cmd_daemon(argv: Sequence[str]) -> int:

@@ -66,6 +66,7 @@ class ServiceOptions:
     log_dir: Path | None = None
     exit_after_finish_s: float | None = None
     label: str = "daemon"
+    signing_key: bytes | None = None  # MAVLink 2 signing (--signing-key FILE)
 
 
 class _Shutdown(Exception):
@@ -102,9 +103,12 @@ class _Service:
         self.progress = progress
         self.clock = clock
         self.dt_s = cfg.controller.dt_s
-        self.loop = GuidanceLoop(cfg, now_s=clock(), engage=opts.engage, system_id=opts.system_id,
+        now = clock()
+        self.epoch_s = time.time() - now  # read once: Unix time of the tlog = clock + epoch
+        self.loop = GuidanceLoop(cfg, now_s=now, engage=opts.engage, system_id=opts.system_id,
                                  udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s,
-                                 fallback_controller=fallback_controller)
+                                 fallback_controller=fallback_controller,
+                                 signing_key=opts.signing_key, unix_offset_s=self.epoch_s)
         # the worker owns this controller (and its CasADi solvers); the loop thread uses the
         # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
         self.controller: Controller = controller or Guidance(cfg)
@@ -113,7 +117,6 @@ class _Service:
         self.transport: asyncio.DatagramTransport | None = None
         self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles)
                          if opts.log_dir else None)
-        self.epoch_s = time.time() - clock()  # read once: Unix time of the tlog = clock + epoch
         self.stopping = threading.Event()
 
     # ------------------------------------------------------------------ bytes

@@ -68,6 +68,7 @@ from mavguide.link.companion import (
     setpoint_from_command,
     setpoint_message,
 )
+from mavguide.link.signing import enable_signing, signing_timestamp
 
 __all__ = [
     "Address",
@@ -300,6 +301,10 @@ class GuidanceLoop:
         Send to this fixed address; ``None``: to the vehicle's address.
     exit_after_finish_s
         :meth:`finish_tick` asks to exit this long after the trajectory ended (``None``: never).
+    signing_key, unix_offset_s
+        MAVLink 2 signing (``--signing-key``): the 32-byte key; everything sent is signed,
+        unsigned or wrongly signed input is refused (pymavlink's counters, in the summary).
+        ``unix_offset_s``: Unix time minus the loop clock (s), for the signing timestamps.
     fallback_controller
         The h(x) law flown when a solve is missing or bad (the loop thread's own instance, so no
         CasADi object is shared with the worker); default ``Guidance(cfg, controller="lbsc")``.
@@ -310,7 +315,8 @@ class GuidanceLoop:
     def __init__(self, cfg: Config, *, now_s: float, engage: Literal["pilot", "auto"] = "pilot",
                  system_id: int | None = None, udp_out: Address | None = None,
                  exit_after_finish_s: float | None = None,
-                 fallback_controller: Controller | None = None) -> None:
+                 fallback_controller: Controller | None = None,
+                 signing_key: bytes | None = None, unix_offset_s: float = 0.0) -> None:
         self.cfg = cfg
         self.dt_s = cfg.controller.dt_s
         svc = cfg.service
@@ -345,6 +351,11 @@ class GuidanceLoop:
         self._prebuilding = True  # the worker builds the solvers first (worker_ready ends it)
         self._done: dict[int, _Done] = {}
         self._tick: _Tick | None = None
+        self._now_s = now_s  # the latest event's time (signing timestamps)
+        self.unix_offset_s = unix_offset_s
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            enable_signing(self.codec.mav, signing_key, unix_time_s=unix_offset_s + now_s)
         # [estimator]: Kalman filter / delay compensation in front of the controller (control lane)
         est = cfg.estimator
         self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
@@ -356,6 +367,7 @@ class GuidanceLoop:
 
     def datagram_received(self, data: bytes, addr: Address, now_s: float) -> None:
         """Feed one datagram to the codec and the companion (address rules: :meth:`_from_vehicle`)."""
+        self._now_s = now_s
         comp = self.companion
         for msg in self.codec.feed(data):
             v = comp.vehicle
@@ -467,6 +479,7 @@ class GuidanceLoop:
 
     def heartbeat(self, now_s: float) -> list[Transmit]:
         """The 1 Hz timer: our HEARTBEAT once someone is there to hear it."""
+        self._now_s = now_s
         if self.companion.vehicle is None and self.udp_out is None:
             return []
         out = self._send(heartbeat_message())
@@ -483,6 +496,7 @@ class GuidanceLoop:
 
     def tick(self, now_s: float) -> TickStart:
         """Start a control tick at ``now_s``: companion decision, commands, the solve to run."""
+        self._now_s = now_s
         if self._tick is not None:  # the shell skipped finish_tick: close the old tick first
             self.finish_tick(now_s)
         plan = self.companion.tick(now_s)
@@ -540,6 +554,7 @@ class GuidanceLoop:
 
     def finish_tick(self, now_s: float) -> TickEnd:
         """End the tick at ``now_s`` (its result arrived or the wait cap passed)."""
+        self._now_s = now_s
         tk = self._tick
         if tk is None:
             return TickEnd((), None, None)
@@ -624,6 +639,9 @@ class GuidanceLoop:
     def _send(self, msg: Any) -> list[Transmit]:
         if self.peer is None:
             return []
+        if self.signing:  # the signing timestamp follows the wall clock (and never goes back)
+            sig = self.codec.mav.signing
+            sig.timestamp = max(sig.timestamp, signing_timestamp(self.unix_offset_s + self._now_s))
         return [(self.codec.encode(msg), self.peer)]
 
     def _boot_ms(self, now_s: float) -> int:
@@ -673,6 +691,7 @@ class GuidanceLoop:
         """Enter ``stopped``: the final zero-velocity setpoint when we were commanding."""
         self.exit_reason = reason
         self._tick = None
+        self._now_s = now_s
         if self.companion.stop(reason):
             out = self._send_setpoint(None, now_s)
             if out:
@@ -694,4 +713,8 @@ class GuidanceLoop:
             "codec": {"datagrams": st.datagrams, "messages": st.messages, "bad": st.bad},
             "companion": self.companion.stats.as_dict(),
             "link": self.metrics.as_dict(),
+            "signing": None if not self.signing else {
+                "refused": int(self.codec.mav.signing.reject_count),
+                "bad_signature": int(self.codec.mav.signing.badsig_count),
+                "good_signature": int(self.codec.mav.signing.goodsig_count)},
         }

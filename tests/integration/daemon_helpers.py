@@ -31,6 +31,7 @@ from typing import Any
 from conftest import REPO, SimHandle, free_udp_port, start_sim, stop_process, write_toml
 
 from mavguide.link.codec import MavlinkCodec
+from mavguide.link.signing import enable_signing
 
 Addr = tuple[str, int]
 Msg = Any
@@ -70,7 +71,7 @@ class Seen:
 class Relay:
     """Recording UDP relay between the simulator (vehicle side) and the daemon."""
 
-    def __init__(self, daemon: Addr) -> None:
+    def __init__(self, daemon: Addr, signing_key: bytes | None = None) -> None:
         self.daemon = daemon
         self.vside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vside.bind(("127.0.0.1", 0))
@@ -85,6 +86,9 @@ class Relay:
         self._blackout = (math.inf, math.inf)
         self._up = MavlinkCodec(250, 250)
         self._down = MavlinkCodec(251, 251)
+        if signing_key is not None:  # decode only what is validly signed (the rest counts as bad)
+            for c in (self._up, self._down):
+                enable_signing(c.mav, signing_key, unix_time_s=time.time())
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
@@ -259,16 +263,17 @@ class Flight:
 @contextlib.contextmanager
 def flight(workdir: Path, config: Mapping[str, Any] | None = None, *, autopilot: str = "px4",
            engage: str = "auto", daemon_args: tuple[str, ...] = (),
-           sim_log: bool = False) -> Iterator[Flight]:
+           sim_log: bool = False, signing_key: bytes | None = None) -> Iterator[Flight]:
     """Start daemon, relay and simulator (in that order); stop all three afterwards.
-    ``sim_log``: the simulator writes its truth CSV (``fl.sim.log_path``)."""
+    ``sim_log``: the simulator writes its truth CSV (``fl.sim.log_path``); ``signing_key``:
+    the simulator's probe client signs (for a simulator with ``sim.signing_key_file``)."""
     cfg = merged(BASE_CONFIG, config or {})
     daemon = start_daemon(workdir / "daemon", cfg, engage=engage, extra_args=daemon_args)
-    relay = Relay(("127.0.0.1", daemon.port))
+    relay = Relay(("127.0.0.1", daemon.port), signing_key)
     sim: SimHandle | None = None
     try:
         sim = start_sim(workdir / "sim", autopilot=autopilot, config=cfg, udp=("127.0.0.1", relay.port),
-                        log=sim_log)
+                        log=sim_log, signing_key=signing_key)
         yield Flight(daemon, relay, sim, cfg)
     finally:
         daemon.stop()

@@ -206,3 +206,33 @@ def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
     summary = fl.daemon.summary()
     assert summary["final_phase"] == "stopped"
     assert "refused to engage" in summary["failsafe_reason"]
+
+
+def test_signing_key_signs_everything_and_refuses_unsigned_traffic(tmp_path: Path) -> None:
+    """Issue 8 item 9: the simulator signs and refuses unsigned input (as ArduPilot/PX4 with
+    signing on); the daemon with the same --signing-key flies it, every frame it sends is signed,
+    and unsigned frames with the vehicle's ids are refused and counted."""
+    keyfile = tmp_path / "key.txt"
+    keyfile.write_text("a shared passphrase\n")
+    over = {"reference": {"duration_s": 30.0}, "sim": {"signing_key_file": str(keyfile)}}
+    from mavguide.link.signing import key_from_text
+
+    with flight(tmp_path, over, daemon_args=("--signing-key", str(keyfile)),
+                signing_key=key_from_text(keyfile.read_text())) as fl:
+        fl.engaged()
+        time.sleep(1.0)
+        plain = MavlinkCodec(1, 1)
+        for k in range(10):
+            fl.relay.inject(plain.encode(mavlink2.MAVLink_local_position_ned_message(
+                10**8 + k, 40.0, 40.0, -10.0, 0.0, 0.0, 0.0)))
+        time.sleep(1.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    down = [s.msg for s in fl.relay.seen if not s.up]  # the relay decodes only valid signatures
+    assert len(down) > 50
+    assert fl.relay._down.stats.bad == 0  # nothing unsigned or wrongly signed from the daemon
+    assert any(not is_zero(s.msg) for s in fl.setpoints())  # the signing vehicle took our commands
+    summary = fl.daemon.summary()
+    assert summary["signing"]["refused"] >= 10
+    assert summary["signing"]["good_signature"] > 100
+    rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide"]
+    assert max(abs(float(r["x"])) for r in rows) < 10.0  # the unsigned 40 m never used

@@ -649,3 +649,41 @@ def test_bad_estimate_flags_hold_and_good_flags_resume(mtype: str) -> None:
     _m, _e, job = b.step()
     assert job is not None
     assert b.loop.companion.stats.bad_estimate == 1
+
+
+# ---------------------------------------------------------------------- issue 8f: signing
+
+
+def test_signing_signs_everything_and_refuses_unsigned_vehicle_traffic() -> None:
+    from mavguide.link.signing import enable_signing, key_from_text
+
+    key = key_from_text("correct horse battery staple")
+    b = Bench(signing_key=key, unix_offset_s=1.7e9)
+    signed_tx = b.tx
+    enable_signing(signed_tx.mav, key, unix_time_s=1.7e9 + b.t)  # the same wall clock
+    enable_signing(b.rx.mav, key, unix_time_s=1.7e9 + b.t)
+    b.engage()
+    for _ in range(5):
+        b.step()
+    frames = [data for data, _addr in b.loop.tick(b.t).transmits] + [
+        data for data, _addr in b.loop.finish_tick(b.t).transmits]
+    frames += [data for data, _addr in b.loop.heartbeat(b.t)]
+    assert frames
+    assert all(f[0] == 0xFD and f[2] & 0x01 for f in frames)  # MAVLINK_IFLAG_SIGNED on every frame
+    assert b.loop.summary_extra()["signing"]["good_signature"] >= 10
+    # the same vehicle ids, unsigned, from the vehicle's own address: refused, never used
+    x_before = b.loop.companion.state()
+    plain = MavlinkCodec(1, 1)
+    for k in range(5):
+        b.send(mavlink2.MAVLink_local_position_ned_message(b.boot_ms + 1 + k, 30.0, 30.0, -5.0, 0, 0, 0),
+               codec=plain)
+    np.testing.assert_array_equal(b.loop.companion.state(), x_before)
+    assert b.loop.summary_extra()["signing"]["refused"] == 5
+    # a wrong key: refused as well
+    wrong = MavlinkCodec(1, 1)
+    enable_signing(wrong.mav, key_from_text("another key"), unix_time_s=1.7e9 + b.t)
+    b.send(mavlink2.MAVLink_local_position_ned_message(b.boot_ms + 50, 30.0, 30.0, -5.0, 0, 0, 0),
+           codec=wrong)
+    st = b.loop.summary_extra()["signing"]
+    assert st["refused"] == 6
+    assert st["bad_signature"] == 1
