@@ -360,6 +360,7 @@ class GuidanceLoop:
         est = cfg.estimator
         self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
         self._sample_rx_s = -math.inf
+        self._frame = (0.0, 0.0, 0.0)  # the companion's path_origin_m the compensator's estimate is in
         self._vehicle_clock = VehicleClock()
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
 
@@ -394,11 +395,25 @@ class GuidanceLoop:
         assert self.compensator is not None
         return self.compensator.link_latency(None)
 
+    def _check_frame(self) -> None:
+        """The companion moved its path frame (the engage re-anchors it): the compensator's estimate
+        and samples are in the old frame, so restart it on the latest sample in the new one.
+        Without this the first guided tick would fly from a state metres off (the frame shift)."""
+        if self.compensator is None:
+            return
+        frame = tuple(float(v) for v in self.companion.path_origin_m)
+        if frame != self._frame:
+            self._frame = (frame[0], frame[1], frame[2])
+            self.compensator.reset()
+            self._sample_rx_s = -math.inf
+            self._observe_state()
+
     def _observe_state(self) -> None:
         """Feed a newly accepted, trusted state sample to the compensator, timed by its vehicle
         timestamp mapped onto the loop clock (:class:`VehicleClock`: fastest arrival seen) minus
         the one-way link latency."""
         comp = self.companion
+        self._check_frame()
         if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
             return
         if not comp.trusted:  # a glitch or a bad-estimate flag: the companion holds; never filter it in
@@ -418,6 +433,7 @@ class GuidanceLoop:
         reference time moved by the same lead; unchanged without a compensator or a finite estimate."""
         if self.compensator is None or plan.x is None:
             return plan
+        self._check_frame()
         x, lead = self.compensator.state_for_tick(now_s, solve_s=self._solve_s,
                                                   link_latency_s=self._link_latency_s())
         if not (np.all(np.isfinite(x)) and math.isfinite(lead)):
