@@ -348,6 +348,10 @@ class ServiceConfig:
     hold_s: float = _r(2.0, "send zero velocity this long without fresh state, then stop (s)", ge=0.0)
     setpoint_frame: Literal["body_ned", "local_ned"] = _r("body_ned", "MAV_FRAME 8 or 1")
     on_finish: Literal["hold", "land"] = _r("hold", "at the end of the trajectory")
+    on_lost: Literal["brake", "loiter", "land", "none"] = _r(
+        "loiter", "ArduCopter: mode requested when the daemon gives up (lost, refused) or is stopped "
+        "while it flies GUIDED for us (ArduCopter has no setpoint-loss failsafe); PX4 leaves OFFBOARD itself"
+    )
     telemetry_rate_hz: float = _r(50.0, "requested LOCAL_POSITION_NED / ATTITUDE rate", ge=30.0, le=500.0)
     takeoff_alt_m: float = _r(1.0, "ArduCopter NAV_TAKEOFF altitude with --engage auto (m)", gt=0.0)
     solve_wait_s: float | None = _r(

@@ -231,6 +231,17 @@ def set_mode_request(autopilot: Autopilot, mode: Literal["guided", "land"]) -> C
                           "set mode AUTO.LAND")
 
 
+#: service.on_lost -> ArduCopter mode number (ArduCopter/mode.h, enum class Number)
+_ON_LOST_MODES = {"brake": 17, "loiter": 5, "land": 9}
+
+
+def on_lost_request(mode: str) -> CommandRequest:
+    """MAV_CMD_DO_SET_MODE of ``service.on_lost`` for ArduCopter (BRAKE 17, LOITER 5, LAND 9)."""
+    num = _ON_LOST_MODES[mode]
+    return CommandRequest(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, float(num), 0.0, 0.0, 0.0, 0.0, 0.0),
+                          f"set mode {ARDUCOPTER_MODE_NUMBERS[num]} (service.on_lost)")
+
+
 def arm_request(arm: bool = True) -> CommandRequest:
     """MAV_CMD_COMPONENT_ARM_DISARM (400), param1 = 1 arm / 0 disarm."""
     return CommandRequest(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
@@ -425,9 +436,15 @@ class Companion:
         self._glitch: tuple[tuple[float, ...], int, tuple[float, ...], float] | None = None
         self._estimate_flagged = False
         self._untrusted_since_s = math.inf
+        self.landed_state: int | None = None  # MAV_LANDED_STATE of the last EXTENDED_SYS_STATE
+        self._landed_logged = False
+        self._landed_unknown_logged = False
+        self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
         self._interval_acked_s: dict[int, float] = {}  # message id -> when its interval was acknowledged
         self._rate_asserted_s: dict[int, float] = {}
         self._events: list[tuple[str, str]] = []
+        #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
+        self.stop_commands: tuple[CommandRequest, ...] = ()
         self._retry = _Retry()
         self._stream_since_s: float | None = None
         self._ground_z_m: float | None = None
@@ -445,14 +462,17 @@ class Companion:
         if mtype == "HEARTBEAT":
             self._on_heartbeat(msg, src_sys, src_comp, now_s)
             return
-        if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK", *_ESTIMATOR_MESSAGES):
+        if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK", "EXTENDED_SYS_STATE",
+                         *_ESTIMATOR_MESSAGES):
             self.stats.other += 1
             return
         v = self.vehicle
         if v is None or src_sys != v.system_id or src_comp != AUTOPILOT_COMPONENT_ID:
             self.stats.foreign += 1
             return
-        if mtype in _ESTIMATOR_MESSAGES:
+        if mtype == "EXTENDED_SYS_STATE":
+            self.landed_state = int(msg.landed_state)
+        elif mtype in _ESTIMATOR_MESSAGES:
             self._on_estimator(msg, mtype, now_s)
         elif mtype == "LOCAL_POSITION_NED":
             if self._on_sample(self._lpn, msg, _LPN_FIELDS, now_s):
@@ -745,6 +765,11 @@ class Companion:
 
     def _decide(self, now_s: float, commands: list[CommandRequest]) -> Action:
         v = self.vehicle
+        if v is not None and self._on_lost_pending and self.phase in (Phase.LOST, Phase.REFUSED):
+            if v.guided:  # until the vehicle left GUIDED (to that mode, or the pilot's)
+                self._want("on_lost", on_lost_request(self.cfg.on_lost), now_s, commands)
+            else:
+                self._on_lost_pending = False
         if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST,
                                        Phase.REFUSED):
             return Action.NONE
@@ -776,7 +801,7 @@ class Companion:
         if self._stream_since_s is None:
             self._stream_since_s = now_s
         if self.engage == "pilot":
-            if v.guided and v.armed:
+            if v.guided and v.armed and self._airborne(v):
                 return self._start_guiding(now_s, "pilot selected " + v.mode)
             return self._standby_stream_action(v)
         return self._auto_sequence(v, now_s, commands)
@@ -836,11 +861,14 @@ class Companion:
             assert self._stream_since_s is not None
             if now_s - self._stream_since_s < self.prestream_s:
                 return Action.HOLD
-            if not v.armed:
-                self._want("arm", arm_request(True), now_s, commands)
-                return Action.HOLD
+            # the documented order: stream, select OFFBOARD (accepted while disarmed with a live
+            # stream, UserModeIntention), then arm; arming first needs a mode that may need a
+            # global position (Hold, mode_requirements.cpp), which indoors there is not
             if not v.guided:
                 self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, commands)
+                return Action.HOLD
+            if not v.armed:
+                self._want("arm", arm_request(True), now_s, commands)
                 return Action.HOLD
             return self._start_guiding(now_s, "OFFBOARD engaged")
         # ArduCopter: GUIDED, arm, NAV_TAKEOFF, climb; no velocity targets meanwhile
@@ -854,10 +882,31 @@ class Companion:
             self._want("arm", arm_request(True), now_s, commands)
             return Action.NONE
         climb_m = float(x[2]) - self._ground_z_m
-        if climb_m < 0.9 * self.cfg.takeoff_alt_m:
+        if climb_m < 0.9 * self.cfg.takeoff_alt_m or not self._airborne(v):
             self._want("takeoff", takeoff_request(self.cfg.takeoff_alt_m), now_s, commands, grace_s=10.0)
             return Action.NONE
         return self._start_guiding(now_s, f"GUIDED at {climb_m:.2f} m after takeoff")
+
+    def _airborne(self, v: Vehicle) -> bool:
+        """ArduCopter ignores velocity targets while landed (mode_guided.cpp ->
+        make_safe_ground_handling) and a target ends a takeoff: guide only when
+        EXTENDED_SYS_STATE says in the air (PX4 takes off in OFFBOARD itself).  Without
+        EXTENDED_SYS_STATE the landed state is unknown: allowed, with a warning once."""
+        if v.autopilot is not Autopilot.ARDUPILOT:
+            return True
+        if self.landed_state is None:
+            if not self._landed_unknown_logged:
+                self._landed_unknown_logged = True
+                self._event("warning", "no EXTENDED_SYS_STATE from the vehicle: cannot tell whether it "
+                                       "is airborne")
+            return True
+        if self.landed_state != mavlink2.MAV_LANDED_STATE_IN_AIR:
+            if not self._landed_logged:
+                self._landed_logged = True
+                self._event("info", f"GUIDED but not in the air (landed state {self.landed_state}): "
+                                    "guidance waits for the takeoff")
+            return False
+        return True
 
     def _start_refusal(self) -> str:
         """Why guidance may not engage from here ("" when it may): ``origin = "absolute"`` and
@@ -889,6 +938,12 @@ class Companion:
         return Action.GUIDE
 
     def _terminal(self, phase: Phase, reason: str) -> Action:
+        v = self.vehicle
+        if (phase in (Phase.LOST, Phase.REFUSED) and v is not None and v.autopilot is Autopilot.ARDUPILOT
+                and v.guided and self.cfg.on_lost != "none"):
+            # ArduCopter has no setpoint-loss failsafe: after GUID_TIMEOUT it hovers in GUIDED forever
+            self._on_lost_pending = True
+            reason += f"; requesting {self.cfg.on_lost.upper()} (service.on_lost)"
         self.phase = phase
         self.reason = reason
         self._mode_owned = False
@@ -946,6 +1001,9 @@ class Companion:
         v = self.vehicle
         send = (v is not None and v.guided and self.phase in (
             Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING))
+        self.stop_commands = ()
+        if send and v is not None and v.autopilot is Autopilot.ARDUPILOT and self.cfg.on_lost != "none":
+            self.stop_commands = (on_lost_request(self.cfg.on_lost),)  # no hovering in GUIDED forever
         self.phase = Phase.STOPPED
         if not self.reason:  # keep the first cause (e.g. "no fresh state ...", a takeover)
             self.reason = reason

@@ -712,6 +712,13 @@ class GuidanceLoop:
             out = self._send_setpoint(None, now_s)
             if out:
                 log.info("%s: sent a zero-velocity setpoint", reason)
+            v = self.companion.vehicle
+            for req in self.companion.stop_commands:
+                if v is not None:
+                    sent = self._send(command_long_message(req, target_system=v.system_id))
+                    if sent:
+                        log.info("%s: sent %s", reason, req.label)
+                    out += sent
             return out
         return []
 

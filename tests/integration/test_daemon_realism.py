@@ -108,3 +108,31 @@ def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path) ->
     assert cmds_after <= {511}  # no arm, no mode request: no silent re-engage
     (tmp_path / "measured.json").write_text(json.dumps({
         "intervals_again_after_s": again[0].t - t_back, "setpoints_after_reboot": len(after)}))
+
+
+def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path) -> None:
+    """ArduCopter has no setpoint-loss failsafe (GUID_TIMEOUT: hover in GUIDED forever): when the
+    daemon gives up (telemetry lost for hold_s) it requests service.on_lost (LOITER) itself; the
+    uplink still works, the vehicle switches."""
+    over: dict[str, Any] = {"reference": {"duration_s": 40.0},
+                            "service": {"hold_s": 1.0, "on_lost": "loiter"}}
+    with flight(tmp_path, over, autopilot="ardupilot") as fl:
+        fl.engaged(timeout_s=15.0)
+        time.sleep(2.0)
+        t_black = time.monotonic()
+        fl.relay.blackout(t_black, 30.0)  # vehicle -> daemon only
+        deadline = t_black + 8.0
+        loiter = None
+        while time.monotonic() < deadline and loiter is None:
+            fl.sim.client.heartbeat()  # a ground station watching (stays the simulator's peer)
+            hbs = [m for _t, m in fl.sim.client.collect(1.1, ["HEARTBEAT"]) if m.get_srcComponent() == 1]
+            loiter = next((m for m in hbs if m.custom_mode == 5), None)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    assert loiter is not None, "the vehicle never left GUIDED"
+    err = fl.daemon.stderr()
+    assert "requesting LOITER (service.on_lost)" in err
+    reqs = [c for c in fl.relay.messages("COMMAND_LONG", up=False) if c.t > t_black and c.msg.command == 176]
+    assert reqs
+    assert {c.msg.param2 for c in reqs} == {5.0}
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "on_lost_request_after_blackout_s": reqs[0].t - t_black}))

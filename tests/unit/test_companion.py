@@ -266,7 +266,9 @@ def test_telemetry_rate_drop_reasserts_the_interval() -> None:
     assert any(t >= 5.0 for t, _mid in again)
 
 
-def test_auto_engage_px4_prestreams_arms_then_offboard() -> None:
+def test_auto_engage_px4_prestreams_offboard_then_arms() -> None:
+    """PX4's documented order: stream setpoints, select OFFBOARD (accepted disarmed), then arm
+    (arming first would need Hold, which needs a global position: refused indoors)."""
     comp = make("auto")
     veh = Vehicle(comp)
     veh.heartbeat(0.0, PX4_POSCTL, DISARMED)
@@ -282,16 +284,62 @@ def test_auto_engage_px4_prestreams_arms_then_offboard() -> None:
     assert sent == []  # streaming only, for prestream_s
     veh.telemetry(t)
     plan = comp.tick(t)
-    assert [c.command for c in plan.commands if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
-    veh.heartbeat(t, PX4_POSCTL, ARMED)
-    plan = comp.tick(t + 0.1)
     mode_cmd = [c for c in plan.commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE]
     assert mode_cmd
     assert mode_cmd[0].params[:3] == (1.0, 6.0, 0.0)
+    assert not [c for c in plan.commands if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
+    veh.heartbeat(t, PX4_OFFBOARD, DISARMED)
+    plan = comp.tick(t + 0.1)
+    assert [c for c in plan.commands if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
     assert plan.action is Action.HOLD
     veh.heartbeat(t + 0.2, PX4_OFFBOARD, ARMED)
     veh.telemetry(t + 0.2)
     assert comp.tick(t + 0.2).action is Action.GUIDE
+
+
+def _ext_sys_state(veh: Vehicle, landed_state: int, now: float) -> None:
+    veh.send(mavlink2.MAVLink_extended_sys_state_message(0, landed_state), now)
+
+
+def test_arducopter_pilot_engage_waits_until_airborne() -> None:
+    comp = make("pilot")
+    veh = Vehicle(comp, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    veh.heartbeat(0.0, 4, ARMED)  # GUIDED, armed, but on the ground
+    _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_ON_GROUND, 0.0)
+    for k in range(5):
+        veh.telemetry(0.1 * k)
+        assert comp.tick(0.1 * k).action is Action.NONE  # no velocity target while landed
+    _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_IN_AIR, 0.5)
+    veh.telemetry(0.6)
+    assert comp.tick(0.6).action is Action.GUIDE
+
+
+def test_arducopter_on_lost_requested_when_giving_up_and_at_stop() -> None:
+    comp = make("pilot", on_lost="brake", hold_s=0.5)
+    veh = Vehicle(comp, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    veh.heartbeat(0.0, 4, ARMED)
+    _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_IN_AIR, 0.0)
+    veh.telemetry(0.0)
+    assert comp.tick(0.0).action is Action.GUIDE
+    cmds = []
+    for k in range(1, 20):  # telemetry stops: stale, then lost
+        veh.heartbeat(0.1 * k, 4, ARMED)
+        cmds += [c for c in comp.tick(0.1 * k).commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE]
+    assert comp.phase is Phase.LOST
+    assert cmds
+    assert cmds[0].params[:2] == (1.0, 17.0)  # BRAKE
+    assert "requesting BRAKE" in comp.reason
+    veh.heartbeat(2.1, 17, ARMED)  # the vehicle is in BRAKE: no more requests
+    assert [c for c in comp.tick(2.2).commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE] == []
+    # stopped while guiding: the final setpoint and the on_lost mode
+    comp2 = make("pilot", on_lost="land")
+    veh2 = Vehicle(comp2, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    veh2.heartbeat(0.0, 4, ARMED)
+    _ext_sys_state(veh2, mavlink2.MAV_LANDED_STATE_IN_AIR, 0.0)
+    veh2.telemetry(0.0)
+    assert comp2.tick(0.0).action is Action.GUIDE
+    assert comp2.stop("signal")
+    assert [c.params[:2] for c in comp2.stop_commands] == [(1.0, 9.0)]  # LAND
 
 
 def test_auto_engage_arducopter_guided_arm_takeoff_then_guides() -> None:
