@@ -95,7 +95,8 @@ def true_rmse(log_dir: Path) -> tuple[float, float]:
     tr = np.genfromtxt(log_dir / "truth.csv", delimiter=",", names=True, dtype=None, encoding=None)
     tw = np.asarray(g["t_wall_s"], float)
     meas = np.column_stack([np.asarray(g[k], float) for k in ("x", "y", "z")])
-    ok = np.all(np.isfinite(meas), axis=1)
+    # guided ticks only: the daemon logs positions in its path frame, re-anchored at engage
+    ok = np.all(np.isfinite(meas), axis=1) & (np.asarray(g["action"]) == "guide")
     tt = np.asarray(tr["t_s"], float)
     pos = np.column_stack([np.asarray(tr[k], float) for k in ("x_m", "y_m", "z_m")])
 
