@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from conftest import REPO, start_sim
+import pytest
+from conftest import REPO, free_udp_port, start_sim, stop_process
 from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
@@ -236,3 +238,58 @@ def test_signing_key_signs_everything_and_refuses_unsigned_traffic(tmp_path: Pat
     assert summary["signing"]["good_signature"] > 100
     rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide"]
     assert max(abs(float(r["x"])) for r in rows) < 10.0  # the unsigned 40 m never used
+
+
+def test_through_real_mavproxy_with_its_request_data_stream(tmp_path: Path) -> None:
+    """sim (ArduCopter) -> real MAVProxy (--master udpin, --out udp to the daemon) -> daemon, as
+    the README's command.  Mid-flight MAVProxy restarts: it comes back from a new source port and
+    sends its REQUEST_DATA_STREAM (--streamrate 4) on connect, which re-applies ArduPilot's SR*
+    rates over ours; the daemon re-pins to the new port, re-asserts SET_MESSAGE_INTERVAL, flies on."""
+    mavproxy = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
+    if not Path(mavproxy).exists():
+        pytest.skip("MAVProxy is not installed (pip install --no-deps mavproxy pyserial)")
+    cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 40.0},
+                               "service": {"hold_s": 8.0, "repin_silence_s": 1.0}})
+    daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto")
+    master = free_udp_port()
+
+    def start_proxy(n: int) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            [sys.executable, mavproxy, f"--master=udpin:127.0.0.1:{master}",
+             f"--out=udp:127.0.0.1:{daemon.port}", "--daemon", "--non-interactive", "--nowait",
+             f"--state-basedir={tmp_path}", "--streamrate=4"],
+            cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=(tmp_path / f"mavproxy{n}.stderr").open("w"))
+
+    proxy = start_proxy(1)
+    sim = None
+    try:
+        sim = start_sim(tmp_path / "sim", autopilot="ardupilot", config=cfg, udp=("127.0.0.1", master))
+        deadline = time.monotonic() + 25.0
+        while "guidance engaged" not in daemon.stderr() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert "guidance engaged" in daemon.stderr(), daemon.stderr()
+        time.sleep(2.0)
+        stop_process(proxy, signal.SIGTERM, 5.0)
+        proxy = start_proxy(2)
+        t_restart = time.monotonic()
+        deadline = t_restart + 12.0
+        while "SET_MESSAGE_INTERVAL 50 Hz again" not in daemon.stderr() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(3.0)
+        assert daemon.stop(signal.SIGINT) == 0
+    finally:
+        daemon.stop()
+        stop_process(proxy, signal.SIGTERM, 5.0)
+        if sim is not None:
+            sim.stop()
+    err = daemon.stderr()
+    summary = daemon.summary()
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "rate_reasserts": summary["companion"]["rate_reasserts"], "repins": summary["link"]["repins"],
+        "steps": summary["runs"][0]["steps"]}))
+    assert summary["link"]["repins"] == 1, err  # MAVProxy's new source port
+    assert summary["companion"]["rate_reasserts"] >= 1, err  # its REQUEST_DATA_STREAM was answered
+    assert err.index("vehicle address changed") < err.rindex("fresh state again: guidance resumes")
+    assert summary["final_phase"] == "stopped"
+    assert "stopped sending" not in err  # it never gave up
