@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         keys[k.strip()] = json.loads(v) if v.strip()[:1] in "[{\"tf0123456789-." else v
     sim_cfg = sim_config(out / "sim.toml", keys, a.seed, tuple(a.noise))
     py = sys.executable
-    from mavguide.app.cli import shipped_configs
+    from mavguide.config import shipped_configs
 
     default_text = (shipped_configs() / "default.toml").read_text()  # the placeholder model
     circle = tuple(a.circle) if a.circle else None

@@ -44,8 +44,10 @@ __all__ = [
     "SimConfig",
     "StabilityMode",
     "TruthConfig",
+    "find_config",
     "from_dict",
     "load",
+    "shipped_configs",
 ]
 
 
@@ -688,6 +690,27 @@ def markdown_reference() -> str:
     for key, tname, default, doc in describe():
         lines.append(f"| `{key}` | {tname} | `{default}` | {doc} |")
     return "\n".join(lines)
+
+
+def shipped_configs() -> Path:
+    """The folder of the shipped configs (the data package ``mavguide.configs``, any install)."""
+    import mavguide.configs
+
+    return Path(mavguide.configs.__file__).resolve().parent
+
+
+def find_config(name_or_path: str) -> Path:
+    """A name (``circle``) -> ``./configs/circle.toml`` if present, else the shipped one; a path
+    (``.toml`` suffix or an existing file) is returned as is."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.is_file():
+        return p
+    for base in (Path.cwd() / "configs", shipped_configs()):
+        cand = base / f"{name_or_path}.toml"
+        if cand.exists():
+            return cand
+    known = sorted(q.stem for q in shipped_configs().glob("*.toml"))
+    raise ConfigError(f"no scenario or config named {name_or_path!r}; known: {', '.join(known)}")
 
 
 if __name__ == "__main__":

@@ -13,33 +13,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from mavguide.config import find_config
 from mavguide.errors import MavguideError
 
 log = logging.getLogger("mavguide")
 
 #: subcommand -> handler name; the daemon itself is ``mavguide [--udp ...]`` without one
 SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify", "sweep", "tune", "evaluate")
-
-
-def shipped_configs() -> Path:
-    """The folder of the shipped configs (the data package ``mavguide.configs``, any install)."""
-    import mavguide.configs
-
-    return Path(mavguide.configs.__file__).resolve().parent
-
-
-def find_config(name_or_path: str) -> Path:
-    """A name (``circle``) -> ``./configs/circle.toml`` if present, else the shipped one; a path
-    (``.toml`` suffix or an existing file) is returned as is."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.is_file():
-        return p
-    for base in (Path.cwd() / "configs", shipped_configs()):
-        cand = base / f"{name_or_path}.toml"
-        if cand.exists():
-            return cand
-    known = sorted(q.stem for q in shipped_configs().glob("*.toml"))
-    raise MavguideError(f"no scenario or config named {name_or_path!r}; known: {', '.join(known)}")
 
 
 def _setup_logging(verbose: int) -> None:

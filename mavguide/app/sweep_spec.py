@@ -203,7 +203,7 @@ class SweepSpec:
 
 
 def _resolve_base(name: str, sweep_path: Path) -> Path:
-    from mavguide.app.cli import find_config
+    from mavguide.config import find_config
 
     p = Path(name)
     if p.suffix == ".toml" and not p.is_absolute():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -27,8 +28,17 @@ def wheel_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """(venv bin directory) of a fresh venv with only the built wheel of this checkout installed."""
     tmp = tmp_path_factory.mktemp("wheel")
     dist = tmp / "dist"
+    # build from a copy of the tracked files: setuptools' in-tree build/ keeps modules that were
+    # deleted since, and would ship them; the checkout also stays clean
+    src = tmp / "src"
+    tracked = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, check=True, capture_output=True,
+                             text=True).stdout.split("\0")
+    for rel in filter(None, tracked):
+        if (REPO / rel).is_file():
+            (src / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / rel, src / rel)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                    "-w", str(dist), str(REPO)], check=True, cwd=tmp)
+                    "-w", str(dist), str(src)], check=True, cwd=tmp)
     wheels = list(dist.glob("mavguide-*.whl"))
     assert len(wheels) == 1, wheels
     venv = tmp / "venv"
