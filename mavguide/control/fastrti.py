@@ -46,9 +46,10 @@ from numpy.typing import NDArray
 from mavguide.control import backstepping as bs
 from mavguide.control.fastrti_qp import SOURCE
 from mavguide.control.model import NU, NX
+from mavguide.control.plan import Layout, Plan
 
 if TYPE_CHECKING:
-    from mavguide.control.nmpc import Layout, Nmpc, Plan
+    from mavguide.control.nmpc import Nmpc
 
 __all__ = ["STATUS", "FastRtiStep", "build", "compiler", "generate_source"]
 
@@ -109,7 +110,6 @@ def _gn(res: Any, v: Any) -> tuple[Any, Any]:
 def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict[str, Any]] | None:
     """The complete C of the problem of ``nmpc`` (generated stage functions + the QP), and facts
     about it; None if the NLP does not split by stage (see the module docstring)."""
-    from mavguide.control.nmpc import Layout
 
     ctrl = nmpc.ctrl
     dt = ctrl.dt_s
@@ -323,7 +323,6 @@ class FastRtiStep:
         in the ``"discrete"`` mode, û₀ projected toward sat h(x) with x̂₁ following) and the (7e)
         value, all in the one C call; the outcome comes from the QP's status.  ``p`` is the
         parameter vector of :meth:`Nmpc.solve` and ``w0`` its initial guess."""
-        from mavguide.control.nmpc import Plan
 
         n, lay = self.n, self.layout
         with self._lock:
