@@ -97,6 +97,16 @@ def _hostport(text: str) -> tuple[str, int]:
     return host.strip("[]"), int(port_s)
 
 
+def _device_baud(text: str) -> tuple[str, int]:
+    """``DEVICE[:BAUD]`` -> (device, baud) for argparse (57600 when no baud is given)."""
+    dev, sep, baud_s = text.rpartition(":")
+    if not sep:
+        return text, 57600
+    if not dev or not baud_s.isdigit() or int(baud_s) <= 0:
+        raise argparse.ArgumentTypeError(f"expected DEVICE[:BAUD], got {text!r}")
+    return dev, int(baud_s)
+
+
 def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog=prog,
@@ -120,6 +130,9 @@ def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
                     help="write flight.tlog, guidance.csv, summary.json and flight.png here")
     ap.add_argument("--exit-after-finish", type=float, default=None, metavar="S",
                     help="exit 0 this many seconds after the end of the trajectory (default: keep holding)")
+    ap.add_argument("--serial", type=_device_baud, default=None, metavar="DEVICE[:BAUD]",
+                    help="talk to the flight controller over this serial device instead of UDP "
+                         "(e.g. /dev/ttyAMA0:921600; default baud 57600; needs pyserial)")
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="MAVLink 2 signing key file (64 hex characters, or a passphrase as MAVProxy's "
                          "'signing setup'): sign everything sent, refuse unsigned vehicle traffic")
@@ -145,7 +158,7 @@ def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
         raise MavguideError(f"--system-id {a.system_id} out of range 1..255")
     return ServiceOptions(listen=a.udp, udp_out=a.udp_out, engage=a.engage, system_id=a.system_id,
                           log_dir=a.log_dir, exit_after_finish_s=a.exit_after_finish, label=label,
-                          signing_key=_signing_key(a.signing_key))
+                          signing_key=_signing_key(a.signing_key), serial=a.serial)
 
 
 def _cmd_daemon(argv: Sequence[str]) -> int:

@@ -56,7 +56,9 @@ class ServiceOptions:
 
     ``listen``: local UDP address to bind (PX4 SITL's offboard port 14540 by default);
     ``udp_out``: send to this fixed address instead of answering the vehicle's;
-    ``exit_after_finish_s``: exit 0 this long after the trajectory ended (``None``: keep holding).
+    ``exit_after_finish_s``: exit 0 this long after the trajectory ended (``None``: keep holding);
+    ``serial``: talk over this serial device at this baud rate instead of UDP (a companion wired
+    to the flight controller's TELEM port; pyserial, non-blocking in the event loop).
     """
 
     listen: Address = ("0.0.0.0", 14540)
@@ -67,6 +69,25 @@ class ServiceOptions:
     exit_after_finish_s: float | None = None
     label: str = "daemon"
     signing_key: bytes | None = None  # MAVLink 2 signing (--signing-key FILE)
+    serial: tuple[str, int] | None = None  # (device, baud): a serial link instead of UDP
+
+
+#: The "address" of the vehicle on a serial link (one peer; the loop's pinning still applies).
+SERIAL_ADDR: Address = ("serial", 0)
+
+
+def _open_serial(device: str, baud: int, svc: _Service) -> Any:
+    """pyserial, non-blocking both ways (timeout = write_timeout = 0)."""
+    try:
+        import serial  # pyserial, the optional extra "serial"
+    except ImportError:
+        svc.executor.shutdown(wait=False)
+        raise LinkError("--serial needs pyserial: pip install 'mavguide[serial]'") from None
+    try:
+        return serial.Serial(device, baud, timeout=0, write_timeout=0)
+    except (OSError, ValueError) as exc:
+        svc.executor.shutdown(wait=False)
+        raise LinkError(f"cannot open serial {device} at {baud} baud: {exc}") from exc
 
 
 class _Shutdown(Exception):
@@ -115,6 +136,7 @@ class _Service:
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1,
                                                               thread_name_prefix="mavguide-solver")
         self.transport: asyncio.DatagramTransport | None = None
+        self.serial: Any = None  # a pyserial Serial with timeout = write_timeout = 0
         self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles)
                          if opts.log_dir else None)
         self.stopping = threading.Event()
@@ -127,8 +149,32 @@ class _Service:
             self.recorder.frame(data, self.epoch_s + now)
         self.loop.datagram_received(data, (addr[0], addr[1]), now)
 
+    def on_serial_readable(self) -> None:
+        """The serial device has bytes: hand them to the loop as the next chunk of the stream."""
+        assert self.serial is not None
+        try:
+            data = self.serial.read(4096)
+        except OSError as exc:  # pyserial's SerialException is an OSError
+            self.loop.link_error(f"serial read failed: {exc}", self.clock())
+            return
+        if not data:
+            return
+        now = self.clock()
+        if self.recorder is not None:
+            self.recorder.frame(data, self.epoch_s + now)
+        self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True)
+
     def send(self, transmits: Iterable[Transmit]) -> None:
         for data, addr in transmits:
+            if self.serial is not None:
+                try:
+                    self.serial.write(data)  # write_timeout = 0: never blocks the event loop
+                except OSError as exc:  # includes a full output buffer (SerialTimeoutException)
+                    self.loop.link_error(f"serial write failed: {exc}", self.clock())
+                    continue
+                if self.recorder is not None:
+                    self.recorder.frame(data, self.epoch_s + self.clock())
+                continue
             if self.transport is None:
                 return
             try:
@@ -268,15 +314,22 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
     loop = asyncio.get_running_loop()
     svc = _Service(cfg, opts, progress, clock, controller, fallback_controller)
     stop = stop_event or asyncio.Event()
-    try:
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(svc), local_addr=opts.listen)
-    except OSError as exc:
-        svc.executor.shutdown(wait=False)
-        raise LinkError(f"cannot bind UDP {opts.listen[0]}:{opts.listen[1]}: {exc}") from exc
-    svc.transport = transport
-    log.info("listening on udp %s:%d%s; engage %s; δ = %.0f ms, solve cap %.0f ms",
-             *opts.listen, f", sending to {opts.udp_out[0]}:{opts.udp_out[1]}" if opts.udp_out else "",
-             opts.engage, svc.dt_s * 1e3, svc.loop.wait_s * 1e3)
+    transport: asyncio.DatagramTransport | None = None
+    if opts.serial is not None:
+        svc.serial = _open_serial(*opts.serial, svc)
+        loop.add_reader(svc.serial.fileno(), svc.on_serial_readable)
+        log.info("listening on serial %s at %d baud; engage %s; δ = %.0f ms, solve cap %.0f ms",
+                 *opts.serial, opts.engage, svc.dt_s * 1e3, svc.loop.wait_s * 1e3)
+    else:
+        try:
+            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(svc), local_addr=opts.listen)
+        except OSError as exc:
+            svc.executor.shutdown(wait=False)
+            raise LinkError(f"cannot bind UDP {opts.listen[0]}:{opts.listen[1]}: {exc}") from exc
+        svc.transport = transport
+        log.info("listening on udp %s:%d%s; engage %s; δ = %.0f ms, solve cap %.0f ms",
+                 *opts.listen, f", sending to {opts.udp_out[0]}:{opts.udp_out[1]}" if opts.udp_out else "",
+                 opts.engage, svc.dt_s * 1e3, svc.loop.wait_s * 1e3)
     installed: list[signal.Signals] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -302,7 +355,11 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
         for installed_sig in installed:
             loop.remove_signal_handler(installed_sig)
         svc.stop(reason)
-        transport.close()
+        if transport is not None:
+            transport.close()
+        if svc.serial is not None:
+            loop.remove_reader(svc.serial.fileno())
+            svc.serial.close()
     return svc.loop.summary_extra()
 
 

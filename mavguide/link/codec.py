@@ -6,7 +6,8 @@ plus ArduPilot's messages).
 No sockets, no clocks: the asyncio layers (``mavguide.app.service``, ``sim.server``) move bytes.
 
 One UDP datagram carries whole frames; a trailing partial frame is dropped and the parser
-reset, so a truncated datagram can never corrupt the next one.
+reset, so a truncated datagram can never corrupt the next one.  A serial link is a byte stream
+(``feed(chunk, stream=True)``): a frame split across reads is completed by the next chunk.
 """
 
 from __future__ import annotations
@@ -65,8 +66,12 @@ class MavlinkCodec:
         self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         self.mav.have_prefix_error = False
 
-    def feed(self, data: bytes) -> list[MAVLinkMessage]:
-        """Decode one datagram; returns the good messages, counts the rest in ``stats.bad``."""
+    def feed(self, data: bytes, *, stream: bool = False) -> list[MAVLinkMessage]:
+        """Decode one datagram; returns the good messages, counts the rest in ``stats.bad``.
+
+        ``stream``: ``data`` is the next chunk of a byte stream (a serial link): a frame cut at
+        the end is kept for the next chunk instead of dropped.
+        """
         self.stats.datagrams += 1
         msgs = []
         chunk = data
@@ -86,6 +91,9 @@ class MavlinkCodec:
                 self.stats.bad += 1
             else:
                 good.append(m)
+        if stream:
+            self.stats.messages += len(good)
+            return good
         if self.mav.buf_len() > 0:  # a truncated trailing frame
             self.stats.bad += 1
         self._reset_parser()

@@ -366,11 +366,12 @@ class GuidanceLoop:
 
     # ------------------------------------------------------------------ input events
 
-    def datagram_received(self, data: bytes, addr: Address, now_s: float) -> None:
-        """Feed one datagram to the codec and the companion (address rules: :meth:`_from_vehicle`)."""
+    def datagram_received(self, data: bytes, addr: Address, now_s: float, *, stream: bool = False) -> None:
+        """Feed one datagram (``stream``: the next chunk of a serial byte stream) to the codec and
+        the companion (address rules: :meth:`_from_vehicle`)."""
         self._now_s = now_s
         comp = self.companion
-        for msg in self.codec.feed(data):
+        for msg in self.codec.feed(data, stream=stream):
             v = comp.vehicle
             claims_vehicle = v is not None and msg.get_srcSystem() == v.system_id
             if claims_vehicle and not self._from_vehicle(msg, addr, now_s):
