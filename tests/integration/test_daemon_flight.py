@@ -104,9 +104,9 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
 
 
 def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
-    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"},
-            # origin = takeoff point until the daemon handles it (the climb check reads LOCAL_POSITION_NED z)
-            "sim": {"origin_offset_m": [0.0, 0.0], "ground_z_m": 0.0}}
+    # the simulator's defaults: the estimator's origin is not the takeoff point, the ground z is
+    # not 0; the daemon's climb check is relative to the ground it saw
+    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"}}
     with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "2.0")) as fl:
         fl.engaged(timeout_s=15.0)
         rc = fl.daemon.proc.wait(timeout=25)
@@ -129,7 +129,8 @@ def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
     # no velocity target before the takeoff completed: the first setpoint comes after the climb
     first_sp = fl.setpoints()[0].t
     lpn = [s for s in fl.relay.messages("LOCAL_POSITION_NED", up=True) if s.t < first_sp]
-    assert -lpn[-1].msg.z >= 0.85
+    ground_z = lpn[0].msg.z  # the estimator's z of the ground (sim.ground_z_m), not 0
+    assert ground_z - lpn[-1].msg.z >= 0.85
     sps = fl.setpoints()
     assert {s.msg.type_mask for s in sps} == {MASK}
     assert {s.msg.coordinate_frame for s in sps} == {8}
