@@ -203,8 +203,11 @@ def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[O
     xr = np.array([r.x_ref for r in records]).reshape(-1, 8)
     u = np.array([r.u for r in records]).reshape(-1, 4)
     guided = np.array([r.action == "guide" for r in records], dtype=bool)
+    # positions are in the path frame from the first guided tick on, in the vehicle's local frame
+    # before it (TickRecord): draw positions in one frame only
+    framed = np.cumsum(guided) > 0
     ax = axs[0, 0]
-    ax.plot(x[:, 0], x[:, 1], label="vehicle")
+    ax.plot(x[framed, 0], x[framed, 1], label="vehicle (from engage)")
     ax.plot(xr[guided, 0], xr[guided, 1], "--", label="reference")
     for j, ob in enumerate(obstacles):
         c = ob.center_m
@@ -215,7 +218,7 @@ def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[O
     ax.axis("equal")
     ax.legend(loc="upper right", fontsize="small")
     ax = axs[0, 1]
-    ax.plot(t, x[:, 2], label="z")
+    ax.plot(t[framed], x[framed, 2], label="z (from engage)")
     ax.plot(t[guided], xr[guided, 2], "--", label="z_ref")
     ax.set(xlabel="t [s]", ylabel="z up [m]", title="altitude")
     ax.legend(loc="upper right", fontsize="small")

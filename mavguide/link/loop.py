@@ -109,7 +109,9 @@ class TickRecord:
     """One control tick as logged (a row of ``guidance.csv``).
 
     ``t_wall_s`` monotonic seconds since the daemon started; ``t_ref_s`` reference time (NaN
-    when not guiding); ``x``/``x_ref`` (8,) ENU/FLU (NaN when unknown); ``u`` (4,) the command
+    when not guiding); ``x``/``x_ref`` (8,) ENU/FLU (NaN when unknown) — positions in the path frame
+    from the first guided tick on (``reference.origin = "engage"`` translates them there at engage,
+    re-anchored on estimator resets), in the vehicle's local frame before; ``u`` (4,) the command
     sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
     the tick waited for the worker; ``t_p_ms`` the solver's wall time t_p of the solve whose
     command was sent (NaN for h(x)).

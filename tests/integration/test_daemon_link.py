@@ -251,7 +251,9 @@ def test_through_real_mavproxy_with_its_request_data_stream(tmp_path: Path) -> N
     rates over ours; the daemon re-pins to the new port, re-asserts SET_MESSAGE_INTERVAL, flies on."""
     mavproxy = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
     if not Path(mavproxy).exists():
-        pytest.skip("MAVProxy is not installed (pip install --no-deps mavproxy pyserial)")
+        # the README's test command installs it: a skip here would let CI pass without the router
+        pytest.fail("MAVProxy is not installed: the README's test command installs it "
+                    "(pip install --no-deps mavproxy)")
     cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 40.0},
                                "service": {"hold_s": 8.0, "repin_silence_s": 1.0}})
     daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto")
