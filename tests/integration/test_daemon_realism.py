@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 from daemon_helpers import Flight, flight, is_zero
 
+from mavguide.link.codec import mavlink2
+
 
 def _truth(fl: Flight) -> dict[str, np.ndarray]:
     assert fl.sim.log_path is not None
@@ -136,3 +138,49 @@ def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path) -> None:
     assert {c.msg.param2 for c in reqs} == {5.0}
     (tmp_path / "measured.json").write_text(json.dumps({
         "on_lost_request_after_blackout_s": reqs[0].t - t_black}))
+
+
+def test_px4_indoors_auto_engage_selects_offboard_then_arms(tmp_path: Path) -> None:
+    """PX4 without a global position (``sim.gps = false``: mocap or optical flow indoors) refuses to
+    arm in Hold (PX4 ``ModeUtil/mode_requirements.cpp``).  The daemon's ``--engage auto`` streams,
+    selects OFFBOARD while disarmed, and only then arms: it flies, and no arm request is refused."""
+    with flight(tmp_path, {"reference": {"duration_s": 20.0}, "sim": {"gps": False}}) as fl:
+        fl.engaged(timeout_s=15.0)
+        time.sleep(2.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    cmds = [s for s in fl.relay.messages("COMMAND_LONG", up=False)]
+    offboard = [s.t for s in cmds if s.msg.command == 176 and s.msg.param2 == 6.0]
+    arm = [s.t for s in cmds if s.msg.command == 400 and s.msg.param1 == 1.0]
+    assert offboard
+    assert arm
+    assert offboard[0] < arm[0]
+    first_sp = fl.setpoints()[0].t
+    assert first_sp < offboard[0]  # the stream comes first (OFFBOARD needs it)
+    acks = [(a.msg.command, a.msg.result) for a in fl.relay.messages("COMMAND_ACK", up=True)]
+    assert (176, 0) in acks
+    assert (400, 0) in acks
+    assert all(r == 0 for c, r in acks if c == 400)
+    assert any(not is_zero(s.msg) for s in fl.setpoints())
+
+
+def test_arducopter_armed_in_guided_on_the_ground_is_not_guided_until_airborne(tmp_path: Path) -> None:
+    """ArduCopter ignores velocity targets while landed (``mode_guided.cpp`` ground handling), so the
+    reference clock must not start on the ground.  A pilot arms in GUIDED and waits on the ground:
+    no guidance and no setpoints; after the pilot's NAV_TAKEOFF the daemon engages in the air."""
+    with flight(tmp_path, {"reference": {"duration_s": 20.0}}, autopilot="ardupilot",
+                engage="pilot") as fl:
+        pilot = fl.sim.client
+        assert pilot.set_mode_ardupilot(4).result == mavlink2.MAV_RESULT_ACCEPTED
+        assert pilot.arm().result == mavlink2.MAV_RESULT_ACCEPTED
+        time.sleep(3.0)  # armed in GUIDED on the ground (auto-disarm of the simulator: 10 s)
+        assert "guidance engaged" not in fl.daemon.stderr()
+        t_takeoff = time.monotonic()
+        assert pilot.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5).result == \
+            mavlink2.MAV_RESULT_ACCEPTED
+        fl.engaged(timeout_s=15.0)
+        time.sleep(2.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    sps = fl.setpoints()
+    assert not [s for s in sps if s.t < t_takeoff]  # nothing while it sat armed on the ground
+    assert any(not is_zero(s.msg) for s in sps)
+    assert "not in the air" in fl.daemon.stderr()
