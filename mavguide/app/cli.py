@@ -129,7 +129,9 @@ def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
     ap.add_argument("--log-dir", type=Path, default=None,
                     help="write flight.tlog, guidance.csv, summary.json and flight.png here")
     ap.add_argument("--exit-after-finish", type=float, default=None, metavar="S",
-                    help="exit 0 this many seconds after the end of the trajectory (default: keep holding)")
+                    help="exit this many seconds after the end of the trajectory (code 0) or after a "
+                         "failsafe ended the flight: takeover, lost, reboot, refused (code 3) "
+                         "(default: keep running)")
     ap.add_argument("--serial", type=_device_baud, default=None, metavar="DEVICE[:BAUD]",
                     help="talk to the flight controller over this serial device instead of UDP "
                          "(e.g. /dev/ttyAMA0:921600; default baud 57600; needs pyserial)")
@@ -168,8 +170,8 @@ def _cmd_daemon(argv: Sequence[str]) -> int:
     from mavguide.config import load
 
     cfg = load(find_config(a.config))
-    run(cfg, _service_options(a))
-    return 0
+    extra = run(cfg, _service_options(a))
+    return 3 if str(extra.get("exit_reason", "")).startswith("flight ended") else 0
 
 
 def _cmd_demo(argv: Sequence[str]) -> int:

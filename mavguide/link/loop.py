@@ -212,6 +212,10 @@ def run_job(job: SolveJob, controller: Controller) -> StepResult:
     return res
 
 
+#: phases a flight never leaves by itself (restart the daemon to fly again)
+_ENDED = (Phase.TAKEOVER, Phase.LOST, Phase.REBOOT, Phase.REFUSED)
+
+
 @dataclass(frozen=True, slots=True)
 class TickStart:
     """What to do when a tick starts: send ``transmits``; hand ``job`` (if any) to the worker
@@ -591,12 +595,15 @@ class GuidanceLoop:
             rec, status = self._record(plan, tk.now_s, np.zeros(4))
         elif self.companion.vehicle is not None:
             rec, status = self._record(plan, tk.now_s, np.full(4, np.nan))
-        if self.finished_at_s is None and self.companion.phase in (Phase.FINISHED, Phase.LANDING):
+        phase = self.companion.phase
+        if self.finished_at_s is None and phase in (Phase.FINISHED, Phase.LANDING, *_ENDED):
             self.finished_at_s = now_s
         exit_reason = None
         if (self.exit_after_finish_s is not None and self.finished_at_s is not None
                 and now_s - self.finished_at_s >= self.exit_after_finish_s):
-            exit_reason = "flight finished"
+            # a flight that ended in a failsafe never re-engages by itself: a scripted run
+            # (--exit-after-finish, mavguide demo) exits instead of waiting for ever
+            exit_reason = f"flight ended ({phase})" if phase in _ENDED else "flight finished"
         return TickEnd(tuple(out), rec, status, exit_reason)
 
     def _finish_guided(self, tk: _Tick, now_s: float

@@ -304,6 +304,23 @@ def test_heartbeat_only_to_a_known_peer_with_the_vehicles_id() -> None:
     assert [addr for _d, addr in out] == [fixed]
 
 
+def test_exit_after_finish_also_ends_a_flight_the_pilot_took_over() -> None:
+    """With ``--exit-after-finish`` (``mavguide demo``) a takeover ends the run instead of leaving
+    the daemon waiting for ever; without it the daemon stays up (and never re-engages)."""
+    for exit_after in (0.25, None):
+        b = Bench(exit_after_finish_s=exit_after)
+        b.engage()
+        b.step()
+        b.mode = PX4_POSCTL
+        b.heartbeat()
+        reasons = [b.step()[1].exit_reason for _ in range(8)]
+        if exit_after is None:
+            assert reasons == [None] * 8
+        else:
+            assert reasons[:2] == [None, None]
+            assert "flight ended (takeover)" in reasons
+
+
 def test_exit_after_finish_and_yaw_rate_clip_counted() -> None:
     cfg = config(reference={"duration_s": 0.5}, controller={"u_max": 5.0})
     b = Bench(cfg, exit_after_finish_s=0.25)
