@@ -12,6 +12,11 @@ Contracts (ENU/FLU frame, SI units):
 - a :class:`LoopController` has ``reset(x0)`` and ``step(x, t_s) -> Tick``; :class:`GuidanceLoop`
   is mavguide's guidance law (NMPC or h(x)) with Algorithm 1 and the previous plan as warm start.
 
+Over a simulated link (``mavguide evaluate``) the plant is :class:`mavguide_sim.linked.LinkedPlant`
+(its ``measure()`` is the telemetry samples that arrived, rows ``[t_taken_s, state (8,)]``) and
+the controller :class:`CompensatedLoop` (the :class:`DelayCompensator` in front of the guidance
+law), both built from one :class:`mavguide_sim.linked.LinkSpec` by :func:`linked_loop`.
+
 At sample k (t = k·δ): measure, step the controller, record the true state, then advance the
 plant by δ under the command (not after the last sample).  Nothing here reads a clock: the
 controller's solve time comes from the injected ``clock`` of :class:`GuidanceLoop`.
@@ -28,7 +33,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from mavguide.config import Config, ObstacleConfig, RunConfig
+from mavguide.config import Config, ModelParams, ObstacleConfig, RunConfig
+from mavguide.control.estimation import DelayCompensator
 from mavguide.control.guidance import Guidance
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.metrics import SUMMARY_KEYS, certificate_summary
@@ -36,11 +42,12 @@ from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.control.nmpc import Plan
 from mavguide.control.obstacles import clearance
 from mavguide.control.reference import Reference
+from mavguide_sim.linked import LinkedPlant, LinkSpec
 from mavguide_sim.vehicle import TruthVehicle
 
 __all__ = [
-    "SUMMARY_KEYS", "GuidanceLoop", "LoopController", "Plant", "RunTrace", "Tick", "fly", "make_plant",
-    "run_config", "run_variant", "summarize",
+    "SUMMARY_KEYS", "CompensatedLoop", "GuidanceLoop", "LoopController", "Plant", "RunTrace", "Tick", "fly",
+    "linked_loop", "make_plant", "run_config", "run_variant", "summarize",
 ]
 
 
@@ -79,7 +86,11 @@ class LoopController(Protocol):
 
 
 class Plant(Protocol):
-    """The vehicle of the closed loop."""
+    """The vehicle of the closed loop.
+
+    ``measure()`` is what the controller sees at a sample: the measured state (8,) for a direct
+    plant, the telemetry samples that arrived (n, 9) for :class:`mavguide_sim.linked.LinkedPlant`.
+    """
 
     @property
     def state(self) -> NDArray[np.float64]:
@@ -87,7 +98,7 @@ class Plant(Protocol):
         ...
 
     def measure(self) -> NDArray[np.float64]:
-        """The measured state (8,), noise included."""
+        """What the controller sees now, noise included (the same until the next ``step``)."""
         ...
 
     def step(self, u: Any, dt_s: float) -> None:
@@ -134,6 +145,69 @@ class GuidanceLoop:
                     slack=d.slack, lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
                     iterations=d.iterations, solve_s=t_p, cert_bound=d.certificate_bound,
                     cert_v1=d.certificate_v1, cert_scale=d.certificate_scale)
+
+
+class CompensatedLoop:
+    """:class:`Guidance` behind a :class:`DelayCompensator`, for :class:`mavguide_sim.linked.LinkedPlant`.
+
+    ``step(samples, t_s)``: every arrived sample (rows ``[t_taken_s, state (8,)]``) is observed,
+    the compensator gives the state at the instant the command acts (its ``lead_s`` added to the
+    reference time) and the guidance law steps with the previous plan at a fixed N; the command
+    leaves ``solve_s`` (s) after the tick and is recorded with the uplink latency ``link_latency_s``
+    (s; the compensator's configured value wins).  Before the first sample it commands zero
+    (flagged fallback).  Not timed: solve_s of the tick is NaN.
+    """
+
+    def __init__(self, guidance: Guidance, compensator: DelayCompensator, *, solve_s: float,
+                 link_latency_s: float) -> None:
+        self.guidance = guidance
+        self.compensator = compensator
+        self.solve_s = solve_s
+        self.link_latency_s = link_latency_s
+        self._plan: Plan | None = None
+
+    def reset(self, x0: NDArray[np.float64]) -> None:
+        """Forget the plan, the estimate and the commands (``x0``: the samples, observed at the step)."""
+        self._plan = None
+        self.compensator.reset()
+
+    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
+        """Observe the samples ``x`` (n, 9), then one compensated guidance step at tick ``t_s`` (s)."""
+        comp = self.compensator
+        for row in np.asarray(x, dtype=float).reshape(-1, 9):
+            comp.observe(row[1:], float(row[0]))
+        latency = comp.link_latency(self.link_latency_s)
+        xs, lead = comp.state_for_tick(t_s, solve_s=self.solve_s, link_latency_s=latency)
+        if not np.all(np.isfinite(xs)):
+            u = np.zeros(4)
+            tick = Tick(command=u, horizon=0, fallback=True, status="no state")
+        else:
+            res = self.guidance.step(xs, t_s + lead, self._plan)
+            self._plan = res.plan
+            u = res.command
+            d = res.diag
+            tick = Tick(command=u.copy(), horizon=d.horizon, fallback=d.fallback, slack=d.slack,
+                        lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
+                        iterations=d.iterations, cert_bound=d.certificate_bound,
+                        cert_v1=d.certificate_v1, cert_scale=d.certificate_scale)
+        comp.command_sent(u, t_s + self.solve_s, comp.link_latency(self.link_latency_s))
+        return tick
+
+
+def linked_loop(cfg: Config, link: LinkSpec, *, controller: str = "nmpc", seed: int = 0,
+                true_params: ModelParams | None = None) -> tuple[CompensatedLoop, LinkedPlant, Guidance]:
+    """(controller, plant, guidance law) of ``cfg`` over ``link``: its ``[truth]`` vehicle (gusts,
+    one RK4 sub-step per physics step; K, τ from ``true_params`` if given) behind the link with
+    ``cfg.truth.noise`` telemetry noise from ``seed``, ``[estimator]`` in front of the guidance law
+    (``controller`` "nmpc" or "lbsc")."""
+    tr = cfg.truth
+    veh = TruthVehicle(true_params or tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, substeps=1,
+                       seed=seed)
+    plant = LinkedPlant(veh, link, tr.noise, dt_s=cfg.controller.dt_s, seed=seed)
+    g = Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
+    loop = CompensatedLoop(g, DelayCompensator(cfg.model, cfg.estimator), solve_s=link.solve_s,
+                           link_latency_s=link.one_way_s)
+    return loop, plant, g
 
 
 @dataclass(slots=True)

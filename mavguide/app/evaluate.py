@@ -11,10 +11,11 @@ Three commands (seeded, so every number repeats exactly):
 - ``mavguide evaluate random``: ≥ 200 seeded runs with K, τ each ±40 %, gusts, noise and 0–3
   obstacles beside a safe reference; entries into r_s, convergence, TV and RMSE against LBSC.
 
-The link (:class:`LinkedLoop`) is what the daemon lives with, in-process: telemetry samples at
-``telemetry_hz`` reach the controller ``rtt/2`` after they were taken (with their vehicle
-timestamps), a command leaves ``solve_s`` after the tick and acts on the vehicle ``rtt/2`` plus
-the vehicle's own actuation delay later.  Physics: :class:`mavguide_sim.vehicle.TruthVehicle`.
+The link (:class:`mavguide_sim.linked.LinkedPlant`) is what the daemon lives with, in-process:
+telemetry samples at ``telemetry_hz`` reach the controller ``rtt/2`` after they were taken (with
+their vehicle timestamps), a command leaves ``solve_s`` after the tick and acts on the vehicle
+``rtt/2`` plus the vehicle's own actuation delay later; the runner's loop flies it
+(:func:`mavguide_sim.runner.fly`).  Physics: :class:`mavguide_sim.vehicle.TruthVehicle`.
 This is an evaluation harness (numbers for the README and the closing note), not a test.
 """
 
@@ -24,123 +25,42 @@ import argparse
 import dataclasses
 import json
 import math
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 import mavguide.configs
 from mavguide import config as cfgmod
 from mavguide.config import Config, Gust, ModelParams, NoiseSpec, ObstacleConfig
-from mavguide.control.estimation import DelayCompensator
-from mavguide.control.guidance import Guidance
 from mavguide.control.metrics import summarize
-from mavguide.control.nmpc import Plan
-from mavguide.control.obstacles import clearance
 from mavguide.control.reference import build_reference, validate_config
-from mavguide_sim.vehicle import TruthVehicle
+from mavguide_sim import runner
+from mavguide_sim.linked import LinkSpec
 
 __all__ = ["LinkSpec", "fly_linked", "main", "noise_delay_table", "random_table"]
 
-PHYS_STEP_S = 0.005
+DEFAULT_LINK = LinkSpec()  # 60 ms round trip, 50 Hz telemetry, 5 ms solve
 CONVERGED_M = 0.15  # "converged": final position error below this (m)
 
 
-@dataclass(frozen=True, slots=True)
-class LinkSpec:
-    """The simulated link and vehicle timing (s, Hz)."""
-
-    rtt_s: float = 0.06
-    telemetry_hz: float = 50.0
-    solve_s: float = 0.005          # wall time from the tick to the command leaving
-    actuation_delay_s: float = 0.0  # the vehicle's own delay from setpoint received to response
-
-
-def fly_linked(cfg: Config, *, controller: str = "nmpc", link: LinkSpec = LinkSpec(), seed: int = 0,
+def fly_linked(cfg: Config, *, controller: str = "nmpc", link: LinkSpec = DEFAULT_LINK, seed: int = 0,
                duration_s: float | None = None, true_params: ModelParams | None = None) -> dict[str, Any]:
     """Fly ``cfg`` (its ``[truth]`` vehicle, ``[estimator]`` front end) over the link; the summary.
 
     ``controller`` "nmpc" or "lbsc".  Telemetry noise is ``cfg.truth.noise`` (seeded by ``seed``);
     the controller sees samples ``rtt/2`` old and knows their vehicle timestamps (a TIMESYNC-aligned
     clock), its commands act ``rtt/2 + actuation_delay`` after they leave.  ``true_params``
-    overrides the vehicle's K, τ (default ``cfg.truth.params(cfg.model)``).
+    overrides the vehicle's K, τ (default ``cfg.truth.params(cfg.model)``).  The loop is the
+    runner's (:func:`mavguide_sim.runner.fly` of :func:`mavguide_sim.runner.linked_loop`).
     """
-    c = cfg.controller
-    dt = c.dt_s
-    duration = duration_s or cfg.reference.duration_s
-    tr = cfg.truth
-    veh = TruthVehicle(true_params or tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, substeps=1,
-                       seed=seed)
-    rng = np.random.default_rng(seed)
-    sigma = np.array([tr.noise.pos_m] * 3 + [tr.noise.yaw_rad] + [tr.noise.vel_m_s] * 3
-                     + [tr.noise.yaw_rate_rad_s])
-    g = Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
-    comp = DelayCompensator(cfg.model, cfg.estimator)
-    one_way = 0.5 * link.rtt_s
-    t_tel = 1.0 / link.telemetry_hz
-    tel_q: deque[tuple[float, float, NDArray[np.float64]]] = deque()  # (arrival, taken, z)
-    cmd_q: deque[tuple[float, NDArray[np.float64]]] = deque()        # (acts at, u)
-    u_now = np.zeros(4)
-    # the vehicle sat at its initial state before t = 0: the samples of the last δ are in flight
-    next_tel = -dt
-    while next_tel < -1e-12:
-        z = veh.state + rng.normal(0.0, 1.0, 8) * sigma
-        tel_q.append((next_tel + one_way, next_tel, z))
-        next_tel += t_tel
-    next_tel = 0.0
-    prev: Plan | None = None
-    rows: dict[str, list[Any]] = {k: [] for k in ("t", "x", "u", "fb", "clr", "n", "slack")}
-    steps = round(duration / dt)
-    t = 0.0
-    for k in range(steps + 1):
-        t_tick = k * dt
-        # physics and telemetry up to the tick
-        while t < t_tick - 1e-12:
-            h = min(PHYS_STEP_S, t_tick - t)
-            while next_tel <= t + 1e-12:
-                z = veh.state + rng.normal(0.0, 1.0, 8) * sigma
-                tel_q.append((next_tel + one_way, next_tel, z))
-                next_tel += t_tel
-            while cmd_q and cmd_q[0][0] <= t + 1e-12:
-                u_now = cmd_q.popleft()[1]
-            veh.step(u_now, h)
-            t += h
-        while next_tel <= t + 1e-12:  # a sample due exactly at the tick
-            z = veh.state + rng.normal(0.0, 1.0, 8) * sigma
-            tel_q.append((next_tel + one_way, next_tel, z))
-            next_tel += t_tel
-        while tel_q and tel_q[0][0] <= t_tick + 1e-12:
-            _, taken, z = tel_q.popleft()
-            comp.observe(z, taken)
-        x, lead = comp.state_for_tick(t_tick, solve_s=link.solve_s, link_latency_s=comp.link_latency(one_way))
-        if not np.all(np.isfinite(x)):
-            u = np.zeros(4)
-            fb, n, slack = True, 0, math.nan
-        else:
-            res = g.step(x, t_tick + lead, prev)
-            prev = res.plan
-            u = res.command
-            fb, n, slack = res.diag.fallback, res.diag.horizon, res.diag.slack
-        t_send = t_tick + link.solve_s
-        cmd_q.append((t_send + one_way + link.actuation_delay_s, u.copy()))
-        comp.command_sent(u, t_send, comp.link_latency(one_way))
-        clr = clearance(veh.state[0:3], cfg.obstacles)
-        rows["t"].append(t_tick)
-        rows["x"].append(veh.state)
-        rows["u"].append(u.copy())
-        rows["fb"].append(fb)
-        rows["clr"].append(math.nan if clr is None else clr)
-        rows["n"].append(n)
-        rows["slack"].append(slack)
-    ts = np.asarray(rows["t"])
-    ref, _ = g.reference.sample(ts)
-    out = summarize(ts, np.asarray(rows["x"]), ref, np.asarray(rows["u"]), fallback=np.asarray(rows["fb"]),
-                    slack=np.asarray(rows["slack"], float), clearance_m=np.asarray(rows["clr"], float),
-                    solve_ms=np.full(ts.size, math.nan), horizon=np.asarray(rows["n"]), label=controller)
-    return out
+    dt = cfg.controller.dt_s
+    steps = round((duration_s or cfg.reference.duration_s) / dt)
+    loop, plant, g = runner.linked_loop(cfg, link, controller=controller, seed=seed, true_params=true_params)
+    tr = runner.fly(loop, plant, dt_s=dt, samples=steps + 1, reference=g.reference, obstacles=cfg.obstacles,
+                    label=controller)
+    return summarize(tr.t_s, tr.state, tr.ref, tr.command, fallback=tr.fallback, slack=tr.slack,
+                     clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon, label=tr.label)
 
 
 # --------------------------------------------------------------------------- noise and delay
@@ -299,8 +219,6 @@ def stability_table(baseline_dir: str | None = None) -> list[dict[str, Any]]:
     off): TV, RMSE, clearance, certificate counts; with ``baseline_dir`` (``DIR/NAME/summary.json``
     from before this change, where every run flew its file's setting, (7e) by default) the
     baseline's numbers of the same label next to them."""
-    from mavguide_sim import runner
-
     rows: list[dict[str, Any]] = []
     for name in SECTION5:
         cfg = _shipped(name)

@@ -62,3 +62,74 @@ def test_flight_summary_and_run_summary_are_one_definition() -> None:
         assert a[k] == pytest.approx(b[k], rel=1e-12), k
     assert a["min_obstacle_clearance_m"] is not None
     assert a["solve_ms_p50"] == pytest.approx(1.0)  # the injected clock advances 1 ms per call pair
+
+
+def _linked_vehicle() -> Any:
+    from mavguide_sim.vehicle import TruthVehicle
+
+    p = config.Config().model
+    return TruthVehicle(p, (0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0), substeps=1)
+
+
+def test_linked_plant_hands_over_every_sample_once_rtt_half_late_with_its_timestamp() -> None:
+    """Telemetry at 50 Hz over a 60 ms round trip, sampled every 20 ms: each sample reaches the
+    controller at the first sample instant ≥ taken + 30 ms, exactly once, carrying its vehicle
+    timestamp and (without noise) the true state of that instant; ``measure`` repeats until ``step``."""
+    from mavguide.config import NoiseSpec
+    from mavguide_sim.linked import LinkedPlant, LinkSpec
+
+    dt = 0.02
+    plant = LinkedPlant(_linked_vehicle(), LinkSpec(rtt_s=0.06, telemetry_hz=50.0), NoiseSpec(), dt_s=dt)
+    truth: dict[int, np.ndarray] = {-1: plant.state}
+    seen: list[float] = []
+    for k in range(40):
+        t = k * dt
+        rows = plant.measure()
+        np.testing.assert_array_equal(plant.measure(), rows)  # the same until the next step
+        truth[k] = plant.state
+        for row in rows:
+            assert row[0] <= t - 0.03 + 1e-9            # at least rtt/2 old
+            assert row[0] > t - dt - 0.03 - 1e-9        # and handed over at the first chance
+            np.testing.assert_array_equal(row[1:], truth[max(round(row[0] / dt), -1)])
+            seen.append(float(row[0]))
+        plant.step((0.3, -0.2, 0.1, 0.2), dt)
+    assert np.allclose(np.diff(seen), dt)       # none lost, none twice, in order
+    assert seen[0] == pytest.approx(-dt)        # the one taken before t = 0 was in flight
+
+
+def test_linked_plant_command_acts_after_solve_uplink_and_actuation_delay() -> None:
+    """A command sent at t = 0 leaves at solve_s = 5 ms, crosses rtt/2 = 30 ms and the vehicle's
+    15 ms actuation delay: the vehicle at rest does not move before t = 50 ms and moves after."""
+    from mavguide.config import NoiseSpec
+    from mavguide_sim.linked import LinkedPlant, LinkSpec
+
+    dt = 0.01
+    link = LinkSpec(rtt_s=0.06, solve_s=0.005, actuation_delay_s=0.015)
+    plant = LinkedPlant(_linked_vehicle(), link, NoiseSpec(), dt_s=dt)
+    x0 = plant.state
+    plant.step((1.0, 0.0, 0.0, 0.0), dt)
+    for _ in range(4):                          # t = 0.01 … 0.05
+        np.testing.assert_array_equal(plant.state, x0)
+        plant.step((1.0, 0.0, 0.0, 0.0), dt)
+    np.testing.assert_array_equal(plant.state, x0)  # t = 0.05: it acts from here on
+    plant.step((1.0, 0.0, 0.0, 0.0), dt)
+    assert plant.state[4] > 0.0
+    assert plant.state[0] > 0.0
+
+
+def test_fly_linked_is_the_runners_loop() -> None:
+    """`mavguide evaluate`'s linked flight is the runner's `fly` of `linked_loop`, the same numbers."""
+    from mavguide.app.evaluate import LinkSpec, fly_linked
+    from mavguide.control.metrics import summarize as summarize_arrays
+
+    cfg = config.load(CONFIGS / "circle.toml")
+    link = LinkSpec(rtt_s=0.1, telemetry_hz=30.0, actuation_delay_s=0.02)
+    loop, plant, g = runner.linked_loop(cfg, link, controller="nmpc", seed=4)
+    dt = cfg.controller.dt_s
+    tr = runner.fly(loop, plant, dt_s=dt, samples=round(3.0 / dt) + 1, reference=g.reference,
+                    obstacles=cfg.obstacles, label="nmpc")
+    ours = summarize_arrays(tr.t_s, tr.state, tr.ref, tr.command, fallback=tr.fallback, slack=tr.slack,
+                            clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon,
+                            label="nmpc")
+    assert fly_linked(cfg, link=link, seed=4, duration_s=3.0) == ours
+    assert np.all(tr.horizon == cfg.controller.horizon)
