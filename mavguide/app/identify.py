@@ -105,6 +105,7 @@ class LogData:
     rate_t_s: NDArray[np.float64]
     rate: NDArray[np.float64]
     vehicle: str = ""
+    link_rtt_s: float = math.nan  # median TIMESYNC round trip in the log (s; NaN: none logged)
 
     def axis(self, name: str, window_s: tuple[float, float] | None = None) -> AxisData:
         """:class:`AxisData` of axis ``name`` (x, y, z, yaw), optionally within a window (s from start)."""
@@ -163,7 +164,7 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
     if not p.is_file():
         raise SysidError(f"{p}: no such log file")
     types = ["HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED",
-             "EXTENDED_SYS_STATE"]
+             "EXTENDED_SYS_STATE", "TIMESYNC"]
     try:
         conn = mavutil.mavlink_connection(str(p), dialect="ardupilotmega", notimestamps=False)
     except Exception as exc:  # pymavlink raises assorted errors for unreadable files
@@ -173,6 +174,8 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
     hb: dict[int, list[tuple[float, int, int]]] = {}
     landed: dict[int, list[tuple[float, int]]] = {}
     sp: list[tuple[float, int, Any]] = []
+    ts_req: dict[int, float] = {}  # TIMESYNC requests (tc1 = 0) by ts1: the logger's send time
+    ts_ans: dict[int, list[tuple[float, int]]] = {}  # answers by system: (time, echoed ts1)
     t_first = math.nan
     try:
         while True:
@@ -203,6 +206,11 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
                 landed.setdefault(src, []).append((t, int(m.landed_state)))
             elif typ == "SET_POSITION_TARGET_LOCAL_NED":
                 sp.append((t, comp, m))
+            elif typ == "TIMESYNC":
+                if int(m.tc1) == 0:
+                    ts_req.setdefault(int(m.ts1), t)
+                else:
+                    ts_ans.setdefault(src, []).append((t, int(m.ts1)))
     finally:
         conn.close()
     vehicles = sorted(set(pos) | set(hb))
@@ -264,10 +272,14 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
                               + others)
     vel_body = body_velocity_from_ned(pa[:, 1:4], _unwrap_interp(pa[:, 0], att_t, att_yaw))
     ap = beats[-1][1]
+    # the link's round trips as the logger saw them (the daemon's tlog holds both directions)
+    rtts = [t - ts_req[ts1] for t, ts1 in ts_ans.get(vid, [])
+            if ts1 in ts_req and 0.0 <= t - ts_req[ts1] < 2.0]
     return LogData(
         source=str(p), kind="tlog", start_s=t_first, cmd_t_s=_arr(cmd_t), cmd=_arr(cmd, 4),
         vel_t_s=pa[:, 0], vel=vel_body, rate_t_s=att_t, rate=-aa[:, 2],
         vehicle=f"system {vid} ({_autopilot(ap)})",
+        link_rtt_s=float(np.median(rtts)) if rtts else math.nan,
     )
 
 
@@ -656,6 +668,11 @@ def run_offline(paths: Sequence[str | Path], out: Path, *, axes: Sequence[str] =
     report = identify(logs, axes, window_s=window_s, opts=fit_options(cfg))
     base = cfg.model
     lat = cfg.estimator.link_latency_s
+    if lat is None:  # the daemon measures it over TIMESYNC: subtract the logged round trip
+        rtts = [lg.link_rtt_s for lg in logs if math.isfinite(lg.link_rtt_s)]
+        if rtts:
+            lat = 0.5 * float(np.median(rtts))
+            log.info("link latency from the log's TIMESYNC round trips: %.1f ms one way", lat * 1e3)
     write_outputs(report, out, base, plots=plots, link_latency_s=lat)
     if not report.fits:
         raise SysidError("no axis identified:\n" + "\n".join(f"  {a}: {e}" for a, e in report.errors.items()))

@@ -54,7 +54,7 @@ from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference
-from mavguide.link.codec import MavlinkCodec
+from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.companion import (
     COMPANION_COMPONENT_ID,
     MAX_YAW_RATE_RAD_S,
@@ -69,6 +69,7 @@ from mavguide.link.companion import (
     setpoint_message,
 )
 from mavguide.link.signing import enable_signing, signing_timestamp
+from mavguide.link.timesync import LinkLatency
 
 __all__ = [
     "Address",
@@ -368,6 +369,7 @@ class GuidanceLoop:
         self._sample_rx_s = -math.inf
         self._frame = (0.0, 0.0, 0.0)  # the companion's path_origin_m the compensator's estimate is in
         self._vehicle_clock = VehicleClock()
+        self.timesync = LinkLatency()  # one-way latency from our TIMESYNC round trips
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
 
     # ------------------------------------------------------------------ input events
@@ -384,6 +386,8 @@ class GuidanceLoop:
                 self.metrics.other_address += 1
                 continue
             comp.handle(msg, now_s)
+            if claims_vehicle and msg.get_type() == "TIMESYNC" and msg.get_srcComponent() == 1:
+                self.timesync.handle(int(msg.tc1), int(msg.ts1), now_s)
             self._observe_state()
             if v is None and comp.vehicle is not None:  # this heartbeat selected the vehicle: pin it
                 self.vehicle_addr = addr
@@ -398,9 +402,10 @@ class GuidanceLoop:
     # ------------------------------------------------------------------ estimator / delay compensation
 
     def _link_latency_s(self) -> float:
-        """One-way latency (s): ``estimator.link_latency_s``; without it 0 (TIMESYNC is not measured yet)."""
+        """One-way latency (s): ``estimator.link_latency_s``; without it half the median TIMESYNC
+        round trip measured on the link (0 before the first answer)."""
         assert self.compensator is not None
-        return self.compensator.link_latency(None)
+        return self.compensator.link_latency(self.timesync.one_way_s)
 
     def _check_frame(self) -> None:
         """The companion moved its path frame (the engage re-anchors it): the compensator's estimate
@@ -481,6 +486,7 @@ class GuidanceLoop:
         if self.udp_out is None:
             self.peer = addr
         self.metrics.repins += 1
+        self.timesync.reset()  # another route: its round trips are measured anew
         log.warning("vehicle address changed from %s to %s:%d after %.1f s of silence (router restart?)",
                     f"{old[0]}:{old[1]}" if old else "?", addr[0], addr[1], silent_s)
         return True
@@ -508,6 +514,8 @@ class GuidanceLoop:
         out = self._send(heartbeat_message())
         if out:
             self.metrics.heartbeat_sent_s.append(now_s)
+            if self.companion.vehicle is not None:  # a TIMESYNC request: the link's round trip
+                out += self._send(mavlink2.MAVLink_timesync_message(0, self.timesync.request(now_s)))
         return out
 
     # ------------------------------------------------------------------ the tick
@@ -746,6 +754,7 @@ class GuidanceLoop:
             "codec": {"datagrams": st.datagrams, "messages": st.messages, "bad": st.bad},
             "companion": self.companion.stats.as_dict(),
             "link": self.metrics.as_dict(),
+            "timesync": self.timesync.as_dict(),
             "signing": None if not self.signing else {
                 "refused": int(self.codec.mav.signing.reject_count),
                 "bad_signature": int(self.codec.mav.signing.badsig_count),

@@ -184,3 +184,24 @@ def test_arducopter_armed_in_guided_on_the_ground_is_not_guided_until_airborne(t
     assert not [s for s in sps if s.t < t_takeoff]  # nothing while it sat armed on the ground
     assert any(not is_zero(s.msg) for s in sps)
     assert "not in the air" in fl.daemon.stderr()
+
+
+def test_timesync_measures_the_link_latency_the_compensation_uses(tmp_path: Path) -> None:
+    """A 40 ms round trip (20 ms each way, as the simulator's link delays) is measured by the
+    daemon's TIMESYNC requests, answered as PX4 answers them; the measured one-way latency never
+    comes out below the link's own delay (it cannot be faster than the link)."""
+    over = {"reference": {"duration_s": 20.0},
+            "sim": {"uplink_delay_s": 0.02, "downlink_delay_s": 0.02,
+                    "uplink_jitter_s": 0.0, "downlink_jitter_s": 0.0}}
+    with flight(tmp_path, over) as fl:
+        fl.engaged(timeout_s=15.0)
+        time.sleep(4.0)
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    ts = fl.daemon.summary()["timesync"]
+    (tmp_path / "measured.json").write_text(json.dumps({"timesync": ts}))
+    assert ts["answers"] >= 3
+    assert ts["one_way_ms"] >= 19.0  # 20 ms each way (timer resolution aside), never less
+    requests = fl.relay.messages("TIMESYNC", up=False)
+    answers = fl.relay.messages("TIMESYNC", up=True)
+    assert all(s.msg.tc1 == 0 for s in requests)
+    assert {a.msg.ts1 for a in answers} <= {r.msg.ts1 for r in requests}

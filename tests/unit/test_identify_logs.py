@@ -51,7 +51,8 @@ def _chirp_doublet(t: float, amp: float, t0: float) -> float:
 
 
 def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 26.0),
-                           second_vehicle: bool = False, duration_s: float = 60.0) -> None:
+                           second_vehicle: bool = False, duration_s: float = 60.0,
+                           timesync_rtt_s: float | None = None, cmd_delay_s: float = 0.0) -> None:
     """An ArduCopter (GUIDED = mode 4) flown by a GCS with LOCAL_NED velocity setpoints at 10 Hz.
 
     Axis excitation: forward 2..20 s, right 28..46 s, up 46..60 s (heading-frame commands the GCS
@@ -70,6 +71,7 @@ def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 2
     dt = 0.01
     state = np.zeros(3)  # forward, right, down (FRD heading frame), m/s
     cmd_frd = np.zeros(3)
+    in_flight: list[tuple[float, np.ndarray]] = []  # commands on their way (cmd_delay_s)
     rng = np.random.default_rng(5)
     c, s = math.cos(YAW_NED), math.sin(YAW_NED)
     for k in range(int(duration_s / dt)):
@@ -80,6 +82,9 @@ def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 2
             put(t, mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, 3, 217, mode, 4, 3), veh)
             put(t, mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS, 8, 0, 0, 0, 3), gcs)
             put(t, mavlink2.MAVLink_extended_sys_state_message(0, 2), veh)  # IN_AIR
+            if timesync_rtt_s is not None:  # the logger's TIMESYNC request and the vehicle's answer
+                put(t, mavlink2.MAVLink_timesync_message(0, k), gcs)
+                put(t + timesync_rtt_s, mavlink2.MAVLink_timesync_message(int(t * 1e9) + 1, k), veh)
         if k % 10 == 0:
             fwd = _chirp_doublet(t, 0.5, 2.0)
             right = _chirp_doublet(t, 0.5, 28.0) if t < 46.0 else 0.0
@@ -89,8 +94,10 @@ def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 2
             put(t, mavlink2.MAVLink_set_position_target_local_ned_message(
                 int(t * 1e3), 1, 1, 1, mask, 0, 0, 0, v_n, v_e, -up, 0, 0, 0, 0, 0), gcs)
             if guided:
-                # the vehicle receives it (no link delay) and rotates it back into its heading frame
-                cmd_frd = np.array([v_n * c + v_e * s, -v_n * s + v_e * c, -up])
+                # the vehicle receives it (cmd_delay_s later) and rotates it back into its heading frame
+                in_flight.append((t + cmd_delay_s, np.array([v_n * c + v_e * s, -v_n * s + v_e * c, -up])))
+        while in_flight and in_flight[0][0] <= t + 1e-9:
+            cmd_frd = in_flight.pop(0)[1]
         # exact zero-order-hold step of the first-order lag (the command holds over dt)
         if guided:
             target, decay = np.array(TRUE_K) * cmd_frd, np.exp(-dt / np.array(TRUE_TAU))
@@ -331,3 +338,23 @@ def test_merge_model_adds_a_missing_section() -> None:
     assert d["model"]["gain"] == [1.1, 1.2, 1.3, 1.4]
     assert d["controller"]["u_max"] == 2.0
     assert ModelParams(gain=tuple(d["model"]["gain"]), tau_s=tuple(d["model"]["tau_s"])).tau_s[3] == 0.4
+
+
+def test_logged_timesync_round_trip_is_taken_out_of_the_actuation_delay(tmp_path: Path) -> None:
+    """The daemon's tlog holds its TIMESYNC requests and the vehicle's answers: with
+    estimator.link_latency_s unset, the logged round trip (uplink + downlink) is subtracted from the
+    identified whole-loop delay, since the daemon adds the measured latency itself when it flies."""
+    log_path = tmp_path / "with-timesync.tlog"
+    write_third_party_tlog(log_path, timesync_rtt_s=0.06, cmd_delay_s=0.1)
+    (d,) = read_logs([log_path])
+    assert d.link_rtt_s == pytest.approx(0.06, abs=1e-5)
+    cfg_a, cfg_b = tmp_path / "a.toml", tmp_path / "b.toml"
+    cfg_a.write_text("[estimator]\nactuation_delay_s = 0.5\n")
+    cfg_b.write_text("[estimator]\nactuation_delay_s = 0.5\nlink_latency_s = 0.0\n")
+    ra = run_offline([log_path], tmp_path / "oa", axes=("x",), write_config=cfg_a, plots=False)
+    run_offline([log_path], tmp_path / "ob", axes=("x",), write_config=cfg_b, plots=False)
+    whole = load(cfg_b).estimator.actuation_delay_s  # latency pinned to 0: the whole loop
+    assert whole == pytest.approx(ra.fits["x"].delay_s, abs=1e-3)
+    assert whole == pytest.approx(0.1, abs=0.02)  # the log's command delay
+    assert load(cfg_a).estimator.actuation_delay_s == pytest.approx(whole - 0.06, abs=1e-3)
+

@@ -295,13 +295,41 @@ def test_heartbeat_only_to_a_known_peer_with_the_vehicles_id() -> None:
     assert b.loop.heartbeat(b.t) == []  # nobody to talk to yet
     b.heartbeat()
     msgs = b.take(b.loop.heartbeat(b.t))
-    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT", "TIMESYNC"]
     assert (msgs[0].get_srcSystem(), msgs[0].get_srcComponent(), msgs[0].type) == (1, 191, 18)
+    assert msgs[1].tc1 == 0  # a request: the vehicle answers with its time and our ts1
     assert b.sent[-1][2] == VEH_ADDR
     fixed = ("127.0.0.1", 14555)
     b2 = Bench(udp_out=fixed)
     out = b2.loop.heartbeat(b2.t)
     assert [addr for _d, addr in out] == [fixed]
+
+
+def test_timesync_round_trips_set_the_link_latency_of_the_delay_compensation() -> None:
+    """Each 1 Hz heartbeat carries a TIMESYNC request; the vehicle's answers (PX4/ArduPilot: tc1 =
+    its time, ts1 echoed) 40 ms later give a 20 ms one-way latency, which the compensation uses
+    when estimator.link_latency_s is unset.  Echoes of nothing we sent, the vehicle's own requests
+    (tc1 = 0) and answers from another system are ignored."""
+    b = Bench(config(estimator={"filter": True, "predict": True}))
+    b.heartbeat()
+    assert b.loop._link_latency_s() == 0.0  # nothing measured yet
+    for k, rtt in enumerate((0.040, 0.041, 0.300, 0.039, 0.040)):  # one slow answer among them
+        req = next(m for m in b.take(b.loop.heartbeat(b.t)) if m.get_type() == "TIMESYNC")
+        b.t += rtt
+        b.send(mavlink2.MAVLink_timesync_message(int(5e9) + k, req.ts1))
+        b.t += 1.0 - rtt
+    ts = b.loop.summary_extra()["timesync"]
+    assert ts["answers"] == 5
+    assert abs(b.loop.timesync.one_way_s - 0.020) < 1e-6  # the median: the slow answer does not move it
+    assert abs(b.loop._link_latency_s() - 0.020) < 1e-6
+    b.send(mavlink2.MAVLink_timesync_message(123, 456))           # an echo of nothing we sent
+    b.send(mavlink2.MAVLink_timesync_message(0, int(b.t * 1e9)))  # the vehicle's own request
+    b.send(mavlink2.MAVLink_timesync_message(9, req.ts1), codec=MavlinkCodec(7, 1))  # another system
+    ts = b.loop.summary_extra()["timesync"]
+    assert ts["answers"] == 5
+    assert ts["ignored"] == 1
+    fixed = Bench(config(estimator={"filter": True, "predict": True, "link_latency_s": 0.05}))
+    assert fixed.loop._link_latency_s() == 0.05  # a configured latency wins
 
 
 def test_exit_after_finish_also_ends_a_flight_the_pilot_took_over() -> None:

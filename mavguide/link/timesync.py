@@ -1,0 +1,87 @@
+"""The link's one-way latency from TIMESYNC round trips (pure; times passed in).
+
+The MAVLink timesync protocol: a request has ``tc1 = 0`` and ``ts1`` = the sender's time (ns);
+the autopilot answers with ``tc1`` = its own time and ``ts1`` echoed (PX4
+``src/modules/mavlink/mavlink_timesync.cpp`` ``MavlinkTimesync::handle_message``, ArduPilot
+``libraries/GCS_MAVLink/GCS_Common.cpp`` ``GCS_MAVLINK::handle_timesync``).  The round trip is
+the time from our request to the answer on our clock; half of it is the one-way latency the delay
+compensation uses when ``estimator.link_latency_s`` is not set.  The median of the last few round
+trips is used (a single slow answer, queued behind a burst, does not move it), and only answers
+to requests we sent and still wait for count: a reply echoing anything else is ignored.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+
+__all__ = ["LinkLatency"]
+
+
+class LinkLatency:
+    """Round trips of our TIMESYNC requests; ``one_way_s`` = median round trip / 2 (s).
+
+    ``window``: round trips kept for the median; ``max_rtt_s``: an answer later than this is
+    dropped (and its request forgotten); ``max_pending``: requests awaiting an answer, oldest
+    forgotten first (a vehicle that never answers).
+    """
+
+    def __init__(self, *, window: int = 8, max_rtt_s: float = 2.0, max_pending: int = 8) -> None:
+        self.max_rtt_s = max_rtt_s
+        self.max_pending = max_pending
+        self._rtts: deque[float] = deque(maxlen=window)
+        self._pending: dict[int, float] = {}
+        self._last_ts1 = 0
+        self.requests = 0
+        self.answers = 0
+        self.ignored = 0
+
+    def request(self, now_s: float) -> int:
+        """A new request at ``now_s`` (s): the ``ts1`` (ns, unique and increasing) to send with
+        ``tc1 = 0``."""
+        ts1 = max(int(now_s * 1e9), self._last_ts1 + 1)
+        self._last_ts1 = ts1
+        self._pending[ts1] = now_s
+        while len(self._pending) > self.max_pending:
+            del self._pending[next(iter(self._pending))]
+        self.requests += 1
+        return ts1
+
+    def handle(self, tc1: int, ts1: int, now_s: float) -> float | None:
+        """A TIMESYNC from the vehicle at ``now_s``: the round trip (s) when it answers one of our
+        requests, else None (a request of its own, ``tc1 = 0``, or an unknown echo)."""
+        if tc1 == 0:
+            return None
+        sent = self._pending.pop(int(ts1), None)
+        if sent is None:
+            self.ignored += 1
+            return None
+        rtt = now_s - sent
+        if not (0.0 <= rtt <= self.max_rtt_s):
+            self.ignored += 1
+            return None
+        self._rtts.append(rtt)
+        self.answers += 1
+        return rtt
+
+    @property
+    def one_way_s(self) -> float | None:
+        """Half the median of the recent round trips (s); None before the first answer."""
+        return 0.5 * statistics.median(self._rtts) if self._rtts else None
+
+    def reset(self) -> None:
+        """Forget the round trips (e.g. the vehicle's address changed: another route)."""
+        self._rtts.clear()
+        self._pending.clear()
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        """Counters and the current estimate, for summary.json (ms)."""
+        ow = self.one_way_s
+        return {
+            "requests": self.requests,
+            "answers": self.answers,
+            "ignored": self.ignored,
+            "rtt_ms_median": None if ow is None else 2e3 * ow,
+            "one_way_ms": None if ow is None or not math.isfinite(ow) else 1e3 * ow,
+        }
