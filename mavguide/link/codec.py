@@ -13,12 +13,14 @@ reset, so a truncated datagram can never corrupt the next one.  A serial link is
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 # ardupilotmega: the common dialect plus ArduPilot's messages (EKF_STATUS_REPORT, ...)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from pymavlink.dialects.v20.ardupilotmega import MAVLink_message as MAVLinkMessage
+from pymavlink.generator import mavcrc
 
 __all__ = ["CodecStats", "MavlinkCodec", "all_finite", "mavlink2"]
 
@@ -106,6 +108,19 @@ class MavlinkCodec:
         out = b"".join(self._sink.chunks)
         self._sink.chunks.clear()
         return out
+
+
+def frame_v2(msg_id: int, payload: bytes, *, system_id: int, component_id: int, seq: int) -> bytes:
+    """A MAVLink 2 frame (unsigned) of message ``msg_id`` carrying ``payload`` as it is, with the
+    valid CRC (the dialect's CRC extra for ``msg_id``): what a sender of arbitrary, even nonsense,
+    field values puts on the wire.  ``payload`` may be shorter than the message (MAVLink 2 drops
+    trailing zeros; the receiver pads).  Raises KeyError for an id not in the dialect."""
+    cls = mavlink2.mavlink_map[msg_id]
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq & 0xFF, system_id, component_id,
+                         msg_id & 0xFFFF, msg_id >> 16)
+    crc = mavcrc.x25crc(header[1:] + payload)
+    crc.accumulate(struct.pack("B", cls.crc_extra))
+    return header + payload + struct.pack("<H", crc.crc)
 
 
 def all_finite(msg: MAVLinkMessage, fields: Iterable[str]) -> bool:

@@ -14,16 +14,14 @@ import json
 import math
 import random
 import signal
-import struct
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from daemon_helpers import Flight, flight, is_zero
-from pymavlink.generator import mavcrc
 
-from mavguide.link.codec import MavlinkCodec, mavlink2
+from mavguide.link.codec import MavlinkCodec, frame_v2, mavlink2
 
 TIMEOUT_S = 0.3
 HOLD_S = 1.0
@@ -205,14 +203,10 @@ VEHICLE_STREAMS = {"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "ODOMETRY", "E
 
 
 def _frame(rng: random.Random, msg_id: int, cls: Any, sysid: int, compid: int, seq: int) -> bytes:
-    """A CRC-valid MAVLink 2 frame with a random payload (as tests/unit/test_loop_fuzz.py)."""
-    n = rng.randint(1, cls.unpacker.size)  # the message's full payload length
-    payload = rng.randbytes(n)
-    header = struct.pack("<BBBBBBBHB", 0xFD, n, 0, 0, seq & 0xFF, sysid, compid,
-                         msg_id & 0xFFFF, msg_id >> 16)
-    crc = mavcrc.x25crc(header[1:] + payload)
-    crc.accumulate(struct.pack("B", cls.crc_extra))
-    return header + payload + struct.pack("<H", crc.crc)
+    """A CRC-valid MAVLink 2 frame of ``msg_id`` with a random payload of any length up to the
+    message's full one."""
+    n = rng.randint(1, cls.unpacker.size)
+    return frame_v2(msg_id, rng.randbytes(n), system_id=sysid, component_id=compid, seq=seq)
 
 
 def test_fuzzed_frames_over_udp_during_a_flight(tmp_path: Path) -> None:

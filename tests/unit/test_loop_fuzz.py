@@ -14,15 +14,13 @@ daemon's integration tests.
 from __future__ import annotations
 
 import random
-import struct
 import time
 from typing import Any
 
 import numpy as np
-from pymavlink.generator import mavcrc
 from test_loop import ARMED, DT, PX4_OFFBOARD, VEH_ADDR, Bench, config, setpoints
 
-from mavguide.link.codec import mavlink2
+from mavguide.link.codec import MavlinkCodec, frame_v2, mavlink2
 
 N_FRAMES = 100_000
 #: what a real vehicle streams with its own ids: never forged with them here (a forged
@@ -34,15 +32,10 @@ OTHER_ADDRS = [("127.0.0.1", 40001), ("10.0.0.7", 14550)]
 
 
 def _frame(rng: random.Random, msg_id: int, cls: Any, sysid: int, compid: int, seq: int) -> bytes:
-    """A CRC-valid MAVLink 2 frame of ``msg_id`` with a random payload (any length up to the full
-    one: MAVLink 2 truncates trailing zeros, the receiver pads)."""
-    n = rng.randint(1, cls.unpacker.size)  # the message's full payload length
-    payload = rng.randbytes(n)
-    header = struct.pack("<BBBBBBBHB", 0xFD, n, 0, 0, seq & 0xFF, sysid, compid,
-                         msg_id & 0xFFFF, msg_id >> 16)
-    crc = mavcrc.x25crc(header[1:] + payload)
-    crc.accumulate(struct.pack("B", cls.crc_extra))
-    return header + payload + struct.pack("<H", crc.crc)
+    """A CRC-valid MAVLink 2 frame of ``msg_id`` with a random payload of any length up to the
+    message's full one."""
+    n = rng.randint(1, cls.unpacker.size)
+    return frame_v2(msg_id, rng.randbytes(n), system_id=sysid, component_id=compid, seq=seq)
 
 
 def test_hundred_thousand_hostile_frames_during_a_flight() -> None:
@@ -103,3 +96,15 @@ def test_hundred_thousand_hostile_frames_during_a_flight() -> None:
     assert summary["codec"]["bad"] >= bad // 2  # most corrupted frames fail the CRC
     print(f"{sent} frames ({bad} corrupted) in {elapsed:.1f} s; codec {summary['codec']}; "
           f"companion {summary['companion']}; link other_address {summary['link']['other_address']}")
+
+
+def test_frame_v2_carries_a_real_payload_that_decodes_back() -> None:
+    """The fuzzer's framing is real MAVLink 2: a packed HEARTBEAT's payload, re-framed, decodes to
+    the same message (so the random payloads above do reach the loop's message handlers)."""
+    tx = mavlink2.MAVLink(None, srcSystem=3, srcComponent=1)
+    packed = mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(tx)
+    payload = packed[10:-2]  # MAVLink 2: 10-byte header, 2-byte CRC
+    data = frame_v2(0, payload, system_id=3, component_id=1, seq=packed[4])
+    assert data == packed  # byte for byte what pymavlink's own packer writes
+    (msg,) = MavlinkCodec(1, 191).feed(data)
+    assert (msg.get_type(), msg.custom_mode, msg.get_srcSystem()) == ("HEARTBEAT", 6 << 16, 3)
