@@ -102,6 +102,10 @@ StabilityMode = Literal["discrete", "paper", "off"]
 class ControllerConfig:
     """The NMPC (8) and the backstepping law (17)–(18); section 5.1 values by default."""
 
+    law: Literal["nmpc", "lbsc"] = _r(
+        "nmpc", "what the daemon flies: nmpc = the NMPC (8) with the h(x) fallback; lbsc = sat h(x) of "
+        "(17)–(18) alone, the fallback's law (the paper's baseline; every failsafe unchanged)"
+    )
     dt_s: float = _r(0.1, "sampling period δ (s)", gt=0.0, le=1.0)
     horizon: int = _r(7, "prediction steps N at start", ge=1, le=200)
     u_max: float = _r(1.0, "input box ‖u‖∞ ≤ u_max (m/s, rad/s)", gt=0.0, le=20.0)

@@ -132,7 +132,8 @@ class _Service:
                                  signing_key=opts.signing_key, unix_offset_s=self.epoch_s)
         # the worker owns this controller (and its CasADi solvers); the loop thread uses the
         # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
-        self.controller: Controller = controller or Guidance(cfg)
+        # (controller.law = "lbsc": the loop flies h(x) itself; this one then builds no NMPC)
+        self.controller: Controller = controller or Guidance(cfg, controller=cfg.controller.law)
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1,
                                                               thread_name_prefix="mavguide-solver")
         self.transport: asyncio.DatagramTransport | None = None

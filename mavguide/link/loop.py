@@ -33,7 +33,12 @@ Rules of a guided tick (unchanged from the earlier in-shell version):
   once at the start (rate limited) and once at the end;
 - every finished solve's wall time t_p (late ones included) picks the next N (Algorithm 1);
   a successful plan becomes the next warm start;
-- a command computed while a heartbeat showing a pilot takeover arrived is not sent.
+- a command computed while a heartbeat showing a pilot takeover arrived is not sent;
+- ``controller.law = "lbsc"``: every guided tick flies sat h(x) of (17)–(18) (the fallback
+  controller's :meth:`Guidance.fallback`, status ``"lbsc"``, not counted as a fallback) computed
+  on the loop thread from the same (compensated) state, and no job goes to the worker; the
+  companion's failsafes (stale state, takeover, hold, reboot, …), the output check and the
+  takeover-during-the-tick rule are the same as for the NMPC.
 """
 
 from __future__ import annotations
@@ -290,6 +295,7 @@ class _Tick:
     job: SolveJob | None = None
     busy_reason: str = ""
     measured: TickPlan | None = None  # the companion's plan before delay compensation (recorded)
+    law_lbsc: bool = False  # controller.law = "lbsc": h(x) flies, no job
 
 
 class GuidanceLoop:
@@ -330,6 +336,7 @@ class GuidanceLoop:
         self.wait_s = min(svc.solve_wait_s or 0.7 * self.dt_s, 0.95 * self.dt_s)
         self.codec = MavlinkCodec(system_id or 1, COMPANION_COMPONENT_ID)
         self.lbsc: Controller = fallback_controller or Guidance(cfg, controller="lbsc")
+        self.law = cfg.controller.law  # "nmpc": solves on the worker; "lbsc": h(x) here, no worker
         s0 = self.lbsc.reference.at(0.0, (0.0, 0.0, 0.0))[0]
         self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
                                    engage=engage, system_id=system_id,
@@ -550,6 +557,9 @@ class GuidanceLoop:
         if plan.action is not Action.GUIDE:
             return TickStart(tuple(out), None, 0.0)
         assert plan.x is not None
+        if self.law == "lbsc":  # the baseline law: computed in finish_tick, the worker is not used
+            tk.law_lbsc = True
+            return TickStart(tuple(out), None, 0.0)
         if self.worker_busy:
             self.metrics.busy_ticks += 1
             tk.busy_reason = ("solver still being built" if self._prebuilding
@@ -636,6 +646,8 @@ class GuidanceLoop:
                     reason = f"solver raised: {done.error}"
                 else:
                     res = done.result
+        elif tk.law_lbsc:  # controller.law = "lbsc": sat h(x), the fallback's own law, is the command
+            res = self.lbsc.fallback(x, t_ref, off, status="lbsc")
         if res is not None:
             u = res.command
             if not (np.all(np.isfinite(u)) and np.max(np.abs(u)) <= self.cfg.controller.u_max * (1 + 1e-9)):
@@ -746,6 +758,7 @@ class GuidanceLoop:
         st = self.codec.stats
         return {
             "config": self.cfg.source,
+            "law": self.law,
             "exit_reason": self.exit_reason,
             "final_phase": str(self.companion.phase),
             "failsafe_reason": self.companion.reason,

@@ -19,6 +19,7 @@ from pymavlink import mavutil
 
 from mavguide.app.recorder import SUMMARY_KEYS
 from mavguide.config import RunConfig, from_dict
+from mavguide.control.guidance import Guidance
 from mavguide.link.companion import Autopilot, is_guided_mode
 from mavguide_sim.scenarios import run_config, summarize
 
@@ -42,9 +43,10 @@ def _close_to(run: dict, inproc: dict) -> None:  # type: ignore[type-arg]
         assert run[key] <= 1.5 * inproc[key] + 0.01, (key, run[key], inproc[key])
 
 
-@pytest.mark.parametrize("frame", ["body_ned", "local_ned"])
-def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
-    over = {"service": {"setpoint_frame": frame}, "horizon": {"n_max": 30}}
+@pytest.mark.parametrize(("frame", "law"), [("body_ned", "nmpc"), ("local_ned", "lbsc")])
+def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
+    """The NMPC in body_ned, and (controller.law = "lbsc") the paper's baseline in local_ned."""
+    over = {"service": {"setpoint_frame": frame}, "horizon": {"n_max": 30}, "controller": {"law": law}}
     with flight(tmp_path, over, autopilot="px4", daemon_args=("--exit-after-finish", "0.5")) as fl:
         fl.engaged()
         rc = fl.daemon.proc.wait(timeout=25)
@@ -87,10 +89,22 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str) -> None:
         "max_gap_s": float(gaps.max()), "heartbeat_period_s_min": float(periods.min()),
         "heartbeat_period_s_max": float(periods.max()), "horizon_max": max(horizons),
         "ticks_at_n_max": sum(h == 30 for h in horizons)}))
-    assert max(horizons) > 7  # Algorithm 1 adapted N (how far depends on the machine's speed)
-    # --- convergence close to the in-process scenario of the same config
     cfg = from_dict(merged(fl.config, {"reference": {"origin": "absolute"}}))
-    inproc = summarize(run_config(cfg, RunConfig(label="in-process")))
+    if law == "nmpc":
+        assert max(horizons) > 7  # Algorithm 1 adapted N (how far depends on the machine's speed)
+        assert {r["status"] for r in guided} != {"lbsc"}
+    else:  # every guided tick flew sat h(x) of its logged state (no estimator in this config)
+        assert summary["law"] == "lbsc"
+        assert {(r["status"], r["fallback"], r["horizon"]) for r in guided} == {("lbsc", "0", "0")}
+        g = Guidance(cfg, controller="lbsc")
+        for r in guided:
+            x = np.array([float(r[k]) for k in ("x", "y", "z", "psi", "u", "v", "w", "r")])
+            t_ref = float(r["t_ref_s"])
+            off = np.array([float(r[k]) for k in ("x_ref", "y_ref", "z_ref")]) - g.reference.at(t_ref)[0][0:3]
+            u = np.array([float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")])
+            np.testing.assert_allclose(u, g.fallback(x, t_ref, off).command, atol=2e-4)  # CSV: 6 digits
+    # --- convergence close to the in-process scenario of the same config (the same law)
+    inproc = summarize(run_config(cfg, RunConfig(label="in-process", controller=law)))  # type: ignore[arg-type]
     assert run["steps"] >= 95
     _close_to(run, inproc)
     # --- the .tlog: both directions, readable by pymavlink

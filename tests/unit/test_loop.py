@@ -732,3 +732,89 @@ def test_signing_signs_everything_and_refuses_unsigned_vehicle_traffic() -> None
     st = b.loop.summary_extra()["signing"]
     assert st["refused"] == 6
     assert st["bad_signature"] == 1
+
+
+# ---------------------------------------------------------------------- controller.law
+
+
+def _hx_of_record(cfg: Config, rec: Any) -> np.ndarray:
+    """sat h(x) of (17)–(18) recomputed from a logged tick: its state, reference time and the path
+    offset that puts the reference at the logged x_ref."""
+    g = Guidance(cfg, controller="lbsc")
+    xr0, _ = g.reference.at(rec.t_ref_s, (0.0, 0.0, 0.0))
+    offset = tuple(float(v) for v in rec.x_ref[0:3] - xr0[0:3])
+    return g.fallback(rec.x, rec.t_ref_s, offset).command
+
+
+def test_law_lbsc_flies_hx_on_every_guided_tick_without_the_worker() -> None:
+    """controller.law = "lbsc": no job is ever handed to the worker (not even while it still
+    builds its solvers), every guided tick sends sat h(x) of the tick's state in the same tick,
+    logged as status "lbsc" (not a fallback, no t_p, N 0); the default law hands out solves."""
+    cfg = config(controller={"law": "lbsc"})
+    b = Bench(cfg)
+    b.heartbeat()
+    b.step()
+    b.mode, b.base = PX4_OFFBOARD, ARMED
+    b.heartbeat()  # the pilot selects OFFBOARD; the worker never reported ready
+    guided = 0
+    for _ in range(25):
+        msgs, end, job = b.step()
+        assert job is None
+        assert end.record is not None
+        if end.record.action != "guide":
+            continue
+        guided += 1
+        sp = setpoints(msgs)
+        assert len(sp) == 1
+        assert not is_zero(sp[0])
+        rec = end.record
+        assert (rec.status, rec.fallback, rec.horizon) == ("lbsc", False, 0)
+        assert math.isnan(rec.t_p_ms)
+        np.testing.assert_allclose(rec.u, _hx_of_record(cfg, rec), atol=1e-12)
+        assert np.max(np.abs(rec.u)) <= 1.0
+    assert guided == 25
+    m = b.loop.metrics
+    assert (m.busy_ticks, m.failed_solves, m.late_solves) == (0, 0, 0)
+    assert b.loop.summary_extra()["law"] == "lbsc"
+    nmpc = Bench()
+    nmpc.engage()
+    _msgs, end, job = nmpc.step()
+    assert job is not None  # the default law solves on the worker
+    assert end.record is not None
+    assert end.record.status != "lbsc"
+    assert nmpc.loop.summary_extra()["law"] == "nmpc"
+
+
+def test_law_lbsc_keeps_every_failsafe() -> None:
+    """Under controller.law = "lbsc" stale state still gives zero velocity then silence, and a
+    pilot takeover during the tick still sends nothing and ends the flight."""
+    b = Bench(config(controller={"law": "lbsc"}))
+    b.engage()
+    for _ in range(5):
+        msgs, end, _job = b.step()
+        assert end.record is not None
+        assert end.record.status == "lbsc"
+    seen = []
+    for _ in range(20):  # 2 s without telemetry
+        msgs, end, _job = b.step(telemetry=False)
+        seen += setpoints(msgs)
+    assert not any(is_zero(sp) for sp in seen[:3])  # fresh for 0.3 s: h(x) ...
+    assert len(seen) >= 8
+    assert all(is_zero(sp) for sp in seen[3:])      # ... then zero velocity for hold_s
+    assert str(b.loop.companion.phase) == "lost"          # ... then silence
+    t = Bench(config(controller={"law": "lbsc"}))
+    t.engage()
+    t.step()
+
+    def pilot() -> None:
+        t.mode = PX4_POSCTL
+        t.heartbeat()
+
+    msgs, end, _job = t.step(before_finish=pilot)
+    assert setpoints(msgs) == []
+    assert end.record is not None
+    assert np.all(np.isnan(end.record.u))
+    for _ in range(5):
+        msgs, _end, _job = t.step()
+        assert msgs == []
+    assert "pilot takeover" in t.loop.companion.reason
