@@ -451,6 +451,10 @@ class SimConfig:
         True, "global position; false = indoor flight: PX4 refuses Hold and arming in it, ArduPilot sends no "
         "LOCAL_POSITION_NED and refuses GUIDED/LOITER until SET_GPS_GLOBAL_ORIGIN"
     )
+    timesync_rate_hz: float | None = _r(
+        None, "rate of the vehicle's own TIMESYNC requests (Hz; 0 = none); default the flavour's: PX4 10 "
+        "(onboard link), ArduPilot 0.1", ge=0.0, le=100.0,
+    )
     offboard_loss_action: Literal["position", "hold", "land"] = _r(
         "position", "PX4 COM_OBL_RC_ACT: mode after offboard loss (0 Position, 5 Hold, 4 Land)"
     )

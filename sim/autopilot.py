@@ -161,7 +161,9 @@ class Autopilot:
         self._x = x0.copy()
         self.schedule = StreamSchedule(cfg, now)
         self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0,
-                                         "data_stream_requests": 0}
+                                         "data_stream_requests": 0, "timesync_answers": 0,
+                                         "timesync_answers_ignored": 0}
+        self.timesync_rtt_s: list[float] = []  # round trips of our own TIMESYNC requests (last 100)
 
     # ------------------------------------------------------------------ identity / encoding
 
@@ -173,6 +175,10 @@ class Autopilot:
     def time_boot_ms(self, now: float) -> int:
         """Milliseconds since boot, wrapped to uint32."""
         return int(max(0.0, now - self.t_boot) * 1000.0) & 0xFFFFFFFF
+
+    def time_boot_ns(self, now: float) -> int:
+        """Nanoseconds since boot at µs resolution (PX4 ``hrt_absolute_time() * 1000``)."""
+        return round(max(0.0, now - self.t_boot) * 1e6) * 1000
 
     def on_ground(self, state: ArrayLike | None = None) -> bool:
         """True when the vehicle rests on the ground (z ≤ :attr:`ground_z_enu_m`, ENU)."""
@@ -242,11 +248,18 @@ class Autopilot:
         boot in ns (µs resolution), ts1 echoed.  PX4 ``mavlink_timesync.cpp``
         ``MavlinkTimesync::handle_message`` (``hrt_absolute_time() * 1000``) and ArduPilot
         ``GCS_Common.cpp`` ``GCS_MAVLINK::handle_timesync`` (``AP_HAL::micros64() * 1000``);
-        both ignore messages whose tc1 is already filled in (responses)."""
+        An answer (tc1 != 0) to one of our own requests gives the round trip now − ts1 (PX4
+        ``Timesync::update``, which takes tc1 > 0 as the companion's time; ArduPilot
+        ``handle_timesync`` logs the round trip of its ``_timesync_request``)."""
         if int(msg.tc1) != 0:
+            rtt_ns = self.time_boot_ns(now) - int(msg.ts1)
+            if int(msg.tc1) > 0 and 0 <= rtt_ns <= 2_000_000_000:  # a request of ours (ts1 = our boot ns)
+                self.counters["timesync_answers"] += 1
+                self.timesync_rtt_s = [*self.timesync_rtt_s[-99:], rtt_ns * 1e-9]
+            else:
+                self.counters["timesync_answers_ignored"] += 1
             return []
-        boot_us = int(max(0.0, now - self.t_boot) * 1e6)
-        return [Outgoing(mavlink2.MAVLink_timesync_message(boot_us * 1000, int(msg.ts1)), "reply")]
+        return [Outgoing(mavlink2.MAVLink_timesync_message(self.time_boot_ns(now), int(msg.ts1)), "reply")]
 
     def _request_data_stream(self, msg: Msg, now: float) -> None:
         """ArduPilot REQUEST_DATA_STREAM: re-applies a group rate (:mod:`mavguide_sim.streams`)."""

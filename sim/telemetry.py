@@ -62,6 +62,7 @@ ID = {
     "ODOMETRY": mavlink2.MAVLINK_MSG_ID_ODOMETRY,
     "ESTIMATOR_STATUS": mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
     "EKF_STATUS_REPORT": apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    "TIMESYNC": mavlink2.MAVLINK_MSG_ID_TIMESYNC,
 }
 
 SENSORS = (
@@ -95,6 +96,8 @@ class VehicleView(Protocol):
 
     def time_boot_ms(self, now: float) -> int: ...
 
+    def time_boot_ns(self, now: float) -> int: ...
+
     def on_ground(self, state: ArrayLike | None = None) -> bool: ...
 
     def landed_state(self) -> int: ...
@@ -116,11 +119,24 @@ def default_streams(cfg: SimConfig, now: float) -> dict[int, Stream]:
         rates += [(ID["ESTIMATOR_STATUS"], 1.0), (ID["ODOMETRY"], 0.0)]
     else:
         rates += [(ID["EKF_STATUS_REPORT"], 2.0)]  # SRn_EXTRA3
+    rates.append((ID["TIMESYNC"], timesync_rate_hz(cfg)))
     out = {}
     for mid, hz in rates:
         iv = 1.0 / hz if hz > 0 else 0.0
         out[mid] = Stream(iv if iv > 0 else 1.0 / 30.0, iv, float(now))
     return out
+
+
+def timesync_rate_hz(cfg: SimConfig) -> float:
+    """How often the vehicle sends its own TIMESYNC request (Hz; 0 = never): ``sim.timesync_rate_hz``,
+    by default the flavour's.  PX4 streams TIMESYNC at 10 Hz on an onboard (companion) link
+    (``src/modules/mavlink/mavlink_main.cpp`` ``configure_streams_to_default``,
+    ``MAVLINK_MODE_ONBOARD``); ArduPilot sends one every 10 s on every non-private link
+    (``libraries/GCS_MAVLink/GCS_Common.cpp`` ``GCS_MAVLINK::update_receive``,
+    ``_timesync_request.interval_ms``)."""
+    if cfg.timesync_rate_hz is not None:
+        return cfg.timesync_rate_hz
+    return 10.0 if cfg.autopilot == "px4" else 0.1
 
 
 def geodetic(cfg: SimConfig, pos_enu_m: NDArray[np.float64]) -> tuple[int, int, int]:
@@ -276,6 +292,13 @@ def _odometry(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     )
 
 
+def _timesync_request(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
+    """The vehicle's TIMESYNC request: tc1 = 0, ts1 = its time since boot (ns, µs resolution).
+    PX4 ``streams/TIMESYNC.hpp`` ``MavlinkStreamTimesync::send`` (``hrt_absolute_time() * 1000``);
+    ArduPilot ``GCS_MAVLINK::send_timesync`` (``timesync_timestamp_ns``)."""
+    return mavlink2.MAVLink_timesync_message(0, v.time_boot_ns(now))
+
+
 #: message id -> builder; the messages this simulator can produce
 BUILDERS: dict[int, Builder] = {
     ID["HEARTBEAT"]: heartbeat,
@@ -290,6 +313,7 @@ BUILDERS: dict[int, Builder] = {
     ID["ESTIMATOR_STATUS"]: _estimator_status,
     ID["EKF_STATUS_REPORT"]: _ekf_status_report,
     ID["ODOMETRY"]: _odometry,
+    ID["TIMESYNC"]: _timesync_request,
 }
 
 

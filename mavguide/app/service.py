@@ -148,7 +148,7 @@ class _Service:
         now = self.clock()
         if self.recorder is not None:
             self.recorder.frame(data, self.epoch_s + now)
-        self.loop.datagram_received(data, (addr[0], addr[1]), now)
+        self.send(self.loop.datagram_received(data, (addr[0], addr[1]), now))
 
     def on_serial_readable(self) -> None:
         """The serial device has bytes: hand them to the loop as the next chunk of the stream."""
@@ -163,7 +163,7 @@ class _Service:
         now = self.clock()
         if self.recorder is not None:
             self.recorder.frame(data, self.epoch_s + now)
-        self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True)
+        self.send(self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True))
 
     def send(self, transmits: Iterable[Transmit]) -> None:
         for data, addr in transmits:

@@ -12,6 +12,7 @@ Events (the shell calls them on the event-loop thread):
 
 - :meth:`GuidanceLoop.datagram_received` ``(data, addr, now_s)``: one UDP datagram (the
   vehicle's address is fixed by its first heartbeat; see :meth:`GuidanceLoop._from_vehicle`);
+  returns the datagrams to send at once (answers to the vehicle's TIMESYNC requests);
 - :meth:`GuidanceLoop.heartbeat` ``(now_s)``: the 1 Hz timer; returns the HEARTBEAT to send;
 - :meth:`GuidanceLoop.tick` ``(now_s)``: a control tick starts; returns the datagrams to send now
   and, on a guided tick with an idle worker, the :class:`SolveJob` to hand to the worker and how
@@ -74,7 +75,7 @@ from mavguide.link.companion import (
     setpoint_message,
 )
 from mavguide.link.signing import enable_signing, signing_timestamp
-from mavguide.link.timesync import LinkLatency
+from mavguide.link.timesync import LinkLatency, TimesyncAnswerer
 
 __all__ = [
     "Address",
@@ -377,15 +378,20 @@ class GuidanceLoop:
         self._frame = (0.0, 0.0, 0.0)  # the companion's path_origin_m the compensator's estimate is in
         self._vehicle_clock = VehicleClock()
         self.timesync = LinkLatency()  # one-way latency from our TIMESYNC round trips
+        self.timesync_answers = TimesyncAnswerer()  # the vehicle's own TIMESYNC requests
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
 
     # ------------------------------------------------------------------ input events
 
-    def datagram_received(self, data: bytes, addr: Address, now_s: float, *, stream: bool = False) -> None:
+    def datagram_received(self, data: bytes, addr: Address, now_s: float, *,
+                          stream: bool = False) -> list[Transmit]:
         """Feed one datagram (``stream``: the next chunk of a serial byte stream) to the codec and
-        the companion (address rules: :meth:`_from_vehicle`)."""
+        the companion (address rules: :meth:`_from_vehicle`); returns what to send now: the
+        answers to the vehicle's TIMESYNC requests (``tc1`` = our time in ns since start, the clock
+        of our ``time_boot_ms``; ``ts1`` echoed), which PX4 and ArduPilot send."""
         self._now_s = now_s
         comp = self.companion
+        out: list[Transmit] = []
         for msg in self.codec.feed(data, stream=stream):
             v = comp.vehicle
             claims_vehicle = v is not None and msg.get_srcSystem() == v.system_id
@@ -395,6 +401,9 @@ class GuidanceLoop:
             comp.handle(msg, now_s)
             if claims_vehicle and msg.get_type() == "TIMESYNC" and msg.get_srcComponent() == 1:
                 self.timesync.handle(int(msg.tc1), int(msg.ts1), now_s)
+                ans = self.timesync_answers.answer(int(msg.tc1), int(msg.ts1), now_s, self.t0_s)
+                if ans is not None:
+                    out += self._send(mavlink2.MAVLink_timesync_message(*ans))
             self._observe_state()
             if v is None and comp.vehicle is not None:  # this heartbeat selected the vehicle: pin it
                 self.vehicle_addr = addr
@@ -405,6 +414,7 @@ class GuidanceLoop:
                 log.info("vehicle address %s:%d (fixed; it changes only after %g s of silence and %d "
                          "heartbeats from the new one)", addr[0], addr[1], self.cfg.service.repin_silence_s,
                          self.cfg.service.repin_heartbeats)
+        return out
 
     # ------------------------------------------------------------------ estimator / delay compensation
 
@@ -767,7 +777,9 @@ class GuidanceLoop:
             "codec": {"datagrams": st.datagrams, "messages": st.messages, "bad": st.bad},
             "companion": self.companion.stats.as_dict(),
             "link": self.metrics.as_dict(),
-            "timesync": self.timesync.as_dict(),
+            "timesync": {**self.timesync.as_dict(),
+                         "vehicle_requests_answered": self.timesync_answers.answered,
+                         "vehicle_requests_dropped": self.timesync_answers.dropped},
             "signing": None if not self.signing else {
                 "refused": int(self.codec.mav.signing.reject_count),
                 "bad_signature": int(self.codec.mav.signing.badsig_count),

@@ -8,6 +8,15 @@ the time from our request to the answer on our clock; half of it is the one-way 
 compensation uses when ``estimator.link_latency_s`` is not set.  The median of the last few round
 trips is used (a single slow answer, queued behind a burst, does not move it), and only answers
 to requests we sent and still wait for count: a reply echoing anything else is ignored.
+
+The vehicle asks too: PX4 streams TIMESYNC requests (``tc1 = 0``, ``ts1`` = its boot time in ns)
+at 10 Hz on an onboard link (``src/modules/mavlink/mavlink_main.cpp``
+``configure_streams_to_default``, ``MAVLINK_MODE_ONBOARD``: ``TIMESYNC`` 10 Hz;
+``streams/TIMESYNC.hpp``) and uses the answers for its offset to the companion's clock
+(``src/lib/timesync/Timesync.cpp`` ``Timesync::update``); ArduPilot sends one every 10 s
+(``GCS_Common.cpp`` ``GCS_MAVLINK::update_receive``, ``send_timesync``) and logs the round trip.
+:class:`TimesyncAnswerer` answers them as the protocol says: ``tc1`` = our time (ns since the
+daemon started, the clock of our setpoints' ``time_boot_ms``), ``ts1`` echoed.
 """
 
 from __future__ import annotations
@@ -16,7 +25,7 @@ import math
 import statistics
 from collections import deque
 
-__all__ = ["LinkLatency"]
+__all__ = ["LinkLatency", "TimesyncAnswerer"]
 
 
 class LinkLatency:
@@ -85,3 +94,30 @@ class LinkLatency:
             "rtt_ms_median": None if ow is None else 2e3 * ow,
             "one_way_ms": None if ow is None or not math.isfinite(ow) else 1e3 * ow,
         }
+
+
+class TimesyncAnswerer:
+    """Answers to the vehicle's TIMESYNC requests (pure: times passed in).
+
+    ``min_interval_s``: at most one answer per this interval (s); PX4's 10 Hz requests are all
+    answered, a flood is not (the rest are counted in ``dropped``).
+    """
+
+    def __init__(self, *, min_interval_s: float = 0.02) -> None:
+        self.min_interval_s = min_interval_s
+        self._last_s = -math.inf
+        self.answered = 0
+        self.dropped = 0
+
+    def answer(self, tc1: int, ts1: int, now_s: float, boot_s: float) -> tuple[int, int] | None:
+        """A TIMESYNC from the vehicle at ``now_s`` (s, loop clock): ``(tc1, ts1)`` of our answer
+        when it is a request (``tc1 == 0``), else None.  ``tc1`` = (``now_s`` − ``boot_s``) in ns,
+        at least 1 (0 would make the answer a request); ``ts1`` echoed unchanged."""
+        if tc1 != 0:
+            return None
+        if now_s - self._last_s < self.min_interval_s:
+            self.dropped += 1
+            return None
+        self._last_s = now_s
+        self.answered += 1
+        return max(1, round((now_s - boot_s) * 1e9)), int(ts1)

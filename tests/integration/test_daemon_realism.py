@@ -189,7 +189,8 @@ def test_arducopter_armed_in_guided_on_the_ground_is_not_guided_until_airborne(t
 def test_timesync_measures_the_link_latency_the_compensation_uses(tmp_path: Path) -> None:
     """A 40 ms round trip (20 ms each way, as the simulator's link delays) is measured by the
     daemon's TIMESYNC requests, answered as PX4 answers them; the measured one-way latency never
-    comes out below the link's own delay (it cannot be faster than the link)."""
+    comes out below the link's own delay (it cannot be faster than the link).  The vehicle's own
+    10 Hz requests are answered with the daemon's time."""
     over = {"reference": {"duration_s": 20.0},
             "sim": {"uplink_delay_s": 0.02, "downlink_delay_s": 0.02,
                     "uplink_jitter_s": 0.0, "downlink_jitter_s": 0.0}}
@@ -201,7 +202,21 @@ def test_timesync_measures_the_link_latency_the_compensation_uses(tmp_path: Path
     (tmp_path / "measured.json").write_text(json.dumps({"timesync": ts}))
     assert ts["answers"] >= 3
     assert ts["one_way_ms"] >= 19.0  # 20 ms each way (timer resolution aside), never less
-    requests = fl.relay.messages("TIMESYNC", up=False)
-    answers = fl.relay.messages("TIMESYNC", up=True)
-    assert all(s.msg.tc1 == 0 for s in requests)
+    down = fl.relay.messages("TIMESYNC", up=False)
+    up = fl.relay.messages("TIMESYNC", up=True)
+    requests = [s for s in down if s.msg.tc1 == 0]  # ours, one per heartbeat
+    answers = [s for s in up if s.msg.tc1 != 0]
+    assert requests
     assert {a.msg.ts1 for a in answers} <= {r.msg.ts1 for r in requests}
+    # the vehicle's own requests (PX4: 10 Hz on an onboard link) are answered by the daemon at once:
+    # tc1 = the daemon's time (ns) — the clock of its setpoints' time_boot_ms — and ts1 echoed
+    v_req = [s for s in up if s.msg.tc1 == 0]
+    v_ans = [s for s in down if s.msg.tc1 != 0]
+    assert len(v_req) >= 20
+    t_end = down[-1].t
+    assert {r.msg.ts1 for r in v_req if r.t < t_end - 0.5} <= {a.msg.ts1 for a in v_ans}
+    assert ts["vehicle_requests_answered"] >= len(v_ans) > 0
+    sps = fl.setpoints()
+    for a in v_ans:
+        sp = min(sps, key=lambda s, a=a: abs(s.t - a.t))  # the setpoint sent nearest in time
+        assert abs(a.msg.tc1 / 1e6 - (sp.msg.time_boot_ms + 1e3 * (a.t - sp.t))) <= 25.0  # ms

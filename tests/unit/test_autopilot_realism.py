@@ -196,6 +196,24 @@ def test_timesync_answers_with_time_since_boot(flavour):
     assert ap.handle(wire(m.MAVLink_timesync_message(5, 1)), 52.3) == []  # a response: ignored
 
 
+@pytest.mark.parametrize(("flavour", "hz"), [("px4", 10.0), ("ardupilot", 0.1)])
+def test_vehicle_sends_its_own_timesync_requests_and_times_the_answers(flavour, hz):
+    """PX4 streams TIMESYNC requests at 10 Hz on an onboard link, ArduPilot every 10 s: tc1 = 0,
+    ts1 = its boot time (ns); an answer echoing one gives the round trip, anything else is ignored."""
+    ap = Autopilot(SimConfig(autopilot=flavour), system_id=1, state0=np.zeros(8), now=50.0)
+    assert ap.schedule.streams[ID["TIMESYNC"]].interval_s == pytest.approx(1.0 / hz)
+    req = build(ID["TIMESYNC"], ap, 51.5, np.zeros(8))
+    assert (req.tc1, req.ts1) == (0, 1_500_000_000)
+    assert ap.handle(wire(m.MAVLink_timesync_message(7_000_000, req.ts1)), 51.54) == []  # the answer
+    assert ap.counters["timesync_answers"] == 1
+    assert ap.timesync_rtt_s == [pytest.approx(0.04)]
+    ap.handle(wire(m.MAVLink_timesync_message(7_000_000, 9_000_000_000)), 51.6)  # echo from the future
+    assert ap.counters["timesync_answers_ignored"] == 1
+    off = Autopilot(SimConfig(autopilot=flavour, timesync_rate_hz=0.0), system_id=1, state0=np.zeros(8),
+                    now=0.0)
+    assert off.schedule.streams[ID["TIMESYNC"]].interval_s == 0.0
+
+
 # --------------------------------------------------------------------------- (c) ArduPilot
 
 

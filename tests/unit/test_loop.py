@@ -332,6 +332,38 @@ def test_timesync_round_trips_set_the_link_latency_of_the_delay_compensation() -
     assert fixed.loop._link_latency_s() == 0.05  # a configured latency wins
 
 
+def test_the_vehicles_own_timesync_requests_are_answered_with_our_time() -> None:
+    """PX4 (10 Hz on an onboard link) and ArduPilot (every 10 s) send TIMESYNC requests: the loop
+    answers each at once with tc1 = its time since start in ns (the clock of our setpoints'
+    time_boot_ms) and ts1 echoed; answers (tc1 != 0), other systems' requests and a flood beyond
+    50 Hz get none."""
+    b = Bench()
+    b.heartbeat()
+    b.t = 100.0 + 2.5  # the loop started at 100 s
+
+    def feed(msg: Any, codec: MavlinkCodec | None = None) -> list[Any]:
+        return b.take(b.loop.datagram_received((codec or b.tx).encode(msg), VEH_ADDR, b.t))
+
+    (ans,) = feed(mavlink2.MAVLink_timesync_message(0, 777_000_123))
+    assert ans.get_type() == "TIMESYNC"
+    assert (ans.tc1, ans.ts1) == (2_500_000_000, 777_000_123)
+    assert (ans.get_srcSystem(), ans.get_srcComponent()) == (1, 191)
+    b.t += 0.1
+    (ans2,) = feed(mavlink2.MAVLink_timesync_message(0, -5))  # any ts1 is echoed unchanged
+    assert (ans2.tc1, ans2.ts1) == (2_600_000_000, -5)
+    b.telemetry()
+    sp = setpoints(b.tick()[0])
+    assert sp  # the standby hold stream, stamped with the same clock (ms, truncated)
+    assert abs(sp[0].time_boot_ms - ans2.tc1 / 1e6) <= 1.0
+    assert feed(mavlink2.MAVLink_timesync_message(5, 777)) == []  # an answer is not answered
+    b.t += 0.1
+    assert feed(mavlink2.MAVLink_timesync_message(0, 1), codec=MavlinkCodec(7, 1)) == []  # not the vehicle
+    flood = [feed(mavlink2.MAVLink_timesync_message(0, k)) for k in range(10)]  # 10 at one instant
+    assert sum(len(f) for f in flood) == 1
+    ts = b.loop.summary_extra()["timesync"]
+    assert (ts["vehicle_requests_answered"], ts["vehicle_requests_dropped"]) == (3, 9)
+
+
 def test_exit_after_finish_also_ends_a_flight_the_pilot_took_over() -> None:
     """With ``--exit-after-finish`` (``mavguide demo``) a takeover ends the run instead of leaving
     the daemon waiting for ever; without it the daemon stays up (and never re-engages)."""
