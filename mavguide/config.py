@@ -34,6 +34,7 @@ __all__ = [
     "Gust",
     "HorizonConfig",
     "IdentifyConfig",
+    "LinkConfig",
     "ModelParams",
     "NoiseSpec",
     "ObstacleConfig",
@@ -279,6 +280,25 @@ class NoiseSpec:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class LinkConfig:
+    """In-process runs (``mavguide scenario``, ``mavguide sweep``) over a simulated link.
+
+    Off by default (the section-5 scenarios feed the controller the state of the sample instant).
+    On, the run is :class:`mavguide_sim.linked.LinkedPlant` behind the daemon's front end, as
+    ``mavguide evaluate`` flies it: telemetry samples at ``telemetry_hz`` (with ``truth.noise``)
+    reach the controller ``rtt_s/2`` after they were taken, with their vehicle timestamps; a
+    command leaves ``solve_s`` after the tick and acts ``rtt_s/2`` + ``truth.actuation_delay_s``
+    later; ``[estimator]`` (filter, prediction) sits in front of the guidance law, whose N stays at
+    ``controller.horizon`` (no wall-clock adaptation: the run is reproducible).
+    """
+
+    enabled: bool = _r(False, "fly in-process runs over the simulated link (with [estimator], fixed N)")
+    rtt_s: float = _r(0.06, "round trip: telemetry and commands each take rtt/2 (s)", ge=0.0, le=5.0)
+    telemetry_hz: float = _r(50.0, "telemetry sample rate (Hz)", gt=0.0, le=1000.0)
+    solve_s: float = _r(0.005, "from the tick to the command leaving the companion (s)", ge=0.0, le=1.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class TruthConfig:
     """The simulated vehicle's *true* model and disturbances (scenarios and mavguide-sim)."""
 
@@ -295,8 +315,10 @@ class TruthConfig:
     seed: int = _r(0, "random seed", ge=0)
     substeps: int = _r(4, "RK4 sub-steps per δ (scenarios) or per physics step (mavguide-sim)", ge=4, le=1000)
     actuation_delay_s: float = _r(
-        0.0, "pure delay between a command and its effect on the truth model (s); 0 = none", ge=0.0, le=1.0
+        0.0, "pure delay between a command and its effect on the truth model (s); 0 = none (mavguide-sim, "
+        "and in-process runs over [truth.link]; the direct in-process plant has none)", ge=0.0, le=1.0
     )
+    link: LinkConfig = _r(LinkConfig(), "in-process runs over a simulated link ([truth.link])")
 
     def params(self, model: ModelParams) -> ModelParams:
         """The true K, τ given the controller's model."""

@@ -47,7 +47,7 @@ from mavguide_sim.vehicle import TruthVehicle
 
 __all__ = [
     "SUMMARY_KEYS", "CompensatedLoop", "GuidanceLoop", "LoopController", "Plant", "RunTrace", "Tick", "fly",
-    "linked_loop", "make_plant", "run_config", "run_variant", "summarize",
+    "link_spec", "linked_loop", "make_plant", "run_config", "run_variant", "summarize",
 ]
 
 
@@ -195,19 +195,27 @@ class CompensatedLoop:
 
 
 def linked_loop(cfg: Config, link: LinkSpec, *, controller: str = "nmpc", seed: int = 0,
-                true_params: ModelParams | None = None) -> tuple[CompensatedLoop, LinkedPlant, Guidance]:
+                true_params: ModelParams | None = None, guidance: Guidance | None = None
+                ) -> tuple[CompensatedLoop, LinkedPlant, Guidance]:
     """(controller, plant, guidance law) of ``cfg`` over ``link``: its ``[truth]`` vehicle (gusts,
     one RK4 sub-step per physics step; K, τ from ``true_params`` if given) behind the link with
     ``cfg.truth.noise`` telemetry noise from ``seed``, ``[estimator]`` in front of the guidance law
-    (``controller`` "nmpc" or "lbsc")."""
+    (``guidance``, or a new one of ``controller`` "nmpc" or "lbsc")."""
     tr = cfg.truth
     veh = TruthVehicle(true_params or tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, substeps=1,
                        seed=seed)
     plant = LinkedPlant(veh, link, tr.noise, dt_s=cfg.controller.dt_s, seed=seed)
-    g = Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
+    g = guidance or Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
     loop = CompensatedLoop(g, DelayCompensator(cfg.model, cfg.estimator), solve_s=link.solve_s,
                            link_latency_s=link.one_way_s)
     return loop, plant, g
+
+
+def link_spec(cfg: Config) -> LinkSpec:
+    """The simulated link of ``cfg``'s ``[truth.link]`` (the vehicle's ``truth.actuation_delay_s``)."""
+    ln = cfg.truth.link
+    return LinkSpec(rtt_s=ln.rtt_s, telemetry_hz=ln.telemetry_hz, solve_s=ln.solve_s,
+                    actuation_delay_s=cfg.truth.actuation_delay_s)
 
 
 @dataclass(slots=True)
@@ -331,10 +339,16 @@ def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
     """Fly one run of a scenario in-process (δ·k for k = 0 … duration/δ) and return its trace.
 
     ``clock`` (s) times each guidance step (solve_ms and Algorithm 1); ``cache`` see :func:`run_variant`.
+    With ``truth.link.enabled`` the run flies :func:`linked_loop` over :func:`link_spec` (noise and
+    vehicle seeded by ``truth.seed``; N fixed at ``controller.horizon``, not timed).
     """
     c, g = run_variant(cfg, run, cache=cache)
     dt = c.controller.dt_s
     steps = round((duration_s or c.reference.duration_s) / dt)
+    if c.truth.link.enabled:  # over the simulated link, the daemon's front end, fixed N
+        loop, plant, _ = linked_loop(c, link_spec(c), seed=c.truth.seed, guidance=g)
+        return fly(loop, plant, dt_s=dt, samples=steps + 1, reference=g.reference, obstacles=c.obstacles,
+                   label=run.label)
     return fly(GuidanceLoop(g, clock=clock), make_plant(c), dt_s=dt, samples=steps + 1,
                reference=g.reference, obstacles=c.obstacles, label=run.label)
 

@@ -123,6 +123,8 @@ def format_table(summary: dict[str, Any]) -> str:
             v = r[key]
             if key == "min_obstacle_clearance_m":
                 cells.append(f"{'-':>{width}}" if v is None else f"{v:>{width}.3f}")
+            elif v is None:  # e.g. solve times of a run over the simulated link (not timed)
+                cells.append(f"{'-':>{width}}")
             else:
                 cells.append(fmt.format(v))
         lines.append(" ".join(cells))

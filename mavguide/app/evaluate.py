@@ -8,8 +8,10 @@ Three commands (seeded, so every number repeats exactly):
   compensation on and off side by side.
 - ``mavguide evaluate stability [--baseline DIR]``: every NMPC run of the section-5 scenarios
   under each contraction mode (discrete, paper, off): TV, RMSE, clearance, certificate counts.
-- ``mavguide evaluate random``: ≥ 200 seeded runs with K, τ each ±40 %, gusts, noise and 0–3
-  obstacles beside a safe reference; entries into r_s, convergence, TV and RMSE against LBSC.
+- ``mavguide evaluate random``: a front over ``mavguide sweep random`` (the shipped
+  ``configs/sweeps/random.toml``: 200 draws with K, τ each ±40 %, a gust, noise and 0–3 obstacles
+  beside a safe reference over the same link; entries into r_s, convergence, TV and RMSE against
+  LBSC).  There is one randomised evaluation, the sweep; this command only runs it.
 
 The link (:class:`mavguide_sim.linked.LinkedPlant`) is what the daemon lives with, in-process:
 telemetry samples at ``telemetry_hz`` reach the controller ``rtt/2`` after they were taken (with
@@ -24,7 +26,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -32,13 +33,13 @@ import numpy as np
 
 import mavguide.configs
 from mavguide import config as cfgmod
-from mavguide.config import Config, Gust, ModelParams, NoiseSpec, ObstacleConfig
+from mavguide.config import Config, ModelParams, NoiseSpec
 from mavguide.control.metrics import summarize
-from mavguide.control.reference import build_reference, validate_config
+from mavguide.control.reference import validate_config
 from mavguide_sim import runner
 from mavguide_sim.linked import LinkSpec
 
-__all__ = ["LinkSpec", "fly_linked", "main", "noise_delay_table", "random_table"]
+__all__ = ["LinkSpec", "fly_linked", "main", "noise_delay_table", "stability_table"]
 
 DEFAULT_LINK = LinkSpec()  # 60 ms round trip, 50 Hz telemetry, 5 ms solve
 CONVERGED_M = 0.15  # "converged": final position error below this (m)
@@ -125,90 +126,6 @@ def noise_delay_table(*, rtt_s: float = 0.06, pos_sigma_m: float = 0.01, vel_sig
     return rows
 
 
-# --------------------------------------------------------------------------- randomised
-
-def _random_case(rng: np.random.Generator, base: Config) -> tuple[Config, ModelParams]:
-    """One randomised case: (configuration, the vehicle's true K, τ each ±40 % of the model's), a
-    gust, noise, 0–3 obstacles beside the path (r_s = 0.3 m, centre 0.45–0.8 m to the side, so the
-    reference itself stays out of r_s), passed between t = 5 and 20 s of the 30 s run and at least
-    1.2 m from the reference's last 5 s (closed paths come back; convergence is judged there)."""
-    kind = ("circle", "figure8", "line", "sinusoid")[int(rng.integers(4))]
-    speed = float(rng.uniform(0.15, 0.35))  # m/s along the path
-    if kind == "circle":
-        ref = cfgmod.ReferenceConfig(path="circle", center_m=(0.0, 0.0, 1.5), radius_m=(1.2, 1.2),
-                                     speed=speed / 1.2, duration_s=30.0)
-    elif kind == "figure8":
-        ref = cfgmod.ReferenceConfig(path="figure8", center_m=(0.0, 0.0, 1.5), radius_m=(1.5, 1.5),
-                                     speed=speed / 1.5, duration_s=30.0)
-    elif kind == "line":
-        ref = cfgmod.ReferenceConfig(path="line", start_m=(0.0, 0.0, 1.5), direction=(1.0, 0.0, 0.0),
-                                     speed=speed, duration_s=30.0)
-    else:
-        ref = cfgmod.ReferenceConfig(path="sinusoid", start_m=(0.0, 0.0, 1.5), amplitude_m=0.5,
-                                     wavenumber=1.0, speed=speed, duration_s=30.0)
-    r = build_reference(ref)
-    obstacles: list[ObstacleConfig] = []
-    tail, _ = r.sample(np.linspace(25.0, 30.0, 26))  # where the run ends: kept free (closed paths return)
-    n_ob = int(rng.integers(0, 4))
-    for _ in range(200):  # tries; a path without room keeps fewer obstacles
-        if len(obstacles) >= n_ob:
-            break
-        p, _ = r.at(float(rng.uniform(5.0, 20.0)))
-        side = float(rng.choice([-1.0, 1.0])) * float(rng.uniform(0.45, 0.8))
-        centre = (float(p[0] - side * math.sin(p[3])), float(p[1] + side * math.cos(p[3])), float(p[2]))
-        if float(np.min(np.linalg.norm(tail[:, 0:3] - np.asarray(centre), axis=1))) < 1.2:
-            continue  # too close to the final stretch: the penalty would hold the vehicle off it
-        obstacles.append(ObstacleConfig(shape="sphere", center_m=centre, safe_radius_m=0.3))
-    gain = np.asarray(base.model.gain) * rng.uniform(0.6, 1.4, 4)
-    tau = np.asarray(base.model.tau_s) * rng.uniform(0.6, 1.4, 4)
-    true = ModelParams(gain=tuple(float(v) for v in gain), tau_s=tuple(float(v) for v in tau))  # type: ignore[arg-type]
-    xr0, _ = r.at(0.0)
-    x0 = np.concatenate([xr0[0:3] + rng.normal(0.0, 0.1, 3), [xr0[3]], np.zeros(4)])
-    axis = ("x", "y", "z")[int(rng.integers(3))]
-    gust = Gust(axis=axis, start_s=float(rng.uniform(3.0, 20.0)),  # type: ignore[arg-type]
-                duration_s=float(rng.uniform(1.0, 4.0)), peak_m_s=float(rng.uniform(-0.3, 0.3)))
-    truth = cfgmod.TruthConfig(initial_state=tuple(float(v) for v in x0),  # type: ignore[arg-type]
-                               gusts=(gust,), noise=NoiseSpec(pos_m=0.01, vel_m_s=0.02))
-    return dataclasses.replace(base, reference=ref, obstacles=tuple(obstacles), truth=truth), true
-
-
-def random_table(*, runs: int = 200, seed: int = 0, rtt_s: float = 0.06) -> dict[str, Any]:
-    """The randomised evaluation: per-run rows and the aggregate, daemon default vs LBSC."""
-    daemon = _shipped("default")
-    base = dataclasses.replace(daemon, reference=dataclasses.replace(daemon.reference, origin="absolute"))
-    rng = np.random.default_rng(seed)
-    per: list[dict[str, Any]] = []
-    for i in range(runs):
-        cfg, true = _random_case(rng, base)
-        row: dict[str, Any] = {"run": i, "path": cfg.reference.path, "obstacles": len(cfg.obstacles)}
-        for kind in ("nmpc", "lbsc"):
-            s = fly_linked(cfg, controller=kind, link=LinkSpec(rtt_s=rtt_s), seed=seed + i, true_params=true)
-            s["converged"] = bool(s["final_pos_err_m"] is not None and s["final_pos_err_m"] < CONVERGED_M)
-            row[kind] = s
-        per.append(row)
-    return {"runs": per, "aggregate": _aggregate(per)}
-
-
-def _aggregate(per: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {"runs": len(per)}
-    for kind in ("nmpc", "lbsc"):
-        tv = np.array([r[kind]["u_total_variation"] for r in per])
-        rmse = np.array([r[kind]["rmse_pos_m"] for r in per])
-        entries = sum(bool(r[kind]["entered_safety_region"]) for r in per)
-        conv = sum(bool(r[kind]["converged"]) for r in per)
-        free = np.array([r[kind]["rmse_pos_m"] for r in per if r["obstacles"] == 0])
-        out[kind] = {
-            "entries_into_r_s": int(entries), "converged": int(conv),
-            "rmse_p50_no_obstacle": float(np.percentile(free, 50)) if free.size else None,
-            "tv_p50": float(np.percentile(tv, 50)), "tv_p90": float(np.percentile(tv, 90)),
-            "tv_max": float(np.max(tv)),
-            "rmse_p50": float(np.percentile(rmse, 50)), "rmse_p90": float(np.percentile(rmse, 90)),
-            "rmse_max": float(np.max(rmse)),
-            "fallback_steps": int(sum(r[kind]["fallback_steps"] for r in per)),
-        }
-    return out
-
-
 # --------------------------------------------------------------------------- stability modes
 
 SECTION5 = ("circle", "sinusoid-wind", "obstacle", "gap")
@@ -273,48 +190,39 @@ def _print_noise_delay(rows: Sequence[dict[str, Any]]) -> None:
               f"{r['rmse_vs_lbsc']:9.2f} {r['fallback_steps']:4d}")
 
 
-def _print_random(res: dict[str, Any]) -> None:
-    a = res["aggregate"]
-    print(f"randomised evaluation: {a['runs']} runs (K, τ ±40 %, a gust, noise 1 cm / 2 cm/s, 0–3 obstacles "
-          "beside the path, 60 ms round trip)")
-    print(f"{'controller':10s} {'r_s entries':>11s} {'converged':>9s} {'TV p50':>7s} {'TV p90':>7s} "
-          f"{'TV max':>7s} {'RMSE p50':>8s} {'RMSE p90':>8s} {'RMSE max':>8s} {'fallbk':>6s} "
-          f"{'RMSE p50 w/o obstacles':>22s}")
-    for kind in ("nmpc", "lbsc"):
-        s = a[kind]
-        print(f"{kind:10s} {s['entries_into_r_s']:11d} {s['converged']:9d} {s['tv_p50']:7.2f} "
-              f"{s['tv_p90']:7.2f} {s['tv_max']:7.2f} {s['rmse_p50']:8.4f} {s['rmse_p90']:8.4f} "
-              f"{s['rmse_max']:8.4f} {s['fallback_steps']:6d} {s['rmse_p50_no_obstacle'] or math.nan:22.4f}")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """``mavguide evaluate {noise-delay,random}``."""
+    """``mavguide evaluate {noise-delay,stability,random}``."""
     ap = argparse.ArgumentParser(prog="mavguide evaluate", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
     nd = sub.add_parser("noise-delay", help="figure-8 and circle with noise and link delay")
     nd.add_argument("--rtt", type=float, default=0.06, help="round-trip link delay (s)")
     nd.add_argument("--seed", type=int, default=0)
     nd.add_argument("--json", help="also write the rows to this file")
-    rd = sub.add_parser("random", help="seeded randomised runs (K, τ ±40 %%, gusts, noise, obstacles)")
-    rd.add_argument("--runs", type=int, default=200)
-    rd.add_argument("--seed", type=int, default=0)
-    rd.add_argument("--rtt", type=float, default=0.06, help="round-trip link delay (s)")
-    rd.add_argument("--json", help="also write the per-run rows and the aggregate to this file")
+    rd = sub.add_parser("random", help="mavguide sweep random: the randomised evaluation (K, τ ±40 %%, "
+                        "gusts, noise, obstacles beside the path, 60 ms link), NMPC vs LBSC")
+    rd.add_argument("--out", required=True, help="output directory of the sweep")
+    rd.add_argument("--draws", type=int, default=None, help="override sweep.draws (default 200)")
+    rd.add_argument("--workers", type=int, default=None,
+                    help="local worker processes (default: usable cores; 0: in this process)")
+    rd.add_argument("--resume", action="store_true", help="skip the runs already in --out")
     st = sub.add_parser("stability", help="section-5 scenarios under each stability mode")
     st.add_argument("--baseline", help="directory of NAME/summary.json from before, to compare with")
     st.add_argument("--json", help="also write the rows to this file")
     a = ap.parse_args(argv)
+    if a.what == "random":
+        from mavguide.app import sweep
+
+        return sweep.main(["random", "--out", a.out, *(["--draws", str(a.draws)] if a.draws else []),
+                           *(["--workers", str(a.workers)] if a.workers is not None else []),
+                           *(["--resume"] if a.resume else [])])
     if a.what == "stability":
         rows = stability_table(a.baseline)
         _print_stability(rows)
         out: Any = rows
-    elif a.what == "noise-delay":
+    else:
         rows = noise_delay_table(rtt_s=a.rtt, seed=a.seed)
         _print_noise_delay(rows)
         out = rows
-    else:
-        out = random_table(runs=a.runs, seed=a.seed, rtt_s=a.rtt)
-        _print_random(out)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)

@@ -10,6 +10,10 @@ controller variants compared on the same draws::
     seed = 1
     duration_s = 20.0                     # optional: override reference.duration_s
     divergence_m = 2.0                    # a run whose second-half error exceeds this diverged
+    converged_m = 0.15                    # optional: a final error at or above this is a failure
+
+    [sweep.set]                           # optional: the same value in every draw
+    "truth.link.enabled" = true           # e.g. fly over the simulated 60 ms link ([truth.link])
 
     [sweep.grid]                          # every combination (Cartesian product)
     "controller.horizon" = [3, 7]
@@ -20,6 +24,16 @@ controller variants compared on the same draws::
     "truth.noise.pos_m" = { dist = "log-uniform", low = 0.001, high = 0.02 }
     "reference.speed" = { dist = "normal", mean = 0.2, std = 0.02 }
     "truth.gusts" = { dist = "choice", values = [[], [{ axis = "x", start_s = 5.0, peak_m_s = 0.3 }]] }
+
+    [sweep.obstacles]                     # optional: obstacles beside each draw's reference
+    count = [0, 3]                        # how many: an integer or [min, max] (inclusive)
+    side_m = [0.45, 0.8]                  # centre this far left or right of the path (m)
+    safe_radius_m = 0.3                   # r_s (m): a number or [low, high]
+    along_s = [5.0, 20.0]                 # beside the reference point of a time in this range (s)
+    margin_m = 0.1                        # the whole reference stays this far outside every r_s (m)
+    end_clear_s = 5.0                     # optional: the reference's last 5 s stay ...
+    end_clear_m = 1.2                     # ... this far from every centre (m)
+    shape = "sphere"                      # or "cylinder"; weight, sharpness: λ, k of (6)
 
     [[sweep.variants]]                    # default: one variant "nmpc"
     name = "NMPC"
@@ -37,7 +51,16 @@ model's τ).  Draw i of a sweep uses the random generator seeded with (seed, i) 
 grid point and variant, and sets ``truth.seed`` (the noise) to a value derived from it unless
 ``truth.seed`` is varied itself: the same seeds give the same rows on any machine or cluster
 (solve times and ``wall_s`` excepted; a config with ``horizon.adaptive = true`` adapts N to the
-wall clock and is therefore not reproducible: the sweep warns).
+wall clock and is therefore not reproducible: the sweep warns).  Values apply in the order
+``[sweep.set]``, grid, random (file order), then the variant's ``set``; a varied table (e.g.
+``"reference" = { dist = "choice", values = [{ path = "line", … }, …] }``) replaces the whole
+table.  ``[sweep.obstacles]`` is drawn with the generator seeded (seed, i, 2) on the draw's
+reference after those values and before the variants' overrides, so every variant meets the same
+obstacles (:mod:`mavguide.app.sweep_obstacles`: the whole reference stays ``margin_m`` outside
+every r_s, a path without room keeps fewer); they follow the base's own ``[[obstacles]]`` in the
+draw's config, and the row records ``obstacles.requested`` and ``obstacles.placed``.
+With ``truth.link.enabled`` each run flies over the simulated link behind ``[estimator]`` at a
+fixed N (:func:`mavguide_sim.runner.run_config`), as ``mavguide evaluate`` does.
 
 Each run is one in-process scenario run (:func:`mavguide_sim.runner.run_config`, the runner of
 ``mavguide scenario``).  Execution: a local process pool (``--workers N``, default all usable
@@ -49,7 +72,7 @@ Dask workers need the same mavguide installed; ``dask worker ADDRESS --nworkers 
 Outputs in ``--out DIR``: ``rows.jsonl`` (appended as runs finish: what ``--resume`` reads),
 ``rows.csv`` and ``rows.parquet`` (one row per draw and variant: varied values, seed, every
 summary key, status and failure reason), ``aggregate.csv`` / ``aggregate.md`` (per variant:
-median, p5, p95, worst of the main metrics; success / collision / divergence / error rates; with
+median, p5, p95, worst of the main metrics; success / collision / divergence / convergence / error rates; with
 several bases also per base and variant, ``aggregate_by_base.csv``),
 ``distributions.png``, ``influence.png`` (the metric against the varied key with the largest
 |Spearman ρ| within each base and variant) and ``draws/ID.toml`` for every failed draw and the

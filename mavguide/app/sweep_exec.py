@@ -104,8 +104,19 @@ def run_task(task: Task) -> dict[str, Any]:
     if diverged:
         reasons.append(f"diverged: max position error in the second half {worst:.3g} m "
                        f"> sweep.divergence_m = {task.divergence_m:g} m")
-    row.update({"status": "ok", "success": not (collision or diverged), "collision": collision,
-                "diverged": diverged, "reason": "; ".join(reasons), **s})
+    extra: dict[str, Any] = {}
+    failed = collision or diverged
+    if task.converged_m is not None:
+        final = s.get("final_pos_err_m")
+        converged = isinstance(final, int | float) and math.isfinite(final) and final < task.converged_m
+        extra["converged"] = converged
+        failed = failed or not converged
+        if not converged:
+            shown = f"{final:.3g}" if isinstance(final, int | float) else repr(final)
+            reasons.append(f"not converged: final position error {shown} m "
+                           f">= sweep.converged_m = {task.converged_m:g} m")
+    row.update({"status": "ok", "success": not failed, "collision": collision,
+                "diverged": diverged, **extra, "reason": "; ".join(reasons), **s})
     row["wall_s"] = time.perf_counter() - t0
     row["worker"] = os.getpid()
     return row

@@ -58,6 +58,9 @@ def aggregate(rows: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> lis
             "collision_rate": sum(bool(r.get("collision")) for r in rs) / n if n else math.nan,
             "divergence_rate": sum(bool(r.get("diverged")) for r in rs) / n if n else math.nan,
             "error_rate": sum(r.get("status") != "ok" for r in rs) / n if n else math.nan,
+            # with sweep.converged_m: final position error below it (None: not judged)
+            "converged_rate": (sum(bool(r.get("converged")) for r in rs) / n
+                               if n and any("converged" in r for r in rs) else None),
         }
         for m in AGG_METRICS:
             a = finite_values(r.get(m) for r in flew)
@@ -77,17 +80,19 @@ def format_aggregate(table: Sequence[Mapping[str, Any]]) -> str:
     def f(v: Any, fmt: str = ".4f") -> str:
         return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
 
-    head = ("| variant | runs | success | collision | diverged | error | RMSE median (m) | RMSE p5 "
-            "| RMSE p95 | RMSE worst | max err p95 (m) | min clearance worst (m) | TV(u) p95 "
-            "| fallback p95 |")
+    head = ("| variant | runs | success | collision | diverged | converged | error | RMSE median (m) "
+            "| RMSE p5 | RMSE p95 | RMSE worst | max err p95 (m) | min clearance worst (m) | TV(u) p5 "
+            "| TV(u) median | TV(u) p95 | fallback p95 |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in table:
         lines.append(
             f"| {r['variant']} | {r['runs']} | {f(r['success_rate'], '.1%')} "
             f"| {f(r['collision_rate'], '.1%')} "
-            f"| {f(r['divergence_rate'], '.1%')} | {f(r['error_rate'], '.1%')} | {f(r['rmse_pos_m_median'])} "
+            f"| {f(r['divergence_rate'], '.1%')} | {f(r.get('converged_rate'), '.1%')} "
+            f"| {f(r['error_rate'], '.1%')} | {f(r['rmse_pos_m_median'])} "
             f"| {f(r['rmse_pos_m_p5'])} | {f(r['rmse_pos_m_p95'])} | {f(r['rmse_pos_m_worst'])} "
             f"| {f(r['max_pos_err_second_half_m_p95'])} | {f(r['min_obstacle_clearance_m_worst'])} "
+            f"| {f(r['u_total_variation_p5'], '.2f')} | {f(r['u_total_variation_median'], '.2f')} "
             f"| {f(r['u_total_variation_p95'], '.2f')} | {f(r['fallback_steps_p95'], '.0f')} |")
     return "\n".join(lines)
 

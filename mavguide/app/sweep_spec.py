@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from mavguide import config as cfgmod
+from mavguide.app.sweep_obstacles import ObstacleDraw, parse_obstacles
 from mavguide.config import Config, RunConfig
 from mavguide.errors import ConfigError, MavguideError
 
@@ -195,11 +196,15 @@ class SweepSpec:
     tune: Mapping[str, Any]
     warnings: tuple[str, ...]
     fingerprint: str
+    fixed: tuple[tuple[str, Any], ...] = ()      # [sweep.set]: the same value in every draw
+    obstacles: ObstacleDraw | None = None        # [sweep.obstacles]: drawn beside the reference
+    converged_m: float | None = None             # final position error below this: converged
 
     @property
     def varied_keys(self) -> list[str]:
-        """Grid keys then random keys."""
-        return [k for k, _ in self.grid] + [d.key for d in self.random]
+        """Grid keys, random keys, then the drawn obstacles' columns."""
+        extra = ["obstacles.placed"] if self.obstacles is not None else []
+        return [k for k, _ in self.grid] + [d.key for d in self.random] + extra
 
 
 def _resolve_base(name: str, sweep_path: Path) -> Path:
@@ -317,8 +322,8 @@ def load_sweep(path: str | Path, *, draws: int | None = None) -> SweepSpec:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     check_keys(data, ("sweep", "tune"), file, "<top>")
     sw = expect_table(data.get("sweep"), file, "sweep")
-    check_keys(sw, ("name", "base", "bases", "draws", "seed", "duration_s", "divergence_m", "grid",
-                     "random", "variants"), file, "sweep")
+    check_keys(sw, ("name", "base", "bases", "draws", "seed", "duration_s", "divergence_m", "converged_m",
+                     "set", "grid", "random", "obstacles", "variants"), file, "sweep")
     if ("base" in sw) == ("bases" in sw):
         fail(file, "sweep.bases",
               "give exactly one of sweep.base (a name or path) or sweep.bases (an array)")
@@ -360,6 +365,7 @@ def load_sweep(path: str | Path, *, draws: int | None = None) -> SweepSpec:
     seed = integer("seed", 0, 0, 2**32 - 1)
     duration = positive("duration_s", None)
     divergence = positive("divergence_m", 2.0)
+    converged = positive("converged_m", None)
     name = sw.get("name", p.stem)
     if not isinstance(name, str):
         fail(file, "sweep.name", f"expected a string, got {name!r}")
@@ -373,6 +379,12 @@ def load_sweep(path: str | Path, *, draws: int | None = None) -> SweepSpec:
     for k in rand_t:
         if k in grid_t:
             fail(file, f"sweep.random.{k}", "also in sweep.grid: vary a key in one of them")
+    set_t = expect_table(sw.get("set", {}), file, "sweep.set")
+    for k in set_t:
+        if k in grid_t or k in rand_t:
+            fail(file, f"sweep.set.{k}", "also varied in sweep.grid or sweep.random: fix it or vary it")
+    obstacles = (parse_obstacles(expect_table(sw["obstacles"], file, "sweep.obstacles"), file)
+                 if "obstacles" in sw else None)
     random = [_distribution(k, v, file, bases) for k, v in rand_t.items()]
     vlist = sw.get("variants", [{"name": "nmpc"}])
     if not isinstance(vlist, list) or not vlist:
@@ -395,7 +407,8 @@ def load_sweep(path: str | Path, *, draws: int | None = None) -> SweepSpec:
         variants.append(Variant(vn, run, dict(expect_table(t.get("set", {}), file, f"{where}.set"))))
     if len({v.name for v in variants}) != len(variants):
         fail(file, "sweep.variants", "two variants have the same name")
-    for key in [k for k, _ in grid] + [d.key for d in random] + [k for v in variants for k in v.overrides]:
+    for key in [*set_t, *[k for k, _ in grid], *[d.key for d in random],
+                *[k for v in variants for k in v.overrides]]:
         try:
             parse_key(key)
         except ValueError as exc:
@@ -403,7 +416,8 @@ def load_sweep(path: str | Path, *, draws: int | None = None) -> SweepSpec:
     tune = dict(expect_table(data.get("tune", {}), file, "tune"))
     spec = SweepSpec(path=file, name=name, bases=tuple(bases), draws=draws, seed=seed, duration_s=duration,
                      divergence_m=divergence or 2.0, grid=tuple(grid), random=tuple(random),
-                     variants=tuple(variants), tune=tune, warnings=(), fingerprint=_fingerprint(data, bases))
+                     variants=tuple(variants), tune=tune, warnings=(), fingerprint=_fingerprint(data, bases),
+                     fixed=tuple(set_t.items()), obstacles=obstacles, converged_m=converged)
     return dataclasses.replace(spec, warnings=tuple(_validate(spec)))
 
 
@@ -413,7 +427,8 @@ def _validate(spec: SweepSpec) -> list[str]:
     range (a normal's tail) is reported in its row; a variant that does not build is a warning (its
     rows report it), not an error of the file."""
     warnings = []
-    rand = {d.key: d.value(0) if d.dist == "choice" else d.central() for d in spec.random}
+    rand = {**dict(spec.fixed),
+            **{d.key: d.value(0) if d.dist == "choice" else d.central() for d in spec.random}}
     for base in spec.bases:
         probes: list[dict[str, Any]] = [{k: vals[0] for k, vals in spec.grid}]
         for k, vals in spec.grid:
@@ -422,9 +437,15 @@ def _validate(spec: SweepSpec) -> list[str]:
             if d.dist == "choice":
                 probes += [{d.key: d.value(i)} for i in range(1, len(d.params["values"]))]
         for probe in probes:
-            data = apply_values(base, {**rand, **probe}, {}, spec.duration_s, spec.path,
-                                "sweep.grid/sweep.random")
-            cfgmod.from_dict(data, source=f"{spec.path} ({base.name}, sweep.grid/sweep.random)")
+            where = "sweep.set/sweep.grid/sweep.random"
+            values = {**rand, **probe}
+            data = apply_values(base, values, {}, spec.duration_s, spec.path, where)
+            cfg = cfgmod.from_dict(data, source=f"{spec.path} ({base.name}, {where})")
+            if spec.obstacles is not None:  # the drawn obstacles must make a valid config too
+                _, drawn = draw_obstacles(spec.obstacles, data, cfg, np.random.default_rng(0))
+                data = apply_values(base, {**values, "obstacles": drawn}, {}, spec.duration_s, spec.path,
+                                    "sweep.obstacles")
+                cfgmod.from_dict(data, source=f"{spec.path} ({base.name}, sweep.obstacles)")
         for v in spec.variants:
             try:
                 run_config_of(v)
@@ -434,7 +455,8 @@ def _validate(spec: SweepSpec) -> list[str]:
             except ConfigError as exc:
                 warnings.append(f"variant {v.name!r} does not build on {base.name}: {exc}")
                 continue
-            if cfg.horizon.adaptive and v.run.get("horizon") is None and v.run.get("controller") != "lbsc":
+            if (cfg.horizon.adaptive and not cfg.truth.link.enabled and v.run.get("horizon") is None
+                    and v.run.get("controller") != "lbsc"):
                 warnings.append(f"variant {v.name!r} on {base.name}: horizon.adaptive = true adapts N to the "
                                 "wall clock: its rows depend on the machine's load (not reproducible)")
     return warnings
@@ -452,6 +474,17 @@ def apply_values(base: Base, values: Mapping[str, Any], overrides: Mapping[str, 
     if duration_s is not None:
         data.setdefault("reference", {})["duration_s"] = duration_s
     return data
+
+
+def draw_obstacles(od: ObstacleDraw, data: Mapping[str, Any], cfg: Config, rng: np.random.Generator
+                   ) -> tuple[int, list[Any]]:
+    """(requested count, the draw's whole ``obstacles`` array: the config's own then the drawn ones
+    beside ``cfg``'s reference over its duration)."""
+    from mavguide.control.reference import build_reference
+
+    requested, placed = od.draw(build_reference(cfg.reference), cfg.reference.duration_s, rng)
+    own = data.get("obstacles", [])
+    return requested, [*(own if isinstance(own, list) else []), *placed]
 
 
 def run_config_of(v: Variant) -> RunConfig:
@@ -479,6 +512,7 @@ class Task:
     run: Mapping[str, Any]         # the [[scenario.runs]] entry
     source: str
     divergence_m: float
+    converged_m: float | None = None
 
 
 def draw_seed(seed: int, draw: int) -> int:
@@ -505,7 +539,7 @@ def tasks_of(spec: SweepSpec, variants: Sequence[Variant] | None = None) -> list
             gvals = dict(zip([k for k, _ in spec.grid], point, strict=True))
             for base in spec.bases:
                 case = f"{base.name}-" + (f"g{gi:02d}-" if spec.grid else "") + f"d{i:04d}"
-                values = {**gvals, **{d.key: d.value(drawn[d.key]) for d in spec.random}}
+                values = {**dict(spec.fixed), **gvals, **{d.key: d.value(drawn[d.key]) for d in spec.random}}
                 seed = draw_seed(spec.seed, i)
                 if "truth.seed" not in values:
                     values["truth.seed"] = seed
@@ -514,8 +548,22 @@ def tasks_of(spec: SweepSpec, variants: Sequence[Variant] | None = None) -> list
                     varied.update(_flat(k, v))
                 for d in spec.random:
                     varied.update(_flat(d.key, drawn[d.key]))
+                error = None
+                if spec.obstacles is not None:  # on the draw's reference, the same for every variant
+                    try:
+                        d0 = apply_values(base, values, {}, spec.duration_s, spec.path, "sweep.obstacles")
+                        c0 = cfgmod.from_dict(d0, source=f"{spec.path} [{case}]")
+                        rng_ob = np.random.default_rng([spec.seed, i, 2])
+                        req, obs = draw_obstacles(spec.obstacles, d0, c0, rng_ob)
+                        values["obstacles"] = obs
+                        varied.update({"obstacles.requested": req,
+                                       "obstacles.placed": len(obs) - len(d0.get("obstacles", []))})
+                    except MavguideError as exc:
+                        error = str(exc)
                 for v in variants or spec.variants:
                     try:
+                        if error is not None:
+                            raise ConfigError(error)
                         data = apply_values(base, values, v.overrides, spec.duration_s, spec.path,
                                       f"variant {v.name}")
                     except ConfigError as exc:
@@ -527,7 +575,7 @@ def tasks_of(spec: SweepSpec, variants: Sequence[Variant] | None = None) -> list
                     out.append(Task(case=case, variant=v.name, base=base.name, draw=i, grid=gi, seed=seed,
                                     varied=varied, data=data, run={"label": v.name, **v.run},
                                     source=f"{spec.path} [{case}, variant {v.name}]",
-                                    divergence_m=spec.divergence_m))
+                                    divergence_m=spec.divergence_m, converged_m=spec.converged_m))
     return out
 
 

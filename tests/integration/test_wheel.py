@@ -66,6 +66,7 @@ def test_wheel_contents_have_unique_top_level_names(wheel_venv: Path) -> None:
     assert "mavguide/configs/circle.toml" in names
     assert "mavguide/configs/default.toml" in names
     assert "mavguide/configs/sweeps/section5.toml" in names
+    assert "mavguide/configs/sweeps/random.toml" in names
 
 
 def test_installed_wheel_runs_scenario_check_and_sim_outside_checkout(wheel_venv: Path,
