@@ -73,7 +73,8 @@ Outputs in ``--out DIR``: ``rows.jsonl`` (appended as runs finish: what ``--resu
 ``rows.csv`` and ``rows.parquet`` (one row per draw and variant: varied values, seed, every
 summary key, status and failure reason), ``aggregate.csv`` / ``aggregate.md`` (per variant:
 median, p5, p95, worst of the main metrics; success / collision / divergence / convergence / error rates; with
-several bases also per base and variant, ``aggregate_by_base.csv``),
+several bases also per base and variant, ``aggregate_by_base.csv``; with ``[sweep.obstacles]``
+per number of obstacles placed, ``aggregate_by_obstacles.csv``),
 ``distributions.png``, ``influence.png`` (the metric against the varied key with the largest
 |Spearman ρ| within each base and variant) and ``draws/ID.toml`` for every failed draw and the
 worst draw of each variant — ``mavguide scenario --config DIR/draws/ID.toml`` reproduces it.

@@ -220,6 +220,17 @@ def write_outputs(out: Path, spec: SweepSpec, rows: Sequence[dict[str, Any]], ta
             w.writeheader()
             w.writerows(by_base)
         text += "\n\nper base:\n\n" + format_aggregate(by_base)
+    if spec.obstacles is not None:  # with drawn obstacles: per number placed beside the reference
+        by_ob = []
+        for n in sorted({r["obstacles.placed"] for r in rows if isinstance(r.get("obstacles.placed"), int)}):
+            for rec in aggregate([r for r in rows if r.get("obstacles.placed") == n], variants):
+                by_ob.append({**rec, "variant": f"{n} obstacle{'' if n == 1 else 's'} / {rec['variant']}"})
+        if by_ob:
+            with (out / "aggregate_by_obstacles.csv").open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(by_ob[0]))
+                w.writeheader()
+                w.writerows(by_ob)
+            text += "\n\nper number of obstacles drawn beside the reference:\n\n" + format_aggregate(by_ob)
     (out / "aggregate.md").write_text(f"# sweep {spec.name}: {len(rows)} runs\n\n{text}\n")
     by_id = {(t.case, t.variant): t for t in tasks}
     repro = []

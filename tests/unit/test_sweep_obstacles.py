@@ -169,6 +169,8 @@ def test_tiny_sweep_with_drawn_obstacles_replays_through_mavguide_scenario(tmp_p
         assert r["success"] == (r["converged"] and not r["collision"] and not r["diverged"])
     agg = summary["aggregate"][0]
     assert agg["converged_rate"] == sum(r["converged"] for r in rows) / 2
+    assert "per number of obstacles drawn" in (out / "aggregate.md").read_text()
+    assert (out / "aggregate_by_obstacles.csv").exists()
     worst = max(rows, key=lambda r: r["rmse_pos_m"])
     repro = out / "draws" / f"{worst['case']}--NMPC.toml"
     assert str(repro) in summary["reproduction_configs"]
