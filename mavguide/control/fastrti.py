@@ -11,6 +11,9 @@ but without CasADi's ``sqpmethod`` and its sparse QP interface:
   constraint couples two stages other than the dynamics' −x̂_{i+1}) is checked when building;
   a problem that does not split is not handled here (``build`` returns None, ``rti`` flies).
 - Each stage's Gauss–Newton blocks (H = 2JᵀJ, ∇f, A, B, defect, row) are CasADi-generated C;
+  in the ``"discrete"`` mode stage 0's H_uu also holds λ·∇²row, the certificate's curvature
+  weighted by the previous tick's row multiplier λ (an input of the call, as ``rti`` passes it to
+  ``sqpmethod``; the call returns this tick's);
   the QP is solved by the C in :mod:`mavguide.control.fastrti_qp` (Riccati recursion inside a
   primal–dual active-set loop, warm-started with the previous tick's working set).  Because the
   horizon is a run-time argument, one library serves every N (horizon adaptation compiles
@@ -153,9 +156,11 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
            enumerate([r0, r1, r2, dyn0, dyn1, row, lin])]
     fr0, fr1, fr2, fd0, fd1, frow, flin = big
 
-    def stage_block(res: Any, dyn: Any, x: Any, u: Any) -> Any:
+    def stage_block(res: Any, dyn: Any, x: Any, u: Any, huu: Any = None) -> Any:
         v = ca.vertcat(x, u)
         h, gr = _gn(res, v)
+        if huu is not None:  # the Lagrangian's share of the certificate row (stage 0, "discrete")
+            h[NX:, NX:] = h[NX:, NX:] + huu
         a, b = ca.jacobian(dyn, x), ca.jacobian(dyn, u)
         return ca.vertcat(ca.vec(h[0:NX, 0:NX]), ca.vec(h[0:NX, NX:]), ca.vec(h[NX:, NX:]),
                           gr[0:NX], gr[NX:], ca.vec(a), ca.vec(b), dyn)
@@ -170,7 +175,11 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
                              ca.gradient(lins0, z0[lay.slack_at]) if ns else 0.0)
     else:
         row_out = ca.SX.zeros(6)
-    s0 = _dense("fr_s0", [z0, p], ca.vertcat(stage_block(rs0, ds0, xs0, us0), row_out))
+    # λ·∇²row: the certificate row's curvature weighted by its multiplier λ (an input: the
+    # previous tick's), as rti's hess_lag adds it (Nmpc.certificate_curvature)
+    lam_c = ca.SX.sym("lam_c")
+    huu0 = lam_c * nmpc.certificate_curvature(xs0, us0, p) if mode == "discrete" else None
+    s0 = _dense("fr_s0", [z0, p, lam_c], ca.vertcat(stage_block(rs0, ds0, xs0, us0, huu0), row_out))
     c0 = _dense("fr_c0", [z0[0:x1], p], ca.dot(rs0, rs0) + lins0)  # r0, lin depend on block 0 only
     # a generic stage i at t: the NLP's stage 1 with t_k = t − δ
     zs = ca.SX.sym("zs", 2 * NX + NU)
@@ -309,7 +318,8 @@ class FastRtiStep:
         self._t_last = t
 
     def __call__(self, inp: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Solve the tick from inp = [x̂₀, p, w₀]; returns a fresh array (the buffers are reused
+        """Solve the tick from inp = [x̂₀, p, w₀, λ] (λ the certificate row's multiplier of the
+        previous tick, weighting its curvature in the Hessian); returns a fresh array (the buffers are reused
         by the next call)."""
         with self._lock:
             self._in[:] = inp
@@ -318,16 +328,17 @@ class FastRtiStep:
 
 
     def solve_plan(self, x0: NDArray[np.float64], p: NDArray[np.float64], w0: NDArray[np.float64],
-                   t_s: float) -> Plan:
+                   t_s: float, multiplier: float = 0.0) -> Plan:
         """The whole tick of :meth:`Nmpc.solve` for this path: the QP step, the certificate (and,
         in the ``"discrete"`` mode, û₀ projected toward sat h(x) with x̂₁ following) and the (7e)
         value, all in the one C call; the outcome comes from the QP's status.  ``p`` is the
-        parameter vector of :meth:`Nmpc.solve` and ``w0`` its initial guess."""
+        parameter vector of :meth:`Nmpc.solve`, ``w0`` its initial guess and ``multiplier`` the
+        previous plan's certificate multiplier (the returned plan carries this tick's)."""
 
         n, lay = self.n, self.layout
         with self._lock:
             k0, k1 = NX, NX + p.size
-            self._in[0:k0], self._in[k0:k1], self._in[k1:] = x0, p, w0
+            self._in[0:k0], self._in[k0:k1], self._in[k1:-1], self._in[-1] = x0, p, w0, multiplier
             self._solve()
             out = self._out.copy()
             status, iters, ok = self.qp
@@ -339,13 +350,13 @@ class FastRtiStep:
         x, u, slack = lay.unpack(out[0:nw])
         k = nw + 1
         e = out[k: k + self._n_extras]
-        con, bound, v1, v0, v1h, scale = out[k + self._n_extras: k + self._n_extras + 6]
+        con, bound, v1, v0, v1h, scale, mult = out[k + self._n_extras: k + self._n_extras + 7]
         cert = bs.Certificate(bound=float(bound), v1=float(v1), v0=float(v0), v1_h=float(v1h),
                               scale=float(scale))
         return Plan(status=status, success=True, u=u, x=x, t_s=t_s, horizon=n, iterations=iters,
                     solve_s=float("nan"), slack=max(slack, 0.0), contraction=float(con), cost=float(out[nw]),
                     xr0=e[0:NX], acc0=e[NX: NX + NU], xr1=e[NX + NU: 2 * NX + NU], acc1=e[2 * NX + NU:],
-                    certificate=cert)
+                    certificate=cert, multiplier=float(mult))
 
 
 def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> FastRtiStep | None:
@@ -363,6 +374,6 @@ def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> Fast
         return None
     step = FastRtiStep(lib, n, nmpc.n_params, nmpc.ctrl.dt_s, lay, facts["FR_NOUT"] - 1,
                        bool(facts["FR_PROJECT"]))
-    if step._out.size != lay.nw + facts["FR_NOUT"] + 6 or facts["FR_NOUT"] - 1 != 2 * (NX + NU):
+    if step._out.size != lay.nw + facts["FR_NOUT"] + 7 or facts["FR_NOUT"] - 1 != 2 * (NX + NU):
         return None
     return step

@@ -114,8 +114,8 @@ static void cholsolve4(const double *l, double *v) {
 int fr_ndwork(int n) { return W_CAS + FR_CAS_W; }
 int fr_niwork(void) { return FR_CAS_IW; }
 int fr_nws(int n) { return n * NUS + 1; }
-int fr_nin(int n) { return NXS + FR_NP + NW_; }
-int fr_nout(int n) { return NW_ + FR_NOUT + 6; }
+int fr_nin(int n) { return NXS + FR_NP + NW_ + 1; }
+int fr_nout(int n) { return NW_ + FR_NOUT + 7; }
 
 /* The stage-0 QP in δ = Δu₀ for the cost-to-go of the current working set of stages ≥ 1:
      min ½δᵀHδ + gᵀδ (+ W·max(0, aᵀδ − b) with the slack)  s.t.  lo ≤ δ ≤ hi,  aᵀδ ≤ b (hard).
@@ -380,7 +380,8 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
 }
 
 /* CasADi-generated stage functions (see fastrti.py):
-   fr_s0([x0 u0 s0 x1], p)      -> stage-0 block (SL) ++ [a (4), row value, ∂f/∂s]
+   fr_s0([x0 u0 s0 x1], p, λ)   -> stage-0 block (SL) ++ [a (4), row value, ∂f/∂s]; H_uu includes
+                                   λ·∇²row (the certificate's curvature, "discrete" only)
    fr_sg([x_i u_i x_i+1], t, p) -> stage block (SL) of a stage 1 ≤ i < N at t = t_k + iδ
    fr_tm(x_N, t, p)             -> [H_xx (64), g_x (8)] of the terminal stage
    fr_c0([x0 u0 s0], p), fr_cg([x u], t, p), fr_ct(x, t, p) -> that stage's share of f
@@ -393,11 +394,12 @@ int fr_cg(const double **arg, double **res, int *iw, double *w, int mem);
 int fr_ct(const double **arg, double **res, int *iw, double *w, int mem);
 int fr_ex(const double **arg, double **res, int *iw, double *w, int mem);
 
-static int linearise(int n, const double *w0, const double *p, double *L, int *iw, double *cw) {
+static int linearise(int n, const double *w0, const double *p, const double *lam, double *L, int *iw,
+                     double *cw) {
     const double *arg[FR_CAS_ARG];
     double *res[FR_CAS_RES];
     double t;
-    arg[0] = w0; arg[1] = p; res[0] = L;
+    arg[0] = w0; arg[1] = p; arg[2] = lam; res[0] = L;
     double tmp[SL + 6];
     res[0] = tmp;
     if (fr_s0(arg, res, iw, cw, 0)) return 1;
@@ -525,7 +527,8 @@ static int proposed(int n, const double *d, const double *ubar, const int *ws, i
     return sj;
 }
 
-/* in = [x0 (8), p (NP), w0 (NW)]; out = [w* (NW), f(w*), extras (FR_NOUT − 1), post (6)].
+/* in = [x0 (8), p (NP), w0 (NW), λ (the row's multiplier of the previous tick)];
+   out = [w* (NW), f(w*), extras (FR_NOUT − 1), post (6), this QP's row multiplier μ].
    ws: working set (N·4 box states in {−1, 0, 1}, row state in {0, 1, 2}), kept between calls;
    shift: stages to shift ws by (≥ N or < 0: reset).  info = [status, iterations]. */
 int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int *iw, int *info) {
@@ -535,7 +538,7 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
     info[0] = 0;
     info[1] = 0;
     memcpy(w0, x0, NXS * sizeof(double)); /* (8c): x̂₀ pinned */
-    for (int k = 0; k < NXS + FR_NP + NW_; ++k)
+    for (int k = 0; k < NXS + FR_NP + NW_ + 1; ++k)
         if (!isfinite(in[k])) { info[0] = 3; return 3; }
     if (shift < 0 || shift >= n) {
         for (int k = 0; k < n * NUS + 1; ++k) ws[k] = 0;
@@ -544,7 +547,8 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
         for (int i = n - shift; i < n; ++i)
             for (int j = 0; j < NUS; ++j) ws[i * NUS + j] = ws[(n - shift - 1) * NUS + j];
     }
-    if (linearise(n, w0, p, L, iw, d + W_CAS)) { info[0] = 4; return 4; }
+    const double *lam = in + NXS + FR_NP + NW_;
+    if (linearise(n, w0, p, lam, L, iw, d + W_CAS)) { info[0] = 4; return 4; }
     for (int k = 0; k < NL; ++k)
         if (!isfinite(L[k])) { info[0] = 3; return 3; }
     for (int i = 0; i < n; ++i)
@@ -617,8 +621,9 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
     if (finish(n, ws_w, p, out + NW_, iw, d + W_CAS)) { info[0] = 4; return 4; }
     if (certify(n, x0, p, ws_w, out + NW_ + FR_NOUT, iw, d + W_CAS)) { info[0] = 4; return 4; }
     memcpy(out, ws_w, NW_ * sizeof(double));
-    for (int k = 0; k < NW_ + FR_NOUT + 5; ++k) /* scale may be NaN (no projection) */
-        if (!isfinite(out[k])) { info[0] = 3; return 3; }
+    out[NW_ + FR_NOUT + 6] = mu;
+    for (int k = 0; k < NW_ + FR_NOUT + 7; ++k) /* scale may be NaN (no projection) */
+        if (k != NW_ + FR_NOUT + 5 && !isfinite(out[k])) { info[0] = 3; return 3; }
     return 0;
 }
 """

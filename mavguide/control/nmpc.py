@@ -15,10 +15,17 @@ v_i = [û_i (4), s_i]):
            "off": none
 
 x̃ = x̂ − x_r with the yaw error wrapped to (−π, π]; x_r(t_k + iδ) and η̈_r(t_k) come from the
-reference augmentation embedded symbolically, so the only parameters are t_k, the path offset
-and the obstacle centres.  The discrete row is a convex quadratic in û₀ for Euler (η̂₁, ψ̂₁ do
-not depend on û₀); the Gauss–Newton QP sees its tangent, so :meth:`Nmpc.solve` moves the QP's û₀
-back toward sat h(x₀) to the largest admissible point (:func:`backstepping.certify`).
+reference augmentation embedded symbolically, so the only parameters are t_k, the path offset,
+û₋₁ and the obstacle centres.  The discrete row is a convex quadratic in û₀ for Euler (η̂₁, ψ̂₁ do
+not depend on û₀).  The Gauss–Newton QP sees its tangent and, in its Hessian, its curvature
+λ·∇²_û₀ row (:meth:`Nmpc.certificate_curvature`, δ²F² for Euler) weighted by the row's multiplier
+λ of the previous tick (``Plan.multiplier``; ``sqpmethod``'s ``lam_g0``, the compiled path's input):
+the step is an SQP (Newton) step on the row, not a tangent-only one.  Without the curvature,
+successive RTI steps on the curved row alternate around its optimum with growing amplitude, even
+at a fixed state (a period-2 cycle: sinusoid N = 1 TV 35 vs ipopt's 2.6; with it 2.6, and repeated
+ticks at one state converge to ipopt's û₀).  The tangent can still overshoot the curved row, so
+:meth:`Nmpc.solve` moves the QP's û₀ back toward sat h(x₀) to the largest admissible point
+(:func:`backstepping.certify`).
 The constraint (7e) is linear in û₀ for the pinned x̂₀ and is
 satisfied with equality by h(x), so with ‖h(x)‖∞ ≤ u_max the problem is feasible with s₀ = 0;
 the slack only absorbs the case where the box makes (7e) unreachable (reported as ``slack``).
@@ -197,6 +204,24 @@ class Nmpc:
             c.certificate_v_min, ca)
         return bs.lyapunov(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca) - bound
 
+    def certificate_curvature(self, x0: Any, u0: Any, p: Any) -> Any:
+        """The certificate row's Gauss–Newton curvature in û₀ (4 × 4, CasADi): J_uᵀJ_u with
+        J_u = ∂[z₁; z₂](F_δ(x̂₀, û₀))/∂û₀ against x_r(t_k + δ).  V = ½‖z‖², so for Euler (x̂₁'s
+        position and yaw do not depend on û₀, z₂ is affine in it) this is the row's exact Hessian
+        δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, offset, …)."""
+        c = self.ctrl
+        xr1, acc1 = self.reference.expr(p[0] + c.dt_s, p[1:4])
+        z1, z2, _ = bs.errors(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca)
+        ju = ca.jacobian(ca.vertcat(z1, z2), u0)
+        return ca.mtimes(ju.T, ju)
+
+    def _certificate_hessian(self, w: Any, p: Any, lay: Layout) -> Any:
+        """:meth:`certificate_curvature` embedded in w (nw × nw, structurally only the û₀ block)."""
+        k = lay.u_at(0)
+        out = ca.SX(lay.nw, lay.nw)
+        out[k: k + NU, k: k + NU] = self.certificate_curvature(w[0:NX], w[k: k + NU], p)
+        return out
+
     def certify(self, x0: NDArray[np.float64], u: NDArray[np.float64], xr0: NDArray[np.float64],
                 acc0: NDArray[np.float64], xr1: NDArray[np.float64], acc1: NDArray[np.float64],
                 centers: NDArray[np.float64] | None = None, *,
@@ -241,6 +266,8 @@ class Nmpc:
             lam_g = ca.SX.sym("lam_g", g.shape[0])
             jr = ca.jacobian(r, w)
             hess = lam_f * 2.0 * ca.mtimes(jr.T, jr) + 1e-8 * ca.SX.eye(nw)
+            if self.mode == "discrete":
+                hess = hess + lam_g[NX] * self._certificate_hessian(w, p, lay)
             hess_fn = ca.Function("gn_hess", [w, p, lam_f, lam_g], [hess])
             ng = [0] * (n + 1)
             if self.mode != "off":
@@ -284,10 +311,15 @@ class Nmpc:
         if solver_kind in ("rti", "fastrti"):
             # One Function around the solver: a single numpy<->DM conversion each way per tick
             # (each costs tens of µs through the Python binding) and no stats() call.
-            inp = ca.MX.sym("in", NX + self.n_params + nw)
-            x0_in, p_in, w0_in = inp[0:NX], inp[NX: NX + self.n_params], inp[NX + self.n_params:]
+            inp = ca.MX.sym("in", NX + self.n_params + nw + 1)
+            x0_in, p_in = inp[0:NX], inp[NX: NX + self.n_params]
+            w0_in, lam_in = inp[NX + self.n_params: NX + self.n_params + nw], inp[-1]
+            lam0 = ca.MX.zeros(ng_total) if self.mode == "off" else ca.vertcat(
+                ca.MX.zeros(NX), lam_in, ca.MX.zeros(ng_total - NX - 1))
             sol = solver(x0=w0_in, p=p_in, lbx=ca.vertcat(x0_in, ca.DM(lbx[NX:])),
-                         ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg))
+                         ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg),
+                         lam_g0=lam0)
+            lam_out = sol["lam_g"][NX] if self.mode != "off" else ca.MX(0.0)
             xr0, acc0 = self.reference.expr(p_in[0], p_in[1:4])
             xr1, acc1 = self.reference.expr(p_in[0] + self.ctrl.dt_s, p_in[1:4])
             # The QP's own constraints at its solution: g(w₀) + ∂g/∂w(w₀)·(w* − w₀), the
@@ -298,7 +330,7 @@ class Nmpc:
             glin = ca.Function("glin", [w, p, dws], [g + ca.jtimes(g, w, dws)])
             lin = glin(w0_in, p_in, sol["x"] - w0_in)
             fast = ca.Function(f"nmpc_rti_step_{n}", [inp],
-                               [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1, lin)])
+                               [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1, lam_out, lin)])
         return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
     def built(self, n: int) -> _Built:
@@ -363,8 +395,9 @@ class Nmpc:
             u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
         p = np.concatenate([[t_s], off, np.asarray(u_prev, float).reshape(NU), centers])
         w0 = self.initial_guess(xm, t_s, n, off, previous)
+        lam_prev = previous.multiplier if previous is not None and previous.success else 0.0
         if hasattr(b.fast, "solve_plan"):  # fastrti: the whole tick in C, failure by the QP's status
-            plan: Plan = b.fast.solve_plan(xm, p, w0, t_s)
+            plan: Plan = b.fast.solve_plan(xm, p, w0, t_s, lam_prev)
             if plan.success or plan.status != "qp_max_iter" or not self.ctrl.fastrti_retry_rti:
                 return plan
             # the active set did not settle (rare, far from the path with the box active at many
@@ -372,23 +405,33 @@ class Nmpc:
             b = self._cache.get(-n) or self._cache.setdefault(-n, self._build(n, "rti"))
         nw = w0.size
         qp_residual = 0.0
+        multiplier = 0.0
         try:
             if b.fast is not None:
-                out = np.asarray(b.fast(np.concatenate([xm, p, w0]))).ravel()
+                out = np.asarray(b.fast(np.concatenate([xm, p, w0, [lam_prev]]))).ravel()
                 wopt, cost = out[0:nw], float(out[nw])
                 k = nw + 1
                 xr0, acc0 = out[k: k + NX], out[k + NX: k + NX + NU]
                 xr1, acc1 = out[k + NX + NU: k + 2 * NX + NU], out[k + 2 * NX + NU: k + 2 * NX + 2 * NU]
-                qp_residual = self._qp_residual(out[k + 2 * NX + 2 * NU:], b)
+                multiplier = float(out[k + 2 * NX + 2 * NU])
+                qp_residual = self._qp_residual(out[k + 2 * NX + 2 * NU + 1:], b)
                 status, iters, solve_s, ok_status = "rti", 1, math.nan, True
             else:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
                 lbx[0:NX] = xm
                 ubx[0:NX] = xm
                 assert b.solver is not None
-                sol = b.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=b.lbg, ubg=b.ubg)
+                extra: dict[str, Any] = {}
+                if self.ctrl.solver == "sqp" and self.mode != "off":
+                    # the Gauss–Newton Hessian's certificate curvature starts from the last multiplier
+                    lam0 = np.zeros(b.lbg.shape[0])
+                    lam0[NX] = lam_prev
+                    extra["lam_g0"] = lam0
+                sol = b.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=b.lbg, ubg=b.ubg, **extra)
                 stats = b.solver.stats()
                 wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
+                if self.mode != "off":
+                    multiplier = float(np.asarray(sol["lam_g"]).ravel()[NX])
                 xr0, acc0 = self.reference.at(t_s, off)
                 xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s, off)
                 status = str(stats.get("return_status", "unknown"))
@@ -437,6 +480,7 @@ class Nmpc:
             status=status, success=success, u=u, x=x, t_s=t_s, horizon=n,
             iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
             cost=cost if finite else math.nan, xr0=xr0, acc0=acc0, xr1=xr1, acc1=acc1, certificate=cert,
+            multiplier=multiplier if math.isfinite(multiplier) else 0.0,
         )
 
     @property

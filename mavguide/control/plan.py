@@ -79,7 +79,9 @@ class Plan:
     (``Guidance`` times every solve with its injected clock instead).  ``xr1``/``acc1`` are
     x_r, η̈_r at t_s + δ; ``certificate`` the discrete certificate of ``u[0]`` (stability
     ``"discrete"``; ``u[0]`` is then already the projected, admissible input; the ``fastrti`` path
-    computes it in every mode, with ``scale`` NaN when nothing was projected).
+    computes it in every mode, with ``scale`` NaN when nothing was projected).  ``multiplier`` is
+    the QP's (or NLP's) multiplier λ ≥ 0 of the stage-0 contraction row (0 without one); the next
+    tick weights the discrete certificate's curvature in its Hessian with it.
     """
 
     status: str
@@ -98,6 +100,7 @@ class Plan:
     xr1: NDArray[np.float64] = field(default_factory=lambda: np.full(NX, np.nan))
     acc1: NDArray[np.float64] = field(default_factory=lambda: np.full(NU, np.nan))
     certificate: bs.Certificate | None = None
+    multiplier: float = 0.0
 
     @property
     def u0(self) -> NDArray[np.float64]:

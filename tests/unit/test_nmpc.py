@@ -11,18 +11,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mavguide import config
 from mavguide.config import Config, ObstacleConfig, StabilityMode, from_dict
 from mavguide.control import backstepping as bs
 from mavguide.control.model import dynamics, step_np
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import penalty
 from mavguide.control.reference import Reference, build_reference
+from mavguide_sim import runner
 
 SETTINGS = settings(max_examples=50, deadline=None)
 CFG: Config = from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
@@ -420,3 +423,65 @@ def test_discrete_certificate_holds_for_the_returned_first_input(t: float, dx: n
             # the plan stays consistent for the warm start: x̂₁ is the step under the flown û₀
             # (RK4's unprojected x̂₁ carries the QP's linearisation error)
             np.testing.assert_allclose(plan.x[1], step_np(x0, plan.u0, CFG.model, C.dt_s, method), atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- N = 1, discrete
+
+SINUSOID: Config = config.load(Path(__file__).resolve().parents[2] / "configs" / "sinusoid-wind.toml")
+SIN_REF: Reference = build_reference(SINUSOID.reference)
+
+
+def _sinusoid_n1(solver: str) -> Nmpc:
+    c = dataclasses.replace(SINUSOID.controller, solver=solver, horizon=1, max_iter=200)
+    return Nmpc(SINUSOID.model, c, SIN_REF, (), stability="discrete")
+
+
+@pytest.mark.parametrize("solver", ["rti", "fastrti"])
+def test_repeated_rti_ticks_at_one_state_reach_the_exact_certified_optimum(solver: str) -> None:
+    """The certificate row is curved (a convex quadratic in û₀); the RTI QP takes its tangent at
+    the warm start and, in its Hessian, its curvature weighted by the previous multiplier.  Ticks
+    repeated at ONE state (t, x fixed, each warm-started from the last) are then SQP iterations and
+    reach ipopt's optimum of the same NLP; with the tangent alone they alternate around it with
+    growing amplitude (the period-2 cycle of the sinusoid N = 1 run, issue 11)."""
+    t = 2.4
+    xr, _ = SIN_REF.at(t)
+    x0 = xr + np.array([0.066, -0.136, 0.0, -0.447, -0.014, 0.107, 0.0, 0.123])  # the N = 1 run at t = 2.4 s
+    exact = _sinusoid_n1("ipopt").solve(x0, t, horizon=1)
+    assert exact.success, exact.status
+    cert = exact.certificate
+    assert cert is not None
+    assert cert.v1 == pytest.approx(cert.bound, rel=1e-6)
+    nm = _sinusoid_n1(solver)
+    plan = None
+    for _ in range(8):
+        plan = nm.solve(x0, t, horizon=1, previous=plan)
+        assert plan.success, plan.status
+    assert plan is not None
+    np.testing.assert_allclose(plan.u0, exact.u0, rtol=0, atol=1e-6)
+    assert exact.multiplier > 0.0
+    assert plan.multiplier == pytest.approx(exact.multiplier, rel=1e-4)
+
+
+def test_sinusoid_n1_is_smooth_and_certified_with_every_solver() -> None:
+    """The shipped sinusoid-with-gusts N = 1 run in the default mode (this project's degenerate
+    horizon: the cost sees û₀ only through x̂₁'s velocity): input total variation ≤ 10 (issue 11),
+    no command above its certificate, N stays 1, and the three solvers fly the same loop — rti and
+    fastrti the same commands, both the TV and RMSE of ipopt (the exact NLP optimum every tick)."""
+    run = next(r for r in SINUSOID.scenario.runs if r.label == "NMPC (N = 1)")
+    assert run.stability is None
+    assert SINUSOID.controller.stability == "discrete"
+    out = {}
+    for solver in ("rti", "fastrti", "ipopt"):
+        c = dataclasses.replace(SINUSOID, controller=dataclasses.replace(SINUSOID.controller, solver=solver))
+        tr = runner.run_config(c, run)
+        s = runner.summarize(tr)
+        assert set(tr.horizon.tolist()) == {1}
+        assert s["fallback_steps"] == 0
+        assert s["certificate_model_violations"] == 0
+        assert s["u_total_variation"] <= 10.0, solver
+        out[solver] = (tr, s)
+    (ta, sa), (tb, sb), (_, se) = out["rti"], out["fastrti"], out["ipopt"]
+    np.testing.assert_allclose(tb.command, ta.command, rtol=0, atol=1e-5)
+    for s in (sa, sb):
+        assert s["u_total_variation"] == pytest.approx(se["u_total_variation"], rel=0.05)
+        assert s["rmse_pos_m"] == pytest.approx(se["rmse_pos_m"], rel=0.01)

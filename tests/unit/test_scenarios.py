@@ -151,8 +151,8 @@ def test_gap_contraction_constraint_makes_the_first_input_chatter(gap: dict[str,
 def test_default_certificate_smooth_and_certified_in_every_scenario(
         circle: tuple[dict[str, Any], Path], sinusoid: dict[str, Any], obstacle: dict[str, Any],
         gap: dict[str, Any]) -> None:
-    """Default stability mode: no run's command violates its certificate; every run at N ≥ 2 has
-    input total variation ≤ 10 (issue 11; N = 1 is this project's degenerate horizon, README)."""
+    """Default stability mode: no run's command violates its certificate; every run, N = 1
+    included (this project's degenerate horizon, README), has input total variation ≤ 10 (issue 11)."""
     for summary in (circle[0], sinusoid, obstacle, gap):
         for r in summary["runs"]:
             if r["controller"] != "nmpc" or "no (7e)" in r["label"] or "no stability" in r["label"]:
@@ -160,8 +160,7 @@ def test_default_certificate_smooth_and_certified_in_every_scenario(
             if "paper" in r["label"]:
                 continue
             assert r["certificate_model_violations"] == 0, r["label"]
-            if "N = 1" not in r["label"]:
-                assert r["u_total_variation"] <= 10.0, r["label"]
+            assert r["u_total_variation"] <= 10.0, r["label"]
 
 
 def test_summary_rmse_is_over_the_second_half() -> None:
