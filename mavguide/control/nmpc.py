@@ -395,7 +395,9 @@ class Nmpc:
             u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
         p = np.concatenate([[t_s], off, np.asarray(u_prev, float).reshape(NU), centers])
         w0 = self.initial_guess(xm, t_s, n, off, previous)
-        lam_prev = previous.multiplier if previous is not None and previous.success else 0.0
+        # the certificate row's multiplier of the last tick weights its curvature in this QP's
+        # Hessian (λ ≥ 0 keeps the Hessian positive semi-definite; a failed tick restarts from 0)
+        lam_prev = max(previous.multiplier, 0.0) if previous is not None and previous.success else 0.0
         if hasattr(b.fast, "solve_plan"):  # fastrti: the whole tick in C, failure by the QP's status
             plan: Plan = b.fast.solve_plan(xm, p, w0, t_s, lam_prev)
             if plan.success or plan.status != "qp_max_iter" or not self.ctrl.fastrti_retry_rti:
