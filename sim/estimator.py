@@ -104,6 +104,12 @@ class Estimator:
         return g
 
     @property
+    def error_enu_m(self) -> NDArray[np.float64]:
+        """The estimate's position error (3,) ENU, m: the correlated error plus the active glitches
+        (what the local position is off by beyond the origin offset and the flagged resets)."""
+        return self.glitch_enu_m + self._err
+
+    @property
     def healthy(self) -> bool:
         """False while a glitch is active (the EKF's position innovations fail)."""
         return not self._glitches

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -30,7 +30,9 @@ Msg = Any  # a pymavlink MAVLink_message
 
 @dataclass(slots=True)
 class TruthRow:
-    """One row of the truth log: time (s since start), state x (8,), applied u (4,), wind (3,)."""
+    """One row of the truth log: time (s since start), state x (8,), applied u (4,), wind (3,),
+    mode, armed, and the autopilot estimator's position error (3,) ENU m (its belief minus the
+    truth, origin offset and flagged resets excluded: the correlated error plus active glitches)."""
 
     t_s: float
     state: NDArray[np.float64]
@@ -38,18 +40,19 @@ class TruthRow:
     wind_enu_m_s: NDArray[np.float64]
     mode: str
     armed: bool
+    est_error_enu_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
 
     HEADER: ClassVar[tuple[str, ...]] = (
         "t_s", "x_m", "y_m", "z_m", "psi_rad", "u_m_s", "v_m_s", "w_m_s", "r_rad_s",
         "ux_m_s", "uy_m_s", "uz_m_s", "upsi_rad_s", "wind_x_m_s", "wind_y_m_s", "wind_z_m_s",
-        "mode", "armed",
+        "mode", "armed", "est_err_x_m", "est_err_y_m", "est_err_z_m",
     )
 
     def values(self) -> list[str | float | int]:
         """The CSV cells, in :attr:`HEADER` order (ENU/FLU, SI units)."""
         return [
             round(self.t_s, 6), *map(float, self.state), *map(float, self.command),
-            *map(float, self.wind_enu_m_s), self.mode, int(self.armed),
+            *map(float, self.wind_enu_m_s), self.mode, int(self.armed), *map(float, self.est_error_enu_m),
         ]
 
 
@@ -181,7 +184,7 @@ class Simulation:
         self.steps += 1
         if self.on_row is not None:
             self.on_row(TruthRow(self.sim_time_s, self.vehicle.state, self.u.copy(),
-                                 self.vehicle.wind(), ap.mode, ap.armed))
+                                 self.vehicle.wind(), ap.mode, ap.armed, est.error_enu_m))
         return out
 
     def advance(self, now: float) -> list[Outgoing]:

@@ -143,6 +143,23 @@ def test_glitch_is_unflagged_moves_the_vehicle_and_marks_the_estimate_bad():
     assert not msgs(out, "ESTIMATOR_STATUS")[-1].flags & m.ESTIMATOR_GPS_GLITCH
 
 
+def test_truth_log_rows_carry_the_estimate_error_glitch_plus_correlated_error():
+    # truth.csv's est_err_* columns: the estimate minus the truth beyond the origin offset (what
+    # benchmarks/identify_done_when.py separates from the tracking error)
+    ev = ((0.5, "glitch", 0.0, 2.0, 0.0),)  # 2 m east, unflagged
+    sim = make("px4", hover_z=2.0, estimator_events=ev, glitch_duration_s=3.0, ekf_noise_pos_m=0.05)
+    rows = []
+    sim.on_row = rows.append
+    run(sim, 101.0)
+    est = sim.estimator
+    local = est.local(sim.vehicle.state)
+    assert np.allclose(rows[-1].est_error_enu_m, local[0:3] - sim.vehicle.state[0:3] - est.offset_enu_m)
+    assert rows[-1].est_error_enu_m[0] == pytest.approx(2.0, abs=0.25)  # the glitch, east = +x ENU
+    assert rows[0].est_error_enu_m[0] == pytest.approx(0.0, abs=0.25)  # before it: the 5 cm error only
+    assert rows[-1].values()[-3:] == [float(v) for v in rows[-1].est_error_enu_m]
+    assert len(rows[-1].values()) == len(rows[-1].HEADER)
+
+
 def test_ardupilot_reports_ekf_status():
     sim = make("ardupilot", estimator_events=((0.5, "glitch", 1.0, 0.0, 0.0),))
     out = run(sim, 101.0)
