@@ -6,8 +6,9 @@ Three commands (seeded, so every number repeats exactly):
   2 cm/s by default) and a round-trip link delay (60 ms), LBSC vs NMPC with the paper's weights vs
   the daemon default (``configs/default.toml``'s controller and estimator), with delay
   compensation on and off side by side.
-- ``mavguide evaluate stability [--baseline DIR]``: every NMPC run of the section-5 scenarios
-  under each contraction mode (discrete, paper, off): TV, RMSE, clearance, certificate counts.
+- ``mavguide evaluate stability [--baseline DIR|FILE] [--solver S]``: every NMPC run of the
+  section-5 scenarios under each contraction mode (discrete, paper, off): TV, RMSE, clearance,
+  certificate counts, the measured excess of V over the certified bound.
 - ``mavguide evaluate random``: a front over ``mavguide sweep random`` (the shipped
   ``configs/sweeps/random.toml``: 200 draws with K, τ each ±40 %, a gust, noise and 0–3 obstacles
   beside a safe reference over the same link; entries into r_s, convergence, TV and RMSE against
@@ -26,8 +27,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -131,18 +133,41 @@ def noise_delay_table(*, rtt_s: float = 0.06, pos_sigma_m: float = 0.01, vel_sig
 SECTION5 = ("circle", "sinusoid-wind", "obstacle", "gap")
 
 
-def stability_table(baseline_dir: str | None = None) -> list[dict[str, Any]]:
+def _baseline_rows(baseline: str) -> dict[tuple[str, str, str], dict[str, Any]]:
+    """The rows of an earlier ``mavguide evaluate stability --json FILE`` by (scenario, run, mode),
+    renamed to the summary.json keys; {} if the file cannot be read."""
+    try:
+        with open(baseline) as fh:
+            rows = json.load(fh)
+        return {(r["scenario"], r["run"], r["mode"]): {
+            "u_total_variation": r["tv"], "rmse_pos_m": r["rmse_m"],
+            "min_obstacle_clearance_m": r["clearance_m"]} for r in rows}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+SolverName = Literal["rti", "fastrti", "sqp", "ipopt"]
+
+
+def stability_table(baseline: str | None = None, solver: SolverName | None = None) -> list[dict[str, Any]]:
     """Every NMPC run of every section-5 scenario under each stability mode (discrete, paper,
-    off): TV, RMSE, clearance, certificate counts; with ``baseline_dir`` (``DIR/NAME/summary.json``
-    from before this change, where every run flew its file's setting, (7e) by default) the
-    baseline's numbers of the same label next to them."""
+    off): TV, RMSE, clearance, certificate counts and the largest measured excess of V over the
+    previous tick's bound (``certificate_measured_excess_max``: the true plant is not the model).
+
+    ``baseline``: a directory of ``NAME/summary.json`` (``mavguide scenario``; every run flew its
+    file's setting, matched by label) or a file of an earlier ``--json`` output of this table
+    (matched by scenario, run and mode); its numbers go next to them.  ``solver`` overrides
+    ``controller.solver`` (rti, fastrti, sqp, ipopt) to compare the solvers on the same runs."""
     rows: list[dict[str, Any]] = []
+    by_row = _baseline_rows(baseline) if baseline is not None and not os.path.isdir(baseline) else {}
     for name in SECTION5:
         cfg = _shipped(name)
+        if solver is not None:
+            cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver))
         base: dict[str, dict[str, Any]] = {}
-        if baseline_dir is not None:
+        if baseline is not None and os.path.isdir(baseline):
             try:
-                with open(f"{baseline_dir}/{name}/summary.json") as fh:
+                with open(f"{baseline}/{name}/summary.json") as fh:
                     base = {r["label"]: r for r in json.load(fh)["runs"]}
             except (OSError, ValueError, KeyError):
                 base = {}
@@ -151,7 +176,7 @@ def stability_table(baseline_dir: str | None = None) -> list[dict[str, Any]]:
                 continue  # the runs that fix their own mode are the modes below
             for mode in ("discrete", "paper", "off"):
                 s = runner.summarize(runner.run_config(cfg, dataclasses.replace(run, stability=mode)))
-                b = base.get(run.label, {})
+                b = by_row.get((name, run.label, mode)) or base.get(run.label, {})
                 rows.append({
                     "scenario": name, "run": run.label, "mode": mode, "tv": s["u_total_variation"],
                     "rmse_m": s["rmse_pos_m"], "clearance_m": s["min_obstacle_clearance_m"],
@@ -159,6 +184,7 @@ def stability_table(baseline_dir: str | None = None) -> list[dict[str, Any]]:
                     "cert_violations": s.get("certificate_model_violations"),
                     "cert_projected": s.get("certificate_projected_steps"),
                     "v_increase_sum": s.get("v_increase_sum"),
+                    "measured_excess_max": s.get("certificate_measured_excess_max"),
                     "baseline_tv": b.get("u_total_variation"), "baseline_rmse_m": b.get("rmse_pos_m"),
                     "baseline_clearance_m": b.get("min_obstacle_clearance_m"),
                 })
@@ -170,12 +196,13 @@ def _print_stability(rows: Sequence[dict[str, Any]]) -> None:
         return "-" if v is None else format(v, fmt)
 
     print(f"{'scenario':14s} {'run':22s} {'mode':9s} {'TV':>7s} {'RMSE m':>7s} {'clr m':>7s} {'fb':>3s} "
-          f"{'viol':>4s} {'proj':>4s} {'ΣdV+':>6s} | {'base TV':>7s} {'base RMSE':>9s} {'base clr':>8s}")
+          f"{'viol':>4s} {'proj':>4s} {'ΣdV+':>6s} {'exc':>7s} | "
+          f"{'base TV':>7s} {'base RMSE':>9s} {'base clr':>8s}")
     for r in rows:
         print(f"{r['scenario']:14s} {r['run'][:22]:22s} {r['mode']:9s} {r['tv']:7.2f} {r['rmse_m']:7.4f} "
               f"{f(r['clearance_m'], '7.3f'):>7s} {r['fallback_steps']:3d} "
               f"{f(r['cert_violations'], 'd'):>4s} {f(r['cert_projected'], 'd'):>4s} "
-              f"{f(r['v_increase_sum'], '6.3f'):>6s} | "
+              f"{f(r['v_increase_sum'], '6.3f'):>6s} {f(r['measured_excess_max'], '7.4f'):>7s} | "
               f"{f(r['baseline_tv'], '7.2f'):>7s} {f(r['baseline_rmse_m'], '9.4f'):>9s} "
               f"{f(r['baseline_clearance_m'], '8.3f'):>8s}")
 
@@ -206,7 +233,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="local worker processes (default: usable cores; 0: in this process)")
     rd.add_argument("--resume", action="store_true", help="skip the runs already in --out")
     st = sub.add_parser("stability", help="section-5 scenarios under each stability mode")
-    st.add_argument("--baseline", help="directory of NAME/summary.json from before, to compare with")
+    st.add_argument("--baseline", help="to compare with: a directory of NAME/summary.json from before, or "
+                    "the --json file of an earlier run of this table")
+    st.add_argument("--solver", choices=("rti", "fastrti", "sqp", "ipopt"),
+                    help="override controller.solver (default: the configs' own)")
     st.add_argument("--json", help="also write the rows to this file")
     a = ap.parse_args(argv)
     if a.what == "random":
@@ -216,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                            *(["--workers", str(a.workers)] if a.workers is not None else []),
                            *(["--resume"] if a.resume else [])])
     if a.what == "stability":
-        rows = stability_table(a.baseline)
+        rows = stability_table(a.baseline, a.solver)
         _print_stability(rows)
         out: Any = rows
     else:
