@@ -54,6 +54,7 @@ from mavguide.control.sysid import (
     SysidError,
     fit_axis,
 )
+from mavguide.link.companion import AUTOPILOT_COMPONENT_ID
 from mavguide.link.frames import VelocitySetpoint, body_velocity_from_ned, setpoint_to_command, yaw_ned_to_enu
 from mavguide.link.modes import Flavour, is_guided_mode
 
@@ -174,8 +175,13 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
     hb: dict[int, list[tuple[float, int, int]]] = {}
     landed: dict[int, list[tuple[float, int]]] = {}
     sp: list[tuple[float, int, Any]] = []
-    ts_req: dict[int, float] = {}  # TIMESYNC requests (tc1 = 0) by ts1: the logger's send time
-    ts_ans: dict[int, list[tuple[float, int]]] = {}  # answers by system: (time, echoed ts1)
+    # TIMESYNC: only the logger side's requests (tc1 = 0) by ts1 (its send time) and the vehicle's
+    # answers by system (time, echoed ts1).  An autopilot's own requests (PX4 10 Hz, ArduPilot every
+    # 10 s) and the logger's answers to them are not the link's round trip: they would pair a
+    # request received with the answer sent right after it (≈ 0 s); mavguide's answers even carry
+    # the vehicle's system id, so they are told apart by component (the autopilot's is 1)
+    ts_req: dict[int, float] = {}
+    ts_ans: dict[int, list[tuple[float, int]]] = {}
     t_first = math.nan
     try:
         while True:
@@ -208,8 +214,9 @@ def read_tlog(path: str | Path, *, system_id: int | None = None) -> LogData:
                 sp.append((t, comp, m))
             elif typ == "TIMESYNC":
                 if int(m.tc1) == 0:
-                    ts_req.setdefault(int(m.ts1), t)
-                else:
+                    if comp != AUTOPILOT_COMPONENT_ID:
+                        ts_req.setdefault(int(m.ts1), t)
+                elif comp == AUTOPILOT_COMPONENT_ID:
                     ts_ans.setdefault(src, []).append((t, int(m.ts1)))
     finally:
         conn.close()

@@ -52,7 +52,8 @@ def _chirp_doublet(t: float, amp: float, t0: float) -> float:
 
 def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 26.0),
                            second_vehicle: bool = False, duration_s: float = 60.0,
-                           timesync_rtt_s: float | None = None, cmd_delay_s: float = 0.0) -> None:
+                           timesync_rtt_s: float | None = None, cmd_delay_s: float = 0.0,
+                           vehicle_timesync: bool = False) -> None:
     """An ArduCopter (GUIDED = mode 4) flown by a GCS with LOCAL_NED velocity setpoints at 10 Hz.
 
     Axis excitation: forward 2..20 s, right 28..46 s, up 46..60 s (heading-frame commands the GCS
@@ -63,6 +64,7 @@ def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 2
     veh = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     veh2 = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
     gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    companion = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
     t_unix0 = 1.7e9
 
     def put(t: float, msg: object, mav: mavlink2.MAVLink) -> None:
@@ -85,6 +87,9 @@ def write_third_party_tlog(path: Path, *, loiter: tuple[float, float] = (20.0, 2
             if timesync_rtt_s is not None:  # the logger's TIMESYNC request and the vehicle's answer
                 put(t, mavlink2.MAVLink_timesync_message(0, k), gcs)
                 put(t + timesync_rtt_s, mavlink2.MAVLink_timesync_message(int(t * 1e9) + 1, k), veh)
+        if k % 10 == 0 and vehicle_timesync:
+            put(t, mavlink2.MAVLink_timesync_message(0, int(t * 1e9) + 7), veh)
+            put(t + 0.001, mavlink2.MAVLink_timesync_message(int(t * 1e9) + 99, int(t * 1e9) + 7), companion)
         if k % 10 == 0:
             fwd = _chirp_doublet(t, 0.5, 2.0)
             right = _chirp_doublet(t, 0.5, 28.0) if t < 46.0 else 0.0
@@ -357,4 +362,14 @@ def test_logged_timesync_round_trip_is_taken_out_of_the_actuation_delay(tmp_path
     assert whole == pytest.approx(ra.fits["x"].delay_s, abs=1e-3)
     assert whole == pytest.approx(0.1, abs=0.02)  # the log's command delay
     assert load(cfg_a).estimator.actuation_delay_s == pytest.approx(whole - 0.06, abs=1e-3)
+
+
+def test_vehicle_timesync_requests_and_their_answers_are_not_the_link_round_trip(tmp_path: Path) -> None:
+    """PX4 sends its own TIMESYNC requests and mavguide answers them at once, under the vehicle's
+    system id: those pairs (≈ 1 ms) must not be taken for the link's round trip (else the whole loop
+    would go to estimator.actuation_delay_s and the daemon would count the link twice)."""
+    log_path = tmp_path / "both-ways.tlog"
+    write_third_party_tlog(log_path, timesync_rtt_s=0.06, duration_s=20.0, vehicle_timesync=True)
+    (d,) = read_logs([log_path])
+    assert d.link_rtt_s == pytest.approx(0.06, abs=1e-5)
 
