@@ -442,7 +442,8 @@ def _validate(spec: SweepSpec) -> list[str]:
             data = apply_values(base, values, {}, spec.duration_s, spec.path, where)
             cfg = cfgmod.from_dict(data, source=f"{spec.path} ({base.name}, {where})")
             if spec.obstacles is not None:  # the drawn obstacles must make a valid config too
-                _, drawn = draw_obstacles(spec.obstacles, data, cfg, np.random.default_rng(0))
+                most = dataclasses.replace(spec.obstacles, count=(spec.obstacles.count[1],) * 2)
+                _, drawn = draw_obstacles(most, data, cfg, np.random.default_rng(0))
                 data = apply_values(base, {**values, "obstacles": drawn}, {}, spec.duration_s, spec.path,
                                     "sweep.obstacles")
                 cfgmod.from_dict(data, source=f"{spec.path} ({base.name}, sweep.obstacles)")

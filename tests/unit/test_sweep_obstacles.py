@@ -65,7 +65,7 @@ def _write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
     # checked on the draw's config: the run is 12 s long
     ("count = 1\nside_m = 0.5\nalong_s = [2.0, 15.0]\n", ["sweep.obstacles.along_s", "past the end", "12 s"]),
     # the config's own range check of the obstacle's keys
-    ("count = 1\nside_m = 0.5\nsharpness = 50000.0\n", ["obstacles[0].sharpness", "<= 10000"]),
+    ("count = [0, 1]\nside_m = 0.5\nsharpness = 50000.0\n", ["obstacles[0].sharpness", "<= 10000"]),
 ])
 def test_bad_obstacle_tables_name_file_key_and_range(tmp_path: Path, table: str, needles: list[str]) -> None:
     p = _write(tmp_path, HEAD + "[sweep.obstacles]\n" + table)
