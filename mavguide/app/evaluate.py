@@ -232,6 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rd.add_argument("--workers", type=int, default=None,
                     help="local worker processes (default: usable cores; 0: in this process)")
     rd.add_argument("--resume", action="store_true", help="skip the runs already in --out")
+    rd.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     st = sub.add_parser("stability", help="section-5 scenarios under each stability mode")
     st.add_argument("--baseline", help="to compare with: a directory of NAME/summary.json from before, or "
                     "the --json file of an earlier run of this table")
@@ -244,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return sweep.main(["random", "--out", a.out, *(["--draws", str(a.draws)] if a.draws else []),
                            *(["--workers", str(a.workers)] if a.workers is not None else []),
-                           *(["--resume"] if a.resume else [])])
+                           *(["--resume"] if a.resume else []), *(["--no-plots"] if a.no_plots else [])])
     if a.what == "stability":
         rows = stability_table(a.baseline, a.solver)
         _print_stability(rows)

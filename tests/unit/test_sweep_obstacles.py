@@ -205,3 +205,21 @@ def test_the_shipped_randomised_evaluation() -> None:
             assert np.all((ratio >= 0.6) & (ratio <= 1.4))
         assert cfg.reference.origin == "absolute"
         assert cfg.controller.r_rate_diag == config.load(config.find_config("default")).controller.r_rate_diag
+
+
+def test_evaluate_random_is_a_front_over_the_sweep(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """`mavguide evaluate random` runs configs/sweeps/random.toml (no second randomised loop)."""
+    import json
+
+    from mavguide.app import evaluate
+
+    out = tmp_path / "out"
+    assert evaluate.main(["random", "--out", str(out), "--draws", "1", "--workers", "0", "--no-plots"]) == 0
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["name"] == "random"
+    assert meta["fingerprint"] == sw.load_sweep(sw.find_sweep("random")).fingerprint
+    rows = sw.read_rows(out)
+    assert sorted(r["variant"] for r in rows) == ["LBSC", "NMPC"]
+    assert all(r["status"] == "ok" and "converged" in r for r in rows)
+    assert "| NMPC | 1 |" in capsys.readouterr().out
