@@ -127,7 +127,7 @@ def test_obstacles_are_drawn_beside_a_safe_reference_reproducibly(tmp_path: Path
                 assert d.min() >= ob.safe_radius_m + 0.1 - 1e-9
 
 
-def test_a_run_over_the_link_is_evaluates_linked_flight() -> None:
+def test_a_run_over_the_link_flies_evaluates_linked_loop() -> None:
     """[truth.link] makes run_config (scenarios, sweeps) fly the runner's linked loop with
     [estimator] in front: the same numbers as mavguide evaluate's fly_linked."""
     from mavguide.app.evaluate import fly_linked
