@@ -442,6 +442,7 @@ class Companion:
         self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
         self._interval_acked_s: dict[int, float] = {}  # message id -> when its interval was acknowledged
         self._rate_asserted_s: dict[int, float] = {}
+        self._rate_quiet_until_s = -math.inf  # no rate judgement until a window after a silent link
         self._events: list[tuple[str, str]] = []
         #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
         self.stop_commands: tuple[CommandRequest, ...] = ()
@@ -585,8 +586,20 @@ class Companion:
         """Re-assert SET_MESSAGE_INTERVAL for an acknowledged stream whose accepted rate over the
         last ``RATE_WINDOW_S`` fell below ``service.rate_watch_fraction`` of the requested rate
         (ArduPilot re-applies its SR* stream rates when a ground station sends
-        REQUEST_DATA_STREAM; a reboot resets them).  At most once per 2 windows per stream."""
+        REQUEST_DATA_STREAM; a reboot resets them).  At most once per 2 windows per stream.
+        A silent link (no sample of either stream for half a window and no heartbeat since) is a
+        blackout, not a slow stream: no re-assert during it, nor in the first window after it."""
         want = self.cfg.telemetry_rate_hz * self.cfg.rate_watch_fraction
+        newest = max(self._lpn.rx_s, self._att.rx_s)
+        heard = self.vehicle.last_heartbeat_s if self.vehicle is not None else -math.inf
+        if now_s - newest > RATE_WINDOW_S / 2 and heard - newest < RATE_WINDOW_S / 2:
+            # neither stream for half a window and no heartbeat since they stopped: the link is
+            # silent (a blackout, a cable), not a stream that was slowed down; re-asserting an
+            # interval would not help, and the window after the link returns is not a rate either
+            self._rate_quiet_until_s = now_s + RATE_WINDOW_S
+            return
+        if now_s < self._rate_quiet_until_s:
+            return
         for sample in (self._lpn, self._att):
             mid = sample.message_id
             acked = self._interval_acked_s.get(mid)

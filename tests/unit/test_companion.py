@@ -266,6 +266,34 @@ def test_telemetry_rate_drop_reasserts_the_interval() -> None:
     assert any(t >= 5.0 for t, _mid in again)
 
 
+def test_telemetry_blackout_is_not_a_rate_drop() -> None:
+    """A silent link (no telemetry, no heartbeat) re-asserts nothing, during it or just after it;
+    streams stopped while heartbeats go on (SR* = 0) still are a rate drop."""
+    comp = make(telemetry_rate_hz=50.0, rate_watch_fraction=0.5)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0)
+    comp.tick(0.0)
+    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0.01)
+    sent: list[float] = []
+    for k in range(400):  # 8 s at 50 Hz with a 3 s blackout (2–5 s) of everything
+        t = 0.02 + 0.02 * k
+        if not 2.0 <= t < 5.0:
+            veh.telemetry(t)
+            if k % 50 == 0:
+                veh.heartbeat(t)
+        if k % 5 == 0:
+            sent += [t for c in comp.tick(t).commands
+                     if c.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert [t for t in sent if t > 0.5] == []
+    assert comp.stats.rate_reasserts == 0
+    for k in range(150):  # then the streams stop but the heartbeats go on: that is a rate drop
+        t = 8.02 + 0.02 * k
+        if k % 50 == 0:
+            veh.heartbeat(t)
+        comp.tick(t)
+    assert comp.stats.rate_reasserts == 2  # both streams
+
+
 def test_auto_engage_px4_prestreams_offboard_then_arms() -> None:
     """PX4's documented order: stream setpoints, select OFFBOARD (accepted disarmed), then arm
     (arming first would need Hold, which needs a global position: refused indoors)."""
