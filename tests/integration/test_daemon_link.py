@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 import os
 import random
+import re
 import select
 import shutil
 import signal
@@ -246,9 +248,12 @@ def test_signing_key_signs_everything_and_refuses_unsigned_traffic(tmp_path: Pat
 
 def test_through_real_mavproxy_with_its_request_data_stream(tmp_path: Path) -> None:
     """sim (ArduCopter) -> real MAVProxy (--master udpin, --out udp to the daemon) -> daemon, as
-    the README's command.  Mid-flight MAVProxy restarts: it comes back from a new source port and
-    sends its REQUEST_DATA_STREAM (--streamrate 4) on connect, which re-applies ArduPilot's SR*
-    rates over ours; the daemon re-pins to the new port, re-asserts SET_MESSAGE_INTERVAL, flies on."""
+    the README's command.  Mid-flight MAVProxy restarts: it comes back from a new source port, and
+    ~15 s after its start sends REQUEST_DATA_STREAM(ALL, --streamrate 4) to the vehicle it has seen
+    (MAVProxy mavproxy.py ``set_stream_rates``: ``msg_period`` is 1/15 Hz, and only vehicles in
+    ``vehicle_link_map`` are asked, so the request at its start reaches nobody), which re-applies
+    ArduPilot's SR* rates over ours; the daemon re-pins to the new port (after the silence, which
+    itself is no rate drop), then sees 4 Hz, re-asserts SET_MESSAGE_INTERVAL and flies on."""
     mavproxy = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
     if not Path(mavproxy).exists():
         # the README's test command installs it: a skip here would let CI pass without the router
@@ -279,10 +284,10 @@ def test_through_real_mavproxy_with_its_request_data_stream(tmp_path: Path) -> N
         stop_process(proxy, signal.SIGTERM, 5.0)
         proxy = start_proxy(2)
         t_restart = time.monotonic()
-        deadline = t_restart + 12.0
+        deadline = t_restart + 24.0
         while "SET_MESSAGE_INTERVAL 50 Hz again" not in daemon.stderr() and time.monotonic() < deadline:
             time.sleep(0.2)
-        time.sleep(3.0)
+        time.sleep(1.5)
         assert daemon.stop(signal.SIGINT) == 0
     finally:
         daemon.stop()
@@ -296,6 +301,12 @@ def test_through_real_mavproxy_with_its_request_data_stream(tmp_path: Path) -> N
         "steps": summary["runs"][0]["steps"]}))
     assert summary["link"]["repins"] == 1, err  # MAVProxy's new source port
     assert summary["companion"]["rate_reasserts"] >= 1, err  # its REQUEST_DATA_STREAM was answered
+    # the re-assert answers MAVProxy's periodic request, not the silence of its restart
+    stamp = {key: dt.datetime.strptime(re.search(r"^(\S+ \S+) .*" + key, err, re.M).group(1),
+                                       "%Y-%m-%d %H:%M:%S,%f")
+             for key in ("vehicle address changed", "SET_MESSAGE_INTERVAL 50 Hz again")}
+    repin, reassert = stamp["vehicle address changed"], stamp["SET_MESSAGE_INTERVAL 50 Hz again"]
+    assert (reassert - repin).total_seconds() >= 5.0, err
     assert err.index("vehicle address changed") < err.rindex("fresh state again: guidance resumes")
     assert summary["final_phase"] == "stopped"
     assert "stopped sending" not in err  # it never gave up

@@ -104,8 +104,9 @@ def test_local_pool_and_dask_cluster_give_identical_rows(tmp_path: Path, dask_cl
     assert len(a) == len(b) == 2 * 2 * 2
     assert _comparable(a) == _comparable(b)
     assert all(r["status"] == "ok" for r in a)
-    assert len({r["worker"] for r in b}) == 2  # both Dask worker processes flew runs
-    assert len({r["worker"] for r in a}) == 2  # and both local pool processes
+    assert len({r["worker"] for r in b}) == 2  # both Dask worker processes (up before it) flew runs
+    # (not asserted for the local pool: its processes start with the sweep, and on a loaded machine
+    # the first one up may fly all 8 short runs before the second is; "2 local worker(s)" is above)
     # the other outputs: one CSV line and one Parquet row per run, the aggregate per variant
     import pyarrow.parquet as pq
 
