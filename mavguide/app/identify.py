@@ -54,8 +54,8 @@ from mavguide.control.sysid import (
     SysidError,
     fit_axis,
 )
-from mavguide.link.companion import AUTOPILOT_COMPONENT_ID
 from mavguide.link.frames import VelocitySetpoint, body_velocity_from_ned, setpoint_to_command, yaw_ned_to_enu
+from mavguide.link.messages import AUTOPILOT_COMPONENT_ID
 from mavguide.link.modes import Flavour, is_guided_mode
 
 __all__ = [

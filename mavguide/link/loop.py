@@ -61,13 +61,10 @@ from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference
 from mavguide.link.codec import MavlinkCodec, mavlink2
-from mavguide.link.companion import (
+from mavguide.link.companion import Action, Companion, Phase, TickPlan
+from mavguide.link.messages import (
     COMPANION_COMPONENT_ID,
     MAX_YAW_RATE_RAD_S,
-    Action,
-    Companion,
-    Phase,
-    TickPlan,
     command_long_message,
     heartbeat_message,
     hold_setpoint,

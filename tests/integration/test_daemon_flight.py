@@ -20,7 +20,7 @@ from pymavlink import mavutil
 from mavguide.app.recorder import SUMMARY_KEYS
 from mavguide.config import RunConfig, from_dict
 from mavguide.control.guidance import Guidance
-from mavguide.link.companion import Autopilot, is_guided_mode
+from mavguide.link.messages import Autopilot, is_guided_mode
 from mavguide_sim.scenarios import run_config, summarize
 
 MASK = 1479

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from mavguide.link import modes
-from mavguide.link.companion import Autopilot, decode_mode, is_guided_mode, is_land_mode
+from mavguide.link.messages import Autopilot, decode_mode, is_guided_mode, is_land_mode
 from mavguide_sim.modes import mode_names
 
 

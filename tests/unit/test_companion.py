@@ -13,12 +13,11 @@ import pytest
 
 from mavguide.config import ServiceConfig
 from mavguide.link.codec import MavlinkCodec, mavlink2
-from mavguide.link.companion import (
+from mavguide.link.companion import Action, Companion, Phase
+from mavguide.link.frames import state_from_mavlink
+from mavguide.link.messages import (
     TYPE_MASK_VELOCITY_YAW_RATE,
-    Action,
     Autopilot,
-    Companion,
-    Phase,
     command_long_message,
     decode_mode,
     heartbeat_message,
@@ -26,7 +25,6 @@ from mavguide.link.companion import (
     is_guided_mode,
     setpoint_message,
 )
-from mavguide.link.frames import state_from_mavlink
 
 PX4_OFFBOARD = 6 << 16
 PX4_POSCTL = 3 << 16

@@ -14,7 +14,7 @@ from pymavlink import mavutil
 from mavguide.app.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, read_csv, summarize
 from mavguide.app.recorder import main as recorder_main
 from mavguide.link.codec import MavlinkCodec, mavlink2
-from mavguide.link.companion import heartbeat_message, hold_setpoint, setpoint_message
+from mavguide.link.messages import heartbeat_message, hold_setpoint, setpoint_message
 
 
 def _rec(t: float, err: float, *, action: str = "guide", fallback: bool = False, horizon: int = 7,
