@@ -385,7 +385,7 @@ class GuidanceLoop:
         """Feed one datagram (``stream``: the next chunk of a serial byte stream) to the codec and
         the companion (address rules: :meth:`_from_vehicle`); returns what to send now: the
         answers to the vehicle's TIMESYNC requests (``tc1`` = our time in ns since start, the clock
-        of our ``time_boot_ms``; ``ts1`` echoed), which PX4 and ArduPilot send."""
+        of our ``time_boot_ms``; ``ts1`` echoed; :class:`TimesyncAnswerer`), which PX4 and ArduPilot send."""
         self._now_s = now_s
         comp = self.companion
         out: list[Transmit] = []

@@ -99,12 +99,15 @@ class LinkLatency:
 class TimesyncAnswerer:
     """Answers to the vehicle's TIMESYNC requests (pure: times passed in).
 
-    ``min_interval_s``: at most one answer per this interval (s); PX4's 10 Hz requests are all
-    answered, a flood is not (the rest are counted in ``dropped``).
+    A token bucket of ``burst`` answers refilled at ``rate_hz``: PX4's 10 Hz requests are all
+    answered, also when a link delivers a few of them at once; a flood is not (the rest are
+    counted in ``dropped``).
     """
 
-    def __init__(self, *, min_interval_s: float = 0.02) -> None:
-        self.min_interval_s = min_interval_s
+    def __init__(self, *, rate_hz: float = 50.0, burst: int = 5) -> None:
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self._tokens = float(burst)
         self._last_s = -math.inf
         self.answered = 0
         self.dropped = 0
@@ -115,9 +118,13 @@ class TimesyncAnswerer:
         at least 1 (0 would make the answer a request); ``ts1`` echoed unchanged."""
         if tc1 != 0:
             return None
-        if now_s - self._last_s < self.min_interval_s:
+        if math.isfinite(self._last_s):
+            refill = max(0.0, now_s - self._last_s) * self.rate_hz
+            self._tokens = min(float(self.burst), self._tokens + refill)
+        self._last_s = now_s
+        if self._tokens < 1.0:
             self.dropped += 1
             return None
-        self._last_s = now_s
+        self._tokens -= 1.0
         self.answered += 1
         return max(1, round((now_s - boot_s) * 1e9)), int(ts1)

@@ -335,8 +335,8 @@ def test_timesync_round_trips_set_the_link_latency_of_the_delay_compensation() -
 def test_the_vehicles_own_timesync_requests_are_answered_with_our_time() -> None:
     """PX4 (10 Hz on an onboard link) and ArduPilot (every 10 s) send TIMESYNC requests: the loop
     answers each at once with tc1 = its time since start in ns (the clock of our setpoints'
-    time_boot_ms) and ts1 echoed; answers (tc1 != 0), other systems' requests and a flood beyond
-    50 Hz get none."""
+    time_boot_ms) and ts1 echoed, also a few delivered at once; answers (tc1 != 0), other systems'
+    requests and a flood (beyond 5 at once, 50/s) get none."""
     b = Bench()
     b.heartbeat()
     b.t = 100.0 + 2.5  # the loop started at 100 s
@@ -359,9 +359,11 @@ def test_the_vehicles_own_timesync_requests_are_answered_with_our_time() -> None
     b.t += 0.1
     assert feed(mavlink2.MAVLink_timesync_message(0, 1), codec=MavlinkCodec(7, 1)) == []  # not the vehicle
     flood = [feed(mavlink2.MAVLink_timesync_message(0, k)) for k in range(10)]  # 10 at one instant
-    assert sum(len(f) for f in flood) == 1
+    assert [len(f) for f in flood] == [1] * 5 + [0] * 5
+    b.t += 1.0
+    assert len(feed(mavlink2.MAVLink_timesync_message(0, 11))) == 1  # the bucket refilled
     ts = b.loop.summary_extra()["timesync"]
-    assert (ts["vehicle_requests_answered"], ts["vehicle_requests_dropped"]) == (3, 9)
+    assert (ts["vehicle_requests_answered"], ts["vehicle_requests_dropped"]) == (8, 5)
 
 
 def test_exit_after_finish_also_ends_a_flight_the_pilot_took_over() -> None:
