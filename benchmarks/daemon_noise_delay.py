@@ -17,14 +17,16 @@ against a fresh ``mavguide-sim`` subprocess (PX4 flavour) with white telemetry n
 Per flight: input total variation TV = Σ_k Σ_i |u_{k+1,i} − u_{k,i}| of the commands sent, over all
 guided ticks (the climb from the engage point to the path start included, as in summary.json) and
 over the second half (the RMSE window: steady tracking); position RMSE over the second half of the
-logged state (summary.json) and of the simulator's true state (truth.csv aligned to the daemon's
-clock as in ``benchmarks/identify_done_when.py``); solve time t_p percentiles of the NMPC commands
-flown; fallbacks.  The done-when: the default's TV ≤ 1.5 × LBSC's and RMSE ≤ 0.3 × LBSC's.
+logged state (summary.json) and of the simulator's true position at each tick (truth.csv put on the
+daemon's clock through the commands, as ``benchmarks/identify_done_when.py`` ``true_track`` does,
+with its error budget); solve time t_p percentiles of the NMPC commands flown; fallbacks.
+The done-when: the default's TV ≤ 1.5 × LBSC's and RMSE ≤ 0.3 × LBSC's.
 
 Usage::
 
     python benchmarks/daemon_noise_delay.py --out out/daemon-noise-delay [--paths figure8,circle]
         [--variants default,no-predict,lbsc] [--seed 0] [--noise 0.01 0.02] [--link 0.03 0.03]
+    python benchmarks/daemon_noise_delay.py --out out/daemon-noise-delay --reanalyse   (no flights)
 
 Writes ``OUT/result.json``, ``OUT/table.md`` and one log directory (with flight.png) per flight.
 About a minute of wall time per flight.  Timings depend on the machine's load: say so.
@@ -43,7 +45,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from identify_done_when import SYSTEM_ID, free_port, run_pair, toml_value, true_rmse
+from identify_done_when import SYSTEM_ID, error_budget, free_port, run_pair, toml_value, true_track
 
 VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "default": {},
@@ -99,7 +101,7 @@ def sim_config(base: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def flight_numbers(d: Path) -> dict[str, Any]:
+def flight_numbers(d: Path, uplink_delay_s: float) -> dict[str, Any]:
     """TV, RMSE (logged, true), solve-time percentiles and counts of one flight's logs."""
     summary = json.loads((d / "summary.json").read_text())
     run = summary["runs"][0]
@@ -112,7 +114,7 @@ def flight_numbers(d: Path) -> dict[str, Any]:
     half = t_ref >= 0.5 * np.max(t_ref)
     tv_all = float(np.sum(np.abs(np.diff(u, axis=0))))
     tv_half = float(np.sum(np.abs(np.diff(u[half], axis=0))))
-    rmse_true, mismatch = true_rmse(d)
+    budget = error_budget(true_track(d, uplink_delay_s))
     t_p = np.asarray(g["t_p_ms"], float)[guided]
     t_p = t_p[np.isfinite(t_p)]
     wait = np.asarray(g["solve_wait_ms"], float)[guided]
@@ -125,7 +127,7 @@ def flight_numbers(d: Path) -> dict[str, Any]:
     status = np.asarray(g["status"])[guided]
     return {
         "guided_ticks": int(np.sum(guided)), "tv": tv_all, "tv_second_half": tv_half,
-        "rmse_logged_m": run["rmse_pos_m"], "rmse_true_m": rmse_true, "logged_minus_true_rms_m": mismatch,
+        "rmse_logged_m": run["rmse_pos_m"], "rmse_true_m": budget["rmse_true"], "error_budget": budget,
         "fallback_steps": run["fallback_steps"], "t_p_ms": pct(t_p), "solve_wait_ms": pct(wait),
         "statuses": {str(s): int(np.sum(status == s)) for s in sorted(set(status.tolist()))},
         "horizon_max": run.get("horizon_max"), "law": summary.get("law"),
@@ -154,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gain-factor", type=float, default=1.3, help="true K = factor × the model's K")
     ap.add_argument("--ekf-noise", type=float, default=0.0,
                     help="σ (m) of the simulator's correlated EKF position error on top of the noise")
+    ap.add_argument("--reanalyse", action="store_true",
+                    help="fly nothing: recompute the numbers from the logs already in --out")
     ap.add_argument("--duration", type=float, default=None, help="override reference.duration_s (s)")
     ap.add_argument("--config-dir", type=Path, default=None, help="where the path configs are "
                     "(default: the installed mavguide.configs)")
@@ -170,6 +174,12 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
     results: dict[str, dict[str, Any]] = {}
+    old: dict[str, Any] = {}
+    if a.reanalyse and (out / "result.json").exists():
+        prev = json.loads((out / "result.json").read_text())
+        old = prev.get("flights", {})
+        a.seed, a.noise, a.link = prev["setup"]["seed"], prev["setup"]["noise"], prev["setup"]["link_s"]
+        a.gain_factor, a.ekf_noise = prev["setup"]["gain_factor"], prev["setup"]["ekf_noise_pos_m"]
     for path in paths:
         base = tomllib.loads((Path(cdir) / PATHS[path]).read_text())
         if a.duration is not None:
@@ -183,11 +193,16 @@ def main(argv: list[str] | None = None) -> int:
             cfg_path.write_text(dump_toml(daemon_config(base, VARIANTS[var])))
             port = free_port()
             duration = float(base.get("reference", {}).get("duration_s", 35.0))
-            rc = run_pair([py, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
-                           "--engage", "auto", "--log-dir", str(d), "--exit-after-finish", "1",
-                           "--system-id", str(SYSTEM_ID)], sim_cfg, d, port, duration + 90.0)
+            if a.reanalyse:
+                if not (d / "summary.json").exists():
+                    continue
+                rc = int(old.get(path, {}).get(var, {}).get("rc", 0))
+            else:
+                rc = run_pair([py, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
+                               "--engage", "auto", "--log-dir", str(d), "--exit-after-finish", "1",
+                               "--system-id", str(SYSTEM_ID)], sim_cfg, d, port, duration + 90.0)
             try:
-                res = flight_numbers(d)
+                res = flight_numbers(d, a.link[0])
             except (OSError, ValueError, KeyError) as exc:
                 res = {"error": f"{type(exc).__name__}: {exc}"}
             res["rc"] = rc
