@@ -740,7 +740,10 @@ def flight_config(cfg: Config) -> Config:
     total = c.climb_timeout_s + schedule_length_s(c) + Excitation.FINAL_HOLD_S + 5.0
     ref = dataclasses.replace(cfg.reference, origin="engage", duration_s=total)
     svc = dataclasses.replace(cfg.service, on_finish="hold")
-    return dataclasses.replace(cfg, reference=ref, service=svc)
+    # the excitation is the worker's controller: controller.law = "lbsc" would fly the loop's
+    # fallback law instead, every tick flagged as a fallback
+    ctl = dataclasses.replace(cfg.controller, law="nmpc")
+    return dataclasses.replace(cfg, reference=ref, service=svc, controller=ctl)
 
 
 def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tuple[str, int] | None = None,

@@ -852,3 +852,11 @@ def test_law_lbsc_keeps_every_failsafe() -> None:
         msgs, _end, _job = t.step()
         assert msgs == []
     assert "pilot takeover" in t.loop.companion.reason
+
+
+def test_identification_flight_flies_its_excitation_whatever_the_law() -> None:
+    """mavguide identify hands the daemon its excitation as the worker's controller: a vehicle
+    config with controller.law = "lbsc" must not make the loop fly h(x) instead."""
+    from mavguide.app.identify import flight_config
+
+    assert flight_config(config(controller={"law": "lbsc"})).controller.law == "nmpc"
