@@ -98,7 +98,8 @@ def circle_keys(a: argparse.Namespace) -> tuple[dict[str, Any] | None, str]:
         rr, speed, zc = a.circle
         return ({"radius_m": [rr, rr], "speed": speed, "z_cos_m": zc},
                 f"configs/default.toml's circle with r = {rr:g} m, θ = {speed:g}·t, z_cos = {zc:g} m "
-                f"({rr * speed:.2f} m/s horizontally)")
+                f"({rr * speed:.2f} m/s horizontally; chosen with --circle, neither the shipped circle "
+                f"nor the paper's)")
     return None, "configs/default.toml's circle (r = 1 m, 0.2 m/s, flat, 35 s)"
 
 
@@ -109,7 +110,8 @@ def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
     the latest telemetry sample at the tick), ``true`` (the simulator's true position at the tick)
     and ``belief`` (true + the autopilot estimator's own error, truth.csv ``est_err_*``: what
     LOCAL_POSITION_NED reports before the telemetry's white noise), all (n, 3) ENU m in the log's
-    path frame; ``telemetry_age_s``, how much older than the tick the logged state is (s).
+    path frame, and ``belief_at_sample`` (the belief when the logged sample was taken);
+    ``telemetry_age_s``, how much older than the tick the logged state is (s).
 
     Clocks: the daemon's tick (guidance.csv ``t_wall_s``) is put on truth.csv's clock through the
     commands: a setpoint logged at a tick leaves ``solve_wait_ms`` later and acts in the truth
@@ -173,6 +175,7 @@ def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
         true[b:b + 50] = at(tw[blk] + c, pos) + origin
         belief[b:b + 50] = at(tw[blk] + c, bel_src) + origin
     return {"t_ref": t_ref[idx], "ref": ref[idx], "logged": meas[idx], "true": true, "belief": belief,
+            "belief_at_sample": at(tw[idx] + c_meas, bel_src) + origin,
             "telemetry_age_s": c_cmd - uplink_delay_s - c_meas}
 
 
@@ -190,8 +193,9 @@ def error_budget(trk: dict[str, Any]) -> dict[str, Any]:
     the same ticks), ``rmse_belief`` (the autopilot's noise-free estimate vs the reference: what
     the controller and its model can act on), ``est_err_rms`` (the estimate's own error, true vs
     believed: a floor of ``rmse_true`` no controller removes), ``telemetry_noise_rms`` (logged −
-    belief: the white noise); per axis the RMS and mean of true − reference; along-track mean and
-    RMS (+: ahead), the lag it means (s, +: behind) at the mean reference speed, cross-track RMS."""
+    belief at the sample's time: the white noise); per axis the RMS and mean of true − reference;
+    along-track mean and RMS (+: ahead), the lag it means (s, +: behind) at the mean reference
+    speed, cross-track RMS."""
     import numpy as np
 
     ref, true = trk["ref"], trk["true"]
@@ -204,7 +208,8 @@ def error_budget(trk: dict[str, Any]) -> dict[str, Any]:
     return {
         "ticks": len(ref),
         "rmse_true": rms(e), "rmse_logged": rms(trk["logged"] - ref), "rmse_belief": rms(trk["belief"] - ref),
-        "est_err_rms": rms(trk["belief"] - true), "telemetry_noise_rms": rms(trk["logged"] - trk["belief"]),
+        "est_err_rms": rms(trk["belief"] - true),
+        "telemetry_noise_rms": rms(trk["logged"] - trk["belief_at_sample"]),
         "true_rms_xyz": [float(np.sqrt(np.mean(e[:, i] ** 2))) for i in range(3)],
         "true_mean_xyz": [float(np.mean(e[:, i])) for i in range(3)],
         "along_mean": float(np.mean(along)), "along_rms": float(np.sqrt(np.mean(along**2))),
@@ -363,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{b['along_mean']:+8.4f}{b['lag_s']:+7.3f}{b['cross_rms']:8.4f}{b['telemetry_age_s']:7.3f}")
     print("  true = the simulator's true position vs the reference; logged = the daemon's logged state;")
     print("  belief = the autopilot's estimate before telemetry noise; est.err = true vs belief (a floor")
-    print("  of 'true' no controller removes); tel.noise = logged vs belief; x, y, z, along, cross: true;")
+    print("  of 'true' no controller removes); tel.noise = logged vs belief at the sample's time; x, y, z,")
+    print("  along, cross: true;")
     print("  all at the tick (the truth's clock from the commands); age = how old the logged state is then")
     print(f"circle RMSE of the logged state: placeholder {rmse['placeholder']:.4f} m, identified "
           f"{rmse['identified']:.4f} m, ratio {ratio:.2f}")
