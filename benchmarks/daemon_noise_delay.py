@@ -2,9 +2,10 @@
 
 For the figure-8 (``configs/figure8-noise-delay.toml``) and the daemon's default circle
 (``configs/default.toml``), each flown by ``mavguide --udp … --engage auto --exit-after-finish``
-against a fresh ``mavguide-sim`` subprocess (PX4 flavour) with white telemetry noise σ_pos 1 cm,
-σ_vel 2 cm/s, a 30 + 30 ms link (``[sim] uplink_delay_s`` / ``downlink_delay_s``) and the default
-30 % gain error of the truth (``truth.gain_factor = 1.3``), the variants:
+against a fresh ``mavguide-sim`` subprocess (PX4 flavour; ``--autopilot ardupilot``) with white
+telemetry noise σ_pos 1 cm, σ_vel 2 cm/s, a 30 + 30 ms link (``[sim] uplink_delay_s`` /
+``downlink_delay_s``) and the default 30 % gain error of the truth (``truth.gain_factor = 1.3``),
+the variants:
 
 - ``default``: the daemon default (NMPC, Kalman filter + delay compensation, link latency measured
   over TIMESYNC, nothing told about the delay);
@@ -96,8 +97,8 @@ def sim_config(base: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
         "model": dict(base.get("model", {})),
         "truth": {"gain_factor": a.gain_factor, "seed": a.seed,
                   "noise": {"pos_m": a.noise[0], "vel_m_s": a.noise[1]}},
-        "sim": {"uplink_delay_s": a.link[0], "downlink_delay_s": a.link[1], "ekf_noise_pos_m": a.ekf_noise,
-                "seed": a.seed},
+        "sim": {"autopilot": a.autopilot, "uplink_delay_s": a.link[0], "downlink_delay_s": a.link[1],
+                "ekf_noise_pos_m": a.ekf_noise, "seed": a.seed},
     }
 
 
@@ -156,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gain-factor", type=float, default=1.3, help="true K = factor × the model's K")
     ap.add_argument("--ekf-noise", type=float, default=0.0,
                     help="σ (m) of the simulator's correlated EKF position error on top of the noise")
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                    help="the simulator's flavour (ArduCopter: the daemon takes off to service.takeoff_alt_m "
+                         "first)")
     ap.add_argument("--reanalyse", action="store_true",
                     help="fly nothing: recompute the numbers from the logs already in --out")
     ap.add_argument("--duration", type=float, default=None, help="override reference.duration_s (s)")
@@ -180,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         old = prev.get("flights", {})
         a.seed, a.noise, a.link = prev["setup"]["seed"], prev["setup"]["noise"], prev["setup"]["link_s"]
         a.gain_factor, a.ekf_noise = prev["setup"]["gain_factor"], prev["setup"]["ekf_noise_pos_m"]
+        a.autopilot = prev["setup"].get("autopilot", "px4")
     for path in paths:
         base = tomllib.loads((Path(cdir) / PATHS[path]).read_text())
         if a.duration is not None:
@@ -227,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
                 "tv_ok": dflt["tv"] <= TV_LIMIT, "tv_second_half_ok": dflt["tv_second_half"] <= TV_LIMIT,
                 "rmse_logged_ok": dflt["rmse_logged"] <= RMSE_LIMIT,
                 "rmse_true_ok": dflt["rmse_true"] <= RMSE_LIMIT}
-    setup = {"noise": list(a.noise), "link_s": list(a.link), "gain_factor": a.gain_factor, "seed": a.seed,
+    setup = {"autopilot": a.autopilot, "noise": list(a.noise), "link_s": list(a.link),
+             "gain_factor": a.gain_factor, "seed": a.seed,
              "ekf_noise_pos_m": a.ekf_noise, "limits": {"tv": TV_LIMIT, "rmse": RMSE_LIMIT}}
     (out / "result.json").write_text(json.dumps({"setup": setup, "flights": results, "verdict": verdict},
                                                 indent=2))
