@@ -62,21 +62,28 @@ def _setpoints(tlog: Path) -> list[tuple[float, Any]]:
 def test_flight_identifies_the_truth_and_reads_back(sim_factory: Callable[..., SimHandle],
                                                     tmp_path: Path) -> None:
     port = free_udp_port()
-    sim_factory(config=_truth(), udp=("127.0.0.1", port))
+    cfg = _truth()
+    # a 30 + 30 ms link: the identified delay is the whole loop; the round trip the daemon logged
+    # over TIMESYNC comes out of estimator.actuation_delay_s (the simulator also sends its own
+    # TIMESYNC requests, which the daemon answers: they are not the link's round trip)
+    cfg["sim"].update({"uplink_delay_s": 0.03, "downlink_delay_s": 0.03, "uplink_jitter_s": 0.0,
+                       "downlink_jitter_s": 0.0})
+    sim_factory(config=cfg, udp=("127.0.0.1", port))
     out = tmp_path / "flight"
     vehicle = tmp_path / "vehicle.toml"
     proc = _identify(port, _daemon_cfg(vehicle), out, "--axes", "y", "--write-config", str(vehicle))
     text, _ = proc.communicate(timeout=90)
     assert proc.returncode == 0, text
     rep = json.loads((out / "identify.json").read_text())
+    from mavguide.config import load
+
     y = rep["axes"]["y"]
     assert y["gain"] == pytest.approx(TRUTH_K[1], rel=0.05)
     assert y["tau_s"] == pytest.approx(TRUTH_TAU[1], rel=0.10)
-    assert 0.0 <= y["delay_s"] < 0.04  # no link delay configured: the 10 ms physics step at most
+    assert y["delay_s"] == pytest.approx(0.06, abs=0.02)  # the link, within one telemetry period
+    assert load(vehicle).estimator.actuation_delay_s < 0.02  # no truth delay: the link taken out
     assert rep["flight"]["complete"] is True
     assert rep["flight"]["aborted"] == ""
-    from mavguide.config import load
-
     assert load(vehicle).model.gain[1] == pytest.approx(y["gain"], rel=1e-3)  # merged
     # the flight's directory is a normal daemon log: the offline form reads it back, same numbers
     cmd = [sys.executable, "-m", "mavguide", "identify", str(out), "--axes", "y",
