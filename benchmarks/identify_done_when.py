@@ -368,9 +368,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{b['along_mean']:+8.4f}{b['lag_s']:+7.3f}{b['cross_rms']:8.4f}{b['telemetry_age_s']:7.3f}")
     print("  true = the simulator's true position vs the reference; logged = the daemon's logged state;")
     print("  belief = the autopilot's estimate before telemetry noise; est.err = true vs belief (a floor")
-    print("  of 'true' no controller removes); tel.noise = logged vs belief at the sample's time; x, y, z,")
-    print("  along, cross: true;")
-    print("  all at the tick (the truth's clock from the commands); age = how old the logged state is then")
+    print("  of 'true' no controller removes); tel.noise = logged vs belief at the sample's time;")
+    print("  x, y, z, along, cross: of true; all at the tick (the truth's clock from the commands);")
+    print("  age = how old the logged state is at the tick")
     print(f"circle RMSE of the logged state: placeholder {rmse['placeholder']:.4f} m, identified "
           f"{rmse['identified']:.4f} m, ratio {ratio:.2f}")
     print(f"circle RMSE of the true state:   placeholder {rmse_true['placeholder']:.4f} m, identified "
