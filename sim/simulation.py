@@ -75,6 +75,19 @@ class Simulation:
     :meth:`advance` integrates in steps of exactly ``1 / physics_rate_hz`` until the simulation
     clock reaches ``now``, so the truth trajectory depends only on *which step* each message
     arrived before, never on wall-clock jitter of the steps themselves.
+
+    The autopilot's controller runs once per step *boundary* (:meth:`_cycle`): it computes the
+    command held over the following step from what had arrived by then, so a setpoint acts from
+    the first boundary at or after its arrival, never before it (up to one step, ``dt_s``, after
+    it).  That is what the real stacks do: PX4's ``MulticopterPositionControl::Run``
+    (``src/modules/mc_pos_control/MulticopterPositionControl.cpp``) runs on each
+    vehicle_local_position update and takes the newest trajectory_setpoint there
+    (``_trajectory_setpoint_sub.update(&_setpoint)``), the one mavlink_receiver published on
+    receipt; ArduCopter's ``handle_message_set_position_target_local_ned`` only stores the
+    target (``mode_guided.set_velocity``), flown by ``ModeGuided::run`` at the next
+    ``FAST_TASK(update_flight_mode)`` of the 400 Hz main loop (``ArduCopter/Copter.cpp``
+    ``scheduler_tasks``).  :meth:`receive` first runs the boundaries that fell due before the
+    message (a late scheduler must not let it act on a step already begun).
     """
 
     MAX_CATCH_UP_S = 0.5
@@ -112,6 +125,8 @@ class Simulation:
         self.boot_count = 1
         self._reboot_at_s = sim.reboot_at_s
         self._silent_until: float | None = None  # monotonic s, while rebooting
+        # the controller cycle at the start boundary: the first step's command (held in self.u)
+        self._outbox: list[Outgoing] = self._cycle(self.t0)
 
     @property
     def sim_time_s(self) -> float:
@@ -129,7 +144,12 @@ class Simulation:
         return step if self.rebooting else min(step, self.autopilot.next_due())
 
     def receive(self, msg: Msg, now: float) -> list[Outgoing]:
-        """Hand one decoded message to the autopilot; returns what to send."""
+        """Hand one decoded message, arrived at ``now``, to the autopilot; returns its replies.
+
+        The step boundaries up to ``now`` are run first (their broadcasts go out with the next
+        :meth:`advance`), so the message acts from the first boundary after its arrival.
+        """
+        self._outbox += self._run_steps(now)
         if self.rebooting:
             return []
         return self.autopilot.handle(msg, now)
@@ -156,14 +176,15 @@ class Simulation:
         self.boot_count += 1
         log.warning("autopilot booted (boot %d)", self.boot_count)
 
-    def _step(self, t_step: float) -> list[Outgoing]:
-        """One physics step at ``t_step``: estimator, autopilot, truth."""
+    def _cycle(self, t_b: float) -> list[Outgoing]:
+        """The autopilot's cycle at the step boundary ``t_b`` (monotonic s, state at ``t_b``):
+        reboot, estimator, timeouts and events, then the command held over the next step."""
         out: list[Outgoing] = []
-        t_rel = self.sim_time_s + self.dt_s
+        t_rel = self.sim_time_s
         if self._reboot_at_s is not None and t_rel >= self._reboot_at_s:
-            self._reboot(t_step)
-        if self._silent_until is not None and t_step >= self._silent_until:
-            self._boot(t_step)
+            self._reboot(t_b)
+        if self._silent_until is not None and t_b >= self._silent_until:
+            self._boot(t_b)
         est, ap = self.estimator, self.autopilot
         if not self.rebooting:
             for kind, delta in est.update(t_rel):
@@ -176,19 +197,27 @@ class Simulation:
         x = est.local(self.vehicle.state)
         if self.rebooting:
             ap._x = x
-            self.u = ap.command(t_step, x)  # disarmed: on the ground nothing, in the air a fall
+            self.u = ap.command(t_b, x)  # disarmed: on the ground nothing, in the air a fall
         else:
-            out += ap.update(t_step, x)
-            self.u = ap.command(t_step, x)
-        self.vehicle.step(self.u, self.dt_s)
-        self.steps += 1
-        if self.on_row is not None:
-            self.on_row(TruthRow(self.sim_time_s, self.vehicle.state, self.u.copy(),
-                                 self.vehicle.wind(), ap.mode, ap.armed, est.error_enu_m))
+            out += ap.update(t_b, x)
+            self.u = ap.command(t_b, x)
         return out
 
-    def advance(self, now: float) -> list[Outgoing]:
-        """Integrate up to ``now`` in fixed steps, then emit the telemetry that is due."""
+    def _step(self, t_step: float) -> list[Outgoing]:
+        """One physics step ending at ``t_step`` under the command of its start boundary, then
+        the cycle at ``t_step``; the row has the state and estimator error at ``t_step`` and the
+        command (with its mode and arming) that acted over the step."""
+        u, mode, armed = self.u.copy(), self.autopilot.mode, self.autopilot.armed
+        self.vehicle.step(u, self.dt_s)
+        self.steps += 1
+        out = self._cycle(t_step)
+        if self.on_row is not None:
+            self.on_row(TruthRow(self.sim_time_s, self.vehicle.state, u, self.vehicle.wind(), mode, armed,
+                                 self.estimator.error_enu_m))
+        return out
+
+    def _run_steps(self, now: float) -> list[Outgoing]:
+        """Integrate every step that ends by ``now`` (skipping ahead after a stall)."""
         out: list[Outgoing] = []
         behind = now - (self.t0 + self.steps * self.dt_s)
         if behind > self.MAX_CATCH_UP_S:  # stalled (debugger, suspend): do not fast-forward
@@ -198,6 +227,12 @@ class Simulation:
             log.warning("simulation fell %.2f s behind real time; skipped ahead", behind)
         while self.t0 + (self.steps + 1) * self.dt_s <= now:
             out += self._step(self.t0 + (self.steps + 1) * self.dt_s)
+        return out
+
+    def advance(self, now: float) -> list[Outgoing]:
+        """Integrate up to ``now`` in fixed steps, then emit the telemetry that is due."""
+        out, self._outbox = self._outbox, []
+        out += self._run_steps(now)
         ap = self.autopilot
         if not self.rebooting and ap.next_due() <= now:
             est = self.estimator

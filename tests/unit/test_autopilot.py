@@ -224,6 +224,28 @@ def test_ardupilot_guid_timeout_zeroes_velocity():
     assert sim.u == pytest.approx(np.zeros(4))
 
 
+@pytest.mark.parametrize(("flavour", "mode"), [("px4", 6), ("ardupilot", 4)])
+def test_setpoint_acts_from_the_first_step_boundary_after_its_arrival(flavour, mode):
+    # PX4 MulticopterPositionControl::Run / ArduCopter ModeGuided::run take the newest setpoint
+    # at their next cycle: a command never acts on a physics step begun before it arrived, even
+    # when the simulation is late to integrate (receive runs the boundaries already due first)
+    sim = make_sim(flavour, hover_z=2.0)
+    rows = []
+    sim.on_row = rows.append
+    run(sim, 100.3, stream=sp(frame=1))  # zero velocity, yaw rate 0
+    assert ack_result(sim.autopilot, cmd(176, 1, mode), 100.3) == m.MAV_RESULT_ACCEPTED
+    run(sim, 102.0, stream=sp(frame=1))
+    north, south = sp(1.0, frame=1), sp(-1.0, frame=1)
+    sim.receive(north, 102.004)   # mid-step of [2.00, 2.01] s
+    sim.advance(102.03)
+    sim.receive(south, 102.047)   # steps after 2.03 s not integrated yet: [2.04, 2.05] began before it
+    sim.advance(102.08)
+    u_y = {round(r.t_s, 2): float(r.command[1]) for r in rows if r.t_s > 1.995}  # body left = north
+    assert u_y[2.01] == pytest.approx(0.0, abs=1e-9)            # the step it arrived in: the old command
+    assert u_y[2.02] == u_y[2.03] == u_y[2.04] == u_y[2.05] == pytest.approx(1.0)
+    assert [u_y[t] for t in (2.06, 2.07, 2.08)] == pytest.approx([-1.0] * 3)
+
+
 # --------------------------------------------------------------------------- telemetry
 
 
