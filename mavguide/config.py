@@ -315,8 +315,9 @@ class TruthConfig:
     seed: int = _r(0, "random seed", ge=0)
     substeps: int = _r(4, "RK4 sub-steps per δ (scenarios) or per physics step (mavguide-sim)", ge=4, le=1000)
     actuation_delay_s: float = _r(
-        0.0, "pure delay between a command and its effect on the truth model (s); 0 = none (mavguide-sim, "
-        "and in-process runs over [truth.link]; the direct in-process plant has none)", ge=0.0, le=1.0
+        0.0, "pure delay between a command and its effect on the truth model (s), exact (not rounded to "
+        "the step); 0 = none (mavguide-sim and every in-process run, direct or over [truth.link])",
+        ge=0.0, le=1.0
     )
     link: LinkConfig = _r(LinkConfig(), "in-process runs over a simulated link ([truth.link])")
 

@@ -292,12 +292,14 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
 
 
 def make_plant(cfg: Config, *, disturbances: bool = True) -> TruthVehicle:
-    """The scenario's true vehicle (``[truth]``); without gusts and noise if not ``disturbances``."""
+    """The scenario's true vehicle (``[truth]``, its ``actuation_delay_s`` included); without gusts
+    and noise if not ``disturbances``."""
     tr = cfg.truth
     if not disturbances:
-        return TruthVehicle(tr.params(cfg.model), tr.initial_state, substeps=tr.substeps)
+        return TruthVehicle(tr.params(cfg.model), tr.initial_state, substeps=tr.substeps,
+                            actuation_delay_s=tr.actuation_delay_s)
     return TruthVehicle(tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, noise=tr.noise,
-                        seed=tr.seed, substeps=tr.substeps)
+                        seed=tr.seed, substeps=tr.substeps, actuation_delay_s=tr.actuation_delay_s)
 
 
 def _run_overrides(cfg: Config, run: RunConfig) -> Config:

@@ -6,9 +6,10 @@ Differences from the controller's model, all deliberate and seeded:
 - the paper's wind gust (30) on any inertial axis, added to η̇ as a wind velocity (m/s);
 - optional Gaussian measurement noise on what :meth:`TruthVehicle.measure` returns;
 - optional ground plane z ≥ 0 (ENU, z up): on it the vehicle is *landed* and cannot sink;
-- optional pure actuation delay (``actuation_delay_s``): a command acts that long after it was
-  given (the smallest stand-in for the link and autopilot latency of a real vehicle; until the
-  simulator has a link-latency model, ``mavguide identify``'s done-when check uses it).
+- optional pure actuation delay (``actuation_delay_s``): a command acts exactly that long after
+  it was given, a FIFO by time (a step is split where a queued command falls due, so the delay
+  is not rounded to the step); the vehicle's own setpoint-to-response latency, used by
+  ``mavguide-sim``, the in-process runs (direct and over ``[truth.link]``) and ``identify``.
 
 Pure: time is an argument, never read from a clock.  ENU/FLU frame as in ``mavguide.control.model``.
 """
@@ -25,6 +26,7 @@ from mavguide.config import Gust, NoiseSpec
 from mavguide.control.model import NX, ModelParams, dynamics
 
 _AXES = {"x": 0, "y": 1, "z": 2}
+_DUE_EPS_S = 1e-9  # a queued command due within this of a step boundary acts from that boundary
 
 
 def gust_velocity(gusts: Sequence[Gust], t_s: float) -> NDArray[np.float64]:
@@ -78,7 +80,7 @@ class TruthVehicle:
         if not actuation_delay_s >= 0.0:
             raise ValueError("actuation_delay_s must be >= 0")
         self.actuation_delay_s = float(actuation_delay_s)
-        self._pending: list[tuple[float, NDArray[np.float64]]] = []  # (time given, command)
+        self._pending: list[tuple[float, NDArray[np.float64]]] = []  # (time it acts from, command)
         self._applied = np.zeros(4)
         x = np.asarray(x0, dtype=float).reshape(NX).copy()
         if not np.all(np.isfinite(x)):
@@ -121,26 +123,52 @@ class TruthVehicle:
         return xd
 
     def step(self, u: ArrayLike, dt_s: float) -> None:
-        """Advance ``dt_s`` seconds with command ``u`` (4,) held constant (RK4, sub-stepped)."""
+        """Advance ``dt_s`` seconds with command ``u`` (4,) given now (RK4, sub-stepped).
+
+        Without an actuation delay ``u`` acts over the whole step.  With one, ``u`` joins the
+        queue and acts from now + ``actuation_delay_s``; until then the older commands act, each
+        from its own time, the step split where one falls due (a split segment gets its share of
+        the ``substeps``, at least one).
+        """
         uu = np.asarray(u, dtype=float).reshape(4)
         if not np.all(np.isfinite(uu)):
             raise ValueError("command must be finite")
         if dt_s <= 0.0:
             return
-        if self.actuation_delay_s > 0.0:
-            # the command given now acts from t + delay; until then the older one still acts
-            self._pending.append((self._t, uu.copy()))
-            due = self._t - self.actuation_delay_s + 1e-9
-            while self._pending and self._pending[0][0] <= due:
+        if self.actuation_delay_s <= 0.0:
+            self._integrate(uu, dt_s, self.substeps)
+            return
+        self._pending.append((self._t + self.actuation_delay_s, uu.copy()))
+        t_end = self._t + dt_s
+        split = False
+        while True:
+            while self._pending and self._pending[0][0] <= self._t + _DUE_EPS_S:
                 self._applied = self._pending.pop(0)[1]
-            uu = self._applied
-        h = dt_s / self.substeps
+            nxt = self._pending[0][0] if self._pending else math.inf
+            if nxt >= t_end - _DUE_EPS_S:  # nothing falls due inside the rest of the step
+                if not split:
+                    self._integrate(self._applied, dt_s, self.substeps)
+                    return
+                self._integrate(self._applied, t_end - self._t, self._share(t_end - self._t, dt_s))
+                self._t = t_end
+                return
+            seg = nxt - self._t
+            self._integrate(self._applied, seg, self._share(seg, dt_s))
+            split = True
+
+    def _share(self, seg_s: float, dt_s: float) -> int:
+        """RK4 sub-steps of a segment ``seg_s`` of a step ``dt_s`` (s): its share, at least one."""
+        return max(1, math.ceil(self.substeps * seg_s / dt_s - 1e-9))
+
+    def _integrate(self, u: NDArray[np.float64], dt_s: float, substeps: int) -> None:
+        """RK4 over ``dt_s`` (s) in ``substeps`` equal sub-steps, ``u`` held; ground; yaw wrapped."""
+        h = dt_s / substeps
         x, t = self._x, self._t
-        for _ in range(self.substeps):
-            k1 = self._f(x, uu, t)
-            k2 = self._f(x + 0.5 * h * k1, uu, t + 0.5 * h)
-            k3 = self._f(x + 0.5 * h * k2, uu, t + 0.5 * h)
-            k4 = self._f(x + h * k3, uu, t + h)
+        for _ in range(substeps):
+            k1 = self._f(x, u, t)
+            k2 = self._f(x + 0.5 * h * k1, u, t + 0.5 * h)
+            k3 = self._f(x + 0.5 * h * k2, u, t + 0.5 * h)
+            k4 = self._f(x + h * k3, u, t + h)
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
             t += h
             if self.ground and x[2] < 0.0:

@@ -133,3 +133,20 @@ def test_fly_linked_is_the_runners_loop() -> None:
                             label="nmpc")
     assert fly_linked(cfg, link=link, seed=4, duration_s=3.0) == ours
     assert np.all(tr.horizon == cfg.controller.horizon)
+
+
+@pytest.mark.parametrize("disturbances", [True, False])
+def test_direct_plant_applies_truth_actuation_delay(disturbances: bool) -> None:
+    """`truth.actuation_delay_s` acts on the direct in-process plant too (it was ignored there):
+    from rest, a 1 m/s forward command given at t = 0 and held for δ = 0.1 s moves the vehicle
+    only after 30 ms, the first-order response u(δ) = K·(1 − exp(−(δ − d)/τ))."""
+    base = config.load(CONFIGS / "default.toml")
+    cfg = dataclasses.replace(base, truth=dataclasses.replace(base.truth, actuation_delay_s=0.03, gusts=(),
+                                                             noise=config.NoiseSpec()))
+    plant = runner.make_plant(cfg, disturbances=disturbances)
+    k, tau = plant.params.gain[0], plant.params.tau_s[0]
+    plant.step((1.0, 0.0, 0.0, 0.0), 0.1)
+    assert plant.state[4] == pytest.approx(k * (1.0 - math.exp(-0.07 / tau)), rel=1e-5)
+    undelayed = runner.make_plant(base, disturbances=False)
+    undelayed.step((1.0, 0.0, 0.0, 0.0), 0.1)
+    assert undelayed.state[4] == pytest.approx(k * (1.0 - math.exp(-0.1 / tau)), rel=1e-5)

@@ -183,3 +183,39 @@ def test_rejects_non_finite_input() -> None:
     veh.step([1.0, 0.0, 0.0, 0.0], 0.0)  # a zero step is a no-op
     np.testing.assert_array_equal(veh.state, np.zeros(8))
     assert veh.t_s == 0.0
+
+
+def test_actuation_delay_is_exact_not_rounded_up_to_the_step() -> None:
+    """δ = 0.1 s steps, a 40 ms delay, a new command every step: the vehicle flies exactly the
+    undelayed response to the same commands shifted by 40 ms (a reference stepped at 10 ms);
+    rounding the delay up to the step (the old FIFO) would shift them by 100 ms."""
+    d, dt = 0.04, 0.1
+    x0 = np.array([0.0, 0.0, 1.0, 0.3, 0.0, 0.0, 0.0, 0.0])
+    cmds = [np.array([math.sin(0.7 * k), 0.5, -0.3 * (k % 2), 0.8 * math.cos(k)]) for k in range(20)]
+    veh = TruthVehicle(MODEL, x0, substeps=5, actuation_delay_s=d)
+    ref = TruthVehicle(MODEL, x0, substeps=1)
+    for k, u in enumerate(cmds):
+        veh.step(u, dt)
+        for j in range(10):  # over [k·δ + j·10 ms, …): the command given last at or before t − d
+            t = k * dt + j * 0.01
+            i = math.floor((t - d) / dt + 1e-9)
+            ref.step(cmds[i] if i >= 0 else np.zeros(4), 0.01)
+        _same_state(veh.state, ref.state, 1e-6)
+        assert veh.t_s == pytest.approx((k + 1) * dt, abs=1e-12)
+    assert np.linalg.norm(veh.state[4:8]) > 0.3  # it did move
+
+
+def test_actuation_delay_on_a_step_boundary_splits_nothing() -> None:
+    """A delay that is a whole number of steps (the simulator: 40 ms at 100 Hz) is a pure shift
+    by steps, bit for bit: the k-th state is the undelayed vehicle's (k − 4)-th."""
+    x0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    cmds = [np.array([0.5 * math.sin(0.3 * k), 0.2, 0.1, 0.4]) for k in range(60)]
+    veh = TruthVehicle(MODEL, x0, actuation_delay_s=0.04)
+    ref = TruthVehicle(MODEL, x0)
+    ref_states = [ref.state]
+    for u in [np.zeros(4)] * 4 + cmds[:-4]:
+        ref.step(u, 0.01)
+        ref_states.append(ref.state)
+    for k, u in enumerate(cmds):
+        veh.step(u, 0.01)
+        _same_state(veh.state, ref_states[k + 1], 1e-12)
