@@ -106,12 +106,19 @@ def circle_keys(a: argparse.Namespace) -> tuple[dict[str, Any] | None, str]:
 def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
     """The guided ticks of the second half of a circle flight, with the simulator's truth.
 
-    Returns arrays over those ticks: ``t_ref`` (s), ``ref``, ``logged`` (the daemon's logged state:
-    the latest telemetry sample at the tick), ``true`` (the simulator's true position at the tick)
-    and ``belief`` (true + the autopilot estimator's own error, truth.csv ``est_err_*``: what
-    LOCAL_POSITION_NED reports before the telemetry's white noise), all (n, 3) ENU m in the log's
-    path frame, and ``belief_at_sample`` (the belief when the logged sample was taken);
-    ``telemetry_age_s``, how much older than the tick the logged state is (s).
+    Returns arrays over those ticks: ``t_ref`` (s, the reference time of ``ref``), ``ref``,
+    ``logged`` (the daemon's logged state: the latest telemetry sample at the tick), ``true`` (the
+    simulator's true position at the instant ``ref`` is for) and ``belief`` (true + the autopilot
+    estimator's own error, truth.csv ``est_err_*``: what LOCAL_POSITION_NED reports before the
+    telemetry's white noise), all (n, 3) ENU m in the log's path frame, and ``belief_at_sample``
+    (the belief when the logged sample was taken); ``telemetry_age_s``, how much older than the
+    tick the logged state is (s, fitted on the positions).
+
+    The daemon logs ``x_ref`` at the reference time the logged state describes (guidance.csv
+    ``t_x_s``, its estimate of the sample's time), ``t_ref_s − t_x_s`` before the tick; the truth
+    is taken that much before the tick too, so true and reference are at one instant whatever the
+    daemon's estimate of the age.  A log without ``t_x_s`` (before it existed) has ``x_ref`` at
+    the tick: age 0.
 
     Clocks: the daemon's tick (guidance.csv ``t_wall_s``) is put on truth.csv's clock through the
     commands: a setpoint logged at a tick leaves ``solve_wait_ms`` later and acts in the truth
@@ -163,6 +170,9 @@ def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
     c_cmd = float(fine[int(np.argmin([cmd_cost(c, all_sent) for c in fine]))])
     guided = np.asarray(g["action"]) == "guide"
     t_ref = np.asarray(g["t_ref_s"], float)
+    names_g = g.dtype.names or ()
+    t_x = np.asarray(g["t_x_s"], float) if "t_x_s" in names_g else t_ref
+    age = np.nan_to_num(t_ref - t_x)  # how long before the tick x and x_ref are (s)
     sel = sent & (t_ref >= 0.5 * np.nanmax(np.where(guided, t_ref, np.nan)))
     ref = np.column_stack([np.asarray(g[k], float) for k in ("x_ref", "y_ref", "z_ref")])
     idx = np.flatnonzero(sel)
@@ -172,9 +182,9 @@ def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
     for b in range(0, idx.size, 50):
         blk = idx[b:b + 50]
         c = float(fine[int(np.argmin([cmd_cost(c, blk) for c in fine]))]) - uplink_delay_s
-        true[b:b + 50] = at(tw[blk] + c, pos) + origin
-        belief[b:b + 50] = at(tw[blk] + c, bel_src) + origin
-    return {"t_ref": t_ref[idx], "ref": ref[idx], "logged": meas[idx], "true": true, "belief": belief,
+        true[b:b + 50] = at(tw[blk] + c - age[blk], pos) + origin
+        belief[b:b + 50] = at(tw[blk] + c - age[blk], bel_src) + origin
+    return {"t_ref": t_x[idx], "ref": ref[idx], "logged": meas[idx], "true": true, "belief": belief,
             "belief_at_sample": at(tw[idx] + c_meas, bel_src) + origin,
             "telemetry_age_s": c_cmd - uplink_delay_s - c_meas}
 

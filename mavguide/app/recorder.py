@@ -3,9 +3,11 @@
 - ``flight.tlog``: the standard telemetry log, both directions: per frame an 8-byte big-endian
   timestamp (µs since the Unix epoch) followed by the raw MAVLink frame, the format
   ``pymavlink.mavutil.mavlink_connection("x.tlog")`` reads (its ``mavlogfile``).
-- ``guidance.csv``: one row per control tick: time, state x, reference x_r (ENU/FLU), command u
-  (FLU, z up, CCW), horizon N, the tick's solve wait and the solver's t_p, status, fallback,
-  slack, V (14), clearance, phase and action.
+- ``guidance.csv``: one row per control tick: the tick's time and reference time, the reference
+  time the logged state describes and the one the command was computed for
+  (:class:`~mavguide.link.loop.TickRecord`), the measured state x, the reference x_r at the
+  state's time (ENU/FLU), command u (FLU, z up, CCW), horizon N, the tick's solve wait and the
+  solver's t_p, status, fallback, slack, V (14), clearance, phase and action.
 - ``summary.json``: ``{"runs": [{"label": ..., <the scenario summary keys>}], ...}`` computed
   over the guided ticks with :func:`summarize` (:func:`mavguide.control.metrics.summarize`, the
   definitions of the scenarios).
@@ -44,7 +46,7 @@ log = logging.getLogger(__name__)
 MAX_PLOT_POINTS = 600
 STATE_NAMES = ("x", "y", "z", "psi", "u", "v", "w", "r")
 CSV_HEADER = (
-    ["t_wall_s", "t_ref_s", "phase", "action"]
+    ["t_wall_s", "t_ref_s", "t_x_s", "t_law_s", "phase", "action"]
     + [f"{n}" for n in STATE_NAMES] + [f"{n}_ref" for n in STATE_NAMES]
     + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_wait_ms", "t_p_ms", "status", "fallback",
        "slack", "lyapunov", "clearance_m", "reason", "cert_bound", "cert_scale"]
@@ -165,7 +167,8 @@ def read_csv(path: str | Path) -> list[TickRecord]:
 
             clr = row.get("clearance_m", "")
             out.append(TickRecord(
-                t_wall_s=num("t_wall_s"), t_ref_s=num("t_ref_s"), phase=row["phase"], action=row["action"],
+                t_wall_s=num("t_wall_s"), t_ref_s=num("t_ref_s"), t_x_s=num("t_x_s"), t_law_s=num("t_law_s"),
+                phase=row["phase"], action=row["action"],
                 x=np.array([num(n) for n in STATE_NAMES]),
                 x_ref=np.array([num(f"{n}_ref") for n in STATE_NAMES]),
                 u=np.array([num(k) for k in ("u_x", "u_y", "u_z", "u_psi")]), horizon=int(row["horizon"]),

@@ -112,8 +112,17 @@ class Controller(Protocol):
 class TickRecord:
     """One control tick as logged (a row of ``guidance.csv``).
 
-    ``t_wall_s`` monotonic seconds since the daemon started; ``t_ref_s`` reference time (NaN
-    when not guiding); ``x``/``x_ref`` (8,) ENU/FLU (NaN when unknown) — positions in the path frame
+    Times (s): ``t_wall_s`` the tick, monotonic since the daemon started; ``t_ref_s`` the tick's
+    reference time (tick − engage; NaN before the engage); ``t_x_s`` the reference time of the
+    instant the logged ``x`` describes: its LOCAL_POSITION_NED's vehicle timestamp mapped onto the
+    loop clock (:class:`~mavguide.control.estimation.VehicleClock`) minus the one-way link latency,
+    minus the engage time (negative on the first guided tick: the sample predates the engage) —
+    ``t_ref_s − t_x_s`` is the telemetry's age at the tick; ``t_law_s``
+    the reference time the command was computed for (``t_ref_s`` plus the delay compensation's
+    lead, the time of the predicted state; ``t_ref_s`` without it; NaN when nothing was computed).
+    ``x`` (8,) ENU/FLU the measured state (the latest accepted telemetry at the tick, before any
+    filter or prediction), ``x_ref`` the reference at ``t_x_s`` (so ``x − x_ref`` is the tracking
+    error at one instant), NaN when unknown — positions in the path frame
     from the first guided tick on (``reference.origin = "engage"`` translates them there at engage,
     re-anchored on estimator resets), in the vehicle's local frame before; ``u`` (4,) the command
     sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
@@ -139,13 +148,16 @@ class TickRecord:
     reason: str = ""
     cert_bound: float = math.nan   # the discrete certificate's bound on V at the next tick
     cert_scale: float = math.nan   # its projection of the plan's û₀ toward sat h (1: unchanged)
+    t_x_s: float = math.nan        # the reference time the logged x describes (s)
+    t_law_s: float = math.nan      # the reference time the command was computed for (s)
 
     def row(self) -> list[Any]:
         """The CSV row."""
         def f(v: float) -> str:
             return f"{v:.6g}"
 
-        return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", self.phase, self.action]
+        return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", f"{self.t_x_s:.4f}", f"{self.t_law_s:.4f}",
+                 self.phase, self.action]
                 + [f(v) for v in self.x] + [f(v) for v in self.x_ref] + [f(v) for v in self.u]
                 + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
                    f(self.slack), f(self.lyapunov),
@@ -155,7 +167,10 @@ class TickRecord:
 
 @dataclass(frozen=True, slots=True)
 class TickStatus:
-    """What a tick did, for the progress display: times (s), N, solve wait (ms), error (m)."""
+    """What a tick did, for the progress display: times (s), N, solve wait (ms), error (m).
+
+    ``pos_err_m``: ‖p − p_r‖ of the record, the measured position against the reference at the
+    time it describes (:class:`TickRecord` ``t_x_s``); NaN when no command was computed."""
 
     t_wall_s: float
     t_ref_s: float
@@ -293,6 +308,7 @@ class _Tick:
     job: SolveJob | None = None
     busy_reason: str = ""
     measured: TickPlan | None = None  # the companion's plan before delay compensation (recorded)
+    sample_s: float = math.nan  # loop-clock time the measured state describes (s)
     law_lbsc: bool = False  # controller.law = "lbsc": h(x) flies, no job
 
 
@@ -418,8 +434,23 @@ class GuidanceLoop:
     def _link_latency_s(self) -> float:
         """One-way latency (s): ``estimator.link_latency_s``; without it half the median TIMESYNC
         round trip measured on the link (0 before the first answer)."""
-        assert self.compensator is not None
-        return self.compensator.link_latency(self.timesync.one_way_s)
+        measured = self.timesync.one_way_s
+        if self.compensator is not None:
+            return self.compensator.link_latency(measured)
+        if self.cfg.estimator.link_latency_s is not None:  # the compensator's rule, without one
+            return self.cfg.estimator.link_latency_s
+        return measured if measured is not None and math.isfinite(measured) else 0.0
+
+    def _sample_time_s(self) -> float:
+        """When the latest accepted LOCAL_POSITION_NED was measured, on the loop clock (s): its
+        vehicle timestamp mapped onto the loop clock (:class:`VehicleClock`: the fastest arrival
+        seen) minus the one-way link latency; its arrival minus the latency before the mapping
+        exists; NaN before any sample."""
+        comp = self.companion
+        if comp.position_boot_ms < 0:
+            return math.nan
+        t_local = self._vehicle_clock.local(comp.position_boot_ms / 1000.0)
+        return (t_local if math.isfinite(t_local) else comp.position_rx_s) - self._link_latency_s()
 
     def _check_frame(self) -> None:
         """The companion moved its path frame (the engage re-anchors it): the compensator's estimate
@@ -440,19 +471,15 @@ class GuidanceLoop:
         the one-way link latency."""
         comp = self.companion
         self._check_frame()
+        if comp.position_boot_ms >= 0:  # every sample maps the vehicle's clock (the log's t_x_s too)
+            self._vehicle_clock.observe(comp.position_boot_ms / 1000.0, comp.position_rx_s)
         if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
             return
         if not comp.trusted:  # a glitch or a bad-estimate flag: the companion holds; never filter it in
             self._sample_rx_s = comp.state_rx_s
             return
         self._sample_rx_s = comp.state_rx_s
-        # the sample's time: the position's vehicle timestamp on our clock (fastest arrival seen),
-        # minus the one-way latency; the arrival time when the mapping is not there yet
-        boot_s = comp.position_boot_ms / 1000.0
-        self._vehicle_clock.observe(boot_s, comp.position_rx_s)
-        t_local = self._vehicle_clock.local(boot_s)
-        t_meas = (t_local if math.isfinite(t_local) else comp.position_rx_s) - self._link_latency_s()
-        self.compensator.observe(comp.state(), t_meas)
+        self.compensator.observe(comp.state(), self._sample_time_s())
 
     def _compensated(self, plan: TickPlan, now_s: float) -> TickPlan:
         """The tick's plan with the filtered state predicted to when its command acts, and the
@@ -559,7 +586,7 @@ class GuidanceLoop:
         measured = plan
         if plan.action is Action.GUIDE:
             plan = self._compensated(plan, now_s)
-        tk = _Tick(now_s, plan, measured=measured)
+        tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s())
         self._tick = tk
         if plan.action is not Action.GUIDE:
             return TickStart(tuple(out), None, 0.0)
@@ -617,9 +644,9 @@ class GuidanceLoop:
             out = self._send_setpoint(None, now_s)
             if out:
                 self._sent(np.zeros(4), now_s)
-            rec, status = self._record(plan, tk.now_s, np.zeros(4))
+            rec, status = self._record(tk, np.zeros(4))
         elif self.companion.vehicle is not None:
-            rec, status = self._record(plan, tk.now_s, np.full(4, np.nan))
+            rec, status = self._record(tk, np.full(4, np.nan))
         phase = self.companion.phase
         if self.finished_at_s is None and phase in (Phase.FINISHED, Phase.LANDING, *_ENDED):
             self.finished_at_s = now_s
@@ -678,13 +705,13 @@ class GuidanceLoop:
             self.fallback_run = 0
         if not self.companion.may_command():  # the pilot took over while we were solving
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
-            rec, status = self._record(tk.measured or plan, tk.now_s, np.full(4, np.nan), res, waited_ms, t_p)
+            rec, status = self._record(tk, np.full(4, np.nan), res, waited_ms, t_p)
             return [], rec, status
         out = self._send_setpoint(res.command, now_s, float(x[3]))
         if out:
             self.metrics.guided_setpoint_s.append(now_s)
             self._sent(res.command, now_s)
-        rec, status = self._record(tk.measured or plan, tk.now_s, res.command, res, waited_ms, t_p)
+        rec, status = self._record(tk, res.command, res, waited_ms, t_p)
         return out, rec, status
 
     # ------------------------------------------------------------------ output
@@ -713,16 +740,27 @@ class GuidanceLoop:
         self.metrics.setpoints += len(out)
         return out
 
-    def _record(self, plan: TickPlan, now_s: float, u: NDArray[np.float64], res: StepResult | None = None,
+    def _record(self, tk: _Tick, u: NDArray[np.float64], res: StepResult | None = None,
                 waited_ms: float = math.nan, t_p_s: float = math.nan) -> tuple[TickRecord, TickStatus]:
+        """The tick's record: the measured state (the companion's plan before delay compensation)
+        against the reference at the time that state describes (``t_x_s``), not at the tick."""
         comp = self.companion
-        x = plan.x if plan.x is not None else (comp.state() if comp.has_state else np.full(8, np.nan))
+        plan = tk.measured or tk.plan
+        now_s = tk.now_s
+        if plan.x is not None:
+            x, sample_s = plan.x, tk.sample_s
+        elif comp.has_state:  # not guiding: the latest sample, read now
+            x, sample_s = comp.state(), self._sample_time_s()
+        else:
+            x, sample_s = np.full(8, np.nan), math.nan
         t_ref = comp.reference_time_s(now_s)
-        xr = self.lbsc.reference.at(t_ref, plan.offset_m)[0] if math.isfinite(t_ref) else np.full(8, np.nan)
+        t_x = comp.reference_time_s(sample_s) if math.isfinite(sample_s) else math.nan
+        xr = self.lbsc.reference.at(t_x, plan.offset_m)[0] if math.isfinite(t_x) else np.full(8, np.nan)
         d = res.diag if res is not None else None
         rec = TickRecord(
             t_wall_s=now_s - self.t0_s,
-            t_ref_s=t_ref, phase=str(plan.phase), action=str(plan.action), x=np.asarray(x, float),
+            t_ref_s=t_ref, t_x_s=t_x, t_law_s=tk.plan.t_ref_s if res is not None else math.nan,
+            phase=str(plan.phase), action=str(plan.action), x=np.asarray(x, float),
             x_ref=xr, u=np.asarray(u, float), horizon=d.horizon if d else 0, solve_wait_ms=waited_ms,
             t_p_ms=t_p_s * 1e3 if d and not d.fallback else math.nan, status=d.status if d else "",
             fallback=bool(d.fallback) if d else False, slack=d.slack if d else math.nan,

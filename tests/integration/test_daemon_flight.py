@@ -99,10 +99,13 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
         g = Guidance(cfg, controller="lbsc")
         for r in guided:
             x = np.array([float(r[k]) for k in ("x", "y", "z", "psi", "u", "v", "w", "r")])
-            t_ref = float(r["t_ref_s"])
-            off = np.array([float(r[k]) for k in ("x_ref", "y_ref", "z_ref")]) - g.reference.at(t_ref)[0][0:3]
+            # x_ref is the reference at the state's own time t_x_s; h(x) was evaluated at t_law_s
+            t_x, t_law = float(r["t_x_s"]), float(r["t_law_s"])
+            assert t_law == float(r["t_ref_s"])  # no delay compensation: the tick's reference time
+            assert 0.0 < t_law - t_x < 0.3  # the telemetry's age at the tick (state_timeout_s bounds it)
+            off = np.array([float(r[k]) for k in ("x_ref", "y_ref", "z_ref")]) - g.reference.at(t_x)[0][0:3]
             u = np.array([float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")])
-            np.testing.assert_allclose(u, g.fallback(x, t_ref, off).command, atol=2e-4)  # CSV: 6 digits
+            np.testing.assert_allclose(u, g.fallback(x, t_law, off).command, atol=2e-4)  # CSV: 6 digits
     # --- convergence close to the in-process scenario of the same config (the same law)
     inproc = summarize(run_config(cfg, RunConfig(label="in-process", controller=law)))  # type: ignore[arg-type]
     assert run["steps"] >= 95

@@ -772,12 +772,13 @@ def test_signing_signs_everything_and_refuses_unsigned_vehicle_traffic() -> None
 
 
 def _hx_of_record(cfg: Config, rec: Any) -> np.ndarray:
-    """sat h(x) of (17)–(18) recomputed from a logged tick: its state, reference time and the path
-    offset that puts the reference at the logged x_ref."""
+    """sat h(x) of (17)–(18) recomputed from a logged tick: its state at the reference time the
+    law was evaluated at (``t_law_s``), with the path offset that puts the reference at the logged
+    x_ref (the reference at the state's own time, ``t_x_s``)."""
     g = Guidance(cfg, controller="lbsc")
-    xr0, _ = g.reference.at(rec.t_ref_s, (0.0, 0.0, 0.0))
+    xr0, _ = g.reference.at(rec.t_x_s, (0.0, 0.0, 0.0))
     offset = tuple(float(v) for v in rec.x_ref[0:3] - xr0[0:3])
-    return g.fallback(rec.x, rec.t_ref_s, offset).command
+    return g.fallback(rec.x, rec.t_law_s, offset).command
 
 
 def test_law_lbsc_flies_hx_on_every_guided_tick_without_the_worker() -> None:
@@ -860,3 +861,122 @@ def test_identification_flight_flies_its_excitation_whatever_the_law() -> None:
     from mavguide.app.identify import flight_config
 
     assert flight_config(config(controller={"law": "lbsc"})).controller.law == "nmpc"
+
+
+# ---------------------------------------------------------------------- the logged tracking error
+
+
+def _fly_the_reference_over_a_slow_downlink(cfg: Config, *, down_s: float, up_s: float,
+                                            until_s: float = 104.0) -> tuple[list[Any], list[Any],
+                                                                              list[tuple[float, float, Any]]]:
+    """A vehicle that is exactly on the reference (from the engage on, S(0) before), 50 Hz
+    telemetry stamped with its own clock (booted at loop time 90 s) that reaches the loop
+    ``down_s`` later, the loop's TIMESYNC requests answered over an ``up_s`` uplink, 10 Hz ticks
+    5 ms after a sample.  Returns the tick ends, the statuses and the samples sent
+    (true loop time, vehicle ms, ENU position)."""
+    import heapq
+
+    g = Guidance(cfg, controller="lbsc")
+    loop = GuidanceLoop(cfg, now_s=99.0)
+    tx = MavlinkCodec(1, 1)
+    rx = MavlinkCodec(1, 1)
+    mode, base = PX4_POSCTL, DISARMED
+    events: list[tuple[float, int, str, Any]] = []
+    seq = iter(range(10**9))
+
+    def at(t: float, kind: str, data: Any = None) -> None:
+        heapq.heappush(events, (t, next(seq), kind, data))
+
+    for k in range(int((until_s - 99.0) / 0.02)):
+        at(99.0 + 0.02 * k, "sample")
+    for k in range(int((until_s - 99.0) / 0.1)):
+        at(99.005 + 0.1 * k, "tick")
+        if k % 5 == 0:
+            at(99.01 + 0.1 * k, "vehicle_heartbeat")
+        if k % 10 == 0:
+            at(99.02 + 0.1 * k, "loop_heartbeat")
+    at(100.5, "offboard")
+    ends, statuses, samples = [], [], []
+
+    def position_enu(t: float) -> np.ndarray:
+        te = loop.companion.engaged_at_s
+        return g.reference.position(0.0 if te is None else max(0.0, t - te))
+
+    def deliver(now: float, transmits: Any) -> None:  # what the loop sends, seen by the vehicle
+        for data, _addr in transmits:
+            for m in rx.feed(data):
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    at(now + up_s, "timesync_request", int(m.ts1))
+
+    while events:
+        t, _, kind, data = heapq.heappop(events)
+        if kind == "sample":
+            boot_ms = round((t - 90.0) * 1000.0)
+            tv = 90.0 + boot_ms / 1000.0  # the instant the sample describes, on the loop clock
+            p, v = position_enu(tv), (position_enu(tv + 1e-3) - position_enu(tv - 1e-3)) / 2e-3
+            samples.append((tv, boot_ms, p))
+            lpn = mavlink2.MAVLink_local_position_ned_message(boot_ms, p[1], p[0], -p[2], v[1], v[0], -v[2])
+            att = mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0)
+            at(t + down_s, "datagram", tx.encode(lpn) + tx.encode(att))
+        elif kind == "datagram":
+            deliver(t, loop.datagram_received(data, VEH_ADDR, t))
+        elif kind == "vehicle_heartbeat":
+            hb = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                                    base, mode, mavlink2.MAV_STATE_ACTIVE, 3)
+            at(t + down_s, "datagram", tx.encode(hb))
+        elif kind == "timesync_request":  # the autopilot answers with its own time, ts1 echoed
+            ans = mavlink2.MAVLink_timesync_message(round((t - 90.0) * 1e9), data)
+            at(t + down_s, "datagram", tx.encode(ans))
+        elif kind == "loop_heartbeat":
+            deliver(t, loop.heartbeat(t))
+        elif kind == "offboard":
+            mode, base = PX4_OFFBOARD, ARMED
+        elif kind == "tick":
+            start = loop.tick(t)
+            deliver(t, start.transmits)
+            assert start.job is None  # law = "lbsc": no worker
+            end = loop.finish_tick(t)
+            deliver(t, end.transmits)
+            ends.append(end)
+            statuses.append(end.status)
+    return ends, statuses, samples
+
+
+@pytest.mark.parametrize("estimator", [{}, {"filter": True, "predict": True, "actuation_delay_s": 0.03}],
+                         ids=["raw", "filter+predict"])
+def test_logged_error_compares_the_sample_with_the_reference_at_its_time(estimator: dict[str, Any]) -> None:
+    """A vehicle exactly on the reference at 0.6 m/s, its telemetry 45 ms old at every tick (50 Hz,
+    40 ms downlink, a sample 5 ms before the tick): the logged x is the measured sample and x_ref
+    the reference at the time the sample describes (its vehicle timestamp on the loop clock minus
+    the TIMESYNC one-way latency), so the logged error and RMSE are ~0, not speed × age (27 mm with
+    the reference at the tick, as logged before); ``t_ref_s`` stays the tick's, ``t_ref_s − t_x_s``
+    is the telemetry's age, ``t_law_s`` the time the command was computed for (the prediction's,
+    ahead of the tick, with the delay compensation on)."""
+    from mavguide.app.recorder import summarize
+
+    cfg = config(controller={"law": "lbsc"}, estimator=estimator,
+                 reference={"origin": "absolute", "speed": 0.6, "duration_s": 20.0})
+    ends, statuses, samples = _fly_the_reference_over_a_slow_downlink(cfg, down_s=0.04, up_s=0.04)
+    recs = [e.record for e in ends if e.record is not None and e.record.action == "guide"]
+    assert len(recs) >= 30
+    engaged = recs[0].t_wall_s + 99.0  # the engage tick (t_ref = 0), on the loop clock
+    assert recs[0].t_ref_s == 0.0
+    errs, ages = [], []
+    for rec in recs:
+        tick = rec.t_wall_s + 99.0
+        tv, _ms, p = max((s for s in samples if s[0] + 0.04 <= tick + 1e-9), key=lambda s: s[0])
+        np.testing.assert_allclose(rec.x[0:3], p, atol=1e-6)  # the measured sample, float32 on the wire
+        assert rec.t_ref_s == pytest.approx(tick - engaged, abs=1e-9)
+        assert rec.t_x_s == pytest.approx(tv - engaged, abs=1e-6)  # the sample's own time
+        ages.append(rec.t_ref_s - rec.t_x_s)
+        if estimator:  # the command was computed for the predicted state's time, ahead of the tick
+            assert rec.t_law_s > rec.t_ref_s + 0.03
+        else:
+            assert rec.t_law_s == rec.t_ref_s
+        if rec.t_x_s >= 0.0:  # (before the engage the vehicle hovered at S(0))
+            errs.append(float(np.linalg.norm(rec.x[0:3] - rec.x_ref[0:3])))
+    assert ages == pytest.approx([0.045] * len(ages), abs=1e-6)  # 40 ms downlink + 5 ms to the tick
+    assert max(errs) < 1e-3, max(errs)  # was speed × age: 0.6 m/s × 45 ms
+    st = [s for s in statuses if s is not None and s.action == "guide" and math.isfinite(s.pos_err_m)]
+    assert max(s.pos_err_m for s in st[1:]) < 1e-3
+    assert summarize(recs)["rmse_pos_m"] < 1e-3

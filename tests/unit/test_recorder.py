@@ -125,3 +125,21 @@ def test_flight_png_with_obstacles_and_certificate_renders_from_the_files(tmp_pa
     assert recorder_main([str(tmp_path)]) == 0
     assert (tmp_path / "flight.png").exists()
     assert read_obstacles(tmp_path / "missing.json") == ()
+
+
+
+def test_the_state_and_law_times_read_back_from_the_csv(tmp_path: Path) -> None:
+    """``t_x_s`` (the reference time the logged state describes) and ``t_law_s`` (the one the
+    command was computed for) survive guidance.csv, next to ``t_ref_s`` (the tick's)."""
+    recs = [TickRecord(**{**{f: getattr(r, f) for f in r.__dataclass_fields__},
+                          "t_x_s": r.t_ref_s - 0.05, "t_law_s": r.t_ref_s + 0.07})
+            for r in (_rec(0.1 * i, 0.05) for i in range(20))]
+    rec = FlightRecorder(tmp_path)
+    for r in recs:
+        rec.tick(r)
+    rec.close(plot="none")
+    assert CSV_HEADER[:4] == ["t_wall_s", "t_ref_s", "t_x_s", "t_law_s"]
+    back = read_csv(tmp_path / "guidance.csv")
+    assert [r.t_ref_s for r in back] == pytest.approx([r.t_ref_s for r in recs], abs=1e-4)
+    assert [r.t_x_s for r in back] == pytest.approx([r.t_ref_s - 0.05 for r in recs], abs=1e-4)
+    assert [r.t_law_s for r in back] == pytest.approx([r.t_ref_s + 0.07 for r in recs], abs=1e-4)
