@@ -11,7 +11,8 @@
 - ``summary.json``: ``{"runs": [{"label": ..., <the scenario summary keys>}], ...}`` computed
   over the guided ticks with :func:`summarize` (:func:`mavguide.control.metrics.summarize`, the
   definitions of the scenarios).
-- ``flight.png``: path vs reference, altitude, position error and horizon, commands.
+- ``flight.png``: path vs reference, altitude, position error and horizon (none under
+  ``controller.law = "lbsc"``), commands and the certificate, V, obstacle clearance.
 
 File I/O only; no clock is read (times are arguments).
 """
@@ -28,7 +29,7 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import IO, TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -37,8 +38,12 @@ from mavguide.control.metrics import SUMMARY_KEYS
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.link.loop import TickRecord  # one tick as logged (defined by the loop)
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
 __all__ = [
-    "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "summarize",
+    "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "read_law",
+    "summarize",
 ]
 
 log = logging.getLogger(__name__)
@@ -141,7 +146,8 @@ class FlightRecorder:
         (self.out_dir / "summary.json").write_text(text + "\n")
         if plot == "inline":
             try:
-                plot_flight(self.records, self.out_dir / "flight.png", self.obstacles)
+                plot_flight(self.records, self.out_dir / "flight.png", self.obstacles,
+                            law=str(summary.get("law", "nmpc")))
             except Exception:  # a figure must never turn a clean exit into a crash
                 log.exception("could not write flight.png")
         elif plot == "detached":
@@ -186,10 +192,19 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[ObstacleConfig] = ()) -> Path:
+def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[ObstacleConfig] = (), *,
+                law: str = "nmpc") -> Path:
     """PNG of the flight: xy path vs reference with the obstacles and their r_s, z(t), position
-    error and N, commands with the ticks where the contraction certificate limited the plan's
+    error and N (``law = "lbsc"``, summary.json's ``law``: the error alone, the baseline has no
+    horizon), commands with the ticks where the contraction certificate limited the plan's
     first input, and V against the bound certified one tick earlier."""
+    flight_figure(records, obstacles, law=law).savefig(path)
+    return path
+
+
+def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleConfig] = (), *,
+                  law: str = "nmpc") -> Figure:
+    """The figure :func:`plot_flight` saves (3 × 2 panels; a twin N axis only under the NMPC)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
@@ -228,10 +243,13 @@ def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[O
     ax = axs[1, 0]
     err = np.linalg.norm(x[:, 0:3] - xr[:, 0:3], axis=1)
     ax.plot(t[guided], err[guided], label="‖p − p_r‖ [m]")
-    ax.set(xlabel="t [s]", ylabel="position error [m]", title="error and horizon N")
-    ax2 = ax.twinx()
-    ax2.step(t, [r.horizon for r in records], "g", where="post", lw=0.8, label="N")
-    ax2.set_ylabel("N")
+    if law == "lbsc":  # sat h(x) every tick: there is no horizon to draw
+        ax.set(xlabel="t [s]", ylabel="position error [m]", title="error (LBSC: no horizon)")
+    else:
+        ax.set(xlabel="t [s]", ylabel="position error [m]", title="error and horizon N")
+        ax2 = ax.twinx()
+        ax2.step(t, [r.horizon for r in records], "g", where="post", lw=0.8, label="N")
+        ax2.set_ylabel("N")
     fb = np.array([r.fallback for r in records], dtype=bool) & guided
     if fb.any():
         ax.plot(t[fb], err[fb], "rx", ms=3, label="h(x) fallback")
@@ -265,8 +283,7 @@ def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[O
     else:
         ax.text(0.5, 0.5, "no obstacles", ha="center", va="center", transform=ax.transAxes)
     ax.set(xlabel="t [s]", ylabel="clearance [m]", title="obstacle clearance")
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -276,8 +293,18 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("usage: python -m mavguide.app.recorder LOG_DIR\n")
         return 2
     d = Path(args[0])
-    plot_flight(read_csv(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"))
+    plot_flight(read_csv(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"),
+                law=read_law(d / "summary.json"))
     return 0
+
+
+def read_law(path: str | Path) -> str:
+    """The ``law`` a ``summary.json`` names (``"nmpc"`` when the file or the key is missing or bad)."""
+    try:
+        law = json.loads(Path(path).read_text()).get("law", "nmpc")
+    except (OSError, ValueError, AttributeError):
+        return "nmpc"
+    return law if law in ("nmpc", "lbsc") else "nmpc"
 
 
 def read_obstacles(path: str | Path) -> tuple[ObstacleConfig, ...]:

@@ -682,25 +682,30 @@ class GuidanceLoop:
                     res = done.result
         elif tk.law_lbsc:  # controller.law = "lbsc": sat h(x), the fallback's own law, is the command
             res = self.lbsc.fallback(x, t_ref, off, status="lbsc")
+        law = "LBSC" if tk.law_lbsc else "NMPC"  # the log names the law that was meant to fly
         if res is not None:
             u = res.command
             if not (np.all(np.isfinite(u)) and np.max(np.abs(u)) <= self.cfg.controller.u_max * (1 + 1e-9)):
                 self.metrics.failed_solves += 1
-                reason, res = "non-finite or out-of-box command from the solver", None
+                reason, res = f"non-finite or out-of-box command from the {law} law", None
             elif res.diag.fallback:
                 self.metrics.failed_solves += 1
-                reason = res.diag.reason or f"NMPC {res.diag.status}"
+                reason = res.diag.reason or f"{law} {res.diag.status}"
         if res is None:
             fb = self.lbsc.fallback(x, t_ref, off, status="fallback", reason=reason, horizon=self.horizon)
             res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
         if res.diag.fallback:
-            self.fallback_warn.warn(now_s, "NMPC fallback to h(x) at t = %.2f s: %s", t_ref,
-                                    res.diag.reason or reason)
+            # what flies instead: sat h(x), or zero velocity when h(x) cannot be computed either
+            # (Guidance's invalid-state result); under law = "lbsc" h(x) is the law itself
+            flown = "zero velocity" if res.diag.status == "invalid_state" else "h(x)"
+            what = f"NMPC fallback to {flown}" if law == "NMPC" else f"LBSC command replaced by {flown}"
+            self.fallback_warn.warn(now_s, "%s at t = %.2f s: %s", what, t_ref, res.diag.reason or reason)
             if self.fallback_run == 0:
                 self.fallback_since = t_ref
             self.fallback_run += 1
         elif self.fallback_run:
-            log.warning("NMPC solves again at t = %.2f s after %d h(x) fallback tick(s) since t = %.2f s",
+            log.warning("%s at t = %.2f s after %d fallback tick(s) since t = %.2f s",
+                        "NMPC solves again" if law == "NMPC" else "LBSC law flies again",
                         t_ref, self.fallback_run, self.fallback_since)
             self.fallback_run = 0
         if not self.companion.may_command():  # the pilot took over while we were solving

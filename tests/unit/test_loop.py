@@ -855,6 +855,63 @@ def test_law_lbsc_keeps_every_failsafe() -> None:
     assert "pilot takeover" in t.loop.companion.reason
 
 
+class _StateLostFor:
+    """The real sat h(x) law, handed a non-finite state on ticks ``a <= t < b`` (s of reference
+    time): what :class:`Guidance` does with a state it cannot use (zero velocity, flagged)."""
+
+    def __init__(self, cfg: Config, a: float, b: float) -> None:
+        self.g = Guidance(cfg, controller="lbsc")
+        self.reference = self.g.reference
+        self.window = (a, b)
+
+    def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None,
+             offset_m: Any = (0.0, 0.0, 0.0)) -> StepResult:
+        return self.g.step(x, t_s, previous, horizon=horizon, offset_m=offset_m)
+
+    def fallback(self, x: Any, t_s: float, offset_m: Any = (0.0, 0.0, 0.0), *, status: str = "lbsc",
+                 reason: str = "", horizon: int = 0) -> StepResult:
+        if self.window[0] <= t_s < self.window[1]:
+            x = np.full(8, np.nan)
+        return self.g.fallback(x, t_s, offset_m, status=status, reason=reason, horizon=horizon)
+
+
+def test_law_lbsc_says_lbsc_and_what_flies_when_its_command_is_replaced(caplog: pytest.LogCaptureFixture
+                                                                        ) -> None:
+    """Under controller.law = "lbsc" a tick whose h(x) cannot be computed (a non-finite state)
+    flies zero velocity and the warning says so and names the LBSC, not an "NMPC fallback to
+    h(x)"; the end of the episode is logged as the law flying again.  Under the NMPC the same
+    invalid-state result says "NMPC fallback to zero velocity"."""
+    cfg = config(controller={"law": "lbsc"})
+    b = Bench(cfg, fallback_controller=_StateLostFor(cfg, 0.25, 0.55))
+    b.engage()
+    caplog.set_level("WARNING", logger="mavguide.link.loop")
+    recs = []
+    for _ in range(10):
+        msgs, end, _job = b.step()
+        assert end.record is not None
+        assert end.record.action == "guide"
+        recs.append((end.record, setpoints(msgs)))
+    bad = [(r, sp) for r, sp in recs if 0.25 <= r.t_ref_s < 0.55]
+    assert len(bad) == 3
+    assert all(r.fallback and r.status == "invalid_state" and is_zero(sp[0]) for r, sp in bad)
+    assert all(not r.fallback and r.status == "lbsc" for r, _sp in recs if not 0.25 <= r.t_ref_s < 0.55)
+    text = "\n".join(m.getMessage() for m in caplog.records)
+    assert "LBSC command replaced by zero velocity at t = 0.3" in text
+    assert "non-finite state" in text
+    assert "LBSC law flies again at t = 0.6" in text
+    assert "after 3 fallback tick(s)" in text
+    assert "NMPC" not in text
+    caplog.clear()
+    n = Bench()
+    n.engage()
+    n.step()
+    _msgs, end, _job = n.step(result=n.worker.step(np.full(8, np.nan), 0.1))
+    assert end.record is not None
+    assert end.record.fallback
+    assert np.all(end.record.u == 0.0)
+    assert "NMPC fallback to zero velocity at t = " in "\n".join(m.getMessage() for m in caplog.records)
+
+
 def test_identification_flight_flies_its_excitation_whatever_the_law() -> None:
     """mavguide identify hands the daemon its excitation as the worker's controller: a vehicle
     config with controller.law = "lbsc" must not make the loop fly h(x) instead."""

@@ -143,3 +143,32 @@ def test_the_state_and_law_times_read_back_from_the_csv(tmp_path: Path) -> None:
     assert [r.t_ref_s for r in back] == pytest.approx([r.t_ref_s for r in recs], abs=1e-4)
     assert [r.t_x_s for r in back] == pytest.approx([r.t_ref_s - 0.05 for r in recs], abs=1e-4)
     assert [r.t_law_s for r in back] == pytest.approx([r.t_ref_s + 0.07 for r in recs], abs=1e-4)
+
+
+def test_lbsc_flight_png_has_no_horizon_axis(tmp_path: Path) -> None:
+    """Under controller.law = "lbsc" (summary.json's ``law``) the error panel has no N axis
+    (the baseline has no horizon) and says so; the NMPC's figure has it; the detached renderer
+    reads the law back."""
+    from mavguide.app.recorder import flight_figure, read_law
+
+    recs = [TickRecord(**{**{f: getattr(r, f) for f in r.__dataclass_fields__}, "horizon": 0,
+                          "status": "lbsc"}) for r in (_rec(0.1 * i, 0.05) for i in range(20))]
+
+    def titles(law: str) -> tuple[int, list[str]]:
+        fig = flight_figure(recs, law=law)
+        return len(fig.axes), [ax.get_title() for ax in fig.axes]
+
+    n_nmpc, t_nmpc = titles("nmpc")
+    n_lbsc, t_lbsc = titles("lbsc")
+    assert (n_nmpc, n_lbsc) == (7, 6)  # the twin N axis only under the NMPC
+    assert "error and horizon N" in t_nmpc
+    assert "error (LBSC: no horizon)" in t_lbsc
+    assert not any("horizon N" in t for t in t_lbsc)
+    rec = FlightRecorder(tmp_path)
+    for r in recs:
+        rec.tick(r)
+    rec.close({"law": "lbsc"}, plot="none")
+    assert read_law(tmp_path / "summary.json") == "lbsc"
+    assert read_law(tmp_path / "missing.json") == "nmpc"
+    assert recorder_main([str(tmp_path)]) == 0
+    assert (tmp_path / "flight.png").read_bytes()[:4] == b"\x89PNG"
