@@ -174,6 +174,18 @@ def _cmd_daemon(argv: Sequence[str]) -> int:
     return 3 if str(extra.get("exit_reason", "")).startswith("flight ended") else 0
 
 
+def progress_line(st: Any, law: str = "nmpc") -> str:
+    """The demo's one-line progress display of a tick (a :class:`~mavguide.link.loop.TickStatus`):
+    wall time, phase, reference time, horizon N (``-`` under ``controller.law = "lbsc"``: the
+    baseline has none), solve wait, position error (m), ``h(x)`` on a fallback tick."""
+    ref = f"t_ref {st.t_ref_s:6.1f} s" if st.t_ref_s == st.t_ref_s else "t_ref    -  "
+    err = f"err {st.pos_err_m:6.3f} m" if st.pos_err_m == st.pos_err_m else "err     -  "
+    ms = f"solve {st.solve_ms:5.1f} ms" if st.solve_ms == st.solve_ms else "solve    -    "
+    n = "N   -" if law == "lbsc" else f"N {st.horizon:3d}"
+    return (f"{st.t_wall_s:6.1f} s  {st.phase:<9} {ref}  {n}  {ms}  {err}"
+            f"{'  h(x)' if st.fallback else '      '}")
+
+
 def _cmd_demo(argv: Sequence[str]) -> int:
     ap = argparse.ArgumentParser(
         prog="mavguide demo",
@@ -224,11 +236,7 @@ def _cmd_demo(argv: Sequence[str]) -> int:
         if st.t_wall_s - last[0] < 0.2:
             return
         last[0] = st.t_wall_s
-        ref = f"t_ref {st.t_ref_s:6.1f} s" if st.t_ref_s == st.t_ref_s else "t_ref    -  "
-        err = f"err {st.pos_err_m:6.3f} m" if st.pos_err_m == st.pos_err_m else "err     -  "
-        ms = f"solve {st.solve_ms:5.1f} ms" if st.solve_ms == st.solve_ms else "solve    -    "
-        sys.stdout.write(f"\r{st.t_wall_s:6.1f} s  {st.phase:<9} {ref}  N {st.horizon:3d}  {ms}  {err}"
-                         f"{'  h(x)' if st.fallback else '      '}")
+        sys.stdout.write("\r" + progress_line(st, cfg.controller.law))
         sys.stdout.flush()
 
     sim_cmd = [sys.executable, "-m", "mavguide_sim", "--udp", f"127.0.0.1:{port}", "--config", str(path),

@@ -75,3 +75,20 @@ def test_mistyped_subcommand_is_an_error_not_daemon_flags(capsys: pytest.Capture
     err = capsys.readouterr().err
     assert "unknown subcommand 'scenaro'" in err
     assert "did you mean 'scenario'" in err
+
+
+def test_demo_progress_line_shows_no_horizon_under_lbsc() -> None:
+    """The demo's progress line: N under the NMPC, ``N   -`` under controller.law = "lbsc"
+    (the baseline has no horizon; its records log N = 0)."""
+    from mavguide.app.cli import progress_line
+    from mavguide.link.loop import TickStatus
+
+    st = TickStatus(t_wall_s=12.3, t_ref_s=4.5, phase="guiding", action="guide", horizon=0,
+                    solve_ms=float("nan"), pos_err_m=0.0123, fallback=False)
+    lbsc = progress_line(st, "lbsc")
+    assert "N   -" in lbsc
+    assert "N   0" not in lbsc
+    assert "err  0.012 m" in lbsc
+    assert "t_ref    4.5 s" in lbsc
+    assert "N  14" in progress_line(TickStatus(**{**{f: getattr(st, f) for f in st.__dataclass_fields__},
+                                                  "horizon": 14}), "nmpc")
