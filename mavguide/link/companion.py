@@ -104,6 +104,14 @@ RESET_MATCH_S = 0.5
 #: PX4: ODOMETRY requested at this rate (Hz) for its reset_counter (230-byte frames).
 ODOMETRY_RATE_HZ = 10.0
 _ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
+#: Largest |value| a real vehicle can report, per used field: beyond it a finite value is corrupt
+#: (a bad frame whose CRC happened to match, a broken bridge, a spoof) and is never used.
+#: Position: 100 km from the estimator's origin; velocity: 100 m/s (no multicopter); angles: 2π
+#: (ATTITUDE gives roll, yaw in [−π, π] and pitch in [−π/2, π/2]; 2π also admits a yaw in
+#: [0, 2π)); yaw rate: 35 rad/s, the ±2000 °/s full scale PX4 and ArduPilot configure their gyros
+#: to (e.g. PX4 ``ICM42688P`` driver ``GYRO_RANGE`` 2000 dps), so no gyro reports more.
+PLAUSIBLE_ABS = {"x": 1e5, "y": 1e5, "z": 1e5, "vx": 100.0, "vy": 100.0, "vz": 100.0,
+                 "roll": 2 * math.pi, "pitch": 2 * math.pi, "yaw": 2 * math.pi, "yawspeed": 35.0}
 
 
 class Phase(enum.StrEnum):
@@ -170,6 +178,7 @@ class CompanionStats:
     acks: int = 0
     foreign: int = 0          # wrong system id or component
     nonfinite: int = 0        # NaN/inf in a used field
+    implausible: int = 0      # a finite used field beyond what a vehicle can report (PLAUSIBLE_ABS)
     time_backwards: int = 0   # time_boot_ms older than the last accepted sample
     duplicate: int = 0        # time_boot_ms equal to the last accepted sample (duplicate / replay)
     reboots: int = 0          # vehicle reboots detected (time_boot_ms restarted)
@@ -390,6 +399,15 @@ class Companion:
         """Accept a telemetry sample; False when it was ignored (and counted)."""
         if not all_finite(msg, fields):
             self.stats.nonfinite += 1
+            return False
+        wild = [f for f in fields if abs(float(getattr(msg, f))) > PLAUSIBLE_ABS[f]]
+        if wild:
+            self.stats.implausible += 1
+            if self.stats.implausible == 1:  # once: the counter in summary.json has the rest
+                f = wild[0]
+                self._event("warning", f"{sample.name} with {f} = {float(getattr(msg, f)):.3g} "
+                                       f"(|{f}| > {PLAUSIBLE_ABS[f]:g}) ignored: a real vehicle cannot "
+                                       "report that (counted in companion.implausible)")
             return False
         boot_ms = int(msg.time_boot_ms)
         if boot_ms < sample.boot_ms:

@@ -168,6 +168,29 @@ def test_nan_fields_ignored_and_counted() -> None:
     np.testing.assert_allclose(plan.x[0:3], [2.0, 1.0, 3.0], atol=1e-6)  # the t = 0 sample
 
 
+def test_finite_but_impossible_fields_ignored_and_counted() -> None:
+    """A yaw rate of 3e38 rad/s (finite: it passes the NaN check) or a 500 m/s velocity is no
+    vehicle's: never used, counted, one warning; the last good sample stays the state."""
+    comp = make()
+    veh = Vehicle(comp)
+    guiding(comp, veh, 0.0)
+    veh.telemetry(0.1, yawspeed=3e38)       # ATTITUDE ignored (its LOCAL_POSITION_NED is fine)
+    veh.telemetry(0.12, vel=(500.0, 0.0, 0.0))  # LOCAL_POSITION_NED ignored
+    veh.telemetry(0.14, pos=(0.0, 2e5, 0.0), yaw=7.0)  # both ignored
+    assert comp.stats.implausible == 4
+    assert comp.stats.nonfinite == 0
+    plan = comp.tick(0.14)
+    assert plan.x is not None
+    assert abs(plan.x[7]) < 1.0
+    assert np.max(np.abs(plan.x[4:7])) < 1.0
+    warnings = [text for level, text in plan.events if level == "warning" and "cannot report" in text]
+    assert len(warnings) == 1
+    assert "yawspeed = 3e+38" in warnings[0]
+    veh.telemetry(0.16, yawspeed=34.0)      # a fast but possible yaw rate is used
+    assert comp.stats.implausible == 4
+    assert comp.tick(0.16).x[7] == pytest.approx(-34.0, rel=1e-6)  # NED yaw rate -> ENU r
+
+
 def test_time_going_backwards_ignored_and_counted() -> None:
     comp = make()
     veh = Vehicle(comp)
