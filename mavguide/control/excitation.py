@@ -89,7 +89,7 @@ class HoldReference(Reference):
         """No symbolic form: raises ``NotImplementedError``."""
         raise NotImplementedError("the identification hold point has no CasADi reference")
 
-    def expr(self, t: Any, offset: Any) -> tuple[Any, Any]:
+    def expr(self, t: Any, offset: Any = (0.0, 0.0, 0.0)) -> tuple[Any, Any]:
         """No symbolic form: raises ``NotImplementedError``."""
         raise NotImplementedError("the identification hold point has no CasADi reference")
 
@@ -123,8 +123,8 @@ class Excitation:
     cfg
         ``[identify]`` (schedule, box, hold gain, altitude) and ``controller.u_max`` are read.
 
-    ``offset_m`` of each call is the engage point (ENU, m): the daemon's ``reference.origin =
-    "engage"`` translation.  State: the box centre and the start time, latched when first
+    Positions are in the daemon's path frame, in which the vehicle engaged at
+    ``reference.engage_point_m``.  State: the box centre and the start time, latched when first
     known, and the abort latch; times are the ``t_s`` arguments (s since engage).
     """
 
@@ -162,15 +162,14 @@ class Excitation:
         """Length of the excitation (s), without the climb to the centre."""
         return schedule_length_s(self.ident)
 
-    def centre(self, offset_m: ArrayLike) -> NDArray[np.float64]:
+    def centre(self) -> NDArray[np.float64]:
         """The box centre (ENU, m, the daemon's path frame): the engage point raised by ``climb_m``.
 
-        The engage point is ``offset_m + reference.engage_point_m``: the daemon hands positions in
-        the path frame, in which the vehicle engaged at ``reference.engage_point_m`` (``offset_m``
-        is the translation of the path, 0 in that frame).  Latched at the first call.
+        The engage point is ``reference.engage_point_m``: the daemon hands positions in the path
+        frame, in which the vehicle engaged there.  Latched at the first call.
         """
         if self._centre is None:
-            c = np.asarray(offset_m, float).reshape(3) + np.asarray(self.cfg.reference.engage_point_m, float)
+            c = np.array(self.cfg.reference.engage_point_m, dtype=float)
             c[2] += self.ident.climb_m
             self._centre = c
         return self._centre
@@ -194,13 +193,13 @@ class Excitation:
         self._abort = _Abort(t_s, reason)
         return np.zeros(NU), "identify_abort"
 
-    def command(self, x: ArrayLike, t_s: float, offset_m: ArrayLike) -> tuple[NDArray[np.float64], str]:
+    def command(self, x: ArrayLike, t_s: float) -> tuple[NDArray[np.float64], str]:
         """(command u (4,) FLU m/s, rad/s CCW; status) at state x (8,), ``t_s`` s since engage."""
         xm = np.asarray(x, float).reshape(NX)
         c = self.ident
         if self._abort is not None:
             return np.zeros(NU), "identify_abort"
-        p0 = self.centre(offset_m)
+        p0 = self.centre()
         dev = np.abs(xm[0:3] - p0)
         if self._t_start is None:  # climbing / moving to the centre: the box holds for x, y and above
             if max(dev[0], dev[1]) > c.box_m or xm[2] - p0[2] > c.box_m:
@@ -234,26 +233,26 @@ class Excitation:
             self._done = True
         return np.clip(u, -self.u_max, self.u_max), f"identify_{axis or 'hold'}_{part}"
 
-    def _result(self, x: ArrayLike, t_s: float, offset_m: ArrayLike, fallback: bool, reason: str,
+    def _result(self, x: ArrayLike, t_s: float, fallback: bool, reason: str,
                 horizon: int) -> StepResult:
         xm = np.asarray(x, float).reshape(NX)
         nan = math.nan
         if not (np.all(np.isfinite(xm)) and math.isfinite(t_s)):
             u, status, reason = np.zeros(NU), "invalid_state", "non-finite state or time: zero command"
         else:
-            u, status = self.command(xm, t_s, offset_m)
+            u, status = self.command(xm, t_s)
             if self._abort is not None:
                 reason = self._abort.reason
         return StepResult(u, None, Diagnostics(
             t_s=t_s, status=status, fallback=fallback, horizon=horizon, iterations=0, t_p_s=nan, slack=nan,
             lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None, reason=reason))
 
-    def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *, horizon: int | None = None,
-             offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> StepResult:
+    def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
+             horizon: int | None = None) -> StepResult:
         """One tick, as :meth:`Guidance.step`."""
-        return self._result(x, t_s, offset_m, False, "", horizon or 0)
+        return self._result(x, t_s, False, "", horizon or 0)
 
-    def fallback(self, x: ArrayLike, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), *,
+    def fallback(self, x: ArrayLike, t_s: float, *,
                  status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult:
         """As :meth:`Guidance.fallback`: the same law (it cannot fail), flagged as a fallback."""
-        return self._result(x, t_s, offset_m, True, reason, horizon)
+        return self._result(x, t_s, True, reason, horizon)

@@ -201,10 +201,10 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     # the tick's certificate and (7e) value for û₀ (backstepping's formulas, σ from the centres in p)
     a1, a2 = ctrl.alpha1, ctrl.alpha2
     xc, uc = ca.SX.sym("xc", NX), ca.SX.sym("uc", NU)
-    xr0, acc0 = nmpc.reference.expr(p[0], p[1:4])
-    xr1, acc1 = nmpc.reference.expr(p[0] + dt, p[1:4])
+    xr0, acc0 = nmpc.reference.expr(p[0])
+    xr1, acc1 = nmpc.reference.expr(p[0] + dt)
     n_obs = len(nmpc.obstacles)
-    centers = [p[8 + 3 * j: 11 + 3 * j] for j in range(n_obs)]
+    centers = [p[5 + 3 * j: 8 + 3 * j] for j in range(n_obs)]
     sigma = nmpc._sigma(xc[0:3], centers, ca) if n_obs else 0.0
     bound, v0, v1h = bs.certificate_bound(xc, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step,
                                           ctrl.u_max, ctrl.certificate_beta, ctrl.certificate_kappa, sigma,

@@ -115,18 +115,18 @@ class Guidance:
         self._cert_obstacles = (self.nmpc.obstacles if self.nmpc is not None
                                 else tuple(ob for ob in cfg.obstacles if ob.weight > 0.0))
 
-    def fallback(self, x: ArrayLike, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), *,
+    def fallback(self, x: ArrayLike, t_s: float, *,
                  status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult:
         """h(x) saturated to u_max: the always-feasible command (also the LBSC controller)."""
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)):
             return self._invalid(t_s)
-        xr, acc = self.reference.at(t_s, offset_m)
+        xr, acc = self.reference.at(t_s)
         u = bs.saturate(bs.h(xm, xr, acc, self.cfg.model, *self._alpha), self.u_max)
         if not np.all(np.isfinite(u)):
             return self._invalid(t_s)
         return StepResult(u, None, self._diag(xm, u, xr, acc, t_s, status, self.controller == "nmpc",
-                                              horizon, 0, math.nan, 0.0, reason, offset_m=offset_m))
+                                              horizon, 0, math.nan, 0.0, reason))
 
     def step(
         self,
@@ -135,20 +135,19 @@ class Guidance:
         previous: Plan | None = None,
         *,
         horizon: int | None = None,
-        offset_m: ArrayLike = (0.0, 0.0, 0.0),
     ) -> StepResult:
         """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s since engage)."""
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)) or not math.isfinite(t_s):
             return self._invalid(t_s)
         if self.nmpc is None:
-            return self.fallback(xm, t_s, offset_m)
+            return self.fallback(xm, t_s)
         n = horizon or self.cfg.controller.horizon
         t0 = self._clock() if self._clock else 0.0
-        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, offset_m=offset_m)
+        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
-            return self.fallback(xm, t_s, offset_m, status=plan.status,
+            return self.fallback(xm, t_s, status=plan.status,
                                  reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n)
         u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
@@ -156,15 +155,15 @@ class Guidance:
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
-              iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None,
-              offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> Diagnostics:
+              iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None
+              ) -> Diagnostics:
         v, vdot, con = bs.lyapunov_summary(x, u, xr, acc, self.cfg.model, *self._alpha)
         cert = plan.certificate if plan is not None else None
         if cert is None:
             if plan is not None:
                 xr1, acc1 = plan.xr1, plan.acc1
             else:
-                xr1, acc1 = self.reference.at(t_s + self.cfg.controller.dt_s, offset_m)
+                xr1, acc1 = self.reference.at(t_s + self.cfg.controller.dt_s)
             sigma = sum(float(penalty(x[0:3], [ob])) / ob.weight for ob in self._cert_obstacles)
             _, cert = bs.certify(x, u, xr, acc, xr1, acc1, self.cfg.model, self.cfg.controller, sigma,
                                  project=False)

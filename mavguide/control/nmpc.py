@@ -15,8 +15,9 @@ v_i = [û_i (4), s_i]):
            "off": none
 
 x̃ = x̂ − x_r with the yaw error wrapped to (−π, π]; x_r(t_k + iδ) and η̈_r(t_k) come from the
-reference augmentation embedded symbolically, so the only parameters are t_k, the path offset,
-û₋₁ and the obstacle centres.  The discrete row is a convex quadratic in û₀ for Euler (η̂₁, ψ̂₁ do
+reference augmentation embedded symbolically, so the only parameters are t_k, û₋₁ and the
+obstacle centres (positions are in the path frame: the daemon translates the state, not the path).
+The discrete row is a convex quadratic in û₀ for Euler (η̂₁, ψ̂₁ do
 not depend on û₀).  The Gauss–Newton QP sees its tangent and, in its Hessian, its curvature
 λ·∇²_û₀ row (:meth:`Nmpc.certificate_curvature`, δ²F² for Euler) weighted by the row's multiplier
 λ of the previous tick (``Plan.multiplier``; ``sqpmethod``'s ``lam_g0``, the compiled path's input):
@@ -134,15 +135,15 @@ class Nmpc:
 
     @property
     def n_params(self) -> int:
-        """Length of the parameter vector [t_k, offset (3), û₋₁ (4), obstacle centres (3 each)]."""
-        return 8 + 3 * len(self.obstacles)
+        """Length of the parameter vector [t_k, û₋₁ (4), obstacle centres (3 each)]."""
+        return 5 + 3 * len(self.obstacles)
 
     def _residuals(self, w: Any, p: Any, lay: Layout) -> tuple[Any, Any, Any]:
         """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
         dt = self.ctrl.dt_s
-        t0, off = p[0], p[1:4]
-        u_last = p[4:8]
-        centers = [p[8 + 3 * j: 11 + 3 * j] for j in range(len(self.obstacles))]
+        t0 = p[0]
+        u_last = p[1:5]
+        centers = [p[5 + 3 * j: 8 + 3 * j] for j in range(len(self.obstacles))]
         sq_q = np.sqrt(dt * np.asarray(self.ctrl.q_diag, float))
         sq_r = np.sqrt(dt * np.asarray(self.ctrl.r_diag, float))
         sq_rate = np.sqrt(dt * np.asarray(self.ctrl.r_rate_diag, float))
@@ -152,7 +153,7 @@ class Nmpc:
         g: list[Any] = []
         for i in range(n + 1):
             xi = w[lay.x_at(i): lay.x_at(i) + NX]
-            xr, _ = self.reference.expr(t0 + i * dt, off)
+            xr, _ = self.reference.expr(t0 + i * dt)
             err = xi - xr
             err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
             res.append(sq_q * err)
@@ -169,7 +170,7 @@ class Nmpc:
                 x_next = w[lay.x_at(i + 1): lay.x_at(i + 1) + NX]
                 g.append(self._step(xi, ui) - x_next)
                 if i == 0 and self.stability:
-                    xr0, acc0 = self.reference.expr(t0, off)
+                    xr0, acc0 = self.reference.expr(t0)
                     a1, a2 = self.ctrl.alpha1, self.ctrl.alpha2
                     c = bs.contraction(xi, ui, xr0, acc0, self.model, a1, a2, ca)
                     # V̇(x, û₀) ≤ β·V̇(x, h(x)): with V̇(x, h) = −α₁‖z₁‖² − α₂‖z₂‖² (16) this is
@@ -183,7 +184,7 @@ class Nmpc:
                 elif i == 0 and self.mode == "discrete":
                     # V(F_δ(x̂₀, û₀)) − bound(x̂₀) ≤ 0: a stage-0 row in (x̂₀, û₀) (x̂₀ pinned), convex
                     # quadratic in û₀ for Euler; the GN QP sees its tangent, solve() projects
-                    g.append(self._certificate_row(xi, ui, t0, off, centers))
+                    g.append(self._certificate_row(xi, ui, t0, centers))
         lin = self.ctrl.slack_weight * w[lay.slack_at] if self.stability else 0.0
         return ca.vertcat(*res), lin, ca.vertcat(*g)
 
@@ -194,10 +195,10 @@ class Nmpc:
             total = total + penalty(p0, [ob], [centers[j]], lib) / ob.weight
         return total
 
-    def _certificate_row(self, x0: Any, u0: Any, t0: Any, off: Any, centers: Sequence[Any]) -> Any:
+    def _certificate_row(self, x0: Any, u0: Any, t0: Any, centers: Sequence[Any]) -> Any:
         c = self.ctrl
-        xr0, acc0 = self.reference.expr(t0, off)
-        xr1, acc1 = self.reference.expr(t0 + c.dt_s, off)
+        xr0, acc0 = self.reference.expr(t0)
+        xr1, acc1 = self.reference.expr(t0 + c.dt_s)
         bound, _, _ = bs.certificate_bound(
             x0, xr0, acc0, xr1, acc1, self.model, c.alpha1, c.alpha2, self._step, c.u_max,
             c.certificate_beta, c.certificate_kappa, self._sigma(x0[0:3], centers, ca),
@@ -208,9 +209,9 @@ class Nmpc:
         """The certificate row's Gauss–Newton curvature in û₀ (4 × 4, CasADi): J_uᵀJ_u with
         J_u = ∂[z₁; z₂](F_δ(x̂₀, û₀))/∂û₀ against x_r(t_k + δ).  V = ½‖z‖², so for Euler (x̂₁'s
         position and yaw do not depend on û₀, z₂ is affine in it) this is the row's exact Hessian
-        δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, offset, …)."""
+        δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, û₋₁, …)."""
         c = self.ctrl
-        xr1, acc1 = self.reference.expr(p[0] + c.dt_s, p[1:4])
+        xr1, acc1 = self.reference.expr(p[0] + c.dt_s)
         z1, z2, _ = bs.errors(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca)
         ju = ca.jacobian(ca.vertcat(z1, z2), u0)
         return ca.mtimes(ju.T, ju)
@@ -238,7 +239,7 @@ class Nmpc:
             from mavguide.control import fastrti
 
             step = fastrti.build(self, n, lay, lambda q: ca.vertcat(
-                *self.reference.expr(q[0], q[1:4]), *self.reference.expr(q[0] + self.ctrl.dt_s, q[1:4])))
+                *self.reference.expr(q[0]), *self.reference.expr(q[0] + self.ctrl.dt_s)))
             if step is not None:  # solve() reads only ``fast`` and ``layout`` then
                 return _Built(n, None, np.zeros(0), np.zeros(0), ca.DM(), ca.DM(), lay, step)
         nw = lay.nw
@@ -320,8 +321,8 @@ class Nmpc:
                          ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg),
                          lam_g0=lam0)
             lam_out = sol["lam_g"][NX] if self.mode != "off" else ca.MX(0.0)
-            xr0, acc0 = self.reference.expr(p_in[0], p_in[1:4])
-            xr1, acc1 = self.reference.expr(p_in[0] + self.ctrl.dt_s, p_in[1:4])
+            xr0, acc0 = self.reference.expr(p_in[0])
+            xr1, acc1 = self.reference.expr(p_in[0] + self.ctrl.dt_s)
             # The QP's own constraints at its solution: g(w₀) + ∂g/∂w(w₀)·(w* − w₀), the
             # linearisation the QP solved around the guess w₀ (CasADi gives no QP status through
             # this wrapper): a solved QP meets its equalities to the QP tolerance at every stage,
@@ -343,7 +344,7 @@ class Nmpc:
 
     # ------------------------------------------------------------------ solving
 
-    def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int, offset: ArrayLike,
+    def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int,
                       previous: Plan | None) -> NDArray[np.float64]:
         """w₀: the previous plan shifted by one step (resized to ``n``), or a rollout of h(x)."""
         lay = self.built(n).layout
@@ -358,9 +359,8 @@ class Nmpc:
             xs = np.empty((n + 1, NX))
             us = np.empty((n, NU))
             x = x0.copy()
-            off = np.asarray(offset, float)
             for i in range(n):
-                xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s, off)
+                xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s)
                 us[i] = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
                                     self.ctrl.u_max)
                 xs[i] = x
@@ -376,7 +376,6 @@ class Nmpc:
         *,
         horizon: int | None = None,
         previous: Plan | None = None,
-        offset_m: ArrayLike = (0.0, 0.0, 0.0),
         obstacle_centers_m: ArrayLike | None = None,
         u_prev: ArrayLike | None = None,
     ) -> Plan:
@@ -388,13 +387,12 @@ class Nmpc:
         n = int(horizon or self.ctrl.horizon)
         xm = np.asarray(x0, dtype=float).reshape(NX)
         b = self.built(n)
-        off = np.asarray(offset_m, dtype=float).reshape(3)
         centers = (self._default_centers if obstacle_centers_m is None
                    else np.asarray(obstacle_centers_m, float).reshape(-1))
         if u_prev is None:
             u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
-        p = np.concatenate([[t_s], off, np.asarray(u_prev, float).reshape(NU), centers])
-        w0 = self.initial_guess(xm, t_s, n, off, previous)
+        p = np.concatenate([[t_s], np.asarray(u_prev, float).reshape(NU), centers])
+        w0 = self.initial_guess(xm, t_s, n, previous)
         # the certificate row's multiplier of the last tick weights its curvature in this QP's
         # Hessian (λ ≥ 0 keeps the Hessian positive semi-definite; a failed tick restarts from 0)
         lam_prev = max(previous.multiplier, 0.0) if previous is not None and previous.success else 0.0
@@ -434,8 +432,8 @@ class Nmpc:
                 wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
                 if self.mode != "off":
                     multiplier = float(np.asarray(sol["lam_g"]).ravel()[NX])
-                xr0, acc0 = self.reference.at(t_s, off)
-                xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s, off)
+                xr0, acc0 = self.reference.at(t_s)
+                xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s)
                 status = str(stats.get("return_status", "unknown"))
                 iters = int(stats.get("iter_count", 0))
                 solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(

@@ -132,7 +132,9 @@ def augment(pos: Any, t: Any) -> tuple[Any, Any]:
 class Reference:
     """The augmented reference x_r(t) of a configured path.
 
-    ``offset_m`` translates the path (ENU, m): the daemon's ``origin = "engage"``.
+    ``offset_m`` translates the path (ENU, m; ``mavguide check`` places it where the vehicle
+    starts).  The daemon and the NMPC never translate the path: they hand over positions in the
+    path frame (the daemon's ``origin = "engage"`` moves the state, see the companion).
     The symbolic form :meth:`expr` is what the NMPC embeds (t as a parameter); the numeric
     form :meth:`at` / :meth:`sample` is for the backstepping law, logs and tests.
     """
@@ -151,7 +153,7 @@ class Reference:
         """CasADi Function ``(t, offset[3]) -> (xr[8], acc[4])``."""
         return self._fn
 
-    def expr(self, t: Any, offset: Any) -> tuple[Any, Any]:
+    def expr(self, t: Any, offset: Any = (0.0, 0.0, 0.0)) -> tuple[Any, Any]:
         """Symbolic (x_r, η̈_r) at symbolic time ``t`` (s) with translation ``offset`` (3,)."""
         xr, acc = self._fn(t, offset)
         return xr, acc

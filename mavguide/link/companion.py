@@ -199,15 +199,14 @@ class TickPlan:
     """What one control tick does.
 
     ``x`` is the measured state (8,) ENU/FLU (only for ``Action.GUIDE``), ``t_ref_s`` the
-    reference time (s since engage), ``offset_m`` the path translation (ENU, m),
-    ``commands`` COMMAND_LONGs due now, ``events`` (level, text) to log once each.
+    reference time (s since engage), ``commands`` COMMAND_LONGs due now, ``events`` (level, text)
+    to log once each.
     """
 
     action: Action
     phase: Phase
     x: NDArray[np.float64] | None = None
     t_ref_s: float = math.nan
-    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     commands: tuple[CommandRequest, ...] = ()
     events: tuple[tuple[str, str], ...] = ()
 
@@ -297,7 +296,6 @@ class Companion:
         self.stats = CompanionStats()
         self.phase = Phase.WAITING
         self.engaged_at_s: float | None = None
-        self.offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # always 0: see path_origin_m
         #: where the path frame's origin is in the estimator's local frame (ENU, m): positions
         #: handed out (:meth:`state`) are in the path frame, so the path and the obstacles of the
         #: config (both in that frame) need no translation
@@ -662,7 +660,7 @@ class Companion:
             t_ref = self.reference_time_s(now_s)
         events = tuple(self._events)
         self._events.clear()
-        return TickPlan(action, self.phase, x, t_ref, self.offset_m, tuple(commands), events)
+        return TickPlan(action, self.phase, x, t_ref, tuple(commands), events)
 
     def _decide(self, now_s: float, commands: list[CommandRequest]) -> Action:
         v = self.vehicle

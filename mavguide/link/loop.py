@@ -101,10 +101,10 @@ class Controller(Protocol):
 
     reference: Reference
 
-    def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *, horizon: int | None = None,
-             offset_m: ArrayLike = (0.0, 0.0, 0.0)) -> StepResult: ...
+    def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
+             horizon: int | None = None) -> StepResult: ...
 
-    def fallback(self, x: ArrayLike, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), *,
+    def fallback(self, x: ArrayLike, t_s: float, *,
                  status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult: ...
 
 
@@ -204,13 +204,12 @@ class RateLimited:
 
 @dataclass(frozen=True, slots=True)
 class SolveJob:
-    """One guidance step for the worker: state x (8,) ENU/FLU, reference time (s), path offset
-    (ENU, m), horizon N, warm start, and the fault to inject (``[service.test_faults]``)."""
+    """One guidance step for the worker: state x (8,) ENU/FLU in the path frame, reference time (s),
+    horizon N, warm start, and the fault to inject (``[service.test_faults]``)."""
 
     job_id: int
     x: NDArray[np.float64]
     t_ref_s: float
-    offset_m: tuple[float, float, float]
     horizon: int
     previous: Plan | None
     fault: Literal["none", "fail", "nonfinite", "delay"] = "none"
@@ -221,11 +220,11 @@ def run_job(job: SolveJob, controller: Controller) -> StepResult:
     """The worker's computation of a job (without the ``delay`` fault's sleep, which the shell
     does): ``controller.step``, or the injected failure / non-finite command."""
     if job.fault == "fail":
-        res = controller.fallback(job.x, job.t_ref_s, job.offset_m, status="injected_failure",
+        res = controller.fallback(job.x, job.t_ref_s, status="injected_failure",
                                   horizon=job.horizon,
                                   reason="fault injection: service.test_faults.solve = 'fail'")
         return dataclasses.replace(res, diag=dataclasses.replace(res.diag, fallback=True))
-    res = controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, offset_m=job.offset_m)
+    res = controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon)
     if job.fault == "nonfinite":
         res = dataclasses.replace(res, command=np.full(4, np.nan))
     return res
@@ -601,7 +600,7 @@ class GuidanceLoop:
             return TickStart(tuple(out), None, 0.0)
         faults = self.cfg.service.test_faults
         in_window = faults.window_s[0] <= plan.t_ref_s < faults.window_s[1]
-        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, plan.offset_m, self.horizon, self.previous,
+        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous,
                        fault=faults.solve if in_window else "none",
                        delay_s=faults.delay_s if in_window else 0.0)
         self._in_flight = job.job_id
@@ -662,7 +661,7 @@ class GuidanceLoop:
                        ) -> tuple[list[Transmit], TickRecord | None, TickStatus | None]:
         plan = tk.plan
         assert plan.x is not None
-        x, t_ref, off = plan.x, plan.t_ref_s, plan.offset_m
+        x, t_ref = plan.x, plan.t_ref_s
         res: StepResult | None = None
         t_p = math.nan
         waited_ms = math.nan
@@ -681,7 +680,7 @@ class GuidanceLoop:
                 else:
                     res = done.result
         elif tk.law_lbsc:  # controller.law = "lbsc": sat h(x), the fallback's own law, is the command
-            res = self.lbsc.fallback(x, t_ref, off, status="lbsc")
+            res = self.lbsc.fallback(x, t_ref, status="lbsc")
         law = "LBSC" if tk.law_lbsc else "NMPC"  # the log names the law that was meant to fly
         if res is not None:
             u = res.command
@@ -692,7 +691,7 @@ class GuidanceLoop:
                 self.metrics.failed_solves += 1
                 reason = res.diag.reason or f"{law} {res.diag.status}"
         if res is None:
-            fb = self.lbsc.fallback(x, t_ref, off, status="fallback", reason=reason, horizon=self.horizon)
+            fb = self.lbsc.fallback(x, t_ref, status="fallback", reason=reason, horizon=self.horizon)
             res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
         if res.diag.fallback:
             # what flies instead: sat h(x), or zero velocity when h(x) cannot be computed either
@@ -760,7 +759,7 @@ class GuidanceLoop:
             x, sample_s = np.full(8, np.nan), math.nan
         t_ref = comp.reference_time_s(now_s)
         t_x = comp.reference_time_s(sample_s) if math.isfinite(sample_s) else math.nan
-        xr = self.lbsc.reference.at(t_x, plan.offset_m)[0] if math.isfinite(t_x) else np.full(8, np.nan)
+        xr = self.lbsc.reference.at(t_x)[0] if math.isfinite(t_x) else np.full(8, np.nan)
         d = res.diag if res is not None else None
         rec = TickRecord(
             t_wall_s=now_s - self.t0_s,

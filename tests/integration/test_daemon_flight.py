@@ -103,9 +103,11 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
             t_x, t_law = float(r["t_x_s"]), float(r["t_law_s"])
             assert t_law == float(r["t_ref_s"])  # no delay compensation: the tick's reference time
             assert 0.0 < t_law - t_x < 0.3  # the telemetry's age at the tick (state_timeout_s bounds it)
-            off = np.array([float(r[k]) for k in ("x_ref", "y_ref", "z_ref")]) - g.reference.at(t_x)[0][0:3]
+            # positions are in the path frame: the logged x_ref is the path itself (CSV: 6 digits)
+            x_ref = np.array([float(r[k]) for k in ("x_ref", "y_ref", "z_ref")])
+            np.testing.assert_allclose(x_ref, g.reference.at(t_x)[0][0:3], atol=1e-4)
             u = np.array([float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")])
-            np.testing.assert_allclose(u, g.fallback(x, t_law, off).command, atol=2e-4)  # CSV: 6 digits
+            np.testing.assert_allclose(u, g.fallback(x, t_law).command, atol=2e-4)
     # --- convergence close to the in-process scenario of the same config (the same law)
     inproc = summarize(run_config(cfg, RunConfig(label="in-process", controller=law)))  # type: ignore[arg-type]
     assert run["steps"] >= 95

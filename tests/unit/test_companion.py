@@ -233,7 +233,6 @@ def test_pilot_engage_streams_hold_then_guides_on_offboard() -> None:
     assert plan.t_ref_s == 0.0
     # the path frame's origin is the engage point, ENU of NED (1, 2, -3); positions are handed out
     # in that frame (the path and the obstacles of the config need no translation)
-    assert plan.offset_m == (0.0, 0.0, 0.0)
     assert comp.path_origin_m == pytest.approx((2.0, 1.0, 3.0), abs=1e-6)
     assert plan.x is not None
     assert plan.x[0:3] == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)

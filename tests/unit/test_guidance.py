@@ -227,3 +227,28 @@ def test_a_real_qp_failure_flies_h_and_is_not_the_next_warm_start() -> None:
         np.testing.assert_allclose(r.command, _h_sat(x, 0.1), atol=0)
     nxt = rti.step(x, 0.2, None)  # cold start after the failure: solves again
     assert not nxt.diag.fallback
+
+
+def test_no_path_offset_in_the_control_lane() -> None:
+    """Positions reach the law in the path frame (the companion translates the state at engage), so
+    nothing between the companion and the NMPC carries a path translation: no ``offset_m`` in the
+    loop's Controller contract, Guidance, the NMPC's solve, the worker's job or the tick plan, and
+    the NMPC's parameter vector is [t_k, û₋₁ (4), obstacle centres (3 each)] (it was threaded
+    through all of them and always 0)."""
+    import inspect
+
+    from mavguide.control.excitation import Excitation
+    from mavguide.control.nmpc import Nmpc
+    from mavguide.link.companion import TickPlan
+    from mavguide.link.loop import Controller, SolveJob
+
+    funcs = (Controller.step, Controller.fallback, Guidance.step, Guidance.fallback, Nmpc.solve,
+             Nmpc.initial_guess, Excitation.step, Excitation.fallback)
+    for fn in funcs:
+        params = inspect.signature(fn).parameters
+        assert not {"offset_m", "offset"} & set(params), fn.__qualname__
+    for cls in (SolveJob, TickPlan):
+        assert "offset_m" not in {f.name for f in dataclasses.fields(cls)}, cls.__name__
+    assert NMPC.nmpc is not None
+    assert WITH_OBSTACLE.nmpc is not None
+    assert (NMPC.nmpc.n_params, WITH_OBSTACLE.nmpc.n_params) == (5, 8)

@@ -171,7 +171,7 @@ def test_late_solve_flies_hx_in_the_same_tick_and_its_t_p_shrinks_n() -> None:
     assert end.record is not None
     assert end.record.fallback
     assert end.record.status == "fallback"
-    hx = b.loop.lbsc.fallback(job.x, job.t_ref_s, job.offset_m).command
+    hx = b.loop.lbsc.fallback(job.x, job.t_ref_s).command
     np.testing.assert_allclose(end.record.u, hx)  # ... and it is h(x) saturated
     assert b.loop.metrics.late_solves == 1
     # the overrunning solve still owns the worker: the next tick flies h(x), submits nothing
@@ -227,7 +227,7 @@ def test_bad_solver_output_is_never_flown(bad: str) -> None:
     assert np.max(np.abs(v)) <= 1.0 + 1e-9
     assert end.record is not None
     assert end.record.fallback
-    np.testing.assert_allclose(end.record.u, b.loop.lbsc.fallback(job.x, job.t_ref_s, job.offset_m).command)
+    np.testing.assert_allclose(end.record.u, b.loop.lbsc.fallback(job.x, job.t_ref_s).command)
     assert b.loop.metrics.failed_solves == 1
 
 
@@ -284,7 +284,7 @@ def test_fault_injection_is_selected_by_reference_time_window() -> None:
     assert all((f, d) == ("delay", 0.2) for t, f, d in faults if 0.5 <= t < 1.0)
     assert all((f, d) == ("none", 0.0) for t, f, d in faults if not 0.5 <= t < 1.0)
     assert sum(f == "delay" for _t, f, _d in faults) == 5
-    fail = SolveJob(1, np.zeros(8), 0.0, (0.0, 0.0, 0.0), 7, None, fault="fail")
+    fail = SolveJob(1, np.zeros(8), 0.0, 7, None, fault="fail")
     res = run_job(fail, b.worker)
     assert res.diag.fallback
     assert res.diag.status == "injected_failure"
@@ -616,7 +616,7 @@ def test_absolute_origin_near_the_start_flies_the_path_as_given() -> None:
     b.engage()
     _msgs, _end, job = b.step()
     assert job is not None
-    assert job.offset_m == (0.0, 0.0, 0.0)
+    assert job.x[0:3] == pytest.approx((0.5, 0.5, 1.0), abs=1e-6)  # the path as given: no translation
 
 
 def test_px4_auto_engage_refuses_before_arming() -> None:
@@ -773,12 +773,11 @@ def test_signing_signs_everything_and_refuses_unsigned_vehicle_traffic() -> None
 
 def _hx_of_record(cfg: Config, rec: Any) -> np.ndarray:
     """sat h(x) of (17)–(18) recomputed from a logged tick: its state at the reference time the
-    law was evaluated at (``t_law_s``), with the path offset that puts the reference at the logged
-    x_ref (the reference at the state's own time, ``t_x_s``)."""
+    law was evaluated at (``t_law_s``); the logged x_ref is the path itself at the state's own time
+    ``t_x_s`` (positions are in the path frame: nothing is translated)."""
     g = Guidance(cfg, controller="lbsc")
-    xr0, _ = g.reference.at(rec.t_x_s, (0.0, 0.0, 0.0))
-    offset = tuple(float(v) for v in rec.x_ref[0:3] - xr0[0:3])
-    return g.fallback(rec.x, rec.t_law_s, offset).command
+    np.testing.assert_array_equal(rec.x_ref, g.reference.at(rec.t_x_s)[0])
+    return g.fallback(rec.x, rec.t_law_s).command
 
 
 def test_law_lbsc_flies_hx_on_every_guided_tick_without_the_worker() -> None:
@@ -864,15 +863,14 @@ class _StateLostFor:
         self.reference = self.g.reference
         self.window = (a, b)
 
-    def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None,
-             offset_m: Any = (0.0, 0.0, 0.0)) -> StepResult:
-        return self.g.step(x, t_s, previous, horizon=horizon, offset_m=offset_m)
+    def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None) -> StepResult:
+        return self.g.step(x, t_s, previous, horizon=horizon)
 
-    def fallback(self, x: Any, t_s: float, offset_m: Any = (0.0, 0.0, 0.0), *, status: str = "lbsc",
+    def fallback(self, x: Any, t_s: float, *, status: str = "lbsc",
                  reason: str = "", horizon: int = 0) -> StepResult:
         if self.window[0] <= t_s < self.window[1]:
             x = np.full(8, np.nan)
-        return self.g.fallback(x, t_s, offset_m, status=status, reason=reason, horizon=horizon)
+        return self.g.fallback(x, t_s, status=status, reason=reason, horizon=horizon)
 
 
 def test_law_lbsc_says_lbsc_and_what_flies_when_its_command_is_replaced(caplog: pytest.LogCaptureFixture

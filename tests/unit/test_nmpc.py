@@ -321,14 +321,18 @@ def test_yaw_multiple_turns_is_same_problem() -> None:
     np.testing.assert_allclose(a.u0, b.u0, atol=1e-7)
 
 
-def test_offset_translates_problem() -> None:
-    """The path offset translates the reference: (x₀ + o, offset o) is the problem (x₀, 0)."""
+def test_translated_path_and_state_are_the_same_problem() -> None:
+    """Translation invariance, which the daemon's path frame relies on (it translates the state,
+    never the path): (x₀ + o, the path centred at c + o) is the problem (x₀, the path at c)."""
     off = np.array([3.0, -2.0, 1.5])
     x0 = _start(8.0, np.array([0.3, -0.4, 0.2, 0.5, 0.1, 0.0, 0.0, 0.0]))
     xo = x0.copy()
     xo[:3] += off
+    moved = dataclasses.replace(CFG.reference, center_m=tuple(np.asarray(CFG.reference.center_m) + off))
+    sqp_moved = Nmpc(CFG.model, dataclasses.replace(C, solver="sqp", max_iter=100), build_reference(moved),
+                     (), stability="paper")
     a = SQP.solve(x0, 8.0)
-    b = SQP.solve(xo, 8.0, offset_m=off)
+    b = sqp_moved.solve(xo, 8.0)
     np.testing.assert_allclose(a.u0, b.u0, atol=1e-7)
     np.testing.assert_allclose(b.x[:, :3] - off, a.x[:, :3], atol=1e-6)
 

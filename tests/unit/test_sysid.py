@@ -144,41 +144,42 @@ def test_excitation_climbs_then_runs_the_schedule() -> None:
     cfg = _cfg(climb_m=2.5)
     ex = Excitation(cfg)  # type: ignore[arg-type]
     x = np.zeros(8)  # on the ground at the engage point
-    u = ex.step(x, 0.0, offset_m=(0.0, 0.0, 0.0)).command
+    u = ex.step(x, 0.0).command
     assert u[2] == pytest.approx(cfg.controller.u_max)
     assert ex.t_start_s is None
     x[2] = 2.45  # within start_tolerance_m of the centre
-    res = ex.step(x, 5.0, offset_m=(0.0, 0.0, 0.0))
+    res = ex.step(x, 5.0)
     assert ex.t_start_s == 5.0
     assert res.diag.status == "identify_x_doublet"
     assert res.command[0] == pytest.approx(0.5)  # +A of the x doublet
-    assert ex.step(x, 6.5, offset_m=(0.0, 0.0, 0.0)).command[0] == pytest.approx(-0.5)
-    assert ex.step(x, 7.5, offset_m=(0.0, 0.0, 0.0)).command[0] == pytest.approx(0.0)
+    assert ex.step(x, 6.5).command[0] == pytest.approx(-0.5)
+    assert ex.step(x, 7.5).command[0] == pytest.approx(0.0)
     period = 3 * 1.0 + 2.0 + 1.0
-    res = ex.step(x, 5.0 + period + 0.5, offset_m=(0.0, 0.0, 0.0))
+    res = ex.step(x, 5.0 + period + 0.5)
     assert res.diag.status == "identify_yaw_doublet"
     assert res.command[3] == pytest.approx(0.6)
     assert res.command[0] == pytest.approx(0.0)
     assert not ex.done
-    ex.step(x, 5.0 + schedule_length_s(cfg.identify) + Excitation.FINAL_HOLD_S, offset_m=(0, 0, 0))  # type: ignore[attr-defined]
+    ex.step(x, 5.0 + schedule_length_s(cfg.identify) + Excitation.FINAL_HOLD_S)  # type: ignore[attr-defined]
     assert ex.done
 
 
 def test_excitation_box_exit_latches_a_hold() -> None:
-    ex = Excitation(_cfg(climb_m=0.0))  # type: ignore[arg-type]
+    ex = Excitation(from_dict({"identify": {"axes": ["x", "yaw"], "step_s": 1.0, "chirp_s": 2.0,
+                                            "settle_s": 1.0, "box_m": 2.0, "climb_m": 0.0},
+                               "reference": {"origin": "engage", "engage_point_m": [0.0, 0.0, 3.0]}}))
     x = np.zeros(8)
     x[2] = 3.0
-    off = (0.0, 0.0, 3.0)
-    ex.step(x, 0.0, offset_m=off)
+    ex.step(x, 0.0)
     assert ex.t_start_s == 0.0
     assert not ex.aborted
     x[1] = 2.2  # 2.2 m north of the centre: outside the 2 m box
-    res = ex.step(x, 1.0, offset_m=off)
+    res = ex.step(x, 1.0)
     assert res.diag.status == "identify_abort"
     assert "box" in res.diag.reason
     np.testing.assert_array_equal(res.command, np.zeros(4))
     x[1] = 0.0  # back inside: the abort stays latched (zero velocity, hold)
-    res = ex.fallback(x, 1.2, offset_m=off)
+    res = ex.fallback(x, 1.2)
     np.testing.assert_array_equal(res.command, np.zeros(4))
     assert ex.aborted
     assert res.diag.fallback
@@ -186,11 +187,11 @@ def test_excitation_box_exit_latches_a_hold() -> None:
 
 def test_excitation_centre_is_the_engage_point_of_the_path_frame() -> None:
     """The daemon hands positions in the path frame where the vehicle engaged at
-    reference.engage_point_m (offset 0): the box is centred there, raised by climb_m."""
+    reference.engage_point_m: the box is centred there, raised by climb_m."""
     cfg = from_dict({"reference": {"origin": "engage", "engage_point_m": [1.0, -2.0, 0.5]},
                      "identify": {"climb_m": 1.5}})
     ex = Excitation(cfg)
-    np.testing.assert_allclose(ex.centre((0.0, 0.0, 0.0)), [1.0, -2.0, 2.0])
+    np.testing.assert_allclose(ex.centre(), [1.0, -2.0, 2.0])
 
 
 def test_excitation_never_commands_from_a_nonfinite_state() -> None:
