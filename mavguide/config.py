@@ -451,6 +451,13 @@ class SimConfig:
     downlink_delay_s: float = _r(0.002, "link delay, vehicle -> companion (s)", ge=0.0, le=5.0)
     downlink_jitter_s: float = _r(0.001, "extra uniform delay in [0, jitter], vehicle -> (s)", ge=0.0, le=5.0)
     downlink_loss: float = _r(0.0, "probability a datagram from the vehicle is lost", ge=0.0, le=1.0)
+    burst_good_s: float = _r(
+        0.0, "bursty loss (Gilbert-Elliott, both directions): mean time between bursts, exponential (s); "
+        "0 = i.i.d. loss only", ge=0.0, le=3600.0,
+    )
+    burst_bad_s: float = _r(0.2, "mean length of a loss burst, exponential (s); Wi-Fi drops 0.1-0.3 s",
+                            gt=0.0, le=60.0)
+    burst_loss: float = _r(1.0, "probability a datagram is lost during a burst", ge=0.0, le=1.0)
     seed: int = _r(0, "seed of the simulator's own randomness: link jitter and loss, estimator error", ge=0)
     estimator_events: tuple[tuple[float, str, float, float, float], ...] = _r(
         (), "scripted estimator jumps [[t_s, \"reset\" | \"glitch\", north_m, east_m, down_m], ...]: a reset "

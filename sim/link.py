@@ -1,21 +1,100 @@
 """The radio / serial link between companion and autopilot: delay, jitter, loss, order kept.
 
 :class:`LinkModel` decides, for one datagram handed to the link at ``now``, when it comes
-out (``now + delay + U(0, jitter)``) or that it is lost (probability ``loss``).  A serial
-line and a MAVLink radio deliver in order, so a datagram never overtakes the one before it
-(delivery times are made non-decreasing).  Pure and seeded: the server
-(:mod:`mavguide_sim.server`) calls it with the loop's clock and schedules the delivery.
+out (``now + delay + U(0, jitter)``) or that it is lost.  A serial line and a MAVLink radio
+deliver in order, so a datagram never overtakes the one before it (delivery times are made
+non-decreasing).  Pure and seeded: the server (:mod:`mavguide_sim.server`) calls it with the
+loop's clock and schedules the delivery.
+
+Loss is i.i.d. (probability ``loss`` per datagram) and, optionally, bursty: a
+:class:`BurstChannel` is a continuous-time Gilbert-Elliott channel, a two-state Markov process
+(good / bad) with exponentially distributed sojourns.  In the good state a datagram is lost
+with the i.i.d. probability, in the bad state with ``bad_loss`` (1 by default: nothing passes).
+That is how a Wi-Fi link fails: drops of 100-300 ms at a time (interference, a roaming or
+rate-adaptation stall, a microwave oven), not independent single frames.  The state is in time,
+not per datagram, so a 50 Hz and a 1 Hz stream see the same drops; one channel serves both
+directions (a burst silences uplink and downlink alike, as on one shared radio channel).
 """
 
 from __future__ import annotations
+
+import bisect
+import math
 
 import numpy as np
 
 from mavguide.config import SimConfig
 
-__all__ = ["LinkModel", "links_from_config"]
+__all__ = ["BurstChannel", "LinkModel", "links_from_config"]
 
 _ORDER_EPS_S = 1e-6
+#: bad intervals older than this before the newest query are forgotten (s)
+_BURST_MEMORY_S = 30.0
+
+
+class BurstChannel:
+    """Continuous-time Gilbert-Elliott channel state: good / bad over time (pure, seeded).
+
+    Parameters
+    ----------
+    good_mean_s
+        Mean sojourn in the good state (s), > 0: the mean time between the starts of bursts
+        is ``good_mean_s + bad_mean_s``.
+    bad_mean_s
+        Mean sojourn in the bad state (s), > 0: the mean length of a burst.
+    bad_loss
+        Probability that a datagram sent during a burst is lost, in [0, 1].
+    rng
+        Random generator (seeded by the caller); only the sojourns are drawn from it.
+
+    Notes
+    -----
+    The process starts in the good state at the first time it is asked about and is drawn
+    forward lazily; queries may come in any order within ``_BURST_MEMORY_S`` of the newest
+    (uplink and downlink ask with their own send times).  The stationary fraction of time in
+    the bad state is ``bad_mean_s / (good_mean_s + bad_mean_s)``.
+    """
+
+    def __init__(
+        self, good_mean_s: float, bad_mean_s: float, bad_loss: float, rng: np.random.Generator
+    ) -> None:
+        if not (good_mean_s > 0 and bad_mean_s > 0 and 0.0 <= bad_loss <= 1.0):
+            raise ValueError("burst channel: mean sojourns must be > 0 and bad_loss in [0, 1]")
+        self.good_mean_s, self.bad_mean_s = float(good_mean_s), float(bad_mean_s)
+        self.bad_loss = float(bad_loss)
+        self._rng = rng
+        self._starts: list[float] = []  # bad intervals [start, end), in time order
+        self._ends: list[float] = []
+        self._horizon_s = math.nan  # the process is drawn up to here (the end of a good sojourn)
+        self.bursts = 0
+
+    def _extend(self, t: float) -> None:
+        """Draw the process forward past ``t`` (it starts, good, at the first ``t`` asked)."""
+        if math.isnan(self._horizon_s):
+            self._horizon_s = t + self._rng.exponential(self.good_mean_s)
+        while self._horizon_s <= t:
+            start = self._horizon_s
+            end = start + self._rng.exponential(self.bad_mean_s)
+            self._starts.append(start)
+            self._ends.append(end)
+            self.bursts += 1
+            self._horizon_s = end + self._rng.exponential(self.good_mean_s)
+
+    def bad(self, t: float) -> bool:
+        """True when the channel is in its bad state at time ``t`` (s)."""
+        self._extend(t)
+        keep = bisect.bisect_left(self._ends, t - _BURST_MEMORY_S)
+        if keep > 0:  # forget what no query can still ask about
+            del self._starts[:keep], self._ends[:keep]
+        i = bisect.bisect_right(self._starts, t) - 1
+        return i >= 0 and t < self._ends[i]
+
+    def intervals(self, t0: float, t1: float) -> list[tuple[float, float]]:
+        """The bad intervals [start, end) that overlap [t0, t1) (s), drawn up to ``t1``; a fresh
+        channel starts at ``t0``."""
+        self._extend(t0)
+        self._extend(t1)
+        return [(s, e) for s, e in zip(self._starts, self._ends, strict=True) if s < t1 and e > t0]
 
 
 class LinkModel:
@@ -28,30 +107,44 @@ class LinkModel:
     jitter_s
         Extra delay drawn uniformly from [0, jitter_s] per datagram (s), ≥ 0.
     loss
-        Probability that a datagram is dropped, in [0, 1].
+        Probability that a datagram is dropped, in [0, 1] (in the good state of ``burst``).
     rng
         Random generator (seeded by the caller).
+    burst
+        The bursty-loss channel this direction shares with the other one; None: i.i.d. only.
     """
 
-    def __init__(self, delay_s: float, jitter_s: float, loss: float, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        delay_s: float,
+        jitter_s: float,
+        loss: float,
+        rng: np.random.Generator,
+        burst: BurstChannel | None = None,
+    ) -> None:
         if delay_s < 0 or jitter_s < 0 or not 0.0 <= loss <= 1.0:
             raise ValueError("link: delay and jitter must be >= 0 and loss in [0, 1]")
         self.delay_s, self.jitter_s, self.loss = float(delay_s), float(jitter_s), float(loss)
+        self.burst = burst
         self._rng = rng
         self._last_s = -np.inf
         self.sent = 0
         self.lost = 0
+        self.lost_in_burst = 0
 
     @property
     def immediate(self) -> bool:
         """True when the link adds nothing (delivery at once, nothing lost)."""
-        return self.delay_s == 0.0 and self.jitter_s == 0.0 and self.loss == 0.0
+        return self.delay_s == 0.0 and self.jitter_s == 0.0 and self.loss == 0.0 and self.burst is None
 
     def schedule(self, now: float) -> float | None:
         """Delivery time (s, same clock as ``now``) of a datagram sent at ``now``; None if lost."""
         self.sent += 1
-        if self.loss > 0.0 and self._rng.random() < self.loss:
+        in_burst = self.burst is not None and self.burst.bad(now)
+        p = self.burst.bad_loss if in_burst and self.burst is not None else self.loss
+        if p > 0.0 and self._rng.random() < p:
             self.lost += 1
+            self.lost_in_burst += int(in_burst)
             return None
         t = now + self.delay_s + (self._rng.random() * self.jitter_s if self.jitter_s > 0 else 0.0)
         # in order: never overtakes the previous datagram; strictly later, because the event
@@ -62,9 +155,13 @@ class LinkModel:
 
 
 def links_from_config(cfg: SimConfig) -> tuple[LinkModel, LinkModel]:
-    """(uplink companion -> vehicle, downlink vehicle -> companion) from ``[sim]``."""
-    up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(2))
+    """(uplink companion -> vehicle, downlink vehicle -> companion) from ``[sim]``; with
+    ``sim.burst_good_s`` > 0 both share one :class:`BurstChannel`."""
+    seeds = np.random.SeedSequence(cfg.seed).spawn(3)  # the first two: the i.i.d. streams of before
+    up_rng, down_rng, burst_rng = (np.random.default_rng(s) for s in seeds)
+    burst = (BurstChannel(cfg.burst_good_s, cfg.burst_bad_s, cfg.burst_loss, burst_rng)
+             if cfg.burst_good_s > 0 else None)
     return (
-        LinkModel(cfg.uplink_delay_s, cfg.uplink_jitter_s, cfg.uplink_loss, up_rng),
-        LinkModel(cfg.downlink_delay_s, cfg.downlink_jitter_s, cfg.downlink_loss, down_rng),
+        LinkModel(cfg.uplink_delay_s, cfg.uplink_jitter_s, cfg.uplink_loss, up_rng, burst),
+        LinkModel(cfg.downlink_delay_s, cfg.downlink_jitter_s, cfg.downlink_loss, down_rng, burst),
     )

@@ -4,8 +4,8 @@ Only I/O lives here.  ``datagram_received`` feeds the codec and hands decoded me
 pure simulation; one task sleeps until the simulation's next deadline (physics step or
 telemetry stream) against the loop's monotonic clock and sends what falls due.
 
-The link (``[sim]`` ``uplink_*`` / ``downlink_*``, :mod:`mavguide_sim.link`) delays, jitters and
-drops datagrams in each direction: a datagram received is handed to the simulation at its
+The link (``[sim]`` ``uplink_*`` / ``downlink_*``, bursts ``burst_*``, :mod:`mavguide_sim.link`)
+delays, jitters and drops datagrams in each direction: a datagram received is handed to the simulation at its
 delivery time, one sent is written to the socket at its delivery time (``loop.call_at``).
 A reboot of the simulated autopilot restarts the heartbeat sequence number.
 
@@ -219,9 +219,11 @@ class SimServer:
             sig = self.codec.mav.signing
             log.info(
                 "stopped: %d datagrams in, %d messages, %d bad dropped; %d sent; %.1f s simulated; "
-                "link lost %d of %d in, %d of %d out",
+                "link lost %d of %d in, %d of %d out (%d, %d of them in %d loss bursts)",
                 st.datagrams, st.messages, st.bad, self.sent, self.sim.sim_time_s,
                 self.uplink.lost, self.uplink.sent, self.downlink.lost, self.downlink.sent,
+                self.uplink.lost_in_burst, self.downlink.lost_in_burst,
+                self.uplink.burst.bursts if self.uplink.burst is not None else 0,
             )
             if sig.secret_key is not None:
                 log.warning(
