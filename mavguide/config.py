@@ -30,7 +30,6 @@ __all__ = [
     "ConfigError",
     "ControllerConfig",
     "EstimatorConfig",
-    "FaultInjectionConfig",
     "Gust",
     "HorizonConfig",
     "IdentifyConfig",
@@ -351,25 +350,6 @@ class ScenarioConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class FaultInjectionConfig:
-    """TEST/FAULT INJECTION ONLY: faults the daemon's worker injects into its own solves.
-
-    For the integration tests of the h(x) fallback and of Algorithm 1; a flight config leaves
-    the whole ``[service.test_faults]`` table out.
-    """
-
-    solve: Literal["none", "fail", "nonfinite", "delay"] = _r(
-        "none", "TEST ONLY: make the worker's NMPC solve fail, return NaN, or sleep"
-    )
-    delay_s: float = _r(
-        0.0, "TEST ONLY: extra wall time of each solve with solve = 'delay' (s)", ge=0.0, le=10.0
-    )
-    window_s: tuple[float, float] = _r(
-        (0.0, 1e9), "TEST ONLY: reference-time window [start, end) of the fault (s)", ge=0.0
-    )
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
 class ServiceConfig:
     """The daemon's failsafes and link behaviour."""
 
@@ -404,9 +384,6 @@ class ServiceConfig:
     repin_heartbeats: int = _r(
         2, "... and this many vehicle HEARTBEATs (distinct sequence numbers) came from the new one",
         ge=1, le=20,
-    )
-    test_faults: FaultInjectionConfig = _r(
-        FaultInjectionConfig(), "TEST/FAULT INJECTION ONLY ([service.test_faults]); never set in flight"
     )
 
 
@@ -619,12 +596,21 @@ def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) ->
     raise TypeError(f"unsupported config type {tp!r} at {key}")  # programming error
 
 
+#: keys that existed once: what to do instead (a clearer message than "unknown key")
+REMOVED_KEYS: dict[str, str] = {
+    "service.test_faults": "removed: fault injection is not part of a flight config any more (tests "
+                           "wrap the worker's controller, tests/faults.py); delete the table",
+}
+
+
 def _build(cls: type, data: Mapping[str, Any], file: str, prefix: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         key = f"{prefix}.{name}" if prefix else name
+        if key in REMOVED_KEYS:
+            _fail(file, key, REMOVED_KEYS[key])
         if name not in fields:
             _fail(file, key, f"unknown key; allowed keys here: {', '.join(sorted(fields))}")
         kwargs[name] = _convert(hints[name], value, fields[name].metadata, file, key)

@@ -234,11 +234,9 @@ class _Service:
         return end.exit_reason
 
     def work(self, job: SolveJob) -> _JobDone:
-        """Worker thread: one job, timed with the clock (the ``delay`` fault sleeps here)."""
+        """Worker thread: one job, timed with the clock."""
         t0 = self.clock()
         try:
-            if job.fault == "delay":
-                time.sleep(job.delay_s)  # releases the GIL, like a long CasADi solve
             res = run_job(job, self.controller)
         except Exception as exc:  # a solver bug must not stop the daemon: h(x) flies
             log.debug("solve raised", exc_info=True)

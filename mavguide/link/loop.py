@@ -6,7 +6,7 @@ monotonic seconds of the one injected clock) and sends what it returns; the loop
 clock, a socket or a thread.  It owns the codec (bytes <-> messages), the
 :class:`~mavguide.link.companion.Companion` (vehicle, modes, failsafes), the vehicle's address,
 Algorithm 1 (:class:`~mavguide.control.horizon.HorizonPolicy`), the warm start, the output check,
-the h(x) fallback, fault-injection selection and the link metrics.
+the h(x) fallback and the link metrics.
 
 Events (the shell calls them on the event-loop thread):
 
@@ -205,29 +205,19 @@ class RateLimited:
 @dataclass(frozen=True, slots=True)
 class SolveJob:
     """One guidance step for the worker: state x (8,) ENU/FLU in the path frame, reference time (s),
-    horizon N, warm start, and the fault to inject (``[service.test_faults]``)."""
+    horizon N and warm start."""
 
     job_id: int
     x: NDArray[np.float64]
     t_ref_s: float
     horizon: int
     previous: Plan | None
-    fault: Literal["none", "fail", "nonfinite", "delay"] = "none"
-    delay_s: float = 0.0
 
 
 def run_job(job: SolveJob, controller: Controller) -> StepResult:
-    """The worker's computation of a job (without the ``delay`` fault's sleep, which the shell
-    does): ``controller.step``, or the injected failure / non-finite command."""
-    if job.fault == "fail":
-        res = controller.fallback(job.x, job.t_ref_s, status="injected_failure",
-                                  horizon=job.horizon,
-                                  reason="fault injection: service.test_faults.solve = 'fail'")
-        return dataclasses.replace(res, diag=dataclasses.replace(res.diag, fallback=True))
-    res = controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon)
-    if job.fault == "nonfinite":
-        res = dataclasses.replace(res, command=np.full(4, np.nan))
-    return res
+    """The worker's computation of a job: ``controller.step`` (faults are injected by wrapping
+    the controller, as the tests do, never here)."""
+    return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon)
 
 
 #: phases a flight never leaves by itself (restart the daemon to fly again)
@@ -598,11 +588,7 @@ class GuidanceLoop:
             tk.busy_reason = ("solver still being built" if self._prebuilding
                               else "solver still busy with an overrun solve")
             return TickStart(tuple(out), None, 0.0)
-        faults = self.cfg.service.test_faults
-        in_window = faults.window_s[0] <= plan.t_ref_s < faults.window_s[1]
-        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous,
-                       fault=faults.solve if in_window else "none",
-                       delay_s=faults.delay_s if in_window else 0.0)
+        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous)
         self._in_flight = job.job_id
         tk.job = job
         return TickStart(tuple(out), job, self.wait_s)

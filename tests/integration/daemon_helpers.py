@@ -214,15 +214,26 @@ class Daemon:
             return list(csv.DictReader(fh))
 
 
+#: the daemon program: ``python -m mavguide``
+MAVGUIDE: tuple[str, ...] = ("-m", "mavguide")
+
+
+def faulty_daemon(*fault_args: str) -> tuple[str, ...]:
+    """The daemon with a fault-injecting worker controller (``tests/faults.py``), e.g.
+    ``faulty_daemon("--fault", "fail", "--window", "3", "5")``."""
+    return (str(REPO / "tests" / "faults.py"), *fault_args)
+
+
 def start_daemon(workdir: Path, config: Mapping[str, Any], *, engage: str = "auto",
-                 extra_args: tuple[str, ...] = ()) -> Daemon:
-    """Start ``python -m mavguide.app.cli`` listening on a free loopback port; wait until it listens."""
+                 extra_args: tuple[str, ...] = (), program: tuple[str, ...] = MAVGUIDE) -> Daemon:
+    """Start the daemon (``python -m mavguide``, or ``program``: :func:`faulty_daemon`) listening on
+    a free loopback port; wait until it listens."""
     workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = write_toml(workdir / "daemon.toml", config)
     port = free_udp_port()
     log_dir = workdir / "logs"
     stderr_path = workdir / "daemon.stderr"
-    args = [sys.executable, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
+    args = [sys.executable, *program, "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
             "--engage", engage, "--log-dir", str(log_dir), *extra_args]
     with stderr_path.open("w") as err:
         proc = subprocess.Popen(args, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -263,12 +274,14 @@ class Flight:
 @contextlib.contextmanager
 def flight(workdir: Path, config: Mapping[str, Any] | None = None, *, autopilot: str = "px4",
            engage: str = "auto", daemon_args: tuple[str, ...] = (),
-           sim_log: bool = False, signing_key: bytes | None = None) -> Iterator[Flight]:
+           sim_log: bool = False, signing_key: bytes | None = None,
+           program: tuple[str, ...] = MAVGUIDE) -> Iterator[Flight]:
     """Start daemon, relay and simulator (in that order); stop all three afterwards.
     ``sim_log``: the simulator writes its truth CSV (``fl.sim.log_path``); ``signing_key``:
-    the simulator's probe client signs (for a simulator with ``sim.signing_key_file``)."""
+    the simulator's probe client signs (for a simulator with ``sim.signing_key_file``);
+    ``program``: the daemon program (:func:`faulty_daemon` injects solver faults)."""
     cfg = merged(BASE_CONFIG, config or {})
-    daemon = start_daemon(workdir / "daemon", cfg, engage=engage, extra_args=daemon_args)
+    daemon = start_daemon(workdir / "daemon", cfg, engage=engage, extra_args=daemon_args, program=program)
     relay = Relay(("127.0.0.1", daemon.port), signing_key)
     sim: SimHandle | None = None
     try:

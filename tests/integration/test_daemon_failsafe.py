@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from daemon_helpers import Flight, flight, is_zero
+from daemon_helpers import Flight, faulty_daemon, flight, is_zero
 
 from mavguide.link.codec import MavlinkCodec, frame_v2, mavlink2
 
@@ -119,9 +119,8 @@ def test_pilot_mode_change_stops_commanding_within_one_tick(tmp_path: Path) -> N
 
 
 def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
-    over = {"service": {"test_faults": {"solve": "fail", "window_s": [3.0, 5.0]}},
-            "reference": {"duration_s": 30.0}}
-    with flight(tmp_path, over) as fl:
+    over = {"reference": {"duration_s": 30.0}}
+    with flight(tmp_path, over, program=faulty_daemon("--fault", "fail", "--window", "3", "5")) as fl:
         t_eng = fl.engaged()
         _wait_ref_time(fl, t_eng, 6.5)
         rc = fl.daemon.stop(signal.SIGINT)
@@ -168,11 +167,11 @@ def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
 
 def test_slow_solver_shrinks_horizon_and_it_grows_back(tmp_path: Path) -> None:
     over = {
-        "service": {"test_faults": {"solve": "delay", "delay_s": 0.15, "window_s": [3.0, 5.0]}},
         "horizon": {"n_min": 3, "n_max": 15, "delta_n": 2},
         "reference": {"duration_s": 30.0},
     }
-    with flight(tmp_path, over) as fl:
+    program = faulty_daemon("--fault", "delay", "--delay", "0.15", "--window", "3", "5")
+    with flight(tmp_path, over, program=program) as fl:
         t_eng = fl.engaged()
         _wait_ref_time(fl, t_eng, 8.0)
         assert fl.daemon.stop(signal.SIGTERM) == 0

@@ -105,3 +105,17 @@ def test_pure_layers_import_no_io_layer() -> None:
             assert "asyncio" not in _imports(ast.parse(mods[m].read_text())), f"{m} imports asyncio"
     leaf = {d for d in g["mavguide.config"] if d not in ("mavguide.errors", "mavguide.configs")}
     assert not leaf, f"mavguide.config imports {leaf}"
+
+
+def test_no_sleep_in_the_daemon() -> None:
+    """The daemon's code never sleeps a thread (faults that slow a solve are the tests' wrapper
+    around the worker's controller, tests/faults.py): no ``time.sleep`` in the pure loop, the
+    companion or the asyncio service (which awaits deadlines)."""
+    mods = _modules()
+    daemon = [m for m in mods if m.startswith("mavguide.link") or m == "mavguide.app.service"]
+    assert "mavguide.app.service" in daemon
+    for m in daemon:
+        tree = ast.parse(mods[m].read_text())
+        calls = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr == "sleep"
+                 and isinstance(n.value, ast.Name) and n.value.id == "time"]
+        assert not calls, f"{m}: time.sleep at line {calls[0].lineno}"

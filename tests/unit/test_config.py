@@ -86,6 +86,18 @@ def test_unknown_key_names_key_and_allowed_keys() -> None:
     assert "u_max" in msg
 
 
+def test_test_faults_are_no_part_of_a_flight_config() -> None:
+    """Fault injection left the schema (tests wrap the worker's controller): an old
+    [service.test_faults] table is refused with a message saying so, and no key of the schema,
+    which the README's table lists, is a test switch."""
+    msg = _error({"service": {"test_faults": {"solve": "fail"}}})
+    assert "'service.test_faults'" in msg
+    assert "removed" in msg
+    assert "tests/faults.py" in msg
+    rows = describe()
+    assert not [key for key, _t, _d, doc in rows if "fault" in key or "TEST" in doc]
+
+
 def test_unknown_top_level_section() -> None:
     msg = _error({"controlers": {}})
     assert "'controlers'" in msg

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from faults import Fault, FaultyController
 
 from mavguide.config import Config, from_dict
 from mavguide.control.guidance import Guidance, StepResult
@@ -272,22 +273,31 @@ def test_no_solve_while_the_worker_builds_its_solvers() -> None:
     assert job is not None
 
 
-def test_fault_injection_is_selected_by_reference_time_window() -> None:
-    cfg = config(service={"test_faults": {"solve": "delay", "delay_s": 0.2, "window_s": [0.5, 1.0]}})
-    b = Bench(cfg)
+@pytest.mark.parametrize("fault", ["fail", "nonfinite"])
+def test_faults_come_from_a_wrapper_around_the_worker_controller(fault: Fault) -> None:
+    """Fault injection is no part of the loop (no config key, no fault field in the job): a wrapper
+    around the worker's controller (tests/faults.py) fails the solves whose reference time is in
+    [0.5, 1.0) s, and the loop flies h(x) on exactly those ticks — an injected failure as the
+    solver's own fallback, a NaN command through the output check."""
+    b = Bench()
+    worker = FaultyController(b.worker, fault, (0.5, 1.0))
+    b.worker = worker  # type: ignore[assignment]
     b.engage()
-    faults = []
+    ticks = []
     for _ in range(15):
-        _msgs, _end, job = b.step()
+        _msgs, end, job = b.step()
         assert job is not None
-        faults.append((job.t_ref_s, job.fault, job.delay_s))
-    assert all((f, d) == ("delay", 0.2) for t, f, d in faults if 0.5 <= t < 1.0)
-    assert all((f, d) == ("none", 0.0) for t, f, d in faults if not 0.5 <= t < 1.0)
-    assert sum(f == "delay" for _t, f, _d in faults) == 5
-    fail = SolveJob(1, np.zeros(8), 0.0, 7, None, fault="fail")
-    res = run_job(fail, b.worker)
-    assert res.diag.fallback
-    assert res.diag.status == "injected_failure"
+        assert end.record is not None
+        ticks.append((job.t_ref_s, end.record))
+    assert {f.name for f in dataclasses.fields(SolveJob)} == {"job_id", "x", "t_ref_s", "horizon", "previous"}
+    inside = [r for t, r in ticks if 0.5 <= t < 1.0]
+    assert len(inside) == sum(on for _t, on in worker.calls) == 5
+    assert all(r.fallback for r in inside)
+    assert not any(r.fallback for t, r in ticks if not 0.5 <= t < 1.0)
+    assert {r.status for r in inside} == {"injected_failure" if fault == "fail" else "fallback"}
+    for r in inside:  # what flew: sat h(x) of the tick's state, finite and in the box
+        np.testing.assert_allclose(r.u, b.loop.lbsc.fallback(r.x, r.t_law_s).command)
+    assert b.loop.metrics.failed_solves == 5
 
 
 def test_heartbeat_only_to_a_known_peer_with_the_vehicles_id() -> None:
