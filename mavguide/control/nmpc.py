@@ -207,7 +207,7 @@ class Nmpc:
 
     def certificate_curvature(self, x0: Any, u0: Any, p: Any) -> Any:
         """The certificate row's Gauss–Newton curvature in û₀ (4 × 4, CasADi): J_uᵀJ_u with
-        J_u = ∂[z₁; z₂](F_δ(x̂₀, û₀))/∂û₀ against x_r(t_k + δ).  V = ½‖z‖², so for Euler (x̂₁'s
+        J_u = ∂(z₁, z₂)(F_δ(x̂₀, û₀))/∂û₀ against x_r(t_k + δ).  V = ½‖z‖², so for Euler (x̂₁'s
         position and yaw do not depend on û₀, z₂ is affine in it) this is the row's exact Hessian
         δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, û₋₁, …)."""
         c = self.ctrl
