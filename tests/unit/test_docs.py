@@ -44,6 +44,10 @@ REGENERATE = "python docs/generate.py"
 
 
 def test_site_builds_strictly_with_no_warning(tmp_path: Path) -> None:
+    for tool in ("mkdocs", "material", "mkdocstrings_handlers.python"):
+        if importlib.util.find_spec(tool.split(".")[0]) is None:
+            pytest.fail(f"{tool} is not installed in this environment: run "
+                        "`.venv/bin/pip install -e '.[test]'` (the test extra includes the docs tools)")
     site = tmp_path / "site"
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
     r = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site),
