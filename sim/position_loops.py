@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from mavguide.config import SimConfig
 from mavguide.link.frames import wrap_angle
 from mavguide.link.modes import Flavour
-from mavguide_sim.setpoints import MAX_YAW_RATE_RAD_S, Target, clip_norm
+from mavguide_sim.setpoints import MC_YAWRATE_MAX_RAD_S, Target, clip_norm
 
 __all__ = ["YAW_GAIN", "to_point", "track"]
 
@@ -60,4 +60,4 @@ def track(
         r = YAW_GAIN * float(wrap_angle(math.atan2(vel[1], vel[0]) - psi))
     else:
         r = 0.0
-    return vel, float(np.clip(r, -MAX_YAW_RATE_RAD_S, MAX_YAW_RATE_RAD_S))
+    return vel, float(np.clip(r, -MC_YAWRATE_MAX_RAD_S, MC_YAWRATE_MAX_RAD_S))

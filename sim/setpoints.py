@@ -31,7 +31,7 @@ from mavguide.link.frames import (
 from mavguide.link.modes import Flavour
 
 __all__ = [
-    "MAX_SPEED_XY_M_S", "MAX_SPEED_Z_M_S", "MAX_YAW_RATE_RAD_S", "Target", "clip_norm", "parse_setpoint",
+    "MAX_SPEED_XY_M_S", "MAX_SPEED_Z_M_S", "MC_YAWRATE_MAX_RAD_S", "Target", "clip_norm", "parse_setpoint",
 ]
 
 Msg = Any  # a pymavlink MAVLink_message
@@ -45,7 +45,7 @@ MASK_YAW_RATE = 1 << 11
 
 MAX_SPEED_XY_M_S = 12.0  # PX4 MPC_XY_VEL_MAX
 MAX_SPEED_Z_M_S = 3.0  # PX4 MPC_Z_VEL_MAX_UP
-MAX_YAW_RATE_RAD_S = math.radians(200.0)
+MC_YAWRATE_MAX_RAD_S = math.radians(200.0)  # PX4 MC_YAWRATE_MAX (200°/s): the vehicle's yaw-rate limit
 
 
 def clip_norm(v: NDArray[np.float64], limit: float) -> NDArray[np.float64]:
@@ -131,7 +131,7 @@ def parse_setpoint(msg: Msg, flavour: Flavour, state: ArrayLike) -> Target | Non
     if not mask & MASK_YAW_RATE:
         if not all_finite(msg, ("yaw_rate",)):
             return None
-        yaw_rate = float(np.clip(-float(msg.yaw_rate), -MAX_YAW_RATE_RAD_S, MAX_YAW_RATE_RAD_S))
+        yaw_rate = float(np.clip(-float(msg.yaw_rate), -MC_YAWRATE_MAX_RAD_S, MC_YAWRATE_MAX_RAD_S))
     if not mask & MASK_YAW:
         if not all_finite(msg, ("yaw",)):
             return None

@@ -57,7 +57,7 @@ class FaultyController:
         return getattr(self.inner, "nmpc", None)
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
-             horizon: int | None = None) -> StepResult:
+             horizon: int | None = None, u_prev: ArrayLike | None = None) -> StepResult:
         on = self.window_s[0] <= t_s < self.window_s[1]
         self.calls.append((t_s, on))
         if on and self.fault == "fail":
@@ -66,7 +66,7 @@ class FaultyController:
             return dataclasses.replace(res, diag=dataclasses.replace(res.diag, fallback=True))
         if on and self.fault == "delay":
             time.sleep(self.delay_s)
-        res = self.inner.step(x, t_s, previous, horizon=horizon)
+        res = self.inner.step(x, t_s, previous, horizon=horizon, u_prev=u_prev)
         if on and self.fault == "nonfinite":
             res = dataclasses.replace(res, command=np.full(4, np.nan))
         return res

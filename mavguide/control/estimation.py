@@ -56,6 +56,10 @@ class CommandHistory:
             self._items.pop()
         self._items.append((float(t_effect_s), uu.copy()))
 
+    def __len__(self) -> int:
+        """How many commands are remembered."""
+        return len(self._items)
+
     def clear(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0)) -> None:
         """Forget every command (e.g. after an engage or a stale-state hold)."""
         self._initial = np.asarray(initial, float).reshape(NU).copy()

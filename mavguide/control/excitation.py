@@ -248,8 +248,8 @@ class Excitation:
             lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None, reason=reason))
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
-             horizon: int | None = None) -> StepResult:
-        """One tick, as :meth:`Guidance.step`."""
+             horizon: int | None = None, u_prev: ArrayLike | None = None) -> StepResult:
+        """One tick, as :meth:`Guidance.step` (no plan: ``previous`` and ``u_prev`` unused)."""
         return self._result(x, t_s, False, "", horizon or 0)
 
     def fallback(self, x: ArrayLike, t_s: float, *,

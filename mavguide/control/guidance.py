@@ -135,8 +135,13 @@ class Guidance:
         previous: Plan | None = None,
         *,
         horizon: int | None = None,
+        u_prev: ArrayLike | None = None,
     ) -> StepResult:
-        """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s since engage)."""
+        """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s since engage).
+
+        ``previous``: the warm start; ``u_prev`` (4,) FLU: the last command sent, û₋₁ of the rate
+        term ``controller.r_rate_diag`` (default ``previous.u0``, zero without a plan: right when
+        every command sent is the plan's, as in-process; the daemon passes the one it sent)."""
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)) or not math.isfinite(t_s):
             return self._invalid(t_s)
@@ -144,7 +149,7 @@ class Guidance:
             return self.fallback(xm, t_s)
         n = horizon or self.cfg.controller.horizon
         t0 = self._clock() if self._clock else 0.0
-        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous)
+        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, status=plan.status,

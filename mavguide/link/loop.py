@@ -33,7 +33,12 @@ Rules of a guided tick (unchanged from the earlier in-shell version):
   of the injected ``fallback_controller``) in the same tick; fallback episodes are logged
   once at the start (rate limited) and once at the end;
 - every finished solve's wall time t_p (late ones included) picks the next N (Algorithm 1);
-  a successful plan becomes the next warm start;
+  a successful plan becomes the next warm start, unless a tick that did not guide (hold, stale
+  state, silence) ended since its job was handed out: such a tick drops the warm start;
+- the rate term's û₋₁ (``controller.r_rate_diag``) is the command actually sent last (h(x) on a
+  fallback tick, zero on a hold, zero after a tick that sent nothing), never the last plan's û₀;
+- a tick the shell never finished (:meth:`GuidanceLoop.tick` called again first) is abandoned:
+  nothing of it was sent, so nothing of it reaches the delay compensation, the metrics or û₋₁;
 - a command computed while a heartbeat showing a pilot takeover arrived is not sent;
 - ``controller.law = "lbsc"``: every guided tick flies sat h(x) of (17)–(18) (the fallback
   controller's :meth:`Guidance.fallback`, status ``"lbsc"``, not counted as a fallback) computed
@@ -64,7 +69,7 @@ from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.companion import Action, Companion, Phase, TickPlan
 from mavguide.link.messages import (
     COMPANION_COMPONENT_ID,
-    MAX_YAW_RATE_RAD_S,
+    SETPOINT_YAW_RATE_LIMIT_RAD_S,
     command_long_message,
     heartbeat_message,
     hold_setpoint,
@@ -102,7 +107,7 @@ class Controller(Protocol):
     reference: Reference
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
-             horizon: int | None = None) -> StepResult: ...
+             horizon: int | None = None, u_prev: ArrayLike | None = None) -> StepResult: ...
 
     def fallback(self, x: ArrayLike, t_s: float, *,
                  status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult: ...
@@ -205,19 +210,21 @@ class RateLimited:
 @dataclass(frozen=True, slots=True)
 class SolveJob:
     """One guidance step for the worker: state x (8,) ENU/FLU in the path frame, reference time (s),
-    horizon N and warm start."""
+    horizon N, warm start, and ``u_prev`` (4,) FLU the last command actually sent (the rate term's
+    û₋₁)."""
 
     job_id: int
     x: NDArray[np.float64]
     t_ref_s: float
     horizon: int
     previous: Plan | None
+    u_prev: NDArray[np.float64] = field(default_factory=lambda: np.zeros(4))
 
 
 def run_job(job: SolveJob, controller: Controller) -> StepResult:
     """The worker's computation of a job: ``controller.step`` (faults are injected by wrapping
     the controller, as the tests do, never here)."""
-    return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon)
+    return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, u_prev=job.u_prev)
 
 
 #: phases a flight never leaves by itself (restart the daemon to fly again)
@@ -257,6 +264,7 @@ class LoopMetrics:
     failed_solves: int = 0
     busy_ticks: int = 0
     skipped_ticks: int = 0
+    abandoned_ticks: int = 0  # ticks the shell never finished (nothing of them sent)
     link_errors: int = 0
     other_address: int = 0  # messages with the vehicle's system id from another address (dropped)
     repins: int = 0         # vehicle address changes (router restart)
@@ -275,6 +283,7 @@ class LoopMetrics:
             "failed_solves": self.failed_solves,
             "busy_ticks": self.busy_ticks,
             "skipped_ticks": self.skipped_ticks,
+            "abandoned_ticks": self.abandoned_ticks,
             "link_errors": self.link_errors,
             "other_address": self.other_address,
             "repins": self.repins,
@@ -349,6 +358,9 @@ class GuidanceLoop:
         self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
         self.horizon = cfg.controller.horizon
         self.previous: Plan | None = None
+        self.last_command = np.zeros(4)  # the last command actually sent (FLU): the rate term's û₋₁
+        self._epoch = 0  # ticks that did not guide so far: a job from an older epoch warm-starts nothing
+        self._in_flight_epoch = 0
         self.udp_out = udp_out
         self.peer: Address | None = udp_out
         self.vehicle_addr: Address | None = None  # where the vehicle's messages must come from
@@ -483,6 +495,8 @@ class GuidanceLoop:
         return dataclasses.replace(plan, x=x, t_ref_s=plan.t_ref_s + lead)
 
     def _sent(self, u: NDArray[np.float64], now_s: float) -> None:
+        """A setpoint carrying command ``u`` (4,) FLU left now: û₋₁ and the delay compensation."""
+        self.last_command = np.array(u, dtype=float)
         if self.compensator is not None:
             self.compensator.command_sent(u, now_s, self._link_latency_s())
 
@@ -558,8 +572,8 @@ class GuidanceLoop:
     def tick(self, now_s: float) -> TickStart:
         """Start a control tick at ``now_s``: companion decision, commands, the solve to run."""
         self._now_s = now_s
-        if self._tick is not None:  # the shell skipped finish_tick: close the old tick first
-            self.finish_tick(now_s)
+        if self._tick is not None:  # the shell never finished the last tick: nothing of it was sent
+            self._abandon_tick(now_s)
         plan = self.companion.tick(now_s)
         for level, text in plan.events:
             getattr(log, level)(text)
@@ -588,8 +602,10 @@ class GuidanceLoop:
             tk.busy_reason = ("solver still being built" if self._prebuilding
                               else "solver still busy with an overrun solve")
             return TickStart(tuple(out), None, 0.0)
-        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous)
+        job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous,
+                       self.last_command.copy())
         self._in_flight = job.job_id
+        self._in_flight_epoch = self._epoch
         tk.job = job
         return TickStart(tuple(out), job, self.wait_s)
 
@@ -609,7 +625,8 @@ class GuidanceLoop:
         if new_n != self.horizon:
             log.debug("horizon %d -> %d (t_p = %.1f ms)", self.horizon, new_n, t_p_s * 1e3)
         self.horizon = new_n
-        if result is not None and result.plan is not None and result.plan.success:
+        if (result is not None and result.plan is not None and result.plan.success
+                and self._in_flight_epoch == self._epoch):  # no tick stopped guiding meanwhile
             self.previous = result.plan
 
     def finish_tick(self, now_s: float) -> TickEnd:
@@ -625,13 +642,15 @@ class GuidanceLoop:
         status: TickStatus | None = None
         if plan.action is Action.GUIDE:
             out, rec, status = self._finish_guided(tk, now_s)
-        elif plan.action is Action.HOLD:
-            out = self._send_setpoint(None, now_s)
-            if out:
-                self._sent(np.zeros(4), now_s)
-            rec, status = self._record(tk, np.zeros(4))
-        elif self.companion.vehicle is not None:
-            rec, status = self._record(tk, np.full(4, np.nan))
+        else:  # hold, stale state, silence: the warm start and the rate term's û₋₁ start over
+            self._drop_plan()
+            if plan.action is Action.HOLD:
+                out = self._send_setpoint(None, now_s)
+                if out:
+                    self._sent(np.zeros(4), now_s)
+                rec, status = self._record(tk, np.zeros(4))
+            elif self.companion.vehicle is not None:
+                rec, status = self._record(tk, np.full(4, np.nan))
         phase = self.companion.phase
         if self.finished_at_s is None and phase in (Phase.FINISHED, Phase.LANDING, *_ENDED):
             self.finished_at_s = now_s
@@ -642,6 +661,26 @@ class GuidanceLoop:
             # (--exit-after-finish, mavguide demo) exits instead of waiting for ever
             exit_reason = f"flight ended ({phase})" if phase in _ENDED else "flight finished"
         return TickEnd(tuple(out), rec, status, exit_reason)
+
+    def _drop_plan(self) -> None:
+        """A tick that did not guide: no warm start from before it (nor from a solve still in
+        flight), and û₋₁ = 0 (a hold sends zero velocity; after silence nothing of ours acts)."""
+        self.previous = None
+        self.last_command = np.zeros(4)
+        self._epoch += 1
+
+    def _abandon_tick(self, now_s: float) -> None:
+        """Close a tick the shell never finished (:meth:`tick` came first): its command was never
+        sent, so it leaves no trace in the delay compensation, the metrics or û₋₁; its result,
+        if one came, is discarded (the solve's t_p still counted for Algorithm 1)."""
+        tk = self._tick
+        self._tick = None
+        if tk is None:
+            return
+        if tk.job is not None:
+            self._done.pop(tk.job.job_id, None)
+        self.metrics.abandoned_ticks += 1
+        self.link_warn.warn(now_s, "control tick at %.3f s never finished: nothing sent for it", tk.now_s)
 
     def _finish_guided(self, tk: _Tick, now_s: float
                        ) -> tuple[list[Transmit], TickRecord | None, TickStatus | None]:
@@ -697,12 +736,24 @@ class GuidanceLoop:
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
             rec, status = self._record(tk, np.full(4, np.nan), res, waited_ms, t_p)
             return [], rec, status
-        out = self._send_setpoint(res.command, now_s, float(x[3]))
+        u = self._as_sent(res.command)
+        out = self._send_setpoint(u, now_s, float(x[3]))
         if out:
             self.metrics.guided_setpoint_s.append(now_s)
-            self._sent(res.command, now_s)
-        rec, status = self._record(tk, res.command, res, waited_ms, t_p)
+            self._sent(u, now_s)
+        rec, status = self._record(tk, u, res, waited_ms, t_p)
         return out, rec, status
+
+    def _as_sent(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The command (4,) FLU as the setpoint carries it: u_ψ clipped to
+        ±:data:`SETPOINT_YAW_RATE_LIMIT_RAD_S` (counted), the rest unchanged."""
+        lim = SETPOINT_YAW_RATE_LIMIT_RAD_S
+        if abs(float(u[3])) <= lim:
+            return u
+        self.companion.stats.yaw_rate_clipped += 1
+        out = np.array(u, dtype=float)
+        out[3] = math.copysign(lim, float(u[3]))
+        return out
 
     # ------------------------------------------------------------------ output
 
@@ -724,8 +775,6 @@ class GuidanceLoop:
             return []
         frame = self.cfg.service.setpoint_frame
         sp = hold_setpoint(frame) if u is None else setpoint_from_command(u, frame, yaw_enu_rad)
-        if abs(sp.yaw_rate) > MAX_YAW_RATE_RAD_S:
-            self.companion.stats.yaw_rate_clipped += 1
         out = self._send(setpoint_message(sp, target_system=v.system_id, time_boot_ms=self._boot_ms(now_s)))
         self.metrics.setpoints += len(out)
         return out

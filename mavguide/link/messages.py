@@ -35,7 +35,7 @@ from mavguide.link.modes import (
 __all__ = [
     "AUTOPILOT_COMPONENT_ID",
     "COMPANION_COMPONENT_ID",
-    "MAX_YAW_RATE_RAD_S",
+    "SETPOINT_YAW_RATE_LIMIT_RAD_S",
     "TYPE_MASK_VELOCITY_YAW_RATE",
     "Autopilot",
     "CommandRequest",
@@ -62,8 +62,10 @@ TYPE_MASK_VELOCITY_YAW_RATE = 1479
 COMPANION_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPONENT_ID = 1
 
-#: |yaw_rate| sent is kept below π rad/s (MAVLINK.md).
-MAX_YAW_RATE_RAD_S = math.pi - 1e-3
+#: The largest |yaw_rate| a setpoint of ours carries (rad/s): below π (MAVLINK.md; a limit of the
+#: message as the autopilots read it, not of the vehicle; the loop clips the command to it before
+#: sending, so the command it logs and remembers is the one sent).
+SETPOINT_YAW_RATE_LIMIT_RAD_S = math.pi - 1e-3
 
 
 class Autopilot(enum.Enum):
@@ -179,7 +181,7 @@ def setpoint_from_command(u: NDArray[np.float64], frame: Literal["body_ned", "lo
 
 def setpoint_message(sp: VelocitySetpoint, *, target_system: int, time_boot_ms: int) -> Any:
     """SET_POSITION_TARGET_LOCAL_NED velocity + yaw rate (type_mask 1479); |yaw_rate| < π."""
-    yaw_rate = max(-MAX_YAW_RATE_RAD_S, min(MAX_YAW_RATE_RAD_S, sp.yaw_rate))
+    yaw_rate = max(-SETPOINT_YAW_RATE_LIMIT_RAD_S, min(SETPOINT_YAW_RATE_LIMIT_RAD_S, sp.yaw_rate))
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, sp.frame,
         TYPE_MASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, sp.vx, sp.vy, sp.vz, 0.0, 0.0, 0.0, 0.0, yaw_rate,

@@ -21,6 +21,7 @@ from mavguide.config import Config, from_dict
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.loop import GuidanceLoop, SolveJob, TickEnd, Transmit, run_job
+from mavguide.link.messages import SETPOINT_YAW_RATE_LIMIT_RAD_S
 
 DT = 0.1
 VEH_ADDR = ("127.0.0.1", 14580)
@@ -56,6 +57,7 @@ class Bench:
         self.tx = MavlinkCodec(1, 1)   # the vehicle's ids
         self.rx = MavlinkCodec(1, 1)   # decodes what the loop sends
         self.sent: list[tuple[float, Any, tuple[str, int]]] = []
+        self.sent_commands: list[np.ndarray] = []  # the command (FLU) of every setpoint sent
         self.boot_ms = 5000
         self.mode, self.base = PX4_POSCTL, DISARMED
         self.pos_ned = (0.5, -0.2, -1.0)
@@ -96,6 +98,8 @@ class Bench:
             before_finish()
         end = self.loop.finish_tick(self.t + (start.wait_s if job is not None else 0.0))
         msgs += self.take(end.transmits)
+        if setpoints(msgs) and end.record is not None:
+            self.sent_commands.append(end.record.u.copy())
         return msgs, end, job
 
     def step(self, *, telemetry: bool = True, **kw: Any) -> tuple[list[Any], TickEnd, SolveJob | None]:
@@ -255,6 +259,129 @@ def test_pilot_takeover_during_the_solve_sends_nothing_then_stops_for_good() -> 
     assert "pilot takeover" in b.loop.summary_extra()["failsafe_reason"]
 
 
+RATE = {"r_rate_diag": [50.0, 50.0, 500.0, 500.0]}
+
+
+def test_rate_term_is_measured_from_the_command_sent_after_a_fallback() -> None:
+    """û₋₁ of the rate term is the command the vehicle got: after a late solve and a busy tick
+    (both flew h(x)) the next job carries that h(x) command, not the û₀ of the late plan (which is
+    still a valid warm start: the ticks in between guided), and the worker's solve uses it."""
+    b = Bench(config(controller=RATE))
+    b.engage()
+    for _ in range(3):
+        b.step()
+    _msgs, end1, late = b.step(solve=False)  # overruns: h(x) flies
+    _msgs, end2, busy = b.step()             # the worker is still busy: h(x) again
+    assert late is not None
+    assert busy is None
+    assert end1.record is not None
+    assert end2.record is not None
+    assert end1.record.fallback
+    assert end2.record.fallback
+    b.loop.solve_finished(late.job_id, run_job(late, b.worker), 0.15, "", b.t)
+    _msgs, _end, job = b.step()
+    assert job is not None
+    assert job.previous is not None  # the late plan warm-starts (the ticks in between guided) ...
+    np.testing.assert_array_equal(job.u_prev, end2.record.u)  # ... but û₋₁ is what flew last
+    assert np.max(np.abs(job.u_prev - job.previous.u0)) > 1e-3
+    g = Guidance(b.cfg)
+    mine = g.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, u_prev=end2.record.u)
+    wrong = g.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon)  # from the plan's û₀
+    np.testing.assert_allclose(run_job(job, b.worker).command, mine.command, atol=1e-9)
+    assert np.max(np.abs(mine.command - wrong.command)) > 1e-4
+
+
+def test_a_tick_that_did_not_guide_drops_the_plan_and_the_rate_term_starts_from_the_hold() -> None:
+    """Telemetry lost for 0.6 s (> state_timeout_s, < hold_s): zero-velocity ticks, then guidance
+    resumes.  The first job after the blackout is not warm-started from the plan of before it and
+    its û₋₁ is the zero velocity the hold sent, not the command before the blackout; a solve that
+    was still running when the hold began does not become the warm start either."""
+    b = Bench(config(controller=RATE))
+    b.engage()
+    for _ in range(5):
+        _msgs, end, job = b.step()
+    assert job is not None
+    assert end.record is not None
+    assert np.max(np.abs(end.record.u)) > 0.05  # guiding: the last command before the blackout
+    _msgs, _end, running = b.step(telemetry=False, solve=False)  # fresh still; its solve overruns
+    assert running is not None
+    holds = 0
+    while True:
+        msgs, end, job = b.step(telemetry=False)
+        assert end.record is not None
+        if end.record.action != "hold":
+            continue
+        holds += 1
+        assert all(is_zero(sp) for sp in setpoints(msgs))
+        if holds == 1:  # the overrunning solve finishes during the hold: not a warm start
+            b.loop.solve_finished(running.job_id, run_job(running, b.worker), 0.3, "", b.t)
+        if holds == 3:
+            break
+    assert b.loop.previous is None
+    _msgs, end, job = b.step()  # fresh telemetry: guidance resumes
+    assert job is not None
+    assert end.record is not None
+    assert end.record.action == "guide"
+    assert job.previous is None
+    np.testing.assert_array_equal(job.u_prev, np.zeros(4))
+    resumed = b.sent_commands[-1]
+    _msgs, _end, job = b.step()
+    assert job is not None
+    assert job.previous is not None  # guiding again: the new plan warm-starts the next tick
+    np.testing.assert_array_equal(job.u_prev, resumed)
+
+
+def test_an_unfinished_tick_leaves_no_trace_in_the_compensator() -> None:
+    """A tick the shell never finished (tick() called again first) sent nothing: its command is not
+    in the delay compensation's history, the setpoint count or û₋₁ (it used to be finished inside
+    the next tick with its datagrams thrown away and its side effects kept)."""
+    b = Bench(config(estimator={"filter": True, "predict": True}, controller=RATE))
+    b.engage()
+    for _ in range(3):
+        b.step()
+    comp = b.loop.compensator
+    assert comp is not None
+    n_cmd, n_sp = len(comp.commands), b.loop.metrics.setpoints
+    u_last = b.loop.last_command.copy()
+    b.telemetry()
+    start = b.loop.tick(b.t)
+    assert start.job is not None
+    b.loop.solve_finished(start.job.job_id, run_job(start.job, b.worker), 0.01, "", b.t + 0.01)
+    b.t += DT  # the shell never calls finish_tick for it
+    b.telemetry()
+    start2 = b.loop.tick(b.t)  # the next tick closes the old one without sending it
+    assert b.take(start2.transmits) == []
+    assert len(comp.commands) == n_cmd
+    assert b.loop.metrics.setpoints == n_sp
+    assert b.loop.metrics.abandoned_ticks == 1
+    np.testing.assert_array_equal(b.loop.last_command, u_last)
+    assert start2.job is not None
+    np.testing.assert_array_equal(start2.job.u_prev, u_last)
+    b.loop.solve_finished(start2.job.job_id, run_job(start2.job, b.worker), 0.01, "", b.t + 0.01)
+    sp = setpoints(b.take(b.loop.finish_tick(b.t + 0.01).transmits))
+    assert len(sp) == 1
+    assert len(comp.commands) == n_cmd + 1
+    assert b.loop.metrics.setpoints == n_sp + 1
+
+
+def test_yaw_rate_clip_is_the_command_sent_logged_and_remembered() -> None:
+    """A command whose |u_ψ| exceeds the setpoint's yaw-rate limit (below π) is clipped before it is
+    sent; the record, the compensator and û₋₁ get the clipped command, the one the vehicle got."""
+    b = Bench(config(controller={"u_max": 5.0, **RATE}))
+    b.engage()
+    _msgs, _end, job = b.step()
+    assert job is not None
+    big = dataclasses.replace(run_job(job, b.worker), command=np.array([0.2, 0.0, 0.0, 4.0]))
+    msgs, end, _job = b.step(result=big)
+    sp = setpoints(msgs)
+    assert len(sp) == 1
+    assert end.record is not None
+    assert end.record.u[3] == pytest.approx(SETPOINT_YAW_RATE_LIMIT_RAD_S)
+    assert -sp[0].yaw_rate == pytest.approx(end.record.u[3], abs=1e-6)  # BODY_NED: yaw_rate = −u_ψ
+    np.testing.assert_array_equal(b.loop.last_command, end.record.u)
+    assert b.loop.companion.stats.yaw_rate_clipped == 1
+
+
 def test_no_solve_while_the_worker_builds_its_solvers() -> None:
     b = Bench()
     b.heartbeat()
@@ -289,7 +416,7 @@ def test_faults_come_from_a_wrapper_around_the_worker_controller(fault: Fault) -
         assert job is not None
         assert end.record is not None
         ticks.append((job.t_ref_s, end.record))
-    assert {f.name for f in dataclasses.fields(SolveJob)} == {"job_id", "x", "t_ref_s", "horizon", "previous"}
+    assert "fault" not in {f.name for f in dataclasses.fields(SolveJob)}
     inside = [r for t, r in ticks if 0.5 <= t < 1.0]
     assert len(inside) == sum(on for _t, on in worker.calls) == 5
     assert all(r.fallback for r in inside)
@@ -873,8 +1000,9 @@ class _StateLostFor:
         self.reference = self.g.reference
         self.window = (a, b)
 
-    def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None) -> StepResult:
-        return self.g.step(x, t_s, previous, horizon=horizon)
+    def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None,
+             u_prev: Any = None) -> StepResult:
+        return self.g.step(x, t_s, previous, horizon=horizon, u_prev=u_prev)
 
     def fallback(self, x: Any, t_s: float, *, status: str = "lbsc",
                  reason: str = "", horizon: int = 0) -> StepResult:
