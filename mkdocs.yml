@@ -5,6 +5,8 @@ site_description: Offboard NMPC guidance for PX4 and ArduPilot multicopters over
 repo_name: mavguide
 docs_dir: docs
 strict: true
+hooks:
+  - docs/hooks.py
 
 theme:
   name: material
@@ -13,6 +15,10 @@ theme:
     - navigation.top
     - content.code.copy
     - search.highlight
+
+exclude_docs: |
+  hooks.py
+  generate.py
 
 nav:
   - Home: index.md

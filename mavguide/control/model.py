@@ -26,7 +26,20 @@ NU = 4
 
 
 def rotation(psi: Any, lib: Any = ca) -> Any:
-    """R(ψ) of (1) as a 4×4 matrix of ``lib`` (casadi or numpy): body FLU -> inertial ENU."""
+    """R(ψ) of (1): body FLU (heading frame) -> inertial ENU.
+
+    Parameters
+    ----------
+    psi : float or casadi.SX
+        ψ (rad), counter-clockwise from east.
+    lib : module, optional
+        ``casadi`` (default) or ``numpy``: the type of the result.
+
+    Returns
+    -------
+    casadi.SX or ndarray, shape (4, 4)
+        [[cosψ, −sinψ, 0, 0], [sinψ, cosψ, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]].
+    """
     c, s = lib.cos(psi), lib.sin(psi)
     if lib is np:
         return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
@@ -45,7 +58,26 @@ def _kinematics(x: Any, lib: Any) -> list[Any]:
 
 
 def dynamics(x: Any, u: Any, params: ModelParams, lib: Any = ca) -> Any:
-    """f(x, u) of (3) for ``lib`` in {casadi, numpy}; x (8,), u (4,) -> ẋ (8,)."""
+    """f(x, u) of (3): η̇ = R(ψ) v_b, v̇_b = S v_b + F u, with S = diag(−1/τ), F = diag(K/τ).
+
+    One formula for the NMPC (CasADi) and the simulator, the filter and the diagnostics (numpy).
+
+    Parameters
+    ----------
+    x : array_like or casadi.SX, shape (8,)
+        [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad), FLU velocity (m/s), yaw rate (rad/s).
+    u : array_like or casadi.SX, shape (4,)
+        [u_x, u_y, u_z, u_ψ]: FLU velocity command (m/s) and yaw-rate command (rad/s).
+    params : ModelParams
+        K (``gain``) and τ (``tau_s``, s) per axis.
+    lib : module, optional
+        ``casadi`` (default) or ``numpy``.
+
+    Returns
+    -------
+    casadi.SX or ndarray, shape (8,)
+        ẋ in the same units per second.
+    """
     sd, fd = params.s_diag, params.f_diag
     eta_dot = _kinematics(x, lib)
     vb_dot = [sd[i] * x[4 + i] + fd[i] * u[i] for i in range(NU)]
@@ -55,14 +87,40 @@ def dynamics(x: Any, u: Any, params: ModelParams, lib: Any = ca) -> Any:
 
 
 def casadi_dynamics(params: ModelParams) -> ca.Function:
-    """CasADi Function ``f(x[8], u[4]) -> xdot[8]`` (SX inside)."""
+    """f of (3) as a CasADi Function ``f(x[8], u[4]) -> xdot[8]`` (SX inside; see :func:`dynamics`).
+
+    Parameters
+    ----------
+    params : ModelParams
+        K and τ (s) per axis.
+    """
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     return ca.Function("f", [x, u], [dynamics(x, u, params, ca)], ["x", "u"], ["xdot"])
 
 
 def casadi_step(params: ModelParams, dt_s: float, method: str = "euler") -> ca.Function:
-    """Discrete map ``F(x, u) -> x_next`` over ``dt_s``: forward Euler (8b) or classic RK4."""
+    """The discrete map ``F(x[8], u[4]) -> xn[8]`` over one step, u held constant.
+
+    Parameters
+    ----------
+    params : ModelParams
+        K and τ (s) per axis.
+    dt_s : float
+        Step δ (s).
+    method : {"euler", "rk4"}, optional
+        Forward Euler, as the paper's (8b) (default), or classic RK4.
+
+    Returns
+    -------
+    casadi.Function
+        x_{k+1} = F(x_k, u_k), ENU/FLU, SI units.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``method``.
+    """
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
     return ca.Function("F", [x, u], [_step_expr(x, u, params, dt_s, method, ca)], ["x", "u"], ["xn"])
@@ -84,5 +142,24 @@ def _step_expr(x: Any, u: Any, params: ModelParams, dt_s: float, method: str, li
 def step_np(
     x: ArrayLike, u: ArrayLike, params: ModelParams, dt_s: float, method: str = "rk4"
 ) -> NDArray[np.float64]:
-    """numpy twin of :func:`casadi_step`: one step of (3) with u held constant."""
+    """numpy twin of :func:`casadi_step`: one step of (3) with u held constant.
+
+    Parameters
+    ----------
+    x : array_like, shape (8,)
+        State, ENU/FLU, SI units.
+    u : array_like, shape (4,)
+        Command, FLU (m/s) and yaw rate (rad/s).
+    params : ModelParams
+        K and τ (s) per axis.
+    dt_s : float
+        Step (s).
+    method : {"rk4", "euler"}, optional
+        Classic RK4 (default) or forward Euler.
+
+    Returns
+    -------
+    ndarray, shape (8,)
+        The state after ``dt_s``.
+    """
     return _step_expr(np.asarray(x, float), np.asarray(u, float), params, dt_s, method, np)

@@ -42,7 +42,9 @@ stage's dynamics and the contraction row, evaluated in the same CasADi call), si
 one-call wrapper has no status to read.
 
 Solvers (``controller.solver``):
-- ``rti`` (default): one SQP iteration per tick (real-time iteration) of CasADi ``sqpmethod``
+- ``fastrti`` (the default): the ``rti`` step below as one call into compiled C
+  (:mod:`mavguide.control.fastrti`); ``rti`` when no C compiler is found.
+- ``rti``: one SQP iteration per tick (real-time iteration) of CasADi ``sqpmethod``
   with a Gauss–Newton Hessian (``hess_lag``) and the structure-exploiting QP solver ``hpipm``,
   warm-started from the shifted previous plan.  The cost is written as a sum of squared
   residuals; the obstacle term enters as the residual √(δ(ρ + ε)), so its Gauss–Newton

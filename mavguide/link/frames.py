@@ -42,8 +42,20 @@ MAV_FRAME_BODY_NED = 8
 
 
 def wrap_angle(angle_rad: ArrayLike) -> NDArray[np.float64] | float:
-    """Wrap an angle (rad) to (−π, π].
+    """Wrap an angle to (−π, π].
 
+    Parameters
+    ----------
+    angle_rad : array_like
+        Angle or angles (rad), any frame.
+
+    Returns
+    -------
+    float or ndarray
+        The same angle(s) in (−π, π] (rad); a float for a scalar input.
+
+    Examples
+    --------
     >>> round(wrap_angle(3 * math.pi / 2), 6)
     -1.570796
     >>> wrap_angle(math.pi) == math.pi
@@ -57,8 +69,22 @@ def wrap_angle(angle_rad: ArrayLike) -> NDArray[np.float64] | float:
 
 
 def unwrap_to(angle_rad: float, near_rad: float) -> float:
-    """Return ``angle_rad + 2πk`` closest to ``near_rad`` (continuous yaw reference).
+    """The angle ``angle_rad + 2πk`` closest to ``near_rad``: a continuous yaw reference.
 
+    Parameters
+    ----------
+    angle_rad : float
+        Angle (rad), e.g. a wrapped yaw.
+    near_rad : float
+        Angle (rad) to continue from, e.g. the previous unwrapped yaw.
+
+    Returns
+    -------
+    float
+        ``angle_rad`` shifted by a whole number of turns, within π of ``near_rad`` (rad).
+
+    Examples
+    --------
     >>> round(unwrap_to(-3.1, 3.1), 4)
     3.1832
     """
@@ -66,30 +92,86 @@ def unwrap_to(angle_rad: float, near_rad: float) -> float:
 
 
 def ned_to_enu(vec_ned: ArrayLike) -> NDArray[np.float64]:
-    """Inertial NED vector (north, east, down) -> ENU (east, north, up). Same units."""
+    """Inertial NED vector -> ENU: x_enu = y_ned, y_enu = x_ned, z_enu = −z_ned.
+
+    Parameters
+    ----------
+    vec_ned : array_like, shape (3,)
+        (north, east, down), any unit (m for positions, m/s for velocities).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        (east, north, up), same unit. The map is its own inverse (:func:`enu_to_ned`).
+    """
     v = np.asarray(vec_ned, dtype=float)
     return np.array([v[1], v[0], -v[2]])
 
 
 def enu_to_ned(vec_enu: ArrayLike) -> NDArray[np.float64]:
-    """Inertial ENU vector -> NED. The map is its own inverse."""
+    """Inertial ENU vector -> NED; the same map as :func:`ned_to_enu` (its own inverse).
+
+    Parameters
+    ----------
+    vec_enu : array_like, shape (3,)
+        (east, north, up), any unit.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        (north, east, down), same unit.
+    """
     return ned_to_enu(vec_enu)
 
 
 def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
-    """MAVLink yaw (0 = north, + toward east) -> paper ψ (0 = east, + CCW), in (−π, π]."""
+    """MAVLink yaw -> the paper's ψ: ψ = wrap(π/2 − yaw).
+
+    Parameters
+    ----------
+    yaw_ned_rad : float
+        Yaw as MAVLink reports it (rad): 0 = north, positive toward east (clockwise from above).
+
+    Returns
+    -------
+    float
+        ψ (rad) in (−π, π]: 0 = east, positive counter-clockwise (ENU).
+    """
     return float(wrap_angle(math.pi / 2.0 - yaw_ned_rad))
 
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
-    """Paper ψ -> MAVLink yaw, in (−π, π]. The map is its own inverse."""
+    """The paper's ψ -> MAVLink yaw; the same map as :func:`yaw_ned_to_enu` (its own inverse).
+
+    Parameters
+    ----------
+    yaw_enu_rad : float
+        ψ (rad): 0 = east, positive counter-clockwise.
+
+    Returns
+    -------
+    float
+        Yaw (rad) in (−π, π]: 0 = north, positive toward east.
+    """
     return float(wrap_angle(math.pi / 2.0 - yaw_enu_rad))
 
 
 def body_velocity_from_inertial(vel_enu_m_s: ArrayLike, yaw_enu_rad: float) -> NDArray[np.float64]:
-    """Inertial ENU velocity -> heading-frame FLU velocity (u, v, w), m/s.
+    """Inertial velocity -> heading-frame body velocity: Rᵀ(ψ) of (1).
 
     u = cosψ·ẋ + sinψ·ẏ, v = −sinψ·ẋ + cosψ·ẏ, w = ż (roll and pitch neglected, as in (1)).
+
+    Parameters
+    ----------
+    vel_enu_m_s : array_like, shape (3,)
+        Inertial velocity (ẋ, ẏ, ż), ENU, m/s.
+    yaw_enu_rad : float
+        ψ (rad), ENU, counter-clockwise from east.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        (u, v, w), FLU in the heading frame (forward, left, up), m/s.
     """
     v = np.asarray(vel_enu_m_s, dtype=float)
     rot = rotation(yaw_enu_rad, np)  # Rᵀ(ψ) v, written element by element (no FMA: exact)
@@ -97,10 +179,22 @@ def body_velocity_from_inertial(vel_enu_m_s: ArrayLike, yaw_enu_rad: float) -> N
 
 
 def body_velocity_from_ned(vel_ned_m_s: ArrayLike, yaw_ned_rad: ArrayLike) -> NDArray[np.float64]:
-    """Logged NED velocities (n, 3) and MAVLink yaws (n,) -> heading-frame FLU (u, v, w) (n, 3), m/s.
+    """Logged NED velocities and MAVLink yaws -> heading-frame FLU velocities, vectorised.
 
-    The vectorised form of ``body_velocity_from_inertial(ned_to_enu(v), yaw_ned_to_enu(yaw))``
-    for log analysis: u = cos(yaw)·v_N + sin(yaw)·v_E, v = sin(yaw)·v_N − cos(yaw)·v_E, w = −v_D.
+    The vectorised form of ``body_velocity_from_inertial(ned_to_enu(v), yaw_ned_to_enu(yaw))`` for
+    log analysis: u = cos(yaw)·v_N + sin(yaw)·v_E, v = sin(yaw)·v_N − cos(yaw)·v_E, w = −v_D.
+
+    Parameters
+    ----------
+    vel_ned_m_s : array_like, shape (n, 3)
+        (v_N, v_E, v_D) per sample, m/s (LOCAL_POSITION_NED vx, vy, vz).
+    yaw_ned_rad : array_like, shape (n,)
+        MAVLink yaw per sample (rad, 0 = north, positive toward east).
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        (u, v, w) per sample, FLU, m/s.
     """
     v = np.atleast_2d(np.asarray(vel_ned_m_s, dtype=float))
     yaw = np.asarray(yaw_ned_rad, dtype=float).reshape(-1)
@@ -109,7 +203,20 @@ def body_velocity_from_ned(vel_ned_m_s: ArrayLike, yaw_ned_rad: ArrayLike) -> ND
 
 
 def inertial_velocity_from_body(vel_flu_m_s: ArrayLike, yaw_enu_rad: float) -> NDArray[np.float64]:
-    """Heading-frame FLU velocity (u, v, w) -> inertial ENU velocity, m/s (R(ψ) of (1))."""
+    """Heading-frame body velocity -> inertial velocity: R(ψ) of (1).
+
+    Parameters
+    ----------
+    vel_flu_m_s : array_like, shape (3,)
+        (u, v, w), FLU (forward, left, up), m/s.
+    yaw_enu_rad : float
+        ψ (rad), ENU, counter-clockwise from east.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        (ẋ, ẏ, ż), ENU, m/s. Inverse of :func:`body_velocity_from_inertial`.
+    """
     b = np.asarray(vel_flu_m_s, dtype=float)
     rot = rotation(yaw_enu_rad, np)
     return np.array([rot[0, 0] * b[0] + rot[0, 1] * b[1], rot[1, 0] * b[0] + rot[1, 1] * b[1], b[2]])
@@ -121,10 +228,25 @@ def state_from_mavlink(
     yaw_ned_rad: float,
     yawspeed_frd_rad_s: float,
 ) -> NDArray[np.float64]:
-    """LOCAL_POSITION_NED + ATTITUDE fields -> paper state x = [x, y, z, ψ, u, v, w, r].
+    """LOCAL_POSITION_NED and ATTITUDE fields -> the paper's state x.
 
-    ``yawspeed_frd_rad_s`` is ATTITUDE.yawspeed, a body FRD rate; with roll and pitch
-    neglected it equals the NED Euler yaw rate, and r (ENU, CCW) is its negative.
+    Parameters
+    ----------
+    pos_ned_m : array_like, shape (3,)
+        LOCAL_POSITION_NED x, y, z (m, NED, relative to the estimator's origin).
+    vel_ned_m_s : array_like, shape (3,)
+        LOCAL_POSITION_NED vx, vy, vz (m/s, NED).
+    yaw_ned_rad : float
+        ATTITUDE.yaw (rad, 0 = north, positive toward east).
+    yawspeed_frd_rad_s : float
+        ATTITUDE.yawspeed (rad/s), a body FRD rate; with roll and pitch neglected it equals the NED
+        Euler yaw rate, and r (ENU, counter-clockwise) is its negative.
+
+    Returns
+    -------
+    ndarray, shape (8,)
+        x = [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU heading-frame
+        velocity (m/s), yaw rate (rad/s, CCW).
     """
     psi = yaw_ned_to_enu(yaw_ned_rad)
     pos = ned_to_enu(pos_ned_m)
@@ -133,7 +255,11 @@ def state_from_mavlink(
 
 
 class MavlinkKinematics(NamedTuple):
-    """What a vehicle reports: LOCAL_POSITION_NED and ATTITUDE fields (m, m/s, rad, rad/s)."""
+    """What a vehicle reports, in MAVLink's frames: LOCAL_POSITION_NED and ATTITUDE fields.
+
+    ``pos_ned_m`` (3,) m and ``vel_ned_m_s`` (3,) m/s, NED; ``yaw_ned_rad`` rad, 0 = north, positive
+    toward east; ``yawspeed_frd_rad_s`` rad/s, the FRD body yaw rate.
+    """
 
     pos_ned_m: NDArray[np.float64]
     vel_ned_m_s: NDArray[np.float64]
@@ -142,8 +268,20 @@ class MavlinkKinematics(NamedTuple):
 
 
 def state_to_mavlink(state: ArrayLike) -> MavlinkKinematics:
-    """Paper state x (ENU/FLU) -> the NED/FRD quantities a vehicle reports. Inverse of
-    :func:`state_from_mavlink`."""
+    """The paper's state x -> the NED/FRD quantities a vehicle reports.
+
+    Inverse of :func:`state_from_mavlink` (what the simulator sends).
+
+    Parameters
+    ----------
+    state : array_like, shape (8,)
+        x = [x, y, z, ψ, u, v, w, r], ENU/FLU, SI units.
+
+    Returns
+    -------
+    MavlinkKinematics
+        Position and velocity NED, yaw (0 = north, CW positive), FRD yaw rate.
+    """
     x = np.asarray(state, dtype=float)
     vel_enu = inertial_velocity_from_body(x[4:7], float(x[3]))
     return MavlinkKinematics(
@@ -155,7 +293,12 @@ def state_to_mavlink(state: ArrayLike) -> MavlinkKinematics:
 
 
 class VelocitySetpoint(NamedTuple):
-    """SET_POSITION_TARGET_LOCAL_NED velocity fields: m/s in ``frame``, yaw rate rad/s (NED, CW+)."""
+    """The velocity fields of a SET_POSITION_TARGET_LOCAL_NED.
+
+    ``frame`` is MAV_FRAME_LOCAL_NED (1) or MAV_FRAME_BODY_NED (8); ``vx``, ``vy``, ``vz`` (m/s) are
+    NED axes (BODY_NED: forward, right, down, rotated by yaw only); ``yaw_rate`` (rad/s) is positive
+    clockwise seen from above.
+    """
 
     frame: int
     vx: float
@@ -165,18 +308,43 @@ class VelocitySetpoint(NamedTuple):
 
 
 def command_to_body_ned(cmd: ArrayLike) -> VelocitySetpoint:
-    """Paper input u = [u_x, u_y, u_z, u_ψ] (FLU, z up, CCW) -> MAV_FRAME_BODY_NED setpoint.
+    """The paper's command -> a MAV_FRAME_BODY_NED (8) velocity setpoint.
 
-    vx = u_x, vy = −u_y, vz = −u_z, yaw_rate = −u_ψ.
+    vx = u_x, vy = −u_y, vz = −u_z, yaw_rate = −u_ψ. Both PX4 and ArduCopter rotate BODY_NED
+    velocity by the vehicle's own current yaw only, so no yaw estimate is needed here.
+
+    Parameters
+    ----------
+    cmd : array_like, shape (4,)
+        u = [u_x, u_y, u_z, u_ψ]: FLU velocity command (m/s; forward, left, up) and yaw-rate
+        command (rad/s, counter-clockwise).
+
+    Returns
+    -------
+    VelocitySetpoint
+        Frame 8, velocities m/s (forward, right, down), yaw rate rad/s (clockwise).
     """
     u = np.asarray(cmd, dtype=float)
     return VelocitySetpoint(MAV_FRAME_BODY_NED, float(u[0]), -float(u[1]), -float(u[2]), -float(u[3]))
 
 
 def command_to_local_ned(cmd: ArrayLike, yaw_enu_rad: float) -> VelocitySetpoint:
-    """Paper input u -> MAV_FRAME_LOCAL_NED setpoint, rotated by the service's ψ estimate.
+    """The paper's command -> a MAV_FRAME_LOCAL_NED (1) velocity setpoint.
 
     v_N = u_x·sinψ + u_y·cosψ, v_E = u_x·cosψ − u_y·sinψ, v_D = −u_z, yaw_rate = −u_ψ.
+
+    Parameters
+    ----------
+    cmd : array_like, shape (4,)
+        u = [u_x, u_y, u_z, u_ψ], FLU (m/s) and yaw rate (rad/s, counter-clockwise).
+    yaw_enu_rad : float
+        The daemon's estimate of ψ (rad, ENU): the rotation uses it, so a stale estimate rotates
+        the command wrongly (BODY_NED does not have this problem).
+
+    Returns
+    -------
+    VelocitySetpoint
+        Frame 1, NED velocities (m/s), yaw rate (rad/s, clockwise).
     """
     u = np.asarray(cmd, dtype=float)
     rot = rotation(yaw_enu_rad, np)  # ENU = R(ψ) u, then N = ENU y, E = ENU x
@@ -190,11 +358,26 @@ def command_to_local_ned(cmd: ArrayLike, yaw_enu_rad: float) -> VelocitySetpoint
 
 
 def setpoint_to_command(sp: VelocitySetpoint, yaw_enu_rad: float) -> NDArray[np.float64]:
-    """A received velocity setpoint -> paper input u, as the vehicle applies it.
+    """A received velocity setpoint -> the paper's command, as the vehicle applies it.
 
-    ``yaw_enu_rad`` is the vehicle's own current yaw: BODY_NED (8, and ArduCopter's 9)
-    velocities are rotated by it, as PX4 and ArduCopter do; LOCAL_NED (1, and 7) velocities
-    are inertial and rotated into the heading frame. Raises ``ValueError`` for other frames.
+    Parameters
+    ----------
+    sp : VelocitySetpoint
+        The setpoint's frame and fields.
+    yaw_enu_rad : float
+        The vehicle's own current ψ (rad, ENU). BODY_NED (8, and ArduCopter's 9) velocities are
+        rotated by it, as PX4 and ArduCopter do; LOCAL_NED (1, and 7) velocities are inertial and
+        rotated into the heading frame.
+
+    Returns
+    -------
+    ndarray, shape (4,)
+        u = [u_x, u_y, u_z, u_ψ], FLU (m/s) and yaw rate (rad/s, counter-clockwise).
+
+    Raises
+    ------
+    ValueError
+        For any other frame.
     """
     if sp.frame in (MAV_FRAME_BODY_NED, 9):
         return np.array([sp.vx, -sp.vy, -sp.vz, -sp.yaw_rate], dtype=float)

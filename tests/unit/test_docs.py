@@ -337,3 +337,23 @@ def test_documented_help_runs(prog: str) -> None:
     text = _help_text(prog)
     assert "--udp" in text
     assert "--config" in text
+
+
+def _modules_with_examples() -> list[str]:
+    mods = []
+    for folder, pkg in (("mavguide", "mavguide"), ("sim", "mavguide_sim")):
+        for p in sorted((ROOT / folder).rglob("*.py")):
+            if ">>> " in p.read_text():
+                rel = p.relative_to(ROOT / folder).with_suffix("")
+                mods.append(".".join([pkg, *rel.parts]).removesuffix(".__init__"))
+    return mods
+
+
+@pytest.mark.parametrize("module", _modules_with_examples())
+def test_docstring_examples_run(module: str) -> None:
+    """The Examples of the docstrings (rendered on the API pages) are doctests, and they pass."""
+    import doctest
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0
+    assert result.failed == 0, f"{module}: {result.failed} docstring example(s) fail"
