@@ -56,7 +56,30 @@ def _rot_t(psi: Any, v: Any, lib: Any) -> list[Any]:
 
 
 def errors(x: Any, xr: Any, acc: Any, alpha1: float, alpha2: float, lib: Any = np) -> tuple[Any, Any, Any]:
-    """(z₁, z₂, μ) of (9), (11), (18) for state ``x`` (8,), reference ``xr`` (8,), η̈_r ``acc`` (4,)."""
+    """The backstepping errors and μ: z₁ (9), z₂ (11), μ (18).
+
+    z₁ = η_r − η (yaw component wrapped to (−π, π]), z₂ = η̇_r − R(ψ)v_b + α₁z₁ with
+    η̇_r = R(ψ_r)v_br, μ = η̈_r − Ṙ(ψ)v_b + (α₁ + α₂)z₂ + (1 − α₁²)z₁. Inertial ENU frame.
+
+    Parameters
+    ----------
+    x : array_like or casadi.SX, shape (8,)
+        State [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU velocity
+        (m/s), yaw rate (rad/s).
+    xr : array_like or casadi.SX, shape (8,)
+        Reference x_r(t) of the augmentation (4), same layout and units.
+    acc : array_like or casadi.SX, shape (4,)
+        η̈_r(t) = [ẍ_r, ÿ_r, z̈_r, ṙ_r] (m/s², rad/s²).
+    alpha1, alpha2 : float
+        The backstepping gains α₁, α₂ (``controller.alpha1``, ``controller.alpha2``).
+    lib : module, optional
+        ``numpy`` (default) or ``casadi``: the same formula for the fallback and the NMPC.
+
+    Returns
+    -------
+    tuple
+        (z₁ (4,) m and rad, z₂ (4,) m/s and rad/s, μ (4,) m/s² and rad/s²).
+    """
     psi = x[3]
     z1 = _vec([xr[0] - x[0], xr[1] - x[1], xr[2] - x[2], _wrap(xr[3] - psi, lib)], lib)
     eta_r_dot = _rot(xr[3], [xr[4], xr[5], xr[6], xr[7]], lib)
@@ -73,7 +96,31 @@ def errors(x: Any, xr: Any, acc: Any, alpha1: float, alpha2: float, lib: Any = n
 
 
 def h(x: Any, xr: Any, acc: Any, params: ModelParams, alpha1: float, alpha2: float, lib: Any = np) -> Any:
-    """The backstepping law (17): h(x) = F⁻¹(−S v_b + Rᵀ(ψ) μ), unsaturated, (4,)."""
+    """The backstepping law (17): h(x) = F⁻¹(−S v_b + Rᵀ(ψ) μ), unsaturated.
+
+    It gives V̇(x, h(x)) = −α₁‖z₁‖² − α₂‖z₂‖² (16). :func:`saturate` clips it to the box.
+
+    Parameters
+    ----------
+    x : array_like or casadi.SX, shape (8,)
+        State [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU velocity
+        (m/s), yaw rate (rad/s).
+    xr : array_like or casadi.SX, shape (8,)
+        Reference x_r(t) of the augmentation (4), same layout and units.
+    acc : array_like or casadi.SX, shape (4,)
+        η̈_r(t) = [ẍ_r, ÿ_r, z̈_r, ṙ_r] (m/s², rad/s²).
+    params : ModelParams
+        The model's K and τ (s) per axis (S = diag(−1/τ), F = diag(K/τ)).
+    alpha1, alpha2 : float
+        The backstepping gains α₁, α₂ (``controller.alpha1``, ``controller.alpha2``).
+    lib : module, optional
+        ``numpy`` (default) or ``casadi``: the same formula for the fallback and the NMPC.
+
+    Returns
+    -------
+    ndarray or casadi.SX, shape (4,)
+        The command [u_x, u_y, u_z, u_ψ]: FLU velocity (m/s) and yaw rate (rad/s).
+    """
     _, _, mu = errors(x, xr, acc, alpha1, alpha2, lib)
     rt_mu = _rot_t(x[3], mu, lib)
     sd, fd = params.s_diag, params.f_diag
@@ -81,7 +128,27 @@ def h(x: Any, xr: Any, acc: Any, params: ModelParams, alpha1: float, alpha2: flo
 
 
 def lyapunov(x: Any, xr: Any, acc: Any, alpha1: float, alpha2: float, lib: Any = np) -> Any:
-    """V = ½‖z₁‖² + ½‖z₂‖² (14)."""
+    """The Lyapunov function V = ½‖z₁‖² + ½‖z₂‖² (14).
+
+    Parameters
+    ----------
+    x : array_like or casadi.SX, shape (8,)
+        State [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU velocity
+        (m/s), yaw rate (rad/s).
+    xr : array_like or casadi.SX, shape (8,)
+        Reference x_r(t) of the augmentation (4), same layout and units.
+    acc : array_like or casadi.SX, shape (4,)
+        η̈_r(t) = [ẍ_r, ÿ_r, z̈_r, ṙ_r] (m/s², rad/s²).
+    alpha1, alpha2 : float
+        The backstepping gains α₁, α₂ (``controller.alpha1``, ``controller.alpha2``).
+    lib : module, optional
+        ``numpy`` (default) or ``casadi``: the same formula for the fallback and the NMPC.
+
+    Returns
+    -------
+    float or casadi.SX
+        V (mixed units: ½(m² + (m/s)²) and the yaw terms in rad², (rad/s)²).
+    """
     z1, z2, _ = errors(x, xr, acc, alpha1, alpha2, lib)
     if lib is np:
         return 0.5 * float(z1 @ z1 + z2 @ z2)
@@ -90,9 +157,30 @@ def lyapunov(x: Any, xr: Any, acc: Any, alpha1: float, alpha2: float, lib: Any =
 
 def contraction(x: Any, u: Any, xr: Any, acc: Any, params: ModelParams, alpha1: float, alpha2: float,
                 lib: Any = np) -> Any:
-    """z₂ᵀ[μ − R(ψ)(S v_b + F u)]: the left side of (7e); ≤ 0 means V̇(x, u) ≤ V̇(x, h(x)).
+    """The left side of (7e): z₂ᵀ[μ − R(ψ)(S v_b + F u)]; ≤ 0 means V̇(x, u) ≤ V̇(x, h(x)).
 
     Linear in ``u`` for a given ``x``.
+
+    Parameters
+    ----------
+    x : array_like or casadi.SX, shape (8,)
+        State [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU velocity
+        (m/s), yaw rate (rad/s).
+    u : array_like or casadi.SX, shape (4,)
+        Command [u_x, u_y, u_z, u_ψ]: FLU velocity (m/s) and yaw rate (rad/s).
+    xr, acc
+        The reference and η̈_r, as in :func:`errors`.
+    params : ModelParams
+        The model's K and τ (s) per axis (S = diag(−1/τ), F = diag(K/τ)).
+    alpha1, alpha2 : float
+        The backstepping gains α₁, α₂ (``controller.alpha1``, ``controller.alpha2``).
+    lib : module, optional
+        ``numpy`` (default) or ``casadi``: the same formula for the fallback and the NMPC.
+
+    Returns
+    -------
+    float or casadi.SX
+        The contraction term (units of V per second).
     """
     _, z2, mu = errors(x, xr, acc, alpha1, alpha2, lib)
     sd, fd = params.s_diag, params.f_diag
@@ -104,7 +192,29 @@ def contraction(x: Any, u: Any, xr: Any, acc: Any, params: ModelParams, alpha1: 
 
 def lyapunov_rate(x: Any, u: Any, xr: Any, acc: Any, params: ModelParams, alpha1: float, alpha2: float,
                   lib: Any = np) -> Any:
-    """V̇(x, u) of (19) = −α₁‖z₁‖² − α₂‖z₂‖² + z₂ᵀ[μ − R(ψ)(S v_b + F u)]."""
+    """V̇(x, u) of (19) = −α₁‖z₁‖² − α₂‖z₂‖² + z₂ᵀ[μ − R(ψ)(S v_b + F u)].
+
+    Parameters
+    ----------
+    x : array_like or casadi.SX, shape (8,)
+        State [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU velocity
+        (m/s), yaw rate (rad/s).
+    u : array_like or casadi.SX, shape (4,)
+        Command [u_x, u_y, u_z, u_ψ]: FLU velocity (m/s) and yaw rate (rad/s).
+    xr, acc
+        The reference and η̈_r, as in :func:`errors`.
+    params : ModelParams
+        The model's K and τ (s) per axis (S = diag(−1/τ), F = diag(K/τ)).
+    alpha1, alpha2 : float
+        The backstepping gains α₁, α₂ (``controller.alpha1``, ``controller.alpha2``).
+    lib : module, optional
+        ``numpy`` (default) or ``casadi``: the same formula for the fallback and the NMPC.
+
+    Returns
+    -------
+    float or casadi.SX
+        dV/dt along the model (3) under ``u`` (units of V per second).
+    """
     z1, z2, _ = errors(x, xr, acc, alpha1, alpha2, lib)
     c = contraction(x, u, xr, acc, params, alpha1, alpha2, lib)
     if lib is np:

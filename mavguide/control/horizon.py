@@ -16,8 +16,23 @@ __all__ = ["HorizonPolicy"]
 
 @dataclass(frozen=True, slots=True)
 class HorizonPolicy:
-    """Algorithm 1, step 4.  ``budget_s`` is the δ against which t_p is compared (s).
+    """Algorithm 1, step 4: the next horizon from the measured solve time.
 
+    Parameters
+    ----------
+    n_min, n_max : int
+        The range of N (``horizon.n_min``, ``horizon.n_max``).
+    delta_n : int
+        ΔN (``horizon.delta_n``).
+    omega : float
+        ω ∈ (0, 1) (``horizon.omega``): N grows only when t_p < ω·δ.
+    budget_s : float
+        The δ that t_p is compared with (s; ``horizon.budget_s``, default ``controller.dt_s``).
+    adaptive : bool, optional
+        False: N stays where it is (clamped to the range).
+
+    Examples
+    --------
     >>> p = HorizonPolicy(n_min=2, n_max=10, delta_n=2, omega=0.5, budget_s=0.1)
     >>> p.next_n(7, 0.2), p.next_n(7, 0.01), p.next_n(7, 0.07), p.next_n(9, 0.01), p.next_n(3, 0.5)
     (5, 9, 7, 10, 2)
@@ -39,9 +54,19 @@ class HorizonPolicy:
         )
 
     def next_n(self, n: int, t_p_s: float) -> int:
-        """Next horizon after a solve at horizon ``n`` that took ``t_p_s`` seconds (wall clock).
+        """The next horizon: N − ΔN if t_p > δ, N + ΔN if t_p < ω·δ, else N; clamped.
 
-        A non-finite t_p (a solve that never returned) counts as too slow.
+        Parameters
+        ----------
+        n : int
+            The horizon of the solve that was timed.
+        t_p_s : float
+            Its wall-clock time (s). A non-finite t_p (a solve that never returned) counts as too slow.
+
+        Returns
+        -------
+        int
+            N for the next solve, in [n_min, n_max].
         """
         if not self.adaptive:
             return min(max(n, self.n_min), self.n_max)

@@ -31,9 +31,23 @@ __all__ = ["LinkLatency", "TimesyncAnswerer"]
 class LinkLatency:
     """Round trips of our TIMESYNC requests; ``one_way_s`` = median round trip / 2 (s).
 
-    ``window``: round trips kept for the median; ``max_rtt_s``: an answer later than this is
-    dropped (and its request forgotten); ``max_pending``: requests awaiting an answer, oldest
-    forgotten first (a vehicle that never answers).
+    Parameters
+    ----------
+    window : int, optional
+        Round trips kept for the median (8).
+    max_rtt_s : float, optional
+        An answer later than this (s) is dropped and its request forgotten (2 s).
+    max_pending : int, optional
+        Requests awaiting an answer; the oldest is forgotten first (a vehicle that never answers).
+
+    Examples
+    --------
+    A request at t = 10 s answered 40 ms later: a 20 ms one-way latency.
+
+    >>> lat = LinkLatency()
+    >>> ts1 = lat.request(10.0)
+    >>> round(lat.handle(tc1=123, ts1=ts1, now_s=10.04), 3), round(lat.one_way_s, 3)
+    (0.04, 0.02)
     """
 
     def __init__(self, *, window: int = 8, max_rtt_s: float = 2.0, max_pending: int = 8) -> None:
@@ -47,8 +61,18 @@ class LinkLatency:
         self.ignored = 0
 
     def request(self, now_s: float) -> int:
-        """A new request at ``now_s`` (s): the ``ts1`` (ns, unique and increasing) to send with
-        ``tc1 = 0``."""
+        """A new request.
+
+        Parameters
+        ----------
+        now_s : float
+            Time of the request on the loop's clock (s).
+
+        Returns
+        -------
+        int
+            The ``ts1`` to send with ``tc1 = 0`` (ns; unique and increasing).
+        """
         ts1 = max(int(now_s * 1e9), self._last_ts1 + 1)
         self._last_ts1 = ts1
         self._pending[ts1] = now_s
@@ -58,8 +82,23 @@ class LinkLatency:
         return ts1
 
     def handle(self, tc1: int, ts1: int, now_s: float) -> float | None:
-        """A TIMESYNC from the vehicle at ``now_s``: the round trip (s) when it answers one of our
-        requests, else None (a request of its own, ``tc1 = 0``, or an unknown echo)."""
+        """A TIMESYNC from the vehicle.
+
+        Parameters
+        ----------
+        tc1 : int
+            Its ``tc1`` (ns): the vehicle's time in an answer, 0 in a request.
+        ts1 : int
+            Its ``ts1`` (ns): our request's echo in an answer.
+        now_s : float
+            Arrival time on the loop's clock (s).
+
+        Returns
+        -------
+        float or None
+            The round trip (s) when it answers one of our pending requests; None for a request of the
+            vehicle's own (``tc1 = 0``), an unknown echo, or a round trip outside [0, ``max_rtt_s``].
+        """
         if tc1 == 0:
             return None
         sent = self._pending.pop(int(ts1), None)
@@ -113,9 +152,27 @@ class TimesyncAnswerer:
         self.dropped = 0
 
     def answer(self, tc1: int, ts1: int, now_s: float, boot_s: float) -> tuple[int, int] | None:
-        """A TIMESYNC from the vehicle at ``now_s`` (s, loop clock): ``(tc1, ts1)`` of our answer
-        when it is a request (``tc1 == 0``), else None.  ``tc1`` = (``now_s`` − ``boot_s``) in ns,
-        at least 1 (0 would make the answer a request); ``ts1`` echoed unchanged."""
+        """Our answer to a TIMESYNC from the vehicle, if it is a request and the bucket allows.
+
+        Parameters
+        ----------
+        tc1 : int
+            Its ``tc1`` (ns); 0 marks a request.
+        ts1 : int
+            Its ``ts1`` (ns), echoed unchanged.
+        now_s : float
+            Arrival time on the loop's clock (s).
+        boot_s : float
+            The loop clock's time (s) that our ``tc1`` counts from (the clock of our setpoints'
+            ``time_boot_ms``).
+
+        Returns
+        -------
+        tuple of (int, int) or None
+            ``(tc1, ts1)`` to send: ``tc1`` = (``now_s`` − ``boot_s``) in ns, at least 1 (0 would make
+            the answer a request). None when it is not a request or the token bucket is empty (counted
+            in ``dropped``).
+        """
         if tc1 != 0:
             return None
         if math.isfinite(self._last_s):
