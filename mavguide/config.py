@@ -48,6 +48,7 @@ __all__ = [
     "from_dict",
     "load",
     "shipped_configs",
+    "solve_timing",
 ]
 
 
@@ -196,14 +197,22 @@ class EstimatorConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class HorizonConfig:
-    """Algorithm 1: N − ΔN if t_p > budget, N + ΔN if t_p < ω·budget, clamped."""
+    """Algorithm 1: N − ΔN if t_p > budget, N + ΔN if t_p < ω·budget, clamped.
+
+    The budget is the daemon's one solve budget: a tick waits ``budget_s`` +
+    ``service.solve_margin_s`` for the worker, so a solve Algorithm 1 judges on time is flown, and N
+    shrinks while a slow solve is still flown, before solves become late."""
 
     adaptive: bool = _r(True, "adapt N to the measured solve time")
     n_min: int = _r(2, "smallest N", ge=1, le=200)
     n_max: int = _r(50, "largest N", ge=1, le=200)
     delta_n: int = _r(1, "ΔN", ge=1, le=50)
     omega: float = _r(0.5, "ω ∈ (0, 1)", gt=0.0, lt=1.0)
-    budget_s: float | None = _r(None, "δ of Algorithm 1 (s); default controller.dt_s", gt=0.0)
+    budget_s: float | None = _r(
+        None, "the solve budget, Algorithm 1's δ (s): N shrinks when t_p exceeds it, grows below ω·budget; "
+        "a tick waits budget + service.solve_margin_s for the solve (≤ 0.95·δ); default 0.6·controller.dt_s",
+        gt=0.0,
+    )
 
 
 PathKind = Literal["circle", "ellipse", "sinusoid", "line", "figure8", "helix", "spline"]
@@ -363,8 +372,9 @@ class ServiceConfig:
     )
     telemetry_rate_hz: float = _r(50.0, "requested LOCAL_POSITION_NED / ATTITUDE rate", ge=30.0, le=500.0)
     takeoff_alt_m: float = _r(1.0, "ArduCopter NAV_TAKEOFF altitude with --engage auto (m)", gt=0.0)
-    solve_wait_s: float | None = _r(
-        None, "wall time a tick waits for the worker's solve before flying h(x) (s); default 0.7·δ", gt=0.0
+    solve_margin_s: float | None = _r(
+        None, "a tick waits horizon.budget_s + this for the worker's solve, then flies h(x): the worker "
+        "thread's hand-off and wake-up (s); default 0.1·controller.dt_s", ge=0.0,
     )
     position_jump_m: float = _r(
         0.5, "a LOCAL_POSITION_NED this far from the previous sample's prediction is a jump: "
@@ -598,6 +608,8 @@ def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) ->
 
 #: keys that existed once: what to do instead (a clearer message than "unknown key")
 REMOVED_KEYS: dict[str, str] = {
+    "service.solve_wait_s": "removed: a tick waits horizon.budget_s (Algorithm 1's solve budget) + "
+                            "service.solve_margin_s, one budget for both",
     "service.test_faults": "removed: fault injection is not part of a flight config any more (tests "
                            "wrap the worker's controller, tests/faults.py); delete the table",
 }
@@ -626,7 +638,28 @@ def _build(cls: type, data: Mapping[str, Any], file: str, prefix: str) -> Any:
         _fail(file, prefix or "<top>", str(exc))
 
 
+#: defaults of the one solve budget, as fractions of controller.dt_s (δ)
+BUDGET_FRACTION = 0.6   # horizon.budget_s
+MARGIN_FRACTION = 0.1   # service.solve_margin_s
+MAX_WAIT_FRACTION = 0.95  # budget + margin: the command must leave before the next tick
+
+
+def solve_timing(cfg: Config) -> tuple[float, float]:
+    """(budget_s, wait_s): Algorithm 1's budget and how long a tick waits for the solve (s)."""
+    dt = cfg.controller.dt_s
+    budget = cfg.horizon.budget_s if cfg.horizon.budget_s is not None else BUDGET_FRACTION * dt
+    margin = cfg.service.solve_margin_s if cfg.service.solve_margin_s is not None else MARGIN_FRACTION * dt
+    return budget, budget + margin
+
+
 def _check_cross(cfg: Config, file: str) -> None:
+    budget, wait = solve_timing(cfg)
+    if wait > MAX_WAIT_FRACTION * cfg.controller.dt_s * (1.0 + 1e-12):
+        cap = MAX_WAIT_FRACTION * cfg.controller.dt_s
+        _fail(file, "horizon.budget_s",
+              f"horizon.budget_s + service.solve_margin_s = {budget:g} + {wait - budget:g} s out of range; "
+              f"allowed: <= {MAX_WAIT_FRACTION:g}·controller.dt_s = {cap:g} s "
+              "(the tick's command must leave before the next tick)")
     h = cfg.horizon
     if h.n_min > h.n_max:
         _fail(file, "horizon.n_min", f"{h.n_min} must be <= horizon.n_max = {h.n_max}")

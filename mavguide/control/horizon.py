@@ -2,6 +2,11 @@
 
 Given the measured wall-clock time t_p of the last solve (step 4): N − ΔN if t_p > δ,
 N + ΔN if t_p < ω·δ, else N; clamped to [N_min, N_max].  It never reads a clock.
+
+δ here is the daemon's one solve budget (:func:`mavguide.config.solve_timing`, ``horizon.budget_s``,
+0.6·controller.dt_s by default), not the control period: a tick waits the budget plus a margin
+for the solve, so a solve judged on time is always flown and N shrinks while a slow solve is
+still flown, before solves become late.
 """
 
 from __future__ import annotations
@@ -9,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mavguide.config import HorizonConfig
+from mavguide.config import BUDGET_FRACTION, HorizonConfig
 
 __all__ = ["HorizonPolicy"]
 
@@ -47,10 +52,11 @@ class HorizonPolicy:
 
     @classmethod
     def from_config(cls, cfg: HorizonConfig, dt_s: float) -> HorizonPolicy:
-        """Policy of a config section; δ defaults to the controller's sampling period."""
+        """Policy of a config section; the budget defaults to 0.6·``dt_s`` (the controller's δ)."""
         return cls(
             n_min=cfg.n_min, n_max=cfg.n_max, delta_n=cfg.delta_n, omega=cfg.omega,
-            budget_s=cfg.budget_s or dt_s, adaptive=cfg.adaptive,
+            budget_s=cfg.budget_s if cfg.budget_s is not None else BUDGET_FRACTION * dt_s,
+            adaptive=cfg.adaptive,
         )
 
     def next_n(self, n: int, t_p_s: float) -> int:

@@ -59,7 +59,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import Config
+from mavguide.config import Config, solve_timing
 from mavguide.control.estimation import DelayCompensator, VehicleClock
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
@@ -345,7 +345,8 @@ class GuidanceLoop:
         self.cfg = cfg
         self.dt_s = cfg.controller.dt_s
         svc = cfg.service
-        self.wait_s = min(svc.solve_wait_s or 0.7 * self.dt_s, 0.95 * self.dt_s)
+        # one budget: Algorithm 1 judges t_p against budget_s, the tick waits budget_s + the margin
+        budget_s, self.wait_s = solve_timing(cfg)
         self.codec = MavlinkCodec(system_id or 1, COMPANION_COMPONENT_ID)
         self.lbsc: Controller = fallback_controller or Guidance(cfg, controller="lbsc")
         self.law = cfg.controller.law  # "nmpc": solves on the worker; "lbsc": h(x) here, no worker
@@ -356,6 +357,7 @@ class GuidanceLoop:
                                    max_start_distance_m=cfg.reference.max_start_distance_m,
                                    engage_point_m=cfg.reference.engage_point_m)
         self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
+        assert self.policy.budget_s == budget_s
         self.horizon = cfg.controller.horizon
         self.previous: Plan | None = None
         self.last_command = np.zeros(4)  # the last command actually sent (FLU): the rate term's û₋₁

@@ -85,9 +85,11 @@ def test_matches_algorithm1(
     assert lo <= got <= lo + span
 
 
-def test_from_config_defaults_budget_to_dt() -> None:
+def test_from_config_defaults_budget_to_the_daemons_solve_budget() -> None:
+    """The default budget is 0.6·δ, the daemon's one solve budget (the tick waits it + a margin)."""
     p = HorizonPolicy.from_config(HorizonConfig(n_min=3, n_max=9, delta_n=2, omega=0.4), 0.05)
-    assert (p.n_min, p.n_max, p.delta_n, p.omega, p.budget_s, p.adaptive) == (3, 9, 2, 0.4, 0.05, True)
+    assert (p.n_min, p.n_max, p.delta_n, p.omega, p.adaptive) == (3, 9, 2, 0.4, True)
+    assert p.budget_s == pytest.approx(0.03)
     q = HorizonPolicy.from_config(HorizonConfig(budget_s=0.02, adaptive=False), 0.1)
     assert q.budget_s == 0.02
     assert not q.adaptive

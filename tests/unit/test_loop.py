@@ -10,6 +10,7 @@ reporting it, which is a late solve) and decodes every datagram the loop hands b
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from typing import Any
 
@@ -380,6 +381,86 @@ def test_yaw_rate_clip_is_the_command_sent_logged_and_remembered() -> None:
     assert -sp[0].yaw_rate == pytest.approx(end.record.u[3], abs=1e-6)  # BODY_NED: yaw_rate = −u_ψ
     np.testing.assert_array_equal(b.loop.last_command, end.record.u)
     assert b.loop.companion.stats.yaw_rate_clipped == 1
+
+
+def _fly_with_solve_times(b: Bench, t_p_of: Any, ticks: int) -> list[tuple[int, float, TickEnd]]:
+    """Ticks with a worker whose solve of a job takes ``t_p_of(N, t)`` seconds of (virtual) wall
+    time, as the asyncio shell plays it: a result within the tick's wait is flown in that tick;
+    otherwise the tick ends at the cap (h(x)) and the result arrives t_p after the tick, the
+    worker busy until then.  Returns (N, t_p, end) of every tick that handed out a job."""
+    out = []
+    pending: tuple[SolveJob, float, float] | None = None  # (job, t_done, t_p)
+    for _ in range(ticks):
+        b.telemetry()
+        if pending is not None and pending[1] <= b.t:  # a late result arrives before this tick
+            job, t_done, t_p = pending
+            b.loop.solve_finished(job.job_id, run_job(job, b.worker), t_p, "", t_done)
+            pending = None
+        start = b.loop.tick(b.t)
+        b.take(start.transmits)
+        job = start.job
+        t_end = b.t
+        if job is not None:
+            t_p = float(t_p_of(job.horizon, b.t))
+            if t_p <= start.wait_s:
+                b.loop.solve_finished(job.job_id, run_job(job, b.worker), t_p, "", b.t + t_p)
+                t_end = b.t + t_p
+            else:
+                pending = (job, b.t + t_p, t_p)
+                t_end = b.t + start.wait_s
+        end = b.loop.finish_tick(t_end)
+        b.take(end.transmits)
+        if job is not None:
+            out.append((job.horizon, t_p, end))
+        b.t += DT
+    return out
+
+
+def test_one_budget_a_solve_judged_on_time_is_flown_and_n_shrinks_before_solves_are_late() -> None:
+    """Algorithm 1's budget and the tick's wait are one budget (horizon.budget_s = 0.6·δ, the wait
+    0.7·δ): the solve time per horizon step grows from 2 to 14 ms over 6 s (a machine getting
+    busier).  N follows it down while every solve is still flown: no late solve, no h(x) tick.
+    Before, Algorithm 1 judged against δ = 100 ms while the tick waited 70 ms: every solve in
+    (70, 100] ms was late, h(x) flew and N did not shrink."""
+    b = Bench(config(horizon={"n_min": 3, "n_max": 20, "delta_n": 1}))
+    b.engage()
+    t0 = b.t
+
+    def t_p(n: int, t: float) -> float:
+        return (0.002 + 0.012 * min(max(t - t0 - 2.0, 0.0) / 6.0, 1.0)) * n
+
+    ticks = _fly_with_solve_times(b, t_p, 90)
+    assert b.loop.metrics.late_solves == 0
+    assert b.loop.metrics.busy_ticks == 0
+    assert not [end for _n, _t, end in ticks if end.record is not None and end.record.fallback]
+    assert all(tp <= b.loop.wait_s for _n, tp, _e in ticks)
+    ns = [n for n, _t, _e in ticks]
+    assert max(ns[:20]) >= 12   # fast at first: N grew (t_p < ω·budget)
+    assert ns[-1] <= 4          # then shrank with the solve time: 14 ms per step at the end
+    for (n0, tp0, _), (n1, _tp1, _) in itertools.pairwise(ticks):  # Algorithm 1 against the budget
+        assert n1 == b.loop.policy.next_n(n0, tp0)
+    assert (b.loop.policy.budget_s, b.loop.wait_s) == pytest.approx((0.06, 0.07))
+
+
+def test_a_solve_over_the_budget_but_within_the_wait_is_flown_and_shrinks_n() -> None:
+    b = Bench(config(horizon={"n_min": 3, "n_max": 20, "delta_n": 2}))
+    b.engage()
+    ticks = _fly_with_solve_times(b, lambda n, t: 0.065, 3)  # budget 60 ms < 65 ms < wait 70 ms
+    assert [n for n, _t, _e in ticks] == [7, 5, 3]
+    assert all(end.record is not None and not end.record.fallback for _n, _t, end in ticks)
+    assert b.loop.metrics.late_solves == 0
+
+
+def test_solve_budget_and_wait_are_validated_against_the_period() -> None:
+    from mavguide.config import ConfigError
+
+    cfg = config(horizon={"budget_s": 0.05}, service={"solve_margin_s": 0.02})
+    loop = GuidanceLoop(cfg, now_s=0.0)
+    assert (loop.policy.budget_s, loop.wait_s) == pytest.approx((0.05, 0.07))
+    with pytest.raises(ConfigError, match=r"horizon\.budget_s.*0\.095"):
+        config(horizon={"budget_s": 0.09})  # + the default 10 ms margin: past 0.95·δ
+    with pytest.raises(ConfigError, match=r"service\.solve_wait_s.*removed.*horizon\.budget_s"):
+        config(service={"solve_wait_s": 0.07})
 
 
 def test_no_solve_while_the_worker_builds_its_solvers() -> None:
