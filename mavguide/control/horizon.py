@@ -32,7 +32,8 @@ class HorizonPolicy:
     omega : float
         ω ∈ (0, 1) (``horizon.omega``): N grows only when t_p < ω·δ.
     budget_s : float
-        The δ that t_p is compared with (s; ``horizon.budget_s``, default ``controller.dt_s``).
+        The δ that t_p is compared with: the solve budget (s; ``horizon.budget_s``, default
+        0.6·``controller.dt_s``).
     adaptive : bool, optional
         False: N stays where it is (clamped to the range).
 
