@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike
 
 from mavguide.control.guidance import StepResult
 from mavguide.control.nmpc import Plan
+from mavguide.control.runtime import RuntimeParams
 from mavguide.link.loop import Controller
 
 Fault = Literal["fail", "nonfinite", "delay"]
@@ -57,23 +58,25 @@ class FaultyController:
         return getattr(self.inner, "nmpc", None)
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
-             horizon: int | None = None, u_prev: ArrayLike | None = None) -> StepResult:
+             horizon: int | None = None, u_prev: ArrayLike | None = None,
+             params: RuntimeParams | None = None) -> StepResult:
         on = self.window_s[0] <= t_s < self.window_s[1]
         self.calls.append((t_s, on))
         if on and self.fault == "fail":
             res = self.inner.fallback(x, t_s, status="injected_failure", horizon=horizon or 0,
-                                      reason="fault injection (tests/faults.py): the solve fails")
+                                      reason="fault injection (tests/faults.py): the solve fails",
+                                      params=params)
             return dataclasses.replace(res, diag=dataclasses.replace(res.diag, fallback=True))
         if on and self.fault == "delay":
             time.sleep(self.delay_s)
-        res = self.inner.step(x, t_s, previous, horizon=horizon, u_prev=u_prev)
+        res = self.inner.step(x, t_s, previous, horizon=horizon, u_prev=u_prev, params=params)
         if on and self.fault == "nonfinite":
             res = dataclasses.replace(res, command=np.full(4, np.nan))
         return res
 
     def fallback(self, x: ArrayLike, t_s: float, *, status: str = "lbsc", reason: str = "",
-                 horizon: int = 0) -> StepResult:
-        return self.inner.fallback(x, t_s, status=status, reason=reason, horizon=horizon)
+                 horizon: int = 0, params: RuntimeParams | None = None) -> StepResult:
+        return self.inner.fallback(x, t_s, status=status, reason=reason, horizon=horizon, params=params)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -31,6 +31,7 @@ from mavguide.control.guidance import Diagnostics, StepResult
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference
+from mavguide.control.runtime import RuntimeParams
 
 __all__ = ["Excitation", "HoldReference", "axis_signal", "nominal_excursion", "schedule_length_s"]
 
@@ -89,19 +90,20 @@ class HoldReference(Reference):
         """No symbolic form: raises ``NotImplementedError``."""
         raise NotImplementedError("the identification hold point has no CasADi reference")
 
-    def expr(self, t: Any, offset: Any = (0.0, 0.0, 0.0)) -> tuple[Any, Any]:
+    def expr(self, t: Any, offset: Any = (0.0, 0.0, 0.0),
+             timing: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
         """No symbolic form: raises ``NotImplementedError``."""
         raise NotImplementedError("the identification hold point has no CasADi reference")
 
-    def sample(self, ts_s: ArrayLike, offset_m: ArrayLike = (0.0, 0.0, 0.0)
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def sample(self, ts_s: ArrayLike, offset_m: ArrayLike = (0.0, 0.0, 0.0),
+               timing: tuple[float, float] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """x_r (n, 8) and accelerations (n, 4) at the times ``ts_s``: the hold point."""
         n = np.asarray(ts_s, float).size
         xr, acc = self.at(0.0, offset_m)
         return np.tile(xr, (n, 1)), np.tile(acc, (n, 1))
 
-    def at(self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0)
-           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def at(self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0),
+           timing: tuple[float, float] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(x_r (8,), acceleration (4,)) at ``t_s``: the engage point ``offset_m`` (ENU, m)."""
         xr = np.zeros(NX)
         xr[0:3] = np.asarray(offset_m, float)
@@ -248,11 +250,13 @@ class Excitation:
             lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None, reason=reason))
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
-             horizon: int | None = None, u_prev: ArrayLike | None = None) -> StepResult:
-        """One tick, as :meth:`Guidance.step` (no plan: ``previous`` and ``u_prev`` unused)."""
+             horizon: int | None = None, u_prev: ArrayLike | None = None,
+             params: RuntimeParams | None = None) -> StepResult:
+        """One tick, as :meth:`Guidance.step` (no plan: ``previous``, ``u_prev`` and ``params`` unused)."""
         return self._result(x, t_s, False, "", horizon or 0)
 
     def fallback(self, x: ArrayLike, t_s: float, *,
-                 status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult:
+                 status: str = "lbsc", reason: str = "", horizon: int = 0,
+                 params: RuntimeParams | None = None) -> StepResult:
         """As :meth:`Guidance.fallback`: the same law (it cannot fail), flagged as a fallback."""
         return self._result(x, t_s, True, reason, horizon)

@@ -10,7 +10,9 @@ but without CasADi's ``sqpmethod`` and its sparse QP interface:
   1 ≤ i < N at time t = t_k + iδ, the terminal stage).  That the split is exact (no residual or
   constraint couples two stages other than the dynamics' −x̂_{i+1}) is checked when building;
   a problem that does not split is not handled here (``build`` returns None, ``rti`` flies).
-- Each stage's Gauss–Newton blocks (H = 2JᵀJ, ∇f, A, B, defect, row) are CasADi-generated C;
+- Each stage's Gauss–Newton blocks (H = 2JᵀJ, ∇f, A, B, defect, row) are CasADi-generated C
+  whose parameter input is the NLP's ``p``, run-time parameters included (Q, R, R_Δ, λ, k, the
+  timing law: :class:`~mavguide.control.runtime.RuntimeParams`), so tuning them compiles nothing;
   in the ``"discrete"`` mode stage 0's H_uu also holds λ·∇²row, the certificate's curvature
   weighted by the previous tick's row multiplier λ (an input of the call, as ``rti`` passes it to
   ``sqpmethod``; the call returns this tick's);
@@ -201,11 +203,9 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     # the tick's certificate and (7e) value for û₀ (backstepping's formulas, σ from the centres in p)
     a1, a2 = ctrl.alpha1, ctrl.alpha2
     xc, uc = ca.SX.sym("xc", NX), ca.SX.sym("uc", NU)
-    xr0, acc0 = nmpc.reference.expr(p[0])
-    xr1, acc1 = nmpc.reference.expr(p[0] + dt)
-    n_obs = len(nmpc.obstacles)
-    centers = [p[5 + 3 * j: 8 + 3 * j] for j in range(n_obs)]
-    sigma = nmpc._sigma(xc[0:3], centers, ca) if n_obs else 0.0
+    xr0, acc0 = nmpc.xr(p[0], p)
+    xr1, acc1 = nmpc.xr(p[0] + dt, p)
+    sigma = nmpc.sigma_of(xc, p) if nmpc.obstacles else 0.0
     bound, v0, v1h = bs.certificate_bound(xc, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step,
                                           ctrl.u_max, ctrl.certificate_beta, ctrl.certificate_kappa, sigma,
                                           ctrl.certificate_v_min, ca)

@@ -8,6 +8,7 @@ back to the backstepping law h(x) (17) saturated to u_max — always finite and 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,8 +21,9 @@ from mavguide.config import Config, StabilityMode
 from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
-from mavguide.control.obstacles import clearance, penalty
+from mavguide.control.obstacles import activation, clearance
 from mavguide.control.reference import Reference, validate_config
+from mavguide.control.runtime import RuntimeParams
 
 __all__ = ["Diagnostics", "Guidance", "StepResult"]
 
@@ -111,22 +113,39 @@ class Guidance:
                 cfg.model, c, self.reference, cfg.obstacles if obstacle_penalty else (),
                 stability=stability,
             )
+        self.obstacle_penalty = obstacle_penalty
+        #: the run-time parameters' configured values (weights, λ, k of ``cfg.obstacles``, timing law)
+        self.default_params = RuntimeParams.of(c, cfg.obstacles, self.reference.cfg.speed)
         # σ of the certificate: the obstacles this law sees (the NMPC's; LBSC: the configured ones)
-        self._cert_obstacles = (self.nmpc.obstacles if self.nmpc is not None
-                                else tuple(ob for ob in cfg.obstacles if ob.weight > 0.0))
+        if self.nmpc is not None:
+            self._cert_idx: tuple[int, ...] = self.nmpc._kept if obstacle_penalty else ()
+        else:
+            self._cert_idx = tuple(j for j, ob in enumerate(cfg.obstacles) if ob.weight > 0.0)
+        self._cert_obstacles = tuple(cfg.obstacles[j] for j in self._cert_idx)
+
+    def _params(self, params: RuntimeParams | None) -> RuntimeParams:
+        rp = self.default_params if params is None else params
+        if len(rp.obstacle_weight) != len(self.cfg.obstacles):
+            raise ValueError(f"run-time parameters for {len(rp.obstacle_weight)} obstacles, the "
+                             f"configuration has {len(self.cfg.obstacles)}")
+        return rp
 
     def fallback(self, x: ArrayLike, t_s: float, *,
-                 status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult:
-        """h(x) saturated to u_max: the always-feasible command (also the LBSC controller)."""
+                 status: str = "lbsc", reason: str = "", horizon: int = 0,
+                 params: RuntimeParams | None = None) -> StepResult:
+        """h(x) saturated to u_max: the always-feasible command (also the LBSC controller).
+        ``params``: the run-time parameters (the timing law of the reference; λ, k of the
+        certificate's σ); default the configured ones."""
+        rp = self._params(params)
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)):
             return self._invalid(t_s)
-        xr, acc = self.reference.at(t_s)
+        xr, acc = self.reference.at(t_s, timing=rp.timing())
         u = bs.saturate(bs.h(xm, xr, acc, self.cfg.model, *self._alpha), self.u_max)
         if not np.all(np.isfinite(u)):
             return self._invalid(t_s)
         return StepResult(u, None, self._diag(xm, u, xr, acc, t_s, status, self.controller == "nmpc",
-                                              horizon, 0, math.nan, 0.0, reason))
+                                              horizon, 0, math.nan, 0.0, reason, params=rp))
 
     def step(
         self,
@@ -136,40 +155,50 @@ class Guidance:
         *,
         horizon: int | None = None,
         u_prev: ArrayLike | None = None,
+        params: RuntimeParams | None = None,
     ) -> StepResult:
         """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s since engage).
 
         ``previous``: the warm start; ``u_prev`` (4,) FLU: the last command sent, û₋₁ of the rate
         term ``controller.r_rate_diag`` (default ``previous.u0``, zero without a plan: right when
-        every command sent is the plan's, as in-process; the daemon passes the one it sent)."""
+        every command sent is the plan's, as in-process; the daemon passes the one it sent).
+        ``params``: the run-time parameters of this tick (Q, R, R_Δ, λ and k of each of
+        ``cfg.obstacles``, the timing law), passed into the built problem (no rebuild);
+        default the configured ones."""
+        rp = self._params(params)
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)) or not math.isfinite(t_s):
             return self._invalid(t_s)
         if self.nmpc is None:
-            return self.fallback(xm, t_s)
+            return self.fallback(xm, t_s, params=rp)
         n = horizon or self.cfg.controller.horizon
+        nmpc_params = rp if self.obstacle_penalty else dataclasses.replace(
+            rp, obstacle_weight=(), obstacle_sharpness=())
         t0 = self._clock() if self._clock else 0.0
-        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev)
+        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev, params=nmpc_params)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, status=plan.status,
-                                 reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n)
+                                 reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n, params=rp)
         u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
-                                              plan.iterations, t_p, plan.slack, "", plan=plan))
+                                              plan.iterations, t_p, plan.slack, "", plan=plan, params=rp))
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
-              iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None
-              ) -> Diagnostics:
+              iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None,
+              params: RuntimeParams | None = None) -> Diagnostics:
+        rp = self.default_params if params is None else params
         v, vdot, con = bs.lyapunov_summary(x, u, xr, acc, self.cfg.model, *self._alpha)
         cert = plan.certificate if plan is not None else None
         if cert is None:
             if plan is not None:
                 xr1, acc1 = plan.xr1, plan.acc1
             else:
-                xr1, acc1 = self.reference.at(t_s + self.cfg.controller.dt_s)
-            sigma = sum(float(penalty(x[0:3], [ob])) / ob.weight for ob in self._cert_obstacles)
+                xr1, acc1 = self.reference.at(t_s + self.cfg.controller.dt_s, timing=rp.timing())
+            sel = rp.select(self._cert_idx)
+            sigma = float(activation(x[0:3], self._cert_obstacles, weights=sel.obstacle_weight,
+                                     sharpness=sel.obstacle_sharpness))
             _, cert = bs.certify(x, u, xr, acc, xr1, acc1, self.cfg.model, self.cfg.controller, sigma,
                                  project=False)
             scale = math.nan

@@ -15,8 +15,11 @@ v_i = [û_i (4), s_i]):
            "off": none
 
 x̃ = x̂ − x_r with the yaw error wrapped to (−π, π]; x_r(t_k + iδ) and η̈_r(t_k) come from the
-reference augmentation embedded symbolically, so the only parameters are t_k, û₋₁ and the
-obstacle centres (positions are in the path frame: the daemon translates the state, not the path).
+reference augmentation embedded symbolically, so the only parameters are t_k, û₋₁, the
+obstacle centres (positions are in the path frame: the daemon translates the state, not the path)
+and the run-time parameters (:class:`~mavguide.control.runtime.RuntimeParams`: Q, R, R_Δ, every
+obstacle's λ and k, the timing law's v_t and φ): changing those between ticks needs no rebuild
+(``Nmpc.builds`` counts the builds).
 The discrete row is a convex quadratic in û₀ for Euler (η̂₁, ψ̂₁ do
 not depend on û₀).  The Gauss–Newton QP sees its tangent and, in its Hessian, its curvature
 λ·∇²_û₀ row (:meth:`Nmpc.certificate_curvature`, δ²F² for Euler) weighted by the row's multiplier
@@ -71,9 +74,10 @@ from numpy.typing import ArrayLike, NDArray
 from mavguide.config import ControllerConfig, ObstacleConfig, StabilityMode
 from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX, ModelParams, casadi_step, step_np
-from mavguide.control.obstacles import penalty
+from mavguide.control.obstacles import activation, penalty
 from mavguide.control.plan import Layout, Plan
 from mavguide.control.reference import Reference
+from mavguide.control.runtime import RuntimeParams
 
 __all__ = ["Nmpc", "Plan"]
 
@@ -125,7 +129,13 @@ class Nmpc:
         self.model = model
         self.ctrl = ctrl
         self.reference = reference
-        self.obstacles = tuple(ob for ob in obstacles if ob.weight > 0.0)
+        # obstacles configured with λ = 0 are not in the problem; the kept ones' λ, k are parameters
+        self._kept = tuple(j for j, ob in enumerate(obstacles) if ob.weight > 0.0)
+        self.obstacles = tuple(obstacles[j] for j in self._kept)
+        self.n_input_obstacles = len(obstacles)
+        #: the values of the run-time parameters when ``solve`` is given none (the configured ones)
+        self.default_params = RuntimeParams.of(ctrl, obstacles, reference.cfg.speed)
+        self.builds = 0  # solvers built (each CasADi build or fastrti step); a tuned value builds none
         self.mode: StabilityMode = ctrl.stability if stability is None else stability
         self.stability = self.mode == "paper"  # the (7e) row and its slack
         self._alpha = (ctrl.alpha1, ctrl.alpha2)
@@ -137,42 +147,74 @@ class Nmpc:
 
     @property
     def n_params(self) -> int:
-        """Length of the parameter vector [t_k, û₋₁ (4), obstacle centres (3 each)]."""
+        """Length of the parameter vector [t_k, û₋₁ (4), obstacle centres (3 each), then the
+        run-time parameters Q (8), R (4), R_Δ (4), λ (1 each), k (1 each), v_t, φ]."""
+        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2
+
+    def _tail_at(self) -> int:
+        """Index of Q's first entry in the parameter vector (the run-time parameters follow)."""
         return 5 + 3 * len(self.obstacles)
+
+    def _timing(self, p: Any) -> tuple[Any, Any]:
+        """(v_t, φ) of the parameter vector ``p``."""
+        return p[self.n_params - 2], p[self.n_params - 1]
+
+    def _obstacle_params(self, p: Any) -> tuple[list[Any], list[Any], list[Any]]:
+        """(centres, λ, k) of the parameter vector ``p``, one entry per obstacle of the problem."""
+        m, k0 = len(self.obstacles), self._tail_at() + 16
+        centers = [p[5 + 3 * j: 8 + 3 * j] for j in range(m)]
+        return centers, [p[k0 + j] for j in range(m)], [p[k0 + m + j] for j in range(m)]
+
+    def xr(self, t: Any, p: Any) -> tuple[Any, Any]:
+        """Symbolic (x_r, η̈_r) at time ``t`` for the parameter vector ``p`` (its timing law)."""
+        return self.reference.expr(t, timing=self._timing(p))
+
+    def param_vector(self, t_s: float, u_prev: ArrayLike, centers: ArrayLike,
+                     params: RuntimeParams) -> NDArray[np.float64]:
+        """p for :meth:`solve`: ``params`` given for the obstacle sequence the NMPC was built with
+        (its λ = 0 ones are dropped here as in the problem)."""
+        if len(params.obstacle_weight) != self.n_input_obstacles:
+            raise ValueError(f"run-time parameters for {len(params.obstacle_weight)} obstacles, the "
+                             f"problem was built with {self.n_input_obstacles}")
+        tail = params.select(self._kept).vector()
+        return np.concatenate([[t_s], np.asarray(u_prev, float).reshape(NU),
+                               np.asarray(centers, float).reshape(-1), tail])
 
     def _residuals(self, w: Any, p: Any, lay: Layout) -> tuple[Any, Any, Any]:
         """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
         dt = self.ctrl.dt_s
         t0 = p[0]
         u_last = p[1:5]
-        centers = [p[5 + 3 * j: 8 + 3 * j] for j in range(len(self.obstacles))]
-        sq_q = np.sqrt(dt * np.asarray(self.ctrl.q_diag, float))
-        sq_r = np.sqrt(dt * np.asarray(self.ctrl.r_diag, float))
-        sq_rate = np.sqrt(dt * np.asarray(self.ctrl.r_rate_diag, float))
-        use_rate = bool(np.any(sq_rate > 0.0))
+        centers, lams, ks = self._obstacle_params(p)
+        k0 = self._tail_at()
+        # the weights are parameters: √(δ·q) evaluated at run time (R_Δ's residual is always
+        # there; at R_Δ = 0 it is 0 and adds nothing to the cost or the Gauss–Newton Hessian)
+        sq_q = ca.sqrt(dt * p[k0: k0 + 8])
+        sq_r = ca.sqrt(dt * p[k0 + 8: k0 + 12])
+        sq_rate = ca.sqrt(dt * p[k0 + 12: k0 + 16])
         n = lay.n
         res: list[Any] = []
         g: list[Any] = []
         for i in range(n + 1):
             xi = w[lay.x_at(i): lay.x_at(i) + NX]
-            xr, _ = self.reference.expr(t0 + i * dt)
+            xr, _ = self.xr(t0 + i * dt, p)
             err = xi - xr
             err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
             res.append(sq_q * err)
             if self.obstacles:
                 for j, ob in enumerate(self.obstacles):
-                    rho = penalty(xi[0:3], [ob], [centers[j]], ca)
+                    rho = penalty(xi[0:3], [ob], [centers[j]], ca, weights=[lams[j]], sharpness=[ks[j]])
                     res.append(ca.sqrt(dt * (rho + EPS_OBS)))
             if i < n:
                 ui = w[lay.u_at(i): lay.u_at(i) + NU]
                 res.append(sq_r * ui)
-                if use_rate and i == 0:
+                if i == 0:
                     # only û₀ − û₋₁: coupling consecutive stages would break hpipm's stage structure
                     res.append(sq_rate * (ui - u_last))
                 x_next = w[lay.x_at(i + 1): lay.x_at(i + 1) + NX]
                 g.append(self._step(xi, ui) - x_next)
                 if i == 0 and self.stability:
-                    xr0, acc0 = self.reference.expr(t0)
+                    xr0, acc0 = self.xr(t0, p)
                     a1, a2 = self.ctrl.alpha1, self.ctrl.alpha2
                     c = bs.contraction(xi, ui, xr0, acc0, self.model, a1, a2, ca)
                     # V̇(x, û₀) ≤ β·V̇(x, h(x)): with V̇(x, h) = −α₁‖z₁‖² − α₂‖z₂‖² (16) this is
@@ -186,24 +228,28 @@ class Nmpc:
                 elif i == 0 and self.mode == "discrete":
                     # V(F_δ(x̂₀, û₀)) − bound(x̂₀) ≤ 0: a stage-0 row in (x̂₀, û₀) (x̂₀ pinned), convex
                     # quadratic in û₀ for Euler; the GN QP sees its tangent, solve() projects
-                    g.append(self._certificate_row(xi, ui, t0, centers))
+                    g.append(self._certificate_row(xi, ui, p))
         lin = self.ctrl.slack_weight * w[lay.slack_at] if self.stability else 0.0
         return ca.vertcat(*res), lin, ca.vertcat(*g)
 
-    def _sigma(self, p0: Any, centers: Sequence[Any], lib: Any) -> Any:
-        """σ = Σ ρ_j/λ_j at position ``p0``: the obstacle penalty normalised to [0, #obstacles]."""
-        total: Any = 0.0
-        for j, ob in enumerate(self.obstacles):
-            total = total + penalty(p0, [ob], [centers[j]], lib) / ob.weight
-        return total
+    def _sigma(self, p0: Any, centers: Sequence[Any], lib: Any, weights: Sequence[Any] | None = None,
+               sharpness: Sequence[Any] | None = None) -> Any:
+        """σ = Σ ρ_j/λ_j at position ``p0``: the obstacle penalty normalised to [0, #obstacles]
+        (:func:`~mavguide.control.obstacles.activation`; λ, k default to the configured ones)."""
+        return activation(p0, self.obstacles, centers, lib, weights=weights, sharpness=sharpness)
 
-    def _certificate_row(self, x0: Any, u0: Any, t0: Any, centers: Sequence[Any]) -> Any:
+    def sigma_of(self, x0: Any, p: Any) -> Any:
+        """σ at ``x0``'s position for the parameter vector ``p`` (CasADi)."""
+        centers, lams, ks = self._obstacle_params(p)
+        return self._sigma(x0[0:3], centers, ca, lams, ks)
+
+    def _certificate_row(self, x0: Any, u0: Any, p: Any) -> Any:
         c = self.ctrl
-        xr0, acc0 = self.reference.expr(t0)
-        xr1, acc1 = self.reference.expr(t0 + c.dt_s)
+        xr0, acc0 = self.xr(p[0], p)
+        xr1, acc1 = self.xr(p[0] + c.dt_s, p)
         bound, _, _ = bs.certificate_bound(
             x0, xr0, acc0, xr1, acc1, self.model, c.alpha1, c.alpha2, self._step, c.u_max,
-            c.certificate_beta, c.certificate_kappa, self._sigma(x0[0:3], centers, ca),
+            c.certificate_beta, c.certificate_kappa, self.sigma_of(x0, p),
             c.certificate_v_min, ca)
         return bs.lyapunov(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca) - bound
 
@@ -213,7 +259,7 @@ class Nmpc:
         position and yaw do not depend on û₀, z₂ is affine in it) this is the row's exact Hessian
         δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, û₋₁, …)."""
         c = self.ctrl
-        xr1, acc1 = self.reference.expr(p[0] + c.dt_s)
+        xr1, acc1 = self.xr(p[0] + c.dt_s, p)
         z1, z2, _ = bs.errors(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca)
         ju = ca.jacobian(ca.vertcat(z1, z2), u0)
         return ca.mtimes(ju.T, ju)
@@ -228,20 +274,24 @@ class Nmpc:
     def certify(self, x0: NDArray[np.float64], u: NDArray[np.float64], xr0: NDArray[np.float64],
                 acc0: NDArray[np.float64], xr1: NDArray[np.float64], acc1: NDArray[np.float64],
                 centers: NDArray[np.float64] | None = None, *,
-                project: bool = True) -> tuple[NDArray[np.float64], bs.Certificate]:
-        """:func:`backstepping.certify`, σ from this NMPC's obstacles (``centers``; default: configured)."""
+                project: bool = True, params: RuntimeParams | None = None,
+                ) -> tuple[NDArray[np.float64], bs.Certificate]:
+        """:func:`backstepping.certify`, σ from this NMPC's obstacles (``centers``; default: configured)
+        with the λ, k of ``params`` (default: configured)."""
         cen = (self._default_centers if centers is None else np.asarray(centers, float)).reshape(-1, 3)
-        sigma = float(self._sigma(x0[0:3], list(cen), np))
+        rp = (self.default_params if params is None else params).select(self._kept)
+        sigma = float(self._sigma(x0[0:3], list(cen), np, rp.obstacle_weight, rp.obstacle_sharpness))
         return bs.certify(x0, u, xr0, acc0, xr1, acc1, self.model, self.ctrl, sigma, project=project)
 
     def _build(self, n: int, kind: str | None = None) -> _Built:
+        self.builds += 1
         lay = Layout(n, 1 if self.stability else 0)
         solver_kind = kind or self.ctrl.solver
         if solver_kind == "fastrti":  # compiled (mavguide.control.fastrti); rti without a C compiler
             from mavguide.control import fastrti
 
             step = fastrti.build(self, n, lay, lambda q: ca.vertcat(
-                *self.reference.expr(q[0]), *self.reference.expr(q[0] + self.ctrl.dt_s)))
+                *self.xr(q[0], q), *self.xr(q[0] + self.ctrl.dt_s, q)))
             if step is not None:  # solve() reads only ``fast`` and ``layout`` then
                 return _Built(n, None, np.zeros(0), np.zeros(0), ca.DM(), ca.DM(), lay, step)
         nw = lay.nw
@@ -323,8 +373,8 @@ class Nmpc:
                          ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg),
                          lam_g0=lam0)
             lam_out = sol["lam_g"][NX] if self.mode != "off" else ca.MX(0.0)
-            xr0, acc0 = self.reference.expr(p_in[0])
-            xr1, acc1 = self.reference.expr(p_in[0] + self.ctrl.dt_s)
+            xr0, acc0 = self.xr(p_in[0], p_in)
+            xr1, acc1 = self.xr(p_in[0] + self.ctrl.dt_s, p_in)
             # The QP's own constraints at its solution: g(w₀) + ∂g/∂w(w₀)·(w* − w₀), the
             # linearisation the QP solved around the guess w₀ (CasADi gives no QP status through
             # this wrapper): a solved QP meets its equalities to the QP tolerance at every stage,
@@ -346,9 +396,10 @@ class Nmpc:
 
     # ------------------------------------------------------------------ solving
 
-    def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int,
-                      previous: Plan | None) -> NDArray[np.float64]:
-        """w₀: the previous plan shifted by one step (resized to ``n``), or a rollout of h(x)."""
+    def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int, previous: Plan | None,
+                      timing: tuple[float, float] | None = None) -> NDArray[np.float64]:
+        """w₀: the previous plan shifted by one step (resized to ``n``), or a rollout of h(x)
+        (reference with the timing law ``timing`` = (v_t, φ); default the configured one)."""
         lay = self.built(n).layout
         if previous is not None and previous.success and previous.horizon >= 1:
             shift = max(1, round((t_s - previous.t_s) / self.ctrl.dt_s))
@@ -362,7 +413,7 @@ class Nmpc:
             us = np.empty((n, NU))
             x = x0.copy()
             for i in range(n):
-                xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s)
+                xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s, timing=timing)
                 us[i] = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
                                     self.ctrl.u_max)
                 xs[i] = x
@@ -380,8 +431,12 @@ class Nmpc:
         previous: Plan | None = None,
         obstacle_centers_m: ArrayLike | None = None,
         u_prev: ArrayLike | None = None,
+        params: RuntimeParams | None = None,
     ) -> Plan:
         """Solve (8) from the measured state ``x0`` (8,) at reference time ``t_s`` (s).
+
+        ``params``: the run-time parameters' values (weights, λ, k, timing law) for this tick,
+        given for the obstacle sequence the NMPC was built with; default the configured ones.
 
         Never raises for numerical trouble: a failed or non-finite solve comes back with
         ``success = False`` and the caller falls back to h(x).
@@ -393,8 +448,10 @@ class Nmpc:
                    else np.asarray(obstacle_centers_m, float).reshape(-1))
         if u_prev is None:
             u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
-        p = np.concatenate([[t_s], np.asarray(u_prev, float).reshape(NU), centers])
-        w0 = self.initial_guess(xm, t_s, n, previous)
+        rp = self.default_params if params is None else params
+        p = self.param_vector(t_s, u_prev, centers, rp)
+        timing = rp.timing()
+        w0 = self.initial_guess(xm, t_s, n, previous, timing)
         # the certificate row's multiplier of the last tick weights its curvature in this QP's
         # Hessian (λ ≥ 0 keeps the Hessian positive semi-definite; a failed tick restarts from 0)
         lam_prev = max(previous.multiplier, 0.0) if previous is not None and previous.success else 0.0
@@ -434,8 +491,8 @@ class Nmpc:
                 wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
                 if self.mode != "off":
                     multiplier = float(np.asarray(sol["lam_g"]).ravel()[NX])
-                xr0, acc0 = self.reference.at(t_s)
-                xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s)
+                xr0, acc0 = self.reference.at(t_s, timing=timing)
+                xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s, timing=timing)
                 status = str(stats.get("return_status", "unknown"))
                 iters = int(stats.get("iter_count", 0))
                 solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(
@@ -471,7 +528,7 @@ class Nmpc:
         success = finite and in_box and ok_status
         cert = None
         if success and self.mode == "discrete":
-            u0, cert = self.certify(xm, u[0], xr0, acc0, xr1, acc1, centers)
+            u0, cert = self.certify(xm, u[0], xr0, acc0, xr1, acc1, centers, params=rp)
             if cert.scale < 1.0:
                 # the flown û₀ is the projected one; keep the plan consistent for the warm start
                 u, x = u.copy(), x.copy()

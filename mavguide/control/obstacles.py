@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike
 
 from mavguide.config import ObstacleConfig
 
-__all__ = ["clearance", "distance_sq", "penalty"]
+__all__ = ["activation", "clearance", "distance_sq", "penalty"]
 
 
 def distance_sq(p: Any, obstacle: ObstacleConfig, center: Any | None = None) -> Any:
@@ -38,18 +38,41 @@ def _sigmoid(a: Any, lib: Any) -> Any:
 
 
 def penalty(p: Any, obstacles: Sequence[ObstacleConfig], centers: Sequence[Any] | None = None,
-            lib: Any = np) -> Any:
+            lib: Any = np, *, weights: Sequence[Any] | None = None,
+            sharpness: Sequence[Any] | None = None) -> Any:
     """Σ λ_j / (1 + exp(−k_j d_j)) at position ``p`` (3,).
 
-    ``centers`` optionally replaces each obstacle's configured centre (the NMPC passes
-    them as parameters so they can move without rebuilding the solver).
+    ``centers``, ``weights`` (λ_j) and ``sharpness`` (k_j, 1/m²) optionally replace each
+    obstacle's configured value (the NMPC passes them as parameters of its problem, so obstacles
+    move and are tuned without rebuilding the solver).
     1/(1 + e^{−a}) = ½(1 + tanh(a/2)) exactly; the tanh form never overflows.
     """
     total: Any = 0.0
     for j, ob in enumerate(obstacles):
         c = None if centers is None else centers[j]
+        lam = ob.weight if weights is None else weights[j]
+        k = ob.sharpness if sharpness is None else sharpness[j]
         d = ob.safe_radius_m**2 - distance_sq(p, ob, c)
-        total = total + ob.weight * _sigmoid(ob.sharpness * d, lib)
+        total = total + lam * _sigmoid(k * d, lib)
+    return total
+
+
+def activation(p: Any, obstacles: Sequence[ObstacleConfig], centers: Sequence[Any] | None = None,
+               lib: Any = np, *, weights: Sequence[Any] | None = None,
+               sharpness: Sequence[Any] | None = None) -> Any:
+    """σ = Σ_j ρ_j/λ_j = Σ_j 1/(1 + exp(−k_j d_j)) over the obstacles with λ_j > 0, in [0, #obstacles]:
+    the penalty normalised by its weights (the certificate's proximity measure); an obstacle
+    tuned to λ_j = 0 counts 0.  Arguments as :func:`penalty`."""
+    total: Any = 0.0
+    for j, ob in enumerate(obstacles):
+        c = None if centers is None else centers[j]
+        lam = ob.weight if weights is None else weights[j]
+        k = ob.sharpness if sharpness is None else sharpness[j]
+        s = _sigmoid(k * (ob.safe_radius_m**2 - distance_sq(p, ob, c)), lib)
+        if lib is np:
+            total = total + (s if float(lam) > 0.0 else 0.0)
+        else:
+            total = total + ca.if_else(lam > 0.0, s, 0.0)
     return total
 
 

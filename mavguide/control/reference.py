@@ -143,39 +143,54 @@ class Reference:
         self.cfg = cfg
         t = ca.SX.sym("t")
         off = ca.SX.sym("off", 3)
-        x_ref, eta_ddot = augment(path_expr(cfg, cfg.speed * t) + off, t)
-        self._fn = ca.Function("xref", [t, off], [x_ref, eta_ddot], ["t", "offset"], ["xr", "acc"])
+        speed, phase = ca.SX.sym("speed"), ca.SX.sym("phase")
+        x_ref, eta_ddot = augment(path_expr(cfg, speed * t + phase) + off, t)
+        self._fn = ca.Function("xref", [t, off, speed, phase], [x_ref, eta_ddot],
+                               ["t", "offset", "speed", "phase"], ["xr", "acc"])
         self._pos_fn = ca.Function("pos", [t], [path_expr(cfg, cfg.speed * t)])
         self._many: dict[int, ca.Function] = {}
 
     @property
+    def timing(self) -> tuple[float, float]:
+        """The configured timing law (v_t, φ) = (``speed``, 0): θ = v_t·t."""
+        return float(self.cfg.speed), 0.0
+
+    @property
     def function(self) -> ca.Function:
-        """CasADi Function ``(t, offset[3]) -> (xr[8], acc[4])``."""
+        """CasADi Function ``(t, offset[3], speed, phase) -> (xr[8], acc[4])``, θ = speed·t + phase."""
         return self._fn
 
-    def expr(self, t: Any, offset: Any = (0.0, 0.0, 0.0)) -> tuple[Any, Any]:
-        """Symbolic (x_r, η̈_r) at symbolic time ``t`` (s) with translation ``offset`` (3,)."""
-        xr, acc = self._fn(t, offset)
+    def expr(self, t: Any, offset: Any = (0.0, 0.0, 0.0),
+             timing: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
+        """Symbolic (x_r, η̈_r) at symbolic time ``t`` (s) with translation ``offset`` (3,) and the
+        timing law θ = v_t·t + φ, ``timing`` = (v_t, φ) (symbolic or numbers; default the
+        configured :attr:`timing`): the NMPC passes them as parameters of its problem."""
+        speed, phase = self.timing if timing is None else timing
+        xr, acc = self._fn(t, offset, speed, phase)
         return xr, acc
 
     def at(
-        self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0)
+        self, t_s: float, offset_m: ArrayLike = (0.0, 0.0, 0.0), timing: tuple[float, float] | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Numeric (x_r (8,), η̈_r (4,)) at ``t_s``; ψ_r in (−π, π]."""
-        xr, acc = self._fn(t_s, ca.DM(np.asarray(offset_m, dtype=float)))
+        """Numeric (x_r (8,), η̈_r (4,)) at ``t_s``; ψ_r in (−π, π]; ``timing`` as :meth:`expr`."""
+        speed, phase = self.timing if timing is None else timing
+        xr, acc = self._fn(t_s, ca.DM(np.asarray(offset_m, dtype=float)), speed, phase)
         return np.asarray(xr).ravel(), np.asarray(acc).ravel()
 
     def sample(
-        self, ts_s: ArrayLike, offset_m: ArrayLike = (0.0, 0.0, 0.0)
+        self, ts_s: ArrayLike, offset_m: ArrayLike = (0.0, 0.0, 0.0),
+        timing: tuple[float, float] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """x_r (n, 8) with ψ_r unwrapped along ``ts_s``, and η̈_r (n, 4)."""
+        """x_r (n, 8) with ψ_r unwrapped along ``ts_s``, and η̈_r (n, 4); ``timing`` as :meth:`expr`."""
         ts = np.asarray(ts_s, dtype=float).ravel()
         n = len(ts)
         fn = self._many.get(n)
         if fn is None:
             fn = self._fn.map(n)
             self._many[n] = fn
-        xr, acc = fn(ca.DM(ts).T, ca.repmat(ca.DM(np.asarray(offset_m, float)), 1, n))
+        speed, phase = self.timing if timing is None else timing
+        xr, acc = fn(ca.DM(ts).T, ca.repmat(ca.DM(np.asarray(offset_m, float)), 1, n),
+                     ca.DM.ones(1, n) * speed, ca.DM.ones(1, n) * phase)
         x = np.asarray(xr).T.copy()
         x[:, 3] = np.unwrap(x[:, 3])
         return x, np.asarray(acc).T.copy()

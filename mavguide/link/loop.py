@@ -65,6 +65,7 @@ from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference
+from mavguide.control.runtime import RuntimeParams
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.companion import Action, Companion, Phase, TickPlan
 from mavguide.link.messages import (
@@ -107,10 +108,12 @@ class Controller(Protocol):
     reference: Reference
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
-             horizon: int | None = None, u_prev: ArrayLike | None = None) -> StepResult: ...
+             horizon: int | None = None, u_prev: ArrayLike | None = None,
+             params: RuntimeParams | None = None) -> StepResult: ...
 
     def fallback(self, x: ArrayLike, t_s: float, *,
-                 status: str = "lbsc", reason: str = "", horizon: int = 0) -> StepResult: ...
+                 status: str = "lbsc", reason: str = "", horizon: int = 0,
+                 params: RuntimeParams | None = None) -> StepResult: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -210,8 +213,8 @@ class RateLimited:
 @dataclass(frozen=True, slots=True)
 class SolveJob:
     """One guidance step for the worker: state x (8,) ENU/FLU in the path frame, reference time (s),
-    horizon N, warm start, and ``u_prev`` (4,) FLU the last command actually sent (the rate term's
-    û₋₁)."""
+    horizon N, warm start, ``u_prev`` (4,) FLU the last command actually sent (the rate term's
+    û₋₁) and the run-time parameters of the problem at the tick (``None``: the configured ones)."""
 
     job_id: int
     x: NDArray[np.float64]
@@ -219,12 +222,14 @@ class SolveJob:
     horizon: int
     previous: Plan | None
     u_prev: NDArray[np.float64] = field(default_factory=lambda: np.zeros(4))
+    params: RuntimeParams | None = None
 
 
 def run_job(job: SolveJob, controller: Controller) -> StepResult:
     """The worker's computation of a job: ``controller.step`` (faults are injected by wrapping
     the controller, as the tests do, never here)."""
-    return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, u_prev=job.u_prev)
+    return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, u_prev=job.u_prev,
+                           params=job.params)
 
 
 #: phases a flight never leaves by itself (restart the daemon to fly again)
@@ -308,6 +313,7 @@ class _Tick:
     measured: TickPlan | None = None  # the companion's plan before delay compensation (recorded)
     sample_s: float = math.nan  # loop-clock time the measured state describes (s)
     law_lbsc: bool = False  # controller.law = "lbsc": h(x) flies, no job
+    params: RuntimeParams | None = None  # the run-time parameters at the tick's start
 
 
 class GuidanceLoop:
@@ -396,6 +402,37 @@ class GuidanceLoop:
         self.timesync = LinkLatency()  # one-way latency from our TIMESYNC round trips
         self.timesync_answers = TimesyncAnswerer()  # the vehicle's own TIMESYNC requests
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
+        #: the problem's run-time parameters (weights, λ, k, timing law); a change takes effect
+        #: from the next tick (the one in progress keeps its own): :meth:`set_params`
+        self.params = RuntimeParams.from_config(cfg)
+        # earlier values and the reference time they were replaced at: a logged sample older than
+        # a change is compared with the reference of the timing law in force when it was taken
+        self._params_before: list[tuple[float, RuntimeParams]] = []
+
+    def set_params(self, params: RuntimeParams, now_s: float) -> None:
+        """New run-time parameter values (already validated, e.g. by :mod:`mavguide.link.params`)
+        at ``now_s``, applied between ticks: from the next tick's job, h(x) and record on (a tick
+        in progress keeps its own).  Never rebuilds a solver.  A timing-law change must keep θ
+        continuous (:meth:`RuntimeParams.with_speed` at :meth:`reference_time_s` of ``now_s``)."""
+        n_obs = len(self.cfg.obstacles)
+        if len(params.obstacle_weight) != n_obs or len(params.obstacle_sharpness) != n_obs:
+            raise ValueError("run-time parameters must name every configured obstacle")
+        t_ref = self.reference_time_s(now_s)
+        if math.isfinite(t_ref):
+            self._params_before = [*self._params_before[-7:], (t_ref, self.params)]
+        self.params = params
+
+    def reference_time_s(self, now_s: float) -> float:
+        """The reference time at ``now_s`` (s since engage; NaN before the engage)."""
+        return self.companion.reference_time_s(now_s)
+
+    def _params_at(self, t_ref_s: float, current: RuntimeParams) -> RuntimeParams:
+        """The run-time parameters in force at reference time ``t_ref_s`` (``current`` after the
+        last change)."""
+        for t_change, before in self._params_before:
+            if t_ref_s < t_change:
+                return before
+        return current
 
     # ------------------------------------------------------------------ input events
 
@@ -591,7 +628,7 @@ class GuidanceLoop:
         measured = plan
         if plan.action is Action.GUIDE:
             plan = self._compensated(plan, now_s)
-        tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s())
+        tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s(), params=self.params)
         self._tick = tk
         if plan.action is not Action.GUIDE:
             return TickStart(tuple(out), None, 0.0)
@@ -605,7 +642,7 @@ class GuidanceLoop:
                               else "solver still busy with an overrun solve")
             return TickStart(tuple(out), None, 0.0)
         job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous,
-                       self.last_command.copy())
+                       self.last_command.copy(), tk.params)
         self._in_flight = job.job_id
         self._in_flight_epoch = self._epoch
         tk.job = job
@@ -707,7 +744,7 @@ class GuidanceLoop:
                 else:
                     res = done.result
         elif tk.law_lbsc:  # controller.law = "lbsc": sat h(x), the fallback's own law, is the command
-            res = self.lbsc.fallback(x, t_ref, status="lbsc")
+            res = self.lbsc.fallback(x, t_ref, status="lbsc", params=tk.params)
         law = "LBSC" if tk.law_lbsc else "NMPC"  # the log names the law that was meant to fly
         if res is not None:
             u = res.command
@@ -718,7 +755,8 @@ class GuidanceLoop:
                 self.metrics.failed_solves += 1
                 reason = res.diag.reason or f"{law} {res.diag.status}"
         if res is None:
-            fb = self.lbsc.fallback(x, t_ref, status="fallback", reason=reason, horizon=self.horizon)
+            fb = self.lbsc.fallback(x, t_ref, status="fallback", reason=reason, horizon=self.horizon,
+                                    params=tk.params)
             res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
         if res.diag.fallback:
             # what flies instead: sat h(x), or zero velocity when h(x) cannot be computed either
@@ -796,7 +834,8 @@ class GuidanceLoop:
             x, sample_s = np.full(8, np.nan), math.nan
         t_ref = comp.reference_time_s(now_s)
         t_x = comp.reference_time_s(sample_s) if math.isfinite(sample_s) else math.nan
-        xr = self.lbsc.reference.at(t_x)[0] if math.isfinite(t_x) else np.full(8, np.nan)
+        timing = self._params_at(t_x, tk.params or self.params).timing()
+        xr = self.lbsc.reference.at(t_x, timing=timing)[0] if math.isfinite(t_x) else np.full(8, np.nan)
         d = res.diag if res is not None else None
         rec = TickRecord(
             t_wall_s=now_s - self.t0_s,

@@ -251,4 +251,5 @@ def test_no_path_offset_in_the_control_lane() -> None:
         assert "offset_m" not in {f.name for f in dataclasses.fields(cls)}, cls.__name__
     assert NMPC.nmpc is not None
     assert WITH_OBSTACLE.nmpc is not None
-    assert (NMPC.nmpc.n_params, WITH_OBSTACLE.nmpc.n_params) == (5, 8)
+    # [t_k, û₋₁, 3 per obstacle centre], then the 18 + 2 per obstacle run-time parameters
+    assert (NMPC.nmpc.n_params, WITH_OBSTACLE.nmpc.n_params) == (5 + 18, 8 + 20)

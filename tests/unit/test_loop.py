@@ -1082,14 +1082,14 @@ class _StateLostFor:
         self.window = (a, b)
 
     def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None,
-             u_prev: Any = None) -> StepResult:
-        return self.g.step(x, t_s, previous, horizon=horizon, u_prev=u_prev)
+             u_prev: Any = None, params: Any = None) -> StepResult:
+        return self.g.step(x, t_s, previous, horizon=horizon, u_prev=u_prev, params=params)
 
     def fallback(self, x: Any, t_s: float, *, status: str = "lbsc",
-                 reason: str = "", horizon: int = 0) -> StepResult:
+                 reason: str = "", horizon: int = 0, params: Any = None) -> StepResult:
         if self.window[0] <= t_s < self.window[1]:
             x = np.full(8, np.nan)
-        return self.g.fallback(x, t_s, status=status, reason=reason, horizon=horizon)
+        return self.g.fallback(x, t_s, status=status, reason=reason, horizon=horizon, params=params)
 
 
 def test_law_lbsc_says_lbsc_and_what_flies_when_its_command_is_replaced(caplog: pytest.LogCaptureFixture
