@@ -39,6 +39,14 @@ Rules (``../shared/MAVLINK.md``):
 - Telemetry rates: a stream whose accepted rate over 1 s falls below ``rate_watch_fraction`` of
   ``telemetry_rate_hz`` after its interval was acknowledged gets SET_MESSAGE_INTERVAL again.
 
+The rules are small objects the companion composes; it keeps the vehicle, the phases and the
+failsafes: :class:`~mavguide.link.sample_gate.SampleGate` (telemetry acceptance, freshness),
+:class:`~mavguide.link.estimate_monitor.EstimateMonitor` (the vehicle's estimate: resets, jumps,
+trust), :class:`~mavguide.link.reboot_detector.RebootDetector`,
+:class:`~mavguide.link.stream_watch.StreamWatch` (interval requests and rate watch),
+:class:`~mavguide.link.command_retry.CommandRetry` (COMMAND_LONG resends and ACKs) and
+:class:`~mavguide.link.engage.EngageSequence`.
+
 Phases: ``waiting`` (no vehicle) -> ``standby`` (streaming hold setpoints on PX4) -> [``starting``
 (``--engage auto``: arm / GUIDED / takeoff / OFFBOARD)] -> ``guiding`` <-> ``stale`` ->
 ``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``reboot`` | ``refused`` | ``stopped``.
@@ -46,72 +54,40 @@ Phases: ``waiting`` (no vehicle) -> ``standby`` (streaming hold setpoints on PX4
 
 from __future__ import annotations
 
-import collections
-import dataclasses
 import enum
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mavguide.config import ServiceConfig
-from mavguide.link.codec import all_finite, mavlink2
+from mavguide.link.codec import mavlink2
+from mavguide.link.command_retry import CommandRetry
+from mavguide.link.companion_stats import CompanionStats
+from mavguide.link.engage import EngageSequence
+from mavguide.link.estimate_monitor import ESTIMATOR_MESSAGES, EstimateMonitor
 from mavguide.link.frames import state_from_mavlink
 from mavguide.link.messages import (
     AUTOPILOT_COMPONENT_ID,
     COMPANION_COMPONENT_ID,
     Autopilot,
     CommandRequest,
-    arm_request,
     decode_mode,
     is_guided_mode,
     is_land_mode,
-    message_interval_request,
     on_lost_request,
     set_mode_request,
-    takeoff_request,
 )
+from mavguide.link.reboot_detector import RebootDetector
+from mavguide.link.sample_gate import SampleGate, Stream, Verdict
+from mavguide.link.stream_watch import StreamWatch
 
 __all__ = ["Action", "Companion", "CompanionStats", "Phase", "TickPlan", "Vehicle"]
 
-#: COMMAND_ACK results that mean "the vehicle took it".
-_ACK_OK = (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS)
-#: Window of the telemetry-rate watch (s).
-RATE_WINDOW_S = 1.0
-#: Consecutive, increasing samples with time_boot_ms jumped back that (with a heartbeat since
-#: the first of them) mean a reboot, not a replayed or reordered frame.
-REBOOT_SAMPLES = 3
-
-_LPN_FIELDS = ("x", "y", "z", "vx", "vy", "vz")
-#: Estimator health and reset messages: PX4 ODOMETRY (reset_counter) and ESTIMATOR_STATUS,
-#: ArduPilot EKF_STATUS_REPORT.
-_ESTIMATOR_MESSAGES = ("ODOMETRY", "ESTIMATOR_STATUS", "EKF_STATUS_REPORT")
-#: Flags an estimate needs for velocity guidance: attitude, horizontal and vertical velocity,
-#: relative horizontal position (the same bits in ESTIMATOR_STATUS_FLAGS and EKF_STATUS_FLAGS).
-_ESTIMATE_NEEDED = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ
-                    | mavlink2.ESTIMATOR_VELOCITY_VERT | mavlink2.ESTIMATOR_POS_HORIZ_REL)
-#: Flags that make an estimate unusable: constant-position mode; PX4 GPS glitch (1024, which is
-#: EKF_UNINITIALIZED in ArduPilot's enum: unusable too); ArduPilot GPS glitching.
-_ESTIMATE_BAD = {"ESTIMATOR_STATUS": mavlink2.ESTIMATOR_CONST_POS_MODE | mavlink2.ESTIMATOR_GPS_GLITCH,
-                 "EKF_STATUS_REPORT": mavlink2.EKF_CONST_POS_MODE | mavlink2.EKF_UNINITIALIZED
-                 | mavlink2.EKF_GPS_GLITCHING}
-#: A reset flag (ODOMETRY.reset_counter changing) and a position jump belong together when they
-#: arrive within this time of each other (s).
-RESET_MATCH_S = 0.5
 #: PX4: ODOMETRY requested at this rate (Hz) for its reset_counter (230-byte frames).
 ODOMETRY_RATE_HZ = 10.0
-_ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
-#: Largest |value| a real vehicle can report, per used field: beyond it a finite value is corrupt
-#: (a bad frame whose CRC happened to match, a broken bridge, a spoof) and is never used.
-#: Position: 100 km from the estimator's origin; velocity: 100 m/s (no multicopter); angles: 2π
-#: (ATTITUDE gives roll, yaw in [−π, π] and pitch in [−π/2, π/2]; 2π also admits a yaw in
-#: [0, 2π)); yaw rate: 35 rad/s, the ±2000 °/s full scale PX4 and ArduPilot configure their gyros
-#: to (e.g. PX4 ``ICM42688P`` driver ``GYRO_RANGE`` 2000 dps), so no gyro reports more.
-PLAUSIBLE_ABS = {"x": 1e5, "y": 1e5, "z": 1e5, "vx": 100.0, "vy": 100.0, "vz": 100.0,
-                 "roll": 2 * math.pi, "pitch": 2 * math.pi, "yaw": 2 * math.pi, "yawspeed": 35.0}
 
 
 class Phase(enum.StrEnum):
@@ -168,32 +144,6 @@ class Vehicle:
         return is_guided_mode(self.autopilot, self.custom_mode)
 
 
-@dataclass(slots=True)
-class CompanionStats:
-    """Counters of accepted and ignored input (all ignored input is counted, never used)."""
-
-    heartbeats: int = 0
-    local_position: int = 0
-    attitude: int = 0
-    acks: int = 0
-    foreign: int = 0          # wrong system id or component
-    nonfinite: int = 0        # NaN/inf in a used field
-    implausible: int = 0      # a finite used field beyond what a vehicle can report (PLAUSIBLE_ABS)
-    time_backwards: int = 0   # time_boot_ms older than the last accepted sample
-    duplicate: int = 0        # time_boot_ms equal to the last accepted sample (duplicate / replay)
-    reboots: int = 0          # vehicle reboots detected (time_boot_ms restarted)
-    estimator_resets: int = 0  # flagged resets: path re-anchored
-    glitches: int = 0         # position jumps without a reset flag: held
-    bad_estimate: int = 0     # estimator status messages flagging a bad estimate
-    rate_reasserts: int = 0   # SET_MESSAGE_INTERVAL sent again because a stream's rate dropped
-    other: int = 0            # messages of types the companion does not use
-    yaw_rate_clipped: int = 0  # setpoints whose |yaw rate| was clipped below π rad/s (counted by the loop)
-
-    def as_dict(self) -> dict[str, int]:
-        """The counters as a plain dict (summary.json)."""
-        return {k: int(getattr(self, k)) for k in self.__slots__}  # type: ignore[attr-defined]
-
-
 @dataclass(frozen=True, slots=True)
 class TickPlan:
     """What one control tick does.
@@ -209,40 +159,6 @@ class TickPlan:
     t_ref_s: float = math.nan
     commands: tuple[CommandRequest, ...] = ()
     events: tuple[tuple[str, str], ...] = ()
-
-
-@dataclass(slots=True)
-class _Sample:
-    """The last accepted sample of one telemetry stream, its arrival times (rate watch) and the
-    run of samples whose time_boot_ms jumped back (reboot detection)."""
-
-    name: str = ""
-    message_id: int = 0
-    rx_s: float = -math.inf
-    boot_ms: int = -1
-    values: tuple[float, ...] = ()
-    rx_times: collections.deque[float] = field(default_factory=collections.deque)
-    jump_boot_ms: list[int] = field(default_factory=list)
-    jump_heartbeats: int = 0  # stats.heartbeats when the run of back-jumped samples began
-
-
-@dataclass(slots=True)
-class _Slot:
-    """Retry bookkeeping of one wanted command."""
-
-    req: CommandRequest
-    next_s: float
-    tries: int = 0
-    result: int | None = None
-
-
-@dataclass(slots=True)
-class _Retry:
-    """Retry policy: resend every ``retry_s`` until done; ``accepted_grace_s`` after an ACK."""
-
-    retry_s: float = 1.0
-    accepted_grace_s: float = 3.0
-    slots: dict[str, _Slot] = field(default_factory=dict)
 
 
 class Companion:
@@ -285,13 +201,10 @@ class Companion:
         engage_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
         self.cfg = service
-        self.start_m = start_m
-        self.max_start_distance_m = float(max_start_distance_m)
         self.duration_s = float(duration_s)
         self.origin = origin
         self.engage = engage
         self.wanted_system_id = system_id
-        self.prestream_s = prestream_s
         self.vehicle: Vehicle | None = None
         self.stats = CompanionStats()
         self.phase = Phase.WAITING
@@ -302,34 +215,28 @@ class Companion:
         self.path_origin_m: NDArray[np.float64] = np.zeros(3)
         self.engage_point_m = engage_point_m
         self.reason = ""
-        self._lpn = _Sample("LOCAL_POSITION_NED", mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
-        self._att = _Sample("ATTITUDE", mavlink2.MAVLINK_MSG_ID_ATTITUDE)
-        self._reset_shift_ned: tuple[float, ...] = (0.0, 0.0, 0.0)  # sum of flagged reset jumps (m)
-        self._odom_resets: int | None = None
-        self._reset_flag_s = -math.inf
-        self._lpn_prev: tuple[float, ...] = ()
-        self._lpn_prev_ms = -1
-        # unresolved glitch: (sample before, its time_boot_ms, jump NED (m), when)
-        self._glitch: tuple[tuple[float, ...], int, tuple[float, ...], float] | None = None
-        self._estimate_flagged = False
-        self._untrusted_since_s = math.inf
-        self.landed_state: int | None = None  # MAV_LANDED_STATE of the last EXTENDED_SYS_STATE
-        self._landed_logged = False
-        self._landed_unknown_logged = False
-        self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
-        self._interval_acked_s: dict[int, float] = {}  # message id -> when its interval was acknowledged
-        self._rate_asserted_s: dict[int, float] = {}
-        self._rate_quiet_until_s = -math.inf  # no rate judgement until a window after a silent link
         self._events: list[tuple[str, str]] = []
+        emit = self._event
+        self.samples = SampleGate(self.stats, emit)
+        self.estimate = EstimateMonitor(service.position_jump_m, service.state_timeout_s, self.stats, emit)
+        self.reboots = RebootDetector(service.reboot_backjump_s)
+        self.retry = CommandRetry(emit)
+        self.streams = StreamWatch(service.telemetry_rate_hz, service.rate_watch_fraction,
+                                   [(s.message_id, s.name) for s in self.samples.streams],
+                                   self.retry, self.stats, emit)
+        self.engage_seq = EngageSequence(emit, prestream_s=prestream_s, takeoff_alt_m=service.takeoff_alt_m,
+                                         origin=origin, start_m=start_m,
+                                         max_start_distance_m=max_start_distance_m)
+        self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
         #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
         self.stop_commands: tuple[CommandRequest, ...] = ()
-        self._retry = _Retry()
-        self._stream_since_s: float | None = None
-        self._ground_z_m: float | None = None
         self._mode_owned = False  # in OFFBOARD/GUIDED on our behalf: leaving it is a takeover
         self._armed_seen = False  # armed while owned: a disarm is a takeover
-        self._intervals_done: set[int] = set()
-        self._stale_logged = False
+
+    @property
+    def landed_state(self) -> int | None:
+        """MAV_LANDED_STATE of the last EXTENDED_SYS_STATE (None before any)."""
+        return self.engage_seq.landed_state
 
     # ------------------------------------------------------------------ input
 
@@ -341,7 +248,7 @@ class Companion:
             self._on_heartbeat(msg, src_sys, src_comp, now_s)
             return
         if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK", "EXTENDED_SYS_STATE",
-                         *_ESTIMATOR_MESSAGES):
+                         *ESTIMATOR_MESSAGES):
             self.stats.other += 1
             return
         v = self.vehicle
@@ -349,14 +256,15 @@ class Companion:
             self.stats.foreign += 1
             return
         if mtype == "EXTENDED_SYS_STATE":
-            self.landed_state = int(msg.landed_state)
-        elif mtype in _ESTIMATOR_MESSAGES:
-            self._on_estimator(msg, mtype, now_s)
+            self.engage_seq.landed_state = int(msg.landed_state)
+        elif mtype in ESTIMATOR_MESSAGES:
+            self.estimate.on_status(msg, mtype, now_s)
         elif mtype == "LOCAL_POSITION_NED":
-            if self._on_sample(self._lpn, msg, _LPN_FIELDS, now_s):
-                self._check_jump(now_s)
+            lpn = self.samples.position
+            if self._on_sample(lpn, msg, now_s):
+                self.estimate.on_position(lpn.values, lpn.boot_ms, now_s)
         elif mtype == "ATTITUDE":
-            self._on_sample(self._att, msg, _ATT_FIELDS, now_s)
+            self._on_sample(self.samples.attitude, msg, now_s)
         else:
             self._on_ack(msg, now_s)
 
@@ -393,70 +301,31 @@ class Companion:
             return False
         return int(msg.type) not in (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
 
-    def _on_sample(self, sample: _Sample, msg: Any, fields: Sequence[str], now_s: float) -> bool:
+    def _on_sample(self, stream: Stream, msg: Any, now_s: float) -> bool:
         """Accept a telemetry sample; False when it was ignored (and counted)."""
-        if not all_finite(msg, fields):
-            self.stats.nonfinite += 1
+        last_ms = stream.boot_ms
+        verdict = self.samples.accept(stream, msg, now_s)
+        if verdict is Verdict.OLDER:
+            if self.reboots.older(stream.name, last_ms, int(msg.time_boot_ms), self.stats.heartbeats):
+                self._on_reboot(stream, last_ms, int(msg.time_boot_ms))
             return False
-        wild = [f for f in fields if abs(float(getattr(msg, f))) > PLAUSIBLE_ABS[f]]
-        if wild:
-            self.stats.implausible += 1
-            if self.stats.implausible == 1:  # once: the counter in summary.json has the rest
-                f = wild[0]
-                self._event("warning", f"{sample.name} with {f} = {float(getattr(msg, f)):.3g} "
-                                       f"(|{f}| > {PLAUSIBLE_ABS[f]:g}) ignored: a real vehicle cannot "
-                                       "report that (counted in companion.implausible)")
+        if verdict in (Verdict.NONFINITE, Verdict.IMPLAUSIBLE):
             return False
-        boot_ms = int(msg.time_boot_ms)
-        if boot_ms < sample.boot_ms:
-            self.stats.time_backwards += 1
-            self._reboot_evidence(sample, boot_ms, now_s)
+        self.reboots.newer(stream.name)
+        if verdict is Verdict.DUPLICATE:
             return False
-        sample.jump_boot_ms.clear()
-        if boot_ms == sample.boot_ms:  # a duplicate or a replay: never refreshes freshness
-            self.stats.duplicate += 1
-            return False
-        sample.rx_s, sample.boot_ms = now_s, boot_ms
-        sample.values = tuple(float(getattr(msg, f)) for f in fields)
-        sample.rx_times.append(now_s)
-        while sample.rx_times and sample.rx_times[0] < now_s - RATE_WINDOW_S:
-            sample.rx_times.popleft()
-        if sample is self._lpn:
-            self.stats.local_position += 1
-        else:
-            self.stats.attitude += 1
+        self.streams.arrival(stream.message_id, now_s)
         return True
 
-    def _reboot_evidence(self, sample: _Sample, boot_ms: int, now_s: float) -> None:
-        """A sample older than the last accepted one: a reboot when ``REBOOT_SAMPLES`` such
-        samples in a row jumped back more than ``service.reboot_backjump_s``, increase among
-        themselves (a new time base), and a HEARTBEAT arrived since the first of them."""
-        if sample.boot_ms - boot_ms < self.cfg.reboot_backjump_s * 1000.0:
-            sample.jump_boot_ms.clear()  # a reordered or replayed frame, not a restart of the clock
-            return
-        run = sample.jump_boot_ms
-        if run and boot_ms <= run[-1]:
-            run.clear()
-        if not run:
-            sample.jump_heartbeats = self.stats.heartbeats
-        run.append(boot_ms)
-        if len(run) >= REBOOT_SAMPLES and self.stats.heartbeats > sample.jump_heartbeats:
-            self._on_reboot(sample, boot_ms, now_s)
-
-    def _on_reboot(self, sample: _Sample, boot_ms: int, now_s: float) -> None:
-        old_ms = sample.boot_ms
+    def _on_reboot(self, stream: Stream, old_ms: int, boot_ms: int) -> None:
         self.stats.reboots += 1
         # a new time base: forget both streams (the next samples are accepted afresh) and the
         # acknowledged intervals (a reboot resets the stream rates: request them again)
-        self._lpn = _Sample(self._lpn.name, self._lpn.message_id)
-        self._att = _Sample(self._att.name, self._att.message_id)
-        self._intervals_done.clear()
-        self._interval_acked_s.clear()
-        self._lpn_prev, self._lpn_prev_ms, self._glitch = (), -1, None  # a new estimate
-        self._settle_trust()
-        for key in [k for k in self._retry.slots if k.startswith("interval:")]:
-            del self._retry.slots[key]
-        what = (f"vehicle rebooted ({sample.name} time_boot_ms {old_ms} -> {boot_ms} with a new "
+        self.samples.forget()
+        self.reboots.reset()
+        self.streams.reset()
+        self.estimate.new_estimate()
+        what = (f"vehicle rebooted ({stream.name} time_boot_ms {old_ms} -> {boot_ms} with a new "
                 "heartbeat): telemetry intervals requested again")
         if self.phase in (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING):
             self._terminal(Phase.REBOOT, what + "; stopped commanding; restart the daemon to fly again")
@@ -468,92 +337,41 @@ class Companion:
         else:
             self._event("warning", what)
 
-    def _watch_rates(self, now_s: float) -> None:
-        """Re-assert SET_MESSAGE_INTERVAL for an acknowledged stream whose accepted rate over the
-        last ``RATE_WINDOW_S`` fell below ``service.rate_watch_fraction`` of the requested rate
-        (ArduPilot re-applies its SR* stream rates when a ground station sends
-        REQUEST_DATA_STREAM; a reboot resets them).  At most once per 2 windows per stream.
-        A silent link (no sample of either stream for half a window and no heartbeat since) is a
-        blackout, not a slow stream: no re-assert during it, nor in the first window after it."""
-        want = self.cfg.telemetry_rate_hz * self.cfg.rate_watch_fraction
-        newest = max(self._lpn.rx_s, self._att.rx_s)
-        heard = self.vehicle.last_heartbeat_s if self.vehicle is not None else -math.inf
-        if now_s - newest > RATE_WINDOW_S / 2 and heard - newest < RATE_WINDOW_S / 2:
-            # neither stream for half a window and no heartbeat since they stopped: the link is
-            # silent (a blackout, a cable), not a stream that was slowed down; re-asserting an
-            # interval would not help, and the window after the link returns is not a rate either
-            self._rate_quiet_until_s = now_s + RATE_WINDOW_S
-            return
-        if now_s < self._rate_quiet_until_s:
-            return
-        for sample in (self._lpn, self._att):
-            mid = sample.message_id
-            acked = self._interval_acked_s.get(mid)
-            if acked is None or now_s - acked < RATE_WINDOW_S:
-                continue
-            if now_s - self._rate_asserted_s.get(mid, -math.inf) < 2 * RATE_WINDOW_S:
-                continue
-            while sample.rx_times and sample.rx_times[0] < now_s - RATE_WINDOW_S:
-                sample.rx_times.popleft()
-            rate = len(sample.rx_times) / RATE_WINDOW_S
-            if rate >= want:
-                continue
-            self.stats.rate_reasserts += 1
-            self._rate_asserted_s[mid] = now_s
-            self._intervals_done.discard(mid)
-            self._interval_acked_s.pop(mid, None)
-            self._retry.slots.pop(f"interval:{mid}", None)
-            self._event("warning", f"{sample.name} at {rate:.0f} Hz (< {want:g} Hz): "
-                                   f"SET_MESSAGE_INTERVAL {self.cfg.telemetry_rate_hz:g} Hz again")
-
     def _on_ack(self, msg: Any, now_s: float) -> None:
         if int(getattr(msg, "target_component", 0)) not in (0, COMPANION_COMPONENT_ID):
             self.stats.other += 1  # the answer to someone else's command (e.g. the pilot's GCS)
             return
         self.stats.acks += 1
-        for key, slot in self._retry.slots.items():
-            if slot.req.command != msg.command or slot.tries == 0:
-                continue
-            result = int(msg.result)
-            if result != slot.result:
-                ok = result in _ACK_OK
-                self._event("info" if ok else "warning",
-                            f"{slot.req.label}: {'accepted' if ok else f'refused (MAV_RESULT {result})'}")
-            slot.result = result
-            if result in _ACK_OK:
-                slot.next_s = max(slot.next_s, now_s + self._retry.accepted_grace_s)
-            if key.startswith("interval:") and result in _ACK_OK:
-                mid = int(slot.req.params[0])
-                if mid not in self._intervals_done:
-                    self._interval_acked_s[mid] = now_s
-                self._intervals_done.add(mid)
+        for key, req in self.retry.on_ack(int(msg.command), int(msg.result), now_s):
+            if key.startswith("interval:"):
+                self.streams.acknowledged(int(req.params[0]), now_s)
 
     # ------------------------------------------------------------------ state
 
     @property
     def has_state(self) -> bool:
         """Both LOCAL_POSITION_NED and ATTITUDE have been accepted at least once."""
-        return bool(self._lpn.values) and bool(self._att.values)
+        return self.samples.has_state
 
     @property
     def position_boot_ms(self) -> int:
         """``time_boot_ms`` of the last accepted LOCAL_POSITION_NED (−1 before any)."""
-        return self._lpn.boot_ms
+        return self.samples.position.boot_ms
 
     @property
     def position_rx_s(self) -> float:
         """Receive time (s, loop clock) of the last accepted LOCAL_POSITION_NED."""
-        return self._lpn.rx_s
+        return self.samples.position.rx_s
 
     @property
     def state_rx_s(self) -> float:
         """Receive time (s, loop clock) of the newer of the last accepted LOCAL_POSITION_NED and
         ATTITUDE: a new value means a new state sample (−inf before any)."""
-        return max(self._lpn.rx_s, self._att.rx_s)
+        return self.samples.newest_rx_s
 
     def state_age_s(self, now_s: float) -> float:
         """Age of the older of the last accepted LOCAL_POSITION_NED and ATTITUDE (s)."""
-        return now_s - min(self._lpn.rx_s, self._att.rx_s)
+        return self.samples.age_s(now_s)
 
     def state_fresh(self, now_s: float) -> bool:
         """Both telemetry streams younger than ``state_timeout_s``."""
@@ -561,87 +379,17 @@ class Companion:
 
     def state(self) -> NDArray[np.float64]:
         """Paper state x (8,) ENU/FLU from the latest accepted samples (check freshness first)."""
-        x, y, z, vx, vy, vz = self._lpn.values
-        _roll, _pitch, yaw, yawspeed = self._att.values
-        cx, cy, cz = self._reset_shift_ned
+        x, y, z, vx, vy, vz = self.samples.position.values
+        _roll, _pitch, yaw, yawspeed = self.samples.attitude.values
+        cx, cy, cz = self.estimate.shift_ned
         st = state_from_mavlink((x - cx, y - cy, z - cz), (vx, vy, vz), yaw, yawspeed)
         st[0:3] -= self.path_origin_m
         return st
 
     @property
     def trusted(self) -> bool:
-        """The estimate may be used: no unresolved position glitch, no bad-estimate flag."""
-        return self._glitch is None and not self._estimate_flagged
-
-    def _on_estimator(self, msg: Any, mtype: str, now_s: float) -> None:
-        if mtype == "ODOMETRY":
-            counter = int(getattr(msg, "reset_counter", 0))
-            if self._odom_resets is not None and counter != self._odom_resets:
-                self._reset_flag_s = now_s
-                if self._glitch is not None and now_s - self._glitch[3] <= RESET_MATCH_S:
-                    jump = self._glitch[2]
-                    self._glitch = None
-                    self._re_anchor(jump, "the jump came first")
-            self._odom_resets = counter
-            return
-        flags = int(msg.flags)
-        bad = (flags & _ESTIMATE_NEEDED) != _ESTIMATE_NEEDED or bool(flags & _ESTIMATE_BAD[mtype])
-        if bad and not self._estimate_flagged:
-            self.stats.bad_estimate += 1
-            self._untrusted_since_s = min(self._untrusted_since_s, now_s)
-            self._event("warning", f"{mtype} flags 0x{flags:x}: estimate not usable for guidance: "
-                                   "zero velocity")
-        elif not bad and self._estimate_flagged:
-            self._event("warning", f"{mtype} flags 0x{flags:x}: estimate usable again")
-        self._estimate_flagged = bad
-        self._settle_trust()
-
-    def _check_jump(self, now_s: float) -> None:
-        """A new LOCAL_POSITION_NED: compare it with the previous sample's prediction."""
-        cur = self._lpn.values
-        prev, prev_ms = self._lpn_prev, self._lpn_prev_ms
-        self._lpn_prev, self._lpn_prev_ms = cur, self._lpn.boot_ms
-        if not prev:
-            return
-        if self._glitch is not None:  # back near where the estimate was before the glitch?
-            ref, ref_ms = self._glitch[0], self._glitch[1]
-            dt = (self._lpn.boot_ms - ref_ms) / 1000.0
-            pred = [ref[i] + ref[3 + i] * dt for i in range(3)]
-            if math.dist(cur[0:3], pred) <= self.cfg.position_jump_m:
-                self._glitch = None
-                self._event("warning", "position estimate back after the glitch: trusted again")
-                self._settle_trust()
-            return
-        dt = (self._lpn.boot_ms - prev_ms) / 1000.0
-        if dt > self.cfg.state_timeout_s:  # after a gap the vehicle's motion is not predictable
-            return
-        pred = [prev[i] + prev[3 + i] * dt for i in range(3)]
-        jump = tuple(cur[i] - pred[i] for i in range(3))
-        if math.hypot(*jump) <= self.cfg.position_jump_m:
-            return
-        if now_s - self._reset_flag_s <= RESET_MATCH_S:
-            self._re_anchor(jump, "flagged by ODOMETRY.reset_counter")
-            return
-        self.stats.glitches += 1
-        self._glitch = (prev, prev_ms, jump, now_s)
-        self._untrusted_since_s = min(self._untrusted_since_s, now_s)
-        self._event("warning", f"position estimate jumped {math.hypot(*jump):.2f} m without a reset flag "
-                               "(glitch): not used, zero velocity")
-
-    def _re_anchor(self, jump_ned: tuple[float, ...], how: str) -> None:
-        """A flagged estimator reset moved the estimate by ``jump_ned`` (m, NED): measure from
-        now on in the frame before the reset, so the path and the obstacles (given in that
-        frame) stay where they were relative to the vehicle, which did not move."""
-        self.stats.estimator_resets += 1
-        self._reset_shift_ned = tuple(self._reset_shift_ned[i] + jump_ned[i] for i in range(3))
-        n, e, d = jump_ned
-        self._event("warning", f"estimator reset ({how}): position jumped {math.hypot(*jump_ned):.2f} m "
-                               f"(N {n:+.2f}, E {e:+.2f}, D {d:+.2f}); path and obstacles re-anchored")
-        self._settle_trust()
-
-    def _settle_trust(self) -> None:
-        if self.trusted:
-            self._untrusted_since_s = math.inf
+        """The vehicle's estimate may be used: no unresolved position glitch, no bad-estimate flag."""
+        return self.estimate.trusted
 
     def reference_time_s(self, now_s: float) -> float:
         """Reference time t (s since engage; NaN before)."""
@@ -666,14 +414,14 @@ class Companion:
         v = self.vehicle
         if v is not None and self._on_lost_pending and self.phase in (Phase.LOST, Phase.REFUSED):
             if v.guided:  # until the vehicle left GUIDED (to that mode, or the pilot's)
-                self._want("on_lost", on_lost_request(self.cfg.on_lost), now_s, commands)
+                self.retry.want("on_lost", on_lost_request(self.cfg.on_lost), now_s, commands)
             else:
                 self._on_lost_pending = False
         if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST,
                                        Phase.REFUSED):
             return Action.NONE
-        self._watch_rates(now_s)
-        self._request_telemetry(now_s, commands)
+        self.streams.check(now_s, self.samples.newest_rx_s, v.last_heartbeat_s)
+        self.streams.request(self._wanted_streams(v), now_s, commands)
         if self.phase is Phase.REBOOT:  # never again on our own; the link stays up
             return Action.NONE
         fresh = self.state_fresh(now_s) and self.trusted
@@ -687,20 +435,18 @@ class Companion:
         if self.phase is Phase.LANDING:
             if self._landed_mode(v):
                 return Action.NONE
-            self._want("land", set_mode_request(v.autopilot, "land"), now_s, commands)
+            self.retry.want("land", set_mode_request(v.autopilot, "land"), now_s, commands)
             return Action.HOLD
         if self.phase in (Phase.GUIDING, Phase.STALE, Phase.FINISHED):
             return self._commanding(now_s, fresh)
         # standby / starting: no guidance yet
+        self.engage_seq.state_fresh(now_s, fresh)
         if not fresh:
-            self._stream_since_s = None
             if self._silent_after_stale(now_s):
                 return Action.NONE
             return self._standby_stream_action(v)
-        if self._stream_since_s is None:
-            self._stream_since_s = now_s
         if self.engage == "pilot":
-            if v.guided and v.armed and self._airborne(v):
+            if v.guided and v.armed and self.engage_seq.airborne(v):
                 return self._start_guiding(now_s, "pilot selected " + v.mode)
             return self._standby_stream_action(v)
         return self._auto_sequence(v, now_s, commands)
@@ -736,11 +482,11 @@ class Companion:
         return Action.GUIDE
 
     def _silent_after_stale(self, now_s: float) -> bool:
-        stale_since = min(self._lpn.rx_s, self._att.rx_s) + self.cfg.state_timeout_s
+        stale_since = self.samples.oldest_rx_s + self.cfg.state_timeout_s
         if not self.state_fresh(now_s):
-            stale_since = min(stale_since, self._untrusted_since_s)
+            stale_since = min(stale_since, self.estimate.untrusted_since_s)
         else:
-            stale_since = self._untrusted_since_s
+            stale_since = self.estimate.untrusted_since_s
         return now_s - stale_since >= self.cfg.hold_s
 
     def _standby_stream_action(self, v: Vehicle) -> Action:
@@ -749,80 +495,21 @@ class Companion:
         return Action.HOLD if v.autopilot is Autopilot.PX4 else Action.NONE
 
     def _auto_sequence(self, v: Vehicle, now_s: float, commands: list[CommandRequest]) -> Action:
+        x = self.state()
         if self.phase is Phase.STANDBY:
-            if v.autopilot is Autopilot.PX4 and (refusal := self._start_refusal()):  # before arming
+            if v.autopilot is Autopilot.PX4 and (refusal := self.engage_seq.refusal(x)):  # before arming
                 return self._terminal(Phase.REFUSED, refusal)
             self.phase = Phase.STARTING
             self._event("info", "engage auto: starting (arm, mode" +
                         (", takeoff" if v.autopilot is Autopilot.ARDUPILOT else "") + ")")
-        x = self.state()
-        if v.autopilot is Autopilot.PX4:
-            assert self._stream_since_s is not None
-            if now_s - self._stream_since_s < self.prestream_s:
-                return Action.HOLD
-            # the documented order: stream, select OFFBOARD (accepted while disarmed with a live
-            # stream, UserModeIntention), then arm; arming first needs a mode that may need a
-            # global position (Hold, mode_requirements.cpp), which indoors there is not
-            if not v.guided:
-                self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, commands)
-                return Action.HOLD
-            if not v.armed:
-                self._want("arm", arm_request(True), now_s, commands)
-                return Action.HOLD
-            return self._start_guiding(now_s, "OFFBOARD engaged")
-        # ArduCopter: GUIDED, arm, NAV_TAKEOFF, climb; no velocity targets meanwhile
-        if not v.guided and not self._mode_owned:
-            self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, commands)
-            return Action.NONE
-        self._mode_owned = True
-        if self._ground_z_m is None:
-            self._ground_z_m = float(x[2])
-        if not v.armed:
-            self._want("arm", arm_request(True), now_s, commands)
-            return Action.NONE
-        climb_m = float(x[2]) - self._ground_z_m
-        if climb_m < 0.9 * self.cfg.takeoff_alt_m or not self._airborne(v):
-            self._want("takeoff", takeoff_request(self.cfg.takeoff_alt_m), now_s, commands, grace_s=10.0)
-            return Action.NONE
-        return self._start_guiding(now_s, f"GUIDED at {climb_m:.2f} m after takeoff")
-
-    def _airborne(self, v: Vehicle) -> bool:
-        """ArduCopter ignores velocity targets while landed (mode_guided.cpp ->
-        make_safe_ground_handling) and a target ends a takeoff: guide only when
-        EXTENDED_SYS_STATE says in the air (PX4 takes off in OFFBOARD itself).  Without
-        EXTENDED_SYS_STATE the landed state is unknown: allowed, with a warning once."""
-        if v.autopilot is not Autopilot.ARDUPILOT:
-            return True
-        if self.landed_state is None:
-            if not self._landed_unknown_logged:
-                self._landed_unknown_logged = True
-                self._event("warning", "no EXTENDED_SYS_STATE from the vehicle: cannot tell whether it "
-                                       "is airborne")
-            return True
-        if self.landed_state != mavlink2.MAV_LANDED_STATE_IN_AIR:
-            if not self._landed_logged:
-                self._landed_logged = True
-                self._event("info", f"GUIDED but not in the air (landed state {self.landed_state}): "
-                                    "guidance waits for the takeoff")
-            return False
-        return True
-
-    def _start_refusal(self) -> str:
-        """Why guidance may not engage from here ("" when it may): ``origin = "absolute"`` and
-        the vehicle farther from S(0) than ``max_start_distance_m``."""
-        if self.origin != "absolute" or self.start_m is None:
-            return ""
-        x = self.state()
-        d = math.dist((float(x[0]), float(x[1]), float(x[2])), self.start_m)
-        if d <= self.max_start_distance_m:
-            return ""
-        return (f"refused to engage: the vehicle is {d:.2f} m from the path's start S(0) = "
-                f"({self.start_m[0]:.2f}, {self.start_m[1]:.2f}, {self.start_m[2]:.2f}) m ENU "
-                f"(reference.origin = 'absolute', reference.max_start_distance_m = "
-                f"{self.max_start_distance_m:g} m); use origin = 'engage' or fly closer")
+        step = self.engage_seq.auto_step(v, x, now_s, self._mode_owned, self.retry, commands)
+        self._mode_owned = self._mode_owned or step.owns_mode
+        if step.engage:
+            return self._start_guiding(now_s, step.engage)
+        return Action.HOLD if step.hold else Action.NONE
 
     def _start_guiding(self, now_s: float, why: str) -> Action:
-        if refusal := self._start_refusal():
+        if refusal := self.engage_seq.refusal(self.state()):
             return self._terminal(Phase.REFUSED, refusal)
         self.phase = Phase.GUIDING
         self._mode_owned = True
@@ -852,31 +539,14 @@ class Companion:
     def _landed_mode(self, v: Vehicle) -> bool:
         return is_land_mode(v.autopilot, v.custom_mode)
 
-    def _request_telemetry(self, now_s: float, commands: list[CommandRequest]) -> None:
+    def _wanted_streams(self, v: Vehicle) -> list[tuple[int, float]]:
+        """(message id, rate Hz) of every stream the daemon requests."""
         wanted = [(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.telemetry_rate_hz),
                   (mavlink2.MAVLINK_MSG_ID_ATTITUDE, self.cfg.telemetry_rate_hz)]
-        if self.vehicle is not None and self.vehicle.autopilot is Autopilot.PX4:
+        if v.autopilot is Autopilot.PX4:
             # ODOMETRY for its reset_counter (estimator resets), at a rate a serial link can carry
             wanted.append((mavlink2.MAVLINK_MSG_ID_ODOMETRY, ODOMETRY_RATE_HZ))
-        for mid, rate_hz in wanted:
-            if mid in self._intervals_done:
-                continue
-            key = f"interval:{mid}"
-            slot = self._retry.slots.get(key)
-            if slot is not None and slot.tries >= 5:
-                continue  # the vehicle does not answer: use whatever rate it streams at
-            self._want(key, message_interval_request(mid, rate_hz), now_s, commands)
-
-    def _want(self, key: str, req: CommandRequest, now_s: float, commands: list[CommandRequest],
-              grace_s: float | None = None) -> None:
-        slot = self._retry.slots.get(key)
-        if slot is None:
-            slot = self._retry.slots[key] = _Slot(req, now_s)
-        if now_s >= slot.next_s:
-            slot.tries += 1
-            slot.next_s = now_s + (grace_s if grace_s is not None and slot.result in _ACK_OK
-                                   else self._retry.retry_s)
-            commands.append(dataclasses.replace(req, confirmation=min(slot.tries - 1, 255)))
+        return wanted
 
     def may_command(self) -> bool:
         """Whether a command computed this tick may still be sent (checked after the solve):

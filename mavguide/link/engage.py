@@ -1,0 +1,147 @@
+"""The engage sequence, sans I/O: when guidance may start, and ``--engage auto``'s commands.
+
+- Pilot engage: guidance starts when the pilot selects OFFBOARD/GUIDED on an armed vehicle that
+  is airborne (ArduCopter: EXTENDED_SYS_STATE says in the air).
+- Auto engage, PX4: stream hold setpoints for ``prestream_s``, select OFFBOARD (accepted while
+  disarmed with a live stream: ``UserModeIntention::change``), then arm; arming first needs a
+  mode that may need a global position (Hold, ``ModeUtil/mode_requirements.cpp``), which
+  indoors there is not.
+- Auto engage, ArduCopter: GUIDED, arm, MAV_CMD_NAV_TAKEOFF, climb to 90 % of
+  ``takeoff_alt_m``; no velocity targets meanwhile (a target ends a takeoff: ``mode_guided.cpp``
+  ``set_velaccel``).
+- ``origin = "absolute"``: guidance refuses to engage farther than ``max_start_distance_m`` from
+  the path's start S(0) (:meth:`EngageSequence.refusal`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mavguide.link.codec import mavlink2
+from mavguide.link.command_retry import CommandRetry
+from mavguide.link.companion_stats import Emit
+from mavguide.link.messages import Autopilot, CommandRequest, arm_request, set_mode_request, takeoff_request
+
+if TYPE_CHECKING:
+    from mavguide.link.companion import Vehicle
+
+__all__ = ["EngageSequence", "EngageStep"]
+
+
+@dataclass(frozen=True, slots=True)
+class EngageStep:
+    """One step of the auto sequence: ``hold`` (stream zero velocity) or nothing; ``engage``
+    non-empty: start guiding now, for this reason; ``owns_mode``: the guided mode is now held on
+    the daemon's behalf (leaving it is a pilot takeover)."""
+
+    hold: bool
+    engage: str = ""
+    owns_mode: bool = False
+
+
+class EngageSequence:
+    """When guidance engages, and the commands of ``--engage auto``.
+
+    Parameters
+    ----------
+    emit
+        Event callback.
+    prestream_s
+        PX4 auto engage: hold setpoints stream this long before the mode request (s).
+    takeoff_alt_m
+        ArduCopter auto engage: NAV_TAKEOFF altitude (m above the arming point).
+    origin, start_m, max_start_distance_m
+        The refusal rule (:meth:`refusal`).
+    """
+
+    def __init__(self, emit: Emit, *, prestream_s: float, takeoff_alt_m: float,
+                 origin: Literal["absolute", "engage"], start_m: tuple[float, float, float] | None,
+                 max_start_distance_m: float) -> None:
+        self._emit = emit
+        self.prestream_s = float(prestream_s)
+        self.takeoff_alt_m = float(takeoff_alt_m)
+        self.origin = origin
+        self.start_m = start_m
+        self.max_start_distance_m = float(max_start_distance_m)
+        self.landed_state: int | None = None  # MAV_LANDED_STATE of the last EXTENDED_SYS_STATE
+        self._landed_logged = False
+        self._landed_unknown_logged = False
+        self._stream_since_s: float | None = None
+        self._ground_z_m: float | None = None
+
+    def state_fresh(self, now_s: float, fresh: bool) -> None:
+        """Before engaging: whether the state is fresh at ``now_s`` (s); the PX4 prestream counts
+        from the first fresh tick of an unbroken run."""
+        if not fresh:
+            self._stream_since_s = None
+        elif self._stream_since_s is None:
+            self._stream_since_s = now_s
+
+    def airborne(self, v: Vehicle) -> bool:
+        """ArduCopter ignores velocity targets while landed (mode_guided.cpp ->
+        make_safe_ground_handling) and a target ends a takeoff: guide only when
+        EXTENDED_SYS_STATE says in the air (PX4 takes off in OFFBOARD itself).  Without
+        EXTENDED_SYS_STATE the landed state is unknown: allowed, with a warning once."""
+        if v.autopilot is not Autopilot.ARDUPILOT:
+            return True
+        if self.landed_state is None:
+            if not self._landed_unknown_logged:
+                self._landed_unknown_logged = True
+                self._emit("warning", "no EXTENDED_SYS_STATE from the vehicle: cannot tell whether it "
+                                      "is airborne")
+            return True
+        if self.landed_state != mavlink2.MAV_LANDED_STATE_IN_AIR:
+            if not self._landed_logged:
+                self._landed_logged = True
+                self._emit("info", f"GUIDED but not in the air (landed state {self.landed_state}): "
+                                   "guidance waits for the takeoff")
+            return False
+        return True
+
+    def refusal(self, x: NDArray[np.float64]) -> str:
+        """Why guidance may not engage from state ``x`` (8,) ENU ("" when it may):
+        ``origin = "absolute"`` and the vehicle farther from S(0) than ``max_start_distance_m``."""
+        if self.origin != "absolute" or self.start_m is None:
+            return ""
+        d = math.dist((float(x[0]), float(x[1]), float(x[2])), self.start_m)
+        if d <= self.max_start_distance_m:
+            return ""
+        return (f"refused to engage: the vehicle is {d:.2f} m from the path's start S(0) = "
+                f"({self.start_m[0]:.2f}, {self.start_m[1]:.2f}, {self.start_m[2]:.2f}) m ENU "
+                f"(reference.origin = 'absolute', reference.max_start_distance_m = "
+                f"{self.max_start_distance_m:g} m); use origin = 'engage' or fly closer")
+
+    def auto_step(self, v: Vehicle, x: NDArray[np.float64], now_s: float, mode_owned: bool,
+                  retry: CommandRetry, out: list[CommandRequest]) -> EngageStep:
+        """One tick of ``--engage auto`` at ``now_s`` (s) with the fresh state ``x`` (8,) ENU:
+        the commands due go to ``out`` through ``retry``."""
+        if v.autopilot is Autopilot.PX4:
+            assert self._stream_since_s is not None
+            if now_s - self._stream_since_s < self.prestream_s:
+                return EngageStep(hold=True)
+            if not v.guided:
+                retry.want("mode", set_mode_request(v.autopilot, "guided"), now_s, out)
+                return EngageStep(hold=True)
+            if not v.armed:
+                retry.want("arm", arm_request(True), now_s, out)
+                return EngageStep(hold=True)
+            return EngageStep(hold=True, engage="OFFBOARD engaged")
+        # ArduCopter: GUIDED, arm, NAV_TAKEOFF, climb; no velocity targets meanwhile
+        if not v.guided and not mode_owned:
+            retry.want("mode", set_mode_request(v.autopilot, "guided"), now_s, out)
+            return EngageStep(hold=False)
+        if self._ground_z_m is None:
+            self._ground_z_m = float(x[2])
+        if not v.armed:
+            retry.want("arm", arm_request(True), now_s, out)
+            return EngageStep(hold=False, owns_mode=True)
+        climb_m = float(x[2]) - self._ground_z_m
+        if climb_m < 0.9 * self.takeoff_alt_m or not self.airborne(v):
+            retry.want("takeoff", takeoff_request(self.takeoff_alt_m), now_s, out, grace_s=10.0)
+            return EngageStep(hold=False, owns_mode=True)
+        return EngageStep(hold=False, engage=f"GUIDED at {climb_m:.2f} m after takeoff", owns_mode=True)

@@ -1,0 +1,155 @@
+"""Whether the *vehicle's* state estimate (PX4 EKF2, ArduPilot EKF3) may be used, sans I/O.
+
+Not mavguide's own filter (:mod:`mavguide.control.estimation`): this watches what the
+autopilot's estimator reports.
+
+- A LOCAL_POSITION_NED farther than ``position_jump_m`` from the previous sample's prediction
+  (samples at most ``state_timeout_s`` apart) is a jump.  With a reset flag (PX4 ODOMETRY
+  ``reset_counter`` changing within :data:`RESET_MATCH_S`) the jump is taken out of every later
+  position (:attr:`EstimateMonitor.shift_ned`: the path and the obstacles stay where they were
+  relative to the vehicle); without one it is a glitch: untrusted until the estimate comes back.
+- ESTIMATOR_STATUS / EKF_STATUS_REPORT flags lacking attitude, velocity or relative position
+  (or in constant-position mode, GPS glitching) make the estimate untrusted.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from mavguide.link.codec import mavlink2
+from mavguide.link.companion_stats import CompanionStats, Emit
+
+__all__ = ["ESTIMATOR_MESSAGES", "RESET_MATCH_S", "EstimateMonitor"]
+
+#: Estimator health and reset messages: PX4 ODOMETRY (reset_counter) and ESTIMATOR_STATUS,
+#: ArduPilot EKF_STATUS_REPORT.
+ESTIMATOR_MESSAGES = ("ODOMETRY", "ESTIMATOR_STATUS", "EKF_STATUS_REPORT")
+#: Flags an estimate needs for velocity guidance: attitude, horizontal and vertical velocity,
+#: relative horizontal position (the same bits in ESTIMATOR_STATUS_FLAGS and EKF_STATUS_FLAGS).
+_ESTIMATE_NEEDED = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ
+                    | mavlink2.ESTIMATOR_VELOCITY_VERT | mavlink2.ESTIMATOR_POS_HORIZ_REL)
+#: Flags that make an estimate unusable: constant-position mode; PX4 GPS glitch (1024, which is
+#: EKF_UNINITIALIZED in ArduPilot's enum: unusable too); ArduPilot GPS glitching.
+_ESTIMATE_BAD = {"ESTIMATOR_STATUS": mavlink2.ESTIMATOR_CONST_POS_MODE | mavlink2.ESTIMATOR_GPS_GLITCH,
+                 "EKF_STATUS_REPORT": mavlink2.EKF_CONST_POS_MODE | mavlink2.EKF_UNINITIALIZED
+                 | mavlink2.EKF_GPS_GLITCHING}
+#: A reset flag (ODOMETRY.reset_counter changing) and a position jump belong together when they
+#: arrive within this time of each other (s).
+RESET_MATCH_S = 0.5
+
+
+class EstimateMonitor:
+    """Resets, jumps and health flags of the vehicle's estimate.
+
+    Parameters
+    ----------
+    position_jump_m
+        A position farther than this (m) from the previous sample's prediction is a jump.
+    state_timeout_s
+        Samples farther apart than this (s, vehicle time) are not compared.
+    stats
+        Counter sheet: ``estimator_resets``, ``glitches``, ``bad_estimate``.
+    emit
+        Event callback.
+    """
+
+    def __init__(self, position_jump_m: float, state_timeout_s: float, stats: CompanionStats,
+                 emit: Emit) -> None:
+        self.position_jump_m = float(position_jump_m)
+        self.state_timeout_s = float(state_timeout_s)
+        self.stats = stats
+        self._emit = emit
+        #: sum of the flagged reset jumps (m, NED): taken out of every position
+        self.shift_ned: tuple[float, ...] = (0.0, 0.0, 0.0)
+        #: since when (s, loop clock) the estimate has been untrusted (inf: trusted)
+        self.untrusted_since_s = math.inf
+        self._odom_resets: int | None = None
+        self._reset_flag_s = -math.inf
+        self._prev: tuple[float, ...] = ()
+        self._prev_ms = -1
+        # unresolved glitch: (sample before, its time_boot_ms, jump NED (m), when)
+        self._glitch: tuple[tuple[float, ...], int, tuple[float, ...], float] | None = None
+        self._flagged = False
+
+    @property
+    def trusted(self) -> bool:
+        """The estimate may be used: no unresolved position glitch, no bad-estimate flag."""
+        return self._glitch is None and not self._flagged
+
+    def new_estimate(self) -> None:
+        """A reboot: a new estimate, nothing to compare the next sample with, no glitch."""
+        self._prev, self._prev_ms, self._glitch = (), -1, None
+        self._settle_trust()
+
+    def on_status(self, msg: Any, mtype: str, now_s: float) -> None:
+        """ODOMETRY (its reset_counter), ESTIMATOR_STATUS or EKF_STATUS_REPORT at ``now_s`` (s)."""
+        if mtype == "ODOMETRY":
+            counter = int(getattr(msg, "reset_counter", 0))
+            if self._odom_resets is not None and counter != self._odom_resets:
+                self._reset_flag_s = now_s
+                if self._glitch is not None and now_s - self._glitch[3] <= RESET_MATCH_S:
+                    jump = self._glitch[2]
+                    self._glitch = None
+                    self._re_anchor(jump, "the jump came first")
+            self._odom_resets = counter
+            return
+        flags = int(msg.flags)
+        bad = (flags & _ESTIMATE_NEEDED) != _ESTIMATE_NEEDED or bool(flags & _ESTIMATE_BAD[mtype])
+        if bad and not self._flagged:
+            self.stats.bad_estimate += 1
+            self.untrusted_since_s = min(self.untrusted_since_s, now_s)
+            self._emit("warning", f"{mtype} flags 0x{flags:x}: estimate not usable for guidance: "
+                                  "zero velocity")
+        elif not bad and self._flagged:
+            self._emit("warning", f"{mtype} flags 0x{flags:x}: estimate usable again")
+        self._flagged = bad
+        self._settle_trust()
+
+    def on_position(self, cur: tuple[float, ...], boot_ms: int, now_s: float) -> None:
+        """A newly accepted LOCAL_POSITION_NED (x, y, z, vx, vy, vz; m, m/s NED) with its
+        ``time_boot_ms``, received at ``now_s`` (s): compare it with the previous sample's
+        prediction."""
+        prev, prev_ms = self._prev, self._prev_ms
+        self._prev, self._prev_ms = cur, boot_ms
+        if not prev:
+            return
+        if self._glitch is not None:  # back near where the estimate was before the glitch?
+            ref, ref_ms = self._glitch[0], self._glitch[1]
+            dt = (boot_ms - ref_ms) / 1000.0
+            pred = [ref[i] + ref[3 + i] * dt for i in range(3)]
+            if math.dist(cur[0:3], pred) <= self.position_jump_m:
+                self._glitch = None
+                self._emit("warning", "position estimate back after the glitch: trusted again")
+                self._settle_trust()
+            return
+        dt = (boot_ms - prev_ms) / 1000.0
+        if dt > self.state_timeout_s:  # after a gap the vehicle's motion is not predictable
+            return
+        pred = [prev[i] + prev[3 + i] * dt for i in range(3)]
+        jump = tuple(cur[i] - pred[i] for i in range(3))
+        if math.hypot(*jump) <= self.position_jump_m:
+            return
+        if now_s - self._reset_flag_s <= RESET_MATCH_S:
+            self._re_anchor(jump, "flagged by ODOMETRY.reset_counter")
+            return
+        self.stats.glitches += 1
+        self._glitch = (prev, prev_ms, jump, now_s)
+        self.untrusted_since_s = min(self.untrusted_since_s, now_s)
+        self._emit("warning", f"position estimate jumped {math.hypot(*jump):.2f} m without a reset flag "
+                              "(glitch): not used, zero velocity")
+
+    def _re_anchor(self, jump_ned: tuple[float, ...], how: str) -> None:
+        """A flagged estimator reset moved the estimate by ``jump_ned`` (m, NED): measure from
+        now on in the frame before the reset, so the path and the obstacles (given in that
+        frame) stay where they were relative to the vehicle, which did not move."""
+        self.stats.estimator_resets += 1
+        self.shift_ned = tuple(self.shift_ned[i] + jump_ned[i] for i in range(3))
+        n, e, d = jump_ned
+        self._emit("warning", f"estimator reset ({how}): position jumped {math.hypot(*jump_ned):.2f} m "
+                              f"(N {n:+.2f}, E {e:+.2f}, D {d:+.2f}); path and obstacles re-anchored")
+        self._settle_trust()
+
+    def _settle_trust(self) -> None:
+        if self.trusted:
+            self.untrusted_since_s = math.inf
