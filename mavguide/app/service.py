@@ -16,8 +16,10 @@ Tasks, in one :class:`asyncio.TaskGroup` (one failing cancels the rest):
 
 The clock (``clock``, default :func:`time.monotonic`, the clock of asyncio's default loop) is
 the only time source; ``flight.tlog``'s Unix timestamps are that clock plus the epoch offset
-taken once at start.  CasADi releases the GIL while it solves, so the event loop (heartbeat,
-reads) never waits for the solver.
+taken once at start.  The compiled ``fastrti`` step (a ctypes call) and CasADi's numeric calls
+release the GIL while they run; the Python around each solve (warm start, arguments, the plan,
+the diagnostics: tens of µs with ``fastrti``, a few tenths of a ms with ``rti``) holds it, so the
+event loop (heartbeat, reads) can wait that long behind the worker, never a whole solve.
 """
 
 from __future__ import annotations

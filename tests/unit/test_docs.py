@@ -147,7 +147,22 @@ def doc_commands() -> list[Command]:
     return cmds
 
 
-COMMANDS = doc_commands()
+def inline_commands() -> list[Command]:
+    """Concrete commands in inline code (`` `mavguide --udp 127.0.0.1:14540` ``): spans with an
+    option. Those with a placeholder (FILE, DIR, HOST:PORT, N, …, [optional]) or a pipe are
+    usage, not commands; those without an option name a subcommand."""
+    cmds: list[Command] = []
+    placeholder = re.compile(r"\b[A-Z][A-Z_:]*\b|…|\.\.\.|\[|\|")
+    for path in USER_DOCS:
+        text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.MULTILINE | re.DOTALL)
+        for n, line in enumerate(text.splitlines(), 1):
+            for m in re.finditer(r"`((?:mavguide|mavguide-sim) [^`]+)`", line):
+                if not placeholder.search(m.group(1)) and " -" in m.group(1):  # a command, not a name
+                    cmds.append(Command(f"{path.relative_to(ROOT)}:~{n}", tuple(shlex.split(m.group(1)))))
+    return cmds
+
+
+COMMANDS = doc_commands() + inline_commands()
 
 
 def test_the_docs_have_commands_to_check() -> None:
@@ -357,3 +372,21 @@ def test_docstring_examples_run(module: str) -> None:
     result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0
     assert result.failed == 0, f"{module}: {result.failed} docstring example(s) fail"
+
+
+SCENARIOS = sorted({c.words[2] for c in COMMANDS
+                    if Path(c.words[0]).name == "mavguide" and c.words[1:2] == ("scenario",)
+                    and len(c.words) > 2 and not c.words[2].startswith("-")})
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_documented_scenarios_run(name: str, tmp_path: Path) -> None:
+    """Each documented ``mavguide scenario NAME`` runs (shortened to 1 s, without plots)."""
+    import json
+
+    from mavguide.app.cli import main
+
+    assert main(["scenario", name, "--out", str(tmp_path), "--duration", "1", "--no-plots"]) == 0
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    assert runs
+    assert all(r["steps"] > 0 for r in runs)
