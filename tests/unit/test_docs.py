@@ -390,3 +390,11 @@ def test_documented_scenarios_run(name: str, tmp_path: Path) -> None:
     runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
     assert runs
     assert all(r["steps"] > 0 for r in runs)
+
+
+@pytest.mark.parametrize("package", ["control", "link"])
+def test_every_module_of_the_pure_core_has_an_api_section(package: str) -> None:
+    page = (DOCS / "api" / f"{package}.md").read_text()
+    mods = sorted(p.stem for p in (ROOT / "mavguide" / package).glob("*.py") if p.stem != "__init__")
+    missing = [m for m in mods if f"::: mavguide.{package}.{m}\n" not in page]
+    assert not missing, f"docs/api/{package}.md lacks {missing}: add a `::: mavguide.{package}.NAME` line"
