@@ -120,14 +120,14 @@ class _Abort:
 class Excitation:
     """The identification flight's controller (see the module docstring).
 
-    Parameters
-    ----------
-    cfg
-        ``[identify]`` (schedule, box, hold gain, altitude) and ``controller.u_max`` are read.
-
     Positions are in the daemon's path frame, in which the vehicle engaged at
     ``reference.engage_point_m``.  State: the box centre and the start time, latched when first
     known, and the abort latch; times are the ``t_s`` arguments (s since engage).
+
+    Parameters
+    ----------
+    cfg : Config
+        ``[identify]`` (schedule, box, hold gain, altitude) and ``controller.u_max`` are read.
     """
 
     #: position hold after the schedule before the flight is reported done (s)
