@@ -158,6 +158,19 @@ class ControllerConfig:
     time_limit_s: float | None = _r(
         None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0
     )
+    lag_weight: float = _r(
+        1e4, "reference.timing = progress: weight on the lag error (the position error along the path's "
+        "tangent at θ, m); the contouring error across it keeps q_diag's x, y, z weights", gt=0.0, le=1e9,
+    )
+    progress_weight: float = _r(
+        1000.0, "reference.timing = progress: q_v, the reward per metre of path the reference advances "
+        "(pulls the vehicle along like a clock lag of q_v/(2·q_diag[x]) m)", ge=0.0, le=1e9,
+    )
+    progress_rate_weight: float = _r(
+        25000.0, "reference.timing = progress: q_Δ, weight on the change of the reference's path speed "
+        "(m/s) from the last tick (first stage); it speeds up by ≈ progress_weight/(2·q_Δ) m/s per tick",
+        ge=0.0, le=1e12,
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -246,7 +259,22 @@ class ReferenceConfig:
     origin: Literal["absolute", "engage"] = _r(
         "absolute", "daemon: path as given, or translated to start where the vehicle engages"
     )
-    duration_s: float = _r(40.0, "length of the run / flight (s)", gt=0.0, le=1e5)
+    duration_s: float = _r(
+        40.0, "length of the run / flight (s); timing = progress: the path ends at θ = speed·duration_s",
+        gt=0.0, le=1e5,
+    )
+    timing: Literal["clock", "progress"] = _r(
+        "clock", "timing law: clock = the paper's θ = speed·t; progress = θ a state of the NMPC, dθ/dt = "
+        "v_θ ∈ [0, max_speed] chosen each tick (contouring control: the reference waits for the vehicle)"
+    )
+    max_speed: float | None = _r(
+        None, "timing = progress: v_max, the largest dθ/dt (θ units per s) and the progress reward's "
+        "target; default: speed", gt=0.0, le=100.0,
+    )
+    time_limit_s: float | None = _r(
+        None, "timing = progress: end the run / flight this long after engage even when θ has not reached "
+        "the path's end (s); default 3·duration_s", gt=0.0, le=1e6,
+    )
     engage_point_m: tuple[float, float, float] = _r(
         (0.0, 0.0, 0.0), "daemon, origin = engage: where the vehicle is at engage in the path's (and "
         "obstacles') coordinates (ENU, m)", ge=-1e4, le=1e4,
@@ -254,6 +282,17 @@ class ReferenceConfig:
     max_start_distance_m: float = _r(
         2.0, "daemon, origin = absolute: refuse to engage farther than this from S(0) (m)", gt=0.0, le=1e4
     )
+
+    @property
+    def rate_max(self) -> float:
+        """timing = progress: the largest dτ/dt = max_speed / speed of the reference time τ = θ/v_t
+        (1: the clock's rate)."""
+        return 1.0 if self.max_speed is None else self.max_speed / self.speed
+
+    @property
+    def progress_time_limit_s(self) -> float:
+        """timing = progress: how long after engage a run or flight ends at the latest (s)."""
+        return self.time_limit_s if self.time_limit_s is not None else 3.0 * self.duration_s
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -670,6 +709,10 @@ def _check_cross(cfg: Config, file: str) -> None:
     ref = cfg.reference
     if ref.path == "spline" and len(ref.waypoints_m) < 2:
         _fail(file, "reference.waypoints_m", "a spline needs at least 2 waypoints")
+    if ref.timing == "progress" and cfg.controller.stability == "paper":
+        _fail(file, "controller.stability",
+              "'paper' ((7e) at the sampling instant, linear in û₀ only for a clock reference) is not "
+              "available with reference.timing = 'progress'; allowed there: 'discrete', 'off'")
     for i, o in enumerate(cfg.obstacles):
         if o.sharpness * o.safe_radius_m**2 > 700.0:
             _fail(file, f"obstacles[{i}].sharpness",

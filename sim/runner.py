@@ -41,6 +41,7 @@ from mavguide.control.metrics import SUMMARY_KEYS, certificate_summary
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.control.nmpc import Plan
 from mavguide.control.obstacles import clearance
+from mavguide.control.progress import ProgressClock
 from mavguide.control.reference import Reference
 from mavguide_sim.linked import LinkedPlant, LinkSpec
 from mavguide_sim.vehicle import TruthVehicle
@@ -57,7 +58,9 @@ class Tick:
 
     ``command`` (4,) FLU (m/s, rad/s); ``horizon`` N used (0 for h(x) alone); ``fallback`` it flew
     h(x) (or failed); ``slack`` of (7e) (NaN: none); ``solve_s`` wall time of the step (s, NaN
-    when not timed); ``iterations`` of the solver.
+    when not timed); ``iterations`` of the solver.  ``progress_s``: the reference time τ (s, θ =
+    v_t·τ) of the step under ``reference.timing = "progress"`` (NaN: the clock, τ = t), ``rate``
+    the dτ/dt it flies until the next sample.
     """
 
     command: NDArray[np.float64]
@@ -72,6 +75,8 @@ class Tick:
     cert_bound: float = math.nan   # the discrete certificate's bound on V(x̂₁)
     cert_v1: float = math.nan      # the model's V(x̂₁) under the command
     cert_scale: float = math.nan   # projection factor toward sat h (NaN: none)
+    progress_s: float = math.nan   # the reference time τ the command was computed for (NaN: the tick's t)
+    rate: float = 1.0              # dτ/dt flown during the step (v_θ/v_t; 1 under the clock)
 
 
 class LoopController(Protocol):
@@ -124,27 +129,37 @@ class GuidanceLoop:
         self._n0 = c.controller.horizon
         self._n = self._n0
         self._plan: Plan | None = None
+        self.progress = ProgressClock(c.reference.timing, c.reference.duration_s)
 
     def reset(self, x0: NDArray[np.float64]) -> None:
-        """Start without a previous plan at the configured N."""
+        """Start without a previous plan at the configured N (and τ = 0 at rest)."""
         self._plan = None
         self._n = self._n0
+        self.progress.reset()
 
     def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
-        """One ``Guidance.step`` with the previous plan; then Algorithm 1 with the step's time."""
+        """One ``Guidance.step`` with the previous plan; then Algorithm 1 with the step's time.
+        Progress timing: at τ(t_s) with the last rate, which the step's rate then replaces."""
         g = self.guidance
         n = self._n
+        pc = self.progress
+        tau = pc.tau(t_s)
         t0 = self._clock() if self._clock else 0.0
-        res = g.step(x, t_s, self._plan, horizon=n)
+        if pc.progress:
+            res = g.step(x, tau, self._plan, horizon=n, rate_prev=pc.rate)
+        else:
+            res = g.step(x, t_s, self._plan, horizon=n)
         t_p = self._clock() - t0 if self._clock else math.nan
         self._plan = res.plan
+        pc.set_rate(t_s, res.rate)
         d = res.diag
         if g.nmpc is not None and math.isfinite(t_p):
             self._n = self._policy.next_n(n, t_p)
         return Tick(command=res.command, horizon=n if g.nmpc is not None else 0, fallback=d.fallback,
                     slack=d.slack, lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
                     iterations=d.iterations, solve_s=t_p, cert_bound=d.certificate_bound,
-                    cert_v1=d.certificate_v1, cert_scale=d.certificate_scale)
+                    cert_v1=d.certificate_v1, cert_scale=d.certificate_scale,
+                    progress_s=tau if pc.progress else math.nan, rate=res.rate)
 
 
 class CompensatedLoop:
@@ -165,11 +180,14 @@ class CompensatedLoop:
         self.solve_s = solve_s
         self.link_latency_s = link_latency_s
         self._plan: Plan | None = None
+        c = guidance.cfg
+        self.progress = ProgressClock(c.reference.timing, c.reference.duration_s)
 
     def reset(self, x0: NDArray[np.float64]) -> None:
         """Forget the plan, the estimate and the commands (``x0``: the samples, observed at the step)."""
         self._plan = None
         self.compensator.reset()
+        self.progress.reset()
 
     def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
         """Observe the samples ``x`` (n, 9), then one compensated guidance step at tick ``t_s`` (s)."""
@@ -178,18 +196,27 @@ class CompensatedLoop:
             comp.observe(row[1:], float(row[0]))
         latency = comp.link_latency(self.link_latency_s)
         xs, lead = comp.state_for_tick(t_s, solve_s=self.solve_s, link_latency_s=latency)
+        pc = self.progress
         if not np.all(np.isfinite(xs)):
             u = np.zeros(4)
-            tick = Tick(command=u, horizon=0, fallback=True, status="no state")
+            pc.set_rate(t_s, 0.0)
+            tick = Tick(command=u, horizon=0, fallback=True, status="no state",
+                        progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=pc.rate)
         else:
-            res = self.guidance.step(xs, t_s + lead, self._plan)
+            if pc.progress:  # τ moved by the same lead, at the rate in force
+                tau = pc.tau(t_s) + pc.rate * lead
+                res = self.guidance.step(xs, tau, self._plan, rate_prev=pc.rate)
+            else:
+                res = self.guidance.step(xs, t_s + lead, self._plan)
             self._plan = res.plan
+            pc.set_rate(t_s, res.rate)
             u = res.command
             d = res.diag
             tick = Tick(command=u.copy(), horizon=d.horizon, fallback=d.fallback, slack=d.slack,
                         lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
                         iterations=d.iterations, cert_bound=d.certificate_bound,
-                        cert_v1=d.certificate_v1, cert_scale=d.certificate_scale)
+                        cert_v1=d.certificate_v1, cert_scale=d.certificate_scale,
+                        progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=res.rate)
         comp.command_sent(u, t_s + self.solve_s, comp.link_latency(self.link_latency_s))
         return tick
 
@@ -240,19 +267,26 @@ class RunTrace:
     cert_bound: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
     cert_v1: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
     cert_scale: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    progress_s: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # τ (s)
+    rate: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # dτ/dt
+    timing: str = "clock"
+    speed: float = math.nan        # v_t (θ units per s): θ = speed·τ
 
 
 def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, reference: Reference,
-        obstacles: Sequence[ObstacleConfig] = (), label: str = "run") -> RunTrace:
+        obstacles: Sequence[ObstacleConfig] = (), label: str = "run",
+        end_progress_s: float | None = None) -> RunTrace:
     """Fly ``samples`` control steps at period ``dt_s`` (s) from the plant's current state.
 
     The controller is reset first.  ``reference`` gives the trace's x_r(t) (the controller's
-    own reference for a fair error); ``obstacles`` the clearance column.
+    own reference for a fair error: at the tick's τ advancing at its rate under progress timing);
+    ``obstacles`` the clearance column.  ``end_progress_s``: progress timing, stop after the
+    sample whose τ reached it (the path's end) even if ``samples`` are left.
     """
     controller.reset(plant.measure())
     rows: dict[str, list[Any]] = {k: [] for k in (
         "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it",
-        "cb", "cv", "cs")}
+        "cb", "cv", "cs", "tau", "rate")}
     for k in range(samples):
         t = k * dt_s
         x = plant.measure()
@@ -274,10 +308,18 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         rows["cb"].append(tick.cert_bound)
         rows["cv"].append(tick.cert_v1)
         rows["cs"].append(tick.cert_scale)
-        if k < samples - 1:
+        rows["tau"].append(t if math.isnan(tick.progress_s) else tick.progress_s)
+        rows["rate"].append(tick.rate)
+        done = end_progress_s is not None and rows["tau"][-1] >= end_progress_s - 1e-9
+        if k < samples - 1 and not done:
             plant.step(tick.command, dt_s)
+        if done:
+            break
     ts = np.asarray(rows["t"], dtype=float)
-    ref, _ = reference.sample(ts)
+    taus = np.asarray(rows["tau"], dtype=float)
+    rates = np.asarray(rows["rate"], dtype=float)
+    ref, _ = reference.sample(taus)
+    ref[:, 4:8] *= rates[:, None]  # the reference the vehicle was asked to follow (at_rate)
     return RunTrace(
         label=label, t_s=ts, state=np.asarray(rows["x"]).reshape(-1, 8), ref=ref,
         command=np.asarray(rows["u"]).reshape(-1, 4),
@@ -287,7 +329,8 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         clearance_m=np.asarray(rows["clr"], dtype=float), wind=np.asarray(rows["wind"]).reshape(-1, 3),
         status=rows["status"], iterations=np.asarray(rows["it"], dtype=np.int64),
         cert_bound=np.asarray(rows["cb"], dtype=float), cert_v1=np.asarray(rows["cv"], dtype=float),
-        cert_scale=np.asarray(rows["cs"], dtype=float),
+        cert_scale=np.asarray(rows["cs"], dtype=float), progress_s=taus, rate=rates,
+        timing=reference.cfg.timing, speed=reference.cfg.speed,
     )
 
 
@@ -347,12 +390,17 @@ def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
     c, g = run_variant(cfg, run, cache=cache)
     dt = c.controller.dt_s
     steps = round((duration_s or c.reference.duration_s) / dt)
+    end: float | None = None
+    if c.reference.timing == "progress":  # until the path's end, at most the time limit
+        end = duration_s or c.reference.duration_s
+        limit = 3.0 * duration_s if duration_s is not None else c.reference.progress_time_limit_s
+        steps = round(limit / dt)
     if c.truth.link.enabled:  # over the simulated link, the daemon's front end, fixed N
         loop, plant, _ = linked_loop(c, link_spec(c), seed=c.truth.seed, guidance=g)
         return fly(loop, plant, dt_s=dt, samples=steps + 1, reference=g.reference, obstacles=c.obstacles,
-                   label=run.label)
+                   label=run.label, end_progress_s=end)
     return fly(GuidanceLoop(g, clock=clock), make_plant(c), dt_s=dt, samples=steps + 1,
-               reference=g.reference, obstacles=c.obstacles, label=run.label)
+               reference=g.reference, obstacles=c.obstacles, label=run.label, end_progress_s=end)
 
 
 def summarize(tr: RunTrace) -> dict[str, Any]:

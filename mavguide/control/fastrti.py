@@ -116,6 +116,8 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict
     """The complete C of the problem of ``nmpc`` (generated stage functions + the QP), and facts
     about it; None if the NLP does not split by stage (see the module docstring)."""
 
+    if getattr(nmpc, "progress", False):
+        return None  # reference.timing = "progress" (9 states, 5 inputs): rti flies it for now
     ctrl = nmpc.ctrl
     dt = ctrl.dt_s
     mode = getattr(nmpc, "mode", "paper" if nmpc.stability else "off")

@@ -4,6 +4,17 @@ This is the one function the daemon calls each tick (and the scenarios in-proces
 (8) is tried first; a failed solve, a non-finite result or an input outside the box falls
 back to the backstepping law h(x) (17) saturated to u_max — always finite and in the box.
 ``controller = "lbsc"`` uses h(x) alone (the paper's baseline).  ENU/FLU frame.  Pure.
+
+Timing (``reference.timing``): ``t_s`` is the reference time τ (θ = v_t·τ + φ).  Under
+``"clock"`` the caller passes the time since engage and the reference advances at dτ/dt = 1.
+Under ``"progress"`` the caller keeps τ (:class:`~mavguide.control.progress.ProgressClock`): each
+step returns the rate dτ/dt it flies (``StepResult.rate``: the NMPC's first-stage ŝ₀; h(x) keeps
+the rate it is given), and the caller advances τ by it.  Every guarantee is stated against the
+reference at the current τ advancing at the step's rate: h(x) (17) gives V̇ = −α₁‖z₁‖² − α₂‖z₂‖²
+(16) against it for any constant rate ≥ 0 (the augmentation of S(θ(τ + s·t)) is C² in t), and
+the discrete certificate's bound is built from sat h(x) against the same reference, so the flown
+command meets it.  While the rate does not change (the vehicle not held back: ŝ₀ at its bound
+s_max), consecutive ticks measure V against one reference and V decreases as under the clock.
 """
 
 from __future__ import annotations
@@ -66,11 +77,14 @@ class Diagnostics:
 
 @dataclass(frozen=True, slots=True)
 class StepResult:
-    """Command u = [u_x, u_y, u_z, u_ψ] (m/s, rad/s; FLU, z up, CCW), the plan, diagnostics."""
+    """Command u = [u_x, u_y, u_z, u_ψ] (m/s, rad/s; FLU, z up, CCW), the plan, diagnostics, and
+    the rate dτ/dt at which the reference time advances while the command flies (progress timing;
+    1 under the clock)."""
 
     command: NDArray[np.float64]
     plan: Plan | None
     diag: Diagnostics
+    rate: float = 1.0  # dτ/dt of the reference time during this step (v_θ/v_t; 1 under the clock)
 
 
 class Guidance:
@@ -122,6 +136,8 @@ class Guidance:
         else:
             self._cert_idx = tuple(j for j, ob in enumerate(cfg.obstacles) if ob.weight > 0.0)
         self._cert_obstacles = tuple(cfg.obstacles[j] for j in self._cert_idx)
+        self.progress = cfg.reference.timing == "progress"
+        self.rate_max = cfg.reference.rate_max
 
     def _params(self, params: RuntimeParams | None) -> RuntimeParams:
         rp = self.default_params if params is None else params
@@ -132,20 +148,28 @@ class Guidance:
 
     def fallback(self, x: ArrayLike, t_s: float, *,
                  status: str = "lbsc", reason: str = "", horizon: int = 0,
-                 params: RuntimeParams | None = None) -> StepResult:
+                 params: RuntimeParams | None = None, rate: float = 1.0) -> StepResult:
         """h(x) saturated to u_max: the always-feasible command (also the LBSC controller).
         ``params``: the run-time parameters (the timing law of the reference; λ, k of the
-        certificate's σ); default the configured ones."""
+        certificate's σ); default the configured ones.
+
+        Progress timing: against the reference at τ = ``t_s`` advancing at ``rate`` (clamped to
+        [0, s_max]; the caller passes the last rate flown, so a late solve keeps the progress
+        going as it was and a waiting reference keeps waiting); the result carries that rate.
+        Under the clock ``rate`` is ignored (1)."""
         rp = self._params(params)
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)):
             return self._invalid(t_s)
-        xr, acc = self.reference.at(t_s, timing=rp.timing())
+        rate = min(max(float(rate), 0.0), self.rate_max) if self.progress else 1.0
+        if not math.isfinite(rate):
+            rate = 0.0
+        xr, acc = self.reference.at_rate(t_s, rate, timing=rp.timing())
         u = bs.saturate(bs.h(xm, xr, acc, self.cfg.model, *self._alpha), self.u_max)
         if not np.all(np.isfinite(u)):
             return self._invalid(t_s)
         return StepResult(u, None, self._diag(xm, u, xr, acc, t_s, status, self.controller == "nmpc",
-                                              horizon, 0, math.nan, 0.0, reason, params=rp))
+                                              horizon, 0, math.nan, 0.0, reason, params=rp, rate=rate), rate)
 
     def step(
         self,
@@ -156,38 +180,50 @@ class Guidance:
         horizon: int | None = None,
         u_prev: ArrayLike | None = None,
         params: RuntimeParams | None = None,
+        rate_prev: float | None = None,
     ) -> StepResult:
-        """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s since engage).
+        """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s; the time since
+        engage under the clock, the current τ under progress timing).
 
         ``previous``: the warm start; ``u_prev`` (4,) FLU: the last command sent, û₋₁ of the rate
         term ``controller.r_rate_diag`` (default ``previous.u0``, zero without a plan: right when
         every command sent is the plan's, as in-process; the daemon passes the one it sent).
         ``params``: the run-time parameters of this tick (Q, R, R_Δ, λ and k of each of
         ``cfg.obstacles``, the timing law), passed into the built problem (no rebuild);
-        default the configured ones."""
+        default the configured ones.
+        ``rate_prev``: progress timing, the rate dτ/dt flown last (the NMPC's Δv_θ term and the
+        fallback's rate; default: ``previous``'s first rate, else 0 — the reference at rest).
+        The LBSC controller has no rate to decide: under progress it flies the reference
+        advancing at s_max (the clock at max_speed)."""
         rp = self._params(params)
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)) or not math.isfinite(t_s):
             return self._invalid(t_s)
+        if rate_prev is None or not math.isfinite(rate_prev):
+            rate_prev = previous.rate0 if previous is not None and previous.success else 0.0
         if self.nmpc is None:
-            return self.fallback(xm, t_s, params=rp)
+            return self.fallback(xm, t_s, params=rp, rate=self.rate_max)
         n = horizon or self.cfg.controller.horizon
         nmpc_params = rp if self.obstacle_penalty else dataclasses.replace(
             rp, obstacle_weight=(), obstacle_sharpness=())
         t0 = self._clock() if self._clock else 0.0
-        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev, params=nmpc_params)
+        plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev, params=nmpc_params,
+                               rate_prev=rate_prev if self.progress else None)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, status=plan.status,
-                                 reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n, params=rp)
+                                 reason=f"NMPC {plan.status}: fell back to h(x)", horizon=n, params=rp,
+                                 rate=rate_prev)
         u = np.clip(plan.u0, -self.u_max, self.u_max)  # remove solver round-off beyond the box
+        rate = plan.rate0 if self.progress else 1.0
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
-                                              plan.iterations, t_p, plan.slack, "", plan=plan, params=rp))
+                                              plan.iterations, t_p, plan.slack, "", plan=plan, params=rp,
+                                              rate=rate), rate)
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
               iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None,
-              params: RuntimeParams | None = None) -> Diagnostics:
+              params: RuntimeParams | None = None, rate: float = 1.0) -> Diagnostics:
         rp = self.default_params if params is None else params
         v, vdot, con = bs.lyapunov_summary(x, u, xr, acc, self.cfg.model, *self._alpha)
         cert = plan.certificate if plan is not None else None
@@ -195,7 +231,8 @@ class Guidance:
             if plan is not None:
                 xr1, acc1 = plan.xr1, plan.acc1
             else:
-                xr1, acc1 = self.reference.at(t_s + self.cfg.controller.dt_s, timing=rp.timing())
+                xr1, acc1 = self.reference.at_rate(t_s + self.cfg.controller.dt_s * rate, rate,
+                                                   timing=rp.timing())
             sel = rp.select(self._cert_idx)
             sigma = float(activation(x[0:3], self._cert_obstacles, weights=sel.obstacle_weight,
                                      sharpness=sel.obstacle_sharpness))

@@ -39,6 +39,30 @@ Two knobs are not in the paper and are off by default: the weight R_Δ (``r_rate
 Next to an obstacle (7e) binds at every tick and makes û₀ chatter; neither knob removes that
 (they move it to another axis or reduce it); the discrete certificate does (README, gap scenario).
 
+Progress timing (``reference.timing = "progress"``, contouring control after Liniger et al.'s
+MPCC, ``alexliniger/MPCC``: progress an integrator state driven by a bounded virtual input, a
+large lag weight, a reward on progress).  The state gains the reference time τ (θ = v_t·τ + φ) and
+the input its rate s = dτ/dt = v_θ/v_t ∈ [0, s_max = max_speed/speed]: τ̂_{i+1} = τ̂_i + δ·ŝ_i,
+τ̂₀ = τ(t_k) pinned like x̂₀.  The stage cost replaces ‖x̃‖²_Q by
+
+    ‖e_c‖²_{Q_xyz} + q_l·e_l² + Q_ψ·ψ̃² + ‖v̂_b − ŝ_i·v_br(τ̂_i)‖²_{Q_v} − q_v·ŝ_i·‖ṗ_r(τ̂_i)‖
+
+with e_c, e_l the contouring and lag errors against S(θ(τ̂_i)) (:func:`reference.contour_lag`,
+q_l = ``lag_weight`` ≫ Q_xyz keeps τ̂ at the vehicle's projection), the reference velocities
+scaled by the stage's own rate (a reference that waits has zero velocity), a linear reward of
+q_v = ``progress_weight`` per metre of path the reference advances (ŝ_i·‖ṗ_r‖·δ; MPCC's −q_v·v_θ:
+through the lag term it pulls the vehicle along the path like a clock lag of q_v/(2Q_xyz) m would,
+so the rate sits at s_max unless something holds the vehicle back harder than that) and, at stage
+0 only (as R_Δ), q_Δ·((ŝ₀ − s₋₁)·‖ṗ_r(τ̂₀)‖)² on the change of the reference's path speed from
+the last rate flown (``progress_rate_weight``: with nothing holding it back, the reference speeds
+up by about q_v/(2q_Δ) m/s per tick).  The terminal stage has no rate, so its cost has no
+velocity term.  The obstacle penalty (6) is unchanged.  The certificate row, h(x) and V are
+defined against the reference at the current τ advancing at the plan's first rate ŝ₀
+(:meth:`Nmpc._ref_pair`): for every fixed ŝ₀ the clock's argument holds with the time shifted, so
+sat h(x) meets the bound and the projection of :meth:`Nmpc.solve` keeps ŝ₀ and moves only û₀.
+``stability = "paper"`` is not offered with progress ((7e) is linear in û₀ only for a clock).
+q_l, q_v, q_Δ and s_max are built into the problem (not run-time parameters).
+
 Failure detection (whole plan): finiteness and the input box at every stage; ``sqp``/``ipopt``
 CasADi's return status; ``rti`` the QP's own linearised constraints at its solution (every
 stage's dynamics and the contraction row, evaluated in the same CasADi call), since its
@@ -76,8 +100,9 @@ from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX, ModelParams, casadi_step, step_np
 from mavguide.control.obstacles import activation, penalty
 from mavguide.control.plan import Layout, Plan
-from mavguide.control.reference import Reference
+from mavguide.control.reference import Reference, at_rate, contour_lag
 from mavguide.control.runtime import RuntimeParams
+from mavguide.errors import ConfigError
 
 __all__ = ["Nmpc", "Plan"]
 
@@ -137,6 +162,13 @@ class Nmpc:
         self.default_params = RuntimeParams.of(ctrl, obstacles, reference.cfg.speed)
         self.builds = 0  # solvers built (each CasADi build or fastrti step); a tuned value builds none
         self.mode: StabilityMode = ctrl.stability if stability is None else stability
+        self.progress = reference.cfg.timing == "progress"
+        if self.progress and self.mode == "paper":
+            raise ConfigError("stability = 'paper' is not available with reference.timing = 'progress' "
+                              "((7e) is linear in û₀ only for a clock reference); allowed: 'discrete', 'off'")
+        self.nx = NX + int(self.progress)  # + the reference time τ
+        self.nu = NU + int(self.progress)  # + its rate dτ/dt
+        self.rate_max = reference.cfg.rate_max
         self.stability = self.mode == "paper"  # the (7e) row and its slack
         self._alpha = (ctrl.alpha1, ctrl.alpha2)
         self._step = casadi_step(model, ctrl.dt_s, ctrl.integrator)
@@ -148,8 +180,9 @@ class Nmpc:
     @property
     def n_params(self) -> int:
         """Length of the parameter vector [t_k, û₋₁ (4), obstacle centres (3 each), then the
-        run-time parameters Q (8), R (4), R_Δ (4), λ (1 each), k (1 each), v_t, φ]."""
-        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2
+        run-time parameters Q (8), R (4), R_Δ (4), λ (1 each), k (1 each), v_t, φ] (+ s₋₁, the
+        last rate flown, under progress timing)."""
+        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2 + int(self.progress)
 
     def _tail_at(self) -> int:
         """Index of Q's first entry in the parameter vector (the run-time parameters follow)."""
@@ -157,7 +190,8 @@ class Nmpc:
 
     def _timing(self, p: Any) -> tuple[Any, Any]:
         """(v_t, φ) of the parameter vector ``p``."""
-        return p[self.n_params - 2], p[self.n_params - 1]
+        k = self._tail_at() + 16 + 2 * len(self.obstacles)
+        return p[k], p[k + 1]
 
     def _obstacle_params(self, p: Any) -> tuple[list[Any], list[Any], list[Any]]:
         """(centres, λ, k) of the parameter vector ``p``, one entry per obstacle of the problem."""
@@ -170,15 +204,38 @@ class Nmpc:
         return self.reference.expr(t, timing=self._timing(p))
 
     def param_vector(self, t_s: float, u_prev: ArrayLike, centers: ArrayLike,
-                     params: RuntimeParams) -> NDArray[np.float64]:
+                     params: RuntimeParams, rate_prev: float = 0.0) -> NDArray[np.float64]:
         """p for :meth:`solve`: ``params`` given for the obstacle sequence the NMPC was built with
-        (its λ = 0 ones are dropped here as in the problem)."""
+        (its λ = 0 ones are dropped here as in the problem); ``rate_prev`` s₋₁ (progress timing)."""
         if len(params.obstacle_weight) != self.n_input_obstacles:
             raise ValueError(f"run-time parameters for {len(params.obstacle_weight)} obstacles, the "
                              f"problem was built with {self.n_input_obstacles}")
         tail = params.select(self._kept).vector()
-        return np.concatenate([[t_s], np.asarray(u_prev, float).reshape(NU),
-                               np.asarray(centers, float).reshape(-1), tail])
+        parts: list[NDArray[np.float64]] = [np.array([t_s], float), np.asarray(u_prev, float).reshape(NU),
+                                            np.asarray(centers, float).reshape(-1), tail]
+        if self.progress:
+            parts.append(np.array([float(rate_prev)]))
+        return np.concatenate(parts)
+
+    def _f_full(self, x: Any, u: Any) -> Any:
+        """F_δ on the NMPC's state: (3) for x̂ (8), plus τ̂ + δ·ŝ under progress timing."""
+        if not self.progress:
+            return self._step(x, u)
+        return ca.vertcat(self._step(x[0:NX], u[0:NU]), x[NX] + self.ctrl.dt_s * u[NU])
+
+    def _ref_pair(self, x0: Any, u0: Any, p: Any) -> tuple[Any, Any, Any, Any]:
+        """(x_r, η̈_r) at the tick and one step δ later, CasADi: the reference h(x), V and the
+        certificate are defined against.  Clock: at t_k = p[0] and t_k + δ.  Progress: at the
+        pinned τ̂₀ = x0[8] and τ̂₀ + δ·ŝ₀ advancing at ŝ₀ = u0[4] (:func:`reference.at_rate`)."""
+        dt = self.ctrl.dt_s
+        if not self.progress:
+            xr0, acc0 = self.xr(p[0], p)
+            xr1, acc1 = self.xr(p[0] + dt, p)
+            return xr0, acc0, xr1, acc1
+        tau, rate = x0[NX], u0[NU]
+        xr0, acc0 = at_rate(*self.xr(tau, p), rate, ca)
+        xr1, acc1 = at_rate(*self.xr(tau + dt * rate, p), rate, ca)
+        return xr0, acc0, xr1, acc1
 
     def _residuals(self, w: Any, p: Any, lay: Layout) -> tuple[Any, Any, Any]:
         """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
@@ -192,27 +249,47 @@ class Nmpc:
         sq_q = ca.sqrt(dt * p[k0: k0 + 8])
         sq_r = ca.sqrt(dt * p[k0 + 8: k0 + 12])
         sq_rate = ca.sqrt(dt * p[k0 + 12: k0 + 16])
+        c = self.ctrl
+        sq_lag, sq_prate = math.sqrt(dt * c.lag_weight), math.sqrt(dt * c.progress_rate_weight)
+        q_v = c.progress_weight
+        progress_lin: Any = 0.0
+        nx, nu = self.nx, self.nu
         n = lay.n
         res: list[Any] = []
         g: list[Any] = []
         for i in range(n + 1):
-            xi = w[lay.x_at(i): lay.x_at(i) + NX]
-            xr, _ = self.xr(t0 + i * dt, p)
-            err = xi - xr
-            err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
-            res.append(sq_q * err)
+            xi = w[lay.x_at(i): lay.x_at(i) + nx]
+            ui = w[lay.u_at(i): lay.u_at(i) + nu] if i < n else None
+            if self.progress:
+                # contouring and lag against S(θ(τ̂_i)), velocities against the stage's own rate
+                xr, _ = self.xr(xi[NX], p)
+                e_c, e_l = contour_lag(xi[0:3], xr, ca)
+                res.append(sq_q[0:3] * e_c)
+                res.append(sq_lag * e_l)
+                res.append(sq_q[3] * ca.atan2(ca.sin(xi[3] - xr[3]), ca.cos(xi[3] - xr[3])))
+                if ui is not None:
+                    res.append(sq_q[4:8] * (xi[4:8] - ui[NU] * xr[4:8]))
+                    # the reward: −q_v per metre of path the reference advances in this step
+                    path_speed = ca.sqrt(xr[4] ** 2 + xr[6] ** 2)  # ‖ṗ_r‖ at rate 1 (m/s)
+                    progress_lin = progress_lin - q_v * dt * ui[NU] * path_speed
+                    if i == 0 and sq_prate > 0.0:  # the change of the reference's path speed (m/s)
+                        res.append(sq_prate * (ui[NU] - p[self.n_params - 1]) * path_speed)
+            else:
+                xr, _ = self.xr(t0 + i * dt, p)
+                err = xi - xr
+                err = ca.vertcat(err[0:3], ca.atan2(ca.sin(err[3]), ca.cos(err[3])), err[4:8])
+                res.append(sq_q * err)
             if self.obstacles:
                 for j, ob in enumerate(self.obstacles):
                     rho = penalty(xi[0:3], [ob], [centers[j]], ca, weights=[lams[j]], sharpness=[ks[j]])
                     res.append(ca.sqrt(dt * (rho + EPS_OBS)))
-            if i < n:
-                ui = w[lay.u_at(i): lay.u_at(i) + NU]
-                res.append(sq_r * ui)
+            if ui is not None:
+                res.append(sq_r * ui[0:NU])
                 if i == 0:
                     # only û₀ − û₋₁: coupling consecutive stages would break hpipm's stage structure
-                    res.append(sq_rate * (ui - u_last))
-                x_next = w[lay.x_at(i + 1): lay.x_at(i + 1) + NX]
-                g.append(self._step(xi, ui) - x_next)
+                    res.append(sq_rate * (ui[0:NU] - u_last))
+                x_next = w[lay.x_at(i + 1): lay.x_at(i + 1) + nx]
+                g.append(self._f_full(xi, ui) - x_next)
                 if i == 0 and self.stability:
                     xr0, acc0 = self.xr(t0, p)
                     a1, a2 = self.ctrl.alpha1, self.ctrl.alpha2
@@ -230,7 +307,7 @@ class Nmpc:
                     # quadratic in û₀ for Euler; the GN QP sees its tangent, solve() projects
                     g.append(self._certificate_row(xi, ui, p))
         lin = self.ctrl.slack_weight * w[lay.slack_at] if self.stability else 0.0
-        return ca.vertcat(*res), lin, ca.vertcat(*g)
+        return ca.vertcat(*res), lin + progress_lin, ca.vertcat(*g)
 
     def _sigma(self, p0: Any, centers: Sequence[Any], lib: Any, weights: Sequence[Any] | None = None,
                sharpness: Sequence[Any] | None = None) -> Any:
@@ -245,30 +322,31 @@ class Nmpc:
 
     def _certificate_row(self, x0: Any, u0: Any, p: Any) -> Any:
         c = self.ctrl
-        xr0, acc0 = self.xr(p[0], p)
-        xr1, acc1 = self.xr(p[0] + c.dt_s, p)
+        xr0, acc0, xr1, acc1 = self._ref_pair(x0, u0, p)
         bound, _, _ = bs.certificate_bound(
-            x0, xr0, acc0, xr1, acc1, self.model, c.alpha1, c.alpha2, self._step, c.u_max,
+            x0[0:NX], xr0, acc0, xr1, acc1, self.model, c.alpha1, c.alpha2, self._step, c.u_max,
             c.certificate_beta, c.certificate_kappa, self.sigma_of(x0, p),
             c.certificate_v_min, ca)
-        return bs.lyapunov(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca) - bound
+        return bs.lyapunov(self._step(x0[0:NX], u0[0:NU]), xr1, acc1, c.alpha1, c.alpha2, ca) - bound
 
     def certificate_curvature(self, x0: Any, u0: Any, p: Any) -> Any:
-        """The certificate row's Gauss–Newton curvature in û₀ (4 × 4, CasADi): J_uᵀJ_u with
+        """The certificate row's Gauss–Newton curvature in û₀ (nu × nu, CasADi): J_uᵀJ_u with
         J_u = ∂(z₁, z₂)(F_δ(x̂₀, û₀))/∂û₀ against x_r(t_k + δ).  V = ½‖z‖², so for Euler (x̂₁'s
         position and yaw do not depend on û₀, z₂ is affine in it) this is the row's exact Hessian
-        δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, û₋₁, …)."""
+        δ²F²: constant and positive definite.  ``p`` is the parameter vector (t_k, û₋₁, …).
+        Progress timing: û₀ includes the rate ŝ₀, which also moves x_r(τ̂₀ + δŝ₀); J_u includes it
+        (the bound's own dependence on ŝ₀ is left to the row's tangent)."""
         c = self.ctrl
-        xr1, acc1 = self.xr(p[0] + c.dt_s, p)
-        z1, z2, _ = bs.errors(self._step(x0, u0), xr1, acc1, c.alpha1, c.alpha2, ca)
+        _, _, xr1, acc1 = self._ref_pair(x0, u0, p)
+        z1, z2, _ = bs.errors(self._step(x0[0:NX], u0[0:NU]), xr1, acc1, c.alpha1, c.alpha2, ca)
         ju = ca.jacobian(ca.vertcat(z1, z2), u0)
         return ca.mtimes(ju.T, ju)
 
     def _certificate_hessian(self, w: Any, p: Any, lay: Layout) -> Any:
         """:meth:`certificate_curvature` embedded in w (nw × nw, structurally only the û₀ block)."""
-        k = lay.u_at(0)
+        k, nu = lay.u_at(0), self.nu
         out = ca.SX(lay.nw, lay.nw)
-        out[k: k + NU, k: k + NU] = self.certificate_curvature(w[0:NX], w[k: k + NU], p)
+        out[k: k + nu, k: k + nu] = self.certificate_curvature(w[0:self.nx], w[k: k + nu], p)
         return out
 
     def certify(self, x0: NDArray[np.float64], u: NDArray[np.float64], xr0: NDArray[np.float64],
@@ -285,7 +363,8 @@ class Nmpc:
 
     def _build(self, n: int, kind: str | None = None) -> _Built:
         self.builds += 1
-        lay = Layout(n, 1 if self.stability else 0)
+        nx, nu = self.nx, self.nu
+        lay = Layout(n, 1 if self.stability else 0, nx, nu)
         solver_kind = kind or self.ctrl.solver
         if solver_kind == "fastrti":  # compiled (mavguide.control.fastrti); rti without a C compiler
             from mavguide.control import fastrti
@@ -320,7 +399,7 @@ class Nmpc:
             jr = ca.jacobian(r, w)
             hess = lam_f * 2.0 * ca.mtimes(jr.T, jr) + 1e-8 * ca.SX.eye(nw)
             if self.mode == "discrete":
-                hess = hess + lam_g[NX] * self._certificate_hessian(w, p, lay)
+                hess = hess + lam_g[nx] * self._certificate_hessian(w, p, lay)
             hess_fn = ca.Function("gn_hess", [w, p, lam_f, lam_g], [hess])
             ng = [0] * (n + 1)
             if self.mode != "off":
@@ -329,7 +408,7 @@ class Nmpc:
                 "hess_lag": hess_fn,
                 "qpsol": "hpipm",
                 "qpsol_options": {
-                    "N": n, "nx": [NX] * (n + 1), "nu": [NU + lay.n_slack] + [NU] * (n - 1) + [0],
+                    "N": n, "nx": [nx] * (n + 1), "nu": [nu + lay.n_slack] + [nu] * (n - 1) + [0],
                     "ng": ng,
                     "error_on_fail": False, "print_time": False,
                     "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 0, "pred_corr": 0},
@@ -352,6 +431,9 @@ class Nmpc:
             k = lay.u_at(i)
             lbx[k: k + NU] = -um
             ubx[k: k + NU] = um
+            if self.progress:  # the rate dτ/dt ∈ [0, s_max]
+                lbx[k + NU] = 0.0
+                ubx[k + NU] = self.rate_max
         if self.stability:
             lbx[lay.slack_at] = 0.0
             ubx[lay.slack_at] = SLACK_MAX
@@ -359,22 +441,22 @@ class Nmpc:
         lbg = np.zeros(ng_total)
         ubg = np.zeros(ng_total)
         if self.mode != "off":
-            lbg[NX] = -SLACK_MAX  # the contraction row sits right after the first stage's dynamics
+            lbg[nx] = -SLACK_MAX  # the contraction row sits right after the first stage's dynamics
         fast = None
         if solver_kind in ("rti", "fastrti"):
             # One Function around the solver: a single numpy<->DM conversion each way per tick
             # (each costs tens of µs through the Python binding) and no stats() call.
-            inp = ca.MX.sym("in", NX + self.n_params + nw + 1)
-            x0_in, p_in = inp[0:NX], inp[NX: NX + self.n_params]
-            w0_in, lam_in = inp[NX + self.n_params: NX + self.n_params + nw], inp[-1]
+            inp = ca.MX.sym("in", nx + self.n_params + nw + 1)
+            x0_in, p_in = inp[0:nx], inp[nx: nx + self.n_params]
+            w0_in, lam_in = inp[nx + self.n_params: nx + self.n_params + nw], inp[-1]
             lam0 = ca.MX.zeros(ng_total) if self.mode == "off" else ca.vertcat(
-                ca.MX.zeros(NX), lam_in, ca.MX.zeros(ng_total - NX - 1))
-            sol = solver(x0=w0_in, p=p_in, lbx=ca.vertcat(x0_in, ca.DM(lbx[NX:])),
-                         ubx=ca.vertcat(x0_in, ca.DM(ubx[NX:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg),
+                ca.MX.zeros(nx), lam_in, ca.MX.zeros(ng_total - nx - 1))
+            sol = solver(x0=w0_in, p=p_in, lbx=ca.vertcat(x0_in, ca.DM(lbx[nx:])),
+                         ubx=ca.vertcat(x0_in, ca.DM(ubx[nx:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg),
                          lam_g0=lam0)
-            lam_out = sol["lam_g"][NX] if self.mode != "off" else ca.MX(0.0)
-            xr0, acc0 = self.xr(p_in[0], p_in)
-            xr1, acc1 = self.xr(p_in[0] + self.ctrl.dt_s, p_in)
+            lam_out = sol["lam_g"][nx] if self.mode != "off" else ca.MX(0.0)
+            k0 = lay.u_at(0)
+            xr0, acc0, xr1, acc1 = self._ref_pair(x0_in, sol["x"][k0: k0 + nu], p_in)
             # The QP's own constraints at its solution: g(w₀) + ∂g/∂w(w₀)·(w* − w₀), the
             # linearisation the QP solved around the guess w₀ (CasADi gives no QP status through
             # this wrapper): a solved QP meets its equalities to the QP tolerance at every stage,
@@ -397,29 +479,55 @@ class Nmpc:
     # ------------------------------------------------------------------ solving
 
     def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int, previous: Plan | None,
-                      timing: tuple[float, float] | None = None) -> NDArray[np.float64]:
+                      timing: tuple[float, float] | None = None, rate_prev: float = 1.0
+                      ) -> NDArray[np.float64]:
         """w₀: the previous plan shifted by one step (resized to ``n``), or a rollout of h(x)
-        (reference with the timing law ``timing`` = (v_t, φ); default the configured one)."""
+        (reference with the timing law ``timing`` = (v_t, φ); default the configured one).
+
+        Progress timing (``x0`` then carries τ̂₀ = ``t_s``): the shifted τ̂ sequence is moved to
+        start at ``t_s`` and the rates shift with the inputs; the rollout flies sat h(x) against
+        the reference advancing at ``rate_prev`` (the last rate flown) from τ̂₀.  The shift is one
+        tick then (the reference time does not tell wall time when the rate is 0)."""
         lay = self.built(n).layout
+        nx, nu = self.nx, self.nu
         if previous is not None and previous.success and previous.horizon >= 1:
-            shift = max(1, round((t_s - previous.t_s) / self.ctrl.dt_s))
-            us = previous.u[np.minimum(np.arange(n) + shift, previous.horizon - 1)]
-            xs = previous.x[np.minimum(np.arange(n + 1) + shift, previous.horizon)]
+            shift = 1 if self.progress else max(1, round((t_s - previous.t_s) / self.ctrl.dt_s))
+            iu = np.minimum(np.arange(n) + shift, previous.horizon - 1)
+            ix = np.minimum(np.arange(n + 1) + shift, previous.horizon)
+            us = np.empty((n, nu))
+            xs = np.empty((n + 1, nx))
+            us[:, 0:NU] = previous.u[iu]
+            xs[:, 0:NX] = previous.x[ix]
+            if self.progress:
+                rates = previous.rate if previous.rate.size else np.full(previous.horizon, rate_prev)
+                taus = (previous.progress_s if previous.progress_s.size
+                        else previous.t_s + self.ctrl.dt_s * np.arange(previous.horizon + 1))
+                us[:, NU] = np.clip(rates[iu], 0.0, self.rate_max)
+                xs[:, NX] = taus[ix] - taus[ix[0]] + t_s
             # the measured yaw is wrapped: move the guess by 2πk so it continues from it,
             # or the first dynamics defect would carry a spurious 2π jump
             xs[:, 3] += 2.0 * math.pi * round((x0[3] - xs[0, 3]) / (2.0 * math.pi))
         else:
-            xs = np.empty((n + 1, NX))
-            us = np.empty((n, NU))
-            x = x0.copy()
+            xs = np.empty((n + 1, nx))
+            us = np.empty((n, nu))
+            x = x0[0:NX].copy()
+            rate = min(max(rate_prev, 0.0), self.rate_max) if self.progress else 1.0
             for i in range(n):
-                xr, acc = self.reference.at(t_s + i * self.ctrl.dt_s, timing=timing)
-                us[i] = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
-                                    self.ctrl.u_max)
-                xs[i] = x
-                x = step_np(x, us[i], self.model, self.ctrl.dt_s, self.ctrl.integrator)
-            xs[n] = x
-        xs[0] = x0
+                tau = t_s + i * self.ctrl.dt_s * rate
+                xr, acc = self.reference.at_rate(tau, rate, timing=timing)
+                us[i, 0:NU] = bs.saturate(bs.h(x, xr, acc, self.model, self.ctrl.alpha1, self.ctrl.alpha2),
+                                          self.ctrl.u_max)
+                xs[i, 0:NX] = x
+                if self.progress:
+                    us[i, NU] = rate
+                    xs[i, NX] = tau
+                x = step_np(x, us[i, 0:NU], self.model, self.ctrl.dt_s, self.ctrl.integrator)
+            xs[n, 0:NX] = x
+            if self.progress:
+                xs[n, NX] = t_s + n * self.ctrl.dt_s * rate
+        xs[0, 0:NX] = x0[0:NX]
+        if self.progress:
+            xs[0, NX] = t_s
         return lay.pack(xs, us)
 
     def solve(
@@ -432,11 +540,16 @@ class Nmpc:
         obstacle_centers_m: ArrayLike | None = None,
         u_prev: ArrayLike | None = None,
         params: RuntimeParams | None = None,
+        rate_prev: float | None = None,
     ) -> Plan:
         """Solve (8) from the measured state ``x0`` (8,) at reference time ``t_s`` (s).
 
         ``params``: the run-time parameters' values (weights, λ, k, timing law) for this tick,
         given for the obstacle sequence the NMPC was built with; default the configured ones.
+
+        Progress timing: ``t_s`` is the current τ (pinned as τ̂₀) and ``rate_prev`` the rate dτ/dt
+        flown last (default: the previous plan's first, else 0: the reference at rest); the plan's
+        ``rate[0]`` is the one to fly now.
 
         Never raises for numerical trouble: a failed or non-finite solve comes back with
         ``success = False`` and the caller falls back to h(x).
@@ -444,19 +557,23 @@ class Nmpc:
         n = int(horizon or self.ctrl.horizon)
         xm = np.asarray(x0, dtype=float).reshape(NX)
         b = self.built(n)
+        nx = self.nx
         centers = (self._default_centers if obstacle_centers_m is None
                    else np.asarray(obstacle_centers_m, float).reshape(-1))
         if u_prev is None:
             u_prev = previous.u0 if previous is not None and previous.success else np.zeros(NU)
+        if rate_prev is None:
+            rate_prev = previous.rate0 if previous is not None and previous.success else 0.0
         rp = self.default_params if params is None else params
-        p = self.param_vector(t_s, u_prev, centers, rp)
+        p = self.param_vector(t_s, u_prev, centers, rp, float(rate_prev))
         timing = rp.timing()
-        w0 = self.initial_guess(xm, t_s, n, previous, timing)
+        xfull = np.append(xm, t_s) if self.progress else xm
+        w0 = self.initial_guess(xfull, t_s, n, previous, timing, float(rate_prev))
         # the certificate row's multiplier of the last tick weights its curvature in this QP's
         # Hessian (λ ≥ 0 keeps the Hessian positive semi-definite; a failed tick restarts from 0)
         lam_prev = max(previous.multiplier, 0.0) if previous is not None and previous.success else 0.0
         if hasattr(b.fast, "solve_plan"):  # fastrti: the whole tick in C, failure by the QP's status
-            plan: Plan = b.fast.solve_plan(xm, p, w0, t_s, lam_prev)
+            plan: Plan = b.fast.solve_plan(xfull, p, w0, t_s, lam_prev)
             if plan.success or plan.status != "qp_max_iter" or not self.ctrl.fastrti_retry_rti:
                 return plan
             # the active set did not settle (rare, far from the path with the box active at many
@@ -467,7 +584,7 @@ class Nmpc:
         multiplier = 0.0
         try:
             if b.fast is not None:
-                out = np.asarray(b.fast(np.concatenate([xm, p, w0, [lam_prev]]))).ravel()
+                out = np.asarray(b.fast(np.concatenate([xfull, p, w0, [lam_prev]]))).ravel()
                 wopt, cost = out[0:nw], float(out[nw])
                 k = nw + 1
                 xr0, acc0 = out[k: k + NX], out[k + NX: k + NX + NU]
@@ -477,22 +594,22 @@ class Nmpc:
                 status, iters, solve_s, ok_status = "rti", 1, math.nan, True
             else:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
-                lbx[0:NX] = xm
-                ubx[0:NX] = xm
+                lbx[0:nx] = xfull
+                ubx[0:nx] = xfull
                 assert b.solver is not None
                 extra: dict[str, Any] = {}
                 if self.ctrl.solver == "sqp" and self.mode != "off":
                     # the Gauss–Newton Hessian's certificate curvature starts from the last multiplier
                     lam0 = np.zeros(b.lbg.shape[0])
-                    lam0[NX] = lam_prev
+                    lam0[nx] = lam_prev
                     extra["lam_g0"] = lam0
                 sol = b.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=b.lbg, ubg=b.ubg, **extra)
                 stats = b.solver.stats()
                 wopt, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
                 if self.mode != "off":
-                    multiplier = float(np.asarray(sol["lam_g"]).ravel()[NX])
-                xr0, acc0 = self.reference.at(t_s, timing=timing)
-                xr1, acc1 = self.reference.at(t_s + self.ctrl.dt_s, timing=timing)
+                    multiplier = float(np.asarray(sol["lam_g"]).ravel()[nx])
+                r0 = float(wopt[b.layout.u_at(0) + NU]) if self.progress else 1.0
+                xr0, acc0, xr1, acc1 = self.ref_pair_np(t_s, r0, timing)
                 status = str(stats.get("return_status", "unknown"))
                 iters = int(stats.get("iter_count", 0))
                 solve_s = float(stats["t_wall_total"]) if "t_wall_total" in stats else float(
@@ -500,13 +617,17 @@ class Nmpc:
                 ok_status = self._status_ok(status, stats)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a Function)
             return self._failed(xm, t_s, n, f"error: {exc}".splitlines()[0])
-        x, u, slack = b.layout.unpack(wopt)
+        xf, uf, slack = b.layout.unpack(wopt)
+        x, u = xf[:, 0:NX].copy(), uf[:, 0:NU].copy()
         finite = bool(np.all(np.isfinite(wopt)))
         contraction = (bs.contraction(xm, u[0], xr0, acc0, self.model, self.ctrl.alpha1, self.ctrl.alpha2)
                        if finite else math.nan)
         # the whole plan, every stage: a failed QP leaves garbage anywhere, and the plan is the
         # next tick's warm start
         in_box = finite and bool(np.all(np.abs(u) <= self.ctrl.u_max * (1.0 + 1e-6) + 1e-9))
+        if self.progress and in_box:
+            rates = uf[:, NU]
+            in_box = bool(np.all(rates >= -1e-9) and np.all(rates <= self.rate_max * (1.0 + 1e-6) + 1e-9))
         if not finite:
             status = "nonfinite"
         elif not in_box:
@@ -520,7 +641,7 @@ class Nmpc:
             # the slack; a violation means the QP did not solve
             status = "qp_failed" if b.fast is not None else f"{status}, (7e) violated"
             ok_status = False
-        elif b.fast is not None and self.first_stage_defect(x, u) > self._defect_tol:
+        elif b.fast is not None and self.first_stage_defect(xf, uf) > self._defect_tol:
             # with x̂₀ pinned, the Euler step is linear in û₀, so a solved QP meets the first
             # stage's dynamics to round-off (measured ≤ 1e-12 in every scenario); a larger
             # defect means the QP did not solve (the rti path has no solver status to read)
@@ -530,17 +651,35 @@ class Nmpc:
         if success and self.mode == "discrete":
             u0, cert = self.certify(xm, u[0], xr0, acc0, xr1, acc1, centers, params=rp)
             if cert.scale < 1.0:
-                # the flown û₀ is the projected one; keep the plan consistent for the warm start
-                u, x = u.copy(), x.copy()
+                # the flown û₀ is the projected one (the rate ŝ₀ kept); keep the plan consistent
+                # for the warm start
                 u[0] = u0
                 x[1] = step_np(xm, u0, self.model, self.ctrl.dt_s, self.ctrl.integrator)
                 contraction = bs.contraction(xm, u0, xr0, acc0, self.model, *self._alpha)
+        extra_plan: dict[str, Any] = {}
+        if self.progress:
+            taus = xf[:, NX].copy()
+            taus[0] = t_s  # pinned (the solver returns it to round-off)
+            extra_plan = {"progress_s": taus, "rate": np.clip(uf[:, NU], 0.0, self.rate_max)}
         return Plan(
             status=status, success=success, u=u, x=x, t_s=t_s, horizon=n,
             iterations=iters, solve_s=solve_s, slack=max(slack, 0.0), contraction=contraction,
             cost=cost if finite else math.nan, xr0=xr0, acc0=acc0, xr1=xr1, acc1=acc1, certificate=cert,
-            multiplier=multiplier if math.isfinite(multiplier) else 0.0,
+            multiplier=multiplier if math.isfinite(multiplier) else 0.0, **extra_plan,
         )
+
+    def ref_pair_np(self, t_s: float, rate: float, timing: tuple[float, float] | None = None
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                               NDArray[np.float64]]:
+        """Numeric :meth:`_ref_pair`: (x_r, η̈_r) at ``t_s`` and one step later, the reference
+        advancing at ``rate`` (dτ/dt; ignored for a clock NMPC, which advances at 1), with the
+        timing law ``timing`` = (v_t, φ) (default the configured one)."""
+        dt = self.ctrl.dt_s
+        if not self.progress:
+            rate = 1.0
+        xr0, acc0 = self.reference.at_rate(t_s, rate, timing=timing)
+        xr1, acc1 = self.reference.at_rate(t_s + dt * rate, rate, timing=timing)
+        return xr0, acc0, xr1, acc1
 
     @property
     def _defect_tol(self) -> float:
@@ -548,21 +687,26 @@ class Nmpc:
         return 1e-6 if self.ctrl.integrator == "euler" else 1e-3
 
     def first_stage_defect(self, x: NDArray[np.float64], u: NDArray[np.float64]) -> float:
-        """max |x̂₁ − F_δ(x̂₀, û₀)| of a plan (yaw difference wrapped): the (8b) residual of stage 0."""
-        d = x[1] - step_np(x[0], u[0], self.model, self.ctrl.dt_s, self.ctrl.integrator)
+        """max |x̂₁ − F_δ(x̂₀, û₀)| of a plan (yaw difference wrapped): the (8b) residual of stage 0
+        (with τ̂₁ − τ̂₀ − δŝ₀ under progress timing when ``x``, ``u`` carry τ̂ and ŝ)."""
+        d = x[1, 0:NX] - step_np(x[0, 0:NX], u[0, 0:NU], self.model, self.ctrl.dt_s, self.ctrl.integrator)
         d[3] = math.remainder(float(d[3]), 2.0 * math.pi)
-        return float(np.max(np.abs(d)))
+        out = float(np.max(np.abs(d)))
+        if x.shape[1] > NX and u.shape[1] > NU:
+            out = max(out, abs(float(x[1, NX] - x[0, NX] - self.ctrl.dt_s * u[0, NU])))
+        return out
 
     def _qp_residual(self, lin: NDArray[np.float64], b: _Built) -> float:
         """Largest violation of the QP's linearised constraints at its solution (``lin`` = g(w₀) +
         ∂g/∂w(w₀)·(w* − w₀), one entry per row of g): |row| for the dynamics rows, the excess over
-        the bounds for the contraction row (row ``NX`` when there is one).  NaN propagates."""
+        the bounds for the contraction row (row ``nx`` when there is one).  NaN propagates."""
         if lin.size == 0:
             return 0.0
         viol = np.abs(lin)
         if self.mode != "off":
-            lo, hi = float(b.lbg[NX]), float(b.ubg[NX])
-            viol[NX] = max(lin[NX] - hi, lo - lin[NX], 0.0)
+            k = self.nx
+            lo, hi = float(b.lbg[k]), float(b.ubg[k])
+            viol[k] = max(lin[k] - hi, lo - lin[k], 0.0)
         return float(np.max(viol))
 
     def _margin(self, x0: NDArray[np.float64], xr0: NDArray[np.float64], acc0: NDArray[np.float64]) -> float:

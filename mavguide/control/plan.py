@@ -19,51 +19,57 @@ __all__ = ["Layout", "Plan"]
 class Layout:
     """Where x̂_i, û_i and the slack s₀ sit in the decision vector w.
 
-    w = [x̂₀ (8), û₀ (4), s₀ (``n_slack`` = 0 or 1), x̂₁, û₁, …, x̂_{N−1}, û_{N−1}, x̂_N]:
-    the slack exists only at stage 0, so hpipm sees 4 inputs per later stage.
+    w = [x̂₀ (nx), û₀ (nu), s₀ (``n_slack`` = 0 or 1), x̂₁, û₁, …, x̂_{N−1}, û_{N−1}, x̂_N]:
+    the slack exists only at stage 0, so hpipm sees ``nu`` inputs per later stage.  ``nx`` = 8,
+    ``nu`` = 4 for the clock; ``reference.timing = "progress"`` appends the reference time τ to
+    the state (nx = 9) and its rate dτ/dt to the input (nu = 5).
     """
 
     n: int
     n_slack: int
+    nx: int = NX
+    nu: int = NU
 
     @property
     def nw(self) -> int:
         """Length of w."""
-        return self.n * (NX + NU) + NX + self.n_slack
+        return self.n * (self.nx + self.nu) + self.nx + self.n_slack
 
     def x_at(self, i: int) -> int:
         """Index of x̂_i."""
-        return 0 if i == 0 else NX + NU + self.n_slack + (i - 1) * (NX + NU)
+        return 0 if i == 0 else self.nx + self.nu + self.n_slack + (i - 1) * (self.nx + self.nu)
 
     def u_at(self, i: int) -> int:
         """Index of û_i."""
-        return self.x_at(i) + NX
+        return self.x_at(i) + self.nx
 
     @property
     def slack_at(self) -> int:
         """Index of s₀ (only when ``n_slack`` = 1)."""
-        return NX + NU
+        return self.nx + self.nu
 
     def unpack(self, w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """(X (N+1, 8), U (N, 4), s₀) from w."""
-        n, k0 = self.n, NX + NU + self.n_slack
-        x = np.empty((n + 1, NX))
-        u = np.empty((n, NU))
-        x[0], u[0] = w[0:NX], w[NX:NX + NU]
-        body = w[k0: k0 + (n - 1) * (NX + NU)].reshape(n - 1, NX + NU)
-        x[1:n], u[1:n] = body[:, :NX], body[:, NX:]
-        x[n] = w[self.nw - NX:]
+        """(X (N+1, nx), U (N, nu), s₀) from w."""
+        nx, nu = self.nx, self.nu
+        n, k0 = self.n, nx + nu + self.n_slack
+        x = np.empty((n + 1, nx))
+        u = np.empty((n, nu))
+        x[0], u[0] = w[0:nx], w[nx:nx + nu]
+        body = w[k0: k0 + (n - 1) * (nx + nu)].reshape(n - 1, nx + nu)
+        x[1:n], u[1:n] = body[:, :nx], body[:, nx:]
+        x[n] = w[self.nw - nx:]
         return x, u, float(w[self.slack_at]) if self.n_slack else 0.0
 
     def pack(self, x: NDArray[np.float64], u: NDArray[np.float64], slack: float = 0.0) -> NDArray[np.float64]:
-        """w from X (N+1, 8), U (N, 4) and s₀."""
-        n, k0 = self.n, NX + NU + self.n_slack
+        """w from X (N+1, nx), U (N, nu) and s₀."""
+        nx, nu = self.nx, self.nu
+        n, k0 = self.n, nx + nu + self.n_slack
         w = np.empty(self.nw)
-        w[0:NX], w[NX:NX + NU] = x[0], u[0]
+        w[0:nx], w[nx:nx + nu] = x[0], u[0]
         if self.n_slack:
             w[self.slack_at] = slack
-        w[k0: k0 + (n - 1) * (NX + NU)] = np.hstack([x[1:n], u[1:n]]).ravel()
-        w[self.nw - NX:] = x[n]
+        w[k0: k0 + (n - 1) * (nx + nu)] = np.hstack([x[1:n], u[1:n]]).ravel()
+        w[self.nw - nx:] = x[n]
         return w
 
 
@@ -82,6 +88,12 @@ class Plan:
     computes it in every mode, with ``scale`` NaN when nothing was projected).  ``multiplier`` is
     the QP's (or NLP's) multiplier λ ≥ 0 of the stage-0 contraction row (0 without one); the next
     tick weights the discrete certificate's curvature in its Hessian with it.
+
+    ``reference.timing = "progress"``: ``progress_s`` (N+1,) the predicted reference times τ̂_i
+    (s; θ = v_t·τ, ``progress_s[0]`` = ``t_s``), ``rate`` (N,) the rates dτ/dt = v_θ/v_t of each
+    stage; ``xr0``, ``acc0``, ``xr1``, ``acc1`` are then the reference at τ₀ and τ₀ + δ·rate[0]
+    advancing at rate[0] (:func:`mavguide.control.reference.at_rate`), the one the certificate
+    and h(x) are defined against.  Both empty for a clock plan.
     """
 
     status: str
@@ -101,8 +113,16 @@ class Plan:
     acc1: NDArray[np.float64] = field(default_factory=lambda: np.full(NU, np.nan))
     certificate: bs.Certificate | None = None
     multiplier: float = 0.0
+    progress_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    rate: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     @property
     def u0(self) -> NDArray[np.float64]:
         """The first input û₀* (4,)."""
         return self.u[0]
+
+    @property
+    def rate0(self) -> float:
+        """The first stage's rate dτ/dt of the reference time (v_θ/v_t): the progress the plan
+        flies this step; 1 for a clock plan (``rate`` empty)."""
+        return float(self.rate[0]) if self.rate.size else 1.0

@@ -7,11 +7,21 @@ automatic differentiation of the path expression in t — no finite differences.
 
 ENU frame, metres, seconds, radians.  ψ_r from atan2 is in (−π, π]; :meth:`Reference.sample`
 returns it unwrapped along time (yaw *errors* are wrapped where they are used).
+
+Timing (``reference.timing``).  Every function here takes the *reference time* τ (s): θ = v_t·τ.
+Under ``"clock"`` τ is the time since engage.  Under ``"progress"`` τ is a state of the NMPC that
+advances at a chosen rate s = dτ/dt = v_θ/v_t ∈ [0, max_speed/v_t]; over one step s is constant,
+so the reference the vehicle must follow is S(v_t·(τ₀ + s·t)), whose augmentation (4) is the
+clock's at τ with every velocity scaled by s and η̈_r by s² (:func:`at_rate`): its heading ψ_r is
+the path's tangent heading whatever s (also at s = 0, a reference at rest on the path).  The
+position error splits along the path's unit tangent t̂(τ) into the lag e_l = t̂ᵀ(p − p_r) and
+the contouring error e_c = (p − p_r) − e_l·t̂ (:func:`contour_lag`).
 Pure: no I/O.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -22,7 +32,8 @@ from numpy.typing import ArrayLike, NDArray
 from mavguide.config import Config, ReferenceConfig
 from mavguide.errors import ConfigError, PathError
 
-__all__ = ["PathError", "Reference", "build_reference", "path_expr", "validate_config"]
+__all__ = ["PathError", "Reference", "at_rate", "build_reference", "contour_lag", "path_expr", "tangent",
+           "validate_config"]
 
 MIN_HORIZONTAL_SPEED_M_S = 1e-3  # below this ψ_r = atan2(ẏ, ẋ) is undefined (Assumption 3.1)
 MAX_ABS_VALUE = 1e6
@@ -129,6 +140,42 @@ def augment(pos: Any, t: Any) -> tuple[Any, Any]:
     return x_ref, eta_ddot
 
 
+def at_rate(xr: Any, acc: Any, rate: Any, lib: Any = np) -> tuple[Any, Any]:
+    """(x_r, η̈_r) of the reference whose time advances at dτ/dt = ``rate`` (constant), from the
+    clock's (``rate`` = 1) ``xr`` (8,) and ``acc`` (4,) at the same τ: the velocities u_r, v_r,
+    w_r, r_r scale by ``rate``, η̈_r by ``rate``² (d/dt S(v_t(τ₀ + s·t)) = s·Ṡ, d²/dt² = s²·S̈);
+    position and ψ_r are unchanged.  ``lib`` numpy (arrays) or casadi (expressions)."""
+    if lib is np:
+        x = np.asarray(xr, float).copy()
+        x[4:8] *= rate
+        return x, np.asarray(acc, float) * rate * rate
+    return ca.vertcat(xr[0:4], rate * xr[4:8]), rate * rate * acc
+
+
+def tangent(xr: Any, lib: Any = np) -> Any:
+    """The path's unit tangent t̂ (3,) at a clock reference ``xr`` (8,): (cos ψ_r·u_r, sin ψ_r·u_r,
+    w_r) normalised, the direction of Ṡ (u_r > 0 by Assumption 3.1).  ENU."""
+    if lib is np:
+        v = np.array([math.cos(xr[3]) * xr[4], math.sin(xr[3]) * xr[4], xr[6]])
+        return v / max(float(np.linalg.norm(v)), 1e-12)
+    v = ca.vertcat(ca.cos(xr[3]) * xr[4], ca.sin(xr[3]) * xr[4], xr[6])
+    return v / ca.sqrt(ca.dot(v, v) + 1e-24)
+
+
+def contour_lag(p: Any, xr: Any, lib: Any = np) -> tuple[Any, Any]:
+    """(e_c (3,), e_l) of position ``p`` (3,) against the clock reference ``xr`` (8,) at the same τ:
+    e = p − p_r, the lag e_l = t̂ᵀe (m; > 0: ahead of the reference point) and the contouring error
+    e_c = e − e_l·t̂ (m, orthogonal to t̂).  ENU."""
+    t = tangent(xr, lib)
+    if lib is np:
+        e = np.asarray(p, float)[0:3] - np.asarray(xr, float)[0:3]
+        el = float(t @ e)
+        return e - el * t, el
+    e = p[0:3] - xr[0:3]
+    el = ca.dot(t, e)
+    return e - el * t, el
+
+
 class Reference:
     """The augmented reference x_r(t) of a configured path.
 
@@ -176,6 +223,15 @@ class Reference:
         speed, phase = self.timing if timing is None else timing
         xr, acc = self._fn(t_s, ca.DM(np.asarray(offset_m, dtype=float)), speed, phase)
         return np.asarray(xr).ravel(), np.asarray(acc).ravel()
+
+    def at_rate(
+        self, t_s: float, rate: float, offset_m: ArrayLike = (0.0, 0.0, 0.0),
+        timing: tuple[float, float] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Numeric (x_r (8,), η̈_r (4,)) at reference time ``t_s`` advancing at dτ/dt = ``rate``
+        (:func:`at_rate`; ``rate`` = 1 is :meth:`at`); ``timing`` as :meth:`expr`."""
+        xr, acc = self.at(t_s, offset_m, timing)
+        return at_rate(xr, acc, rate)
 
     def sample(
         self, ts_s: ArrayLike, offset_m: ArrayLike = (0.0, 0.0, 0.0),
