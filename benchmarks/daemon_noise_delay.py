@@ -9,9 +9,9 @@ the variants:
 
 - ``default``: the daemon default (NMPC, Kalman filter + delay compensation, link latency measured
   over TIMESYNC, nothing told about the delay);
-- ``no-predict``: the same with the delay compensation off (``estimator.predict = false``);
-- ``no-estimator``: filter and compensation off (``estimator.filter = predict = false``);
-- ``lbsc``: the paper's baseline, ``controller.law = "lbsc"`` on the measured state (estimator off,
+- ``no-predict``: the same with the delay compensation off (``compensation.predict = false``);
+- ``no-estimator``: filter and compensation off (``compensation.filter = predict = false``);
+- ``lbsc``: the paper's baseline, ``controller.law = "lbsc"`` on the measured state (compensation off,
   as in ``mavguide evaluate noise-delay``): the denominator of the ratios;
 - ``lbsc-estimator``: LBSC behind the daemon's filter + compensation.
 
@@ -50,9 +50,9 @@ from identify_done_when import SYSTEM_ID, error_budget, free_port, run_pair, tom
 
 VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "default": {},
-    "no-predict": {"estimator": {"predict": False}},
-    "no-estimator": {"estimator": {"filter": False, "predict": False}},
-    "lbsc": {"controller": {"law": "lbsc"}, "estimator": {"filter": False, "predict": False}},
+    "no-predict": {"compensation": {"predict": False}},
+    "no-estimator": {"compensation": {"filter": False, "predict": False}},
+    "lbsc": {"controller": {"law": "lbsc"}, "compensation": {"filter": False, "predict": False}},
     "lbsc-estimator": {"controller": {"law": "lbsc"}},
 }
 LABELS = {

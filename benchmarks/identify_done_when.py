@@ -6,7 +6,7 @@
 2. the offline form on the flight's own ``flight.tlog``;
 3. the circle of the shipped ``configs/default.toml`` (or ``--circle``) flown by the daemon with
    that file's placeholder model and with the file the identification wrote (identified
-   ``[model]`` and ``estimator.actuation_delay_s``), each
+   ``[model]`` and ``compensation.actuation_delay_s``), each
    against a fresh simulator with the same truth; position RMSE over the second half, both of the
    logged (noisy) state (summary.json) and of the simulator's true state (truth.csv, aligned to
    the daemon's clock by least squares on the logged positions).
@@ -306,14 +306,15 @@ def main(argv: list[str] | None = None) -> int:
                        capture_output=True)
         offline = json.loads((out / "offline" / "identify.json").read_text())
     # 3. the circle with each model
-    identified_text = ident_cfg.read_text()  # --write-config merged [model] and estimator.actuation_delay_s
+    # --write-config merged [model] and compensation.actuation_delay_s
+    identified_text = ident_cfg.read_text()
     from mavguide.config import load
 
     used = load(daemon_config(out / "circle-identified.toml", identified_text, circle))
     fitted = [flight["axes"][ax]["gain"] for ax in AXES], [flight["axes"][ax]["tau_s"] for ax in AXES]
     in_effect = {"gain": list(used.model.gain), "tau_s": list(used.model.tau_s),
-                 "actuation_delay_s": used.estimator.actuation_delay_s,
-                 "link_latency_s": used.estimator.link_latency_s,
+                 "actuation_delay_s": used.compensation.actuation_delay_s,
+                 "link_latency_s": used.compensation.link_latency_s,
                  "matches_flight": bool(max(abs(a - b) for a, b in zip(used.model.gain + used.model.tau_s,
                                                                        fitted[0] + fitted[1], strict=True))
                                         < 1e-3)}
@@ -365,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['delay_s']:8.3f}{r['r2']:7.3f}{'' if r['pass'] else '  FAIL'}")
     print(f"identified file in effect for the second circle: K {in_effect['gain']}, τ {in_effect['tau_s']} s,"
           " "
-          f"estimator.actuation_delay_s {in_effect['actuation_delay_s']}"
+          f"compensation.actuation_delay_s {in_effect['actuation_delay_s']}"
           f"{'' if in_effect['matches_flight'] else ' (DOES NOT MATCH the flight fit)'}")
     print(f"circle: {circle_text}")
     print("error budget over the second half (m; lag s, +: behind the reference):")

@@ -26,10 +26,10 @@ from numpy.typing import NDArray
 from mavguide.errors import ConfigError
 
 __all__ = [
+    "CompensationConfig",
     "Config",
     "ConfigError",
     "ControllerConfig",
-    "EstimatorConfig",
     "Gust",
     "HorizonConfig",
     "IdentifyConfig",
@@ -174,8 +174,10 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class EstimatorConfig:
-    """State estimation and delay compensation in front of the NMPC (:mod:`mavguide.control.estimation`).
+class CompensationConfig:
+    """mavguide's own state filter and delay compensation in front of the NMPC
+    (:mod:`mavguide.control.estimation`); not the vehicle's estimator (its EKF), which mavguide only
+    watches (:mod:`mavguide.link.estimate_monitor`).
 
     Off by default (the section-5 scenarios measure the true state at the tick); the daemon's
     ``configs/default.toml`` turns both on for a real vehicle.
@@ -196,7 +198,7 @@ class EstimatorConfig:
     )
     reset_innovation: float = _r(
         12.0, "filter: restart at the measurement when the innovation exceeds this many σ (an "
-        "estimator reset on the vehicle)", gt=1.0, le=1e6,
+        "EKF reset on the vehicle)", gt=1.0, le=1e6,
     )
     actuation_delay_s: float = _r(
         0.0, "predict: the vehicle's delay from setpoint received to response (s; mavguide identify "
@@ -335,11 +337,11 @@ class LinkConfig:
     ``mavguide evaluate`` flies it: telemetry samples at ``telemetry_hz`` (with ``truth.noise``)
     reach the controller ``rtt_s/2`` after they were taken, with their vehicle timestamps; a
     command leaves ``solve_s`` after the tick and acts ``rtt_s/2`` + ``truth.actuation_delay_s``
-    later; ``[estimator]`` (filter, prediction) sits in front of the guidance law, whose N stays at
+    later; ``[compensation]`` (filter, prediction) sits in front of the guidance law, whose N stays at
     ``controller.horizon`` (no wall-clock adaptation: the run is reproducible).
     """
 
-    enabled: bool = _r(False, "fly in-process runs over the simulated link (with [estimator], fixed N)")
+    enabled: bool = _r(False, "fly in-process runs over the simulated link (with [compensation], fixed N)")
     rtt_s: float = _r(0.06, "round trip: telemetry and commands each take rtt/2 (s)", ge=0.0, le=5.0)
     telemetry_hz: float = _r(50.0, "telemetry sample rate (Hz)", gt=0.0, le=1000.0)
     solve_s: float = _r(0.005, "from the tick to the command leaving the companion (s)", ge=0.0, le=1.0)
@@ -561,7 +563,9 @@ class Config:
     model: ModelParams = _r(ModelParams(), "controller's model K, τ (identify per vehicle)")
     controller: ControllerConfig = _r(ControllerConfig(), "NMPC and backstepping")
     horizon: HorizonConfig = _r(HorizonConfig(), "Algorithm 1")
-    estimator: EstimatorConfig = _r(EstimatorConfig(), "state estimation and delay compensation")
+    compensation: CompensationConfig = _r(
+        CompensationConfig(), "mavguide's state filter and delay compensation (not the vehicle's EKF)"
+    )
     reference: ReferenceConfig = _r(ReferenceConfig(), "path and timing law")
     obstacles: tuple[ObstacleConfig, ...] = _r((), "obstacles ([[obstacles]] tables)")
     truth: TruthConfig = _r(TruthConfig(), "simulated vehicle")
@@ -649,6 +653,8 @@ def _convert(tp: Any, value: Any, md: Mapping[str, Any], file: str, key: str) ->
 REMOVED_KEYS: dict[str, str] = {
     "service.solve_wait_s": "removed: a tick waits horizon.budget_s (Algorithm 1's solve budget) + "
                             "service.solve_margin_s, one budget for both",
+    "estimator": "renamed [compensation] (mavguide's own Kalman filter and delay compensation; the "
+                 "vehicle's EKF is not configured here): rename the table, its keys are unchanged",
     "service.test_faults": "removed: fault injection is not part of a flight config any more (tests "
                            "wrap the worker's controller, tests/faults.py); delete the table",
 }

@@ -226,14 +226,14 @@ def linked_loop(cfg: Config, link: LinkSpec, *, controller: str = "nmpc", seed: 
                 ) -> tuple[CompensatedLoop, LinkedPlant, Guidance]:
     """(controller, plant, guidance law) of ``cfg`` over ``link``: its ``[truth]`` vehicle (gusts,
     one RK4 sub-step per physics step; K, τ from ``true_params`` if given) behind the link with
-    ``cfg.truth.noise`` telemetry noise from ``seed``, ``[estimator]`` in front of the guidance law
+    ``cfg.truth.noise`` telemetry noise from ``seed``, ``[compensation]`` in front of the guidance law
     (``guidance``, or a new one of ``controller`` "nmpc" or "lbsc")."""
     tr = cfg.truth
     veh = TruthVehicle(true_params or tr.params(cfg.model), tr.initial_state, gusts=tr.gusts, substeps=1,
                        seed=seed)
     plant = LinkedPlant(veh, link, tr.noise, dt_s=cfg.controller.dt_s, seed=seed)
     g = guidance or Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
-    loop = CompensatedLoop(g, DelayCompensator(cfg.model, cfg.estimator), solve_s=link.solve_s,
+    loop = CompensatedLoop(g, DelayCompensator(cfg.model, cfg.compensation), solve_s=link.solve_s,
                            link_latency_s=link.one_way_s)
     return loop, plant, g
 

@@ -4,7 +4,7 @@ Three commands (seeded, so every number repeats exactly):
 
 - ``mavguide evaluate noise-delay``: figure-8 and circle with truth noise (σ_pos 1 cm, σ_vel
   2 cm/s by default) and a round-trip link delay (60 ms), LBSC vs NMPC with the paper's weights vs
-  the daemon default (``configs/default.toml``'s controller and estimator), with delay
+  the daemon default (``configs/default.toml``'s controller and compensation), with delay
   compensation on and off side by side.
 - ``mavguide evaluate stability [--baseline DIR|FILE] [--solver S]``: every NMPC run of the
   section-5 scenarios under each contraction mode (discrete, paper, off): TV, RMSE, clearance,
@@ -49,7 +49,7 @@ CONVERGED_M = 0.15  # "converged": final position error below this (m)
 
 def fly_linked(cfg: Config, *, controller: str = "nmpc", link: LinkSpec = DEFAULT_LINK, seed: int = 0,
                duration_s: float | None = None, true_params: ModelParams | None = None) -> dict[str, Any]:
-    """Fly ``cfg`` (its ``[truth]`` vehicle, ``[estimator]`` front end) over the link; the summary.
+    """Fly ``cfg`` (its ``[truth]`` vehicle, ``[compensation]`` front end) over the link; the summary.
 
     ``controller`` "nmpc" or "lbsc".  Telemetry noise is ``cfg.truth.noise`` (seeded by ``seed``);
     the controller sees samples ``rtt/2`` old and knows their vehicle timestamps (a TIMESYNC-aligned
@@ -103,15 +103,15 @@ def noise_delay_table(*, rtt_s: float = 0.06, pos_sigma_m: float = 0.01, vel_sig
         truth = dataclasses.replace(paper.truth, noise=noise, initial_state=x0)  # type: ignore[arg-type]
         base = _with(paper, reference=ref, truth=truth)
         tuned = _with(base, model=daemon.model, controller=daemon.controller, horizon=daemon.horizon,
-                      estimator=daemon.estimator)
-        est = daemon.estimator
+                      compensation=daemon.compensation)
+        est = daemon.compensation
         variants: list[tuple[str, Config, str]] = [
             ("LBSC", base, "lbsc"),
             ("NMPC, paper weights", base, "nmpc"),
-            ("daemon default, no compensation", _with(tuned, estimator=dataclasses.replace(
+            ("daemon default, no compensation", _with(tuned, compensation=dataclasses.replace(
                 est, filter=False, predict=False)), "nmpc"),
             ("daemon default, filter only",
-             _with(tuned, estimator=dataclasses.replace(est, predict=False)), "nmpc"),
+             _with(tuned, compensation=dataclasses.replace(est, predict=False)), "nmpc"),
             ("daemon default (filter + prediction)", tuned, "nmpc"),
         ]
         link = LinkSpec(rtt_s=rtt_s)

@@ -484,7 +484,7 @@ def fit_options(cfg: Config) -> FitOptions:
 
 
 def model_snippet(report: Report, base: ModelParams, link_latency_s: float | None = None) -> str:
-    """``[model]`` (identified K, τ; ``base`` for the axes not identified) and ``[estimator]``
+    """``[model]`` (identified K, τ; ``base`` for the axes not identified) and ``[compensation]``
     actuation_delay_s (:func:`actuation_delay`) as TOML."""
     gain, tau = list(base.gain), list(base.tau_s)
     for a, f in report.fits.items():
@@ -501,7 +501,7 @@ def model_snippet(report: Report, base: ModelParams, link_latency_s: float | Non
               "tau_s = [" + ", ".join(f"{t:.4g}" for t in tau) + "]"]
     d = actuation_delay(report, link_latency_s)
     if d is not None:
-        lines += ["[estimator]  # median delay less 2 × estimator.link_latency_s (uplink + downlink)",
+        lines += ["[compensation]  # median delay less 2 × compensation.link_latency_s (uplink + downlink)",
                   f"actuation_delay_s = {d:.3f}"]
     return "\n".join(lines) + "\n"
 
@@ -559,7 +559,7 @@ def merge_model(text: str, gain: Sequence[float], tau_s: Sequence[float], source
 
 
 def actuation_delay(report: Report, link_latency_s: float | None) -> float | None:
-    """``estimator.actuation_delay_s`` from the identified delays: their median, less the uplink and
+    """``compensation.actuation_delay_s`` from the identified delays: their median, less the uplink and
     downlink latency (2·``link_latency_s``, 0 when unset) the logger's clock also saw; None if no fit."""
     if not report.fits:
         return None
@@ -674,7 +674,7 @@ def run_offline(paths: Sequence[str | Path], out: Path, *, axes: Sequence[str] =
         cfg = _config_or_default(write_config)
     report = identify(logs, axes, window_s=window_s, opts=fit_options(cfg))
     base = cfg.model
-    lat = cfg.estimator.link_latency_s
+    lat = cfg.compensation.link_latency_s
     if lat is None:  # the daemon measures it over TIMESYNC: subtract the logged round trip
         rtts = [lg.link_rtt_s for lg in logs if math.isfinite(lg.link_rtt_s)]
         if rtts:
@@ -695,9 +695,9 @@ def run_offline(paths: Sequence[str | Path], out: Path, *, axes: Sequence[str] =
         updates: dict[str, dict[str, float | Sequence[float]]] = {"model": {"gain": gain, "tau_s": tau}}
         d = actuation_delay(report, lat)
         if d is not None:
-            updates["estimator"] = {"actuation_delay_s": d}
+            updates["compensation"] = {"actuation_delay_s": d}
         write_config.write_text(merge_keys(text, updates, source=str(write_config)))
-        log.info("merged [model] gain, tau_s and estimator.actuation_delay_s into %s", write_config)
+        log.info("merged [model] gain, tau_s and compensation.actuation_delay_s into %s", write_config)
     return report
 
 

@@ -59,7 +59,7 @@ reference after those values and before the variants' overrides, so every varian
 obstacles (:mod:`mavguide.app.sweep_obstacles`: the whole reference stays ``margin_m`` outside
 every r_s, a path without room keeps fewer); they follow the base's own ``[[obstacles]]`` in the
 draw's config, and the row records ``obstacles.requested`` and ``obstacles.placed``.
-With ``truth.link.enabled`` each run flies over the simulated link behind ``[estimator]`` at a
+With ``truth.link.enabled`` each run flies over the simulated link behind ``[compensation]`` at a
 fixed N (:func:`mavguide_sim.runner.run_config`), as ``mavguide evaluate`` does.
 
 Each run is one in-process scenario run (:func:`mavguide_sim.runner.run_config`, the runner of

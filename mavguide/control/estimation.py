@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import EstimatorConfig, ModelParams
+from mavguide.config import CompensationConfig, ModelParams
 from mavguide.control.model import NU, NX, dynamics
 
 __all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "effect_time", "predict"]
@@ -124,7 +124,7 @@ class VehicleClock:
     offset = min over samples of (arrival − vehicle time): the sample that arrived fastest
     fixes it (the minimum filter of NTP), so queueing and jitter do not make a sample look
     fresher than it is; what stays unknown is the link's minimum one-way delay, which the caller
-    subtracts (the TIMESYNC half round trip, or ``estimator.link_latency_s``).  The minimum ages
+    subtracts (the TIMESYNC half round trip, or ``compensation.link_latency_s``).  The minimum ages
     by ``drift`` (s per s of vehicle time, 200 ppm: crystal clocks differ by tens of ppm) so a
     vehicle clock running slow does not make samples look ever older.  A vehicle time going back
     by more than ``reboot_s`` (a reboot restarts ``time_boot_ms``) starts over.  Times in s.
@@ -189,7 +189,7 @@ class StateEstimator:
     teleported state.
     """
 
-    def __init__(self, params: ModelParams, cfg: EstimatorConfig) -> None:
+    def __init__(self, params: ModelParams, cfg: CompensationConfig) -> None:
         self.params = params
         self.cfg = cfg
         self._r = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
@@ -278,7 +278,7 @@ class DelayCompensator:
     is used; with ``cfg.predict`` off nothing is extrapolated (lead 0, the sample as it is).
     """
 
-    def __init__(self, params: ModelParams, cfg: EstimatorConfig) -> None:
+    def __init__(self, params: ModelParams, cfg: CompensationConfig) -> None:
         self.params = params
         self.cfg = cfg
         self.filter = StateEstimator(params, cfg)

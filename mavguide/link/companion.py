@@ -460,7 +460,7 @@ class Companion:
                                 "stopped sending setpoints (the autopilot's failsafe takes over)")
             if self.phase is not Phase.FINISHED:
                 if self.phase is not Phase.STALE and self.state_fresh(now_s):
-                    self._event("warning", "estimate not trusted: zero velocity")
+                    self._event("warning", "the vehicle's estimate is not trusted: zero velocity")
                 elif self.phase is not Phase.STALE:
                     self._event("warning", f"state older than {self.cfg.state_timeout_s:g} s "
                                            f"(age {self.state_age_s(now_s):.2f} s): zero velocity")

@@ -99,10 +99,10 @@ class EstimateMonitor:
         if bad and not self._flagged:
             self.stats.bad_estimate += 1
             self.untrusted_since_s = min(self.untrusted_since_s, now_s)
-            self._emit("warning", f"{mtype} flags 0x{flags:x}: estimate not usable for guidance: "
-                                  "zero velocity")
+            self._emit("warning", f"{mtype} flags 0x{flags:x}: the vehicle's estimate is not usable for "
+                                  "guidance: zero velocity")
         elif not bad and self._flagged:
-            self._emit("warning", f"{mtype} flags 0x{flags:x}: estimate usable again")
+            self._emit("warning", f"{mtype} flags 0x{flags:x}: the vehicle's estimate is usable again")
         self._flagged = bad
         self._settle_trust()
 
@@ -120,7 +120,7 @@ class EstimateMonitor:
             pred = [ref[i] + ref[3 + i] * dt for i in range(3)]
             if math.dist(cur[0:3], pred) <= self.position_jump_m:
                 self._glitch = None
-                self._emit("warning", "position estimate back after the glitch: trusted again")
+                self._emit("warning", "the vehicle's position estimate back after the glitch: trusted again")
                 self._settle_trust()
             return
         dt = (boot_ms - prev_ms) / 1000.0
@@ -136,8 +136,8 @@ class EstimateMonitor:
         self.stats.glitches += 1
         self._glitch = (prev, prev_ms, jump, now_s)
         self.untrusted_since_s = min(self.untrusted_since_s, now_s)
-        self._emit("warning", f"position estimate jumped {math.hypot(*jump):.2f} m without a reset flag "
-                              "(glitch): not used, zero velocity")
+        self._emit("warning", f"the vehicle's position estimate jumped {math.hypot(*jump):.2f} m without a "
+                              "reset flag (glitch): not used, zero velocity")
 
     def _re_anchor(self, jump_ned: tuple[float, ...], how: str) -> None:
         """A flagged estimator reset moved the estimate by ``jump_ned`` (m, NED): measure from
@@ -146,8 +146,9 @@ class EstimateMonitor:
         self.stats.estimator_resets += 1
         self.shift_ned = tuple(self.shift_ned[i] + jump_ned[i] for i in range(3))
         n, e, d = jump_ned
-        self._emit("warning", f"estimator reset ({how}): position jumped {math.hypot(*jump_ned):.2f} m "
-                              f"(N {n:+.2f}, E {e:+.2f}, D {d:+.2f}); path and obstacles re-anchored")
+        self._emit("warning", f"vehicle estimator reset ({how}): position jumped "
+                              f"{math.hypot(*jump_ned):.2f} m (N {n:+.2f}, E {e:+.2f}, D {d:+.2f}); "
+                              "path and obstacles re-anchored")
         self._settle_trust()
 
     def _settle_trust(self) -> None:

@@ -393,8 +393,8 @@ class GuidanceLoop:
         self.signing = signing_key is not None
         if signing_key is not None:
             enable_signing(self.codec.mav, signing_key, unix_time_s=unix_offset_s + now_s)
-        # [estimator]: Kalman filter / delay compensation in front of the controller (control lane)
-        est = cfg.estimator
+        # [compensation]: mavguide's own Kalman filter / delay compensation before the controller
+        est = cfg.compensation
         self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
         self._sample_rx_s = -math.inf
         self._frame = (0.0, 0.0, 0.0)  # the companion's path_origin_m the compensator's estimate is in
@@ -469,16 +469,16 @@ class GuidanceLoop:
                          self.cfg.service.repin_heartbeats)
         return out
 
-    # ------------------------------------------------------------------ estimator / delay compensation
+    # ------------------------------------------------------------------ [compensation]: filter, prediction
 
     def _link_latency_s(self) -> float:
-        """One-way latency (s): ``estimator.link_latency_s``; without it half the median TIMESYNC
+        """One-way latency (s): ``compensation.link_latency_s``; without it half the median TIMESYNC
         round trip measured on the link (0 before the first answer)."""
         measured = self.timesync.one_way_s
         if self.compensator is not None:
             return self.compensator.link_latency(measured)
-        if self.cfg.estimator.link_latency_s is not None:  # the compensator's rule, without one
-            return self.cfg.estimator.link_latency_s
+        if self.cfg.compensation.link_latency_s is not None:  # the compensator's rule, without one
+            return self.cfg.compensation.link_latency_s
         return measured if measured is not None and math.isfinite(measured) else 0.0
 
     def _sample_time_s(self) -> float:

@@ -5,7 +5,7 @@ the autopilot answers with ``tc1`` = its own time and ``ts1`` echoed (PX4
 ``src/modules/mavlink/mavlink_timesync.cpp`` ``MavlinkTimesync::handle_message``, ArduPilot
 ``libraries/GCS_MAVLink/GCS_Common.cpp`` ``GCS_MAVLINK::handle_timesync``).  The round trip is
 the time from our request to the answer on our clock; half of it is the one-way latency the delay
-compensation uses when ``estimator.link_latency_s`` is not set.  The median of the last few round
+compensation uses when ``compensation.link_latency_s`` is not set.  The median of the last few round
 trips is used (a single slow answer, queued behind a burst, does not move it), and only answers
 to requests we sent and still wait for count: a reply echoing anything else is ignored.
 

@@ -64,7 +64,7 @@ def test_flight_identifies_the_truth_and_reads_back(sim_factory: Callable[..., S
     port = free_udp_port()
     cfg = _truth()
     # a 30 + 30 ms link: the identified delay is the whole loop; the round trip the daemon logged
-    # over TIMESYNC comes out of estimator.actuation_delay_s (the simulator also sends its own
+    # over TIMESYNC comes out of compensation.actuation_delay_s (the simulator also sends its own
     # TIMESYNC requests, which the daemon answers: they are not the link's round trip)
     cfg["sim"].update({"uplink_delay_s": 0.03, "downlink_delay_s": 0.03, "uplink_jitter_s": 0.0,
                        "downlink_jitter_s": 0.0})
@@ -81,7 +81,7 @@ def test_flight_identifies_the_truth_and_reads_back(sim_factory: Callable[..., S
     assert y["gain"] == pytest.approx(TRUTH_K[1], rel=0.05)
     assert y["tau_s"] == pytest.approx(TRUTH_TAU[1], rel=0.10)
     assert y["delay_s"] == pytest.approx(0.06, abs=0.02)  # the link, within one telemetry period
-    assert load(vehicle).estimator.actuation_delay_s < 0.02  # no truth delay: the link taken out
+    assert load(vehicle).compensation.actuation_delay_s < 0.02  # no truth delay: the link taken out
     assert rep["flight"]["complete"] is True
     assert rep["flight"]["aborted"] == ""
     assert load(vehicle).model.gain[1] == pytest.approx(y["gain"], rel=1e-3)  # merged

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from mavguide.config import EstimatorConfig, ModelParams
+from mavguide.config import CompensationConfig, ModelParams
 from mavguide.control.estimation import (
     CommandHistory,
     DelayCompensator,
@@ -24,7 +24,7 @@ from mavguide.control.estimation import (
 from mavguide.control.model import step_np
 
 MODEL = ModelParams()
-CFG = EstimatorConfig(filter=True, predict=True)
+CFG = CompensationConfig(filter=True, predict=True)
 
 
 def _truth(x0: np.ndarray, t0: float, t1: float, hist: CommandHistory, h: float = 1e-3) -> np.ndarray:
@@ -166,13 +166,13 @@ def test_yaw_innovation_is_wrapped() -> None:
 
 
 def test_daemon_loop_flies_the_compensated_state_and_records_the_measured_one() -> None:
-    """The sans-I/O loop with ``[estimator]`` predict on (30 ms configured link latency, 20 ms
+    """The sans-I/O loop with ``[compensation]`` predict on (30 ms configured link latency, 20 ms
     actuation delay): each solve job gets the state predicted to when its command acts and the
     reference time moved by the same lead (latency + actuation + the running solve time), while
     the record keeps the measured state; without the section the job is the measured state."""
     from test_loop import Bench, config, setpoints
 
-    cfg = config(estimator={"filter": False, "predict": True, "link_latency_s": 0.03,
+    cfg = config(compensation={"filter": False, "predict": True, "link_latency_s": 0.03,
                             "actuation_delay_s": 0.02})
     b = Bench(cfg)
     b.engage()
@@ -211,7 +211,7 @@ def test_delay_compensation_helps_over_a_slow_link_in_process() -> None:
             "truth": {"gain_factor": 1.0, "initial_state": [1.0, 0.0, 1.5, 1.5707963, 0, 0, 0, 0]}}
     link = LinkSpec(rtt_s=0.2)
     off = fly_linked(from_dict(base), link=link)
-    on = fly_linked(from_dict({**base, "estimator": {"predict": True}}), link=link)
+    on = fly_linked(from_dict({**base, "compensation": {"predict": True}}), link=link)
     assert on["rmse_pos_m"] < 0.2 * off["rmse_pos_m"]
     assert on["u_total_variation"] < 0.2 * off["u_total_variation"]
     assert on["fallback_steps"] == 0
@@ -222,7 +222,7 @@ def test_daemon_loop_never_filters_in_an_untrusted_sample() -> None:
     estimate and holds; the filter keeps its estimate instead of taking the glitch in."""
     from test_loop import Bench, config
 
-    b = Bench(config(estimator={"filter": True, "predict": True}))
+    b = Bench(config(compensation={"filter": True, "predict": True}))
     b.engage()
     for _ in range(5):
         b.step()

@@ -316,23 +316,23 @@ def test_cli_write_config_merges_the_model(tlog: Path, tmp_path: Path) -> None:
     assert c.model.tau_s[3] == 0.5
     assert c.controller.u_max == 1.5
     # the delay goes to the estimator's prediction (the section was added; link latency unset: 0)
-    assert 0.0 <= c.estimator.actuation_delay_s < 0.03
+    assert 0.0 <= c.compensation.actuation_delay_s < 0.03
     text = cfg.read_text()
     assert text.startswith("# my vehicle")
     assert "# placeholder" in text
 
 
 def test_merge_keys_replaces_in_place_and_keeps_comments() -> None:
-    text = ("[model]  # mine\ngain = [1, 1, 1, 1]  # old\n[estimator]\nfilter = true\n"
+    text = ("[model]  # mine\ngain = [1, 1, 1, 1]  # old\n[compensation]\nfilter = true\n"
             "actuation_delay_s = 0.0   # set by identify\n[[obstacles]]\ncenter_m = [1.0, 2.0, 3.0]\n")
-    merged = merge_keys(text, {"model": {"gain": [2, 2, 2, 2]}, "estimator": {"actuation_delay_s": 0.045}})
+    merged = merge_keys(text, {"model": {"gain": [2, 2, 2, 2]}, "compensation": {"actuation_delay_s": 0.045}})
     assert "gain = [2, 2, 2, 2]  # old" in merged
     assert "actuation_delay_s = 0.045  # set by identify" in merged
-    assert merged.count("[estimator]") == 1
+    assert merged.count("[compensation]") == 1
     assert "filter = true" in merged
     assert "center_m = [1.0, 2.0, 3.0]" in merged
     with pytest.raises(ConfigError, match="out of range"):
-        merge_keys(text, {"estimator": {"actuation_delay_s": 5.0}})  # validated as a whole config
+        merge_keys(text, {"compensation": {"actuation_delay_s": 5.0}})  # validated as a whole config
 
 
 def test_merge_model_adds_a_missing_section() -> None:
@@ -347,27 +347,27 @@ def test_merge_model_adds_a_missing_section() -> None:
 
 def test_logged_timesync_round_trip_is_taken_out_of_the_actuation_delay(tmp_path: Path) -> None:
     """The daemon's tlog holds its TIMESYNC requests and the vehicle's answers: with
-    estimator.link_latency_s unset, the logged round trip (uplink + downlink) is subtracted from the
+    compensation.link_latency_s unset, the logged round trip (uplink + downlink) is subtracted from the
     identified whole-loop delay, since the daemon adds the measured latency itself when it flies."""
     log_path = tmp_path / "with-timesync.tlog"
     write_third_party_tlog(log_path, timesync_rtt_s=0.06, cmd_delay_s=0.1)
     (d,) = read_logs([log_path])
     assert d.link_rtt_s == pytest.approx(0.06, abs=1e-5)
     cfg_a, cfg_b = tmp_path / "a.toml", tmp_path / "b.toml"
-    cfg_a.write_text("[estimator]\nactuation_delay_s = 0.5\n")
-    cfg_b.write_text("[estimator]\nactuation_delay_s = 0.5\nlink_latency_s = 0.0\n")
+    cfg_a.write_text("[compensation]\nactuation_delay_s = 0.5\n")
+    cfg_b.write_text("[compensation]\nactuation_delay_s = 0.5\nlink_latency_s = 0.0\n")
     ra = run_offline([log_path], tmp_path / "oa", axes=("x",), write_config=cfg_a, plots=False)
     run_offline([log_path], tmp_path / "ob", axes=("x",), write_config=cfg_b, plots=False)
-    whole = load(cfg_b).estimator.actuation_delay_s  # latency pinned to 0: the whole loop
+    whole = load(cfg_b).compensation.actuation_delay_s  # latency pinned to 0: the whole loop
     assert whole == pytest.approx(ra.fits["x"].delay_s, abs=1e-3)
     assert whole == pytest.approx(0.1, abs=0.02)  # the log's command delay
-    assert load(cfg_a).estimator.actuation_delay_s == pytest.approx(whole - 0.06, abs=1e-3)
+    assert load(cfg_a).compensation.actuation_delay_s == pytest.approx(whole - 0.06, abs=1e-3)
 
 
 def test_vehicle_timesync_requests_and_their_answers_are_not_the_link_round_trip(tmp_path: Path) -> None:
     """PX4 sends its own TIMESYNC requests and mavguide answers them at once, under the vehicle's
     system id: those pairs (≈ 1 ms) must not be taken for the link's round trip (else the whole loop
-    would go to estimator.actuation_delay_s and the daemon would count the link twice)."""
+    would go to compensation.actuation_delay_s and the daemon would count the link twice)."""
     log_path = tmp_path / "both-ways.tlog"
     write_third_party_tlog(log_path, timesync_rtt_s=0.06, duration_s=20.0, vehicle_timesync=True)
     (d,) = read_logs([log_path])

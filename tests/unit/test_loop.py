@@ -336,7 +336,7 @@ def test_an_unfinished_tick_leaves_no_trace_in_the_compensator() -> None:
     """A tick the shell never finished (tick() called again first) sent nothing: its command is not
     in the delay compensation's history, the setpoint count or û₋₁ (it used to be finished inside
     the next tick with its datagrams thrown away and its side effects kept)."""
-    b = Bench(config(estimator={"filter": True, "predict": True}, controller=RATE))
+    b = Bench(config(compensation={"filter": True, "predict": True}, controller=RATE))
     b.engage()
     for _ in range(3):
         b.step()
@@ -526,9 +526,9 @@ def test_heartbeat_only_to_a_known_peer_with_the_vehicles_id() -> None:
 def test_timesync_round_trips_set_the_link_latency_of_the_delay_compensation() -> None:
     """Each 1 Hz heartbeat carries a TIMESYNC request; the vehicle's answers (PX4/ArduPilot: tc1 =
     its time, ts1 echoed) 40 ms later give a 20 ms one-way latency, which the compensation uses
-    when estimator.link_latency_s is unset.  Echoes of nothing we sent, the vehicle's own requests
+    when compensation.link_latency_s is unset.  Echoes of nothing we sent, the vehicle's own requests
     (tc1 = 0) and answers from another system are ignored."""
-    b = Bench(config(estimator={"filter": True, "predict": True}))
+    b = Bench(config(compensation={"filter": True, "predict": True}))
     b.heartbeat()
     assert b.loop._link_latency_s() == 0.0  # nothing measured yet
     for k, rtt in enumerate((0.040, 0.041, 0.300, 0.039, 0.040)):  # one slow answer among them
@@ -546,7 +546,7 @@ def test_timesync_round_trips_set_the_link_latency_of_the_delay_compensation() -
     ts = b.loop.summary_extra()["timesync"]
     assert ts["answers"] == 5
     assert ts["ignored"] == 1
-    fixed = Bench(config(estimator={"filter": True, "predict": True, "link_latency_s": 0.05}))
+    fixed = Bench(config(compensation={"filter": True, "predict": True, "link_latency_s": 0.05}))
     assert fixed.loop._link_latency_s() == 0.05  # a configured latency wins
 
 
@@ -1216,9 +1216,10 @@ def _fly_the_reference_over_a_slow_downlink(cfg: Config, *, down_s: float, up_s:
     return ends, statuses, samples
 
 
-@pytest.mark.parametrize("estimator", [{}, {"filter": True, "predict": True, "actuation_delay_s": 0.03}],
+@pytest.mark.parametrize("compensation", [{}, {"filter": True, "predict": True, "actuation_delay_s": 0.03}],
                          ids=["raw", "filter+predict"])
-def test_logged_error_compares_the_sample_with_the_reference_at_its_time(estimator: dict[str, Any]) -> None:
+def test_logged_error_compares_the_sample_with_the_reference_at_its_time(
+        compensation: dict[str, Any]) -> None:
     """A vehicle exactly on the reference at 0.6 m/s, its telemetry 45 ms old at every tick (50 Hz,
     40 ms downlink, a sample 5 ms before the tick): the logged x is the measured sample and x_ref
     the reference at the time the sample describes (its vehicle timestamp on the loop clock minus
@@ -1228,7 +1229,7 @@ def test_logged_error_compares_the_sample_with_the_reference_at_its_time(estimat
     ahead of the tick, with the delay compensation on)."""
     from mavguide.app.recorder import summarize
 
-    cfg = config(controller={"law": "lbsc"}, estimator=estimator,
+    cfg = config(controller={"law": "lbsc"}, compensation=compensation,
                  reference={"origin": "absolute", "speed": 0.6, "duration_s": 20.0})
     ends, statuses, samples = _fly_the_reference_over_a_slow_downlink(cfg, down_s=0.04, up_s=0.04)
     recs = [e.record for e in ends if e.record is not None and e.record.action == "guide"]
@@ -1243,7 +1244,7 @@ def test_logged_error_compares_the_sample_with_the_reference_at_its_time(estimat
         assert rec.t_ref_s == pytest.approx(tick - engaged, abs=1e-9)
         assert rec.t_x_s == pytest.approx(tv - engaged, abs=1e-6)  # the sample's own time
         ages.append(rec.t_ref_s - rec.t_x_s)
-        if estimator:  # the command was computed for the predicted state's time, ahead of the tick
+        if compensation:  # the command was computed for the predicted state's time, ahead of the tick
             assert rec.t_law_s > rec.t_ref_s + 0.03
         else:
             assert rec.t_law_s == rec.t_ref_s

@@ -129,7 +129,7 @@ def test_obstacles_are_drawn_beside_a_safe_reference_reproducibly(tmp_path: Path
 
 def test_a_run_over_the_link_flies_evaluates_linked_loop() -> None:
     """[truth.link] makes run_config (scenarios, sweeps) fly the runner's linked loop with
-    [estimator] in front: the same numbers as mavguide evaluate's fly_linked."""
+    [compensation] in front: the same numbers as mavguide evaluate's fly_linked."""
     from mavguide.app.evaluate import fly_linked
 
     cfg = config.load(config.find_config("default"))
@@ -138,7 +138,7 @@ def test_a_run_over_the_link_flies_evaluates_linked_loop() -> None:
                       "noise": {"pos_m": 0.01, "vel_m_s": 0.02},
                       "link": {"enabled": True, "rtt_s": 0.08}},
             "model": {"gain": list(cfg.model.gain), "tau_s": list(cfg.model.tau_s)},
-            "estimator": {"filter": True, "predict": True}}
+            "compensation": {"filter": True, "predict": True}}
     c = config.from_dict(data)
     ours = runner.summarize(runner.run_config(c, config.RunConfig(label="nmpc")))
     theirs = fly_linked(c, link=LinkSpec(rtt_s=0.08), seed=7)
