@@ -68,7 +68,25 @@ ARDUCOPTER_LAND = 9
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """HEARTBEAT.custom_mode of PX4 main mode ``main`` (and AUTO sub mode ``sub``)."""
+    """HEARTBEAT.custom_mode of a PX4 mode: main mode in byte 2, AUTO sub mode in byte 3.
+
+    Parameters
+    ----------
+    main : int
+        PX4 main mode (e.g. 6 = OFFBOARD, 4 = AUTO).
+    sub : int, optional
+        AUTO sub mode (e.g. 6 = LAND); 0 otherwise.
+
+    Returns
+    -------
+    int
+        ``main << 16 | sub << 24``.
+
+    Examples
+    --------
+    >>> px4_custom_mode(6)
+    393216
+    """
     return (int(main) & 0xFF) << 16 | (int(sub) & 0xFF) << 24
 
 
@@ -82,13 +100,38 @@ ARDUCOPTER_MODES: dict[str, int] = {name: num for num, name in ARDUCOPTER_MODE_N
 
 
 def mode_table(flavour: Flavour) -> dict[str, int]:
-    """Mode name -> custom_mode for ``flavour``."""
+    """Mode name -> HEARTBEAT.custom_mode for one autopilot.
+
+    Parameters
+    ----------
+    flavour : {"px4", "ardupilot"}
+        Whose encoding.
+
+    Returns
+    -------
+    dict of str to int
+        PX4: "OFFBOARD", "POSCTL", "AUTO.LAND", …; ArduCopter: "GUIDED", "LOITER", …
+    """
     return PX4_MODES if flavour == "px4" else ARDUCOPTER_MODES
 
 
 def mode_name(flavour: Flavour, custom_mode: int) -> str:
-    """Human-readable mode of HEARTBEAT.custom_mode; unknown values as ``MODE_n`` / ``MAIN_n``.
+    """Human-readable mode of HEARTBEAT.custom_mode.
 
+    Parameters
+    ----------
+    flavour : {"px4", "ardupilot"}
+        Whose encoding.
+    custom_mode : int
+        HEARTBEAT.custom_mode as the vehicle sends it.
+
+    Returns
+    -------
+    str
+        The mode's name; unknown values as ``MODE_n`` (ArduCopter) or ``MAIN_n`` / ``SUB_n`` (PX4).
+
+    Examples
+    --------
     >>> mode_name("px4", 6 << 16), mode_name("px4", (4 << 16) | (6 << 24)), mode_name("ardupilot", 99)
     ('OFFBOARD', 'AUTO.LAND', 'MODE_99')
     """
@@ -103,7 +146,22 @@ def mode_name(flavour: Flavour, custom_mode: int) -> str:
 
 
 def decode_set_mode(flavour: Flavour, main: int, sub: int = 0) -> str | None:
-    """Mode named by DO_SET_MODE param2 (main / mode number) and param3 (PX4 sub); None if unknown."""
+    """The mode a MAV_CMD_DO_SET_MODE names.
+
+    Parameters
+    ----------
+    flavour : {"px4", "ardupilot"}
+        Whose encoding.
+    main : int
+        param2: the PX4 main mode, or the ArduCopter mode number.
+    sub : int, optional
+        param3: the PX4 AUTO sub mode.
+
+    Returns
+    -------
+    str or None
+        The mode's name, or None for an unknown mode.
+    """
     if flavour == "ardupilot":
         return ARDUCOPTER_MODE_NUMBERS.get(int(main))
     if int(main) == PX4_MAIN_AUTO:
@@ -113,7 +171,15 @@ def decode_set_mode(flavour: Flavour, main: int, sub: int = 0) -> str | None:
 
 
 def is_guided_mode(flavour: Flavour, custom_mode: int) -> bool:
-    """True when the vehicle follows external setpoints: PX4 OFFBOARD or ArduCopter GUIDED."""
+    """True when the vehicle follows external setpoints: PX4 OFFBOARD or ArduCopter GUIDED.
+
+    Parameters
+    ----------
+    flavour : {"px4", "ardupilot"}
+        Whose encoding.
+    custom_mode : int
+        HEARTBEAT.custom_mode.
+    """
     cm = int(custom_mode)
     if flavour == "ardupilot":
         return cm == ARDUCOPTER_GUIDED
@@ -121,7 +187,15 @@ def is_guided_mode(flavour: Flavour, custom_mode: int) -> bool:
 
 
 def is_land_mode(flavour: Flavour, custom_mode: int) -> bool:
-    """True for PX4 AUTO.LAND or ArduCopter LAND."""
+    """True for PX4 AUTO.LAND or ArduCopter LAND.
+
+    Parameters
+    ----------
+    flavour : {"px4", "ardupilot"}
+        Whose encoding.
+    custom_mode : int
+        HEARTBEAT.custom_mode.
+    """
     cm = int(custom_mode)
     if flavour == "ardupilot":
         return cm == ARDUCOPTER_LAND

@@ -31,7 +31,25 @@ SIGNING_EPOCH_UNIX_S = 1_420_070_400
 
 
 def key_from_text(text: str) -> bytes:
-    """The 32-byte secret key of a key file's text (hex key or passphrase); ValueError if empty."""
+    """The 32-byte secret key of a key file's text.
+
+    Parameters
+    ----------
+    text : str
+        The file's content: 64 hexadecimal characters are the key itself; anything else is a
+        passphrase whose SHA-256 is the key (MAVProxy's ``signing setup PASSPHRASE``). Surrounding
+        whitespace is ignored.
+
+    Returns
+    -------
+    bytes
+        The 32-byte key.
+
+    Raises
+    ------
+    ValueError
+        For an empty file.
+    """
     t = text.strip()
     if not t:
         raise ValueError("signing key file is empty")
@@ -41,13 +59,43 @@ def key_from_text(text: str) -> bytes:
 
 
 def signing_timestamp(unix_time_s: float) -> int:
-    """MAVLink signing timestamp (10 µs units since 2015-01-01) of a Unix time (s)."""
+    """The MAVLink 2 signing timestamp of a Unix time.
+
+    Parameters
+    ----------
+    unix_time_s : float
+        Seconds since 1970-01-01 UTC (the wall clock).
+
+    Returns
+    -------
+    int
+        10 µs units since 2015-01-01 00:00 UTC (never negative).
+    """
     return max(0, int((unix_time_s - SIGNING_EPOCH_UNIX_S) * 1e5))
 
 
 def enable_signing(mav: Any, key: bytes, *, unix_time_s: float, link_id: int = 0) -> None:
-    """Sign everything ``mav`` sends with ``key`` and refuse unsigned / wrongly signed input
-    (except :data:`ACCEPT_UNSIGNED`).  ``mav`` is a pymavlink ``MAVLink`` object."""
+    """Sign everything ``mav`` sends, and refuse unsigned or wrongly signed input.
+
+    Unsigned RADIO_STATUS and RADIO (:data:`ACCEPT_UNSIGNED`) are still accepted: SiK radios cannot
+    sign them.
+
+    Parameters
+    ----------
+    mav : pymavlink MAVLink
+        The dialect object of the link.
+    key : bytes
+        The 32-byte secret key (:func:`key_from_text`).
+    unix_time_s : float
+        The wall clock now (s since 1970): the first outgoing timestamp.
+    link_id : int, optional
+        The link id of the signature (0–255).
+
+    Raises
+    ------
+    ValueError
+        For a key that is not 32 bytes.
+    """
     if len(key) != 32:
         raise ValueError("a MAVLink 2 signing key has 32 bytes")
     mav.signing.secret_key = bytes(key)
