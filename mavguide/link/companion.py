@@ -232,6 +232,7 @@ class Companion:
         self.stop_commands: tuple[CommandRequest, ...] = ()
         self._mode_owned = False  # in OFFBOARD/GUIDED on our behalf: leaving it is a takeover
         self._armed_seen = False  # armed while owned: a disarm is a takeover
+        self._takeover_why = ""  # what the takeover saw: "mode POSCTL" / "disarm"
 
     @property
     def landed_state(self) -> int | None:
@@ -325,17 +326,21 @@ class Companion:
         self.reboots.reset()
         self.streams.reset()
         self.estimate.new_estimate()
-        what = (f"vehicle rebooted ({stream.name} time_boot_ms {old_ms} -> {boot_ms} with a new "
-                "heartbeat): telemetry intervals requested again")
+        what = f"vehicle rebooted ({stream.name} time_boot_ms {old_ms} -> {boot_ms} with a new heartbeat)"
+        again = "telemetry intervals requested again"
         if self.phase in (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING):
-            self._terminal(Phase.REBOOT, what + "; stopped commanding; restart the daemon to fly again")
+            self._terminal(Phase.REBOOT,
+                           f"{what}: stopped commanding; restart the daemon to fly again; {again}")
         elif self.phase in (Phase.LOST, Phase.TAKEOVER):
-            # the silence or the mode change was the reboot: say so, keep the link's intervals up
+            # what stopped the commanding (the silence, the mode the vehicle came back in) was the
+            # reboot: say so, keep the link's intervals up
+            seen = ("the telemetry silence before was the reboot" if self.phase is Phase.LOST else
+                    f"the {self._takeover_why} that stopped the commanding was the reboot, not the pilot")
             self.phase = Phase.REBOOT
-            self.reason = f"{what} (seen first as: {self.reason})"
+            self.reason = f"{what}: {seen}; restart the daemon to fly again; {again}"
             self._event("warning", self.reason)
         else:
-            self._event("warning", what)
+            self._event("warning", f"{what}: {again}")
 
     def _on_ack(self, msg: Any, now_s: float) -> None:
         if int(getattr(msg, "target_component", 0)) not in (0, COMPANION_COMPONENT_ID):
@@ -430,6 +435,9 @@ class Companion:
             self._armed_seen = self._armed_seen or v.armed
             if not v.guided or (self._armed_seen and not v.armed):
                 why = f"mode {v.mode}" if not v.guided else "disarmed"
+                self._takeover_why = f"mode {v.mode}" if not v.guided else "disarm"
+                if not self.state_fresh(now_s):  # after a silence: a reboot comes back like this too
+                    why += f"; no fresh telemetry for {self.state_age_s(now_s):.1f} s"
                 return self._terminal(Phase.TAKEOVER,
                                       f"pilot takeover ({why}): stopped commanding; restart to fly again")
         if self.phase is Phase.LANDING:
