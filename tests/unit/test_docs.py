@@ -398,3 +398,36 @@ def test_every_module_of_the_pure_core_has_an_api_section(package: str) -> None:
     mods = sorted(p.stem for p in (ROOT / "mavguide" / package).glob("*.py") if p.stem != "__init__")
     missing = [m for m in mods if f"::: mavguide.{package}.{m}\n" not in page]
     assert not missing, f"docs/api/{package}.md lacks {missing}: add a `::: mavguide.{package}.NAME` line"
+
+
+FILE_SUFFIXES = {"csv", "toml", "json", "txt", "png", "tlog", "py", "md", "ulg", "parquet", "jsonl"}
+NOT_KEYS = {"obstacles.requested", "obstacles.placed"}  # columns of a sweep's rows.csv
+
+
+def test_every_config_key_the_docs_name_exists() -> None:
+    """A key named in the docs (`` `controller.alpha1` ``, `` `[compensation]` ``) is in the schema:
+    a renamed or removed key fails here until the docs follow."""
+    import dataclasses
+
+    from mavguide.config import REMOVED_KEYS, Config
+
+    keys = {key for key, *_ in describe()}
+    sections = {f.name for f in dataclasses.fields(Config)} | {k.split(".")[0] for k in REMOVED_KEYS}
+    known = keys | {k.rsplit(".", i)[0] for k in keys for i in range(1, k.count(".") + 1)}
+    known |= {k.replace("[]", "") for k in known}
+    names = "|".join(sorted(sections))
+    pattern = re.compile(r"`\[{0,2}((?:" + names + r")(?:\.[a-z_0-9]+)*)(?:\[\d*\])?\]{0,2}`")
+    bad = []
+    for path in USER_DOCS:
+        if path.name == "configuration.md":
+            continue
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            for m in pattern.finditer(line):
+                name = m.group(1)
+                if "." not in name and not m.group(0).startswith("`["):
+                    continue  # a bare word such as `model` or `sim` in prose
+                if name.rsplit(".", 1)[-1] in FILE_SUFFIXES or name in NOT_KEYS:
+                    continue
+                if name not in known or name in REMOVED_KEYS:
+                    bad.append(f"{path.relative_to(ROOT)}:{n}: {m.group(0)}")
+    assert not bad, "the docs name config keys the schema does not have:\n" + "\n".join(bad)
