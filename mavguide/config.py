@@ -513,8 +513,40 @@ class SimConfig:
         None, "rate of the vehicle's own TIMESYNC requests (Hz; 0 = none); default the flavour's: PX4 10 "
         "(onboard link), ArduPilot 0.1", ge=0.0, le=100.0,
     )
-    offboard_loss_action: Literal["position", "hold", "land"] = _r(
-        "position", "PX4 COM_OBL_RC_ACT: mode after offboard loss (0 Position, 5 Hold, 4 Land)"
+    offboard_loss_action: Literal["position", "altitude", "stabilized", "return", "land", "hold"] = _r(
+        "position", "PX4 COM_OBL_RC_ACT: failsafe after offboard loss (0 Position, 1 Altitude, 2 Stabilized, "
+        "3 Return, 4 Land, 5 Hold); Position/Altitude/Stabilized need RC, else rc_loss_action"
+    )
+    # --- PX4 behaviours of issue 18 (sim/px4.py has the sources)
+    rc_link: bool = _r(
+        False, "PX4: a manual control (RC) link is present; without one a Position/Altitude/Stabilized "
+        "offboard-loss fallback becomes NAV_RCL_ACT's (rc_loss_action)"
+    )
+    rc_loss_action: Literal["disabled", "hold", "return", "land"] = _r(
+        "return", "PX4 NAV_RCL_ACT (0 disabled, 1 Hold, 2 Return, 3 Land); Hold/Return fall through to Land "
+        "without a global position"
+    )
+    spoolup_time_s: float = _r(
+        0.0, "PX4 COM_SPOOLUP_TIME: no thrust this long after arming (s); PX4's default is 1.0",
+        ge=0.0, le=30.0,
+    )
+    takeoff_ramp_s: float = _r(
+        0.0, "PX4 MPC_TKO_RAMP_T: climb-rate limit ramp of a takeoff, from -g/MPC_Z_VEL_P_ACC (s); 0 = none; "
+        "PX4's default is 3.0", ge=0.0, le=30.0,
+    )
+    takeoff_tilt_max_deg: float = _r(
+        12.0, "PX4 MPC_TILTMAX_LND: tilt limit until the takeoff ramp ends (deg)", gt=0.0, le=90.0
+    )
+    disarm_land_s: float = _r(
+        2.0, "PX4 COM_DISARM_LAND: disarm this long after landing, any mode (s); 0 = never", ge=0.0, le=600.0
+    )
+    firmware_version: tuple[int, int, int] | None = _r(
+        None, "(major, minor, patch) in AUTOPILOT_VERSION; default the flavour's (PX4 1.15.0, ArduCopter "
+        "4.5.7); PX4 1.12.0 rotates BODY_NED velocity by the full attitude", ge=0, le=255,
+    )
+    tilt_drag_per_s: float = _r(
+        0.3, "linear drag the simulated attitude balances, tilt = atan((a + c*v)/g) (ATTITUDE) (1/s)",
+        ge=0.0, le=5.0,
     )
 
 

@@ -17,8 +17,16 @@ Behaviour sources (``../shared/MAVLINK.md`` and the upstream code cited at each 
 - PX4 ``Commander.cpp``: a DO_SET_MODE the state machine refuses is answered
   ``MAV_RESULT_TEMPORARILY_REJECTED``.
 - PX4 ``HealthAndArmingChecks/checks/offboardCheck.cpp``: the offboard signal is present iff
-  a setpoint arrived less than COM_OF_LOSS_T ago; OFFBOARD cannot be entered without it, and
-  losing it in OFFBOARD runs the failsafe (here: Hold, i.e. AUTO.LOITER).
+  a setpoint arrived less than COM_OF_LOSS_T ago; armed, OFFBOARD cannot be entered without it,
+  and losing it in OFFBOARD runs the failsafe chain of :func:`mavguide_sim.px4.offboard_loss_mode`
+  until the signal returns (then the vehicle is back in OFFBOARD by itself).
+- PX4 ``UserModeIntention::change``: any mode change is accepted while disarmed; the refusal
+  comes at arming (:func:`mavguide_sim.px4.arming_refusal`), with a STATUSTEXT.  On disarm the
+  intended mode goes back to the last one that allows arming (``UserModeIntention::onDisarm``).
+- PX4 ``Commander::handleAutoDisarm``: after a takeoff, disarm COM_DISARM_LAND after landing in
+  any mode; before one, COM_DISARM_PRFLT after arming.
+- PX4 ``MulticopterPositionControl::Run`` with ``TakeoffHandling`` (:mod:`mavguide_sim.px4`):
+  spool-up, the takeoff ramp and its tilt limit.
 - ArduCopter ``GCS_MAVLink_Copter.cpp`` ``handle_message_set_position_target_local_ned``:
   ignored unless in a guided mode; unsupported input (other frame, force, non-finite
   velocity, no usable field) "stops" the vehicle (``mode_guided.init(true)``).
@@ -37,14 +45,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import SimConfig
+from mavguide.config import ModelParams, SimConfig
 from mavguide.link.codec import mavlink2
 from mavguide.link.frames import body_velocity_from_inertial
 from mavguide.link.modes import ARDUCOPTER_MODES, PX4_MODES, Flavour, decode_set_mode, mode_table
-from mavguide_sim import telemetry
+from mavguide_sim import px4, telemetry
 from mavguide_sim.modes import ARDU_ARMABLE, behaviour_table, mode_names
 from mavguide_sim.position_loops import to_point, track
-from mavguide_sim.setpoints import Target, parse_setpoint
+from mavguide_sim.setpoints import MAX_SPEED_Z_M_S, Target, parse_setpoint
 from mavguide_sim.streams import StreamSchedule
 from mavguide_sim.telemetry import ID, Outgoing, Stream, build
 
@@ -81,11 +89,13 @@ _CMD_RTL = mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH  # 20
 _FORCE_MAGIC = 21196  # ARM_DISARM param2: force (both stacks)
 
 #: PX4 modes that need a global position (ModeUtil/mode_requirements.cpp: mode_req_global_position)
-_PX4_NEEDS_GLOBAL = frozenset({"AUTO.LOITER", "AUTO.RTL", "AUTO.TAKEOFF", "AUTO.MISSION"})
+_PX4_NEEDS_GLOBAL = frozenset({"AUTO.LOITER", "AUTO.RTL", "AUTO.MISSION"})
 #: ArduCopter modes with requires_GPS() (a position estimate): refused without an EKF origin
 _ARDU_NEEDS_POSITION = frozenset({"GUIDED", "LOITER", "POSHOLD", "BRAKE", "RTL"})
-#: COM_OBL_RC_ACT: 0 Position, 5 Hold, 4 Land (failsafe.cpp fromOffboardLossActParam)
-_PX4_OFFBOARD_LOSS = {"position": "POSCTL", "hold": "AUTO.LOITER", "land": "AUTO.LAND"}
+#: the version AUTOPILOT_VERSION reports without sim.firmware_version
+_DEFAULT_VERSION = {"px4": (1, 15, 0), "ardupilot": (4, 5, 7)}
+#: MulticopterPositionControl::Run: a setpoint older than this does not ask for a takeoff (s)
+_PX4_TAKEOFF_SETPOINT_AGE_S = 1.0
 _FALL_SPEED_M_S = 3.0  # a disarmed vehicle in the air comes down (crudely)
 _ON_GROUND_M = 1e-6
 
@@ -107,6 +117,10 @@ class Autopilot:
         z (ENU, up) of the ground in this (the estimator's local) frame; home sits on it.
     powered_up_in_air
         True after a reboot: the vehicle boots disarmed wherever it is (motors stopped).
+    plant
+        The vehicle's true K, τ (heading frame): the simulated attitude (ATTITUDE roll and pitch,
+        PX4 1.12.0's BODY_NED rotation) and the takeoff tilt limit need the acceleration a
+        command makes; None: level attitude, no tilt limit.
 
     Notes
     -----
@@ -124,6 +138,7 @@ class Autopilot:
         now: float,
         ground_z_enu_m: float = 0.0,
         powered_up_in_air: bool = False,
+        plant: ModelParams | None = None,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError("system_id must be in 1..255")
@@ -145,6 +160,23 @@ class Autopilot:
         #: the EKF has an origin: from GPS, or (ArduPilot without GPS) from SET_GPS_GLOBAL_ORIGIN
         self.ekf_origin_set = cfg.gps or self.flavour == "px4"
         self.mode = ("AUTO.LOITER" if self.flavour == "px4" else ("LOITER" if airborne else "STABILIZE"))
+        #: PX4: the user's intended mode (UserModeIntention); the HEARTBEAT shows :attr:`mode`
+        #: (nav_state), which a failsafe replaces while :attr:`failsafe`
+        self.user_mode = self.mode
+        self.failsafe = False
+        self._mode_after_disarm = self.mode
+        self.plant = plant
+        self.firmware_version: tuple[int, int, int] = tuple(  # type: ignore[assignment]
+            cfg.firmware_version or _DEFAULT_VERSION[self.flavour])
+        #: roll, pitch (rad, FRD) the last command tilts the vehicle to (ATTITUDE reports them)
+        self.attitude_rp_rad = (0.0, 0.0)
+        self._takeoff = px4.TakeoffHandling(cfg.spoolup_time_s, cfg.takeoff_ramp_s, 4.0)
+        if airborne:
+            self._takeoff.update(float(now), armed=True, landed=False, want_takeoff=False, skip=True)
+        self._taken_off = bool(airborne)  # Commander::_have_taken_off_since_arming
+        self._rtl_landing = False  # PX4 RTL at home: descending (still AUTO.RTL)
+        self._statustext_id = 0  # PX4 STATUSTEXT.hpp: id of the next (possibly chunked) text
+        self._armed_s = float(now) if airborne else -math.inf
         self._hold_pos: NDArray[np.float64] = x0[0:3].copy()
         self._hold_yaw_s = 0.0
         self.target: Target | None = None  # the setpoint being tracked (track modes)
@@ -276,7 +308,9 @@ class Autopilot:
         if self.flavour == "ardupilot" and self._behaviour.get(self.mode) != "track":
             self.counters["ignored"] += 1  # ArduCopter: only in guided modes
             return
-        target = parse_setpoint(msg, self.flavour, self._x)
+        full = self.flavour == "px4" and px4.body_ned_full_attitude(self.firmware_version)
+        target = parse_setpoint(msg, self.flavour, self._x,
+                                attitude_rp_rad=self.attitude_rp_rad if full else None)
         if target is None:
             self.counters["setpoints_rejected"] += 1
             if self.flavour == "ardupilot":
@@ -375,14 +409,19 @@ class Autopilot:
                     and self.mode in _ARDU_NEEDS_POSITION and not force):
                 self._statustext("PreArm: Need Position Estimate", mavlink2.MAV_SEVERITY_CRITICAL)
                 return _FAILED
-            if self.flavour == "px4" and self._behaviour[self.mode] in ("land", "rtl") and not force:
-                return _TEMP_REJECTED
-            if self.flavour == "px4" and not self.cfg.gps and self.mode in _PX4_NEEDS_GLOBAL and not force:
-                # HealthAndArmingChecks: the selected mode's requirements must be met to arm
-                self._statustext("Arming denied: mode needs global position", mavlink2.MAV_SEVERITY_CRITICAL)
-                return _DENIED
+            if self.flavour == "px4" and not force:
+                why = px4.arming_refusal(self.mode, self.cfg, offboard_signal=self.offboard_signal(now))
+                if why:
+                    # Commander::arm: canArm(nav_state) failed; the reason itself goes out as an
+                    # event (modeCheck.cpp), the STATUSTEXT is generic; ACK TEMPORARILY_REJECTED
+                    log.info("arming refused in %s: %s", self.mode, why)
+                    self._statustext("Arming denied: Resolve system health failures first",
+                                     mavlink2.MAV_SEVERITY_CRITICAL)
+                    return _TEMP_REJECTED
             self.armed = True
             self._ground_since = now if self.on_ground() else None
+            self._armed_s = now
+            self._taken_off = not self.on_ground()
             log.info("armed (%s)", self.mode)
             return _ACCEPTED
         if not self.armed:
@@ -395,8 +434,13 @@ class Autopilot:
     def _disarm(self, why: str) -> None:
         self.armed = False
         self._guided_takeoff = False
-        if self.flavour == "px4" and self._behaviour[self.mode] in ("land", "rtl", "takeoff"):
-            self._enter("AUTO.LOITER", 0.0)
+        if self.flavour == "px4":
+            # UserModeIntention::onDisarm: back to the last intended mode that allows arming;
+            # no failsafe while disarmed (FailsafeBase::getSelectedAction)
+            self.failsafe = False
+            self.user_mode = self._mode_after_disarm
+            if self.mode != self.user_mode:
+                self._enter(self.user_mode, 0.0)
         log.info("disarmed (%s)", why)
 
     def _set_mode_command(self, p1: float, p2: float, p3: float, now: float) -> int:
@@ -410,10 +454,13 @@ class Autopilot:
         return self._switch(name, now, reject=True)
 
     def can_enter(self, name: str, now: float) -> bool:
-        """Whether the stack would accept a switch to mode ``name`` right now."""
+        """Whether the stack would accept a switch to mode ``name`` right now (PX4: any known
+        mode while disarmed, ``UserModeIntention::change``; armed, one that can run)."""
         beh = self._behaviour.get(name)
         if beh is None:
             return False
+        if self.flavour == "px4" and not self.armed:
+            return True
         if self.flavour == "px4" and name == "OFFBOARD":
             return self.offboard_signal(now)  # offboardCheck.cpp: needs a recent setpoint
         if self.flavour == "px4" and not self.cfg.gps and name in _PX4_NEEDS_GLOBAL:
@@ -425,7 +472,7 @@ class Autopilot:
         return True
 
     def _switch(self, name: str, now: float, *, reject: bool) -> int:
-        if name == self.mode:
+        if name == self.mode and not (self.flavour == "px4" and self.failsafe):
             return _ACCEPTED
         if not self.can_enter(name, now):
             if reject:
@@ -433,7 +480,17 @@ class Autopilot:
                 self._statustext(f"Switching to {name} is currently not possible: {what}",
                                  mavlink2.MAV_SEVERITY_CRITICAL)
             return self._refused()
-        self._enter(name, now)
+        if self.flavour == "px4":
+            # UserModeIntention::change: the new intended mode; a user mode change during a
+            # failsafe is a takeover (the fallback of the old mode no longer applies)
+            self.user_mode = name
+            if not (px4.prevents_arming(name) or self._behaviour[name] == "takeoff"):
+                self._mode_after_disarm = name
+            if self.failsafe:
+                log.info("failsafe ended by a mode change to %s", name)
+            self.failsafe = False
+        if name != self.mode:
+            self._enter(name, now)
         return _ACCEPTED
 
     def _enter(self, name: str, now: float) -> None:
@@ -441,6 +498,7 @@ class Autopilot:
         self.mode = name
         self._hold_pos = self._x[0:3].copy()
         self._guided_takeoff = False
+        self._rtl_landing = False
         if self._behaviour[name] == "track":
             # entering OFFBOARD/GUIDED: PX4 flies the streamed setpoint; ArduCopter stops
             # (guided init) until a new target arrives.
@@ -463,7 +521,7 @@ class Autopilot:
             self._takeoff_alt_m = max(rel, 0.5)
             if not self.armed:
                 return _TEMP_REJECTED
-            self._enter("AUTO.TAKEOFF", now)
+            self._auto_transition("AUTO.TAKEOFF", now)
             return _ACCEPTED
         # ArduCopter: GUIDED, armed, landed; param7 = altitude above home (m)
         if self.mode != "GUIDED" or not self.armed or not math.isfinite(alt_param) or alt_param <= 0.0:
@@ -474,9 +532,76 @@ class Autopilot:
         self._hold_pos = self._x[0:3].copy()
         return _ACCEPTED
 
+    def _auto_transition(self, name: str, now: float) -> None:
+        """A mode change of the stack's own (takeoff done, RTL at home, NAV_TAKEOFF): PX4's
+        intended mode follows it unless a failsafe flies (its end returns to the user's)."""
+        if self.flavour == "px4" and not self.failsafe:
+            self.user_mode = name
+        self._enter(name, now)
+
+    def _px4_failsafe(self, now: float) -> None:
+        """PX4's offboard-loss failsafe (``Failsafe::checkModeFallback``, mode chain in
+        :func:`mavguide_sim.px4.offboard_loss_mode`): while armed with the intended mode OFFBOARD
+        and no offboard signal, fly the fallback; it clears when the condition does (setpoints
+        again: back to OFFBOARD by itself) or on disarm; none while disarmed."""
+        lost = self.user_mode == "OFFBOARD" and not self.offboard_signal(now)
+        if self.armed and lost and not self.failsafe:
+            fallback = px4.offboard_loss_mode(self.cfg)
+            if fallback is None:
+                return  # NAV_RCL_ACT disabled without RC: no action, the last setpoint flies on
+            self.failsafe = True
+            # FailsafeBase::notifyUser: mavlink_log_critical "Failsafe activated" (the cause and
+            # the new mode go out as an event)
+            self._statustext("Failsafe activated", mavlink2.MAV_SEVERITY_CRITICAL)
+            log.info("failsafe: offboard signal lost -> %s", fallback)
+            self._enter(fallback, now)
+        elif self.failsafe and not lost:
+            self.failsafe = False
+            log.info("failsafe cleared (offboard signal back): %s", self.user_mode)
+            if self.mode != self.user_mode:
+                self._enter(self.user_mode, now)
+
+    def _px4_want_takeoff(self, now: float, x: NDArray[np.float64]) -> bool:
+        """``MulticopterPositionControl::Run``: OFFBOARD wants a takeoff while a setpoint less
+        than 1 s old climbs (velocity up, or a position above); AUTO.TAKEOFF always."""
+        beh = self._behaviour[self.mode]
+        if beh == "takeoff":
+            return True
+        tg = self.target
+        if beh != "track" or tg is None or self.last_setpoint_s is None:
+            return False
+        if now - self.last_setpoint_s >= _PX4_TAKEOFF_SETPOINT_AGE_S:
+            return False
+        up = tg.vel_enu_m_s is not None and float(tg.vel_enu_m_s[2]) > 0.0
+        return up or (tg.pos_enu_m is not None and float(tg.pos_enu_m[2]) > float(x[2]))
+
+    def _px4_auto_disarm(self, now: float, x: NDArray[np.float64]) -> None:
+        """``Commander::handleAutoDisarm``: taken off since arming -> COM_DISARM_LAND after landing
+        (any mode); not yet -> COM_DISARM_PRFLT after arming."""
+        if not self.on_ground(x):
+            self._taken_off = True
+            return
+        if self._taken_off:
+            if self.cfg.disarm_land_s > 0 and self._ground_since is not None \
+                    and now - self._ground_since >= self.cfg.disarm_land_s:
+                self._statustext("Disarmed by landing", mavlink2.MAV_SEVERITY_INFO)
+                self._disarm("landed")
+        elif self.cfg.auto_disarm_s > 0 and now - self._armed_s > self.cfg.auto_disarm_s:
+            self._statustext("Disarmed by auto preflight disarming", mavlink2.MAV_SEVERITY_INFO)
+            self._disarm("auto-disarm on the ground")
+
     def _statustext(self, text: str, severity: int) -> None:
-        msg = mavlink2.MAVLink_statustext_message(severity, text.encode()[:50])
-        self._pending.append(Outgoing(msg, "all"))
+        """STATUSTEXT to every peer; PX4 (``streams/STATUSTEXT.hpp``) sends a text longer than 50
+        characters in 50-character chunks sharing one ``id`` (counted from 0), ``chunk_seq`` 0, 1, …;
+        ArduPilot's texts are cut at 50."""
+        raw = text.encode()
+        if self.flavour != "px4":
+            self._pending.append(Outgoing(mavlink2.MAVLink_statustext_message(severity, raw[:50]), "all"))
+            return
+        tid, self._statustext_id = self._statustext_id, (self._statustext_id + 1) & 0xFFFF
+        for seq, i in enumerate(range(0, max(len(raw), 1), 50)):
+            msg = mavlink2.MAVLink_statustext_message(severity, raw[i:i + 50], tid, seq)
+            self._pending.append(Outgoing(msg, "all"))
 
     def _drain(self) -> list[Outgoing]:
         out, self._pending = self._pending, []
@@ -493,35 +618,51 @@ class Autopilot:
             _, name = self._events.pop(0)
             res = self._switch(name.upper(), now, reject=True)
             log.info("pilot switched to %s at t=%.2f s: %s", name, t, "ok" if res == _ACCEPTED else "refused")
+        if self.flavour == "px4":
+            self._px4_failsafe(now)
         beh = self._behaviour[self.mode]
-        if self.flavour == "px4" and self.mode == "OFFBOARD" and not self.offboard_signal(now):
-            # failsafe/failsafe.cpp Failsafe::checkModeFallback -> fromOffboardLossActParam(COM_OBL_RC_ACT)
-            fallback = _PX4_OFFBOARD_LOSS[self.cfg.offboard_loss_action]
-            self._statustext(f"Failsafe: no offboard signal, {fallback}", mavlink2.MAV_SEVERITY_WARNING)
-            self._enter(fallback, now)
         if self.armed and self.on_ground(x):
             if self._ground_since is None:
                 self._ground_since = now
-            elif beh == "land" and now - self._ground_since > 2.0:
-                self._disarm("landed")  # COM_DISARM_LAND / ArduCopter land-complete disarm
+        else:
+            self._ground_since = None
+        if self.armed and self.flavour == "px4":
+            self._px4_auto_disarm(now, x)
+        elif self.armed and self._ground_since is not None:
+            if beh == "land" and now - self._ground_since > 2.0:
+                self._disarm("landed")  # ArduCopter land-complete disarm
             elif self.cfg.auto_disarm_s > 0 and now - self._ground_since > self.cfg.auto_disarm_s:
                 self._statustext("Disarmed by auto preflight disarming", mavlink2.MAV_SEVERITY_INFO)
                 self._disarm("auto-disarm on the ground")
-        else:
-            self._ground_since = None
+        beh = self._behaviour[self.mode]
+        if self.flavour == "px4":
+            landed = self.on_ground(x)
+            in_air_unramped = self.armed and not landed and self._takeoff.state < px4.TakeoffState.RAMPUP
+            self._takeoff.update(now, armed=self.armed, landed=landed,
+                                 want_takeoff=self._px4_want_takeoff(now, x),
+                                 skip=beh == "zero" or in_air_unramped)
         if beh == "takeoff" and self.height_m(x) >= self._takeoff_alt_m - 0.05:
-            self._enter("AUTO.LOITER", now)
+            self._auto_transition("AUTO.LOITER", now)
         if self._guided_takeoff and self.height_m(x) >= self._takeoff_alt_m - 0.05:
             self._guided_takeoff = False
             self._hold_pos = np.array([x[0], x[1], self.home_enu_m[2] + self._takeoff_alt_m])
             log.info("GUIDED takeoff complete at %.2f m", x[2])
         if beh == "rtl" and float(np.linalg.norm(x[0:2] - self._hold_pos[0:2])) < 0.3:
-            self._enter("AUTO.LAND" if self.flavour == "px4" else "LAND", now)
+            if self.flavour == "px4":
+                self._rtl_landing = True  # PX4 RTL lands at home in AUTO.RTL (RTL's land phase)
+            else:
+                self._enter("LAND", now)
         return self._drain()
 
     def command(self, now: float, state: ArrayLike) -> NDArray[np.float64]:
-        """The input u = [u_x, u_y, u_z, u_ψ] (heading-frame FLU m/s, rad/s CCW) applied now."""
+        """The input u = [u_x, u_y, u_z, u_ψ] (heading-frame FLU m/s, rad/s CCW) applied now;
+        also sets :attr:`attitude_rp_rad`, the tilt that command makes."""
         x = np.asarray(state, dtype=float)
+        u = self._law(now, x)
+        self.attitude_rp_rad = self._tilt(u, x)
+        return u
+
+    def _law(self, now: float, x: NDArray[np.float64]) -> NDArray[np.float64]:
         psi = float(x[3])
         if not self.armed:
             if self.on_ground(x):
@@ -538,18 +679,67 @@ class Autopilot:
         elif beh == "land":
             vel = to_point(self.cfg, np.array([*self._hold_pos[0:2], x[2]]), x)
             vel[2] = -self.cfg.land_speed_m_s
+        elif beh == "rtl" and self._rtl_landing:
+            vel = to_point(self.cfg, np.array([*self._hold_pos[0:2], x[2]]), x)
+            vel[2] = -self.cfg.land_speed_m_s
         elif beh == "rtl":
             vel = to_point(self.cfg, self._hold_pos, x)
         elif beh == "track":
             age_s = now - self._target_s
             vel, yaw_rate = track(self.cfg, self.flavour, self.target, age_s, self._hold_pos, x)
+        if self.flavour == "px4" and beh != "zero":
+            # MulticopterPositionControl::Run + TakeoffHandling: before the ramp the setpoint is
+            # replaced by "no thrust"; during it the climb rate is limited (from -g/MPC_Z_VEL_P_ACC)
+            if self._takeoff.no_thrust and self.on_ground(x):
+                return np.zeros(4)
+            vel[2] = min(float(vel[2]), self._takeoff.climb_limit_m_s(MAX_SPEED_Z_M_S))
         u = np.array([*body_velocity_from_inertial(vel, psi), yaw_rate])
         if self.on_ground(x) and self.flavour == "ardupilot" and beh == "track" and not self._guided_takeoff:
             # ArduCopter GUIDED on the ground: make_safe_ground_handling() until NAV_TAKEOFF
             return np.zeros(4)
         if self.on_ground(x) and u[2] <= 0.0:
             return np.zeros(4)  # sitting on the ground: nothing moves until it climbs
+        if self.flavour == "px4" and self._takeoff.tilt_limited:
+            u = self._limit_tilt(u, x, self.cfg.takeoff_tilt_max_deg)  # MPC_TILTMAX_LND
         return u
+
+    def _horizontal_acc(self, u: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Heading-frame horizontal acceleration (2,) m/s² that ``u`` makes under the true
+        first-order model, a = (K·u − v)/τ (zero without :attr:`plant`)."""
+        if self.plant is None:
+            return np.zeros(2)
+        k = np.asarray(self.plant.gain[0:2], dtype=float)
+        tau = np.asarray(self.plant.tau_s[0:2], dtype=float)
+        return (k * u[0:2] - x[4:6]) / tau
+
+    def _limit_tilt(self, u: NDArray[np.float64], x: NDArray[np.float64],
+                    tilt_deg: float) -> NDArray[np.float64]:
+        """``u`` with its horizontal part reduced so the acceleration it makes needs at most
+        ``tilt_deg`` of tilt (``PositionControl`` limits the thrust vector's tilt)."""
+        if self.plant is None:
+            return u
+        a = self._horizontal_acc(u, x)
+        a_max = px4.horizontal_acc_limit_m_s2(tilt_deg)
+        n = float(np.linalg.norm(a))
+        if n <= a_max:
+            return u
+        k = np.asarray(self.plant.gain[0:2], dtype=float)
+        tau = np.asarray(self.plant.tau_s[0:2], dtype=float)
+        out = u.copy()
+        out[0:2] = (x[4:6] + tau * a * (a_max / n)) / k
+        return out
+
+    def _tilt(self, u: NDArray[np.float64], x: NDArray[np.float64]) -> tuple[float, float]:
+        """(roll, pitch) rad, FRD Euler angles of a thrust vector that makes the horizontal
+        acceleration of ``u`` plus a linear drag ``sim.tilt_drag_per_s``·v, holding altitude:
+        pitch = atan2(−a_fwd, g), roll = asin(a_right / |(a, g)|)."""
+        if self.plant is None or self.on_ground(x):
+            return (0.0, 0.0)
+        a = self._horizontal_acc(u, x) + self.cfg.tilt_drag_per_s * x[4:6]
+        a_fwd, a_right = float(a[0]), -float(a[1])  # FLU left -> FRD right
+        g = px4.GRAVITY_M_S2
+        roll = math.asin(a_right / math.sqrt(a_fwd * a_fwd + a_right * a_right + g * g))
+        return (roll, math.atan2(-a_fwd, g))
 
     # ------------------------------------------------------------------ telemetry
 
@@ -584,7 +774,7 @@ class Autopilot:
             return mavlink2.MAV_LANDED_STATE_ON_GROUND
         if self.armed and (beh == "takeoff" or self._guided_takeoff):
             return mavlink2.MAV_LANDED_STATE_TAKEOFF
-        if self.armed and beh == "land":
+        if self.armed and (beh == "land" or (beh == "rtl" and self._rtl_landing)):
             return mavlink2.MAV_LANDED_STATE_LANDING
         return mavlink2.MAV_LANDED_STATE_IN_AIR
 

@@ -2,7 +2,9 @@
 
 - PX4 ``mavlink_receiver.cpp`` ``handle_message_set_position_target_local_ned``: frames
   MAV_FRAME_LOCAL_NED (1) and MAV_FRAME_BODY_NED (8) only, positions in LOCAL_NED only; body
-  velocities rotated by the current yaw *on receipt*.
+  velocities rotated by the current yaw *on receipt*.  PX4 v1.12.0 rotated them by the full
+  attitude (roll, pitch, yaw) instead, until PR #17958 ("mavlink: fix offboard velocity input"):
+  a forward command on a pitched vehicle also climbs or descends (``attitude_rp_rad``).
 - ArduCopter ``GCS_MAVLink_Copter.cpp`` ``handle_message_set_position_target_local_ned``:
   frames 1, 7, 8, 9; relative yaw in the body frames.
 
@@ -26,6 +28,7 @@ from mavguide.link.frames import (
     ned_to_enu,
     setpoint_to_command,
     wrap_angle,
+    yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
 from mavguide.link.modes import Flavour
@@ -78,7 +81,8 @@ class Target:
     yaw_rate_enu_rad_s: float | None = None
 
 
-def parse_setpoint(msg: Msg, flavour: Flavour, state: ArrayLike) -> Target | None:
+def parse_setpoint(msg: Msg, flavour: Flavour, state: ArrayLike, *,
+                   attitude_rp_rad: tuple[float, float] | None = None) -> Target | None:
     """SET_POSITION_TARGET_LOCAL_NED -> :class:`Target`, or None if the stack would not take it.
 
     Parameters
@@ -90,6 +94,9 @@ def parse_setpoint(msg: Msg, flavour: Flavour, state: ArrayLike) -> Target | Non
     state
         The vehicle's current state x (8,), ENU/FLU: its yaw rotates body-frame fields and
         its position anchors the offset frames.
+    attitude_rp_rad
+        PX4 v1.12.0 only: the vehicle's (roll, pitch), rad, FRD; a BODY_NED (8) velocity is then
+        rotated by the full attitude R = Rz(ψ)·Ry(θ)·Rx(φ) (NED), not by ψ alone.  None: yaw only.
     """
     x = np.asarray(state, dtype=float)
     frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
@@ -125,6 +132,9 @@ def parse_setpoint(msg: Msg, flavour: Flavour, state: ArrayLike) -> Target | Non
         sp = VelocitySetpoint(frame, float(msg.vx), float(msg.vy), float(msg.vz), 0.0)
         u = setpoint_to_command(sp, psi)  # heading-frame FLU at the current yaw
         vel = inertial_velocity_from_body(u[0:3], psi)
+        if attitude_rp_rad is not None and frame == 8:
+            vel = ned_to_enu(_frd_to_ned(np.array([msg.vx, msg.vy, msg.vz], dtype=float),
+                                         *attitude_rp_rad, yaw_enu_to_ned(psi)))
         vel[0:2] = clip_norm(vel[0:2], MAX_SPEED_XY_M_S)
         vel[2] = float(np.clip(vel[2], -MAX_SPEED_Z_M_S, MAX_SPEED_Z_M_S))
     yaw = yaw_rate = None
@@ -139,3 +149,15 @@ def parse_setpoint(msg: Msg, flavour: Flavour, state: ArrayLike) -> Target | Non
         if flavour == "ardupilot" and frame in (8, 9):  # relative yaw in body frames
             yaw = float(wrap_angle(psi - float(msg.yaw)))
     return Target(pos, vel, yaw, yaw_rate)
+
+
+def _frd_to_ned(v_frd: NDArray[np.float64], roll: float, pitch: float, yaw_ned: float) -> NDArray[np.float64]:
+    """Body FRD -> NED by the ZYX Euler angles (rad): R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
+                              math.cos(yaw_ned), math.sin(yaw_ned))
+    r = np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+    return r @ v_frd

@@ -108,14 +108,15 @@ class Simulation:
         self.cfg = sim
         self.system_id = system_id
         self.dt_s = 1.0 / sim.physics_rate_hz
+        self.plant = truth.params(cfg.model)
         self.vehicle = TruthVehicle(
-            truth.params(cfg.model), x0, gusts=truth.gusts, noise=truth.noise, seed=truth.seed,
+            self.plant, x0, gusts=truth.gusts, noise=truth.noise, seed=truth.seed,
             substeps=truth.substeps, ground=True, actuation_delay_s=truth.actuation_delay_s,
         )
         self._estimator_seed = sim.seed + 7919  # [sim] seed: the truth's noise stream is untouched
         self.estimator = Estimator(sim, x0[0:3], seed=self._estimator_seed)
         self.autopilot = Autopilot(sim, system_id=system_id, state0=self.estimator.local(x0), now=now,
-                                   ground_z_enu_m=self.estimator.ground_z_enu_m)
+                                   ground_z_enu_m=self.estimator.ground_z_enu_m, plant=self.plant)
         self.t0 = float(now)
         self.steps = 0
         self.on_row = on_row
@@ -170,7 +171,7 @@ class Simulation:
         self.estimator = Estimator(self.cfg, x[0:3], seed=self._estimator_seed + self.boot_count)
         self.estimator.events = []  # scripted events belong to the first boot
         ap = Autopilot(self.cfg, system_id=self.system_id, state0=self.estimator.local(x), now=t_step,
-                       ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True)
+                       ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True, plant=self.plant)
         ap._events = []  # the scripted pilot acted on the first boot only
         self.autopilot = ap
         self.boot_count += 1

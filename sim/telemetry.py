@@ -90,6 +90,9 @@ class VehicleView(Protocol):
     ekf_healthy: bool
     reset_counter: int
     ekf_origin_set: bool
+    failsafe: bool  # PX4 vehicle_status.failsafe: HEARTBEAT system_status CRITICAL while armed
+    attitude_rp_rad: tuple[float, float]  # roll, pitch (rad, FRD)
+    firmware_version: tuple[int, int, int]
 
     @property
     def custom_mode(self) -> int: ...
@@ -158,9 +161,17 @@ def heartbeat(v: VehicleView, now: float = 0.0, x: NDArray[np.float64] | None = 
         mavlink2.MAV_AUTOPILOT_PX4 if v.flavour == "px4" else mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
         base,
         v.custom_mode,
-        mavlink2.MAV_STATE_ACTIVE if v.armed else mavlink2.MAV_STATE_STANDBY,
+        _system_status(v),
         3,
     )
+
+
+def _system_status(v: VehicleView) -> int:
+    """HEARTBEAT system_status: PX4 ``streams/HEARTBEAT.hpp``: armed -> CRITICAL during a
+    failsafe (``vehicle_status.failsafe``), else ACTIVE; disarmed STANDBY."""
+    if not v.armed:
+        return mavlink2.MAV_STATE_STANDBY
+    return mavlink2.MAV_STATE_CRITICAL if v.failsafe else mavlink2.MAV_STATE_ACTIVE
 
 
 def _sys_status(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
@@ -183,7 +194,7 @@ def _autopilot_version(v: VehicleView, now: float, x: NDArray[np.float64]) -> Ms
         | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     )
     # flight_sw_version: major<<24 | minor<<16 | patch<<8 | FIRMWARE_VERSION_TYPE_OFFICIAL
-    major, minor, patch = (1, 15, 0) if v.flavour == "px4" else (4, 5, 7)
+    major, minor, patch = v.firmware_version
     ver = major << 24 | minor << 16 | patch << 8 | 255
     return mavlink2.MAVLink_autopilot_version_message(
         caps, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x4D41564755494445 + v.system_id
@@ -210,9 +221,11 @@ def _local_position_ned(v: VehicleView, now: float, x: NDArray[np.float64]) -> M
 
 def _attitude(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     kin = state_to_mavlink(x)
-    # roll and pitch are neglected by the model (1); yawspeed is the FRD body rate
+    # roll and pitch: the tilt the autopilot's last command needs (model (1) neglects them; the
+    # autopilot derives them from the acceleration); yawspeed is the FRD body rate
+    roll, pitch = v.attitude_rp_rad
     return mavlink2.MAVLink_attitude_message(
-        v.time_boot_ms(now), 0.0, 0.0, kin.yaw_ned_rad, 0.0, 0.0, kin.yawspeed_frd_rad_s
+        v.time_boot_ms(now), float(roll), float(pitch), kin.yaw_ned_rad, 0.0, 0.0, kin.yawspeed_frd_rad_s
     )
 
 

@@ -153,7 +153,8 @@ def test_px4_offboard_needs_a_setpoint_stream(px4_sim):
 
 
 def test_px4_setpoint_loss_leaves_offboard_for_position_mode(sim_factory, hover):
-    sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, auto_disarm_s=0.0))
+    # with an RC link: COM_OBL_RC_ACT 0 = Position (without, NAV_RCL_ACT's: tests/unit/test_sim_px4.py)
+    sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, auto_disarm_s=0.0, rc_link=True))
     c = sim.client
     z0 = c.latest("LOCAL_POSITION_NED").z  # the local frame's z of 2 m above ground (not -2)
     c.stream_setpoints(0.3, 0.0, 1.0, 0.0, 0.0, frame=FRAME_LOCAL_NED)  # 1 m/s east
@@ -167,7 +168,7 @@ def test_px4_setpoint_loss_leaves_offboard_for_position_mode(sim_factory, hover)
     assert heartbeat_now(c).custom_mode == PX4_OFFBOARD
     assert c.latest("LOCAL_POSITION_NED", 0.1).vy > 0.8
     # ... then says so (STATUSTEXT), leaves OFFBOARD for Position mode (COM_OBL_RC_ACT = 0) and stops
-    c.wait_for("STATUSTEXT", lambda m: "no offboard signal" in m.text, timeout_s=2.0)
+    c.wait_for("STATUSTEXT", lambda m: m.text == "Failsafe activated", timeout_s=2.0)
     assert heartbeat_now(c).custom_mode == PX4_POSCTL
     c.collect(2.5)
     settled = c.latest("LOCAL_POSITION_NED")
@@ -176,7 +177,7 @@ def test_px4_setpoint_loss_leaves_offboard_for_position_mode(sim_factory, hover)
 
 
 def test_px4_ignores_unsupported_frames(sim_factory, hover):
-    sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, auto_disarm_s=0.0))
+    sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, auto_disarm_s=0.0, rc_link=True))
     c = sim.client
     c.stream_setpoints(0.3, 1.0, 0.0, 0.0, 0.0, frame=FRAME_LOCAL_NED)  # north
     assert c.set_mode_px4(6).result == ACCEPTED

@@ -64,7 +64,7 @@ def test_ardupilot_request_data_stream_resets_our_message_interval(ardupilot_sim
 def test_px4_indoors_refuses_arming_in_hold_and_takes_offboard_first(sim_factory):
     sim = sim_factory(autopilot="px4", config={"sim": {"gps": False}})
     c = sim.client
-    assert c.arm().result == m.MAV_RESULT_DENIED
+    assert c.arm().result == m.MAV_RESULT_TEMPORARILY_REJECTED  # Commander::arm: canArm(Hold) fails
     status = c.latest("SYS_STATUS", 0.8)
     assert not status.onboard_control_sensors_health & m.MAV_SYS_STATUS_SENSOR_GPS
     assert c.collect(0.5, ["GLOBAL_POSITION_INT"]) == []

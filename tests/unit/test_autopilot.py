@@ -103,18 +103,25 @@ def test_heartbeat_fields(flavour, autopilot, mode):
 
 
 def test_px4_offboard_needs_recent_setpoint():
-    ap = Autopilot(SimConfig(), system_id=1, state0=np.zeros(8), now=0.0)
+    # armed (in Hold, with GPS): OFFBOARD needs the offboard signal (UserModeIntention::change ->
+    # canRun); disarmed any mode is accepted (test_px4_accepts_any_mode_while_disarmed)
+    ap = Autopilot(SimConfig(rc_link=True), system_id=1, state0=np.zeros(8), now=0.0)
+    assert ack_result(ap, cmd(400, 1), 0.5) == m.MAV_RESULT_ACCEPTED
     set_offboard = cmd(176, 1, 6, 0)
     assert ack_result(ap, set_offboard, 1.0) == m.MAV_RESULT_TEMPORARILY_REJECTED
     ap.handle(sp(1.0), 1.0)
     assert ack_result(ap, set_offboard, 1.5) == m.MAV_RESULT_ACCEPTED
     assert ap.mode == "OFFBOARD"
-    # COM_OF_LOSS_T after the last setpoint: COM_OBL_RC_ACT 0 = Position mode
+    # COM_OF_LOSS_T after the last setpoint: COM_OBL_RC_ACT 0 = Position mode (with RC)
     ap.update(1.9, np.zeros(8))
     assert ap.mode == "OFFBOARD"
     ap.update(2.01, np.zeros(8))
     assert ap.mode == "POSCTL"
-    # a stale stream does not count
+    assert ap.failsafe
+    assert ap.user_mode == "OFFBOARD"
+    # the pilot takes POSCTL (a mode change ends the failsafe); a stale stream does not count
+    assert ack_result(ap, cmd(176, 1, 3), 2.1) == m.MAV_RESULT_ACCEPTED
+    assert not ap.failsafe
     assert ack_result(ap, set_offboard, 2.2) == m.MAV_RESULT_TEMPORARILY_REJECTED
     # an unsupported setpoint (frame 7 on PX4) is not an offboard signal either
     ap.handle(sp(1.0, frame=7), 2.3)

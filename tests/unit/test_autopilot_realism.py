@@ -286,8 +286,12 @@ def test_px4_without_gps_refuses_hold_and_arming_in_it_but_offboard_first_works(
     sim = make("px4", gps=False)
     ap = sim.autopilot
     out = ap.handle(cmd(400, 1), 100.0)
-    assert result(out, 400) == m.MAV_RESULT_DENIED
-    assert any(b"global position" in t.text.encode() for t in msgs(out, "STATUSTEXT"))
+    # Commander::arm: canArm(Hold) fails (no global position, modeCheck.cpp); PX4 says only this
+    assert result(out, 400) == m.MAV_RESULT_TEMPORARILY_REJECTED
+    # 51 characters: two STATUSTEXT chunks of one id (PX4 streams/STATUSTEXT.hpp)
+    texts = msgs(out, "STATUSTEXT")
+    assert [(t.id, t.chunk_seq) for t in texts] == [(texts[0].id, 0), (texts[0].id, 1)]
+    assert "".join(t.text for t in texts) == "Arming denied: Resolve system health failures first"
     assert not ap.armed
     # the documented order: stream, OFFBOARD while disarmed (UserModeIntention), then arm
     run(sim, 100.5, stream=sp())
@@ -300,10 +304,12 @@ def test_px4_without_gps_refuses_hold_and_arming_in_it_but_offboard_first_works(
     assert all(g.fix_type == m.GPS_FIX_TYPE_NO_FIX for g in msgs(out, "GPS_RAW_INT"))
 
 
-@pytest.mark.parametrize(("action", "mode"), [("position", "POSCTL"), ("hold", "AUTO.LOITER"),
-                                               ("land", "AUTO.LAND")])
-def test_px4_offboard_loss_action(action, mode):
-    sim = make("px4", hover_z=2.0, offboard_loss_action=action)
+@pytest.mark.parametrize(("action", "rc", "mode"), [
+    ("position", True, "POSCTL"), ("hold", False, "AUTO.LOITER"), ("land", False, "AUTO.LAND"),
+    ("position", False, "AUTO.RTL"),  # no RC: Position becomes NAV_RCL_ACT (Return)
+])
+def test_px4_offboard_loss_action(action, rc, mode):
+    sim = make("px4", hover_z=2.0, offboard_loss_action=action, rc_link=rc)
     run(sim, 100.5, stream=sp())
     assert result(sim.autopilot.handle(cmd(176, 1, 6), 100.5), 176) == m.MAV_RESULT_ACCEPTED
     run(sim, 101.0, stream=sp())
@@ -311,7 +317,7 @@ def test_px4_offboard_loss_action(action, mode):
     assert sim.autopilot.mode == "OFFBOARD"
     out = run(sim, 102.2)  # COM_OF_LOSS_T = 1 s after the last setpoint
     assert sim.autopilot.mode == mode
-    assert any(b"no offboard signal" in t.text.encode() for t in msgs(out, "STATUSTEXT"))
+    assert "Failsafe activated" in [t.text for t in msgs(out, "STATUSTEXT")]
 
 
 # --------------------------------------------------------------------------- (f) reboot
