@@ -37,12 +37,12 @@ from mavguide.config import Config, ModelParams, ObstacleConfig, RunConfig
 from mavguide.control.estimation import DelayCompensator
 from mavguide.control.guidance import Guidance
 from mavguide.control.horizon import HorizonPolicy
-from mavguide.control.metrics import SUMMARY_KEYS, certificate_summary
+from mavguide.control.metrics import SUMMARY_KEYS, certificate_summary, progress_summary
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.control.nmpc import Plan
 from mavguide.control.obstacles import clearance
 from mavguide.control.progress import ProgressClock
-from mavguide.control.reference import Reference
+from mavguide.control.reference import Reference, contour_lag
 from mavguide_sim.linked import LinkedPlant, LinkSpec
 from mavguide_sim.vehicle import TruthVehicle
 
@@ -271,6 +271,9 @@ class RunTrace:
     rate: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # dτ/dt
     timing: str = "clock"
     speed: float = math.nan        # v_t (θ units per s): θ = speed·τ
+    contouring_m: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # ‖e_c‖
+    lag_m: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # e_l (> 0 ahead)
+    end_s: float = math.nan        # the path's end in reference time (s)
 
 
 def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, reference: Reference,
@@ -319,6 +322,8 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
     taus = np.asarray(rows["tau"], dtype=float)
     rates = np.asarray(rows["rate"], dtype=float)
     ref, _ = reference.sample(taus)
+    states = np.asarray(rows["x"]).reshape(-1, 8)
+    lag_split = [contour_lag(states[k, 0:3], ref[k]) for k in range(len(ts))]  # against the clock xr
     ref[:, 4:8] *= rates[:, None]  # the reference the vehicle was asked to follow (at_rate)
     return RunTrace(
         label=label, t_s=ts, state=np.asarray(rows["x"]).reshape(-1, 8), ref=ref,
@@ -331,6 +336,9 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         cert_bound=np.asarray(rows["cb"], dtype=float), cert_v1=np.asarray(rows["cv"], dtype=float),
         cert_scale=np.asarray(rows["cs"], dtype=float), progress_s=taus, rate=rates,
         timing=reference.cfg.timing, speed=reference.cfg.speed,
+        contouring_m=np.array([float(np.linalg.norm(e)) for e, _ in lag_split]),
+        lag_m=np.array([el for _, el in lag_split], dtype=float),
+        end_s=float(end_progress_s if end_progress_s is not None else reference.cfg.duration_s),
     )
 
 
@@ -414,4 +422,8 @@ def summarize(tr: RunTrace) -> dict[str, Any]:
         slack=tr.slack, clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon, label=tr.label)
     out["controller"] = "nmpc" if nmpc else "lbsc"
     out.update(certificate_summary(tr.t_s, tr.lyapunov, tr.cert_bound, tr.cert_v1, tr.cert_scale))
+    if tr.contouring_m.size == tr.t_s.size:
+        out.update(progress_summary(tr.t_s, tr.contouring_m, tr.lag_m, tr.speed * tr.progress_s,
+                                    tr.speed * tr.end_s))
+        out["timing"] = tr.timing
     return out

@@ -33,8 +33,8 @@ from typing import IO, TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from mavguide.config import ObstacleConfig
-from mavguide.control.metrics import SUMMARY_KEYS
+from mavguide.config import ObstacleConfig, ReferenceConfig
+from mavguide.control.metrics import SUMMARY_KEYS, progress_summary
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.link.loop import TickRecord  # one tick as logged (defined by the loop)
 
@@ -54,7 +54,8 @@ CSV_HEADER = (
     ["t_wall_s", "t_ref_s", "t_x_s", "t_law_s", "phase", "action"]
     + [f"{n}" for n in STATE_NAMES] + [f"{n}_ref" for n in STATE_NAMES]
     + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_wait_ms", "t_p_ms", "status", "fallback",
-       "slack", "lyapunov", "clearance_m", "reason", "cert_bound", "cert_scale"]
+       "slack", "lyapunov", "clearance_m", "reason", "cert_bound", "cert_scale",
+       "theta", "v_theta", "contouring_m", "lag_m"]
 )
 
 
@@ -80,14 +81,17 @@ class TlogWriter:
             self._fh = None
 
 
-def summarize(records: Sequence[TickRecord], label: str = "daemon") -> dict[str, Any]:
+def summarize(records: Sequence[TickRecord], label: str = "daemon", *,
+              theta_end: float | None = None) -> dict[str, Any]:
     """Scenario-style summary of the guided ticks (``action == "guide"``).
 
     :func:`mavguide.control.metrics.summarize` (the definitions of the scenarios) over the guided
     ticks with t = the reference time: RMSE over the second half of the guided time, final error
     at the last guided tick, solve_ms percentiles over the ticks' solve waits, fallback_steps =
-    guided ticks that flew h(x); plus ``guided_s``.  ``steps`` = 0 and None metrics when the
-    daemon never guided.
+    guided ticks that flew h(x); plus ``guided_s`` (wall time from the first guided tick to the
+    last) and, with ``theta_end`` (θ at the path's end), the progress summary
+    (:func:`mavguide.control.metrics.progress_summary`: contouring RMSE, largest lag, the time to
+    the path's end).  ``steps`` = 0 and None metrics when the daemon never guided.
     """
     g = [r for r in records if r.action == "guide"]
     out = summarize_arrays(
@@ -96,7 +100,10 @@ def summarize(records: Sequence[TickRecord], label: str = "daemon") -> dict[str,
         clearance_m=[math.nan if r.clearance_m is None else r.clearance_m for r in g],
         solve_ms=[r.solve_wait_ms for r in g], horizon=[r.horizon for r in g], label=label)
     if g:
-        out["guided_s"] = float(g[-1].t_ref_s - g[0].t_ref_s)
+        out["guided_s"] = float(g[-1].t_wall_s - g[0].t_wall_s)
+        if theta_end is not None:
+            out.update(progress_summary([r.t_wall_s for r in g], [r.contouring_m for r in g],
+                                        [r.lag_m for r in g], [r.theta for r in g], theta_end))
     return out
 
 
@@ -104,11 +111,14 @@ class FlightRecorder:
     """All four outputs in ``out_dir`` (created).  Call :meth:`close` once at exit."""
 
     def __init__(self, out_dir: str | Path, *, label: str = "daemon",
-                 obstacles: Sequence[ObstacleConfig] = ()) -> None:
+                 obstacles: Sequence[ObstacleConfig] = (), reference: ReferenceConfig | None = None) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.label = label
         self.obstacles = tuple(obstacles)
+        #: the path's end θ = v_t·duration_s (the progress summary's; None: not summarised)
+        self.theta_end = None if reference is None else reference.speed * reference.duration_s
+        self.reference = reference
         self.tlog = TlogWriter(self.out_dir / "flight.tlog")
         self._csv_fh = (self.out_dir / "guidance.csv").open("w", newline="")
         self._csv = csv.writer(self._csv_fh)
@@ -138,8 +148,11 @@ class FlightRecorder:
         self._closed = True
         self.tlog.close()
         self._csv_fh.close()
-        run = summarize(self.records, self.label)
+        run = summarize(self.records, self.label, theta_end=self.theta_end)
         summary: dict[str, Any] = {"runs": [run], **(extra or {})}
+        if self.reference is not None:  # flight.png's progress panel, also when rendered later
+            summary.setdefault("timing", self.reference.timing)
+            summary.setdefault("reference_speed", self.reference.speed)
         if self.obstacles:  # for flight.png, also when it is rendered later from the files
             summary["obstacles"] = [dataclasses.asdict(o) for o in self.obstacles]
         text = json.dumps(summary, indent=2, default=_json_default)
@@ -147,7 +160,8 @@ class FlightRecorder:
         if plot == "inline":
             try:
                 plot_flight(self.records, self.out_dir / "flight.png", self.obstacles,
-                            law=str(summary.get("law", "nmpc")))
+                            law=str(summary.get("law", "nmpc")),
+                            speed=float(summary.get("reference_speed", math.nan)))
             except Exception:  # a figure must never turn a clean exit into a crash
                 log.exception("could not write flight.png")
         elif plot == "detached":
@@ -182,6 +196,8 @@ def read_csv(path: str | Path) -> list[TickRecord]:
                 fallback=row["fallback"] == "1", slack=num("slack"), lyapunov=num("lyapunov"),
                 clearance_m=float(clr) if clr else None, reason=row["reason"],
                 cert_bound=num("cert_bound"), cert_scale=num("cert_scale"),
+                theta=num("theta"), v_theta=num("v_theta"), contouring_m=num("contouring_m"),
+                lag_m=num("lag_m"),
             ))
     return out
 
@@ -193,26 +209,29 @@ def _json_default(o: Any) -> Any:
 
 
 def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[ObstacleConfig] = (), *,
-                law: str = "nmpc") -> Path:
+                law: str = "nmpc", speed: float = math.nan) -> Path:
     """PNG of the flight: xy path vs reference with the obstacles and their r_s, z(t), position
     error and N (``law = "lbsc"``, summary.json's ``law``: the error alone, the baseline has no
     horizon), commands with the ticks where the contraction certificate limited the plan's
-    first input, and V against the bound certified one tick earlier."""
-    flight_figure(records, obstacles, law=law).savefig(path)
+    first input, V against the bound certified one tick earlier, obstacle clearance, and the
+    progress along the path: θ(t) beside the clock's θ = v_t·(t − t_engage) (``speed`` = v_t,
+    summary.json's ``reference_speed``; the clock's line is left out when it is not known) with
+    dθ/dt, and the contouring and lag errors."""
+    flight_figure(records, obstacles, law=law, speed=speed).savefig(path)
     return path
 
 
 def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleConfig] = (), *,
-                  law: str = "nmpc") -> Figure:
-    """The figure :func:`plot_flight` saves (3 × 2 panels; a twin N axis only under the NMPC)."""
+                  law: str = "nmpc", speed: float = math.nan) -> Figure:
+    """The figure :func:`plot_flight` saves (4 × 2 panels; a twin N axis only under the NMPC)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
 
-    fig = Figure(figsize=(10, 10), dpi=72)  # no layout engine: it triples the render time
-    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.05, top=0.96, wspace=0.3, hspace=0.35)
+    fig = Figure(figsize=(10, 13), dpi=72)  # no layout engine: it triples the render time
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.3, hspace=0.38)
     FigureCanvasAgg(fig)
-    axs = fig.subplots(3, 2)
+    axs = fig.subplots(4, 2)
     all_records = list(records)
     step = max(1, len(records) // MAX_PLOT_POINTS)  # decimate: the figure must render in well < 1 s
     records = all_records[::step]
@@ -283,6 +302,28 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     else:
         ax.text(0.5, 0.5, "no obstacles", ha="center", va="center", transform=ax.transAxes)
     ax.set(xlabel="t [s]", ylabel="clearance [m]", title="obstacle clearance")
+    ax = axs[3, 0]
+    theta = np.array([r.theta for r in records], dtype=float)
+    if guided.any():
+        t0 = float(t[guided][0])
+        ax.plot(t[guided], theta[guided], label="θ flown")
+        if math.isfinite(speed):
+            th0 = float(theta[guided][0])
+            ax.plot(t[guided], th0 + speed * (t[guided] - t0), "--", color="0.5", label="clock θ = v_t·t")
+        ax2 = ax.twinx()
+        v_theta = np.array([r.v_theta for r in records], dtype=float)
+        ax2.plot(t[guided], v_theta[guided], color="tab:green", lw=0.8, label="dθ/dt")
+        ax2.set_ylabel("dθ/dt [θ/s]")
+        ax.legend(loc="upper left", fontsize="small")
+    ax.set(xlabel="t [s]", ylabel="θ (path parameter)", title="progress along the path")
+    ax = axs[3, 1]
+    ec = np.array([r.contouring_m for r in records], dtype=float)
+    el = np.array([r.lag_m for r in records], dtype=float)
+    ax.plot(t[guided], ec[guided], label="contouring ‖e_c‖")
+    ax.plot(t[guided], el[guided], label="lag e_l (> 0 ahead)")
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    ax.set(xlabel="t [s]", ylabel="m", title="contouring and lag error")
+    ax.legend(loc="upper right", fontsize="small")
     return fig
 
 
@@ -294,8 +335,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     d = Path(args[0])
     plot_flight(read_csv(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"),
-                law=read_law(d / "summary.json"))
+                law=read_law(d / "summary.json"), speed=read_speed(d / "summary.json"))
     return 0
+
+
+def read_speed(path: str | Path) -> float:
+    """The ``reference_speed`` (v_t) a ``summary.json`` names (NaN when missing or bad)."""
+    try:
+        v = float(json.loads(Path(path).read_text()).get("reference_speed", math.nan))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return math.nan
+    return v if math.isfinite(v) else math.nan
 
 
 def read_law(path: str | Path) -> str:

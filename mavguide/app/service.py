@@ -140,7 +140,8 @@ class _Service:
                                                               thread_name_prefix="mavguide-solver")
         self.transport: asyncio.DatagramTransport | None = None
         self.serial: Any = None  # a pyserial Serial with timeout = write_timeout = 0
-        self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles)
+        self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles,
+                                        reference=cfg.reference)
                          if opts.log_dir else None)
         self.stopping = threading.Event()
 

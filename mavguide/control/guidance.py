@@ -250,9 +250,10 @@ class Guidance:
         )
 
     def _invalid(self, t_s: float) -> StepResult:
-        """A non-finite state or time: command zero velocity, never a computed one."""
+        """A non-finite state or time: command zero velocity, never a computed one (and, under
+        progress timing, the reference waits: rate 0)."""
         nan = math.nan
-        return StepResult(np.zeros(NU), None, Diagnostics(
+        return StepResult(np.zeros(NU), None, rate=0.0 if self.progress else 1.0, diag=Diagnostics(
             t_s=t_s, status="invalid_state", fallback=True, horizon=0, iterations=0, t_p_s=nan,
             slack=nan, lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None,
             reason="non-finite state or time: zero command",

@@ -18,6 +18,12 @@ Definitions (``half`` = the samples with t ≥ t_last/2, t the run's time, 0 at 
 - ``steps``: number of samples;
 - extras: ``max_pos_err_second_half_m``, ``u_total_variation`` (Σ|u_k+1 − u_k| over axes),
   ``entered_safety_region`` (some clearance < 0).
+
+:func:`progress_summary` (both timings; ``reference.timing``): ``rmse_contouring_m`` RMS of the
+contouring error ‖e_c‖ over the whole run (m), ``max_abs_lag_m`` max |e_l| (m; e_c, e_l against the
+reference point of each sample, :func:`mavguide.control.reference.contour_lag`),
+``path_complete_s`` the time from the first sample to the first one whose θ reached the path's end
+(s; None when it never did), ``theta_final`` θ at the last sample.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from numpy.typing import ArrayLike
 
 from mavguide.link.frames import wrap_angle
 
-__all__ = ["SUMMARY_KEYS", "certificate_summary", "summarize"]
+__all__ = ["SUMMARY_KEYS", "certificate_summary", "progress_summary", "summarize"]
 
 SUMMARY_KEYS = (
     "rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_abs_u", "min_obstacle_clearance_m",
@@ -95,6 +101,26 @@ def summarize(
         "entered_safety_region": bool(clr.size and np.min(clr) < 0.0),
     })
     return out
+
+
+def progress_summary(t_s: ArrayLike, contouring_m: ArrayLike, lag_m: ArrayLike, theta: ArrayLike,
+                     theta_end: float) -> dict[str, Any]:
+    """Progress along the path over a run (see the module docstring); one row per sample, NaN
+    entries ignored.  Empty without samples."""
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    if t.size == 0:
+        return {}
+    ec = np.asarray(contouring_m, dtype=float).reshape(-1)
+    el = np.asarray(lag_m, dtype=float).reshape(-1)
+    th = np.asarray(theta, dtype=float).reshape(-1)
+    ec, el = ec[np.isfinite(ec)], el[np.isfinite(el)]
+    done = np.flatnonzero(np.isfinite(th) & (th >= theta_end - 1e-6 * max(1.0, abs(theta_end))))
+    return {
+        "rmse_contouring_m": float(np.sqrt(np.mean(ec ** 2))) if ec.size else None,
+        "max_abs_lag_m": float(np.max(np.abs(el))) if el.size else None,
+        "path_complete_s": float(t[done[0]] - t[0]) if done.size else None,
+        "theta_final": float(th[np.isfinite(th)][-1]) if np.isfinite(th).any() else None,
+    }
 
 
 def certificate_summary(t_s: ArrayLike, lyapunov: ArrayLike, bound: ArrayLike, v1: ArrayLike,

@@ -69,6 +69,15 @@ class ProgressClock:
         tau = self._tau[k] + self._rate[k] * max(e_s - self._e[k], 0.0)
         return min(tau, self.end_s)
 
+    def rate_at(self, e_s: float) -> float:
+        """The rate dτ/dt in force at ``e_s`` s after engage (1 under the clock; 0 once τ is at the
+        path's end)."""
+        if not self.progress:
+            return 1.0
+        if not math.isfinite(e_s) or self.tau(e_s) >= self.end_s:
+            return 0.0
+        return self._rate[max(bisect.bisect_right(self._e, e_s) - 1, 0)]
+
     def set_rate(self, e_s: float, rate: float) -> None:
         """From ``e_s`` on τ advances at ``rate`` ≥ 0 (NaN or negative: 0); a later change recorded
         before (a tick whose time went back) is dropped.  No effect under the clock."""

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -185,6 +186,11 @@ class Companion:
         ``origin = "absolute"``: the path's start S(0) (ENU, m) and the largest distance from it
         at which guidance may engage (m); farther, the companion refuses (phase ``refused``)
         instead of flying at u_max toward coordinates of an estimator origin it cannot trust.
+    reference_clock, time_limit_s
+        ``reference.timing = "progress"``: the reference time τ(e) (s) as a function of the time
+        since engage e (s), kept by the loop (:class:`~mavguide.control.progress.ProgressClock`;
+        ``None``: τ = e), and the longest guided time (s; ``None``: no limit): the trajectory ends
+        when τ reaches ``duration_s`` or e reaches ``time_limit_s``.
     """
 
     def __init__(
@@ -199,9 +205,13 @@ class Companion:
         start_m: tuple[float, float, float] | None = None,
         max_start_distance_m: float = math.inf,
         engage_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        reference_clock: Callable[[float], float] | None = None,
+        time_limit_s: float | None = None,
     ) -> None:
         self.cfg = service
         self.duration_s = float(duration_s)
+        self.reference_clock = reference_clock
+        self.time_limit_s = time_limit_s
         self.origin = origin
         self.engage = engage
         self.wanted_system_id = system_id
@@ -397,8 +407,12 @@ class Companion:
         return self.estimate.trusted
 
     def reference_time_s(self, now_s: float) -> float:
-        """Reference time t (s since engage; NaN before)."""
-        return math.nan if self.engaged_at_s is None else now_s - self.engaged_at_s
+        """Reference time τ (s; NaN before the engage): the time since engage, or τ of
+        ``reference_clock`` at it (progress timing)."""
+        if self.engaged_at_s is None:
+            return math.nan
+        e = now_s - self.engaged_at_s
+        return e if self.reference_clock is None else self.reference_clock(e)
 
     # ------------------------------------------------------------------ tick
 
@@ -479,13 +493,19 @@ class Companion:
             self._event("warning", "fresh state again: guidance resumes")
         if self.phase is Phase.FINISHED:
             return Action.HOLD
-        if self.reference_time_s(now_s) >= self.duration_s:
+        timed_out = (self.time_limit_s is not None and self.engaged_at_s is not None
+                     and now_s - self.engaged_at_s >= self.time_limit_s)
+        if self.reference_time_s(now_s) >= self.duration_s or timed_out:
+            what = (f"time limit ({self.time_limit_s:g} s) before the path's end (reference time "
+                    f"{self.reference_time_s(now_s):.1f} of {self.duration_s:g} s)" if timed_out
+                    and self.reference_time_s(now_s) < self.duration_s
+                    else f"end of trajectory ({self.duration_s:g} s)")
             if self.cfg.on_finish == "land":
                 self.phase = Phase.LANDING
-                self._event("info", f"end of trajectory ({self.duration_s:g} s): landing")
+                self._event("info", f"{what}: landing")
                 return Action.HOLD
             self.phase = Phase.FINISHED
-            self._event("info", f"end of trajectory ({self.duration_s:g} s): holding (zero velocity)")
+            self._event("info", f"{what}: holding (zero velocity)")
             return Action.HOLD
         return Action.GUIDE
 

@@ -53,6 +53,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -64,7 +65,8 @@ from mavguide.control.estimation import DelayCompensator, VehicleClock
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
-from mavguide.control.reference import Reference
+from mavguide.control.progress import ProgressClock
+from mavguide.control.reference import Reference, at_rate, contour_lag
 from mavguide.control.runtime import RuntimeParams
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.companion import Action, Companion, Phase, TickPlan
@@ -136,6 +138,13 @@ class TickRecord:
     sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
     the tick waited for the worker; ``t_p_ms`` the solver's wall time t_p of the solve whose
     command was sent (NaN for h(x)).
+
+    Progress along the path (both timings; ``reference.timing = "progress"`` makes τ a decision,
+    see :class:`~mavguide.control.progress.ProgressClock`): ``theta`` the path parameter
+    θ = v_t·τ + φ at the tick (``t_ref_s``), ``v_theta`` dθ/dt from the tick on (v_t under the
+    clock; NaN when not guiding), ``contouring_m`` ‖e_c‖ and ``lag_m`` e_l of ``x`` against the
+    reference point at ``t_x_s`` (:func:`~mavguide.control.reference.contour_lag`: across and
+    along the path's tangent there; ``lag_m`` > 0 ahead of it).
     """
 
     t_wall_s: float
@@ -158,6 +167,10 @@ class TickRecord:
     cert_scale: float = math.nan   # its projection of the plan's û₀ toward sat h (1: unchanged)
     t_x_s: float = math.nan        # the reference time the logged x describes (s)
     t_law_s: float = math.nan      # the reference time the command was computed for (s)
+    theta: float = math.nan        # θ at the tick (path units)
+    v_theta: float = math.nan      # dθ/dt from the tick on (path units per s)
+    contouring_m: float = math.nan  # ‖e_c‖ of x at t_x_s (m)
+    lag_m: float = math.nan        # e_l of x at t_x_s (m, > 0 ahead)
 
     def row(self) -> list[Any]:
         """The CSV row."""
@@ -170,7 +183,8 @@ class TickRecord:
                 + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
                    f(self.slack), f(self.lyapunov),
                    "" if self.clearance_m is None else f(self.clearance_m), self.reason,
-                   f(self.cert_bound), f(self.cert_scale)])
+                   f(self.cert_bound), f(self.cert_scale),
+                   f(self.theta), f(self.v_theta), f(self.contouring_m), f(self.lag_m)])
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,13 +237,19 @@ class SolveJob:
     previous: Plan | None
     u_prev: NDArray[np.float64] = field(default_factory=lambda: np.zeros(4))
     params: RuntimeParams | None = None
+    rate_prev: float | None = None  # progress timing: the rate dτ/dt flown last (None: the clock)
 
 
 def run_job(job: SolveJob, controller: Controller) -> StepResult:
     """The worker's computation of a job: ``controller.step`` (faults are injected by wrapping
     the controller, as the tests do, never here)."""
-    return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, u_prev=job.u_prev,
-                           params=job.params)
+    if job.rate_prev is None:
+        return controller.step(job.x, job.t_ref_s, job.previous, horizon=job.horizon, u_prev=job.u_prev,
+                               params=job.params)
+    # progress timing: only Guidance takes the last rate (the keyword is not in Controller)
+    step = typing.cast(Any, controller).step
+    return step(job.x, job.t_ref_s, job.previous, horizon=job.horizon,  # type: ignore[no-any-return]
+                u_prev=job.u_prev, params=job.params, rate_prev=job.rate_prev)
 
 
 #: phases a flight never leaves by itself (restart the daemon to fly again)
@@ -357,11 +377,17 @@ class GuidanceLoop:
         self.lbsc: Controller = fallback_controller or Guidance(cfg, controller="lbsc")
         self.law = cfg.controller.law  # "nmpc": solves on the worker; "lbsc": h(x) here, no worker
         s0 = self.lbsc.reference.at(0.0, (0.0, 0.0, 0.0))[0]
-        self.companion = Companion(svc, duration_s=cfg.reference.duration_s, origin=cfg.reference.origin,
+        ref = cfg.reference
+        #: the reference time τ of the flight: τ = time since engage (clock), or the NMPC's
+        #: progress, advanced at the rate each guided tick flies (progress; 0 while not guiding)
+        self.progress = ProgressClock(ref.timing, ref.duration_s)
+        self.companion = Companion(svc, duration_s=ref.duration_s, origin=ref.origin,
                                    engage=engage, system_id=system_id,
                                    start_m=(float(s0[0]), float(s0[1]), float(s0[2])),
-                                   max_start_distance_m=cfg.reference.max_start_distance_m,
-                                   engage_point_m=cfg.reference.engage_point_m)
+                                   max_start_distance_m=ref.max_start_distance_m,
+                                   engage_point_m=ref.engage_point_m,
+                                   reference_clock=self.progress.tau if self.progress.progress else None,
+                                   time_limit_s=ref.progress_time_limit_s if self.progress.progress else None)
         self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
         assert self.policy.budget_s == budget_s
         self.horizon = cfg.controller.horizon
@@ -531,7 +557,8 @@ class GuidanceLoop:
                                                   link_latency_s=self._link_latency_s())
         if not (np.all(np.isfinite(x)) and math.isfinite(lead)):
             return plan
-        return dataclasses.replace(plan, x=x, t_ref_s=plan.t_ref_s + lead)
+        # the reference time moves by the lead at the rate in force (1 under the clock)
+        return dataclasses.replace(plan, x=x, t_ref_s=plan.t_ref_s + lead * self.progress.rate)
 
     def _sent(self, u: NDArray[np.float64], now_s: float) -> None:
         """A setpoint carrying command ``u`` (4,) FLU left now: û₋₁ and the delay compensation."""
@@ -642,7 +669,8 @@ class GuidanceLoop:
                               else "solver still busy with an overrun solve")
             return TickStart(tuple(out), None, 0.0)
         job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous,
-                       self.last_command.copy(), tk.params)
+                       self.last_command.copy(), tk.params,
+                       rate_prev=self.progress.rate if self.progress.progress else None)
         self._in_flight = job.job_id
         self._in_flight_epoch = self._epoch
         tk.job = job
@@ -683,6 +711,7 @@ class GuidanceLoop:
             out, rec, status = self._finish_guided(tk, now_s)
         else:  # hold, stale state, silence: the warm start and the rate term's û₋₁ start over
             self._drop_plan()
+            self._set_rate(tk.now_s, 0.0)  # progress: the reference waits while we do not guide
             if plan.action is Action.HOLD:
                 out = self._send_setpoint(None, now_s)
                 if out:
@@ -744,7 +773,7 @@ class GuidanceLoop:
                 else:
                     res = done.result
         elif tk.law_lbsc:  # controller.law = "lbsc": sat h(x), the fallback's own law, is the command
-            res = self.lbsc.fallback(x, t_ref, status="lbsc", params=tk.params)
+            res = self._fallback(x, t_ref, self.cfg.reference.rate_max, status="lbsc", params=tk.params)
         law = "LBSC" if tk.law_lbsc else "NMPC"  # the log names the law that was meant to fly
         if res is not None:
             u = res.command
@@ -755,8 +784,8 @@ class GuidanceLoop:
                 self.metrics.failed_solves += 1
                 reason = res.diag.reason or f"{law} {res.diag.status}"
         if res is None:
-            fb = self.lbsc.fallback(x, t_ref, status="fallback", reason=reason, horizon=self.horizon,
-                                    params=tk.params)
+            fb = self._fallback(x, t_ref, self.progress.rate, status="fallback", reason=reason,
+                                horizon=self.horizon, params=tk.params)
             res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
         if res.diag.fallback:
             # what flies instead: sat h(x), or zero velocity when h(x) cannot be computed either
@@ -774,8 +803,12 @@ class GuidanceLoop:
             self.fallback_run = 0
         if not self.companion.may_command():  # the pilot took over while we were solving
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
+            self._set_rate(tk.now_s, 0.0)
             rec, status = self._record(tk, np.full(4, np.nan), res, waited_ms, t_p)
             return [], rec, status
+        # progress: from the tick on the reference advances at the rate the flown command was
+        # computed for (the NMPC's ŝ₀, or the fallback's: the last rate)
+        self._set_rate(tk.now_s, res.rate)
         u = self._as_sent(res.command)
         out = self._send_setpoint(u, now_s, float(x[3]))
         if out:
@@ -783,6 +816,21 @@ class GuidanceLoop:
             self._sent(u, now_s)
         rec, status = self._record(tk, u, res, waited_ms, t_p)
         return out, rec, status
+
+    def _fallback(self, x: NDArray[np.float64], t_ref: float, rate: float, **kw: Any) -> StepResult:
+        """The h(x) law's command; under progress timing against the reference advancing at
+        ``rate`` (:meth:`Guidance.fallback`'s ``rate``; under the clock the keyword is not passed,
+        so a controller without it, e.g. the identification's, still fits :class:`Controller`)."""
+        if self.progress.progress:
+            return typing.cast(Any, self.lbsc).fallback(x, t_ref, rate=rate, **kw)  # type: ignore[no-any-return]
+        return self.lbsc.fallback(x, t_ref, **kw)
+
+    def _set_rate(self, now_s: float, rate: float) -> None:
+        """Progress timing: τ advances at ``rate`` from ``now_s`` on (no effect under the clock or
+        before the engage)."""
+        engaged = self.companion.engaged_at_s
+        if self.progress.progress and engaged is not None:
+            self.progress.set_rate(now_s - engaged, rate)
 
     def _as_sent(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
         """The command (4,) FLU as the setpoint carries it: u_ψ clipped to
@@ -834,8 +882,21 @@ class GuidanceLoop:
             x, sample_s = np.full(8, np.nan), math.nan
         t_ref = comp.reference_time_s(now_s)
         t_x = comp.reference_time_s(sample_s) if math.isfinite(sample_s) else math.nan
-        timing = self._params_at(t_x, tk.params or self.params).timing()
-        xr = self.lbsc.reference.at(t_x, timing=timing)[0] if math.isfinite(t_x) else np.full(8, np.nan)
+        rp_x = self._params_at(t_x, tk.params or self.params)
+        timing = rp_x.timing()
+        engaged = comp.engaged_at_s
+        rate_x = (self.progress.rate_at(sample_s - engaged)
+                  if engaged is not None and math.isfinite(sample_s) else math.nan)
+        if math.isfinite(t_x):
+            xr_clock = self.lbsc.reference.at(t_x, timing=timing)[0]
+            xr = at_rate(xr_clock, np.zeros(4), rate_x)[0] if self.progress.progress else xr_clock
+            e_c, e_l = contour_lag(x[0:3], xr_clock)
+            contouring, lag = float(np.linalg.norm(e_c)), float(e_l)
+        else:
+            xr = np.full(8, np.nan)
+            contouring = lag = math.nan
+        rp_t = tk.params or self.params
+        guided = res is not None and engaged is not None
         d = res.diag if res is not None else None
         rec = TickRecord(
             t_wall_s=now_s - self.t0_s,
@@ -848,6 +909,10 @@ class GuidanceLoop:
             reason=d.reason if d else comp.reason,
             cert_bound=d.certificate_bound if d else math.nan,
             cert_scale=d.certificate_scale if d else math.nan,
+            theta=rp_t.theta(t_ref) if math.isfinite(t_ref) else math.nan,
+            v_theta=rp_t.speed * self.progress.rate_at(now_s - engaged) if guided and engaged is not None
+            else math.nan,
+            contouring_m=contouring, lag_m=lag,
         )
         err = float(np.linalg.norm(x[0:3] - xr[0:3])) if res is not None else math.nan
         status = TickStatus(
