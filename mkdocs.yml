@@ -29,6 +29,7 @@ nav:
       - The NMPC and its solvers: concepts/nmpc.md
       - h(x), the certificate, Theorem 4.3: concepts/stability.md
       - Algorithm 1 (horizon adaptation): concepts/algorithm1.md
+      - Progress along the path: concepts/progress.md
       - Estimation and delay compensation: concepts/estimation.md
       - Frames: concepts/frames.md
   - The daemon: daemon.md

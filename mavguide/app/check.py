@@ -5,6 +5,7 @@ Reads files (so it is not part of the pure core) but computes nothing the core d
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -25,22 +26,43 @@ def check_report(path: str | Path) -> str:
     ref = validate_config(cfg)
     lines = [f"{path}: valid"]
     n = c.horizon
-    n_var = Layout(n, 1 if c.stability == "paper" else 0).nw
-    n_con = NX * n + (0 if c.stability == "off" else 1)
+    r = cfg.reference
+    progress = r.timing == "progress"
+    nx, nu = NX + int(progress), NU + int(progress)
+    n_var = Layout(n, 1 if c.stability == "paper" else 0, nx, nu).nw
+    n_con = nx * n + (0 if c.stability == "off" else 1)
     what = {"discrete": "the discrete contraction certificate V(x̂₁) ≤ bound",
             "paper": "the paper's contraction constraint (7e), with 1 slack on the first stage",
             "off": "no contraction constraint"}[c.stability]
     lines.append(
         f"NMPC: solver {c.solver}, {c.integrator} discretisation, δ = {c.dt_s:g} s, N = {n} "
         f"(adaptive {h.n_min}..{h.n_max} by {h.delta_n}, ω = {h.omega:g}) -> {n_var} variables "
-        f"({NX} states + {NU} inputs per stage), {n_con} constraints ({what}), "
+        f"({nx} states + {nu} inputs per stage), {n_con} constraints ({what}), "
         f"{len(cfg.obstacles)} obstacle(s)"
     )
     lines.append(
-        f"reference: {cfg.reference.path}, v_t = {cfg.reference.speed:g}, "
-        f"duration {cfg.reference.duration_s:g} s, origin {cfg.reference.origin}"
+        f"reference: {r.path}, v_t = {r.speed:g}, "
+        f"duration {r.duration_s:g} s, origin {r.origin}"
     )
-    eta1, eta2 = derivative_bounds(ref, cfg.reference.duration_s)
+    if progress:
+        v_max = r.max_speed if r.max_speed is not None else r.speed
+        ramp = c.progress_weight / (2.0 * c.progress_rate_weight) if c.progress_rate_weight else math.inf
+        lines.append(
+            f"timing: progress — θ a state of the NMPC, dθ/dt = v_θ ∈ [0, {v_max:g}] chosen each tick "
+            f"(s_max = {r.rate_max:g} × v_t); lag weight {c.lag_weight:g} (contouring: q_diag's x, y, z), "
+            f"reward {c.progress_weight:g} per metre of path, path-speed change weight "
+            f"{c.progress_rate_weight:g} (the reference speeds up by ≈ {ramp:.3g} m/s per tick); "
+            f"it starts at rest at engage and ends at θ = {r.speed * r.duration_s:g} "
+            f"(τ = {r.duration_s:g} s) or {r.progress_time_limit_s:g} s after engage, whichever is first"
+        )
+        if c.solver == "fastrti":
+            lines.append("  solver fastrti: the progress problem is not compiled yet; rti (the same step, "
+                         "CasADi and hpipm) flies it")
+    else:
+        lines.append("timing: clock — θ = v_t·t (the paper's)")
+    eta1, eta2 = derivative_bounds(ref, r.duration_s)
+    if progress:  # η̇_r scales with the rate, η̈_r with its square: the bounds at s_max
+        eta1, eta2 = eta1 * r.rate_max, eta2 * r.rate_max ** 2
     x0 = np.asarray(cfg.truth.initial_state, dtype=float)
     offset = np.zeros(3)
     where = "truth.initial_state"
@@ -48,7 +70,8 @@ def check_report(path: str | Path) -> str:
         # the path is translated to start where the vehicle engages: x₀ sits on S(0) itself
         offset = x0[0:3] - ref.position(0.0)
         where = "truth.initial_state, path translated there (origin = engage)"
-    xr0, acc0 = ref.at(0.0, offset)
+    # progress timing starts with the reference at rest at S(0)
+    xr0, acc0 = ref.at_rate(0.0, 0.0, offset) if progress else ref.at(0.0, offset)
     rep = feasibility_bound(x0, xr0, acc0, cfg.model, c.alpha1, c.alpha2, c.u_max, eta1, eta2)
     lines.append(f"start ({where}): x₀ = {np.array2string(x0, precision=3)}")
     lines.append(rep.text())

@@ -101,9 +101,13 @@ def summarize(records: Sequence[TickRecord], label: str = "daemon", *,
         solve_ms=[r.solve_wait_ms for r in g], horizon=[r.horizon for r in g], label=label)
     if g:
         out["guided_s"] = float(g[-1].t_wall_s - g[0].t_wall_s)
-        if theta_end is not None:
-            out.update(progress_summary([r.t_wall_s for r in g], [r.contouring_m for r in g],
-                                        [r.lag_m for r in g], [r.theta for r in g], theta_end))
+        if theta_end is not None:  # from the engage on; the errors of the guided ticks only
+            k0 = next(k for k, r in enumerate(records) if r.action == "guide")
+            rest = records[k0:]
+            nan = math.nan
+            out.update(progress_summary(
+                [r.t_wall_s for r in rest], [r.contouring_m if r.action == "guide" else nan for r in rest],
+                [r.lag_m if r.action == "guide" else nan for r in rest], [r.theta for r in rest], theta_end))
     return out
 
 

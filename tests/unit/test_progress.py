@@ -275,3 +275,22 @@ def test_reference_waits_while_the_vehicle_cannot_follow() -> None:
             assert np.median(tr.rate[50:]) < 0.5  # the vehicle makes ≤ 0.125 m/s of the 0.6 asked
     assert lags["clock"] > 2.0
     assert lags["progress"] < 0.1
+
+
+def test_check_reports_the_progress_problem(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from mavguide.app.check import check_report
+
+    p = Path(str(tmp_path)) / "p.toml"
+    p.write_text('[reference]\ntiming = "progress"\nspeed = 0.2\nmax_speed = 0.4\nduration_s = 10.0\n')
+    text = check_report(p)
+    assert "9 states + 5 inputs per stage" in text
+    assert "timing: progress" in text
+    assert "dθ/dt = v_θ ∈ [0, 0.4]" in text
+    assert "ends at θ = 2 (τ = 10 s) or 30 s after engage" in text
+    assert "η̄₁ = 0.4" in text  # the circle's yaw rate 0.2 rad/s at s_max = 2
+    clock = Path(str(tmp_path)) / "c.toml"
+    clock.write_text("[reference]\nspeed = 0.2\n")
+    assert "timing: clock" in check_report(clock)
+    assert "8 states + 4 inputs per stage" in check_report(clock)

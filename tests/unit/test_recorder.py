@@ -160,7 +160,10 @@ def test_lbsc_flight_png_has_no_horizon_axis(tmp_path: Path) -> None:
 
     n_nmpc, t_nmpc = titles("nmpc")
     n_lbsc, t_lbsc = titles("lbsc")
-    assert (n_nmpc, n_lbsc) == (7, 6)  # the twin N axis only under the NMPC
+    # 8 panels, the progress panel's twin dθ/dt axis, and the twin N axis only under the NMPC
+    assert (n_nmpc, n_lbsc) == (10, 9)
+    assert "progress along the path" in t_nmpc
+    assert "progress along the path" in t_lbsc
     assert "error and horizon N" in t_nmpc
     assert "error (LBSC: no horizon)" in t_lbsc
     assert not any("horizon N" in t for t in t_lbsc)
