@@ -41,6 +41,7 @@ nav:
   - Architecture: architecture.md
   - Reference:
       - Configuration: configuration.md
+      - Command line: cli.md
       - Benchmark notes: benchmarks.md
       - API, mavguide.control: api/control.md
       - API, mavguide.link: api/link.md

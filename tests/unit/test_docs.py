@@ -66,6 +66,8 @@ def test_site_builds_strictly_with_no_warning(tmp_path: Path) -> None:
     control_api = (site / "api" / "control" / "index.html").read_text()
     assert "HorizonPolicy" in control_api
     assert "Guidance" in control_api
+    # the command-line page is the programs' own --help, rendered at build time (docs/hooks.py)
+    assert (site / "cli" / "index.html").read_text().count("usage:") >= 10
     # the benchmark notes page is benchmarks/README.md itself
     assert "sweep_bench" in (site / "benchmarks" / "index.html").read_text()
 
@@ -431,3 +433,11 @@ def test_every_config_key_the_docs_name_exists() -> None:
                 if name not in known or name in REMOVED_KEYS:
                     bad.append(f"{path.relative_to(ROOT)}:{n}: {m.group(0)}")
     assert not bad, "the docs name config keys the schema does not have:\n" + "\n".join(bad)
+
+
+def test_every_subcommand_is_on_the_command_line_page() -> None:
+    from mavguide.app.cli import SUBCOMMANDS
+
+    page = (DOCS / "cli.md").read_text()
+    missing = [c for c in SUBCOMMANDS if f"<!-- cli-help: mavguide {c} -->" not in page]
+    assert not missing, f"docs/cli.md lacks {missing}: add a `<!-- cli-help: mavguide NAME -->` section"
