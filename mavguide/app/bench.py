@@ -61,6 +61,7 @@ from mavguide import config as cfgmod
 from mavguide.config import Config, StabilityMode
 from mavguide.control.guidance import Guidance
 from mavguide.control.model import NU, NX, dynamics
+from mavguide.control.progress import ProgressClock
 from mavguide.control.reference import Reference, build_reference
 from mavguide_sim.runner import LoopController, Tick, fly, make_plant
 from mavguide_sim.runner import summarize as summarize_run
@@ -126,20 +127,32 @@ class GuidanceController:
         self.guidance.nmpc.built(horizon)  # build (and cache) the solver outside the timing
         self.build_s = time.perf_counter() - t0
         self._plan: Any = None
+        # reference.timing = "progress": τ and its rate carried as the runner does (untimed)
+        self.progress = ProgressClock(c.reference.timing, c.reference.duration_s)
 
     def reset(self, x0: NDArray[np.float64]) -> None:
         """Start without a previous plan (the first step rolls out h(x) as its guess)."""
         self._plan = None
+        self.progress.reset()
 
     def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
-        """One timed ``g.step(x, t, plan, horizon=N)``."""
-        t0 = time.perf_counter()
-        res = self.guidance.step(x, t_s, self._plan, horizon=self.horizon)
-        elapsed = time.perf_counter() - t0
+        """One timed ``g.step(x, t, plan, horizon=N)`` (progress timing: at τ with the last rate)."""
+        pc = self.progress
+        if pc.progress:
+            tau, rate = pc.tau(t_s), pc.rate
+            t0 = time.perf_counter()
+            res = self.guidance.step(x, tau, self._plan, horizon=self.horizon, rate_prev=rate)
+            elapsed = time.perf_counter() - t0
+            pc.set_rate(t_s, res.rate)
+        else:
+            t0 = time.perf_counter()
+            res = self.guidance.step(x, t_s, self._plan, horizon=self.horizon)
+            elapsed = time.perf_counter() - t0
         self._plan = res.plan
         d = res.diag
         return Tick(command=res.command, horizon=self.horizon, fallback=d.fallback, slack=d.slack,
-                    status=d.status, iterations=d.iterations, solve_s=elapsed)
+                    status=d.status, iterations=d.iterations, solve_s=elapsed,
+                    progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=res.rate)
 
 
 def import_do_mpc() -> Any | None:

@@ -55,9 +55,6 @@ def check_report(path: str | Path) -> str:
             f"it starts at rest at engage and ends at θ = {r.speed * r.duration_s:g} "
             f"(τ = {r.duration_s:g} s) or {r.progress_time_limit_s:g} s after engage, whichever is first"
         )
-        if c.solver == "fastrti":
-            lines.append("  solver fastrti: the progress problem is not compiled yet; rti (the same step, "
-                         "CasADi and hpipm) flies it")
     else:
         lines.append("timing: clock — θ = v_t·t (the paper's)")
     eta1, eta2 = derivative_bounds(ref, r.duration_s)

@@ -20,6 +20,10 @@ but without CasADi's ``sqpmethod`` and its sparse QP interface:
   primal–dual active-set loop, warm-started with the previous tick's working set).  Because the
   horizon is a run-time argument, one library serves every N (horizon adaptation compiles
   nothing new).
+- The sizes are the NMPC's: 8 states and 4 inputs (the box ±u_max), or 9 and 5 under
+  ``reference.timing = "progress"`` (the reference time τ and its rate, boxed [0, s_max]); the
+  linear cost terms (the progress reward) are split by stage like the residuals and enter each
+  stage's gradient.
 - The C is compiled once per problem with the system C compiler (``$CC``, else ``gcc``, else
   ``cc``) into a cache folder (``$MAVGUIDE_CACHE_DIR``, else ``$XDG_CACHE_HOME/mavguide``,
   else ``~/.cache/mavguide``), keyed by a hash of the source; without a compiler (or if the
@@ -58,13 +62,19 @@ if TYPE_CHECKING:
 
 __all__ = ["STATUS", "FastRtiStep", "build", "compiler", "generate_source"]
 
-STAGE_LEN = 228  # the stage block of the C (see fastrti_qp.SOURCE)
+STAGE_LEN = 228  # the stage block of the C for 8 states and 4 inputs (see fastrti_qp.SOURCE)
 EPS_HESS = 1e-8  # sqpmethod's regularisation in the rti path (hess = 2JᵀJ + 1e-8·I)
 STATUS = {0: "fastrti", 1: "qp_max_iter", 2: "qp_not_positive_definite", 3: "qp_nonfinite",
           4: "linearisation_failed"}
 
 _LOCK = threading.Lock()
 _LIBS: dict[str, ctypes.CDLL] = {}
+
+
+def stage_len(nx: int, nu: int) -> int:
+    """Length of the C's stage block for ``nx`` states and ``nu`` inputs: H_xx, H_xu, H_uu, g_x,
+    g_u, A, B, d (:data:`STAGE_LEN` for 8 and 4)."""
+    return 2 * nx * nx + 2 * nx * nu + nu * nu + 2 * nx + nu
 
 
 def compiler() -> str | None:
@@ -112,120 +122,145 @@ def _gn(res: Any, v: Any) -> tuple[Any, Any]:
     return 2.0 * ca.mtimes(j.T, j), 2.0 * ca.mtimes(j.T, res)
 
 
-def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any]) -> tuple[str, dict[str, Any]] | None:
+def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any] | None = None
+                    ) -> tuple[str, dict[str, Any]] | None:
     """The complete C of the problem of ``nmpc`` (generated stage functions + the QP), and facts
-    about it; None if the NLP does not split by stage (see the module docstring)."""
+    about it; None if the NLP does not split by stage (see the module docstring).
 
-    if getattr(nmpc, "progress", False):
-        return None  # reference.timing = "progress" (9 states, 5 inputs): rti flies it for now
+    The sizes come from the NMPC: 8 states and 4 inputs, or 9 and 5 under progress timing (the
+    reference time τ and its rate, boxed [0, s_max]).  The extras (the reference at the tick and
+    one step later) are :meth:`Nmpc._ref_pair` of the solution's x̂₀, û₀ (``extras`` is not used)."""
+
     ctrl = nmpc.ctrl
     dt = ctrl.dt_s
     mode = getattr(nmpc, "mode", "paper" if nmpc.stability else "off")
+    nx, nu = getattr(nmpc, "nx", NX), getattr(nmpc, "nu", NU)
     ns = 1 if nmpc.stability else 0
-    lay = Layout(2, ns)
+    lay = Layout(2, ns, nx, nu)
     w = ca.SX.sym("w", lay.nw)
     p = ca.SX.sym("p", nmpc.n_params)
     r, lin, g = nmpc._residuals(w, p, lay)
-    lin = ca.SX(lin)
-    n_row = g.shape[0] - 2 * NX
+    lin = ca.vertcat(ca.SX(lin))  # one entry per linear cost term (the slack's, the progress rewards)
+    n_row = g.shape[0] - 2 * nx
     if n_row not in (0, 1) or (n_row == 1) != (mode != "off") or (ns == 1 and n_row == 0):
         return None
     x1, x2 = lay.x_at(1), lay.x_at(2)
     edges = [0, x1, x2]
-    groups: list[list[int]] = [[], [], []]
-    for k, bl in enumerate(_blocks(r, w, edges)):
-        if len(bl) > 1:
-            return None  # a residual couples two stages
-        groups[min(bl) if bl else 0].append(k)
-    lin_blocks = _blocks(ca.vertcat(lin), w, edges)[0]
-    if lin_blocks - {0}:
+
+    def split(expr: Any) -> list[list[int]] | None:
+        out: list[list[int]] = [[], [], []]
+        for k, bl in enumerate(_blocks(expr, w, edges)):
+            if len(bl) > 1:
+                return None  # a term couples two stages
+            out[min(bl) if bl else 0].append(k)
+        return out
+
+    groups, lin_groups = split(r), split(lin)
+    if groups is None or lin_groups is None:
         return None
-    dyn0, dyn1 = g[0:NX], g[NX + n_row: 2 * NX + n_row]
-    eye = -np.eye(NX)
-    if not (_is_const(ca.jacobian(dyn0, w[x1: x1 + NX]), eye)
-            and _is_const(ca.jacobian(dyn1, w[x2: x2 + NX]), eye)):
+    dyn0, dyn1 = g[0:nx], g[nx + n_row: 2 * nx + n_row]
+    eye = -np.eye(nx)
+    if not (_is_const(ca.jacobian(dyn0, w[x1: x1 + nx]), eye)
+            and _is_const(ca.jacobian(dyn1, w[x2: x2 + nx]), eye)):
         return None
     if _blocks(dyn0, w, edges) and any(b - {0, 1} for b in _blocks(dyn0, w, edges)):
         return None
     if any(b - {1, 2} for b in _blocks(dyn1, w, edges)):
         return None
-    row = g[NX] if n_row else ca.SX(0.0)
+    row = g[nx] if n_row else ca.SX(0.0)
     if n_row:
         if _blocks(ca.vertcat(row), w, edges)[0] - {0}:
             return None
         if ns and not _is_const(ca.jacobian(row, w[lay.slack_at]), np.array([[-1.0]])):
             return None
-    r0, r1, r2 = (ca.vertcat(*[r[k] for k in grp]) if grp else ca.SX.zeros(0, 1) for grp in groups)
-    big = [ca.Function(f"g{k}", [w, p], [e]) for k, e in
-           enumerate([r0, r1, r2, dyn0, dyn1, row, lin])]
-    fr0, fr1, fr2, fd0, fd1, frow, flin = big
 
-    def stage_block(res: Any, dyn: Any, x: Any, u: Any, huu: Any = None) -> Any:
+    def part(expr: Any, grp: list[int]) -> Any:
+        return ca.vertcat(*[expr[k] for k in grp]) if grp else ca.SX.zeros(0, 1)
+
+    r0, r1, r2 = (part(r, grp) for grp in groups)
+    l0, l1, l2 = (ca.sum1(part(lin, grp)) if grp else ca.SX(0.0) for grp in lin_groups)
+    big = [ca.Function(f"g{k}", [w, p], [e]) for k, e in enumerate([r0, r1, r2, dyn0, dyn1, row, l0, l1, l2])]
+    fr0, fr1, fr2, fd0, fd1, frow, fl0, fl1, fl2 = big
+
+    def stage_block(res: Any, lin_i: Any, dyn: Any, x: Any, u: Any, huu: Any = None) -> Any:
         v = ca.vertcat(x, u)
         h, gr = _gn(res, v)
+        gr = gr + ca.gradient(lin_i, v)  # a linear term: its gradient, no curvature
         if huu is not None:  # the Lagrangian's share of the certificate row (stage 0, "discrete")
-            h[NX:, NX:] = h[NX:, NX:] + huu
+            h[nx:, nx:] = h[nx:, nx:] + huu
         a, b = ca.jacobian(dyn, x), ca.jacobian(dyn, u)
-        return ca.vertcat(ca.vec(h[0:NX, 0:NX]), ca.vec(h[0:NX, NX:]), ca.vec(h[NX:, NX:]),
-                          gr[0:NX], gr[NX:], ca.vec(a), ca.vec(b), dyn)
+        return ca.vertcat(ca.vec(h[0:nx, 0:nx]), ca.vec(h[0:nx, nx:]), ca.vec(h[nx:, nx:]),
+                          gr[0:nx], gr[nx:], ca.vec(a), ca.vec(b), dyn)
 
     # stage 0: z0 = [x̂₀, û₀, s₀, x̂₁]
-    z0 = ca.SX.sym("z0", x1 + NX)
-    w_0 = ca.vertcat(z0, ca.SX.zeros(lay.nw - x1 - NX))
-    xs0, us0 = z0[0:NX], z0[NX: NX + NU]
-    rs0, ds0, rows0, lins0 = fr0(w_0, p), fd0(w_0, p), frow(w_0, p), flin(w_0, p)
+    z0 = ca.SX.sym("z0", x1 + nx)
+    w_0 = ca.vertcat(z0, ca.SX.zeros(lay.nw - x1 - nx))
+    xs0, us0 = z0[0:nx], z0[nx: nx + nu]
+    rs0, ds0, rows0, lins0 = fr0(w_0, p), fd0(w_0, p), frow(w_0, p), fl0(w_0, p)
     if n_row:
         row_out = ca.vertcat(ca.jacobian(rows0, us0).T, rows0,
                              ca.gradient(lins0, z0[lay.slack_at]) if ns else 0.0)
     else:
-        row_out = ca.SX.zeros(6)
+        row_out = ca.SX.zeros(nu + 2)
     # λ·∇²row: the certificate row's curvature weighted by its multiplier λ (an input: the
     # previous tick's), as rti's hess_lag adds it (Nmpc.certificate_curvature)
     lam_c = ca.SX.sym("lam_c")
     huu0 = lam_c * nmpc.certificate_curvature(xs0, us0, p) if mode == "discrete" else None
-    s0 = _dense("fr_s0", [z0, p, lam_c], ca.vertcat(stage_block(rs0, ds0, xs0, us0, huu0), row_out))
+    # (the slack's linear term does not depend on x̂₀, û₀: the QP weights s itself, FR_SLACKW)
+    s0 = _dense("fr_s0", [z0, p, lam_c], ca.vertcat(stage_block(rs0, lins0, ds0, xs0, us0, huu0), row_out))
     c0 = _dense("fr_c0", [z0[0:x1], p], ca.dot(rs0, rs0) + lins0)  # r0, lin depend on block 0 only
     # a generic stage i at t: the NLP's stage 1 with t_k = t − δ
-    zs = ca.SX.sym("zs", 2 * NX + NU)
+    zs = ca.SX.sym("zs", 2 * nx + nu)
     t = ca.SX.sym("t")
     p1 = ca.vertcat(t - dt, p[1:])
     w_1 = ca.vertcat(ca.SX.zeros(x1), zs, ca.SX.zeros(lay.nw - x1 - zs.shape[0]))
-    rs1, ds1 = fr1(w_1, p1), fd1(w_1, p1)
-    sg = _dense("fr_sg", [zs, t, p], stage_block(rs1, ds1, zs[0:NX], zs[NX: NX + NU]))
-    cg = _dense("fr_cg", [zs[0: NX + NU], t, p], ca.dot(rs1, rs1))
+    rs1, ds1, lins1 = fr1(w_1, p1), fd1(w_1, p1), fl1(w_1, p1)
+    sg = _dense("fr_sg", [zs, t, p], stage_block(rs1, lins1, ds1, zs[0:nx], zs[nx: nx + nu]))
+    cg = _dense("fr_cg", [zs[0: nx + nu], t, p], ca.dot(rs1, rs1) + lins1)
     # the terminal stage at t: the NLP's stage 2 with t_k = t − 2δ
-    zt = ca.SX.sym("zt", NX)
+    zt = ca.SX.sym("zt", nx)
     w_2 = ca.vertcat(ca.SX.zeros(x2), zt)
-    rs2 = fr2(w_2, ca.vertcat(t - 2.0 * dt, p[1:]))
+    p2 = ca.vertcat(t - 2.0 * dt, p[1:])
+    rs2, lins2 = fr2(w_2, p2), fl2(w_2, p2)
     h2, g2 = _gn(rs2, zt)
+    g2 = g2 + ca.gradient(lins2, zt)
     tm = _dense("fr_tm", [zt, t, p], ca.vertcat(ca.vec(h2), g2))
-    ct = _dense("fr_ct", [zt, t, p], ca.dot(rs2, rs2))
-    ex_expr = ca.vertcat(extras(p))
-    ex = _dense("fr_ex", [p], ex_expr)
-    # the tick's certificate and (7e) value for û₀ (backstepping's formulas, σ from the centres in p)
+    ct = _dense("fr_ct", [zt, t, p], ca.dot(rs2, rs2) + lins2)
+    # the tick's certificate and (7e) value for û₀ (backstepping's formulas, σ from the centres in
+    # p), against the reference of Nmpc._ref_pair (progress: at τ̂₀ advancing at û₀'s rate)
     a1, a2 = ctrl.alpha1, ctrl.alpha2
-    xc, uc = ca.SX.sym("xc", NX), ca.SX.sym("uc", NU)
-    xr0, acc0 = nmpc.xr(p[0], p)
-    xr1, acc1 = nmpc.xr(p[0] + dt, p)
+    xc, uc = ca.SX.sym("xc", nx), ca.SX.sym("uc", nu)
+    xr0, acc0, xr1, acc1 = nmpc._ref_pair(xc, uc, p)
+    ex_expr = ca.vertcat(xr0, acc0, xr1, acc1)
+    ex = _dense("fr_ex", [xc, uc, p], ex_expr)
+    x8, u4 = xc[0:NX], uc[0:NU]
     sigma = nmpc.sigma_of(xc, p) if nmpc.obstacles else 0.0
-    bound, v0, v1h = bs.certificate_bound(xc, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step,
+    bound, v0, v1h = bs.certificate_bound(x8, xr0, acc0, xr1, acc1, nmpc.model, a1, a2, nmpc._step,
                                           ctrl.u_max, ctrl.certificate_beta, ctrl.certificate_kappa, sigma,
                                           ctrl.certificate_v_min, ca)
-    uh = ca.fmin(ca.fmax(bs.h(xc, xr0, acc0, nmpc.model, a1, a2, ca), -ctrl.u_max), ctrl.u_max)
-    cb = _dense("fr_cb", [xc, p], ca.vertcat(bound, v0, v1h, uh))
-    fq = _dense("fr_q", [xc, uc, p], bs.lyapunov(nmpc._step(xc, uc), xr1, acc1, a1, a2, ca))
-    fcon = _dense("fr_con", [xc, uc, p], bs.contraction(xc, uc, xr0, acc0, nmpc.model, a1, a2, ca))
-    ff1 = _dense("fr_f1", [xc, uc, p], nmpc._step(xc, uc))
+    uh = ca.fmin(ca.fmax(bs.h(x8, xr0, acc0, nmpc.model, a1, a2, ca), -ctrl.u_max), ctrl.u_max)
+    if nu > NU:  # the projection line keeps the rate: sat h's "rate" is û₀'s own
+        uh = ca.vertcat(uh, uc[NU:])
+    cb = _dense("fr_cb", [xc, uc, p], ca.vertcat(bound, v0, v1h, uh))
+    fq = _dense("fr_q", [xc, uc, p], bs.lyapunov(nmpc._step(x8, u4), xr1, acc1, a1, a2, ca))
+    fcon = _dense("fr_con", [xc, uc, p], bs.contraction(x8, u4, xr0, acc0, nmpc.model, a1, a2, ca))
+    f_full = getattr(nmpc, "_f_full", nmpc._step)
+    ff1 = _dense("fr_f1", [xc, uc, p], f_full(xc, uc))
     funcs = [s0, sg, tm, c0, cg, ct, ex, cb, fq, fcon, ff1]
-    assert s0.size1_out(0) == STAGE_LEN + 6
-    assert sg.size1_out(0) == STAGE_LEN
-    assert tm.size1_out(0) == 72
+    sl = stage_len(nx, nu)
+    assert s0.size1_out(0) == sl + nu + 2
+    assert sg.size1_out(0) == sl
+    assert tm.size1_out(0) == nx * nx + nx
     cg_gen = ca.CodeGenerator("fr_gen", {"casadi_int": "int", "with_header": False})
     for f in funcs:
         cg_gen.add(f)
+    lo = [-float(ctrl.u_max)] * NU + [0.0] * (nu - NU)
+    hi = [float(ctrl.u_max)] * NU + [float(getattr(nmpc, "rate_max", 1.0))] * (nu - NU)
     defines = {
+        "FR_NX": nx, "FR_NU": nu,
+        "FR_ULO": "{" + ", ".join(map(repr, lo)) + "}", "FR_UHI": "{" + ", ".join(map(repr, hi)) + "}",
         "FR_NP": nmpc.n_params, "FR_NS": ns, "FR_HAS_ROW": n_row, "FR_SLACK_AT": lay.slack_at,
-        "FR_UMAX": repr(float(ctrl.u_max)), "FR_DT": repr(float(dt)), "FR_EPS": repr(EPS_HESS),
+        "FR_DT": repr(float(dt)), "FR_EPS": repr(EPS_HESS),
         "FR_SLACKW": repr(float(ctrl.slack_weight)), "FR_MAXIT": ctrl.fastrti_max_iter,
         "FR_NOUT": 1 + ex_expr.shape[0], "FR_PROJECT": int(mode == "discrete"),
         "FR_CAS_ARG": max(f.sz_arg() for f in funcs), "FR_CAS_RES": max(f.sz_res() for f in funcs),
@@ -273,9 +308,11 @@ class FastRtiStep:
     = (status, iterations, ok).  Keeps the active-set warm start between calls."""
 
     def __init__(self, lib: ctypes.CDLL, n: int, n_params: int, dt_s: float, lay: Layout,
-                 n_extras: int, certified: bool) -> None:
+                 n_extras: int, certified: bool, rate_max: float | None = None) -> None:
         self.n = n
         self.layout = lay
+        #: progress timing (9 states, 5 inputs): the rate's box top; None for the clock
+        self.rate_max = rate_max
         self._n_extras = n_extras
         self._certified = certified
         self.lib = lib
@@ -309,9 +346,11 @@ class FastRtiStep:
     def _solve(self) -> None:
         """The C call on the input buffer (filled by the caller); sets ``qp``.  The caller holds
         ``_lock``: ctypes releases the GIL during the call, and the buffers are this object's."""
-        t = float(self._in[NX])
+        t = float(self._in[self.layout.nx])
         if self._t_last is None or not self.qp[2]:
             shift = -1
+        elif self.rate_max is not None:  # p[0] is τ, not wall time: consecutive ticks (Nmpc.initial_guess)
+            shift = 1
         else:
             shift = round((t - self._t_last) / self._dt)
         pin, pout, pws, pd, piw, pinfo = self._ptr
@@ -339,17 +378,23 @@ class FastRtiStep:
 
         n, lay = self.n, self.layout
         with self._lock:
-            k0, k1 = NX, NX + p.size
+            k0, k1 = lay.nx, lay.nx + p.size
             self._in[0:k0], self._in[k0:k1], self._in[k1:-1], self._in[-1] = x0, p, w0, multiplier
             self._solve()
             out = self._out.copy()
             status, iters, ok = self.qp
         if not ok:
-            return Plan(status=status, success=False, u=np.full((n, NU), np.nan), x=np.tile(x0, (n + 1, 1)),
-                        t_s=t_s, horizon=n, iterations=iters, solve_s=float("nan"), slack=float("nan"),
-                        contraction=float("nan"), cost=float("nan"))
+            return Plan(status=status, success=False, u=np.full((n, NU), np.nan),
+                        x=np.tile(x0[0:NX], (n + 1, 1)), t_s=t_s, horizon=n, iterations=iters,
+                        solve_s=float("nan"), slack=float("nan"), contraction=float("nan"), cost=float("nan"))
         nw = lay.nw
-        x, u, slack = lay.unpack(out[0:nw])
+        xf, uf, slack = lay.unpack(out[0:nw])
+        x, u = xf[:, 0:NX].copy(), uf[:, 0:NU].copy()
+        extra: dict[str, Any] = {}
+        if self.rate_max is not None:
+            taus = xf[:, NX].copy()
+            taus[0] = t_s  # pinned
+            extra = {"progress_s": taus, "rate": np.clip(uf[:, NU], 0.0, self.rate_max)}
         k = nw + 1
         e = out[k: k + self._n_extras]
         con, bound, v1, v0, v1h, scale, mult = out[k + self._n_extras: k + self._n_extras + 7]
@@ -358,7 +403,7 @@ class FastRtiStep:
         return Plan(status=status, success=True, u=u, x=x, t_s=t_s, horizon=n, iterations=iters,
                     solve_s=float("nan"), slack=max(slack, 0.0), contraction=float(con), cost=float(out[nw]),
                     xr0=e[0:NX], acc0=e[NX: NX + NU], xr1=e[NX + NU: 2 * NX + NU], acc1=e[2 * NX + NU:],
-                    certificate=cert, multiplier=float(mult))
+                    certificate=cert, multiplier=float(mult), **extra)
 
 
 def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> FastRtiStep | None:
@@ -375,7 +420,8 @@ def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> Fast
     if lib is None:
         return None
     step = FastRtiStep(lib, n, nmpc.n_params, nmpc.ctrl.dt_s, lay, facts["FR_NOUT"] - 1,
-                       bool(facts["FR_PROJECT"]))
+                       bool(facts["FR_PROJECT"]),
+                       rate_max=nmpc.rate_max if getattr(nmpc, "progress", False) else None)
     if step._out.size != lay.nw + facts["FR_NOUT"] + 7 or facts["FR_NOUT"] - 1 != 2 * (NX + NU):
         return None
     return step

@@ -44,27 +44,32 @@ SOURCE = r"""
 #include <stdio.h>
 #endif
 
-#define NXS 8
-#define NUS 4
+#define NXS FR_NX  /* 8 states and 4 inputs; progress timing: 9 and 5 */
+#define NUS FR_NU
 /* stage block of the linearisation output L (column-major matrices) */
 #define O_HXX 0
-#define O_HXU 64
-#define O_HUU 96
-#define O_GX 112
-#define O_GU 120
-#define O_A 124
-#define O_B 188
-#define O_D 220
-#define SL 228
+#define O_HXU (NXS * NXS)
+#define O_HUU (O_HXU + NXS * NUS)
+#define O_GX (O_HUU + NUS * NUS)
+#define O_GU (O_GX + NXS)
+#define O_A (O_GU + NUS)
+#define O_B (O_A + NXS * NXS)
+#define O_D (O_B + NXS * NUS)
+#define SL (O_D + NXS)
 #define O_TERM (n * SL)
-#define O_ROW (O_TERM + 72)
-#define NL (O_ROW + 6)
+#define O_ROW (O_TERM + NXS * NXS + NXS)
+#define NROW (NUS + 2)
+#define NL (O_ROW + NROW)
+
+/* the input box, per input: ±u_max, and [0, s_max] for the progress rate */
+static const double ULO[NUS] = FR_ULO;
+static const double UHI[NUS] = FR_UHI;
 
 static int x_at(int i) { /* layout of w: nmpc.Layout */
     return i == 0 ? 0 : NXS + NUS + FR_NS + (i - 1) * (NXS + NUS); }
 static int u_at(int i) { return x_at(i) + NXS; }
 
-/* Cholesky of a 4x4 SPD matrix (column-major, in place, lower); 0 on success */
+/* Cholesky of an NUS x NUS SPD matrix (column-major, in place, lower); 0 on success */
 static int chol4(double *m) {
     for (int j = 0; j < NUS; ++j) {
         double s = m[j + j * NUS];
@@ -96,18 +101,21 @@ static void cholsolve4(const double *l, double *v) {
 
 /* workspace (doubles) */
 #define NW_ (n * (NXS + NUS) + NXS + FR_NS)
-#define W_P 0                                   /* P_i, (N+1) x 64 */
-#define W_PV (W_P + (n + 1) * 64)               /* p_i, (N+1) x 8 */
-#define W_K (W_PV + (n + 1) * 8)                /* K_i, N x 32 (4x8) */
-#define W_KV (W_K + n * 32)                     /* k_i, N x 4 */
-#define W_HUU (W_KV + n * 4)                    /* reduced-stage H_uu, N x 16 */
-#define W_HUX (W_HUU + n * 16)                  /* H_ux, N x 32 (4x8) */
-#define W_HU (W_HUX + n * 32)                   /* h_u, N x 4 */
-#define W_C (W_HU + n * 4)                      /* fixed values, N x 4 */
-#define W_DX (W_C + n * 4)                      /* Δx, (N+1) x 8 */
-#define W_DU (W_DX + (n + 1) * 8)               /* Δu, N x 4 */
-#define W_UB (W_DU + n * 4)                     /* ū clipped to the box, N x 4 */
-#define W_L (W_UB + n * 4)                      /* the linearisation, NL */
+#define NX2 (NXS * NXS)
+#define NU2 (NUS * NUS)
+#define NUX (NUS * NXS)
+#define W_P 0                                   /* P_i, (N+1) x nx² */
+#define W_PV (W_P + (n + 1) * NX2)              /* p_i, (N+1) x nx */
+#define W_K (W_PV + (n + 1) * NXS)              /* K_i, N x nu·nx */
+#define W_KV (W_K + n * NUX)                    /* k_i, N x nu */
+#define W_HUU (W_KV + n * NUS)                  /* reduced-stage H_uu, N x nu² */
+#define W_HUX (W_HUU + n * NU2)                 /* H_ux, N x nu·nx */
+#define W_HU (W_HUX + n * NUX)                  /* h_u, N x nu */
+#define W_C (W_HU + n * NUS)                    /* fixed values, N x nu */
+#define W_DX (W_C + n * NUS)                    /* Δx, (N+1) x nx */
+#define W_DU (W_DX + (n + 1) * NXS)             /* Δu, N x nu */
+#define W_UB (W_DU + n * NUS)                   /* ū clipped to the box, N x nu */
+#define W_L (W_UB + n * NUS)                    /* the linearisation, NL */
 #define W_W (W_L + NL)                          /* w* */
 #define W_CAS (W_W + NW_)                       /* CasADi work */
 
@@ -144,7 +152,7 @@ static double qp0_cost(const double *H, const double *g, const double *a, double
 static int qp0_face(const double *H, const double *g, const double *a, double b, const double *lo,
                     const double *hi, const int *fix, int rs, double *x, double *mu, int check_kkt) {
     const double tol = 1e-9;
-    double Lc[16], y[4], z[4], af[4], bp = b;
+    double Lc[NU2], y[NUS], z[NUS], af[NUS], bp = b;
     for (int j = 0; j < NUS; ++j) x[j] = fix[j] > 0 ? hi[j] : (fix[j] < 0 ? lo[j] : 0.0);
     for (int c = 0; c < NUS; ++c)
         for (int r = 0; r < NUS; ++r)
@@ -199,11 +207,13 @@ static int qp0_face(const double *H, const double *g, const double *a, double b,
 static int qp0(const double *H, const double *g, const double *a, double b, const double *lo,
                const double *hi, int *fix, int *rs, double *x, double *mu) {
     if (!qp0_face(H, g, a, b, lo, hi, fix, *rs, x, mu, 1)) return 0;
-    double best = INFINITY, xc[4], muc;
+    double best = INFINITY, xc[NUS], muc;
     int bestcode = -1;
     int nrs = FR_HAS_ROW ? (FR_NS ? 3 : 2) : 1;
-    for (int code = 0; code < 81; ++code) {
-        int f[4], c = code;
+    int nface = 1;
+    for (int j = 0; j < NUS; ++j) nface *= 3;
+    for (int code = 0; code < nface; ++code) {
+        int f[NUS], c = code;
         for (int j = 0; j < NUS; ++j) { f[j] = c % 3 - 1; c /= 3; }
         for (int r = 0; r < nrs; ++r) {
             if (qp0_face(H, g, a, b, lo, hi, f, r, xc, &muc, 0)) continue;
@@ -228,13 +238,13 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
                    double *s_out) {
     double *P = d + W_P, *PV = d + W_PV;
     const double eps = FR_EPS;
-    memcpy(P + n * 64, L + O_TERM, 64 * sizeof(double));
-    for (int r = 0; r < NXS; ++r) P[n * 64 + r + r * NXS] += eps;
-    memcpy(PV + n * 8, L + O_TERM + 64, 8 * sizeof(double));
-    double PA[64], PB[32], t[8], Huu[16], Hux[32], Hxx[64], hu[4], hx[8], Lc[16], g[4];
+    memcpy(P + n * NX2, L + O_TERM, NX2 * sizeof(double));
+    for (int r = 0; r < NXS; ++r) P[n * NX2 + r + r * NXS] += eps;
+    memcpy(PV + n * NXS, L + O_TERM + NX2, NXS * sizeof(double));
+    double PA[NX2], PB[NUX], t[NXS], Huu[NU2], Hux[NUX], Hxx[NX2], hu[NUS], hx[NXS], Lc[NU2], g[NUS];
     for (int i = n - 1; i >= 0; --i) {
         const double *Li = L + i * SL, *A = Li + O_A, *B = Li + O_B, *dd = Li + O_D;
-        const double *Pn = P + (i + 1) * 64, *pn = PV + (i + 1) * 8;
+        const double *Pn = P + (i + 1) * NX2, *pn = PV + (i + 1) * NXS;
         /* PA = Pn A, PB = Pn B */
         for (int c = 0; c < NXS; ++c)
             for (int r = 0; r < NXS; ++r) {
@@ -272,16 +282,16 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
             for (int k = 0; k < NXS; ++k) s += B[k + r * NXS] * t[k];
             hu[r] = s;
         }
-        memcpy(d + W_HUU + i * 16, Huu, sizeof Huu);
-        memcpy(d + W_HUX + i * 32, Hux, sizeof Hux);
-        memcpy(d + W_HU + i * 4, hu, sizeof hu);
+        memcpy(d + W_HUU + i * NU2, Huu, sizeof Huu);
+        memcpy(d + W_HUX + i * NUX, Hux, sizeof Hux);
+        memcpy(d + W_HU + i * NUS, hu, sizeof hu);
         /* fixed inputs: c_j = bound − ū_j */
-        double *cv = d + W_C + i * 4;
-        int fixed[4];
+        double *cv = d + W_C + i * NUS;
+        int fixed[NUS];
         for (int j = 0; j < NUS; ++j) {
             int s = ws[i * NUS + j];
             fixed[j] = s != 0;
-            cv[j] = s > 0 ? FR_UMAX - ubar[i * NUS + j] : (s < 0 ? -FR_UMAX - ubar[i * NUS + j] : 0.0);
+            cv[j] = s > 0 ? UHI[j] - ubar[i * NUS + j] : (s < 0 ? ULO[j] - ubar[i * NUS + j] : 0.0);
         }
         /* reduced Hessian (fixed rows/cols -> identity) and gradient */
         for (int c = 0; c < NUS; ++c)
@@ -293,9 +303,9 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
             g[r] = fixed[r] ? 0.0 : s;
         }
         if (chol4(Lc)) return 2;
-        double *K = d + W_K + i * 32, *kv = d + W_KV + i * 4;
+        double *K = d + W_K + i * NUX, *kv = d + W_KV + i * NUS;
         for (int c = 0; c < NXS; ++c) {
-            double col[4];
+            double col[NUS];
             for (int r = 0; r < NUS; ++r) col[r] = fixed[r] ? 0.0 : -Hux[r + c * NUS];
             cholsolve4(Lc, col);
             for (int r = 0; r < NUS; ++r) K[r + c * NUS] = col[r];
@@ -304,14 +314,14 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
         cholsolve4(Lc, kv);
         if (i == 0) {
             /* stage 0 exactly: the small QP with the box and the row (Δx₀ = 0) */
-            double lo[4], hi[4], a[4] = {0.0, 0.0, 0.0, 0.0}, b = 0.0, x[4], mu = 0.0;
+            double lo[NUS], hi[NUS], a[NUS] = {0.0}, b = 0.0, x[NUS], mu = 0.0;
             for (int j = 0; j < NUS; ++j) {
-                lo[j] = -FR_UMAX - ubar[j];
-                hi[j] = FR_UMAX - ubar[j];
+                lo[j] = ULO[j] - ubar[j];
+                hi[j] = UHI[j] - ubar[j];
             }
 #if FR_HAS_ROW
             memcpy(a, L + O_ROW, sizeof a);
-            b = -L[O_ROW + 4];
+            b = -L[O_ROW + NUS];
 #endif
             if (qp0(Huu, hu, a, b, lo, hi, ws, ws + n * NUS, x, &mu)) return 2;
             for (int j = 0; j < NUS; ++j) { kv[j] = x[j]; cv[j] = 0.0; }
@@ -324,7 +334,7 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
             }
         } else {
             /* P_i = Hxx + Huxᵀ K, p_i = GX + Aᵀ t + Huxᵀ (k + c) */
-            double *Pi = P + i * 64, *pi = PV + i * 8;
+            double *Pi = P + i * NX2, *pi = PV + i * NXS;
             for (int c = 0; c < NXS; ++c)
                 for (int r = 0; r < NXS; ++r) {
                     double s = Li[O_HXX + r + c * NXS];
@@ -361,8 +371,8 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
     memset(dx, 0, NXS * sizeof(double));
     for (int i = 0; i < n; ++i) {
         const double *Li = L + i * SL, *A = Li + O_A, *B = Li + O_B, *dd = Li + O_D;
-        const double *K = d + W_K + i * 32, *kv = d + W_KV + i * 4, *cv = d + W_C + i * 4;
-        double *x = dx + i * 8, *u = du + i * 4, *xn = dx + (i + 1) * 8;
+        const double *K = d + W_K + i * NUX, *kv = d + W_KV + i * NUS, *cv = d + W_C + i * NUS;
+        double *x = dx + i * NXS, *u = du + i * NUS, *xn = dx + (i + 1) * NXS;
         for (int r = 0; r < NUS; ++r) {
             double s = kv[r] + cv[r];
             if (i > 0)
@@ -380,12 +390,13 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
 }
 
 /* CasADi-generated stage functions (see fastrti.py):
-   fr_s0([x0 u0 s0 x1], p, λ)   -> stage-0 block (SL) ++ [a (4), row value, ∂f/∂s]; H_uu includes
+   fr_s0([x0 u0 s0 x1], p, λ)   -> stage-0 block (SL) ++ [a (nu), row value, ∂f/∂s]; H_uu includes
                                    λ·∇²row (the certificate's curvature, "discrete" only)
    fr_sg([x_i u_i x_i+1], t, p) -> stage block (SL) of a stage 1 ≤ i < N at t = t_k + iδ
-   fr_tm(x_N, t, p)             -> [H_xx (64), g_x (8)] of the terminal stage
+   fr_tm(x_N, t, p)             -> [H_xx (nx²), g_x (nx)] of the terminal stage
    fr_c0([x0 u0 s0], p), fr_cg([x u], t, p), fr_ct(x, t, p) -> that stage's share of f
-   fr_ex(p)                     -> the extras (reference at t_k, t_k + δ, ...) */
+   fr_ex(x0, u0, p)             -> the extras (reference at t_k, t_k + δ, ...; progress: at τ̂₀ and
+                                   τ̂₀ + δŝ₀ advancing at ŝ₀ of the solution) */
 int fr_s0(const double **arg, double **res, int *iw, double *w, int mem);
 int fr_sg(const double **arg, double **res, int *iw, double *w, int mem);
 int fr_tm(const double **arg, double **res, int *iw, double *w, int mem);
@@ -400,11 +411,11 @@ static int linearise(int n, const double *w0, const double *p, const double *lam
     double *res[FR_CAS_RES];
     double t;
     arg[0] = w0; arg[1] = p; arg[2] = lam; res[0] = L;
-    double tmp[SL + 6];
+    double tmp[SL + NROW];
     res[0] = tmp;
     if (fr_s0(arg, res, iw, cw, 0)) return 1;
     memcpy(L, tmp, SL * sizeof(double));
-    memcpy(L + O_ROW, tmp + SL, 6 * sizeof(double));
+    memcpy(L + O_ROW, tmp + SL, NROW * sizeof(double));
     for (int i = 1; i < n; ++i) {
         t = p[0] + i * FR_DT;
         arg[0] = w0 + x_at(i); arg[1] = &t; arg[2] = p; res[0] = L + i * SL;
@@ -433,13 +444,14 @@ static int finish(int n, const double *w, const double *p, double *out, int *iw,
     if (fr_ct(arg, res, iw, cw, 0)) return 1;
     f += c;
     out[0] = f;
-    arg[0] = p; res[0] = out + 1;
+    arg[0] = w; arg[1] = w + u_at(0); arg[2] = p; res[0] = out + 1;
     return fr_ex(arg, res, iw, cw, 0);
 }
 
 /* The tick's certificate and contraction for the first input (generated from the same formulas as
    mavguide.control.backstepping):
-   fr_cb(x0, p)    -> [bound, V0, V1h, sat h(x0) (4)]
+   fr_cb(x0, u, p) -> [bound, V0, V1h, sat h(x0) (4), and the rate of u (progress)]: the reference
+                      at the tick advancing at u's rate (clock: u is not read)
    fr_q(x0, u, p)  -> V(F_δ(x0, u)) against x_r(t_k + δ)
    fr_con(x0, u, p) -> the (7e) left side z2ᵀ[μ − R(S v_b + F u)]
    fr_f1(x0, u, p) -> F_δ(x0, u) */
@@ -452,7 +464,7 @@ static double q_at(const double *x0, const double *uh, const double *u, double s
                    int *iw, double *cw) {
     const double *arg[FR_CAS_ARG];
     double *res[FR_CAS_RES];
-    double us[4], v = NAN;
+    double us[NUS], v = NAN;
     for (int j = 0; j < NUS; ++j) us[j] = uh[j] + sc * (u[j] - uh[j]);
     arg[0] = x0; arg[1] = us; arg[2] = p; res[0] = &v;
     if (fr_q(arg, res, iw, cw, 0)) return NAN;
@@ -466,8 +478,8 @@ static double q_at(const double *x0, const double *uh, const double *u, double s
 static int certify(int n, const double *x0, const double *p, double *w, double *post, int *iw, double *cw) {
     const double *arg[FR_CAS_ARG];
     double *res[FR_CAS_RES];
-    double cb[7], *u = w + u_at(0), *uh = cb + 3;
-    arg[0] = x0; arg[1] = p; res[0] = cb;
+    double cb[3 + NUS], *u = w + u_at(0), *uh = cb + 3;
+    arg[0] = x0; arg[1] = u; arg[2] = p; res[0] = cb;
     if (fr_cb(arg, res, iw, cw, 0)) return 1;
     double bound = cb[0], q1 = q_at(x0, uh, u, 1.0, p, iw, cw), scale = 1.0;
     double tol = 1e-12 * (1.0 + fabs(bound));
@@ -514,22 +526,22 @@ static int certify(int n, const double *x0, const double *p, double *w, double *
 static int proposed(int n, const double *d, const double *ubar, const int *ws, int i, int j,
                     double tol_p, double tol_d) {
     const double *dx = d + W_DX, *du = d + W_DU;
-    const double *Huu = d + W_HUU + i * 16, *Hux = d + W_HUX + i * 32, *hu = d + W_HU + i * 4;
+    const double *Huu = d + W_HUU + i * NU2, *Hux = d + W_HUX + i * NUX, *hu = d + W_HU + i * NUS;
     int sj = ws[i * NUS + j];
     if (sj == 0) {
-        double u = ubar[i * NUS + j] + du[i * 4 + j];
-        return u > FR_UMAX + tol_p ? 1 : (u < -FR_UMAX - tol_p ? -1 : 0);
+        double u = ubar[i * NUS + j] + du[i * NUS + j];
+        return u > UHI[j] + tol_p ? 1 : (u < ULO[j] - tol_p ? -1 : 0);
     }
     double gr = hu[j];
-    for (int k = 0; k < NUS; ++k) gr += Huu[j + k * NUS] * du[i * 4 + k];
-    for (int k = 0; k < NXS; ++k) gr += Hux[j + k * NUS] * dx[i * 8 + k];
+    for (int k = 0; k < NUS; ++k) gr += Huu[j + k * NUS] * du[i * NUS + k];
+    for (int k = 0; k < NXS; ++k) gr += Hux[j + k * NUS] * dx[i * NXS + k];
     if ((sj > 0 && gr > tol_d) || (sj < 0 && gr < -tol_d)) return 0;
     return sj;
 }
 
-/* in = [x0 (8), p (NP), w0 (NW), λ (the row's multiplier of the previous tick)];
+/* in = [x0 (nx), p (NP), w0 (NW), λ (the row's multiplier of the previous tick)];
    out = [w* (NW), f(w*), extras (FR_NOUT − 1), post (6), this QP's row multiplier μ].
-   ws: working set (N·4 box states in {−1, 0, 1}, row state in {0, 1, 2}), kept between calls;
+   ws: working set (N·nu box states in {−1, 0, 1}, row state in {0, 1, 2}), kept between calls;
    shift: stages to shift ws by (≥ N or < 0: reset).  info = [status, iterations]. */
 int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int *iw, int *info) {
     const double *x0 = in, *p = in + NXS;
@@ -555,7 +567,7 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
         for (int j = 0; j < NUS; ++j) {
             double v = w0[u_at(i) + j];
             /* the guess is in the box up to round-off: the QP's bounds stay consistent */
-            ubar[i * NUS + j] = v > FR_UMAX ? FR_UMAX : (v < -FR_UMAX ? -FR_UMAX : v);
+            ubar[i * NUS + j] = v > UHI[j] ? UHI[j] : (v < ULO[j] ? ULO[j] : v);
         }
     /* a free input outside the box by less than this, or a multiplier of the wrong sign by
        less than this, does not change the working set (round-off of the Riccati solve) */
@@ -597,7 +609,7 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
 #if FR_HAS_ROW
     if (!status) {
         /* the set settled; the row must hold (it cannot when every input it involves is fixed) */
-        double lhs = 0.0, b = -L[O_ROW + 4];
+        double lhs = 0.0, b = -L[O_ROW + NUS];
         const double *du0 = d + W_DU;
         for (int j = 0; j < NUS; ++j) lhs += L[O_ROW + j] * du0[j];
         if (lhs - s > b + 1e-7 * (1.0 + fabs(b))) status = 1;
@@ -608,11 +620,11 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
     memcpy(ws_w, w0, NW_ * sizeof(double));
     const double *dx = d + W_DX, *du = d + W_DU;
     for (int i = 1; i <= n; ++i)
-        for (int r = 0; r < NXS; ++r) ws_w[x_at(i) + r] += dx[i * 8 + r];
+        for (int r = 0; r < NXS; ++r) ws_w[x_at(i) + r] += dx[i * NXS + r];
     for (int i = 0; i < n; ++i)
         for (int j = 0; j < NUS; ++j) {
             int sj = ws[i * NUS + j];
-            ws_w[u_at(i) + j] = sj > 0 ? FR_UMAX : (sj < 0 ? -FR_UMAX : ubar[i * NUS + j] + du[i * 4 + j]);
+            ws_w[u_at(i) + j] = sj > 0 ? UHI[j] : (sj < 0 ? ULO[j] : ubar[i * NUS + j] + du[i * NUS + j]);
         }
 #if FR_NS
     ws_w[FR_SLACK_AT] = s > 0.0 ? s : 0.0;

@@ -238,7 +238,8 @@ class Nmpc:
         return xr0, acc0, xr1, acc1
 
     def _residuals(self, w: Any, p: Any, lay: Layout) -> tuple[Any, Any, Any]:
-        """(least-squares residuals r, linear cost term, constraint vector g) of the NLP."""
+        """(least-squares residuals r, the linear cost terms (a vector: f = ‖r‖² + Σ lin), constraint
+        vector g) of the NLP."""
         dt = self.ctrl.dt_s
         t0 = p[0]
         u_last = p[1:5]
@@ -252,7 +253,7 @@ class Nmpc:
         c = self.ctrl
         sq_lag, sq_prate = math.sqrt(dt * c.lag_weight), math.sqrt(dt * c.progress_rate_weight)
         q_v = c.progress_weight
-        progress_lin: Any = 0.0
+        lin_terms: list[Any] = []  # the linear cost terms, one entry each (fastrti splits them by stage)
         nx, nu = self.nx, self.nu
         n = lay.n
         res: list[Any] = []
@@ -271,7 +272,7 @@ class Nmpc:
                     res.append(sq_q[4:8] * (xi[4:8] - ui[NU] * xr[4:8]))
                     # the reward: −q_v per metre of path the reference advances in this step
                     path_speed = ca.sqrt(xr[4] ** 2 + xr[6] ** 2)  # ‖ṗ_r‖ at rate 1 (m/s)
-                    progress_lin = progress_lin - q_v * dt * ui[NU] * path_speed
+                    lin_terms.append(-q_v * dt * ui[NU] * path_speed)
                     if i == 0 and sq_prate > 0.0:  # the change of the reference's path speed (m/s)
                         res.append(sq_prate * (ui[NU] - p[self.n_params - 1]) * path_speed)
             else:
@@ -306,8 +307,10 @@ class Nmpc:
                     # V(F_δ(x̂₀, û₀)) − bound(x̂₀) ≤ 0: a stage-0 row in (x̂₀, û₀) (x̂₀ pinned), convex
                     # quadratic in û₀ for Euler; the GN QP sees its tangent, solve() projects
                     g.append(self._certificate_row(xi, ui, p))
-        lin = self.ctrl.slack_weight * w[lay.slack_at] if self.stability else 0.0
-        return ca.vertcat(*res), lin + progress_lin, ca.vertcat(*g)
+        if self.stability:
+            lin_terms.insert(0, self.ctrl.slack_weight * w[lay.slack_at])
+        lin = ca.vertcat(*lin_terms) if lin_terms else ca.SX.zeros(1, 1)
+        return ca.vertcat(*res), lin, ca.vertcat(*g)
 
     def _sigma(self, p0: Any, centers: Sequence[Any], lib: Any, weights: Sequence[Any] | None = None,
                sharpness: Sequence[Any] | None = None) -> Any:
@@ -377,7 +380,7 @@ class Nmpc:
         w = ca.SX.sym("w", nw)
         p = ca.SX.sym("p", self.n_params)
         r, lin, g = self._residuals(w, p, lay)
-        f = ca.dot(r, r) + lin
+        f = ca.dot(r, r) + ca.sum1(lin)
         nlp = {"x": w, "p": p, "f": f, "g": g}
         if solver_kind == "ipopt":
             cap = self.ctrl.time_limit_s or 0.8 * self.ctrl.dt_s

@@ -294,3 +294,40 @@ def test_check_reports_the_progress_problem(tmp_path: object) -> None:
     clock.write_text("[reference]\nspeed = 0.2\n")
     assert "timing: clock" in check_report(clock)
     assert "8 states + 4 inputs per stage" in check_report(clock)
+
+
+@pytest.mark.parametrize("extra", [
+    {}, {"obstacles": [{"shape": "sphere", "center_m": [0.5, 0.1, 1.2]}]},
+    {"reference": {**CIRCLE, "timing": "progress", "max_speed": math.pi / 10}},
+], ids=["free", "obstacle", "s_max=2"])
+def test_fastrti_compiles_the_progress_problem_and_plans_as_rti(extra: dict[str, object]) -> None:
+    """The compiled step (9 states, 5 inputs, the rate's box [0, s_max], the linear progress
+    reward in every stage's gradient) gives rti's plan, warm-started tick after tick."""
+    from mavguide.control import fastrti
+
+    if fastrti.compiler() is None:
+        pytest.skip("no C compiler: fastrti flies as rti")
+    data: dict[str, object] = {"reference": {**CIRCLE, "timing": "progress"}, "controller": {"solver": "rti"},
+                               **extra}
+    cfg = from_dict(data)
+    ref = build_reference(cfg.reference)
+    a = Nmpc(cfg.model, cfg.controller, ref, cfg.obstacles)
+    b = Nmpc(cfg.model, dataclasses.replace(cfg.controller, solver="fastrti"), ref, cfg.obstacles)
+    assert type(b.built(7).fast).__name__ == "FastRtiStep"
+    rng = np.random.default_rng(1)
+    pa = pb = None
+    for k in range(30):
+        tau = 0.08 * k
+        x0 = REF.at(tau)[0] + rng.normal(0.0, 0.1, 8)
+        pa = a.solve(x0, tau, horizon=7, previous=pa, rate_prev=0.5)
+        pb = b.solve(x0, tau, horizon=7, previous=pb, rate_prev=0.5)
+        assert pa.success, pa.status
+        assert pb.success, pb.status
+        np.testing.assert_allclose(pb.u, pa.u, atol=1e-5)
+        np.testing.assert_allclose(pb.rate, pa.rate, atol=1e-5)
+        np.testing.assert_allclose(pb.progress_s, pa.progress_s, atol=1e-6)
+        np.testing.assert_allclose(pb.xr1, pa.xr1, atol=1e-6)
+        assert pb.certificate is not None
+        assert pb.certificate.holds
+        assert np.all(pb.rate >= 0.0)
+        assert np.all(pb.rate <= b.rate_max + 1e-9)
