@@ -45,7 +45,27 @@ class CodecStats:
 
 
 class MavlinkCodec:
-    """MAVLink 2 encoder/decoder for one local identity (``system_id``, ``component_id``)."""
+    """MAVLink 2 encoder and decoder for one local identity, without I/O.
+
+    Parameters
+    ----------
+    system_id : int
+        Our system id in the header of what we send (the daemon: the vehicle's id).
+    component_id : int
+        Our component id (the daemon: 191, ONBOARD_COMPUTER; the simulator: 1).
+
+    Examples
+    --------
+    A heartbeat encoded by one codec is decoded by another:
+
+    >>> from mavguide.link.codec import mavlink2
+    >>> a, b = MavlinkCodec(1, 1), MavlinkCodec(1, 191)
+    >>> hb = mavlink2.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3)
+    >>> [m.get_type() for m in b.feed(a.encode(hb))], b.stats.bad
+    (['HEARTBEAT'], 0)
+    >>> b.feed(bytes([0xFD, 9]) + b"garbage"), b.stats.bad > 0
+    ([], True)
+    """
 
     def __init__(self, system_id: int, component_id: int) -> None:
         self._sink = _Sink()
@@ -69,10 +89,22 @@ class MavlinkCodec:
         self.mav.have_prefix_error = False
 
     def feed(self, data: bytes, *, stream: bool = False) -> list[MAVLinkMessage]:
-        """Decode one datagram; returns the good messages, counts the rest in ``stats.bad``.
+        """Decode one datagram (or one chunk of a byte stream).
 
-        ``stream``: ``data`` is the next chunk of a byte stream (a serial link): a frame cut at
-        the end is kept for the next chunk instead of dropped.
+        Bad frames are dropped and counted in ``stats.bad``; nothing raises, whatever the bytes.
+
+        Parameters
+        ----------
+        data : bytes
+            One UDP datagram, or the next chunk read from a serial port.
+        stream : bool, optional
+            ``data`` is the next chunk of a byte stream: a frame cut at its end is kept for the next
+            chunk instead of dropped (a datagram always carries whole frames).
+
+        Returns
+        -------
+        list of pymavlink MAVLink_message
+            The good messages, in order.
         """
         self.stats.datagrams += 1
         msgs = []
@@ -103,7 +135,18 @@ class MavlinkCodec:
         return good
 
     def encode(self, msg: MAVLinkMessage) -> bytes:
-        """Pack ``msg`` with our ids and the next sequence number."""
+        """Pack a message with our ids and the next sequence number (and a signature when signing).
+
+        Parameters
+        ----------
+        msg : pymavlink MAVLink_message
+            A message of the ``ardupilotmega`` dialect.
+
+        Returns
+        -------
+        bytes
+            The frame to hand to a transport.
+        """
         self.mav.send(msg)
         out = b"".join(self._sink.chunks)
         self._sink.chunks.clear()

@@ -170,9 +170,21 @@ def hold_setpoint(frame: Literal["body_ned", "local_ned"]) -> VelocitySetpoint:
 
 def setpoint_from_command(u: NDArray[np.float64], frame: Literal["body_ned", "local_ned"],
                           yaw_enu_rad: float) -> VelocitySetpoint:
-    """Paper command u (FLU, z up, CCW) -> setpoint in the configured MAVLink frame.
+    """The paper's command -> a velocity setpoint in the configured MAVLink frame.
 
-    ``yaw_enu_rad`` is the service's ψ estimate (used by LOCAL_NED only).
+    Parameters
+    ----------
+    u : ndarray, shape (4,)
+        [u_x, u_y, u_z, u_ψ]: FLU velocity (m/s; forward, left, up), yaw rate (rad/s, CCW).
+    frame : {"body_ned", "local_ned"}
+        ``service.setpoint_frame``: MAV_FRAME_BODY_NED (8) or MAV_FRAME_LOCAL_NED (1).
+    yaw_enu_rad : float
+        The daemon's ψ estimate (rad, ENU); used by LOCAL_NED only.
+
+    Returns
+    -------
+    VelocitySetpoint
+        NED velocities (m/s) and yaw rate (rad/s, clockwise) in that frame.
     """
     if frame == "body_ned":
         return command_to_body_ned(u)
@@ -180,7 +192,25 @@ def setpoint_from_command(u: NDArray[np.float64], frame: Literal["body_ned", "lo
 
 
 def setpoint_message(sp: VelocitySetpoint, *, target_system: int, time_boot_ms: int) -> Any:
-    """SET_POSITION_TARGET_LOCAL_NED velocity + yaw rate (type_mask 1479); |yaw_rate| < π."""
+    """SET_POSITION_TARGET_LOCAL_NED carrying velocity and yaw rate (type_mask 1479).
+
+    Position, acceleration, force and yaw are ignored by the mask; the yaw rate is always sent
+    (0 holds the heading) and clipped to |yaw_rate| < π rad/s.
+
+    Parameters
+    ----------
+    sp : VelocitySetpoint
+        Frame (1 or 8), velocities (m/s, NED axes), yaw rate (rad/s, clockwise).
+    target_system : int
+        The vehicle's system id (target component 1, the autopilot).
+    time_boot_ms : int
+        Our time since start (ms); neither PX4 nor ArduCopter reads it, but it is filled.
+
+    Returns
+    -------
+    pymavlink MAVLink_set_position_target_local_ned_message
+        The message, to encode with :meth:`MavlinkCodec.encode`.
+    """
     yaw_rate = max(-SETPOINT_YAW_RATE_LIMIT_RAD_S, min(SETPOINT_YAW_RATE_LIMIT_RAD_S, sp.yaw_rate))
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, sp.frame,
