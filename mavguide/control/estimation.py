@@ -91,8 +91,38 @@ def _rk4(x: NDArray[np.float64], u: NDArray[np.float64], params: ModelParams,
 
 def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
             params: ModelParams) -> NDArray[np.float64]:
-    """x(t1) from x(t0) under the model (3) and the commands in effect over [t0, t1] (RK4,
-    sub-steps ≤ 10 ms, split at every command switch).  ``t1 ≤ t0`` returns x unchanged."""
+    """The state at ``t1_s`` from the state at ``t0_s`` under the model (3) and the commands in flight.
+
+    RK4 with sub-steps of at most 10 ms, split at every instant a command takes effect.
+
+    Parameters
+    ----------
+    x : array_like, shape (8,)
+        x(t0) = [x, y, z, ψ, u, v, w, r], ENU/FLU, SI units.
+    t0_s, t1_s : float
+        From and to (s, one time base with ``commands``); ``t1_s <= t0_s`` returns ``x`` unchanged.
+    commands : CommandHistory
+        The commands sent, each with the instant it takes effect on the vehicle.
+    params : ModelParams
+        K and τ (s) per axis of the model.
+
+    Returns
+    -------
+    ndarray, shape (8,)
+        x(t1), ENU/FLU.
+
+    Examples
+    --------
+    At rest with a 1 m/s forward command acting from t = 0 (K = 1, τ = 0.5 s), 1 s later the
+    forward speed is 1 − e⁻² ≈ 0.86 m/s:
+
+    >>> from mavguide.config import ModelParams
+    >>> h = CommandHistory()
+    >>> h.add(0.0, [1.0, 0.0, 0.0, 0.0])
+    >>> x1 = predict(np.zeros(8), 0.0, 1.0, h, ModelParams(gain=(1, 1, 1, 1), tau_s=(0.5, 0.5, 0.5, 0.5)))
+    >>> round(float(x1[4]), 3), round(float(x1[0]), 3)
+    (0.865, 0.568)
+    """
     xx = np.asarray(x, float).reshape(NX).copy()
     if not t1_s > t0_s:
         return xx
@@ -108,11 +138,28 @@ def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
 
 def effect_time(t_meas_s: float, *, solve_s: float, link_latency_s: float, actuation_delay_s: float,
                 now_s: float | None = None) -> float:
-    """When a command computed from a sample taken at ``t_meas_s`` takes effect (s).
+    """When a command computed from a sample taken at ``t_meas_s`` takes effect on the vehicle.
 
-    = now (the tick; default ``t_meas_s``, i.e. no telemetry age) + the solve time + the uplink
-    latency (half the TIMESYNC round trip) + the vehicle's actuation delay.  The telemetry age is
-    ``now_s − t_meas_s``; the prediction spans effect_time − t_meas_s in all.
+    effect = now + solve time + uplink latency + actuation delay; the telemetry age is
+    ``now_s − t_meas_s``, so the prediction spans ``effect − t_meas_s`` in all.
+
+    Parameters
+    ----------
+    t_meas_s : float
+        When the sample was taken (s, on the local clock).
+    solve_s : float
+        The solve time (s; the daemon's running mean).
+    link_latency_s : float
+        One-way uplink latency (s; half the TIMESYNC round trip, or ``compensation.link_latency_s``).
+    actuation_delay_s : float
+        The vehicle's delay from setpoint received to response (s; ``compensation.actuation_delay_s``).
+    now_s : float, optional
+        The tick (s); default ``t_meas_s`` (no telemetry age).
+
+    Returns
+    -------
+    float
+        The effect time (s, same clock). Negative inputs count as 0.
     """
     now = t_meas_s if now_s is None else now_s
     return now + max(solve_s, 0.0) + max(link_latency_s, 0.0) + max(actuation_delay_s, 0.0)
