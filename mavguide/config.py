@@ -436,6 +436,10 @@ class ServiceConfig:
         2, "... and this many vehicle HEARTBEATs (distinct sequence numbers) came from the new one",
         ge=1, le=20,
     )
+    engage_attempts: int = _r(
+        3, "--engage auto: refuse (phase refused, the vehicle's STATUSTEXT quoted) after this many arm or "
+        "mode requests the vehicle refused or left unanswered", ge=1, le=20,
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -543,6 +547,10 @@ class SimConfig:
     firmware_version: tuple[int, int, int] | None = _r(
         None, "(major, minor, patch) in AUTOPILOT_VERSION; default the flavour's (PX4 1.15.0, ArduCopter "
         "4.5.7); PX4 1.12.0 rotates BODY_NED velocity by the full attitude", ge=0, le=255,
+    )
+    preflight_failure: str = _r(
+        "", "a pre-arm check that fails (e.g. \"Accel #0 uncalibrated\"): arming is refused, PX4 says "
+        "'Preflight Fail: <it>' then 'Arming denied: ...', ArduCopter 'PreArm: <it>'; '' = none"
     )
     tilt_drag_per_s: float = _r(
         0.3, "linear drag the simulated attitude balances, tilt = atan((a + c*v)/g) (ATTITUDE) (1/s)",

@@ -402,6 +402,17 @@ class Autopilot:
                 return _ACCEPTED
             if not self.on_ground() and not force:
                 return self._refused()
+            if self.cfg.preflight_failure and not force:
+                # a failing health check: PX4's legacy text (e.g. rcAndDataLinkCheck.cpp "Preflight
+                # Fail: ...") then Commander::arm's; ArduPilot AP_Arming "PreArm: ..."
+                if self.flavour == "px4":
+                    self._statustext(f"Preflight Fail: {self.cfg.preflight_failure}",
+                                     mavlink2.MAV_SEVERITY_CRITICAL)
+                    self._statustext("Arming denied: Resolve system health failures first",
+                                     mavlink2.MAV_SEVERITY_CRITICAL)
+                    return _TEMP_REJECTED
+                self._statustext(f"PreArm: {self.cfg.preflight_failure}", mavlink2.MAV_SEVERITY_CRITICAL)
+                return _FAILED
             if self.flavour == "ardupilot" and self.mode not in ARDU_ARMABLE and not force:
                 self._statustext("Arm: Mode not armable", mavlink2.MAV_SEVERITY_CRITICAL)
                 return _FAILED

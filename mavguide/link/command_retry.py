@@ -30,6 +30,7 @@ class _Slot:
     next_s: float
     tries: int = 0
     result: int | None = None
+    refusals: int = 0  # ACKs with a result other than ACCEPTED / IN_PROGRESS
 
 
 class CommandRetry:
@@ -69,6 +70,21 @@ class CommandRetry:
         slot = self._slots.get(key)
         return 0 if slot is None else slot.tries
 
+    def due(self, key: str, now_s: float) -> bool:
+        """Whether :meth:`want` of ``key`` would send at ``now_s`` (s) (True before the first send)."""
+        slot = self._slots.get(key)
+        return slot is None or now_s >= slot.next_s
+
+    def result(self, key: str) -> int | None:
+        """The last MAV_RESULT acknowledged for ``key`` (None: never answered)."""
+        slot = self._slots.get(key)
+        return None if slot is None else slot.result
+
+    def refusals(self, key: str) -> int:
+        """How many ACKs refused ``key`` (any result but ACCEPTED / IN_PROGRESS)."""
+        slot = self._slots.get(key)
+        return 0 if slot is None else slot.refusals
+
     def forget(self, key: str) -> None:
         """Start ``key`` afresh (its next :meth:`want` sends at once, ``confirmation`` 0)."""
         self._slots.pop(key, None)
@@ -90,6 +106,8 @@ class CommandRetry:
                 self._emit("info" if ok else "warning",
                            f"{slot.req.label}: {'accepted' if ok else f'refused (MAV_RESULT {result})'}")
             slot.result = result
+            if result not in ACK_OK:
+                slot.refusals += 1
             if result in ACK_OK:
                 slot.next_s = max(slot.next_s, now_s + self.accepted_grace_s)
                 accepted.append((key, slot.req))

@@ -79,16 +79,20 @@ from mavguide.link.messages import (
     is_guided_mode,
     is_land_mode,
     on_lost_request,
+    request_message_request,
     set_mode_request,
 )
 from mavguide.link.reboot_detector import RebootDetector
 from mavguide.link.sample_gate import SampleGate, Stream, Verdict
 from mavguide.link.stream_watch import StreamWatch
+from mavguide.link.vehicle_texts import StatusTexts, body_ned_is_yaw_only, version_of
 
 __all__ = ["Action", "Companion", "CompanionStats", "Phase", "TickPlan", "Vehicle"]
 
 #: PX4: ODOMETRY requested at this rate (Hz) for its reset_counter (230-byte frames).
 ODOMETRY_RATE_HZ = 10.0
+#: MAV_CMD_REQUEST_MESSAGE tries for AUTOPILOT_VERSION before the version counts as unknown.
+VERSION_TRIES = 5
 
 
 class Phase(enum.StrEnum):
@@ -234,9 +238,15 @@ class Companion:
         self.streams = StreamWatch(service.telemetry_rate_hz, service.rate_watch_fraction,
                                    [(s.message_id, s.name) for s in self.samples.streams],
                                    self.retry, self.stats, emit)
+        #: the vehicle's STATUSTEXTs (chunks joined), quoted when it refuses something
+        self.texts = StatusTexts()
+        #: AUTOPILOT_VERSION (major, minor, patch), None until it arrives
+        self.firmware_version: tuple[int, int, int] | None = None
+        self._frame_warned = False
         self.engage_seq = EngageSequence(emit, prestream_s=prestream_s, takeoff_alt_m=service.takeoff_alt_m,
                                          origin=origin, start_m=start_m,
-                                         max_start_distance_m=max_start_distance_m)
+                                         max_start_distance_m=max_start_distance_m,
+                                         attempts=service.engage_attempts, texts=self.texts)
         self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
         #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
         self.stop_commands: tuple[CommandRequest, ...] = ()
@@ -259,7 +269,7 @@ class Companion:
             self._on_heartbeat(msg, src_sys, src_comp, now_s)
             return
         if mtype not in ("LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK", "EXTENDED_SYS_STATE",
-                         *ESTIMATOR_MESSAGES):
+                         "STATUSTEXT", "AUTOPILOT_VERSION", *ESTIMATOR_MESSAGES):
             self.stats.other += 1
             return
         v = self.vehicle
@@ -268,6 +278,12 @@ class Companion:
             return
         if mtype == "EXTENDED_SYS_STATE":
             self.engage_seq.landed_state = int(msg.landed_state)
+        elif mtype == "STATUSTEXT":
+            text = self.texts.handle(msg, now_s)
+            if text is not None and text.severity <= mavlink2.MAV_SEVERITY_WARNING:
+                self._event("warning", f"vehicle says: {text.text}")
+        elif mtype == "AUTOPILOT_VERSION":
+            self._on_version(int(msg.flight_sw_version))
         elif mtype in ESTIMATOR_MESSAGES:
             self.estimate.on_status(msg, mtype, now_s)
         elif mtype == "LOCAL_POSITION_NED":
@@ -336,6 +352,8 @@ class Companion:
         self.reboots.reset()
         self.streams.reset()
         self.estimate.new_estimate()
+        self.firmware_version = None  # a reboot may come with new firmware: ask again
+        self.retry.forget("version")
         what = f"vehicle rebooted ({stream.name} time_boot_ms {old_ms} -> {boot_ms} with a new heartbeat)"
         again = "telemetry intervals requested again"
         if self.phase in (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING):
@@ -351,6 +369,33 @@ class Companion:
             self._event("warning", self.reason)
         else:
             self._event("warning", f"{what}: {again}")
+
+    def _on_version(self, flight_sw_version: int) -> None:
+        version = version_of(flight_sw_version)
+        if version != self.firmware_version:
+            self.firmware_version = version
+            self._event("info", "vehicle firmware {}.{}.{}".format(*version))
+
+    @property
+    def setpoint_frame(self) -> Literal["body_ned", "local_ned"]:
+        """The frame setpoints go out in: ``service.setpoint_frame``, except LOCAL_NED where
+        BODY_NED is not known to be rotated by the yaw alone (PX4 v1.12.0 rotates it by the full
+        attitude, :func:`~mavguide.link.vehicle_texts.body_ned_is_yaw_only`; PX4 before its
+        AUTOPILOT_VERSION answered)."""
+        want = self.cfg.setpoint_frame
+        v = self.vehicle
+        if want != "body_ned" or v is None or v.autopilot is Autopilot.ARDUPILOT:
+            return want
+        if self.firmware_version is not None and body_ned_is_yaw_only("px4", self.firmware_version):
+            return want
+        if not self._frame_warned and (self.firmware_version is not None or self.phase is Phase.GUIDING):
+            self._frame_warned = True
+            why = ("PX4 {}.{}.{} rotates BODY_NED velocity by the full attitude (a forward command on a "
+                   "pitched vehicle descends; fixed by PR #17958)".format(*self.firmware_version)
+                   if self.firmware_version is not None else "its firmware version is not known "
+                   "(no AUTOPILOT_VERSION); PX4 1.12.0 rotates BODY_NED by the full attitude")
+            self._event("warning", f"service.setpoint_frame = 'body_ned', but {why}: sending LOCAL_NED")
+        return "local_ned"
 
     def _on_ack(self, msg: Any, now_s: float) -> None:
         if int(getattr(msg, "target_component", 0)) not in (0, COMPANION_COMPONENT_ID):
@@ -441,6 +486,9 @@ class Companion:
             return Action.NONE
         self.streams.check(now_s, self.samples.newest_rx_s, v.last_heartbeat_s)
         self.streams.request(self._wanted_streams(v), now_s, commands)
+        if self.firmware_version is None and self.retry.tries("version") < VERSION_TRIES:
+            self.retry.want("version", request_message_request(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+                            now_s, commands)
         if self.phase is Phase.REBOOT:  # never again on our own; the link stays up
             return Action.NONE
         fresh = self.state_fresh(now_s) and self.trusted
@@ -532,6 +580,8 @@ class Companion:
                         (", takeoff" if v.autopilot is Autopilot.ARDUPILOT else "") + ")")
         step = self.engage_seq.auto_step(v, x, now_s, self._mode_owned, self.retry, commands)
         self._mode_owned = self._mode_owned or step.owns_mode
+        if step.refuse:
+            return self._terminal(Phase.REFUSED, step.refuse)
         if step.engage:
             return self._start_guiding(now_s, step.engage)
         return Action.HOLD if step.hold else Action.NONE

@@ -11,6 +11,11 @@
   ``set_velaccel``).
 - ``origin = "absolute"``: guidance refuses to engage farther than ``max_start_distance_m`` from
   the path's start S(0) (:meth:`EngageSequence.refusal`).
+- Bounded: a mode, arm or takeoff request sent ``attempts`` times without the vehicle doing it
+  (refused, or unanswered for the retry interval) ends the sequence (phase ``refused``) with the
+  vehicle's own STATUSTEXT since the first attempt quoted.  PX4 accepts any mode while disarmed
+  (``UserModeIntention::change``) and refuses at arming ("Arming denied: Resolve system health
+  failures first", ``MAV_RESULT_TEMPORARILY_REJECTED``); ArduCopter says "PreArm: …".
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from mavguide.link.codec import mavlink2
 from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import Emit
 from mavguide.link.messages import Autopilot, CommandRequest, arm_request, set_mode_request, takeoff_request
+from mavguide.link.vehicle_texts import StatusTexts
 
 if TYPE_CHECKING:
     from mavguide.link.companion import Vehicle
@@ -42,6 +48,7 @@ class EngageStep:
     hold: bool
     engage: str = ""
     owns_mode: bool = False
+    refuse: str = ""  # non-empty: give up engaging, for this reason (phase refused)
 
 
 class EngageSequence:
@@ -57,12 +64,18 @@ class EngageSequence:
         ArduCopter auto engage: NAV_TAKEOFF altitude (m above the arming point).
     origin, start_m, max_start_distance_m
         The refusal rule (:meth:`refusal`).
+    attempts, texts
+        A request the vehicle has not carried out after this many sends ends the sequence; the
+        vehicle's STATUSTEXTs (``texts``) since the first send go into the reason.
     """
 
     def __init__(self, emit: Emit, *, prestream_s: float, takeoff_alt_m: float,
                  origin: Literal["absolute", "engage"], start_m: tuple[float, float, float] | None,
-                 max_start_distance_m: float) -> None:
+                 max_start_distance_m: float, attempts: int = 3, texts: StatusTexts | None = None) -> None:
         self._emit = emit
+        self.attempts = int(attempts)
+        self.texts = texts if texts is not None else StatusTexts()
+        self._first_sent_s: dict[str, float] = {}
         self.prestream_s = float(prestream_s)
         self.takeoff_alt_m = float(takeoff_alt_m)
         self.origin = origin
@@ -125,23 +138,52 @@ class EngageSequence:
             if now_s - self._stream_since_s < self.prestream_s:
                 return EngageStep(hold=True)
             if not v.guided:
-                retry.want("mode", set_mode_request(v.autopilot, "guided"), now_s, out)
-                return EngageStep(hold=True)
+                why = self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, retry, out)
+                return EngageStep(hold=True, refuse=why)
             if not v.armed:
-                retry.want("arm", arm_request(True), now_s, out)
-                return EngageStep(hold=True)
+                why = self._want("arm", arm_request(True), now_s, retry, out)
+                return EngageStep(hold=True, refuse=why)
             return EngageStep(hold=True, engage="OFFBOARD engaged")
         # ArduCopter: GUIDED, arm, NAV_TAKEOFF, climb; no velocity targets meanwhile
         if not v.guided and not mode_owned:
-            retry.want("mode", set_mode_request(v.autopilot, "guided"), now_s, out)
-            return EngageStep(hold=False)
+            why = self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, retry, out)
+            return EngageStep(hold=False, refuse=why)
         if self._ground_z_m is None:
             self._ground_z_m = float(x[2])
         if not v.armed:
-            retry.want("arm", arm_request(True), now_s, out)
-            return EngageStep(hold=False, owns_mode=True)
+            why = self._want("arm", arm_request(True), now_s, retry, out)
+            return EngageStep(hold=False, owns_mode=True, refuse=why)
         climb_m = float(x[2]) - self._ground_z_m
         if climb_m < 0.9 * self.takeoff_alt_m or not self.airborne(v):
-            retry.want("takeoff", takeoff_request(self.takeoff_alt_m), now_s, out, grace_s=10.0)
-            return EngageStep(hold=False, owns_mode=True)
+            why = self._want("takeoff", takeoff_request(self.takeoff_alt_m), now_s, retry, out, grace_s=10.0)
+            return EngageStep(hold=False, owns_mode=True, refuse=why)
         return EngageStep(hold=False, engage=f"GUIDED at {climb_m:.2f} m after takeoff", owns_mode=True)
+
+    def _want(self, key: str, req: CommandRequest, now_s: float, retry: CommandRetry,
+              out: list[CommandRequest], grace_s: float | None = None) -> str:
+        """Want ``req`` unless it was sent :attr:`attempts` times and the last one has had its
+        time (a resend is due); then the reason to give up ("" while trying)."""
+        if retry.tries(key) >= self.attempts and retry.due(key, now_s):
+            return self._gave_up(key, req, retry)
+        self._first_sent_s.setdefault(key, now_s)
+        retry.want(key, req, now_s, out, grace_s=grace_s)
+        return ""
+
+    def _gave_up(self, key: str, req: CommandRequest, retry: CommandRetry) -> str:
+        result = retry.result(key)
+        if result is None:
+            how = "never answered"
+        elif retry.refusals(key):
+            names = mavlink2.enums["MAV_RESULT"]
+            name = names[result].name if result in names else str(result)
+            how = f"refused {retry.refusals(key)} time(s), last {name}"
+        else:
+            how = "accepted, but the vehicle did not do it"
+        said = []
+        for t in self.texts.since(self._first_sent_s.get(key, -math.inf), mavlink2.MAV_SEVERITY_WARNING):
+            if t.text not in said:
+                said.append(t.text)
+        quote = ("; the vehicle said: " + " | ".join(f"'{t}'" for t in said[-3:])) if said else \
+            "; the vehicle sent no STATUSTEXT about it"
+        return (f"refused to engage: '{req.label}' sent {retry.tries(key)} times ({how}){quote}; "
+                "fix the cause on the vehicle and restart the daemon")

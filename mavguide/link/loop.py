@@ -861,7 +861,7 @@ class GuidanceLoop:
         v = self.companion.vehicle
         if v is None:
             return []
-        frame = self.cfg.service.setpoint_frame
+        frame = self.companion.setpoint_frame  # LOCAL_NED where the firmware's BODY_NED is not yaw-only
         sp = hold_setpoint(frame) if u is None else setpoint_from_command(u, frame, yaw_enu_rad)
         out = self._send(setpoint_message(sp, target_system=v.system_id, time_boot_ms=self._boot_ms(now_s)))
         self.metrics.setpoints += len(out)

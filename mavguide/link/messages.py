@@ -48,6 +48,7 @@ __all__ = [
     "is_land_mode",
     "message_interval_request",
     "on_lost_request",
+    "request_message_request",
     "set_mode_request",
     "setpoint_from_command",
     "setpoint_message",
@@ -161,6 +162,12 @@ def message_interval_request(message_id: int, rate_hz: float) -> CommandRequest:
     return CommandRequest(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
                           (float(message_id), 1e6 / rate_hz, 0.0, 0.0, 0.0, 0.0, 0.0),
                           f"message {message_id} at {rate_hz:g} Hz")
+
+
+def request_message_request(message_id: int) -> CommandRequest:
+    """MAV_CMD_REQUEST_MESSAGE (512): param1 = message id (e.g. 148 AUTOPILOT_VERSION)."""
+    return CommandRequest(mavlink2.MAV_CMD_REQUEST_MESSAGE, (float(message_id), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                          f"request message {message_id}")
 
 
 def hold_setpoint(frame: Literal["body_ned", "local_ned"]) -> VelocitySetpoint:

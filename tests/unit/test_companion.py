@@ -224,7 +224,9 @@ def test_pilot_engage_streams_hold_then_guides_on_offboard() -> None:
     veh.telemetry(0.0)
     plan = comp.tick(0.0)
     assert plan.action is Action.HOLD  # PX4 needs the stream before OFFBOARD
-    assert {c.command for c in plan.commands} == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    # the stream intervals, and AUTOPILOT_VERSION (the BODY_NED rotation depends on the version)
+    assert {c.command for c in plan.commands} == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                  mavlink2.MAV_CMD_REQUEST_MESSAGE}
     assert not any(c.command == mavlink2.MAV_CMD_DO_SET_MODE for c in plan.commands)
     veh.heartbeat(1.0, PX4_OFFBOARD, ARMED)
     veh.telemetry(1.0)
@@ -241,24 +243,29 @@ def test_pilot_engage_streams_hold_then_guides_on_offboard() -> None:
     assert any("engaged" in text for _, text in plan.events)
 
 
+def _intervals(commands):  # type: ignore[no-untyped-def]
+    """The SET_MESSAGE_INTERVAL requests among ``commands``."""
+    return tuple(c for c in commands if c.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL)
+
+
 def test_message_interval_requested_at_configured_rate_until_acked() -> None:
     comp = make(telemetry_rate_hz=50.0)
     veh = Vehicle(comp)
     veh.heartbeat(0.0)
-    cmds = comp.tick(0.0).commands
+    cmds = _intervals(comp.tick(0.0).commands)
     rates = sorted((int(c.params[0]), c.params[1]) for c in cmds)
     # PX4: ODOMETRY too, for its reset_counter, at 10 Hz
     assert rates == [(mavlink2.MAVLINK_MSG_ID_ATTITUDE, pytest.approx(20000.0)),
                      (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, pytest.approx(20000.0)),
                      (mavlink2.MAVLINK_MSG_ID_ODOMETRY, pytest.approx(100000.0))]
     assert comp.tick(0.5).commands == ()          # retry period not over
-    assert len(comp.tick(1.0).commands) == 3      # resent, no ACK yet
+    assert len(_intervals(comp.tick(1.0).commands)) == 3      # resent, no ACK yet
     veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.05, target_component=190)  # a GCS's answer
-    assert len(comp.tick(2.0).commands) == 3
+    assert len(_intervals(comp.tick(2.0).commands)) == 3
     veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 2.1)
     for k in range(145):  # the vehicle streams at the requested 50 Hz
         veh.telemetry(2.1 + 0.02 * k)
-    assert comp.tick(5.0).commands == ()
+    assert _intervals(comp.tick(5.0).commands) == ()
     assert comp.stats.rate_reasserts == 0
 
 
@@ -277,7 +284,7 @@ def test_telemetry_rate_drop_reasserts_the_interval() -> None:
         if k == 200:
             veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, t)
         if k % 5 == 0:
-            sent += [(t, int(c.params[0])) for c in comp.tick(t).commands]
+            sent += [(t, int(c.params[0])) for c in _intervals(comp.tick(t).commands)]
     again = [(t, mid) for t, mid in sent if t > 0.5]
     assert again, "the rate drop was never answered"
     assert 2.5 <= again[0][0] <= 3.1  # once the 1 s window holds only the low rate
@@ -327,7 +334,8 @@ def test_auto_engage_px4_prestreams_offboard_then_arms() -> None:
         veh.telemetry(t)
         plan = comp.tick(t)
         assert plan.action is Action.HOLD
-        sent += [(t, c.command) for c in plan.commands if c.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+        sent += [(t, c.command) for c in plan.commands if c.command not in (
+            mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE)]  # streams, version
         t = round(t + 0.1, 6)
     assert sent == []  # streaming only, for prestream_s
     veh.telemetry(t)

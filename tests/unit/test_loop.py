@@ -731,6 +731,10 @@ def _commands(msgs: list[Any]) -> list[Any]:
     return [m for m in msgs if m.get_type() == "COMMAND_LONG"]
 
 
+def _intervals(msgs: list[Any]) -> list[Any]:
+    return [m for m in _commands(msgs) if m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+
+
 def test_reboot_stops_commanding_rerequests_intervals_and_never_reengages() -> None:
     b = Bench(config(service={"rate_watch_fraction": 0.1}))  # 10 Hz here is no rate drop
     b.engage()
@@ -754,7 +758,10 @@ def test_reboot_stops_commanding_rerequests_intervals_and_never_reengages() -> N
     assert k_reboot == 2
     assert all(setpoints(m) == [] and j is None for k, _p, m, j in steps if k >= k_reboot)
     out = [m for k, _p, ms, _j in steps if k >= k_reboot for m in ms]
-    assert {int(c.param1) for c in _commands(out)} == {30, 32, 331}  # SET_MESSAGE_INTERVAL again
+    assert {int(c.param1) for c in _intervals(out)} == {30, 32, 331}  # SET_MESSAGE_INTERVAL again
+    # ... and AUTOPILOT_VERSION (a reboot may come with new firmware)
+    assert {(int(c.command), int(c.param1)) for c in _commands(out) if c not in _intervals(out)} == {
+        (mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)}
     assert b.loop.companion.stats.rate_reasserts == 0  # ... because of the reboot
     for _ in range(20):  # fresh state on the new time base, still OFFBOARD: no silent re-engage
         msgs, _end, job = b.step()
@@ -799,7 +806,7 @@ def test_reboot_in_standby_only_rerequests_and_the_pilot_can_engage_later() -> N
         out += b.step()[0]
     assert b.loop.companion.stats.reboots == 1
     assert str(b.loop.companion.phase) == "standby"
-    assert {int(c.param1) for c in _commands(out)} == {30, 32, 331}
+    assert {int(c.param1) for c in _intervals(out)} == {30, 32, 331}
     assert b.loop.companion.stats.rate_reasserts == 0
     b.mode, b.base = PX4_OFFBOARD, ARMED
     b.heartbeat()
@@ -845,7 +852,9 @@ def test_px4_auto_engage_refuses_before_arming() -> None:
     out = []
     for _ in range(20):
         out += b.step()[0]
-    assert {int(c.command) for c in _commands(out)} <= {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    # no mode or arm request: only the stream intervals and the firmware version
+    assert {int(c.command) for c in _commands(out)} <= {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                        mavlink2.MAV_CMD_REQUEST_MESSAGE}
     assert str(b.loop.companion.phase) == "refused"
     assert "1.50 m from the path's start" in b.loop.companion.reason
 
