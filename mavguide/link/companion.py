@@ -49,7 +49,16 @@ trust), :class:`~mavguide.link.reboot_detector.RebootDetector`,
 
 Phases: ``waiting`` (no vehicle) -> ``standby`` (streaming hold setpoints on PX4) -> [``starting``
 (``--engage auto``: arm / GUIDED / takeoff / OFFBOARD)] -> ``guiding`` <-> ``stale`` ->
-``finished`` | ``landing`` | ``takeover`` | ``lost`` | ``reboot`` | ``refused`` | ``stopped``.
+``finished`` | ``landing`` | ``takeover`` | ``failsafe`` | ``lost`` | ``reboot`` | ``refused`` |
+``stopped``.
+
+- Vehicle failsafes: while commanding, a HEARTBEAT with system_status CRITICAL (PX4
+  ``streams/HEARTBEAT.hpp``: armed with ``vehicle_status.failsafe``; ArduCopter the same on any
+  failsafe) or a STATUSTEXT naming a failsafe ("Failsafe activated") is the vehicle's own
+  decision, not the pilot's: phase ``failsafe``, silence for good.  PX4 leaves the failsafe of a
+  lost offboard signal by itself as soon as setpoints arrive again (the intended mode stays
+  OFFBOARD, ``Failsafe::checkModeFallback``), so the daemon never streams again, not even a
+  final setpoint at shutdown, and says so when it sees the vehicle back in OFFBOARD.
 """
 
 from __future__ import annotations
@@ -107,6 +116,7 @@ class Phase(enum.StrEnum):
     LANDING = "landing"
     TAKEOVER = "takeover"
     LOST = "lost"
+    FAILSAFE = "failsafe"
     REBOOT = "reboot"
     REFUSED = "refused"
     STOPPED = "stopped"
@@ -253,6 +263,8 @@ class Companion:
         self._mode_owned = False  # in OFFBOARD/GUIDED on our behalf: leaving it is a takeover
         self._armed_seen = False  # armed while owned: a disarm is a takeover
         self._takeover_why = ""  # what the takeover saw: "mode POSCTL" / "disarm"
+        self._back_in_guided_logged = False  # phase failsafe: the vehicle was seen in OFFBOARD again
+        self._failsafe_disarm_logged = False  # phase failsafe: the vehicle disarmed (landed)
 
     @property
     def landed_state(self) -> int | None:
@@ -481,8 +493,19 @@ class Companion:
                 self.retry.want("on_lost", on_lost_request(self.cfg.on_lost), now_s, commands)
             else:
                 self._on_lost_pending = False
+        if (v is not None and self.phase is Phase.FAILSAFE and not v.armed
+                and not self._failsafe_disarm_logged):
+            self._failsafe_disarm_logged = True  # e.g. the RTL or Land of its failsafe landed it
+            self._event("warning", f"vehicle disarmed during its failsafe (now {v.mode}, landed state "
+                                   f"{self.landed_state}): the failsafe landed it")
+        if (v is not None and self.phase is Phase.FAILSAFE and v.guided and v.armed
+                and not self._back_in_guided_logged):
+            self._back_in_guided_logged = True
+            self._event("warning", f"vehicle back in {v.mode} by itself (its failsafe cleared: setpoints "
+                                   "reached it again, not ours); guidance does not resume: restart the "
+                                   "daemon to fly again")
         if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST,
-                                       Phase.REFUSED):
+                                       Phase.REFUSED, Phase.FAILSAFE):
             return Action.NONE
         self.streams.check(now_s, self.samples.newest_rx_s, v.last_heartbeat_s)
         self.streams.request(self._wanted_streams(v), now_s, commands)
@@ -494,6 +517,8 @@ class Companion:
         fresh = self.state_fresh(now_s) and self.trusted
         # pilot takeover: the mode left OFFBOARD/GUIDED or the vehicle disarmed while we own it
         if self._mode_owned and not (self.phase is Phase.LANDING and self._landed_mode(v)):
+            if failsafe := self._vehicle_failsafe(v):
+                return self._terminal(Phase.FAILSAFE, failsafe)
             self._armed_seen = self._armed_seen or v.armed
             if not v.guided or (self._armed_seen and not v.armed):
                 why = f"mode {v.mode}" if not v.guided else "disarmed"
@@ -520,6 +545,27 @@ class Companion:
                 return self._start_guiding(now_s, "pilot selected " + v.mode)
             return self._standby_stream_action(v)
         return self._auto_sequence(v, now_s, commands)
+
+    def _vehicle_failsafe(self, v: Vehicle) -> str:
+        """Why the vehicle is in a failsafe of its own while we command it ("" when it is not):
+        HEARTBEAT system_status CRITICAL while armed, or a STATUSTEXT since the engage naming a
+        failsafe (not its end)."""
+        critical = v.armed and v.system_status == mavlink2.MAV_STATE_CRITICAL
+        since = self.engaged_at_s if self.engaged_at_s is not None else math.inf
+        said = [t.text for t in self.texts.since(since, mavlink2.MAV_SEVERITY_WARNING)
+                if "failsafe" in t.text.lower() and "clear" not in t.text.lower()]
+        if not (critical or said):
+            return ""
+        seen = [f"mode {v.mode}"] + (["HEARTBEAT system_status CRITICAL"] if critical else []) \
+            + ([f"STATUSTEXT '{said[-1]}'"] if said else [])
+        if v.autopilot is Autopilot.PX4:
+            cause = ("if OFFBOARD was left: our setpoints did not reach it for COM_OF_LOSS_T, or another "
+                     "failsafe triggered; PX4 would go back to OFFBOARD by itself if setpoints reached it "
+                     "again, so none are sent")
+        else:
+            cause = "ArduCopter's own failsafe (radio, GCS, battery, EKF)"
+        return (f"vehicle failsafe ({', '.join(seen)}): {cause}; stopped commanding for good, the vehicle "
+                "flies its failsafe; restart the daemon to fly again")
 
     def _commanding(self, now_s: float, fresh: bool) -> Action:
         if not fresh:

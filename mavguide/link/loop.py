@@ -253,7 +253,7 @@ def run_job(job: SolveJob, controller: Controller) -> StepResult:
 
 
 #: phases a flight never leaves by itself (restart the daemon to fly again)
-_ENDED = (Phase.TAKEOVER, Phase.LOST, Phase.REBOOT, Phase.REFUSED)
+_ENDED = (Phase.TAKEOVER, Phase.FAILSAFE, Phase.LOST, Phase.REBOOT, Phase.REFUSED)
 
 
 @dataclass(frozen=True, slots=True)
@@ -861,8 +861,10 @@ class GuidanceLoop:
         v = self.companion.vehicle
         if v is None:
             return []
-        frame = self.companion.setpoint_frame  # LOCAL_NED where the firmware's BODY_NED is not yaw-only
-        sp = hold_setpoint(frame) if u is None else setpoint_from_command(u, frame, yaw_enu_rad)
+        if u is None:  # zero velocity is zero in any rotation: the configured frame
+            sp = hold_setpoint(self.cfg.service.setpoint_frame)
+        else:  # LOCAL_NED where the firmware's BODY_NED is not yaw-only
+            sp = setpoint_from_command(u, self.companion.setpoint_frame, yaw_enu_rad)
         out = self._send(setpoint_message(sp, target_system=v.system_id, time_boot_ms=self._boot_ms(now_s)))
         self.metrics.setpoints += len(out)
         return out

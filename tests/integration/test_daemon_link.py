@@ -44,9 +44,10 @@ def test_pilot_engage_streams_hold_until_the_pilot_selects_offboard(tmp_path: Pa
     assert len(before) >= 15
     assert all(is_zero(s.msg) for s in before)
     assert any(not is_zero(s.msg) for s in sps if s.t > t_mode)
-    # in pilot mode the daemon never arms or switches modes itself
+    # in pilot mode the daemon never arms or switches modes itself (stream intervals and the
+    # firmware version only)
     cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
-    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE}
 
 
 def test_udp_out_sends_to_a_fixed_address(tmp_path: Path) -> None:
@@ -209,7 +210,8 @@ def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
     assert f"refused to engage: the vehicle is {d:.2f} m from the path's start" in err
     assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
-    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}  # no arm, no mode request
+    # no arm, no mode request (stream intervals and the firmware version only)
+    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE}
     assert not [s for s in fl.setpoints() if not is_zero(s.msg)]
     summary = fl.daemon.summary()
     assert summary["final_phase"] == "stopped"

@@ -107,7 +107,7 @@ def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path) ->
              if c.t > t_back and c.msg.command == 511]
     assert {c.msg.param1 for c in again} >= {30.0, 32.0}
     cmds_after = {c.msg.command for c in fl.relay.messages("COMMAND_LONG", up=False) if c.t > t_back}
-    assert cmds_after <= {511}  # no arm, no mode request: no silent re-engage
+    assert cmds_after <= {511, 512}  # no arm, no mode request: no silent re-engage (intervals, version)
     (tmp_path / "measured.json").write_text(json.dumps({
         "intervals_again_after_s": again[0].t - t_back, "setpoints_after_reboot": len(after)}))
 

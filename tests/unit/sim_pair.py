@@ -48,15 +48,25 @@ class SimPair:
         self._down_rx = MavlinkCodec(0, 0)
         self._next_tick = t0 + cfg.controller.dt_s
         self._next_hb = t0 + 0.5
+        #: (start, end) windows (s since t0) in which datagrams daemon -> vehicle / vehicle -> daemon are lost
+        self.up_blackouts: list[tuple[float, float]] = []
+        self.down_blackouts: list[tuple[float, float]] = []
+
+    def _lost(self, windows: list[tuple[float, float]], now: float) -> bool:
+        return any(self.t0 + a <= now < self.t0 + b for a, b in windows)
 
     def _to_daemon(self, out: list[Any], now: float) -> None:
         for o in out:
             data = self._down.encode(o.msg)
+            if self._lost(self.down_blackouts, now):
+                continue
             self.log += [Sent(now, True, m) for m in self._down_rx.feed(data)]
             self._to_vehicle(self.loop.datagram_received(data, VEHICLE, now), now)
 
     def _to_vehicle(self, transmits: Any, now: float) -> None:
         for data, _addr in transmits:
+            if self._lost(self.up_blackouts, now):
+                continue
             for m in self._up_rx.feed(data):
                 self.log.append(Sent(now, False, m))
                 self._to_daemon(self.sim.receive(m, now), now)

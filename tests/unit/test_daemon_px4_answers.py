@@ -127,3 +127,65 @@ def test_setpoint_frame_without_a_version_answer_is_local_ned() -> None:
     assert comp.setpoint_frame == "local_ned"
     cfg_local = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, setpoint_frame="local_ned"))
     assert SimPair(cfg_local).loop.companion.setpoint_frame == "local_ned"
+
+
+# --------------------------------------------------------------------------- 18.4 offboard loss
+
+
+def _guided_then_uplink_lost(over: dict[str, Any], start_s: float, length_s: float,
+                             until_s: float = 14.0, duration_s: float = 30.0) -> SimPair:
+    pair = SimPair(config(reference={"duration_s": duration_s}, **over))
+    pair.up_blackouts.append((start_s, start_s + length_s))  # our setpoints do not reach PX4
+    pair.run(until_s)
+    return pair
+
+
+def _modes(pair: SimPair, t_from: float) -> list[str]:
+    """Modes flown (armed) from ``t_from`` (s) on; disarmed after its failsafe landed it, PX4's
+    intended mode shows OFFBOARD again (UserModeIntention::onDisarm), flying nothing."""
+    return sorted({r.mode for r in pair.rows if r.t_s >= t_from and r.armed})
+
+
+@pytest.mark.parametrize(("over", "fallback"), [({}, "AUTO.RTL"), ({"sim": {"rc_link": True}}, "POSCTL")])
+def test_offboard_loss_failsafe_stops_the_daemon_and_px4_stays_out_of_offboard(over, fallback) -> None:
+    pair = _guided_then_uplink_lost({"sim": {**BASE["sim"], **over.get("sim", {})}}, 5.0, 2.5)
+    comp = pair.loop.companion
+    assert str(comp.phase) == "failsafe"
+    assert "vehicle failsafe (" in comp.reason
+    assert "STATUSTEXT 'Failsafe activated'" in comp.reason
+    assert "restart the daemon" in comp.reason
+    assert "pilot takeover" not in comp.reason
+    t_fs = pair.t0 + 5.0 + 1.0  # COM_OF_LOSS_T after the last setpoint that arrived
+    # nothing sent after the failsafe was seen: the uplink came back at 7.5 s, yet PX4 never
+    # returns to OFFBOARD (the intended mode still is OFFBOARD: one setpoint would do it)
+    late = [s for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False) if s.t > t_fs + 0.2]
+    assert late == []
+    assert _modes(pair, 8.0) == [fallback]
+    assert pair.sim.autopilot.user_mode == "OFFBOARD"
+    # and at shutdown no final setpoint either (it would pull the vehicle back into OFFBOARD)
+    assert not comp.stop()
+
+
+def test_a_short_loss_seen_only_in_its_statustext_stops_the_daemon_too() -> None:
+    # 1.3 s without our setpoints: PX4 is in RTL for ~0.3 s, likely between two 1 Hz heartbeats
+    pair = _guided_then_uplink_lost({}, 5.0, 1.3)
+    comp = pair.loop.companion
+    assert str(comp.phase) == "failsafe"
+    assert "Failsafe activated" in comp.reason
+    assert _modes(pair, 9.0) == ["AUTO.RTL"]  # it fell back again 1 s after our silence: for good
+
+
+def test_back_in_offboard_by_itself_is_reported_not_followed(caplog) -> None:
+    pair = _guided_then_uplink_lost({}, 5.0, 2.5, until_s=9.0)
+    comp = pair.loop.companion
+    assert str(comp.phase) == "failsafe"
+    # another companion's (or a stale) setpoint stream reaches PX4: it is back in OFFBOARD by itself
+    sp = m.MAVLink_set_position_target_local_ned_message(0, 1, 1, 8, 1479, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    for _ in range(25):
+        pair.sim.receive(sp, pair.t)
+        pair.run(pair.t - pair.t0 + 0.1)
+    assert pair.sim.autopilot.mode == "OFFBOARD"
+    assert any("back in OFFBOARD by itself" in r.message and "does not resume" in r.message
+               for r in caplog.records)
+    assert str(comp.phase) == "failsafe"
+    assert not [s for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False) if s.t > pair.t0 + 6.3]
