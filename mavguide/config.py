@@ -452,6 +452,23 @@ class SimConfig:
     attitude_rate_hz: float = _r(50.0, "ATTITUDE rate (Hz)", gt=0.0, le=500.0)
     offboard_loss_s: float = _r(1.0, "PX4 COM_OF_LOSS_T (s)", gt=0.0)
     guided_timeout_s: float = _r(3.0, "ArduCopter GUID_TIMEOUT (s)", gt=0.0)
+    guided_shaping: bool = _r(
+        True, "ArduCopter GUIDED velocity through AC_PosControl's jerk-limited shaping and position "
+        "controller (holds the integrated position against wind; sim/guided.py); false = the first-order "
+        "plant, as PX4"
+    )
+    guided_accel_m_s2: float = _r(2.5, "ArduCopter WPNAV_ACCEL: horizontal acceleration limit of the shaping "
+                                  "(m/s²); 1.0 before 4.1", ge=0.5, le=5.0)
+    guided_accel_z_m_s2: float = _r(1.0, "ArduCopter WPNAV_ACCEL_Z: vertical acceleration limit (m/s²)",
+                                    ge=0.5, le=5.0)
+    guided_jerk_m_s3: float = _r(5.0, "ArduCopter PSC_JERK_XY: horizontal jerk limit (m/s³)", ge=1.0, le=20.0)
+    guided_jerk_z_m_s3: float = _r(5.0, "ArduCopter PSC_JERK_Z: vertical jerk limit (m/s³)", ge=5.0, le=50.0)
+    guided_pos_p: float = _r(1.0, "ArduCopter PSC_POSXY_P, PSC_POSZ_P: position controller gain (1/s)",
+                             ge=0.5, le=3.0)
+    guided_yaw_accel_rad_s2: float = _r(4.712, "ArduCopter ATC_ACCEL_Y_MAX: yaw-rate slew (rad/s²; 27000 "
+                                        "cdeg/s²)", gt=0.0, le=20.0)
+    guided_options: int = _r(0, "ArduCopter GUID_OPTIONS bitmask: 16 = do not stabilise position xy (the "
+                             "wind pushes), 32 = nor velocity xy", ge=0, le=255)
     start_on_ground: bool = _r(True, "start landed at the initial position's x, y")
     home_lat_deg: float = _r(47.397742, "latitude of the local origin (deg); PX4 SITL's", ge=-90.0, le=90.0)
     home_lon_deg: float = _r(8.545594, "longitude of the local origin (deg)", ge=-180.0, le=180.0)

@@ -32,7 +32,9 @@ Behaviour sources (``../shared/MAVLINK.md`` and the upstream code cited at each 
   velocity, no usable field) "stops" the vehicle (``mode_guided.init(true)``).
 - ArduCopter ``mode_guided.cpp``: a velocity target aborts a running takeoff
   (``velaccel_control_start``); after GUID_TIMEOUT without a new velocity target the velocity
-  and yaw-rate targets go to zero.
+  and yaw-rate targets go to zero.  ``velaccel_control_run`` flies a velocity target through
+  AC_PosControl's jerk-limited shaping and position controller (:mod:`mavguide_sim.guided`,
+  ``sim.guided_shaping``): the copter holds the integrated position of the shaped velocity.
 """
 
 from __future__ import annotations
@@ -47,9 +49,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import ModelParams, SimConfig
 from mavguide.link.codec import mavlink2
-from mavguide.link.frames import body_velocity_from_inertial
+from mavguide.link.frames import body_velocity_from_inertial, inertial_velocity_from_body
 from mavguide.link.modes import ARDUCOPTER_MODES, PX4_MODES, Flavour, decode_set_mode, mode_table
 from mavguide_sim import px4, telemetry
+from mavguide_sim.guided import GuidedLimits, GuidedVelocityControl
 from mavguide_sim.modes import ARDU_ARMABLE, behaviour_table, mode_names
 from mavguide_sim.position_loops import to_point, track
 from mavguide_sim.setpoints import MAX_SPEED_Z_M_S, Target, parse_setpoint
@@ -191,6 +194,15 @@ class Autopilot:
                 raise ValueError(f"sim.pilot_mode_events: unknown {self.flavour} mode {name!r}")
         self._pending: list[Outgoing] = []
         self._x = x0.copy()
+        #: the wind (3,) ENU m/s the EKF's ground velocity contains (the simulation keeps it current)
+        self.wind_enu_m_s = np.zeros(3)
+        #: ArduCopter GUIDED velocity sub-mode (``sim.guided_shaping``); re-initialised on entry
+        self.guided = GuidedVelocityControl(GuidedLimits(
+            accel_xy_m_s2=cfg.guided_accel_m_s2, jerk_xy_m_s3=cfg.guided_jerk_m_s3,
+            accel_z_m_s2=cfg.guided_accel_z_m_s2, jerk_z_m_s3=cfg.guided_jerk_z_m_s3,
+            pos_p=cfg.guided_pos_p, yaw_accel_rad_s2=cfg.guided_yaw_accel_rad_s2, options=cfg.guided_options,
+        ))
+        self._guided_t: float | None = None  # time of the last GUIDED velocity cycle
         self.schedule = StreamSchedule(cfg, now)
         self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0,
                                          "data_stream_requests": 0, "timesync_answers": 0,
@@ -230,6 +242,7 @@ class Autopilot:
         d = np.asarray(delta_enu_m, dtype=float).reshape(3)
         self._hold_pos = self._hold_pos + d
         self.home_enu_m = self.home_enu_m + d
+        self.guided.shift(d)
         tg = self.target
         if tg is not None and tg.pos_enu_m is not None:
             self.target = Target(tg.pos_enu_m + d, tg.vel_enu_m_s, tg.yaw_enu_rad, tg.yaw_rate_enu_rad_s)
@@ -316,7 +329,11 @@ class Autopilot:
             if self.flavour == "ardupilot":
                 # mode_guided.init(true): stop where we are
                 self._guided_takeoff = False
-                self.target = Target(pos_enu_m=self._x[0:3].copy())
+                if self.cfg.guided_shaping:  # velaccel_control_start with zero targets: a shaped stop
+                    self.target = None
+                    self.guided.active = False
+                else:
+                    self.target = Target(pos_enu_m=self._x[0:3].copy())
                 self._target_s = now
             return
         self.counters["setpoints"] += 1
@@ -325,6 +342,7 @@ class Autopilot:
         self._target_s = now
         if self.flavour == "ardupilot" and self._guided_takeoff:
             self._guided_takeoff = False  # velaccel_control_start() aborts the takeoff
+            self.guided.active = False  # ... and starts the velocity sub-mode afresh
             log.info("GUIDED takeoff aborted by a new target")
 
     def offboard_signal(self, now: float) -> bool:
@@ -654,7 +672,7 @@ class Autopilot:
                                  skip=beh == "zero" or in_air_unramped)
         if beh == "takeoff" and self.height_m(x) >= self._takeoff_alt_m - 0.05:
             self._auto_transition("AUTO.LOITER", now)
-        if self._guided_takeoff and self.height_m(x) >= self._takeoff_alt_m - 0.05:
+        if self._guided_takeoff and self._guided_takeoff_complete(x):
             self._guided_takeoff = False
             self._hold_pos = np.array([x[0], x[1], self.home_enu_m[2] + self._takeoff_alt_m])
             log.info("GUIDED takeoff complete at %.2f m", x[2])
@@ -698,6 +716,9 @@ class Autopilot:
         elif beh == "track":
             age_s = now - self._target_s
             vel, yaw_rate = track(self.cfg, self.flavour, self.target, age_s, self._hold_pos, x)
+        shaped = self._guided_velocity(now, beh, vel, yaw_rate, x)
+        if shaped is not None:
+            vel, yaw_rate = shaped
         if self.flavour == "px4" and beh != "zero":
             # MulticopterPositionControl::Run + TakeoffHandling: before the ramp the setpoint is
             # replaced by "no thrust"; during it the climb rate is limited (from -g/MPC_Z_VEL_P_ACC)
@@ -751,6 +772,53 @@ class Autopilot:
         g = px4.GRAVITY_M_S2
         roll = math.asin(a_right / math.sqrt(a_fwd * a_fwd + a_right * a_right + g * g))
         return (roll, math.atan2(-a_fwd, g))
+
+    def _guided_takeoff_complete(self, x: NDArray[np.float64]) -> bool:
+        """ArduCopter ``_AutoTakeoff::run``: complete when the *desired* altitude is within the stopping
+        distance of 10 % of the climb speed of the target and the desired climb rate below 10 % of
+        it (shaped takeoff); the first-order takeoff: within 5 cm of the altitude."""
+        if not (self.cfg.guided_shaping and self.guided.active):
+            return self.height_m(x) >= self._takeoff_alt_m - 0.05
+        speed = self.cfg.takeoff_speed_m_s
+        stop_m = 0.5 * (0.1 * speed) ** 2 / self.cfg.guided_accel_z_m_s2
+        reached = float(self.guided.pos_d[2]) >= self.home_enu_m[2] + self._takeoff_alt_m - stop_m
+        return reached and float(self.guided.vel_d[2]) < 0.1 * speed
+
+    def _guided_velocity(
+        self, now: float, beh: str, vel_in: NDArray[np.float64], yaw_rate_in: float, x: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], float] | None:
+        """ArduCopter GUIDED through AC_PosControl (:mod:`mavguide_sim.guided`, ``sim.guided_shaping``):
+        (velocity command (3,) ENU m/s, yaw rate rad/s), or None when this cycle is neither the
+        velocity sub-mode nor the takeoff (then the sub-mode starts afresh next time).
+
+        ``ModeGuided::velaccel_control_run``: the velocity target ``vel_in`` / ``yaw_rate_in`` shaped;
+        no target (GUIDED just entered, ``ModeGuided::init``) and GUID_TIMEOUT (``track`` returns
+        zeros then) are a zero velocity target.  ``ModeGuided::takeoff_run`` (``AC_AutoTakeoff::run``):
+        the climb to the takeoff altitude through ``shape_pos_vel_accel`` (jerk- and accel-limited,
+        the climb rate capped at the climb speed), so the copter arrives at the altitude slowing
+        down, not at full climb rate."""
+        tg = self.target
+        takeoff = self._guided_takeoff
+        active = (self.flavour == "ardupilot" and self.cfg.guided_shaping and beh == "track" and self.armed
+                  and (takeoff or ((tg is None or tg.pos_enu_m is None) and not self.on_ground(x))))
+        if not active:
+            self.guided.active = False
+            self._guided_t = None
+            return None
+        psi = float(x[3])
+        v_ground = inertial_velocity_from_body(x[4:7], psi) + self.wind_enu_m_s
+        if not self.guided.active or self._guided_t is None:
+            self.guided.start(x[0:3], v_ground, float(x[7]))
+            self._guided_t = now - 1.0 / self.cfg.physics_rate_hz  # a cycle spans one loop period
+        dt = max(0.0, now - self._guided_t)
+        self._guided_t = now
+        if takeoff:
+            return self.guided.step(np.zeros(3), 0.0, x[0:3], v_ground, dt,
+                                    alt_target_m=float(self.home_enu_m[2] + self._takeoff_alt_m),
+                                    climb_max_m_s=self.cfg.takeoff_speed_m_s)
+        if tg is None:
+            vel_in, yaw_rate_in = np.zeros(3), 0.0
+        return self.guided.step(vel_in, yaw_rate_in, x[0:3], v_ground, dt)
 
     # ------------------------------------------------------------------ telemetry
 

@@ -193,6 +193,7 @@ class Simulation:
                 if kind == "reset":
                     ap.on_estimator_reset(delta)
             ap.ground_z_enu_m = est.ground_z_enu_m
+            ap.wind_enu_m_s = self.vehicle.wind()  # in the EKF's ground velocity (ArduCopter's velocity loop)
             ap.ekf_healthy = est.healthy
             ap.reset_counter = est.reset_counter
         x = est.local(self.vehicle.state)

@@ -221,7 +221,9 @@ def test_ardupilot_unsupported_setpoint_stops_the_vehicle():
 
 
 def test_ardupilot_guid_timeout_zeroes_velocity():
-    sim = make_sim("ardupilot", hover_z=2.0)
+    # the first-order plant (sim.guided_shaping = false): the zeroed target is the command itself;
+    # the shaped plant brakes to the zeroed target and holds (test_guided_shaping.py)
+    sim = make_sim("ardupilot", hover_z=2.0, guided_shaping=False)
     ack_result(sim.autopilot, cmd(176, 1, 4), 100.0)
     run(sim, 101.0, stream=sp(1.0, frame=1))
     run(sim, 103.9)  # < 3 s after the last setpoint at 101.0
@@ -235,8 +237,10 @@ def test_ardupilot_guid_timeout_zeroes_velocity():
 def test_setpoint_acts_from_the_first_step_boundary_after_its_arrival(flavour, mode):
     # PX4 MulticopterPositionControl::Run / ArduCopter ModeGuided::run take the newest setpoint
     # at their next cycle: a command never acts on a physics step begun before it arrived, even
-    # when the simulation is late to integrate (receive runs the boundaries already due first)
-    sim = make_sim(flavour, hover_z=2.0)
+    # when the simulation is late to integrate (receive runs the boundaries already due first);
+    # on the first-order plant, where the command is the setpoint (the shaped ArduCopter plant:
+    # test_guided_shaping.py, same timing)
+    sim = make_sim(flavour, hover_z=2.0, guided_shaping=False)
     rows = []
     sim.on_row = rows.append
     run(sim, 100.3, stream=sp(frame=1))  # zero velocity, yaw rate 0

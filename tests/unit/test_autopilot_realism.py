@@ -258,7 +258,9 @@ def test_px4_ignores_request_data_stream():
 
 
 def test_ardupilot_guided_hovers_forever_after_guid_timeout_and_ignores_velocity_on_the_ground():
-    sim = make("ardupilot", ekf_noise_pos_m=0.0, auto_disarm_s=0.0)
+    # the first-order plant; the shaped one brakes and holds the shaped path's end point, which it
+    # settles on over a few seconds (test_guided_shaping.py)
+    sim = make("ardupilot", ekf_noise_pos_m=0.0, auto_disarm_s=0.0, guided_shaping=False)
     ap = sim.autopilot
     assert result(ap.handle(cmd(176, 1, 4), 100.0), 176) == m.MAV_RESULT_ACCEPTED
     assert result(ap.handle(cmd(400, 1), 100.0), 400) == m.MAV_RESULT_ACCEPTED
