@@ -18,6 +18,15 @@ enters the residual.  Confidence intervals are the linearised 95 % intervals
 1.96·√diag(s²(JᵀJ)⁻¹), inflated by (1 + ρ)/(1 − ρ) for the lag-1 autocorrelation ρ of the residual
 (an AR(1) correction for coloured residuals).
 
+Whether the first-order model fits: the residual RMS is compared with the measurement's own
+noise floor σ_n (from the second differences of the measurements, var(Δ²y) = 6σ_n² for white
+noise on a smooth response); the structured error √(RMS² − σ_n²) above ``FitOptions.max_model_error``
+of the response's standard deviation means the vehicle is not a first-order lag plus delay (e.g.
+ArduCopter GUIDED, whose velocity commands are acceleration- and jerk-limited and whose position
+controller flies their integral).  The fit then also reports what it fitted instead: a first-order
+model with an acceleration limit, u̇ = sat((K·c(t − d) − u)/τ, ±a_max), by output error (a small
+Nelder-Mead over log K, log τ, d, log a_max; each segment starting at its first measurement).
+
 Times are seconds on one clock (the logger's); nothing here reads a clock or a file.
 """
 
@@ -34,6 +43,7 @@ from mavguide.errors import MavguideError
 
 __all__ = [
     "AXES",
+    "AccelLimitedFit",
     "AxisData",
     "AxisFit",
     "ExcitationError",
@@ -42,8 +52,10 @@ __all__ = [
     "NoCommandsError",
     "SysidError",
     "fit_axis",
+    "noise_floor",
     "segments",
     "simulate",
+    "simulate_accel_limited",
 ]
 
 #: axis names, in the order of the model's K, τ tuples
@@ -76,7 +88,9 @@ class FitOptions:
     ``tau_bounds_s``: (min, max) τ searched (s); ``segment_gap_s``: a gap between commands longer
     than this starts a new segment with its own initial velocity (s); ``min_excitation``:
     smallest acceptable standard deviation of the command (m/s or rad/s); ``max_rel_ci``: a fit
-    whose K or τ 95 % half-width exceeds this fraction of the value is flagged "poorly determined".
+    whose K or τ 95 % half-width exceeds this fraction of the value is flagged "poorly determined";
+    ``max_model_error``: largest structured error (residual above the noise floor) as a fraction
+    of the response's standard deviation for which the first-order model is said to fit.
     """
 
     grid_s: float = 0.005
@@ -85,6 +99,7 @@ class FitOptions:
     segment_gap_s: float = 0.5
     min_excitation: float = 0.05
     max_rel_ci: float = 0.2
+    max_model_error: float = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +135,31 @@ class AxisData:
 
 
 @dataclass(frozen=True, slots=True)
+class AccelLimitedFit:
+    """What was fitted instead of the first-order model: u̇ = sat((K·c(t − d) − u)/τ, ±a_max).
+
+    ``accel_max`` in m/s² (rad/s² for yaw); ``r2``, ``residual_rms`` as in :class:`AxisFit`;
+    ``model_error_rms`` the residual above the noise floor; ``fits`` whether that is within
+    ``FitOptions.max_model_error`` of the response.
+    """
+
+    gain: float
+    tau_s: float
+    delay_s: float
+    accel_max: float
+    r2: float
+    residual_rms: float
+    model_error_rms: float
+    fits: bool
+
+    def as_dict(self) -> dict[str, object]:
+        """The scalar results (for JSON reports)."""
+        return {"model": "first order + acceleration limit", "gain": self.gain, "tau_s": self.tau_s,
+                "delay_s": self.delay_s, "accel_max": self.accel_max, "r2": self.r2,
+                "residual_rms": self.residual_rms, "model_error_rms": self.model_error_rms, "fits": self.fits}
+
+
+@dataclass(frozen=True, slots=True)
 class AxisFit:
     """Result for one axis.
 
@@ -127,7 +167,11 @@ class AxisFit:
     determination of the simulated vs measured response, ``residual_rms`` its RMS (m/s or
     rad/s), ``samples`` the measurements used, ``excitation`` the command's standard deviation;
     ``t_s``, ``measured``, ``predicted`` the samples used (for plots), ``t_cmd_s``/``cmd`` the
-    commands; ``warnings`` human-readable doubts about the fit.
+    commands; ``warnings`` human-readable doubts about the fit.  ``noise_rms`` the measurement's
+    noise floor, ``model_error_rms`` the residual above it, ``residual_rho`` the residual's lag-1
+    autocorrelation, ``first_order_fits`` whether the model error is within
+    ``FitOptions.max_model_error`` of the response's standard deviation; ``alternative`` what was
+    fitted instead when it is not (None when it fits).
     """
 
     axis: str
@@ -147,6 +191,11 @@ class AxisFit:
     t_cmd_s: NDArray[np.float64] = field(repr=False)
     cmd: NDArray[np.float64] = field(repr=False)
     warnings: tuple[str, ...] = ()
+    noise_rms: float = math.nan
+    model_error_rms: float = math.nan
+    residual_rho: float = math.nan
+    first_order_fits: bool = True
+    alternative: AccelLimitedFit | None = None
 
     @property
     def ok(self) -> bool:
@@ -160,6 +209,9 @@ class AxisFit:
             "tau_ci95_s": self.tau_ci_s, "delay_s": self.delay_s, "delay_ci95_s": self.delay_ci_s,
             "r2": self.r2, "residual_rms": self.residual_rms, "samples": self.samples,
             "excitation_std": self.excitation, "warnings": list(self.warnings),
+            "noise_rms": self.noise_rms, "model_error_rms": self.model_error_rms,
+            "residual_rho": self.residual_rho, "first_order_fits": self.first_order_fits,
+            "alternative": None if self.alternative is None else self.alternative.as_dict(),
         }
 
 
@@ -312,6 +364,118 @@ def simulate(t_cmd_s: ArrayLike, cmd: ArrayLike, t_s: ArrayLike, *, gain: float,
     return gain * np.interp(tt, grid, forced) + u0 * np.exp(-(tt - t0) / tau_s)
 
 
+def _accel_limited(c: NDArray[np.float64], u0: float, gain: float, tau_s: float, accel_max: float,
+                   h: float) -> NDArray[np.float64]:
+    """u[0] = u0, u[k+1] = u[k] + h·sat((K·c[k] − u[k])/τ, ±a_max) (explicit Euler on the grid h,
+    a step of at most h/τ < 1 of the way: ``tau_s`` ≥ h); returns u (len(c) + 1,)."""
+    u = np.empty(c.size + 1)
+    u[0] = v = u0
+    k1, lim = h / tau_s, accel_max * h
+    for i, ci in enumerate((gain * c).tolist()):
+        dv = (ci - v) * k1
+        v += lim if dv > lim else (-lim if dv < -lim else dv)
+        u[i + 1] = v
+    return u
+
+
+def simulate_accel_limited(t_cmd_s: ArrayLike, cmd: ArrayLike, t_s: ArrayLike, *, gain: float, tau_s: float,
+                           delay_s: float, accel_max: float, u0: float = 0.0,
+                           grid_s: float = 0.001) -> NDArray[np.float64]:
+    """Response of u̇ = sat((K·c(t − d) − u)/τ, ±a_max) to zero-order-held commands, at ``t_s``
+    (≥ the first command), the velocity ``u0`` at the first command; for tests and plots."""
+    tc, c = np.asarray(t_cmd_s, float), np.asarray(cmd, float)
+    tt = np.asarray(t_s, float)
+    t0 = float(tc[0])
+    grid = t0 + grid_s * np.arange(math.ceil((float(tt.max()) - t0) / grid_s) + 2, dtype=float)
+    integ = np.concatenate([[0.0], np.cumsum(c[:-1] * np.diff(tc))])
+    seg = _Segment(t0, grid, tc, integ, float(c[-1]), tt, np.zeros_like(tt))
+    ci = _cmd_integral(seg, grid - delay_s)
+    ci[grid - delay_s < t0] = 0.0
+    u = _accel_limited(np.diff(ci) / grid_s, u0, gain, max(tau_s, grid_s), accel_max, grid_s)
+    return np.interp(tt, grid, u)
+
+
+def noise_floor(measurements: Sequence[NDArray[np.float64]]) -> float:
+    """σ of white measurement noise on a smooth response: √(var(Δ²y)/6) over the second
+    differences within each series (NaN with fewer than 10 of them)."""
+    d2 = [np.diff(m, 2) for m in measurements if m.size > 3]
+    if sum(d.size for d in d2) < 10:
+        return math.nan
+    return math.sqrt(float(np.var(np.concatenate(d2))) / 6.0)
+
+
+def _nelder_mead(fn: Callable[[NDArray[np.float64]], float], x0: Sequence[float], steps: Sequence[float],
+                 iters: int) -> tuple[NDArray[np.float64], float]:
+    """Minimise ``fn`` from ``x0`` with initial simplex steps ``steps`` (reflect, expand, contract,
+    shrink); returns (argmin, min) after ``iters`` iterations."""
+    n = len(x0)
+    pts = [np.asarray(x0, float)] + [np.asarray(x0, float) + np.eye(n)[i] * steps[i] for i in range(n)]
+    vals = [fn(p) for p in pts]
+    for _ in range(iters):
+        order = np.argsort(vals)
+        pts, vals = [pts[i] for i in order], [vals[i] for i in order]
+        centre = np.mean(pts[:-1], axis=0)
+        xr = centre + (centre - pts[-1])
+        fr = fn(xr)
+        if fr < vals[0]:
+            xe = centre + 2.0 * (centre - pts[-1])
+            fe = fn(xe)
+            pts[-1], vals[-1] = (xe, fe) if fe < fr else (xr, fr)
+        elif fr < vals[-2]:
+            pts[-1], vals[-1] = xr, fr
+        else:
+            xc = centre + 0.5 * (pts[-1] - centre)
+            fc = fn(xc)
+            if fc < vals[-1]:
+                pts[-1], vals[-1] = xc, fc
+            else:
+                pts = [pts[0]] + [pts[0] + 0.5 * (p - pts[0]) for p in pts[1:]]
+                vals = [vals[0]] + [fn(p) for p in pts[1:]]
+    i = int(np.argmin(vals))
+    return pts[i], vals[i]
+
+
+def _fit_accel_limited(segs: Sequence[_Segment], y: NDArray[np.float64], first: tuple[float, float, float],
+                       first_pred: NDArray[np.float64], noise: float, opts: FitOptions) -> AccelLimitedFit:
+    """Output-error fit of the acceleration-limited first-order model, from the first-order fit
+    (K, τ, d) and its prediction ``first_pred`` at the measurements."""
+    h = opts.grid_s
+    d_max = opts.max_delay_s
+
+    def predict(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        gain, tau = math.exp(p[0]), max(math.exp(p[1]), h)
+        delay, amax = min(max(float(p[2]), 0.0), d_max), math.exp(p[3])
+        out = []
+        for sg in segs:
+            c = np.diff(_cmd_integral(sg, sg.grid - delay)) / h
+            u = _accel_limited(c, float(sg.meas[0]), gain, tau, amax, h)
+            out.append(np.interp(sg.t_meas, sg.grid, u))
+        return np.concatenate(out)
+
+    def cost(p: NDArray[np.float64]) -> float:
+        r = y - predict(p)
+        return float(r @ r)
+
+    gain, tau, delay = first
+    # start from the first-order fit, the limit at 70 % of the largest acceleration it predicts
+    t_all = np.concatenate([sg.t_meas for sg in segs])
+    dt_all = np.diff(t_all)
+    ok = dt_all > 1e-6
+    acc = np.abs(np.diff(first_pred)[ok] / dt_all[ok])
+    amax0 = max(0.7 * float(acc.max()) if acc.size else 1.0, 0.05)
+    x0 = [math.log(max(gain, 1e-3)), math.log(tau), delay, math.log(amax0)]
+    p, c = _nelder_mead(cost, x0, [0.1, 0.2, 0.03, 0.5], iters=120)
+    n = y.size
+    rms = math.sqrt(c / n)
+    tss = float(np.sum((y - y.mean()) ** 2))
+    model_err = math.sqrt(max(rms * rms - noise * noise, 0.0)) if math.isfinite(noise) else rms
+    return AccelLimitedFit(
+        gain=math.exp(float(p[0])), tau_s=max(math.exp(float(p[1])), h),
+        delay_s=min(max(float(p[2]), 0.0), d_max), accel_max=math.exp(float(p[3])),
+        r2=1.0 - c / tss if tss > 0.0 else math.nan, residual_rms=rms, model_error_rms=model_err,
+        fits=model_err <= opts.max_model_error * float(np.std(y)))
+
+
 # --------------------------------------------------------------------------- the fit
 
 
@@ -395,11 +559,38 @@ def fit_axis(data: AxisData, opts: FitOptions | None = None) -> AxisFit:
     for name, val, lo_b, hi_b in (("τ", tau, *o.tau_bounds_s), ("delay", d_best, 0.0, o.max_delay_s)):
         if val <= lo_b * 1.02 + 1e-9 or val >= hi_b * 0.98:
             warnings.append(f"{name} = {val:.3g} s at the edge of the searched range [{lo_b:g}, {hi_b:g}] s")
+    # does the first-order model fit?  The residual against the measurement's own noise floor
+    rms = math.sqrt(cost / n)
+    noise = noise_floor([s.meas for s in segs])
+    model_err = math.sqrt(max(rms * rms - noise * noise, 0.0)) if math.isfinite(noise) else rms
+    spread = float(np.std(y))
+    fits = model_err <= o.max_model_error * spread
+    alt = None
+    if not fits:
+        alt = _fit_accel_limited(segs, y, (gain, tau, d_best), y - r0, noise, o)
+        unit = "rad/s" if data.axis == "yaw" else "m/s"
+        msg = (f"the first-order model does not fit: R² {r2:.3f}, residual RMS {rms:.3g} {unit} against a "
+               f"noise floor of {noise:.3g} {unit} (structured error {model_err:.3g} {unit} = "
+               f"{100.0 * model_err / spread:.0f} % of the response, residual lag-1 autocorrelation "
+               f"{rho:.2f}); fitted instead: first order with an acceleration limit, K {alt.gain:.3g}, "
+               f"τ {alt.tau_s:.3g} s, delay {alt.delay_s:.3g} s, a_max {alt.accel_max:.3g} {unit}/s, "
+               f"R² {alt.r2:.3f}, residual RMS {alt.residual_rms:.3g} {unit}: ")
+        if alt.fits:
+            params = {"z": "WPNAV_ACCEL_Z, PSC_JERK_Z", "yaw": "ATC_ACCEL_Y_MAX"}.get(
+                data.axis, "WPNAV_ACCEL, PSC_JERK_XY")
+            msg += (f"that fits: the vehicle limits its acceleration (ArduCopter: {params}); keep the "
+                    "commands' changes within it (controller.r_rate_diag, controller.u_max)")
+        else:
+            msg += ("that does not fit either: the response has structure neither model has (ArduCopter "
+                    "GUIDED shapes velocity commands and its position controller flies their integral); "
+                    "the first-order K, τ, delay written are the best first-order approximation")
+        warnings.append(msg)
     return AxisFit(
         axis=data.axis, gain=gain, tau_s=tau, delay_s=d_best, gain_ci=float(half[0]), tau_ci_s=float(half[1]),
-        delay_ci_s=float(half[2]), r2=r2, residual_rms=math.sqrt(cost / n), samples=n, excitation=excitation,
+        delay_ci_s=float(half[2]), r2=r2, residual_rms=rms, samples=n, excitation=excitation,
         t_s=np.concatenate([s.t_meas for s in segs]), measured=y, predicted=y - r0,
-        t_cmd_s=data.t_cmd_s, cmd=data.cmd, warnings=tuple(warnings),
+        t_cmd_s=data.t_cmd_s, cmd=data.cmd, warnings=tuple(warnings), noise_rms=noise,
+        model_error_rms=model_err, residual_rho=rho, first_order_fits=fits, alternative=alt,
     )
 
 
