@@ -124,12 +124,11 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
 
 def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
     # the simulator's defaults: the estimator's origin is not the takeoff point, the ground z is
-    # not 0; the daemon's climb check is relative to the ground it saw.  ArduCopter's GUIDED
-    # velocity is shaped (sim.guided_shaping): without the input-rate weights of
-    # configs/default.toml the NMPC limit-cycles at ±u_max on it (benchmarks/README.md), so this
-    # flight flies them; the in-process comparison is the first-order plant with the same weights
-    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"},
-            "controller": {"r_rate_diag": [50.0, 50.0, 500.0, 500.0]}}
+    # not 0; the daemon's climb check is relative to the ground it saw.  The comparison below is
+    # with the in-process closed loop, whose plant is first order: so is the vehicle here
+    # (sim.guided_shaping = false); on ArduCopter's shaped GUIDED velocity the NMPC's first-order
+    # model does not hold and the flight may limit-cycle (benchmarks/README.md, identify's verdict)
+    over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"}, "sim": {"guided_shaping": False}}
     with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "2.0")) as fl:
         fl.engaged(timeout_s=15.0)
         rc = fl.daemon.proc.wait(timeout=25)
