@@ -159,8 +159,14 @@ class ControllerConfig:
         None, "ipopt's max_wall_time (s); default 0.8·δ (the daemon's deadline caps every solver)", gt=0.0
     )
     lag_weight: float = _r(
-        1e4, "reference.timing = progress: weight on the lag error (the position error along the path's "
-        "tangent at θ, m); the contouring error across it keeps q_diag's x, y, z weights", gt=0.0, le=1e9,
+        1e4, "reference.timing = progress: weight on the lag (the position error along the path's tangent "
+        "at θ, m) beyond lag_deadband_m behind the reference: it keeps θ with a vehicle held back; "
+        "within the deadband (and ahead) the along-track error has q_diag's x, y, z weights",
+        gt=0.0, le=1e9,
+    )
+    lag_deadband_m: float = _r(
+        0.1, "reference.timing = progress: how far the reference may run ahead of the vehicle before "
+        "lag_weight holds it (m)", ge=0.0, le=10.0,
     )
     progress_weight: float = _r(
         1000.0, "reference.timing = progress: q_v, the reward per metre of path the reference advances "

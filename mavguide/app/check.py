@@ -49,7 +49,8 @@ def check_report(path: str | Path) -> str:
         ramp = c.progress_weight / (2.0 * c.progress_rate_weight) if c.progress_rate_weight else math.inf
         lines.append(
             f"timing: progress — θ a state of the NMPC, dθ/dt = v_θ ∈ [0, {v_max:g}] chosen each tick "
-            f"(s_max = {r.rate_max:g} × v_t); lag weight {c.lag_weight:g} (contouring: q_diag's x, y, z), "
+            f"(s_max = {r.rate_max:g} × v_t); lag weight {c.lag_weight:g} once the reference is "
+            f"{c.lag_deadband_m:g} m ahead (within it, and across the path: q_diag's x, y, z), "
             f"reward {c.progress_weight:g} per metre of path, path-speed change weight "
             f"{c.progress_rate_weight:g} (the reference speeds up by ≈ {ramp:.3g} m/s per tick); "
             f"it starts at rest at engage and ends at θ = {r.speed * r.duration_s:g} "

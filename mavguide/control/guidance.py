@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import Config, StabilityMode
+from mavguide.config import Config, ObstacleConfig, StabilityMode
 from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
@@ -181,6 +181,7 @@ class Guidance:
         u_prev: ArrayLike | None = None,
         params: RuntimeParams | None = None,
         rate_prev: float | None = None,
+        obstacle_centers_m: ArrayLike | None = None,
     ) -> StepResult:
         """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s; the time since
         engage under the clock, the current τ under progress timing).
@@ -194,7 +195,10 @@ class Guidance:
         ``rate_prev``: progress timing, the rate dτ/dt flown last (the NMPC's Δv_θ term and the
         fallback's rate; default: ``previous``'s first rate, else 0 — the reference at rest).
         The LBSC controller has no rate to decide: under progress it flies the reference
-        advancing at s_max (the clock at max_speed)."""
+        advancing at s_max (the clock at max_speed).
+        ``obstacle_centers_m`` (m, 3): where each of ``cfg.obstacles`` is now (ENU, m; default the
+        configured centres): a moving obstacle, passed into the built problem (no rebuild); the
+        diagnostics' clearance uses them too."""
         rp = self._params(params)
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)) or not math.isfinite(t_s):
@@ -206,9 +210,16 @@ class Guidance:
         n = horizon or self.cfg.controller.horizon
         nmpc_params = rp if self.obstacle_penalty else dataclasses.replace(
             rp, obstacle_weight=(), obstacle_sharpness=())
+        centers = None
+        obstacles = self.cfg.obstacles
+        if obstacle_centers_m is not None:
+            cen = np.asarray(obstacle_centers_m, float).reshape(len(self.cfg.obstacles), 3)
+            centers = cen[list(self.nmpc._kept)].reshape(-1) if self.obstacle_penalty else np.zeros(0)
+            obstacles = tuple(dataclasses.replace(ob, center_m=(float(c[0]), float(c[1]), float(c[2])))
+                              for ob, c in zip(self.cfg.obstacles, cen, strict=True))
         t0 = self._clock() if self._clock else 0.0
         plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev, params=nmpc_params,
-                               rate_prev=rate_prev if self.progress else None)
+                               rate_prev=rate_prev if self.progress else None, obstacle_centers_m=centers)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, status=plan.status,
@@ -218,12 +229,13 @@ class Guidance:
         rate = plan.rate0 if self.progress else 1.0
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
                                               plan.iterations, t_p, plan.slack, "", plan=plan, params=rp,
-                                              rate=rate), rate)
+                                              rate=rate, obstacles=obstacles), rate)
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,
               iterations: int, t_p: float, slack: float, reason: str, *, plan: Plan | None = None,
-              params: RuntimeParams | None = None, rate: float = 1.0) -> Diagnostics:
+              params: RuntimeParams | None = None, rate: float = 1.0,
+              obstacles: Sequence[ObstacleConfig] | None = None) -> Diagnostics:
         rp = self.default_params if params is None else params
         v, vdot, con = bs.lyapunov_summary(x, u, xr, acc, self.cfg.model, *self._alpha)
         cert = plan.certificate if plan is not None else None
@@ -244,7 +256,7 @@ class Guidance:
         return Diagnostics(
             t_s=t_s, status=status, fallback=fallback, horizon=horizon, iterations=iterations,
             t_p_s=t_p, slack=slack, lyapunov=v, lyapunov_rate=vdot, contraction=con,
-            clearance_m=clearance(x[0:3], self.cfg.obstacles),
+            clearance_m=clearance(x[0:3], self.cfg.obstacles if obstacles is None else obstacles),
             reason=reason, certificate_bound=cert.bound, certificate_v1=cert.v1,
             certificate_holds=cert.holds, certificate_scale=scale,
         )

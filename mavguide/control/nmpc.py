@@ -45,10 +45,15 @@ large lag weight, a reward on progress).  The state gains the reference time τ 
 the input its rate s = dτ/dt = v_θ/v_t ∈ [0, s_max = max_speed/speed]: τ̂_{i+1} = τ̂_i + δ·ŝ_i,
 τ̂₀ = τ(t_k) pinned like x̂₀.  The stage cost replaces ‖x̃‖²_Q by
 
-    ‖e_c‖²_{Q_xyz} + q_l·e_l² + Q_ψ·ψ̃² + ‖v̂_b − ŝ_i·v_br(τ̂_i)‖²_{Q_v} − q_v·ŝ_i·‖ṗ_r(τ̂_i)‖
+    ‖e_c‖²_{Q_xyz} + Q_t·e_l² + q_l·softplus(−e_l − d)² + Q_ψ·ψ̃² + ‖v̂_b − ŝ_i·v_br(τ̂_i)‖²_{Q_v}
+      − q_v·ŝ_i·‖ṗ_r(τ̂_i)‖
 
-with e_c, e_l the contouring and lag errors against S(θ(τ̂_i)) (:func:`reference.contour_lag`,
-q_l = ``lag_weight`` ≫ Q_xyz keeps τ̂ at the vehicle's projection), the reference velocities
+with e_c, e_l the contouring and lag errors against S(θ(τ̂_i)) (:func:`reference.contour_lag`),
+Q_t = t̂ᵀQ_xyz t̂ the contouring weight along the tangent (so with the rate at its bound the
+problem is the clock's, no stiffer: a lag weight of 10·Q on e_l itself made the along-track loop
+ring at 0.7 s over a 60 ms link, TV ×4), and the large lag weight q_l = ``lag_weight`` on a smooth
+one-sided barrier once the reference is more than d = ``lag_deadband_m`` ahead of the vehicle
+(softplus of width 1 cm): it keeps τ̂ with a vehicle held back, within d + q_v/(2q_l), the reference velocities
 scaled by the stage's own rate (a reference that waits has zero velocity), a linear reward of
 q_v = ``progress_weight`` per metre of path the reference advances (ŝ_i·‖ṗ_r‖·δ; MPCC's −q_v·v_θ:
 through the lag term it pulls the vehicle along the path like a clock lag of q_v/(2Q_xyz) m would,
@@ -100,13 +105,14 @@ from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX, ModelParams, casadi_step, step_np
 from mavguide.control.obstacles import activation, penalty
 from mavguide.control.plan import Layout, Plan
-from mavguide.control.reference import Reference, at_rate, contour_lag
+from mavguide.control.reference import Reference, at_rate, contour_lag, tangent
 from mavguide.control.runtime import RuntimeParams
 from mavguide.errors import ConfigError
 
 __all__ = ["Nmpc", "Plan"]
 
 EPS_OBS = 1e-9
+SOFTPLUS_M = 0.01  # width of the lag barrier's smooth corner (m)
 QP_RESIDUAL_TOL = 1e-6  # relative to 1 + max|w|; solved QPs measured ≤ 1.4e-11 in every shipped scenario
 SLACK_MAX = 1e4  # finite bounds keep hpipm's interior point well scaled (it maps ±inf to ±1e8)
 
@@ -266,7 +272,13 @@ class Nmpc:
                 xr, _ = self.xr(xi[NX], p)
                 e_c, e_l = contour_lag(xi[0:3], xr, ca)
                 res.append(sq_q[0:3] * e_c)
-                res.append(sq_lag * e_l)
+                # along the tangent: the contouring weight (so free flight is as stiff as the
+                # clock's), and, once the reference runs more than lag_deadband_m ahead of the
+                # vehicle, the large lag weight (a smooth one-sided barrier: softplus)
+                t_hat = tangent(xr, ca)
+                res.append(ca.sqrt(dt * ca.dot(t_hat * t_hat, p[k0: k0 + 3])) * e_l)
+                behind = -e_l - c.lag_deadband_m
+                res.append(sq_lag * SOFTPLUS_M * ca.log(1.0 + ca.exp(behind / SOFTPLUS_M)))
                 res.append(sq_q[3] * ca.atan2(ca.sin(xi[3] - xr[3]), ca.cos(xi[3] - xr[3])))
                 if ui is not None:
                     res.append(sq_q[4:8] * (xi[4:8] - ui[NU] * xr[4:8]))

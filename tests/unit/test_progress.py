@@ -256,7 +256,8 @@ def test_run_ends_at_the_path_end_and_tau_never_goes_back() -> None:
 def test_reference_waits_while_the_vehicle_cannot_follow() -> None:
     """A vehicle whose forward response is four times too weak (truth gain 0.25 on x) cannot fly the
     path at v_t = 0.6 m/s with u_max = 0.5: the clock's reference runs away (its lag grows by metres)
-    while the progress reference slows to what the vehicle does and the lag stays small.  (With the
+    while the progress reference slows to what the vehicle does and the lag stays near the
+    deadband (``controller.lag_deadband_m``).  (With the
     model's gain four times too high the NMPC also asks too little of the vehicle: the progress run
     covers less path than the clock's saturated chase does in the same time; measured, not asserted.)"""
     lags = {}
@@ -274,7 +275,9 @@ def test_reference_waits_while_the_vehicle_cannot_follow() -> None:
         if timing == "progress":
             assert np.median(tr.rate[50:]) < 0.5  # the vehicle makes ≤ 0.125 m/s of the 0.6 asked
     assert lags["clock"] > 2.0
-    assert lags["progress"] < 0.1
+    # the reference runs ahead of a held-back vehicle by the deadband plus what the reward
+    # stretches the lag barrier by: 0.1 + q_v/(2 q_l) = 0.15 m
+    assert lags["progress"] < 0.2
 
 
 def test_check_reports_the_progress_problem(tmp_path: object) -> None:

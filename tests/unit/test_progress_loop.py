@@ -83,7 +83,10 @@ def test_a_vehicle_that_does_not_move_holds_the_progress_reference_back_and_the_
     # the clock's θ runs at v_t whatever the vehicle does; progress starts at rest and stays there
     assert clock[-1].theta == pytest.approx(v_t * clock[-1].t_ref_s)
     assert clock[-1].t_ref_s > 3.0
-    assert prog[-1].t_ref_s < 0.5
+    # progress: the reference runs ahead by the lag deadband plus the reward's stretch of the
+    # barrier (θ ≈ 0.26 m along the circle), then waits
+    assert prog[-1].t_ref_s < 1.2
+    assert all(r.v_theta < 0.01 for r in prog[-10:])
     assert all(r.v_theta == pytest.approx(v_t) for r in clock)
     assert all(r.v_theta <= v_t + 1e-9 for r in prog)
     # the vehicle hovers 1.5 m below S(0): the clock's reference leaves it behind along the path
@@ -91,7 +94,7 @@ def test_a_vehicle_that_does_not_move_holds_the_progress_reference_back_and_the_
         return float(np.hypot(*(r.x[0:2] - r.x_ref[0:2])))
 
     assert horizontal(clock[-1]) > 0.8
-    assert max(horizontal(r) for r in prog) < 0.3
+    assert max(horizontal(r) for r in prog) < 0.35
     # θ never goes back, every row says where it is
     th = [r.theta for r in prog]
     assert all(b2 >= a - 1e-12 for a, b2 in itertools.pairwise(th))
