@@ -19,6 +19,7 @@ ENU/FLU frame, SI units, state x = [x, y, z, ψ, u, v, w, r], command u = [u_x, 
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections import deque
@@ -28,11 +29,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import CompensationConfig, ModelParams
-from mavguide.control.model import NU, NX, dynamics
+from mavguide.control.model import NU, NX
 
 __all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "effect_time", "predict"]
 
 MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
+_EYE = np.eye(NX)
+_EYE.flags.writeable = False
 
 
 class CommandHistory:
@@ -80,13 +83,42 @@ class CommandHistory:
         return [te for te, _ in self._items if t0_s < te < t1_s]
 
 
-def _rk4(x: NDArray[np.float64], u: NDArray[np.float64], params: ModelParams,
-         h: float) -> NDArray[np.float64]:
-    k1 = dynamics(x, u, params, np)
-    k2 = dynamics(x + 0.5 * h * k1, u, params, np)
-    k3 = dynamics(x + 0.5 * h * k2, u, params, np)
-    k4 = dynamics(x + h * k3, u, params, np)
-    return np.asarray(x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), dtype=float)
+@functools.lru_cache(maxsize=16)
+def _rates(params: ModelParams) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(S diagonal −1/τ, F diagonal K/τ) of (3) as floats, computed as ModelParams does (cached:
+    the parameters are frozen)."""
+    return (tuple(-1.0 / float(t) for t in params.tau_s),
+            tuple(float(k) / float(t) for k, t in zip(params.gain, params.tau_s, strict=True)))
+
+
+def _rk4(x: list[float], u: tuple[float, ...], sd: tuple[float, ...], fd: tuple[float, ...],
+         h: float) -> list[float]:
+    """One RK4 step of (3) on plain floats (x (8,) ENU/FLU, u (4,) FLU, h in s).
+
+    The same arithmetic, operation for operation, as RK4 of :func:`mavguide.control.model.dynamics`
+    on numpy arrays (η̇ = R(ψ) v_b, v̇_b = S v_b + F u): at 50 Hz control and 100 Hz telemetry
+    the filter and the prediction take tens of these steps per tick, and numpy's per-call cost
+    on an 8-vector was most of the daemon's tick (``tests/unit/test_estimation.py`` pins the
+    two to each other).
+    """
+    s0, s1, s2, s3 = sd
+    f0, f1, f2, f3 = fd[0] * u[0], fd[1] * u[1], fd[2] * u[2], fd[3] * u[3]
+    cos, sin = math.cos, math.sin
+    x3, x4, x5, x6, x7 = x[3:]
+
+    def f(p: float, a: float, b: float, w: float, r: float) -> tuple[float, ...]:
+        c, s = cos(p), sin(p)
+        return (c * a - s * b, s * a + c * b, w, r,
+                s0 * a + f0, s1 * b + f1, s2 * w + f2, s3 * r + f3)
+
+    k1 = f(x3, x4, x5, x6, x7)
+    hh = 0.5 * h
+    k2 = f(x3 + hh * k1[3], x4 + hh * k1[4], x5 + hh * k1[5], x6 + hh * k1[6], x7 + hh * k1[7])
+    k3 = f(x3 + hh * k2[3], x4 + hh * k2[4], x5 + hh * k2[5], x6 + hh * k2[6], x7 + hh * k2[7])
+    k4 = f(x3 + h * k3[3], x4 + h * k3[4], x5 + h * k3[5], x6 + h * k3[6], x7 + h * k3[7])
+    h6 = h / 6.0
+    return [xi + h6 * (a + 2.0 * b + 2.0 * c + d)
+            for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)]
 
 
 def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
@@ -126,14 +158,16 @@ def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
     xx = np.asarray(x, float).reshape(NX).copy()
     if not t1_s > t0_s:
         return xx
+    sd, fd = _rates(params)
+    xs = xx.tolist()
     edges = [t0_s, *commands.switches(t0_s, t1_s), t1_s]
     for a, b in itertools.pairwise(edges):
-        u = commands.at(a)
+        u = tuple(commands.at(a).tolist())
         n = max(1, math.ceil((b - a) / MAX_STEP_S - 1e-9))
         h = (b - a) / n
         for _ in range(n):
-            xx = _rk4(xx, u, params, h)
-    return xx
+            xs = _rk4(xs, u, sd, fd, h)
+    return np.array(xs, dtype=float)
 
 
 def effect_time(t_meas_s: float, *, solve_s: float, link_latency_s: float, actuation_delay_s: float,
@@ -205,16 +239,24 @@ class VehicleClock:
         return vehicle_s + self._offset if math.isfinite(self._offset) else math.nan
 
 
-def _jacobian(x: NDArray[np.float64], params: ModelParams) -> NDArray[np.float64]:
-    """∂f/∂x of (3) at x (8×8)."""
-    psi, u, v = x[3], x[4], x[5]
-    c, s = math.cos(psi), math.sin(psi)
+@functools.lru_cache(maxsize=16)
+def _jacobian_template(params: ModelParams) -> NDArray[np.float64]:
+    """The constant part of ∂f/∂x of (3) (8×8): ż = w, ψ̇ = r and the S block (read-only)."""
     a = np.zeros((NX, NX))
-    a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
-    a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
     a[2, 6] = 1.0
     a[3, 7] = 1.0
     a[4:8, 4:8] = np.diag(params.s_diag)
+    a.flags.writeable = False
+    return a
+
+
+def _jacobian(x: NDArray[np.float64], params: ModelParams) -> NDArray[np.float64]:
+    """∂f/∂x of (3) at x (8×8)."""
+    psi, u, v = float(x[3]), float(x[4]), float(x[5])
+    c, s = math.cos(psi), math.sin(psi)
+    a = _jacobian_template(params).copy()
+    a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
+    a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
     return a
 
 
@@ -275,7 +317,7 @@ class StateEstimator:
         if dt <= 0.0:
             return
         a = _jacobian(est.x, self.params)
-        phi = np.eye(NX) + dt * a + 0.5 * dt * dt * (a @ a)
+        phi = _EYE + dt * a + 0.5 * dt * dt * (a @ a)
         est.x = predict(est.x, est.t_s, t_s, commands, self.params)
         est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
         est.t_s = t_s
@@ -283,7 +325,7 @@ class StateEstimator:
     def update(self, z: ArrayLike, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
         """Filtered state at ``t_s`` after the measurement ``z`` (8,) taken at ``t_s``."""
         zz = np.asarray(z, float).reshape(NX)
-        if not (np.all(np.isfinite(zz)) and math.isfinite(t_s)):
+        if not (math.isfinite(t_s) and np.isfinite(zz).all()):
             return self.x
         if self._est is None:
             self.reset(zz, t_s)
@@ -294,16 +336,16 @@ class StateEstimator:
         est = self._est
         innov = zz - est.x
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
-        s = est.p + self._r
-        d2 = float(innov @ np.linalg.solve(s, innov))
+        s_inv = np.linalg.inv(est.p + self._r)
+        d2 = float(innov @ (s_inv @ innov))  # the innovation's squared Mahalanobis length
         if d2 > self.cfg.reset_innovation**2 * NX:
             self.resets += 1
             self.reset(zz, t_s)
             return self.x
-        k = est.p @ np.linalg.inv(s)
+        k = est.p @ s_inv
         est.x = est.x + k @ innov
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        ikh = np.eye(NX) - k
+        ikh = _EYE - k
         est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T  # Joseph form: stays symmetric PSD
         return self.x
 
@@ -341,7 +383,7 @@ class DelayCompensator:
     def observe(self, z: ArrayLike, t_meas_s: float) -> None:
         """One telemetry sample ``z`` (8,) taken at ``t_meas_s`` (s)."""
         zz = np.asarray(z, float).reshape(NX)
-        if not (np.all(np.isfinite(zz)) and math.isfinite(t_meas_s)):
+        if not (math.isfinite(t_meas_s) and np.isfinite(zz).all()):
             return
         if self._raw is None or t_meas_s >= self._raw[1]:
             self._raw = (zz.copy(), float(t_meas_s))

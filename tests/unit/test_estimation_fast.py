@@ -1,0 +1,141 @@
+"""The daemon's filter and prediction run on plain floats (issue 22: numpy's per-call cost on
+8-vectors was most of a 50 Hz tick); these tests pin them to the numpy formulation they replaced:
+RK4 of :func:`mavguide.control.model.dynamics` on arrays, and the Kalman update with
+``np.linalg.solve`` for the innovation test."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from mavguide.config import CompensationConfig, ModelParams
+from mavguide.control.estimation import CommandHistory, DelayCompensator, StateEstimator, predict
+from mavguide.control.model import NX, dynamics
+
+MODELS = [ModelParams(), ModelParams(gain=(1.3, 0.7, 1.1, 0.9), tau_s=(0.35, 0.8, 0.2, 0.15))]
+
+
+def _rk4_numpy(x: np.ndarray, u: np.ndarray, params: ModelParams, h: float) -> np.ndarray:
+    k1 = dynamics(x, u, params, np)
+    k2 = dynamics(x + 0.5 * h * k1, u, params, np)
+    k3 = dynamics(x + 0.5 * h * k2, u, params, np)
+    k4 = dynamics(x + h * k3, u, params, np)
+    return np.asarray(x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), dtype=float)
+
+
+def _predict_numpy(x: np.ndarray, t0: float, t1: float, commands: CommandHistory,
+                   params: ModelParams) -> np.ndarray:
+    xx = np.asarray(x, float).copy()
+    if not t1 > t0:
+        return xx
+    edges = [t0, *commands.switches(t0, t1), t1]
+    for a, b in itertools.pairwise(edges):
+        u = commands.at(a)
+        n = max(1, math.ceil((b - a) / 0.01 - 1e-9))
+        for _ in range(n):
+            xx = _rk4_numpy(xx, u, params, (b - a) / n)
+    return xx
+
+
+def _history(rng: np.random.Generator, t0: float, t1: float) -> CommandHistory:
+    hist = CommandHistory(initial=rng.uniform(-1, 1, 4))
+    for t in np.sort(rng.uniform(t0 - 0.05, t1, rng.integers(0, 6))):
+        hist.add(float(t), rng.uniform(-1, 1, 4))
+    return hist
+
+
+@pytest.mark.parametrize("params", MODELS)
+def test_float_prediction_is_the_numpy_rk4(params: ModelParams) -> None:
+    """Random states, spans 0-0.4 s and command switches inside them: the same state to 1e-13
+    (bitwise equal on this machine; the tolerance leaves numpy's cos/sin against libm's their last bit)."""
+    rng = np.random.default_rng(22)
+    worst = 0.0
+    for _ in range(150):
+        x = np.concatenate([rng.uniform(-5, 5, 3), rng.uniform(-4, 4, 1), rng.uniform(-1.5, 1.5, 4)])
+        t0 = float(rng.uniform(0, 10))
+        t1 = t0 + float(rng.uniform(0, 0.4))
+        hist = _history(rng, t0, t1)
+        got, want = predict(x, t0, t1, hist, params), _predict_numpy(x, t0, t1, hist, params)
+        worst = max(worst, float(np.max(np.abs(got - want) / (1.0 + np.abs(want)))))
+    assert worst <= 1e-13
+
+
+class _OldFilter(StateEstimator):
+    """The update as it was: numpy prediction, ``solve`` for the innovation test, ``inv`` for the gain."""
+
+    def _propagate(self, t_s: float, commands: CommandHistory) -> None:
+        est = self._est
+        assert est is not None
+        dt = t_s - est.t_s
+        if dt <= 0.0:
+            return
+        psi, u, v = est.x[3], est.x[4], est.x[5]
+        c, s = math.cos(psi), math.sin(psi)
+        a = np.zeros((NX, NX))
+        a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
+        a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
+        a[2, 6] = a[3, 7] = 1.0
+        a[4:8, 4:8] = np.diag(self.params.s_diag)
+        phi = np.eye(NX) + dt * a + 0.5 * dt * dt * (a @ a)
+        est.x = _predict_numpy(est.x, est.t_s, t_s, commands, self.params)
+        est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
+        est.t_s = t_s
+
+    def update(self, z: np.ndarray, t_s: float, commands: CommandHistory) -> np.ndarray:  # type: ignore[override]
+        zz = np.asarray(z, float).reshape(NX)
+        if self._est is None:
+            self.reset(zz, t_s)
+            return self.x
+        if t_s < self._est.t_s:
+            return self.x
+        self._propagate(t_s, commands)
+        est = self._est
+        innov = zz - est.x
+        innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
+        s = est.p + self._r
+        if float(innov @ np.linalg.solve(s, innov)) > self.cfg.reset_innovation**2 * NX:
+            self.resets += 1
+            self.reset(zz, t_s)
+            return self.x
+        k = est.p @ np.linalg.inv(s)
+        est.x = est.x + k @ innov
+        est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
+        ikh = np.eye(NX) - k
+        est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T
+        return self.x
+
+
+@pytest.mark.parametrize("params", MODELS)
+def test_filter_and_tick_state_are_the_numpy_formulation(params: ModelParams) -> None:
+    """A 10 s flight of 100 Hz samples (noise, a yaw wrap, a 2 m jump that resets the filter) and
+    50 Hz commands: every filtered state and every tick's predicted state as before, to 1e-9."""
+    cfg = CompensationConfig(filter=True, predict=True)
+    rng = np.random.default_rng(7)
+    new, old = DelayCompensator(params, cfg), DelayCompensator(params, cfg)
+    old.filter = _OldFilter(params, cfg)
+    x = np.array([0.0, 0.0, 1.5, 3.0, 0.3, 0.0, 0.1, 0.4])
+    worst, resets = 0.0, 0
+    for k in range(1000):
+        t = 0.01 * k
+        x = x + 0.01 * dynamics(x, np.array([0.4, 0.1, 0.0, 0.5]), params, np)
+        x[3] = math.remainder(float(x[3]), 2 * math.pi)
+        z = x + rng.normal(0, [0.01] * 4 + [0.02] * 4)
+        if k == 600:
+            z[0] += 2.0
+        new.observe(z, t)
+        old.observe(z, t)
+        if k % 2 == 0:
+            u = rng.uniform(-1, 1, 4)
+            new.command_sent(u, t + 0.002, 0.015)
+            old.command_sent(u, t + 0.002, 0.015)
+            (xa, la), (xb, lb) = (c.state_for_tick(t + 0.004, solve_s=0.001, link_latency_s=0.015)
+                                  for c in (new, old))
+            assert la == lb
+            worst = max(worst, float(np.max(np.abs(xa - xb) / (1.0 + np.abs(xb)))))
+        worst = max(worst, float(np.max(np.abs(new.filter.x - old.filter.x) / (1.0 + np.abs(old.filter.x)))))
+        resets = new.filter.resets
+    assert resets == old.filter.resets >= 1
+    assert worst <= 1e-9
