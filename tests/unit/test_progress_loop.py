@@ -149,3 +149,28 @@ def test_guidance_csv_appends_the_progress_columns_and_reads_them_back(tmp_path:
     assert summary["timing"] == "progress"
     assert summary["reference_speed"] == pytest.approx(0.3)
     assert (tmp_path / "flight.png").stat().st_size > 10_000
+
+
+def test_the_delay_compensation_moves_tau_by_its_lead_at_the_rate_in_force() -> None:
+    """With the filter and the prediction on, the command is computed for the state predicted a
+    lead ahead and the reference time moves by the same lead: under the clock by the lead itself,
+    under progress by the lead times the rate in force at the tick (the previous tick's)."""
+    comp = {"filter": True, "predict": True, "actuation_delay_s": 0.05}
+    c = Still(config(reference={"duration_s": 10.0}, compensation=comp))
+    clock = [r for r in _fly(c, 30) if r.action == "guide"]
+    leads = [r.t_law_s - r.t_ref_s for r in clock[5:]]
+    assert min(leads) > 0.05  # at least the actuation delay
+    v_t = 0.3
+    for vehicle in (Still(config(reference={"timing": "progress", "duration_s": 10.0}, compensation=comp)),
+                    Follower(config(reference={**PROGRESS, "duration_s": 8.0}, compensation=comp))):
+        prog = [r for r in _fly(vehicle, 60) if r.action == "guide"]
+        checked = 0
+        for before, r in itertools.pairwise(prog[5:]):
+            rate = before.v_theta / v_t  # in force at r's tick
+            moved = r.t_law_s - r.t_ref_s
+            if rate == 0.0:
+                assert moved == pytest.approx(0.0, abs=1e-12)
+            elif rate > 0.05:
+                assert 0.8 * min(leads) <= moved / rate <= 1.2 * max(leads)
+                checked += 1
+        assert checked > 10
