@@ -431,6 +431,11 @@ class ServiceConfig:
         0.5, "re-send SET_MESSAGE_INTERVAL when a stream's rate over 1 s drops below this fraction "
              "of telemetry_rate_hz", gt=0.0, le=1.0,
     )
+    time_ahead_max_s: float = _r(
+        0.1, "a LOCAL_POSITION_NED / ATTITUDE whose time_boot_ms maps this much after its arrival on the "
+             "vehicle-clock mapping (the fastest arrival seen) is ignored as forged or corrupt; 5 in a row "
+             "that agree move the mapping (the link got faster) (s); < state_timeout_s", gt=0.0, le=5.0,
+    )
     reboot_backjump_s: float = _r(
         1.0, "time_boot_ms going back more than this (3 samples in a row, a new heartbeat) is a reboot (s)",
         gt=0.0, le=3600.0,
@@ -761,6 +766,12 @@ def solve_timing(cfg: Config) -> tuple[float, float]:
 
 
 def _check_cross(cfg: Config, file: str) -> None:
+    svc = cfg.service
+    if svc.time_ahead_max_s >= svc.state_timeout_s:
+        _fail(file, "service.time_ahead_max_s",
+              f"{svc.time_ahead_max_s:g} out of range; allowed: < service.state_timeout_s = "
+              f"{svc.state_timeout_s:g} "
+              "(a forged timestamp that far ahead would skip the position-jump check)")
     budget, wait = solve_timing(cfg)
     if wait > MAX_WAIT_FRACTION * cfg.controller.dt_s * (1.0 + 1e-12):
         cap = MAX_WAIT_FRACTION * cfg.controller.dt_s

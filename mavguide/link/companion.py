@@ -11,15 +11,17 @@ Rules (``../shared/MAVLINK.md``):
   not MAV_AUTOPILOT_INVALID (or the one ``system_id`` given); its autopilot field chooses PX4 or
   ArduPilot behaviour (MAV_AUTOPILOT_ARDUPILOTMEGA = 3 -> ArduPilot, anything else PX4-like).
 - Telemetry (LOCAL_POSITION_NED, ATTITUDE, HEARTBEAT, COMMAND_ACK) is accepted only from the
-  vehicle's system id and component 1. Non-finite fields and ``time_boot_ms`` going backwards
-  or repeating (a duplicate or replayed frame never refreshes freshness) are ignored and counted
-  in :attr:`Companion.stats`; nothing is ever computed from them.
+  vehicle's system id and component 1. Non-finite fields, ``time_boot_ms`` going backwards
+  or repeating (a duplicate or replayed frame never refreshes freshness) or ahead of the
+  vehicle-clock mapping (a forged timestamp) are ignored and counted in :attr:`Companion.stats`;
+  nothing is ever computed from them.
 - Modes: PX4 keeps its main mode in byte 2 of HEARTBEAT.custom_mode and the sub mode in byte 3
   (``union px4_custom_mode`` in PX4's ``src/modules/commander/px4_custom_mode.h``), OFFBOARD
   is main mode 6; ArduCopter's custom_mode is its mode number (``ArduCopter/mode.h``,
   ``enum class Number``), GUIDED is 4.  The table is :mod:`mavguide.link.modes`, shared with
   the simulator.
-- Failsafes: state older than ``state_timeout_s`` is never used: zero velocity, and after
+- Failsafes: state older than ``state_timeout_s`` (by the samples' mapped vehicle times, not
+  their arrival) is never used: zero velocity, and after
   ``hold_s`` more without fresh state, silence (the autopilot's own failsafe takes over); the
   mode leaving OFFBOARD/GUIDED, or a disarm, while commanding (pilot takeover) stops commanding
   at the next tick for good (no re-request, no fighting); the end of the trajectory holds (zero
@@ -241,7 +243,7 @@ class Companion:
         self.reason = ""
         self._events: list[tuple[str, str]] = []
         emit = self._event
-        self.samples = SampleGate(self.stats, emit)
+        self.samples = SampleGate(self.stats, emit, service.time_ahead_max_s)
         self.estimate = EstimateMonitor(service.position_jump_m, service.state_timeout_s, self.stats, emit)
         self.reboots = RebootDetector(service.reboot_backjump_s)
         self.retry = CommandRetry(emit)
@@ -348,7 +350,7 @@ class Companion:
             if self.reboots.older(stream.name, last_ms, int(msg.time_boot_ms), self.stats.heartbeats):
                 self._on_reboot(stream, last_ms, int(msg.time_boot_ms))
             return False
-        if verdict in (Verdict.NONFINITE, Verdict.IMPLAUSIBLE):
+        if verdict in (Verdict.NONFINITE, Verdict.IMPLAUSIBLE, Verdict.AHEAD):
             return False
         self.reboots.newer(stream.name)
         if verdict is Verdict.DUPLICATE:
@@ -429,6 +431,12 @@ class Companion:
     def position_boot_ms(self) -> int:
         """``time_boot_ms`` of the last accepted LOCAL_POSITION_NED (−1 before any)."""
         return self.samples.position.boot_ms
+
+    @property
+    def position_t_s(self) -> float:
+        """The last accepted LOCAL_POSITION_NED's ``time_boot_ms`` on the loop clock (s): when it
+        would have arrived over the fastest path seen (the vehicle-clock mapping; −inf before any)."""
+        return self.samples.position.t_s
 
     @property
     def position_rx_s(self) -> float:
@@ -604,7 +612,7 @@ class Companion:
         return Action.GUIDE
 
     def _silent_after_stale(self, now_s: float) -> bool:
-        stale_since = self.samples.oldest_rx_s + self.cfg.state_timeout_s
+        stale_since = self.samples.oldest_t_s + self.cfg.state_timeout_s
         if not self.state_fresh(now_s):
             stale_since = min(stale_since, self.estimate.untrusted_since_s)
         else:

@@ -29,6 +29,7 @@ class CompanionStats:
     foreign: int = 0          # wrong system id or component
     nonfinite: int = 0        # NaN/inf in a used field
     implausible: int = 0      # a finite used field beyond what a vehicle can report (PLAUSIBLE_ABS)
+    time_ahead: int = 0       # time_boot_ms ahead of the vehicle-clock mapping (from the future)
     time_backwards: int = 0   # time_boot_ms older than the last accepted sample
     duplicate: int = 0        # time_boot_ms equal to the last accepted sample (duplicate / replay)
     reboots: int = 0          # vehicle reboots detected (time_boot_ms restarted)

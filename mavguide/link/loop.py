@@ -61,7 +61,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import Config, solve_timing
-from mavguide.control.estimation import DelayCompensator, VehicleClock
+from mavguide.control.estimation import DelayCompensator
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
@@ -424,7 +424,6 @@ class GuidanceLoop:
         self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
         self._sample_rx_s = -math.inf
         self._frame = (0.0, 0.0, 0.0)  # the companion's path_origin_m the compensator's estimate is in
-        self._vehicle_clock = VehicleClock()
         self.timesync = LinkLatency()  # one-way latency from our TIMESYNC round trips
         self.timesync_answers = TimesyncAnswerer()  # the vehicle's own TIMESYNC requests
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
@@ -515,8 +514,7 @@ class GuidanceLoop:
         comp = self.companion
         if comp.position_boot_ms < 0:
             return math.nan
-        t_local = self._vehicle_clock.local(comp.position_boot_ms / 1000.0)
-        return (t_local if math.isfinite(t_local) else comp.position_rx_s) - self._link_latency_s()
+        return comp.position_t_s - self._link_latency_s()
 
     def _check_frame(self) -> None:
         """The companion moved its path frame (the engage re-anchors it): the compensator's estimate
@@ -537,8 +535,6 @@ class GuidanceLoop:
         the one-way link latency."""
         comp = self.companion
         self._check_frame()
-        if comp.position_boot_ms >= 0:  # every sample maps the vehicle's clock (the log's t_x_s too)
-            self._vehicle_clock.observe(comp.position_boot_ms / 1000.0, comp.position_rx_s)
         if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
             return
         if not comp.trusted:  # a glitch or a bad-estimate flag: the companion holds; never filter it in

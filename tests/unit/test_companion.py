@@ -43,6 +43,7 @@ class Vehicle:
         self.rx = MavlinkCodec(191, 191)
         self.autopilot = autopilot
         self.boot_ms = 1000
+        self._tel_now: float | None = None  # ``now`` of the last telemetry()
 
     def send(self, msg: object, now: float) -> None:
         for m in self.rx.feed(self.tx.encode(msg)):
@@ -56,7 +57,10 @@ class Vehicle:
     def telemetry(self, now: float, pos: tuple[float, float, float] = (1.0, 2.0, -3.0),
                   vel: tuple[float, float, float] = (0.1, 0.2, -0.3), yaw: float = 0.5,
                   yawspeed: float = 0.05, boot_ms: int | None = None) -> None:
-        self.boot_ms = self.boot_ms + 20 if boot_ms is None else boot_ms
+        if boot_ms is None:  # the vehicle's clock runs at the rate of ``now``, as a real one does
+            step = 20 if self._tel_now is None else max(1, round((now - self._tel_now) * 1000.0))
+            boot_ms = self.boot_ms + step
+        self.boot_ms, self._tel_now = boot_ms, now
         self.send(mavlink2.MAVLink_local_position_ned_message(self.boot_ms, *pos, *vel), now)
         self.send(mavlink2.MAVLink_attitude_message(self.boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed), now)
 

@@ -60,6 +60,7 @@ class Bench:
         self.sent: list[tuple[float, Any, tuple[str, int]]] = []
         self.sent_commands: list[np.ndarray] = []  # the command (FLU) of every setpoint sent
         self.boot_ms = 5000
+        self._tel_t: float | None = None  # virtual time of the last telemetry()
         self.mode, self.base = PX4_POSCTL, DISARMED
         self.pos_ned = (0.5, -0.2, -1.0)
 
@@ -72,7 +73,10 @@ class Bench:
                                                      self.base, self.mode, mavlink2.MAV_STATE_ACTIVE, 3))
 
     def telemetry(self) -> None:
-        self.boot_ms += 20
+        # the vehicle's clock runs at the virtual clock's rate, as a real one does (the daemon maps
+        # time_boot_ms onto its own clock and judges freshness on it)
+        self.boot_ms += 20 if self._tel_t is None else max(1, round((self.t - self._tel_t) * 1000.0))
+        self._tel_t = self.t
         self.send(mavlink2.MAVLink_local_position_ned_message(self.boot_ms, *self.pos_ned, 0.0, 0.0, 0.0))
         self.send(mavlink2.MAVLink_attitude_message(self.boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0))
 
@@ -693,7 +697,7 @@ def test_router_restart_repins_after_silence_and_fresh_heartbeats() -> None:
             b.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
                                                       b.base, b.mode, mavlink2.MAV_STATE_ACTIVE, 3), new_addr)
             hb_next += 1.0
-        b.boot_ms += 20
+        b.boot_ms += round(DT * 1000)  # one tick of the vehicle's clock
         b.send(mavlink2.MAVLink_local_position_ned_message(b.boot_ms, *b.pos_ned, 0.0, 0.0, 0.0), new_addr)
         b.send(mavlink2.MAVLink_attitude_message(b.boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0), new_addr)
         msgs, end, _job = b.step(telemetry=False)

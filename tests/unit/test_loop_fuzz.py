@@ -5,14 +5,19 @@ foreign system ids and from the vehicle's own ids (from its address every type b
 really streams, HEARTBEAT and the telemetry the daemon uses; from other addresses any type),
 plus
 truncated and bit-flipped copies, interleaved with the vehicle's real telemetry during a guided
-flight on the virtual clock.  Checked: no exception, one setpoint every tick (no gap: the
-setpoint period is δ on the virtual clock), every command finite and inside the box, guidance
-never dropped out.  The frames go into the pure core (fast); the UDP path is exercised by the
-daemon's integration tests.
+flight on the virtual clock; and, from the vehicle's own ids and address, LOCAL_POSITION_NED /
+ATTITUDE with forged timestamps (0.15 s to 10⁶ s ahead of the vehicle's clock, metres off) and
+stalls of the real telemetry whose queued samples then arrive in a burst, oldest first.  Checked:
+no exception, one setpoint every tick (no gap: the setpoint period is δ on the virtual clock),
+every command finite and inside the box, no guidance from a sample older than state_timeout_s
+by its vehicle time (a burst of old samples is not fresh), never from a forged one, no reboot,
+guidance never dropped out while the real state was fresh.  The frames go into the pure core
+(fast); the UDP path is exercised by the daemon's integration tests.
 """
 
 from __future__ import annotations
 
+import math
 import random
 import time
 from typing import Any
@@ -47,13 +52,46 @@ def test_hundred_thousand_hostile_frames_during_a_flight() -> None:
     classes = sorted(mavlink2.mavlink_map.items())
     ticks = 400
     per_tick = N_FRAMES // ticks
-    sent = bad = 0
+    sent = bad = forged = 0
     sps: list[Any] = []
+    queued: list[tuple[float, bytes]] = []  # (vehicle time on the loop clock, frame) held back by a stall
+    newest_s = b.t - DT  # the newest real sample delivered (its vehicle time on the loop clock)
+    fresh_ticks = 0
+    guided_x: list[np.ndarray] = []
     t0 = time.perf_counter()
     for k in range(ticks):
         if k % 10 == 0:
             b.heartbeat()
-        b.telemetry()
+        # the real telemetry of this tick (the vehicle's clock runs at the loop's rate)
+        b.boot_ms += round(DT * 1000)
+        real = [b.tx.encode(mavlink2.MAVLink_local_position_ned_message(b.boot_ms, *b.pos_ned, 0, 0, 0)),
+                b.tx.encode(mavlink2.MAVLink_attitude_message(b.boot_ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0))]
+        queued += [(b.t, f) for f in real]
+        phase = k % 80
+        if 40 <= phase < 50:
+            pass  # a stall: the link holds the samples back
+        elif phase == 50:  # the stall ends: the first half of the queue arrives in a burst (0.5-1 s old)
+            for _tv, f in queued[:10]:
+                b.loop.datagram_received(f, VEH_ADDR, b.t)
+            newest_s = queued[9][0]
+            queued = queued[10:]
+        else:
+            for tv, f in queued:
+                b.loop.datagram_received(f, VEH_ADDR, b.t)
+                newest_s = tv
+            queued = []
+        if rng.random() < 0.3:  # a forged timestamp from the vehicle's own ids and address
+            ahead_ms = round(10 ** rng.uniform(math.log10(150.0), 9.0))
+            ms = min(b.boot_ms + ahead_ms, 2**32 - 1)
+            off = rng.uniform(2.0, 50.0)
+            n, e, d = b.pos_ned
+            msg = (mavlink2.MAVLink_local_position_ned_message(ms, n + off, e - off, d, 1.0, 0.0, 0.0)
+                   if rng.random() < 0.5 else
+                   mavlink2.MAVLink_attitude_message(ms, 0.1, 0.1, 0.3 + off / 10, 0.0, 0.0, 1.0))
+            b.loop.datagram_received(b.tx.encode(msg), VEH_ADDR, b.t)
+            forged += 1
+        fresh = b.t - newest_s <= cfg.service.state_timeout_s + 1e-9
+        fresh_ticks += fresh
         for j in range(per_tick):
             msg_id, cls = classes[(k * per_tick + j) % len(classes)]
             kind = rng.random()
@@ -79,6 +117,11 @@ def test_hundred_thousand_hostile_frames_during_a_flight() -> None:
         b.t += DT
         assert end.record is not None
         assert end.record.action in ("guide", "hold"), end.record
+        if not fresh:
+            age = b.t - DT - newest_s
+            assert end.record.action == "hold", f"tick {k}: guided from a sample {age:.2f} s old"
+        if end.record.action == "guide":
+            guided_x.append(end.record.x[0:3])
         sp = setpoints(msgs)
         assert len(sp) == 1, f"tick {k}: {len(sp)} setpoints"
         sps += sp
@@ -89,12 +132,20 @@ def test_hundred_thousand_hostile_frames_during_a_flight() -> None:
     assert np.max(np.abs(v)) <= cfg.controller.u_max + 1e-9
     summary = b.loop.summary_extra()
     assert summary["final_phase"] == "guiding"
+    c = summary["companion"]
+    assert c["reboots"] == 0
+    assert c["time_ahead"] == forged  # every forged timestamp ignored
+    assert c["glitches"] == 0  # ... so none was ever compared with the real estimate
+    xs = np.array(guided_x)
+    np.testing.assert_allclose(xs, np.tile(xs[0], (len(xs), 1)), atol=1e-9)  # only the real position flew
     assert summary["link"]["other_address"] > 0.2 * N_FRAMES * 0.8  # forged ids from elsewhere
     assert summary["link"]["repins"] == 0
     guided = sum(not (s.vx == s.vy == s.vz == s.yaw_rate == 0.0) for s in sps)
-    assert guided > 0.9 * ticks  # it kept guiding (a forged ACK or mode is no reason to stop)
+    assert guided > 0.9 * fresh_ticks  # it kept guiding (a forged ACK, mode or timestamp: no reason to stop)
+    assert fresh_ticks < ticks - 20  # the stalls made the state stale for a while
     assert summary["codec"]["bad"] >= bad // 2  # most corrupted frames fail the CRC
-    print(f"{sent} frames ({bad} corrupted) in {elapsed:.1f} s; codec {summary['codec']}; "
+    print(f"{sent} frames ({bad} corrupted, {forged} forged timestamps) in {elapsed:.1f} s; "
+          f"codec {summary['codec']}; "
           f"companion {summary['companion']}; link other_address {summary['link']['other_address']}")
 
 
