@@ -267,7 +267,7 @@ class _Service:
         for n in sorted(ns, key=lambda n: abs(n - self.cfg.controller.horizon)):
             if self.stopping.is_set():
                 break
-            nmpc.built(n)
+            nmpc.prebuild(n)  # with fastrti also the rti solver of its retry: no tick builds
             built += 1
         return built
 

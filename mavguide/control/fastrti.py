@@ -24,10 +24,18 @@ but without CasADi's ``sqpmethod`` and its sparse QP interface:
   ``reference.timing = "progress"`` (the reference time τ and its rate, boxed [0, s_max]); the
   linear cost terms (the progress reward) are split by stage like the residuals and enter each
   stage's gradient.
-- The C is compiled once per problem with the system C compiler (``$CC``, else ``gcc``, else
-  ``cc``) into a cache folder (``$MAVGUIDE_CACHE_DIR``, else ``$XDG_CACHE_HOME/mavguide``,
-  else ``~/.cache/mavguide``), keyed by a hash of the source; without a compiler (or if the
-  build fails) ``build`` returns None and the NMPC uses ``rti`` (same problem, interpreted).
+- The C (the generated stage functions, the problem's ``#define``s and the shipped QP file
+  ``fastrti_qp.c``) is compiled once per problem with the system C compiler (``$CC``, else
+  ``gcc``, else ``cc``) into a cache folder (``$MAVGUIDE_CACHE_DIR``, else
+  ``$XDG_CACHE_HOME/mavguide``, else ``~/.cache/mavguide``), keyed by a hash of the source, the
+  flags, the compiler (its path, target and version) and the machine (OS, architecture), so a
+  cache shared between machines or compilers never loads a foreign library.  Libraries are kept
+  least-recently-used first up to :data:`CACHE_MAX_LIBS` files and :data:`CACHE_MAX_BYTES`
+  (``mavguide tune`` used to make one per weight set).  Without a compiler, or when the build
+  or the load fails, ``build`` returns None and the NMPC uses ``rti`` (same problem,
+  interpreted), with one WARNING per cause naming it (a compiler's errors are quoted and kept in
+  ``fr_<key>.log`` in the cache folder); a failed build is remembered for the process, so the
+  compiler runs once, not once per horizon.
 - One ctypes call per tick on buffers allocated once; the QP's status is read from its return
   code: anything but "solved" makes the step fly h(x) (``Plan.status`` names the reason).
 
@@ -39,9 +47,12 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
+import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 from collections.abc import Callable
@@ -60,15 +71,26 @@ from mavguide.control.plan import Layout, Plan
 if TYPE_CHECKING:
     from mavguide.control.nmpc import Nmpc
 
-__all__ = ["STATUS", "FastRtiStep", "build", "compiler", "generate_source"]
+__all__ = ["CACHE_MAX_BYTES", "CACHE_MAX_LIBS", "STATUS", "FastRtiStep", "build", "cache_key", "compiler",
+           "generate_source", "prune_cache", "toolchain"]
+
+log = logging.getLogger(__name__)
 
 STAGE_LEN = 228  # the stage block of the C for 8 states and 4 inputs (see fastrti_qp.SOURCE)
 EPS_HESS = 1e-8  # sqpmethod's regularisation in the rti path (hess = 2JᵀJ + 1e-8·I)
 STATUS = {0: "fastrti", 1: "qp_max_iter", 2: "qp_not_positive_definite", 3: "qp_nonfinite",
           4: "linearisation_failed"}
 
+#: The compile cache keeps at most this many libraries and bytes (least recently used go first).
+CACHE_MAX_LIBS = 16
+CACHE_MAX_BYTES = 256 * 2**20
+FLAGS = ("-O2", "-fPIC", "-shared")
+
 _LOCK = threading.Lock()
 _LIBS: dict[str, ctypes.CDLL] = {}
+_FAILED: dict[str, str] = {}   # cache key -> why the compiled path is not used (this process)
+_WARNED: set[str] = set()      # causes already logged
+_TOOLCHAINS: dict[str, str] = {}  # compiler path -> its identity (target, version)
 
 
 def stage_len(nx: int, nu: int) -> int:
@@ -83,6 +105,29 @@ def compiler() -> str | None:
     if cc:
         return shutil.which(cc)
     return shutil.which("gcc") or shutil.which("cc")
+
+
+def toolchain(cc: str) -> str:
+    """What the library built by ``cc`` depends on besides the source: the compiler (path, target
+    triple, version) and the machine (OS, architecture, byte order); memoised per compiler."""
+    ident = _TOOLCHAINS.get(cc)
+    if ident is None:
+        parts = [cc]
+        for arg in ("-dumpmachine", "-dumpversion"):
+            try:
+                r = subprocess.run([cc, arg], capture_output=True, text=True, timeout=10, check=False)
+                parts.append(r.stdout.strip() if r.returncode == 0 else f"?{r.returncode}")
+            except (OSError, subprocess.SubprocessError) as exc:
+                parts.append(f"?{type(exc).__name__}")
+        parts += [platform.system(), platform.machine(), sys.byteorder]
+        ident = _TOOLCHAINS[cc] = " | ".join(parts)
+    return ident
+
+
+def cache_key(src: str, cc: str) -> str:
+    """The cache key of the library of ``src`` built by ``cc`` (24 hex digits)."""
+    text = "\0".join([src, " ".join(FLAGS), toolchain(cc)])
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 def cache_dir() -> Path:
@@ -270,36 +315,117 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any] | None = None
     return cg_gen.dump() + "\n" + head + SOURCE, defines
 
 
+def _not_used(cause: str) -> None:
+    """One WARNING per cause: the compiled path is not used, ``rti`` flies instead."""
+    if cause not in _WARNED:
+        _WARNED.add(cause)
+        log.warning("fastrti not used, rti flies the same problem instead: %s", cause)
+
+
+def _compiler_errors(text: str, lines: int = 6) -> str:
+    """The first error lines of a compiler's output (or its first lines), for the WARNING."""
+    rows = [r for r in text.splitlines() if r.strip()]
+    errs = [r for r in rows if "error" in r.lower()] or rows
+    return "; ".join(errs[:lines])[:600]
+
+
+def prune_cache(folder: Path, keep: tuple[Path, ...] = (), max_libs: int = CACHE_MAX_LIBS,
+                max_bytes: int = CACHE_MAX_BYTES) -> list[Path]:
+    """Delete the least recently used libraries (by modification time, renewed on every load) of
+    ``folder`` beyond ``max_libs`` files or ``max_bytes`` in all, with their build logs; never
+    one in ``keep`` nor one loaded by this process.  Returns what was deleted.  (A library
+    another process has loaded stays mapped after its file is removed.)"""
+    try:
+        libs = sorted(folder.glob("fr_*.so"), key=lambda q: q.stat().st_mtime, reverse=True)
+    except OSError:
+        return []
+    protected = {str(q) for q in keep} | set(_LIBS)
+    removed: list[Path] = []
+    total = 0
+    for k, lib in enumerate(libs):
+        try:
+            size = lib.stat().st_size
+        except OSError:
+            continue
+        total += size
+        if str(lib) in protected or (k < max_libs and total <= max_bytes):
+            continue
+        try:
+            lib.unlink()
+            lib.with_suffix(".log").unlink(missing_ok=True)
+            removed.append(lib)
+        except OSError:
+            pass
+    if removed:
+        log.info("fastrti cache %s: removed %d least recently used libraries", folder, len(removed))
+    return removed
+
+
 def _compile(src: str) -> ctypes.CDLL | None:
-    """Load the library of ``src`` from the cache, compiling it first if needed; None on failure."""
+    """Load the library of ``src`` from the cache, compiling it first if needed; None (and one
+    WARNING naming the cause) when the compiled path cannot be used."""
     cc = compiler()
     if cc is None:
+        want = os.environ.get("CC")
+        _not_used(f"$CC = {want!r} is not an executable" if want else "no C compiler (gcc or cc) on PATH")
         return None
-    flags = ["-O2", "-fPIC", "-shared"]
-    key = hashlib.sha256((src + "\0" + " ".join(flags)).encode()).hexdigest()[:24]
+    key = cache_key(src, cc)
     folder = cache_dir() / "fastrti"
     so = folder / f"fr_{key}.so"
     with _LOCK:
         lib = _LIBS.get(str(so))
         if lib is not None:
             return lib
+        if key in _FAILED:  # remembered: the compiler is not run again for another N
+            _not_used(_FAILED[key])
+            return None
+        cause = ""
         try:
-            if not so.exists():
-                folder.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                    c_file = Path(tmp) / "fr.c"
-                    c_file.write_text(src)
-                    out = Path(tmp) / "fr.so"
-                    proc = subprocess.run([cc, *flags, "-o", str(out), str(c_file), "-lm"],
-                                          capture_output=True, text=True, timeout=600, check=False)
-                    if proc.returncode != 0:
-                        return None
-                    os.replace(out, so)  # atomic: another process may compile the same key
-            lib = ctypes.CDLL(str(so))
-        except (OSError, subprocess.SubprocessError):
+            if so.exists():
+                try:
+                    lib = ctypes.CDLL(str(so))
+                    os.utime(so)  # recently used: pruned last
+                except OSError as exc:  # a truncated or foreign file: build it again
+                    log.warning("fastrti: cannot load the cached %s (%s); compiling it again", so, exc)
+                    so.unlink(missing_ok=True)
+            if lib is None:
+                cause = _build_into(src, cc, folder, so)
+                if not cause:
+                    lib = ctypes.CDLL(str(so))
+                    prune_cache(folder, keep=(so,))
+        except OSError as exc:
+            cause = f"cannot compile into or load from {folder}: {exc}"
+        except subprocess.SubprocessError as exc:
+            cause = f"{cc} did not finish: {exc}"
+        if lib is None:
+            _FAILED[key] = cause or "unknown failure"
+            _not_used(_FAILED[key])
             return None
         _LIBS[str(so)] = lib
         return lib
+
+
+def _build_into(src: str, cc: str, folder: Path, so: Path) -> str:
+    """Compile ``src`` with ``cc`` into ``so`` (atomically); "" on success, else why not (the
+    compiler's output then kept in ``so`` with the suffix ``.log``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        c_file = Path(tmp) / "fr.c"
+        c_file.write_text(src)
+        out = Path(tmp) / "fr.so"
+        cmd = [cc, *FLAGS, "-o", str(out), str(c_file), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+        if proc.returncode != 0:
+            log_file = so.with_suffix(".log")
+            text = proc.stderr or proc.stdout
+            try:
+                log_file.write_text(f"$ {' '.join(cmd)}\n{text}")
+                where = f"; the whole output is in {log_file}"
+            except OSError:
+                where = ""
+            return f"{cc} failed (exit {proc.returncode}): {_compiler_errors(text)}{where}"
+        os.replace(out, so)  # atomic: another process may compile the same key
+    return ""
 
 
 class FastRtiStep:
@@ -415,6 +541,7 @@ def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> Fast
         nmpc._fastrti_src = gen  # type: ignore[attr-defined]
     src, facts = gen
     if not src:
+        _not_used("this problem's NLP does not split by stage (see mavguide.control.fastrti)")
         return None
     lib = _compile(src)
     if lib is None:
@@ -423,5 +550,6 @@ def build(nmpc: Nmpc, n: int, lay: Layout, extras: Callable[[Any], Any]) -> Fast
                        bool(facts["FR_PROJECT"]),
                        rate_max=nmpc.rate_max if getattr(nmpc, "progress", False) else None)
     if step._out.size != lay.nw + facts["FR_NOUT"] + 7 or facts["FR_NOUT"] - 1 != 2 * (NX + NU):
+        _not_used("the compiled library's buffer sizes do not match the problem (a bug: please report)")
         return None
     return step

@@ -491,6 +491,23 @@ class Nmpc:
             self._cache[n] = b
         return b
 
+    def _retry_solver(self, n: int) -> _Built:
+        """fastrti's second chance for horizon ``n``: the ``rti`` solver (cached under −n)."""
+        b = self._cache.get(-n)
+        if b is None:
+            b = self._cache[-n] = self._build(n, "rti")
+        return b
+
+    def prebuild(self, n: int) -> int:
+        """Build everything a tick at horizon ``n`` may need, so that no tick builds: the solver,
+        and on the compiled ``fastrti`` path with ``controller.fastrti_retry_rti`` the ``rti``
+        solver a tick whose active set does not settle is solved by.  Returns the builds made."""
+        before = self.builds
+        b = self.built(n)
+        if hasattr(b.fast, "solve_plan") and self.ctrl.fastrti_retry_rti:
+            self._retry_solver(n)
+        return self.builds - before
+
     # ------------------------------------------------------------------ solving
 
     def initial_guess(self, x0: NDArray[np.float64], t_s: float, n: int, previous: Plan | None,
@@ -592,8 +609,9 @@ class Nmpc:
             if plan.success or plan.status != "qp_max_iter" or not self.ctrl.fastrti_retry_rti:
                 return plan
             # the active set did not settle (rare, far from the path with the box active at many
-            # stages): this tick by rti (hpipm), built on first need
-            b = self._cache.get(-n) or self._cache.setdefault(-n, self._build(n, "rti"))
+            # stages): this tick by rti (hpipm); the daemon prebuilds it (prebuild), an in-process
+            # run builds it on first need
+            b = self._retry_solver(n)
         nw = w0.size
         qp_residual = 0.0
         multiplier = 0.0
