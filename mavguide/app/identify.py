@@ -82,8 +82,6 @@ _IGNORE_VEL = 0b111 << 3
 _IGNORE_YAW_RATE = 1 << 11
 _LANDED_ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
 _PX4_NAV_STATE_OFFBOARD = 14  # vehicle_status.nav_state (PX4 msg/VehicleStatus.msg)
-#: companion phases that end the identification flight (the daemon no longer excites the vehicle)
-_FLIGHT_OVER = frozenset({"takeover", "lost", "reboot", "refused", "landing", "stopped"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -746,6 +744,27 @@ def flight_config(cfg: Config) -> Config:
     return dataclasses.replace(cfg, reference=ref, service=svc, controller=ctl)
 
 
+def flight_controllers(fcfg: Config) -> tuple[Any, Any]:
+    """(the worker's controller, the loop thread's fallback) of the identification flight: two
+    :class:`~mavguide.control.excitation.Excitation` instances, one per thread."""
+    from mavguide.control.excitation import Excitation
+
+    return Excitation(fcfg), Excitation(fcfg)
+
+
+def flight_outcome(exit_reason: str) -> str:
+    """What ended the identification flight, from the daemon's exit reason: the excitation's own
+    (complete, or its abort reason), a failsafe phase (``flight ended in phase takeover``), or
+    the daemon's (``daemon exit (signal)``)."""
+    if exit_reason.startswith("flight ended (") and exit_reason.endswith(")"):
+        return f"flight ended in phase {exit_reason[len('flight ended ('):-1]}"
+    if exit_reason == "flight finished":
+        return "flight ended in phase finished (the daemon's duration backstop)"
+    if exit_reason in ("", "signal", "stopped"):
+        return f"daemon exit ({exit_reason or 'unknown'})"
+    return exit_reason  # the excitation's: complete, or why it aborted
+
+
 def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tuple[str, int] | None = None,
                engage: str = "pilot", system_id: int | None = None, axes: Sequence[str] = AXES,
                write_config: Path | None = None, plots: bool = True,
@@ -760,51 +779,36 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
     import asyncio
 
     from mavguide.app.service import ServiceOptions, serve
-    from mavguide.control.excitation import Excitation
-    from mavguide.link.loop import TickStatus
+    from mavguide.control.excitation import COMPLETE, Excitation
 
     fcfg = flight_config(cfg)
-    exc = Excitation(fcfg)
+    # one instance for the worker thread, one for the loop thread's fallback: no shared state;
+    # the flight ends as an exit reason of the daemon's loop (Diagnostics.finished)
+    worker, fallback = flight_controllers(fcfg)
     out.mkdir(parents=True, exist_ok=True)
     opts = ServiceOptions(listen=listen, udp_out=udp_out, engage=engage,  # type: ignore[arg-type]
                           system_id=system_id, log_dir=out, exit_after_finish_s=1.0, label="identify")
-    ended = {"why": ""}
-    abort_t = [math.nan]
 
     async def fly() -> dict[str, Any]:
-        stop = stop_event or asyncio.Event()
-
-        def progress(st: TickStatus) -> None:
-            if exc.aborted and not ended["why"]:
-                if math.isnan(abort_t[0]):
-                    abort_t[0] = st.t_wall_s
-                    log.warning("%s", exc.aborted)
-                if st.t_wall_s - abort_t[0] >= Excitation.FINAL_HOLD_S:  # zero velocity this long, then stop
-                    ended["why"] = exc.aborted
-                    stop.set()
-            elif exc.done and not ended["why"]:
-                ended["why"] = "excitation complete"
-                log.info("identification flight complete; stopping the daemon")
-                stop.set()
-            elif st.phase in _FLIGHT_OVER and not ended["why"]:
-                ended["why"] = f"flight ended in phase {st.phase}"
-                stop.set()
-
-        return await serve(fcfg, opts, progress=progress, stop_event=stop, controller=exc,
-                           fallback_controller=exc)
+        return await serve(fcfg, opts, stop_event=stop_event, controller=worker,
+                           fallback_controller=fallback)
 
     log.info("identification flight: axes %s, %.0f s of excitation inside ±%g m of the box centre",
-             ",".join(fcfg.identify.axes), exc.duration_s, fcfg.identify.box_m)
+             ",".join(fcfg.identify.axes), Excitation(fcfg).duration_s, fcfg.identify.box_m)
     extra = asyncio.run(fly())
     tlog = out / "flight.tlog"
-    why = exc.aborted or ended["why"] or f"daemon exit ({extra.get('exit_reason')})"
-    flight = {"complete": exc.done, "ended": why, "aborted": "" if exc.done else why,
+    exit_reason = str(extra.get("exit_reason") or "")
+    complete = exit_reason == COMPLETE
+    why = flight_outcome(exit_reason)
+    if not complete:
+        log.warning("identification flight incomplete: %s", why)
+    flight = {"complete": complete, "ended": why, "aborted": "" if complete else why,
               "exit_reason": extra.get("exit_reason"), "final_phase": extra.get("final_phase"),
               "failsafe_reason": extra.get("failsafe_reason")}
     report: Report | None = None
     fit_error: SysidError | None = None
     try:
-        report = run_offline([tlog], out, axes=axes, write_config=write_config if exc.done else None,
+        report = run_offline([tlog], out, axes=axes, write_config=write_config if complete else None,
                              system_id=system_id, cfg=cfg, plots=plots)
     except SysidError as e:
         fit_error = e
@@ -813,7 +817,7 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
         data = json.loads(js.read_text()) if js.exists() else {}
         data["flight"] = flight
         js.write_text(json.dumps(data, indent=2, allow_nan=True))
-    if not exc.done:
+    if not complete:
         fit = f"; fit of the data flown: {fit_error}" if fit_error else f"; report of the data flown in {out}"
         raise SysidError(f"identification flight incomplete: {why}{fit}")
     if fit_error is not None:

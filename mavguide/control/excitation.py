@@ -13,8 +13,16 @@ centre (the engage point raised by ``climb_m``) and the schedule starts once it 
 ``start_tolerance_m``.  The axes not being excited hold the centre with the P gain
 ``hold_gain`` (ENU error rotated into the heading frame); the yaw rate is zero unless yaw is
 excited.  Leaving the box |p − centre|∞ > ``box_m`` latches an abort: zero velocity (hold) from
-then on and :attr:`Excitation.aborted` says why.  Frame ENU/FLU as the
-paper's model; commands are clipped to ``controller.u_max``.
+then on and :attr:`Excitation.aborted` says why.  The end of the flight is in every step's
+``Diagnostics.finished``: :data:`COMPLETE` once the schedule and ``FINAL_HOLD_S`` of hold are
+over, the abort reason ``FINAL_HOLD_S`` after an abort; the daemon's loop exits on it.
+
+The state (box centre, start time, abort) is the instance's own: the daemon gives its worker and
+its loop thread one instance each (no object is shared between the threads).  Both latch from the
+states they are given; the loop thread's only sees the ticks it flies (late solves), so until it
+has seen the vehicle at the centre itself it flies the hold toward the centre, which is safe and,
+being a command actually sent, still identification data.  Frame ENU/FLU as the paper's model;
+commands are clipped to ``controller.u_max``.
 """
 
 from __future__ import annotations
@@ -33,7 +41,10 @@ from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference
 from mavguide.control.runtime import RuntimeParams
 
-__all__ = ["Excitation", "HoldReference", "axis_signal", "nominal_excursion", "schedule_length_s"]
+__all__ = ["COMPLETE", "Excitation", "HoldReference", "axis_signal", "nominal_excursion", "schedule_length_s"]
+
+#: ``Diagnostics.finished`` of the step that ends a complete excitation (the loop's exit reason).
+COMPLETE = "excitation complete"
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2, "yaw": 3}
 
@@ -235,19 +246,30 @@ class Excitation:
             self._done = True
         return np.clip(u, -self.u_max, self.u_max), f"identify_{axis or 'hold'}_{part}"
 
+    def finished(self, t_s: float) -> str:
+        """Why the flight is over at ``t_s`` (s since engage), "" while it is not: :data:`COMPLETE`
+        after the schedule and its final hold, the abort reason ``FINAL_HOLD_S`` after an abort
+        (zero velocity that long first)."""
+        if self._abort is not None:
+            return self._abort.reason if t_s - self._abort.t_s >= self.FINAL_HOLD_S else ""
+        return COMPLETE if self._done else ""
+
     def _result(self, x: ArrayLike, t_s: float, fallback: bool, reason: str,
                 horizon: int) -> StepResult:
         xm = np.asarray(x, float).reshape(NX)
         nan = math.nan
         if not (np.all(np.isfinite(xm)) and math.isfinite(t_s)):
             u, status, reason = np.zeros(NU), "invalid_state", "non-finite state or time: zero command"
+            finished = ""
         else:
             u, status = self.command(xm, t_s)
             if self._abort is not None:
                 reason = self._abort.reason
+            finished = self.finished(t_s)
         return StepResult(u, None, Diagnostics(
             t_s=t_s, status=status, fallback=fallback, horizon=horizon, iterations=0, t_p_s=nan, slack=nan,
-            lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None, reason=reason))
+            lyapunov=nan, lyapunov_rate=nan, contraction=nan, clearance_m=None, reason=reason,
+            finished=finished))
 
     def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, *,
              horizon: int | None = None, u_prev: ArrayLike | None = None,

@@ -73,6 +73,10 @@ class Diagnostics:
     certificate_v1: float = math.nan
     certificate_holds: bool = False
     certificate_scale: float = math.nan
+    #: the controller's own end of the flight ("" while it goes on): non-empty, the loop exits
+    #: after the tick that flew this step, with this text as the exit reason (the identification
+    #: excitation's "excitation complete" or its abort after the hold)
+    finished: str = ""
 
 
 @dataclass(frozen=True, slots=True)

@@ -269,7 +269,8 @@ class TickStart:
 @dataclass(frozen=True, slots=True)
 class TickEnd:
     """What a tick ends with: datagrams to send, the log record, the progress line, and
-    ``exit_reason`` when the daemon should exit now (``--exit-after-finish``)."""
+    ``exit_reason`` when the daemon should exit now (``--exit-after-finish``, or the flown
+    controller's own end of the flight: ``Diagnostics.finished``)."""
 
     transmits: tuple[Transmit, ...]
     record: TickRecord | None
@@ -409,6 +410,7 @@ class GuidanceLoop:
         self.t0_s = now_s
         self.finished_at_s: float | None = None
         self.exit_reason = ""
+        self.controller_finished = ""  # the flown controller's own end of the flight (Diagnostics.finished)
         self._job_ids = itertools.count(1)
         self._in_flight: int | None = None  # the job the worker is computing
         self._prebuilding = True  # the worker builds the solvers first (worker_ready ends it)
@@ -719,7 +721,9 @@ class GuidanceLoop:
         if self.finished_at_s is None and phase in (Phase.FINISHED, Phase.LANDING, *_ENDED):
             self.finished_at_s = now_s
         exit_reason = None
-        if (self.exit_after_finish_s is not None and self.finished_at_s is not None
+        if self.controller_finished:  # e.g. the identification excitation: complete, or aborted
+            exit_reason = self.controller_finished
+        elif (self.exit_after_finish_s is not None and self.finished_at_s is not None
                 and now_s - self.finished_at_s >= self.exit_after_finish_s):
             # a flight that ended in a failsafe never re-engages by itself: a scripted run
             # (--exit-after-finish, mavguide demo) exits instead of waiting for ever
@@ -810,6 +814,9 @@ class GuidanceLoop:
         if out:
             self.metrics.guided_setpoint_s.append(now_s)
             self._sent(u, now_s)
+            if res.diag.finished and not self.controller_finished:
+                self.controller_finished = res.diag.finished
+                log.info("the controller ended the flight at t = %.2f s: %s", t_ref, res.diag.finished)
         rec, status = self._record(tk, u, res, waited_ms, t_p)
         return out, rec, status
 
