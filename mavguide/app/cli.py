@@ -8,10 +8,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from mavguide.config import find_config
 from mavguide.errors import MavguideError
@@ -171,7 +172,18 @@ def _cmd_daemon(argv: Sequence[str]) -> int:
 
     cfg = load(find_config(a.config))
     extra = run(cfg, _service_options(a))
-    return 3 if str(extra.get("exit_reason", "")).startswith("flight ended") else 0
+    _exit_now(3 if str(extra.get("exit_reason", "")).startswith("flight ended") else 0)
+
+
+def _exit_now(code: int) -> NoReturn:
+    """The daemon's last step: flush the logs and the streams and leave without the interpreter's
+    teardown, which frees the CasADi solvers of every horizon (0.5-1 s on a loaded 2-core
+    machine) and would hold a Ctrl-C past its 1 s.  Everything the daemon writes (tlog, csv,
+    summary.json) is closed by then; the solver thread is a daemon thread."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def progress_line(st: Any, law: str = "nmpc") -> str:

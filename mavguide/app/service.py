@@ -29,6 +29,7 @@ import concurrent.futures
 import contextlib
 import functools
 import logging
+import queue
 import signal
 import threading
 import time
@@ -39,6 +40,7 @@ from typing import Any, Literal
 
 from mavguide.app.recorder import FlightRecorder
 from mavguide.config import Config
+from mavguide.control import fastrti
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import LinkError
 from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, TickStatus, Transmit, run_job
@@ -92,6 +94,57 @@ def _open_serial(device: str, baud: int, svc: _Service) -> Any:
         raise LinkError(f"cannot open serial {device} at {baud} baud: {exc}") from exc
 
 
+class SolverThread(concurrent.futures.Executor):
+    """The one solver thread, as an executor: jobs run one at a time, in order.
+
+    A daemon thread, unlike a ``ThreadPoolExecutor``'s (joined at interpreter exit): a Ctrl-C
+    during a solver build or a fastrti compile (seconds, on a Raspberry Pi tens of seconds) exits
+    at once instead of waiting for it; a compiler still running is killed
+    (:func:`mavguide.control.fastrti.cancel_compiles`).  Nothing the thread computes outlives the
+    process: the compile cache is written atomically.
+    """
+
+    def __init__(self, name: str = "mavguide-solver") -> None:
+        self._jobs: queue.SimpleQueue[tuple[concurrent.futures.Future[Any], Callable[..., Any],
+                                            tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> concurrent.futures.Future[Any]:
+        """Queue ``fn(*args, **kwargs)``; its future."""
+        if self._closed:
+            raise RuntimeError("the solver thread is shut down")
+        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        self._jobs.put((fut, functools.partial(fn, **kwargs) if kwargs else fn, args))
+        return fut
+
+    def _run(self) -> None:
+        while (item := self._jobs.get()) is not None:
+            fut, fn, args = item
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn(*args))
+            except BaseException as exc:  # the future carries it to the event loop
+                fut.set_exception(exc)
+
+    def shutdown(self, wait: bool = False, *, cancel_futures: bool = True) -> None:
+        """No more jobs; queued ones are cancelled; the running one is left to the process's exit
+        (``wait`` joins it: only for tests)."""
+        self._closed = True
+        while cancel_futures:
+            try:
+                item = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None:
+                item[0].cancel()
+        self._jobs.put(None)
+        if wait:
+            self._thread.join()
+
+
 class _Shutdown(Exception):
     """Ends the task group: a signal or the end of the flight."""
 
@@ -136,8 +189,7 @@ class _Service:
         # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
         # (controller.law = "lbsc": the loop flies h(x) itself; this one then builds no NMPC)
         self.controller: Controller = controller or Guidance(cfg, controller=cfg.controller.law)
-        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1,
-                                                              thread_name_prefix="mavguide-solver")
+        self.executor = SolverThread()
         self.transport: asyncio.DatagramTransport | None = None
         self.serial: Any = None  # a pyserial Serial with timeout = write_timeout = 0
         self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles,
@@ -263,12 +315,16 @@ class _Service:
             return 0
         h = self.cfg.horizon
         ns = range(h.n_min, h.n_max + 1) if h.adaptive else [self.cfg.controller.horizon]
+        log.info("building the solvers of N = %s (%s); guided ticks fly h(x) until they are built",
+                 f"{min(ns)}..{max(ns)}" if len(ns) > 1 else ns[0], self.cfg.controller.solver)
+        t0 = time.monotonic()
         built = 0
         for n in sorted(ns, key=lambda n: abs(n - self.cfg.controller.horizon)):
             if self.stopping.is_set():
                 break
             nmpc.prebuild(n)  # with fastrti also the rti solver of its retry: no tick builds
             built += 1
+        log.info("solvers built: %d horizons in %.1f s", built, time.monotonic() - t0)
         return built
 
     def prebuilt(self, fut: asyncio.Future[int]) -> None:
@@ -287,6 +343,7 @@ class _Service:
         self.send(self.loop.stop(reason, self.clock()))
         self.stopping.set()
         self.executor.shutdown(wait=False, cancel_futures=True)
+        fastrti.cancel_compiles()  # a compile in progress on the solver thread: its compiler killed
         if self.recorder is not None:
             # a signalled daemon must exit within 1 s: the PNG is rendered by a child process
             summary = self.recorder.close(self.loop.summary_extra(),

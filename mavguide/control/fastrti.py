@@ -45,16 +45,19 @@ compile cache on first use.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -71,8 +74,8 @@ from mavguide.control.plan import Layout, Plan
 if TYPE_CHECKING:
     from mavguide.control.nmpc import Nmpc
 
-__all__ = ["CACHE_MAX_BYTES", "CACHE_MAX_LIBS", "STATUS", "FastRtiStep", "build", "cache_key", "compiler",
-           "generate_source", "prune_cache", "toolchain"]
+__all__ = ["CACHE_MAX_BYTES", "CACHE_MAX_LIBS", "STATUS", "FastRtiStep", "build", "cache_key",
+           "cancel_compiles", "compiler", "generate_source", "prune_cache", "toolchain"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +94,12 @@ _LIBS: dict[str, ctypes.CDLL] = {}
 _FAILED: dict[str, str] = {}   # cache key -> why the compiled path is not used (this process)
 _WARNED: set[str] = set()      # causes already logged
 _TOOLCHAINS: dict[str, str] = {}  # compiler path -> its identity (target, version)
+_RUNNING: set[subprocess.Popen[str]] = set()  # compiles in progress (cancel_compiles kills them)
+_CANCELS = [0]  # how often cancel_compiles ran: a compile that saw it change was cancelled
+
+
+class _Cancelled(subprocess.SubprocessError):
+    """A compile killed by :func:`cancel_compiles`: neither remembered as a failure nor warned about."""
 
 
 def stage_len(nx: int, nu: int) -> int:
@@ -329,6 +338,43 @@ def _compiler_errors(text: str, lines: int = 6) -> str:
     return "; ".join(errs[:lines])[:600]
 
 
+def _run_compiler(cmd: list[str], timeout_s: float = 600.0) -> tuple[int, str, str]:
+    """Run a compile in its own process group, registered so :func:`cancel_compiles` can kill
+    it (with whatever it started); (return code, stdout, stderr)."""
+    gen = _CANCELS[0]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    _RUNNING.add(proc)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        _kill(proc)
+        proc.communicate()
+        raise
+    finally:
+        _RUNNING.discard(proc)
+    if _CANCELS[0] != gen:
+        raise _Cancelled("compile cancelled: the daemon is stopping")
+    return proc.returncode, out, err
+
+
+def _kill(proc: subprocess.Popen[str]) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+def cancel_compiles() -> int:
+    """Kill every compile in progress: the daemon is stopping and will not wait for them (the
+    compile is not remembered as failed; a later build compiles again).  Returns how many were
+    killed.  The cache holds no partial file: a library is written to a temporary folder and
+    renamed into place."""
+    _CANCELS[0] += 1
+    running = list(_RUNNING)
+    for proc in running:
+        _kill(proc)
+    return len(running)
+
+
 def prune_cache(folder: Path, keep: tuple[Path, ...] = (), max_libs: int = CACHE_MAX_LIBS,
                 max_bytes: int = CACHE_MAX_BYTES) -> list[Path]:
     """Delete the least recently used libraries (by modification time, renewed on every load) of
@@ -356,6 +402,10 @@ def prune_cache(folder: Path, keep: tuple[Path, ...] = (), max_libs: int = CACHE
             removed.append(lib)
         except OSError:
             pass
+    for tmp in folder.glob("tmp*"):  # the build folder of a process that exited mid-compile
+        with contextlib.suppress(OSError):
+            if tmp.is_dir() and time.time() - tmp.stat().st_mtime > 3600.0:
+                shutil.rmtree(tmp, ignore_errors=True)
     if removed:
         log.info("fastrti cache %s: removed %d least recently used libraries", folder, len(removed))
     return removed
@@ -395,6 +445,9 @@ def _compile(src: str) -> ctypes.CDLL | None:
                     prune_cache(folder, keep=(so,))
         except OSError as exc:
             cause = f"cannot compile into or load from {folder}: {exc}"
+        except _Cancelled:
+            log.debug("fastrti compile cancelled")
+            return None
         except subprocess.SubprocessError as exc:
             cause = f"{cc} did not finish: {exc}"
         if lib is None:
@@ -414,16 +467,16 @@ def _build_into(src: str, cc: str, folder: Path, so: Path) -> str:
         c_file.write_text(src)
         out = Path(tmp) / "fr.so"
         cmd = [cc, *FLAGS, "-o", str(out), str(c_file), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
-        if proc.returncode != 0:
+        returncode, stdout, stderr = _run_compiler(cmd)
+        if returncode != 0:
             log_file = so.with_suffix(".log")
-            text = proc.stderr or proc.stdout
+            text = stderr or stdout
             try:
                 log_file.write_text(f"$ {' '.join(cmd)}\n{text}")
                 where = f"; the whole output is in {log_file}"
             except OSError:
                 where = ""
-            return f"{cc} failed (exit {proc.returncode}): {_compiler_errors(text)}{where}"
+            return f"{cc} failed (exit {returncode}): {_compiler_errors(text)}{where}"
         os.replace(out, so)  # atomic: another process may compile the same key
     return ""
 
