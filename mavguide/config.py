@@ -440,6 +440,11 @@ class ServiceConfig:
         1.0, "time_boot_ms going back more than this (3 samples in a row, a new heartbeat) is a reboot (s)",
         gt=0.0, le=3600.0,
     )
+    serial_queue_bytes: int = _r(
+        1024, "--serial: bytes queued for the device beyond its own buffer; whole frames only, a new "
+              "setpoint replaces a queued one, when full the oldest unsent frames are dropped (counted)",
+        ge=256, le=65536,
+    )
     repin_silence_s: float = _r(
         2.0, "the vehicle's address changes only after the old one was silent this long (s)", gt=0.0, le=600.0
     )

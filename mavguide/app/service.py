@@ -29,7 +29,9 @@ import concurrent.futures
 import contextlib
 import functools
 import logging
+import os
 import queue
+import select
 import signal
 import threading
 import time
@@ -43,7 +45,9 @@ from mavguide.config import Config
 from mavguide.control import fastrti
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import LinkError
+from mavguide.link.codec import MavlinkCodec
 from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, TickStatus, Transmit, run_job
+from mavguide.link.write_queue import WriteQueue
 
 __all__ = ["ServiceOptions", "TickStatus", "run", "serve"]
 
@@ -81,7 +85,10 @@ SERIAL_ADDR: Address = ("serial", 0)
 
 
 def _open_serial(device: str, baud: int, svc: _Service) -> Any:
-    """pyserial, non-blocking both ways (timeout = write_timeout = 0)."""
+    """pyserial, non-blocking both ways (timeout = write_timeout = 0).  Only its reads and its
+    fd are used: writes go through the event loop (:meth:`_Service.serial_writable`), because
+    pyserial's ``write`` with ``write_timeout = 0`` returns a short count on POSIX (the frame's
+    tail would be lost) and loops on EAGAIN (the event loop would spin)."""
     try:
         import serial  # pyserial, the optional extra "serial"
     except ImportError:
@@ -192,6 +199,9 @@ class _Service:
         self.executor = SolverThread()
         self.transport: asyncio.DatagramTransport | None = None
         self.serial: Any = None  # a pyserial Serial with timeout = write_timeout = 0
+        self.serial_out = WriteQueue(cfg.service.serial_queue_bytes)  # frames waiting for the device
+        self._rx_frames = MavlinkCodec(0, 0)  # the serial byte stream cut into frames for the tlog
+        self._writer_on = False  # the event loop watches the device for writability
         self.recorder = (FlightRecorder(opts.log_dir, label=opts.label, obstacles=cfg.obstacles,
                                         reference=cfg.reference)
                          if opts.log_dir else None)
@@ -216,20 +226,15 @@ class _Service:
         if not data:
             return
         now = self.clock()
-        if self.recorder is not None:
-            self.recorder.frame(data, self.epoch_s + now)
+        if self.recorder is not None:  # whole frames: a read's chunk may end inside one
+            for frame in self._rx_frames.feed(data, stream=True):
+                self.recorder.frame(bytes(frame.get_msgbuf()), self.epoch_s + now)
         self.send(self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True))
 
     def send(self, transmits: Iterable[Transmit]) -> None:
         for data, addr in transmits:
             if self.serial is not None:
-                try:
-                    self.serial.write(data)  # write_timeout = 0: never blocks the event loop
-                except OSError as exc:  # includes a full output buffer (SerialTimeoutException)
-                    self.loop.link_error(f"serial write failed: {exc}", self.clock())
-                    continue
-                if self.recorder is not None:
-                    self.recorder.frame(data, self.epoch_s + self.clock())
+                self.serial_out.push(data)  # whole frames; the queue's rules when it is full
                 continue
             if self.transport is None:
                 return
@@ -240,6 +245,66 @@ class _Service:
                 continue
             if self.recorder is not None:
                 self.recorder.frame(data, self.epoch_s + self.clock())
+
+        if self.serial is not None and len(self.serial_out):
+            self.serial_writable()
+
+    def serial_writable(self) -> None:
+        """Write what the device takes now; while bytes remain the event loop calls this again
+        when the device is writable (never a busy loop, never a partial frame given up)."""
+        want = self._write_some()
+        if want != self._writer_on:
+            loop = asyncio.get_running_loop()
+            if want:
+                loop.add_writer(self.serial.fileno(), self.serial_writable)
+            else:
+                loop.remove_writer(self.serial.fileno())
+            self._writer_on = want
+
+    def _write_some(self) -> bool:
+        """Offer the queue to the non-blocking device fd until it takes no more; a frame is
+        logged when its last byte went.  A hard error (an unplugged adapter) drops the queue,
+        counted.  Returns whether bytes remain."""
+        fd = self.serial.fileno()
+        while len(self.serial_out):
+            chunk = self.serial_out.head()
+            try:
+                n = os.write(fd, chunk)
+            except BlockingIOError:
+                self.serial_out.blocked()
+                return True
+            except OSError as exc:
+                self.loop.link_error(f"serial write failed: {exc}", self.clock())
+                self.serial_out.clear()
+                return False
+            for frame in self.serial_out.wrote(n, len(chunk)):
+                if self.recorder is not None:
+                    self.recorder.frame(frame, self.epoch_s + self.clock())
+            if n < len(chunk):
+                return True
+        return False
+
+    def summary_extra(self) -> dict[str, Any]:
+        """The loop's summary extras, and on a serial link its write counters (``serial``)."""
+        extra = self.loop.summary_extra()
+        if self.serial is not None:
+            extra["serial"] = self.serial_out.stats.as_dict()
+        return extra
+
+    def drain_serial(self, timeout_s: float = 0.2) -> None:
+        """At exit: wait up to ``timeout_s`` for the device to take what is queued (the final
+        zero-velocity setpoint), so it does not go out cut short."""
+        if self.serial is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        fd = self.serial.fileno()
+        while self._write_some():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                log.warning("serial: %d byte(s) not written at exit (the device did not take them)",
+                            self.serial_out.queued_bytes)
+                return
+            select.select([], [fd], [], remaining)
 
     # ------------------------------------------------------------------ tasks
 
@@ -341,12 +406,13 @@ class _Service:
     def stop(self, reason: str) -> None:
         """Final zero-velocity setpoint (when we were commanding), logs, worker shutdown."""
         self.send(self.loop.stop(reason, self.clock()))
+        self.drain_serial()
         self.stopping.set()
         self.executor.shutdown(wait=False, cancel_futures=True)
         fastrti.cancel_compiles()  # a compile in progress on the solver thread: its compiler killed
         if self.recorder is not None:
             # a signalled daemon must exit within 1 s: the PNG is rendered by a child process
-            summary = self.recorder.close(self.loop.summary_extra(),
+            summary = self.recorder.close(self.summary_extra(),
                                           plot="detached" if reason == "signal" else "inline")
             run = summary.get("runs", [{}])[0]
             log.info("wrote %s (steps %s, rmse_pos %s m)", self.recorder.out_dir, run.get("steps"),
@@ -418,8 +484,10 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
             transport.close()
         if svc.serial is not None:
             loop.remove_reader(svc.serial.fileno())
+            if svc._writer_on:
+                loop.remove_writer(svc.serial.fileno())
             svc.serial.close()
-    return svc.loop.summary_extra()
+    return svc.summary_extra()
 
 
 def run(cfg: Config, opts: ServiceOptions, *,
