@@ -127,9 +127,15 @@ def test_hundred_thousand_hostile_frames_during_a_flight() -> None:
         sps += sp
     elapsed = time.perf_counter() - t0
     v = np.array([[s.vx, s.vy, s.vz, s.yaw_rate] for s in sps])
+    # in the vehicle's heading frame (the box is on the body command): LOCAL_NED setpoints (the
+    # daemon's choice while the firmware is unknown) rotated back by the real yaw (0.3 rad)
+    c, sn = math.cos(0.3), math.sin(0.3)
+    for k, s in enumerate(sps):
+        if s.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED:
+            v[k, 0:2] = (c * s.vx + sn * s.vy, -sn * s.vx + c * s.vy)
     assert sent >= N_FRAMES
     assert np.all(np.isfinite(v))
-    assert np.max(np.abs(v)) <= cfg.controller.u_max + 1e-9
+    assert np.max(np.abs(v)) <= cfg.controller.u_max * (1 + 1e-6)  # float32 fields
     summary = b.loop.summary_extra()
     assert summary["final_phase"] == "guiding"
     c = summary["companion"]
