@@ -31,6 +31,7 @@ import functools
 import logging
 import os
 import queue
+import resource
 import select
 import signal
 import threading
@@ -47,6 +48,7 @@ from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import LinkError
 from mavguide.link.codec import MavlinkCodec
 from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, TickStatus, Transmit, run_job
+from mavguide.link.tick_profile import TickProfile
 from mavguide.link.write_queue import WriteQueue
 
 __all__ = ["ServiceOptions", "TickStatus", "run", "serve"]
@@ -152,6 +154,48 @@ class SolverThread(concurrent.futures.Executor):
             self._thread.join()
 
 
+class _CpuMeter:
+    """The daemon process's CPU time (all threads: the loop and the solver) over the guided part
+    of the flight, against the injected clock: from the first guided tick to the last tick that
+    still guided (pauses in between count), and the peak resident set size.  CPU time is
+    ``time.process_time`` (user + system of this process), not wall time, so a loaded machine does
+    not inflate it; it is read only when guiding starts or stops."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+        self.t0_s, self.cpu0_s = clock(), time.process_time()
+        self._on = False
+        self.first: tuple[float, float] | None = None  # (clock, process CPU) at the first guided tick
+        self.last: tuple[float, float] | None = None   # ... when guiding last stopped
+
+    def guiding(self, on: bool) -> None:
+        """The tick just finished guided (``on``) or not."""
+        if on == self._on:
+            return
+        self._on = on
+        mark = (self.clock(), time.process_time())
+        if on and self.first is None:
+            self.first = mark
+        if not on:
+            self.last = mark
+
+    def as_dict(self) -> dict[str, Any]:
+        """``process_cpu_s`` / ``process_wall_s`` since the service started (imports and solver
+        builds before it excluded), the same over the guided part and its share of one core
+        (``guided_core_share``, 0.05 = 5 %), and ``max_rss_mb`` (the process's peak RSS)."""
+        now, cpu = self.clock(), time.process_time()
+        out: dict[str, Any] = {"process_cpu_s": round(cpu - self.cpu0_s, 4),
+                               "process_wall_s": round(now - self.t0_s, 4),
+                               "guided_cpu_s": None, "guided_wall_s": None, "guided_core_share": None}
+        if self.first is not None and self.last is not None and self.last[0] > self.first[0]:
+            wall, used = self.last[0] - self.first[0], self.last[1] - self.first[1]
+            out.update(guided_cpu_s=round(used, 4), guided_wall_s=round(wall, 4),
+                       guided_core_share=round(used / wall, 5))
+        # Linux reports ru_maxrss in KiB (macOS in bytes; the daemon targets Linux computers)
+        out["max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+        return out
+
+
 class _Shutdown(Exception):
     """Ends the task group: a signal or the end of the flight."""
 
@@ -188,10 +232,14 @@ class _Service:
         self.dt_s = cfg.controller.dt_s
         now = clock()
         self.epoch_s = time.time() - now  # read once: Unix time of the tlog = clock + epoch
+        #: the event-loop thread's time per section (wall ns; summary.json "profile")
+        self.prof = TickProfile(time.perf_counter_ns)
         self.loop = GuidanceLoop(cfg, now_s=now, engage=opts.engage, system_id=opts.system_id,
                                  udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s,
                                  fallback_controller=fallback_controller,
-                                 signing_key=opts.signing_key, unix_offset_s=self.epoch_s)
+                                 signing_key=opts.signing_key, unix_offset_s=self.epoch_s,
+                                 profile=self.prof)
+        self.cpu = _CpuMeter(clock)
         # the worker owns this controller (and its CasADi solvers); the loop thread uses the
         # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
         # (controller.law = "lbsc": the loop flies h(x) itself; this one then builds no NMPC)
@@ -210,9 +258,11 @@ class _Service:
     # ------------------------------------------------------------------ bytes
 
     def on_datagram(self, data: bytes, addr: Address) -> None:
+        self.prof.start()
         now = self.clock()
         if self.recorder is not None:
             self.recorder.frame(data, self.epoch_s + now)
+            self.prof.lap("recorder")
         self.send(self.loop.datagram_received(data, (addr[0], addr[1]), now))
 
     def on_serial_readable(self) -> None:
@@ -225,10 +275,12 @@ class _Service:
             return
         if not data:
             return
+        self.prof.start()
         now = self.clock()
         if self.recorder is not None:  # whole frames: a read's chunk may end inside one
             for frame in self._rx_frames.feed(data, stream=True):
                 self.recorder.frame(bytes(frame.get_msgbuf()), self.epoch_s + now)
+            self.prof.lap("recorder")
         self.send(self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True))
 
     def send(self, transmits: Iterable[Transmit]) -> None:
@@ -243,11 +295,14 @@ class _Service:
             except OSError as exc:
                 self.loop.link_error(f"send to {addr[0]}:{addr[1]} failed: {exc}", self.clock())
                 continue
+            self.prof.lap("send")
             if self.recorder is not None:
                 self.recorder.frame(data, self.epoch_s + self.clock())
+                self.prof.lap("recorder")
 
         if self.serial is not None and len(self.serial_out):
             self.serial_writable()
+            self.prof.lap("send")
 
     def serial_writable(self) -> None:
         """Write what the device takes now; while bytes remain the event loop calls this again
@@ -285,8 +340,9 @@ class _Service:
         return False
 
     def summary_extra(self) -> dict[str, Any]:
-        """The loop's summary extras, and on a serial link its write counters (``serial``)."""
-        extra = self.loop.summary_extra()
+        """The loop's summary extras, the process's CPU use (``cpu``), and on a serial link its
+        write counters (``serial``)."""
+        extra = {**self.loop.summary_extra(), "cpu": self.cpu.as_dict()}
         if self.serial is not None:
             extra["serial"] = self.serial_out.stats.as_dict()
         return extra
@@ -312,6 +368,7 @@ class _Service:
         """HEARTBEAT at 1 Hz on deadlines of the clock (never waits for the solver)."""
         next_t = self.clock()
         while True:
+            self.prof.start()
             self.send(self.loop.heartbeat(self.clock()))
             next_t += HEARTBEAT_PERIOD_S
             await asyncio.sleep(max(0.0, next_t - self.clock()))
@@ -334,23 +391,31 @@ class _Service:
 
     async def tick(self, now: float) -> str | None:
         """One tick: start, run the solve job (if any) for at most its wait, finish."""
+        prof = self.prof
+        prof.start()
         start = self.loop.tick(now)
         self.send(start.transmits)
         job = start.job
         if job is not None:
             fut = asyncio.get_running_loop().run_in_executor(self.executor, self.work, job)
             fut.add_done_callback(functools.partial(self.report, job.job_id))
+            prof.lap("handoff")
             remaining = now + start.wait_s - self.clock()
             if remaining > 0:
                 await asyncio.wait({fut}, timeout=remaining)
+            prof.start()  # the wait is not the loop thread's work
             if fut.done():
                 self.report(job.job_id, fut)  # idempotent: the callback may not have run yet
         end = self.loop.finish_tick(self.clock())
         self.send(end.transmits)
-        if end.record is not None and self.recorder is not None:
-            self.recorder.tick(end.record)
+        if end.record is not None:
+            if self.recorder is not None:
+                self.recorder.tick(end.record)
+                prof.lap("recorder")
+            self.cpu.guiding(end.record.action == "guide")
         if end.status is not None and self.progress is not None:
             self.progress(end.status)
+            prof.lap("record")
         return end.exit_reason
 
     def work(self, job: SolveJob) -> _JobDone:
@@ -366,6 +431,7 @@ class _Service:
     def report(self, job_id: int, fut: asyncio.Future[_JobDone]) -> None:
         if fut.cancelled() or fut.exception() is not None:
             return
+        self.prof.start()
         res, t_p, err = fut.result()
         self.loop.solve_finished(job_id, res, t_p, err, self.clock())
 
@@ -410,6 +476,7 @@ class _Service:
         self.stopping.set()
         self.executor.shutdown(wait=False, cancel_futures=True)
         fastrti.cancel_compiles()  # a compile in progress on the solver thread: its compiler killed
+        self.cpu.guiding(False)
         if self.recorder is not None:
             # a signalled daemon must exit within 1 s: the PNG is rendered by a child process
             summary = self.recorder.close(self.summary_extra(),

@@ -80,6 +80,7 @@ from mavguide.link.messages import (
     setpoint_message,
 )
 from mavguide.link.signing import enable_signing, signing_timestamp
+from mavguide.link.tick_profile import Histogram, TickProfile
 from mavguide.link.timesync import LinkLatency, TimesyncAnswerer
 
 __all__ = [
@@ -294,6 +295,9 @@ class LoopMetrics:
     link_errors: int = 0
     other_address: int = 0  # messages with the vehicle's system id from another address (dropped)
     repins: int = 0         # vehicle address changes (router restart)
+    #: per guided setpoint sent: its send time minus the arrival of the newest telemetry sample
+    #: (LOCAL_POSITION_NED or ATTITUDE) the tick's state was built from (ms, loop clock)
+    telemetry_to_setpoint_ms: Histogram = field(default_factory=Histogram)
 
     def as_dict(self) -> dict[str, Any]:
         hb = np.diff(self.heartbeat_sent_s) if len(self.heartbeat_sent_s) > 1 else np.zeros(0)
@@ -315,6 +319,10 @@ class LoopMetrics:
             "repins": self.repins,
         }
 
+    def latency_dict(self) -> dict[str, Any]:
+        """Telemetry-to-setpoint latency of the guided setpoints (ms): count, mean, p50, p90, p99, max."""
+        return self.telemetry_to_setpoint_ms.summary(digits=3)
+
 
 @dataclass(slots=True)
 class _Done:
@@ -333,6 +341,7 @@ class _Tick:
     busy_reason: str = ""
     measured: TickPlan | None = None  # the companion's plan before delay compensation (recorded)
     sample_s: float = math.nan  # loop-clock time the measured state describes (s)
+    sample_rx_s: float = math.nan  # arrival of the newest telemetry sample the state is built from (s)
     law_lbsc: bool = False  # controller.law = "lbsc": h(x) flies, no job
     params: RuntimeParams | None = None  # the run-time parameters at the tick's start
 
@@ -357,6 +366,9 @@ class GuidanceLoop:
         MAVLink 2 signing (``--signing-key``): the 32-byte key; everything sent is signed,
         unsigned or wrongly signed input is refused (pymavlink's counters, in the summary).
         ``unix_offset_s``: Unix time minus the loop clock (s), for the signing timestamps.
+    profile
+        A :class:`~mavguide.link.tick_profile.TickProfile` with the shell's counter: the events
+        lap its sections from the shell's :meth:`TickProfile.start` (default: off).
     fallback_controller
         The h(x) law flown when a solve is missing or bad (the loop thread's own instance, so no
         CasADi object is shared with the worker); default ``Guidance(cfg, controller="lbsc")``.
@@ -368,8 +380,11 @@ class GuidanceLoop:
                  system_id: int | None = None, udp_out: Address | None = None,
                  exit_after_finish_s: float | None = None,
                  fallback_controller: Controller | None = None,
-                 signing_key: bytes | None = None, unix_offset_s: float = 0.0) -> None:
+                 signing_key: bytes | None = None, unix_offset_s: float = 0.0,
+                 profile: TickProfile | None = None) -> None:
         self.cfg = cfg
+        #: where the event-loop thread's time goes (the shell's counter; off by default)
+        self.profile = profile or TickProfile()
         self.dt_s = cfg.controller.dt_s
         svc = cfg.service
         # one budget: Algorithm 1 judges t_p against budget_s, the tick waits budget_s + the margin
@@ -471,20 +486,26 @@ class GuidanceLoop:
         of our ``time_boot_ms``; ``ts1`` echoed; :class:`TimesyncAnswerer`), which PX4 and ArduPilot send."""
         self._now_s = now_s
         comp = self.companion
+        prof = self.profile
         out: list[Transmit] = []
-        for msg in self.codec.feed(data, stream=stream):
+        msgs = self.codec.feed(data, stream=stream)
+        prof.lap("decode")
+        for msg in msgs:
             v = comp.vehicle
             claims_vehicle = v is not None and msg.get_srcSystem() == v.system_id
             if claims_vehicle and not self._from_vehicle(msg, addr, now_s):
                 self.metrics.other_address += 1
                 continue
             comp.handle(msg, now_s)
+            prof.lap("companion")
             if claims_vehicle and msg.get_type() == "TIMESYNC" and msg.get_srcComponent() == 1:
                 self.timesync.handle(int(msg.tc1), int(msg.ts1), now_s)
                 ans = self.timesync_answers.answer(int(msg.tc1), int(msg.ts1), now_s, self.t0_s)
                 if ans is not None:
                     out += self._send(mavlink2.MAVLink_timesync_message(*ans))
+                prof.lap("timesync")
             self._observe_state()
+            prof.lap("estimator")
             if v is None and comp.vehicle is not None:  # this heartbeat selected the vehicle: pin it
                 self.vehicle_addr = addr
                 self._vehicle_rx_s = now_s
@@ -620,10 +641,12 @@ class GuidanceLoop:
         if self.companion.vehicle is None and self.udp_out is None:
             return []
         out = self._send(heartbeat_message())
+        self.profile.lap("encode")
         if out:
             self.metrics.heartbeat_sent_s.append(now_s)
             if self.companion.vehicle is not None:  # a TIMESYNC request: the link's round trip
                 out += self._send(mavlink2.MAVLink_timesync_message(0, self.timesync.request(now_s)))
+                self.profile.lap("timesync")
         return out
 
     # ------------------------------------------------------------------ the tick
@@ -636,11 +659,14 @@ class GuidanceLoop:
     def tick(self, now_s: float) -> TickStart:
         """Start a control tick at ``now_s``: companion decision, commands, the solve to run."""
         self._now_s = now_s
+        prof = self.profile
+        prof.period()  # the control period since the last tick ends here
         if self._tick is not None:  # the shell never finished the last tick: nothing of it was sent
             self._abandon_tick(now_s)
         plan = self.companion.tick(now_s)
         for level, text in plan.events:
             getattr(log, level)(text)
+        prof.lap("companion")
         out: list[Transmit] = []
         v = self.companion.vehicle
         for req in plan.commands:
@@ -650,12 +676,17 @@ class GuidanceLoop:
                     self.metrics.commands += 1
                     log.debug("sent %s (confirmation %d)", req.label, req.confirmation)
                 out += sent
+        prof.lap("encode")
         measured = plan
         if plan.action is Action.GUIDE:
+            prof.guided()
             plan = self._compensated(plan, now_s)
-        tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s(), params=self.params)
+            prof.lap("prediction")
+        tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s(), params=self.params,
+                   sample_rx_s=self.companion.state_rx_s)
         self._tick = tk
         if plan.action is not Action.GUIDE:
+            prof.lap("companion")
             return TickStart(tuple(out), None, 0.0)
         assert plan.x is not None
         if self.law == "lbsc":  # the baseline law: computed in finish_tick, the worker is not used
@@ -672,6 +703,7 @@ class GuidanceLoop:
         self._in_flight = job.job_id
         self._in_flight_epoch = self._epoch
         tk.job = job
+        prof.lap("companion")
         return TickStart(tuple(out), job, self.wait_s)
 
     def solve_finished(self, job_id: int, result: StepResult | None, t_p_s: float, error: str,
@@ -693,6 +725,7 @@ class GuidanceLoop:
         if (result is not None and result.plan is not None and result.plan.success
                 and self._in_flight_epoch == self._epoch):  # no tick stopped guiding meanwhile
             self.previous = result.plan
+        self.profile.lap("handoff")
 
     def finish_tick(self, now_s: float) -> TickEnd:
         """End the tick at ``now_s`` (its result arrived or the wait cap passed)."""
@@ -717,6 +750,7 @@ class GuidanceLoop:
                 rec, status = self._record(tk, np.zeros(4))
             elif self.companion.vehicle is not None:
                 rec, status = self._record(tk, np.full(4, np.nan))
+            self.profile.lap("record")
         phase = self.companion.phase
         if self.finished_at_s is None and phase in (Phase.FINISHED, Phase.LANDING, *_ENDED):
             self.finished_at_s = now_s
@@ -754,6 +788,7 @@ class GuidanceLoop:
                        ) -> tuple[list[Transmit], TickRecord | None, TickStatus | None]:
         plan = tk.plan
         assert plan.x is not None
+        prof = self.profile
         x, t_ref = plan.x, plan.t_ref_s
         res: StepResult | None = None
         t_p = math.nan
@@ -773,7 +808,9 @@ class GuidanceLoop:
                 else:
                     res = done.result
         elif tk.law_lbsc:  # controller.law = "lbsc": sat h(x), the fallback's own law, is the command
+            prof.lap("handoff")
             res = self._fallback(x, t_ref, self.cfg.reference.rate_max, status="lbsc", params=tk.params)
+            prof.lap("law")
         law = "LBSC" if tk.law_lbsc else "NMPC"  # the log names the law that was meant to fly
         if res is not None:
             u = res.command
@@ -784,9 +821,11 @@ class GuidanceLoop:
                 self.metrics.failed_solves += 1
                 reason = res.diag.reason or f"{law} {res.diag.status}"
         if res is None:
+            prof.lap("handoff")
             fb = self._fallback(x, t_ref, self.progress.rate, status="fallback", reason=reason,
                                 horizon=self.horizon, params=tk.params)
             res = dataclasses.replace(fb, diag=dataclasses.replace(fb.diag, fallback=True))
+            prof.lap("law")
         if res.diag.fallback:
             # what flies instead: sat h(x), or zero velocity when h(x) cannot be computed either
             # (Guidance's invalid-state result); under law = "lbsc" h(x) is the law itself
@@ -804,20 +843,27 @@ class GuidanceLoop:
         if not self.companion.may_command():  # the pilot took over while we were solving
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
             self._set_rate(tk.now_s, 0.0)
+            prof.lap("companion")
             rec, status = self._record(tk, np.full(4, np.nan), res, waited_ms, t_p)
+            prof.lap("record")
             return [], rec, status
         # progress: from the tick on the reference advances at the rate the flown command was
         # computed for (the NMPC's ŝ₀, or the fallback's: the last rate)
         self._set_rate(tk.now_s, res.rate)
         u = self._as_sent(res.command)
+        prof.lap("companion")
         out = self._send_setpoint(u, now_s, float(x[3]))
+        prof.lap("encode")
         if out:
             self.metrics.guided_setpoint_s.append(now_s)
+            self.metrics.telemetry_to_setpoint_ms.add((now_s - tk.sample_rx_s) * 1e3)
             self._sent(u, now_s)
+            prof.lap("estimator")
             if res.diag.finished and not self.controller_finished:
                 self.controller_finished = res.diag.finished
                 log.info("the controller ended the flight at t = %.2f s: %s", t_ref, res.diag.finished)
         rec, status = self._record(tk, u, res, waited_ms, t_p)
+        prof.lap("record")
         return out, rec, status
 
     def _fallback(self, x: NDArray[np.float64], t_ref: float, rate: float, **kw: Any) -> StepResult:
@@ -962,6 +1008,8 @@ class GuidanceLoop:
             "codec": {"datagrams": st.datagrams, "messages": st.messages, "bad": st.bad},
             "companion": self.companion.stats.as_dict(),
             "link": self.metrics.as_dict(),
+            "telemetry_to_setpoint_ms": self.metrics.latency_dict(),
+            "profile": self.profile.as_dict(),
             "timesync": {**self.timesync.as_dict(),
                          "vehicle_requests_answered": self.timesync_answers.answered,
                          "vehicle_requests_dropped": self.timesync_answers.dropped},
