@@ -456,6 +456,10 @@ class ServiceConfig:
         3, "--engage auto: refuse (phase refused, the vehicle's STATUSTEXT quoted) after this many arm or "
         "mode requests the vehicle refused or left unanswered", ge=1, le=20,
     )
+    status_rate_hz: float = _r(
+        2.0, "NAMED_VALUE_FLOAT to the ground station (solve time, N, tracking error, progress; Hz; 0 = off)",
+        ge=0.0, le=50.0,
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -662,6 +666,11 @@ def _range_text(md: Mapping[str, Any]) -> str:
         if k in md:
             parts.append(f"{sym} {md[k]:g}")
     return " and ".join(parts)
+
+
+def range_text(md: Mapping[str, Any]) -> str:
+    """A field's allowed range as text (``"> 0 and <= 1e+07"``; "" when unbounded)."""
+    return _range_text(md)
 
 
 def _check_range(value: float, md: Mapping[str, Any], file: str, key: str) -> None:

@@ -11,7 +11,9 @@ A reboot of the simulated autopilot restarts the heartbeat sequence number.
 
 Peers: the ``--udp`` target (if any) is permanent; every address that sends a valid MAVLink
 frame becomes a peer for :data:`PEER_TIMEOUT_S` after its last frame.  Streams go to every
-peer, replies (COMMAND_ACK, requested messages) only to the sender.
+peer, replies (COMMAND_ACK, requested messages) only to the sender.  Frames addressed to another
+peer (a ground station's PARAM_SET to the companion's component, the companion's STATUSTEXT) are
+forwarded to it as an autopilot routes between its links (:mod:`mavguide_sim.routing`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import IO
 
 from mavguide.link.codec import MavlinkCodec
 from mavguide_sim.link import LinkModel, links_from_config
+from mavguide_sim.routing import Router
 from mavguide_sim.simulation import Simulation, TruthRow
 from mavguide_sim.telemetry import Outgoing
 
@@ -112,6 +115,8 @@ class SimServer:
         self.bind = bind
         self.target = target
         self.peers: dict[Addr, float] = {}
+        #: forwards between peers what is addressed to another of them (a GCS <-> a companion)
+        self.router = Router(codec.system_id)
         self.transport: asyncio.DatagramTransport | None = None
         self.sent = 0
         self.started = asyncio.Event()
@@ -151,6 +156,8 @@ class SimServer:
         now = asyncio.get_running_loop().time()
         self.peers[addr] = now
         for m in msgs:
+            for dest in self.router.forward(m, addr, self._destinations()):
+                self._transmit(bytes(m.get_msgbuf()), dest)
             self._send(self.sim.receive(m, now), addr)
 
     def _send(self, out: list[Outgoing], reply_to: Addr | None) -> None:
@@ -197,6 +204,7 @@ class SimServer:
         for addr, t in list(self.peers.items()):
             if now - t > PEER_TIMEOUT_S:
                 del self.peers[addr]
+                self.router.forget(addr)
                 log.info("peer %s:%d silent for %.0f s; no longer streaming to it", *addr, PEER_TIMEOUT_S)
 
     async def run(self) -> None:

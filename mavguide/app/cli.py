@@ -139,6 +139,10 @@ def _daemon_parser(prog: str = "mavguide") -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="MAVLink 2 signing key file (64 hex characters, or a passphrase as MAVProxy's "
                          "'signing setup'): sign everything sent, refuse unsigned vehicle traffic")
+    ap.add_argument("--params-file", type=Path, default=None, metavar="FILE",
+                    help="where a ground station's parameter save (MG_SAVE = 1, MAV_CMD_PREFLIGHT_STORAGE) "
+                         "writes the changed values as TOML (default LOG_DIR/params.toml; without "
+                         "either a save is refused)")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="debug detail (per tick)")
     return ap
 
@@ -161,7 +165,8 @@ def _service_options(a: argparse.Namespace, label: str = "daemon") -> Any:
         raise MavguideError(f"--system-id {a.system_id} out of range 1..255")
     return ServiceOptions(listen=a.udp, udp_out=a.udp_out, engage=a.engage, system_id=a.system_id,
                           log_dir=a.log_dir, exit_after_finish_s=a.exit_after_finish, label=label,
-                          signing_key=_signing_key(a.signing_key), serial=a.serial)
+                          signing_key=_signing_key(a.signing_key), serial=a.serial,
+                          params_file=a.params_file or (a.log_dir / "params.toml" if a.log_dir else None))
 
 
 def _cmd_daemon(argv: Sequence[str]) -> int:

@@ -80,6 +80,7 @@ class ServiceOptions:
     label: str = "daemon"
     signing_key: bytes | None = None  # MAVLink 2 signing (--signing-key FILE)
     serial: tuple[str, int] | None = None  # (device, baud): a serial link instead of UDP
+    params_file: Path | None = None  # where a ground station's parameter save is written (TOML)
 
 
 #: The "address" of the vehicle on a serial link (one peer; the loop's pinning still applies).
@@ -264,6 +265,27 @@ class _Service:
             self.recorder.frame(data, self.epoch_s + now)
             self.prof.lap("recorder")
         self.send(self.loop.datagram_received(data, (addr[0], addr[1]), now))
+        self.save_params()
+
+    def save_params(self) -> None:
+        """A parameter save the ground station asked for: the TOML overlay to ``params_file``
+        (a small file, written atomically on the event loop), then its STATUSTEXT and ACK."""
+        req = self.loop.take_param_save()
+        if req is None:
+            return
+        path = self.opts.params_file
+        if path is None:
+            ok, detail = False, "no parameter file (start the daemon with --log-dir or --params-file)"
+        else:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(path.name + ".tmp")
+                tmp.write_text(req.text)
+                tmp.replace(path)
+                ok, detail = True, str(path)
+            except OSError as exc:
+                ok, detail = False, f"{path}: {exc}"
+        self.send(self.loop.param_file_written(req, ok, detail, self.clock()))
 
     def on_serial_readable(self) -> None:
         """The serial device has bytes: hand them to the loop as the next chunk of the stream."""
@@ -282,6 +304,7 @@ class _Service:
                 self.recorder.frame(bytes(frame.get_msgbuf()), self.epoch_s + now)
             self.prof.lap("recorder")
         self.send(self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True))
+        self.save_params()
 
     def send(self, transmits: Iterable[Transmit]) -> None:
         for data, addr in transmits:

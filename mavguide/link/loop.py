@@ -66,10 +66,11 @@ from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
 from mavguide.control.progress import ProgressClock
-from mavguide.control.reference import Reference, at_rate, contour_lag
+from mavguide.control.reference import PathError, Reference, at_rate, contour_lag
 from mavguide.control.runtime import RuntimeParams
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.companion import Action, Companion, Phase, TickPlan
+from mavguide.link.gcs import GroundStation, SaveRequest, event_severity, system_status
 from mavguide.link.messages import (
     COMPANION_COMPONENT_ID,
     SETPOINT_YAW_RATE_LIMIT_RAD_S,
@@ -253,6 +254,8 @@ def run_job(job: SolveJob, controller: Controller) -> StepResult:
                 u_prev=job.u_prev, params=job.params, rate_prev=job.rate_prev)
 
 
+#: phases in which the ground station gets NAMED_VALUE_FLOAT (a flight in progress)
+_FLYING = (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.LANDING, Phase.FINISHED)
 #: phases a flight never leaves by itself (restart the daemon to fly again)
 _ENDED = (Phase.TAKEOVER, Phase.FAILSAFE, Phase.LOST, Phase.REBOOT, Phase.REFUSED)
 
@@ -447,6 +450,10 @@ class GuidanceLoop:
         #: the problem's run-time parameters (weights, λ, k, timing law); a change takes effect
         #: from the next tick (the one in progress keeps its own): :meth:`set_params`
         self.params = RuntimeParams.from_config(cfg)
+        #: parameters, STATUSTEXT and NAMED_VALUE_FLOAT for the ground station (component 191)
+        self.gcs = GroundStation(cfg, speed_factor_max=self._speed_factor_max(),
+                                 named_value_rate_hz=svc.status_rate_hz)
+        self._outbox: list[Any] = []  # STATUSTEXTs raised between the entry points, sent by the next
         # earlier values and the reference time they were replaced at: a logged sample older than
         # a change is compared with the reference of the timing law in force when it was taken
         self._params_before: list[tuple[float, RuntimeParams]] = []
@@ -463,6 +470,61 @@ class GuidanceLoop:
         if math.isfinite(t_ref):
             self._params_before = [*self._params_before[-7:], (t_ref, self.params)]
         self.params = params
+
+    def _speed_factor_max(self) -> float:
+        """2 when the path passes Assumption 3.1 over twice its configured θ range (so any v_t up
+        to twice the configured one keeps it for the whole flight), else 1 (slower only)."""
+        try:
+            self.lbsc.reference.validate(2.0 * (self.cfg.reference.duration_s + 10.0 * self.dt_s))
+        except (PathError, AttributeError, NotImplementedError):  # the identification hold point: no path
+            return 1.0
+        return 2.0
+
+    def apply_params(self, params: RuntimeParams, now_s: float) -> None:
+        """:meth:`set_params`, and the end of the flight moved so the path still ends where it was
+        configured to (θ_end = configured v_t · ``reference.duration_s``) after a speed change."""
+        old = self.params
+        self.set_params(params, now_s)
+        if (params.speed, params.phase) != (old.speed, old.phase):
+            theta_end = self.gcs.params.configured.speed * self.cfg.reference.duration_s
+            self.companion.duration_s = (theta_end - params.phase) / params.speed
+
+    def _status(self, severity: int, text: str) -> None:
+        """A STATUSTEXT for the ground station (sent with the next datagrams)."""
+        self._outbox += self.gcs.statustext(severity, text)
+
+    def _flush(self) -> list[Transmit]:
+        out: list[Transmit] = []
+        for m in self._outbox:
+            out += self._send(m)
+        self._outbox = []
+        return out
+
+    def _ground_station(self, msg: Any, now_s: float) -> list[Transmit]:
+        """A message for our component (parameters, a command to 191): answers and new values."""
+        msgs, params = self.gcs.handle(msg, self.codec.system_id, self.params, self.reference_time_s(now_s))
+        if params is not None:
+            self.apply_params(params, now_s)
+        out: list[Transmit] = []
+        for m in msgs:
+            if m.get_type() == "STATUSTEXT":
+                log.info("ground station: %s", m.text)
+            out += self._send(m)
+        return out
+
+    def take_param_save(self) -> SaveRequest | None:
+        """A parameter save the ground station asked for (MG_SAVE = 1, MAV_CMD_PREFLIGHT_STORAGE):
+        the shell writes ``text`` to its parameter file and reports with :meth:`param_file_written`."""
+        return self.gcs.take_save()
+
+    def param_file_written(self, req: SaveRequest, ok: bool, detail: str, now_s: float) -> list[Transmit]:
+        """The shell wrote the parameter file (``detail``: its path) or could not (the error)."""
+        self._now_s = now_s
+        (log.info if ok else log.warning)("parameters %s: %s", "saved" if ok else "not saved", detail)
+        out: list[Transmit] = []
+        for m in self.gcs.saved(req, ok, detail, self.params):
+            out += self._send(m)
+        return out
 
     def reference_time_s(self, now_s: float) -> float:
         """The reference time at ``now_s`` (s since engage; NaN before the engage)."""
@@ -498,6 +560,8 @@ class GuidanceLoop:
                 continue
             comp.handle(msg, now_s)
             prof.lap("companion")
+            if not claims_vehicle:
+                out += self._ground_station(msg, now_s)
             if claims_vehicle and msg.get_type() == "TIMESYNC" and msg.get_srcComponent() == 1:
                 self.timesync.handle(int(msg.tc1), int(msg.ts1), now_s)
                 ans = self.timesync_answers.answer(int(msg.tc1), int(msg.ts1), now_s, self.t0_s)
@@ -640,7 +704,7 @@ class GuidanceLoop:
         self._now_s = now_s
         if self.companion.vehicle is None and self.udp_out is None:
             return []
-        out = self._send(heartbeat_message())
+        out = self._send(heartbeat_message(system_status(self.companion.phase)))
         self.profile.lap("encode")
         if out:
             self.metrics.heartbeat_sent_s.append(now_s)
@@ -664,10 +728,17 @@ class GuidanceLoop:
         if self._tick is not None:  # the shell never finished the last tick: nothing of it was sent
             self._abandon_tick(now_s)
         plan = self.companion.tick(now_s)
+        comp = self.companion
         for level, text in plan.events:
             getattr(log, level)(text)
+            ended = comp.phase if comp.phase in _ENDED and text == comp.reason else None
+            sev = event_severity(level, text, ended)
+            if sev is not None:
+                self._status(sev, text)
         prof.lap("companion")
-        out: list[Transmit] = []
+        out: list[Transmit] = self._flush()
+        for m in self.gcs.params.poll(self.params):  # the rest of a parameter list request
+            out += self._send(m)
         v = self.companion.vehicle
         for req in plan.commands:
             if v is not None:
@@ -751,6 +822,10 @@ class GuidanceLoop:
             elif self.companion.vehicle is not None:
                 rec, status = self._record(tk, np.full(4, np.nan))
             self.profile.lap("record")
+        if (rec is not None and status is not None and self.companion.vehicle is not None
+                and self.companion.phase in _FLYING):
+            out += self._named_values(rec, status, now_s)
+        out += self._flush()
         phase = self.companion.phase
         if self.finished_at_s is None and phase in (Phase.FINISHED, Phase.LANDING, *_ENDED):
             self.finished_at_s = now_s
@@ -763,6 +838,23 @@ class GuidanceLoop:
             # (--exit-after-finish, mavguide demo) exits instead of waiting for ever
             exit_reason = f"flight ended ({phase})" if phase in _ENDED else "flight finished"
         return TickEnd(tuple(out), rec, status, exit_reason)
+
+    def _named_values(self, rec: TickRecord, status: TickStatus, now_s: float) -> list[Transmit]:
+        """NAMED_VALUE_FLOAT at ``service.status_rate_hz``: t_p (ms), N, ‖p − p_r‖ (m), progress
+        along the path (0–1: reference time over the flight's duration), 1 on an h(x) tick."""
+        if self.cfg.service.status_rate_hz <= 0 or not self.gcs.named.due(now_s):
+            return []
+        guided = rec.action == str(Action.GUIDE)
+        t_ref = rec.t_ref_s
+        progress = (min(max(t_ref / self.companion.duration_s, 0.0), 1.0)
+                    if math.isfinite(t_ref) and self.companion.duration_s > 0 else math.nan)
+        values = [("MG_TP_MS", rec.t_p_ms), ("MG_N", float(rec.horizon) if guided else math.nan),
+                  ("MG_ERR_M", status.pos_err_m), ("MG_PROG", progress),
+                  ("MG_FB", float(rec.fallback) if guided else math.nan)]
+        out: list[Transmit] = []
+        for m in self.gcs.named.messages(now_s, self._boot_ms(now_s), values):
+            out += self._send(m)
+        return out
 
     def _drop_plan(self) -> None:
         """A tick that did not guide: no warm start from before it (nor from a solve still in
@@ -834,11 +926,15 @@ class GuidanceLoop:
             self.fallback_warn.warn(now_s, "%s at t = %.2f s: %s", what, t_ref, res.diag.reason or reason)
             if self.fallback_run == 0:
                 self.fallback_since = t_ref
+                self._status(mavlink2.MAV_SEVERITY_WARNING,
+                             f"{what} at t = {t_ref:.1f} s: {res.diag.reason or reason}")
             self.fallback_run += 1
         elif self.fallback_run:
+            again = "NMPC solves again" if law == "NMPC" else "LBSC law flies again"
             log.warning("%s at t = %.2f s after %d fallback tick(s) since t = %.2f s",
-                        "NMPC solves again" if law == "NMPC" else "LBSC law flies again",
-                        t_ref, self.fallback_run, self.fallback_since)
+                        again, t_ref, self.fallback_run, self.fallback_since)
+            self._status(mavlink2.MAV_SEVERITY_INFO,
+                         f"{again} at t = {t_ref:.1f} s after {self.fallback_run} fallback tick(s)")
             self.fallback_run = 0
         if not self.companion.may_command():  # the pilot took over while we were solving
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
@@ -1013,6 +1109,10 @@ class GuidanceLoop:
             "timesync": {**self.timesync.as_dict(),
                          "vehicle_requests_answered": self.timesync_answers.answered,
                          "vehicle_requests_dropped": self.timesync_answers.dropped},
+            "ground_station": {"param_sets": self.gcs.params.sets, "param_refused": self.gcs.params.refused,
+                               "param_saves": self.gcs.saves, "statustexts": len(self.gcs.text.sent),
+                               "named_values": self.gcs.named.sent,
+                               "params": dataclasses.asdict(self.params)},
             "signing": None if not self.signing else {
                 "refused": int(self.codec.mav.signing.reject_count),
                 "bad_signature": int(self.codec.mav.signing.badsig_count),

@@ -225,11 +225,11 @@ def setpoint_message(sp: VelocitySetpoint, *, target_system: int, time_boot_ms: 
     )
 
 
-def heartbeat_message() -> Any:
-    """The companion's HEARTBEAT: ONBOARD_CONTROLLER (18), autopilot INVALID (8), ACTIVE."""
+def heartbeat_message(system_status: int = mavlink2.MAV_STATE_ACTIVE) -> Any:
+    """The companion's HEARTBEAT: ONBOARD_CONTROLLER (18), autopilot INVALID (8), base and custom
+    mode 0, ``system_status`` a MAV_STATE (:func:`mavguide.link.gcs.system_status` of the phase)."""
     return mavlink2.MAVLink_heartbeat_message(
-        mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-        mavlink2.MAV_STATE_ACTIVE, 3,
+        mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, system_status, 3,
     )
 
 

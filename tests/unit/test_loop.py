@@ -257,7 +257,8 @@ def test_pilot_takeover_during_the_solve_sends_nothing_then_stops_for_good() -> 
     assert np.all(np.isnan(end.record.u))
     for _ in range(10):
         msgs, _end, job = b.step()
-        assert msgs == []
+        # nothing but the ground station's STATUSTEXT naming the takeover
+        assert [m for m in msgs if m.get_type() != "STATUSTEXT"] == []
         assert job is None
     assert "pilot takeover (mode POSCTL)" in b.loop.companion.reason
     assert b.loop.stop("signal", b.t) == []  # not ours any more: no final setpoint
@@ -1081,7 +1082,7 @@ def test_law_lbsc_keeps_every_failsafe() -> None:
     assert np.all(np.isnan(end.record.u))
     for _ in range(5):
         msgs, _end, _job = t.step()
-        assert msgs == []
+        assert [m for m in msgs if m.get_type() != "STATUSTEXT"] == []  # the takeover's text only
     assert "pilot takeover" in t.loop.companion.reason
 
 
