@@ -34,6 +34,7 @@ __all__ = [
     "HorizonConfig",
     "IdentifyConfig",
     "LinkConfig",
+    "MissionConfig",
     "ModelParams",
     "NoiseSpec",
     "ObstacleConfig",
@@ -290,6 +291,10 @@ class ReferenceConfig:
     max_start_distance_m: float = _r(
         2.0, "daemon, origin = absolute: refuse to engage farther than this from S(0) (m)", gt=0.0, le=1e4
     )
+    source: Literal["config", "mission"] = _r(
+        "config", "daemon: the path from this section, or the vehicle's mission ([mission]: downloaded "
+        "with the mission protocol, a spline through its waypoints from the takeoff point, absolute)"
+    )
 
     @property
     def rate_max(self) -> float:
@@ -305,13 +310,55 @@ class ReferenceConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ObstacleConfig:
-    """Obstacle penalty (6): λ / (1 + exp(−k·d)), d = r_s² − dist²."""
+    """Obstacle penalty (6): λ / (1 + exp(−k·d)); d = r_s² − dist² (sphere, cylinder) or
+    d = r_s² − σ·√(σ² + ε²) with σ the smooth signed distance to a polygon (or, for an
+    ``inclusion``, from inside to its boundary): :mod:`mavguide.control.obstacles`."""
 
-    shape: Literal["sphere", "cylinder"] = _r("sphere", "sphere (3-D distance) or vertical cylinder")
-    center_m: tuple[float, float, float] = _r(doc="centre (ENU, m); a cylinder ignores z")
-    safe_radius_m: float = _r(0.25, "safety distance r_s (m)", gt=0.0, le=100.0)
+    shape: Literal["sphere", "cylinder", "polygon"] = _r(
+        "sphere", "sphere (3-D distance), vertical cylinder, or vertical prism over a convex polygon")
+    center_m: tuple[float, float, float] = _r(doc="centre (ENU, m); a cylinder or a polygon ignores z")
+    safe_radius_m: float = _r(
+        0.25, "safety distance r_s (m): from the centre (sphere, cylinder) or from the polygon's sides",
+        gt=0.0, le=1000.0)
     weight: float = _r(2000.0, "λ", ge=0.0, le=1e9)
     sharpness: float = _r(5.0, "k", gt=0.0, le=1e4)
+    vertices_m: tuple[tuple[float, float], ...] = _r(
+        (), "polygon: convex polygon's vertices (ENU x, y, m) relative to center_m, in order (>= 3)",
+        ge=-1e5, le=1e5)
+    inclusion: bool = _r(
+        False, "cylinder or polygon: keep inside it (a soft boundary: the penalty rises within r_s of "
+        "the edge and beyond it) instead of out of it")
+    radius_m: float = _r(0.0, "inclusion cylinder: radius R of the allowed circle (m; r_s is the margin)",
+                         ge=0.0, le=1e5)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MissionConfig:
+    """``reference.source = "mission"``: the vehicle's mission as the path, its fence as obstacles.
+
+    The path is a natural cubic spline (θ = length along the chords) through the takeoff point
+    (home at the NAV_TAKEOFF altitude, else at the first waypoint's) and every position item, in
+    the estimator's local frame through the EKF origin; its speed is DO_CHANGE_SPEED's ground
+    speed where the mission sets one, else ``speed_m_s``; the flight ends at the last waypoint
+    (``service.on_finish`` = land when the mission ends with NAV_LAND or RTL).  Fence exclusion
+    circles become vertical cylinders, exclusion polygons polygonal prisms (non-convex ones split
+    into triangles), the inclusion zone a soft boundary (convex polygons and circles).
+    """
+
+    speed_m_s: float = _r(0.5, "path speed where the mission sets none (m/s)", gt=0.0, le=20.0)
+    max_speed_m_s: float | None = _r(
+        None, "cap on a mission's speeds (m/s); default 0.8·controller.u_max", gt=0.0, le=20.0)
+    fence: bool = _r(True, "take the vehicle's fence as obstacles")
+    fence_margin_m: float = _r(0.5, "r_s of every fence obstacle: the distance kept from its edge (m)",
+                               gt=0.0, le=100.0)
+    fence_weight: float = _r(2000.0, "λ of every fence obstacle", gt=0.0, le=1e9)
+    fence_steepness_per_m: float = _r(
+        4.0, "penalty steepness across a fence edge (1/m): each obstacle's k = this / (2·r_s)",
+        gt=0.0, le=100.0)
+    timeout_s: float = _r(1.5, "mission protocol: a request without answer is sent again after (s)",
+                          gt=0.0, le=30.0)
+    retries: int = _r(5, "mission protocol: re-sends before a download fails", ge=0, le=50)
+    check_s: float = _r(5.0, "download the plans again this often to notice a change (s)", gt=0.0, le=600.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -650,6 +697,7 @@ class Config:
     service: ServiceConfig = _r(ServiceConfig(), "daemon")
     sim: SimConfig = _r(SimConfig(), "simulator")
     identify: IdentifyConfig = _r(IdentifyConfig(), "mavguide identify")
+    mission: MissionConfig = _r(MissionConfig(), "reference.source = 'mission': the vehicle's plans")
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
 
@@ -811,6 +859,40 @@ def _check_cross(cfg: Config, file: str) -> None:
         if o.sharpness * o.safe_radius_m**2 > 700.0:
             _fail(file, f"obstacles[{i}].sharpness",
                   f"k·r_s² = {o.sharpness * o.safe_radius_m**2:g} overflows exp(); allowed: <= 700")
+        if o.shape == "polygon":
+            why = polygon_problem(o.vertices_m)
+            if why:
+                _fail(file, f"obstacles[{i}].vertices_m", why)
+        elif o.vertices_m:
+            _fail(file, f"obstacles[{i}].vertices_m", f"only a polygon has vertices (shape = {o.shape!r})")
+        if o.inclusion and o.shape == "cylinder" and not o.radius_m > o.safe_radius_m:
+            _fail(file, f"obstacles[{i}].radius_m",
+                  f"an inclusion cylinder needs radius_m > safe_radius_m (the margin), got {o.radius_m:g}")
+        if o.inclusion and o.shape == "sphere":
+            _fail(file, f"obstacles[{i}].inclusion",
+                  "a sphere cannot be an inclusion; allowed: cylinder, polygon")
+
+
+def polygon_problem(vertices: tuple[tuple[float, float], ...]) -> str:
+    """Why ``vertices`` (x, y) do not make a convex polygon ("" when they do): at least 3, no two
+    consecutive alike, every turn the same way (collinear neighbours allowed)."""
+    n = len(vertices)
+    if n < 3:
+        return f"a polygon needs at least 3 vertices, got {n}"
+    sign = 0.0
+    for i in range(n):
+        (x0, y0), (x1, y1), (x2, y2) = vertices[i], vertices[(i + 1) % n], vertices[(i + 2) % n]
+        if math.hypot(x1 - x0, y1 - y0) < 1e-6:
+            return f"vertices {i} and {(i + 1) % n} coincide"
+        cross = (x1 - x0) * (y2 - y1) - (y1 - y0) * (x2 - x1)
+        if abs(cross) < 1e-9:
+            continue
+        if sign and cross * sign < 0:
+            return "the polygon is not convex (split it into convex pieces, one obstacle each)"
+        sign = cross
+    if not sign:
+        return "the vertices are collinear"
+    return ""
 
 
 def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Config:

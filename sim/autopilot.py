@@ -53,6 +53,7 @@ from mavguide.link.frames import body_velocity_from_inertial, inertial_velocity_
 from mavguide.link.modes import ARDUCOPTER_MODES, PX4_MODES, Flavour, decode_set_mode, mode_table
 from mavguide_sim import px4, telemetry
 from mavguide_sim.guided import GuidedLimits, GuidedVelocityControl
+from mavguide_sim.mission import MissionServer, MissionStore
 from mavguide_sim.modes import ARDU_ARMABLE, behaviour_table, mode_names
 from mavguide_sim.position_loops import to_point, track
 from mavguide_sim.setpoints import MAX_SPEED_Z_M_S, Target, parse_setpoint
@@ -124,6 +125,8 @@ class Autopilot:
         The vehicle's true K, τ (heading frame): the simulated attitude (ATTITUDE roll and pitch,
         PX4 1.12.0's BODY_NED rotation) and the takeoff tilt limit need the acceleration a
         command makes; None: level attitude, no tilt limit.
+    missions
+        The stored plans (:class:`mavguide_sim.mission.MissionStore`): survive a reboot.
 
     Notes
     -----
@@ -142,6 +145,7 @@ class Autopilot:
         ground_z_enu_m: float = 0.0,
         powered_up_in_air: bool = False,
         plant: ModelParams | None = None,
+        missions: MissionStore | None = None,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError("system_id must be in 1..255")
@@ -204,6 +208,8 @@ class Autopilot:
         ))
         self._guided_t: float | None = None  # time of the last GUIDED velocity cycle
         self.schedule = StreamSchedule(cfg, now)
+        #: mission / fence / rally storage (kept across reboots by the simulation) and its protocol
+        self.missions = MissionServer(missions if missions is not None else MissionStore(), system_id, now)
         self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0,
                                          "data_stream_requests": 0, "timesync_answers": 0,
                                          "timesync_answers_ignored": 0}
@@ -274,6 +280,8 @@ class Autopilot:
             return []
         if mtype == "TIMESYNC":
             return self._timesync(msg, now)
+        if mtype.startswith("MISSION_"):
+            return self._mission(self.missions.handle(msg, now))
         if mtype == "REQUEST_DATA_STREAM":
             if self.flavour == "ardupilot" and self._for_us(msg):
                 self._request_data_stream(msg, now)
@@ -287,6 +295,13 @@ class Autopilot:
                     self._statustext("EKF3 origin set", mavlink2.MAV_SEVERITY_INFO)
             return self._drain()
         return []
+
+    def _mission(self, out: list[Outgoing]) -> list[Outgoing]:
+        """The mission server's messages and its STATUSTEXTs (:mod:`mavguide_sim.mission`)."""
+        for severity, text in self.missions.texts:
+            self._statustext(text, severity)
+        self.missions.texts.clear()
+        return out + self._drain()
 
     def _timesync(self, msg: Msg, now: float) -> list[Outgoing]:
         """Answer a TIMESYNC request (tc1 == 0) on the link it came from: tc1 = our time since
@@ -828,8 +843,8 @@ class Autopilot:
         return self.schedule.streams
 
     def next_due(self) -> float:
-        """Earliest time (monotonic s) a telemetry stream is due; inf if all are disabled."""
-        return self.schedule.next_due()
+        """Earliest time (monotonic s) a telemetry stream or the mission server is due."""
+        return min(self.schedule.next_due(), self.missions.next_due())
 
     def telemetry(self, now: float, measured: ArrayLike, true_state: ArrayLike) -> list[Outgoing]:
         """Streams due at ``now``: one message each, built from the measured state (8,)."""
@@ -840,6 +855,8 @@ class Autopilot:
             m = build(mid, self, now, meas)
             if m is not None:
                 out.append(Outgoing(m, "all"))
+        if self.missions.next_due() <= now:
+            out += self._mission(self.missions.poll(now))
         return out
 
     def heartbeat(self) -> Msg:

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from mavguide.config import Config
 from mavguide_sim.autopilot import Autopilot
 from mavguide_sim.estimator import Estimator
+from mavguide_sim.mission import MissionStore
 from mavguide_sim.telemetry import Outgoing
 from mavguide_sim.vehicle import TruthVehicle
 
@@ -115,8 +116,11 @@ class Simulation:
         )
         self._estimator_seed = sim.seed + 7919  # [sim] seed: the truth's noise stream is untouched
         self.estimator = Estimator(sim, x0[0:3], seed=self._estimator_seed)
+        #: the stored mission, fence and rally plans: kept across a reboot (dataman / EEPROM)
+        self.missions = MissionStore()
         self.autopilot = Autopilot(sim, system_id=system_id, state0=self.estimator.local(x0), now=now,
-                                   ground_z_enu_m=self.estimator.ground_z_enu_m, plant=self.plant)
+                                   ground_z_enu_m=self.estimator.ground_z_enu_m, plant=self.plant,
+                                   missions=self.missions)
         self.t0 = float(now)
         self.steps = 0
         self.on_row = on_row
@@ -171,7 +175,8 @@ class Simulation:
         self.estimator = Estimator(self.cfg, x[0:3], seed=self._estimator_seed + self.boot_count)
         self.estimator.events = []  # scripted events belong to the first boot
         ap = Autopilot(self.cfg, system_id=self.system_id, state0=self.estimator.local(x), now=t_step,
-                       ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True, plant=self.plant)
+                       ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True, plant=self.plant,
+                       missions=self.missions)
         ap._events = []  # the scripted pilot acted on the first boot only
         self.autopilot = ap
         self.boot_count += 1

@@ -24,6 +24,7 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 from mavguide.config import SimConfig
 from mavguide.link.codec import mavlink2
 from mavguide.link.frames import enu_to_ned, state_to_mavlink
+from mavguide.link.geo import to_global
 from mavguide.link.modes import Flavour
 
 __all__ = ["BUILDERS", "ID", "Outgoing", "Stream", "VehicleView", "build", "default_streams", "geodetic"]
@@ -57,6 +58,7 @@ ID = {
     "LOCAL_POSITION_NED": mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
     "GLOBAL_POSITION_INT": mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+    "GPS_GLOBAL_ORIGIN": mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     "EXTENDED_SYS_STATE": mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
     "AUTOPILOT_VERSION": mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
     "ODOMETRY": mavlink2.MAVLINK_MSG_ID_ODOMETRY,
@@ -76,7 +78,6 @@ SENSORS = (
 )
 PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 
-EARTH_RADIUS_M = 6_378_137.0
 
 
 class VehicleView(Protocol):
@@ -143,10 +144,10 @@ def timesync_rate_hz(cfg: SimConfig) -> float:
 
 
 def geodetic(cfg: SimConfig, pos_enu_m: NDArray[np.float64]) -> tuple[int, int, int]:
-    """ENU position -> (lat degE7, lon degE7, alt mm AMSL), flat earth about the origin."""
-    lat0 = math.radians(cfg.home_lat_deg)
-    lat = cfg.home_lat_deg + math.degrees(pos_enu_m[1] / EARTH_RADIUS_M)
-    lon = cfg.home_lon_deg + math.degrees(pos_enu_m[0] / (EARTH_RADIUS_M * math.cos(lat0)))
+    """Local ENU position -> (lat degE7, lon degE7, alt mm AMSL) about the EKF origin
+    (``sim.home_lat_deg`` …), projected as the flavour's stack projects (:mod:`mavguide.link.geo`)."""
+    lat, lon = to_global((cfg.home_lat_deg, cfg.home_lon_deg), float(pos_enu_m[1]), float(pos_enu_m[0]),
+                         cfg.autopilot)
     alt = cfg.home_alt_m + float(pos_enu_m[2])
     return round(lat * 1e7), round(lon * 1e7), round(alt * 1e3)
 
@@ -208,6 +209,16 @@ def _home_position(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
         lat, lon, alt, float(h_ned[0]), float(h_ned[1]), float(h_ned[2]),
         [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now * 1e6) & 0xFFFFFFFFFFFFFFFF,
     )
+
+
+def _gps_global_origin(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg | None:
+    """The EKF origin (the local frame's 0, 0, 0): PX4 ``streams/GPS_GLOBAL_ORIGIN.hpp`` (the
+    estimator's ``vehicle_local_position`` ref_lat/ref_lon/ref_alt), ArduPilot
+    ``GCS_MAVLINK::send_gps_global_origin`` (``AP_AHRS::get_origin``); none without an origin."""
+    if not v.ekf_origin_set:
+        return None
+    lat, lon, alt = geodetic(v.cfg, np.zeros(3))
+    return mavlink2.MAVLink_gps_global_origin_message(lat, lon, alt, int(now * 1e6) & 0xFFFFFFFFFFFFFFFF)
 
 
 def _local_position_ned(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg | None:
@@ -319,6 +330,7 @@ BUILDERS: dict[int, Builder] = {
     ID["EXTENDED_SYS_STATE"]: _extended_sys_state,
     ID["AUTOPILOT_VERSION"]: _autopilot_version,
     ID["HOME_POSITION"]: _home_position,
+    ID["GPS_GLOBAL_ORIGIN"]: _gps_global_origin,
     ID["LOCAL_POSITION_NED"]: _local_position_ned,
     ID["ATTITUDE"]: _attitude,
     ID["GLOBAL_POSITION_INT"]: _global_position_int,

@@ -230,7 +230,7 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     """The figure :func:`plot_flight` saves (4 × 2 panels; a twin N axis only under the NMPC)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.patches import Circle
+    from matplotlib.patches import Circle, Polygon
 
     fig = Figure(figsize=(10, 13), dpi=72)  # no layout engine: it triples the render time
     fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.3, hspace=0.38)
@@ -252,9 +252,18 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     ax.plot(xr[guided, 0], xr[guided, 1], "--", label="reference")
     for j, ob in enumerate(obstacles):
         c = ob.center_m
-        ax.add_patch(Circle((c[0], c[1]), ob.safe_radius_m, color="tab:red", alpha=0.25,
-                            label="r_s (safety region)" if j == 0 else None))
-        ax.plot(c[0], c[1], "x", color="tab:red", ms=5)
+        label = "r_s (safety region)" if j == 0 else None
+        if ob.shape == "polygon":  # the polygon itself (a fence zone); its margin r_s is not drawn
+            verts = np.asarray(ob.vertices_m, float) + np.asarray(c[0:2], float)
+            ax.add_patch(Polygon(verts, closed=True, fill=not ob.inclusion, color="tab:red",
+                                 alpha=0.25 if not ob.inclusion else 0.8, label=label))
+        elif ob.inclusion:  # an inclusion circle: its boundary, and the margin inside it
+            ax.add_patch(Circle((c[0], c[1]), ob.radius_m, fill=False, color="tab:red", label=label))
+            ax.add_patch(Circle((c[0], c[1]), ob.radius_m - ob.safe_radius_m, fill=False, ls=":",
+                                color="tab:red"))
+        else:
+            ax.add_patch(Circle((c[0], c[1]), ob.safe_radius_m, color="tab:red", alpha=0.25, label=label))
+            ax.plot(c[0], c[1], "x", color="tab:red", ms=5)
     ax.set(xlabel="x east [m]", ylabel="y north [m]", title="path (ENU)")
     ax.axis("equal")
     ax.legend(loc="upper right", fontsize="small")
@@ -367,7 +376,11 @@ def read_obstacles(path: str | Path) -> tuple[ObstacleConfig, ...]:
         data = json.loads(Path(path).read_text())
         return tuple(ObstacleConfig(shape=o["shape"], center_m=tuple(o["center_m"]),
                                     safe_radius_m=float(o["safe_radius_m"]), weight=float(o["weight"]),
-                                    sharpness=float(o["sharpness"])) for o in data.get("obstacles", ()))
+                                    sharpness=float(o["sharpness"]),
+                                    vertices_m=tuple(tuple(v) for v in o.get("vertices_m", ())),
+                                    inclusion=bool(o.get("inclusion", False)),
+                                    radius_m=float(o.get("radius_m", 0.0)))
+                     for o in data.get("obstacles", ()))
     except (OSError, ValueError, KeyError, TypeError):
         return ()
 

@@ -244,6 +244,7 @@ class _Service:
         # the worker owns this controller (and its CasADi solvers); the loop thread uses the
         # GuidanceLoop's own h(x)-only instance so no CasADi object is shared between threads
         # (controller.law = "lbsc": the loop flies h(x) itself; this one then builds no NMPC)
+        self.custom_controller = controller is not None
         self.controller: Controller = controller or Guidance(cfg, controller=cfg.controller.law)
         self.executor = SolverThread()
         self.transport: asyncio.DatagramTransport | None = None
@@ -266,6 +267,7 @@ class _Service:
             self.prof.lap("recorder")
         self.send(self.loop.datagram_received(data, (addr[0], addr[1]), now))
         self.save_params()
+        self.build_plan()
 
     def save_params(self) -> None:
         """A parameter save the ground station asked for: the TOML overlay to ``params_file``
@@ -431,6 +433,7 @@ class _Service:
                 self.report(job.job_id, fut)  # idempotent: the callback may not have run yet
         end = self.loop.finish_tick(self.clock())
         self.send(end.transmits)
+        self.build_plan()
         if end.record is not None:
             if self.recorder is not None:
                 self.recorder.tick(end.record)
@@ -458,28 +461,65 @@ class _Service:
         res, t_p, err = fut.result()
         self.loop.solve_finished(job_id, res, t_p, err, self.clock())
 
-    def prebuild(self) -> int:
-        """Worker thread, at start: build the solver of every horizon Algorithm 1 can pick.
+    def build_plan(self) -> None:
+        """The vehicle's mission is downloaded and placed (``reference.source = "mission"``): build
+        its solvers on the worker thread (the worker's controller, this thread's h(x) law, every
+        horizon Algorithm 1 can pick), then hand them to the loop on the event loop."""
+        plan = self.loop.take_plan_request()
+        if plan is None:
+            return
+        law = plan.cfg.controller.law
+        if self.custom_controller:
+            log.warning("reference.source = 'mission' with a custom controller: the plan flies h(x) only")
 
-        Building one takes longer than a solve; doing it on first use would count as a slow
-        solve in t_p and fly h(x).  Interrupted by shutdown.  Returns the number built.
-        """
-        nmpc = getattr(self.controller, "nmpc", None)
+        def build() -> tuple[Controller, Controller, int]:
+            g: Controller = Guidance(plan.cfg, controller=law)
+            lbsc: Controller = Guidance(plan.cfg, controller="lbsc")
+            return g, lbsc, self._prebuild_for(getattr(g, "nmpc", None), plan.cfg)
+
+        def done(fut: asyncio.Future[tuple[Controller, Controller, int]]) -> None:
+            if fut.cancelled():
+                return
+            if fut.exception() is not None:
+                log.warning("building the mission's solvers failed: %s", fut.exception())
+                return
+            g, lbsc, n = fut.result()
+            if not self.custom_controller:
+                self.controller = g  # the worker is idle: the loop submits nothing until plan_ready
+            if self.recorder is not None:
+                self.recorder.obstacles = tuple(plan.cfg.obstacles)
+            log.debug("mission plan: %d solvers built", n)
+            self.loop.plan_ready(plan, lbsc, self.clock())
+
+        asyncio.get_running_loop().run_in_executor(self.executor, build).add_done_callback(done)
+
+    def _prebuild_for(self, nmpc: Any, cfg: Config) -> int:
+        """Build the solver of every horizon Algorithm 1 can pick for ``cfg`` (worker thread)."""
         if nmpc is None:
             return 0
-        h = self.cfg.horizon
-        ns = range(h.n_min, h.n_max + 1) if h.adaptive else [self.cfg.controller.horizon]
+        h = cfg.horizon
+        ns = range(h.n_min, h.n_max + 1) if h.adaptive else [cfg.controller.horizon]
         log.info("building the solvers of N = %s (%s); guided ticks fly h(x) until they are built",
-                 f"{min(ns)}..{max(ns)}" if len(ns) > 1 else ns[0], self.cfg.controller.solver)
+                 f"{min(ns)}..{max(ns)}" if len(ns) > 1 else ns[0], cfg.controller.solver)
         t0 = time.monotonic()
         built = 0
-        for n in sorted(ns, key=lambda n: abs(n - self.cfg.controller.horizon)):
+        for n in sorted(ns, key=lambda n: abs(n - cfg.controller.horizon)):
             if self.stopping.is_set():
                 break
             nmpc.prebuild(n)  # with fastrti also the rti solver of its retry: no tick builds
             built += 1
         log.info("solvers built: %d horizons in %.1f s", built, time.monotonic() - t0)
         return built
+
+    def prebuild(self) -> int:
+        """Worker thread, at start: build the solver of every horizon Algorithm 1 can pick.
+
+        Building one takes longer than a solve; doing it on first use would count as a slow
+        solve in t_p and fly h(x).  Interrupted by shutdown.  Returns the number built.
+        """
+        if self.cfg.reference.source == "mission":
+            return 0  # the path comes with the vehicle's mission (build_plan)
+        return self._prebuild_for(getattr(self.controller, "nmpc", None), self.cfg)
 
     def prebuilt(self, fut: asyncio.Future[int]) -> None:
         if fut.cancelled():

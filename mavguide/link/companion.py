@@ -267,6 +267,10 @@ class Companion:
         self._takeover_why = ""  # what the takeover saw: "mode POSCTL" / "disarm"
         self._back_in_guided_logged = False  # phase failsafe: the vehicle was seen in OFFBOARD again
         self._failsafe_disarm_logged = False  # phase failsafe: the vehicle disarmed (landed)
+        #: why there is nothing to fly yet ("" when there is): ``reference.source = "mission"``
+        #: before the vehicle's plan is downloaded and built.  An auto engage waits in standby;
+        #: a pilot's engage is refused.
+        self.plan_pending = ""
 
     @property
     def landed_state(self) -> int | None:
@@ -626,6 +630,8 @@ class Companion:
 
     def _auto_sequence(self, v: Vehicle, now_s: float, commands: list[CommandRequest]) -> Action:
         x = self.state()
+        if self.phase is Phase.STANDBY and self.plan_pending:
+            return self._standby_stream_action(v)  # nothing to fly yet: wait (the plan is coming)
         if self.phase is Phase.STANDBY:
             if v.autopilot is Autopilot.PX4 and (refusal := self.engage_seq.refusal(x)):  # before arming
                 return self._terminal(Phase.REFUSED, refusal)
@@ -641,6 +647,8 @@ class Companion:
         return Action.HOLD if step.hold else Action.NONE
 
     def _start_guiding(self, now_s: float, why: str) -> Action:
+        if self.plan_pending:
+            return self._terminal(Phase.REFUSED, f"refused to engage: {self.plan_pending}")
         if refusal := self.engage_seq.refusal(self.state()):
             return self._terminal(Phase.REFUSED, refusal)
         self.phase = Phase.GUIDING

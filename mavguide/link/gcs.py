@@ -88,6 +88,13 @@ class GroundStation:
         self.pending_save: SaveRequest | None = None
         self.saves = 0
 
+    def use_config(self, cfg: Config, *, n_obstacles: int | None = None) -> None:
+        """A new configuration to fly (the vehicle's mission): a new parameter table (its first
+        ``n_obstacles`` obstacles are tunable: the fence's are not), the counters kept."""
+        old = self.params
+        self.params = ParamServer(cfg, speed_factor_max=old.speed_factor_max, n_obstacles=n_obstacles)
+        self.params.sets, self.params.refused = old.sets, old.refused
+
     def statustext(self, severity: int, text: str) -> list[Any]:
         """STATUSTEXT message(s) of ``text``."""
         return self.text.messages(severity, text)

@@ -69,7 +69,7 @@ from mavguide.control.progress import ProgressClock
 from mavguide.control.reference import PathError, Reference, at_rate, contour_lag
 from mavguide.control.runtime import RuntimeParams
 from mavguide.link.codec import MavlinkCodec, mavlink2
-from mavguide.link.companion import Action, Companion, Phase, TickPlan
+from mavguide.link.companion import Action, Autopilot, Companion, Phase, TickPlan
 from mavguide.link.gcs import GroundStation, SaveRequest, event_severity, system_status
 from mavguide.link.messages import (
     COMPANION_COMPONENT_ID,
@@ -80,6 +80,8 @@ from mavguide.link.messages import (
     setpoint_from_command,
     setpoint_message,
 )
+from mavguide.link.mission_plan import MissionPlan
+from mavguide.link.mission_source import MissionSource
 from mavguide.link.signing import enable_signing, signing_timestamp
 from mavguide.link.tick_profile import Histogram, TickProfile
 from mavguide.link.timesync import LinkLatency, TimesyncAnswerer
@@ -454,9 +456,16 @@ class GuidanceLoop:
         self.gcs = GroundStation(cfg, speed_factor_max=self._speed_factor_max(),
                                  named_value_rate_hz=svc.status_rate_hz)
         self._outbox: list[Any] = []  # STATUSTEXTs raised between the entry points, sent by the next
+        #: reference.source = "mission": the vehicle's plans as the path (None: the config's path)
+        self.mission = (MissionSource(cfg, COMPANION_COMPONENT_ID) if cfg.reference.source == "mission"
+                        else None)
+        if self.mission is not None:
+            self.companion.plan_pending = self.mission.pending
+            self._prebuilding = True  # nothing to build until the plan is there
         # earlier values and the reference time they were replaced at: a logged sample older than
         # a change is compared with the reference of the timing law in force when it was taken
         self._params_before: list[tuple[float, RuntimeParams]] = []
+        self._sched_speed: float | None = None  # the mission speed schedule's last value applied
 
     def set_params(self, params: RuntimeParams, now_s: float) -> None:
         """New run-time parameter values (already validated, e.g. by :mod:`mavguide.link.params`)
@@ -562,6 +571,9 @@ class GuidanceLoop:
             prof.lap("companion")
             if not claims_vehicle:
                 out += self._ground_station(msg, now_s)
+            elif self.mission is not None and msg.get_srcComponent() == 1:
+                for m in self.mission.handle(msg, now_s):
+                    out += self._send(m)
             if claims_vehicle and msg.get_type() == "TIMESYNC" and msg.get_srcComponent() == 1:
                 self.timesync.handle(int(msg.tc1), int(msg.ts1), now_s)
                 ans = self.timesync_answers.answer(int(msg.tc1), int(msg.ts1), now_s, self.t0_s)
@@ -697,6 +709,74 @@ class GuidanceLoop:
 
     def worker_ready(self, now_s: float) -> None:
         """The worker finished building the solvers; guided ticks may submit solves."""
+        if self.mission is None or self.mission.flying is not None:
+            self._prebuilding = False
+
+    # ------------------------------------------------------------------ the vehicle's mission
+
+    def _mission_tick(self, now_s: float) -> list[Transmit]:
+        """``reference.source = "mission"``: downloads, a new plan, the speed schedule."""
+        ms = self.mission
+        if ms is None:
+            return []
+        comp = self.companion
+        v = comp.vehicle
+        if v is not None:
+            ms.vehicle(v.system_id, "ardupilot" if v.autopilot is Autopilot.ARDUPILOT else "px4")
+        out: list[Transmit] = []
+        for m in ms.poll(now_s, guiding=comp.engaged_at_s is not None):
+            out += self._send(m)
+        for level, text in ms.events:
+            getattr(log, level)(text)
+            self._status(mavlink2.MAV_SEVERITY_WARNING if level == "warning" else mavlink2.MAV_SEVERITY_INFO,
+                         text)
+        ms.events.clear()
+        comp.plan_pending = ms.pending
+        t_ref = comp.reference_time_s(now_s)
+        if math.isfinite(t_ref) and comp.phase is Phase.GUIDING:
+            v_sched = ms.speed_at(self.params.theta(t_ref))
+            if v_sched is not None and v_sched != self._sched_speed:
+                self._sched_speed = v_sched
+                if v_sched != self.params.speed:
+                    log.info("mission speed %g m/s from θ = %.2f m", v_sched, self.params.theta(t_ref))
+                    self.apply_params(self.params.with_speed(v_sched, t_ref), now_s)
+        return out
+
+    def take_plan_request(self) -> MissionPlan | None:
+        """A mission plan whose solvers the shell should build now (off the event loop: the
+        worker's ``Guidance(plan.cfg)`` and the loop's h(x) instance), then :meth:`plan_ready`."""
+        if self.mission is None:
+            return None
+        plan = self.mission.take_request()
+        if plan is not None:
+            self._prebuilding = True
+        return plan
+
+    def plan_ready(self, plan: MissionPlan, lbsc: Controller, now_s: float) -> None:
+        """The shell built ``plan`` (``lbsc``: its h(x) law for this thread): fly it from the next
+        tick.  Only called while not guiding (:class:`MissionSource` hands plans out then)."""
+        self._now_s = now_s
+        assert self.mission is not None
+        if self.companion.engaged_at_s is not None:
+            log.warning("mission plan built after the engage: not swapped in")
+            return
+        cfg = plan.cfg
+        self.cfg = cfg
+        self.lbsc = lbsc
+        s0 = lbsc.reference.at(0.0)[0]
+        comp = self.companion
+        comp.cfg = cfg.service
+        comp.origin = cfg.reference.origin
+        comp.engage_seq.origin = cfg.reference.origin
+        comp.engage_seq.start_m = (float(s0[0]), float(s0[1]), float(s0[2]))
+        comp.engage_seq.takeoff_alt_m = cfg.service.takeoff_alt_m
+        comp.duration_s = cfg.reference.duration_s
+        self.params = RuntimeParams.from_config(cfg)
+        self._params_before = []
+        self._sched_speed = None
+        self.gcs.use_config(cfg, n_obstacles=len(cfg.obstacles) - plan.n_fence_obstacles)
+        self.mission.built(plan)
+        comp.plan_pending = ""
         self._prebuilding = False
 
     def heartbeat(self, now_s: float) -> list[Transmit]:
@@ -736,7 +816,7 @@ class GuidanceLoop:
             if sev is not None:
                 self._status(sev, text)
         prof.lap("companion")
-        out: list[Transmit] = self._flush()
+        out: list[Transmit] = self._mission_tick(now_s) + self._flush()
         for m in self.gcs.params.poll(self.params):  # the rest of a parameter list request
             out += self._send(m)
         v = self.companion.vehicle

@@ -88,9 +88,11 @@ def _md(cls: type, name: str) -> tuple[dict[str, float], str]:
     return md, str(f.metadata.get("doc", ""))
 
 
-def param_table(cfg: Config, speed_factor_max: float = SPEED_FACTOR_MAX) -> tuple[ParamSpec, ...]:
+def param_table(cfg: Config, speed_factor_max: float = SPEED_FACTOR_MAX,
+                n_obstacles: int | None = None) -> tuple[ParamSpec, ...]:
     """The companion's parameters for configuration ``cfg`` (order = ``param_index``); in flight
-    v_t may be set up to ``speed_factor_max`` times the configured one."""
+    v_t may be set up to ``speed_factor_max`` times the configured one; λ and k of the first
+    ``n_obstacles`` obstacles (default all; a mission's fence obstacles are not tunable)."""
     rows: list[ParamSpec] = []
     for key, short, what, names in (("q_diag", "Q", "Q weight of", _STATE),
                                     ("r_diag", "R", "R weight of", _INPUT),
@@ -106,7 +108,7 @@ def param_table(cfg: Config, speed_factor_max: float = SPEED_FACTOR_MAX) -> tupl
                           "the path is not checked for it), θ stays continuous", md))
     md_w, doc_w = _md(ObstacleConfig, "weight")
     md_k, doc_k = _md(ObstacleConfig, "sharpness")
-    for j, ob in enumerate(cfg.obstacles):
+    for j, ob in enumerate(cfg.obstacles[: n_obstacles]):
         if ob.weight <= 0.0:
             continue  # not in the problem (configured λ = 0): nothing to tune in flight
         rows.append(ParamSpec(f"MG_OB{j + 1}_LAM", f"obstacles[{j}].weight", "REAL32",
@@ -225,10 +227,12 @@ class ParamServer:
     """
 
     def __init__(self, cfg: Config, *, component_id: int = COMPONENT_ID,
-                 speed_factor_max: float = SPEED_FACTOR_MAX) -> None:
+                 speed_factor_max: float = SPEED_FACTOR_MAX, n_obstacles: int | None = None) -> None:
         self.cfg = cfg
         self.component_id = component_id
-        self.table = param_table(cfg, speed_factor_max)
+        self.speed_factor_max = speed_factor_max
+        self.n_obstacles = len(cfg.obstacles) if n_obstacles is None else n_obstacles
+        self.table = param_table(cfg, speed_factor_max, n_obstacles)
         self._by_name = {r.name: i for i, r in enumerate(self.table)}
         self._queue: deque[int] = deque()
         self.configured = RuntimeParams.from_config(cfg)
@@ -359,12 +363,17 @@ class ParamServer:
             lines += ["[reference]", f"speed = {_num(rp.speed)}"]
         if any(s.key.startswith("obstacles[") for s, _ in self.changed(rp)):
             # an array of tables is replaced whole: every obstacle, the tuned λ and k in place
-            for j, ob in enumerate(cfg.obstacles):
+            for j, ob in enumerate(cfg.obstacles[: self.n_obstacles]):  # not a mission's fence
                 lines += ["[[obstacles]]", f'shape = "{ob.shape}"',
                           f"center_m = [{', '.join(_num(v) for v in ob.center_m)}]",
                           f"safe_radius_m = {_num(ob.safe_radius_m)}",
                           f"weight = {_num(rp.obstacle_weight[j])}",
                           f"sharpness = {_num(rp.obstacle_sharpness[j])}"]
+                if ob.shape == "polygon":
+                    verts = ", ".join(f"[{_num(x)}, {_num(y)}]" for x, y in ob.vertices_m)
+                    lines.append(f"vertices_m = [{verts}]")
+                if ob.inclusion:
+                    lines += ["inclusion = true", f"radius_m = {_num(ob.radius_m)}"]
         return "\n".join(lines) + "\n"
 
 
