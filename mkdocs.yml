@@ -33,6 +33,7 @@ nav:
       - Estimation and delay compensation: concepts/estimation.md
       - Frames: concepts/frames.md
   - The daemon: daemon.md
+  - Plan it in your ground station: ground-station.md
   - The simulator: simulator.md
   - Identification: identification.md
   - Sweeps and tuning: sweeps.md

@@ -351,9 +351,9 @@ class MissionConfig:
     fence: bool = _r(True, "take the vehicle's fence as obstacles")
     fence_margin_m: float = _r(0.5, "r_s of every fence obstacle: the distance kept from its edge (m)",
                                gt=0.0, le=100.0)
-    fence_weight: float = _r(2000.0, "λ of every fence obstacle", gt=0.0, le=1e9)
+    fence_weight: float = _r(1e4, "λ of every fence obstacle", gt=0.0, le=1e9)
     fence_steepness_per_m: float = _r(
-        4.0, "penalty steepness across a fence edge (1/m): each obstacle's k = this / (2·r_s)",
+        10.0, "penalty steepness across a fence edge (1/m): each obstacle's k = this / (2·r_s)",
         gt=0.0, le=100.0)
     timeout_s: float = _r(1.5, "mission protocol: a request without answer is sent again after (s)",
                           gt=0.0, le=30.0)

@@ -130,6 +130,13 @@ class FlightRecorder:
         self.records: list[TickRecord] = []
         self._closed = False
 
+    def use_plan(self, obstacles: Sequence[ObstacleConfig], reference: ReferenceConfig) -> None:
+        """The vehicle's mission became the path (``reference.source = "mission"``): its
+        obstacles (the fence's too) and reference for the summary and flight.png."""
+        self.obstacles = tuple(obstacles)
+        self.reference = reference
+        self.theta_end = reference.speed * reference.duration_s
+
     def frame(self, data: bytes, t_unix_s: float) -> None:
         """Record MAVLink bytes sent or received at Unix time ``t_unix_s``."""
         self.tlog.write(data, t_unix_s)
@@ -165,7 +172,8 @@ class FlightRecorder:
             try:
                 plot_flight(self.records, self.out_dir / "flight.png", self.obstacles,
                             law=str(summary.get("law", "nmpc")),
-                            speed=float(summary.get("reference_speed", math.nan)))
+                            speed=float(summary.get("reference_speed", math.nan)),
+                            events=_events(summary))
             except Exception:  # a figure must never turn a clean exit into a crash
                 log.exception("could not write flight.png")
         elif plot == "detached":
@@ -213,7 +221,7 @@ def _json_default(o: Any) -> Any:
 
 
 def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[ObstacleConfig] = (), *,
-                law: str = "nmpc", speed: float = math.nan) -> Path:
+                law: str = "nmpc", speed: float = math.nan, events: Sequence[tuple[float, str]] = ()) -> Path:
     """PNG of the flight: xy path vs reference with the obstacles and their r_s, z(t), position
     error and N (``law = "lbsc"``, summary.json's ``law``: the error alone, the baseline has no
     horizon), commands with the ticks where the contraction certificate limited the plan's
@@ -221,13 +229,16 @@ def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[O
     progress along the path: θ(t) beside the clock's θ = v_t·(t − t_engage) (``speed`` = v_t,
     summary.json's ``reference_speed``; the clock's line is left out when it is not known) with
     dθ/dt, and the contouring and lag errors."""
-    flight_figure(records, obstacles, law=law, speed=speed).savefig(path)
+    flight_figure(records, obstacles, law=law, speed=speed, events=events).savefig(path)
     return path
 
 
 def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleConfig] = (), *,
-                  law: str = "nmpc", speed: float = math.nan) -> Figure:
-    """The figure :func:`plot_flight` saves (4 × 2 panels; a twin N axis only under the NMPC)."""
+                  law: str = "nmpc", speed: float = math.nan,
+                  events: Sequence[tuple[float, str]] = ()) -> Figure:
+    """The figure :func:`plot_flight` saves (4 × 2 panels; a twin N axis only under the NMPC);
+    ``events``: (t_wall_s, text) the ground station caused (a parameter set, a mission), marked
+    on the error panel."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Polygon
@@ -285,6 +296,10 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     fb = np.array([r.fallback for r in records], dtype=bool) & guided
     if fb.any():
         ax.plot(t[fb], err[fb], "rx", ms=3, label="h(x) fallback")
+    for k, (t_ev, text) in enumerate(events):  # what the ground station changed, when
+        ax.axvline(t_ev, color="tab:purple", ls=":", lw=1.0, label="ground station" if k == 0 else None)
+        ax.annotate(text, (t_ev, 1.0), xycoords=("data", "axes fraction"), rotation=90, va="top",
+                    ha="right", fontsize="x-small", color="tab:purple")
     ax.legend(loc="upper left", fontsize="small")
     ax = axs[1, 1]
     for i, name in enumerate(("u_x", "u_y", "u_z", "u_ψ")):
@@ -347,9 +362,21 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("usage: python -m mavguide.app.recorder LOG_DIR\n")
         return 2
     d = Path(args[0])
+    try:
+        events = _events(json.loads((d / "summary.json").read_text()))
+    except (OSError, ValueError):
+        events = []
     plot_flight(read_csv(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"),
-                law=read_law(d / "summary.json"), speed=read_speed(d / "summary.json"))
+                law=read_law(d / "summary.json"), speed=read_speed(d / "summary.json"), events=events)
     return 0
+
+
+def _events(summary: Any) -> list[tuple[float, str]]:
+    """summary.json's ground-station events (``ground_station.events``: [t_wall_s, text])."""
+    try:
+        return [(float(t), str(text)) for t, text in summary.get("ground_station", {}).get("events", [])]
+    except (AttributeError, TypeError, ValueError):
+        return []
 
 
 def read_speed(path: str | Path) -> float:

@@ -470,7 +470,8 @@ class _Service:
             return
         law = plan.cfg.controller.law
         if self.custom_controller:
-            log.warning("reference.source = 'mission' with a custom controller: the plan flies h(x) only")
+            log.warning("reference.source = 'mission' with a custom controller: the worker keeps it; "
+                        "the loop's h(x) flies the mission's path")
 
         def build() -> tuple[Controller, Controller, int]:
             g: Controller = Guidance(plan.cfg, controller=law)
@@ -487,7 +488,7 @@ class _Service:
             if not self.custom_controller:
                 self.controller = g  # the worker is idle: the loop submits nothing until plan_ready
             if self.recorder is not None:
-                self.recorder.obstacles = tuple(plan.cfg.obstacles)
+                self.recorder.use_plan(plan.cfg.obstacles, plan.cfg.reference)
             log.debug("mission plan: %d solvers built", n)
             self.loop.plan_ready(plan, lbsc, self.clock())
 

@@ -87,6 +87,7 @@ class GroundStation:
         self.named = NamedValues(named_value_rate_hz)
         self.pending_save: SaveRequest | None = None
         self.saves = 0
+        self.last_texts: list[tuple[int, str]] = []  # the texts of the last message handled
 
     def use_config(self, cfg: Config, *, n_obstacles: int | None = None) -> None:
         """A new configuration to fly (the vehicle's mission): a new parameter table (its first
@@ -111,6 +112,7 @@ class GroundStation:
         COMMAND_LONG addressed to component 191 exactly (a broadcast command is the autopilot's)."""
         mtype = msg.get_type()
         ps = self.params
+        self.last_texts = []
         if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if not ps.for_us(msg, system_id):
                 return [], None
@@ -124,6 +126,7 @@ class GroundStation:
         return self._outcome(ev, msg, rp), ev.params
 
     def _outcome(self, ev: ParamEvent, msg: Any, rp: RuntimeParams) -> list[Any]:
+        self.last_texts = list(ev.texts)
         out = list(ev.messages)
         for sev, text in ev.texts:
             out += self.statustext(sev, text)

@@ -456,6 +456,8 @@ class GuidanceLoop:
         self.gcs = GroundStation(cfg, speed_factor_max=self._speed_factor_max(),
                                  named_value_rate_hz=svc.status_rate_hz)
         self._outbox: list[Any] = []  # STATUSTEXTs raised between the entry points, sent by the next
+        #: (t_wall_s, text) of what the ground station changed: parameter sets, a mission plan
+        self.gcs_events: list[tuple[float, str]] = []
         #: reference.source = "mission": the vehicle's plans as the path (None: the config's path)
         self.mission = (MissionSource(cfg, COMPANION_COMPONENT_ID) if cfg.reference.source == "mission"
                         else None)
@@ -515,9 +517,11 @@ class GuidanceLoop:
         if params is not None:
             self.apply_params(params, now_s)
         out: list[Transmit] = []
+        for _sev, text in self.gcs.last_texts:
+            log.info("ground station: %s", text)
+            if params is not None:
+                self.gcs_events.append((now_s - self.t0_s, text))
         for m in msgs:
-            if m.get_type() == "STATUSTEXT":
-                log.info("ground station: %s", m.text)
             out += self._send(m)
         return out
 
@@ -776,6 +780,7 @@ class GuidanceLoop:
         self._sched_speed = None
         self.gcs.use_config(cfg, n_obstacles=len(cfg.obstacles) - plan.n_fence_obstacles)
         self.mission.built(plan)
+        self.gcs_events.append((now_s - self.t0_s, plan.summary))
         comp.plan_pending = ""
         self._prebuilding = False
 
@@ -1191,7 +1196,7 @@ class GuidanceLoop:
                          "vehicle_requests_dropped": self.timesync_answers.dropped},
             "ground_station": {"param_sets": self.gcs.params.sets, "param_refused": self.gcs.params.refused,
                                "param_saves": self.gcs.saves, "statustexts": len(self.gcs.text.sent),
-                               "named_values": self.gcs.named.sent,
+                               "named_values": self.gcs.named.sent, "events": self.gcs_events,
                                "params": dataclasses.asdict(self.params)},
             "signing": None if not self.signing else {
                 "refused": int(self.codec.mav.signing.reject_count),

@@ -321,3 +321,20 @@ def test_named_values_at_a_low_rate_while_guiding() -> None:
     assert prog == sorted(prog)
     assert 0.0 < prog[-1] < 0.25
     assert setpoints([m for _t, m, _a in b.sent])
+
+
+def test_docs_parameter_table_is_the_generated_one() -> None:
+    """docs/ground-station.md's table is :func:`markdown_table` (``python docs/generate.py``)."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    spec = importlib.util.spec_from_file_location("_gen", root / "docs" / "generate.py")
+    assert spec is not None
+    assert spec.loader is not None
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    text = (root / "docs" / "ground-station.md").read_text()
+    assert gen.params_page(text) == text, "run python docs/generate.py"
+    for row in param_table(from_dict({})):
+        assert f"`{row.name}`" in text
