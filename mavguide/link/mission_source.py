@@ -44,6 +44,7 @@ class MissionSource:
         self.building: MissionPlan | None = None  # handed to the shell, its solvers being built
         self.flying: MissionPlan | None = None  # the plan the loop flies (swapped in)
         self.refused = ""
+        self._empty = False  # the last download had no mission items
         self.events: list[tuple[str, str]] = []  # (level, text) to log and announce
 
     # ------------------------------------------------------------------ state
@@ -54,7 +55,7 @@ class MissionSource:
         if self.flying is not None:
             return ""
         if self.refused:
-            return f"the vehicle's mission cannot be flown: {self.refused}"
+            return self.refused if self._empty else f"the vehicle's mission cannot be flown: {self.refused}"
         if self.request is not None or self.building is not None:
             return "the mission's solvers are still being built"
         if self.client is None or self.client.latest is None:
@@ -124,10 +125,11 @@ class MissionSource:
             self.events.append(("warning", "the vehicle's mission or fence changed in flight: not flown "
                                            "(the plan in use stays; restart the daemon to fly the new one)"))
             return out
-        if not plans.mission:
+        self._empty = not plans.mission
+        if self._empty:
             if not self.refused:
                 self.events.append(("info", "the vehicle has no mission: waiting for one"))
-            self.refused = "the vehicle has no mission (upload one)"
+            self.refused = "the vehicle has no mission yet (upload one)"
             return out
         try:
             plan = plan_from_mission(self.cfg, plans, origin, self.flavour)
