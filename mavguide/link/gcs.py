@@ -49,12 +49,13 @@ def event_severity(level: str, text: str, ended: Phase | None) -> int | None:
     its cause.  A pilot takeover is a NOTICE (the pilot did it), a refused engage a WARNING, the
     daemon giving up (link lost, reboot) CRITICAL ("action must be taken immediately": the pilot
     flies); every other warning is a failsafe the daemon answers itself (zero velocity, a hold):
-    WARNING; the engage and the end of the path are INFO."""
+    WARNING; the engage and the end of the path are INFO.  A vehicle failsafe (the autopilot's own,
+    while the daemon commanded) is CRITICAL too."""
     if ended is Phase.TAKEOVER:
         return int(mavlink2.MAV_SEVERITY_NOTICE)
     if ended is Phase.REFUSED:
         return int(mavlink2.MAV_SEVERITY_WARNING)
-    if ended in (Phase.LOST, Phase.REBOOT):
+    if ended in (Phase.LOST, Phase.REBOOT, Phase.FAILSAFE):
         return int(mavlink2.MAV_SEVERITY_CRITICAL)
     if level in ("error", "critical"):
         return int(mavlink2.MAV_SEVERITY_ERROR)

@@ -27,7 +27,7 @@ from mavguide.link.codec import mavlink2
 __all__ = ["SEVERITY", "STATUSTEXT_LEN", "NamedValues", "StatusText", "ascii_text", "severity_of_event"]
 
 STATUSTEXT_LEN = 50  # common.xml STATUSTEXT.text: char[50]
-MAX_CHUNKS = 6       # the longest text sent: 300 characters (the rest is cut with "…")
+MAX_CHUNKS = 6       # the longest text sent: 299 characters (the rest is cut with "...")
 NAMED_VALUE_LEN = 10  # NAMED_VALUE_FLOAT.name: char[10]
 
 #: MAV_SEVERITY of each kind of event (module docstring)
@@ -68,8 +68,8 @@ class StatusText:
         """The STATUSTEXT message(s) of one text (chunked when longer than 50 characters), in
         ASCII (:func:`ascii_text`)."""
         full = ascii_text(self.prefix + " ".join(text.split()))
-        if len(full) > STATUSTEXT_LEN * MAX_CHUNKS:
-            full = full[: STATUSTEXT_LEN * MAX_CHUNKS - 1] + "…"
+        if len(full) >= STATUSTEXT_LEN * MAX_CHUNKS:  # at most 6 chunks, the last one NUL-terminated
+            full = full[: STATUSTEXT_LEN * MAX_CHUNKS - 4] + "..."
         self.sent.append((int(severity), full))
         data = full.encode("ascii")
         if len(data) <= STATUSTEXT_LEN:

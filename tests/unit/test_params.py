@@ -257,6 +257,11 @@ def test_statustext_chunks_long_texts_per_mavlink2() -> None:
     decoded = [m for msg in long for m in rx.feed(tx.encode(msg))]
     # ASCII on the wire (the field is char[]): the maths symbols spelled out
     assert "".join(m.text for m in decoded) == "k*r_s^2 <= 700: lambda" + "y" * 110
+    cut = st.messages(mavlink2.MAV_SEVERITY_WARNING, "é " + "w" * 400)  # past 6 chunks: cut, still ASCII
+    assert len(cut) == 6
+    text = "".join(m.text for msg in cut for m in rx.feed(tx.encode(msg)))
+    assert text.endswith("w...")
+    assert text.startswith("? w")
     exact = st.messages(mavlink2.MAV_SEVERITY_WARNING, "z" * (2 * STATUSTEXT_LEN))
     assert [len(m.text) for m in exact] == [50, 50, 0]  # the NUL of an exact multiple in its own chunk
 
