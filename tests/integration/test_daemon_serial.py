@@ -1,7 +1,7 @@
 """``mavguide --serial`` when the device stops taking bytes (issue 17 item 6), over a real pty.
 
 A bridge of this test moves bytes between the pty's master and the real simulator's UDP port,
-and stops reading the master for 8 s mid-flight (the flight controller's side not reading: its
+and stops reading the master for 12 s mid-flight (the flight controller's side not reading: its
 UART buffer full, a busy autopilot), while the telemetry keeps coming in.  The pty's buffer
 (about 19 kB) fills and the daemon's writes come back short, then EAGAIN.  Checked: the daemon
 kept ticking (no busy loop on EAGAIN: pyserial's write with write_timeout = 0 spun inside the event
@@ -32,12 +32,13 @@ from pymavlink import mavutil
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
 
-STALL_S = 8.0
+STALL_S = 12.0
 
 
 def _fill(device: str, n_bytes: int) -> None:
-    """Write about ``n_bytes`` of whole frames of another system (77, ignored by the reader's
-    count) into the pty from the daemon's side, as a second writer on the device."""
+    """Write ``n_bytes`` (well below the pty's ~19 kB buffer, so never a partial frame) of whole
+    frames of another system (77, not counted by the reader) into the pty from the daemon's side,
+    as a second writer: the daemon's own writes (about 2 kB/s) fill the rest within the stall."""
     fd = os.open(device, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
     codec = MavlinkCodec(77, 1)
     try:
@@ -83,8 +84,10 @@ def test_a_slow_serial_reader_gets_whole_frames_and_the_daemon_keeps_ticking(tmp
     th = threading.Thread(target=bridge, daemon=True)
     th.start()
     # 50 Hz setpoints: about 3 kB/s, so the pty's buffer fills within the stall
+    # (the simulated PX4's offboard loss after 30 s: the setpoints it misses meanwhile must not end
+    # OFFBOARD, or the daemon would stop commanding and stop writing)
     cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 60.0}, "controller": {"dt_s": 0.02},
-                               "service": {"hold_s": 30.0}})
+                               "service": {"hold_s": 30.0}, "sim": {"offboard_loss_s": 30.0}})
     cfg_path = write_toml(tmp_path / "daemon.toml", cfg)
     err_path = tmp_path / "daemon.stderr"
     logs = tmp_path / "logs"
@@ -105,7 +108,7 @@ def test_a_slow_serial_reader_gets_whole_frames_and_the_daemon_keeps_ticking(tmp
         time.sleep(2.0)
         stall["from"] = time.monotonic()
         stall["to"] = stall["from"] + STALL_S
-        _fill(device, 18_500)  # most of the pty's ~19 kB buffer: the daemon's writes fill the rest
+        _fill(device, 12_000)
         time.sleep(STALL_S + 3.0)
         rc = stop_process(proc, signal.SIGINT, 10.0) and proc.returncode
         time.sleep(0.5)  # the reader takes the rest
