@@ -6,6 +6,12 @@ from a mapping (tests).  Unknown keys, wrong types and out-of-range values raise
 
 Ranges live in each field's ``metadata`` (``gt``, ``ge``, ``lt``, ``le``; applied to every
 element of a tuple) so the check and the documentation are one thing.
+
+The defaults are the daemon's, chosen for a real vehicle (telemetry filter, delay prediction,
+input-rate weights, N in 3..20): a file that names only its ``[reference]`` flies safely.  A
+top-level ``profile`` changes the defaults the file's keys then override: ``profile = "paper"``
+(:data:`PROFILES`) is the paper's section-5 setting (no filter, no prediction, no rate weights,
+N in 2..50), which the section-5 scenario configs select to reproduce the paper.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from numpy.typing import NDArray
 from mavguide.errors import ConfigError
 
 __all__ = [
+    "PROFILES",
     "CompensationConfig",
     "Config",
     "ConfigError",
@@ -48,6 +55,8 @@ __all__ = [
     "find_config",
     "from_dict",
     "load",
+    "non_default_keys",
+    "profile_keys",
     "shipped_configs",
     "solve_timing",
 ]
@@ -116,7 +125,8 @@ class ControllerConfig:
     )
     r_diag: tuple[float, float, float, float] = _r((1.0, 1.0, 1.0, 1.0), "input weights R", gt=0.0, le=1e7)
     r_rate_diag: tuple[float, float, float, float] = _r(
-        (0.0, 0.0, 0.0, 0.0), "weights R_Δ on û₀ − (last command) (not in the paper; 0 = off)",
+        (50.0, 50.0, 500.0, 500.0), "weights R_Δ on û₀ − (the last command sent) (not in the paper; 0 = off; "
+        "heavier on z and yaw, whose noise buys no tracking on level paths)",
         ge=0.0, le=1e7,
     )
     alpha1: float = _r(0.45, "backstepping gain α₁", gt=0.0, le=100.0)
@@ -186,13 +196,13 @@ class CompensationConfig:
     (:mod:`mavguide.control.estimation`); not the vehicle's estimator (its EKF), which mavguide only
     watches (:mod:`mavguide.link.estimate_monitor`).
 
-    Off by default (the section-5 scenarios measure the true state at the tick); the daemon's
-    ``configs/default.toml`` turns both on for a real vehicle.
+    On by default (a real vehicle's telemetry is noisy and late); ``profile = "paper"`` turns both
+    off (the section-5 scenarios measure the true state at the tick).
     """
 
-    filter: bool = _r(False, "Kalman filter on the model (3) fed with the telemetry and the commands sent")
+    filter: bool = _r(True, "Kalman filter on the model (3) fed with the telemetry and the commands sent")
     predict: bool = _r(
-        False, "fly the state predicted to the instant the command takes effect (telemetry age + solve "
+        True, "fly the state predicted to the instant the command takes effect (telemetry age + solve "
         "+ link latency + actuation delay) under the commands in flight",
     )
     measurement_sigma: tuple[float, float, float, float, float, float, float, float] = _r(
@@ -226,8 +236,8 @@ class HorizonConfig:
     shrinks while a slow solve is still flown, before solves become late."""
 
     adaptive: bool = _r(True, "adapt N to the measured solve time")
-    n_min: int = _r(2, "smallest N", ge=1, le=200)
-    n_max: int = _r(50, "largest N", ge=1, le=200)
+    n_min: int = _r(3, "smallest N", ge=1, le=200)
+    n_max: int = _r(20, "largest N (bounds the solve time and the solvers built at start)", ge=1, le=200)
     delta_n: int = _r(1, "ΔN", ge=1, le=50)
     omega: float = _r(0.5, "ω ∈ (0, 1)", gt=0.0, lt=1.0)
     budget_s: float | None = _r(
@@ -680,10 +690,40 @@ class IdentifyConfig:
     )
 
 
+#: ``profile``: the defaults a file's keys override, as dotted keys; "default" is the code's.
+PROFILES: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {
+        "controller.r_rate_diag": (0.0, 0.0, 0.0, 0.0),
+        "compensation.filter": False,
+        "compensation.predict": False,
+        "horizon.n_min": 2,
+        "horizon.n_max": 50,
+    },
+}
+
+Profile = Literal["default", "paper"]
+
+
+def _profile_doc() -> str:
+    paper = ", ".join(f"{k} = {_doc_value(v)}" for k, v in PROFILES["paper"].items())
+    return ("the defaults the file's keys override: default = the daemon's, for a real vehicle; paper = the "
+            f"paper's section-5 setting (the scenario configs), i.e. {paper}")
+
+
+def _doc_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_doc_value(x) for x in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Config:
     """A whole configuration file."""
 
+    profile: Profile = _r("default", _profile_doc())
     model: ModelParams = _r(ModelParams(), "controller's model K, τ (identify per vehicle)")
     controller: ControllerConfig = _r(ControllerConfig(), "NMPC and backstepping")
     horizon: HorizonConfig = _r(HorizonConfig(), "Algorithm 1")
@@ -895,14 +935,61 @@ def polygon_problem(vertices: tuple[tuple[float, float], ...]) -> str:
     return ""
 
 
+def _with_profile(data: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """``data`` on top of its profile's defaults (the file's keys win)."""
+    name = data.get("profile", "default")
+    if name not in PROFILES:
+        _fail(source, "profile", f"value {name!r} not allowed; allowed: {', '.join(map(repr, PROFILES))}")
+    out: dict[str, Any] = dict(data)
+    for dotted, value in PROFILES[name].items():
+        *sections, leaf = dotted.split(".")
+        node: Any = out
+        for sec in sections:
+            child = node.get(sec)
+            if child is not None and not isinstance(child, Mapping):
+                node = None  # not a table: the builder names the key
+                break
+            node[sec] = node = dict(child or {})
+        if node is not None and leaf not in node:
+            node[leaf] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def profile_keys(name: str) -> dict[str, Any]:
+    """The dotted keys and values profile ``name`` sets (:data:`PROFILES`)."""
+    return dict(PROFILES[name])
+
+
+def non_default_keys(cfg: Config) -> list[tuple[str, Any, Any]]:
+    """(dotted key, value, code default) of every key whose value differs from the code's default
+    (the daemon's safe one), in schema order; arrays of tables (obstacles, gusts, runs) as one key."""
+    out: list[tuple[str, Any, Any]] = []
+
+    def walk(obj: Any, ref: Any, prefix: str) -> None:
+        for f in dataclasses.fields(obj):
+            if f.metadata.get("internal"):
+                continue
+            key = f"{prefix}.{f.name}" if prefix else f.name
+            v, d = getattr(obj, f.name), getattr(ref, f.name)
+            if dataclasses.is_dataclass(v) and not isinstance(v, type) and type(v) is type(d):
+                walk(v, d, key)
+            elif v != d:
+                out.append((key, v, d))
+
+    walk(cfg, Config(), "")
+    return out
+
+
 def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Config:
     """Build and validate a :class:`Config` from a TOML-like mapping (types, ranges, cross-key rules).
+
+    A top-level ``profile`` (:data:`PROFILES`) sets the defaults of the keys the mapping leaves out.
 
     Whether the reference path is flyable (Assumption 3.1) needs the path's derivatives, which
     live in :mod:`mavguide.control.reference`; that check is
     :func:`mavguide.control.reference.validate_config`, run by ``Guidance`` and ``mavguide check``
     (so this module imports nothing of the control package but the model's parameter record)."""
-    cfg = _build(Config, data, source, "")
+    cfg = _build(Config, _with_profile(data, source), source, "")
     cfg = dataclasses.replace(cfg, source=source)
     _check_cross(cfg, source)
     return cfg

@@ -1,4 +1,5 @@
-"""``mavguide check``: validate a config, print the problem size and the Theorem 4.3 bound (23).
+"""``mavguide check``: validate a config, print its profile and the keys that differ from the
+daemon's defaults, the problem size and the Theorem 4.3 bound (23).
 
 Reads files (so it is not part of the pure core) but computes nothing the core does not.
 """
@@ -6,7 +7,9 @@ Reads files (so it is not part of the pure core) but computes nothing the core d
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -16,15 +19,60 @@ from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Layout
 from mavguide.control.reference import derivative_bounds, validate_config
 
-__all__ = ["check_report"]
+__all__ = ["check_report", "profile_report"]
+
+
+def _set_in(data: Any, key: str) -> bool:
+    """Whether the raw file data sets the dotted ``key`` (or a table containing it)."""
+    node = data
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, tuple) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+        return "[" + ", ".join(_value(float(x)) if isinstance(x, float) else str(x) for x in v) + "]"
+    if isinstance(v, tuple):
+        return f"{len(v)} table(s)" if v else "[]"
+    return str(v)
+
+
+def profile_report(cfg: cfgmod.Config, data: Any) -> list[str]:
+    """The profile in force and every key whose value differs from the daemon's default, with its
+    value, the default and where it comes from (``data``: the file's raw TOML tables)."""
+    what = {"default": "the daemon's defaults, for a real vehicle",
+            "paper": "the paper's section-5 settings, for reproducing the paper: not for a real vehicle"}
+    lines = [f"profile: {cfg.profile} ({what[cfg.profile]})"]
+    diff = [d for d in cfgmod.non_default_keys(cfg) if d[0] != "profile"]
+    if not diff:
+        lines.append("non-default keys in force: none (every key at the daemon's default)")
+        return lines
+    lines.append(f"non-default keys in force ({len(diff)}):")
+    prof = cfgmod.profile_keys(cfg.profile)
+    width = max(len(k) for k, _v, _d in diff)
+    for key, v, d in diff:
+        origin = "the file" if _set_in(data, key) or key not in prof else f"profile {cfg.profile}"
+        lines.append(f"  {key:<{width}} = {_value(v)}   (from {origin}; daemon default {_value(d)})")
+    return lines
 
 
 def check_report(path: str | Path) -> str:
     """Human-readable report; raises ``ConfigError`` when the file is invalid."""
     cfg = cfgmod.load(path)
+    with Path(path).open("rb") as fh:  # load() read it already: only the keys it sets
+        data = tomllib.load(fh)
     c, h = cfg.controller, cfg.horizon
     ref = validate_config(cfg)
-    lines = [f"{path}: valid"]
+    lines = [f"{path}: valid", *profile_report(cfg, data)]
     n = c.horizon
     r = cfg.reference
     progress = r.timing == "progress"

@@ -92,7 +92,7 @@ def noise_delay_table(*, rtt_s: float = 0.06, pos_sigma_m: float = 0.01, vel_sig
                       seed: int = 0) -> list[dict[str, Any]]:
     """Rows (path, variant, TV, RMSE, TV/LBSC, RMSE/LBSC) of the noise/delay comparison."""
     daemon = _shipped("default")
-    paper = cfgmod.Config()
+    paper = cfgmod.from_dict({"profile": "paper"}, source="profile paper")
     rows: list[dict[str, Any]] = []
     noise = NoiseSpec(pos_m=pos_sigma_m, vel_m_s=vel_sigma_m_s)
     for name, ref_kw in _paths().items():

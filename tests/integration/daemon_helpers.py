@@ -13,6 +13,7 @@ programs.  (The simulator has no telemetry-blackout switch, hence the relay.)
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -30,6 +31,7 @@ from typing import Any
 
 from conftest import REPO, SimHandle, free_udp_port, start_sim, stop_process, write_toml
 
+from mavguide.control.horizon import HorizonPolicy
 from mavguide.link.codec import MavlinkCodec
 from mavguide.link.signing import enable_signing
 
@@ -39,9 +41,13 @@ Msg = Any
 DT_S = 0.1
 DAEMON_START_TIMEOUT_S = 20.0
 
-#: A short, slow circle starting 1.5 m above the engage point (like configs/default.toml).
+#: A short, slow circle starting 1.5 m above the engage point (like configs/default.toml), flown
+#: from the measured state without rate weights (the paper's NMPC, so that a flight compares with
+#: the in-process closed loop and h(x) can be recomputed from the logged state; the daemon's own
+#: defaults fly in test_daemon_defaults.py).
 BASE_CONFIG: dict[str, Any] = {
-    "controller": {"dt_s": DT_S, "horizon": 7, "u_max": 1.0, "solver": "rti"},
+    "controller": {"dt_s": DT_S, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
+    "compensation": {"filter": False, "predict": False},
     "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 1, "omega": 0.5},
     "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
                   "speed": 0.3, "origin": "engage", "duration_s": 10.0},
@@ -49,6 +55,28 @@ BASE_CONFIG: dict[str, Any] = {
     # no EKF error: the tests compare the flight with the in-process closed loop, which has none
     "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
 }
+
+
+#: PX4 needs a setpoint stream faster than 2 Hz to stay in OFFBOARD (MAVLINK.md; COM_OF_LOSS_T is
+#: the failsafe beyond it): a longer pause while guiding is a safety failure, not a speed figure
+OFFBOARD_FLOOR_GAP_S = 0.5
+
+
+def algorithm1_pairs(rows: list[dict[str, str]], cfg: Any) -> list[tuple[int, float, int]]:
+    """(N, t_p s, next N) of consecutive guided NMPC ticks whose first solve was flown on time (its
+    t_p logged) and whose second had a solve of its own: Algorithm 1 decides the second's N from
+    the first's t_p alone.  Pairs within 0.1 % of a threshold are left out (the CSV's 6 digits)."""
+    policy = HorizonPolicy.from_config(cfg.horizon, cfg.controller.dt_s)
+    edges = (policy.budget_s, policy.omega * policy.budget_s)
+    out = []
+    for a, b in itertools.pairwise(rows):
+        if a["action"] != "guide" or b["action"] != "guide" or a["fallback"] == "1" or b["fallback"] == "1":
+            continue
+        t_p = float(a["t_p_ms"]) / 1e3
+        if not math.isfinite(t_p) or any(abs(t_p - e) <= 1e-3 * e for e in edges):
+            continue
+        out.append((int(a["horizon"]), t_p, int(b["horizon"])))
+    return out
 
 
 def merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:

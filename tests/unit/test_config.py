@@ -62,6 +62,63 @@ def test_defaults_are_the_paper_section_5_1() -> None:
     assert isinstance(cfg, Config)
 
 
+def test_code_defaults_are_the_daemons_safe_ones() -> None:
+    """A config that names only its [reference] gets the daemon's defaults for a real vehicle: the
+    telemetry filter and the delay prediction on, the input-rate weights, N in 3..20.  They are what
+    configs/default.toml sets: that file differs from the code's defaults in its [reference] alone."""
+    from mavguide.config import non_default_keys
+
+    cfg = from_dict({"reference": {"path": "circle", "radius_m": [1.0, 1.0], "speed": 0.2}})
+    assert cfg.profile == "default"
+    assert cfg.compensation.filter
+    assert cfg.compensation.predict
+    assert cfg.controller.r_rate_diag == (50.0, 50.0, 500.0, 500.0)
+    assert (cfg.horizon.n_min, cfg.horizon.n_max) == (3, 20)
+    shipped = load(REPO / "configs" / "default.toml")
+    assert {key.split(".")[0] for key, _v, _d in non_default_keys(shipped)} == {"reference"}
+
+
+def test_profile_paper_sets_the_defaults_the_files_keys_override() -> None:
+    """profile = "paper": the paper's section-5 settings become the defaults (no filter, no
+    prediction, no rate weights, N in 2..50); a key the file sets still wins; the section-5
+    configs select it, the daemon's and the noise-delay config do not."""
+    from mavguide.config import PROFILES, non_default_keys
+
+    paper = from_dict({"profile": "paper"})
+    assert not paper.compensation.filter
+    assert not paper.compensation.predict
+    assert paper.controller.r_rate_diag == (0.0, 0.0, 0.0, 0.0)
+    assert (paper.horizon.n_min, paper.horizon.n_max) == (2, 50)
+    assert {k for k, _v, _d in non_default_keys(paper)} == {"profile", *PROFILES["paper"]}
+    mixed = from_dict({"profile": "paper", "compensation": {"filter": True}, "horizon": {"n_max": 12}})
+    assert mixed.compensation.filter
+    assert not mixed.compensation.predict
+    assert (mixed.horizon.n_min, mixed.horizon.n_max) == (2, 12)
+    for name in ("circle", "sinusoid-wind", "obstacle", "gap"):
+        assert load(REPO / "configs" / f"{name}.toml").profile == "paper", name
+    for name in ("default", "figure8-noise-delay"):
+        assert load(REPO / "configs" / f"{name}.toml").profile == "default", name
+    msg = _error({"profile": "fast"})
+    assert "'profile'" in msg
+    assert "'paper'" in msg
+
+
+def test_check_prints_the_profile_and_the_non_default_keys(tmp_path: Path) -> None:
+    from mavguide.app.check import check_report
+
+    out = check_report(REPO / "configs" / "circle.toml")
+    assert "profile: paper" in out
+    assert "compensation.filter" in out
+    assert "(from profile paper; daemon default true)" in out
+    assert "horizon.adaptive       = false   (from the file; daemon default true)" in out
+    mine = tmp_path / "mine.toml"
+    mine.write_text('[reference]\npath = "circle"\nspeed = 0.2\n')
+    out = check_report(mine)
+    assert "profile: default (the daemon's defaults, for a real vehicle)" in out
+    assert "reference.speed = 0.2   (from the file; daemon default 0.15708)" in out
+    assert "compensation" not in out.split("NMPC:")[0]
+
+
 def test_values_are_typed_and_frozen() -> None:
     cfg = from_dict({
         "controller": {"dt_s": 1, "q_diag": [1, 2, 3, 4, 5, 6, 7, 8]},

@@ -206,7 +206,8 @@ def test_delay_compensation_helps_over_a_slow_link_in_process() -> None:
     from mavguide.app.evaluate import LinkSpec, fly_linked
     from mavguide.config import from_dict
 
-    base = {"reference": {"path": "circle", "center_m": [0.0, 0.0, 1.5], "radius_m": [1.0, 1.0], "speed": 0.3,
+    base = {"profile": "paper",  # the paper-weight NMPC without compensation; predict on below
+            "reference": {"path": "circle", "center_m": [0.0, 0.0, 1.5], "radius_m": [1.0, 1.0], "speed": 0.3,
                           "duration_s": 12.0},
             "truth": {"gain_factor": 1.0, "initial_state": [1.0, 0.0, 1.5, 1.5707963, 0, 0, 0, 0]}}
     link = LinkSpec(rtt_s=0.2)

@@ -20,7 +20,8 @@ from mavguide.control.guidance import Guidance
 from mavguide.control.model import dynamics
 
 SETTINGS = settings(max_examples=50, deadline=None)
-BASE = {"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5], "z_cos_m": -2.0}}
+BASE = {"profile": "paper",  # the paper's weights and 3-D circle
+        "reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5], "z_cos_m": -2.0}}
 CFG: Config = from_dict(BASE)
 NMPC = Guidance(CFG)
 LBSC = Guidance(CFG, controller="lbsc")
@@ -181,6 +182,7 @@ def test_paper_mode_reports_a_violated_certificate_where_discrete_projects() -> 
     """The gap scenario's chattering state: (7e) ("paper") picks a û₀ whose one-step V exceeds the
     discrete bound (reported, not hidden); "discrete" flies an admissible command there."""
     cfg = from_dict({
+        "profile": "paper",  # the gap scenario's weights
         "reference": {"path": "line", "start_m": [0.0, 0.6, 1.0], "speed": 0.1, "duration_s": 40.0},
         "obstacles": [{"shape": "cylinder", "center_m": [2.0, 1.0, 0.0], "safe_radius_m": 0.5},
                       {"shape": "cylinder", "center_m": [2.0, -1.0, 0.0], "safe_radius_m": 0.5}],

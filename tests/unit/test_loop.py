@@ -266,6 +266,7 @@ def test_pilot_takeover_during_the_solve_sends_nothing_then_stops_for_good() -> 
 
 
 RATE = {"r_rate_diag": [50.0, 50.0, 500.0, 500.0]}
+RAW = {"filter": False, "predict": False}  # no delay compensation: the law sees the measured state
 
 
 def test_rate_term_is_measured_from_the_command_sent_after_a_fallback() -> None:
@@ -491,8 +492,9 @@ def test_faults_come_from_a_wrapper_around_the_worker_controller(fault: Fault) -
     """Fault injection is no part of the loop (no config key, no fault field in the job): a wrapper
     around the worker's controller (tests/faults.py) fails the solves whose reference time is in
     [0.5, 1.0) s, and the loop flies h(x) on exactly those ticks — an injected failure as the
-    solver's own fallback, a NaN command through the output check."""
-    b = Bench()
+    solver's own fallback, a NaN command through the output check.  (Without the delay
+    compensation, so that the logged state is the one h(x) was computed from.)"""
+    b = Bench(config(compensation=RAW))
     worker = FaultyController(b.worker, fault, (0.5, 1.0))
     b.worker = worker  # type: ignore[assignment]
     b.engage()
@@ -878,7 +880,9 @@ GOOD_FLAGS = 1 | 2 | 4 | 8 | 16 | 32
 
 @pytest.mark.parametrize("flag_first", [True, False])
 def test_flagged_estimator_reset_reanchors_the_path_and_the_vehicle_does_not_move(flag_first: bool) -> None:
-    b = Bench()
+    """The job's state is the measured one here (compensation off: the assertion is on the state the
+    companion hands out, before any prediction)."""
+    b = Bench(config(compensation=RAW))
     b.engage()
     b.send(_odometry(0))
     for _ in range(5):
@@ -1015,8 +1019,9 @@ def _hx_of_record(cfg: Config, rec: Any) -> np.ndarray:
 def test_law_lbsc_flies_hx_on_every_guided_tick_without_the_worker() -> None:
     """controller.law = "lbsc": no job is ever handed to the worker (not even while it still
     builds its solvers), every guided tick sends sat h(x) of the tick's state in the same tick,
-    logged as status "lbsc" (not a fallback, no t_p, N 0); the default law hands out solves."""
-    cfg = config(controller={"law": "lbsc"})
+    logged as status "lbsc" (not a fallback, no t_p, N 0); the default law hands out solves.
+    (Without the delay compensation, so that the logged state is the one h(x) was computed from.)"""
+    cfg = config(controller={"law": "lbsc"}, compensation=RAW)
     b = Bench(cfg)
     b.heartbeat()
     b.step()
@@ -1230,7 +1235,8 @@ def _fly_the_reference_over_a_slow_downlink(cfg: Config, *, down_s: float, up_s:
     return ends, statuses, samples
 
 
-@pytest.mark.parametrize("compensation", [{}, {"filter": True, "predict": True, "actuation_delay_s": 0.03}],
+@pytest.mark.parametrize("compensation", [{"filter": False, "predict": False},
+                                          {"filter": True, "predict": True, "actuation_delay_s": 0.03}],
                          ids=["raw", "filter+predict"])
 def test_logged_error_compares_the_sample_with_the_reference_at_its_time(
         compensation: dict[str, Any]) -> None:
@@ -1258,7 +1264,7 @@ def test_logged_error_compares_the_sample_with_the_reference_at_its_time(
         assert rec.t_ref_s == pytest.approx(tick - engaged, abs=1e-9)
         assert rec.t_x_s == pytest.approx(tv - engaged, abs=1e-6)  # the sample's own time
         ages.append(rec.t_ref_s - rec.t_x_s)
-        if compensation:  # the command was computed for the predicted state's time, ahead of the tick
+        if compensation["predict"]:  # the command was computed for the predicted state's time, ahead
             assert rec.t_law_s > rec.t_ref_s + 0.03
         else:
             assert rec.t_law_s == rec.t_ref_s

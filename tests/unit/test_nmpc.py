@@ -28,8 +28,9 @@ from mavguide.control.reference import Reference, build_reference
 from mavguide_sim import runner
 
 SETTINGS = settings(max_examples=50, deadline=None)
-CFG: Config = from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
-                                       "z_cos_m": -2.0}})  # section 5.1/5.2: paper weights and circle
+CFG: Config = from_dict({"profile": "paper",  # section 5.1/5.2: paper weights and circle
+                         "reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
+                                       "z_cos_m": -2.0}})
 REF: Reference = build_reference(CFG.reference)
 C = CFG.controller
 A1, A2 = C.alpha1, C.alpha2
@@ -389,7 +390,8 @@ def test_rti_plan_meets_first_stage_dynamics_and_a_broken_one_is_detected() -> N
     from mavguide.config import from_dict
     from mavguide.control.reference import build_reference as _build
 
-    cfg = from_dict({"reference": {"path": "circle", "z_cos_m": -2.0, "center_m": [0.0, 0.0, 3.0]}})
+    cfg = from_dict({"profile": "paper",
+                     "reference": {"path": "circle", "z_cos_m": -2.0, "center_m": [0.0, 0.0, 3.0]}})
     mpc = Nmpc(cfg.model, cfg.controller, _build(cfg.reference))
     plan = mpc.solve(np.zeros(8), 0.0, horizon=7)
     assert plan.success

@@ -36,7 +36,8 @@ CIRCLE = {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
 
 def _cfg(reference: dict[str, object] | None = None, **controller: object) -> Config:
     ref = {**CIRCLE, "timing": "progress", **(reference or {})}
-    return from_dict({"reference": ref, "controller": {"solver": "rti", **controller}})
+    # the paper's NMPC (no rate weights, no compensation) on its circle, as these tests were written
+    return from_dict({"profile": "paper", "reference": ref, "controller": {"solver": "rti", **controller}})
 
 
 CFG = _cfg()

@@ -1,0 +1,70 @@
+"""The daemon's own defaults, against the real simulator over loopback UDP: a config that names
+only its ``[reference]`` (a new user's first file) flies as well over a slow link as over an
+ideal one.  The defaults are the safe ones (telemetry filter, delay prediction, input-rate
+weights, ``mavguide/config.py``); the paper's settings are ``profile = "paper"`` and fly only the
+section-5 scenarios.  Before, the code's defaults were the paper's: over a 40 ms link each way
+this circle flew with an input total variation 22× and a position RMSE 7.3× those without
+latency (TV 363 vs 16, RMSE 0.046 vs 0.0064 m, one 20 s flight each on a loaded machine); with the
+safe defaults 1.2× and 2.4× (TV 12.5 vs 10.2, RMSE 0.021 vs 0.0089 m).  The figures go to
+measured.json; the assertions compare the two flights with each other.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from conftest import start_sim
+from daemon_helpers import Relay, start_daemon
+
+#: the whole daemon config: a 1 m circle at 0.2 m/s starting 1.5 m above the engage point
+REFERENCE: dict[str, Any] = {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                             "speed": 0.2, "origin": "engage", "duration_s": 20.0}
+SIM: dict[str, Any] = {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0, "uplink_jitter_s": 0.0,
+                       "downlink_jitter_s": 0.0}
+
+
+def _fly(workdir: Path, link_s: float) -> dict[str, Any]:
+    """One flight of the reference-only config against the simulator with ``link_s`` each way:
+    TV of the commands sent over the guided ticks, position RMSE over the second half (the
+    summary's), fallbacks, stale ticks."""
+    daemon = start_daemon(workdir / "daemon", {"reference": REFERENCE}, engage="auto",
+                          extra_args=("--exit-after-finish", "1"))
+    relay = Relay(("127.0.0.1", daemon.port))
+    sim = None
+    try:
+        sim = start_sim(workdir / "sim", config={"sim": {**SIM, "uplink_delay_s": link_s,
+                                                         "downlink_delay_s": link_s}},
+                        udp=("127.0.0.1", relay.port))
+        daemon.proc.wait(timeout=REFERENCE["duration_s"] + 60.0)
+    finally:
+        daemon.stop()
+        if sim is not None:
+            sim.stop()
+        relay.close()
+    assert daemon.proc.returncode == 0, daemon.stderr()
+    rows = [r for r in daemon.csv_rows() if r["action"] == "guide"]
+    u = np.array([[float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")] for r in rows])
+    u = u[np.all(np.isfinite(u), axis=1)]
+    summary = daemon.summary()
+    run = summary["runs"][0]
+    return {"tv": float(np.sum(np.abs(np.diff(u, axis=0)))), "rmse_pos_m": float(run["rmse_pos_m"]),
+            "fallback_steps": int(run["fallback_steps"]), "guided_ticks": len(rows),
+            "stale_ticks": sum(r["phase"] == "stale" for r in daemon.csv_rows()),
+            "exit_reason": summary["exit_reason"]}
+
+
+def test_a_config_naming_only_its_reference_flies_as_well_over_a_40_ms_link(tmp_path: Path) -> None:
+    ideal = _fly(tmp_path / "ideal", 0.0)
+    slow = _fly(tmp_path / "slow", 0.04)
+    (tmp_path / "measured.json").write_text(json.dumps({"ideal": ideal, "link_40ms": slow}))
+    for f in (ideal, slow):
+        assert f["exit_reason"] == "flight finished"
+        assert f["guided_ticks"] >= 190  # the whole 20 s flown
+        assert f["stale_ticks"] == 0
+    # the commands stay about as smooth as without the delay, and the tracking error grows by what
+    # the 80 ms round trip leaves after the prediction, not by an oscillation of the loop
+    assert slow["tv"] <= 1.5 * ideal["tv"], (slow, ideal)
+    assert slow["rmse_pos_m"] <= 3.0 * ideal["rmse_pos_m"], (slow, ideal)
