@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from daemon_helpers import Flight, faulty_daemon, flight, is_zero
+from daemon_helpers import Flight, algorithm1_pairs, faulty_daemon, flight, is_zero, merged
 
+from mavguide.config import from_dict
+from mavguide.control.horizon import HorizonPolicy
 from mavguide.link.codec import MavlinkCodec, frame_v2, mavlink2
 
 TIMEOUT_S = 0.3
@@ -130,19 +132,25 @@ def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
         time.sleep(0.2)
     sps = fl.setpoints()
     ts = np.array([s.t for s in sps if t_eng + 3.0 <= s.t <= t_eng + 5.0])
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "sigint_exit_s": exit_s, "fallback_window_setpoint_gap_s_max": float(np.diff(ts).max())}))
-    assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # smoke: it exits, promptly (timing in measured.json)
     rows = _guided_rows(fl)
-    inside = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]
     outside = [r for r in rows if not 2.95 <= float(r["t_ref_s"]) <= 5.05]
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "sigint_exit_s": exit_s, "fallback_window_setpoint_gap_s_max": float(np.diff(ts).max()),
+        "fallbacks_outside_the_window": sum(r["fallback"] == "1" for r in outside)}))
+    assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # smoke: it exits, promptly (timing in measured.json)
+    inside = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]
     assert len(inside) >= 15
     # every tick of the window flies h(x): the injected failure, or (a starved machine) a late
     # worker whose tick the deadline gave to h(x) as well; the failure is the cause in most
     assert all(r["fallback"] == "1" for r in inside)
     assert {r["status"] for r in inside} <= {"injected_failure", "fallback"}
     assert sum(r["status"] == "injected_failure" for r in inside) >= len(inside) // 2
-    assert sum(r["fallback"] == "1" for r in outside) <= 2
+    # outside the window nothing failed: a tick there flies h(x) only when its solve was late or the
+    # worker still busy (a loaded machine's timing, counted in measured.json), never a failure
+    assert not [r for r in outside if r["status"] == "injected_failure"]
+    late = ("overran", "still busy", "being built")
+    assert all(any(w in r["reason"] for w in late) for r in outside if r["fallback"] == "1"), \
+        {r["reason"] for r in outside if r["fallback"] == "1"}
     assert len(outside) >= 40
     u = np.array([[float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")] for r in inside])
     assert np.all(np.isfinite(u))
@@ -186,12 +194,17 @@ def test_slow_solver_shrinks_horizon_and_it_grows_back(tmp_path: Path) -> None:
     periods = np.diff([h.t for h in fl.relay.messages("HEARTBEAT", up=False)])
     (tmp_path / "measured.json").write_text(json.dumps({
         "horizon_before_max": max(horizons(2.0, 3.0)), "horizon_slow_min": min(horizons(3.0, 5.5)),
-        "horizon_after_max": max(horizons(7.0, 8.0)),
+        "horizon_after_max": max(horizons(7.0, 8.0)), "grew_back": max(horizons(7.0, 8.0)) > 3,
         "slow_window_setpoint_gap_s_max": float(np.diff(ts).max()),
         "heartbeat_period_s_min": float(periods.min()), "heartbeat_period_s_max": float(periods.max())}))
-    # the injected 0.15 s > δ solves force N − ΔN down to n_min; any fast solve grows it again
+    # the injected 0.15 s > δ solves force N − ΔN down to n_min; afterwards every N is Algorithm 1's
+    # answer to the solve before it, so a solve under ω·budget grows it again (how far: the machine)
     assert min(horizons(3.0, 5.5)) == 3
-    assert max(horizons(7.0, 8.0)) > 3
+    cfg = from_dict(merged(fl.config, {}))
+    after = algorithm1_pairs([r for r in rows if float(r["t_ref_s"]) >= 5.2], cfg)
+    assert len(after) >= 10, f"only {len(after)} consecutive on-time NMPC ticks after the slow window"
+    policy = HorizonPolicy.from_config(cfg.horizon, cfg.controller.dt_s)
+    assert all(n1 == policy.next_n(n0, t_p) for n0, t_p, n1 in after), after
     assert sum(r["fallback"] == "1" for r in slow) >= len(slow) // 2  # late solves: h(x) flew
     err = fl.daemon.stderr()
     assert "overran" in err
@@ -244,7 +257,14 @@ def test_fuzzed_frames_over_udp_during_a_flight(tmp_path: Path) -> None:
     (tmp_path / "measured.json").write_text(json.dumps({
         "fuzz_s": t1 - t0, "setpoint_gap_s_max_during_fuzz": float(np.diff(during).max()),
         "setpoints_during_fuzz": len(during)}))
-    assert len(during) >= 0.5 * (t1 + 0.5 - t0) / 0.1  # it kept streaming
+    # it kept guiding and streaming: from the engage to the signal every tick guided (the fuzz
+    # never made the state stale or untrusted) and sent its setpoint (the exit's zero besides)
+    rows = fl.daemon.csv_rows()
+    first = next(i for i, r in enumerate(rows) if r["action"] == "guide")
+    assert {r["action"] for r in rows[first:]} == {"guide"}
+    commanded = sum(all(math.isfinite(float(r[k])) for k in ("u_x", "u_y", "u_z", "u_psi")) for r in rows)
+    assert len(fl.setpoints()) - commanded in (0, 1)
+    assert len(during) >= 1
     summary = fl.daemon.summary()
     assert summary["final_phase"] == "stopped"
     assert "pilot takeover" not in fl.daemon.stderr()

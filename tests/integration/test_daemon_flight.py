@@ -1,25 +1,28 @@
 """The daemon flies the real simulator over loopback UDP: PX4 and ArduCopter flavours.
 
 Behaviour checked (issue 4): convergence close to the in-process scenario, every setpoint with
-type_mask 1479 and the configured frame, heartbeats with the vehicle's id, the .tlog readable
-by pymavlink with both directions, summary.json with the scenario keys.  Real-time numbers
-(largest setpoint gap while guiding, heartbeat periods, the largest N Algorithm 1 reached) go to
-measured.json, never into an assertion.
+type_mask 1479 and the configured frame, every guided tick's setpoint sent and the stream above
+PX4's 2 Hz offboard floor, heartbeats with the vehicle's id, Algorithm 1's rule on every logged
+solve, the .tlog readable by pymavlink with both directions, summary.json with the scenario keys.
+Real-time numbers (largest setpoint gap while guiding, heartbeat periods, the largest N Algorithm 1
+reached) go to measured.json, never into an assertion.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_helpers import flight, is_zero, merged
+from daemon_helpers import OFFBOARD_FLOOR_GAP_S, algorithm1_pairs, flight, is_zero, merged
 from pymavlink import mavutil
 
 from mavguide.app.recorder import SUMMARY_KEYS
 from mavguide.config import RunConfig, from_dict
 from mavguide.control.guidance import Guidance
+from mavguide.control.horizon import HorizonPolicy
 from mavguide.link.messages import Autopilot, is_guided_mode
 from mavguide_sim.scenarios import run_config, summarize
 
@@ -61,11 +64,12 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
     v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
     assert np.all(np.isfinite(v))
     assert np.max(np.abs(v[:, [2, 3]])) <= 1.0 + 1e-6
-    # --- the stream never pauses longer than 2δ while guiding
+    # --- the stream never pauses long enough for PX4's offboard floor while guiding
     t0, t1 = _guided_window(fl, Autopilot.PX4)
     ts = np.array([s.t for s in sps if t0 <= s.t <= t1])
     gaps = np.diff(ts)
     assert len(ts) > 50  # the stream went on while guiding
+    assert gaps.max() < OFFBOARD_FLOOR_GAP_S, f"setpoint stream paused {gaps.max():.2f} s while guiding"
     # --- heartbeats, as the vehicle received them, with the vehicle's system id
     hbs = fl.relay.messages("HEARTBEAT", up=False)
     assert {(h.msg.get_srcSystem(), h.msg.get_srcComponent(), h.msg.type, h.msg.autopilot)
@@ -85,13 +89,22 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
     rows = fl.daemon.csv_rows()
     guided = [r for r in rows if r["action"] == "guide"]
     horizons = [int(r["horizon"]) for r in guided]
+    cfg = from_dict(merged(fl.config, {"reference": {"origin": "absolute"}}))
+    pairs = algorithm1_pairs(rows, cfg)
     (tmp_path / "measured.json").write_text(json.dumps({
         "max_gap_s": float(gaps.max()), "heartbeat_period_s_min": float(periods.min()),
         "heartbeat_period_s_max": float(periods.max()), "horizon_max": max(horizons),
-        "ticks_at_n_max": sum(h == 30 for h in horizons)}))
-    cfg = from_dict(merged(fl.config, {"reference": {"origin": "absolute"}}))
+        "ticks_at_n_max": sum(h == 30 for h in horizons), "algorithm1_pairs": len(pairs)}))
+    # every tick's command was sent (one setpoint each, the exit's zero velocity besides), and the
+    # vehicle got every one the daemon counted
+    assert summary["link"]["setpoints"] == len(sps)
+    commanded = sum(all(math.isfinite(float(r[k])) for k in ("u_x", "u_y", "u_z", "u_psi")) for r in rows)
+    assert len(sps) - commanded in (0, 1)
     if law == "nmpc":
-        assert max(horizons) > 7  # Algorithm 1 adapted N (how far depends on the machine's speed)
+        # Algorithm 1 chose every N from the solve before it (how far N went is the machine's speed)
+        policy = HorizonPolicy.from_config(cfg.horizon, cfg.controller.dt_s)
+        assert len(pairs) >= 20, f"only {len(pairs)} consecutive on-time NMPC ticks"
+        assert all(n1 == policy.next_n(n0, t_p) for n0, t_p, n1 in pairs), pairs
         assert {r["status"] for r in guided} != {"lbsc"}
     else:  # every guided tick flew sat h(x) of its logged state (no estimator in this config)
         assert summary["law"] == "lbsc"
@@ -159,6 +172,9 @@ def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
     t0, t1 = _guided_window(fl, Autopilot.ARDUPILOT)
     gaps = np.diff([s.t for s in sps if t0 <= s.t <= t1])
     (tmp_path / "measured.json").write_text(json.dumps({"max_gap_s": float(gaps.max())}))
+    # ArduCopter has no setpoint-loss failsafe, but a paused stream is still a vehicle flying the
+    # last velocity: the same floor as PX4's
+    assert gaps.max() < OFFBOARD_FLOOR_GAP_S, f"setpoint stream paused {gaps.max():.2f} s while guiding"
     run = fl.daemon.summary()["runs"][0]
     assert run["steps"] >= 95
     cfg = from_dict(merged(fl.config, {"reference": {"origin": "absolute"}}))

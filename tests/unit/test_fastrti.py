@@ -1,6 +1,7 @@
 """``solver = "fastrti"``: the compiled RTI step solves the same QP as ``rti`` (hpipm), flies the
-same closed loop, reports a failed QP by its status (the step then flies h(x)), and falls back to
-``rti`` without a C compiler.
+same closed loop and reports a failed QP by its status (the step then flies h(x)).  That it falls
+back to ``rti`` without a C compiler is ``test_fastrti_without_compiler.py``, outside this module's
+skip (which is exactly the machine where it matters).
 
 The reference solution is the existing ``rti`` path (CasADi sqpmethod + hpipm, an interior-point
 method, accurate to ~1e-7 here): both take ONE Gauss–Newton step of the same NLP from the same
@@ -13,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -27,7 +27,8 @@ from mavguide_sim.runner import GuidanceLoop, fly, make_plant
 
 pytestmark = pytest.mark.skipif(fastrti.compiler() is None, reason="no C compiler: fastrti is rti here")
 
-CFG: Config = from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
+CFG: Config = from_dict({"profile": "paper",  # the paper's weights and circle
+                         "reference": {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5],
                                        "z_cos_m": -2.0}})
 REF: Reference = build_reference(CFG.reference)
 C = CFG.controller
@@ -214,16 +215,6 @@ def test_one_library_for_every_horizon(monkeypatch: pytest.MonkeyPatch, tmp_path
     for n in (1, 2, 33):
         np.testing.assert_allclose(new.solve(xr + 0.1, t, horizon=n).u, ref.solve(xr + 0.1, t, horizon=n).u,
                                    rtol=0, atol=U_TOL)
-
-
-def test_without_a_compiler_rti_flies(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    monkeypatch.setenv("CC", "/nonexistent/cc")
-    monkeypatch.setenv("MAVGUIDE_CACHE_DIR", str(tmp_path))
-    assert fastrti.compiler() is None
-    nm = Nmpc(CFG.model, dataclasses.replace(C, solver="fastrti"), REF, ())
-    assert isinstance(nm.built(7).fast, ca.Function)
-    xr, _ = REF.at(1.0)
-    assert nm.solve(xr, 1.0, horizon=7).status == "rti"
 
 
 @pytest.mark.parametrize("mode", MODES)
