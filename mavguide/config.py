@@ -938,7 +938,7 @@ def polygon_problem(vertices: tuple[tuple[float, float], ...]) -> str:
 def _with_profile(data: Mapping[str, Any], source: str) -> dict[str, Any]:
     """``data`` on top of its profile's defaults (the file's keys win)."""
     name = data.get("profile", "default")
-    if name not in PROFILES:
+    if not isinstance(name, str) or name not in PROFILES:
         _fail(source, "profile", f"value {name!r} not allowed; allowed: {', '.join(map(repr, PROFILES))}")
     out: dict[str, Any] = dict(data)
     for dotted, value in PROFILES[name].items():

@@ -98,9 +98,10 @@ def test_profile_paper_sets_the_defaults_the_files_keys_override() -> None:
         assert load(REPO / "configs" / f"{name}.toml").profile == "paper", name
     for name in ("default", "figure8-noise-delay"):
         assert load(REPO / "configs" / f"{name}.toml").profile == "default", name
-    msg = _error({"profile": "fast"})
-    assert "'profile'" in msg
-    assert "'paper'" in msg
+    for bad in ("fast", ["paper"]):
+        msg = _error({"profile": bad})
+        assert "'profile'" in msg
+        assert "'paper'" in msg
 
 
 def test_check_prints_the_profile_and_the_non_default_keys(tmp_path: Path) -> None:
