@@ -311,7 +311,8 @@ def test_fastrti_compiles_the_progress_problem_and_plans_as_rti(extra: dict[str,
 
     if fastrti.compiler() is None:
         pytest.skip("no C compiler: fastrti flies as rti")
-    data: dict[str, object] = {"reference": {**CIRCLE, "timing": "progress"}, "controller": {"solver": "rti"},
+    data: dict[str, object] = {"profile": "paper",  # the paper's NMPC, as the other tests here
+                               "reference": {**CIRCLE, "timing": "progress"}, "controller": {"solver": "rti"},
                                **extra}
     cfg = from_dict(data)
     ref = build_reference(cfg.reference)
