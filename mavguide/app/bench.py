@@ -799,6 +799,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario config (default configs/circle.toml)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write all numbers to FILE")
     p.add_argument("--quick", action="store_true", help="smoke run: 100 steps, N = 7 and 20 only")
+    p.add_argument("--daemon-cpu", type=float, default=0.0, metavar="SECONDS",
+                   help="what the daemon costs a companion computer (mavguide.app.bench_daemon): fly the "
+                        "shipped default against mavguide-sim for SECONDS per case and report its CPU time, "
+                        "RSS, tick profile, telemetry-to-setpoint latency, N and late setpoints; 0 = off")
+    p.add_argument("--daemon-cases", default="50hz,10hz",
+                   help="cases of --daemon-cpu: 50hz (δ = 0.02 s, N = 50, telemetry 100 Hz), 10hz (the "
+                        "shipped default) (default 50hz,10hz)")
+    p.add_argument("--cpu-quota", type=float, default=None, metavar="CORES",
+                   help="--daemon-cpu also flies each case with the daemon in a CPU cgroup limited to CORES "
+                        "of one core (e.g. 0.25), beside full speed")
+    p.add_argument("--daemon-out", type=Path, default=None, metavar="DIR",
+                   help="keep the --daemon-cpu flights' logs in DIR")
+    p.add_argument("--no-solve", action="store_true",
+                   help="skip the solve-time benchmark (e.g. only --daemon-cpu)")
     p.add_argument("--daemon", type=float, default=0.0, metavar="SECONDS",
                    help=f"also fly Algorithm 1 in the daemon (mavguide demo, δ = {DAEMON_DT_S:g} s, "
                         f"n_max = {DAEMON_N_MAX}) for SECONDS with rti and fastrti; 0 = off (default)")
@@ -841,9 +855,13 @@ def main(argv: list[str] | None = None) -> int:
     for m in pre_notes:
         print("note: " + m)
     t0 = time.perf_counter()
-    results, anchor_rows, notes = run_benchmark(
-        cfg, solvers, args.horizons, args.steps, slow_steps=slow_steps, run_cap_s=args.run_cap_s,
-        repeats=max(1, args.repeats), acados=anchor)
+    results: list[RunResult] = []
+    anchor_rows: list[dict[str, Any]] = []
+    notes: list[str] = []
+    if not args.no_solve:
+        results, anchor_rows, notes = run_benchmark(
+            cfg, solvers, args.horizons, args.steps, slow_steps=slow_steps, run_cap_s=args.run_cap_s,
+            repeats=max(1, args.repeats), acados=anchor)
     daemon_rows = []
     if args.daemon > 0:
         for solver in ("rti", "fastrti"):
@@ -853,13 +871,30 @@ def main(argv: list[str] | None = None) -> int:
                 "solvers": solvers, "warmup_steps": WARMUP_STEPS, "dt_s": cfg.controller.dt_s,
                 "repeats": max(1, args.repeats), "acados": anchor is not None,
                 "quick": bool(args.quick), "config": str(args.config), "wall_s": time.perf_counter() - t0}
-    summary = report(results, facts, [*pre_notes, *notes], settings, anchor_rows)
+    summary: dict[str, Any] = (report(results, facts, [*pre_notes, *notes], settings, anchor_rows) if results
+                               else {"machine": facts, "settings": settings})
     summary["daemon_algorithm1"] = daemon_rows
-    print()
-    print(format_report(summary))
+    if args.daemon_cpu > 0:
+        from mavguide.app.bench_daemon import format_daemon_cpu, run_daemon_cpu
+
+        cases = [c.strip() for c in args.daemon_cases.split(",") if c.strip()]
+        quotas = [None] if args.cpu_quota is None else [None, args.cpu_quota]
+        cpu_rows = run_daemon_cpu(args.daemon_cpu, cases, quotas, keep=args.daemon_out)
+        summary["daemon_cpu"] = cpu_rows
+    else:
+        cpu_rows = []
+    if results:
+        print()
+        print(format_report(summary))
     if daemon_rows:
         print()
         print(format_daemon(daemon_rows))
+    if args.daemon_cpu > 0:
+        print()
+        print(f"the daemon on a companion computer (mavguide demo's pair, {args.daemon_cpu:g} s of reference "
+              f"per case; CPU time from the kernel, not wall time; load average "
+              f"{facts.get('loadavg_1min')} at the start):")
+        print(format_daemon_cpu(cpu_rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2) + "\n")

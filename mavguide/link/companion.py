@@ -263,6 +263,10 @@ class Companion:
         #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
         self.stop_commands: tuple[CommandRequest, ...] = ()
         self._mode_owned = False  # in OFFBOARD/GUIDED on our behalf: leaving it is a takeover
+        #: ``--engage auto`` does not start (arm, mode, takeoff) while this says why (the owner,
+        #: the loop, sets it while its worker builds the solvers); "" lets it start
+        self.auto_wait = ""
+        self._auto_wait_told = ""
         self._armed_seen = False  # armed while owned: a disarm is a takeover
         self._takeover_why = ""  # what the takeover saw: "mode POSCTL" / "disarm"
         self._back_in_guided_logged = False  # phase failsafe: the vehicle was seen in OFFBOARD again
@@ -632,6 +636,11 @@ class Companion:
         x = self.state()
         if self.phase is Phase.STANDBY and self.plan_pending:
             return self._standby_stream_action(v)  # nothing to fly yet: wait (the plan is coming)
+        if self.phase is Phase.STANDBY and self.auto_wait:  # e.g. the solvers are still being built
+            if self._auto_wait_told != self.auto_wait:
+                self._auto_wait_told = self.auto_wait
+                self._event("info", f"engage auto: waiting until {self.auto_wait}")
+            return self._standby_stream_action(v)
         if self.phase is Phase.STANDBY:
             if v.autopilot is Autopilot.PX4 and (refusal := self.engage_seq.refusal(x)):  # before arming
                 return self._terminal(Phase.REFUSED, refusal)

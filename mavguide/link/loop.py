@@ -812,6 +812,8 @@ class GuidanceLoop:
         prof.period()  # the control period since the last tick ends here
         if self._tick is not None:  # the shell never finished the last tick: nothing of it was sent
             self._abandon_tick(now_s)
+        # --engage auto starts once the NMPC can fly, not on h(x) while the solvers are built
+        self.companion.auto_wait = "the solvers are built" if self.law == "nmpc" and self._prebuilding else ""
         plan = self.companion.tick(now_s)
         comp = self.companion
         for level, text in plan.events:

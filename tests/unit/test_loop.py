@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import logging
 import math
 from typing import Any
 
@@ -864,6 +865,29 @@ def test_px4_auto_engage_refuses_before_arming() -> None:
                                                         mavlink2.MAV_CMD_REQUEST_MESSAGE}
     assert str(b.loop.companion.phase) == "refused"
     assert "1.50 m from the path's start" in b.loop.companion.reason
+
+
+def test_auto_engage_waits_for_the_solvers(caplog: pytest.LogCaptureFixture) -> None:
+    """--engage auto arms and selects OFFBOARD only once the worker has built the solvers: the
+    flight starts on the NMPC, not on h(x) for as long as the build takes (N up to 50 at 50 Hz:
+    tens of seconds on a loaded computer).  Meanwhile PX4 gets the hold stream it needs."""
+    b = Bench(engage="auto")
+    b.heartbeat()
+    out = []
+    with caplog.at_level(logging.INFO, logger="mavguide.link.loop"):
+        for _ in range(20):
+            out += b.step()[0]
+    assert {int(c.command) for c in _commands(out)} <= {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                        mavlink2.MAV_CMD_REQUEST_MESSAGE}
+    assert len(setpoints(out)) == 20
+    assert all(is_zero(sp) for sp in setpoints(out))
+    assert str(b.loop.companion.phase) == "standby"
+    assert "engage auto: waiting until the solvers are built" in caplog.text
+    b.loop.worker_ready(b.t)
+    out = []
+    for _ in range(20):
+        out += b.step()[0]
+    assert mavlink2.MAV_CMD_DO_SET_MODE in {int(c.command) for c in _commands(out)}  # OFFBOARD first
 
 
 # ---------------------------------------------------------------------- issue 8d: estimator resets
