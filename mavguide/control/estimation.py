@@ -36,6 +36,7 @@ __all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock
 MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
 _EYE = np.eye(NX)
 _EYE.flags.writeable = False
+_HEADING = [3, 7]  # ψ and r in the state: what an ATTITUDE sample measures
 
 
 class CommandHistory:
@@ -282,6 +283,7 @@ class StateEstimator:
         self.params = params
         self.cfg = cfg
         self._r = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
+        self._r_heading = self._r[np.ix_(_HEADING, _HEADING)]
         self._q = np.square(np.asarray(cfg.process_sigma, float))  # spectral densities (per s)
         self._est: _Estimate | None = None
         self.resets = 0
@@ -349,6 +351,39 @@ class StateEstimator:
         est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T  # Joseph form: stays symmetric PSD
         return self.x
 
+    def update_heading(self, psi_rad: float, r_rad_s: float, t_s: float,
+                       commands: CommandHistory) -> NDArray[np.float64]:
+        """Filtered state at ``t_s`` after a measurement of the heading alone: ψ (rad, ENU, CCW
+        from east) and r (rad/s) taken at ``t_s`` (an ATTITUDE sample between two position
+        samples).  The same filter with H the rows of ψ and r (their σ of
+        ``cfg.measurement_sigma``), ψ's innovation wrapped; ignored before the first full sample,
+        when older than the estimate or non-finite, and when its innovation is beyond
+        ``cfg.reset_innovation`` standard deviations (the next full sample decides a reset)."""
+        est = self._est
+        if est is None or not (math.isfinite(psi_rad) and math.isfinite(r_rad_s) and math.isfinite(t_s)):
+            return self.x
+        if t_s < est.t_s:
+            return self.x
+        self._propagate(t_s, commands)
+        p = est.p
+        innov = np.array([math.remainder(psi_rad - float(est.x[3]), 2.0 * math.pi),
+                          r_rad_s - float(est.x[7])])
+        pc = p[:, _HEADING]                       # P Hᵀ (8×2)
+        s = pc[_HEADING, :] + self._r_heading     # H P Hᵀ + R (2×2)
+        a, b, c, d = float(s[0, 0]), float(s[0, 1]), float(s[1, 0]), float(s[1, 1])
+        det = a * d - b * c
+        s_inv = np.array([[d, -b], [-c, a]]) / det
+        if float(innov @ (s_inv @ innov)) > self.cfg.reset_innovation**2 * len(_HEADING):
+            return self.x
+        k = pc @ s_inv                            # 8×2
+        est.x = est.x + k @ innov
+        est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
+        kh = np.zeros((NX, NX))
+        kh[:, _HEADING] = k
+        ikh = _EYE - kh
+        est.p = ikh @ p @ ikh.T + k @ self._r_heading @ k.T  # Joseph form, as update()
+        return self.x
+
     def estimate_at(self, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
         """The estimate predicted to ``t_s`` (≥ its time) without changing the filter."""
         if self._est is None:
@@ -389,6 +424,19 @@ class DelayCompensator:
             self._raw = (zz.copy(), float(t_meas_s))
         if self.cfg.filter:
             self.filter.update(zz, t_meas_s, self.commands)
+
+    def observe_heading(self, z: ArrayLike, t_meas_s: float) -> None:
+        """A heading sample taken at ``t_meas_s`` (s) between two full samples: ``z`` (8,) is the
+        state built from it and the latest position sample; only its ψ and r are new.  The filter
+        fuses ψ and r (:meth:`StateEstimator.update_heading`); without the filter the raw state
+        takes the new heading at the position sample's time (the prediction starts there)."""
+        zz = np.asarray(z, float).reshape(NX)
+        if not (math.isfinite(t_meas_s) and np.isfinite(zz).all()):
+            return
+        if self._raw is not None:
+            self._raw = (zz.copy(), self._raw[1])
+        if self.cfg.filter:
+            self.filter.update_heading(float(zz[3]), float(zz[7]), t_meas_s, self.commands)
 
     def command_sent(self, u: ArrayLike, t_sent_s: float, link_latency_s: float = 0.0) -> None:
         """Command ``u`` (4,) left at ``t_sent_s``; it acts after the uplink latency and the

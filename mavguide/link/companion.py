@@ -452,6 +452,17 @@ class Companion:
         return self.samples.position.rx_s
 
     @property
+    def attitude_t_s(self) -> float:
+        """The last accepted ATTITUDE's ``time_boot_ms`` on the loop clock (s; its stream's own
+        vehicle-clock mapping; −inf before any)."""
+        return self.samples.attitude.t_s
+
+    @property
+    def attitude_rx_s(self) -> float:
+        """Receive time (s, loop clock) of the last accepted ATTITUDE."""
+        return self.samples.attitude.rx_s
+
+    @property
     def state_rx_s(self) -> float:
         """Receive time (s, loop clock) of the newer of the last accepted LOCAL_POSITION_NED and
         ATTITUDE: a new value means a new state sample (−inf before any)."""

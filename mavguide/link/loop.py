@@ -445,6 +445,7 @@ class GuidanceLoop:
         est = cfg.compensation
         self.compensator = DelayCompensator(cfg.model, est) if (est.filter or est.predict) else None
         self._sample_rx_s = -math.inf
+        self._attitude_rx_s = -math.inf
         self._frame = (0.0, 0.0, 0.0)  # the companion's path_origin_m the compensator's estimate is in
         self.timesync = LinkLatency()  # one-way latency from our TIMESYNC round trips
         self.timesync_answers = TimesyncAnswerer()  # the vehicle's own TIMESYNC requests
@@ -630,6 +631,7 @@ class GuidanceLoop:
             self._frame = (frame[0], frame[1], frame[2])
             self.compensator.reset()
             self._sample_rx_s = -math.inf
+            self._attitude_rx_s = -math.inf
             self._observe_state()
 
     def _observe_state(self) -> None:
@@ -638,13 +640,23 @@ class GuidanceLoop:
         the one-way link latency."""
         comp = self.companion
         self._check_frame()
-        if self.compensator is None or not comp.has_state or comp.state_rx_s <= self._sample_rx_s:
+        if self.compensator is None or not comp.has_state:
             return
+        new_pos = comp.position_rx_s > self._sample_rx_s
+        new_att = comp.attitude_rx_s > self._attitude_rx_s
+        if not (new_pos or new_att):
+            return
+        self._sample_rx_s = comp.position_rx_s
+        self._attitude_rx_s = comp.attitude_rx_s
         if not comp.trusted:  # a glitch or a bad-estimate flag: the companion holds; never filter it in
-            self._sample_rx_s = comp.state_rx_s
             return
-        self._sample_rx_s = comp.state_rx_s
-        self.compensator.observe(comp.state(), self._sample_time_s())
+        # each sample once, at its own time: a LOCAL_POSITION_NED is the full state (with the
+        # latest heading); an ATTITUDE in between adds its heading alone (fusing the position
+        # sample again with each ATTITUDE counted it twice at 100 Hz + 100 Hz)
+        if new_pos:
+            self.compensator.observe(comp.state(), self._sample_time_s())
+        else:
+            self.compensator.observe_heading(comp.state(), comp.attitude_t_s - self._link_latency_s())
 
     def _compensated(self, plan: TickPlan, now_s: float) -> TickPlan:
         """The tick's plan with the filtered state predicted to when its command acts, and the

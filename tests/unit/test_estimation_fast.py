@@ -139,3 +139,29 @@ def test_filter_and_tick_state_are_the_numpy_formulation(params: ModelParams) ->
         resets = new.filter.resets
     assert resets == old.filter.resets >= 1
     assert worst <= 1e-9
+
+
+def test_heading_update_is_the_kalman_update_with_the_heading_rows() -> None:
+    """update_heading = the textbook update with H = the rows of ψ and r (ψ wrapped)."""
+    params, cfg = MODELS[1], CompensationConfig(filter=True, predict=True)
+    rng = np.random.default_rng(5)
+    f = StateEstimator(params, cfg)
+    hist = CommandHistory()
+    f.update(np.array([1.0, 2.0, 1.5, 3.1, 0.2, 0.1, 0.0, 0.3]), 0.0, hist)
+    for k in range(1, 40):  # a covariance with cross terms
+        f.update(f.x + rng.normal(0, 0.01, 8), 0.01 * k, hist)
+    x0, p0, t0 = f.x, f.covariance, f.t_s
+    psi, r = -3.1, 0.35  # across the ±π wrap from ψ ≈ 3.1
+    got = f.update_heading(psi, r, t0, hist)
+    h = np.zeros((2, NX))
+    h[0, 3] = h[1, 7] = 1.0
+    rr = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))[np.ix_([3, 7], [3, 7])]
+    k = p0 @ h.T @ np.linalg.inv(h @ p0 @ h.T + rr)
+    innov = np.array([math.remainder(psi - x0[3], 2 * math.pi), r - x0[7]])
+    want = x0 + k @ innov
+    want[3] = math.remainder(want[3], 2 * math.pi)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    ikh = np.eye(NX) - k @ h
+    np.testing.assert_allclose(f.covariance, ikh @ p0 @ ikh.T + k @ rr @ k.T, rtol=0, atol=1e-15)
+    assert f.update_heading(psi, r, t0 - 0.001, hist) is not None  # older than the estimate: ignored
+    np.testing.assert_array_equal(f.x, got)

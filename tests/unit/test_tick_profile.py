@@ -93,3 +93,31 @@ def test_fifty_hz_flight_reports_latency_and_profile() -> None:
     assert prof["guided_periods"] >= len(guided) - 1
     for name in ("decode", "companion", "estimator", "prediction", "law", "encode", "record"):
         assert prof["sections"][name]["p50"] > 0.0, name
+
+
+def test_every_telemetry_sample_reaches_the_filter_once() -> None:
+    """100 Hz LOCAL_POSITION_NED and ATTITUDE at 50 Hz control: each position sample is one full
+    filter update, each attitude sample one heading update (a position sample used to be fused
+    again with every ATTITUDE)."""
+    cfg: Config = from_dict(FIFTY_HZ)
+    pair = SimPair(cfg)
+    comp = pair.loop.compensator
+    assert comp is not None
+    calls = {"full": 0, "heading": 0}
+    full, heading = comp.observe, comp.observe_heading
+
+    def count_full(z: Any, t: float) -> None:
+        calls["full"] += 1
+        full(z, t)
+
+    def count_heading(z: Any, t: float) -> None:
+        calls["heading"] += 1
+        heading(z, t)
+
+    comp.observe, comp.observe_heading = count_full, count_heading  # type: ignore[method-assign]
+    pair.run(6.0)
+    stats = pair.loop.companion.stats
+    assert stats.local_position >= 500
+    assert stats.attitude >= 500
+    assert stats.local_position - 2 <= calls["full"] <= stats.local_position + 2  # + the engage's restart
+    assert stats.attitude - 2 <= calls["heading"] <= stats.attitude
