@@ -119,6 +119,8 @@ class MavlinkCodec:
             if m is None:
                 break
             msgs.append(m)
+            if self.mav.buf_len() == 0:  # the datagram is used up: no second parse (half its cost)
+                break
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":

@@ -626,9 +626,10 @@ class GuidanceLoop:
         Without this the first guided tick would fly from a state metres off (the frame shift)."""
         if self.compensator is None:
             return
-        frame = tuple(float(v) for v in self.companion.path_origin_m)
+        o = self.companion.path_origin_m
+        frame = (float(o[0]), float(o[1]), float(o[2]))
         if frame != self._frame:
-            self._frame = (frame[0], frame[1], frame[2])
+            self._frame = frame
             self.compensator.reset()
             self._sample_rx_s = -math.inf
             self._attitude_rx_s = -math.inf
