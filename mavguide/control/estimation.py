@@ -19,10 +19,10 @@ ENU/FLU frame, SI units, state x = [x, y, z, ψ, u, v, w, r], command u = [u_x, 
 
 from __future__ import annotations
 
+import bisect
 import functools
 import itertools
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,45 +43,51 @@ class CommandHistory:
     """Commands sent, each with the instant it takes effect on the vehicle (s).
 
     ``add(t_effect_s, u)`` in non-decreasing time; :meth:`at` gives the command in effect at a
-    time (the latest whose effect time is ≤ it; ``initial`` before the first).  Keeps ``maxlen``
-    entries (older ones are no longer in flight).
+    time (the latest whose effect time is ≤ it; ``initial`` before the first).  Keeps the
+    commands of the last ``keep_s`` seconds of effect times, and the one in effect at their start:
+    a time window, not a count, so the history spans the same time whatever the control rate
+    (a 64-command window was 6.4 s at 10 Hz but 0.64 s at 100 Hz, shorter than a slow link's
+    telemetry age plus latency).  Look-ups bisect (the window holds hundreds of commands at 50 Hz).
     """
 
-    def __init__(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0), maxlen: int = 64) -> None:
+    def __init__(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0), keep_s: float = 10.0) -> None:
         self._initial = np.asarray(initial, float).reshape(NU).copy()
-        self._items: deque[tuple[float, NDArray[np.float64]]] = deque(maxlen=maxlen)
+        self.keep_s = keep_s
+        self._t: list[float] = []
+        self._u: list[NDArray[np.float64]] = []
 
     def add(self, t_effect_s: float, u: ArrayLike) -> None:
         """Record that command ``u`` (4,) acts from ``t_effect_s`` on; non-finite entries are ignored."""
         uu = np.asarray(u, float).reshape(NU)
-        if not (math.isfinite(t_effect_s) and np.all(np.isfinite(uu))):
+        if not (math.isfinite(t_effect_s) and np.isfinite(uu).all()):
             return
-        while self._items and self._items[-1][0] > t_effect_s:  # out of order: the newer wins
-            self._items.pop()
-        self._items.append((float(t_effect_s), uu.copy()))
+        t = float(t_effect_s)
+        k = bisect.bisect_right(self._t, t)  # out of order: the newer wins over later ones
+        del self._t[k:], self._u[k:]
+        self._t.append(t)
+        self._u.append(uu.copy())
+        old = bisect.bisect_left(self._t, t - self.keep_s) - 1  # keep the one in effect at the start
+        if old > 0:
+            del self._t[:old], self._u[:old]
 
     def __len__(self) -> int:
         """How many commands are remembered."""
-        return len(self._items)
+        return len(self._t)
 
     def clear(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0)) -> None:
         """Forget every command (e.g. after an engage or a stale-state hold)."""
         self._initial = np.asarray(initial, float).reshape(NU).copy()
-        self._items.clear()
+        self._t.clear()
+        self._u.clear()
 
     def at(self, t_s: float) -> NDArray[np.float64]:
         """The command in effect at ``t_s``."""
-        u = self._initial
-        for te, uu in self._items:
-            if te <= t_s:
-                u = uu
-            else:
-                break
-        return u
+        k = bisect.bisect_right(self._t, t_s)
+        return self._u[k - 1] if k else self._initial
 
     def switches(self, t0_s: float, t1_s: float) -> list[float]:
         """Effect times strictly inside (t0_s, t1_s), ascending."""
-        return [te for te, _ in self._items if t0_s < te < t1_s]
+        return self._t[bisect.bisect_right(self._t, t0_s):bisect.bisect_left(self._t, t1_s)]
 
 
 @functools.lru_cache(maxsize=16)

@@ -156,12 +156,51 @@ def test_heading_update_is_the_kalman_update_with_the_heading_rows() -> None:
     h = np.zeros((2, NX))
     h[0, 3] = h[1, 7] = 1.0
     rr = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))[np.ix_([3, 7], [3, 7])]
-    k = p0 @ h.T @ np.linalg.inv(h @ p0 @ h.T + rr)
+    gain = p0 @ h.T @ np.linalg.inv(h @ p0 @ h.T + rr)
     innov = np.array([math.remainder(psi - x0[3], 2 * math.pi), r - x0[7]])
-    want = x0 + k @ innov
+    want = x0 + gain @ innov
     want[3] = math.remainder(want[3], 2 * math.pi)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-    ikh = np.eye(NX) - k @ h
-    np.testing.assert_allclose(f.covariance, ikh @ p0 @ ikh.T + k @ rr @ k.T, rtol=0, atol=1e-15)
+    ikh = np.eye(NX) - gain @ h
+    np.testing.assert_allclose(f.covariance, ikh @ p0 @ ikh.T + gain @ rr @ gain.T, rtol=0, atol=1e-15)
     assert f.update_heading(psi, r, t0 - 0.001, hist) is not None  # older than the estimate: ignored
     np.testing.assert_array_equal(f.x, got)
+
+
+class _LinearHistory:
+    """The history as it was (a linear scan), without its 64-command limit."""
+
+    def __init__(self, initial: np.ndarray) -> None:
+        self.initial, self.items = initial, []  # type: ignore[var-annotated]
+
+    def add(self, t: float, u: np.ndarray) -> None:
+        while self.items and self.items[-1][0] > t:
+            self.items.pop()
+        self.items.append((t, u))
+
+    def at(self, t: float) -> np.ndarray:
+        u = self.initial
+        for te, uu in self.items:
+            if te > t:
+                break
+            u = uu
+        return u
+
+
+def test_command_history_bisects_as_the_scan_did_and_keeps_a_time_window() -> None:
+    rng = np.random.default_rng(11)
+    init = rng.uniform(-1, 1, 4)
+    new, old = CommandHistory(initial=init), _LinearHistory(init)
+    t = 0.0
+    for _ in range(3000):  # 100 Hz for 30 s, with repeated and out-of-order effect times
+        t += float(rng.choice([0.0, 0.01, 0.01, 0.013, -0.004]))
+        u = rng.uniform(-1, 1, 4)
+        new.add(t, u)
+        old.add(t, u)
+        for q in (t - 9.9, t - 1.0, t - 0.31, t - 0.01, t, t + 0.5):
+            np.testing.assert_array_equal(new.at(q), old.at(q))
+        a, b = t - 0.7, t + 0.1
+        assert new.switches(a, b) == [te for te, _ in old.items if a < te < b]
+    # a time window, not a count: the one in effect 9.9 s back still known (above), older ones gone
+    assert len(new) < len(old.items)
+    assert new.switches(t - 30.0, t - 10.5) == []
