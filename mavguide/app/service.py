@@ -56,6 +56,11 @@ __all__ = ["ServiceOptions", "TickStatus", "run", "serve"]
 log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 1.0
+#: fastrti's rti retry solver (a tick whose active set does not settle, rare: none in the 50 Hz
+#: benchmark flights) is prebuilt for the horizons within this many steps of the starting N, the
+#: ones Algorithm 1 meets first; any other N builds it on its first need (that tick and the next
+#: few fly h(x)).  All of them for N = 3..50 were 81 MB of RSS and 5-10 s of start-up (loaded).
+RETRY_PREBUILD_SPAN = 2
 
 Clock = Callable[[], float]
 
@@ -507,7 +512,10 @@ class _Service:
         for n in sorted(ns, key=lambda n: abs(n - cfg.controller.horizon)):
             if self.stopping.is_set():
                 break
-            nmpc.prebuild(n)  # with fastrti also the rti solver of its retry: no tick builds
+            if abs(n - cfg.controller.horizon) <= RETRY_PREBUILD_SPAN:
+                nmpc.prebuild(n)  # with fastrti also the rti solver of its retry
+            else:
+                nmpc.built(n)  # fastrti's rti retry of this N is built on its first need
             built += 1
         log.info("solvers built: %d horizons in %.1f s", built, time.monotonic() - t0)
         return built
