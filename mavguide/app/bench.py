@@ -837,11 +837,12 @@ def main(argv: list[str] | None = None) -> int:
     cfg = cfgmod.load(args.config)
     slow_steps = args.slow_steps or args.steps
     facts = machine_facts()
-    print(f"solve_time: solvers {','.join(solvers)}, N = {','.join(map(str, args.horizons))}, "
-          f"{args.steps} steps (ipopt/do-mpc {min(slow_steps, args.steps)}), config {args.config}")
+    if not args.no_solve:
+        print(f"solve_time: solvers {','.join(solvers)}, N = {','.join(map(str, args.horizons))}, "
+              f"{args.steps} steps (ipopt/do-mpc {min(slow_steps, args.steps)}), config {args.config}")
     anchor = None
     pre_notes = []
-    if args.acados != "off" and args.config.resolve() == CIRCLE.resolve():
+    if args.acados != "off" and not args.no_solve and args.config.resolve() == CIRCLE.resolve():
         script = AcadosAnchor.find(args.acados_script)
         if script is None:
             pre_notes.append("acados anchor: run.sh not found (--acados-script or $MAVGUIDE_ACADOS_ANCHOR)")

@@ -19,7 +19,8 @@ over loopback UDP, the shipped default's circle for SECONDS of reference time, a
 Cases: ``50hz`` is the shipped default (``configs/default.toml``) with δ = 0.02 s, N = 50
 (``controller.horizon`` and ``horizon.n_max``; Algorithm 1 on) and telemetry requested at 100 Hz
 (``service.telemetry_rate_hz``); ``10hz`` is the shipped default as it is (δ = 0.1 s, N 3–20,
-50 Hz telemetry).  ``--cpu-quota Q`` flies each case again with the daemon's process in a CPU
+50 Hz telemetry); ``50hz-rti`` is ``50hz`` with ``controller.solver = "rti"`` (CasADi: what a
+computer without a C compiler flies; its solve is ~10x fastrti's, so a CPU quota moves N).  ``--cpu-quota Q`` flies each case again with the daemon's process in a CPU
 cgroup limited to Q of one core (``cpu.max`` on cgroup v2, ``cpu.cfs_quota_us`` on v1; a 2 ms
 period so the quota slows the process evenly, as a slower core would, instead of stalling it
 for most of a 100 ms period); the simulator is never limited.  Needs write access to the cgroup
@@ -55,6 +56,9 @@ __all__ = ["CASES", "case_config_text", "format_daemon_cpu", "run_case", "run_da
 CASES: dict[str, dict[str, str]] = {
     "50hz": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0"},
     "10hz": {},
+    # the 50 Hz case on the solver a computer without a C compiler gets (CasADi's rti)
+    "50hz-rti": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
+                 "solver": '"rti"'},
 }
 QUOTA_PERIOD_US = 2000
 SYSTEM_ID = 43  # a distinctive id: another simulator on the shared machine may use a reused port
@@ -253,8 +257,10 @@ def _f(v: Any, fmt: str = ".2f") -> str:
 def format_daemon_cpu(rows: Sequence[dict[str, Any]]) -> str:
     """The table of :func:`run_daemon_cpu`'s rows, and the profile of each."""
     head = ("| case | CPU limit | guided CPU, % of a core | process CPU s (wall s) | RSS MB "
-            "| tick p50 / p99 ms | latency p50 / p99 ms | N min / median / max | t_p p50 / p99 ms "
-            "| fallbacks / guided | late setpoints (gap max ms) | late solves, skipped ticks | load |")
+            "| loop-thread CPU per tick p50 / p99 ms | latency p50 / p99 ms | N min / median / max "
+            "| t_p p50 / p99 ms | fallbacks / guided | late setpoints (gap max ms) "
+            "| late solves, skipped ticks "
+            "| load |")
     cols = head.count("|") - 1
     lines = [head, "|" + "---|" * cols]
     for r in rows:
@@ -264,7 +270,7 @@ def format_daemon_cpu(rows: Sequence[dict[str, Any]]) -> str:
             continue
         cpu = r.get("cpu") or {}
         share = cpu.get("guided_core_share")
-        tot = (r.get("profile") or {}).get("total") or {}
+        tot = (r.get("profile") or {}).get("thread_cpu") or {}
         lat = r.get("latency_ms") or {}
         lines.append(
             f"| {r['case']} | {limit} | {_f(None if share is None else 100 * share, '.1f')} "
@@ -282,6 +288,9 @@ def format_daemon_cpu(rows: Sequence[dict[str, Any]]) -> str:
         limit = "full speed" if r["quota"] is None else f"quota {r['quota']:g} core ({r.get('limit')})"
         lines += ["", f"profile {r['case']}, {limit}: ms per guided control period "
                       f"({prof['guided_periods']} periods; event-loop thread, wall), p50 / p99 / max"]
+        if prof.get("thread_cpu"):
+            c = prof["thread_cpu"]
+            lines.append(f"  {'thread CPU':<11} {c['p50']:8.3f} {c['p99']:8.3f} {c['max']:8.3f}  (CPU time)")
         for name, h in [("total", prof["total"]), *prof["sections"].items()]:
             if h["count"]:
                 lines.append(f"  {name:<11} {h['p50']:8.3f} {h['p99']:8.3f} {h['max']:8.3f}")

@@ -239,7 +239,7 @@ class _Service:
         now = clock()
         self.epoch_s = time.time() - now  # read once: Unix time of the tlog = clock + epoch
         #: the event-loop thread's time per section (wall ns; summary.json "profile")
-        self.prof = TickProfile(time.perf_counter_ns)
+        self.prof = TickProfile(time.perf_counter_ns, time.thread_time_ns)
         self.loop = GuidanceLoop(cfg, now_s=now, engage=opts.engage, system_id=opts.system_id,
                                  udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s,
                                  fallback_controller=fallback_controller,

@@ -105,10 +105,19 @@ class TickProfile:
     counter
         A nanosecond counter (``time.perf_counter_ns`` in the daemon); ``None`` switches the
         profile off (every method returns at once).
+    cpu_counter
+        The event-loop thread's CPU time in ns (``time.thread_time_ns`` in the daemon), read once
+        per control period: the thread's whole CPU cost of each guided period (``thread_cpu``:
+        asyncio, GC and all, never the worker's solve), which preemption on a loaded machine does
+        not inflate as it does the wall-time sections.  ``None``: not measured.
     """
 
-    def __init__(self, counter: Callable[[], int] | None = None) -> None:
+    def __init__(self, counter: Callable[[], int] | None = None,
+                 cpu_counter: Callable[[], int] | None = None) -> None:
         self.counter = counter
+        self.cpu_counter = cpu_counter if counter is not None else None
+        self._cpu_mark = self.cpu_counter() if self.cpu_counter is not None else 0
+        self.thread_cpu = Histogram()
         self.enabled = counter is not None
         self._mark = 0
         self._period = dict.fromkeys(SECTIONS, 0)
@@ -137,12 +146,18 @@ class TickProfile:
         """A control period ends (the next tick starts): keep its sums if it was guided."""
         if self.counter is None:
             return
+        cpu_ns = 0
+        if self.cpu_counter is not None:
+            now = self.cpu_counter()
+            cpu_ns, self._cpu_mark = now - self._cpu_mark, now
         if self._guided:
             total = 0
             for name, ns in self._period.items():
                 self.sections[name].add(ns * 1e-6)  # ms
                 total += ns
             self.total.add(total * 1e-6)
+            if self.cpu_counter is not None:
+                self.thread_cpu.add(cpu_ns * 1e-6)
             self.periods += 1
         self._period = dict.fromkeys(SECTIONS, 0)
         self._guided = False
@@ -156,5 +171,6 @@ class TickProfile:
             "unit": "ms per guided control period",
             "guided_periods": self.periods,
             "total": self.total.summary(),
+            "thread_cpu": self.thread_cpu.summary() if self.cpu_counter is not None else None,
             "sections": {name: h.summary() for name, h in self.sections.items()},
         }

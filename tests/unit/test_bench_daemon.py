@@ -3,6 +3,7 @@ with the named keys changed, and its CPU quota really limits the process it hold
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -28,6 +29,15 @@ def test_the_cases_are_the_shipped_default_with_their_keys(tmp_path: Path) -> No
         assert c.controller.solver == base.controller.solver
         assert c.model == base.model
         assert c.compensation == base.compensation
+
+
+def test_the_rti_case_differs_from_the_50hz_case_in_its_solver_alone(tmp_path: Path) -> None:
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text(case_config_text("50hz", 10.0))
+    b.write_text(case_config_text("50hz-rti", 10.0))
+    ca, cb = load(a), load(b)
+    assert (ca.controller.solver, cb.controller.solver) == ("fastrti", "rti")
+    assert dataclasses.replace(cb, controller=ca.controller, source=ca.source) == ca
 
 
 def test_an_error_row_is_reported_not_raised() -> None:

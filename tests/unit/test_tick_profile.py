@@ -114,10 +114,27 @@ def test_every_telemetry_sample_reaches_the_filter_once() -> None:
         calls["heading"] += 1
         heading(z, t)
 
-    comp.observe, comp.observe_heading = count_full, count_heading  # type: ignore[method-assign]
+    comp.observe, comp.observe_heading = count_full, count_heading  # type: ignore[method-assign,assignment]
     pair.run(6.0)
     stats = pair.loop.companion.stats
     assert stats.local_position >= 500
     assert stats.attitude >= 500
     assert stats.local_position - 2 <= calls["full"] <= stats.local_position + 2  # + the engage's restart
     assert stats.attitude - 2 <= calls["heading"] <= stats.attitude
+
+
+def test_thread_cpu_is_read_once_per_period_and_kept_for_guided_ones() -> None:
+    wall = iter(range(0, 10**9, 1000))
+    cpu = iter([0, 500_000, 1_700_000, 1_900_000])  # ns at start and at each period's end
+    prof = TickProfile(lambda: next(wall), lambda: next(cpu))
+    prof.period()          # not guided: 0.5 ms of CPU dropped
+    prof.guided()
+    prof.period()          # guided: 1.2 ms
+    prof.guided()
+    prof.period()          # guided: 0.2 ms
+    rep = prof.as_dict()
+    assert rep is not None
+    assert rep["thread_cpu"]["count"] == 2
+    assert rep["thread_cpu"]["max"] == pytest.approx(1.2)
+    assert rep["thread_cpu"]["p50"] == pytest.approx(0.2, rel=0.02)
+    assert TickProfile(lambda: 0).as_dict()["thread_cpu"] is None  # type: ignore[index]
