@@ -20,9 +20,10 @@ Cases: ``50hz`` is the shipped default (``configs/default.toml``) with δ = 0.02
 (``controller.horizon`` and ``horizon.n_max``; Algorithm 1 on) and telemetry requested at 100 Hz
 (``service.telemetry_rate_hz``); ``10hz`` is the shipped default as it is (δ = 0.1 s, N 3–20,
 50 Hz telemetry); ``50hz-rti`` is ``50hz`` with ``controller.solver = "rti"`` (CasADi: what a
-computer without a C compiler flies; its solve is ~10x fastrti's, so a CPU quota moves N).  ``--cpu-quota Q`` flies each case again with the daemon's process in a CPU
-cgroup limited to Q of one core (``cpu.max`` on cgroup v2, ``cpu.cfs_quota_us`` on v1; a 2 ms
-period so the quota slows the process evenly, as a slower core would, instead of stalling it
+computer without a C compiler flies; its solve is ~10x fastrti's, so a CPU quota moves N).
+``--cpu-quota Q`` flies each case again with the daemon's process in a CPU cgroup limited to Q of
+one core (``cpu.max`` on cgroup v2, ``cpu.cfs_quota_us`` on v1; a period of 1 ms / Q, 4 ms at a
+quarter core, so the quota slows the process evenly, as a slower core would, instead of stalling it
 for most of a 100 ms period); the simulator is never limited.  Needs write access to the cgroup
 file system (root in this sandbox); without it the quota rows say so and are skipped.
 
