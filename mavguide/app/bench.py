@@ -811,6 +811,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "of one core (e.g. 0.25), beside full speed")
     p.add_argument("--daemon-out", type=Path, default=None, metavar="DIR",
                    help="keep the --daemon-cpu flights' logs in DIR")
+    p.add_argument("--daemon-code", type=Path, default=None, metavar="DIR",
+                   help="--daemon-cpu flies the daemon from this source tree instead (its mavguide package "
+                        "first on PYTHONPATH; the simulator stays this one): before/after comparisons")
     p.add_argument("--no-solve", action="store_true",
                    help="skip the solve-time benchmark (e.g. only --daemon-cpu)")
     p.add_argument("--daemon", type=float, default=0.0, metavar="SECONDS",
@@ -880,7 +883,7 @@ def main(argv: list[str] | None = None) -> int:
 
         cases = [c.strip() for c in args.daemon_cases.split(",") if c.strip()]
         quotas = [None] if args.cpu_quota is None else [None, args.cpu_quota]
-        cpu_rows = run_daemon_cpu(args.daemon_cpu, cases, quotas, keep=args.daemon_out)
+        cpu_rows = run_daemon_cpu(args.daemon_cpu, cases, quotas, keep=args.daemon_out, code=args.daemon_code)
         summary["daemon_cpu"] = cpu_rows
     else:
         cpu_rows = []

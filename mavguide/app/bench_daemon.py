@@ -171,9 +171,14 @@ def read_flight(log_dir: Path, dt_s: float) -> dict[str, Any]:
 
 
 def run_case(case: str, duration_s: float, *, quota: float | None = None, keep: Path | None = None,
-             log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Fly one case; returns its numbers (``error`` when the flight did not complete)."""
-    out: dict[str, Any] = {"case": case, "quota": quota, "duration_s": duration_s}
+             code: Path | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Fly one case; returns its numbers (``error`` when the flight did not complete).
+
+    ``code``: run the daemon from this source tree instead (its ``mavguide`` package first on
+    ``PYTHONPATH``; the simulator stays this one): a before/after comparison on one machine.  An
+    older daemon's summary.json lacks the newer keys: those numbers read None."""
+    out: dict[str, Any] = {"case": case, "quota": quota, "duration_s": duration_s,
+                           "code": None if code is None else str(code)}
     with tempfile.TemporaryDirectory() as tmp:
         root = keep / f"{case}-{'full' if quota is None else f'q{quota:g}'}" if keep else Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -198,7 +203,8 @@ def run_case(case: str, duration_s: float, *, quota: float | None = None, keep: 
             out["limit"] = q.describe() if q is not None else "none"
             t0 = time.monotonic()
             with (root / "daemon.log").open("w") as dlog, (root / "sim.log").open("w") as slog:
-                daemon = subprocess.Popen(cmd, stdout=dlog,
+                env = None if code is None else {**os.environ, "PYTHONPATH": str(Path(code).resolve())}
+                daemon = subprocess.Popen(cmd, stdout=dlog, env=env,
                                           stderr=subprocess.STDOUT,
                                           preexec_fn=q.enter if q is not None else None)
                 time.sleep(0.5)  # the daemon listens before the vehicle talks
@@ -246,9 +252,9 @@ def run_case(case: str, duration_s: float, *, quota: float | None = None, keep: 
 
 def run_daemon_cpu(duration_s: float, cases: Sequence[str] = ("50hz", "10hz"),
                    quotas: Sequence[float | None] = (None,), keep: Path | None = None,
-                   log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Every case at every quota (``None``: full speed), one flight each."""
-    return [run_case(c, duration_s, quota=q, keep=keep, log=log) for c in cases for q in quotas]
+                   code: Path | None = None, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Every case at every quota (``None``: full speed), one flight each (``code``: as :func:`run_case`)."""
+    return [run_case(c, duration_s, quota=q, keep=keep, code=code, log=log) for c in cases for q in quotas]
 
 
 def _f(v: Any, fmt: str = ".2f") -> str:
