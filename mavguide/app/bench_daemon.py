@@ -182,6 +182,7 @@ def run_case(case: str, duration_s: float, *, quota: float | None = None, keep: 
     with tempfile.TemporaryDirectory() as tmp:
         root = keep / f"{case}-{'full' if quota is None else f'q{quota:g}'}" if keep else Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
+        root = root.resolve()
         cfg_path = root / f"default-{case}.toml"
         cfg_path.write_text(case_config_text(case, duration_s))
         cfg = load(cfg_path)
@@ -203,8 +204,9 @@ def run_case(case: str, duration_s: float, *, quota: float | None = None, keep: 
             out["limit"] = q.describe() if q is not None else "none"
             t0 = time.monotonic()
             with (root / "daemon.log").open("w") as dlog, (root / "sim.log").open("w") as slog:
+                # from the other tree's folder: ``-m`` puts the working directory first on sys.path
                 env = None if code is None else {**os.environ, "PYTHONPATH": str(Path(code).resolve())}
-                daemon = subprocess.Popen(cmd, stdout=dlog, env=env,
+                daemon = subprocess.Popen(cmd, stdout=dlog, env=env, cwd=None if code is None else code,
                                           stderr=subprocess.STDOUT,
                                           preexec_fn=q.enter if q is not None else None)
                 time.sleep(0.5)  # the daemon listens before the vehicle talks
