@@ -176,6 +176,9 @@ def contour_lag(p: Any, xr: Any, lib: Any = np) -> tuple[Any, Any]:
     return e - el * t, el
 
 
+_ZERO3 = ca.DM.zeros(3)
+
+
 class Reference:
     """The augmented reference x_r(t) of a configured path.
 
@@ -221,8 +224,12 @@ class Reference:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Numeric (x_r (8,), η̈_r (4,)) at ``t_s``; ψ_r in (−π, π]; ``timing`` as :meth:`expr`."""
         speed, phase = self.timing if timing is None else timing
-        xr, acc = self._fn(t_s, ca.DM(np.asarray(offset_m, dtype=float)), speed, phase)
-        return np.asarray(xr).ravel(), np.asarray(acc).ravel()
+        # Function.call on floats and one DM, elements() out: the same numbers as the generic
+        # call with numpy conversions at a quarter of its cost (the daemon logs one per tick)
+        off = (_ZERO3 if isinstance(offset_m, tuple) and offset_m == (0.0, 0.0, 0.0)
+               else ca.DM(np.asarray(offset_m, dtype=float)))
+        xr, acc = self._fn.call([float(t_s), off, float(speed), float(phase)])
+        return np.array(xr.elements(), dtype=float), np.array(acc.elements(), dtype=float)
 
     def at_rate(
         self, t_s: float, rate: float, offset_m: ArrayLike = (0.0, 0.0, 0.0),
