@@ -209,7 +209,8 @@ class Autopilot:
         self._guided_t: float | None = None  # time of the last GUIDED velocity cycle
         self.schedule = StreamSchedule(cfg, now)
         #: mission / fence / rally storage (kept across reboots by the simulation) and its protocol
-        self.missions = MissionServer(missions if missions is not None else MissionStore(), system_id, now)
+        self.missions = MissionServer(missions if missions is not None else MissionStore(), system_id, now,
+                                      home=self._home_global if self.flavour == "ardupilot" else None)
         self.counters: dict[str, int] = {"commands": 0, "setpoints": 0, "setpoints_rejected": 0, "ignored": 0,
                                          "data_stream_requests": 0, "timesync_answers": 0,
                                          "timesync_answers_ignored": 0}
@@ -295,6 +296,11 @@ class Autopilot:
                     self._statustext("EKF3 origin set", mavlink2.MAV_SEVERITY_INFO)
             return self._drain()
         return []
+
+    def _home_global(self) -> tuple[int, int, float]:
+        """Home as (lat degE7, lon degE7, alt m AMSL): ArduPilot's mission item 0."""
+        lat, lon, alt_mm = telemetry.geodetic(self.cfg, self.home_enu_m)
+        return lat, lon, alt_mm * 1e-3
 
     def _mission(self, out: list[Outgoing]) -> list[Outgoing]:
         """The mission server's messages and its STATUSTEXTs (:mod:`mavguide_sim.mission`)."""

@@ -19,6 +19,9 @@ ArduPilot's ``libraries/GCS_MAVLink/MissionItemProtocol.cpp`` matches in what a 
 - Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT(seq) -> MISSION_ITEM_INT,
   MISSION_REQUEST (float) -> MISSION_ITEM, in the order asked (a repeat of the last is served
   again, anything else aborts with MISSION_ACK ERROR); the client's MISSION_ACK ends it.
+- ArduPilot's item 0 of the mission is home: whatever was uploaded there, a download returns the
+  current home (``AP_Mission::read_cmd_from_storage`` index 0 -> ``AP::ahrs().get_home()``,
+  frame GLOBAL, AMSL altitude); PX4's item 0 is an item like the others.
 - MISSION_CLEAR_ALL(mission_type) empties a plan (ACK ACCEPTED).
 - MISSION_CURRENT at 1 Hz (seq, total; PX4 sends total = UINT16_MAX without a mission) as
   ``MavlinkMissionManager::send_mission_current``; ``plan_id`` counts uploads of each type (PX4
@@ -32,6 +35,7 @@ peers, addressed to the transfer's partner (the others ignore it, as they would 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -142,9 +146,12 @@ def check_plan(mission_type: int, items: list[Item]) -> int:
 class MissionServer:
     """The mission protocol of the autopilot (system ``system_id``, component 1) over ``store``."""
 
-    def __init__(self, store: MissionStore, system_id: int, now: float) -> None:
+    def __init__(self, store: MissionStore, system_id: int, now: float,
+                 home: Callable[[], tuple[int, int, float]] | None = None) -> None:
         self.store = store
         self.system_id = system_id
+        #: ArduPilot: home (lat degE7, lon degE7, alt m AMSL), returned as the mission's item 0
+        self.home = home
         self._t: _Transfer | None = None
         self._next_current_s = float(now)
         self.texts: list[tuple[int, str]] = []  # STATUSTEXTs the autopilot should send
@@ -258,6 +265,10 @@ class MissionServer:
 
     def _item_message(self, it: Item, partner: tuple[int, int], mt: int, *, int_mode: bool) -> Any:
         current = 1 if (mt == mavlink2.MAV_MISSION_TYPE_MISSION and it.seq == self.store.current_seq) else 0
+        if self.home is not None and mt == mavlink2.MAV_MISSION_TYPE_MISSION and it.seq == 0:
+            lat, lon, alt = self.home()
+            it = Item(0, int(mavlink2.MAV_FRAME_GLOBAL), int(mavlink2.MAV_CMD_NAV_WAYPOINT), current, 1,
+                      (0.0, 0.0, 0.0, 0.0), lat, lon, alt)
         if int_mode:
             return mavlink2.MAVLink_mission_item_int_message(
                 partner[0], partner[1], it.seq, it.frame, it.command, current, it.autocontinue, *it.params,

@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import start_sim
 from daemon_helpers import BASE_CONFIG, merged, start_daemon
 from mavproxy_helper import MavProxy
@@ -120,13 +121,21 @@ def _wpl(rows: list[tuple[int, int, float, float, float, float, float]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+@pytest.mark.parametrize("autopilot", ["px4"])  # ArduCopter: see the docstring
 def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_flies_around_it(
-        tmp_path: Path) -> None:
+        tmp_path: Path, autopilot: str) -> None:
     """The issue's whole flight: MAVProxy (``wp load``, ``fence load``) uploads a takeoff, a
     DO_CHANGE_SPEED and four waypoints, an exclusion circle and an exclusion square on the path;
     the daemon (``reference.source = "mission"``) downloads both, builds the path, engages, and
-    during the flight MAVProxy tunes MG_Q_X; the vehicle flies the mission around both zones."""
-    mission = [(22, 3, 0.0, 0.0, 0.0, 0.0, 2.0), (178, 2, 1.0, 0.6, 0.0, 0.0, 0.0)]
+    during the flight MAVProxy tunes MG_Q_X; the vehicle flies the mission around both zones.
+    PX4 takes off in OFFBOARD.  The ArduCopter flavour (home in item 0, a Mission Planner file
+    starts with it; GUIDED takeoff to the mission's altitude) downloads, places and flies the same
+    plan, but the flight oscillates (commands saturating from the engage on, far from the zones,
+    also at 0.4 m/s) against the simulator's GUIDED velocity shaping and enters the margin by
+    0.27-0.4 m: left out until the model is identified for that shaping."""
+    mission = [(16, 0, 0.0, 0.0, *_latlon(0.0, 0.0), 488.0)] if autopilot == "ardupilot" else []
+    speed = 0.8 if autopilot == "px4" else 0.4  # ArduCopter's GUIDED shapes the velocity (2.5 m/s²)
+    mission += [(22, 3, 0.0, 0.0, 0.0, 0.0, 2.0), (178, 2, 1.0, speed, 0.0, 0.0, 0.0)]
     for de, dn, alt in ((4.0, 0.0, 2.0), (8.0, 3.0, 2.5), (4.0, 6.0, 2.5), (0.0, 3.0, 2.0)):
         mission.append((16, 3, 0.0, 0.0, *_latlon(de, dn), alt))
     circle_en = (6.0, 1.5)
@@ -136,9 +145,10 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
     (tmp_path / "mission.txt").write_text(_wpl(mission))
     (tmp_path / "fence.txt").write_text(_wpl(fence))
     cfg = merged(BASE_CONFIG, {"reference": {"source": "mission", "max_start_distance_m": 3.0},
-                               "horizon": {"n_max": 12}, "sim": SIM_GEO, "service": {"hold_s": 3.0}})
+                               "sim": SIM_GEO, "service": {"hold_s": 3.0}})
     daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto", extra_args=("--exit-after-finish", "2"))
-    sim = start_sim(tmp_path / "sim", autopilot="px4", config=cfg, udp=("127.0.0.1", daemon.port), log=True)
+    sim = start_sim(tmp_path / "sim", autopilot=autopilot, config=cfg, udp=("127.0.0.1", daemon.port),
+                    log=True)
     mp = MavProxy(tmp_path / "mavproxy", sim.address)
     try:
         mp.wait_for("online system 1", 20.0)
@@ -155,7 +165,7 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
             time.sleep(0.2)
         assert "2 obstacle(s): ready" in daemon.stderr(), daemon.stderr()
         assert "guidance engaged" in daemon.stderr(), daemon.stderr()
-        time.sleep(8.0)  # in flight: tune a weight from the ground station
+        time.sleep(5.0)  # in flight: tune a weight from the ground station
         mp.command("vehicle 1:191")
         at = mp.mark()
         mp.command("param fetch")
@@ -186,7 +196,7 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
     # and the vehicle did pass the zones: the path runs through both, within a metre of each
     assert clear.min() < 0.5
     run = summary["runs"][0]
-    assert run["steps"] > 250
+    assert run["steps"] > 200
     assert (daemon.log_dir / "flight.png").stat().st_size > 0
     # the tlog has the companion's own download (its requests, the items addressed to it) and the
     # tuning, during the guided flight

@@ -272,3 +272,19 @@ def test_fence_zones_become_obstacles_with_the_margin() -> None:
     bad = tuple(_mi(i, 5001, de, dn, p1=6) for i, (de, dn) in enumerate(ell))
     with pytest.raises(PlanRefused, match="non-convex inclusion"):
         plan_from_mission(CFG, PlanSet(mission, bad), _origin("px4"), "px4")
+
+
+def test_ardupilot_item_0_reads_back_as_home() -> None:
+    """ArduPilot keeps home in the mission's slot 0: whatever was uploaded there comes back as the
+    current home (GLOBAL frame, AMSL); the plan builder skips it (PX4's item 0 is flown)."""
+    home = (473977420, 85455940, 487.4)
+    s = MissionServer(MissionStore(), 1, 0.0, home=lambda: home)
+    _upload(s, [_item(i, 22 if i == 0 else 16, 47.39 + i * 1e-4, 8.54, 5.0) for i in range(3)], 0)
+    c = MissionClient(1, 191, timeout_s=0.5, check_s=100.0, fence=False)
+    _fly_client(c, s, 0.0, 2.0)
+    plans = c.take_new()
+    assert plans is not None
+    first = plans.mission[0]
+    assert (first.command, first.frame) == (m.MAV_CMD_NAV_WAYPOINT, m.MAV_FRAME_GLOBAL)
+    assert (first.lat_deg, first.lon_deg, first.alt_m) == pytest.approx((47.397742, 8.545594, 487.4))
+    assert plans.mission[1].command == 16  # the rest as uploaded

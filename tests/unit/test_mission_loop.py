@@ -27,13 +27,17 @@ def _ll(de: float, dn: float) -> tuple[float, float]:
     return to_global(ORIGIN[:2], HOME_NED[0] + dn, HOME_NED[1] + de, "px4")
 
 
-def _mission(offset_e: float = 0.0) -> list[Any]:
+def _mission(offset_e: float = 0.0, slow_from: int | None = None) -> list[Any]:
+    """Takeoff, three waypoints; ``slow_from``: a DO_CHANGE_SPEED to 0.2 m/s after that waypoint."""
     pts = [(3.0 + offset_e, 0.0), (3.0 + offset_e, 3.0), (0.0, 3.0)]
     items = [m.MAVLink_mission_item_int_message(1, 1, 0, 6, 22, 0, 1, 0, 0, 0, 0, 0, 0, 1.0, 0)]
     for i, (de, dn) in enumerate(pts):
         lat, lon = _ll(de, dn)
-        items.append(m.MAVLink_mission_item_int_message(1, 1, i + 1, 6, 16, 0, 1, 0, 0, 0, 0,
+        items.append(m.MAVLink_mission_item_int_message(1, 1, len(items), 6, 16, 0, 1, 0, 0, 0, 0,
                                                         round(lat * 1e7), round(lon * 1e7), 1.0, 0))
+        if slow_from == i + 1:
+            items.append(m.MAVLink_mission_item_int_message(1, 1, len(items), 2, 178, 0, 1, 1, 0.2, -1, 0,
+                                                            0, 0, 0.0, 0))
     return items
 
 
@@ -187,3 +191,37 @@ def test_a_plan_changed_in_flight_is_announced_and_not_flown() -> None:
     assert b.loop.cfg.reference.waypoints_m == waypoints
     assert "changed in flight: not flown" in "".join(b.announced)  # the chunks of one text
     assert str(b.loop.companion.phase) == "guiding"
+
+
+def test_do_change_speed_slows_the_reference_where_the_mission_says() -> None:
+    """The mission's speed is 0.5 m/s (mission.speed_m_s) until waypoint 1 (3 m along the path),
+    then DO_CHANGE_SPEED 0.2 m/s: the loop's timing law changes there (θ continuous), not before."""
+    b = MissionBench()
+    b.loop.worker_ready(b.t)
+    b.heartbeat()
+    _upload(b.server, _mission(slow_from=1), 0, b.t)
+    b.run(1.0)
+    plan = b.loop.take_plan_request()
+    assert plan is not None
+    assert plan.cfg.reference.speed == pytest.approx(0.5)
+    assert [v for _th, v in plan.speeds] == pytest.approx([0.5, 0.2])
+    theta_slow = plan.speeds[1][0]
+    assert theta_slow == pytest.approx(3.0, abs=0.01)
+    b.build(plan)
+    b.mode, b.base = PX4_OFFBOARD, ARMED
+    b.heartbeat()
+    speeds = []
+    for _ in range(120):
+        if round(b.t * 10) % 10 == 0:
+            b.heartbeat()
+        b.step()
+        t_ref = b.loop.reference_time_s(b.t)
+        speeds.append((b.loop.params.theta(t_ref), b.loop.params.speed))
+    before = [v for th, v in speeds if th < theta_slow - 0.1]
+    after = [v for th, v in speeds if th > theta_slow + 0.1]
+    assert before
+    assert after
+    assert set(before) == {0.5}
+    assert all(v == pytest.approx(0.2) for v in after)
+    thetas = [th for th, _v in speeds]
+    assert max(np.diff(thetas)) < 0.5 * 0.1 + 1e-9  # θ never jumps at the change
