@@ -854,7 +854,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             pre_notes.append(f"acados anchor not set up (run `bash {script}` once, or --acados on): its rows "
                              "are skipped")
-    elif args.acados != "off":
+    elif args.acados != "off" and not args.no_solve:
         pre_notes.append("acados anchor: only for the circle scenario (it writes out configs/circle.toml)")
     for m in pre_notes:
         print("note: " + m)
