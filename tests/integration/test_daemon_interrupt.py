@@ -2,8 +2,9 @@
 
 SIGINT while the solver thread compiles fastrti's C (a slow compiler: a Raspberry Pi takes tens of
 seconds), while it builds the solvers of every horizon (rti, N = 2..120), and while it flies: the
-daemon exits (code 0) promptly, with its final zero-velocity setpoint after the signal (it was
-guiding with h(x) meanwhile), and no compiler is left running.  The exit time goes to
+daemon exits (code 0) promptly and no compiler is left running.  ``--engage auto`` waits for the
+solvers before it engages, so in the first two phases the daemon never guided (no non-zero setpoint
+went out); in flight its final setpoint after the signal is zero velocity.  The exit time goes to
 measured.json; the bound asserted is generous (the target is 1 s).
 """
 
@@ -56,9 +57,14 @@ def test_sigint_exits_promptly_in_every_phase(phase: str, tmp_path: Path,
         over["controller"] = {"solver": "rti"}
         over["horizon"] = {"n_min": 2, "n_max": 120}
     with flight(tmp_path, over) as fl:
-        fl.engaged(timeout_s=20.0)
+        if phase == "flying":
+            fl.engaged(timeout_s=20.0)
+        deadline = time.monotonic() + 20.0
+        while "waiting until the solvers are built" not in fl.daemon.stderr() and time.monotonic() < deadline:
+            time.sleep(0.05)
         err = fl.daemon.stderr()
         assert "building the solvers" in err
+        assert "waiting until the solvers are built" in err, err
         if phase == "compile":
             assert marker is not None
             deadline = time.monotonic() + 20.0
@@ -84,10 +90,14 @@ def test_sigint_exits_promptly_in_every_phase(phase: str, tmp_path: Path,
     assert rc == 0, fl.daemon.stderr()
     assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # the target is 1 s: measured.json has it
     sps = fl.setpoints()
-    assert sps
-    assert sps[-1].t >= t_sig - 0.2  # the final setpoint went out at the stop ...
-    assert is_zero(sps[-1].msg)      # ... and is zero velocity
-    assert any(not is_zero(s.msg) for s in sps)  # it was guiding (h(x) while the solvers were built)
+    if phase == "flying":
+        assert sps
+        assert sps[-1].t >= t_sig - 0.2  # the final setpoint went out at the stop ...
+        assert is_zero(sps[-1].msg)      # ... and is zero velocity
+        assert any(not is_zero(s.msg) for s in sps)  # it was guiding
+    else:
+        assert "guidance engaged" not in fl.daemon.stderr()
+        assert all(is_zero(s.msg) for s in sps)  # never guided on unbuilt solvers
     summary = fl.daemon.summary()
     assert summary["exit_reason"] == "signal"
     if phase == "compile":
