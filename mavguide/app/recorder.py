@@ -244,7 +244,7 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     from matplotlib.patches import Circle, Polygon
 
     fig = Figure(figsize=(10, 13), dpi=72)  # no layout engine: it triples the render time
-    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.3, hspace=0.38)
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.42, hspace=0.38)  # room for twin-axis labels
     FigureCanvasAgg(fig)
     axs = fig.subplots(4, 2)
     all_records = list(records)
