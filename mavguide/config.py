@@ -52,6 +52,7 @@ __all__ = [
     "SimConfig",
     "StabilityMode",
     "TruthConfig",
+    "VirtualConfig",
     "find_config",
     "from_dict",
     "load",
@@ -653,6 +654,32 @@ class SimConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class VirtualConfig:
+    """In-process flights on the virtual clock (``mavguide scenario``, ``sweep``, ``tune``,
+    ``evaluate``, ``bench``, the tests): the daemon's loop against the simulator over ``[sim]``'s
+    link (:class:`mavguide_sim.flight.VirtualFlight`).
+
+    How long a solve takes on the virtual clock: ``"fixed"`` (``solve_time_s`` every solve; the
+    default, so a run is bit-for-bit reproducible on any machine and under any load, which
+    sweeps, tuning and evaluation need to compare configurations), ``"drawn"`` (lognormal with
+    median ``solve_time_s`` and log-σ ``solve_time_sigma``, seeded by ``seed``: reproducible, with
+    the spread of a real computer), or ``"measured"`` (the wall time of each solve on this
+    machine: what this computer would fly, not reproducible).  A solve longer than the tick's wait
+    is late exactly as in the daemon (h(x) flies).
+    """
+
+    solve_time: Literal["fixed", "drawn", "measured"] = _r(
+        "fixed", "a solve's duration on the virtual clock: fixed, drawn (lognormal) or the measured wall "
+        "time")
+    solve_time_s: float = _r(0.005, "fixed: every solve's duration; drawn: the median (s)", gt=0.0, le=10.0)
+    solve_time_sigma: float = _r(0.3, "drawn: σ of the duration's logarithm", ge=0.0, le=3.0)
+    seed: int = _r(0, "drawn: seed of the solve durations", ge=0)
+    engage_timeout_s: float = _r(
+        60.0, "a flight that has not finished this long after its reference duration (or progress time "
+        "limit) ends anyway (s): an engage that never came, a failsafe", gt=0.0, le=1e6)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class IdentifyConfig:
     """``mavguide identify``: the identification flight's excitation and the fit's search ranges.
 
@@ -738,6 +765,7 @@ class Config:
     sim: SimConfig = _r(SimConfig(), "simulator")
     identify: IdentifyConfig = _r(IdentifyConfig(), "mavguide identify")
     mission: MissionConfig = _r(MissionConfig(), "reference.source = 'mission': the vehicle's plans")
+    virtual: VirtualConfig = _r(VirtualConfig(), "in-process flights on the virtual clock")
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
 

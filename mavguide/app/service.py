@@ -48,19 +48,19 @@ from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import LinkError
 from mavguide.link.codec import MavlinkCodec
 from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, TickStatus, Transmit, run_job
+from mavguide.link.schedule import (
+    HEARTBEAT_PERIOD_S,
+    RETRY_PREBUILD_SPAN,
+    Deadlines,
+    prebuild_solvers,
+    tick_wait_until,
+)
 from mavguide.link.tick_profile import TickProfile
 from mavguide.link.write_queue import WriteQueue
 
-__all__ = ["ServiceOptions", "TickStatus", "run", "serve"]
+__all__ = ["HEARTBEAT_PERIOD_S", "RETRY_PREBUILD_SPAN", "ServiceOptions", "TickStatus", "run", "serve"]
 
 log = logging.getLogger(__name__)
-
-HEARTBEAT_PERIOD_S = 1.0
-#: fastrti's rti retry solver (a tick whose active set does not settle, rare: none in the 50 Hz
-#: benchmark flights) is prebuilt for the horizons within this many steps of the starting N, the
-#: ones Algorithm 1 meets first; any other N builds it on its first need (that tick and the next
-#: few fly h(x)).  All of them for N = 3..50 were 81 MB of RSS and 5-10 s of start-up (loaded).
-RETRY_PREBUILD_SPAN = 2
 
 Clock = Callable[[], float]
 
@@ -395,26 +395,24 @@ class _Service:
     # ------------------------------------------------------------------ tasks
 
     async def heartbeat(self) -> None:
-        """HEARTBEAT at 1 Hz on deadlines of the clock (never waits for the solver)."""
-        next_t = self.clock()
+        """HEARTBEAT at 1 Hz on deadlines of the clock (never waits for the solver;
+        :class:`~mavguide.link.schedule.Deadlines`, as the virtual flight)."""
+        beats = Deadlines(HEARTBEAT_PERIOD_S, start_s=self.clock())
         while True:
             self.prof.start()
             self.send(self.loop.heartbeat(self.clock()))
-            next_t += HEARTBEAT_PERIOD_S
+            next_t, _ = beats.next(self.clock())
             await asyncio.sleep(max(0.0, next_t - self.clock()))
 
     async def control(self) -> None:
-        """The control loop: one tick every δ on deadlines of the clock."""
-        next_t = self.clock()
+        """The control loop: one tick every δ on deadlines of the clock; a deadline more than a
+        period past is skipped, never bunched (:class:`~mavguide.link.schedule.Deadlines`)."""
+        ticks = Deadlines(self.dt_s, start_s=self.clock())
         while True:
-            next_t += self.dt_s
-            delay = next_t - self.clock()
-            if delay < -self.dt_s:  # more than a whole period late: skip, do not bunch ticks
-                missed = int(-delay / self.dt_s)
-                next_t += missed * self.dt_s
+            next_t, missed = ticks.next(self.clock())
+            if missed:
                 self.loop.ticks_skipped(missed, self.clock())
-                delay = next_t - self.clock()
-            await asyncio.sleep(max(0.0, delay))
+            await asyncio.sleep(max(0.0, next_t - self.clock()))
             end = await self.tick(self.clock())
             if end is not None:
                 raise _Shutdown(end)
@@ -430,7 +428,7 @@ class _Service:
             fut = asyncio.get_running_loop().run_in_executor(self.executor, self.work, job)
             fut.add_done_callback(functools.partial(self.report, job.job_id))
             prof.lap("handoff")
-            remaining = now + start.wait_s - self.clock()
+            remaining = tick_wait_until(now, start) - self.clock()
             if remaining > 0:
                 await asyncio.wait({fut}, timeout=remaining)
             prof.start()  # the wait is not the loop thread's work
@@ -501,24 +499,7 @@ class _Service:
 
     def _prebuild_for(self, nmpc: Any, cfg: Config) -> int:
         """Build the solver of every horizon Algorithm 1 can pick for ``cfg`` (worker thread)."""
-        if nmpc is None:
-            return 0
-        h = cfg.horizon
-        ns = range(h.n_min, h.n_max + 1) if h.adaptive else [cfg.controller.horizon]
-        log.info("building the solvers of N = %s (%s); guided ticks fly h(x) until they are built",
-                 f"{min(ns)}..{max(ns)}" if len(ns) > 1 else ns[0], cfg.controller.solver)
-        t0 = time.monotonic()
-        built = 0
-        for n in sorted(ns, key=lambda n: abs(n - cfg.controller.horizon)):
-            if self.stopping.is_set():
-                break
-            if abs(n - cfg.controller.horizon) <= RETRY_PREBUILD_SPAN:
-                nmpc.prebuild(n)  # with fastrti also the rti solver of its retry
-            else:
-                nmpc.built(n)  # fastrti's rti retry of this N is built on its first need
-            built += 1
-        log.info("solvers built: %d horizons in %.1f s", built, time.monotonic() - t0)
-        return built
+        return prebuild_solvers(nmpc, cfg, stopping=self.stopping.is_set, clock=time.monotonic)
 
     def prebuild(self) -> int:
         """Worker thread, at start: build the solver of every horizon Algorithm 1 can pick.

@@ -1,0 +1,366 @@
+"""The one closed loop: the daemon's own loop against the simulator's own vehicle, on a virtual clock.
+
+:class:`VirtualFlight` is a discrete-event loop.  :class:`mavguide.link.loop.GuidanceLoop` (every
+decision of the daemon) and :class:`mavguide_sim.simulation.Simulation` (every behaviour of the
+simulated PX4 / ArduCopter) exchange **bytes**: the MAVLink 2 frames each side encodes and decodes,
+as over UDP, through the simulator's link model (``[sim]`` ``uplink_*`` / ``downlink_*`` /
+``burst_*``, :func:`mavguide_sim.link.links_from_config`, seeded by ``sim.seed``).  The events, in
+time order (ties first come, first served):
+
+- the simulation's deadlines (:meth:`Simulation.next_deadline` / :meth:`Simulation.advance`:
+  physics steps and telemetry streams);
+- link deliveries, each direction in order (:class:`mavguide_sim.link.LinkModel`);
+- the control ticks and heartbeats of :mod:`mavguide.link.schedule` (the daemon's rules: deadlines
+  every δ, skip-don't-bunch, 1 Hz heartbeats, the tick's wait ``start.wait_s``);
+- a solve's completion.  The solve runs synchronously, in this thread, through the same
+  :func:`mavguide.link.loop.run_job` the daemon's worker runs; its duration on the virtual clock
+  is ``[virtual] solve_time`` (fixed, drawn or measured; :class:`SolveTimer`).  A result within
+  the tick's wait ends the wait at once (``solve_finished``, then ``finish_tick``); a longer one
+  is late exactly as in the daemon: ``finish_tick`` at the end of the wait flies h(x), the result
+  comes after it (``solve_finished``: Algorithm 1 counts its t_p), and the ticks until then find
+  the worker busy.
+
+The solvers are built before the clock starts (:func:`mavguide.link.schedule.prebuild_solvers`),
+as the daemon's ``--engage auto`` waits for them: on the virtual clock the build takes no time.
+The engage is the loop's own ``--engage auto`` sequence against the simulated autopilot (PX4:
+hold-stream, OFFBOARD, arm, take off on an upward command; ArduCopter: GUIDED, arm, NAV_TAKEOFF,
+climb), and the flight ends as ``--exit-after-finish`` ends it.  Records go to the daemon's
+recorder (:class:`mavguide.app.recorder.FlightRecorder`: ``flight.tlog``, ``guidance.csv``,
+``summary.json``; ``flight.png`` when asked) plus the simulator's truth rows (``truth.csv``).
+
+The tlog's timestamps are the virtual clock plus :data:`VIRTUAL_EPOCH_S` (fixed: a run's files do
+not depend on when it ran).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mavguide.app.recorder import FlightRecorder
+from mavguide.app.recorder import summarize as summarize_records
+from mavguide.config import Config, VirtualConfig
+from mavguide.control.guidance import Guidance, StepResult
+from mavguide.link.codec import MavlinkCodec
+from mavguide.link.loop import (
+    Address,
+    Controller,
+    GuidanceLoop,
+    SolveJob,
+    TickRecord,
+    TickStart,
+    Transmit,
+    run_job,
+)
+from mavguide.link.schedule import HEARTBEAT_PERIOD_S, Deadlines, prebuild_solvers, tick_wait_until
+from mavguide_sim.link import links_from_config
+from mavguide_sim.server import TruthLog
+from mavguide_sim.simulation import Simulation, TruthRow
+from mavguide_sim.telemetry import Outgoing
+
+__all__ = ["VEHICLE_ADDR", "VIRTUAL_EPOCH_S", "FlightResult", "SolveTimer", "VirtualFlight"]
+
+log = logging.getLogger(__name__)
+
+#: the simulated vehicle's "address" as the loop sees it (PX4 SITL's onboard port)
+VEHICLE_ADDR: Address = ("sim", 14580)
+#: Unix time of virtual t = 0 in the tlog (2026-01-01T00:00:00Z)
+VIRTUAL_EPOCH_S = 1_767_225_600.0
+
+
+class SolveTimer:
+    """The duration (s) of a solve on the virtual clock, ``[virtual] solve_time``.
+
+    ``"fixed"``: ``solve_time_s``; ``"drawn"``: ``solve_time_s · exp(σ·z)``, z standard normal
+    from a generator seeded by ``seed`` (the median is ``solve_time_s``; one draw per solve, in
+    order); ``"measured"``: the wall time of the solve (:func:`time.perf_counter`).
+    """
+
+    def __init__(self, cfg: VirtualConfig) -> None:
+        self.cfg = cfg
+        self._rng = np.random.default_rng(cfg.seed)
+
+    def duration_s(self, wall_s: float) -> float:
+        """The virtual duration of a solve that took ``wall_s`` (s) of wall time."""
+        c = self.cfg
+        if c.solve_time == "measured":
+            return wall_s
+        if c.solve_time == "drawn":
+            return float(c.solve_time_s * math.exp(c.solve_time_sigma * self._rng.standard_normal()))
+        return c.solve_time_s
+
+
+@dataclass(slots=True)
+class FlightResult:
+    """What a virtual flight left: the tick records (``guidance.csv``'s rows), the truth rows
+    (when kept), ``summary`` (the recorder's ``summary.json``: ``runs[0]`` the metrics over the
+    guided ticks, plus the loop's counters), the virtual time flown and the CPU time it cost (s)."""
+
+    records: list[TickRecord]
+    truth: list[TruthRow]
+    summary: dict[str, Any]
+    virtual_s: float
+    cpu_s: float
+    exit_reason: str
+    out_dir: Path | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def run(self) -> dict[str, Any]:
+        """The metrics of the guided ticks (``summary["runs"][0]``)."""
+        return dict(self.summary["runs"][0])
+
+
+_SIM, _UP, _DOWN, _SOLVED, _FINISH = range(5)
+
+
+class VirtualFlight:
+    """The daemon's :class:`GuidanceLoop` against the simulator's :class:`Simulation`, one virtual clock.
+
+    Parameters
+    ----------
+    cfg
+        The whole configuration: the daemon's sections and the simulator's (``[sim]``, ``[truth]``),
+        ``[virtual]`` for the solve time.
+    controller
+        The worker's controller (the :class:`~mavguide.link.loop.Controller` contract); default
+        ``Guidance(cfg, controller=cfg.controller.law)``.  Its solvers are built before the flight.
+    fallback_controller
+        The loop's h(x) law (as :func:`mavguide.app.service.serve`); default the loop's own.
+    label
+        The run's label in ``summary.json``.
+    out_dir
+        Write the daemon's logs there (``flight.tlog``, ``guidance.csv``, ``summary.json``) and
+        ``truth.csv``; ``None``: keep them in memory only.
+    engage
+        ``"auto"`` (default; ``--engage auto``) or ``"pilot"`` (the simulator's scripted pilot,
+        ``sim.pilot_mode_events``, engages).
+    exit_after_finish_s
+        End this long after the trajectory ended (``--exit-after-finish``).
+    max_time_s
+        End at this virtual time at the latest (s); default the reference's duration (or
+        progress time limit) plus ``virtual.engage_timeout_s``.
+    keep_truth
+        Keep the truth rows in :attr:`FlightResult.truth` (an hour at 100 Hz is 360 000 rows).
+    plot
+        Render ``flight.png`` into ``out_dir``.
+    """
+
+    def __init__(self, cfg: Config, *, controller: Controller | None = None,
+                 fallback_controller: Controller | None = None, label: str = "flight",
+                 out_dir: str | Path | None = None, engage: Literal["pilot", "auto"] = "auto",
+                 exit_after_finish_s: float = 0.0, max_time_s: float | None = None,
+                 keep_truth: bool = True, plot: bool = False,
+                 on_row: Callable[[TruthRow], None] | None = None) -> None:
+        self.cfg = cfg
+        self.now_s = 0.0
+        self.truth: list[TruthRow] = []
+        self.keep_truth = keep_truth
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.plot = plot
+        self._truth_log = None
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self._truth_log = TruthLog(self.out_dir / "truth.csv")
+        self._on_row = on_row
+        self.sim = Simulation(cfg, now=0.0, on_row=self._row)
+        self.sim_codec = MavlinkCodec(self.sim.system_id, 1)  # the vehicle's frames
+        self._boot_seen = self.sim.boot_count
+        self.uplink, self.downlink = links_from_config(cfg.sim)
+        self.loop = GuidanceLoop(cfg, now_s=0.0, engage=engage, exit_after_finish_s=exit_after_finish_s,
+                                 fallback_controller=fallback_controller, unix_offset_s=VIRTUAL_EPOCH_S)
+        self.controller: Controller = controller or Guidance(cfg, controller=cfg.controller.law)
+        self.timer = SolveTimer(cfg.virtual)
+        self.recorder = (FlightRecorder(self.out_dir, label=label, obstacles=cfg.obstacles,
+                                        reference=cfg.reference)
+                         if self.out_dir is not None else None)
+        self.label = label
+        self.records: list[TickRecord] = []
+        ref = cfg.reference
+        flight_s = ref.progress_time_limit_s if ref.timing == "progress" else ref.duration_s
+        self.max_time_s = max_time_s if max_time_s is not None else flight_s + cfg.virtual.engage_timeout_s
+        self._events: list[tuple[float, int, int, Any]] = []
+        self._seq = itertools.count()
+        self._ticks = Deadlines(cfg.controller.dt_s, start_s=0.0)
+        self._beats = Deadlines(HEARTBEAT_PERIOD_S, start_s=0.0)
+        self._tick_at, _ = self._ticks.next(0.0)
+        self._beat_at = 0.0
+        self._tick_busy = False  # a tick waits for its solve (no next tick until it finished)
+        self.exit_reason = ""
+        self.solves = 0
+        self.solve_wall_s = 0.0
+
+    # ------------------------------------------------------------------ bytes
+
+    def _row(self, row: TruthRow) -> None:
+        if self.keep_truth:
+            self.truth.append(row)
+        if self._truth_log is not None:
+            self._truth_log(row)
+        if self._on_row is not None:
+            self._on_row(row)
+
+    def _push(self, t: float, kind: int, payload: Any) -> None:
+        heapq.heappush(self._events, (t, next(self._seq), kind, payload))
+
+    def _frame(self, data: bytes, t: float) -> None:
+        if self.recorder is not None:
+            self.recorder.frame(data, VIRTUAL_EPOCH_S + t)
+
+    def _to_vehicle(self, transmits: list[Transmit] | tuple[Transmit, ...], now: float) -> None:
+        """The loop's datagrams onto the uplink (sent now, delivered later or lost)."""
+        for data, _addr in transmits:
+            self._frame(data, now)
+            t = self.uplink.schedule(now)
+            if t is not None:
+                self._push(t, _UP, data)
+
+    def _to_daemon(self, out: list[Outgoing], now: float) -> None:
+        """The simulation's messages, encoded as the simulator's server does, onto the downlink
+        (one peer: a reply and a broadcast go to the same place)."""
+        if not out:
+            return
+        if self.sim.boot_count != self._boot_seen:  # a reboot restarts the MAVLink sequence
+            self._boot_seen = self.sim.boot_count
+            self.sim_codec.mav.seq = 0
+        for o in out:
+            data = self.sim_codec.encode(o.msg)
+            t = self.downlink.schedule(now)
+            if t is not None:
+                self._push(t, _DOWN, data)
+
+    def _deliver_up(self, data: bytes, now: float) -> None:
+        for m in self.sim_codec.feed(data):
+            self._to_daemon(self.sim.receive(m, now), now)
+
+    def _deliver_down(self, data: bytes, now: float) -> None:
+        self._frame(data, now)
+        self._to_vehicle(self.loop.datagram_received(data, VEHICLE_ADDR, now), now)
+
+    # ------------------------------------------------------------------ the tick
+
+    def _start_tick(self, now: float) -> None:
+        start: TickStart = self.loop.tick(now)
+        self._to_vehicle(start.transmits, now)
+        job = start.job
+        if job is None:
+            self._finish_tick(now)
+            return
+        res, err, wall_s = self._solve(job)
+        d = self.timer.duration_s(wall_s)
+        done_at = now + d
+        wait_until = tick_wait_until(now, start)
+        self._tick_busy = True
+        if done_at <= wait_until:  # in time: the result ends the wait
+            self._push(done_at, _SOLVED, (job.job_id, res, d, err))
+            self._push(done_at, _FINISH, None)
+        else:  # late: the tick flies h(x) at the end of its wait; the result comes after
+            self._push(wait_until, _FINISH, None)
+            self._push(done_at, _SOLVED, (job.job_id, res, d, err))
+
+    def _solve(self, job: SolveJob) -> tuple[StepResult | None, str, float]:
+        """The worker's computation, here and now (as :meth:`mavguide.app.service._Service.work`)."""
+        t0 = time.perf_counter()
+        try:
+            res: StepResult | None = run_job(job, self.controller)
+            err = ""
+        except Exception as exc:  # a solver bug must not stop the flight: h(x) flies
+            log.debug("solve raised", exc_info=True)
+            res, err = None, f"{type(exc).__name__}: {exc}"
+        wall = time.perf_counter() - t0
+        self.solves += 1
+        self.solve_wall_s += wall
+        return res, err, wall
+
+    def _finish_tick(self, now: float) -> None:
+        self._tick_busy = False
+        end = self.loop.finish_tick(now)
+        self._to_vehicle(end.transmits, now)
+        if end.record is not None:
+            self.records.append(end.record)
+            if self.recorder is not None:
+                self.recorder.tick(end.record)
+        if end.exit_reason is not None and not self.exit_reason:
+            self.exit_reason = end.exit_reason
+        self._tick_at, missed = self._ticks.next(now)
+        if missed:
+            self.loop.ticks_skipped(missed, now)
+
+    # ------------------------------------------------------------------ run
+
+    def _next_time(self) -> float:
+        t = min(self.sim.next_deadline(), self._beat_at)
+        if not self._tick_busy:
+            t = min(t, self._tick_at)
+        if self._events:
+            t = min(t, self._events[0][0])
+        return t
+
+    def step(self) -> float:
+        """Handle everything due at the next event time; returns that time (s)."""
+        t = self._next_time()
+        self.now_s = t
+        if self.sim.next_deadline() <= t:
+            self._to_daemon(self.sim.advance(t), t)
+        while self._events and self._events[0][0] <= t:
+            _, _, kind, payload = heapq.heappop(self._events)
+            if kind == _UP:
+                self._deliver_up(payload, t)
+            elif kind == _DOWN:
+                self._deliver_down(payload, t)
+            elif kind == _SOLVED:
+                job_id, res, d, err = payload
+                self.loop.solve_finished(job_id, res, d, err, t)
+            elif kind == _FINISH:
+                self._finish_tick(t)
+        if self._beat_at <= t:
+            self._to_vehicle(self.loop.heartbeat(t), t)
+            self._beat_at, _ = self._beats.next(t)
+        if not self._tick_busy and self._tick_at <= t:
+            self._start_tick(t)
+        return t
+
+    def run(self) -> FlightResult:
+        """Prebuild the solvers, fly until the loop asks to exit (or :attr:`max_time_s`), stop as
+        the daemon stops (the final zero-velocity setpoint delivered), write the logs."""
+        cpu0 = time.process_time()
+        prebuild_solvers(getattr(self.controller, "nmpc", None), self.cfg)
+        self.loop.worker_ready(0.0)
+        while not self.exit_reason and self._next_time() <= self.max_time_s:
+            self.step()
+        reason = self.exit_reason or "time limit"
+        now = self.now_s
+        self._to_vehicle(self.loop.stop(reason, now), now)
+        # the final setpoint reaches the vehicle (what the daemon's last datagram does)
+        while self._events and any(k == _UP for _, _, k, _ in self._events):
+            t, _, kind, payload = heapq.heappop(self._events)
+            self.now_s = t
+            if kind == _UP:
+                self._deliver_up(payload, t)
+        if self._truth_log is not None:
+            self._truth_log.close()
+        extra = {**self.loop.summary_extra(), "virtual": self._virtual_extra()}
+        if self.recorder is not None:
+            summary = self.recorder.close(extra, plot="inline" if self.plot else "none")
+        else:
+            summary = {"runs": [summarize_records(
+                self.records, self.label,
+                theta_end=self.cfg.reference.speed * self.cfg.reference.duration_s)], **extra}
+        cpu = time.process_time() - cpu0
+        return FlightResult(self.records, self.truth, summary, self.now_s, cpu, reason, self.out_dir, extra)
+
+    def _virtual_extra(self) -> dict[str, Any]:
+        v = self.cfg.virtual
+        return {"solve_time": v.solve_time, "solve_time_s": v.solve_time_s, "solves": self.solves,
+                "solve_wall_s": round(self.solve_wall_s, 6), "t_end_s": self.now_s,
+                "uplink": {"sent": self.uplink.sent, "lost": self.uplink.lost},
+                "downlink": {"sent": self.downlink.sent, "lost": self.downlink.lost}}

@@ -1,0 +1,101 @@
+"""The one closed loop (mavguide_sim.flight.VirtualFlight): the daemon's GuidanceLoop against the
+simulator's Simulation exchanging bytes over the [sim] link model on one virtual clock, scheduled
+by mavguide.link.schedule (the daemon's own rules)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mavguide import config
+from mavguide.config import solve_timing
+from mavguide.link.schedule import Deadlines
+from mavguide_sim.flight import VirtualFlight
+
+#: a short circle from the engage point, PX4 auto engage from the ground (the daemon tests' shape)
+BASE: dict[str, Any] = {
+    "controller": {"dt_s": 0.1, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
+    "compensation": {"filter": False, "predict": False},
+    "horizon": {"adaptive": True, "n_min": 3, "n_max": 12, "delta_n": 1, "omega": 0.5},
+    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                  "speed": 0.3, "origin": "engage", "duration_s": 4.0},
+    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
+    "sim": {"auto_disarm_s": 0.0, "uplink_delay_s": 0.02, "downlink_delay_s": 0.02,
+            "uplink_jitter_s": 0.005, "downlink_jitter_s": 0.005, "downlink_loss": 0.05, "seed": 3},
+}
+
+
+def _cfg(**over: dict[str, Any]) -> config.Config:
+    data = {k: dict(v) for k, v in BASE.items()}
+    for k, v in over.items():
+        data.setdefault(k, {}).update(v)
+    return config.from_dict(data)
+
+
+def test_deadlines_skip_late_ticks_never_bunch() -> None:
+    """The daemon's tick rule: next += δ; more than a period late skips the missed deadlines."""
+    d = Deadlines(0.1, start_s=0.0)
+    assert d.next(0.0) == (0.1, 0)
+    assert d.next(0.25) == (0.2, 0)  # 0.05 s late: run it now (late, not skipped)
+    t, skipped = d.next(0.75)        # 0.45 s past 0.3: 0.3..0.6 are skipped
+    assert skipped == 4
+    assert t == pytest.approx(0.7)
+    assert d.next(0.7)[0] == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize("mode", ["fixed", "drawn"])
+def test_a_modelled_solve_time_flies_bit_for_bit_the_same(tmp_path: Path, mode: str) -> None:
+    """Same config and seeds, modelled solve time: the same guidance.csv and tlog, byte for byte,
+    over a lossy jittery link (a drawn solve time moves the setpoints' send times: it shows)."""
+    cfg = _cfg(virtual={"solve_time": mode, "seed": 5})
+    a = VirtualFlight(cfg, out_dir=tmp_path / "a").run()
+    b = VirtualFlight(cfg, out_dir=tmp_path / "b").run()
+    assert a.exit_reason == b.exit_reason == "flight finished"
+    assert a.run["steps"] > 30  # it engaged and guided
+    for name in ("guidance.csv", "flight.tlog", "truth.csv"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    waits = [r.solve_wait_ms for r in a.records if r.action == "guide" and math.isfinite(r.solve_wait_ms)]
+    if mode == "fixed":
+        assert all(w == pytest.approx(5.0) for w in waits)
+    else:
+        assert len({round(w, 6) for w in waits}) > len(waits) // 2
+
+
+def test_a_late_modelled_solve_flies_h_of_x_as_in_the_daemon() -> None:
+    """A solve longer than the tick's wait: the tick flies h(x) at the end of its wait (the
+    overran-cap reason, counted late), the result comes later; longer than δ, the next tick finds
+    the worker busy and flies h(x) too (no job).  N shrinks (Algorithm 1 sees the late t_p)."""
+    cfg = _cfg(virtual={"solve_time": "fixed", "solve_time_s": 0.15})
+    _budget, wait_s = solve_timing(cfg)
+    r = VirtualFlight(cfg).run()
+    guided = [x for x in r.records if x.action == "guide"]
+    assert len(guided) > 30
+    assert all(x.fallback for x in guided)
+    overran = [x for x in guided if "overran" in x.reason]
+    busy = [x for x in guided if "busy" in x.reason]
+    assert overran
+    assert busy
+    assert len(overran) + len(busy) == len(guided)
+    assert all(x.solve_wait_ms == pytest.approx(wait_s * 1e3) for x in overran)
+    assert r.summary["link"]["late_solves"] == len(overran)
+    assert r.summary["link"]["busy_ticks"] == len(busy)
+    assert min(x.horizon for x in guided) == cfg.horizon.n_min
+    # every guided tick still sent its setpoint at most one wait after the tick: no gap
+    assert r.summary["link"]["guided_setpoint_gap_s_max"] <= cfg.controller.dt_s + wait_s + 1e-9
+
+
+def test_a_40_s_flight_in_seconds_of_cpu(tmp_path: Path) -> None:
+    """A 40 s figure-8 through the one loop (the CPU it cost goes to measured.json, not asserted)."""
+    cfg = _cfg(reference={"path": "figure8", "center_m": [0.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                          "speed": 0.3, "duration_s": 40.0})
+    r = VirtualFlight(cfg).run()
+    assert r.exit_reason == "flight finished"
+    assert r.run["steps"] == pytest.approx(400, abs=2)
+    assert r.run["fallback_steps"] == 0
+    (tmp_path / "measured.json").write_text(json.dumps({
+        "virtual_s": r.virtual_s, "cpu_s": r.cpu_s, "solves": r.extra["virtual"]["solves"],
+        "solve_wall_s": r.extra["virtual"]["solve_wall_s"], "rmse_pos_m": r.run["rmse_pos_m"]}))
