@@ -1,4 +1,5 @@
-"""Flight logs of the daemon: ``flight.tlog``, ``guidance.csv``, ``summary.json``, ``flight.png``.
+"""Flight logs of the daemon: ``flight.tlog``, ``guidance.csv``, ``loop_events.csv``, ``summary.json``,
+``flight.png``.
 
 - ``flight.tlog``: the standard telemetry log, both directions: per frame an 8-byte big-endian
   timestamp (µs since the Unix epoch) followed by the raw MAVLink frame, the format
@@ -8,6 +9,10 @@
   (:class:`~mavguide.link.loop.TickRecord`), the measured state x, the reference x_r at the
   state's time (ENU/FLU), command u (FLU, z up, CCW), horizon N, the tick's solve wait and the
   solver's t_p, status, fallback, slack, V (14), clearance, phase and action.
+- ``loop_events.csv``: every call of the shell into the guidance loop other than a received
+  datagram (those are ``flight.tlog``'s), in order, with the loop clock's time in integer µs
+  (:class:`LoopEventLog`): what :mod:`mavguide.app.replay` needs to feed the same
+  :class:`~mavguide.link.loop.GuidanceLoop` the same events and get the same commands.
 - ``summary.json``: ``{"runs": [{"label": ..., <the scenario summary keys>}], ...}`` computed
   over the guided ticks with :func:`summarize` (:func:`mavguide.control.metrics.summarize`, the
   definitions of the scenarios).
@@ -42,7 +47,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = [
-    "SUMMARY_KEYS", "FlightRecorder", "TickRecord", "TlogWriter", "plot_flight", "read_csv", "read_law",
+    "EVENTS_HEADER", "SUMMARY_KEYS", "FlightRecorder", "LoopEventLog", "TickRecord", "TlogWriter",
+    "plot_flight", "read_csv", "read_law",
     "summarize",
 ]
 
@@ -59,6 +65,12 @@ CSV_HEADER = (
 )
 
 
+#: loop_events.csv's columns: the event, the loop clock (integer µs), the number of datagrams
+#: the loop had received before it, the solve job's id, the solve's t_p (s, ``repr``: exact), a
+#: count (skipped ticks), a text (error, stop reason, address, the run's start as JSON)
+EVENTS_HEADER = ("event", "t_us", "rx", "job", "t_p_s", "n", "text")
+
+
 class TlogWriter:
     """Append-only .tlog: ``struct('>Q', t_us) + frame`` per MAVLink frame, both directions."""
 
@@ -69,13 +81,59 @@ class TlogWriter:
 
     def write(self, frame: bytes, t_unix_s: float) -> None:
         """Record one frame (or a datagram of whole frames) at Unix time ``t_unix_s`` (s)."""
+        self.write_us(frame, int(t_unix_s * 1e6))
+
+    def write_us(self, frame: bytes, t_unix_us: int) -> None:
+        """Record one frame (or a datagram of whole frames) at Unix time ``t_unix_us`` (integer µs,
+        exact: the daemon's clock is read in whole µs, so a replay recovers it)."""
         if self._fh is None or not frame:
             return
-        self._fh.write(struct.pack(">Q", int(t_unix_s * 1e6)) + frame)
+        self._fh.write(struct.pack(">Q", t_unix_us) + frame)
         self.frames += 1
 
     def close(self) -> None:
         """Flush and close."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+class LoopEventLog:
+    """``loop_events.csv``: the shell's calls into the loop other than datagrams, in order.
+
+    One row per call (:data:`EVENTS_HEADER`): ``start`` (the run's options and clock origins as
+    JSON in ``text``), ``tick``, ``solved`` (``job``, ``t_p_s``), ``finish``, ``heartbeat``,
+    ``ready`` (the worker built its solvers), ``skipped`` (``n``), ``link_error`` and ``stop``
+    (``text``), ``param_saved`` (``n`` = 1 when written, ``text`` the detail) and ``addr`` (the
+    datagrams from ``rx`` on came from ``text`` = HOST:PORT; written when the source changes).
+    ``t_us`` is the loop clock in integer µs (the event's ``now_s`` = ``t_us / 1e6`` exactly) and
+    ``rx`` the datagrams received before the call: with ``flight.tlog`` the complete input of
+    the loop in its order.  Buffered; about 3 rows per guided tick.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._fh: IO[str] | None = None  # opened by the first row (a run without events has no file)
+        self._csv: Any = None
+        self._closed = False
+        self.rows = 0
+
+    def write(self, event: str, t_us: int, rx: int, *, job: int | None = None, t_p_s: float | None = None,
+              n: int | None = None, text: str = "") -> None:
+        """One row (``t_p_s`` written with ``repr``, so it reads back bit for bit)."""
+        if self._closed:
+            return
+        if self._fh is None:
+            self._fh = self.path.open("w", newline="")
+            self._csv = csv.writer(self._fh)
+            self._csv.writerow(EVENTS_HEADER)
+        self._csv.writerow((event, t_us, rx, "" if job is None else job, "" if t_p_s is None else repr(t_p_s),
+                            "" if n is None else n, text))
+        self.rows += 1
+
+    def close(self) -> None:
+        """Flush and close (no more rows after)."""
+        self._closed = True
         if self._fh is not None:
             self._fh.close()
             self._fh = None
@@ -124,6 +182,7 @@ class FlightRecorder:
         self.theta_end = None if reference is None else reference.speed * reference.duration_s
         self.reference = reference
         self.tlog = TlogWriter(self.out_dir / "flight.tlog")
+        self.events = LoopEventLog(self.out_dir / "loop_events.csv")
         self._csv_fh = (self.out_dir / "guidance.csv").open("w", newline="")
         self._csv = csv.writer(self._csv_fh)
         self._csv.writerow(CSV_HEADER)
@@ -140,6 +199,10 @@ class FlightRecorder:
     def frame(self, data: bytes, t_unix_s: float) -> None:
         """Record MAVLink bytes sent or received at Unix time ``t_unix_s``."""
         self.tlog.write(data, t_unix_s)
+
+    def frame_us(self, data: bytes, t_unix_us: int) -> None:
+        """Record MAVLink bytes sent or received at Unix time ``t_unix_us`` (integer µs, exact)."""
+        self.tlog.write_us(data, t_unix_us)
 
     def tick(self, rec: TickRecord) -> None:
         """Record one control tick."""
@@ -158,6 +221,7 @@ class FlightRecorder:
             return {}
         self._closed = True
         self.tlog.close()
+        self.events.close()
         self._csv_fh.close()
         run = summarize(self.records, self.label, theta_end=self.theta_end)
         summary: dict[str, Any] = {"runs": [run], **(extra or {})}
@@ -244,7 +308,8 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     from matplotlib.patches import Circle, Polygon
 
     fig = Figure(figsize=(10, 13), dpi=72)  # no layout engine: it triples the render time
-    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.42, hspace=0.38)  # room for twin-axis labels
+    # wspace: room between the columns for the twin-axis labels
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.42, hspace=0.38)
     FigureCanvasAgg(fig)
     axs = fig.subplots(4, 2)
     all_records = list(records)

@@ -15,8 +15,11 @@ Tasks, in one :class:`asyncio.TaskGroup` (one failing cancels the rest):
   returns (a zero-velocity setpoint while we were commanding).
 
 The clock (``clock``, default :func:`time.monotonic`, the clock of asyncio's default loop) is
-the only time source; ``flight.tlog``'s Unix timestamps are that clock plus the epoch offset
-taken once at start.  The compiled ``fastrti`` step (a ctypes call) and CasADi's numeric calls
+the only time source, read in whole microseconds (:func:`microsecond_clock`); ``flight.tlog``'s
+Unix timestamps (integer µs) are that clock plus the epoch offset (integer µs) taken once at
+start, so each datagram's arrival time in the tlog is exactly the ``now_s`` the loop got; every
+other call into the loop is in ``loop_events.csv`` with its time (a replay feeds both to the same
+loop: :mod:`mavguide.app.replay`).  The compiled ``fastrti`` step (a ctypes call) and CasADi's numeric calls
 release the GIL while they run; the Python around each solve (warm start, arguments, the plan,
 the diagnostics: tens of µs with ``fastrti``, a few tenths of a ms with ``rti``) holds it, so the
 event loop (heartbeat, reads) can wait that long behind the worker, never a whole solve.
@@ -28,6 +31,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import functools
+import json
 import logging
 import os
 import queue
@@ -58,11 +62,30 @@ from mavguide.link.schedule import (
 from mavguide.link.tick_profile import TickProfile
 from mavguide.link.write_queue import WriteQueue
 
-__all__ = ["HEARTBEAT_PERIOD_S", "RETRY_PREBUILD_SPAN", "ServiceOptions", "TickStatus", "run", "serve"]
+__all__ = ["HEARTBEAT_PERIOD_S", "RETRY_PREBUILD_SPAN", "ServiceOptions", "TickStatus", "microsecond_clock",
+           "run", "serve"]
 
 log = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
+
+
+def microsecond_clock(clock: Clock) -> Clock:
+    """``clock`` read in whole microseconds: ``round(clock() * 1e6) / 1e6`` (s).
+
+    Every time the shell hands the loop is then ``k / 1e6`` for an integer ``k`` that a log in
+    integer µs (``flight.tlog``, ``loop_events.csv``) holds exactly, and ``round(t * 1e6)``
+    gives ``k`` back (exact for any clock below 2**53 µs, 285 years).
+    """
+    def read() -> float:
+        return round(clock() * 1e6) / 1e6
+
+    return read
+
+
+def _us(t_s: float) -> int:
+    """A :func:`microsecond_clock` time (s) as its integer µs."""
+    return round(t_s * 1e6)
 
 
 @dataclass(frozen=True, slots=True)
@@ -222,7 +245,7 @@ class _Protocol(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:
         # e.g. ICMP port unreachable while the vehicle is not up yet: not fatal
-        self.svc.loop.link_error(str(exc), self.svc.clock())
+        self.svc.link_error(str(exc), self.svc.clock())
 
 
 class _Service:
@@ -234,10 +257,12 @@ class _Service:
         self.cfg = cfg
         self.opts = opts
         self.progress = progress
-        self.clock = clock
+        self.clock = clock = microsecond_clock(clock)
         self.dt_s = cfg.controller.dt_s
         now = clock()
-        self.epoch_s = time.time() - now  # read once: Unix time of the tlog = clock + epoch
+        # read once: Unix time of the tlog = clock + epoch (both whole µs, so the sum is exact)
+        self.epoch_us = _us(time.time() - now)
+        self.epoch_s = self.epoch_us / 1e6
         #: the event-loop thread's time per section (wall ns; summary.json "profile")
         self.prof = TickProfile(time.perf_counter_ns, time.thread_time_ns)
         self.loop = GuidanceLoop(cfg, now_s=now, engage=opts.engage, system_id=opts.system_id,
@@ -261,16 +286,45 @@ class _Service:
                                         reference=cfg.reference)
                          if opts.log_dir else None)
         self.stopping = threading.Event()
+        self._rx = 0  # datagrams (serial: chunks) handed to the loop so far (loop_events.csv's rx)
+        self._rx_addr: Address | None = None  # the source of the last one
+        self._reported = 0  # the last job whose solve_finished was called
+        self.event("start", now, text=json.dumps({
+            "t0_us": _us(now), "epoch_us": self.epoch_us, "engage": opts.engage, "system_id": opts.system_id,
+            "udp_out": None if opts.udp_out is None else f"{opts.udp_out[0]}:{opts.udp_out[1]}",
+            "exit_after_finish_s": opts.exit_after_finish_s, "config": cfg.source,
+            "serial": opts.serial is not None, "signing": opts.signing_key is not None,
+            "controller": "custom" if controller is not None else cfg.controller.law,
+            "fallback_controller": "custom" if fallback_controller is not None else "lbsc"}))
+
+    def event(self, kind: str, now: float, **kw: Any) -> None:
+        """A call into the loop at ``now`` (s), for ``loop_events.csv`` (nothing without a log dir)."""
+        if self.recorder is not None:
+            self.recorder.events.write(kind, _us(now), self._rx, **kw)
+
+    def frame(self, data: bytes, now: float) -> None:
+        """Bytes sent or received at ``now`` (the clock, s) into the tlog (with a log dir)."""
+        if self.recorder is not None:
+            self.recorder.frame_us(data, self.epoch_us + _us(now))
+
+    def link_error(self, text: str, now: float) -> None:
+        self.event("link_error", now, text=text)
+        self.loop.link_error(text, now)
 
     # ------------------------------------------------------------------ bytes
 
     def on_datagram(self, data: bytes, addr: Address) -> None:
         self.prof.start()
         now = self.clock()
+        addr = (addr[0], addr[1])
         if self.recorder is not None:
-            self.recorder.frame(data, self.epoch_s + now)
+            if addr != self._rx_addr:
+                self._rx_addr = addr
+                self.event("addr", now, text=f"{addr[0]}:{addr[1]}")
+            self.frame(data, now)
             self.prof.lap("recorder")
-        self.send(self.loop.datagram_received(data, (addr[0], addr[1]), now))
+        self._rx += 1
+        self.send(self.loop.datagram_received(data, addr, now))
         self.save_params()
         self.build_plan()
 
@@ -292,7 +346,9 @@ class _Service:
                 ok, detail = True, str(path)
             except OSError as exc:
                 ok, detail = False, f"{path}: {exc}"
-        self.send(self.loop.param_file_written(req, ok, detail, self.clock()))
+        now = self.clock()
+        self.event("param_saved", now, n=int(ok), text=detail)
+        self.send(self.loop.param_file_written(req, ok, detail, now))
 
     def on_serial_readable(self) -> None:
         """The serial device has bytes: hand them to the loop as the next chunk of the stream."""
@@ -300,7 +356,7 @@ class _Service:
         try:
             data = self.serial.read(4096)
         except OSError as exc:  # pyserial's SerialException is an OSError
-            self.loop.link_error(f"serial read failed: {exc}", self.clock())
+            self.link_error(f"serial read failed: {exc}", self.clock())
             return
         if not data:
             return
@@ -308,8 +364,9 @@ class _Service:
         now = self.clock()
         if self.recorder is not None:  # whole frames: a read's chunk may end inside one
             for frame in self._rx_frames.feed(data, stream=True):
-                self.recorder.frame(bytes(frame.get_msgbuf()), self.epoch_s + now)
+                self.frame(bytes(frame.get_msgbuf()), now)
             self.prof.lap("recorder")
+        self._rx += 1
         self.send(self.loop.datagram_received(data, SERIAL_ADDR, now, stream=True))
         self.save_params()
 
@@ -323,11 +380,11 @@ class _Service:
             try:
                 self.transport.sendto(data, addr)
             except OSError as exc:
-                self.loop.link_error(f"send to {addr[0]}:{addr[1]} failed: {exc}", self.clock())
+                self.link_error(f"send to {addr[0]}:{addr[1]} failed: {exc}", self.clock())
                 continue
             self.prof.lap("send")
             if self.recorder is not None:
-                self.recorder.frame(data, self.epoch_s + self.clock())
+                self.frame(data, self.clock())
                 self.prof.lap("recorder")
 
         if self.serial is not None and len(self.serial_out):
@@ -359,12 +416,12 @@ class _Service:
                 self.serial_out.blocked()
                 return True
             except OSError as exc:
-                self.loop.link_error(f"serial write failed: {exc}", self.clock())
+                self.link_error(f"serial write failed: {exc}", self.clock())
                 self.serial_out.clear()
                 return False
             for frame in self.serial_out.wrote(n, len(chunk)):
                 if self.recorder is not None:
-                    self.recorder.frame(frame, self.epoch_s + self.clock())
+                    self.frame(frame, self.clock())
             if n < len(chunk):
                 return True
         return False
@@ -400,7 +457,9 @@ class _Service:
         beats = Deadlines(HEARTBEAT_PERIOD_S, start_s=self.clock())
         while True:
             self.prof.start()
-            self.send(self.loop.heartbeat(self.clock()))
+            now = self.clock()
+            self.event("heartbeat", now)
+            self.send(self.loop.heartbeat(now))
             next_t, _ = beats.next(self.clock())
             await asyncio.sleep(max(0.0, next_t - self.clock()))
 
@@ -411,7 +470,9 @@ class _Service:
         while True:
             next_t, missed = ticks.next(self.clock())
             if missed:
-                self.loop.ticks_skipped(missed, self.clock())
+                now = self.clock()
+                self.event("skipped", now, n=missed)
+                self.loop.ticks_skipped(missed, now)
             await asyncio.sleep(max(0.0, next_t - self.clock()))
             end = await self.tick(self.clock())
             if end is not None:
@@ -421,6 +482,7 @@ class _Service:
         """One tick: start, run the solve job (if any) for at most its wait, finish."""
         prof = self.prof
         prof.start()
+        self.event("tick", now)
         start = self.loop.tick(now)
         self.send(start.transmits)
         job = start.job
@@ -434,7 +496,9 @@ class _Service:
             prof.start()  # the wait is not the loop thread's work
             if fut.done():
                 self.report(job.job_id, fut)  # idempotent: the callback may not have run yet
-        end = self.loop.finish_tick(self.clock())
+        t_end = self.clock()
+        self.event("finish", t_end)
+        end = self.loop.finish_tick(t_end)
         self.send(end.transmits)
         self.build_plan()
         if end.record is not None:
@@ -462,7 +526,11 @@ class _Service:
             return
         self.prof.start()
         res, t_p, err = fut.result()
-        self.loop.solve_finished(job_id, res, t_p, err, self.clock())
+        now = self.clock()
+        if job_id > self._reported:  # a second report of a job changes nothing in the loop
+            self._reported = job_id
+            self.event("solved", now, job=job_id, t_p_s=t_p)
+        self.loop.solve_finished(job_id, res, t_p, err, now)
 
     def build_plan(self) -> None:
         """The vehicle's mission is downloaded and placed (``reference.source = "mission"``): build
@@ -493,7 +561,9 @@ class _Service:
             if self.recorder is not None:
                 self.recorder.use_plan(plan.cfg.obstacles, plan.cfg.reference)
             log.debug("mission plan: %d solvers built", n)
-            self.loop.plan_ready(plan, lbsc, self.clock())
+            now = self.clock()
+            self.event("plan_ready", now)
+            self.loop.plan_ready(plan, lbsc, now)
 
         asyncio.get_running_loop().run_in_executor(self.executor, build).add_done_callback(done)
 
@@ -518,13 +588,17 @@ class _Service:
             log.warning("building the solvers failed: %s", fut.exception())
         else:
             log.debug("prebuilt %s solvers", fut.result())
-        self.loop.worker_ready(self.clock())
+        now = self.clock()
+        self.event("ready", now)
+        self.loop.worker_ready(now)
 
     # ------------------------------------------------------------------ shutdown
 
     def stop(self, reason: str) -> None:
         """Final zero-velocity setpoint (when we were commanding), logs, worker shutdown."""
-        self.send(self.loop.stop(reason, self.clock()))
+        now = self.clock()
+        self.event("stop", now, text=reason)
+        self.send(self.loop.stop(reason, now))
         self.drain_serial()
         self.stopping.set()
         self.executor.shutdown(wait=False, cancel_futures=True)
