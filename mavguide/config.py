@@ -248,7 +248,7 @@ class HorizonConfig:
     )
 
 
-PathKind = Literal["circle", "ellipse", "sinusoid", "line", "figure8", "helix", "spline"]
+PathKind = Literal["circle", "ellipse", "sinusoid", "line", "figure8", "helix", "spline", "polyline"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -261,7 +261,10 @@ class ReferenceConfig:
     - line: p = start + θ·direction;
     - figure8: x = cx + rx·sin θ, y = cy + ry·sin θ·cos θ, z = cz;
     - helix: x = cx + rx·cos θ, y = cy + ry·sin θ, z = cz + climb·θ;
-    - spline: natural cubic spline through ``waypoints_m``, θ = arc length along the chords (m).
+    - spline: natural cubic spline through ``waypoints_m``, θ = arc length along the chords (m);
+    - polyline: straight legs through ``waypoints_m`` whose corners are rounded by circular arcs of
+      ``corner_radius_m`` tangent to both legs (a line with turns: heading continuous, the yaw rate
+      steps to speed/radius on each arc), θ = arc length along the rounded path (m).
     """
 
     path: PathKind = _r("circle", "path family")
@@ -275,7 +278,11 @@ class ReferenceConfig:
     amplitude_m: float = _r(1.0, "sinusoid amplitude")
     wavenumber: float = _r(1.0, "sinusoid wavenumber (1/θ)", gt=0.0)
     climb_m: float = _r(0.1, "helix climb per radian")
-    waypoints_m: tuple[tuple[float, float, float], ...] = _r((), "spline waypoints (≥ 2)")
+    waypoints_m: tuple[tuple[float, float, float], ...] = _r((), "spline / polyline waypoints (≥ 2)")
+    corner_radius_m: float = _r(
+        0.5, "polyline: radius of the arc that rounds each corner (m); it must fit in half of each leg",
+        gt=0.0, le=1e3,
+    )
     origin: Literal["absolute", "engage"] = _r(
         "absolute", "daemon: path as given, or translated to start where the vehicle engages"
     )
@@ -399,14 +406,17 @@ class LinkConfig:
     Off by default (the section-5 scenarios feed the controller the state of the sample instant).
     On, the run is :class:`mavguide_sim.linked.LinkedPlant` behind the daemon's front end, as
     ``mavguide evaluate`` flies it: telemetry samples at ``telemetry_hz`` (with ``truth.noise``)
-    reach the controller ``rtt_s/2`` after they were taken, with their vehicle timestamps; a
-    command leaves ``solve_s`` after the tick and acts ``rtt_s/2`` + ``truth.actuation_delay_s``
-    later; ``[compensation]`` (filter, prediction) sits in front of the guidance law, whose N stays at
-    ``controller.horizon`` (no wall-clock adaptation: the run is reproducible).
+    reach the controller ``rtt_s/2`` (+ U(0, ``jitter_s``), order kept) after they were taken, with
+    their vehicle timestamps; a command leaves ``solve_s`` after the tick and acts ``rtt_s/2``
+    (+ jitter) + ``truth.actuation_delay_s`` later; ``[compensation]`` (filter, prediction) sits in
+    front of the guidance law, whose N stays at ``controller.horizon`` (no wall-clock adaptation:
+    the run is reproducible).
     """
 
     enabled: bool = _r(False, "fly in-process runs over the simulated link (with [compensation], fixed N)")
     rtt_s: float = _r(0.06, "round trip: telemetry and commands each take rtt/2 (s)", ge=0.0, le=5.0)
+    jitter_s: float = _r(0.0, "extra delay U(0, jitter) of every datagram, each way; order kept (s)",
+                         ge=0.0, le=1.0)
     telemetry_hz: float = _r(50.0, "telemetry sample rate (Hz)", gt=0.0, le=1000.0)
     solve_s: float = _r(0.005, "from the tick to the command leaving the companion (s)", ge=0.0, le=1.0)
 
@@ -917,8 +927,8 @@ def _check_cross(cfg: Config, file: str) -> None:
               f"{cfg.controller.horizon} out of range; allowed: {h.n_min} ..= {h.n_max} "
               "(horizon.n_min/n_max)")
     ref = cfg.reference
-    if ref.path == "spline" and len(ref.waypoints_m) < 2:
-        _fail(file, "reference.waypoints_m", "a spline needs at least 2 waypoints")
+    if ref.path in ("spline", "polyline") and len(ref.waypoints_m) < 2:
+        _fail(file, "reference.waypoints_m", f"a {ref.path} needs at least 2 waypoints")
     if ref.timing == "progress" and cfg.controller.stability == "paper":
         _fail(file, "controller.stability",
               "'paper' ((7e) at the sampling instant, linear in û₀ only for a clock reference) is not "

@@ -38,6 +38,7 @@ class LinkSpec:
     """The simulated link and vehicle timing (s, Hz)."""
 
     rtt_s: float = 0.06
+    jitter_s: float = 0.0           # extra delay U(0, jitter) per datagram, each way, order kept
     telemetry_hz: float = 50.0
     solve_s: float = 0.005          # wall time from the tick to the command leaving
     actuation_delay_s: float = 0.0  # the vehicle's own delay from setpoint received to response
@@ -47,10 +48,20 @@ class LinkSpec:
         """The one-way latency, ``rtt/2`` (s)."""
         return 0.5 * self.rtt_s
 
+    @property
+    def mean_one_way_s(self) -> float:
+        """The mean one-way latency, ``rtt/2 + jitter/2`` (s): what half a TIMESYNC round trip
+        measures."""
+        return 0.5 * self.rtt_s + 0.5 * self.jitter_s
+
 
 class LinkedPlant:
     """``vehicle`` behind the link ``link``, telemetry noise ``noise`` drawn from ``seed``.
 
+    With ``link.jitter_s`` every datagram (telemetry sample, command) takes ``rtt/2`` plus
+    U(0, jitter) from a generator of its own (seeded from ``seed``: the noise draws stay those of
+    a link without jitter), and never overtakes the one before it, as a serial line or a MAVLink
+    radio delivers (:class:`mavguide_sim.link.LinkModel`, the simulator's link, does the same).
     The vehicle is taken to have sat at its current state for the sample period ``dt_s`` (s)
     before t = 0: the samples of that period are already in flight.
     """
@@ -60,6 +71,9 @@ class LinkedPlant:
         self.vehicle = vehicle
         self.link = link
         self._rng = np.random.default_rng(seed)
+        self._jitter_rng = np.random.default_rng([seed, 3])
+        self._last_tel_arrival = -np.inf
+        self._last_cmd_acts = -np.inf
         self._sigma = np.array([noise.pos_m] * 3 + [noise.yaw_rad] + [noise.vel_m_s] * 3
                                + [noise.yaw_rate_rad_s])
         self._t_tel = 1.0 / link.telemetry_hz
@@ -78,8 +92,14 @@ class LinkedPlant:
 
     def _sample(self) -> None:
         z = self.vehicle.state + self._rng.normal(0.0, 1.0, 8) * self._sigma
-        self._tel_q.append((self._next_tel + self.link.one_way_s, self._next_tel, z))
+        arrival = max(self._next_tel + self.link.one_way_s + self._jitter(), self._last_tel_arrival)
+        self._last_tel_arrival = arrival
+        self._tel_q.append((arrival, self._next_tel, z))
         self._next_tel += self._t_tel
+
+    def _jitter(self) -> float:
+        j = self.link.jitter_s
+        return float(self._jitter_rng.uniform(0.0, j)) if j > 0.0 else 0.0
 
     def _samples_due(self) -> None:
         while self._next_tel <= self._t + _EPS_S:
@@ -105,7 +125,9 @@ class LinkedPlant:
 
     def step(self, u: ArrayLike, dt_s: float) -> None:
         """Send ``u`` (4,) at this sample + ``solve_s``; advance the physics to the next sample k·δ."""
-        acts = self._t_tick + self.link.solve_s + self.link.one_way_s + self.link.actuation_delay_s
+        acts = max(self._t_tick + self.link.solve_s + self.link.one_way_s + self._jitter()
+                   + self.link.actuation_delay_s, self._last_cmd_acts)
+        self._last_cmd_acts = acts
         self._cmd_q.append((acts, np.asarray(u, dtype=float).reshape(4).copy()))
         self._arrived = []
         self._k += 1

@@ -47,8 +47,21 @@ from mavguide_sim.linked import LinkedPlant, LinkSpec
 from mavguide_sim.vehicle import TruthVehicle
 
 __all__ = [
-    "SUMMARY_KEYS", "CompensatedLoop", "GuidanceLoop", "LoopController", "Plant", "RunTrace", "Tick", "fly",
-    "link_spec", "linked_loop", "make_plant", "run_config", "run_variant", "summarize",
+    "SUMMARY_KEYS",
+    "CompensatedLoop",
+    "GuidanceLoop",
+    "LoopController",
+    "Plant",
+    "RunTrace",
+    "Tick",
+    "estimate_rmse",
+    "fly",
+    "link_spec",
+    "linked_loop",
+    "make_plant",
+    "run_config",
+    "run_variant",
+    "summarize",
 ]
 
 
@@ -77,6 +90,7 @@ class Tick:
     cert_scale: float = math.nan   # projection factor toward sat h (NaN: none)
     progress_s: float = math.nan   # the reference time τ the command was computed for (NaN: the tick's t)
     rate: float = 1.0              # dτ/dt flown during the step (v_θ/v_t; 1 under the clock)
+    estimate_pos_m: tuple[float, float, float] = (math.nan, math.nan, math.nan)  # the front end's p̂(t)
 
 
 class LoopController(Protocol):
@@ -196,12 +210,13 @@ class CompensatedLoop:
             comp.observe(row[1:], float(row[0]))
         latency = comp.link_latency(self.link_latency_s)
         xs, lead = comp.state_for_tick(t_s, solve_s=self.solve_s, link_latency_s=latency)
+        est = self._estimate(t_s)
         pc = self.progress
         if not np.all(np.isfinite(xs)):
             u = np.zeros(4)
             pc.set_rate(t_s, 0.0)
             tick = Tick(command=u, horizon=0, fallback=True, status="no state",
-                        progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=pc.rate)
+                        progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=pc.rate, estimate_pos_m=est)
         else:
             if pc.progress:  # τ moved by the same lead, at the rate in force
                 tau = pc.tau(t_s) + pc.rate * lead
@@ -216,9 +231,18 @@ class CompensatedLoop:
                         lyapunov=d.lyapunov, lyapunov_rate=d.lyapunov_rate, status=d.status,
                         iterations=d.iterations, cert_bound=d.certificate_bound,
                         cert_v1=d.certificate_v1, cert_scale=d.certificate_scale,
-                        progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=res.rate)
+                        progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=res.rate,
+                        estimate_pos_m=est)
         comp.command_sent(u, t_s + self.solve_s, comp.link_latency(self.link_latency_s))
         return tick
+
+
+    def _estimate(self, t_s: float) -> tuple[float, float, float]:
+        """The front end's position estimate for the tick's instant ``t_s`` (ENU, m)
+        (:meth:`DelayCompensator.position_estimate`); its error against the truth is the
+        estimator-error floor of a run (``rmse_estimate_pos_m``)."""
+        p = self.compensator.position_estimate(t_s)
+        return float(p[0]), float(p[1]), float(p[2])
 
 
 def linked_loop(cfg: Config, link: LinkSpec, *, controller: str = "nmpc", seed: int = 0,
@@ -234,14 +258,14 @@ def linked_loop(cfg: Config, link: LinkSpec, *, controller: str = "nmpc", seed: 
     plant = LinkedPlant(veh, link, tr.noise, dt_s=cfg.controller.dt_s, seed=seed)
     g = guidance or Guidance(cfg, controller="lbsc" if controller == "lbsc" else "nmpc")
     loop = CompensatedLoop(g, DelayCompensator(cfg.model, cfg.compensation), solve_s=link.solve_s,
-                           link_latency_s=link.one_way_s)
+                           link_latency_s=link.mean_one_way_s)
     return loop, plant, g
 
 
 def link_spec(cfg: Config) -> LinkSpec:
     """The simulated link of ``cfg``'s ``[truth.link]`` (the vehicle's ``truth.actuation_delay_s``)."""
     ln = cfg.truth.link
-    return LinkSpec(rtt_s=ln.rtt_s, telemetry_hz=ln.telemetry_hz, solve_s=ln.solve_s,
+    return LinkSpec(rtt_s=ln.rtt_s, jitter_s=ln.jitter_s, telemetry_hz=ln.telemetry_hz, solve_s=ln.solve_s,
                     actuation_delay_s=cfg.truth.actuation_delay_s)
 
 
@@ -274,6 +298,7 @@ class RunTrace:
     contouring_m: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # ‖e_c‖
     lag_m: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))  # e_l (> 0 ahead)
     end_s: float = math.nan        # the path's end in reference time (s)
+    estimate_pos_m: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))  # p̂ (m)
 
 
 def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, reference: Reference,
@@ -289,7 +314,7 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
     controller.reset(plant.measure())
     rows: dict[str, list[Any]] = {k: [] for k in (
         "t", "x", "u", "n", "ms", "fb", "slack", "v", "vdot", "clr", "wind", "status", "it",
-        "cb", "cv", "cs", "tau", "rate")}
+        "cb", "cv", "cs", "tau", "rate", "est")}
     for k in range(samples):
         t = k * dt_s
         x = plant.measure()
@@ -313,6 +338,7 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         rows["cs"].append(tick.cert_scale)
         rows["tau"].append(t if math.isnan(tick.progress_s) else tick.progress_s)
         rows["rate"].append(tick.rate)
+        rows["est"].append(tick.estimate_pos_m)
         done = end_progress_s is not None and rows["tau"][-1] >= end_progress_s - 1e-9
         if k < samples - 1 and not done:
             plant.step(tick.command, dt_s)
@@ -339,6 +365,7 @@ def fly(controller: LoopController, plant: Plant, *, dt_s: float, samples: int, 
         contouring_m=np.array([float(np.linalg.norm(e)) for e, _ in lag_split]),
         lag_m=np.array([el for _, el in lag_split], dtype=float),
         end_s=float(end_progress_s if end_progress_s is not None else reference.cfg.duration_s),
+        estimate_pos_m=np.asarray(rows["est"], dtype=float).reshape(-1, 3),
     )
 
 
@@ -411,6 +438,19 @@ def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
                reference=g.reference, obstacles=c.obstacles, label=run.label, end_progress_s=end)
 
 
+def estimate_rmse(t_s: NDArray[np.float64], state: NDArray[np.float64], estimate_pos_m: NDArray[np.float64]
+                  ) -> float | None:
+    """RMS of ‖p̂ − p‖ (m) over the second half of a run (t ≥ t_last/2, as ``rmse_pos_m``): how far
+    the state the controller flies from is from the truth; None without estimates (a direct run)."""
+    if estimate_pos_m.shape[0] != t_s.size or t_s.size == 0:
+        return None
+    half = (t_s >= 0.5 * t_s[-1]) & np.all(np.isfinite(estimate_pos_m), axis=1)
+    if not np.any(half):
+        return None
+    err = np.linalg.norm(estimate_pos_m[half] - state[half, 0:3], axis=1)
+    return float(np.sqrt(np.mean(err**2)))
+
+
 def summarize(tr: RunTrace) -> dict[str, Any]:
     """The summary.json entry of one run (:data:`SUMMARY_KEYS` plus extras and ``controller``).
 
@@ -422,6 +462,7 @@ def summarize(tr: RunTrace) -> dict[str, Any]:
         slack=tr.slack, clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon, label=tr.label)
     out["controller"] = "nmpc" if nmpc else "lbsc"
     out.update(certificate_summary(tr.t_s, tr.lyapunov, tr.cert_bound, tr.cert_v1, tr.cert_scale))
+    out["rmse_estimate_pos_m"] = estimate_rmse(tr.t_s, tr.state, tr.estimate_pos_m)
     if tr.contouring_m.size == tr.t_s.size:
         out.update(progress_summary(tr.t_s, tr.contouring_m, tr.lag_m, tr.speed * tr.progress_s,
                                     tr.speed * tr.end_s))

@@ -455,6 +455,17 @@ class DelayCompensator:
             return self.cfg.link_latency_s
         return measured_s if measured_s is not None and math.isfinite(measured_s) else 0.0
 
+    def position_estimate(self, t_s: float) -> NDArray[np.float64]:
+        """The best position estimate (3,) (ENU, m) for the instant ``t_s`` (s): the filter's
+        predicted to ``t_s`` (not before its own time) under the commands sent, or without the
+        filter the latest sample as it is; NaN before the first sample."""
+        if self.cfg.filter and self.filter.initialised:
+            est = self.filter.estimate_at(max(t_s, self.filter.t_s), self.commands)
+            return np.asarray(est[0:3], dtype=float)
+        if self._raw is None:
+            return np.full(3, np.nan)
+        return self._raw[0][0:3].copy()
+
     def state_for_tick(self, now_s: float, *, solve_s: float = 0.0,
                        link_latency_s: float = 0.0) -> tuple[NDArray[np.float64], float]:
         """(x (8,), lead_s): the state for the guidance law and its time minus ``now_s`` (s).

@@ -32,8 +32,11 @@ from numpy.typing import ArrayLike, NDArray
 from mavguide.config import Config, ReferenceConfig
 from mavguide.errors import ConfigError, PathError
 
-__all__ = ["PathError", "Reference", "at_rate", "build_reference", "contour_lag", "path_expr", "tangent",
-           "validate_config"]
+__all__ = ["PathError", "Reference", "at_rate", "build_reference", "contour_lag", "path_expr",
+           "polyline_pieces", "tangent", "validate_config"]
+
+#: one piece of a rounded polyline: (s0, s1, a, b, centre) (:func:`polyline_pieces`)
+Piece = tuple[float, float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
 
 MIN_HORIZONTAL_SPEED_M_S = 1e-3  # below this ψ_r = atan2(ẏ, ẋ) is undefined (Assumption 3.1)
 MAX_ABS_VALUE = 1e6
@@ -95,6 +98,72 @@ def _spline_expr(theta: Any, waypoints: Sequence[Sequence[float]]) -> Any:
     return ca.vertcat(*out)
 
 
+def polyline_pieces(waypoints: Sequence[Sequence[float]], radius_m: float) -> list[Piece]:
+    """The pieces of a polyline with rounded corners, in order along the path.
+
+    Each piece is (s0, s1, a, b, c) over arc length s in [s0, s1] (m): a straight leg when
+    ``c`` is empty, p(s) = a + (s − s0)·b (b the unit direction); an arc of radius R =
+    ``radius_m`` otherwise, p(s) = c + R·(cos φ·a + sin φ·b) with φ = (s − s0)/R (a, b
+    orthonormal: a from the centre to the arc's start, b the tangent there).  Each corner's arc
+    is tangent to both legs, its tangent points R·tan(β/2) from the corner (β the turn angle).
+    Raises :class:`PathError` when two waypoints coincide or an arc does not fit its legs.
+    """
+    pts = np.asarray(waypoints, dtype=float).reshape(-1, 3)
+    legs = np.diff(pts, axis=0)
+    lens = np.linalg.norm(legs, axis=1)
+    if np.any(lens <= 1e-9):
+        raise PathError("waypoints_m", "consecutive polyline waypoints must differ")
+    dirs = legs / lens[:, None]
+    cut = np.zeros(len(pts))  # how far before/after waypoint i the arc starts/ends (m)
+    turn = np.zeros(len(pts))
+    for i in range(1, len(pts) - 1):
+        cosb = float(np.clip(dirs[i - 1] @ dirs[i], -1.0, 1.0))
+        turn[i] = math.acos(cosb)
+        if turn[i] > math.pi - 1e-6:
+            raise PathError("waypoints_m", f"the polyline turns back on itself at waypoint {i}")
+        cut[i] = radius_m * math.tan(0.5 * turn[i])
+    for i in range(len(lens)):
+        if cut[i] + cut[i + 1] > lens[i] + 1e-9:
+            raise PathError("corner_radius_m", f"corner arcs of radius {radius_m:g} m need "
+                            f"{cut[i] + cut[i + 1]:.3g} m of leg {i}, which is {lens[i]:.3g} m long")
+    none = np.zeros(0)
+    out: list[Piece] = []
+    s = 0.0
+    for i in range(len(lens)):
+        start = pts[i] + cut[i] * dirs[i]
+        length = lens[i] - cut[i] - cut[i + 1]
+        out.append((s, s + length, start, dirs[i], none))
+        s += length
+        if i + 1 < len(pts) - 1 and turn[i + 1] > 1e-9:
+            d1, d2 = dirs[i], dirs[i + 1]
+            n = d2 - (d1 @ d2) * d1
+            n /= np.linalg.norm(n)                 # toward the inside of the turn
+            t1 = pts[i + 1] - cut[i + 1] * d1      # the arc's start, on leg i
+            centre = t1 + radius_m * n
+            arc = radius_m * turn[i + 1]
+            out.append((s, s + arc, -n, d1, centre))
+            s += arc
+    return out
+
+
+def _polyline_expr(theta: Any, waypoints: Sequence[Sequence[float]], radius_m: float) -> Any:
+    """Polyline with rounded corners (:func:`polyline_pieces`), θ = arc length (m); before 0 and
+    after the end it continues along the first and the last leg."""
+    pieces = polyline_pieces(waypoints, radius_m)
+
+    def piece(k: int) -> Any:
+        s0, _, a, b, c = pieces[k]
+        if c.size == 0:
+            return ca.vertcat(*[a[j] + (theta - s0) * b[j] for j in range(3)])
+        phi = (theta - s0) / radius_m
+        return ca.vertcat(*[c[j] + radius_m * (ca.cos(phi) * a[j] + ca.sin(phi) * b[j]) for j in range(3)])
+
+    expr = piece(len(pieces) - 1)  # the last leg, continued past the end
+    for k in range(len(pieces) - 2, -1, -1):
+        expr = ca.if_else(theta < pieces[k][1], piece(k), expr)
+    return expr
+
+
 def path_expr(cfg: ReferenceConfig, theta: Any) -> Any:
     """S(θ) of the configured family as a CasADi (3,) expression, ENU metres."""
     cx, cy, cz = cfg.center_m
@@ -114,6 +183,8 @@ def path_expr(cfg: ReferenceConfig, theta: Any) -> Any:
         return ca.vertcat(cx + rx * ca.cos(theta), cy + ry * ca.sin(theta), cz + cfg.climb_m * theta)
     if cfg.path == "spline":
         return _spline_expr(theta, cfg.waypoints_m)
+    if cfg.path == "polyline":
+        return _polyline_expr(theta, cfg.waypoints_m, cfg.corner_radius_m)
     raise PathError("path", f"unknown path {cfg.path!r}")
 
 
@@ -270,6 +341,7 @@ class Reference:
         key = {
             "circle": "radius_m", "ellipse": "radius_m", "figure8": "radius_m", "helix": "radius_m",
             "line": "direction", "sinusoid": "speed", "spline": "waypoints_m",
+            "polyline": "waypoints_m",
         }[self.cfg.path]
         n = int(min(max(duration_s / step_s, 10), 20000)) + 1
         ts = np.linspace(0.0, duration_s, n)

@@ -19,10 +19,13 @@ from mavguide.control.reference import (
     Reference,
     build_reference,
     derivative_bounds,
+    polyline_pieces,
 )
 from mavguide.errors import MavguideError
 
 SPLINE_WAYPOINTS = ((0.0, 0.0, 1.0), (2.0, 1.0, 1.5), (4.0, 0.0, 2.0), (6.0, -1.5, 1.5), (7.0, 0.5, 1.0))
+# a line with 90-degree turns, left and right, and one climbing leg
+POLYLINE_WAYPOINTS = ((0.0, 0.0, 1.0), (2.0, 0.0, 1.0), (2.0, 2.0, 1.0), (4.0, 2.0, 1.5), (4.0, 4.0, 1.5))
 
 FAMILIES: dict[str, ReferenceConfig] = {
     # the paper's section 5.2 circle: x = ½cos θ, y = ½sin θ, z = 3 − 2cos θ, θ = πt/20
@@ -46,6 +49,8 @@ FAMILIES: dict[str, ReferenceConfig] = {
     "helix": ReferenceConfig(path="helix", center_m=(0.0, 0.0, 1.0), radius_m=(1.0, 0.8), climb_m=0.2,
                              speed=0.5),
     "spline": ReferenceConfig(path="spline", waypoints_m=SPLINE_WAYPOINTS, speed=0.5),
+    "polyline": ReferenceConfig(path="polyline", waypoints_m=POLYLINE_WAYPOINTS, corner_radius_m=0.4,
+                                speed=0.5),
 }
 
 H = 1e-3  # finite-difference step in t (s)
@@ -63,6 +68,9 @@ def _d2(f: np.ndarray) -> np.ndarray:
 
 
 def _knot_times(cfg: ReferenceConfig) -> np.ndarray:
+    if cfg.path == "polyline":  # the joins of legs and arcs, where the curvature steps
+        pieces = polyline_pieces(cfg.waypoints_m, cfg.corner_radius_m)
+        return np.array([p[0] for p in pieces] + [pieces[-1][1]]) / cfg.speed
     if cfg.path != "spline":
         return np.zeros(0)
     pts = np.asarray(cfg.waypoints_m)
@@ -73,7 +81,8 @@ def _knot_times(cfg: ReferenceConfig) -> np.ndarray:
 def _test_times(cfg: ReferenceConfig, n: int = 40) -> np.ndarray:
     """Times over two path periods (or past the spline's end), away from spline knots, where
     the third derivative jumps and a difference stencil straddling it would be inaccurate."""
-    t_end = 2.0 * 2.0 * math.pi / cfg.speed if cfg.path != "spline" else 1.3 * _knot_times(cfg)[-1]
+    t_end = (2.0 * 2.0 * math.pi / cfg.speed if cfg.path not in ("spline", "polyline")
+             else 1.3 * _knot_times(cfg)[-1])
     ts = np.linspace(0.123, t_end, n)
     knots = _knot_times(cfg)
     if knots.size:
@@ -101,7 +110,7 @@ def family(request: pytest.FixtureRequest) -> tuple[str, ReferenceConfig, Refere
 
 def test_every_family_is_covered() -> None:
     kinds = {cfg.path for cfg in FAMILIES.values()}
-    assert kinds == {"circle", "ellipse", "sinusoid", "line", "figure8", "helix", "spline"}
+    assert kinds == {"circle", "ellipse", "sinusoid", "line", "figure8", "helix", "spline", "polyline"}
 
 
 def test_kinematic_property_eta_dot_equals_r_vbr(family: tuple[str, ReferenceConfig, Reference]) -> None:
@@ -301,3 +310,36 @@ def test_derivative_bounds_paper_circle() -> None:
 def test_path_error_is_a_mavguide_error() -> None:
     assert issubclass(PathError, MavguideError)
     assert issubclass(PathError, ValueError)
+
+
+def test_polyline_rounds_each_corner_with_a_tangent_arc() -> None:
+    """Unit path speed (θ = arc length), heading continuous across every join, the yaw rate
+    ±v/R on the arcs and 0 on the legs, and each corner passed at R·(1/cos(β/2) − 1) from it."""
+    cfg = FAMILIES["polyline"]
+    ref = build_reference(cfg)
+    r, v = cfg.corner_radius_m, cfg.speed
+    pieces = polyline_pieces(cfg.waypoints_m, r)
+    assert [p[4].size > 0 for p in pieces] == [False, True, False, True, False, True, False]
+    for s0, s1, a, b, c in pieces:
+        mid, _ = ref.at(0.5 * (s0 + s1) / v)
+        assert math.hypot(mid[4], mid[6]) == pytest.approx(v, rel=1e-9)  # |Ṡ| = v_t (u_r, w_r)
+        if c.size == 0:
+            assert mid[7] == pytest.approx(0.0, abs=1e-9)
+        elif a[2] == 0.0 and b[2] == 0.0:  # the level turns: r_r = ±v/R
+            assert abs(mid[7]) == pytest.approx(v / r, rel=1e-6)
+        for s in (s0, s1):
+            before, _ = ref.at((s - 1e-7) / v)
+            after, _ = ref.at((s + 1e-7) / v)
+            assert np.linalg.norm(after[0:3] - before[0:3]) < 1e-6
+            assert abs(math.remainder(after[3] - before[3], 2 * math.pi)) < 1e-5
+    ts = np.linspace(0.0, pieces[-1][1] / v, 20001)
+    pos = ref.sample(ts)[0][:, 0:3]
+    for corner in np.asarray(cfg.waypoints_m)[1:-1]:  # each turn is 90 degrees here (β = π/2)
+        d = float(np.min(np.linalg.norm(pos - corner, axis=1)))
+        assert d == pytest.approx(r * (1.0 / math.cos(math.pi / 4) - 1.0), abs=1e-3)
+
+
+def test_polyline_refuses_arcs_that_do_not_fit() -> None:
+    with pytest.raises(PathError, match=r"need 2\.4 m of leg 1") as exc:
+        polyline_pieces(POLYLINE_WAYPOINTS, 1.2)  # 2 x 1.2 m of a 2 m leg
+    assert exc.value.key == "corner_radius_m"

@@ -117,6 +117,76 @@ def test_linked_plant_command_acts_after_solve_uplink_and_actuation_delay() -> N
     assert plant.state[0] > 0.0
 
 
+def test_linked_plant_jitter_delays_each_datagram_in_order_with_the_same_noise() -> None:
+    """With 5 ms of jitter each sample arrives between rtt/2 and rtt/2 + 5 ms after it was taken,
+    never before the one taken earlier, carrying the same noisy values as without jitter; a
+    command acts between solve + rtt/2 and that + 5 ms after it left."""
+    from mavguide.config import NoiseSpec
+    from mavguide_sim.linked import LinkedPlant, LinkSpec
+
+    dt = 0.001  # sample instants every 1 ms: the arrival is known to the millisecond
+    noise = NoiseSpec(pos_m=0.01, vel_m_s=0.02)
+    plain = LinkedPlant(_linked_vehicle(), LinkSpec(rtt_s=0.06), noise, dt_s=dt, seed=3)
+    jit = LinkedPlant(_linked_vehicle(), LinkSpec(rtt_s=0.06, jitter_s=0.005), noise, dt_s=dt, seed=3)
+    got: dict[float, tuple[float, np.ndarray]] = {}
+    ref: dict[float, np.ndarray] = {}
+    order: list[float] = []
+    for k in range(400):
+        for row in jit.measure():
+            got[round(float(row[0]), 6)] = (k * dt, row[1:])
+            order.append(float(row[0]))
+        for row in plain.measure():
+            ref[round(float(row[0]), 6)] = row[1:]
+        jit.step((0.0, 0.0, 0.0, 0.0), dt)
+        plain.step((0.0, 0.0, 0.0, 0.0), dt)
+    late = np.array([arr - taken for taken, (arr, _) in got.items()])
+    assert np.all(late >= 0.03 - 1e-9)
+    assert np.all(late <= 0.035 + dt + 1e-9)
+    assert np.ptp(late) > 0.003                    # it does jitter
+    assert order == sorted(order)                  # in order
+    for taken, (_, z) in got.items():
+        if taken in ref:
+            np.testing.assert_array_equal(z, ref[taken])
+    acts = []
+    for seed in range(20):
+        p = LinkedPlant(_linked_vehicle(), LinkSpec(rtt_s=0.06, solve_s=0.005, jitter_s=0.005), NoiseSpec(),
+                        dt_s=dt, seed=seed)
+        x0 = p.state
+        p.step((1.0, 0.0, 0.0, 0.0), dt)
+        k = 1
+        while np.array_equal(p.state, x0):
+            p.step((1.0, 0.0, 0.0, 0.0), dt)
+            k += 1
+        acts.append(k * dt)
+    assert min(acts) >= 0.035
+    assert max(acts) <= 0.040 + 2 * dt
+    assert max(acts) - min(acts) > 0.002
+
+
+def test_linked_run_reports_the_estimator_error_floor() -> None:
+    """``rmse_estimate_pos_m``: the front end's position estimate against the truth.  With 2 cm of
+    position noise the filter's estimate is well inside the raw samples' error; without the filter
+    it is the latest raw sample, whose error is the noise plus the age of the sample (rtt/2 at the
+    vehicle's speed), so above σ·√3; the tracking error is bounded below by neither."""
+    base = config.from_dict({
+        "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0], "speed": 0.5,
+                      "duration_s": 10.0},
+        "truth": {"initial_state": [0.0, 0.0, 1.5, 1.5708, 0.0, 0.0, 0.0, 0.0],
+                  "noise": {"pos_m": 0.02, "vel_m_s": 0.04},
+                  "link": {"enabled": True, "rtt_s": 0.06, "jitter_s": 0.005}},
+    })
+    run = RunConfig(label="lbsc", controller="lbsc")
+    filt = runner.summarize(runner.run_config(base, run))
+    raw_cfg = dataclasses.replace(base, compensation=dataclasses.replace(base.compensation, filter=False))
+    raw = runner.summarize(runner.run_config(raw_cfg, run))
+    sigma3 = 0.02 * math.sqrt(3.0)
+    assert raw["rmse_estimate_pos_m"] > sigma3
+    assert filt["rmse_estimate_pos_m"] < 0.5 * sigma3
+    circle = config.load(CONFIGS / "circle.toml")
+    direct = runner.summarize(runner.run_config(circle, RunConfig(label="x"), 2.0))
+    assert direct["rmse_estimate_pos_m"] is None  # no front end, no estimate
+
+
 def test_fly_linked_is_the_runners_loop() -> None:
     """`mavguide evaluate`'s linked flight is the runner's `fly` of `linked_loop`, the same numbers."""
     from mavguide.app.evaluate import LinkSpec, fly_linked
