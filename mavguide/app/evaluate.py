@@ -13,6 +13,11 @@ Three commands (seeded, so every number repeats exactly):
   ``configs/sweeps/random.toml``: 200 draws with K, τ each ±40 %, a gust, noise and 0–3 obstacles
   beside a safe reference over the same link; entries into r_s, convergence, TV and RMSE against
   LBSC).  There is one randomised evaluation, the sweep; this command only runs it.
+- ``mavguide evaluate grid --out DIR``: the quality grid (the shipped ``configs/sweeps/grid.toml``:
+  circle, figure-8 and a line with 90-degree turns at 0.2 / 0.5 / 0.8 m/s, telemetry noise 0.5 /
+  1 / 2 cm, link 0 / 30 / 60 ms each way with 5 ms jitter, a 30 % gain error and a gust), the
+  daemon default against LBSC and the paper's settings, and each cell judged against the goal
+  (:mod:`mavguide.app.evaluate_grid`): a table and a heat map.
 
 The link (:class:`mavguide_sim.linked.LinkedPlant`) is what the daemon lives with, in-process:
 telemetry samples at ``telemetry_hz`` reach the controller ``rtt/2`` after they were taken (with
@@ -28,6 +33,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -218,7 +224,12 @@ def _print_noise_delay(rows: Sequence[dict[str, Any]]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``mavguide evaluate {noise-delay,stability,random}``."""
+    """``mavguide evaluate {noise-delay,stability,random,grid}``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["grid"]:
+        from mavguide.app import evaluate_grid
+
+        return evaluate_grid.main(args[1:])
     ap = argparse.ArgumentParser(prog="mavguide evaluate", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
     nd = sub.add_parser("noise-delay", help="figure-8 and circle with noise and link delay")
@@ -233,13 +244,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="local worker processes (default: usable cores; 0: in this process)")
     rd.add_argument("--resume", action="store_true", help="skip the runs already in --out")
     rd.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    sub.add_parser("grid", help="the quality grid: paths x speeds x noise x link, the daemon default vs LBSC "
+                   "per cell against the goal (mavguide evaluate grid --help)")
     st = sub.add_parser("stability", help="section-5 scenarios under each stability mode")
     st.add_argument("--baseline", help="to compare with: a directory of NAME/summary.json from before, or "
                     "the --json file of an earlier run of this table")
     st.add_argument("--solver", choices=("rti", "fastrti", "sqp", "ipopt"),
                     help="override controller.solver (default: the configs' own)")
     st.add_argument("--json", help="also write the rows to this file")
-    a = ap.parse_args(argv)
+    a = ap.parse_args(args)
     if a.what == "random":
         from mavguide.app import sweep
 
