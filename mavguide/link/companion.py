@@ -38,8 +38,14 @@ Rules (``../shared/MAVLINK.md``):
   row that increase among themselves, with a HEARTBEAT since the first of them, is a reboot (a
   single replayed or reordered frame is not): commanding stops for good (``reboot``), the
   telemetry intervals are requested again.
-- Telemetry rates: a stream whose accepted rate over 1 s falls below ``rate_watch_fraction`` of
-  ``telemetry_rate_hz`` after its interval was acknowledged gets SET_MESSAGE_INTERVAL again.
+- Telemetry streams: every message the daemon relies on
+  (:func:`~mavguide.link.stream_watch.wanted_streams`: position, attitude, PX4 ODOMETRY and
+  ESTIMATOR_STATUS, ArduPilot EKF_STATUS_REPORT, EXTENDED_SYS_STATE) is requested with
+  SET_MESSAGE_INTERVAL, one request of that id in flight at a time (a COMMAND_ACK names only
+  the command id), and watched: below ``rate_watch_fraction`` of its requested rate once
+  acknowledged, it is requested again.  Guidance does not engage without a required one (the
+  landed state on ArduCopter): it waits while the request is pending, then refuses, naming
+  what is missing; an engage without one of the others says what that costs.
 
 The rules are small objects the companion composes; it keeps the vehicle, the phases and the
 failsafes: :class:`~mavguide.link.sample_gate.SampleGate` (telemetry acceptance, freshness),
@@ -95,13 +101,11 @@ from mavguide.link.messages import (
 )
 from mavguide.link.reboot_detector import RebootDetector
 from mavguide.link.sample_gate import SampleGate, Stream, Verdict
-from mavguide.link.stream_watch import StreamWatch
+from mavguide.link.stream_watch import StreamWatch, WantedStream, wanted_streams
 from mavguide.link.vehicle_texts import StatusTexts, body_ned_is_yaw_only, version_of
 
 __all__ = ["Action", "Companion", "CompanionStats", "Phase", "TickPlan", "Vehicle"]
 
-#: PX4: ODOMETRY requested at this rate (Hz) for its reset_counter (230-byte frames).
-ODOMETRY_RATE_HZ = 10.0
 #: MAV_CMD_REQUEST_MESSAGE tries for AUTOPILOT_VERSION before the version counts as unknown.
 VERSION_TRIES = 5
 
@@ -247,9 +251,7 @@ class Companion:
         self.estimate = EstimateMonitor(service.position_jump_m, service.state_timeout_s, self.stats, emit)
         self.reboots = RebootDetector(service.reboot_backjump_s)
         self.retry = CommandRetry(emit)
-        self.streams = StreamWatch(service.telemetry_rate_hz, service.rate_watch_fraction,
-                                   [(s.message_id, s.name) for s in self.samples.streams],
-                                   self.retry, self.stats, emit)
+        self.streams = StreamWatch(service.rate_watch_fraction, self.retry, self.stats, emit)
         #: the vehicle's STATUSTEXTs (chunks joined), quoted when it refuses something
         self.texts = StatusTexts()
         #: AUTOPILOT_VERSION (major, minor, patch), None until it arrives
@@ -267,6 +269,7 @@ class Companion:
         #: the loop, sets it while its worker builds the solvers); "" lets it start
         self.auto_wait = ""
         self._auto_wait_told = ""
+        self._gate_told = ""  # what the stream gate said last: "", "wait", "missing"
         self._armed_seen = False  # armed while owned: a disarm is a takeover
         self._takeover_why = ""  # what the takeover saw: "mode POSCTL" / "disarm"
         self._back_in_guided_logged = False  # phase failsafe: the vehicle was seen in OFFBOARD again
@@ -300,6 +303,7 @@ class Companion:
             return
         if mtype == "EXTENDED_SYS_STATE":
             self.engage_seq.landed_state = int(msg.landed_state)
+            self.streams.arrival(int(msg.get_msgId()), now_s)
         elif mtype == "STATUSTEXT":
             text = self.texts.handle(msg, now_s)
             if text is not None and text.severity <= mavlink2.MAV_SEVERITY_WARNING:
@@ -308,6 +312,7 @@ class Companion:
             self._on_version(int(msg.flight_sw_version))
         elif mtype in ESTIMATOR_MESSAGES:
             self.estimate.on_status(msg, mtype, now_s)
+            self.streams.arrival(int(msg.get_msgId()), now_s)
         elif mtype == "LOCAL_POSITION_NED":
             lpn = self.samples.position
             if self._on_sample(lpn, msg, now_s):
@@ -535,7 +540,7 @@ class Companion:
                                        Phase.REFUSED, Phase.FAILSAFE):
             return Action.NONE
         self.streams.check(now_s, self.samples.newest_rx_s, v.last_heartbeat_s)
-        self.streams.request(self._wanted_streams(v), now_s, commands)
+        self.streams.request(self.wanted_streams(v), now_s, commands)
         if self.firmware_version is None and self.retry.tries("version") < VERSION_TRIES:
             self.retry.want("version", request_message_request(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
                             now_s, commands)
@@ -568,10 +573,42 @@ class Companion:
                 return Action.NONE
             return self._standby_stream_action(v)
         if self.engage == "pilot":
-            if v.guided and v.armed and self.engage_seq.airborne(v):
-                return self._start_guiding(now_s, "pilot selected " + v.mode)
+            if v.guided and v.armed:
+                gate = self._stream_gate(now_s, "the pilot selected " + v.mode)
+                if gate:
+                    return self._terminal(Phase.REFUSED, gate)
+                if gate is None and self.engage_seq.airborne(v):
+                    return self._start_guiding(now_s, "pilot selected " + v.mode)
+            else:
+                self._stream_gate(now_s, "")  # says once what an engage would lack
             return self._standby_stream_action(v)
         return self._auto_sequence(v, now_s, commands)
+
+    def _stream_gate(self, now_s: float, engaging: str) -> str | None:
+        """Whether the streams guidance needs are there (``engaging``: why it would start now,
+        "" when nothing is engaging yet): None when every required wanted stream arrived
+        within its window; "" while one is missing but its request has not had its chance
+        (wait); else the refusal naming what is missing.  The landed state unknown is never
+        taken for airborne."""
+        required = [s for s in self.streams.missing(now_s) if s.required]
+        if not required:
+            self._gate_told = ""
+            return None
+        lacking = "; ".join(self.streams.describe(s, now_s) for s in required)
+        if not all(self.streams.settled(s, now_s) for s in required):
+            if engaging and self._gate_told != "wait":
+                self._gate_told = "wait"
+                self._event("info", f"engage waits for {', '.join(s.name for s in required)} "
+                                    "(requested, not arrived yet)")
+            return ""
+        why = (f"{', '.join(s.name for s in required)} missing: {lacking}; guidance needs it "
+               "(the landed state unknown is not taken for airborne)")
+        if not engaging:
+            if self._gate_told != "missing":
+                self._gate_told = "missing"
+                self._event("warning", f"an engage would be refused now: {why}")
+            return ""
+        return f"refused to engage ({engaging}): {why}; restart the daemon once the vehicle sends it"
 
     def _vehicle_failsafe(self, v: Vehicle) -> str:
         """Why the vehicle is in a failsafe of its own while we command it ("" when it is not):
@@ -653,6 +690,11 @@ class Companion:
                 self._event("info", f"engage auto: waiting until {self.auto_wait}")
             return self._standby_stream_action(v)
         if self.phase is Phase.STANDBY:
+            gate = self._stream_gate(now_s, "engage auto")  # before arming: nothing moved yet
+            if gate:
+                return self._terminal(Phase.REFUSED, gate)
+            if gate is not None:
+                return self._standby_stream_action(v)
             if v.autopilot is Autopilot.PX4 and (refusal := self.engage_seq.refusal(x)):  # before arming
                 return self._terminal(Phase.REFUSED, refusal)
             self.phase = Phase.STARTING
@@ -679,6 +721,8 @@ class Companion:
             x = self.state()
             self.path_origin_m = self.path_origin_m + x[0:3] - np.asarray(self.engage_point_m, float)
         o = self.path_origin_m
+        for stream in self.streams.missing(now_s):  # not required: say what flies without it
+            self._event("warning", f"engaging without {self.streams.describe(stream, now_s)}")
         self._event("info", f"guidance engaged ({why}); reference t = 0, path frame origin "
                             f"({o[0]:.2f}, {o[1]:.2f}, {o[2]:.2f}) m ENU in the estimator's frame")
         return Action.GUIDE
@@ -699,14 +743,10 @@ class Companion:
     def _landed_mode(self, v: Vehicle) -> bool:
         return is_land_mode(v.autopilot, v.custom_mode)
 
-    def _wanted_streams(self, v: Vehicle) -> list[tuple[int, float]]:
-        """(message id, rate Hz) of every stream the daemon requests."""
-        wanted = [(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.telemetry_rate_hz),
-                  (mavlink2.MAVLINK_MSG_ID_ATTITUDE, self.cfg.telemetry_rate_hz)]
-        if v.autopilot is Autopilot.PX4:
-            # ODOMETRY for its reset_counter (estimator resets), at a rate a serial link can carry
-            wanted.append((mavlink2.MAVLINK_MSG_ID_ODOMETRY, ODOMETRY_RATE_HZ))
-        return wanted
+    def wanted_streams(self, v: Vehicle) -> tuple[WantedStream, ...]:
+        """Every stream the daemon requests from ``v``
+        (:func:`~mavguide.link.stream_watch.wanted_streams`)."""
+        return wanted_streams(v.autopilot, self.cfg.telemetry_rate_hz)
 
     def may_command(self) -> bool:
         """Whether a command computed this tick may still be sent (checked after the solve):

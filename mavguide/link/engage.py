@@ -1,7 +1,7 @@
 """The engage sequence, sans I/O: when guidance may start, and ``--engage auto``'s commands.
 
 - Pilot engage: guidance starts when the pilot selects OFFBOARD/GUIDED on an armed vehicle that
-  is airborne (ArduCopter: EXTENDED_SYS_STATE says in the air).
+  is airborne (ArduCopter: EXTENDED_SYS_STATE says in the air; without one, not airborne).
 - Auto engage, PX4: stream hold setpoints for ``prestream_s``, select OFFBOARD (accepted while
   disarmed with a live stream: ``UserModeIntention::change``), then arm; arming first needs a
   mode that may need a global position (Hold, ``ModeUtil/mode_requirements.cpp``), which
@@ -83,7 +83,6 @@ class EngageSequence:
         self.max_start_distance_m = float(max_start_distance_m)
         self.landed_state: int | None = None  # MAV_LANDED_STATE of the last EXTENDED_SYS_STATE
         self._landed_logged = False
-        self._landed_unknown_logged = False
         self._stream_since_s: float | None = None
         self._ground_z_m: float | None = None
 
@@ -99,15 +98,12 @@ class EngageSequence:
         """ArduCopter ignores velocity targets while landed (mode_guided.cpp ->
         make_safe_ground_handling) and a target ends a takeoff: guide only when
         EXTENDED_SYS_STATE says in the air (PX4 takes off in OFFBOARD itself).  Without
-        EXTENDED_SYS_STATE the landed state is unknown: allowed, with a warning once."""
+        EXTENDED_SYS_STATE the landed state is unknown: not airborne (the companion's stream
+        gate says what is missing and refuses)."""
         if v.autopilot is not Autopilot.ARDUPILOT:
             return True
         if self.landed_state is None:
-            if not self._landed_unknown_logged:
-                self._landed_unknown_logged = True
-                self._emit("warning", "no EXTENDED_SYS_STATE from the vehicle: cannot tell whether it "
-                                      "is airborne")
-            return True
+            return False
         if self.landed_state != mavlink2.MAV_LANDED_STATE_IN_AIR:
             if not self._landed_logged:
                 self._landed_logged = True

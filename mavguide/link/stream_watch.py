@@ -1,15 +1,25 @@
-"""Telemetry stream rates, sans I/O: request them, watch them, request them again.
+"""Telemetry stream rates, sans I/O: which messages the daemon asks for, whether they come, and
+asking again.
 
-- Each wanted stream gets MAV_CMD_SET_MESSAGE_INTERVAL (through
-  :class:`~mavguide.link.command_retry.CommandRetry`) until acknowledged; after 5 unanswered
-  tries the daemon uses whatever rate the vehicle streams at.
-- A watched stream whose accepted rate over :data:`RATE_WINDOW_S` falls below
-  ``rate_watch_fraction`` of ``telemetry_rate_hz`` after its interval was acknowledged gets the
-  request again (ArduPilot re-applies its SR* stream rates when a ground station sends
-  REQUEST_DATA_STREAM: ``GCS_Common.cpp`` ``handle_request_data_stream``; a reboot resets them),
-  at most once per two windows per stream.  A silent link (no sample of either stream for half
-  a window and no heartbeat since) is a blackout, not a slow stream: no request during it, nor
-  in the first window after it.
+- :func:`wanted_streams` is the one list of the messages the daemon relies on, with the rate it
+  asks for each (message id, rate Hz) and what it uses it for.  Each gets
+  MAV_CMD_SET_MESSAGE_INTERVAL (through :class:`~mavguide.link.command_retry.CommandRetry`, one
+  request of id 511 in flight at a time) until acknowledged; after :data:`INTERVAL_TRIES`
+  unanswered tries the daemon takes whatever rate the vehicle streams at.  Neither stack streams
+  all of them unasked: ArduCopter's SRn_* rates are 0 by default and EXTENDED_SYS_STATE is in
+  no stream group (``libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp``); PX4 streams ODOMETRY
+  on an onboard link but not on a normal one.
+- Every wanted stream is watched: its arrivals over its window (:meth:`StreamWatch.window_s`,
+  at least :data:`RATE_WINDOW_S` and four of its periods) below ``rate_watch_fraction`` of its
+  own rate, once its interval was acknowledged, get the request again (ArduPilot re-applies its
+  SR* stream rates when a ground station sends REQUEST_DATA_STREAM: ``GCS_Common.cpp``
+  ``handle_request_data_stream``; a reboot resets them), at most once per two windows per
+  stream.  A silent link (no position or attitude sample for half a window and no heartbeat
+  since) is a blackout, not a slow stream: no request during it, nor in the first window after it.
+- :meth:`StreamWatch.missing` names the wanted streams that have not arrived within their
+  window, :meth:`StreamWatch.settled` whether their requests had their chance (answered and a
+  window since, refused, or out of tries): the companion refuses to engage without a required
+  one (:attr:`WantedStream.required`) and says what it lacks.
 """
 
 from __future__ import annotations
@@ -17,17 +27,74 @@ from __future__ import annotations
 import collections
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
+from mavguide.link.codec import mavlink2
 from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import CompanionStats, Emit
-from mavguide.link.messages import CommandRequest, message_interval_request
+from mavguide.link.messages import Autopilot, CommandRequest, message_interval_request
 
-__all__ = ["INTERVAL_TRIES", "RATE_WINDOW_S", "StreamWatch", "interval_key"]
+__all__ = ["INTERVAL_TRIES", "RATE_WINDOW_S", "StreamWatch", "WantedStream", "interval_key", "wanted_streams"]
 
-#: Window of the telemetry-rate watch (s).
+#: Shortest window of the telemetry-rate watch (s).
 RATE_WINDOW_S = 1.0
 #: SET_MESSAGE_INTERVAL tries before the daemon takes the rate the vehicle streams at.
 INTERVAL_TRIES = 5
+#: PX4: ODOMETRY for its reset_counter (Hz; 230-byte frames, so not at the telemetry rate).
+ODOMETRY_RATE_HZ = 10.0
+#: The vehicle's estimator health and its landed state (Hz): slow, small messages.
+STATUS_RATE_HZ = 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class WantedStream:
+    """One message the daemon asks the vehicle to stream.
+
+    ``rate_hz``: the rate requested (Hz); ``use``: what the daemon reads from it (for the log
+    and the refusal text); ``required``: guidance does not engage without it (the alternative
+    would be unsafe); otherwise a missing one is warned about at the engage, with what it costs.
+    """
+
+    message_id: int
+    name: str
+    rate_hz: float
+    use: str
+    required: bool = False
+
+
+def wanted_streams(autopilot: Autopilot, telemetry_rate_hz: float) -> tuple[WantedStream, ...]:
+    """Every message the daemon relies on for ``autopilot``, at the rate it asks for (Hz).
+
+    ``telemetry_rate_hz`` (``service.telemetry_rate_hz``): LOCAL_POSITION_NED and ATTITUDE.
+    The one place these rates are chosen (a slow link scales them here).
+
+    Examples
+    --------
+    >>> streams = wanted_streams(Autopilot.ARDUPILOT, 50.0)
+    >>> [(s.name, s.rate_hz, s.required) for s in streams if s.rate_hz < 50.0]
+    [('EXTENDED_SYS_STATE', 2.0, True), ('EKF_STATUS_REPORT', 2.0, False)]
+    """
+    rate = float(telemetry_rate_hz)
+    out = [WantedStream(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", rate,
+                        "the position and velocity", required=True),
+           WantedStream(mavlink2.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", rate, "the heading and yaw rate",
+                        required=True)]
+    if autopilot is Autopilot.PX4:
+        out += [WantedStream(mavlink2.MAVLINK_MSG_ID_ODOMETRY, "ODOMETRY", ODOMETRY_RATE_HZ,
+                             "reset_counter: without it an estimator reset reads as a glitch (zero "
+                             "velocity, then the daemon stops)"),
+                WantedStream(mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS, "ESTIMATOR_STATUS", STATUS_RATE_HZ,
+                             "the estimator's health flags: without them a bad estimate is not seen"),
+                WantedStream(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", STATUS_RATE_HZ,
+                             "the landed state (reported in the log)")]
+    else:
+        # ArduCopter ignores velocity targets while landed and a target ends a takeoff in
+        # progress (mode_guided.cpp): guidance must know the landed state before it starts
+        out += [WantedStream(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", STATUS_RATE_HZ,
+                             "the landed state: whether velocity targets can fly the vehicle", required=True),
+                WantedStream(mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT, "EKF_STATUS_REPORT", STATUS_RATE_HZ,
+                             "the EKF's health flags: without them a bad estimate is not seen")]
+    return tuple(out)
 
 
 def interval_key(message_id: int) -> str:
@@ -36,88 +103,135 @@ def interval_key(message_id: int) -> str:
 
 
 class StreamWatch:
-    """Interval requests and rate watch of the telemetry streams.
+    """Interval requests, rate watch and arrival check of the wanted telemetry streams.
 
     Parameters
     ----------
-    rate_hz
-        The requested rate of the watched streams (``service.telemetry_rate_hz``).
     watch_fraction
-        A watched stream below ``watch_fraction * rate_hz`` is requested again.
-    watched
-        (message id, name) of the streams whose rate is watched.
+        A watched stream below ``watch_fraction`` of its requested rate is requested again.
     retry, stats, emit
         The companion's command retry, counter sheet (``rate_reasserts``) and event callback.
     """
 
-    def __init__(self, rate_hz: float, watch_fraction: float, watched: Sequence[tuple[int, str]],
-                 retry: CommandRetry, stats: CompanionStats, emit: Emit) -> None:
-        self.rate_hz = float(rate_hz)
+    def __init__(self, watch_fraction: float, retry: CommandRetry, stats: CompanionStats, emit: Emit) -> None:
         self.watch_fraction = float(watch_fraction)
-        self.watched = tuple(watched)
         self._retry = retry
         self.stats = stats
         self._emit = emit
+        #: the streams asked for (the last :meth:`request`'s list)
+        self.wanted: tuple[WantedStream, ...] = ()
         self._acked_s: dict[int, float] = {}  # message id -> when its interval was acknowledged
         self._asserted_s: dict[int, float] = {}
         self._quiet_until_s = -math.inf  # no rate judgement until a window after a silent link
         self._arrivals: dict[int, collections.deque[float]] = {}
+        self._last_s: dict[int, float] = {}  # message id -> its newest arrival (s)
 
-    def request(self, wanted: Sequence[tuple[int, float]], now_s: float, out: list[CommandRequest]) -> None:
-        """Append the SET_MESSAGE_INTERVAL (message id, rate Hz) requests due at ``now_s`` to ``out``."""
-        for mid, rate_hz in wanted:
-            if mid in self._acked_s:
+    @staticmethod
+    def window_s(stream: WantedStream) -> float:
+        """The window (s) over which ``stream``'s rate is judged: :data:`RATE_WINDOW_S`, or four of
+        its periods when longer (a 2 Hz stream has two samples a second to show)."""
+        return max(RATE_WINDOW_S, 4.0 / stream.rate_hz)
+
+    def request(self, wanted: Sequence[WantedStream], now_s: float, out: list[CommandRequest]) -> None:
+        """Append the SET_MESSAGE_INTERVAL requests of ``wanted`` due at ``now_s`` to ``out``."""
+        self.wanted = tuple(wanted)
+        for s in self.wanted:
+            if s.message_id in self._acked_s:
                 continue
-            key = interval_key(mid)
-            if self._retry.tries(key) >= INTERVAL_TRIES:
+            key = interval_key(s.message_id)
+            if self._retry.tries(key) >= INTERVAL_TRIES and self._retry.due(key, now_s):
                 continue  # the vehicle does not answer: use whatever rate it streams at
-            self._retry.want(key, message_interval_request(mid, rate_hz), now_s, out)
+            self._retry.want(key, message_interval_request(s.message_id, s.rate_hz), now_s, out)
 
     def acknowledged(self, message_id: int, now_s: float) -> None:
         """The vehicle accepted the interval of ``message_id`` at ``now_s`` (s)."""
         self._acked_s.setdefault(message_id, now_s)
 
     def arrival(self, message_id: int, now_s: float) -> None:
-        """An accepted sample of ``message_id`` arrived at ``now_s`` (s)."""
+        """A sample of ``message_id`` arrived (and was accepted) at ``now_s`` (s)."""
         times = self._arrivals.setdefault(message_id, collections.deque())
         times.append(now_s)
-        while times and times[0] < now_s - RATE_WINDOW_S:
+        self._last_s[message_id] = now_s
+        horizon = now_s - max(RATE_WINDOW_S, 4.0 / STATUS_RATE_HZ)  # the longest window in use
+        while times and times[0] < horizon:
             times.popleft()
 
+    def rate_hz(self, stream: WantedStream, now_s: float) -> float:
+        """``stream``'s arrivals per second over its window ending at ``now_s`` (s)."""
+        window = self.window_s(stream)
+        times = self._arrivals.get(stream.message_id, ())
+        return sum(1 for t in times if t >= now_s - window) / window
+
     def check(self, now_s: float, newest_rx_s: float, heard_s: float) -> None:
-        """Judge the rates at ``now_s`` (s): ``newest_rx_s`` the newest accepted sample of any
-        stream, ``heard_s`` the vehicle's last heartbeat.  A stream too slow is forgotten, so the
-        next :meth:`request` asks for it again."""
-        want = self.rate_hz * self.watch_fraction
+        """Judge the rates at ``now_s`` (s): ``newest_rx_s`` the newest accepted position or
+        attitude sample, ``heard_s`` the vehicle's last heartbeat.  A stream too slow is
+        forgotten, so the next :meth:`request` asks for it again."""
         if now_s - newest_rx_s > RATE_WINDOW_S / 2 and heard_s - newest_rx_s < RATE_WINDOW_S / 2:
-            # neither stream for half a window and no heartbeat since they stopped: the link is
+            # no telemetry for half a window and no heartbeat since it stopped: the link is
             # silent (a blackout, a cable), not a stream that was slowed down; re-asserting an
             # interval would not help, and the window after the link returns is not a rate either
             self._quiet_until_s = now_s + RATE_WINDOW_S
             return
         if now_s < self._quiet_until_s:
             return
-        for mid, name in self.watched:
-            acked = self._acked_s.get(mid)
-            if acked is None or now_s - acked < RATE_WINDOW_S:
+        for s in self.wanted:
+            window = self.window_s(s)
+            acked = self._acked_s.get(s.message_id)
+            if acked is None or now_s - acked < window:
                 continue
-            if now_s - self._asserted_s.get(mid, -math.inf) < 2 * RATE_WINDOW_S:
+            if now_s - self._asserted_s.get(s.message_id, -math.inf) < 2 * window:
                 continue
-            times = self._arrivals.setdefault(mid, collections.deque())
-            while times and times[0] < now_s - RATE_WINDOW_S:
-                times.popleft()
-            rate = len(times) / RATE_WINDOW_S
+            rate = self.rate_hz(s, now_s)
+            want = s.rate_hz * self.watch_fraction
             if rate >= want:
                 continue
             self.stats.rate_reasserts += 1
-            self._asserted_s[mid] = now_s
-            self._acked_s.pop(mid, None)
-            self._retry.forget(interval_key(mid))
-            self._emit("warning", f"{name} at {rate:.0f} Hz (< {want:g} Hz): "
-                                  f"SET_MESSAGE_INTERVAL {self.rate_hz:g} Hz again")
+            self._asserted_s[s.message_id] = now_s
+            self._acked_s.pop(s.message_id, None)
+            self._retry.forget(interval_key(s.message_id))
+            self._emit("warning", f"{s.name} at {rate:.1f} Hz (< {want:g} Hz): "
+                                  f"SET_MESSAGE_INTERVAL {s.rate_hz:g} Hz again")
+
+    def arrived(self, stream: WantedStream, now_s: float) -> bool:
+        """Whether ``stream`` arrived within its window before ``now_s`` (s)."""
+        return now_s - self._last_s.get(stream.message_id, -math.inf) <= self.window_s(stream)
+
+    def missing(self, now_s: float) -> list[WantedStream]:
+        """The wanted streams that have not arrived within their window at ``now_s`` (s)."""
+        return [s for s in self.wanted if not self.arrived(s, now_s)]
+
+    def settled(self, stream: WantedStream, now_s: float) -> bool:
+        """Whether ``stream``'s request had its chance at ``now_s`` (s): acknowledged a window
+        ago, refused, or sent :data:`INTERVAL_TRIES` times with the last one unanswered."""
+        key = interval_key(stream.message_id)
+        acked = self._acked_s.get(stream.message_id)
+        if acked is not None:
+            return now_s - acked >= self.window_s(stream)
+        if self._retry.refusals(key):
+            return True
+        return self._retry.tries(key) >= INTERVAL_TRIES and self._retry.due(key, now_s)
+
+    def describe(self, stream: WantedStream, now_s: float) -> str:
+        """What became of ``stream``'s request, for a log line: '<name> (<use>): requested at
+        <rate> Hz <n> times, <accepted | refused | never answered>; <none arrived | last ...>'."""
+        key = interval_key(stream.message_id)
+        tries = self._retry.tries(key)
+        result = self._retry.result(key)
+        if stream.message_id in self._acked_s:
+            how = "accepted"
+        elif result is not None and self._retry.refusals(key):
+            names = mavlink2.enums["MAV_RESULT"]
+            how = f"refused ({names[result].name if result in names else result})"
+        else:
+            how = "never answered"
+        last = self._last_s.get(stream.message_id)
+        seen = "none arrived" if last is None else f"the last {now_s - last:.1f} s ago"
+        return (f"{stream.name} ({stream.use}): SET_MESSAGE_INTERVAL {stream.rate_hz:g} Hz sent "
+                f"{tries} time(s), {how}; {seen}")
 
     def reset(self) -> None:
         """A reboot reset the vehicle's stream rates: request every interval again."""
         self._acked_s.clear()
         self._arrivals.clear()
+        self._last_s.clear()
         self._retry.forget_prefix("interval:")

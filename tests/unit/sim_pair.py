@@ -51,6 +51,10 @@ class SimPair:
         #: (start, end) windows (s since t0) in which datagrams daemon -> vehicle / vehicle -> daemon are lost
         self.up_blackouts: list[tuple[float, float]] = []
         self.down_blackouts: list[tuple[float, float]] = []
+        #: a message daemon -> vehicle for which this returns True is lost (one lost datagram)
+        self.drop_up: Callable[[Any], bool] | None = None
+        #: what ``drop_up`` dropped
+        self.dropped_up: list[Sent] = []
 
     def _lost(self, windows: list[tuple[float, float]], now: float) -> bool:
         return any(self.t0 + a <= now < self.t0 + b for a, b in windows)
@@ -68,6 +72,9 @@ class SimPair:
             if self._lost(self.up_blackouts, now):
                 continue
             for m in self._up_rx.feed(data):
+                if self.drop_up is not None and self.drop_up(m):
+                    self.dropped_up.append(Sent(now, False, m))
+                    continue
                 self.log.append(Sent(now, False, m))
                 self._to_daemon(self.sim.receive(m, now), now)
 

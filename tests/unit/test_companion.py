@@ -6,6 +6,7 @@ the companion's codec, so source ids, NaN fields and timestamps are what a vehic
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -252,69 +253,105 @@ def _intervals(commands):  # type: ignore[no-untyped-def]
     return tuple(c for c in commands if c.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL)
 
 
-def test_message_interval_requested_at_configured_rate_until_acked() -> None:
+INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+PX4_STREAMS = [mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+               mavlink2.MAVLINK_MSG_ID_ODOMETRY, mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+               mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
+
+
+def _status(veh: Vehicle, now: float) -> None:
+    """The PX4 status streams the daemon asks for besides position and attitude (one sample each;
+    sent at 10 Hz by the tests, ODOMETRY's requested rate)."""
+    nan21 = [float("nan")] * 21
+    veh.send(mavlink2.MAVLink_odometry_message(int(now * 1e6), 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                               nan21, nan21, 0, 0, 100), now)
+    flags = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ
+             | mavlink2.ESTIMATOR_VELOCITY_VERT | mavlink2.ESTIMATOR_POS_HORIZ_REL)
+    veh.send(mavlink2.MAVLink_estimator_status_message(int(now * 1e6), flags, 0, 0, 0, 0, 0, 0, 0, 0), now)
+    veh.send(mavlink2.MAVLink_extended_sys_state_message(0, mavlink2.MAV_LANDED_STATE_IN_AIR), now)
+
+
+def test_message_intervals_requested_one_at_a_time_each_until_its_own_ack() -> None:
+    """SET_MESSAGE_INTERVAL requests share command id 511: one in flight at a time, each until
+    its own ACK (main: one ACK marked all three done); every stream the daemon relies on."""
     comp = make(telemetry_rate_hz=50.0)
     veh = Vehicle(comp)
     veh.heartbeat(0.0)
     cmds = _intervals(comp.tick(0.0).commands)
-    rates = sorted((int(c.params[0]), c.params[1]) for c in cmds)
-    # PX4: ODOMETRY too, for its reset_counter, at 10 Hz
-    assert rates == [(mavlink2.MAVLINK_MSG_ID_ATTITUDE, pytest.approx(20000.0)),
-                     (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, pytest.approx(20000.0)),
-                     (mavlink2.MAVLINK_MSG_ID_ODOMETRY, pytest.approx(100000.0))]
-    assert comp.tick(0.5).commands == ()          # retry period not over
-    assert len(_intervals(comp.tick(1.0).commands)) == 3      # resent, no ACK yet
-    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 1.05, target_component=190)  # a GCS's answer
-    assert len(_intervals(comp.tick(2.0).commands)) == 3
-    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 2.1)
-    for k in range(145):  # the vehicle streams at the requested 50 Hz
-        veh.telemetry(2.1 + 0.02 * k)
-    assert _intervals(comp.tick(5.0).commands) == ()
+    assert [(int(c.params[0]), c.params[1]) for c in cmds] == [(32, pytest.approx(20000.0))]
+    assert _intervals(comp.tick(0.5).commands) == ()          # in flight, its retry not due
+    veh.ack(INTERVAL, 0.6, target_component=190)             # a GCS's answer: not ours
+    assert comp.retry.result("interval:32") is None
+    veh.ack(INTERVAL, 0.7)
+    asked = []
+    t = 0.7
+    for k in range(200):  # the vehicle streams at the requested rates and answers each request
+        t += 0.02
+        veh.telemetry(t)
+        if k % 5 == 0:
+            _status(veh, t)
+            for c in _intervals(comp.tick(t).commands):
+                asked.append((int(c.params[0]), c.params[1]))
+                veh.ack(INTERVAL, t + 0.01)
+    assert asked == [(30, pytest.approx(20000.0)), (331, pytest.approx(1e5)), (230, pytest.approx(5e5)),
+                     (245, pytest.approx(5e5))]
+    assert _intervals(comp.tick(t).commands) == ()
     assert comp.stats.rate_reasserts == 0
+    assert comp.streams.missing(t) == []
+
+
+def _engaged_px4(rate_hz: float = 50.0, **service: object) -> tuple[Companion, Vehicle, float]:
+    """A PX4 companion whose every interval request was answered (returns the time)."""
+    comp = make(telemetry_rate_hz=rate_hz, **service)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0)
+    t = 0.0
+    for _ in range(len(PX4_STREAMS) + 2):
+        for _c in _intervals(comp.tick(t).commands):
+            veh.ack(INTERVAL, t + 0.005)
+        t += 0.01
+    assert all(comp.streams._acked_s.get(mid) is not None for mid in PX4_STREAMS)
+    return comp, veh, t
 
 
 def test_telemetry_rate_drop_reasserts_the_interval() -> None:
     """ArduPilot re-applies its SR* rates when a GCS sends REQUEST_DATA_STREAM: 50 Hz -> 4 Hz."""
-    comp = make(telemetry_rate_hz=50.0, rate_watch_fraction=0.5)
-    veh = Vehicle(comp)
-    veh.heartbeat(0.0)
-    comp.tick(0.0)
-    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0.01)
+    comp, veh, t0 = _engaged_px4(rate_watch_fraction=0.5)
     sent: list[tuple[float, int]] = []
-    for k in range(300):  # 6 s: 2 s at 50 Hz, then 4 Hz; the vehicle acks again at 4 s
-        t = 0.02 + 0.02 * k
+    for k in range(300):  # 6 s: 2 s at 50 Hz, then 4 Hz (the slow status streams go on)
+        t = t0 + 0.02 + 0.02 * k
         if t < 2.0 or k % 12 == 0:
             veh.telemetry(t)
-        if k == 200:
-            veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, t)
         if k % 5 == 0:
-            sent += [(t, int(c.params[0])) for c in _intervals(comp.tick(t).commands)]
-    again = [(t, mid) for t, mid in sent if t > 0.5]
-    assert again, "the rate drop was never answered"
-    assert 2.5 <= again[0][0] <= 3.1  # once the 1 s window holds only the low rate
-    assert {mid for _t, mid in again} == {30, 32}
-    assert comp.stats.rate_reasserts == 4  # both streams, then both again after the new ACK
-    assert any(t >= 5.0 for t, _mid in again)
+            _status(veh, t)
+            for c in _intervals(comp.tick(t).commands):
+                sent.append((t, int(c.params[0])))
+                veh.ack(INTERVAL, t + 0.005)
+    assert sent, "the rate drop was never answered"
+    assert 2.5 <= sent[0][0] <= 3.1  # once the 1 s window holds only the low rate
+    assert {mid for _t, mid in sent} == {30, 32}
+    # answered, the rate still low: again two windows after the last time, not every tick
+    firsts = sorted({t for t, mid in sent if mid == 32})
+    assert len(firsts) >= 2
+    assert all(b - a >= 2.0 - 1e-9 for a, b in itertools.pairwise(firsts))
+    assert comp.stats.rate_reasserts == len(sent)
 
 
 def test_telemetry_blackout_is_not_a_rate_drop() -> None:
     """A silent link (no telemetry, no heartbeat) re-asserts nothing, during it or just after it;
     streams stopped while heartbeats go on (SR* = 0) still are a rate drop."""
-    comp = make(telemetry_rate_hz=50.0, rate_watch_fraction=0.5)
-    veh = Vehicle(comp)
-    veh.heartbeat(0.0)
-    comp.tick(0.0)
-    veh.ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0.01)
+    comp, veh, t0 = _engaged_px4(rate_watch_fraction=0.5)
     sent: list[float] = []
     for k in range(400):  # 8 s at 50 Hz with a 3 s blackout (2–5 s) of everything
-        t = 0.02 + 0.02 * k
+        t = t0 + 0.02 + 0.02 * k
         if not 2.0 <= t < 5.0:
             veh.telemetry(t)
+            if k % 5 == 0:
+                _status(veh, t)
             if k % 50 == 0:
                 veh.heartbeat(t)
         if k % 5 == 0:
-            sent += [t for c in comp.tick(t).commands
-                     if c.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+            sent += [t for c in comp.tick(t).commands if c.command == INTERVAL]
     assert [t for t in sent if t > 0.5] == []
     assert comp.stats.rate_reasserts == 0
     for k in range(150):  # then the streams stop but the heartbeats go on: that is a rate drop
@@ -322,7 +359,7 @@ def test_telemetry_blackout_is_not_a_rate_drop() -> None:
         if k % 50 == 0:
             veh.heartbeat(t)
         comp.tick(t)
-    assert comp.stats.rate_reasserts == 2  # both streams
+    assert comp.stats.rate_reasserts == len(PX4_STREAMS)  # every watched stream
 
 
 def test_auto_engage_px4_prestreams_offboard_then_arms() -> None:
@@ -407,6 +444,7 @@ def test_auto_engage_arducopter_guided_arm_takeoff_then_guides() -> None:
     veh = Vehicle(comp, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
     veh.heartbeat(0.0, 0, DISARMED)  # STABILIZE
     veh.telemetry(0.0, pos=(0.0, 0.0, 0.0))
+    _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_ON_GROUND, 0.0)  # the landed state is known
     plan = comp.tick(0.0)
     assert plan.action is Action.NONE  # no velocity targets before/while taking off
     mode = [c for c in plan.commands if c.command == mavlink2.MAV_CMD_DO_SET_MODE]
@@ -425,6 +463,7 @@ def test_auto_engage_arducopter_guided_arm_takeoff_then_guides() -> None:
     veh.telemetry(0.3, pos=(0.0, 0.0, -0.5))
     assert comp.tick(0.3).action is Action.NONE  # still climbing
     veh.telemetry(0.4, pos=(0.0, 0.0, -0.95))
+    _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_IN_AIR, 0.4)
     plan = comp.tick(0.4)
     assert plan.action is Action.GUIDE
     assert plan.t_ref_s == 0.0
@@ -562,7 +601,8 @@ def test_command_long_carries_retry_confirmation() -> None:
     veh = Vehicle(comp)
     veh.heartbeat(0.0)
     first = comp.tick(0.0).commands[0]
-    again = comp.tick(1.0).commands[0]
+    # unanswered, it queues behind the other requests of its id (one in flight at a time)
+    again = next(c for k in range(10, 60) for c in comp.tick(0.1 * k).commands if c.params == first.params)
     assert (first.confirmation, again.confirmation) == (0, 1)
     msg = command_long_message(again, target_system=1)
     assert (msg.target_system, msg.target_component, msg.confirmation) == (1, 1, 1)

@@ -7,7 +7,7 @@ from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import CompanionStats
 from mavguide.link.messages import CommandRequest, arm_request, message_interval_request
 from mavguide.link.reboot_detector import REBOOT_SAMPLES, RebootDetector
-from mavguide.link.stream_watch import StreamWatch
+from mavguide.link.stream_watch import StreamWatch, WantedStream
 
 LPN = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
@@ -49,9 +49,10 @@ def test_retry_resends_until_acknowledged_then_waits_the_grace() -> None:
 def test_stream_watch_requests_again_when_a_stream_slows_down() -> None:
     stats = CompanionStats()
     retry = CommandRetry(lambda level, text: None)
-    watch = StreamWatch(50.0, 0.5, [(LPN, "LOCAL_POSITION_NED")], retry, stats, lambda level, text: None)
+    watch = StreamWatch(0.5, retry, stats, lambda level, text: None)
+    lpn = WantedStream(LPN, "LOCAL_POSITION_NED", 50.0, "position")
     out: list[CommandRequest] = []
-    watch.request([(LPN, 50.0)], 0.0, out)
+    watch.request([lpn], 0.0, out)
     assert out == [message_interval_request(LPN, 50.0)]
     for key, req in retry.on_ack(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_RESULT_ACCEPTED, 0.1):
         assert key == f"interval:{LPN}"
@@ -68,6 +69,62 @@ def test_stream_watch_requests_again_when_a_stream_slows_down() -> None:
         watch.check(t, t, t)
     assert stats.rate_reasserts == 1
     out.clear()
-    watch.request([(LPN, 50.0)], t, out)
+    watch.request([lpn], t, out)
     assert len(out) == 1
     assert out[0].confirmation == 0
+
+
+INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
+
+
+def test_one_request_per_command_id_in_flight_and_the_ack_goes_to_it_alone() -> None:
+    """Three SET_MESSAGE_INTERVAL requests share id 511: one is in flight at a time (MAVSDK's
+    MavlinkCommandSender), and one ACK acknowledges that one only (main: all three)."""
+    retry = CommandRetry(lambda level, text: None)
+    reqs = {mid: message_interval_request(mid, 10.0) for mid in (32, 30, 331)}
+    sent: list[CommandRequest] = []
+
+    def tick(now: float) -> list[int]:
+        out: list[CommandRequest] = []
+        for mid, req in reqs.items():
+            retry.want(f"interval:{mid}", req, now, out)
+        sent.extend(out)
+        return [int(r.params[0]) for r in out]
+
+    assert tick(0.0) == [32]          # the others wait behind it
+    assert tick(0.1) == []            # unanswered, its retry not due: nothing of id 511 goes
+    assert retry.in_flight(INTERVAL) == "interval:32"
+    accepted = retry.on_ack(INTERVAL, ACCEPTED, 0.15)
+    assert [k for k, _ in accepted] == ["interval:32"]
+    assert retry.result("interval:30") is None
+    assert retry.result("interval:331") is None
+    assert tick(0.2) == [30]
+    assert retry.on_ack(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, ACCEPTED, 0.25) == []  # another id
+    assert tick(0.3) == []
+    # 30's request is lost: after retry_s it queues again behind 331, which goes first
+    assert tick(1.2) == [331]
+    assert [k for k, _ in retry.on_ack(INTERVAL, ACCEPTED, 1.25)] == ["interval:331"]
+    assert tick(1.3) == [30]
+    assert [r.confirmation for r in sent if int(r.params[0]) == 30] == [0, 1]
+    assert [k for k, _ in retry.on_ack(INTERVAL, ACCEPTED, 1.35)] == ["interval:30"]
+    # an ACK with nothing in flight is nobody's
+    assert retry.on_ack(INTERVAL, ACCEPTED, 1.4) == []
+    assert retry.unmatched_acks == 2  # this one and the ARM ACK above
+    # other command ids are not held up by 511
+    out: list[CommandRequest] = []
+    retry.want("x", message_interval_request(33, 1.0), 2.0, out)
+    retry.want("arm", arm_request(True), 2.0, out)
+    assert [r.command for r in out] == [INTERVAL, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
+
+
+def test_a_queued_request_no_longer_wanted_does_not_block_its_id() -> None:
+    retry = CommandRetry(lambda level, text: None)
+    out: list[CommandRequest] = []
+    retry.want("interval:32", message_interval_request(32, 10.0), 0.0, out)
+    retry.want("interval:30", message_interval_request(30, 10.0), 0.0, out)   # queued, then dropped
+    retry.on_ack(INTERVAL, ACCEPTED, 0.1)
+    out.clear()
+    for k in range(30):  # 3 s later a third is wanted: it goes although 30 was queued first
+        retry.want("interval:331", message_interval_request(331, 10.0), 2.0 + 0.1 * k, out)
+    assert [int(r.params[0]) for r in out][:1] == [331]

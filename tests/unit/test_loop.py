@@ -743,18 +743,39 @@ def _intervals(msgs: list[Any]) -> list[Any]:
     return [m for m in _commands(msgs) if m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
 
 
+def _status(b: Bench) -> None:
+    """The PX4 streams the daemon asks for besides position and attitude, one sample each."""
+    nan21 = [float("nan")] * 21
+    us = int(b.t * 1e6)
+    b.send(mavlink2.MAVLink_odometry_message(us, 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                             nan21, nan21, 0, 0, 100))
+    flags = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ
+             | mavlink2.ESTIMATOR_VELOCITY_VERT | mavlink2.ESTIMATOR_POS_HORIZ_REL)
+    b.send(mavlink2.MAVLink_estimator_status_message(us, flags, 0, 0, 0, 0, 0, 0, 0, 0))
+    b.send(mavlink2.MAVLink_extended_sys_state_message(0, mavlink2.MAV_LANDED_STATE_IN_AIR))
+
+
+def _step_answering(b: Bench) -> tuple[list[Any], TickEnd, SolveJob | None]:
+    """A step of a vehicle that streams everything asked for (10 Hz here) and acknowledges each
+    SET_MESSAGE_INTERVAL as it comes (one of id 511 is in flight at a time)."""
+    _status(b)
+    msgs, end, job = b.step()
+    for _c in _intervals(msgs):
+        b.send(mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 0, 1, 191))
+    return msgs, end, job
+
+
 def test_reboot_stops_commanding_rerequests_intervals_and_never_reengages() -> None:
     b = Bench(config(service={"rate_watch_fraction": 0.1}))  # 10 Hz here is no rate drop
     b.engage()
-    b.send(mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 0, 1, 191))
     for _ in range(10):
-        b.step()
+        _step_answering(b)
     b.boot_ms = 200  # the autopilot rebooted: its clock restarts (modes kept here to isolate the rule)
     steps = []
     for k in range(20):
         if k == 1:
             b.heartbeat()
-        msgs, end, job = b.step()
+        msgs, end, job = _step_answering(b)
         assert end.record is not None
         steps.append((k, end.record.phase, msgs, job))
     assert steps[0][3] is not None  # one old-looking sample is no reboot: the state is still fresh
@@ -766,13 +787,14 @@ def test_reboot_stops_commanding_rerequests_intervals_and_never_reengages() -> N
     assert k_reboot == 2
     assert all(setpoints(m) == [] and j is None for k, _p, m, j in steps if k >= k_reboot)
     out = [m for k, _p, ms, _j in steps if k >= k_reboot for m in ms]
-    assert {int(c.param1) for c in _intervals(out)} == {30, 32, 331}  # SET_MESSAGE_INTERVAL again
+    # SET_MESSAGE_INTERVAL again, every stream, one after the other
+    assert [int(c.param1) for c in _intervals(out)] == [32, 30, 331, 230, 245]
     # ... and AUTOPILOT_VERSION (a reboot may come with new firmware)
     assert {(int(c.command), int(c.param1)) for c in _commands(out) if c not in _intervals(out)} == {
         (mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)}
     assert b.loop.companion.stats.rate_reasserts == 0  # ... because of the reboot
     for _ in range(20):  # fresh state on the new time base, still OFFBOARD: no silent re-engage
-        msgs, _end, job = b.step()
+        msgs, _end, job = _step_answering(b)
         assert job is None
         assert setpoints(msgs) == []
     b.take(b.loop.stop("signal", b.t))
@@ -802,19 +824,17 @@ def test_reboot_in_standby_only_rerequests_and_the_pilot_can_engage_later() -> N
     b = Bench(config(service={"rate_watch_fraction": 0.1}))
     b.loop.worker_ready(b.t)
     b.heartbeat()
-    b.step()  # the interval requests go out ...
-    b.send(mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 0, 1, 191))
-    for _ in range(4):  # ... and are acknowledged
-        b.step()
+    for _ in range(6):  # the interval requests go out and are acknowledged
+        _step_answering(b)
     b.boot_ms = 100
     out: list[Any] = []
-    for k in range(5):
+    for k in range(8):
         if k == 1:
             b.heartbeat()
-        out += b.step()[0]
+        out += _step_answering(b)[0]
     assert b.loop.companion.stats.reboots == 1
     assert str(b.loop.companion.phase) == "standby"
-    assert {int(c.param1) for c in _intervals(out)} == {30, 32, 331}
+    assert [int(c.param1) for c in _intervals(out)] == [32, 30, 331, 230, 245]
     assert b.loop.companion.stats.rate_reasserts == 0
     b.mode, b.base = PX4_OFFBOARD, ARMED
     b.heartbeat()

@@ -1,0 +1,103 @@
+"""The streams the daemon relies on, decided on a virtual clock: the real GuidanceLoop against the
+real Simulation, bytes between them (tests/unit/sim_pair.py).  One SET_MESSAGE_INTERVAL in flight
+at a time, each acknowledged by its own COMMAND_ACK; every stream watched; ArduCopter's streams
+off until asked for (SRn_* = 0) and EXTENDED_SYS_STATE in no stream group."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from sim_pair import SimPair
+
+from mavguide.config import Config, from_dict
+from mavguide.link.codec import mavlink2 as m
+
+BASE: dict[str, Any] = {
+    "controller": {"dt_s": 0.1, "law": "lbsc", "u_max": 1.0},
+    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                  "speed": 0.3, "origin": "engage", "duration_s": 8.0},
+    "service": {"state_timeout_s": 0.3, "hold_s": 1.0},
+    "compensation": {"filter": False, "predict": False},
+    "sim": {"ekf_noise_pos_m": 0.0, "auto_disarm_s": 0.0, "uplink_delay_s": 0.0, "uplink_jitter_s": 0.0,
+            "downlink_delay_s": 0.0, "downlink_jitter_s": 0.0},
+}
+ODOMETRY = m.MAVLINK_MSG_ID_ODOMETRY
+
+
+def config(**over: dict[str, Any]) -> Config:
+    data = {k: dict(v) for k, v in BASE.items()}
+    for k, v in over.items():
+        data.setdefault(k, {}).update(v)
+    return from_dict(data)
+
+
+def _interval_of(msg: Any, message_id: int) -> bool:
+    return (msg.get_type() == "COMMAND_LONG" and int(msg.command) == m.MAV_CMD_SET_MESSAGE_INTERVAL
+            and int(msg.param1) == message_id)
+
+
+def test_a_lost_odometry_request_is_sent_again_and_the_reset_is_still_flagged() -> None:
+    """The first ODOMETRY SET_MESSAGE_INTERVAL is lost on the way.  On main the ACK of the
+    position request marked all three done, ODOMETRY (off by default on this link) never came,
+    and a flagged estimator reset read as a glitch: zero velocity, then 'no fresh state', stop."""
+    pair = SimPair(config(sim={"estimator_events": [[5.0, "reset", 1.0, -0.5, 0.0]]}))
+    lost: list[Any] = []
+
+    def drop(msg: Any) -> bool:
+        if not lost and _interval_of(msg, ODOMETRY):
+            lost.append(msg)
+            return True
+        return False
+
+    pair.drop_up = drop
+    pair.run(12.0)
+    comp = pair.loop.companion
+    assert len(pair.dropped_up) == 1
+    again = [s for s in pair.sent("COMMAND_LONG", up=False) if _interval_of(s.msg, ODOMETRY)]
+    assert again, "the lost ODOMETRY request was never sent again"
+    acks = [s for s in pair.sent("COMMAND_ACK", up=True) if s.msg.command == m.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert acks[0].t < again[0].t  # another stream's ACK came first: it did not count for ODOMETRY
+    assert pair.sent("ODOMETRY", up=True), "ODOMETRY never streamed"
+    # the reset arrived flagged (ODOMETRY at 10 Hz comes up to 0.1 s after the 30 Hz position
+    # that jumped): re-anchored, trusted, and guidance went on to the end
+    assert comp.stats.estimator_resets == 1
+    assert comp.trusted
+    assert str(comp.phase) == "finished"
+    guided = [r for r in pair.records if r.action == "guide"]
+    assert guided
+    assert max(r.t_ref_s for r in guided) > 7.0
+
+
+def test_every_stream_the_daemon_relies_on_is_requested_and_watched_px4() -> None:
+    pair = SimPair(config())
+    pair.run(4.0)
+    asked = [int(s.msg.param1) for s in pair.sent("COMMAND_LONG", up=False)
+             if int(s.msg.command) == m.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert asked == [m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, m.MAVLINK_MSG_ID_ATTITUDE, ODOMETRY,
+                     m.MAVLINK_MSG_ID_ESTIMATOR_STATUS, m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
+    # one in flight at a time: each sent after the previous one's ACK
+    sent_t = [s.t for s in pair.sent("COMMAND_LONG", up=False)
+              if int(s.msg.command) == m.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert sent_t == sorted(sent_t)
+    assert len(set(sent_t)) == len(sent_t)
+    comp = pair.loop.companion
+    assert comp.streams.missing(pair.t) == []
+    assert comp.stats.rate_reasserts == 0
+    assert comp.retry.unmatched_acks == 0
+
+
+@pytest.mark.parametrize("stopped", [ODOMETRY, m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE])
+def test_a_stream_stopped_by_someone_else_is_requested_again(stopped: int) -> None:
+    """Another program turns one of the daemon's streams off mid-flight (SET_MESSAGE_INTERVAL -1):
+    the watch asks for it again (main watched LOCAL_POSITION_NED and ATTITUDE only)."""
+    pair = SimPair(config())
+    pair.run(3.0)
+    pair.sim.autopilot.schedule.set_interval(float(stopped), -1.0, pair.t)
+    t_off = pair.t
+    pair.run(8.0)
+    comp = pair.loop.companion
+    again = [s for s in pair.sent("COMMAND_LONG", up=False) if _interval_of(s.msg, stopped) and s.t > t_off]
+    assert again
+    assert comp.stats.rate_reasserts >= 1
+    assert any(s.t > again[0].t for s in pair.sent(m.mavlink_map[stopped].msgname, up=True))
