@@ -2,16 +2,22 @@
 
 Every case flies twice, ``timing = "clock"`` (the paper's θ = v_t·t) and ``"progress"`` (θ a state
 of the NMPC), everything else equal; a third row flies progress with ``reference.max_speed`` =
-2·v_t where the case asks how much faster the path completes.  The loop is the in-process runner
-(:func:`mavguide_sim.runner.run_config`: the guidance law against the truth vehicle at δ, over the
-simulated link where the config enables it) — printed in the header of every table; the moving
-blocker has its own small loop (the runner's, with the obstacle's centre passed each tick).
+2·v_t where the case asks how much faster the path completes.  Every run is the one loop
+(:class:`mavguide_sim.flight.VirtualFlight`: the daemon's GuidanceLoop against the simulator's
+Simulation exchanging MAVLink bytes over the ``[sim]`` link model on a virtual clock, ``--engage
+auto``, the solve's virtual duration ``[virtual]``, fixed by default: every number repeats).
+A path in the truth frame (``reference.origin = "absolute"``) flies with the simulated EKF's origin
+at the truth's and a vehicle above the ground starts airborne (:func:`flight_config`).
 
 Cases (``--cases``):
 
-- ``engage``: configs/default.toml (the daemon default: 1 m circle at 0.2 m/s, fastrti, rate
-  weights, compensation), the vehicle at rest 1.5 m below S(0): the first 5 s, max |u| and the
-  input total variation, the largest lag and the overshoot above the path.
+- ``engage``: configs/default.toml as the daemon flies it (1 m circle at 0.2 m/s, fastrti, rate
+  weights, compensation; PX4 ``--engage auto`` from the ground, the path 1.5 m above the engage
+  point): the first 5 s after engage, max |u|, the input total variation, the ticks with an input
+  at the limit, the largest lag and the overshoot above the path.
+- ``draw``: the randomised evaluation's draw that hesitated at a 0.45 m passage between two safety
+  regions (configs/sweeps/random.toml, draw :data:`NARROW_DRAW`, its NMPC variant as the sweep
+  flies it).
 - ``passages``: the paper's gap (configs/gap.toml: a line 0.4 m from a post, r_s 0.5) and two own
   paths between posts (vertical cylinders, r_s 0.3 m): a slalom at 0.25 m/s through three 0.6 m
   passages and a narrow one at 0.35 m/s whose line grazes a post (0.45 m between the safety
@@ -20,21 +26,30 @@ Cases (``--cases``):
   (configs/sinusoid-wind.toml) and the 3-D circle with the 30 % gain error (configs/circle.toml):
   contouring RMSE, the time to complete the path (the lap time).
 - ``blocker``: a line at 0.3 m/s with a sphere (r_s 0.3 m, k = 20) standing on it 2 m ahead from
-  t = 0 to 8 s, then moving off sideways at 0.5 m/s: clearance, the largest lag, max |u| in the
-  2 s after it left (the rush), time to complete.
+  engage to 8 s after, then moving off sideways at 0.5 m/s (the NMPC is told where it is each
+  tick through :class:`MovingObstacles`, a controller hook of the same loop): clearance, the
+  largest lag, max |u| in the 2 s after it left (the rush), time to complete.
+- ``random``: the randomised evaluation's first ``--draws`` draws (configs/sweeps/random.toml,
+  its NMPC variant: the daemon default), each flown with either timing (``--workers`` processes):
+  entries into r_s, the share that completed the path, stalls (τ below 0.1 v_t for more than
+  5 s before the end), contouring RMSE, clearance, completion time.
 
-Metrics (the truth at each tick): contouring error = the distance to the path (nearest point of a
-dense sample of S(θ), θ from 0 to the path's end; progress along it tracked monotonically, so a
-closed path is not mistaken for its start); lag = e_l against the reference point of the tick
-(:func:`mavguide.control.reference.contour_lag`: < 0 behind); time to complete = the first tick
-whose path projection is within 0.05 m of the path's end and whose distance to the path is below
-0.2 m (a clock run flies 15 s past its end to get there; None: never).
+Metrics (the simulator's truth at 100 Hz from the engage on; commands from the daemon's records):
+contouring error = the distance to the path (nearest point of a dense sample of S(θ), θ from 0 to
+the path's end; progress along it tracked monotonically, so a closed path is not mistaken for its
+start); lag = e_l against the reference point of the tick in force
+(:func:`mavguide.control.reference.contour_lag`: < 0 behind); time to complete = the first
+instant after engage whose path projection is within 0.05 m of the path's end and whose distance
+to the path is below 0.2 m.  A clock run's reference runs 15 s past the path's end (to see the
+vehicle get there; the metrics stop at completion); a progress run ends as the daemon ends it,
+when τ reached the path's end (then 3 s of the daemon's hold).
 
 Usage::
 
-    python benchmarks/progress_vs_clock.py [--cases engage,passages,disturbed,blocker] [--json OUT]
+    python benchmarks/progress_vs_clock.py --cases engage,draw,passages,disturbed,blocker --json OUT
+    python benchmarks/progress_vs_clock.py --cases random --draws 40 --workers 2 --json OUT
 
-A benchmark, not a test: nothing here asserts.  About 2 minutes on a quiet 2-core machine.
+A benchmark, not a test: nothing here asserts.
 """
 
 from __future__ import annotations
@@ -50,19 +65,80 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from mavguide.config import Config, ObstacleConfig, RunConfig, from_dict, load, shipped_configs
-from mavguide.control.guidance import Guidance
+from mavguide.app.sweep_spec import find_sweep, load_sweep, tasks_of
+from mavguide.config import Config, ObstacleConfig, from_dict, load, shipped_configs
+from mavguide.control.guidance import Guidance, StepResult
+from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference, build_reference, contour_lag
-from mavguide_sim import runner
-from mavguide_sim.runner import RunTrace, Tick
+from mavguide.control.runtime import RuntimeParams
+from mavguide.link.loop import TickRecord
+from mavguide_sim.flight import FlightResult, VirtualFlight
 
-LOOP = "in-process runner (mavguide_sim.runner: guidance law vs truth vehicle at δ)"
+LOOP = "the one loop (mavguide_sim.flight.VirtualFlight: daemon loop vs simulator, virtual clock)"
 EXTRA_CLOCK_S = 15.0
+SETTLE_S = 3.0
 
 
 # ----------------------------------------------------------------------------- metrics
+
+
+@dataclasses.dataclass
+class Flown:
+    """One virtual flight from its engage on: the truth (100 Hz) in the path frame and the
+    daemon's guided ticks."""
+
+    t_s: NDArray[np.float64]        # truth row times since engage (s)
+    pos_m: NDArray[np.float64]      # (n, 3) true position, path frame (ENU m)
+    tick_s: NDArray[np.float64]     # guided ticks' times since engage (s)
+    tau_s: NDArray[np.float64]      # the reference time τ of each tick (s)
+    command: NDArray[np.float64]    # (k, 4) the command sent (FLU)
+    fallback: NDArray[np.bool_]
+    result: FlightResult
+
+    def tau_at(self, t: ArrayLike) -> NDArray[np.float64]:
+        """τ in force at truth times ``t`` (the latest tick at or before; τ(0) before the first)."""
+        k = np.clip(np.searchsorted(self.tick_s, np.asarray(t, float), side="right") - 1, 0, None)
+        return np.asarray(self.tau_s[k], float)
+
+
+def flight_config(cfg: Config) -> Config:
+    """``cfg`` as an in-process run flies it: the simulated EKF's origin at the truth's origin and
+    the ground at z = 0 (the path frame is the truth frame for ``origin = "absolute"``), airborne
+    when ``truth.initial_state`` is above the ground."""
+    sim = dataclasses.replace(cfg.sim, origin_offset_m=(0.0, 0.0), ground_z_m=0.0)
+    if cfg.truth.initial_state[2] > 0.05:
+        sim = dataclasses.replace(sim, start_on_ground=False)
+    return dataclasses.replace(cfg, sim=sim)
+
+
+def fly(cfg: Config, controller: Any = None) -> Flown:
+    """One virtual flight of ``cfg`` (see the module docstring for how long each timing flies)."""
+    c = flight_config(cfg)
+    if c.reference.timing == "clock":  # the reference runs on past the path's end
+        c = dataclasses.replace(c, reference=dataclasses.replace(
+            c.reference, duration_s=c.reference.duration_s + EXTRA_CLOCK_S))
+    vf = VirtualFlight(c, controller=controller, label=c.reference.timing, out_dir=None,
+                       exit_after_finish_s=SETTLE_S)  # the logs in memory
+    if isinstance(controller, MovingObstacles):
+        controller.flight = vf
+    res = vf.run()
+    e0 = vf.loop.companion.engaged_at_s
+    guided: list[TickRecord] = [r for r in res.records if r.action == "guide"]
+    if e0 is None or not guided:
+        raise RuntimeError(f"the flight never guided ({res.exit_reason})")
+    tt = np.array([r.t_s for r in res.truth])
+    pos = np.array([r.state[0:3] for r in res.truth])
+    # the path frame: the truth translated by where the loop put the path's origin at engage
+    k0 = int(np.searchsorted(tt, e0))
+    offset = pos[k0] - guided[0].x[0:3] if cfg.reference.origin == "engage" else np.zeros(3)
+    keep = tt >= e0
+    return Flown(t_s=tt[keep] - e0, pos_m=pos[keep] - offset,
+                 tick_s=np.array([r.t_wall_s for r in guided]) - e0,
+                 tau_s=np.array([r.t_ref_s for r in guided]),
+                 command=np.array([r.u for r in guided]), fallback=np.array([r.fallback for r in guided]),
+                 result=res)
 
 
 class PathProjector:
@@ -86,29 +162,30 @@ class PathProjector:
         return float(self.taus[k]), float(d[k - k0]), float(self.arc[-1] - self.arc[k])
 
 
-def metrics(tr: RunTrace, cfg: Config, centers: Callable[[float], NDArray[np.float64]] | None = None
+def metrics(fl: Flown, cfg: Config, centers: Callable[[float], NDArray[np.float64]] | None = None
             ) -> dict[str, Any]:
-    """The case's numbers from a trace (see the module docstring)."""
+    """The case's numbers from a flight (see the module docstring)."""
     ref = build_reference(cfg.reference)
     proj = PathProjector(ref, cfg.reference.duration_s)
+    taus = fl.tau_at(fl.t_s)
     dist, left, lags, clr = [], [], [], []
     obstacles = cfg.obstacles
-    for k in range(len(tr.t_s)):
-        p = tr.state[k, 0:3]
+    for k in range(len(fl.t_s)):
+        p = fl.pos_m[k]
         _, d, rest = proj(p)
         dist.append(d)
         left.append(rest)
-        xr_clock = ref.at(float(tr.progress_s[k]))[0]
-        lags.append(contour_lag(p, xr_clock)[1])
+        lags.append(contour_lag(p, ref.at(float(taus[k]))[0])[1])
         if obstacles:
-            cen = (centers(float(tr.t_s[k])) if centers is not None
+            cen = (centers(float(fl.t_s[k])) if centers is not None
                    else np.array([o.center_m for o in obstacles]))
             clr.append(min(_clearance(p, o, c) for o, c in zip(obstacles, cen, strict=True)))
     dist_a, left_a = np.asarray(dist), np.asarray(left)
     done = np.flatnonzero((left_a < 0.05) & (dist_a < 0.2))
-    t_done = float(tr.t_s[done[0]]) if done.size else None
-    upto = done[0] + 1 if done.size else len(tr.t_s)
-    u = tr.command[:upto]
+    t_done = float(fl.t_s[done[0]]) if done.size else None
+    upto = done[0] + 1 if done.size else len(fl.t_s)
+    ku = fl.tick_s <= (t_done if t_done is not None else math.inf)
+    u = fl.command[ku]
     return {
         "rmse_contouring_m": float(np.sqrt(np.mean(dist_a[:upto] ** 2))),
         "max_contouring_m": float(np.max(dist_a[:upto])),
@@ -119,8 +196,23 @@ def metrics(tr: RunTrace, cfg: Config, centers: Callable[[float], NDArray[np.flo
         "complete_s": t_done,
         "max_abs_u": float(np.max(np.abs(u))),
         "u_tv": float(np.sum(np.abs(np.diff(u, axis=0)))),
-        "fallbacks": int(np.sum(tr.fallback[:upto])),
+        "fallbacks": int(np.sum(fl.fallback[ku])),
+        "longest_wait_s": longest_wait(fl, cfg.reference.duration_s),
     }
+
+
+def longest_wait(fl: Flown, end_s: float, rate_below: float = 0.1) -> float:
+    """The longest stretch (s) before τ reached the path's end ``end_s`` during which the
+    reference advanced at less than ``rate_below`` of v_t (a stall; 0 under the clock)."""
+    dt = np.diff(fl.tick_s)
+    rate = np.diff(fl.tau_s) / np.where(dt > 0, dt, np.inf)
+    end = end_s
+    slow = (rate < rate_below) & (fl.tau_s[1:] < end - 1e-6)
+    best = run = 0.0
+    for s, d in zip(slow, dt, strict=True):
+        run = run + d if s else 0.0
+        best = max(best, run)
+    return float(best)
 
 
 def _clearance(p: NDArray[np.float64], ob: ObstacleConfig, c: NDArray[np.float64]) -> float:
@@ -130,12 +222,12 @@ def _clearance(p: NDArray[np.float64], ob: ObstacleConfig, c: NDArray[np.float64
     return float(np.linalg.norm(d)) - ob.safe_radius_m
 
 
-def first_seconds(tr: RunTrace, seconds: float = 5.0) -> dict[str, Any]:
-    """max |u| and the input total variation over the first ``seconds`` (from engage)."""
-    k = tr.t_s <= seconds + 1e-9
-    u = tr.command[k]
+def first_seconds(fl: Flown, seconds: float = 5.0, u_max: float = 1.0) -> dict[str, Any]:
+    """max |u|, the input total variation and the ticks with an input at the limit over the first
+    ``seconds`` from engage."""
+    u = fl.command[fl.tick_s <= seconds + 1e-9]
     return {"max_abs_u_5s": float(np.max(np.abs(u))), "u_tv_5s": float(np.sum(np.abs(np.diff(u, axis=0)))),
-            "saturated_ticks_5s": int(np.sum(np.max(np.abs(u), axis=1) >= 0.999 * 1.0))}
+            "saturated_ticks_5s": int(np.sum(np.max(np.abs(u), axis=1) >= 0.999 * u_max))}
 
 
 # ----------------------------------------------------------------------------- flying
@@ -152,25 +244,17 @@ def variant(cfg: Config, timing: str, *, fast: bool = False) -> Config:
     return dataclasses.replace(cfg, reference=ref, controller=ctrl)
 
 
-def fly(cfg: Config) -> RunTrace:
-    """One run of ``cfg``: a clock run 15 s past the path's end (to see the vehicle get there), a
-    progress run until τ reaches the end (or its time limit)."""
-    run = RunConfig(label=cfg.reference.timing)
-    if cfg.reference.timing == "clock":
-        return runner.run_config(cfg, run, cfg.reference.duration_s + EXTRA_CLOCK_S)
-    return runner.run_config(cfg, run)
-
-
-def rows_of(name: str, cfg: Config, *, fast: bool, extra: Callable[[RunTrace], dict[str, Any]] | None = None
-            ) -> list[dict[str, Any]]:
+def rows_of(name: str, cfg: Config, *, fast: bool,
+            extra: Callable[[Flown, Config], dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     out = []
     for label, c in [("clock", variant(cfg, "clock")), ("progress", variant(cfg, "progress"))] + (
             [("progress, v_max = 2 v_t", variant(cfg, "progress", fast=True))] if fast else []):
         t0 = time.perf_counter()
-        tr = fly(c)
-        row = {"case": name, "timing": label, **metrics(tr, c), "wall_s": time.perf_counter() - t0}
+        fl = fly(c)
+        row = {"case": name, "timing": label, **metrics(fl, c), "cpu_s": fl.result.cpu_s,
+               "wall_s": time.perf_counter() - t0}
         if extra is not None:
-            row.update(extra(tr))
+            row.update(extra(fl, c))
         out.append(row)
     return out
 
@@ -181,14 +265,16 @@ def rows_of(name: str, cfg: Config, *, fast: bool, extra: Callable[[RunTrace], d
 def case_engage() -> list[dict[str, Any]]:
     cfg = load(shipped_configs() / "default.toml")
 
-    def extra(tr: RunTrace) -> dict[str, Any]:
-        k = tr.t_s <= 5.0 + 1e-9
-        over = float(np.max(tr.state[:, 2] - tr.ref[:, 2]))  # above the path (z up)
-        return {**first_seconds(tr), "max_lag_5s_m": float(np.max(np.abs(
-            [contour_lag(tr.state[i, 0:3], build_reference(cfg.reference).at(float(tr.progress_s[i]))[0])[1]
-             for i in np.flatnonzero(k)]))), "overshoot_above_m": over}
+    def extra(fl: Flown, c: Config) -> dict[str, Any]:
+        ref = build_reference(c.reference)
+        k = fl.t_s <= 5.0 + 1e-9
+        taus = fl.tau_at(fl.t_s)
+        z_path = ref.position(0.0)[2]  # a level circle
+        lag5 = [contour_lag(fl.pos_m[i], ref.at(float(taus[i]))[0])[1] for i in np.flatnonzero(k)]
+        return {**first_seconds(fl, u_max=c.controller.u_max), "max_lag_5s_m": float(np.max(np.abs(lag5))),
+                "overshoot_above_m": float(np.max(fl.pos_m[:, 2] - z_path))}
 
-    return rows_of("engage (default.toml, 1.5 m below S(0))", cfg, fast=False, extra=extra)
+    return rows_of("engage (default.toml, PX4 auto engage on the ground)", cfg, fast=False, extra=extra)
 
 
 def _posts_cfg(speed: float, posts: Sequence[tuple[float, float]], duration_s: float,
@@ -216,6 +302,21 @@ def case_passages() -> list[dict[str, Any]]:
             + rows_of("narrow 0.45 m passage, line grazing a post", narrow, fast=True))
 
 
+#: the randomised evaluation's draw that hesitated at a 0.45 m passage between two safety regions
+NARROW_DRAW = 40
+
+
+def sweep_draw(draw: int, variant: str = "NMPC") -> Config:
+    """The config of one draw of the randomised evaluation (configs/sweeps/random.toml)."""
+    spec = load_sweep(find_sweep("random"), draws=draw + 1)
+    task = next(t for t in tasks_of(spec) if t.draw == draw and t.variant == variant)
+    return from_dict(dict(task.data), source=task.source)
+
+
+def case_draw() -> list[dict[str, Any]]:
+    return rows_of(f"random draw d{NARROW_DRAW:04d} (0.45 m passage)", sweep_draw(NARROW_DRAW), fast=True)
+
+
 def case_disturbed() -> list[dict[str, Any]]:
     out = []
     for name, file in (("sinusoid, gusts (30) + 30 % gain", "sinusoid-wind.toml"),
@@ -226,27 +327,31 @@ def case_disturbed() -> list[dict[str, Any]]:
     return out
 
 
-class BlockerLoop(runner.GuidanceLoop):
-    """The runner's loop with the obstacles' centres passed each tick (a moving obstacle)."""
+class MovingObstacles:
+    """The worker's controller with the obstacles where ``centers`` (s since engage -> (m, 3) ENU)
+    puts them at the flight's current tick (:attr:`flight`, set before it runs): the guidance law
+    of the daemon, told each tick where a moving obstacle is (``Guidance.step``'s
+    ``obstacle_centers_m``), in the same loop; the fallback h(x) has no obstacles to move."""
 
     def __init__(self, guidance: Guidance, centers: Callable[[float], NDArray[np.float64]]) -> None:
-        super().__init__(guidance)
+        self.guidance = guidance
         self.centers = centers
+        self.reference = guidance.reference
+        self.nmpc = guidance.nmpc  # prebuilt by the flight
+        self.flight: VirtualFlight | None = None
 
-    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
-        g, pc = self.guidance, self.progress
-        tau = pc.tau(t_s)
-        kw: dict[str, Any] = {"obstacle_centers_m": self.centers(t_s)}
-        if pc.progress:
-            res = g.step(x, tau, self._plan, rate_prev=pc.rate, **kw)
-        else:
-            res = g.step(x, t_s, self._plan, **kw)
-        self._plan = res.plan
-        pc.set_rate(t_s, res.rate)
-        d = res.diag
-        return Tick(command=res.command, horizon=g.cfg.controller.horizon, fallback=d.fallback, slack=d.slack,
-                    lyapunov=d.lyapunov, status=d.status, progress_s=tau if pc.progress else math.nan,
-                    rate=res.rate)
+    def _since_engage(self) -> float:
+        assert self.flight is not None
+        e0 = self.flight.loop.companion.engaged_at_s
+        return self.flight.now_s - (e0 if e0 is not None else self.flight.now_s)
+
+    def step(self, x: ArrayLike, t_s: float, previous: Plan | None = None, **kw: Any) -> StepResult:
+        centers = self.centers(self._since_engage())
+        return self.guidance.step(x, t_s, previous, obstacle_centers_m=centers, **kw)
+
+    def fallback(self, x: ArrayLike, t_s: float, *, status: str = "lbsc", reason: str = "", horizon: int = 0,
+                 params: RuntimeParams | None = None) -> StepResult:
+        return self.guidance.fallback(x, t_s, status=status, reason=reason, horizon=horizon, params=params)
 
 
 def case_blocker() -> list[dict[str, Any]]:
@@ -257,7 +362,7 @@ def case_blocker() -> list[dict[str, Any]]:
                       "duration_s": 20.0},
         "obstacles": [{"shape": "sphere", "center_m": [2.0, 0.0, 1.0], "safe_radius_m": 0.3, "weight": 2000.0,
                        "sharpness": 20.0}],
-        "truth": {"gain_factor": 1.3},
+        "truth": {"gain_factor": 1.3, "initial_state": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]},
     }, source="benchmarks/progress_vs_clock.py")
     leave_s, speed = 8.0, 0.5
 
@@ -267,28 +372,75 @@ def case_blocker() -> list[dict[str, Any]]:
 
     out = []
     for label, c in (("clock", variant(base, "clock")), ("progress", variant(base, "progress"))):
-        g = Guidance(c)
-        dt = c.controller.dt_s
-        total = (c.reference.duration_s + EXTRA_CLOCK_S if label == "clock"
-                 else c.reference.progress_time_limit_s)
-        end = None if label == "clock" else c.reference.duration_s
         t0 = time.perf_counter()
-        tr = runner.fly(BlockerLoop(g, centers), runner.make_plant(c), dt_s=dt, samples=round(total / dt) + 1,
-                        reference=g.reference, label=label, end_progress_s=end)
-        m = metrics(tr, c, centers)
-        after = (tr.t_s >= leave_s) & (tr.t_s <= leave_s + 2.0)
-        stuck = tr.t_s < leave_s
-        gap = [float(np.linalg.norm(tr.state[k, 0:3] - centers(float(tr.t_s[k]))[0]))
-               for k in np.flatnonzero(stuck)]
+        fl = fly(c, MovingObstacles(Guidance(flight_config(c)), centers))
+        m = metrics(fl, c, centers)
+        after = (fl.tick_s >= leave_s) & (fl.tick_s <= leave_s + 2.0)
+        k_last = int(np.searchsorted(fl.t_s, leave_s)) - 1
         out.append({"case": "blocker on the line until 8 s", "timing": label, **m,
-                    "max_abs_u_after_release": float(np.max(np.abs(tr.command[after]))),
-                    "distance_while_blocked_m": float(gap[-1]) if gap else None,
-                    "wall_s": time.perf_counter() - t0})
+                    "max_abs_u_after_release": float(np.max(np.abs(fl.command[after]))),
+                    "distance_while_blocked_m": float(np.linalg.norm(fl.pos_m[k_last] - centers(0.0)[0])),
+                    "cpu_s": fl.result.cpu_s, "wall_s": time.perf_counter() - t0})
+    return out
+
+
+#: options of the ``random`` case (``--draws``, ``--workers``)
+RANDOM: dict[str, Any] = {"draws": 200, "workers": 1}
+
+
+def _random_run(args: tuple[int, str, dict[str, float]]) -> dict[str, Any]:
+    draw, timing, overrides = args
+    OVERRIDES.update(overrides)
+    c = variant(sweep_draw(draw), timing)
+    t0 = time.perf_counter()
+    try:
+        fl = fly(c)
+    except Exception as exc:  # a run that raises is a result, reported per row
+        return {"draw": draw, "timing": timing, "error": f"{type(exc).__name__}: {exc}"}
+    return {"draw": draw, "timing": timing, **metrics(fl, c), "exit_reason": fl.result.exit_reason,
+            "obstacles": len(c.obstacles), "cpu_s": fl.result.cpu_s, "wall_s": time.perf_counter() - t0}
+
+
+def case_random() -> list[dict[str, Any]]:
+    """The randomised evaluation's first ``--draws`` draws (configs/sweeps/random.toml, its NMPC
+    variant: the daemon default), each flown with either timing through :func:`fly`."""
+    import multiprocessing
+
+    jobs = [(d, t, dict(OVERRIDES)) for d in range(RANDOM["draws"]) for t in ("clock", "progress")]
+    if RANDOM["workers"] > 1:
+        with multiprocessing.get_context("spawn").Pool(RANDOM["workers"]) as pool:
+            runs = pool.map(_random_run, jobs, chunksize=1)
+    else:
+        runs = [_random_run(j) for j in jobs]
+    out = []
+    for v in ("clock", "progress"):
+        rs = [r for r in runs if r["timing"] == v]
+        ok = [r for r in rs if "error" not in r]
+        rmse = np.array([r["rmse_contouring_m"] for r in ok])
+        tdone = np.array([r["complete_s"] for r in ok if r["complete_s"] is not None])
+        clr = [r["min_clearance_m"] for r in ok if r["min_clearance_m"] is not None]
+        pct = 100.0 / max(len(rs), 1)
+        out.append({
+            "case": f"randomised evaluation, draws 0-{RANDOM['draws'] - 1}", "timing": v, "runs": len(rs),
+            "errors": len(rs) - len(ok), "entries_into_r_s": sum(bool(r["entered_r_s"]) for r in ok),
+            "completed": f"{pct * tdone.size:.1f} %",
+            "stalls_over_5s": sum(r["longest_wait_s"] > 5.0 for r in ok),
+            "rmse_contouring_median_m": float(np.median(rmse)) if rmse.size else None,
+            "rmse_contouring_p95_m": float(np.percentile(rmse, 95)) if rmse.size else None,
+            "rmse_contouring_worst_m": float(np.max(rmse)) if rmse.size else None,
+            "min_clearance_worst_m": float(min(clr)) if clr else None,
+            "complete_median_s": float(np.median(tdone)) if tdone.size else None,
+            "complete_worst_s": float(np.max(tdone)) if tdone.size else None,
+            "not_completed": [r["draw"] for r in ok if r["complete_s"] is None],
+            "stalled": [r["draw"] for r in ok if r["longest_wait_s"] > 5.0],
+            "per_draw": rs,
+        })
     return out
 
 
 CASES: dict[str, Callable[[], list[dict[str, Any]]]] = {
-    "engage": case_engage, "passages": case_passages, "disturbed": case_disturbed, "blocker": case_blocker,
+    "engage": case_engage, "draw": case_draw, "passages": case_passages, "disturbed": case_disturbed,
+    "blocker": case_blocker, "random": case_random,
 }
 
 
@@ -316,11 +468,16 @@ def table(rows: Sequence[dict[str, Any]], cols: Sequence[str]) -> str:
 COLUMNS = {
     "engage": ["max_abs_u_5s", "u_tv_5s", "saturated_ticks_5s", "max_lag_5s_m", "overshoot_above_m",
                "rmse_contouring_m", "complete_s"],
-    "passages": ["rmse_contouring_m", "max_lag_m", "max_behind_m", "min_clearance_m", "complete_s", "u_tv",
-                 "fallbacks"],
+    "draw": ["rmse_contouring_m", "max_lag_m", "max_behind_m", "min_clearance_m", "complete_s",
+             "longest_wait_s", "u_tv", "fallbacks"],
+    "passages": ["rmse_contouring_m", "max_lag_m", "max_behind_m", "min_clearance_m", "complete_s",
+                 "longest_wait_s", "u_tv", "fallbacks"],
     "disturbed": ["rmse_contouring_m", "max_contouring_m", "max_lag_m", "complete_s", "u_tv"],
     "blocker": ["min_clearance_m", "distance_while_blocked_m", "max_lag_m", "max_behind_m",
                 "max_abs_u_after_release", "complete_s", "u_tv"],
+    "random": ["runs", "errors", "entries_into_r_s", "completed", "stalls_over_5s",
+               "rmse_contouring_median_m", "rmse_contouring_p95_m", "rmse_contouring_worst_m",
+               "min_clearance_worst_m", "complete_median_s", "complete_worst_s"],
 }
 
 
@@ -330,7 +487,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write every row to this file")
     ap.add_argument("--set", action="append", default=[], metavar="controller.KEY=VALUE",
                     help="override a controller key of the progress runs (repeatable)")
+    ap.add_argument("--draws", type=int, default=RANDOM["draws"], help="random: how many draws")
+    ap.add_argument("--workers", type=int, default=RANDOM["workers"], help="random: local worker processes")
     a = ap.parse_args(argv)
+    RANDOM.update(draws=a.draws, workers=a.workers)
     for item in a.set:
         key, _, value = item.partition("=")
         OVERRIDES[key.removeprefix("controller.")] = float(value)
