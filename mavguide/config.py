@@ -536,8 +536,19 @@ class SimConfig:
 
     autopilot: Literal["px4", "ardupilot"] = _r("px4", "autopilot flavour")
     physics_rate_hz: float = _r(100.0, "integration rate (Hz)", ge=50.0, le=2000.0)
-    local_position_rate_hz: float = _r(30.0, "LOCAL_POSITION_NED rate (Hz)", gt=0.0, le=500.0)
-    attitude_rate_hz: float = _r(50.0, "ATTITUDE rate (Hz)", gt=0.0, le=500.0)
+    local_position_rate_hz: float = _r(
+        30.0, "PX4: LOCAL_POSITION_NED rate at boot (Hz); ArduCopter: sim.sr_rates_hz", gt=0.0, le=500.0
+    )
+    attitude_rate_hz: float = _r(
+        50.0, "PX4: ATTITUDE rate at boot (Hz); ArduCopter: sim.sr_rates_hz", gt=0.0, le=500.0
+    )
+    sr_rates_hz: tuple[float, float, float, float] = _r(
+        (0.0, 0.0, 0.0, 0.0), "ArduCopter SRn_EXT_STAT, SRn_POSITION, SRn_EXTRA1, SRn_EXTRA3 of the link "
+        "(Hz): its stream groups at boot (SYS_STATUS, GPS_RAW_INT | GLOBAL_POSITION_INT, LOCAL_POSITION_NED "
+        "| ATTITUDE | EKF_STATUS_REPORT); 0 = off until REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL, "
+        "ArduCopter's default; EXTENDED_SYS_STATE is in no group (only SET_MESSAGE_INTERVAL turns it on)",
+        ge=0.0, le=50.0,
+    )
     offboard_loss_s: float = _r(1.0, "PX4 COM_OF_LOSS_T (s)", gt=0.0)
     guided_timeout_s: float = _r(3.0, "ArduCopter GUID_TIMEOUT (s)", gt=0.0)
     guided_shaping: bool = _r(

@@ -5,9 +5,19 @@ that change it (pure; ``now`` is an argument).
   here.  GET_MESSAGE_INTERVAL (510) answers with MESSAGE_INTERVAL.
 - ArduPilot REQUEST_DATA_STREAM: ``GCS_Common.cpp`` ``GCS_MAVLINK::handle_request_data_stream``:
   start_stop 0 -> rate 0, 1 -> req_message_rate (Hz), anything else ignored;
-  MAV_DATA_STREAM_ALL or one group; then ``initialise_message_intervals_for_stream`` re-applies
-  that rate to every message of the group, *overriding* any SET_MESSAGE_INTERVAL.  The groups
-  (SRn_* parameters) are ``ArduCopter/GCS_MAVLink_Copter.cpp`` ``STREAM_*_msgs``.
+  MAV_DATA_STREAM_ALL or one group; the group's rate (its SRn_* value) becomes that rate and
+  ``initialise_message_intervals_for_stream`` re-applies it to every message of the group,
+  *overriding* any SET_MESSAGE_INTERVAL.  The groups are ``STREAM_*_msgs`` (in
+  ``libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp``; ``ArduCopter/GCS_Mavlink.cpp`` in
+  older releases): EXTENDED_STATUS has SYS_STATUS and GPS_RAW_INT, POSITION has
+  GLOBAL_POSITION_INT and LOCAL_POSITION_NED, EXTRA1 ATTITUDE, EXTRA3 EKF_STATUS_REPORT; no
+  group has EXTENDED_SYS_STATE (a maintainer on ardupilot issue #29306: "supported but it is
+  not streamed by default, you will have to request it with the SET_MESSAGE_INTERVAL command").
+- ArduCopter's SRn_* defaults are 0 (``GCS_MAVLink_Parameters.cpp``
+  ``AP_MAV_DEFAULT_STREAM_RATE_*`` under ``APM_BUILD_COPTER_OR_HELI``): at boot only
+  HEARTBEAT streams (and what ``sim.sr_rates_hz`` turns on).  SET_MESSAGE_INTERVAL with
+  interval 0 ("default") gives a message its group's rate, and fails for a message in no group
+  (``GCS_MAVLINK::set_message_interval`` -> ``get_default_interval_for_ap_message``).
 """
 
 from __future__ import annotations
@@ -18,7 +28,7 @@ from mavguide.config import SimConfig
 from mavguide.link.codec import mavlink2
 from mavguide_sim.telemetry import ID, Stream, default_streams
 
-__all__ = ["ARDU_STREAM_GROUPS", "StreamSchedule"]
+__all__ = ["ARDU_SR_GROUPS", "ARDU_STREAM_GROUPS", "StreamSchedule"]
 
 #: ArduCopter stream groups: REQUEST_DATA_STREAM id -> the message ids we simulate in it
 ARDU_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
@@ -28,6 +38,11 @@ ARDU_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     mavlink2.MAV_DATA_STREAM_EXTRA3: (ID["EKF_STATUS_REPORT"],),
 }
 
+#: ``sim.sr_rates_hz`` in order: the stream group each SRn_* parameter sets
+ARDU_SR_GROUPS: tuple[int, ...] = (mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS,
+                                   mavlink2.MAV_DATA_STREAM_POSITION, mavlink2.MAV_DATA_STREAM_EXTRA1,
+                                   mavlink2.MAV_DATA_STREAM_EXTRA3)
+
 _MIN_INTERVAL_S = 0.002  # 500 Hz
 
 
@@ -36,6 +51,19 @@ class StreamSchedule:
 
     def __init__(self, cfg: SimConfig, now: float) -> None:
         self.streams: dict[int, Stream] = default_streams(cfg, now)
+        self.flavour = cfg.autopilot
+        if self.flavour == "ardupilot":  # GCS_MAVLINK::initialise_message_intervals_from_streamrates
+            for group, hz in zip(ARDU_SR_GROUPS, cfg.sr_rates_hz, strict=True):
+                self._set_group(group, hz, now)
+
+    def _set_group(self, group: int, hz: float, now: float) -> None:
+        """ArduPilot: stream group ``group``'s rate (its SRn_*) is ``hz`` (0 = off): the default and
+        the current interval of each of its messages."""
+        for mid in ARDU_STREAM_GROUPS.get(group, ()):
+            st = self.streams.get(mid)
+            if st is not None:
+                st.default_interval_s = st.interval_s = 1.0 / hz if hz > 0 else 0.0
+                st.next_s = now
 
     def next_due(self) -> float:
         """Earliest time a stream is due; inf if all are disabled."""
@@ -62,6 +90,9 @@ class StreamSchedule:
         if stream is None:
             return mavlink2.MAV_RESULT_UNSUPPORTED
         us = int(p2)
+        if us == 0 and self.flavour == "ardupilot" and not any(
+                int(p1) in group for group in ARDU_STREAM_GROUPS.values()):
+            return mavlink2.MAV_RESULT_FAILED  # no default rate: in no stream group
         if us == -1:
             stream.interval_s = 0.0
         elif us == 0:
@@ -85,13 +116,7 @@ class StreamSchedule:
         if start_stop not in (0, 1):
             return False
         hz = float(rate_hz) if start_stop == 1 else 0.0
-        groups = ARDU_STREAM_GROUPS.values() if stream_id == mavlink2.MAV_DATA_STREAM_ALL else [
-            ARDU_STREAM_GROUPS.get(stream_id, ())
-        ]
-        for group in groups:
-            for mid in group:
-                st = self.streams.get(mid)
-                if st is not None:
-                    st.interval_s = 1.0 / hz if hz > 0 else 0.0
-                    st.next_s = now
+        ids = list(ARDU_STREAM_GROUPS) if stream_id == mavlink2.MAV_DATA_STREAM_ALL else [stream_id]
+        for group in ids:
+            self._set_group(group, hz, now)
         return True

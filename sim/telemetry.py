@@ -112,17 +112,26 @@ Builder = Callable[[VehicleView, float, NDArray[np.float64]], Msg]
 
 def default_streams(cfg: SimConfig, now: float) -> dict[int, Stream]:
     """The streams a freshly booted vehicle sends, first due at ``now`` (rate 0: off until
-    SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM turns it on)."""
+    SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM turns it on).
+
+    ArduCopter: every stream-group message off here; :class:`mavguide_sim.streams.StreamSchedule`
+    applies the SRn_* rates (``sim.sr_rates_hz``, 0 by default: ``GCS_MAVLink_Parameters.cpp``
+    ``AP_MAV_DEFAULT_STREAM_RATE_*`` for Copter), and EXTENDED_SYS_STATE, in no stream group,
+    stays off until SET_MESSAGE_INTERVAL asks for it."""
+    if cfg.autopilot == "ardupilot":
+        ardu = [(ID["HEARTBEAT"], 1.0), (ID["HOME_POSITION"], 0.5), (ID["TIMESYNC"], timesync_rate_hz(cfg))]
+        ardu += [(mid, 0.0) for mid in (ID["SYS_STATUS"], ID["GPS_RAW_INT"], ID["GLOBAL_POSITION_INT"],
+                                         ID["LOCAL_POSITION_NED"], ID["ATTITUDE"], ID["EKF_STATUS_REPORT"],
+                                         ID["EXTENDED_SYS_STATE"])]
+        return {mid: Stream(1.0 / hz if hz > 0 else 0.0, 1.0 / hz if hz > 0 else 0.0, float(now))
+                for mid, hz in ardu}
     rates = [
         (ID["HEARTBEAT"], 1.0), (ID["SYS_STATUS"], 2.0), (ID["EXTENDED_SYS_STATE"], 2.0),
         (ID["GPS_RAW_INT"], 1.0), (ID["HOME_POSITION"], 0.5), (ID["GLOBAL_POSITION_INT"], 10.0),
         (ID["LOCAL_POSITION_NED"], cfg.local_position_rate_hz), (ID["ATTITUDE"], cfg.attitude_rate_hz),
     ]
-    if cfg.autopilot == "px4":
-        # ESTIMATOR_STATUS on (1 Hz); ODOMETRY (with reset_counter) only on request
-        rates += [(ID["ESTIMATOR_STATUS"], 1.0), (ID["ODOMETRY"], 0.0)]
-    else:
-        rates += [(ID["EKF_STATUS_REPORT"], 2.0)]  # SRn_EXTRA3
+    # PX4: ESTIMATOR_STATUS on (1 Hz); ODOMETRY (with reset_counter) only on request
+    rates += [(ID["ESTIMATOR_STATUS"], 1.0), (ID["ODOMETRY"], 0.0)]
     rates.append((ID["TIMESYNC"], timesync_rate_hz(cfg)))
     out = {}
     for mid, hz in rates:

@@ -601,8 +601,7 @@ class Companion:
                 self._event("info", f"engage waits for {', '.join(s.name for s in required)} "
                                     "(requested, not arrived yet)")
             return ""
-        why = (f"{', '.join(s.name for s in required)} missing: {lacking}; guidance needs it "
-               "(the landed state unknown is not taken for airborne)")
+        why = f"missing {lacking}; guidance needs it (the landed state unknown is not taken for airborne)"
         if not engaging:
             if self._gate_told != "missing":
                 self._gate_told = "missing"

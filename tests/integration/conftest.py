@@ -305,6 +305,7 @@ def start_sim(
     extra_args: Iterable[str] = (),
     verbose: bool = True,
     signing_key: bytes | None = None,
+    gcs_streams: bool = True,
 ) -> SimHandle:
     """Start ``python -m sim`` and wait for its first heartbeat on a probe client.
 
@@ -323,6 +324,10 @@ def start_sim(
         Use ``--listen 127.0.0.1:<free port>`` instead of ``--udp``.
     signing_key
         The probe client signs with this key (for a simulator started with a signing key).
+    gcs_streams
+        ArduCopter streams nothing but its heartbeat until asked (SRn_* = 0); the probe then
+        asks as a ground station does on connect (:func:`request_gcs_streams`).  False: ask
+        nothing (a test of what the vehicle sends unasked, or of who asks).
     """
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(list(workdir.glob("sim*.stderr")))
@@ -372,10 +377,32 @@ def start_sim(
         client.wait_for(
             "HEARTBEAT", lambda hb: (hb.get_srcSystem(), hb.get_srcComponent()) == (system_id, 1), 5.0
         )
+        if autopilot == "ardupilot" and gcs_streams:
+            request_gcs_streams(client, system_id, config or {})
     except AssertionError:
         handle.stop()
         raise
     return handle
+
+
+def request_gcs_streams(client: MavClient, system_id: int, config: Mapping[str, Any]) -> None:
+    """What a ground station asks an ArduCopter for on connect.
+
+    REQUEST_DATA_STREAM (MAVProxy sends one for MAV_DATA_STREAM_ALL at its stream rate,
+    ``mavproxy.py`` ``set_stream_rates``), here per stream group at the rates the simulator's
+    PX4 flavour streams at unasked (position ``sim.local_position_rate_hz``, attitude
+    ``sim.attitude_rate_hz``, status 2 Hz); EXTENDED_SYS_STATE, in no stream group, with
+    SET_MESSAGE_INTERVAL (QGroundControl does since its PR #12567).
+    """
+    sim = dict(config.get("sim", {}))
+    groups = ((mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS, 2), (mavlink2.MAV_DATA_STREAM_EXTRA3, 2),
+              (mavlink2.MAV_DATA_STREAM_POSITION, round(sim.get("local_position_rate_hz", 30.0))),
+              (mavlink2.MAV_DATA_STREAM_EXTRA1, round(sim.get("attitude_rate_hz", 50.0))))
+    for stream_id, hz in groups:
+        client.send(mavlink2.MAVLink_request_data_stream_message(system_id, 1, stream_id, hz, 1))
+    ack = client.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                              float(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE), 5e5)
+    assert ack.result == mavlink2.MAV_RESULT_ACCEPTED, ack
 
 
 @pytest.fixture

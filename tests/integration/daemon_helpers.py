@@ -313,8 +313,9 @@ def flight(workdir: Path, config: Mapping[str, Any] | None = None, *, autopilot:
     relay = Relay(("127.0.0.1", daemon.port), signing_key)
     sim: SimHandle | None = None
     try:
+        # no ground station asks for streams: what the daemon gets, it asked for itself
         sim = start_sim(workdir / "sim", autopilot=autopilot, config=cfg, udp=("127.0.0.1", relay.port),
-                        log=sim_log, signing_key=signing_key)
+                        log=sim_log, signing_key=signing_key, gcs_streams=False)
         yield Flight(daemon, relay, sim, cfg)
     finally:
         daemon.stop()

@@ -61,6 +61,31 @@ def test_ardupilot_request_data_stream_resets_our_message_interval(ardupilot_sim
     assert rate_hz(c.collect(2.5, ["ATTITUDE"])) == pytest.approx(4.0, rel=0.25)
 
 
+def test_arducopter_streams_nothing_unasked_then_what_is_asked_for(sim_factory):
+    """SRn_* = 0, ArduCopter's default: only the heartbeat of what the daemon uses comes unasked;
+    EXTENDED_SYS_STATE only through SET_MESSAGE_INTERVAL (in no stream group, so no "default"
+    rate either); REQUEST_DATA_STREAM EXTRA3 turns on EKF_STATUS_REPORT and nothing else."""
+    sim = sim_factory(autopilot="ardupilot", gcs_streams=False)
+    c = sim.client
+    used = {"LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "EKF_STATUS_REPORT"}
+    types = {msg.get_type() for _t, msg in c.collect(2.0)}
+    assert "HEARTBEAT" in types
+    assert types.isdisjoint(used | {"GLOBAL_POSITION_INT", "SYS_STATUS", "GPS_RAW_INT"})
+    ess = m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+    assert c.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, ess, 0).result == m.MAV_RESULT_FAILED
+    assert c.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, ess, 200000).result == ACCEPTED
+    c.send(m.MAVLink_request_data_stream_message(1, 1, m.MAV_DATA_STREAM_EXTRA3, 2, 1))
+    c.collect(0.3)
+    got = c.collect(3.0)
+    by_type: dict[str, list] = {}
+    for t, msg in got:
+        by_type.setdefault(msg.get_type(), []).append((t, msg))
+    assert rate_hz(by_type["EXTENDED_SYS_STATE"]) == pytest.approx(5.0, rel=0.25)
+    assert rate_hz(by_type["EKF_STATUS_REPORT"]) == pytest.approx(2.0, rel=0.35)
+    assert by_type["EXTENDED_SYS_STATE"][-1][1].landed_state == m.MAV_LANDED_STATE_ON_GROUND
+    assert set(by_type).isdisjoint({"LOCAL_POSITION_NED", "ATTITUDE"})
+
+
 def test_px4_indoors_refuses_arming_in_hold_and_takes_offboard_first(sim_factory):
     sim = sim_factory(autopilot="px4", config={"sim": {"gps": False}})
     c = sim.client

@@ -161,7 +161,9 @@ def test_truth_log_rows_carry_the_estimate_error_glitch_plus_correlated_error():
 
 
 def test_ardupilot_reports_ekf_status():
-    sim = make("ardupilot", estimator_events=((0.5, "glitch", 1.0, 0.0, 0.0),))
+    # SRn_EXTRA3 = 2 on this link (0, ArduCopter's default, would send none)
+    sim = make("ardupilot", estimator_events=((0.5, "glitch", 1.0, 0.0, 0.0),),
+               sr_rates_hz=(0.0, 0.0, 0.0, 2.0))
     out = run(sim, 101.0)
     rep = [o.msg for o in out if o.msg.get_msgId() == ID["EKF_STATUS_REPORT"]]
     assert rep
@@ -250,6 +252,51 @@ def test_ardupilot_request_data_stream_overrides_set_message_interval():
     assert lpn.interval_s == pytest.approx(0.25)  # start_stop 2: ignored
 
 
+def test_arducopter_streams_only_its_heartbeat_until_asked():
+    """ArduCopter's SRn_* are 0 by default (GCS_MAVLink_Parameters.cpp): nothing of the stream
+    groups goes out unasked; EXTENDED_SYS_STATE is in no group."""
+    sim = make("ardupilot")
+    types = {o.msg.get_type() for o in run(sim, 103.0)}
+    assert "HEARTBEAT" in types
+    assert types.isdisjoint({"LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS",
+                             "GPS_RAW_INT", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE"})
+    px4 = {o.msg.get_type() for o in run(make("px4"), 103.0)}  # PX4 streams its defaults
+    assert {"LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "ESTIMATOR_STATUS"} <= px4
+
+
+def _rate(out: list, mtype: str, seconds: float) -> float:
+    return len(msgs(out, mtype)) / seconds
+
+
+def test_arducopter_srn_rates_stream_their_groups_and_set_message_interval_the_rest():
+    sim = make("ardupilot", sr_rates_hz=(2.0, 10.0, 20.0, 1.0))
+    ap = sim.autopilot
+    out = run(sim, 102.0, rate_hz=100.0)
+    assert _rate(out, "SYS_STATUS", 2.0) == pytest.approx(2.0, abs=0.5)         # SRn_EXT_STAT
+    assert _rate(out, "GPS_RAW_INT", 2.0) == pytest.approx(2.0, abs=0.5)
+    assert _rate(out, "LOCAL_POSITION_NED", 2.0) == pytest.approx(10.0, abs=1.0)  # SRn_POSITION
+    assert _rate(out, "GLOBAL_POSITION_INT", 2.0) == pytest.approx(10.0, abs=1.0)
+    assert _rate(out, "ATTITUDE", 2.0) == pytest.approx(20.0, abs=1.0)            # SRn_EXTRA1
+    assert _rate(out, "EKF_STATUS_REPORT", 2.0) == pytest.approx(1.0, abs=0.5)    # SRn_EXTRA3
+    assert msgs(out, "EXTENDED_SYS_STATE") == []
+    ess = ID["EXTENDED_SYS_STATE"]
+    # interval 0 ("default") for a message in no stream group: no default to go back to
+    assert result(ap.handle(cmd(511, ess, 0), 102.0), 511) == m.MAV_RESULT_FAILED
+    assert result(ap.handle(cmd(511, ess, 2e5), 102.0), 511) == m.MAV_RESULT_ACCEPTED
+    out = run(sim, 104.0, rate_hz=100.0)
+    assert _rate(out, "EXTENDED_SYS_STATE", 2.0) == pytest.approx(5.0, abs=1.0)
+    # interval 0 for a group's message: its group's SRn rate; REQUEST_DATA_STREAM sets that rate
+    lpn = ID["LOCAL_POSITION_NED"]
+    assert result(ap.handle(cmd(511, lpn, 20000), 104.0), 511) == m.MAV_RESULT_ACCEPTED
+    assert ap.streams[lpn].interval_s == pytest.approx(0.02)
+    assert result(ap.handle(cmd(511, lpn, 0), 104.0), 511) == m.MAV_RESULT_ACCEPTED
+    assert ap.streams[lpn].interval_s == pytest.approx(0.1)
+    ap.handle(wire(m.MAVLink_request_data_stream_message(1, 1, m.MAV_DATA_STREAM_POSITION, 4, 1)), 104.0)
+    assert result(ap.handle(cmd(511, lpn, 20000), 104.0), 511) == m.MAV_RESULT_ACCEPTED
+    assert result(ap.handle(cmd(511, lpn, 0), 104.0), 511) == m.MAV_RESULT_ACCEPTED
+    assert ap.streams[lpn].interval_s == pytest.approx(0.25)
+
+
 def test_px4_ignores_request_data_stream():
     ap = Autopilot(SimConfig(), system_id=1, state0=np.zeros(8), now=0.0)
     before = ap.streams[ID["LOCAL_POSITION_NED"]].interval_s
@@ -262,6 +309,8 @@ def test_ardupilot_guided_hovers_forever_after_guid_timeout_and_ignores_velocity
     # settles on over a few seconds (test_guided_shaping.py)
     sim = make("ardupilot", ekf_noise_pos_m=0.0, auto_disarm_s=0.0, guided_shaping=False)
     ap = sim.autopilot
+    # the landed state streams only when asked for (in no stream group)
+    assert result(ap.handle(cmd(511, ID["EXTENDED_SYS_STATE"], 2e5), 100.0), 511) == m.MAV_RESULT_ACCEPTED
     assert result(ap.handle(cmd(176, 1, 4), 100.0), 176) == m.MAV_RESULT_ACCEPTED
     assert result(ap.handle(cmd(400, 1), 100.0), 400) == m.MAV_RESULT_ACCEPTED
     run(sim, 102.0, stream=sp(1.0, 0.0, -1.0))  # climb + forward, but landed: ignored
@@ -387,7 +436,7 @@ def test_truth_gain_per_axis_overrides_the_factor():
 
 
 def test_ardupilot_without_gps_has_no_local_position_until_an_origin_is_set():
-    sim = make("ardupilot", gps=False)
+    sim = make("ardupilot", gps=False, sr_rates_hz=(0.0, 10.0, 10.0, 0.0))  # SRn_POSITION, SRn_EXTRA1
     ap = sim.autopilot
     out = run(sim, 101.0)
     assert msgs(out, "LOCAL_POSITION_NED") == []

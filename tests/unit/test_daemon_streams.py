@@ -5,6 +5,7 @@ off until asked for (SRn_* = 0) and EXTENDED_SYS_STATE in no stream group."""
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import pytest
@@ -101,3 +102,67 @@ def test_a_stream_stopped_by_someone_else_is_requested_again(stopped: int) -> No
     assert again
     assert comp.stats.rate_reasserts >= 1
     assert any(s.t > again[0].t for s in pair.sent(m.mavlink_map[stopped].msgname, up=True))
+
+
+# --------------------------------------------------------------------------- ArduCopter (18.1)
+
+ESS = m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+ARDU_STREAMS = [m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, m.MAVLINK_MSG_ID_ATTITUDE, ESS,
+                m.MAVLINK_MSG_ID_EKF_STATUS_REPORT]
+
+
+def test_arducopter_streams_nothing_unasked_and_the_daemon_asks_for_all_it_needs() -> None:
+    """SRn_* = 0: the vehicle sends its heartbeat and nothing of the stream groups until the
+    daemon asks; it asks for each message it relies on, they arrive, and auto engage flies."""
+    pair = SimPair(config(sim={"autopilot": "ardupilot"}))
+    pair.run(12.0)
+    asked = [(s.t, int(s.msg.param1)) for s in pair.sent("COMMAND_LONG", up=False)
+             if int(s.msg.command) == m.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert [mid for _t, mid in asked] == ARDU_STREAMS
+    first_lpn = pair.sent("LOCAL_POSITION_NED", up=True)[0].t
+    assert first_lpn >= asked[0][0]  # nothing before the request
+    assert pair.sent("EXTENDED_SYS_STATE", up=True)[0].t >= asked[2][0]
+    assert pair.sent("EKF_STATUS_REPORT", up=True)
+    comp = pair.loop.companion
+    assert comp.streams.missing(pair.t) == []
+    assert [r for r in pair.records if r.action == "guide"]
+    assert comp.stats.rate_reasserts == 0
+
+
+def test_arducopter_pilot_engage_without_the_landed_state_is_refused_naming_it(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Every EXTENDED_SYS_STATE request is lost: the landed state stays unknown.  The pilot
+    selects GUIDED: guidance waits while the request is pending, then refuses naming the
+    message (main took the unknown landed state for airborne and guided)."""
+    caplog.set_level(logging.INFO)
+    pair = SimPair(config(sim={"autopilot": "ardupilot", "start_on_ground": False,
+                               "pilot_mode_events": [[2.0, "GUIDED"]]},
+                          truth={"initial_state": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0]}),
+                   engage="pilot")
+    pair.drop_up = lambda msg: _interval_of(msg, ESS)
+    pair.run(12.0)
+    comp = pair.loop.companion
+    assert len(pair.dropped_up) == 5  # INTERVAL_TRIES, then the daemon stops asking
+    assert str(comp.phase) == "refused"
+    assert "EXTENDED_SYS_STATE" in comp.reason
+    assert "never answered" in comp.reason
+    assert "not taken for airborne" in comp.reason
+    assert not [r for r in pair.records if r.action == "guide"]
+    moving = [s for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False)
+              if any(abs(getattr(s.msg, f)) > 0 for f in ("vx", "vy", "vz", "yaw_rate"))]
+    assert moving == []
+    assert any("engage waits for EXTENDED_SYS_STATE" in r.message for r in caplog.records)
+
+
+def test_arducopter_auto_engage_refuses_before_arming_when_the_landed_state_is_refused() -> None:
+    """An autopilot that refuses EXTENDED_SYS_STATE's interval (an old firmware): refused in
+    standby, before anything is armed, the refusal quoted."""
+    pair = SimPair(config(sim={"autopilot": "ardupilot"}))
+    sched = pair.sim.autopilot.schedule
+    del sched.streams[ESS]  # this firmware never sends it: SET_MESSAGE_INTERVAL is UNSUPPORTED
+    pair.run(6.0)
+    comp = pair.loop.companion
+    assert str(comp.phase) == "refused"
+    assert "MAV_RESULT_UNSUPPORTED" in comp.reason
+    assert not pair.sim.autopilot.armed
+    assert not pair.commands(m.MAV_CMD_COMPONENT_ARM_DISARM)
