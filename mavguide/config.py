@@ -486,7 +486,18 @@ class ServiceConfig:
         "while it flies GUIDED for us (ArduCopter has no setpoint-loss failsafe); PX4 leaves OFFBOARD itself"
     )
     telemetry_rate_hz: float = _r(50.0, "requested LOCAL_POSITION_NED / ATTITUDE rate", ge=30.0, le=500.0)
-    takeoff_alt_m: float = _r(1.0, "ArduCopter NAV_TAKEOFF altitude with --engage auto (m)", gt=0.0)
+    takeoff_alt_m: float = _r(
+        1.0, "climb this far before the path starts when engaging on the ground (m): ArduCopter's "
+        "NAV_TAKEOFF altitude with --engage auto; PX4 (auto, or the pilot selecting OFFBOARD on the "
+        "ground) a climb setpoint in OFFBOARD until airborne and following", gt=0.0,
+    )
+    takeoff_speed_m_s: float = _r(
+        0.5, "PX4: the largest climb rate of that climb (m/s)", gt=0.0, le=5.0,
+    )
+    takeoff_timeout_s: float = _r(
+        20.0, "PX4: refuse to engage when not airborne and following this long after the first climb "
+        "setpoint (s)", gt=0.0, le=300.0,
+    )
     solve_margin_s: float | None = _r(
         None, "a tick waits horizon.budget_s + this for the worker's solve, then flies h(x): the worker "
         "thread's hand-off and wake-up (s); default 0.1·controller.dt_s", ge=0.0,

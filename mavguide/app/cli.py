@@ -235,9 +235,9 @@ def _cmd_demo(argv: Sequence[str]) -> int:
     if cfg.reference.origin == "absolute":
         # a scenario's path and obstacles are given in the frame of its start x0, and a vehicle's
         # local frame is not that (its EKF origin is elsewhere; mavguide-sim models that): fly
-        # them in the frame in which the engage point is x0 (ArduCopter engages after its climb)
+        # them in the frame in which the engage point is x0 (engaged after the takeoff climb)
         x0 = cfg.truth.initial_state
-        climb = cfg.service.takeoff_alt_m if a.autopilot == "ardupilot" else 0.0
+        climb = cfg.service.takeoff_alt_m  # both stacks climb this far before guidance starts
         cfg = dataclasses.replace(cfg, reference=dataclasses.replace(
             cfg.reference, origin="engage", engage_point_m=(x0[0], x0[1], x0[2] + climb)))
     out = a.out or Path("out") / f"demo-{path.stem}"

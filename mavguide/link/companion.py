@@ -84,7 +84,7 @@ from mavguide.config import ServiceConfig
 from mavguide.link.codec import mavlink2
 from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import CompanionStats
-from mavguide.link.engage import EngageSequence
+from mavguide.link.engage import EngageSequence, EngageStep
 from mavguide.link.estimate_monitor import ESTIMATOR_MESSAGES, EstimateMonitor
 from mavguide.link.frames import state_from_mavlink
 from mavguide.link.messages import (
@@ -134,6 +134,7 @@ class Action(enum.StrEnum):
     NONE = "none"
     HOLD = "hold"
     GUIDE = "guide"
+    CLIMB = "climb"  # PX4 takeoff: the climb command of TickPlan.command
 
 
 @dataclass(slots=True)
@@ -171,7 +172,7 @@ class TickPlan:
 
     ``x`` is the measured state (8,) ENU/FLU (only for ``Action.GUIDE``), ``t_ref_s`` the
     reference time (s since engage), ``commands`` COMMAND_LONGs due now, ``events`` (level, text)
-    to log once each.
+    to log once each; ``command`` the setpoint (4,) FLU of ``Action.CLIMB`` (the PX4 takeoff).
     """
 
     action: Action
@@ -180,6 +181,7 @@ class TickPlan:
     t_ref_s: float = math.nan
     commands: tuple[CommandRequest, ...] = ()
     events: tuple[tuple[str, str], ...] = ()
+    command: NDArray[np.float64] | None = None
 
 
 class Companion:
@@ -260,7 +262,11 @@ class Companion:
         self.engage_seq = EngageSequence(emit, prestream_s=prestream_s, takeoff_alt_m=service.takeoff_alt_m,
                                          origin=origin, start_m=start_m,
                                          max_start_distance_m=max_start_distance_m,
-                                         attempts=service.engage_attempts, texts=self.texts)
+                                         attempts=service.engage_attempts, texts=self.texts,
+                                         takeoff_speed_m_s=service.takeoff_speed_m_s,
+                                         takeoff_timeout_s=service.takeoff_timeout_s)
+        self._climb: NDArray[np.float64] | None = None  # this tick's PX4 takeoff command
+        self._now_s = -math.inf  # the tick being decided
         self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
         #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
         self.stop_commands: tuple[CommandRequest, ...] = ()
@@ -508,6 +514,7 @@ class Companion:
     def tick(self, now_s: float) -> TickPlan:
         """Decide this tick: action, state and reference time for guidance, commands, events."""
         commands: list[CommandRequest] = []
+        self._climb = None
         action = self._decide(now_s, commands)
         x = None
         t_ref = math.nan
@@ -516,9 +523,11 @@ class Companion:
             t_ref = self.reference_time_s(now_s)
         events = tuple(self._events)
         self._events.clear()
-        return TickPlan(action, self.phase, x, t_ref, tuple(commands), events)
+        return TickPlan(action, self.phase, x, t_ref, tuple(commands), events,
+                        self._climb if action is Action.CLIMB else None)
 
     def _decide(self, now_s: float, commands: list[CommandRequest]) -> Action:
+        self._now_s = now_s
         v = self.vehicle
         if v is not None and self._on_lost_pending and self.phase in (Phase.LOST, Phase.REFUSED):
             if v.guided:  # until the vehicle left GUIDED (to that mode, or the pilot's)
@@ -577,6 +586,10 @@ class Companion:
                 gate = self._stream_gate(now_s, "the pilot selected " + v.mode)
                 if gate:
                     return self._terminal(Phase.REFUSED, gate)
+                if gate is None and self.engage_seq.px4_needs_takeoff(v):
+                    # PX4 on the ground in OFFBOARD: climb until airborne and following, then the path
+                    return self._engage_step(self.engage_seq.takeoff_step(
+                        self.state(), now_s, "pilot selected " + v.mode))
                 if gate is None and self.engage_seq.airborne(v):
                     return self._start_guiding(now_s, "pilot selected " + v.mode)
             else:
@@ -700,11 +713,19 @@ class Companion:
             self._event("info", "engage auto: starting (arm, mode" +
                         (", takeoff" if v.autopilot is Autopilot.ARDUPILOT else "") + ")")
         step = self.engage_seq.auto_step(v, x, now_s, self._mode_owned, self.retry, commands)
+        return self._engage_step(step)
+
+    def _engage_step(self, step: EngageStep) -> Action:
         self._mode_owned = self._mode_owned or step.owns_mode
         if step.refuse:
             return self._terminal(Phase.REFUSED, step.refuse)
         if step.engage:
-            return self._start_guiding(now_s, step.engage)
+            return self._start_guiding(self._now_s, step.engage)
+        if step.climb is not None:
+            if self.phase is Phase.STANDBY:  # pilot engage: the takeoff is ours now
+                self.phase = Phase.STARTING
+            self._climb = step.climb
+            return Action.CLIMB
         return Action.HOLD if step.hold else Action.NONE
 
     def _start_guiding(self, now_s: float, why: str) -> Action:

@@ -5,7 +5,11 @@
 - Auto engage, PX4: stream hold setpoints for ``prestream_s``, select OFFBOARD (accepted while
   disarmed with a live stream: ``UserModeIntention::change``), then arm; arming first needs a
   mode that may need a global position (Hold, ``ModeUtil/mode_requirements.cpp``), which
-  indoors there is not.
+  indoors there is not.  Then the takeoff (:class:`~mavguide.link.takeoff.TakeoffClimb`): PX4
+  spools up and ramps its climb rate before it follows a setpoint, so the daemon climbs
+  ``takeoff_alt_m`` with a vertical velocity setpoint and starts the path only once the vehicle
+  is airborne and following.  The same when the pilot selects OFFBOARD on an armed vehicle that
+  says it is on the ground (EXTENDED_SYS_STATE).
 - Auto engage, ArduCopter: GUIDED, arm, MAV_CMD_NAV_TAKEOFF, climb to 90 % of
   ``takeoff_alt_m``; no velocity targets meanwhile (a target ends a takeoff: ``mode_guided.cpp``
   ``set_velaccel``).
@@ -31,6 +35,7 @@ from mavguide.link.codec import mavlink2
 from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import Emit
 from mavguide.link.messages import Autopilot, CommandRequest, arm_request, set_mode_request, takeoff_request
+from mavguide.link.takeoff import TakeoffClimb
 from mavguide.link.vehicle_texts import StatusTexts
 
 if TYPE_CHECKING:
@@ -49,6 +54,7 @@ class EngageStep:
     engage: str = ""
     owns_mode: bool = False
     refuse: str = ""  # non-empty: give up engaging, for this reason (phase refused)
+    climb: NDArray[np.float64] | None = None  # PX4 takeoff: send this command (4,) FLU instead
 
 
 class EngageSequence:
@@ -67,12 +73,22 @@ class EngageSequence:
     attempts, texts
         A request the vehicle has not carried out after this many sends ends the sequence; the
         vehicle's STATUSTEXTs (``texts``) since the first send go into the reason.
+    takeoff_speed_m_s, takeoff_timeout_s
+        PX4 takeoff: the largest climb rate (m/s) and how long it may take (s).
     """
 
     def __init__(self, emit: Emit, *, prestream_s: float, takeoff_alt_m: float,
                  origin: Literal["absolute", "engage"], start_m: tuple[float, float, float] | None,
-                 max_start_distance_m: float, attempts: int = 3, texts: StatusTexts | None = None) -> None:
+                 max_start_distance_m: float, attempts: int = 3, texts: StatusTexts | None = None,
+                 takeoff_speed_m_s: float = 0.5, takeoff_timeout_s: float = 20.0) -> None:
         self._emit = emit
+        self.takeoff_speed_m_s = float(takeoff_speed_m_s)
+        self.takeoff_timeout_s = float(takeoff_timeout_s)
+        #: the PX4 takeoff climb in progress or done (None: none started)
+        self.climb: TakeoffClimb | None = None
+        #: the path's heading at its start ψ_r(0) (rad, ENU; the loop sets it): the takeoff climb
+        #: turns to it, so the path starts without a yaw error (None: keep the heading)
+        self.start_yaw_rad: float | None = None
         self.attempts = int(attempts)
         self.texts = texts if texts is not None else StatusTexts()
         self._first_sent_s: dict[str, float] = {}
@@ -112,6 +128,31 @@ class EngageSequence:
             return False
         return True
 
+    def px4_needs_takeoff(self, v: Vehicle) -> bool:
+        """Pilot engage on PX4: the pilot selected OFFBOARD on an armed vehicle whose landed
+        state says it is on the ground (or taking off): the daemon climbs first
+        (:meth:`takeoff_step`); a climb once started is finished."""
+        if v.autopilot is not Autopilot.PX4:
+            return False
+        if self.climb is not None:
+            return True
+        return self.landed_state in (mavlink2.MAV_LANDED_STATE_ON_GROUND, mavlink2.MAV_LANDED_STATE_TAKEOFF)
+
+    def takeoff_step(self, x: NDArray[np.float64], now_s: float, engage: str) -> EngageStep:
+        """PX4 takeoff from OFFBOARD at ``now_s`` (s) with the fresh state ``x`` (8,) ENU/FLU: the
+        climb command while climbing, ``engage`` (with why) once airborne and following."""
+        if self.climb is None:
+            self.climb = TakeoffClimb(self.takeoff_alt_m, self.takeoff_speed_m_s, self.takeoff_timeout_s,
+                                      yaw_target_rad=self.start_yaw_rad)
+            self._emit("info", f"PX4 takeoff: climbing {self.takeoff_alt_m:g} m in OFFBOARD (up to "
+                               f"{self.takeoff_speed_m_s:g} m/s) before the path starts")
+        st = self.climb.step(now_s, x, self.landed_state)
+        if st.refuse:
+            return EngageStep(hold=True, owns_mode=True, refuse=st.refuse)
+        if st.done:
+            return EngageStep(hold=True, owns_mode=True, engage=f"{engage}: {st.done}")
+        return EngageStep(hold=False, owns_mode=True, climb=st.u)
+
     def refusal(self, x: NDArray[np.float64]) -> str:
         """Why guidance may not engage from state ``x`` (8,) ENU ("" when it may):
         ``origin = "absolute"`` and the vehicle farther from S(0) than ``max_start_distance_m``."""
@@ -139,7 +180,9 @@ class EngageSequence:
             if not v.armed:
                 why = self._want("arm", arm_request(True), now_s, retry, out)
                 return EngageStep(hold=True, refuse=why)
-            return EngageStep(hold=True, engage="OFFBOARD engaged")
+            if self.climb is None and self.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR:
+                return EngageStep(hold=True, engage="OFFBOARD engaged (in the air already)")
+            return self.takeoff_step(x, now_s, "OFFBOARD engaged")
         # ArduCopter: GUIDED, arm, NAV_TAKEOFF, climb; no velocity targets meanwhile
         if not v.guided and not mode_owned:
             why = self._want("mode", set_mode_request(v.autopilot, "guided"), now_s, retry, out)

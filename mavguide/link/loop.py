@@ -409,6 +409,8 @@ class GuidanceLoop:
                                    engage_point_m=ref.engage_point_m,
                                    reference_clock=self.progress.tau if self.progress.progress else None,
                                    time_limit_s=ref.progress_time_limit_s if self.progress.progress else None)
+        #: the PX4 takeoff climb turns toward the path's initial heading ψ_r(0) (ENU)
+        self.companion.engage_seq.start_yaw_rad = float(s0[3])
         self.policy = HorizonPolicy.from_config(cfg.horizon, self.dt_s)
         assert self.policy.budget_s == budget_s
         self.horizon = cfg.controller.horizon
@@ -786,6 +788,7 @@ class GuidanceLoop:
         comp.origin = cfg.reference.origin
         comp.engage_seq.origin = cfg.reference.origin
         comp.engage_seq.start_m = (float(s0[0]), float(s0[1]), float(s0[2]))
+        comp.engage_seq.start_yaw_rad = float(s0[3])
         comp.engage_seq.takeoff_alt_m = cfg.service.takeoff_alt_m
         comp.duration_s = cfg.reference.duration_s
         self.params = RuntimeParams.from_config(cfg)
@@ -919,6 +922,12 @@ class GuidanceLoop:
                 if out:
                     self._sent(np.zeros(4), now_s)
                 rec, status = self._record(tk, np.zeros(4))
+            elif plan.action is Action.CLIMB and plan.command is not None:  # the PX4 takeoff's climb
+                u = np.asarray(plan.command, float)
+                out = self._send_setpoint(u, now_s)
+                if out:
+                    self._sent(u, now_s)
+                rec, status = self._record(tk, u)
             elif self.companion.vehicle is not None:
                 rec, status = self._record(tk, np.full(4, np.nan))
             self.profile.lap("record")

@@ -36,7 +36,7 @@ def test_pilot_engage_streams_hold_until_the_pilot_selects_offboard(tmp_path: Pa
         t_mode = time.monotonic()
         # OFFBOARD is accepted only because the daemon's hold stream is already there (PX4 rule)
         assert pilot.set_mode_px4(6).result == mavlink2.MAV_RESULT_ACCEPTED
-        fl.engaged(timeout_s=5.0)
+        fl.engaged(timeout_s=12.0)  # after the daemon's takeoff climb (PX4 on the ground)
         time.sleep(3.0)
         assert fl.daemon.stop(signal.SIGINT) == 0
     sps = fl.setpoints()

@@ -391,7 +391,102 @@ def test_auto_engage_px4_prestreams_offboard_then_arms() -> None:
     assert plan.action is Action.HOLD
     veh.heartbeat(t + 0.2, PX4_OFFBOARD, ARMED)
     veh.telemetry(t + 0.2)
-    assert comp.tick(t + 0.2).action is Action.GUIDE
+    # armed on the ground: the takeoff climb (a vertical velocity setpoint), not the path yet
+    plan = comp.tick(t + 0.2)
+    assert plan.action is Action.CLIMB
+    assert plan.command is not None
+    assert plan.command[2] > 0
+    assert not np.any(plan.command[[0, 1, 3]])
+    assert comp.engaged_at_s is None
+
+
+def _climb(comp: Companion, veh: Vehicle, t0: float, alt_m: float, landed: int | None,
+           until_s: float) -> list[tuple[float, Action, float]]:
+    """Tick a PX4 takeoff from t0 to until_s with a vehicle that follows the climb command at
+    once (its velocity = the last command); (t, action, z up) per tick."""
+    out = []
+    z, vz = 0.0, 0.0
+    t = t0
+    while t < until_s:
+        if landed is not None:
+            veh.send(mavlink2.MAVLink_extended_sys_state_message(
+                0, mavlink2.MAV_LANDED_STATE_IN_AIR if (z > 0.1 and landed < 0) else
+                (landed if landed >= 0 else mavlink2.MAV_LANDED_STATE_ON_GROUND)), t)
+        veh.heartbeat(t, PX4_OFFBOARD, ARMED)
+        veh.telemetry(t, pos=(0.0, 0.0, -z), vel=(0.0, 0.0, -vz), yaw=0.0, yawspeed=0.0)
+        plan = comp.tick(t)
+        out.append((t, plan.action, z))
+        if plan.action is Action.GUIDE or comp.phase is Phase.REFUSED:
+            break
+        vz = float(plan.command[2]) if plan.command is not None else 0.0
+        z += vz * 0.1
+        t = round(t + 0.1, 6)
+    return out
+
+
+@pytest.mark.parametrize("landed", [-1, None])  # -1: EXTENDED_SYS_STATE says in air once off the ground
+def test_px4_takeoff_starts_the_path_once_airborne_and_following(landed: int | None) -> None:
+    comp = make("auto", takeoff_alt_m=1.0, takeoff_speed_m_s=0.5)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0, PX4_OFFBOARD, ARMED)
+    veh.telemetry(0.0, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yawspeed=0.0)
+    comp.tick(0.0)
+    ticks = _climb(comp, veh, 1.1, 1.0, landed, 20.0)
+    t_eng, action, z = ticks[-1]
+    assert action is Action.GUIDE
+    assert comp.engaged_at_s == t_eng
+    assert comp.reference_time_s(t_eng) == 0.0  # the path starts now, not at arming
+    assert z >= 0.9  # climbed to within 10 % of takeoff_alt_m
+    climbs = [a for _t, a, _z in ticks[:-1]]
+    assert set(climbs) == {Action.CLIMB}
+    # the command slowed toward the climb's end: the path starts from a hover, not a climb
+    assert abs(ticks[-2][2] - ticks[-3][2]) < 0.02
+
+
+def test_px4_takeoff_waits_for_the_landed_state_then_refuses_after_the_timeout() -> None:
+    comp = make("auto", takeoff_alt_m=1.0, takeoff_timeout_s=5.0)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0, PX4_OFFBOARD, ARMED)
+    veh.telemetry(0.0, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yawspeed=0.0)
+    comp.tick(0.0)
+    # climbed and following, but the vehicle keeps saying "on ground" (e.g. its land detector)
+    ticks = _climb(comp, veh, 1.1, 1.0, mavlink2.MAV_LANDED_STATE_ON_GROUND, 20.0)
+    assert all(a is not Action.GUIDE for _t, a, _z in ticks)
+    assert comp.phase is Phase.REFUSED
+    assert "no takeoff within 5 s" in comp.reason
+    assert "landed state on ground" in comp.reason
+    assert ticks[-1][0] == pytest.approx(1.1 + 5.0, abs=0.11)  # 5 s after the first climb setpoint
+
+
+def test_px4_pilot_offboard_on_the_ground_climbs_first_in_the_air_guides_at_once() -> None:
+    comp = make("pilot", takeoff_alt_m=1.0)
+    veh = Vehicle(comp)
+    veh.heartbeat(0.0, PX4_OFFBOARD, ARMED)
+    _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_ON_GROUND, 0.0)
+    veh.telemetry(0.0, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yawspeed=0.0)
+    assert comp.tick(0.0).action is Action.CLIMB
+    assert comp.phase is Phase.STARTING
+    ticks = _climb(comp, veh, 0.1, 1.0, -1, 20.0)
+    assert ticks[-1][1] is Action.GUIDE
+    assert ticks[-1][2] >= 0.9
+    # a pilot who leaves OFFBOARD during the climb took over
+    comp2 = make("pilot", takeoff_alt_m=1.0)
+    veh2 = Vehicle(comp2)
+    veh2.heartbeat(0.0, PX4_OFFBOARD, ARMED)
+    _ext_sys_state(veh2, mavlink2.MAV_LANDED_STATE_ON_GROUND, 0.0)
+    veh2.telemetry(0.0, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yawspeed=0.0)
+    assert comp2.tick(0.0).action is Action.CLIMB
+    veh2.heartbeat(0.1, PX4_POSCTL, ARMED)
+    veh2.telemetry(0.1, pos=(0.0, 0.0, -0.05), vel=(0.0, 0.0, -0.3), yawspeed=0.0)
+    assert comp2.tick(0.1).action is Action.NONE
+    assert comp2.phase is Phase.TAKEOVER
+    # already in the air when the pilot selects OFFBOARD: the path starts at once
+    comp3 = make("pilot")
+    veh3 = Vehicle(comp3)
+    veh3.heartbeat(0.0, PX4_OFFBOARD, ARMED)
+    _ext_sys_state(veh3, mavlink2.MAV_LANDED_STATE_IN_AIR, 0.0)
+    veh3.telemetry(0.0)
+    assert comp3.tick(0.0).action is Action.GUIDE
 
 
 def _ext_sys_state(veh: Vehicle, landed_state: int, now: float) -> None:

@@ -6,12 +6,15 @@ setpoint frame by firmware version."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
+import numpy as np
 import pytest
 from sim_pair import SimPair
 
 from mavguide.config import Config, from_dict
+from mavguide.link.codec import MavlinkCodec
 from mavguide.link.codec import mavlink2 as m
 from mavguide.link.engage import EngageSequence
 from mavguide.link.vehicle_texts import StatusTexts
@@ -93,9 +96,66 @@ def test_arm_request_never_answered_is_bounded() -> None:
 
 def test_arm_accepted_engages_normally() -> None:
     pair = SimPair(config())
-    pair.run(4.0)
+    pair.run(8.0)
     assert len(pair.commands(m.MAV_CMD_COMPONENT_ARM_DISARM)) == 1
     assert str(pair.loop.companion.phase) in ("guiding", "finished")
+
+
+# --------------------------------------------------------------------------- 18.2 takeoff
+
+
+@pytest.mark.parametrize("engage", ["auto", "pilot"])
+def test_px4_takeoff_path_starts_once_airborne_and_following(engage: str) -> None:
+    """PX4 spools up (COM_SPOOLUP_TIME 1 s) and ramps its climb rate (MPC_TKO_RAMP_T 3 s) before
+    it follows a setpoint: the daemon climbs first and starts the reference only after PX4's
+    takeoff has ended (TakeoffState FLIGHT), in the air, hovering at the takeoff altitude."""
+    from mavguide_sim.px4 import TakeoffState
+
+    over = {"sim": {"spoolup_time_s": 1.0, "takeoff_ramp_s": 3.0}}
+    if engage == "pilot":  # the pilot arms and selects OFFBOARD on the ground
+        over["sim"]["pilot_mode_events"] = [[1.5, "OFFBOARD"]]
+    pair = SimPair(config(**over), engage=engage)
+    if engage == "pilot":  # a ground station arms (in Hold); the pilot then switches to OFFBOARD
+        pair.run(1.0)
+        gcs = MavlinkCodec(255, 190)
+        arm = m.MAVLink_command_long_message(pair.sim.system_id, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                             1, 0, 0, 0, 0, 0, 0)
+        for msg in MavlinkCodec(0, 0).feed(gcs.encode(arm)):
+            pair.sim.receive(msg, pair.t)
+        assert pair.sim.autopilot.armed
+    seen: list[tuple[float, int, float]] = []  # (t, sim TakeoffState, sim height) at each climb tick
+
+    def engaged(p: SimPair) -> bool:
+        if p.records and p.records[-1].action == "climb" and (not seen or seen[-1][0] != p.t):
+            seen.append((p.t, int(p.sim.autopilot._takeoff.state), p.sim.autopilot.height_m()))
+        return p.loop.companion.engaged_at_s is not None
+
+    pair.run(20.0, stop=engaged)
+    comp = pair.loop.companion
+    ap = pair.sim.autopilot
+    assert comp.engaged_at_s is not None, comp.reason
+    assert ap._takeoff.state == TakeoffState.FLIGHT  # PX4's ramp is over: it follows setpoints
+    assert ap.landed_state() == m.MAV_LANDED_STATE_IN_AIR
+    assert ap.height_m() >= 0.9 * pair.cfg.service.takeoff_alt_m
+    assert float(np.max(np.abs(pair.rows[-1].state[4:7]))) < 0.2  # hovering: nothing to catch up
+    # the climb went through spool-up and the ramp: the companion's setpoints were replaced first
+    assert seen[0][1] <= TakeoffState.READY_FOR_TAKEOFF
+    assert seen[0][2] < 0.05
+    assert any(st == TakeoffState.RAMPUP for _t, st, _h in seen)
+    climb_sp = [s.msg for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False)
+                if s.t >= seen[0][0] and s.t < comp.engaged_at_s]
+    # vertical only, at most takeoff_speed_m_s, upward (NED vz < 0) until the climb was nearly done
+    assert climb_sp
+    assert all(abs(sp.vx) < 1e-9 and abs(sp.vy) < 1e-9 for sp in climb_sp)
+    assert max(abs(sp.vz) for sp in climb_sp) <= pair.cfg.service.takeoff_speed_m_s + 1e-6
+    assert all(sp.vz < 0.0 for sp in climb_sp[:len(climb_sp) // 2])
+    assert ap.height_m() <= 1.15 * pair.cfg.service.takeoff_alt_m
+    assert all(abs(sp.yaw_rate) <= 0.5 + 1e-6 for sp in climb_sp)  # the turn to the path's heading
+    pair.run(pair.t - pair.t0 + 1.0)
+    first = [r for r in pair.records if r.action == "guide"]
+    assert first[0].t_ref_s == 0.0
+    # the path starts on its own heading (ψ_r(0) = π/2 here: the circle's tangent), not 90° off
+    assert abs(math.remainder(first[0].x[3] - first[0].x_ref[3], 2 * math.pi)) < 0.15
 
 
 # --------------------------------------------------------------------------- 18.8 BODY_NED
@@ -132,8 +192,12 @@ def test_setpoint_frame_without_a_version_answer_is_local_ned() -> None:
 # --------------------------------------------------------------------------- 18.4 offboard loss
 
 
+#: the daemon guides by then (the takeoff climb of service.takeoff_alt_m ends at ~6 s)
+GUIDED_BY_S = 9.0
+
+
 def _guided_then_uplink_lost(over: dict[str, Any], start_s: float, length_s: float,
-                             until_s: float = 14.0, duration_s: float = 30.0) -> SimPair:
+                             until_s: float = GUIDED_BY_S + 9.0, duration_s: float = 30.0) -> SimPair:
     pair = SimPair(config(reference={"duration_s": duration_s}, **over))
     pair.up_blackouts.append((start_s, start_s + length_s))  # our setpoints do not reach PX4
     pair.run(until_s)
@@ -148,19 +212,19 @@ def _modes(pair: SimPair, t_from: float) -> list[str]:
 
 @pytest.mark.parametrize(("over", "fallback"), [({}, "AUTO.RTL"), ({"sim": {"rc_link": True}}, "POSCTL")])
 def test_offboard_loss_failsafe_stops_the_daemon_and_px4_stays_out_of_offboard(over, fallback) -> None:
-    pair = _guided_then_uplink_lost({"sim": {**BASE["sim"], **over.get("sim", {})}}, 5.0, 2.5)
+    pair = _guided_then_uplink_lost({"sim": {**BASE["sim"], **over.get("sim", {})}}, GUIDED_BY_S, 2.5)
     comp = pair.loop.companion
     assert str(comp.phase) == "failsafe"
     assert "vehicle failsafe (" in comp.reason
     assert "STATUSTEXT 'Failsafe activated'" in comp.reason
     assert "restart the daemon" in comp.reason
     assert "pilot takeover" not in comp.reason
-    t_fs = pair.t0 + 5.0 + 1.0  # COM_OF_LOSS_T after the last setpoint that arrived
-    # nothing sent after the failsafe was seen: the uplink came back at 7.5 s, yet PX4 never
+    t_fs = pair.t0 + GUIDED_BY_S + 1.0  # COM_OF_LOSS_T after the last setpoint that arrived
+    # nothing sent after the failsafe was seen: the uplink came back 2.5 s later, yet PX4 never
     # returns to OFFBOARD (the intended mode still is OFFBOARD: one setpoint would do it)
     late = [s for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False) if s.t > t_fs + 0.2]
     assert late == []
-    assert _modes(pair, 8.0) == [fallback]
+    assert _modes(pair, GUIDED_BY_S + 3.0) == [fallback]
     assert pair.sim.autopilot.user_mode == "OFFBOARD"
     # and at shutdown no final setpoint either (it would pull the vehicle back into OFFBOARD)
     assert not comp.stop()
@@ -168,15 +232,15 @@ def test_offboard_loss_failsafe_stops_the_daemon_and_px4_stays_out_of_offboard(o
 
 def test_a_short_loss_seen_only_in_its_statustext_stops_the_daemon_too() -> None:
     # 1.3 s without our setpoints: PX4 is in RTL for ~0.3 s, likely between two 1 Hz heartbeats
-    pair = _guided_then_uplink_lost({}, 5.0, 1.3)
+    pair = _guided_then_uplink_lost({}, GUIDED_BY_S, 1.3)
     comp = pair.loop.companion
     assert str(comp.phase) == "failsafe"
     assert "Failsafe activated" in comp.reason
-    assert _modes(pair, 9.0) == ["AUTO.RTL"]  # it fell back again 1 s after our silence: for good
+    assert _modes(pair, GUIDED_BY_S + 4.0) == ["AUTO.RTL"]  # it fell back again 1 s after our silence
 
 
 def test_back_in_offboard_by_itself_is_reported_not_followed(caplog) -> None:
-    pair = _guided_then_uplink_lost({}, 5.0, 2.5, until_s=9.0)
+    pair = _guided_then_uplink_lost({}, GUIDED_BY_S, 2.5, until_s=GUIDED_BY_S + 4.0)
     comp = pair.loop.companion
     assert str(comp.phase) == "failsafe"
     # another companion's (or a stale) setpoint stream reaches PX4: it is back in OFFBOARD by itself
@@ -188,4 +252,5 @@ def test_back_in_offboard_by_itself_is_reported_not_followed(caplog) -> None:
     assert any("back in OFFBOARD by itself" in r.message and "does not resume" in r.message
                for r in caplog.records)
     assert str(comp.phase) == "failsafe"
-    assert not [s for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False) if s.t > pair.t0 + 6.3]
+    late = pair.t0 + GUIDED_BY_S + 1.3
+    assert not [s for s in pair.sent("SET_POSITION_TARGET_LOCAL_NED", up=False) if s.t > late]
