@@ -42,7 +42,8 @@ def test_a_lost_odometry_request_is_sent_again_and_the_reset_is_still_flagged() 
     """The first ODOMETRY SET_MESSAGE_INTERVAL is lost on the way.  On main the ACK of the
     position request marked all three done, ODOMETRY (off by default on this link) never came,
     and a flagged estimator reset read as a glitch: zero velocity, then 'no fresh state', stop."""
-    pair = SimPair(config(sim={"estimator_events": [[5.0, "reset", 1.0, -0.5, 0.0]]}))
+    # the reset while guiding: the PX4 takeoff climb ends at ~6.4 s here
+    pair = SimPair(config(sim={"estimator_events": [[9.0, "reset", 1.0, -0.5, 0.0]]}))
     lost: list[Any] = []
 
     def drop(msg: Any) -> bool:
@@ -52,7 +53,7 @@ def test_a_lost_odometry_request_is_sent_again_and_the_reset_is_still_flagged() 
         return False
 
     pair.drop_up = drop
-    pair.run(12.0)
+    pair.run(16.0)
     comp = pair.loop.companion
     assert len(pair.dropped_up) == 1
     again = [s for s in pair.sent("COMMAND_LONG", up=False) if _interval_of(s.msg, ODOMETRY)]
