@@ -15,7 +15,9 @@ asking again.
   SR* stream rates when a ground station sends REQUEST_DATA_STREAM: ``GCS_Common.cpp``
   ``handle_request_data_stream``; a reboot resets them), at most once per two windows per
   stream.  A silent link (no position or attitude sample for half a window and no heartbeat
-  since) is a blackout, not a slow stream: no request during it, nor in the first window after it.
+  since) is a blackout, not a slow stream: no request during it, nor in the first window after it;
+  and until a heartbeat comes half a window after the newest sample, the windows are judged up to
+  that sample, so the first half second of a blackout is no rate drop either.
 - :meth:`StreamWatch.missing` names the wanted streams that have not arrived within their
   window, :meth:`StreamWatch.settled` whether their requests had their chance (answered and a
   window since, refused, or out of tries): the companion refuses to engage without a required
@@ -156,11 +158,11 @@ class StreamWatch:
         while times and times[0] < horizon:
             times.popleft()
 
-    def rate_hz(self, stream: WantedStream, now_s: float) -> float:
-        """``stream``'s arrivals per second over its window ending at ``now_s`` (s)."""
+    def rate_hz(self, stream: WantedStream, end_s: float) -> float:
+        """``stream``'s arrivals per second over its window ending at ``end_s`` (s)."""
         window = self.window_s(stream)
         times = self._arrivals.get(stream.message_id, ())
-        return sum(1 for t in times if t >= now_s - window) / window
+        return sum(1 for t in times if end_s - window <= t <= end_s) / window
 
     def check(self, now_s: float, newest_rx_s: float, heard_s: float) -> None:
         """Judge the rates at ``now_s`` (s): ``newest_rx_s`` the newest accepted position or
@@ -174,6 +176,10 @@ class StreamWatch:
             return
         if now_s < self._quiet_until_s:
             return
+        # until a heartbeat shows the vehicle still talks after the telemetry stopped, the silence
+        # may be the start of a blackout: judge the windows ending at the newest sample, so the
+        # first half window of a blackout does not read as a slow stream
+        end_s = now_s if heard_s - newest_rx_s >= RATE_WINDOW_S / 2 else min(now_s, newest_rx_s)
         for s in self.wanted:
             window = self.window_s(s)
             acked = self._acked_s.get(s.message_id)
@@ -181,7 +187,7 @@ class StreamWatch:
                 continue
             if now_s - self._asserted_s.get(s.message_id, -math.inf) < 2 * window:
                 continue
-            rate = self.rate_hz(s, now_s)
+            rate = self.rate_hz(s, end_s)
             want = s.rate_hz * self.watch_fraction
             if rate >= want:
                 continue

@@ -128,3 +128,27 @@ def test_a_queued_request_no_longer_wanted_does_not_block_its_id() -> None:
     for k in range(30):  # 3 s later a third is wanted: it goes although 30 was queued first
         retry.want("interval:331", message_interval_request(331, 10.0), 2.0 + 0.1 * k, out)
     assert [int(r.params[0]) for r in out][:1] == [331]
+
+
+def test_the_first_half_second_of_a_blackout_is_no_rate_drop() -> None:
+    """A 40 Hz stream (50 requested, a loaded router) goes silent: 0.45 s later, with the last
+    heartbeat just before the silence, its window ending now holds 22 samples (< 25) but the link
+    may be going silent, not slow: judged up to its newest sample (main: re-asserted)."""
+    stats = CompanionStats()
+    retry = CommandRetry(lambda level, text: None)
+    watch = StreamWatch(0.5, retry, stats, lambda level, text: None)
+    lpn = WantedStream(LPN, "LOCAL_POSITION_NED", 50.0, "position")
+    watch.request([lpn], 0.0, [])
+    watch.acknowledged(LPN, 0.0)
+    t = 0.0
+    while t < 3.0:
+        t += 0.025
+        watch.arrival(LPN, t)
+        watch.check(t, t, t - 0.3)
+    last = t
+    for dt in (0.1, 0.2, 0.3, 0.45):
+        watch.check(last + dt, last, last - 0.1)
+    assert stats.rate_reasserts == 0
+    # a heartbeat half a second after the newest sample: the vehicle talks, the stream stopped
+    watch.check(last + 0.7, last, last + 0.6)
+    assert stats.rate_reasserts == 1
