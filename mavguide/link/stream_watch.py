@@ -87,8 +87,11 @@ def wanted_streams(autopilot: Autopilot, telemetry_rate_hz: float) -> tuple[Want
                              "velocity, then the daemon stops)"),
                 WantedStream(mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS, "ESTIMATOR_STATUS", STATUS_RATE_HZ,
                              "the estimator's health flags: without them a bad estimate is not seen"),
+                # PX4 streams it on every link by default; without it a pilot's OFFBOARD on the
+                # ground starts the path at once instead of climbing first (engage.py)
                 WantedStream(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", STATUS_RATE_HZ,
-                             "the landed state (reported in the log)")]
+                             "the landed state: without it a pilot's OFFBOARD starts the path at once, "
+                             "no takeoff climb first")]
     else:
         # ArduCopter ignores velocity targets while landed and a target ends a takeoff in
         # progress (mode_guided.cpp): guidance must know the landed state before it starts

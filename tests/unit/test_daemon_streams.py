@@ -167,3 +167,16 @@ def test_arducopter_auto_engage_refuses_before_arming_when_the_landed_state_is_r
     assert "MAV_RESULT_UNSUPPORTED" in comp.reason
     assert not pair.sim.autopilot.armed
     assert not pair.commands(m.MAV_CMD_COMPONENT_ARM_DISARM)
+
+
+def test_px4_without_odometry_engages_saying_what_it_costs(caplog: pytest.LogCaptureFixture) -> None:
+    """A PX4 that does not send ODOMETRY (SET_MESSAGE_INTERVAL unsupported): not required for
+    guidance, so it engages, and says at the engage that resets will read as glitches."""
+    pair = SimPair(config())
+    del pair.sim.autopilot.schedule.streams[ODOMETRY]
+    pair.run(9.0)
+    assert [r for r in pair.records if r.action == "guide"]
+    said = [r.message for r in caplog.records if r.message.startswith("engaging without ODOMETRY")]
+    assert len(said) == 1
+    assert "refused (MAV_RESULT_UNSUPPORTED)" in said[0]
+    assert "an estimator reset reads as a glitch" in said[0]
