@@ -152,6 +152,11 @@ class StreamWatch:
         """The vehicle accepted the interval of ``message_id`` at ``now_s`` (s)."""
         self._acked_s.setdefault(message_id, now_s)
 
+    def is_acknowledged(self, message_id: int) -> bool:
+        """Whether the vehicle accepted the interval of ``message_id`` (since the last reboot or
+        re-assert)."""
+        return message_id in self._acked_s
+
     def arrival(self, message_id: int, now_s: float) -> None:
         """A sample of ``message_id`` arrived (and was accepted) at ``now_s`` (s)."""
         times = self._arrivals.setdefault(message_id, collections.deque())

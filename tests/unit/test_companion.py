@@ -310,7 +310,7 @@ def _engaged_px4(rate_hz: float = 50.0, **service: object) -> tuple[Companion, V
         for _c in _intervals(comp.tick(t).commands):
             veh.ack(INTERVAL, t + 0.005)
         t += 0.01
-    assert all(comp.streams._acked_s.get(mid) is not None for mid in PX4_STREAMS)
+    assert all(comp.streams.is_acknowledged(mid) for mid in PX4_STREAMS)
     return comp, veh, t
 
 
