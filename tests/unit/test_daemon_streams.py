@@ -13,6 +13,7 @@ from sim_pair import SimPair
 
 from mavguide.config import Config, from_dict
 from mavguide.link.codec import mavlink2 as m
+from mavguide_sim.flight import VirtualFlight
 
 BASE: dict[str, Any] = {
     "controller": {"dt_s": 0.1, "law": "lbsc", "u_max": 1.0},
@@ -128,6 +129,24 @@ def test_arducopter_streams_nothing_unasked_and_the_daemon_asks_for_all_it_needs
     assert comp.streams.missing(pair.t) == []
     assert [r for r in pair.records if r.action == "guide"]
     assert comp.stats.rate_reasserts == 0
+
+
+def test_arducopter_over_a_delayed_lossy_link_gets_every_stream_and_flies() -> None:
+    """The one loop (VirtualFlight) over the simulator's link model: 40 ms + U(0, 10 ms) each way,
+    20 % of the datagrams to the vehicle lost (seeded).  Lost requests are sent again, each
+    stream's ACK acknowledges that stream (none unmatched), all four arrive, the flight finishes."""
+    cfg = config(sim={"autopilot": "ardupilot", "uplink_delay_s": 0.04, "downlink_delay_s": 0.04,
+                      "uplink_jitter_s": 0.01, "downlink_jitter_s": 0.01, "uplink_loss": 0.2, "seed": 0})
+    fl = VirtualFlight(cfg, exit_after_finish_s=0.5)
+    r = fl.run()
+    comp = fl.loop.companion
+    assert r.exit_reason == "flight finished"
+    tries = [comp.retry.tries(f"interval:{mid}") for mid in ARDU_STREAMS]
+    assert sum(tries) > len(ARDU_STREAMS)  # this seed loses some requests: they went again
+    assert all(comp.streams.is_acknowledged(mid) for mid in ARDU_STREAMS)
+    assert comp.retry.unmatched_acks == 0
+    assert comp.streams.missing(fl.now_s) == []
+    assert [x for x in r.records if x.action == "guide"]
 
 
 def test_arducopter_pilot_engage_without_the_landed_state_is_refused_naming_it(
