@@ -435,7 +435,10 @@ class Companion:
             self.stats.other += 1  # the answer to someone else's command (e.g. the pilot's GCS)
             return
         self.stats.acks += 1
-        for key, req in self.retry.on_ack(int(msg.command), int(msg.result), now_s):
+        before = self.retry.unmatched_acks
+        accepted = self.retry.on_ack(int(msg.command), int(msg.result), now_s)
+        self.stats.unmatched_acks += self.retry.unmatched_acks - before
+        for key, req in accepted:
             if key.startswith("interval:"):
                 self.streams.acknowledged(int(req.params[0]), now_s)
 

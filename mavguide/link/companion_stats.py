@@ -37,6 +37,7 @@ class CompanionStats:
     glitches: int = 0         # position jumps without a reset flag: held
     bad_estimate: int = 0     # estimator status messages flagging a bad estimate
     rate_reasserts: int = 0   # SET_MESSAGE_INTERVAL sent again because a stream's rate dropped
+    unmatched_acks: int = 0   # COMMAND_ACKs for us with no request of that command in flight (late)
     other: int = 0            # messages of types the companion does not use
     yaw_rate_clipped: int = 0  # setpoints whose |yaw rate| was clipped below π rad/s (counted by the loop)
 

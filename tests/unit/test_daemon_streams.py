@@ -145,6 +145,7 @@ def test_arducopter_over_a_delayed_lossy_link_gets_every_stream_and_flies() -> N
     assert sum(tries) > len(ARDU_STREAMS)  # this seed loses some requests: they went again
     assert all(comp.streams.is_acknowledged(mid) for mid in ARDU_STREAMS)
     assert comp.retry.unmatched_acks == 0
+    assert r.summary["companion"]["unmatched_acks"] == 0  # counted in summary.json
     assert comp.streams.missing(fl.now_s) == []
     assert [x for x in r.records if x.action == "guide"]
 
