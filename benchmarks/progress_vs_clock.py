@@ -29,7 +29,7 @@ Cases (``--cases``):
   engage to 8 s after, then moving off sideways at 0.5 m/s (the NMPC is told where it is each
   tick through :class:`MovingObstacles`, a controller hook of the same loop): clearance, the
   largest lag, max |u| in the 2 s after it left (the rush), time to complete.
-- ``random``: the randomised evaluation's first ``--draws`` draws (configs/sweeps/random.toml,
+- ``random``: ``--draws`` draws from ``--first`` of the randomised evaluation (configs/sweeps/random.toml,
   its NMPC variant: the daemon default), each flown with either timing (``--workers`` processes):
   entries into r_s, the share that completed the path, stalls (τ below 0.1 v_t for more than
   5 s before the end), contouring RMSE, clearance, completion time.
@@ -385,7 +385,7 @@ def case_blocker() -> list[dict[str, Any]]:
 
 
 #: options of the ``random`` case (``--draws``, ``--workers``)
-RANDOM: dict[str, Any] = {"draws": 200, "workers": 1}
+RANDOM: dict[str, Any] = {"draws": 200, "workers": 1, "first": 0}
 
 
 def _random_run(args: tuple[int, str, dict[str, float]]) -> dict[str, Any]:
@@ -406,7 +406,8 @@ def case_random() -> list[dict[str, Any]]:
     variant: the daemon default), each flown with either timing through :func:`fly`."""
     import multiprocessing
 
-    jobs = [(d, t, dict(OVERRIDES)) for d in range(RANDOM["draws"]) for t in ("clock", "progress")]
+    draws = range(RANDOM["first"], RANDOM["first"] + RANDOM["draws"])
+    jobs = [(d, t, dict(OVERRIDES)) for d in draws for t in ("clock", "progress")]
     if RANDOM["workers"] > 1:
         with multiprocessing.get_context("spawn").Pool(RANDOM["workers"]) as pool:
             runs = pool.map(_random_run, jobs, chunksize=1)
@@ -421,7 +422,7 @@ def case_random() -> list[dict[str, Any]]:
         clr = [r["min_clearance_m"] for r in ok if r["min_clearance_m"] is not None]
         pct = 100.0 / max(len(rs), 1)
         out.append({
-            "case": f"randomised evaluation, draws 0-{RANDOM['draws'] - 1}", "timing": v, "runs": len(rs),
+            "case": f"randomised evaluation, draws {draws[0]}-{draws[-1]}", "timing": v, "runs": len(rs),
             "errors": len(rs) - len(ok), "entries_into_r_s": sum(bool(r["entered_r_s"]) for r in ok),
             "completed": f"{pct * tdone.size:.1f} %",
             "stalls_over_5s": sum(r["longest_wait_s"] > 5.0 for r in ok),
@@ -488,9 +489,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="controller.KEY=VALUE",
                     help="override a controller key of the progress runs (repeatable)")
     ap.add_argument("--draws", type=int, default=RANDOM["draws"], help="random: how many draws")
+    ap.add_argument("--first", type=int, default=0, help="random: the first draw")
     ap.add_argument("--workers", type=int, default=RANDOM["workers"], help="random: local worker processes")
     a = ap.parse_args(argv)
-    RANDOM.update(draws=a.draws, workers=a.workers)
+    RANDOM.update(draws=a.draws, workers=a.workers, first=a.first)
     for item in a.set:
         key, _, value = item.partition("=")
         OVERRIDES[key.removeprefix("controller.")] = float(value)
