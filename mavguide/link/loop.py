@@ -89,6 +89,7 @@ from mavguide.link.timesync import LinkLatency, TimesyncAnswerer
 __all__ = [
     "Address",
     "Controller",
+    "EventGaps",
     "GuidanceLoop",
     "LoopMetrics",
     "RateLimited",
@@ -285,13 +286,34 @@ class TickEnd:
 
 
 @dataclass(slots=True)
+class EventGaps:
+    """Count of events and the smallest and largest gap between consecutive ones (s), kept as
+    running values (constant memory over a flight of any length; the same floats as
+    ``np.diff`` of the times)."""
+
+    count: int = 0
+    last_s: float = math.nan
+    min_gap_s: float | None = None
+    max_gap_s: float | None = None
+
+    def add(self, t_s: float) -> None:
+        """An event at ``t_s`` (s, not before the last)."""
+        if self.count:
+            gap = t_s - self.last_s
+            self.min_gap_s = gap if self.min_gap_s is None else min(self.min_gap_s, gap)
+            self.max_gap_s = gap if self.max_gap_s is None else max(self.max_gap_s, gap)
+        self.count += 1
+        self.last_s = t_s
+
+
+@dataclass(slots=True)
 class LoopMetrics:
     """Link-level measurements for summary.json (times in the loop's clock, s)."""
 
-    heartbeat_sent_s: list[float] = field(default_factory=list)
+    heartbeats_sent: EventGaps = field(default_factory=EventGaps)
     setpoints: int = 0
     commands: int = 0
-    guided_setpoint_s: list[float] = field(default_factory=list)
+    guided_setpoints: EventGaps = field(default_factory=EventGaps)  # guided setpoints sent
     late_solves: int = 0
     failed_solves: int = 0
     busy_ticks: int = 0
@@ -305,15 +327,14 @@ class LoopMetrics:
     telemetry_to_setpoint_ms: Histogram = field(default_factory=Histogram)
 
     def as_dict(self) -> dict[str, Any]:
-        hb = np.diff(self.heartbeat_sent_s) if len(self.heartbeat_sent_s) > 1 else np.zeros(0)
-        gaps = np.diff(self.guided_setpoint_s) if len(self.guided_setpoint_s) > 1 else np.zeros(0)
+        hb, sp = self.heartbeats_sent, self.guided_setpoints
         return {
-            "heartbeats": len(self.heartbeat_sent_s),
-            "heartbeat_period_s_min": float(hb.min()) if hb.size else None,
-            "heartbeat_period_s_max": float(hb.max()) if hb.size else None,
+            "heartbeats": hb.count,
+            "heartbeat_period_s_min": hb.min_gap_s,
+            "heartbeat_period_s_max": hb.max_gap_s,
             "setpoints": self.setpoints,
             "commands": self.commands,
-            "guided_setpoint_gap_s_max": float(gaps.max()) if gaps.size else None,
+            "guided_setpoint_gap_s_max": sp.max_gap_s,
             "late_solves": self.late_solves,
             "failed_solves": self.failed_solves,
             "busy_ticks": self.busy_ticks,
@@ -808,7 +829,7 @@ class GuidanceLoop:
         out = self._send(heartbeat_message(system_status(self.companion.phase)))
         self.profile.lap("encode")
         if out:
-            self.metrics.heartbeat_sent_s.append(now_s)
+            self.metrics.heartbeats_sent.add(now_s)
             if self.companion.vehicle is not None:  # a TIMESYNC request: the link's round trip
                 out += self._send(mavlink2.MAVLink_timesync_message(0, self.timesync.request(now_s)))
                 self.profile.lap("timesync")
@@ -1060,7 +1081,7 @@ class GuidanceLoop:
         out = self._send_setpoint(u, now_s, float(x[3]))
         prof.lap("encode")
         if out:
-            self.metrics.guided_setpoint_s.append(now_s)
+            self.metrics.guided_setpoints.add(now_s)
             self.metrics.telemetry_to_setpoint_ms.add((now_s - tk.sample_rx_s) * 1e3)
             self._sent(u, now_s)
             prof.lap("estimator")

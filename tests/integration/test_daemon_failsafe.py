@@ -1,9 +1,11 @@
 """Failsafes of the daemon against the real simulator over loopback UDP.
 
 Telemetry blackout (zero velocity, then silence that lasts when telemetry returns), bad input
-(malformed datagrams, wrong ids, NaN, time going backwards: ignored and counted), pilot takeover
-(commanding stops, no fight), a failing and a slow solver (h(x) flies and the log says so;
-Algorithm 1 shrinks N and grows it back), SIGINT/SIGTERM (zero-velocity setpoint, clean exit).
+(malformed datagrams, wrong ids, NaN, time going backwards: ignored and counted), a failing and
+a slow solver (h(x) flies and the log says so; Algorithm 1 shrinks N and grows it back),
+SIGINT/SIGTERM (zero-velocity setpoint, clean exit).
+A pilot takeover (commanding stops, no fight) flies on the virtual clock, PX4 and ArduCopter:
+tests/unit/test_flight_decisions.py.
 The timing of each rule is unit-tested on a virtual clock (tests/unit/test_loop.py); what the
 real-time runs measure (gaps, delays, heartbeat periods, exit time) goes to measured.json.
 """
@@ -27,7 +29,6 @@ from mavguide.link.codec import MavlinkCodec, frame_v2, mavlink2
 
 TIMEOUT_S = 0.3
 HOLD_S = 1.0
-PX4_POSCTL = 3 << 16
 
 
 def _guided_rows(fl: Flight) -> list[dict[str, str]]:
@@ -97,27 +98,6 @@ def test_blackout_zero_velocity_then_silence_and_bad_input_ignored(tmp_path: Pat
     assert np.max(np.abs(xs)) < 10.0  # the injected 100 m positions were never used
     v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
     assert np.all(np.isfinite(v))
-
-
-def test_pilot_mode_change_stops_commanding_within_one_tick(tmp_path: Path) -> None:
-    over = {"sim": {"pilot_mode_events": [[8.0, "POSCTL"]]}, "reference": {"duration_s": 30.0}}
-    with flight(tmp_path, over) as fl:
-        fl.engaged()
-        hb = fl.relay.wait_for(lambda s: s.up and s.msg.get_type() == "HEARTBEAT"
-                               and s.msg.get_srcComponent() == 1 and s.msg.custom_mode == PX4_POSCTL,
-                               15.0, "the pilot's POSCTL")
-        time.sleep(2.0)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    sps = fl.setpoints()
-    assert any(s.t < hb.t and not is_zero(s.msg) for s in sps), "was not guiding before the takeover"
-    late = [s for s in sps if s.t > hb.t]
-    (tmp_path / "measured.json").write_text(json.dumps({"after_takeover_s": [s.t - hb.t for s in late]}))
-    assert len(late) <= 1  # at most the tick already in flight when the heartbeat arrived
-    cmds = [s for s in fl.relay.messages("COMMAND_LONG", up=False) if s.t > hb.t]
-    assert cmds == [], "the daemon fought the pilot"
-    last_mode = fl.relay.messages("HEARTBEAT", up=True, src_comp=1)[-1].msg.custom_mode
-    assert last_mode == PX4_POSCTL
-    assert "pilot takeover (mode POSCTL)" in fl.daemon.stderr()
 
 
 def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:

@@ -1,115 +1,24 @@
-"""The daemon against the simulator's realism (issue 8): estimator resets and glitches, reboots.
+"""The daemon against the simulator's realism (issue 8) over loopback UDP, where the real peer is
+the point: a telemetry blackout in the relay with a ground station on the simulator's port, a
+pilot's own commands, the link latency TIMESYNC measures on real sockets.
 
-Each test scripts the behaviour in the simulator ([sim] keys, modelled on PX4/ArduPilot) and
-checks the daemon's answer over loopback UDP; the vehicle's true motion comes from the
-simulator's truth log.  What is measured goes to measured.json.
+The answers that are decisions of the loop alone (estimator resets and glitches, reboots, PX4's
+indoor engage sequence, a pilot's mode change) fly on the virtual clock through the same loop and
+simulation, PX4 and ArduCopter: tests/unit/test_flight_decisions.py.  What is measured goes to
+measured.json.
 """
 
 from __future__ import annotations
 
-import csv
-import itertools
 import json
-import math
 import signal
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from daemon_helpers import Flight, flight, is_zero
+from daemon_helpers import flight, is_zero
 
 from mavguide.link.codec import mavlink2
-
-
-def _truth(fl: Flight) -> dict[str, np.ndarray]:
-    assert fl.sim.log_path is not None
-    with fl.sim.log_path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return {k: np.array([float(r[k]) for r in rows]) for k in ("t_s", "x_m", "y_m", "z_m")}
-
-
-def _speed(tr: dict[str, np.ndarray], t0: float, t1: float) -> float:
-    """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, from positions."""
-    m = (tr["t_s"] >= t0) & (tr["t_s"] <= t1)
-    t, x, y = tr["t_s"][m], tr["x_m"][m], tr["y_m"][m]
-    k = 10  # 0.1 s at the 100 Hz physics rate
-    v = np.hypot(x[k:] - x[:-k], y[k:] - y[:-k]) / (t[k:] - t[:-k])
-    return float(v.max())
-
-
-def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path) -> None:
-    """PX4: a flagged reset of (3, −2) m at 9 s and an unflagged glitch of 2 m at 15 s (1.5 s).
-    Without the re-anchoring the reset would fly the vehicle 3.6 m at u_max; without the glitch
-    hold it would fly 2 m toward the wrong estimate and back."""
-    over: dict[str, Any] = {
-        "reference": {"duration_s": 40.0},
-        "sim": {"estimator_events": [[9.0, "reset", 3.0, -2.0, 0.0], [15.0, "glitch", 2.0, 0.0, 0.0]],
-                "glitch_duration_s": 1.5},
-    }
-    with flight(tmp_path, over, sim_log=True) as fl:
-        t_start = time.monotonic()
-        fl.engaged()
-        time.sleep(max(0.0, t_start + 19.0 - time.monotonic()))
-        assert fl.daemon.stop(signal.SIGINT) == 0
-        fl.sim.stop()
-    err = fl.daemon.stderr()
-    summary = fl.daemon.summary()
-    c = summary["companion"]
-    assert c["estimator_resets"] == 1
-    assert "estimator reset" in err
-    assert "path and obstacles re-anchored" in err
-    assert c["glitches"] >= 1
-    assert "position estimate back after the glitch" in err
-    tr = _truth(fl)
-    v_before = _speed(tr, 5.0, 8.9)
-    v_reset = _speed(tr, 9.0, 12.0)
-    v_glitch = _speed(tr, 15.0, 16.4)
-    rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide" and float(r["t_ref_s"]) > 5.0]
-    err_m = [math.dist((float(r["x"]), float(r["y"]), float(r["z"])),
-                       (float(r["x_ref"]), float(r["y_ref"]), float(r["z_ref"]))) for r in rows]
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "true_speed_m_s_before": v_before, "true_speed_m_s_after_reset": v_reset,
-        "true_speed_m_s_during_glitch": v_glitch, "tracking_error_m_max_after_5s": max(err_m)}))
-    # the vehicle kept flying the path at its speed (0.3 m/s): not toward the reset's offset
-    assert v_reset < 0.6, v_reset
-    assert v_glitch < 0.45, v_glitch
-    assert max(err_m) < 0.5  # converged before the reset (1.5 m climb), and stayed on the path
-    # guidance went on after both
-    sps = fl.setpoints()
-    assert any(not is_zero(s.msg) for s in sps[-20:])
-
-
-def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path) -> None:
-    """PX4 reboots at 10 s (silent 2 s, then time_boot_ms, modes and rates start over): the
-    daemon holds on the silence, recognises the reboot, never commands again, and asks for its
-    telemetry rates again (the reboot reset them to the defaults)."""
-    over: dict[str, Any] = {"reference": {"duration_s": 40.0}, "service": {"hold_s": 6.0},
-                            "sim": {"reboot_at_s": 10.0, "reboot_duration_s": 2.0}}
-    with flight(tmp_path, over) as fl:
-        t_start = time.monotonic()
-        fl.engaged()
-        time.sleep(max(0.0, t_start + 17.0 - time.monotonic()))
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    err = fl.daemon.stderr()
-    assert "vehicle rebooted" in err
-    summary = fl.daemon.summary()
-    assert summary["companion"]["reboots"] == 1
-    assert summary["final_phase"] == "stopped"
-    assert "vehicle rebooted" in summary["failsafe_reason"]
-    # the first telemetry on the new time base
-    lpn = fl.relay.messages("LOCAL_POSITION_NED", up=True)
-    t_back = next(b.t for a, b in itertools.pairwise(lpn) if b.msg.time_boot_ms < a.msg.time_boot_ms)
-    sps = fl.setpoints()
-    after = [s for s in sps if s.t > t_back + 0.5]
-    assert not [s for s in after if not is_zero(s.msg)], "commanded after the reboot"
-    again = [c for c in fl.relay.messages("COMMAND_LONG", up=False)
-             if c.t > t_back and c.msg.command == 511]
-    assert {c.msg.param1 for c in again} >= {30.0, 32.0}
-    cmds_after = {c.msg.command for c in fl.relay.messages("COMMAND_LONG", up=False) if c.t > t_back}
-    assert cmds_after <= {511, 512}  # no arm, no mode request: no silent re-engage (intervals, version)
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "intervals_again_after_s": again[0].t - t_back, "setpoints_after_reboot": len(after)}))
 
 
 def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path) -> None:
@@ -138,29 +47,6 @@ def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path) -> None:
     assert {c.msg.param2 for c in reqs} == {5.0}
     (tmp_path / "measured.json").write_text(json.dumps({
         "on_lost_request_after_blackout_s": reqs[0].t - t_black}))
-
-
-def test_px4_indoors_auto_engage_selects_offboard_then_arms(tmp_path: Path) -> None:
-    """PX4 without a global position (``sim.gps = false``: mocap or optical flow indoors) refuses to
-    arm in Hold (PX4 ``ModeUtil/mode_requirements.cpp``).  The daemon's ``--engage auto`` streams,
-    selects OFFBOARD while disarmed, and only then arms: it flies, and no arm request is refused."""
-    with flight(tmp_path, {"reference": {"duration_s": 20.0}, "sim": {"gps": False}}) as fl:
-        fl.engaged(timeout_s=15.0)
-        time.sleep(2.0)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    cmds = [s for s in fl.relay.messages("COMMAND_LONG", up=False)]
-    offboard = [s.t for s in cmds if s.msg.command == 176 and s.msg.param2 == 6.0]
-    arm = [s.t for s in cmds if s.msg.command == 400 and s.msg.param1 == 1.0]
-    assert offboard
-    assert arm
-    assert offboard[0] < arm[0]
-    first_sp = fl.setpoints()[0].t
-    assert first_sp < offboard[0]  # the stream comes first (OFFBOARD needs it)
-    acks = [(a.msg.command, a.msg.result) for a in fl.relay.messages("COMMAND_ACK", up=True)]
-    assert (176, 0) in acks
-    assert (400, 0) in acks
-    assert all(r == 0 for c, r in acks if c == 400)
-    assert any(not is_zero(s.msg) for s in fl.setpoints())
 
 
 def test_arducopter_armed_in_guided_on_the_ground_is_not_guided_until_airborne(tmp_path: Path) -> None:

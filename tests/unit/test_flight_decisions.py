@@ -1,0 +1,204 @@
+"""The daemon's decisions against the simulator's realism, on the virtual clock (issue "one loop").
+
+Moved here from the real-time integration tests (tests/integration/test_daemon_realism.py,
+test_daemon_failsafe.py): each scripts a behaviour in the simulator ([sim] keys, modelled on
+PX4/ArduPilot, sources in sim/) and checks the daemon's answer, but the answer is a decision of
+:class:`~mavguide.link.loop.GuidanceLoop`, not a property of the UDP peer, so it flies through
+:class:`mavguide_sim.flight.VirtualFlight` (the same loop and the same simulation exchanging
+MAVLink bytes over the [sim] link model) in a fraction of the time and with exact timing, and
+the ArduCopter flavour of each comes for a few seconds more.  The real-UDP smoke of each area
+stays in tests/integration.  What the daemon sent and received is read from the flight's tlog.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mavguide import config
+from mavguide.app.replay import read_tlog
+from mavguide.link.codec import MavlinkCodec, mavlink2
+from mavguide_sim.flight import VIRTUAL_EPOCH_S, FlightResult, VirtualFlight
+
+#: the integration tests' flight (tests/integration/daemon_helpers.py BASE_CONFIG): a slow circle
+#: starting 1.5 m above the engage point, the paper's NMPC from the measured state
+BASE: dict[str, Any] = {
+    "controller": {"dt_s": 0.1, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
+    "compensation": {"filter": False, "predict": False},
+    "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 1, "omega": 0.5},
+    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                  "speed": 0.3, "origin": "engage", "duration_s": 10.0},
+    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
+    "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
+}
+PX4_POSCTL = 3 << 16
+ARDU_LOITER = 5
+
+
+def _cfg(over: dict[str, Any], autopilot: str = "px4") -> config.Config:
+    data = {k: dict(v) for k, v in BASE.items()}
+    for k, v in over.items():
+        data.setdefault(k, {}).update(v)
+    data["sim"]["autopilot"] = autopilot
+    return config.from_dict(data)
+
+
+@dataclass(frozen=True, slots=True)
+class Seen:
+    """A message in the flight's tlog: virtual time (s), whether the daemon sent it, the message."""
+
+    t: float
+    sent: bool
+    msg: Any
+
+
+def _messages(out_dir: Path) -> list[Seen]:
+    codec = MavlinkCodec(0, 0)
+    return [Seen(f.t_unix_us / 1e6 - VIRTUAL_EPOCH_S, f.sent, m)
+            for f in read_tlog(out_dir / "flight.tlog") for m in codec.feed(f.data)]
+
+
+def _of(seen: list[Seen], mtype: str, *, sent: bool) -> list[Seen]:
+    return [s for s in seen if s.sent is sent and s.msg.get_type() == mtype]
+
+
+def _zero(sp: Any) -> bool:
+    return bool(sp.vx == 0.0 and sp.vy == 0.0 and sp.vz == 0.0 and sp.yaw_rate == 0.0)
+
+
+def _fly(tmp_path: Path, over: dict[str, Any], autopilot: str = "px4", *,
+         max_time_s: float | None = None, engage: str = "auto") -> tuple[FlightResult, list[Seen]]:
+    # as the daemon without --exit-after-finish (the integration tests' SIGINT): it keeps running
+    # after a failsafe ended the flight, until max_time_s
+    res = VirtualFlight(_cfg(over, autopilot), out_dir=tmp_path, max_time_s=max_time_s, engage=engage,  # type: ignore[arg-type]
+                        exit_after_finish_s=math.inf).run()
+    return res, _messages(tmp_path)
+
+
+def _speed(res: FlightResult, t0: float, t1: float) -> float:
+    """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, over 0.1 s."""
+    rows = [r for r in res.truth if t0 <= r.t_s <= t1]
+    t = np.array([r.t_s for r in rows])
+    x = np.array([r.state[0] for r in rows])
+    y = np.array([r.state[1] for r in rows])
+    k = round(0.1 / float(np.median(np.diff(t))))
+    return float(np.max(np.hypot(x[k:] - x[:-k], y[k:] - y[:-k]) / (t[k:] - t[:-k])))
+
+
+def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path,
+                                                      caplog: pytest.LogCaptureFixture) -> None:
+    """A flagged reset of (3, −2) m at 9 s and an unflagged glitch of 2 m at 15 s (1.5 s).
+    Without the re-anchoring the reset would fly the vehicle 3.6 m at u_max; without the glitch
+    hold it would fly 2 m toward the wrong estimate and back.  ``service.hold_s`` = 2 s covers the
+    glitch: with the integration flight's 1 s the daemon, by its rules, ends the hold in silence
+    before the estimate is back (on the virtual clock every time; the real-time flight passed on
+    its timing)."""
+    over: dict[str, Any] = {
+        "reference": {"duration_s": 40.0}, "service": {"hold_s": 2.0},
+        "sim": {"estimator_events": [[9.0, "reset", 3.0, -2.0, 0.0], [15.0, "glitch", 2.0, 0.0, 0.0]],
+                "glitch_duration_s": 1.5},
+    }
+    caplog.set_level(logging.INFO, logger="mavguide")
+    res, seen = _fly(tmp_path, over, max_time_s=19.0)
+    c = res.summary["companion"]
+    assert c["estimator_resets"] == 1
+    assert "estimator reset" in caplog.text
+    assert "path and obstacles re-anchored" in caplog.text
+    assert c["glitches"] >= 1
+    assert "position estimate back after the glitch" in caplog.text
+    assert any(r.action == "guide" and r.t_wall_s < 9.0 for r in res.records)  # guiding before the reset
+    rows = [r for r in res.records if r.action == "guide" and r.t_ref_s > 5.0]
+    assert rows
+    err_m = max(float(np.linalg.norm(r.x[0:3] - r.x_ref[0:3])) for r in rows)
+    # the vehicle kept flying the path at its speed (0.3 m/s): not toward the reset's offset
+    assert _speed(res, 9.0, 12.0) < 0.6
+    assert _speed(res, 15.0, 16.4) < 0.45
+    assert err_m < 0.5  # converged before the reset (1.5 m climb), and stayed on the path
+    sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert any(not _zero(s.msg) for s in sps if s.t > 17.0)  # guidance went on after both
+
+
+#: ArduCopter streams nothing after a reboot until asked (SRn_* = 0, sim.sr_rates_hz): the first
+#: heartbeat (STABILIZE) reads as a pilot takeover, no telemetry comes to show the new time base,
+#: and the daemon never asks for its intervals again (commanding stopped: safe, but blind)
+ARDU_REBOOT_BLIND = ("after an ArduCopter reboot (SRn_* = 0) no telemetry comes: the daemon takes it for a "
+                     "takeover and never re-requests its intervals")
+
+
+@pytest.mark.parametrize("autopilot", ["px4", pytest.param("ardupilot", marks=pytest.mark.xfail(
+    strict=True, reason=ARDU_REBOOT_BLIND))])
+def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path, autopilot: str,
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    """The autopilot reboots at 12 s (silent 2 s, then time_boot_ms, modes and rates start over):
+    the daemon holds on the silence, recognises the reboot, never commands again, and asks for its
+    telemetry rates again (the reboot reset them to the defaults)."""
+    over: dict[str, Any] = {"reference": {"duration_s": 40.0}, "service": {"hold_s": 6.0},
+                            "sim": {"reboot_at_s": 10.0, "reboot_duration_s": 2.0}}
+    caplog.set_level(logging.INFO, logger="mavguide")
+    res, seen = _fly(tmp_path, over, autopilot, max_time_s=19.0)
+    assert "vehicle rebooted" in caplog.text
+    assert res.summary["companion"]["reboots"] == 1
+    assert res.summary["final_phase"] == "stopped"
+    assert "vehicle rebooted" in res.summary["failsafe_reason"]
+    lpn = _of(seen, "LOCAL_POSITION_NED", sent=False)
+    back = [b.t for a, b in itertools.pairwise(lpn) if b.msg.time_boot_ms < a.msg.time_boot_ms]
+    assert len(back) == 1  # the first telemetry on the new time base
+    t_back = back[0]
+    sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert any(not _zero(s.msg) for s in sps if s.t < 10.0)  # it was guiding before
+    assert not [s for s in sps if s.t > t_back + 0.5 and not _zero(s.msg)], "commanded after the reboot"
+    cmds = _of(seen, "COMMAND_LONG", sent=True)
+    again = [c for c in cmds if c.t > t_back and c.msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert {c.msg.param1 for c in again} >= {30.0, 32.0}
+    # no arm, no mode request, no takeoff: no silent re-engage (intervals and the version only)
+    assert {c.msg.command for c in cmds if c.t > t_back} <= {511, 512}
+
+
+def test_px4_indoors_auto_engage_selects_offboard_then_arms(tmp_path: Path) -> None:
+    """PX4 without a global position (``sim.gps = false``: mocap or optical flow indoors) refuses to
+    arm in Hold (PX4 ``ModeUtil/mode_requirements.cpp``).  The daemon's ``--engage auto`` streams,
+    selects OFFBOARD while disarmed, and only then arms: it flies, and no arm request is refused."""
+    res, seen = _fly(tmp_path, {"reference": {"duration_s": 20.0}, "sim": {"gps": False}}, max_time_s=10.0)
+    cmds = _of(seen, "COMMAND_LONG", sent=True)
+    offboard = [s.t for s in cmds if s.msg.command == 176 and s.msg.param2 == 6.0]
+    arm = [s.t for s in cmds if s.msg.command == 400 and s.msg.param1 == 1.0]
+    assert offboard
+    assert arm
+    assert offboard[0] < arm[0]
+    sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert sps[0].t < offboard[0]  # the stream comes first (OFFBOARD needs it)
+    acks = [(a.msg.command, a.msg.result) for a in _of(seen, "COMMAND_ACK", sent=False)]
+    assert (176, 0) in acks
+    assert (400, 0) in acks
+    assert all(r == 0 for c, r in acks if c == 400)
+    assert any(not _zero(s.msg) for s in sps)
+    assert res.run["steps"] > 0
+
+
+@pytest.mark.parametrize(("autopilot", "mode", "custom_mode"),
+                         [("px4", "POSCTL", PX4_POSCTL), ("ardupilot", "LOITER", ARDU_LOITER)])
+def test_pilot_mode_change_stops_commanding_within_one_tick(tmp_path: Path, autopilot: str, mode: str,
+                                                            custom_mode: int,
+                                                            caplog: pytest.LogCaptureFixture) -> None:
+    """The pilot switches out of OFFBOARD/GUIDED at 12 s: at most the tick already in flight when
+    the heartbeat arrived sends one more setpoint, no command fights the pilot, the mode stays."""
+    caplog.set_level(logging.INFO, logger="mavguide")
+    over = {"sim": {"pilot_mode_events": [[12.0, mode]]}, "reference": {"duration_s": 30.0}}
+    _res, seen = _fly(tmp_path, over, autopilot, max_time_s=15.0)
+    hbs = [s for s in _of(seen, "HEARTBEAT", sent=False) if s.msg.get_srcComponent() == 1]
+    t_hb = next(s.t for s in hbs if s.msg.custom_mode == custom_mode)
+    sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert any(s.t < t_hb and not _zero(s.msg) for s in sps), "was not guiding before the takeover"
+    late = [s for s in sps if s.t > t_hb]
+    assert len(late) <= 1
+    assert not [s for s in _of(seen, "COMMAND_LONG", sent=True) if s.t > t_hb], "the daemon fought the pilot"
+    assert hbs[-1].msg.custom_mode == custom_mode
+    assert f"pilot takeover (mode {mode})" in caplog.text
+    assert math.isfinite(t_hb)
