@@ -610,6 +610,17 @@ class SimConfig:
     downlink_delay_s: float = _r(0.002, "link delay, vehicle -> companion (s)", ge=0.0, le=5.0)
     downlink_jitter_s: float = _r(0.001, "extra uniform delay in [0, jitter], vehicle -> (s)", ge=0.0, le=5.0)
     downlink_loss: float = _r(0.0, "probability a datagram from the vehicle is lost", ge=0.0, le=1.0)
+    baud: int = _r(
+        0, "the companion link is a serial line (a TELEM port, a radio) at this baud rate: baud/10 bytes/s "
+        "each way (8N1), the vehicle's transmit buffer drains at that rate (sim/bandwidth.py); 0 = not a "
+        "serial link (UDP, Ethernet): no byte limit", ge=0, le=12_000_000,
+    )
+    stream_scaling: bool | None = _r(
+        None, "with sim.baud: PX4 scales every stream down to its data rate baud/20 "
+        "(Mavlink::update_rate_mult); false = it does not, and frames that do not fit its buffer are "
+        "dropped; default: on for PX4. ArduPilot never scales: it defers a message until the port has "
+        "room (HAVE_PAYLOAD_SPACE)",
+    )
     burst_good_s: float = _r(
         0.0, "bursty loss (Gilbert-Elliott, both directions): mean time between bursts, exponential (s); "
         "0 = i.i.d. loss only", ge=0.0, le=3600.0,

@@ -52,6 +52,7 @@ from mavguide.link.codec import mavlink2
 from mavguide.link.frames import body_velocity_from_inertial, inertial_velocity_from_body
 from mavguide.link.modes import ARDUCOPTER_MODES, PX4_MODES, Flavour, decode_set_mode, mode_table
 from mavguide_sim import px4, telemetry
+from mavguide_sim.bandwidth import ARDUPILOT_RETRY_S, SerialTx, frame_bytes, px4_rate_mult
 from mavguide_sim.guided import GuidedLimits, GuidedVelocityControl
 from mavguide_sim.mission import MissionServer, MissionStore
 from mavguide_sim.modes import ARDU_ARMABLE, behaviour_table, mode_names
@@ -208,6 +209,11 @@ class Autopilot:
         ))
         self._guided_t: float | None = None  # time of the last GUIDED velocity cycle
         self.schedule = StreamSchedule(cfg, now)
+        #: the serial line's transmit side (``sim.baud`` > 0; set by the simulation): PX4 scales its
+        #: streams to baud / 20, ArduPilot defers a message until it fits (:mod:`mavguide_sim.bandwidth`)
+        self.tx: SerialTx | None = None
+        self.deferred = 0  # ArduPilot: stream messages put off for want of transmit space
+        self.stream_scaling = cfg.stream_scaling if cfg.stream_scaling is not None else self.flavour == "px4"
         #: mission / fence / rally storage (kept across reboots by the simulation) and its protocol
         self.missions = MissionServer(missions if missions is not None else MissionStore(), system_id, now,
                                       home=self._home_global if self.flavour == "ardupilot" else None)
@@ -857,7 +863,20 @@ class Autopilot:
         out: list[Outgoing] = []
         meas = np.asarray(measured, dtype=float)
         self._x = np.asarray(true_state, dtype=float).copy()
+        tx = self.tx
+        if tx is not None and self.flavour == "px4" and self.stream_scaling:
+            # Mavlink::update_rate_mult: _datarate = _baudrate / 20 (MAV_x_RATE 0)
+            streams = ((mid, st.interval_s) for mid, st in self.schedule.streams.items())
+            self.schedule.rate_mult = px4_rate_mult(streams, tx.bytes_per_s * 10.0 / 20.0)
+        room = tx.free_bytes(now) if tx is not None and self.flavour == "ardupilot" else math.inf
         for mid in self.schedule.due(now):
+            if room < math.inf:
+                need = frame_bytes(mid)
+                if need > room:  # HAVE_PAYLOAD_SPACE fails: the message stays due, tried again soon
+                    self.schedule.streams[mid].next_s = now + ARDUPILOT_RETRY_S
+                    self.deferred += 1
+                    continue
+                room -= need
             m = build(mid, self, now, meas)
             if m is not None:
                 out.append(Outgoing(m, "all"))

@@ -112,6 +112,9 @@ class LinkModel:
         Random generator (seeded by the caller).
     burst
         The bursty-loss channel this direction shares with the other one; None: i.i.d. only.
+    bytes_per_s
+        A serial line's byte rate (``sim.baud`` / 10; 0: no limit): a datagram is on the line
+        for its length over this, after the ones before it (its delivery is that much later).
     """
 
     def __init__(
@@ -121,9 +124,12 @@ class LinkModel:
         loss: float,
         rng: np.random.Generator,
         burst: BurstChannel | None = None,
+        bytes_per_s: float = 0.0,
     ) -> None:
-        if delay_s < 0 or jitter_s < 0 or not 0.0 <= loss <= 1.0:
-            raise ValueError("link: delay and jitter must be >= 0 and loss in [0, 1]")
+        if delay_s < 0 or jitter_s < 0 or not 0.0 <= loss <= 1.0 or bytes_per_s < 0:
+            raise ValueError("link: delay, jitter and bytes_per_s must be >= 0 and loss in [0, 1]")
+        self.bytes_per_s = float(bytes_per_s)
+        self._line_free_s = -np.inf  # a serial line: when the last datagram's bytes are out
         self.delay_s, self.jitter_s, self.loss = float(delay_s), float(jitter_s), float(loss)
         self.burst = burst
         self._rng = rng
@@ -135,18 +141,23 @@ class LinkModel:
     @property
     def immediate(self) -> bool:
         """True when the link adds nothing (delivery at once, nothing lost)."""
-        return self.delay_s == 0.0 and self.jitter_s == 0.0 and self.loss == 0.0 and self.burst is None
+        return (self.delay_s == 0.0 and self.jitter_s == 0.0 and self.loss == 0.0 and self.burst is None
+                and self.bytes_per_s == 0.0)
 
-    def schedule(self, now: float) -> float | None:
-        """Delivery time (s, same clock as ``now``) of a datagram sent at ``now``; None if lost."""
+    def schedule(self, now: float, n_bytes: int = 0, extra_s: float = 0.0) -> float | None:
+        """Delivery time (s, same clock as ``now``) of a datagram of ``n_bytes`` sent at ``now``
+        and leaving its sender ``extra_s`` later (s); None if lost."""
         self.sent += 1
+        if self.bytes_per_s > 0.0 and n_bytes > 0:  # on the line after the bytes before it
+            self._line_free_s = max(self._line_free_s, now) + n_bytes / self.bytes_per_s
+            extra_s = max(extra_s, self._line_free_s - now)
         in_burst = self.burst is not None and self.burst.bad(now)
         p = self.burst.bad_loss if in_burst and self.burst is not None else self.loss
         if p > 0.0 and self._rng.random() < p:
             self.lost += 1
             self.lost_in_burst += int(in_burst)
             return None
-        t = now + self.delay_s + (self._rng.random() * self.jitter_s if self.jitter_s > 0 else 0.0)
+        t = now + extra_s + self.delay_s + (self._rng.random() * self.jitter_s if self.jitter_s > 0 else 0.0)
         # in order: never overtakes the previous datagram; strictly later, because the event
         # loop does not keep the order of two callbacks scheduled for the same instant
         t = max(t, self._last_s + _ORDER_EPS_S)
@@ -156,12 +167,15 @@ class LinkModel:
 
 def links_from_config(cfg: SimConfig) -> tuple[LinkModel, LinkModel]:
     """(uplink companion -> vehicle, downlink vehicle -> companion) from ``[sim]``; with
-    ``sim.burst_good_s`` > 0 both share one :class:`BurstChannel`."""
+    ``sim.burst_good_s`` > 0 both share one :class:`BurstChannel`.  With ``sim.baud`` the uplink
+    is a serial line of baud / 10 bytes/s; the downlink's line is the vehicle's transmit buffer
+    (:class:`mavguide_sim.bandwidth.SerialTx`, in the simulation), whose delay each message carries."""
     seeds = np.random.SeedSequence(cfg.seed).spawn(3)  # the first two: the i.i.d. streams of before
     up_rng, down_rng, burst_rng = (np.random.default_rng(s) for s in seeds)
     burst = (BurstChannel(cfg.burst_good_s, cfg.burst_bad_s, cfg.burst_loss, burst_rng)
              if cfg.burst_good_s > 0 else None)
     return (
-        LinkModel(cfg.uplink_delay_s, cfg.uplink_jitter_s, cfg.uplink_loss, up_rng, burst),
+        LinkModel(cfg.uplink_delay_s, cfg.uplink_jitter_s, cfg.uplink_loss, up_rng, burst,
+                  bytes_per_s=cfg.baud / 10.0),
         LinkModel(cfg.downlink_delay_s, cfg.downlink_jitter_s, cfg.downlink_loss, down_rng, burst),
     )

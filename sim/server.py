@@ -144,7 +144,7 @@ class SimServer:
         if self.uplink.immediate:
             self._deliver(data, addr)
             return
-        t = self.uplink.schedule(now)
+        t = self.uplink.schedule(now, len(data))
         if t is not None:
             loop.call_at(t, self._deliver, data, addr)
 
@@ -168,18 +168,19 @@ class SimServer:
             data = self.codec.encode(o.msg)
             if o.to == "reply":
                 if reply_to is not None:
-                    self._transmit(data, reply_to)
+                    self._transmit(data, reply_to, o.delay_s)
                 continue
             for addr in self._destinations():
-                self._transmit(data, addr)
+                self._transmit(data, addr, o.delay_s)
 
-    def _transmit(self, data: bytes, addr: Addr) -> None:
-        """Put one datagram on the downlink (now, later, or never)."""
-        if self.downlink.immediate:
+    def _transmit(self, data: bytes, addr: Addr, delay_s: float = 0.0) -> None:
+        """Put one datagram on the downlink (now, later, or never), ``delay_s`` after now (s: the
+        vehicle's serial transmit queue)."""
+        if self.downlink.immediate and delay_s <= 0.0:
             self._sendto(data, addr)
             return
         loop = asyncio.get_running_loop()
-        t = self.downlink.schedule(loop.time())
+        t = self.downlink.schedule(loop.time(), extra_s=delay_s)
         if t is not None:
             loop.call_at(t, self._sendto, data, addr)
 

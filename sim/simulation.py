@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import collections
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 
 from mavguide.config import Config
 from mavguide_sim.autopilot import Autopilot
+from mavguide_sim.bandwidth import ARDUPILOT_TX_BUFFER_BYTES, PX4_TX_BUFFER_BYTES, SerialTx, frame_bytes_of
 from mavguide_sim.estimator import Estimator
 from mavguide_sim.mission import MissionStore
 from mavguide_sim.telemetry import Outgoing
@@ -121,6 +123,15 @@ class Simulation:
         self.autopilot = Autopilot(sim, system_id=system_id, state0=self.estimator.local(x0), now=now,
                                    ground_z_enu_m=self.estimator.ground_z_enu_m, plant=self.plant,
                                    missions=self.missions)
+        #: ``sim.baud`` > 0: the serial line's transmit side (the vehicle's UART): every message
+        #: leaves through it, in order, at baud / 10 bytes/s (:mod:`mavguide_sim.bandwidth`)
+        self.tx: SerialTx | None = None
+        if sim.baud > 0:
+            self.tx = SerialTx(sim.baud, ARDUPILOT_TX_BUFFER_BYTES if sim.autopilot == "ardupilot"
+                               else PX4_TX_BUFFER_BYTES)
+        self.autopilot.tx = self.tx
+        #: message type -> frames that did not fit the transmit buffer (not sent)
+        self.tx_dropped: collections.Counter[str] = collections.Counter()
         self.t0 = float(now)
         self.steps = 0
         self.on_row = on_row
@@ -157,7 +168,22 @@ class Simulation:
         self._outbox += self._run_steps(now)
         if self.rebooting:
             return []
-        return self.autopilot.handle(msg, now)
+        return self._on_wire(self.autopilot.handle(msg, now), now)
+
+    def _on_wire(self, out: list[Outgoing], now: float) -> list[Outgoing]:
+        """With a serial line: each message through the transmit buffer at ``now``, delayed by its
+        queue and its own bytes, or dropped when it does not fit; else unchanged."""
+        tx = self.tx
+        if tx is None or not out:
+            return out
+        sent = []
+        for o in out:
+            delay = tx.push(frame_bytes_of(o.msg), now)
+            if delay is not None:
+                sent.append(Outgoing(o.msg, o.to, delay))
+            else:  # ArduPilot's streams wait for room (Autopilot.telemetry); the rest is lost here
+                self.tx_dropped[o.msg.get_type()] += 1
+        return sent
 
     def _reboot(self, t_step: float) -> None:
         """Start a reboot: motors stop (a vehicle in the air falls), everything goes silent."""
@@ -178,6 +204,7 @@ class Simulation:
                        ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True, plant=self.plant,
                        missions=self.missions)
         ap._events = []  # the scripted pilot acted on the first boot only
+        ap.tx = self.tx
         self.autopilot = ap
         self.boot_count += 1
         log.warning("autopilot booted (boot %d)", self.boot_count)
@@ -239,9 +266,10 @@ class Simulation:
     def advance(self, now: float) -> list[Outgoing]:
         """Integrate up to ``now`` in fixed steps, then emit the telemetry that is due."""
         out, self._outbox = self._outbox, []
-        out += self._run_steps(now)
+        out = self._on_wire(out + self._run_steps(now), now)  # on the line before the streams
         ap = self.autopilot
         if not self.rebooting and ap.next_due() <= now:
             est = self.estimator
-            out += ap.telemetry(now, est.local(self.vehicle.measure()), est.local(self.vehicle.state))
+            out += self._on_wire(ap.telemetry(now, est.local(self.vehicle.measure()),
+                                              est.local(self.vehicle.state)), now)
         return out

@@ -70,13 +70,18 @@ class StreamSchedule:
         due = [s.next_s for s in self.streams.values() if s.interval_s > 0]
         return min(due) if due else math.inf
 
+    #: PX4's stream rate multiplier (``Mavlink::update_rate_mult``, :mod:`mavguide_sim.bandwidth`):
+    #: every stream but HEARTBEAT comes at interval / rate_mult; 1 without a byte limit
+    rate_mult: float = 1.0
+
     def due(self, now: float) -> list[int]:
-        """Message ids due at ``now`` (one each), their next times advanced."""
+        """Message ids due at ``now`` (one each), their next times advanced (by the interval over
+        :attr:`rate_mult`, HEARTBEAT by its interval: ``MavlinkStream::update``)."""
         out = []
         for mid, st in self.streams.items():
             if st.interval_s <= 0 or st.next_s > now:
                 continue
-            st.next_s += st.interval_s
+            st.next_s += st.interval_s / (1.0 if mid == ID["HEARTBEAT"] else self.rate_mult)
             if st.next_s <= now:  # fell behind (e.g. process stalled): resynchronise
                 st.next_s = now + st.interval_s
             out.append(mid)

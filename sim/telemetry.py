@@ -35,10 +35,12 @@ Msg = Any  # a pymavlink MAVLink_message
 @dataclass(frozen=True, slots=True)
 class Outgoing:
     """A message to send: ``to="reply"`` goes to the sender of what caused it, ``"all"`` to
-    every peer."""
+    every peer; ``delay_s``: it leaves the vehicle this much later (s; a serial line's queue
+    and its own bytes, :class:`mavguide_sim.bandwidth.SerialTx`)."""
 
     msg: Msg
     to: Literal["reply", "all"] = "all"
+    delay_s: float = 0.0
 
 
 @dataclass(slots=True)
