@@ -486,6 +486,12 @@ class ServiceConfig:
         "while it flies GUIDED for us (ArduCopter has no setpoint-loss failsafe); PX4 leaves OFFBOARD itself"
     )
     telemetry_rate_hz: float = _r(50.0, "requested LOCAL_POSITION_NED / ATTITUDE rate", ge=30.0, le=500.0)
+    link_baud: int | None = _r(
+        None, "the serial line's baud rate between the companion and the autopilot when the daemon cannot "
+        "see it (UDP through a radio bridge or a router on a TELEM port; --serial DEVICE:BAUD sets it): "
+        "the requested telemetry rates are fitted to it, with one warning when they had to be lowered "
+        "(mavguide/link/bandwidth.py); unset: not fitted", ge=1200, le=12_000_000,
+    )
     takeoff_alt_m: float = _r(
         1.0, "climb this far before the path starts when engaging on the ground (m): ArduCopter's "
         "NAV_TAKEOFF altitude with --engage auto; PX4 (auto, or the pilot selecting OFFBOARD on the "

@@ -41,7 +41,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -254,6 +254,9 @@ class _Service:
     def __init__(self, cfg: Config, opts: ServiceOptions, progress: Callable[[TickStatus], None] | None,
                  clock: Clock, controller: Controller | None,
                  fallback_controller: Controller | None = None) -> None:
+        if opts.serial is not None and cfg.service.link_baud is None:
+            # the line's rate is known: the requested telemetry rates are fitted to it
+            cfg = replace(cfg, service=replace(cfg.service, link_baud=opts.serial[1]))
         self.cfg = cfg
         self.opts = opts
         self.progress = progress

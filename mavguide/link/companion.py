@@ -81,6 +81,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mavguide.config import ServiceConfig
+from mavguide.link.bandwidth import fit_streams
 from mavguide.link.codec import mavlink2
 from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import CompanionStats
@@ -267,6 +268,8 @@ class Companion:
                                          takeoff_timeout_s=service.takeoff_timeout_s)
         self._climb: NDArray[np.float64] | None = None  # this tick's PX4 takeoff command
         self._now_s = -math.inf  # the tick being decided
+        #: the wanted streams fitted to the link, and what they were fitted for
+        self._fit: tuple[tuple[Autopilot, float, int | None], tuple[WantedStream, ...]] | None = None
         self._on_lost_pending = False  # ArduCopter: request service.on_lost after giving up
         #: COMMAND_LONGs to send with the final setpoint at :meth:`stop` (ArduCopter: on_lost)
         self.stop_commands: tuple[CommandRequest, ...] = ()
@@ -768,8 +771,20 @@ class Companion:
 
     def wanted_streams(self, v: Vehicle) -> tuple[WantedStream, ...]:
         """Every stream the daemon requests from ``v``
-        (:func:`~mavguide.link.stream_watch.wanted_streams`)."""
-        return wanted_streams(v.autopilot, self.cfg.telemetry_rate_hz)
+        (:func:`~mavguide.link.stream_watch.wanted_streams`), at rates that fit
+        ``service.link_baud`` (:func:`~mavguide.link.bandwidth.fit_streams`; said once)."""
+        key = (v.autopilot, self.cfg.telemetry_rate_hz, self.cfg.link_baud)
+        if self._fit is None or self._fit[0] != key:
+            fit = fit_streams(wanted_streams(v.autopilot, self.cfg.telemetry_rate_hz), self.cfg.link_baud,
+                              v.autopilot, self.cfg.state_timeout_s)
+            if fit.warning:
+                self._event("warning", fit.warning)
+            self._fit = (key, fit.streams)
+            # a stream PX4 keeps slower than an accepted request is its rate multiplier's doing (it
+            # has no ground-station override of rates); on ArduPilot only a known slow link says so
+            # (a ground station's REQUEST_DATA_STREAM overrides, and asking again does help there)
+            self.streams.vehicle_limits = v.autopilot is Autopilot.PX4 or self.cfg.link_baud is not None
+        return self._fit[1]
 
     def may_command(self) -> bool:
         """Whether a command computed this tick may still be sent (checked after the solve):

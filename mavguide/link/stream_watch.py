@@ -18,6 +18,11 @@ asking again.
   since) is a blackout, not a slow stream: no request during it, nor in the first window after it;
   and until a heartbeat comes half a window after the newest sample, the windows are judged up to
   that sample, so the first half second of a blackout is no rate drop either.
+- A vehicle that limits a stream itself is not asked again and again (issue 18 item 6): PX4 scales
+  every stream to its data rate on a slow link (``mavlink_main.cpp`` ``Mavlink::update_rate_mult``)
+  and acknowledges the request all the same; ArduPilot sends what its port has room for.  With
+  :attr:`StreamWatch.vehicle_limits`, after :data:`FUTILE_REASSERTS` accepted re-requests in a
+  row that did not bring the rate back, the stream is taken at the rate it comes (one warning).
 - :meth:`StreamWatch.missing` names the wanted streams that have not arrived within their
   window, :meth:`StreamWatch.settled` whether their requests had their chance (answered and a
   window since, refused, or out of tries): the companion refuses to engage without a required
@@ -36,7 +41,8 @@ from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import CompanionStats, Emit
 from mavguide.link.messages import Autopilot, CommandRequest, message_interval_request
 
-__all__ = ["INTERVAL_TRIES", "RATE_WINDOW_S", "StreamWatch", "WantedStream", "interval_key", "wanted_streams"]
+__all__ = ["FUTILE_REASSERTS", "INTERVAL_TRIES", "RATE_WINDOW_S", "StreamWatch", "WantedStream",
+           "interval_key", "wanted_streams"]
 
 #: Shortest window of the telemetry-rate watch (s).
 RATE_WINDOW_S = 1.0
@@ -46,6 +52,9 @@ INTERVAL_TRIES = 5
 ODOMETRY_RATE_HZ = 10.0
 #: The vehicle's estimator health and its landed state (Hz): slow, small messages.
 STATUS_RATE_HZ = 2.0
+#: Accepted re-requests in a row without the rate coming back before a limiting vehicle's rate
+#: is taken as it is (:attr:`StreamWatch.vehicle_limits`).
+FUTILE_REASSERTS = 2
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,6 +139,12 @@ class StreamWatch:
         self._quiet_until_s = -math.inf  # no rate judgement until a window after a silent link
         self._arrivals: dict[int, collections.deque[float]] = {}
         self._last_s: dict[int, float] = {}  # message id -> its newest arrival (s)
+        #: the vehicle itself may keep a stream slower than asked (PX4's rate multiplier on a slow
+        #: link, a full ArduPilot port): re-requests that do not help end (the companion sets it)
+        self.vehicle_limits = False
+        self._futile: dict[int, int] = {}  # message id -> re-requests in a row the rate ignored
+        #: message id -> the rate (Hz) a limiting vehicle keeps it at: not requested again
+        self.limited: dict[int, float] = {}
 
     @staticmethod
     def window_s(stream: WantedStream) -> float:
@@ -198,7 +213,21 @@ class StreamWatch:
             rate = self.rate_hz(s, end_s)
             want = s.rate_hz * self.watch_fraction
             if rate >= want:
+                # back, near the rate asked, and not only the first sample after the ACK
+                if now_s - acked >= 2 * window and rate >= 0.8 * s.rate_hz:
+                    self._futile.pop(s.message_id, None)
                 continue
+            if s.message_id in self.limited:
+                continue
+            if self.vehicle_limits and self._futile.get(s.message_id, 0) >= FUTILE_REASSERTS:
+                self.limited[s.message_id] = rate
+                self._emit("warning", f"{s.name} stays at {rate:.1f} Hz after {FUTILE_REASSERTS} accepted "
+                                      f"SET_MESSAGE_INTERVAL {s.rate_hz:g} Hz: the vehicle limits it (on a "
+                                      "slow link PX4 scales every stream to its data rate, ArduPilot sends "
+                                      "what the port has room for); not requested again (service.link_baud "
+                                      "fits the requests to the link)")
+                continue
+            self._futile[s.message_id] = self._futile.get(s.message_id, 0) + 1
             self.stats.rate_reasserts += 1
             self._asserted_s[s.message_id] = now_s
             self._acked_s.pop(s.message_id, None)
@@ -248,4 +277,6 @@ class StreamWatch:
         self._acked_s.clear()
         self._arrivals.clear()
         self._last_s.clear()
+        self._futile.clear()
+        self.limited.clear()
         self._retry.forget_prefix("interval:")
