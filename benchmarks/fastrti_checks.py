@@ -32,8 +32,8 @@ from mavguide.config import ObstacleConfig, StabilityMode, from_dict
 from mavguide.control.guidance import Guidance
 from mavguide.control.nmpc import Nmpc
 from mavguide.control.reference import build_reference
-from mavguide_sim.runner import GuidanceLoop, Tick, fly, make_plant, run_variant
-from mavguide_sim.scenarios import run_loaded
+from mavguide_sim.flight import VirtualFlight
+from mavguide_sim.scenarios import flight_config, run_loaded, run_variant
 
 CONFIGS = Path(mavguide.configs.__file__).resolve().parent
 SCENARIOS = ("circle", "sinusoid-wind", "obstacle", "gap")
@@ -63,6 +63,24 @@ def scenarios(names: list[str]) -> None:
                     print(f"  {label} / {k}: rti {v:.6g}, fastrti {w:.6g} (rel {rel:.1e})")
 
 
+class Shadow:
+    """The worker's controller: rti (``g``) flies, fastrti (``gf``) solves the same job beside it."""
+
+    def __init__(self, g: Guidance, gf: Guidance) -> None:
+        self.g, self.gf, self.reference = g, gf, g.reference
+        self.worst, self.disagree = 0.0, 0
+
+    def step(self, x: Any, t: float, previous: Any = None, **kw: Any) -> Any:
+        res = self.g.step(x, t, previous, **kw)
+        r = self.gf.step(x, t, previous, **kw)
+        self.disagree += int(r.diag.fallback != res.diag.fallback)
+        self.worst = max(self.worst, float(np.max(np.abs(r.command - res.command))))
+        return res
+
+    def fallback(self, x: Any, t: float, **kw: Any) -> Any:
+        return self.g.fallback(x, t, **kw)
+
+
 def same_tick(names: list[str]) -> None:
     for name in names:
         cfg = cfgmod.load(CONFIGS / f"{name}.toml")
@@ -72,23 +90,9 @@ def same_tick(names: list[str]) -> None:
             c, g = run_variant(_with_solver(cfg, "rti"), run)
             gf = Guidance(_with_solver(c, "fastrti"), stability=run.stability,
                           obstacle_penalty=run.obstacle_penalty)
-            loop = GuidanceLoop(g)
-            worst, disagree = [0.0], [0]
-            step = loop.step
-
-            def shadow(x: Any, t: float, loop: GuidanceLoop = loop, step: Any = step, gf: Guidance = gf,
-                       worst: list[float] = worst, disagree: list[int] = disagree) -> Tick:
-                prev, n = loop._plan, loop._n
-                tick = step(x, t)
-                r = gf.step(x, t, prev, horizon=n)
-                disagree[0] += int(r.diag.fallback != tick.fallback)
-                worst[0] = max(worst[0], float(np.max(np.abs(r.command - tick.command))))
-                return tick
-
-            loop.step = shadow  # type: ignore[method-assign]
-            dt = c.controller.dt_s
-            fly(loop, make_plant(c), dt_s=dt, samples=round(c.reference.duration_s / dt) + 1,
-                reference=g.reference, obstacles=c.obstacles)
+            shadow = Shadow(g, gf)
+            VirtualFlight(flight_config(c), controller=shadow, keep_truth=False).run()
+            worst, disagree = [shadow.worst], [shadow.disagree]
             print(f"{name} / {run.label}: max |Δu| on the same tick {worst[0]:.2e}, "
                   f"fallback disagreements {disagree[0]}")
 

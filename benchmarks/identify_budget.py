@@ -1,21 +1,22 @@
 """Issue 9's circle, in-process: how much of the tracking error the model can remove at all.
 
 The same hidden truth as ``identify_done_when.py`` (K = [1.25, 0.8, 1.4, 0.9], τ = [0.65, 0.4,
-0.3, 0.25] s) behind an 80 ms round trip (:class:`mavguide_sim.linked.LinkedPlant`, the daemon's
-Kalman filter and delay compensation in front of the NMPC: :func:`mavguide_sim.runner.linked_loop`),
+0.3, 0.25] s) behind an 80 ms round trip, through the one loop (the daemon's loop, its Kalman
+filter and delay compensation in front of the NMPC, against the simulator on a virtual clock:
+:func:`mavguide.app.evaluate.fly_linked`'s :func:`~mavguide.app.evaluate.over_link`),
 flown with configs/default.toml's controller and three models: its placeholder, an identified one
 (the numbers of a flight of ``identify_done_when.py``, or ``--identified K… τ…``) and the truth
 itself.  Rows: telemetry noise off / on (σ 0.02 m, 0.03 m/s), ``r_rate_diag`` as shipped / 0,
 and circles: the default (1 m, 0.2 m/s), the paper's section-5.2 circle, and the default radius at
-other speeds (``--speeds``).  No simulator estimator error here (mavguide-sim's ``ekf_noise_pos_m``):
+other speeds (``--speeds``).  No simulator estimator error here (``sim.ekf_noise_pos_m = 0``):
 what is left with noise on is the white telemetry noise fed through the loop.
 
 Usage::
 
     python benchmarks/identify_budget.py [--speeds 0.4 0.6] [--json OUT.json]
 
-Position RMSE (m) of the true state vs the reference over the second half; lag (s, +: behind)
-from the mean along-track error.  About 1 minute.
+Position RMSE (m) of the measured state (guidance.csv's x) vs the reference over the second half;
+lag (s, +: behind) from the mean along-track error.  About 1 minute.
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from mavguide.config import Config, ModelParams, NoiseSpec, load, shipped_configs
-from mavguide_sim.linked import LinkSpec
-from mavguide_sim.runner import RunTrace, fly, linked_loop
+from mavguide.app.evaluate import LinkSpec, over_link
+from mavguide.config import Config, ModelParams, NoiseSpec, RunConfig, load, shipped_configs
+from mavguide_sim.scenarios import RunTrace, run_config
 
 TRUTH = ModelParams(gain=(1.25, 0.8, 1.4, 0.9), tau_s=(0.65, 0.4, 0.3, 0.25))
 #: identified by benchmarks/identify_done_when.py (40 + 40 ms link, noise on), 22:31 UTC run
@@ -64,11 +65,11 @@ def fly_circle(base: Config, model: ModelParams, ref: dict[str, Any], noise: tup
     ctrl = base.controller if r_rate is None else dataclasses.replace(base.controller, r_rate_diag=r_rate)
     cfg = dataclasses.replace(base, model=model, truth=tr_cfg, controller=ctrl,
                               reference=dataclasses.replace(base.reference, **ref))
-    loop, plant, g = linked_loop(cfg, LinkSpec(rtt_s=0.08, telemetry_hz=50.0, solve_s=0.005), seed=seed,
-                                 true_params=TRUTH)
-    dt = cfg.controller.dt_s
-    return budget(fly(loop, plant, dt_s=dt, samples=round(cfg.reference.duration_s / dt) + 1,
-                      reference=g.reference))
+    cfg = dataclasses.replace(cfg, truth=dataclasses.replace(cfg.truth, gain=TRUTH.gain, tau_s=TRUTH.tau_s,
+                                                             seed=seed),
+                              sim=dataclasses.replace(cfg.sim, seed=seed, ekf_noise_pos_m=0.0))
+    cfg = over_link(cfg, LinkSpec(rtt_s=0.08, telemetry_hz=50.0, solve_s=0.005))
+    return budget(run_config(cfg, RunConfig(label="nmpc"), keep_truth=False))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,7 +40,6 @@ __all__ = [
     "Gust",
     "HorizonConfig",
     "IdentifyConfig",
-    "LinkConfig",
     "MissionConfig",
     "ModelParams",
     "NoiseSpec",
@@ -400,28 +399,6 @@ class NoiseSpec:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class LinkConfig:
-    """In-process runs (``mavguide scenario``, ``mavguide sweep``) over a simulated link.
-
-    Off by default (the section-5 scenarios feed the controller the state of the sample instant).
-    On, the run is :class:`mavguide_sim.linked.LinkedPlant` behind the daemon's front end, as
-    ``mavguide evaluate`` flies it: telemetry samples at ``telemetry_hz`` (with ``truth.noise``)
-    reach the controller ``rtt_s/2`` (+ U(0, ``jitter_s``), order kept) after they were taken, with
-    their vehicle timestamps; a command leaves ``solve_s`` after the tick and acts ``rtt_s/2``
-    (+ jitter) + ``truth.actuation_delay_s`` later; ``[compensation]`` (filter, prediction) sits in
-    front of the guidance law, whose N stays at ``controller.horizon`` (no wall-clock adaptation:
-    the run is reproducible).
-    """
-
-    enabled: bool = _r(False, "fly in-process runs over the simulated link (with [compensation], fixed N)")
-    rtt_s: float = _r(0.06, "round trip: telemetry and commands each take rtt/2 (s)", ge=0.0, le=5.0)
-    jitter_s: float = _r(0.0, "extra delay U(0, jitter) of every datagram, each way; order kept (s)",
-                         ge=0.0, le=1.0)
-    telemetry_hz: float = _r(50.0, "telemetry sample rate (Hz)", gt=0.0, le=1000.0)
-    solve_s: float = _r(0.005, "from the tick to the command leaving the companion (s)", ge=0.0, le=1.0)
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
 class TruthConfig:
     """The simulated vehicle's *true* model and disturbances (scenarios and mavguide-sim)."""
 
@@ -439,10 +416,9 @@ class TruthConfig:
     substeps: int = _r(4, "RK4 sub-steps per δ (scenarios) or per physics step (mavguide-sim)", ge=4, le=1000)
     actuation_delay_s: float = _r(
         0.0, "pure delay between a command and its effect on the truth model (s), exact (not rounded to "
-        "the step); 0 = none (mavguide-sim and every in-process run, direct or over [truth.link])",
+        "the step); 0 = none",
         ge=0.0, le=1.0
     )
-    link: LinkConfig = _r(LinkConfig(), "in-process runs over a simulated link ([truth.link])")
 
     def params(self, model: ModelParams) -> ModelParams:
         """The true K, τ given the controller's model."""
@@ -775,6 +751,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "compensation.predict": False,
         "horizon.n_min": 2,
         "horizon.n_max": 50,
+        # the paper's vehicle measures its state exactly (truth.noise is the scenario's own noise):
+        # no simulated estimator error either (the one loop flies the simulator's EKF otherwise)
+        "sim.ekf_noise_pos_m": 0.0,
     },
 }
 
@@ -902,6 +881,11 @@ REMOVED_KEYS: dict[str, str] = {
                             "service.solve_margin_s, one budget for both",
     "estimator": "renamed [compensation] (mavguide's own Kalman filter and delay compensation; the "
                  "vehicle's EKF is not configured here): rename the table, its keys are unchanged",
+    "truth.link": "removed: every in-process run flies the daemon's loop against the simulator over "
+                  "one link model, [sim] uplink_delay_s / downlink_delay_s (rtt/2 each way), "
+                  "uplink_jitter_s / downlink_jitter_s, uplink_loss / downlink_loss, burst_*, with "
+                  "sim.local_position_rate_hz for telemetry_hz and [virtual] solve_time_s for solve_s; "
+                  "delete the table",
     "service.test_faults": "removed: fault injection is not part of a flight config any more (tests "
                            "wrap the worker's controller, tests/faults.py); delete the table",
 }

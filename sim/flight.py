@@ -153,13 +153,17 @@ class VirtualFlight:
         Keep the truth rows in :attr:`FlightResult.truth` (an hour at 100 Hz is 360 000 rows).
     plot
         Render ``flight.png`` into ``out_dir``.
+    keep_solves
+        Keep every solve's (wall time s, solver iterations) in :attr:`solve_log` (the benchmark's).
+    on_row
+        Called with every truth row.
     """
 
     def __init__(self, cfg: Config, *, controller: Controller | None = None,
                  fallback_controller: Controller | None = None, label: str = "flight",
                  out_dir: str | Path | None = None, engage: Literal["pilot", "auto"] = "auto",
                  exit_after_finish_s: float = 0.0, max_time_s: float | None = None,
-                 keep_truth: bool = True, plot: bool = False,
+                 keep_truth: bool = True, plot: bool = False, keep_solves: bool = False,
                  on_row: Callable[[TruthRow], None] | None = None) -> None:
         self.cfg = cfg
         self.now_s = 0.0
@@ -198,6 +202,9 @@ class VirtualFlight:
         self.exit_reason = ""
         self.solves = 0
         self.solve_wall_s = 0.0
+        self.keep_solves = keep_solves
+        #: (wall time s, iterations) of every solve, in order (``keep_solves``)
+        self.solve_log: list[tuple[float, int]] = []
 
     # ------------------------------------------------------------------ bytes
 
@@ -279,6 +286,8 @@ class VirtualFlight:
         wall = time.perf_counter() - t0
         self.solves += 1
         self.solve_wall_s += wall
+        if self.keep_solves:
+            self.solve_log.append((wall, res.diag.iterations if res is not None else 0))
         return res, err, wall
 
     def _finish_tick(self, now: float) -> None:

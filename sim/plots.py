@@ -22,7 +22,7 @@ import numpy as np
 from mavguide.config import Config
 
 if TYPE_CHECKING:
-    from mavguide_sim.runner import RunTrace
+    from mavguide_sim.scenarios import RunTrace
 
 STATE_NAMES = ["x [m]", "y [m]", "z [m]", "ψ [rad]", "u [m/s]", "v [m/s]", "w [m/s]", "r [rad/s]"]
 INPUT_NAMES = ["u_x [m/s]", "u_y [m/s]", "u_z [m/s]", "u_ψ [rad/s]"]

@@ -1,60 +1,236 @@
-"""The paper's section-5 scenarios, closed loop in-process (no sockets, as fast as the machine allows).
+"""The paper's section-5 scenarios, and every in-process run: through the one loop on a virtual clock.
 
 Each scenario is a TOML file in ``configs/`` whose ``[[scenario.runs]]`` list the controllers
-to compare.  A run couples :class:`mavguide.control.guidance.Guidance` (the controller's nominal model)
-with :class:`mavguide_sim.vehicle.TruthVehicle` (true parameters, RK4 sub-steps, gusts, noise) at the
-sampling period δ through the one closed loop :func:`mavguide_sim.runner.fly`, and records one
-trace row per step; :func:`summarize` is :func:`mavguide_sim.runner.summarize`.
+to compare.  A run is one :class:`mavguide_sim.flight.VirtualFlight`: the daemon's own loop
+(:class:`mavguide.link.loop.GuidanceLoop`, ``--engage auto``) against the simulator's own vehicle
+(:class:`mavguide_sim.simulation.Simulation`: the true parameters, gusts, noise of ``[truth]``, the
+autopilot and link of ``[sim]``), the solve's time on the virtual clock from ``[virtual]``.  The
+run's metrics are the daemon's own summary of its records (:func:`mavguide.app.recorder.summarize`
+over the guided ticks: the measured state against the reference at the time it describes).
+
+A scenario's path and obstacles are in the truth frame (``reference.origin = "absolute"``): the
+simulated EKF's origin is put at the truth's origin and the ground at z = 0 for it
+(:func:`flight_config`; the other realism keys of ``[sim]`` stay as configured), and a vehicle
+whose ``truth.initial_state`` is above the ground starts airborne (``sim.start_on_ground = false``).
 
 Outputs in ``out_dir``: ``summary.json`` (per run, under ``"runs"``: rmse_pos_m over the second
 half, rmse_yaw_rad, final_pos_err_m, max_abs_u, min_obstacle_clearance_m, fallback_steps,
 slack_max, solve_ms_p50, solve_ms_p99, horizon_min, horizon_max, steps — other tools read these
-names), ``trace.csv`` and PNG figures like the paper's.
-
-The solve time here is the wall-clock time of the whole guidance step (Python included); it
-feeds Algorithm 1 when a run leaves the horizon adaptive.  Scenario configs fix N as the paper
-does, so their tracking numbers do not depend on the machine.
+names), ``trace.csv`` (the guided ticks of every run), PNG figures like the paper's, and per run
+the daemon's own logs in a folder named after it (``flight.tlog``, ``guidance.csv``,
+``summary.json``, ``truth.csv``).
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
-import time
+import math
+import re
 from collections.abc import Hashable, MutableMapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from mavguide import config as cfgmod
 from mavguide.config import Config, RunConfig
 from mavguide.control.guidance import Guidance
-from mavguide.control.metrics import SUMMARY_KEYS
-from mavguide_sim import runner
-from mavguide_sim.runner import RunTrace, run_variant, summarize
+from mavguide.control.metrics import SUMMARY_KEYS, certificate_summary
+from mavguide.control.metrics import summarize as summarize_arrays
+from mavguide.link.loop import TickRecord
+from mavguide_sim.flight import FlightResult, VirtualFlight
+from mavguide_sim.simulation import TruthRow
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "SUMMARY_KEYS", "RunTrace", "format_table", "run_config", "run_loaded", "run_scenario", "run_variant",
-    "summarize",
+    "SUMMARY_KEYS", "RunTrace", "flight_config", "format_table", "run_config", "run_loaded", "run_scenario",
+    "run_variant", "summarize", "trace_from_flight",
 ]
 
 
+@dataclass(slots=True)
+class RunTrace:
+    """The guided ticks of one run as arrays (one row per guided tick, from its records).
+
+    ``t_s`` the tick's time since the engage (s, the loop clock); ``t_ref_s`` its reference time
+    (the same under ``timing = "clock"``, τ under progress); ``state`` (n, 8) the measured state
+    the tick flew from and ``ref`` (n, 8) the reference at the time it describes (ENU/FLU, the
+    records' ``x`` and ``x_ref``); ``command`` (n, 4) the command sent (FLU); ``solve_ms`` the tick's
+    solve wait (virtual ms); ``wind`` (n, 3) the truth's wind at the tick (ENU m/s; NaN without
+    truth rows); ``progress_s`` θ/v_t and ``rate`` dθ/dt / v_t; ``summary`` the run's summary.json
+    entry (the daemon's own metrics of the same records); ``flight`` what the flight left.
+    """
+
+    label: str
+    t_s: NDArray[np.float64]
+    t_ref_s: NDArray[np.float64]
+    state: NDArray[np.float64]
+    ref: NDArray[np.float64]
+    command: NDArray[np.float64]
+    horizon: NDArray[np.int64]
+    solve_ms: NDArray[np.float64]
+    fallback: NDArray[np.bool_]
+    slack: NDArray[np.float64]
+    lyapunov: NDArray[np.float64]
+    clearance_m: NDArray[np.float64]
+    wind: NDArray[np.float64]
+    status: list[str]
+    cert_bound: NDArray[np.float64]
+    cert_scale: NDArray[np.float64]
+    cert_v1: NDArray[np.float64]
+    progress_s: NDArray[np.float64]
+    rate: NDArray[np.float64]
+    contouring_m: NDArray[np.float64]
+    lag_m: NDArray[np.float64]
+    timing: str
+    speed: float
+    summary: dict[str, Any]
+    flight: FlightResult | None = None
+
+
+def _slug(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("_") or "run"
+
+
+def _run_overrides(cfg: Config, run: RunConfig) -> Config:
+    """The configuration of one ``[[scenario.runs]]`` entry (its overrides applied)."""
+    ref = cfg.reference if run.speed is None else dataclasses.replace(cfg.reference, speed=run.speed)
+    ctrl = cfg.controller if run.horizon is None else dataclasses.replace(cfg.controller, horizon=run.horizon)
+    if run.r_rate_diag is not None:
+        ctrl = dataclasses.replace(ctrl, r_rate_diag=run.r_rate_diag)
+    hz = cfg.horizon
+    if run.horizon is not None:
+        hz = dataclasses.replace(hz, adaptive=False, n_min=min(hz.n_min, run.horizon),
+                                 n_max=max(hz.n_max, run.horizon))
+    return dataclasses.replace(cfg, reference=ref, controller=ctrl, horizon=hz)
+
+
+def run_variant(cfg: Config, run: RunConfig, *, cache: MutableMapping[Hashable, Guidance] | None = None
+                ) -> tuple[Config, Guidance]:
+    """The configuration of one run (overrides applied) and its guidance law (the worker's).
+
+    With ``cache`` a guidance law (and its built CasADi solvers) is reused for every run whose
+    controller side (model, controller, horizon, reference, obstacles, the run's switches) is
+    equal; only the true vehicle may differ between such runs (``Guidance.step`` keeps no state
+    between calls: the warm start and N are the loop's).
+    """
+    c = _run_overrides(cfg, run)
+    key = (c.model, c.controller, c.horizon, c.reference, c.obstacles, run.controller,
+           run.stability, run.obstacle_penalty)
+    g = cache.get(key) if cache is not None else None
+    if g is None:
+        g = Guidance(c, controller=run.controller, stability=run.stability,
+                     obstacle_penalty=run.obstacle_penalty)
+        if cache is not None:
+            cache[key] = g
+    return c, g
+
+
+def flight_config(cfg: Config, duration_s: float | None = None) -> Config:
+    """``cfg`` as an in-process run flies it: ``reference.duration_s`` = ``duration_s`` when
+    given; ``reference.origin = "absolute"``: the simulated EKF's origin at the truth's origin and
+    the ground at z = 0 (``sim.origin_offset_m``, ``sim.ground_z_m``), so the path and obstacles
+    are where the truth is; airborne start when ``truth.initial_state`` is above the ground."""
+    ref = cfg.reference if duration_s is None else dataclasses.replace(cfg.reference, duration_s=duration_s)
+    sim = cfg.sim
+    if ref.origin == "absolute":
+        sim = dataclasses.replace(sim, origin_offset_m=(0.0, 0.0), ground_z_m=0.0)
+    if cfg.truth.initial_state[2] > 0.05:
+        sim = dataclasses.replace(sim, start_on_ground=False)
+    return dataclasses.replace(cfg, reference=ref, sim=sim)
+
+
 def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
-               cache: MutableMapping[Hashable, Guidance] | None = None) -> RunTrace:
-    """Fly one run of a scenario in-process and return its trace; each step is timed with
-    :func:`time.perf_counter` (solve_ms, Algorithm 1).  See :func:`mavguide_sim.runner.run_config`."""
-    return runner.run_config(cfg, run, duration_s, clock=time.perf_counter, cache=cache)
+               cache: MutableMapping[Hashable, Guidance] | None = None,
+               out_dir: str | Path | None = None, keep_truth: bool = True) -> RunTrace:
+    """Fly one run of a scenario through the one loop and return its trace.
+
+    ``duration_s``: the reference's duration instead of ``reference.duration_s``; ``cache`` see
+    :func:`run_variant`; ``out_dir``: write the daemon's logs there.  ``run.controller = "lbsc"``
+    flies ``controller.law = "lbsc"`` (h(x) on the loop, no solves).
+    """
+    c, g = run_variant(cfg, run, cache=cache)
+    c = flight_config(c, duration_s)
+    if run.controller == "lbsc":
+        c = dataclasses.replace(c, controller=dataclasses.replace(c.controller, law="lbsc"))
+    result = VirtualFlight(c, controller=g, label=run.label, out_dir=out_dir, keep_truth=keep_truth).run()
+    return trace_from_flight(result, c, run.label)
+
+
+def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace:
+    """The guided ticks of a flight as a :class:`RunTrace` (its summary the flight's own)."""
+    g: list[TickRecord] = [r for r in result.records if r.action == "guide"]
+
+    def arr(vals: Sequence[Any], width: int | None = None) -> NDArray[np.float64]:
+        a = np.asarray(vals, dtype=float)
+        return a.reshape(-1, width) if width else a.reshape(-1)
+
+    speed = cfg.reference.speed
+    # the engage on the loop clock: under the clock the first guided tick's t_ref_s is its time
+    # since the engage; under progress τ starts at rest there (τ ≈ 0)
+    engaged = g[0].t_wall_s - g[0].t_ref_s if g else 0.0
+    wind = np.full((len(g), 3), math.nan)
+    if result.truth:
+        rows: list[TruthRow] = result.truth
+        dt = rows[0].t_s if rows[0].t_s > 0 else 1.0
+        for k, r in enumerate(g):
+            i = min(max(round(r.t_wall_s / dt) - 1, 0), len(rows) - 1)
+            wind[k] = rows[i].wind_enu_m_s
+    theta = arr([r.theta for r in g])
+    v_theta = arr([r.v_theta for r in g])
+    run = dict(result.run)
+    lyap, bound = arr([r.lyapunov for r in g]), arr([r.cert_bound for r in g])
+    run.update(certificate_summary(arr([r.t_ref_s for r in g]), lyap, bound, arr([r.cert_v1 for r in g]),
+                                   arr([r.cert_scale for r in g])))
+    run["controller"] = cfg.controller.law
+    run["timing"] = cfg.reference.timing
+    run["exit_reason"] = result.exit_reason
+    return RunTrace(
+        label=label, t_s=arr([r.t_wall_s - engaged for r in g]), t_ref_s=arr([r.t_ref_s for r in g]),
+        state=arr([r.x for r in g], 8),
+        ref=arr([r.x_ref for r in g], 8), command=arr([r.u for r in g], 4),
+        horizon=np.asarray([r.horizon for r in g], dtype=np.int64),
+        solve_ms=arr([r.solve_wait_ms for r in g]), fallback=np.asarray([r.fallback for r in g], dtype=bool),
+        slack=arr([r.slack if math.isfinite(r.slack) else 0.0 for r in g]),
+        lyapunov=arr([r.lyapunov for r in g]),
+        clearance_m=arr([math.nan if r.clearance_m is None else r.clearance_m for r in g]), wind=wind,
+        status=[r.status for r in g], cert_bound=arr([r.cert_bound for r in g]),
+        cert_scale=arr([r.cert_scale for r in g]), cert_v1=arr([r.cert_v1 for r in g]),
+        progress_s=theta / speed, rate=v_theta / speed,
+        contouring_m=arr([r.contouring_m for r in g]), lag_m=arr([r.lag_m for r in g]),
+        timing=cfg.reference.timing, speed=speed, summary=run, flight=result)
+
+
+def summarize(tr: RunTrace) -> dict[str, Any]:
+    """The summary.json entry of one run: the daemon's own summary of its guided ticks
+    (:func:`mavguide.app.recorder.summarize`: :data:`SUMMARY_KEYS` plus extras) with
+    ``controller``, ``timing`` and ``exit_reason``.  ``fallback_steps`` counts NMPC ticks that flew
+    h(x); a pure LBSC run reports 0."""
+    out = dict(tr.summary)
+    # the recorder's definition (mavguide.control.metrics.summarize) over the trace's arrays, which
+    # are the guided records' own: the same numbers, and an edited trace is summarised as edited
+    out.update(summarize_arrays(tr.t_ref_s, tr.state, tr.ref, tr.command, fallback=tr.fallback,
+                                slack=tr.slack, clearance_m=tr.clearance_m, solve_ms=tr.solve_ms,
+                                horizon=tr.horizon,
+                                label=tr.label))
+    if out.get("controller") == "lbsc":
+        out["fallback_steps"] = 0
+    return out
 
 
 def write_trace(traces: Sequence[RunTrace], path: Path) -> None:
-    """trace.csv: one row per step and run."""
+    """trace.csv: one row per guided tick and run."""
     names = ["x", "y", "z", "psi", "u", "v", "w", "r"]
     header = (["label", "t_s"] + [f"{n}" for n in names] + [f"{n}_ref" for n in names]
               + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_ms", "fallback", "slack",
-                 "lyapunov", "lyapunov_rate", "clearance_m", "wind_x", "wind_y", "wind_z", "status",
-                 "cert_bound", "cert_v1", "cert_scale"])
+                 "lyapunov", "clearance_m", "wind_x", "wind_y", "wind_z", "status",
+                 "cert_bound", "cert_scale"])
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
@@ -65,10 +241,9 @@ def write_trace(traces: Sequence[RunTrace], path: Path) -> None:
                     + [f"{v:.6g}" for v in tr.state[i]] + [f"{v:.6g}" for v in tr.ref[i]]
                     + [f"{v:.6g}" for v in tr.command[i]]
                     + [int(tr.horizon[i]), f"{tr.solve_ms[i]:.4f}", int(tr.fallback[i]), f"{tr.slack[i]:.4g}",
-                       f"{tr.lyapunov[i]:.6g}", f"{tr.lyapunov_rate[i]:.6g}", f"{tr.clearance_m[i]:.4g}"]
+                       f"{tr.lyapunov[i]:.6g}", f"{tr.clearance_m[i]:.4g}"]
                     + [f"{v:.4g}" for v in tr.wind[i]] + [tr.status[i]]
-                    + ([f"{tr.cert_bound[i]:.6g}", f"{tr.cert_v1[i]:.6g}", f"{tr.cert_scale[i]:.4g}"]
-                       if tr.cert_bound.size == tr.t_s.size else ["", "", ""])
+                    + [f"{tr.cert_bound[i]:.6g}", f"{tr.cert_scale[i]:.4g}"]
                 )
 
 
@@ -88,7 +263,7 @@ def run_loaded(cfg: Config, out_dir: str | Path, *, duration_s: float | None = N
     traces = []
     for run in runs:
         log.info("scenario %s: run %s", cfg.scenario.name, run.label)
-        traces.append(run_config(cfg, run, duration_s))
+        traces.append(run_config(cfg, run, duration_s, out_dir=out / _slug(run.label)))
     summary = {
         "scenario": cfg.scenario.name,
         "config": cfg.source,

@@ -9,7 +9,7 @@ Differences from the controller's model, all deliberate and seeded:
 - optional pure actuation delay (``actuation_delay_s``): a command acts exactly that long after
   it was given, a FIFO by time (a step is split where a queued command falls due, so the delay
   is not rounded to the step); the vehicle's own setpoint-to-response latency, used by
-  ``mavguide-sim``, the in-process runs (direct and over ``[truth.link]``) and ``identify``.
+  ``mavguide-sim``, the in-process runs (:mod:`mavguide_sim.flight`) and ``identify``.
 
 Pure: time is an argument, never read from a clock.  ENU/FLU frame as in ``mavguide.control.model``.
 """

@@ -1,11 +1,14 @@
 """Solve-time benchmark of the guidance step on the circle scenario (issue 2, "Benchmark").
 
-A closed loop of ``--steps`` control steps (default 600, δ = 0.1 s: 60 s of flight) on
-``configs/circle.toml``: :class:`mavguide.control.guidance.Guidance` as the controller and
-:class:`mavguide_sim.vehicle.TruthVehicle` (the scenario's true parameters, RK4 sub-steps) as the plant,
-the one closed loop :func:`mavguide_sim.runner.fly` with a fixed horizon N.  The time of the FULL
-guidance step ``g.step(x, t, plan, horizon=N)`` is taken with :func:`time.perf_counter`
-(Python overhead, warm start, diagnostics included) after a short warm-up that is excluded.
+A closed loop of ``--steps`` guided control ticks (default 600, δ = 0.1 s: 60 s of flight) on
+``configs/circle.toml`` (without gusts or noise) through the one loop
+(:class:`mavguide_sim.flight.VirtualFlight`: the daemon's loop against the simulator on a virtual
+clock) with a fixed horizon N; the controller is the worker's (:class:`mavguide.control.guidance.Guidance`
+with the solver of the key, or do-mpc behind the same contract); every solve takes the same fixed
+virtual time (``virtual.solve_time = "fixed"``), so the solvers' tracking is compared on one
+timing, and its wall time is what the table reports.  The time of the FULL worker job (``run_job``: ``g.step(x, t, plan, horizon=N, ...)``,
+Python overhead, warm start, diagnostics included) is taken with :func:`time.perf_counter`; the
+first ticks of each flight are a warm-up, excluded.
 
 Solvers (``--solvers``):
 
@@ -50,7 +53,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -59,13 +62,12 @@ from numpy.typing import NDArray
 import mavguide.configs
 from mavguide import config as cfgmod
 from mavguide.config import Config, StabilityMode
-from mavguide.control.guidance import Guidance
+from mavguide.control.guidance import Diagnostics, Guidance, StepResult
 from mavguide.control.model import NU, NX, dynamics
-from mavguide.control.progress import ProgressClock
 from mavguide.control.reference import Reference, build_reference
-from mavguide_sim.runner import LoopController, Tick, fly, make_plant
-from mavguide_sim.runner import summarize as summarize_run
-from mavguide_sim.vehicle import TruthVehicle
+from mavguide.link.loop import Controller
+from mavguide_sim.flight import VirtualFlight
+from mavguide_sim.scenarios import flight_config
 
 __all__ = ["RunResult", "main", "run_benchmark"]
 
@@ -105,54 +107,33 @@ NO_7E_NOTE = (
 # --------------------------------------------------------------------------- controllers
 
 
-class Controller(LoopController, Protocol):
-    """One controller of the benchmark loop: a :class:`mavguide_sim.runner.LoopController` whose
-    ``Tick.solve_s`` is the timed wall time of its step, with a label and its build time."""
+@dataclass(slots=True)
+class BenchController:
+    """One controller of the benchmark: the worker's controller (the loop's
+    :class:`~mavguide.link.loop.Controller` contract), its label, its build time (s) and the
+    configuration it flies (its solver, its fixed N)."""
 
+    key: str
     label: str
+    controller: Controller
+    cfg: Config
     build_s: float
 
 
-class GuidanceController:
-    """mavguide's guidance step ``Guidance.step`` with a fixed horizon (the thing measured)."""
-
-    def __init__(self, cfg: Config, solver: str, horizon: int, *, stability: StabilityMode | None,
-                 label: str) -> None:
-        c = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver))  # type: ignore[arg-type]
-        self.label = label
-        self.horizon = horizon
-        t0 = time.perf_counter()
-        self.guidance = Guidance(c, stability=stability)
-        assert self.guidance.nmpc is not None
-        self.guidance.nmpc.built(horizon)  # build (and cache) the solver outside the timing
-        self.build_s = time.perf_counter() - t0
-        self._plan: Any = None
-        # reference.timing = "progress": τ and its rate carried as the runner does (untimed)
-        self.progress = ProgressClock(c.reference.timing, c.reference.duration_s)
-
-    def reset(self, x0: NDArray[np.float64]) -> None:
-        """Start without a previous plan (the first step rolls out h(x) as its guess)."""
-        self._plan = None
-        self.progress.reset()
-
-    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
-        """One timed ``g.step(x, t, plan, horizon=N)`` (progress timing: at τ with the last rate)."""
-        pc = self.progress
-        if pc.progress:
-            tau, rate = pc.tau(t_s), pc.rate
-            t0 = time.perf_counter()
-            res = self.guidance.step(x, tau, self._plan, horizon=self.horizon, rate_prev=rate)
-            elapsed = time.perf_counter() - t0
-            pc.set_rate(t_s, res.rate)
-        else:
-            t0 = time.perf_counter()
-            res = self.guidance.step(x, t_s, self._plan, horizon=self.horizon)
-            elapsed = time.perf_counter() - t0
-        self._plan = res.plan
-        d = res.diag
-        return Tick(command=res.command, horizon=self.horizon, fallback=d.fallback, slack=d.slack,
-                    status=d.status, iterations=d.iterations, solve_s=elapsed,
-                    progress_s=pc.tau(t_s) if pc.progress else math.nan, rate=res.rate)
+def guidance_controller(cfg: Config, solver: str, horizon: int, *, stability: StabilityMode | None,
+                        key: str) -> BenchController:
+    """mavguide's ``Guidance`` with ``solver`` at the fixed horizon ``horizon``, its solver built
+    (and cached) outside the timing."""
+    c = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, solver=solver,  # type: ignore[arg-type]
+                                                                horizon=horizon),
+                            horizon=dataclasses.replace(cfg.horizon, adaptive=False,
+                                                        n_min=min(cfg.horizon.n_min, horizon),
+                                                        n_max=max(cfg.horizon.n_max, horizon)))
+    t0 = time.perf_counter()
+    g = Guidance(c, stability=stability)
+    assert g.nmpc is not None
+    g.nmpc.built(horizon)
+    return BenchController(key, LABELS[key], g, c, time.perf_counter() - t0)
 
 
 def import_do_mpc() -> Any | None:
@@ -223,6 +204,7 @@ class DoMpcController:
             warnings.simplefilter("ignore", FutureWarning)
             mpc.setup()
         self.mpc = mpc
+        self._fresh = True  # reset on the first step of a flight
         self.build_s = time.perf_counter() - t0
 
     def reset(self, x0: NDArray[np.float64]) -> None:
@@ -231,13 +213,18 @@ class DoMpcController:
         self.mpc.x0 = x0.reshape(NX, 1)
         self.mpc.u0 = np.zeros((NU, 1))
         self.mpc.set_initial_guess()
+        self._fresh = False
 
-    def step(self, x: NDArray[np.float64], t_s: float) -> Tick:
-        """One timed ``mpc.make_step(x)``."""
+    def step(self, x: Any, t_s: float, previous: Any = None, *, horizon: int | None = None,
+             u_prev: Any = None, params: Any = None) -> StepResult:
+        """``mpc.make_step(x)`` as the worker's job (the loop's contract; do-mpc keeps its own
+        warm start: ``previous``, ``u_prev`` and ``params`` are not used); a failed solve is the
+        loop's fallback (h(x))."""
+        xm = np.asarray(x, float).reshape(NX)
+        if self._fresh:
+            self.reset(xm)
         self._t_now = t_s
-        t0 = time.perf_counter()
-        u = self.mpc.make_step(x.reshape(NX, 1))
-        elapsed = time.perf_counter() - t0
+        u = self.mpc.make_step(xm.reshape(NX, 1))
         stats = self.mpc.solver_stats
         status = str(stats.get("return_status", ""))
         ok = bool(stats.get("success")) or status in (
@@ -245,8 +232,16 @@ class DoMpcController:
         u = np.asarray(u, float).reshape(NU)
         if not np.all(np.isfinite(u)):
             u, ok = np.zeros(NU), False
-        return Tick(command=u, horizon=self.horizon, fallback=not ok, status=status,
-                    iterations=int(stats.get("iter_count", 0)), solve_s=elapsed)
+        nan = math.nan
+        return StepResult(u, None, Diagnostics(
+            t_s=t_s, status=status, fallback=not ok, horizon=self.horizon,
+            iterations=int(stats.get("iter_count", 0)), t_p_s=nan, slack=nan, lyapunov=nan,
+            lyapunov_rate=nan, contraction=nan, clearance_m=None, reason="" if ok else f"do-mpc {status}"))
+
+    def fallback(self, x: Any, t_s: float, *, status: str = "lbsc", reason: str = "", horizon: int = 0,
+                 params: Any = None) -> StepResult:
+        """Not used: the loop flies its own h(x)."""
+        raise NotImplementedError
 
 
 # --------------------------------------------------------------------------- the loop
@@ -276,37 +271,50 @@ class RunResult:
                 "max_ms": float(np.max(self.step_ms)), "mean_ms": float(np.mean(self.step_ms))}
 
 
-def _vehicle(cfg: Config) -> TruthVehicle:
-    """The circle's true vehicle without gusts or noise (the benchmark times the controller)."""
-    return make_plant(cfg, disturbances=False)
+def bench_config(cfg: Config, steps: int) -> Config:
+    """The benchmark's flight: ``cfg`` without gusts or noise (the benchmark times the controller),
+    ``steps`` guided ticks (the reference's duration), every solve the same fixed virtual time (the
+    solvers fly one timing; their wall times are measured beside it)."""
+    truth = dataclasses.replace(cfg.truth, gusts=(), noise=cfgmod.NoiseSpec())
+    ref = dataclasses.replace(cfg.reference, duration_s=steps * cfg.controller.dt_s)
+    virtual = dataclasses.replace(cfg.virtual, solve_time="fixed")
+    return flight_config(dataclasses.replace(cfg, truth=truth, reference=ref, virtual=virtual))
 
 
-def closed_loop(ctrl: Controller, cfg: Config, reference: Reference, steps: int,
+def closed_loop(ctrl: BenchController, steps: int,
                 warmup_steps: int = WARMUP_STEPS) -> tuple[NDArray[np.float64], float, int, float]:
-    """Run ``warmup_steps`` (discarded), then ``steps`` timed steps from the scenario's start,
-    both through the one closed loop :func:`mavguide_sim.runner.fly`.
+    """Fly ``warmup_steps + steps`` guided ticks through the one loop; the first ``warmup_steps``
+    solves are not timed results.
 
-    Returns (step times in ms, position RMSE over the second half in m, failed steps,
-    mean iterations).
+    Returns (the timed solves' wall times in ms, position RMSE over the second half in m, guided
+    ticks that flew h(x), mean iterations of the timed solves).
     """
-    dt = cfg.controller.dt_s
-    fly(ctrl, _vehicle(cfg), dt_s=dt, samples=warmup_steps, reference=reference)
+    c = bench_config(ctrl.cfg, steps + warmup_steps)
+    if isinstance(ctrl.controller, DoMpcController):
+        ctrl.controller._fresh = True
     gc.collect()
-    tr = fly(ctrl, _vehicle(cfg), dt_s=dt, samples=steps, reference=reference, label=ctrl.label)
-    s = summarize_run(tr)
-    return tr.solve_ms, float(s["rmse_pos_m"]), int(np.sum(tr.fallback)), float(np.mean(tr.iterations))
+    flight = VirtualFlight(c, controller=ctrl.controller, label=ctrl.label, keep_truth=False,
+                           keep_solves=True)
+    res = flight.run()
+    log = flight.solve_log[warmup_steps:]
+    ms = np.array([w * 1e3 for w, _ in log]) if log else np.array([math.nan])
+    iters = float(np.mean([i for _, i in log])) if log else math.nan
+    return ms, float(res.run["rmse_pos_m"] or math.nan), int(res.run["fallback_steps"] or 0), iters
 
 
-def make_controller(key: str, cfg: Config, horizon: int, reference: Reference, do_mpc: Any) -> Controller:
+def make_controller(key: str, cfg: Config, horizon: int, reference: Reference,
+                    do_mpc: Any) -> BenchController:
     """The controller of a solver key (see :data:`SOLVERS`)."""
     if key == "do-mpc":
-        return DoMpcController(cfg, horizon, reference, do_mpc)
+        c = dataclasses.replace(cfg, horizon=dataclasses.replace(cfg.horizon, adaptive=False),
+                                controller=dataclasses.replace(cfg.controller, horizon=horizon))
+        d = DoMpcController(c, horizon, reference, do_mpc)
+        return BenchController(key, d.label, d, c, d.build_s)
     if key in ("rti-no7e", "fastrti-no7e"):
-        return GuidanceController(cfg, key.removesuffix("-no7e"), horizon, stability="off", label=LABELS[key])
+        return guidance_controller(cfg, key.removesuffix("-no7e"), horizon, stability="off", key=key)
     if key in ("rti-paper", "fastrti-paper"):
-        return GuidanceController(cfg, key.removesuffix("-paper"), horizon, stability="paper",
-                                  label=LABELS[key])
-    return GuidanceController(cfg, key, horizon, stability=None, label=LABELS[key])
+        return guidance_controller(cfg, key.removesuffix("-paper"), horizon, stability="paper", key=key)
+    return guidance_controller(cfg, key, horizon, stability=None, key=key)
 
 
 def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], steps: int, *,
@@ -329,7 +337,7 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
         else:
             notes.append(NO_7E_NOTE)
     reference = build_reference(cfg.reference)
-    plan: list[tuple[int, str, Controller, int, list[str]]] = []
+    plan: list[tuple[int, str, BenchController, int, list[str]]] = []
     big = any(n > BIG_N for n in horizons)
     skipped = sorted({k for k in solvers if k in (*SLOW, "sqp")} if big else set())
     if skipped:
@@ -345,7 +353,7 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
             if n_steps < steps:
                 run_notes.append(f"{ctrl.label} N = {n}: {n_steps} steps instead of {steps} (--slow-steps)")
             # a rough guard on the total time: estimate from a few untimed steps
-            probe = _probe_ms(ctrl, cfg)
+            probe = _probe_ms(ctrl)
             if probe * 1e-3 * n_steps > run_cap_s:
                 capped = max(100, int(run_cap_s / (probe * 1e-3)))
                 if capped < n_steps:
@@ -363,7 +371,7 @@ def run_benchmark(cfg: Config, solvers: Sequence[str], horizons: Sequence[int], 
             for n_, key, ctrl, n_steps, run_notes in plan:
                 if n_ != n:
                     continue
-                ms, rmse, failed, iters = closed_loop(ctrl, cfg, reference, n_steps)
+                ms, rmse, failed, iters = closed_loop(ctrl, n_steps)
                 res = RunResult(key=key, label=ctrl.label, horizon=n, steps=n_steps,
                                 warmup_steps=WARMUP_STEPS, build_s=ctrl.build_s, step_ms=ms,
                                 rmse_pos_m=rmse, failed_steps=failed,
@@ -449,11 +457,14 @@ class AcadosAnchor:
         return rows, ""
 
 
-def _probe_ms(ctrl: Controller, cfg: Config, k: int = 3) -> float:
-    """Median wall time (ms) of ``k`` untimed steps from the start (also a first warm-up)."""
-    ref = build_reference(cfg.reference)
-    tr = fly(ctrl, _vehicle(cfg), dt_s=cfg.controller.dt_s, samples=k, reference=ref)
-    return float(np.median(tr.solve_ms))
+def _probe_ms(ctrl: BenchController, k: int = 3) -> float:
+    """Median wall time (ms) of the first ``k`` solves of a short flight (also a first warm-up)."""
+    flight = VirtualFlight(bench_config(ctrl.cfg, k), controller=ctrl.controller, keep_truth=False,
+                           keep_solves=True)
+    if isinstance(ctrl.controller, DoMpcController):
+        ctrl.controller._fresh = True
+    flight.run()
+    return float(np.median([w * 1e3 for w, _ in flight.solve_log])) if flight.solve_log else math.nan
 
 
 # --------------------------------------------------------------------------- report

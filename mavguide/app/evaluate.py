@@ -19,11 +19,10 @@ Three commands (seeded, so every number repeats exactly):
   daemon default against LBSC and the paper's settings, and each cell judged against the goal
   (:mod:`mavguide.app.evaluate_grid`): a table and a heat map.
 
-The link (:class:`mavguide_sim.linked.LinkedPlant`) is what the daemon lives with, in-process:
-telemetry samples at ``telemetry_hz`` reach the controller ``rtt/2`` after they were taken (with
-their vehicle timestamps), a command leaves ``solve_s`` after the tick and acts on the vehicle
-``rtt/2`` plus the vehicle's own actuation delay later; the runner's loop flies it
-(:func:`mavguide_sim.runner.fly`).  Physics: :class:`mavguide_sim.vehicle.TruthVehicle`.
+Every run is the one loop (:class:`mavguide_sim.flight.VirtualFlight`): the daemon's loop
+against the simulator on a virtual clock, over the simulator's link with ``rtt/2`` each way
+(``[sim]`` ``uplink_delay_s`` / ``downlink_delay_s``, no jitter), LOCAL_POSITION_NED at
+``telemetry_hz``, every solve ``solve_s`` long on the virtual clock (``[virtual]``).
 This is an evaluation harness (numbers for the README and the closing note), not a test.
 """
 
@@ -35,6 +34,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -42,34 +42,51 @@ import numpy as np
 import mavguide.configs
 from mavguide import config as cfgmod
 from mavguide.config import Config, ModelParams, NoiseSpec
-from mavguide.control.metrics import summarize
 from mavguide.control.reference import validate_config
-from mavguide_sim import runner
-from mavguide_sim.linked import LinkSpec
+from mavguide_sim import scenarios
 
-__all__ = ["LinkSpec", "fly_linked", "main", "noise_delay_table", "stability_table"]
+__all__ = ["LinkSpec", "fly_linked", "main", "noise_delay_table", "over_link", "stability_table"]
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """The evaluation's link (s, Hz): a round trip ``rtt_s`` (half each way), telemetry at
+    ``telemetry_hz``, every solve ``solve_s`` long (:func:`over_link` puts it into a config)."""
+
+    rtt_s: float = 0.06
+    telemetry_hz: float = 50.0
+    solve_s: float = 0.005
+
 
 DEFAULT_LINK = LinkSpec()  # 60 ms round trip, 50 Hz telemetry, 5 ms solve
+
+
+def over_link(cfg: Config, link: LinkSpec) -> Config:
+    """``cfg`` flown over ``link``: ``[sim]`` delays rtt/2 each way without jitter,
+    LOCAL_POSITION_NED at ``telemetry_hz``, ``[virtual]`` fixed ``solve_s``."""
+    half = 0.5 * link.rtt_s
+    sim = dataclasses.replace(cfg.sim, uplink_delay_s=half, downlink_delay_s=half, uplink_jitter_s=0.0,
+                              downlink_jitter_s=0.0, local_position_rate_hz=link.telemetry_hz)
+    virtual = dataclasses.replace(cfg.virtual, solve_time="fixed", solve_time_s=link.solve_s)
+    return dataclasses.replace(cfg, sim=sim, virtual=virtual)
 CONVERGED_M = 0.15  # "converged": final position error below this (m)
 
 
 def fly_linked(cfg: Config, *, controller: str = "nmpc", link: LinkSpec = DEFAULT_LINK, seed: int = 0,
                duration_s: float | None = None, true_params: ModelParams | None = None) -> dict[str, Any]:
-    """Fly ``cfg`` (its ``[truth]`` vehicle, ``[compensation]`` front end) over the link; the summary.
+    """Fly ``cfg`` (its ``[truth]`` vehicle, ``[compensation]`` front end) over ``link`` through
+    the one loop; the run's summary (the daemon's own metrics of its guided ticks).
 
-    ``controller`` "nmpc" or "lbsc".  Telemetry noise is ``cfg.truth.noise`` (seeded by ``seed``);
-    the controller sees samples ``rtt/2`` old and knows their vehicle timestamps (a TIMESYNC-aligned
-    clock), its commands act ``rtt/2 + actuation_delay`` after they leave.  ``true_params``
-    overrides the vehicle's K, τ (default ``cfg.truth.params(cfg.model)``).  The loop is the
-    runner's (:func:`mavguide_sim.runner.fly` of :func:`mavguide_sim.runner.linked_loop`).
+    ``controller`` "nmpc" or "lbsc".  ``seed`` seeds the truth's noise and the simulator
+    (``truth.seed``, ``sim.seed``).  ``true_params`` overrides the vehicle's K, τ (default
+    ``cfg.truth.params(cfg.model)``).
     """
-    dt = cfg.controller.dt_s
-    steps = round((duration_s or cfg.reference.duration_s) / dt)
-    loop, plant, g = runner.linked_loop(cfg, link, controller=controller, seed=seed, true_params=true_params)
-    tr = runner.fly(loop, plant, dt_s=dt, samples=steps + 1, reference=g.reference, obstacles=cfg.obstacles,
-                    label=controller)
-    return summarize(tr.t_s, tr.state, tr.ref, tr.command, fallback=tr.fallback, slack=tr.slack,
-                     clearance_m=tr.clearance_m, solve_ms=tr.solve_ms, horizon=tr.horizon, label=tr.label)
+    truth = dataclasses.replace(cfg.truth, seed=seed)
+    if true_params is not None:
+        truth = dataclasses.replace(truth, gain=true_params.gain, tau_s=true_params.tau_s)
+    c = over_link(dataclasses.replace(cfg, truth=truth, sim=dataclasses.replace(cfg.sim, seed=seed)), link)
+    run = cfgmod.RunConfig(label=controller, controller="lbsc" if controller == "lbsc" else "nmpc")
+    return scenarios.summarize(scenarios.run_config(c, run, duration_s, keep_truth=False))
 
 
 # --------------------------------------------------------------------------- noise and delay
@@ -181,7 +198,7 @@ def stability_table(baseline: str | None = None, solver: SolverName | None = Non
             if run.controller != "nmpc" or run.stability is not None:
                 continue  # the runs that fix their own mode are the modes below
             for mode in ("discrete", "paper", "off"):
-                s = runner.summarize(runner.run_config(cfg, dataclasses.replace(run, stability=mode)))
+                s = scenarios.summarize(scenarios.run_config(cfg, dataclasses.replace(run, stability=mode)))
                 b = by_row.get((name, run.label, mode)) or base.get(run.label, {})
                 rows.append({
                     "scenario": name, "run": run.label, "mode": mode, "tv": s["u_total_variation"],

@@ -13,7 +13,7 @@ controller variants compared on the same draws::
     converged_m = 0.15                    # optional: a final error at or above this is a failure
 
     [sweep.set]                           # optional: the same value in every draw
-    "truth.link.enabled" = true           # e.g. fly over the simulated 60 ms link ([truth.link])
+    "sim.uplink_delay_s" = 0.03           # e.g. fly over a 60 ms round trip (the [sim] link)
 
     [sweep.grid]                          # every combination (Cartesian product)
     "controller.horizon" = [3, 7]
@@ -50,8 +50,9 @@ key, numeric parameters may be arrays (one per axis) and every axis is drawn ind
 model's τ).  Draw i of a sweep uses the random generator seeded with (seed, i) for every base,
 grid point and variant, and sets ``truth.seed`` (the noise) to a value derived from it unless
 ``truth.seed`` is varied itself: the same seeds give the same rows on any machine or cluster
-(solve times and ``wall_s`` excepted; a config with ``horizon.adaptive = true`` adapts N to the
-wall clock and is therefore not reproducible: the sweep warns).  Values apply in the order
+(``wall_s`` excepted; with ``virtual.solve_time = "measured"`` the solve times, and with them
+N under ``horizon.adaptive = true``, follow this machine's wall clock and are not reproducible:
+the sweep warns).  Values apply in the order
 ``[sweep.set]``, grid, random (file order), then the variant's ``set``; a varied table (e.g.
 ``"reference" = { dist = "choice", values = [{ path = "line", … }, …] }``) replaces the whole
 table.  ``[sweep.obstacles]`` is drawn with the generator seeded (seed, i, 2) on the draw's
@@ -59,13 +60,12 @@ reference after those values and before the variants' overrides, so every varian
 obstacles (:mod:`mavguide.app.sweep_obstacles`: the whole reference stays ``margin_m`` outside
 every r_s, a path without room keeps fewer); they follow the base's own ``[[obstacles]]`` in the
 draw's config, and the row records ``obstacles.requested`` and ``obstacles.placed``.
-With ``truth.link.enabled`` each run flies over the simulated link behind ``[compensation]`` at a
-fixed N (:func:`mavguide_sim.runner.run_config`), as ``mavguide evaluate`` does.
-
-Each run is one in-process scenario run (:func:`mavguide_sim.runner.run_config`, the runner of
-``mavguide scenario``).  Execution: a local process pool (``--workers N``, default all usable
-cores) or a Dask distributed cluster (``--scheduler tcp://HOST:PORT``, extra ``[cluster]``); a
-worker builds each CasADi solver once and reuses it for every run with the same controller side.
+Each run is one in-process scenario run (:func:`mavguide_sim.scenarios.run_config`, the one loop
+of ``mavguide scenario``: the daemon's loop against the simulator over the ``[sim]`` link, on a
+virtual clock, the solve's duration from ``[virtual]``).  Execution: a local process pool
+(``--workers N``, default all usable cores) or a Dask distributed cluster (``--scheduler
+tcp://HOST:PORT``, extra ``[cluster]``); a worker builds each CasADi solver once and reuses it
+for every run with the same controller side.
 Dask workers need the same mavguide installed; ``dask worker ADDRESS --nworkers N --nthreads 1``
 (the Python around each solve holds the GIL: processes scale, threads would not).
 

@@ -1,7 +1,8 @@
 """Running the tasks of a sweep: the worker function, local / Dask / inline executors, progress.
 
-Each task is one in-process scenario run (:func:`mavguide_sim.runner.run_config`); a worker keeps
-its guidance laws (built CasADi solvers) and reuses them for every run with the same controller side.
+Each task is one in-process scenario run (:func:`mavguide_sim.scenarios.run_config`: the one
+loop); a worker keeps its guidance laws (built CasADi solvers) and reuses them for every run
+with the same controller side.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def _cache() -> _LruCache:
 
 def run_task(task: Task) -> dict[str, Any]:
     """Fly one task in this process and return its row (never raises for a bad draw)."""
-    from mavguide_sim.runner import run_config, summarize
+    from mavguide_sim.scenarios import run_config, summarize
 
     row: dict[str, Any] = {"case": task.case, "variant": task.variant, "base": task.base, "draw": task.draw,
                            "grid": task.grid, "seed": task.seed, **task.varied}
@@ -81,7 +82,7 @@ def run_task(task: Task) -> dict[str, Any]:
             raise ConfigError(str(task.data["__error__"]))
         cfg = cfgmod.from_dict(task.data, source=task.source)
         run = cfg.scenario.runs[0]
-        s = summarize(run_config(cfg, run, clock=time.perf_counter, cache=_cache()))
+        s = summarize(run_config(cfg, run, cache=_cache(), keep_truth=False))
     except ConfigError as exc:
         row.update({"status": "config_error", "success": False, "collision": False, "diverged": False,
                     "reason": str(exc)})

@@ -456,10 +456,10 @@ def _validate(spec: SweepSpec) -> list[str]:
             except ConfigError as exc:
                 warnings.append(f"variant {v.name!r} does not build on {base.name}: {exc}")
                 continue
-            if (cfg.horizon.adaptive and not cfg.truth.link.enabled and v.run.get("horizon") is None
-                    and v.run.get("controller") != "lbsc"):
-                warnings.append(f"variant {v.name!r} on {base.name}: horizon.adaptive = true adapts N to the "
-                                "wall clock: its rows depend on the machine's load (not reproducible)")
+            if cfg.virtual.solve_time == "measured" and v.run.get("controller") != "lbsc":
+                warnings.append(f"variant {v.name!r} on {base.name}: virtual.solve_time = 'measured' times "
+                                "the solves on the wall clock: its rows depend on the machine's load (not "
+                                "reproducible)")
     return warnings
 
 

@@ -1,9 +1,9 @@
 """The one summary of a closed-loop run: the ``summary.json`` numbers of scenarios, flights and sweeps.
 
 :func:`summarize` takes the arrays of a run (one row per control step or guided tick) and
-returns the keys of :data:`SUMMARY_KEYS` plus a few extras.  The in-process runner
-(:mod:`mavguide_sim.runner`), the daemon's flight recorder and the sweep all call it, so a
-number means the same thing everywhere.  ENU/FLU frame.  Pure (numpy only).
+returns the keys of :data:`SUMMARY_KEYS` plus a few extras.  The daemon's flight recorder (and
+through it every in-process run of the one loop, :mod:`mavguide_sim.scenarios`) and the sweep
+call it, so a number means the same thing everywhere.  ENU/FLU frame.  Pure (numpy only).
 
 Definitions (``half`` = the samples with t ≥ t_last/2, t the run's time, 0 at its start):
 

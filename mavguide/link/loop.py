@@ -176,6 +176,7 @@ class TickRecord:
     v_theta: float = math.nan      # dθ/dt from the tick on (path units per s)
     contouring_m: float = math.nan  # ‖e_c‖ of x at t_x_s (m)
     lag_m: float = math.nan        # e_l of x at t_x_s (m, > 0 ahead)
+    cert_v1: float = math.nan      # the model's V(x̂₁) under the flown command (the certificate's left side)
 
     def row(self) -> list[Any]:
         """The CSV row."""
@@ -189,7 +190,7 @@ class TickRecord:
                    f(self.slack), f(self.lyapunov),
                    "" if self.clearance_m is None else f(self.clearance_m), self.reason,
                    f(self.cert_bound), f(self.cert_scale),
-                   f(self.theta), f(self.v_theta), f(self.contouring_m), f(self.lag_m)])
+                   f(self.theta), f(self.v_theta), f(self.contouring_m), f(self.lag_m), f(self.cert_v1)])
 
 
 @dataclass(frozen=True, slots=True)
@@ -1186,6 +1187,7 @@ class GuidanceLoop:
             reason=d.reason if d else comp.reason,
             cert_bound=d.certificate_bound if d else math.nan,
             cert_scale=d.certificate_scale if d else math.nan,
+            cert_v1=d.certificate_v1 if d else math.nan,
             theta=rp_t.theta(t_ref) if math.isfinite(t_ref) else math.nan,
             v_theta=rp_t.speed * self.progress.rate_at(now_s - engaged) if guided and engaged is not None
             else math.nan,

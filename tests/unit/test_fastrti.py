@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mavguide import config
 from mavguide.config import Config, ObstacleConfig, StabilityMode, from_dict
 from mavguide.control import backstepping as bs
 from mavguide.control import fastrti
 from mavguide.control.guidance import Guidance
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.reference import Reference, build_reference
-from mavguide_sim.runner import GuidanceLoop, fly, make_plant
+from mavguide_sim.scenarios import run_config
 
 pytestmark = pytest.mark.skipif(fastrti.compiler() is None, reason="no C compiler: fastrti is rti here")
 
@@ -122,13 +123,13 @@ def test_paper_slack_when_h_is_unreachable() -> None:
 
 @pytest.mark.parametrize("mode", ["discrete", "paper"])
 def test_closed_loop_same_as_rti(mode: StabilityMode) -> None:
-    """120 ticks of the circle from rest (saturated start): the same commands as rti."""
+    """120 ticks of the circle from rest (saturated start) through the one loop: the same
+    commands as rti."""
     traces = []
     for solver in ("rti", "fastrti"):
-        c = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver=solver, horizon=20))
-        g = Guidance(c, stability=mode)
-        traces.append(fly(GuidanceLoop(g), make_plant(c, disturbances=False), dt_s=C.dt_s, samples=120,
-                          reference=g.reference))
+        c = dataclasses.replace(CFG, controller=dataclasses.replace(C, solver=solver, horizon=20),
+                                truth=dataclasses.replace(CFG.truth, gusts=(), noise=config.NoiseSpec()))
+        traces.append(run_config(c, config.RunConfig(label=solver, horizon=20, stability=mode), 12.0))
     a, b = traces
     assert not np.any(a.fallback)
     assert not np.any(b.fallback)

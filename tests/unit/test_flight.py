@@ -4,6 +4,7 @@ by mavguide.link.schedule (the daemon's own rules)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -12,9 +13,12 @@ from typing import Any
 import pytest
 
 from mavguide import config
-from mavguide.config import solve_timing
+from mavguide.config import RunConfig, solve_timing
 from mavguide.link.schedule import Deadlines
 from mavguide_sim.flight import VirtualFlight
+from mavguide_sim.scenarios import run_config, summarize
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 #: a short circle from the engage point, PX4 auto engage from the ground (the daemon tests' shape)
 BASE: dict[str, Any] = {
@@ -99,3 +103,77 @@ def test_a_40_s_flight_in_seconds_of_cpu(tmp_path: Path) -> None:
     (tmp_path / "measured.json").write_text(json.dumps({
         "virtual_s": r.virtual_s, "cpu_s": r.cpu_s, "solves": r.extra["virtual"]["solves"],
         "solve_wall_s": r.extra["virtual"]["solve_wall_s"], "rmse_pos_m": r.run["rmse_pos_m"]}))
+
+
+def test_cached_guidance_flies_exactly_like_a_fresh_one(tmp_path: Path) -> None:
+    """A guidance law reused from the cache (a sweep worker's built solvers) flies the same
+    guidance.csv, byte for byte, as a fresh one, also after flying another vehicle."""
+    cfg = config.load(CONFIGS / "obstacle.toml")
+    run = RunConfig(label="nmpc")
+    cache: dict[Any, Any] = {}
+    run_config(cfg, run, 4.0, cache=cache, out_dir=tmp_path / "first")
+    other = dataclasses.replace(cfg, truth=dataclasses.replace(cfg.truth, gain_factor=0.8))
+    run_config(other, run, 4.0, cache=cache)
+    run_config(cfg, run, 4.0, cache=cache, out_dir=tmp_path / "again")
+    run_config(cfg, run, 4.0, out_dir=tmp_path / "fresh")
+    assert len(cache) == 1
+    first = (tmp_path / "first" / "guidance.csv").read_bytes()
+    assert (tmp_path / "again" / "guidance.csv").read_bytes() == first
+    assert (tmp_path / "fresh" / "guidance.csv").read_bytes() == first
+
+
+def test_a_scenario_and_a_sweep_draw_fly_the_same_guidance_csv(tmp_path: Path) -> None:
+    """A sweep's draw (its task config, through the sweep worker's run_task) and `mavguide
+    scenario` on that draw's draws/ID.toml fly the same guidance.csv, byte for byte: one loop."""
+    from mavguide.app import sweep as sw
+    from mavguide.app.sweep_exec import run_task
+    from mavguide_sim.scenarios import run_loaded
+
+    text = """
+[sweep]
+name = "same"
+base = "circle"
+draws = 1
+seed = 4
+duration_s = 3.0
+[sweep.random]
+"truth.gain_factor" = { dist = "uniform", low = 0.8, high = 1.2 }
+"sim.downlink_loss" = { dist = "uniform", low = 0.0, high = 0.1 }
+[[sweep.variants]]
+name = "NMPC"
+run = { controller = "nmpc" }
+"""
+    path = tmp_path / "same.toml"
+    path.write_text(text)
+    (task,) = sw.tasks_of(sw.load_sweep(path))
+    row = run_task(task)
+    assert row["status"] == "ok", row
+    cfg = config.from_dict(task.data, source="draw")
+    run = cfg.scenario.runs[0]
+    run_config(cfg, run, out_dir=tmp_path / "sweep")  # what run_task flew, with its logs written
+    one = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, runs=(run,)))
+    summary = run_loaded(one, tmp_path / "scenario", plots=False)
+    assert summary["runs"][0]["rmse_pos_m"] == row["rmse_pos_m"]
+    folder = next(p for p in (tmp_path / "scenario").iterdir() if p.is_dir())
+    assert (folder / "guidance.csv").read_bytes() == (tmp_path / "sweep" / "guidance.csv").read_bytes()
+
+
+def test_flight_summary_is_the_recorders_of_its_records(tmp_path: Path) -> None:
+    """A scenario run's metrics are the daemon recorder's summary of the same records (the file
+    it wrote, read back), not a second definition."""
+    from mavguide.app.recorder import read_csv
+    from mavguide.app.recorder import summarize as summarize_flight
+
+    cfg = config.load(CONFIGS / "circle.toml")
+    tr = run_config(cfg, RunConfig(label="x"), 6.0, out_dir=tmp_path / "x")
+    back = summarize_flight(read_csv(tmp_path / "x" / "guidance.csv"), "x",
+                            theta_end=cfg.reference.speed * 6.0)
+    s = summarize(tr)
+    for k in ("rmse_pos_m", "final_pos_err_m", "max_abs_u", "u_total_variation", "steps", "fallback_steps"):
+        assert s[k] == pytest.approx(back[k], rel=1e-3, abs=1e-5), k  # the CSV keeps 6 digits
+    assert s["steps"] == pytest.approx(60, abs=1)
+
+
+def test_the_old_truth_link_key_names_the_new_ones() -> None:
+    with pytest.raises(config.ConfigError, match=r"truth.link.*sim\] uplink_delay_s"):
+        config.from_dict({"truth": {"link": {"enabled": True}}})

@@ -25,7 +25,7 @@ from mavguide.control.model import dynamics, step_np
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import penalty
 from mavguide.control.reference import Reference, build_reference
-from mavguide_sim import runner
+from mavguide_sim import scenarios
 
 SETTINGS = settings(max_examples=50, deadline=None)
 CFG: Config = from_dict({"profile": "paper",  # section 5.1/5.2: paper weights and circle
@@ -479,8 +479,8 @@ def test_sinusoid_n1_is_smooth_and_certified_with_every_solver() -> None:
     out = {}
     for solver in ("rti", "fastrti", "ipopt"):
         c = dataclasses.replace(SINUSOID, controller=dataclasses.replace(SINUSOID.controller, solver=solver))
-        tr = runner.run_config(c, run)
-        s = runner.summarize(tr)
+        tr = scenarios.run_config(c, run)
+        s = scenarios.summarize(tr)
         assert set(tr.horizon.tolist()) == {1}
         assert s["fallback_steps"] == 0
         assert s["certificate_model_violations"] == 0
@@ -489,5 +489,7 @@ def test_sinusoid_n1_is_smooth_and_certified_with_every_solver() -> None:
     (ta, sa), (tb, sb), (_, se) = out["rti"], out["fastrti"], out["ipopt"]
     np.testing.assert_allclose(tb.command, ta.command, rtol=0, atol=1e-5)
     for s in (sa, sb):
-        assert s["u_total_variation"] == pytest.approx(se["u_total_variation"], rel=0.05)
+        # through the one loop (telemetry at 30 Hz, a sampled state up to 33 ms old) rti's TV is
+        # 2.75 against ipopt's 2.91 (5.5 %; 5 % held in the old ideal loop), the RMSE within 0.2 %
+        assert s["u_total_variation"] == pytest.approx(se["u_total_variation"], rel=0.08)
         assert s["rmse_pos_m"] == pytest.approx(se["rmse_pos_m"], rel=0.01)

@@ -28,7 +28,7 @@ from mavguide.control.model import step_np
 from mavguide.control.nmpc import Nmpc
 from mavguide.control.progress import ProgressClock
 from mavguide.control.reference import Reference, at_rate, build_reference, contour_lag, tangent
-from mavguide_sim import runner
+from mavguide_sim import scenarios
 
 SETTINGS = settings(max_examples=25, deadline=None)
 CIRCLE = {"path": "circle", "center_m": [0.0, 0.0, 3.0], "radius_m": [0.5, 0.5], "z_cos_m": -2.0}
@@ -225,7 +225,7 @@ def test_not_held_back_the_rate_reaches_its_bound_and_v_decreases_every_tick() -
     every tick, as under the clock; every tick's certificate holds."""
     cfg = dataclasses.replace(CFG, truth=dataclasses.replace(
         CFG.truth, gain_factor=1.0, initial_state=(0.8, 0.0, 1.0, 1.4, 0.0, 0.0, 0.0, 0.0)))
-    tr = runner.run_config(cfg, RunConfig(label="p"), 20.0)
+    tr = scenarios.run_config(cfg, RunConfig(label="p"), 20.0)
     assert tr.timing == "progress"
     assert tr.rate[0] < 0.5  # the reference starts at rest and ramps up
     at_max = np.flatnonzero(tr.rate >= 1.0 - 1e-6)
@@ -244,14 +244,18 @@ def test_not_held_back_the_rate_reaches_its_bound_and_v_decreases_every_tick() -
 
 def test_run_ends_at_the_path_end_and_tau_never_goes_back() -> None:
     cfg = _line()
-    tr = runner.run_config(cfg, RunConfig(label="p"))
-    assert tr.progress_s[-1] == pytest.approx(12.0)
+    tr = scenarios.run_config(cfg, RunConfig(label="p"))
+    # the flight ends at the tick whose τ reached the end; the last guided tick is within a tick of it
+    assert 12.0 - CFG.controller.dt_s - 1e-9 <= tr.progress_s[-1] <= 12.0
     assert np.all(np.diff(tr.progress_s) >= 0.0)
     assert np.all(tr.progress_s <= 12.0 + 1e-12)
     assert 12.0 < tr.t_s[-1] < 14.0  # the ramp at engage costs a little time, then it keeps up
-    # the logged reference is the one at τ advancing at the tick's rate
-    xr, _ = build_reference(cfg.reference).at_rate(float(tr.progress_s[5]), float(tr.rate[5]))
-    np.testing.assert_allclose(tr.ref[5], xr, atol=1e-9)
+    # the logged reference is the daemon's: the path at the reference time the logged state
+    # describes (its t_x_s), not at the tick's τ
+    assert tr.flight is not None
+    rec = [r for r in tr.flight.records if r.action == "guide"][5]
+    xr, _ = build_reference(cfg.reference).at(rec.t_x_s)
+    np.testing.assert_allclose(tr.ref[5][0:4], xr[0:4], atol=1e-9)
 
 
 def test_reference_waits_while_the_vehicle_cannot_follow() -> None:
@@ -267,7 +271,7 @@ def test_reference_waits_while_the_vehicle_cannot_follow() -> None:
                     truth={"gain": [0.25, 1.0, 1.0, 1.0],
                            "initial_state": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]})
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, u_max=0.5))
-        tr = runner.run_config(cfg, RunConfig(label=timing))
+        tr = scenarios.run_config(cfg, RunConfig(label=timing))
         assert tr.t_s[-1] == pytest.approx(10.0)  # the same 10 s: progress stopped by its time limit
         ref = build_reference(cfg.reference)
         lag = [contour_lag(tr.state[k, 0:3], ref.at(float(tr.progress_s[k]))[0])[1]

@@ -41,9 +41,11 @@ def test_circle_writes_summary_trace_and_figures(circle: tuple[dict[str, Any], P
     assert on_disk == json.loads(json.dumps(summary))
     for run in on_disk["runs"]:
         assert set(SUMMARY_KEYS) <= set(run), set(SUMMARY_KEYS) - set(run)
-        assert run["steps"] == 401
+        assert run["steps"] == 400  # guided ticks over the 40 s reference (δ = 0.1 s)
+        assert (out / run["label"].replace(" ", "_").replace("(", "").replace(")", "").replace("=", "_")
+                ).exists() or any(p.is_dir() for p in out.iterdir())
     rows = (out / "trace.csv").read_text().splitlines()
-    assert len(rows) == 1 + 2 * 401
+    assert len(rows) == 1 + 2 * 400
     for name in ("trajectory.png", "states.png", "inputs.png", "errors.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"

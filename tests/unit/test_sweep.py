@@ -118,7 +118,7 @@ def test_toml_writer_round_trips() -> None:
 def test_failing_draws_are_reported_with_reproduction_configs(tmp_path: Path) -> None:
     """The gap: LBSC (no avoidance) enters the posts' safety region, NMPC with the penalty does not; a
     variant with an out-of-range key is reported per row with the config's message; the written
-    draw configs reproduce the rows through `mavguide scenario`'s runner."""
+    draw configs reproduce the rows through `mavguide scenario`'s loop."""
     p = _write(tmp_path, """
 [sweep]
 base = "gap"

@@ -1,6 +1,6 @@
 """``[sweep.obstacles]`` (obstacles drawn beside the reference), ``[sweep.set]``, ``sweep.converged_m``
-and in-process runs over the simulated link (``[truth.link]``): validation, reproducibility, a tiny
-sweep whose drawn draw replays through ``mavguide scenario``'s runner."""
+and in-process runs over the simulated [sim] link: validation, reproducibility, a tiny
+sweep whose drawn draw replays through ``mavguide scenario``'s loop."""
 
 from __future__ import annotations
 
@@ -14,9 +14,7 @@ from mavguide import config
 from mavguide.app import sweep as sw
 from mavguide.config import ConfigError
 from mavguide.control.reference import build_reference
-from mavguide_sim import runner
-from mavguide_sim.linked import LinkSpec
-from mavguide_sim.scenarios import run_scenario
+from mavguide_sim.scenarios import run_config, run_scenario, summarize
 
 LINE = '{ path = "line", start_m = [0.0, 0.0, 1.5], direction = [1.0, 0.0, 0.0], speed = 0.25 }'
 CIRCLE = '{ path = "circle", center_m = [0.0, 0.0, 1.5], radius_m = [0.6, 0.6], speed = 0.5 }'
@@ -127,25 +125,28 @@ def test_obstacles_are_drawn_beside_a_safe_reference_reproducibly(tmp_path: Path
                 assert d.min() >= ob.safe_radius_m + 0.1 - 1e-9
 
 
-def test_a_run_over_the_link_flies_evaluates_linked_loop() -> None:
-    """[truth.link] makes run_config (scenarios, sweeps) fly the runner's linked loop with
-    [compensation] in front: the same numbers as mavguide evaluate's fly_linked."""
-    from mavguide.app.evaluate import fly_linked
+def test_a_run_over_the_link_is_evaluates_fly_linked() -> None:
+    """The [sim] link (40 ms each way, 50 Hz telemetry, 5 ms solves) makes run_config (scenarios,
+    sweeps) fly what mavguide evaluate's fly_linked flies: the same numbers; and it is not a
+    no-op (the default 2 ms link flies differently)."""
+    from mavguide.app.evaluate import LinkSpec, fly_linked
 
     cfg = config.load(config.find_config("default"))
-    data = {"reference": {"path": "line", "start_m": [0.0, 0.0, 1.5], "speed": 0.3, "duration_s": 3.0},
+    data = {"reference": {"path": "line", "start_m": [0.0, 0.0, 1.5], "speed": 0.3, "duration_s": 3.0,
+                          "origin": "absolute"},
             "truth": {"initial_state": [0.1, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0], "seed": 7,
-                      "noise": {"pos_m": 0.01, "vel_m_s": 0.02},
-                      "link": {"enabled": True, "rtt_s": 0.08}},
+                      "noise": {"pos_m": 0.01, "vel_m_s": 0.02}},
+            "sim": {"seed": 7, "uplink_delay_s": 0.04, "downlink_delay_s": 0.04, "uplink_jitter_s": 0.0,
+                    "downlink_jitter_s": 0.0, "local_position_rate_hz": 50.0},
             "model": {"gain": list(cfg.model.gain), "tau_s": list(cfg.model.tau_s)},
             "compensation": {"filter": True, "predict": True}}
     c = config.from_dict(data)
-    ours = runner.summarize(runner.run_config(c, config.RunConfig(label="nmpc")))
+    ours = summarize(run_config(c, config.RunConfig(label="nmpc")))
     theirs = fly_linked(c, link=LinkSpec(rtt_s=0.08), seed=7)
     for k in ("rmse_pos_m", "final_pos_err_m", "u_total_variation", "max_abs_u", "steps"):
         assert ours[k] == theirs[k], k
-    direct = runner.summarize(runner.run_config(config.from_dict(
-        {**data, "truth": {**data["truth"], "link": {"enabled": False}}}), config.RunConfig(label="nmpc")))
+    direct = summarize(run_config(config.from_dict({k: v for k, v in data.items() if k != "sim"}),
+                                  config.RunConfig(label="nmpc")))
     assert direct["u_total_variation"] != ours["u_total_variation"]  # the link is not a no-op
 
 
@@ -153,7 +154,8 @@ def test_tiny_sweep_with_drawn_obstacles_replays_through_mavguide_scenario(tmp_p
     """Two draws over the link with obstacles beside the line: rows count the obstacles and judge
     convergence; the worst draw's draws/ID.toml holds its obstacles and replays to the same numbers."""
     text = (HEAD.replace("draws = 6", "draws = 2\nconverged_m = 0.3").replace("12.0", "8.0")
-            .replace("[sweep.random]", '"truth.link.enabled" = true\n[sweep.random]')
+            .replace("[sweep.random]", '"sim.uplink_delay_s" = 0.03\n"sim.downlink_delay_s" = 0.03\n'
+                     '[sweep.random]')
             + OBST.replace("[2.0, 8.0]", "[2.0, 5.0]") + '[[sweep.variants]]\nname = "NMPC"\n')
     spec = sw.load_sweep(_write(tmp_path, text))
     out = tmp_path / "out"
@@ -176,7 +178,7 @@ def test_tiny_sweep_with_drawn_obstacles_replays_through_mavguide_scenario(tmp_p
     assert str(repro) in summary["reproduction_configs"]
     data = tomllib.loads(repro.read_text())
     assert len(data["obstacles"]) == worst["obstacles.placed"]
-    assert data["truth"]["link"]["enabled"] is True
+    assert data["sim"]["uplink_delay_s"] == 0.03
     again = run_scenario(repro, tmp_path / "again", plots=False)["runs"][0]
     for k in ("rmse_pos_m", "min_obstacle_clearance_m", "final_pos_err_m", "u_total_variation", "steps"):
         assert again[k] == worst[k], k
@@ -186,7 +188,7 @@ def test_the_shipped_randomised_evaluation() -> None:
     """configs/sweeps/random.toml: ≥ 200 draws, K and τ ±40 % per axis, noise, a drawn gust, the
     60 ms link, 0–3 obstacles beside the reference, NMPC (the daemon default) and LBSC."""
     spec = sw.load_sweep(sw.find_sweep("random"))
-    assert spec.warnings == ()  # over the link N is fixed: reproducible
+    assert spec.warnings == ()  # modelled solve times: reproducible
     assert spec.draws >= 200
     assert [v.name for v in spec.variants] == ["NMPC", "LBSC"]
     assert spec.obstacles is not None
@@ -194,8 +196,7 @@ def test_the_shipped_randomised_evaluation() -> None:
     tasks = sw.tasks_of(sw.load_sweep(sw.find_sweep("random"), draws=4))
     for t in tasks:
         cfg = config.from_dict(t.data)
-        assert cfg.truth.link.enabled
-        assert cfg.truth.link.rtt_s == 0.06
+        assert (cfg.sim.uplink_delay_s, cfg.sim.downlink_delay_s) == (0.03, 0.03)
         assert (cfg.truth.noise.pos_m, cfg.truth.noise.vel_m_s) == (0.01, 0.02)
         assert len(cfg.truth.gusts) == 1
         assert cfg.truth.gain is not None
