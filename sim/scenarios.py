@@ -163,6 +163,29 @@ def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
     return trace_from_flight(result, c, run.label)
 
 
+def _estimate_floor(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Config,
+                    engaged_s: float) -> float | None:
+    """``rmse_estimate_pos_m``: the RMS distance (m) between the measured position each guided
+    tick flew from (its record's ``x``) and the truth at the instant it describes (``t_x_s`` after
+    the engage, truth rows interpolated), over the second half (t_ref ≥ t_last/2, as
+    ``rmse_pos_m``): the estimator-error floor of the tracking error (noise, the simulated EKF's
+    error).  None without truth rows, under progress timing (t_x_s is then τ, not a time) or
+    with ``reference.origin = "engage"`` (the records are in the path frame, not the truth's)."""
+    if not g or len(truth) < 2 or cfg.reference.timing != "clock" or cfg.reference.origin != "absolute":
+        return None
+    t_rows = np.array([r.t_s for r in truth])
+    pos = np.array([r.state[0:3] for r in truth])
+    t_last = g[-1].t_ref_s
+    errs = []
+    for r in g:
+        if r.t_ref_s < 0.5 * t_last or not math.isfinite(r.t_x_s):
+            continue
+        t = engaged_s + r.t_x_s
+        p = np.array([np.interp(t, t_rows, pos[:, i]) for i in range(3)])
+        errs.append(float(np.sum((r.x[0:3] - p) ** 2)))
+    return float(math.sqrt(sum(errs) / len(errs))) if errs else None
+
+
 def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace:
     """The guided ticks of a flight as a :class:`RunTrace` (its summary the flight's own)."""
     g: list[TickRecord] = [r for r in result.records if r.action == "guide"]
@@ -188,6 +211,7 @@ def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace
     lyap, bound = arr([r.lyapunov for r in g]), arr([r.cert_bound for r in g])
     run.update(certificate_summary(arr([r.t_ref_s for r in g]), lyap, bound, arr([r.cert_v1 for r in g]),
                                    arr([r.cert_scale for r in g])))
+    run["rmse_estimate_pos_m"] = _estimate_floor(g, result.truth, cfg, engaged)
     run["controller"] = cfg.controller.law
     run["timing"] = cfg.reference.timing
     run["exit_reason"] = result.exit_reason

@@ -3,12 +3,13 @@
 A closed loop of ``--steps`` guided control ticks (default 600, δ = 0.1 s: 60 s of flight) on
 ``configs/circle.toml`` (without gusts or noise) through the one loop
 (:class:`mavguide_sim.flight.VirtualFlight`: the daemon's loop against the simulator on a virtual
-clock) with a fixed horizon N; the controller is the worker's (:class:`mavguide.control.guidance.Guidance`
-with the solver of the key, or do-mpc behind the same contract); every solve takes the same fixed
-virtual time (``virtual.solve_time = "fixed"``), so the solvers' tracking is compared on one
-timing, and its wall time is what the table reports.  The time of the FULL worker job (``run_job``: ``g.step(x, t, plan, horizon=N, ...)``,
-Python overhead, warm start, diagnostics included) is taken with :func:`time.perf_counter`; the
-first ticks of each flight are a warm-up, excluded.
+clock) with a fixed horizon N; the controller is the worker's
+(:class:`mavguide.control.guidance.Guidance` with the solver of the key, or do-mpc behind the same
+contract); every solve takes the same fixed virtual time (``virtual.solve_time = "fixed"``), so
+the solvers' tracking is compared on one timing, and its wall time is what the table reports.
+The time of the FULL worker job (``run_job``: ``g.step(x, t, plan, horizon=N, ...)``, Python
+overhead, warm start, diagnostics included) is taken with :func:`time.perf_counter`; the first
+ticks of each flight are a warm-up, excluded.
 
 Solvers (``--solvers``):
 

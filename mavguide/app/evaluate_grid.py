@@ -6,9 +6,10 @@ the evaluated variant (``NMPC``, the daemon default), the reference ``LBSC`` (sa
 the same filtered, delay-compensated state) and ``paper`` (the paper's settings).  Per cell the goal
 (:func:`judge`) is
 
-- **RMSE**: the true position RMSE (second half) ≤ max(0.3 x LBSC's, 1.2 x the estimator-error
-  floor).  The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS distance between the
-  front end's position estimate for each tick's instant and the truth, over the same second half.
+- **RMSE**: the position RMSE of the daemon's records (second half) ≤ max(0.3 x LBSC's, 1.2 x the
+  estimator-error floor).  The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS
+  distance between the measured position each tick flew from and the truth at the instant it
+  describes, over the same second half.
   A controller that tracks its estimate perfectly is still that far off, so where LBSC itself is
   within a few floors of it, 0.3 x LBSC is unreachable and 1.2 x the floor is the goal instead;
 - **TV**: the input total variation ≤ 1.5 x LBSC's;
@@ -80,7 +81,7 @@ def _labels(spec: SweepSpec) -> list[dict[str, Any]]:
         c = cfgmod.from_dict(first[gi], source=f"{spec.path} [grid point {gi}]")
         out.append({"path": c.reference.path, "speed_m_s": _path_speed_m_s(c.reference),
                     "noise_pos_cm": round(100.0 * c.truth.noise.pos_m, 3),
-                    "link_ms": round(500.0 * c.truth.link.rtt_s, 3)})
+                    "link_ms": round(1000.0 * c.sim.downlink_delay_s, 3)})
     return out
 
 

@@ -82,7 +82,7 @@ def run_task(task: Task) -> dict[str, Any]:
             raise ConfigError(str(task.data["__error__"]))
         cfg = cfgmod.from_dict(task.data, source=task.source)
         run = cfg.scenario.runs[0]
-        s = summarize(run_config(cfg, run, cache=_cache(), keep_truth=False))
+        s = summarize(run_config(cfg, run, cache=_cache()))
     except ConfigError as exc:
         row.update({"status": "config_error", "success": False, "collision": False, "diverged": False,
                     "reason": str(exc)})

@@ -29,8 +29,8 @@ def test_the_shipped_grid_is_every_combination_of_the_issue() -> None:
     data = {t.variant: t.data for t in tasks_of(spec)[:3]}
     assert data["paper"]["compensation"] == {"filter": False, "predict": False}
     assert "compensation" not in data["NMPC"]  # the daemon's defaults: the base names only its path
-    assert data["NMPC"]["truth"]["link"] == {"enabled": True, "jitter_s": 0.005, "telemetry_hz": 50.0,
-                                             "rtt_s": 0.0}
+    assert data["NMPC"]["sim"] == {"uplink_delay_s": 0.0, "downlink_delay_s": 0.0, "uplink_jitter_s": 0.005,
+                                   "downlink_jitter_s": 0.005, "local_position_rate_hz": 50.0}
     sets = split(table)
     assert sets.count("holdout") == 15
     held = {(c["path"], c["link_ms"], c["noise_pos_cm"]) for c, s in zip(table, sets, strict=True)
@@ -59,6 +59,11 @@ def test_the_goal_of_a_cell() -> None:
     assert judge(None, lbsc, None, clean=True)["fails"] == ["missing"]
 
 
+#: the [sim] link of a cell: ``d`` s each way, up to 5 ms jitter, 50 Hz telemetry
+LINK = ("uplink_delay_s = {d}, downlink_delay_s = {d}, uplink_jitter_s = 0.005, downlink_jitter_s = 0.005, "
+        "local_position_rate_hz = 50.0")
+
+
 def test_a_small_grid_through_the_sweep_into_its_report(tmp_path: Path) -> None:
     """Two cells (no link, 60 ms each way) of a 1 m circle at 0.5 m/s, 6 s, the three variants
     through the sweep's runner; each cell's numbers are its rows' and the report is written."""
@@ -71,12 +76,10 @@ draws = 1
 seed = 3
 [sweep.set]
 "truth.initial_state" = [0.0, 0.0, 1.5, 1.5708, 0.0, 0.0, 0.0, 0.0]
-"truth.link.enabled" = true
-"truth.link.jitter_s" = 0.005
 "truth.noise" = { pos_m = 0.01, vel_m_s = 0.02, yaw_rad = 0.01, yaw_rate_rad_s = 0.02 }
 [sweep.grid]
 "reference" = [{ CIRCLE }]
-"truth.link.rtt_s" = [0.0, 0.12]
+"sim" = [{ LINK0 }, { LINK60 }]
 [[sweep.variants]]
 name = "NMPC"
 [[sweep.variants]]
@@ -87,6 +90,7 @@ name = "paper"
 set = { PAPER }
 """.replace("CIRCLE", 'path = "circle", center_m = [-1.0, 0.0, 1.5], radius_m = [1.0, 1.0], speed = 0.5, '
             'duration_s = 6.0, origin = "absolute"')
+       .replace("LINK0", LINK.format(d=0.0)).replace("LINK60", LINK.format(d=0.06))
        .replace("PAPER", '"controller.r_rate_diag" = [0.0, 0.0, 0.0, 0.0], "compensation.filter" = false, '
                 '"compensation.predict" = false'))
     out = tmp_path / "out"
