@@ -87,7 +87,8 @@ def test_fifty_hz_flight_reports_latency_and_profile() -> None:
     assert len(guided) >= 150
     extra = pair.loop.summary_extra()
     lat = extra["telemetry_to_setpoint_ms"]
-    assert lat["count"] == pair.loop.metrics.setpoints - sum(r.action == "hold" for r in pair.records)
+    not_guided = sum(r.action in ("hold", "climb") for r in pair.records)
+    assert lat["count"] == pair.loop.metrics.setpoints - not_guided
     assert 0.0 <= lat["p50"] <= lat["p99"] <= lat["max"] <= 10.0 + 1e-6
     prof = extra["profile"]
     assert prof["guided_periods"] >= len(guided) - 1
