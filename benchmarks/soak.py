@@ -25,6 +25,11 @@ What it reports (JSON on stdout, and ``--json OUT``):
   ``flight.tlog`` and ``truth.csv``; the link's sent/lost counts;
 - the flight: phases, fallbacks, RMSE, the CPU time it cost and the virtual/CPU ratio.
 
+``--drop-records`` empties the per-tick records the flight keeps in memory for its summary
+(``VirtualFlight.records``, ``FlightRecorder.records``) at every memory sample, after taking the
+schedule's figures from them: what is left is the memory of the loop, the simulation and the
+link alone (the summary's metrics then cover only the last sample period).
+
 Usage::
 
     nice -n 10 python benchmarks/soak.py [--duration 3600] [--out DIR] [--tracemalloc] [--json OUT]
@@ -87,6 +92,7 @@ class Sampler:
     def __init__(self, every_s: float, traced: bool) -> None:
         self.every_s = every_s
         self.traced = traced
+        self.on_sample: Any = None  # called before each sample
         self.next_s = 0.0
         self.samples: list[dict[str, float]] = []
         self.snapshots: list[tuple[float, tracemalloc.Snapshot]] = []
@@ -95,6 +101,8 @@ class Sampler:
         if row.t_s < self.next_s:
             return
         self.next_s += self.every_s
+        if self.on_sample is not None:
+            self.on_sample()
         s = {"t_s": round(row.t_s, 3), "rss_mb": round(rss_mb(), 2), "cpu_s": round(time.process_time(), 2)}
         if self.traced:
             cur, _peak = tracemalloc.get_traced_memory()
@@ -121,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gust-every", type=float, default=60.0, help="a gust every this many seconds (60)")
     ap.add_argument("--sample-s", type=float, default=60.0, help="memory sample period, virtual s (60)")
     ap.add_argument("--tracemalloc", action="store_true", help="also trace Python allocations (slower)")
+    ap.add_argument("--drop-records", action="store_true",
+                    help="empty the in-memory tick records at every sample (the loop's own memory)")
     ap.add_argument("--out", type=Path, default=None, help="log directory (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None, help="write the result here too")
     a = ap.parse_args(argv)
@@ -136,16 +146,33 @@ def main(argv: list[str] | None = None) -> int:
     sampler = Sampler(a.sample_s, a.tracemalloc)
     vf = VirtualFlight(cfg, label="soak", out_dir=out, keep_truth=False, exit_after_finish_s=1.0,
                        on_row=sampler)
+    dt = cfg.controller.dt_s
+    tick_t: list[float] = []  # every tick's time (s), kept as floats when the records are dropped
+
+    engaged: list[float] = []  # the first guided tick's time (s)
+    guided_dropped = [0]
+
+    def drop() -> None:
+        tick_t.extend(r.t_wall_s for r in vf.records)
+        g = [r.t_wall_s for r in vf.records if r.action == "guide"]
+        guided_dropped[0] += len(g)
+        if g and not engaged:
+            engaged.append(g[0])
+        vf.records.clear()
+        if vf.recorder is not None:
+            vf.recorder.records.clear()
+
+    if a.drop_records:
+        sampler.on_sample = drop
     cpu0, wall0 = time.process_time(), time.perf_counter()
     res = vf.run()
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
 
-    dt = cfg.controller.dt_s
     recs = res.records
-    t_ticks = np.array([r.t_wall_s for r in recs])
+    t_ticks = np.array(tick_t + [r.t_wall_s for r in recs])
     k = np.rint(t_ticks / dt)
     guided = [r for r in recs if r.action == "guide"]
-    engage_s = guided[0].t_wall_s if guided else 0.0
+    engage_s = engaged[0] if engaged else guided[0].t_wall_s if guided else 0.0
     metrics = vf.loop.metrics
     # our heartbeats as sent, from the tlog (µs; the loop keeps only their count and gaps)
     epoch_us = round(VIRTUAL_EPOCH_S * 1e6)
@@ -169,14 +196,14 @@ def main(argv: list[str] | None = None) -> int:
         "config": "configs/figure8-noise-delay.toml + soak (benchmarks/soak.py)",
         "virtual_s": round(res.virtual_s, 3), "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1),
         "virtual_per_cpu_s": round(res.virtual_s / cpu_s, 1), "exit_reason": res.exit_reason,
-        "tracemalloc": a.tracemalloc, "gusts": len(cfg.truth.gusts),
+        "tracemalloc": a.tracemalloc, "drop_records": a.drop_records, "gusts": len(cfg.truth.gusts),
         "memory": {
             "rss": _growth(sampler.samples, "rss_mb", engage_s + a.sample_s),
             "traced": _growth(sampler.samples, "traced_mb", engage_s + a.sample_s),
             "samples": sampler.samples,
         },
         "schedule": {
-            "ticks": len(recs), "deadlines_spanned": span, "skipped_ticks": metrics.skipped_ticks,
+            "ticks": len(t_ticks), "deadlines_spanned": span, "skipped_ticks": metrics.skipped_ticks,
             "busy_ticks": metrics.busy_ticks, "late_solves": metrics.late_solves,
             "tick_grid_error_s_max": float(np.max(np.abs(t_ticks - k * dt))) if len(k) else None,
             "tick_period_s": [float(np.min(np.diff(t_ticks))), float(np.max(np.diff(t_ticks)))]
@@ -189,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         "logs": files,
         "link": {"uplink": res.extra["virtual"]["uplink"], "downlink": res.extra["virtual"]["downlink"]},
         "flight": {
-            "engage_s": round(engage_s, 3), "guided_ticks": len(guided),
+            "engage_s": round(engage_s, 3), "guided_ticks": len(guided) + guided_dropped[0],
             "phases": dict(Counter(r.phase for r in recs)),
             "fallback_ticks": sum(r.fallback for r in guided),
             "rmse_pos_m": run.get("rmse_pos_m"),
