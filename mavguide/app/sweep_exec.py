@@ -32,7 +32,9 @@ __all__ = [
     "json_default", "make_executor", "read_rows", "run_task", "usable_cores",
 ]
 
-TIMING_KEYS = ("solve_ms_p50", "solve_ms_p99", "wall_s", "worker")
+#: what differs between two runs of one task on different machines: the wall time and the worker
+#: (the solve times are the virtual clock's, ``[virtual] solve_time``: reproducible unless "measured")
+TIMING_KEYS = ("wall_s", "worker")
 
 
 # --------------------------------------------------------------------------- the worker
