@@ -213,6 +213,21 @@ class CompensationConfig:
         (0.02, 0.02, 0.02, 0.02, 0.2, 0.2, 0.2, 0.2),
         "filter: process noise σ per √s of each state (model error: gain, wind)", gt=0.0, le=1e3,
     )
+    disturbance: bool = _r(
+        True, "filter: also estimate what the model (3) does not know as slow random walks, an input "
+        "disturbance d per axis (the vehicle answers K·(u + d): gain error, a velocity-loop bias) and a "
+        "drift w of the position (ENU: wind the vehicle does not reject); the command sent is the "
+        "plan's minus d and minus w's body velocity over K, the guidance law sees the velocity over "
+        "ground (integral action: no steady tracking error from either)",
+    )
+    disturbance_sigma: tuple[float, float, float, float] = _r(
+        (0.02, 0.02, 0.02, 0.02), "filter, disturbance: random-walk σ of d per √s (m/s, m/s, m/s, rad/s)",
+        gt=0.0, le=100.0,
+    )
+    drift_sigma: tuple[float, float, float] = _r(
+        (0.02, 0.02, 0.02), "filter, disturbance: random-walk σ of the position drift w per √s (m/s, ENU)",
+        gt=0.0, le=100.0,
+    )
     reset_innovation: float = _r(
         12.0, "filter: restart at the measurement when the innovation exceeds this many σ (an "
         "EKF reset on the vehicle)", gt=1.0, le=1e6,

@@ -741,7 +741,10 @@ def flight_config(cfg: Config) -> Config:
     # the excitation is the worker's controller: controller.law = "lbsc" would fly the loop's
     # fallback law instead, every tick flagged as a fallback
     ctl = dataclasses.replace(cfg.controller, law="nmpc")
-    return dataclasses.replace(cfg, reference=ref, service=svc, controller=ctl)
+    # the excitation's commands (and its zero-velocity holds) go out as designed: no correction by
+    # an estimated disturbance, which the excitation itself would otherwise feed
+    comp = dataclasses.replace(cfg.compensation, disturbance=False)
+    return dataclasses.replace(cfg, reference=ref, service=svc, controller=ctl, compensation=comp)
 
 
 def flight_controllers(fcfg: Config) -> tuple[Any, Any]:

@@ -129,7 +129,8 @@ def _rk4(x: list[float], u: tuple[float, ...], sd: tuple[float, ...], fd: tuple[
 
 
 def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
-            params: ModelParams) -> NDArray[np.float64]:
+            params: ModelParams, *, input_disturbance: ArrayLike | None = None,
+            drift_m_s: ArrayLike | None = None) -> NDArray[np.float64]:
     """The state at ``t1_s`` from the state at ``t0_s`` under the model (3) and the commands in flight.
 
     RK4 with sub-steps of at most 10 ms, split at every instant a command takes effect.
@@ -144,6 +145,11 @@ def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
         The commands sent, each with the instant it takes effect on the vehicle.
     params : ModelParams
         K and τ (s) per axis of the model.
+    input_disturbance : array_like, shape (4,), optional
+        d: the vehicle answers K·(u + d) (m/s, rad/s; constant over the span).
+    drift_m_s : array_like, shape (3,), optional
+        w: the position moves at R(ψ)·v + w (ENU, m/s; constant): added as w·(t1 − t0), exact
+        since no state depends on the position.
 
     Returns
     -------
@@ -168,13 +174,18 @@ def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
     sd, fd = _rates(params)
     xs = xx.tolist()
     edges = [t0_s, *commands.switches(t0_s, t1_s), t1_s]
+    dist = None if input_disturbance is None else np.asarray(input_disturbance, float).reshape(NU)
     for a, b in itertools.pairwise(edges):
-        u = tuple(commands.at(a).tolist())
+        ua = commands.at(a)
+        u = tuple((ua if dist is None else ua + dist).tolist())
         n = max(1, math.ceil((b - a) / MAX_STEP_S - 1e-9))
         h = (b - a) / n
         for _ in range(n):
             xs = _rk4(xs, u, sd, fd, h)
-    return np.array(xs, dtype=float)
+    out = np.array(xs, dtype=float)
+    if drift_m_s is not None:
+        out[0:3] += np.asarray(drift_m_s, float).reshape(3) * (t1_s - t0_s)
+    return out
 
 
 def effect_time(t_meas_s: float, *, solve_s: float, link_latency_s: float, actuation_delay_s: float,
@@ -290,7 +301,15 @@ class StateEstimator:
         self.cfg = cfg
         self._r = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
         self._r_heading = self._r[np.ix_(_HEADING, _HEADING)]
-        self._q = np.square(np.asarray(cfg.process_sigma, float))  # spectral densities (per s)
+        q = np.square(np.asarray(cfg.process_sigma, float))  # spectral densities (per s)
+        #: with cfg.disturbance the state is [x (8), d (4), w (3)]: the input disturbance and the drift
+        self.augmented = bool(cfg.disturbance)
+        if self.augmented:
+            q = np.concatenate([q, np.square(np.asarray(cfg.disturbance_sigma, float)),
+                                np.square(np.asarray(cfg.drift_sigma, float))])
+        self._q = q
+        self._n = len(q)
+        self._eye = np.eye(self._n)
         self._est: _Estimate | None = None
         self.resets = 0
 
@@ -307,16 +326,38 @@ class StateEstimator:
     @property
     def x(self) -> NDArray[np.float64]:
         """The current estimate (8,) (NaN before the first sample)."""
-        return np.full(NX, np.nan) if self._est is None else self._est.x.copy()
+        return np.full(NX, np.nan) if self._est is None else self._est.x[:NX].copy()
+
+    @property
+    def input_disturbance(self) -> NDArray[np.float64]:
+        """d (4,): the vehicle answers K·(u + d) (m/s, rad/s); zeros without ``cfg.disturbance``."""
+        if self._est is None or not self.augmented:
+            return np.zeros(NU)
+        return self._est.x[NX:NX + NU].copy()
+
+    @property
+    def drift_m_s(self) -> NDArray[np.float64]:
+        """w (3,): the position drift beyond R(ψ)·v (ENU, m/s); zeros without ``cfg.disturbance``."""
+        if self._est is None or not self.augmented:
+            return np.zeros(3)
+        return self._est.x[NX + NU:].copy()
 
     @property
     def covariance(self) -> NDArray[np.float64]:
-        """The estimate's covariance (8×8)."""
-        return np.full((NX, NX), np.nan) if self._est is None else self._est.p.copy()
+        """The estimate's covariance (8×8; with ``cfg.disturbance`` 15×15, d and w after x)."""
+        return np.full((self._n, self._n), np.nan) if self._est is None else self._est.p.copy()
 
     def reset(self, z: ArrayLike, t_s: float) -> None:
-        """Start (again) at the measurement ``z`` with the measurement covariance."""
-        self._est = _Estimate(np.asarray(z, float).reshape(NX).copy(), self._r.copy(), float(t_s))
+        """Start (again) at the measurement ``z`` with the measurement covariance; d and w keep
+        their estimate (a position reset does not change the wind), zero at the first start, with
+        the variance of one second of their random walk."""
+        zz = np.asarray(z, float).reshape(NX).copy()
+        if not self.augmented:
+            self._est = _Estimate(zz, self._r.copy(), float(t_s))
+            return
+        extra = self._est.x[NX:].copy() if self._est is not None else np.zeros(self._n - NX)
+        p = np.diag(np.concatenate([np.diag(self._r), self._q[NX:]]))
+        self._est = _Estimate(np.concatenate([zz, extra]), p, float(t_s))
 
     def _propagate(self, t_s: float, commands: CommandHistory) -> None:
         est = self._est
@@ -324,9 +365,19 @@ class StateEstimator:
         dt = t_s - est.t_s
         if dt <= 0.0:
             return
-        a = _jacobian(est.x, self.params)
-        phi = _EYE + dt * a + 0.5 * dt * dt * (a @ a)
-        est.x = predict(est.x, est.t_s, t_s, commands, self.params)
+        if not self.augmented:
+            a = _jacobian(est.x, self.params)
+            phi = _EYE + dt * a + 0.5 * dt * dt * (a @ a)
+            est.x = predict(est.x, est.t_s, t_s, commands, self.params)
+        else:
+            a = np.zeros((self._n, self._n))
+            a[:NX, :NX] = _jacobian(est.x[:NX], self.params)
+            a[4:8, NX:NX + NU] = np.diag(self.params.f_diag)  # v̇ = S v + F (u + d)
+            a[0:3, NX + NU:] = np.eye(3)                      # ṗ = R v + w
+            phi = self._eye + dt * a + 0.5 * dt * dt * (a @ a)
+            x8 = predict(est.x[:NX], est.t_s, t_s, commands, self.params,
+                         input_disturbance=est.x[NX:NX + NU], drift_m_s=est.x[NX + NU:])
+            est.x = np.concatenate([x8, est.x[NX:]])
         est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
         est.t_s = t_s
 
@@ -342,18 +393,22 @@ class StateEstimator:
             return self.x
         self._propagate(t_s, commands)
         est = self._est
-        innov = zz - est.x
+        innov = zz - est.x[:NX]
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
-        s_inv = np.linalg.inv(est.p + self._r)
+        s_inv = np.linalg.inv(est.p[:NX, :NX] + self._r)  # H = [I 0]: H P Hᵀ + R
         d2 = float(innov @ (s_inv @ innov))  # the innovation's squared Mahalanobis length
         if d2 > self.cfg.reset_innovation**2 * NX:
             self.resets += 1
             self.reset(zz, t_s)
             return self.x
-        k = est.p @ s_inv
+        k = est.p[:, :NX] @ s_inv
         est.x = est.x + k @ innov
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        ikh = _EYE - k
+        if not self.augmented:
+            ikh = _EYE - k
+        else:
+            ikh = self._eye.copy()
+            ikh[:, :NX] -= k
         est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T  # Joseph form: stays symmetric PSD
         return self.x
 
@@ -374,19 +429,19 @@ class StateEstimator:
         p = est.p
         innov = np.array([math.remainder(psi_rad - float(est.x[3]), 2.0 * math.pi),
                           r_rad_s - float(est.x[7])])
-        pc = p[:, _HEADING]                       # P Hᵀ (8×2)
+        pc = p[:, _HEADING]                       # P Hᵀ (n×2)
         s = pc[_HEADING, :] + self._r_heading     # H P Hᵀ + R (2×2)
         a, b, c, d = float(s[0, 0]), float(s[0, 1]), float(s[1, 0]), float(s[1, 1])
         det = a * d - b * c
         s_inv = np.array([[d, -b], [-c, a]]) / det
         if float(innov @ (s_inv @ innov)) > self.cfg.reset_innovation**2 * len(_HEADING):
             return self.x
-        k = pc @ s_inv                            # 8×2
+        k = pc @ s_inv                            # n×2
         est.x = est.x + k @ innov
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        kh = np.zeros((NX, NX))
+        kh = np.zeros((self._n, self._n))
         kh[:, _HEADING] = k
-        ikh = _EYE - kh
+        ikh = (_EYE if not self.augmented else self._eye) - kh
         est.p = ikh @ p @ ikh.T + k @ self._r_heading @ k.T  # Joseph form, as update()
         return self.x
 
@@ -394,7 +449,16 @@ class StateEstimator:
         """The estimate predicted to ``t_s`` (≥ its time) without changing the filter."""
         if self._est is None:
             return np.full(NX, np.nan)
-        return predict(self._est.x, self._est.t_s, t_s, commands, self.params)
+        if not self.augmented:
+            return predict(self._est.x, self._est.t_s, t_s, commands, self.params)
+        return predict(self._est.x[:NX], self._est.t_s, t_s, commands, self.params,
+                       input_disturbance=self.input_disturbance, drift_m_s=self.drift_m_s)
+
+
+def _to_body(w_enu: NDArray[np.float64], psi: float) -> NDArray[np.float64]:
+    """An ENU vector (3,) in the heading frame of yaw ``psi`` (rad): Rᵀ(ψ)·w."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([c * w_enu[0] + s * w_enu[1], -s * w_enu[0] + c * w_enu[1], w_enu[2]])
 
 
 class DelayCompensator:
@@ -472,12 +536,41 @@ class DelayCompensator:
         NaN state before the first sample."""
         if self._raw is None:
             return np.full(NX, np.nan), 0.0
-        if self.cfg.filter and self.filter.initialised:
-            x, t_x = self.filter.x, self.filter.t_s
+        filt = self.filter
+        if self.cfg.filter and filt.initialised:
+            x, t_x = filt.x, filt.t_s
         else:
             x, t_x = self._raw[0].copy(), self._raw[1]
-        if not self.cfg.predict:
-            return x, 0.0
-        t_eff = effect_time(t_x, solve_s=solve_s, link_latency_s=link_latency_s,
-                            actuation_delay_s=self.cfg.actuation_delay_s, now_s=max(now_s, t_x))
-        return predict(x, t_x, t_eff, self.commands, self.params), t_eff - now_s
+        if not self._corrects:
+            if not self.cfg.predict:
+                return x, 0.0
+            t_eff = effect_time(t_x, solve_s=solve_s, link_latency_s=link_latency_s,
+                                actuation_delay_s=self.cfg.actuation_delay_s, now_s=max(now_s, t_x))
+            return predict(x, t_x, t_eff, self.commands, self.params), t_eff - now_s
+        lead = 0.0
+        if self.cfg.predict:
+            t_eff = effect_time(t_x, solve_s=solve_s, link_latency_s=link_latency_s,
+                                actuation_delay_s=self.cfg.actuation_delay_s, now_s=max(now_s, t_x))
+            x = predict(x, t_x, t_eff, self.commands, self.params,
+                        input_disturbance=filt.input_disturbance, drift_m_s=filt.drift_m_s)
+            lead = t_eff - now_s
+        x[4:7] += _to_body(filt.drift_m_s, float(x[3]))  # the velocity over ground, heading frame
+        return x, lead
+
+    @property
+    def _corrects(self) -> bool:
+        """Whether the disturbance estimate is in force (filter with ``disturbance``, started)."""
+        return bool(self.cfg.filter and self.filter.augmented and self.filter.initialised)
+
+    def command_to_send(self, u: ArrayLike, u_max: float) -> NDArray[np.float64]:
+        """The command (4,) FLU to send for the guidance law's ``u`` (4,): with the disturbance
+        estimate in force ``u − d − [K⁻¹·Rᵀ(ψ)·w, 0]`` clipped to ±``u_max``, so that the vehicle
+        answers the model's K·u over ground (:meth:`state_for_tick` hands the guidance law the
+        velocity over ground, v + Rᵀw); else ``u`` unchanged."""
+        uu = np.asarray(u, float).reshape(NU).copy()
+        if not self._corrects:
+            return uu
+        filt = self.filter
+        out = uu - filt.input_disturbance
+        out[0:3] -= _to_body(filt.drift_m_s, float(filt.x[3])) / np.asarray(self.params.gain[0:3], float)
+        return np.clip(out, -u_max, u_max)

@@ -373,6 +373,17 @@ class _Tick:
     params: RuntimeParams | None = None  # the run-time parameters at the tick's start
 
 
+
+def _yaw_rate_clipped(u: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``u`` (4,) FLU with u_ψ clipped to ±:data:`SETPOINT_YAW_RATE_LIMIT_RAD_S` (a new array), or
+    ``u`` itself when within."""
+    lim = SETPOINT_YAW_RATE_LIMIT_RAD_S
+    if abs(float(u[3])) <= lim:
+        return u
+    out = np.array(u, dtype=float)
+    out[3] = math.copysign(lim, float(u[3]))
+    return out
+
 class GuidanceLoop:
     """Every decision of the daemon (pure: events in with ``now_s``, datagrams and records out).
 
@@ -696,11 +707,22 @@ class GuidanceLoop:
         # the reference time moves by the lead at the rate in force (1 under the clock)
         return dataclasses.replace(plan, x=x, t_ref_s=plan.t_ref_s + lead * self.progress.rate)
 
-    def _sent(self, u: NDArray[np.float64], now_s: float) -> None:
-        """A setpoint carrying command ``u`` (4,) FLU left now: û₋₁ and the delay compensation."""
-        self.last_command = np.array(u, dtype=float)
+    def _sent(self, u: NDArray[np.float64], now_s: float, planned: NDArray[np.float64] | None = None) -> None:
+        """A setpoint carrying command ``u`` (4,) FLU left now: û₋₁ and the delay compensation.
+        ``planned``: the guidance law's command that ``u`` carries less the estimated disturbance
+        (:meth:`DelayCompensator.command_to_send`): û₋₁ of the rate term is in the law's terms."""
+        self.last_command = np.array(u if planned is None else planned, dtype=float)
         if self.compensator is not None:
             self.compensator.command_sent(u, now_s, self._link_latency_s())
+
+    def _disturbance_corrected(self, u: NDArray[np.float64], *, fallback: bool) -> NDArray[np.float64]:
+        """The command (4,) FLU to send for the guidance law's ``u``: the NMPC's plan less the
+        compensator's estimated input disturbance and drift (the NMPC's integral action); ``u``
+        as it is without a compensator, on a tick that flies h(x) (``fallback``: sat h(x) exactly)
+        and for the paper's LBSC (``controller.law = "lbsc"``: sat h(x) alone, from the same state)."""
+        if self.compensator is None or self.law != "nmpc" or fallback:
+            return u
+        return self.compensator.command_to_send(u, self.cfg.controller.u_max)
 
     def _from_vehicle(self, msg: Any, addr: Address, now_s: float) -> bool:
         """Whether a message claiming the vehicle's system id is the vehicle's.
@@ -1077,14 +1099,15 @@ class GuidanceLoop:
         # progress: from the tick on the reference advances at the rate the flown command was
         # computed for (the NMPC's ŝ₀, or the fallback's: the last rate)
         self._set_rate(tk.now_s, res.rate)
-        u = self._as_sent(res.command)
+        # the plan's command, less the disturbance the front end estimates (compensation.disturbance)
+        u = self._as_sent(self._disturbance_corrected(res.command, fallback=res.diag.fallback))
         prof.lap("companion")
         out = self._send_setpoint(u, now_s, float(x[3]))
         prof.lap("encode")
         if out:
             self.metrics.guided_setpoints.add(now_s)
             self.metrics.telemetry_to_setpoint_ms.add((now_s - tk.sample_rx_s) * 1e3)
-            self._sent(u, now_s)
+            self._sent(u, now_s, planned=_yaw_rate_clipped(res.command))
             prof.lap("estimator")
             if res.diag.finished and not self.controller_finished:
                 self.controller_finished = res.diag.finished
@@ -1111,12 +1134,9 @@ class GuidanceLoop:
     def _as_sent(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
         """The command (4,) FLU as the setpoint carries it: u_ψ clipped to
         ±:data:`SETPOINT_YAW_RATE_LIMIT_RAD_S` (counted), the rest unchanged."""
-        lim = SETPOINT_YAW_RATE_LIMIT_RAD_S
-        if abs(float(u[3])) <= lim:
-            return u
-        self.companion.stats.yaw_rate_clipped += 1
-        out = np.array(u, dtype=float)
-        out[3] = math.copysign(lim, float(u[3]))
+        out = _yaw_rate_clipped(u)
+        if out is not u:
+            self.companion.stats.yaw_rate_clipped += 1
         return out
 
     # ------------------------------------------------------------------ output

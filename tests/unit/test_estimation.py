@@ -256,3 +256,85 @@ def test_vehicle_clock_maps_timestamps_by_the_fastest_arrival() -> None:
     assert vc.offset_s == pytest.approx(1199.5)
     vc.observe(math.nan, 5.0)
     assert vc.offset_s == pytest.approx(1199.5)
+
+
+def test_disturbance_states_learn_a_gain_error_and_a_drift() -> None:
+    """The vehicle answers 1.3·K (a 30 % gain error) and drifts with a steady 0.15 m/s wind east
+    beyond R(ψ)·v: with ``disturbance`` the filter's d converges to 0.3·u on each commanded axis
+    and w to the wind (noise-free telemetry at 50 Hz, constant commands), and its position
+    prediction then follows the truth; without, d and w stay zero."""
+    true = MODEL.scaled_gain(1.3)
+    wind = np.array([0.15, 0.0, 0.0])
+    u = np.array([0.4, -0.2, 0.1, 0.3])
+    hist = CommandHistory()
+    hist.add(0.0, u)
+    kf = StateEstimator(MODEL, CFG)
+    plain = StateEstimator(MODEL, dataclasses.replace(CFG, disturbance=False))
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for k in range(1500):  # 30 s
+        t = 0.02 * k
+        kf.update(x, t, hist)
+        plain.update(x, t, hist)
+        for _ in range(20):  # the truth: 1 ms RK4 steps of the true model, the wind on the position
+            x = step_np(x, u, true, 1e-3, "rk4")
+            x[0:3] += wind * 1e-3
+    np.testing.assert_allclose(kf.input_disturbance, 0.3 * u, atol=0.01)
+    np.testing.assert_allclose(kf.drift_m_s, wind, atol=0.01)
+    assert kf.covariance.shape == (15, 15)
+    np.testing.assert_array_equal(plain.input_disturbance, np.zeros(4))
+    np.testing.assert_array_equal(plain.drift_m_s, np.zeros(3))
+    # one second ahead under the same command: the augmented prediction is near the truth
+    t_end = 0.02 * 1499
+    ahead = kf.estimate_at(t_end + 1.0, hist)
+    xt = x.copy()  # the truth at 30.0 s, 20 ms after the last sample
+    for _ in range(1000 - 20):
+        xt = step_np(xt, u, true, 1e-3, "rk4")
+        xt[0:3] += wind * 1e-3
+    assert np.linalg.norm(ahead[0:3] - xt[0:3]) < 0.01
+    assert np.linalg.norm(plain.estimate_at(t_end + 1.0, hist)[0:3] - xt[0:3]) > 0.05
+
+
+def test_the_command_sent_cancels_the_estimated_disturbance() -> None:
+    """``command_to_send``: u − d − K⁻¹·Rᵀ(ψ)·w, clipped to ±u_max, and the state for the tick
+    carries the velocity over ground (v + Rᵀw); without the disturbance states both are as before."""
+    comp = DelayCompensator(MODEL, CFG)
+    comp.observe(np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0]), 0.0)
+    est = comp.filter._est
+    assert est is not None
+    est.x[8:12] = [0.1, -0.05, 0.02, 0.03]   # d
+    est.x[12:15] = [0.2, 0.0, -0.1]          # w (ENU)
+    psi = 0.5
+    wb = np.array([math.cos(psi) * 0.2, -math.sin(psi) * 0.2, -0.1])
+    u = np.array([0.3, 0.2, 0.0, 0.1])
+    want = u - est.x[8:12]
+    want[0:3] -= wb / np.asarray(MODEL.gain[0:3])
+    np.testing.assert_allclose(comp.command_to_send(u, 1.0), want, atol=1e-12)
+    assert comp.command_to_send(np.array([1.0, 0.0, 0.0, 0.0]), 1.0)[0] == pytest.approx(1.0 - 0.1 - wb[0])
+    assert comp.command_to_send(np.array([-1.0, 0.0, 0.0, 0.0]), 1.0)[0] == -1.0  # clipped
+    x, _ = comp.state_for_tick(0.0)
+    np.testing.assert_allclose(x[4:7], wb, atol=1e-12)
+    plain = DelayCompensator(MODEL, dataclasses.replace(CFG, disturbance=False))
+    plain.observe(np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0]), 0.0)
+    np.testing.assert_array_equal(plain.command_to_send(u, 1.0), u)
+
+
+def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> None:
+    """The linked loop (30 ms each way, 1 cm noise) on a line at 0.5 m/s with a 30 % gain error
+    and a slow cross wind (0.22-0.3 m/s in the second half): with the disturbance states the
+    second half's RMSE is a fifth of the filter's without them (integral action), the input total
+    variation not much larger, no fallbacks."""
+    from mavguide.config import RunConfig, from_dict
+    from mavguide_sim import runner
+
+    data = {"reference": {"path": "line", "start_m": [0.0, 0.0, 1.5], "direction": [1.0, 0.0, 0.0],
+                          "speed": 0.5, "duration_s": 16.0},
+            "truth": {"gain_factor": 1.3, "noise": {"pos_m": 0.01, "vel_m_s": 0.02},
+                      "gusts": [{"axis": "y", "start_s": 0.0, "duration_s": 24.0, "peak_m_s": 0.3}],
+                      "initial_state": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0],
+                      "link": {"enabled": True, "rtt_s": 0.06}}}
+    on = runner.summarize(runner.run_config(from_dict(data), RunConfig(label="on")))
+    off = runner.summarize(runner.run_config(
+        from_dict({**data, "compensation": {"disturbance": False}}), RunConfig(label="off")))
+    assert on["rmse_pos_m"] < 0.2 * off["rmse_pos_m"]  # measured 0.017 vs 0.17 m
+    assert on["u_total_variation"] < 1.5 * off["u_total_variation"]  # measured 7.7 vs 7.0
+    assert on["fallback_steps"] == 0

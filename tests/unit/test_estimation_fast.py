@@ -112,7 +112,7 @@ class _OldFilter(StateEstimator):
 def test_filter_and_tick_state_are_the_numpy_formulation(params: ModelParams) -> None:
     """A 10 s flight of 100 Hz samples (noise, a yaw wrap, a 2 m jump that resets the filter) and
     50 Hz commands: every filtered state and every tick's predicted state as before, to 1e-9."""
-    cfg = CompensationConfig(filter=True, predict=True)
+    cfg = CompensationConfig(filter=True, predict=True, disturbance=False)  # the 8-state formulation
     rng = np.random.default_rng(7)
     new, old = DelayCompensator(params, cfg), DelayCompensator(params, cfg)
     old.filter = _OldFilter(params, cfg)
@@ -141,9 +141,11 @@ def test_filter_and_tick_state_are_the_numpy_formulation(params: ModelParams) ->
     assert worst <= 1e-9
 
 
-def test_heading_update_is_the_kalman_update_with_the_heading_rows() -> None:
-    """update_heading = the textbook update with H = the rows of ψ and r (ψ wrapped)."""
-    params, cfg = MODELS[1], CompensationConfig(filter=True, predict=True)
+@pytest.mark.parametrize("disturbance", [False, True])
+def test_heading_update_is_the_kalman_update_with_the_heading_rows(disturbance: bool) -> None:
+    """update_heading = the textbook update with H = the rows of ψ and r (ψ wrapped), with and
+    without the disturbance states (then H is 2×15 and the gain reaches d and w too)."""
+    params, cfg = MODELS[1], CompensationConfig(filter=True, predict=True, disturbance=disturbance)
     rng = np.random.default_rng(5)
     f = StateEstimator(params, cfg)
     hist = CommandHistory()
@@ -151,9 +153,15 @@ def test_heading_update_is_the_kalman_update_with_the_heading_rows() -> None:
     for k in range(1, 40):  # a covariance with cross terms
         f.update(f.x + rng.normal(0, 0.01, 8), 0.01 * k, hist)
     x0, p0, t0 = f.x, f.covariance, f.t_s
+    n = p0.shape[0]
+    assert n == (15 if disturbance else NX)
+    if disturbance:
+        x0 = np.concatenate([x0, f.input_disturbance, f.drift_m_s])
     psi, r = -3.1, 0.35  # across the ±π wrap from ψ ≈ 3.1
     got = f.update_heading(psi, r, t0, hist)
-    h = np.zeros((2, NX))
+    if disturbance:
+        got = np.concatenate([got, f.input_disturbance, f.drift_m_s])
+    h = np.zeros((2, n))
     h[0, 3] = h[1, 7] = 1.0
     rr = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))[np.ix_([3, 7], [3, 7])]
     gain = p0 @ h.T @ np.linalg.inv(h @ p0 @ h.T + rr)
@@ -161,10 +169,10 @@ def test_heading_update_is_the_kalman_update_with_the_heading_rows() -> None:
     want = x0 + gain @ innov
     want[3] = math.remainder(want[3], 2 * math.pi)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-    ikh = np.eye(NX) - gain @ h
+    ikh = np.eye(n) - gain @ h
     np.testing.assert_allclose(f.covariance, ikh @ p0 @ ikh.T + gain @ rr @ gain.T, rtol=0, atol=1e-15)
     assert f.update_heading(psi, r, t0 - 0.001, hist) is not None  # older than the estimate: ignored
-    np.testing.assert_array_equal(f.x, got)
+    np.testing.assert_array_equal(f.x, got[:NX])
 
 
 class _LinearHistory:

@@ -299,12 +299,59 @@ def test_rate_term_is_measured_from_the_command_sent_after_a_fallback() -> None:
     assert np.max(np.abs(mine.command - wrong.command)) > 1e-4
 
 
+def test_the_setpoint_carries_the_plan_less_the_estimated_disturbance() -> None:
+    """``compensation.disturbance``: every NMPC tick's setpoint carries the law's command less the
+    compensator's estimated input disturbance and drift (:meth:`DelayCompensator.command_to_send`),
+    the compensator's command history the command sent, and û₋₁ of the next job is the law's
+    command before the correction; a tick that flies h(x) and the paper's LBSC (law = "lbsc")
+    send their command unchanged."""
+    b = Bench(config(controller=RATE))
+    b.engage()
+    for _ in range(3):
+        b.step()
+    comp = b.loop.compensator
+    assert comp is not None
+    est = comp.filter._est
+    assert est is not None
+    est.x[8:12] = [0.05, -0.04, 0.03, 0.02]  # a disturbance estimate in force (the filter's own is ~0 here)
+    _msgs, end, job = b.step()
+    assert job is not None
+    assert end.record is not None
+    assert not end.record.fallback
+    sent = b.sent_commands[-1]
+    planned = b.loop.last_command
+    np.testing.assert_allclose(end.record.u, sent, atol=1e-6)
+    assert np.max(np.abs(sent - planned)) > 0.01
+    np.testing.assert_allclose(sent, comp.command_to_send(planned, 1.0), atol=2e-3)  # setpoint: float32
+    np.testing.assert_allclose(comp.commands.at(b.t + 1.0), end.record.u)  # the history: what was sent
+    _msgs, _end, job2 = b.step()
+    assert job2 is not None
+    np.testing.assert_array_equal(job2.u_prev, planned)
+    # a late solve flies sat h(x) itself, uncorrected
+    _msgs, end3, _late = b.step(solve=False)
+    assert end3.record is not None
+    assert end3.record.fallback
+    np.testing.assert_allclose(b.loop.last_command, end3.record.u)
+    lb = Bench(config(controller={"law": "lbsc"}))
+    lb.engage()
+    for _ in range(3):
+        lb.step()
+    lcomp = lb.loop.compensator
+    assert lcomp is not None
+    assert lcomp.filter._est is not None
+    lcomp.filter._est.x[8:12] = [0.05, -0.04, 0.03, 0.02]
+    _msgs, lend, _ = lb.step()
+    assert lend.record is not None
+    np.testing.assert_allclose(lb.loop.last_command, lend.record.u)
+
+
 def test_a_tick_that_did_not_guide_drops_the_plan_and_the_rate_term_starts_from_the_hold() -> None:
     """Telemetry lost for 0.6 s (> state_timeout_s, < hold_s): zero-velocity ticks, then guidance
     resumes.  The first job after the blackout is not warm-started from the plan of before it and
     its û₋₁ is the zero velocity the hold sent, not the command before the blackout; a solve that
-    was still running when the hold began does not become the warm start either."""
-    b = Bench(config(controller=RATE))
+    was still running when the hold began does not become the warm start either (without the
+    disturbance states, whose correction makes the command sent differ from the law's)."""
+    b = Bench(config(controller=RATE, compensation={"disturbance": False}))
     b.engage()
     for _ in range(5):
         _msgs, end, job = b.step()
@@ -374,8 +421,9 @@ def test_an_unfinished_tick_leaves_no_trace_in_the_compensator() -> None:
 
 def test_yaw_rate_clip_is_the_command_sent_logged_and_remembered() -> None:
     """A command whose |u_ψ| exceeds the setpoint's yaw-rate limit (below π) is clipped before it is
-    sent; the record, the compensator and û₋₁ get the clipped command, the one the vehicle got."""
-    b = Bench(config(controller={"u_max": 5.0, **RATE}))
+    sent; the record, the compensator and û₋₁ get the clipped command, the one the vehicle got
+    (without the disturbance states, whose correction the record carries and û₋₁ does not)."""
+    b = Bench(config(controller={"u_max": 5.0, **RATE}, compensation={"disturbance": False}))
     b.engage()
     _msgs, _end, job = b.step()
     assert job is not None
