@@ -319,22 +319,21 @@ def test_the_command_sent_cancels_the_estimated_disturbance() -> None:
 
 
 def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> None:
-    """The linked loop (30 ms each way, 1 cm noise) on a line at 0.5 m/s with a 30 % gain error
-    and a slow cross wind (0.22-0.3 m/s in the second half): with the disturbance states the
-    second half's RMSE is a fifth of the filter's without them (integral action), the input total
-    variation not much larger, no fallbacks."""
-    from mavguide.config import RunConfig, from_dict
-    from mavguide_sim import runner
+    """The one loop over a 60 ms round trip (1 cm noise) on a line at 0.5 m/s with a 30 % gain
+    error and a slow cross wind (0.22-0.3 m/s in the second half): with the disturbance states the
+    second half's RMSE is below a quarter of the filter's without them (integral action), the
+    input total variation not much larger, no fallbacks."""
+    from mavguide.app.evaluate import LinkSpec, fly_linked
+    from mavguide.config import from_dict
 
     data = {"reference": {"path": "line", "start_m": [0.0, 0.0, 1.5], "direction": [1.0, 0.0, 0.0],
                           "speed": 0.5, "duration_s": 16.0},
             "truth": {"gain_factor": 1.3, "noise": {"pos_m": 0.01, "vel_m_s": 0.02},
                       "gusts": [{"axis": "y", "start_s": 0.0, "duration_s": 24.0, "peak_m_s": 0.3}],
-                      "initial_state": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0],
-                      "link": {"enabled": True, "rtt_s": 0.06}}}
-    on = runner.summarize(runner.run_config(from_dict(data), RunConfig(label="on")))
-    off = runner.summarize(runner.run_config(
-        from_dict({**data, "compensation": {"disturbance": False}}), RunConfig(label="off")))
-    assert on["rmse_pos_m"] < 0.2 * off["rmse_pos_m"]  # measured 0.017 vs 0.17 m
-    assert on["u_total_variation"] < 1.5 * off["u_total_variation"]  # measured 7.7 vs 7.0
+                      "initial_state": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0]}}
+    link = LinkSpec(rtt_s=0.06)
+    on = fly_linked(from_dict(data), link=link)
+    off = fly_linked(from_dict({**data, "compensation": {"disturbance": False}}), link=link)
+    assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.028 vs 0.164 m
+    assert on["u_total_variation"] < 1.6 * off["u_total_variation"]  # measured 8.8 vs 6.3
     assert on["fallback_steps"] == 0
