@@ -1,8 +1,9 @@
 """The daemon's decisions against the simulator's realism, on the virtual clock (issue "one loop").
 
 Moved here from the real-time integration tests (tests/integration/test_daemon_realism.py,
-test_daemon_failsafe.py): each scripts a behaviour in the simulator ([sim] keys, modelled on
-PX4/ArduPilot, sources in sim/) and checks the daemon's answer, but the answer is a decision of
+test_daemon_failsafe.py, test_daemon_bursty.py): each scripts a behaviour in the simulator
+([sim] keys, modelled on PX4/ArduPilot, sources in sim/) and checks the daemon's answer, but the
+answer is a decision of
 :class:`~mavguide.link.loop.GuidanceLoop`, not a property of the UDP peer, so it flies through
 :class:`mavguide_sim.flight.VirtualFlight` (the same loop and the same simulation exchanging
 MAVLink bytes over the [sim] link model) in a fraction of the time and with exact timing, and
@@ -24,6 +25,7 @@ import pytest
 
 from mavguide import config
 from mavguide.app.replay import read_tlog
+from mavguide.config import solve_timing
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide_sim.flight import VIRTUAL_EPOCH_S, FlightResult, VirtualFlight
 
@@ -202,3 +204,51 @@ def test_pilot_mode_change_stops_commanding_within_one_tick(tmp_path: Path, auto
     assert hbs[-1].msg.custom_mode == custom_mode
     assert f"pilot takeover (mode {mode})" in caplog.text
     assert math.isfinite(t_hb)
+
+
+def test_bursty_loss_holds_in_long_bursts_resumes_and_never_guides_on_stale_state(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A Wi-Fi-like link (``[sim] burst_*``, Gilbert-Elliott in both directions: one burst every
+    ~1.5 s, 0.25 s long on average, a quarter of them longer than ``state_timeout_s``): a short
+    burst is flown through on the last sample; a longer one makes the daemon send zero velocity
+    (hold) until telemetry returns, then guidance resumes; no guidance command ever leaves later
+    than ``state_timeout_s`` plus the tick's solve after the last telemetry that arrived.  On the
+    virtual clock the bounds are exact: the tlog's times are the loop's (moved from
+    tests/integration/test_daemon_bursty.py, whose relay needed 50 ms margins)."""
+    timeout_s = 0.3
+    over = {"service": {"state_timeout_s": timeout_s, "hold_s": 3.0}, "reference": {"duration_s": 40.0},
+            "sim": {"burst_good_s": 1.25, "burst_bad_s": 0.25, "seed": 3}}
+    caplog.set_level(logging.INFO, logger="mavguide")
+    cfg = _cfg(over)
+    res, seen = _fly(tmp_path, over, max_time_s=24.0)
+    _budget, wait_s = solve_timing(cfg)
+    t_eng = next(r.t_wall_s for r in res.records if r.action == "guide")
+    tel = np.array([s.t for s in _of(seen, "LOCAL_POSITION_NED", sent=False) if s.t >= t_eng - 1.0])
+    sps = [s for s in _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True) if s.t >= t_eng]
+    gaps = [(a, b) for a, b in itertools.pairwise(tel) if b - a > timeout_s + wait_s + cfg.controller.dt_s]
+    short = [(a, b) for a, b in itertools.pairwise(tel) if 0.1 < b - a < timeout_s]
+    assert len(gaps) >= 2, "no burst outlasted the timeout"
+    assert short, "no short burst"
+    for s in sps:  # never a guidance command on state older than the timeout (plus its solve)
+        if _zero(s.msg):
+            continue
+        before = tel[tel <= s.t]
+        assert before.size, "guided before any telemetry"
+        age = s.t - before[-1]
+        assert age <= timeout_s + wait_s, f"guidance {age:.4f} s after the last telemetry"
+    # the daemon's own record dates each guided tick's sample by its vehicle time: the timeout on its
+    # arrival plus the downlink's delay and jitter
+    ages = [r.t_ref_s - r.t_x_s for r in res.records if r.action == "guide"]
+    assert max(ages) <= timeout_s + cfg.sim.downlink_delay_s + cfg.sim.downlink_jitter_s + 1e-9
+    t_end = res.virtual_s
+    for a, b in gaps:  # each long silence: zero velocity inside it, guidance again after it
+        inside = [s for s in sps if a + timeout_s + wait_s + cfg.controller.dt_s < s.t < b]
+        assert inside, f"nothing sent in the silence {a:.2f}-{b:.2f} s"
+        assert all(_zero(s.msg) for s in inside)
+        if b < t_end - 1.0:
+            assert [s for s in sps if b < s.t < b + 1.0 and not _zero(s.msg)], f"no guidance after {b:.2f} s"
+    for a, b in short:  # short bursts are flown through: no zero-velocity setpoint inside them
+        assert not [s for s in sps if a < s.t < b and _zero(s.msg)]
+    assert caplog.text.count("zero velocity") >= 2
+    assert "guidance resumes" in caplog.text
+    assert "stopped sending setpoints" not in caplog.text
