@@ -186,6 +186,26 @@ def _estimate_floor(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Con
     return float(math.sqrt(sum(errs) / len(errs))) if errs else None
 
 
+def _true_rmse(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Config) -> float | None:
+    """``rmse_true_pos_m``: the RMS distance (m) between the true position at each guided tick
+    (the truth rows interpolated at its ``t_wall_s``) and the reference the tick flew (its record's
+    ``x_ref``), over the second half (t_ref ≥ t_last/2, as ``rmse_pos_m``, which measures the
+    recorded, measured position instead).  None without truth rows or with ``reference.origin =
+    "engage"`` (the records are in the path frame, not the truth's)."""
+    if not g or len(truth) < 2 or cfg.reference.origin != "absolute":
+        return None
+    t_rows = np.array([r.t_s for r in truth])
+    pos = np.array([r.state[0:3] for r in truth])
+    t_last = g[-1].t_ref_s
+    errs = []
+    for r in g:
+        if r.t_ref_s < 0.5 * t_last:
+            continue
+        p = np.array([np.interp(r.t_wall_s, t_rows, pos[:, i]) for i in range(3)])
+        errs.append(float(np.sum((p - r.x_ref[0:3]) ** 2)))
+    return float(math.sqrt(sum(errs) / len(errs))) if errs else None
+
+
 def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace:
     """The guided ticks of a flight as a :class:`RunTrace` (its summary the flight's own)."""
     g: list[TickRecord] = [r for r in result.records if r.action == "guide"]
@@ -212,6 +232,7 @@ def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace
     run.update(certificate_summary(arr([r.t_ref_s for r in g]), lyap, bound, arr([r.cert_v1 for r in g]),
                                    arr([r.cert_scale for r in g])))
     run["rmse_estimate_pos_m"] = _estimate_floor(g, result.truth, cfg, engaged)
+    run["rmse_true_pos_m"] = _true_rmse(g, result.truth, cfg)
     run["controller"] = cfg.controller.law
     run["timing"] = cfg.reference.timing
     run["exit_reason"] = result.exit_reason

@@ -6,10 +6,11 @@ the evaluated variant (``NMPC``, the daemon default), the reference ``LBSC`` (sa
 the same filtered, delay-compensated state) and ``paper`` (the paper's settings).  Per cell the goal
 (:func:`judge`) is
 
-- **RMSE**: the position RMSE of the daemon's records (second half) ≤ max(0.3 x LBSC's, 1.2 x the
-  estimator-error floor).  The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS
-  distance between the measured position each tick flew from and the truth at the instant it
-  describes, over the same second half.
+- **RMSE**: the true position RMSE (second half: ``rmse_true_pos_m``, the simulator's truth
+  against the reference each tick flew) ≤ max(0.3 x LBSC's, 1.2 x the estimator-error floor).
+  The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS distance between the
+  measured position each tick flew from and the truth at the instant it describes, over the same
+  second half.
   A controller that tracks its estimate perfectly is still that far off, so where LBSC itself is
   within a few floors of it, 0.3 x LBSC is unreachable and 1.2 x the floor is the goal instead;
 - **TV**: the input total variation ≤ 1.5 x LBSC's;
@@ -90,6 +91,14 @@ def _num(row: Mapping[str, Any] | None, key: str) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
+def _rmse(row: Mapping[str, Any] | None) -> float:
+    """The true position RMSE of a row (``rmse_true_pos_m``: the truth against the reference each
+    tick flew), else the recorded one (``rmse_pos_m``: the measured position) when a row has no
+    truth (m)."""
+    true = _num(row, "rmse_true_pos_m")
+    return true if math.isfinite(true) else _num(row, "rmse_pos_m")
+
+
 def judge(nmpc: Mapping[str, Any] | None, lbsc: Mapping[str, Any] | None, paper: Mapping[str, Any] | None,
           *, clean: bool, goals: Goals = GOALS) -> dict[str, Any]:
     """The goal of one cell from its three rows (summary keys; a missing or failed row: NaN).
@@ -105,11 +114,11 @@ def judge(nmpc: Mapping[str, Any] | None, lbsc: Mapping[str, Any] | None, paper:
     >>> j["allowed_rmse_m"], j["ok"]   # LBSC near the floor: 1.2 x floor = 0.0108 m allowed
     (0.0108, True)
     """
-    rmse, tv = _num(nmpc, "rmse_pos_m"), _num(nmpc, "u_total_variation")
-    l_rmse, l_tv = _num(lbsc, "rmse_pos_m"), _num(lbsc, "u_total_variation")
+    rmse, tv = _rmse(nmpc), _num(nmpc, "u_total_variation")
+    l_rmse, l_tv = _rmse(lbsc), _num(lbsc, "u_total_variation")
     floor = _num(nmpc, "rmse_estimate_pos_m")
     fb = _num(nmpc, "fallback_steps")
-    p_rmse = _num(paper, "rmse_pos_m")
+    p_rmse = _rmse(paper)
     allowed = max(goals.rmse_vs_lbsc * l_rmse, goals.rmse_vs_floor * floor if math.isfinite(floor) else 0.0)
     allowed_tv = goals.tv_vs_lbsc * l_tv
     fails = []

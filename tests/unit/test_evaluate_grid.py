@@ -101,7 +101,9 @@ set = { PAPER }
     assert [(c["path"], c["speed_m_s"], c["link_ms"], c["clean"]) for c in table] == [
         ("circle", 0.5, 0.0, True), ("circle", 0.5, 60.0, False)]
     for c in table:
-        assert c["rmse_m"] == rows[(c["cell"], "NMPC")]["rmse_pos_m"]
+        nmpc = rows[(c["cell"], "NMPC")]
+        assert c["rmse_m"] == nmpc["rmse_true_pos_m"]  # the truth's error, not the recorded one
+        assert nmpc["rmse_true_pos_m"] != nmpc["rmse_pos_m"]
         assert c["lbsc_tv"] == rows[(c["cell"], "LBSC")]["u_total_variation"]
         assert c["floor_m"] == rows[(c["cell"], "NMPC")]["rmse_estimate_pos_m"]
         assert 0.0 < c["floor_m"] < c["rmse_m"]
