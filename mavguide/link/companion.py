@@ -87,7 +87,7 @@ from mavguide.link.command_retry import CommandRetry
 from mavguide.link.companion_stats import CompanionStats
 from mavguide.link.engage import EngageSequence, EngageStep
 from mavguide.link.estimate_monitor import ESTIMATOR_MESSAGES, EstimateMonitor
-from mavguide.link.frames import state_from_mavlink
+from mavguide.link.frames import state_from_mavlink_fields
 from mavguide.link.messages import (
     AUTOPILOT_COMPONENT_ID,
     COMPANION_COMPONENT_ID,
@@ -498,9 +498,12 @@ class Companion:
         x, y, z, vx, vy, vz = self.samples.position.values
         _roll, _pitch, yaw, yawspeed = self.samples.attitude.values
         cx, cy, cz = self.estimate.shift_ned
-        st = state_from_mavlink((x - cx, y - cy, z - cz), (vx, vy, vz), yaw, yawspeed)
-        st[0:3] -= self.path_origin_m
-        return st
+        st = state_from_mavlink_fields(x - cx, y - cy, z - cz, vx, vy, vz, yaw, yawspeed)  # floats
+        ox, oy, oz = self.path_origin_m.tolist()
+        st[0] -= ox
+        st[1] -= oy
+        st[2] -= oz
+        return np.array(st, dtype=float)
 
     @property
     def trusted(self) -> bool:

@@ -30,9 +30,11 @@ __all__ = [
     "ned_to_enu",
     "setpoint_to_command",
     "state_from_mavlink",
+    "state_from_mavlink_fields",
     "state_to_mavlink",
     "unwrap_to",
     "wrap_angle",
+    "wrap_angle_float",
     "yaw_enu_to_ned",
     "yaw_ned_to_enu",
 ]
@@ -137,7 +139,7 @@ def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
     float
         ψ (rad) in (−π, π]: 0 = east, positive counter-clockwise (ENU).
     """
-    return float(wrap_angle(math.pi / 2.0 - yaw_ned_rad))
+    return wrap_angle_float(math.pi / 2.0 - float(yaw_ned_rad))
 
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
@@ -153,7 +155,7 @@ def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
     float
         Yaw (rad) in (−π, π]: 0 = north, positive toward east.
     """
-    return float(wrap_angle(math.pi / 2.0 - yaw_enu_rad))
+    return wrap_angle_float(math.pi / 2.0 - float(yaw_enu_rad))
 
 
 def body_velocity_from_inertial(vel_enu_m_s: ArrayLike, yaw_enu_rad: float) -> NDArray[np.float64]:
@@ -252,6 +254,38 @@ def state_from_mavlink(
     pos = ned_to_enu(pos_ned_m)
     vel_b = body_velocity_from_inertial(ned_to_enu(vel_ned_m_s), psi)
     return np.array([pos[0], pos[1], pos[2], psi, vel_b[0], vel_b[1], vel_b[2], -yawspeed_frd_rad_s])
+
+
+def wrap_angle_float(angle_rad: float) -> float:
+    """:func:`wrap_angle` of one float on plain floats (Python's ``%`` is ``np.mod``: the same
+    remainder and sign rule), bitwise the same value; about a tenth of the array form's cost.
+
+    >>> wrap_angle_float(3 * math.pi / 2) == wrap_angle(3 * math.pi / 2)
+    True
+    """
+    w = math.pi - (math.pi - angle_rad) % (2.0 * math.pi)
+    return w + 2.0 * math.pi if w <= -math.pi else w
+
+
+def state_from_mavlink_fields(x_ned_m: float, y_ned_m: float, z_ned_m: float, vx_ned_m_s: float,
+                              vy_ned_m_s: float, vz_ned_m_s: float, yaw_ned_rad: float,
+                              yawspeed_frd_rad_s: float) -> list[float]:
+    """:func:`state_from_mavlink` of one sample's fields on plain floats, the same arithmetic
+    operation for operation (the daemon builds a state from every 100 Hz telemetry sample; the
+    array form's numpy calls were most of its cost).  ``tests/unit/test_frames.py`` pins the two
+    to each other (bitwise on a machine whose numpy cos/sin are libm's).
+
+    Returns
+    -------
+    list of 8 floats
+        x = [x, y, z, ψ, u, v, w, r]: ENU position (m), ψ (rad, CCW from east), FLU heading-frame
+        velocity (m/s), yaw rate (rad/s, CCW).
+    """
+    psi = wrap_angle_float(math.pi / 2.0 - yaw_ned_rad)
+    c, s = math.cos(psi), math.sin(psi)
+    ve, vn, vu = vy_ned_m_s, vx_ned_m_s, -vz_ned_m_s  # ned_to_enu
+    # Rᵀ(ψ) v as body_velocity_from_inertial writes it: rot[0,0]·v0 + rot[1,0]·v1, rot[0,1]·v0 + rot[1,1]·v1
+    return [y_ned_m, x_ned_m, -z_ned_m, psi, c * ve + s * vn, -s * ve + c * vn, vu, -yawspeed_frd_rad_s]
 
 
 class MavlinkKinematics(NamedTuple):

@@ -31,6 +31,7 @@ asking again.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import math
 from collections.abc import Sequence
@@ -175,7 +176,10 @@ class StreamWatch:
     def arrival(self, message_id: int, now_s: float) -> None:
         """A sample of ``message_id`` arrived (and was accepted) at ``now_s`` (s)."""
         times = self._arrivals.setdefault(message_id, collections.deque())
-        times.append(now_s)
+        if times and now_s < times[-1]:  # kept sorted for rate_hz's bisect (a caller's clock went back)
+            bisect.insort(times, now_s)
+        else:
+            times.append(now_s)
         self._last_s[message_id] = now_s
         horizon = now_s - max(RATE_WINDOW_S, 4.0 / STATUS_RATE_HZ)  # the longest window in use
         while times and times[0] < horizon:
@@ -185,7 +189,9 @@ class StreamWatch:
         """``stream``'s arrivals per second over its window ending at ``end_s`` (s)."""
         window = self.window_s(stream)
         times = self._arrivals.get(stream.message_id, ())
-        return sum(1 for t in times if end_s - window <= t <= end_s) / window
+        # the arrivals are sorted (arrival): bisect (a count over the deque was ~200 comparisons
+        # per stream per tick at 100 Hz)
+        return (bisect.bisect_right(times, end_s) - bisect.bisect_left(times, end_s - window)) / window
 
     def check(self, now_s: float, newest_rx_s: float, heard_s: float) -> None:
         """Judge the rates at ``now_s`` (s): ``newest_rx_s`` the newest accepted position or

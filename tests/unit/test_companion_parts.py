@@ -152,3 +152,27 @@ def test_the_first_half_second_of_a_blackout_is_no_rate_drop() -> None:
     # a heartbeat half a second after the newest sample: the vehicle talks, the stream stopped
     watch.check(last + 0.7, last, last + 0.6)
     assert stats.rate_reasserts == 1
+
+
+def test_stream_rate_counts_the_window_as_a_scan_does() -> None:
+    """rate_hz bisects the sorted arrivals: the count of a scan over them, window edges included,
+    for jittered arrivals at 100 Hz with bursts, repeats and an arrival older than the newest."""
+    import random
+
+    quiet = CommandRetry(lambda level, text: None)
+    watch = StreamWatch(0.5, quiet, CompanionStats(), lambda level, text: None)
+    lpn = WantedStream(LPN, "LOCAL_POSITION_NED", 100.0, "position")
+    rnd = random.Random(3)
+    seen: list[float] = []
+    t = 0.0
+    for k in range(1500):
+        t += rnd.choice([0.0, 0.01, 0.01, 0.013, 0.002])
+        arrival = t - 0.005 if k % 97 == 0 else t  # now and then one stamped before the newest
+        watch.arrival(LPN, arrival)
+        seen.append(arrival)
+        horizon = arrival - 2.0  # what arrival keeps (the longest window in use)
+        seen = [s for s in seen if s >= horizon] if k % 50 == 0 else seen
+        for end in (t, t - 0.3, seen[-1], t - 0.5 + 1e-12):
+            kept = [s for s in seen if s >= max(seen) - 2.0]
+            want = sum(1 for s in kept if end - 1.0 <= s <= end) / 1.0
+            assert watch.rate_hz(lpn, end) == want, (k, end)

@@ -293,3 +293,27 @@ def test_unwrap_to_continues_across_pi() -> None:
 def test_module_exports_are_real() -> None:
     for name in frames.__all__:
         assert hasattr(frames, name), name
+
+
+def test_float_wrap_and_state_are_the_array_forms() -> None:
+    """The daemon's per-sample fast paths against the array forms they replace on its path:
+    wrap_angle_float is wrap_angle bitwise (the same remainder and fold, edge values included);
+    state_from_mavlink_fields is state_from_mavlink to the last bit of numpy's cos/sin against
+    libm's (bitwise where they agree, as on this project's machines)."""
+    rng = np.random.default_rng(22)
+    edges = [0.0, -0.0, math.pi, -math.pi, 2 * math.pi, -2 * math.pi, math.pi / 2, 1e-300, -1e-17,
+             math.nextafter(math.pi, 4.0), math.nextafter(-math.pi, -4.0), 7 * math.pi, 1e6, -1e6]
+    for a in [*edges, *rng.uniform(-20, 20, 2000).tolist()]:
+        got, want = frames.wrap_angle_float(a), wrap_angle(a)
+        assert got == want, a
+        assert math.copysign(1, got) == math.copysign(1, want), a
+    worst = 0.0
+    for _ in range(2000):
+        pos, vel = rng.uniform(-50, 50, 3), rng.uniform(-5, 5, 3)
+        yaw, rate = float(rng.choice([*edges[:8], *rng.uniform(-4, 4, 4)])), float(rng.uniform(-2, 2))
+        got = np.array(frames.state_from_mavlink_fields(*pos.tolist(), *vel.tolist(), yaw, rate))
+        want = state_from_mavlink(pos, vel, yaw, rate)
+        if np.cos(want[3]) == math.cos(want[3]) and np.sin(want[3]) == math.sin(want[3]):
+            np.testing.assert_array_equal(got, want)
+        worst = max(worst, float(np.max(np.abs(got - want))))
+    assert worst <= 1e-14
