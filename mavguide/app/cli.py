@@ -20,7 +20,7 @@ from mavguide.errors import MavguideError
 log = logging.getLogger("mavguide")
 
 #: subcommand -> handler name; the daemon itself is ``mavguide [--udp ...]`` without one
-SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify", "sweep", "tune", "evaluate")
+SUBCOMMANDS = ("scenario", "check", "bench", "demo", "identify", "sweep", "tune", "evaluate", "replay")
 
 
 def _setup_logging(verbose: int) -> None:
@@ -67,6 +67,13 @@ def _cmd_evaluate(argv: Sequence[str]) -> int:
     from mavguide.app import evaluate
 
     return int(evaluate.main(list(argv)))
+
+
+def _cmd_replay(argv: Sequence[str]) -> int:
+    """Replay a daemon flight's logs into a new loop (:mod:`mavguide.app.replay`)."""
+    from mavguide.app import replay
+
+    return replay.main(list(argv))
 
 
 def _cmd_bench(argv: Sequence[str]) -> int:
@@ -361,7 +368,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mavguide`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
     cmd = {"scenario": _cmd_scenario, "check": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo,
-           "identify": _cmd_identify, "sweep": _cmd_sweep, "tune": _cmd_tune, "evaluate": _cmd_evaluate}
+           "identify": _cmd_identify, "sweep": _cmd_sweep, "tune": _cmd_tune, "evaluate": _cmd_evaluate,
+           "replay": _cmd_replay}
     assert set(cmd) == set(SUBCOMMANDS)
     try:
         if args and args[0] in cmd:

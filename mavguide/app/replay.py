@@ -33,6 +33,7 @@ not whole MAVLink frames, or one sent by a component 191, cannot be told apart i
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import logging
@@ -42,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mavguide.config import Config, load
+from mavguide.config import Config, find_config, load
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import MavguideError
 from mavguide.link.codec import MavlinkCodec
@@ -50,7 +51,7 @@ from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, Tran
 from mavguide.link.messages import COMPANION_COMPONENT_ID
 from mavguide.link.schedule import prebuild_solvers
 
-__all__ = ["LoggedFrame", "ReplayError", "ReplayResult", "read_events", "read_tlog", "replay"]
+__all__ = ["LoggedFrame", "ReplayError", "ReplayResult", "main", "read_events", "read_tlog", "replay"]
 
 log = logging.getLogger(__name__)
 
@@ -292,3 +293,25 @@ def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
         with (d / "guidance.csv").open(newline="") as fh:
             res.logged_rows = list(csv.reader(fh))[1:]
     return res
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``mavguide replay LOG_DIR``: replay a daemon flight, print whether the loop sent what the
+    daemon sent (exit 0) or where it first differs (exit 1)."""
+    ap = argparse.ArgumentParser(
+        prog="mavguide replay",
+        description="Feed a daemon flight's logs (flight.tlog, loop_events.csv of --log-dir) to a new "
+                    "guidance loop and solver on the recorded clock; compare what it sends with what the "
+                    "daemon sent.")
+    ap.add_argument("log_dir", type=Path, help="the daemon's --log-dir")
+    ap.add_argument("--config", default=None,
+                    help="the config the daemon flew (default: the file its loop_events.csv names)")
+    a = ap.parse_args(argv)
+    cfg = load(find_config(a.config)) if a.config else None
+    res = replay(a.log_dir, cfg)
+    diff = res.first_difference()
+    print(f"{a.log_dir}: {res.datagrams} datagrams and {res.events} events fed, {res.solves} solves; "
+          f"{len(res.sent)} frames sent ({len(res.logged)} in the flight), {len(res.setpoints)} setpoints, "
+          f"{len(res.rows)} guidance.csv rows")
+    print(f"first difference: {diff}" if diff else "identical to the flight: every frame, setpoint and row")
+    return 1 if diff else 0

@@ -16,8 +16,10 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import pytest
 from daemon_helpers import flight
 
+from mavguide.app.replay import main as replay_main
 from mavguide.app.replay import read_events, read_tlog, replay
 from mavguide.config import load
 
@@ -27,7 +29,8 @@ COMPENSATED = {"compensation": {"filter": True, "predict": True},
                "controller": {"r_rate_diag": [50.0, 50.0, 500.0, 500.0]}}
 
 
-def test_replay_of_a_daemon_flight_sends_what_the_daemon_sent(tmp_path: Path) -> None:
+def test_replay_of_a_daemon_flight_sends_what_the_daemon_sent(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
     with flight(tmp_path, COMPENSATED, autopilot="px4", daemon_args=("--exit-after-finish", "0.5")) as fl:
         fl.engaged()
         rc = fl.daemon.proc.wait(timeout=30)
@@ -50,6 +53,10 @@ def test_replay_of_a_daemon_flight_sends_what_the_daemon_sent(tmp_path: Path) ->
     assert res.sent == res.logged
     assert res.setpoints == res.logged_setpoints
     assert res.rows == res.logged_rows
+
+    # the command line says so too (mavguide replay LOG_DIR)
+    assert replay_main([str(log_dir), "--config", start["config"]]) == 0
+    assert "identical to the flight" in capsys.readouterr().out
 
     # the comparison has teeth: the same input into a loop whose law differs slightly is caught
     other = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, u_max=0.95))
