@@ -74,6 +74,7 @@ from mavguide.control.nmpc import Plan
 from mavguide.control.reference import Reference, build_reference, contour_lag
 from mavguide.control.runtime import RuntimeParams
 from mavguide.link.loop import TickRecord
+from mavguide_sim import scenarios
 from mavguide_sim.flight import FlightResult, VirtualFlight
 
 LOOP = "the one loop (mavguide_sim.flight.VirtualFlight: daemon loop vs simulator, virtual clock)"
@@ -104,13 +105,12 @@ class Flown:
 
 
 def flight_config(cfg: Config) -> Config:
-    """``cfg`` as an in-process run flies it: the simulated EKF's origin at the truth's origin and
-    the ground at z = 0 (the path frame is the truth frame for ``origin = "absolute"``), airborne
-    when ``truth.initial_state`` is above the ground."""
-    sim = dataclasses.replace(cfg.sim, origin_offset_m=(0.0, 0.0), ground_z_m=0.0)
-    if cfg.truth.initial_state[2] > 0.05:
-        sim = dataclasses.replace(sim, start_on_ground=False)
-    return dataclasses.replace(cfg, sim=sim)
+    """``cfg`` as an in-process run flies it (:func:`mavguide_sim.scenarios.flight_config`: the
+    simulated EKF's origin at the truth's, the path frame the truth frame for ``origin =
+    "absolute"``; airborne when ``truth.initial_state`` is above the ground); for ``origin =
+    "engage"`` the same origin, the path translated to the engage point by the daemon."""
+    absolute = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, origin="absolute"))
+    return dataclasses.replace(cfg, sim=scenarios.flight_config(absolute).sim)
 
 
 def fly(cfg: Config, controller: Any = None) -> Flown:

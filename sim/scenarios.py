@@ -135,12 +135,14 @@ def run_variant(cfg: Config, run: RunConfig, *, cache: MutableMapping[Hashable, 
 def flight_config(cfg: Config, duration_s: float | None = None) -> Config:
     """``cfg`` as an in-process run flies it: ``reference.duration_s`` = ``duration_s`` when
     given; ``reference.origin = "absolute"``: the simulated EKF's origin at the truth's origin and
-    the ground at z = 0 (``sim.origin_offset_m``, ``sim.ground_z_m``), so the path and obstacles
-    are where the truth is; airborne start when ``truth.initial_state`` is above the ground."""
+    the ground at z = 0 (``sim.ground_z_m``; ``sim.origin_offset_m`` is where the true start
+    appears, (north, east) = the start's (y, x)), so the path and obstacles are where the truth
+    is; airborne start when ``truth.initial_state`` is above the ground."""
     ref = cfg.reference if duration_s is None else dataclasses.replace(cfg.reference, duration_s=duration_s)
     sim = cfg.sim
     if ref.origin == "absolute":
-        sim = dataclasses.replace(sim, origin_offset_m=(0.0, 0.0), ground_z_m=0.0)
+        x0, y0 = cfg.truth.initial_state[0:2]
+        sim = dataclasses.replace(sim, origin_offset_m=(float(y0), float(x0)), ground_z_m=0.0)
     if cfg.truth.initial_state[2] > 0.05:
         sim = dataclasses.replace(sim, start_on_ground=False)
     return dataclasses.replace(cfg, reference=ref, sim=sim)
