@@ -34,8 +34,6 @@ from mavguide.control.model import NU, NX
 __all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "effect_time", "predict"]
 
 MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
-_EYE = np.eye(NX)
-_EYE.flags.writeable = False
 _HEADING = [3, 7]  # ψ and r in the state: what an ATTITUDE sample measures
 
 
@@ -172,20 +170,30 @@ def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
     if not t1_s > t0_s:
         return xx
     sd, fd = _rates(params)
-    xs = xx.tolist()
+    dist = None if input_disturbance is None else np.asarray(input_disturbance, float).reshape(NU).tolist()
+    drift = None if drift_m_s is None else np.asarray(drift_m_s, float).reshape(3).tolist()
+    return np.array(_predict_floats(xx.tolist(), t0_s, t1_s, commands, sd, fd, dist, drift), dtype=float)
+
+
+def _predict_floats(xs: list[float], t0_s: float, t1_s: float, commands: CommandHistory,
+                    sd: tuple[float, ...], fd: tuple[float, ...], dist: list[float] | None,
+                    drift: list[float] | None) -> list[float]:
+    """:func:`predict` on plain floats: ``xs`` (8,), ``sd``, ``fd`` of :func:`_rates`, ``dist`` d
+    (4,) and ``drift`` w (3,) or None; the same arithmetic, operation for operation."""
+    if not t1_s > t0_s:
+        return xs
     edges = [t0_s, *commands.switches(t0_s, t1_s), t1_s]
-    dist = None if input_disturbance is None else np.asarray(input_disturbance, float).reshape(NU)
     for a, b in itertools.pairwise(edges):
-        ua = commands.at(a)
-        u = tuple((ua if dist is None else ua + dist).tolist())
+        ua = commands.at(a).tolist()
+        u = tuple(ua) if dist is None else tuple(ui + di for ui, di in zip(ua, dist, strict=True))
         n = max(1, math.ceil((b - a) / MAX_STEP_S - 1e-9))
         h = (b - a) / n
         for _ in range(n):
             xs = _rk4(xs, u, sd, fd, h)
-    out = np.array(xs, dtype=float)
-    if drift_m_s is not None:
-        out[0:3] += np.asarray(drift_m_s, float).reshape(3) * (t1_s - t0_s)
-    return out
+    if drift is not None:
+        span = t1_s - t0_s
+        xs = [xs[0] + drift[0] * span, xs[1] + drift[1] * span, xs[2] + drift[2] * span, *xs[3:]]
+    return xs
 
 
 def effect_time(t_meas_s: float, *, solve_s: float, link_latency_s: float, actuation_delay_s: float,
@@ -257,25 +265,59 @@ class VehicleClock:
         return vehicle_s + self._offset if math.isfinite(self._offset) else math.nan
 
 
-@functools.lru_cache(maxsize=16)
-def _jacobian_template(params: ModelParams) -> NDArray[np.float64]:
-    """The constant part of ∂f/∂x of (3) (8×8): ż = w, ψ̇ = r and the S block (read-only)."""
-    a = np.zeros((NX, NX))
-    a[2, 6] = 1.0
-    a[3, 7] = 1.0
-    a[4:8, 4:8] = np.diag(params.s_diag)
-    a.flags.writeable = False
-    return a
+@functools.lru_cache(maxsize=32)
+def _transition_template(params: ModelParams, n: int) -> NDArray[np.float64]:
+    """The identity part of Φ (n×n; n = 8, or 15 with the disturbance states): the entries of
+    :func:`_transition` that are 1 whatever x and δ (read-only)."""
+    phi = np.zeros((n, n))
+    for i in (0, 1, 2, 3, *range(NX, n)):
+        phi[i, i] = 1.0
+    phi.flags.writeable = False
+    return phi
 
 
-def _jacobian(x: NDArray[np.float64], params: ModelParams) -> NDArray[np.float64]:
-    """∂f/∂x of (3) at x (8×8)."""
-    psi, u, v = float(x[3]), float(x[4]), float(x[5])
+def _transition(x: list[float], params: ModelParams, dt: float, n: int,
+                rates: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+                template: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """Φ = I + δ·A + δ²/2·A² of (3) linearised at x (n×n), written entry by entry.
+
+    A = ∂f/∂x: the kinematics' rotation (ẋ, ẏ on ψ, u, v), ż = w, ψ̇ = r, the S block; with the
+    disturbance states (n = 15) v̇ = S v + F (u + d) and ṗ = R v + w add the F block and I.  Every
+    entry of A² is a single product (row x of A²: ∂ẋ/∂ψ at r, c·s_u at u, −s·s_v at v, c·f_u at
+    d_u, −s·f_v at d_v), so each entry here is the float numpy's 8×8 (15×15) form computes, at a
+    fraction of its cost (four array operations and a 15×15 product per sample at 100 Hz).
+    ``rates`` (:func:`_rates`) and ``template`` (:func:`_transition_template`) may be passed in
+    (the filter keeps them: a frozen dataclass's hash costs more than the look-up saves).
+    """
+    sd, fd = rates if rates is not None else _rates(params)
+    psi, u, v = x[3], x[4], x[5]
     c, s = math.cos(psi), math.sin(psi)
-    a = _jacobian_template(params).copy()
-    a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
-    a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
-    return a
+    s0, s1, s2, s3 = sd
+    c2 = 0.5 * dt * dt
+    a_xp, a_yp = -s * u - c * v, c * u - s * v  # ∂ẋ/∂ψ, ∂ẏ/∂ψ
+    phi = (template if template is not None else _transition_template(params, n)).copy()
+    phi[0, 3], phi[0, 7] = dt * a_xp, c2 * a_xp
+    phi[0, 4], phi[0, 5] = dt * c + c2 * (c * s0), dt * -s + c2 * (-s * s1)
+    phi[1, 3], phi[1, 7] = dt * a_yp, c2 * a_yp
+    phi[1, 4], phi[1, 5] = dt * s + c2 * (s * s0), dt * c + c2 * (c * s1)
+    phi[2, 6] = dt + c2 * s2
+    phi[3, 7] = dt + c2 * s3
+    phi[4, 4] = 1.0 + dt * s0 + c2 * (s0 * s0)
+    phi[5, 5] = 1.0 + dt * s1 + c2 * (s1 * s1)
+    phi[6, 6] = 1.0 + dt * s2 + c2 * (s2 * s2)
+    phi[7, 7] = 1.0 + dt * s3 + c2 * (s3 * s3)
+    if n > NX:
+        f0, f1, f2, f3 = fd  # F of (3): K/τ per axis
+        phi[0, 8], phi[0, 9] = c2 * (c * f0), c2 * (-s * f1)
+        phi[1, 8], phi[1, 9] = c2 * (s * f0), c2 * (c * f1)
+        phi[2, 10] = c2 * f2
+        phi[3, 11] = c2 * f3
+        phi[4, 8] = dt * f0 + c2 * (s0 * f0)
+        phi[5, 9] = dt * f1 + c2 * (s1 * f1)
+        phi[6, 10] = dt * f2 + c2 * (s2 * f2)
+        phi[7, 11] = dt * f3 + c2 * (s3 * f3)
+        phi[0, 12] = phi[1, 13] = phi[2, 14] = dt
+    return phi
 
 
 @dataclass(slots=True)
@@ -294,13 +336,20 @@ class StateEstimator:
     of the innovation beyond ``cfg.reset_innovation`` standard deviations re-initialises the
     filter at the measurement (an estimator reset on the vehicle, a reboot) so it never trails a
     teleported state.
+
+    Written for numpy's per-call cost (a small matrix operation costs about what an 8-element
+    one does, and at 100 Hz telemetry the filter was the largest part of the daemon's tick):
+    Φ entry by entry (:func:`_transition`), and the updates in their closed forms for the
+    optimal gain K = C S⁻¹ (C = P Hᵀ): x⁺ = x + C S⁻¹ ν, P⁺ = P − K Cᵀ symmetrised, which is the
+    Joseph form's value in exact arithmetic.  ``tests/unit/test_estimation_fast.py`` pins it to
+    the Joseph-form filter it replaced, with and without the disturbance states.
     """
 
     def __init__(self, params: ModelParams, cfg: CompensationConfig) -> None:
         self.params = params
         self.cfg = cfg
         self._r = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
-        self._r_heading = self._r[np.ix_(_HEADING, _HEADING)]
+        self._r_psi, self._r_r = float(self._r[3, 3]), float(self._r[7, 7])  # the heading rows' R
         q = np.square(np.asarray(cfg.process_sigma, float))  # spectral densities (per s)
         #: with cfg.disturbance the state is [x (8), d (4), w (3)]: the input disturbance and the drift
         self.augmented = bool(cfg.disturbance)
@@ -308,8 +357,10 @@ class StateEstimator:
             q = np.concatenate([q, np.square(np.asarray(cfg.disturbance_sigma, float)),
                                 np.square(np.asarray(cfg.drift_sigma, float))])
         self._q = q
+        self._q_diag = np.diag(q)
         self._n = len(q)
-        self._eye = np.eye(self._n)
+        self._rates = _rates(params)
+        self._phi_template = _transition_template(params, self._n)
         self._est: _Estimate | None = None
         self.resets = 0
 
@@ -365,20 +416,15 @@ class StateEstimator:
         dt = t_s - est.t_s
         if dt <= 0.0:
             return
+        xs = est.x.tolist()
+        phi = _transition(xs, self.params, dt, self._n, self._rates, self._phi_template)
+        sd, fd = self._rates
         if not self.augmented:
-            a = _jacobian(est.x, self.params)
-            phi = _EYE + dt * a + 0.5 * dt * dt * (a @ a)
-            est.x = predict(est.x, est.t_s, t_s, commands, self.params)
+            est.x = np.array(_predict_floats(xs, est.t_s, t_s, commands, sd, fd, None, None))
         else:
-            a = np.zeros((self._n, self._n))
-            a[:NX, :NX] = _jacobian(est.x[:NX], self.params)
-            a[4:8, NX:NX + NU] = np.diag(self.params.f_diag)  # v̇ = S v + F (u + d)
-            a[0:3, NX + NU:] = np.eye(3)                      # ṗ = R v + w
-            phi = self._eye + dt * a + 0.5 * dt * dt * (a @ a)
-            x8 = predict(est.x[:NX], est.t_s, t_s, commands, self.params,
-                         input_disturbance=est.x[NX:NX + NU], drift_m_s=est.x[NX + NU:])
-            est.x = np.concatenate([x8, est.x[NX:]])
-        est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
+            x8 = _predict_floats(xs[:NX], est.t_s, t_s, commands, sd, fd, xs[NX:NX + NU], xs[NX + NU:])
+            est.x = np.array(x8 + xs[NX:])
+        est.p = phi @ est.p @ phi.T + self._q_diag * dt
         est.t_s = t_s
 
     def update(self, z: ArrayLike, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
@@ -396,20 +442,19 @@ class StateEstimator:
         innov = zz - est.x[:NX]
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
         s_inv = np.linalg.inv(est.p[:NX, :NX] + self._r)  # H = [I 0]: H P Hᵀ + R
-        d2 = float(innov @ (s_inv @ innov))  # the innovation's squared Mahalanobis length
+        w_nu = s_inv @ innov
+        d2 = float(innov @ w_nu)  # the innovation's squared Mahalanobis length
         if d2 > self.cfg.reset_innovation**2 * NX:
             self.resets += 1
             self.reset(zz, t_s)
             return self.x
-        k = est.p[:, :NX] @ s_inv
-        est.x = est.x + k @ innov
+        # the optimal gain K = C S⁻¹ (C = P Hᵀ, H = [I 0]): K ν = C (S⁻¹ ν) and the Joseph form
+        # (I − K H) P (I − K H)ᵀ + K R Kᵀ is P − K Cᵀ, symmetrised (two products, not four)
+        c = est.p[:, :NX]
+        est.x = est.x + c @ w_nu
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        if not self.augmented:
-            ikh = _EYE - k
-        else:
-            ikh = self._eye.copy()
-            ikh[:, :NX] -= k
-        est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T  # Joseph form: stays symmetric PSD
+        p = est.p - (c @ s_inv) @ c.T
+        est.p = 0.5 * (p + p.T)
         return self.x
 
     def update_heading(self, psi_rad: float, r_rad_s: float, t_s: float,
@@ -427,22 +472,21 @@ class StateEstimator:
             return self.x
         self._propagate(t_s, commands)
         p = est.p
-        innov = np.array([math.remainder(psi_rad - float(est.x[3]), 2.0 * math.pi),
-                          r_rad_s - float(est.x[7])])
-        pc = p[:, _HEADING]                       # P Hᵀ (n×2)
-        s = pc[_HEADING, :] + self._r_heading     # H P Hᵀ + R (2×2)
-        a, b, c, d = float(s[0, 0]), float(s[0, 1]), float(s[1, 0]), float(s[1, 1])
+        n0 = math.remainder(psi_rad - float(est.x[3]), 2.0 * math.pi)
+        n1 = r_rad_s - float(est.x[7])
+        a, b = p.item(3, 3) + self._r_psi, p.item(3, 7)  # S = H P Hᵀ + R (2×2), on floats
+        c, d = p.item(7, 3), p.item(7, 7) + self._r_r
         det = a * d - b * c
-        s_inv = np.array([[d, -b], [-c, a]]) / det
-        if float(innov @ (s_inv @ innov)) > self.cfg.reset_innovation**2 * len(_HEADING):
+        i00, i01, i10, i11 = d / det, -b / det, -c / det, a / det
+        w0, w1 = i00 * n0 + i01 * n1, i10 * n0 + i11 * n1  # S⁻¹ ν
+        if n0 * w0 + n1 * w1 > self.cfg.reset_innovation**2 * len(_HEADING):
             return self.x
-        k = pc @ s_inv                            # n×2
-        est.x = est.x + k @ innov
+        pc = p[:, 3:8:4]                          # P Hᵀ (n×2): the ψ and r columns (a view)
+        est.x = est.x + pc @ np.array([w0, w1])   # K ν = P Hᵀ S⁻¹ ν
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        kh = np.zeros((self._n, self._n))
-        kh[:, _HEADING] = k
-        ikh = (_EYE if not self.augmented else self._eye) - kh
-        est.p = ikh @ p @ ikh.T + k @ self._r_heading @ k.T  # Joseph form, as update()
+        k = pc @ np.array([[i00, i01], [i10, i11]])  # the gain (n×2)
+        pn = p - k @ pc.T                         # the Joseph form's P for this gain, as update()
+        est.p = 0.5 * (pn + pn.T)
         return self.x
 
     def estimate_at(self, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:

@@ -13,7 +13,7 @@ import pytest
 
 from mavguide.config import CompensationConfig, ModelParams
 from mavguide.control.estimation import CommandHistory, DelayCompensator, StateEstimator, predict
-from mavguide.control.model import NX, dynamics
+from mavguide.control.model import NU, NX, dynamics
 
 MODELS = [ModelParams(), ModelParams(gain=(1.3, 0.7, 1.1, 0.9), tau_s=(0.35, 0.8, 0.2, 0.15))]
 
@@ -139,6 +139,132 @@ def test_filter_and_tick_state_are_the_numpy_formulation(params: ModelParams) ->
         resets = new.filter.resets
     assert resets == old.filter.resets >= 1
     assert worst <= 1e-9
+
+
+class _JosephFilter(StateEstimator):
+    """The filter as it was before its closed forms: Φ = I + δA + δ²/2 A² from the n×n Jacobian
+    by array operations, and both updates in the Joseph form with the gain from ``inv``."""
+
+    def _propagate(self, t_s: float, commands: CommandHistory) -> None:
+        est = self._est
+        assert est is not None
+        dt = t_s - est.t_s
+        if dt <= 0.0:
+            return
+        n = self._n
+        psi, u, v = est.x[3], est.x[4], est.x[5]
+        c, s = math.cos(psi), math.sin(psi)
+        a = np.zeros((n, n))
+        a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
+        a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
+        a[2, 6] = a[3, 7] = 1.0
+        a[4:8, 4:8] = np.diag(self.params.s_diag)
+        if n > NX:
+            a[4:8, NX:NX + NU] = np.diag(self.params.f_diag)
+            a[0:3, NX + NU:] = np.eye(3)
+        phi = np.eye(n) + dt * a + 0.5 * dt * dt * (a @ a)
+        if n > NX:
+            x8 = predict(est.x[:NX], est.t_s, t_s, commands, self.params,
+                         input_disturbance=est.x[NX:NX + NU], drift_m_s=est.x[NX + NU:])
+            est.x = np.concatenate([x8, est.x[NX:]])
+        else:
+            est.x = predict(est.x, est.t_s, t_s, commands, self.params)
+        est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
+        est.t_s = t_s
+
+    def update(self, z: np.ndarray, t_s: float, commands: CommandHistory) -> np.ndarray:  # type: ignore[override]
+        zz = np.asarray(z, float).reshape(NX)
+        if self._est is None:
+            self.reset(zz, t_s)
+            return self.x
+        if t_s < self._est.t_s:
+            return self.x
+        self._propagate(t_s, commands)
+        est, n = self._est, self._n
+        innov = zz - est.x[:NX]
+        innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
+        s_inv = np.linalg.inv(est.p[:NX, :NX] + self._r)
+        if float(innov @ (s_inv @ innov)) > self.cfg.reset_innovation**2 * NX:
+            self.resets += 1
+            self.reset(zz, t_s)
+            return self.x
+        k = est.p[:, :NX] @ s_inv
+        est.x = est.x + k @ innov
+        est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
+        ikh = np.eye(n)
+        ikh[:, :NX] -= k
+        est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T
+        return self.x
+
+    def update_heading(self, psi_rad: float, r_rad_s: float, t_s: float,
+                       commands: CommandHistory) -> np.ndarray:
+        est = self._est
+        if est is None or t_s < est.t_s:
+            return self.x
+        self._propagate(t_s, commands)
+        n, hd = self._n, [3, 7]
+        p = est.p
+        innov = np.array([math.remainder(psi_rad - float(est.x[3]), 2.0 * math.pi),
+                          r_rad_s - float(est.x[7])])
+        rr = self._r[np.ix_(hd, hd)]
+        pc = p[:, hd]
+        s_inv = np.linalg.inv(pc[hd, :] + rr)
+        if float(innov @ (s_inv @ innov)) > self.cfg.reset_innovation**2 * 2:
+            return self.x
+        k = pc @ s_inv
+        est.x = est.x + k @ innov
+        est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
+        kh = np.zeros((n, n))
+        kh[:, hd] = k
+        ikh = np.eye(n) - kh
+        est.p = ikh @ p @ ikh.T + k @ rr @ k.T
+        return self.x
+
+
+@pytest.mark.parametrize("disturbance", [False, True])
+@pytest.mark.parametrize("params", MODELS)
+def test_closed_form_updates_are_the_joseph_form_filter(params: ModelParams, disturbance: bool) -> None:
+    """A 10 s flight of 100 Hz position samples, each followed 5 ms later by a heading sample
+    (noise, a yaw wrap, a 2 m jump that resets the filter, a heading outlier the gate ignores),
+    50 Hz commands: the filtered state, d and w, the covariance and every tick's state as the
+    Joseph-form filter gives them, to 1e-9 relative (the same posterior in exact arithmetic)."""
+    cfg = CompensationConfig(filter=True, predict=True, disturbance=disturbance)
+    rng = np.random.default_rng(7)
+    new, old = DelayCompensator(params, cfg), DelayCompensator(params, cfg)
+    ref = _JosephFilter(params, cfg)
+    old.filter = ref
+    x = np.array([0.0, 0.0, 1.5, 3.0, 0.3, 0.0, 0.1, 0.4])
+    worst = worst_p = 0.0
+    for k in range(1000):
+        t = 0.01 * k
+        x = x + 0.01 * dynamics(x, np.array([0.4, 0.1, 0.0, 0.5]), params, np)
+        x[3] = math.remainder(float(x[3]), 2 * math.pi)
+        z = x + rng.normal(0, [0.01] * 4 + [0.02] * 4)
+        if k == 600:
+            z[0] += 2.0
+        zh = z + rng.normal(0, [0.0] * 3 + [0.01] + [0.0] * 3 + [0.02])
+        if k == 300:
+            zh[3] += 1.5  # beyond the heading gate: ignored by both
+        for c in (new, old):
+            c.observe(z, t)
+            c.observe_heading(zh, t + 0.005)
+        if k % 2 == 0:
+            u = rng.uniform(-1, 1, 4)
+            for c in (new, old):
+                c.command_sent(u, t + 0.002, 0.015)
+            (xa, la), (xb, lb) = (c.state_for_tick(t + 0.008, solve_s=0.001, link_latency_s=0.015)
+                                  for c in (new, old))
+            assert la == lb
+            worst = max(worst, float(np.max(np.abs(xa - xb) / (1.0 + np.abs(xb)))))
+        fa, fb = new.filter, old.filter
+        pairs = ((fa.x, fb.x), (fa.input_disturbance, fb.input_disturbance), (fa.drift_m_s, fb.drift_m_s))
+        for a, b in pairs:
+            worst = max(worst, float(np.max(np.abs(a - b) / (1.0 + np.abs(b)))))
+        pb = fb.covariance
+        worst_p = max(worst_p, float(np.max(np.abs(fa.covariance - pb)) / np.max(np.abs(pb))))
+    assert new.filter.resets == ref.resets >= 1
+    assert worst <= 1e-9
+    assert worst_p <= 1e-9
 
 
 @pytest.mark.parametrize("disturbance", [False, True])
