@@ -11,16 +11,33 @@ speeds.
 
 from __future__ import annotations
 
+import csv
 import json
 import signal
 import time
 from pathlib import Path
 
 import numpy as np
-from daemon_helpers import flight
-from test_daemon_realism import _speed, _truth
+from daemon_helpers import Flight, flight
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
+
+
+def _truth(fl: Flight) -> dict[str, np.ndarray]:
+    """The simulator's truth CSV (``sim_log=True``) as arrays of t_s, x_m, y_m, z_m."""
+    assert fl.sim.log_path is not None
+    with fl.sim.log_path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in ("t_s", "x_m", "y_m", "z_m")}
+
+
+def _speed(tr: dict[str, np.ndarray], t0: float, t1: float) -> float:
+    """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, from positions."""
+    m = (tr["t_s"] >= t0) & (tr["t_s"] <= t1)
+    t, x, y = tr["t_s"][m], tr["x_m"][m], tr["y_m"][m]
+    k = 10  # 0.1 s at the 100 Hz physics rate
+    v = np.hypot(x[k:] - x[:-k], y[k:] - y[:-k]) / (t[k:] - t[:-k])
+    return float(v.max())
 
 
 def test_forged_forward_timestamp_mid_flight_is_ignored(tmp_path: Path) -> None:
