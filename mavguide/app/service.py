@@ -31,6 +31,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import functools
+import gc
 import json
 import logging
 import os
@@ -591,6 +592,12 @@ class _Service:
             log.warning("building the solvers failed: %s", fut.exception())
         else:
             log.debug("prebuilt %s solvers", fut.result())
+        # everything alive now (modules, solvers, config) lives as long as the daemon: out of the
+        # cyclic collector's way, so no full collection scans it mid-flight (one such collection
+        # was a 46 ms pause of the event loop at 50 Hz, loaded); --engage auto engages after this,
+        # so the one collection here delays no setpoint
+        gc.collect()
+        gc.freeze()
         now = self.clock()
         self.event("ready", now)
         self.loop.worker_ready(now)

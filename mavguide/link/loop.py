@@ -185,7 +185,8 @@ class TickRecord:
 
         return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", f"{self.t_x_s:.4f}", f"{self.t_law_s:.4f}",
                  self.phase, self.action]
-                + [f(v) for v in self.x] + [f(v) for v in self.x_ref] + [f(v) for v in self.u]
+                + [f(v) for v in self.x.tolist()] + [f(v) for v in self.x_ref.tolist()]
+                + [f(v) for v in self.u.tolist()]
                 + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
                    f(self.slack), f(self.lyapunov),
                    "" if self.clearance_m is None else f(self.clearance_m), self.reason,
