@@ -20,7 +20,7 @@ def test_scenario_by_name_writes_summary(tmp_path: Path, capsys: pytest.CaptureF
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["scenario"] == "obstacle"
     assert len(summary["runs"]) == 4
-    assert all(r["steps"] == 21 for r in summary["runs"])
+    assert all(r["steps"] == 20 for r in summary["runs"])  # guided ticks over the 2 s reference
     out = capsys.readouterr().out
     assert "v_t = 0.6, penalty" in out
 
