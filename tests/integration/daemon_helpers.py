@@ -285,9 +285,10 @@ class Flight:
     sim: SimHandle
     config: dict[str, Any] = field(default_factory=dict)
 
-    def engaged(self, timeout_s: float = 12.0) -> float:
+    def engaged(self, timeout_s: float = 20.0) -> float:
         """Wait for the daemon's log to say guidance engaged; returns the relay time of the first
-        vehicle HEARTBEAT showing OFFBOARD/GUIDED (an upper bound on the engage time)."""
+        vehicle HEARTBEAT showing OFFBOARD/GUIDED (an upper bound on the engage time).  The wait
+        includes the solver prebuild and, on PX4, the takeoff climb before the path starts."""
         deadline = time.monotonic() + timeout_s
         while "guidance engaged" not in self.daemon.stderr():
             if time.monotonic() > deadline or self.daemon.proc.poll() is not None:

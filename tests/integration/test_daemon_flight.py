@@ -79,7 +79,9 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
     # --- telemetry requested at 50 Hz (>= 30 Hz) with SET_MESSAGE_INTERVAL, and acknowledged
     req = {(c.msg.param1, c.msg.param2) for c in fl.relay.messages("COMMAND_LONG", up=False)
            if c.msg.command == 511}
-    assert req == {(32.0, 20000.0), (30.0, 20000.0), (331.0, 100000.0)}  # ODOMETRY: reset_counter
+    # ODOMETRY for reset_counter; ESTIMATOR_STATUS and EXTENDED_SYS_STATE at 2 Hz (the estimate's
+    # health, the landed state)
+    assert req == {(32.0, 20000.0), (30.0, 20000.0), (331.0, 100000.0), (230.0, 500000.0), (245.0, 500000.0)}
     assert (511, 0) in {(a.msg.command, a.msg.result) for a in fl.relay.messages("COMMAND_ACK", up=True)}
     # --- the logs
     summary = fl.daemon.summary()
@@ -121,8 +123,9 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
             np.testing.assert_allclose(x_ref, g.reference.at(t_x)[0][0:3], atol=1e-4)
             u = np.array([float(r[k]) for k in ("u_x", "u_y", "u_z", "u_psi")])
             np.testing.assert_allclose(u, g.fallback(x, t_law).command, atol=2e-4)
-    # --- convergence close to the in-process scenario of the same config (the same law)
-    inproc = summarize(run_config(cfg, RunConfig(label="in-process", controller=law)))  # type: ignore[arg-type]
+    # --- convergence close to the in-process scenario of the same config (the same law; the path
+    # from the engage point after the PX4 takeoff climb, as the daemon flew it)
+    inproc = summarize(run_config(from_dict(fl.config), RunConfig(label="in-process", controller=law)))  # type: ignore[arg-type]
     assert run["steps"] >= 95
     _close_to(run, inproc)
     # --- the .tlog: both directions, readable by pymavlink
