@@ -54,6 +54,7 @@ class LinkLatency:
         self.max_rtt_s = max_rtt_s
         self.max_pending = max_pending
         self._rtts: deque[float] = deque(maxlen=window)
+        self._one_way: float | None = None  # the median's half, kept: read on every telemetry sample
         self._pending: dict[int, float] = {}
         self._last_ts1 = 0
         self.requests = 0
@@ -110,17 +111,19 @@ class LinkLatency:
             self.ignored += 1
             return None
         self._rtts.append(rtt)
+        self._one_way = 0.5 * statistics.median(self._rtts)
         self.answers += 1
         return rtt
 
     @property
     def one_way_s(self) -> float | None:
         """Half the median of the recent round trips (s); None before the first answer."""
-        return 0.5 * statistics.median(self._rtts) if self._rtts else None
+        return self._one_way
 
     def reset(self) -> None:
         """Forget the round trips (e.g. the vehicle's address changed: another route)."""
         self._rtts.clear()
+        self._one_way = None
         self._pending.clear()
 
     def as_dict(self) -> dict[str, float | int | None]:

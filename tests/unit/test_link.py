@@ -97,3 +97,32 @@ def test_burst_channel_rejects_bad_parameters() -> None:
         BurstChannel(0.0, 0.2, 1.0, np.random.default_rng(0))
     with pytest.raises(ValueError, match="burst channel"):
         BurstChannel(1.0, 0.2, 1.5, np.random.default_rng(0))
+
+
+def test_link_latency_is_half_the_median_of_the_last_window_after_every_answer() -> None:
+    """one_way_s is kept from the last answer (read on every telemetry sample): after each answer
+    it is half the median of the last ``window`` round trips, unchanged by ignored answers, None
+    after a reset."""
+    import random
+    import statistics
+
+    from mavguide.link.timesync import LinkLatency
+
+    rnd = random.Random(4)
+    lat = LinkLatency(window=5)
+    assert lat.one_way_s is None
+    rtts: list[float] = []
+    t = 0.0
+    for _ in range(60):
+        t += 0.5
+        ts1 = lat.request(t)
+        rtt = rnd.choice([rnd.uniform(0.01, 0.2), 3.0])  # 3 s: beyond max_rtt_s, ignored
+        before = lat.one_way_s
+        got = lat.handle(tc1=1, ts1=ts1, now_s=t + rtt)  # the round trip as the clock measured it
+        if got is None:
+            assert lat.one_way_s == before
+            continue
+        rtts.append(got)
+        assert lat.one_way_s == 0.5 * statistics.median(rtts[-5:])
+    lat.reset()
+    assert lat.one_way_s is None
