@@ -1,0 +1,105 @@
+"""The daemon's own CPU per control period outside the solve, on the one loop's virtual clock.
+
+Usage::
+
+    python benchmarks/tick_cpu.py [SECONDS] [--cases 50hz,10hz] [--repeats 3]
+    PYTHONPATH=OLD_TREE python benchmarks/tick_cpu.py   # the same flights on another tree's daemon
+
+Each case of ``mavguide bench --daemon-cpu`` (``50hz``: the shipped default with δ = 0.02 s, N = 50,
+telemetry at 100 Hz; ``10hz``: the shipped default) flies :class:`mavguide_sim.flight.VirtualFlight`:
+the daemon's GuidanceLoop and its recorder against the simulator on a virtual clock, the solve run
+in this thread (``[virtual] solve_time``: a fixed 5 ms of virtual time).  Every call into the
+daemon's side (``GuidanceLoop.datagram_received`` / ``tick`` / ``finish_tick`` / ``solve_finished``
+/ ``heartbeat`` and the recorder's ``tick`` / ``frame``: guidance.csv and flight.tlog, written to a
+temporary folder) is timed with ``time.thread_time`` (CPU,
+not wall: preemption does not count) and summed per control period (one tick's start to the
+next: the telemetry handled in between belongs to it); the solve and the simulator are not in
+it.  Reported over the guided periods: p50 / p99 / max (ms) and the share of one core this is at
+the case's rate (mean per period / δ).  The work is deterministic (the same datagrams, the same
+decisions, run to run); its CPU time is this machine's, so say the load with it.  The real
+daemon adds asyncio, the socket calls and the worker's solve (``mavguide bench --daemon-cpu``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import tempfile
+import time
+import tomllib
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mavguide import config
+from mavguide.app.bench_daemon import case_config_text
+from mavguide_sim.flight import VirtualFlight
+
+
+def measure(case: str, duration_s: float) -> dict[str, Any]:
+    """Fly ``case`` for ``duration_s`` of reference; CPU (ms) per guided control period."""
+    cfg = config.from_dict(tomllib.loads(case_config_text(case, duration_s)))
+    with tempfile.TemporaryDirectory() as out:
+        return _measure(cfg, case, out)
+
+
+def _measure(cfg: config.Config, case: str, out: str) -> dict[str, Any]:
+    fl = VirtualFlight(cfg, exit_after_finish_s=1.0, keep_truth=False, out_dir=out)
+    periods: list[float] = []
+    cur = [0.0]
+
+    def timed(f: Callable[..., Any], starts_period: bool = False) -> Callable[..., Any]:
+        @functools.wraps(f)
+        def g(*a: Any, **k: Any) -> Any:
+            if starts_period:
+                periods.append(cur[0])
+                cur[0] = 0.0
+            t0 = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                cur[0] += time.thread_time() - t0
+        return g
+
+    loop = fl.loop
+    loop.tick = timed(loop.tick, starts_period=True)  # type: ignore[method-assign]
+    for name in ("datagram_received", "finish_tick", "solve_finished", "heartbeat"):
+        setattr(loop, name, timed(getattr(loop, name)))
+    rec = fl.recorder
+    assert rec is not None
+    rec.tick = timed(rec.tick)  # type: ignore[method-assign]
+    rec.frame = timed(rec.frame)  # type: ignore[method-assign]
+    res = fl.run()
+    periods.append(cur[0])
+    # period k (periods[k + 1]) starts at tick k, whose record is records[k] when it made one
+    guided = [periods[k + 1] * 1e3 for k, r in enumerate(res.records)
+              if r.action == "guide" and k + 1 < len(periods)]
+    ms = np.asarray(guided)
+    dt = cfg.controller.dt_s
+    return {"case": case, "guided_periods": len(ms), "p50_ms": float(np.percentile(ms, 50)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+            "mean_ms": float(ms.mean()), "core_share_pct": 100.0 * float(ms.mean()) * 1e-3 / dt,
+            "exit": res.exit_reason}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("seconds", nargs="?", type=float, default=10.0, help="reference seconds per case")
+    ap.add_argument("--cases", default="50hz,10hz", help="comma-separated: 50hz, 10hz")
+    ap.add_argument("--repeats", type=int, default=3, help="flights per case; the fastest is reported")
+    args = ap.parse_args(argv)
+    print(f"daemon code: {os.path.dirname(os.path.dirname(config.__file__))}; "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print("| case | guided periods | loop CPU per period p50 / p99 / max ms | mean ms | % of a core |")
+    print("|---|---|---|---|---|")
+    for case in args.cases.split(","):
+        runs = [measure(case, args.seconds) for _ in range(args.repeats)]
+        r = min(runs, key=lambda x: x["mean_ms"])
+        print(f"| {case} | {r['guided_periods']} | {r['p50_ms']:.3f} / {r['p99_ms']:.3f} / {r['max_ms']:.3f} "
+              f"| {r['mean_ms']:.3f} | {r['core_share_pct']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
