@@ -85,18 +85,21 @@ SETTLE_S = 3.0
 # ----------------------------------------------------------------------------- metrics
 
 
-@dataclasses.dataclass
 class Flown:
     """One virtual flight from its engage on: the truth (100 Hz) in the path frame and the
-    daemon's guided ticks."""
+    daemon's guided ticks.  (A plain class: the docs test loads this script without registering
+    it as a module, which a dataclass needs.)
 
-    t_s: NDArray[np.float64]        # truth row times since engage (s)
-    pos_m: NDArray[np.float64]      # (n, 3) true position, path frame (ENU m)
-    tick_s: NDArray[np.float64]     # guided ticks' times since engage (s)
-    tau_s: NDArray[np.float64]      # the reference time τ of each tick (s)
-    command: NDArray[np.float64]    # (k, 4) the command sent (FLU)
-    fallback: NDArray[np.bool_]
-    result: FlightResult
+    ``t_s`` truth row times since engage (s); ``pos_m`` (n, 3) the true position, path frame (ENU
+    m); ``tick_s`` the guided ticks' times since engage (s); ``tau_s`` the reference time τ of each
+    tick (s); ``command`` (k, 4) the command sent (FLU); ``fallback`` the ticks that flew h(x).
+    """
+
+    def __init__(self, *, t_s: NDArray[np.float64], pos_m: NDArray[np.float64], tick_s: NDArray[np.float64],
+                 tau_s: NDArray[np.float64], command: NDArray[np.float64], fallback: NDArray[np.bool_],
+                 result: FlightResult) -> None:
+        self.t_s, self.pos_m, self.tick_s, self.tau_s = t_s, pos_m, tick_s, tau_s
+        self.command, self.fallback, self.result = command, fallback, result
 
     def tau_at(self, t: ArrayLike) -> NDArray[np.float64]:
         """τ in force at truth times ``t`` (the latest tick at or before; τ(0) before the first)."""
