@@ -74,7 +74,7 @@ def test_daemon_with_mavsdk_autopilot_server(tmp_path: Path) -> None:
         yaw = 0.0
         dt = 0.02
         t_boot = time.monotonic()
-        t_end = t_boot + 11.0
+        t_end = t_boot + 15.0  # the daemon climbs service.takeoff_alt_m (PX4 takeoff) before the path
         while time.monotonic() < t_end:
             with lock:
                 sp = dict(last_sp)
