@@ -15,8 +15,8 @@ Usage::
 
     python benchmarks/identify_budget.py [--speeds 0.4 0.6] [--json OUT.json]
 
-Position RMSE (m) of the measured state (guidance.csv's x) vs the reference over the second half;
-lag (s, +: behind) from the mean along-track error.  About 1 minute.
+Position RMSE (m) of the true position (the truth at the instant each record's state describes)
+vs the reference over the second half; lag (s, +: behind) from the mean along-track error.  About 1 minute.
 """
 
 from __future__ import annotations
@@ -40,11 +40,25 @@ TRUTH = ModelParams(gain=(1.25, 0.8, 1.4, 0.9), tau_s=(0.65, 0.4, 0.3, 0.25))
 IDENTIFIED = ModelParams(gain=(1.2603, 0.8054, 1.3979, 0.9002), tau_s=(0.6641, 0.4027, 0.3015, 0.2467))
 
 
+def true_positions(tr: RunTrace) -> np.ndarray:
+    """(n, 3) the truth's position at the instant each guided record's state describes (its
+    t_x_s after the engage on the loop clock; truth rows interpolated): the true tracking error is
+    this minus the record's x_ref, without the telemetry noise the measured x carries."""
+    assert tr.flight is not None
+    rows = tr.flight.truth
+    t_rows = np.array([r.t_s for r in rows])
+    pos = np.array([r.state[0:3] for r in rows])
+    g = [r for r in tr.flight.records if r.action == "guide"]
+    engaged = g[0].t_wall_s - g[0].t_ref_s
+    return np.array([[np.interp(engaged + r.t_x_s, t_rows, pos[:, i]) for i in range(3)] for r in g])
+
+
 def budget(tr: RunTrace) -> dict[str, Any]:
-    """RMSE (m), per-axis RMS (m), along-track mean (m, +: ahead), lag (s), cross-track RMS (m)."""
+    """RMSE (m), per-axis RMS (m), along-track mean (m, +: ahead), lag (s), cross-track RMS (m) of
+    the true position against the reference, over the second half of the guided ticks."""
     n = len(tr.t_s)
     h = slice(n // 2, n)
-    e = tr.state[h, 0:3] - tr.ref[h, 0:3]
+    e = true_positions(tr)[h] - tr.ref[h, 0:3]
     d = np.gradient(tr.ref[h, 0:3], tr.t_s[h], axis=0)
     speed = np.linalg.norm(d, axis=1)
     tangent = d / np.maximum(speed, 1e-9)[:, None]
@@ -64,12 +78,12 @@ def fly_circle(base: Config, model: ModelParams, ref: dict[str, Any], noise: tup
         pos_m=noise[0], vel_m_s=noise[1], yaw_rad=noise[0] / 4, yaw_rate_rad_s=noise[1]))
     ctrl = base.controller if r_rate is None else dataclasses.replace(base.controller, r_rate_diag=r_rate)
     cfg = dataclasses.replace(base, model=model, truth=tr_cfg, controller=ctrl,
-                              reference=dataclasses.replace(base.reference, **ref))
+                              reference=dataclasses.replace(base.reference, **{"origin": "absolute", **ref}))
     cfg = dataclasses.replace(cfg, truth=dataclasses.replace(cfg.truth, gain=TRUTH.gain, tau_s=TRUTH.tau_s,
                                                              seed=seed),
                               sim=dataclasses.replace(cfg.sim, seed=seed, ekf_noise_pos_m=0.0))
     cfg = over_link(cfg, LinkSpec(rtt_s=0.08, telemetry_hz=50.0, solve_s=0.005))
-    return budget(run_config(cfg, RunConfig(label="nmpc"), keep_truth=False))
+    return budget(run_config(cfg, RunConfig(label="nmpc")))
 
 
 def main(argv: list[str] | None = None) -> int:
