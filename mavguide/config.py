@@ -225,8 +225,9 @@ class CompensationConfig:
         gt=0.0, le=100.0,
     )
     drift_sigma: tuple[float, float, float] = _r(
-        (0.02, 0.02, 0.02), "filter, disturbance: random-walk σ of the position drift w per √s (m/s, ENU)",
-        gt=0.0, le=100.0,
+        (0.005, 0.005, 0.005), "filter, disturbance: random-walk σ of the position drift w per √s (m/s, "
+        "ENU); small: slow winds (a faster w follows the vehicle EKF's own slow position error and "
+        "adds input variation)", gt=0.0, le=100.0,
     )
     reset_innovation: float = _r(
         12.0, "filter: restart at the measurement when the innovation exceeds this many σ (an "

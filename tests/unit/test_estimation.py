@@ -268,7 +268,7 @@ def test_disturbance_states_learn_a_gain_error_and_a_drift() -> None:
     u = np.array([0.4, -0.2, 0.1, 0.3])
     hist = CommandHistory()
     hist.add(0.0, u)
-    kf = StateEstimator(MODEL, CFG)
+    kf = StateEstimator(MODEL, dataclasses.replace(CFG, drift_sigma=(0.02, 0.02, 0.02)))  # w within 30 s
     plain = StateEstimator(MODEL, dataclasses.replace(CFG, disturbance=False))
     x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     for k in range(1500):  # 30 s
@@ -322,7 +322,9 @@ def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> Non
     """The one loop over a 60 ms round trip (1 cm noise) on a line at 0.5 m/s with a 30 % gain
     error and a slow cross wind (0.22-0.3 m/s in the second half): with the disturbance states the
     second half's RMSE is below a quarter of the filter's without them (integral action), the
-    input total variation not much larger, no fallbacks."""
+    input total variation not much larger, no fallbacks.  The drift's σ is 0.02 m/s per √s here,
+    so that w follows a wind that changes over seconds (the default, 0.005, follows slower winds
+    only: the vehicle EKF's own correlated error then moves it less)."""
     from mavguide.app.evaluate import LinkSpec, fly_linked
     from mavguide.config import from_dict
 
@@ -332,7 +334,7 @@ def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> Non
                       "gusts": [{"axis": "y", "start_s": 0.0, "duration_s": 24.0, "peak_m_s": 0.3}],
                       "initial_state": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0]}}
     link = LinkSpec(rtt_s=0.06)
-    on = fly_linked(from_dict(data), link=link)
+    on = fly_linked(from_dict({**data, "compensation": {"drift_sigma": [0.02, 0.02, 0.02]}}), link=link)
     off = fly_linked(from_dict({**data, "compensation": {"disturbance": False}}), link=link)
     assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.028 vs 0.164 m
     assert on["u_total_variation"] < 1.6 * off["u_total_variation"]  # measured 8.8 vs 6.3
