@@ -382,3 +382,25 @@ def test_serial_link_over_a_pseudo_terminal_pair(tmp_path: Path) -> None:
     assert summary["runs"][0]["steps"] >= 30
     assert summary["codec"]["bad"] == 0  # frames split across reads were reassembled
     assert chunks[0] > summary["codec"]["messages"]  # more pieces than frames: really split
+
+
+def test_slow_serial_link_the_daemon_fits_its_rates_and_they_arrive(tmp_path: Path) -> None:
+    """The simulator's link as a 57600-baud serial line (sim.baud: every frame through PX4's
+    transmit buffer at baud/10, its streams scaled to baud/20) and the daemon told the baud
+    (service.link_baud): it asks for rates that fit, warns once with the bytes/s, and they arrive
+    at those rates through the simulator's real UDP server, never asked for again."""
+    over = {"reference": {"duration_s": 30.0}, "sim": {"baud": 57600}, "service": {"link_baud": 57600}}
+    with flight(tmp_path, over) as fl:
+        fl.engaged()
+        time.sleep(4.0)
+        t_end = time.monotonic()
+        assert fl.daemon.stop(signal.SIGINT) == 0
+    err = fl.daemon.stderr()
+    assert err.count("the serial link at 57600 baud carries 5760 B/s") == 1
+    asked = {int(c.msg.param1): 1e6 / c.msg.param2 for c in fl.relay.messages("COMMAND_LONG", up=False)
+             if c.msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    lpn_hz = asked[mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+    assert 5.0 < lpn_hz < 20.0
+    lpn = [s.t for s in fl.relay.messages("LOCAL_POSITION_NED", up=True) if t_end - 3.0 <= s.t < t_end]
+    assert len(lpn) / 3.0 == pytest.approx(lpn_hz, rel=0.25)
+    assert "SET_MESSAGE_INTERVAL" not in err.split("guidance engaged")[-1]  # never asked again
