@@ -67,16 +67,23 @@ def _measure(cfg: config.Config, case: str, out: str) -> dict[str, Any]:
     loop.tick = timed(loop.tick, starts_period=True)  # type: ignore[method-assign]
     for name in ("datagram_received", "finish_tick", "solve_finished", "heartbeat"):
         setattr(loop, name, timed(getattr(loop, name)))
+    guided_idx: list[int] = []  # periods whose tick guided (the index its sum will have)
+    finish = loop.finish_tick
+
+    def finish_and_label(now_s: float) -> Any:
+        end = finish(now_s)
+        if end.record is not None and end.record.action == "guide":
+            guided_idx.append(len(periods))
+        return end
+
+    loop.finish_tick = finish_and_label  # type: ignore[method-assign]
     rec = fl.recorder
     assert rec is not None
     rec.tick = timed(rec.tick)  # type: ignore[method-assign]
     rec.frame = timed(rec.frame)  # type: ignore[method-assign]
     res = fl.run()
     periods.append(cur[0])
-    # period k (periods[k + 1]) starts at tick k, whose record is records[k] when it made one
-    guided = [periods[k + 1] * 1e3 for k, r in enumerate(res.records)
-              if r.action == "guide" and k + 1 < len(periods)]
-    ms = np.asarray(guided)
+    ms = np.asarray([periods[k] * 1e3 for k in guided_idx if k < len(periods) - 1])  # whole periods
     dt = cfg.controller.dt_s
     return {"case": case, "guided_periods": len(ms), "p50_ms": float(np.percentile(ms, 50)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
