@@ -25,10 +25,10 @@ What it reports (JSON on stdout, and ``--json OUT``):
   ``flight.tlog`` and ``truth.csv``; the link's sent/lost counts;
 - the flight: phases, fallbacks, RMSE, the CPU time it cost and the virtual/CPU ratio.
 
-``--drop-records`` empties the per-tick records the flight keeps in memory for its summary
-(``VirtualFlight.records``, ``FlightRecorder.records``) at every memory sample, after taking the
-schedule's figures from them: what is left is the memory of the loop, the simulation and the
-link alone (the summary's metrics then cover only the last sample period).
+The flight keeps no tick record (``VirtualFlight(keep_records=False)``; the daemon's recorder
+keeps none either: summary.json comes from its scratch file, :class:`mavguide.app.recorder.TickSpool`):
+the memory measured is the daemon's loop and recorder, the simulation and the link.  The
+schedule's and the flight's figures are running values over every tick (:class:`TickStats`).
 
 Usage::
 
@@ -56,6 +56,7 @@ import numpy as np
 
 from mavguide.app.replay import read_tlog
 from mavguide.config import Config, Gust, load, shipped_configs
+from mavguide.link.loop import TickRecord
 from mavguide_sim.flight import VIRTUAL_EPOCH_S, VirtualFlight
 from mavguide_sim.simulation import TruthRow
 
@@ -112,6 +113,42 @@ class Sampler:
         self.samples.append(s)
 
 
+class TickStats:
+    """Running figures over every tick record (O(1) memory): count, the largest |t − k·δ| and
+    the smallest and largest period, the guided ticks, their fallbacks, the first guided tick's
+    time, the phases."""
+
+    def __init__(self, dt_s: float) -> None:
+        self.dt_s = dt_s
+        self.ticks = 0
+        self.k_first: int | None = None
+        self.k_last = 0
+        self.grid_error_s = 0.0
+        self.period_s = [math.inf, -math.inf]
+        self.t_last: float | None = None
+        self.guided = 0
+        self.fallbacks = 0
+        self.engage_s: float | None = None
+        self.phases: Counter[str] = Counter()
+
+    def __call__(self, r: TickRecord) -> None:
+        t = r.t_wall_s
+        k = round(t / self.dt_s)
+        self.k_first = k if self.k_first is None else self.k_first
+        self.k_last = k
+        self.grid_error_s = max(self.grid_error_s, abs(t - k * self.dt_s))
+        if self.t_last is not None:
+            self.period_s = [min(self.period_s[0], t - self.t_last), max(self.period_s[1], t - self.t_last)]
+        self.t_last = t
+        self.ticks += 1
+        self.phases[r.phase] += 1
+        if r.action == "guide":
+            self.guided += 1
+            self.fallbacks += int(r.fallback)
+            if self.engage_s is None:
+                self.engage_s = t
+
+
 def _growth(samples: list[dict[str, float]], key: str, t_from_s: float) -> dict[str, Any]:
     pts = [(s["t_s"], s[key]) for s in samples if key in s and s["t_s"] >= t_from_s]
     if len(pts) < 2:
@@ -129,8 +166,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gust-every", type=float, default=60.0, help="a gust every this many seconds (60)")
     ap.add_argument("--sample-s", type=float, default=60.0, help="memory sample period, virtual s (60)")
     ap.add_argument("--tracemalloc", action="store_true", help="also trace Python allocations (slower)")
-    ap.add_argument("--drop-records", action="store_true",
-                    help="empty the in-memory tick records at every sample (the loop's own memory)")
     ap.add_argument("--out", type=Path, default=None, help="log directory (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None, help="write the result here too")
     a = ap.parse_args(argv)
@@ -144,41 +179,20 @@ def main(argv: list[str] | None = None) -> int:
     if a.tracemalloc:
         tracemalloc.start(1)
     sampler = Sampler(a.sample_s, a.tracemalloc)
-    vf = VirtualFlight(cfg, label="soak", out_dir=out, keep_truth=False, exit_after_finish_s=1.0,
-                       on_row=sampler)
-    dt = cfg.controller.dt_s
-    tick_t: list[float] = []  # every tick's time (s), kept as floats when the records are dropped
-
-    engaged: list[float] = []  # the first guided tick's time (s)
-    guided_dropped = [0]
-
-    def drop() -> None:
-        tick_t.extend(r.t_wall_s for r in vf.records)
-        g = [r.t_wall_s for r in vf.records if r.action == "guide"]
-        guided_dropped[0] += len(g)
-        if g and not engaged:
-            engaged.append(g[0])
-        vf.records.clear()
-        if vf.recorder is not None:
-            vf.recorder.records.clear()
-
-    if a.drop_records:
-        sampler.on_sample = drop
+    stats = TickStats(cfg.controller.dt_s)
+    vf = VirtualFlight(cfg, label="soak", out_dir=out, keep_truth=False, keep_records=False,
+                       exit_after_finish_s=1.0, on_row=sampler, on_tick=stats)
     cpu0, wall0 = time.process_time(), time.perf_counter()
     res = vf.run()
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
 
-    recs = res.records
-    t_ticks = np.array(tick_t + [r.t_wall_s for r in recs])
-    k = np.rint(t_ticks / dt)
-    guided = [r for r in recs if r.action == "guide"]
-    engage_s = engaged[0] if engaged else guided[0].t_wall_s if guided else 0.0
+    engage_s = stats.engage_s if stats.engage_s is not None else 0.0
     metrics = vf.loop.metrics
     # our heartbeats as sent, from the tlog (µs; the loop keeps only their count and gaps)
     epoch_us = round(VIRTUAL_EPOCH_S * 1e6)
     hb = np.array([(f.t_unix_us - epoch_us) / 1e6 for f in read_tlog(out / "flight.tlog")
                    if f.sent and f.msg_ids[0] == 0])
-    span = int(k[-1] - k[0]) + 1 if len(k) else 0
+    span = stats.k_last - stats.k_first + 1 if stats.k_first is not None else 0
     files = {}
     for name in ("guidance.csv", "flight.tlog", "truth.csv", "summary.json"):
         p = out / name
@@ -196,18 +210,17 @@ def main(argv: list[str] | None = None) -> int:
         "config": "configs/figure8-noise-delay.toml + soak (benchmarks/soak.py)",
         "virtual_s": round(res.virtual_s, 3), "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1),
         "virtual_per_cpu_s": round(res.virtual_s / cpu_s, 1), "exit_reason": res.exit_reason,
-        "tracemalloc": a.tracemalloc, "drop_records": a.drop_records, "gusts": len(cfg.truth.gusts),
+        "tracemalloc": a.tracemalloc, "gusts": len(cfg.truth.gusts),
         "memory": {
             "rss": _growth(sampler.samples, "rss_mb", engage_s + a.sample_s),
             "traced": _growth(sampler.samples, "traced_mb", engage_s + a.sample_s),
             "samples": sampler.samples,
         },
         "schedule": {
-            "ticks": len(t_ticks), "deadlines_spanned": span, "skipped_ticks": metrics.skipped_ticks,
+            "ticks": stats.ticks, "deadlines_spanned": span, "skipped_ticks": metrics.skipped_ticks,
             "busy_ticks": metrics.busy_ticks, "late_solves": metrics.late_solves,
-            "tick_grid_error_s_max": float(np.max(np.abs(t_ticks - k * dt))) if len(k) else None,
-            "tick_period_s": [float(np.min(np.diff(t_ticks))), float(np.max(np.diff(t_ticks)))]
-            if len(t_ticks) > 1 else None,
+            "tick_grid_error_s_max": stats.grid_error_s if stats.ticks else None,
+            "tick_period_s": stats.period_s if stats.ticks > 1 else None,
             "heartbeats": len(hb),
             # the tlog's stamps are truncated to whole µs: an error below 1e-6 s is none
             "heartbeat_grid_error_s_max": float(np.max(np.abs(hb - np.rint(hb)))) if len(hb) else None,
@@ -216,9 +229,9 @@ def main(argv: list[str] | None = None) -> int:
         "logs": files,
         "link": {"uplink": res.extra["virtual"]["uplink"], "downlink": res.extra["virtual"]["downlink"]},
         "flight": {
-            "engage_s": round(engage_s, 3), "guided_ticks": len(guided) + guided_dropped[0],
-            "phases": dict(Counter(r.phase for r in recs)),
-            "fallback_ticks": sum(r.fallback for r in guided),
+            "engage_s": round(engage_s, 3), "guided_ticks": stats.guided,
+            "phases": dict(stats.phases),
+            "fallback_ticks": stats.fallbacks,
             "rmse_pos_m": run.get("rmse_pos_m"),
             "max_pos_err_second_half_m": run.get("max_pos_err_second_half_m"),
             "companion": res.summary.get("companion", {}),

@@ -46,8 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mavguide.app.recorder import FlightRecorder
-from mavguide.app.recorder import summarize as summarize_records
+from mavguide.app.recorder import FlightRecorder, TickSpool, summarize_ticks
 from mavguide.config import Config, VirtualConfig
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.link.codec import MavlinkCodec
@@ -151,20 +150,28 @@ class VirtualFlight:
         progress time limit) plus ``virtual.engage_timeout_s``.
     keep_truth
         Keep the truth rows in :attr:`FlightResult.truth` (an hour at 100 Hz is 360 000 rows).
+    keep_records
+        Keep the tick records in :attr:`records` and :attr:`FlightResult.records` (about 1.3 kB a
+        tick); the summary never needs them (the recorder's, or without ``out_dir`` a
+        :class:`~mavguide.app.recorder.TickSpool` in the temporary directory: the daemon's path).
     plot
         Render ``flight.png`` into ``out_dir``.
     keep_solves
         Keep every solve's (wall time s, solver iterations) in :attr:`solve_log` (the benchmark's).
     on_row
         Called with every truth row.
+    on_tick
+        Called with every tick record (kept or not).
     """
 
     def __init__(self, cfg: Config, *, controller: Controller | None = None,
                  fallback_controller: Controller | None = None, label: str = "flight",
                  out_dir: str | Path | None = None, engage: Literal["pilot", "auto"] = "auto",
                  exit_after_finish_s: float = 0.0, max_time_s: float | None = None,
-                 keep_truth: bool = True, plot: bool = False, keep_solves: bool = False,
-                 on_row: Callable[[TruthRow], None] | None = None) -> None:
+                 keep_truth: bool = True, keep_records: bool = True, plot: bool = False,
+                 keep_solves: bool = False,
+                 on_row: Callable[[TruthRow], None] | None = None,
+                 on_tick: Callable[[TickRecord], None] | None = None) -> None:
         self.cfg = cfg
         self.now_s = 0.0
         self.truth: list[TruthRow] = []
@@ -189,6 +196,9 @@ class VirtualFlight:
                          if self.out_dir is not None else None)
         self.label = label
         self.records: list[TickRecord] = []
+        self.keep_records = keep_records
+        self._on_tick = on_tick
+        self._spool = TickSpool() if self.recorder is None else None
         ref = cfg.reference
         flight_s = ref.progress_time_limit_s if ref.timing == "progress" else ref.duration_s
         self.max_time_s = max_time_s if max_time_s is not None else flight_s + cfg.virtual.engage_timeout_s
@@ -295,9 +305,14 @@ class VirtualFlight:
         end = self.loop.finish_tick(now)
         self._to_vehicle(end.transmits, now)
         if end.record is not None:
-            self.records.append(end.record)
+            if self.keep_records:
+                self.records.append(end.record)
+            if self._on_tick is not None:
+                self._on_tick(end.record)
             if self.recorder is not None:
                 self.recorder.tick(end.record)
+            elif self._spool is not None:
+                self._spool.append(end.record)
         if end.exit_reason is not None and not self.exit_reason:
             self.exit_reason = end.exit_reason
         self._tick_at, missed = self._ticks.next(now)
@@ -360,10 +375,12 @@ class VirtualFlight:
         extra = {**self.loop.summary_extra(), "virtual": self._virtual_extra()}
         if self.recorder is not None:
             summary = self.recorder.close(extra, plot="inline" if self.plot else "none")
-        else:
-            summary = {"runs": [summarize_records(
-                self.records, self.label,
+        else:  # the recorder's path without its files
+            assert self._spool is not None
+            summary = {"runs": [summarize_ticks(
+                self._spool.ticks(), self.label,
                 theta_end=self.cfg.reference.speed * self.cfg.reference.duration_s)], **extra}
+            self._spool.close()
         cpu = time.process_time() - cpu0
         return FlightResult(self.records, self.truth, summary, self.now_s, cpu, reason, self.out_dir, extra)
 

@@ -19,6 +19,13 @@
 - ``flight.png``: path vs reference, altitude, position error and horizon (none under
   ``controller.law = "lbsc"``), commands and the certificate, V, obstacle clearance.
 
+Memory stays flat for any flight length: no tick is kept in memory.  Each tick's columns that
+summary.json and flight.png need go, in full float64 precision (guidance.csv rounds to 6
+digits), to an unlinked scratch file in the log directory (:class:`TickSpool`, about 270 bytes a
+tick; gone when the recorder closes or the process dies), read back memory-mapped at exit.
+flight.png draws at most :data:`MAX_PLOT_POINTS` ticks per trace (decimated: every k-th tick)
+except V, its bound and the certificate's marks, which are drawn for every tick.
+
 File I/O only; no clock is read (times are arguments).
 """
 
@@ -32,6 +39,7 @@ import math
 import struct
 import subprocess
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Literal
@@ -47,9 +55,9 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = [
-    "EVENTS_HEADER", "SUMMARY_KEYS", "FlightRecorder", "LoopEventLog", "TickRecord", "TlogWriter",
-    "plot_flight", "read_csv", "read_law",
-    "summarize",
+    "EVENTS_HEADER", "SUMMARY_KEYS", "TICK_DTYPE", "FlightRecorder", "LoopEventLog", "TickRecord",
+    "TickSpool", "TlogWriter", "plot_flight", "read_csv", "read_law", "read_ticks", "summarize",
+    "summarize_ticks", "tick_array",
 ]
 
 log = logging.getLogger(__name__)
@@ -63,6 +71,61 @@ CSV_HEADER = (
        "slack", "lyapunov", "clearance_m", "reason", "cert_bound", "cert_scale",
        "theta", "v_theta", "contouring_m", "lag_m", "cert_v1"]
 )
+
+
+#: one tick as summary.json and flight.png use it (:func:`tick_array`): the :class:`TickRecord`
+#: fields of the same names (``guide``: ``action == "guide"``; ``clearance_m`` NaN for None)
+TICK_DTYPE = np.dtype([
+    ("t_wall_s", "f8"), ("t_ref_s", "f8"), ("guide", "?"), ("fallback", "?"), ("horizon", "i8"),
+    ("x", "f8", (8,)), ("x_ref", "f8", (8,)), ("u", "f8", (4,)), ("solve_wait_ms", "f8"),
+    ("slack", "f8"), ("lyapunov", "f8"), ("clearance_m", "f8"), ("cert_bound", "f8"),
+    ("cert_scale", "f8"), ("theta", "f8"), ("v_theta", "f8"), ("contouring_m", "f8"), ("lag_m", "f8"),
+])
+
+
+def _tick_tuple(r: TickRecord) -> tuple[Any, ...]:
+    return (r.t_wall_s, r.t_ref_s, r.action == "guide", r.fallback, r.horizon, r.x, r.x_ref, r.u,
+            r.solve_wait_ms, r.slack, r.lyapunov, math.nan if r.clearance_m is None else r.clearance_m,
+            r.cert_bound, r.cert_scale, r.theta, r.v_theta, r.contouring_m, r.lag_m)
+
+
+def tick_array(records: Sequence[TickRecord]) -> np.ndarray:
+    """The records as a :data:`TICK_DTYPE` array (values unchanged, float64)."""
+    out = np.zeros(len(records), dtype=TICK_DTYPE)
+    for k, r in enumerate(records):
+        out[k] = _tick_tuple(r)
+    return out
+
+
+class TickSpool:
+    """The ticks' :data:`TICK_DTYPE` rows in an unlinked scratch file (in ``directory``, the
+    system's temporary directory by default): O(1) memory per tick; :meth:`ticks` maps them back."""
+
+    def __init__(self, directory: str | Path | None = None) -> None:
+        self._fh: IO[bytes] | None = tempfile.TemporaryFile(dir=directory)
+        self._row = np.zeros(1, dtype=TICK_DTYPE)
+        self.rows = 0
+
+    def append(self, rec: TickRecord) -> None:
+        """One tick (after :meth:`close`: ignored)."""
+        if self._fh is None:
+            return
+        self._row[0] = _tick_tuple(rec)
+        self._fh.write(self._row.tobytes())
+        self.rows += 1
+
+    def ticks(self) -> np.ndarray:
+        """Every tick so far, a read-only memory-mapped :data:`TICK_DTYPE` array (empty after close)."""
+        if self._fh is None or self.rows == 0:
+            return np.zeros(0, dtype=TICK_DTYPE)
+        self._fh.flush()
+        return np.memmap(self._fh, dtype=TICK_DTYPE, mode="r", shape=(self.rows,))
+
+    def close(self) -> None:
+        """Delete the file (an array from :meth:`ticks` stays readable while referenced)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 #: loop_events.csv's columns: the event, the loop clock (integer µs), the number of datagrams
@@ -141,7 +204,14 @@ class LoopEventLog:
 
 def summarize(records: Sequence[TickRecord], label: str = "daemon", *,
               theta_end: float | None = None) -> dict[str, Any]:
-    """Scenario-style summary of the guided ticks (``action == "guide"``).
+    """Scenario-style summary of the guided ticks (``action == "guide"``): :func:`summarize_ticks`
+    of :func:`tick_array` of the records."""
+    return summarize_ticks(tick_array(records), label, theta_end=theta_end)
+
+
+def summarize_ticks(ticks: np.ndarray, label: str = "daemon", *,
+                    theta_end: float | None = None) -> dict[str, Any]:
+    """Scenario-style summary of the guided ticks of a :data:`TICK_DTYPE` array.
 
     :func:`mavguide.control.metrics.summarize` (the definitions of the scenarios) over the guided
     ticks with t = the reference time: RMSE over the second half of the guided time, final error
@@ -151,26 +221,27 @@ def summarize(records: Sequence[TickRecord], label: str = "daemon", *,
     (:func:`mavguide.control.metrics.progress_summary`: contouring RMSE, largest lag, the time to
     the path's end).  ``steps`` = 0 and None metrics when the daemon never guided.
     """
-    g = [r for r in records if r.action == "guide"]
+    guide = np.asarray(ticks["guide"], dtype=bool)
+    g = ticks[guide]
     out = summarize_arrays(
-        [r.t_ref_s for r in g], [r.x for r in g], [r.x_ref for r in g], [r.u for r in g],
-        fallback=[r.fallback for r in g], slack=[r.slack for r in g],
-        clearance_m=[math.nan if r.clearance_m is None else r.clearance_m for r in g],
-        solve_ms=[r.solve_wait_ms for r in g], horizon=[r.horizon for r in g], label=label)
-    if g:
-        out["guided_s"] = float(g[-1].t_wall_s - g[0].t_wall_s)
+        g["t_ref_s"], g["x"], g["x_ref"], g["u"], fallback=g["fallback"], slack=g["slack"],
+        clearance_m=g["clearance_m"], solve_ms=g["solve_wait_ms"], horizon=g["horizon"], label=label)
+    if g.size:
+        out["guided_s"] = float(g["t_wall_s"][-1] - g["t_wall_s"][0])
         if theta_end is not None:  # from the engage on; the errors of the guided ticks only
-            k0 = next(k for k, r in enumerate(records) if r.action == "guide")
-            rest = records[k0:]
-            nan = math.nan
+            k0 = int(np.argmax(guide))
+            rest = ticks[k0:]
+            on = guide[k0:]
             out.update(progress_summary(
-                [r.t_wall_s for r in rest], [r.contouring_m if r.action == "guide" else nan for r in rest],
-                [r.lag_m if r.action == "guide" else nan for r in rest], [r.theta for r in rest], theta_end))
+                rest["t_wall_s"], np.where(on, rest["contouring_m"], math.nan),
+                np.where(on, rest["lag_m"], math.nan), rest["theta"], theta_end))
     return out
 
 
 class FlightRecorder:
-    """All four outputs in ``out_dir`` (created).  Call :meth:`close` once at exit."""
+    """All four outputs in ``out_dir`` (created).  Call :meth:`close` once at exit.
+
+    Keeps no tick in memory (:class:`TickSpool`); ``ticks`` counts them."""
 
     def __init__(self, out_dir: str | Path, *, label: str = "daemon",
                  obstacles: Sequence[ObstacleConfig] = (), reference: ReferenceConfig | None = None) -> None:
@@ -186,7 +257,8 @@ class FlightRecorder:
         self._csv_fh = (self.out_dir / "guidance.csv").open("w", newline="")
         self._csv = csv.writer(self._csv_fh)
         self._csv.writerow(CSV_HEADER)
-        self.records: list[TickRecord] = []
+        self._spool = TickSpool(self.out_dir)
+        self.ticks = 0
         self._closed = False
 
     def use_plan(self, obstacles: Sequence[ObstacleConfig], reference: ReferenceConfig) -> None:
@@ -206,7 +278,8 @@ class FlightRecorder:
 
     def tick(self, rec: TickRecord) -> None:
         """Record one control tick."""
-        self.records.append(rec)
+        self._spool.append(rec)
+        self.ticks += 1
         self._csv.writerow(rec.row())
 
     def close(self, extra: dict[str, Any] | None = None, *,
@@ -223,7 +296,8 @@ class FlightRecorder:
         self.tlog.close()
         self.events.close()
         self._csv_fh.close()
-        run = summarize(self.records, self.label, theta_end=self.theta_end)
+        ticks = self._spool.ticks()
+        run = summarize_ticks(ticks, self.label, theta_end=self.theta_end)
         summary: dict[str, Any] = {"runs": [run], **(extra or {})}
         if self.reference is not None:  # flight.png's progress panel, also when rendered later
             summary.setdefault("timing", self.reference.timing)
@@ -234,7 +308,7 @@ class FlightRecorder:
         (self.out_dir / "summary.json").write_text(text + "\n")
         if plot == "inline":
             try:
-                plot_flight(self.records, self.out_dir / "flight.png", self.obstacles,
+                plot_flight(ticks, self.out_dir / "flight.png", self.obstacles,
                             law=str(summary.get("law", "nmpc")),
                             speed=float(summary.get("reference_speed", math.nan)),
                             events=_events(summary))
@@ -249,6 +323,8 @@ class FlightRecorder:
                 )
             except OSError as exc:
                 log.warning("could not start the flight.png renderer: %s", exc)
+        del ticks  # the mapping, then the scratch file
+        self._spool.close()
         return summary
 
 
@@ -278,14 +354,51 @@ def read_csv(path: str | Path) -> list[TickRecord]:
     return out
 
 
+def read_ticks(path: str | Path) -> np.ndarray:
+    """A guidance.csv's rows as a :data:`TICK_DTYPE` array (6 digits, as written), read row by
+    row: about 270 bytes a row, not a :class:`TickRecord` each."""
+    with Path(path).open(newline="") as fh:
+        n = max(0, sum(1 for _ in fh) - 1)
+    out = np.zeros(n, dtype=TICK_DTYPE)
+    with Path(path).open(newline="") as fh:
+        rd = csv.reader(fh)
+        col = {name: k for k, name in enumerate(next(rd, []))}
+
+        def idx(names: Sequence[str]) -> list[int]:
+            return [col[c] for c in names]
+
+        special = ("guide", "fallback", "horizon", "x", "x_ref", "u")
+        scalars = [c for c in TICK_DTYPE.names or () if c not in special and c in col]
+        i_x, i_xr = idx(STATE_NAMES), idx([f"{c}_ref" for c in STATE_NAMES])
+        i_u = idx(("u_x", "u_y", "u_z", "u_psi"))
+
+        def num(v: str) -> float:
+            return float(v) if v else math.nan
+
+        for k, row in enumerate(rd):
+            if k >= n:
+                break
+            t = out[k]
+            for c in scalars:
+                t[c] = num(row[col[c]])
+            t["guide"] = row[col["action"]] == "guide"
+            t["fallback"] = row[col["fallback"]] == "1"
+            t["horizon"] = int(row[col["horizon"]])
+            t["x"] = [num(row[j]) for j in i_x]
+            t["x_ref"] = [num(row[j]) for j in i_xr]
+            t["u"] = [num(row[j]) for j in i_u]
+    return out
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[ObstacleConfig] = (), *,
-                law: str = "nmpc", speed: float = math.nan, events: Sequence[tuple[float, str]] = ()) -> Path:
+def plot_flight(records: Sequence[TickRecord] | np.ndarray, path: Path,
+                obstacles: Sequence[ObstacleConfig] = (), *, law: str = "nmpc", speed: float = math.nan,
+                events: Sequence[tuple[float, str]] = ()) -> Path:
     """PNG of the flight: xy path vs reference with the obstacles and their r_s, z(t), position
     error and N (``law = "lbsc"``, summary.json's ``law``: the error alone, the baseline has no
     horizon), commands with the ticks where the contraction certificate limited the plan's
@@ -297,12 +410,12 @@ def plot_flight(records: Sequence[TickRecord], path: Path, obstacles: Sequence[O
     return path
 
 
-def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleConfig] = (), *,
+def flight_figure(records: Sequence[TickRecord] | np.ndarray, obstacles: Sequence[ObstacleConfig] = (), *,
                   law: str = "nmpc", speed: float = math.nan,
                   events: Sequence[tuple[float, str]] = ()) -> Figure:
     """The figure :func:`plot_flight` saves (4 × 2 panels; a twin N axis only under the NMPC);
     ``events``: (t_wall_s, text) the ground station caused (a parameter set, a mission), marked
-    on the error panel."""
+    on the error panel.  ``records``: the ticks, or a :data:`TICK_DTYPE` array of them."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Polygon
@@ -312,14 +425,14 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     fig.subplots_adjust(left=0.07, right=0.93, bottom=0.04, top=0.97, wspace=0.42, hspace=0.38)
     FigureCanvasAgg(fig)
     axs = fig.subplots(4, 2)
-    all_records = list(records)
-    step = max(1, len(records) // MAX_PLOT_POINTS)  # decimate: the figure must render in well < 1 s
-    records = all_records[::step]
-    t = np.array([r.t_wall_s for r in records]) if records else np.zeros(0)
-    x = np.array([r.x for r in records]).reshape(-1, 8)
-    xr = np.array([r.x_ref for r in records]).reshape(-1, 8)
-    u = np.array([r.u for r in records]).reshape(-1, 4)
-    guided = np.array([r.action == "guide" for r in records], dtype=bool)
+    ticks = records if isinstance(records, np.ndarray) else tick_array(records)
+    step = max(1, len(ticks) // MAX_PLOT_POINTS)  # decimate: the figure must render in well < 1 s
+    d = np.array(ticks[::step])  # a copy of the drawn rows only
+    t = d["t_wall_s"]
+    x = d["x"].reshape(-1, 8)
+    xr = d["x_ref"].reshape(-1, 8)
+    u = d["u"].reshape(-1, 4)
+    guided = d["guide"].astype(bool)
     # positions are in the path frame from the first guided tick on, in the vehicle's local frame
     # before it (TickRecord): draw positions in one frame only
     framed = np.cumsum(guided) > 0
@@ -356,9 +469,9 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     else:
         ax.set(xlabel="t [s]", ylabel="position error [m]", title="error and horizon N")
         ax2 = ax.twinx()
-        ax2.step(t, [r.horizon for r in records], "g", where="post", lw=0.8, label="N")
+        ax2.step(t, d["horizon"], "g", where="post", lw=0.8, label="N")
         ax2.set_ylabel("N")
-    fb = np.array([r.fallback for r in records], dtype=bool) & guided
+    fb = d["fallback"].astype(bool) & guided
     if fb.any():
         ax.plot(t[fb], err[fb], "rx", ms=3, label="h(x) fallback")
     for k, (t_ev, text) in enumerate(events):  # what the ground station changed, when
@@ -370,8 +483,8 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     for i, name in enumerate(("u_x", "u_y", "u_z", "u_ψ")):
         ax.plot(t, u[:, i], label=name)
     # every tick where the certificate moved the plan's û₀ toward sat h(x) (not decimated away)
-    t_all = np.array([r.t_wall_s for r in all_records]) if all_records else np.zeros(0)
-    scale = np.array([r.cert_scale for r in all_records], dtype=float) if all_records else np.zeros(0)
+    t_all = np.array(ticks["t_wall_s"], dtype=float)
+    scale = np.array(ticks["cert_scale"], dtype=float)
     limited = np.isfinite(scale) & (scale < 1.0)
     if limited.any():
         ax.plot(t_all[limited], np.full(int(limited.sum()), -1.05 * max(1e-9, float(np.nanmax(np.abs(u))))),
@@ -379,15 +492,15 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
     ax.set(xlabel="t [s]", ylabel="m/s, rad/s", title="commands (FLU) and the certificate")
     ax.legend(loc="upper right", fontsize="small")
     ax = axs[2, 0]
-    v = np.array([r.lyapunov for r in all_records], dtype=float) if all_records else np.zeros(0)
-    bound = np.array([r.cert_bound for r in all_records], dtype=float) if all_records else np.zeros(0)
+    v = np.array(ticks["lyapunov"], dtype=float)
+    bound = np.array(ticks["cert_bound"], dtype=float)
     ax.semilogy(t_all, v, label="V measured")
     if bound.size > 1 and np.isfinite(bound).any():
         ax.semilogy(t_all[1:], bound[:-1], "--", lw=0.8, label="bound certified one tick earlier")
     ax.set(xlabel="t [s]", ylabel="V = ½‖z₁‖² + ½‖z₂‖²", title="Lyapunov function and certificate")
     ax.legend(loc="upper right", fontsize="small")
     ax = axs[2, 1]
-    clr = np.array([math.nan if r.clearance_m is None else r.clearance_m for r in records], dtype=float)
+    clr = d["clearance_m"]
     if np.isfinite(clr).any():
         ax.plot(t, clr, label="min(distance − r_s)")
         ax.axhline(0.0, color="tab:red", lw=0.8)
@@ -396,7 +509,7 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
         ax.text(0.5, 0.5, "no obstacles", ha="center", va="center", transform=ax.transAxes)
     ax.set(xlabel="t [s]", ylabel="clearance [m]", title="obstacle clearance")
     ax = axs[3, 0]
-    theta = np.array([r.theta for r in records], dtype=float)
+    theta = d["theta"]
     if guided.any():
         t0 = float(t[guided][0])
         ax.plot(t[guided], theta[guided], label="θ flown")
@@ -404,14 +517,14 @@ def flight_figure(records: Sequence[TickRecord], obstacles: Sequence[ObstacleCon
             th0 = float(theta[guided][0])
             ax.plot(t[guided], th0 + speed * (t[guided] - t0), "--", color="0.5", label="clock θ = v_t·t")
         ax2 = ax.twinx()
-        v_theta = np.array([r.v_theta for r in records], dtype=float)
+        v_theta = d["v_theta"]
         ax2.plot(t[guided], v_theta[guided], color="tab:green", lw=0.8, label="dθ/dt")
         ax2.set_ylabel("dθ/dt [θ/s]")
         ax.legend(loc="upper left", fontsize="small")
     ax.set(xlabel="t [s]", ylabel="θ (path parameter)", title="progress along the path")
     ax = axs[3, 1]
-    ec = np.array([r.contouring_m for r in records], dtype=float)
-    el = np.array([r.lag_m for r in records], dtype=float)
+    ec = d["contouring_m"]
+    el = d["lag_m"]
     ax.plot(t[guided], ec[guided], label="contouring ‖e_c‖")
     ax.plot(t[guided], el[guided], label="lag e_l (> 0 ahead)")
     ax.axhline(0.0, color="0.5", lw=0.6)
@@ -431,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
         events = _events(json.loads((d / "summary.json").read_text()))
     except (OSError, ValueError):
         events = []
-    plot_flight(read_csv(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"),
+    plot_flight(read_ticks(d / "guidance.csv"), d / "flight.png", read_obstacles(d / "summary.json"),
                 law=read_law(d / "summary.json"), speed=read_speed(d / "summary.json"), events=events)
     return 0
 

@@ -132,16 +132,17 @@ def test_a_vehicle_that_never_gets_there_ends_at_the_time_limit(caplog: pytest.L
 
 
 def test_guidance_csv_appends_the_progress_columns_and_reads_them_back(tmp_path: Any) -> None:
-    assert CSV_HEADER[-4:] == ["theta", "v_theta", "contouring_m", "lag_m"]
+    assert CSV_HEADER[-5:] == ["theta", "v_theta", "contouring_m", "lag_m", "cert_v1"]
     cfg = config(reference=PROGRESS)
     b = Follower(cfg)
     rec = FlightRecorder(tmp_path, reference=cfg.reference)
-    for r in _fly(b, 60):
+    sent = list(_fly(b, 60))
+    for r in sent:
         rec.tick(r)
     summary = rec.close(b.loop.summary_extra(), plot="inline")
     back = read_csv(tmp_path / "guidance.csv")
-    assert len(back) == len(rec.records)
-    for a, r in zip(back, rec.records, strict=True):
+    assert len(back) == len(sent)
+    for a, r in zip(back, sent, strict=True):
         for k in ("theta", "v_theta", "contouring_m", "lag_m"):
             va, vr = getattr(a, k), getattr(r, k)
             assert (math.isnan(va) and math.isnan(vr)) or va == pytest.approx(vr, rel=1e-5, abs=1e-9)

@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from mavguide.app.recorder import CSV_HEADER, SUMMARY_KEYS, FlightRecorder, TickRecord, read_csv, summarize
+from mavguide.app.recorder import (
+    CSV_HEADER,
+    SUMMARY_KEYS,
+    FlightRecorder,
+    TickRecord,
+    read_csv,
+    read_ticks,
+    summarize,
+)
 from mavguide.app.recorder import main as recorder_main
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.messages import heartbeat_message, hold_setpoint, setpoint_message
@@ -83,13 +91,18 @@ def test_summary_keys_and_values(tmp_path: Path) -> None:
 
 def test_csv_reads_back_for_the_detached_plot(tmp_path: Path) -> None:
     rec = FlightRecorder(tmp_path)
-    for i in range(4):
-        rec.tick(_rec(0.1 * i, 0.3, fallback=(i == 2)))
+    sent = [_rec(0.1 * i, 0.3, fallback=(i == 2)) for i in range(4)]
+    for r in sent:
+        rec.tick(r)
     rec.close(plot="none")
     back = read_csv(tmp_path / "guidance.csv")
     assert [r.fallback for r in back] == [False, False, True, False]
-    np.testing.assert_allclose(back[3].x, rec.records[3].x, rtol=1e-5)
-    assert summarize(back)["rmse_pos_m"] == pytest.approx(summarize(rec.records)["rmse_pos_m"], rel=1e-5)
+    np.testing.assert_allclose(back[3].x, sent[3].x, rtol=1e-5)
+    assert summarize(back)["rmse_pos_m"] == pytest.approx(summarize(sent)["rmse_pos_m"], rel=1e-5)
+    ticks = read_ticks(tmp_path / "guidance.csv")  # what the detached renderer reads
+    assert ticks.size == 4
+    assert ticks["fallback"].tolist() == [False, False, True, False]
+    np.testing.assert_allclose(ticks["x"][3], sent[3].x, rtol=1e-5)
     assert recorder_main([str(tmp_path)]) == 0
     assert (tmp_path / "flight.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -175,3 +188,73 @@ def test_lbsc_flight_png_has_no_horizon_axis(tmp_path: Path) -> None:
     assert read_law(tmp_path / "missing.json") == "nmpc"
     assert recorder_main([str(tmp_path)]) == 0
     assert (tmp_path / "flight.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _summary_from_records(records: list[TickRecord], label: str, theta_end: float) -> dict[str, object]:
+    """The in-memory computation summary.json used while the recorder kept every record."""
+    from mavguide.control.metrics import progress_summary
+    from mavguide.control.metrics import summarize as summarize_arrays
+
+    g = [r for r in records if r.action == "guide"]
+    out = summarize_arrays(
+        [r.t_ref_s for r in g], [r.x for r in g], [r.x_ref for r in g], [r.u for r in g],
+        fallback=[r.fallback for r in g], slack=[r.slack for r in g],
+        clearance_m=[math.nan if r.clearance_m is None else r.clearance_m for r in g],
+        solve_ms=[r.solve_wait_ms for r in g], horizon=[r.horizon for r in g], label=label)
+    out["guided_s"] = float(g[-1].t_wall_s - g[0].t_wall_s)
+    k0 = next(k for k, r in enumerate(records) if r.action == "guide")
+    rest = records[k0:]
+    out.update(progress_summary(
+        [r.t_wall_s for r in rest], [r.contouring_m if r.action == "guide" else math.nan for r in rest],
+        [r.lag_m if r.action == "guide" else math.nan for r in rest], [r.theta for r in rest], theta_end))
+    return out
+
+
+def test_a_flights_summary_is_the_in_memory_one_exactly(tmp_path: Path) -> None:
+    """A short virtual flight (the daemon's loop against the simulator, obstacles so clearance is
+    summarised): summary.json, from the recorder's scratch file, equals bit for bit the old
+    computation over the records kept in memory; so does the summary of a flight without logs."""
+    import dataclasses
+
+    from mavguide import config
+    from mavguide_sim.flight import VirtualFlight
+
+    cfg = config.load(Path(__file__).resolve().parents[2] / "configs" / "circle.toml")
+    ob = config.ObstacleConfig(shape="cylinder", center_m=(3.0, 3.0, 0.0), safe_radius_m=0.3)
+    cfg = dataclasses.replace(cfg, obstacles=(ob,),
+                              reference=dataclasses.replace(cfg.reference, duration_s=6.0, origin="engage"))
+    theta_end = cfg.reference.speed * cfg.reference.duration_s
+    res = VirtualFlight(cfg, label="x", out_dir=tmp_path / "x", plot=True).run()
+    assert sum(r.action == "guide" for r in res.records) > 20
+    want = _summary_from_records(res.records, "x", theta_end)
+    assert want["min_obstacle_clearance_m"] is not None
+    on_disk = json.loads((tmp_path / "x" / "summary.json").read_text())["runs"][0]
+    assert json.dumps(on_disk, sort_keys=True) == json.dumps(want, sort_keys=True)
+    assert (tmp_path / "x" / "flight.png").stat().st_size > 10_000
+    # no logs, no records kept: the same numbers from the temporary spool
+    bare = VirtualFlight(cfg, label="x", keep_records=False).run()
+    assert bare.records == []
+    assert json.dumps(bare.run, sort_keys=True) == json.dumps(want, sort_keys=True)
+
+
+def test_the_recorder_holds_no_tick_in_memory(tmp_path: Path) -> None:
+    """Python memory after 4 000 more ticks is what it was after 1 000 (each record, ~1.3 kB, is
+    written and let go); summary.json still counts all 5 000."""
+    import gc
+    import tracemalloc
+
+    rec = FlightRecorder(tmp_path)
+    tracemalloc.start()
+    try:
+        for i in range(1000):
+            rec.tick(_rec(0.01 * i, 0.1))
+        gc.collect()
+        before = tracemalloc.get_traced_memory()[0]
+        for i in range(1000, 5000):
+            rec.tick(_rec(0.01 * i, 0.1))
+        gc.collect()
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert grown < 50_000, grown  # kept records: 4 000 × ~1.3 kB ≈ 5 MB
+    assert rec.close(plot="none")["runs"][0]["steps"] == 5000
