@@ -23,6 +23,11 @@ daemon's clock through the commands, as ``benchmarks/identify_done_when.py`` ``t
 with its error budget); solve time t_p percentiles of the NMPC commands flown; fallbacks.
 The done-when: the default's TV ≤ 1.5 × LBSC's and RMSE ≤ 0.3 × LBSC's.
 
+``--virtual`` flies the same two files (the daemon's config and the simulator's, merged) through
+the one loop instead (:class:`mavguide_sim.flight.VirtualFlight`, ``--engage auto``,
+``--exit-after-finish 1``, every solve as long as it took: ``[virtual] solve_time = "measured"``)
+and writes the same logs and numbers: the daemon and the one loop on exactly one configuration.
+
 Usage::
 
     python benchmarks/daemon_noise_delay.py --out out/daemon-noise-delay [--paths figure8,circle]
@@ -102,6 +107,31 @@ def sim_config(base: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def virtual_config(daemon_toml: Path, sim_toml: Path) -> Any:
+    """The one loop's :class:`mavguide.config.Config` of a daemon flight: the daemon's file, the
+    simulator's ``[truth]`` and ``[sim]`` (its ``[model]`` is the daemon's), every solve on the
+    virtual clock as long as it took (``[virtual] solve_time = "measured"``)."""
+    from mavguide import config as cfgmod
+
+    data = tomllib.loads(daemon_toml.read_text())
+    sim = tomllib.loads(sim_toml.read_text())
+    if sim.get("model", {}) != data.get("model", {}):
+        raise ValueError(f"{sim_toml}'s [model] is not {daemon_toml}'s")
+    data["truth"], data["sim"] = sim.get("truth", {}), sim.get("sim", {})
+    data["virtual"] = {"solve_time": "measured"}
+    return cfgmod.from_dict(data, source=f"{daemon_toml} + {sim_toml}")
+
+
+def fly_virtual(daemon_toml: Path, sim_toml: Path, log_dir: Path) -> int:
+    """One flight of the daemon's config through the one loop, logs into ``log_dir``; 0 if it
+    ended as ``--exit-after-finish`` ends it, 1 otherwise."""
+    from mavguide_sim.flight import VirtualFlight
+
+    res = VirtualFlight(virtual_config(daemon_toml, sim_toml), out_dir=log_dir, engage="auto",
+                        exit_after_finish_s=1.0, keep_truth=False).run()
+    return 0 if res.exit_reason == "flight finished" else 1
+
+
 def flight_numbers(d: Path, uplink_delay_s: float) -> dict[str, Any]:
     """TV, RMSE (logged, true), solve-time percentiles and counts of one flight's logs."""
     summary = json.loads((d / "summary.json").read_text())
@@ -134,7 +164,8 @@ def flight_numbers(d: Path, uplink_delay_s: float) -> dict[str, Any]:
         "horizon_max": run.get("horizon_max"), "law": summary.get("law"),
         "timesync": summary.get("timesync"), "final_phase": summary.get("final_phase"),
         "late_solves": summary.get("link", {}).get("late_solves"),
-        "simulator_stalls": (d / "sim.log").read_text().count("behind real time"),
+        "simulator_stalls": ((d / "sim.log").read_text().count("behind real time")
+                             if (d / "sim.log").exists() else 0),  # none in a --virtual flight
     }
 
 
@@ -163,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reanalyse", action="store_true",
                     help="fly nothing: recompute the numbers from the logs already in --out")
     ap.add_argument("--duration", type=float, default=None, help="override reference.duration_s (s)")
+    ap.add_argument("--virtual", action="store_true",
+                    help="fly the same configs through the one loop (VirtualFlight, solve times "
+                         "measured) instead of the daemon against mavguide-sim")
     ap.add_argument("--config-dir", type=Path, default=None, help="where the path configs are "
                     "(default: the installed mavguide.configs)")
     a = ap.parse_args(argv)
@@ -202,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                 if not (d / "summary.json").exists():
                     continue
                 rc = int(old.get(path, {}).get(var, {}).get("rc", 0))
+            elif a.virtual:
+                rc = fly_virtual(cfg_path, sim_cfg, d)
             else:
                 rc = run_pair([py, "-m", "mavguide", "--udp", f"127.0.0.1:{port}", "--config", str(cfg_path),
                                "--engage", "auto", "--log-dir", str(d), "--exit-after-finish", "1",
@@ -232,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
                 "tv_ok": dflt["tv"] <= TV_LIMIT, "tv_second_half_ok": dflt["tv_second_half"] <= TV_LIMIT,
                 "rmse_logged_ok": dflt["rmse_logged"] <= RMSE_LIMIT,
                 "rmse_true_ok": dflt["rmse_true"] <= RMSE_LIMIT}
-    setup = {"autopilot": a.autopilot, "noise": list(a.noise), "link_s": list(a.link),
+    setup = {"loop": "virtual" if a.virtual else "daemon", "autopilot": a.autopilot,
+             "noise": list(a.noise), "link_s": list(a.link),
              "gain_factor": a.gain_factor, "seed": a.seed,
              "ekf_noise_pos_m": a.ekf_noise, "limits": {"tv": TV_LIMIT, "rmse": RMSE_LIMIT}}
     (out / "result.json").write_text(json.dumps({"setup": setup, "flights": results, "verdict": verdict},
