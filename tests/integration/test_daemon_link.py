@@ -92,11 +92,13 @@ def test_system_id_picks_the_vehicle_when_several_talk(tmp_path: Path) -> None:
         for sysid in (1, 2):  # both stream to the daemon's port
             sims.append(start_sim(tmp_path / f"sim{sysid}", autopilot="px4", config=cfg, system_id=sysid,
                                   udp=("127.0.0.1", daemon.port)))
-        deadline = time.monotonic() + 12.0
+        # engaged = vehicle 2 in OFFBOARD after the PX4 takeoff climb (solver prebuild + climb: allow
+        # a loaded machine its time; the decision, not the speed, is under test)
+        deadline = time.monotonic() + 40.0
         while "guidance engaged" not in daemon.stderr() and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(1.5)
-        modes = {s.system_id: s.client.latest("HEARTBEAT") for s in sims}
+        sims[1].client.wait_for("HEARTBEAT", lambda m: m.custom_mode == 6 << 16, timeout_s=20.0)
+        modes = {s.system_id: s.client.latest("HEARTBEAT", 1.5) for s in sims}
         assert daemon.stop(signal.SIGINT) == 0
     finally:
         daemon.stop()

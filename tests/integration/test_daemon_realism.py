@@ -16,9 +16,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from daemon_helpers import flight, is_zero
 
-from mavguide.link.codec import mavlink2
+from mavguide.app.replay import read_tlog
+from mavguide.link.codec import MavlinkCodec, mavlink2
 
 
 def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path) -> None:
@@ -102,7 +104,27 @@ def test_timesync_measures_the_link_latency_the_compensation_uses(tmp_path: Path
     t_end = down[-1].t
     assert {r.msg.ts1 for r in v_req if r.t < t_end - 0.5} <= {a.msg.ts1 for a in v_ans}
     assert ts["vehicle_requests_answered"] >= len(v_ans) > 0
-    sps = fl.setpoints()
-    for a in v_ans:
-        sp = min(sps, key=lambda s, a=a: abs(s.t - a.t))  # the setpoint sent nearest in time
-        assert abs(a.msg.tc1 / 1e6 - (sp.msg.time_boot_ms + 1e3 * (a.t - sp.t))) <= 25.0  # ms
+    # tc1 is on the clock of the setpoints' time_boot_ms: checked on the daemon's own send times (its
+    # tlog, whole µs of the loop clock), not the relay's receive times, which a loaded machine skews
+    codec = MavlinkCodec(255, 0)
+    sent_sp: list[tuple[float, int]] = []
+    sent_ans: list[tuple[float, int]] = []
+    for rec in read_tlog(fl.daemon.log_dir / "flight.tlog"):
+        if not rec.sent:
+            continue
+        for m in codec.feed(rec.data):
+            if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                sent_sp.append((rec.t_unix_us / 1e6, int(m.time_boot_ms)))
+            elif m.get_type() == "TIMESYNC" and m.tc1 != 0:
+                sent_ans.append((rec.t_unix_us / 1e6, int(m.tc1)))
+    assert len(sent_ans) >= len(v_ans) > 0
+    assert sent_sp
+    errs = []
+    for t_a, tc1 in sent_ans:
+        t_sp, boot_ms = min(sent_sp, key=lambda s, t_a=t_a: abs(s[0] - t_a))  # the nearest setpoint
+        errs.append(tc1 / 1e6 - (boot_ms + 1e3 * (t_a - t_sp)))  # ms
+    # one clock: time_boot_ms truncates to whole ms and is stamped just before its write (the
+    # tlog's time), so the typical difference is about a millisecond; another origin would bias
+    # every answer by the same amount
+    assert abs(float(np.median(errs))) <= 2.0, errs
+    assert max(abs(e) for e in errs) <= 25.0, errs
