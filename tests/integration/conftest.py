@@ -182,10 +182,17 @@ class MavClient:
                     return m
         raise AssertionError(f"no {mtype} matching within {timeout_s} s")
 
-    def latest(self, mtype: str, duration_s: float = 0.3) -> Msg:
-        """The last ``mtype`` received within ``duration_s`` (fails if none)."""
-        msgs = self.collect(duration_s, [mtype])
-        assert msgs, f"no {mtype} in {duration_s} s"
+    def latest(self, mtype: str, duration_s: float = 0.3, component: int | None = None) -> Msg:
+        """The last ``mtype`` received within ``duration_s`` (fails if none).
+
+        ``component``: only from that source component (1: the autopilot itself).  The simulated
+        autopilot routes heartbeats between its links as the real stacks do (``sim/routing.py``),
+        so a probe also hears the companion's (component 191) heartbeat.
+        """
+        msgs = [(t, m) for t, m in self.collect(duration_s, [mtype])
+                if component is None or m.get_srcComponent() == component]
+        source = "" if component is None else f" from component {component}"
+        assert msgs, f"no {mtype} in {duration_s} s{source}"
         return msgs[-1][1]
 
     # --------------------------------------------------------------- conveniences

@@ -97,8 +97,9 @@ def test_system_id_picks_the_vehicle_when_several_talk(tmp_path: Path) -> None:
         deadline = time.monotonic() + 40.0
         while "guidance engaged" not in daemon.stderr() and time.monotonic() < deadline:
             time.sleep(0.1)
-        sims[1].client.wait_for("HEARTBEAT", lambda m: m.custom_mode == 6 << 16, timeout_s=20.0)
-        modes = {s.system_id: s.client.latest("HEARTBEAT", 1.5) for s in sims}
+        sims[1].client.wait_for("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode == 6 << 16,
+                                timeout_s=20.0)
+        modes = {s.system_id: s.client.latest("HEARTBEAT", 1.5, component=1) for s in sims}
         assert daemon.stop(signal.SIGINT) == 0
     finally:
         daemon.stop()
@@ -204,7 +205,7 @@ def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
         while "refused to engage" not in fl.daemon.stderr() and time.monotonic() < deadline:
             time.sleep(0.1)
         time.sleep(1.5)
-        hb = fl.sim.client.latest("HEARTBEAT")
+        hb = fl.sim.client.latest("HEARTBEAT", component=1)
         assert fl.daemon.stop(signal.SIGINT) == 0
     err = fl.daemon.stderr()
     lpn = fl.relay.messages("LOCAL_POSITION_NED", up=True)[-1].msg  # on the ground, not moving
