@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/tick_cpu.py [SECONDS] [--cases 50hz,10hz] [--repeats 3]
     PYTHONPATH=OLD_TREE python benchmarks/tick_cpu.py   # the same flights on another tree's daemon
+    python benchmarks/tick_cpu.py 10 --sections          # and where it goes, per section
 
 Each case of ``mavguide bench --daemon-cpu`` (``50hz``: the shipped default with δ = 0.02 s, N = 50,
 telemetry at 100 Hz; ``10hz``: the shipped default) flies :class:`mavguide_sim.flight.VirtualFlight`:
@@ -18,6 +19,12 @@ it.  Reported over the guided periods: p50 / p99 / max (ms) and the share of one
 the case's rate (mean per period / δ).  The work is deterministic (the same datagrams, the same
 decisions, run to run); its CPU time is this machine's, so say the load with it.  The real
 daemon adds asyncio, the socket calls and the worker's solve (``mavguide bench --daemon-cpu``).
+
+``--sections``: the loop's own :class:`~mavguide.link.tick_profile.TickProfile` on the thread's
+CPU clock (``thread_time_ns``; the daemon's shell uses wall time), started before every timed call
+as the shell starts it before every event; the recorder's calls lap ``recorder``.  Per section its
+p50 / p99 / max over the guided periods (ms), and ``tick``: the calls of the tick itself
+(``tick`` to ``finish_tick`` and the recorder's row, the telemetry between ticks left out).
 """
 
 from __future__ import annotations
@@ -35,36 +42,61 @@ import numpy as np
 
 from mavguide import config
 from mavguide.app.bench_daemon import case_config_text
+from mavguide.link.tick_profile import SECTIONS, Histogram, TickProfile
 from mavguide_sim.flight import VirtualFlight
 
 
-def measure(case: str, duration_s: float) -> dict[str, Any]:
-    """Fly ``case`` for ``duration_s`` of reference; CPU (ms) per guided control period."""
+def measure(case: str, duration_s: float, sections: bool = False) -> dict[str, Any]:
+    """Fly ``case`` for ``duration_s`` of reference; CPU (ms) per guided control period
+    (``sections``: also per profile section, ``r["sections"]``, and the tick's own, ``r["tick"]``)."""
     cfg = config.from_dict(tomllib.loads(case_config_text(case, duration_s)))
     with tempfile.TemporaryDirectory() as out:
-        return _measure(cfg, case, out)
+        return _measure(cfg, case, out, sections)
 
 
-def _measure(cfg: config.Config, case: str, out: str) -> dict[str, Any]:
+def _measure(cfg: config.Config, case: str, out: str, sections: bool = False) -> dict[str, Any]:
     fl = VirtualFlight(cfg, exit_after_finish_s=1.0, keep_truth=False, out_dir=out)
     periods: list[float] = []
     cur = [0.0]
+    prof = TickProfile(time.thread_time_ns) if sections else None
+    if prof is not None:
+        fl.loop.profile = prof
+    tick_cpu = [0.0]  # the tick's own calls in the period in progress (tick .. recorder row)
+    tick_hist = Histogram()
 
-    def timed(f: Callable[..., Any], starts_period: bool = False) -> Callable[..., Any]:
+    def timed(f: Callable[..., Any], starts_period: bool = False, lap: str = "") -> Callable[..., Any]:
+        # the tick's own: its calls into the loop and its guidance.csv row (not the tlog frames)
+        own = f.__name__ in ("tick", "finish_tick", "solve_finished") or (lap and f.__name__ == "tick")
+
         @functools.wraps(f)
         def g(*a: Any, **k: Any) -> Any:
             if starts_period:
                 periods.append(cur[0])
                 cur[0] = 0.0
+            if prof is not None:
+                prof.start()
             t0 = time.thread_time()
             try:
                 return f(*a, **k)
             finally:
-                cur[0] += time.thread_time() - t0
+                d = time.thread_time() - t0
+                if prof is not None and lap:
+                    prof.lap(lap)
+                cur[0] += d
+                if own:
+                    tick_cpu[0] += d
         return g
 
     loop = fl.loop
-    loop.tick = timed(loop.tick, starts_period=True)  # type: ignore[method-assign]
+    tick = timed(loop.tick, starts_period=True)
+
+    def tick_and_close(now_s: float) -> Any:  # the tick's own CPU of the period that just ended
+        if guided_idx and guided_idx[-1] == len(periods):
+            tick_hist.add(tick_cpu[0] * 1e3)
+        tick_cpu[0] = 0.0
+        return tick(now_s)
+
+    loop.tick = tick_and_close  # type: ignore[method-assign]
     for name in ("datagram_received", "finish_tick", "solve_finished", "heartbeat"):
         setattr(loop, name, timed(getattr(loop, name)))
     guided_idx: list[int] = []  # periods whose tick guided (the index its sum will have)
@@ -79,16 +111,22 @@ def _measure(cfg: config.Config, case: str, out: str) -> dict[str, Any]:
     loop.finish_tick = finish_and_label  # type: ignore[method-assign]
     rec = fl.recorder
     assert rec is not None
-    rec.tick = timed(rec.tick)  # type: ignore[method-assign]
-    rec.frame = timed(rec.frame)  # type: ignore[method-assign]
+    rec.tick = timed(rec.tick, lap="recorder")  # type: ignore[method-assign]
+    rec.frame = timed(rec.frame, lap="recorder")  # type: ignore[method-assign]
     res = fl.run()
     periods.append(cur[0])
     ms = np.asarray([periods[k] * 1e3 for k in guided_idx if k < len(periods) - 1])  # whole periods
     dt = cfg.controller.dt_s
-    return {"case": case, "guided_periods": len(ms), "p50_ms": float(np.percentile(ms, 50)),
-            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-            "mean_ms": float(ms.mean()), "core_share_pct": 100.0 * float(ms.mean()) * 1e-3 / dt,
-            "exit": res.exit_reason}
+    r: dict[str, Any] = {
+        "case": case, "guided_periods": len(ms), "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+        "mean_ms": float(ms.mean()), "core_share_pct": 100.0 * float(ms.mean()) * 1e-3 / dt,
+        "exit": res.exit_reason}
+    if prof is not None:
+        r["sections"] = {name: h.summary() for name, h in prof.sections.items()}
+        r["sections_total"] = prof.total.summary()
+        r["tick"] = tick_hist.summary()
+    return r
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -96,16 +134,29 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("seconds", nargs="?", type=float, default=10.0, help="reference seconds per case")
     ap.add_argument("--cases", default="50hz,10hz", help="comma-separated: 50hz, 10hz")
     ap.add_argument("--repeats", type=int, default=3, help="flights per case; the fastest is reported")
+    ap.add_argument("--sections", action="store_true",
+                    help="also per profile section (the loop's TickProfile on the CPU clock)")
     args = ap.parse_args(argv)
     print(f"daemon code: {os.path.dirname(os.path.dirname(config.__file__))}; "
           f"load average {os.getloadavg()[0]:.1f}")
     print("| case | guided periods | loop CPU per period p50 / p99 / max ms | mean ms | % of a core |")
     print("|---|---|---|---|---|")
+    best = []
     for case in args.cases.split(","):
-        runs = [measure(case, args.seconds) for _ in range(args.repeats)]
+        runs = [measure(case, args.seconds, args.sections) for _ in range(args.repeats)]
         r = min(runs, key=lambda x: x["mean_ms"])
+        best.append(r)
         print(f"| {case} | {r['guided_periods']} | {r['p50_ms']:.3f} / {r['p99_ms']:.3f} / {r['max_ms']:.3f} "
               f"| {r['mean_ms']:.3f} | {r['core_share_pct']:.1f} |")
+    if not args.sections:
+        return
+    print()
+    print("| case | " + " | ".join(("tick", *SECTIONS, "sum")) + " |")
+    print("|---|" + "---|" * (len(SECTIONS) + 2))
+    for r in best:
+        cells = [r["tick"], *(r["sections"][n] for n in SECTIONS), r["sections_total"]]
+        print(f"| {r['case']} p50 / p99 ms | "
+              + " | ".join(f"{c['p50']:.3f} / {c['p99']:.3f}" for c in cells) + " |")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,16 @@ plus ArduPilot's messages).
 No sockets, no clocks: the asyncio layers (``mavguide.app.service``, ``sim.server``) move bytes.
 
 One UDP datagram carries whole frames; a trailing partial frame is dropped and the parser
-reset, so a truncated datagram can never corrupt the next one.  A serial link is a byte stream
+reset, so a truncated datagram can never corrupt the next one.
+
+The telemetry the daemon lives on (LOCAL_POSITION_NED and ATTITUDE, 100 Hz each) is decoded by
+hand when a datagram is exactly one MAVLink 2 frame of one of them (:data:`FAST_MESSAGE_IDS`): the
+header and the payload with ``struct.unpack_from``, the CRC with the message's CRC_EXTRA, the
+signature checked with pymavlink's own ``check_signature`` and counted as pymavlink counts it, a
+short (zero-trimmed) payload zero-padded.  The result is the message pymavlink makes of those bytes
+(its class, fields, header, buffers and counters; ``tests/unit/test_codec.py``), at about a third of
+its cost.  Anything else (other messages, several frames in a datagram, a bad CRC, MAVLink 1,
+garbage, a byte stream) goes through pymavlink's parser.  A serial link is a byte stream
 (``feed(chunk, stream=True)``): a frame split across reads is completed by the next chunk.
 """
 
@@ -22,7 +31,19 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from pymavlink.dialects.v20.ardupilotmega import MAVLink_message as MAVLinkMessage
 from pymavlink.generator import mavcrc
 
-__all__ = ["CodecStats", "MavlinkCodec", "all_finite", "mavlink2"]
+__all__ = ["FAST_MESSAGE_IDS", "CodecStats", "MavlinkCodec", "all_finite", "mavlink2"]
+
+#: message ids decoded by hand (:meth:`MavlinkCodec._fast_decode`): ATTITUDE, LOCAL_POSITION_NED
+FAST_MESSAGE_IDS = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+_FAST = {i: mavlink2.mavlink_map[i] for i in FAST_MESSAGE_IDS}
+_CRC_EXTRA = {i: bytes((c.crc_extra,)) for i, c in _FAST.items()}
+for _cls in _FAST.values():  # no arrays, no strings, wire order = field order: the tuple is the fields
+    assert list(_cls.orders) == list(range(len(_cls.fieldnames))), _cls
+    assert set(_cls.lengths) == {1}, _cls
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id low, id high
+_CRC = struct.Struct("<H")
+_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 
 
 class _Sink:
@@ -107,6 +128,11 @@ class MavlinkCodec:
             The good messages, in order.
         """
         self.stats.datagrams += 1
+        if not stream:
+            fast = self._fast_decode(data)
+            if fast is not None:
+                self.stats.messages += len(fast)
+                return fast
         msgs = []
         chunk = data
         while True:  # parse_buffer, frame by frame, keeping what was decoded before a failure
@@ -135,6 +161,71 @@ class MavlinkCodec:
         self._reset_parser()
         self.stats.messages += len(good)
         return good
+
+    def _fast_decode(self, data: bytes) -> list[MAVLinkMessage] | None:
+        """``data`` decoded by hand when it is exactly one MAVLink 2 frame of a
+        :data:`FAST_MESSAGE_IDS` message with a good CRC (the message, or ``[]`` when signing
+        refused it), with pymavlink's side effects (its counters, the signing state); ``None``
+        (nothing changed) for anything else, which pymavlink's parser then decodes."""
+        n = len(data)
+        if n < 12 or data[0] != 0xFD:
+            return None
+        if type(data) is not bytes:
+            data = bytes(data)
+        mav = self.mav
+        _, mlen, incompat, compat, seq, src_sys, src_comp, id_lo, id_hi = _HEADER_V2.unpack_from(data)
+        msg_id = id_lo | (id_hi << 16)
+        cls = _FAST.get(msg_id)
+        if (cls is None or incompat & ~_SIGNED or mav.buf_len() or mav.callback is not None
+                or mavlink2.MAVLINK_IGNORE_CRC):
+            return None
+        sig_len = _SIG_LEN if incompat & _SIGNED else 0
+        end = 10 + mlen
+        if n != end + 2 + sig_len:  # truncated, or more than one frame
+            return None
+        crc = mavlink2.x25crc(data[1:end])
+        crc.accumulate(_CRC_EXTRA[msg_id])
+        (got,) = _CRC.unpack_from(data, end)
+        if got != crc.crc:
+            return None
+        msgbuf = bytearray(data)
+        mav.total_bytes_received += n
+        mav.total_packets_received += 1  # pymavlink counts a refused frame (its BAD_DATA) too
+        sig_ok = False
+        signing = mav.signing
+        if sig_len:
+            signing.sig_count += 1
+        if signing.secret_key is not None:  # MAVLink.decode's signing rules, in its order
+            accept = False
+            if sig_len:
+                sig_ok = accept = mav.check_signature(msgbuf, src_sys, src_comp)
+                if sig_ok:
+                    signing.goodsig_count += 1
+                else:
+                    signing.badsig_count += 1
+            if not accept and signing.allow_unsigned_callback is not None:
+                accept = signing.allow_unsigned_callback(mav, cls.id)
+                if accept:
+                    signing.unsigned_count += 1
+                else:
+                    signing.reject_count += 1
+            if not accept:
+                mav.total_receive_errors += 1
+                self.stats.bad += 1
+                return []
+        size = cls.unpacker.size
+        payload = data[10:end]
+        if mlen < size:  # MAVLink 2 trims trailing zero bytes: the receiver pads them back
+            payload += bytes(size - mlen)
+        m = cls(*cls.unpacker.unpack_from(payload))
+        m._signed = sig_ok
+        if sig_ok:
+            m._link_id = msgbuf[-13]
+        m._msgbuf = msgbuf
+        m._payload = msgbuf[6:end]
+        m._crc = got
+        m._header = mavlink2.MAVLink_header(cls.id, incompat, compat, mlen, seq, src_sys, src_comp)
+        return [m]
 
     def encode(self, msg: MAVLinkMessage) -> bytes:
         """Pack a message with our ids and the next sequence number (and a signature when signing).
