@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -128,6 +128,12 @@ class Autopilot:
         command makes; None: level attitude, no tilt limit.
     missions
         The stored plans (:class:`mavguide_sim.mission.MissionStore`): survive a reboot.
+    saved_sr_hz
+        ArduPilot: the SRn_* group rates a REQUEST_DATA_STREAM saved before a reboot (EEPROM;
+        :attr:`mavguide_sim.streams.StreamSchedule.saved_sr_hz`).
+
+    ArduPilot says "ArduPilot Ready" (STATUSTEXT, INFO) when it has booted: ``AP_Vehicle::setup``
+    (``libraries/AP_Vehicle/AP_Vehicle.cpp``) ends with it, on every boot.
 
     Notes
     -----
@@ -147,6 +153,7 @@ class Autopilot:
         powered_up_in_air: bool = False,
         plant: ModelParams | None = None,
         missions: MissionStore | None = None,
+        saved_sr_hz: Mapping[int, float] | None = None,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError("system_id must be in 1..255")
@@ -208,7 +215,9 @@ class Autopilot:
             pos_p=cfg.guided_pos_p, yaw_accel_rad_s2=cfg.guided_yaw_accel_rad_s2, options=cfg.guided_options,
         ))
         self._guided_t: float | None = None  # time of the last GUIDED velocity cycle
-        self.schedule = StreamSchedule(cfg, now)
+        self.schedule = StreamSchedule(cfg, now, saved_sr_hz)
+        if self.flavour == "ardupilot":  # AP_Vehicle::setup, every boot
+            self._statustext("ArduPilot Ready", mavlink2.MAV_SEVERITY_INFO)
         #: the serial line's transmit side (``sim.baud`` > 0; set by the simulation): PX4 scales its
         #: streams to baud / 20, ArduPilot defers a message until it fits (:mod:`mavguide_sim.bandwidth`)
         self.tx: SerialTx | None = None

@@ -194,15 +194,16 @@ class Simulation:
         log.warning("autopilot rebooting for %.1f s", self.cfg.reboot_duration_s)
 
     def _boot(self, t_step: float) -> None:
-        """Finish a reboot: a fresh autopilot (modes, streams, time_boot_ms from 0) and a fresh
-        EKF whose origin is where the vehicle is now (the boot point)."""
+        """Finish a reboot: a fresh autopilot (modes, streams, time_boot_ms from 0; ArduPilot's SRn_*
+        rates a REQUEST_DATA_STREAM saved survive, SET_MESSAGE_INTERVAL's do not) and a fresh EKF
+        whose origin is where the vehicle is now (the boot point)."""
         self._silent_until = None
         x = self.vehicle.state
         self.estimator = Estimator(self.cfg, x[0:3], seed=self._estimator_seed + self.boot_count)
         self.estimator.events = []  # scripted events belong to the first boot
         ap = Autopilot(self.cfg, system_id=self.system_id, state0=self.estimator.local(x), now=t_step,
                        ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True, plant=self.plant,
-                       missions=self.missions)
+                       missions=self.missions, saved_sr_hz=self.autopilot.schedule.saved_sr_hz)
         ap._events = []  # the scripted pilot acted on the first boot only
         ap.tx = self.tx
         self.autopilot = ap

@@ -18,11 +18,17 @@ that change it (pure; ``now`` is an argument).
   HEARTBEAT streams (and what ``sim.sr_rates_hz`` turns on).  SET_MESSAGE_INTERVAL with
   interval 0 ("default") gives a message its group's rate, and fails for a message in no group
   (``GCS_MAVLINK::set_message_interval`` -> ``get_default_interval_for_ap_message``).
+- What survives a reboot: REQUEST_DATA_STREAM's group rates (``handle_request_data_stream``:
+  ``rate->set_and_save_ifchanged(freq)`` when ``persist_streamrates()``, true for Copter in
+  ``ArduCopter/GCS_Mavlink.h``) are SRn_* parameters in EEPROM, so the next boot streams them
+  (:attr:`StreamSchedule.saved_sr_hz`, carried over by the simulation); SET_MESSAGE_INTERVAL
+  only changes the RAM schedule (``set_ap_message_interval``): gone after a reboot.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 from mavguide.config import SimConfig
 from mavguide.link.codec import mavlink2
@@ -49,12 +55,15 @@ _MIN_INTERVAL_S = 0.002  # 500 Hz
 class StreamSchedule:
     """Periodic messages of one vehicle: their intervals and next due times (monotonic s)."""
 
-    def __init__(self, cfg: SimConfig, now: float) -> None:
+    def __init__(self, cfg: SimConfig, now: float, saved_sr_hz: Mapping[int, float] | None = None) -> None:
         self.streams: dict[int, Stream] = default_streams(cfg, now)
         self.flavour = cfg.autopilot
+        #: ArduPilot: stream group -> the SRn_* rate (Hz) a REQUEST_DATA_STREAM saved (the
+        #: simulation hands it to the next boot: ``set_and_save_ifchanged``)
+        self.saved_sr_hz: dict[int, float] = dict(saved_sr_hz or {})
         if self.flavour == "ardupilot":  # GCS_MAVLINK::initialise_message_intervals_from_streamrates
             for group, hz in zip(ARDU_SR_GROUPS, cfg.sr_rates_hz, strict=True):
-                self._set_group(group, hz, now)
+                self._set_group(group, self.saved_sr_hz.get(group, hz), now)
 
     def _set_group(self, group: int, hz: float, now: float) -> None:
         """ArduPilot: stream group ``group``'s rate (its SRn_*) is ``hz`` (0 = off): the default and
@@ -124,4 +133,5 @@ class StreamSchedule:
         ids = list(ARDU_STREAM_GROUPS) if stream_id == mavlink2.MAV_DATA_STREAM_ALL else [stream_id]
         for group in ids:
             self._set_group(group, hz, now)
+            self.saved_sr_hz[group] = hz
         return True

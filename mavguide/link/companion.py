@@ -37,7 +37,13 @@ Rules (``../shared/MAVLINK.md``):
 - Reboots: ``time_boot_ms`` jumping back by more than ``reboot_backjump_s`` on 3 samples in a
   row that increase among themselves, with a HEARTBEAT since the first of them, is a reboot (a
   single replayed or reordered frame is not): commanding stops for good (``reboot``), the
-  telemetry intervals are requested again.
+  telemetry intervals are requested again.  ArduCopter streams nothing after a reboot until asked
+  (SRn_* = 0; SET_MESSAGE_INTERVAL rates live in RAM, ``GCS_MAVLINK::set_message_interval``), so
+  no sample shows the new time base: its boot banner does (STATUSTEXT "ArduPilot Ready" /
+  "Initialising ArduPilot", ``AP_Vehicle::setup``; :func:`~mavguide.link.vehicle_texts.is_boot_banner`)
+  from a vehicle that had sent telemetry, and, should the banner be lost, the rate watch goes on
+  after a takeover or a loss (never a command to fly): an acknowledged stream that stopped while
+  the heartbeat goes on is requested again, and its restarted ``time_boot_ms`` is the reboot.
 - Telemetry streams: every message the daemon relies on
   (:func:`~mavguide.link.stream_watch.wanted_streams`: position, attitude, PX4 ODOMETRY and
   ESTIMATOR_STATUS, ArduPilot EKF_STATUS_REPORT, EXTENDED_SYS_STATE) is requested with
@@ -103,7 +109,7 @@ from mavguide.link.messages import (
 from mavguide.link.reboot_detector import RebootDetector
 from mavguide.link.sample_gate import SampleGate, Stream, Verdict
 from mavguide.link.stream_watch import StreamWatch, WantedStream, wanted_streams
-from mavguide.link.vehicle_texts import StatusTexts, body_ned_is_yaw_only, version_of
+from mavguide.link.vehicle_texts import StatusTexts, body_ned_is_yaw_only, is_boot_banner, version_of
 
 __all__ = ["Action", "Companion", "CompanionStats", "Phase", "TickPlan", "Vehicle"]
 
@@ -317,6 +323,9 @@ class Companion:
             text = self.texts.handle(msg, now_s)
             if text is not None and text.severity <= mavlink2.MAV_SEVERITY_WARNING:
                 self._event("warning", f"vehicle says: {text.text}")
+            if (text is not None and is_boot_banner(v.autopilot.value, text.text)
+                    and max(self.samples.position.boot_ms, self.samples.attitude.boot_ms) >= 0):
+                self._on_reboot(f"its boot banner STATUSTEXT '{text.text.strip()}' after telemetry")
         elif mtype == "AUTOPILOT_VERSION":
             self._on_version(int(msg.flight_sw_version))
         elif mtype in ESTIMATOR_MESSAGES:
@@ -370,7 +379,8 @@ class Companion:
         verdict = self.samples.accept(stream, msg, now_s)
         if verdict is Verdict.OLDER:
             if self.reboots.older(stream.name, last_ms, int(msg.time_boot_ms), self.stats.heartbeats):
-                self._on_reboot(stream, last_ms, int(msg.time_boot_ms))
+                self._on_reboot(f"{stream.name} time_boot_ms {last_ms} -> {int(msg.time_boot_ms)} with a new "
+                                "heartbeat")
             return False
         if verdict in (Verdict.NONFINITE, Verdict.IMPLAUSIBLE, Verdict.AHEAD):
             return False
@@ -380,7 +390,8 @@ class Companion:
         self.streams.arrival(stream.message_id, now_s)
         return True
 
-    def _on_reboot(self, stream: Stream, old_ms: int, boot_ms: int) -> None:
+    def _on_reboot(self, seen: str) -> None:
+        """The vehicle rebooted (``seen``: what showed it)."""
         self.stats.reboots += 1
         # a new time base: forget both streams (the next samples are accepted afresh) and the
         # acknowledged intervals (a reboot resets the stream rates: request them again)
@@ -390,7 +401,7 @@ class Companion:
         self.estimate.new_estimate()
         self.firmware_version = None  # a reboot may come with new firmware: ask again
         self.retry.forget("version")
-        what = f"vehicle rebooted ({stream.name} time_boot_ms {old_ms} -> {boot_ms} with a new heartbeat)"
+        what = f"vehicle rebooted ({seen})"
         again = "telemetry intervals requested again"
         if self.phase in (Phase.STARTING, Phase.GUIDING, Phase.STALE, Phase.FINISHED, Phase.LANDING):
             self._terminal(Phase.REBOOT,
@@ -554,10 +565,15 @@ class Companion:
             self._event("warning", f"vehicle back in {v.mode} by itself (its failsafe cleared: setpoints "
                                    "reached it again, not ours); guidance does not resume: restart the "
                                    "daemon to fly again")
-        if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.TAKEOVER, Phase.LOST,
-                                       Phase.REFUSED, Phase.FAILSAFE):
+        if v is None or self.phase in (Phase.WAITING, Phase.STOPPED, Phase.REFUSED, Phase.FAILSAFE):
             return Action.NONE
         self.streams.check(now_s, self.samples.newest_rx_s, v.last_heartbeat_s)
+        if self.phase in (Phase.TAKEOVER, Phase.LOST):
+            # never again on our own; only an acknowledged stream that stopped while the vehicle's
+            # heartbeat goes on is asked for again: a reboot may be what stopped the commanding
+            # (ArduCopter sends nothing after one until asked), the answer's time_boot_ms shows it
+            self.streams.request(self.wanted_streams(v), now_s, commands, dropped_only=True)
+            return Action.NONE
         self.streams.request(self.wanted_streams(v), now_s, commands)
         if self.firmware_version is None and self.retry.tries("version") < VERSION_TRIES:
             self.retry.want("version", request_message_request(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION),

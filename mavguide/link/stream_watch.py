@@ -153,11 +153,13 @@ class StreamWatch:
         its periods when longer (a 2 Hz stream has two samples a second to show)."""
         return max(RATE_WINDOW_S, 4.0 / stream.rate_hz)
 
-    def request(self, wanted: Sequence[WantedStream], now_s: float, out: list[CommandRequest]) -> None:
-        """Append the SET_MESSAGE_INTERVAL requests of ``wanted`` due at ``now_s`` to ``out``."""
+    def request(self, wanted: Sequence[WantedStream], now_s: float, out: list[CommandRequest], *,
+                dropped_only: bool = False) -> None:
+        """Append the SET_MESSAGE_INTERVAL requests of ``wanted`` due at ``now_s`` to ``out``;
+        ``dropped_only``: only of streams the rate watch found below their rate after an ACK."""
         self.wanted = tuple(wanted)
         for s in self.wanted:
-            if s.message_id in self._acked_s:
+            if s.message_id in self._acked_s or (dropped_only and s.message_id not in self._asserted_s):
                 continue
             key = interval_key(s.message_id)
             if self._retry.tries(key) >= INTERVAL_TRIES and self._retry.due(key, now_s):

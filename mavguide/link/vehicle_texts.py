@@ -12,6 +12,10 @@
   (21 Jul 2021, backported to 1.12 as #17963); v1.11 and earlier and later releases rotate by
   yaw (``mavlink_receiver.cpp`` ``handle_message_set_position_target_local_ned``); ArduCopter
   always by yaw (``GCS_MAVLink_Copter.cpp`` ``rotate_body_frame_to_NE``).
+- ArduPilot's boot banner (:func:`is_boot_banner`): ``AP_Vehicle::setup`` ends with
+  ``GCS_SEND_TEXT(MAV_SEVERITY_INFO, "ArduPilot Ready")``, and while it initialises
+  ``AP_Vehicle::scheduler_delay_callback`` sends "Initialising ArduPilot" every 5 s
+  (``libraries/AP_Vehicle/AP_Vehicle.cpp``): from a vehicle that was already up, a reboot.
 
 >>> version_of(1 << 24 | 12 << 16 | 0 << 8 | 255)
 (1, 12, 0)
@@ -25,10 +29,13 @@ import collections
 from dataclasses import dataclass
 from typing import Any, Literal
 
-__all__ = ["STATUSTEXT_CHUNK", "StatusTexts", "Text", "body_ned_is_yaw_only", "version_of"]
+__all__ = ["ARDUPILOT_BOOT_TEXTS", "STATUSTEXT_CHUNK", "StatusTexts", "Text", "body_ned_is_yaw_only",
+           "is_boot_banner", "version_of"]
 
 #: STATUSTEXT.text length (characters): a full chunk means more follow
 STATUSTEXT_CHUNK = 50
+#: ArduPilot's STATUSTEXTs of a boot (``AP_Vehicle.cpp``: ``setup``, ``scheduler_delay_callback``)
+ARDUPILOT_BOOT_TEXTS = ("ArduPilot Ready", "Initialising ArduPilot")
 #: PX4 versions with the full-attitude BODY_NED rotation: [from, to)
 _PX4_FULL_ATTITUDE = ((1, 12, 0), (1, 12, 1))
 
@@ -79,6 +86,16 @@ class StatusTexts:
         """Texts that arrived at or after ``t_s`` (s) with severity ≤ ``max_severity`` (0 is
         EMERGENCY, 4 WARNING, 6 INFO)."""
         return [x for x in self.recent if x.t_s >= t_s and x.severity <= max_severity]
+
+
+def is_boot_banner(autopilot: Literal["px4", "ardupilot"], text: str) -> bool:
+    """Whether ``text`` is one ArduPilot sends only while it boots (:data:`ARDUPILOT_BOOT_TEXTS`);
+    PX4 has none on MAVLink (its boot log goes to the console).
+
+    >>> is_boot_banner("ardupilot", "ArduPilot Ready"), is_boot_banner("ardupilot", "PreArm: RC not found")
+    (True, False)
+    """
+    return autopilot == "ardupilot" and text.strip() in ARDUPILOT_BOOT_TEXTS
 
 
 def version_of(flight_sw_version: int) -> tuple[int, int, int]:

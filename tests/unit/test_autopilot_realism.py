@@ -394,6 +394,30 @@ def test_reboot_restarts_time_modes_and_streams_and_moves_the_origin():
     assert not sim.autopilot.armed
 
 
+def test_arducopter_reboot_banner_and_what_survives_it():
+    """ArduCopter after a reboot: "ArduPilot Ready" (AP_Vehicle::setup); a REQUEST_DATA_STREAM rate
+    was saved to its SRn_* parameter (set_and_save_ifchanged) and streams again, a
+    SET_MESSAGE_INTERVAL rate lived in RAM and is gone."""
+    sim = make("ardupilot", reboot_at_s=2.0, reboot_duration_s=1.5, ekf_noise_pos_m=0.0, auto_disarm_s=0.0)
+    ap0 = sim.autopilot
+    pos = m.MAVLink_request_data_stream_message(1, 1, m.MAV_DATA_STREAM_POSITION, 10, 1)
+    sim.receive(pos, 100.0)
+    assert result(ap0.handle(cmd(511, ID["ATTITUDE"], 20000), 100.0), 511) == m.MAV_RESULT_ACCEPTED
+    out = run(sim, 102.0, rate_hz=100.0)
+    assert [t.text for t in msgs(out, "STATUSTEXT")] == ["ArduPilot Ready"]  # the first boot's, once
+    assert len(msgs(out, "ATTITUDE")) > 90
+    assert len(msgs(out, "LOCAL_POSITION_NED")) > 10
+    out = run(sim, 105.5, rate_hz=100.0)  # booted at 103.5: two seconds of the new boot
+    assert sim.boot_count == 2
+    assert [t.text for t in msgs(out, "STATUSTEXT")] == ["ArduPilot Ready"]
+    assert msgs(out, "ATTITUDE") == []  # SET_MESSAGE_INTERVAL: not kept
+    lpn = msgs(out, "LOCAL_POSITION_NED")
+    assert 15 <= len(lpn) <= 25  # SRn_POSITION = 10 Hz: kept
+    assert lpn[0].time_boot_ms < 200
+    assert sim.autopilot.mode == "STABILIZE"
+    assert not sim.autopilot.armed
+
+
 def test_reboot_in_the_air_stops_the_motors():
     sim = make("px4", hover_z=3.0, reboot_at_s=1.0, reboot_duration_s=5.0)
     run(sim, 102.5)

@@ -127,20 +127,14 @@ def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path,
     assert any(not _zero(s.msg) for s in sps if s.t > 17.0)  # guidance went on after both
 
 
-#: ArduCopter streams nothing after a reboot until asked (SRn_* = 0, sim.sr_rates_hz): the first
-#: heartbeat (STABILIZE) reads as a pilot takeover, no telemetry comes to show the new time base,
-#: and the daemon never asks for its intervals again (commanding stopped: safe, but blind)
-ARDU_REBOOT_BLIND = ("after an ArduCopter reboot (SRn_* = 0) no telemetry comes: the daemon takes it for a "
-                     "takeover and never re-requests its intervals")
-
-
-@pytest.mark.parametrize("autopilot", ["px4", pytest.param("ardupilot", marks=pytest.mark.xfail(
-    strict=True, reason=ARDU_REBOOT_BLIND))])
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path, autopilot: str,
                                                               caplog: pytest.LogCaptureFixture) -> None:
-    """The autopilot reboots at 12 s (silent 2 s, then time_boot_ms, modes and rates start over):
+    """The autopilot reboots at 10 s (silent 2 s, then time_boot_ms, modes and rates start over):
     the daemon holds on the silence, recognises the reboot, never commands again, and asks for its
-    telemetry rates again (the reboot reset them to the defaults)."""
+    telemetry rates again (the reboot reset them to the defaults).  PX4 streams at boot, so its
+    samples' time_boot_ms show it; ArduCopter streams nothing until asked (SRn_* = 0): its boot
+    banner ("ArduPilot Ready") shows it, and the re-requested streams come on the new time base."""
     over: dict[str, Any] = {"reference": {"duration_s": 40.0}, "service": {"hold_s": 6.0},
                             "sim": {"reboot_at_s": 10.0, "reboot_duration_s": 2.0}}
     caplog.set_level(logging.INFO, logger="mavguide")
@@ -149,18 +143,21 @@ def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path, au
     assert res.summary["companion"]["reboots"] == 1
     assert res.summary["final_phase"] == "stopped"
     assert "vehicle rebooted" in res.summary["failsafe_reason"]
+    rx = [s for s in seen if not s.sent]
+    # the vehicle's first message after its silence: the reboot is over
+    t_boot = next(b.t for a, b in itertools.pairwise(rx) if b.t - a.t > 1.5)
     lpn = _of(seen, "LOCAL_POSITION_NED", sent=False)
     back = [b.t for a, b in itertools.pairwise(lpn) if b.msg.time_boot_ms < a.msg.time_boot_ms]
     assert len(back) == 1  # the first telemetry on the new time base
-    t_back = back[0]
+    assert back[0] >= t_boot
     sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
     assert any(not _zero(s.msg) for s in sps if s.t < 10.0)  # it was guiding before
-    assert not [s for s in sps if s.t > t_back + 0.5 and not _zero(s.msg)], "commanded after the reboot"
+    assert not [s for s in sps if s.t > t_boot and not _zero(s.msg)], "commanded after the reboot"
     cmds = _of(seen, "COMMAND_LONG", sent=True)
-    again = [c for c in cmds if c.t > t_back and c.msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+    again = [c for c in cmds if c.t > t_boot and c.msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
     assert {c.msg.param1 for c in again} >= {30.0, 32.0}
     # no arm, no mode request, no takeoff: no silent re-engage (intervals and the version only)
-    assert {c.msg.command for c in cmds if c.t > t_back} <= {511, 512}
+    assert {c.msg.command for c in cmds if c.t > t_boot} <= {511, 512}
 
 
 def test_px4_indoors_auto_engage_selects_offboard_then_arms(tmp_path: Path) -> None:
