@@ -30,6 +30,23 @@ recorder (:class:`mavguide.app.recorder.FlightRecorder`: ``flight.tlog``, ``guid
 
 The tlog's timestamps are the virtual clock plus :data:`VIRTUAL_EPOCH_S` (fixed: a run's files do
 not depend on when it ran).
+
+Third parties, scheduled at virtual times before or during :meth:`VirtualFlight.run` (what the
+integration tests' UDP relay and ground-station clients do over loopback, here on the one clock):
+
+- :meth:`VirtualFlight.inject`: raw bytes (spoofed ids, forged timestamps, replays, garbage)
+  reach the daemon from a named address, outside the link model, as a datagram from a bridge, a
+  spoofer or a second vehicle would (the daemon's tlog records them as it records every datagram);
+- :meth:`VirtualFlight.pilot`: a ground station's / pilot's message (mode change, arm, disarm,
+  SET_MESSAGE_INTERVAL ...) reaches the simulated autopilot on its own channel and goes through
+  the simulator's own command handling; its replies go back to that ground station
+  (:attr:`VirtualFlight.pilot_replies`), its broadcasts to the daemon too;
+- :meth:`VirtualFlight.readdress`: from then on the vehicle's datagrams reach the daemon from
+  another address (a router restart); what the daemon sends elsewhere than the vehicle's current
+  address is not delivered (:attr:`VirtualFlight.undelivered`);
+- :meth:`VirtualFlight.blackout`: the vehicle -> daemon direction loses every datagram in a window;
+- :meth:`VirtualFlight.at`: a callback at a virtual time (e.g. to forge from the last genuine sample
+  seen through ``on_down``).
 """
 
 from __future__ import annotations
@@ -66,12 +83,14 @@ from mavguide_sim.server import TruthLog
 from mavguide_sim.simulation import Simulation, TruthRow
 from mavguide_sim.telemetry import Outgoing
 
-__all__ = ["VEHICLE_ADDR", "VIRTUAL_EPOCH_S", "FlightResult", "SolveTimer", "VirtualFlight"]
+__all__ = ["GCS_ADDR", "VEHICLE_ADDR", "VIRTUAL_EPOCH_S", "FlightResult", "SolveTimer", "VirtualFlight"]
 
 log = logging.getLogger(__name__)
 
 #: the simulated vehicle's "address" as the loop sees it (PX4 SITL's onboard port)
 VEHICLE_ADDR: Address = ("sim", 14580)
+#: a third party's address as the loop sees it (a ground station, a spoofer: not the vehicle's)
+GCS_ADDR: Address = ("gcs", 14550)
 #: Unix time of virtual t = 0 in the tlog (2026-01-01T00:00:00Z)
 VIRTUAL_EPOCH_S = 1_767_225_600.0
 
@@ -119,7 +138,7 @@ class FlightResult:
         return dict(self.summary["runs"][0])
 
 
-_SIM, _UP, _DOWN, _SOLVED, _FINISH = range(5)
+_SIM, _UP, _DOWN, _SOLVED, _FINISH, _INJECT, _PILOT, _READDRESS, _CALL = range(9)
 
 
 class VirtualFlight:
@@ -162,6 +181,9 @@ class VirtualFlight:
         Called with every truth row.
     on_tick
         Called with every tick record (kept or not).
+    on_down
+        Called with every datagram the daemon receives (the vehicle's and injected ones), its
+        virtual arrival time (s) and the address it came from.
     """
 
     def __init__(self, cfg: Config, *, controller: Controller | None = None,
@@ -171,7 +193,8 @@ class VirtualFlight:
                  keep_truth: bool = True, keep_records: bool = True, plot: bool = False,
                  keep_solves: bool = False,
                  on_row: Callable[[TruthRow], None] | None = None,
-                 on_tick: Callable[[TickRecord], None] | None = None) -> None:
+                 on_tick: Callable[[TickRecord], None] | None = None,
+                 on_down: Callable[[bytes, float, Address], None] | None = None) -> None:
         self.cfg = cfg
         self.now_s = 0.0
         self.truth: list[TruthRow] = []
@@ -215,6 +238,56 @@ class VirtualFlight:
         self.keep_solves = keep_solves
         #: (wall time s, iterations) of every solve, in order (``keep_solves``)
         self.solve_log: list[tuple[float, int]] = []
+        self._on_down = on_down
+        #: where the vehicle's datagrams come from, as the daemon sees it (:meth:`readdress`)
+        self.vehicle_addr: Address = VEHICLE_ADDR
+        #: (virtual time s, address, bytes) the daemon sent elsewhere than the vehicle's address
+        self.undelivered: list[tuple[float, Address, bytes]] = []
+        #: (virtual time s, message) the autopilot answered to :meth:`pilot` messages (``to="reply"``)
+        self.pilot_replies: list[tuple[float, Any]] = []
+        self._pilot_codecs: dict[tuple[int, int], MavlinkCodec] = {}
+        self._pilot_rx = MavlinkCodec(self.sim.system_id, 1)  # the autopilot's parser of that channel
+        self._blackouts: list[tuple[float, float]] = []
+
+    # ------------------------------------------------------------------ third parties
+
+    def inject(self, t_s: float, data: bytes, addr: Address | None = None) -> None:
+        """Raw bytes reach the daemon at virtual time ``t_s`` (s) from ``addr`` (default the
+        vehicle's address at that time: a spoofer or bridge on its path), outside the link model."""
+        self._push(t_s, _INJECT, (data, addr))
+
+    def pilot(self, t_s: float, msg: Any, *, system_id: int = 255, component_id: int = 190) -> None:
+        """A ground station's (pilot's) pymavlink message, encoded with its ids, reaches the simulated
+        autopilot at ``t_s`` (s) on the ground station's own link (the simulator's command handling
+        answers it: replies to :attr:`pilot_replies`, broadcasts onto the daemon's downlink)."""
+        self._push(t_s, _PILOT, (msg, system_id, component_id))
+
+    def readdress(self, t_s: float, addr: Address) -> None:
+        """From ``t_s`` (s) on the vehicle's datagrams reach the daemon from ``addr`` (a router
+        restart: the old port is closed, so what the daemon sends there is lost)."""
+        self._push(t_s, _READDRESS, addr)
+
+    def blackout(self, start_s: float, duration_s: float) -> None:
+        """Lose every vehicle -> daemon datagram due in [start_s, start_s + duration_s) (s)."""
+        self._blackouts.append((start_s, start_s + duration_s))
+
+    def at(self, t_s: float, fn: Callable[[VirtualFlight, float], None]) -> None:
+        """Call ``fn(self, now)`` at virtual time ``t_s`` (s), after that time's other events."""
+        self._push(t_s, _CALL, fn)
+
+    def _pilot_message(self, msg: Any, system_id: int, component_id: int, now: float) -> None:
+        ids = (system_id, component_id)
+        codec = self._pilot_codecs.setdefault(ids, MavlinkCodec(*ids))
+        for m in self._pilot_rx.feed(codec.encode(msg)):
+            out = self.sim.receive(m, now)
+            self.pilot_replies += [(now, o.msg) for o in out if o.to == "reply"]
+            self._to_daemon([o for o in out if o.to == "all"], now)
+
+    def _to_daemon_from(self, data: bytes, addr: Address, now: float) -> None:
+        self._frame(data, now)
+        if self._on_down is not None:
+            self._on_down(data, now, addr)
+        self._to_vehicle(self.loop.datagram_received(data, addr, now), now)
 
     # ------------------------------------------------------------------ bytes
 
@@ -235,8 +308,11 @@ class VirtualFlight:
 
     def _to_vehicle(self, transmits: list[Transmit] | tuple[Transmit, ...], now: float) -> None:
         """The loop's datagrams onto the uplink (sent now, delivered later or lost)."""
-        for data, _addr in transmits:
+        for data, addr in transmits:
             self._frame(data, now)
+            if addr != self.vehicle_addr:
+                self.undelivered.append((now, addr, data))
+                continue
             t = self.uplink.schedule(now)
             if t is not None:
                 self._push(t, _UP, data)
@@ -260,8 +336,9 @@ class VirtualFlight:
             self._to_daemon(self.sim.receive(m, now), now)
 
     def _deliver_down(self, data: bytes, now: float) -> None:
-        self._frame(data, now)
-        self._to_vehicle(self.loop.datagram_received(data, VEHICLE_ADDR, now), now)
+        if any(a <= now < b for a, b in self._blackouts):
+            return
+        self._to_daemon_from(data, self.vehicle_addr, now)
 
     # ------------------------------------------------------------------ the tick
 
@@ -346,6 +423,16 @@ class VirtualFlight:
                 self.loop.solve_finished(job_id, res, d, err, t)
             elif kind == _FINISH:
                 self._finish_tick(t)
+            elif kind == _INJECT:
+                data, addr = payload
+                self._to_daemon_from(data, self.vehicle_addr if addr is None else addr, t)
+            elif kind == _PILOT:
+                msg, sysid, compid = payload
+                self._pilot_message(msg, sysid, compid, t)
+            elif kind == _READDRESS:
+                self.vehicle_addr = payload
+            elif kind == _CALL:
+                payload(self, t)
         if self._beat_at <= t:
             self._to_vehicle(self.loop.heartbeat(t), t)
             self._beat_at, _ = self._beats.next(t)

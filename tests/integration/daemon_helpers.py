@@ -139,24 +139,13 @@ class Relay:
         """Send raw bytes to the daemon from a third address (not the vehicle's)."""
         self.other.sendto(data, self.daemon)
 
-    def restart(self) -> tuple[Addr, Addr]:
-        """Like a router restart: the vehicle's traffic reaches the daemon from a new port from
-        now on (the old one is closed); returns (old, new) companion-side addresses."""
-        new = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        new.bind(("127.0.0.1", 0))
-        with self._lock:
-            old, self.cside = self.cside, new
-        old_addr = old.getsockname()
-        old.close()
-        return (old_addr[0], old_addr[1]), (new.getsockname()[0], new.getsockname()[1])
-
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._lock:
                 socks = [self.vside, self.cside]
             try:
                 r, _, _ = select.select(socks, [], [], 0.05)
-            except (OSError, ValueError):  # a socket closed by restart() meanwhile
+            except (OSError, ValueError):  # a socket closed meanwhile (close())
                 continue
             for sock in r:
                 try:

@@ -1,10 +1,14 @@
-"""Link set-ups of the daemon: ``--engage pilot`` (the default) and ``--udp-out HOST:PORT``."""
+"""Link set-ups of the daemon where the peer is the point: ``--udp-out HOST:PORT``, the demo, two
+vehicles on one port (``--system-id``), signing over UDP, real MAVProxy, serial links.
+
+The daemon's decisions about third parties on the link (``--engage pilot``, spoofed ids and a
+router restart, a telemetry rate drop, a path far from the vehicle) fly on the virtual clock:
+tests/unit/test_flight_third_parties.py."""
 
 from __future__ import annotations
 
 import datetime as dt
 import json
-import math
 import os
 import random
 import re
@@ -23,31 +27,6 @@ from conftest import REPO, free_udp_port, start_sim, stop_process, write_toml
 from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
-
-
-def test_pilot_engage_streams_hold_until_the_pilot_selects_offboard(tmp_path: Path) -> None:
-    with flight(tmp_path, {"reference": {"duration_s": 30.0}}, engage="pilot") as fl:
-        fl.relay.wait_for(lambda s: not s.up and s.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED",
-                          10.0, "the hold stream")
-        time.sleep(1.5)
-        assert "guidance engaged" not in fl.daemon.stderr()
-        pilot = fl.sim.client  # a ground station on the simulator's own port
-        assert pilot.arm().result == mavlink2.MAV_RESULT_ACCEPTED
-        t_mode = time.monotonic()
-        # OFFBOARD is accepted only because the daemon's hold stream is already there (PX4 rule)
-        assert pilot.set_mode_px4(6).result == mavlink2.MAV_RESULT_ACCEPTED
-        fl.engaged(timeout_s=12.0)  # after the daemon's takeoff climb (PX4 on the ground)
-        time.sleep(3.0)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    sps = fl.setpoints()
-    before = [s for s in sps if s.t < t_mode]
-    assert len(before) >= 15
-    assert all(is_zero(s.msg) for s in before)
-    assert any(not is_zero(s.msg) for s in sps if s.t > t_mode)
-    # in pilot mode the daemon never arms or switches modes itself (stream intervals and the
-    # firmware version only)
-    cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
-    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE}
 
 
 def test_udp_out_sends_to_a_fixed_address(tmp_path: Path) -> None:
@@ -114,111 +93,6 @@ def test_system_id_picks_the_vehicle_when_several_talk(tmp_path: Path) -> None:
     summary = daemon.summary()
     assert summary["vehicle"]["system_id"] == 2
     assert summary["companion"]["foreign"] > 50  # system 1's telemetry, ignored
-
-
-def test_spoofed_vehicle_ids_are_dropped_and_a_router_restart_recovers(tmp_path: Path) -> None:
-    """Issue 8 item 9 against the real simulator (ArduCopter: no setpoint-loss mode change, so the
-    flight can go on after the outage).  A third party sends the vehicle's ids from its own
-    address (a far position, a LAND heartbeat): dropped, counted, never used, no takeover.  Then
-    the relay restarts like a router (the vehicle's traffic now comes from a new port): the daemon
-    holds on stale state, re-pins after the old port's silence and fresh heartbeats from the new
-    one, and guidance resumes there."""
-    over = {"reference": {"duration_s": 40.0},
-            "service": {"hold_s": 6.0, "repin_silence_s": 1.0, "repin_heartbeats": 2}}
-    with flight(tmp_path, over, autopilot="ardupilot") as fl:
-        fl.engaged(timeout_s=15.0)
-        time.sleep(2.0)
-        spoof = MavlinkCodec(1, 1)
-        for k in range(30):
-            fl.relay.inject_elsewhere(spoof.encode(mavlink2.MAVLink_local_position_ned_message(
-                10**8 + k, 80.0, 80.0, -30.0, 0.0, 0.0, 0.0)))
-            fl.relay.inject_elsewhere(spoof.encode(mavlink2.MAVLink_heartbeat_message(
-                mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 9,
-                mavlink2.MAV_STATE_ACTIVE, 3)))
-            time.sleep(0.01)
-        time.sleep(1.0)
-        _old, new = fl.relay.restart()
-        t_restart = time.monotonic()
-        deadline = t_restart + 10.0
-        while "vehicle address changed" not in fl.daemon.stderr() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(2.0)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    err = fl.daemon.stderr()
-    assert "pilot takeover" not in err  # the spoofed LAND heartbeat was not the vehicle's
-    assert f"to {new[0]}:{new[1]}" in err
-    summary = fl.daemon.summary()
-    assert summary["link"]["other_address"] >= 60
-    assert summary["link"]["repins"] == 1
-    rows = [r for r in fl.daemon.csv_rows() if r["action"] == "guide"]
-    assert max(abs(float(r["x"])) for r in rows) < 10.0  # the spoofed 80 m were never used
-    sps = fl.setpoints()  # as the simulator received them through the relay
-    resumed = [s for s in sps if s.t > t_restart and not is_zero(s.msg)]
-    assert resumed, "guidance did not resume after the re-pin"
-    assert "zero velocity" in err  # the new port's telemetry was not trusted before the re-pin
-    assert "fresh state again: guidance resumes" in err
-    (tmp_path / "measured.json").write_text(json.dumps({"resumed_after_restart_s": resumed[0].t - t_restart}))
-
-
-def test_telemetry_rate_drop_is_reasserted(tmp_path: Path) -> None:
-    """A ground station on the daemon's channel slows LOCAL_POSITION_NED and ATTITUDE to 4 Hz
-    (what ArduPilot's REQUEST_DATA_STREAM does to the SR* rates): the daemon sees the rate drop
-    and sends SET_MESSAGE_INTERVAL again; the rates come back."""
-    with flight(tmp_path, {"reference": {"duration_s": 30.0}}) as fl:
-        fl.engaged()
-        time.sleep(2.0)
-        gcs = MavlinkCodec(255, 190)
-        t_slow = time.monotonic()
-        for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
-            fl.relay.inject_to_vehicle(gcs.encode(mavlink2.MAVLink_command_long_message(
-                1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), 250000.0, 0, 0, 0, 0, 0)))
-        time.sleep(5.0)
-        t_end = time.monotonic()
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    again = [c for c in fl.relay.messages("COMMAND_LONG", up=False)
-             if c.t > t_slow and c.msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
-             and c.msg.get_srcComponent() == 191]
-    assert {c.msg.param1 for c in again} == {30.0, 32.0}
-    assert {c.msg.param2 for c in again} == {20000.0}
-    lpn = [s.t for s in fl.relay.messages("LOCAL_POSITION_NED", up=True)]
-    slow = [t for t in lpn if t_slow + 0.3 < t < again[0].t]
-    recovered = [t for t in lpn if t_end - 1.0 <= t < t_end]
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "reassert_after_s": again[0].t - t_slow,
-        "lpn_hz_slow": len(slow) / max(again[0].t - t_slow - 0.3, 1e-9),
-        "lpn_hz_after": len(recovered)}))
-    assert len(recovered) > 25  # back near the requested 50 Hz (4 Hz if nobody re-asserted)
-    summary = fl.daemon.summary()
-    assert summary["companion"]["rate_reasserts"] >= 1
-    assert "SET_MESSAGE_INTERVAL 50 Hz again" in fl.daemon.stderr()
-
-
-def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path) -> None:
-    """origin = "absolute" with S(0) 20 m away: the daemon refuses to engage (before arming, on
-    PX4), names the distance, and never commands the vehicle."""
-    over = {"reference": {"origin": "absolute", "center_m": [19.0, 0.0, 1.5], "max_start_distance_m": 2.0},
-            # the estimator's origin is not the start point (the simulator's defaults, pinned here):
-            # the vehicle sits at ENU (-3, 4, -0.6), S(0) = (20, 0, 1.5): 23.44 m
-            "sim": {"origin_offset_m": [4.0, -3.0], "ground_z_m": 0.6}}
-    with flight(tmp_path, over) as fl:
-        deadline = time.monotonic() + 10.0
-        while "refused to engage" not in fl.daemon.stderr() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(1.5)
-        hb = fl.sim.client.latest("HEARTBEAT", component=1)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    err = fl.daemon.stderr()
-    lpn = fl.relay.messages("LOCAL_POSITION_NED", up=True)[-1].msg  # on the ground, not moving
-    d = math.dist((lpn.y, lpn.x, -lpn.z), (20.0, 0.0, 1.5))  # ENU of the estimate vs S(0)
-    assert f"refused to engage: the vehicle is {d:.2f} m from the path's start" in err
-    assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-    cmds = {s.msg.command for s in fl.relay.messages("COMMAND_LONG", up=False)}
-    # no arm, no mode request (stream intervals and the firmware version only)
-    assert cmds == {mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAV_CMD_REQUEST_MESSAGE}
-    assert not [s for s in fl.setpoints() if not is_zero(s.msg)]
-    summary = fl.daemon.summary()
-    assert summary["final_phase"] == "stopped"
-    assert "refused to engage" in summary["failsafe_reason"]
 
 
 def test_signing_key_signs_everything_and_refuses_unsigned_traffic(tmp_path: Path) -> None:

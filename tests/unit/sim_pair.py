@@ -1,4 +1,10 @@
-"""The daemon's GuidanceLoop and the simulator's Simulation on one virtual clock (test helper).
+"""The daemon's GuidanceLoop and the simulator's Simulation on one virtual clock (test helpers).
+
+Two ways to fly them: :class:`SimPair` (below, an ideal link, h(x) only, the test steps it) and
+:func:`fly` (the one loop, :class:`mavguide_sim.flight.VirtualFlight`: the [sim] link model, the
+NMPC worker on the virtual clock, third parties; what was sent and received read back from the
+flight's tlog with :func:`tlog_messages`).  The configs both start from are here, once:
+:data:`PAIR_BASE` / :func:`pair_config` and :data:`FLIGHT_BASE` / :func:`flight_config`.
 
 Both real objects exchange encoded MAVLink 2 bytes (an ideal link: delivery at once, in order);
 the test is the asyncio shell of both: it advances the simulation to each of its deadlines,
@@ -10,16 +16,118 @@ Until the one-loop driver lands (``sim/flight.py``) this is the smallest faithfu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from mavguide.config import Config
+import numpy as np
+
+from mavguide.app.replay import read_tlog
+from mavguide.config import Config, from_dict
 from mavguide.link.codec import MavlinkCodec
 from mavguide.link.loop import GuidanceLoop, TickRecord
+from mavguide_sim.flight import VIRTUAL_EPOCH_S, FlightResult, VirtualFlight
 from mavguide_sim.simulation import Simulation, TruthRow
 
 VEHICLE = ("127.0.0.1", 14580)
+
+#: :class:`SimPair`'s flight: h(x) on a slow circle starting 1.5 m above the engage point, an
+#: ideal link (no delay, no jitter) and no EKF error
+PAIR_BASE: dict[str, Any] = {
+    "controller": {"dt_s": 0.1, "law": "lbsc", "u_max": 1.0},
+    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                  "speed": 0.3, "origin": "engage", "duration_s": 8.0},
+    "service": {"state_timeout_s": 0.3, "hold_s": 1.0},
+    "compensation": {"filter": False, "predict": False},
+    "sim": {"ekf_noise_pos_m": 0.0, "auto_disarm_s": 0.0, "uplink_delay_s": 0.0, "uplink_jitter_s": 0.0,
+            "downlink_delay_s": 0.0, "downlink_jitter_s": 0.0},
+}
+
+#: the integration tests' flight (tests/integration/daemon_helpers.py BASE_CONFIG): the same slow
+#: circle, the paper's NMPC from the measured state, the [sim] link's default delays
+FLIGHT_BASE: dict[str, Any] = {
+    "controller": {"dt_s": 0.1, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
+    "compensation": {"filter": False, "predict": False},
+    "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 1, "omega": 0.5},
+    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                  "speed": 0.3, "origin": "engage", "duration_s": 10.0},
+    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
+    "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
+}
+
+
+def merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Section-wise merge of two config dicts (``over`` wins)."""
+    data = {k: dict(v) for k, v in base.items()}
+    for k, v in over.items():
+        data.setdefault(k, {}).update(v)
+    return data
+
+
+def pair_config(**over: dict[str, Any]) -> Config:
+    """:data:`PAIR_BASE` with ``over``'s sections merged in."""
+    return from_dict(merged(PAIR_BASE, over))
+
+
+def flight_config(over: dict[str, Any], autopilot: str = "px4") -> Config:
+    """:data:`FLIGHT_BASE` with ``over``'s sections merged in, for ``autopilot``."""
+    data = merged(FLIGHT_BASE, over)
+    data["sim"]["autopilot"] = autopilot
+    return from_dict(data)
+
+
+@dataclass(frozen=True, slots=True)
+class Seen:
+    """A message in a flight's tlog: virtual time (s), whether the daemon sent it, the message."""
+
+    t: float
+    sent: bool
+    msg: Any
+
+
+def tlog_messages(out_dir: Path) -> list[Seen]:
+    """Every message of ``out_dir/flight.tlog`` (what the daemon sent and received), in order."""
+    codec = MavlinkCodec(0, 0)
+    return [Seen(f.t_unix_us / 1e6 - VIRTUAL_EPOCH_S, f.sent, m)
+            for f in read_tlog(out_dir / "flight.tlog") for m in codec.feed(f.data)]
+
+
+def of(seen: list[Seen], mtype: str, *, sent: bool) -> list[Seen]:
+    """The messages of ``mtype`` the daemon sent (``sent``) or received."""
+    return [s for s in seen if s.sent is sent and s.msg.get_type() == mtype]
+
+
+def is_zero(sp: Any) -> bool:
+    """A zero-velocity, zero-yaw-rate setpoint."""
+    return bool(sp.vx == 0.0 and sp.vy == 0.0 and sp.vz == 0.0 and sp.yaw_rate == 0.0)
+
+
+def flight(tmp_path: Path, over: dict[str, Any], autopilot: str = "px4", *,
+           max_time_s: float | None = None, engage: str = "auto", **kw: Any) -> VirtualFlight:
+    """A :class:`VirtualFlight` of :func:`flight_config` writing its logs to ``tmp_path``, as the
+    daemon without ``--exit-after-finish`` (the integration tests' SIGINT): it keeps running after
+    a failsafe ended the flight, until ``max_time_s``.  Schedule third parties on it, then run."""
+    return VirtualFlight(flight_config(over, autopilot), out_dir=tmp_path, max_time_s=max_time_s,
+                         engage=engage, exit_after_finish_s=math.inf, **kw)  # type: ignore[arg-type]
+
+
+def fly(tmp_path: Path, over: dict[str, Any], autopilot: str = "px4", *,
+        max_time_s: float | None = None, engage: str = "auto") -> tuple[FlightResult, list[Seen]]:
+    """:func:`flight` run; its result and its tlog's messages."""
+    res = flight(tmp_path, over, autopilot, max_time_s=max_time_s, engage=engage).run()
+    return res, tlog_messages(tmp_path)
+
+
+def max_speed(truth: list[TruthRow], t0: float, t1: float) -> float:
+    """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, over 0.1 s."""
+    rows = [r for r in truth if t0 <= r.t_s <= t1]
+    t = np.array([r.t_s for r in rows])
+    x = np.array([r.state[0] for r in rows])
+    y = np.array([r.state[1] for r in rows])
+    k = round(0.1 / float(np.median(np.diff(t))))
+    return float(np.max(np.hypot(x[k:] - x[:-k], y[k:] - y[:-k]) / (t[k:] - t[:-k])))
 
 
 @dataclass(slots=True)

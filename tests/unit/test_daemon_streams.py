@@ -9,29 +9,13 @@ import logging
 from typing import Any
 
 import pytest
-from sim_pair import SimPair
+from sim_pair import SimPair, pair_config
 
-from mavguide.config import Config, from_dict
 from mavguide.link.codec import mavlink2 as m
 from mavguide_sim.flight import VirtualFlight
 
-BASE: dict[str, Any] = {
-    "controller": {"dt_s": 0.1, "law": "lbsc", "u_max": 1.0},
-    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                  "speed": 0.3, "origin": "engage", "duration_s": 8.0},
-    "service": {"state_timeout_s": 0.3, "hold_s": 1.0},
-    "compensation": {"filter": False, "predict": False},
-    "sim": {"ekf_noise_pos_m": 0.0, "auto_disarm_s": 0.0, "uplink_delay_s": 0.0, "uplink_jitter_s": 0.0,
-            "downlink_delay_s": 0.0, "downlink_jitter_s": 0.0},
-}
+config = pair_config
 ODOMETRY = m.MAVLINK_MSG_ID_ODOMETRY
-
-
-def config(**over: dict[str, Any]) -> Config:
-    data = {k: dict(v) for k, v in BASE.items()}
-    for k, v in over.items():
-        data.setdefault(k, {}).update(v)
-    return from_dict(data)
 
 
 def _interval_of(msg: Any, message_id: int) -> bool:

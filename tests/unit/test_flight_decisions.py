@@ -16,82 +16,28 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from sim_pair import flight_config as _cfg
+from sim_pair import fly as _fly
+from sim_pair import is_zero as _zero
+from sim_pair import max_speed
+from sim_pair import of as _of
 
-from mavguide import config
-from mavguide.app.replay import read_tlog
 from mavguide.config import solve_timing
-from mavguide.link.codec import MavlinkCodec, mavlink2
-from mavguide_sim.flight import VIRTUAL_EPOCH_S, FlightResult, VirtualFlight
+from mavguide.link.codec import mavlink2
+from mavguide_sim.flight import FlightResult
 
-#: the integration tests' flight (tests/integration/daemon_helpers.py BASE_CONFIG): a slow circle
-#: starting 1.5 m above the engage point, the paper's NMPC from the measured state
-BASE: dict[str, Any] = {
-    "controller": {"dt_s": 0.1, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
-    "compensation": {"filter": False, "predict": False},
-    "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 1, "omega": 0.5},
-    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                  "speed": 0.3, "origin": "engage", "duration_s": 10.0},
-    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
-    "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
-}
 PX4_POSCTL = 3 << 16
 ARDU_LOITER = 5
 
 
-def _cfg(over: dict[str, Any], autopilot: str = "px4") -> config.Config:
-    data = {k: dict(v) for k, v in BASE.items()}
-    for k, v in over.items():
-        data.setdefault(k, {}).update(v)
-    data["sim"]["autopilot"] = autopilot
-    return config.from_dict(data)
-
-
-@dataclass(frozen=True, slots=True)
-class Seen:
-    """A message in the flight's tlog: virtual time (s), whether the daemon sent it, the message."""
-
-    t: float
-    sent: bool
-    msg: Any
-
-
-def _messages(out_dir: Path) -> list[Seen]:
-    codec = MavlinkCodec(0, 0)
-    return [Seen(f.t_unix_us / 1e6 - VIRTUAL_EPOCH_S, f.sent, m)
-            for f in read_tlog(out_dir / "flight.tlog") for m in codec.feed(f.data)]
-
-
-def _of(seen: list[Seen], mtype: str, *, sent: bool) -> list[Seen]:
-    return [s for s in seen if s.sent is sent and s.msg.get_type() == mtype]
-
-
-def _zero(sp: Any) -> bool:
-    return bool(sp.vx == 0.0 and sp.vy == 0.0 and sp.vz == 0.0 and sp.yaw_rate == 0.0)
-
-
-def _fly(tmp_path: Path, over: dict[str, Any], autopilot: str = "px4", *,
-         max_time_s: float | None = None, engage: str = "auto") -> tuple[FlightResult, list[Seen]]:
-    # as the daemon without --exit-after-finish (the integration tests' SIGINT): it keeps running
-    # after a failsafe ended the flight, until max_time_s
-    res = VirtualFlight(_cfg(over, autopilot), out_dir=tmp_path, max_time_s=max_time_s, engage=engage,  # type: ignore[arg-type]
-                        exit_after_finish_s=math.inf).run()
-    return res, _messages(tmp_path)
-
-
 def _speed(res: FlightResult, t0: float, t1: float) -> float:
     """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, over 0.1 s."""
-    rows = [r for r in res.truth if t0 <= r.t_s <= t1]
-    t = np.array([r.t_s for r in rows])
-    x = np.array([r.state[0] for r in rows])
-    y = np.array([r.state[1] for r in rows])
-    k = round(0.1 / float(np.median(np.diff(t))))
-    return float(np.max(np.hypot(x[k:] - x[:-k], y[k:] - y[:-k]) / (t[k:] - t[:-k])))
+    return max_speed(res.truth, t0, t1)
 
 
 def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path,
