@@ -189,21 +189,28 @@ def _estimate_floor(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Con
 
 
 def _true_rmse(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Config) -> float | None:
-    """``rmse_true_pos_m``: the RMS distance (m) between the true position at each guided tick
-    (the truth rows interpolated at its ``t_wall_s``) and the reference the tick flew (its record's
-    ``x_ref``), over the second half (t_ref ≥ t_last/2, as ``rmse_pos_m``, which measures the
-    recorded, measured position instead).  None without truth rows or with ``reference.origin =
-    "engage"`` (the records are in the path frame, not the truth's)."""
+    """``rmse_true_pos_m``: the RMS distance (m) between the reference each guided tick logged (its
+    record's ``x_ref``: the reference at ``t_x_s``, the instant its measured state describes) and
+    the true position at that same instant (the truth rows interpolated at ``t_x_s`` after the
+    engage, as :func:`_estimate_floor`), over the second half (t_ref ≥ t_last/2, as
+    ``rmse_pos_m``, which measures the recorded, measured position instead).  Under
+    ``reference.timing = "progress"`` (``t_x_s`` is then τ, not a time) the truth is read at the
+    tick (``t_wall_s``), later than ``x_ref``'s instant by the telemetry's age.  None without truth
+    rows or with ``reference.origin = "engage"`` (the records are in the path frame, not the
+    truth's)."""
     if not g or len(truth) < 2 or cfg.reference.origin != "absolute":
         return None
     t_rows = np.array([r.t_s for r in truth])
     pos = np.array([r.state[0:3] for r in truth])
     t_last = g[-1].t_ref_s
+    clock = cfg.reference.timing == "clock"
+    engaged = g[0].t_wall_s - g[0].t_ref_s
     errs = []
     for r in g:
         if r.t_ref_s < 0.5 * t_last:
             continue
-        p = np.array([np.interp(r.t_wall_s, t_rows, pos[:, i]) for i in range(3)])
+        t = engaged + r.t_x_s if clock and math.isfinite(r.t_x_s) else r.t_wall_s
+        p = np.array([np.interp(t, t_rows, pos[:, i]) for i in range(3)])
         errs.append(float(np.sum((p - r.x_ref[0:3]) ** 2)))
     return float(math.sqrt(sum(errs) / len(errs))) if errs else None
 

@@ -6,6 +6,7 @@ The runs are the shipped configs (``configs/*.toml``), full length (each takes a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -173,3 +174,27 @@ def test_summary_rmse_is_over_the_second_half() -> None:
     assert s["rmse_pos_m"] < 1.0
     tr.state[-1, 0] += 3.0
     assert summarize(tr)["rmse_pos_m"] > s["rmse_pos_m"]
+
+
+def test_true_rmse_reads_the_truth_at_the_instant_the_logged_reference_describes() -> None:
+    """A record's ``x_ref`` is the reference at ``t_x_s`` (the instant its measured state
+    describes, a telemetry age before the tick): a vehicle exactly on the reference has a true RMSE
+    of 0, not speed x age (0.5 m/s x 80 ms = 4 cm of along-track error read at the tick)."""
+    from mavguide.link.loop import TickRecord
+    from mavguide_sim.scenarios import _true_rmse
+    from mavguide_sim.simulation import TruthRow
+
+    cfg = config.from_dict({"reference": {"origin": "absolute"}})
+    v, age, engaged = 0.5, 0.08, 2.0
+
+    def on_path(t_s: float) -> np.ndarray:  # the reference and the vehicle: x = v (t - engaged)
+        return np.array([v * (t_s - engaged), 0.0, 1.5, 0.0, v, 0.0, 0.0, 0.0])
+
+    truth = [TruthRow(t_s=0.02 * k, state=on_path(0.02 * k), command=np.zeros(4), wind_enu_m_s=np.zeros(3),
+                      mode="OFFBOARD", armed=True) for k in range(1, 1000)]
+    recs = [TickRecord(t_wall_s=engaged + 0.1 * k, t_ref_s=0.1 * k, t_x_s=0.1 * k - age, phase="path",
+                       action="guide", x=on_path(engaged + 0.1 * k - age),
+                       x_ref=on_path(engaged + 0.1 * k - age), u=np.zeros(4)) for k in range(1, 100)]
+    assert _true_rmse(recs, truth, cfg) == pytest.approx(0.0, abs=1e-9)
+    late = [dataclasses.replace(r, x_ref=on_path(engaged + r.t_x_s - 0.1)) for r in recs]  # 0.1 s behind
+    assert _true_rmse(late, truth, cfg) == pytest.approx(v * 0.1, rel=1e-6)
