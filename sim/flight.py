@@ -184,6 +184,9 @@ class VirtualFlight:
     on_down
         Called with every datagram the daemon receives (the vehicle's and injected ones), its
         virtual arrival time (s) and the address it came from.
+    on_up
+        Called with every datagram the daemon sends, its virtual send time (s) and the address
+        it goes to (delivered or not).
     """
 
     def __init__(self, cfg: Config, *, controller: Controller | None = None,
@@ -194,7 +197,8 @@ class VirtualFlight:
                  keep_solves: bool = False,
                  on_row: Callable[[TruthRow], None] | None = None,
                  on_tick: Callable[[TickRecord], None] | None = None,
-                 on_down: Callable[[bytes, float, Address], None] | None = None) -> None:
+                 on_down: Callable[[bytes, float, Address], None] | None = None,
+                 on_up: Callable[[bytes, float, Address], None] | None = None) -> None:
         self.cfg = cfg
         self.now_s = 0.0
         self.truth: list[TruthRow] = []
@@ -239,6 +243,7 @@ class VirtualFlight:
         #: (wall time s, iterations) of every solve, in order (``keep_solves``)
         self.solve_log: list[tuple[float, int]] = []
         self._on_down = on_down
+        self._on_up = on_up
         #: where the vehicle's datagrams come from, as the daemon sees it (:meth:`readdress`)
         self.vehicle_addr: Address = VEHICLE_ADDR
         #: (virtual time s, address, bytes) the daemon sent elsewhere than the vehicle's address
@@ -310,6 +315,8 @@ class VirtualFlight:
         """The loop's datagrams onto the uplink (sent now, delivered later or lost)."""
         for data, addr in transmits:
             self._frame(data, now)
+            if self._on_up is not None:
+                self._on_up(data, now, addr)
             if addr != self.vehicle_addr:
                 self.undelivered.append((now, addr, data))
                 continue

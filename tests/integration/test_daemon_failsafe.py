@@ -1,11 +1,12 @@
 """Failsafes of the daemon against the real simulator over loopback UDP.
 
-Telemetry blackout (zero velocity, then silence that lasts when telemetry returns), bad input
-(malformed datagrams, wrong ids, NaN, time going backwards: ignored and counted), a failing and
-a slow solver (h(x) flies and the log says so; Algorithm 1 shrinks N and grows it back),
-SIGINT/SIGTERM (zero-velocity setpoint, clean exit).
-A pilot takeover (commanding stops, no fight) flies on the virtual clock, PX4 and ArduCopter:
-tests/unit/test_flight_decisions.py.
+A failing and a slow solver in the daemon's worker thread (h(x) flies and the log says so;
+Algorithm 1 shrinks N and grows it back), SIGINT/SIGTERM (zero-velocity setpoint, clean exit),
+fuzzed frames over a real socket.
+A telemetry blackout with bad input (zero velocity, then silence that lasts when telemetry
+returns; malformed datagrams, wrong ids, NaN, time going backwards: ignored and counted) and a
+pilot takeover (commanding stops, no fight) fly on the virtual clock, PX4 and ArduCopter:
+tests/unit/test_flight_third_parties.py, tests/unit/test_flight_decisions.py.
 The timing of each rule is unit-tested on a virtual clock (tests/unit/test_loop.py); what the
 real-time runs measure (gaps, delays, heartbeat periods, exit time) goes to measured.json.
 """
@@ -25,10 +26,7 @@ from daemon_helpers import Flight, algorithm1_pairs, faulty_daemon, flight, is_z
 
 from mavguide.config import from_dict
 from mavguide.control.horizon import HorizonPolicy
-from mavguide.link.codec import MavlinkCodec, frame_v2, mavlink2
-
-TIMEOUT_S = 0.3
-HOLD_S = 1.0
+from mavguide.link.codec import frame_v2, mavlink2
 
 
 def _guided_rows(fl: Flight) -> list[dict[str, str]]:
@@ -37,67 +35,6 @@ def _guided_rows(fl: Flight) -> list[dict[str, str]]:
 
 def _wait_ref_time(fl: Flight, engaged_at: float, t_ref_s: float) -> None:
     time.sleep(max(0.0, engaged_at + t_ref_s - time.monotonic()))
-
-
-def _inject_bad_input(fl: Flight) -> None:
-    """Malformed datagrams and well-formed messages the daemon must not use."""
-    lpn = mavlink2.MAVLink_local_position_ned_message
-    far = (100.0, 100.0, -50.0, 0.0, 0.0, 0.0)
-    good = MavlinkCodec(1, 1)  # the vehicle's ids
-    frame = good.encode(lpn(10**9, *far))
-    for junk in (b"\xfd\x10garbage", frame[:-4], bytes(reversed(frame)), b"\x00" * 64, b"\xfe"):
-        fl.relay.inject(junk)  # malformed: dropped by the codec
-    fl.relay.inject(good.encode(lpn(10**9, math.nan, 0.0, -1.0, 0.0, 0.0, 0.0)))  # NaN
-    fl.relay.inject(good.encode(mavlink2.MAVLink_attitude_message(10**9, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0)))
-    fl.relay.inject(good.encode(lpn(1, *far)))  # time going backwards
-    fl.relay.inject(MavlinkCodec(2, 1).encode(lpn(10**9, *far)))  # another system
-    fl.relay.inject(MavlinkCodec(1, 50).encode(lpn(10**9, *far)))  # another component
-
-
-def test_blackout_zero_velocity_then_silence_and_bad_input_ignored(tmp_path: Path) -> None:
-    over = {"service": {"state_timeout_s": TIMEOUT_S, "hold_s": HOLD_S}, "reference": {"duration_s": 30.0}}
-    with flight(tmp_path, over) as fl:
-        t_eng = fl.engaged()
-        _wait_ref_time(fl, t_eng, 2.5)
-        _inject_bad_input(fl)
-        time.sleep(1.0)
-        t_black = time.monotonic()
-        fl.relay.blackout(t_black, 3.0)
-        time.sleep(3.5)  # the blackout ends; telemetry flows again, the daemon stays silent
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    err = fl.daemon.stderr()
-    up = [s for s in fl.relay.seen if s.up and s.t < t_black]
-    t_last = max(s.t for s in up)  # last telemetry the daemon got
-    stale_at = t_last + TIMEOUT_S
-    sps = fl.setpoints()
-    after = [s for s in sps if s.t > t_last]
-    zeros = [s for s in after if is_zero(s.msg)]
-    assert zeros, "no zero-velocity setpoint after the state went stale"
-    # zero velocity from then on, then silence, also after the telemetry came back (the exact
-    # timing of each rule is unit-tested on a virtual clock in tests/unit/test_loop.py)
-    assert all(is_zero(s.msg) for s in sps if s.t >= zeros[0].t)
-    assert sps[-1].t < t_black + 3.0, "still sending when the telemetry came back"
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "zero_after_stale_s": zeros[0].t - stale_at, "silence_after_stale_s": sps[-1].t - stale_at,
-        "last_guided_after_stale_s": max((s.t - stale_at for s in after if not is_zero(s.msg)),
-                                         default=None)}))
-    assert err.count("zero velocity") == 1
-    assert err.count("stopped sending setpoints") == 1
-    # bad input: ignored, counted, never used
-    summary = fl.daemon.summary()
-    c = summary["companion"]
-    assert c["nonfinite"] >= 2
-    assert c["time_backwards"] >= 1
-    assert c["foreign"] >= 2
-    assert summary["codec"]["bad"] >= 3
-    assert summary["final_phase"] == "stopped"
-    assert "stopped sending" in summary["failsafe_reason"]  # the first cause, kept after SIGINT
-    assert summary["exit_reason"] == "signal"
-    xs = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in _guided_rows(fl)])
-    assert np.all(np.isfinite(xs))
-    assert np.max(np.abs(xs)) < 10.0  # the injected 100 m positions were never used
-    v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
-    assert np.all(np.isfinite(v))
 
 
 def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:

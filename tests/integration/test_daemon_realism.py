@@ -1,11 +1,11 @@
 """The daemon against the simulator's realism (issue 8) over loopback UDP, where the real peer is
-the point: a telemetry blackout in the relay with a ground station on the simulator's port, a
-pilot's own commands, the link latency TIMESYNC measures on real sockets.
+the point: the link latency TIMESYNC measures on real sockets.
 
 The answers that are decisions of the loop alone (estimator resets and glitches, reboots, PX4's
-indoor engage sequence, a pilot's mode change) fly on the virtual clock through the same loop and
-simulation, PX4 and ArduCopter: tests/unit/test_flight_decisions.py.  What is measured goes to
-measured.json.
+indoor engage sequence, a pilot's mode change, ArduCopter's on_lost request after a blackout, a
+pilot arming in GUIDED on the ground) fly on the virtual clock through the same loop and
+simulation: tests/unit/test_flight_decisions.py, tests/unit/test_flight_third_parties.py.
+What is measured goes to measured.json.
 """
 
 from __future__ import annotations
@@ -14,64 +14,12 @@ import json
 import signal
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from daemon_helpers import flight, is_zero
+from daemon_helpers import flight
 
 from mavguide.app.replay import read_tlog
-from mavguide.link.codec import MavlinkCodec, mavlink2
-
-
-def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path) -> None:
-    """ArduCopter has no setpoint-loss failsafe (GUID_TIMEOUT: hover in GUIDED forever): when the
-    daemon gives up (telemetry lost for hold_s) it requests service.on_lost (LOITER) itself; the
-    uplink still works, the vehicle switches."""
-    over: dict[str, Any] = {"reference": {"duration_s": 40.0},
-                            "service": {"hold_s": 1.0, "on_lost": "loiter"}}
-    with flight(tmp_path, over, autopilot="ardupilot") as fl:
-        fl.engaged(timeout_s=15.0)
-        time.sleep(2.0)
-        t_black = time.monotonic()
-        fl.relay.blackout(t_black, 30.0)  # vehicle -> daemon only
-        deadline = t_black + 8.0
-        loiter = None
-        while time.monotonic() < deadline and loiter is None:
-            fl.sim.client.heartbeat()  # a ground station watching (stays the simulator's peer)
-            hbs = [m for _t, m in fl.sim.client.collect(1.1, ["HEARTBEAT"]) if m.get_srcComponent() == 1]
-            loiter = next((m for m in hbs if m.custom_mode == 5), None)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    assert loiter is not None, "the vehicle never left GUIDED"
-    err = fl.daemon.stderr()
-    assert "requesting LOITER (service.on_lost)" in err
-    reqs = [c for c in fl.relay.messages("COMMAND_LONG", up=False) if c.t > t_black and c.msg.command == 176]
-    assert reqs
-    assert {c.msg.param2 for c in reqs} == {5.0}
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "on_lost_request_after_blackout_s": reqs[0].t - t_black}))
-
-
-def test_arducopter_armed_in_guided_on_the_ground_is_not_guided_until_airborne(tmp_path: Path) -> None:
-    """ArduCopter ignores velocity targets while landed (``mode_guided.cpp`` ground handling), so the
-    reference clock must not start on the ground.  A pilot arms in GUIDED and waits on the ground:
-    no guidance and no setpoints; after the pilot's NAV_TAKEOFF the daemon engages in the air."""
-    with flight(tmp_path, {"reference": {"duration_s": 20.0}}, autopilot="ardupilot",
-                engage="pilot") as fl:
-        pilot = fl.sim.client
-        assert pilot.set_mode_ardupilot(4).result == mavlink2.MAV_RESULT_ACCEPTED
-        assert pilot.arm().result == mavlink2.MAV_RESULT_ACCEPTED
-        time.sleep(3.0)  # armed in GUIDED on the ground (auto-disarm of the simulator: 10 s)
-        assert "guidance engaged" not in fl.daemon.stderr()
-        t_takeoff = time.monotonic()
-        assert pilot.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5).result == \
-            mavlink2.MAV_RESULT_ACCEPTED
-        fl.engaged(timeout_s=15.0)
-        time.sleep(2.0)
-        assert fl.daemon.stop(signal.SIGINT) == 0
-    sps = fl.setpoints()
-    assert not [s for s in sps if s.t < t_takeoff]  # nothing while it sat armed on the ground
-    assert any(not is_zero(s.msg) for s in sps)
-    assert "not in the air" in fl.daemon.stderr()
+from mavguide.link.codec import MavlinkCodec
 
 
 def test_timesync_measures_the_link_latency_the_compensation_uses(tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sim_pair import flight, fly, is_zero, max_speed, of, tlog_messages
+from sim_pair import Seen, flight, fly, is_zero, max_speed, of, tlog_messages
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.loop import TickRecord
@@ -27,21 +27,29 @@ from mavguide_sim.flight import VirtualFlight
 
 
 class Watch:
-    """The flight's hooks as a test reads them: the last message of each type the daemon
-    received (``on_down``) and the first guided tick's time (``on_tick``), which can start a
-    script (``then(fn)``: ``fn(flight, t_engaged)`` once, at the first guided tick)."""
+    """The flight's hooks as a test reads them: every message the daemon received and sent
+    (``on_down``, ``on_up``: :attr:`seen`, as the tlog would give them), the last message of each
+    type received from the vehicle's component 1 and the first guided tick's time (``on_tick``),
+    which can start a script (``then(fn)``: ``fn(flight, t_engaged)`` once, at the first guided
+    tick)."""
 
     def __init__(self) -> None:
         self.codec = MavlinkCodec(0, 0)
+        self.up_codec = MavlinkCodec(0, 0)
         self.last: dict[str, Any] = {}
+        self.seen: list[Seen] = []
         self.t_engaged: float | None = None
         self.fl: VirtualFlight | None = None
         self._then: list[Any] = []
 
-    def down(self, data: bytes, _now: float, _addr: Any) -> None:
+    def down(self, data: bytes, now: float, _addr: Any) -> None:
         for m in self.codec.feed(data):
+            self.seen.append(Seen(now, False, m))
             if m.get_srcComponent() == 1:
                 self.last[m.get_type()] = m
+
+    def up(self, data: bytes, now: float, _addr: Any) -> None:
+        self.seen += [Seen(now, True, m) for m in self.up_codec.feed(data)]
 
     def tick(self, rec: TickRecord) -> None:
         if self.t_engaged is None and rec.action == "guide":
@@ -62,7 +70,7 @@ def _flight(tmp_path: Path, over: dict[str, Any], autopilot: str = "px4", *,
             engage: str = "auto") -> tuple[VirtualFlight, Watch]:
     w = Watch()
     fl = w.attach(flight(tmp_path, over, autopilot, engage=engage, max_time_s=120.0,
-                         on_down=w.down, on_tick=w.tick))
+                         on_down=w.down, on_up=w.up, on_tick=w.tick))
     return fl, w
 
 
@@ -275,3 +283,134 @@ def test_absolute_path_far_from_the_vehicle_is_refused(tmp_path: Path,
     assert not [s for s in of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True) if not is_zero(s.msg)]
     assert res.summary["final_phase"] == "stopped"
     assert "refused to engage" in res.summary["failsafe_reason"]
+
+
+TIMEOUT_S = 0.3
+HOLD_S = 1.0
+
+
+def _bad_input(f: VirtualFlight, t: float) -> None:
+    """Malformed datagrams and well-formed messages the daemon must not use, from the vehicle's
+    address at ``t`` (s)."""
+    lpn = mavlink2.MAVLink_local_position_ned_message
+    far = (100.0, 100.0, -50.0, 0.0, 0.0, 0.0)
+    good = MavlinkCodec(1, 1)  # the vehicle's ids
+    frame = good.encode(lpn(10**9, *far))
+    for junk in (b"\xfd\x10garbage", frame[:-4], bytes(reversed(frame)), b"\x00" * 64, b"\xfe"):
+        f.inject(t, junk)  # malformed: dropped by the codec
+    f.inject(t, good.encode(lpn(10**9, math.nan, 0.0, -1.0, 0.0, 0.0, 0.0)))  # NaN
+    f.inject(t, good.encode(mavlink2.MAVLink_attitude_message(10**9, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0)))
+    f.inject(t, good.encode(lpn(1, *far)))  # time going backwards
+    f.inject(t, MavlinkCodec(2, 1).encode(lpn(10**9, *far)))  # another system
+    f.inject(t, MavlinkCodec(1, 50).encode(lpn(10**9, *far)))  # another component
+
+
+def test_blackout_zero_velocity_then_silence_and_bad_input_ignored(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Bad input 2.5 s into the guided flight (ignored, counted, never used), then a 3 s telemetry
+    blackout at 3.5 s (vehicle -> daemon): zero velocity once the state is stale, then silence,
+    which lasts when the telemetry comes back.  Moved from tests/integration/test_daemon_failsafe.py
+    (same assertions, the SIGINT exit aside; on the virtual clock also: the zero velocity within a
+    tick of the timeout, the silence within a tick of the hold); bad input and fuzz over a real
+    socket stay there (test_fuzzed_frames_over_udp_during_a_flight)."""
+    caplog.set_level(logging.INFO, logger="mavguide")
+    over = {"service": {"state_timeout_s": TIMEOUT_S, "hold_s": HOLD_S}, "reference": {"duration_s": 30.0}}
+    fl, w = _flight(tmp_path, over)
+    t_black: list[float] = []
+
+    def script(f: VirtualFlight, t_eng: float) -> None:
+        _bad_input(f, t_eng + 2.5)
+        t_black.append(t_eng + 3.5)
+        f.blackout(t_eng + 3.5, 3.0)
+        f.max_time_s = t_eng + 7.0
+
+    w.then(script)
+    res = fl.run()
+    tb = t_black[0]
+    # the hooks' record, not the tlog: the daemon's tlog keeps the garbage datagrams it received
+    # and mavguide.app.replay.read_tlog refuses such a file
+    seen = w.seen
+    t_last = max(s.t for s in seen if not s.sent and s.t < tb)  # last telemetry the daemon got
+    assert not [s for s in seen if not s.sent and tb <= s.t < tb + 3.0]  # the blackout
+    assert [s for s in seen if not s.sent and s.t >= tb + 3.0], "telemetry never came back"
+    sps = of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    zeros = [s for s in sps if s.t > t_last and is_zero(s.msg)]
+    assert zeros, "no zero-velocity setpoint after the state went stale"
+    dt = fl.cfg.controller.dt_s
+    assert zeros[0].t <= t_last + TIMEOUT_S + dt + 1e-6  # at the first tick after the timeout
+    # zero velocity from then on, then silence, also after the telemetry came back
+    assert all(is_zero(s.msg) for s in sps if s.t >= zeros[0].t)
+    assert sps[-1].t < tb + 3.0, "still sending when the telemetry came back"
+    assert sps[-1].t <= zeros[0].t + HOLD_S + dt + 1e-6  # silent after hold_s of zero velocity
+    assert caplog.text.count("zero velocity") == 1
+    assert caplog.text.count("stopped sending setpoints") == 1
+    summary = res.summary
+    c = summary["companion"]
+    assert c["nonfinite"] >= 2
+    assert c["time_backwards"] >= 1
+    assert c["foreign"] >= 2
+    assert summary["codec"]["bad"] >= 3
+    assert summary["final_phase"] == "stopped"
+    assert "stopped sending" in summary["failsafe_reason"]  # the first cause, kept to the end
+    xs = np.array([r.x[0:3] for r in res.records if r.action == "guide"])
+    assert np.all(np.isfinite(xs))
+    assert np.max(np.abs(xs)) < 10.0  # the injected 100 m positions were never used
+    v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
+    assert np.all(np.isfinite(v))
+
+
+def test_arducopter_gives_up_into_on_lost_mode(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """ArduCopter has no setpoint-loss failsafe (GUID_TIMEOUT: hover in GUIDED forever): when the
+    daemon gives up (telemetry lost for hold_s) it requests service.on_lost (LOITER) itself; the
+    uplink still works, the vehicle switches.  Moved from tests/integration/test_daemon_realism.py
+    (same assertions; the vehicle's mode read from the simulator's truth rows, as the ground
+    station there read it from the simulator's heartbeats)."""
+    caplog.set_level(logging.INFO, logger="mavguide")
+    over: dict[str, Any] = {"reference": {"duration_s": 40.0},
+                            "service": {"hold_s": 1.0, "on_lost": "loiter"}}
+    fl, w = _flight(tmp_path, over, "ardupilot")
+    t_black: list[float] = []
+
+    def script(f: VirtualFlight, t_eng: float) -> None:
+        t_black.append(t_eng + 2.0)
+        f.blackout(t_eng + 2.0, 30.0)  # vehicle -> daemon only
+        f.max_time_s = t_eng + 2.0 + 8.0
+
+    w.then(script)
+    res = fl.run()
+    tb = t_black[0]
+    assert {r.mode for r in res.truth if r.t_s < tb and r.armed} >= {"GUIDED"}
+    loiter = [r.t_s for r in res.truth if r.t_s > tb and r.mode == "LOITER"]
+    assert loiter, "the vehicle never left GUIDED"
+    assert "requesting LOITER (service.on_lost)" in caplog.text
+    reqs = [c for c in of(tlog_messages(tmp_path), "COMMAND_LONG", sent=True)
+            if c.t > tb and c.msg.command == 176]
+    assert reqs
+    assert {c.msg.param2 for c in reqs} == {5.0}
+    assert reqs[0].t < loiter[0]
+
+
+def test_arducopter_armed_in_guided_on_the_ground_is_not_guided_until_airborne(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """ArduCopter ignores velocity targets while landed (``mode_guided.cpp`` ground handling), so the
+    reference clock must not start on the ground.  A pilot arms in GUIDED and waits on the ground
+    3 s: no guidance and no setpoints; after the pilot's NAV_TAKEOFF the daemon engages in the air.
+    Moved from tests/integration/test_daemon_realism.py (same assertions)."""
+    caplog.set_level(logging.INFO, logger="mavguide")
+    fl, w = _flight(tmp_path, {"reference": {"duration_s": 20.0}}, "ardupilot", engage="pilot")
+    t_arm, t_takeoff = 3.0, 6.0
+    fl.pilot(t_arm - 0.1, _command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 4.0))
+    fl.pilot(t_arm, _command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0))
+    fl.pilot(t_takeoff, _command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5))
+    w.then(lambda f, t_eng: setattr(f, "max_time_s", t_eng + 2.0))
+    fl.max_time_s = t_takeoff + 20.0
+    res = fl.run()
+    m = mavlink2
+    for cmd in (m.MAV_CMD_DO_SET_MODE, m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_CMD_NAV_TAKEOFF):
+        assert _acks(fl, cmd) == [mavlink2.MAV_RESULT_ACCEPTED], cmd
+    assert w.t_engaged is not None, "guidance never engaged"
+    assert [r for r in res.truth if t_arm < r.t_s < t_takeoff and r.armed and r.mode == "GUIDED"]
+    sps = of(tlog_messages(tmp_path), "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert not [s for s in sps if s.t < t_takeoff]  # nothing while it sat armed on the ground
+    assert any(not is_zero(s.msg) for s in sps)
+    assert "not in the air" in caplog.text
