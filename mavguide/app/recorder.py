@@ -83,6 +83,21 @@ TICK_DTYPE = np.dtype([
 ])
 
 
+#: a :data:`TICK_DTYPE` row as ``struct`` packs it (the same bytes: native byte order, no padding)
+_TICK_STRUCT = struct.Struct("=dd??q8d8d4d10d")
+assert _TICK_STRUCT.size == TICK_DTYPE.itemsize
+
+
+def _tick_bytes(r: TickRecord) -> bytes:
+    """The record's :data:`TICK_DTYPE` row, packed (what ``np.array([_tick_tuple(r)], TICK_DTYPE)``
+    holds, without building a structured array per tick)."""
+    return _TICK_STRUCT.pack(
+        r.t_wall_s, r.t_ref_s, r.action == "guide", bool(r.fallback), r.horizon, *r.x.tolist(),
+        *r.x_ref.tolist(), *r.u.tolist(), r.solve_wait_ms, r.slack, r.lyapunov,
+        math.nan if r.clearance_m is None else r.clearance_m, r.cert_bound, r.cert_scale, r.theta,
+        r.v_theta, r.contouring_m, r.lag_m)
+
+
 def _tick_tuple(r: TickRecord) -> tuple[Any, ...]:
     return (r.t_wall_s, r.t_ref_s, r.action == "guide", r.fallback, r.horizon, r.x, r.x_ref, r.u,
             r.solve_wait_ms, r.slack, r.lyapunov, math.nan if r.clearance_m is None else r.clearance_m,
@@ -103,15 +118,13 @@ class TickSpool:
 
     def __init__(self, directory: str | Path | None = None) -> None:
         self._fh: IO[bytes] | None = tempfile.TemporaryFile(dir=directory)
-        self._row = np.zeros(1, dtype=TICK_DTYPE)
         self.rows = 0
 
     def append(self, rec: TickRecord) -> None:
         """One tick (after :meth:`close`: ignored)."""
         if self._fh is None:
             return
-        self._row[0] = _tick_tuple(rec)
-        self._fh.write(self._row.tobytes())
+        self._fh.write(_tick_bytes(rec))
         self.rows += 1
 
     def ticks(self) -> np.ndarray:

@@ -33,6 +33,14 @@ from mavguide.control.model import NU, NX
 
 __all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "effect_time", "predict"]
 
+try:  # np.linalg.inv's own LAPACK gufunc, without the wrapper's checks and errstate (same result)
+    from numpy.linalg import _umath_linalg
+
+    def _inv(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _umath_linalg.inv(a, signature="d->d")  # type: ignore[no-any-return]
+except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+    _inv = np.linalg.inv  # type: ignore[assignment]
+
 MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
 _HEADING = [3, 7]  # ψ and r in the state: what an ATTITUDE sample measures
 
@@ -53,6 +61,8 @@ class CommandHistory:
         self.keep_s = keep_s
         self._t: list[float] = []
         self._u: list[NDArray[np.float64]] = []
+        self._uf: list[tuple[float, ...]] = []  # the same commands as float tuples (the prediction's)
+        self._initial_f = tuple(self._initial.tolist())
 
     def add(self, t_effect_s: float, u: ArrayLike) -> None:
         """Record that command ``u`` (4,) acts from ``t_effect_s`` on; non-finite entries are ignored."""
@@ -61,12 +71,13 @@ class CommandHistory:
             return
         t = float(t_effect_s)
         k = bisect.bisect_right(self._t, t)  # out of order: the newer wins over later ones
-        del self._t[k:], self._u[k:]
+        del self._t[k:], self._u[k:], self._uf[k:]
         self._t.append(t)
         self._u.append(uu.copy())
+        self._uf.append(tuple(uu.tolist()))
         old = bisect.bisect_left(self._t, t - self.keep_s) - 1  # keep the one in effect at the start
         if old > 0:
-            del self._t[:old], self._u[:old]
+            del self._t[:old], self._u[:old], self._uf[:old]
 
     def __len__(self) -> int:
         """How many commands are remembered."""
@@ -75,13 +86,20 @@ class CommandHistory:
     def clear(self, initial: ArrayLike = (0.0, 0.0, 0.0, 0.0)) -> None:
         """Forget every command (e.g. after an engage or a stale-state hold)."""
         self._initial = np.asarray(initial, float).reshape(NU).copy()
+        self._initial_f = tuple(self._initial.tolist())
         self._t.clear()
         self._u.clear()
+        self._uf.clear()
 
     def at(self, t_s: float) -> NDArray[np.float64]:
         """The command in effect at ``t_s``."""
         k = bisect.bisect_right(self._t, t_s)
         return self._u[k - 1] if k else self._initial
+
+    def at_floats(self, t_s: float) -> tuple[float, ...]:
+        """:meth:`at` as a tuple of floats (kept with each command: the prediction's hot path)."""
+        k = bisect.bisect_right(self._t, t_s)
+        return self._uf[k - 1] if k else self._initial_f
 
     def switches(self, t0_s: float, t1_s: float) -> list[float]:
         """Effect times strictly inside (t0_s, t1_s), ascending."""
@@ -184,8 +202,8 @@ def _predict_floats(xs: list[float], t0_s: float, t1_s: float, commands: Command
         return xs
     edges = [t0_s, *commands.switches(t0_s, t1_s), t1_s]
     for a, b in itertools.pairwise(edges):
-        ua = commands.at(a).tolist()
-        u = tuple(ua) if dist is None else tuple(ui + di for ui, di in zip(ua, dist, strict=True))
+        ua = commands.at_floats(a)
+        u = ua if dist is None else tuple(ui + di for ui, di in zip(ua, dist, strict=True))
         n = max(1, math.ceil((b - a) / MAX_STEP_S - 1e-9))
         h = (b - a) / n
         for _ in range(n):
@@ -441,9 +459,14 @@ class StateEstimator:
         est = self._est
         innov = zz - est.x[:NX]
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
-        s_inv = np.linalg.inv(est.p[:NX, :NX] + self._r)  # H = [I 0]: H P Hᵀ + R
+        s = est.p[:NX, :NX] + self._r  # H = [I 0]: H P Hᵀ + R
+        s_inv = _inv(s)
         w_nu = s_inv @ innov
         d2 = float(innov @ w_nu)  # the innovation's squared Mahalanobis length
+        if not math.isfinite(d2):  # never for P ⪰ 0 and R ≻ 0; np.linalg.inv raises if singular
+            s_inv = np.linalg.inv(s)
+            w_nu = s_inv @ innov
+            d2 = float(innov @ w_nu)
         if d2 > self.cfg.reset_innovation**2 * NX:
             self.resets += 1
             self.reset(zz, t_s)

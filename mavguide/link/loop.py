@@ -179,19 +179,25 @@ class TickRecord:
     cert_v1: float = math.nan      # the model's V(x̂₁) under the flown command (the certificate's left side)
 
     def row(self) -> list[Any]:
-        """The CSV row."""
-        def f(v: float) -> str:
-            return f"{v:.6g}"
+        """The CSV row (times to 0.1 ms, every other number to 6 significant digits)."""
+        # one %-format for the 24 numbers, then split: the strings f"{v:.6g}" gives, at a fifth of
+        # the cost of 24 format calls (no number's text has a comma)
+        nums = (_ROW_NUMS % (*self.x.tolist(), *self.x_ref.tolist(), *self.u.tolist())).split(",")
+        tail = (_ROW_TAIL % (self.solve_wait_ms, self.t_p_ms)).split(",")
+        end = (_ROW_END % (self.cert_bound, self.cert_scale, self.theta, self.v_theta,
+                           self.contouring_m, self.lag_m, self.cert_v1)).split(",")
+        return [_ROW_TIMES % self.t_wall_s, _ROW_TIMES % self.t_ref_s, _ROW_TIMES % self.t_x_s,
+                _ROW_TIMES % self.t_law_s, self.phase, self.action, *nums,
+                self.horizon, *tail, self.status, int(self.fallback),
+                _ROW_G % self.slack, _ROW_G % self.lyapunov,
+                "" if self.clearance_m is None else _ROW_G % self.clearance_m, self.reason, *end]
 
-        return ([f"{self.t_wall_s:.4f}", f"{self.t_ref_s:.4f}", f"{self.t_x_s:.4f}", f"{self.t_law_s:.4f}",
-                 self.phase, self.action]
-                + [f(v) for v in self.x.tolist()] + [f(v) for v in self.x_ref.tolist()]
-                + [f(v) for v in self.u.tolist()]
-                + [self.horizon, f(self.solve_wait_ms), f(self.t_p_ms), self.status, int(self.fallback),
-                   f(self.slack), f(self.lyapunov),
-                   "" if self.clearance_m is None else f(self.clearance_m), self.reason,
-                   f(self.cert_bound), f(self.cert_scale),
-                   f(self.theta), f(self.v_theta), f(self.contouring_m), f(self.lag_m), f(self.cert_v1)])
+
+_ROW_TIMES = "%.4f"
+_ROW_G = "%.6g"
+_ROW_NUMS = ",".join(["%.6g"] * 20)
+_ROW_TAIL = "%.6g,%.6g"
+_ROW_END = ",".join(["%.6g"] * 7)
 
 
 @dataclass(frozen=True, slots=True)

@@ -338,3 +338,22 @@ def test_command_history_bisects_as_the_scan_did_and_keeps_a_time_window() -> No
     # a time window, not a count: the one in effect 9.9 s back still known (above), older ones gone
     assert len(new) < len(old.items)
     assert new.switches(t - 30.0, t - 10.5) == []
+
+
+def test_the_filters_inverse_and_the_commands_as_floats_are_numpys() -> None:
+    """The innovation covariance's inverse (LAPACK's gufunc without np.linalg.inv's wrapper) is
+    np.linalg.inv's, bit for bit; the command history's float tuples are its arrays' values."""
+    from mavguide.control.estimation import CommandHistory, _inv
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        a = rng.normal(size=(8, 8)) * 10.0 ** rng.integers(-4, 3)
+        s = a @ a.T + np.diag(rng.uniform(1e-6, 1.0, 8))
+        np.testing.assert_array_equal(_inv(s), np.linalg.inv(s))
+    h = CommandHistory(initial=(0.1, -0.2, 0.3, -0.4), keep_s=0.5)
+    for k in range(300):
+        h.add(float(rng.uniform(0.0, 0.02)) + 0.01 * k - (0.05 if k % 17 == 0 else 0.0), rng.normal(size=4))
+        for t in rng.uniform(-0.1, 0.01 * k + 0.1, 5):
+            assert h.at_floats(float(t)) == tuple(h.at(float(t)).tolist())
+    h.clear(initial=(1.0, 2.0, 3.0, 4.0))
+    assert h.at_floats(0.0) == (1.0, 2.0, 3.0, 4.0)

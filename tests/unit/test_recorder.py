@@ -258,3 +258,48 @@ def test_the_recorder_holds_no_tick_in_memory(tmp_path: Path) -> None:
         tracemalloc.stop()
     assert grown < 50_000, grown  # kept records: 4 000 × ~1.3 kB ≈ 5 MB
     assert rec.close(plot="none")["runs"][0]["steps"] == 5000
+
+
+def _records_with_edge_values() -> list[TickRecord]:
+    rng = np.random.default_rng(5)
+    out = []
+    specials = [math.nan, math.inf, -math.inf, -0.0, 0.0, 1e-300, 123456789.0, 1e-7, -2.5]
+    for k in range(200):
+        def v() -> float:
+            if rng.random() < 0.3:
+                return float(rng.choice(specials))
+            return float(rng.normal() * 10.0 ** int(rng.integers(-6, 7)))
+
+        def arr(n: int) -> np.ndarray:
+            return np.array([v() for _ in range(n)])
+
+        out.append(TickRecord(
+            t_wall_s=v(), t_ref_s=v(), phase="guiding", action=("guide", "hold")[k % 2], x=arr(8),
+            x_ref=arr(8), u=arr(4), horizon=int(rng.integers(0, 60)), solve_wait_ms=v(), t_p_ms=v(),
+            status="ok, or not", fallback=bool(k % 3 == 0), slack=v(), lyapunov=v(),
+            clearance_m=None if k % 4 == 0 else v(), reason="solver raised: a, b" if k % 5 == 0 else "",
+            cert_bound=v(), cert_scale=v(), t_x_s=v(), t_law_s=v(), theta=v(), v_theta=v(),
+            contouring_m=v(), lag_m=v(), cert_v1=v()))
+    return out
+
+
+def test_the_csv_row_and_the_spool_row_are_the_per_field_forms() -> None:
+    """guidance.csv's row (one %-format) is the f"{v:.6g}" per field it replaced; the spool's packed
+    row is the TICK_DTYPE structured row's bytes."""
+    from mavguide.app.recorder import TICK_DTYPE, _tick_bytes, _tick_tuple
+
+    def f(v: float) -> str:
+        return f"{v:.6g}"
+
+    for r in _records_with_edge_values():
+        want = ([f"{r.t_wall_s:.4f}", f"{r.t_ref_s:.4f}", f"{r.t_x_s:.4f}", f"{r.t_law_s:.4f}", r.phase,
+                 r.action] + [f(v) for v in r.x.tolist()] + [f(v) for v in r.x_ref.tolist()]
+                + [f(v) for v in r.u.tolist()]
+                + [r.horizon, f(r.solve_wait_ms), f(r.t_p_ms), r.status, int(r.fallback), f(r.slack),
+                   f(r.lyapunov), "" if r.clearance_m is None else f(r.clearance_m), r.reason,
+                   f(r.cert_bound), f(r.cert_scale), f(r.theta), f(r.v_theta), f(r.contouring_m),
+                   f(r.lag_m), f(r.cert_v1)])
+        assert r.row() == want
+        row = np.zeros(1, dtype=TICK_DTYPE)
+        row[0] = _tick_tuple(r)
+        assert _tick_bytes(r) == row.tobytes()
