@@ -188,6 +188,17 @@ class ControllerConfig:
         "(m/s) from the last tick (first stage); it speeds up by ≈ progress_weight/(2·q_Δ) m/s per tick",
         ge=0.0, le=1e12,
     )
+    progress_patience_s: float = _r(
+        1.0, "reference.timing = progress: how long the obstacle penalty may hold the reference back (below "
+        "half the path's speed, the vehicle more than lag_deadband_m behind) where the path ahead is clear "
+        "of every r_s, before the reference moves on at the path's speed until the vehicle catches up "
+        "(longer than the flight: it waits for good). Where the path ahead enters an r_s it always waits",
+        ge=0.0, le=1e4,
+    )
+    hold_lookahead_m: float = _r(
+        1.0, "reference.timing = progress: how far along the path ahead of θ (m) an entry into an r_s "
+        "counts as a blocked path (the reference waits, no patience)", gt=0.0, le=100.0,
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -15,6 +15,9 @@ reference at the current τ advancing at the step's rate: h(x) (17) gives V̇ = 
 the discrete certificate's bound is built from sat h(x) against the same reference, so the flown
 command meets it.  While the rate does not change (the vehicle not held back: ŝ₀ at its bound
 s_max), consecutive ticks measure V against one reference and V decreases as under the clock.
+The patience floor (``rate_min``, :class:`~mavguide.control.progress.Patience`) only moves the
+rate the plan picks; the reference is the same S(θ(τ)) advancing at it, so the statements hold
+unchanged with it on (tests/unit/test_progress_patience.py).
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import activation, clearance
-from mavguide.control.reference import Reference, validate_config
+from mavguide.control.progress import Hold
+from mavguide.control.reference import Reference, contour_lag, validate_config
 from mavguide.control.runtime import RuntimeParams
 
 __all__ = ["Diagnostics", "Guidance", "StepResult"]
@@ -89,6 +93,8 @@ class StepResult:
     plan: Plan | None
     diag: Diagnostics
     rate: float = 1.0  # dτ/dt of the reference time during this step (v_θ/v_t; 1 under the clock)
+    #: progress timing, the NMPC's steps: what :class:`~mavguide.control.progress.Patience` needs
+    hold: Hold | None = None
 
 
 class Guidance:
@@ -185,6 +191,7 @@ class Guidance:
         u_prev: ArrayLike | None = None,
         params: RuntimeParams | None = None,
         rate_prev: float | None = None,
+        rate_min: float = 0.0,
         obstacle_centers_m: ArrayLike | None = None,
     ) -> StepResult:
         """One guidance step from state ``x`` (8,) at reference time ``t_s`` (s; the time since
@@ -198,6 +205,10 @@ class Guidance:
         default the configured ones.
         ``rate_prev``: progress timing, the rate dτ/dt flown last (the NMPC's Δv_θ term and the
         fallback's rate; default: ``previous``'s first rate, else 0 — the reference at rest).
+        ``rate_min``: progress timing, the patience floor s_min of this tick
+        (:class:`~mavguide.control.progress.Patience`; 0: none); ignored where the path ahead is
+        blocked (:meth:`path_blocked`: the reference waits there).  The result's ``hold`` tells
+        the patience about this tick.
         The LBSC controller has no rate to decide: under progress it flies the reference
         advancing at s_max (the clock at max_speed).
         ``obstacle_centers_m`` (m, 3): where each of ``cfg.obstacles`` is now (ENU, m; default the
@@ -221,9 +232,15 @@ class Guidance:
             centers = cen[list(self.nmpc._kept)].reshape(-1) if self.obstacle_penalty else np.zeros(0)
             obstacles = tuple(dataclasses.replace(ob, center_m=(float(c[0]), float(c[1]), float(c[2])))
                               for ob, c in zip(self.cfg.obstacles, cen, strict=True))
+        hold = None
+        if self.progress:
+            hold = self.hold(xm, t_s, obstacles if self.obstacle_penalty else (), rp)
+            if hold.blocked:
+                rate_min = 0.0
         t0 = self._clock() if self._clock else 0.0
         plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev, params=nmpc_params,
-                               rate_prev=rate_prev if self.progress else None, obstacle_centers_m=centers)
+                               rate_prev=rate_prev if self.progress else None,
+                               rate_min=rate_min if self.progress else 0.0, obstacle_centers_m=centers)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, status=plan.status,
@@ -233,7 +250,47 @@ class Guidance:
         rate = plan.rate0 if self.progress else 1.0
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
                                               plan.iterations, t_p, plan.slack, "", plan=plan, params=rp,
-                                              rate=rate, obstacles=obstacles), rate)
+                                              rate=rate, obstacles=obstacles), rate, hold)
+
+    def path_blocked(self, t_s: float, obstacles: Sequence[ObstacleConfig], *, samples: int = 41,
+                     timing: tuple[float, float] | None = None) -> bool:
+        """Whether the path ahead of θ(τ = ``t_s``) enters the safety region of one of
+        ``obstacles`` (their current positions, the path frame, ENU m) within
+        ``controller.hold_lookahead_m`` of path length (and before the path's end): ``samples``
+        points of S over that stretch, the arc length summed along them; ``timing`` the timing law
+        (v_t, φ), default the configured one."""
+        if not obstacles:
+            return False
+        look = self.cfg.controller.hold_lookahead_m
+        end = self.reference.cfg.duration_s
+        xr, _ = self.reference.at(min(t_s, end), timing=timing)
+        speed = math.hypot(float(xr[4]), float(xr[6]))  # ‖ṗ_r‖ at rate 1 (m/s)
+        span = min(2.0 * look / max(speed, 1e-3), max(end - t_s, 0.0))
+        if span <= 0.0:
+            return False
+        pts, _ = self.reference.sample(t_s + np.linspace(0.0, span, samples), timing=timing)
+        pos = pts[:, 0:3]
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+        for q in pos[arc <= look]:
+            c = clearance(q, obstacles)
+            if c is not None and c <= 0.0:
+                return True
+        return False
+
+    def hold(self, x: NDArray[np.float64], t_s: float, obstacles: Sequence[ObstacleConfig],
+             params: RuntimeParams | None = None) -> Hold:
+        """The tick's :class:`~mavguide.control.progress.Hold` at state ``x`` (8,) and τ = ``t_s``:
+        the lag against S(θ(τ)), whether the path ahead is blocked, σ of ``obstacles`` (at their
+        current positions; λ, k of ``params``) at the vehicle."""
+        rp = self.default_params if params is None else params
+        xr, _ = self.reference.at(t_s, timing=rp.timing())
+        _, lag = contour_lag(x[0:3], xr)
+        sigma = 0.0
+        if obstacles:
+            sigma = float(activation(x[0:3], obstacles, weights=rp.obstacle_weight,
+                                     sharpness=rp.obstacle_sharpness))
+        return Hold(lag_m=float(lag), blocked=self.path_blocked(t_s, obstacles, timing=rp.timing()),
+                    sigma=sigma)
 
     def _diag(self, x: NDArray[np.float64], u: NDArray[np.float64], xr: NDArray[np.float64],
               acc: NDArray[np.float64], t_s: float, status: str, fallback: bool, horizon: int,

@@ -60,13 +60,18 @@ through the lag term it pulls the vehicle along the path like a clock lag of q_v
 so the rate sits at s_max unless something holds the vehicle back harder than that) and, at stage
 0 only (as R_Δ), q_Δ·((ŝ₀ − s₋₁)·‖ṗ_r(τ̂₀)‖)² on the change of the reference's path speed from
 the last rate flown (``progress_rate_weight``: with nothing holding it back, the reference speeds
-up by about q_v/(2q_Δ) m/s per tick).  The terminal stage has no rate, so its cost has no
-velocity term.  The obstacle penalty (6) is unchanged.  The certificate row, h(x) and V are
+up by about q_v/(2q_Δ) m/s per tick) and, on every stage, the patience floor
+:data:`FLOOR_WEIGHT`·(max(s_min − ŝ_i, 0)·‖ṗ_r(τ̂_i)‖)², s_min a parameter (0 but while
+:class:`~mavguide.control.progress.Patience` moves a reference on that the soft penalty holds
+beside a clear path; at 0 the residual is identically 0).  The terminal stage has no rate, so its
+cost has no velocity term.  The obstacle penalty (6) is unchanged.  The certificate row, h(x) and V are
 defined against the reference at the current τ advancing at the plan's first rate ŝ₀
 (:meth:`Nmpc._ref_pair`): for every fixed ŝ₀ the clock's argument holds with the time shifted, so
-sat h(x) meets the bound and the projection of :meth:`Nmpc.solve` keeps ŝ₀ and moves only û₀.
+sat h(x) meets the bound and the projection of :meth:`Nmpc.solve` keeps ŝ₀ and moves only û₀
+(with the floor on as well: it moves ŝ₀, not what the row is defined against).
 ``stability = "paper"`` is not offered with progress ((7e) is linear in û₀ only for a clock).
-q_l, q_v, q_Δ and s_max are built into the problem (not run-time parameters).
+q_l, q_v, q_Δ and s_max are built into the problem (not run-time parameters); s₋₁ and s_min are
+the parameter vector's last two entries.
 
 Failure detection (whole plan): finiteness and the input box at every stage; ``sqp``/``ipopt``
 CasADi's return status; ``rti`` the QP's own linearised constraints at its solution (every
@@ -113,6 +118,9 @@ __all__ = ["Nmpc", "Plan"]
 
 EPS_OBS = 1e-9
 SOFTPLUS_M = 0.01  # width of the lag barrier's smooth corner (m)
+#: weight on the reference's path speed below the patience floor ((m/s)², per s): 1000 × q_Δ's
+#: default, so the floor wins over the lag barrier until the vehicle is pulled along
+FLOOR_WEIGHT = 2.5e7
 QP_RESIDUAL_TOL = 1e-6  # relative to 1 + max|w|; solved QPs measured ≤ 1.4e-11 in every shipped scenario
 SLACK_MAX = 1e4  # finite bounds keep hpipm's interior point well scaled (it maps ±inf to ±1e8)
 
@@ -187,8 +195,8 @@ class Nmpc:
     def n_params(self) -> int:
         """Length of the parameter vector [t_k, û₋₁ (4), obstacle centres (3 each), then the
         run-time parameters Q (8), R (4), R_Δ (4), λ (1 each), k (1 each), v_t, φ] (+ s₋₁, the
-        last rate flown, under progress timing)."""
-        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2 + int(self.progress)
+        last rate flown, and s_min, the patience floor, under progress timing)."""
+        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2 + 2 * int(self.progress)
 
     def _tail_at(self) -> int:
         """Index of Q's first entry in the parameter vector (the run-time parameters follow)."""
@@ -210,9 +218,11 @@ class Nmpc:
         return self.reference.expr(t, timing=self._timing(p))
 
     def param_vector(self, t_s: float, u_prev: ArrayLike, centers: ArrayLike,
-                     params: RuntimeParams, rate_prev: float = 0.0) -> NDArray[np.float64]:
+                     params: RuntimeParams, rate_prev: float = 0.0, rate_min: float = 0.0
+                     ) -> NDArray[np.float64]:
         """p for :meth:`solve`: ``params`` given for the obstacle sequence the NMPC was built with
-        (its λ = 0 ones are dropped here as in the problem); ``rate_prev`` s₋₁ (progress timing)."""
+        (its λ = 0 ones are dropped here as in the problem); ``rate_prev`` s₋₁ and ``rate_min``
+        s_min, the patience floor (progress timing)."""
         if len(params.obstacle_weight) != self.n_input_obstacles:
             raise ValueError(f"run-time parameters for {len(params.obstacle_weight)} obstacles, the "
                              f"problem was built with {self.n_input_obstacles}")
@@ -220,7 +230,7 @@ class Nmpc:
         parts: list[NDArray[np.float64]] = [np.array([t_s], float), np.asarray(u_prev, float).reshape(NU),
                                             np.asarray(centers, float).reshape(-1), tail]
         if self.progress:
-            parts.append(np.array([float(rate_prev)]))
+            parts.append(np.array([float(rate_prev), float(rate_min)]))
         return np.concatenate(parts)
 
     def _f_full(self, x: Any, u: Any) -> Any:
@@ -258,6 +268,7 @@ class Nmpc:
         sq_rate = ca.sqrt(dt * p[k0 + 12: k0 + 16])
         c = self.ctrl
         sq_lag, sq_prate = math.sqrt(dt * c.lag_weight), math.sqrt(dt * c.progress_rate_weight)
+        sq_floor = math.sqrt(dt * FLOOR_WEIGHT)
         q_v = c.progress_weight
         lin_terms: list[Any] = []  # the linear cost terms, one entry each (fastrti splits them by stage)
         nx, nu = self.nx, self.nu
@@ -286,7 +297,11 @@ class Nmpc:
                     path_speed = ca.sqrt(xr[4] ** 2 + xr[6] ** 2)  # ‖ṗ_r‖ at rate 1 (m/s)
                     lin_terms.append(-q_v * dt * ui[NU] * path_speed)
                     if i == 0 and sq_prate > 0.0:  # the change of the reference's path speed (m/s)
-                        res.append(sq_prate * (ui[NU] - p[self.n_params - 1]) * path_speed)
+                        res.append(sq_prate * (ui[NU] - p[self.n_params - 2]) * path_speed)
+                    # the patience floor s_min (0: none, the residual and its Jacobian exactly 0)
+                    s_min = p[self.n_params - 1]
+                    below = sq_floor * ca.fmax(s_min - ui[NU], 0.0) * path_speed
+                    res.append(ca.if_else(s_min > 0.0, below, 0.0))
             else:
                 xr, _ = self.xr(t0 + i * dt, p)
                 err = xi - xr
@@ -573,6 +588,7 @@ class Nmpc:
         u_prev: ArrayLike | None = None,
         params: RuntimeParams | None = None,
         rate_prev: float | None = None,
+        rate_min: float = 0.0,
     ) -> Plan:
         """Solve (8) from the measured state ``x0`` (8,) at reference time ``t_s`` (s).
 
@@ -581,7 +597,9 @@ class Nmpc:
 
         Progress timing: ``t_s`` is the current τ (pinned as τ̂₀) and ``rate_prev`` the rate dτ/dt
         flown last (default: the previous plan's first, else 0: the reference at rest); the plan's
-        ``rate[0]`` is the one to fly now.
+        ``rate[0]`` is the one to fly now.  ``rate_min``: the patience floor s_min ∈ [0, s_max]
+        (:class:`~mavguide.control.progress.Patience`; 0: none), a stiff one-sided cost on every
+        stage's rate below it.
 
         Never raises for numerical trouble: a failed or non-finite solve comes back with
         ``success = False`` and the caller falls back to h(x).
@@ -597,7 +615,8 @@ class Nmpc:
         if rate_prev is None:
             rate_prev = previous.rate0 if previous is not None and previous.success else 0.0
         rp = self.default_params if params is None else params
-        p = self.param_vector(t_s, u_prev, centers, rp, float(rate_prev))
+        floor = min(max(float(rate_min), 0.0), self.rate_max) if math.isfinite(rate_min) else 0.0
+        p = self.param_vector(t_s, u_prev, centers, rp, float(rate_prev), floor)
         timing = rp.timing()
         xfull = np.append(xm, t_s) if self.progress else xm
         w0 = self.initial_guess(xfull, t_s, n, previous, timing, float(rate_prev))

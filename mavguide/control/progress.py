@@ -1,4 +1,5 @@
-"""The reference time of a run or flight: τ(e) (s) of the time since engage e (s), θ = v_t·τ.
+"""The reference time of a run or flight: τ(e) (s) of the time since engage e (s), θ = v_t·τ; and
+when it moves on although the vehicle is held back (:class:`Patience`).
 
 ``reference.timing = "clock"``: τ = e, the paper's θ = v_t·t.  ``"progress"``: τ is a state the
 NMPC decides: every tick sets the rate dτ/dt = v_θ/v_t it flies (:meth:`ProgressClock.set_rate`,
@@ -25,9 +26,113 @@ from __future__ import annotations
 
 import bisect
 import math
+from dataclasses import dataclass
 from typing import Literal
 
-__all__ = ["ProgressClock"]
+__all__ = ["HOLD_RATE", "NEAR_SIGMA", "Hold", "Patience", "ProgressClock"]
+
+#: below this rate dτ/dt (half the path's speed) a reference counts as held back
+HOLD_RATE = 0.5
+#: σ = Σρ_j/λ_j at the vehicle from which the obstacle penalty counts as what holds it back
+#: (1 % of its saturation: a sphere of r_s 0.3 m with k = 5 reaches 0.7 m beyond its r_s)
+NEAR_SIGMA = 0.01
+
+
+@dataclass(frozen=True, slots=True)
+class Hold:
+    """What one guided tick tells :class:`Patience` (progress timing; from
+    :meth:`Guidance.step <mavguide.control.guidance.Guidance.step>`).
+
+    ``lag_m``: e_l of the vehicle against S(θ(τ)) (m, < 0 behind the reference);
+    ``blocked``: the path ahead of θ (``controller.hold_lookahead_m``) enters some r_s at the
+    obstacles' current positions; ``sigma``: σ = Σρ_j/λ_j of the obstacle penalty (6) at the
+    vehicle (0 without obstacles)."""
+
+    lag_m: float
+    blocked: bool
+    sigma: float
+
+
+class Patience:
+    """When the reference moves on although the vehicle is held back (progress timing).
+
+    The reference waits for the vehicle whatever holds it back (a takeoff, a slow autopilot, an
+    obstacle standing on the path), except the soft obstacle penalty (6) beside a path that is
+    itself clear of every r_s: there the penalty's push can outweigh the progress reward's pull
+    (at most q_v per metre of path), and the vehicle and the reference wait for each other for
+    good (a 0.45 m passage between spheres of λ = 2000, k = 5: the NMPC's rate drops to 0 with the
+    vehicle pushed 0.4 m off the path).  So a tick is *held* when its rate is below
+    :data:`HOLD_RATE`, the penalty acts at the vehicle (σ ≥ :data:`NEAR_SIGMA`) and the path
+    ahead is not blocked.  After ``patience_s`` of held ticks the floor :attr:`floor` =
+    min(1, s_max) switches on: the NMPC's rate stays at or above the path's speed v_t (a stiff
+    cost, :data:`mavguide.control.nmpc.FLOOR_WEIGHT`), so the reference moves on along the clear
+    path and, once the vehicle falls more than ``deadband_m`` behind, the lag barrier q_l pulls it
+    along as a clock would, with q_l's stiffness instead of Q's.  The floor stays on for at least
+    ``patience_s`` and then until the vehicle is within the deadband behind the reference (it
+    has caught up); it switches off at once when the path ahead becomes blocked (the reference
+    waits again) and is never on there.
+
+    Pure: every call takes the time since engage e (s).
+
+    >>> p = Patience(1.0, rate_max=2.0, deadband_m=0.1)
+    >>> held = Hold(lag_m=-0.05, blocked=False, sigma=0.3)
+    >>> p.update(0.0, 0.0, held); p.update(0.9, 0.0, held); p.floor
+    0.0
+    >>> p.update(1.0, 0.0, held); p.floor
+    1.0
+    >>> p.update(1.5, 1.0, held); p.update(2.5, 1.0, Hold(lag_m=-0.3, blocked=False, sigma=0.3)); p.floor
+    1.0
+    >>> p.update(3.0, 1.0, held); p.floor
+    0.0
+    >>> p.update(4.0, 0.0, held); p.update(5.0, 0.0, held); p.floor
+    1.0
+    >>> p.update(5.1, 1.0, Hold(lag_m=-0.3, blocked=True, sigma=0.3)); p.floor
+    0.0
+    """
+
+    def __init__(self, patience_s: float, *, rate_max: float, deadband_m: float) -> None:
+        self.patience_s = float(patience_s)
+        self.level = min(1.0, float(rate_max))
+        self.deadband_m = float(deadband_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to engage: nothing held, no floor."""
+        self._since: float | None = None  # held since (floor off) or floor on since (floor on)
+        self.active = False
+        #: how often the floor switched on (a flight's count)
+        self.moves = 0
+
+    @property
+    def floor(self) -> float:
+        """The rate floor s_min for the next tick (0: none)."""
+        return self.level if self.active else 0.0
+
+    def update(self, e_s: float, rate: float, hold: Hold | None) -> None:
+        """A guided tick at ``e_s`` s after engage flew ``rate`` with ``hold`` (None: a tick that
+        tells nothing, e.g. h(x)'s: the state is kept)."""
+        if hold is None or not math.isfinite(e_s):
+            return
+        if hold.blocked:
+            self._since = None
+            self.active = False
+            return
+        if self.active:
+            assert self._since is not None
+            caught_up = not (math.isfinite(hold.lag_m) and hold.lag_m < -self.deadband_m)
+            if e_s - self._since >= self.patience_s - 1e-9 and caught_up:
+                self.active = False
+                self._since = None
+            return
+        if not (rate < HOLD_RATE and hold.sigma >= NEAR_SIGMA):
+            self._since = None
+            return
+        if self._since is None:
+            self._since = e_s
+        if e_s - self._since >= self.patience_s - 1e-9:
+            self.active = True
+            self.moves += 1
+            self._since = e_s
 
 
 class ProgressClock:

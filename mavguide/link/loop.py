@@ -65,7 +65,7 @@ from mavguide.control.estimation import DelayCompensator
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.control.nmpc import Plan
-from mavguide.control.progress import ProgressClock
+from mavguide.control.progress import Patience, ProgressClock
 from mavguide.control.reference import PathError, Reference, at_rate, contour_lag
 from mavguide.control.runtime import RuntimeParams
 from mavguide.link.codec import MavlinkCodec, mavlink2
@@ -251,6 +251,7 @@ class SolveJob:
     u_prev: NDArray[np.float64] = field(default_factory=lambda: np.zeros(4))
     params: RuntimeParams | None = None
     rate_prev: float | None = None  # progress timing: the rate dτ/dt flown last (None: the clock)
+    rate_min: float = 0.0  # progress timing: the patience floor s_min (mavguide.control.progress.Patience)
 
 
 def run_job(job: SolveJob, controller: Controller) -> StepResult:
@@ -262,7 +263,7 @@ def run_job(job: SolveJob, controller: Controller) -> StepResult:
     # progress timing: only Guidance takes the last rate (the keyword is not in Controller)
     step = typing.cast(Any, controller).step
     return step(job.x, job.t_ref_s, job.previous, horizon=job.horizon,  # type: ignore[no-any-return]
-                u_prev=job.u_prev, params=job.params, rate_prev=job.rate_prev)
+                u_prev=job.u_prev, params=job.params, rate_prev=job.rate_prev, rate_min=job.rate_min)
 
 
 #: phases in which the ground station gets NAMED_VALUE_FLOAT (a flight in progress)
@@ -442,6 +443,10 @@ class GuidanceLoop:
         #: the reference time τ of the flight: τ = time since engage (clock), or the NMPC's
         #: progress, advanced at the rate each guided tick flies (progress; 0 while not guiding)
         self.progress = ProgressClock(ref.timing, ref.duration_s)
+        #: progress timing: when the reference moves on although the obstacle penalty holds the
+        #: vehicle back beside a clear path (its floor is the next job's rate_min)
+        self.patience = Patience(cfg.controller.progress_patience_s, rate_max=ref.rate_max,
+                                 deadband_m=cfg.controller.lag_deadband_m)
         self.companion = Companion(svc, duration_s=ref.duration_s, origin=ref.origin,
                                    engage=engage, system_id=system_id,
                                    start_m=(float(s0[0]), float(s0[1]), float(s0[2])),
@@ -924,7 +929,8 @@ class GuidanceLoop:
             return TickStart(tuple(out), None, 0.0)
         job = SolveJob(next(self._job_ids), plan.x, plan.t_ref_s, self.horizon, self.previous,
                        self.last_command.copy(), tk.params,
-                       rate_prev=self.progress.rate if self.progress.progress else None)
+                       rate_prev=self.progress.rate if self.progress.progress else None,
+                       rate_min=self.patience.floor)
         self._in_flight = job.job_id
         self._in_flight_epoch = self._epoch
         tk.job = job
@@ -1106,6 +1112,9 @@ class GuidanceLoop:
         # progress: from the tick on the reference advances at the rate the flown command was
         # computed for (the NMPC's ŝ₀, or the fallback's: the last rate)
         self._set_rate(tk.now_s, res.rate)
+        engaged = self.companion.engaged_at_s
+        if self.progress.progress and engaged is not None and not res.diag.fallback:
+            self.patience.update(tk.now_s - engaged, res.rate, res.hold)
         # the plan's command, less the disturbance the front end estimates (compensation.disturbance)
         u = self._as_sent(self._disturbance_corrected(res.command, fallback=res.diag.fallback))
         prof.lap("companion")

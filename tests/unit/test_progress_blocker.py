@@ -1,9 +1,11 @@
 """An obstacle that blocks the path for a while: under progress timing the vehicle waits at a safe
 distance and goes on when it leaves; under the clock the reference runs away meanwhile.
 
-The guidance law's own loop (a :class:`~mavguide.control.progress.ProgressClock` carrying τ, the
-obstacle's centre passed each tick to :meth:`Guidance.step`) against the truth vehicle
-(:class:`mavguide_sim.vehicle.TruthVehicle`, 30 % gain error), at δ.
+The guidance law's own loop (a :class:`~mavguide.control.progress.ProgressClock` carrying τ and
+the :class:`~mavguide.control.progress.Patience` the daemon's loop keeps, the obstacle's centre
+passed each tick to :meth:`Guidance.step`) against the truth vehicle
+(:class:`mavguide_sim.vehicle.TruthVehicle`, 30 % gain error), at δ.  The path ahead enters the
+obstacle's r_s while it stands there, so the patience never moves the reference on.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import pytest
 
 from mavguide.config import Config, from_dict
 from mavguide.control.guidance import Guidance
-from mavguide.control.progress import ProgressClock
+from mavguide.control.progress import Patience, ProgressClock
 from mavguide.control.reference import contour_lag
 from mavguide_sim.vehicle import TruthVehicle
 
@@ -44,17 +46,24 @@ def _fly(timing: str, seconds: float) -> dict[str, np.ndarray]:
     g = Guidance(cfg)
     veh = TruthVehicle(cfg.truth.params(cfg.model), cfg.truth.initial_state, substeps=10)
     pc = ProgressClock(cfg.reference.timing, cfg.reference.duration_s)
+    patience = Patience(cfg.controller.progress_patience_s, rate_max=cfg.reference.rate_max,
+                        deadband_m=cfg.controller.lag_deadband_m)
     dt = cfg.controller.dt_s
     plan = None
-    rows: dict[str, list[float]] = {k: [] for k in ("t", "tau", "rate", "clearance", "lag", "x", "ux")}
+    rows: dict[str, list[float]] = {k: [] for k in ("t", "tau", "rate", "clearance", "lag", "x", "ux",
+                                                    "blocked", "floor")}
     for k in range(round(seconds / dt)):
         t = k * dt
         x = veh.measure()
         tau = pc.tau(t)
-        kw = {"rate_prev": pc.rate} if pc.progress else {}
+        kw = {"rate_prev": pc.rate, "rate_min": patience.floor} if pc.progress else {}
         res = g.step(x, tau, plan, obstacle_centers_m=centre(t)[None, :], **kw)
         plan = res.plan
         pc.set_rate(t, res.rate)
+        if pc.progress and not res.diag.fallback:
+            patience.update(t, res.rate, res.hold)
+        rows["blocked"].append(float(res.hold.blocked) if res.hold is not None else 0.0)
+        rows["floor"].append(patience.floor)
         rows["t"].append(t)
         rows["tau"].append(tau)
         rows["rate"].append(res.rate)
@@ -71,7 +80,10 @@ def _fly(timing: str, seconds: float) -> dict[str, np.ndarray]:
 def test_the_vehicle_waits_at_a_safe_distance_and_goes_on() -> None:
     p = _fly("progress", 30.0)
     blocked = (p["t"] > 5.0) & (p["t"] < LEAVE_S)
-    # it waits: the reference stops, the vehicle stays outside the safety region (with room)
+    # it waits: the reference stops, the vehicle stays outside the safety region (with room);
+    # the path ahead runs into r_s, so the patience floor stays off
+    assert np.all(p["blocked"][blocked] == 1.0)
+    assert np.all(p["floor"][p["t"] < LEAVE_S] == 0.0)
     assert np.all(p["rate"][blocked] < 0.1)
     assert np.min(p["clearance"]) > 0.05
     assert np.max(np.abs(p["lag"])) < 0.35  # the reference stays with it (deadband + stretch)

@@ -1,4 +1,5 @@
-"""Progress timing before a passage between safety regions (the one loop): a known stall.
+"""Progress timing before a passage between safety regions (the one loop): the stall, and the
+patience that ends it.
 
 The randomised evaluation's draw d0040 (configs/sweeps/random.toml), its geometry without the
 draw's noise, gust and gain errors: a figure-8 at 0.17 m/s whose right lobe passes between three
@@ -7,17 +8,15 @@ regions, the path itself at least 0.1 m outside every r_s.  The daemon default f
 (configs/default.toml: fastrti, rate weights, filter and prediction) through
 :class:`mavguide_sim.flight.VirtualFlight`.
 
-With the default reward q_v = 1000 and hold q_l = 1e4 the vehicle stops 0.42 m outside the path
-before the passage and the reference waits for it for good (τ held at 11.68 s for the 21.6 s until
-the time limit): there the soft penalty's push back along the path outweighs the pull of a
-reference held within d + q_v/(2·q_l) = 0.15 m ahead (the barrier pulls the vehicle on with q_v
-per metre).  Three times the reward (q_v = 3000: held within 0.25 m) goes through without waiting
-(the path's end 20.9 s after engage); q_v = 2000 with q_l = 2e4 (the same held lag, twice the
-pull) hesitates about 3 s and goes on (23.7 s).  But neither waits any more for an obstacle
-standing on the path (tests/unit/test_progress_blocker.py fails with either: the reference goes on
-beside it at rate 1), nor does 3000 with 3e4; 1500 with 1e4 does neither.  No pair of these
-weights does both: the default keeps the wait, and the stall stays a known failure (``xfail``,
-strict: it fails once fixed).
+With the default reward q_v = 1000 the NMPC's rate drops to 0 before the passage (τ at 11.7 s)
+with the vehicle pushed about 0.4 m off the path: the soft penalty's push outweighs the reward's
+pull (at most q_v per metre), and without the patience the reference waits for good (for the 21.6
+s until the time limit).  The path ahead is clear of every r_s, so after
+``controller.progress_patience_s`` (1 s) the reference moves on at the path's speed
+(:class:`~mavguide.control.progress.Patience`) and the lag barrier pulls the vehicle through:
+the path's end 22.2 s after engage, once moved on.  Three times the reward (q_v = 3000) goes
+through without waiting, but no longer waits for an obstacle standing on the path
+(tests/unit/test_progress_blocker.py fails with it: the reference goes on beside it at rate 1).
 """
 
 from __future__ import annotations
@@ -27,7 +26,6 @@ import tomllib
 from typing import Any
 
 import numpy as np
-import pytest
 
 from mavguide import config
 from mavguide.config import shipped_configs
@@ -70,10 +68,17 @@ def _goes_through(cfg: config.Config) -> None:
     assert min(clearances) > 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="known: the default progress reward stalls before this passage "
-                   "(the reference waits for good; see the module docstring)")
 def test_default_progress_goes_through_the_passage_without_a_stall() -> None:
     _goes_through(_passage_config())
+
+
+def test_without_the_patience_the_reference_waits_for_good() -> None:
+    """The cause: a patience longer than the flight is the reference that waits for the vehicle
+    whatever holds it back, and here it stalls."""
+    result = VirtualFlight(_passage_config(progress_patience_s=1e3)).run()
+    assert result.run["path_complete_s"] is None
+    taus = [r.t_ref_s for r in result.records if r.action == "guide"]
+    assert taus[-1] < DURATION_S - 5.0
 
 
 def test_three_times_the_reward_goes_through() -> None:
