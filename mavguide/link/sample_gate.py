@@ -22,13 +22,15 @@ fastest path), not on the arrival: a burst of queued old samples is as old as it
 from __future__ import annotations
 
 import enum
+import functools
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from mavguide.control.estimation import VehicleClock
-from mavguide.link.codec import all_finite, mavlink2
+from mavguide.link.codec import mavlink2
 from mavguide.link.companion_stats import CompanionStats, Emit
 
 __all__ = ["ATT_FIELDS", "LPN_FIELDS", "PLAUSIBLE_ABS", "REMAP_SAMPLES", "SampleGate", "Stream", "Verdict"]
@@ -49,6 +51,12 @@ ATT_FIELDS = ("roll", "pitch", "yaw", "yawspeed")
 #: to (e.g. PX4 ``ICM42688P`` driver ``GYRO_RANGE`` 2000 dps), so no gyro reports more.
 PLAUSIBLE_ABS = {"x": 1e5, "y": 1e5, "z": 1e5, "vx": 100.0, "vy": 100.0, "vz": 100.0,
                  "roll": 2 * math.pi, "pitch": 2 * math.pi, "yaw": 2 * math.pi, "yawspeed": 35.0}
+
+
+@functools.cache
+def _getter(fields: tuple[str, ...]) -> operator.attrgetter[Any]:
+    """The fields of a message as a tuple, in one call (at least two fields)."""
+    return operator.attrgetter(*fields)
 
 
 class Verdict(enum.Enum):
@@ -127,10 +135,14 @@ class SampleGate:
     def accept(self, stream: Stream, msg: Any, now_s: float) -> Verdict:
         """Judge one decoded sample of ``stream`` received at ``now_s`` (s); store it when accepted."""
         fields = stream.fields
-        if not all_finite(msg, fields):
+        try:  # every used field read once (:func:`~mavguide.link.codec.all_finite`'s rule)
+            values = tuple(map(float, _getter(fields)(msg)))
+        except (TypeError, ValueError, AttributeError):
+            values = (math.nan,)
+        if not all(map(math.isfinite, values)):
             self.stats.nonfinite += 1
             return Verdict.NONFINITE
-        if self._implausible(stream, msg, fields):
+        if self._implausible(stream, values, fields):
             return Verdict.IMPLAUSIBLE
         boot_ms = int(msg.time_boot_ms)
         if boot_ms < stream.boot_ms:
@@ -144,7 +156,7 @@ class SampleGate:
         stream.ahead_run.clear()
         stream.clock.observe(boot_ms / 1000.0, now_s)
         stream.rx_s, stream.boot_ms = now_s, boot_ms
-        stream.values = tuple(float(getattr(msg, f)) for f in fields)
+        stream.values = values
         if stream is self.position:
             self.stats.local_position += 1
         else:
@@ -178,14 +190,14 @@ class SampleGate:
                                   "(a forged or corrupt timestamp; counted in companion.time_ahead)")
         return True
 
-    def _implausible(self, stream: Stream, msg: Any, fields: Sequence[str]) -> bool:
-        wild = [f for f in fields if abs(float(getattr(msg, f))) > PLAUSIBLE_ABS[f]]
+    def _implausible(self, stream: Stream, values: tuple[float, ...], fields: Sequence[str]) -> bool:
+        wild = [(f, v) for f, v in zip(fields, values, strict=True) if abs(v) > PLAUSIBLE_ABS[f]]
         if not wild:
             return False
         self.stats.implausible += 1
         if self.stats.implausible == 1:  # once: the counter in summary.json has the rest
-            f = wild[0]
-            self._emit("warning", f"{stream.name} with {f} = {float(getattr(msg, f)):.3g} "
+            f, v = wild[0]
+            self._emit("warning", f"{stream.name} with {f} = {v:.3g} "
                                   f"(|{f}| > {PLAUSIBLE_ABS[f]:g}) ignored: a real vehicle cannot "
                                   "report that (counted in companion.implausible)")
         return True

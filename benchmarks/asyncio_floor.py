@@ -1,0 +1,132 @@
+"""What asyncio alone costs the daemon's event-loop thread at the 50 Hz case's event rates.
+
+Usage::
+
+    python benchmarks/asyncio_floor.py [SECONDS]
+
+No MAVLink, no guidance: a sender thread puts two 40-byte datagrams on loopback UDP every 10 ms
+(LOCAL_POSITION_NED and ATTITUDE at 100 Hz each); the event loop receives them and ticks every
+20 ms on deadlines (``await asyncio.sleep(next_t - loop.time())``, as ``mavguide.app.service``
+does) and sends one datagram per tick.  Variants:
+
+- ``sleep``: that alone, datagrams through ``create_datagram_endpoint`` (the daemon's transport:
+  one event-loop iteration per datagram);
+- ``wait``: each tick also hands a trivial job to a worker thread and waits for it with
+  ``asyncio.wait(..., timeout=)`` (the daemon's solve hand-off);
+- ``drain-sleep`` / ``drain``: the same, the socket read with ``loop.add_reader`` and drained to
+  empty per wake-up (every queued datagram in one iteration).
+
+Reported: the loop thread's CPU time (``time.thread_time``) per 20 ms period, the floor under
+everything the daemon's own code adds (``benchmarks/tick_cpu.py``).  The sender thread shares
+the process, as the daemon's worker does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+PERIOD_S = 0.02
+TELEMETRY_PERIOD_S = 0.01
+DATAGRAM = bytes(40)
+
+
+def _sender(port: int, stop: threading.Event) -> None:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    t = time.monotonic()
+    while not stop.is_set():
+        s.sendto(DATAGRAM, ("127.0.0.1", port))
+        s.sendto(DATAGRAM, ("127.0.0.1", port))
+        t += TELEMETRY_PERIOD_S
+        time.sleep(max(0.0, t - time.monotonic()))
+    s.close()
+
+
+class _Count(asyncio.DatagramProtocol):
+    def __init__(self) -> None:
+        self.n = 0
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.n += 1
+
+
+async def _run(mode: str, seconds: float) -> dict[str, float]:
+    loop = asyncio.get_running_loop()
+    drain = mode.startswith("drain")
+    count = _Count()
+    sock: socket.socket | None = None
+    transport: asyncio.DatagramTransport | None = None
+    if drain:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        rx = sock
+
+        def ready() -> None:
+            while True:
+                try:
+                    rx.recvfrom(65536)
+                except BlockingIOError:
+                    return
+                count.n += 1
+
+        loop.add_reader(sock.fileno(), ready)
+        port = sock.getsockname()[1]
+    else:
+        transport, _ = await loop.create_datagram_endpoint(lambda: count, local_addr=("127.0.0.1", 0))
+        port = transport.get_extra_info("sockname")[1]
+    stop = threading.Event()
+    thread = threading.Thread(target=_sender, args=(port, stop), daemon=True)
+    thread.start()
+    executor = ThreadPoolExecutor(1)
+    handoff = mode in ("wait", "drain")
+    t0 = loop.time()
+    next_t = t0
+    cpu0 = time.thread_time()
+    ticks = 0
+    try:
+        while loop.time() - t0 < seconds:
+            next_t += PERIOD_S
+            await asyncio.sleep(max(0.0, next_t - loop.time()))
+            if handoff:
+                fut = loop.run_in_executor(executor, sum, range(100))
+                await asyncio.wait({fut}, timeout=0.7 * PERIOD_S)
+            if sock is not None:
+                sock.sendto(DATAGRAM, ("127.0.0.1", 9))
+            elif transport is not None:
+                transport.sendto(DATAGRAM, ("127.0.0.1", 9))
+            ticks += 1
+        cpu_s = time.thread_time() - cpu0
+    finally:
+        stop.set()
+        thread.join()
+        executor.shutdown()
+        if sock is not None:
+            loop.remove_reader(sock.fileno())
+            sock.close()
+        if transport is not None:
+            transport.close()
+    return {"ticks": ticks, "datagrams": count.n, "cpu_ms_per_period": cpu_s / ticks * 1e3}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("seconds", nargs="?", type=float, default=10.0, help="seconds per variant")
+    args = ap.parse_args(argv)
+    print(f"load average {os.getloadavg()[0]:.1f}")
+    print("| variant | ticks | datagrams in | loop-thread CPU per 20 ms period, ms | % of a core |")
+    print("|---|---|---|---|---|")
+    for mode in ("sleep", "wait", "drain-sleep", "drain"):
+        r = asyncio.run(_run(mode, args.seconds))
+        print(f"| {mode} | {r['ticks']:.0f} | {r['datagrams']:.0f} | {r['cpu_ms_per_period']:.3f} "
+              f"| {100 * r['cpu_ms_per_period'] * 1e-3 / PERIOD_S:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
