@@ -67,12 +67,15 @@ def test_timesync_measures_the_link_latency_the_compensation_uses(tmp_path: Path
                 sent_ans.append((rec.t_unix_us / 1e6, int(m.tc1)))
     assert len(sent_ans) >= len(v_ans) > 0
     assert sent_sp
-    errs = []
-    for t_a, tc1 in sent_ans:
-        t_sp, boot_ms = min(sent_sp, key=lambda s, t_a=t_a: abs(s[0] - t_a))  # the nearest setpoint
-        errs.append(tc1 / 1e6 - (boot_ms + 1e3 * (t_a - t_sp)))  # ms
-    # one clock: time_boot_ms truncates to whole ms and is stamped just before its write (the
-    # tlog's time), so the typical difference is about a millisecond; another origin would bias
-    # every answer by the same amount
+    # The loop clock's origin on the tlog's clock, from the setpoints: each is stamped (time_boot_ms,
+    # truncated to whole ms) before it is written, so write - stamp >= origin for every one, and the
+    # smallest difference over the flight is the origin to within the quickest write (well under a
+    # ms of the hundreds written). A tick's setpoint waits for its solve before the write, so any
+    # single one may be late by tens of ms on a loaded machine: only the minimum is used.
+    origin_ms = min(1e3 * t - boot_ms for t, boot_ms in sent_sp)
+    # each answer's tc1 against its own write on that origin: causal (tc1 is stamped before the write:
+    # never later, to within the origin's estimate and the ms truncation) and, typically, at the write
+    # (answers go out as their request is read); another clock or origin would shift every one
+    errs = [tc1 / 1e6 - (1e3 * t_a - origin_ms) for t_a, tc1 in sent_ans]  # ms
+    assert max(errs) <= 1.5, errs
     assert abs(float(np.median(errs))) <= 2.0, errs
-    assert max(abs(e) for e in errs) <= 25.0, errs
