@@ -63,87 +63,12 @@ def test_float_prediction_is_the_numpy_rk4(params: ModelParams) -> None:
     assert worst <= 1e-13
 
 
-class _OldFilter(StateEstimator):
-    """The update as it was: numpy prediction, ``solve`` for the innovation test, ``inv`` for the gain."""
-
-    def _propagate(self, t_s: float, commands: CommandHistory) -> None:
-        est = self._est
-        assert est is not None
-        dt = t_s - est.t_s
-        if dt <= 0.0:
-            return
-        psi, u, v = est.x[3], est.x[4], est.x[5]
-        c, s = math.cos(psi), math.sin(psi)
-        a = np.zeros((NX, NX))
-        a[0, 3], a[0, 4], a[0, 5] = -s * u - c * v, c, -s
-        a[1, 3], a[1, 4], a[1, 5] = c * u - s * v, s, c
-        a[2, 6] = a[3, 7] = 1.0
-        a[4:8, 4:8] = np.diag(self.params.s_diag)
-        phi = np.eye(NX) + dt * a + 0.5 * dt * dt * (a @ a)
-        est.x = _predict_numpy(est.x, est.t_s, t_s, commands, self.params)
-        est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
-        est.t_s = t_s
-
-    def update(self, z: np.ndarray, t_s: float, commands: CommandHistory) -> np.ndarray:  # type: ignore[override]
-        zz = np.asarray(z, float).reshape(NX)
-        if self._est is None:
-            self.reset(zz, t_s)
-            return self.x
-        if t_s < self._est.t_s:
-            return self.x
-        self._propagate(t_s, commands)
-        est = self._est
-        innov = zz - est.x
-        innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
-        s = est.p + self._r
-        if float(innov @ np.linalg.solve(s, innov)) > self.cfg.reset_innovation**2 * NX:
-            self.resets += 1
-            self.reset(zz, t_s)
-            return self.x
-        k = est.p @ np.linalg.inv(s)
-        est.x = est.x + k @ innov
-        est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        ikh = np.eye(NX) - k
-        est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T
-        return self.x
-
-
-@pytest.mark.parametrize("params", MODELS)
-def test_filter_and_tick_state_are_the_numpy_formulation(params: ModelParams) -> None:
-    """A 10 s flight of 100 Hz samples (noise, a yaw wrap, a 2 m jump that resets the filter) and
-    50 Hz commands: every filtered state and every tick's predicted state as before, to 1e-9."""
-    cfg = CompensationConfig(filter=True, predict=True, disturbance=False)  # the 8-state formulation
-    rng = np.random.default_rng(7)
-    new, old = DelayCompensator(params, cfg), DelayCompensator(params, cfg)
-    old.filter = _OldFilter(params, cfg)
-    x = np.array([0.0, 0.0, 1.5, 3.0, 0.3, 0.0, 0.1, 0.4])
-    worst, resets = 0.0, 0
-    for k in range(1000):
-        t = 0.01 * k
-        x = x + 0.01 * dynamics(x, np.array([0.4, 0.1, 0.0, 0.5]), params, np)
-        x[3] = math.remainder(float(x[3]), 2 * math.pi)
-        z = x + rng.normal(0, [0.01] * 4 + [0.02] * 4)
-        if k == 600:
-            z[0] += 2.0
-        new.observe(z, t)
-        old.observe(z, t)
-        if k % 2 == 0:
-            u = rng.uniform(-1, 1, 4)
-            new.command_sent(u, t + 0.002, 0.015)
-            old.command_sent(u, t + 0.002, 0.015)
-            (xa, la), (xb, lb) = (c.state_for_tick(t + 0.004, solve_s=0.001, link_latency_s=0.015)
-                                  for c in (new, old))
-            assert la == lb
-            worst = max(worst, float(np.max(np.abs(xa - xb) / (1.0 + np.abs(xb)))))
-        worst = max(worst, float(np.max(np.abs(new.filter.x - old.filter.x) / (1.0 + np.abs(old.filter.x)))))
-        resets = new.filter.resets
-    assert resets == old.filter.resets >= 1
-    assert worst <= 1e-9
-
-
 class _JosephFilter(StateEstimator):
     """The filter as it was before its closed forms: Φ = I + δA + δ²/2 A² from the n×n Jacobian
     by array operations, and both updates in the Joseph form with the gain from ``inv``."""
+
+    #: predict with the numpy RK4 (:func:`_predict_numpy`, the 8-state filter before issue 22)
+    numpy_prediction = False
 
     def _propagate(self, t_s: float, commands: CommandHistory) -> None:
         est = self._est
@@ -167,6 +92,8 @@ class _JosephFilter(StateEstimator):
             x8 = predict(est.x[:NX], est.t_s, t_s, commands, self.params,
                          input_disturbance=est.x[NX:NX + NU], drift_m_s=est.x[NX + NU:])
             est.x = np.concatenate([x8, est.x[NX:]])
+        elif self.numpy_prediction:
+            est.x = _predict_numpy(est.x, est.t_s, t_s, commands, self.params)
         else:
             est.x = predict(est.x, est.t_s, t_s, commands, self.params)
         est.p = phi @ est.p @ phi.T + np.diag(self._q * dt)
@@ -221,17 +148,31 @@ class _JosephFilter(StateEstimator):
         return self.x
 
 
-@pytest.mark.parametrize("disturbance", [False, True])
+class _NumpyFilter(_JosephFilter):
+    """The 8-state update as it was before issue 22: the Joseph form with numpy's RK4 prediction."""
+
+    numpy_prediction = True
+
+
+#: (reference filter, disturbance states, heading samples): the filter before issue 22 (8 states,
+#: position samples only), and the Joseph-form filter before the closed forms, with and without
+#: the disturbance states, position and heading samples
+REFERENCES = [(_NumpyFilter, False, False), (_JosephFilter, False, True), (_JosephFilter, True, True)]
+
+
+@pytest.mark.parametrize(("reference", "disturbance", "heading"), REFERENCES,
+                         ids=["numpy-rk4", "joseph", "joseph-disturbance"])
 @pytest.mark.parametrize("params", MODELS)
-def test_closed_form_updates_are_the_joseph_form_filter(params: ModelParams, disturbance: bool) -> None:
+def test_the_filter_and_tick_state_are_its_reference_formulation(
+        params: ModelParams, reference: type[_JosephFilter], disturbance: bool, heading: bool) -> None:
     """A 10 s flight of 100 Hz position samples, each followed 5 ms later by a heading sample
-    (noise, a yaw wrap, a 2 m jump that resets the filter, a heading outlier the gate ignores),
-    50 Hz commands: the filtered state, d and w, the covariance and every tick's state as the
-    Joseph-form filter gives them, to 1e-9 relative (the same posterior in exact arithmetic)."""
+    (``heading``; noise, a yaw wrap, a 2 m jump that resets the filter, a heading outlier the gate
+    ignores), 50 Hz commands: the filtered state, d and w, the covariance and every tick's state
+    as the reference filter gives them, to 1e-9 relative (the same posterior in exact arithmetic)."""
     cfg = CompensationConfig(filter=True, predict=True, disturbance=disturbance)
     rng = np.random.default_rng(7)
     new, old = DelayCompensator(params, cfg), DelayCompensator(params, cfg)
-    ref = _JosephFilter(params, cfg)
+    ref = reference(params, cfg)
     old.filter = ref
     x = np.array([0.0, 0.0, 1.5, 3.0, 0.3, 0.0, 0.1, 0.4])
     worst = worst_p = 0.0
@@ -247,7 +188,8 @@ def test_closed_form_updates_are_the_joseph_form_filter(params: ModelParams, dis
             zh[3] += 1.5  # beyond the heading gate: ignored by both
         for c in (new, old):
             c.observe(z, t)
-            c.observe_heading(zh, t + 0.005)
+            if heading:
+                c.observe_heading(zh, t + 0.005)
         if k % 2 == 0:
             u = rng.uniform(-1, 1, 4)
             for c in (new, old):
