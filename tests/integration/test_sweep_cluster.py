@@ -148,16 +148,22 @@ trials = 3
     assert best[0] == best[1]
 
 
+DRAWS = 8
+
+
 def test_interrupted_sweep_keeps_its_rows_and_resumes(tmp_path: Path) -> None:
+    """Ctrl-C after the third row: the rows so far are kept, a plain re-run refuses, ``--resume``
+    flies only the rest, and the result equals an uninterrupted sweep (8 draws of 3 s: enough
+    left after the third row for the signal to land mid-sweep; 20 of 6 s cost 139 s loaded)."""
     sweep = tmp_path / "long.toml"
-    sweep.write_text("""
+    sweep.write_text(f"""
 [sweep]
 base = "circle"
-draws = 20
+draws = {DRAWS}
 seed = 3
-duration_s = 6.0
+duration_s = 3.0
 [sweep.random]
-"truth.gain_factor" = { dist = "uniform", low = 0.7, high = 1.3 }
+"truth.gain_factor" = {{ dist = "uniform", low = 0.7, high = 1.3 }}
 """)
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "mavguide", "sweep", str(sweep), "--out", str(out),
@@ -177,7 +183,7 @@ duration_s = 6.0
     assert p.returncode == 130, stderr
     assert "interrupted" in stderr
     kept = read_rows(out)
-    assert 3 <= len(kept) < 20
+    assert 3 <= len(kept) < DRAWS
     assert (out / "rows.csv").exists()  # the outputs of what finished are written
     again = _mavguide("sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-plots")
     assert again.returncode == 2
@@ -185,13 +191,14 @@ duration_s = 6.0
     resumed = _mavguide("sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-plots", "--resume")
     assert resumed.returncode == 0, resumed.stderr
     rows = read_rows(out)
-    assert len(rows) == 20  # each run exactly once
-    assert {r["case"] for r in rows} == {f"circle-d{i:04d}" for i in range(20)}
+    assert len(rows) == DRAWS  # each run exactly once
+    assert {r["case"] for r in rows} == {f"circle-d{i:04d}" for i in range(DRAWS)}
     assert rows[: len(kept)] == kept  # what finished before Ctrl-C was not redone
     # the resumed sweep equals an uninterrupted one (two of its draws, in this process)
     from mavguide.app import sweep as sw
 
     spec = sw.load_sweep(sweep)
-    fresh = list(sw.InlineExecutor().run([t for t in sw.tasks_of(spec) if t.draw in (0, 19)]))
-    assert _comparable(fresh) == {k: v for k, v in _comparable(rows).items() if k[0] in ("circle-d0000",
-                                                                                          "circle-d0019")}
+    ends = (0, DRAWS - 1)
+    fresh = list(sw.InlineExecutor().run([t for t in sw.tasks_of(spec) if t.draw in ends]))
+    assert _comparable(fresh) == {k: v for k, v in _comparable(rows).items()
+                                  if k[0] in {f"circle-d{i:04d}" for i in ends}}
