@@ -4,8 +4,10 @@
   flight's own log directory gives the same numbers (the flight log is a normal daemon log);
 - a wind gust pushes the vehicle out of ``identify.box_m``: the excitation stops (zero velocity,
   hold), the daemon stops, the exit code and identify.json say why, ``--write-config`` is untouched;
-- SIGINT during the excitation: a clean stop and an "incomplete" report;
-- a pilot takeover (POSCTL) during the excitation ends the flight, incomplete, no model written.
+- SIGINT during the excitation: a clean stop and an "incomplete" report.
+
+A pilot takeover (POSCTL) during the excitation, a decision of the daemon's loop, flies on the
+virtual clock: tests/unit/test_identify_loop.py.
 """
 
 from __future__ import annotations
@@ -151,23 +153,3 @@ def test_sigint_stops_the_flight_cleanly(sim_factory: Callable[..., SimHandle], 
     # the last setpoint of the flight is the daemon's zero-velocity stop
     last = _setpoints(out / "flight.tlog")[-1][1]
     assert (last.vx, last.vy, last.vz, last.yaw_rate) == (0.0, 0.0, 0.0, 0.0)
-
-
-def test_pilot_takeover_ends_the_flight(sim_factory: Callable[..., SimHandle], tmp_path: Path) -> None:
-    """The pilot switches to POSCTL during the excitation: the daemon stops commanding (its own
-    failsafe) and the identification flight ends, incomplete, without writing a model."""
-    port = free_udp_port()
-    cfg = _truth()
-    cfg["sim"]["pilot_mode_events"] = [[8.0, "POSCTL"]]
-    sim_factory(config=cfg, udp=("127.0.0.1", port))
-    out = tmp_path / "flight"
-    vehicle = _daemon_cfg(tmp_path / "vehicle.toml")
-    before = vehicle.read_text()
-    proc = _identify(port, vehicle, out, "--axes", "y", "--write-config", str(vehicle))
-    text, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 2, text
-    assert "incomplete" in text
-    assert "takeover" in text
-    rep = json.loads((out / "identify.json").read_text())
-    assert rep["flight"]["aborted"] == "flight ended in phase takeover"
-    assert vehicle.read_text() == before

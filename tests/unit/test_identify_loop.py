@@ -5,6 +5,7 @@ hold), not on a progress callback reading the worker's object."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -12,6 +13,7 @@ from test_loop import ARMED, DT, PX4_OFFBOARD, Bench, config, setpoints
 
 from mavguide.app.identify import flight_config, flight_controllers, flight_outcome
 from mavguide.control.excitation import COMPLETE, Excitation
+from mavguide_sim.flight import VirtualFlight
 
 IDENT = {"axes": ["y"], "step_s": 0.5, "chirp_s": 1.0, "chirp_f0_hz": 0.5, "settle_s": 0.5, "climb_m": 0.0,
          "box_m": 1.0, "amplitude": [0.2, 0.2, 0.2, 0.2]}
@@ -81,3 +83,30 @@ def test_a_box_exit_holds_then_ends_the_flight_with_its_reason() -> None:
 def test_flight_outcomes_of_the_daemons_own_exits() -> None:
     assert flight_outcome("flight ended (takeover)") == "flight ended in phase takeover"
     assert flight_outcome("signal") == "daemon exit (signal)"
+
+
+def test_a_pilot_takeover_ends_the_identification_flight_on_the_virtual_clock(tmp_path: Path) -> None:
+    """The identification flight (its config, its two Excitation instances, ``--engage auto``,
+    exit 1 s after the end) through the one loop against the simulator hovering at 2.5 m; the
+    pilot switches to POSCTL at 8 s, during the excitation: the daemon stops commanding at once
+    and the flight ends as a takeover, incomplete (``flight_outcome``).  Moved from
+    tests/integration/test_identify_flight.py; the real-UDP ``mavguide identify`` there keeps the
+    identification, the box exit (its exit code, report and untouched --write-config) and SIGINT."""
+    cfg = config(identify={"axes": ["y"], "step_s": 1.2, "chirp_s": 4.0, "chirp_f0_hz": 0.3, "settle_s": 0.5,
+                           "climb_m": 0.0},
+                 model={"gain": [1.25, 0.8, 1.4, 0.9], "tau_s": [0.65, 0.4, 0.3, 0.25]},
+                 truth={"gain_factor": 1.0, "tau_s": [0.65, 0.4, 0.3, 0.25], "seed": 4,
+                        "initial_state": [0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.0],
+                        "noise": {"pos_m": 0.02, "vel_m_s": 0.03, "yaw_rad": 0.005, "yaw_rate_rad_s": 0.02}},
+                 sim={"start_on_ground": False, "auto_disarm_s": 0.0, "pilot_mode_events": [[8.0, "POSCTL"]]})
+    fcfg = flight_config(cfg)
+    worker, fallback = flight_controllers(fcfg)
+    res = VirtualFlight(fcfg, controller=worker, fallback_controller=fallback, out_dir=tmp_path,
+                        exit_after_finish_s=1.0, label="identify", keep_truth=False).run()
+    assert flight_outcome(res.exit_reason) == "flight ended in phase takeover"
+    assert "pilot takeover" in res.summary["failsafe_reason"]
+    guided = [r for r in res.records if r.action == "guide"]
+    assert guided, "the excitation never started"
+    assert max(r.t_wall_s for r in guided) < 8.0 + 0.5  # commanding stopped at the takeover
+    assert res.virtual_s < 8.0 + 2.0  # and the flight ended, long before the schedule's end
+    assert Excitation(fcfg).duration_s + guided[0].t_wall_s > 10.0
