@@ -120,6 +120,12 @@ def fly(tmp_path: Path, over: dict[str, Any], autopilot: str = "px4", *,
     return res, tlog_messages(tmp_path)
 
 
+def assert_same_logs(a: Path, b: Path, names: tuple[str, ...] = ("guidance.csv",)) -> None:
+    """The files ``names`` of two flights' log directories are identical, byte for byte."""
+    for name in names:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), f"{name}: {a} and {b} differ"
+
+
 def max_speed(truth: list[TruthRow], t0: float, t1: float) -> float:
     """Largest true horizontal speed (m/s) in [t0, t1] of simulator time, over 0.1 s."""
     rows = [r for r in truth if t0 <= r.t_s <= t1]

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from sim_pair import FLIGHT_BASE, assert_same_logs, merged
 
 from mavguide import config
 from mavguide.config import RunConfig, solve_timing
@@ -20,24 +21,17 @@ from mavguide_sim.scenarios import run_config, summarize
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
-#: a short circle from the engage point, PX4 auto engage from the ground (the daemon tests' shape)
-BASE: dict[str, Any] = {
-    "controller": {"dt_s": 0.1, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
-    "compensation": {"filter": False, "predict": False},
-    "horizon": {"adaptive": True, "n_min": 3, "n_max": 12, "delta_n": 1, "omega": 0.5},
-    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                  "speed": 0.3, "origin": "engage", "duration_s": 4.0},
-    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
-    "sim": {"auto_disarm_s": 0.0, "uplink_delay_s": 0.02, "downlink_delay_s": 0.02,
-            "uplink_jitter_s": 0.005, "downlink_jitter_s": 0.005, "downlink_loss": 0.05, "seed": 3},
-}
+#: the integration tests' circle (sim_pair.FLIGHT_BASE), 4 s, N up to 12, over a lossy jittery link
+#: and with the simulator's default EKF error
+BASE: dict[str, Any] = merged(FLIGHT_BASE, {
+    "horizon": {"n_max": 12}, "reference": {"duration_s": 4.0},
+    "sim": {"uplink_delay_s": 0.02, "downlink_delay_s": 0.02, "uplink_jitter_s": 0.005,
+            "downlink_jitter_s": 0.005, "downlink_loss": 0.05, "seed": 3}})
+del BASE["sim"]["ekf_noise_pos_m"]
 
 
 def _cfg(**over: dict[str, Any]) -> config.Config:
-    data = {k: dict(v) for k, v in BASE.items()}
-    for k, v in over.items():
-        data.setdefault(k, {}).update(v)
-    return config.from_dict(data)
+    return config.from_dict(merged(BASE, over))
 
 
 def test_deadlines_skip_late_ticks_never_bunch() -> None:
@@ -60,8 +54,7 @@ def test_a_modelled_solve_time_flies_bit_for_bit_the_same(tmp_path: Path, mode: 
     b = VirtualFlight(cfg, out_dir=tmp_path / "b").run()
     assert a.exit_reason == b.exit_reason == "flight finished"
     assert a.run["steps"] > 30  # it engaged and guided
-    for name in ("guidance.csv", "flight.tlog", "truth.csv"):
-        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    assert_same_logs(tmp_path / "a", tmp_path / "b", ("guidance.csv", "flight.tlog", "truth.csv"))
     waits = [r.solve_wait_ms for r in a.records if r.action == "guide" and math.isfinite(r.solve_wait_ms)]
     if mode == "fixed":
         assert all(w == pytest.approx(5.0) for w in waits)
@@ -117,9 +110,8 @@ def test_cached_guidance_flies_exactly_like_a_fresh_one(tmp_path: Path) -> None:
     run_config(cfg, run, 4.0, cache=cache, out_dir=tmp_path / "again")
     run_config(cfg, run, 4.0, out_dir=tmp_path / "fresh")
     assert len(cache) == 1
-    first = (tmp_path / "first" / "guidance.csv").read_bytes()
-    assert (tmp_path / "again" / "guidance.csv").read_bytes() == first
-    assert (tmp_path / "fresh" / "guidance.csv").read_bytes() == first
+    assert_same_logs(tmp_path / "first", tmp_path / "again")
+    assert_same_logs(tmp_path / "first", tmp_path / "fresh")
 
 
 def test_a_scenario_and_a_sweep_draw_fly_the_same_guidance_csv(tmp_path: Path) -> None:
@@ -155,7 +147,7 @@ run = { controller = "nmpc" }
     summary = run_loaded(one, tmp_path / "scenario", plots=False)
     assert summary["runs"][0]["rmse_pos_m"] == row["rmse_pos_m"]
     folder = next(p for p in (tmp_path / "scenario").iterdir() if p.is_dir())
-    assert (folder / "guidance.csv").read_bytes() == (tmp_path / "sweep" / "guidance.csv").read_bytes()
+    assert_same_logs(folder, tmp_path / "sweep")
 
 
 def test_flight_summary_is_the_recorders_of_its_records(tmp_path: Path) -> None:
