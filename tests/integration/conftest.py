@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from gcs_streams import request_gcs_streams
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.signing import enable_signing
@@ -390,26 +391,6 @@ def start_sim(
         handle.stop()
         raise
     return handle
-
-
-def request_gcs_streams(client: MavClient, system_id: int, config: Mapping[str, Any]) -> None:
-    """What a ground station asks an ArduCopter for on connect.
-
-    REQUEST_DATA_STREAM (MAVProxy sends one for MAV_DATA_STREAM_ALL at its stream rate,
-    ``mavproxy.py`` ``set_stream_rates``), here per stream group at the rates the simulator's
-    PX4 flavour streams at unasked (position ``sim.local_position_rate_hz``, attitude
-    ``sim.attitude_rate_hz``, status 2 Hz); EXTENDED_SYS_STATE, in no stream group, with
-    SET_MESSAGE_INTERVAL (QGroundControl does since its PR #12567).
-    """
-    sim = dict(config.get("sim", {}))
-    groups = ((mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS, 2), (mavlink2.MAV_DATA_STREAM_EXTRA3, 2),
-              (mavlink2.MAV_DATA_STREAM_POSITION, round(sim.get("local_position_rate_hz", 30.0))),
-              (mavlink2.MAV_DATA_STREAM_EXTRA1, round(sim.get("attitude_rate_hz", 50.0))))
-    for stream_id, hz in groups:
-        client.send(mavlink2.MAVLink_request_data_stream_message(system_id, 1, stream_id, hz, 1))
-    ack = client.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
-                              float(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE), 5e5)
-    assert ack.result == mavlink2.MAV_RESULT_ACCEPTED, ack
 
 
 @pytest.fixture

@@ -1,24 +1,23 @@
-"""Signs and frames end to end over UDP: what a setpoint makes the simulated vehicle do, seen
-both on the wire (LOCAL_POSITION_NED, ATTITUDE; NED/FRD) and in the truth log (ENU/FLU)."""
+"""Signs and frames end to end through the simulator's bytes: what a setpoint makes the simulated
+vehicle do, seen both on the wire (LOCAL_POSITION_NED, ATTITUDE; NED/FRD, as a ground station
+decodes them) and in the truth rows (ENU/FLU).  Moved from tests/integration/test_sim_frames.py
+onto the virtual clock (tests/unit/virtual_sim.py: the server's link model and routing, no
+socket): the same assertions; the simulator over real UDP keeps its smoke in
+tests/integration/test_sim_protocol.py."""
 
 from __future__ import annotations
 
-import csv
 import math
 
 import pytest
+from virtual_sim import VirtualSim, hover_config, truth_rows
 
 from mavguide.link.codec import mavlink2 as m
 
 
-def truth_rows(path) -> list[dict[str, float]]:
-    with open(path, newline="") as fh:
-        return [{k: (float(v) if k != "mode" else v) for k, v in row.items()} for row in csv.DictReader(fh)]
-
-
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_body_forward_facing_east_moves_east(sim_factory, hover, autopilot):
-    sim = sim_factory(autopilot=autopilot, config=hover(z_m=2.0, yaw_enu_rad=0.0), log=True)
+def test_body_forward_facing_east_moves_east(autopilot: str) -> None:
+    sim = VirtualSim(hover_config(z_m=2.0, yaw_enu_rad=0.0), autopilot=autopilot)
     c = sim.client
     att = c.latest("ATTITUDE")
     assert att.yaw == pytest.approx(math.pi / 2, abs=1e-6)  # facing east, NED yaw
@@ -34,15 +33,15 @@ def test_body_forward_facing_east_moves_east(sim_factory, hover, autopilot):
     assert abs(after.x - before.x) < 0.1
     assert after.z == pytest.approx(before.z, abs=0.05)
     sim.stop()
-    rows = truth_rows(sim.log_path)
+    rows = truth_rows(sim)
     assert rows[-1]["x_m"] - rows[0]["x_m"] > 1.5  # ENU x = east
     assert abs(rows[-1]["y_m"]) < 0.1
     assert max(r["u_m_s"] for r in rows) > 0.9  # body forward velocity
 
 
-def test_body_frame_follows_the_vehicle_heading(sim_factory, hover):
+def test_body_frame_follows_the_vehicle_heading() -> None:
     # facing north-west (ψ_ENU = 3π/4): body forward goes north-west, body right goes north-east
-    sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, yaw_enu_rad=3 * math.pi / 4))
+    sim = VirtualSim(hover_config(z_m=2.0, yaw_enu_rad=3 * math.pi / 4), autopilot="px4")
     c = sim.client
     c.stream_setpoints(0.2, 0.0, 1.0, 0.0, 0.0)
     assert c.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
@@ -55,8 +54,8 @@ def test_body_frame_follows_the_vehicle_heading(sim_factory, hover):
     assert dn == pytest.approx(de, rel=0.1)
 
 
-def test_positive_ned_yaw_rate_turns_clockwise(sim_factory, hover):
-    sim = sim_factory(autopilot="px4", config=hover(z_m=2.0, yaw_enu_rad=0.0), log=True)
+def test_positive_ned_yaw_rate_turns_clockwise() -> None:
+    sim = VirtualSim(hover_config(z_m=2.0, yaw_enu_rad=0.0), autopilot="px4")
     c = sim.client
     c.stream_setpoints(0.2, 0.0, 0.0, 0.0, 0.5)
     assert c.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
@@ -66,14 +65,14 @@ def test_positive_ned_yaw_rate_turns_clockwise(sim_factory, hover):
     assert att.yaw - yaw0 > 0.4  # yaw (0 = north, + toward east) grows
     assert att.yawspeed > 0.4  # FRD body rate, same sign
     sim.stop()
-    rows = truth_rows(sim.log_path)
+    rows = truth_rows(sim)
     assert rows[-1]["psi_rad"] < -0.4  # ENU ψ (counter-clockwise) falls
     assert min(r["r_rad_s"] for r in rows) < -0.4
 
 
-def test_local_ned_velocity_is_inertial(sim_factory, hover):
+def test_local_ned_velocity_is_inertial() -> None:
     # facing east; LOCAL_NED north 1 m/s must go north regardless of heading
-    sim = sim_factory(autopilot="ardupilot", config=hover(z_m=2.0, yaw_enu_rad=0.0))
+    sim = VirtualSim(hover_config(z_m=2.0, yaw_enu_rad=0.0), autopilot="ardupilot")
     c = sim.client
     assert c.set_mode_ardupilot(4).result == m.MAV_RESULT_ACCEPTED
     before = c.latest("LOCAL_POSITION_NED", 0.1)
