@@ -61,8 +61,8 @@ class VirtualSim:
         self._boot_seen = self.sim.boot_count
         self.client = c = self.new_client()
         c.heartbeat()
-        c.send(mavlink2.MAVLink_command_long_message(system_id, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE,
-                                                     0, 0, 0, 0, 0, 0, 0, 0))
+        c.target_system = system_id
+        c.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, 0)  # its ACK, then the heartbeat asked for
         c.wait_for("HEARTBEAT", lambda hb: (hb.get_srcSystem(), hb.get_srcComponent()) == (system_id, 1), 5.0)
         if autopilot == "ardupilot" and gcs_streams:
             request_gcs_streams(c, system_id, config or {})
