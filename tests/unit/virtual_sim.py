@@ -159,6 +159,10 @@ class VirtualClient:
         t, data = self.inbox.pop(0)
         return [(t, m) for m in self.codec.feed(data)]
 
+    def drain(self) -> None:
+        """Drop whatever has arrived (no time passes)."""
+        self.inbox.clear()
+
     def collect(self, duration_s: float, types: Iterable[str] | None = None) -> list[tuple[float, Msg]]:
         want = set(types) if types is not None else None
         end = self.vs.t + duration_s
