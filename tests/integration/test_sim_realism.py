@@ -3,7 +3,7 @@
 
 Link latency in TIMESYNC, ArduPilot stream resets, PX4 and ArduCopter indoors, estimator resets,
 reboots and the hidden truth vehicle fly on the virtual clock through the same server logic:
-tests/unit/test_sim_realism.py."""
+tests/unit/test_sim_realism_virtual.py."""
 
 from __future__ import annotations
 
