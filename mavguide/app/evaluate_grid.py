@@ -7,7 +7,8 @@ the same filtered, delay-compensated state) and ``paper`` (the paper's settings)
 (:func:`judge`) is
 
 - **RMSE**: the true position RMSE (second half: ``rmse_true_pos_m``, the simulator's truth
-  against the reference each tick flew) ≤ max(0.3 x LBSC's, 1.2 x the estimator-error floor).
+  against the reference each tick logged, both at the instant its measured state describes)
+  ≤ max(0.3 x LBSC's, 1.2 x the estimator-error floor).
   The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS distance between the
   measured position each tick flew from and the truth at the instant it describes, over the same
   second half.
@@ -93,8 +94,8 @@ def _num(row: Mapping[str, Any] | None, key: str) -> float:
 
 def _rmse(row: Mapping[str, Any] | None) -> float:
     """The true position RMSE of a row (``rmse_true_pos_m``: the truth against the reference each
-    tick flew), else the recorded one (``rmse_pos_m``: the measured position) when a row has no
-    truth (m)."""
+    tick logged, at the instant its measured state describes), else the recorded one
+    (``rmse_pos_m``: the measured position) when a row has no truth (m)."""
     true = _num(row, "rmse_true_pos_m")
     return true if math.isfinite(true) else _num(row, "rmse_pos_m")
 
