@@ -58,6 +58,16 @@ FLIGHT_BASE: dict[str, Any] = {
 }
 
 
+#: a sweep's two compared variants, NMPC (the base config's law) and LBSC (h(x) alone), as TOML
+#: ``[[sweep.variants]]`` tables (a sweep file appends its own after them)
+NMPC_LBSC_VARIANTS = """[[sweep.variants]]
+name = "NMPC"
+[[sweep.variants]]
+name = "LBSC"
+run = { controller = "lbsc" }
+"""
+
+
 def merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     """Section-wise merge of two config dicts (``over`` wins)."""
     data = {k: dict(v) for k, v in base.items()}

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import pytest
+from sim_pair import NMPC_LBSC_VARIANTS
 
 from mavguide.app import evaluate
 from mavguide.app.evaluate_grid import cells, judge, split
@@ -68,7 +69,7 @@ def test_a_small_grid_through_the_sweep_into_its_report(tmp_path: Path) -> None:
     """Two cells (no link, 60 ms each way) of a 1 m circle at 0.5 m/s, 6 s, the three variants
     through the sweep's runner; each cell's numbers are its rows' and the report is written."""
     sweep = tmp_path / "mini.toml"
-    sweep.write_text("""
+    sweep.write_text(("""
 [sweep]
 name = "mini"
 base = "default"
@@ -80,15 +81,10 @@ seed = 3
 [sweep.grid]
 "reference" = [{ CIRCLE }]
 "sim" = [{ LINK0 }, { LINK60 }]
-[[sweep.variants]]
-name = "NMPC"
-[[sweep.variants]]
-name = "LBSC"
-run = { controller = "lbsc" }
-[[sweep.variants]]
+""" + NMPC_LBSC_VARIANTS + """[[sweep.variants]]
 name = "paper"
 set = { PAPER }
-""".replace("CIRCLE", 'path = "circle", center_m = [-1.0, 0.0, 1.5], radius_m = [1.0, 1.0], speed = 0.5, '
+""").replace("CIRCLE", 'path = "circle", center_m = [-1.0, 0.0, 1.5], radius_m = [1.0, 1.0], speed = 0.5, '
             'duration_s = 6.0, origin = "absolute"')
        .replace("LINK0", LINK.format(d=0.0)).replace("LINK60", LINK.format(d=0.06))
        .replace("PAPER", '"controller.r_rate_diag" = [0.0, 0.0, 0.0, 0.0], "compensation.filter" = false, '

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sim_pair import NMPC_LBSC_VARIANTS
 
 from mavguide import config
 from mavguide.app import sweep as sw
@@ -127,12 +128,7 @@ seed = 11
 duration_s = 25.0
 [sweep.random]
 "truth.gain_factor" = { dist = "uniform", low = 1.2, high = 1.4 }
-[[sweep.variants]]
-name = "NMPC"
-[[sweep.variants]]
-name = "LBSC"
-run = { controller = "lbsc" }
-[[sweep.variants]]
+""" + NMPC_LBSC_VARIANTS + """[[sweep.variants]]
 name = "broken"
 set = { "controller.alpha1" = -1.0 }
 """)
