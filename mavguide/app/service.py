@@ -39,6 +39,7 @@ import queue
 import resource
 import select
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -237,12 +238,38 @@ class _Shutdown(Exception):
 _JobDone = tuple[StepResult | None, float, str]
 
 
+#: datagrams read per wake-up after the one asyncio hands over, while more are queued (bounded, so
+#: a flood cannot starve the timers)
+DRAIN_MAX = 16
+#: the largest datagram read (asyncio's datagram transport reads this much too)
+_MAX_DATAGRAM = 256 * 1024
+
+
 class _Protocol(asyncio.DatagramProtocol):
+    """The UDP socket's events to the service.  After each datagram asyncio hands over, the
+    datagrams already queued in the socket (up to :data:`DRAIN_MAX`) are read in the same
+    event-loop iteration, in their order: LOCAL_POSITION_NED and ATTITUDE often arrive back to
+    back, and an event-loop iteration per datagram cost more than the datagram's own work
+    (``benchmarks/asyncio_floor.py``)."""
+
     def __init__(self, svc: _Service) -> None:
         self.svc = svc
+        self.sock: socket.socket | None = None  # a dup of the transport's socket (set by serve)
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
         self.svc.on_datagram(data, addr)
+        sock = self.sock
+        if sock is None:
+            return
+        for _ in range(DRAIN_MAX):
+            try:
+                data, addr = sock.recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # as asyncio's transport: to error_received, not fatal
+                self.error_received(exc)
+                return
+            self.svc.on_datagram(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # e.g. ICMP port unreachable while the vehicle is not up yet: not fatal
@@ -623,6 +650,19 @@ class _Service:
                      run.get("rmse_pos_m"))
 
 
+async def _open_udp(svc: _Service, listen: Address) -> tuple[asyncio.DatagramTransport, socket.socket]:
+    """Bind the daemon's UDP socket on ``listen`` for ``svc`` (its transport; the socket's
+    events to :class:`_Protocol`), and a duplicate of the socket, non-blocking, that the protocol
+    drains queued datagrams from (close it after the transport).  Raises OSError."""
+    loop = asyncio.get_running_loop()
+    transport, protocol = await loop.create_datagram_endpoint(lambda: _Protocol(svc), local_addr=listen)
+    svc.transport = transport
+    drain: socket.socket = transport.get_extra_info("socket").dup()  # the same socket, readable here
+    drain.setblocking(False)
+    protocol.sock = drain
+    return transport, drain
+
+
 async def serve(cfg: Config, opts: ServiceOptions, *,
                 progress: Callable[[TickStatus], None] | None = None,
                 stop_event: asyncio.Event | None = None,
@@ -644,6 +684,7 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
     svc = _Service(cfg, opts, progress, clock, controller, fallback_controller)
     stop = stop_event or asyncio.Event()
     transport: asyncio.DatagramTransport | None = None
+    drain: socket.socket | None = None
     if opts.serial is not None:
         svc.serial = _open_serial(*opts.serial, svc)
         loop.add_reader(svc.serial.fileno(), svc.on_serial_readable)
@@ -651,11 +692,10 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
                  *opts.serial, opts.engage, svc.dt_s * 1e3, svc.loop.wait_s * 1e3)
     else:
         try:
-            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(svc), local_addr=opts.listen)
+            transport, drain = await _open_udp(svc, opts.listen)
         except OSError as exc:
             svc.executor.shutdown(wait=False)
             raise LinkError(f"cannot bind UDP {opts.listen[0]}:{opts.listen[1]}: {exc}") from exc
-        svc.transport = transport
         log.info("listening on udp %s:%d%s; engage %s; δ = %.0f ms, solve cap %.0f ms",
                  *opts.listen, f", sending to {opts.udp_out[0]}:{opts.udp_out[1]}" if opts.udp_out else "",
                  opts.engage, svc.dt_s * 1e3, svc.loop.wait_s * 1e3)
@@ -686,6 +726,8 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
         svc.stop(reason)
         if transport is not None:
             transport.close()
+        if drain is not None:
+            drain.close()
         if svc.serial is not None:
             loop.remove_reader(svc.serial.fileno())
             if svc._writer_on:
