@@ -677,13 +677,14 @@ class SimConfig:
         "return", "PX4 NAV_RCL_ACT (0 disabled, 1 Hold, 2 Return, 3 Land); Hold/Return fall through to Land "
         "without a global position"
     )
+    # PX4's defaults: COM_SPOOLUP_TIME 1.0 (src/modules/commander/commander_params.c), MPC_TKO_RAMP_T
+    # 3.0 (src/modules/mc_pos_control/multicopter_takeoff_land_params.yaml)
     spoolup_time_s: float = _r(
-        0.0, "PX4 COM_SPOOLUP_TIME: no thrust this long after arming (s); PX4's default is 1.0",
-        ge=0.0, le=30.0,
+        1.0, "PX4 COM_SPOOLUP_TIME: no thrust this long after arming (s); 0 = none", ge=0.0, le=30.0,
     )
     takeoff_ramp_s: float = _r(
-        0.0, "PX4 MPC_TKO_RAMP_T: climb-rate limit ramp of a takeoff, from -g/MPC_Z_VEL_P_ACC (s); 0 = none; "
-        "PX4's default is 3.0", ge=0.0, le=30.0,
+        3.0, "PX4 MPC_TKO_RAMP_T: climb-rate limit ramp of a takeoff, from -g/MPC_Z_VEL_P_ACC (s); 0 = none",
+        ge=0.0, le=30.0,
     )
     takeoff_tilt_max_deg: float = _r(
         12.0, "PX4 MPC_TILTMAX_LND: tilt limit until the takeoff ramp ends (deg)", gt=0.0, le=90.0
