@@ -12,7 +12,11 @@
   says it is on the ground (EXTENDED_SYS_STATE).
 - Auto engage, ArduCopter: GUIDED, arm, MAV_CMD_NAV_TAKEOFF, climb to 90 % of
   ``takeoff_alt_m``; no velocity targets meanwhile (a target ends a takeoff: ``mode_guided.cpp``
-  ``set_velaccel``).
+  ``set_velaccel``; on the ground ``velaccel_control_run`` ignores them).  Then, in the air, the
+  PX4 climb's end (:class:`~mavguide.link.takeoff.TakeoffClimb` from the takeoff's ground point):
+  velocity targets finish the climb, settle and turn to the path's heading, and the path starts
+  once the vehicle is airborne and following; it used to start at 90 % of the climb, still moving
+  and off the path's heading (the first second of the path at u_max).
 - ``origin = "absolute"``: guidance refuses to engage farther than ``max_start_distance_m`` from
   the path's start S(0) (:meth:`EngageSequence.refusal`).
 - Bounded: a mode, arm or takeoff request sent ``attempts`` times without the vehicle doing it
@@ -138,14 +142,21 @@ class EngageSequence:
             return True
         return self.landed_state in (mavlink2.MAV_LANDED_STATE_ON_GROUND, mavlink2.MAV_LANDED_STATE_TAKEOFF)
 
-    def takeoff_step(self, x: NDArray[np.float64], now_s: float, engage: str) -> EngageStep:
+    def takeoff_step(self, x: NDArray[np.float64], now_s: float, engage: str,
+                     ground_z_m: float | None = None) -> EngageStep:
         """PX4 takeoff from OFFBOARD at ``now_s`` (s) with the fresh state ``x`` (8,) ENU/FLU: the
-        climb command while climbing, ``engage`` (with why) once airborne and following."""
+        climb command while climbing, ``engage`` (with why) once airborne and following;
+        ``ground_z_m``: ArduCopter after its NAV_TAKEOFF, the climb's end from that ground point."""
         if self.climb is None:
             self.climb = TakeoffClimb(self.takeoff_alt_m, self.takeoff_speed_m_s, self.takeoff_timeout_s,
-                                      yaw_target_rad=self.start_yaw_rad)
-            self._emit("info", f"PX4 takeoff: climbing {self.takeoff_alt_m:g} m in OFFBOARD (up to "
-                               f"{self.takeoff_speed_m_s:g} m/s) before the path starts")
+                                      yaw_target_rad=self.start_yaw_rad, ground_z_m=ground_z_m)
+            if ground_z_m is None:
+                self._emit("info", f"PX4 takeoff: climbing {self.takeoff_alt_m:g} m in OFFBOARD (up to "
+                                   f"{self.takeoff_speed_m_s:g} m/s) before the path starts")
+            else:
+                self._emit("info", f"GUIDED takeoff in the air at {float(x[2]) - ground_z_m:.2f} m: velocity "
+                                   f"targets finish the {self.takeoff_alt_m:g} m climb, settle and turn to "
+                                   "the path's heading before the path starts")
         st = self.climb.step(now_s, x, self.landed_state)
         if st.refuse:
             return EngageStep(hold=True, owns_mode=True, refuse=st.refuse)
@@ -193,10 +204,10 @@ class EngageSequence:
             why = self._want("arm", arm_request(True), now_s, retry, out)
             return EngageStep(hold=False, owns_mode=True, refuse=why)
         climb_m = float(x[2]) - self._ground_z_m
-        if climb_m < 0.9 * self.takeoff_alt_m or not self.airborne(v):
+        if self.climb is None and (climb_m < 0.9 * self.takeoff_alt_m or not self.airborne(v)):
             why = self._want("takeoff", takeoff_request(self.takeoff_alt_m), now_s, retry, out, grace_s=10.0)
             return EngageStep(hold=False, owns_mode=True, refuse=why)
-        return EngageStep(hold=False, engage=f"GUIDED at {climb_m:.2f} m after takeoff", owns_mode=True)
+        return self.takeoff_step(x, now_s, "GUIDED after takeoff", ground_z_m=self._ground_z_m)
 
     def _want(self, key: str, req: CommandRequest, now_s: float, retry: CommandRetry,
               out: list[CommandRequest], grace_s: float | None = None) -> str:

@@ -25,6 +25,12 @@ The path's reference time starts then, from a hover on the path's heading, so th
 to catch up: no reference that ran on during the spool-up, no yaw error to turn out at u_max.  Not done
 within ``timeout_s`` of the first climb setpoint: a refusal naming what was missing.
 
+ArduCopter takes the same climb's last part: velocity targets are ignored while landed
+(``ArduCopter/mode_guided.cpp`` ``ModeGuided::velaccel_control_run``: ``is_disarmed_or_landed()`` ->
+``make_safe_ground_handling``), so it lifts off with MAV_CMD_NAV_TAKEOFF; once in the air at 90 % of
+the altitude a velocity target (which ends the takeoff: ``set_velaccel``) finishes the climb from
+the takeoff's ground point (``ground_z_m``), settles and turns to the path's heading the same way.
+
 Frames: ENU / FLU (z up), SI units; time ``now_s`` is an argument.
 """
 
@@ -91,16 +97,19 @@ class TakeoffClimb:
         Refuse when not airborne and following this long after the first climb setpoint (s).
     yaw_target_rad
         The heading to turn to meanwhile (rad, ENU, CCW from east); None: hold the heading.
+    ground_z_m
+        z (m, ENU) ``alt_m`` counts from; None: where the vehicle is at the first step (ArduCopter
+        gives the NAV_TAKEOFF's ground point).
     """
 
     def __init__(self, alt_m: float, speed_m_s: float, timeout_s: float,
-                 yaw_target_rad: float | None = None) -> None:
+                 yaw_target_rad: float | None = None, ground_z_m: float | None = None) -> None:
         if not (alt_m > 0 and speed_m_s > 0 and timeout_s > 0):
             raise ValueError("takeoff climb: alt_m, speed_m_s and timeout_s must be > 0")
         self.alt_m, self.speed_m_s, self.timeout_s = float(alt_m), float(speed_m_s), float(timeout_s)
         self.yaw_target_rad = None if yaw_target_rad is None else float(yaw_target_rad)
         self.started_s: float | None = None
-        self.ground_z_m = math.nan
+        self.ground_z_m = math.nan if ground_z_m is None else float(ground_z_m)
         self.climbed_m = 0.0
         self._following_since_s: float | None = None
         self._last_u = np.zeros(4)
@@ -133,7 +142,8 @@ class TakeoffClimb:
         MAV_LANDED_STATE (None: it sends none)."""
         if self.started_s is None:
             self.started_s = float(now_s)
-            self.ground_z_m = float(x[2])
+            if math.isnan(self.ground_z_m):
+                self.ground_z_m = float(x[2])
         self.climbed_m = float(x[2]) - self.ground_z_m
         u_prev = self._last_u
         in_air = landed_state is None or landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR

@@ -560,7 +560,17 @@ def test_auto_engage_arducopter_guided_arm_takeoff_then_guides() -> None:
     veh.telemetry(0.4, pos=(0.0, 0.0, -0.95))
     _ext_sys_state(veh, mavlink2.MAV_LANDED_STATE_IN_AIR, 0.4)
     plan = comp.tick(0.4)
+    # in the air at 90 %: velocity targets (ArduCopter takes them in the air) finish the climb
+    assert plan.action is Action.CLIMB
+    assert plan.command is not None
+    assert plan.command[2] == pytest.approx(1.5 * 0.05)  # the last 5 cm, up
+    t = 0.4
+    while plan.action is Action.CLIMB:  # hovering at 1 m, following: the path starts after 0.5 s
+        t = round(t + 0.1, 3)
+        veh.telemetry(t, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0), yawspeed=0.0)
+        plan = comp.tick(t)
     assert plan.action is Action.GUIDE
+    assert t == pytest.approx(1.0)  # airborne and following from 0.5 s, for SETTLE_S
     assert plan.t_ref_s == 0.0
 
 

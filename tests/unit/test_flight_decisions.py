@@ -195,3 +195,23 @@ def test_bursty_loss_holds_in_long_bursts_resumes_and_never_guides_on_stale_stat
     assert caplog.text.count("zero velocity") >= 2
     assert "guidance resumes" in caplog.text
     assert "stopped sending setpoints" not in caplog.text
+
+
+def test_arducopter_auto_engage_climbs_settles_and_turns_before_the_path(tmp_path: Path) -> None:
+    """ArduCopter ignores velocity targets on the ground (mode_guided.cpp velaccel_control_run):
+    NAV_TAKEOFF lifts it; in the air at 90 % velocity targets finish the climb, settle it and turn
+    it to the path's heading, and the path starts from that hover (it used to start at 90 % of
+    the climb, still moving, and turn out the heading error at u_max: |u_ψ| = 1 rad/s for 1 s)."""
+    res, seen = _fly(tmp_path, {"reference": {"duration_s": 6.0}}, "ardupilot", max_time_s=16.0)
+    guided = [r for r in res.records if r.action == "guide"]
+    assert guided, res.summary.get("failsafe_reason")
+    first = guided[0]
+    in_air = next(s.t for s in _of(seen, "EXTENDED_SYS_STATE", sent=False)
+                  if s.msg.landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR)
+    sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert sps
+    assert sps[0].t >= in_air  # no velocity target before it was in the air (it would end the takeoff)
+    x = first.x  # the state the path starts from: a hover on the path's heading
+    heading_error = abs(math.remainder(float(x[3] - first.x_ref[3]), 2 * math.pi))
+    assert heading_error <= 0.1 + 0.05, heading_error  # YAW_TOLERANCE_RAD, and the path's first tick
+    assert float(np.max(np.abs(x[4:7]))) <= 0.15  # VEL_TOLERANCE_M_S
