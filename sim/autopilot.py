@@ -218,6 +218,8 @@ class Autopilot:
         self.schedule = StreamSchedule(cfg, now, saved_sr_hz)
         if self.flavour == "ardupilot":  # AP_Vehicle::setup, every boot
             self._statustext("ArduPilot Ready", mavlink2.MAV_SEVERITY_INFO)
+            if self.ekf_origin_set:  # with GPS: the EKF origin and home are set at once here
+                self._home_set(now)
         #: the serial line's transmit side (``sim.baud`` > 0; set by the simulation): PX4 scales its
         #: streams to baud / 20, ArduPilot defers a message until it fits (:mod:`mavguide_sim.bandwidth`)
         self.tx: SerialTx | None = None
@@ -309,6 +311,7 @@ class Autopilot:
                 if not self.ekf_origin_set:
                     self.ekf_origin_set = True
                     self._statustext("EKF3 origin set", mavlink2.MAV_SEVERITY_INFO)
+                    self._home_set(now)  # Copter::update_home_from_EKF: home once the origin is there
             return self._drain()
         return []
 
@@ -483,6 +486,10 @@ class Autopilot:
                     self._statustext("Arming denied: Resolve system health failures first",
                                      mavlink2.MAV_SEVERITY_CRITICAL)
                     return _TEMP_REJECTED
+            if self.flavour == "ardupilot" and self.on_ground() and self.ekf_origin_set:
+                # AP_Arming_Copter::arm: home to where it arms (set_home_to_current_location)
+                self.home_enu_m = np.array([self._x[0], self._x[1], self.ground_z_enu_m])
+                self._home_set(now)
             self.armed = True
             self._ground_since = now if self.on_ground() else None
             self._armed_s = now
@@ -668,6 +675,14 @@ class Autopilot:
             msg = mavlink2.MAVLink_statustext_message(severity, raw[i:i + 50], tid, seq)
             self._pending.append(Outgoing(msg, "all"))
 
+    def _home_set(self, now: float) -> None:
+        """ArduPilot ``AP_AHRS::set_home``: HOME_POSITION and GPS_GLOBAL_ORIGIN to every peer
+        (``GCS_SEND_MESSAGE(MSG_HOME)``, ``(MSG_ORIGIN)``); no stream sends them unasked."""
+        for mid in (ID["HOME_POSITION"], ID["GPS_GLOBAL_ORIGIN"]):
+            m = build(mid, self, now, self._x)
+            if m is not None:
+                self._pending.append(Outgoing(m, "all"))
+
     def _drain(self) -> list[Outgoing]:
         out, self._pending = self._pending, []
         return out
@@ -846,7 +861,11 @@ class Autopilot:
         if not self.guided.active or self._guided_t is None:
             self.guided.start(x[0:3], v_ground, float(x[7]))
             self._guided_t = now - 1.0 / self.cfg.physics_rate_hz  # a cycle spans one loop period
-        dt = max(0.0, now - self._guided_t)
+        # one cycle per physics step: a longer gap is time the simulation skipped after a stall
+        # (Simulation._run_steps), in which the truth did not move; the shaped path must not run on
+        # alone (it ran ahead by v_d times the stall, and the position controller flew the vehicle
+        # after it on the next zero velocity); ArduCopter's 400 Hz loop never skips
+        dt = min(max(0.0, now - self._guided_t), 1.0 / self.cfg.physics_rate_hz)
         self._guided_t = now
         if takeoff:
             return self.guided.step(np.zeros(3), 0.0, x[0:3], v_ground, dt,

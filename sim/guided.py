@@ -13,13 +13,21 @@ A velocity target in GUIDED does not reach the motors as it is.  ``ModeGuided::v
    (``shape_accel_xy``);
 3. runs the position controller (``update_NE_controller``): the position error p_d − p through a
    square-root P controller (PSC_POSXY_P = PSC_POSZ_P = 1.0, second-order limit the acceleration
-   limit) plus the desired velocity is the velocity target; the horizontal velocity PID has an
-   integrator (PSC_VELXY_I = 1.0 against PSC_VELXY_P = 2.0) on the measured *ground* velocity, the
-   vertical one sits in the acceleration loop (PSC_ACCZ_I).
+   limit) plus the desired velocity is the velocity target; the error is first limited to what
+   that controller can turn into its speed limit (``AC_P_2D::update_all``: ``_error.limit_length(
+   _error_max)`` moves the target to within it; ``_error_max = inv_sqrt_controller(speed, kP,
+   accel)`` from ``set_max_speed_accel_NE_cm(WPNAV_SPEED, WPNAV_ACCEL)`` in
+   ``ModeGuided::velaccel_control_start``: 21.25 m at 10 m/s and 2.5 m/s²; vertically ``AC_P_1D``
+   with WPNAV_SPEED_UP 2.5 / WPNAV_SPEED_DN 1.5 m/s and WPNAV_ACCEL_Z: 3.6 m up, 1.6 m down); the
+   horizontal velocity PID has an integrator (PSC_VELXY_I = 1.0 against PSC_VELXY_P = 2.0) on the
+   measured *ground* velocity, the vertical one sits in the acceleration loop (PSC_ACCZ_I).
 
 So the copter flies the integral of the shaped velocity: it holds that integrated position against
-wind and against its own gain error, and after GUID_TIMEOUT (target zeroed) it brakes, jerk-limited,
-and holds where the shaped path stopped.  GUID_OPTIONS bit 4 (DoNotStabilizePositionXY) zeroes the
+wind and against its own gain error, and after GUID_TIMEOUT (``velaccel_control_run``: "set velocity
+to zero and stop rotating if no updates received", target velocity and acceleration zeroed) it
+brakes, jerk-limited, and flies back to where the shaped path stopped: a vehicle that lagged its
+targets (a gust it could not hold, a stale hold after the daemon's own estimate was off) goes back
+by the whole lag, up to the error limit of 3.  GUID_OPTIONS bit 4 (DoNotStabilizePositionXY) zeroes the
 position error every cycle (``stop_pos_NE_stabilisation``: the wind pushes again); bit 5
 (DoNotStabilizeVelocityXY) also zeroes the velocity error (``stop_vel_NE_stabilisation``): modelled
 like bit 4 plus no integrator.  Entering the velocity sub-mode (``velaccel_control_start`` ->
@@ -44,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["GUID_OPTION_NO_POS_XY", "GUID_OPTION_NO_VEL_XY", "GuidedLimits", "GuidedVelocityControl",
-           "sqrt_controller", "sqrt_controller_accel", "sqrt_controller_xy"]
+           "inv_sqrt_controller", "sqrt_controller", "sqrt_controller_accel", "sqrt_controller_xy"]
 
 #: GUID_OPTIONS bits (``ArduCopter/mode.h`` ``ModeGuided::Option``)
 GUID_OPTION_NO_POS_XY = 1 << 4  # DoNotStabilizePositionXY
@@ -82,6 +90,22 @@ def sqrt_controller(error: float, p: float, second_ord_lim: float, dt_s: float) 
         bound = abs(error) / dt_s
         rate = min(max(rate, -bound), bound)
     return rate
+
+
+def inv_sqrt_controller(output: float, p: float, d_max: float) -> float:
+    """The error :func:`sqrt_controller` needs for ``output`` (``AP_Math/control.cpp``
+    ``inv_sqrt_controller``): output / p in the linear region, d_max / (2p²) + output² / (2 d_max)
+    beyond it."""
+    if d_max > 0.0 and p == 0.0:
+        return output * output / (2.0 * d_max)
+    if d_max <= 0.0 and p != 0.0:
+        return output / p
+    if d_max <= 0.0 and p == 0.0:
+        return 0.0
+    linear_velocity = d_max / p
+    if abs(output) < linear_velocity:
+        return output / p
+    return d_max / (2.0 * p * p) + output * output / (2.0 * d_max)
 
 
 def sqrt_controller_accel(error: float, rate_cmd: float, rate_state: float, p: float,
@@ -123,6 +147,18 @@ class GuidedLimits:
     pos_p: float = 1.0             # PSC_POSXY_P, PSC_POSZ_P (1/s)
     yaw_accel_rad_s2: float = math.radians(270.0)  # ATC_ACCEL_Y_MAX 27000 cdeg/s²
     options: int = 0               # GUID_OPTIONS
+    speed_xy_m_s: float = 10.0     # WPNAV_SPEED (1000 cm/s): the position error limit's speed
+    speed_up_m_s: float = 2.5      # WPNAV_SPEED_UP
+    speed_down_m_s: float = 1.5    # WPNAV_SPEED_DN
+
+    def error_max_xy_m(self) -> float:
+        """``AC_P_2D`` ``_error_max``: ``inv_sqrt_controller(WPNAV_SPEED, PSC_POSXY_P, WPNAV_ACCEL)`` (m)."""
+        return inv_sqrt_controller(self.speed_xy_m_s, self.pos_p, self.accel_xy_m_s2)
+
+    def error_max_z_m(self) -> tuple[float, float]:
+        """``AC_P_1D`` error limits (down, up) (m, both > 0) from WPNAV_SPEED_DN / _UP and WPNAV_ACCEL_Z."""
+        return (inv_sqrt_controller(self.speed_down_m_s, self.pos_p, self.accel_z_m_s2),
+                inv_sqrt_controller(self.speed_up_m_s, self.pos_p, self.accel_z_m_s2))
 
 
 class GuidedVelocityControl:
@@ -211,6 +247,11 @@ class GuidedVelocityControl:
             self.pos_d[0:2] = pos[0:2]
         if no_vel:  # stop_vel_NE_stabilisation: velocity target = the estimate
             self.vel_d[0:2] = vel[0:2]
+        # AC_P_2D / AC_P_1D update_all: the error limited, the target moved to within it
+        err_xy = _limit_length(self.pos_d[0:2] - pos[0:2], lim.error_max_xy_m())
+        self.pos_d[0:2] = pos[0:2] + err_xy
+        down, up = lim.error_max_z_m()
+        self.pos_d[2] = min(max(float(self.pos_d[2]), float(pos[2]) - down), float(pos[2]) + up)
         # update_NE_controller / update_U_controller: position P (sqrt) + desired velocity
         corr_xy = sqrt_controller_xy(self.pos_d[0:2] - pos[0:2], lim.pos_p, lim.accel_xy_m_s2, dt_s)
         corr_z = sqrt_controller(float(self.pos_d[2] - pos[2]), lim.pos_p, lim.accel_z_m_s2, dt_s)

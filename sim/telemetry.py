@@ -119,10 +119,13 @@ def default_streams(cfg: SimConfig, now: float) -> dict[int, Stream]:
     ArduCopter: every stream-group message off here; :class:`mavguide_sim.streams.StreamSchedule`
     applies the SRn_* rates (``sim.sr_rates_hz``, 0 by default: ``GCS_MAVLink_Parameters.cpp``
     ``AP_MAV_DEFAULT_STREAM_RATE_*`` for Copter), and EXTENDED_SYS_STATE, in no stream group,
-    stays off until SET_MESSAGE_INTERVAL asks for it."""
+    stays off until SET_MESSAGE_INTERVAL asks for it.  HOME_POSITION is in no group either: ArduPilot
+    sends it (with GPS_GLOBAL_ORIGIN) when home is set (``AP_AHRS::set_home``:
+    ``GCS_SEND_MESSAGE(MSG_HOME)``), on request, or at the rate a SET_MESSAGE_INTERVAL asks."""
     if cfg.autopilot == "ardupilot":
-        ardu = [(ID["HEARTBEAT"], 1.0), (ID["HOME_POSITION"], 0.5), (ID["TIMESYNC"], timesync_rate_hz(cfg))]
-        ardu += [(mid, 0.0) for mid in (ID["SYS_STATUS"], ID["GPS_RAW_INT"], ID["GLOBAL_POSITION_INT"],
+        ardu = [(ID["HEARTBEAT"], 1.0), (ID["TIMESYNC"], timesync_rate_hz(cfg))]
+        ardu += [(mid, 0.0) for mid in (ID["HOME_POSITION"], ID["SYS_STATUS"], ID["GPS_RAW_INT"],
+                                         ID["GLOBAL_POSITION_INT"],
                                          ID["LOCAL_POSITION_NED"], ID["ATTITUDE"], ID["EKF_STATUS_REPORT"],
                                          ID["EXTENDED_SYS_STATE"])]
         return {mid: Stream(1.0 / hz if hz > 0 else 0.0, 1.0 / hz if hz > 0 else 0.0, float(now))

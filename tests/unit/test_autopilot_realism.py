@@ -418,6 +418,26 @@ def test_arducopter_reboot_banner_and_what_survives_it():
     assert not sim.autopilot.armed
 
 
+def test_arducopter_home_position_only_when_home_is_set():
+    """ArduPilot's HOME_POSITION is in no stream group: AP_AHRS::set_home sends it (and
+    GPS_GLOBAL_ORIGIN) when home is set (at boot with GPS, once SET_GPS_GLOBAL_ORIGIN gives the
+    EKF an origin indoors, at arming: AP_Arming_Copter::arm moves home there), or on request."""
+    sim = make("ardupilot", ekf_noise_pos_m=0.0, auto_disarm_s=0.0)
+    out = run(sim, 104.0)
+    assert len(msgs(out, "HOME_POSITION")) == 1  # at boot, then nothing for 4 s
+    assert len(msgs(out, "GPS_GLOBAL_ORIGIN")) == 1
+    out = sim.receive(cmd(176, 1, 4), 104.0)  # GUIDED
+    out += sim.receive(cmd(400, 1), 104.1) + run(sim, 106.0)
+    assert sim.autopilot.armed
+    assert len(msgs(out, "HOME_POSITION")) == 1  # the arming set it again
+    indoors = make("ardupilot", gps=False, ekf_noise_pos_m=0.0)
+    out = run(indoors, 103.0)
+    assert msgs(out, "HOME_POSITION") == []
+    origin = m.MAVLink_set_gps_global_origin_message(1, 473977420, 85455940, 488000)
+    out = indoors.receive(origin, 103.0) + run(indoors, 104.0)
+    assert len(msgs(out, "HOME_POSITION")) == 1
+
+
 def test_reboot_in_the_air_stops_the_motors():
     sim = make("px4", hover_z=3.0, reboot_at_s=1.0, reboot_duration_s=5.0)
     run(sim, 102.5)

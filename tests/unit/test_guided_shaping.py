@@ -237,3 +237,44 @@ def test_guided_takeoff_climbs_shaped_and_arrives_slowing_down() -> None:
     # controller (P only vertically) keeps the overshoot under 10 cm (first order: 1.6 m/s at 2 m)
     assert speeds[True][1] == pytest.approx(2.0, abs=0.1)
     assert speeds[True][2] == pytest.approx(2.0, abs=0.02)  # ... and it holds the altitude
+
+
+def test_the_position_error_is_limited_and_the_target_moved_to_within_it() -> None:
+    """AC_P_2D::update_all limits the error to inv_sqrt_controller(WPNAV_SPEED, kP, WPNAV_ACCEL)
+    (21.25 m at the defaults) and moves the target there; vertically AC_P_1D: 3.625 m up, 1.625 m
+    down (WPNAV_SPEED_UP 2.5, WPNAV_SPEED_DN 1.5 m/s, WPNAV_ACCEL_Z 1 m/s²).  A vehicle that lagged
+    its targets by more flies back by the limit, not by the whole lag."""
+    lim = GuidedLimits()
+    assert lim.error_max_xy_m() == pytest.approx(21.25)
+    assert lim.error_max_z_m() == pytest.approx((1.625, 3.625))
+    g = GuidedVelocityControl(lim)
+    g.start(np.zeros(3), np.zeros(3), 0.0)
+    g.pos_d = np.array([30.0, 40.0, 10.0])  # 50 m ahead, 10 m above: e.g. held back by a wall of wind
+    cmd, _ = g.step(np.zeros(3), 0.0, np.zeros(3), np.zeros(3), 0.0025)
+    assert float(np.hypot(g.pos_d[0], g.pos_d[1])) == pytest.approx(21.25)
+    assert g.pos_d[0] / g.pos_d[1] == pytest.approx(0.75)  # along the error
+    assert g.pos_d[2] == pytest.approx(3.625)
+    g.pos_d = np.array([0.0, 0.5, -4.0])  # within the limit across, below it down
+    g.step(np.zeros(3), 0.0, np.zeros(3), np.zeros(3), 0.0025)
+    assert g.pos_d[1] == pytest.approx(0.5)
+    assert g.pos_d[2] == pytest.approx(-1.625)
+    assert np.all(np.isfinite(cmd))
+
+
+def test_a_simulator_stall_does_not_run_the_shaped_path_on_without_the_vehicle() -> None:
+    """A loaded machine stalls the real-time simulator; it skips the lost time (Simulation._run_steps),
+    in which the truth does not move.  The shaped path must not move either: integrated over the
+    whole gap at 1 m/s it ran 2 m ahead of the vehicle, which then flew back to it on the next zero
+    velocity (the stale-hold drift of up to 6.3 m in the ArduCopter demo on a loaded machine; a
+    real autopilot's 400 Hz loop never skips)."""
+    sim, _rows = hovering("ardupilot")
+    fly(sim, 0.5, 4.5, sp(vn=1.0))
+    y_before = sim.vehicle.state[1]
+    pos_d_before = sim.autopilot.guided.pos_d.copy()
+    sim.receive(sp(vn=1.0), 6.5)  # 2 s nothing (> Simulation.MAX_CATCH_UP_S): skipped
+    sim.advance(6.5)
+    assert sim.skipped_s > 1.5
+    assert sim.autopilot.guided.pos_d[1] - pos_d_before[1] < 0.1  # not 2 m on
+    fly(sim, 6.5, 14.0, sp())  # then zero velocity: it brakes where it is
+    flown_after = sim.vehicle.state[1] - y_before
+    assert flown_after < 1.0  # braking from 1 m/s at WPNAV_ACCEL: ~0.5 m, not 2.5 m
