@@ -172,7 +172,8 @@ def test_stream_rate_counts_the_window_as_a_scan_does() -> None:
         seen.append(arrival)
         horizon = arrival - 2.0  # what arrival keeps (the longest window in use)
         seen = [s for s in seen if s >= horizon] if k % 50 == 0 else seen
+        newest = max(seen)
+        kept = [s for s in seen if s >= newest - 2.0]  # the scan's window, once per arrival
         for end in (t, t - 0.3, seen[-1], t - 0.5 + 1e-12):
-            kept = [s for s in seen if s >= max(seen) - 2.0]
             want = sum(1 for s in kept if end - 1.0 <= s <= end) / 1.0
             assert watch.rate_hz(lpn, end) == want, (k, end)
