@@ -37,7 +37,7 @@ def test_udp_out_sends_to_a_fixed_address(tmp_path: Path) -> None:
         daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto",
                               extra_args=("--udp-out", f"{sim.address[0]}:{sim.address[1]}",
                                           "--exit-after-finish", "0.3"))
-        rc = daemon.proc.wait(timeout=25)
+        rc = daemon.proc.wait(timeout=60)  # a hang guard: solver build, the PX4 takeoff, 5 s of path, logs
     finally:
         sim.stop()
     assert rc == 0, daemon.stderr()
