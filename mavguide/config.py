@@ -111,7 +111,8 @@ StabilityMode = Literal["discrete", "paper", "off"]
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ControllerConfig:
-    """The NMPC (8) and the backstepping law (17)–(18); section 5.1 values by default."""
+    """The NMPC (8) and the backstepping law (17)–(18); section 5.1 values by default, except Q's x, y
+    weights and R_Δ (``profile = "paper"`` restores the paper's)."""
 
     law: Literal["nmpc", "lbsc"] = _r(
         "nmpc", "what the daemon flies: nmpc = the NMPC (8) with the h(x) fallback; lbsc = sat h(x) of "
@@ -121,7 +122,10 @@ class ControllerConfig:
     horizon: int = _r(7, "prediction steps N at start", ge=1, le=200)
     u_max: float = _r(1.0, "input box ‖u‖∞ ≤ u_max (m/s, rad/s)", gt=0.0, le=20.0)
     q_diag: tuple[float, float, float, float, float, float, float, float] = _r(
-        (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0), "state weights Q", ge=0.0, le=1e7
+        (500.0, 500.0, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0),
+        "state weights Q (the paper's 1000 on x and y: profile = paper; half of it follows the vehicle "
+        "estimator's slow position error and the telemetry noise less, benchmarks/README quality grid)",
+        ge=0.0, le=1e7,
     )
     r_diag: tuple[float, float, float, float] = _r((1.0, 1.0, 1.0, 1.0), "input weights R", gt=0.0, le=1e7)
     r_rate_diag: tuple[float, float, float, float] = _r(
@@ -774,6 +778,7 @@ class IdentifyConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {
+        "controller.q_diag": (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0),
         "controller.r_rate_diag": (0.0, 0.0, 0.0, 0.0),
         "compensation.filter": False,
         "compensation.predict": False,

@@ -54,7 +54,9 @@ def test_defaults_are_the_paper_section_5_1() -> None:
     assert c.dt_s == 0.1
     assert c.horizon == 7
     assert c.u_max == 1.0
-    assert c.q_diag == (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0)
+    assert c.q_diag == (500.0, 500.0, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0)  # the paper's x, y: 1e3
+    paper_q = from_dict({"profile": "paper"}).controller.q_diag
+    assert paper_q == (1e3, 1e3, 1e3, 1e3, 100.0, 100.0, 100.0, 100.0)
     assert c.r_diag == (1.0, 1.0, 1.0, 1.0)
     assert (c.alpha1, c.alpha2) == (0.45, 1.0)
     assert c.stability == "discrete"

@@ -151,7 +151,8 @@ def test_accepted_set_echoes_and_applies_from_the_next_tick_without_a_rebuild() 
     assert job.params is not None
     assert job.params.q_diag[0] == 250.0
     assert (b.worker.nmpc.builds if b.worker.nmpc else -1) == builds
-    assert any(sev == mavlink2.MAV_SEVERITY_INFO and "MG_Q_X 1000 -> 250" in t for sev, t in _texts(b))
+    said = f"MG_Q_X {b.cfg.controller.q_diag[0]:g} -> 250"  # the old value is the configured one
+    assert any(sev == mavlink2.MAV_SEVERITY_INFO and said in t for sev, t in _texts(b))
 
 
 @pytest.mark.parametrize(("name", "value", "why"), [
