@@ -34,8 +34,13 @@ def _tlog(path: Path, types: set[str]) -> list[tuple[float, object]]:
         out.append((m._timestamp, m))
 
 
+#: the weights these flights start from, stated here rather than taken from the defaults (the
+#: tuning tests name the old value in the companion's STATUSTEXT and the saved file)
+Q0 = {"controller": {"q_diag": [1000.0, 1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0, 100.0]}}
+
+
 def test_mavproxy_param_list_show_set_refused_set_and_save_in_flight(tmp_path: Path) -> None:
-    cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 40.0}})
+    cfg = merged(merged(BASE_CONFIG, Q0), {"reference": {"duration_s": 40.0}})
     daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto")
     sim = start_sim(tmp_path / "sim", autopilot="px4", config=cfg, udp=("127.0.0.1", daemon.port))
     mp = MavProxy(tmp_path / "mavproxy", sim.address)
@@ -144,7 +149,7 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
     fence += [(5002, 3, 4.0, 0.0, *_latlon(de, dn), 0.0) for de, dn in square_en]
     (tmp_path / "mission.txt").write_text(_wpl(mission))
     (tmp_path / "fence.txt").write_text(_wpl(fence))
-    cfg = merged(BASE_CONFIG, {"reference": {"source": "mission", "max_start_distance_m": 3.0},
+    cfg = merged(merged(BASE_CONFIG, Q0), {"reference": {"source": "mission", "max_start_distance_m": 3.0},
                                "sim": SIM_GEO, "service": {"hold_s": 3.0}})
     daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto", extra_args=("--exit-after-finish", "2"))
     sim = start_sim(tmp_path / "sim", autopilot=autopilot, config=cfg, udp=("127.0.0.1", daemon.port),
