@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from conftest import REPO, SimHandle, free_udp_port, start_sim, stop_process, write_toml
+from flight_base import FLIGHT_BASE
 
 from mavguide.control.horizon import HorizonPolicy
 from mavguide.link.codec import MavlinkCodec
@@ -38,23 +39,11 @@ from mavguide.link.signing import enable_signing
 Addr = tuple[str, int]
 Msg = Any
 
-DT_S = 0.1
+DT_S = float(FLIGHT_BASE["controller"]["dt_s"])
 DAEMON_START_TIMEOUT_S = 20.0
 
-#: A short, slow circle starting 1.5 m above the engage point (like configs/default.toml), flown
-#: from the measured state without rate weights (the paper's NMPC, so that a flight compares with
-#: the in-process closed loop and h(x) can be recomputed from the logged state; the daemon's own
-#: defaults fly in test_daemon_defaults.py).
-BASE_CONFIG: dict[str, Any] = {
-    "controller": {"dt_s": DT_S, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
-    "compensation": {"filter": False, "predict": False},
-    "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 1, "omega": 0.5},
-    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                  "speed": 0.3, "origin": "engage", "duration_s": 10.0},
-    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
-    # no EKF error: the tests compare the flight with the in-process closed loop, which has none
-    "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
-}
+#: the tests' common flight (tests/flight_base.py)
+BASE_CONFIG: dict[str, Any] = FLIGHT_BASE
 
 
 #: PX4 needs a setpoint stream faster than 2 Hz to stay in OFFBOARD (MAVLINK.md; COM_OF_LOSS_T is

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from flight_base import FLIGHT_BASE
 
 from mavguide.app.replay import read_tlog
 from mavguide.config import Config, from_dict
@@ -45,17 +46,6 @@ PAIR_BASE: dict[str, Any] = {
             "downlink_delay_s": 0.0, "downlink_jitter_s": 0.0},
 }
 
-#: the integration tests' flight (tests/integration/daemon_helpers.py BASE_CONFIG): the same slow
-#: circle, the paper's NMPC from the measured state, the [sim] link's default delays
-FLIGHT_BASE: dict[str, Any] = {
-    "controller": {"dt_s": 0.1, "horizon": 7, "u_max": 1.0, "solver": "rti", "r_rate_diag": [0.0] * 4},
-    "compensation": {"filter": False, "predict": False},
-    "horizon": {"adaptive": True, "n_min": 3, "n_max": 20, "delta_n": 1, "omega": 0.5},
-    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                  "speed": 0.3, "origin": "engage", "duration_s": 10.0},
-    "service": {"state_timeout_s": 0.3, "hold_s": 1.0, "setpoint_frame": "body_ned"},
-    "sim": {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0},
-}
 
 
 #: a sweep's two compared variants, NMPC (the base config's law) and LBSC (h(x) alone), as TOML

@@ -8,22 +8,15 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from sim_pair import SimPair
+from sim_pair import PAIR_BASE, SimPair, merged
 
 from mavguide.config import Config, from_dict
 from mavguide.link.bandwidth import STREAM_SHARE, frame_bytes
 from mavguide.link.codec import mavlink2 as m
 from mavguide.link.stream_watch import FUTILE_REASSERTS
 
-BASE: dict[str, Any] = {
-    "controller": {"dt_s": 0.1, "law": "lbsc", "u_max": 1.0},
-    "reference": {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                  "speed": 0.3, "origin": "engage", "duration_s": 30.0},
-    "service": {"state_timeout_s": 0.3, "hold_s": 1.0},
-    "compensation": {"filter": False, "predict": False},
-    "sim": {"ekf_noise_pos_m": 0.0, "auto_disarm_s": 0.0, "uplink_delay_s": 0.0, "uplink_jitter_s": 0.0,
-            "downlink_delay_s": 0.0, "downlink_jitter_s": 0.0, "baud": 57600},
-}
+#: SimPair's flight, 30 s over a 57600 baud serial link
+BASE: dict[str, Any] = merged(PAIR_BASE, {"reference": {"duration_s": 30.0}, "sim": {"baud": 57600}})
 LPN, ATT, ODO = m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_ODOMETRY
 
 
