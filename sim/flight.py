@@ -320,13 +320,14 @@ class VirtualFlight:
             if addr != self.vehicle_addr:
                 self.undelivered.append((now, addr, data))
                 continue
-            t = self.uplink.schedule(now)
+            t = self.uplink.schedule(now, len(data))  # with sim.baud: behind the bytes before it
             if t is not None:
                 self._push(t, _UP, data)
 
     def _to_daemon(self, out: list[Outgoing], now: float) -> None:
         """The simulation's messages, encoded as the simulator's server does, onto the downlink
-        (one peer: a reply and a broadcast go to the same place)."""
+        (one peer: a reply and a broadcast go to the same place), each leaving the vehicle its
+        ``delay_s`` later (the serial transmit queue, as ``SimServer._transmit``)."""
         if not out:
             return
         if self.sim.boot_count != self._boot_seen:  # a reboot restarts the MAVLink sequence
@@ -334,7 +335,7 @@ class VirtualFlight:
             self.sim_codec.mav.seq = 0
         for o in out:
             data = self.sim_codec.encode(o.msg)
-            t = self.downlink.schedule(now)
+            t = self.downlink.schedule(now, extra_s=o.delay_s)
             if t is not None:
                 self._push(t, _DOWN, data)
 

@@ -15,7 +15,9 @@ from sim_pair import FLIGHT_BASE, assert_same_logs, merged
 
 from mavguide import config
 from mavguide.config import RunConfig, solve_timing
+from mavguide.link.codec import MavlinkCodec
 from mavguide.link.schedule import Deadlines
+from mavguide_sim.bandwidth import frame_bytes_of
 from mavguide_sim.flight import VirtualFlight
 from mavguide_sim.scenarios import run_config, summarize
 
@@ -169,3 +171,43 @@ def test_flight_summary_is_the_recorders_of_its_records(tmp_path: Path) -> None:
 def test_the_old_truth_link_key_names_the_new_ones() -> None:
     with pytest.raises(config.ConfigError, match=r"truth.link.*sim\] uplink_delay_s"):
         config.from_dict({"truth": {"link": {"enabled": True}}})
+
+
+def test_a_serial_link_delays_each_frame_by_its_queue_and_bytes_on_the_virtual_clock() -> None:
+    """``sim.baud``: a telemetry frame reaches the daemon at least its own bytes' time (baud / 10
+    bytes/s, the vehicle's SerialTx) after the instant its time_boot_ms states, and a command's
+    COMMAND_ACK at least the command's and the ACK's bytes after the command left (the uplink's
+    line, as the simulator's server schedules both).  The link itself adds no delay here."""
+    baud = 57600
+    cfg = _cfg(sim={"baud": baud, "uplink_delay_s": 0.0, "downlink_delay_s": 0.0, "uplink_jitter_s": 0.0,
+                    "downlink_jitter_s": 0.0, "downlink_loss": 0.0},
+               reference={"duration_s": 2.0})
+    codec_down, codec_up = MavlinkCodec(0, 0), MavlinkCodec(0, 0)
+    lateness: list[float] = []  # arrival − (boot + time_boot_ms) − own bytes' time, s
+    commands: dict[int, tuple[float, int]] = {}  # command id -> (sent at s, frame bytes)
+    ack_margin: list[float] = []  # ACK arrival − command sent − both frames' bytes' time, s
+
+    def down(data: bytes, t: float, _addr: object) -> None:
+        for m in codec_down.feed(data):
+            own_s = frame_bytes_of(m) / (baud / 10.0)
+            if m.get_type() == "ATTITUDE":
+                stamp = flight.sim.autopilot.t_boot + m.time_boot_ms / 1000.0
+                lateness.append(t - stamp - own_s)
+            elif m.get_type() == "COMMAND_ACK" and m.command in commands:
+                sent, n = commands.pop(m.command)
+                ack_margin.append(t - sent - (n / (baud / 10.0) + own_s))
+
+    def up(data: bytes, t: float, _addr: object) -> None:
+        for m in codec_up.feed(data):
+            if m.get_type() == "COMMAND_LONG":
+                commands.setdefault(m.command, (t, len(data)))
+
+    flight = VirtualFlight(cfg, on_down=down, on_up=up)
+    res = flight.run()
+    assert res.run["steps"] > 5  # it engaged over the serial link
+    assert len(lateness) > 50
+    assert len(ack_margin) >= 2
+    # time_boot_ms is floored to the ms: the stamp is at most 1 ms before the instant it was sent
+    assert min(lateness) >= -1e-9, min(lateness)
+    assert max(lateness) > 0.005  # frames queue behind each other (50 Hz ATTITUDE + LOCAL_POSITION_NED ...)
+    assert min(ack_margin) >= -1e-9, ack_margin
