@@ -253,6 +253,7 @@ class VirtualFlight:
         self._pilot_codecs: dict[tuple[int, int], MavlinkCodec] = {}
         self._pilot_rx = MavlinkCodec(self.sim.system_id, 1)  # the autopilot's parser of that channel
         self._blackouts: list[tuple[float, float]] = []
+        self._rx = 0  # datagrams handed to the loop so far (loop_events.csv's rx)
 
     # ------------------------------------------------------------------ third parties
 
@@ -289,7 +290,9 @@ class VirtualFlight:
             self._to_daemon([o for o in out if o.to == "all"], now)
 
     def _to_daemon_from(self, data: bytes, addr: Address, now: float) -> None:
-        self._frame(data, now)
+        if self.recorder is not None:  # flight.tlog, or a raw row for bytes a tlog cannot delimit
+            self.recorder.received(data, int((VIRTUAL_EPOCH_S + now) * 1e6), round(now * 1e6), self._rx)
+        self._rx += 1
         if self._on_down is not None:
             self._on_down(data, now, addr)
         self._to_vehicle(self.loop.datagram_received(data, addr, now), now)

@@ -10,7 +10,9 @@
   state's time (ENU/FLU), command u (FLU, z up, CCW), horizon N, the tick's solve wait and the
   solver's t_p, status, fallback, slack, V (14), clearance, phase and action.
 - ``loop_events.csv``: every call of the shell into the guidance loop other than a received
-  datagram (those are ``flight.tlog``'s), in order, with the loop clock's time in integer µs
+  datagram (those are ``flight.tlog``'s, except the ones a tlog cannot delimit: garbage, a
+  truncated frame, another component 191's frames; those are ``raw`` rows here), in order,
+  with the loop clock's time in integer µs
   (:class:`LoopEventLog`): what :mod:`mavguide.app.replay` needs to feed the same
   :class:`~mavguide.link.loop.GuidanceLoop` the same events and get the same commands.
 - ``summary.json``: ``{"runs": [{"label": ..., <the scenario summary keys>}], ...}`` computed
@@ -40,6 +42,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Literal
@@ -50,14 +53,15 @@ from mavguide.config import ObstacleConfig, ReferenceConfig
 from mavguide.control.metrics import SUMMARY_KEYS, progress_summary
 from mavguide.control.metrics import summarize as summarize_arrays
 from mavguide.link.loop import TickRecord  # one tick as logged (defined by the loop)
+from mavguide.link.messages import COMPANION_COMPONENT_ID
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = [
-    "EVENTS_HEADER", "SUMMARY_KEYS", "TICK_DTYPE", "FlightRecorder", "LoopEventLog", "TickRecord",
-    "TickSpool", "TlogWriter", "plot_flight", "read_csv", "read_law", "read_ticks", "summarize",
-    "summarize_ticks", "tick_array",
+    "EVENTS_HEADER", "RAW_EVENT", "SUMMARY_KEYS", "TICK_DTYPE", "FlightRecorder", "LoopEventLog",
+    "TickRecord", "TickSpool", "TlogWriter", "frame_walk", "plot_flight", "raw_checksum", "read_csv",
+    "read_law", "read_ticks", "summarize", "summarize_ticks", "tick_array", "tlog_delimits",
 ]
 
 log = logging.getLogger(__name__)
@@ -141,6 +145,52 @@ class TickSpool:
             self._fh = None
 
 
+_MAGIC_V2, _MAGIC_V1 = 0xFD, 0xFE
+
+
+def frame_walk(buf: bytes, i: int = 0) -> tuple[int, int, tuple[int, ...]]:
+    """Walk the MAVLink frames starting at ``buf[i]`` by their length fields, as a tlog reader
+    does: (the index after the last frame, the first frame's source component or -1, the
+    message ids).  The walk stops at the first byte that is not a frame's magic; the index may
+    lie beyond ``len(buf)`` (a truncated last frame)."""
+    ids: list[int] = []
+    comp0 = -1
+    n_buf = len(buf)
+    while i < n_buf and buf[i] in (_MAGIC_V2, _MAGIC_V1):
+        if i + 10 > n_buf:
+            return i + 10, comp0, tuple(ids)
+        magic, n = buf[i], buf[i + 1]
+        if magic == _MAGIC_V2:
+            comp, msg_id = buf[i + 6], buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+            n += 12 + (13 if buf[i + 2] & 0x01 else 0)
+        else:
+            comp, msg_id = buf[i + 4], buf[i + 5]
+            n += 8
+        comp0 = comp if comp0 < 0 else comp0
+        ids.append(msg_id)
+        i += n
+    return i, comp0, tuple(ids)
+
+
+def tlog_delimits(data: bytes) -> bool:
+    """Whether a *received* datagram can go into ``flight.tlog`` and be read back as what it was:
+    one or more whole MAVLink frames by their length fields (a reader finds where it ends), the
+    first not from component 191 (a reader takes those for the daemon's own).  Anything else
+    (garbage, a truncated frame, trailing bytes, another companion's frames) goes to
+    ``loop_events.csv`` as a ``raw`` row instead (:meth:`FlightRecorder.received`)."""
+    end, comp0, ids = frame_walk(data)
+    return bool(ids) and end == len(data) and comp0 != COMPANION_COMPONENT_ID
+
+
+def raw_checksum(data: bytes) -> int:
+    """A ``raw`` row's ``n``: the CRC-32 (``zlib.crc32``) of its bytes, so an edited row is caught."""
+    return zlib.crc32(data)
+
+
+#: loop_events.csv's row for a received datagram that flight.tlog cannot hold (:func:`tlog_delimits`)
+RAW_EVENT = "raw"
+
+
 #: loop_events.csv's columns: the event, the loop clock (integer µs), the number of datagrams
 #: the loop had received before it, the solve job's id, the solve's t_p (s, ``repr``: exact), a
 #: count (skipped ticks), a text (error, stop reason, address, the run's start as JSON)
@@ -182,6 +232,10 @@ class LoopEventLog:
     ``ready`` (the worker built its solvers), ``skipped`` (``n``), ``link_error`` and ``stop``
     (``text``), ``param_saved`` (``n`` = 1 when written, ``text`` the detail) and ``addr`` (the
     datagrams from ``rx`` on came from ``text`` = HOST:PORT; written when the source changes).
+    ``raw`` is not a call but a received datagram that ``flight.tlog`` cannot delimit
+    (:func:`tlog_delimits`: garbage, a truncated frame, another component 191's frames): datagram
+    number ``rx`` (counted from 0 over all received) is ``text`` (hex), arrived at ``t_us``,
+    ``n`` its CRC-32 (:func:`raw_checksum`).
     ``t_us`` is the loop clock in integer µs (the event's ``now_s`` = ``t_us / 1e6`` exactly) and
     ``rx`` the datagrams received before the call: with ``flight.tlog`` the complete input of
     the loop in its order.  Buffered; about 3 rows per guided tick.
@@ -288,6 +342,16 @@ class FlightRecorder:
     def frame_us(self, data: bytes, t_unix_us: int) -> None:
         """Record MAVLink bytes sent or received at Unix time ``t_unix_us`` (integer µs, exact)."""
         self.tlog.write_us(data, t_unix_us)
+
+    def received(self, data: bytes, t_unix_us: int, t_us: int, rx: int) -> None:
+        """Record received datagram number ``rx`` (from 0), arrived at Unix time ``t_unix_us`` =
+        ``t_us`` on the loop clock (integer µs): into ``flight.tlog`` when it is whole frames a
+        reader delimits (:func:`tlog_delimits`), else as a ``raw`` row of ``loop_events.csv``
+        (hex, its CRC-32) so that the flight stays replayable."""
+        if tlog_delimits(data):
+            self.tlog.write_us(data, t_unix_us)
+        else:
+            self.events.write(RAW_EVENT, t_us, rx, n=raw_checksum(data), text=data.hex())
 
     def tick(self, rec: TickRecord) -> None:
         """Record one control tick."""

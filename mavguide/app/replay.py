@@ -27,8 +27,11 @@ depend on the machine's speed, so such a solve may differ.
 
 Not replayed (:class:`ReplayError`): serial links (the tlog holds frames, not the read chunks),
 signed links, a custom worker or fallback controller (``tests/faults.py``), ``reference.source
-= "mission"`` (its solvers are built by the shell while flying).  A received datagram that is
-not whole MAVLink frames, or one sent by a component 191, cannot be told apart in the tlog.
+= "mission"`` (its solvers are built by the shell while flying).  A received datagram that the
+tlog cannot delimit (not whole MAVLink frames: garbage, a truncated frame; or frames from a
+component 191, which a tlog reader takes for the daemon's own) is in ``loop_events.csv`` as a
+``raw`` row (hex, its CRC-32, its place among the datagrams and its arrival time) and is fed
+back in its place (:func:`received`); a raw row that does not check out is a :class:`ReplayError`.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mavguide.app.recorder import RAW_EVENT, frame_walk, raw_checksum, tlog_delimits
 from mavguide.config import Config, find_config, load
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import MavguideError
@@ -51,12 +55,10 @@ from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, Tran
 from mavguide.link.messages import COMPANION_COMPONENT_ID
 from mavguide.link.schedule import prebuild_solvers
 
-__all__ = ["LoggedFrame", "ReplayError", "ReplayResult", "main", "read_events", "read_tlog", "replay"]
+__all__ = ["LoggedFrame", "ReplayError", "ReplayResult", "main", "read_events", "read_tlog", "received",
+           "replay"]
 
 log = logging.getLogger(__name__)
-
-_MAGIC_V2, _MAGIC_V1 = 0xFD, 0xFE
-
 
 class ReplayError(MavguideError):
     """A log that cannot be replayed (missing file, unsupported run, inconsistent events)."""
@@ -73,19 +75,12 @@ class LoggedFrame:
     msg_ids: tuple[int, ...]
 
 
-def _frame_len(buf: bytes, i: int) -> tuple[int, int, int]:
-    """(length, source component, message id) of the MAVLink frame at ``buf[i]``."""
-    magic, n = buf[i], buf[i + 1]
-    if magic == _MAGIC_V2:
-        signed = 13 if buf[i + 2] & 0x01 else 0
-        return 12 + n + signed, buf[i + 6], buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-    return 8 + n, buf[i + 4], buf[i + 5]
-
-
 def read_tlog(path: str | Path) -> list[LoggedFrame]:
     """``flight.tlog`` as records: each an 8-byte big-endian µs timestamp and one datagram of
     whole MAVLink frames (a record ends where the next byte is not a frame's magic: a timestamp
-    of this era starts with 0x00).  Raises :class:`ReplayError` on bytes that are not frames."""
+    of this era starts with 0x00; :func:`mavguide.app.recorder.frame_walk`).  Raises
+    :class:`ReplayError` on bytes that are not frames (a log written before received garbage
+    went to ``loop_events.csv``'s ``raw`` rows, or a damaged file)."""
     buf = Path(path).read_bytes()
     out: list[LoggedFrame] = []
     i = 0
@@ -95,18 +90,12 @@ def read_tlog(path: str | Path) -> list[LoggedFrame]:
         (t_us,) = struct.unpack_from(">Q", buf, i)
         i += 8
         start = i
-        ids: list[int] = []
-        comp0 = -1
-        while i < len(buf) and buf[i] in (_MAGIC_V2, _MAGIC_V1):
-            if i + 10 > len(buf):
-                raise ReplayError(f"{path}: truncated frame at byte {i}")
-            n, comp, msg_id = _frame_len(buf, i)
-            comp0 = comp if comp0 < 0 else comp0
-            ids.append(msg_id)
-            i += n
-        if i == start or i > len(buf):
+        i, comp0, ids = frame_walk(buf, i)
+        if i > len(buf):
+            raise ReplayError(f"{path}: truncated frame at the end (record from byte {start})")
+        if not ids:
             raise ReplayError(f"{path}: no whole MAVLink frame at byte {start} (not a datagram of frames)")
-        out.append(LoggedFrame(int(t_us), buf[start:i], comp0 == COMPANION_COMPONENT_ID, tuple(ids)))
+        out.append(LoggedFrame(int(t_us), buf[start:i], comp0 == COMPANION_COMPONENT_ID, ids))
     return out
 
 
@@ -190,6 +179,50 @@ def _addr(text: str) -> Address:
     return host, int(port)
 
 
+def _raw(ev: _Event, row: int, path: Path) -> bytes:
+    """The bytes of a ``raw`` row, checked (a clear error for an edited or damaged row)."""
+    where = f"{path} row {row} (raw datagram {ev.rx} at {ev.t_us} µs)"
+    try:
+        data = bytes.fromhex(ev.text)
+    except ValueError as exc:
+        raise ReplayError(f"{where}: not hex ({exc})") from exc
+    if not data:
+        raise ReplayError(f"{where}: empty")
+    if ev.n is None or raw_checksum(data) != ev.n:
+        raise ReplayError(f"{where}: CRC-32 {raw_checksum(data)} of its bytes does not match the recorded "
+                          f"{ev.n} (the row was edited or damaged)")
+    if tlog_delimits(data):
+        raise ReplayError(f"{where}: whole MAVLink frames, which the daemon writes to flight.tlog, "
+                          f"not here (the row was edited)")
+    return data
+
+
+def received(frames: Sequence[LoggedFrame], events: Sequence[_Event], epoch_us: int,
+             path: Path = Path("loop_events.csv")) -> list[tuple[float, bytes]]:
+    """Every datagram the loop received, in order, as (arrival time on the loop clock s, bytes):
+    ``flight.tlog``'s received records merged with ``loop_events.csv``'s ``raw`` rows, each of
+    which names its place (``rx``) in the sequence.  Raises :class:`ReplayError` when a raw row
+    is not what the daemon writes (:func:`_raw`) or names an impossible place."""
+    tlog = [((f.t_unix_us - epoch_us) / 1e6, f.data) for f in frames if not f.sent]
+    out: list[tuple[float, bytes]] = []
+    k = 0
+    for row, ev in enumerate(events, start=3):  # the header and the start record come first
+        if ev.kind != RAW_EVENT:
+            continue
+        data = _raw(ev, row, path)
+        if ev.rx < len(out):
+            raise ReplayError(f"{path} row {row}: raw datagram {ev.rx} comes after datagram {len(out) - 1} "
+                              f"(out of order: the row was moved or edited)")
+        need = ev.rx - len(out)
+        if k + need > len(tlog):
+            raise ReplayError(f"{path} row {row}: raw datagram {ev.rx} needs {ev.rx} datagrams before it; "
+                              f"flight.tlog and the raw rows before it hold {len(out) + len(tlog) - k}")
+        out += tlog[k:k + need]
+        k += need
+        out.append((ev.t_us / 1e6, data))
+    return out + tlog[k:]
+
+
 def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
     """Feed a daemon flight's logged input to a new loop on its recorded clock; what it sends.
 
@@ -217,7 +250,7 @@ def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
     controller: Controller = Guidance(cfg, controller=cfg.controller.law)
     prebuild_solvers(getattr(controller, "nmpc", None), cfg)  # what the daemon's worker builds first
     res = ReplayResult(loop=loop)
-    received = [f for f in frames if not f.sent]
+    inputs = received(frames, events, epoch_us, d / "loop_events.csv")
     res.logged = [f.data for f in frames if f.sent]
     addr: Address = ("127.0.0.1", 0)
     done: dict[int, tuple[StepResult | None, str]] = {}
@@ -229,11 +262,12 @@ def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
 
     def deliver(upto: int) -> None:
         nonlocal k, save
-        if upto > len(received):
-            raise ReplayError(f"events refer to datagram {upto} of the {len(received)} in the tlog")
+        if upto > len(inputs):
+            raise ReplayError(f"events refer to datagram {upto} of the {len(inputs)} received "
+                              f"(flight.tlog and loop_events.csv's raw rows)")
         while k < upto:
-            f = received[k]
-            send(loop.datagram_received(f.data, addr, (f.t_unix_us - epoch_us) / 1e6))
+            t_s, data = inputs[k]
+            send(loop.datagram_received(data, addr, t_s))
             res.datagrams += 1
             k += 1
             save = loop.take_param_save() or save
@@ -246,6 +280,8 @@ def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
         res.solves += 1
 
     for ev in events:
+        if ev.kind == RAW_EVENT:  # a datagram, not a call: delivered in its place by deliver()
+            continue
         if ev.kind == "addr":  # the datagrams from ev.rx on come from here
             deliver(ev.rx)
             addr = _addr(ev.text)
@@ -286,7 +322,7 @@ def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
             send(loop.stop(ev.text, now))
         else:
             raise ReplayError(f"event {ev.kind!r} at {now:.6f} s is not replayed")
-    deliver(len(received))
+    deliver(len(inputs))
     res.setpoints = _setpoints(res.sent)
     res.logged_setpoints = _setpoints(res.logged)
     if (d / "guidance.csv").exists():

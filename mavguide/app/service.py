@@ -352,7 +352,8 @@ class _Service:
             if addr != self._rx_addr:
                 self._rx_addr = addr
                 self.event("addr", now, text=f"{addr[0]}:{addr[1]}")
-            self.frame(data, now)
+            # flight.tlog, or loop_events.csv's raw row for bytes a tlog cannot delimit
+            self.recorder.received(data, self.epoch_us + _us(now), _us(now), self._rx)
             self.prof.lap("recorder")
         self._rx += 1
         self.send(self.loop.datagram_received(data, addr, now))

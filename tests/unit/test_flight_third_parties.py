@@ -12,6 +12,7 @@ test_daemon_failsafe.py; a ground station over UDP: test_gcs.py, MAVProxy).
 
 from __future__ import annotations
 
+import csv
 import logging
 import math
 from pathlib import Path
@@ -327,9 +328,15 @@ def test_blackout_zero_velocity_then_silence_and_bad_input_ignored(
     w.then(script)
     res = fl.run()
     tb = t_black[0]
-    # the hooks' record, not the tlog: the daemon's tlog keeps the garbage datagrams it received
-    # and mavguide.app.replay.read_tlog refuses such a file
     seen = w.seen
+    # the garbage went to loop_events.csv's raw rows (their place among the datagrams, hex), not
+    # into the tlog, which reads back as exactly what the hooks saw
+    with (tmp_path / "loop_events.csv").open(newline="") as fh:
+        raw = [r for r in csv.DictReader(fh) if r["event"] == "raw"]
+    assert len(raw) == 5  # _bad_input's five malformed datagrams
+    logged = tlog_messages(tmp_path)
+    assert [(s.sent, s.msg.get_msgbuf()) for s in logged] == [(s.sent, s.msg.get_msgbuf()) for s in seen]
+    assert max(abs(a.t - b.t) for a, b in zip(logged, seen, strict=True)) < 2e-6  # whole µs in the tlog
     t_last = max(s.t for s in seen if not s.sent and s.t < tb)  # last telemetry the daemon got
     assert not [s for s in seen if not s.sent and tb <= s.t < tb + 3.0]  # the blackout
     assert [s for s in seen if not s.sent and s.t >= tb + 3.0], "telemetry never came back"
