@@ -14,16 +14,23 @@ uses the vehicle's own timestamps mapped onto its clock):
   instant is the measurement time + telemetry age + solve time + link latency + actuation delay;
   :func:`effect_time` writes it out.
 
+Both run compiled (``ekf.c`` beside this module, built on first use through fastrti's compile
+cache) when a C compiler is there, else in their pure-Python form; the two agree to 1e-12.
+
 ENU/FLU frame, SI units, state x = [x, y, z, ψ, u, v, w, r], command u = [u_x, u_y, u_z, u_ψ].
 """
 
 from __future__ import annotations
 
 import bisect
+import ctypes
 import functools
 import itertools
+import logging
 import math
+import threading
 from dataclasses import dataclass
+from importlib import resources
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,7 +38,10 @@ from numpy.typing import ArrayLike, NDArray
 from mavguide.config import CompensationConfig, ModelParams
 from mavguide.control.model import NU, NX
 
-__all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "effect_time", "predict"]
+__all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "compiled_filter",
+           "effect_time", "predict"]
+
+log = logging.getLogger(__name__)
 
 try:  # np.linalg.inv's own LAPACK gufunc, without the wrapper's checks and errstate (same result)
     from numpy.linalg import _umath_linalg
@@ -43,6 +53,41 @@ except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
 
 MAX_STEP_S = 0.01  # integration sub-step of the prediction (s): RK4, well below the smallest τ
 _HEADING = [3, 7]  # ψ and r in the state: what an ATTITUDE sample measures
+
+#: The shipped C of the filter step (package data of ``mavguide.control``): see :func:`compiled_filter`.
+EKF_SOURCE_FILE = "ekf.c"
+_EKF: list[ctypes.CDLL | None] = []  # the loaded library (or None: not available), once per process
+_EKF_LOCK = threading.Lock()
+_P = ctypes.c_void_p
+_D = ctypes.c_double
+_I = ctypes.c_int
+
+
+def _ekf_not_used(cause: str) -> None:
+    log.warning("the Kalman filter's C is not used, its Python form runs instead: %s", cause)
+
+
+def compiled_filter() -> ctypes.CDLL | None:
+    """The filter step compiled from ``ekf.c`` (the system C compiler, fastrti's compile cache);
+    None without a compiler or when the build fails (one WARNING names the cause; the filter then
+    runs its pure-Python form, the same filter).  Built or loaded once per process."""
+    with _EKF_LOCK:
+        if not _EKF:
+            from mavguide.control.fastrti import _compile  # casadi: imported only when needed
+
+            src = resources.files("mavguide.control").joinpath(EKF_SOURCE_FILE).read_text(encoding="utf-8")
+            lib = _compile(src, _ekf_not_used)
+            if lib is not None:
+                lib.ekf_predict.argtypes = [_P, _I, _P, _P, _P, _P, _P, _P, _D]
+                lib.ekf_predict.restype = None
+                lib.ekf_propagate.argtypes = [_I, _P, _P, _P, _P, _P, _D]
+                lib.ekf_propagate.restype = None
+                lib.ekf_update.argtypes = [_I, _P, _P, _P, _P, _D]
+                lib.ekf_update.restype = _I
+                lib.ekf_update_heading.argtypes = [_I, _P, _P, _D, _D, _D, _D, _D]
+                lib.ekf_update_heading.restype = _I
+            _EKF.append(lib)
+        return _EKF[0]
 
 
 class CommandHistory:
@@ -112,6 +157,47 @@ def _rates(params: ModelParams) -> tuple[tuple[float, ...], tuple[float, ...]]:
     the parameters are frozen)."""
     return (tuple(-1.0 / float(t) for t in params.tau_s),
             tuple(float(k) / float(t) for k, t in zip(params.gain, params.tau_s, strict=True)))
+
+
+@functools.lru_cache(maxsize=16)
+def _rates_c(params: ModelParams) -> tuple[ctypes.Array[ctypes.c_double], ctypes.Array[ctypes.c_double]]:
+    """:func:`_rates` as C arrays (4,) each, for the compiled filter (cached, read-only by the C)."""
+    sd, fd = _rates(params)
+    return (ctypes.c_double * 4)(*sd), (ctypes.c_double * 4)(*fd)
+
+
+class _Segments:
+    """A prediction's spans for the C (``ekf_predict``): the edges [t0, switches..., t1] and the
+    command in effect on each span, in buffers kept between calls (grown when a span has more
+    switches than they hold)."""
+
+    def __init__(self, cap: int = 32) -> None:
+        self._alloc(cap)
+
+    def _alloc(self, cap: int) -> None:
+        self.cap = cap
+        self.edges = (ctypes.c_double * (cap + 1))()
+        self.us = (ctypes.c_double * (4 * cap))()
+        self.edges_a = ctypes.addressof(self.edges)
+        self.us_a = ctypes.addressof(self.us)
+
+    def fill(self, t0_s: float, t1_s: float, commands: CommandHistory) -> int:
+        """The spans of (t0_s, t1_s) under ``commands``; returns their number."""
+        sw = commands.switches(t0_s, t1_s)
+        k = len(sw) + 1
+        if k > self.cap:
+            self._alloc(2 * k)
+        e, us, at = self.edges, self.us, commands.at_floats
+        e[0] = t0_s
+        e[k] = t1_s
+        us[0:4] = at(t0_s)  # type: ignore[call-overload]  # a tuple of floats: ctypes takes any sequence
+        for j, t in enumerate(sw, 1):
+            e[j] = t
+            us[4 * j:4 * j + 4] = at(t)  # type: ignore[call-overload]
+        return k
+
+
+_LOCAL = threading.local()  # predict()'s spans, one buffer per thread
 
 
 def _rk4(x: list[float], u: tuple[float, ...], sd: tuple[float, ...], fd: tuple[float, ...],
@@ -186,6 +272,19 @@ def predict(x: ArrayLike, t0_s: float, t1_s: float, commands: CommandHistory,
     """
     xx = np.asarray(x, float).reshape(NX).copy()
     if not t1_s > t0_s:
+        return xx
+    lib = _EKF[0] if _EKF else compiled_filter()
+    if lib is not None:
+        seg = getattr(_LOCAL, "seg", None)
+        if seg is None:
+            seg = _LOCAL.seg = _Segments()
+        k = seg.fill(t0_s, t1_s, commands)
+        sdc, fdc = _rates_c(params)
+        dc = None if input_disturbance is None else np.asarray(input_disturbance, float).reshape(NU).copy()
+        wc = None if drift_m_s is None else np.asarray(drift_m_s, float).reshape(3).copy()
+        lib.ekf_predict(xx.ctypes.data, k, seg.edges_a, seg.us_a, None if dc is None else dc.ctypes.data,
+                        None if wc is None else wc.ctypes.data, ctypes.addressof(sdc), ctypes.addressof(fdc),
+                        MAX_STEP_S)
         return xx
     sd, fd = _rates(params)
     dist = None if input_disturbance is None else np.asarray(input_disturbance, float).reshape(NU).tolist()
@@ -343,6 +442,12 @@ class _Estimate:
     x: NDArray[np.float64]
     p: NDArray[np.float64]
     t_s: float
+    xa: int = 0  # the addresses of x and p (C-contiguous) for the compiled filter, which writes in place
+    pa: int = 0
+
+    def bind(self) -> None:
+        """Take the addresses of x and p again (after they were replaced)."""
+        self.xa, self.pa = self.x.ctypes.data, self.p.ctypes.data
 
 
 class StateEstimator:
@@ -361,9 +466,14 @@ class StateEstimator:
     optimal gain K = C S⁻¹ (C = P Hᵀ): x⁺ = x + C S⁻¹ ν, P⁺ = P − K Cᵀ symmetrised, which is the
     Joseph form's value in exact arithmetic.  ``tests/unit/test_estimation_fast.py`` pins it to
     the Joseph-form filter it replaced, with and without the disturbance states.
+
+    With a C compiler the step runs compiled (``ekf.c``, :func:`compiled_filter`: Φ P Φᵀ, the
+    prediction and both updates in place on the estimate's buffers, two C calls per sample);
+    ``compiled=False``, or no compiler, runs the Python form below.
+    ``tests/unit/test_estimation_c.py`` pins the two to each other (1e-12; the prediction bit for bit).
     """
 
-    def __init__(self, params: ModelParams, cfg: CompensationConfig) -> None:
+    def __init__(self, params: ModelParams, cfg: CompensationConfig, *, compiled: bool = True) -> None:
         self.params = params
         self.cfg = cfg
         self._r = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
@@ -381,6 +491,17 @@ class StateEstimator:
         self._phi_template = _transition_template(params, self._n)
         self._est: _Estimate | None = None
         self.resets = 0
+        self._gate2 = float(cfg.reset_innovation) ** 2 * NX
+        self._gate2_heading = float(cfg.reset_innovation) ** 2 * len(_HEADING)
+        #: the compiled filter step (``ekf.c``), or None: the Python form below (the same filter)
+        self.lib = compiled_filter() if compiled else None
+        if self.lib is not None:
+            self._c_bufs = ((ctypes.c_double * self._n)(*self._q.tolist()),
+                            (ctypes.c_double * NX)(*np.diag(self._r).tolist()), *_rates_c(params))
+            self._q_a, self._r_a, self._sd_a, self._fd_a = (ctypes.addressof(b) for b in self._c_bufs)
+            self._z = np.zeros(NX)
+            self._z_a = self._z.ctypes.data
+            self._seg = _Segments()
 
     @property
     def initialised(self) -> bool:
@@ -423,16 +544,26 @@ class StateEstimator:
         zz = np.asarray(z, float).reshape(NX).copy()
         if not self.augmented:
             self._est = _Estimate(zz, self._r.copy(), float(t_s))
-            return
-        extra = self._est.x[NX:].copy() if self._est is not None else np.zeros(self._n - NX)
-        p = np.diag(np.concatenate([np.diag(self._r), self._q[NX:]]))
-        self._est = _Estimate(np.concatenate([zz, extra]), p, float(t_s))
+        else:
+            extra = self._est.x[NX:].copy() if self._est is not None else np.zeros(self._n - NX)
+            p = np.diag(np.concatenate([np.diag(self._r), self._q[NX:]]))
+            self._est = _Estimate(np.concatenate([zz, extra]), p, float(t_s))
+        self._est.bind()
 
     def _propagate(self, t_s: float, commands: CommandHistory) -> None:
         est = self._est
         assert est is not None
         dt = t_s - est.t_s
         if dt <= 0.0:
+            return
+        lib = self.lib
+        if lib is not None:  # P first: Φ is linearised at the state before the prediction
+            lib.ekf_propagate(self._n, est.xa, est.pa, self._q_a, self._sd_a, self._fd_a, dt)
+            k = self._seg.fill(est.t_s, t_s, commands)
+            d, w = (est.xa + 8 * NX, est.xa + 8 * (NX + NU)) if self.augmented else (None, None)
+            lib.ekf_predict(est.xa, k, self._seg.edges_a, self._seg.us_a, d, w, self._sd_a, self._fd_a,
+                            MAX_STEP_S)
+            est.t_s = t_s
             return
         xs = est.x.tolist()
         phi = _transition(xs, self.params, dt, self._n, self._rates, self._phi_template)
@@ -444,6 +575,7 @@ class StateEstimator:
             est.x = np.array(x8 + xs[NX:])
         est.p = phi @ est.p @ phi.T + self._q_diag * dt
         est.t_s = t_s
+        est.bind()
 
     def update(self, z: ArrayLike, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
         """Filtered state at ``t_s`` after the measurement ``z`` (8,) taken at ``t_s``."""
@@ -457,6 +589,23 @@ class StateEstimator:
             return self.x
         self._propagate(t_s, commands)
         est = self._est
+        if self.lib is not None:
+            self._z[:] = zz
+            rc = self.lib.ekf_update(self._n, est.xa, est.pa, self._z_a, self._r_a, self._gate2)
+            if rc == 0:
+                return self.x
+            if rc == 1:
+                self.resets += 1
+                self.reset(zz, t_s)
+                return self.x
+            # rc 2: S not positive definite or a non-finite result: the numpy form decides
+        self._correct(zz, t_s)
+        return self.x
+
+    def _correct(self, zz: NDArray[np.float64], t_s: float) -> None:
+        """The full-state update of the estimate (already at ``t_s``) with ``zz`` (8,), in numpy."""
+        est = self._est
+        assert est is not None
         innov = zz - est.x[:NX]
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
         s = est.p[:NX, :NX] + self._r  # H = [I 0]: H P Hᵀ + R
@@ -467,10 +616,10 @@ class StateEstimator:
             s_inv = np.linalg.inv(s)
             w_nu = s_inv @ innov
             d2 = float(innov @ w_nu)
-        if d2 > self.cfg.reset_innovation**2 * NX:
+        if d2 > self._gate2:
             self.resets += 1
             self.reset(zz, t_s)
-            return self.x
+            return
         # the optimal gain K = C S⁻¹ (C = P Hᵀ, H = [I 0]): K ν = C (S⁻¹ ν) and the Joseph form
         # (I − K H) P (I − K H)ᵀ + K R Kᵀ is P − K Cᵀ, symmetrised (two products, not four)
         c = est.p[:, :NX]
@@ -478,7 +627,7 @@ class StateEstimator:
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
         p = est.p - (c @ s_inv) @ c.T
         est.p = 0.5 * (p + p.T)
-        return self.x
+        est.bind()
 
     def update_heading(self, psi_rad: float, r_rad_s: float, t_s: float,
                        commands: CommandHistory) -> NDArray[np.float64]:
@@ -494,6 +643,10 @@ class StateEstimator:
         if t_s < est.t_s:
             return self.x
         self._propagate(t_s, commands)
+        if self.lib is not None:
+            self.lib.ekf_update_heading(self._n, est.xa, est.pa, psi_rad, r_rad_s, self._r_psi, self._r_r,
+                                        self._gate2_heading)
+            return self.x
         p = est.p
         n0 = math.remainder(psi_rad - float(est.x[3]), 2.0 * math.pi)
         n1 = r_rad_s - float(est.x[7])
@@ -502,7 +655,7 @@ class StateEstimator:
         det = a * d - b * c
         i00, i01, i10, i11 = d / det, -b / det, -c / det, a / det
         w0, w1 = i00 * n0 + i01 * n1, i10 * n0 + i11 * n1  # S⁻¹ ν
-        if n0 * w0 + n1 * w1 > self.cfg.reset_innovation**2 * len(_HEADING):
+        if n0 * w0 + n1 * w1 > self._gate2_heading:
             return self.x
         pc = p[:, 3:8:4]                          # P Hᵀ (n×2): the ψ and r columns (a view)
         est.x = est.x + pc @ np.array([w0, w1])   # K ν = P Hᵀ S⁻¹ ν
@@ -510,6 +663,7 @@ class StateEstimator:
         k = pc @ np.array([[i00, i01], [i10, i11]])  # the gain (n×2)
         pn = p - k @ pc.T                         # the Joseph form's P for this gain, as update()
         est.p = 0.5 * (pn + pn.T)
+        est.bind()
         return self.x
 
     def estimate_at(self, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:

@@ -411,13 +411,16 @@ def prune_cache(folder: Path, keep: tuple[Path, ...] = (), max_libs: int = CACHE
     return removed
 
 
-def _compile(src: str) -> ctypes.CDLL | None:
+def _compile(src: str, not_used: Callable[[str], None] | None = None) -> ctypes.CDLL | None:
     """Load the library of ``src`` from the cache, compiling it first if needed; None (and one
-    WARNING naming the cause) when the compiled path cannot be used."""
+    WARNING naming the cause, through ``not_used``: fastrti's by default) when the compiled path
+    cannot be used.  The Kalman filter's C (:mod:`mavguide.control.estimation`) is built the same way."""
+    if not_used is None:
+        not_used = _not_used
     cc = compiler()
     if cc is None:
         want = os.environ.get("CC")
-        _not_used(f"$CC = {want!r} is not an executable" if want else "no C compiler (gcc or cc) on PATH")
+        not_used(f"$CC = {want!r} is not an executable" if want else "no C compiler (gcc or cc) on PATH")
         return None
     key = cache_key(src, cc)
     folder = cache_dir() / "fastrti"
@@ -427,7 +430,7 @@ def _compile(src: str) -> ctypes.CDLL | None:
         if lib is not None:
             return lib
         if key in _FAILED:  # remembered: the compiler is not run again for another N
-            _not_used(_FAILED[key])
+            not_used(_FAILED[key])
             return None
         cause = ""
         try:
@@ -452,7 +455,7 @@ def _compile(src: str) -> ctypes.CDLL | None:
             cause = f"{cc} did not finish: {exc}"
         if lib is None:
             _FAILED[key] = cause or "unknown failure"
-            _not_used(_FAILED[key])
+            not_used(_FAILED[key])
             return None
         _LIBS[str(so)] = lib
         return lib
