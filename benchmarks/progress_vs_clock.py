@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -126,6 +127,8 @@ def fly(cfg: Config, controller: Any = None) -> Flown:
                        exit_after_finish_s=SETTLE_S)  # the logs in memory
     if isinstance(controller, MovingObstacles):
         controller.flight = vf
+    if c.reference.timing == "clock" and cfg.reference.origin == "absolute":
+        _stop_when_complete(vf, cfg)
     res = vf.run()
     e0 = vf.loop.companion.engaged_at_s
     guided: list[TickRecord] = [r for r in res.records if r.action == "guide"]
@@ -142,6 +145,35 @@ def fly(cfg: Config, controller: Any = None) -> Flown:
                  tau_s=np.array([r.t_ref_s for r in guided]),
                  command=np.array([r.u for r in guided]), fallback=np.array([r.fallback for r in guided]),
                  result=res)
+
+
+def _stop_when_complete(vf: VirtualFlight, cfg: Config, every_s: float = 0.5) -> None:
+    """End a clock run :data:`SETTLE_S` after the vehicle completed the path (as :func:`metrics`
+    decides it, on the same truth rows in the same order), not :data:`EXTRA_CLOCK_S` past the
+    path's end: the metrics stop at completion, so every number is the same, a third cheaper.
+    Only for a path in the truth frame (``origin = "absolute"``: no translation at engage)."""
+    proj = PathProjector(build_reference(cfg.reference), cfg.reference.duration_s)
+    state = {"k": 0, "done_s": None}
+
+    def check(f: VirtualFlight, now: float) -> None:
+        e0 = f.loop.companion.engaged_at_s
+        if e0 is not None and state["done_s"] is None:
+            rows = f.truth
+            while state["k"] < len(rows):
+                r = rows[state["k"]]
+                state["k"] += 1
+                if r.t_s < e0:
+                    continue
+                _, d, rest = proj(r.state)
+                if rest < 0.05 and d < 0.2:
+                    state["done_s"] = r.t_s
+                    break
+        if state["done_s"] is not None and now >= state["done_s"] + SETTLE_S:
+            f.exit_reason = "complete (benchmark)"
+            return
+        f.at(now + every_s, check)
+
+    vf.at(every_s, check)
 
 
 class PathProjector:
@@ -309,10 +341,21 @@ def case_passages() -> list[dict[str, Any]]:
 NARROW_DRAW = 40
 
 
+#: draws are expanded in blocks of this many (once per block and process: a draw's expansion
+#: costs the expansion of every draw before it, O(draw) per run otherwise)
+DRAW_BLOCK = 50
+
+
+@functools.cache
+def _sweep_tasks(draws: int) -> dict[tuple[int, str], Any]:
+    spec = load_sweep(find_sweep("random"), draws=draws)
+    return {(t.draw, t.variant): t for t in tasks_of(spec)}
+
+
 def sweep_draw(draw: int, variant: str = "NMPC") -> Config:
-    """The config of one draw of the randomised evaluation (configs/sweeps/random.toml)."""
-    spec = load_sweep(find_sweep("random"), draws=draw + 1)
-    task = next(t for t in tasks_of(spec) if t.draw == draw and t.variant == variant)
+    """The config of one draw of the randomised evaluation (configs/sweeps/random.toml; draw i
+    is the same draw whatever the count expanded)."""
+    task = _sweep_tasks(DRAW_BLOCK * (draw // DRAW_BLOCK + 1))[(draw, variant)]
     return from_dict(dict(task.data), source=task.source)
 
 
@@ -388,7 +431,7 @@ def case_blocker() -> list[dict[str, Any]]:
 
 
 #: options of the ``random`` case (``--draws``, ``--workers``)
-RANDOM: dict[str, Any] = {"draws": 200, "workers": 1, "first": 0}
+RANDOM: dict[str, Any] = {"draws": 200, "workers": 1, "first": 0, "timings": ("clock", "progress")}
 
 
 def _random_run(args: tuple[int, str, dict[str, float]]) -> dict[str, Any]:
@@ -410,14 +453,25 @@ def case_random() -> list[dict[str, Any]]:
     import multiprocessing
 
     draws = range(RANDOM["first"], RANDOM["first"] + RANDOM["draws"])
-    jobs = [(d, t, dict(OVERRIDES)) for d in draws for t in ("clock", "progress")]
+    jobs = [(d, t, dict(OVERRIDES)) for d in draws for t in RANDOM["timings"]]
+    log = RANDOM.get("log")
+    runs = []
+
+    def keep(run: dict[str, Any]) -> None:
+        runs.append(run)
+        if log is not None:  # one JSON line per run as it ends (a long sweep's partial result)
+            with open(log, "a") as f:
+                f.write(json.dumps(run) + "\n")
+
     if RANDOM["workers"] > 1:
         with multiprocessing.get_context("spawn").Pool(RANDOM["workers"]) as pool:
-            runs = pool.map(_random_run, jobs, chunksize=1)
+            for run in pool.imap_unordered(_random_run, jobs, chunksize=1):
+                keep(run)
     else:
-        runs = [_random_run(j) for j in jobs]
+        for j in jobs:
+            keep(_random_run(j))
     out = []
-    for v in ("clock", "progress"):
+    for v in RANDOM["timings"]:
         rs = [r for r in runs if r["timing"] == v]
         ok = [r for r in rs if "error" not in r]
         rmse = np.array([r["rmse_contouring_m"] for r in ok])
@@ -494,8 +548,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--draws", type=int, default=RANDOM["draws"], help="random: how many draws")
     ap.add_argument("--first", type=int, default=0, help="random: the first draw")
     ap.add_argument("--workers", type=int, default=RANDOM["workers"], help="random: local worker processes")
+    ap.add_argument("--log", type=Path, default=None, help="random: append each run as a JSON line here")
+    ap.add_argument("--timings", default="clock,progress", help="random: which timings fly (comma-separated)")
     a = ap.parse_args(argv)
-    RANDOM.update(draws=a.draws, workers=a.workers, first=a.first)
+    RANDOM.update(draws=a.draws, workers=a.workers, first=a.first,
+                  timings=tuple(t for t in a.timings.split(",") if t), log=a.log)
     for item in a.set:
         key, _, value = item.partition("=")
         OVERRIDES[key.removeprefix("controller.")] = float(value)

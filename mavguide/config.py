@@ -17,6 +17,7 @@ N in 2..50), which the section-5 scenario configs select to reproduce the paper.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import types
@@ -924,8 +925,15 @@ REMOVED_KEYS: dict[str, str] = {
 }
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints`` of a schema class, once per class (it evaluates every string
+    annotation anew each call: most of a sweep's expansion time, thousands of configs)."""
+    return typing.get_type_hints(cls)
+
+
 def _build(cls: type, data: Mapping[str, Any], file: str, prefix: str) -> Any:
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
