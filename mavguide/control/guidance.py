@@ -264,14 +264,30 @@ class Guidance:
         look = self.cfg.controller.hold_lookahead_m
         end = self.reference.cfg.duration_s
         xr, _ = self.reference.at(min(t_s, end), timing=timing)
+        round_ = all(ob.shape != "polygon" and not ob.inclusion for ob in obstacles)
+        if round_:
+            # a point within `look` of path length from S(θ) is within `look` of it in a straight
+            # line, and a sphere's or cylinder's clearance ‖p − c‖ − r_s changes by at most the
+            # distance p moves: an r_s farther than `look` from S(θ) is not entered (exact; the
+            # sampling below costs about a clock step, so most ticks skip it)
+            c0 = clearance(xr[0:3], obstacles)
+            if c0 is not None and c0 > look:
+                return False
         speed = math.hypot(float(xr[4]), float(xr[6]))  # ‖ṗ_r‖ at rate 1 (m/s)
         span = min(2.0 * look / max(speed, 1e-3), max(end - t_s, 0.0))
         if span <= 0.0:
             return False
-        pts, _ = self.reference.sample(t_s + np.linspace(0.0, span, samples), timing=timing)
-        pos = pts[:, 0:3]
+        pos = self.reference.positions(t_s + np.linspace(0.0, span, samples), timing=timing)
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
-        for q in pos[arc <= look]:
+        near = pos[arc <= look]
+        if round_:  # every sampled point at once: ‖q − c‖ ≤ r_s for some obstacle
+            for ob in obstacles:
+                d = near - np.asarray(ob.center_m, float)
+                d2 = np.sum(d * d, axis=1) if ob.shape == "sphere" else np.sum(d[:, 0:2] ** 2, axis=1)
+                if np.any(np.sqrt(d2) - ob.safe_radius_m <= 0.0):
+                    return True
+            return False
+        for q in near:
             c = clearance(q, obstacles)
             if c is not None and c <= 0.0:
                 return True

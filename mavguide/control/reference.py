@@ -269,7 +269,9 @@ class Reference:
         self._fn = ca.Function("xref", [t, off, speed, phase], [x_ref, eta_ddot],
                                ["t", "offset", "speed", "phase"], ["xr", "acc"])
         self._pos_fn = ca.Function("pos", [t], [path_expr(cfg, cfg.speed * t)])
+        self._pos_timed = ca.Function("pos_timed", [t, speed, phase], [path_expr(cfg, speed * t + phase)])
         self._many: dict[int, ca.Function] = {}
+        self._many_pos: dict[int, ca.Function] = {}
 
     @property
     def timing(self) -> tuple[float, float]:
@@ -328,6 +330,20 @@ class Reference:
         x = np.asarray(xr).T.copy()
         x[:, 3] = np.unwrap(x[:, 3])
         return x, np.asarray(acc).T.copy()
+
+    def positions(self, ts_s: ArrayLike, timing: tuple[float, float] | None = None) -> NDArray[np.float64]:
+        """S(θ) (n, 3), ENU m, at θ = v_t·t + φ for ``ts_s`` (s; ``timing`` (v_t, φ) as :meth:`expr`,
+        no offset): the positions of :meth:`sample` without the augmentation's derivatives, a
+        fraction of its cost."""
+        ts = np.asarray(ts_s, dtype=float).ravel()
+        n = len(ts)
+        fn = self._many_pos.get(n)
+        if fn is None:
+            fn = self._pos_timed.map(n)
+            self._many_pos[n] = fn
+        speed, phase = self.timing if timing is None else timing
+        out = fn(ts.reshape(1, n), np.full((1, n), float(speed)), np.full((1, n), float(phase)))
+        return np.asarray(out, dtype=float).T.copy()
 
     def position(self, t_s: float) -> NDArray[np.float64]:
         """S(v_t·t) without offset (3,), ENU m."""

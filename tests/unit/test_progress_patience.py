@@ -102,6 +102,41 @@ def test_the_path_is_blocked_where_it_enters_an_r_s_within_the_lookahead() -> No
     assert before.path_blocked(3.0 / v_t, before.cfg.obstacles)
 
 
+def test_the_blocked_path_bound_agrees_with_sampling_every_point() -> None:
+    """path_blocked skips the sampling when S(θ) is farther than the look ahead from every r_s
+    (a sphere's or a cylinder's clearance changes by at most the distance moved): on a sinusoid
+    past a sphere and a cylinder, at τ all along it and under another timing law, the answer is
+    the one of checking every sampled point within the look ahead."""
+    cfg = from_dict({
+        "controller": {"solver": "fastrti"},
+        "reference": {"path": "sinusoid", "start_m": [0.0, 0.0, 1.0], "amplitude_m": 0.5, "wavenumber": 1.0,
+                      "speed": 0.25, "duration_s": 24.0, "timing": "progress"},
+        "obstacles": [{"shape": "sphere", "center_m": [2.0, 0.6, 1.1], "safe_radius_m": 0.3},
+                      {"shape": "cylinder", "center_m": [4.7, -0.7, 0.0], "safe_radius_m": 0.25}],
+    })
+    g = Guidance(cfg)
+    obs = cfg.obstacles
+    look, end = cfg.controller.hold_lookahead_m, cfg.reference.duration_s
+
+    def every_point(t_s: float, timing: tuple[float, float]) -> bool:
+        xr, _ = g.reference.at(min(t_s, end), timing=timing)
+        span = min(2.0 * look / max(math.hypot(xr[4], xr[6]), 1e-3), max(end - t_s, 0.0))
+        if span <= 0.0:
+            return False
+        pts, _ = g.reference.sample(t_s + np.linspace(0.0, span, 41), timing=timing)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts[:, 0:3], axis=0), axis=1))])
+        return any(min(float(np.linalg.norm((q - np.array(o.center_m))[0:3 if o.shape == "sphere" else 2]))
+                       - o.safe_radius_m for o in obs) <= 0.0 for q in pts[arc <= look, 0:3])
+
+    answers = []
+    for timing in ((0.25, 0.0), (0.2, 0.3)):
+        for t in np.arange(0.0, end, 0.25):
+            answers.append(g.path_blocked(float(t), obs, timing=timing))
+            assert answers[-1] == every_point(float(t), timing), (timing, t)
+    assert any(answers)  # both answers occur
+    assert not all(answers)
+
+
 def test_a_blocked_path_ignores_the_floor() -> None:
     g = Guidance(_line(1.6))
     x = np.array([0.6, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])

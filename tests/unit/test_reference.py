@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from mavguide.config import ReferenceConfig
+from mavguide.config import ReferenceConfig, from_dict
 from mavguide.control.reference import (
     MIN_HORIZONTAL_SPEED_M_S,
     PathError,
@@ -343,3 +343,14 @@ def test_polyline_refuses_arcs_that_do_not_fit() -> None:
     with pytest.raises(PathError, match=r"need 2\.4 m of leg 1") as exc:
         polyline_pieces(POLYLINE_WAYPOINTS, 1.2)  # 2 x 1.2 m of a 2 m leg
     assert exc.value.key == "corner_radius_m"
+
+
+def test_positions_are_the_sampled_reference_positions() -> None:
+    """Reference.positions: S(θ) of :meth:`Reference.sample` without its derivatives, under the
+    configured and another timing law."""
+    ref = build_reference(from_dict({"reference": {"path": "figure8", "center_m": [0.5, -0.2, 1.5],
+                                                    "radius_m": [1.5, 1.0], "speed": 0.2}}).reference)
+    ts = np.linspace(0.0, 30.0, 41)
+    for timing in (None, (0.35, 0.7)):
+        np.testing.assert_allclose(ref.positions(ts, timing=timing), ref.sample(ts, timing=timing)[0][:, 0:3],
+                                   rtol=0.0, atol=1e-12)
