@@ -11,6 +11,7 @@ Pure: no I/O.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import casadi as ca
@@ -78,12 +79,33 @@ def dynamics(x: Any, u: Any, params: ModelParams, lib: Any = ca) -> Any:
     casadi.SX or ndarray, shape (8,)
         ẋ in the same units per second.
     """
+    if lib is np:  # the simulator's RK4 calls this ~16 times per 10 ms step: no per-call lists
+        sd, fd = _diagonals(params.gain, params.tau_s)
+        xa = np.asarray(x, dtype=float)
+        ua = np.asarray(u, dtype=float)
+        c, s = np.cos(xa[3]), np.sin(xa[3])
+        out = np.empty(NX)
+        out[0] = c * xa[4] - s * xa[5]
+        out[1] = s * xa[4] + c * xa[5]
+        out[2] = xa[6]
+        out[3] = xa[7]
+        out[4:8] = sd * xa[4:8] + fd * ua[0:4]
+        return out
     sd, fd = params.s_diag, params.f_diag
     eta_dot = _kinematics(x, lib)
     vb_dot = [sd[i] * x[4 + i] + fd[i] * u[i] for i in range(NU)]
-    if lib is np:
-        return np.array(eta_dot + vb_dot, dtype=float)
     return ca.vertcat(*eta_dot, *vb_dot)
+
+
+@functools.lru_cache(maxsize=64)
+def _diagonals(gain: tuple[float, ...], tau_s: tuple[float, ...]
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(S's diagonal −1/τ, F's K/τ) (1/s) of a model, computed once per (K, τ) (read-only)."""
+    sd = -1.0 / np.asarray(tau_s, dtype=float)
+    fd = np.asarray(gain, dtype=float) / np.asarray(tau_s, dtype=float)
+    sd.setflags(write=False)
+    fd.setflags(write=False)
+    return sd, fd
 
 
 def casadi_dynamics(params: ModelParams) -> ca.Function:
