@@ -520,6 +520,15 @@ class ServiceConfig:
         0.5, "a LOCAL_POSITION_NED this far from the previous sample's prediction is a jump: "
              "re-anchored with a reset flag, else held as a glitch (m)", gt=0.0, le=100.0,
     )
+    yaw_jump_deg: float = _r(
+        10.0, "an ATTITUDE heading this far (deg) from the previous one and from it advanced by their "
+              "yawspeed is an estimator heading reset: zero velocity for yaw_reset_hold_s, then guidance "
+              "resumes from the new heading", gt=0.0, le=180.0,
+    )
+    yaw_reset_hold_s: float = _r(
+        0.3, "after a heading reset, hold (zero velocity) until the heading has been consistent with its "
+             "yawspeed this long (s); longer than hold_s stops the setpoints", ge=0.0, le=10.0,
+    )
     rate_watch_fraction: float = _r(
         0.5, "re-send SET_MESSAGE_INTERVAL when a stream's rate over 1 s drops below this fraction "
              "of telemetry_rate_hz", gt=0.0, le=1.0,
@@ -648,6 +657,12 @@ class SimConfig:
         "is flagged (reset_counter), a glitch is not and lasts glitch_duration_s"
     )
     glitch_duration_s: float = _r(2.0, "how long a glitch shifts the estimate (s)", gt=0.0, le=600.0)
+    yaw_resets: tuple[tuple[float, float], ...] = _r(
+        (), "scripted EKF heading resets [[t_s, delta_deg], ...] (NED, + toward east): the reported "
+        "heading starts off by minus their sum and each reset jumps it by delta_deg toward the truth; "
+        "the vehicle does not turn; PX4 counts each in ODOMETRY.reset_counter, ArduPilot says so in a "
+        "STATUSTEXT"
+    )
     ekf_noise_pos_m: float = _r(
         0.01, "σ of the estimator's correlated (first-order Gauss-Markov) position error (m)", ge=0.0, le=10.0
     )

@@ -271,6 +271,19 @@ class Autopilot:
         if tg is not None and tg.pos_enu_m is not None:
             self.target = Target(tg.pos_enu_m + d, tg.vel_enu_m_s, tg.yaw_enu_rad, tg.yaw_rate_enu_rad_s)
 
+    def on_heading_reset(self, dpsi_enu_rad: float) -> None:
+        """The EKF reset its heading by Δψ (rad, ENU): shift a yaw target by it, so the vehicle does
+        not turn (PX4 ``MulticopterPositionControl`` adds ``delta_heading`` on a new
+        ``heading_reset_counter``; ArduCopter ``check_ekf_reset`` ->
+        ``AC_AttitudeControl::inertial_frame_reset``); ArduPilot says so (EKF3
+        ``controlMagYawReset``: "EKF3 IMU0 in-flight yaw alignment complete", INFO)."""
+        tg = self.target
+        if tg is not None and tg.yaw_enu_rad is not None:
+            self.target = Target(tg.pos_enu_m, tg.vel_enu_m_s, tg.yaw_enu_rad + dpsi_enu_rad,
+                                 tg.yaw_rate_enu_rad_s)
+        if self.flavour == "ardupilot":
+            self._statustext("EKF3 IMU0 in-flight yaw alignment complete", mavlink2.MAV_SEVERITY_INFO)
+
     # ------------------------------------------------------------------ inputs
 
     def handle(self, msg: Msg, now: float) -> list[Outgoing]:

@@ -17,6 +17,22 @@ What a real EKF reports is not the truth in a takeoff-centred frame:
 - **Glitches.** A bad GPS fix pulls the estimate without any reset flag (``glitch``): the
   autopilot's own position hold then *moves* the vehicle by −Δ; ESTIMATOR_STATUS (PX4) /
   EKF_STATUS_REPORT (ArduPilot) show the position solution as bad meanwhile.
+- **Heading resets.** Both EKFs reset their yaw in flight (``sim.yaw_resets``): PX4 EKF2 once
+  after every takeoff to leave the ground's magnetic anomalies behind
+  (``src/modules/ekf2/EKF/mag_control.cpp`` ``Ekf::controlMagFusion`` -> ``haglYawResetReq`` ->
+  ``magReset`` -> ``resetQuatStateYaw``) and on a GPS-velocity emergency (``resetYawToEKFGSF``,
+  "GPS emergency yaw reset"); each counts in ``reset_count.quat``, which ``EKF2::PublishOdometry``
+  adds into ``vehicle_odometry.reset_counter``, sent as ODOMETRY.reset_counter
+  (``streams/ODOMETRY.hpp``).  ArduPilot EKF3 re-aligns its yaw at 1.5 m and 5 m after takeoff
+  (``AP_NavEKF3_MagFusion.cpp`` ``NavEKF3_core::controlMagYawReset``: "EKF3 IMU0 in-flight yaw
+  alignment complete", "... ground mag anomaly, yaw re-aligned") and on an EKF-GSF emergency
+  ("EKF3 IMU0 emergency yaw reset"); MAVLink carries no counter for it.  A reset corrects the
+  heading: the estimate starts off by minus the resets' sum and each jumps it toward the truth;
+  the vehicle itself does not turn (the yaw setpoint is shifted by the reset: PX4
+  ``MulticopterPositionControl`` on ``heading_reset_counter``; ArduCopter ``check_ekf_reset``).
+  With a clean compass (SITL) the takeoff re-alignment moves the heading by ~0, hence no reset by
+  default.  The velocity loops close on the GPS-aided NED velocity, so a heading error does not
+  misdirect the vehicle's velocity, only what the heading reads (and BODY_NED's rotation).
 - **Correlated error.** The EKF's position error is coloured, not white: a first-order
   Gauss-Markov process, σ ``ekf_noise_pos_m``, correlation time ``ekf_noise_tau_s``.
 
@@ -34,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import SimConfig
 
-__all__ = ["Estimator", "EstimatorEvent", "parse_events"]
+__all__ = ["Estimator", "EstimatorEvent", "parse_events", "parse_yaw_resets"]
 
 _KINDS = ("reset", "glitch")
 
@@ -58,6 +74,12 @@ def parse_events(cfg: SimConfig) -> list[EstimatorEvent]:
     return sorted(out, key=lambda e: e.t_s)
 
 
+def parse_yaw_resets(cfg: SimConfig) -> list[tuple[float, float]]:
+    """``sim.yaw_resets`` -> (t_s, Δψ ENU rad) sorted by time (the config's Δ is NED degrees, + toward
+    east; ENU's ψ is CCW from east, so Δψ_enu = −Δψ_ned)."""
+    return sorted((float(t), -math.radians(float(d))) for t, d in cfg.yaw_resets)
+
+
 class Estimator:
     """Maps the true state (truth frame: ground at z = 0, start at the truth's x, y) to what the
     autopilot's EKF believes, in its local frame.
@@ -66,7 +88,7 @@ class Estimator:
     ----------
     cfg
         ``origin_offset_m``, ``ground_z_m``, ``estimator_events``, ``glitch_duration_s``,
-        ``ekf_noise_pos_m``, ``ekf_noise_tau_s`` are read.
+        ``ekf_noise_pos_m``, ``ekf_noise_tau_s``, ``yaw_resets`` are read.
     start_enu_m
         The true start position (3,) ENU; it appears at (north, east) = ``origin_offset_m`` and
         on the ground at z = ``ground_z_m`` (NED) in the local frame.
@@ -85,6 +107,9 @@ class Estimator:
         self.sigma_m = cfg.ekf_noise_pos_m
         self.tau_s = cfg.ekf_noise_tau_s
         self.reset_counter = 0
+        self.yaw_resets = parse_yaw_resets(cfg)
+        #: estimated − true heading (rad, ENU): minus the resets still to come
+        self.heading_error_rad = -sum(d for _, d in self.yaw_resets)
         self._glitches: list[tuple[float, NDArray[np.float64]]] = []  # (end time, delta)
         self._rng = np.random.default_rng(seed)
         self._err = self._rng.normal(0.0, 1.0, 3) * self.sigma_m if self.sigma_m > 0 else np.zeros(3)
@@ -118,7 +143,8 @@ class Estimator:
         """Advance to ``t_s`` (s since start): apply due events, expire glitches, step the error.
 
         Returns the events applied now as (kind, Δ ENU m), so the autopilot can shift its
-        setpoints by a flagged reset as PX4 and ArduPilot do.
+        setpoints by a flagged reset as PX4 and ArduPilot do; a heading reset as ("yaw", [Δψ rad
+        ENU, 0, 0]) (counted in :attr:`reset_counter` too, as PX4's ODOMETRY does).
         """
         dt = max(0.0, t_s - self._t)
         self._t = t_s
@@ -133,15 +159,27 @@ class Estimator:
             else:
                 self._glitches.append((ev.t_s + self.glitch_duration_s, d))
             applied.append((ev.kind, d))
+        while self.yaw_resets and self.yaw_resets[0][0] <= t_s:
+            _, dpsi = self.yaw_resets.pop(0)
+            self.heading_error_rad += dpsi
+            self.reset_counter = (self.reset_counter + 1) & 0xFF
+            applied.append(("yaw", np.array([dpsi, 0.0, 0.0])))
         if self.sigma_m > 0 and dt > 0:
             a = math.exp(-dt / self.tau_s)
             self._err = a * self._err + math.sqrt(1.0 - a * a) * self.sigma_m * self._rng.normal(0.0, 1.0, 3)
         return applied
 
     def local(self, state: ArrayLike) -> NDArray[np.float64]:
-        """The estimate (8,) in the local frame of the true state x (8,) ENU/FLU."""
+        """The estimate (8,) in the local frame of the true state x (8,) ENU/FLU (the heading off by
+        :attr:`heading_error_rad`, the heading-frame velocities rotated with it: the EKF's world
+        velocity is GPS-aided, the true one)."""
         x = np.asarray(state, dtype=float).copy()
         x[0:3] = x[0:3] + self.offset_enu_m + self.glitch_enu_m + self._err
+        e = self.heading_error_rad
+        if e != 0.0:  # the same world velocity (GPS-aided) in the heading frame it believes
+            c, sn = math.cos(e), math.sin(e)
+            u, v = float(x[4]), float(x[5])
+            x[3], x[4], x[5] = x[3] + e, c * u + sn * v, -sn * u + c * v
         return x
 
     def to_truth(self, pos_local_enu_m: ArrayLike) -> NDArray[np.float64]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -201,6 +202,8 @@ class Simulation:
         x = self.vehicle.state
         self.estimator = Estimator(self.cfg, x[0:3], seed=self._estimator_seed + self.boot_count)
         self.estimator.events = []  # scripted events belong to the first boot
+        self.estimator.yaw_resets = []  # and the new EKF's heading starts aligned
+        self.estimator.heading_error_rad = 0.0
         ap = Autopilot(self.cfg, system_id=self.system_id, state0=self.estimator.local(x), now=t_step,
                        ground_z_enu_m=self.estimator.ground_z_enu_m, powered_up_in_air=True, plant=self.plant,
                        missions=self.missions, saved_sr_hz=self.autopilot.schedule.saved_sr_hz)
@@ -225,6 +228,8 @@ class Simulation:
                 log.info("estimator %s by %s m (ENU)", kind, np.round(delta, 3).tolist())
                 if kind == "reset":
                     ap.on_estimator_reset(delta)
+                elif kind == "yaw":
+                    ap.on_heading_reset(float(delta[0]))
             ap.ground_z_enu_m = est.ground_z_enu_m
             ap.wind_enu_m_s = self.vehicle.wind()  # in the EKF's ground velocity (ArduCopter's velocity loop)
             ap.ekf_healthy = est.healthy
@@ -236,6 +241,13 @@ class Simulation:
         else:
             out += ap.update(t_b, x)
             self.u = ap.command(t_b, x)
+        if est.heading_error_rad != 0.0:
+            # the autopilot's command is in the heading frame it believes; its velocity loops close
+            # on the GPS-aided NED velocity, so the world velocity is R(ψ_est)·u: in the true
+            # heading frame that is u rotated by the heading error
+            c, sn = math.cos(est.heading_error_rad), math.sin(est.heading_error_rad)
+            ux, uy = float(self.u[0]), float(self.u[1])
+            self.u = np.array([c * ux - sn * uy, sn * ux + c * uy, self.u[2], self.u[3]])
         return out
 
     def _step(self, t_step: float) -> list[Outgoing]:

@@ -257,7 +257,9 @@ class Companion:
         self._events: list[tuple[str, str]] = []
         emit = self._event
         self.samples = SampleGate(self.stats, emit, service.time_ahead_max_s)
-        self.estimate = EstimateMonitor(service.position_jump_m, service.state_timeout_s, self.stats, emit)
+        self.estimate = EstimateMonitor(service.position_jump_m, service.state_timeout_s, self.stats, emit,
+                                        yaw_jump_deg=service.yaw_jump_deg,
+                                        yaw_reset_hold_s=service.yaw_reset_hold_s)
         self.reboots = RebootDetector(service.reboot_backjump_s)
         self.retry = CommandRetry(emit)
         self.streams = StreamWatch(service.rate_watch_fraction, self.retry, self.stats, emit)
@@ -336,7 +338,9 @@ class Companion:
             if self._on_sample(lpn, msg, now_s):
                 self.estimate.on_position(lpn.values, lpn.boot_ms, now_s)
         elif mtype == "ATTITUDE":
-            self._on_sample(self.samples.attitude, msg, now_s)
+            att = self.samples.attitude
+            if self._on_sample(att, msg, now_s):
+                self.estimate.on_attitude(att.values[2], att.values[3], att.boot_ms, now_s)
         else:
             self._on_ack(msg, now_s)
 

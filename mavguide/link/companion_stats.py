@@ -35,6 +35,7 @@ class CompanionStats:
     reboots: int = 0          # vehicle reboots detected (time_boot_ms restarted)
     estimator_resets: int = 0  # flagged resets: path re-anchored
     glitches: int = 0         # position jumps without a reset flag: held
+    heading_resets: int = 0   # ATTITUDE heading steps not explained by its yawspeed: held, then resumed
     bad_estimate: int = 0     # estimator status messages flagging a bad estimate
     rate_reasserts: int = 0   # SET_MESSAGE_INTERVAL sent again because a stream's rate dropped
     unmatched_acks: int = 0   # COMMAND_ACKs for us with no request of that command in flight (late)

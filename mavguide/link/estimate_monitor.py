@@ -8,6 +8,16 @@ autopilot's estimator reports.
   ``reset_counter`` changing within :data:`RESET_MATCH_S`) the jump is taken out of every later
   position (:attr:`EstimateMonitor.shift_ned`: the path and the obstacles stay where they were
   relative to the vehicle); without one it is a glitch: untrusted until the estimate comes back.
+- An ATTITUDE heading farther than ``yaw_jump_deg`` from the previous sample's advanced by
+  their mean yawspeed (samples at most ``state_timeout_s`` apart) is a heading reset (PX4 EKF2's
+  in-flight mag re-alignment or EKF-GSF emergency reset, counted in ODOMETRY.reset_counter;
+  ArduPilot EKF3's, with no counter): the vehicle did not turn, its heading estimate did.  Until
+  the heading has been consistent for ``yaw_reset_hold_s`` the estimate is untrusted (zero
+  velocity: no setpoint is computed from the jumped sample or while it settles); then guidance
+  resumes from the new heading, which is the one the autopilot rotates BODY_NED setpoints by
+  (mavguide's own filter restarts on it: a step beyond ``compensation.reset_innovation`` σ).
+  :attr:`EstimateMonitor.heading_resets` counts them; a tick whose command was being computed
+  when one arrived holds instead (:class:`~mavguide.link.loop.GuidanceLoop`).
 - ESTIMATOR_STATUS / EKF_STATUS_REPORT flags lacking attitude, velocity or relative position
   (or in constant-position mode, GPS glitching) make the estimate untrusted.
 """
@@ -49,15 +59,25 @@ class EstimateMonitor:
     state_timeout_s
         Samples farther apart than this (s, vehicle time) are not compared.
     stats
-        Counter sheet: ``estimator_resets``, ``glitches``, ``bad_estimate``.
+        Counter sheet: ``estimator_resets``, ``glitches``, ``heading_resets``, ``bad_estimate``.
     emit
         Event callback.
+    yaw_jump_deg
+        An ATTITUDE heading step (deg) beyond this, not explained by the yawspeed, is a heading reset.
+    yaw_reset_hold_s
+        After one, untrusted until the heading has been consistent this long (s).
     """
 
     def __init__(self, position_jump_m: float, state_timeout_s: float, stats: CompanionStats,
-                 emit: Emit) -> None:
+                 emit: Emit, *, yaw_jump_deg: float = 10.0, yaw_reset_hold_s: float = 0.3) -> None:
         self.position_jump_m = float(position_jump_m)
         self.state_timeout_s = float(state_timeout_s)
+        self.yaw_jump_rad = math.radians(yaw_jump_deg)
+        self.yaw_reset_hold_s = float(yaw_reset_hold_s)
+        #: heading resets seen (a tick computed across one holds instead)
+        self.heading_resets = 0
+        self._att_prev: tuple[float, float, int] | None = None  # yaw (rad NED), yawspeed (rad/s), boot ms
+        self._heading_jump_s: float | None = None  # loop time of the last heading reset, while held
         self.stats = stats
         self._emit = emit
         #: sum of the flagged reset jumps (m, NED): taken out of every position
@@ -75,12 +95,46 @@ class EstimateMonitor:
     @property
     def trusted(self) -> bool:
         """The estimate may be used: no unresolved position glitch, no bad-estimate flag."""
-        return self._glitch is None and not self._flagged
+        return self._glitch is None and not self._flagged and self._heading_jump_s is None
 
     def new_estimate(self) -> None:
         """A reboot: a new estimate, nothing to compare the next sample with, no glitch."""
         self._prev, self._prev_ms, self._glitch = (), -1, None
+        self._att_prev, self._heading_jump_s = None, None
         self._settle_trust()
+
+    def on_attitude(self, yaw_rad: float, yawspeed_rad_s: float, boot_ms: int, now_s: float) -> None:
+        """A newly accepted ATTITUDE (yaw rad NED, yawspeed rad/s FRD body: ≈ the Euler yaw rate at
+        small tilt) with its ``time_boot_ms``, received at ``now_s`` (s, loop clock): is its heading
+        the previous one advanced by their mean yawspeed, within ``yaw_jump_deg``?  A reset is a
+        heading that moved by more than that, and by more than that from the yawspeed's turn."""
+        prev = self._att_prev
+        self._att_prev = (yaw_rad, yawspeed_rad_s, boot_ms)
+        if prev is None:
+            return
+        dt = (boot_ms - prev[2]) / 1000.0
+        if not 0.0 < dt <= self.state_timeout_s:  # after a gap the turn is not predictable
+            return
+        moved = math.remainder(yaw_rad - prev[0], math.tau)
+        step = math.remainder(moved - 0.5 * (yawspeed_rad_s + prev[1]) * dt, math.tau)
+        # the heading itself must have moved (a yawspeed spike with the yaw still is not a reset)
+        if abs(step) > self.yaw_jump_rad and abs(moved) > self.yaw_jump_rad:
+            flagged = now_s - self._reset_flag_s <= RESET_MATCH_S
+            self.heading_resets += 1
+            self.stats.heading_resets += 1
+            self._heading_jump_s = now_s
+            self.untrusted_since_s = min(self.untrusted_since_s, now_s)
+            how = "flagged by ODOMETRY.reset_counter" if flagged else "no reset flag"
+            self._emit("warning", f"the vehicle's heading estimate jumped {math.degrees(step):+.1f} deg in "
+                                  f"{dt * 1e3:.0f} ms, not explained by its yawspeed (an estimator heading "
+                                  f"reset, {how}): zero velocity until it is consistent for "
+                                  f"{self.yaw_reset_hold_s:g} s")
+            return
+        if self._heading_jump_s is not None and now_s - self._heading_jump_s >= self.yaw_reset_hold_s:
+            self._heading_jump_s = None
+            self._emit("warning", "the vehicle's heading consistent again after its reset: guidance resumes "
+                                  "from the new heading")
+            self._settle_trust()
 
     def on_status(self, msg: Any, mtype: str, now_s: float) -> None:
         """ODOMETRY (its reset_counter), ESTIMATOR_STATUS or EKF_STATUS_REPORT at ``now_s`` (s)."""

@@ -379,6 +379,7 @@ class _Tick:
     sample_rx_s: float = math.nan  # arrival of the newest telemetry sample the state is built from (s)
     law_lbsc: bool = False  # controller.law = "lbsc": h(x) flies, no job
     params: RuntimeParams | None = None  # the run-time parameters at the tick's start
+    heading_resets: int = 0  # the vehicle's heading resets seen at the tick's start
 
 
 
@@ -913,7 +914,8 @@ class GuidanceLoop:
             plan = self._compensated(plan, now_s)
             prof.lap("prediction")
         tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s(), params=self.params,
-                   sample_rx_s=self.companion.state_rx_s)
+                   sample_rx_s=self.companion.state_rx_s,
+                   heading_resets=self.companion.estimate.heading_resets)
         self._tick = tk
         if plan.action is not Action.GUIDE:
             prof.lap("companion")
@@ -965,6 +967,15 @@ class GuidanceLoop:
         if tk is None:
             return TickEnd((), None, None)
         self._tick = None
+        if tk.plan.action is Action.GUIDE and self.companion.estimate.heading_resets != tk.heading_resets:
+            # the vehicle's heading estimate reset while this tick's command was being computed from
+            # the heading before it, and the autopilot now rotates BODY_NED setpoints by the new
+            # one: hold instead (the companion holds until the new heading is settled)
+            if tk.job is not None:
+                self._done.pop(tk.job.job_id, None)
+            held = dataclasses.replace(tk.plan, action=Action.HOLD)
+            tk = dataclasses.replace(tk, plan=held, measured=dataclasses.replace(tk.measured or held,
+                                                                                 action=Action.HOLD))
         plan = tk.plan
         out: list[Transmit] = []
         rec: TickRecord | None = None

@@ -507,3 +507,46 @@ def test_odometry_pose_local_ned_velocity_body_frd():
     yaw_ned = math.pi / 2 - 0.7
     assert o.q == pytest.approx([math.cos(yaw_ned / 2), 0.0, 0.0, math.sin(yaw_ned / 2)])
     assert o.yawspeed == pytest.approx(-0.1)
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_heading_reset_jumps_the_reported_yaw_not_the_vehicle(flavour):
+    """``sim.yaw_resets``: the EKF's heading starts 30° west of the truth (a ground magnetic
+    anomaly) and its in-flight re-alignment at t = 2 s jumps it 30° east onto the truth (PX4
+    ``Ekf::magReset`` -> ``resetQuatStateYaw``, counted in ODOMETRY.reset_counter; ArduPilot EKF3
+    ``controlMagYawReset``, said in a STATUSTEXT).  The vehicle does not turn, and a BODY_NED
+    forward command flies along the heading the autopilot believes (its velocity loop closes on
+    the GPS-aided NED velocity): bearing 60° before the reset, 90° (east, the true nose) after."""
+    sim = make(flavour, hover_z=2.0, yaw_resets=((2.0, 30.0),), ekf_noise_pos_m=0.0)
+    fwd = sp(vx=0.5)
+    run(sim, 100.5, stream=fwd)  # PX4: the setpoint stream before OFFBOARD
+    if flavour == "px4":
+        sim.autopilot.streams[ID["ODOMETRY"]].interval_s = 0.1
+        assert result(sim.receive(cmd(176, 1, 6), 100.5), 176) == m.MAV_RESULT_ACCEPTED  # OFFBOARD
+    else:
+        for name in ("ATTITUDE", "LOCAL_POSITION_NED"):  # ArduCopter streams nothing unasked
+            sim.autopilot.streams[ID[name]].interval_s = 0.05
+        assert result(sim.receive(cmd(176, 1, 4), 100.5), 176) == m.MAV_RESULT_ACCEPTED  # GUIDED
+    before = run(sim, 101.9, stream=fwd)
+    psi0 = float(sim.vehicle.state[3])
+    mid = run(sim, 101.99, stream=fwd)
+    out = run(sim, 103.5, stream=fwd)
+    assert float(sim.vehicle.state[3]) == pytest.approx(psi0, abs=1e-6)  # the true heading did not move
+    yaw = [math.degrees(a.yaw) for a in msgs(before + mid, "ATTITUDE")]
+    assert yaw[-1] == pytest.approx(60.0, abs=0.5)  # NED: the truth is 90° (ψ_ENU = 0), the EKF 30° off
+    after = [math.degrees(a.yaw) for a in msgs(out, "ATTITUDE")]
+    assert after[-1] == pytest.approx(90.0, abs=0.5)  # one step of 30° onto the truth
+    steps = np.diff(np.array(yaw[-1:] + after))
+    assert np.count_nonzero(np.abs(steps) > 1.0) == 1
+    # flown along the believed heading: 60° before the reset, 90° after
+    lpn = msgs(before, "LOCAL_POSITION_NED")
+    v_before = np.array([lpn[-1].vx, lpn[-1].vy])
+    v_after = np.array([msgs(out, "LOCAL_POSITION_NED")[-1].vx, msgs(out, "LOCAL_POSITION_NED")[-1].vy])
+    assert math.degrees(math.atan2(v_before[1], v_before[0])) == pytest.approx(60.0, abs=3.0)
+    assert math.degrees(math.atan2(v_after[1], v_after[0])) == pytest.approx(90.0, abs=3.0)
+    if flavour == "px4":
+        assert msgs(before, "ODOMETRY")[-1].reset_counter == 0
+        assert msgs(out, "ODOMETRY")[-1].reset_counter == 1
+    else:
+        texts = [t.text for t in msgs(mid + out, "STATUSTEXT")]
+        assert "EKF3 IMU0 in-flight yaw alignment complete" in texts

@@ -73,6 +73,55 @@ def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path,
     assert any(not _zero(s.msg) for s in sps if s.t > 17.0)  # guidance went on after both
 
 
+YAW_RESET_S, YAW_RESET_DEG = 12.0, 35.0
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_heading_reset_holds_then_resumes_from_the_new_heading(tmp_path: Path, autopilot: str,
+                                                               caplog: pytest.LogCaptureFixture) -> None:
+    """The vehicle's EKF re-aligns its heading by 35° at 12 s while the daemon guides (the
+    simulator's ``sim.yaw_resets``: PX4 counts it in ODOMETRY.reset_counter, ArduPilot does not).
+    The daemon sees an ATTITUDE step its yawspeed does not explain: from that sample on no guided
+    setpoint until the heading has been consistent for ``service.yaw_reset_hold_s`` (zero velocity
+    meanwhile), then it guides again from the new heading (its filter restarted on it: every guided
+    state after the reset within 5° of the truth, which the new heading is), to the path's end."""
+    over: dict[str, Any] = {
+        "reference": {"duration_s": 20.0},
+        "compensation": {"filter": True, "predict": True},
+        "sim": {"yaw_resets": [[YAW_RESET_S, YAW_RESET_DEG]]},
+    }
+    caplog.set_level(logging.INFO, logger="mavguide")
+    res, seen = _fly(tmp_path, over, autopilot, max_time_s=18.0)
+    hold_s = _cfg(over, autopilot).service.yaw_reset_hold_s
+    assert res.summary["companion"]["heading_resets"] == 1
+    assert "heading estimate jumped" in caplog.text
+    att = [s for s in _of(seen, "ATTITUDE", sent=False) if s.msg.get_srcComponent() == 1]
+    steps = [(b.t, math.degrees(math.remainder(b.msg.yaw - a.msg.yaw, math.tau)))
+             for a, b in itertools.pairwise(att)]
+    t_jump, step = max(steps, key=lambda ts: abs(ts[1]))
+    assert step == pytest.approx(YAW_RESET_DEG, abs=3.0)  # the daemon received the step (NED, +east)
+    assert YAW_RESET_S <= t_jump < YAW_RESET_S + 0.2
+    guided = [r for r in res.records if r.action == "guide"]
+    assert any(r.t_wall_s < t_jump for r in guided)  # it guided before the reset
+    # nothing guided from the jumped sample on until the hold ended; zero velocity meanwhile
+    assert not [r for r in guided if t_jump <= r.t_wall_s < t_jump + hold_s]
+    sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
+    assert all(_zero(s.msg) for s in sps if t_jump < s.t < t_jump + hold_s), (
+        t_jump, [(s.t, s.msg.vx, s.msg.yaw_rate) for s in sps if t_jump - 0.2 < s.t < t_jump + hold_s],
+        [(r.t_wall_s, r.action) for r in res.records if t_jump - 0.3 < r.t_wall_s < t_jump + hold_s])
+    after = [r for r in guided if r.t_wall_s >= t_jump]
+    assert after, "guidance never resumed"
+    assert after[0].t_wall_s < t_jump + hold_s + 0.3
+    # from the new heading, not a mix: the new heading is the truth (the reset corrected it)
+    truth_t = np.array([row.t_s for row in res.truth])
+    psi_true = np.array([row.state[3] for row in res.truth])
+    err = [abs(math.degrees(math.remainder(r.x[3] - float(np.interp(r.t_wall_s, truth_t, psi_true)),
+                                           math.tau))) for r in after]
+    assert max(err) < 5.0, err[:10]
+    assert res.exit_reason in ("flight finished", "time limit")
+    assert max(r.t_ref_s for r in after) > 8.0  # the path went on after the hold
+
+
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_reboot_stops_commanding_and_rerequests_the_intervals(tmp_path: Path, autopilot: str,
                                                               caplog: pytest.LogCaptureFixture) -> None:
