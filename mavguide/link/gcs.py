@@ -17,6 +17,7 @@ and CRITICAL after the daemon gave up (link lost, vehicle rebooted) until it is 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -107,7 +108,7 @@ class GroundStation:
                                                     msg.get_srcComponent())
 
     def handle(self, msg: Any, system_id: int, rp: RuntimeParams,
-               t_ref_s: float) -> tuple[list[Any], RuntimeParams | None]:
+               t_ref_s: float, now_s: float = math.nan) -> tuple[list[Any], RuntimeParams | None]:
         """A message that may be for our component: (messages to send, new parameter values or
         None).  PARAM_* addressed to us (system ``system_id`` or 0, component 191 or 0) and
         COMMAND_LONG addressed to component 191 exactly (a broadcast command is the autopilot's)."""
@@ -117,7 +118,7 @@ class GroundStation:
         if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if not ps.for_us(msg, system_id):
                 return [], None
-            ev = ps.handle(msg, rp, t_ref_s)
+            ev = ps.handle(msg, rp, t_ref_s, now_s)
         elif mtype == "COMMAND_LONG":
             if int(msg.target_component) != ps.component_id or int(msg.target_system) not in (0, system_id):
                 return [], None

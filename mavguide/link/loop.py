@@ -562,7 +562,8 @@ class GuidanceLoop:
 
     def _ground_station(self, msg: Any, now_s: float) -> list[Transmit]:
         """A message for our component (parameters, a command to 191): answers and new values."""
-        msgs, params = self.gcs.handle(msg, self.codec.system_id, self.params, self.reference_time_s(now_s))
+        msgs, params = self.gcs.handle(msg, self.codec.system_id, self.params, self.reference_time_s(now_s),
+                                       now_s)
         if params is not None:
             self.apply_params(params, now_s)
         out: list[Transmit] = []
@@ -897,7 +898,7 @@ class GuidanceLoop:
                 self._status(sev, text)
         prof.lap("companion")
         out: list[Transmit] = self._mission_tick(now_s) + self._flush()
-        for m in self.gcs.params.poll(self.params):  # the rest of a parameter list request
+        for m in self.gcs.params.poll(self.params, now_s):  # the rest of a parameter list request
             out += self._send(m)
         v = self.companion.vehicle
         for req in plan.commands:

@@ -5,8 +5,9 @@ addressed to our component here and sends what comes back.  Reference: the MAVLi
 microservice (https://mavlink.io/en/services/parameter.html) and common.xml's PARAM_* messages.
 
 - PARAM_REQUEST_LIST: every parameter as PARAM_VALUE with ``param_count`` = the table's length
-  and ``param_index`` = its row, queued and sent a few per tick (:meth:`ParamServer.poll`), as
-  ArduPilot's ``GCS_MAVLINK::queued_param_send`` paces them on a radio link.
+  and ``param_index`` = its row, queued and sent at :data:`SEND_RATE_HZ` whatever the tick rate
+  (:meth:`ParamServer.poll`), as ArduPilot's ``GCS_MAVLINK::queued_param_send`` paces them by
+  time on a radio link.
 - PARAM_REQUEST_READ: by ``param_index``, or by ``param_id`` when the index is −1; an unknown
   one is ignored (the protocol before PARAM_ERROR; MAVProxy and QGroundControl time out).
 - PARAM_SET: validated with the configuration's own range of the key (and its cross-key rules);
@@ -56,7 +57,11 @@ INT32 = mavlink2.MAV_PARAM_TYPE_INT32
 #: a run-time speed change may not exceed this multiple of the configured v_t (the path is checked
 #: against Assumption 3.1 for it at start: see :class:`ParamServer`)
 SPEED_FACTOR_MAX = 2.0
-SEND_PER_POLL = 10  # PARAM_VALUEs of a list request sent per tick
+#: PARAM_VALUEs of a list request sent per second, whatever the control rate (10 per tick was
+#: 100/s at 10 Hz but 500/s at 50 Hz: the whole list in one burst on a radio link) ...
+SEND_RATE_HZ = 100.0
+#: ... and at most this many at once (the first poll, and after a pause)
+SEND_BURST = 10
 
 _STATE = (("X", "x (ENU east position)"), ("Y", "y (north position)"), ("Z", "z (height)"),
           ("YAW", "ψ (yaw)"), ("U", "u (forward speed)"), ("V", "v (lateral speed)"),
@@ -235,6 +240,8 @@ class ParamServer:
         self.table = param_table(cfg, speed_factor_max, n_obstacles)
         self._by_name = {r.name: i for i, r in enumerate(self.table)}
         self._queue: deque[int] = deque()
+        self._credit = 0.0               # PARAM_VALUEs due (SEND_RATE_HZ since _credit_t, ≤ SEND_BURST)
+        self._credit_t = math.nan        # the clock of the last poll (s)
         self.configured = RuntimeParams.from_config(cfg)
         self.sets = 0
         self.refused = 0
@@ -265,14 +272,16 @@ class ParamServer:
 
     # ------------------------------------------------------------------ protocol
 
-    def handle(self, msg: Any, rp: RuntimeParams, t_ref_s: float) -> ParamEvent:
+    def handle(self, msg: Any, rp: RuntimeParams, t_ref_s: float, now_s: float = math.nan) -> ParamEvent:
         """One PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET addressed to us, with the
-        current values ``rp`` and the reference time ``t_ref_s`` (s; NaN before the engage)."""
+        current values ``rp``, the reference time ``t_ref_s`` (s; NaN before the engage) and the
+        loop's clock ``now_s`` (s: a list request's pacing starts there)."""
         ev = ParamEvent()
         mtype = msg.get_type()
         if mtype == "PARAM_REQUEST_LIST":
             self._queue = deque(range(len(self.table)))
-            ev.messages = self.poll(rp)
+            self._credit, self._credit_t = float(SEND_BURST), math.nan
+            ev.messages = self.poll(rp, now_s)
         elif mtype == "PARAM_REQUEST_READ":
             idx = int(msg.param_index)
             i = self._index(msg.param_id) if idx < 0 else (idx if idx < len(self.table) else None)
@@ -282,12 +291,18 @@ class ParamServer:
             self._set(msg, rp, t_ref_s, ev)
         return ev
 
-    def poll(self, rp: RuntimeParams) -> list[Any]:
-        """The next few PARAM_VALUEs of a list request (call once per tick)."""
-        out: list[Any] = []
-        while self._queue and len(out) < SEND_PER_POLL:
-            out.append(self.value_message(self._queue.popleft(), rp))
-        return out
+    def poll(self, rp: RuntimeParams, now_s: float) -> list[Any]:
+        """The PARAM_VALUEs of a list request due at ``now_s`` (s, the loop's clock; call every
+        tick): :data:`SEND_RATE_HZ` a second since the last poll, at most :data:`SEND_BURST` at once."""
+        if not self._queue:
+            return []
+        if math.isfinite(self._credit_t) and now_s > self._credit_t:
+            self._credit = min(float(SEND_BURST), self._credit + (now_s - self._credit_t) * SEND_RATE_HZ)
+        if math.isfinite(now_s):
+            self._credit_t = now_s
+        n = min(len(self._queue), int(self._credit + 1e-9))  # 0.1 s at 100/s: 10, not 9.999…
+        self._credit -= n
+        return [self.value_message(self._queue.popleft(), rp) for _ in range(n)]
 
     def index(self, name: str) -> int:
         """The row of parameter ``name`` (KeyError if there is none)."""

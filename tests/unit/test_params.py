@@ -17,7 +17,7 @@ from mavguide.config import ControllerConfig, ObstacleConfig, ReferenceConfig, f
 from mavguide.control.runtime import RuntimeParams
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.loop import run_job
-from mavguide.link.params import COMPONENT_ID, param_table
+from mavguide.link.params import COMPONENT_ID, SEND_BURST, SEND_RATE_HZ, param_table
 from mavguide.link.statustext import STATUSTEXT_LEN, StatusText
 from tests.unit.test_loop import ARMED, BASE, PX4_POSCTL, VEH_ADDR, Bench, config, setpoints
 
@@ -116,6 +116,26 @@ def test_list_sends_every_value_with_count_and_index_paced_over_ticks() -> None:
     assert got["MG_SPEED"] == pytest.approx(b.cfg.reference.speed)
     assert got["MG_OB1_K"] == pytest.approx(20.0)
     assert {m.param_type for m in values if m.param_id != "MG_SAVE"} == {mavlink2.MAV_PARAM_TYPE_REAL32}
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 50.0, 100.0])
+def test_a_list_is_paced_in_time_whatever_the_control_rate(rate_hz: float) -> None:
+    """A list request's PARAM_VALUEs go out at SEND_RATE_HZ after a burst of SEND_BURST at every
+    control rate (10 per tick was 100/s at 10 Hz, but at 50 or 100 Hz the whole table within one
+    tick of the request: the burst a radio link cannot carry)."""
+    dt = 1.0 / rate_hz
+    b = _bench(controller={"dt_s": dt})
+    n = len(b.loop.gcs.params.table)
+    t0 = b.t
+    sent = [(b.t, m) for m in _of(b.gcs(mavlink2.MAVLink_param_request_list_message(1, 0)), "PARAM_VALUE")]
+    while len(sent) < n and b.t < t0 + 2.0:
+        b.t += dt
+        b.telemetry()
+        sent += [(b.t, m) for m in _of(b.tick()[0], "PARAM_VALUE")]
+    assert [m.param_index for _t, m in sent] == list(range(n))
+    for k, (t, _m) in enumerate(sent, 1):
+        assert k <= SEND_BURST + SEND_RATE_HZ * (t - t0) + 1e-6, (k, t - t0)
+    assert sent[-1][0] - t0 <= (n - SEND_BURST) / SEND_RATE_HZ + dt + 1e-9  # and no slower
 
 
 def test_read_by_name_and_by_index_and_unknown_is_ignored() -> None:
