@@ -5,6 +5,7 @@ Usage::
     python benchmarks/tick_cpu.py [SECONDS] [--cases 50hz,10hz] [--repeats 3]
     PYTHONPATH=OLD_TREE python benchmarks/tick_cpu.py   # the same flights on another tree's daemon
     python benchmarks/tick_cpu.py 10 --sections          # and where it goes, per section
+    python benchmarks/tick_cpu.py 10 --idle-ms 2         # the same work with the thread idle between events
 
 Each case of ``mavguide bench --daemon-cpu`` (``50hz``: the shipped default with δ = 0.02 s, N = 50,
 telemetry at 100 Hz; ``10hz``: the shipped default) flies :class:`mavguide_sim.flight.VirtualFlight`:
@@ -19,6 +20,11 @@ it.  Reported over the guided periods: p50 / p99 / max (ms) and the share of one
 the case's rate (mean per period / δ).  The work is deterministic (the same datagrams, the same
 decisions, run to run); its CPU time is this machine's, so say the load with it.  The real
 daemon adds asyncio, the socket calls and the worker's solve (``mavguide bench --daemon-cpu``).
+
+``--idle-ms``: the thread sleeps before every call into the daemon (untimed), as the real daemon
+waits in ``epoll`` between events; the same calls then run after other threads and processes had
+the core (cold caches and branch predictors, a possibly slower clock), which is most of why the
+real daemon's loop thread costs more CPU for the same work than the back-to-back virtual flight.
 
 ``--sections``: the loop's own :class:`~mavguide.link.tick_profile.TickProfile` on the thread's
 CPU clock (``thread_time_ns``; the daemon's shell uses wall time), started before every timed call
@@ -46,15 +52,17 @@ from mavguide.link.tick_profile import SECTIONS, Histogram, TickProfile
 from mavguide_sim.flight import VirtualFlight
 
 
-def measure(case: str, duration_s: float, sections: bool = False) -> dict[str, Any]:
+def measure(case: str, duration_s: float, sections: bool = False, idle_ms: float = 0.0) -> dict[str, Any]:
     """Fly ``case`` for ``duration_s`` of reference; CPU (ms) per guided control period
-    (``sections``: also per profile section, ``r["sections"]``, and the tick's own, ``r["tick"]``)."""
+    (``sections``: also per profile section, ``r["sections"]``, and the tick's own, ``r["tick"]``;
+    ``idle_ms``: the thread sleeps that long before each call into the daemon, untimed)."""
     cfg = config.from_dict(tomllib.loads(case_config_text(case, duration_s)))
     with tempfile.TemporaryDirectory() as out:
-        return _measure(cfg, case, out, sections)
+        return _measure(cfg, case, out, sections, idle_ms)
 
 
-def _measure(cfg: config.Config, case: str, out: str, sections: bool = False) -> dict[str, Any]:
+def _measure(cfg: config.Config, case: str, out: str, sections: bool = False,
+             idle_ms: float = 0.0) -> dict[str, Any]:
     fl = VirtualFlight(cfg, exit_after_finish_s=1.0, keep_truth=False, out_dir=out)
     periods: list[float] = []
     cur = [0.0]
@@ -70,6 +78,8 @@ def _measure(cfg: config.Config, case: str, out: str, sections: bool = False) ->
 
         @functools.wraps(f)
         def g(*a: Any, **k: Any) -> Any:
+            if idle_ms > 0.0:  # as the daemon waits in epoll between events: others run meanwhile
+                time.sleep(idle_ms * 1e-3)
             if starts_period:
                 periods.append(cur[0])
                 cur[0] = 0.0
@@ -136,6 +146,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=3, help="flights per case; the fastest is reported")
     ap.add_argument("--sections", action="store_true",
                     help="also per profile section (the loop's TickProfile on the CPU clock)")
+    ap.add_argument("--idle-ms", type=float, default=0.0,
+                    help="sleep this long before every call into the daemon (untimed): the real daemon's "
+                    "waits between events, in which other threads and processes run")
     args = ap.parse_args(argv)
     print(f"daemon code: {os.path.dirname(os.path.dirname(config.__file__))}; "
           f"load average {os.getloadavg()[0]:.1f}")
@@ -143,7 +156,7 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---|---|---|---|")
     best = []
     for case in args.cases.split(","):
-        runs = [measure(case, args.seconds, args.sections) for _ in range(args.repeats)]
+        runs = [measure(case, args.seconds, args.sections, args.idle_ms) for _ in range(args.repeats)]
         r = min(runs, key=lambda x: x["mean_ms"])
         best.append(r)
         print(f"| {case} | {r['guided_periods']} | {r['p50_ms']:.3f} / {r['p99_ms']:.3f} / {r['max_ms']:.3f} "
