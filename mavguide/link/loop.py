@@ -104,6 +104,11 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: The running mean of the solve time (the delay compensation's share for the solve) keeps
+#: SOLVE_MEAN_KEEP of itself per SOLVE_MEAN_PERIOD_S of ticks: a time constant of 0.45 s at any δ.
+SOLVE_MEAN_KEEP = 0.8
+SOLVE_MEAN_PERIOD_S = 0.1
+
 Address = tuple[str, int]
 #: A datagram to send: (bytes, destination address).
 Transmit = tuple[bytes, Address]
@@ -498,6 +503,9 @@ class GuidanceLoop:
         self.timesync = LinkLatency()  # one-way latency from our TIMESYNC round trips
         self.timesync_answers = TimesyncAnswerer()  # the vehicle's own TIMESYNC requests
         self._solve_s = 0.0  # running mean of the solve time (s): how long after the tick a command leaves
+        # its weight per solve for a time constant, not a count (0.8 per tick was 0.45 s at 10 Hz
+        # but 0.09 s at 50 Hz): 0.8 per SOLVE_MEAN_PERIOD_S, whatever δ
+        self._solve_keep = SOLVE_MEAN_KEEP ** (self.dt_s / SOLVE_MEAN_PERIOD_S)
         #: the problem's run-time parameters (weights, λ, k, timing law); a change takes effect
         #: from the next tick (the one in progress keeps its own): :meth:`set_params`
         self.params = RuntimeParams.from_config(cfg)
@@ -948,7 +956,8 @@ class GuidanceLoop:
             return
         self._in_flight = None
         if math.isfinite(t_p_s):
-            self._solve_s = 0.8 * self._solve_s + 0.2 * min(t_p_s, self.wait_s)
+            keep = self._solve_keep
+            self._solve_s = keep * self._solve_s + (1.0 - keep) * min(t_p_s, self.wait_s)
         tk = self._tick
         if tk is not None and tk.job is not None and tk.job.job_id == job_id:
             self._done[job_id] = _Done(result, t_p_s, error)  # in time for this tick

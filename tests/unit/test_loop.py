@@ -1367,3 +1367,27 @@ def test_logged_error_compares_the_sample_with_the_reference_at_its_time(
     st = [s for s in statuses if s is not None and s.action == "guide" and math.isfinite(s.pos_err_m)]
     assert max(s.pos_err_m for s in st[1:]) < 1e-3
     assert summarize(recs)["rmse_pos_m"] < 1e-3
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 50.0, 100.0])
+def test_the_solve_time_mean_has_one_time_constant_at_every_control_rate(rate_hz: float) -> None:
+    """The delay compensation adds the running mean of the solve time to its lead (``t_law_s −
+    t_ref_s``); after a step of the solve time from 0 to 2 ms that mean has moved 1 − 0.8³ of the
+    way 0.3 s later at 10, 50 and 100 Hz alike (0.8 per tick made it 1 − 0.8¹⁵ at 50 Hz)."""
+    dt = 1.0 / rate_hz
+    b = Bench(config(controller={"dt_s": dt, "horizon": 3},
+                     horizon={"adaptive": False, "n_min": 3, "n_max": 3},
+                     compensation={"link_latency_s": 0.0}))
+    b.engage()
+    leads: list[tuple[float, float]] = []
+    while not leads or leads[-1][0] < 0.5:
+        b.telemetry()
+        _msgs, end, _job = b.tick(t_p_s=0.002)
+        b.t += dt
+        rec = end.record
+        if rec is not None and rec.action == "guide" and not rec.fallback:
+            leads.append((rec.t_ref_s, rec.t_law_s - rec.t_ref_s))
+    t0, lead0 = leads[0]
+    moved = {round(t - t0, 6): (lead - lead0) / 0.002 for t, lead in leads}
+    assert moved[0.3] == pytest.approx(1.0 - 0.8**3, abs=1e-6), moved
+    assert moved[0.1] == pytest.approx(0.2, abs=1e-6)
