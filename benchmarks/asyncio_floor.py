@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/asyncio_floor.py [SECONDS]
+    python benchmarks/asyncio_floor.py [SECONDS] [--loops asyncio,uvloop] [--modes sleep,wait,direct]
 
 No MAVLink, no guidance: a sender thread puts two 40-byte datagrams on loopback UDP every 10 ms
 (LOCAL_POSITION_NED and ATTITUDE at 100 Hz each); the event loop receives them and ticks every
@@ -13,8 +13,14 @@ does) and sends one datagram per tick.  Variants:
   one event-loop iteration per datagram);
 - ``wait``: each tick also hands a trivial job to a worker thread and waits for it with
   ``asyncio.wait(..., timeout=)`` (the daemon's solve hand-off);
-- ``drain-sleep`` / ``drain``: the same, the socket read with ``loop.add_reader`` and drained to
-  empty per wake-up (every queued datagram in one iteration).
+- ``direct``: the hand-off the daemon uses now (:func:`mavguide.app.service.handoff_direct`): the
+  job queued to the one solver thread, its end delivered with ``loop.call_soon_threadsafe`` onto
+  one asyncio future, the timeout one ``loop.call_at`` (no ``wrap_future``, no ``asyncio.wait``);
+- ``drain-sleep`` / ``drain`` / ``drain-direct``: the same, the socket read with ``loop.add_reader``
+  and drained to empty per wake-up (every queued datagram in one iteration).
+
+Each on every event loop of ``--loops``: the standard library's and uvloop (``pip install
+'mavguide[fast]'``; the daemon uses it when installed, ``service.event_loop``).
 
 Reported: the loop thread's CPU time (``time.thread_time``) per 20 ms period, the floor under
 everything the daemon's own code adds (``benchmarks/tick_cpu.py``).  The sender thread shares
@@ -31,6 +37,8 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
+
+from mavguide.app.service import SolverThread, handoff_direct, loop_factory
 
 PERIOD_S = 0.02
 TELEMETRY_PERIOD_S = 0.01
@@ -86,6 +94,8 @@ async def _run(mode: str, seconds: float) -> dict[str, float]:
     thread.start()
     executor = ThreadPoolExecutor(1)
     handoff = mode in ("wait", "drain")
+    direct = mode.endswith("direct")
+    solver = SolverThread() if direct else None
     t0 = loop.time()
     next_t = t0
     cpu0 = time.thread_time()
@@ -97,6 +107,8 @@ async def _run(mode: str, seconds: float) -> dict[str, float]:
             if handoff:
                 fut = loop.run_in_executor(executor, sum, range(100))
                 await asyncio.wait({fut}, timeout=0.7 * PERIOD_S)
+            elif solver is not None:
+                await handoff_direct(loop, solver, sum, range(100), loop.time() + 0.7 * PERIOD_S)
             if sock is not None:
                 sock.sendto(DATAGRAM, ("127.0.0.1", 9))
             elif transport is not None:
@@ -107,6 +119,8 @@ async def _run(mode: str, seconds: float) -> dict[str, float]:
         stop.set()
         thread.join()
         executor.shutdown()
+        if solver is not None:
+            solver.shutdown()
         if sock is not None:
             loop.remove_reader(sock.fileno())
             sock.close()
@@ -115,17 +129,31 @@ async def _run(mode: str, seconds: float) -> dict[str, float]:
     return {"ticks": ticks, "datagrams": count.n, "cpu_ms_per_period": cpu_s / ticks * 1e3}
 
 
+MODES = ("sleep", "wait", "direct", "drain-sleep", "drain", "drain-direct")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("seconds", nargs="?", type=float, default=10.0, help="seconds per variant")
+    ap.add_argument("--loops", default="asyncio,uvloop",
+                    help="comma-separated event loops: asyncio (the standard library's), uvloop")
+    ap.add_argument("--modes", default=",".join(MODES), help="comma-separated variants: " + ", ".join(MODES))
     args = ap.parse_args(argv)
     print(f"load average {os.getloadavg()[0]:.1f}")
-    print("| variant | ticks | datagrams in | loop-thread CPU per 20 ms period, ms | % of a core |")
-    print("|---|---|---|---|---|")
-    for mode in ("sleep", "wait", "drain-sleep", "drain"):
-        r = asyncio.run(_run(mode, args.seconds))
-        print(f"| {mode} | {r['ticks']:.0f} | {r['datagrams']:.0f} | {r['cpu_ms_per_period']:.3f} "
-              f"| {100 * r['cpu_ms_per_period'] * 1e-3 / PERIOD_S:.1f} |")
+    print("| event loop | variant | ticks | datagrams in | loop-thread CPU per 20 ms period, ms "
+          "| % of a core |")
+    print("|---|---|---|---|---|---|")
+    for name in args.loops.split(","):
+        factory = loop_factory(name)
+        if factory is None:
+            print(f"| {name} | (not installed) | | | | |")
+            continue
+        for mode in args.modes.split(","):
+            with asyncio.Runner(loop_factory=factory) as runner:
+                r = runner.run(_run(mode, args.seconds))
+            ms = r["cpu_ms_per_period"]
+            print(f"| {name} | {mode} | {r['ticks']:.0f} | {r['datagrams']:.0f} | {ms:.3f} "
+                  f"| {100 * ms * 1e-3 / PERIOD_S:.1f} |")
 
 
 if __name__ == "__main__":

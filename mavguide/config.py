@@ -512,6 +512,10 @@ class ServiceConfig:
         20.0, "PX4: refuse to engage when not airborne and following this long after the first climb "
         "setpoint (s)", gt=0.0, le=300.0,
     )
+    event_loop: Literal["auto", "asyncio", "uvloop"] = _r(
+        "auto", "the daemon's event loop: uvloop (libuv; pip install 'mavguide[fast]') when installed, else "
+        "the standard library's asyncio (auto); or one of them (uvloop: an error when not installed)",
+    )
     solve_margin_s: float | None = _r(
         None, "a tick waits horizon.budget_s + this for the worker's solve, then flies h(x): the worker "
         "thread's hand-off and wake-up (s); default 0.1·controller.dt_s", ge=0.0,

@@ -60,6 +60,11 @@ CASES: dict[str, dict[str, str]] = {
     # the 50 Hz case on the solver a computer without a C compiler gets (CasADi's rti)
     "50hz-rti": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
                  "solver": '"rti"'},
+    # the 50 Hz case on each event loop (the others: service.event_loop "auto", uvloop when installed)
+    "50hz-asyncio": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
+                     "event_loop": '"asyncio"'},
+    "50hz-uvloop": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
+                    "event_loop": '"uvloop"'},
 }
 QUOTA_PERIOD_US = 2000
 SYSTEM_ID = 43  # a distinctive id: another simulator on the shared machine may use a reused port

@@ -230,7 +230,7 @@ def _cmd_demo(argv: Sequence[str]) -> int:
     import socket
     import subprocess
 
-    from mavguide.app.service import ServiceOptions, TickStatus, serve
+    from mavguide.app.service import ServiceOptions, TickStatus, run_on_loop, serve
     from mavguide.config import load
 
     path = find_config(a.scenario)
@@ -290,7 +290,7 @@ def _cmd_demo(argv: Sequence[str]) -> int:
                         sim.kill()
                         await sim.wait()
 
-    extra = asyncio.run(fly())
+    extra = run_on_loop(cfg, fly())
     sys.stdout.write("\n")
     summary = json.loads((out / "summary.json").read_text())
     run = summary["runs"][0]

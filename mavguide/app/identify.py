@@ -779,9 +779,8 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
     Raises :class:`SysidError` after writing the report (and without touching ``write_config``)
     when the excitation did not complete.
     """
-    import asyncio
 
-    from mavguide.app.service import ServiceOptions, serve
+    from mavguide.app.service import ServiceOptions, run_on_loop, serve
     from mavguide.control.excitation import COMPLETE, Excitation
 
     fcfg = flight_config(cfg)
@@ -798,7 +797,7 @@ def run_flight(cfg: Config, out: Path, *, listen: tuple[str, int], udp_out: tupl
 
     log.info("identification flight: axes %s, %.0f s of excitation inside ±%g m of the box centre",
              ",".join(fcfg.identify.axes), Excitation(fcfg).duration_s, fcfg.identify.box_m)
-    extra = asyncio.run(fly())
+    extra = run_on_loop(fcfg, fly())
     tlog = out / "flight.tlog"
     exit_reason = str(extra.get("exit_reason") or "")
     complete = exit_reason == COMPLETE

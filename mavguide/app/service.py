@@ -42,16 +42,16 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Coroutine, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from mavguide.app.recorder import FlightRecorder
 from mavguide.config import Config
 from mavguide.control import fastrti
 from mavguide.control.guidance import Guidance, StepResult
-from mavguide.errors import LinkError
+from mavguide.errors import LinkError, MavguideError
 from mavguide.link.codec import MavlinkCodec
 from mavguide.link.loop import Address, Controller, GuidanceLoop, SolveJob, TickStatus, Transmit, run_job
 from mavguide.link.schedule import (
@@ -68,6 +68,7 @@ __all__ = ["HEARTBEAT_PERIOD_S", "RETRY_PREBUILD_SPAN", "ServiceOptions", "TickS
            "run", "serve"]
 
 log = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 Clock = Callable[[], float]
 
@@ -183,6 +184,65 @@ class SolverThread(concurrent.futures.Executor):
         self._jobs.put(None)
         if wait:
             self._thread.join()
+
+
+def loop_factory(name: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """The event loop ``service.event_loop`` names: ``"asyncio"`` the standard library's,
+    ``"uvloop"`` uvloop's (libuv; None when it is not installed), ``"auto"`` uvloop's when
+    installed, else the standard library's."""
+    if name == "asyncio":
+        return asyncio.new_event_loop
+    try:
+        import uvloop  # an optional extra: pip install 'mavguide[fast]'
+    except ImportError:
+        return asyncio.new_event_loop if name == "auto" else None
+    return uvloop.new_event_loop  # type: ignore[no-any-return]
+
+
+def event_loop_name(loop: asyncio.AbstractEventLoop) -> str:
+    """``"uvloop"`` or ``"asyncio"``: which event loop runs (summary.json ``event_loop``)."""
+    return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
+
+
+async def handoff_direct(loop: asyncio.AbstractEventLoop, executor: concurrent.futures.Executor,
+                         fn: Callable[[Any], Any], arg: Any, deadline_s: float,
+                         on_done: Callable[[concurrent.futures.Future[Any]], None] | None = None,
+                         submitted: Callable[[], None] | None = None) -> concurrent.futures.Future[Any]:
+    """Run ``fn(arg)`` on ``executor`` (the one solver thread) and wait until it ends or the loop's
+    clock reaches ``deadline_s`` (``loop.time()``, s), whichever is first; its future, done or not.
+
+    The end comes back with one ``loop.call_soon_threadsafe`` onto one asyncio future and the
+    timeout is one ``loop.call_at``: no ``wrap_future`` and no ``asyncio.wait`` (a set, a waiter
+    and callbacks per call), the cheaper hand-off at 50 Hz (``benchmarks/asyncio_floor.py``).
+    ``on_done(fut)`` runs on the event loop when the job ends, also after the wait gave up (a
+    late solve is reported when it ends); never after the loop closed.  ``submitted()`` runs once
+    the job is queued (the profile's "handoff" lap); a deadline already past does not wait."""
+    waiter = loop.create_future()
+
+    def wake() -> None:
+        if not waiter.done():
+            waiter.set_result(None)
+
+    def ended(cf: concurrent.futures.Future[Any]) -> None:  # the solver thread (or here, if done)
+        def on_loop() -> None:
+            wake()
+            if on_done is not None:
+                on_done(cf)
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nobody waits
+            loop.call_soon_threadsafe(on_loop)
+
+    cf = executor.submit(fn, arg)
+    cf.add_done_callback(ended)
+    if submitted is not None:
+        submitted()
+    if deadline_s <= loop.time():
+        return cf
+    timer = loop.call_at(deadline_s, wake)
+    try:
+        await waiter
+    finally:
+        timer.cancel()
+    return cf
 
 
 class _CpuMeter:
@@ -461,7 +521,8 @@ class _Service:
     def summary_extra(self) -> dict[str, Any]:
         """The loop's summary extras, the process's CPU use (``cpu``), and on a serial link its
         write counters (``serial``)."""
-        extra = {**self.loop.summary_extra(), "cpu": self.cpu.as_dict()}
+        extra = {**self.loop.summary_extra(), "cpu": self.cpu.as_dict(),
+                 "event_loop": event_loop_name(asyncio.get_running_loop())}
         if self.serial is not None:
             extra["serial"] = self.serial_out.stats.as_dict()
         return extra
@@ -519,12 +580,11 @@ class _Service:
         self.send(start.transmits)
         job = start.job
         if job is not None:
-            fut = asyncio.get_running_loop().run_in_executor(self.executor, self.work, job)
-            fut.add_done_callback(functools.partial(self.report, job.job_id))
-            prof.lap("handoff")
+            loop = asyncio.get_running_loop()
             remaining = tick_wait_until(now, start) - self.clock()
-            if remaining > 0:
-                await asyncio.wait({fut}, timeout=remaining)
+            fut = await handoff_direct(loop, self.executor, self.work, job, loop.time() + remaining,
+                                       functools.partial(self.report, job.job_id),
+                                       functools.partial(prof.lap, "handoff"))
             prof.start()  # the wait is not the loop thread's work
             if fut.done():
                 self.report(job.job_id, fut)  # idempotent: the callback may not have run yet
@@ -553,7 +613,7 @@ class _Service:
             return None, self.clock() - t0, f"{type(exc).__name__}: {exc}"
         return res, self.clock() - t0, ""
 
-    def report(self, job_id: int, fut: asyncio.Future[_JobDone]) -> None:
+    def report(self, job_id: int, fut: concurrent.futures.Future[_JobDone]) -> None:
         if fut.cancelled() or fut.exception() is not None:
             return
         self.prof.start()
@@ -739,5 +799,16 @@ async def serve(cfg: Config, opts: ServiceOptions, *,
 
 def run(cfg: Config, opts: ServiceOptions, *,
         progress: Callable[[TickStatus], None] | None = None) -> dict[str, Any]:
-    """Blocking entry point: ``asyncio.run(serve(...))``."""
-    return asyncio.run(serve(cfg, opts, progress=progress))
+    """Blocking entry point: ``serve(...)`` on the event loop of ``service.event_loop``."""
+    return run_on_loop(cfg, serve(cfg, opts, progress=progress))
+
+
+def run_on_loop(cfg: Config, main: Coroutine[Any, Any, _T]) -> _T:
+    """Run ``main`` to completion on a new event loop of ``service.event_loop`` (as ``asyncio.run``)."""
+    factory = loop_factory(cfg.service.event_loop)
+    if factory is None:
+        main.close()
+        raise MavguideError(f"service.event_loop = {cfg.service.event_loop!r} but uvloop is not installed "
+                            "(pip install 'mavguide[fast]')")
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main)
