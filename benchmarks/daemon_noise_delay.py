@@ -18,9 +18,10 @@ the variants:
 Per flight: input total variation TV = Σ_k Σ_i |u_{k+1,i} − u_{k,i}| of the commands sent, over all
 guided ticks (the climb from the engage point to the path start included, as in summary.json) and
 over the second half (the RMSE window: steady tracking); position RMSE over the second half of the
-logged state (summary.json) and of the simulator's true position at each tick (truth.csv put on the
-daemon's clock through the commands, as ``benchmarks/identify_done_when.py`` ``true_track`` does,
-with its error budget); solve time t_p percentiles of the NMPC commands flown; fallbacks.
+logged state (summary.json) and of the simulator's true position at the instant each logged state
+describes (truth.csv put on the daemon's clock through the positions, as
+``benchmarks/identify_done_when.py`` ``true_track`` does, with its error budget); solve time t_p
+percentiles of the NMPC commands flown; fallbacks.
 The done-when: the default's TV ≤ 1.5 × LBSC's and RMSE ≤ 0.3 × LBSC's.
 
 ``--virtual`` flies the same two files (the daemon's config and the simulator's, merged) through

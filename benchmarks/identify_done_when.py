@@ -115,20 +115,23 @@ def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
     tick the logged state is (s, fitted on the positions).
 
     The daemon logs ``x_ref`` at the reference time the logged state describes (guidance.csv
-    ``t_x_s``, its estimate of the sample's time), ``t_ref_s − t_x_s`` before the tick; the truth
-    is taken that much before the tick too, so true and reference are at one instant whatever the
-    daemon's estimate of the age.  A log without ``t_x_s`` (before it existed) has ``x_ref`` at
-    the tick: age 0.
+    ``t_x_s``, its estimate of the sample's time), ``t_ref_s − t_x_s`` before the tick; ``true`` is
+    the truth at that same instant (:func:`mavguide_sim.scenarios.true_errors`, the sweeps'
+    definition), so true and reference are at one instant whatever the daemon's estimate of the
+    age.  A log without ``t_x_s`` (before it existed) has ``x_ref`` at the tick: age 0.
 
-    Clocks: the daemon's tick (guidance.csv ``t_wall_s``) is put on truth.csv's clock through the
-    commands: a setpoint logged at a tick leaves ``solve_wait_ms`` later and acts in the truth
-    ``uplink_delay_s`` (the simulator's ``[sim]`` key) after that, so the offset is fitted on the
-    applied command columns, per block of 50 ticks (a simulator stall shifts its clock).  Aligning
-    on the logged positions instead would compare the truth at the *sample's* time (a downlink
-    delay and a telemetry period older than the tick) with the reference at the tick: a lag that
-    is not the vehicle's.  The frames differ by a constant origin offset: the median of logged −
-    belief at the samples' time (the positions fit)."""
+    Clocks: that instant is on the daemon's clock; truth.csv's is the simulator's.  The offset is
+    fitted on the positions at that instant: the logged state against the autopilot's belief
+    (truth + truth.csv ``est_err_*``) there, once over the flight, then per block of 50 ticks (a
+    simulator stall shifts its clock); the frames differ by a constant origin offset (the median
+    of logged − belief).  (This used to be fitted on the commands: a setpoint logged at a tick
+    acts ``solve_wait_ms`` + ``uplink_delay_s`` later.  ArduCopter's GUIDED shapes the command it
+    applies (acceleration and jerk limits), which that fit took for ~0.1 s of clock: a true RMSE
+    of 0.024 m for a flight whose true error, on one clock, is 0.001 m.  The command fit remains
+    for ``telemetry_age_s`` only.)"""
     import numpy as np
+
+    from mavguide_sim.scenarios import true_errors
 
     g = np.genfromtxt(log_dir / "guidance.csv", delimiter=",", names=True, dtype=None, encoding=None)
     tr = np.genfromtxt(log_dir / "truth.csv", delimiter=",", names=True, dtype=None, encoding=None)
@@ -176,14 +179,25 @@ def true_track(log_dir: Path, uplink_delay_s: float) -> dict[str, Any]:
     sel = sent & (t_ref >= 0.5 * np.nanmax(np.where(guided, t_ref, np.nan)))
     ref = np.column_stack([np.asarray(g[k], float) for k in ("x_ref", "y_ref", "z_ref")])
     idx = np.flatnonzero(sel)
+    t_inst = tw - age  # the instant each logged state describes (and its x_ref is for), daemon clock
+
+    def inst_cost(c: float, rows: Any, org: Any = None) -> float:
+        d = at(t_inst[rows] + c, bel_src) - meas[rows]
+        return float(np.sum((d - (np.median(d, axis=0) if org is None else -org)) ** 2))
+
+    okr = np.flatnonzero(ok)
+    c0 = c_meas + float(np.median(age[ok]))  # the tick fit moved to the instants: the start
+    fine = np.arange(c0 - 0.3, c0 + 0.3, 0.001)
+    c_inst = float(fine[int(np.argmin([inst_cost(c, okr) for c in fine]))])
+    origin = np.median(meas[ok] - at(t_inst[ok] + c_inst, bel_src), axis=0)
     true = np.empty((idx.size, 3))
     belief = np.empty((idx.size, 3))
-    fine = np.arange(c_cmd - 0.1, c_cmd + 0.1, 0.001)
+    fine = np.arange(c_inst - 0.1, c_inst + 0.1, 0.001)
     for b in range(0, idx.size, 50):
         blk = idx[b:b + 50]
-        c = float(fine[int(np.argmin([cmd_cost(c, blk) for c in fine]))]) - uplink_delay_s
-        true[b:b + 50] = at(tw[blk] + c - age[blk], pos) + origin
-        belief[b:b + 50] = at(tw[blk] + c - age[blk], bel_src) + origin
+        c = float(fine[int(np.argmin([inst_cost(c, blk, origin) for c in fine]))])
+        true[b:b + 50] = true_errors(t_inst[blk] + c, ref[blk], tt, pos + origin) + ref[blk]
+        belief[b:b + 50] = at(t_inst[blk] + c, bel_src) + origin
     return {"t_ref": t_x[idx], "ref": ref[idx], "logged": meas[idx], "true": true, "belief": belief,
             "belief_at_sample": at(tw[idx] + c_meas, bel_src) + origin,
             "telemetry_age_s": c_cmd - uplink_delay_s - c_meas}
@@ -380,7 +394,8 @@ def main(argv: list[str] | None = None) -> int:
     print("  true = the simulator's true position vs the reference; logged = the daemon's logged state;")
     print("  belief = the autopilot's estimate before telemetry noise; est.err = true vs belief (a floor")
     print("  of 'true' no controller removes); tel.noise = logged vs belief at the sample's time;")
-    print("  x, y, z, along, cross: of true; all at the tick (the truth's clock from the commands);")
+    print("  x, y, z, along, cross: of true; at the instant the logged state describes (the truth's")
+    print("  clock fitted on the positions there);")
     print("  age = how old the logged state is at the tick")
     print(f"circle RMSE of the logged state: placeholder {rmse['placeholder']:.4f} m, identified "
           f"{rmse['identified']:.4f} m, ratio {ratio:.2f}")

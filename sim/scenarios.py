@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from mavguide import config as cfgmod
 from mavguide.config import Config, RunConfig
@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "SUMMARY_KEYS", "RunTrace", "flight_config", "format_table", "run_config", "run_loaded", "run_scenario",
-    "run_variant", "summarize", "trace_from_flight",
+    "run_variant", "summarize", "trace_from_flight", "true_errors",
 ]
 
 
@@ -188,6 +188,21 @@ def _estimate_floor(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Con
     return float(math.sqrt(sum(errs) / len(errs))) if errs else None
 
 
+def true_errors(t_s: ArrayLike, ref_m: ArrayLike, t_rows_s: ArrayLike,
+                pos_m: ArrayLike) -> NDArray[np.float64]:
+    """True position minus reference (n, 3) m: the truth (``pos_m`` (k, 3) at ``t_rows_s`` (k,),
+    linearly interpolated) at each instant ``t_s`` (n,) against the reference ``ref_m`` (n, 3) logged
+    for that instant, all on one clock and in one frame.  The one definition of the "true" tracking
+    error: the sweeps' (:func:`_true_rmse`, instants = engage + ``t_x_s``) and the real-time
+    benchmarks' (``benchmarks/identify_done_when.py`` ``true_track``, instants = the logged state's
+    instant with the daemon -> simulator clock offset fitted) both call it."""
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    tr = np.asarray(t_rows_s, dtype=float).reshape(-1)
+    pos = np.asarray(pos_m, dtype=float).reshape(-1, 3)
+    p = np.column_stack([np.interp(t, tr, pos[:, i]) for i in range(3)])
+    return np.asarray(p - np.asarray(ref_m, dtype=float).reshape(-1, 3), dtype=float)
+
+
 def _true_rmse(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Config) -> float | None:
     """``rmse_true_pos_m``: the RMS distance (m) between the reference each guided tick logged (its
     record's ``x_ref``: the reference at ``t_x_s``, the instant its measured state describes) and
@@ -205,14 +220,12 @@ def _true_rmse(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Config) 
     t_last = g[-1].t_ref_s
     clock = cfg.reference.timing == "clock"
     engaged = g[0].t_wall_s - g[0].t_ref_s
-    errs = []
-    for r in g:
-        if r.t_ref_s < 0.5 * t_last:
-            continue
-        t = engaged + r.t_x_s if clock and math.isfinite(r.t_x_s) else r.t_wall_s
-        p = np.array([np.interp(t, t_rows, pos[:, i]) for i in range(3)])
-        errs.append(float(np.sum((p - r.x_ref[0:3]) ** 2)))
-    return float(math.sqrt(sum(errs) / len(errs))) if errs else None
+    sel = [r for r in g if r.t_ref_s >= 0.5 * t_last]
+    if not sel:
+        return None
+    t = [engaged + r.t_x_s if clock and math.isfinite(r.t_x_s) else r.t_wall_s for r in sel]
+    e = true_errors(t, [r.x_ref[0:3] for r in sel], t_rows, pos)
+    return float(math.sqrt(float(np.mean(np.sum(e**2, axis=1)))))
 
 
 def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace:
