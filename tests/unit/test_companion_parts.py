@@ -177,3 +177,34 @@ def test_stream_rate_counts_the_window_as_a_scan_does() -> None:
         for end in (t, t - 0.3, seen[-1], t - 0.5 + 1e-12):
             want = sum(1 for s in kept if end - 1.0 <= s <= end) / 1.0
             assert watch.rate_hz(lpn, end) == want, (k, end)
+
+
+def test_estimate_monitor_heading_reset_is_a_step_its_yawspeed_does_not_explain() -> None:
+    """EstimateMonitor.on_attitude at 50 Hz: a 2 rad/s turn across ±π and a yawspeed spike with the
+    yaw still are not resets; a 20° step is, untrusted until yaw_reset_hold_s of consistent samples."""
+    import math
+
+    from mavguide.link.estimate_monitor import EstimateMonitor
+
+    stats = CompanionStats()
+    said: list[str] = []
+    mon = EstimateMonitor(0.5, 0.3, stats, lambda level, text: said.append(text),
+                          yaw_jump_deg=10.0, yaw_reset_hold_s=0.3)
+    yaw, t = 3.0, 0.0
+    for k in range(50):  # 2 rad/s through +π -> −π
+        t = k * 0.02
+        mon.on_attitude(math.remainder(yaw + 2.0 * t, math.tau), 2.0, round(t * 1000), t)
+    mon.on_attitude(math.remainder(yaw + 2.0 * 1.0, math.tau), 30.0, 1000, 1.0)  # spike, yaw follows 2 rad/s
+    mon.on_attitude(math.remainder(yaw + 2.0 * 1.02, math.tau), 2.0, 1020, 1.02)
+    assert stats.heading_resets == 0
+    assert mon.trusted
+    psi = math.remainder(yaw + 2.0 * 1.02, math.tau) + math.radians(20.0)  # the EKF re-aligns by +20°
+    mon.on_attitude(psi + 2.0 * 0.02, 2.0, 1040, 1.04)
+    assert stats.heading_resets == 1
+    assert not mon.trusted
+    assert "jumped +" in said[-1]
+    for k in range(1, 20):  # consistent again; trusted after 0.3 s
+        tk = 1.04 + 0.02 * k
+        mon.on_attitude(psi + 2.0 * 0.02 * (k + 1), 2.0, round(tk * 1000), tk)
+        assert mon.trusted == (tk - 1.04 >= 0.3 - 1e-9)
+    assert stats.heading_resets == 1
