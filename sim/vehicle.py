@@ -31,7 +31,12 @@ _DUE_EPS_S = 1e-9  # a queued command due within this of a step boundary acts fr
 
 def gust_velocity(gusts: Sequence[Gust], t_s: float) -> NDArray[np.float64]:
     """Sum of the gusts (30) active at ``t_s``: inertial ENU wind velocity (3,), m/s."""
-    w = np.zeros(3)
+    return np.array(_gust_floats(gusts, t_s), dtype=float)
+
+
+def _gust_floats(gusts: Sequence[Gust], t_s: float) -> list[float]:
+    """:func:`gust_velocity` as a list of 3 floats (the integration's hot path)."""
+    w = [0.0, 0.0, 0.0]
     for g in gusts:
         if g.start_s < t_s < g.start_s + g.duration_s:
             phase = 2.0 * math.pi * (t_s - g.start_s) / g.duration_s
@@ -94,6 +99,8 @@ class TruthVehicle:
         self._x = x
         self._t = float(t0_s)
         self._sigma = noise_sigma(self.noise)
+        self._rates_of: ModelParams | None = None
+        self._rates_f: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
         if ground and self._x[2] < 0.0:
             self._x[2] = 0.0
 
@@ -161,7 +168,57 @@ class TruthVehicle:
         return max(1, math.ceil(self.substeps * seg_s / dt_s - 1e-9))
 
     def _integrate(self, u: NDArray[np.float64], dt_s: float, substeps: int) -> None:
-        """RK4 over ``dt_s`` (s) in ``substeps`` equal sub-steps, ``u`` held; ground; yaw wrapped."""
+        """RK4 over ``dt_s`` (s) in ``substeps`` equal sub-steps, ``u`` held; ground; yaw wrapped.
+
+        On plain floats, operation for operation what :meth:`_integrate_array` (the numpy form
+        through :func:`~mavguide.control.model.dynamics`) computes, at a fraction of its cost (the
+        vehicle's integration was a quarter of an in-process flight's CPU);
+        ``tests/unit/test_vehicle.py`` pins the two to the same bits."""
+        h = dt_s / substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        if self._rates_of is not self.params:  # S, F diagonals, as ModelParams computes them
+            p = self.params
+            self._rates_f = (tuple(float(v) for v in p.s_diag), tuple(float(v) for v in p.f_diag))
+            self._rates_of = p
+        sd, fd = self._rates_f
+        s0, s1, s2, s3 = sd
+        f0, f1, f2, f3 = fd
+        u0, u1, u2, u3 = (float(v) for v in u)
+        b0, b1, b2, b3 = f0 * u0, f1 * u1, f2 * u2, f3 * u3
+        gusts = self.gusts
+        cos, sin = math.cos, math.sin
+
+        def f(x: list[float], t: float) -> list[float]:
+            c, s = cos(x[3]), sin(x[3])
+            xu, xv = x[4], x[5]
+            d = [c * xu - s * xv, s * xu + c * xv, x[6], x[7],
+                 s0 * xu + b0, s1 * xv + b1, s2 * x[6] + b2, s3 * x[7] + b3]
+            if gusts:
+                w0, w1, w2 = _gust_floats(gusts, t)
+                d[0] += w0
+                d[1] += w1
+                d[2] += w2
+            return d
+
+        x, t = self._x.tolist(), self._t
+        for _ in range(substeps):
+            k1 = f(x, t)
+            k2 = f([a + hh * k for a, k in zip(x, k1, strict=True)], t + 0.5 * h)
+            k3 = f([a + hh * k for a, k in zip(x, k2, strict=True)], t + 0.5 * h)
+            k4 = f([a + h * k for a, k in zip(x, k3, strict=True)], t + h)
+            x = [a + h6 * (((p + 2.0 * q) + 2.0 * r) + z)
+                 for a, p, q, r, z in zip(x, k1, k2, k3, k4, strict=True)]
+            t += h
+            if self.ground and x[2] < 0.0:
+                x[2] = 0.0
+                x[6] = max(x[6], 0.0)
+        # keep yaw bounded without changing the physics
+        x[3] = math.remainder(x[3], 2.0 * math.pi)
+        self._x, self._t = np.array(x, dtype=float), t
+
+    def _integrate_array(self, u: NDArray[np.float64], dt_s: float, substeps: int) -> None:
+        """:meth:`_integrate` in numpy through :func:`~mavguide.control.model.dynamics` (the
+        reference the float form is tested against)."""
         h = dt_s / substeps
         x, t = self._x, self._t
         for _ in range(substeps):

@@ -219,3 +219,25 @@ def test_actuation_delay_on_a_step_boundary_splits_nothing() -> None:
     for k, u in enumerate(cmds):
         veh.step(u, 0.01)
         _same_state(veh.state, ref_states[k + 1], 1e-12)
+
+
+def test_the_float_integration_is_the_numpy_form_to_the_bit() -> None:
+    """The vehicle integrates (3) on plain floats; the numpy form through ``dynamics`` is the
+    reference: the same states to the last bit, with gusts on two axes (overlapping), the ground
+    plane and an actuation delay that splits steps."""
+    rng = np.random.default_rng(7)
+    gusts = [Gust(axis="y", start_s=0.3, duration_s=1.0, peak_m_s=0.4),
+             Gust(axis="x", start_s=0.5, duration_s=2.0, peak_m_s=-0.2)]
+    truth = MODEL.scaled_gain(1.3)
+    for trial in range(6):
+        x0 = rng.normal(size=8)
+        x0[2] = abs(x0[2]) * (trial % 2)
+        kw = {"gusts": gusts, "ground": trial % 3 == 0, "actuation_delay_s": 0.013 * (trial % 2)}
+        fast, ref = TruthVehicle(truth, x0, **kw), TruthVehicle(truth, x0, **kw)
+        ref._integrate = ref._integrate_array  # type: ignore[method-assign]
+        for _ in range(300):
+            u = rng.uniform(-1.0, 1.0, 4)
+            fast.step(u, 0.01)
+            ref.step(u, 0.01)
+            assert np.array_equal(fast.state, ref.state)
+            assert fast.t_s == ref.t_s
