@@ -166,13 +166,18 @@ def run_config(cfg: Config, run: RunConfig, duration_s: float | None = None, *,
 
 
 def _estimate_floor(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Config,
-                    engaged_s: float) -> float | None:
-    """``rmse_estimate_pos_m``: the RMS distance (m) between the measured position each guided
-    tick flew from (its record's ``x``) and the truth at the instant it describes (``t_x_s`` after
-    the engage, truth rows interpolated), over the second half (t_ref ≥ t_last/2, as
-    ``rmse_pos_m``): the estimator-error floor of the tracking error (noise, the simulated EKF's
-    error).  None without truth rows, under progress timing (t_x_s is then τ, not a time) or
-    with ``reference.origin = "engage"`` (the records are in the path frame, not the truth's)."""
+                    engaged_s: float, *, measured: bool = False) -> float | None:
+    """``rmse_estimate_pos_m``: the RMS distance (m) between the daemon's own position estimate at
+    each guided tick (its record's ``est_pos_m``: the filter's, at the filter's own time
+    ``t_est_s``; without the filter the measured position) and the truth at the instant it
+    describes (after the engage, truth rows interpolated), over the second half (t_ref ≥ t_last/2,
+    as ``rmse_pos_m``): the estimator-error floor of the tracking error (what a controller that
+    tracked its estimate perfectly would still be off: the simulated EKF's correlated error and
+    the noise the filter lets through).  ``measured``: ``rmse_telemetry_pos_m`` instead, the
+    measured position each tick flew from (its record's ``x`` at ``t_x_s``: the telemetry's error,
+    white noise included, which the filter averages down).  None without truth rows, under
+    progress timing (the times are then τ, not times) or with ``reference.origin = "engage"``
+    (the records are in the path frame, not the truth's)."""
     if not g or len(truth) < 2 or cfg.reference.timing != "clock" or cfg.reference.origin != "absolute":
         return None
     t_rows = np.array([r.t_s for r in truth])
@@ -180,11 +185,12 @@ def _estimate_floor(g: Sequence[TickRecord], truth: Sequence[TruthRow], cfg: Con
     t_last = g[-1].t_ref_s
     errs = []
     for r in g:
-        if r.t_ref_s < 0.5 * t_last or not math.isfinite(r.t_x_s):
+        t_r, p_r = (r.t_x_s, r.x[0:3]) if measured else (r.t_est_s, np.asarray(r.est_pos_m, float))
+        if r.t_ref_s < 0.5 * t_last or not math.isfinite(t_r):
             continue
-        t = engaged_s + r.t_x_s
+        t = engaged_s + t_r
         p = np.array([np.interp(t, t_rows, pos[:, i]) for i in range(3)])
-        errs.append(float(np.sum((r.x[0:3] - p) ** 2)))
+        errs.append(float(np.sum((p_r - p) ** 2)))
     return float(math.sqrt(sum(errs) / len(errs))) if errs else None
 
 
@@ -254,6 +260,7 @@ def trace_from_flight(result: FlightResult, cfg: Config, label: str) -> RunTrace
     run.update(certificate_summary(arr([r.t_ref_s for r in g]), lyap, bound, arr([r.cert_v1 for r in g]),
                                    arr([r.cert_scale for r in g])))
     run["rmse_estimate_pos_m"] = _estimate_floor(g, result.truth, cfg, engaged)
+    run["rmse_telemetry_pos_m"] = _estimate_floor(g, result.truth, cfg, engaged, measured=True)
     run["rmse_true_pos_m"] = _true_rmse(g, result.truth, cfg)
     run["controller"] = cfg.controller.law
     run["timing"] = cfg.reference.timing

@@ -8,12 +8,17 @@ the same filtered, delay-compensated state) and ``paper`` (the paper's settings)
 
 - **RMSE**: the true position RMSE (second half: ``rmse_true_pos_m``, the simulator's truth
   against the reference each tick logged, both at the instant its measured state describes)
-  ≤ max(0.3 x LBSC's, 1.2 x the estimator-error floor).
-  The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS distance between the
-  measured position each tick flew from and the truth at the instant it describes, over the same
-  second half.
-  A controller that tracks its estimate perfectly is still that far off, so where LBSC itself is
-  within a few floors of it, 0.3 x LBSC is unreachable and 1.2 x the floor is the goal instead;
+  ≤ 0.3 x LBSC's, or ≤ 1.2 x the estimator-error floor where LBSC itself is near that floor.
+  The floor is the evaluated run's ``rmse_estimate_pos_m``: the RMS distance between the daemon's
+  own position estimate at each tick (its filter's, at the filter's time; the measured position
+  without the filter) and the truth at that instant, over the same second half — a controller
+  that tracks its estimate perfectly is still that far off.  (Not the measured position's error,
+  ``rmse_telemetry_pos_m``: the filter averages the white telemetry noise down, so that is larger
+  than the floor and made the allowance looser than the goal.)  LBSC is *near* the floor when its
+  RMSE is within :attr:`Goals.near_floor` floors, where the two clauses meet (1.2 / 0.3 = 4): at
+  fewer floors 0.3 x LBSC would ask for less than the floor's 1.2 x, at more the floor clause would
+  allow more than 0.3 x LBSC — the allowance is continuous in LBSC's RMSE, and below 1 / 0.3 floors
+  0.3 x LBSC alone would be an error no estimate allows;
 - **TV**: the input total variation ≤ 1.5 x LBSC's;
 - **fallbacks**: 0 ticks that flew h(x) instead of the plan (late or failed solves);
 - **clean cells** (the smallest noise, no link latency): RMSE ≤ 1.1 x the paper's settings'.
@@ -51,6 +56,12 @@ class Goals:
     rmse_vs_floor: float = 1.2
     tv_vs_lbsc: float = 1.5
     clean_rmse_vs_paper: float = 1.1
+
+    @property
+    def near_floor(self) -> float:
+        """LBSC is near the estimator-error floor when its RMSE is at most this many floors
+        (rmse_vs_floor / rmse_vs_lbsc: where the two RMSE clauses give the same allowance)."""
+        return self.rmse_vs_floor / self.rmse_vs_lbsc
 
 
 GOALS = Goals()
@@ -104,7 +115,8 @@ def judge(nmpc: Mapping[str, Any] | None, lbsc: Mapping[str, Any] | None, paper:
           *, clean: bool, goals: Goals = GOALS) -> dict[str, Any]:
     """The goal of one cell from its three rows (summary keys; a missing or failed row: NaN).
 
-    Returns the numbers (``rmse_m``, ``lbsc_rmse_m``, ``floor_m``, ``allowed_rmse_m``, ``tv``,
+    Returns the numbers (``rmse_m``, ``lbsc_rmse_m``, ``floor_m``, ``lbsc_near_floor`` (the floor
+    clause applies), ``allowed_rmse_m``, ``tv``,
     ``lbsc_tv``, ``fallbacks``, ``paper_rmse_m``), the ratios (``rmse_vs_lbsc``,
     ``rmse_vs_allowed``, ``tv_vs_lbsc``, ``tv_vs_allowed``, ``rmse_vs_paper``), ``fails`` (the goals
     not met: "rmse", "tv", "fallbacks", "clean", "missing") and ``ok``.
@@ -120,7 +132,8 @@ def judge(nmpc: Mapping[str, Any] | None, lbsc: Mapping[str, Any] | None, paper:
     floor = _num(nmpc, "rmse_estimate_pos_m")
     fb = _num(nmpc, "fallback_steps")
     p_rmse = _rmse(paper)
-    allowed = max(goals.rmse_vs_lbsc * l_rmse, goals.rmse_vs_floor * floor if math.isfinite(floor) else 0.0)
+    near = math.isfinite(floor) and floor > 0.0 and l_rmse <= goals.near_floor * floor
+    allowed = goals.rmse_vs_floor * floor if near else goals.rmse_vs_lbsc * l_rmse
     allowed_tv = goals.tv_vs_lbsc * l_tv
     fails = []
     if not (math.isfinite(rmse) and math.isfinite(l_rmse) and math.isfinite(tv) and math.isfinite(l_tv)):
@@ -135,7 +148,8 @@ def judge(nmpc: Mapping[str, Any] | None, lbsc: Mapping[str, Any] | None, paper:
     if clean and "missing" not in fails and not rmse <= goals.clean_rmse_vs_paper * p_rmse:
         fails.append("clean")
     return {
-        "rmse_m": rmse, "lbsc_rmse_m": l_rmse, "floor_m": floor, "allowed_rmse_m": round(allowed, 12),
+        "rmse_m": rmse, "lbsc_rmse_m": l_rmse, "floor_m": floor, "lbsc_near_floor": near,
+        "allowed_rmse_m": round(allowed, 12),
         "tv": tv, "lbsc_tv": l_tv, "fallbacks": fb, "paper_rmse_m": p_rmse,
         "rmse_vs_lbsc": rmse / l_rmse, "rmse_vs_allowed": rmse / allowed if allowed > 0 else math.nan,
         "tv_vs_lbsc": tv / l_tv, "tv_vs_allowed": tv / allowed_tv, "rmse_vs_paper": rmse / p_rmse,
@@ -193,14 +207,15 @@ def summary_lines(table: Sequence[Mapping[str, Any]]) -> list[str]:
             f"RMSE {count('rmse', cs)}/{n}, "
             f"TV {count('tv', cs)}/{n}, fallbacks {count('fallbacks', cs)}/{n}, clean vs paper "
             f"{count('clean', clean)}/{len(clean)}; {sum('missing' in c['fails'] for c in cs)} missing; "
+            f"LBSC near the floor (its clause) in {sum(bool(c['lbsc_near_floor']) for c in cs)}; "
             f"RMSE/LBSC median {np.nanmedian(rv):.2f} "
             f"(worst {np.nanmax(rv):.2f}), TV/LBSC median {np.nanmedian(tv):.2f} (worst {np.nanmax(tv):.2f})")
     return lines
 
 
 _COLS = ("cell", "set", "path", "speed_m_s", "noise_pos_cm", "link_ms", "rmse_m", "lbsc_rmse_m", "floor_m",
-         "allowed_rmse_m", "rmse_vs_lbsc", "rmse_vs_allowed", "tv", "lbsc_tv", "tv_vs_lbsc", "fallbacks",
-         "paper_rmse_m", "rmse_vs_paper", "clean", "fails")
+         "lbsc_near_floor", "allowed_rmse_m", "rmse_vs_lbsc", "rmse_vs_allowed", "tv", "lbsc_tv",
+         "tv_vs_lbsc", "fallbacks", "paper_rmse_m", "rmse_vs_paper", "clean", "fails")
 
 
 def _markdown(table: Sequence[Mapping[str, Any]]) -> str:
@@ -209,10 +224,12 @@ def _markdown(table: Sequence[Mapping[str, Any]]) -> str:
     lines = [head, "|" + "---|" * 14]
     for c in table:
         paper = f"{c['rmse_vs_paper']:.2f}" if c["clean"] else "–"
+        near = "*" if c["lbsc_near_floor"] else ""
         lines.append(
             f"| {c['path']} | {c['speed_m_s']:g} | {c['noise_pos_cm']:g} | {c['link_ms']:g} | {c['set']} | "
-            f"{c['rmse_m']:.4f} | {c['lbsc_rmse_m']:.4f} | {c['floor_m']:.4f} | {c['rmse_vs_lbsc']:.2f} | "
-            f"{c['rmse_vs_allowed']:.2f} | {c['tv_vs_lbsc']:.2f} | {c['fallbacks']:g} | {paper} | "
+            f"{c['rmse_m']:.4f} | {c['lbsc_rmse_m']:.4f} | {c['floor_m']:.4f}{near} | "
+            f"{c['rmse_vs_lbsc']:.2f} | {c['rmse_vs_allowed']:.2f} | {c['tv_vs_lbsc']:.2f} | "
+            f"{c['fallbacks']:g} | {paper} | "
             f"{', '.join(c['fails']) or 'ok'} |")
     return "\n".join(lines) + "\n"
 
@@ -258,7 +275,8 @@ def write_report(out: Path, table: Sequence[Mapping[str, Any]], *, plots: bool =
         for c in table:
             w.writerow({**c, "fails": " ".join(c["fails"])})
     lines = summary_lines(table)
-    (out / "grid.md").write_text("\n".join(f"- {ln}" for ln in lines) + "\n\n" + _markdown(table))
+    note = "\n(*: LBSC near the estimator-error floor, the allowance is 1.2 x the floor)\n"
+    (out / "grid.md").write_text("\n".join(f"- {ln}" for ln in lines) + "\n\n" + _markdown(table) + note)
     (out / "grid.json").write_text(json.dumps(list(table), indent=1, default=float) + "\n")
     if plots:
         _heatmap(table, out / "grid.png")

@@ -182,6 +182,10 @@ class TickRecord:
     contouring_m: float = math.nan  # ‖e_c‖ of x at t_x_s (m)
     lag_m: float = math.nan        # e_l of x at t_x_s (m, > 0 ahead)
     cert_v1: float = math.nan      # the model's V(x̂₁) under the flown command (the certificate's left side)
+    #: the daemon's own position estimate (3,) at the tick (ENU, m, the frame of ``x``): the filter's
+    #: (``compensation.filter``), else the measured position ``x`` (not in guidance.csv)
+    est_pos_m: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    t_est_s: float = math.nan      # the reference time est_pos_m describes (s; the filter's own time)
 
     def row(self) -> list[Any]:
         """The CSV row (times to 0.1 ms, every other number to 6 significant digits)."""
@@ -1230,6 +1234,7 @@ class GuidanceLoop:
         else:
             xr = np.full(8, np.nan)
             contouring = lag = math.nan
+        est_pos, t_est = self._own_estimate(x, t_x)
         rp_t = tk.params or self.params
         guided = res is not None and engaged is not None
         d = res.diag if res is not None else None
@@ -1248,7 +1253,7 @@ class GuidanceLoop:
             theta=rp_t.theta(t_ref) if math.isfinite(t_ref) else math.nan,
             v_theta=rp_t.speed * self.progress.rate_at(now_s - engaged) if guided and engaged is not None
             else math.nan,
-            contouring_m=contouring, lag_m=lag,
+            contouring_m=contouring, lag_m=lag, est_pos_m=est_pos, t_est_s=t_est,
         )
         err = float(np.linalg.norm(x[0:3] - xr[0:3])) if res is not None else math.nan
         status = TickStatus(
@@ -1256,6 +1261,18 @@ class GuidanceLoop:
             horizon=d.horizon if d else 0, solve_ms=waited_ms, pos_err_m=err,
             fallback=bool(d.fallback) if d else False)
         return rec, status
+
+    def _own_estimate(self, x: NDArray[np.float64], t_x: float) -> tuple[tuple[float, float, float], float]:
+        """(position (3,) ENU m, its reference time s): what the daemon itself believes the position
+        was: the filter's estimate at its own time (its latest sample's), else the measured
+        position ``x`` at ``t_x`` (no filter: the raw sample is the estimate flown from)."""
+        comp = self.compensator
+        if comp is not None and comp.cfg.filter and comp.filter.initialised:
+            f = comp.filter
+            px, py, pz = f.x[0:3].tolist()
+            return (px, py, pz), self.companion.reference_time_s(f.t_s)
+        px, py, pz = np.asarray(x[0:3], float).tolist()
+        return (px, py, pz), t_x
 
     # ------------------------------------------------------------------ shutdown
 

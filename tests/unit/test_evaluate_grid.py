@@ -60,6 +60,28 @@ def test_the_goal_of_a_cell() -> None:
     assert judge(None, lbsc, None, clean=True)["fails"] == ["missing"]
 
 
+def test_lbsc_near_the_floor_is_defined_where_the_two_clauses_meet() -> None:
+    """LBSC is near the floor up to rmse_vs_floor / rmse_vs_lbsc = 4 floors: there the floor clause
+    applies (1.2 x floor), beyond it 0.3 x LBSC; the allowance is continuous across the border and
+    never below 0.3 x LBSC (a controller is never asked for less than the floor's 1.2 x near it)."""
+    from mavguide.app.evaluate_grid import GOALS
+
+    assert GOALS.near_floor == pytest.approx(4.0)
+    floor = 0.01
+    below = judge(_row(0.0, 1.0, floor=floor), _row(0.0399, 1.0), None, clean=False)
+    above = judge(_row(0.0, 1.0, floor=floor), _row(0.0401, 1.0), None, clean=False)
+    assert below["lbsc_near_floor"]
+    assert not above["lbsc_near_floor"]
+    assert below["allowed_rmse_m"] == pytest.approx(0.012)
+    assert above["allowed_rmse_m"] == pytest.approx(0.01203)
+    for lbsc_rmse in (0.005, 0.02, 0.039, 0.041, 0.2):
+        j = judge(_row(0.0, 1.0, floor=floor), _row(lbsc_rmse, 1.0), None, clean=False)
+        assert j["allowed_rmse_m"] >= 0.3 * lbsc_rmse - 1e-12
+        assert j["allowed_rmse_m"] == pytest.approx(max(0.3 * lbsc_rmse, 1.2 * floor))
+    # no floor known (a run without truth): 0.3 x LBSC alone
+    assert judge(_row(0.0, 1.0), _row(0.05, 1.0), None, clean=False)["allowed_rmse_m"] == pytest.approx(0.015)
+
+
 #: the [sim] link of a cell: ``d`` s each way, up to 5 ms jitter, 50 Hz telemetry
 LINK = ("uplink_delay_s = {d}, downlink_delay_s = {d}, uplink_jitter_s = 0.005, downlink_jitter_s = 0.005, "
         "local_position_rate_hz = 50.0")
@@ -103,6 +125,9 @@ set = { PAPER }
         assert c["lbsc_tv"] == rows[(c["cell"], "LBSC")]["u_total_variation"]
         assert c["floor_m"] == rows[(c["cell"], "NMPC")]["rmse_estimate_pos_m"]
         assert 0.0 < c["floor_m"] < c["rmse_m"]
+        # the floor is the filter's estimate error: below the samples' own (the filter averages the
+        # white 1 cm down; the simulated EKF's correlated error stays in both)
+        assert c["floor_m"] < 0.9 * nmpc["rmse_telemetry_pos_m"]
         assert "missing" not in c["fails"]
     assert (out / "grid.png").stat().st_size > 10_000
     assert "| circle | 0.5 | 1 | 60 |" in (out / "grid.md").read_text()

@@ -198,3 +198,33 @@ def test_true_rmse_reads_the_truth_at_the_instant_the_logged_reference_describes
     assert _true_rmse(recs, truth, cfg) == pytest.approx(0.0, abs=1e-9)
     late = [dataclasses.replace(r, x_ref=on_path(engaged + r.t_x_s - 0.1)) for r in recs]  # 0.1 s behind
     assert _true_rmse(late, truth, cfg) == pytest.approx(v * 0.1, rel=1e-6)
+
+
+def test_the_estimate_floor_is_the_daemons_own_estimate_not_the_measured_sample() -> None:
+    """``rmse_estimate_pos_m`` (the quality grid's estimator-error floor) is the error of the
+    position the daemon believes (the filter's, ``est_pos_m`` at ``t_est_s``), not of the measured
+    sample (``x`` at ``t_x_s``, white noise included: ``rmse_telemetry_pos_m``).  Here the samples
+    are 3 cm off and the estimate 1 cm, at its own (later) instant."""
+    from mavguide.link.loop import TickRecord
+    from mavguide_sim.scenarios import _estimate_floor
+    from mavguide_sim.simulation import TruthRow
+
+    cfg = config.from_dict({"reference": {"origin": "absolute"}})
+    v, age, engaged = 0.5, 0.08, 2.0
+
+    def on_path(t_s: float) -> np.ndarray:
+        return np.array([v * (t_s - engaged), 0.0, 1.5, 0.0, v, 0.0, 0.0, 0.0])
+
+    truth = [TruthRow(t_s=0.02 * k, state=on_path(0.02 * k), command=np.zeros(4), wind_enu_m_s=np.zeros(3),
+                      mode="OFFBOARD", armed=True) for k in range(1, 1000)]
+    est_off, x_off = np.array([0.0, 0.01, 0.0]), np.array([0.0, 0.03, 0, 0, 0, 0, 0, 0])
+    recs = []
+    for k in range(1, 100):
+        t_x, t_est = 0.1 * k - age, 0.1 * k - age + 0.01  # the filter's time: a later ATTITUDE's
+        est = on_path(engaged + t_est)[0:3] + est_off
+        recs.append(TickRecord(t_wall_s=engaged + 0.1 * k, t_ref_s=0.1 * k, t_x_s=t_x, phase="path",
+                               action="guide", x=on_path(engaged + t_x) + x_off,
+                               x_ref=on_path(engaged + t_x), u=np.zeros(4),
+                               est_pos_m=(float(est[0]), float(est[1]), float(est[2])), t_est_s=t_est))
+    assert _estimate_floor(recs, truth, cfg, engaged) == pytest.approx(0.01, rel=1e-6)
+    assert _estimate_floor(recs, truth, cfg, engaged, measured=True) == pytest.approx(0.03, rel=1e-6)
