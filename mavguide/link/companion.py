@@ -811,11 +811,13 @@ class Companion:
 
     def may_command(self) -> bool:
         """Whether a command computed this tick may still be sent (checked after the solve):
-        False once a heartbeat received meanwhile shows the pilot took over."""
+        False once a message received meanwhile shows the pilot took over (mode, disarm), the
+        vehicle rebooted (phase ``reboot``) or went into a failsafe of its own (HEARTBEAT CRITICAL,
+        a failsafe STATUSTEXT): the next tick ends the commanding, this one sends nothing."""
         v = self.vehicle
         if v is None or self.phase not in (Phase.GUIDING, Phase.STALE):
             return False
-        return v.guided and v.armed
+        return v.guided and v.armed and not self._vehicle_failsafe(v)
 
     # ------------------------------------------------------------------ shutdown
 

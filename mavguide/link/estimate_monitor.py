@@ -16,10 +16,13 @@ autopilot's estimator reports.
   velocity: no setpoint is computed from the jumped sample or while it settles); then guidance
   resumes from the new heading, which is the one the autopilot rotates BODY_NED setpoints by
   (mavguide's own filter restarts on it: a step beyond ``compensation.reset_innovation`` σ).
-  :attr:`EstimateMonitor.heading_resets` counts them; a tick whose command was being computed
-  when one arrived holds instead (:class:`~mavguide.link.loop.GuidanceLoop`).
+  :attr:`EstimateMonitor.heading_resets` counts them.
 - ESTIMATOR_STATUS / EKF_STATUS_REPORT flags lacking attitude, velocity or relative position
   (or in constant-position mode, GPS glitching) make the estimate untrusted.
+- :attr:`EstimateMonitor.events` counts every one of these (a position jump, flagged or not, a
+  heading reset, a bad-estimate flag's onset, a reboot's new estimate): a tick whose command was
+  being computed when the count moved holds instead of sending it, since it was computed from the
+  estimate before (:class:`~mavguide.link.loop.GuidanceLoop`).
 """
 
 from __future__ import annotations
@@ -74,8 +77,11 @@ class EstimateMonitor:
         self.state_timeout_s = float(state_timeout_s)
         self.yaw_jump_rad = math.radians(yaw_jump_deg)
         self.yaw_reset_hold_s = float(yaw_reset_hold_s)
-        #: heading resets seen (a tick computed across one holds instead)
+        #: heading resets seen
         self.heading_resets = 0
+        #: jumps, resets, heading resets, bad-flag onsets and new estimates seen (a tick whose
+        #: command was computed across one holds instead)
+        self.events = 0
         self._att_prev: tuple[float, float, int] | None = None  # yaw (rad NED), yawspeed (rad/s), boot ms
         self._heading_jump_s: float | None = None  # loop time of the last heading reset, while held
         self.stats = stats
@@ -101,6 +107,7 @@ class EstimateMonitor:
         """A reboot: a new estimate, nothing to compare the next sample with, no glitch."""
         self._prev, self._prev_ms, self._glitch = (), -1, None
         self._att_prev, self._heading_jump_s = None, None
+        self.events += 1
         self._settle_trust()
 
     def on_attitude(self, yaw_rad: float, yawspeed_rad_s: float, boot_ms: int, now_s: float) -> None:
@@ -121,6 +128,7 @@ class EstimateMonitor:
         if abs(step) > self.yaw_jump_rad and abs(moved) > self.yaw_jump_rad:
             flagged = now_s - self._reset_flag_s <= RESET_MATCH_S
             self.heading_resets += 1
+            self.events += 1
             self.stats.heading_resets += 1
             self._heading_jump_s = now_s
             self.untrusted_since_s = min(self.untrusted_since_s, now_s)
@@ -151,6 +159,7 @@ class EstimateMonitor:
         flags = int(msg.flags)
         bad = (flags & _ESTIMATE_NEEDED) != _ESTIMATE_NEEDED or bool(flags & _ESTIMATE_BAD[mtype])
         if bad and not self._flagged:
+            self.events += 1
             self.stats.bad_estimate += 1
             self.untrusted_since_s = min(self.untrusted_since_s, now_s)
             self._emit("warning", f"{mtype} flags 0x{flags:x}: the vehicle's estimate is not usable for "
@@ -188,6 +197,7 @@ class EstimateMonitor:
             self._re_anchor(jump, "flagged by ODOMETRY.reset_counter")
             return
         self.stats.glitches += 1
+        self.events += 1
         self._glitch = (prev, prev_ms, jump, now_s)
         self.untrusted_since_s = min(self.untrusted_since_s, now_s)
         self._emit("warning", f"the vehicle's position estimate jumped {math.hypot(*jump):.2f} m without a "
@@ -198,6 +208,7 @@ class EstimateMonitor:
         now on in the frame before the reset, so the path and the obstacles (given in that
         frame) stay where they were relative to the vehicle, which did not move."""
         self.stats.estimator_resets += 1
+        self.events += 1
         self.shift_ned = tuple(self.shift_ned[i] + jump_ned[i] for i in range(3))
         n, e, d = jump_ned
         self._emit("warning", f"vehicle estimator reset ({how}): position jumped "

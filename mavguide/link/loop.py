@@ -337,6 +337,8 @@ class LoopMetrics:
     busy_ticks: int = 0
     skipped_ticks: int = 0
     abandoned_ticks: int = 0  # ticks the shell never finished (nothing of them sent)
+    #: guided ticks that held instead: the state went bad while their command was computed
+    held_after_solve: int = 0
     link_errors: int = 0
     other_address: int = 0  # messages with the vehicle's system id from another address (dropped)
     repins: int = 0         # vehicle address changes (router restart)
@@ -358,6 +360,7 @@ class LoopMetrics:
             "busy_ticks": self.busy_ticks,
             "skipped_ticks": self.skipped_ticks,
             "abandoned_ticks": self.abandoned_ticks,
+            "held_after_solve": self.held_after_solve,
             "link_errors": self.link_errors,
             "other_address": self.other_address,
             "repins": self.repins,
@@ -388,7 +391,7 @@ class _Tick:
     sample_rx_s: float = math.nan  # arrival of the newest telemetry sample the state is built from (s)
     law_lbsc: bool = False  # controller.law = "lbsc": h(x) flies, no job
     params: RuntimeParams | None = None  # the run-time parameters at the tick's start
-    heading_resets: int = 0  # the vehicle's heading resets seen at the tick's start
+    estimate_events: int = 0  # the vehicle-estimate events (jumps, resets, bad flags) seen at its start
 
 
 
@@ -928,7 +931,7 @@ class GuidanceLoop:
             prof.lap("prediction")
         tk = _Tick(now_s, plan, measured=measured, sample_s=self._sample_time_s(), params=self.params,
                    sample_rx_s=self.companion.state_rx_s,
-                   heading_resets=self.companion.estimate.heading_resets)
+                   estimate_events=self.companion.estimate.events)
         self._tick = tk
         if plan.action is not Action.GUIDE:
             prof.lap("companion")
@@ -981,15 +984,15 @@ class GuidanceLoop:
         if tk is None:
             return TickEnd((), None, None)
         self._tick = None
-        if tk.plan.action is Action.GUIDE and self.companion.estimate.heading_resets != tk.heading_resets:
-            # the vehicle's heading estimate reset while this tick's command was being computed from
-            # the heading before it, and the autopilot now rotates BODY_NED setpoints by the new
-            # one: hold instead (the companion holds until the new heading is settled)
-            if tk.job is not None:
-                self._done.pop(tk.job.job_id, None)
-            held = dataclasses.replace(tk.plan, action=Action.HOLD)
-            tk = dataclasses.replace(tk, plan=held, measured=dataclasses.replace(tk.measured or held,
-                                                                                 action=Action.HOLD))
+        if tk.plan.action is Action.GUIDE and self.companion.may_command():
+            if why := self._stale_command(tk, now_s):  # the plan was computed from a state gone bad
+                log.debug("command of the tick at %.3f s not sent: %s; zero velocity", tk.now_s, why)
+                self.metrics.held_after_solve += 1
+                if tk.job is not None:
+                    self._done.pop(tk.job.job_id, None)
+                held = dataclasses.replace(tk.plan, action=Action.HOLD)
+                tk = dataclasses.replace(tk, plan=held, measured=dataclasses.replace(tk.measured or held,
+                                                                                     action=Action.HOLD))
         plan = tk.plan
         out: list[Transmit] = []
         rec: TickRecord | None = None
@@ -1029,6 +1032,28 @@ class GuidanceLoop:
             # (--exit-after-finish, mavguide demo) exits instead of waiting for ever
             exit_reason = f"flight ended ({phase})" if phase in _ENDED else "flight finished"
         return TickEnd(tuple(out), rec, status, exit_reason)
+
+    def _stale_command(self, tk: _Tick, now_s: float) -> str:
+        """Why the command of guided tick ``tk``, ready at ``now_s``, must not be sent ("" when it
+        may): the companion's "do not command" conditions, judged again when the command is ready,
+        for those that can arrive while it is computed (the pilot's takeover, a reboot and a
+        vehicle failsafe end the commanding: :meth:`Companion.may_command`, nothing is sent).
+
+        - The vehicle's estimate jumped, reset its position or heading, or flagged itself bad
+          (:attr:`EstimateMonitor.events` moved): the command was computed from the estimate before,
+          and the autopilot now flies it against the new one (a BODY_NED setpoint rotated by a heading
+          that moved, a velocity toward a point that is not there).
+        - The estimate is untrusted or the state older than ``service.state_timeout_s`` now: the
+          command comes from a state the rule forbids using by the time it would go out.
+        In each case the tick holds (zero velocity), as the next tick's decision will."""
+        comp = self.companion
+        if comp.estimate.events != tk.estimate_events:
+            return "the vehicle's estimate jumped, reset or went bad during the solve"
+        if not comp.trusted:
+            return "the vehicle's estimate is not trusted"
+        if not comp.state_fresh(now_s):
+            return f"the state it was computed from is {comp.state_age_s(now_s):.2f} s old by now"
+        return ""
 
     def _named_values(self, rec: TickRecord, status: TickStatus, now_s: float) -> list[Transmit]:
         """NAMED_VALUE_FLOAT at ``service.status_rate_hz``: t_p (ms), N, ‖p − p_r‖ (m), progress

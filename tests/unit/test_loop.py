@@ -151,9 +151,11 @@ def test_blackout_zero_velocity_within_a_tick_then_silence_for_good() -> None:
             assert job is not None  # still fresh: guided
     zeros = [t for t, sp in seen if is_zero(sp)]
     guided_after = [t for t, sp in seen if not is_zero(sp)]
-    # no command from state older than state_timeout_s; zero velocity from the first stale tick
-    assert all(t - t_last <= 0.3 + 1e-9 for t in guided_after)
-    assert zeros[0] - t_last == pytest.approx(0.4)  # the first tick with age > 0.3 s
+    # no command from state older than state_timeout_s, not even one computed while it was fresh
+    # and ready after: the 0.3 s tick solves from a 0.3 s old state and holds at its end; zero
+    # velocity from it on
+    assert all(t - t_last < 0.3 - 1e-9 for t in guided_after)
+    assert zeros[0] - t_last == pytest.approx(0.3)
     assert all(is_zero(sp) for t, sp in seen if t >= zeros[0])
     # zero velocity until hold_s after the timeout, then silence
     assert zeros[-1] - (t_last + 0.3) < 1.0
@@ -729,8 +731,10 @@ def test_replayed_telemetry_never_keeps_the_state_fresh() -> None:
         _msgs, end, _job = b.step(telemetry=False)
         assert end.record is not None
         actions.append(end.record.action)
-    assert actions[:3] == ["guide"] * 3  # age 0.1, 0.2, 0.3 s: still fresh
-    assert actions[3:] == ["hold"] * 5   # replays did not refresh it
+    assert actions[:2] == ["guide"] * 2  # age 0.1, 0.2 s: still fresh
+    # 0.3 s: fresh at the tick, older than state_timeout_s once its command is ready: held; the
+    # replays did not refresh it
+    assert actions[2:] == ["hold"] * 6
     assert b.loop.companion.stats.duplicate == 16
 
 
@@ -1391,3 +1395,129 @@ def test_the_solve_time_mean_has_one_time_constant_at_every_control_rate(rate_hz
     moved = {round(t - t0, 6): (lead - lead0) / 0.002 for t, lead in leads}
     assert moved[0.3] == pytest.approx(1.0 - 0.8**3, abs=1e-6), moved
     assert moved[0.1] == pytest.approx(0.2, abs=1e-6)
+
+
+# ------------------------------------------- a "do not command" condition arriving during the solve
+
+
+def _lpn(b: Bench, pos_ned: tuple[float, float, float]) -> None:
+    """One LOCAL_POSITION_NED at ``pos_ned`` (m NED, at rest), 10 ms after the last sample."""
+    b.boot_ms += 10
+    b.send(mavlink2.MAVLink_local_position_ned_message(b.boot_ms, *pos_ned, 0.0, 0.0, 0.0))
+
+
+def _glitch(b: Bench) -> None:
+    """The position estimate jumps 2 m north without a reset flag (position_jump_m 0.5)."""
+    n, e, d = b.pos_ned
+    _lpn(b, (n + 2.0, e, d))
+
+
+def _flagged_reset(b: Bench) -> None:
+    """PX4 ODOMETRY.reset_counter moves and the position jumps 2 m north with it (a flagged
+    reset: re-anchored, the path follows)."""
+    nan21 = [float("nan")] * 21
+    b.send(mavlink2.MAVLink_odometry_message(int(b.t * 1e6), 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                             nan21, nan21, 1, 0, 100))
+    n, e, d = b.pos_ned
+    _lpn(b, (n + 2.0, e, d))
+
+
+def _bad_flags(b: Bench) -> None:
+    """ESTIMATOR_STATUS without the relative horizontal position (PX4's estimate lost it)."""
+    flags = mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ | mavlink2.ESTIMATOR_VELOCITY_VERT
+    b.send(mavlink2.MAVLink_estimator_status_message(int(b.t * 1e6), flags, 0, 0, 0, 0, 0, 0, 0, 0))
+
+
+def _heading_reset(b: Bench) -> None:
+    """ATTITUDE's heading steps 30 deg with a zero yawspeed (an EKF heading reset)."""
+    b.boot_ms += 10
+    b.send(mavlink2.MAVLink_attitude_message(b.boot_ms, 0.0, 0.0, 0.3 + math.radians(30.0), 0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("event", [_glitch, _flagged_reset, _bad_flags, _heading_reset],
+                         ids=["glitch", "flagged_reset", "bad_flags", "heading_reset"])
+def test_estimate_event_during_the_solve_holds_that_tick(event: Any) -> None:
+    """The vehicle's estimate jumps (a glitch, or a flagged reset), flags itself bad or resets its
+    heading after a guided tick's solve started and before its command goes out: the command was
+    computed from the estimate before, so that tick sends zero velocity instead of it (and records
+    a hold), as every later tick does until the estimate is usable again.  Without the check at the
+    tick's end the solve's non-zero command goes out after the event."""
+    b = Bench()
+    b.engage()
+    for _ in range(10):
+        _status(b)
+        msgs, end, job = b.step()
+        assert job is not None
+        assert end.record is not None
+        assert end.record.action == "guide"
+        assert not is_zero(setpoints(msgs)[0])  # a circle from off the path: moving
+    _status(b)
+    msgs, end, job = b.step(before_finish=lambda: event(b))
+    assert job is not None  # the tick started guided: its solve ran
+    assert [is_zero(sp) for sp in setpoints(msgs)] == [True]
+    assert end.record is not None
+    assert end.record.action == "hold"
+    assert b.loop.metrics.held_after_solve == 1
+    assert b.loop.summary_extra()["link"]["held_after_solve"] == 1
+
+
+def test_state_gone_stale_during_the_solve_holds_that_tick() -> None:
+    """The last telemetry is 0.3 s old (state_timeout_s) when a tick starts: fresh, it solves; by
+    the time its command is ready the state is older than state_timeout_s, which is never used:
+    that tick sends zero velocity, not the command."""
+    b = Bench()
+    b.engage()
+    for _ in range(10):
+        b.step()
+    t_last = b.t - DT
+    b.step(telemetry=False)
+    b.step(telemetry=False)
+    assert b.t - t_last == pytest.approx(0.3)
+    msgs, end, job = b.step(telemetry=False)
+    assert job is not None  # 0.3 s old at the tick: still fresh, solved
+    assert b.loop.wait_s > 0.0
+    assert [is_zero(sp) for sp in setpoints(msgs)] == [True]  # ... but not sent once older
+    assert end.record is not None
+    assert end.record.action == "hold"
+
+
+def _reboot(b: Bench) -> None:
+    """The autopilot rebooted: time_boot_ms restarts on 3 samples in a row with a heartbeat."""
+    b.boot_ms = 200
+    b.telemetry()
+    b.heartbeat()
+    b.telemetry()
+    b.telemetry()
+
+
+def _failsafe_text(b: Bench) -> None:
+    b.send(mavlink2.MAVLink_statustext_message(mavlink2.MAV_SEVERITY_CRITICAL, b"Failsafe activated"))
+
+
+def _critical(b: Bench) -> None:
+    b.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                              b.base, b.mode, mavlink2.MAV_STATE_CRITICAL, 3))
+
+
+def _takeover(b: Bench) -> None:
+    b.mode = PX4_POSCTL
+    b.heartbeat()
+
+
+@pytest.mark.parametrize("event", [_reboot, _failsafe_text, _critical, _takeover],
+                         ids=["reboot", "failsafe_statustext", "heartbeat_critical", "takeover"])
+def test_end_of_commanding_during_the_solve_sends_nothing(event: Any) -> None:
+    """A reboot, a failsafe of the vehicle's own or the pilot's takeover seen after a guided tick's
+    solve started: commanding ends (the next tick's phase says which), so that tick sends nothing,
+    neither its command nor a hold (a setpoint would pull PX4 back into OFFBOARD out of its failsafe)."""
+    b = Bench()
+    b.engage()
+    for _ in range(10):
+        b.step()
+    msgs, _end, job = b.step(before_finish=lambda: event(b))
+    assert job is not None
+    assert setpoints(msgs) == []
+    msgs, _end, job = b.step()
+    assert job is None
+    assert setpoints(msgs) == []
+    assert str(b.loop.companion.phase) in ("reboot", "failsafe", "takeover")
