@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import socket
 import threading
@@ -138,8 +139,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--loops", default="asyncio,uvloop",
                     help="comma-separated event loops: asyncio (the standard library's), uvloop")
     ap.add_argument("--modes", default=",".join(MODES), help="comma-separated variants: " + ", ".join(MODES))
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the numbers, load too, to FILE")
     args = ap.parse_args(argv)
-    print(f"load average {os.getloadavg()[0]:.1f}")
+    load0 = os.getloadavg()[0]
+    rows: list[dict[str, Any]] = []
+    print(f"load average {load0:.1f}")
     print("| event loop | variant | ticks | datagrams in | loop-thread CPU per 20 ms period, ms "
           "| % of a core |")
     print("|---|---|---|---|---|---|")
@@ -152,8 +156,14 @@ def main(argv: list[str] | None = None) -> None:
             with asyncio.Runner(loop_factory=factory) as runner:
                 r = runner.run(_run(mode, args.seconds))
             ms = r["cpu_ms_per_period"]
+            rows.append({"loop": name, "mode": mode, **r, "core_share_pct": 100 * ms * 1e-3 / PERIOD_S})
             print(f"| {name} | {mode} | {r['ticks']:.0f} | {r['datagrams']:.0f} | {ms:.3f} "
                   f"| {100 * ms * 1e-3 / PERIOD_S:.1f} |")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"command": "python benchmarks/asyncio_floor.py", "args": vars(args),
+                       "load_start": load0, "load_end": os.getloadavg()[0], "rows": rows}, fh, indent=2)
+            fh.write("\n")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import os
 import tempfile
 import time
@@ -149,7 +150,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--idle-ms", type=float, default=0.0,
                     help="sleep this long before every call into the daemon (untimed): the real daemon's "
                     "waits between events, in which other threads and processes run")
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the numbers, load too, to FILE")
     args = ap.parse_args(argv)
+    load0 = os.getloadavg()[0]
     print(f"daemon code: {os.path.dirname(os.path.dirname(config.__file__))}; "
           f"load average {os.getloadavg()[0]:.1f}")
     print("| case | guided periods | loop CPU per period p50 / p99 / max ms | mean ms | % of a core |")
@@ -161,6 +164,11 @@ def main(argv: list[str] | None = None) -> None:
         best.append(r)
         print(f"| {case} | {r['guided_periods']} | {r['p50_ms']:.3f} / {r['p99_ms']:.3f} / {r['max_ms']:.3f} "
               f"| {r['mean_ms']:.3f} | {r['core_share_pct']:.1f} |")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"command": "python benchmarks/tick_cpu.py", "args": vars(args), "load_start": load0,
+                       "load_end": os.getloadavg()[0], "cases": best}, fh, indent=2)
+            fh.write("\n")
     if not args.sections:
         return
     print()

@@ -70,11 +70,19 @@ QUOTA_PERIOD_US = 2000
 SYSTEM_ID = 43  # a distinctive id: another simulator on the shared machine may use a reused port
 
 
+#: keys configs/default.toml does not state (so that a --daemon-code tree older than the key still
+#: reads the other cases' files), inserted under their table when a case sets them
+INSERTED = {"event_loop": "service"}
+
+
 def case_config_text(case: str, duration_s: float) -> str:
     """``configs/default.toml`` with the case's keys and ``reference.duration_s`` set."""
     text = (shipped_configs() / "default.toml").read_text()
     for key, value in {**CASES[case], "duration_s": f"{duration_s!r}"}.items():
         text, n = re.subn(rf"(?m)^{key} = [^#\n]*", f"{key} = {value}  ", text, count=1)
+        if n != 1 and key in INSERTED:
+            table = INSERTED[key]
+            text, n = re.subn(rf"(?m)^\[{table}\]\n", f"[{table}]\n{key} = {value}\n", text, count=1)
         if n != 1:
             raise RuntimeError(f"configs/default.toml: no line '{key} = …' to set")
     return text
@@ -172,6 +180,7 @@ def read_flight(log_dir: Path, dt_s: float) -> dict[str, Any]:
         "latency_ms": summary.get("telemetry_to_setpoint_ms"),
         "profile": summary.get("profile"),
         "codec_messages": summary.get("codec", {}).get("messages"),
+        "event_loop": summary.get("event_loop"),  # None: a daemon before service.event_loop (asyncio)
     }
 
 
