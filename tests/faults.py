@@ -15,7 +15,6 @@ the wrapper as its worker's controller, for the subprocess integration tests::
 from __future__ import annotations
 
 import argparse
-import asyncio
 import dataclasses
 import sys
 import time
@@ -82,7 +81,7 @@ class FaultyController:
 def main(argv: Sequence[str] | None = None) -> int:
     """The daemon with a :class:`FaultyController` as its worker's controller."""
     from mavguide.app import cli
-    from mavguide.app.service import serve
+    from mavguide.app.service import run_on_loop, serve
     from mavguide.config import find_config, load
     from mavguide.control.guidance import Guidance
 
@@ -96,7 +95,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = load(find_config(a.config))
     controller = FaultyController(Guidance(cfg, controller=cfg.controller.law), fa.fault,
                                   (fa.window[0], fa.window[1]), fa.delay)
-    extra = asyncio.run(serve(cfg, cli._service_options(a), controller=controller))
+    extra = run_on_loop(cfg, serve(cfg, cli._service_options(a), controller=controller))
     return 3 if str(extra.get("exit_reason", "")).startswith("flight ended") else 0
 
 

@@ -68,6 +68,7 @@ def test_wheel_contents_have_unique_top_level_names(wheel_venv: Path) -> None:
     assert "mavguide/configs/sweeps/section5.toml" in names
     assert "mavguide/configs/sweeps/random.toml" in names
     assert "mavguide/control/fastrti_qp.c" in names  # fastrti's QP, compiled on first use
+    assert "mavguide/control/ekf.c" in names  # the Kalman filter's step, compiled on first use
 
 
 def test_installed_wheel_runs_scenario_check_and_sim_outside_checkout(wheel_venv: Path,
