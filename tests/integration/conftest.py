@@ -36,6 +36,7 @@ from typing import Any
 
 import pytest
 from gcs_streams import request_gcs_streams
+from mav_calls import MavCalls
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
 from mavguide.link.signing import enable_signing
@@ -46,9 +47,6 @@ REPO = Path(__file__).resolve().parents[2]
 Addr = tuple[str, int]
 Msg = Any
 
-MASK_VELOCITY_YAW_RATE = 1479  # MAVSDK's velocity + yaw-rate type_mask
-FRAME_LOCAL_NED = 1
-FRAME_BODY_NED = 8
 START_TIMEOUT_S = 15.0
 
 
@@ -99,8 +97,10 @@ def _is_tables(v: Any) -> bool:
     return isinstance(v, list | tuple) and bool(v) and all(isinstance(t, Mapping) for t in v)
 
 
-class MavClient:
-    """A blocking pymavlink (MAVLink 2) client over a real UDP socket: a GCS or a companion.
+class MavClient(MavCalls):
+    """A blocking pymavlink (MAVLink 2) client over a real UDP socket: a GCS or a companion; its
+    calls (``wait_for``, ``command_long``, ``arm``, ``stream_setpoints`` ...) are
+    :class:`~mav_calls.MavCalls`'.
 
     Parameters
     ----------
@@ -158,96 +158,14 @@ class MavClient:
             self.remote = (addr[0], addr[1])
         return [(t, m) for m in self.codec.feed(data)]
 
-    def collect(self, duration_s: float, types: Iterable[str] | None = None) -> list[tuple[float, Msg]]:
-        """Everything received for ``duration_s`` (optionally only ``types``), with arrival times."""
-        want = set(types) if types is not None else None
-        end = time.monotonic() + duration_s
-        out: list[tuple[float, Msg]] = []
-        while (left := end - time.monotonic()) > 0:
-            out += [(t, m) for t, m in self.recv(left) if want is None or m.get_type() in want]
-        return out
-
     def drain(self) -> None:
         """Drop whatever is queued on the socket."""
         while self.recv(0.0):
             pass
 
-    def wait_for(
-        self, mtype: str, pred: Callable[[Msg], bool] = lambda m: True, timeout_s: float = 3.0
-    ) -> Msg:
-        """The next message of ``mtype`` satisfying ``pred``; fails the test on timeout."""
-        end = time.monotonic() + timeout_s
-        while (left := end - time.monotonic()) > 0:
-            for _, m in self.recv(left):
-                if m.get_type() == mtype and pred(m):
-                    return m
-        raise AssertionError(f"no {mtype} matching within {timeout_s} s")
-
-    def latest(self, mtype: str, duration_s: float = 0.3, component: int | None = None) -> Msg:
-        """The last ``mtype`` received within ``duration_s`` (fails if none).
-
-        ``component``: only from that source component (1: the autopilot itself).  The simulated
-        autopilot routes heartbeats between its links as the real stacks do (``sim/routing.py``),
-        so a probe also hears the companion's (component 191) heartbeat.
-        """
-        msgs = [(t, m) for t, m in self.collect(duration_s, [mtype])
-                if component is None or m.get_srcComponent() == component]
-        source = "" if component is None else f" from component {component}"
-        assert msgs, f"no {mtype} in {duration_s} s{source}"
-        return msgs[-1][1]
-
-    # --------------------------------------------------------------- conveniences
-
-    def heartbeat(self) -> None:
-        """Send our HEARTBEAT (a GCS: type GCS, autopilot INVALID)."""
-        self.send(mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3
-        ))
-
-    def command_long(
-        self, command: int, *params: float, target_component: int = 1, timeout_s: float = 2.0
-    ) -> Msg:
-        """Send COMMAND_LONG and return its COMMAND_ACK (fails the test if none arrives)."""
-        p = [*map(float, params), *[0.0] * (7 - len(params))]
-        self.send(mavlink2.MAVLink_command_long_message(self.target_system, target_component, command, 0, *p))
-        return self.wait_for("COMMAND_ACK", lambda m: m.command == command, timeout_s)
-
-    def arm(self, arm: bool = True) -> Msg:
-        """MAV_CMD_COMPONENT_ARM_DISARM; returns the ACK."""
-        return self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
-
-    def set_mode_px4(self, main: int, sub: int = 0) -> Msg:
-        """DO_SET_MODE with a PX4 custom main/sub mode; returns the ACK."""
-        return self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, float(main), float(sub))
-
-    def set_mode_ardupilot(self, number: int) -> Msg:
-        """DO_SET_MODE with an ArduCopter mode number; returns the ACK."""
-        return self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, float(number))
-
-    def setpoint(
-        self,
-        vx: float = 0.0, vy: float = 0.0, vz: float = 0.0, yaw_rate: float = 0.0, *,
-        frame: int = FRAME_BODY_NED, mask: int = MASK_VELOCITY_YAW_RATE, target_system: int | None = None,
-    ) -> None:
-        """One SET_POSITION_TARGET_LOCAL_NED velocity setpoint (NED/FRD, m/s, rad/s)."""
-        self.send(mavlink2.MAVLink_set_position_target_local_ned_message(
-            0, self.target_system if target_system is None else target_system, 1, frame, mask,
-            0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, yaw_rate,
-        ))
-
-    def stream_setpoints(
-        self, duration_s: float, *args: float, rate_hz: float = 20.0, **kw: Any
-    ) -> list[Msg]:
-        """Stream a setpoint at ``rate_hz`` for ``duration_s``; returns what arrived meanwhile."""
-        got: list[Msg] = []
-        nxt = time.monotonic()
-        end = nxt + duration_s
-        while (now := time.monotonic()) < end:
-            if now >= nxt:
-                self.setpoint(*args, **kw)
-                nxt += 1.0 / rate_hz
-            got += [m for _, m in self.recv(min(nxt, end) - time.monotonic())]
-        return got
+    def now(self) -> float:
+        """The clock :meth:`recv` waits on: the monotonic clock (s)."""
+        return time.monotonic()
 
 
 def stop_process(proc: subprocess.Popen[Any], sig: int, timeout_s: float) -> bool:

@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from typing import Any
 
 from gcs_streams import request_gcs_streams
+from mav_calls import MavCalls
 
 from mavguide.config import Config, from_dict
 from mavguide.link.codec import MavlinkCodec, mavlink2
@@ -30,9 +31,6 @@ from mavguide_sim.telemetry import Outgoing
 
 Addr = tuple[str, int]
 Msg = Any
-
-MASK_VELOCITY_YAW_RATE = 1479  # MAVSDK's velocity + yaw-rate type_mask
-FRAME_BODY_NED = 8
 
 
 class VirtualSim:
@@ -127,8 +125,9 @@ class VirtualSim:
         """Nothing to stop (the integration fixture's ``sim.stop()`` ends the truth log)."""
 
 
-class VirtualClient:
-    """A MAVLink 2 client of a :class:`VirtualSim`: ``MavClient``'s calls on the virtual clock."""
+class VirtualClient(MavCalls):
+    """A MAVLink 2 client of a :class:`VirtualSim`: ``MavClient``'s calls
+    (:class:`~mav_calls.MavCalls`) on the virtual clock."""
 
     def __init__(self, vs: VirtualSim, address: Addr, system_id: int, component_id: int) -> None:
         self.vs = vs
@@ -163,66 +162,9 @@ class VirtualClient:
         """Drop whatever has arrived (no time passes)."""
         self.inbox.clear()
 
-    def collect(self, duration_s: float, types: Iterable[str] | None = None) -> list[tuple[float, Msg]]:
-        want = set(types) if types is not None else None
-        end = self.vs.t + duration_s
-        out: list[tuple[float, Msg]] = []
-        while (left := end - self.vs.t) > 0:
-            out += [(t, m) for t, m in self.recv(left) if want is None or m.get_type() in want]
-        return out
-
-    def wait_for(self, mtype: str, pred: Callable[[Msg], bool] = lambda m: True,
-                 timeout_s: float = 3.0) -> Msg:
-        end = self.vs.t + timeout_s
-        while (left := end - self.vs.t) > 0:
-            for _, m in self.recv(left):
-                if m.get_type() == mtype and pred(m):
-                    return m
-        raise AssertionError(f"no {mtype} matching within {timeout_s} s")
-
-    def latest(self, mtype: str, duration_s: float = 0.3, component: int | None = None) -> Msg:
-        msgs = [(t, m) for t, m in self.collect(duration_s, [mtype])
-                if component is None or m.get_srcComponent() == component]
-        assert msgs, f"no {mtype} in {duration_s} s"
-        return msgs[-1][1]
-
-    def heartbeat(self) -> None:
-        self.send(mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
-
-    def command_long(self, command: int, *params: float, target_component: int = 1,
-                     timeout_s: float = 2.0) -> Msg:
-        p = [*map(float, params), *[0.0] * (7 - len(params))]
-        self.send(mavlink2.MAVLink_command_long_message(self.target_system, target_component, command, 0, *p))
-        return self.wait_for("COMMAND_ACK", lambda m: m.command == command, timeout_s)
-
-    def arm(self, arm: bool = True) -> Msg:
-        return self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
-
-    def set_mode_px4(self, main: int, sub: int = 0) -> Msg:
-        return self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, float(main), float(sub))
-
-    def set_mode_ardupilot(self, number: int) -> Msg:
-        return self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, float(number))
-
-    def setpoint(self, vx: float = 0.0, vy: float = 0.0, vz: float = 0.0, yaw_rate: float = 0.0, *,
-                 frame: int = FRAME_BODY_NED, mask: int = MASK_VELOCITY_YAW_RATE,
-                 target_system: int | None = None) -> None:
-        self.send(mavlink2.MAVLink_set_position_target_local_ned_message(
-            0, self.target_system if target_system is None else target_system, 1, frame, mask,
-            0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, yaw_rate))
-
-    def stream_setpoints(self, duration_s: float, *args: float, rate_hz: float = 20.0,
-                         **kw: Any) -> list[Msg]:
-        got: list[Msg] = []
-        nxt = self.vs.t
-        end = nxt + duration_s
-        while self.vs.t < end:
-            if self.vs.t >= nxt:
-                self.setpoint(*args, **kw)
-                nxt += 1.0 / rate_hz
-            got += [m for _, m in self.recv(min(nxt, end) - self.vs.t)]
-        return got
+    def now(self) -> float:
+        """The clock :meth:`recv` waits on: the simulation's virtual clock (s)."""
+        return self.vs.t
 
 
 def hover_config(z_m: float = 2.0, yaw_enu_rad: float = 0.0, **sim: Any) -> dict[str, Any]:
