@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from flights_cache import fly
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -479,7 +480,7 @@ def test_sinusoid_n1_is_smooth_and_certified_with_every_solver() -> None:
     out = {}
     for solver in ("rti", "fastrti", "ipopt"):
         c = dataclasses.replace(SINUSOID, controller=dataclasses.replace(SINUSOID.controller, solver=solver))
-        tr = scenarios.run_config(c, run)
+        tr = fly(c, run)  # fastrti's is test_scenarios' N = 1 run (the shipped solver)
         s = scenarios.summarize(tr)
         assert set(tr.horizon.tolist()) == {1}
         assert s["fallback_steps"] == 0

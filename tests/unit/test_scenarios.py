@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from flights_cache import fly
 
 from mavguide import config
 from mavguide.config import RunConfig
@@ -76,8 +77,11 @@ def test_circle_lbsc_does_not_use_the_full_translational_box() -> None:
 
 
 @pytest.fixture(scope="module")
-def sinusoid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _run_shipped("sinusoid-wind", tmp_path_factory)
+def sinusoid() -> dict[str, Any]:
+    """run_loaded's summary of configs/sinusoid-wind.toml, its runs flown through the flights cache
+    (test_nmpc flies its N = 1 run too)."""
+    cfg = config.load(CONFIGS / "sinusoid-wind.toml")
+    return {"scenario": cfg.scenario.name, "runs": [summarize(fly(cfg, run)) for run in cfg.scenario.runs]}
 
 
 def test_sinusoid_nmpc_rejects_gusts_better_than_lbsc_and_short_horizons(sinusoid: dict[str, Any]) -> None:
