@@ -15,11 +15,26 @@ velocity: what ``want_takeoff`` needs) to ``alt_m`` above the ground point, slow
 there, while it turns (at most :data:`YAW_RATE_MAX_RAD_S`) to the path's initial heading, and
 says *done* when the vehicle is airborne and following:
 
-- the landed state (EXTENDED_SYS_STATE) is MAV_LANDED_STATE_IN_AIR (when the vehicle sends it),
-- it has climbed to within :data:`ALT_TOLERANCE` of ``alt_m`` and turned to within
-  :data:`YAW_TOLERANCE_RAD` of the heading,
-- its velocity has followed the command (every axis within :data:`VEL_TOLERANCE_M_S`, yaw rate
-  within :data:`YAW_RATE_TOLERANCE_RAD_S`) for :data:`SETTLE_S` without a break.
+- the landed state (EXTENDED_SYS_STATE) is MAV_LANDED_STATE_IN_AIR (when the vehicle sends it)
+  on every tick of the last :data:`SETTLE_S`,
+- over those ticks, on average, it has climbed to within :data:`ALT_TOLERANCE` of ``alt_m``,
+  turned to within :data:`YAW_TOLERANCE_RAD` of the heading and its velocity has followed the
+  command (every axis within :data:`VEL_TOLERANCE_M_S`, yaw rate within
+  :data:`YAW_RATE_TOLERANCE_RAD_S`).
+
+The means, not every sample: the tolerances are the daemon's own (neither stack checks the
+velocity before it calls a takeoff done: PX4's ``TakeoffHandling::updateTakeoffState`` goes to
+flight when its climb-rate ramp ends, ArduCopter's takeoff ends on its altitude target), chosen
+for "hovering on the path's heading", and a sample-by-sample test against them measures the
+telemetry's noise, not the vehicle: LOCAL_POSITION_NED with σ 0.1 m/s of velocity noise passes
+0.15 m/s on all three axes in 65 % of the samples and six in a row (0.5 s of 10 Hz ticks, both
+ends) in 7.5 % of the windows, so such a vehicle hovered until a lucky window came, and in the
+daemon's flights was refused after ``timeout_s`` (with σ 0.2 m/s, one window in 50 000: always). A
+window's mean has σ/√n (0.041 m/s for n = 6), while a vehicle that drifts or keeps climbing at
+more than the tolerance is off by that on average in every window. The velocity's mean must be
+within the tolerance by its standard error measured on the window (|mean| + s/√n): with noise a
+drift at twice the tolerance would otherwise pass a window now and then over the ``timeout_s`` of
+trying, and a vehicle swinging about the command (a large s) is not settled either.
 
 The path's reference time starts then, from a hover on the path's heading, so there is nothing
 to catch up: no reference that ran on during the spool-up, no yaw error to turn out at u_max.  Not done
@@ -37,6 +52,7 @@ Frames: ENU / FLU (z up), SI units; time ``now_s`` is an argument.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +69,7 @@ ALT_TOLERANCE = 0.1
 VEL_TOLERANCE_M_S = 0.15
 #: ... and the yaw rate within this (rad/s; the command's is 0)
 YAW_RATE_TOLERANCE_RAD_S = 0.2
-#: ... for this long without a break (s)
+#: ... on average over the ticks of this window (s), the landed state in the air on each
 SETTLE_S = 0.5
 #: P gain of the climb toward alt_m (1/s): the commanded climb rate is gain · (alt_m − climbed)
 CLIMB_GAIN_PER_S = 1.5
@@ -111,7 +127,9 @@ class TakeoffClimb:
         self.started_s: float | None = None
         self.ground_z_m = math.nan if ground_z_m is None else float(ground_z_m)
         self.climbed_m = 0.0
-        self._following_since_s: float | None = None
+        # the ticks of the last SETTLE_S: (time, climbed, yaw error, velocity error x/y/z, yaw-rate
+        # error, in the air); errors signed (FLU), so that noise averages out and a drift does not
+        self._window: deque[tuple[float, float, float, float, float, float, float, bool]] = deque()
         self._last_u = np.zeros(4)
 
     @property
@@ -147,32 +165,45 @@ class TakeoffClimb:
         self.climbed_m = float(x[2]) - self.ground_z_m
         u_prev = self._last_u
         in_air = landed_state is None or landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
-        yaw_err = self.yaw_error_rad(float(x[3]))
-        reached = self.climbed_m >= (1.0 - ALT_TOLERANCE) * self.alt_m and abs(yaw_err) <= YAW_TOLERANCE_RAD
-        vel_err = np.abs(np.asarray(x[4:7], float) - u_prev[0:3])
-        following = (bool(np.all(vel_err <= VEL_TOLERANCE_M_S))
-                     and abs(float(x[7]) - float(u_prev[3])) <= YAW_RATE_TOLERANCE_RAD_S)
-        if in_air and reached and following:
-            if self._following_since_s is None:
-                self._following_since_s = float(now_s)
-            if now_s - self._following_since_s >= SETTLE_S:
-                held = now_s - self.started_s
-                return ClimbStep(done=f"airborne at {self.climbed_m:.2f} m after a {held:.1f} s climb "
-                                      f"(landed state {landed_name(landed_state)}, heading "
-                                      f"{math.degrees(float(x[3])):.0f} deg ENU, velocity following)")
-        else:
-            self._following_since_s = None
+        vel_err = np.asarray(x[4:7], float) - u_prev[0:3]
+        win = self._window
+        ex, ey, ez = (float(e) for e in vel_err)
+        win.append((float(now_s), self.climbed_m, self.yaw_error_rad(float(x[3])), ex, ey, ez,
+                    float(x[7]) - float(u_prev[3]), in_air))
+        while win and win[0][0] < now_s - SETTLE_S - 1e-9:
+            win.popleft()
+        rows = np.array([row[1:7] for row in win])  # climbed, yaw, vx, vy, vz, r
+        mean = np.mean(rows, axis=0)
+        # the mean's own noise, measured on the window (its standard error): a velocity error is
+        # within the tolerance only with that margin, so that noise is not taken for following
+        # nor a drift hidden in noise for it, and a vehicle swinging about the command is not
+        se = (np.std(rows, axis=0, ddof=1) / math.sqrt(len(win)) if len(win) > 1
+              else np.zeros(6))
+        all_in_air = all(row[7] for row in win)
+        climbed, yaw_err = float(mean[0]), float(mean[1])
+        reached = climbed >= (1.0 - ALT_TOLERANCE) * self.alt_m and abs(yaw_err) <= YAW_TOLERANCE_RAD
+        off = np.abs(mean) + se
+        following = bool(np.all(off[2:5] <= VEL_TOLERANCE_M_S)) and float(off[5]) <= YAW_RATE_TOLERANCE_RAD_S
+        spans = now_s - win[0][0] >= SETTLE_S - 1e-9
+        if spans and all_in_air and reached and following:
+            held = now_s - self.started_s
+            return ClimbStep(done=f"airborne at {climbed:.2f} m after a {held:.1f} s climb "
+                                  f"(landed state {landed_name(landed_state)}, heading "
+                                  f"{math.degrees(float(x[3])):.0f} deg ENU, velocity following over "
+                                  f"{SETTLE_S:g} s)")
         if now_s - self.started_s >= self.timeout_s:
             missing = []
-            if not in_air:
+            if not all_in_air:
                 missing.append(f"landed state {landed_name(landed_state)}")
-            if self.climbed_m < (1.0 - ALT_TOLERANCE) * self.alt_m:
-                missing.append(f"climbed {self.climbed_m:.2f} of {self.alt_m:g} m")
+            if climbed < (1.0 - ALT_TOLERANCE) * self.alt_m:
+                missing.append(f"climbed {climbed:.2f} of {self.alt_m:g} m")
             if abs(yaw_err) > YAW_TOLERANCE_RAD:
                 missing.append(f"heading {math.degrees(yaw_err):.0f} deg off the path's")
             if not following:
-                missing.append(f"velocity {np.round(np.asarray(x[4:8], float), 2).tolist()} (FLU) not "
-                               f"following the command {np.round(u_prev, 2).tolist()}")
+                missing.append(f"velocity off the command by {np.round(mean[2:6], 2).tolist()} ± "
+                               f"{np.round(se[2:6], 2).tolist()} (FLU, mean over {SETTLE_S:g} s and its "
+                               f"standard error; tolerance {VEL_TOLERANCE_M_S:g} m/s, "
+                               f"{YAW_RATE_TOLERANCE_RAD_S:g} rad/s)")
             return ClimbStep(refuse=f"refused to engage: no takeoff within {self.timeout_s:g} s of the first "
                                     f"climb setpoint ({'; '.join(missing) or 'not settled'})")
         self._last_u = self.command(self.climbed_m, float(x[3]))

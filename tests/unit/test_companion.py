@@ -570,7 +570,9 @@ def test_auto_engage_arducopter_guided_arm_takeoff_then_guides() -> None:
         veh.telemetry(t, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0), yawspeed=0.0)
         plan = comp.tick(t)
     assert plan.action is Action.GUIDE
-    assert t == pytest.approx(1.0)  # airborne and following from 0.5 s, for SETTLE_S
+    # over the last SETTLE_S (0.4 to 0.9 s) in the air, at the altitude, and following on average
+    # (the 0.4 s sample's 0.3 m/s climb among five of hovering: a mean of 0.05 m/s)
+    assert t == pytest.approx(0.9)
     assert plan.t_ref_s == 0.0
 
 
