@@ -53,7 +53,8 @@ Q_t = t̂ᵀQ_xyz t̂ the contouring weight along the tangent (so with the rate 
 problem is the clock's, no stiffer: a lag weight of 10·Q on e_l itself made the along-track loop
 ring at 0.7 s over a 60 ms link, TV ×4), and the large lag weight q_l = ``lag_weight`` on a smooth
 one-sided barrier once the reference is more than d = ``lag_deadband_m`` ahead of the vehicle
-(softplus of width 1 cm): it keeps τ̂ with a vehicle held back, within d + q_v/(2q_l), the reference velocities
+(softplus of width 1 cm; off while the patience floor s_min is on, below): it keeps τ̂ with a vehicle
+held back, within d + q_v/(2q_l), the reference velocities
 scaled by the stage's own rate (a reference that waits has zero velocity), a linear reward of
 q_v = ``progress_weight`` per metre of path the reference advances (ŝ_i·‖ṗ_r‖·δ; MPCC's −q_v·v_θ:
 through the lag term it pulls the vehicle along the path like a clock lag of q_v/(2Q_xyz) m would,
@@ -119,7 +120,8 @@ __all__ = ["Nmpc", "Plan"]
 EPS_OBS = 1e-9
 SOFTPLUS_M = 0.01  # width of the lag barrier's smooth corner (m)
 #: weight on the reference's path speed below the patience floor ((m/s)², per s): 1000 × q_Δ's
-#: default, so the floor wins over the lag barrier until the vehicle is pulled along
+#: default, so the floor wins over the along-track pull until the vehicle follows (the lag barrier
+#: is off while the floor is on)
 FLOOR_WEIGHT = 2.5e7
 QP_RESIDUAL_TOL = 1e-6  # relative to 1 + max|w|; solved QPs measured ≤ 1.4e-11 in every shipped scenario
 SLACK_MAX = 1e4  # finite bounds keep hpipm's interior point well scaled (it maps ±inf to ±1e8)
@@ -289,7 +291,10 @@ class Nmpc:
                 t_hat = tangent(xr, ca)
                 res.append(ca.sqrt(dt * ca.dot(t_hat * t_hat, p[k0: k0 + 3])) * e_l)
                 behind = -e_l - c.lag_deadband_m
-                res.append(sq_lag * SOFTPLUS_M * ca.log(1.0 + ca.exp(behind / SOFTPLUS_M)))
+                barrier = sq_lag * SOFTPLUS_M * ca.log(1.0 + ca.exp(behind / SOFTPLUS_M))
+                # with the patience floor on the reference moves on as a clock's would, and the
+                # vehicle follows it with the clock's along-track stiffness (Q_t above), not q_l's
+                res.append(ca.if_else(p[self.n_params - 1] > 0.0, 0.0, barrier))
                 res.append(sq_q[3] * ca.atan2(ca.sin(xi[3] - xr[3]), ca.cos(xi[3] - xr[3])))
                 if ui is not None:
                     res.append(sq_q[4:8] * (xi[4:8] - ui[NU] * xr[4:8]))

@@ -66,11 +66,12 @@ class Patience:
     ahead is not blocked.  After ``patience_s`` of held ticks the floor :attr:`floor` =
     min(1, s_max) switches on: the NMPC's rate stays at or above the path's speed v_t (a stiff
     cost, :data:`mavguide.control.nmpc.FLOOR_WEIGHT`), so the reference moves on along the clear
-    path and, once the vehicle falls more than ``deadband_m`` behind, the lag barrier q_l pulls it
-    along as a clock would, with q_l's stiffness instead of Q's.  The floor stays on for at least
-    ``patience_s`` and then until the vehicle is within the deadband behind the reference (it
-    has caught up); it switches off at once when the path ahead becomes blocked (the reference
-    waits again) and is never on there.
+    path as a clock's would, and the vehicle follows it with the clock's along-track stiffness
+    (Q's): the lag barrier q_l is off while the floor is on (dragged through with q_l's stiffness,
+    the randomised evaluation's d0040 entered an r_s by 0.03 m, its clock does not).  The floor
+    stays on for at least ``patience_s`` and then until the vehicle is within the deadband behind
+    the reference (it has caught up); it switches off at once when the path ahead becomes blocked
+    (the reference waits again) and is never on there.
 
     Pure: every call takes the time since engage e (s).
 

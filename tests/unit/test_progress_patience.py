@@ -137,6 +137,25 @@ def test_the_blocked_path_bound_agrees_with_sampling_every_point() -> None:
     assert not all(answers)
 
 
+def test_with_the_floor_on_the_vehicle_follows_as_it_would_a_clock() -> None:
+    """With the patience floor on, the reference moves on at v_t and the lag barrier q_l is off: a
+    vehicle 0.2-0.3 m behind (past the 0.1 m deadband) on a clear line gets the clock's first
+    command at the same lag, not the barrier's saturated pull (it dragged d0040 into an r_s)."""
+    cfg = _line(10.0)  # the sphere beyond the path's end: nothing holds the vehicle
+    progress = Guidance(cfg)
+    clock = Guidance(dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, timing="clock")))
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for lag in (0.2, 0.3):
+        tau = lag / 0.3
+        floored = progress.step(x, tau, rate_prev=1.0, rate_min=1.0)
+        free = progress.step(x, tau, rate_prev=1.0)
+        u_clock = clock.step(x, tau).command
+        assert floored.rate == pytest.approx(1.0, abs=1e-3)
+        assert u_clock[0] < 0.9  # not at the limit
+        np.testing.assert_allclose(floored.command, u_clock, atol=1e-3)
+        assert free.command[0] > u_clock[0] + 0.1  # without the floor the barrier pulls harder
+
+
 def test_a_blocked_path_ignores_the_floor() -> None:
     g = Guidance(_line(1.6))
     x = np.array([0.6, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
