@@ -170,7 +170,9 @@ class TakeoffClimb:
         ex, ey, ez = (float(e) for e in vel_err)
         win.append((float(now_s), self.climbed_m, self.yaw_error_rad(float(x[3])), ex, ey, ez,
                     float(x[7]) - float(u_prev[3]), in_air))
-        while win and win[0][0] < now_s - SETTLE_S - 1e-9:
+        # the window: the newest tick at least SETTLE_S old and every tick since (ticks are not
+        # exactly δ apart in real time: a window cut at now − SETTLE_S would rarely span it)
+        while len(win) > 1 and now_s - win[1][0] >= SETTLE_S - 1e-9:
             win.popleft()
         rows = np.array([row[1:7] for row in win])  # climbed, yaw, vx, vy, vz, r
         mean = np.mean(rows, axis=0)

@@ -25,9 +25,13 @@ DT, TIMEOUT_S, ALT_M, YAW0 = 0.1, 20.0, 1.0, math.pi / 2
 
 
 def _climb(seed: int, sigma_pos_m: float, sigma_vel_m_s: float,
-           drift_flu: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> tuple[ClimbStep, float]:
-    """Fly the climb to its end (done or refused): its last step and the time (s) it ended."""
+           drift_flu: tuple[float, float, float] = (0.0, 0.0, 0.0),
+           jitter_s: float = 0.0) -> tuple[ClimbStep, float]:
+    """Fly the climb to its end (done or refused): its last step and the time (s) it ended.
+    ``jitter_s``: each tick comes up to this much (uniform) later or earlier than δ after the
+    last, as in real time."""
     rng = np.random.default_rng(seed)
+    tick_rng = np.random.default_rng(seed + 1000)
     climb = TakeoffClimb(ALT_M, 0.5, TIMEOUT_S, yaw_target_rad=YAW0)
     pos = np.zeros(3)
     u = np.zeros(4)
@@ -44,22 +48,26 @@ def _climb(seed: int, sigma_pos_m: float, sigma_vel_m_s: float,
             return step, t
         assert step.u is not None
         u = step.u
-        t = round(t + DT, 9)
+        t = round(t + DT + (tick_rng.uniform(-jitter_s, jitter_s) if jitter_s else 0.0), 9)
 
 
-@pytest.mark.parametrize(("sigma_pos_m", "sigma_vel_m_s"), [(0.05, 0.1), (0.1, 0.2)])
-def test_a_hovering_vehicle_with_noisy_telemetry_engages(sigma_pos_m: float, sigma_vel_m_s: float) -> None:
+@pytest.mark.parametrize("jitter_s", [0.0, 0.02], ids=["exact_ticks", "jittered_ticks"])
+@pytest.mark.parametrize(("sigma_pos_m", "sigma_vel_m_s"), [(0.0, 0.0), (0.05, 0.1), (0.1, 0.2)])
+def test_a_hovering_vehicle_with_noisy_telemetry_engages(sigma_pos_m: float, sigma_vel_m_s: float,
+                                                         jitter_s: float) -> None:
     """σ 5 cm / 0.1 m/s (the user's report) and 10 cm / 0.2 m/s (a plain GPS): every one of 20
     seeds engages within 10 s of the climb's start (a 1 m climb at ≤ 0.5 m/s takes ~3 s).  Judged
     sample by sample (every axis within 0.15 m/s on 0.5 s of ticks without a break) the 0.2 m/s
     vehicle was refused after 20 s on every seed (0 of 20 engaged), the 0.1 m/s one took 7.2 s
-    (median; 12 s at most), and the daemon's own flight refused (below)."""
+    (median; 12 s at most), and the daemon's own flight refused (below).  Ticks ±20 ms off δ (real
+    time): a window cut at exactly SETTLE_S back never spanned SETTLE_S, and every real-time flight
+    was refused ("not settled"), noise or not."""
     ends = []
     for seed in range(20):
-        step, t = _climb(seed, sigma_pos_m, sigma_vel_m_s)
+        step, t = _climb(seed, sigma_pos_m, sigma_vel_m_s, jitter_s=jitter_s)
         assert step.done, (seed, step.refuse)
         ends.append(t)
-    assert max(ends) < 10.0, ends  # measured: max 2.7 s and 5.3 s (median 2.5, 3.8)
+    assert max(ends) < 10.0, ends  # measured (exact ticks): max 2.7 s and 5.3 s (median 2.5, 3.8)
 
 
 @pytest.mark.parametrize("drift_flu", [(0.0, 0.3, 0.0), (0.0, 0.0, 0.3)], ids=["drifting", "climbing"])
