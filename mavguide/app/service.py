@@ -49,7 +49,7 @@ from typing import Any, Literal, TypeVar
 
 from mavguide.app.recorder import FlightRecorder
 from mavguide.config import Config
-from mavguide.control import fastrti
+from mavguide.control import estimation, fastrti
 from mavguide.control.guidance import Guidance, StepResult
 from mavguide.errors import LinkError, MavguideError
 from mavguide.link.codec import MavlinkCodec
@@ -356,6 +356,7 @@ class _Service:
         self.epoch_s = self.epoch_us / 1e6
         #: the event-loop thread's time per section (wall ns; summary.json "profile")
         self.prof = TickProfile(time.perf_counter_ns, time.thread_time_ns)
+        estimation.defer_compile()  # built by the solver thread after the solvers (prebuild)
         self.loop = GuidanceLoop(cfg, now_s=now, engage=opts.engage, system_id=opts.system_id,
                                  udp_out=opts.udp_out, exit_after_finish_s=opts.exit_after_finish_s,
                                  fallback_controller=fallback_controller,
@@ -670,8 +671,12 @@ class _Service:
         solve in t_p and fly h(x).  Interrupted by shutdown.  Returns the number built.
         """
         if self.cfg.reference.source == "mission":
-            return 0  # the path comes with the vehicle's mission (build_plan)
-        return self._prebuild_for(getattr(self.controller, "nmpc", None), self.cfg)
+            n = 0  # the path comes with the vehicle's mission (build_plan)
+        else:
+            n = self._prebuild_for(getattr(self.controller, "nmpc", None), self.cfg)
+        if not self.stopping.is_set():  # the Kalman filter's C (estimation.defer_compile): filters
+            estimation.compiled_filter(build=True)  # switch to it at their next sample
+        return n
 
     def prebuilt(self, fut: asyncio.Future[int]) -> None:
         if fut.cancelled():

@@ -58,6 +58,7 @@ _HEADING = [3, 7]  # ψ and r in the state: what an ATTITUDE sample measures
 EKF_SOURCE_FILE = "ekf.c"
 _EKF: list[ctypes.CDLL | None] = []  # the loaded library (or None: not available), once per process
 _EKF_LOCK = threading.Lock()
+_DEFERRED = [False]  # defer_compile(): compiled_filter() does not build until asked with build=True
 _P = ctypes.c_void_p
 _D = ctypes.c_double
 _I = ctypes.c_int
@@ -67,10 +68,21 @@ def _ekf_not_used(cause: str) -> None:
     log.warning("the Kalman filter's C is not used, its Python form runs instead: %s", cause)
 
 
-def compiled_filter() -> ctypes.CDLL | None:
+def defer_compile() -> None:
+    """From now on :func:`compiled_filter` builds only when called with ``build=True`` (the daemon:
+    its solver thread builds the library after the solvers, where a slow compiler is cancellable
+    and does not hold up the start); until then filters run their Python form, and each switches
+    to the C at its next sample once the library is there."""
+    _DEFERRED[0] = True
+
+
+def compiled_filter(build: bool = False) -> ctypes.CDLL | None:
     """The filter step compiled from ``ekf.c`` (the system C compiler, fastrti's compile cache);
     None without a compiler or when the build fails (one WARNING names the cause; the filter then
-    runs its pure-Python form, the same filter).  Built or loaded once per process."""
+    runs its pure-Python form, the same filter).  Built or loaded once per process; after
+    :func:`defer_compile` only when ``build`` (None before that)."""
+    if not _EKF and _DEFERRED[0] and not build:
+        return None
     with _EKF_LOCK:
         if not _EKF:
             from mavguide.control.fastrti import _compile  # casadi: imported only when needed
@@ -494,14 +506,25 @@ class StateEstimator:
         self._gate2 = float(cfg.reset_innovation) ** 2 * NX
         self._gate2_heading = float(cfg.reset_innovation) ** 2 * len(_HEADING)
         #: the compiled filter step (``ekf.c``), or None: the Python form below (the same filter)
-        self.lib = compiled_filter() if compiled else None
-        if self.lib is not None:
-            self._c_bufs = ((ctypes.c_double * self._n)(*self._q.tolist()),
-                            (ctypes.c_double * NX)(*np.diag(self._r).tolist()), *_rates_c(params))
-            self._q_a, self._r_a, self._sd_a, self._fd_a = (ctypes.addressof(b) for b in self._c_bufs)
-            self._z = np.zeros(NX)
-            self._z_a = self._z.ctypes.data
-            self._seg = _Segments()
+        self.lib: ctypes.CDLL | None = None
+        self._wants_c = compiled
+        if compiled:
+            self._adopt(compiled_filter())
+
+    def _adopt(self, lib: ctypes.CDLL | None) -> None:
+        """Run the compiled step from now on (``lib`` None: stay in Python); the estimate's
+        buffers are the C's from here."""
+        if lib is None:
+            return
+        self._c_bufs = ((ctypes.c_double * self._n)(*self._q.tolist()),
+                        (ctypes.c_double * NX)(*np.diag(self._r).tolist()), *_rates_c(self.params))
+        self._q_a, self._r_a, self._sd_a, self._fd_a = (ctypes.addressof(b) for b in self._c_bufs)
+        self._z = np.zeros(NX)
+        self._z_a = self._z.ctypes.data
+        self._seg = _Segments()
+        if self._est is not None:
+            self._est.bind()
+        self.lib = lib
 
     @property
     def initialised(self) -> bool:
@@ -556,6 +579,8 @@ class StateEstimator:
         dt = t_s - est.t_s
         if dt <= 0.0:
             return
+        if self.lib is None and self._wants_c and _EKF and _EKF[0] is not None:
+            self._adopt(_EKF[0])  # built meanwhile (the daemon's solver thread): the C from here
         lib = self.lib
         if lib is not None:  # P first: Φ is linearised at the state before the prediction
             lib.ekf_propagate(self._n, est.xa, est.pa, self._q_a, self._sd_a, self._fd_a, dt)

@@ -24,7 +24,7 @@ CFGS = [CompensationConfig(), CompensationConfig(disturbance=False)]
 def lib() -> object:
     if shutil.which("gcc") is None and shutil.which("cc") is None:
         pytest.skip("no C compiler: the filter runs its Python form")
-    lib = compiled_filter()
+    lib = compiled_filter(build=True)  # (a daemon shell built in this process may have deferred it)
     assert lib is not None, "a C compiler is on PATH but the filter's C did not build (see the WARNING)"
     return lib
 
@@ -33,7 +33,8 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / (1.0 + np.abs(b))))
 
 
-def _fly(est: StateEstimator, rng: np.random.Generator, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _fly(est: StateEstimator, rng: np.random.Generator, steps: int,
+         switch_at: int = -1) -> list[tuple[np.ndarray, np.ndarray]]:
     """100 Hz position samples with an ATTITUDE between each two, 50 Hz commands, a jump (a reset)
     and an out-of-order sample on the way; the estimate and covariance after every sample."""
     hist = CommandHistory()
@@ -41,6 +42,8 @@ def _fly(est: StateEstimator, rng: np.random.Generator, steps: int) -> list[tupl
     out = []
     t = 0.0
     for k in range(steps):
+        if k == switch_at:
+            est._wants_c = True  # the library appeared (the daemon's solver thread built it)
         if k % 4 == 0:
             hist.add(t + 0.03, rng.uniform(-1, 1, 4))
         t += 0.005
@@ -108,3 +111,16 @@ def test_the_c_prediction_is_the_python_floats(lib: object, params: ModelParams)
         want = estimation._predict_floats(x.tolist(), t0, t1, hist, sd, fd, None if d is None else d.tolist(),
                                           None if w is None else w.tolist())
         assert np.array_equal(got, np.array(want)), trial
+
+
+def test_a_filter_started_before_the_library_switches_to_it_at_its_next_sample(lib: object) -> None:
+    """The daemon builds the C on its solver thread after the solvers (``defer_compile``): a filter
+    made before runs its Python form, then the C from its next sample on, with its estimate."""
+    late = StateEstimator(MODELS[1], CFGS[0], compiled=False)  # as made before the library was there
+    py = StateEstimator(MODELS[1], CFGS[0], compiled=False)
+    got = _fly(late, np.random.default_rng(11), 120, switch_at=60)
+    assert late.lib is not None  # adopted at its first sample after the switch
+    want = _fly(py, np.random.default_rng(11), 120)
+    worst = max(max(_rel(gx, wx), _rel(gp, wp)) for (gx, gp), (wx, wp) in zip(got, want, strict=True))
+    assert worst <= 1e-12
+    assert py.lib is None
