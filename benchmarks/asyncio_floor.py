@@ -20,7 +20,7 @@ does) and sends one datagram per tick.  Variants:
   and drained to empty per wake-up (every queued datagram in one iteration).
 
 Each on every event loop of ``--loops``: the standard library's and uvloop (``pip install
-'mavguide[fast]'``; the daemon uses it when installed, ``service.event_loop``).
+'mavguide[fast]'``; the daemon runs on it with ``service.event_loop = "uvloop"`` or ``"auto"``).
 
 Reported: the loop thread's CPU time (``time.thread_time``) per 20 ms period, the floor under
 everything the daemon's own code adds (``benchmarks/tick_cpu.py``).  The sender thread shares

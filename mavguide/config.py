@@ -513,8 +513,9 @@ class ServiceConfig:
         "setpoint (s)", gt=0.0, le=300.0,
     )
     event_loop: Literal["auto", "asyncio", "uvloop"] = _r(
-        "auto", "the daemon's event loop: uvloop (libuv; pip install 'mavguide[fast]') when installed, else "
-        "the standard library's asyncio (auto); or one of them (uvloop: an error when not installed)",
+        "asyncio", "the daemon's event loop: the standard library's asyncio, uvloop (libuv; pip install "
+        "'mavguide[fast]'; an error when not installed) or auto (uvloop when installed, else asyncio); "
+        "on uvloop the daemon did not re-pin a vehicle address that changed (a restarted MAVProxy)",
     )
     solve_margin_s: float | None = _r(
         None, "a tick waits horizon.budget_s + this for the worker's solve, then flies h(x): the worker "

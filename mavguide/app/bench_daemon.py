@@ -60,7 +60,7 @@ CASES: dict[str, dict[str, str]] = {
     # the 50 Hz case on the solver a computer without a C compiler gets (CasADi's rti)
     "50hz-rti": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
                  "solver": '"rti"'},
-    # the 50 Hz case on each event loop (the others: service.event_loop "auto", uvloop when installed)
+    # the 50 Hz case on each event loop (the others: service.event_loop's default, asyncio)
     "50hz-asyncio": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
                      "event_loop": '"asyncio"'},
     "50hz-uvloop": {"dt_s": "0.02", "horizon": "50", "n_max": "50", "telemetry_rate_hz": "100.0",
