@@ -53,6 +53,21 @@ def _identify(port: int, cfg: Path, out: Path, *extra: str) -> subprocess.Popen[
                             env=env)
 
 
+def _until_listening(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> str:
+    """The daemon's output up to its "listening on udp" line (its imports and setup done)."""
+    assert proc.stdout is not None
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:  # exited
+            break
+        lines.append(line)
+        if "listening on udp" in line:
+            return "".join(lines)
+    raise AssertionError("the daemon never listened:\n" + "".join(lines))
+
+
 def _setpoints(tlog: Path) -> list[tuple[float, Any]]:
     conn = mavutil.mavlink_connection(str(tlog))
     out = []
@@ -102,13 +117,17 @@ def test_flight_identifies_the_truth_and_reads_back(sim_factory: Callable[..., S
 def test_box_exit_holds_and_stops(sim_factory: Callable[..., SimHandle], tmp_path: Path) -> None:
     """A 2 m/s eastward gust during the excitation: the vehicle leaves the 1.5 m box."""
     port = free_udp_port()
-    sim_factory(config=_truth(gusts=[{"axis": "x", "start_s": 6.0, "duration_s": 4.0, "peak_m_s": 2.0}]),
-                udp=("127.0.0.1", port))
     out = tmp_path / "flight"
     vehicle = _daemon_cfg(tmp_path / "vehicle.toml", box_m=1.5, amplitude=[0.3, 0.3, 0.3, 0.3])
     before = vehicle.read_text()
+    # the daemon first, the vehicle once it listens: the gust is timed on the simulator's clock, so a
+    # daemon slow to start (imports under load) must not move the excitation past it
     proc = _identify(port, vehicle, out, "--axes", "y", "--write-config", str(vehicle))
-    text, _ = proc.communicate(timeout=90)
+    head = _until_listening(proc)
+    sim_factory(config=_truth(gusts=[{"axis": "x", "start_s": 6.0, "duration_s": 4.0, "peak_m_s": 2.0}]),
+                udp=("127.0.0.1", port))
+    rest, _ = proc.communicate(timeout=90)
+    text = head + rest
     assert proc.returncode == 2, text
     assert "left the 1.5 m box" in text
     rep = json.loads((out / "identify.json").read_text())
