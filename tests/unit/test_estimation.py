@@ -336,6 +336,6 @@ def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> Non
     link = LinkSpec(rtt_s=0.06)
     on = fly_linked(from_dict({**data, "compensation": {"drift_sigma": [0.02, 0.02, 0.02]}}), link=link)
     off = fly_linked(from_dict({**data, "compensation": {"disturbance": False}}), link=link)
-    assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.028 vs 0.164 m
+    assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.029 vs 0.189 m (ratio 0.15)
     assert on["u_total_variation"] < 1.6 * off["u_total_variation"]  # measured 8.8 vs 6.3
     assert on["fallback_steps"] == 0
