@@ -250,6 +250,14 @@ def contour_lag(p: Any, xr: Any, lib: Any = np) -> tuple[Any, Any]:
 _ZERO3 = ca.DM.zeros(3)
 
 
+def _mapped(cache: dict[int, ca.Function], fn: ca.Function, n: int) -> ca.Function:
+    """``fn.map(n)``, built once per ``n`` and kept in ``cache``."""
+    mapped = cache.get(n)
+    if mapped is None:
+        mapped = cache[n] = fn.map(n)
+    return mapped
+
+
 class Reference:
     """The augmented reference x_r(t) of a configured path.
 
@@ -320,10 +328,7 @@ class Reference:
         """x_r (n, 8) with ψ_r unwrapped along ``ts_s``, and η̈_r (n, 4); ``timing`` as :meth:`expr`."""
         ts = np.asarray(ts_s, dtype=float).ravel()
         n = len(ts)
-        fn = self._many.get(n)
-        if fn is None:
-            fn = self._fn.map(n)
-            self._many[n] = fn
+        fn = _mapped(self._many, self._fn, n)
         speed, phase = self.timing if timing is None else timing
         xr, acc = fn(ca.DM(ts).T, ca.repmat(ca.DM(np.asarray(offset_m, float)), 1, n),
                      ca.DM.ones(1, n) * speed, ca.DM.ones(1, n) * phase)
@@ -337,10 +342,7 @@ class Reference:
         fraction of its cost."""
         ts = np.asarray(ts_s, dtype=float).ravel()
         n = len(ts)
-        fn = self._many_pos.get(n)
-        if fn is None:
-            fn = self._pos_timed.map(n)
-            self._many_pos[n] = fn
+        fn = _mapped(self._many_pos, self._pos_timed, n)
         speed, phase = self.timing if timing is None else timing
         out = fn(ts.reshape(1, n), np.full((1, n), float(speed)), np.full((1, n), float(phase)))
         return np.asarray(out, dtype=float).T.copy()
