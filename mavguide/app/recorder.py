@@ -228,7 +228,8 @@ class LoopEventLog:
     """``loop_events.csv``: the shell's calls into the loop other than datagrams, in order.
 
     One row per call (:data:`EVENTS_HEADER`): ``start`` (the run's options and clock origins as
-    JSON in ``text``), ``tick``, ``solved`` (``job``, ``t_p_s``), ``finish``, ``heartbeat``,
+    JSON in ``text``), ``tick`` (``n``: its lateness behind the deadline its timer aimed at, µs),
+    ``solved`` (``job``, ``t_p_s``), ``finish``, ``heartbeat``,
     ``ready`` (the worker built its solvers), ``skipped`` (``n``), ``link_error`` and ``stop``
     (``text``), ``param_saved`` (``n`` = 1 when written, ``text`` the detail) and ``addr`` (the
     datagrams from ``rx`` on came from ``text`` = HOST:PORT; written when the source changes).

@@ -289,8 +289,8 @@ def replay(log_dir: str | Path, cfg: Config | None = None) -> ReplayResult:
         deliver(ev.rx)
         now = ev.t_us / 1e6
         res.events += 1
-        if ev.kind == "tick":
-            ts = loop.tick(now)
+        if ev.kind == "tick":  # n: its lateness behind its deadline (µs; a log before it: none)
+            ts = loop.tick(now, due_s=(ev.t_us - int(ev.n or 0)) / 1e6)
             send(ts.transmits)
             if ts.job is not None:
                 run(ts.job)

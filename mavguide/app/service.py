@@ -568,16 +568,20 @@ class _Service:
                 self.event("skipped", now, n=missed)
                 self.loop.ticks_skipped(missed, now)
             await asyncio.sleep(max(0.0, next_t - self.clock()))
-            end = await self.tick(self.clock())
+            end = await self.tick(self.clock(), next_t)
             if end is not None:
                 raise _Shutdown(end)
 
-    async def tick(self, now: float) -> str | None:
-        """One tick: start, run the solve job (if any) for at most its wait, finish."""
+    async def tick(self, now: float, due: float | None = None) -> str | None:
+        """One tick at ``now`` for the deadline ``due`` (s; default ``now``): start, run the solve
+        job (if any) for at most its wait, finish.  The tick's lateness behind its deadline (whole
+        µs) goes to ``loop_events.csv`` (the tick row's ``n``), so a replay hands the loop the same
+        deadline."""
         prof = self.prof
         prof.start()
-        self.event("tick", now)
-        start = self.loop.tick(now)
+        late_us = 0 if due is None else max(0, _us(now) - _us(due))
+        self.event("tick", now, n=late_us)
+        start = self.loop.tick(now, due_s=(_us(now) - late_us) / 1e6)
         self.send(start.transmits)
         job = start.job
         if job is not None:

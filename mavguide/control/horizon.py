@@ -6,7 +6,10 @@ N + ΔN if t_p < ω·δ, else N; clamped to [N_min, N_max].  It never reads a cl
 δ here is the daemon's one solve budget (:func:`mavguide.config.solve_timing`, ``horizon.budget_s``,
 0.6·controller.dt_s by default), not the control period: a tick waits the budget plus a margin
 for the solve, so a solve judged on time is always flown and N shrinks while a slow solve is
-still flown, before solves become late.
+still flown, before solves become late.  The daemon's loop hands it as t_p the time from the
+tick's deadline to the solve's result when that is longer than the solve
+(:meth:`mavguide.link.loop.GuidanceLoop.solve_finished`): on a computer short of CPU the
+scheduler's delay and the tick's own work eat the same budget.
 """
 
 from __future__ import annotations

@@ -32,7 +32,8 @@ Rules of a guided tick (unchanged from the earlier in-shell version):
   ‖u‖∞ ≤ u_max, or is the NMPC's own fallback, flies h(x) saturated (:meth:`Guidance.fallback`
   of the injected ``fallback_controller``) in the same tick; fallback episodes are logged
   once at the start (rate limited) and once at the end;
-- every finished solve's wall time t_p (late ones included) picks the next N (Algorithm 1);
+- every finished solve's wall time t_p (late ones included) picks the next N (Algorithm 1),
+  counted from its tick's deadline when that is longer (:meth:`GuidanceLoop.solve_finished`);
   a successful plan becomes the next warm start, unless a tick that did not guide (hold, stale
   state, silence) ended since its job was handed out: such a tick drops the warm start;
 - the rate term's û₋₁ (``controller.r_rate_diag``) is the command actually sent last (h(x) on a
@@ -108,6 +109,9 @@ log = logging.getLogger(__name__)
 #: SOLVE_MEAN_KEEP of itself per SOLVE_MEAN_PERIOD_S of ticks: a time constant of 0.45 s at any δ.
 SOLVE_MEAN_KEEP = 0.8
 SOLVE_MEAN_PERIOD_S = 0.1
+
+#: The shell's clock is read in whole µs: times closer than this are the same time (s).
+CLOCK_RESOLUTION_S = 1e-6
 
 Address = tuple[str, int]
 #: A datagram to send: (bytes, destination address).
@@ -493,6 +497,7 @@ class GuidanceLoop:
         self.controller_finished = ""  # the flown controller's own end of the flight (Diagnostics.finished)
         self._job_ids = itertools.count(1)
         self._in_flight: int | None = None  # the job the worker is computing
+        self._in_flight_due_s = now_s  # the deadline of that job's tick (s)
         self._prebuilding = True  # the worker builds the solvers first (worker_ready ends it)
         self._done: dict[int, _Done] = {}
         self._tick: _Tick | None = None
@@ -894,9 +899,17 @@ class GuidanceLoop:
         """The worker is building solvers or still computing a job (late or not)."""
         return self._prebuilding or self._in_flight is not None
 
-    def tick(self, now_s: float) -> TickStart:
-        """Start a control tick at ``now_s``: companion decision, commands, the solve to run."""
+    def tick(self, now_s: float, *, due_s: float | None = None) -> TickStart:
+        """Start a control tick at ``now_s``: companion decision, commands, the solve to run.
+
+        ``due_s``: the deadline the shell's timer aimed this tick at (s, ≤ ``now_s``; default
+        ``now_s``).  The period is counted from it, not from when the thread got to run: the
+        tick's wait for its solve ends at ``due_s`` + the wait (``TickStart.wait_s`` is what is
+        left of it), and Algorithm 1 judges the whole time from the deadline to the solve's
+        result on this thread (:meth:`solve_finished`), so a scheduler's delay and the tick's
+        own work before the solve shrink N as a slow solve does."""
         self._now_s = now_s
+        due = now_s if due_s is None else min(due_s, now_s)
         prof = self.profile
         prof.period()  # the control period since the last tick ends here
         if self._tick is not None:  # the shell never finished the last tick: nothing of it was sent
@@ -951,26 +964,39 @@ class GuidanceLoop:
                        rate_min=self.patience.floor)
         self._in_flight = job.job_id
         self._in_flight_epoch = self._epoch
+        self._in_flight_due_s = due
         tk.job = job
         prof.lap("companion")
-        return TickStart(tuple(out), job, self.wait_s)
+        # the wait ends wait_s after the deadline: a late start leaves less of it (none: h(x) at once)
+        return TickStart(tuple(out), job, max(0.0, self.wait_s - (now_s - due)))
 
     def solve_finished(self, job_id: int, result: StepResult | None, t_p_s: float, error: str,
                        now_s: float) -> None:
         """The worker finished job ``job_id`` (``result`` None when it raised, with ``error``);
-        ``t_p_s`` its wall time (s).  Algorithm 1 and the warm start; idempotent per job."""
+        ``t_p_s`` its wall time (s).  Algorithm 1 and the warm start; idempotent per job.
+
+        Algorithm 1's t_p is the larger of the solve's own wall time and the time from its tick's
+        deadline (:meth:`tick`'s ``due_s``) to ``now_s``: what the command really took of the
+        period (the scheduler's delay, the tick's work before the solve, the hand-offs, the
+        solve), so a computer short of CPU shrinks N even when the solve itself stays fast."""
         if job_id in self._done or job_id != self._in_flight:
             return
         self._in_flight = None
+        # from the deadline, unless within the clock's 1 µs of t_p (the tick began at its deadline
+        # and the result came at once: a virtual clock's rounding must not move N)
+        t_cmd_s = now_s - self._in_flight_due_s
+        if not (math.isfinite(t_p_s) and t_cmd_s > t_p_s + CLOCK_RESOLUTION_S):
+            t_cmd_s = t_p_s
         if math.isfinite(t_p_s):
             keep = self._solve_keep
             self._solve_s = keep * self._solve_s + (1.0 - keep) * min(t_p_s, self.wait_s)
         tk = self._tick
         if tk is not None and tk.job is not None and tk.job.job_id == job_id:
             self._done[job_id] = _Done(result, t_p_s, error)  # in time for this tick
-        new_n = self.policy.next_n(self.horizon, t_p_s)
+        new_n = self.policy.next_n(self.horizon, t_cmd_s)
         if new_n != self.horizon:
-            log.debug("horizon %d -> %d (t_p = %.1f ms)", self.horizon, new_n, t_p_s * 1e3)
+            log.debug("horizon %d -> %d (t_p = %.1f ms, %.1f ms from the deadline)", self.horizon, new_n,
+                      t_p_s * 1e3, t_cmd_s * 1e3)
         self.horizon = new_n
         if (result is not None and result.plan is not None and result.plan.success
                 and self._in_flight_epoch == self._epoch):  # no tick stopped guiding meanwhile

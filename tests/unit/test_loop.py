@@ -13,6 +13,7 @@ import dataclasses
 import itertools
 import logging
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -506,6 +507,82 @@ def test_a_solve_over_the_budget_but_within_the_wait_is_flown_and_shrinks_n() ->
     assert [n for n, _t, _e in ticks] == [7, 5, 3]
     assert all(end.record is not None and not end.record.fallback for _n, _t, end in ticks)
     assert b.loop.metrics.late_solves == 0
+
+
+def _fly_late_ticks(b: Bench, late_s: Callable[[int], float], t_p_s: float, ticks: int, *,
+                    jitter_s: float = 0.0) -> list[tuple[int, float, float, TickEnd]]:
+    """Ticks that start ``late_s(k)`` after their deadline (a scheduler's delay, the loop thread's
+    own work: a computer short of CPU), each solve taking ``t_p_s``; the telemetry arrives
+    ``jitter_s``·U(0, 1) before each deadline (seeded).  As the shell plays it: the result within
+    the tick's wait is flown, else h(x) at the wait's end and the result t_p after the tick's
+    start.  Returns (N, the tick's wait, when its setpoint left after the deadline, end)."""
+    rng = np.random.default_rng(7)
+    out = []
+    pending: tuple[SolveJob, float] | None = None
+    for k in range(ticks):
+        due = b.t
+        b.t = due - jitter_s * float(rng.uniform())
+        b.telemetry()
+        if pending is not None and pending[1] <= due:
+            job, t_done = pending
+            b.loop.solve_finished(job.job_id, run_job(job, b.worker), t_p_s, "", t_done)
+            pending = None
+        b.t = now = due + late_s(k)
+        start = b.loop.tick(now, due_s=due)
+        b.take(start.transmits)
+        job = start.job
+        t_end = now
+        if job is not None:
+            if t_p_s <= start.wait_s:
+                b.loop.solve_finished(job.job_id, run_job(job, b.worker), t_p_s, "", now + t_p_s)
+                t_end = now + t_p_s
+            else:
+                pending = (job, now + t_p_s)
+                t_end = now + start.wait_s
+        end = b.loop.finish_tick(t_end)
+        b.take(end.transmits)
+        if job is not None:
+            out.append((job.horizon, start.wait_s, t_end - due, end))
+        b.t = due + DT
+    return out
+
+
+@pytest.mark.parametrize("jitter_s", [0.0, 0.04])
+def test_a_tick_short_of_cpu_shrinks_n_although_its_solve_is_fast(jitter_s: float) -> None:
+    """A computer short of CPU: every tick starts 55 ms after its deadline (budget 60 ms, wait
+    70 ms at δ = 100 ms) and its solve takes 10 ms, well under ω·budget = 30 ms.  The command is
+    ready 65 ms after the deadline, over the budget: N shrinks to N_min (judged on the solve's
+    10 ms alone it grew to N_max), the wait ends 70 ms after the deadline, never later, so every
+    command is flown and leaves on time.  The same with the telemetry jittered over 40 ms."""
+    b = Bench(config(horizon={"n_min": 3, "n_max": 20, "delta_n": 2}))
+    b.engage()
+    ticks = _fly_late_ticks(b, lambda k: 0.055, 0.010, 12, jitter_s=jitter_s)
+    ns = [n for n, *_ in ticks]
+    assert ns[:3] == [7, 5, 3]
+    assert ns[-1] == 3
+    assert all(w == pytest.approx(0.015) for _n, w, _t, _e in ticks)  # 70 ms from the deadline
+    assert all(t <= 0.070 + 1e-9 for _n, _w, t, _e in ticks)
+    assert all(e.record is not None and not e.record.fallback for *_, e in ticks)
+    assert b.loop.metrics.late_solves == 0
+    # on time the same solves grow N: the lateness, not the solve, shrank it
+    b2 = Bench(config(horizon={"n_min": 3, "n_max": 20, "delta_n": 2}))
+    b2.engage()
+    assert [n for n, *_ in _fly_late_ticks(b2, lambda k: 0.0, 0.010, 12, jitter_s=jitter_s)][-1] == 20
+
+
+def test_a_tick_that_starts_past_its_wait_flies_hx_at_once_and_shrinks_n() -> None:
+    """A tick 80 ms late (past the 70 ms wait from its deadline) gets no wait: h(x) at once, on its
+    start; the solve it handed out finishes later and its time from the deadline shrinks N."""
+    b = Bench(config(horizon={"n_min": 3, "n_max": 20, "delta_n": 2}))
+    b.engage()
+    ticks = _fly_late_ticks(b, lambda k: 0.080 if k == 1 else 0.0, 0.010, 4)
+    (n0, w0, *_), (n1, w1, t1, e1), (n2, *_), (n3, *_) = ticks
+    assert (w0, w1) == (pytest.approx(0.070), 0.0)
+    assert t1 == pytest.approx(0.080)  # the setpoint left as the tick started
+    assert e1.record is not None
+    assert (e1.record.fallback, e1.record.status) == (True, "fallback")
+    assert b.loop.metrics.late_solves == 1
+    assert (n0, n1, n2, n3) == (7, 9, 7, 9)  # 10 ms: N + 2; 90 ms from its deadline: N − 2
 
 
 def test_solve_budget_and_wait_are_validated_against_the_period() -> None:
