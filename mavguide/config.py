@@ -245,6 +245,32 @@ class CompensationConfig:
         "ENU); small: slow winds (a faster w follows the vehicle EKF's own slow position error and "
         "adds input variation)", gt=0.0, le=100.0,
     )
+    adaptive_noise: bool = _r(
+        False, "filter: estimate the position and velocity σ of measurement_sigma on line (a robust scale "
+        "over noise_window_s, by noise_method, bounded by noise_min_factor and noise_max_factor times "
+        "the configured σ) instead of using the configured σ as typed in",
+    )
+    noise_method: Literal["difference", "innovation"] = _r(
+        "difference", "filter, adaptive_noise: difference = each sample against the line through its two "
+        "neighbours (the telemetry alone, whatever process_sigma); innovation = the innovations' "
+        "covariance minus the filter's prior variance (Mehra; too small when process_sigma exceeds the "
+        "model's real error)",
+    )
+    noise_window_s: float = _r(
+        5.0, "filter, adaptive_noise: the span of innovations the σ estimate uses (s)", gt=0.1, le=600.0,
+    )
+    noise_warmup_s: float = _r(
+        2.0, "filter, adaptive_noise: the configured σ until the innovations span this long (s; at most "
+        "noise_window_s)", ge=0.0, le=600.0,
+    )
+    noise_min_factor: float = _r(
+        0.25, "filter, adaptive_noise: the estimated σ is at least this times measurement_sigma",
+        gt=0.0, le=1.0,
+    )
+    noise_max_factor: float = _r(
+        8.0, "filter, adaptive_noise: the estimated σ is at most this times measurement_sigma",
+        ge=1.0, le=1e3,
+    )
     reset_innovation: float = _r(
         12.0, "filter: restart at the measurement when the innovation exceeds this many σ (an "
         "EKF reset on the vehicle)", gt=1.0, le=1e6,

@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mavguide.config import CompensationConfig, ModelParams
 from mavguide.control.model import NU, NX
+from mavguide.control.noise import MeasurementNoise
 
 __all__ = ["CommandHistory", "DelayCompensator", "StateEstimator", "VehicleClock", "compiled_filter",
            "effect_time", "predict"]
@@ -508,6 +509,13 @@ class StateEstimator:
         #: the compiled filter step (``ekf.c``), or None: the Python form below (the same filter)
         self.lib: ctypes.CDLL | None = None
         self._wants_c = compiled
+        #: with ``cfg.adaptive_noise``: the σ of R estimated from the innovations (else None, R as typed in)
+        self.noise: MeasurementNoise | None = None
+        if cfg.adaptive_noise:
+            self.noise = MeasurementNoise(cfg.measurement_sigma, method=cfg.noise_method,
+                                          window_s=cfg.noise_window_s,
+                                          warmup_s=cfg.noise_warmup_s,
+                                          bounds=(cfg.noise_min_factor, cfg.noise_max_factor))
         if compiled:
             self._adopt(compiled_filter())
 
@@ -603,7 +611,9 @@ class StateEstimator:
         est.bind()
 
     def update(self, z: ArrayLike, t_s: float, commands: CommandHistory) -> NDArray[np.float64]:
-        """Filtered state at ``t_s`` after the measurement ``z`` (8,) taken at ``t_s``."""
+        """Filtered state at ``t_s`` after the measurement ``z`` (8,) taken at ``t_s``; with
+        ``cfg.adaptive_noise`` a sample the update did not reset on feeds :attr:`noise`, whose σ is
+        R from then on."""
         zz = np.asarray(z, float).reshape(NX)
         if not (math.isfinite(t_s) and np.isfinite(zz).all()):
             return self.x
@@ -613,7 +623,36 @@ class StateEstimator:
         if t_s < self._est.t_s:
             return self.x
         self._propagate(t_s, commands)
+        if self.noise is None:
+            return self._update(zz, t_s)
         est = self._est
+        nu = pv = None
+        if self.noise.method == "innovation":  # before the update writes x and P
+            nu = zz - est.x[:NX]
+            nu[3] = math.remainder(float(nu[3]), 2.0 * math.pi)
+            pv = np.diagonal(est.p)[:NX].copy()
+        resets = self.resets
+        out = self._update(zz, t_s)
+        if self.resets != resets:
+            self.noise.restart()
+        elif self.noise.add(zz, t_s, nu, pv):
+            self._set_r(self.noise.sigma)
+        return out
+
+    def _set_r(self, sigma: NDArray[np.float64]) -> None:
+        """R = diag(σ²) (8,) from the next update on, in both forms of the filter."""
+        r = np.square(np.asarray(sigma, float).reshape(NX))
+        self._r = np.diag(r)
+        self._r_psi, self._r_r = float(r[3]), float(r[7])
+        if self.lib is not None:
+            buf = self._c_bufs[1]
+            for i in range(NX):
+                buf[i] = float(r[i])
+
+    def _update(self, zz: NDArray[np.float64], t_s: float) -> NDArray[np.float64]:
+        """The update of the estimate (already predicted to ``t_s``) with ``zz`` (8,)."""
+        est = self._est
+        assert est is not None
         if self.lib is not None:
             self._z[:] = zz
             rc = self.lib.ekf_update(self._n, est.xa, est.pa, self._z_a, self._r_a, self._gate2)

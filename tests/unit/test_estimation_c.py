@@ -17,7 +17,11 @@ from mavguide.control import estimation
 from mavguide.control.estimation import CommandHistory, StateEstimator, compiled_filter, predict
 
 MODELS = [ModelParams(), ModelParams(gain=(1.3, 0.7, 1.1, 0.9), tau_s=(0.35, 0.8, 0.2, 0.15))]
-CFGS = [CompensationConfig(), CompensationConfig(disturbance=False)]
+CFGS = [CompensationConfig(), CompensationConfig(disturbance=False),
+        # R estimated on line: both forms change it at the same samples (the C reads it from its buffer)
+        CompensationConfig(adaptive_noise=True, noise_window_s=1.0, noise_warmup_s=0.3),
+        CompensationConfig(adaptive_noise=True, noise_method="innovation", noise_window_s=1.0,
+                           noise_warmup_s=0.3)]
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +77,12 @@ def test_the_c_filter_is_the_python_filter(lib: object, params: ModelParams, cfg
     assert worst <= 1e-12
     assert c.resets == py.resets == 1
     assert np.array_equal(c.covariance, c.covariance.T)  # the C keeps P exactly symmetric
+    if cfg.adaptive_noise:
+        assert c.noise is not None
+        assert py.noise is not None
+        assert c.noise.estimates == py.noise.estimates > 0
+        assert np.allclose(c.noise.sigma, py.noise.sigma, rtol=1e-9)
+        assert not np.allclose(c.noise.sigma, cfg.measurement_sigma)  # R did change on the way
 
 
 def test_a_covariance_the_c_cannot_invert_goes_to_numpy(lib: object) -> None:
