@@ -22,6 +22,7 @@ Pure: no I/O.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -247,15 +248,51 @@ def contour_lag(p: Any, xr: Any, lib: Any = np) -> tuple[Any, Any]:
     return e - el * t, el
 
 
-_ZERO3 = ca.DM.zeros(3)
-
-
 def _mapped(cache: dict[int, ca.Function], fn: ca.Function, n: int) -> ca.Function:
     """``fn.map(n)``, built once per ``n`` and kept in ``cache``."""
     mapped = cache.get(n)
     if mapped is None:
         mapped = cache[n] = fn.map(n)
     return mapped
+
+
+class _PointEval:
+    """One numeric evaluation of the reference Function ``(t, offset[3], speed, phase) -> (xr[8],
+    acc[4])`` through CasADi's :meth:`Function.buffer` (its virtual machine on numpy memory that
+    stays bound: the same numbers as :meth:`Function.call`, bit for bit, at about a tenth of its
+    cost: the daemon's tick record evaluates one per tick).  Outputs are scattered from their
+    nonzeros (a circle's v_r and w_r are structural zeros).  One evaluation at a time (a lock:
+    the bound memory is shared)."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        assert all(fn.sparsity_in(i).is_dense() for i in range(4))  # symbols: dense
+        self._fn = fn
+        self._lock = threading.Lock()
+        self._rows = [np.asarray(fn.sparsity_out(i).row(), dtype=np.intp) for i in range(2)]
+        self._args = [np.zeros(fn.sparsity_in(i).nnz()) for i in range(4)]
+        self._res = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(2)]
+        self._buf, self._eval = fn.buffer()  # the buffer keeps the evaluation's memory alive
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, a.data)  # type: ignore[call-arg]  # (the size comes with the buffer)
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, r.data)  # type: ignore[call-arg]
+
+    def __reduce__(self) -> tuple[type[_PointEval], tuple[ca.Function]]:
+        return _PointEval, (self._fn,)  # pickled as its Function (a Reference pickles as before)
+
+    def __call__(self, t_s: float, offset_m: ArrayLike, speed: float, phase: float
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(x_r (8,), η̈_r (4,)) at reference time ``t_s`` (s), path offset ``offset_m`` (3,) ENU m,
+        timing θ = ``speed``·t + ``phase``: new arrays."""
+        xr, acc = np.zeros(8), np.zeros(4)
+        t, off, sp, ph = self._args
+        with self._lock:
+            t[0], sp[0], ph[0] = t_s, speed, phase
+            off[:] = offset_m
+            self._eval()
+            xr[self._rows[0]] = self._res[0]
+            acc[self._rows[1]] = self._res[1]
+        return xr, acc
 
 
 class Reference:
@@ -280,6 +317,7 @@ class Reference:
         self._pos_timed = ca.Function("pos_timed", [t, speed, phase], [path_expr(cfg, speed * t + phase)])
         self._many: dict[int, ca.Function] = {}
         self._many_pos: dict[int, ca.Function] = {}
+        self._at = _PointEval(self._fn)
 
     @property
     def timing(self) -> tuple[float, float]:
@@ -305,12 +343,7 @@ class Reference:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Numeric (x_r (8,), η̈_r (4,)) at ``t_s``; ψ_r in (−π, π]; ``timing`` as :meth:`expr`."""
         speed, phase = self.timing if timing is None else timing
-        # Function.call on floats and one DM, elements() out: the same numbers as the generic
-        # call with numpy conversions at a quarter of its cost (the daemon logs one per tick)
-        off = (_ZERO3 if isinstance(offset_m, tuple) and offset_m == (0.0, 0.0, 0.0)
-               else ca.DM(np.asarray(offset_m, dtype=float)))
-        xr, acc = self._fn.call([float(t_s), off, float(speed), float(phase)])
-        return np.array(xr.elements(), dtype=float), np.array(acc.elements(), dtype=float)
+        return self._at(float(t_s), offset_m, float(speed), float(phase))
 
     def at_rate(
         self, t_s: float, rate: float, offset_m: ArrayLike = (0.0, 0.0, 0.0),

@@ -8,7 +8,9 @@ the unwrapped ψ_r, so a wrong formula in (4) (or a wrong AD wiring) cannot pass
 from __future__ import annotations
 
 import math
+import pickle
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -207,6 +209,25 @@ def test_at_and_sample_agree(family: tuple[str, ReferenceConfig, Reference]) -> 
         np.testing.assert_allclose(np.delete(xs[k], 3), np.delete(xr, 3), atol=1e-12)
         assert math.remainder(xs[k, 3] - xr[3], 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
         np.testing.assert_allclose(accs[k], acc, atol=1e-12)
+
+
+def test_at_is_the_reference_function_bit_for_bit(family: tuple[str, ReferenceConfig, Reference]) -> None:
+    """:meth:`Reference.at` (CasADi's buffered evaluation, outputs scattered from their nonzeros)
+    gives exactly the numbers of the Function's own call, with offsets and timing laws, also on
+    paths whose v_r / w_r are structural zeros, and fresh arrays each time."""
+    _, _, ref = family
+    rng = np.random.default_rng(5)
+    first, _ = ref.at(1.0)
+    for _ in range(50):
+        t, speed, phase = rng.uniform(-5.0, 60.0), rng.uniform(0.1, 3.0), rng.uniform(-2.0, 2.0)
+        off = rng.normal(size=3)
+        xr, acc = ref.at(t, off, timing=(speed, phase))
+        want_xr, want_acc = ref.function.call([t, ca.DM(off), speed, phase])
+        assert np.array_equal(xr, np.array(want_xr.elements()))
+        assert np.array_equal(acc, np.array(want_acc.elements()))
+    at_1 = ref.function.call([1.0, ca.DM.zeros(3), *ref.timing])[0]
+    assert np.array_equal(first, np.array(at_1.elements()))  # not overwritten by the later calls
+    assert np.array_equal(pickle.loads(pickle.dumps(ref)).at(1.0)[0], first)  # it pickles, as before
 
 
 def test_sample_psi_is_unwrapped_over_several_turns() -> None:
