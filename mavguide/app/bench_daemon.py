@@ -13,8 +13,11 @@ over loopback UDP, the shipped default's circle for SECONDS of reference time, a
 - the **telemetry-to-setpoint latency** (``telemetry_to_setpoint_ms``);
 - what Algorithm 1 did (N per guided tick from ``guidance.csv``), the solver's t_p, fallbacks,
   late solves (over the tick's cap: h(x) flew instead, on time), skipped ticks (the timer a
-  whole period late: no setpoint for it) and **late setpoints**: consecutive guided setpoints
-  (tick + its wait) more than 1.5 δ apart.
+  whole period late: no setpoint for it), **late setpoints**: consecutive guided setpoints
+  (tick + its wait) more than 1.5 δ apart, and each guided setpoint's time after the deadline its
+  tick was due at (``loop_events.csv``; the tick waits for its solve until that deadline + the
+  solve budget + the margin, 0.7 δ by default, so a larger value is the event loop not getting
+  to run).
 
 Cases: ``50hz`` is the shipped default (``configs/default.toml``) with δ = 0.02 s, N = 50
 (``controller.horizon`` and ``horizon.n_max``; Algorithm 1 on) and telemetry requested at 100 Hz
@@ -32,6 +35,7 @@ Nothing is typed in: every number comes from the run.  Say the machine's load wi
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import csv
 import json
@@ -150,6 +154,39 @@ def _percentile(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
+def deadline_to_setpoint_ms(log_dir: Path, rows: Sequence[dict[str, str]]) -> list[float]:
+    """For each guided tick of ``rows`` (guidance.csv) that sent a setpoint: its tick's end (the
+    setpoint leaves then) minus the deadline its timer aimed at (ms), from ``loop_events.csv``
+    (a tick row's ``n`` is its lateness behind the deadline, µs; a daemon before it logged none:
+    its ticks count from their start)."""
+    path = log_dir / "loop_events.csv"
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        events = list(csv.DictReader(fh))
+    if not events or events[0]["event"] != "start":
+        return []
+    t0_us = int(json.loads(events[0]["text"])["t0_us"])
+    ends: dict[int, float] = {}  # tick start (µs) -> its end minus its deadline (ms)
+    tick: tuple[int, int] | None = None
+    for e in events[1:]:
+        if e["event"] == "tick":
+            tick = (int(e["t_us"]), int(e["n"] or 0))
+        elif e["event"] == "finish" and tick is not None:
+            ends[tick[0]] = (int(e["t_us"]) - tick[0] + tick[1]) / 1e3
+            tick = None
+    starts = sorted(ends)
+    out = []
+    for r in rows:
+        if r["u_x"] == "nan":
+            continue
+        t_us = t0_us + round(float(r["t_wall_s"]) * 1e6)  # guidance.csv: 0.1 ms resolution
+        k = bisect.bisect_left(starts, t_us - 100)
+        if k < len(starts) and abs(starts[k] - t_us) <= 100:
+            out.append(ends[starts[k]])
+    return out
+
+
 def read_flight(log_dir: Path, dt_s: float) -> dict[str, Any]:
     """The numbers of one flight's ``guidance.csv`` and ``summary.json``."""
     summary = json.loads((log_dir / "summary.json").read_text())
@@ -164,7 +201,10 @@ def read_flight(log_dir: Path, dt_s: float) -> dict[str, Any]:
     gaps = np.diff(sent) if len(sent) > 1 else np.zeros(0)
     run = summary["runs"][0]
     link = summary["link"]
+    late = deadline_to_setpoint_ms(log_dir, rows)
     return {
+        "deadline_to_setpoint_ms": {"p50": _percentile(late, 50), "p99": _percentile(late, 99),
+                                    "max": max(late) if late else None},
         "guided_ticks": len(rows),
         "fallbacks": int(sum(fb)),
         "n_min": min(n) if n else None, "n_median": float(np.median(n)) if n else None,
@@ -281,7 +321,8 @@ def format_daemon_cpu(rows: Sequence[dict[str, Any]]) -> str:
     """The table of :func:`run_daemon_cpu`'s rows, and the profile of each."""
     head = ("| case | CPU limit | guided CPU, % of a core | process CPU s (wall s) | RSS MB "
             "| loop-thread CPU per tick p50 / p99 ms | latency p50 / p99 ms | N min / median / max "
-            "| t_p p50 / p99 ms | fallbacks / guided | late setpoints (gap max ms) "
+            "| t_p p50 / p99 ms | fallbacks / guided | deadline to setpoint p50 / p99 / max ms "
+            "| late setpoints (gap max ms) "
             "| late solves, skipped ticks "
             "| load |")
     cols = head.count("|") - 1
@@ -295,6 +336,7 @@ def format_daemon_cpu(rows: Sequence[dict[str, Any]]) -> str:
         share = cpu.get("guided_core_share")
         tot = (r.get("profile") or {}).get("thread_cpu") or {}
         lat = r.get("latency_ms") or {}
+        dl = r.get("deadline_to_setpoint_ms") or {}
         lines.append(
             f"| {r['case']} | {limit} | {_f(None if share is None else 100 * share, '.1f')} "
             f"| {r['process_cpu_s']:.2f} ({r['wall_s']:.0f}) | {r['max_rss_mb']:.0f} "
@@ -302,6 +344,7 @@ def format_daemon_cpu(rows: Sequence[dict[str, Any]]) -> str:
             f"| {_f(lat.get('p50'), '.1f')} / {_f(lat.get('p99'), '.1f')} "
             f"| {r['n_min']} / {_f(r['n_median'], '.0f')} / {r['n_max']} "
             f"| {_f(r['t_p_p50_ms'])} / {_f(r['t_p_p99_ms'])} | {r['fallbacks']} / {r['guided_ticks']} "
+            f"| {_f(dl.get('p50'), '.1f')} / {_f(dl.get('p99'), '.1f')} / {_f(dl.get('max'), '.1f')} "
             f"| {r['late_setpoints']} ({_f(r['setpoint_gap_max_ms'], '.0f')}) "
             f"| {r['late_solves']}, {r['skipped_ticks']} | {r['load_start']:.1f} → {r['load_end']:.1f} |")
     for r in rows:

@@ -66,3 +66,23 @@ def test_the_quota_throttles_a_busy_process() -> None:
         q.remove()
     assert not q.path.exists()
     assert os.getpid() > 0
+
+
+def test_deadline_to_setpoint_counts_from_the_deadline_the_tick_row_names(tmp_path: Path) -> None:
+    """A tick 3 ms late (its row's n, µs) that ended 5 ms after its start sent its setpoint 8 ms
+    after its deadline; a tick without n (a daemon before it) counts from its start; a tick
+    that sent nothing is not counted; rows are matched to ticks on guidance.csv's 0.1 ms times."""
+    from mavguide.app.bench_daemon import deadline_to_setpoint_ms
+    from mavguide.app.recorder import LoopEventLog
+
+    ev = LoopEventLog(tmp_path / "loop_events.csv")
+    t0 = 1_000_000
+    ev.write("start", t0, 0, text='{"t0_us": 1000000}')
+    for start, late, end in ((1_020_000, 3000, 1_025_000), (1_040_000, None, 1_046_000),
+                             (1_060_000, 0, 1_061_000)):
+        ev.write("tick", start, 0, n=late)
+        ev.write("finish", end, 0)
+    ev.close()
+    rows = [{"t_wall_s": "0.0200", "u_x": "0.1"}, {"t_wall_s": "0.0400", "u_x": "0.1"},
+            {"t_wall_s": "0.0600", "u_x": "nan"}]
+    assert deadline_to_setpoint_ms(tmp_path, rows) == [8.0, 6.0]
