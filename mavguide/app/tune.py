@@ -27,6 +27,24 @@ breaks a constraint is infeasible (``Trial.set_constraint``) and never chosen as
 Outputs in ``--out DIR``: ``trials.csv`` (values, objective, rates, feasible), ``rows.jsonl``
 (every run with its ``trial``), ``best.json`` and ``best-BASE.toml`` per base: a scenario config
 with the best values that ``mavguide scenario --config`` and the daemon read.
+
+``metric = "grid"`` tunes on the quality grid's goal (:mod:`mavguide.app.evaluate_grid`; a sweep
+like ``configs/sweeps/grid.toml`` with the variants ``reference`` (default ``"LBSC"``) and
+``paper`` (default ``"paper"``) beside the tuned one).  The cells are split into tuning and
+hold-out cells before the first trial (:func:`mavguide.app.evaluate_grid.split`); a trial flies the
+tuned variant on the tuning cells only and scores
+
+    objective = (tuning cells that miss a goal) + m / (1 + m),
+
+m the mean over the tuning cells of each cell's worse ratio, max(RMSE / allowed, TV / allowed):
+fewer failing cells always wins, and between equal counts the cells nearer their goals
+(m / (1 + m) < 1).  The reference rows (LBSC on every cell, the paper's settings on the clean
+cells) are flown once, before the first trial, with the variants' own overrides, or read from a
+grid run's rows (``--reference-rows DIR``, e.g. an ``evaluate grid --out DIR``); so the tuned keys
+must not change them: only ``controller.*`` and ``horizon.*`` keys (the front end, ``compensation``,
+is the one LBSC flies from).  The best trial is then flown on the hold-out cells, reported apart in
+``best.json`` (``grid``: the tuning and hold-out summaries and tables) and never used to choose.
+``statistic`` is not used.
 """
 
 from __future__ import annotations
@@ -52,7 +70,7 @@ from mavguide.app import sweep_report as sr
 from mavguide.app import sweep_spec as ss
 from mavguide.errors import ConfigError, MavguideError
 
-__all__ = ["TuneSpec", "load_tune", "main", "tune"]
+__all__ = ["TuneSpec", "grid_objective", "load_tune", "main", "tune"]
 
 STATISTICS = ("median", "mean", "p95", "worst")
 CONSTRAINTS = ("max_collision_rate", "max_divergence_rate", "max_error_rate", "max_u_total_variation_p95")
@@ -80,6 +98,8 @@ class TuneSpec:
     params: tuple[Param, ...]
     limits: Mapping[str, float]
     bases: tuple[str, ...] = ()   # the sweep's bases the trials fly (empty: all)
+    reference: str = "LBSC"       # metric = "grid": the reference variant (LBSC) and the paper's settings
+    paper: str = "paper"
 
 
 def load_tune(spec: sw.SweepSpec) -> TuneSpec:
@@ -88,8 +108,8 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
     t = spec.tune
     if not t:
         ss.fail(f, "tune", "the sweep file has no [tune] table")
-    ss.check_keys(t, ("variant", "metric", "statistic", "trials", "bases", "params", *CONSTRAINTS), f,
-                   "tune")
+    ss.check_keys(t, ("variant", "metric", "statistic", "trials", "bases", "params", "reference", "paper",
+                      *CONSTRAINTS), f, "tune")
     all_bases = [b.name for b in spec.bases]
     bases = t.get("bases", all_bases)
     if (not isinstance(bases, list) or not bases or len(set(bases)) != len(bases)
@@ -102,7 +122,7 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
         ss.fail(f, "tune.variant", f"value {vname!r} not allowed; allowed: {', '.join(map(repr, names))}")
     metric = t.get("metric", "rmse_pos_m")
     allowed_metrics = ("rmse_pos_m", "rmse_yaw_rad", "final_pos_err_m", "max_pos_err_second_half_m",
-                       "u_total_variation", "max_abs_u", "fallback_steps", "slack_max")
+                       "u_total_variation", "max_abs_u", "fallback_steps", "slack_max", "grid")
     if metric not in allowed_metrics:
         ss.fail(f, "tune.metric",
                  f"value {metric!r} not allowed; allowed: {', '.join(map(repr, allowed_metrics))}")
@@ -146,6 +166,17 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
         except ValueError as exc:
             ss.fail(f, where, str(exc))
         params.append(Param(key, lo, hi, log, integer))
+    reference, paper = t.get("reference", "LBSC"), t.get("paper", "paper")
+    if metric == "grid":
+        for key, name in (("reference", reference), ("paper", paper)):
+            if name not in names or name == vname:
+                ss.fail(f, f"tune.{key}", f"metric = 'grid' needs the variant {name!r} beside the tuned "
+                                          f"{vname!r}; the sweep's variants: {', '.join(map(repr, names))}")
+        for prm in params:
+            if not prm.key.startswith(("controller.", "horizon.")):
+                ss.fail(f, f"tune.params.{prm.key}",
+                        "metric = 'grid' tunes controller.* and horizon.* keys only (the reference rows "
+                        "are flown once, from the same front end)")
     variant = next(v for v in spec.variants if v.name == vname)
     # every key must be a config key that takes the range's ends (the config's own messages)
     for prm in params:
@@ -160,7 +191,7 @@ def load_tune(spec: sw.SweepSpec) -> TuneSpec:
                 except ConfigError as exc:
                     raise ConfigError(str(exc)) from None
     return TuneSpec(variant=variant, metric=metric, statistic=stat, trials=trials, params=tuple(params),
-                    limits=limits, bases=tuple(bases))
+                    limits=limits, bases=tuple(bases), reference=str(reference), paper=str(paper))
 
 
 def _statistic(a: np.ndarray, stat: str) -> float:
@@ -173,8 +204,64 @@ def _statistic(a: np.ndarray, stat: str) -> float:
     return float(np.max(a))
 
 
-def score(rows: Sequence[Mapping[str, Any]], ts: TuneSpec) -> dict[str, Any]:
-    """Objective, rates and constraint margins (≤ 0: satisfied) of one trial's rows."""
+def grid_objective(table: Sequence[Mapping[str, Any]]) -> float:
+    """The grid objective of judged cells (:func:`mavguide.app.evaluate_grid.cells` rows): the cells
+    that miss a goal plus m / (1 + m), m the mean of max(RMSE / allowed, TV / allowed); inf
+    without cells or when a ratio is not finite (a run missing)."""
+    ratios = [(float(c["rmse_vs_allowed"]), float(c["tv_vs_allowed"])) for c in table]
+    if not ratios or not all(math.isfinite(a) and math.isfinite(b) for a, b in ratios):
+        return math.inf
+    worst = [max(a, b) for a, b in ratios]
+    m = float(np.mean(worst))
+    return sum(not c["ok"] for c in table) + m / (1.0 + m)
+
+
+class _Grid:
+    """metric = "grid": the split, the reference rows and the judging of a trial's rows."""
+
+    def __init__(self, spec: sw.SweepSpec, ts: TuneSpec) -> None:
+        from mavguide.app import evaluate_grid as eg
+
+        self.spec, self.ts, self.eg = spec, ts, eg
+        labels = eg._labels(spec)
+        self.sets = eg.split(labels)
+        noise_min = min(lab["noise_pos_cm"] for lab in labels)
+        self.clean = {gi for gi, lab in enumerate(labels) if lab["noise_pos_cm"] == noise_min
+                      and lab["link_ms"] == 0.0}
+        self.reference_rows: list[dict[str, Any]] = []
+
+    def cells_of(self, which: str) -> set[int]:
+        """The grid indices of the "tune" or "holdout" cells."""
+        return {gi for gi, s in enumerate(self.sets) if s == which}
+
+    def reference_tasks(self) -> list[sw.Task]:
+        """LBSC on every cell, the paper's settings on the clean cells."""
+        by = {v.name: v for v in self.spec.variants}
+        return [t for t in sw.tasks_of(self.spec, [by[self.ts.reference], by[self.ts.paper]])
+                if t.variant == self.ts.reference or t.grid in self.clean]
+
+    def use_reference_rows(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Take the reference rows from a grid run (every reference task must be there, ok)."""
+        want = {(t.grid, t.variant) for t in self.reference_tasks()}
+        got = {(int(r["grid"]), str(r["variant"])): dict(r) for r in rows
+               if r.get("status") == "ok" and (int(r["grid"]), str(r["variant"])) in want}
+        missing = sorted(want - set(got))
+        if missing:
+            raise MavguideError(f"--reference-rows lacks {len(missing)} of the reference runs "
+                                f"(grid, variant), e.g. {missing[:3]}")
+        self.reference_rows = list(got.values())
+
+    def judge(self, rows: Sequence[Mapping[str, Any]], which: str) -> list[dict[str, Any]]:
+        """The judged cells of ``which`` ("tune" / "holdout") from the tuned variant's ``rows``."""
+        table = self.eg.cells(self.spec, [*self.reference_rows, *rows], evaluated=self.ts.variant.name,
+                              reference=self.ts.reference, paper=self.ts.paper, holdout=True)
+        return [c for c in table if c["set"] == which]
+
+
+def score(rows: Sequence[Mapping[str, Any]], ts: TuneSpec,
+          table: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """Objective, rates and constraint margins (≤ 0: satisfied) of one trial's rows; with
+    metric = "grid" the objective is :func:`grid_objective` of the judged ``table``."""
     n = len(rows)
     vals = sr.finite_values(r.get(ts.metric) for r in rows if r.get("status") == "ok")
     tv = sr.finite_values(r.get("u_total_variation") for r in rows if r.get("status") == "ok")
@@ -183,7 +270,10 @@ def score(rows: Sequence[Mapping[str, Any]], ts: TuneSpec) -> dict[str, Any]:
         "divergence_rate": sum(bool(r.get("diverged")) for r in rows) / n,
         "error_rate": sum(r.get("status") != "ok" for r in rows) / n,
     }
-    objective = _statistic(vals, ts.statistic) if vals.size else math.inf
+    if ts.metric == "grid":
+        objective = grid_objective(table or [])
+    else:
+        objective = _statistic(vals, ts.statistic) if vals.size else math.inf
     tv95 = float(np.percentile(tv, 95)) if tv.size else math.inf
     margins = {"collision_rate": rates["collision_rate"] - ts.limits["max_collision_rate"],
                "divergence_rate": rates["divergence_rate"] - ts.limits["max_divergence_rate"],
@@ -197,8 +287,11 @@ def score(rows: Sequence[Mapping[str, Any]], ts: TuneSpec) -> dict[str, Any]:
 
 
 def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, trials: int | None = None,
-         seed: int = 0, log: Any = print) -> dict[str, Any]:
-    """Run the study; write trials.csv, rows.jsonl, best.json, best-BASE.toml; returns best.json's content."""
+         seed: int = 0, log: Any = print,
+         reference_rows: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """Run the study; write trials.csv, rows.jsonl, best.json, best-BASE.toml; returns best.json's
+    content.  ``reference_rows``: metric = "grid", the reference variants' rows of a grid run
+    (flown here otherwise)."""
     try:
         import optuna
     except ImportError:
@@ -213,6 +306,18 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
     study = optuna.create_study(direction="minimize", sampler=sampler)
     records: list[dict[str, Any]] = []
     n_trials = trials or ts.trials
+    grid = _Grid(spec, ts) if ts.metric == "grid" else None
+    tables: dict[int, list[dict[str, Any]]] = {}
+    if grid is not None:
+        if reference_rows is not None:
+            grid.use_reference_rows(reference_rows)
+        else:
+            ref_tasks = grid.reference_tasks()
+            log(f"grid: {len(grid.cells_of('tune'))} tuning and {len(grid.cells_of('holdout'))} hold-out "
+                f"cells; flying the {len(ref_tasks)} reference runs once")
+            grid.reference_rows, interrupted = sw.execute(ref_tasks, executor, out / "reference-rows.jsonl")
+            if interrupted:
+                raise MavguideError("interrupted while flying the reference rows")
     for i in range(n_trials):
         trial = study.ask()
         values: dict[str, Any] = {}
@@ -223,6 +328,9 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
                 values[p.key] = trial.suggest_float(p.key, p.low, p.high, log=p.log)
         v = sw.Variant(name=ts.variant.name, run=ts.variant.run, overrides={**ts.variant.overrides, **values})
         tasks = sw.tasks_of(spec, [v])
+        if grid is not None:
+            keep = grid.cells_of("tune")
+            tasks = [t for t in tasks if t.grid in keep]
         t0 = time.monotonic()
         def tag(row: dict[str, Any], trial_no: int = i) -> None:
             row["trial"] = trial_no
@@ -232,7 +340,10 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
             study.tell(trial, state=optuna.trial.TrialState.FAIL)
             log(f"interrupted during trial {i}")
             break
-        sc = score(rows, ts)
+        table = grid.judge(rows, "tune") if grid is not None else None
+        if table is not None:
+            tables[i] = table
+        sc = score(rows, ts, table)
         for name, margin in sc["margins"].items():
             trial.set_constraint(name, margin)
         study.tell(trial, sc["objective"] if math.isfinite(sc["objective"]) else 1e12)
@@ -240,6 +351,9 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
                "collision_rate": sc["collision_rate"], "divergence_rate": sc["divergence_rate"],
                "error_rate": sc["error_rate"], "u_total_variation_p95": sc["u_total_variation_p95"],
                "runs": len(rows), "wall_s": time.monotonic() - t0}
+        if table is not None:
+            rec["grid_cells_ok"] = sum(bool(c["ok"]) for c in table)
+            rec["grid_cells"] = len(table)
         records.append(rec)
         log(f"trial {i:>3}: {ts.statistic} {ts.metric} = {sc['objective']:.5g}"
             f"{'' if sc['feasible'] else ' (infeasible)'}  "
@@ -255,6 +369,18 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
                               "feasible_trials": len(feasible), "best": best, "configs": []}
     if best is not None:
         values = {p.key: best[p.key] for p in ts.params}
+        if grid is not None:  # the hold-out cells: flown once, with the best values, after choosing
+            v = sw.Variant(name=ts.variant.name, run=ts.variant.run,
+                           overrides={**ts.variant.overrides, **values})
+            keep = grid.cells_of("holdout")
+            hold_rows, _ = sw.execute([t for t in sw.tasks_of(spec, [v]) if t.grid in keep], executor,
+                                      out / "holdout-rows.jsonl")
+            hold = grid.judge(hold_rows, "holdout")
+            tuned = tables[int(best["trial"])]
+            result["grid"] = {"tune": grid.eg.summary_lines(tuned), "holdout": grid.eg.summary_lines(hold),
+                              "tune_cells": tuned, "holdout_cells": hold}
+            for line in (*result["grid"]["tune"], *result["grid"]["holdout"]):
+                log(line)
         for base in spec.bases:
             data = ss.apply_values(base, {}, {**ts.variant.overrides, **values}, None, spec.path, "tune")
             data["scenario"] = {"name": f"{base.name}-tuned",
@@ -271,7 +397,8 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``mavguide tune FILE --out DIR [--trials N] [--workers N] [--scheduler tcp://H:P] [--seed S]``."""
+    """``mavguide tune FILE --out DIR [--trials N] [--workers N] [--scheduler tcp://H:P] [--seed S]
+    [--reference-rows DIR]``."""
     ap = argparse.ArgumentParser(
         prog="mavguide tune", description="Tune controller keys over a sweep with Optuna (extra [tune]).")
     ap.add_argument("file", help="a sweep TOML with a [tune] table")
@@ -282,6 +409,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT (extra [cluster])")
     ap.add_argument("--seed", type=int, default=0, help="the sampler's seed")
     ap.add_argument("--draws", type=int, default=None, help="override sweep.draws (runs per trial)")
+    ap.add_argument("--reference-rows", default=None, metavar="DIR",
+                    help="metric = 'grid': the reference rows of a grid run in DIR (else flown first)")
     a = ap.parse_args(argv)
     if a.trials is not None and a.trials < 1:
         ap.error("--trials must be >= 1")
@@ -289,7 +418,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ts = load_tune(spec)
     executor = sw.make_executor(a.workers, a.scheduler)
     try:
-        res = tune(spec, ts, Path(a.out), executor, trials=a.trials, seed=a.seed)
+        ref = se.read_rows(Path(a.reference_rows)) if a.reference_rows else None
+        res = tune(spec, ts, Path(a.out), executor, trials=a.trials, seed=a.seed, reference_rows=ref)
     finally:
         executor.close()
     if res["best"] is None:

@@ -197,6 +197,93 @@ max_u_total_variation_p95 = 1e6
     assert all(math.isfinite(r["rmse_pos_m"]) for r in rows)
 
 
+_CIRCLE = ('{{ path = "circle", center_m = [-0.707107, 0.707107, 1.5], radius_m = [1.0, 1.0], '
+           'phase_rad = -0.785398, speed = {}, duration_s = 1.5, origin = "absolute" }}')
+GRID_TUNE = """
+[sweep]
+name = "g"
+base = "b.toml"
+draws = 1
+seed = 3
+[sweep.set]
+"truth.gain_factor" = 1.3
+"truth.initial_state" = [0.0, 0.0, 1.5, 0.785398, 0.0, 0.0, 0.0, 0.0]
+"sim" = { uplink_delay_s = 0.0, downlink_delay_s = 0.0 }
+[sweep.grid]
+"reference" = [
+  {c02},
+  {c05},
+]
+"truth.noise" = [{ pos_m = 0.005, vel_m_s = 0.01 }, { pos_m = 0.01, vel_m_s = 0.02 }]
+[[sweep.variants]]
+name = "NMPC"
+[[sweep.variants]]
+name = "LBSC"
+run = { controller = "lbsc" }
+[[sweep.variants]]
+name = "paper"
+set = { "compensation.filter" = false, "compensation.predict" = false }
+[tune]
+metric = "grid"
+trials = 1
+[tune.params]
+"controller.r_rate_diag[0]" = { low = 10.0, high = 1000.0, log = true }
+""".replace("{c02}", _CIRCLE.format(0.2)).replace("{c05}", _CIRCLE.format(0.5))
+
+
+def test_tune_on_the_grid_flies_the_tuning_cells_and_reports_the_hold_out_apart(tmp_path: Path) -> None:
+    """metric = "grid": the reference rows once (LBSC on every cell, paper on the clean ones), each
+    trial the tuned variant on the tuning cells only, the objective the failing cells plus m/(1+m)
+    of the judged table, the hold-out cells flown once with the best values and reported apart."""
+    _write(tmp_path, '[reference]\norigin = "absolute"\n', "b.toml")
+    spec = sw.load_sweep(_write(tmp_path, GRID_TUNE))
+    ts = tu.load_tune(spec)
+    res = tu.tune(spec, ts, tmp_path / "t", sw.InlineExecutor(), seed=0, log=lambda *_: None)
+    # 4 cells: speed 0.2 m/s (tuning) and the middle speed 0.5 m/s (hold-out); clean = 0.5 cm, 0 ms
+    ref = [json.loads(x) for x in (tmp_path / "t" / "reference-rows.jsonl").read_text().splitlines()]
+    assert sorted((r["variant"], r["grid"]) for r in ref) == [
+        ("LBSC", 0), ("LBSC", 1), ("LBSC", 2), ("LBSC", 3), ("paper", 0), ("paper", 2)]
+    rows = [json.loads(x) for x in (tmp_path / "t" / "rows.jsonl").read_text().splitlines()]
+    assert sorted((r["trial"], r["grid"]) for r in rows) == [(0, 0), (0, 1)]
+    assert {r["variant"] for r in rows} == {"NMPC"}
+    hold = [json.loads(x) for x in (tmp_path / "t" / "holdout-rows.jsonl").read_text().splitlines()]
+    assert sorted(r["grid"] for r in hold) == [2, 3]
+    g = res["grid"]
+    assert [c["cell"] for c in g["tune_cells"]] == [0, 1]
+    assert [c["cell"] for c in g["holdout_cells"]] == [2, 3]
+    assert g["holdout"][0].startswith("holdout: ")
+    best = res["best"]
+    assert best["objective"] == pytest.approx(tu.grid_objective(g["tune_cells"]))
+    assert int(best["objective"]) == 2 - best["grid_cells_ok"]
+    # the same reference rows read back from a grid run (--reference-rows): every one must be there
+    grid = tu._Grid(spec, ts)
+    grid.use_reference_rows([*ref, *rows])
+    assert sorted((r["variant"], r["grid"]) for r in grid.reference_rows) == sorted(
+        (r["variant"], r["grid"]) for r in ref)
+    with pytest.raises(MavguideError, match="lacks 1 of the reference runs"):
+        tu.tune(spec, ts, tmp_path / "t3", sw.InlineExecutor(), trials=1, log=lambda *_: None,
+                reference_rows=ref[:-1])
+
+
+def test_grid_objective_counts_failing_cells_first() -> None:
+    ok = {"ok": True, "rmse_vs_allowed": 0.9, "tv_vs_allowed": 0.5}
+    bad = {"ok": False, "rmse_vs_allowed": 1.2, "tv_vs_allowed": 0.8}
+    assert tu.grid_objective([ok, ok]) == pytest.approx(0.9 / 1.9)
+    assert tu.grid_objective([ok, bad]) == pytest.approx(1 + 1.05 / 2.05)
+    assert tu.grid_objective([ok, {**ok, "tv_vs_allowed": math.nan}]) == math.inf
+    assert tu.grid_objective([]) == math.inf
+
+
+def test_grid_tuning_keys_leave_the_reference_alone(tmp_path: Path) -> None:
+    _write(tmp_path, '[reference]\norigin = "absolute"\n', "b.toml")
+    text = GRID_TUNE.replace('"controller.r_rate_diag[0]"', '"compensation.process_sigma[0]"')
+    with pytest.raises(ConfigError, match=r"tune\.params\.compensation\.process_sigma\[0\].*controller"):
+        tu.load_tune(sw.load_sweep(_write(tmp_path, text)))
+    text = GRID_TUNE.replace('name = "paper"', 'name = "paper2"')
+    with pytest.raises(ConfigError, match=r"tune\.paper.*'paper'"):
+        tu.load_tune(sw.load_sweep(_write(tmp_path, text)))
+
+
 def test_bad_tune_table(tmp_path: Path) -> None:
     p = _write(tmp_path, HEAD + '[tune]\nmetric = "speed"\n[tune.params]\n'
                '"controller.alpha1" = { low = 1, high = 2 }\n')
@@ -245,6 +332,7 @@ def test_tune_bases_must_be_sweep_bases(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"tune\.bases.*'circle'"):
         tu.load_tune(sw.load_sweep(p))
     assert tu.load_tune(sw.load_sweep(sw.find_sweep("section5"))).bases == ("circle", "sinusoid-wind")
+    assert tu.load_tune(sw.load_sweep(sw.find_sweep("grid"))).metric == "grid"  # the shipped grid's [tune]
 
 
 def test_a_resumed_sweep_may_grow_its_draws_but_not_change_its_file(tmp_path: Path) -> None:
