@@ -27,7 +27,8 @@ from mavguide.link.frames import enu_to_ned, state_to_mavlink
 from mavguide.link.geo import to_global
 from mavguide.link.modes import Flavour
 
-__all__ = ["BUILDERS", "ID", "Outgoing", "Stream", "VehicleView", "build", "default_streams", "geodetic"]
+__all__ = ["BUILDERS", "ID", "Outgoing", "Stream", "VehicleView", "build", "default_streams", "geodetic",
+           "ground_velocity_ned"]
 
 Msg = Any  # a pymavlink MAVLink_message
 
@@ -95,6 +96,7 @@ class VehicleView(Protocol):
     ekf_origin_set: bool
     failsafe: bool  # PX4 vehicle_status.failsafe: HEARTBEAT system_status CRITICAL while armed
     attitude_rp_rad: tuple[float, float]  # roll, pitch (rad, FRD)
+    wind_enu_m_s: NDArray[np.float64]  # the wind (3,) ENU m/s in the EKF's velocity over ground
     firmware_version: tuple[int, int, int]
 
     @property
@@ -235,12 +237,25 @@ def _gps_global_origin(v: VehicleView, now: float, x: NDArray[np.float64]) -> Ms
     return mavlink2.MAVLink_gps_global_origin_message(lat, lon, alt, int(now * 1e6) & 0xFFFFFFFFFFFFFFFF)
 
 
+def ground_velocity_ned(v: VehicleView, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The velocity over ground (3,) NED m/s every velocity field reports: R(ψ)·v of the state x
+    (8,) plus the wind (``v.wind_enu_m_s``, which :mod:`mavguide_sim.vehicle` adds to η̇ alone).
+
+    An autopilot reports its estimator's velocity, and the estimator's velocity state is the
+    velocity over ground: PX4 EKF2's NED velocity -> ``vehicle_local_position`` vx/vy/vz ->
+    ``src/modules/mavlink/streams/LOCAL_POSITION_NED.hpp`` ``MavlinkStreamLocalPositionNED::send``
+    (``msg.vx = lpos.vx``; GLOBAL_POSITION_INT and ODOMETRY read the same topic); ArduPilot
+    ``libraries/GCS_MAVLink/GCS_Common.cpp`` ``GCS_MAVLINK::send_local_position``
+    (``AP::ahrs().get_velocity_NED``, the EKF's NED velocity).  GPS_RAW_INT's speed and course are
+    over ground by definition."""
+    return state_to_mavlink(x).vel_ned_m_s + enu_to_ned(np.asarray(v.wind_enu_m_s, dtype=float))
+
+
 def _local_position_ned(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg | None:
     if not v.ekf_origin_set:
         # ArduPilot GCS_Common.cpp send_local_position: nothing without get_relative_position_NED_origin
         return None
-    kin = state_to_mavlink(x)
-    p, vel = kin.pos_ned_m, kin.vel_ned_m_s
+    p, vel = enu_to_ned(x[0:3]), ground_velocity_ned(v, x)
     return mavlink2.MAVLink_local_position_ned_message(v.time_boot_ms(now), *map(float, p), *map(float, vel))
 
 
@@ -262,12 +277,12 @@ def _global_position_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> 
     hdg = round(math.degrees(kin.yaw_ned_rad) * 100.0) % 36000
     return mavlink2.MAVLink_global_position_int_message(
         v.time_boot_ms(now), lat, lon, alt, round(float(x[2] - v.home_enu_m[2]) * 1e3),
-        *(round(float(c) * 100.0) for c in kin.vel_ned_m_s), hdg,
+        *(round(float(c) * 100.0) for c in ground_velocity_ned(v, x)), hdg,
     )
 
 
 def _gps_raw_int(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
-    v_ned = state_to_mavlink(x).vel_ned_m_s
+    v_ned = ground_velocity_ned(v, x)
     lat, lon, alt = geodetic(v.cfg, x[0:3])
     speed = float(np.hypot(v_ned[0], v_ned[1]))
     cog = round(math.degrees(math.atan2(v_ned[1], v_ned[0])) * 100.0) % 36000
@@ -317,11 +332,15 @@ def _ekf_status_report(v: VehicleView, now: float, x: NDArray[np.float64]) -> Ms
 
 def _odometry(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     """PX4 ``streams/ODOMETRY.hpp``: pose in MAV_FRAME_LOCAL_NED, velocity in the body frame
-    (child MAV_FRAME_BODY_FRD), ``reset_counter`` = the local position's reset count."""
+    (child MAV_FRAME_BODY_FRD: the velocity over ground rotated into the body,
+    ``q.rotateVectorInverse`` of ``vehicle_local_position`` vx/vy/vz), ``reset_counter`` = the
+    local position's reset count."""
     kin = state_to_mavlink(x)
     half = 0.5 * kin.yaw_ned_rad
     q = [math.cos(half), 0.0, 0.0, math.sin(half)]  # roll = pitch = 0
-    v_frd = (float(x[4]), -float(x[5]), -float(x[6]))  # the state's heading-frame FLU velocity, as FRD
+    vn, ve, vd = (float(c) for c in ground_velocity_ned(v, x))
+    cy, sy = math.cos(kin.yaw_ned_rad), math.sin(kin.yaw_ned_rad)
+    v_frd = (cy * vn + sy * ve, -sy * vn + cy * ve, vd)  # NED -> FRD by yaw alone (roll = pitch = 0)
     nan21 = [float("nan")] * 21
     return mavlink2.MAVLink_odometry_message(
         int(now * 1e6), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,

@@ -296,6 +296,48 @@ def test_telemetry_frames():
     assert gpi.relative_alt == 3000
 
 
+def test_reported_velocity_is_over_ground_in_a_steady_gust():
+    # a gust east (ENU x, +0.4 m/s) and south (ENU y, -0.3 m/s) at its peak (t = start + duration/2,
+    # where it is steady): every reported velocity is R(ψ)·v + wind, NED (vx north, vy east)
+    gusts = (Gust(axis="x", start_s=0.0, duration_s=6.0, peak_m_s=0.4),
+             Gust(axis="y", start_s=0.0, duration_s=6.0, peak_m_s=-0.3))
+    cfg = Config()
+    cfg = dataclasses.replace(
+        cfg, sim=dataclasses.replace(cfg.sim, autopilot="px4", start_on_ground=False),
+        truth=dataclasses.replace(cfg.truth, initial_state=(0, 0, 2, 0.3, 0, 0, 0, 0), gusts=gusts),
+    )
+    sim = Simulation(cfg, now=100.0)
+    run(sim, 100.5, stream=sp(0.5))
+    assert ack_result(sim.autopilot, cmd(176, 1, 6), 100.5) == m.MAV_RESULT_ACCEPTED
+    odometry_50_hz = cmd(511, m.MAVLINK_MSG_ID_ODOMETRY, 20000)
+    assert ack_result(sim.autopilot, odometry_50_hz, 100.5) == m.MAV_RESULT_ACCEPTED
+    run(sim, 102.98, stream=sp(0.5))
+    out = run(sim, 103.0, stream=sp(0.5), rate_hz=1000.0)
+    got = {o.msg.get_type(): o.msg for o in out}
+    x, wind = sim.vehicle.state, sim.vehicle.wind()
+    assert wind == pytest.approx((0.4, -0.3, 0.0), abs=1e-3)
+    c, s = math.cos(x[3]), math.sin(x[3])
+    air_e, air_n = c * x[4] - s * x[5], s * x[4] + c * x[5]  # R(ψ)·v, ENU
+    assert math.hypot(air_e, air_n) > 0.4  # flying forward
+    ground_ned = (air_n - 0.3, air_e + 0.4, -x[6])
+    lpn = got["LOCAL_POSITION_NED"]
+    assert (lpn.vx, lpn.vy, lpn.vz) == pytest.approx(ground_ned, abs=5e-3)
+    assert lpn.vy - air_e == pytest.approx(0.4, abs=5e-3)  # east wind: NED vy grows
+    assert lpn.vx - air_n == pytest.approx(-0.3, abs=5e-3)  # south wind: NED vx shrinks
+    gpi = got["GLOBAL_POSITION_INT"]
+    assert (gpi.vx, gpi.vy) == pytest.approx((100 * ground_ned[0], 100 * ground_ned[1]), abs=1.5)
+    odo = got["ODOMETRY"]  # body FRD: the velocity over ground rotated by the yaw
+    yaw = math.pi / 2 - x[3]
+    fwd = math.cos(yaw) * ground_ned[0] + math.sin(yaw) * ground_ned[1]
+    right = -math.sin(yaw) * ground_ned[0] + math.cos(yaw) * ground_ned[1]
+    assert (odo.vx, odo.vy) == pytest.approx((fwd, right), abs=5e-3)
+    assert fwd - x[4] == pytest.approx(0.4 * math.cos(x[3]) - 0.3 * math.sin(x[3]), abs=5e-3)
+    # no wind: ODOMETRY's FRD velocity is the state's FLU velocity with y and z flipped
+    calm = Autopilot(SimConfig(), system_id=1, state0=x, now=0.0)
+    o2 = build(m.MAVLINK_MSG_ID_ODOMETRY, calm, 1.0, x)
+    assert (o2.vx, o2.vy, o2.vz) == pytest.approx((x[4], -x[5], -x[6]), abs=1e-9)
+
+
 # --------------------------------------------------------------------------- closed loop
 
 
