@@ -232,18 +232,20 @@ class CompensationConfig:
     disturbance: bool = _r(
         True, "filter: also estimate what the model (3) does not know as slow random walks, an input "
         "disturbance d per axis (the vehicle answers K·(u + d): gain error, a velocity-loop bias) and a "
-        "drift w of the position (ENU: wind the vehicle does not reject); the command sent is the "
-        "plan's minus d and minus w's body velocity over K, the guidance law sees the velocity over "
-        "ground (integral action: no steady tracking error from either)",
+        "velocity w over ground beyond the vehicle's own (ENU, m/s: the position moves at R(ψ)·v + w "
+        "and the telemetry's velocity, over ground as autopilots report it, measures v + Rᵀ(ψ)·w; "
+        "the wind, or what the vehicle's velocity loop has not yet rejected of it); the command sent "
+        "is the plan's minus d and minus w's body velocity over K, the guidance law sees the velocity "
+        "over ground (integral action: no steady tracking error from either)",
     )
     disturbance_sigma: tuple[float, float, float, float] = _r(
         (0.02, 0.02, 0.02, 0.02), "filter, disturbance: random-walk σ of d per √s (m/s, m/s, m/s, rad/s)",
         gt=0.0, le=100.0,
     )
     drift_sigma: tuple[float, float, float] = _r(
-        (0.005, 0.005, 0.005), "filter, disturbance: random-walk σ of the position drift w per √s (m/s, "
-        "ENU); small: slow winds (a faster w follows the vehicle EKF's own slow position error and "
-        "adds input variation)", gt=0.0, le=100.0,
+        (0.005, 0.005, 0.005), "filter, disturbance: random-walk σ per √s of w, the velocity over "
+        "ground beyond the vehicle's own (m/s, ENU: the wind); small: slow winds (a faster w follows "
+        "the vehicle EKF's own slow position error and adds input variation)", gt=0.0, le=100.0,
     )
     adaptive_noise: bool = _r(
         False, "filter: estimate the position and velocity σ of measurement_sigma on line (a robust scale "

@@ -10,8 +10,10 @@
  *   so the states are bit for bit the Python floats' on every target);
  * - ekf_propagate: P <- Phi P Phi^T + diag(q) dt, Phi = I + dt A + dt^2/2 A^2 linearised at x
  *   (estimation._transition's entries);
- * - ekf_update: the full-state update (H = [I 0]) with the optimal gain, P <- P - C S^-1 C^T
- *   (C = P H^T; its upper triangle, mirrored: P stays exactly symmetric), S inverted by Cholesky; returns 1 (no change) when the innovation's
+ * - ekf_update: the full-state update with the optimal gain, P <- P - C S^-1 C^T (C = P H^T; its
+ *   upper triangle, mirrored: P stays exactly symmetric), S inverted by Cholesky; H = [I 0], with
+ *   the disturbance states plus R^T(psi) w on the velocity rows (the telemetry's velocity is over
+ *   ground: v + R^T(psi) w, heading-frame FLU; w ENU); returns 1 (no change) when the innovation's
  *   squared Mahalanobis length exceeds gate2 (the caller resets), 2 when S is not positive
  *   definite or the result is not finite (the caller redoes the update in numpy);
  * - ekf_update_heading: the psi, r update (H the rows 3 and 7); returns 1 (no change) beyond gate2.
@@ -182,16 +184,53 @@ static int ekf_inv_spd(const double *s, double *inv) {
     return 0;
 }
 
-/* The full-state update at the measurement z (8), R = diag(r) (8). */
+/* The full-state update at the measurement z (8), R = diag(r) (8).  h(x) = x[0..7], except with
+ * the disturbance states (n = 15): the measured velocity is over ground, so its heading-frame FLU
+ * rows measure v + R^T(psi) w (w = x[12..14], ENU m/s), and H gains R^T(psi) on the w columns and
+ * d(R^T(psi) w)/dpsi on the psi column of rows 4..6 (estimation.StateEstimator._correct). */
 int ekf_update(int n, double *x, double *p, const double *z, const double *r, double gate2) {
     double nu[EKF_NX], s[EKF_NX * EKF_NX], si[EKF_NX * EKF_NX], w[EKF_NX];
-    double kg[EKF_NMAX * EKF_NX], xn[EKF_NMAX], pn[EKF_NMAX * EKF_NMAX];
+    double cm[EKF_NMAX * EKF_NX], kg[EKF_NMAX * EKF_NX], xn[EKF_NMAX], pn[EKF_NMAX * EKF_NMAX];
+    double rt[9] = {1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0}, hpsi[3] = {0.0, 0.0, 0.0};
     int i, j, k;
     if (n < EKF_NX || n > EKF_NMAX) return 2;
+    int aug = n > EKF_NX;
     for (i = 0; i < EKF_NX; i++) nu[i] = z[i] - x[i];
     nu[3] = remainder(nu[3], EKF_TWO_PI);
+    if (aug) {
+        double c = cos(x[3]), sn = sin(x[3]), wx = x[12], wy = x[13];
+        rt[0] = c; rt[1] = sn; rt[3] = -sn; rt[4] = c;
+        hpsi[0] = -sn * wx + c * wy;
+        hpsi[1] = -c * wx - sn * wy;
+        for (i = 0; i < 3; i++) nu[4 + i] -= rt[3 * i] * x[12] + rt[3 * i + 1] * x[13] + rt[3 * i + 2] * x[14];
+    }
+    /* C = P H^T (n x 8) */
+    for (i = 0; i < n; i++) {
+        for (j = 0; j < EKF_NX; j++) cm[i * EKF_NX + j] = p[i * n + j];
+        if (aug) {
+            for (j = 0; j < 3; j++) {
+                double a = hpsi[j] * p[i * n + 3];
+                for (k = 0; k < 3; k++) a += p[i * n + 12 + k] * rt[3 * j + k];
+                cm[i * EKF_NX + 4 + j] += a;
+            }
+        }
+    }
+    /* S = H C + R */
     for (i = 0; i < EKF_NX; i++)
-        for (j = 0; j < EKF_NX; j++) s[i * EKF_NX + j] = p[i * n + j] + (i == j ? r[i] : 0.0);
+        for (j = 0; j < EKF_NX; j++) s[i * EKF_NX + j] = cm[i * EKF_NX + j];
+    if (aug) {
+        for (i = 0; i < 3; i++) {
+            for (j = 0; j < EKF_NX; j++) {
+                double a = hpsi[i] * cm[3 * EKF_NX + j];
+                for (k = 0; k < 3; k++) a += rt[3 * i + k] * cm[(12 + k) * EKF_NX + j];
+                s[(4 + i) * EKF_NX + j] += a;
+            }
+        }
+        /* H C is symmetric in exact arithmetic: its upper triangle, mirrored (Cholesky reads the lower) */
+        for (i = 0; i < EKF_NX; i++)
+            for (j = 0; j < i; j++) s[i * EKF_NX + j] = s[j * EKF_NX + i];
+    }
+    for (i = 0; i < EKF_NX; i++) s[i * EKF_NX + i] += r[i];
     if (ekf_inv_spd(s, si)) return 2;
     double d2 = 0.0;
     for (i = 0; i < EKF_NX; i++) {
@@ -202,14 +241,14 @@ int ekf_update(int n, double *x, double *p, const double *z, const double *r, do
     }
     if (!isfinite(d2)) return 2;
     if (d2 > gate2) return 1;
-    /* K = C S^-1 (n x 8), C = P[:, :8] */
+    /* K = C S^-1 (n x 8) */
     for (i = 0; i < n; i++) {
         double acc = 0.0;
-        for (j = 0; j < EKF_NX; j++) acc += p[i * n + j] * w[j];
+        for (j = 0; j < EKF_NX; j++) acc += cm[i * EKF_NX + j] * w[j];
         xn[i] = x[i] + acc;
         for (j = 0; j < EKF_NX; j++) {
             double a = 0.0;
-            for (k = 0; k < EKF_NX; k++) a += p[i * n + k] * si[k * EKF_NX + j];
+            for (k = 0; k < EKF_NX; k++) a += cm[i * EKF_NX + k] * si[k * EKF_NX + j];
             kg[i * EKF_NX + j] = a;
         }
     }
@@ -218,7 +257,7 @@ int ekf_update(int n, double *x, double *p, const double *z, const double *r, do
     for (i = 0; i < n; i++) {
         for (j = i; j < n; j++) {
             double a = 0.0;
-            for (k = 0; k < EKF_NX; k++) a += kg[i * EKF_NX + k] * p[j * n + k];
+            for (k = 0; k < EKF_NX; k++) a += kg[i * EKF_NX + k] * cm[j * EKF_NX + k];
             double v = p[i * n + j] - a;
             if (!isfinite(v)) return 2;
             pn[i * n + j] = v;

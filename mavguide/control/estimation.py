@@ -8,7 +8,10 @@ uses the vehicle's own timestamps mapped onto its clock):
   body velocities by ψ, so the transition is linearised at the estimate.  Prediction integrates
   (3) under the commands in effect (the model's K, τ), process noise covers what the model does not
   know (gain error, wind); the update uses the full measured state (position and velocity from
-  LOCAL_POSITION_NED, yaw and yaw rate from ATTITUDE) with the yaw innovation wrapped.
+  LOCAL_POSITION_NED, yaw and yaw rate from ATTITUDE) with the yaw innovation wrapped.  With the
+  disturbance states the position moves at η̇ = R(ψ)·v + w and the measured velocity is over ground,
+  as an autopilot's EKF reports it: v + Rᵀ(ψ)·w in the heading frame (w ENU; v the velocity the
+  vehicle's velocity loop follows, heading-frame FLU).
 - :func:`predict`: the state at the instant the next command takes effect, by integrating (3)
   from the estimate's time under the commands still in flight (:class:`CommandHistory`).  That
   instant is the measurement time + telemetry age + solve time + link latency + actuation delay;
@@ -450,6 +453,16 @@ def _transition(x: list[float], params: ModelParams, dt: float, n: int,
     return phi
 
 
+def _measurement_jacobian(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The velocity rows' extra terms of H at the augmented state x (15,) (ENU/FLU): the measured
+    heading-frame velocity is v + Rᵀ(ψ)·w, so (∂(Rᵀ(ψ)·w)/∂ψ (3,), Rᵀ(ψ) (3×3)) with w = x[12:15]
+    ENU m/s; Rᵀ(ψ) takes an ENU vector into the heading frame (z unrotated)."""
+    c, s = math.cos(float(x[3])), math.sin(float(x[3]))
+    wx, wy = float(x[NX + NU]), float(x[NX + NU + 1])
+    rt = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.array([-s * wx + c * wy, -c * wx - s * wy, 0.0]), rt
+
+
 @dataclass(slots=True)
 class _Estimate:
     x: NDArray[np.float64]
@@ -558,7 +571,8 @@ class StateEstimator:
 
     @property
     def drift_m_s(self) -> NDArray[np.float64]:
-        """w (3,): the position drift beyond R(ψ)·v (ENU, m/s); zeros without ``cfg.disturbance``."""
+        """w (3,): the velocity over ground beyond R(ψ)·v, the wind (ENU, m/s); zeros without
+        ``cfg.disturbance``."""
         if self._est is None or not self.augmented:
             return np.zeros(3)
         return self._est.x[NX + NU:].copy()
@@ -571,12 +585,14 @@ class StateEstimator:
     def reset(self, z: ArrayLike, t_s: float) -> None:
         """Start (again) at the measurement ``z`` with the measurement covariance; d and w keep
         their estimate (a position reset does not change the wind), zero at the first start, with
-        the variance of one second of their random walk."""
+        the variance of one second of their random walk.  With w kept, the state's velocity is the
+        measured one (over ground) minus Rᵀ(ψ)·w at the measured ψ: v, heading-frame FLU."""
         zz = np.asarray(z, float).reshape(NX).copy()
         if not self.augmented:
             self._est = _Estimate(zz, self._r.copy(), float(t_s))
         else:
             extra = self._est.x[NX:].copy() if self._est is not None else np.zeros(self._n - NX)
+            zz[4:7] -= _to_body(extra[NU:], float(zz[3]))
             p = np.diag(np.concatenate([np.diag(self._r), self._q[NX:]]))
             self._est = _Estimate(np.concatenate([zz, extra]), p, float(t_s))
         self._est.bind()
@@ -625,12 +641,10 @@ class StateEstimator:
         self._propagate(t_s, commands)
         if self.noise is None:
             return self._update(zz, t_s)
-        est = self._est
         nu = pv = None
-        if self.noise.method == "innovation":  # before the update writes x and P
-            nu = zz - est.x[:NX]
-            nu[3] = math.remainder(float(nu[3]), 2.0 * math.pi)
-            pv = np.diagonal(est.p)[:NX].copy()
+        if self.noise.method == "innovation":  # before the update writes x and P: z − h(x), diag H P Hᵀ
+            nu, _, hph = self._innovation(zz)
+            pv = np.diagonal(hph).copy()
         resets = self.resets
         out = self._update(zz, t_s)
         if self.resets != resets:
@@ -666,13 +680,36 @@ class StateEstimator:
         self._correct(zz, t_s)
         return self.x
 
-    def _correct(self, zz: NDArray[np.float64], t_s: float) -> None:
-        """The full-state update of the estimate (already at ``t_s``) with ``zz`` (8,), in numpy."""
+    def _innovation(self, zz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                          NDArray[np.float64]]:
+        """(ν (8,), C = P Hᵀ (n×8), H P Hᵀ (8×8)) of a full sample ``zz`` at the estimate: ν = z − h(x),
+        ψ's wrapped; h and H as :meth:`_correct` states them."""
         est = self._est
         assert est is not None
         innov = zz - est.x[:NX]
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
-        s = est.p[:NX, :NX] + self._r  # H = [I 0]: H P Hᵀ + R
+        if not self.augmented:
+            return innov, est.p[:, :NX], est.p[:NX, :NX]  # H = [I 0]
+        hpsi, rt = _measurement_jacobian(est.x)
+        innov[4:7] -= rt @ est.x[NX + NU:]
+        p = est.p
+        c = p[:, :NX].copy()
+        c[:, 4:7] += np.outer(p[:, 3], hpsi) + p[:, NX + NU:] @ rt.T
+        hph = c[:NX, :].copy()  # H C
+        hph[4:7, :] += np.outer(hpsi, c[3, :]) + rt @ c[NX + NU:, :]
+        return innov, c, hph
+
+    def _correct(self, zz: NDArray[np.float64], t_s: float) -> None:
+        """The full-state update of the estimate (already at ``t_s``) with ``zz`` (8,), in numpy.
+
+        h(x) = x[:8] except the velocity rows with the disturbance states: the telemetry's
+        velocity is over ground (PX4 and ArduPilot report their EKF's velocity), so its heading-
+        frame FLU components measure v + Rᵀ(ψ)·w (w ENU, m/s): H = [I 0 0] plus, on those rows,
+        Rᵀ(ψ) on the w columns and ∂(Rᵀ(ψ)·w)/∂ψ on the ψ column (:func:`_measurement_jacobian`)."""
+        est = self._est
+        assert est is not None
+        innov, c, hph = self._innovation(zz)
+        s = hph + self._r
         s_inv = _inv(s)
         w_nu = s_inv @ innov
         d2 = float(innov @ w_nu)  # the innovation's squared Mahalanobis length
@@ -684,9 +721,8 @@ class StateEstimator:
             self.resets += 1
             self.reset(zz, t_s)
             return
-        # the optimal gain K = C S⁻¹ (C = P Hᵀ, H = [I 0]): K ν = C (S⁻¹ ν) and the Joseph form
+        # the optimal gain K = C S⁻¹ (C = P Hᵀ): K ν = C (S⁻¹ ν) and the Joseph form
         # (I − K H) P (I − K H)ᵀ + K R Kᵀ is P − K Cᵀ, symmetrised (two products, not four)
-        c = est.p[:, :NX]
         est.x = est.x + c @ w_nu
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
         p = est.p - (c @ s_inv) @ c.T

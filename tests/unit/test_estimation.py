@@ -261,7 +261,9 @@ def test_vehicle_clock_maps_timestamps_by_the_fastest_arrival() -> None:
 def test_disturbance_states_learn_a_gain_error_and_a_drift() -> None:
     """The vehicle answers 1.3·K (a 30 % gain error) and drifts with a steady 0.15 m/s wind east
     beyond R(ψ)·v: with ``disturbance`` the filter's d converges to 0.3·u on each commanded axis
-    and w to the wind (noise-free telemetry at 50 Hz, constant commands), and its position
+    and w to the wind, on z their sum, the one observable (noise-free telemetry at 50 Hz, its
+    velocity over ground as an autopilot reports it: v + Rᵀ(ψ)·wind in the heading frame;
+    constant commands), and its position
     prediction then follows the truth; without, d and w stay zero."""
     true = MODEL.scaled_gain(1.3)
     wind = np.array([0.15, 0.0, 0.0])
@@ -273,13 +275,21 @@ def test_disturbance_states_learn_a_gain_error_and_a_drift() -> None:
     x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     for k in range(1500):  # 30 s
         t = 0.02 * k
-        kf.update(x, t, hist)
-        plain.update(x, t, hist)
+        z = x.copy()
+        z[4:6] += (math.cos(x[3]) * wind[0] + math.sin(x[3]) * wind[1],
+                   -math.sin(x[3]) * wind[0] + math.cos(x[3]) * wind[1])  # Rᵀ(ψ)·wind
+        kf.update(z, t, hist)
+        plain.update(z, t, hist)
         for _ in range(20):  # the truth: 1 ms RK4 steps of the true model, the wind on the position
             x = step_np(x, u, true, 1e-3, "rk4")
             x[0:3] += wind * 1e-3
-    np.testing.assert_allclose(kf.input_disturbance, 0.3 * u, atol=0.01)
-    np.testing.assert_allclose(kf.drift_m_s, wind, atol=0.01)
+    d, w = kf.input_disturbance, kf.drift_m_s
+    np.testing.assert_allclose(d[[0, 1, 3]], 0.3 * u[[0, 1, 3]], atol=0.01)
+    np.testing.assert_allclose(w[0:2], wind[0:2], atol=0.01)
+    # vertical: the velocity over ground measures K·(u + d) + w on z, and no yaw turns w out of z,
+    # so at a constant command only the sum is observable: K_z·d_z + w_z is the gain error's share
+    kz = MODEL.gain[2]
+    assert kz * d[2] + w[2] == pytest.approx(kz * 0.3 * u[2], abs=1e-3)
     assert kf.covariance.shape == (15, 15)
     np.testing.assert_array_equal(plain.input_disturbance, np.zeros(4))
     np.testing.assert_array_equal(plain.drift_m_s, np.zeros(3))
@@ -336,6 +346,6 @@ def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> Non
     link = LinkSpec(rtt_s=0.06)
     on = fly_linked(from_dict({**data, "compensation": {"drift_sigma": [0.02, 0.02, 0.02]}}), link=link)
     off = fly_linked(from_dict({**data, "compensation": {"disturbance": False}}), link=link)
-    assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.029 vs 0.189 m (ratio 0.15)
-    assert on["u_total_variation"] < 1.6 * off["u_total_variation"]  # measured 8.8 vs 6.3
+    assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.024 vs 0.117 m (ratio 0.21)
+    assert on["u_total_variation"] < 1.6 * off["u_total_variation"]  # measured 6.3 vs 15.3
     assert on["fallback_steps"] == 0

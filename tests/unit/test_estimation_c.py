@@ -37,10 +37,16 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / (1.0 + np.abs(b))))
 
 
+WIND = np.array([0.3, -0.2, 0.05])  # ENU m/s: in the position's rate and in the measured velocity
+
+
 def _fly(est: StateEstimator, rng: np.random.Generator, steps: int,
          switch_at: int = -1) -> list[tuple[np.ndarray, np.ndarray]]:
-    """100 Hz position samples with an ATTITUDE between each two, 50 Hz commands, a jump (a reset)
-    and an out-of-order sample on the way; the estimate and covariance after every sample."""
+    """100 Hz position samples with an ATTITUDE between each two, 50 Hz commands, a wind (the
+    measured velocity over ground, v + Rᵀ(ψ)·w, as an autopilot reports it; the filter's w started
+    near it, so the velocity rows' Rᵀ(ψ)·w and ψ terms are far from zero), a jump (a reset, which
+    keeps w) and an out-of-order sample on the way; the estimate (with d and w) and covariance
+    after every sample."""
     hist = CommandHistory()
     truth = np.array([1.0, -2.0, 3.0, 3.0, 0.4, -0.2, 0.1, 0.3])
     out = []
@@ -52,17 +58,24 @@ def _fly(est: StateEstimator, rng: np.random.Generator, steps: int,
             hist.add(t + 0.03, rng.uniform(-1, 1, 4))
         t += 0.005
         truth = truth + 0.005 * np.concatenate([truth[4:8], rng.normal(0, 0.5, 4)])
+        truth[0:3] += 0.005 * WIND
         if k == steps // 2:
             truth[0:3] += 25.0  # the vehicle's estimator reset: the filter restarts at the sample
         z = truth + rng.normal(0, [0.02, 0.02, 0.02, 0.01, 0.05, 0.05, 0.05, 0.02])
+        c, s = np.cos(truth[3]), np.sin(truth[3])
+        z[4:7] += (c * WIND[0] + s * WIND[1], -s * WIND[0] + c * WIND[1], WIND[2])  # Rᵀ(ψ)·w
         z[3] = (z[3] + np.pi) % (2 * np.pi) - np.pi  # wrapped as the link delivers it
         if k % 2:
             est.update_heading(float(z[3]), float(z[7]), t, hist)
         else:
             est.update(z, t, hist)
+        if k == 0 and est.augmented:
+            assert est._est is not None
+            est._est.x[12:15] = 0.8 * WIND  # in place: the C's buffer too
         if k == 7:
             est.update(z, t - 0.02, hist)  # older than the estimate: ignored by both
-        out.append((est.x, est.covariance))
+        extra = np.concatenate([est.input_disturbance, est.drift_m_s])
+        out.append((np.concatenate([est.x, extra]), est.covariance))
     return out
 
 
@@ -76,6 +89,8 @@ def test_the_c_filter_is_the_python_filter(lib: object, params: ModelParams, cfg
     worst = max(max(_rel(gx, wx), _rel(gp, wp)) for (gx, gp), (wx, wp) in zip(got, want, strict=True))
     assert worst <= 1e-12
     assert c.resets == py.resets == 1
+    if cfg.disturbance:  # the velocity rows' w terms were in play throughout
+        assert min(float(np.linalg.norm(gx[12:15])) for gx, _ in got) > 0.15
     assert np.array_equal(c.covariance, c.covariance.T)  # the C keeps P exactly symmetric
     if cfg.adaptive_noise:
         assert c.noise is not None

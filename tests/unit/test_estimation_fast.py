@@ -63,6 +63,23 @@ def test_float_prediction_is_the_numpy_rk4(params: ModelParams) -> None:
     assert worst <= 1e-13
 
 
+def _measurement(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h(x) (8,), H (8×n)) of a full sample: the state, with the disturbance states (n = 15) the
+    velocity over ground in the heading frame, v + Rᵀ(ψ)·w (w ENU), and H its Jacobian written
+    out as a matrix (the ψ column of the velocity rows: ∂(Rᵀ(ψ)·w)/∂ψ)."""
+    n = len(x)
+    hx, h = np.array(x[:NX], dtype=float), np.zeros((NX, n))
+    h[:, :NX] = np.eye(NX)
+    if n > NX:
+        c, s = math.cos(x[3]), math.sin(x[3])
+        rt = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        w = np.asarray(x[NX + NU:], dtype=float)
+        hx[4:7] += rt @ w
+        h[4:7, NX + NU:] = rt
+        h[4:7, 3] = np.array([[-s, c, 0.0], [-c, -s, 0.0], [0.0, 0.0, 0.0]]) @ w
+    return hx, h
+
+
 class _JosephFilter(StateEstimator):
     """The filter as it was before its closed forms: Φ = I + δA + δ²/2 A² from the n×n Jacobian
     by array operations, and both updates in the Joseph form with the gain from ``inv``."""
@@ -108,18 +125,18 @@ class _JosephFilter(StateEstimator):
             return self.x
         self._propagate(t_s, commands)
         est, n = self._est, self._n
-        innov = zz - est.x[:NX]
+        hx, h = _measurement(est.x)
+        innov = zz - hx
         innov[3] = math.remainder(float(innov[3]), 2.0 * math.pi)
-        s_inv = np.linalg.inv(est.p[:NX, :NX] + self._r)
+        s_inv = np.linalg.inv(h @ est.p @ h.T + self._r)
         if float(innov @ (s_inv @ innov)) > self.cfg.reset_innovation**2 * NX:
             self.resets += 1
             self.reset(zz, t_s)
             return self.x
-        k = est.p[:, :NX] @ s_inv
+        k = est.p @ h.T @ s_inv
         est.x = est.x + k @ innov
         est.x[3] = math.remainder(float(est.x[3]), 2.0 * math.pi)
-        ikh = np.eye(n)
-        ikh[:, :NX] -= k
+        ikh = np.eye(n) - k @ h
         est.p = ikh @ est.p @ ikh.T + k @ self._r @ k.T
         return self.x
 
@@ -241,6 +258,45 @@ def test_heading_update_is_the_kalman_update_with_the_heading_rows(disturbance: 
     np.testing.assert_allclose(f.covariance, ikh @ p0 @ ikh.T + gain @ rr @ gain.T, rtol=0, atol=1e-15)
     assert f.update_heading(psi, r, t0 - 0.001, hist) is not None  # older than the estimate: ignored
     np.testing.assert_array_equal(f.x, got[:NX])
+
+
+def test_the_full_update_is_the_kalman_update_with_the_velocity_over_ground() -> None:
+    """With the disturbance states, update() = the textbook EKF update at h(x): the velocity rows
+    measure v + Rᵀ(ψ)·w (the telemetry's velocity is over ground); H (written out in
+    :func:`_measurement`) is h's Jacobian (central differences), at a ψ, w and covariance with
+    cross terms far from zero; the compiled and the Python filter both."""
+    params, cfg = MODELS[1], CompensationConfig(filter=True, predict=True, disturbance=True)
+    rng = np.random.default_rng(9)
+    for compiled in (True, False):
+        f = StateEstimator(params, cfg, compiled=compiled)
+        hist = CommandHistory()
+        f.update(np.array([1.0, 2.0, 1.5, 2.2, 0.2, 0.1, 0.0, 0.3]), 0.0, hist)
+        assert f._est is not None
+        f._est.x[8:15] = [0.05, -0.03, 0.02, 0.01, 0.4, -0.3, 0.1]  # d, w (in place: the C's buffer)
+        for k in range(1, 40):  # a covariance with cross terms
+            hx, _ = _measurement(np.concatenate([f.x, f.input_disturbance, f.drift_m_s]))
+            f.update(hx + rng.normal(0, 0.01, 8), 0.01 * k, hist)
+        x0, p0, t0 = np.concatenate([f.x, f.input_disturbance, f.drift_m_s]), f.covariance, f.t_s
+        assert abs(x0[3]) > 0.5
+        assert np.linalg.norm(x0[12:14]) > 0.3
+        hx, h = _measurement(x0)
+        num = np.zeros_like(h)
+        for j in range(len(x0)):
+            e = np.zeros(len(x0))
+            e[j] = 1e-6
+            num[:, j] = (_measurement(x0 + e)[0] - _measurement(x0 - e)[0]) / 2e-6
+        np.testing.assert_allclose(h, num, rtol=0, atol=1e-8)
+        z = hx + np.array([0.01, -0.02, 0.005, 0.01, 0.03, -0.02, 0.01, 0.02])
+        got = f.update(z, t0, hist)
+        got = np.concatenate([got, f.input_disturbance, f.drift_m_s])
+        rr = np.diag(np.square(np.asarray(cfg.measurement_sigma, float)))
+        gain = p0 @ h.T @ np.linalg.inv(h @ p0 @ h.T + rr)
+        want = x0 + gain @ (z - hx)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        ikh = np.eye(len(x0)) - gain @ h
+        np.testing.assert_allclose(f.covariance, ikh @ p0 @ ikh.T + gain @ rr @ gain.T, rtol=0, atol=1e-14)
+        # the velocity rows of the gain reach w: a velocity innovation alone moves the wind estimate
+        assert np.linalg.norm(gain[12:15, 4:7]) > 0
 
 
 class _LinearHistory:
