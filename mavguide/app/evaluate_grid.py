@@ -70,12 +70,9 @@ GOALS = Goals()
 def _path_speed_m_s(cfg: ReferenceConfig) -> float:
     """The mean path speed of a reference (m/s), rounded to cm/s: mean |dS/dt| over one period of a
     periodic path (circle, ellipse, figure-8, helix), else over its duration."""
-    from mavguide.control.reference import build_reference
+    from mavguide.control.reference import build_reference, mean_speed_m_s
 
-    periodic = cfg.path in ("circle", "ellipse", "figure8", "helix")
-    ts = np.linspace(0.0, 2.0 * math.pi / cfg.speed if periodic else cfg.duration_s, 2001)[:-1]
-    x, _ = build_reference(cfg).sample(ts)
-    return round(float(np.mean(np.hypot(x[:, 4], x[:, 6]))), 2)
+    return round(mean_speed_m_s(build_reference(cfg)), 2)
 
 
 def _labels(spec: SweepSpec) -> list[dict[str, Any]]:

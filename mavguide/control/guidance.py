@@ -37,7 +37,7 @@ from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import activation, clearance
 from mavguide.control.progress import Hold
-from mavguide.control.reference import Reference, contour_lag, validate_config
+from mavguide.control.reference import Reference, contour_lag, mean_speed_m_s, validate_config
 from mavguide.control.runtime import RuntimeParams
 
 __all__ = ["Diagnostics", "Guidance", "StepResult"]
@@ -139,7 +139,9 @@ class Guidance:
             )
         self.obstacle_penalty = obstacle_penalty
         #: the run-time parameters' configured values (weights, λ, k of ``cfg.obstacles``, timing law)
-        self.default_params = RuntimeParams.of(c, cfg.obstacles, self.reference.cfg.speed)
+        self.default_params = RuntimeParams.of(
+            c, cfg.obstacles, self.reference.cfg.speed,
+            path_speed_m_s=mean_speed_m_s(self.reference) if c.rate_speed_m_s is not None else None)
         # σ of the certificate: the obstacles this law sees (the NMPC's; LBSC: the configured ones)
         if self.nmpc is not None:
             self._cert_idx: tuple[int, ...] = self.nmpc._kept if obstacle_penalty else ()

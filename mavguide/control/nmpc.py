@@ -111,7 +111,7 @@ from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX, ModelParams, casadi_step, step_np
 from mavguide.control.obstacles import activation, penalty
 from mavguide.control.plan import Layout, Plan
-from mavguide.control.reference import Reference, at_rate, contour_lag, tangent
+from mavguide.control.reference import Reference, at_rate, contour_lag, mean_speed_m_s, tangent
 from mavguide.control.runtime import RuntimeParams
 from mavguide.errors import ConfigError
 
@@ -175,7 +175,9 @@ class Nmpc:
         self.obstacles = tuple(obstacles[j] for j in self._kept)
         self.n_input_obstacles = len(obstacles)
         #: the values of the run-time parameters when ``solve`` is given none (the configured ones)
-        self.default_params = RuntimeParams.of(ctrl, obstacles, reference.cfg.speed)
+        self.default_params = RuntimeParams.of(
+            ctrl, obstacles, reference.cfg.speed,
+            path_speed_m_s=mean_speed_m_s(reference) if ctrl.rate_speed_m_s is not None else None)
         self.builds = 0  # solvers built (each CasADi build or fastrti step); a tuned value builds none
         self.mode: StabilityMode = ctrl.stability if stability is None else stability
         self.progress = reference.cfg.timing == "progress"

@@ -424,6 +424,17 @@ def build_reference(cfg: ReferenceConfig) -> Reference:
     return Reference(cfg)
 
 
+def mean_speed_m_s(ref: Reference) -> float:
+    """The mean path speed of a reference at its configured timing law (m/s): mean ‖η̇_r‖ (the
+    horizontal speed and the climb rate) over one period of a periodic path (circle, ellipse,
+    figure-8, helix: 2π / v_t), else over ``duration_s``, 2000 samples."""
+    cfg = ref.cfg
+    periodic = cfg.path in ("circle", "ellipse", "figure8", "helix")
+    ts = np.linspace(0.0, 2.0 * math.pi / cfg.speed if periodic else cfg.duration_s, 2001)[:-1]
+    x, _ = ref.sample(ts)
+    return float(np.mean(np.hypot(x[:, 4], x[:, 6])))
+
+
 def derivative_bounds(ref: Reference, duration_s: float) -> tuple[float, float]:
     """(η̄₁, η̄₂) = (max ‖η̇_r‖∞, max ‖η̈_r‖∞) over [0, duration_s], sampled every 20 ms.
 

@@ -24,7 +24,21 @@ from numpy.typing import NDArray
 
 from mavguide.config import Config, ControllerConfig, ObstacleConfig
 
-__all__ = ["RuntimeParams"]
+__all__ = ["RuntimeParams", "rate_weights"]
+
+
+def rate_weights(ctrl: ControllerConfig, path_speed_m_s: float | None) -> tuple[float, ...]:
+    """R_Δ (4) for a path of mean speed ``path_speed_m_s`` (m/s): ``controller.r_rate_diag`` with
+    its x, y weights times f = clip((rate_speed_m_s / v)^rate_speed_exponent, 1,
+    rate_speed_max_factor) — heavier on slow paths, where the tracking needs smaller input changes
+    and the telemetry noise would otherwise be most of them; as configured with
+    ``rate_speed_m_s`` unset, or without a finite positive speed."""
+    r = tuple(map(float, ctrl.r_rate_diag))
+    v_s = ctrl.rate_speed_m_s
+    if v_s is None or path_speed_m_s is None or not (math.isfinite(path_speed_m_s) and path_speed_m_s > 0.0):
+        return r
+    f = min(max((v_s / path_speed_m_s) ** ctrl.rate_speed_exponent, 1.0), ctrl.rate_speed_max_factor)
+    return (r[0] * f, r[1] * f, r[2], r[3])
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -53,18 +67,27 @@ class RuntimeParams:
     phase: float = 0.0
 
     @classmethod
-    def of(cls, ctrl: ControllerConfig, obstacles: Sequence[ObstacleConfig], speed: float) -> RuntimeParams:
-        """The configured values: ``ctrl``'s weights, the obstacles' λ and k, v_t = ``speed``, φ = 0."""
+    def of(cls, ctrl: ControllerConfig, obstacles: Sequence[ObstacleConfig], speed: float, *,
+           path_speed_m_s: float | None = None) -> RuntimeParams:
+        """The configured values: ``ctrl``'s weights (R_Δ scheduled on ``path_speed_m_s``, the
+        path's mean speed in m/s, by :func:`rate_weights`), the obstacles' λ and k, v_t = ``speed``,
+        φ = 0."""
         return cls(q_diag=tuple(map(float, ctrl.q_diag)), r_diag=tuple(map(float, ctrl.r_diag)),
-                   r_rate_diag=tuple(map(float, ctrl.r_rate_diag)),
+                   r_rate_diag=rate_weights(ctrl, path_speed_m_s),
                    obstacle_weight=tuple(float(ob.weight) for ob in obstacles),
                    obstacle_sharpness=tuple(float(ob.sharpness) for ob in obstacles),
                    speed=float(speed))
 
     @classmethod
     def from_config(cls, cfg: Config) -> RuntimeParams:
-        """The configured values of a whole configuration (obstacles: ``cfg.obstacles``)."""
-        return cls.of(cfg.controller, cfg.obstacles, cfg.reference.speed)
+        """The configured values of a whole configuration (obstacles: ``cfg.obstacles``; R_Δ
+        scheduled on the configured path's mean speed when ``controller.rate_speed_m_s`` is set)."""
+        v = None
+        if cfg.controller.rate_speed_m_s is not None:
+            from mavguide.control.reference import build_reference, mean_speed_m_s
+
+            v = mean_speed_m_s(build_reference(cfg.reference))
+        return cls.of(cfg.controller, cfg.obstacles, cfg.reference.speed, path_speed_m_s=v)
 
     def theta(self, t_s: float) -> float:
         """θ(t) = v_t·t + φ at reference time ``t_s`` (s)."""

@@ -197,3 +197,29 @@ def test_loop_applies_a_change_from_the_next_tick_without_a_rebuild() -> None:
     assert np.all(steps <= v_max * 0.1 * 1.05)
     with pytest.raises(ValueError, match="obstacle"):
         b.loop.set_params(dataclasses.replace(new, obstacle_weight=(1.0,), obstacle_sharpness=(1.0,)), b.t)
+
+
+def test_rate_weights_scheduled_on_the_path_speed() -> None:
+    """controller.rate_speed_m_s: R_Δ's x, y weights times (v_s / v)^p, clipped to [1, max], v the
+    configured path's mean speed; the loop's job, the worker's guidance and the NMPC's defaults all
+    carry the scheduled weights, and unset it is r_rate_diag as configured."""
+    def cfg(speed: float, **ctrl: Any) -> Config:
+        return from_dict({"reference": {"path": "circle", "center_m": [0.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
+                                        "speed": speed},
+                          "controller": {"r_rate_diag": [50.0, 50.0, 500.0, 500.0], **ctrl}})
+
+    sched = {"rate_speed_m_s": 0.6, "rate_speed_exponent": 1.0, "rate_speed_max_factor": 2.5}
+    slow, mid, fast = cfg(0.2, **sched), cfg(0.4, **sched), cfg(0.8, **sched)
+    # 0.2 m/s: 3x, capped at 2.5x; 0.4 m/s: 0.6 / 0.4
+    assert RuntimeParams.from_config(slow).r_rate_diag == pytest.approx((125.0, 125.0, 500.0, 500.0))
+    assert RuntimeParams.from_config(mid).r_rate_diag == pytest.approx((75.0, 75.0, 500.0, 500.0))
+    assert RuntimeParams.from_config(fast).r_rate_diag == (50.0, 50.0, 500.0, 500.0)  # faster: as configured
+    assert RuntimeParams.from_config(cfg(0.2)).r_rate_diag == (50.0, 50.0, 500.0, 500.0)  # unset
+    g = Guidance(mid)
+    assert g.default_params == RuntimeParams.from_config(mid)
+    assert g.nmpc is not None
+    assert g.nmpc.default_params.r_rate_diag == pytest.approx((75.0, 75.0, 500.0, 500.0))
+    b = Bench(config(reference={"speed": 0.2}, controller={"r_rate_diag": [50.0, 50.0, 500.0, 500.0],
+                                                          **sched}))
+    assert b.loop.params.r_rate_diag[0] > 50.0
+    assert b.loop.params == RuntimeParams.from_config(b.cfg)
