@@ -208,6 +208,12 @@ class ControllerConfig:
         "(longer than the flight: it waits for good). Where the path ahead enters an r_s it always waits",
         ge=0.0, le=1e4,
     )
+    progress_boost: float = _r(
+        2.0, "reference.timing = progress: the largest dθ/dt as a multiple of the path's speed while the "
+        "obstacle penalty acts at the vehicle and the path ahead is clear (the vehicle passes an obstacle "
+        "it is pushed off the path by faster instead of dwelling beside it; 1 = off, max_speed alone)",
+        ge=1.0, le=10.0,
+    )
     hold_lookahead_m: float = _r(
         1.0, "reference.timing = progress: how far along the path ahead of θ (m) an entry into an r_s "
         "counts as a blocked path (the reference waits, no patience)", gt=0.0, le=100.0,

@@ -313,7 +313,10 @@ def generate_source(nmpc: Nmpc, extras: Callable[[Any], Any] | None = None
     defines = {
         "FR_NX": nx, "FR_NU": nu,
         "FR_ULO": "{" + ", ".join(map(repr, lo)) + "}", "FR_UHI": "{" + ", ".join(map(repr, hi)) + "}",
-        "FR_NP": nmpc.n_params, "FR_NS": ns, "FR_HAS_ROW": n_row, "FR_SLACK_AT": lay.slack_at,
+        "FR_NP": nmpc.n_params,
+        # progress: the rate's box top is p's last entry, s_cap (clamped to the compiled top)
+        "FR_CAP_AT": nmpc.n_params - 1 if getattr(nmpc, "progress", False) else -1,
+        "FR_NS": ns, "FR_HAS_ROW": n_row, "FR_SLACK_AT": lay.slack_at,
         "FR_DT": repr(float(dt)), "FR_EPS": repr(EPS_HESS),
         "FR_SLACKW": repr(float(ctrl.slack_weight)), "FR_MAXIT": ctrl.fastrti_max_iter,
         "FR_NOUT": 1 + ex_expr.shape[0], "FR_PROJECT": int(mode == "discrete"),

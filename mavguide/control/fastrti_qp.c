@@ -30,9 +30,11 @@
 #define NROW (NUS + 2)
 #define NL (O_ROW + NROW)
 
-/* the input box, per input: ±u_max, and [0, s_max] for the progress rate */
+/* the input box, per input: ±u_max, and [0, s_cap] for the progress rate: its top is the
+ * parameter vector's entry FR_CAP_AT (the run-time cap, set at the start of every solve; per
+ * thread), or the compiled FR_UHI without one (FR_CAP_AT < 0) */
 static const double ULO[NUS] = FR_ULO;
-static const double UHI[NUS] = FR_UHI;
+static _Thread_local double UHI[NUS] = FR_UHI;
 
 static int x_at(int i) { /* layout of w: nmpc.Layout */
     return i == 0 ? 0 : NXS + NUS + FR_NS + (i - 1) * (NXS + NUS); }
@@ -521,6 +523,13 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
     memcpy(w0, x0, NXS * sizeof(double)); /* (8c): x̂₀ pinned */
     for (int k = 0; k < NXS + FR_NP + NW_ + 1; ++k)
         if (!isfinite(in[k])) { info[0] = 3; return 3; }
+#if FR_CAP_AT >= 0
+    {
+        static const double top[NUS] = FR_UHI;
+        double cap = p[FR_CAP_AT];
+        UHI[NUS - 1] = cap < top[NUS - 1] ? (cap > 0.0 ? cap : 0.0) : top[NUS - 1];
+    }
+#endif
     if (shift < 0 || shift >= n) {
         for (int k = 0; k < n * NUS + 1; ++k) ws[k] = 0;
     } else if (shift > 0) {

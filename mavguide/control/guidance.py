@@ -17,7 +17,9 @@ command meets it.  While the rate does not change (the vehicle not held back: ŝ
 s_max), consecutive ticks measure V against one reference and V decreases as under the clock.
 The patience floor (``rate_min``, :class:`~mavguide.control.progress.Patience`) only moves the
 rate the plan picks; the reference is the same S(θ(τ)) advancing at it, so the statements hold
-unchanged with it on (tests/unit/test_progress_patience.py).
+unchanged with it on (tests/unit/test_progress_patience.py).  So does the obstacle boost
+(:meth:`Guidance.rate_cap`, ``controller.progress_boost``): it only raises the box top of the rate
+the plan picks (tests/unit/test_progress_boost.py).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from mavguide.control import backstepping as bs
 from mavguide.control.model import NU, NX
 from mavguide.control.nmpc import Nmpc, Plan
 from mavguide.control.obstacles import activation, clearance
-from mavguide.control.progress import Hold
+from mavguide.control.progress import NEAR_SIGMA, Hold
 from mavguide.control.reference import Reference, contour_lag, mean_speed_m_s, validate_config
 from mavguide.control.runtime import RuntimeParams
 
@@ -235,14 +237,17 @@ class Guidance:
             obstacles = tuple(dataclasses.replace(ob, center_m=(float(c[0]), float(c[1]), float(c[2])))
                               for ob, c in zip(self.cfg.obstacles, cen, strict=True))
         hold = None
+        rate_cap = None
         if self.progress:
             hold = self.hold(xm, t_s, obstacles if self.obstacle_penalty else (), rp)
             if hold.blocked:
                 rate_min = 0.0
+            rate_cap = self.rate_cap(hold, rate_prev, rate_min)
         t0 = self._clock() if self._clock else 0.0
         plan = self.nmpc.solve(xm, t_s, horizon=n, previous=previous, u_prev=u_prev, params=nmpc_params,
                                rate_prev=rate_prev if self.progress else None,
-                               rate_min=rate_min if self.progress else 0.0, obstacle_centers_m=centers)
+                               rate_min=rate_min if self.progress else 0.0, rate_cap=rate_cap,
+                               obstacle_centers_m=centers)
         t_p = self._clock() - t0 if self._clock else plan.solve_s
         if not plan.success:
             return self.fallback(xm, t_s, status=plan.status,
@@ -253,6 +258,24 @@ class Guidance:
         return StepResult(u, plan, self._diag(xm, u, plan.xr0, plan.acc0, t_s, plan.status, False, n,
                                               plan.iterations, t_p, plan.slack, "", plan=plan, params=rp,
                                               rate=rate, obstacles=obstacles), rate, hold)
+
+    def rate_cap(self, hold: Hold, rate_prev: float, rate_min: float = 0.0) -> float:
+        """The cap s_cap on the NMPC's rate this tick (progress timing): ``controller.progress_boost``
+        while the obstacle penalty acts at the vehicle (σ ≥ :data:`NEAR_SIGMA`), the path ahead is
+        clear and the patience floor is off; else s_max — reached from a boosted rate no faster than
+        the progress reward speeds the reference up (q_v/(2q_Δ) m/s per tick), so the reference's
+        speed is not cut in one step."""
+        c = self.cfg.controller
+        boost = c.progress_boost
+        if boost <= self.rate_max:
+            return self.rate_max
+        if not hold.blocked and hold.sigma >= NEAR_SIGMA and rate_min <= 0.0:
+            return boost
+        if c.progress_rate_weight <= 0.0:
+            return self.rate_max
+        slew = c.progress_weight / (2.0 * c.progress_rate_weight * self.reference.cfg.speed)
+        prev = rate_prev if math.isfinite(rate_prev) else 0.0
+        return min(max(prev - slew, self.rate_max), boost)
 
     def path_blocked(self, t_s: float, obstacles: Sequence[ObstacleConfig], *, samples: int = 41,
                      timing: tuple[float, float] | None = None) -> bool:

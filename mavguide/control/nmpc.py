@@ -42,8 +42,15 @@ Next to an obstacle (7e) binds at every tick and makes û₀ chatter; neither kn
 Progress timing (``reference.timing = "progress"``, contouring control after Liniger et al.'s
 MPCC, ``alexliniger/MPCC``: progress an integrator state driven by a bounded virtual input, a
 large lag weight, a reward on progress).  The state gains the reference time τ (θ = v_t·τ + φ) and
-the input its rate s = dτ/dt = v_θ/v_t ∈ [0, s_max = max_speed/speed]: τ̂_{i+1} = τ̂_i + δ·ŝ_i,
-τ̂₀ = τ(t_k) pinned like x̂₀.  The stage cost replaces ‖x̃‖²_Q by
+the input its rate s = dτ/dt = v_θ/v_t ∈ [0, s_cap]: τ̂_{i+1} = τ̂_i + δ·ŝ_i,
+τ̂₀ = τ(t_k) pinned like x̂₀.  The box's top s_cap is a run-time parameter (the parameter vector's
+last entry, clamped to [s_max, s_boost]): s_max = max_speed/speed, or up to s_boost =
+``progress_boost`` on the ticks :meth:`Guidance.rate_cap <mavguide.control.guidance.Guidance.rate_cap>`
+boosts (the obstacle penalty acting at the vehicle beside a clear path: a vehicle pushed off the
+path passes the obstacle faster instead of dwelling beside it, which a time-averaged contouring
+error pays for).  A box and not a one-sided cost: one real-time iteration linearises a cost
+max(ŝ − s_cap, 0)² where it is flat, and the linear reward then put the rate at the top each other
+tick (input TV ×4 measured).  The stage cost replaces ‖x̃‖²_Q by
 
     ‖e_c‖²_{Q_xyz} + Q_t·e_l² + q_l·softplus(−e_l − d)² + Q_ψ·ψ̃² + ‖v̂_b − ŝ_i·v_br(τ̂_i)‖²_{Q_v}
       − q_v·ŝ_i·‖ṗ_r(τ̂_i)‖
@@ -71,8 +78,8 @@ defined against the reference at the current τ advancing at the plan's first ra
 sat h(x) meets the bound and the projection of :meth:`Nmpc.solve` keeps ŝ₀ and moves only û₀
 (with the floor on as well: it moves ŝ₀, not what the row is defined against).
 ``stability = "paper"`` is not offered with progress ((7e) is linear in û₀ only for a clock).
-q_l, q_v, q_Δ and s_max are built into the problem (not run-time parameters); s₋₁ and s_min are
-the parameter vector's last two entries.
+q_l, q_v, q_Δ and the box's largest top max(s_max, s_boost) are built into the problem (not
+run-time parameters); s₋₁, s_min and s_cap are the parameter vector's last three entries.
 
 Failure detection (whole plan): finiteness and the input box at every stage; ``sqp``/``ipopt``
 CasADi's return status; ``rti`` the QP's own linearised constraints at its solution (every
@@ -186,7 +193,10 @@ class Nmpc:
                               "((7e) is linear in û₀ only for a clock reference); allowed: 'discrete', 'off'")
         self.nx = NX + int(self.progress)  # + the reference time τ
         self.nu = NU + int(self.progress)  # + its rate dτ/dt
-        self.rate_max = reference.cfg.rate_max
+        #: the rate's box top: s_max, or the obstacle boost when larger (the run-time cap s_cap, the
+        #: parameter vector's last entry, holds the rate at s_max but while the boost acts)
+        self.rate_cap = reference.cfg.rate_max
+        self.rate_max = max(self.rate_cap, ctrl.progress_boost) if self.progress else self.rate_cap
         self.stability = self.mode == "paper"  # the (7e) row and its slack
         self._alpha = (ctrl.alpha1, ctrl.alpha2)
         self._step = casadi_step(model, ctrl.dt_s, ctrl.integrator)
@@ -199,8 +209,9 @@ class Nmpc:
     def n_params(self) -> int:
         """Length of the parameter vector [t_k, û₋₁ (4), obstacle centres (3 each), then the
         run-time parameters Q (8), R (4), R_Δ (4), λ (1 each), k (1 each), v_t, φ] (+ s₋₁, the
-        last rate flown, and s_min, the patience floor, under progress timing)."""
-        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2 + 2 * int(self.progress)
+        last rate flown, s_min, the patience floor, and s_cap, the rate's box top, under progress
+        timing)."""
+        return 5 + 3 * len(self.obstacles) + 16 + 2 * len(self.obstacles) + 2 + 3 * int(self.progress)
 
     def _tail_at(self) -> int:
         """Index of Q's first entry in the parameter vector (the run-time parameters follow)."""
@@ -222,11 +233,12 @@ class Nmpc:
         return self.reference.expr(t, timing=self._timing(p))
 
     def param_vector(self, t_s: float, u_prev: ArrayLike, centers: ArrayLike,
-                     params: RuntimeParams, rate_prev: float = 0.0, rate_min: float = 0.0
-                     ) -> NDArray[np.float64]:
+                     params: RuntimeParams, rate_prev: float = 0.0, rate_min: float = 0.0,
+                     rate_cap: float | None = None) -> NDArray[np.float64]:
         """p for :meth:`solve`: ``params`` given for the obstacle sequence the NMPC was built with
         (its λ = 0 ones are dropped here as in the problem); ``rate_prev`` s₋₁ and ``rate_min``
-        s_min, the patience floor (progress timing)."""
+        s_min, the patience floor, ``rate_cap`` s_cap, the rate's box top (default s_max; progress
+        timing)."""
         if len(params.obstacle_weight) != self.n_input_obstacles:
             raise ValueError(f"run-time parameters for {len(params.obstacle_weight)} obstacles, the "
                              f"problem was built with {self.n_input_obstacles}")
@@ -234,7 +246,8 @@ class Nmpc:
         parts: list[NDArray[np.float64]] = [np.array([t_s], float), np.asarray(u_prev, float).reshape(NU),
                                             np.asarray(centers, float).reshape(-1), tail]
         if self.progress:
-            parts.append(np.array([float(rate_prev), float(rate_min)]))
+            cap = self.rate_cap if rate_cap is None else float(rate_cap)
+            parts.append(np.array([float(rate_prev), float(rate_min), cap]))
         return np.concatenate(parts)
 
     def _f_full(self, x: Any, u: Any) -> Any:
@@ -296,7 +309,7 @@ class Nmpc:
                 barrier = sq_lag * SOFTPLUS_M * ca.log(1.0 + ca.exp(behind / SOFTPLUS_M))
                 # with the patience floor on the reference moves on as a clock's would, and the
                 # vehicle follows it with the clock's along-track stiffness (Q_t above), not q_l's
-                res.append(ca.if_else(p[self.n_params - 1] > 0.0, 0.0, barrier))
+                res.append(ca.if_else(p[self.n_params - 2] > 0.0, 0.0, barrier))
                 res.append(sq_q[3] * ca.atan2(ca.sin(xi[3] - xr[3]), ca.cos(xi[3] - xr[3])))
                 if ui is not None:
                     res.append(sq_q[4:8] * (xi[4:8] - ui[NU] * xr[4:8]))
@@ -304,9 +317,9 @@ class Nmpc:
                     path_speed = ca.sqrt(xr[4] ** 2 + xr[6] ** 2)  # ‖ṗ_r‖ at rate 1 (m/s)
                     lin_terms.append(-q_v * dt * ui[NU] * path_speed)
                     if i == 0 and sq_prate > 0.0:  # the change of the reference's path speed (m/s)
-                        res.append(sq_prate * (ui[NU] - p[self.n_params - 2]) * path_speed)
+                        res.append(sq_prate * (ui[NU] - p[self.n_params - 3]) * path_speed)
                     # the patience floor s_min (0: none, the residual and its Jacobian exactly 0)
-                    s_min = p[self.n_params - 1]
+                    s_min = p[self.n_params - 2]
                     below = sq_floor * ca.fmax(s_min - ui[NU], 0.0) * path_speed
                     res.append(ca.if_else(s_min > 0.0, below, 0.0))
             else:
@@ -468,7 +481,7 @@ class Nmpc:
             k = lay.u_at(i)
             lbx[k: k + NU] = -um
             ubx[k: k + NU] = um
-            if self.progress:  # the rate dτ/dt ∈ [0, s_max]
+            if self.progress:  # the rate dτ/dt ∈ [0, max(s_max, s_boost)] (s_cap: a run-time top)
                 lbx[k + NU] = 0.0
                 ubx[k + NU] = self.rate_max
         if self.stability:
@@ -488,9 +501,13 @@ class Nmpc:
             w0_in, lam_in = inp[nx + self.n_params: nx + self.n_params + nw], inp[-1]
             lam0 = ca.MX.zeros(ng_total) if self.mode == "off" else ca.vertcat(
                 ca.MX.zeros(nx), lam_in, ca.MX.zeros(ng_total - nx - 1))
+            ub = ca.vertcat(x0_in, ca.DM(ubx[nx:]))
+            if self.progress:  # the rate's box top: the run-time cap s_cap (p's last entry)
+                mask = np.zeros(nw)
+                mask[[lay.u_at(i) + NU for i in range(n)]] = 1.0
+                ub = ub + ca.DM(mask) * (p_in[self.n_params - 1] - self.rate_max)
             sol = solver(x0=w0_in, p=p_in, lbx=ca.vertcat(x0_in, ca.DM(lbx[nx:])),
-                         ubx=ca.vertcat(x0_in, ca.DM(ubx[nx:])), lbg=ca.DM(lbg), ubg=ca.DM(ubg),
-                         lam_g0=lam0)
+                         ubx=ub, lbg=ca.DM(lbg), ubg=ca.DM(ubg), lam_g0=lam0)
             lam_out = sol["lam_g"][nx] if self.mode != "off" else ca.MX(0.0)
             k0 = lay.u_at(0)
             xr0, acc0, xr1, acc1 = self._ref_pair(x0_in, sol["x"][k0: k0 + nu], p_in)
@@ -596,6 +613,7 @@ class Nmpc:
         params: RuntimeParams | None = None,
         rate_prev: float | None = None,
         rate_min: float = 0.0,
+        rate_cap: float | None = None,
     ) -> Plan:
         """Solve (8) from the measured state ``x0`` (8,) at reference time ``t_s`` (s).
 
@@ -606,7 +624,8 @@ class Nmpc:
         flown last (default: the previous plan's first, else 0: the reference at rest); the plan's
         ``rate[0]`` is the one to fly now.  ``rate_min``: the patience floor s_min ∈ [0, s_max]
         (:class:`~mavguide.control.progress.Patience`; 0: none), a stiff one-sided cost on every
-        stage's rate below it.
+        stage's rate below it.  ``rate_cap``: the rate's box top s_cap on every stage, clamped to
+        [s_max, max(s_max, progress_boost)] (default s_max).
 
         Never raises for numerical trouble: a failed or non-finite solve comes back with
         ``success = False`` and the caller falls back to h(x).
@@ -623,10 +642,15 @@ class Nmpc:
             rate_prev = previous.rate0 if previous is not None and previous.success else 0.0
         rp = self.default_params if params is None else params
         floor = min(max(float(rate_min), 0.0), self.rate_max) if math.isfinite(rate_min) else 0.0
-        p = self.param_vector(t_s, u_prev, centers, rp, float(rate_prev), floor)
+        cap = self.rate_cap if rate_cap is None or not math.isfinite(rate_cap) else min(
+            max(float(rate_cap), self.rate_cap), self.rate_max)
+        p = self.param_vector(t_s, u_prev, centers, rp, float(rate_prev), floor, cap)
         timing = rp.timing()
         xfull = np.append(xm, t_s) if self.progress else xm
         w0 = self.initial_guess(xfull, t_s, n, previous, timing, float(rate_prev))
+        if self.progress and cap < self.rate_max:  # the warm start inside this tick's box
+            k_rate = [b.layout.u_at(i) + NU for i in range(n)]
+            w0[k_rate] = np.minimum(w0[k_rate], cap)
         # the certificate row's multiplier of the last tick weights its curvature in this QP's
         # Hessian (λ ≥ 0 keeps the Hessian positive semi-definite; a failed tick restarts from 0)
         lam_prev = max(previous.multiplier, 0.0) if previous is not None and previous.success else 0.0
@@ -655,6 +679,8 @@ class Nmpc:
                 lbx, ubx = b.lbx.copy(), b.ubx.copy()
                 lbx[0:nx] = xfull
                 ubx[0:nx] = xfull
+                if self.progress:  # the rate's box top: the cap s_cap
+                    ubx[[b.layout.u_at(i) + NU for i in range(n)]] = cap
                 assert b.solver is not None
                 extra: dict[str, Any] = {}
                 if self.ctrl.solver == "sqp" and self.mode != "off":
