@@ -244,7 +244,8 @@ def ground_velocity_ned(v: VehicleView, x: NDArray[np.float64]) -> NDArray[np.fl
     An autopilot reports its estimator's velocity, and the estimator's velocity state is the
     velocity over ground: PX4 EKF2's NED velocity -> ``vehicle_local_position`` vx/vy/vz ->
     ``src/modules/mavlink/streams/LOCAL_POSITION_NED.hpp`` ``MavlinkStreamLocalPositionNED::send``
-    (``msg.vx = lpos.vx``; GLOBAL_POSITION_INT and ODOMETRY read the same topic); ArduPilot
+    (``msg.vx = lpos.vx``; GLOBAL_POSITION_INT reads the same topic, ODOMETRY EKF2's
+    ``vehicle_odometry``, the same NED velocity); ArduPilot
     ``libraries/GCS_MAVLink/GCS_Common.cpp`` ``GCS_MAVLINK::send_local_position``
     (``AP::ahrs().get_velocity_NED``, the EKF's NED velocity).  GPS_RAW_INT's speed and course are
     over ground by definition."""
@@ -332,9 +333,9 @@ def _ekf_status_report(v: VehicleView, now: float, x: NDArray[np.float64]) -> Ms
 
 def _odometry(v: VehicleView, now: float, x: NDArray[np.float64]) -> Msg:
     """PX4 ``streams/ODOMETRY.hpp``: pose in MAV_FRAME_LOCAL_NED, velocity in the body frame
-    (child MAV_FRAME_BODY_FRD: the velocity over ground rotated into the body,
-    ``q.rotateVectorInverse`` of ``vehicle_local_position`` vx/vy/vz), ``reset_counter`` = the
-    local position's reset count."""
+    (child MAV_FRAME_BODY_FRD: ``vehicle_odometry``'s NED velocity over ground rotated into the
+    body, ``MavlinkStreamOdometry::send``: ``R_body_to_local.transpose()`` of vx/vy/vz),
+    ``reset_counter`` = the local position's reset count."""
     kin = state_to_mavlink(x)
     half = 0.5 * kin.yaw_ned_rad
     q = [math.cos(half), 0.0, 0.0, math.sin(half)]  # roll = pitch = 0
