@@ -151,6 +151,34 @@ def test_kalman_filter_ignores_bad_samples_and_restarts_on_a_jump() -> None:
     np.testing.assert_array_equal(out, jumped)
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_restart_keeps_the_wind_and_takes_it_out_of_the_measured_velocity(compiled: bool) -> None:
+    """A jump restarts the filter at the sample; w (the wind estimate) is kept, and since the
+    measured velocity is over ground (v + Rᵀ(ψ)·w) the restarted v is the measured velocity minus
+    Rᵀ(ψ)·w at the sample's ψ: the filter's own prediction of the next velocity over ground is
+    the measured one (the C path hands the reset to the same code)."""
+    kf = StateEstimator(MODEL, CFG, compiled=compiled)
+    hist = CommandHistory()
+    x = np.array([1.0, 2.0, 1.0, 0.7, 0.3, -0.1, 0.05, 0.0])
+    kf.update(x, 0.0, hist)
+    assert kf._est is not None
+    wind = np.array([0.25, -0.15, 0.04])
+    kf._est.x[12:15] = wind  # in place: the C's buffer too
+    jumped = x.copy()
+    jumped[0] += 3.0
+    jumped[3] = -2.0
+    out = kf.update(jumped, 0.02, hist)
+    assert kf.resets == 1
+    np.testing.assert_array_equal(kf.drift_m_s, wind)
+    c, s = math.cos(-2.0), math.sin(-2.0)
+    rtw = np.array([c * wind[0] + s * wind[1], -s * wind[0] + c * wind[1], wind[2]])
+    np.testing.assert_allclose(out[4:7], jumped[4:7] - rtw, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(out[[0, 1, 2, 3, 7]], jumped[[0, 1, 2, 3, 7]])
+    plain = StateEstimator(MODEL, dataclasses.replace(CFG, disturbance=False), compiled=compiled)
+    plain.update(x, 0.0, hist)
+    np.testing.assert_array_equal(plain.update(jumped, 0.02, hist), jumped)  # no w: the sample as is
+
+
 def test_yaw_innovation_is_wrapped() -> None:
     """A yaw measured as −π + ε after an estimate at π − ε is a 2ε change, not a 2π jump."""
     kf = StateEstimator(MODEL, CFG)
