@@ -97,7 +97,9 @@ def check_report(path: str | Path) -> str:
         ramp = c.progress_weight / (2.0 * c.progress_rate_weight) if c.progress_rate_weight else math.inf
         lines.append(
             f"timing: progress — θ a state of the NMPC, dθ/dt = v_θ ∈ [0, {v_max:g}] chosen each tick "
-            f"(s_max = {r.rate_max:g} × v_t); lag weight {c.lag_weight:g} once the reference is "
+            f"(s_max = {r.rate_max:g} × v_t; up to {max(r.rate_max, c.progress_boost):g} × v_t while the "
+            f"obstacle penalty acts at the vehicle beside a clear path, controller.progress_boost); "
+            f"lag weight {c.lag_weight:g} once the reference is "
             f"{c.lag_deadband_m:g} m ahead (within it, and across the path: q_diag's x, y, z), "
             f"reward {c.progress_weight:g} per metre of path, path-speed change weight "
             f"{c.progress_rate_weight:g} (the reference speeds up by ≈ {ramp:.3g} m/s per tick); "
@@ -107,8 +109,9 @@ def check_report(path: str | Path) -> str:
     else:
         lines.append("timing: clock — θ = v_t·t (the paper's)")
     eta1, eta2 = derivative_bounds(ref, r.duration_s)
-    if progress:  # η̇_r scales with the rate, η̈_r with its square: the bounds at s_max
-        eta1, eta2 = eta1 * r.rate_max, eta2 * r.rate_max ** 2
+    if progress:  # η̇_r scales with the rate, η̈_r with its square: the bounds at the box's top
+        top = max(r.rate_max, c.progress_boost) if cfg.obstacles else r.rate_max
+        eta1, eta2 = eta1 * top, eta2 * top ** 2
     x0 = np.asarray(cfg.truth.initial_state, dtype=float)
     offset = np.zeros(3)
     where = "truth.initial_state"

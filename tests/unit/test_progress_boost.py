@@ -152,3 +152,21 @@ def test_beside_an_obstacle_the_boost_passes_it_closer_to_the_path_than_the_cloc
             assert np.max(tr.rate) <= boost + 1e-6
     assert rmse[("progress", 1.0)] > rmse[("clock", 1.0)]
     assert rmse[("progress", 2.0)] < rmse[("clock", 1.0)]
+
+
+def test_check_reports_the_boost_and_bounds_the_reference_at_the_box_top(tmp_path: object) -> None:
+    """`mavguide check`: with an obstacle the reference's derivative bounds are those at the boosted
+    rate (η̇_r scales with the rate), without one at s_max (the boost never acts there)."""
+    import re
+    from pathlib import Path
+
+    from mavguide.app.check import check_report
+
+    base = '[reference]\ntiming = "progress"\nspeed = 0.2\nduration_s = 10.0\n'
+    free, near = Path(str(tmp_path)) / "free.toml", Path(str(tmp_path)) / "near.toml"
+    free.write_text(base)
+    near.write_text(base + '[[obstacles]]\nshape = "sphere"\ncenter_m = [5.0, 5.0, 5.0]\n')
+    texts = {k: check_report(p) for k, p in (("free", free), ("near", near))}
+    assert "up to 2 × v_t while the obstacle penalty acts" in texts["near"]
+    eta = {k: float(re.search(r"η̄₁ = ([0-9.e+-]+)", t).group(1)) for k, t in texts.items()}  # type: ignore[union-attr]
+    assert eta["near"] == pytest.approx(2.0 * eta["free"], rel=1e-3)
