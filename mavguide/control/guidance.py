@@ -153,6 +153,14 @@ class Guidance:
         self.progress = cfg.reference.timing == "progress"
         self.rate_max = cfg.reference.rate_max
 
+    @property
+    def rate_top(self) -> float:
+        """The largest rate a step may fly: s_max, or the obstacle boost when larger and the NMPC
+        has an obstacle it can act beside (LBSC, or no obstacle: s_max)."""
+        if self.nmpc is None or not self.nmpc.obstacles:
+            return self.rate_max
+        return max(self.rate_max, self.cfg.controller.progress_boost)
+
     def _params(self, params: RuntimeParams | None) -> RuntimeParams:
         rp = self.default_params if params is None else params
         if len(rp.obstacle_weight) != len(self.cfg.obstacles):
@@ -168,14 +176,15 @@ class Guidance:
         certificate's σ); default the configured ones.
 
         Progress timing: against the reference at τ = ``t_s`` advancing at ``rate`` (clamped to
-        [0, s_max]; the caller passes the last rate flown, so a late solve keeps the progress
-        going as it was and a waiting reference keeps waiting); the result carries that rate.
+        [0, max(s_max, progress_boost)]; the caller passes the last rate flown, so a late solve
+        keeps the progress going as it was, boosted or not, and a waiting reference keeps waiting);
+        the result carries that rate.
         Under the clock ``rate`` is ignored (1)."""
         rp = self._params(params)
         xm = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(xm)):
             return self._invalid(t_s)
-        rate = min(max(float(rate), 0.0), self.rate_max) if self.progress else 1.0
+        rate = min(max(float(rate), 0.0), self.rate_top) if self.progress else 1.0
         if not math.isfinite(rate):
             rate = 0.0
         xr, acc = self.reference.at_rate(t_s, rate, timing=rp.timing())

@@ -89,7 +89,9 @@ def test_the_compiled_step_plans_as_rti_with_the_cap() -> None:
 
 
 def test_the_boost_acts_only_beside_an_obstacle_with_the_path_ahead_clear() -> None:
-    cfg = from_dict({"reference": {**CIRCLE, "speed": 0.2}, "controller": {"progress_boost": 2.0}})
+    sphere = [{"shape": "sphere", "center_m": [5.0, 5.0, 5.0]}]
+    cfg = from_dict({"reference": {**CIRCLE, "speed": 0.2}, "controller": {"progress_boost": 2.0},
+                     "obstacles": sphere})
     g = Guidance(cfg)
     near, far = Hold(lag_m=0.0, blocked=False, sigma=0.2), Hold(lag_m=0.0, blocked=False, sigma=0.0)
     assert g.rate_cap(near, 1.0) == 2.0
@@ -101,10 +103,18 @@ def test_the_boost_acts_only_beside_an_obstacle_with_the_path_ahead_clear() -> N
     slew = c.progress_weight / (2.0 * c.progress_rate_weight * 0.2)
     assert g.rate_cap(far, 2.0) == pytest.approx(2.0 - slew)
     assert g.rate_cap(far, 1.05) == 1.0
-    off = Guidance(from_dict({"reference": {**CIRCLE, "speed": 0.2}, "controller": {"progress_boost": 1.0}}))
+    off = Guidance(from_dict({"reference": {**CIRCLE, "speed": 0.2}, "controller": {"progress_boost": 1.0},
+                              "obstacles": sphere}))
     assert off.rate_cap(near, 1.0) == 1.0
+    # a late or failed solve flies h(x) at the last rate flown: a boosted one stays boosted
+    x = g.reference.at(3.0)[0]
+    assert g.fallback(x, 3.0, rate=1.8).rate == pytest.approx(1.8)
+    assert g.fallback(x, 3.0, rate=5.0).rate == pytest.approx(2.0)
+    assert off.fallback(x, 3.0, rate=1.8).rate == pytest.approx(1.0)
+    free = Guidance(from_dict({"reference": {**CIRCLE, "speed": 0.2}}))  # no obstacle: nothing to boost
+    assert free.fallback(x, 3.0, rate=1.8).rate == pytest.approx(1.0)
     # with max_speed at the boost or above there is nothing to boost: the cap is s_max
-    fast = Guidance(from_dict({"reference": {**CIRCLE, "speed": 0.2, "max_speed": 0.4}}))
+    fast = Guidance(from_dict({"reference": {**CIRCLE, "speed": 0.2, "max_speed": 0.4}, "obstacles": sphere}))
     assert fast.rate_cap(near, 1.0) == 2.0
     assert fast.rate_cap(far, 2.0) == 2.0
 
