@@ -135,12 +135,12 @@ class ControllerConfig:
         ge=0.0, le=1e7,
     )
     rate_speed_m_s: float | None = _r(
-        None, "R_Δ scheduled on the path's speed: below this mean path speed (m/s) the x, y weights of "
-        "r_rate_diag grow as (rate_speed_m_s / v)^rate_speed_exponent, at most rate_speed_max_factor "
-        "times (v: the configured path's mean speed over a period or its duration); unset: as "
-        "configured", gt=0.0, le=100.0,
+        None, "R_Δ scheduled on the path's speed v (the configured path's mean speed over a period or "
+        "its duration, m/s): the x, y weights of r_rate_diag times (rate_speed_m_s / v)^rate_speed_exponent, "
+        "clipped to 1 .. rate_speed_max_factor (exponent > 0: heavier below this speed; < 0: heavier "
+        "above it); unset: as configured", gt=0.0, le=100.0,
     )
-    rate_speed_exponent: float = _r(1.0, "the exponent of that schedule", gt=0.0, le=4.0)
+    rate_speed_exponent: float = _r(1.0, "the exponent of that schedule", ge=-4.0, le=4.0)
     rate_speed_max_factor: float = _r(10.0, "the largest factor of that schedule", ge=1.0, le=1e3)
     alpha1: float = _r(0.45, "backstepping gain α₁", gt=0.0, le=100.0)
     alpha2: float = _r(1.0, "backstepping gain α₂", gt=0.0, le=100.0)

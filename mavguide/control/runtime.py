@@ -30,9 +30,9 @@ __all__ = ["RuntimeParams", "rate_weights"]
 def rate_weights(ctrl: ControllerConfig, path_speed_m_s: float | None) -> tuple[float, ...]:
     """R_Δ (4) for a path of mean speed ``path_speed_m_s`` (m/s): ``controller.r_rate_diag`` with
     its x, y weights times f = clip((rate_speed_m_s / v)^rate_speed_exponent, 1,
-    rate_speed_max_factor) — heavier on slow paths, where the tracking needs smaller input changes
-    and the telemetry noise would otherwise be most of them; as configured with
-    ``rate_speed_m_s`` unset, or without a finite positive speed."""
+    rate_speed_max_factor): a positive exponent makes slow paths heavier, a negative one fast
+    paths (with the link's latency the faster path's commands carry more of the prediction's
+    error); as configured with ``rate_speed_m_s`` unset, or without a finite positive speed."""
     r = tuple(map(float, ctrl.r_rate_diag))
     v_s = ctrl.rate_speed_m_s
     if v_s is None or path_speed_m_s is None or not (math.isfinite(path_speed_m_s) and path_speed_m_s > 0.0):

@@ -215,6 +215,9 @@ def test_rate_weights_scheduled_on_the_path_speed() -> None:
     assert RuntimeParams.from_config(mid).r_rate_diag == pytest.approx((75.0, 75.0, 500.0, 500.0))
     assert RuntimeParams.from_config(fast).r_rate_diag == (50.0, 50.0, 500.0, 500.0)  # faster: as configured
     assert RuntimeParams.from_config(cfg(0.2)).r_rate_diag == (50.0, 50.0, 500.0, 500.0)  # unset
+    up = {**sched, "rate_speed_m_s": 0.4, "rate_speed_exponent": -1.0}  # heavier above 0.4 m/s
+    assert RuntimeParams.from_config(cfg(0.8, **up)).r_rate_diag == pytest.approx((100.0, 100.0, 500, 500))
+    assert RuntimeParams.from_config(cfg(0.2, **up)).r_rate_diag == (50.0, 50.0, 500.0, 500.0)
     g = Guidance(mid)
     assert g.default_params == RuntimeParams.from_config(mid)
     assert g.nmpc is not None
