@@ -201,6 +201,7 @@ class Nmpc:
         self._alpha = (ctrl.alpha1, ctrl.alpha2)
         self._step = casadi_step(model, ctrl.dt_s, ctrl.integrator)
         self._cache: dict[int, _Built] = {}
+        self._rate_idx: dict[int, NDArray[np.intp]] = {}
         self._default_centers = np.array([ob.center_m for ob in self.obstacles], dtype=float).reshape(-1)
 
     # ------------------------------------------------------------------ building
@@ -522,6 +523,13 @@ class Nmpc:
                                [ca.vertcat(sol["x"], sol["f"], xr0, acc0, xr1, acc1, lam_out, lin)])
         return _Built(n, solver, lbx, ubx, ca.DM(lbg), ca.DM(ubg), lay, fast)
 
+    def _rate_index(self, b: _Built) -> NDArray[np.intp]:
+        """The rate ŝ_i's index in w at every stage of ``b`` (progress timing), kept per horizon."""
+        k = self._rate_idx.get(b.n)
+        if k is None:
+            k = self._rate_idx[b.n] = np.array([b.layout.u_at(i) + NU for i in range(b.n)], dtype=np.intp)
+        return k
+
     def built(self, n: int) -> _Built:
         """The cached solver for horizon ``n`` (built on first use)."""
         b = self._cache.get(n)
@@ -649,7 +657,7 @@ class Nmpc:
         xfull = np.append(xm, t_s) if self.progress else xm
         w0 = self.initial_guess(xfull, t_s, n, previous, timing, float(rate_prev))
         if self.progress and cap < self.rate_max:  # the warm start inside this tick's box
-            k_rate = [b.layout.u_at(i) + NU for i in range(n)]
+            k_rate = self._rate_index(b)
             w0[k_rate] = np.minimum(w0[k_rate], cap)
         # the certificate row's multiplier of the last tick weights its curvature in this QP's
         # Hessian (λ ≥ 0 keeps the Hessian positive semi-definite; a failed tick restarts from 0)
@@ -680,7 +688,7 @@ class Nmpc:
                 lbx[0:nx] = xfull
                 ubx[0:nx] = xfull
                 if self.progress:  # the rate's box top: the cap s_cap
-                    ubx[[b.layout.u_at(i) + NU for i in range(n)]] = cap
+                    ubx[self._rate_index(b)] = cap
                 assert b.solver is not None
                 extra: dict[str, Any] = {}
                 if self.ctrl.solver == "sqp" and self.mode != "off":

@@ -32,7 +32,7 @@ def _circle(solver: str, boost: float) -> Config:
                       "controller": {"solver": solver, "progress_boost": boost}})
 
 
-@pytest.mark.parametrize("solver", ["rti", "fastrti"])
+@pytest.mark.parametrize("solver", ["rti", "fastrti", "sqp"])
 def test_the_cap_is_a_run_time_box_on_every_stage(solver: str) -> None:
     """Free flight on the circle (nothing holds the vehicle back, so the linear reward puts the
     rate at its box top): with the cap at s_max = 1 every stage's rate is at most 1, with the cap at
