@@ -17,14 +17,9 @@ from flights_cache import fly
 
 from mavguide import config
 from mavguide.config import RunConfig
-from mavguide_sim.scenarios import SUMMARY_KEYS, run_config, run_loaded, run_scenario, summarize
+from mavguide_sim.scenarios import SUMMARY_KEYS, RunTrace, run_config, run_scenario, summarize
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-
-
-def _run_shipped(name: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Run every run of ``configs/NAME.toml`` in-process (no figures); returns the summary."""
-    return run_loaded(config.load(CONFIGS / f"{name}.toml"), tmp_path_factory.mktemp(name), plots=False)
 
 
 def _runs(summary: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -109,9 +104,22 @@ def test_sinusoid_stability_constraint_rescues_a_short_horizon(sinusoid: dict[st
     assert n2["rmse_pos_m"] == pytest.approx(n2c["rmse_pos_m"], rel=1e-3)
 
 
+def _shipped_traces(name: str) -> tuple[config.Config, list[RunTrace]]:
+    """``configs/NAME.toml`` and the traces of its runs, flown through the flights cache (a second
+    call, from this module or another, flies nothing)."""
+    cfg = config.load(CONFIGS / f"{name}.toml")
+    return cfg, [fly(cfg, run) for run in cfg.scenario.runs]
+
+
+def _shipped_summary(name: str) -> dict[str, Any]:
+    """run_loaded's summary of ``configs/NAME.toml`` (no files), from :func:`_shipped_traces`."""
+    cfg, traces = _shipped_traces(name)
+    return {"scenario": cfg.scenario.name, "runs": [summarize(tr) for tr in traces]}
+
+
 @pytest.fixture(scope="module")
-def obstacle(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _run_shipped("obstacle", tmp_path_factory)
+def obstacle() -> dict[str, Any]:
+    return _shipped_summary("obstacle")
 
 
 def test_obstacle_penalty_keeps_the_vehicle_out_of_r_s(obstacle: dict[str, Any]) -> None:
@@ -126,9 +134,34 @@ def test_obstacle_penalty_keeps_the_vehicle_out_of_r_s(obstacle: dict[str, Any])
         assert r["fallback_steps"] == 0
 
 
+def test_obstacle_clearances_keep_the_papers_ordering(obstacle: dict[str, Any]) -> None:
+    """Figs 7-8's ordering of the four runs' clearances: the penalty raises the clearance at each
+    speed, the faster run without it passes closer than the slower one and is the only run inside r_s."""
+    clr = {label: r["min_obstacle_clearance_m"] for label, r in _runs(obstacle).items()}
+    for v in ("0.3", "0.6"):
+        assert clr[f"v_t = {v}, penalty"] > clr[f"v_t = {v}, no penalty"], v
+    assert clr["v_t = 0.6, no penalty"] < 0.0 < clr["v_t = 0.3, no penalty"]
+    assert clr["v_t = 0.6, no penalty"] == min(clr.values())
+
+
+@pytest.mark.parametrize("name", ["obstacle", "gap"])
+def test_section5_runs_start_where_the_config_puts_the_vehicle(name: str) -> None:
+    """The obstacle and gap runs start off the origin ((0.3, 0) and (0, 0.6), ``truth.initial_state``)
+    and their paths and obstacles are absolute: every run's first guided tick measures the vehicle
+    at that start, so the daemon flies the paper's start, not the start shifted by itself.  When the
+    simulated EKF's origin was put at the start (sim.origin_offset_m = (0, 0)), the daemon measured
+    (0, 0) there and both scenarios' rows moved (the obstacle at v_t = 0.6 without the penalty
+    entered r_s by 0.038 m instead of 0.107 m); this fails on that tree."""
+    cfg, traces = _shipped_traces(name)
+    start = np.asarray(cfg.truth.initial_state[0:3], dtype=float)
+    assert np.hypot(start[0], start[1]) > 0.25   # the scenario starts off the origin
+    for tr in traces:
+        np.testing.assert_allclose(tr.state[0, 0:3], start, atol=0.01, err_msg=tr.label)
+
+
 @pytest.fixture(scope="module")
-def gap(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _run_shipped("gap", tmp_path_factory)
+def gap() -> dict[str, Any]:
+    return _shipped_summary("gap")
 
 
 def test_gap_nmpc_avoids_the_post_and_returns_to_the_line(gap: dict[str, Any]) -> None:
