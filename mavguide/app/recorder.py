@@ -73,7 +73,7 @@ CSV_HEADER = (
     + [f"{n}" for n in STATE_NAMES] + [f"{n}_ref" for n in STATE_NAMES]
     + ["u_x", "u_y", "u_z", "u_psi", "horizon", "solve_wait_ms", "t_p_ms", "status", "fallback",
        "slack", "lyapunov", "clearance_m", "reason", "cert_bound", "cert_scale",
-       "theta", "v_theta", "contouring_m", "lag_m", "cert_v1"]
+       "theta", "v_theta", "contouring_m", "lag_m", "cert_v1", "t_horizon_ms"]
 )
 
 
@@ -427,7 +427,7 @@ def read_csv(path: str | Path) -> list[TickRecord]:
                 clearance_m=float(clr) if clr else None, reason=row["reason"],
                 cert_bound=num("cert_bound"), cert_scale=num("cert_scale"),
                 theta=num("theta"), v_theta=num("v_theta"), contouring_m=num("contouring_m"),
-                lag_m=num("lag_m"), cert_v1=num("cert_v1"),
+                lag_m=num("lag_m"), cert_v1=num("cert_v1"), t_horizon_ms=num("t_horizon_ms"),
             ))
     return out
 

@@ -151,7 +151,9 @@ class TickRecord:
     re-anchored on estimator resets), in the vehicle's local frame before; ``u`` (4,) the command
     sent (FLU, z up, CCW; zeros for hold, NaN when nothing was sent); ``solve_wait_ms`` how long
     the tick waited for the worker; ``t_p_ms`` the solver's wall time t_p of the solve whose
-    command was sent (NaN for h(x)).
+    command was sent (NaN for h(x)); ``t_horizon_ms`` the time Algorithm 1 judged that solve by
+    (:meth:`GuidanceLoop.solve_finished`: the larger of t_p and the time from its tick's deadline
+    to its result; the next guided tick's ``horizon`` follows from it; NaN for h(x)).
 
     Progress along the path (both timings; ``reference.timing = "progress"`` makes τ a decision,
     see :class:`~mavguide.control.progress.ProgressClock`): ``theta`` the path parameter
@@ -186,6 +188,7 @@ class TickRecord:
     contouring_m: float = math.nan  # ‖e_c‖ of x at t_x_s (m)
     lag_m: float = math.nan        # e_l of x at t_x_s (m, > 0 ahead)
     cert_v1: float = math.nan      # the model's V(x̂₁) under the flown command (the certificate's left side)
+    t_horizon_ms: float = math.nan  # the time Algorithm 1 judged the flown solve by (ms)
     #: the daemon's own position estimate (3,) at the tick (ENU, m, the frame of ``x``): the filter's
     #: (``compensation.filter``), else the measured position ``x`` (not in guidance.csv)
     est_pos_m: tuple[float, float, float] = (math.nan, math.nan, math.nan)
@@ -198,7 +201,7 @@ class TickRecord:
         nums = (_ROW_NUMS % (*self.x.tolist(), *self.x_ref.tolist(), *self.u.tolist())).split(",")
         tail = (_ROW_TAIL % (self.solve_wait_ms, self.t_p_ms)).split(",")
         end = (_ROW_END % (self.cert_bound, self.cert_scale, self.theta, self.v_theta,
-                           self.contouring_m, self.lag_m, self.cert_v1)).split(",")
+                           self.contouring_m, self.lag_m, self.cert_v1, self.t_horizon_ms)).split(",")
         return [_ROW_TIMES % self.t_wall_s, _ROW_TIMES % self.t_ref_s, _ROW_TIMES % self.t_x_s,
                 _ROW_TIMES % self.t_law_s, self.phase, self.action, *nums,
                 self.horizon, *tail, self.status, int(self.fallback),
@@ -210,7 +213,7 @@ _ROW_TIMES = "%.4f"
 _ROW_G = "%.6g"
 _ROW_NUMS = ",".join(["%.6g"] * 20)
 _ROW_TAIL = "%.6g,%.6g"
-_ROW_END = ",".join(["%.6g"] * 7)
+_ROW_END = ",".join(["%.6g"] * 8)
 
 
 @dataclass(frozen=True, slots=True)
@@ -380,6 +383,7 @@ class _Done:
     result: StepResult | None
     t_p_s: float
     error: str
+    t_horizon_s: float  # the time Algorithm 1 judged the solve by (s; :meth:`GuidanceLoop.solve_finished`)
 
 
 @dataclass(slots=True)
@@ -992,7 +996,7 @@ class GuidanceLoop:
             self._solve_s = keep * self._solve_s + (1.0 - keep) * min(t_p_s, self.wait_s)
         tk = self._tick
         if tk is not None and tk.job is not None and tk.job.job_id == job_id:
-            self._done[job_id] = _Done(result, t_p_s, error)  # in time for this tick
+            self._done[job_id] = _Done(result, t_p_s, error, t_cmd_s)  # in time for this tick
         new_n = self.policy.next_n(self.horizon, t_cmd_s)
         if new_n != self.horizon:
             log.debug("horizon %d -> %d (t_p = %.1f ms, %.1f ms from the deadline)", self.horizon, new_n,
@@ -1125,7 +1129,7 @@ class GuidanceLoop:
         prof = self.profile
         x, t_ref = plan.x, plan.t_ref_s
         res: StepResult | None = None
-        t_p = math.nan
+        t_p = t_h = math.nan
         waited_ms = math.nan
         reason = tk.busy_reason
         if tk.job is not None:
@@ -1135,7 +1139,7 @@ class GuidanceLoop:
                 self.metrics.late_solves += 1
                 reason = f"solve overran its {self.wait_s * 1e3:.0f} ms cap"
             else:
-                t_p = done.t_p_s
+                t_p, t_h = done.t_p_s, done.t_horizon_s
                 if done.result is None:
                     self.metrics.failed_solves += 1
                     reason = f"solver raised: {done.error}"
@@ -1182,7 +1186,7 @@ class GuidanceLoop:
             log.debug("mode changed during the solve: command at t = %.2f s not sent", t_ref)
             self._set_rate(tk.now_s, 0.0)
             prof.lap("companion")
-            rec, status = self._record(tk, np.full(4, np.nan), res, waited_ms, t_p)
+            rec, status = self._record(tk, np.full(4, np.nan), res, waited_ms, t_p, t_h)
             prof.lap("record")
             return [], rec, status
         # progress: from the tick on the reference advances at the rate the flown command was
@@ -1204,7 +1208,7 @@ class GuidanceLoop:
             if res.diag.finished and not self.controller_finished:
                 self.controller_finished = res.diag.finished
                 log.info("the controller ended the flight at t = %.2f s: %s", t_ref, res.diag.finished)
-        rec, status = self._record(tk, u, res, waited_ms, t_p)
+        rec, status = self._record(tk, u, res, waited_ms, t_p, t_h)
         prof.lap("record")
         return out, rec, status
 
@@ -1258,7 +1262,8 @@ class GuidanceLoop:
         return out
 
     def _record(self, tk: _Tick, u: NDArray[np.float64], res: StepResult | None = None,
-                waited_ms: float = math.nan, t_p_s: float = math.nan) -> tuple[TickRecord, TickStatus]:
+                waited_ms: float = math.nan, t_p_s: float = math.nan, t_horizon_s: float = math.nan
+                ) -> tuple[TickRecord, TickStatus]:
         """The tick's record: the measured state (the companion's plan before delay compensation)
         against the reference at the time that state describes (``t_x_s``), not at the tick."""
         comp = self.companion
@@ -1301,6 +1306,7 @@ class GuidanceLoop:
             cert_bound=d.certificate_bound if d else math.nan,
             cert_scale=d.certificate_scale if d else math.nan,
             cert_v1=d.certificate_v1 if d else math.nan,
+            t_horizon_ms=t_horizon_s * 1e3 if d and not d.fallback else math.nan,
             theta=rp_t.theta(t_ref) if math.isfinite(t_ref) else math.nan,
             v_theta=rp_t.speed * self.progress.rate_at(now_s - engaged) if guided and engaged is not None
             else math.nan,

@@ -52,16 +52,18 @@ OFFBOARD_FLOOR_GAP_S = 0.5
 
 
 def algorithm1_pairs(rows: list[dict[str, str]], cfg: Any) -> list[tuple[int, float, int]]:
-    """(N, t_p s, next N) of consecutive guided NMPC ticks whose first solve was flown on time (its
+    """(N, t s, next N) of consecutive guided NMPC ticks whose first solve was flown on time (its
     t_p logged) and whose second had a solve of its own: Algorithm 1 decides the second's N from
-    the first's t_p alone.  Pairs within 0.1 % of a threshold are left out (the CSV's 6 digits)."""
+    the time it judged the first by alone (``t_horizon_ms``: t_p, or the time from the tick's
+    deadline to the result when longer).  Pairs within 0.1 % of a threshold are left out (the
+    CSV's 6 digits)."""
     policy = HorizonPolicy.from_config(cfg.horizon, cfg.controller.dt_s)
     edges = (policy.budget_s, policy.omega * policy.budget_s)
     out = []
     for a, b in itertools.pairwise(rows):
         if a["action"] != "guide" or b["action"] != "guide" or a["fallback"] == "1" or b["fallback"] == "1":
             continue
-        t_p = float(a["t_p_ms"]) / 1e3
+        t_p = float(a["t_horizon_ms"]) / 1e3
         if not math.isfinite(t_p) or any(abs(t_p - e) <= 1e-3 * e for e in edges):
             continue
         out.append((int(a["horizon"]), t_p, int(b["horizon"])))

@@ -564,6 +564,12 @@ def test_a_tick_short_of_cpu_shrinks_n_although_its_solve_is_fast(jitter_s: floa
     assert all(t <= 0.070 + 1e-9 for _n, _w, t, _e in ticks)
     assert all(e.record is not None and not e.record.fallback for *_, e in ticks)
     assert b.loop.metrics.late_solves == 0
+    # guidance.csv shows both: the solve's own 10 ms and the 65 ms Algorithm 1 judged it by, from
+    # which the next tick's N follows
+    recs = [e.record for *_, e in ticks if e.record is not None]
+    assert all((r.t_p_ms, r.t_horizon_ms) == pytest.approx((10.0, 65.0)) for r in recs)
+    assert all(r1.horizon == b.loop.policy.next_n(r0.horizon, r0.t_horizon_ms / 1e3)
+               for r0, r1 in itertools.pairwise(recs))
     # on time the same solves grow N: the lateness, not the solve, shrank it
     b2 = Bench(config(horizon={"n_min": 3, "n_max": 20, "delta_n": 2}))
     b2.engage()

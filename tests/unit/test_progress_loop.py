@@ -132,7 +132,7 @@ def test_a_vehicle_that_never_gets_there_ends_at_the_time_limit(caplog: pytest.L
 
 
 def test_guidance_csv_appends_the_progress_columns_and_reads_them_back(tmp_path: Any) -> None:
-    assert CSV_HEADER[-5:] == ["theta", "v_theta", "contouring_m", "lag_m", "cert_v1"]
+    assert CSV_HEADER[-6:-1] == ["theta", "v_theta", "contouring_m", "lag_m", "cert_v1"]
     cfg = config(reference=PROGRESS)
     b = Follower(cfg)
     rec = FlightRecorder(tmp_path, reference=cfg.reference)

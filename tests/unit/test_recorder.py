@@ -279,7 +279,7 @@ def _records_with_edge_values() -> list[TickRecord]:
             status="ok, or not", fallback=bool(k % 3 == 0), slack=v(), lyapunov=v(),
             clearance_m=None if k % 4 == 0 else v(), reason="solver raised: a, b" if k % 5 == 0 else "",
             cert_bound=v(), cert_scale=v(), t_x_s=v(), t_law_s=v(), theta=v(), v_theta=v(),
-            contouring_m=v(), lag_m=v(), cert_v1=v()))
+            contouring_m=v(), lag_m=v(), cert_v1=v(), t_horizon_ms=v()))
     return out
 
 
@@ -298,7 +298,7 @@ def test_the_csv_row_and_the_spool_row_are_the_per_field_forms() -> None:
                 + [r.horizon, f(r.solve_wait_ms), f(r.t_p_ms), r.status, int(r.fallback), f(r.slack),
                    f(r.lyapunov), "" if r.clearance_m is None else f(r.clearance_m), r.reason,
                    f(r.cert_bound), f(r.cert_scale), f(r.theta), f(r.v_theta), f(r.contouring_m),
-                   f(r.lag_m), f(r.cert_v1)])
+                   f(r.lag_m), f(r.cert_v1), f(r.t_horizon_ms)])
         assert r.row() == want
         row = np.zeros(1, dtype=TICK_DTYPE)
         row[0] = _tick_tuple(r)
