@@ -355,7 +355,9 @@ def tune(spec: sw.SweepSpec, ts: TuneSpec, out: Path, executor: sw.Executor, *, 
             rec["grid_cells_ok"] = sum(bool(c["ok"]) for c in table)
             rec["grid_cells"] = len(table)
         records.append(rec)
-        log(f"trial {i:>3}: {ts.statistic} {ts.metric} = {sc['objective']:.5g}"
+        what = (f"grid objective ({rec['grid_cells_ok']}/{rec['grid_cells']} tuning cells meet every goal)"
+                if table is not None else f"{ts.statistic} {ts.metric}")
+        log(f"trial {i:>3}: {what} = {sc['objective']:.5g}"
             f"{'' if sc['feasible'] else ' (infeasible)'}  "
             + "  ".join(f"{k} = {val:.4g}" for k, val in values.items()))
     if records:
@@ -425,6 +427,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if res["best"] is None:
         print(f"no feasible trial in {res['trials']}: see {a.out}/trials.csv", file=sys.stderr)
         return 1
-    print(f"best (trial {res['best']['trial']}): {res['statistic']} {res['metric']} = "
+    what = "grid objective" if res["metric"] == "grid" else f"{res['statistic']} {res['metric']}"
+    print(f"best (trial {res['best']['trial']}): {what} = "
           f"{res['best']['objective']:.6g}; configs: {', '.join(res['configs'])}")
     return 0
