@@ -148,13 +148,15 @@ trials = 3
     assert best[0] == best[1]
 
 
-DRAWS = 8
+DRAWS = 16
 
 
 def test_interrupted_sweep_keeps_its_rows_and_resumes(tmp_path: Path) -> None:
     """Ctrl-C after the third row: the rows so far are kept, a plain re-run refuses, ``--resume``
-    flies only the rest, and the result equals an uninterrupted sweep (8 draws of 3 s: enough
-    left after the third row for the signal to land mid-sweep; 20 of 6 s cost 139 s loaded)."""
+    flies only the rest, and the result equals an uninterrupted sweep (16 draws of 3 s: enough
+    left after the third row for the signal to land mid-sweep; with 8, now that a run costs about
+    0.6 s, an uninterrupted sweep finished before the signal once, in a two-worker suite; 20 of
+    6 s cost 139 s loaded)."""
     sweep = tmp_path / "long.toml"
     sweep.write_text(f"""
 [sweep]
