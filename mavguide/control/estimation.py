@@ -459,8 +459,13 @@ def _measurement_jacobian(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], 
     ENU m/s; Rᵀ(ψ) takes an ENU vector into the heading frame (z unrotated)."""
     c, s = math.cos(float(x[3])), math.sin(float(x[3]))
     wx, wy = float(x[NX + NU]), float(x[NX + NU + 1])
-    rt = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    return np.array([-s * wx + c * wy, -c * wx - s * wy, 0.0]), rt
+    return np.array([-s * wx + c * wy, -c * wx - s * wy, 0.0]), _heading_rotation(c, s)
+
+
+def _heading_rotation(c: float, s: float) -> NDArray[np.float64]:
+    """Rᵀ(ψ) (3×3) from c = cos ψ, s = sin ψ: an ENU vector into the heading frame of yaw ψ
+    (rad, CCW from east), z unrotated; :func:`_to_body` is this matrix applied to one vector."""
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass(slots=True)
@@ -642,11 +647,12 @@ class StateEstimator:
         if self.noise is None:
             return self._update(zz, t_s)
         nu = pv = None
+        pre = None
         if self.noise.method == "innovation":  # before the update writes x and P: z − h(x), diag H P Hᵀ
-            nu, _, hph = self._innovation(zz)
-            pv = np.diagonal(hph).copy()
+            pre = self._innovation(zz)
+            nu, pv = pre[0], np.diagonal(pre[2]).copy()
         resets = self.resets
-        out = self._update(zz, t_s)
+        out = self._update(zz, t_s, pre)
         if self.resets != resets:
             self.noise.restart()
         elif self.noise.add(zz, t_s, nu, pv):
@@ -663,8 +669,12 @@ class StateEstimator:
             for i in range(NX):
                 buf[i] = float(r[i])
 
-    def _update(self, zz: NDArray[np.float64], t_s: float) -> NDArray[np.float64]:
-        """The update of the estimate (already predicted to ``t_s``) with ``zz`` (8,)."""
+    def _update(self, zz: NDArray[np.float64], t_s: float,
+                pre: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
+                ) -> NDArray[np.float64]:
+        """The update of the estimate (already predicted to ``t_s``) with ``zz`` (8,); ``pre`` is
+        :meth:`_innovation` of ``zz`` at this estimate if the caller already formed it (the numpy form
+        then does not form it again)."""
         est = self._est
         assert est is not None
         if self.lib is not None:
@@ -676,8 +686,10 @@ class StateEstimator:
                 self.resets += 1
                 self.reset(zz, t_s)
                 return self.x
-            # rc 2: S not positive definite or a non-finite result: the numpy form decides
-        self._correct(zz, t_s)
+            # rc 2: S not positive definite or a non-finite result: the numpy form decides, from
+            # ν, C and H P Hᵀ formed afresh (the C call may have touched the estimate)
+            pre = None
+        self._correct(zz, t_s, pre)
         return self.x
 
     def _innovation(self, zz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
@@ -699,16 +711,19 @@ class StateEstimator:
         hph[4:7, :] += np.outer(hpsi, c[3, :]) + rt @ c[NX + NU:, :]
         return innov, c, hph
 
-    def _correct(self, zz: NDArray[np.float64], t_s: float) -> None:
+    def _correct(self, zz: NDArray[np.float64], t_s: float,
+                 pre: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
+                 ) -> None:
         """The full-state update of the estimate (already at ``t_s``) with ``zz`` (8,), in numpy.
 
         h(x) = x[:8] except the velocity rows with the disturbance states: the telemetry's
         velocity is over ground (PX4 and ArduPilot report their EKF's velocity), so its heading-
         frame FLU components measure v + Rᵀ(ψ)·w (w ENU, m/s): H = [I 0 0] plus, on those rows,
-        Rᵀ(ψ) on the w columns and ∂(Rᵀ(ψ)·w)/∂ψ on the ψ column (:func:`_measurement_jacobian`)."""
+        Rᵀ(ψ) on the w columns and ∂(Rᵀ(ψ)·w)/∂ψ on the ψ column (:func:`_measurement_jacobian`);
+        ``pre``: :meth:`_innovation` of ``zz`` at this estimate, if already formed."""
         est = self._est
         assert est is not None
-        innov, c, hph = self._innovation(zz)
+        innov, c, hph = self._innovation(zz) if pre is None else pre
         s = hph + self._r
         s_inv = _inv(s)
         w_nu = s_inv @ innov
@@ -777,7 +792,8 @@ class StateEstimator:
 
 
 def _to_body(w_enu: NDArray[np.float64], psi: float) -> NDArray[np.float64]:
-    """An ENU vector (3,) in the heading frame of yaw ``psi`` (rad): Rᵀ(ψ)·w."""
+    """An ENU vector (3,) in the heading frame of yaw ``psi`` (rad): Rᵀ(ψ)·w, the product with
+    :func:`_heading_rotation` written out (the same rows, without forming the matrix)."""
     c, s = math.cos(psi), math.sin(psi)
     return np.array([c * w_enu[0] + s * w_enu[1], -s * w_enu[0] + c * w_enu[1], w_enu[2]])
 

@@ -148,3 +148,40 @@ def test_a_filter_reset_is_not_noise() -> None:
         worst = max(worst, f.noise.group_sigma()[0])
     assert f.resets == 1
     assert worst < 0.015
+
+
+def test_the_innovation_method_flies_the_same_filter_in_c_and_in_numpy() -> None:
+    """With the innovation method the numpy form updates from the ν, C and H P Hᵀ it already formed
+    for the noise estimate, the compiled form forms its own: 600 samples (wind states on, a heading
+    that turns, the estimate's R moving) give the same state, covariance and σ in both to 1e-9."""
+    cfg = CompensationConfig(adaptive_noise=True, noise_method="innovation", noise_window_s=3.0,
+                             noise_warmup_s=1.0, disturbance=True)
+    kc = StateEstimator(ModelParams(), cfg, compiled=True)
+    kp = StateEstimator(ModelParams(), cfg, compiled=False)
+    if kc.lib is None:
+        pytest.skip("no C compiler: the compiled filter is not built here")
+    t, z, _ = _telemetry(np.random.default_rng(7), 600, 0.01)
+    hist = CommandHistory()
+    hist.add(0.0, [0.5, 0.0, 0.0, 0.5])
+    for k in range(len(t)):
+        xc = kc.update(z[k], float(t[k]), hist)
+        xp = kp.update(z[k], float(t[k]), hist)
+        np.testing.assert_allclose(xc, xp, rtol=0, atol=1e-9)
+    assert kc.noise is not None
+    assert kp.noise is not None
+    assert kp.noise.warm
+    np.testing.assert_allclose(kc.covariance, kp.covariance, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(kc.noise.sigma, kp.noise.sigma, rtol=1e-9, atol=0)
+    assert not np.array_equal(kp.noise.sigma, SIGMA0)  # R moved: the σ fed back into both updates
+
+
+def test_the_heading_rotation_is_the_one_to_body_applies() -> None:
+    """Rᵀ(ψ) as a matrix (the filter's H) and as the product written out (the prediction and the
+    command) are one rotation: equal for ψ around the circle, and Rᵀ(ψ)·east is (cos ψ, −sin ψ)."""
+    from mavguide.control.estimation import _heading_rotation, _to_body
+    w = np.array([0.3, -0.2, 0.05])
+    for psi in np.linspace(-math.pi, math.pi, 13):
+        rt = _heading_rotation(math.cos(psi), math.sin(psi))
+        np.testing.assert_allclose(rt @ w, _to_body(w, float(psi)), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(_to_body(np.array([1.0, 0.0, 0.0]), 0.5), [math.cos(0.5), -math.sin(0.5), 0.0],
+                               atol=1e-15)
