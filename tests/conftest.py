@@ -4,6 +4,10 @@
   one ``xdist_group`` ``"realtime"``: one worker flies them one after the other, so two real-time
   flights never run at once and starve each other; the other worker takes the unit tests beside
   them.  A test (or module) that names its own ``xdist_group`` keeps it.
+- Except the integration modules of :data:`OFF_THE_CLOCK`: real programs, but no wall-clock peer
+  and one core at most (``test_wheel.py`` builds and installs the wheel and runs the shipped
+  commands in-process, no flight), so they run beside the real-time flights as a unit test does;
+  one group per module (its module-scoped fixture computed once).
 - The modules that import ``tests/flights_cache.py`` (flights flown once per process and shared
   between modules) are one group, ``"flights-cache"``, so that they share them on one worker.
 - A unit test that uses a module-scoped fixture of its module (a shared flight) is grouped with
@@ -22,6 +26,8 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 REALTIME_GROUP = "realtime"
 FLIGHTS_CACHE_GROUP = "flights-cache"  # flights_cache.GROUP (not imported here: no solver imports)
+#: integration modules outside the real-time group (see the module docstring)
+OFF_THE_CLOCK = frozenset({"test_wheel.py"})
 
 
 def _imports_the_flights_cache(item: pytest.Item) -> bool:
@@ -50,7 +56,9 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("xdist_group") is not None:
             continue
-        if TESTS / "integration" in Path(item.path).parents:
+        if TESTS / "integration" in Path(item.path).parents and Path(item.path).name in OFF_THE_CLOCK:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+        elif TESTS / "integration" in Path(item.path).parents:
             item.add_marker(pytest.mark.xdist_group(REALTIME_GROUP))
         elif _imports_the_flights_cache(item):
             item.add_marker(pytest.mark.xdist_group(FLIGHTS_CACHE_GROUP))
