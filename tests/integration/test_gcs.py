@@ -8,7 +8,6 @@ companion's component with ``vehicle 1:191`` and uses its own ``param`` module.
 from __future__ import annotations
 
 import json
-import signal
 import time
 import tomllib
 from pathlib import Path
@@ -37,72 +36,6 @@ def _tlog(path: Path, types: set[str]) -> list[tuple[float, object]]:
 #: the weights these flights start from, stated here rather than taken from the defaults (the
 #: tuning tests name the old value in the companion's STATUSTEXT and the saved file)
 Q0 = {"controller": {"q_diag": [1000.0, 1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0, 100.0]}}
-
-
-def test_mavproxy_param_list_show_set_refused_set_and_save_in_flight(tmp_path: Path) -> None:
-    cfg = merged(merged(BASE_CONFIG, Q0), {"reference": {"duration_s": 40.0}})
-    daemon = start_daemon(tmp_path / "daemon", cfg, engage="auto")
-    sim = start_sim(tmp_path / "sim", autopilot="px4", config=cfg, udp=("127.0.0.1", daemon.port))
-    mp = MavProxy(tmp_path / "mavproxy", sim.address)
-    try:
-        deadline = time.monotonic() + 20.0
-        while "guidance engaged" not in daemon.stderr() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert "guidance engaged" in daemon.stderr(), daemon.stderr()
-        mp.wait_for("Detected vehicle 1:191", 10.0)  # our heartbeat, routed by the vehicle
-        mp.command("set param_ftp 0")  # the companion has no MAVLink FTP: the parameter protocol
-        mp.command("vehicle 1:191")
-        at = mp.mark()
-        mp.command("param fetch")
-        mp.wait_for("Received 18 parameters", 15.0, at)
-        at = mp.mark()
-        mp.command("param show MG_*")
-        mp.wait_for("MG_SPEED", 5.0, at)
-        shown = mp.output(at)
-        assert "MG_Q_X           1000.0" in shown
-        assert "MG_R_YAW         1.0" in shown
-        t_set = time.monotonic()
-        at = mp.mark()
-        mp.command("param set MG_Q_X 500")
-        mp.wait_for("mavguide: MG_Q_X 1000 -> 500", 10.0, at)  # the companion's STATUSTEXT
-        at = mp.mark()
-        mp.command("param set MG_R_X 0")  # R must be > 0: refused, the old value stays
-        mp.wait_for("MG_R_X 0 refused: allowed > 0", 10.0, at)
-        mp.wait_for("Failed to set MG_R_X to 0 (invalid returned value 1.0)", 10.0, at)
-        at = mp.mark()
-        mp.command("param show MG_Q_X")
-        mp.wait_for("MG_Q_X           500.0", 5.0, at)
-        at = mp.mark()
-        mp.command("param set MG_SAVE 1")
-        mp.wait_for("saved 1 changed parameter(s)", 10.0, at)
-        time.sleep(2.0)
-        assert "guidance engaged" in daemon.stderr()
-        assert daemon.stop(signal.SIGINT) == 0
-    finally:
-        mp.close()
-        daemon.stop()
-        sim.stop()
-    summary = daemon.summary()
-    gs = summary["ground_station"]
-    assert gs["param_sets"] == 1
-    assert gs["param_refused"] >= 1  # MAVProxy retries a refused set (3 attempts)
-    assert gs["param_saves"] == 1
-    assert gs["params"]["q_diag"][0] == 500.0
-    assert gs["named_values"] > 20
-    saved = tomllib.loads((daemon.log_dir / "params.toml").read_text())
-    assert saved == {"controller": {"q_diag": [500.0, 1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0, 100.0]}}
-    # the whole exchange is in the daemon's tlog: requests in, values and texts out
-    kinds_wanted = {"PARAM_SET", "PARAM_VALUE", "STATUSTEXT", "PARAM_REQUEST_LIST"}
-    rows = _tlog(daemon.log_dir / "flight.tlog", kinds_wanted)
-    kinds = {m.get_type() for _t, m in rows}
-    assert kinds == {"PARAM_SET", "PARAM_VALUE", "STATUSTEXT", "PARAM_REQUEST_LIST"}
-    sets = [m for _t, m in rows if m.get_type() == "PARAM_SET"]
-    assert {(m.param_id, m.param_value) for m in sets} >= {("MG_Q_X", 500.0), ("MG_R_X", 0.0)}
-    # the guidance flew on through it: no fallback, no stop, and the weight was in force after
-    assert summary["final_phase"] == "stopped"
-    assert summary["link"]["failed_solves"] == 0
-    (tmp_path / "measured.json").write_text(json.dumps({"param_sets": gs["param_sets"],
-                                                        "set_at_s": t_set}))
 
 
 # --------------------------------------------------------------------------- the mission
@@ -137,7 +70,14 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
     starts with it; GUIDED takeoff to the mission's altitude) downloads, places and flies the same
     plan, but the flight oscillates (commands saturating from the engage on, far from the zones,
     also at 0.4 m/s) against the simulator's GUIDED velocity shaping and enters the margin by
-    0.27-0.4 m: left out until the model is identified for that shaping."""
+    0.27-0.4 m: left out until the model is identified for that shaping.
+
+    The same MAVProxy session is the ground station's parameter protocol against the companion
+    in flight (``vehicle 1:191``, its ``param`` module): list (18 parameters), show, a set the
+    companion takes (its STATUSTEXT names the old value), a set it refuses (R must be > 0: the
+    old value stays, MAVProxy retries), a show of the new value, MG_SAVE to ``params.toml``; the
+    whole exchange is in the daemon's tlog, and the flight goes on to the end of its path (one
+    flight for both: the two sessions had the same simulator, daemon and MAVProxy, 52 + 23 s)."""
     mission = [(16, 0, 0.0, 0.0, *_latlon(0.0, 0.0), 488.0)] if autopilot == "ardupilot" else []
     speed = 0.8 if autopilot == "px4" else 0.4  # ArduCopter's GUIDED shapes the velocity (2.5 m/s²)
     mission += [(22, 3, 0.0, 0.0, 0.0, 0.0, 2.0), (178, 2, 1.0, speed, 0.0, 0.0, 0.0)]
@@ -170,14 +110,32 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
             time.sleep(0.2)
         assert "2 obstacle(s): ready" in daemon.stderr(), daemon.stderr()
         assert "guidance engaged" in daemon.stderr(), daemon.stderr()
-        time.sleep(5.0)  # in flight: tune a weight from the ground station
+        time.sleep(5.0)  # in flight: list, show, tune, refuse and save from the ground station
+        mp.wait_for("Detected vehicle 1:191", 10.0)  # our heartbeat, routed by the vehicle
         mp.command("vehicle 1:191")
         at = mp.mark()
         mp.command("param fetch")
         mp.wait_for("Received 18 parameters", 15.0, at)
         at = mp.mark()
+        mp.command("param show MG_*")
+        mp.wait_for("MG_SPEED", 5.0, at)
+        shown = mp.output(at)
+        assert "MG_Q_X           1000.0" in shown
+        assert "MG_R_YAW         1.0" in shown
+        at = mp.mark()
         mp.command("param set MG_Q_X 300")
-        mp.wait_for("mavguide: MG_Q_X 1000 -> 300", 10.0, at)
+        mp.wait_for("mavguide: MG_Q_X 1000 -> 300", 10.0, at)  # the companion's STATUSTEXT
+        at = mp.mark()
+        mp.command("param set MG_R_X 0")  # R must be > 0: refused, the old value stays
+        mp.wait_for("MG_R_X 0 refused: allowed > 0", 10.0, at)
+        mp.wait_for("Failed to set MG_R_X to 0 (invalid returned value 1.0)", 10.0, at)
+        at = mp.mark()
+        mp.command("param show MG_Q_X")
+        mp.wait_for("MG_Q_X           300.0", 5.0, at)
+        at = mp.mark()
+        mp.command("param set MG_SAVE 1")
+        mp.wait_for("saved 1 changed parameter(s)", 10.0, at)
+        assert "end of trajectory" not in daemon.stderr()  # all of it while guiding
         rc = daemon.proc.wait(timeout=90)
     finally:
         mp.close()
@@ -189,7 +147,15 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
     summary = daemon.summary()
     gs = summary["ground_station"]
     assert gs["param_sets"] == 1
+    assert gs["param_refused"] >= 1  # MAVProxy retries a refused set (3 attempts)
+    assert gs["param_saves"] == 1
     assert gs["params"]["q_diag"][0] == 300.0
+    assert gs["named_values"] > 20
+    saved = tomllib.loads((daemon.log_dir / "params.toml").read_text())
+    assert saved == {"controller": {"q_diag": [300.0, 1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0, 100.0]}}
+    # the guidance flew on through it: no failed solve, and it stopped at the end of its path
+    assert summary["link"]["failed_solves"] == 0
+    assert summary["final_phase"] == "stopped"
     # the fence zones were the obstacles, kept out of: never inside a zone, and within its margin
     # by no more than a few centimetres (the penalty is soft)
     obstacles = summary["obstacles"]
@@ -205,11 +171,15 @@ def test_mavproxy_uploads_a_mission_and_a_fence_tunes_in_flight_and_the_daemon_f
     assert (daemon.log_dir / "flight.png").stat().st_size > 0
     # the tlog has the companion's own download (its requests, the items addressed to it) and the
     # tuning, during the guided flight
-    rows_t = _tlog(daemon.log_dir / "flight.tlog", {"MISSION_REQUEST_LIST", "MISSION_ITEM_INT", "PARAM_SET",
-                                                     "MISSION_ACK"})
+    # tuning, during the guided flight: the parameter requests in, values and texts out
+    param_kinds = {"PARAM_SET", "PARAM_VALUE", "STATUSTEXT", "PARAM_REQUEST_LIST"}
+    rows_t = _tlog(daemon.log_dir / "flight.tlog", {"MISSION_REQUEST_LIST", "MISSION_ITEM_INT", "MISSION_ACK",
+                                                     *param_kinds})
     ours = [m for _t, m in rows_t if m.get_type() == "MISSION_ITEM_INT" and m.target_component == 191]
     assert {m.mission_type for m in ours} == {0, 1}
-    assert any(m.get_type() == "PARAM_SET" and m.param_id == "MG_Q_X" for _t, m in rows_t)
+    assert param_kinds <= {m.get_type() for _t, m in rows_t}
+    sets = [m for _t, m in rows_t if m.get_type() == "PARAM_SET"]
+    assert {(m.param_id, m.param_value) for m in sets} >= {("MG_Q_X", 300.0), ("MG_R_X", 0.0)}
     (tmp_path / "measured.json").write_text(json.dumps({"min_clearance_m": float(clear.min()),
-                                                        "steps": run["steps"],
+                                                        "steps": run["steps"], "param_sets": gs["param_sets"],
                                                         "rmse_pos_m": run.get("rmse_pos_m")}))
