@@ -1,5 +1,6 @@
 """Link set-ups of the daemon where the peer is the point: ``--udp-out HOST:PORT``, the demo, two
-vehicles on one port (``--system-id``), signing over UDP, real MAVProxy, serial links.
+vehicles on one port (``--system-id``), signing over UDP, real MAVProxy, a slow serial line
+(``--serial`` over a pty: test_daemon_serial.py).
 
 The daemon's decisions about third parties on the link (``--engage pilot``, spoofed ids and a
 router restart, a telemetry rate drop, a path far from the vehicle) fly on the virtual clock:
@@ -10,20 +11,16 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
-import random
 import re
-import select
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO, free_udp_port, start_sim, stop_process, write_toml
+from conftest import REPO, free_udp_port, start_sim, stop_process
 from daemon_helpers import BASE_CONFIG, flight, is_zero, merged, start_daemon
 
 from mavguide.link.codec import MavlinkCodec, mavlink2
@@ -189,76 +186,6 @@ def test_through_real_mavproxy_with_its_request_data_stream(tmp_path: Path) -> N
     assert err.index("vehicle address changed") < err.rindex("fresh state again: guidance resumes")
     assert summary["final_phase"] == "stopped"
     assert "stopped sending" not in err  # it never gave up
-
-
-def test_serial_link_over_a_pseudo_terminal_pair(tmp_path: Path) -> None:
-    """``mavguide --serial DEVICE:BAUD`` end to end: the daemon opens the slave of a pty pair with
-    pyserial (as a companion wired to TELEM2); a bridge of this test moves the bytes between the
-    pty's master and the real simulator's UDP port, in arbitrary chunks as a UART delivers them
-    (frames split across reads).  The flight engages and runs."""
-    pytest.importorskip("serial")
-    master_fd, slave_fd = os.openpty()
-    device = os.ttyname(slave_fd)
-    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    udp.bind(("127.0.0.1", 0))
-    sim_addr: list[tuple[str, int]] = []
-    stop = threading.Event()
-    chunks = [0]
-
-    def bridge() -> None:
-        rng = random.Random(5)
-        while not stop.is_set():
-            r, _, _ = select.select([master_fd, udp], [], [], 0.05)
-            if udp in r:
-                data, addr = udp.recvfrom(65536)
-                sim_addr[:] = [addr]
-                i = 0
-                while i < len(data):  # as a UART: the bytes arrive in pieces
-                    n = rng.randint(1, 40)
-                    os.write(master_fd, data[i:i + n])
-                    chunks[0] += 1
-                    i += n
-            if master_fd in r:
-                try:
-                    data = os.read(master_fd, 4096)
-                except OSError:
-                    continue
-                if sim_addr:
-                    udp.sendto(data, sim_addr[0])
-
-    th = threading.Thread(target=bridge, daemon=True)
-    th.start()
-    cfg = merged(BASE_CONFIG, {"reference": {"duration_s": 5.0}})
-    cfg_path = write_toml(tmp_path / "daemon.toml", cfg)
-    err_path = tmp_path / "daemon.stderr"
-    sim = None
-    with err_path.open("w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "mavguide", "--serial", f"{device}:115200", "--config", str(cfg_path),
-             "--engage", "auto", "--log-dir", str(tmp_path / "logs"), "--exit-after-finish", "0.3"],
-            cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        sim = start_sim(tmp_path / "sim", autopilot="px4", config=cfg, udp=udp.getsockname())
-        rc = proc.wait(timeout=40)
-    finally:
-        stop_process(proc, signal.SIGINT, 5.0)
-        stop.set()
-        th.join(1.0)
-        if sim is not None:
-            sim.stop()
-        udp.close()
-        os.close(master_fd)
-        os.close(slave_fd)
-    text = err_path.read_text()
-    assert rc == 0, text
-    assert f"listening on serial {device} at 115200 baud" in text
-    assert "guidance engaged" in text
-    summary = json.loads((tmp_path / "logs" / "summary.json").read_text())
-    assert summary["vehicle"]["autopilot"] == "px4"
-    assert summary["runs"][0]["steps"] >= 30
-    assert summary["codec"]["bad"] == 0  # frames split across reads were reassembled
-    assert chunks[0] > summary["codec"]["messages"]  # more pieces than frames: really split
 
 
 def test_slow_serial_link_the_daemon_fits_its_rates_and_they_arrive(tmp_path: Path) -> None:

@@ -1,7 +1,11 @@
-"""``mavguide --serial`` when the device stops taking bytes (issue 17 item 6), over a real pty.
+"""``mavguide --serial DEVICE:BAUD`` end to end over a real pty, and when the device stops taking
+bytes (issue 17 item 6).
 
-A bridge of this test moves bytes between the pty's master and the real simulator's UDP port,
-and stops reading the master for 12 s mid-flight (the flight controller's side not reading: its
+The daemon opens the slave of a pty pair with pyserial (as a companion wired to TELEM2); a bridge
+of this test moves bytes between the pty's master and the real simulator's UDP port, the
+vehicle's bytes in arbitrary chunks as a UART delivers them (frames split across reads, which
+the daemon must reassemble: no bad frame, more pieces than frames), and stops reading the
+master for 12 s mid-flight (the flight controller's side not reading: its
 UART buffer full, a busy autopilot), while the telemetry keeps coming in.  The pty's buffer
 (about 19 kB) fills and the daemon's writes come back short, then EAGAIN.  Checked: the daemon
 kept ticking (no busy loop on EAGAIN: pyserial's write with write_timeout = 0 spun inside the event
@@ -15,6 +19,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import random
 import select
 import signal
 import socket
@@ -61,8 +66,10 @@ def test_a_slow_serial_reader_gets_whole_frames_and_the_daemon_keeps_ticking(tmp
     stall = {"from": float("inf"), "to": float("inf")}
     reader = MavlinkCodec(250, 250)  # decodes everything the daemon wrote, as the autopilot would
     got: list[tuple[float, int, int]] = []  # (t, component, msg id) of the daemon's frames received
+    chunks = [0]
 
     def bridge() -> None:
+        rng = random.Random(5)
         while not stop.is_set():
             t = time.monotonic()
             reading = not stall["from"] <= t < stall["to"]
@@ -70,7 +77,12 @@ def test_a_slow_serial_reader_gets_whole_frames_and_the_daemon_keeps_ticking(tmp
             if udp in r:
                 data, addr = udp.recvfrom(65536)
                 sim_addr[:] = [addr]
-                os.write(master_fd, data)
+                i = 0
+                while i < len(data):  # as a UART: the bytes arrive in pieces
+                    n = rng.randint(1, 40)
+                    os.write(master_fd, data[i:i + n])
+                    chunks[0] += 1
+                    i += n
             if master_fd in r:
                 try:
                     data = os.read(master_fd, 4096)
@@ -123,7 +135,13 @@ def test_a_slow_serial_reader_gets_whole_frames_and_the_daemon_keeps_ticking(tmp
         os.close(slave_fd)
     text = err_path.read_text()
     assert rc == 0, text
+    assert f"listening on serial {device} at 57600 baud" in text
+    assert "guidance engaged" in text
     summary = json.loads((logs / "summary.json").read_text())
+    assert summary["vehicle"]["autopilot"] == "px4"
+    assert summary["runs"][0]["steps"] >= 30
+    assert summary["codec"]["bad"] == 0  # frames split across reads were reassembled
+    assert chunks[0] > summary["codec"]["messages"]  # more pieces than frames: really split
     ser = summary["serial"]
     rows = (logs / "guidance.csv").read_text().splitlines()
     head = rows[0].split(",")
