@@ -10,6 +10,14 @@ measured.json.  What is asserted holds also on a starved machine (one run here: 
 and 3 stale ticks in the 40 ms flight, RMSE 5× yet TV 1.07×): the commands stay as smooth as
 without the delay (the old defaults oscillate), and both flights stay on the path.  The
 RMSE ratio belongs to the virtual-clock version of this flight, where load plays no part.
+
+The flights are 10 s of path (were 20 s): the assertions do not need the length.  The old
+defaults' oscillation is there from the start: on the virtual clock (``VirtualFlight``, this
+config) ``profile = "paper"`` over the 40 ms link flies TV 166 against 4.0 without latency in 10 s
+(351 vs 4.0 in 20 s), 27× the bound, while the defaults fly 5.0 vs 4.6 (5.1 vs 4.7 in 20 s: the
+TV is the engage's, both lengths); the second half's RMSE is the engage transient's tail, 0.017 m
+in 10 s against 0.004 m in 20 s on the virtual clock (0.017 / 0.018 m on the wall clock, load 3.3),
+a sixth of the bound.
 """
 
 from __future__ import annotations
@@ -22,9 +30,9 @@ import numpy as np
 from conftest import start_sim
 from daemon_helpers import Relay, start_daemon
 
-#: the whole daemon config: a 1 m circle at 0.2 m/s starting 1.5 m above the engage point
+#: the whole daemon config: a 1 m circle at 0.2 m/s starting 1.5 m above the engage point, 10 s
 REFERENCE: dict[str, Any] = {"path": "circle", "center_m": [-1.0, 0.0, 1.5], "radius_m": [1.0, 1.0],
-                             "speed": 0.2, "origin": "engage", "duration_s": 20.0}
+                             "speed": 0.2, "origin": "engage", "duration_s": 10.0}
 SIM: dict[str, Any] = {"auto_disarm_s": 0.0, "ekf_noise_pos_m": 0.0, "uplink_jitter_s": 0.0,
                        "downlink_jitter_s": 0.0}
 
