@@ -146,7 +146,9 @@ def test_fuzzed_frames_over_udp_during_a_flight(tmp_path: Path) -> None:
     """The UDP version of tests/unit/test_loop_fuzz.py (10⁵ frames there): 6000 CRC-valid random
     frames of every message id, truncated and bit-flipped ones, from the vehicle's address and
     from a third one, during a guided flight.  The daemon never crashes, keeps streaming, every
-    command is finite and in the box; the largest setpoint gap is recorded."""
+    command is finite and in the box; the largest setpoint gap is recorded.  Then Ctrl-C in flight
+    (issue 17 item 7, the flying phase of test_daemon_interrupt.py): the daemon exits (code 0)
+    promptly, its final setpoint, sent at the stop, is zero velocity."""
     rng = random.Random(3)
     classes = sorted(mavlink2.mavlink_map.items())
     with flight(tmp_path, {"reference": {"duration_s": 30.0}}) as fl:
@@ -165,7 +167,14 @@ def test_fuzzed_frames_over_udp_during_a_flight(tmp_path: Path) -> None:
         t1 = time.monotonic()
         time.sleep(1.0)
         assert fl.daemon.proc.poll() is None, fl.daemon.stderr()
-        assert fl.daemon.stop(signal.SIGINT) == 0
+        assert fl.daemon.stop(signal.SIGINT, timeout_s=20.0) == 0
+        exit_s = fl.daemon.exited_at - fl.daemon.signalled_at
+        t_sig = fl.daemon.signalled_at
+        time.sleep(0.3)
+    assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # the target is 1 s: measured.json has it
+    final = fl.setpoints()[-1]
+    assert final.t >= t_sig - 0.2  # the final setpoint went out at the stop ...
+    assert is_zero(final.msg)      # ... and is zero velocity
     sps = [s for s in fl.setpoints() if s.t > t_eng + 1.0]
     v = np.array([[s.msg.vx, s.msg.vy, s.msg.vz, s.msg.yaw_rate] for s in sps])
     assert np.all(np.isfinite(v))
@@ -173,7 +182,7 @@ def test_fuzzed_frames_over_udp_during_a_flight(tmp_path: Path) -> None:
     during = np.array([s.t for s in sps if t0 <= s.t <= t1 + 0.5])
     (tmp_path / "measured.json").write_text(json.dumps({
         "fuzz_s": t1 - t0, "setpoint_gap_s_max_during_fuzz": float(np.diff(during).max()),
-        "setpoints_during_fuzz": len(during)}))
+        "setpoints_during_fuzz": len(during), "sigint_exit_s": exit_s}))
     # it kept guiding and streaming: from the engage to the signal every tick guided (the fuzz
     # never made the state stale or untrusted) and sent its setpoint (the exit's zero besides)
     rows = fl.daemon.csv_rows()
@@ -184,5 +193,6 @@ def test_fuzzed_frames_over_udp_during_a_flight(tmp_path: Path) -> None:
     assert len(during) >= 1
     summary = fl.daemon.summary()
     assert summary["final_phase"] == "stopped"
+    assert summary["exit_reason"] == "signal"
     assert "pilot takeover" not in fl.daemon.stderr()
     assert summary["codec"]["bad"] > 500

@@ -1,11 +1,12 @@
 """Ctrl-C in every phase of the daemon's start (issue 17 item 7), against the real simulator.
 
 SIGINT while the solver thread compiles fastrti's C (a slow compiler: a Raspberry Pi takes tens of
-seconds), while it builds the solvers of every horizon (rti, N = 2..120), and while it flies: the
-daemon exits (code 0) promptly and no compiler is left running.  ``--engage auto`` waits for the
-solvers before it engages, so in the first two phases the daemon never guided (no non-zero setpoint
-went out); in flight its final setpoint after the signal is zero velocity.  The exit time goes to
-measured.json; the bound asserted is generous (the target is 1 s).
+seconds) and while it builds the solvers of every horizon (rti, N = 2..120): the daemon exits
+(code 0) promptly and no compiler is left running.  ``--engage auto`` waits for the solvers before
+it engages, so the daemon never guided (no non-zero setpoint went out).  The exit time goes to
+measured.json; the bound asserted is generous (the target is 1 s).  SIGINT in flight (exit code 0
+as promptly, the final setpoint zero velocity) ends the fuzzed flight of test_daemon_failsafe.py,
+one flight for both.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.parametrize("phase", ["compile", "prebuild", "flying"])
+@pytest.mark.parametrize("phase", ["compile", "prebuild"])
 def test_sigint_exits_promptly_in_every_phase(phase: str, tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MAVGUIDE_CACHE_DIR", str(tmp_path / "cache"))  # nothing compiled yet
@@ -57,8 +58,6 @@ def test_sigint_exits_promptly_in_every_phase(phase: str, tmp_path: Path,
         over["controller"] = {"solver": "rti"}
         over["horizon"] = {"n_min": 2, "n_max": 120}
     with flight(tmp_path, over) as fl:
-        if phase == "flying":
-            fl.engaged(timeout_s=20.0)
         deadline = time.monotonic() + 20.0
         while "waiting until the solvers are built" not in fl.daemon.stderr() and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -72,32 +71,19 @@ def test_sigint_exits_promptly_in_every_phase(phase: str, tmp_path: Path,
                 time.sleep(0.05)
             assert marker.exists(), "the compiler never started"
             cc_pid = int(marker.read_text())
-        elif phase == "flying":
-            deadline = time.monotonic() + 60.0
-            while "solvers built" not in fl.daemon.stderr() and time.monotonic() < deadline:
-                time.sleep(0.1)
-            time.sleep(1.0)
         time.sleep(0.5)
         in_phase = "solvers built" not in fl.daemon.stderr()
         rc = fl.daemon.stop(signal.SIGINT, timeout_s=20.0)
         exit_s = fl.daemon.exited_at - fl.daemon.signalled_at
-        t_sig = fl.daemon.signalled_at
         time.sleep(0.3)
     (tmp_path / "measured.json").write_text(json.dumps({"phase": phase, "sigint_exit_s": exit_s,
                                                         "still_in_phase_at_signal": in_phase}))
     print(f"{phase}: exit {exit_s:.2f} s after SIGINT")
-    assert in_phase == (phase != "flying"), "the signal did not land in the phase under test"
+    assert in_phase, "the signal did not land in the phase under test"
     assert rc == 0, fl.daemon.stderr()
     assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # the target is 1 s: measured.json has it
-    sps = fl.setpoints()
-    if phase == "flying":
-        assert sps
-        assert sps[-1].t >= t_sig - 0.2  # the final setpoint went out at the stop ...
-        assert is_zero(sps[-1].msg)      # ... and is zero velocity
-        assert any(not is_zero(s.msg) for s in sps)  # it was guiding
-    else:
-        assert "guidance engaged" not in fl.daemon.stderr()
-        assert all(is_zero(s.msg) for s in sps)  # never guided on unbuilt solvers
+    assert "guidance engaged" not in fl.daemon.stderr()
+    assert all(is_zero(s.msg) for s in fl.setpoints())  # never guided on unbuilt solvers
     summary = fl.daemon.summary()
     assert summary["exit_reason"] == "signal"
     if phase == "compile":
