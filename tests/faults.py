@@ -10,6 +10,9 @@ Run as a program it is the daemon (``mavguide``'s own argument parser, options a
 the wrapper as its worker's controller, for the subprocess integration tests::
 
     python tests/faults.py --fault fail --window 3 5 --udp 127.0.0.1:14540 --config daemon.toml ...
+
+``--fault`` and ``--window`` may be repeated, one window per fault in order (``--fault delay
+--window 3 5 --fault fail --window 7 9``): the wrappers nest, each faulting its own window.
 """
 
 from __future__ import annotations
@@ -86,15 +89,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     from mavguide.control.guidance import Guidance
 
     fp = argparse.ArgumentParser(add_help=False)
-    fp.add_argument("--fault", choices=("fail", "nonfinite", "delay"), required=True)
-    fp.add_argument("--window", type=float, nargs=2, default=(0.0, 1e9), metavar=("START", "END"))
+    fp.add_argument("--fault", choices=("fail", "nonfinite", "delay"), action="append", required=True)
+    fp.add_argument("--window", type=float, nargs=2, action="append", metavar=("START", "END"),
+                    help="the window of reference time (s) of each --fault, in order (default: always)")
     fp.add_argument("--delay", type=float, default=0.0, help="delay: wall time added to each solve (s)")
     fa, rest = fp.parse_known_args(argv)
+    windows = fa.window or [(0.0, 1e9)]
+    if len(windows) != len(fa.fault):
+        fp.error("one --window per --fault")
     a = cli._daemon_parser("faults.py").parse_args(rest)
     cli._setup_logging(a.verbose)
     cfg = load(find_config(a.config))
-    controller = FaultyController(Guidance(cfg, controller=cfg.controller.law), fa.fault,
-                                  (fa.window[0], fa.window[1]), fa.delay)
+    controller: Controller = Guidance(cfg, controller=cfg.controller.law)
+    for fault, (start, end) in zip(fa.fault, windows, strict=True):
+        controller = FaultyController(controller, fault, (start, end), fa.delay)
     extra = run_on_loop(cfg, serve(cfg, cli._service_options(a), controller=controller))
     return 3 if str(extra.get("exit_reason", "")).startswith("flight ended") else 0
 

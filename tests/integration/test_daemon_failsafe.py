@@ -1,7 +1,7 @@
 """Failsafes of the daemon against the real simulator over loopback UDP.
 
-A failing and a slow solver in the daemon's worker thread (h(x) flies and the log says so;
-Algorithm 1 shrinks N and grows it back), SIGINT/SIGTERM (zero-velocity setpoint, clean exit),
+A slow and a failing solver in the daemon's worker thread, one flight (h(x) flies and the log says
+so; Algorithm 1 shrinks N and grows it back), SIGINT/SIGTERM (zero-velocity setpoint, clean exit),
 fuzzed frames over a real socket.
 A telemetry blackout with bad input (zero velocity, then silence that lasts when telemetry
 returns; malformed datagrams, wrong ids, NaN, time going backwards: ignored and counted) and a
@@ -37,33 +37,74 @@ def _wait_ref_time(fl: Flight, engaged_at: float, t_ref_s: float) -> None:
     time.sleep(max(0.0, engaged_at + t_ref_s - time.monotonic()))
 
 
-def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
-    over = {"reference": {"duration_s": 30.0}}
-    with flight(tmp_path, over, program=faulty_daemon("--fault", "fail", "--window", "3", "5")) as fl:
+#: the slow solves' window and the failing solves' window (reference time, s), one flight for both
+SLOW_S = (3.0, 5.0)
+FAIL_S = (7.0, 9.0)
+
+
+def test_slow_solves_shrink_the_horizon_failing_solves_fly_fallback_and_sigterm_stops(tmp_path: Path) -> None:
+    """The worker's solves take 0.15 s (> δ) in [3, 5) s of reference time and fail in [7, 9): the
+    slow ones force N − ΔN down to n_min and h(x) flies their late ticks, Algorithm 1 grows N back
+    after them; every failing tick flies h(x) and the stream goes on; SIGTERM then stops the daemon
+    promptly with a zero-velocity setpoint.  (Two flights of the same faulty daemon before, 18.5 +
+    17.2 s: one window each; SIGINT in flight ends the fuzzed flight below.)"""
+    over = {"horizon": {"n_min": 3, "n_max": 15, "delta_n": 2}, "reference": {"duration_s": 30.0}}
+    program = faulty_daemon("--fault", "delay", "--delay", "0.15", "--window", *map(str, SLOW_S),
+                            "--fault", "fail", "--window", *map(str, FAIL_S))
+    with flight(tmp_path, over, program=program) as fl:
         t_eng = fl.engaged()
-        _wait_ref_time(fl, t_eng, 6.5)
-        rc = fl.daemon.stop(signal.SIGINT)
+        _wait_ref_time(fl, t_eng, FAIL_S[1] + 2.0)
+        rc = fl.daemon.stop(signal.SIGTERM)
         assert rc == 0
         exit_s = fl.daemon.exited_at - fl.daemon.signalled_at
         t_sig = fl.daemon.signalled_at
         time.sleep(0.2)
-    sps = fl.setpoints()
-    ts = np.array([s.t for s in sps if t_eng + 3.0 <= s.t <= t_eng + 5.0])
     rows = _guided_rows(fl)
-    outside = [r for r in rows if not 2.95 <= float(r["t_ref_s"]) <= 5.05]
+    sps = fl.setpoints()
+
+    def horizons(a: float, b: float) -> list[int]:
+        return [int(r["horizon"]) for r in rows if a <= float(r["t_ref_s"]) < b]
+
+    def stream(window: tuple[float, float]) -> np.ndarray:
+        return np.array([s.t for s in sps if t_eng + window[0] <= s.t <= t_eng + window[1]])
+
+    ts_slow, ts_fail = stream(SLOW_S), stream(FAIL_S)
+    periods = np.diff([h.t for h in fl.relay.messages("HEARTBEAT", up=False)])
+    outside = [r for r in rows if not FAIL_S[0] - 0.05 <= float(r["t_ref_s"]) <= FAIL_S[1] + 0.05]
     (tmp_path / "measured.json").write_text(json.dumps({
-        "sigint_exit_s": exit_s, "fallback_window_setpoint_gap_s_max": float(np.diff(ts).max()),
+        "horizon_before_max": max(horizons(2.0, 3.0)), "horizon_slow_min": min(horizons(3.0, 5.5)),
+        "horizon_after_max": max(horizons(6.0, 7.0)), "grew_back": max(horizons(6.0, 7.0)) > 3,
+        "slow_window_setpoint_gap_s_max": float(np.diff(ts_slow).max()),
+        "heartbeat_period_s_min": float(periods.min()), "heartbeat_period_s_max": float(periods.max()),
+        "sigterm_exit_s": exit_s, "fallback_window_setpoint_gap_s_max": float(np.diff(ts_fail).max()),
         "fallbacks_outside_the_window": sum(r["fallback"] == "1" for r in outside)}))
-    assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # smoke: it exits, promptly (timing in measured.json)
-    inside = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]
+    err = fl.daemon.stderr()
+    # --- the slow solves: the injected 0.15 s > δ solves force N − ΔN down to n_min; afterwards
+    # every N is Algorithm 1's answer to the solve before it, so a solve under ω·budget grows it
+    # again (how far: the machine)
+    slow = [r for r in rows if SLOW_S[0] + 0.05 <= float(r["t_ref_s"]) <= SLOW_S[1] - 0.05]
+    assert min(horizons(3.0, 5.5)) == 3
+    cfg = from_dict(merged(fl.config, {}))
+    # (the failing window's ticks are no pairs: algorithm1_pairs takes on-time solves only)
+    after = algorithm1_pairs([r for r in rows if float(r["t_ref_s"]) >= SLOW_S[1] + 0.2], cfg)
+    assert len(after) >= 10, f"only {len(after)} consecutive on-time NMPC ticks after the slow window"
+    policy = HorizonPolicy.from_config(cfg.horizon, cfg.controller.dt_s)
+    assert all(n1 == policy.next_n(n0, t_p) for n0, t_p, n1 in after), after
+    assert sum(r["fallback"] == "1" for r in slow) >= len(slow) // 2  # late solves: h(x) flew
+    assert "overran" in err
+    assert "NMPC solves again" in err
+    assert len(ts_slow) >= 10  # the setpoint stream went on during the slow solves
+    assert fl.daemon.summary()["link"]["late_solves"] >= 5
+    # --- the failing solves: every tick of the window flies h(x): the injected failure, or (a
+    # starved machine) a late worker whose tick the deadline gave to h(x) as well; the failure is
+    # the cause in most
+    inside = [r for r in rows if FAIL_S[0] + 0.05 <= float(r["t_ref_s"]) <= FAIL_S[1] - 0.05]
     assert len(inside) >= 15
-    # every tick of the window flies h(x): the injected failure, or (a starved machine) a late
-    # worker whose tick the deadline gave to h(x) as well; the failure is the cause in most
     assert all(r["fallback"] == "1" for r in inside)
     assert {r["status"] for r in inside} <= {"injected_failure", "fallback"}
     assert sum(r["status"] == "injected_failure" for r in inside) >= len(inside) // 2
     # outside the window nothing failed: a tick there flies h(x) only when its solve was late or the
-    # worker still busy (a loaded machine's timing, counted in measured.json), never a failure
+    # worker still busy (the slow window's, or a loaded machine's timing), never a failure
     assert not [r for r in outside if r["status"] == "injected_failure"]
     late = ("overran", "still busy", "being built")
     assert all(any(w in r["reason"] for w in late) for r in outside if r["fallback"] == "1"), \
@@ -73,12 +114,12 @@ def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
     assert np.all(np.isfinite(u))
     assert np.max(np.abs(u)) <= 1.0 + 1e-9
     assert np.max(np.abs(u)) > 0.05  # h(x) is really flying, not a zero hold
-    err = fl.daemon.stderr()
     assert "NMPC fallback to h(x)" in err
     assert "fault injection" in err
-    assert "NMPC solves again at t = 5." in err
-    assert len(ts) >= 10  # the stream went on while h(x) flew
-    # SIGINT: a zero-velocity setpoint, then nothing
+    assert f"NMPC solves again at t = {FAIL_S[1]:.0f}." in err
+    assert len(ts_fail) >= 10  # the stream went on while h(x) flew
+    # --- SIGTERM: promptly, a zero-velocity setpoint, then nothing
+    assert exit_s <= 5.0, f"exit took {exit_s:.2f} s"  # smoke: it exits, promptly (timing in measured.json)
     final = [s for s in sps if s.t >= t_sig]
     assert len(final) >= 1
     assert is_zero(final[-1].msg)
@@ -88,47 +129,6 @@ def test_failing_solver_flies_fallback_and_sigint_stops(tmp_path: Path) -> None:
     while not png.exists() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert png.exists()
-
-
-def test_slow_solver_shrinks_horizon_and_it_grows_back(tmp_path: Path) -> None:
-    over = {
-        "horizon": {"n_min": 3, "n_max": 15, "delta_n": 2},
-        "reference": {"duration_s": 30.0},
-    }
-    program = faulty_daemon("--fault", "delay", "--delay", "0.15", "--window", "3", "5")
-    with flight(tmp_path, over, program=program) as fl:
-        t_eng = fl.engaged()
-        _wait_ref_time(fl, t_eng, 8.0)
-        assert fl.daemon.stop(signal.SIGTERM) == 0
-    rows = _guided_rows(fl)
-
-    def horizons(a: float, b: float) -> list[int]:
-        return [int(r["horizon"]) for r in rows if a <= float(r["t_ref_s"]) < b]
-
-    slow = [r for r in rows if 3.05 <= float(r["t_ref_s"]) <= 4.95]
-    sps = fl.setpoints()
-    ts = np.array([s.t for s in sps if t_eng + 3.0 <= s.t <= t_eng + 5.0])
-    periods = np.diff([h.t for h in fl.relay.messages("HEARTBEAT", up=False)])
-    (tmp_path / "measured.json").write_text(json.dumps({
-        "horizon_before_max": max(horizons(2.0, 3.0)), "horizon_slow_min": min(horizons(3.0, 5.5)),
-        "horizon_after_max": max(horizons(7.0, 8.0)), "grew_back": max(horizons(7.0, 8.0)) > 3,
-        "slow_window_setpoint_gap_s_max": float(np.diff(ts).max()),
-        "heartbeat_period_s_min": float(periods.min()), "heartbeat_period_s_max": float(periods.max())}))
-    # the injected 0.15 s > δ solves force N − ΔN down to n_min; afterwards every N is Algorithm 1's
-    # answer to the solve before it, so a solve under ω·budget grows it again (how far: the machine)
-    assert min(horizons(3.0, 5.5)) == 3
-    cfg = from_dict(merged(fl.config, {}))
-    after = algorithm1_pairs([r for r in rows if float(r["t_ref_s"]) >= 5.2], cfg)
-    assert len(after) >= 10, f"only {len(after)} consecutive on-time NMPC ticks after the slow window"
-    policy = HorizonPolicy.from_config(cfg.horizon, cfg.controller.dt_s)
-    assert all(n1 == policy.next_n(n0, t_p) for n0, t_p, n1 in after), after
-    assert sum(r["fallback"] == "1" for r in slow) >= len(slow) // 2  # late solves: h(x) flew
-    err = fl.daemon.stderr()
-    assert "overran" in err
-    assert "NMPC solves again" in err
-    assert len(ts) >= 10  # the setpoint stream went on during the slow solves
-    link = fl.daemon.summary()["link"]
-    assert link["late_solves"] >= 5
 
 
 VEHICLE_STREAMS = {"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "ODOMETRY", "ESTIMATOR_STATUS",
