@@ -40,6 +40,16 @@ static int x_at(int i) { /* layout of w: nmpc.Layout */
     return i == 0 ? 0 : NXS + NUS + FR_NS + (i - 1) * (NXS + NUS); }
 static int u_at(int i) { return x_at(i) + NXS; }
 
+/* The dense kernels below (Cholesky, the stage-0 QP, the Riccati pass: 35-45 % of a tick's C time)
+ * are compiled with their loops unrolled (GCC; the sizes are compile-time constants).  Unrolling
+ * does not reorder floating-point operations, so the results are bit for bit those of -O2 alone
+ * (tests/unit/test_fastrti_cache.py replays recorded ticks); a recorded progress tick with a sphere
+ * (9 states, 5 inputs, N = 20) takes 60 instead of 84 us, a clock tick 37 instead of 48 us. */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC push_options
+#pragma GCC optimize("unroll-loops")
+#endif
+
 /* Cholesky of an NUS x NUS SPD matrix (column-major, in place, lower); 0 on success */
 static int chol4(double *m) {
     for (int j = 0; j < NUS; ++j) {
@@ -359,6 +369,10 @@ static int riccati(int n, const double *L, const double *ubar, int *ws, double *
     }
     return 0;
 }
+
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC pop_options
+#endif
 
 /* CasADi-generated stage functions (see fastrti.py):
    fr_s0([x0 u0 s0 x1], p, λ)   -> stage-0 block (SL) ++ [a (nu), row value, ∂f/∂s]; H_uu includes

@@ -312,13 +312,17 @@ class Guidance:
         if span <= 0.0:
             return False
         pos = self.reference.positions(t_s + np.linspace(0.0, span, samples), timing=timing)
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
-        near = pos[arc <= look]
+        # the arc length along the samples (np.linalg.norm's own sum, without its checks); the
+        # first point (arc 0) is always near
+        seg = pos[1:] - pos[:-1]
+        seg *= seg
+        near = pos[np.concatenate(([True], np.cumsum(np.sqrt(seg[:, 0] + seg[:, 1] + seg[:, 2])) <= look))]
         if round_:  # every sampled point at once: ‖q − c‖ ≤ r_s for some obstacle
             for ob in obstacles:
-                d = near - np.asarray(ob.center_m, float)
-                d2 = np.sum(d * d, axis=1) if ob.shape == "sphere" else np.sum(d[:, 0:2] ** 2, axis=1)
-                if np.any(np.sqrt(d2) - ob.safe_radius_m <= 0.0):
+                d = near - ob.center_m
+                d *= d
+                d2 = d[:, 0] + d[:, 1] + d[:, 2] if ob.shape == "sphere" else d[:, 0] + d[:, 1]
+                if (np.sqrt(d2) - ob.safe_radius_m <= 0.0).any():
                     return True
             return False
         for q in near:

@@ -295,6 +295,45 @@ class _PointEval:
         return xr, acc
 
 
+class _PositionsEval:
+    """S(θ) at ``n`` reference times through the ``n``-mapped Function ``(t, speed, phase) -> pos[3]``'s
+    :meth:`Function.buffer`, as :class:`_PointEval` does for one point: the same numbers as calling
+    the mapped Function, bit for bit, without its per-call conversion (the progress step's look
+    ahead for a blocked path samples 41 points a tick near an obstacle: about 0.2–0.3 ms through
+    the call).  Outputs are scattered from their nonzeros (a path may have a structural zero
+    coordinate).  One evaluation at a time (a lock: the bound memory is shared)."""
+
+    def __init__(self, fn: ca.Function, n: int) -> None:
+        self._fn, self._n = fn, int(n)
+        mapped = fn.map(self._n)
+        assert all(mapped.sparsity_in(i).is_dense() for i in range(3))  # symbols: dense
+        self._lock = threading.Lock()
+        sp = mapped.sparsity_out(0)
+        self._cols = np.asarray(sp.get_col(), dtype=np.intp)
+        self._rows = np.asarray(sp.row(), dtype=np.intp)
+        self._args = [np.zeros(mapped.sparsity_in(i).nnz()) for i in range(3)]
+        self._res = np.zeros(sp.nnz())
+        self._buf, self._eval = mapped.buffer()  # the buffer keeps the evaluation's memory alive
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, a.data)  # type: ignore[call-arg]  # (the size comes with the buffer)
+        self._buf.set_res(0, self._res.data)  # type: ignore[call-arg]
+
+    def __reduce__(self) -> tuple[type[_PositionsEval], tuple[ca.Function, int]]:
+        return _PositionsEval, (self._fn, self._n)  # pickled as its Function and n
+
+    def __call__(self, ts: NDArray[np.float64], speed: float, phase: float) -> NDArray[np.float64]:
+        """S (n, 3), ENU m, at reference times ``ts`` (n,) s with θ = ``speed``·t + ``phase``: a new array."""
+        out = np.zeros((self._n, 3))
+        t, sp, ph = self._args
+        with self._lock:
+            t[:] = ts
+            sp[:] = speed
+            ph[:] = phase
+            self._eval()
+            out[self._cols, self._rows] = self._res
+        return out
+
+
 class Reference:
     """The augmented reference x_r(t) of a configured path.
 
@@ -316,7 +355,7 @@ class Reference:
         self._pos_fn = ca.Function("pos", [t], [path_expr(cfg, cfg.speed * t)])
         self._pos_timed = ca.Function("pos_timed", [t, speed, phase], [path_expr(cfg, speed * t + phase)])
         self._many: dict[int, ca.Function] = {}
-        self._many_pos: dict[int, ca.Function] = {}
+        self._many_pos: dict[int, _PositionsEval] = {}
         self._at = _PointEval(self._fn)
 
     @property
@@ -375,10 +414,11 @@ class Reference:
         fraction of its cost."""
         ts = np.asarray(ts_s, dtype=float).ravel()
         n = len(ts)
-        fn = _mapped(self._many_pos, self._pos_timed, n)
+        fn = self._many_pos.get(n)
+        if fn is None:
+            fn = self._many_pos[n] = _PositionsEval(self._pos_timed, n)
         speed, phase = self.timing if timing is None else timing
-        out = fn(ts.reshape(1, n), np.full((1, n), float(speed)), np.full((1, n), float(phase)))
-        return np.asarray(out, dtype=float).T.copy()
+        return fn(ts, float(speed), float(phase))
 
     def position(self, t_s: float) -> NDArray[np.float64]:
         """S(v_t·t) without offset (3,), ENU m."""

@@ -184,3 +184,63 @@ def test_the_daemon_prebuilds_the_retry_solvers() -> None:
         assert sorted(cache) == [-7, -6, -5, 5, 6, 7]
     finally:
         svc.executor.shutdown(wait=False)
+
+
+def test_the_unrolled_qp_kernels_give_the_plain_o2_numbers_bit_for_bit() -> None:
+    """fastrti_qp.c compiles its dense kernels (Cholesky, stage-0 QP, Riccati) with GCC's loop
+    unrolling; unrolling does not reorder floating-point operations, so every tick of a recorded
+    progress flight past a sphere (9 states, 5 inputs, the rate's box, the obstacle term) comes
+    out of the library without the pragma with exactly the same iterate, cost, certificate,
+    working set and QP iteration count."""
+    from mavguide.control.guidance import Guidance
+    from mavguide.control.progress import ProgressClock
+    from mavguide_sim.vehicle import TruthVehicle
+
+    cfg = from_dict({
+        "controller": {"solver": "fastrti", "horizon": 20},
+        "horizon": {"adaptive": False},
+        "reference": {"path": "line", "start_m": [0.0, 0.0, 1.0], "direction": [1.0, 0.0, 0.0], "speed": 0.3,
+                      "duration_s": 12.0, "timing": "progress"},
+        "obstacles": [{"shape": "sphere", "center_m": [1.2, 0.0, 1.0], "safe_radius_m": 0.3, "weight": 2000.0,
+                       "sharpness": 20.0}],
+        "truth": {"gain_factor": 1.3, "initial_state": [0.0, 0.02, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]},
+    })
+    g = Guidance(cfg)
+    assert g.nmpc is not None
+    step = g.nmpc.built(20).fast
+    assert isinstance(step, fastrti.FastRtiStep)
+    src = g.nmpc._fastrti_src[0]  # type: ignore[attr-defined]
+    pragma = '#pragma GCC optimize("unroll-loops")'
+    assert src.count(pragma) == 1
+    plain_lib = fastrti._compile(src.replace(pragma, ""))
+    assert plain_lib is not None
+    assert plain_lib is not step.lib
+    plain = fastrti.FastRtiStep(plain_lib, 20, g.nmpc.n_params, cfg.controller.dt_s, step.layout,
+                                step._n_extras, step._certified, rate_max=step.rate_max)
+    solve = step._solve
+    ticks: list[tuple[int, int]] = []
+
+    def both() -> None:  # the tick's C call, then the same call on the plain library
+        inp, ws, t_last, qp = step._in.copy(), step._ws.copy(), step._t_last, step.qp
+        solve()
+        plain._in[:], plain._ws[:], plain._t_last, plain.qp = inp, ws, t_last, qp
+        plain._solve()
+        assert plain.qp == step.qp
+        np.testing.assert_array_equal(plain._out, step._out)  # NaN (no projection) equals NaN
+        np.testing.assert_array_equal(plain._ws, step._ws)
+        ticks.append((step.qp[1], int(np.sum(step._ws[:-1] != 0))))
+
+    step._solve = both  # type: ignore[method-assign]
+    veh = TruthVehicle(cfg.truth.params(cfg.model), cfg.truth.initial_state, substeps=10)
+    pc = ProgressClock("progress", cfg.reference.duration_s)
+    plan = None
+    dt = cfg.controller.dt_s
+    for k in range(60):
+        t = k * dt
+        res = g.step(veh.measure(), pc.tau(t), plan, rate_prev=pc.rate)
+        plan = res.plan
+        pc.set_rate(t, res.rate)
+        veh.step(res.command, dt)
+    assert len(ticks) == 60
+    assert max(i for i, _ in ticks) > 1  # the active set changed within some tick
+    assert max(a for _, a in ticks) > 0  # inputs at their bounds

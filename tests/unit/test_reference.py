@@ -230,6 +230,27 @@ def test_at_is_the_reference_function_bit_for_bit(family: tuple[str, ReferenceCo
     assert np.array_equal(pickle.loads(pickle.dumps(ref)).at(1.0)[0], first)  # it pickles, as before
 
 
+def test_positions_are_the_mapped_function_bit_for_bit(
+        family: tuple[str, ReferenceConfig, Reference]) -> None:
+    """:meth:`Reference.positions` (the mapped Function's buffered evaluation, outputs scattered
+    from their nonzeros) gives exactly the numbers of calling the mapped Function, under timing
+    laws, for the look ahead's 41 points and other counts, in fresh arrays; it pickles."""
+    _, _, ref = family
+    pos_fn = ref._pos_timed  # (t, speed, phase) -> S(speed·t + phase)
+    rng = np.random.default_rng(9)
+    first = ref.positions(np.linspace(0.0, 3.0, 41))
+    for n in (41, 41, 7, 1):
+        ts, speed, phase = rng.uniform(-5.0, 60.0, n), rng.uniform(0.1, 3.0), rng.uniform(-2.0, 2.0)
+        want = np.asarray(pos_fn.map(n)(ts.reshape(1, n), np.full((1, n), speed), np.full((1, n), phase)),
+                          dtype=float).T
+        assert np.array_equal(ref.positions(ts, timing=(speed, phase)), want)
+    assert np.array_equal(first, np.asarray(pos_fn.map(41)(np.linspace(0.0, 3.0, 41).reshape(1, 41),
+                                                          np.full((1, 41), ref.timing[0]),
+                                                          np.zeros((1, 41))), dtype=float).T)
+    assert np.array_equal(ref.positions(np.linspace(0.0, 3.0, 41)), first)  # not overwritten
+    assert np.array_equal(pickle.loads(pickle.dumps(ref)).positions(np.linspace(0.0, 3.0, 41)), first)
+
+
 def test_sample_psi_is_unwrapped_over_several_turns() -> None:
     """On a circle ψ_r = θ + φ + π/2, so sample() must return ψ(t) − ψ(0) = v_t·t exactly, over 3 turns."""
     cfg = ReferenceConfig(path="circle", radius_m=(1.0, 1.0), speed=1.0, phase_rad=0.3)
