@@ -635,7 +635,7 @@ class SimConfig:
     guided_shaping: bool = _r(
         True, "ArduCopter GUIDED velocity through AC_PosControl's jerk-limited shaping and position "
         "controller (holds the integrated position against wind; sim/guided.py); false = the first-order "
-        "plant, as PX4"
+        "plant (PX4 with its velocity integral off)"
     )
     guided_accel_m_s2: float = _r(2.5, "ArduCopter WPNAV_ACCEL: horizontal acceleration limit of the shaping "
                                   "(m/s²); 1.0 before 4.1", ge=0.5, le=5.0)
@@ -756,6 +756,21 @@ class SimConfig:
     takeoff_tilt_max_deg: float = _r(
         12.0, "PX4 MPC_TILTMAX_LND: tilt limit until the takeoff ramp ends (deg)", gt=0.0, le=90.0
     )
+    # PX4's velocity PID integral (sim/px4.py VelocityIntegrator derives the mapping): I/P of
+    # MPC_XY_VEL_I_ACC 0.4 / MPC_XY_VEL_P_ACC 1.8 and MPC_Z_VEL_I_ACC 2.0 / MPC_Z_VEL_P_ACC 4.0
+    px4_vel_i_xy: float = _r(
+        0.2222, "PX4 MPC_XY_VEL_I_ACC / MPC_XY_VEL_P_ACC: the velocity loop's integral on the velocity "
+        "over ground, as a rate on the velocity command (1/s): rejects a steady wind and gain error; 0 = "
+        "off (the plain first-order model)", ge=0.0, le=10.0,
+    )
+    px4_vel_i_z: float = _r(
+        0.5, "PX4 MPC_Z_VEL_I_ACC / MPC_Z_VEL_P_ACC: the same vertically (1/s), limited to g / "
+        "MPC_Z_VEL_P_ACC on the command; 0 = off", ge=0.0, le=10.0,
+    )
+    tilt_max_deg: float = _r(
+        45.0, "PX4 MPC_TILTMAX_AIR: tilt limit in flight (deg); the velocity integral's anti-windup "
+        "tracks it", gt=0.0, le=90.0,
+    )
     disarm_land_s: float = _r(
         2.0, "PX4 COM_DISARM_LAND: disarm this long after landing, any mode (s); 0 = never", ge=0.0, le=600.0
     )
@@ -850,6 +865,10 @@ PROFILES: dict[str, dict[str, Any]] = {
         # the paper's vehicle measures its state exactly (truth.noise is the scenario's own noise):
         # no simulated estimator error either (the one loop flies the simulator's EKF otherwise)
         "sim.ekf_noise_pos_m": 0.0,
+        # the paper's simulation is the first-order model alone: no autopilot velocity loop
+        # integrating away the 30 % gain error or the gusts
+        "sim.px4_vel_i_xy": 0.0,
+        "sim.px4_vel_i_z": 0.0,
     },
 }
 

@@ -215,6 +215,9 @@ class Autopilot:
             pos_p=cfg.guided_pos_p, yaw_accel_rad_s2=cfg.guided_yaw_accel_rad_s2, options=cfg.guided_options,
         ))
         self._guided_t: float | None = None  # time of the last GUIDED velocity cycle
+        #: PX4's velocity PID integral (``sim.px4_vel_i_xy`` / ``_z``), reset as PX4 resets it
+        self.vel_integral = px4.VelocityIntegrator(cfg.px4_vel_i_xy, cfg.px4_vel_i_z)
+        self._vel_int_t: float | None = None  # time of the last PX4 velocity-loop cycle
         self.schedule = StreamSchedule(cfg, now, saved_sr_hz)
         if self.flavour == "ardupilot":  # AP_Vehicle::setup, every boot
             self._statustext("ArduPilot Ready", mavlink2.MAV_SEVERITY_INFO)
@@ -758,10 +761,13 @@ class Autopilot:
     def _law(self, now: float, x: NDArray[np.float64]) -> NDArray[np.float64]:
         psi = float(x[3])
         if not self.armed:
+            self._px4_reset_integral()  # disarmed: TakeoffState::disarmed < rampup
             if self.on_ground(x):
                 return np.zeros(4)
             return np.array([0.0, 0.0, -_FALL_SPEED_M_S, 0.0])
         beh = self._behaviour[self.mode]
+        if beh == "zero":
+            self._px4_reset_integral()  # the position controller does not run (manual modes)
         vel = np.zeros(3)
         yaw_rate = 0.0
         if beh == "hold":
@@ -787,17 +793,54 @@ class Autopilot:
             # MulticopterPositionControl::Run + TakeoffHandling: before the ramp the setpoint is
             # replaced by "no thrust"; during it the climb rate is limited (from -g/MPC_Z_VEL_P_ACC)
             if self._takeoff.no_thrust and self.on_ground(x):
+                self._px4_reset_integral()
                 return np.zeros(4)
             vel[2] = min(float(vel[2]), self._takeoff.climb_limit_m_s(MAX_SPEED_Z_M_S))
+            if self.vel_integral.enabled:
+                return self._px4_velocity_loop(now, vel, yaw_rate, x)
         u = np.array([*body_velocity_from_inertial(vel, psi), yaw_rate])
         if self.on_ground(x) and self.flavour == "ardupilot" and beh == "track" and not self._guided_takeoff:
             # ArduCopter GUIDED on the ground: make_safe_ground_handling() until NAV_TAKEOFF
             return np.zeros(4)
         if self.on_ground(x) and u[2] <= 0.0:
             return np.zeros(4)  # sitting on the ground: nothing moves until it climbs
-        if self.flavour == "px4" and self._takeoff.tilt_limited:
-            u = self._limit_tilt(u, x, self.cfg.takeoff_tilt_max_deg)  # MPC_TILTMAX_LND
+        if self.flavour == "px4":
+            u = self._limit_tilt(u, x, self._px4_tilt_limit_deg())
         return u
+
+    def _px4_tilt_limit_deg(self) -> float:
+        """``MulticopterPositionControl::Run``: MPC_TILTMAX_LND until the takeoff ramp ends,
+        MPC_TILTMAX_AIR after it (deg)."""
+        return self.cfg.takeoff_tilt_max_deg if self._takeoff.tilt_limited else self.cfg.tilt_max_deg
+
+    def _px4_reset_integral(self) -> None:
+        """``PositionControl::resetIntegral`` (``MulticopterPositionControl::Run``: not taken off,
+        ground contact, position control not running)."""
+        self.vel_integral.reset()
+        self._vel_int_t = None
+
+    def _px4_velocity_loop(self, now: float, vel_sp: NDArray[np.float64], yaw_rate: float,
+                           x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The command u (4,) of PX4's velocity PID with its integral
+        (:class:`mavguide_sim.px4.VelocityIntegrator`) for the velocity setpoint ``vel_sp`` (3,) ENU
+        m/s: u = v_sp + c, the tilt limit, then the integral's update on the velocity over ground
+        with tracking anti-windup on what the limit cut (``PositionControl::_velocityControl``)."""
+        psi = float(x[3])
+        vi = self.vel_integral
+        u = np.array([*body_velocity_from_inertial(vel_sp + vi.offset_enu_m_s, psi), yaw_rate])
+        if self.on_ground(x) and u[2] <= 0.0:
+            # flying_but_ground_contact / sitting on the ground: no corrections, no windup
+            self._px4_reset_integral()
+            return np.zeros(4)
+        u_lim = self._limit_tilt(u, x, self._px4_tilt_limit_deg())
+        # one cycle per physics step, as the GUIDED loop (a stall the simulation skipped is no time)
+        last, step = self._vel_int_t, 1.0 / self.cfg.physics_rate_hz
+        dt = 0.0 if last is None else min(max(0.0, now - last), step)
+        self._vel_int_t = now
+        v_ground = inertial_velocity_from_body(x[4:7], psi) + self.wind_enu_m_s
+        cut = inertial_velocity_from_body(np.array([u[0] - u_lim[0], u[1] - u_lim[1], 0.0]), psi)
+        vi.update(vel_sp, v_ground, cut[0:2], dt)
+        return u_lim
 
     def _horizontal_acc(self, u: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Heading-frame horizontal acceleration (2,) m/s² that ``u`` makes under the true

@@ -26,6 +26,8 @@ The PX4 half of :class:`mavguide_sim.autopilot.Autopilot`, read from PX4-Autopil
   ramps over MPC_TKO_RAMP_T from −g / MPC_Z_VEL_P_ACC (downwards: the vehicle only lifts off
   part-way into the ramp) to MPC_Z_VEL_MAX_UP; tilt is limited to MPC_TILTMAX_LND until the
   ramp ends.
+- :class:`VelocityIntegrator`: the integral of ``PositionControl::_velocityControl`` on the velocity
+  over ground, mapped onto the first-order model's velocity command (its docstring derives it).
 
 Frames: ENU / FLU (z up), SI units.
 """
@@ -35,12 +37,22 @@ from __future__ import annotations
 import enum
 import math
 
+import numpy as np
+from numpy.typing import ArrayLike
+
 from mavguide.config import SimConfig
 
-__all__ = ["GRAVITY_M_S2", "PX4_BODY_FULL_ATTITUDE", "TakeoffHandling", "TakeoffState", "arming_refusal",
-           "body_ned_full_attitude", "offboard_loss_mode", "prevents_arming"]
+__all__ = ["GRAVITY_M_S2", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_P_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_P_ACC",
+           "PX4_BODY_FULL_ATTITUDE", "TakeoffHandling", "TakeoffState", "VelocityIntegrator",
+           "arming_refusal", "body_ned_full_attitude", "offboard_loss_mode", "prevents_arming"]
 
 GRAVITY_M_S2 = 9.80665  # CONSTANTS_ONE_G
+#: PX4's velocity PID defaults (src/modules/mc_pos_control/multicopter_position_control_gain_params.yaml):
+#: P in (m/s^2) per (m/s), I in (m/s^2) per m of velocity integral
+MPC_XY_VEL_P_ACC = 1.8
+MPC_XY_VEL_I_ACC = 0.4
+MPC_Z_VEL_P_ACC = 4.0
+MPC_Z_VEL_I_ACC = 2.0
 #: Hold (AUTO.LOITER) and RTL need a global position; Land only a local one (mode_requirements.cpp)
 _NEEDS_GLOBAL = frozenset({"AUTO.LOITER", "AUTO.RTL", "AUTO.MISSION"})
 #: modes with mode_req_prevent_arming (mode_requirements.cpp); DESCEND shows as AUTO.LAND here
@@ -192,3 +204,74 @@ class TakeoffHandling:
 def horizontal_acc_limit_m_s2(tilt_deg: float) -> float:
     """Largest horizontal acceleration (m/s²) at tilt ``tilt_deg`` with thrust holding altitude."""
     return GRAVITY_M_S2 * math.tan(math.radians(tilt_deg))
+
+
+class VelocityIntegrator:
+    """The integral term of PX4's velocity PID, on the first-order model's velocity command (pure).
+
+    PX4 (``src/modules/mc_pos_control/PositionControl/PositionControl.cpp``
+    ``PositionControl::_velocityControl``) computes, in NED on the EKF's velocity *over ground*,
+
+        vel_error = vel_sp − vel;  acc_sp = P·vel_error + _vel_int − D·vel_dot
+        _vel_int += vel_error ⊙ I · dt
+
+    with P = MPC_XY_VEL_P_ACC / MPC_Z_VEL_P_ACC and I = MPC_XY_VEL_I_ACC / MPC_Z_VEL_I_ACC.  The
+    simulator's truth model (the paper's (3), v̇ = (K·u − v)/τ on the air velocity) stands for the
+    P loop, the attitude loop and the airframe together: the command u plays the role of vel_sp in
+    P·(vel_sp − vel).  Written as P·(vel_error + _vel_int / P), the integral is an offset
+    c = _vel_int / P added to the velocity command, and its update is
+
+        ċ = (I / P) · (v_sp − v_ground)         [1/s · m/s]
+
+    so the keys ``sim.px4_vel_i_xy`` = I/P (0.4 / 1.8 = 0.2222 1/s) and ``sim.px4_vel_i_z`` (2.0 / 4.0 =
+    0.5 1/s) are PX4's gain ratios, and the command is u = v_sp + c.  In steady state the ground
+    velocity equals the setpoint whatever the wind or the gain K (the truth's 30 % error included);
+    the integral's own pole is near −K·I/P (about 4.5 s horizontally at K = 1, 2 s vertically).
+
+    Limits, as PX4's:
+
+    - vertical: ``_vel_int(2)`` is clamped to ±g (``// limit thrust integral``), i.e. |c_z| ≤ g / P_z
+      (2.45 m/s at the defaults);
+    - horizontal: tracking anti-windup (Rundqwist): the error integrated is vel_error_xy −
+      (2 / P_xy)·(acc_sp_xy − acc_sp_xy limited), the acceleration cut by the tilt limit
+      (``_accelerationControl`` → ``ControlMath::limitTilt``: MPC_TILTMAX_LND in the takeoff,
+      MPC_TILTMAX_AIR after it).  On the command, P·Δu is that acceleration cut, so the error
+      integrated is (v_sp − v_ground) − 2·(u − u limited).
+
+    Reset (``_control.resetIntegral()`` in ``MulticopterPositionControl::Run``): while not taken off
+    (``_takeoff.getTakeoffState() < rampup``: disarmed, spooling up, waiting for a climb setpoint),
+    with ground contact (``flying_but_ground_contact``), and while the position controller does not
+    run (the manual modes; PX4 main resets it in that branch).  A switch between modes that all run
+    the position controller (Hold, OFFBOARD, Position, Land, RTL, Takeoff) keeps it: one
+    ``PositionControl`` object, one ``_vel_int``.  The derivative term is not modelled (the first-
+    order model has no separate acceleration state to damp).  Frame: inertial ENU (m/s), z up.
+    """
+
+    def __init__(self, i_xy_per_s: float, i_z_per_s: float) -> None:
+        self.i_xy_per_s, self.i_z_per_s = float(i_xy_per_s), float(i_z_per_s)
+        #: the offset c (3,) ENU m/s added to the velocity setpoint
+        self.offset_enu_m_s = np.zeros(3)
+        self.c_z_max_m_s = GRAVITY_M_S2 / MPC_Z_VEL_P_ACC
+
+    @property
+    def enabled(self) -> bool:
+        """Either gain is non-zero."""
+        return self.i_xy_per_s > 0.0 or self.i_z_per_s > 0.0
+
+    def reset(self) -> None:
+        """``PositionControl::resetIntegral``: ``_vel_int`` = 0."""
+        self.offset_enu_m_s = np.zeros(3)
+
+    def update(self, vel_sp_enu_m_s: ArrayLike, vel_ground_enu_m_s: ArrayLike, cut_xy_m_s: ArrayLike,
+               dt_s: float) -> None:
+        """One cycle of ``dt_s`` (s): the setpoint (3,) and the ground velocity (3,) ENU m/s, and
+        ``cut_xy_m_s`` (2,) ENU m/s, how much of the horizontal command the tilt limit removed
+        (u − u limited; zeros when it did not bind)."""
+        if dt_s <= 0.0:
+            return
+        e = np.asarray(vel_sp_enu_m_s, dtype=float).reshape(3) - np.asarray(vel_ground_enu_m_s, dtype=float)
+        e[0:2] = e[0:2] - 2.0 * np.asarray(cut_xy_m_s, dtype=float).reshape(2)
+        c = self.offset_enu_m_s.copy()
+        c[0:2] += self.i_xy_per_s * e[0:2] * dt_s
+        c[2] = min(max(c[2] + self.i_z_per_s * e[2] * dt_s, -self.c_z_max_m_s), self.c_z_max_m_s)
+        self.offset_enu_m_s = c

@@ -240,7 +240,8 @@ def test_setpoint_acts_from_the_first_step_boundary_after_its_arrival(flavour, m
     # when the simulation is late to integrate (receive runs the boundaries already due first);
     # on the first-order plant, where the command is the setpoint (the shaped ArduCopter plant:
     # test_guided_shaping.py, same timing)
-    sim = make_sim(flavour, hover_z=2.0, guided_shaping=False)
+    # (PX4 with its velocity integral off: the plain plant; the integral adds to the command)
+    sim = make_sim(flavour, hover_z=2.0, guided_shaping=False, px4_vel_i_xy=0.0, px4_vel_i_z=0.0)
     rows = []
     sim.on_row = rows.append
     run(sim, 100.3, stream=sp(frame=1))  # zero velocity, yaw rate 0
@@ -364,11 +365,13 @@ def test_takeoff_then_land_px4():
     ap = sim.autopilot
     assert ack_result(ap, cmd(400, 1), 100.0) == m.MAV_RESULT_ACCEPTED
     assert ack_result(ap, cmd(22, 0, 0, 0, 0, 0, 0, float("nan")), 100.0) == m.MAV_RESULT_ACCEPTED
-    run(sim, 106.0)
+    # Hold from 5.0 s: the climb's vertical integral (the truth's gain error held off at 1 m/s)
+    # unwinds over ~2 s, the vehicle dipping 0.3 m below the takeoff altitude on the way
+    run(sim, 110.0)
     assert ap.mode == "AUTO.LOITER"
     assert sim.vehicle.state[2] == pytest.approx(2.5, abs=0.15)  # MIS_TAKEOFF_ALT
-    assert ack_result(ap, cmd(21), 106.0) == m.MAV_RESULT_ACCEPTED
-    run(sim, 113.0)
+    assert ack_result(ap, cmd(21), 110.0) == m.MAV_RESULT_ACCEPTED
+    run(sim, 117.0)
     assert sim.vehicle.state[2] == 0.0
     assert not ap.armed
 

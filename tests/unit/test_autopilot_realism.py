@@ -91,7 +91,7 @@ def test_takeoff_altitude_is_relative_to_home_on_offset_ground():
     ap = sim.autopilot
     assert result(ap.handle(cmd(400, 1), 100.0), 400) == m.MAV_RESULT_ACCEPTED
     assert result(ap.handle(cmd(22, 0, 0, 0, 0, 0, 0, float("nan")), 100.0), 22) == m.MAV_RESULT_ACCEPTED
-    out = run(sim, 106.0)
+    out = run(sim, 110.0)  # the takeoff's vertical integral unwound in Hold (test_takeoff_then_land_px4)
     assert ap.mode == "AUTO.LOITER"
     assert sim.vehicle.state[2] == pytest.approx(2.5, abs=0.15)  # MIS_TAKEOFF_ALT above ground
     lpn = msgs(out, "LOCAL_POSITION_NED")[-1]

@@ -362,7 +362,13 @@ def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> Non
     second half's RMSE is below a quarter of the filter's without them (integral action), the
     input total variation not much larger, no fallbacks.  The drift's σ is 0.02 m/s per √s here,
     so that w follows a wind that changes over seconds (the default, 0.005, follows slower winds
-    only: the vehicle EKF's own correlated error then moves it less)."""
+    only: the vehicle EKF's own correlated error then moves it less).
+
+    On the plain first-order vehicle (the simulated PX4's velocity integral off): that vehicle has
+    no integral action of its own.  With PX4's integral (the default) the vehicle removes most of
+    the steady error itself (without the disturbance states 0.0275 m, TV 7.4); the disturbance
+    states must then not fight it: still better (0.0260 m, TV 6.2), if a little worse than on the
+    plain vehicle (0.024 m)."""
     from mavguide.app.evaluate import LinkSpec, fly_linked
     from mavguide.config import from_dict
 
@@ -372,8 +378,16 @@ def test_disturbance_states_remove_the_steady_tracking_error_in_process() -> Non
                       "gusts": [{"axis": "y", "start_s": 0.0, "duration_s": 24.0, "peak_m_s": 0.3}],
                       "initial_state": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0]}}
     link = LinkSpec(rtt_s=0.06)
-    on = fly_linked(from_dict({**data, "compensation": {"drift_sigma": [0.02, 0.02, 0.02]}}), link=link)
-    off = fly_linked(from_dict({**data, "compensation": {"disturbance": False}}), link=link)
+    on_c, off_c = {"drift_sigma": [0.02, 0.02, 0.02]}, {"disturbance": False}
+    plain = {"px4_vel_i_xy": 0.0, "px4_vel_i_z": 0.0}
+    on = fly_linked(from_dict({**data, "compensation": on_c, "sim": plain}), link=link)
+    off = fly_linked(from_dict({**data, "compensation": off_c, "sim": plain}), link=link)
     assert on["rmse_pos_m"] < 0.25 * off["rmse_pos_m"]  # measured 0.024 vs 0.117 m (ratio 0.21)
     assert on["u_total_variation"] < 1.6 * off["u_total_variation"]  # measured 6.3 vs 15.3
     assert on["fallback_steps"] == 0
+    on_i = fly_linked(from_dict({**data, "compensation": on_c}), link=link)
+    off_i = fly_linked(from_dict({**data, "compensation": off_c}), link=link)
+    assert off_i["rmse_pos_m"] < 0.5 * off["rmse_pos_m"]  # PX4's own integral action
+    assert on_i["rmse_pos_m"] < off_i["rmse_pos_m"]  # no fight: the daemon's states still help
+    assert on_i["u_total_variation"] < off_i["u_total_variation"]
+    assert on_i["fallback_steps"] == 0

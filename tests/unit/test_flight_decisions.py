@@ -54,7 +54,7 @@ def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path,
                 "glitch_duration_s": 1.5},
     }
     caplog.set_level(logging.INFO, logger="mavguide")
-    res, seen = _fly(tmp_path, over, max_time_s=19.0)
+    res, seen = _fly(tmp_path, over, max_time_s=20.5)  # 2 s past the glitch hold's end (~17 s)
     c = res.summary["companion"]
     assert c["estimator_resets"] == 1
     assert "estimator reset" in caplog.text
@@ -64,11 +64,23 @@ def test_estimator_reset_reanchors_and_a_glitch_holds(tmp_path: Path,
     assert any(r.action == "guide" and r.t_wall_s < 9.0 for r in res.records)  # guiding before the reset
     rows = [r for r in res.records if r.action == "guide" and r.t_ref_s > 5.0]
     assert rows
-    err_m = max(float(np.linalg.norm(r.x[0:3] - r.x_ref[0:3])) for r in rows)
+    # the glitch's hold: zero velocity while the reference runs on; guidance resumes behind it
+    t_hold = min(r.t_wall_s for r in res.records if r.action == "hold" and r.t_wall_s > 15.0 - 0.2)
+    t_resume = min(r.t_wall_s for r in rows if r.t_wall_s > t_hold)
+
+    def err_m(t0: float, t1: float) -> float:
+        return max(float(np.linalg.norm(r.x[0:3] - r.x_ref[0:3])) for r in rows if t0 <= r.t_wall_s < t1)
+
     # the vehicle kept flying the path at its speed (0.3 m/s): not toward the reset's offset
     assert _speed(res, 9.0, 12.0) < 0.6
     assert _speed(res, 15.0, 16.4) < 0.45
-    assert err_m < 0.5  # converged before the reset (1.5 m climb), and stayed on the path
+    # converged before the reset (1.5 m climb), and stayed on the path through it up to the glitch
+    assert err_m(0.0, t_hold) < 0.5
+    # and back on it within 2 s of the glitch hold's end.  (The catch-up's own peak is the
+    # reference's lead over the hold: 0.42 m on the plain first-order vehicle, 0.51 m with PX4's
+    # velocity integral, which also creeps the vehicle back while it unwinds the gain error it held
+    # off: sim/px4.py VelocityIntegrator.)
+    assert err_m(t_resume + 2.0, math.inf) < 0.05
     sps = _of(seen, "SET_POSITION_TARGET_LOCAL_NED", sent=True)
     assert any(not _zero(s.msg) for s in sps if s.t > 17.0)  # guidance went on after both
 
@@ -212,7 +224,10 @@ def test_bursty_loss_holds_in_long_bursts_resumes_and_never_guides_on_stale_stat
             "sim": {"burst_good_s": 1.25, "burst_bad_s": 0.25, "seed": 3}}
     caplog.set_level(logging.INFO, logger="mavguide")
     cfg = _cfg(over)
-    res, seen = _fly(tmp_path, over, max_time_s=24.0)
+    # 26 s: the seeded bursts' second long one ends at 24.7 s; PX4's velocity integral makes the
+    # climb's settle longer here (the engage at 11.9 s, 8.6 s on the plain first-order vehicle),
+    # which left the first long burst (9.3 s) before the engage
+    res, seen = _fly(tmp_path, over, max_time_s=26.0)
     _budget, wait_s = solve_timing(cfg)
     t_eng = next(r.t_wall_s for r in res.records if r.action == "guide")
     tel = np.array([s.t for s in _of(seen, "LOCAL_POSITION_NED", sent=False) if s.t >= t_eng - 1.0])

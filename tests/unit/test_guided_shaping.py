@@ -1,7 +1,8 @@
 """ArduCopter GUIDED velocity control as the simulator flies it (sim/guided.py): jerk- and
 acceleration-limited shaping, the integrated position held against the vehicle's gain error and
-against wind (unless GUID_OPTIONS says otherwise), position held after GUID_TIMEOUT; PX4 stays the
-first-order plant.  Pure: the simulation on a virtual clock, ``now`` passed in."""
+against wind (unless GUID_OPTIONS says otherwise), position held after GUID_TIMEOUT; against PX4 on the
+plain first-order plant and with its velocity integral.  Pure: the simulation on a virtual clock,
+``now`` passed in."""
 
 from __future__ import annotations
 
@@ -104,14 +105,21 @@ def test_shaped_velocity_respects_the_acceleration_and_jerk_limits(accel: float,
 
 def test_ardupilot_flies_the_integrated_velocity_despite_its_gain_error_px4_does_not() -> None:
     """Truth gain 1.3 × the model's (the paper's 30 % error): 1 m/s north for 4 s.  ArduCopter's
-    position controller flies the shaped path's 4 m; PX4's first-order response flies K·v·t."""
+    position controller flies the shaped path's 4 m; PX4's first-order response (its velocity
+    integral off) flies K·v·t.  With the integral (the default) the integral of the velocity error
+    is the position error: the integral returns to zero only where the vehicle has flown the
+    setpoint's 4 m, so PX4 gets there too, late (past it at first, then back over seconds)."""
     flown = {}
-    for fl in ("ardupilot", "px4"):
-        sim, rows = hovering(fl)
+    for fl, kw, end_s in (("ardupilot", {}, 12.0), ("px4", {"px4_vel_i_xy": 0.0, "px4_vel_i_z": 0.0}, 12.0),
+                          ("px4_i", {}, 20.0)):
+        sim, rows = hovering(fl.removesuffix("_i"), **kw)
         fly(sim, 0.5, 4.5, sp(vn=1.0))
-        fly(sim, 4.5, 12.0, sp())
+        fly(sim, 4.5, end_s, sp())
         t, x = arrays(rows)
         flown[fl] = x[-1, 1] - x[0, 1]  # north = ENU y
+        if fl == "px4_i":
+            # the 30 % gain error overshoots before the integral holds it off
+            assert x[:, 1].max() - x[0, 1] > 4.5
         v = np.gradient(x[:, 1], t)
         a = np.gradient(v, t)
         if fl == "ardupilot":
@@ -119,17 +127,23 @@ def test_ardupilot_flies_the_integrated_velocity_despite_its_gain_error_px4_does
             assert np.abs(v[-50:]).max() < 0.01  # stopped
     assert flown["ardupilot"] == pytest.approx(4.0, abs=0.05)
     assert flown["px4"] == pytest.approx(5.2, abs=0.05)
+    assert flown["px4_i"] == pytest.approx(4.0, abs=0.03)
 
 
 def test_ardupilot_holds_its_position_against_wind_unless_guid_options_say_not() -> None:
     """A 1 m/s gust east (eq. (30), 10 s) while GUIDED holds zero velocity: the position controller
     keeps the copter within 0.4 m and brings it back; GUID_OPTIONS bit 4 (DoNotStabilizePositionXY)
-    lets the wind push it > 1 m; PX4 OFFBOARD at zero velocity drifts the whole gust (5 m)."""
+    lets the wind push it > 1 m; PX4 OFFBOARD at zero velocity on the plain first-order vehicle
+    drifts the whole gust (5 m); with PX4's velocity integral (the default) it drifts less than
+    half of it and, the integral of the velocity error being the position error, comes back."""
     gust = [Gust(axis="x", start_s=1.0, duration_s=10.0, peak_m_s=1.0)]
     drift = {}
-    for key, fl, opts in (("ardu", "ardupilot", 0), ("ardu_16", "ardupilot", 16), ("px4", "px4", 0)):
-        sim, rows = hovering(fl, gusts=gust, guided_options=opts)
-        fly(sim, 0.5, 14.0, sp())
+    plain = {"px4_vel_i_xy": 0.0, "px4_vel_i_z": 0.0}
+    for key, fl, kw, end_s in (("ardu", "ardupilot", {}, 14.0),
+                               ("ardu_16", "ardupilot", {"guided_options": 16}, 14.0),
+                               ("px4", "px4", plain, 14.0), ("px4_i", "px4", {}, 24.0)):
+        sim, rows = hovering(fl, gusts=gust, **kw)
+        fly(sim, 0.5, end_s, sp())
         _, x = arrays(rows)
         drift[key] = (float(np.abs(x[:, 0]).max()), float(x[-1, 0]))
     assert drift["ardu"][0] < 0.4
@@ -137,6 +151,8 @@ def test_ardupilot_holds_its_position_against_wind_unless_guid_options_say_not()
     assert drift["ardu_16"][0] > 1.0
     assert drift["px4"][0] == pytest.approx(5.0, abs=0.05)
     assert drift["px4"][1] == pytest.approx(5.0, abs=0.05)
+    assert drift["px4_i"][0] < 0.5 * 5.0
+    assert abs(drift["px4_i"][1]) < 0.05
 
 
 def test_ardupilot_brakes_and_holds_position_after_guid_timeout_even_in_wind() -> None:

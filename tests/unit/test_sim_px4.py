@@ -211,7 +211,9 @@ def _climb_rows(**kw):
 
 
 def test_px4_offboard_takeoff_spools_up_then_ramps_the_climb_rate():
-    sim, rows = _climb_rows()
+    # the ramp limits the velocity setpoint; the velocity integral (off here) adds to the command
+    # on top of it (tests/unit/test_sim_px4_velocity.py)
+    sim, rows = _climb_rows(px4_vel_i_xy=0.0, px4_vel_i_z=0.0)
     t = np.array([r.t_s for r in rows])
     z = np.array([r.state[2] for r in rows])
     uz = np.array([r.command[2] for r in rows])

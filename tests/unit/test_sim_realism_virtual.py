@@ -134,8 +134,10 @@ def test_reboot_restarts_boot_time_sequence_and_stream_rates():
 
 def test_hidden_truth_vehicle_flies_its_own_gains():
     # the identification flight's vehicle: K, τ per axis and a 40 ms link delay (20 + 20)
+    # on the plain first-order model: PX4's velocity integral (on by default) would bring the ground
+    # velocity to the setpoint in steady state, hiding K (tests/unit/test_sim_px4_velocity.py)
     cfg = hover_config(z_m=2.0, auto_disarm_s=0.0, uplink_delay_s=0.02, downlink_delay_s=0.02,
-                       ekf_noise_pos_m=0.0)
+                       ekf_noise_pos_m=0.0, px4_vel_i_xy=0.0, px4_vel_i_z=0.0)
     cfg["truth"] |= {"gain": [1.25, 0.8, 1.4, 0.9], "tau_s": [0.65, 0.4, 0.3, 0.25]}
     sim = VirtualSim(cfg, autopilot="px4")
     c = sim.client

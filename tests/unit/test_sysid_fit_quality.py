@@ -83,12 +83,13 @@ def _sp(u: np.ndarray) -> object:
     return o
 
 
-def _fly_excitation(flavour: str, axis: int) -> AxisData:
+def _fly_excitation(flavour: str, axis: int, **sim_kw: float) -> AxisData:
     """The excitation on one axis, 10 Hz setpoints, through the simulator (hovering, in OFFBOARD /
     GUIDED); the response is the truth's heading-frame velocity at 50 Hz with 3 cm/s noise."""
     cfg = Config()
     cfg = dataclasses.replace(
-        cfg, sim=dataclasses.replace(cfg.sim, autopilot=flavour, start_on_ground=False, ekf_noise_pos_m=0.0),
+        cfg, sim=dataclasses.replace(cfg.sim, autopilot=flavour, start_on_ground=False, ekf_noise_pos_m=0.0,
+                                     **sim_kw),
         truth=dataclasses.replace(cfg.truth, initial_state=(0, 0, 3.0, 0, 0, 0, 0, 0)))
     sim = Simulation(cfg, now=0.0)
     rows: list[TruthRow] = []
@@ -118,7 +119,8 @@ def _fly_excitation(flavour: str, axis: int) -> AxisData:
 
 @pytest.mark.parametrize("axis", [0, 2])
 def test_the_simulators_px4_fits_first_order_and_its_arducopter_does_not(axis: int) -> None:
-    px4 = fit_axis(_fly_excitation("px4", axis))
+    # PX4 on the plain first-order model (its velocity integral off: the next test has it on)
+    px4 = fit_axis(_fly_excitation("px4", axis, px4_vel_i_xy=0.0, px4_vel_i_z=0.0))
     ardu = fit_axis(_fly_excitation("ardupilot", axis))
     assert px4.first_order_fits, px4.warnings
     assert px4.gain == pytest.approx(Config().truth.params(Config().model).gain[axis], rel=0.03)
@@ -129,3 +131,17 @@ def test_the_simulators_px4_fits_first_order_and_its_arducopter_does_not(axis: i
     # the position controller flies the commanded velocity's integral: no 30 % gain error
     assert ardu.gain == pytest.approx(1.0, abs=0.1)
 
+
+
+def test_px4s_velocity_integral_hides_the_truths_first_order_gain_from_identify() -> None:
+    """With PX4's velocity integral (the default, sim/px4.py VelocityIntegrator) the vehicle the
+    excitation flies is the closed loop, not the truth's first-order K, τ: vertically (I/P 0.5/s,
+    within the excitation's band) the first-order model no longer fits; horizontally (0.22/s) it
+    still fits, with a gain that is not the truth's."""
+    true_k = Config().truth.params(Config().model).gain
+    z = fit_axis(_fly_excitation("px4", 2))
+    assert not z.first_order_fits
+    assert any("does not fit" in w for w in z.warnings)
+    x = fit_axis(_fly_excitation("px4", 0))
+    assert x.first_order_fits, x.warnings
+    assert abs(x.gain - true_k[0]) > 0.05 * true_k[0]
