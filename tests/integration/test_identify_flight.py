@@ -85,6 +85,10 @@ def test_flight_identifies_the_truth_and_reads_back(sim_factory: Callable[..., S
     # TIMESYNC requests, which the daemon answers: they are not the link's round trip)
     cfg["sim"].update({"uplink_delay_s": 0.03, "downlink_delay_s": 0.03, "uplink_jitter_s": 0.0,
                        "downlink_jitter_s": 0.0})
+    # the hidden truth is a first-order K, τ on the plain first-order vehicle: PX4's velocity
+    # integral (on by default) makes the closed loop what identify fits (K_y 0.88 against the
+    # truth's 0.8 here; tests/unit/test_sysid_fit_quality.py)
+    cfg["sim"].update({"px4_vel_i_xy": 0.0, "px4_vel_i_z": 0.0})
     sim_factory(config=cfg, udp=("127.0.0.1", port))
     out = tmp_path / "flight"
     vehicle = tmp_path / "vehicle.toml"
