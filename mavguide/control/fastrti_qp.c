@@ -214,16 +214,20 @@ static int qp0(const double *H, const double *g, const double *a, double b, cons
     return 0;
 }
 
-/* One Riccati pass + rollout for the working set ws; returns 0 or a status. */
-static int riccati(int n, const double *L, const double *ubar, int *ws, double *d, double *mu_out,
+/* One Riccati pass (stages top, top − 1, ..., 0; top ≥ n − 1: all, from the terminal cost) + rollout
+   for the working set ws; returns 0 or a status. */
+static int riccati(int n, int top, const double *L, const double *ubar, int *ws, double *d, double *mu_out,
                    double *s_out) {
     double *P = d + W_P, *PV = d + W_PV;
     const double eps = FR_EPS;
-    memcpy(P + n * NX2, L + O_TERM, NX2 * sizeof(double));
-    for (int r = 0; r < NXS; ++r) P[n * NX2 + r + r * NXS] += eps;
-    memcpy(PV + n * NXS, L + O_TERM + NX2, NXS * sizeof(double));
+    if (top >= n - 1) {
+        memcpy(P + n * NX2, L + O_TERM, NX2 * sizeof(double));
+        for (int r = 0; r < NXS; ++r) P[n * NX2 + r + r * NXS] += eps;
+        memcpy(PV + n * NXS, L + O_TERM + NX2, NXS * sizeof(double));
+        top = n - 1;
+    }
     double PA[NX2], PB[NUX], t[NXS], Huu[NU2], Hux[NUX], Hxx[NX2], hu[NUS], hx[NXS], Lc[NU2], g[NUS];
-    for (int i = n - 1; i >= 0; --i) {
+    for (int i = top; i >= 0; --i) {
         const double *Li = L + i * SL, *A = Li + O_A, *B = Li + O_B, *dd = Li + O_D;
         const double *Pn = P + (i + 1) * NX2, *pn = PV + (i + 1) * NXS;
         /* PA = Pn A, PB = Pn B */
@@ -566,9 +570,14 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
     const double tol_p = 1e-9, tol_d = 1e-9;
     double mu = 0.0, s = 0.0;
     int it = 0, status = 1, best_inf = n * NUS + 1, piv = PIV_MAX;
+    /* the backward pass starts at stage top: the stages above it kept their working set since the
+       last pass, and a stage's step depends only on its own data, its working set and the stages
+       after it, so their results in the workspace are those a full pass would compute again */
+    int top = n - 1;
     while (it < FR_MAXIT) {
         ++it;
-        int st = riccati(n, L, ubar, ws, d, &mu, &s);
+        int st = riccati(n, top, L, ubar, ws, d, &mu, &s);
+        top = 0;
         if (st) { status = st; break; }
         /* the infeasible indices of the working set: a free input outside the box, a fixed one
            whose multiplier has the wrong sign; block pivoting changes all of them, and when their
@@ -587,7 +596,10 @@ int fr_solve(int n, double *in, double *out, int *ws, int shift, double *d, int 
                 int st = proposed(n, d, ubar, ws, i, j, tol_p, tol_d);
                 if (st == ws[idx]) continue;
                 if (pass == 0) { ++n_inf; last = idx; }
-                else if (!single || idx == last) ws[idx] = st;
+                else if (!single || idx == last) {
+                    ws[idx] = st;
+                    if (i > top) top = i;
+                }
             }
         }
         int changed = n_inf > 0;

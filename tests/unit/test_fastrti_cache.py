@@ -186,12 +186,13 @@ def test_the_daemon_prebuilds_the_retry_solvers() -> None:
         svc.executor.shutdown(wait=False)
 
 
-def test_the_unrolled_qp_kernels_give_the_plain_o2_numbers_bit_for_bit() -> None:
+def test_the_cheaper_qp_gives_the_plain_qps_numbers_bit_for_bit() -> None:
     """fastrti_qp.c compiles its dense kernels (Cholesky, stage-0 QP, Riccati) with GCC's loop
-    unrolling; unrolling does not reorder floating-point operations, so every tick of a recorded
-    progress flight past a sphere (9 states, 5 inputs, the rate's box, the obstacle term) comes
-    out of the library without the pragma with exactly the same iterate, cost, certificate,
-    working set and QP iteration count."""
+    unrolling, and an active-set iteration's Riccati pass starts at the last stage whose working
+    set changed.  Neither changes an operation or its order, so every tick of a recorded progress
+    flight past a sphere (9 states, 5 inputs, the rate's box, the obstacle term; some ticks take
+    several active-set iterations) comes out of the plain QP (no pragma, a full pass every
+    iteration) with exactly the same iterate, cost, certificate, working set and iteration count."""
     from mavguide.control.guidance import Guidance
     from mavguide.control.progress import ProgressClock
     from mavguide_sim.vehicle import TruthVehicle
@@ -212,7 +213,10 @@ def test_the_unrolled_qp_kernels_give_the_plain_o2_numbers_bit_for_bit() -> None
     src = g.nmpc._fastrti_src[0]  # type: ignore[attr-defined]
     pragma = '#pragma GCC optimize("unroll-loops")'
     assert src.count(pragma) == 1
-    plain_lib = fastrti._compile(src.replace(pragma, ""))
+    restart = ("        top = 0;\n", "                    if (i > top) top = i;\n")
+    assert all(src.count(r) == 1 for r in restart)
+    plain_src = src.replace(pragma, "").replace(restart[0], "        top = n - 1;\n").replace(restart[1], "")
+    plain_lib = fastrti._compile(plain_src)
     assert plain_lib is not None
     assert plain_lib is not step.lib
     plain = fastrti.FastRtiStep(plain_lib, 20, g.nmpc.n_params, cfg.controller.dt_s, step.layout,
