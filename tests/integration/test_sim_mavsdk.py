@@ -78,7 +78,10 @@ def test_mavsdk_px4_discovery_telemetry_arm_offboard(sim_factory):
             await off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, -1.0, 0.0))  # climb
             await off.start()
             await until(tel.flight_mode, lambda f: f == FlightMode.OFFBOARD, 2.0)
-            await until(tel.position_velocity_ned, lambda p: p.position.down_m < -1.5, 4.0)
+            # to 3.1 m above the ground (z 0.6): PX4's velocity integral later takes back what the
+            # truth's 1.6 vertical gain climbed beyond the setpoint's integral (~0.5 m here), so the
+            # hold below still has 2 m under it (spool-up 1 s + the takeoff ramp + 2.5 m: ~5 s)
+            await until(tel.position_velocity_ned, lambda p: p.position.down_m < -2.5, 7.0)
             await until(tel.landed_state, lambda s: s == LandedState.IN_AIR, 2.0)
 
             start = (await tel.position_velocity_ned()).position
