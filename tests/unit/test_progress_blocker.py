@@ -6,6 +6,13 @@ the :class:`~mavguide.control.progress.Patience` the daemon's loop keeps, the ob
 passed each tick to :meth:`Guidance.step`) against the truth vehicle
 (:class:`mavguide_sim.vehicle.TruthVehicle`, 30 % gain error), at δ.  The path ahead enters the
 obstacle's r_s while it stands there, so the patience never moves the reference on.
+
+The wait holds because the vehicle starts exactly on the line through the sphere's centre: there
+the penalty has no sideways gradient and the real-time iteration never leaves the line.  Started
+2 cm off it, or flown through the daemon's loop (benchmarks/progress_vs_clock.py ``--cases
+blocker``, where the telemetry breaks the symmetry), the NMPC does not wait: its rate stays near 1
+and the vehicle goes round the standing sphere (benchmarks/README.md, *A blocker*).  This test
+pins the wait on the axis, not a wait in general.
 """
 
 from __future__ import annotations
