@@ -22,9 +22,13 @@ guided ticks, the logged and the true position RMSE over the second half (as
 Usage::
 
     python benchmarks/minimal_config.py --out out/minimal-config [--cases ideal,latency,...]
+        [--virtual] [--sim KEY=VALUE ...]
 
 Writes ``OUT/result.json`` and ``OUT/table.md``.  About a minute of wall time per flight; timings
-depend on the machine's load: say so.
+depend on the machine's load: say so.  ``--virtual`` flies the same two configs in-process
+instead, the one loop on the virtual clock (:class:`mavguide_sim.flight.VirtualFlight`):
+deterministic, whatever the load (no ground station there: not the ``4hz`` case).  ``--sim
+KEY=VALUE`` (repeatable) sets a ``[sim]`` key of every case (e.g. ``px4_vel_i_xy=0``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +105,41 @@ class SlowStreamsGcs:
         self.sock.close()
 
 
+def fly_virtual(out: Path, name: str, case: dict[str, Any], seed: int) -> dict[str, Any]:
+    """The case's daemon and simulator configs as one, flown through the one loop on the virtual
+    clock (``--engage auto``, exit 1 s after the finish); the numbers as :func:`fly`'s."""
+    from mavguide.config import from_dict
+    from mavguide_sim.flight import VirtualFlight
+
+    if "gcs_hz" in case:
+        raise ValueError(f"{name}: the ground station runs in real time only")
+    d = out / name
+    (d / "logs").mkdir(parents=True, exist_ok=True)
+    res = VirtualFlight(from_dict({**REFERENCE, **sim_config(case, seed)}), out_dir=d / "logs",
+                        exit_after_finish_s=1.0, label=name).run()
+    engage = next((r.t_wall_s for r in res.records if r.action == "guide"), None)
+    return {"rc": 0, "exit_reason": res.exit_reason, "engage_s": engage, **numbers(d, case)}
+
+
+def numbers(d: Path, case: dict[str, Any]) -> dict[str, Any]:
+    """TV, RMSE, stale ticks, telemetry age and the final phase of the flight logged in ``d/logs``."""
+    res: dict[str, Any] = {}
+    try:
+        res |= flight_numbers(d / "logs", float(case["sim"].get("uplink_delay_s", 0.002)))
+        g = np.genfromtxt(d / "logs" / "guidance.csv", delimiter=",", names=True, dtype=None, encoding=None)
+        phase = np.asarray(g["phase"])
+        res["stale_ticks"] = int(np.sum(phase == "stale"))
+        t_x = np.asarray(g["t_x_s"], float)
+        t_ref = np.asarray(g["t_ref_s"], float)
+        age = (t_ref - t_x)[(np.asarray(g["action"]) == "guide") & np.isfinite(t_x) & np.isfinite(t_ref)]
+        res["telemetry_age_ms"] = {f"p{q}": float(np.percentile(age, q) * 1e3) for q in (50, 90, 99)}
+        summary = json.loads((d / "logs" / "summary.json").read_text())
+        res["final_phase"] = summary.get("final_phase")
+    except (OSError, ValueError, KeyError) as exc:
+        res["error"] = f"{type(exc).__name__}: {exc}"
+    return res
+
+
 def fly(out: Path, name: str, case: dict[str, Any], seed: int, timeout_s: float) -> dict[str, Any]:
     d = out / name
     d.mkdir(parents=True, exist_ok=True)
@@ -133,20 +173,7 @@ def fly(out: Path, name: str, case: dict[str, Any], seed: int, timeout_s: float)
                 daemon.wait(10)
             sim.terminate()
             sim.wait(10)
-    res: dict[str, Any] = {"rc": rc}
-    try:
-        res |= flight_numbers(d / "logs", float(case["sim"].get("uplink_delay_s", 0.002)))
-        g = np.genfromtxt(d / "logs" / "guidance.csv", delimiter=",", names=True, dtype=None, encoding=None)
-        phase = np.asarray(g["phase"])
-        res["stale_ticks"] = int(np.sum(phase == "stale"))
-        t_x = np.asarray(g["t_x_s"], float)
-        t_ref = np.asarray(g["t_ref_s"], float)
-        age = (t_ref - t_x)[(np.asarray(g["action"]) == "guide") & np.isfinite(t_x) & np.isfinite(t_ref)]
-        res["telemetry_age_ms"] = {f"p{q}": float(np.percentile(age, q) * 1e3) for q in (50, 90, 99)}
-        summary = json.loads((d / "logs" / "summary.json").read_text())
-        res["final_phase"] = summary.get("final_phase")
-    except (OSError, ValueError, KeyError) as exc:
-        res["error"] = f"{type(exc).__name__}: {exc}"
+    res: dict[str, Any] = {"rc": rc, **numbers(d, case)}
     if gcs is not None:
         res["gcs_requests"] = gcs.sent
     return res
@@ -157,20 +184,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/minimal-config"))
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--virtual", action="store_true", help="fly in-process on the virtual clock")
+    ap.add_argument("--sim", action="append", default=[], metavar="KEY=VALUE",
+                    help="set a [sim] key of every case (repeatable; the value is TOML)")
     a = ap.parse_args(argv)
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
+    extra: dict[str, Any] = {}
+    for kv in a.sim:
+        key, sep, value = kv.partition("=")
+        if not sep:
+            ap.error(f"--sim {kv!r}: not KEY=VALUE")
+        extra[key.strip()] = tomllib.loads(f"v = {value}")["v"]
     results: dict[str, Any] = {}
     for name in [c for c in a.cases.split(",") if c]:
         if name not in CASES:
             ap.error(f"unknown case {name!r}")
-        r = fly(out, name, CASES[name], a.seed, REFERENCE["reference"]["duration_s"] + 90.0)
+        case = {**CASES[name], "sim": {**CASES[name]["sim"], **extra}}
+        if a.virtual:
+            r = fly_virtual(out, name, case, a.seed)
+        else:
+            r = fly(out, name, case, a.seed, REFERENCE["reference"]["duration_s"] + 90.0)
         results[name] = r
         print(f"{name:14s} rc {r['rc']}  TV {fmt(r.get('tv'), 1)}  TV½ {fmt(r.get('tv_second_half'), 1)}  "
               f"RMSE {fmt(r.get('rmse_logged_m'))} (true {fmt(r.get('rmse_true_m'))})  "
-              f"fallbacks {r.get('fallback_steps')}  stale {r.get('stale_ticks')}  {r.get('error', '')}",
+              f"fallbacks {r.get('fallback_steps')}  stale {r.get('stale_ticks')}  "
+              f"{'engage ' + fmt(r['engage_s'], 1) + ' s  ' if r.get('engage_s') is not None else ''}"
+              f"{r.get('error', '')}",
               flush=True)
-    (out / "result.json").write_text(json.dumps({"reference": REFERENCE, "cases": CASES, "flights": results},
+    (out / "result.json").write_text(json.dumps({"reference": REFERENCE, "cases": CASES, "sim": extra,
+                                                 "virtual": a.virtual, "flights": results},
                                                 indent=2, default=str))
     lines = ["| case | TV | TV 2nd half | RMSE logged [m] | RMSE true [m] | telemetry age p50 / p99 [ms] | "
              "fallbacks | stale ticks | final phase |", "|---|---|---|---|---|---|---|---|---|"]
