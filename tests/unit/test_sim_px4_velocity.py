@@ -97,7 +97,7 @@ def test_a_steady_wind_is_rejected_in_steady_state_only_with_the_integral(on):
     wind = (0.8, -0.5, 0.0)
     sim = make(wind_enu=wind, **({} if on else OFF))
     # NED setpoint north 0.3, east 0.2: ENU (0.2, 0.3, 0)
-    rows = offboard(sim, ned_sp(vn=0.3, ve=0.2), 140.0)
+    rows = offboard(sim, ned_sp(vn=0.3, ve=0.2), 125.0)
     vg = ground_velocity(rows[-1])
     want = np.array([0.2, 0.3, 0.0])
     if on:
@@ -129,8 +129,8 @@ def test_a_steady_wind_no_longer_moves_a_held_position():
     wind = (0.0, 0.6, 0.0)
     off = make(wind_enu=wind, **OFF)
     on = make(wind_enu=wind)
-    x_off = fly(off, 140.0)[-1].state
-    x_on = fly(on, 140.0)[-1].state
+    x_off = fly(off, 125.0)[-1].state
+    x_on = fly(on, 125.0)[-1].state
     assert on.autopilot.mode == off.autopilot.mode == "AUTO.LOITER"
     assert x_off[1] == pytest.approx(0.6 / (1.3 * on.cfg.hold_gain), abs=0.01)
     assert abs(x_on[1]) < 0.01
@@ -232,10 +232,10 @@ def test_the_horizontal_integral_does_not_wind_up_against_the_tilt_limit():
 def test_local_position_ned_reports_the_ned_setpoint_in_a_wind():
     """Sign pinning at the MAVLink edge: LOCAL_NED setpoint (vn, ve, vd) -> LOCAL_POSITION_NED
     (vx, vy, vz) over ground equal to it, in a wind from the south-west and an updraft."""
-    sim = make(wind_enu=(0.4, 0.3, 0.2), z0=20.0)  # descending 0.15 m/s for 40 s
-    offboard(sim, ned_sp(vn=-0.25, ve=0.35, vd=0.15), 140.0)
-    lp = [o.msg for o in sim.advance(140.2) if o.msg.get_type() == "LOCAL_POSITION_NED"]
-    for t in np.arange(140.2, 140.6, 0.02):
+    sim = make(wind_enu=(0.4, 0.3, 0.2), z0=20.0)  # descending 0.15 m/s for 25 s
+    offboard(sim, ned_sp(vn=-0.25, ve=0.35, vd=0.15), 125.0)
+    lp = [o.msg for o in sim.advance(125.2) if o.msg.get_type() == "LOCAL_POSITION_NED"]
+    for t in np.arange(125.2, 125.6, 0.02):
         sim.receive(ned_sp(vn=-0.25, ve=0.35, vd=0.15), t)
         lp += [o.msg for o in sim.advance(t) if o.msg.get_type() == "LOCAL_POSITION_NED"]
     assert lp
