@@ -38,6 +38,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import struct
 import subprocess
 import sys
@@ -366,7 +367,10 @@ class FlightRecorder:
 
         ``plot = "detached"`` renders flight.png from guidance.csv in a separate process
         (``python -m mavguide.app.recorder DIR``) so a signalled daemon exits at once; the file
-        appears about a second later.
+        appears about a second later.  A Ctrl-C (KeyboardInterrupt) during an inline drawing (the
+        daemon's finish; 1-2 s of CPU, ten on a loaded computer) hands the figure to that process
+        and the close goes on: every log is written before the drawing starts, so the stop stays
+        clean and prompt, and the figure still appears.
         """
         if self._closed:
             return {}
@@ -390,20 +394,28 @@ class FlightRecorder:
                             law=str(summary.get("law", "nmpc")),
                             speed=float(summary.get("reference_speed", math.nan)),
                             events=_events(summary))
+            except KeyboardInterrupt:  # Ctrl-C while drawing: the logs are written, draw elsewhere
+                log.warning("interrupted while drawing flight.png: a separate process renders it")
+                self._render_detached()
             except Exception:  # a figure must never turn a clean exit into a crash
                 log.exception("could not write flight.png")
         elif plot == "detached":
-            try:
-                subprocess.Popen(
-                    [sys.executable, "-m", "mavguide.app.recorder", str(self.out_dir)],
-                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                    start_new_session=True,
-                )
-            except OSError as exc:
-                log.warning("could not start the flight.png renderer: %s", exc)
+            self._render_detached()
         del ticks  # the mapping, then the scratch file
         self._spool.close()
         return summary
+
+    def _render_detached(self) -> None:
+        """Start ``python -m mavguide.app.recorder DIR`` on this flight's files, in its own session
+        (a second Ctrl-C at the terminal does not reach it); never raises."""
+        try:
+            subprocess.Popen(
+                [sys.executable, "-m", "mavguide.app.recorder", str(self.out_dir)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+        except OSError as exc:
+            log.warning("could not start the flight.png renderer: %s", exc)
 
 
 def read_csv(path: str | Path) -> list[TickRecord]:
@@ -483,8 +495,15 @@ def plot_flight(records: Sequence[TickRecord] | np.ndarray, path: Path,
     first input, V against the bound certified one tick earlier, obstacle clearance, and the
     progress along the path: θ(t) beside the clock's θ = v_t·(t − t_engage) (``speed`` = v_t,
     summary.json's ``reference_speed``; the clock's line is left out when it is not known) with
-    dθ/dt, and the contouring and lag errors."""
-    flight_figure(records, obstacles, law=law, speed=speed, events=events).savefig(path)
+    dθ/dt, and the contouring and lag errors.  Written to ``path`` + ".part" and renamed, so a
+    reader (or a drawing interrupted half-way) never leaves a torn ``path``."""
+    fig = flight_figure(records, obstacles, law=law, speed=speed, events=events)
+    part = path.with_name(path.name + ".part")  # written whole, then renamed: never a torn PNG
+    try:
+        fig.savefig(part, format="png")
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
     return path
 
 

@@ -52,7 +52,10 @@ def test_px4_auto_engage_circle(tmp_path: Path, frame: str, law: str) -> None:
     over = {"service": {"setpoint_frame": frame}, "horizon": {"n_max": 30}, "controller": {"law": law}}
     with flight(tmp_path, over, autopilot="px4", daemon_args=("--exit-after-finish", "0.5")) as fl:
         fl.engaged()
-        rc = fl.daemon.proc.wait(timeout=25)
+        # a hang guard, not a speed bound: 10 s of path + 0.5 s, then the finish draws flight.png
+        # in-process (1.6 s of CPU idle; 9.3 s of the 20.1 s from engage to exit at load 6.3, past
+        # 25 s at load 8-12 in a clean-clone CI)
+        rc = fl.daemon.proc.wait(timeout=60)
     assert rc == 0, fl.daemon.stderr()
     # --- every setpoint: mask 1479, configured frame, finite, inside the box
     sps = fl.setpoints()
@@ -147,7 +150,7 @@ def test_arducopter_guided_takeoff_guidance_then_land(tmp_path: Path) -> None:
     over = {"service": {"takeoff_alt_m": 1.0, "on_finish": "land"}, "sim": {"guided_shaping": False}}
     with flight(tmp_path, over, autopilot="ardupilot", daemon_args=("--exit-after-finish", "2.0")) as fl:
         fl.engaged(timeout_s=15.0)
-        rc = fl.daemon.proc.wait(timeout=25)
+        rc = fl.daemon.proc.wait(timeout=60)  # a hang guard: path, land, flight.png drawn in-process
     assert rc == 0, fl.daemon.stderr()
     # end of trajectory with on_finish = "land": DO_SET_MODE LAND (9), accepted, then no setpoints
     land = [c for c in fl.relay.messages("COMMAND_LONG", up=False)

@@ -49,7 +49,7 @@ def test_replay_of_a_daemon_flight_sends_what_the_daemon_sent(tmp_path: Path,
         for k, j in enumerate(junk):  # while guiding: from the vehicle's address, then from elsewhere
             (fl.relay.inject if k % 2 == 0 else fl.relay.inject_elsewhere)(j)
             time.sleep(0.3)
-        rc = fl.daemon.proc.wait(timeout=30)
+        rc = fl.daemon.proc.wait(timeout=60)  # a hang guard: the path, then flight.png drawn in-process
     assert rc == 0, fl.daemon.stderr()
     log_dir = fl.daemon.log_dir
     start, events = read_events(log_dir / "loop_events.csv")

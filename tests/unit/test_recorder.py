@@ -303,3 +303,49 @@ def test_the_csv_row_and_the_spool_row_are_the_per_field_forms() -> None:
         row = np.zeros(1, dtype=TICK_DTYPE)
         row[0] = _tick_tuple(r)
         assert _tick_bytes(r) == row.tobytes()
+
+
+def test_ctrl_c_while_drawing_hands_the_figure_to_a_process(tmp_path: Path) -> None:
+    """A real SIGINT delivered inside the inline drawing (the daemon's finish: the signal handlers
+    are gone by then, so Python raises KeyboardInterrupt there) does not escape the close: the
+    summary and the logs are written, the scratch spool is gone, and a separate process renders
+    flight.png, whole (no torn file and no leftover ``.part``)."""
+    import signal
+    import sys
+    import threading
+    import time
+    import types
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.fail("signals reach the main thread only; this test must run there")
+    rec = FlightRecorder(tmp_path)
+    for i in range(40):
+        rec.tick(_rec(0.1 * i, 0.05))
+    fired: list[str] = []
+
+    def hook(frame: types.FrameType, event: str, arg: object) -> None:
+        if event == "call" and not fired and frame.f_code.co_name == "savefig":
+            fired.append(frame.f_code.co_filename)
+            signal.raise_signal(signal.SIGINT)
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    sys.setprofile(hook)
+    try:
+        summary = rec.close({"law": "nmpc"}, plot="inline")
+    except KeyboardInterrupt:
+        pytest.fail("the Ctrl-C escaped the recorder's close")
+    finally:
+        sys.setprofile(None)
+        signal.signal(signal.SIGINT, previous)
+    assert fired, "the drawing never reached savefig"
+    assert summary["runs"][0]["steps"] == 40
+    assert json.loads((tmp_path / "summary.json").read_text())["runs"][0]["steps"] == 40
+    assert len(read_csv(tmp_path / "guidance.csv")) == 40
+    png = tmp_path / "flight.png"
+    deadline = time.monotonic() + 120.0  # a hang guard for the renderer process, not a speed bound
+    while not png.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert data[-8:-4] == b"IEND"  # the last chunk: the file is whole
+    assert not (tmp_path / "flight.png.part").exists()
