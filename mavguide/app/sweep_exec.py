@@ -314,11 +314,14 @@ def execute(tasks: Sequence[Task], executor: Executor, rows_path: Path, *, progr
     """Run ``tasks``, appending each row to ``rows_path`` (JSON lines) as it finishes.
 
     ``on_row`` sees each row first (it may add columns).  Returns (new rows, interrupted).  Ctrl-C
-    cancels what has not started and keeps every row already written.
+    cancels what has not started and keeps every row already written; so does a SIGTERM (a job
+    manager's, ``timeout``'s, a script's ``kill``), which without this killed the parent alone and
+    left the pool's workers flying on, orphaned.
     """
     rows_path.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     interrupted = False
+    restore = _term_as_interrupt()
     with rows_path.open("a") as fh:
         try:
             for row in executor.run(tasks):
@@ -331,9 +334,29 @@ def execute(tasks: Sequence[Task], executor: Executor, rows_path: Path, *, progr
                     progress.update()
         except KeyboardInterrupt:
             interrupted = True
+        finally:
+            restore()
     if progress:
         progress.finish()
     return rows, interrupted
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _term_as_interrupt() -> Callable[[], None]:
+    """SIGTERM raises KeyboardInterrupt (the Ctrl-C path) until the returned call puts the
+    previous handler back; nothing off the main thread (where Python lets no handler be set)."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+
+    def restore() -> None:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+    return restore
 
 
 def json_default(o: Any) -> Any:

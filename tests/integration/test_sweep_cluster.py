@@ -204,3 +204,60 @@ duration_s = 3.0
     fresh = list(sw.InlineExecutor().run([t for t in sw.tasks_of(spec) if t.draw in ends]))
     assert _comparable(fresh) == {k: v for k, v in _comparable(rows).items()
                                   if k[0] in {f"circle-d{i:04d}" for i in ends}}
+
+
+def _children(pid: int) -> set[int]:
+    """The live processes whose parent is ``pid`` (from /proc)."""
+    out: set[int] = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def test_sigterm_stops_a_sweep_and_its_workers(tmp_path: Path) -> None:
+    """A SIGTERM (a job manager's, ``timeout``'s) takes the Ctrl-C path: the rows so far are kept,
+    the sweep says it was interrupted, and the pool's worker processes end with it (before, the
+    parent died alone and its two workers flew on, orphaned)."""
+    sweep = tmp_path / "long.toml"
+    sweep.write_text(f"""
+[sweep]
+base = "circle"
+draws = {DRAWS}
+seed = 3
+duration_s = 3.0
+[sweep.random]
+"truth.gain_factor" = {{ dist = "uniform", low = 0.7, high = 1.3 }}
+""")
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "mavguide", "sweep", str(sweep), "--out", str(out),
+                          "--workers", "2", "--no-plots"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 90.0
+        while len(read_rows(out)) < 2:
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        workers = _children(p.pid)
+        assert len(workers) >= 2  # the pool's two (and multiprocessing's resource tracker)
+        p.send_signal(signal.SIGTERM)
+        _, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    assert "interrupted" in stderr
+    kept = read_rows(out)
+    assert 2 <= len(kept) < DRAWS
+    deadline = time.monotonic() + 30.0  # a hang guard: the workers finish the flight they are in
+    while {w for w in workers if Path(f"/proc/{w}").exists()} and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = {w for w in workers if Path(f"/proc/{w}").exists()
+            and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"}
+    assert not left, f"worker processes left running after the SIGTERM: {sorted(left)}"
