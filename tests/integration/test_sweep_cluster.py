@@ -151,12 +151,9 @@ trials = 3
 DRAWS = 16
 
 
-def test_interrupted_sweep_keeps_its_rows_and_resumes(tmp_path: Path) -> None:
-    """Ctrl-C after the third row: the rows so far are kept, a plain re-run refuses, ``--resume``
-    flies only the rest, and the result equals an uninterrupted sweep (16 draws of 3 s: enough
-    left after the third row for the signal to land mid-sweep; with 8, now that a run costs about
-    0.6 s, an uninterrupted sweep finished before the signal once, in a two-worker suite; 20 of
-    6 s cost 139 s loaded)."""
+def _long_sweep(tmp_path: Path) -> tuple[Path, Path]:
+    """(sweep file, out dir): DRAWS draws of a 3 s circle with a random gain error, long enough for
+    a signal to land mid-sweep."""
     sweep = tmp_path / "long.toml"
     sweep.write_text(f"""
 [sweep]
@@ -167,10 +164,24 @@ duration_s = 3.0
 [sweep.random]
 "truth.gain_factor" = {{ dist = "uniform", low = 0.7, high = 1.3 }}
 """)
-    out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "mavguide", "sweep", str(sweep), "--out", str(out),
-                          "--workers", "1", "--no-plots"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return sweep, tmp_path / "out"
+
+
+def _start_sweep(sweep: Path, out: Path, *, workers: int) -> subprocess.Popen[str]:
+    """``python -m mavguide sweep`` of ``sweep`` into ``out`` on ``workers`` local workers, piped."""
+    return subprocess.Popen([sys.executable, "-m", "mavguide", "sweep", str(sweep), "--out", str(out),
+                             "--workers", str(workers), "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_interrupted_sweep_keeps_its_rows_and_resumes(tmp_path: Path) -> None:
+    """Ctrl-C after the third row: the rows so far are kept, a plain re-run refuses, ``--resume``
+    flies only the rest, and the result equals an uninterrupted sweep (16 draws of 3 s: enough
+    left after the third row for the signal to land mid-sweep; with 8, now that a run costs about
+    0.6 s, an uninterrupted sweep finished before the signal once, in a two-worker suite; 20 of
+    6 s cost 139 s loaded)."""
+    sweep, out = _long_sweep(tmp_path)
+    p = _start_sweep(sweep, out, workers=1)
     try:
         deadline = time.monotonic() + 60.0
         while len(read_rows(out)) < 3:
@@ -223,20 +234,8 @@ def test_sigterm_stops_a_sweep_and_its_workers(tmp_path: Path) -> None:
     """A SIGTERM (a job manager's, ``timeout``'s) takes the Ctrl-C path: the rows so far are kept,
     the sweep says it was interrupted, and the pool's worker processes end with it (before, the
     parent died alone and its two workers flew on, orphaned)."""
-    sweep = tmp_path / "long.toml"
-    sweep.write_text(f"""
-[sweep]
-base = "circle"
-draws = {DRAWS}
-seed = 3
-duration_s = 3.0
-[sweep.random]
-"truth.gain_factor" = {{ dist = "uniform", low = 0.7, high = 1.3 }}
-""")
-    out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "mavguide", "sweep", str(sweep), "--out", str(out),
-                          "--workers", "2", "--no-plots"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sweep, out = _long_sweep(tmp_path)
+    p = _start_sweep(sweep, out, workers=2)
     workers: set[int] = set()
     try:
         deadline = time.monotonic() + 90.0
